@@ -1,0 +1,44 @@
+# Stereo-session photogrammetry pipeline. README: `make demo`, `make test`.
+PY      := .venv/bin/python
+SESSION ?=
+DEMO    ?= bench
+SESSIONS ?=
+WORKERS ?= 2
+SCENES  := bench_small bench hard
+
+.PHONY: setup demo run test bench sample batch validate evaluate clean
+
+setup:
+	@bash scripts/setup.sh
+
+demo: setup
+	@$(PY) -m simulator ensure $(DEMO) > .demo_session
+	@echo "demo session: $$(cat .demo_session)"
+	@$(PY) -m pipeline run "$$(cat .demo_session)"
+	@$(PY) -m pipeline evaluate "$$(cat .demo_session)"
+	@echo "report: $$(cat .demo_session)/out/report.html"
+
+run: setup
+	@test -n "$(SESSION)" || { echo "usage: make run SESSION=path/to/session"; exit 2; }
+	$(PY) -m pipeline run "$(SESSION)"
+
+validate: setup
+	$(PY) -m pipeline validate "$(SESSION)"
+
+evaluate: setup
+	$(PY) -m pipeline evaluate "$(SESSION)"
+
+test: setup
+	$(PY) -m pytest -q tests
+
+bench: setup
+	$(PY) bench/run_bench.py
+
+sample: setup
+	@for s in $(SCENES); do $(PY) -m simulator ensure $$s; done
+
+batch: setup
+	$(PY) -m pipeline batch $(SESSIONS) --workers $(WORKERS)
+
+clean:
+	rm -rf .cache .pytest_cache

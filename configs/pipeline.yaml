@@ -1,0 +1,80 @@
+# The declarative pipeline: artifacts (paths under out/) and stages (module, inputs,
+# outputs, parameters). Inputs named `session:<path>` are files or folders of the
+# session itself (hashed for the cache key); the manifest is always an input.
+# An input ending in `?` is optional (quote it). Inputs named `run:<file>` are the
+# engine's own files under out/ (metrics/, evaluation.json) or this run's live state
+# (state.json, not part of the cache key); they are optional. An artifact path ending in `/` is a folder.
+version: 1
+
+artifacts:
+  marks:            marks/
+  marks_overlays:   overlays/marks/
+  detections:       detections.json
+  orientation:      orientation.json
+  orient_residuals: orientation_residuals.csv
+  colmap:           colmap/
+  stereo_opencv:    stereo_opencv.yaml
+  registration:     registration.json
+  dem:              dem/dem.tif
+  dem_meta:         dem/dem.json
+  dem_sigma:        dem/dem_sigma.tif
+  dem_flags:        dem/dem_flags.tif
+  mesh:             dem/mesh.ply
+  ortho:            dem/ortho.png
+  manual_dem:       dem/manual_dem.tif
+  dem_compare:      dem/compare.json
+  targets:          targets.json
+  lazma:            lazma.json
+  report:           report.html
+
+stages:
+  detect_marks:
+    module: stages.detect_marks
+    inputs: [session:calibration, session:registration]
+    outputs: [marks, marks_overlays, detections]
+    params: {}
+
+  orient:
+    module: stages.orient
+    inputs: [marks, detections]
+    outputs: [orientation, orient_residuals, colmap, stereo_opencv]
+    params: {}
+
+  register_arm:
+    module: stages.register_arm
+    inputs: [marks, detections, orientation]
+    outputs: [registration]
+    params: {}
+
+  build_dem:
+    module: stages.build_dem
+    inputs: [session:survey/left.png, session:survey/right.png, orientation, registration]
+    outputs: [dem, dem_meta, dem_sigma, dem_flags, mesh, ortho]
+    params: {}
+
+  build_manual_dem:
+    module: stages.build_manual_dem
+    inputs: [session:survey, orientation, registration, dem, dem_meta]
+    outputs: [manual_dem, dem_compare]
+    params: {}
+
+  compute_targets:
+    module: stages.compute_targets
+    inputs: [session:survey, orientation, registration, "dem?", "dem_meta?"]
+    outputs: [targets]
+    params: {}
+
+  align_lazma:
+    module: stages.align_lazma
+    inputs: [session:lazma, orientation, registration]
+    outputs: [lazma]
+    params: {}
+
+  render_report:
+    module: stages.render_report
+    inputs: ["detections?", "marks_overlays?", "orientation?", "orient_residuals?", "registration?",
+             "dem?", "dem_meta?", "dem_sigma?", "dem_flags?", "ortho?", "manual_dem?", "dem_compare?",
+             "targets?", "lazma?", "session:survey/left.png", "session:lazma",
+             "run:metrics/", "run:evaluation.json", "run:state.json"]
+    outputs: [report]
+    params: {}

@@ -1,0 +1,626 @@
+"""The joint bundle adjustment of the stereo rig on the test object (the paper's orientation).
+
+Unknowns (the paper's 23 + scale + self-calibration), in this order:
+
+* relative orientation in BSK: 2 angles of the left camera (``left.phi``, ``left.kappa``:
+  ``left_to_bsk.R = R_y(phi) @ R_z(kappa)``, which keeps the left optical axis in the
+  BSK XZ plane as the BSK definition demands) and 3 of the right camera
+  (``right.rx, ry, rz``: ``right_to_bsk.R = exp([δ]×) @ R0``);
+* ``baseline_mm``: the right camera centre sits at ``(baseline, 0, 0)`` in BSK (the scale
+  comes from the known dot pitch of the test object);
+* ``bsk_to_osk``: 3 rotation increments (``exp([δ]×) @ R0``) and 3 translations (mm);
+* each non-reference position ``<pos>_to_osk``: 3 + 3 likewise;
+* per camera (switchable) ``fx, fy, cx, cy, k1, k2, p1, p2, k3``.
+
+Observation model (collinearity, the paper's projection equations): a dot at board
+``(u, v)`` → test-object frame of its position → OSK → BSK → camera → OpenCV pinhole +
+Brown distortion → pixel. Residuals are normalized by the detection σ of each
+observation; the a-posteriori variance factor σ0² rescales the covariance
+``σ0² (JᵀJ)⁻¹``.
+
+Rotation increments are re-centred at the solution before the covariance is taken, so
+σ of a rotation is that of a small left-multiplied rotation about the estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import scipy.optimize
+from scipy.spatial.transform import Rotation
+
+from pipeline.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec, rotvec_to_matrix
+
+CAMERA_PARAMS: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+SIDES: tuple[str, ...] = ("left", "right")
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Image measurements of known object points.
+
+    Attributes
+    ----------
+    xy : (N, 2) array, px
+        Measured image positions (OpenCV pixel convention).
+    sigma : (N,) array, px
+        A-priori σ of each coordinate.
+    X : (N, 3) array, mm
+        The point in its position's test-object frame.
+    position : (N,) int array
+        Index into ``positions``.
+    side : (N,) int array
+        0 = left, 1 = right.
+    label : tuple of str
+        One label per observation (for rejection reasons), e.g. ``floor(3,4)``.
+    images : tuple of str
+        Per (position, side) the image path, index ``2·position + side``.
+    """
+
+    xy: np.ndarray
+    sigma: np.ndarray
+    X: np.ndarray
+    position: np.ndarray
+    side: np.ndarray
+    label: tuple[str, ...]
+    images: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+    @property
+    def image_index(self) -> np.ndarray:
+        """(N,) int: ``2·position + side``."""
+        return 2 * self.position + self.side
+
+    def subset(self, keep: np.ndarray) -> "Observations":
+        keep = np.asarray(keep, bool)
+        return Observations(self.xy[keep], self.sigma[keep], self.X[keep], self.position[keep],
+                            self.side[keep], tuple(l for l, k in zip(self.label, keep) if k), self.images)
+
+
+@dataclass(frozen=True)
+class RigSolution:
+    """A rig in the adjustment's terms (all transforms in mm)."""
+
+    left: Camera
+    right: Camera
+    left_to_bsk: Transform
+    right_to_bsk: Transform
+    bsk_to_osk: Transform
+    positions_to_osk: dict[str, Transform]
+
+    @property
+    def baseline_mm(self) -> float:
+        return float(self.right_to_bsk.t[0])
+
+    @property
+    def osk_to_left(self) -> Transform:
+        return (self.bsk_to_osk @ self.left_to_bsk).inverse()
+
+    @property
+    def osk_to_right(self) -> Transform:
+        return (self.bsk_to_osk @ self.right_to_bsk).inverse()
+
+    @property
+    def left_to_right(self) -> Transform:
+        return self.right_to_bsk.inverse() @ self.left_to_bsk
+
+    def camera(self, side: str) -> Camera:
+        return self.left if side == "left" else self.right
+
+    def osk_to(self, side: str) -> Transform:
+        return self.osk_to_left if side == "left" else self.osk_to_right
+
+
+@dataclass(frozen=True)
+class Flags:
+    """Which parameters are adjusted.
+
+    Attributes
+    ----------
+    intrinsics : tuple of str
+        Per-camera interior parameters adjusted (subset of :data:`CAMERA_PARAMS`).
+    baseline : bool
+        Adjust the baseline length (else it stays at its initial value).
+    """
+
+    intrinsics: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
+    baseline: bool = True
+
+
+# --------------------------------------------------------------------------- parametrization
+
+
+def left_rotation(phi: float, kappa: float) -> np.ndarray:
+    """``left_to_bsk.R = R_y(phi) @ R_z(kappa)`` (rad): the left optical axis stays in BSK XZ."""
+    cp, sp, ck, sk = np.cos(phi), np.sin(phi), np.cos(kappa), np.sin(kappa)
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rz = np.array([[ck, -sk, 0.0], [sk, ck, 0.0], [0.0, 0.0, 1.0]])
+    return Ry @ Rz
+
+
+def left_angles(R_left_to_bsk: np.ndarray) -> tuple[float, float]:
+    """Inverse of :func:`left_rotation` (rad); the Y component of the optical axis is dropped."""
+    z = R_left_to_bsk[:, 2]
+    phi = float(np.arctan2(z[0], z[2]))
+    Rz = left_rotation(phi, 0.0).T @ R_left_to_bsk
+    kappa = float(np.arctan2(Rz[1, 0], Rz[0, 0]))
+    return phi, kappa
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The parameter vector: names, and where each block sits.
+
+    Rotations of the right camera, BSK→OSK and the positions are increments about the
+    reference rotations ``R0`` held here.
+    """
+
+    names: tuple[str, ...]
+    positions: tuple[str, ...]
+    reference: str
+    flags: Flags
+    R0_right: np.ndarray
+    R0_bsk: np.ndarray
+    R0_pos: dict[str, np.ndarray]
+    fixed_baseline: float
+    fixed_cameras: tuple[Camera, Camera]
+    index: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "index", {n: k for k, n in enumerate(self.names)})
+
+    def block(self, prefix: str) -> list[int]:
+        """Indices of the parameters whose names start with ``prefix``."""
+        return [k for n, k in self.index.items() if n.startswith(prefix)]
+
+
+def make_layout(init: RigSolution, positions: Sequence[str], reference: str, flags: Flags) -> Layout:
+    """The parameter layout with rotation increments centred at ``init``."""
+    names = ["left.phi", "left.kappa", "right.rx", "right.ry", "right.rz"]
+    if flags.baseline:
+        names.append("baseline_mm")
+    names += [f"bsk_to_osk.{c}" for c in ("rx", "ry", "rz", "tx", "ty", "tz")]
+    others = [p for p in positions if p != reference]
+    for p in others:
+        names += [f"{p}_to_osk.{c}" for c in ("rx", "ry", "rz", "tx", "ty", "tz")]
+    for side in SIDES:
+        names += [f"{side}.{c}" for c in CAMERA_PARAMS if c in flags.intrinsics]
+    return Layout(tuple(names), tuple(positions), reference, flags, init.right_to_bsk.R.copy(),
+                  init.bsk_to_osk.R.copy(), {p: init.positions_to_osk[p].R.copy() for p in others},
+                  init.baseline_mm, (init.left, init.right))
+
+
+def pack(sol: RigSolution, lay: Layout) -> np.ndarray:
+    """Parameter vector (P,) of a solution (rotation increments relative to the layout's R0)."""
+    x = np.zeros(len(lay.names))
+    ix = lay.index
+    phi, kappa = left_angles(sol.left_to_bsk.R)
+    x[ix["left.phi"]], x[ix["left.kappa"]] = phi, kappa
+    x[[ix["right.rx"], ix["right.ry"], ix["right.rz"]]] = matrix_to_rotvec(sol.right_to_bsk.R @ lay.R0_right.T)
+    if lay.flags.baseline:
+        x[ix["baseline_mm"]] = sol.baseline_mm
+    x[lay.block("bsk_to_osk.r")] = matrix_to_rotvec(sol.bsk_to_osk.R @ lay.R0_bsk.T)
+    x[lay.block("bsk_to_osk.t")] = sol.bsk_to_osk.t
+    for p, R0 in lay.R0_pos.items():
+        T = sol.positions_to_osk[p]
+        x[lay.block(f"{p}_to_osk.r")] = matrix_to_rotvec(T.R @ R0.T)
+        x[lay.block(f"{p}_to_osk.t")] = T.t
+    for side, cam in zip(SIDES, (sol.left, sol.right)):
+        vals = _camera_vector(cam)
+        for c, v in zip(CAMERA_PARAMS, vals):
+            if c in lay.flags.intrinsics:
+                x[ix[f"{side}.{c}"]] = v
+    return x
+
+
+def _camera_vector(cam: Camera) -> np.ndarray:
+    return np.array([cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist])
+
+
+def unpack(x: np.ndarray, lay: Layout) -> RigSolution:
+    """The solution for a parameter vector (P,)."""
+    ix = lay.index
+    L = left_rotation(x[ix["left.phi"]], x[ix["left.kappa"]])
+    Rr = rotvec_to_matrix(x[[ix["right.rx"], ix["right.ry"], ix["right.rz"]]]) @ lay.R0_right
+    b = x[ix["baseline_mm"]] if lay.flags.baseline else lay.fixed_baseline
+    l2b = Transform(L, np.zeros(3), "left", "bsk")
+    r2b = Transform(Rr, np.array([b, 0.0, 0.0]), "right", "bsk")
+    b2o = Transform(rotvec_to_matrix(x[lay.block("bsk_to_osk.r")]) @ lay.R0_bsk, x[lay.block("bsk_to_osk.t")],
+                    "bsk", "osk")
+    pos = {lay.reference: Transform.identity(lay.reference, "osk")}
+    for p, R0 in lay.R0_pos.items():
+        pos[p] = Transform(rotvec_to_matrix(x[lay.block(f"{p}_to_osk.r")]) @ R0, x[lay.block(f"{p}_to_osk.t")],
+                           p, "osk")
+    cams = []
+    for side, cam in zip(SIDES, lay.fixed_cameras):
+        vals = _camera_vector(cam)
+        for k, c in enumerate(CAMERA_PARAMS):
+            if c in lay.flags.intrinsics:
+                vals[k] = x[ix[f"{side}.{c}"]]
+        cams.append(cam.with_params(fx=vals[0], fy=vals[1], cx=vals[2], cy=vals[3], dist=vals[4:9]))
+    return RigSolution(cams[0], cams[1], l2b, r2b, b2o, pos)
+
+
+# --------------------------------------------------------------------------- projection
+
+
+def project_group(sol: RigSolution, X: np.ndarray, position: str, side: int) -> np.ndarray:
+    """Pixels (N, 2) of object points (N, 3), mm, of one position seen by one camera."""
+    T = sol.positions_to_osk[position]
+    cam_to_bsk = sol.left_to_bsk if side == 0 else sol.right_to_bsk
+    # position → OSK → BSK → camera, composed into one rigid map
+    R = cam_to_bsk.R.T @ sol.bsk_to_osk.R.T @ T.R
+    t = cam_to_bsk.R.T @ (sol.bsk_to_osk.R.T @ (T.t - sol.bsk_to_osk.t) - cam_to_bsk.t)
+    Xc = X @ R.T + t
+    return sol.camera(SIDES[side]).project_cam(Xc)
+
+
+def _groups(obs: Observations) -> list[tuple[int, int, np.ndarray]]:
+    """(position index, side, observation indices) per image with observations."""
+    out = []
+    img = obs.image_index
+    for k in np.unique(img):
+        out.append((int(k // 2), int(k % 2), np.flatnonzero(img == k)))
+    return out
+
+
+def _group_params(lay: Layout, position: str, side: int) -> list[int]:
+    """Indices of the parameters one image's residuals depend on (the Jacobian's sparsity)."""
+    s = SIDES[side]
+    idx = lay.block("bsk_to_osk.") + lay.block(f"{s}.")
+    if side == 1 and lay.flags.baseline:
+        idx += lay.block("baseline_mm")
+    if position != lay.reference:
+        idx += lay.block(f"{position}_to_osk.")
+    return sorted(set(idx))
+
+
+def residuals(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
+    """Normalized residuals (2N,): (projection − measurement)/σ, x then y per observation."""
+    sol = unpack(x, lay)
+    r = np.empty((len(obs), 2))
+    for p, s, idx in _groups(obs):
+        r[idx] = project_group(sol, obs.X[idx], lay.positions[p], s) - obs.xy[idx]
+    return (r / obs.sigma[:, None]).ravel()
+
+
+def jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
+    """Jacobian (2N, P) of :func:`residuals` by central differences, per image and only on
+    the parameters that image depends on (the problem's block sparsity)."""
+    J = np.zeros((2 * len(obs), len(x)))
+    steps = _steps(x, lay)
+    for p, s, idx in _groups(obs):
+        rows = np.stack([2 * idx, 2 * idx + 1], 1).ravel()
+        w = np.repeat(1.0 / obs.sigma[idx], 2)
+        for k in _group_params(lay, lay.positions[p], s):
+            xp, xm = x.copy(), x.copy()
+            xp[k] += steps[k]
+            xm[k] -= steps[k]
+            fp = project_group(unpack(xp, lay), obs.X[idx], lay.positions[p], s).ravel()
+            fm = project_group(unpack(xm, lay), obs.X[idx], lay.positions[p], s).ravel()
+            J[rows, k] = (fp - fm) / (2 * steps[k]) * w
+    return J
+
+
+def jacobian_sparsity(lay: Layout, obs: Observations) -> np.ndarray:
+    """(2N, P) bool: which residuals depend on which parameters."""
+    S = np.zeros((2 * len(obs), len(lay.names)), bool)
+    for p, s, idx in _groups(obs):
+        rows = np.stack([2 * idx, 2 * idx + 1], 1).ravel()
+        S[np.ix_(rows, _group_params(lay, lay.positions[p], s))] = True
+    return S
+
+
+def _steps(x: np.ndarray, lay: Layout) -> np.ndarray:
+    """Finite-difference steps: 1e-7 rad for angles, 1e-5 mm, 1e-4 px, 1e-7 for distortion."""
+    h = np.empty(len(x))
+    for k, n in enumerate(lay.names):
+        leaf = n.split(".")[-1]
+        if leaf in ("phi", "kappa", "rx", "ry", "rz"):
+            h[k] = 1e-7
+        elif leaf in ("fx", "fy", "cx", "cy"):
+            h[k] = 1e-4
+        elif leaf in ("k1", "k2", "p1", "p2", "k3"):
+            h[k] = 1e-7
+        else:
+            h[k] = 1e-5
+    return h
+
+
+# --------------------------------------------------------------------------- solving
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """An observation dropped by the adjustment, with the reason."""
+
+    image: str
+    label: str
+    residual_px: float
+    reason: str
+
+
+@dataclass(frozen=True)
+class Adjustment:
+    """The result of :func:`adjust`.
+
+    Attributes
+    ----------
+    solution : RigSolution
+    layout : Layout
+        Centred at the solution (rotation increments 0).
+    x : (P,) array
+        Parameter vector at the solution in ``layout``.
+    covariance : (P, P) array
+        ``σ0² (JᵀJ)⁻¹``, units of the parameters (rad, mm, px).
+    sigma0 : float
+        A-posteriori standard deviation of unit weight.
+    inliers : (N,) bool
+        Observations kept.
+    residuals_px : (N, 2) array
+        Projection − measurement at the solution, px, for every observation.
+    rejections : list of Rejection
+    iterations : int
+        Function evaluations over all passes.
+    """
+
+    solution: RigSolution
+    layout: Layout
+    x: np.ndarray
+    covariance: np.ndarray
+    sigma0: float
+    inliers: np.ndarray
+    residuals_px: np.ndarray
+    rejections: list[Rejection]
+    iterations: int
+
+    @property
+    def sigmas(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+
+    def correlations(self) -> np.ndarray:
+        s = self.sigmas
+        s = np.where(s > 0, s, 1.0)
+        return self.covariance / np.outer(s, s)
+
+
+def _solve(x0: np.ndarray, lay: Layout, obs: Observations, loss: str, f_scale: float,
+           max_nfev: int) -> scipy.optimize.OptimizeResult:
+    return scipy.optimize.least_squares(
+        residuals, x0, jac=jacobian, args=(lay, obs), method="trf", loss=loss, f_scale=f_scale,
+        x_scale="jac", tr_solver="exact", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev)
+
+
+def robust_scale(r: np.ndarray) -> float:
+    """1.4826·median |r| (a robust σ of normalized residuals), floored at 1e-9."""
+    return max(1.4826 * float(np.median(np.abs(r))), 1e-9)
+
+
+def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], reference: str, flags: Flags,
+           loss: str = "soft_l1", loss_scale: float = 3.0, reject_k: float = 5.0, max_rounds: int = 4,
+           max_nfev: int = 200, log: Callable[[str], None] | None = None) -> Adjustment:
+    """Joint adjustment: robust LM, then rejection of > ``reject_k``·σ outliers and re-solve.
+
+    Parameters
+    ----------
+    init : RigSolution
+        Starting values (PnP-based, see :func:`initial_solution`).
+    obs : Observations
+    positions, reference : the calibration positions and the reference one (OSK).
+    flags : Flags
+    loss : str
+        scipy robust loss for the robust passes (``soft_l1``, ``huber``, ``cauchy``, ``linear``).
+    loss_scale : float
+        Its scale in robust σ of the normalized residuals.
+    reject_k : float
+        Rejection bound in σ (σ0·σ_i) on the 2-D residual norm, per observation.
+    max_rounds : int
+        Rejection rounds.
+
+    Returns
+    -------
+    Adjustment
+    """
+    lay = make_layout(init, positions, reference, flags)
+    x = pack(init, lay)
+    keep = np.ones(len(obs), bool)
+    nfev = 0
+    # robust passes: the scale follows the residuals as they shrink
+    for _ in range(3):
+        sub = obs.subset(keep)
+        s = robust_scale(residuals(x, lay, sub))
+        res = _solve(x, lay, sub, loss, loss_scale * s, max_nfev)
+        x, nfev = res.x, nfev + res.nfev
+        if log:
+            log(f"robust pass: scale {s:.3g}, cost {res.cost:.6g}, nfev {res.nfev}")
+        if robust_scale(res.fun) > 0.7 * s:
+            break
+    rej: dict[int, Rejection] = {}
+    for _ in range(max_rounds):
+        sub = obs.subset(keep)
+        res = _solve(x, lay, sub, "linear", 1.0, max_nfev)
+        x, nfev = res.x, nfev + res.nfev
+        r = residuals(x, lay, obs).reshape(-1, 2)
+        n_p = len(x)
+        dof = max(2 * int(keep.sum()) - n_p, 1)
+        s0 = float(np.sqrt(np.sum(r[keep] ** 2) / dof))
+        norm = np.hypot(r[:, 0], r[:, 1])
+        # a 2-D normal residual norm has a Rayleigh law: P(|r| > k σ) = exp(−k²/2)
+        bad = keep & (norm > reject_k * s0)
+        if log:
+            log(f"linear pass: sigma0 {s0:.3g}, {int(bad.sum())} new outliers")
+        if not np.any(bad):
+            break
+        px = r * obs.sigma[:, None]
+        for k in np.flatnonzero(bad):
+            rej[int(k)] = Rejection(obs.images[obs.image_index[k]], obs.label[k], float(np.hypot(*px[k])),
+                                    f"residual {np.hypot(*px[k]):.3f} px > {reject_k:g}σ "
+                                    f"(σ = {s0 * obs.sigma[k]:.3f} px)")
+        keep &= ~bad
+    sol = unpack(x, lay)
+    # re-centre the rotation increments at the solution and take the covariance there
+    lay = make_layout(sol, positions, reference, flags)
+    x = pack(sol, lay)
+    sub = obs.subset(keep)
+    J = jacobian(x, lay, sub)
+    r_in = residuals(x, lay, sub)
+    dof = max(r_in.size - len(x), 1)
+    s0 = float(np.sqrt(np.sum(r_in ** 2) / dof))
+    cov = s0 ** 2 * _inverse_normal(J)
+    r_all = residuals(x, lay, obs).reshape(-1, 2) * obs.sigma[:, None]
+    return Adjustment(sol, lay, x, cov, s0, keep, r_all, [rej[k] for k in sorted(rej)], nfev)
+
+
+def _inverse_normal(J: np.ndarray) -> np.ndarray:
+    """(JᵀJ)⁻¹ via SVD of the column-scaled J (well conditioned for mixed units)."""
+    scale = np.linalg.norm(J, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    U, s, Vt = np.linalg.svd(J / scale, full_matrices=False)
+    tol = s.max() * 1e-12
+    inv = (Vt.T / np.where(s > tol, s ** 2, np.inf)) @ Vt
+    return inv / np.outer(scale, scale)
+
+
+# --------------------------------------------------------------------------- initial values
+
+
+def solution_from_poses(left: Camera, right: Camera, osk_to_left: Transform, osk_to_right: Transform,
+                        positions_to_osk: dict[str, Transform]) -> RigSolution:
+    """Build a solution from camera poses in OSK (BSK from the relative orientation)."""
+    l2r = osk_to_right @ osk_to_left.inverse()
+    l2b = bsk_from_cameras(l2r)
+    b2o = osk_to_left.inverse() @ l2b.inverse()
+    r2b = l2b @ l2r.inverse()
+    # exact BSK form: right centre on +X (numerically already), left axis in XZ
+    r2b = Transform(r2b.R, np.array([np.linalg.norm(r2b.t), 0.0, 0.0]), "right", "bsk")
+    return RigSolution(left, right, l2b, r2b, b2o, dict(positions_to_osk))
+
+
+def average_transforms(Ts: Sequence[Transform], weights: Sequence[float] | None = None) -> Transform:
+    """Weighted mean of rigid transforms of the same frames (chordal mean rotation)."""
+    w = np.ones(len(Ts)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    q = Rotation.from_matrix(np.stack([T.R for T in Ts])).mean(weights=w).as_matrix()
+    t = np.sum([wk * T.t for wk, T in zip(w, Ts)], axis=0)
+    return Transform(q, t, Ts[0].src, Ts[0].dst)
+
+
+def rig_state_function(lay: Layout, x: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """g(x') → (30,) rig state (pipeline.rig.RIG_STATE_NAMES) of x' relative to x.
+
+    Per camera: fx, fy, cx, cy, k1, k2, p1, p2, k3 (absolute values), then the small
+    rotation δ with ``R' = exp([δ]×) R`` of ``osk_to_<side>`` (rad) and ``t' − t`` (mm).
+    """
+    ref = unpack(x, lay)
+    refs = {s: ref.osk_to(s) for s in SIDES}
+
+    def g(xp: np.ndarray) -> np.ndarray:
+        sol = unpack(xp, lay)
+        out = []
+        for s in SIDES:
+            T = sol.osk_to(s)
+            out += list(_camera_vector(sol.camera(s)))
+            out += list(matrix_to_rotvec(T.R @ refs[s].R.T))
+            out += list(T.t - refs[s].t)
+        return np.asarray(out)
+
+    return g
+
+
+def propagate(g: Callable[[np.ndarray], np.ndarray], x: np.ndarray, cov: np.ndarray,
+              steps: np.ndarray) -> np.ndarray:
+    """Covariance of g(x) by a central-difference Jacobian: ``G cov Gᵀ``."""
+    g0 = g(x)
+    G = np.zeros((g0.size, x.size))
+    for k in range(x.size):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += steps[k]
+        xm[k] -= steps[k]
+        G[:, k] = (g(xp) - g(xm)) / (2 * steps[k])
+    return G @ cov @ G.T
+
+
+def rig_covariance(adj: Adjustment) -> np.ndarray:
+    """(30, 30) covariance of the rig state (see :func:`rig_state_function`)."""
+    g = rig_state_function(adj.layout, adj.x)
+    return propagate(g, adj.x, adj.covariance, _steps(adj.x, adj.layout))
+
+
+# --------------------------------------------------------------------------- PnP starting values
+
+
+@dataclass(frozen=True)
+class PnpPose:
+    """Pose of one camera from one image alone (nominal interior orientation).
+
+    Attributes
+    ----------
+    position_to_cam : Transform
+        ``<position>_to_<side>``.
+    rms_px : float
+        Reprojection RMS with the nominal camera.
+    n : int
+        Points used.
+    """
+
+    image: str
+    position: str
+    side: str
+    position_to_cam: Transform
+    rms_px: float
+    n: int
+
+
+def pnp_pose(X: np.ndarray, xy: np.ndarray, cam: Camera, position: str, side: str, image: str) -> PnpPose:
+    """Camera pose from object points (N, 3), mm, and pixels (N, 2): SQPnP, then LM refinement."""
+    import cv2
+    X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, 1, 3)
+    uv = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 1, 2)
+    ok, rvec, tvec = cv2.solvePnP(X, uv, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        raise ValueError("solvePnP failed")
+    rvec, tvec = cv2.solvePnPRefineLM(X, uv, cam.K, cam.dist, rvec, tvec)
+    T = Transform.from_rotvec(rvec.ravel(), tvec.ravel(), position, side)
+    proj = cam.project(X.reshape(-1, 3), T)
+    rms = float(np.sqrt(np.mean(np.sum((proj - xy) ** 2, axis=1))))
+    return PnpPose(image, position, side, T, rms, int(X.shape[0]))
+
+
+def initial_solution(poses: dict[tuple[str, str], PnpPose], left: Camera, right: Camera,
+                     positions: Sequence[str], reference: str) -> RigSolution:
+    """Combine per-image PnP poses into starting values of the joint adjustment.
+
+    The relative orientation is the mean over positions seen by both cameras; each
+    position's pose is the mean of its left estimate and its right estimate carried
+    through that relative orientation; OSK is the reference position's frame.
+    """
+    both = [p for p in positions if (p, "left") in poses and (p, "right") in poses]
+    if not both:
+        raise ValueError("no position is seen by both cameras")
+    l2r = average_transforms([poses[(p, "right")].position_to_cam @ poses[(p, "left")].position_to_cam.inverse()
+                              for p in both])
+    p_to_left: dict[str, Transform] = {}
+    for p in positions:
+        est = []
+        if (p, "left") in poses:
+            est.append(poses[(p, "left")].position_to_cam)
+        if (p, "right") in poses:
+            est.append(l2r.inverse() @ poses[(p, "right")].position_to_cam)
+        if est:
+            p_to_left[p] = average_transforms(est)
+    if reference not in p_to_left:
+        raise ValueError(f"the reference position {reference!r} is not seen")
+    osk_to_left = Transform(p_to_left[reference].R, p_to_left[reference].t, "osk", "left")
+    pos = {p: Transform((osk_to_left.inverse() @ Transform(T.R, T.t, "osk", "left")).R,
+                        (osk_to_left.inverse() @ Transform(T.R, T.t, "osk", "left")).t, p, "osk")
+           for p, T in p_to_left.items()}
+    pos[reference] = Transform.identity(reference, "osk")
+    osk_to_right = Transform(l2r.R, l2r.t, "left", "right") @ osk_to_left
+    return solution_from_poses(left, right, osk_to_left, osk_to_right, pos)

@@ -1,0 +1,127 @@
+"""Command line: ``python -m pipeline {run,validate,evaluate,summary,batch} ...``.
+
+Exit codes (SESSION_FORMAT.md): 0 done; 2 the session is invalid or a stage cannot succeed
+(stderr ends with ``error: <file or field>: <what is wrong>``); 3 a failed QA verdict with
+``--strict``; 1 a bug.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from pipeline.errors import SessionError
+
+
+def _setup_logging(verbose: bool) -> None:
+    root = logging.getLogger()
+    if not any(getattr(h, "_pipeline", False) for h in root.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(message)s"))
+        h._pipeline = True  # type: ignore[attr-defined]
+        root.addHandler(h)
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    for noisy in ("matplotlib", "PIL", "distributed", "asyncio", "bokeh", "tornado"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run the declared stages on one session")
+    r.add_argument("session")
+    r.add_argument("--out", help="output folder (default SESSION/out)")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--until", metavar="STAGE", help="run up to and including STAGE")
+    g.add_argument("--only", metavar="STAGE", help="run STAGE alone (its inputs must exist)")
+    r.add_argument("--force", action="store_true", help="run even if unchanged")
+    r.add_argument("--strict", action="store_true", help="exit 3 when a QA verdict fails")
+    r.add_argument("--preset", help="parameter preset configs/presets/NAME.yaml")
+    r.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
+    v = sub.add_parser("validate", help="check the session folder and manifest only")
+    v.add_argument("session")
+    e = sub.add_parser("evaluate", help="score out/ against truth/ (simulated sessions)")
+    e.add_argument("session")
+    e.add_argument("--out", help="output folder (default SESSION/out)")
+    s = sub.add_parser("summary", help="one HTML page across many sessions")
+    s.add_argument("dirs", nargs="+", help="session folders (or their out/ folders)")
+    s.add_argument("--html", default="summary.html", help="where to write the page")
+    b = sub.add_parser("batch", help="run many sessions in parallel on Dask")
+    b.add_argument("dirs", nargs="+", help="session folders, or folders holding session folders")
+    b.add_argument("--workers", type=int, default=2)
+    b.add_argument("--scheduler", help="address of an existing dask.distributed scheduler")
+    b.add_argument("--html", default=None, help="summary page (default: batch_summary.html in the cwd)")
+    b.add_argument("--preset")
+    b.add_argument("--force", action="store_true")
+    return ap
+
+
+def _cmd_run(a: argparse.Namespace) -> int:
+    from pipeline.engine import RunOptions, run_session
+    opts = RunOptions(out=Path(a.out) if a.out else None, until=a.until, only=a.only, force=a.force,
+                      strict=a.strict, preset=a.preset, config=Path(a.config) if a.config else None)
+    outcome = run_session(Path(a.session), opts)
+    report = outcome.out_dir / "report.html"
+    if report.exists():
+        logging.getLogger("pipeline").info("report: %s", report)
+    if outcome.failure is not None:
+        failed = [n for n, r in outcome.records.items() if r.status == "failed"]
+        if failed:
+            logging.getLogger("pipeline").info(
+                "after fixing it, resume with: python -m pipeline run %s (stage %s onwards reruns; "
+                "finished stages are cached)", a.session, failed[0])
+        print(outcome.failure.line(), file=sys.stderr)
+    return outcome.exit_code
+
+
+def _cmd_validate(a: argparse.Namespace) -> int:
+    from pipeline.session import load_session
+    s = load_session(Path(a.session))
+    for w in s.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"ok: {s.id}: {len(s.manifest.calibration.positions)} positions, "
+          f"{len(s.manifest.registration.poses)} poses, {len(s.picks())} picks")
+    return 0
+
+
+def _cmd_evaluate(a: argparse.Namespace) -> int:
+    from pipeline.evaluate import evaluate_session
+    path = evaluate_session(Path(a.session), Path(a.out) if a.out else None)
+    print(f"evaluation: {path}")
+    return 0
+
+
+def _cmd_summary(a: argparse.Namespace) -> int:
+    from pipeline.summary import write_summary
+    outs = []
+    for d in a.dirs:
+        p = Path(d)
+        outs.append(p / "out" if (p / "session.yaml").exists() else p)
+    path = write_summary(outs, Path(a.html))
+    print(f"summary: {path}")
+    return 0
+
+
+def _cmd_batch(a: argparse.Namespace) -> int:
+    from pipeline.batch import run_batch
+    return run_batch([Path(d) for d in a.dirs], workers=a.workers, scheduler=a.scheduler,
+                     html=Path(a.html) if a.html else None, preset=a.preset, force=a.force)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    _setup_logging(a.verbose)
+    cmds = {"run": _cmd_run, "validate": _cmd_validate, "evaluate": _cmd_evaluate,
+            "summary": _cmd_summary, "batch": _cmd_batch}
+    try:
+        return cmds[a.cmd](a)
+    except SessionError as exc:
+        sys.stderr.flush()
+        print(exc.line(), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130

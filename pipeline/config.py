@@ -1,0 +1,215 @@
+"""The declarative pipeline: ``configs/pipeline.yaml`` checked against a schema, and the
+stage graph built from it (unique outputs, known artifacts, no cycles)."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pipeline.errors import ConfigError
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = PROJECT_ROOT / "configs"
+DEFAULT_CONFIG = CONFIG_DIR / "pipeline.yaml"
+
+SESSION_PREFIX = "session:"
+RUN_PREFIX = "run:"
+
+
+class _StageDecl(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    module: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_.]*$")
+    inputs: list[str] = []
+    outputs: list[str] = Field(min_length=1)
+    params: dict[str, Any] = {}
+    description: str = ""
+
+
+class _PipelineDecl(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    version: int
+    artifacts: dict[str, str]
+    stages: dict[str, _StageDecl]
+
+
+@dataclass(frozen=True)
+class InputRef:
+    """One declared input: an artifact, a session path or an engine file (``run:``)."""
+
+    kind: str           # "artifact" | "session" | "run"
+    name: str           # artifact name, session-relative path, or run file
+    optional: bool
+
+    @property
+    def key(self) -> str:
+        return {"artifact": self.name, "session": f"{SESSION_PREFIX}{self.name}",
+                "run": f"{RUN_PREFIX}{self.name}"}[self.kind]
+
+
+@dataclass(frozen=True)
+class StageDef:
+    name: str
+    module: str
+    inputs: tuple[InputRef, ...]
+    outputs: tuple[str, ...]
+    params: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class PipelineDef:
+    """The checked pipeline.
+
+    Attributes
+    ----------
+    artifacts : dict str → str
+        Artifact name → path under ``out/`` (a trailing ``/`` marks a folder).
+    stages : dict str → StageDef
+        In topological (execution) order.
+    """
+
+    artifacts: dict[str, str]
+    stages: dict[str, StageDef]
+    source: Path
+
+    def producer(self, artifact: str) -> str:
+        for s in self.stages.values():
+            if artifact in s.outputs:
+                return s.name
+        raise KeyError(artifact)
+
+    def upstream(self, stage: str) -> list[str]:
+        """Stages that ``stage`` depends on, transitively, in execution order."""
+        need: set[str] = set()
+        todo = [stage]
+        while todo:
+            s = self.stages[todo.pop()]
+            for ref in s.inputs:
+                if ref.kind == "artifact":
+                    p = self.producer(ref.name)
+                    if p not in need:
+                        need.add(p)
+                        todo.append(p)
+        return [n for n in self.stages if n in need]
+
+    def downstream(self, stage: str) -> list[str]:
+        return [n for n in self.stages if stage in self.upstream(n)]
+
+    def is_dir(self, artifact: str) -> bool:
+        return self.artifacts[artifact].endswith("/")
+
+
+def _parse_input(text: str, where: str) -> InputRef:
+    optional = text.endswith("?")
+    body = text[:-1] if optional else text
+    if body.startswith(SESSION_PREFIX):
+        rel = body[len(SESSION_PREFIX):]
+        if not rel or rel.startswith("/") or ".." in Path(rel).parts:
+            raise ConfigError(where, f"bad session input {text!r}")
+        return InputRef("session", rel, optional)
+    if body.startswith(RUN_PREFIX):
+        return InputRef("run", body[len(RUN_PREFIX):], True)
+    return InputRef("artifact", body, optional)
+
+
+def load_pipeline(path: Path | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> PipelineDef:
+    """Read, check and order the pipeline declaration.
+
+    Parameters
+    ----------
+    path : Path, optional
+        The YAML (default ``configs/pipeline.yaml``).
+    overrides : dict stage → {param: value}, optional
+        Parameter values from a preset, applied over the YAML's.
+
+    Raises
+    ------
+    ConfigError
+        Schema violation, duplicate output, unknown artifact or stage, or a cycle
+        (naming the offending stages).
+    """
+    path = path or DEFAULT_CONFIG
+    rel = path.name if path.parent == CONFIG_DIR else str(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(rel, f"cannot read pipeline declaration ({exc.__class__.__name__})") from None
+    try:
+        decl = _PipelineDecl.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ConfigError(f"{rel}: {'.'.join(map(str, err['loc']))}", err["msg"]) from None
+    producers: dict[str, str] = {}
+    stages: dict[str, StageDef] = {}
+    for name, s in decl.stages.items():
+        for out in s.outputs:
+            if out not in decl.artifacts:
+                raise ConfigError(f"{rel}: stages.{name}.outputs", f"unknown artifact {out!r}")
+            if out in producers:
+                raise ConfigError(f"{rel}: stages.{name}.outputs",
+                                  f"artifact {out!r} is also written by stage {producers[out]!r}")
+            producers[out] = name
+        params = dict(s.params)
+        params.update((overrides or {}).get(name, {}))
+        stages[name] = StageDef(name, s.module, tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs),
+                                tuple(s.outputs), params)
+    for name in (overrides or {}):
+        if name not in stages:
+            raise ConfigError(f"preset: {name}", "unknown stage")
+    graph: dict[str, set[str]] = {}
+    for name, s in stages.items():
+        deps = set()
+        for ref in s.inputs:
+            if ref.kind != "artifact":
+                continue
+            if ref.name not in decl.artifacts:
+                raise ConfigError(f"{rel}: stages.{name}.inputs", f"unknown artifact {ref.name!r}")
+            if ref.name not in producers:
+                raise ConfigError(f"{rel}: stages.{name}.inputs", f"no stage writes artifact {ref.name!r}")
+            deps.add(producers[ref.name])
+        graph[name] = deps
+    try:
+        order = list(TopologicalSorter(graph).static_order())
+    except CycleError as exc:
+        cyc = exc.args[1] if len(exc.args) > 1 else []
+        raise ConfigError(rel, f"cycle between stages {' -> '.join(map(str, cyc))}") from None
+    return PipelineDef(dict(decl.artifacts), {n: stages[n] for n in order}, path)
+
+
+def load_preset(name: str | None) -> dict[str, dict[str, Any]]:
+    """Parameter overrides from ``configs/presets/<name>.yaml`` ({stage: {param: value}})."""
+    if not name:
+        return {}
+    p = CONFIG_DIR / "presets" / f"{name}.yaml"
+    if not p.is_file():
+        raise ConfigError(f"--preset {name}", f"no preset file configs/presets/{name}.yaml")
+    data = yaml.safe_load(p.read_text()) or {}
+    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+        raise ConfigError(f"configs/presets/{name}.yaml", "must map stage names to parameter mappings")
+    return data
+
+
+def stage_module(s: StageDef) -> Any:
+    """Import a stage's module; it must export ``run`` and ``Params``."""
+    try:
+        mod = importlib.import_module(s.module)
+    except ModuleNotFoundError as exc:
+        if exc.name and s.module.startswith(exc.name):
+            raise ConfigError(f"pipeline.yaml: stages.{s.name}.module", f"no module {s.module!r}") from None
+        raise
+    if not callable(getattr(mod, "run", None)) or not isinstance(getattr(mod, "Params", None), type):
+        raise ConfigError(f"pipeline.yaml: stages.{s.name}.module", f"{s.module} must export run() and Params")
+    return mod
+
+
+def stage_params(s: StageDef, mod: Any) -> BaseModel:
+    try:
+        return mod.Params(**s.params)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise ConfigError(f"pipeline.yaml: stages.{s.name}.params.{'.'.join(map(str, err['loc']))}", err["msg"]) from None

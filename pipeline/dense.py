@@ -1,0 +1,458 @@
+"""Rectification and dense stereo matching.
+
+The survey pair is rectified with the adjusted orientation (both cameras turned to a
+common orientation whose X axis is the baseline, one focal length, one principal
+point), matched densely with OpenCV's semi-global matcher in both directions, and
+the left disparity is kept where the two directions agree (the left–right check).
+Disagreements are classified as occlusions (the right view sees something nearer
+at the matched place) or mismatches. Disparities carry SGBM's sub-pixel (parabola)
+refinement; isolated speckles are removed.
+
+Conventions: pixels in the OpenCV convention (origin at the centre of the top-left
+pixel); rectified disparity ``d = x_left - x_right`` (px, > 0 for points in front);
+the rectified left frame ``rect`` has the left camera centre as origin, X along the
+baseline, and ``X_rect = R_left @ X_left``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from pipeline.geometry import Camera, Transform
+
+INVALID = np.float32(np.nan)
+
+
+# --------------------------------------------------------------------------- rectification
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """A rectified stereo geometry.
+
+    Attributes
+    ----------
+    size : (int, int)
+        Rectified image (width, height), px.
+    f_px : float
+        Focal length of both rectified cameras, px.
+    cx, cy : float
+        Principal point of both rectified cameras, px.
+    baseline_mm : float
+        Distance between the camera centres, mm.
+    R_left, R_right : (3, 3) arrays
+        Rotations camera frame → rectified frame (``X_rect = R @ X_cam``).
+    maps_left, maps_right : tuple of two (H, W) float32 arrays
+        ``cv2.remap`` maps: rectified pixel → original (distorted) pixel.
+    """
+
+    size: tuple[int, int]
+    f_px: float
+    cx: float
+    cy: float
+    baseline_mm: float
+    R_left: np.ndarray
+    R_right: np.ndarray
+    maps_left: tuple[np.ndarray, np.ndarray]
+    maps_right: tuple[np.ndarray, np.ndarray]
+
+    @property
+    def fb(self) -> float:
+        """``f · B`` (px · mm): depth ``Z = fb / d``."""
+        return self.f_px * self.baseline_mm
+
+    @property
+    def rect_to_left(self) -> Transform:
+        """Rectified left frame → left camera frame."""
+        return Transform(self.R_left.T, np.zeros(3), "rect", "left")
+
+    def scaled(self, factor: int) -> "Rectification":
+        """The same geometry for images downsampled by an integer ``factor`` (maps dropped)."""
+        w, h = self.size
+        empty = (np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32))
+        return Rectification(((w + factor - 1) // factor, (h + factor - 1) // factor), self.f_px / factor,
+                             (self.cx + 0.5) / factor - 0.5, (self.cy + 0.5) / factor - 0.5,
+                             self.baseline_mm, self.R_left, self.R_right, empty, empty)
+
+
+def _boundary_pixels(cam: Camera, n: int = 64) -> np.ndarray:
+    """(4n, 2) pixels along the image border (pixel-centre convention)."""
+    w, h = cam.width, cam.height
+    s = np.linspace(0.0, 1.0, n)
+    xs, ys = s * (w - 1), s * (h - 1)
+    return np.concatenate([np.stack([xs, np.zeros(n)], 1), np.stack([xs, np.full(n, h - 1.0)], 1),
+                           np.stack([np.zeros(n), ys], 1), np.stack([np.full(n, w - 1.0), ys], 1)])
+
+
+def _rectified_normalized(cam: Camera, R: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Original pixels (N, 2) → normalized coordinates (N, 2) in the rectified frame."""
+    d = cam.rays(uv) @ R.T
+    return d[:, :2] / d[:, 2:3]
+
+
+def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform,
+                   max_growth: float = 1.3) -> Rectification:
+    """Rectify a stereo pair (Bouguet's rotations, our own common intrinsics).
+
+    The rotations come from ``cv2.stereoRectify``; the focal length is the mean of the
+    original ones (no loss of resolution at the centre), the image spans the union of the
+    two cameras' rectified x extents and the intersection of their y extents (both
+    images' rows must exist), at most ``max_growth`` times the original size.
+
+    Parameters
+    ----------
+    cam_left, cam_right : Camera
+        Adjusted interior orientation.
+    left_to_right : Transform
+        Relative orientation (``X_right = R X_left + t``, mm).
+    max_growth : float
+        Bound on the rectified size relative to the original.
+
+    Returns
+    -------
+    Rectification
+    """
+    size = cam_left.size
+    R1, R2, _, _, _, _, _ = cv2.stereoRectify(cam_left.K, cam_left.dist, cam_right.K, cam_right.dist, size,
+                                              left_to_right.R, left_to_right.t,
+                                              flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    f = float(np.mean([cam_left.fx, cam_left.fy, cam_right.fx, cam_right.fy]))
+    nl = _rectified_normalized(cam_left, R1, _boundary_pixels(cam_left))
+    nr = _rectified_normalized(cam_right, R2, _boundary_pixels(cam_right))
+    # x: union of both extents; y: the overlap (inner bounds of the borders)
+    x0, x1 = min(nl[:, 0].min(), nr[:, 0].min()), max(nl[:, 0].max(), nr[:, 0].max())
+    n = nl.shape[0] // 4   # _boundary_pixels: top, bottom, left, right borders
+    y0 = max(nl[:n, 1].max(), nr[:n, 1].max())
+    y1 = min(nl[n:2 * n, 1].min(), nr[n:2 * n, 1].min())
+    width = max(cam_left.width, cam_right.width)
+    height = max(cam_left.height, cam_right.height)
+    w = int(min(np.ceil(f * (x1 - x0)) + 1, max_growth * width))
+    h = int(min(np.ceil(f * (y1 - y0)) + 1, max_growth * height))
+    cx = -f * x0 - max(0.0, (np.ceil(f * (x1 - x0)) + 1 - w) / 2)
+    cy = -f * y0 - max(0.0, (np.ceil(f * (y1 - y0)) + 1 - h) / 2)
+    P = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    ml = cv2.initUndistortRectifyMap(cam_left.K, cam_left.dist, R1, P, (w, h), cv2.CV_32FC1)
+    mr = cv2.initUndistortRectifyMap(cam_right.K, cam_right.dist, R2, P, (w, h), cv2.CV_32FC1)
+    return Rectification((w, h), f, float(cx), float(cy), float(np.linalg.norm(left_to_right.t)),
+                         np.asarray(R1), np.asarray(R2), ml, mr)
+
+
+def rectify_image(img: np.ndarray, maps: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Resample an image (H0, W0) onto the rectified grid (H, W) (bilinear; outside → 0)."""
+    return cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def rectified_coverage(maps: tuple[np.ndarray, np.ndarray], cam: Camera) -> np.ndarray:
+    """(H, W) bool: rectified pixels that fall inside the original image."""
+    mx, my = maps
+    return (mx >= 0) & (mx <= cam.width - 1) & (my >= 0) & (my <= cam.height - 1)
+
+
+# --------------------------------------------------------------------------- matching
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Semi-global matching settings (OpenCV SGBM, 3-way).
+
+    Attributes
+    ----------
+    block_size : int
+        Matched block size, px (odd).
+    p1, p2 : float
+        Smoothness penalties per block pixel (OpenCV uses ``p · block_size²``).
+    uniqueness : int
+        Margin (%) by which the best cost must beat the second best.
+    lr_tol_px : float
+        Left–right agreement bound, px.
+    speckle_window : int
+        Largest connected blob (px) that is removed as a speckle (0: off).
+    speckle_range_px : float
+        Disparity step that separates blobs, px.
+    """
+
+    block_size: int = 3
+    p1: float = 8.0
+    p2: float = 32.0
+    uniqueness: int = 10
+    lr_tol_px: float = 1.0
+    speckle_window: int = 100
+    speckle_range_px: float = 2.0
+
+
+def to_uint8_image(img: np.ndarray) -> np.ndarray:
+    """[0, 1] float (or uint8) image → uint8 for the matcher."""
+    if img.dtype == np.uint8:
+        return img
+    return np.clip(np.asarray(img, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, p: MatchParams) -> np.ndarray:
+    """One SGBM pass, left image as reference, (H, W) int16 disparity ×16 (< d_min·16: invalid).
+
+    The pair is padded on the left by ``d_min + n_disp`` columns (replicated border) so
+    that the leftmost columns get a disparity too (OpenCV leaves that band invalid)."""
+    pad = d_min + n_disp
+    lp = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    rp = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    bs = p.block_size
+    cn = 1 if left.ndim == 2 else left.shape[2]
+    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
+                                 P1=int(p.p1 * cn * bs * bs), P2=int(p.p2 * cn * bs * bs),
+                                 disp12MaxDiff=-1, uniquenessRatio=p.uniqueness,
+                                 speckleWindowSize=0, speckleRange=0, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    return sgbm.compute(lp, rp)[:, pad:]
+
+
+def plain_sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, block_size: int = 3) -> np.ndarray:
+    """Reference: plain ``cv2.StereoSGBM`` (3-way, OpenCV's own LR check and speckle filter),
+    float32 disparity (px), NaN where invalid. Used by the benchmark as the baseline."""
+    bs = block_size
+    cn = 1 if left.ndim == 2 else left.shape[2]
+    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
+                                 P1=8 * cn * bs * bs, P2=32 * cn * bs * bs, disp12MaxDiff=1,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = sgbm.compute(left, right)
+    return np.where(raw >= d_min * 16, raw.astype(np.float32) / 16.0, INVALID).astype(np.float32)
+
+
+def _to_float(raw: np.ndarray, d_min: int) -> np.ndarray:
+    return np.where(raw >= d_min * 16, raw.astype(np.float32) * np.float32(1 / 16), INVALID).astype(np.float32)
+
+
+def remove_speckles(disp: np.ndarray, window: int, range_px: float) -> np.ndarray:
+    """NaN out connected blobs smaller than ``window`` px (neighbours differing by ≤ ``range_px``)."""
+    if window <= 0:
+        return disp
+    fixed = np.where(np.isfinite(disp), np.rint(disp * 16), -16).astype(np.int16)
+    cv2.filterSpeckles(fixed, -16, int(window), int(round(range_px * 16)))
+    return np.where(fixed >= 0, disp, INVALID).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class StereoMatch:
+    """Dense left-reference disparity after the left–right check.
+
+    Attributes
+    ----------
+    disparity : (H, W) float32
+        px; NaN where unknown.
+    occluded : (H, W) bool
+        The left–right check failed because the right view sees a nearer surface there
+        (the point is hidden from the right camera).
+    outside : (H, W) bool
+        The matched position falls outside the right image.
+    lr_sigma_px : float
+        Robust spread of the left–right disparity difference, px (a disparity precision
+        estimate: σ_d ≈ this / √2).
+    d_min, n_disp : int
+        The searched range (px).
+    """
+
+    disparity: np.ndarray
+    occluded: np.ndarray
+    outside: np.ndarray
+    lr_sigma_px: float
+    d_min: int
+    n_disp: int
+
+
+def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Keep left disparities that the right view confirms.
+
+    Parameters
+    ----------
+    disp_left : (H, W) float32
+        Left-reference disparity (px, NaN invalid): left pixel x matches right x − d.
+    disp_right : (H, W) float32
+        Right-reference disparity (px, NaN invalid): right pixel x matches left x + d.
+    tol_px : float
+        Agreement bound, px.
+
+    Returns
+    -------
+    keep : (H, W) bool
+    occluded : (H, W) bool
+        Failed, and the right disparity at the matched place exceeds the left one by more
+        than ``tol_px`` (a nearer surface hides the point from the right camera).
+    outside : (H, W) bool
+        The matched place is outside the right image.
+    diff : (H, W) float32
+        ``disp_left − disp_right(x − disp_left)`` (NaN where undefined).
+    """
+    H, W = disp_left.shape
+    xr = np.arange(W, dtype=np.float32)[None, :] - np.nan_to_num(disp_left, nan=-1e6)
+    xi = np.rint(xr).astype(np.int64)
+    inside = (xi >= 0) & (xi < W)
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    matched = np.full((H, W), np.nan, np.float32)
+    matched[inside] = disp_right[rows[inside], xi[inside]]
+    diff = disp_left - matched
+    have = np.isfinite(disp_left)
+    keep = have & (np.abs(diff) <= tol_px)
+    occluded = have & inside & ~keep & (~np.isfinite(matched) | (diff < -tol_px))
+    outside = have & ~inside
+    return keep, occluded, outside, diff.astype(np.float32)
+
+
+def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
+                 params: MatchParams = MatchParams()) -> StereoMatch:
+    """Dense matching with a left–right check.
+
+    Parameters
+    ----------
+    left, right : (H, W) uint8 arrays
+        Rectified images.
+    d_min : int
+        Smallest disparity searched, px (≥ 0).
+    n_disp : int
+        Number of disparities searched (multiple of 16).
+    params : MatchParams
+
+    Returns
+    -------
+    StereoMatch
+    """
+    n_disp = int(16 * np.ceil(n_disp / 16))
+    dl = _to_float(_sgbm(left, right, d_min, n_disp, params), d_min)
+    # right-reference pass: mirror both images, swap roles
+    dr = _to_float(_sgbm(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]),
+                         d_min, n_disp, params), d_min)[:, ::-1]
+    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px)
+    disp = np.where(keep, dl, INVALID).astype(np.float32)
+    disp = remove_speckles(disp, params.speckle_window, params.speckle_range_px)
+    d = diff[keep]
+    sigma = float(1.4826 * np.median(np.abs(d - np.median(d)))) if d.size else float("nan")
+    return StereoMatch(disp, occluded & ~np.isfinite(disp), outside, sigma, int(d_min), n_disp)
+
+
+def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float, factor: int = 4,
+                           params: MatchParams = MatchParams(),
+                           mask_fn: Callable[[StereoMatch], np.ndarray] | None = None,
+                           percentiles: tuple[float, float] = (0.5, 99.5), margin: float = 0.08
+                           ) -> tuple[int, int, StereoMatch]:
+    """Measure the scene's disparity range on a coarse (1/``factor``) pass.
+
+    Parameters
+    ----------
+    left, right : (H, W) uint8
+        Rectified images.
+    d_max_px : float
+        Largest disparity that could occur (full resolution), px.
+    factor : int
+        Downsampling of the coarse pass.
+    mask_fn : callable or None
+        ``mask_fn(coarse_match) -> (h, w) bool`` selecting the coarse pixels whose range
+        matters (e.g. those inside the DEM grid); all valid ones when None.
+    percentiles : (float, float)
+        Robust bounds of the kept disparities.
+    margin : float
+        Relative widening of the range.
+
+    Returns
+    -------
+    d_min, n_disp : int
+        Full-resolution search range (``n_disp`` a multiple of 16).
+    coarse : StereoMatch
+        The coarse match (disparities in coarse pixels).
+    """
+    h, w = left.shape[0] // factor, left.shape[1] // factor
+    ls = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
+    rs = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
+    nd = int(16 * np.ceil(min(d_max_px / factor, w - 16) / 16))
+    coarse = match_stereo(ls, rs, 0, max(16, nd), params)
+    sel = np.isfinite(coarse.disparity)
+    if mask_fn is not None:
+        sel &= mask_fn(coarse)
+    vals = coarse.disparity[sel]
+    if vals.size < 50:
+        return 0, max(16, nd * factor), coarse
+    lo, hi = np.percentile(vals, percentiles) * factor
+    span = hi - lo
+    lo = max(0.0, lo - margin * span - 2 * factor)
+    hi = hi + margin * span + 2 * factor
+    d_min = int(np.floor(lo))
+    n_disp = int(16 * np.ceil((hi - d_min) / 16))
+    return d_min, n_disp, coarse
+
+
+# --------------------------------------------------------------------------- filling (dense output)
+
+
+def fill_disparity(disp: np.ndarray, guide: np.ndarray, radius: int = 7) -> np.ndarray:
+    """A full-density disparity map: holes take the farther (smaller) of the nearest valid
+    disparities to their left and right on the same row (holes are mostly occlusions,
+    which belong to the background), then an image-guided weighted median smooths the
+    filled values; measured pixels keep their value.
+
+    Parameters
+    ----------
+    disp : (H, W) float32
+        px, NaN unknown.
+    guide : (H, W) uint8
+        The reference image (edges of the median follow its edges).
+    radius : int
+        Weighted-median radius, px.
+
+    Returns
+    -------
+    (H, W) float32, NaN only on rows without any measurement.
+    """
+    H, W = disp.shape
+    have = np.isfinite(disp)
+    cols = np.arange(W)[None, :]
+    left_idx = np.maximum.accumulate(np.where(have, cols, -1), axis=1)
+    right_idx = np.minimum.accumulate(np.where(have, cols, W)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(H)[:, None]
+    lv = np.where(left_idx >= 0, disp[rows, np.clip(left_idx, 0, W - 1)], np.inf)
+    rv = np.where(right_idx < W, disp[rows, np.clip(right_idx, 0, W - 1)], np.inf)
+    filled = np.minimum(lv, rv)
+    filled = np.where(np.isfinite(filled), filled, np.nan).astype(np.float32)
+    filled = np.where(have, disp, filled)
+    smooth = cv2.ximgproc.weightedMedianFilter(guide, np.nan_to_num(filled, nan=0.0).astype(np.float32), radius)
+    out = np.where(have, disp, smooth).astype(np.float32)
+    out[~np.isfinite(filled)] = np.nan
+    return out
+
+
+# --------------------------------------------------------------------------- triangulation
+
+
+def disparity_to_rect_points(rect: Rectification, disp: np.ndarray, rows: np.ndarray | None = None,
+                             cols: np.ndarray | None = None) -> np.ndarray:
+    """Rectified disparity → points in the rectified left frame.
+
+    ``Z = f B / d``, ``X = (x − cx) Z / f``, ``Y = (y − cy) Z / f``.
+
+    Parameters
+    ----------
+    rect : Rectification
+    disp : (N,) or (H, W) float array
+        Disparity, px (NaN gives NaN points).
+    rows, cols : (N,) arrays or None
+        Pixel coordinates of ``disp`` when it is a flat list; the full grid otherwise.
+
+    Returns
+    -------
+    (N, 3) or (H, W, 3) float32, mm, frame ``rect``.
+    """
+    disp = np.asarray(disp, np.float32)
+    if rows is None:
+        H, W = disp.shape
+        rows, cols = np.mgrid[0:H, 0:W].astype(np.float32)
+    Z = np.float32(rect.fb) / np.where(disp > 0, disp, np.nan).astype(np.float32)
+    X = (np.asarray(cols, np.float32) - np.float32(rect.cx)) * Z / np.float32(rect.f_px)
+    Y = (np.asarray(rows, np.float32) - np.float32(rect.cy)) * Z / np.float32(rect.f_px)
+    return np.stack([X, Y, Z], axis=-1)
+
+
+def depth_sigma_mm(rect: Rectification, disp: np.ndarray, sigma_d_px: float) -> np.ndarray:
+    """Depth precision ``σ_Z = Z² σ_d / (f B)`` (mm) for disparities (px)."""
+    Z = rect.fb / np.asarray(disp, float)
+    return Z * Z * sigma_d_px / rect.fb

@@ -1,0 +1,455 @@
+"""The runner: executes the declared stages on one session, with a content-keyed cache and
+atomic outputs.
+
+* Cache key of a stage = hash(stage name, parameter values, code version of its module and
+  the project modules it imports, content hashes of its inputs). A rerun skips a stage
+  whose key is recorded in ``run.json`` and whose outputs are intact, and says why in one
+  line per stage.
+* Atomic outputs: a stage writes into ``out/.staging/<stage>/``; on success the engine
+  writes a journal (``out/.journal.json``) listing the moves, then moves every output into
+  place; a run killed at any moment is rolled forward from the journal by the next run,
+  so outputs are never partial or mixed. A failed stage leaves earlier outputs as they were.
+* Stages downstream of a stage that failed are not run; independent stages still are. The
+  report is rendered whatever happens.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import shutil
+import sys
+import time
+import traceback
+import uuid
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from pipeline import FORMAT, __version__
+from pipeline.config import PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
+from pipeline.errors import SessionError, StageFailure
+from pipeline.hashing import HashCache, code_version, combine, params_hash
+from pipeline.io import atomic_write_text, read_json, write_json
+from pipeline.session import MANIFEST, Session, load_session
+from pipeline.stage import StageContext, StageResult
+
+log = logging.getLogger("pipeline")
+
+PACKAGES = ("numpy", "scipy", "opencv-contrib-python-headless", "open3d", "pycolmap", "scikit-image",
+            "pydantic", "PyYAML", "Jinja2", "matplotlib", "tifffile", "dask", "distributed")
+REPORT_STAGE = "render_report"
+STATE_FILE = "state.json"          # run:state.json, this run's live state (not hashed)
+
+
+@dataclass
+class RunOptions:
+    """Command-line options of ``pipeline run``."""
+
+    out: Path | None = None
+    until: str | None = None
+    only: str | None = None
+    force: bool = False
+    strict: bool = False
+    preset: str | None = None
+    config: Path | None = None
+    progress: bool | None = None
+
+
+@dataclass
+class StageRecord:
+    status: str                      # ran | skipped | failed | not_run | blocked
+    reason: str = ""
+    seconds: float = 0.0
+    cache_key: str | None = None
+
+
+@dataclass
+class RunOutcome:
+    exit_code: int
+    out_dir: Path
+    records: dict[str, StageRecord] = field(default_factory=dict)
+    failure: SessionError | None = None
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0], "pipeline": __version__}
+    for p in PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = "missing"
+    return out
+
+
+def _input_key(ref: Any) -> str:
+    """The key of an input in ``ctx.inputs``: the artifact name, ``session:<path>``, or for
+    engine files ``metrics``, ``evaluation`` and ``run`` (this run's state)."""
+    if ref.kind == "artifact":
+        return ref.name
+    if ref.kind == "session":
+        return ref.key
+    return "run" if ref.name == STATE_FILE else ref.name.rstrip("/").rsplit(".", 1)[0]
+
+
+def stage_seed(session_id: str, stage: str) -> int:
+    return int(hashlib.sha256(f"{session_id}/{stage}".encode()).hexdigest()[:8], 16)
+
+
+# --------------------------------------------------------------------------- atomic moves
+
+
+def _apply_journal(out: Path) -> bool:
+    """Roll forward an interrupted commit; True when there was one."""
+    jpath = out / ".journal.json"
+    if not jpath.exists():
+        return False
+    try:
+        moves = json.loads(jpath.read_text())["moves"]
+    except (OSError, ValueError, KeyError):
+        moves = []   # a journal is written atomically; unreadable means never complete
+    trash = out / ".trash"
+    for src, dst in moves:
+        s, d = out / src, out / dst
+        if not s.exists() and not s.is_symlink():
+            continue          # already moved
+        d.parent.mkdir(parents=True, exist_ok=True)
+        if d.exists():
+            trash.mkdir(exist_ok=True)
+            os.replace(d, trash / uuid.uuid4().hex)
+        os.replace(s, d)
+    jpath.unlink(missing_ok=True)
+    shutil.rmtree(trash, ignore_errors=True)
+    return True
+
+
+def _commit(out: Path, moves: list[tuple[Path, Path]]) -> None:
+    """Move staged outputs into place together (journal, then renames)."""
+    rel = [[str(s.relative_to(out)), str(d.relative_to(out))] for s, d in moves]
+    atomic_write_text(out / ".journal.json", json.dumps({"moves": rel}))
+    _apply_journal(out)
+
+
+# --------------------------------------------------------------------------- the runner
+
+
+class Runner:
+    """Runs the pipeline on one session folder."""
+
+    def __init__(self, session_root: Path, options: RunOptions | None = None):
+        self.root = Path(session_root)
+        self.opt = options or RunOptions()
+        self.pipe: PipelineDef = load_pipeline(self.opt.config, load_preset(self.opt.preset))
+        for flag, name in (("--until", self.opt.until), ("--only", self.opt.only)):
+            if name is not None and name not in self.pipe.stages:
+                raise SessionError(flag, f"unknown stage {name!r} (stages: {', '.join(self.pipe.stages)})")
+        self.out = Path(self.opt.out) if self.opt.out else self.root / "out"
+        self.hashes = HashCache()
+        self.prev: dict[str, Any] = {}
+        self.records: dict[str, StageRecord] = {}
+        self.warnings: list[str] = []
+        self.progress = sys.stderr.isatty() if self.opt.progress is None else self.opt.progress
+
+    # -- paths and hashes ------------------------------------------------------------
+
+    def artifact_path(self, name: str, base: Path | None = None) -> Path:
+        return (base or self.out) / self.pipe.artifacts[name].rstrip("/")
+
+    def _input_paths(self, s: StageDef, state_file: Path | None) -> tuple[dict[str, Path], list[str]]:
+        """Existing input paths by key, and the required ones that are missing."""
+        paths: dict[str, Path] = {}
+        missing: list[str] = []
+        for ref in s.inputs:
+            if ref.kind == "artifact":
+                p = self.artifact_path(ref.name)
+                key = ref.name
+            elif ref.kind == "session":
+                p = self.root / ref.name
+                key = ref.key
+            else:
+                p = state_file if ref.name == STATE_FILE else self.out / ref.name.rstrip("/")
+                key = _input_key(ref)
+            if p is not None and p.exists():
+                paths[key] = p
+            elif not ref.optional:
+                missing.append(ref.key)
+        return paths, missing
+
+    def _input_hashes(self, s: StageDef, paths: dict[str, Path]) -> dict[str, str]:
+        h: dict[str, str] = {"session.yaml": self.hashes.file(self.root / MANIFEST)}
+        for ref in s.inputs:
+            if ref.kind == "run" and ref.name == STATE_FILE:
+                continue
+            key = _input_key(ref)
+            if key in paths:
+                skip = (f"{s.name}.json",) if ref.kind == "run" else ()
+                h[ref.key] = self.hashes.path(paths[key], skip) or ""
+        return h
+
+    def _cache_key(self, s: StageDef, params: Any, inputs: dict[str, str]) -> tuple[str, dict[str, str]]:
+        parts = {"stage": s.name, "params": params_hash(params), "code": code_version(s.module),
+                 "inputs": combine(*(f"{k}={v}" for k, v in sorted(inputs.items())))}
+        return combine(*(f"{k}={v}" for k, v in parts.items())), parts
+
+    def _why(self, s: StageDef, key: str, parts: dict[str, str], inputs: dict[str, str]) -> str | None:
+        """Why the stage must run (None: it may be skipped)."""
+        if self.opt.force:
+            return "forced"
+        rec = self.prev.get("stages", {}).get(s.name)
+        if not rec or not rec.get("cache_key"):
+            return "no earlier result"
+        if rec.get("status") == "failed":
+            return "failed last time"
+        for art in s.outputs:
+            p = self.artifact_path(art)
+            want = rec.get("outputs", {}).get(art)
+            if not p.exists() or (want and self.hashes.path(p) != want):
+                return f"output {self.pipe.artifacts[art]} missing or changed"
+        if rec["cache_key"] == key:
+            return None
+        old = rec.get("key_parts", {})
+        if old.get("params") != parts["params"]:
+            return "parameters changed"
+        if old.get("code") != parts["code"]:
+            return "code changed"
+        changed = [k for k, v in inputs.items() if rec.get("inputs", {}).get(k) != v]
+        return f"inputs changed: {', '.join(changed)}" if changed else "cache key changed"
+
+    # -- selection -------------------------------------------------------------------
+
+    def _selected(self) -> list[str]:
+        if self.opt.only:
+            return [self.opt.only]
+        if self.opt.until:
+            return self.pipe.upstream(self.opt.until) + [self.opt.until]
+        return list(self.pipe.stages)
+
+    # -- one stage -------------------------------------------------------------------
+
+    def _execute(self, s: StageDef, session: Session, paths: dict[str, Path]) -> tuple[StageResult, float, list[tuple[Path, Path]]]:
+        mod = stage_module(s)
+        params = stage_params(s, mod)
+        staging = self.out / ".staging" / s.name
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        outputs = {}
+        for art in s.outputs:
+            p = self.artifact_path(art, staging)
+            if self.pipe.is_dir(art):
+                p.mkdir(parents=True, exist_ok=True)
+            else:
+                p.parent.mkdir(parents=True, exist_ok=True)
+            outputs[art] = p
+        ctx = StageContext(s.name, session, paths, outputs, params, stage_seed(session.id, s.name), log,
+                           self.progress)
+        import cv2
+        cv2.setRNGSeed(ctx.seed % (2 ** 31))
+        t0 = time.perf_counter()
+        result = mod.run(ctx)
+        seconds = time.perf_counter() - t0
+        if not isinstance(result, StageResult):
+            raise TypeError(f"stage {s.name} returned {type(result).__name__}, not StageResult")
+        for art, p in outputs.items():
+            if not p.exists() or (self.pipe.is_dir(art) and not any(p.iterdir()) and art != "marks_overlays"):
+                if not p.exists():
+                    raise RuntimeError(f"stage {s.name} did not write its output {art!r}")
+        mpath = staging / "metrics" / f"{s.name}.json"
+        write_json(mpath, {"stage": s.name, "seconds": seconds, "metrics": result.metrics,
+                           "verdicts": result.verdicts, "warnings": result.warnings,
+                           "details": result.details}, session.id)
+        moves = [(outputs[a], self.artifact_path(a)) for a in s.outputs]
+        moves.append((mpath, self.out / "metrics" / f"{s.name}.json"))
+        return result, seconds, moves
+
+    # -- the whole run ---------------------------------------------------------------
+
+    def run(self) -> RunOutcome:
+        session = load_session(self.root)           # refusals: nothing written yet
+        self.warnings = list(session.warnings)
+        for w in self.warnings:
+            log.warning("warning: %s", w)
+        self.out.mkdir(parents=True, exist_ok=True)
+        lock = open(self.out / ".lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if _apply_journal(self.out):
+                log.info("completed an interrupted commit from an earlier run")
+            shutil.rmtree(self.out / ".staging", ignore_errors=True)
+            return self._run_locked(session)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            lock.close()
+
+    def _run_locked(self, session: Session) -> RunOutcome:
+        rj = self.out / "run.json"
+        if rj.exists():
+            try:
+                self.prev = read_json(rj)
+            except SessionError:
+                self.prev = {}
+        self.hashes = HashCache(self.prev.get("hash_cache"))
+        stages_state: dict[str, Any] = dict(self.prev.get("stages", {}))
+        selected = set(self._selected())
+        failure: SessionError | None = None
+        failed: set[str] = set()
+        bug: BaseException | None = None
+        for name, s in self.pipe.stages.items():
+            if name == REPORT_STAGE:
+                continue
+            if name not in selected:
+                self.records[name] = StageRecord("not_run", "not selected")
+                continue
+            blocked = [u for u in self.pipe.upstream(name) if u in failed]
+            if blocked:
+                self.records[name] = StageRecord("blocked", f"upstream stage {blocked[0]} failed")
+                log.info("[%s] not run: upstream stage %s failed", name, blocked[0])
+                failed.add(name)
+                continue
+            try:
+                rec = self._stage(s, session, stages_state)
+            except SessionError as exc:
+                failure = failure or exc
+                failed.add(name)
+                self.records[name] = StageRecord("failed", exc.line())
+                stages_state[name] = {"status": "failed", "reason": exc.line()}
+                log.info("[%s] failed: %s", name, exc.line())
+                continue
+            except Exception as exc:  # a bug: record, render the report, then re-raise
+                bug = exc
+                failed.add(name)
+                self.records[name] = StageRecord("failed", f"internal error: {exc!r}")
+                stages_state[name] = {"status": "failed", "reason": f"internal error: {exc!r}"}
+                log.error("[%s] internal error:\n%s", name, traceback.format_exc())
+                break
+            self.records[name] = rec
+        if REPORT_STAGE in self.pipe.stages and (REPORT_STAGE in selected or failure or bug):
+            self._report(session, stages_state, failure or (SessionError("internal error", repr(bug)) if bug else None))
+        self._mark_stale(session, stages_state)
+        self._write_run_json(session, stages_state)
+        self._write_metrics(session)
+        if bug is not None:
+            raise bug
+        code = 2 if failure else 0
+        if not failure and self.opt.strict:
+            m = read_json(self.out / "metrics.json")
+            if any(v == "fail" for k, v in m.items() if k.startswith("verdict.")):
+                code = 3
+        return RunOutcome(code, self.out, self.records, failure)
+
+    def _stage(self, s: StageDef, session: Session, stages_state: dict[str, Any]) -> StageRecord:
+        paths, missing = self._input_paths(s, None)
+        if missing:
+            ref = missing[0]
+            where = self.pipe.artifacts.get(ref, ref)
+            producer = self.pipe.producer(ref) if ref in self.pipe.artifacts else None
+            raise StageFailure(where, f"input missing{f'; run stage {producer} first' if producer else ''}")
+        inputs = self._input_hashes(s, paths)
+        mod = stage_module(s)
+        params = stage_params(s, mod)
+        key, parts = self._cache_key(s, params, inputs)
+        why = self._why(s, key, parts, inputs)
+        if why is None:
+            log.info("[%s] skipped: unchanged", s.name)
+            return StageRecord("skipped", "unchanged", stages_state[s.name].get("seconds", 0.0), key)
+        log.info("[%s] running: %s", s.name, why)
+        result, seconds, moves = self._execute(s, session, paths)
+        _commit(self.out, moves)
+        for w in result.warnings:
+            log.warning("warning: %s: %s", s.name, w)
+        stages_state[s.name] = {
+            "status": "ran", "reason": why, "seconds": round(seconds, 3), "cache_key": key,
+            "key_parts": parts, "inputs": inputs, "stale": False,
+            "outputs": {a: self.hashes.path(self.artifact_path(a)) for a in s.outputs},
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        # persist after every stage: a later kill keeps this stage's cache entry
+        self._write_run_json(session, stages_state)
+        log.info("[%s] done in %.2f s", s.name, seconds)
+        return StageRecord("ran", why, seconds, key)
+
+    def _report(self, session: Session, stages_state: dict[str, Any], failure: SessionError | None) -> None:
+        s = self.pipe.stages[REPORT_STAGE]
+        staging = self.out / ".staging"
+        staging.mkdir(parents=True, exist_ok=True)
+        state_file = staging / STATE_FILE
+        state = {"session_id": session.id, "packages": package_versions(),
+                 "stages": {n: {"status": r.status, "reason": r.reason, "seconds": round(r.seconds, 3),
+                                "cache_key": r.cache_key} for n, r in self.records.items()},
+                 "failure": None if failure is None else {"stage": next(
+                     (n for n, r in self.records.items() if r.status == "failed"), None),
+                     "where": failure.where, "what": failure.what},
+                 "warnings": self.warnings}
+        atomic_write_text(state_file, json.dumps(state, indent=1))
+        paths, missing = self._input_paths(s, state_file)
+        try:
+            if failure is None:
+                rec = self._stage(s, session, stages_state)
+                self.records[REPORT_STAGE] = rec
+                return
+            # after a failure: render what exists, not cached (the next run renders again)
+            result, seconds, moves = self._execute(s, session, paths)
+            _commit(self.out, moves)
+            stages_state[REPORT_STAGE] = {"status": "ran", "reason": "after a failure", "seconds": round(seconds, 3)}
+            self.records[REPORT_STAGE] = StageRecord("ran", "after a failure", seconds)
+            log.info("[%s] report written after a failure", REPORT_STAGE)
+        except Exception as exc:  # the report must never hide the original failure
+            log.error("[%s] could not render the report: %r", REPORT_STAGE, exc)
+            self.records[REPORT_STAGE] = StageRecord("failed", repr(exc))
+            stages_state[REPORT_STAGE] = {"status": "failed", "reason": repr(exc)}
+            if failure is None and not isinstance(exc, SessionError):
+                raise
+
+    def _mark_stale(self, session: Session, stages_state: dict[str, Any]) -> None:
+        """Outputs whose recorded inputs no longer match the current ones are stale."""
+        for name, s in self.pipe.stages.items():
+            rec = stages_state.get(name)
+            if not rec or not rec.get("inputs") or name == REPORT_STAGE:
+                continue
+            paths, missing = self._input_paths(s, None)
+            now = self._input_hashes(s, paths)
+            upstream_stale = any(stages_state.get(u, {}).get("stale") for u in self.pipe.upstream(name))
+            rec["stale"] = (bool(missing) or upstream_stale
+                            or any(rec["inputs"].get(k) != v for k, v in now.items()))
+
+    def _write_run_json(self, session: Session, stages_state: dict[str, Any]) -> None:
+        sess_inputs = {}
+        for p in sorted(self.root.rglob("*")):
+            rel = p.relative_to(self.root).as_posix()
+            top = rel.split("/", 1)[0]
+            if p.is_file() and top not in ("out", "truth") and not p.is_relative_to(self.out):
+                sess_inputs[rel] = self.hashes.file(p)
+        write_json(self.out / "run.json", {
+            "pipeline": str(self.pipe.source), "packages": package_versions(), "inputs": sess_inputs,
+            "stages": stages_state, "last_run": {n: vars(r) for n, r in self.records.items()},
+            "warnings": self.warnings, "hash_cache": self.hashes.table}, session.id)
+
+    def _write_metrics(self, session: Session) -> None:
+        """``metrics.json``: every stage's figures flat as ``<stage>.<key>``, plus verdicts."""
+        flat: dict[str, Any] = {}
+        verdicts: dict[str, str] = {}
+        mdir = self.out / "metrics"
+        for name in self.pipe.stages:
+            p = mdir / f"{name}.json"
+            if not p.exists():
+                continue
+            m = read_json(p)
+            flat[f"{name}.seconds"] = m.get("seconds")
+            for k, v in (m.get("metrics") or {}).items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    flat[f"{name}.{k}"] = v
+            verdicts.update(m.get("verdicts") or {})
+        for k in ("target", "lazma"):
+            flat[f"verdict.{k}"] = verdicts.get(k, "unknown")
+        for k, v in verdicts.items():
+            flat.setdefault(f"verdict.{k}", v)
+        flat["warnings.count"] = len(self.warnings)
+        write_json(self.out / "metrics.json", flat, session.id)
+
+
+def run_session(session_root: Path | str, options: RunOptions | None = None) -> RunOutcome:
+    """Run the pipeline on one session (see :class:`Runner`)."""
+    return Runner(Path(session_root), options).run()

@@ -1,0 +1,319 @@
+"""Typed geometric records: rigid transforms between named frames, and cameras.
+
+Conventions (SESSION_FORMAT.md): millimetres, OpenCV pixel and camera frames
+(pixel origin at the centre of the top-left pixel; camera x right, y down, z forward),
+a transform ``a_to_b`` maps ``X_b = R @ X_a + t``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.errors import SessionError
+
+
+# --------------------------------------------------------------------------- rotations
+
+
+def rotvec_to_matrix(rotvec: Sequence[float]) -> np.ndarray:
+    """Rotation vector (rad, axis × angle) → (3, 3) rotation matrix."""
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix → rotation vector (3,), rad."""
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle (deg) of the rotation R, i.e. ``|rotvec(R)|``."""
+    return float(np.degrees(np.linalg.norm(matrix_to_rotvec(R))))
+
+
+def project_to_so3(M: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (Frobenius) to a (3, 3) matrix."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def rot_z_deg(angle_deg: float) -> np.ndarray:
+    """(3, 3) rotation about +Z by ``angle_deg`` (counter-clockwise seen from +Z)."""
+    a = np.radians(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------- transforms
+
+
+@dataclass(frozen=True)
+class Transform:
+    """Rigid transform from frame ``src`` to frame ``dst``: ``X_dst = R @ X_src + t``.
+
+    Attributes
+    ----------
+    R : (3, 3) array
+        Rotation.
+    t : (3,) array
+        Translation, mm, in ``dst``.
+    src, dst : str
+        Frame names (``left``, ``right``, ``bsk``, ``osk``, ``oskm``, ``pskm``, positions).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    src: str
+    dst: str
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "R", np.asarray(self.R, dtype=float).reshape(3, 3))
+        object.__setattr__(self, "t", np.asarray(self.t, dtype=float).reshape(3))
+
+    @property
+    def name(self) -> str:
+        """The key under which the transform is stored, ``src_to_dst``."""
+        return f"{self.src}_to_{self.dst}"
+
+    @classmethod
+    def identity(cls, src: str, dst: str) -> "Transform":
+        return cls(np.eye(3), np.zeros(3), src, dst)
+
+    @classmethod
+    def from_rotvec(cls, rotvec: Sequence[float], t: Sequence[float], src: str, dst: str) -> "Transform":
+        return cls(rotvec_to_matrix(rotvec), np.asarray(t, float), src, dst)
+
+    def __matmul__(self, other: "Transform") -> "Transform":
+        """Compose: ``(b_to_c @ a_to_b) = a_to_c``; frames must chain."""
+        if not isinstance(other, Transform):
+            return NotImplemented
+        if other.dst != self.src:
+            raise ValueError(f"cannot compose {self.name} @ {other.name}: {other.dst} != {self.src}")
+        return Transform(self.R @ other.R, self.R @ other.t + self.t, other.src, self.dst)
+
+    def inverse(self) -> "Transform":
+        """``dst_to_src``."""
+        return Transform(self.R.T, -self.R.T @ self.t, self.dst, self.src)
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """Map points (..., 3) in ``src`` to ``dst`` (mm)."""
+        X = np.asarray(X, dtype=float)
+        return X @ self.R.T + self.t
+
+    def rotvec(self) -> np.ndarray:
+        return matrix_to_rotvec(self.R)
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"R": 3x3 row-major list, "t": [x, y, z]}``."""
+        return {"R": self.R.tolist(), "t": self.t.tolist()}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any], src: str, dst: str, where: str = "") -> "Transform":
+        """Read ``{"R", "t"}``; R must be a rotation (orthonormalised to 1e-6)."""
+        try:
+            R = np.asarray(d["R"], dtype=float).reshape(3, 3)
+            t = np.asarray(d["t"], dtype=float).reshape(3)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SessionError(where or f"{src}_to_{dst}", f"not a transform {{R: 3x3, t: [3]}} ({exc})")
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            raise SessionError(where or f"{src}_to_{dst}", "transform has NaN or infinite values")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise SessionError(where or f"{src}_to_{dst}", "R is not a rotation matrix (tolerance 1e-6)")
+        return cls(project_to_so3(R), t, src, dst)
+
+    def center_in_dst(self) -> np.ndarray:
+        """Origin of ``src`` expressed in ``dst`` (= t)."""
+        return self.t.copy()
+
+    def src_origin_from_dst(self) -> np.ndarray:
+        """Origin of ``dst`` expressed in ``src`` (camera centre when ``src`` is a world frame)."""
+        return -self.R.T @ self.t
+
+
+def transform_error(est: Transform, true: Transform) -> tuple[float, float]:
+    """(rotation error in deg, translation error in mm) between two transforms of the same frames."""
+    dR = est.R @ true.R.T
+    return rotation_angle_deg(dR), float(np.linalg.norm(est.t - true.t))
+
+
+# --------------------------------------------------------------------------- cameras
+
+
+@dataclass(frozen=True)
+class Camera:
+    """OpenCV pinhole camera with Brown distortion ``k1, k2, p1, p2, k3``.
+
+    Attributes
+    ----------
+    width, height : int
+        Image size, px.
+    fx, fy, cx, cy : float
+        Interior orientation, px (principal point in the OpenCV pixel convention).
+    dist : (5,) array
+        ``k1, k2, p1, p2, k3``.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    def __post_init__(self) -> None:
+        d = np.zeros(5)
+        src = np.asarray(self.dist, dtype=float).ravel()
+        d[: min(5, src.size)] = src[:5]
+        object.__setattr__(self, "dist", d)
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height)."""
+        return (int(self.width), int(self.height))
+
+    def with_params(self, **kw: Any) -> "Camera":
+        vals = dict(width=self.width, height=self.height, fx=self.fx, fy=self.fy,
+                    cx=self.cx, cy=self.cy, dist=self.dist)
+        vals.update(kw)
+        return Camera(**vals)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"width": int(self.width), "height": int(self.height), "fx": float(self.fx),
+                "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy),
+                "dist": [float(v) for v in self.dist]}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "Camera":
+        return cls(int(d.get("width", 0)), int(d.get("height", 0)), float(d["fx"]), float(d["fy"]),
+                   float(d["cx"]), float(d["cy"]), np.asarray(d.get("dist", [0] * 5), float))
+
+    # -- projection ------------------------------------------------------------------
+
+    def distort_normalized(self, xn: np.ndarray) -> np.ndarray:
+        """Apply Brown distortion to normalized coordinates (N, 2) → (N, 2)."""
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xn[..., 0], xn[..., 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=-1)
+
+    def project_cam(self, Xc: np.ndarray) -> np.ndarray:
+        """Project points in this camera's frame (N, 3), mm → pixels (N, 2)."""
+        Xc = np.asarray(Xc, dtype=float)
+        xn = Xc[..., :2] / Xc[..., 2:3]
+        xd = self.distort_normalized(xn)
+        return np.stack([self.fx * xd[..., 0] + self.cx, self.fy * xd[..., 1] + self.cy], axis=-1)
+
+    def project(self, X: np.ndarray, world_to_cam: Transform) -> np.ndarray:
+        """Project world points (N, 3) through ``world_to_cam`` → pixels (N, 2)."""
+        return self.project_cam(world_to_cam.apply(X))
+
+    def undistort_normalized(self, uv: np.ndarray, iterations: int = 20) -> np.ndarray:
+        """Pixels (N, 2) → undistorted normalized coordinates (N, 2) (OpenCV's iteration,
+        continued to convergence with Newton steps)."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        xd = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=-1)
+        if not np.any(self.dist):
+            return xd
+        x = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), self.K, self.dist, None, None,
+                                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
+        for _ in range(3):  # Newton polish on the forward model
+            f = self.distort_normalized(x) - xd
+            J = self._distortion_jacobian(x)
+            x = x - np.linalg.solve(J, f[..., None])[..., 0]
+        return x
+
+    def _distortion_jacobian(self, xn: np.ndarray) -> np.ndarray:
+        """d distort / d xn, (N, 2, 2), by central differences (well conditioned)."""
+        h = 1e-7
+        J = np.empty(xn.shape[:-1] + (2, 2))
+        for k in range(2):
+            e = np.zeros(2)
+            e[k] = h
+            J[..., :, k] = (self.distort_normalized(xn + e) - self.distort_normalized(xn - e)) / (2 * h)
+        return J
+
+    def rays(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) → unit ray directions (N, 3) in this camera's frame."""
+        xn = self.undistort_normalized(uv)
+        d = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# --------------------------------------------------------------------------- triangulation
+
+
+def triangulate_rays(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint triangulation of ray pairs.
+
+    Parameters
+    ----------
+    c1, c2 : (3,) or (N, 3) arrays
+        Ray origins (camera centres), mm, common frame.
+    d1, d2 : (N, 3) arrays
+        Ray directions (unit), same frame.
+
+    Returns
+    -------
+    X : (N, 3) array
+        Midpoints of the closest approach, mm.
+    gap : (N,) array
+        Distance between the rays at closest approach, mm.
+    """
+    d1 = np.atleast_2d(d1)
+    d2 = np.atleast_2d(d2)
+    w0 = np.broadcast_to(c1, d1.shape) - np.broadcast_to(c2, d2.shape)
+    a = np.sum(d1 * d1, 1)
+    b = np.sum(d1 * d2, 1)
+    c = np.sum(d2 * d2, 1)
+    d = np.sum(d1 * w0, 1)
+    e = np.sum(d2 * w0, 1)
+    den = a * c - b * b
+    s = (b * e - c * d) / den
+    u = (a * e - b * d) / den
+    p1 = c1 + s[:, None] * d1
+    p2 = c2 + u[:, None] * d2
+    return 0.5 * (p1 + p2), np.linalg.norm(p1 - p2, axis=1)
+
+
+def triangulate_pixels(uv_left: np.ndarray, uv_right: np.ndarray, cam_left: Camera, cam_right: Camera,
+                       world_to_left: Transform, world_to_right: Transform) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate pixel pairs (N, 2) + (N, 2) into world points (N, 3), mm, with ray gaps (N,), mm.
+
+    The world frame is ``world_to_left.src`` (must equal ``world_to_right.src``)."""
+    if world_to_left.src != world_to_right.src:
+        raise ValueError("left and right transforms must start from the same frame")
+    dl = cam_left.rays(uv_left) @ world_to_left.R     # camera → world: R^T d
+    dr = cam_right.rays(uv_right) @ world_to_right.R
+    cl = world_to_left.src_origin_from_dst()
+    cr = world_to_right.src_origin_from_dst()
+    return triangulate_rays(cl, dl, cr, dr)
+
+
+def bsk_from_cameras(left_to_right: Transform, optical_axis_left: np.ndarray | None = None) -> Transform:
+    """The basis frame BSK from the relative orientation: ``left_to_bsk``.
+
+    BSK: origin at the left camera centre, X along the baseline towards the right camera
+    centre, Y = normalize(z_left × X), Z = X × Y (SESSION_FORMAT.md, Frames).
+    """
+    c_right_in_left = left_to_right.src_origin_from_dst()   # right centre in left frame
+    X = c_right_in_left / np.linalg.norm(c_right_in_left)
+    zl = np.array([0.0, 0.0, 1.0]) if optical_axis_left is None else optical_axis_left
+    Y = np.cross(zl, X)
+    Y /= np.linalg.norm(Y)
+    Z = np.cross(X, Y)
+    R = np.stack([X, Y, Z])          # rows: BSK axes in left coordinates → X_bsk = R X_left
+    return Transform(R, np.zeros(3), "left", "bsk")

@@ -1,0 +1,101 @@
+"""Content hashes for cache keys: files, folders, parameters and code versions."""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import PROJECT_ROOT
+
+_CHUNK = 1 << 20
+
+
+class HashCache:
+    """sha256 of files, remembered by (size, mtime_ns) so a rerun does not re-read them.
+
+    The table is persisted in ``run.json`` (``hash_cache``)."""
+
+    def __init__(self, table: dict[str, list[Any]] | None = None):
+        self.table: dict[str, list[Any]] = dict(table or {})
+
+    def file(self, path: Path) -> str:
+        st = path.stat()
+        key = str(path.resolve())
+        hit = self.table.get(key)
+        if hit and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
+            return hit[2]
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            while chunk := fh.read(_CHUNK):
+                h.update(chunk)
+        digest = h.hexdigest()
+        self.table[key] = [st.st_size, st.st_mtime_ns, digest]
+        return digest
+
+    def path(self, path: Path, skip: tuple[str, ...] = ()) -> str | None:
+        """Hash of a file, or of a folder (sorted relative names and file hashes); None if absent."""
+        if path.is_file():
+            return self.file(path)
+        if not path.is_dir():
+            return None
+        h = hashlib.sha256()
+        for p in sorted(path.rglob("*")):
+            rel = p.relative_to(path).as_posix()
+            if p.is_file() and not any(rel == s or rel.startswith(s.rstrip("/") + "/") for s in skip):
+                h.update(rel.encode() + b"\0" + self.file(p).encode() + b"\n")
+        return h.hexdigest()
+
+
+def params_hash(params: Any) -> str:
+    """Hash of a parameter model's values (descriptions are not part of it)."""
+    data = params.model_dump(mode="json") if hasattr(params, "model_dump") else params
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+def _module_file(name: str) -> Path | None:
+    parts = name.split(".")
+    if parts[0] not in ("pipeline", "stages", "simulator"):
+        return None
+    base = PROJECT_ROOT.joinpath(*parts)
+    for cand in (base.with_suffix(".py"), base / "__init__.py"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def _local_imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)
+    return names
+
+
+@lru_cache(maxsize=64)
+def code_version(module: str) -> str:
+    """Hash of a stage module's source and every project module it imports, transitively."""
+    seen: dict[str, Path] = {}
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        f = _module_file(name)
+        if f is None or str(f) in {str(v) for v in seen.values()}:
+            continue
+        seen[name] = f
+        todo.extend(_local_imports(f))
+    h = hashlib.sha256()
+    for f in sorted({str(v) for v in seen.values()}):
+        h.update(Path(f).relative_to(PROJECT_ROOT).as_posix().encode() + b"\0" + Path(f).read_bytes())
+    return h.hexdigest()
+
+
+def combine(*parts: str) -> str:
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()

@@ -1,0 +1,203 @@
+"""Covariance propagation by numerical Jacobians, shared by the registration, target and
+LAZMA stages.
+
+The chain that turns image measurements into OSKM positions has three random inputs:
+
+* the rig state (:data:`pipeline.rig.RIG_STATE_NAMES`, covariance ``C_rig`` from
+  ``orientation.json: rig_covariance``),
+* the registration state (:data:`pipeline.rig.REG_STATE_NAMES`), which is itself a function
+  of the rig (the arm marks are triangulated with it) plus the arm-mark detection noise:
+  ``reg = reg0 + G δrig + δreg_marks``, ``G`` = ``registration.json: rig_jacobian``,
+  ``Cov(δreg_marks)`` = ``registration.json: state_covariance_marks``,
+* the pixel measurements of the stage itself (picks, matched features).
+
+A common error of the cameras' pose in OSK moves the triangulated marks and the targets
+alike, and the registration absorbs it; propagating the rig and registration covariances
+as if they were independent would count it twice. :func:`chain_covariance` keeps the
+correlation by perturbing the rig and the registration together (``δreg = G δrig``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from pipeline.errors import InputFileError
+from pipeline.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, perturb_registration,
+                          perturb_rig, registration_state_covariance, rig_state_covariance)
+
+
+def numerical_jacobian(f: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
+                       steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference Jacobian of ``f`` at ``x0``.
+
+    Parameters
+    ----------
+    f : callable (P,) → (M,)
+    x0 : (P,) array
+    steps : (P,) array
+        Step per parameter (same units); a zero step leaves that column zero (a parameter
+        with no variance needs no derivative).
+
+    Returns
+    -------
+    y0 : (M,) array
+        ``f(x0)``.
+    J : (M, P) array
+    """
+    x0 = np.asarray(x0, float)
+    y0 = np.asarray(f(x0), float).ravel()
+    J = np.zeros((y0.size, x0.size))
+    for k, h in enumerate(np.asarray(steps, float)):
+        if h <= 0:
+            continue
+        e = np.zeros_like(x0)
+        e[k] = h
+        J[:, k] = (np.asarray(f(x0 + e), float).ravel() - np.asarray(f(x0 - e), float).ravel()) / (2 * h)
+    return y0, J
+
+
+def sigma_steps(cov: np.ndarray, fraction: float = 1.0) -> np.ndarray:
+    """Finite-difference steps: ``fraction`` × the standard deviation of each parameter.
+
+    A one-σ secant averages the Jacobian over the range the errors actually span (an
+    unscented-style linearisation); parameters with zero variance get a zero step."""
+    d = np.clip(np.diag(np.asarray(cov, float)), 0.0, None)
+    return fraction * np.sqrt(d)
+
+
+# --------------------------------------------------------------------------- chain state
+
+
+@dataclass(frozen=True)
+class ChainState:
+    """The random state of the orientation + registration chain, as the downstream stages
+    see it.
+
+    Attributes
+    ----------
+    rig_cov : (30, 30) array or None
+        Rig-state covariance (None when ``orient`` wrote none).
+    reg_cov : (8, 8) array or None
+        Registration-state covariance *not explained by the rig* (arm-mark noise) when
+        ``rig_jacobian`` is known, else the whole registration covariance.
+    rig_jacobian : (8, 30) array or None
+        ``G = d reg_state / d rig_state`` (the registration refitted with a perturbed rig).
+    """
+
+    rig_cov: np.ndarray | None
+    reg_cov: np.ndarray | None
+    rig_jacobian: np.ndarray | None
+
+    @property
+    def correlated(self) -> bool:
+        return self.rig_cov is not None and self.rig_jacobian is not None
+
+
+def chain_state(rig: Rig, reg: Registration) -> ChainState:
+    """Read the chain's covariances from the loaded orientation and registration.
+
+    Raises
+    ------
+    InputFileError
+        ``registration.json: rig_jacobian`` or ``state_covariance_marks`` malformed.
+    """
+    rig_cov = rig_state_covariance(rig)
+    raw = reg.raw or {}
+    G = None
+    reg_cov = registration_state_covariance(reg)
+    if "rig_jacobian" in raw and "state_covariance_marks" in raw:
+        rj, cm = raw["rig_jacobian"], raw["state_covariance_marks"]
+        try:
+            if tuple(rj["rows"]) != REG_STATE_NAMES or tuple(rj["cols"]) != RIG_STATE_NAMES:
+                raise ValueError("rows/cols differ from REG_STATE_NAMES/RIG_STATE_NAMES")
+            G = np.asarray(rj["matrix"], float).reshape(len(REG_STATE_NAMES), len(RIG_STATE_NAMES))
+            if tuple(cm["names"]) != REG_STATE_NAMES:
+                raise ValueError("state_covariance_marks names differ from REG_STATE_NAMES")
+            cmarks = np.asarray(cm["matrix"], float).reshape(len(REG_STATE_NAMES), len(REG_STATE_NAMES))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputFileError("registration.json: rig_jacobian", f"malformed ({exc})") from None
+        if rig_cov is not None:
+            reg_cov = cmarks
+        else:
+            G = None
+    return ChainState(rig_cov, reg_cov, G)
+
+
+@dataclass(frozen=True)
+class ChainCovariance:
+    """Covariance of a chain output, split by source.
+
+    Attributes
+    ----------
+    rig, reg, meas : (M, M) arrays
+        Contributions of the rig (including its effect through the registration when the
+        two are correlated), of the registration's own noise, and of the stage's
+        measurements.
+    """
+
+    rig: np.ndarray
+    reg: np.ndarray
+    meas: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        return self.rig + self.reg + self.meas
+
+    @property
+    def chain(self) -> np.ndarray:
+        """Rig + registration part (what a rerun with perturbed detections varies)."""
+        return self.rig + self.reg
+
+
+def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], rig: Rig,
+                     reg: Registration, meas: np.ndarray, meas_cov: np.ndarray,
+                     state: ChainState, fraction: float = 1.0) -> tuple[np.ndarray, ChainCovariance]:
+    """Propagate the chain's covariances into ``f(rig, reg, meas)``.
+
+    Parameters
+    ----------
+    f : callable (Rig, Registration, (Q,) measurements) → (M,) output
+    rig, reg : the estimates
+    meas : (Q,) array
+        The stage's measurements (e.g. pixel coordinates), at their estimates.
+    meas_cov : (Q, Q) array
+        Their covariance.
+    state : ChainState
+    fraction : float
+        Finite-difference step in units of each parameter's σ.
+
+    Returns
+    -------
+    y0 : (M,) array
+        ``f(rig, reg, meas)``.
+    cov : ChainCovariance
+    """
+    meas = np.asarray(meas, float)
+    y0, Jm = numerical_jacobian(lambda m: f(rig, reg, m), meas, sigma_steps(meas_cov, fraction))
+    M = y0.size
+    c_meas = Jm @ meas_cov @ Jm.T
+    c_rig = np.zeros((M, M))
+    c_reg = np.zeros((M, M))
+    if state.rig_cov is not None:
+        G = state.rig_jacobian
+
+        def f_rig(d: np.ndarray) -> np.ndarray:
+            r2 = perturb_rig(rig, d)
+            g2 = perturb_registration(reg, G @ d) if G is not None else reg
+            return f(r2, g2, meas)
+
+        _, Jr = numerical_jacobian(f_rig, np.zeros(len(RIG_STATE_NAMES)), sigma_steps(state.rig_cov, fraction))
+        c_rig = Jr @ state.rig_cov @ Jr.T
+    if state.reg_cov is not None:
+        _, Jg = numerical_jacobian(lambda d: f(rig, perturb_registration(reg, d), meas),
+                                   np.zeros(len(REG_STATE_NAMES)), sigma_steps(state.reg_cov, fraction))
+        c_reg = Jg @ state.reg_cov @ Jg.T
+    return y0, ChainCovariance(c_rig, c_reg, c_meas)
+
+
+def radius_sigma(cov: np.ndarray) -> float:
+    """RMS radius ``sqrt(trace(cov))`` of an error with covariance ``cov`` (mm)."""
+    return float(np.sqrt(max(0.0, float(np.trace(np.asarray(cov, float))))))

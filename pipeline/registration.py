@@ -1,0 +1,459 @@
+"""Arm registration: the transform OSK → OSKM from the arm marks seen in the registration
+poses (the paper's registration step).
+
+Per pose the three marks are triangulated in OSK, PSKM → OSK is fitted to their design
+positions (weighted Kabsch), and the GZU centre is carried into OSK. Paired with the GZU
+centre that the pose's command puts in OSKM, the poses give OSK → OSKM by a weighted
+Gauss–Newton adjustment of six transform parameters plus, where the poses determine them,
+the radial kinematic error of the arm: it realizes the radius ``r·r_scale + dr_mm``
+(SESSION_FORMAT.md, Frames: the azimuth and height zeros belong to OSKM, so only a radial
+error remains).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.stats import chi2
+
+from pipeline.errors import InputFileError
+from pipeline.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
+from pipeline.io import read_table_csv
+from pipeline.kinematics import Command
+from pipeline.propagation import numerical_jacobian
+from pipeline.rig import REG_STATE_NAMES, Rig
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class MarkObs:
+    """One detected arm mark in one image: pixel centre (OpenCV convention) and its σ (px)."""
+
+    x: float
+    y: float
+    sigma_px: float
+
+
+def read_marks_csv(path: Path, rel: str) -> dict[str, MarkObs]:
+    """Read a marks CSV (``mark,x,y,sigma_px``) → mark name → observation.
+
+    Raises
+    ------
+    InputFileError
+        Missing columns, non-numeric or non-positive values.
+    """
+    try:
+        rows = read_table_csv(path)
+    except FileNotFoundError:
+        raise InputFileError(rel, "file is missing") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(rel, f"cannot read ({exc.__class__.__name__})") from None
+    out: dict[str, MarkObs] = {}
+    for n, row in enumerate(rows, start=2):
+        try:
+            name = row["mark"].strip()
+            x, y, s = float(row["x"]), float(row["y"]), float(row["sigma_px"])
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise InputFileError(f"{rel}: line {n}", "expected columns mark,x,y,sigma_px with numbers") from None
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(s)) or s <= 0:
+            raise InputFileError(f"{rel}: line {n}", f"bad values x={x} y={y} sigma_px={s}")
+        out[name] = MarkObs(x, y, s)
+    return out
+
+
+@dataclass(frozen=True)
+class PoseMarks:
+    """The marks seen in one registration pose (``None`` side: no marks file)."""
+
+    name: str
+    command: Command
+    left: dict[str, MarkObs] | None
+    right: dict[str, MarkObs] | None
+
+
+@dataclass(frozen=True)
+class ArmDesign:
+    """Design data of the arm (manifest ``manipulator``).
+
+    Attributes
+    ----------
+    mark_names : tuple of str
+    marks_pskm : (M, 3) array, mm, PSKM
+    gzu_center_pskm : (3,) array, mm, PSKM
+    """
+
+    mark_names: tuple[str, ...]
+    marks_pskm: np.ndarray
+    gzu_center_pskm: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseGzu:
+    """One pose's measurement of the GZU centre in OSK.
+
+    Attributes
+    ----------
+    gzu_osk : (3,) array, mm, OSK
+    cov : (3, 3) array, mm², from the mark detection σ
+    marks_osk : (M, 3) array, mm, OSK
+    fit_rms_mm : float
+        RMS of the PSKM → OSK fit residuals at the marks.
+    gap_px : (M,) array
+        Ray gap of each mark, in pixels at the mark's depth (an epipolar residual).
+    """
+
+    gzu_osk: np.ndarray
+    cov: np.ndarray
+    marks_osk: np.ndarray
+    fit_rms_mm: float
+    gap_px: np.ndarray
+
+
+# --------------------------------------------------------------------------- per pose
+
+
+def pose_problem(pm: PoseMarks, design: ArmDesign, rig: Rig) -> str | None:
+    """Why a pose cannot be used (missing marks file or mark, mark outside the image), or None."""
+    for side, obs in (("left", pm.left), ("right", pm.right)):
+        if obs is None:
+            return f"no marks file for the {side} image"
+        cam = rig.camera(side)
+        for m in design.mark_names:
+            if m not in obs:
+                return f"mark {m} missing in the {side} image"
+            o = obs[m]
+            if not (-0.5 <= o.x <= cam.width - 0.5 and -0.5 <= o.y <= cam.height - 0.5):
+                return f"mark {m} at ({o.x:.1f}, {o.y:.1f}) is outside the {side} image"
+    return None
+
+
+def pose_pixels(pm: PoseMarks, design: ArmDesign) -> tuple[np.ndarray, np.ndarray]:
+    """Flattened pixel vector ``[xl, yl, xr, yr] × marks`` (4M,) and its σ (4M,)."""
+    px, sg = [], []
+    for m in design.mark_names:
+        lo, ro = pm.left[m], pm.right[m]          # type: ignore[index]
+        px += [lo.x, lo.y, ro.x, ro.y]
+        sg += [lo.sigma_px, lo.sigma_px, ro.sigma_px, ro.sigma_px]
+    return np.asarray(px), np.asarray(sg)
+
+
+def triangulate_marks(pixels: np.ndarray, rig: Rig) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate marks from the flattened pixel vector (4M,) → OSK points (M, 3), mm, and ray
+    gaps (M,), mm."""
+    p = np.asarray(pixels, float).reshape(-1, 4)
+    return triangulate_pixels(p[:, :2], p[:, 2:], rig.left, rig.right, rig.osk_to_left, rig.osk_to_right)
+
+
+def fit_rigid(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted Kabsch: R, t minimizing ``Σ w_i |R src_i + t − dst_i|²``.
+
+    Parameters
+    ----------
+    src, dst : (N, 3) arrays, N ≥ 3 not collinear
+    w : (N,) array of positive weights (default 1)
+
+    Returns
+    -------
+    R : (3, 3) rotation
+    t : (3,) translation
+    """
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    w = np.ones(len(src)) if w is None else np.asarray(w, float)
+    w = w / w.sum()
+    cs, cd = w @ src, w @ dst
+    H = (src - cs).T @ ((dst - cd) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def gzu_from_pixels(pixels: np.ndarray, sigmas: np.ndarray, rig: Rig, design: ArmDesign) -> np.ndarray:
+    """GZU centre (3,), mm, OSK, from the flattened mark pixels (4M,): triangulate, fit
+    PSKM → OSK (weights 1/σ² of each mark), carry the GZU centre."""
+    X, _ = triangulate_marks(pixels, rig)
+    w = 1.0 / np.asarray(sigmas, float).reshape(-1, 4).mean(axis=1) ** 2
+    R, t = fit_rigid(design.marks_pskm, X, w)
+    return R @ design.gzu_center_pskm + t
+
+
+def measure_pose(pm: PoseMarks, design: ArmDesign, rig: Rig) -> PoseGzu:
+    """Triangulate one pose's marks and carry the GZU centre into OSK, with its covariance
+    propagated from the marks' pixel σ (numerical Jacobian, 4M pixel coordinates)."""
+    px, sg = pose_pixels(pm, design)
+    X, gap = triangulate_marks(px, rig)
+    w = 1.0 / sg.reshape(-1, 4).mean(axis=1) ** 2
+    R, t = fit_rigid(design.marks_pskm, X, w)
+    fit_res = X - (design.marks_pskm @ R.T + t)
+    g, J = numerical_jacobian(lambda p: gzu_from_pixels(p, sg, rig, design), px, np.full(px.size, 0.05))
+    cov = J @ np.diag(sg ** 2) @ J.T
+    depth = np.linalg.norm(rig.osk_to_left.apply(X), axis=1)
+    gap_px = gap / depth * rig.left.fx
+    return PoseGzu(g, cov, X, float(np.sqrt(np.mean(np.sum(fit_res ** 2, axis=1)))), gap_px)
+
+
+def pose_inconsistency(pg: PoseGzu, max_fit_rms_mm: float, max_gap_px: float) -> str | None:
+    """Why a measured pose is degenerate or inconsistent with the design mark geometry, or None."""
+    if not np.all(np.isfinite(pg.gzu_osk)):
+        return "degenerate: the marks do not triangulate"
+    if pg.fit_rms_mm > max_fit_rms_mm:
+        return (f"degenerate: the marks do not fit their design geometry "
+                f"(RMS {pg.fit_rms_mm:.2f} mm > {max_fit_rms_mm:g} mm)")
+    worst = float(np.max(pg.gap_px))
+    if worst > max_gap_px:
+        return f"left and right marks do not correspond (ray gap {worst:.2f} px > {max_gap_px:g} px)"
+    return None
+
+
+# --------------------------------------------------------------------------- OSK → OSKM
+
+
+@dataclass(frozen=True)
+class RadialChoice:
+    """Which radial kinematic terms are estimated, and why any is fixed."""
+
+    r_scale: bool
+    dr_mm: bool
+    reasons: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RegistrationFit:
+    """Result of the OSK → OSKM adjustment.
+
+    Attributes
+    ----------
+    osk_to_oskm : Transform
+    r_scale, dr_mm : float
+        Estimated (or fixed: 1, 0) radial kinematic error.
+    choice : RadialChoice
+    state_cov : (8, 8) array
+        Covariance of :data:`REG_STATE_NAMES` from the GZU measurements (zero rows/columns
+        for fixed terms), scaled by ``variance_factor``.
+    residuals : (n, 3) array, mm, OSKM
+        ``osk_to_oskm(gzu_osk) − realized GZU centre`` per pose.
+    sigma0 : float
+        √(weighted residual square sum / dof) (nan when dof = 0).
+    dof : int
+    variance_factor : float
+        1, or sigma0² when the χ² test rejects the a-priori σ at 99 %.
+    iterations : int
+    """
+
+    osk_to_oskm: Transform
+    r_scale: float
+    dr_mm: float
+    choice: RadialChoice
+    state_cov: np.ndarray
+    residuals: np.ndarray
+    sigma0: float
+    dof: int
+    variance_factor: float
+    iterations: int
+
+
+def realized_gzu(commands: Sequence[Command], r_scale: float, dr_mm: float) -> np.ndarray:
+    """GZU centres (n, 3), mm, OSKM, that the arm realizes: radius ``r·r_scale + dr_mm``."""
+    az = np.radians([c.az_deg for c in commands])
+    rr = np.asarray([c.r_mm for c in commands]) * r_scale + dr_mm
+    return np.stack([rr * np.sin(az), rr * np.cos(az), [c.h_mm for c in commands]], axis=1)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(n, 3) → (n, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+def _jacobian(Rg: np.ndarray, commands: Sequence[Command]) -> np.ndarray:
+    """d residual / d state (n, 3, 8) for the residual ``R g + t − realized(s, dr)``."""
+    n = len(commands)
+    az = np.radians([c.az_deg for c in commands])
+    u = np.stack([np.sin(az), np.cos(az), np.zeros(n)], axis=1)
+    r = np.asarray([c.r_mm for c in commands])
+    J = np.zeros((n, 3, 8))
+    J[:, :, 0:3] = -_skew(Rg)
+    J[:, :, 3:6] = np.eye(3)
+    J[:, :, 6] = -r[:, None] * u
+    J[:, :, 7] = -u
+    return J
+
+
+def _weights(R: np.ndarray, cov_osk: np.ndarray, arm_sigma_mm: float) -> np.ndarray:
+    """(n, 3, 3) inverse covariances of the residuals (GZU cov rotated into OSKM + arm σ)."""
+    C = np.einsum("ij,njk,lk->nil", R, cov_osk, R) + arm_sigma_mm ** 2 * np.eye(3)
+    return np.linalg.inv(C)
+
+
+def _free(choice: RadialChoice) -> np.ndarray:
+    return np.array([True] * 6 + [choice.r_scale, choice.dr_mm])
+
+
+def radial_sigmas_mm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
+                     choice: RadialChoice, R0: np.ndarray, arm_sigma_mm: float) -> dict[str, float]:
+    """σ of the estimated radial terms expressed in mm of radius (``σ_s · max r``, ``σ_dr``) for
+    a candidate choice; ``inf`` when the poses do not determine them (singular normal matrix)."""
+    free = _free(choice)
+    J = _jacobian(gzu_osk @ R0.T, commands)[:, :, free]
+    W = _weights(R0, cov_osk, arm_sigma_mm)
+    N = np.einsum("nip,nij,njq->pq", J, W, J)
+    scale = np.sqrt(np.diag(N))
+    Nn = N / np.outer(scale, scale)
+    ev = np.linalg.eigvalsh(Nn)
+    out: dict[str, float] = {}
+    names = [n for n, f in zip(REG_STATE_NAMES, free) if f]
+    if ev[0] < 1e-10 * ev[-1]:
+        return {n: math.inf for n in names if n in ("r_scale", "dr_mm")}
+    C = np.linalg.inv(N)
+    rmax = max(abs(c.r_mm) for c in commands)
+    for k, n in enumerate(names):
+        if n == "r_scale":
+            out[n] = float(np.sqrt(C[k, k]) * rmax)
+        elif n == "dr_mm":
+            out[n] = float(np.sqrt(C[k, k]))
+    return out
+
+
+def choose_radial_terms(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
+                        want_r_scale: bool, want_dr: bool, max_sigma_mm: float,
+                        arm_sigma_mm: float = 0.0) -> RadialChoice:
+    """Estimate as many of (r_scale, dr_mm) as the poses determine.
+
+    A term is estimated when configs ask for it and the poses determine it: the normal
+    matrix is regular and its σ, in mm of radius, is at most ``max_sigma_mm``. Candidates
+    are tried from the fullest (both) to none; with all poses at one radius only
+    ``r·r_scale + dr`` is determined (dr is kept), with all poses at one azimuth dr is a
+    translation (r_scale is kept).
+    """
+    R0, _ = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
+    reasons: dict[str, str] = {}
+    if not want_r_scale:
+        reasons["r_scale"] = "fixed by configs (register_arm.estimate_r_scale: false)"
+    if not want_dr:
+        reasons["dr_mm"] = "fixed by configs (register_arm.estimate_dr: false)"
+    cands = [(s, d) for s, d in ((True, True), (False, True), (True, False))
+             if (want_r_scale or not s) and (want_dr or not d)]
+    rs = [c.r_mm for c in commands]
+    azs = [c.az_deg for c in commands]
+    span = f"poses span r {min(rs):.0f}–{max(rs):.0f} mm, az {min(azs):.0f}–{max(azs):.0f} deg"
+    first_sig: dict[str, float] | None = None
+    for s, d in cands:
+        ch = RadialChoice(s, d)
+        sig = radial_sigmas_mm(gzu_osk, cov_osk, commands, ch, R0, arm_sigma_mm)
+        if first_sig is None:
+            first_sig = sig
+        if all(v <= max_sigma_mm for v in sig.values()):
+            for name, est in (("r_scale", s), ("dr_mm", d)):
+                if not est and name not in reasons:
+                    v = first_sig.get(name, math.inf)
+                    why = "singular" if not math.isfinite(v) else f"σ {v:.2f} mm > {max_sigma_mm:g} mm"
+                    reasons[name] = f"not determined by the poses jointly with the transform ({why}; {span})"
+            return RadialChoice(s, d, reasons)
+    for name in ("r_scale", "dr_mm"):
+        if name not in reasons:
+            v = (first_sig or {}).get(name, math.inf)
+            why = "singular" if not math.isfinite(v) else f"σ {v:.2f} mm > {max_sigma_mm:g} mm"
+            reasons[name] = f"not determined by the poses ({why}; {span})"
+    return RadialChoice(False, False, reasons)
+
+
+def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
+                    choice: RadialChoice, arm_sigma_mm: float = 0.0, max_iter: int = 30,
+                    chi2_level: float = 0.99) -> RegistrationFit:
+    """Weighted Gauss–Newton adjustment of OSK → OSKM (and the chosen radial terms).
+
+    Parameters
+    ----------
+    gzu_osk : (n, 3) array, mm, OSK
+        GZU centres measured in the poses (n ≥ 3).
+    cov_osk : (n, 3, 3) array, mm²
+    commands : n commands of the poses
+    choice : which radial terms are free
+    arm_sigma_mm : float
+        Random error of the arm's realization per axis (added to the weights).
+
+    Returns
+    -------
+    RegistrationFit
+    """
+    gzu_osk = np.asarray(gzu_osk, float)
+    free = _free(choice)
+    R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
+    s, dr = 1.0, 0.0
+    it = 0
+    for it in range(1, max_iter + 1):
+        Rg = gzu_osk @ R.T
+        res = Rg + t - realized_gzu(commands, s, dr)
+        J = _jacobian(Rg, commands)[:, :, free]
+        W = _weights(R, cov_osk, arm_sigma_mm)
+        N = np.einsum("nip,nij,njq->pq", J, W, J)
+        b = np.einsum("nip,nij,nj->p", J, W, res)
+        dx = np.zeros(8)
+        dx[free] = -np.linalg.solve(N, b)
+        R = rotvec_to_matrix(dx[:3]) @ R
+        t = t + dx[3:6]
+        s += dx[6]
+        dr += dx[7]
+        if np.max(np.abs(dx[:3])) < 1e-12 and np.max(np.abs(dx[3:6])) < 1e-9 and abs(dx[6]) < 1e-12 \
+                and abs(dx[7]) < 1e-9:
+            break
+    Rg = gzu_osk @ R.T
+    res = Rg + t - realized_gzu(commands, s, dr)
+    J = _jacobian(Rg, commands)[:, :, free]
+    W = _weights(R, cov_osk, arm_sigma_mm)
+    N = np.einsum("nip,nij,njq->pq", J, W, J)
+    dof = 3 * len(commands) - int(free.sum())
+    wss = float(np.einsum("ni,nij,nj->", res, W, res))
+    sigma0 = math.sqrt(wss / dof) if dof > 0 else math.nan
+    vf = 1.0
+    if dof > 0 and wss > chi2.ppf(chi2_level, dof):
+        vf = sigma0 ** 2
+    C = np.zeros((8, 8))
+    C[np.ix_(free, free)] = np.linalg.inv(N) * vf
+    return RegistrationFit(Transform(R, t, "osk", "oskm"), float(s), float(dr), choice, C, res,
+                           sigma0, dof, vf, it)
+
+
+def state_difference(a: RegistrationFit, b: RegistrationFit) -> np.ndarray:
+    """(8,) registration-state increment taking ``b`` to ``a`` (see :data:`REG_STATE_NAMES`)."""
+    d = np.zeros(8)
+    d[:3] = matrix_to_rotvec(a.osk_to_oskm.R @ b.osk_to_oskm.R.T)
+    d[3:6] = a.osk_to_oskm.t - b.osk_to_oskm.t
+    d[6] = a.r_scale - b.r_scale
+    d[7] = a.dr_mm - b.dr_mm
+    return d
+
+
+def design_from_manifest(manip) -> ArmDesign:
+    """:class:`ArmDesign` from the manifest's ``manipulator`` block."""
+    names = tuple(sorted(manip.marks_pskm_mm))
+    return ArmDesign(names, np.asarray([manip.marks_pskm_mm[n].center for n in names], float),
+                     np.asarray(manip.gzu_center_pskm_mm, float))
+
+
+def load_pose_marks(marks_dir: Path, poses: Sequence, images: Mapping[str, Mapping[str, str]]) -> list[PoseMarks]:
+    """Read the marks CSVs of every registration pose from the marks folder.
+
+    Parameters
+    ----------
+    marks_dir : Path
+        The ``marks`` artifact folder (``<image path>.csv`` inside).
+    poses : the manifest's registration poses
+    images : pose → side → relative image path (``Session.registration_images()``)
+    """
+    out = []
+    for p in poses:
+        sides: dict[str, dict[str, MarkObs] | None] = {}
+        for side in ("left", "right"):
+            rel = images[p.name][side] + ".csv"
+            path = marks_dir / rel
+            sides[side] = read_marks_csv(path, f"marks/{rel}") if path.is_file() else None
+        out.append(PoseMarks(p.name, Command(p.az_deg, p.r_mm, p.h_mm), sides["left"], sides["right"]))
+    return out

@@ -1,0 +1,565 @@
+"""The session model: ``session.yaml`` and the folder, validated against SESSION_FORMAT.md.
+
+:func:`load_session` parses and checks the manifest (schema, values, paths) and the
+files it points to (images, picks); every refusal is a :class:`ManifestError` or
+:class:`InputFileError` naming the file or field. Image-quality findings that are not
+refusals (saturated, blank, blurred) are returned as warnings.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal, Optional
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from pipeline import FORMAT
+from pipeline.errors import InputFileError, ManifestError
+from pipeline.geometry import Camera, Transform
+from pipeline.kinematics import Command
+
+MANIFEST = "session.yaml"
+ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
+
+
+class _Model(BaseModel):
+    """Strict: no type coercion, no NaN/inf, unknown keys refused unless they start with ``x_``."""
+
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False, frozen=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_extensions(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            return {k: v for k, v in data.items() if not (isinstance(k, str) and k.startswith("x_"))}
+        return data
+
+
+# --------------------------------------------------------------------------- schema
+
+
+class CameraSpec(_Model):
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    dist: Annotated[list[float], Field(min_length=4, max_length=5)] = [0.0] * 5
+
+    def camera(self) -> Camera:
+        return Camera(self.width, self.height, self.fx, self.fy, self.cx, self.cy, np.asarray(self.dist))
+
+
+class Cameras(_Model):
+    left: CameraSpec
+    right: CameraSpec
+
+
+class TransformSpec(_Model):
+    R: Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+    t: Vec3
+
+    @model_validator(mode="after")
+    def _rotation(self) -> "TransformSpec":
+        R = np.asarray(self.R, float)
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise ValueError("R is not a rotation matrix (orthonormal, det +1, tolerance 1e-6)")
+        return self
+
+
+class RigNominal(_Model):
+    left_to_right: TransformSpec
+
+
+class Dots(_Model):
+    pitch_mm: float = Field(gt=0)
+    first_mm: Vec2
+    count: Annotated[list[int], Field(min_length=2, max_length=2)]
+    diameter_mm: float = Field(gt=0)
+
+    @field_validator("count")
+    @classmethod
+    def _positive(cls, v: list[int]) -> list[int]:
+        if min(v) < 1:
+            raise ValueError("dot counts must be >= 1")
+        return v
+
+
+class MarkerSpec(_Model):
+    id: int = Field(ge=0)
+    center_mm: Vec2
+    size_mm: float = Field(gt=0)
+    rotation_deg: float = 0.0
+
+
+class Aruco(_Model):
+    dictionary: str
+    markers: list[MarkerSpec]
+
+
+class Board(_Model):
+    name: str = Field(min_length=1)
+    origin_mm: Vec3
+    u_axis: Vec3
+    v_axis: Vec3
+    size_mm: Vec2
+    dots: Dots
+    aruco: Aruco
+
+    @model_validator(mode="after")
+    def _orthonormal(self) -> "Board":
+        u, v = np.asarray(self.u_axis), np.asarray(self.v_axis)
+        if abs(np.linalg.norm(u) - 1) > 1e-6 or abs(np.linalg.norm(v) - 1) > 1e-6 or abs(u @ v) > 1e-6:
+            raise ValueError("u_axis and v_axis must be orthonormal (tolerance 1e-6)")
+        return self
+
+    def dot_grid_mm(self) -> np.ndarray:
+        """(count_v, count_u, 2) board (u, v) of every dot, mm; index [j, i]."""
+        i = np.arange(self.dots.count[0])
+        j = np.arange(self.dots.count[1])
+        uu = self.dots.first_mm[0] + self.dots.pitch_mm * i
+        vv = self.dots.first_mm[1] + self.dots.pitch_mm * j
+        U, V = np.meshgrid(uu, vv)
+        return np.stack([U, V], axis=-1)
+
+    def board_to_object(self, uv: np.ndarray) -> np.ndarray:
+        """Board plane coordinates (N, 2), mm → test-object frame (N, 3), mm."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        return (np.asarray(self.origin_mm) + uv[:, :1] * np.asarray(self.u_axis)
+                + uv[:, 1:2] * np.asarray(self.v_axis))
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Unit normal of the printed side (u × v), test-object frame."""
+        return np.cross(self.u_axis, self.v_axis)
+
+
+class TestObject(_Model):
+    boards: Annotated[list[Board], Field(min_length=1)]
+
+
+class ArmMark(_Model):
+    id: int = Field(ge=0)
+    center: Vec3
+    normal: Vec3
+    up: Vec3
+    size_mm: float = Field(gt=0)
+
+
+class Limits(_Model):
+    az_deg: Vec2
+    r_mm: Vec2
+    h_mm: Vec2
+
+
+class Manipulator(_Model):
+    marks_pskm_mm: dict[str, ArmMark]
+    dictionary: str
+    gzu_center_pskm_mm: Vec3
+    gzu_top_pskm_mm: Vec3
+    limits: Limits
+
+    @field_validator("marks_pskm_mm")
+    @classmethod
+    def _three(cls, v: dict[str, ArmMark]) -> dict[str, ArmMark]:
+        if len(v) < 3:
+            raise ValueError("at least three marks are needed")
+        return v
+
+
+class CalibrationSpec(_Model):
+    positions: Annotated[list[str], Field(min_length=1)]
+    reference_position: str
+
+    @model_validator(mode="after")
+    def _ref(self) -> "CalibrationSpec":
+        if self.reference_position not in self.positions:
+            raise ValueError(f"reference_position {self.reference_position!r} is not in positions")
+        if len(set(self.positions)) != len(self.positions):
+            raise ValueError("duplicate position names")
+        return self
+
+
+class CommandSpec(_Model):
+    az_deg: float
+    r_mm: float
+    h_mm: float
+
+    def command(self) -> Command:
+        return Command(self.az_deg, self.r_mm, self.h_mm)
+
+
+class PoseSpec(CommandSpec):
+    name: str = Field(min_length=1)
+
+
+class RegistrationSpec(_Model):
+    poses: list[PoseSpec]
+
+
+class DemGrid(_Model):
+    x_mm: Vec2
+    y_mm: Vec2
+    cell_mm: float = Field(default=5.0, gt=0)
+
+    @model_validator(mode="after")
+    def _order(self) -> "DemGrid":
+        if self.x_mm[1] <= self.x_mm[0] or self.y_mm[1] <= self.y_mm[0]:
+            raise ValueError("grid bounds must be increasing [min, max]")
+        return self
+
+
+class SurveySpec(_Model):
+    picks: str = "survey/picks.csv"
+    dem: Optional[DemGrid] = None
+    dem_picks: Optional[str] = None
+
+
+class LazmaSpec(_Model):
+    control_command: CommandSpec
+    gzu_roi_px: Optional[Annotated[list[int], Field(min_length=4, max_length=4)]] = None
+
+
+class Requirements(_Model):
+    target_error_mm: float = Field(default=15.0, gt=0)
+    lazma_error_mm: float = Field(default=4.0, gt=0)
+
+
+class Manifest(_Model):
+    format: Literal["stereo-session/1"]
+    id: str
+    description: str = ""
+    cameras: Cameras
+    rig_nominal: RigNominal
+    test_object: TestObject
+    manipulator: Manipulator
+    calibration: CalibrationSpec
+    registration: RegistrationSpec
+    survey: SurveySpec = SurveySpec()
+    lazma: LazmaSpec
+    requirements: Requirements = Requirements()
+
+    @field_validator("id")
+    @classmethod
+    def _id(cls, v: str) -> str:
+        if not ID_RE.match(v):
+            raise ValueError("id must match [A-Za-z0-9._-]{1,64}")
+        return v
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class Pick:
+    """One operator pick (``survey/picks.csv``): pixel pair, OpenCV convention."""
+
+    id: str
+    kind: str
+    left: tuple[float, float]
+    right: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class DemPick:
+    """A target picked on the DEM (``survey/dem_picks.csv``): OSKM X, Y (mm)."""
+
+    id: str
+    kind: str
+    x_oskm: float
+    y_oskm: float
+
+
+@dataclass(frozen=True)
+class Session:
+    """A validated session folder.
+
+    Attributes
+    ----------
+    root : Path
+        The session folder.
+    manifest : Manifest
+        The parsed ``session.yaml``.
+    warnings : list of str
+        Image-quality findings (saturated, blank, blurred), one line each.
+    """
+
+    root: Path
+    manifest: Manifest
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def id(self) -> str:
+        return self.manifest.id
+
+    def camera(self, side: str) -> Camera:
+        """Nominal camera of ``left`` or ``right``."""
+        return getattr(self.manifest.cameras, side).camera()
+
+    def nominal_left_to_right(self) -> Transform:
+        t = self.manifest.rig_nominal.left_to_right
+        return Transform(np.asarray(t.R), np.asarray(t.t), "left", "right")
+
+    def path(self, rel: str) -> Path:
+        return self.root / rel
+
+    def calibration_images(self) -> dict[str, dict[str, str]]:
+        """position → side → relative image path."""
+        return {p: {s: f"calibration/{p}/{s}.png" for s in ("left", "right")}
+                for p in self.manifest.calibration.positions}
+
+    def registration_images(self) -> dict[str, dict[str, str]]:
+        """pose name → side → relative image path."""
+        return {p.name: {s: f"registration/{p.name}/{s}.png" for s in ("left", "right")}
+                for p in self.manifest.registration.poses}
+
+    def survey_images(self) -> dict[str, str]:
+        return {s: f"survey/{s}.png" for s in ("left", "right")}
+
+    def lazma_images(self) -> dict[str, str]:
+        return {"reference": "lazma/reference_left.png", "control": "lazma/control_left.png"}
+
+    def picks(self) -> list[Pick]:
+        return read_picks(self.root, self.manifest.survey.picks, self.camera("left"), self.camera("right"))
+
+    def dem_picks(self) -> list[DemPick]:
+        rel = self.manifest.survey.dem_picks
+        if rel is None:
+            rel = "survey/dem_picks.csv"
+            if not (self.root / rel).exists():
+                return []
+        return read_dem_picks(self.root, rel)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _loc(loc: tuple[Any, ...]) -> str:
+    return ".".join(str(p) for p in loc if not str(p).startswith("function-after"))
+
+
+def parse_manifest(data: Any) -> Manifest:
+    """Validate a manifest mapping; the first problem becomes a :class:`ManifestError`."""
+    if not isinstance(data, dict):
+        raise ManifestError(MANIFEST, "the manifest must be a mapping")
+    if data.get("format") != FORMAT:
+        raise ManifestError(f"{MANIFEST}: format", f"expected {FORMAT!r}, got {data.get('format')!r}")
+    try:
+        m = Manifest.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = _loc(err["loc"])
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (extensions must start with x_)"
+        raise ManifestError(f"{MANIFEST}: {where}" if where else MANIFEST, msg) from None
+    _check_manifest_semantics(m)
+    return m
+
+
+def _check_manifest_semantics(m: Manifest) -> None:
+    names = [b.name for b in m.test_object.boards]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ManifestError(f"{MANIFEST}: test_object.boards", f"duplicate board name {dup[0]!r}")
+    poses = [p.name for p in m.registration.poses]
+    dup = sorted({n for n in poses if poses.count(n) > 1})
+    if dup:
+        raise ManifestError(f"{MANIFEST}: registration.poses", f"duplicate pose name {dup[0]!r}")
+    if len(poses) < 3:
+        raise ManifestError(f"{MANIFEST}: registration.poses", f"at least 3 poses are needed, got {len(poses)}")
+    for name in poses + list(m.calibration.positions):
+        if not ID_RE.match(name):
+            raise ManifestError(f"{MANIFEST}: {name}", "pose/position names must match [A-Za-z0-9._-]{1,64}")
+    ids: dict[tuple[str, int], str] = {}
+    for b in m.test_object.boards:
+        for mk in b.aruco.markers:
+            key = (b.aruco.dictionary, mk.id)
+            if key in ids:
+                raise ManifestError(f"{MANIFEST}: test_object.boards.{b.name}.aruco",
+                                    f"duplicate ArUco id {mk.id} (also on {ids[key]})")
+            ids[key] = f"board {b.name}"
+    for name, mk in m.manipulator.marks_pskm_mm.items():
+        key = (m.manipulator.dictionary, mk.id)
+        if key in ids:
+            raise ManifestError(f"{MANIFEST}: manipulator.marks_pskm_mm.{name}",
+                                f"duplicate ArUco id {mk.id} (also on {ids[key]})")
+        ids[key] = f"mark {name}"
+    import cv2  # local: only for the dictionary names
+    for where, dname in [("manipulator.dictionary", m.manipulator.dictionary)] + [
+            (f"test_object.boards.{b.name}.aruco.dictionary", b.aruco.dictionary) for b in m.test_object.boards]:
+        if not hasattr(cv2.aruco, dname) or not dname.startswith("DICT_"):
+            raise ManifestError(f"{MANIFEST}: {where}", f"unknown ArUco dictionary {dname!r}")
+    for side in ("left", "right"):
+        c = getattr(m.cameras, side)
+        if not (0 <= c.cx < c.width and 0 <= c.cy < c.height):
+            raise ManifestError(f"{MANIFEST}: cameras.{side}", "principal point outside the image")
+    if (m.cameras.left.width, m.cameras.left.height) != (m.cameras.right.width, m.cameras.right.height):
+        raise ManifestError(f"{MANIFEST}: cameras", "left and right image sizes differ")
+    lim = m.manipulator.limits
+    for k in ("az_deg", "r_mm", "h_mm"):
+        lo, hi = getattr(lim, k)
+        if hi < lo:
+            raise ManifestError(f"{MANIFEST}: manipulator.limits.{k}", "limits must be [min, max]")
+    roi = m.lazma.gzu_roi_px
+    if roi is not None:
+        w, h = m.cameras.left.width, m.cameras.left.height
+        if not (0 <= roi[0] <= roi[2] < w and 0 <= roi[1] <= roi[3] < h):
+            raise ManifestError(f"{MANIFEST}: lazma.gzu_roi_px", "must be [x0, y0, x1, y1] inside the image")
+
+
+def safe_path(root: Path, rel: str, field_name: str) -> Path:
+    """Resolve a manifest path; it must be relative and stay inside the session (symlinks too)."""
+    if not isinstance(rel, str) or not rel:
+        raise ManifestError(f"{MANIFEST}: {field_name}", "path must be a non-empty string")
+    p = Path(rel)
+    if p.is_absolute() or rel.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", rel):
+        raise ManifestError(f"{MANIFEST}: {field_name}", f"path {rel!r} is absolute")
+    if ".." in p.parts:
+        raise ManifestError(f"{MANIFEST}: {field_name}", f"path {rel!r} leaves the session folder")
+    full = root / p
+    real_root = root.resolve()
+    if full.exists() or full.is_symlink():
+        real = full.resolve()
+        if real != real_root and real_root not in real.parents:
+            raise ManifestError(f"{MANIFEST}: {field_name}", f"path {rel!r} leaves the session folder (symlink)")
+    return full
+
+
+def load_manifest(root: Path) -> Manifest:
+    """Read and validate ``<root>/session.yaml``."""
+    mpath = root / MANIFEST
+    if not root.is_dir():
+        raise ManifestError(str(root), "session folder does not exist")
+    if not mpath.is_file():
+        raise ManifestError(MANIFEST, "manifest is missing")
+    try:
+        text = mpath.read_text(encoding="utf-8")
+        data = yaml.safe_load(text)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ManifestError(MANIFEST, f"cannot read the manifest ({exc.__class__.__name__})") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ManifestError(MANIFEST, f"not valid YAML{where}") from None
+    return parse_manifest(data)
+
+
+def load_session(root: Path | str, check_images: bool = True) -> Session:
+    """Load and validate a session folder (manifest, paths, images, picks).
+
+    Raises
+    ------
+    ManifestError, InputFileError
+        The first problem found, naming the file or field.
+    """
+    root = Path(root)
+    m = load_manifest(root)
+    s = Session(root, m)
+    rels: list[str] = []
+    for p, sides in s.calibration_images().items():
+        rels += list(sides.values())
+    for p, sides in s.registration_images().items():
+        rels += list(sides.values())
+    rels += list(s.survey_images().values()) + list(s.lazma_images().values())
+    for rel in rels:
+        safe_path(root, rel, rel)
+    safe_path(root, m.survey.picks, "survey.picks")
+    if m.survey.dem_picks is not None:
+        safe_path(root, m.survey.dem_picks, "survey.dem_picks")
+    warnings: list[str] = []
+    if check_images:
+        from pipeline.images import check_image  # local import keeps the schema light
+        size = (m.cameras.left.width, m.cameras.left.height)
+        for rel in rels:
+            warnings += check_image(root, rel, size)
+    s.picks()
+    s.dem_picks()
+    return Session(root, m, tuple(warnings))
+
+
+# --------------------------------------------------------------------------- picks
+
+
+PICKS_HEADER = ["id", "kind", "x_left", "y_left", "x_right", "y_right"]
+DEM_PICKS_HEADER = ["id", "kind", "x_oskm", "y_oskm"]
+PICK_KINDS = ("target", "manual")
+
+
+def _read_csv(root: Path, rel: str, header: list[str]) -> list[dict[str, str]]:
+    path = safe_path(root, rel, rel)
+    if not path.is_file():
+        raise InputFileError(rel, "file is missing")
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputFileError(rel, f"cannot read ({exc.__class__.__name__})") from None
+    if not rows:
+        raise InputFileError(rel, "empty file (expected header " + ",".join(header) + ")")
+    head = [h.strip() for h in rows[0]]
+    core = [h for h in head if not h.startswith("x_") or h in header]
+    if core != header:
+        raise InputFileError(rel, f"bad header {','.join(head)!r}; expected {','.join(header)!r}")
+    out = []
+    seen: set[str] = set()
+    for n, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(head):
+            raise InputFileError(f"{rel}: line {n}", f"expected {len(head)} fields, got {len(row)}")
+        rec = {h: c.strip() for h, c in zip(head, row)}
+        if not rec["id"] or not ID_RE.match(rec["id"]):
+            raise InputFileError(f"{rel}: line {n}", f"bad id {rec['id']!r}")
+        if rec["id"] in seen:
+            raise InputFileError(f"{rel}: line {n}", f"duplicate id {rec['id']!r}")
+        seen.add(rec["id"])
+        if rec["kind"] not in PICK_KINDS:
+            raise InputFileError(f"{rel}: line {n}", f"kind must be one of {PICK_KINDS}, got {rec['kind']!r}")
+        rec["_line"] = str(n)
+        out.append(rec)
+    return out
+
+
+def _num(rec: dict[str, str], key: str, rel: str) -> float:
+    try:
+        v = float(rec[key])
+    except ValueError:
+        raise InputFileError(f"{rel}: line {rec['_line']}: {key}", f"not a number: {rec[key]!r}") from None
+    if not math.isfinite(v):
+        raise InputFileError(f"{rel}: line {rec['_line']}: {key}", "NaN or infinite")
+    return v
+
+
+def read_picks(root: Path, rel: str, cam_left: Camera, cam_right: Camera) -> list[Pick]:
+    """Read ``survey/picks.csv``; coordinates must be numbers inside the image."""
+    out = []
+    for rec in _read_csv(root, rel, PICKS_HEADER):
+        vals = {k: _num(rec, k, rel) for k in PICKS_HEADER[2:]}
+        for side, cam in (("left", cam_left), ("right", cam_right)):
+            x, y = vals[f"x_{side}"], vals[f"y_{side}"]
+            if not (-0.5 <= x <= cam.width - 0.5 and -0.5 <= y <= cam.height - 0.5):
+                raise InputFileError(f"{rel}: line {rec['_line']}",
+                                     f"{side} coordinate ({x}, {y}) is outside the {cam.width}x{cam.height} image")
+        out.append(Pick(rec["id"], rec["kind"], (vals["x_left"], vals["y_left"]),
+                        (vals["x_right"], vals["y_right"])))
+    return out
+
+
+def read_dem_picks(root: Path, rel: str) -> list[DemPick]:
+    """Read ``survey/dem_picks.csv`` (OSKM X, Y in mm)."""
+    out = []
+    for rec in _read_csv(root, rel, DEM_PICKS_HEADER):
+        out.append(DemPick(rec["id"], rec["kind"], _num(rec, "x_oskm", rel), _num(rec, "y_oskm", rel)))
+    return out

@@ -1,0 +1,131 @@
+"""The stage contract.
+
+A stage is a module in ``stages/`` exporting
+
+* ``Params``: a frozen pydantic model of its parameters (values come from
+  ``configs/pipeline.yaml`` and presets; the cache key hashes them), and
+* ``run(ctx: StageContext) -> StageResult``: reads its declared inputs from
+  ``ctx.inputs`` (artifact name → path), writes every declared output to
+  ``ctx.outputs`` (artifact name → path inside a staging folder), and returns its
+  figures. It never builds another stage's path by convention, never reads ``truth/``,
+  and raises :class:`pipeline.errors.StageFailure` (or another ``SessionError``) when it
+  cannot succeed on the session.
+
+``python -m stages.<name> SESSION`` runs one stage alone through the engine
+(:func:`stage_main`).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping, TypeVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from pipeline.session import Session
+
+T = TypeVar("T")
+
+
+class StageParams(BaseModel):
+    """Base of every stage's ``Params``: frozen, unknown keys refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What a stage gets.
+
+    Attributes
+    ----------
+    name : str
+        The stage's name in ``configs/pipeline.yaml``.
+    session : Session
+        The validated session (manifest + root; image paths via ``session.path(rel)``).
+    inputs : mapping str → Path
+        Declared input artifacts (final locations, read-only). Optional inputs that do
+        not exist are absent.
+    outputs : mapping str → Path
+        Declared output artifacts, in the staging folder: write each one (a file, or a
+        directory for artifacts declared with a trailing ``/``). Parents exist.
+    params : StageParams
+        This stage's parameters.
+    seed : int
+        Seed for every random step (derived from the session id and stage name).
+    log : logging.Logger
+        The run log.
+    """
+
+    name: str
+    session: Session
+    inputs: Mapping[str, Path]
+    outputs: Mapping[str, Path]
+    params: Any
+    seed: int
+    log: logging.Logger
+    progress_enabled: bool = False
+
+    def rng(self, salt: int = 0) -> np.random.Generator:
+        """A seeded generator (same session → same numbers)."""
+        return np.random.default_rng([self.seed, salt])
+
+    def progress(self, items: Iterable[T], desc: str, total: int | None = None) -> Iterator[T]:
+        """Iterate with a progress bar on a terminal, plain log lines otherwise."""
+        items = list(items) if total is None else items
+        n = total if total is not None else len(items)  # type: ignore[arg-type]
+        if self.progress_enabled:
+            from rich.progress import track
+            yield from track(items, description=f"{self.name}: {desc}", total=n, transient=True)
+            return
+        step = max(1, n // 5)
+        for k, it in enumerate(items):
+            if k % step == 0:
+                self.log.info("%s: %s %d/%d", self.name, desc, k, n)
+            yield it
+
+
+@dataclass
+class StageResult:
+    """What a stage returns.
+
+    Attributes
+    ----------
+    metrics : dict str → float
+        Flat figures (merged into ``metrics.json`` as ``<stage>.<key>``).
+    details : dict
+        Any JSON-serialisable detail for the report (written with the metrics to
+        ``metrics/<stage>.json``).
+    warnings : list of str
+        One line each; shown in the run log and the report.
+    verdicts : dict str → str
+        QA verdicts (``"pass"`` / ``"fail"``), e.g. ``{"target": "pass"}``.
+    """
+
+    metrics: dict[str, float] = field(default_factory=dict)
+    details: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    verdicts: dict[str, str] = field(default_factory=dict)
+
+
+def stage_main(stage_name: str, argv: list[str] | None = None) -> None:
+    """``python -m stages.<name> SESSION [--out DIR] [--force]``: run this stage alone
+    (its inputs must exist from an earlier run)."""
+    import argparse
+
+    from pipeline.cli import main as cli_main
+
+    ap = argparse.ArgumentParser(prog=f"python -m stages.{stage_name}")
+    ap.add_argument("session")
+    ap.add_argument("--out")
+    ap.add_argument("--force", action="store_true")
+    a = ap.parse_args(argv)
+    args = ["run", a.session, "--only", stage_name] + (["--out", a.out] if a.out else []) + (["--force"] if a.force else [])
+    sys.exit(cli_main(args))
+
+
+RunFn = Callable[[StageContext], StageResult]

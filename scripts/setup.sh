@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Create or reuse .venv/ with the pinned packages, and Debian's libusb-1.0-0 (open3d needs it).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  echo "setup: installing Debian's libusb-1.0-0 (needed by open3d)"
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libusb-1.0-0; }
+fi
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv/"
+  "$PY" -m venv .venv
+fi
+stamp=".venv/.installed-$(sha256sum requirements.lock | cut -c1-16)"
+if [ ! -f "$stamp" ]; then
+  echo "setup: installing pinned packages (requirements.lock)"
+  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.lock
+  rm -f .venv/.installed-*
+  touch "$stamp"
+fi

@@ -1,0 +1,1 @@
+"""Pipeline stages: one module per stage, each exporting ``Params`` and ``run(ctx)``."""

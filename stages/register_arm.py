@@ -1,0 +1,177 @@
+"""Stage ``register_arm``: OSK → OSKM from the arm marks of the registration poses.
+
+Reads the marks folder (``marks/<registration image>.csv``), ``detections.json`` and
+``orientation.json``; writes ``registration.json`` (SESSION_FORMAT.md): ``osk_to_oskm``,
+``parameters`` (name, value, sigma), ``covariance`` / ``state_covariance`` (the registration
+state :data:`pipeline.rig.REG_STATE_NAMES`, rad and mm), ``state_covariance_marks`` and
+``rig_jacobian`` (for correlated propagation, see :mod:`pipeline.propagation`),
+``kinematic_error``, ``poses`` (per pose: used or the reason it was dropped, GZU centre
+in OSK and commanded in OSKM, residual), ``rms_mm``, ``sigma0``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.errors import StageFailure
+from pipeline.io import read_json, write_json
+from pipeline.kinematics import command_to_oskm
+from pipeline.propagation import sigma_steps
+from pipeline.registration import (PoseGzu, RegistrationFit, choose_radial_terms, design_from_manifest,
+                                   fit_osk_to_oskm, load_pose_marks, measure_pose, pose_inconsistency,
+                                   pose_problem, realized_gzu, state_difference)
+from pipeline.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
+from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+
+MIN_POSES = 3
+
+
+class Params(StageParams):
+    """Parameters of ``register_arm``."""
+
+    estimate_r_scale: bool = True
+    """Estimate the arm's radial scale error where the poses determine it."""
+    estimate_dr: bool = True
+    """Estimate the arm's radial offset error where the poses determine it."""
+    max_radial_sigma_mm: float = 3.0
+    """A radial term whose σ (mm of radius at the farthest pose) would exceed this is fixed."""
+    arm_sigma_mm: float = 0.0
+    """Random (non-radial) error of the arm's realization per axis, mm, added to the weights."""
+    max_fit_rms_mm: float = 3.0
+    """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped."""
+    max_gap_px: float = 2.0
+    """A pose with a mark whose left and right rays miss each other by more (px) is dropped."""
+
+
+def _measure_all(poses, design, rig, params: Params) -> tuple[dict[str, PoseGzu], dict[str, str]]:
+    used: dict[str, PoseGzu] = {}
+    dropped: dict[str, str] = {}
+    for pm in poses:
+        why = pose_problem(pm, design, rig)
+        if why is None:
+            pg = measure_pose(pm, design, rig)
+            why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
+            if why is None:
+                used[pm.name] = pg
+        if why is not None:
+            dropped[pm.name] = why
+    return used, dropped
+
+
+def _rig_jacobian(poses, design, rig, base: RegistrationFit, params: Params, rig_cov: np.ndarray) -> np.ndarray:
+    """G = d reg_state / d rig_state (8, 30): the poses remeasured and the fit redone with the
+    rig moved by ±σ of each rig-state component."""
+    steps = sigma_steps(rig_cov)
+    G = np.zeros((len(REG_STATE_NAMES), len(RIG_STATE_NAMES)))
+    cmds = [pm.command for pm in poses]
+    for k, h in enumerate(steps):
+        if h <= 0:
+            continue
+        fits = []
+        for sign in (1.0, -1.0):
+            d = np.zeros(len(RIG_STATE_NAMES))
+            d[k] = sign * h
+            r2 = perturb_rig(rig, d)
+            pgs = [measure_pose(pm, design, r2) for pm in poses]
+            fits.append(fit_osk_to_oskm(np.array([p.gzu_osk for p in pgs]), np.array([p.cov for p in pgs]),
+                                        cmds, base.choice, params.arm_sigma_mm))
+        G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
+    return G
+
+
+def run(ctx: StageContext) -> StageResult:
+    """Register the arm: per-pose GZU centres in OSK, then OSK → OSKM (+ radial error)."""
+    m = ctx.session.manifest
+    params: Params = ctx.params
+    rig = load_rig(ctx.inputs["orientation"])
+    read_json(ctx.inputs["detections"], "detections.json")
+    design = design_from_manifest(m.manipulator)
+    poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, ctx.session.registration_images())
+    used, dropped = _measure_all(poses, design, rig, params)
+    warnings = [f"registration pose {n} dropped: {why}" for n, why in dropped.items()]
+    if len(used) < MIN_POSES:
+        detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
+        raise StageFailure("registration.poses",
+                           f"only {len(used)} usable registration poses (at least {MIN_POSES} needed): {detail}")
+    use = [pm for pm in poses if pm.name in used]
+    cmds = [pm.command for pm in use]
+    g = np.array([used[pm.name].gzu_osk for pm in use])
+    C = np.array([used[pm.name].cov for pm in use])
+    choice = choose_radial_terms(g, C, cmds, params.estimate_r_scale, params.estimate_dr,
+                                 params.max_radial_sigma_mm, params.arm_sigma_mm)
+    fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm)
+    if fit.variance_factor > 1:
+        warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
+                        "covariance scaled by sigma0²")
+
+    rig_cov = rig_state_covariance(rig)
+    if rig_cov is not None:
+        G = _rig_jacobian(use, design, rig, fit, params, rig_cov)
+        state_cov = fit.state_cov + G @ rig_cov @ G.T
+    else:
+        G = None
+        state_cov = fit.state_cov
+        warnings.append("orientation.json has no rig_covariance: the registration covariance "
+                        "omits the orientation's uncertainty")
+
+    sig = np.sqrt(np.clip(np.diag(state_cov), 0, None))
+    rv = fit.osk_to_oskm.rotvec()
+    values = list(np.degrees(rv)) + list(fit.osk_to_oskm.t) + [fit.r_scale, fit.dr_mm]
+    sigmas = list(np.degrees(sig[:3])) + list(sig[3:])
+    pnames = ["osk_to_oskm.rx_deg", "osk_to_oskm.ry_deg", "osk_to_oskm.rz_deg",
+              "osk_to_oskm.tx_mm", "osk_to_oskm.ty_mm", "osk_to_oskm.tz_mm", "r_scale", "dr_mm"]
+    realized = realized_gzu(cmds, fit.r_scale, fit.dr_mm)
+    res_by = {pm.name: fit.residuals[k] for k, pm in enumerate(use)}
+    real_by = {pm.name: realized[k] for k, pm in enumerate(use)}
+    pose_rows = []
+    for pm in poses:
+        row = {"name": pm.name, "command": pm.command.to_json(), "used": pm.name in used,
+               "gzu_oskm_commanded": command_to_oskm(pm.command)}
+        if pm.name in used:
+            pg = used[pm.name]
+            r = res_by[pm.name]
+            row.update(gzu_osk=pg.gzu_osk, gzu_osk_cov=pg.cov, gzu_oskm_realized=real_by[pm.name],
+                       residual_mm={"xyz": r, "norm": float(np.linalg.norm(r))},
+                       marks_fit_rms_mm=pg.fit_rms_mm, marks_gap_px=pg.gap_px)
+        else:
+            row["reason"] = dropped[pm.name]
+        pose_rows.append(row)
+    kin = {"r_scale": fit.r_scale, "dr_mm": fit.dr_mm,
+           "sigma_r_scale": float(sig[6]), "sigma_dr_mm": float(sig[7]),
+           "estimated": {"r_scale": choice.r_scale, "dr_mm": choice.dr_mm},
+           "reason": dict(choice.reasons)}
+    norms = np.linalg.norm(fit.residuals, axis=1)
+    rms = float(np.sqrt(np.mean(norms ** 2)))
+    cov_block = {"names": list(REG_STATE_NAMES), "matrix": state_cov}
+    out = {
+        "osk_to_oskm": fit.osk_to_oskm.to_json(),
+        "parameters": [{"name": n, "value": float(v), "sigma": float(s)} for n, v, s in zip(pnames, values, sigmas)],
+        "covariance": cov_block,
+        "state_covariance": cov_block,
+        "state_covariance_marks": {"names": list(REG_STATE_NAMES), "matrix": fit.state_cov},
+        "kinematic_error": kin,
+        "poses": pose_rows,
+        "rms_mm": rms,
+        "sigma0": fit.sigma0,
+        "dof": fit.dof,
+        "variance_factor": fit.variance_factor,
+        "n_poses_used": len(used),
+    }
+    if G is not None:
+        out["rig_jacobian"] = {"rows": list(REG_STATE_NAMES), "cols": list(RIG_STATE_NAMES), "matrix": G}
+    write_json(ctx.outputs["registration"], out, ctx.session.id)
+    metrics = {"rms_mm": rms, "max_residual_mm": float(norms.max()), "sigma0": fit.sigma0,
+               "n_poses_used": float(len(used)), "n_poses_dropped": float(len(dropped)),
+               "sigma_rot_deg": float(np.degrees(np.linalg.norm(sig[:3]))),
+               "sigma_t_mm": float(np.linalg.norm(sig[3:6])),
+               "r_scale": fit.r_scale, "dr_mm": fit.dr_mm,
+               "sigma_r_scale": float(sig[6]), "sigma_dr_mm": float(sig[7]),
+               "r_scale_estimated": float(choice.r_scale), "dr_estimated": float(choice.dr_mm)}
+    ctx.log.info("register_arm: %d poses, RMS %.2f mm, r_scale %.5f, dr %.2f mm", len(used), rms,
+                 fit.r_scale, fit.dr_mm)
+    return StageResult(metrics=metrics, details={"kinematic_error": kin, "dropped": dropped},
+                       warnings=warnings)
+
+
+if __name__ == "__main__":
+    stage_main("register_arm")

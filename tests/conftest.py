@@ -1,0 +1,125 @@
+"""Shared fixtures: a minimal valid session (tiny images, for validation and engine tests),
+rendered simulator sessions (cached between runs), and a full pipeline run on bench_small."""
+
+from __future__ import annotations
+
+import copy
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+MIN_SIZE = 64
+
+
+def _board(name, origin, u, v, ids):
+    return {"name": name, "origin_mm": origin, "u_axis": u, "v_axis": v, "size_mm": [450, 350],
+            "dots": {"pitch_mm": 50, "first_mm": [25, 25], "count": [9, 7], "diameter_mm": 16},
+            "aruco": {"dictionary": "DICT_4X4_50",
+                      "markers": [{"id": i, "center_mm": [50 + 100 * k, 50], "size_mm": 30, "rotation_deg": 0}
+                                  for k, i in enumerate(ids)]}}
+
+
+def minimal_manifest(size: int = MIN_SIZE) -> dict:
+    """A manifest that follows SESSION_FORMAT.md, for images of ``size``²."""
+    cam = {"width": size, "height": size, "fx": size * 0.7, "fy": size * 0.7, "cx": (size - 1) / 2,
+           "cy": (size - 1) / 2, "dist": [0, 0, 0, 0, 0]}
+    return {
+        "format": "stereo-session/1", "id": "minimal-0001", "description": "minimal test session",
+        "cameras": {"left": dict(cam), "right": dict(cam)},
+        "rig_nominal": {"left_to_right": {"R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [-200.0, 0, 0]}},
+        "test_object": {"boards": [
+            _board("floor", [0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 1]),
+            _board("back", [0, 350, 0], [1, 0, 0], [0, 0, 1], [2, 3]),
+            _board("side", [0, 0, 0], [0, 1, 0], [0, 0, 1], [4, 5]),
+        ]},
+        "manipulator": {
+            "marks_pskm_mm": {f"M{k + 1}": {"id": 40 + k, "center": [30.0 * k, 0, 100], "normal": [0, -1, 0],
+                                             "up": [0, 0, 1], "size_mm": 36} for k in range(3)},
+            "dictionary": "DICT_4X4_50", "gzu_center_pskm_mm": [0, 0, 0], "gzu_top_pskm_mm": [0, 0, 60],
+            "limits": {"az_deg": [-120, 120], "r_mm": [250, 1100], "h_mm": [-900, -100]}},
+        "calibration": {"positions": ["to_left", "to_center", "to_right"], "reference_position": "to_center"},
+        "registration": {"poses": [{"name": f"pose_{k:02d}", "az_deg": -30.0 + 15 * k, "r_mm": 600.0 + 50 * k,
+                                    "h_mm": -500.0} for k in range(1, 6)]},
+        "survey": {"picks": "survey/picks.csv"},
+        "lazma": {"control_command": {"az_deg": 92.0, "r_mm": 400.0, "h_mm": -250.0}},
+        "requirements": {"target_error_mm": 15, "lazma_error_mm": 4},
+    }
+
+
+def _texture(seed: int, size: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 1.0)
+    return np.clip((img - img.mean()) * 1.5 + 128, 0, 255).astype(np.uint8)
+
+
+def write_minimal_session(root: Path, manifest: dict | None = None, size: int = MIN_SIZE) -> Path:
+    """Write a small valid session folder (textured noise images) and return it."""
+    m = manifest or minimal_manifest(size)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
+    rels = [f"calibration/{p}/{s}.png" for p in m["calibration"]["positions"] for s in ("left", "right")]
+    rels += [f"registration/{p['name']}/{s}.png" for p in m["registration"]["poses"] for s in ("left", "right")]
+    rels += ["survey/left.png", "survey/right.png", "lazma/reference_left.png", "lazma/control_left.png"]
+    for k, rel in enumerate(rels):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(root / rel), _texture(k, size))
+    (root / "survey" / "picks.csv").write_text(
+        "id,kind,x_left,y_left,x_right,y_right\nT1,target,30.5,31.0,20.25,31.0\nM1,manual,10,12,5,12\n")
+    return root
+
+
+@pytest.fixture
+def minimal_session(tmp_path: Path) -> Path:
+    """A fresh minimal valid session in a temporary folder."""
+    return write_minimal_session(tmp_path / "minimal")
+
+
+@pytest.fixture
+def manifest_factory():
+    """A deep copy of the minimal manifest, to break in tests."""
+    return lambda: copy.deepcopy(minimal_manifest())
+
+
+def run_cli(*args: str, cwd: Path = ROOT, env: dict | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
+    """``python -m pipeline ARGS`` in a subprocess (text output)."""
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(ROOT)
+    e.update(env or {})
+    return subprocess.run([PY, "-m", "pipeline", *args], cwd=cwd, env=e, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+# --------------------------------------------------------------------------- rendered sessions
+
+
+@pytest.fixture(scope="session")
+def bench_small_session() -> Path:
+    """The rendered bench_small session (cached under .cache/sessions between test runs)."""
+    from simulator import ensure_session
+    return Path(ensure_session("bench_small"))
+
+
+@pytest.fixture(scope="session")
+def sample_run(bench_small_session: Path, tmp_path_factory) -> Path:
+    """out/ of a full pipeline run on a copy of bench_small (cached by the engine between
+    test runs in .cache/test_runs/bench_small/out)."""
+    work = ROOT / ".cache" / "test_runs" / "bench_small"
+    if work.exists() and (work / "session.yaml").read_bytes() != (bench_small_session / "session.yaml").read_bytes():
+        shutil.rmtree(work)
+    if not work.exists():
+        shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
+    r = run_cli("run", str(work))
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = run_cli("evaluate", str(work))
+    assert r.returncode == 0, r.stderr[-3000:]
+    return work / "out"

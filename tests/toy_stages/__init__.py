@@ -1,0 +1,1 @@
+"""Small stages for testing the engine without the photogrammetry."""

@@ -42,3 +42,10 @@ batch: setup
 
 clean:
 	rm -rf .cache .pytest_cache
+
+# `make -j2 runs SESSIONS="a b c"`: one make job per session
+RUN_TARGETS := $(addprefix run-,$(SESSIONS))
+.PHONY: runs $(RUN_TARGETS)
+runs: $(RUN_TARGETS)
+$(RUN_TARGETS): run-%: setup
+	$(PY) -m pipeline run "$*"

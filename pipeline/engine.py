@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import os
+import resource
 import shutil
 import sys
 import time
@@ -362,6 +363,7 @@ class Runner:
             log.warning("warning: %s: %s", s.name, w)
         stages_state[s.name] = {
             "status": "ran", "reason": why, "seconds": round(seconds, 3), "cache_key": key,
+            "peak_rss_mb_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "key_parts": parts, "inputs": inputs, "stale": False,
             "outputs": {a: self.hashes.path(self.artifact_path(a)) for a in s.outputs},
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -1,0 +1,229 @@
+"""``make bench``: every accuracy and speed figure the issues ask for, each beside its goal
+and its baseline from the same run; printed and written to BENCHMARKS.md.
+
+Sessions: ``bench`` at seeds 1..N (renders cached), ``hard``, ``bench_small``. Each is run
+from scratch in a child process (wall time, peak memory), rerun with nothing changed, and
+scored by ``python -m pipeline evaluate``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+PY = sys.executable
+WORK = ROOT / ".cache" / "bench_runs"
+
+
+def sh(args: list[str], **kw) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, **kw)
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for ln in Path("/proc/cpuinfo").read_text().splitlines():
+            if ln.startswith("model name"):
+                cpu = ln.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    from pipeline.engine import package_versions
+    return {"cores": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "packages": package_versions()}
+
+
+def timed_run(session: Path, *extra: str) -> dict:
+    """Run the pipeline in a child process; wall time and the child's peak RSS."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    r = sh([PY, "bench/measure.py", "run", str(session), *extra])
+    wall = time.perf_counter() - t0
+    info = {"exit": r.returncode, "wall_s": wall, "stderr_tail": r.stderr.strip().splitlines()[-3:]}
+    try:
+        info.update(json.loads(r.stdout.strip().splitlines()[-1]))
+    except (ValueError, IndexError):
+        info["peak_rss_mb"] = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    return info
+
+
+def prepare(name: str, seed: int | None) -> Path:
+    from simulator import ensure_session
+    src = Path(ensure_session(name, seed=seed))
+    dst = WORK / (f"{name}-s{seed}" if seed is not None else name)
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("out"))
+    return dst
+
+
+def session_figures(session: Path) -> dict:
+    first = timed_run(session)
+    rerun = timed_run(session)
+    r = sh([PY, "-m", "pipeline", "evaluate", str(session)])
+    ev = json.loads((session / "out" / "evaluation.json").read_text()) if r.returncode == 0 else {}
+    rj = json.loads((session / "out" / "run.json").read_text())
+    stages = {n: {"seconds": s.get("seconds"), "peak_rss_mb_so_far": s.get("peak_rss_mb_so_far")}
+              for n, s in rj["stages"].items()}
+    report = session / "out" / "report.html"
+    return {"first": first, "rerun": rerun, "evaluation": ev, "stages": stages,
+            "report_mb": report.stat().st_size / 2 ** 20 if report.exists() else None}
+
+
+def batch_throughput(n_sessions: int) -> dict:
+    src = prepare("bench_small", None)
+    out = {}
+    for workers in (1, 2):
+        root = WORK / f"batch_w{workers}"
+        shutil.rmtree(root, ignore_errors=True)
+        root.mkdir(parents=True)
+        for k in range(n_sessions):
+            shutil.copytree(src, root / f"s{k}", ignore=shutil.ignore_patterns("out"))
+        t0 = time.perf_counter()
+        r = sh([PY, "-m", "pipeline", "batch", str(root), "--workers", str(workers), "--html", str(root / "summary.html")])
+        wall = time.perf_counter() - t0
+        out[workers] = {"exit": r.returncode, "wall_s": wall, "sessions_per_min": 60 * n_sessions / wall}
+    return out
+
+
+def script_json(path: str, *args: str) -> dict:
+    if not (ROOT / path).exists():
+        return {"missing": path}
+    r = sh([PY, path, *args])
+    try:
+        return json.loads(r.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return {"error": (r.stderr.strip().splitlines() or ["no output"])[-1]}
+
+
+# --------------------------------------------------------------------------- the page
+
+
+def g(d: dict, *keys, default=None):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return default
+        d = d[k]
+    return d
+
+
+def fmt(v, nd=3) -> str:
+    if v is None:
+        return "missing"
+    if isinstance(v, float):
+        return f"{v:.{nd}g}" if abs(v) < 1e-3 or abs(v) >= 1e4 else f"{v:.{nd}f}"
+    return str(v)
+
+
+def render(fig: dict, cmd: str) -> str:
+    m = fig["machine"]
+    L = [f"# Benchmarks", "", f"Produced by `{cmd}` on {fig['date']}: {m['cores']} cores, {m['cpu']}, "
+         f"Python {m['python']}.", "",
+         "Packages: " + ", ".join(f"{k} {v}" for k, v in m["packages"].items()), ""]
+    sessions = fig["sessions"]
+    names = list(sessions)
+    L += ["## Detection and orientation (evaluate against simulator truth)", "",
+          "| figure | goal | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    rows = [
+        ("dot centre error median (px)", "≤ 0.03", ("marks", "dot_err_px.median")),
+        ("dot centre error p99 (px)", "≤ 0.10", ("marks", "dot_err_px.p99")),
+        ("arm mark error median (px)", "", ("marks", "mark_err_px.median")),
+        ("focal error left (px)", "≤ 0.2", ("orientation", "left.focal_err_px")),
+        ("focal error right (px)", "≤ 0.2", ("orientation", "right.focal_err_px")),
+        ("  cv2.stereoCalibrate, left (px)", "baseline", ("orientation", "opencv.left.focal_err_px")),
+        ("  cv2.stereoCalibrate, right (px)", "baseline", ("orientation", "opencv.right.focal_err_px")),
+        ("principal point error left (px)", "≤ 0.3", ("orientation", "left.pp_err_px")),
+        ("principal point error right (px)", "≤ 0.3", ("orientation", "right.pp_err_px")),
+        ("  cv2.stereoCalibrate, left (px)", "baseline", ("orientation", "opencv.left.pp_err_px")),
+        ("  cv2.stereoCalibrate, right (px)", "baseline", ("orientation", "opencv.right.pp_err_px")),
+        ("baseline error (mm)", "≤ 0.03", ("orientation", "baseline_err_mm")),
+        ("  cv2.stereoCalibrate (mm)", "baseline", ("orientation", "opencv.baseline_err_mm")),
+        ("relative rotation error (deg)", "≤ 0.005", ("orientation", "rel_rotation_err_deg")),
+        ("  cv2.stereoCalibrate (deg)", "baseline", ("orientation", "opencv.rel_rotation_err_deg")),
+        ("camera pose error in OSK (mm)", "≤ 0.2", ("orientation", "pose_err_mm")),
+        ("normalized error RMS (orientation)", "[0.5, 2]", ("orientation", "normalized_rms")),
+        ("normalized error max (orientation)", "≤ 4.5", ("orientation", "normalized_max")),
+    ]
+    for label, goal, path in rows:
+        L.append(f"| {label} | {goal} | " + " | ".join(fmt(g(sessions[n], "evaluation", *path)) for n in names) + " |")
+    L += ["", "## Registration, targets, commands, LAZMA", "",
+          "| figure | goal (paper) | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    rows = [
+        ("registration RMS over the working area (mm)", "", ("registration", "rms_mm")),
+        ("target 3D error RMS (mm)", "≤ 3 (15)", ("targets", "err_mm.rms")),
+        ("target 3D error max (mm)", "≤ 5 (15)", ("targets", "err_mm.max")),
+        ("  unrefined picks, RMS (mm)", "baseline", ("targets", "raw_err_mm.rms")),
+        ("command miss max, true kinematics (mm)", "≤ 5 (15)", ("targets", "command_miss_mm.max")),
+        ("target normalized error RMS", "[0.5, 2]", ("targets", "normalized_rms")),
+        ("target normalized error max", "≤ 4.5", ("targets", "normalized_max")),
+        ("LAZMA miss, true kinematics (mm)", "≤ 1 (4)", ("lazma", "miss_mm")),
+        ("LAZMA normalized error", "", ("lazma", "normalized")),
+    ]
+    for label, goal, path in rows:
+        L.append(f"| {label} | {goal} | " + " | ".join(fmt(g(sessions[n], "evaluation", *path)) for n in names) + " |")
+    L += ["", "## DEM", "", "| figure | goal | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for label, goal, path in [("DEM RMSE (mm)", "≤ 2", ("dem", "rmse_mm")),
+                              ("DEM completeness", "≥ 0.95", ("dem", "completeness")),
+                              ("DEM abs error p99 (mm)", "", ("dem", "abs_err_mm.p99"))]:
+        L.append(f"| {label} | {goal} | " + " | ".join(fmt(g(sessions[n], "evaluation", *path)) for n in names) + " |")
+    d = fig.get("dense", {})
+    L += ["", "### Dense matcher: Middlebury 2014 Motorcycle (scikit-image) and 2048² speed", "",
+          "```json", json.dumps(d, indent=1), "```"]
+    L += ["", "## Speed and memory", "", "| figure | goal | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    L.append("| whole session, first run (s) | ≤ 90 (bench) | " + " | ".join(fmt(g(sessions[n], "first", "wall_s"), 4) for n in names) + " |")
+    L.append("| rerun, nothing changed (s) | ≤ 2 | " + " | ".join(fmt(g(sessions[n], "rerun", "wall_s"), 3) for n in names) + " |")
+    L.append("| peak memory (MB) | ≤ 4096 | " + " | ".join(fmt(g(sessions[n], "first", "peak_rss_mb"), 4) for n in names) + " |")
+    L.append("| report size (MB) | < 15 | " + " | ".join(fmt(sessions[n].get("report_mb")) for n in names) + " |")
+    stage_names = list(next(iter(sessions.values()))["stages"]) if sessions else []
+    for st in stage_names:
+        L.append(f"| stage {st} (s) | | " + " | ".join(fmt(g(sessions[n], "stages", st, "seconds"), 3) for n in names) + " |")
+    b = fig.get("batch", {})
+    L += ["", "## Batch throughput (bench_small)", "", "| workers | sessions/min | wall (s) |", "|---|---|---|"]
+    for w, v in b.items():
+        L.append(f"| {w} | {fmt(v.get('sessions_per_min'))} | {fmt(v.get('wall_s'), 4)} |")
+    mc = fig.get("montecarlo", {})
+    L += ["", "## Monte Carlo check of the propagated covariance", "", "```json", json.dumps(mc, indent=1), "```", ""]
+    return "\n".join(L)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bench-seeds", type=int, default=3, help="how many bench sessions (seeds 1..N)")
+    ap.add_argument("--no-hard", action="store_true")
+    ap.add_argument("--batch-sessions", type=int, default=4)
+    ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
+    a = ap.parse_args()
+    WORK.mkdir(parents=True, exist_ok=True)
+    fig: dict = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sessions": {}}
+    plan = [("bench", k) for k in range(1, a.bench_seeds + 1)] + ([] if a.no_hard else [("hard", None)])
+    for name, seed in plan:
+        label = f"{name}-s{seed}" if seed is not None else name
+        t0 = time.perf_counter()
+        s = prepare(name, seed)
+        print(f"bench: {label}: rendered/cached in {time.perf_counter() - t0:.1f} s", flush=True)
+        fig["sessions"][label] = session_figures(s)
+        print(f"bench: {label}: {json.dumps(fig['sessions'][label]['first'])}", flush=True)
+    fig["dense"] = script_json("bench/dense_bench.py")
+    fig["montecarlo"] = script_json("bench/montecarlo.py")
+    fig["batch"] = batch_throughput(a.batch_sessions)
+    cmd = "make bench"
+    text = render(fig, cmd)
+    Path(a.out).write_text(text)
+    (WORK / "figures.json").write_text(json.dumps(fig, indent=1, default=str))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,305 @@
+"""Scoring ``out/`` against ``truth/`` (simulated sessions only).
+
+This is the only code that reads ``truth/`` (SESSION_FORMAT.md). It writes
+``out/evaluation.json``, then renders the report again so it shows the evaluated errors.
+Outputs that are missing are reported as missing, never guessed.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from pipeline.errors import InputFileError, SessionError
+from pipeline.geometry import Camera, Transform, rotation_angle_deg
+from pipeline.io import read_float_tif, read_json, read_table_csv, write_json
+from pipeline.kinematics import Command, command_to_oskm
+
+TRUTH = "truth"
+
+
+def _T(d: dict, src: str, dst: str) -> Transform:
+    return Transform(np.asarray(d["R"], float), np.asarray(d["t"], float), src, dst)
+
+
+def _stats(v: np.ndarray, prefix: str) -> dict[str, float]:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {f"{prefix}n": 0}
+    return {f"{prefix}n": int(v.size), f"{prefix}median": float(np.median(v)), f"{prefix}mean": float(v.mean()),
+            f"{prefix}rms": float(np.sqrt(np.mean(v ** 2))), f"{prefix}p99": float(np.percentile(v, 99)),
+            f"{prefix}max": float(v.max())}
+
+
+def _guard(section: str, missing: list[str], fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """Run one scoring section; a missing output becomes an entry in ``missing``."""
+    try:
+        return fn()
+    except (FileNotFoundError, InputFileError, KeyError) as exc:
+        missing.append(f"{section}: {exc.where if isinstance(exc, SessionError) else exc}")
+        return {}
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def score_cameras(est: dict, truth: dict, key: str = "") -> dict[str, float]:
+    """Interior orientation, baseline, relative rotation and pose errors of one solution."""
+    out: dict[str, float] = {}
+    for side in ("left", "right"):
+        c, t = est["cameras"][side], truth["cameras"][side]
+        out[f"{key}{side}.focal_err_px"] = max(abs(c["fx"] - t["fx"]), abs(c["fy"] - t["fy"]))
+        out[f"{key}{side}.pp_err_px"] = float(math.hypot(c["cx"] - t["cx"], c["cy"] - t["cy"]))
+    l2r_e, l2r_t = _T(est["left_to_right"], "left", "right"), _T(truth["left_to_right"], "left", "right")
+    out[f"{key}baseline_err_mm"] = abs(float(np.linalg.norm(l2r_e.t)) - float(np.linalg.norm(l2r_t.t)))
+    out[f"{key}rel_rotation_err_deg"] = rotation_angle_deg(l2r_e.R @ l2r_t.R.T)
+    return out
+
+
+def score_orientation(out_dir: Path, truth: dict) -> dict[str, Any]:
+    est = read_json(out_dir / "orientation.json", "orientation.json")
+    res: dict[str, Any] = score_cameras(est, truth)
+    for side in ("left", "right"):
+        e, t = _T(est[f"osk_to_{side}"], "osk", side), _T(truth[f"osk_to_{side}"], "osk", side)
+        res[f"{side}.pose_err_mm"] = float(np.linalg.norm(e.src_origin_from_dst() - t.src_origin_from_dst()))
+        res[f"{side}.pose_rot_err_deg"] = rotation_angle_deg(e.R @ t.R.T)
+    res["pose_err_mm"] = max(res["left.pose_err_mm"], res["right.pose_err_mm"])
+    for k, v in truth.items():
+        if k.endswith("_to_osk") and k in est and k != "bsk_to_osk":
+            pos = k[: -len("_to_osk")]
+            e, t = _T(est[k], pos, "osk"), _T(truth[k], pos, "osk")
+            res[f"{pos}.position_err_mm"] = float(np.linalg.norm(e.t - t.t))
+    res.update(_normalized_orientation_errors(est, truth))
+    cross = est.get("x_opencv_crosscheck")
+    if cross:
+        res.update({f"opencv.{k}": v for k, v in score_cameras(cross, truth).items()})
+    return res
+
+
+def _normalized_orientation_errors(est: dict, truth: dict) -> dict[str, Any]:
+    """error / σ for the interior orientation and the baseline (σ from ``rig_covariance``
+    and ``parameters``, already scaled by the a-posteriori variance factor)."""
+    z: dict[str, float] = {}
+    rc = est.get("rig_covariance")
+    if rc:
+        names = list(rc["names"])
+        sig = np.sqrt(np.maximum(np.diag(np.asarray(rc["matrix"], float)), 0))
+        for side in ("left", "right"):
+            for p in ("fx", "fy", "cx", "cy"):
+                s = sig[names.index(f"{side}.{p}")]
+                if s > 0:
+                    z[f"{side}.{p}"] = (est["cameras"][side][p] - truth["cameras"][side][p]) / s
+    for p in est.get("parameters", []):
+        if p.get("name") in ("baseline_mm", "baseline") and p.get("sigma"):
+            z["baseline"] = (est["baseline_mm"] - float(np.linalg.norm(truth["left_to_right"]["t"]))) / p["sigma"]
+    if not z:
+        return {}
+    v = np.array(list(z.values()))
+    return {"normalized_errors": z, "normalized_rms": float(np.sqrt(np.mean(v ** 2))),
+            "normalized_max": float(np.abs(v).max())}
+
+
+def score_marks(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
+    """Detected dot and arm-mark centres against the true projections of the 3D centres."""
+    tm = truth_dir / "marks"
+    dots, marks, missing, extra = [], [], 0, 0
+    per_image: dict[str, dict[str, float]] = {}
+    for tf in sorted(tm.rglob("*.csv")):
+        rel = tf.relative_to(tm).as_posix()
+        ef = out_dir / "marks" / rel
+        if not ef.exists():
+            raise InputFileError(f"marks/{rel}", "file is missing")
+        truth_rows = read_table_csv(tf)
+        est_rows = read_table_csv(ef)
+
+        def key(r: dict) -> tuple:
+            return (r["board"], int(r["i"]), int(r["j"])) if "board" in r else (r["mark"],)
+        tmap = {key(r): (float(r["x"]), float(r["y"])) for r in truth_rows}
+        errs = []
+        for r in est_rows:
+            k = key(r)
+            if k not in tmap:
+                extra += 1
+                continue
+            e = math.hypot(float(r["x"]) - tmap[k][0], float(r["y"]) - tmap[k][1])
+            errs.append(e)
+            (dots if len(k) == 3 else marks).append(e)
+        missing += len(tmap) - len(errs)
+        per_image[rel] = {"n": len(errs), "median_px": float(np.median(errs)) if errs else float("nan")}
+    res = {**_stats(np.array(dots), "dot_err_px."), **_stats(np.array(marks), "mark_err_px.")}
+    res.update({"not_detected": missing, "unmatched_detections": extra, "per_image": per_image})
+    return res
+
+
+def score_registration(out_dir: Path, truth: dict, dem_truth: tuple[np.ndarray, dict] | None) -> dict[str, Any]:
+    est = read_json(out_dir / "registration.json", "registration.json")
+    e, t = _T(est["osk_to_oskm"], "osk", "oskm"), _T(truth["osk_to_oskm"], "osk", "oskm")
+    pts = _working_area_points(dem_truth)
+    pts_osk = t.inverse().apply(pts)
+    err = np.linalg.norm(e.apply(pts_osk) - pts, axis=1)
+    res = {"rms_mm": float(np.sqrt(np.mean(err ** 2))), "max_mm": float(err.max()),
+           "rotation_err_deg": rotation_angle_deg(e.R @ t.R.T)}
+    k_est, k_true = est.get("kinematic_error", {}), truth.get("kinematic_error", {})
+    for k in ("r_scale", "dr_mm"):
+        if k in k_est and k in k_true:
+            res[f"{k}_err"] = float(k_est[k] - k_true[k])
+    return res
+
+
+def _working_area_points(dem_truth: tuple[np.ndarray, dict] | None) -> np.ndarray:
+    """(N, 3) OSKM points spread over the working area (the true DEM surface), mm."""
+    if dem_truth is None:
+        g = np.stack(np.meshgrid(np.linspace(-500, 500, 11), np.linspace(450, 1250, 9), [-700.0]), -1)
+        return g.reshape(-1, 3)
+    z, meta = dem_truth
+    rows, cols = z.shape
+    rr, cc = np.meshgrid(np.linspace(0, rows - 1, 15).astype(int), np.linspace(0, cols - 1, 15).astype(int))
+    x = meta["origin_mm"][0] + cc * meta["cell_mm"]
+    y = meta["origin_mm"][1] + rr * meta["cell_mm"]
+    p = np.stack([x, y, z[rr, cc]], -1).reshape(-1, 3)
+    return p[np.isfinite(p).all(1)]
+
+
+def _realized(cmd: dict, kin: dict) -> np.ndarray:
+    """Where the true arm puts the GZU centre for a command (OSKM, mm)."""
+    r = cmd["r_mm"] * kin.get("r_scale", 1.0) + kin.get("dr_mm", 0.0)
+    az = cmd["az_deg"] + kin.get("daz_deg", 0.0)
+    return command_to_oskm(Command(az, r, cmd["h_mm"] + kin.get("dh_mm", 0.0)))
+
+
+def score_targets(out_dir: Path, truth: dict) -> dict[str, Any]:
+    est = read_json(out_dir / "targets.json", "targets.json")["targets"]
+    kin = truth.get("kinematic_error", {})
+    per: dict[str, Any] = {}
+    errs, misses, raw_errs, z = [], [], [], []
+    for tid, t in truth.get("targets", {}).items():
+        if tid not in est:
+            per[tid] = {"missing": True}
+            continue
+        e = est[tid]
+        xt = np.asarray(t["xyz_oskm"], float)
+        d = np.asarray(e["xyz_oskm"], float) - xt
+        row: dict[str, Any] = {"err_mm": float(np.linalg.norm(d)), "source": e.get("source")}
+        errs.append(row["err_mm"])
+        if e.get("raw", {}).get("xyz_oskm") is not None:
+            row["raw_err_mm"] = float(np.linalg.norm(np.asarray(e["raw"]["xyz_oskm"]) - xt))
+            raw_errs.append(row["raw_err_mm"])
+        if e.get("cov_oskm") is not None:
+            C = np.asarray(e["cov_oskm"], float)
+            try:
+                m2 = float(d @ np.linalg.solve(C, d))
+                row["normalized"] = math.sqrt(m2 / 3.0)
+                z.append(row["normalized"])
+            except np.linalg.LinAlgError:
+                pass
+        if e.get("command"):
+            row["command_miss_mm"] = float(np.linalg.norm(_realized(e["command"], kin) - xt))
+            misses.append(row["command_miss_mm"])
+        per[tid] = row
+    res: dict[str, Any] = {"per_target": per, **_stats(np.array(errs), "err_mm."),
+                           **_stats(np.array(misses), "command_miss_mm."), **_stats(np.array(raw_errs), "raw_err_mm.")}
+    if z:
+        res["normalized_rms"] = float(np.sqrt(np.mean(np.square(z))))
+        res["normalized_max"] = float(np.max(z))
+    return res
+
+
+def score_lazma(out_dir: Path, truth: dict) -> dict[str, Any]:
+    est = read_json(out_dir / "lazma.json", "lazma.json")
+    win = np.asarray(truth["lazma_window_center_oskm_mm"], float)
+    p = _realized(est["final_command"], truth.get("kinematic_error", {}))
+    miss = float(np.linalg.norm(p[:2] - win[:2]))
+    res = {"miss_mm": miss}
+    if est.get("sigma_mm"):
+        res["normalized"] = miss / float(est["sigma_mm"])
+    return res
+
+
+def score_dem(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
+    """DEM RMSE against the true surface at the DEM cell centres, and completeness."""
+    z = read_float_tif(out_dir / "dem" / "dem.tif")
+    meta = read_json(out_dir / "dem" / "dem.json", "dem/dem.json")
+    zt_grid = read_float_tif(truth_dir / "dem_truth.tif")
+    tmeta = read_json(truth_dir / "dem_truth.json", "truth/dem_truth.json")
+    rows, cols = z.shape
+    X = meta["origin_mm"][0] + np.arange(cols) * meta["cell_mm"]
+    Y = meta["origin_mm"][1] + np.arange(rows) * meta["cell_mm"]
+    XX, YY = np.meshgrid(X, Y)
+    zt = _bilinear(zt_grid, tmeta, XX, YY)
+    mask = np.isfinite(zt)
+    for extra in ("dem_truth_valid.tif", "dem_truth_lit.tif"):
+        if (truth_dir / extra).exists():
+            v = _bilinear(read_float_tif(truth_dir / extra).astype(np.float32), tmeta, XX, YY)
+            mask &= np.nan_to_num(v) > 0.5
+    have = np.isfinite(z) & mask
+    err = (z - zt)[have]
+    res = {**_stats(np.abs(err), "abs_err_mm."), "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
+           "bias_mm": float(err.mean()) if err.size else None,
+           "completeness": float(have.sum() / max(mask.sum(), 1)), "cells_scored": int(mask.sum())}
+    cmp = out_dir / "dem" / "compare.json"
+    if cmp.exists():
+        res["compare"] = {k: v for k, v in read_json(cmp).items() if isinstance(v, (int, float))}
+    return res
+
+
+def _bilinear(grid: np.ndarray, meta: dict, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Sample a DEM-like grid (origin = centre of cell [0, 0]) at OSKM X, Y; NaN outside."""
+    c = (X - meta["origin_mm"][0]) / meta["cell_mm"]
+    r = (Y - meta["origin_mm"][1]) / meta["cell_mm"]
+    h, w = grid.shape
+    inside = (c >= 0) & (r >= 0) & (c <= w - 1) & (r <= h - 1)
+    c0 = np.clip(np.floor(c).astype(int), 0, w - 2)
+    r0 = np.clip(np.floor(r).astype(int), 0, h - 2)
+    fc, fr = c - c0, r - r0
+    g = grid.astype(float)
+    v = (g[r0, c0] * (1 - fc) * (1 - fr) + g[r0, c0 + 1] * fc * (1 - fr)
+         + g[r0 + 1, c0] * (1 - fc) * fr + g[r0 + 1, c0 + 1] * fc * fr)
+    return np.where(inside, v, np.nan)
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def evaluate(session_root: Path, out_dir: Path | None = None) -> dict[str, Any]:
+    """Score every output that exists; list those that are missing."""
+    out_dir = out_dir or session_root / "out"
+    truth_dir = session_root / TRUTH
+    if not (truth_dir / "truth.json").exists():
+        raise InputFileError(f"{TRUTH}/truth.json", "no truth: evaluate works on simulated sessions only")
+    truth = read_json(truth_dir / "truth.json", f"{TRUTH}/truth.json")
+    dem_truth = None
+    if (truth_dir / "dem_truth.tif").exists():
+        dem_truth = (read_float_tif(truth_dir / "dem_truth.tif"), read_json(truth_dir / "dem_truth.json"))
+    missing: list[str] = []
+    ev: dict[str, Any] = {
+        "marks": _guard("marks", missing, lambda: score_marks(out_dir, truth_dir)),
+        "orientation": _guard("orientation", missing, lambda: score_orientation(out_dir, truth)),
+        "registration": _guard("registration", missing, lambda: score_registration(out_dir, truth, dem_truth)),
+        "targets": _guard("targets", missing, lambda: score_targets(out_dir, truth)),
+        "lazma": _guard("lazma", missing, lambda: score_lazma(out_dir, truth)),
+        "dem": _guard("dem", missing, lambda: score_dem(out_dir, truth_dir)),
+    }
+    ev["missing"] = missing
+    return ev
+
+
+def evaluate_session(session_root: Path, out_dir: Path | None = None, render: bool = True) -> Path:
+    """Write ``out/evaluation.json`` and render the report again."""
+    out_dir = out_dir or session_root / "out"
+    truth = read_json(session_root / TRUTH / "truth.json", f"{TRUTH}/truth.json") \
+        if (session_root / TRUTH / "truth.json").exists() else {}
+    ev = evaluate(session_root, out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "evaluation.json"
+    write_json(path, ev, truth.get("session_id"))
+    if render:
+        from pipeline.engine import RunOptions, run_session
+        try:
+            run_session(session_root, RunOptions(out=out_dir, only="render_report", progress=False))
+        except SessionError:
+            pass   # no report stage inputs yet: the evaluation itself stands
+    return path

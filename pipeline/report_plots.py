@@ -1,0 +1,535 @@
+"""Figures of the QA report, as inline data URIs (matplotlib's object API, no pyplot state).
+
+Every function takes plain arrays (units and frames in the docstring) and returns a
+``data:image/...;base64,...`` string that an ``<img src>`` can hold, so the report is one
+self-contained file. Plots are PNG (sharp lines, small); figures holding a photograph
+(an image with overlays) are JPEG. Axes carry labels with units; maps carry a colour bar
+and a scale bar.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from typing import Sequence
+
+import cv2
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Ellipse, Rectangle, Wedge
+
+FIG_WIDTH_IN = 9.0   # 9 in at 96 dpi ≈ 860 px: fits the page column
+DPI = 96
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def data_uri(payload: bytes, mime: str) -> str:
+    """``data:<mime>;base64,<payload>``."""
+    return f"data:{mime};base64,{base64.b64encode(payload).decode('ascii')}"
+
+
+def fit_width(img: np.ndarray, max_px: int) -> np.ndarray:
+    """Downscale (area interpolation) so that the larger side is at most ``max_px``; never upscale."""
+    h, w = img.shape[:2]
+    s = max_px / max(h, w)
+    if s >= 1.0:
+        return img
+    return cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+
+
+def as_uint8(img: np.ndarray) -> np.ndarray:
+    """Any image (uint8, uint16, float in [0, 1]) → uint8, gray or BGR as given."""
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype == np.uint16:
+        return (img / 257.0 + 0.5).astype(np.uint8)
+    f = np.nan_to_num(np.asarray(img, dtype=np.float32), nan=0.0)
+    return np.clip(f * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = "jpeg") -> str:
+    """A photo (gray or BGR, any depth) downscaled to ``max_px`` and encoded as JPEG (or PNG)."""
+    small = fit_width(as_uint8(img), max_px)
+    if fmt == "png":
+        ok, buf = cv2.imencode(".png", small, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        mime = "image/png"
+    else:
+        ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        mime = "image/jpeg"
+    if not ok:
+        raise ValueError("image encoding failed")
+    return data_uri(buf.tobytes(), mime)
+
+
+def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, dpi: int = DPI) -> str:
+    """Encode a figure: PNG for plots, JPEG (``photo=True``) when it shows an image."""
+    buf = io.BytesIO()
+    if photo:
+        fig.savefig(buf, format="jpeg", dpi=dpi, pil_kwargs={"quality": int(quality)}, bbox_inches="tight")
+        mime = "image/jpeg"
+    else:
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        mime = "image/png"
+    return data_uri(buf.getvalue(), mime)
+
+
+def _fig(w: float = FIG_WIDTH_IN, h: float = 4.5, **kw) -> Figure:
+    return Figure(figsize=(w, h), layout="constrained", **kw)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def ellipse_axes(cov2: np.ndarray, k: float = 3.0) -> tuple[float, float, float]:
+    """Full axes (width, height) and angle (deg) of the ``k``-sigma ellipse of a 2×2 covariance.
+
+    Returns
+    -------
+    width, height : float
+        Full lengths of the ellipse axes, in the covariance's units (2·k·sqrt(eigenvalue)).
+    angle_deg : float
+        Angle of the ``width`` axis from +x towards +y.
+    """
+    c = 0.5 * (np.asarray(cov2, float) + np.asarray(cov2, float).T)
+    w, v = np.linalg.eigh(c)
+    w = np.clip(w, 0.0, None)
+    return 2 * k * float(np.sqrt(w[1])), 2 * k * float(np.sqrt(w[0])), float(np.degrees(np.arctan2(v[1, 1], v[0, 1])))
+
+
+def _scale_bar(ax, length_mm: float | None = None, extent: Sequence[float] | None = None) -> None:
+    """Draw a scale bar (mm) at the lower left of a map axis whose data units are mm."""
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    span = abs(x1 - x0)
+    if length_mm is None:
+        raw = span / 5.0
+        mag = 10 ** np.floor(np.log10(raw))
+        length_mm = float(min((m * mag for m in (1, 2, 5, 10)), key=lambda v: abs(v - raw)))
+    xl = min(x0, x1) + 0.05 * span
+    yl = min(y0, y1) + 0.06 * abs(y1 - y0)
+    ax.plot([xl, xl + length_mm], [yl, yl], color="k", lw=4, solid_capstyle="butt")
+    ax.plot([xl, xl + length_mm], [yl, yl], color="w", lw=2, solid_capstyle="butt")
+    ax.text(xl + length_mm / 2, yl + 0.02 * abs(y1 - y0), f"{length_mm:g} mm", ha="center", va="bottom",
+            fontsize=9, bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
+
+
+def grid_extent(origin_mm: Sequence[float], cell_mm: float, shape: Sequence[int]) -> tuple[float, float, float, float]:
+    """``imshow`` extent (left, right, bottom, top) in mm of a grid whose cell [0, 0] centre is ``origin_mm``
+    (columns along +X, rows along +Y)."""
+    ox, oy = float(origin_mm[0]), float(origin_mm[1])
+    rows, cols = int(shape[0]), int(shape[1])
+    return (ox - cell_mm / 2, ox + (cols - 0.5) * cell_mm, oy - cell_mm / 2, oy + (rows - 0.5) * cell_mm)
+
+
+# --------------------------------------------------------------------------- generic plots
+
+
+def bar_chart(labels: Sequence[str], values: Sequence[float], xlabel: str, title: str = "") -> str:
+    """Horizontal bars (e.g. stage timings in s)."""
+    n = len(labels)
+    fig = _fig(h=max(1.6, 0.32 * n + 0.8))
+    ax = fig.add_subplot()
+    y = np.arange(n)
+    ax.barh(y, values, color="#4a7ab0")
+    ax.set_yticks(y, labels)
+    ax.invert_yaxis()
+    ax.set_xlabel(xlabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(axis="x", alpha=0.3)
+    return figure_uri(fig)
+
+
+def correlation_heatmap(names: Sequence[str], cov: np.ndarray) -> str:
+    """Correlation matrix of a covariance (dimensionless, −1…1), parameters labelled."""
+    cov = np.asarray(cov, float)
+    d = np.sqrt(np.clip(np.diag(cov), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(d, d)
+    corr[~np.isfinite(corr)] = 0.0
+    n = len(names)
+    size = min(9.0, max(4.0, 0.18 * n + 2.5))
+    fig = _fig(size + 1.2, size)
+    ax = fig.add_subplot()
+    im = ax.imshow(corr, cmap="RdBu_r", vmin=-1, vmax=1, interpolation="nearest")
+    fs = 8 if n <= 30 else (6 if n <= 60 else 4)
+    ax.set_xticks(range(n), names, rotation=90, fontsize=fs)
+    ax.set_yticks(range(n), names, fontsize=fs)
+    ax.set_xlabel("parameter")
+    ax.set_ylabel("parameter")
+    fig.colorbar(im, ax=ax, shrink=0.8, label="correlation coefficient (dimensionless)")
+    return figure_uri(fig)
+
+
+def histogram(groups: dict[str, np.ndarray], xlabel: str, title: str = "", bins: int = 40) -> str:
+    """Overlaid histograms of one quantity per group (e.g. residual norm per camera, px)."""
+    fig = _fig(h=3.6)
+    ax = fig.add_subplot()
+    allv = np.concatenate([np.asarray(v, float).ravel() for v in groups.values()]) if groups else np.zeros(0)
+    allv = allv[np.isfinite(allv)]
+    edges = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
+    for name, v in groups.items():
+        v = np.asarray(v, float)
+        v = v[np.isfinite(v)]
+        ax.hist(v, bins=edges, alpha=0.55, label=f"{name} (n={v.size}, RMS {np.sqrt(np.mean(v ** 2)) if v.size else float('nan'):.3f})")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("count")
+    if title:
+        ax.set_title(title)
+    if groups:
+        ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return figure_uri(fig)
+
+
+def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
+                 title: str = "") -> str:
+    """Residual vectors on the image, one panel per camera.
+
+    Parameters
+    ----------
+    panels : dict name → (xy (N, 2) px, dxy (N, 2) px)
+        Observation positions and their residuals (OpenCV pixel convention).
+    size : (width, height) px
+        Image size (the axis limits).
+    """
+    n = max(1, len(panels))
+    fig = _fig(h=FIG_WIDTH_IN / n * size[1] / size[0] + 0.9)
+    allnorm = np.concatenate([np.linalg.norm(d, axis=1) for _, d in panels.values()]) if panels else np.ones(1)
+    ref = float(np.percentile(allnorm, 95)) if allnorm.size else 1.0
+    ref = ref if ref > 0 else 1.0
+    scale = 0.08 * size[0] / ref        # the 95th percentile residual is drawn 8 % of the image wide
+    for k, (name, (xy, dxy)) in enumerate(panels.items()):
+        ax = fig.add_subplot(1, n, k + 1)
+        ax.quiver(xy[:, 0], xy[:, 1], dxy[:, 0] * scale, dxy[:, 1] * scale, np.linalg.norm(dxy, axis=1),
+                  angles="xy", scale_units="xy", scale=1, cmap="viridis", width=0.004)
+        ax.set_xlim(0, size[0])
+        ax.set_ylim(size[1], 0)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x, px")
+        ax.set_ylabel("y, px")
+        ax.set_title(f"{name}: vectors ×{scale:.0f}", fontsize=10)
+        ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
+        ax.annotate("", xy=(0.05 * size[0] + ref * scale, 0.95 * size[1]), xytext=(0.05 * size[0], 0.95 * size[1]),
+                    arrowprops={"arrowstyle": "->", "color": "crimson"})
+        ax.text(0.05 * size[0], 0.92 * size[1], f"{ref:.2f} px", color="crimson", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return figure_uri(fig)
+
+
+# --------------------------------------------------------------------------- working area
+
+
+def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.ndarray],
+                 measured: dict[str, np.ndarray], residuals: dict[str, np.ndarray],
+                 dem_extent: tuple[float, float, float, float] | None = None,
+                 targets: dict[str, np.ndarray] | None = None,
+                 lazma_point: np.ndarray | None = None) -> str:
+    """Top view of the working area in OSKM (X, Y mm): the reach (az/r limits), registration poses.
+
+    Parameters
+    ----------
+    limits : {"az_deg": [lo, hi], "r_mm": [lo, hi]}
+        Arm limits; azimuth from +Y towards +X.
+    commanded : pose → (3,) mm, OSKM
+        Commanded GZU centres of the registration poses.
+    measured : pose → (3,) mm, OSKM
+        Measured GZU centres (when the registration gives them).
+    residuals : pose → (3,) mm
+        Per-pose GZU residuals (drawn ×20 from the commanded point).
+    """
+    fig = _fig(7.5, 6.0)
+    ax = fig.add_subplot()
+    az0, az1 = limits.get("az_deg", [-180, 180])
+    r0, r1 = limits.get("r_mm", [0, 1000])
+    # matplotlib angles are from +X counter-clockwise; azimuth is from +Y towards +X (clockwise)
+    ax.add_patch(Wedge((0, 0), r1, 90 - az1, 90 - az0, width=r1 - r0, alpha=0.12, color="tab:green",
+                       label="reach (limits)"))
+    if dem_extent is not None:
+        x0, x1, y0, y1 = dem_extent
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="tab:brown", lw=1.5, ls="--",
+                               label="DEM grid"))
+    ax.plot([0], [0], "k+", ms=12)
+    ax.text(0, 0, "  azimuth axis", fontsize=8, va="top")
+    res_scale = 20.0
+    for k, (name, c) in enumerate(commanded.items()):
+        ax.plot(c[0], c[1], "o", color="tab:blue", ms=6, label="registration pose (commanded)" if k == 0 else None)
+        ax.text(c[0], c[1], f" {name}", fontsize=8)
+        if name in measured:
+            m = measured[name]
+            ax.plot(m[0], m[1], "x", color="tab:red", ms=7, label="measured GZU" if k == 0 else None)
+        if name in residuals:
+            d = residuals[name]
+            ax.annotate("", xy=(c[0] + res_scale * d[0], c[1] + res_scale * d[1]), xytext=(c[0], c[1]),
+                        arrowprops={"arrowstyle": "->", "color": "tab:red"})
+    if residuals:
+        ax.plot([], [], color="tab:red", label=f"GZU residual ×{res_scale:g}")
+    for k, (tid, xyz) in enumerate((targets or {}).items()):
+        ax.plot(xyz[0], xyz[1], "*", color="tab:orange", ms=11, mec="k", label="target" if k == 0 else None)
+        ax.text(xyz[0], xyz[1], f" {tid}", fontsize=8)
+    if lazma_point is not None:
+        ax.plot(lazma_point[0], lazma_point[1], "s", color="tab:purple", ms=7, label="LAZMA control point")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    lim = r1 * 1.08
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(min(-0.2 * lim, r1 * np.cos(np.radians(max(abs(az0), abs(az1)))) - 0.1 * lim), lim)
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return figure_uri(fig)
+
+
+# --------------------------------------------------------------------------- DEM
+
+
+def hillshade(dem: np.ndarray, cell_mm: float, azimuth_deg: float = 315.0, altitude_deg: float = 45.0) -> np.ndarray:
+    """Shaded relief (0…1; NaN where the DEM is unknown) of a DEM whose rows run along +Y, columns along +X.
+
+    The light comes from ``azimuth_deg`` (clockwise from +Y, i.e. from north when +Y is up)
+    at ``altitude_deg`` above the horizon.
+    """
+    z = np.asarray(dem, float)
+    fill = np.where(np.isfinite(z), z, np.nanmean(z) if np.isfinite(z).any() else 0.0)
+    dzdy, dzdx = np.gradient(fill, cell_mm)
+    slope = np.arctan(np.hypot(dzdx, dzdy))
+    aspect = np.arctan2(-dzdx, -dzdy)        # direction of steepest descent, clockwise from +Y
+    az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
+    shade = np.sin(alt) * np.cos(slope) + np.cos(alt) * np.sin(slope) * np.cos(az - aspect)
+    shade = np.clip(shade, 0, 1)
+    shade[~np.isfinite(z)] = np.nan
+    return shade
+
+
+def map_figure(arr: np.ndarray, extent: tuple[float, float, float, float], title: str, cbar_label: str | None,
+               cmap: str = "terrain", vmin: float | None = None, vmax: float | None = None,
+               gray: np.ndarray | None = None) -> str:
+    """A map on the OSKM grid (row 0 = smallest Y, drawn at the bottom) with axes in mm, colour bar, scale bar.
+
+    ``gray``, when given, is drawn underneath (e.g. a hillshade) and ``arr`` blended on top.
+    """
+    w = extent[1] - extent[0]
+    h = extent[3] - extent[2]
+    fig = _fig(FIG_WIDTH_IN, min(8.0, max(3.0, FIG_WIDTH_IN * 0.85 * h / max(w, 1e-9))))
+    ax = fig.add_subplot()
+    if gray is not None:
+        ax.imshow(gray, origin="lower", extent=extent, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+    im = ax.imshow(np.ma.masked_invalid(arr), origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax,
+                   interpolation="nearest", alpha=0.65 if gray is not None else 1.0)
+    if cbar_label is not None:
+        fig.colorbar(im, ax=ax, shrink=0.85, label=cbar_label)
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    ax.set_title(title)
+    ax.set_facecolor("#e8e8e8")
+    _scale_bar(ax)
+    return figure_uri(fig)
+
+
+def surface_views(dem: np.ndarray, extent: tuple[float, float, float, float], max_cells: int = 70,
+                  views: Sequence[tuple[float, float]] = ((35.0, -60.0), (35.0, 30.0), (60.0, -120.0))) -> str:
+    """Rendered perspective views of the DEM surface (decimated to ``max_cells`` per side).
+
+    Parameters
+    ----------
+    dem : (rows, cols) mm, OSKM Z; NaN where unknown
+    extent : (x0, x1, y0, y1) mm
+    views : (elevation_deg, azimuth_deg) of the viewer for each panel
+    """
+    rows, cols = dem.shape
+    step = max(1, int(np.ceil(max(rows, cols) / max_cells)))
+    z = np.asarray(dem, float)[::step, ::step]
+    xs = np.linspace(extent[0], extent[1], cols)[::step]
+    ys = np.linspace(extent[2], extent[3], rows)[::step]
+    X, Y = np.meshgrid(xs, ys)
+    fin = np.isfinite(z)
+    zmin = float(np.nanmin(z)) if fin.any() else 0.0
+    zmax = float(np.nanmax(z)) if fin.any() else 1.0
+    relief = max(zmax - zmin, 1e-6)
+    span = max(extent[1] - extent[0], extent[3] - extent[2])
+    exaggeration = float(np.clip(0.25 * span / relief, 1.0, 10.0))
+    fig = _fig(FIG_WIDTH_IN, 3.4)
+    for k, (elev, azim) in enumerate(views):
+        ax = fig.add_subplot(1, len(views), k + 1, projection="3d")
+        ax.plot_surface(X, Y, np.where(fin, z, np.nan), cmap="terrain", vmin=zmin, vmax=zmax,
+                        rstride=1, cstride=1, linewidth=0, antialiased=False)
+        ax.set_box_aspect((extent[1] - extent[0], extent[3] - extent[2], relief * exaggeration))
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_xlabel("X, mm", fontsize=7)
+        ax.set_ylabel("Y, mm", fontsize=7)
+        ax.set_zlabel("Z, mm", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.set_title(f"elev {elev:g}°, azim {azim:g}°", fontsize=8)
+    fig.suptitle(f"DEM surface, OSKM; vertical exaggeration ×{exaggeration:.1f}", fontsize=10)
+    return figure_uri(fig)
+
+
+def difference_figure(diff: np.ndarray, extent: tuple[float, float, float, float]) -> str:
+    """The dense − manual DEM difference map (mm, symmetric colour scale) and its histogram."""
+    v = diff[np.isfinite(diff)]
+    lim = float(np.percentile(np.abs(v), 98)) if v.size else 1.0
+    lim = lim if lim > 0 else 1.0
+    fig = _fig(FIG_WIDTH_IN, 4.2)
+    gs = fig.add_gridspec(1, 3)
+    ax = fig.add_subplot(gs[0, :2])
+    im = ax.imshow(np.ma.masked_invalid(diff), origin="lower", extent=extent, cmap="RdBu_r", vmin=-lim, vmax=lim,
+                   interpolation="nearest")
+    fig.colorbar(im, ax=ax, shrink=0.85, label="dense − manual, mm")
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    ax.set_facecolor("#e8e8e8")
+    _scale_bar(ax)
+    ax2 = fig.add_subplot(gs[0, 2])
+    ax2.hist(v, bins=40, color="#4a7ab0")
+    ax2.set_xlabel("dense − manual, mm")
+    ax2.set_ylabel("cells")
+    ax2.grid(alpha=0.3)
+    return figure_uri(fig)
+
+
+# --------------------------------------------------------------------------- targets
+
+
+def ortho_targets(ortho: np.ndarray | None, extent: tuple[float, float, float, float],
+                  targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]], quality: int = 80) -> str:
+    """Targets on the orthoimage (OSKM X, Y mm) with their 3σ horizontal error ellipses.
+
+    Parameters
+    ----------
+    ortho : (rows, cols[, 3]) image on the DEM grid (row 0 = smallest Y), or None
+    targets : id → (xyz_oskm (3,) mm, cov_xy (2, 2) mm² or None, reachable)
+    """
+    w = extent[1] - extent[0]
+    h = extent[3] - extent[2]
+    fig = _fig(FIG_WIDTH_IN, min(8.0, max(3.0, FIG_WIDTH_IN * 0.9 * h / max(w, 1e-9))))
+    ax = fig.add_subplot()
+    if ortho is not None:
+        img = ortho if ortho.ndim == 2 else cv2.cvtColor(ortho, cv2.COLOR_BGR2RGB)
+        ax.imshow(img, origin="lower", extent=extent, cmap="gray" if img.ndim == 2 else None, interpolation="nearest")
+    _draw_targets(ax, {k: (v[0][:2], v[1], v[2]) for k, v in targets.items()}, unit="mm")
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    ax.set_title("targets on the orthoimage (3σ ellipses to scale)")
+    _scale_bar(ax)
+    return figure_uri(fig, photo=ortho is not None, quality=quality)
+
+
+def image_targets(img: np.ndarray, targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]],
+                  max_px: int = 900, quality: int = 80, title: str = "") -> str:
+    """Targets on a camera image with their 3σ error ellipses (pixels, OpenCV convention)."""
+    h, w = img.shape[:2]
+    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN * h / w * 0.95)
+    ax = fig.add_subplot()
+    small = fit_width(as_uint8(img), max_px)
+    # pixel centres at integers: the small image spans [-0.5, w-0.5] in full-image pixels
+    ext = (-0.5, w - 0.5, h - 0.5, -0.5)
+    ax.imshow(small if small.ndim == 2 else cv2.cvtColor(small, cv2.COLOR_BGR2RGB), cmap="gray", extent=ext,
+              interpolation="bilinear", vmin=0, vmax=255)
+    _draw_targets(ax, targets, unit="px")
+    ax.set_xlim(ext[0], ext[1])
+    ax.set_ylim(ext[2], ext[3])
+    ax.set_xlabel("x, px")
+    ax.set_ylabel("y, px")
+    if title:
+        ax.set_title(title)
+    return figure_uri(fig, photo=True, quality=quality)
+
+
+def _draw_targets(ax, targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]], unit: str) -> None:
+    for tid, (xy, cov, reachable) in targets.items():
+        color = "lime" if reachable else "red"
+        ax.plot(xy[0], xy[1], "+", color=color, ms=14, mew=2)
+        ax.plot(xy[0], xy[1], "+", color="k", ms=14, mew=0.6)
+        if cov is not None and np.all(np.isfinite(cov)):
+            ew, eh, ang = ellipse_axes(cov, 3.0)
+            ax.add_patch(Ellipse((xy[0], xy[1]), ew, eh, angle=ang, fill=False, color=color, lw=1.6))
+            label = f" {tid} (3σ {max(ew, eh) / 2:.1f} {unit})"
+        else:
+            label = f" {tid}"
+        ax.text(xy[0], xy[1], label, color="k", fontsize=9, va="bottom",
+                bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": color, "pad": 1.5})
+
+
+# --------------------------------------------------------------------------- LAZMA
+
+
+def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, float, float],
+                 ctl_box: tuple[float, float, float, float], origin_ref: tuple[float, float],
+                 origin_ctl: tuple[float, float], matches: np.ndarray | None, shift_px: np.ndarray | None,
+                 quality: int = 80) -> str:
+    """Reference and control crops side by side, matched features joined, the image shift drawn.
+
+    Parameters
+    ----------
+    ref, ctl : crops (gray or BGR)
+    ref_box, ctl_box : (x0, y0, x1, y1) full-image px of the GZU box in each image
+    origin_ref, origin_ctl : full-image (x, y) px of each crop's pixel (0, 0)
+    matches : (N, 4) full-image px ``x_ref, y_ref, x_ctl, y_ctl``, or None
+    shift_px : (2,) control − reference position of the GZU, px, or None
+    """
+    from matplotlib.patches import ConnectionPatch
+
+    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.6)
+    axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]
+    for ax, img, org, box, name in ((axes[0], ref, origin_ref, ref_box, "reference"),
+                                    (axes[1], ctl, origin_ctl, ctl_box, "control")):
+        h, w = img.shape[:2]
+        ext = (org[0] - 0.5, org[0] + w - 0.5, org[1] + h - 0.5, org[1] - 0.5)
+        ax.imshow(as_uint8(img) if img.ndim == 2 else cv2.cvtColor(as_uint8(img), cv2.COLOR_BGR2RGB),
+                  cmap="gray", extent=ext, vmin=0, vmax=255)
+        ax.add_patch(Rectangle((box[0], box[1]), box[2] - box[0], box[3] - box[1], fill=False, color="yellow", lw=1.5))
+        ax.set_title(f"{name} image (GZU box)", fontsize=10)
+        ax.set_xlabel("x, px")
+        ax.set_ylabel("y, px")
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
+    if matches is not None and len(matches):
+        m = np.asarray(matches, float)
+        axes[0].plot(m[:, 0], m[:, 1], ".", color="cyan", ms=3)
+        axes[1].plot(m[:, 2], m[:, 3], ".", color="cyan", ms=3)
+        step = max(1, len(m) // 40)
+        for row in m[::step]:
+            fig.add_artist(ConnectionPatch(xyA=(row[0], row[1]), coordsA=axes[0].transData,
+                                           xyB=(row[2], row[3]), coordsB=axes[1].transData,
+                                           color="cyan", lw=0.5, alpha=0.6))
+    if shift_px is not None:
+        cx, cy = (ref_box[0] + ref_box[2]) / 2, (ref_box[1] + ref_box[3]) / 2
+        axes[1].plot(cx, cy, "o", mfc="none", color="yellow", ms=8)
+        axes[1].annotate("", xy=(cx + shift_px[0], cy + shift_px[1]), xytext=(cx, cy),
+                         arrowprops={"arrowstyle": "->", "color": "red", "lw": 2})
+        axes[1].text(cx, cy, f"  shift ({shift_px[0]:.1f}, {shift_px[1]:.1f}) px", color="red", fontsize=8,
+                     bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
+    return figure_uri(fig, photo=True, quality=quality)
+
+
+def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float) -> str:
+    """The GZU offset at the control point in OSKM (dx, dy mm), its correction, the requirement circle."""
+    fig = _fig(5.5, 5.0)
+    ax = fig.add_subplot()
+    dx, dy = float(offset_mm[0]), float(offset_mm[1])
+    r = max(np.hypot(dx, dy), bound_mm, 3 * (sigma_mm or 0.0)) * 1.3
+    ax.add_patch(Ellipse((0, 0), 2 * bound_mm, 2 * bound_mm, fill=False, color="tab:green", lw=1.5,
+                         label=f"requirement {bound_mm:g} mm"))
+    if sigma_mm:
+        ax.add_patch(Ellipse((0, 0), 6 * sigma_mm, 6 * sigma_mm, fill=False, color="tab:blue", ls="--",
+                             label=f"predicted 3σ = {3 * sigma_mm:.2f} mm"))
+    ax.annotate("", xy=(dx, dy), xytext=(0, 0), arrowprops={"arrowstyle": "->", "color": "tab:red", "lw": 2})
+    ax.plot([dx], [dy], "o", color="tab:red", label=f"GZU at control point ({dx:.2f}, {dy:.2f}) mm")
+    ax.annotate("", xy=(0, 0), xytext=(dx, dy),
+                arrowprops={"arrowstyle": "->", "color": "tab:purple", "lw": 1.2, "ls": ":"})
+    ax.plot([], [], ":", color="tab:purple", label="correction (−offset)")
+    ax.plot([0], [0], "k+", ms=12, label="window centre")
+    ax.set_xlim(-r, r)
+    ax.set_ylim(-r, r)
+    ax.set_aspect("equal")
+    ax.set_xlabel("ΔX_OSKM, mm")
+    ax.set_ylabel("ΔY_OSKM, mm")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    return figure_uri(fig)

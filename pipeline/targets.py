@@ -1,0 +1,318 @@
+"""Targets: triangulation of operator picks into BSK, OSK and OSKM (the paper's eqs. 1–8),
+their epipolar check, sub-pixel refinement along the epipolar line, the arm command by the
+inverse cylindrical kinematics and its reachability.
+
+The chain for a pick pair ``(uv_left, uv_right)``: the two pixels give two rays in OSK
+through the oriented cameras (interior orientation, eqs. 1–3), their closest-approach
+midpoint is the point in OSK (eqs. 4–6); BSK and OSKM follow by the rigid transforms
+``bsk_to_osk`` and ``osk_to_oskm`` (eqs. 7–8).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+import numpy as np
+from scipy.ndimage import map_coordinates
+
+from pipeline.geometry import triangulate_pixels
+from pipeline.kinematics import Command, apply_radial_error, command_to_oskm, invert_radial_error, oskm_to_command
+from pipeline.rig import Registration, Rig
+
+
+# --------------------------------------------------------------------------- triangulation
+
+
+def triangulate_osk(uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig) -> tuple[np.ndarray, float]:
+    """Pick pair → point (3,), mm, OSK, and the ray gap, mm (eqs. 1–6)."""
+    X, gap = triangulate_pixels(np.reshape(uv_left, (1, 2)), np.reshape(uv_right, (1, 2)), rig.left, rig.right,
+                                rig.osk_to_left, rig.osk_to_right)
+    return X[0], float(gap[0])
+
+
+def pick_to_oskm(rig: Rig, reg: Registration, meas: np.ndarray) -> np.ndarray:
+    """Pixels ``[xl, yl, xr, yr]`` → point (3,), mm, OSKM (eqs. 1–8)."""
+    X, _ = triangulate_osk(meas[:2], meas[2:4], rig)
+    return reg.osk_to_oskm.apply(X)
+
+
+def frames_of(X_osk: np.ndarray, rig: Rig, reg: Registration) -> dict[str, np.ndarray]:
+    """A point in OSK expressed in BSK, OSK and OSKM (mm)."""
+    return {"xyz_bsk": rig.bsk_to_osk.inverse().apply(X_osk), "xyz_osk": np.asarray(X_osk, float),
+            "xyz_oskm": reg.osk_to_oskm.apply(X_osk)}
+
+
+def epipolar_residual_px(uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig) -> float:
+    """Signed distance (px, right image) of the right pick from the epipolar line of the left pick.
+
+    Computed on undistorted normalized coordinates with ``E = [t]× R`` of ``left_to_right``,
+    scaled by the right camera's focal length."""
+    l2r = rig.left_to_right
+    t = l2r.t
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ l2r.R
+    xl = np.append(rig.left.undistort_normalized(np.reshape(uv_left, (1, 2)))[0], 1.0)
+    xr = np.append(rig.right.undistort_normalized(np.reshape(uv_right, (1, 2)))[0], 1.0)
+    line = E @ xl
+    return float(xr @ line / math.hypot(line[0], line[1]) * math.sqrt(rig.right.fx * rig.right.fy))
+
+
+# --------------------------------------------------------------------------- epipolar refinement
+
+
+@dataclass(frozen=True)
+class EpipolarCurve:
+    """The epipolar curve of a left pixel in the right image, sampled by arc length.
+
+    Attributes
+    ----------
+    s : (K,) array, px
+        Arc length, zero at the curve point nearest the raw right pick.
+    uv : (K, 2) array, px
+        Right-image points.
+    """
+
+    s: np.ndarray
+    uv: np.ndarray
+
+    def at(self, s: float | np.ndarray) -> np.ndarray:
+        """Point(s) at arc length ``s`` (px) → (2,) or (N, 2)."""
+        s = np.asarray(s, float)
+        return np.stack([np.interp(s, self.s, self.uv[:, 0]), np.interp(s, self.s, self.uv[:, 1])], axis=-1)
+
+    def tangent(self, s: float) -> np.ndarray:
+        """Unit tangent (2,) at ``s``."""
+        d = self.at(s + 0.25) - self.at(s - 0.25)
+        return d / np.linalg.norm(d)
+
+
+def epipolar_curve(uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig, half_length_px: float,
+                   samples: int = 401) -> EpipolarCurve:
+    """Sample the epipolar curve of ``uv_left`` in the right image (with distortion) over
+    ±``half_length_px`` around the foot of ``uv_right`` on it."""
+    X0, _ = triangulate_osk(uv_left, uv_right, rig)
+    c = rig.osk_to_left.src_origin_from_dst()
+    d = rig.left.rays(np.reshape(uv_left, (1, 2)))[0] @ rig.osk_to_left.R
+    depth0 = float((X0 - c) @ d)
+    if not (depth0 > 0):
+        depth0 = 1000.0
+    proj = lambda z: rig.right.project(c + np.outer(z, d), rig.osk_to_right)  # noqa: E731
+    h = 1e-3
+    rate = np.linalg.norm(proj(np.array([depth0 * math.exp(h)]))[0] - proj(np.array([depth0 * math.exp(-h)]))[0]) / (2 * h)
+    a = min(2.0, 1.5 * half_length_px / max(rate, 1e-9))
+    z = depth0 * np.exp(np.linspace(-a, a, samples))
+    uv = proj(z)
+    seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    k = int(np.argmin(np.linalg.norm(uv - np.asarray(uv_right, float), axis=1)))
+    # foot point: project uv_right on the segment around k
+    t = uv[min(k + 1, samples - 1)] - uv[max(k - 1, 0)]
+    t = t / np.linalg.norm(t)
+    s0 = s[k] + float((np.asarray(uv_right, float) - uv[k]) @ t)
+    return EpipolarCurve(s - s0, uv)
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """Result of refining the right pick along the epipolar curve.
+
+    Attributes
+    ----------
+    ok : bool
+    reason : str or None
+        Why the refinement failed.
+    uv_right : (2,) array, px
+        Refined right pick (on the epipolar curve); the raw one when not ok.
+    shift_px : float
+        Arc-length shift from the raw pick's foot point.
+    sigma_px : float
+        Matching σ along the curve.
+    ncc : float
+        Zero-mean normalized cross-correlation at the optimum.
+    tangent : (2,) array
+        Unit direction of the curve at the refined pick.
+    """
+
+    ok: bool
+    reason: str | None
+    uv_right: np.ndarray
+    shift_px: float
+    sigma_px: float
+    ncc: float
+    tangent: np.ndarray
+
+
+def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bicubic samples of ``img`` at pixel points (..., 2) (x, y), edges clamped."""
+    return map_coordinates(img, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=3, mode="nearest",
+                           prefilter=True).reshape(pts.shape[:-1])
+
+
+def _zncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """ZNCC of a (P,) patch with each row of b (K, P)."""
+    a = a - a.mean()
+    b = b - b.mean(axis=1, keepdims=True)
+    den = np.linalg.norm(a) * np.linalg.norm(b, axis=1)
+    return np.where(den > 0, b @ a / np.where(den > 0, den, 1.0), 0.0)
+
+
+def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
+                      rig: Rig, patch_radius_px: int, search_px: float, min_ncc: float,
+                      sigma_floor_px: float) -> Refinement:
+    """Refine the right pick to sub-pixel by image matching along the epipolar curve; the
+    left pick stays fixed.
+
+    A (2R+1)² patch around the left pick is compared (ZNCC) with right-image patches centred
+    on the epipolar curve every 0.5 px over ±``search_px``; the best is refined by a 1-D
+    Gauss–Newton fit of ``L ≈ a·R(c(s)) + b`` along the curve (bicubic sampling), whose
+    residual gives the matching σ.
+    """
+    uv_left = np.asarray(uv_left, float)
+    uv_right = np.asarray(uv_right, float)
+    r = int(patch_radius_px)
+    g = np.arange(-r, r + 1, dtype=float)
+    off = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    fail = lambda why: Refinement(False, why, uv_right, 0.0, math.nan, math.nan, np.array([1.0, 0.0]))  # noqa: E731
+    H, W = img_right.shape
+    for img, uv, side in ((img_left, uv_left, "left"), (img_right, uv_right, "right")):
+        if not (r + search_px + 1 <= uv[0] <= img.shape[1] - r - search_px - 2
+                and r + search_px + 1 <= uv[1] <= img.shape[0] - r - search_px - 2):
+            return fail(f"{side} pick too close to the image border for a {2 * r + 1} px patch")
+    curve = epipolar_curve(uv_left, uv_right, rig, search_px + 2)
+    L = _sample(img_left, uv_left + off)
+    if L.std() < 1e-4:
+        return fail("no texture around the left pick")
+    ss = np.arange(-search_px, search_px + 1e-9, 0.5)
+    centres = curve.at(ss)
+    Rk = _sample(img_right, centres[:, None, :] + off[None, :, :])
+    score = _zncc(L, Rk)
+    k = int(np.argmax(score))
+    if k == 0 or k == len(ss) - 1:
+        return fail(f"no correlation peak within ±{search_px:g} px along the epipolar line")
+    if score[k] < min_ncc:
+        return fail(f"correlation {score[k]:.2f} below {min_ncc:g}")
+    y0, y1, y2 = score[k - 1], score[k], score[k + 1]
+    den = y0 - 2 * y1 + y2
+    s = ss[k] + (0.5 * 0.5 * (y0 - y2) / den if den < 0 else 0.0)
+    a, b = 1.0, 0.0
+    sig = math.nan
+    for _ in range(15):
+        c = curve.at(s)
+        t = curve.tangent(s)
+        pts = c + off
+        Rv = _sample(img_right, pts)
+        gx = (_sample(img_right, pts + [0.5, 0]) - _sample(img_right, pts - [0.5, 0]))
+        gy = (_sample(img_right, pts + [0, 0.5]) - _sample(img_right, pts - [0, 0.5]))
+        gs = gx * t[0] + gy * t[1]
+        if _ == 0:
+            A = np.stack([Rv, np.ones_like(Rv)], axis=1)
+            a, b = np.linalg.lstsq(A, L, rcond=None)[0]
+        res = L - (a * Rv + b)
+        J = np.stack([a * gs, Rv, np.ones_like(Rv)], axis=1)
+        JtJ = J.T @ J
+        dx = np.linalg.solve(JtJ, J.T @ res)
+        s += dx[0]
+        a += dx[1]
+        b += dx[2]
+        if abs(s) > search_px + 1:
+            return fail("sub-pixel fit left the search range")
+        if abs(dx[0]) < 1e-4:
+            break
+    c = curve.at(s)
+    pts = c + off
+    Rv = _sample(img_right, pts)
+    res = L - (a * Rv + b)
+    gx = (_sample(img_right, pts + [0.5, 0]) - _sample(img_right, pts - [0.5, 0]))
+    gy = (_sample(img_right, pts + [0, 0.5]) - _sample(img_right, pts - [0, 0.5]))
+    t = curve.tangent(s)
+    J = np.stack([a * (gx * t[0] + gy * t[1]), Rv, np.ones_like(Rv)], axis=1)
+    cov = np.linalg.inv(J.T @ J) * float(res @ res) / max(1, len(res) - 3)
+    sig = math.hypot(math.sqrt(max(cov[0, 0], 0.0)), sigma_floor_px)
+    ncc = float(_zncc(L, Rv[None, :])[0])
+    if ncc < min_ncc:
+        return fail(f"correlation {ncc:.2f} below {min_ncc:g} after the sub-pixel fit")
+    return Refinement(True, None, c, float(s), sig, ncc, t)
+
+
+def refined_pick_covariance(sigma_left_px: float, match: Refinement) -> np.ndarray:
+    """(4, 4) covariance of ``[xl, yl, xr, yr]`` for a refined pick.
+
+    The left pick carries the click σ; the right pick follows it (matching the same surface
+    point, locally fronto-parallel) plus the matching σ along the epipolar tangent."""
+    s2 = sigma_left_px ** 2
+    C = np.zeros((4, 4))
+    C[:2, :2] = C[2:, 2:] = C[:2, 2:] = C[2:, :2] = s2 * np.eye(2)
+    C[2:, 2:] += match.sigma_px ** 2 * np.outer(match.tangent, match.tangent)
+    return C
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def command_for_point(xyz_oskm: np.ndarray, reg: Registration) -> Command:
+    """The command that puts the GZU centre on ``xyz_oskm``: inverse cylindrical kinematics,
+    then the estimated radial error compensated (the arm realizes ``r·r_scale + dr``)."""
+    return invert_radial_error(oskm_to_command(xyz_oskm), reg.r_scale, reg.dr_mm)
+
+
+def realized_point(cmd: Command, r_scale: float, dr_mm: float) -> np.ndarray:
+    """Where the arm puts the GZU centre (3,), mm, OSKM, for ``cmd`` under the radial error."""
+    return command_to_oskm(apply_radial_error(cmd, r_scale, dr_mm))
+
+
+def placement_point(xyz_oskm: np.ndarray, reg: Registration, r_scale0: float, dr0_mm: float) -> np.ndarray:
+    """The GZU placement (3,), mm, OSKM, that the command computed from ``xyz_oskm`` and
+    ``reg``'s radial terms produces on an arm whose radial error is ``(r_scale0, dr0_mm)``.
+
+    Propagating its covariance over the chain state gives the predicted placement error
+    (target error and kinematic error together)."""
+    return realized_point(command_for_point(xyz_oskm, reg), r_scale0, dr0_mm)
+
+
+def reachability(cmd: Command, limits) -> tuple[bool, str | None]:
+    """Whether a command lies inside the arm's limits (manifest ``manipulator.limits``),
+    with the reason when not."""
+    out = []
+    for name, v, unit in (("az_deg", cmd.az_deg, "deg"), ("r_mm", cmd.r_mm, "mm"), ("h_mm", cmd.h_mm, "mm")):
+        lo, hi = getattr(limits, name)
+        if not (lo <= v <= hi):
+            out.append(f"{name.split('_')[0]} {v:.1f} {unit} outside [{lo:g}, {hi:g}]")
+    return (not out), ("; ".join(out) if out else None)
+
+
+# --------------------------------------------------------------------------- DEM picks
+
+
+@dataclass(frozen=True)
+class DemGridInfo:
+    """``dem.json``: OSKM X, Y of the centre of cell [0, 0], the cell size, the shape."""
+
+    origin_mm: tuple[float, float]
+    cell_mm: float
+    shape: tuple[int, int]
+
+
+def dem_height(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> tuple[float, float] | str:
+    """Bilinear DEM height at OSKM (x, y) and the spread (mm) of the 4×4 neighbourhood about a
+    fitted plane; a reason string when the point is outside the DEM or its cells are unknown.
+
+    Columns run along +X, rows along +Y (SESSION_FORMAT.md, dem.json)."""
+    fc = (x - info.origin_mm[0]) / info.cell_mm
+    fr = (y - info.origin_mm[1]) / info.cell_mm
+    rows, cols = dem.shape
+    if not (0 <= fc <= cols - 1 and 0 <= fr <= rows - 1):
+        return f"({x:.1f}, {y:.1f}) mm is outside the DEM"
+    c0, r0 = min(int(fc), cols - 2), min(int(fr), rows - 2)
+    u, v = fc - c0, fr - r0
+    q = dem[r0:r0 + 2, c0:c0 + 2].astype(float)
+    if not np.all(np.isfinite(q)):
+        return f"the DEM has no height at ({x:.1f}, {y:.1f}) mm"
+    z = (q[0, 0] * (1 - u) * (1 - v) + q[0, 1] * u * (1 - v) + q[1, 0] * (1 - u) * v + q[1, 1] * u * v)
+    nb = dem[max(r0 - 1, 0):r0 + 3, max(c0 - 1, 0):c0 + 3].astype(float)
+    rr, cc = np.nonzero(np.isfinite(nb))
+    spread = 0.0
+    if rr.size >= 4:
+        A = np.stack([rr, cc, np.ones_like(rr)], axis=1).astype(float)
+        zz = nb[rr, cc]
+        res = zz - A @ np.linalg.lstsq(A, zz, rcond=None)[0]
+        spread = float(np.sqrt(np.sum(res ** 2) / max(1, rr.size - 3)))
+    return float(z), spread

@@ -29,6 +29,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import scipy.optimize
+import scipy.sparse
 from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec, rotvec_to_matrix
@@ -137,6 +138,17 @@ class Flags:
 # --------------------------------------------------------------------------- parametrization
 
 
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,), rad → (3, 3) (Rodrigues; series near zero)."""
+    w = np.asarray(w, float)
+    th2 = float(w @ w)
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th2 < 1e-12:
+        return np.eye(3) + K + 0.5 * K @ K
+    th = np.sqrt(th2)
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th2 * K @ K
+
+
 def left_rotation(phi: float, kappa: float) -> np.ndarray:
     """``left_to_bsk.R = R_y(phi) @ R_z(kappa)`` (rad): the left optical axis stays in BSK XZ."""
     cp, sp, ck, sk = np.cos(phi), np.sin(phi), np.cos(kappa), np.sin(kappa)
@@ -177,8 +189,11 @@ class Layout:
         object.__setattr__(self, "index", {n: k for k, n in enumerate(self.names)})
 
     def block(self, prefix: str) -> list[int]:
-        """Indices of the parameters whose names start with ``prefix``."""
-        return [k for n, k in self.index.items() if n.startswith(prefix)]
+        """Indices of the parameters whose names start with ``prefix`` (cached)."""
+        cache = self.__dict__.setdefault("_blocks", {})
+        if prefix not in cache:
+            cache[prefix] = [k for n, k in self.index.items() if n.startswith(prefix)]
+        return cache[prefix]
 
 
 def make_layout(init: RigSolution, positions: Sequence[str], reference: str, flags: Flags) -> Layout:
@@ -228,15 +243,15 @@ def unpack(x: np.ndarray, lay: Layout) -> RigSolution:
     """The solution for a parameter vector (P,)."""
     ix = lay.index
     L = left_rotation(x[ix["left.phi"]], x[ix["left.kappa"]])
-    Rr = rotvec_to_matrix(x[[ix["right.rx"], ix["right.ry"], ix["right.rz"]]]) @ lay.R0_right
+    Rr = _rodrigues(x[[ix["right.rx"], ix["right.ry"], ix["right.rz"]]]) @ lay.R0_right
     b = x[ix["baseline_mm"]] if lay.flags.baseline else lay.fixed_baseline
     l2b = Transform(L, np.zeros(3), "left", "bsk")
     r2b = Transform(Rr, np.array([b, 0.0, 0.0]), "right", "bsk")
-    b2o = Transform(rotvec_to_matrix(x[lay.block("bsk_to_osk.r")]) @ lay.R0_bsk, x[lay.block("bsk_to_osk.t")],
+    b2o = Transform(_rodrigues(x[lay.block("bsk_to_osk.r")]) @ lay.R0_bsk, x[lay.block("bsk_to_osk.t")],
                     "bsk", "osk")
     pos = {lay.reference: Transform.identity(lay.reference, "osk")}
     for p, R0 in lay.R0_pos.items():
-        pos[p] = Transform(rotvec_to_matrix(x[lay.block(f"{p}_to_osk.r")]) @ R0, x[lay.block(f"{p}_to_osk.t")],
+        pos[p] = Transform(_rodrigues(x[lay.block(f"{p}_to_osk.r")]) @ R0, x[lay.block(f"{p}_to_osk.t")],
                            p, "osk")
     cams = []
     for side, cam in zip(SIDES, lay.fixed_cameras):
@@ -291,22 +306,38 @@ def residuals(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
     return (r / obs.sigma[:, None]).ravel()
 
 
-def jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
-    """Jacobian (2N, P) of :func:`residuals` by central differences, per image and only on
-    the parameters that image depends on (the problem's block sparsity)."""
-    J = np.zeros((2 * len(obs), len(x)))
+def jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> scipy.sparse.csr_matrix:
+    """Jacobian (2N, P) of :func:`residuals` by central differences, as a sparse matrix:
+    each parameter is perturbed once and only the images that depend on it (the
+    problem's block sparsity) are re-projected."""
+    groups = _groups(obs)
+    deps = [set(_group_params(lay, lay.positions[p], s)) for p, s, _ in groups]
     steps = _steps(x, lay)
-    for p, s, idx in _groups(obs):
-        rows = np.stack([2 * idx, 2 * idx + 1], 1).ravel()
-        w = np.repeat(1.0 / obs.sigma[idx], 2)
-        for k in _group_params(lay, lay.positions[p], s):
-            xp, xm = x.copy(), x.copy()
-            xp[k] += steps[k]
-            xm[k] -= steps[k]
-            fp = project_group(unpack(xp, lay), obs.X[idx], lay.positions[p], s).ravel()
-            fm = project_group(unpack(xm, lay), obs.X[idx], lay.positions[p], s).ravel()
-            J[rows, k] = (fp - fm) / (2 * steps[k]) * w
-    return J
+    rows_all, cols_all, vals_all = [], [], []
+    for k in range(len(x)):
+        use = [g for g, d in enumerate(deps) if k in d]
+        if not use:
+            continue
+        xp, xm = x.copy(), x.copy()
+        xp[k] += steps[k]
+        xm[k] -= steps[k]
+        sp, sm = unpack(xp, lay), unpack(xm, lay)
+        for g in use:
+            p, s, idx = groups[g]
+            fp = project_group(sp, obs.X[idx], lay.positions[p], s)
+            fm = project_group(sm, obs.X[idx], lay.positions[p], s)
+            d = (fp - fm) / (2 * steps[k]) / obs.sigma[idx, None]
+            rows_all.append(np.stack([2 * idx, 2 * idx + 1], 1).ravel())
+            cols_all.append(np.full(2 * len(idx), k))
+            vals_all.append(d.ravel())
+    return scipy.sparse.csr_matrix((np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))),
+                                   shape=(2 * len(obs), len(x)))
+
+
+def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
+    """:func:`jacobian` as a dense array: the problem is small (≈ 2·10³ × 40), where the
+    exact trust-region solver converges in a few iterations and the iterative one does not."""
+    return jacobian(x, lay, obs).toarray()
 
 
 def jacobian_sparsity(lay: Layout, obs: Observations) -> np.ndarray:
@@ -394,7 +425,7 @@ class Adjustment:
 def _solve(x0: np.ndarray, lay: Layout, obs: Observations, loss: str, f_scale: float,
            max_nfev: int) -> scipy.optimize.OptimizeResult:
     return scipy.optimize.least_squares(
-        residuals, x0, jac=jacobian, args=(lay, obs), method="trf", loss=loss, f_scale=f_scale,
+        residuals, x0, jac=_dense_jacobian, args=(lay, obs), method="trf", loss=loss, f_scale=f_scale,
         x_scale="jac", tr_solver="exact", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev)
 
 
@@ -469,7 +500,7 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
     lay = make_layout(sol, positions, reference, flags)
     x = pack(sol, lay)
     sub = obs.subset(keep)
-    J = jacobian(x, lay, sub)
+    J = jacobian(x, lay, sub).toarray()
     r_in = residuals(x, lay, sub)
     dof = max(r_in.size - len(x), 1)
     s0 = float(np.sqrt(np.sum(r_in ** 2) / dof))
@@ -624,3 +655,102 @@ def initial_solution(poses: dict[tuple[str, str], PnpPose], left: Camera, right:
     pos[reference] = Transform.identity(reference, "osk")
     osk_to_right = Transform(l2r.R, l2r.t, "left", "right") @ osk_to_left
     return solution_from_poses(left, right, osk_to_left, osk_to_right, pos)
+
+
+# --------------------------------------------------------------------------- reporting
+
+
+ANGLE_LEAVES = ("phi", "kappa", "rx", "ry", "rz")
+
+
+def reporting_scale(names: Sequence[str]) -> np.ndarray:
+    """Per parameter: factor from adjustment units (rad) to reporting units (deg)."""
+    return np.array([np.degrees(1.0) if n.split(".")[-1] in ANGLE_LEAVES else 1.0 for n in names])
+
+
+def parameter_table(adj: Adjustment) -> list[dict[str, object]]:
+    """``[{name, value, sigma, unit}]`` in the spec's units (deg, mm, px).
+
+    Rotation parameters: ``value`` is the component of the absolute rotation vector
+    (deg) of that rotation (``right_to_bsk``, ``bsk_to_osk``, ``<pos>_to_osk``); ``sigma``
+    is that of the small rotation left-multiplied at the estimate (deg)."""
+    lay, sol = adj.layout, adj.solution
+    absolute: dict[str, np.ndarray] = {"right": matrix_to_rotvec(sol.right_to_bsk.R),
+                                       "bsk_to_osk": matrix_to_rotvec(sol.bsk_to_osk.R)}
+    for p, T in sol.positions_to_osk.items():
+        absolute[f"{p}_to_osk"] = matrix_to_rotvec(T.R)
+    scale = reporting_scale(lay.names)
+    out = []
+    for k, n in enumerate(lay.names):
+        head, leaf = n.rsplit(".", 1) if "." in n else ("", n)
+        v = float(adj.x[k])
+        if leaf in ("rx", "ry", "rz") and head in absolute:
+            v = float(absolute[head]["xyz".index(leaf[1])])
+        unit = ("deg" if leaf in ANGLE_LEAVES else "mm" if leaf in ("tx", "ty", "tz") or n == "baseline_mm"
+                else "px" if leaf in ("fx", "fy", "cx", "cy") else "1")
+        out.append({"name": n, "value": v * scale[k], "sigma": float(adj.sigmas[k] * scale[k]), "unit": unit})
+    return out
+
+
+def reporting_covariance(adj: Adjustment) -> np.ndarray:
+    s = reporting_scale(adj.layout.names)
+    return adj.covariance * np.outer(s, s)
+
+
+# --------------------------------------------------------------------------- OpenCV cross-check
+
+
+@dataclass(frozen=True)
+class OpenCvStereo:
+    """cv2.stereoCalibrate's solution on the same detections."""
+
+    left: Camera
+    right: Camera
+    left_to_right: Transform
+    osk_to_left: Transform | None
+    rms_px: float
+    n_points: int
+
+
+def opencv_stereo_calibrate(obs: Observations, positions: Sequence[str], reference: str, left: Camera,
+                            right: Camera, fit_k3: bool) -> OpenCvStereo:
+    """Calibrate each camera (calibrateCamera, intrinsic guess = nominal), then
+    stereoCalibrate jointly (intrinsic guess), on the points seen by both cameras per
+    position; object points in each position's frame."""
+    import cv2
+    obj, il, ir, views = [], [], [], []
+    for pi, p in enumerate(positions):
+        ml = (obs.position == pi) & (obs.side == 0)
+        mr = (obs.position == pi) & (obs.side == 1)
+        lab_l = {obs.label[k]: k for k in np.flatnonzero(ml)}
+        lab_r = {obs.label[k]: k for k in np.flatnonzero(mr)}
+        common = sorted(set(lab_l) & set(lab_r))
+        if len(common) < 12:
+            continue
+        kl = [lab_l[c] for c in common]
+        kr = [lab_r[c] for c in common]
+        obj.append(obs.X[kl].astype(np.float32))
+        il.append(obs.xy[kl].astype(np.float32))
+        ir.append(obs.xy[kr].astype(np.float32))
+        views.append(p)
+    if not obj:
+        raise ValueError("no position has points seen by both cameras")
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS | (0 if fit_k3 else cv2.CALIB_FIX_K3)
+    size = left.size
+    _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, size, left.K.copy(), left.dist.reshape(1, 5).copy(), flags=flags)
+    _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, size, right.K.copy(), right.dist.reshape(1, 5).copy(), flags=flags)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    res = cv2.stereoCalibrateExtended(obj, il, ir, K1, D1, K2, D2, size, None, None, None, None,
+                                      flags=flags, criteria=crit)
+    rms, K1, D1, K2, D2, R, T = res[:7]
+    rvecs, tvecs = res[9], res[10]
+    o2l = None
+    if reference in views:
+        k = views.index(reference)
+        o2l = Transform.from_rotvec(np.asarray(rvecs[k]).ravel(), np.asarray(tvecs[k]).ravel(), "osk", "left")
+
+    def cam(K: np.ndarray, D: np.ndarray, c: Camera) -> Camera:
+        return Camera(c.width, c.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.asarray(D).ravel()[:5])
+
+    return OpenCvStereo(cam(K1, D1, left), cam(K2, D2, right), Transform(R, np.asarray(T).ravel(), "left", "right"),
+                        o2l, float(rms), int(sum(len(o) for o in obj)))

@@ -16,6 +16,7 @@ triangulated points seeds and checks that search.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -23,8 +24,12 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.dense import Rectification
+from pipeline.dense import (MatchParams, Rectification, disparity_search_range, disparity_to_rect_points,
+                            match_stereo, rectified_coverage, rectify_image, remove_speckles, stereo_rectify,
+                            to_uint8_image)
+from pipeline.errors import StageFailure
 from pipeline.geometry import Camera, Transform
+from pipeline.rig import Rig
 
 FLAG_SHADOW = 1
 FLAG_OCCLUDED = 2
@@ -148,11 +153,14 @@ class CellStats:
         Standard deviation of the kept heights, mm.
     count : (rows, cols) int
         Number of kept points.
+    offset : (rows, cols) float
+        Distance from the cell centre to the kept points' X/Y centroid, in cells.
     """
 
     z: np.ndarray
     spread: np.ndarray
     count: np.ndarray
+    offset: np.ndarray
 
 
 def bin_points(grid: DemGrid, P: np.ndarray, clip_sigma: float = 2.5, floor_mm: float = 0.5) -> CellStats:
@@ -181,10 +189,17 @@ def bin_points(grid: DemGrid, P: np.ndarray, clip_sigma: float = 2.5, floor_mm: 
 
     n, m, s = moments(np.ones_like(z))
     keep = np.abs(z - m[idx]) <= clip_sigma * s[idx] + floor_mm
-    n, m, s = moments(keep.astype(float))
+    w = keep.astype(float)
+    n, m, s = moments(w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = np.bincount(idx, weights=w * P[inside, 0], minlength=n_cells) / n
+        cy = np.bincount(idx, weights=w * P[inside, 1], minlength=n_cells) / n
+    X, Y = grid.centers()
+    off = np.hypot(cx - X.ravel(), cy - Y.ravel()) / grid.cell_mm
     m[n == 0] = np.nan
     s[n == 0] = np.nan
-    return CellStats(m.reshape(grid.shape), s.reshape(grid.shape), n.astype(np.int64).reshape(grid.shape))
+    return CellStats(m.reshape(grid.shape), s.reshape(grid.shape), n.astype(np.int64).reshape(grid.shape),
+                     off.reshape(grid.shape))
 
 
 # --------------------------------------------------------------------------- heights at cell centres
@@ -220,7 +235,8 @@ class CentreHeights:
     z : (M,) float
         OSKM Z, mm (NaN: no consistent intersection).
     dz_dd : (M,) float
-        Sensitivity of the height to a disparity offset, mm/px (for σ).
+        Sensitivity of the height to a disparity offset, mm/px (for σ; also where the
+        intersection was refused).
     u, v : (M,) float
         Rectified left pixel where the cell centre's surface point projects.
     """
@@ -290,7 +306,7 @@ def heights_at_centres(x: np.ndarray, y: np.ndarray, z0: np.ndarray, disp: np.nd
     ok = np.isfinite(rb) & (np.abs(rb) <= tol_px) & (span <= jump_px)
     with np.errstate(invalid="ignore", divide="ignore"):
         dz_dd = np.abs(1.0 / slope)
-    return CentreHeights(np.where(ok, Zb, np.nan), np.where(ok, dz_dd, np.nan), u, v)
+    return CentreHeights(np.where(ok, Zb, np.nan), dz_dd, u, v)
 
 
 # --------------------------------------------------------------------------- occlusion and filling
@@ -354,6 +370,22 @@ def occluded_from(grid: DemGrid, z_surface: np.ndarray, cells: np.ndarray, eye: 
     return hidden
 
 
+def remove_dem_speckles(z: np.ndarray, max_cells: int, jump_mm: float) -> np.ndarray:
+    """NaN out (in place) connected groups of at most ``max_cells`` known cells, where
+    4-neighbours belong together when their heights differ by at most ``jump_mm``:
+    isolated spikes and small floating patches. Returns the (rows, cols) bool of removed cells."""
+    known = np.isfinite(z)
+    if max_cells <= 0 or not np.any(known):
+        return np.zeros(z.shape, bool)
+    zmin = float(np.nanmin(z))
+    scale = 16.0 / jump_mm                      # 16 units per jump: fits int16 for 2 km of relief
+    q = np.where(known, np.clip(np.rint((z - zmin) * scale), 0, 32000), -1).astype(np.int16)
+    cv2.filterSpeckles(q, -1, int(max_cells), 16)
+    removed = known & (q < 0)
+    z[removed] = np.nan
+    return removed
+
+
 def fill_holes(z: np.ndarray, fillable: np.ndarray, max_cells: int) -> np.ndarray:
     """Fill connected NaN regions of at most ``max_cells`` cells that lie inside the data
     (not touching the border) and are ``fillable``, by harmonic (Laplace) interpolation
@@ -378,19 +410,13 @@ def fill_holes(z: np.ndarray, fillable: np.ndarray, max_cells: int) -> np.ndarra
     target = ok[lab]
     if not np.any(target):
         return filled
-    # Jacobi iterations of the Laplace equation, started from the mean of the rim
-    work = np.where(np.isfinite(z), z, 0.0)
-    rim_mean = ndimage.uniform_filter(np.isfinite(z).astype(float), 3)
-    start = ndimage.uniform_filter(work, 3) / np.maximum(rim_mean, 1e-9)
-    work[target] = start[target]
-    known = ~target
+    # Jacobi iterations of the Laplace equation, started from the nearest known heights
+    work = _gap_free(z)
     kernel = np.array([[0, 0.25, 0], [0.25, 0, 0.25], [0, 0.25, 0]])
     size = int(np.sqrt(max(1, sizes[1:][ok[1:]].max())))
     for _ in range(max(20, 4 * size)):
-        avg = ndimage.convolve(np.where(np.isfinite(z) | target, work, 0.0), kernel, mode="nearest")
-        wgt = ndimage.convolve((np.isfinite(z) | target).astype(float), kernel, mode="nearest")
-        new = avg / np.maximum(wgt, 1e-9)
-        work = np.where(known, work, new)
+        new = ndimage.convolve(work, kernel, mode="nearest")
+        work = np.where(target, new, work)
     z[target] = work[target]
     filled[target] = True
     return filled
@@ -494,3 +520,338 @@ def finite_stats(values: np.ndarray) -> dict[str, float]:
     return {"n": int(v.size), "mean": float(v.mean()), "rms": float(np.sqrt(np.mean(v * v))),
             "max_abs": float(a.max()), "p50_abs": float(p[0]), "p90_abs": float(p[1]),
             "p95_abs": float(p[2]), "p99_abs": float(p[3])}
+
+
+# --------------------------------------------------------------------------- the survey DEM
+
+
+@dataclass(frozen=True)
+class DemParams:
+    """Settings of :func:`build_survey_dem` (defaults = the shipped values).
+
+    Attributes
+    ----------
+    cell_mm : float
+        Cell size of the default grid (when the manifest gives none), mm.
+    min_depth_mm : float
+        Nearest scene depth the coarse range search considers, mm.
+    coarse_factor : int
+        Downsampling of the coarse range search.
+    outlier_voxel_mm, outlier_neighbors, outlier_std : float, int, float
+        open3d statistical outlier removal on voxel means of the point cloud.
+    jump_px : float
+        Disparity jump (px) between neighbouring pixels treated as a depth discontinuity.
+    bin_fallback_spread_mm : float
+        A cell whose centre intersection fails keeps its robust point mean when the
+        points spread less than this (mm) and there are at least ``bin_fallback_count``.
+    seed_gap_mm : float
+        A cell without points of its own keeps its centre intersection only within this
+        height (mm) of the nearest cell's point mean that seeded it.
+    spike_max_cells, spike_jump_mm : int, float
+        Connected groups of at most ``spike_max_cells`` cells (neighbours connected when
+        their heights differ by at most ``spike_jump_mm``) are spikes and become NaN.
+    fill_max_cells : int
+        Largest hole (cells) filled by interpolation (flag 4); occluded holes stay NaN.
+    occlusion_tol_mm : float
+        Height margin of the line-of-sight test, mm.
+    shadow_ratio : float
+        A pixel is in shadow when its smoothed intensity is below this fraction of the
+        median intensity of the imaged surface.
+    sigma_d_floor_px : float
+        Lower bound on the disparity precision used for σ, px.
+    mesh_max_jump_mm : float
+        No mesh triangle spans a larger height difference, mm.
+    normalize_sigma_px : float
+        Scale (px) of the local contrast normalization applied before matching (0: off);
+        it lifts the texture of shadowed ground to the matcher's working range.
+    """
+
+    cell_mm: float = 5.0
+    min_depth_mm: float = 250.0
+    coarse_factor: int = 4
+    outlier_voxel_mm: float = 2.0
+    outlier_neighbors: int = 16
+    outlier_std: float = 3.0
+    jump_px: float = 1.5
+    bin_fallback_spread_mm: float = 2.0
+    bin_fallback_count: int = 3
+    bin_fallback_offset: float = 0.2
+    seed_gap_mm: float = 25.0
+    spike_max_cells: int = 12
+    spike_jump_mm: float = 10.0
+    fill_max_cells: int = 25
+    occlusion_tol_mm: float = 1.0
+    shadow_ratio: float = 0.4
+    sigma_d_floor_px: float = 0.05
+    mesh_max_jump_mm: float = 20.0
+    normalize_sigma_px: float = 0.0
+
+
+@dataclass
+class SurveyDem:
+    """The DEM and its products.
+
+    Attributes
+    ----------
+    grid : DemGrid
+    z : (rows, cols) float32
+        Heights, mm, OSKM (NaN unknown).
+    sigma : (rows, cols) float32
+        Height σ, mm (NaN where z is NaN).
+    flags : (rows, cols) uint8
+        :data:`FLAG_SHADOW` | :data:`FLAG_OCCLUDED` | :data:`FLAG_FILLED`.
+    stats : dict
+        Figures of the run (counts, fractions, the disparity range, timings).
+    rect : Rectification
+    disparity : (H, W) float32
+        The rectified left disparity used (px).
+    """
+
+    grid: DemGrid
+    z: np.ndarray
+    sigma: np.ndarray
+    flags: np.ndarray
+    stats: dict[str, Any]
+    rect: Rectification
+    disparity: np.ndarray
+
+
+
+def shadow_mask(img: np.ndarray, coverage: np.ndarray, ratio: float, sigma_px: float = 3.0) -> np.ndarray:
+    """(H, W) bool: pixels darker (smoothed) than ``ratio`` × the median of the imaged surface."""
+    sm = cv2.GaussianBlur(np.asarray(img, np.float32), (0, 0), sigma_px)
+    vals = sm[coverage & (sm > 0)]
+    if vals.size == 0:
+        return np.zeros(img.shape, bool)
+    return coverage & (sm < ratio * float(np.median(vals)))
+
+
+def normalize_contrast(img: np.ndarray, sigma_px: float, floor: float = 0.004) -> np.ndarray:
+    """Local contrast normalization ``(I − μ) / max(σ, floor)`` mapped to [0, 1] (±3σ), where μ, σ
+    are Gaussian-weighted local mean and standard deviation (scale ``sigma_px``)."""
+    I = np.asarray(img, np.float32)
+    mu = cv2.GaussianBlur(I, (0, 0), sigma_px)
+    dev = I - mu
+    sd = np.sqrt(cv2.GaussianBlur(dev * dev, (0, 0), sigma_px))
+    return np.clip(0.5 + dev / (6.0 * np.maximum(sd, floor)), 0.0, 1.0)
+
+
+def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: float) -> np.ndarray:
+    """(N,) bool: points whose voxel mean open3d's statistical outlier removal rejects.
+
+    The cloud is reduced to voxel means first (one point per ``voxel_mm`` cube) so that
+    the open3d filter runs on a few hundred thousand points, not millions."""
+    import open3d as o3d
+
+    if len(P) < neighbors + 1:
+        return np.zeros(len(P), bool)
+    key = np.floor((P - P.min(0)) / voxel_mm).astype(np.int64)
+    dims = key.max(0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    uniq, inv = np.unique(flat, return_inverse=True)
+    n = np.bincount(inv)
+    means = np.stack([np.bincount(inv, weights=P[:, k]) for k in range(3)], 1) / n[:, None]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(means))
+    _, kept = pc.remove_statistical_outlier(int(neighbors), float(std_ratio))
+    bad = np.ones(len(uniq), bool)
+    bad[np.asarray(kept, np.int64)] = False
+    return bad[inv]
+
+
+def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
+                     grid: DemGrid | None, params: DemParams = DemParams(),
+                     match_params: MatchParams | None = None) -> SurveyDem:
+    """Rectify, match, triangulate to OSKM, filter, and grid the survey pair.
+
+    Parameters
+    ----------
+    left_img, right_img : (H, W) float32 arrays
+        Survey images, [0, 1].
+    rig : pipeline.rig.Rig
+        The adjusted orientation.
+    osk_to_oskm : Transform
+        The arm registration.
+    grid : DemGrid or None
+        The DEM grid (``survey.dem``); None: the area both cameras see.
+    params : DemParams
+    match_params : MatchParams or None
+
+    Returns
+    -------
+    SurveyDem
+    """
+    mp = match_params or MatchParams()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        t1 = time.perf_counter()
+        timings[name] = round(t1 - t0, 3)
+        t0 = t1
+
+    rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
+    L = rectify_image(np.asarray(left_img, np.float32), rect.maps_left)
+    R = rectify_image(np.asarray(right_img, np.float32), rect.maps_right)
+    cov_l = rectified_coverage(rect.maps_left, rig.left)
+    cov_r = rectified_coverage(rect.maps_right, rig.right)
+    if params.normalize_sigma_px > 0:
+        Lf = normalize_contrast(L, params.normalize_sigma_px)
+        Rf = normalize_contrast(R, params.normalize_sigma_px)
+    else:
+        Lf, Rf = L, R
+    Lm, Rm = to_uint8_image(Lf), to_uint8_image(Rf)
+    lap("rectify")
+
+    oskm_to_osk = osk_to_oskm.inverse()
+    left_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect")
+    oskm_to_rect = left_to_rect @ rig.osk_to_left @ oskm_to_osk
+    rect_to_oskm = oskm_to_rect.inverse()
+
+    # disparity range of the scene (inside the grid when one is given), on a coarse pass
+    f = params.coarse_factor
+    small = rect.scaled(f)
+
+    def in_grid(coarse) -> np.ndarray:
+        if grid is None:
+            return np.ones(coarse.disparity.shape, bool)
+        P = rect_to_oskm.apply(disparity_to_rect_points(small, coarse.disparity).reshape(-1, 3))
+        x0, x1, y0, y1 = grid.bounds
+        m = 0.1 * max(x1 - x0, y1 - y0)
+        ok = (P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
+        return ok.reshape(coarse.disparity.shape)
+
+    d_min, n_disp, _ = disparity_search_range(Lm, Rm, rect.fb / params.min_depth_mm, f, mp, in_grid)
+    lap("range")
+    m = match_stereo(Lm, Rm, d_min, n_disp, mp, Lf, Rf, cov_l, cov_r)
+    disp = m.disparity.copy()
+    disp[~cov_l] = np.nan
+    lap("match")
+
+    # points: every valid rectified left pixel → OSKM
+    rows, cols = np.nonzero(np.isfinite(disp))
+    Pr = disparity_to_rect_points(rect, disp[rows, cols], rows, cols)
+    P = rect_to_oskm.apply(Pr.astype(np.float64))
+    if grid is None:
+        if len(P) < 100:
+            raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
+        grid = grid_from_points(P, params.cell_mm)
+    x0, x1, y0, y1 = grid.bounds
+    inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
+    mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
+    near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
+    lap("triangulate")
+    bad = np.zeros(len(P), bool)
+    bad[near] = voxel_outliers(P[near], params.outlier_voxel_mm, params.outlier_neighbors, params.outlier_std)
+    disp[rows[bad], cols[bad]] = np.nan
+    # islands that the filter cut loose from wrong-match blobs go too
+    before = np.isfinite(disp)
+    disp = remove_speckles(disp, mp.speckle_window, mp.speckle_range_px)
+    bad |= ~np.isfinite(disp[rows, cols]) & before[rows, cols]
+    keep = inside & ~bad
+    lap("outliers")
+
+    cells = bin_points(grid, P[keep])
+    X, Y = grid.centers()
+    have = np.isfinite(cells.z)
+    if not np.any(have):
+        raise StageFailure("survey/left.png", "no matched point falls inside the DEM grid")
+    # every cell centre: the vertical line meets the interpolated disparity surface; seeded
+    # by the cell's robust point mean, or the nearest cell's (cells may be smaller than
+    # the pixel footprint in the far field)
+    z0 = _gap_free(cells.z)
+    ch = heights_at_centres(X.ravel(), Y.ravel(), z0.ravel(), disp, rect, oskm_to_rect, jump_px=params.jump_px)
+    zc = ch.z.reshape(grid.shape)
+    dzdd = ch.dz_dd.reshape(grid.shape)
+    with np.errstate(invalid="ignore"):
+        agree = np.where(have, np.abs(zc - cells.z) <= np.maximum(4 * cells.spread, 3.0),
+                         np.abs(zc - z0) <= params.seed_gap_mm)
+    centre_ok = np.isfinite(zc) & agree
+    fallback = have & ~centre_ok & (cells.count >= params.bin_fallback_count) & \
+        (cells.spread <= params.bin_fallback_spread_mm) & (cells.offset <= params.bin_fallback_offset)
+    z = np.where(centre_ok, zc, np.where(fallback, cells.z, np.nan))
+    spikes = remove_dem_speckles(z, params.spike_max_cells, params.spike_jump_mm)
+    n_centre, n_fallback = int(centre_ok.sum()), int(fallback.sum())
+    lap("heights")
+
+    # occlusion: unknown cells hidden from one camera by the surface
+    flags = np.zeros(grid.shape, np.uint8)
+    unknown = ~np.isfinite(z)
+    surface = _gap_free(z)
+    unk_cells = np.argwhere(unknown)
+    occl = np.zeros(len(unk_cells), bool)
+    if len(unk_cells) and np.any(np.isfinite(z)):
+        for o2c in (rig.osk_to_left, rig.osk_to_right):
+            eye = camera_centre_oskm(o2c @ oskm_to_osk)
+            occl |= occluded_from(grid, surface, unk_cells, eye, params.occlusion_tol_mm)
+    occluded = np.zeros(grid.shape, bool)
+    occluded[unk_cells[occl, 0], unk_cells[occl, 1]] = True
+    flags[occluded] |= FLAG_OCCLUDED
+    filled = fill_holes(z, ~occluded, params.fill_max_cells)
+    flags[filled] |= FLAG_FILLED
+    lap("occlusion_fill")
+
+    # shadows: cell centres that project into a shadow of the left image
+    shadow = shadow_mask(L, cov_l, params.shadow_ratio)
+    known = np.isfinite(z) | occluded
+    zs = np.where(np.isfinite(z), z, surface)
+    Pk = np.stack([X[known], Y[known], zs[known]], 1)
+    Pkr = oskm_to_rect.apply(Pk)
+    u = np.rint(rect.f_px * Pkr[:, 0] / Pkr[:, 2] + rect.cx).astype(np.int64)
+    v = np.rint(rect.f_px * Pkr[:, 1] / Pkr[:, 2] + rect.cy).astype(np.int64)
+    w, h = rect.size
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    in_shadow = np.zeros(len(Pk), bool)
+    in_shadow[ok] = shadow[v[ok], u[ok]]
+    sh = np.zeros(grid.shape, bool)
+    sh[known] = in_shadow
+    flags[sh & np.isfinite(z)] |= FLAG_SHADOW
+
+    # σ: disparity precision through the height sensitivity, and the points' spread
+    sigma_d = max(params.sigma_d_floor_px, m.lr_sigma_px / np.sqrt(2.0)) if np.isfinite(m.lr_sigma_px) \
+        else params.sigma_d_floor_px
+    med_sens = float(np.nanmedian(dzdd)) if np.any(np.isfinite(dzdd)) else 1.0
+    sens = np.where(np.isfinite(dzdd), dzdd, med_sens)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread_term = np.where(cells.count > 0, np.nan_to_num(cells.spread) ** 2 / np.maximum(cells.count, 1), 0.0)
+    sigma = np.where(np.isfinite(z), np.sqrt((sens * sigma_d) ** 2 + spread_term), np.nan)
+    if np.any(filled):
+        measured = np.isfinite(z) & ~filled
+        base = float(np.nanmedian(sigma[measured])) if np.any(measured) else 1.0
+        sigma[filled] = np.sqrt(base ** 2 + local_std_masked(z, measured, 5)[filled] ** 2)
+    lap("flags_sigma")
+
+    n_cells = grid.rows * grid.cols
+    stats = {
+        "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
+        "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
+        "points_in_grid": int(inside.sum()), "outlier_points": int(bad.sum()),
+        "cells": n_cells, "cells_known": int(np.isfinite(z).sum()),
+        "cells_centre_intersection": n_centre, "cells_point_mean": n_fallback, "cells_spikes": int(spikes.sum()),
+        "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),
+        "cells_shadow": int((flags & FLAG_SHADOW > 0).sum()),
+        "known_fraction": float(np.isfinite(z).mean()), "timings_s": timings,
+    }
+    return SurveyDem(grid, z.astype(np.float32), sigma.astype(np.float32), flags, stats, rect, disp)
+
+
+def local_std_masked(z: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
+    """(rows, cols) standard deviation of ``z`` over the ``mask`` cells of each size×size window
+    (0 where the window has none)."""
+    w = mask.astype(float)
+    zz = np.where(mask, z, 0.0)
+    n = ndimage.uniform_filter(w, size, mode="nearest")
+    m1 = ndimage.uniform_filter(zz, size, mode="nearest") / np.maximum(n, 1e-12)
+    m2 = ndimage.uniform_filter(zz * zz, size, mode="nearest") / np.maximum(n, 1e-12)
+    return np.where(n > 0, np.sqrt(np.maximum(m2 - m1 * m1, 0.0)), 0.0)
+
+
+def _gap_free(z: np.ndarray) -> np.ndarray:
+    """A copy of ``z`` with every NaN cell set to its nearest known cell's height."""
+    known = np.isfinite(z)
+    if not np.any(known):
+        return np.zeros_like(z)
+    if np.all(known):
+        return z.copy()
+    _, (ri, ci) = ndimage.distance_transform_edt(~known, return_indices=True)
+    return z[ri, ci]

@@ -89,9 +89,18 @@ def _boundary_pixels(cam: Camera, n: int = 64) -> np.ndarray:
 
 
 def _rectified_normalized(cam: Camera, R: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Original pixels (N, 2) → normalized coordinates (N, 2) in the rectified frame."""
-    d = cam.rays(uv) @ R.T
-    return d[:, :2] / d[:, 2:3]
+    """Original pixels (N, 2) → normalized coordinates (N, 2) in the rectified frame
+    (``cv2.undistortPoints`` iterated to convergence)."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+    pts = np.asarray(uv, np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(pts, cam.K, cam.dist, R=R, criteria=crit).reshape(-1, 2)
+
+
+def rectify_points(rect: "Rectification", cam: Camera, side: str, uv: np.ndarray) -> np.ndarray:
+    """Original pixels (N, 2) of camera ``side`` → rectified pixels (N, 2)."""
+    R = rect.R_left if side == "left" else rect.R_right
+    n = _rectified_normalized(cam, R, uv)
+    return np.stack([rect.f_px * n[:, 0] + rect.cx, rect.f_px * n[:, 1] + rect.cy], 1)
 
 
 def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform,
@@ -100,8 +109,8 @@ def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform
 
     The rotations come from ``cv2.stereoRectify``; the focal length is the mean of the
     original ones (no loss of resolution at the centre), the image spans the union of the
-    two cameras' rectified x extents and the intersection of their y extents (both
-    images' rows must exist), at most ``max_growth`` times the original size.
+    two cameras' rectified extents, at most ``max_growth`` times the original size
+    (centred cut).
 
     Parameters
     ----------
@@ -118,16 +127,16 @@ def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform
     """
     size = cam_left.size
     R1, R2, _, _, _, _, _ = cv2.stereoRectify(cam_left.K, cam_left.dist, cam_right.K, cam_right.dist, size,
-                                              left_to_right.R, left_to_right.t,
+                                              left_to_right.R, left_to_right.t.reshape(3, 1),
                                               flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
     f = float(np.mean([cam_left.fx, cam_left.fy, cam_right.fx, cam_right.fy]))
     nl = _rectified_normalized(cam_left, R1, _boundary_pixels(cam_left))
     nr = _rectified_normalized(cam_right, R2, _boundary_pixels(cam_right))
-    # x: union of both extents; y: the overlap (inner bounds of the borders)
-    x0, x1 = min(nl[:, 0].min(), nr[:, 0].min()), max(nl[:, 0].max(), nr[:, 0].max())
-    n = nl.shape[0] // 4   # _boundary_pixels: top, bottom, left, right borders
-    y0 = max(nl[:n, 1].max(), nr[:n, 1].max())
-    y1 = min(nl[n:2 * n, 1].min(), nr[n:2 * n, 1].min())
+    # the union of both cameras' extents (black corners cost little; the coverage masks
+    # keep them out of the matching)
+    both = np.concatenate([nl, nr])
+    x0, x1 = both[:, 0].min(), both[:, 0].max()
+    y0, y1 = both[:, 1].min(), both[:, 1].max()
     width = max(cam_left.width, cam_right.width)
     height = max(cam_left.height, cam_right.height)
     w = int(min(np.ceil(f * (x1 - x0)) + 1, max_growth * width))
@@ -173,6 +182,15 @@ class MatchParams:
         Largest connected blob (px) that is removed as a speckle (0: off).
     speckle_range_px : float
         Disparity step that separates blobs, px.
+    refine_iterations : int
+        Gauss–Newton iterations of the image-based sub-pixel refinement
+        (:func:`refine_subpixel`; 0: keep SGBM's parabola interpolation only).
+    refine_sigma_px : float
+        Gaussian window of the refinement, px.
+    min_texture : float
+        Pixels whose local intensity standard deviation (over the block, [0, 1] units)
+        is below this are left unknown: a blank area (black sky, saturated patches)
+        matches anywhere.
     """
 
     block_size: int = 3
@@ -182,6 +200,9 @@ class MatchParams:
     lr_tol_px: float = 1.0
     speckle_window: int = 100
     speckle_range_px: float = 2.0
+    refine_iterations: int = 2
+    refine_sigma_px: float = 2.0
+    min_texture: float = 0.0015
 
 
 def to_uint8_image(img: np.ndarray) -> np.ndarray:
@@ -225,6 +246,14 @@ def _to_float(raw: np.ndarray, d_min: int) -> np.ndarray:
     return np.where(raw >= d_min * 16, raw.astype(np.float32) * np.float32(1 / 16), INVALID).astype(np.float32)
 
 
+def local_std(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(H, W) Gaussian-weighted local standard deviation of an image."""
+    I = np.asarray(img, np.float32)
+    mu = cv2.GaussianBlur(I, (0, 0), sigma_px)
+    var = cv2.GaussianBlur(I * I, (0, 0), sigma_px) - mu * mu
+    return np.sqrt(np.maximum(var, 0))
+
+
 def remove_speckles(disp: np.ndarray, window: int, range_px: float) -> np.ndarray:
     """NaN out connected blobs smaller than ``window`` px (neighbours differing by ≤ ``range_px``)."""
     if window <= 0:
@@ -262,7 +291,8 @@ class StereoMatch:
     n_disp: int
 
 
-def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: float
+def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: float,
+                     right_valid: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Keep left disparities that the right view confirms.
 
@@ -274,6 +304,8 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
         Right-reference disparity (px, NaN invalid): right pixel x matches left x + d.
     tol_px : float
         Agreement bound, px.
+    right_valid : (H, W) bool or None
+        Where the right image has data; matches landing elsewhere are outside.
 
     Returns
     -------
@@ -291,6 +323,8 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
     xi = np.rint(xr).astype(np.int64)
     inside = (xi >= 0) & (xi < W)
     rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    if right_valid is not None:
+        inside[inside] = right_valid[rows[inside], xi[inside]]
     matched = np.full((H, W), np.nan, np.float32)
     matched[inside] = disp_right[rows[inside], xi[inside]]
     diff = disp_left - matched
@@ -301,14 +335,80 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
     return keep, occluded, outside, diff.astype(np.float32)
 
 
+def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iterations: int = 2,
+                    sigma_px: float = 2.0, max_step_px: float = 0.5) -> np.ndarray:
+    """Sub-pixel refinement of a disparity map by windowed Gauss–Newton (1-D Lucas–Kanade).
+
+    SGBM's parabola interpolation of the aggregated cost locks disparities towards whole
+    pixels (errors up to ±0.2 px that depend on the fractional part, hence bands on a
+    sloping surface). Here each disparity is moved to minimise, over a Gaussian window
+    (``sigma_px``), the squared difference between the left image and the right image
+    resampled (bicubic) at ``x − d``, after removing the window means of both (so a
+    brightness offset between the cameras does not bias it).
+
+    Parameters
+    ----------
+    left, right : (H, W) float32
+        Rectified images, [0, 1].
+    disp : (H, W) float32
+        Disparity, px (NaN: unknown, left unknown).
+    iterations : int
+    sigma_px : float
+    max_step_px : float
+        Bound on each update, px.
+
+    Returns
+    -------
+    (H, W) float32 refined disparity (NaN where ``disp`` is NaN).
+    """
+    if iterations <= 0:
+        return disp
+    H, W = disp.shape
+    L = np.asarray(left, np.float32)
+    R = np.asarray(right, np.float32)
+    gx = cv2.Sobel(R, cv2.CV_32F, 1, 0, ksize=3) * np.float32(1 / 8)
+    xs = np.broadcast_to(np.arange(W, dtype=np.float32)[None, :], (H, W))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
+    valid = np.isfinite(disp)
+    v = valid.astype(np.float32)
+    d = np.where(valid, disp, 0).astype(np.float32)
+
+    def blur(a: np.ndarray) -> np.ndarray:
+        return cv2.GaussianBlur(a, (0, 0), sigma_px)
+
+    wsum = blur(v) + np.float32(1e-6)
+    for _ in range(iterations):
+        mx = xs - d
+        Rw = cv2.remap(R, mx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        G = cv2.remap(gx, mx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        e = (L - Rw) * v
+        Gv = G * v
+        me = blur(e) / wsum
+        mG = blur(Gv) / wsum
+        num = blur(Gv * e) - mG * me * wsum
+        den = blur(Gv * G) - mG * mG * wsum
+        step = np.where(den > 1e-9, -num / np.maximum(den, 1e-12), 0.0)
+        d = d + np.clip(step, -max_step_px, max_step_px).astype(np.float32) * v
+    return np.where(valid, d, INVALID).astype(np.float32)
+
+
 def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
-                 params: MatchParams = MatchParams()) -> StereoMatch:
-    """Dense matching with a left–right check.
+                 params: MatchParams = MatchParams(), left_f: np.ndarray | None = None,
+                 right_f: np.ndarray | None = None, left_valid: np.ndarray | None = None,
+                 right_valid: np.ndarray | None = None) -> StereoMatch:
+    """Dense matching with a left–right check and sub-pixel refinement.
 
     Parameters
     ----------
     left, right : (H, W) uint8 arrays
-        Rectified images.
+        Rectified images (as matched by SGBM).
+    left_f, right_f : (H, W) float32 arrays or None
+        The same images at full precision ([0, 1]) for the sub-pixel refinement
+        (``left / 255`` when None).
+    left_valid, right_valid : (H, W) bool arrays or None
+        Where each rectified image has data (inside the original image); a match that
+        lands outside ``right_valid`` counts as outside the right image. Both are eroded
+        by the block size, since a block straddling the edge matches the black border.
     d_min : int
         Smallest disparity searched, px (≥ 0).
     n_disp : int
@@ -324,9 +424,20 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     # right-reference pass: mirror both images, swap roles
     dr = _to_float(_sgbm(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]),
                          d_min, n_disp, params), d_min)[:, ::-1]
-    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px)
-    disp = np.where(keep, dl, INVALID).astype(np.float32)
+    kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
+    rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
+    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px, rv)
+    lf = left.astype(np.float32) / 255 if left_f is None else left_f
+    rf = right.astype(np.float32) / 255 if right_f is None else right_f
+    textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture
+    if left_valid is not None:
+        textured &= cv2.erode(left_valid.astype(np.uint8), kernel) > 0
+    # a best match on the edge of the searched range is no match: the truth may lie beyond it
+    in_range = (dl > d_min + 1) & (dl < d_min + n_disp - 2)
+    disp = np.where(keep & textured & in_range, dl, INVALID).astype(np.float32)
     disp = remove_speckles(disp, params.speckle_window, params.speckle_range_px)
+    if params.refine_iterations > 0:
+        disp = refine_subpixel(lf, rf, disp, params.refine_iterations, params.refine_sigma_px)
     d = diff[keep]
     sigma = float(1.4826 * np.median(np.abs(d - np.median(d)))) if d.size else float("nan")
     return StereoMatch(disp, occluded & ~np.isfinite(disp), outside, sigma, int(d_min), n_disp)

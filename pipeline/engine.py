@@ -341,8 +341,9 @@ class Runner:
                 code = 3
         return RunOutcome(code, self.out, self.records, failure)
 
-    def _stage(self, s: StageDef, session: Session, stages_state: dict[str, Any]) -> StageRecord:
-        paths, missing = self._input_paths(s, None)
+    def _stage(self, s: StageDef, session: Session, stages_state: dict[str, Any],
+               state_file: Path | None = None) -> StageRecord:
+        paths, missing = self._input_paths(s, state_file)
         if missing:
             ref = missing[0]
             where = self.pipe.artifacts.get(ref, ref)
@@ -389,7 +390,7 @@ class Runner:
         paths, missing = self._input_paths(s, state_file)
         try:
             if failure is None:
-                rec = self._stage(s, session, stages_state)
+                rec = self._stage(s, session, stages_state, state_file)
                 self.records[REPORT_STAGE] = rec
                 return
             # after a failure: render what exists, not cached (the next run renders again)

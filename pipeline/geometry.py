@@ -228,8 +228,8 @@ class Camera:
         xd = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=-1)
         if not np.any(self.dist):
             return xd
-        x = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), self.K, self.dist, None, None,
-                                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
+        x = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist,
+                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
         for _ in range(3):  # Newton polish on the forward model
             f = self.distort_normalized(x) - xd
             J = self._distortion_jacobian(x)

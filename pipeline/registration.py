@@ -24,7 +24,6 @@ from pipeline.errors import InputFileError
 from pipeline.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
 from pipeline.io import read_table_csv
 from pipeline.kinematics import Command
-from pipeline.propagation import numerical_jacobian
 from pipeline.rig import REG_STATE_NAMES, Rig
 
 
@@ -175,24 +174,38 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None) -> 
 
 
 def gzu_from_pixels(pixels: np.ndarray, sigmas: np.ndarray, rig: Rig, design: ArmDesign) -> np.ndarray:
-    """GZU centre (3,), mm, OSK, from the flattened mark pixels (4M,): triangulate, fit
-    PSKM → OSK (weights 1/σ² of each mark), carry the GZU centre."""
-    X, _ = triangulate_marks(pixels, rig)
+    """GZU centres (B, 3), mm, OSK, from B flattened mark pixel vectors (B, 4M): triangulate,
+    fit PSKM → OSK (weights 1/σ² of each mark), carry the GZU centre. One triangulation call
+    for the whole batch."""
+    P = np.atleast_2d(np.asarray(pixels, float))
+    B = P.shape[0]
+    X, _ = triangulate_marks(P.reshape(-1), rig)
+    X = X.reshape(B, -1, 3)
     w = 1.0 / np.asarray(sigmas, float).reshape(-1, 4).mean(axis=1) ** 2
-    R, t = fit_rigid(design.marks_pskm, X, w)
-    return R @ design.gzu_center_pskm + t
+    out = np.empty((B, 3))
+    for b in range(B):
+        R, t = fit_rigid(design.marks_pskm, X[b], w)
+        out[b] = R @ design.gzu_center_pskm + t
+    return out
 
 
-def measure_pose(pm: PoseMarks, design: ArmDesign, rig: Rig) -> PoseGzu:
+def measure_pose(pm: PoseMarks, design: ArmDesign, rig: Rig, with_cov: bool = True) -> PoseGzu:
     """Triangulate one pose's marks and carry the GZU centre into OSK, with its covariance
-    propagated from the marks' pixel σ (numerical Jacobian, 4M pixel coordinates)."""
+    propagated from the marks' pixel σ (central differences over the 4M pixel coordinates,
+    evaluated in one batch); ``with_cov=False`` skips the covariance (zeros)."""
     px, sg = pose_pixels(pm, design)
     X, gap = triangulate_marks(px, rig)
     w = 1.0 / sg.reshape(-1, 4).mean(axis=1) ** 2
     R, t = fit_rigid(design.marks_pskm, X, w)
     fit_res = X - (design.marks_pskm @ R.T + t)
-    g, J = numerical_jacobian(lambda p: gzu_from_pixels(p, sg, rig, design), px, np.full(px.size, 0.05))
-    cov = J @ np.diag(sg ** 2) @ J.T
+    g = R @ design.gzu_center_pskm + t
+    cov = np.zeros((3, 3))
+    if with_cov:
+        h = 0.05
+        E = h * np.eye(px.size)
+        G = gzu_from_pixels(np.concatenate([px + E, px - E]), sg, rig, design)
+        J = ((G[:px.size] - G[px.size:]) / (2 * h)).T
+        cov = J @ np.diag(sg ** 2) @ J.T
     depth = np.linalg.norm(rig.osk_to_left.apply(X), axis=1)
     gap_px = gap / depth * rig.left.fx
     return PoseGzu(g, cov, X, float(np.sqrt(np.mean(np.sum(fit_res ** 2, axis=1)))), gap_px)

@@ -192,9 +192,11 @@ def _short(v: Any) -> bool:
     return _scalar(v) or (isinstance(v, list) and len(v) <= 6 and all(_scalar(x) for x in v))
 
 
-def generic_blocks(title: str, obj: Any, skip: Iterable[str] = (), depth: int = 0) -> list[dict[str, Any]]:
+def generic_blocks(title: str, obj: Any, skip: Iterable[str] = (), depth: int = 0,
+                   max_depth: int = 2) -> list[dict[str, Any]]:
     """Tables for any JSON value: scalars → key/value, dict of records / list of records → a table,
-    transforms → angle + translation, deeper structure → recursively (then raw JSON)."""
+    transforms → angle + translation, deeper structure → recursively down to ``max_depth``, then
+    folded raw JSON."""
     skip = set(skip) | {"format", "session_id"}
     if isinstance(obj, dict):
         obj = {k: v for k, v in obj.items() if k not in skip}
@@ -218,28 +220,34 @@ def generic_blocks(title: str, obj: Any, skip: Iterable[str] = (), depth: int = 
         for k, v in obj.items():
             if _short(v) or is_transform(v):
                 continue
-            blocks += _nested(f"{title} › {k}", v, depth)
+            blocks += _nested(f"{title} › {k}", v, depth, max_depth)
         return blocks
     if isinstance(obj, list):
-        return _nested(title, obj, depth)
+        return _nested(title, obj, depth, max_depth)
     return [kv(title, [("value", obj)])]
 
 
-def _nested(title: str, v: Any, depth: int) -> list[dict[str, Any]]:
+def _nested(title: str, v: Any, depth: int, max_depth: int) -> list[dict[str, Any]]:
     recs = None
     if isinstance(v, dict) and v and all(isinstance(x, dict) for x in v.values()):
         recs = [("key", k, x) for k, x in v.items()]
     elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
         recs = [("#", i, x) for i, x in enumerate(v)]
-    if recs is not None and all(all(_short(y) for y in r[2].values()) for r in recs):
-        cols: list[str] = []
-        for _, _, r in recs:
+    if recs is not None:
+        flat = [(a, k, {c: y for c, y in flatten(r).items()}) for a, k, r in recs]
+        cols = []
+        for _, _, r in flat:
             cols += [c for c in r if c not in cols]
+        if len(cols) <= 24 and all(all(_short(y) for y in r.values()) for _, _, r in flat):
+            recs = flat
+        else:
+            recs = None
+    if recs is not None:
         rows = [[k] + [r.get(c) for c in cols] for _, k, r in recs[:500]]
         more = f"{len(recs) - 500} more rows not shown" if len(recs) > 500 else ""
         return [table(title, [recs[0][0]] + cols, rows, note=more)]
-    if isinstance(v, dict) and depth < 2:
-        return generic_blocks(title, v, depth=depth + 1)
+    if isinstance(v, dict) and depth < max_depth:
+        return generic_blocks(title, v, depth=depth + 1, max_depth=max_depth)
     if isinstance(v, list) and all(_scalar(x) for x in v):
         return [kv(title, [("values", f"{len(v)} values: " + fmt(v))])]
     text = json.dumps(v, indent=1, default=str)
@@ -353,6 +361,7 @@ class Ctx:
     metrics: dict[str, dict[str, Any]]
     manifest: Any
     opts: ReportOptions
+    session_warnings: list[str] = field(default_factory=list)
 
 
 def _missing(ctx: Ctx, sec: Section, names: Sequence[str]) -> list[str]:
@@ -424,7 +433,7 @@ def section_summary(ctx: Ctx) -> Section:
     warnings = [f"{w}" for w in ctx.run.data.get("warnings") or []]
     for st, rec in ctx.metrics.items():
         warnings += [f"{st}: {w}" for w in rec.get("warnings") or []]
-    warnings += [f"session: {w}" for w in getattr(ctx, "session_warnings", [])]
+    warnings += [f"session: {w}" for w in ctx.session_warnings]
     if warnings:
         sec.blocks.append(listing(f"Warnings ({len(warnings)})", list(dict.fromkeys(warnings))))
     else:
@@ -449,7 +458,7 @@ def section_summary(ctx: Ctx) -> Section:
     else:
         sec.blocks.append(note("No run record: stage statuses, timings and versions are unknown.", "warn"))
     pk = ctx.run.data.get("packages") or {}
-    vers = [("pipeline", __version__)] + sorted((str(k), str(v)) for k, v in pk.items())
+    vers = [("pipeline", __version__)] + sorted((str(k), str(v)) for k, v in pk.items() if k != "pipeline")
     sec.blocks.append(kv("Versions", vers))
     if evaluation is not None:
         sec.blocks.append(kv("Evaluation against the simulation (evaluation.json)", sorted(
@@ -462,7 +471,7 @@ def section_detection(ctx: Ctx) -> Section:
     _missing(ctx, sec, ["detections", "marks_overlays"])
     det = ctx.src.json("detections")
     if det is not None:
-        sec.blocks += detection_blocks(det)
+        sec.blocks += detection_blocks(det, sorted(ctx.manifest.manipulator.marks_pskm_mm))
     folder = ctx.src.path("marks_overlays")
     if folder is not None and folder.is_dir():
         files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -481,7 +490,7 @@ def section_detection(ctx: Ctx) -> Section:
     return sec
 
 
-def detection_blocks(det: dict[str, Any]) -> list[dict[str, Any]]:
+def detection_blocks(det: dict[str, Any], expected_marks: Sequence[str] = ()) -> list[dict[str, Any]]:
     """Counts per image and board, and the rejected detections with their reasons, from detections.json.
 
     Reads the records it recognises (per-image dicts or lists holding counts and ``rejected``
@@ -502,49 +511,70 @@ def detection_blocks(det: dict[str, Any]) -> list[dict[str, Any]]:
                         else:
                             rejected.append([where, fmt(r), ""])
                 else:
-                    walk(v, f"{where}/{k}" if where else str(k))
+                    walk(v, f"{where}/{k}" if where else ("" if k == "images" else str(k)))
         elif isinstance(obj, list):
             for i, v in enumerate(obj):
                 label = v.get("image", v.get("name", i)) if isinstance(v, dict) else i
                 walk(v, f"{where}[{label}]")
 
     walk(det, "")
-    counts = _count_table(det)
-    if counts is not None:
-        blocks.append(counts)
+    blocks += _count_table(det, expected_marks)
     if rejected:
         blocks.append(table(f"Rejected detections ({len(rejected)})", ["where", "detection", "reason"],
                             rejected[:1000], note="" if len(rejected) <= 1000 else f"{len(rejected) - 1000} more"))
     else:
         blocks.append(note("No rejected detections are listed in detections.json."))
-    blocks += generic_blocks("detections.json", det)
+    blocks += generic_blocks("detections.json", det, max_depth=0)
     return blocks
 
 
-def _count_table(det: dict[str, Any]) -> dict[str, Any] | None:
-    """Image × board table of counts when detections.json has per-image ``counts``/``boards`` mappings."""
+def _count_table(det: dict[str, Any], expected_marks: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """Image × board table of counts (and boards refused, with reasons) from per-image records of
+    detections.json: ``images: {image: {boards: {name: count | {n_measured|n_dots|count, accepted,
+    reason}}, arm_marks: {name: ...}, rejected: [...]}}`` (a list of records with ``image`` also works)."""
     images = det.get("images")
     if isinstance(images, list):
         images = {str(r.get("image", r.get("name", i))): r for i, r in enumerate(images) if isinstance(r, dict)}
     if not isinstance(images, dict):
-        return None
+        return []
     rows: dict[str, dict[str, Any]] = {}
+    refused: list[list[Any]] = []
     for img, rec in images.items():
         if not isinstance(rec, dict):
             continue
-        for key in ("counts", "boards", "n_dots", "dots", "marks", "n_marks"):
+        row = rows.setdefault(str(img), {})
+        for key in ("boards", "counts"):
             c = rec.get(key)
-            if isinstance(c, dict):
-                for b, n in c.items():
-                    if isinstance(n, (int, float)):
-                        rows.setdefault(img, {})[str(b)] = n
-                    elif isinstance(n, dict) and isinstance(n.get("count", n.get("n")), (int, float)):
-                        rows.setdefault(img, {})[str(b)] = n.get("count", n.get("n"))
+            if not isinstance(c, dict):
+                continue
+            for b, n in c.items():
+                if isinstance(n, (int, float)) and not isinstance(n, bool):
+                    row[str(b)] = n
+                elif isinstance(n, dict):
+                    cnt = next((n[k] for k in ("n_measured", "n_dots", "count", "n") if isinstance(n.get(k), (int, float))),
+                               None)
+                    ok = n.get("accepted", True)
+                    row[str(b)] = cell(fmt(cnt) if ok else f"refused ({fmt(cnt)})", "num" if ok else "fail")
+                    if not ok:
+                        refused.append([img, b, str(n.get("reason") or "")])
+        marks = rec.get("arm_marks")
+        if isinstance(marks, dict) and (marks or rec.get("kind") == "registration"):
+            lost = [k for k in expected_marks if k not in marks]
+            text = ", ".join(sorted(marks)) or "none"
+            row["arm marks"] = cell(f"{text} (missing {', '.join(lost)})", "fail") if lost else text
+        if isinstance(rec.get("rejected"), list):
+            row["rejected"] = len(rec["rejected"])
+    rows = {k: v for k, v in rows.items() if v}
     if not rows:
-        return None
-    cols = sorted({c for r in rows.values() for c in r})
-    return table("Detections per image and board", ["image"] + cols, [[i] + [r.get(c) for c in cols]
-                                                                       for i, r in rows.items()])
+        return []
+    cols = sorted({c for r in rows.values() for c in r if c not in ("arm marks", "rejected")})
+    cols += [c for c in ("arm marks", "rejected") if any(c in r for r in rows.values())]
+    out = [table("Detections per image and board", ["image"] + cols,
+                 [[i] + [r.get(c, cell("—", "muted")) for c in cols] for i, r in rows.items()],
+                 note="dots measured per board; arm marks found in registration images")]
+    if refused:
+        out.append(table(f"Boards refused ({len(refused)})", ["image", "board", "reason"], refused))
+    return out
 
 
 INTERIOR = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
@@ -555,34 +585,32 @@ def _tokens(name: str) -> list[str]:
 
 
 def parameter_group(name: str, positions: Sequence[str], reference: str) -> str:
-    """The paper's grouping of an adjusted parameter: relative orientation, BSK → OSK,
-    test-object positions, interior orientation, other."""
+    """The paper's grouping of an adjusted parameter: relative orientation (angles of the cameras in
+    BSK, baseline), BSK → OSK, test-object positions (``<position>_to_osk``), interior orientation."""
     low = name.lower()
     toks = _tokens(name)
-    if "bsk" in low:
+    if "bsk_to_osk" in low or low.startswith("bsk"):
         return "BSK → OSK"
-    if "left_to_right" in low or "relative" in low or low.startswith(("right.r", "right.t", "rel")):
-        return "relative orientation"
-    for p in positions:
-        if p.lower() in low and p != reference or (p.lower() in low and "to_osk" in low):
-            return "test-object positions"
+    if any(p.lower() in low for p in positions) and "to_osk" in low:
+        return "test-object positions"
     if any(t in INTERIOR for t in toks) or "dist" in low or "focal" in low:
         return "interior orientation"
-    if "osk_to" in low or "left.r" in low or "left.t" in low:
-        return "exterior orientation"
+    if ("baseline" in low or "left_to_right" in low or "relative" in low
+            or (toks and toks[0] in ("left", "right") and toks[-1] in ROTATION_NAMES)):
+        return "relative orientation"
     return "other"
 
 
-GROUP_ORDER = ["relative orientation", "BSK → OSK", "test-object positions", "interior orientation",
-               "exterior orientation", "other"]
+ROTATION_NAMES = ("phi", "kappa", "omega", "rx", "ry", "rz", "tx", "ty", "tz")
+GROUP_ORDER = ["relative orientation", "BSK → OSK", "test-object positions", "interior orientation", "other"]
 
 
 def section_orientation(ctx: Ctx) -> Section:
     sec = Section("orientation", "Orientation", SECTION_STAGES["orientation"])
     _missing(ctx, sec, ["orientation", "orient_residuals"])
     o = ctx.src.json("orientation")
-    handled = {"cameras", "parameters", "covariance", "rig_covariance", "x_opencv_crosscheck", "rms_px",
-               "n_observations", "n_rejected", "baseline_mm"}
+    handled = {"cameras", "parameters", "covariance", "rig_covariance", "correlations", "x_opencv_crosscheck",
+               "rms_px", "n_observations", "n_rejected", "baseline_mm"}
     m = ctx.manifest
     if o is not None:
         sec.blocks.append(kv("Adjustment", [("RMS reprojection residual, px", o.get("rms_px")),
@@ -672,8 +700,10 @@ def residual_blocks(path: Path, size: tuple[int, int]) -> list[dict[str, Any]]:
     x, y = _col(header, "x", "x_px", "u", "x_obs"), _col(header, "y", "y_px", "v", "y_obs")
     dx = _col(header, "dx", "dx_px", "rx", "res_x", "residual_x", "ex", "du", "rx_px")
     dy = _col(header, "dy", "dy_px", "ry", "res_y", "residual_y", "ey", "dv", "ry_px")
-    rn = _col(header, "r_px", "residual_px", "residual", "norm", "r", "err_px")
+    rn = _col(header, "residual_px", "r_px", "residual", "norm", "r", "err_px")
     rej = _col(header, "rejected", "outlier", "inlier", "used")
+    status = _col(header, "status")
+    image = _col(header, "image", "file")
 
     def num(r: dict[str, str], k: str | None) -> float:
         try:
@@ -681,9 +711,20 @@ def residual_blocks(path: Path, size: tuple[int, int]) -> list[dict[str, Any]]:
         except (TypeError, ValueError):
             return float("nan")
 
+    def camera(r: dict[str, str]) -> str:
+        if cam:
+            return str(r.get(cam, ""))
+        if image:
+            stem = Path(str(r.get(image, ""))).stem.lower()
+            return next((s for s in ("left", "right") if s in stem), "all")
+        return "all"
+
+    n_all = len(rows)
+    if status:
+        rows = [r for r in rows if str(r.get(status, "")).strip().lower() in ("inlier", "ok", "used", "accepted", "")]
     groups: dict[str, list[dict[str, str]]] = {}
-    for r in rows:
-        groups.setdefault(str(r.get(cam, "all")) if cam else "all", []).append(r)
+    for r in sorted(rows, key=camera):
+        groups.setdefault(camera(r), []).append(r)
     blocks: list[dict[str, Any]] = []
     norms: dict[str, np.ndarray] = {}
     panels: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -702,8 +743,10 @@ def residual_blocks(path: Path, size: tuple[int, int]) -> list[dict[str, Any]]:
         elif rn:
             norms[g] = np.array([num(r, rn) for r in rs])
     if norms:
+        left_out = n_all - len(rows)
         blocks.append(figure("Reprojection residuals per camera", rp.histogram(norms, "residual norm, px"),
-                             caption=f"from {path.name}" + (" (rejected observations left out)" if rej else "")))
+                             caption=f"from {path.name}" + (f"; {left_out} rejected observations left out"
+                                                             if status or rej else "")))
         blocks.append(table("Residual statistics", ["camera", "n", "RMS, px", "median, px", "max, px"],
                             [[g, int(np.isfinite(v).sum()), float(np.sqrt(np.nanmean(v ** 2))), float(np.nanmedian(v)),
                               float(np.nanmax(v))] for g, v in norms.items() if np.isfinite(v).any()]))
@@ -764,7 +807,14 @@ def section_registration(ctx: Ctx) -> Section:
         if extra:
             sec.problems.append(f"registration.json: poses not in the manifest: {', '.join(sorted(extra))}")
         pose_key = next((k for k in reg if "pose" in k.lower()), None)
-        sec.blocks += generic_blocks("registration.json", reg, skip=[pose_key] if pose_key else [])
+        skip = [pose_key] if pose_key else []
+        for k, v in reg.items():
+            if isinstance(v, dict) and v.get("names") and isinstance(v.get("matrix"), list):
+                C = np.asarray(v["matrix"], float)
+                if C.shape == (len(v["names"]),) * 2:
+                    sec.blocks.append(figure(f"Correlation ({k})", rp.correlation_heatmap([str(n) for n in v["names"]], C)))
+                    skip.append(k)
+        sec.blocks += generic_blocks("registration.json", reg, skip=skip)
     dem_extent = None
     meta = ctx.src.json("dem_meta")
     if meta is not None:
@@ -834,7 +884,8 @@ def section_dem(ctx: Ctx) -> Section:
         ortho = ctx.src.image(ctx.src.path("ortho"))
         if ortho is not None:
             ox, _ = _grid(meta, ortho.shape)
-            sec.blocks.append(figure("Orthoimage", rp.ortho_targets(ortho, ox, {}, ctx.opts.jpeg_quality),
+            sec.blocks.append(figure("Orthoimage", rp.ortho_targets(ortho, ox, {}, ctx.opts.jpeg_quality,
+                                                                    title="orthoimage"),
                                      caption="Orthoimage on the DEM grid (row 0 at the smallest Y)."))
         manual = ctx.src.tif("manual_dem")
         if manual is not None:
@@ -912,8 +963,11 @@ def section_targets(ctx: Ctx) -> Section:
     if meta is not None and on_map:
         shape = ortho.shape if ortho is not None else tuple(meta.get("shape", (1, 1)))
         ext, _ = _grid(meta, shape)
-        sec.blocks.append(figure("Targets on the orthoimage", rp.ortho_targets(ortho, ext, on_map,
-                                                                               ctx.opts.jpeg_quality)))
+        inside = {k: v for k, v in on_map.items() if ext[0] <= v[0][0] <= ext[1] and ext[2] <= v[0][1] <= ext[3]}
+        outside = sorted(set(on_map) - set(inside))
+        sec.blocks.append(figure("Targets on the orthoimage", rp.ortho_targets(ortho, ext, inside,
+                                                                               ctx.opts.jpeg_quality),
+                                 caption=f"outside the DEM grid: {', '.join(outside)}" if outside else ""))
     # on the left survey image
     orient = ctx.src.json("orientation")
     reg = ctx.src.json("registration")
@@ -1038,7 +1092,7 @@ def section_lazma(ctx: Ctx) -> Section:
             sec.problems.append("the GZU box lies outside the LAZMA images")
     if lz is not None:
         sec.blocks += generic_blocks("lazma.json", lz, skip=["image_shift_px", "offset_oskm_mm", "final_command",
-                                                              "sigma_mm"])
+                                                              "sigma_mm"] + [k for k in lz if "match" in k.lower()])
     sec.blocks += _stage_figures(ctx, "align_lazma")
     return sec
 
@@ -1099,8 +1153,8 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
     """
     src = Sources(inputs)
     run = Run(src.json("run") or {})
-    ctx = Ctx(src, run, {k: v for k, v in src.metrics().items() if k != "render_report"}, session.manifest, opts)
-    ctx.session_warnings = list(session.warnings)   # type: ignore[attr-defined]
+    ctx = Ctx(src, run, {k: v for k, v in src.metrics().items() if k != "render_report"}, session.manifest, opts,
+              list(session.warnings))
     sections = build_sections(ctx)
     for n in ("run",):
         if src.path(n) is None:

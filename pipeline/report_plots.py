@@ -184,24 +184,44 @@ def histogram(groups: dict[str, np.ndarray], xlabel: str, title: str = "", bins:
     return figure_uri(fig)
 
 
+def binned_vectors(xy: np.ndarray, dxy: np.ndarray, size: tuple[int, int], bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean residual per cell of a ``bins``-wide grid over the image: (cell centres (M, 2), means (M, 2)) px."""
+    cell = size[0] / bins
+    ij = np.floor(xy / cell).astype(int)
+    key = ij[:, 1] * (bins + 1) + ij[:, 0]
+    uniq, inv = np.unique(key, return_inverse=True)
+    n = np.bincount(inv)
+    mean = np.stack([np.bincount(inv, dxy[:, 0]) / n, np.bincount(inv, dxy[:, 1]) / n], axis=1)
+    centre = np.stack([(uniq % (bins + 1) + 0.5) * cell, (uniq // (bins + 1) + 0.5) * cell], axis=1)
+    return centre, mean
+
+
 def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
-                 title: str = "") -> str:
+                 title: str = "", max_vectors: int = 400, bins: int = 24) -> str:
     """Residual vectors on the image, one panel per camera.
 
     Parameters
     ----------
     panels : dict name → (xy (N, 2) px, dxy (N, 2) px)
-        Observation positions and their residuals (OpenCV pixel convention).
+        Observation positions and their residuals (OpenCV pixel convention). More than
+        ``max_vectors`` are averaged per cell of a ``bins``-wide grid, so systematic patterns show.
     size : (width, height) px
         Image size (the axis limits).
     """
     n = max(1, len(panels))
     fig = _fig(h=FIG_WIDTH_IN / n * size[1] / size[0] + 0.9)
-    allnorm = np.concatenate([np.linalg.norm(d, axis=1) for _, d in panels.values()]) if panels else np.ones(1)
+    shown: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
+    for name, (xy, dxy) in panels.items():
+        if len(xy) > max_vectors:
+            c, m = binned_vectors(xy, dxy, size, bins)
+            shown[name] = (c, m, f" (mean per {size[0] / bins:.0f} px cell)")
+        else:
+            shown[name] = (xy, dxy, "")
+    allnorm = np.concatenate([np.linalg.norm(d, axis=1) for _, d, _ in shown.values()]) if shown else np.ones(1)
     ref = float(np.percentile(allnorm, 95)) if allnorm.size else 1.0
     ref = ref if ref > 0 else 1.0
-    scale = 0.08 * size[0] / ref        # the 95th percentile residual is drawn 8 % of the image wide
-    for k, (name, (xy, dxy)) in enumerate(panels.items()):
+    scale = 0.08 * size[0] / ref        # the 95th percentile vector is drawn 8 % of the image wide
+    for k, (name, (xy, dxy, how)) in enumerate(shown.items()):
         ax = fig.add_subplot(1, n, k + 1)
         ax.quiver(xy[:, 0], xy[:, 1], dxy[:, 0] * scale, dxy[:, 1] * scale, np.linalg.norm(dxy, axis=1),
                   angles="xy", scale_units="xy", scale=1, cmap="viridis", width=0.004)
@@ -210,7 +230,7 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         ax.set_aspect("equal")
         ax.set_xlabel("x, px")
         ax.set_ylabel("y, px")
-        ax.set_title(f"{name}: vectors ×{scale:.0f}", fontsize=10)
+        ax.set_title(f"{name}: vectors ×{scale:.0f}{how}", fontsize=10)
         ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
         ax.annotate("", xy=(0.05 * size[0] + ref * scale, 0.95 * size[1]), xytext=(0.05 * size[0], 0.95 * size[1]),
                     arrowprops={"arrowstyle": "->", "color": "crimson"})
@@ -257,7 +277,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     res_scale = 20.0
     for k, (name, c) in enumerate(commanded.items()):
         ax.plot(c[0], c[1], "o", color="tab:blue", ms=6, label="registration pose (commanded)" if k == 0 else None)
-        ax.text(c[0], c[1], f" {name}", fontsize=8)
+        ax.text(c[0], c[1], f" {name}", fontsize=8, clip_on=True)
         if name in measured:
             m = measured[name]
             ax.plot(m[0], m[1], "x", color="tab:red", ms=7, label="measured GZU" if k == 0 else None)
@@ -269,7 +289,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
         ax.plot([], [], color="tab:red", label=f"GZU residual ×{res_scale:g}")
     for k, (tid, xyz) in enumerate((targets or {}).items()):
         ax.plot(xyz[0], xyz[1], "*", color="tab:orange", ms=11, mec="k", label="target" if k == 0 else None)
-        ax.text(xyz[0], xyz[1], f" {tid}", fontsize=8)
+        ax.text(xyz[0], xyz[1], f" {tid}", fontsize=8, clip_on=True)
     if lazma_point is not None:
         ax.plot(lazma_point[0], lazma_point[1], "s", color="tab:purple", ms=7, label="LAZMA control point")
     ax.set_aspect("equal")
@@ -395,7 +415,8 @@ def difference_figure(diff: np.ndarray, extent: tuple[float, float, float, float
 
 
 def ortho_targets(ortho: np.ndarray | None, extent: tuple[float, float, float, float],
-                  targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]], quality: int = 80) -> str:
+                  targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]], quality: int = 80,
+                  title: str = "targets on the orthoimage (3σ ellipses)") -> str:
     """Targets on the orthoimage (OSKM X, Y mm) with their 3σ horizontal error ellipses.
 
     Parameters
@@ -415,7 +436,7 @@ def ortho_targets(ortho: np.ndarray | None, extent: tuple[float, float, float, f
     ax.set_ylim(extent[2], extent[3])
     ax.set_xlabel("X_OSKM, mm")
     ax.set_ylabel("Y_OSKM, mm")
-    ax.set_title("targets on the orthoimage (3σ ellipses to scale)")
+    ax.set_title(title)
     _scale_bar(ax)
     return figure_uri(fig, photo=ortho is not None, quality=quality)
 
@@ -442,17 +463,23 @@ def image_targets(img: np.ndarray, targets: dict[str, tuple[np.ndarray, np.ndarr
 
 
 def _draw_targets(ax, targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]], unit: str) -> None:
+    """Cross, 3σ ellipse (to scale, and magnified dashed when it would be too small to see), label."""
+    span = abs(ax.get_xlim()[1] - ax.get_xlim()[0]) if ax.images else None   # image width in data units
     for tid, (xy, cov, reachable) in targets.items():
         color = "lime" if reachable else "red"
         ax.plot(xy[0], xy[1], "+", color=color, ms=14, mew=2)
         ax.plot(xy[0], xy[1], "+", color="k", ms=14, mew=0.6)
+        label = f" {tid}"
         if cov is not None and np.all(np.isfinite(cov)):
             ew, eh, ang = ellipse_axes(cov, 3.0)
             ax.add_patch(Ellipse((xy[0], xy[1]), ew, eh, angle=ang, fill=False, color=color, lw=1.6))
             label = f" {tid} (3σ {max(ew, eh) / 2:.1f} {unit})"
-        else:
-            label = f" {tid}"
-        ax.text(xy[0], xy[1], label, color="k", fontsize=9, va="bottom",
+            if span and 0 < max(ew, eh) < 0.03 * span:
+                k = float(10 ** np.ceil(np.log10(0.03 * span / max(ew, eh))))
+                ax.add_patch(Ellipse((xy[0], xy[1]), ew * k, eh * k, angle=ang, fill=False, color=color, lw=1.2,
+                                     ls="--"))
+                label += f", dashed ×{k:g}"
+        ax.text(xy[0], xy[1], label, color="k", fontsize=9, va="bottom", clip_on=True,
                 bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": color, "pad": 1.5})
 
 
@@ -510,7 +537,7 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
 
 def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float) -> str:
     """The GZU offset at the control point in OSKM (dx, dy mm), its correction, the requirement circle."""
-    fig = _fig(5.5, 5.0)
+    fig = _fig(5.5, 6.0)
     ax = fig.add_subplot()
     dx, dy = float(offset_mm[0]), float(offset_mm[1])
     r = max(np.hypot(dx, dy), bound_mm, 3 * (sigma_mm or 0.0)) * 1.3
@@ -531,5 +558,5 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
     ax.set_xlabel("ΔX_OSKM, mm")
     ax.set_ylabel("ΔY_OSKM, mm")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
     return figure_uri(fig)

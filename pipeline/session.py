@@ -41,7 +41,8 @@ class _Model(BaseModel):
     @classmethod
     def _drop_extensions(cls, data: Any) -> Any:
         if isinstance(data, dict):
-            return {k: v for k, v in data.items() if not (isinstance(k, str) and k.startswith("x_"))}
+            return {k: v for k, v in data.items()
+                    if not (isinstance(k, str) and k.startswith("x_") and k not in cls.model_fields)}
         return data
 
 

@@ -155,16 +155,31 @@ def _zncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(den > 0, b @ a / np.where(den > 0, den, 1.0), 0.0)
 
 
+def plane_affine(uv_left: np.ndarray, X0_osk: np.ndarray, normal_osk: np.ndarray, rig: Rig) -> np.ndarray:
+    """(2, 2) local affine map of left-image offsets to right-image offsets induced by the plane
+    through ``X0_osk`` with normal ``normal_osk`` (central differences of ±1 px)."""
+    c = rig.osk_to_left.src_origin_from_dst()
+    n = np.asarray(normal_osk, float)
+    uv = np.asarray(uv_left, float) + np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]])
+    d = rig.left.rays(uv) @ rig.osk_to_left.R
+    lam = ((X0_osk - c) @ n) / (d @ n)
+    q = rig.right.project(c + lam[:, None] * d, rig.osk_to_right)
+    return np.stack([(q[0] - q[1]) / 2, (q[2] - q[3]) / 2], axis=1)
+
+
 def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
                       rig: Rig, patch_radius_px: int, search_px: float, min_ncc: float,
-                      sigma_floor_px: float) -> Refinement:
+                      sigma_floor_px: float, normal_osk: np.ndarray | None = None) -> Refinement:
     """Refine the right pick to sub-pixel by image matching along the epipolar curve; the
     left pick stays fixed.
 
     A (2R+1)² patch around the left pick is compared (ZNCC) with right-image patches centred
-    on the epipolar curve every 0.5 px over ±``search_px``; the best is refined by a 1-D
-    Gauss–Newton fit of ``L ≈ a·R(c(s)) + b`` along the curve (bicubic sampling), whose
-    residual gives the matching σ.
+    on the epipolar curve every 0.5 px over ±``search_px``, warped by the local affine map of
+    the surface (the plane through the raw point with normal ``normal_osk``, e.g. OSKM +Z;
+    identity when None) so that the two views' different foreshortening does not bias the
+    match. The best is refined by Gauss–Newton on ``L ≈ a·R(c(s) + (A + D)·o) + b`` (arc
+    length s along the curve, affine correction D, gain a, offset b; bicubic sampling), whose
+    residual gives the matching σ of s.
     """
     uv_left = np.asarray(uv_left, float)
     uv_right = np.asarray(uv_right, float)
@@ -172,18 +187,24 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     g = np.arange(-r, r + 1, dtype=float)
     off = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
     fail = lambda why: Refinement(False, why, uv_right, 0.0, math.nan, math.nan, np.array([1.0, 0.0]))  # noqa: E731
-    H, W = img_right.shape
     for img, uv, side in ((img_left, uv_left, "left"), (img_right, uv_right, "right")):
-        if not (r + search_px + 1 <= uv[0] <= img.shape[1] - r - search_px - 2
-                and r + search_px + 1 <= uv[1] <= img.shape[0] - r - search_px - 2):
+        m = 1.5 * r + search_px + 2
+        if not (m <= uv[0] <= img.shape[1] - 1 - m and m <= uv[1] <= img.shape[0] - 1 - m):
             return fail(f"{side} pick too close to the image border for a {2 * r + 1} px patch")
     curve = epipolar_curve(uv_left, uv_right, rig, search_px + 2)
+    A = np.eye(2)
+    if normal_osk is not None:
+        X0, _ = triangulate_osk(uv_left, uv_right, rig)
+        A = plane_affine(uv_left, X0, normal_osk, rig)
+        if not (np.all(np.isfinite(A)) and 0.5 < abs(np.linalg.det(A)) < 2.0):
+            A = np.eye(2)
     L = _sample(img_left, uv_left + off)
     if L.std() < 1e-4:
         return fail("no texture around the left pick")
     ss = np.arange(-search_px, search_px + 1e-9, 0.5)
     centres = curve.at(ss)
-    Rk = _sample(img_right, centres[:, None, :] + off[None, :, :])
+    woff = off @ A.T
+    Rk = _sample(img_right, centres[:, None, :] + woff[None, :, :])
     score = _zncc(L, Rk)
     k = int(np.argmax(score))
     if k == 0 or k == len(ss) - 1:
@@ -193,39 +214,37 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     y0, y1, y2 = score[k - 1], score[k], score[k + 1]
     den = y0 - 2 * y1 + y2
     s = ss[k] + (0.5 * 0.5 * (y0 - y2) / den if den < 0 else 0.0)
-    a, b = 1.0, 0.0
-    sig = math.nan
-    for _ in range(15):
+    M = A.copy()
+
+    def model(s: float, M: np.ndarray):
         c = curve.at(s)
         t = curve.tangent(s)
-        pts = c + off
+        pts = c + off @ M.T
         Rv = _sample(img_right, pts)
-        gx = (_sample(img_right, pts + [0.5, 0]) - _sample(img_right, pts - [0.5, 0]))
-        gy = (_sample(img_right, pts + [0, 0.5]) - _sample(img_right, pts - [0, 0.5]))
-        gs = gx * t[0] + gy * t[1]
-        if _ == 0:
-            A = np.stack([Rv, np.ones_like(Rv)], axis=1)
-            a, b = np.linalg.lstsq(A, L, rcond=None)[0]
+        gx = _sample(img_right, pts + [0.5, 0]) - _sample(img_right, pts - [0.5, 0])
+        gy = _sample(img_right, pts + [0, 0.5]) - _sample(img_right, pts - [0, 0.5])
+        return c, t, Rv, gx, gy
+
+    c, t, Rv, gx, gy = model(s, M)
+    a, b = np.linalg.lstsq(np.stack([Rv, np.ones_like(Rv)], axis=1), L, rcond=None)[0]
+    for _ in range(20):
         res = L - (a * Rv + b)
-        J = np.stack([a * gs, Rv, np.ones_like(Rv)], axis=1)
-        JtJ = J.T @ J
-        dx = np.linalg.solve(JtJ, J.T @ res)
+        J = np.stack([a * (gx * t[0] + gy * t[1]), a * gx * off[:, 0], a * gx * off[:, 1],
+                      a * gy * off[:, 0], a * gy * off[:, 1], Rv, np.ones_like(Rv)], axis=1)
+        dx = np.linalg.lstsq(J, res, rcond=None)[0]
         s += dx[0]
-        a += dx[1]
-        b += dx[2]
-        if abs(s) > search_px + 1:
-            return fail("sub-pixel fit left the search range")
+        M = M + dx[1:5].reshape(2, 2)
+        a += dx[5]
+        b += dx[6]
+        if abs(s) > search_px + 1 or not (0.5 < abs(np.linalg.det(M)) < 2.0):
+            return fail("sub-pixel fit diverged")
+        c, t, Rv, gx, gy = model(s, M)
         if abs(dx[0]) < 1e-4:
             break
-    c = curve.at(s)
-    pts = c + off
-    Rv = _sample(img_right, pts)
     res = L - (a * Rv + b)
-    gx = (_sample(img_right, pts + [0.5, 0]) - _sample(img_right, pts - [0.5, 0]))
-    gy = (_sample(img_right, pts + [0, 0.5]) - _sample(img_right, pts - [0, 0.5]))
-    t = curve.tangent(s)
-    J = np.stack([a * (gx * t[0] + gy * t[1]), Rv, np.ones_like(Rv)], axis=1)
-    cov = np.linalg.inv(J.T @ J) * float(res @ res) / max(1, len(res) - 3)
+    J = np.stack([a * (gx * t[0] + gy * t[1]), a * gx * off[:, 0], a * gx * off[:, 1],
+                  a * gy * off[:, 0], a * gy * off[:, 1], Rv, np.ones_like(Rv)], axis=1)
+    cov = np.linalg.pinv(J.T @ J) * float(res @ res) / max(1, len(res) - J.shape[1])
     sig = math.hypot(math.sqrt(max(cov[0, 0], 0.0)), sigma_floor_px)
     ncc = float(_zncc(L, Rv[None, :])[0])
     if ncc < min_ncc:

@@ -286,11 +286,14 @@ class Scene(_M):
 def scene_path(scene: str | Path) -> Path:
     """Resolve a scene name (``sample_sessions/<name>/scene.yaml``) or a path."""
     p = Path(scene)
+    named = SAMPLE_ROOT / str(scene) / "scene.yaml"
+    if len(p.parts) == 1 and not p.suffix and named.is_file():
+        return named
     if p.suffix in (".yaml", ".yml") or p.is_file():
         return p
-    if p.is_dir():
+    if (p / "scene.yaml").is_file():
         return p / "scene.yaml"
-    return SAMPLE_ROOT / str(scene) / "scene.yaml"
+    return named
 
 
 def load_scene(scene: str | Path) -> Scene:

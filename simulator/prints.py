@@ -173,16 +173,19 @@ class GzuTop:
 
 
 def bilinear(tex: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of a float texture (H, W) at fractional (col, row) (N,), edge-clamped."""
-    H, W = tex.shape
-    c = np.clip(col, 0, W - 1.000001)
-    r = np.clip(row, 0, H - 1.000001)
-    c0 = np.floor(c).astype(np.int64)
-    r0 = np.floor(r).astype(np.int64)
-    fc = c - c0
-    fr = r - r0
-    t00 = tex[r0, c0]
-    t01 = tex[r0, c0 + 1]
-    t10 = tex[r0 + 1, c0]
-    t11 = tex[r0 + 1, c0 + 1]
-    return (t00 * (1 - fc) + t01 * fc) * (1 - fr) + (t10 * (1 - fc) + t11 * fc) * fr
+    """Bilinear lookup of a float32 texture (H, W) at fractional (col, row) (N,), edge-clamped.
+
+    Uses ``cv2.remap`` (multi-threaded; interpolation weights quantised to 1/32 texel).
+    """
+    n = len(col)
+    if n == 0:
+        return np.zeros(0)
+    w = 4096
+    m = -(-n // w)
+    mx = np.zeros(m * w, np.float32)
+    my = np.zeros(m * w, np.float32)
+    mx[:n] = col
+    my[:n] = row
+    out = cv2.remap(np.ascontiguousarray(tex, np.float32), mx.reshape(m, w), my.reshape(m, w),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[:n].astype(np.float64)

@@ -7,6 +7,7 @@ averaged (box antialiasing). Radiance is linear, ~1 for white paper in full sun.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,10 +47,14 @@ class World:
 
     objects: list[SceneObject]
     scene: o3d.t.geometry.RaycastingScene = field(init=False, repr=False)
+    _smooth: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.scene = o3d.t.geometry.RaycastingScene()
+        self._smooth = {}
         for i, obj in enumerate(self.objects):
+            if obj.mesh.normals is not None:
+                self._smooth[i] = (obj.mesh.T.astype(np.int32), obj.mesh.normals.astype(np.float32))
             m = o3d.t.geometry.TriangleMesh()
             m.vertex.positions = o3d.core.Tensor(obj.mesh.V.astype(np.float32))
             m.triangle.indices = o3d.core.Tensor(obj.mesh.T.astype(np.uint32))
@@ -114,48 +119,89 @@ def camera_rays(cam: Camera, rows: np.ndarray, s: int) -> tuple[np.ndarray, np.n
     return d, ok
 
 
-def shade(world: World, light: Lighting, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """Radiance (N,) of rays: albedo × (sun × cos × unshadowed + ambient); 0 for misses (black sky)."""
-    r = world.cast(origins, dirs)
-    t = r["t_hit"].astype(np.float64)
-    hit = np.isfinite(t)
-    L = np.zeros(len(origins))
-    if not np.any(hit):
+_RAY_CACHE: dict = {}
+
+
+def _rotate(D: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``D @ R.T`` for (N, 3) float32 directions, computed column by column (fast for 3x3)."""
+    R = R.astype(np.float32)
+    out = np.empty_like(D)
+    for k in range(3):
+        out[:, k] = D[:, 0] * R[k, 0] + D[:, 1] * R[k, 1] + D[:, 2] * R[k, 2]
+    return out
+
+
+def cached_camera_rays(cam: Camera, r0: int, r1: int, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`camera_rays` of rows [r0, r1) flattened to (n, 3) float32 and (n,) bool, memoised.
+
+    The cache holds the rays of the most recently used camera only (the
+    renders of a session alternate between two cameras, so it keeps two).
+    """
+    key = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, tuple(cam.dist), s)
+    per_cam = _RAY_CACHE.get(key)
+    if per_cam is None:
+        if len(_RAY_CACHE) >= 2:
+            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        per_cam = _RAY_CACHE[key] = {}
+    hit = per_cam.get((r0, r1))
+    if hit is None:
+        d, ok = camera_rays(cam, np.arange(r0, r1), s)
+        hit = per_cam[(r0, r1)] = (d.reshape(-1, 3).astype(np.float32), ok.ravel())
+    return hit
+
+
+def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Radiance of rays from one eye point.
+
+    Parameters
+    ----------
+    world, light : scene and lighting
+    eye : (3,) ray origin, world frame, mm
+    dirs : (N, 3) float32 unit directions, world frame
+
+    Returns
+    -------
+    (N,) float64 radiance: albedo × (sun × cos × unshadowed + ambient); 0 for misses (black sky).
+    """
+    r = world.cast(np.broadcast_to(eye.astype(np.float32), dirs.shape), dirs)
+    t = r["t_hit"]
+    idx = np.nonzero(np.isfinite(t))[0]
+    L = np.zeros(len(dirs))
+    if len(idx) == 0:
         return L
-    idx = np.nonzero(hit)[0]
-    P = origins[idx] + t[idx, None] * dirs[idx]
-    gid = r["geometry_ids"][idx].astype(np.int64)
-    prim = r["primitive_ids"][idx].astype(np.int64)
-    uv = r["primitive_uvs"][idx].astype(np.float64)
-    N = r["primitive_normals"][idx].astype(np.float64)
-    alb = np.zeros(len(idx))
+    D = dirs[idx]
+    P = eye + t[idx, None].astype(np.float64) * D
+    gid = r["geometry_ids"][idx]
+    N = r["primitive_normals"][idx]
+    alb = np.empty(len(idx))
     for g in np.unique(gid):
-        sel = gid == g
-        obj = world.objects[g]
-        if obj.mesh.normals is not None:
-            tri = obj.mesh.T[prim[sel]]
-            w1, w2 = uv[sel, 0:1], uv[sel, 1:2]
-            n = (1 - w1 - w2) * obj.mesh.normals[tri[:, 0]] + w1 * obj.mesh.normals[tri[:, 1]] \
-                + w2 * obj.mesh.normals[tri[:, 2]]
-            N[sel] = n / np.linalg.norm(n, axis=1, keepdims=True)
-        flip = np.einsum("ij,ij->i", N[sel], dirs[idx[sel]]) > 0
+        sel = np.nonzero(gid == g)[0]
+        obj = world.objects[int(g)]
+        if int(g) in world._smooth:
+            T, nv = world._smooth[int(g)]
+            tri = T[r["primitive_ids"][idx[sel]]]
+            uv = r["primitive_uvs"][idx[sel]]
+            w1, w2 = uv[:, 0:1], uv[:, 1:2]
+            n = (1 - w1 - w2) * nv[tri[:, 0]] + w1 * nv[tri[:, 1]] + w2 * nv[tri[:, 2]]
+            N[sel] = n / np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
         Ns = N[sel]
+        flip = np.einsum("ij,ij->i", Ns, D[sel]) > 0
         Ns[flip] *= -1
         N[sel] = Ns
-        alb[sel] = obj.albedo(P[sel], N[sel])
-    cos = N @ light.sun_dir
-    lit = cos > 0
-    li = np.nonzero(lit)[0]
+        alb[sel] = obj.albedo(P[sel], Ns.astype(np.float64))
+    cos = N @ light.sun_dir.astype(np.float32)
+    li = np.nonzero(cos > 0)[0]
+    sun = np.zeros(len(idx))
     if len(li):
         o = P[li] + 0.02 * N[li]
         shadow = world.occluded(o, np.broadcast_to(light.sun_dir, o.shape))
-        lit[li[shadow]] = False
-    L[idx] = alb * (light.irradiance * np.where(lit, cos, 0.0) + light.ambient)
+        sun[li] = np.where(shadow, 0.0, cos[li])
+    L[idx] = alb * (light.irradiance * sun + light.ambient)
     return L
 
 
 def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int,
-                    row_chunk: int = 64) -> np.ndarray:
+                    row_chunk: int = 64, threads: int = 2) -> np.ndarray:
     """Render a linear radiance image (H, W) float64 with s×s supersampling.
 
     Parameters
@@ -166,17 +212,21 @@ def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Ri
     cam_to_world : camera frame -> world, mm
     s : sub-pixels per pixel along each axis
     row_chunk : image rows per ray batch
+    threads : ray batches processed concurrently (results do not depend on it)
     """
     H, W = cam.height, cam.width
     img = np.zeros((H, W))
     eye = cam_to_world.t
-    for r0 in range(0, H, row_chunk):
-        rows = np.arange(r0, min(H, r0 + row_chunk))
-        d, ok = camera_rays(cam, rows, s)
-        dw = cam_to_world.apply_dir(d.reshape(-1, 3))
-        okf = ok.ravel()
-        L = np.zeros(len(dw))
+
+    def chunk(r0: int) -> None:
+        r1 = min(H, r0 + row_chunk)
+        d, okf = cached_camera_rays(cam, r0, r1, s)
+        L = np.zeros(len(d))
         if np.any(okf):
-            L[okf] = shade(world, light, np.broadcast_to(eye, (int(okf.sum()), 3)), dw[okf])
-        img[rows] = L.reshape(len(rows), s, W, s).mean(axis=(1, 3))
+            L[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R))
+        img[r0:r1] = L.reshape(r1 - r0, s, W, s).mean(axis=(1, 3))
+
+    # two chunks in flight: one casting (open3d, GIL released) while the other shades (numpy)
+    with ThreadPoolExecutor(max_workers=threads) as ex:
+        list(ex.map(chunk, range(0, H, row_chunk)))
     return img

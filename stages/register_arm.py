@@ -33,8 +33,9 @@ class Params(StageParams):
     """Estimate the arm's radial scale error where the poses determine it."""
     estimate_dr: bool = True
     """Estimate the arm's radial offset error where the poses determine it."""
-    max_radial_sigma_mm: float = 3.0
-    """A radial term whose σ (mm of radius at the farthest pose) would exceed this is fixed."""
+    max_radial_sigma_mm: float = 5.0
+    """A radial term whose σ (mm of radius at the farthest pose) would not be below this (the
+    few mm by which the arm misses) is not determined by the poses and is fixed."""
     arm_sigma_mm: float = 0.0
     """Random (non-radial) error of the arm's realization per axis, mm, added to the weights."""
     max_fit_rms_mm: float = 3.0
@@ -58,9 +59,10 @@ def _measure_all(poses, design, rig, params: Params) -> tuple[dict[str, PoseGzu]
     return used, dropped
 
 
-def _rig_jacobian(poses, design, rig, base: RegistrationFit, params: Params, rig_cov: np.ndarray) -> np.ndarray:
-    """G = d reg_state / d rig_state (8, 30): the poses remeasured and the fit redone with the
-    rig moved by ±σ of each rig-state component."""
+def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, params: Params,
+                  rig_cov: np.ndarray) -> np.ndarray:
+    """G = d reg_state / d rig_state (8, 30): the poses remeasured and the fit redone (same
+    weights) with the rig moved by ±σ of each rig-state component."""
     steps = sigma_steps(rig_cov)
     G = np.zeros((len(REG_STATE_NAMES), len(RIG_STATE_NAMES)))
     cmds = [pm.command for pm in poses]
@@ -72,9 +74,8 @@ def _rig_jacobian(poses, design, rig, base: RegistrationFit, params: Params, rig
             d = np.zeros(len(RIG_STATE_NAMES))
             d[k] = sign * h
             r2 = perturb_rig(rig, d)
-            pgs = [measure_pose(pm, design, r2) for pm in poses]
-            fits.append(fit_osk_to_oskm(np.array([p.gzu_osk for p in pgs]), np.array([p.cov for p in pgs]),
-                                        cmds, base.choice, params.arm_sigma_mm))
+            g2 = np.array([measure_pose(pm, design, r2, with_cov=False).gzu_osk for pm in poses])
+            fits.append(fit_osk_to_oskm(g2, covs, cmds, base.choice, params.arm_sigma_mm))
         G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
     return G
 
@@ -106,7 +107,7 @@ def run(ctx: StageContext) -> StageResult:
 
     rig_cov = rig_state_covariance(rig)
     if rig_cov is not None:
-        G = _rig_jacobian(use, design, rig, fit, params, rig_cov)
+        G = _rig_jacobian(use, design, rig, fit, C, params, rig_cov)
         state_cov = fit.state_cov + G @ rig_cov @ G.T
     else:
         G = None

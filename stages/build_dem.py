@@ -1,0 +1,168 @@
+"""Stage ``build_dem``: the dense DEM of the working area from the survey pair.
+
+Reads ``survey/left.png``, ``survey/right.png``, ``orientation.json`` and
+``registration.json``. Rectifies the pair with the adjusted orientation, matches it
+densely (SGBM both ways, left–right check, sub-pixel refinement), triangulates every
+matched pixel to BSK → OSK → OSKM, drops outliers (open3d), and finds the height at
+every cell centre of a regular OSKM X/Y grid (the paper: heights at the cell centres by
+bilinear interpolation; NaN where there is no data). The grid is ``survey.dem`` when the
+manifest gives it, else the area both cameras see (5 mm cells).
+
+Writes ``dem/dem.tif`` (float32 OSKM Z, mm), ``dem/dem.json`` (grid, flag meanings,
+figures), ``dem/dem_sigma.tif`` (height σ, mm), ``dem/dem_flags.tif`` (uint8 bits:
+1 shadow-estimated, 2 occluded from one camera, 4 interpolated), ``dem/mesh.ply`` (grid
+triangulation with vertex colours from the texture camera, open3d-readable) and
+``dem/ortho.png`` (8-bit gray on the DEM grid, row 0 = smallest Y, unknown cells 0).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from pipeline.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
+from pipeline.dense import MatchParams
+from pipeline.errors import InputFileError, StageFailure
+from pipeline.images import read_gray, to_uint8
+from pipeline.io import write_float_tif, write_json
+from pipeline.rig import load_registration, load_rig
+from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+
+LEFT, RIGHT = "survey/left.png", "survey/right.png"
+
+
+class Params(StageParams):
+    """Parameters of ``build_dem``."""
+
+    cell_mm: float = 5.0
+    """Cell size of the default grid (when ``survey.dem`` is absent), mm."""
+    texture: Literal["left", "right"] = "left"
+    """Camera whose image textures the mesh and the orthoimage."""
+    block_size: int = 3
+    """SGBM block size, px."""
+    p1: float = 8.0
+    """SGBM small-step penalty per block pixel."""
+    p2: float = 32.0
+    """SGBM large-step penalty per block pixel."""
+    uniqueness: int = 10
+    """SGBM uniqueness margin, %."""
+    lr_tol_px: float = 1.0
+    """Left–right agreement bound, px."""
+    speckle_window: int = 100
+    """Largest disparity blob removed as a speckle, px."""
+    refine_iterations: int = 2
+    """Iterations of the image-based sub-pixel refinement (0: SGBM's parabola only)."""
+    min_texture: float = 0.0015
+    """Smallest local intensity σ ([0, 1]) matched; blanker pixels stay unknown."""
+    jump_px: float = 1.5
+    """Disparity step between neighbouring pixels treated as a depth discontinuity, px."""
+    fill_max_cells: int = 25
+    """Largest hole filled by interpolation (flag 4), cells."""
+    shadow_ratio: float = 0.4
+    """Shadow: smoothed intensity below this fraction of the surface's median."""
+    outlier_std: float = 3.0
+    """open3d statistical outlier removal: σ multiple."""
+    mesh_max_jump_mm: float = 20.0
+    """No mesh triangle spans a larger height difference, mm."""
+    sigma_d_floor_px: float = 0.05
+    """Lower bound of the disparity precision used for the σ map, px."""
+    max_cells: int = 4_000_000
+    """Refuse grids with more cells than this (a manifest typo would exhaust memory)."""
+
+
+def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
+    spec = ctx.session.manifest.survey.dem
+    if spec is None:
+        return None
+    g = DemGrid.from_extent((spec.x_mm[0], spec.x_mm[1]), (spec.y_mm[0], spec.y_mm[1]), spec.cell_mm)
+    if g.rows * g.cols > params.max_cells:
+        raise StageFailure("session.yaml: survey.dem", f"{g.rows}x{g.cols} cells exceed {params.max_cells}")
+    return g
+
+
+def run(ctx: StageContext) -> StageResult:
+    """Build the dense DEM, its σ and flags, the mesh and the orthoimage."""
+    params: Params = ctx.params
+    rig = load_rig(ctx.inputs["orientation"])
+    reg = load_registration(ctx.inputs["registration"])
+    left = read_gray(ctx.inputs[f"session:{LEFT}"], LEFT)
+    right = read_gray(ctx.inputs[f"session:{RIGHT}"], RIGHT)
+    for rel, img, cam in ((LEFT, left, rig.left), (RIGHT, right, rig.right)):
+        if img.shape != (cam.height, cam.width):
+            raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the orientation's camera is "
+                                      f"{cam.width}x{cam.height}")
+    grid = _grid(ctx, params)
+    mp = MatchParams(block_size=params.block_size, p1=params.p1, p2=params.p2, uniqueness=params.uniqueness,
+                     lr_tol_px=params.lr_tol_px, speckle_window=params.speckle_window,
+                     refine_iterations=params.refine_iterations, min_texture=params.min_texture)
+    dp = DemParams(cell_mm=params.cell_mm, jump_px=params.jump_px, fill_max_cells=params.fill_max_cells,
+                   shadow_ratio=params.shadow_ratio, outlier_std=params.outlier_std,
+                   sigma_d_floor_px=params.sigma_d_floor_px, mesh_max_jump_mm=params.mesh_max_jump_mm)
+    ctx.log.info("build_dem: matching the survey pair")
+    dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
+    if dem.stats["cells_known"] == 0:
+        raise StageFailure(LEFT, "no DEM cell could be measured (no texture matched inside the grid)")
+    g = dem.grid
+
+    tex_img, tex_cam, tex_pose = (left, rig.left, rig.osk_to_left) if params.texture == "left" else \
+        (right, rig.right, rig.osk_to_right)
+    oskm_to_cam = tex_pose @ reg.osk_to_oskm.inverse()
+    ortho = orthoimage(g, dem.z, tex_img, tex_cam, oskm_to_cam)
+    mesh = grid_mesh(g, dem.z, ortho, params.mesh_max_jump_mm)
+
+    import open3d as o3d
+    out = ctx.outputs
+    write_float_tif(out["dem"], dem.z)
+    write_float_tif(out["dem_sigma"], dem.sigma)
+    import tifffile
+    tifffile.imwrite(out["dem_flags"], dem.flags.astype(np.uint8))
+    if not o3d.io.write_triangle_mesh(str(out["mesh"]), mesh, write_ascii=False):
+        raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")
+    ok = cv2.imwrite(str(out["ortho"]), np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
+    if not ok:
+        raise StageFailure("dem/ortho.png", "could not write the orthoimage")
+
+    z = dem.z[np.isfinite(dem.z)]
+    s = dem.sigma[np.isfinite(dem.sigma)]
+    st = dem.stats
+    meta = {
+        **g.to_json(),
+        "units": "mm",
+        "nan_means": "unknown (no measurement, or occluded from one camera)",
+        "flags": {"file": "dem_flags.tif", "bits": FLAG_MEANINGS},
+        "sigma": {"file": "dem_sigma.tif", "meaning": "1-sigma height uncertainty per cell, mm (disparity "
+                  "precision through the height's sensitivity, and the spread of the cell's points)"},
+        "ortho": {"file": "ortho.png", "rows": "row 0 = smallest Y, as dem.tif", "unknown": 0,
+                  "texture": params.texture},
+        "mesh": {"file": "mesh.ply", "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
+                 "texture": params.texture},
+        "grid_source": "survey.dem" if grid is not None else "area both cameras see",
+        "method": "rectify (adjusted orientation) → SGBM 3-way both ways + left-right check → sub-pixel "
+                  "refinement → BSK/OSK/OSKM points → open3d statistical outlier removal → height at each "
+                  "cell centre by intersecting its vertical with the bilinearly interpolated disparity surface",
+        "stats": st,
+    }
+    write_json(out["dem_meta"], meta, ctx.session.id)
+
+    n = g.rows * g.cols
+    metrics = {
+        "cells": float(n), "known_fraction": st["known_fraction"],
+        "filled_fraction": st["cells_filled"] / n, "occluded_fraction": st["cells_occluded"] / n,
+        "shadow_fraction": st["cells_shadow"] / n,
+        "z_min_mm": float(z.min()), "z_max_mm": float(z.max()),
+        "sigma_median_mm": float(np.median(s)) if s.size else float("nan"),
+        "sigma_p95_mm": float(np.percentile(s, 95)) if s.size else float("nan"),
+        "lr_sigma_px": float(st["lr_sigma_px"]), "matched_fraction": st["matched_fraction"],
+        "n_disp_px": float(st["n_disp_px"]),
+    }
+    warnings = []
+    if st["known_fraction"] < 0.5:
+        warnings.append(f"dem: only {100 * st['known_fraction']:.0f} % of the grid cells have a height")
+    details = {"timings_s": st["timings_s"], "grid": g.to_json(), "stats": st}
+    return StageResult(metrics=metrics, details=details, warnings=warnings)
+
+
+if __name__ == "__main__":
+    stage_main("build_dem")

@@ -1,0 +1,243 @@
+"""Stage ``compute_targets``: sampling targets in BSK, OSK and OSKM with their covariance,
+the arm command for each and whether the arm reaches it.
+
+Targets come from the operator's ``target`` picks (pixel pairs in ``survey/picks.csv``) and
+from ``survey/dem_picks.csv`` (OSKM x, y; the height from the DEM). A pick pair whose right
+point is off the left point's epipolar line is flagged (not triangulated). Each pair is
+refined to sub-pixel by matching along the epipolar line (the left pick kept); the raw
+result is kept under ``raw``. The command compensates the registration's estimated radial
+kinematic error, so that the arm realizes the target point.
+
+Writes ``targets.json`` (SESSION_FORMAT.md); verdict ``target``: pass when every reachable
+target's predicted 3σ placement radius is within ``requirements.target_error_mm``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import InputFileError
+from pipeline.images import read_gray
+from pipeline.io import read_float_tif, read_json, write_json
+from pipeline.propagation import ChainCovariance, chain_covariance, chain_state, radius_sigma
+from pipeline.rig import Registration, Rig, load_registration, load_rig
+from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.targets import (DemGridInfo, command_for_point, dem_height, epipolar_residual_px, frames_of,
+                              pick_to_oskm, placement_point, reachability, refine_right_pick,
+                              refined_pick_covariance, triangulate_osk)
+
+
+class Params(StageParams):
+    """Parameters of ``compute_targets``."""
+
+    pick_sigma_px: float = 0.3
+    """σ of an operator's click, px, each coordinate."""
+    max_epipolar_px: float = 2.0
+    """A pick pair whose right point is farther from the epipolar line (px) is flagged."""
+    refine: bool = True
+    """Refine the right pick by matching along the epipolar line."""
+    patch_radius_px: float = 7.0
+    """Half size of the matching patch, px at an image width of 1024 px (scaled with the width)."""
+    search_px: float = 5.0
+    """Search range along the epipolar line around the raw right pick, px."""
+    min_ncc: float = 0.6
+    """Smallest correlation accepted for a refined pick."""
+    refine_sigma_floor_px: float = 0.03
+    """Floor added (in quadrature) to the matching σ for model errors, px."""
+    dem_sigma_floor_mm: float = 1.0
+    """Smallest height σ assigned to a DEM pick, mm."""
+
+
+def _cov_entry(cov: ChainCovariance, k: slice) -> dict[str, Any]:
+    return {"rig": cov.rig[k, k], "registration": cov.reg[k, k], "picks": cov.meas[k, k]}
+
+
+def _solve(rig: Rig, reg: Registration, meas: np.ndarray, meas_cov: np.ndarray, state, limits,
+           s0: float, dr0: float) -> dict[str, Any]:
+    """Point, covariance, command and placement of one pick pair."""
+    def f(r: Rig, g: Registration, m: np.ndarray) -> np.ndarray:
+        x = pick_to_oskm(r, g, m)
+        return np.concatenate([x, placement_point(x, g, s0, dr0)])
+
+    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state)
+    X_osk, gap = triangulate_osk(meas[:2], meas[2:], rig)
+    fr = frames_of(X_osk, rig, reg)
+    cmd = command_for_point(fr["xyz_oskm"], reg)
+    ok, why = reachability(cmd, limits)
+    c = cov.total
+    a, p = slice(0, 3), slice(3, 6)
+    out = {**fr, "cov_oskm": c[a, a], "sigma_mm": radius_sigma(c[a, a]),
+           "cov_parts_oskm": _cov_entry(cov, a), "cov_chain_oskm": cov.chain[a, a],
+           "command": cmd.to_json(), "reachable": ok,
+           "placement_cov_oskm": c[p, p], "placement_sigma_mm": radius_sigma(c[p, p]),
+           "placement_radius_3sigma_mm": 3.0 * radius_sigma(c[p, p]),
+           "ray_gap_mm": gap, "pick_left": meas[:2], "pick_right": meas[2:]}
+    if why:
+        out["reason"] = why
+    return out
+
+
+def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: Params,
+                   s0: float, dr0: float, warnings: list[str]) -> dict[str, dict[str, Any]]:
+    m = ctx.session.manifest
+    picks = [p for p in ctx.session.picks() if p.kind == "target"]
+    out: dict[str, dict[str, Any]] = {}
+    if not picks:
+        return out
+    imgs = None
+    if params.refine:
+        rels = ctx.session.survey_images()
+        imgs = {s: read_gray(ctx.session.path(rels[s]), rels[s]) for s in ("left", "right")}
+    s2 = params.pick_sigma_px ** 2
+    radius = max(3, int(round(params.patch_radius_px * rig.left.width / 1024)))
+    up_osk = reg.osk_to_oskm.R.T @ np.array([0.0, 0.0, 1.0])   # the working area is roughly level
+    for pk in ctx.progress(picks, "targets"):
+        uvl, uvr = np.asarray(pk.left, float), np.asarray(pk.right, float)
+        epi = epipolar_residual_px(uvl, uvr, rig)
+        if abs(epi) > params.max_epipolar_px:
+            why = (f"picks do not correspond: the right point is {abs(epi):.1f} px off the left point's "
+                   f"epipolar line (> {params.max_epipolar_px:g} px); not triangulated")
+            warnings.append(f"target {pk.id}: {why}")
+            out[pk.id] = {"source": "picks", "xyz_bsk": None, "xyz_osk": None, "xyz_oskm": None,
+                          "cov_oskm": None, "command": None, "reachable": False, "reason": why,
+                          "flagged": "epipolar", "epipolar_residual_px": epi,
+                          "pick_left": uvl, "pick_right": uvr}
+            continue
+        raw = _solve(rig, reg, np.concatenate([uvl, uvr]), s2 * np.eye(4), state, m.manipulator.limits, s0, dr0)
+        entry: dict[str, Any] = {"source": "picks", "epipolar_residual_px": epi}
+        final = raw
+        if imgs is not None:
+            rf = refine_right_pick(imgs["left"], imgs["right"], uvl, uvr, rig, radius, params.search_px,
+                                   params.min_ncc, params.refine_sigma_floor_px, up_osk)
+            entry["refinement"] = {"ok": rf.ok, "reason": rf.reason, "shift_px": rf.shift_px,
+                                   "sigma_px": rf.sigma_px, "ncc": rf.ncc}
+            if rf.ok:
+                final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]),
+                               refined_pick_covariance(params.pick_sigma_px, rf), state,
+                               m.manipulator.limits, s0, dr0)
+            else:
+                warnings.append(f"target {pk.id}: refinement failed ({rf.reason}); the raw pick is used")
+        entry["refined"] = final is not raw
+        entry.update(final)
+        entry["raw"] = raw
+        out[pk.id] = entry
+    return out
+
+
+def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: Params,
+                 s0: float, dr0: float, warnings: list[str]) -> dict[str, dict[str, Any]]:
+    m = ctx.session.manifest
+    dpicks = ctx.session.dem_picks()
+    out: dict[str, dict[str, Any]] = {}
+    if not dpicks:
+        return out
+    dem = info = sig_img = None
+    if "dem" in ctx.inputs and "dem_meta" in ctx.inputs:
+        meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
+        try:
+            info = DemGridInfo((float(meta["origin_mm"][0]), float(meta["origin_mm"][1])), float(meta["cell_mm"]),
+                               (int(meta["shape"][0]), int(meta["shape"][1])))
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise InputFileError("dem/dem.json", f"malformed DEM grid ({exc})") from None
+        dem = read_float_tif(ctx.inputs["dem"])
+        if tuple(dem.shape) != info.shape:
+            raise InputFileError("dem/dem.tif", f"shape {dem.shape} differs from dem.json's {list(info.shape)}")
+        if "dem_sigma" in ctx.inputs:
+            sig_img = read_float_tif(ctx.inputs["dem_sigma"])
+    inv = reg.osk_to_oskm.inverse()
+    for dp in dpicks:
+        base = {"source": "dem", "x_oskm_picked": dp.x_oskm, "y_oskm_picked": dp.y_oskm}
+        if dem is None:
+            why = "no DEM: build_dem did not run, so the height of a DEM pick is unknown"
+            out[dp.id] = {**base, "xyz_bsk": None, "xyz_osk": None, "xyz_oskm": None, "cov_oskm": None,
+                          "command": None, "reachable": False, "reason": why}
+            warnings.append(f"target {dp.id}: {why}")
+            continue
+        hz = dem_height(dem, info, dp.x_oskm, dp.y_oskm)
+        if isinstance(hz, str):
+            out[dp.id] = {**base, "xyz_bsk": None, "xyz_osk": None, "xyz_oskm": None, "cov_oskm": None,
+                          "command": None, "reachable": False, "reason": hz}
+            warnings.append(f"target {dp.id}: {hz}")
+            continue
+        z, spread = hz
+        sz = max(params.dem_sigma_floor_mm, spread)
+        if sig_img is not None:
+            sv = dem_height(sig_img, info, dp.x_oskm, dp.y_oskm)
+            if not isinstance(sv, str) and math.isfinite(sv[0]):
+                sz = max(sz, sv[0])
+        x = np.array([dp.x_oskm, dp.y_oskm, z])
+        X_osk = inv.apply(x)
+        fr = frames_of(X_osk, rig, reg)
+        cmd = command_for_point(x, reg)
+        ok, why = reachability(cmd, m.manipulator.limits)
+        cov_x = np.diag([0.0, 0.0, sz ** 2])
+
+        def f(r: Rig, g: Registration, zz: np.ndarray) -> np.ndarray:
+            return placement_point(np.array([dp.x_oskm, dp.y_oskm, zz[0]]), g, s0, dr0)
+
+        _, pc = chain_covariance(f, rig, reg, np.array([z]), np.array([[sz ** 2]]), state)
+        entry = {**base, **fr, "cov_oskm": cov_x, "sigma_mm": sz, "dem_sigma_mm": sz,
+                 "command": cmd.to_json(), "reachable": ok,
+                 "placement_cov_oskm": pc.total, "placement_sigma_mm": radius_sigma(pc.total),
+                 "placement_radius_3sigma_mm": 3.0 * radius_sigma(pc.total)}
+        if why:
+            entry["reason"] = why
+        entry["raw"] = {k: entry[k] for k in ("xyz_bsk", "xyz_osk", "xyz_oskm", "cov_oskm", "command")}
+        out[dp.id] = entry
+    return out
+
+
+def run(ctx: StageContext) -> StageResult:
+    """Compute every target's position, covariance, command and reachability."""
+    params: Params = ctx.params
+    rig = load_rig(ctx.inputs["orientation"])
+    reg = load_registration(ctx.inputs["registration"])
+    state = chain_state(rig, reg)
+    warnings: list[str] = []
+    if state.rig_cov is None:
+        warnings.append("orientation.json has no rig_covariance: target covariances omit the orientation's")
+    if state.reg_cov is None:
+        warnings.append("registration.json has no state_covariance: target covariances omit the registration's")
+    s0, dr0 = reg.r_scale, reg.dr_mm
+    targets = _picks_targets(ctx, rig, reg, state, ctx.params, s0, dr0, warnings)
+    for tid, e in _dem_targets(ctx, rig, reg, state, params, s0, dr0, warnings).items():
+        if tid in targets:
+            raise InputFileError("survey/dem_picks.csv", f"id {tid!r} is also a target in survey/picks.csv")
+        targets[tid] = e
+    write_json(ctx.outputs["targets"], {"targets": targets, "pick_sigma_px": params.pick_sigma_px,
+                                        "kinematic_compensation": {"r_scale": s0, "dr_mm": dr0}},
+               ctx.session.id)
+
+    req = ctx.session.manifest.requirements.target_error_mm
+    reach = [e for e in targets.values() if e.get("reachable")]
+    solved = [e for e in targets.values() if e.get("xyz_oskm") is not None]
+    radii = [e["placement_radius_3sigma_mm"] for e in reach]
+    verdict = "pass" if reach and max(radii) <= req else "fail"
+    metrics: dict[str, float] = {
+        "n_targets": float(len(targets)), "n_solved": float(len(solved)), "n_reachable": float(len(reach)),
+        "n_flagged": float(sum(1 for e in targets.values() if e.get("flagged"))),
+        "n_refined": float(sum(1 for e in targets.values() if e.get("refined"))),
+    }
+    if radii:
+        metrics["max_placement_radius_3sigma_mm"] = float(max(radii))
+    if solved:
+        metrics["max_sigma_mm"] = float(max(e["sigma_mm"] for e in solved))
+        metrics["rms_sigma_mm"] = float(np.sqrt(np.mean([e["sigma_mm"] ** 2 for e in solved])))
+        eps = [abs(e["epipolar_residual_px"]) for e in solved if "epipolar_residual_px" in e]
+        if eps:
+            metrics["max_epipolar_residual_px"] = float(max(eps))
+    details = {"targets": {k: {"reachable": e.get("reachable"), "reason": e.get("reason"),
+                               "sigma_mm": e.get("sigma_mm"),
+                               "placement_radius_3sigma_mm": e.get("placement_radius_3sigma_mm")}
+                           for k, e in targets.items()},
+               "requirement_mm": req}
+    if not reach:
+        warnings.append("no reachable target: verdict fail")
+    return StageResult(metrics=metrics, details=details, warnings=warnings, verdicts={"target": verdict})
+
+
+if __name__ == "__main__":
+    stage_main("compute_targets")

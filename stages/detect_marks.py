@@ -1,0 +1,249 @@
+"""Stage ``detect_marks``: dot centres of the test object and arm-mark centres in every
+calibration and registration image (``pipeline.marks``).
+
+Three steps: (1) detect every calibration image with the nominal cameras; (2) refit
+each camera's interior orientation and distortion from those dots (OpenCV's
+calibrateCamera on the known 3D test object, one view per position) — only to model
+the lens when the perspective bias is removed; (3) recompute every dot centre from its
+edge points with the refitted camera, and detect the registration images with it.
+
+Outputs: ``marks/<image path>.csv`` (spec columns; dots for calibration images, arm
+marks for registration images), ``overlays/marks/<image path>`` (downscaled PNG) and
+``detections.json`` (per image: boards, dots per board, ArUco ids, arm marks, rejected
+detections with reasons; the refitted cameras).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.errors import InputFileError
+from pipeline.geometry import Camera
+from pipeline.images import read_gray
+from pipeline.io import write_dots_csv, write_json, write_marks_csv
+from pipeline.marks import (ArmMarkModel, BoardModel, DetectorParams, ImageDetection, arm_mark_models,
+                            board_model, detect_arm_mark, detect_image, overlay, refit_with_camera, MarkerHit)
+from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+
+
+class Params(StageParams):
+    """Detector settings (see :class:`pipeline.marks.DetectorParams`) and the camera prefit."""
+
+    rays_per_px: float = 1.0
+    min_rays: int = 32
+    max_rays: int = 128
+    edge_window: float = 0.5
+    edge_window_min_px: float = 2.5
+    edge_window_max_px: float = 8.0
+    sample_step_px: float = 0.25
+    min_ray_fraction: float = 0.7
+    ray_contrast_min: float = 0.5
+    radius_tol: float = 0.1
+    max_shift_pitch: float = 0.15
+    loo_tol_pitch: float = 0.05
+    marker_tol: float = 0.15
+    min_dots: int = 6
+    min_found_fraction: float = 0.3
+    sigma_floor_px: float = 0.005
+    min_radius_px: float = 3.0
+    mark_sigma_default_px: float = 0.1
+    prefit_cameras: bool = True
+    prefit_k3: bool = False
+    overlay_max_side: int = 1024
+
+    def detector(self) -> DetectorParams:
+        fields = DetectorParams.__dataclass_fields__
+        return DetectorParams(**{k: v for k, v in self.model_dump().items() if k in fields})
+
+
+def _images(ctx: StageContext) -> list[dict[str, str]]:
+    out = []
+    for pos, sides in ctx.session.calibration_images().items():
+        for side, rel in sides.items():
+            out.append({"rel": rel, "kind": "calibration", "position": pos, "side": side})
+    for pose, sides in ctx.session.registration_images().items():
+        for side, rel in sides.items():
+            out.append({"rel": rel, "kind": "registration", "pose": pose, "side": side})
+    return out
+
+
+def prefit_camera(nominal: Camera, dets: list[tuple[str, ImageDetection]], models: dict[str, BoardModel],
+                  boards: dict[str, Any], fit_k3: bool) -> tuple[Camera, dict[str, Any]]:
+    """Interior orientation + distortion of one camera from its calibration detections
+    (cv2.calibrateCamera, one non-planar view per position, nominal camera as the guess).
+
+    Returns the camera (the nominal one when the fit is not better) and a summary."""
+    obj, img = [], []
+    for _, det in dets:
+        X, x = [], []
+        for name, bd in det.boards.items():
+            if not bd.accepted or bd.dots is None:
+                continue
+            m = models[name]
+            uv = boards[name].dots.first_mm + m.pitch_mm * bd.dots.ij
+            X.append(boards[name].board_to_object(uv))
+            x.append(bd.dots.xy)
+        if X and sum(len(a) for a in X) >= 12:
+            obj.append(np.concatenate(X).astype(np.float32))
+            img.append(np.concatenate(x).astype(np.float32))
+    if not obj:
+        return nominal, {"used": False, "reason": "no calibration detections"}
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS | (0 if fit_k3 else cv2.CALIB_FIX_K3)
+    try:
+        rms, K, D, _, _ = cv2.calibrateCamera(obj, img, nominal.size, nominal.K.copy(), nominal.dist.reshape(1, 5).copy(),
+                                              flags=flags)
+    except cv2.error as exc:
+        return nominal, {"used": False, "reason": f"calibrateCamera failed ({str(exc).splitlines()[0][:80]})"}
+    cam = Camera(nominal.width, nominal.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.asarray(D).ravel()[:5])
+    # sanity: a wild solution (focal off by > 20 %, principal point outside the image) is not used
+    if (not np.isfinite(rms) or abs(cam.fx / nominal.fx - 1) > 0.2 or abs(cam.fy / nominal.fy - 1) > 0.2
+            or not (0 <= cam.cx < cam.width and 0 <= cam.cy < cam.height)):
+        return nominal, {"used": False, "reason": f"implausible prefit (rms {rms:.3g} px)", "rms_px": float(rms)}
+    return cam, {"used": True, "rms_px": float(rms), "views": len(obj), "camera": cam.to_json()}
+
+
+def _image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, overlay_rel: str) -> dict[str, Any]:
+    boards = {}
+    for name, bd in det.boards.items():
+        n = 0 if bd.dots is None else len(bd.dots.ij)
+        boards[name] = {
+            "accepted": bool(bd.accepted), "n_dots": n if bd.accepted else 0, "n_measured": n,
+            "marker_ids": bd.marker_ids, "reason": bd.reason or None,
+            "median_sigma_px": float(np.median(bd.dots.sigma)) if n else None,
+            "homography": None if bd.H is None else bd.H.tolist(),
+        }
+    return {
+        **info,
+        "marks_csv": marks_rel, "overlay": overlay_rel,
+        "aruco_ids": sorted({m["id"] for m in det.markers}),
+        "markers": det.markers,
+        "boards": boards,
+        "n_dots": int(sum(b["n_dots"] for b in boards.values())),
+        "arm_marks": {k: {"id": m.id, "x": float(m.xy[0]), "y": float(m.xy[1]), "sigma_px": float(m.sigma),
+                          "corners": m.corners.tolist(), "method": m.method} for k, m in det.marks.items()},
+        "rejected": det.rejected,
+    }
+
+
+def run(ctx: StageContext) -> StageResult:
+    s = ctx.session
+    m = s.manifest
+    p: Params = ctx.params
+    dp = p.detector()
+    boards = {b.name: b for b in m.test_object.boards}
+    models = {b.name: board_model(b) for b in m.test_object.boards}
+    arms = arm_mark_models(m.manipulator)
+    arm_by_name = {a.name: a for a in arms}
+    images = _images(ctx)
+    nominal = {side: s.camera(side) for side in ("left", "right")}
+    warnings: list[str] = []
+    dets: dict[str, ImageDetection] = {}
+    gray: dict[str, np.ndarray] = {}
+
+    def load(rel: str) -> np.ndarray:
+        img = read_gray(s.path(rel), rel)
+        if img.shape != (nominal["left"].height, nominal["left"].width):
+            raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
+                                      f"{nominal['left'].width}x{nominal['left'].height}")
+        return img
+
+    calib = [i for i in images if i["kind"] == "calibration"]
+    regis = [i for i in images if i["kind"] == "registration"]
+    # (1) calibration images with the nominal cameras
+    for info in ctx.progress(calib, "calibration images"):
+        img = load(info["rel"])
+        gray[info["rel"]] = img
+        dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp)
+    # (2) camera prefit (lens model for the bias correction only)
+    cams = dict(nominal)
+    prefit: dict[str, Any] = {}
+    for side in ("left", "right"):
+        sd = [(i["rel"], dets[i["rel"]]) for i in calib if i["side"] == side]
+        if p.prefit_cameras:
+            cams[side], prefit[side] = prefit_camera(nominal[side], sd, models, boards, p.prefit_k3)
+            if not prefit[side]["used"]:
+                warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
+        else:
+            prefit[side] = {"used": False, "reason": "disabled"}
+    # (3) dot centres again with the refitted cameras; arm marks too
+    for info in calib:
+        det = dets[info["rel"]]
+        cam = cams[info["side"]]
+        for name, bd in det.boards.items():
+            if bd.dots is not None and cam is not nominal[info["side"]]:
+                bd.dots = refit_with_camera(cam, models[name], bd.dots, dp)
+        for name in list(det.marks):
+            hit = next(MarkerHit(mk["dictionary"], mk["id"], np.asarray(mk["corners"]))
+                       for mk in det.markers if mk["id"] == det.marks[name].id)
+            det.marks[name] = detect_arm_mark(gray[info["rel"]], cam, arm_by_name[name], hit, dp)
+    for info in ctx.progress(regis, "registration images"):
+        img = load(info["rel"])
+        gray[info["rel"]] = img
+        dets[info["rel"]] = detect_image(img, info["rel"], cams[info["side"]], list(models.values()), arms, dp)
+    # outputs
+    marks_dir: Path = ctx.outputs["marks"]
+    ov_dir: Path = ctx.outputs["marks_overlays"]
+    summary: dict[str, Any] = {}
+    for info in images:
+        rel = info["rel"]
+        det = dets[rel]
+        marks_rel = f"{rel}.csv"
+        if info["kind"] == "calibration":
+            rows = []
+            for name, bd in det.boards.items():
+                if bd.accepted and bd.dots is not None:
+                    for (i, j), (x, y), sg in zip(bd.dots.ij, bd.dots.xy, bd.dots.sigma):
+                        rows.append((name, int(i), int(j), float(x), float(y), float(sg)))
+            write_dots_csv(marks_dir / marks_rel, rows)
+        else:
+            write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
+                                                    for k, v in sorted(det.marks.items())])
+        ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
+        (ov_dir / ov_rel).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(ov_dir / ov_rel), overlay(gray[rel], det, p.overlay_max_side))
+        summary[rel] = _image_summary(info, det, marks_rel, ov_rel)
+    write_json(ctx.outputs["detections"], {
+        "images": summary,
+        "cameras_used": {k: v.to_json() for k, v in cams.items()},
+        "camera_prefit": prefit,
+        "boards": sorted(models),
+        "arm_marks": sorted(arm_by_name),
+    }, s.id)
+    # figures
+    cal_counts = [summary[i["rel"]]["n_dots"] for i in calib]
+    sig = [float(x) for i in calib for b in dets[i["rel"]].boards.values() if b.accepted and b.dots is not None
+           for x in b.dots.sigma]
+    n_marks = [len(dets[i["rel"]].marks) for i in regis]
+    metrics = {
+        "n_images": float(len(images)),
+        "dots_total": float(sum(cal_counts)),
+        "dots_per_calibration_image_min": float(min(cal_counts)) if cal_counts else 0.0,
+        "dot_sigma_median_px": float(np.median(sig)) if sig else float("nan"),
+        "rejected_total": float(sum(len(d.rejected) for d in dets.values())),
+        "arm_marks_found": float(sum(n_marks)),
+        "arm_marks_expected": float(len(regis) * len(arms)),
+    }
+    for side in ("left", "right"):
+        if prefit[side].get("used"):
+            metrics[f"prefit_rms_px.{side}"] = prefit[side]["rms_px"]
+    for i in calib:
+        for name, bd in dets[i["rel"]].boards.items():
+            if not bd.accepted:
+                warnings.append(f"{i['rel']}: board {name} rejected: {bd.reason}")
+    for i in regis:
+        missing = sorted(set(arm_by_name) - set(dets[i["rel"]].marks))
+        if missing:
+            warnings.append(f"{i['rel']}: arm marks not found: {', '.join(missing)}")
+    details = {"per_image": {rel: {"n_dots": v["n_dots"], "boards": {b: v["boards"][b]["n_dots"] for b in v["boards"]},
+                                   "aruco_ids": v["aruco_ids"], "arm_marks": sorted(v["arm_marks"]),
+                                   "n_rejected": len(v["rejected"])} for rel, v in summary.items()},
+               "camera_prefit": prefit}
+    return StageResult(metrics=metrics, details=details, warnings=warnings)
+
+
+if __name__ == "__main__":
+    stage_main("detect_marks")

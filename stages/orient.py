@@ -1,0 +1,353 @@
+"""Stage ``orient``: the joint adjustment of the stereo rig on the test object (the paper's
+orientation, ``pipeline.adjustment``).
+
+Reads the dot centres of the calibration images (``marks/``, ``detections.json``),
+starts from the nominal cameras alone (PnP per image, then combined), checks that the
+images are what the manifest says (every board seen, every position identified, left
+and right not swapped), adjusts the 23 orientation parameters + baseline +
+self-calibration with a robust loss, rejects outliers with reasons, and writes
+``orientation.json`` (with the parameter covariance and the rig-state covariance),
+``orientation_residuals.csv``, ``colmap/`` and ``stereo_opencv.yaml``. A
+cv2.stereoCalibrate solution on the same detections is written beside it
+(``x_opencv_crosscheck``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, PnpPose, adjust,
+                                 initial_solution, opencv_stereo_calibrate, parameter_table, pnp_pose,
+                                 reporting_covariance, rig_covariance)
+from pipeline.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
+from pipeline.errors import InputFileError, StageFailure
+from pipeline.geometry import Camera, Transform, rotation_angle_deg
+from pipeline.io import atomic_write_text, read_json, read_table_csv, write_json
+from pipeline.rig import RIG_STATE_NAMES
+from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+
+
+class Params(StageParams):
+    """Adjustment switches and checks.
+
+    Attributes
+    ----------
+    intrinsics : list of str
+        Per-camera interior parameters adjusted (self-calibration), from
+        ``fx, fy, cx, cy, k1, k2, p1, p2, k3``.
+    fit_baseline : bool
+        Adjust the baseline length (scale from the known pitch).
+    loss, loss_scale : robust loss of the first passes and its scale (robust σ units).
+    reject_k : float
+        Observations with a residual above ``reject_k`` σ are rejected.
+    swap_angle_deg : float
+        A position whose PnP baseline direction is this far from the nominal one fails
+        (left/right swap).
+    rel_rotation_deg : float
+        ... or whose relative rotation is this far from the nominal one.
+    max_pnp_rms_px : float
+        A calibration image whose dots do not fit one camera pose within this RMS (with
+        the nominal camera) fails (wrong object or identity).
+    min_dots_per_image : int
+    opencv_crosscheck : bool
+    """
+
+    intrinsics: list[str] = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"]
+    fit_baseline: bool = True
+    loss: str = "soft_l1"
+    loss_scale: float = 3.0
+    reject_k: float = 5.0
+    swap_angle_deg: float = 30.0
+    rel_rotation_deg: float = 15.0
+    max_pnp_rms_px: float = 25.0
+    min_dots_per_image: int = 8
+    opencv_crosscheck: bool = True
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _observations(ctx: StageContext) -> tuple[Observations, dict[str, Any], list[str]]:
+    """Observations of every calibration image; StageFailure naming the image when one is
+    unusable or a board is never seen."""
+    s = ctx.session
+    m = s.manifest
+    det = read_json(ctx.inputs["detections"], "detections.json")
+    try:
+        per_image = det["images"]
+    except KeyError:
+        raise InputFileError("detections.json", "no 'images' key") from None
+    boards = {b.name: b for b in m.test_object.boards}
+    positions = list(m.calibration.positions)
+    images = tuple(f"calibration/{p}/{side}.png" for p in positions for side in SIDES)
+    cal = s.calibration_images()
+    xy, sig, X, P, S, L = [], [], [], [], [], []
+    seen_boards: set[str] = set()
+    for pi, p in enumerate(positions):
+        for si, side in enumerate(SIDES):
+            rel = cal[p][side]
+            info = per_image.get(rel)
+            if info is None:
+                raise InputFileError("detections.json", f"no entry for {rel}")
+            path = Path(ctx.inputs["marks"]) / info["marks_csv"]
+            if not path.is_file():
+                raise InputFileError(f"marks/{info['marks_csv']}", "file is missing")
+            rows = read_table_csv(path)
+            if len(rows) < ctx.params.min_dots_per_image:
+                raise StageFailure(rel, _why_no_dots(info, len(rows)))
+            for r in rows:
+                b = boards.get(r["board"])
+                if b is None:
+                    raise InputFileError(f"marks/{info['marks_csv']}", f"unknown board {r['board']!r}")
+                i, j = int(r["i"]), int(r["j"])
+                uv = np.asarray(b.dots.first_mm) + b.dots.pitch_mm * np.array([i, j])
+                X.append(b.board_to_object(uv)[0])
+                xy.append((float(r["x"]), float(r["y"])))
+                sig.append(float(r["sigma_px"]))
+                P.append(pi)
+                S.append(si)
+                L.append(f"{r['board']}({i},{j})")
+                seen_boards.add(r["board"])
+    never = [n for n in boards if n not in seen_boards]
+    if never:
+        raise StageFailure("calibration/", f"board {never[0]!r} is not found in any calibration image "
+                                           f"({', '.join(images)}): wrong test object or manifest")
+    obs = Observations(np.asarray(xy, float), np.asarray(sig, float), np.asarray(X, float), np.asarray(P, int),
+                       np.asarray(S, int), tuple(L), images)
+    return obs, det, positions
+
+
+def _why_no_dots(info: dict[str, Any], n: int) -> str:
+    if not info.get("aruco_ids"):
+        return f"no ArUco marker found ({n} dots): no test object in view"
+    owned = [mk for mk in info.get("markers", []) if mk.get("owner", "") and str(mk["owner"]).startswith("board")]
+    if not owned:
+        return (f"no marker of the test object found (ArUco ids {info['aruco_ids']} are not on its boards): "
+                f"wrong test object")
+    reasons = [f"{k}: {v['reason']}" for k, v in info.get("boards", {}).items() if v.get("reason")]
+    return f"only {n} dots agree with the board models" + (f" ({'; '.join(reasons)})" if reasons else "")
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _pnp(obs: Observations, positions: list[str], nominal: dict[str, Camera], max_rms: float) -> dict[tuple[str, str], PnpPose]:
+    poses = {}
+    for k, img in enumerate(obs.images):
+        p, side = positions[k // 2], SIDES[k % 2]
+        sel = obs.image_index == k
+        try:
+            pose = pnp_pose(obs.X[sel], obs.xy[sel], nominal[side], p, side, img)
+        except Exception as exc:  # cv2.error on degenerate input
+            raise StageFailure(img, f"no camera pose fits its dots ({exc.__class__.__name__})") from None
+        if not np.isfinite(pose.rms_px) or pose.rms_px > max_rms or pose.position_to_cam.t[2] <= 0:
+            raise StageFailure(img, f"its {pose.n} dots do not fit one camera pose (PnP rms {pose.rms_px:.1f} px "
+                                    f"with the nominal camera): wrong test object or wrong identities")
+        poses[(p, side)] = pose
+    return poses
+
+
+def check_stereo(poses: dict[tuple[str, str], PnpPose], positions: list[str], nominal_l2r: Transform,
+                 swap_deg: float, rot_deg: float) -> list[dict[str, float]]:
+    """Per position: the PnP relative orientation against the nominal one; StageFailure when
+    the baseline direction or the relative rotation is far off (left/right swapped)."""
+    c_nom = nominal_l2r.src_origin_from_dst()
+    out = []
+    for p in positions:
+        if (p, "left") not in poses or (p, "right") not in poses:
+            continue
+        l2r = poses[(p, "right")].position_to_cam @ poses[(p, "left")].position_to_cam.inverse()
+        c = l2r.src_origin_from_dst()
+        ang = float(np.degrees(np.arccos(np.clip(c @ c_nom / (np.linalg.norm(c) * np.linalg.norm(c_nom)), -1, 1))))
+        rot = rotation_angle_deg(l2r.R @ nominal_l2r.R.T)
+        ratio = float(np.linalg.norm(c) / np.linalg.norm(c_nom))
+        left, right = poses[(p, "left")].image, poses[(p, "right")].image
+        if ang > swap_deg or rot > rot_deg:
+            hint = " (left and right images swapped?)" if ang > 90 else ""
+            raise StageFailure(left, f"with {right}, the right camera is {ang:.0f} deg off its nominal direction "
+                                     f"and the relative rotation {rot:.1f} deg off the nominal{hint}")
+        if not 0.5 < ratio < 2.0:
+            raise StageFailure(left, f"with {right}, the baseline is {ratio:.2f} x the nominal one "
+                                     f"(wrong images or wrong test object)")
+        out.append({"position": p, "baseline_direction_err_deg": ang, "rel_rotation_vs_nominal_deg": rot,
+                    "baseline_ratio": ratio})
+    return out
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def _orientation_json(adj: Adjustment, obs: Observations, positions: list[str], reference: str,
+                      size: tuple[int, int], pnp: dict, stereo_checks: list, cross: dict | None) -> dict[str, Any]:
+    sol = adj.solution
+    r = adj.residuals_px
+    per_image = []
+    for k, img in enumerate(obs.images):
+        sel = obs.image_index == k
+        inl = sel & adj.inliers
+        rr = r[inl]
+        per_image.append({"image": img, "n": int(sel.sum()), "n_rejected": int((sel & ~adj.inliers).sum()),
+                          "rms_px": float(np.sqrt(np.mean(np.sum(rr ** 2, 1)))) if len(rr) else None})
+    names = list(adj.layout.names)
+    cov = reporting_covariance(adj)
+    s = np.sqrt(np.clip(np.diag(cov), 0, None))
+    corr = cov / np.outer(np.where(s > 0, s, 1), np.where(s > 0, s, 1))
+    rin = r[adj.inliers]
+    d: dict[str, Any] = {
+        "cameras": {side: sol.camera(side).to_json() for side in SIDES},
+        "image_size": [int(size[0]), int(size[1])],
+        "left_to_right": sol.left_to_right.to_json(),
+        "left_to_bsk": sol.left_to_bsk.to_json(),
+        "bsk_to_osk": sol.bsk_to_osk.to_json(),
+        "osk_to_left": sol.osk_to_left.to_json(),
+        "osk_to_right": sol.osk_to_right.to_json(),
+        **{f"{p}_to_osk": sol.positions_to_osk[p].to_json() for p in positions},
+        "reference_position": reference,
+        "baseline_mm": sol.baseline_mm,
+        "parameters": parameter_table(adj),
+        "covariance": {"names": names, "matrix": cov.tolist(),
+                       "units": "deg for angles (rotation increments), mm, px, 1"},
+        "correlations": {"names": names, "matrix": corr.tolist()},
+        "rig_covariance": {"names": list(RIG_STATE_NAMES), "matrix": rig_covariance(adj).tolist()},
+        "sigma0": adj.sigma0,
+        "rms_px": float(np.sqrt(np.mean(np.sum(rin ** 2, 1)))),
+        "n_observations": int(adj.inliers.sum()),
+        "n_rejected": int((~adj.inliers).sum()),
+        "per_image": per_image,
+        "rejected": [{"image": q.image, "dot": q.label, "residual_px": q.residual_px, "reason": q.reason}
+                     for q in adj.rejections],
+        "initial": {"pnp": [{"image": v.image, "rms_px": v.rms_px, "n": v.n} for v in pnp.values()],
+                    "stereo_checks": stereo_checks},
+    }
+    if cross is not None:
+        d["x_opencv_crosscheck"] = cross
+    return d
+
+
+def _residuals_csv(path: Path, adj: Adjustment, obs: Observations) -> None:
+    rejected = {(q.image, q.label): q.reason for q in adj.rejections}
+    pred = obs.xy + adj.residuals_px
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status", "reason"])
+    for k in range(len(obs)):
+        img = obs.images[obs.image_index[k]]
+        dx, dy = adj.residuals_px[k]
+        ok = bool(adj.inliers[k])
+        w.writerow([img, obs.label[k], f"{obs.xy[k, 0]:.4f}", f"{obs.xy[k, 1]:.4f}", f"{pred[k, 0]:.4f}",
+                    f"{pred[k, 1]:.4f}", f"{dx:.4f}", f"{dy:.4f}", f"{np.hypot(dx, dy):.4f}",
+                    f"{obs.sigma[k] * adj.sigma0:.4f}", "inlier" if ok else "rejected",
+                    "" if ok else rejected.get((img, obs.label[k]), "")])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _colmap(folder: Path, adj: Adjustment, obs: Observations, positions: list[str]) -> None:
+    sol = adj.solution
+    points: dict[int, np.ndarray] = {}
+    errors: dict[int, list[float]] = {}
+    key_to_id: dict[tuple[int, str], int] = {}
+    images = []
+    for k, img in enumerate(obs.images):
+        pi, si = k // 2, k % 2
+        sel = np.flatnonzero((obs.image_index == k) & adj.inliers)
+        ids = []
+        for q in sel:
+            key = (pi, obs.label[q])
+            if key not in key_to_id:
+                key_to_id[key] = len(key_to_id) + 1
+                points[key_to_id[key]] = sol.positions_to_osk[positions[pi]].apply(obs.X[q])
+            pid = key_to_id[key]
+            ids.append(pid)
+            errors.setdefault(pid, []).append(float(np.hypot(*adj.residuals_px[q])))
+        images.append(ColmapImage(img, si + 1, sol.osk_to(SIDES[si]), obs.xy[sel], np.asarray(ids, int)))
+    write_colmap(folder, {1: sol.left, 2: sol.right}, images, points,
+                 {k: float(np.mean(v)) for k, v in errors.items()})
+
+
+def _crosscheck(obs: Observations, positions: list[str], reference: str, nominal: dict[str, Camera],
+                fit_k3: bool, log) -> tuple[dict[str, Any] | None, dict[str, float]]:
+    try:
+        cv = opencv_stereo_calibrate(obs, positions, reference, nominal["left"], nominal["right"], fit_k3)
+    except Exception as exc:  # a failing cross-check must not fail the stage
+        log.warning("orient: cv2.stereoCalibrate cross-check failed: %s", exc)
+        return None, {}
+    d: dict[str, Any] = {"cameras": {"left": cv.left.to_json(), "right": cv.right.to_json()},
+                         "left_to_right": cv.left_to_right.to_json(),
+                         "baseline_mm": float(np.linalg.norm(cv.left_to_right.t)),
+                         "rms_px": cv.rms_px, "n_points_per_camera": cv.n_points}
+    if cv.osk_to_left is not None:
+        d["osk_to_left"] = cv.osk_to_left.to_json()
+        d["osk_to_right"] = (cv.left_to_right @ cv.osk_to_left).to_json()
+    m = {"opencv.rms_px": cv.rms_px, "opencv.baseline_mm": d["baseline_mm"]}
+    for side, c in (("left", cv.left), ("right", cv.right)):
+        for n in ("fx", "fy", "cx", "cy"):
+            m[f"opencv.{n}_{side}"] = float(getattr(c, n))
+    return d, m
+
+
+def run(ctx: StageContext) -> StageResult:
+    s = ctx.session
+    m = s.manifest
+    p: Params = ctx.params
+    bad = [c for c in p.intrinsics if c not in CAMERA_PARAMS]
+    if bad:
+        raise StageFailure("configs: orient.intrinsics", f"unknown camera parameter {bad[0]!r}")
+    obs, det, positions = _observations(ctx)
+    reference = m.calibration.reference_position
+    nominal = {side: s.camera(side) for side in SIDES}
+    poses = _pnp(obs, positions, nominal, p.max_pnp_rms_px)
+    checks = check_stereo(poses, positions, s.nominal_left_to_right(), p.swap_angle_deg, p.rel_rotation_deg)
+    try:
+        init = initial_solution(poses, nominal["left"], nominal["right"], positions, reference)
+    except ValueError as exc:
+        raise StageFailure("calibration/", str(exc)) from None
+    flags = Flags(tuple(c for c in CAMERA_PARAMS if c in p.intrinsics), p.fit_baseline)
+    adj = adjust(init, obs, positions, reference, flags, loss=p.loss, loss_scale=p.loss_scale,
+                 reject_k=p.reject_k, log=ctx.log.info)
+    if not np.isfinite(adj.sigma0):
+        raise StageFailure("calibration/", "the adjustment diverged")
+    cross, cross_m = (None, {})
+    if p.opencv_crosscheck:
+        cross, cross_m = _crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
+    size = nominal["left"].size
+    d = _orientation_json(adj, obs, positions, reference, size, poses, checks, cross)
+    write_json(ctx.outputs["orientation"], d, s.id)
+    _residuals_csv(ctx.outputs["orient_residuals"], adj, obs)
+    _colmap(ctx.outputs["colmap"], adj, obs, positions)
+    write_stereo_yaml(ctx.outputs["stereo_opencv"], adj.solution.left, adj.solution.right, adj.solution.left_to_right)
+    # figures
+    sol = adj.solution
+    pt = {q["name"]: q for q in d["parameters"]}
+    metrics: dict[str, float] = {"sigma0": adj.sigma0, "rms_px": d["rms_px"], "n_observations": float(d["n_observations"]),
+                                 "n_rejected": float(d["n_rejected"]), "baseline_mm": sol.baseline_mm,
+                                 "n_parameters": float(len(adj.layout.names)), "nfev": float(adj.iterations)}
+    if "baseline_mm" in pt:
+        metrics["baseline_sigma_mm"] = float(pt["baseline_mm"]["sigma"])
+    for side in SIDES:
+        c = sol.camera(side)
+        for n in ("fx", "fy", "cx", "cy"):
+            metrics[f"{n}_{side}"] = float(getattr(c, n))
+            if f"{side}.{n}" in pt:
+                metrics[f"{n}_{side}_sigma"] = float(pt[f"{side}.{n}"]["sigma"])
+    metrics.update(cross_m)
+    corr = np.asarray(d["correlations"]["matrix"])
+    iu = np.triu_indices(len(corr), 1)
+    order = np.argsort(-np.abs(corr[iu]))[:10]
+    details = {"per_image": d["per_image"], "rejected": d["rejected"][:200], "parameters": d["parameters"],
+               "strongest_correlations": [{"a": d["correlations"]["names"][iu[0][k]], "b": d["correlations"]["names"][iu[1][k]],
+                                           "r": float(corr[iu][k])} for k in order],
+               "stereo_checks": checks, "opencv": cross}
+    warnings = []
+    frac = d["n_rejected"] / max(len(obs), 1)
+    if frac > 0.05:
+        warnings.append(f"orient: {d['n_rejected']} of {len(obs)} dots rejected as outliers ({100 * frac:.1f} %)")
+    return StageResult(metrics=metrics, details=details, warnings=warnings)
+
+
+if __name__ == "__main__":
+    stage_main("orient")

@@ -1,0 +1,38 @@
+"""Stage ``render_report``: the self-contained HTML QA report of one session (``out/report.html``).
+
+Inputs (all optional; what is missing is named on the page): the outputs of the other
+stages (``configs/pipeline.yaml``), the engine's ``metrics`` folder, ``run`` record and, on
+simulated sessions, ``evaluation``; the left survey image and the LAZMA images of the
+session. The page is built by :mod:`pipeline.report`; this module only maps parameters.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from pipeline.report import ReportOptions, write_report
+from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+
+
+class Params(StageParams):
+    """Size of the page (the ``bench`` report stays under 15 MB with these)."""
+
+    max_image_px: int = Field(900, ge=200, le=4096, description="larger side of an embedded image, px")
+    jpeg_quality: int = Field(80, ge=30, le=95, description="JPEG quality of embedded photographs")
+    max_overlays: int = Field(64, ge=0, description="most detection overlays shown")
+    surface_cells: int = Field(70, ge=10, le=300, description="grid cells per side of the 3D views")
+
+
+def run(ctx: StageContext) -> StageResult:
+    p: Params = ctx.params
+    out = ctx.outputs["report"]
+    opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.surface_cells)
+    problems = write_report(ctx.session, ctx.inputs, out, opts)
+    size = out.stat().st_size
+    ctx.log.info("render_report: %s (%.2f MB, %d problems)", out.name, size / 1e6, len(problems))
+    return StageResult(metrics={"report_mb": size / 1e6, "problems": float(len(problems))},
+                       warnings=[f"report: {p}" for p in problems])
+
+
+if __name__ == "__main__":
+    stage_main("render_report")

@@ -1,0 +1,224 @@
+"""The dot and mark detector on small renders of its own (independent of the simulator):
+sub-pixel accuracy, removal of the perspective bias, identities, building blocks."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.geometry import Camera
+from pipeline.marks import (DetectorParams, board_model, detect_image, diagonal_center, fit_conics,
+                            marker_corners_uv, to_normalized, to_pixels)
+from pipeline.session import Board
+
+TILT_DEG = 45.0
+
+
+def _board_spec(markers=None, diameter=16.0):
+    return Board.model_validate({
+        "name": "tilted", "origin_mm": [0, 0, 0], "u_axis": [1, 0, 0], "v_axis": [0, 1, 0], "size_mm": [200, 200],
+        "dots": {"pitch_mm": 50, "first_mm": [25, 25], "count": [4, 4], "diameter_mm": diameter},
+        "aruco": {"dictionary": "DICT_4X4_50", "markers": markers or MARKERS}}, strict=False)
+
+
+MARKERS = [{"id": 7, "center_mm": [100, 100], "size_mm": 30, "rotation_deg": 90},
+           {"id": 8, "center_mm": [150, 50], "size_mm": 30, "rotation_deg": 0},
+           {"id": 9, "center_mm": [50, 150], "size_mm": 30, "rotation_deg": 180}]
+
+
+def _with(**change):
+    """MARKERS with one marker's fields changed: _with(id9={"rotation_deg": 90})."""
+    out = []
+    for m in MARKERS:
+        m = dict(m)
+        m.update(change.get(f"id{m['id']}", {}))
+        out.append(m)
+    return out
+
+
+def _albedo(u, v, spec, white=0.85, black=0.04):
+    val = np.full(u.shape, white)
+    fu, fv = spec.dots.first_mm
+    p = spec.dots.pitch_mm
+    i = np.clip(np.rint((u - fu) / p), 0, spec.dots.count[0] - 1)
+    j = np.clip(np.rint((v - fv) / p), 0, spec.dots.count[1] - 1)
+    val[(u - fu - i * p) ** 2 + (v - fv - j * p) ** 2 <= (spec.dots.diameter_mm / 2) ** 2] = black
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    for m in spec.aruco.markers:
+        bits = cv2.aruco.generateImageMarker(d, m.id, d.markerSize + 2, borderBits=1) > 127
+        a = np.radians(m.rotation_deg)
+        du, dv = u - m.center_mm[0], v - m.center_mm[1]
+        xm, ym = np.cos(a) * du + np.sin(a) * dv, -np.sin(a) * du + np.cos(a) * dv
+        n = bits.shape[0]
+        col = np.floor((xm / m.size_mm + 0.5) * n).astype(int)
+        row = np.floor((0.5 - ym / m.size_mm) * n).astype(int)
+        ins = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+        val[ins] = np.where(bits[row[ins], col[ins]], white, black)
+    out = (u >= 0) & (u <= 200) & (v >= 0) & (v <= 200)
+    return np.where(out, val, 0.3)
+
+
+def render(cam: Camera, spec, depth_mm: float, ss: int = 3, psf: float = 0.6, seed: int = 0):
+    """The board tilted by TILT_DEG about the camera x axis, its centre on the optical axis.
+
+    Returns the image (float32 [0, 1]) and the true projections of the dot centres (M, 2)."""
+    a = np.radians(TILT_DEG)
+    U = np.array([1.0, 0, 0])
+    V = np.array([0.0, -np.cos(a), np.sin(a)])
+    O = np.array([0, 0, depth_mm]) - 100 * U - 100 * V
+    N = np.cross(U, V)
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    ys, xs = np.mgrid[0:cam.height, 0:cam.width].astype(float)
+    acc = np.zeros(xs.shape)
+    for oy in offs:
+        for ox in offs:
+            xn = to_normalized(cam, np.stack([xs + ox, ys + oy], -1))
+            d = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], -1)
+            lam = (O @ N) / (d @ N)
+            P = d * lam[..., None] - O
+            acc += _albedo(P @ U, P @ V, spec)
+    img = cv2.GaussianBlur(acc / ss ** 2, (0, 0), psf)
+    rng = np.random.default_rng(seed)
+    img = rng.poisson(img * 12000) / 12000
+    img = np.round(np.clip(img, 0, 1) * 255) / 255
+    uv = board_model(spec).uv
+    X = O + uv[:, :1] * U + uv[:, 1:] * V
+    return img.astype(np.float32), cam.project_cam(X)
+
+
+@pytest.fixture(scope="module")
+def tilted():
+    """A 600² render: 16 mm dots ≈ 30 px across at 45° tilt, no lens distortion."""
+    cam = Camera(600, 600, 1450.0, 1450.0, 299.5, 299.5)
+    spec = _board_spec()
+    img, truth = render(cam, spec, depth_mm=1450 * 16 / 30)
+    det = detect_image(img, "tilted.png", cam, [board_model(spec)], [], DetectorParams())
+    return cam, spec, img, truth, det
+
+
+def test_dots_subpixel_and_bias_free(tilted):
+    """All 16 dots found; the centres are the projected circle centres to ≲ 0.02 px, while the
+    centre of an ellipse fitted to the same edge points carries the perspective bias."""
+    cam, spec, img, truth, det = tilted
+    bd = det.boards["tilted"]
+    assert bd.accepted and len(bd.dots.ij) == 16
+    model = board_model(spec)
+    idx = [int(np.flatnonzero((model.ij == ij).all(1))[0]) for ij in bd.dots.ij]
+    err = np.linalg.norm(bd.dots.xy - truth[idx], axis=1)
+    assert np.median(err) < 0.02 and err.max() < 0.05, err
+    naive = []
+    for e, t in zip(bd.dots.edges, truth[idx]):
+        pts = e[np.all(np.isfinite(e), 1)].astype(np.float32)
+        (cx, cy), _, _ = cv2.fitEllipse(pts)
+        naive.append(np.hypot(cx - t[0], cy - t[1]))
+    assert np.median(naive) > 0.03                      # the bias the correction removes
+    assert np.median(err) < 0.5 * np.median(naive)
+
+
+def test_sigma_has_the_right_size(tilted):
+    """The per-dot σ is of the order of the actual error (within a factor 3)."""
+    cam, spec, img, truth, det = tilted
+    bd = det.boards["tilted"]
+    model = board_model(spec)
+    idx = [int(np.flatnonzero((model.ij == ij).all(1))[0]) for ij in bd.dots.ij]
+    rms = np.sqrt(np.mean(np.sum((bd.dots.xy - truth[idx]) ** 2, 1)) / 2)
+    s = float(np.median(bd.dots.sigma))
+    assert rms / 3 < s < rms * 3
+
+
+def test_distortion_through_the_camera_model():
+    """With a strongly distorting lens the detector, given the camera, stays sub-pixel exact."""
+    cam = Camera(600, 600, 1450.0, 1450.0, 305.0, 295.0, np.array([-0.5, 0.3, 0.002, -0.001, 0.0]))
+    spec = _board_spec()
+    img, truth = render(cam, spec, depth_mm=600.0, ss=3, seed=1)
+    det = detect_image(img, "dist.png", cam, [board_model(spec)], [], DetectorParams())
+    bd = det.boards["tilted"]
+    assert bd.accepted and len(bd.dots.ij) == 16
+    model = board_model(spec)
+    idx = [int(np.flatnonzero((model.ij == ij).all(1))[0]) for ij in bd.dots.ij]
+    assert np.median(np.linalg.norm(bd.dots.xy - truth[idx], axis=1)) < 0.03
+
+
+def test_wrong_marker_layout_is_rejected_with_reason(tilted):
+    """If the manifest puts the marker elsewhere (another test object), the board is rejected
+    and the reason names the disagreement; no dot passes silently."""
+    cam, _, img, _, _ = tilted
+    shifted = [dict(m, center_mm=[m["center_mm"][0] - 50, m["center_mm"][1]]) for m in MARKERS]
+    wrong = _board_spec(markers=shifted)
+    det = detect_image(img, "tilted.png", cam, [board_model(wrong)], [], DetectorParams())
+    bd = det.boards["tilted"]
+    assert not bd.accepted
+    assert any(r["kind"] == "board" and r["reason"] for r in det.rejected)
+
+
+def test_wrong_marker_rotation_is_rejected(tilted):
+    """A marker whose rotation disagrees with the manifest is rejected (it disagrees with the
+    board's other markers); the board is still measured from the others."""
+    cam, spec, img, truth, _ = tilted
+    wrong = _board_spec(markers=_with(id9={"rotation_deg": 90}))
+    det = detect_image(img, "tilted.png", cam, [board_model(wrong)], [], DetectorParams())
+    bd = det.boards["tilted"]
+    assert any(r["kind"] == "marker" and r["id"] == 9 and "disagrees" in r["reason"] for r in det.rejected)
+    assert bd.accepted and 9 not in bd.marker_ids
+    model = board_model(spec)
+    idx = [int(np.flatnonzero((model.ij == ij).all(1))[0]) for ij in bd.dots.ij]
+    assert np.linalg.norm(bd.dots.xy - truth[idx], axis=1).max() < 0.05
+
+
+def test_wrong_dot_size_is_rejected(tilted):
+    """Dots of another diameter than the manifest's disagree with the board model."""
+    cam, _, img, _, _ = tilted
+    det = detect_image(img, "tilted.png", cam, [board_model(_board_spec(diameter=11.0))], [], DetectorParams())
+    assert not det.boards["tilted"].accepted
+    dots = [r for r in det.rejected if r["kind"] == "dot"]
+    assert len(dots) >= 12 and all(r["reason"] for r in dots)
+
+
+def test_unknown_marker_id_is_reported(tilted):
+    """A marker of an id the manifest does not know is rejected with a reason."""
+    cam, _, img, _, _ = tilted
+    other = _board_spec(markers=[dict(m, id=m["id"] + 20) for m in MARKERS])
+    det = detect_image(img, "tilted.png", cam, [board_model(other)], [], DetectorParams())
+    assert "tilted" not in det.boards
+    assert any(r["kind"] == "marker" and "not in the manifest" in r["reason"] for r in det.rejected)
+
+
+def test_marker_corner_order():
+    """marker_corners_uv follows ArUco's TL, TR, BR, BL with v up and the rotation from +u to +v."""
+    c = marker_corners_uv([0, 0], 2.0, 0.0)
+    assert np.allclose(c, [[-1, 1], [1, 1], [1, -1], [-1, -1]])
+    c90 = marker_corners_uv([0, 0], 2.0, 90.0)
+    assert np.allclose(c90[0], [-1, -1])
+
+
+def test_normalized_round_trip():
+    """to_normalized inverts to_pixels to 1e-9 px with strong distortion."""
+    cam = Camera(1000, 1000, 800.0, 790.0, 500.0, 490.0, np.array([-0.3, 0.1, 0.001, -0.002, 0.01]))
+    xy = np.random.default_rng(0).uniform(0, 1000, (500, 2))
+    assert np.abs(to_pixels(cam, to_normalized(cam, xy)) - xy).max() < 1e-9
+
+
+def test_conic_fit_exact_circle():
+    """A conic through exact circle points has that circle's centre and radius."""
+    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    uv = np.stack([3.0 + 8 * np.cos(t), -2.0 + 8 * np.sin(t)], -1)[None]
+    fit = fit_conics(uv, np.ones((1, 40), bool), np.array([[2.5, -1.5]]), 8.0)
+    assert np.allclose(fit.center_uv[0], [3.0, -2.0], atol=1e-9)
+    assert np.allclose(fit.axes[0], 8.0, atol=1e-9)
+
+
+def test_diagonal_center_is_projective_centre():
+    """The diagonals of a projected square meet at the projection of its centre."""
+    H = np.array([[1.1, 0.2, 3.0], [-0.1, 0.9, 1.0], [0.01, 0.02, 1.0]])
+    sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    p = np.c_[sq, np.ones(4)] @ H.T
+    q = np.array([0.5, 0.5, 1.0]) @ H.T
+    assert np.allclose(diagonal_center(p[:, :2] / p[:, 2:]), q[:2] / q[2])
+
+
+def test_deterministic(tilted):
+    """The same image gives the same centres, bit for bit."""
+    cam, spec, img, _, det = tilted
+    again = detect_image(img, "tilted.png", cam, [board_model(spec)], [], DetectorParams())
+    assert np.array_equal(again.boards["tilted"].dots.xy, det.boards["tilted"].dots.xy)

@@ -1,0 +1,207 @@
+"""Spec-shaped stage outputs written by hand, so the report can be tested without a full run.
+
+:func:`write_outputs` writes every input of ``render_report`` (SESSION_FORMAT.md keys, plus a
+few extension keys) for a session made by ``tests.conftest.write_minimal_session``: a
+rig looking down on the working area from 1 m, a smooth DEM, two targets, a LAZMA result.
+:func:`report_inputs` maps them to the artifact names the engine passes in ``ctx.inputs``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.geometry import Camera, Transform
+from pipeline.io import write_float_tif, write_json
+
+ARTIFACTS = {
+    "detections": "detections.json", "marks_overlays": "overlays/marks", "orientation": "orientation.json",
+    "orient_residuals": "orientation_residuals.csv", "registration": "registration.json",
+    "dem": "dem/dem.tif", "dem_meta": "dem/dem.json", "dem_sigma": "dem/dem_sigma.tif",
+    "dem_flags": "dem/dem_flags.tif", "ortho": "dem/ortho.png", "manual_dem": "dem/manual_dem.tif",
+    "dem_compare": "dem/compare.json", "targets": "targets.json", "lazma": "lazma.json",
+    "metrics": "metrics", "evaluation": "evaluation.json", "run": "state.json",
+}
+STAGES = ["detect_marks", "orient", "register_arm", "build_dem", "build_manual_dem", "compute_targets",
+          "align_lazma", "render_report"]
+# which outputs each stage writes (for simulating a failure: later stages' outputs are absent)
+STAGE_OUTPUTS = {
+    "detect_marks": ["detections", "marks_overlays"], "orient": ["orientation", "orient_residuals"],
+    "register_arm": ["registration"], "build_dem": ["dem", "dem_meta", "dem_sigma", "dem_flags", "ortho"],
+    "build_manual_dem": ["manual_dem", "dem_compare"], "compute_targets": ["targets"], "align_lazma": ["lazma"],
+}
+
+
+def rig(size: int) -> tuple[Camera, Camera, Transform, Transform]:
+    """Left/right cameras 1 m above the OSK floor looking straight down, 200 mm baseline."""
+    f = 0.7 * size
+    cam = Camera(size, size, f, f, (size - 1) / 2, (size - 1) / 2, np.array([-0.05, 0.01, 0, 0, 0.0]))
+    R = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])
+    C_left = np.array([-100.0, 800.0, 1000.0])
+    C_right = np.array([100.0, 800.0, 1000.0])
+    return (cam, cam, Transform(R, -R @ C_left, "osk", "left"), Transform(R, -R @ C_right, "osk", "right"))
+
+
+def texture(shape: tuple[int, int], seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, shape).astype(np.float32), (0, 0), 3.0)
+    img = (img - img.min()) / (np.ptp(img) + 1e-9) * 200 + 30
+    return img.astype(np.uint8)
+
+
+def write_outputs(root: Path, size: int, *, n_overlays: int = 4, upto: str | None = None) -> Path:
+    """Write spec-shaped outputs under ``root/out`` (stages after ``upto`` left out); return out/."""
+    out = root / "out"
+    out.mkdir(parents=True, exist_ok=True)
+    sid = "minimal-0001"
+    done = STAGES if upto is None else STAGES[: STAGES.index(upto) + 1]
+    left, right, osk_to_left, osk_to_right = rig(size)
+    rng = np.random.default_rng(7)
+
+    if "detect_marks" in done:
+        images = {}
+        for k, pos in enumerate(["to_left", "to_center", "to_right"]):
+            for side in ("left", "right"):
+                images[f"calibration/{pos}/{side}.png"] = {
+                    "counts": {"floor": 63 - k, "back": 60, "side": 58 + k},
+                    "rejected": [{"board": "floor", "i": 3, "j": k, "reason": "ellipse fit residual 0.9 px > 0.5 px"}]}
+        write_json(out / "detections.json", {"images": images, "n_images": len(images)}, sid)
+        ov = out / "overlays" / "marks"
+        for k in range(n_overlays):
+            img = cv2.cvtColor(texture((size, size), k), cv2.COLOR_GRAY2BGR)
+            for j in range(20):
+                cv2.circle(img, (int(size * (0.1 + 0.04 * j)), int(size * (0.2 + 0.03 * k))), max(3, size // 80),
+                           (0, 255, 0), 2)
+            p = ov / "calibration" / f"pos{k}" / "left.png"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(p), img)
+
+    if "orient" in done:
+        names = [f"{s}.{k}" for s in ("left", "right") for k in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")]
+        names += [f"left_to_right.{k}" for k in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        names += [f"bsk_to_osk.{k}" for k in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        names += [f"to_left_to_osk.{k}" for k in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        names += [f"to_right_to_osk.{k}" for k in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        A = rng.normal(size=(len(names), len(names)))
+        cov = (A @ A.T) / len(names) * 0.01
+        params = [{"name": n, "value": float(rng.normal()), "sigma": float(np.sqrt(cov[i, i]))}
+                  for i, n in enumerate(names)]
+        l2r = osk_to_right @ osk_to_left.inverse()
+        ident = Transform.identity("a", "b").to_json()
+        write_json(out / "orientation.json", {
+            "cameras": {"left": left.to_json(), "right": right.to_json()},
+            "left_to_right": l2r.to_json(), "bsk_to_osk": osk_to_left.inverse().to_json(),
+            "osk_to_left": osk_to_left.to_json(), "osk_to_right": osk_to_right.to_json(),
+            "to_left_to_osk": Transform.from_rotvec([0, 0, 0.3], [400, 0, 0], "a", "b").to_json(),
+            "to_center_to_osk": ident, "to_right_to_osk": Transform.from_rotvec([0, 0, -0.3], [-400, 0, 0], "a", "b").to_json(),
+            "baseline_mm": 200.0, "parameters": params, "rms_px": 0.21, "n_observations": 4200, "n_rejected": 3,
+            "covariance": {"names": names, "matrix": cov.tolist()},
+            "x_opencv_crosscheck": {"rms_px": 0.25, "baseline_mm": 200.3, "rotation_diff_deg": 0.01,
+                                    "translation_diff_mm": 0.4, "fx_diff_px": [0.3, -0.2]},
+        }, sid)
+        with open(out / "orientation_residuals.csv", "w") as fh:
+            fh.write("image,camera,board,i,j,x,y,dx,dy\n")
+            for k in range(400):
+                cam = "left" if k % 2 else "right"
+                x, y = rng.uniform(0, size, 2)
+                fh.write(f"calibration/to_left/{cam}.png,{cam},floor,{k % 9},{k % 7},{x:.2f},{y:.2f},"
+                         f"{rng.normal(0, 0.2):.4f},{rng.normal(0, 0.2):.4f}\n")
+
+    if "register_arm" in done:
+        write_json(out / "registration.json", {
+            "osk_to_oskm": Transform.identity("osk", "oskm").to_json(),
+            "sigmas": {"rx_deg": 0.01, "ry_deg": 0.01, "rz_deg": 0.02, "tx_mm": 0.4, "ty_mm": 0.4, "tz_mm": 0.3},
+            "poses": [{"name": f"pose_{k:02d}", "residual_mm": rng.normal(0, 0.5, 3).tolist()} for k in range(1, 6)],
+            "r_scale": 1.002, "dr_mm": -1.5,
+            "state_covariance": {"names": ["rx", "ry"], "matrix": [[1e-8, 0], [0, 1e-8]]},
+        }, sid)
+
+    grid_rows, grid_cols, cell = 80, 100, 10.0
+    origin = [-495.0, 405.0]
+    if "build_dem" in done:
+        X, Y = np.meshgrid(origin[0] + cell * np.arange(grid_cols), origin[1] + cell * np.arange(grid_rows))
+        dem = (-40 + 30 * np.sin(X / 150.0) * np.cos(Y / 200.0) - 0.02 * (Y - 800)).astype(np.float32)
+        dem[:5, :7] = np.nan
+        write_float_tif(out / "dem" / "dem.tif", dem)
+        write_float_tif(out / "dem" / "dem_sigma.tif", (0.5 + 0.001 * np.abs(X)).astype(np.float32))
+        write_float_tif(out / "dem" / "dem_flags.tif", (np.isnan(dem) * 1 + (X > 400) * 2).astype(np.float32))
+        write_json(out / "dem" / "dem.json", {"origin_mm": origin, "cell_mm": cell, "shape": [grid_rows, grid_cols],
+                                              "frame": "oskm", "coverage": 0.996}, sid)
+        cv2.imwrite(str(out / "dem" / "ortho.png"), texture((grid_rows, grid_cols), 11))
+        np.save(out / "dem" / ".dem.npy", dem)
+    if "build_manual_dem" in done:
+        dem = np.load(out / "dem" / ".dem.npy")
+        write_float_tif(out / "dem" / "manual_dem.tif", (dem + rng.normal(0, 1.0, dem.shape)).astype(np.float32))
+        write_json(out / "dem" / "compare.json", {"n_points": 12, "mean_mm": 0.1, "rms_mm": 1.2,
+                                                  "points": [{"id": f"M{k}", "dz_mm": float(rng.normal())}
+                                                             for k in range(4)]}, sid)
+
+    if "compute_targets" in done:
+        tg = {}
+        for k, xyz in enumerate([[100.0, 800.0, -50.0], [-250.0, 650.0, -30.0], [1300.0, 1400.0, -10.0]]):
+            C = np.diag([4.0, 9.0, 16.0]) + 1.5
+            tg[f"T{k + 1}"] = {"xyz_bsk": xyz, "xyz_osk": xyz, "xyz_oskm": xyz, "cov_oskm": C.tolist(),
+                               "command": {"az_deg": 10.0 * k, "r_mm": 800.0, "h_mm": -500.0},
+                               "reachable": k < 2, "source": "picks",
+                               "raw": {"xyz_oskm": [xyz[0] + 1.0, xyz[1], xyz[2] + 0.5]}}
+            if k == 2:
+                tg[f"T{k + 1}"]["reason"] = "r 1910 mm beyond the limit 1100 mm"
+        write_json(out / "targets.json", {"targets": tg}, sid)
+
+    if "align_lazma" in done:
+        write_json(out / "lazma.json", {
+            "image_shift_px": [6.5, -3.25], "offset_oskm_mm": [1.8, -0.9],
+            "final_command": {"az_deg": 91.8, "r_mm": 401.2, "h_mm": -250.0}, "sigma_mm": 0.6,
+            "x_matches": {"reference_px": [[size * 0.4 + k, size * 0.45 + k % 5] for k in range(15)],
+                          "control_px": [[size * 0.4 + k + 6.5, size * 0.45 + k % 5 - 3.25] for k in range(15)]},
+        }, sid)
+
+    mdir = out / "metrics"
+    mdir.mkdir(exist_ok=True)
+    for st in done:
+        if st == "render_report":
+            continue
+        rec = {"stage": st, "seconds": 1.5, "metrics": {"n_items": 3.0}, "details": {}, "warnings": [],
+               "verdicts": {}}
+        if st == "compute_targets":
+            rec["verdicts"] = {"target": "pass"}
+            rec["metrics"] = {"max_radius_3sigma_mm": 12.1}
+        if st == "align_lazma":
+            rec["verdicts"] = {"lazma": "pass"}
+            rec["metrics"] = {"radius_3sigma_mm": 1.8}
+            rec["warnings"] = ["few matches: 15"]
+        write_json(mdir / f"{st}.json", rec, sid)
+    failed = None if upto is None or upto == "render_report" else STAGES[STAGES.index(upto) + 1]
+    stages = {}
+    for st in STAGES:
+        if st in done:
+            stages[st] = {"status": "ran" if st != "detect_marks" else "skipped", "reason": "inputs changed",
+                          "seconds": 1.5, "cache_key": "abc123def4567890"}
+        elif st == failed:
+            stages[st] = {"status": "failed", "reason": "too few usable poses: 2 < 3", "seconds": 0.2,
+                          "cache_key": None}
+        else:
+            stages[st] = {"status": "not_run", "reason": None, "seconds": 0.0, "cache_key": None}
+    state = {"session_id": sid, "packages": {"numpy": np.__version__, "opencv": cv2.__version__},
+             "stages": stages,
+             "failure": None if failed is None else {"stage": failed, "where": "registration/pose_03/left.png",
+                                                     "what": "too few usable poses: 2 < 3"},
+             "warnings": ["survey/left.png: saturated: 2.5 % of pixels at full scale"]}
+    (out / "state.json").write_text(json.dumps(state))
+    if upto is None:
+        write_json(out / "evaluation.json", {"targets": {"T1": {"error_mm": 3.2}, "T2": {"error_mm": 4.1}},
+                                             "target_error_max_mm": 4.1, "lazma_error_mm": 1.1,
+                                             "orientation": {"baseline_error_mm": 0.05}}, sid)
+    return out
+
+
+def report_inputs(root: Path) -> dict[str, Path]:
+    """ctx.inputs as the engine builds it: existing artifacts only, plus the session files."""
+    out = root / "out"
+    inputs = {k: out / v for k, v in ARTIFACTS.items() if (out / v).exists()}
+    inputs["session:survey/left.png"] = root / "survey" / "left.png"
+    inputs["session:lazma"] = root / "lazma"
+    return inputs

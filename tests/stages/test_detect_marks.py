@@ -1,0 +1,101 @@
+"""Stage detect_marks on the rendered bench_small session: dot and arm-mark accuracy against
+the simulator's true projections, the spec's files, identities and their rejections."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.io import read_table_csv
+from tests.conftest import ROOT, run_cli
+
+
+@pytest.fixture(scope="session")
+def oriented(bench_small_session: Path) -> Path:
+    """A copy of bench_small run through detect_marks and orient (engine-cached between runs)."""
+    work = ROOT / ".cache" / "test_runs" / "orient_bench_small"
+    if work.exists() and (work / "session.yaml").read_bytes() != (bench_small_session / "session.yaml").read_bytes():
+        shutil.rmtree(work)
+    if not work.exists():
+        shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
+    r = run_cli("run", str(work), "--until", "orient")
+    assert r.returncode == 0, r.stderr[-3000:]
+    return work
+
+
+def _errors(work: Path, kind: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """(errors px, σ px, number of true points) of the dots (kind='board') or marks ('mark')."""
+    errs, sig, n_true = [], [], 0
+    tdir = work / "truth" / "marks"
+    for tf in sorted(tdir.rglob("*.csv")):
+        rel = tf.relative_to(tdir).as_posix()
+        truth = read_table_csv(tf)
+        if not truth or kind not in truth[0]:
+            continue
+        key = (lambda r: (r["board"], r["i"], r["j"])) if kind == "board" else (lambda r: r["mark"])
+        t = {key(r): (float(r["x"]), float(r["y"])) for r in truth}
+        n_true += len(t)
+        for r in read_table_csv(work / "out" / "marks" / rel):
+            if key(r) in t:
+                errs.append(np.hypot(float(r["x"]) - t[key(r)][0], float(r["y"]) - t[key(r)][1]))
+                sig.append(float(r["sigma_px"]))
+    return np.array(errs), np.array(sig), n_true
+
+
+def test_dot_centres_accurate(oriented):
+    """Dot centres vs the projected 3D centres at 1024²: median ≤ 0.05 px, p99 ≤ 0.15 px, max ≤ 0.3 px."""
+    e, _, n_true = _errors(oriented, "board")
+    assert len(e) >= 0.95 * n_true
+    assert np.median(e) <= 0.05, np.median(e)
+    assert np.percentile(e, 99) <= 0.15, np.percentile(e, 99)
+    assert e.max() <= 0.3
+
+
+def test_no_wrong_identity(oriented):
+    """Every reported dot is within 1 px of the true position of the dot it claims to be."""
+    e, _, _ = _errors(oriented, "board")
+    assert e.max() < 1.0
+
+
+def test_arm_marks_accurate(oriented):
+    """Arm-mark centres (diagonal intersection of the refined corners) within 0.6 px, median ≤ 0.2 px."""
+    e, _, n_true = _errors(oriented, "mark")
+    assert len(e) >= 0.8 * n_true
+    assert np.median(e) <= 0.2 and e.max() <= 0.6, e
+
+
+def test_spec_files(oriented):
+    """One marks CSV per calibration and registration image with the spec's columns, one
+    overlay PNG per image, and detections.json with counts, ids and rejections."""
+    out = oriented / "out"
+    det = json.loads((out / "detections.json").read_text())
+    assert det["format"] == "stereo-session/1"
+    imgs = det["images"]
+    cal = [r for r, v in imgs.items() if v["kind"] == "calibration"]
+    reg = [r for r, v in imgs.items() if v["kind"] == "registration"]
+    assert len(cal) == 6 and len(reg) >= 6
+    for rel in cal:
+        rows = read_table_csv(out / "marks" / f"{rel}.csv")
+        assert list(rows[0]) == ["board", "i", "j", "x", "y", "sigma_px"]
+        assert imgs[rel]["n_dots"] == len(rows)
+        assert imgs[rel]["aruco_ids"]
+        assert all("reason" in r for r in imgs[rel]["rejected"])
+    for rel in reg:
+        head = (out / "marks" / f"{rel}.csv").read_text().splitlines()[0]
+        assert head == "mark,x,y,sigma_px"
+    for rel, v in imgs.items():
+        ov = cv2.imread(str(out / "overlays" / "marks" / v["overlay"]))
+        assert ov is not None and max(ov.shape[:2]) <= 1024
+
+
+def test_sigma_positive_and_plausible(oriented):
+    """Every dot σ is positive and within a factor 5 of the actual error scale."""
+    e, s, _ = _errors(oriented, "board")
+    assert np.all(s > 0)
+    rms = np.sqrt(np.mean(e ** 2) / 2)
+    assert rms / 5 < np.median(s) < 5 * rms

@@ -24,7 +24,7 @@ Rotation increments are re-centred at the solution before the covariance is take
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -400,6 +400,8 @@ class Adjustment:
     rejections : list of Rejection
     iterations : int
         Function evaluations over all passes.
+    tau_px : float
+        The additive variance component (px) added to the detection σ.
     """
 
     solution: RigSolution
@@ -411,6 +413,7 @@ class Adjustment:
     residuals_px: np.ndarray
     rejections: list[Rejection]
     iterations: int
+    tau_px: float = 0.0
 
     @property
     def sigmas(self) -> np.ndarray:
@@ -436,7 +439,8 @@ def robust_scale(r: np.ndarray) -> float:
 
 def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], reference: str, flags: Flags,
            loss: str = "soft_l1", loss_scale: float = 3.0, reject_k: float = 5.0, max_rounds: int = 4,
-           max_nfev: int = 200, log: Callable[[str], None] | None = None) -> Adjustment:
+           max_nfev: int = 200, variance_component: bool = True,
+           log: Callable[[str], None] | None = None) -> Adjustment:
     """Joint adjustment: robust LM, then rejection of > ``reject_k``·σ outliers and re-solve.
 
     Parameters
@@ -454,6 +458,10 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
         Rejection bound in σ (σ0·σ_i) on the 2-D residual norm, per observation.
     max_rounds : int
         Rejection rounds.
+    variance_component : bool
+        Re-weight with ``σ_i² + τ²``, τ (px) estimated so that σ0 = 1: a detector's σ from
+        its own fit residuals misses errors its model cannot see (sampling, aliasing), and
+        weighting by it alone over-trusts the dots with the smallest fit residuals.
 
     Returns
     -------
@@ -461,6 +469,7 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
     """
     lay = make_layout(init, positions, reference, flags)
     x = pack(init, lay)
+    obs0 = obs
     keep = np.ones(len(obs), bool)
     nfev = 0
     # robust passes: the scale follows the residuals as they shrink
@@ -473,11 +482,26 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
             log(f"robust pass: scale {s:.3g}, cost {res.cost:.6g}, nfev {res.nfev}")
         if robust_scale(res.fun) > 0.7 * s:
             break
+    tau = 0.0
+
+    def reweight(x: np.ndarray, keep: np.ndarray) -> tuple[Observations, float]:
+        """Additive variance component: σ_i² + τ², τ such that σ0 = 1 on ``keep``."""
+        px = residuals(x, lay, obs).reshape(-1, 2) * obs.sigma[:, None]
+        t = additive_variance(px[keep], obs0.sigma[keep], len(x))
+        return replace(obs0, sigma=np.sqrt(obs0.sigma ** 2 + t * t)), t
+
+    if variance_component:
+        # first on the residuals the robust passes leave below 5 robust σ
+        r = residuals(x, lay, obs).reshape(-1, 2)
+        core = np.hypot(r[:, 0], r[:, 1]) <= 5 * robust_scale(r.ravel())
+        obs, tau = reweight(x, core)
     rej: dict[int, Rejection] = {}
     for _ in range(max_rounds):
         sub = obs.subset(keep)
         res = _solve(x, lay, sub, "linear", 1.0, max_nfev)
         x, nfev = res.x, nfev + res.nfev
+        if variance_component:
+            obs, tau = reweight(x, keep)
         r = residuals(x, lay, obs).reshape(-1, 2)
         n_p = len(x)
         dof = max(2 * int(keep.sum()) - n_p, 1)
@@ -486,7 +510,7 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
         # a 2-D normal residual norm has a Rayleigh law: P(|r| > k σ) = exp(−k²/2)
         bad = keep & (norm > reject_k * s0)
         if log:
-            log(f"linear pass: sigma0 {s0:.3g}, {int(bad.sum())} new outliers")
+            log(f"linear pass: sigma0 {s0:.3g}, tau {tau:.3g} px, {int(bad.sum())} new outliers")
         if not np.any(bad):
             break
         px = r * obs.sigma[:, None]
@@ -495,6 +519,9 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
                                     f"residual {np.hypot(*px[k]):.3f} px > {reject_k:g}σ "
                                     f"(σ = {s0 * obs.sigma[k]:.3f} px)")
         keep &= ~bad
+    if variance_component:
+        res = _solve(x, lay, obs.subset(keep), "linear", 1.0, max_nfev)
+        x, nfev = res.x, nfev + res.nfev
     sol = unpack(x, lay)
     # re-centre the rotation increments at the solution and take the covariance there
     lay = make_layout(sol, positions, reference, flags)
@@ -506,7 +533,21 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
     s0 = float(np.sqrt(np.sum(r_in ** 2) / dof))
     cov = s0 ** 2 * _inverse_normal(J)
     r_all = residuals(x, lay, obs).reshape(-1, 2) * obs.sigma[:, None]
-    return Adjustment(sol, lay, x, cov, s0, keep, r_all, [rej[k] for k in sorted(rej)], nfev)
+    return Adjustment(sol, lay, x, cov, s0, keep, r_all, [rej[k] for k in sorted(rej)], nfev, tau)
+
+
+def additive_variance(r_px: np.ndarray, sigma: np.ndarray, n_params: int) -> float:
+    """τ ≥ 0 (px) with ``Σ |r_i|² / (σ_i² + τ²) = 2N − P`` (0 when the σ already explain
+    the residuals). r_px: (N, 2) residuals, sigma: (N,) a-priori σ per coordinate."""
+    q = np.sum(r_px ** 2, axis=1)
+    dof = max(2 * len(q) - n_params, 1)
+    f = lambda t: float(np.sum(q / (sigma ** 2 + t * t))) - dof
+    if f(0.0) <= 0:
+        return 0.0
+    hi = float(np.sqrt(np.mean(q) / 2)) + 1e-12
+    while f(hi) > 0:
+        hi *= 2
+    return float(scipy.optimize.brentq(f, 0.0, hi, xtol=1e-9 * hi))
 
 
 def _inverse_normal(J: np.ndarray) -> np.ndarray:

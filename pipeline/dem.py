@@ -318,7 +318,7 @@ def camera_centre_oskm(oskm_to_cam: Transform) -> np.ndarray:
 
 
 def occluded_from(grid: DemGrid, z_surface: np.ndarray, cells: np.ndarray, eye: np.ndarray,
-                  tol_mm: float = 1.0, step_cells: float = 0.5) -> np.ndarray:
+                  tol_mm: float | np.ndarray = 1.0, step_cells: float = 0.5) -> np.ndarray:
     """Which cells are hidden from a camera by the surface.
 
     Marches from each cell's surface point towards the camera centre and reports a cell
@@ -334,6 +334,8 @@ def occluded_from(grid: DemGrid, z_surface: np.ndarray, cells: np.ndarray, eye: 
         (row, col) of the cells to test.
     eye : (3,) array
         Camera centre, mm, OSKM.
+    tol_mm : float or (M,) array
+        How far (mm) the surface must rise above the line of sight to hide the cell.
 
     Returns
     -------
@@ -345,12 +347,13 @@ def occluded_from(grid: DemGrid, z_surface: np.ndarray, cells: np.ndarray, eye: 
     zmax = float(np.max(zs[np.isfinite(zs)])) if np.any(np.isfinite(zs)) else 0.0
     X, Y = grid.xs[cells[:, 1]], grid.ys[cells[:, 0]]
     Z = z_surface[cells[:, 0], cells[:, 1]]
+    tol = np.broadcast_to(np.asarray(tol_mm, float), (len(cells),))
     start = np.stack([X, Y, Z], 1)
     d = eye[None, :] - start
     horiz = np.linalg.norm(d[:, :2], axis=1)
     # parameter along the line where it climbs above the highest surface point
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_top = np.where(d[:, 2] > 0, (zmax + tol_mm - Z) / d[:, 2], 1.0)
+        t_top = np.where(d[:, 2] > 0, (zmax + tol - Z) / d[:, 2], 1.0)
     t_top = np.clip(np.nan_to_num(t_top, nan=0.0), 0.0, 1.0)
     n_steps = int(np.ceil(np.max(t_top * horiz) / (step_cells * grid.cell_mm))) if len(cells) else 0
     hidden = np.zeros(len(cells), bool)
@@ -366,7 +369,7 @@ def occluded_from(grid: DemGrid, z_surface: np.ndarray, cells: np.ndarray, eye: 
         col = (P[:, 0] - grid.x0) / grid.cell_mm
         row = (P[:, 1] - grid.y0) / grid.cell_mm
         zi = ndimage.map_coordinates(zs, [row, col], order=1, mode="constant", cval=-np.inf)
-        hidden |= active & (zi > P[:, 2] + tol_mm)
+        hidden |= active & (zi > P[:, 2] + tol)
     return hidden
 
 
@@ -384,6 +387,18 @@ def remove_dem_speckles(z: np.ndarray, max_cells: int, jump_mm: float) -> np.nda
     removed = known & (q < 0)
     z[removed] = np.nan
     return removed
+
+
+def wall_cells(z: np.ndarray, jump_mm: float) -> np.ndarray:
+    """(rows, cols) bool: known cells next to a vertical wall, i.e. whose 3×3 neighbourhood of
+    known cells spans more than ``jump_mm`` in height (unknown cells ignored, since the wall
+    face itself and the ground it hides are usually unknown)."""
+    known = np.isfinite(z)
+    if jump_mm <= 0 or not np.any(known):
+        return np.zeros(z.shape, bool)
+    hi = ndimage.maximum_filter(np.where(known, z, -np.inf), size=3, mode="nearest")
+    lo = ndimage.minimum_filter(np.where(known, z, np.inf), size=3, mode="nearest")
+    return known & (hi - lo > jump_mm)
 
 
 def fill_holes(z: np.ndarray, fillable: np.ndarray, max_cells: int) -> np.ndarray:
@@ -465,7 +480,8 @@ def orthoimage(grid: DemGrid, z: np.ndarray, img: np.ndarray, cam: Camera, oskm_
 def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float):
     """A triangle mesh of the DEM: a vertex at every known cell centre, two triangles per
     grid square whose corners are known (or one, when three are), none across a height
-    jump larger than ``max_jump_mm``; vertex colours from ``gray`` ((rows, cols), [0, 1]).
+    jump larger than ``max_jump_mm`` (so the mesh is cropped to the data and has no skirt
+    down occlusion edges); vertex colours from ``gray`` ((rows, cols), [0, 1]).
 
     Returns
     -------
@@ -473,7 +489,6 @@ def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float
     """
     import open3d as o3d
 
-    rows, cols = grid.shape
     X, Y = grid.centers()
     known = np.isfinite(z)
     vid = -np.ones(grid.shape, np.int64)
@@ -484,23 +499,22 @@ def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float
     a, b = vid[:-1, :-1], vid[:-1, 1:]
     c, d = vid[1:, :-1], vid[1:, 1:]
     za, zb, zc, zd = z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]
-    tris = []
-    for (i, j, k), (zi, zj, zk) in [((a, b, d), (za, zb, zd)), ((a, d, c), (za, zd, zc)),
-                                    ((a, b, c), (za, zb, zc)), ((b, d, c), (zb, zd, zc))]:
-        have = (i >= 0) & (j >= 0) & (k >= 0)
+
+    def whole(i, j, k, zi, zj, zk) -> np.ndarray:
+        """Triangle corners all known and within ``max_jump_mm`` of each other."""
         with np.errstate(invalid="ignore"):
             span = np.fmax(np.fmax(zi, zj), zk) - np.fmin(np.fmin(zi, zj), zk)
-        ok = have & (span <= max_jump_mm)
-        tris.append((np.stack([i[ok], j[ok], k[ok]], 1), ok))
-    # full squares use the (a, b, d) + (a, d, c) split; squares with one corner missing use
-    # the single triangle of the other three (a, b, c) or (b, d, c) when it is whole
-    full = tris[0][1] & tris[1][1]
-    quad_missing_d = (d < 0) & tris[2][1]
-    quad_missing_a = (a < 0) & tris[3][1]
-    T = np.concatenate([np.stack([a[full], b[full], d[full]], 1), np.stack([a[full], d[full], c[full]], 1),
-                        np.stack([a[quad_missing_d], b[quad_missing_d], c[quad_missing_d]], 1),
-                        np.stack([b[quad_missing_a], d[quad_missing_a], c[quad_missing_a]], 1)]).astype(np.int32)
-    # counter-clockwise seen from +Z (normals up): (a, b, d) with a=(x,y), b=(x+1,y), d=(x+1,y+1)
+        return (i >= 0) & (j >= 0) & (k >= 0) & (span <= max_jump_mm)
+
+    # a square (a b / c d) splits into (a, b, d) + (a, d, c); with a corner missing, the
+    # triangle of the other three is kept when it is whole
+    abd, adc = whole(a, b, d, za, zb, zd), whole(a, d, c, za, zd, zc)
+    abc = (d < 0) & whole(a, b, c, za, zb, zc)
+    bdc = (a < 0) & whole(b, d, c, zb, zd, zc)
+    T = np.concatenate([np.stack([a[abd], b[abd], d[abd]], 1), np.stack([a[adc], d[adc], c[adc]], 1),
+                        np.stack([a[abc], b[abc], c[abc]], 1),
+                        np.stack([b[bdc], d[bdc], c[bdc]], 1)]).astype(np.int32)
+    # all counter-clockwise seen from +Z (normals up): a = (x, y), b = (x+1, y), c = (x, y+1)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(T))
     mesh.vertex_colors = o3d.utility.Vector3dVector(C)
     mesh.remove_unreferenced_vertices()
@@ -550,20 +564,20 @@ class DemParams:
     spike_max_cells, spike_jump_mm : int, float
         Connected groups of at most ``spike_max_cells`` cells (neighbours connected when
         their heights differ by at most ``spike_jump_mm``) are spikes and become NaN.
+    wall_jump_mm : float
+        Cells whose 3×3 neighbourhood spans more than this (a vertical wall, e.g. the
+        LAZMA box) get no height: at a wall the height at the centre flips between
+        top and foot within the DEM's own X/Y uncertainty (~1 mm).
     fill_max_cells : int
         Largest hole (cells) filled by interpolation (flag 4); occluded holes stay NaN.
     occlusion_tol_mm : float
-        Height margin of the line-of-sight test, mm.
+        Height margin of the line-of-sight test, mm (three times the typical height σ is
+        added, so the surface's own noise does not count as an obstacle).
     shadow_ratio : float
         A pixel is in shadow when its smoothed intensity is below this fraction of the
         median intensity of the imaged surface.
     sigma_d_floor_px : float
         Lower bound on the disparity precision used for σ, px.
-    mesh_max_jump_mm : float
-        No mesh triangle spans a larger height difference, mm.
-    normalize_sigma_px : float
-        Scale (px) of the local contrast normalization applied before matching (0: off);
-        it lifts the texture of shadowed ground to the matcher's working range.
     """
 
     cell_mm: float = 5.0
@@ -579,12 +593,11 @@ class DemParams:
     seed_gap_mm: float = 25.0
     spike_max_cells: int = 12
     spike_jump_mm: float = 10.0
+    wall_jump_mm: float = 30.0
     fill_max_cells: int = 25
     occlusion_tol_mm: float = 1.0
     shadow_ratio: float = 0.4
     sigma_d_floor_px: float = 0.05
-    mesh_max_jump_mm: float = 20.0
-    normalize_sigma_px: float = 0.0
 
 
 @dataclass
@@ -624,16 +637,6 @@ def shadow_mask(img: np.ndarray, coverage: np.ndarray, ratio: float, sigma_px: f
     if vals.size == 0:
         return np.zeros(img.shape, bool)
     return coverage & (sm < ratio * float(np.median(vals)))
-
-
-def normalize_contrast(img: np.ndarray, sigma_px: float, floor: float = 0.004) -> np.ndarray:
-    """Local contrast normalization ``(I − μ) / max(σ, floor)`` mapped to [0, 1] (±3σ), where μ, σ
-    are Gaussian-weighted local mean and standard deviation (scale ``sigma_px``)."""
-    I = np.asarray(img, np.float32)
-    mu = cv2.GaussianBlur(I, (0, 0), sigma_px)
-    dev = I - mu
-    sd = np.sqrt(cv2.GaussianBlur(dev * dev, (0, 0), sigma_px))
-    return np.clip(0.5 + dev / (6.0 * np.maximum(sd, floor)), 0.0, 1.0)
 
 
 def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: float) -> np.ndarray:
@@ -695,12 +698,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     R = rectify_image(np.asarray(right_img, np.float32), rect.maps_right)
     cov_l = rectified_coverage(rect.maps_left, rig.left)
     cov_r = rectified_coverage(rect.maps_right, rig.right)
-    if params.normalize_sigma_px > 0:
-        Lf = normalize_contrast(L, params.normalize_sigma_px)
-        Rf = normalize_contrast(R, params.normalize_sigma_px)
-    else:
-        Lf, Rf = L, R
-    Lm, Rm = to_uint8_image(Lf), to_uint8_image(Rf)
+    Lm, Rm = to_uint8_image(L), to_uint8_image(R)
     lap("rectify")
 
     oskm_to_osk = osk_to_oskm.inverse()
@@ -723,7 +721,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
 
     d_min, n_disp, _ = disparity_search_range(Lm, Rm, rect.fb / params.min_depth_mm, f, mp, in_grid)
     lap("range")
-    m = match_stereo(Lm, Rm, d_min, n_disp, mp, Lf, Rf, cov_l, cov_r)
+    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r)
     disp = m.disparity.copy()
     disp[~cov_l] = np.nan
     lap("match")
@@ -771,23 +769,32 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         (cells.spread <= params.bin_fallback_spread_mm) & (cells.offset <= params.bin_fallback_offset)
     z = np.where(centre_ok, zc, np.where(fallback, cells.z, np.nan))
     spikes = remove_dem_speckles(z, params.spike_max_cells, params.spike_jump_mm)
+    walls = wall_cells(z, params.wall_jump_mm)
+    z[walls] = np.nan
     n_centre, n_fallback = int(centre_ok.sum()), int(fallback.sum())
     lap("heights")
 
     # occlusion: unknown cells hidden from one camera by the surface
     flags = np.zeros(grid.shape, np.uint8)
     unknown = ~np.isfinite(z)
-    surface = _gap_free(z)
+    surface = _smooth_gap_free(z, 7)
     unk_cells = np.argwhere(unknown)
     occl = np.zeros(len(unk_cells), bool)
+    sigma_d = max(params.sigma_d_floor_px, m.lr_sigma_px / np.sqrt(2.0)) if np.isfinite(m.lr_sigma_px) \
+        else params.sigma_d_floor_px
+    med_sens = float(np.nanmedian(dzdd)) if np.any(np.isfinite(dzdd)) else 1.0
+    # the surface's own noise is no wall: the margin grows with the local height σ
+    local_sens = _gap_free(np.where(np.isfinite(dzdd), dzdd, np.nan)) if np.any(np.isfinite(dzdd)) \
+        else np.full(grid.shape, med_sens)
+    tol = params.occlusion_tol_mm + 3.0 * sigma_d * local_sens[unknown]
     if len(unk_cells) and np.any(np.isfinite(z)):
         for o2c in (rig.osk_to_left, rig.osk_to_right):
             eye = camera_centre_oskm(o2c @ oskm_to_osk)
-            occl |= occluded_from(grid, surface, unk_cells, eye, params.occlusion_tol_mm)
+            occl |= occluded_from(grid, surface, unk_cells, eye, tol)
     occluded = np.zeros(grid.shape, bool)
     occluded[unk_cells[occl, 0], unk_cells[occl, 1]] = True
     flags[occluded] |= FLAG_OCCLUDED
-    filled = fill_holes(z, ~occluded, params.fill_max_cells)
+    filled = fill_holes(z, ~occluded & ~walls, params.fill_max_cells)
     flags[filled] |= FLAG_FILLED
     lap("occlusion_fill")
 
@@ -808,9 +815,6 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     flags[sh & np.isfinite(z)] |= FLAG_SHADOW
 
     # σ: disparity precision through the height sensitivity, and the points' spread
-    sigma_d = max(params.sigma_d_floor_px, m.lr_sigma_px / np.sqrt(2.0)) if np.isfinite(m.lr_sigma_px) \
-        else params.sigma_d_floor_px
-    med_sens = float(np.nanmedian(dzdd)) if np.any(np.isfinite(dzdd)) else 1.0
     sens = np.where(np.isfinite(dzdd), dzdd, med_sens)
     with np.errstate(invalid="ignore", divide="ignore"):
         spread_term = np.where(cells.count > 0, np.nan_to_num(cells.spread) ** 2 / np.maximum(cells.count, 1), 0.0)
@@ -828,6 +832,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "points_in_grid": int(inside.sum()), "outlier_points": int(bad.sum()),
         "cells": n_cells, "cells_known": int(np.isfinite(z).sum()),
         "cells_centre_intersection": n_centre, "cells_point_mean": n_fallback, "cells_spikes": int(spikes.sum()),
+        "cells_walls": int(walls.sum()),
         "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),
         "cells_shadow": int((flags & FLAG_SHADOW > 0).sum()),
         "known_fraction": float(np.isfinite(z).mean()), "timings_s": timings,
@@ -844,6 +849,17 @@ def local_std_masked(z: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
     m1 = ndimage.uniform_filter(zz, size, mode="nearest") / np.maximum(n, 1e-12)
     m2 = ndimage.uniform_filter(zz * zz, size, mode="nearest") / np.maximum(n, 1e-12)
     return np.where(n > 0, np.sqrt(np.maximum(m2 - m1 * m1, 0.0)), 0.0)
+
+
+def _smooth_gap_free(z: np.ndarray, size: int) -> np.ndarray:
+    """A gap-free surface for line-of-sight tests: known cells keep their height, unknown
+    ones take the mean of the known cells in their size×size window (the nearest known
+    cell's height where the window has none)."""
+    known = np.isfinite(z)
+    w = ndimage.uniform_filter(known.astype(float), size, mode="nearest")
+    m = ndimage.uniform_filter(np.where(known, z, 0.0), size, mode="nearest") / np.maximum(w, 1e-12)
+    near = _gap_free(z)
+    return np.where(known, z, np.where(w > 1e-9, m, near))
 
 
 def _gap_free(z: np.ndarray) -> np.ndarray:

@@ -496,7 +496,7 @@ def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float,
 # --------------------------------------------------------------------------- filling (dense output)
 
 
-def fill_disparity(disp: np.ndarray, guide: np.ndarray, radius: int = 7) -> np.ndarray:
+def fill_disparity(disp: np.ndarray, guide: np.ndarray, radius: int = 5) -> np.ndarray:
     """A full-density disparity map: holes take the farther (smaller) of the nearest valid
     disparities to their left and right on the same row (holes are mostly occlusions,
     which belong to the background), then an image-guided weighted median smooths the

@@ -17,7 +17,7 @@ Step 2 is the pole–polar correction: the centre of the conic in the rectified 
 the pole of the line at infinity, so the result is the image of the circle's centre,
 not the centre of the imaged ellipse (which is off by ≈ D²·sin2θ/(8f)). Lens distortion
 enters through the camera model (the nominal one first; the stage refits the cameras
-from the first detections and repeats step 2).
+from the first detections and detects again).
 
 Every scale is taken from the board homography (dot radius in px, pitch in px,
 marker size in px) and from the local contrast, never from fixed pixel counts.
@@ -29,13 +29,29 @@ intersected, re-distorted.
 
 from __future__ import annotations
 
+import functools
+import warnings
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence, TypeVar
 
 import cv2
 import numpy as np
 
 from pipeline.geometry import Camera
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _quiet(fn: F) -> F:
+    """Silence numpy's RuntimeWarnings (all-NaN medians of fully rejected dots): those dots
+    are handled explicitly by their masks and reasons."""
+    @functools.wraps(fn)
+    def wrapper(*a: Any, **k: Any) -> Any:
+        with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return fn(*a, **k)
+    return wrapper  # type: ignore[return-value]
+
 
 # --------------------------------------------------------------------------- models
 
@@ -148,8 +164,16 @@ class DetectorParams:
         Sampling step along a ray, px.
     min_ray_fraction : float
         A dot needs this fraction of usable edge rays (else partly occluded).
+    max_gap_deg : float
+        ... and no missing stretch of its edge longer than this (deg).
+    level_tol : float
+        A ray whose inner or outer level is off its dot's median by more than this fraction
+        of the contrast (an occluder, a shadow edge) is not used.
     ray_contrast_min : float
-        A ray's contrast must reach this fraction of the board's median.
+        A ray's Weber contrast must reach this fraction of the board's median.
+    ray_asym_k, ray_asym_floor : float
+        A ray's profile asymmetry (see :func:`edge_points`) may reach ``ray_asym_k`` times
+        the median of its batch, or ``ray_asym_floor`` (fraction of the contrast).
     radius_tol : float
         Fitted radii (board plane) within 1 ± this of the design radius.
     max_shift_pitch : float
@@ -187,6 +211,11 @@ class DetectorParams:
     sigma_floor_px: float = 0.005
     min_radius_px: float = 3.0
     mark_sigma_default_px: float = 0.1
+    mark_window_cells: float = 0.5
+    ray_asym_k: float = 3.0
+    ray_asym_floor: float = 0.05
+    max_gap_deg: float = 60.0
+    level_tol: float = 0.15
 
 
 # --------------------------------------------------------------------------- records
@@ -209,7 +238,7 @@ class DotSet:
     n_rays : (D,) int array
         Edge points used in the fit.
     contrast : (D,) array
-        Median edge contrast (image units).
+        Median Weber contrast of the edge, ``(I_out − I_in) / I_out``.
     """
 
     ij: np.ndarray
@@ -436,23 +465,38 @@ def sample_rays(img: np.ndarray, cam: Camera, model: BoardModel, centers_uv: np.
     return RaySamples(px, vals.astype(float), rho, inside & on_board & off_marker)
 
 
-def edge_points(rs: RaySamples) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def edge_points(rs: RaySamples, smooth: bool = True, level_tol: float = 0.15
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Sub-pixel edge along each ray by the area rule (dark dot inside, bright outside).
 
     For levels ``I_in`` (window start) and ``I_out`` (window end), the edge radius is
     ``ρ_a + ∫ (I_out − I(ρ)) / (I_out − I_in) dρ``: exact for a blurred step whose blur is
     symmetric, with no threshold and no derivative.
 
+    With ``smooth`` (rays around a dot), the levels are smoothed over the dot's rays and rays
+    whose level is off the dot's median by more than ``level_tol`` of the contrast are not
+    usable (see :func:`_smooth_levels`).
+
     Returns
     -------
     xy : (D, K, 2) edge points, px (NaN where not usable)
     rho : (D, K) their board-plane radius, mm
-    contrast : (D, K) ``I_out − I_in``
+    contrast : (D, K) Weber contrast ``(I_out − I_in) / I_out``
+    asymmetry : (D, K) RMS of ``q(ρe + d) + q(ρe − d) − 1`` over the window (q the profile
+        normalized to 1 inside, 0 outside): 0 for a blurred step with symmetric blur, large
+        when a shadow edge, an occluder or a neighbour's edge falls into the window
     """
     D, K, M = rs.values.shape
     n_end = max(2, M // 8)
     I_in = rs.values[..., :n_end].mean(-1)
     I_out = rs.values[..., -n_end:].mean(-1)
+    off = np.zeros(I_in.shape, bool)
+    if smooth:      # rays around a dot: levels vary smoothly with the ray angle
+        tol = level_tol * np.abs(np.nanmedian(np.where(rs.valid, I_out - I_in, np.nan), axis=1, keepdims=True))
+        tol = np.nan_to_num(tol, nan=np.inf)
+        I_in, off_in = _smooth_levels(I_in, rs.valid, tol)
+        I_out, off_out = _smooth_levels(I_out, rs.valid, tol)
+        off = off_in | off_out
     contrast = I_out - I_in
     safe = np.where(np.abs(contrast) > 1e-9, contrast, np.nan)
     q = (I_out[..., None] - rs.values) / safe[..., None]        # 1 inside → 0 outside
@@ -461,7 +505,7 @@ def edge_points(rs: RaySamples) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rho_e = rs.rho[..., 0] + area
     # fractional sample index of the edge, then its pixel position along the (curved) ray
     m = (rho_e - rs.rho[..., 0]) / (rs.rho[..., -1] - rs.rho[..., 0]) * (M - 1)
-    ok = rs.valid & np.isfinite(m) & (m >= n_end) & (m <= M - 1 - n_end)
+    ok = rs.valid & ~off & np.isfinite(m) & (m >= n_end) & (m <= M - 1 - n_end)
     m = np.clip(np.nan_to_num(m, nan=0.0), 0, M - 1.000001)
     m0 = np.floor(m).astype(int)
     f = (m - m0)[..., None]
@@ -470,8 +514,57 @@ def edge_points(rs: RaySamples) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     p1 = take(rs.px, m0 + 1)
     xy = p0 * (1 - f) + p1 * f
     xy[~ok] = np.nan
-    contrast = np.where(ok, contrast, np.nan)
-    return xy, np.where(ok, rho_e, np.nan), contrast
+    # Weber contrast (relative to the local background level): invariant to shading, so a
+    # board half in shadow is measured like its sunlit half
+    rel = contrast / np.maximum(np.abs(I_out), 1e-6)
+    asym = _asymmetry(np.nan_to_num(q), m, M)
+    return xy, np.where(ok, rho_e, np.nan), np.where(ok, rel, np.nan), np.where(ok, asym, np.nan)
+
+
+def _smooth_levels(level: np.ndarray, valid: np.ndarray, tol: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """Per dot, the ray levels (D, K) replaced by their fit ``a + b cos θ + c sin θ``
+    (θ the ray angle): illumination varies smoothly across a dot, while a level taken from
+    one ray's window end carries that pixel's noise into the edge position.
+
+    Rays whose own level is off the dot's median level by more than ``tol`` (an occluder or
+    a shadow edge in front of the edge) are flagged and left out of the fit. Returns the
+    levels and the flags (D, K). Dots with fewer than 8 usable rays keep their levels.
+    """
+    D, K = level.shape
+    th = 2 * np.pi * (np.arange(K) + 0.5) / K
+    B = np.stack([np.ones(K), np.cos(th), np.sin(th)], 1)               # (K, 3)
+    good = valid & np.isfinite(level)
+    med = np.nanmedian(np.where(good, level, np.nan), axis=1, keepdims=True)
+    off = good & (np.abs(level - np.nan_to_num(med)) > tol)
+    w = (good & ~off).astype(float)
+    y = np.nan_to_num(level)
+    Bw = B[None] * w[..., None]                                          # (D, K, 3)
+    N = np.matmul(Bw.transpose(0, 2, 1), B[None]) + 1e-9 * np.eye(3)
+    c = np.linalg.solve(N, np.matmul(Bw.transpose(0, 2, 1), y[..., None]))[..., 0]
+    fit = c @ B.T                                                        # (D, K)
+    enough = (w.sum(1) >= 8)[:, None]
+    return np.where(enough, fit, level), off
+
+
+def _asymmetry(q: np.ndarray, m: np.ndarray, M: int) -> np.ndarray:
+    """(D, K) point-symmetry defect of normalized profiles (D, K, M) about the fractional
+    sample index m (D, K), over whole-sample offsets that stay inside the window."""
+    J = np.arange(1, M // 2)
+    up = m[..., None] + J
+    dn = m[..., None] - J
+    use = (up <= M - 1) & (dn >= 0)
+
+    def interp(idx: np.ndarray) -> np.ndarray:
+        i = np.clip(idx, 0, M - 1.000001)
+        i0 = np.floor(i).astype(int)
+        f = i - i0
+        a = np.take_along_axis(q, i0, axis=-1)
+        b = np.take_along_axis(q, np.minimum(i0 + 1, M - 1), axis=-1)
+        return a * (1 - f) + b * f
+
+    d = np.where(use, interp(up) + interp(dn) - 1.0, 0.0)
+    n = np.maximum(use.sum(-1), 1)
+    return np.sqrt(np.sum(d * d, -1) / n)
 
 
 @dataclass(frozen=True)
@@ -486,11 +579,13 @@ class ConicFit:
 
 def fit_conics(uv: np.ndarray, valid: np.ndarray, center0: np.ndarray, radius: float,
                rounds: int = 3, trim_k: float = 3.5) -> ConicFit:
-    """Fit ``A x² + B xy + C y² + D x + E y + F = 0`` (A + C = 2) to edge points per dot.
+    """Fit ``A x² + B xy + C y² + D x + E y + F = 0`` (A + C = 2) to edge points per dot,
+    then a circle to the points the conic keeps.
 
     Coordinates are centred at ``center0`` and scaled by ``radius`` (a unit circle
-    ideally). Points beyond ``trim_k`` robust σ of the geometric residual are trimmed and
-    the fit repeated.
+    ideally). Points beyond ``trim_k`` robust σ of the conic's geometric residual are
+    trimmed and the fit repeated. The conic gives the shape (``axes``, for the check against
+    the board model), the circle the centre and the residuals.
 
     Parameters
     ----------
@@ -540,8 +635,21 @@ def fit_conics(uv: np.ndarray, valid: np.ndarray, center0: np.ndarray, radius: f
     ev = np.linalg.eigvalsh(S)
     with np.errstate(invalid="ignore", divide="ignore"):
         axes = np.sqrt(-Fc[:, None] / ev) * radius
+    # the centre from a circle fitted to the kept points (Kåsa, linear): in the rectified
+    # plane the edge is a circle, and three parameters are far better conditioned than five
+    # when part of the edge is missing
+    w = used.astype(float)
+    Ac = np.stack([x, y, np.ones_like(x)], -1)
+    bc = -(x * x + y * y)
+    Aw = Ac * w[..., None]
+    Nc = np.matmul(Aw.transpose(0, 2, 1), Ac) + 1e-12 * np.eye(3)
+    cc = np.linalg.solve(Nc, np.matmul(Aw.transpose(0, 2, 1), bc[..., None]))[..., 0]
+    ctr_c = -0.5 * cc[:, :2]
+    r_c = np.sqrt(np.maximum(np.sum(ctr_c ** 2, 1) - cc[:, 2], 0.0))
+    res_c = np.hypot(x - ctr_c[:, :1], y - ctr_c[:, 1:2]) - r_c[:, None]
+    ctr = np.where(np.isfinite(ctr).all(1, keepdims=True), ctr_c, np.nan)
     center = center0 + ctr * radius
-    return ConicFit(center, np.sort(axes, axis=1), used, res * radius)
+    return ConicFit(center, np.sort(axes, axis=1), used, np.where(used, res_c, res) * radius)
 
 
 def local_homographies(model: BoardModel, idx: np.ndarray, found_ij: np.ndarray, found_uv: np.ndarray,
@@ -584,13 +692,36 @@ def measure_dots(img: np.ndarray, cam: Camera, model: BoardModel, idx: np.ndarra
     Returns the measured set, an accept mask (D,) and a reason per rejected dot ("" when kept).
     """
     rs = sample_rays(img, cam, model, centers_uv, Hs, n_rays, p)
-    xy_e, _, contrast = edge_points(rs)
+    xy_e, _, contrast, asym = edge_points(rs, level_tol=p.level_tol)
     med = np.nanmedian(contrast) if median_contrast is None else median_contrast
     if not np.isfinite(med) or med <= 0:
         med = np.inf
-    good_ray = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med)
+    good_ray = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med) & _symmetric(asym, p)
     xy_e = np.where(good_ray[..., None], xy_e, np.nan)
     return _fit_from_edges(cam, model, idx, Hs, xy_e, p, np.where(good_ray, contrast, np.nan))
+
+
+def _symmetric(asym: np.ndarray, p: DetectorParams) -> np.ndarray:
+    """Rays whose profile is a clean symmetric step: asymmetry within ``ray_asym_k`` times
+    the lower quartile of the dot's rays (its noise level: noise raises all of a dot's rays
+    alike, a shadow edge or an occluder only some), or below ``ray_asym_floor`` (a fraction
+    of the contrast)."""
+    ref = np.nan_to_num(np.nanpercentile(asym, 25, axis=-1, keepdims=True), nan=0.0)
+    return np.isfinite(asym) & (asym <= np.maximum(p.ray_asym_k * ref, p.ray_asym_floor))
+
+
+def _largest_gap_deg(used: np.ndarray) -> np.ndarray:
+    """(D,) the longest circular run of unused rays (D, K), in degrees of the ray fan."""
+    D, K = used.shape
+    if K == 0:
+        return np.zeros(D)
+    u = np.concatenate([used, used], axis=1)
+    run = np.zeros(D)
+    best = np.zeros(D)
+    for k in range(2 * K):
+        run = np.where(u[:, k], 0, run + 1)
+        best = np.maximum(best, run)
+    return np.minimum(best, K) * 360.0 / K
 
 
 def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndarray, xy_e: np.ndarray,
@@ -618,6 +749,7 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
         sigma = np.maximum(rms * np.sqrt(2.0 / np.maximum(n_used, 1)), p.sigma_floor_px)
     ratio = fit.axes / model.radius_mm
     r_px = model.radius_mm * px_per_mm
+    gap = _largest_gap_deg(fit.used)
     reasons = []
     ok = np.ones(D, bool)
     for d in range(D):
@@ -626,6 +758,8 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
             why = f"dot too small in the image ({r_px[d]:.1f} px radius)"
         elif n_used[d] < p.min_ray_fraction * K:
             why = f"edge incomplete (partly occluded, low contrast or off the board): {n_used[d]}/{K} edge points"
+        elif gap[d] > p.max_gap_deg:
+            why = f"edge incomplete (partly occluded): a {gap[d]:.0f} deg stretch of its edge is missing"
         elif not np.all(np.isfinite(xy[d])) or not np.all(np.isfinite(ratio[d])):
             why = "no ellipse fits the edge points"
         elif np.any(np.abs(ratio[d] - 1) > p.radius_tol):
@@ -891,31 +1025,11 @@ def _measure_at(img: np.ndarray, cam: Camera, model: BoardModel, idx: np.ndarray
                 ) -> tuple[DotSet, np.ndarray, list[str]]:
     """Like :func:`measure_dots` with rays from ``c_uv``; the conic is centred on the design dot."""
     rs = sample_rays(img, cam, model, c_uv, Hs, K, p)
-    xy_e, _, contrast = edge_points(rs)
+    xy_e, _, contrast, asym = edge_points(rs, level_tol=p.level_tol)
     med = np.nanmedian(contrast) if med_contrast is None else med_contrast
-    good = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med)
+    good = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med) & _symmetric(asym, p)
     xy_e = np.where(good[..., None], xy_e, np.nan)
     return _fit_from_edges(cam, model, idx, Hs, xy_e, p, np.where(good, contrast, np.nan))
-
-
-def refit_with_camera(cam: Camera, model: BoardModel, ds: DotSet, p: DetectorParams) -> DotSet:
-    """Recompute the centres of measured dots from their stored edge points with another
-    camera model (distortion): local homographies in that camera's undistorted
-    coordinates, conic in the board plane, centre mapped forward."""
-    if ds is None or len(ds.ij) < 4:
-        return ds
-    idx = np.array([int(np.flatnonzero((model.ij == ij).all(1))[0]) for ij in ds.ij])
-    for _ in range(2):
-        xn = to_normalized(cam, ds.xy)
-        Hg = fit_homography(model.uv[idx], xn)
-        if Hg is None:
-            return ds
-        Hs = local_homographies(model, idx, model.ij[idx], model.uv[idx], xn, Hg)
-        new, ok, _ = _fit_from_edges(cam, model, idx, Hs, ds.edges, p, np.tile(ds.contrast[:, None], (1, ds.edges.shape[1])))
-        xy = np.where(ok[:, None], new.xy, ds.xy)
-        ds = DotSet(ds.ij, xy, np.where(ok, new.sigma, ds.sigma), ds.edges, np.where(ok[:, None], new.radius_ratio, ds.radius_ratio),
-                    np.where(ok, new.n_rays, ds.n_rays), ds.contrast)
-    return ds
 
 
 # --------------------------------------------------------------------------- arm marks
@@ -934,22 +1048,44 @@ def diagonal_center(corners_xn: np.ndarray) -> np.ndarray:
 
 
 def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, n_cells: int,
-                          p: DetectorParams) -> tuple[np.ndarray, float, str]:
+                          p: DetectorParams, iterations: int = 4) -> tuple[np.ndarray, float, str]:
     """Re-locate a marker's outer corners as intersections of lines fitted to its outer
-    border edges (edge points by the area rule, in undistorted coordinates).
+    border edges (edge points by the area rule, in undistorted coordinates), iterated from
+    the ArUco corners (which can be pixels off on small markers).
 
     Returns (corners (4, 2) px, σ of the centre (px), method). Falls back to the ArUco
     corners when the outside of the border has too little contrast.
     """
+    corners = np.asarray(corners_px, float)
+    sigma = p.mark_sigma_default_px
+    side_px = float(np.mean(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1)))
+    cell_px = side_px / n_cells
+    for _ in range(iterations):
+        res = _border_lines(img, cam, corners, cell_px, p)
+        if res is None:
+            return np.asarray(corners_px, float), p.mark_sigma_default_px, "aruco"
+        new, sigma = res
+        if np.max(np.linalg.norm(new - np.asarray(corners_px, float), axis=1)) > 0.6 * cell_px:
+            return np.asarray(corners_px, float), p.mark_sigma_default_px, "aruco"
+        moved = float(np.max(np.linalg.norm(new - corners, axis=1)))
+        corners = new
+        if moved < 0.005:
+            break
+    return corners, sigma, "border lines"
+
+
+def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px: float, p: DetectorParams
+                  ) -> tuple[np.ndarray, float] | None:
+    """One pass of :func:`refine_marker_corners`: (corners, σ of the centre) or None."""
     xn_c = to_normalized(cam, corners_px)
     Hm = fit_homography(np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), xn_c)
     side_px = float(np.mean(np.linalg.norm(np.roll(corners_px, -1, 0) - corners_px, axis=1)))
-    cell_px = side_px / n_cells
-    w_px = float(np.clip(0.45 * cell_px, p.edge_window_min_px, p.edge_window_max_px))
-    if Hm is None or w_px >= 0.9 * cell_px:
-        return corners_px, p.mark_sigma_default_px, "aruco"
+    # the window stays inside the black border cell (inwards) and is symmetric about the edge
+    w_px = float(min(p.mark_window_cells * cell_px, p.edge_window_max_px))
+    if Hm is None or w_px < 1.0:
+        return None
     w = w_px / side_px                          # window half-width in marker units
-    n_along = int(np.clip(round(side_px * 0.7 / 1.0), 8, 200))
+    n_along = int(np.clip(round(side_px * 0.7), 8, 200))
     s = np.linspace(0.15, 0.85, n_along)
     M = int(np.ceil(2 * w_px / p.sample_step_px)) + 1
     t = np.linspace(-w, w, M)
@@ -957,44 +1093,47 @@ def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, 
     sides = [((0, 0), (1, 0), (0, -1)), ((1, 0), (1, 1), (1, 0)), ((1, 1), (0, 1), (0, 1)), ((0, 1), (0, 0), (-1, 0))]
     lines = []
     res_all = []
+    h, wd = img.shape
     for a, b, nrm in sides:
         a, b, nrm = np.array(a, float), np.array(b, float), np.array(nrm, float)
         base = a[None] + s[:, None] * (b - a)[None]                     # (L, 2)
         pts = base[:, None, :] + t[None, :, None] * nrm[None, None, :]  # (L, M, 2): inside → outside
         px = to_pixels(cam, apply_h(Hm, pts))
-        h, wd = img.shape
         if not np.all((px[..., 0] >= 1) & (px[..., 0] <= wd - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2)):
-            return corners_px, p.mark_sigma_default_px, "aruco"
+            return None
         vals = cv2.remap(np.ascontiguousarray(img, np.float32), px[..., 0].astype(np.float32),
                          px[..., 1].astype(np.float32), cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE).astype(float)
         rho = np.broadcast_to(t * side_px, vals.shape)
         rs = RaySamples(px[None], vals[None], rho[None], np.ones((1, len(s)), bool))
-        xy_e, _, contrast = edge_points(rs)
+        xy_e, _, contrast, _ = edge_points(rs, smooth=False)
         xy_e, contrast = xy_e[0], contrast[0]
-        med = np.nanmedian(contrast)
-        full = np.nanmedian(vals[:, -1]) - np.nanmedian(vals[:, 0])
+        with np.errstate(invalid="ignore"):
+            med = np.nanmedian(contrast) if np.any(np.isfinite(contrast)) else np.nan
+        if not np.isfinite(med) or med <= 0:
+            return None
         good = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med)
-        if good.sum() < 0.5 * len(s) or not np.isfinite(med) or med <= 0 or full <= 0:
-            return corners_px, p.mark_sigma_default_px, "aruco"
+        if good.sum() < 0.5 * len(s):
+            return None
         q = to_normalized(cam, xy_e[good])
-        # total least squares line, trimmed once
-        for _ in range(2):
+        # total least squares line, trimmed
+        for _ in range(3):
             c = q.mean(0)
             _, _, Vt = np.linalg.svd(q - c)
             nvec = Vt[1]
             r = (q - c) @ nvec
             sr = 1.4826 * np.median(np.abs(r)) + 1e-12
             keep = np.abs(r) <= 3.5 * sr
-            if keep.all():
+            if keep.all() or keep.sum() < 4:
                 break
             q = q[keep]
         lines.append(np.array([nvec[0], nvec[1], -nvec @ c]))
         res_all.append(r * cam.fx)
     C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])   # corner k between side k−1 and k
-    corners = to_pixels(cam, C)
     rr = np.concatenate(res_all)
-    sigma = max(float(np.sqrt(np.mean(rr ** 2)) * np.sqrt(2.0 / len(rr))), p.sigma_floor_px)
-    return corners, sigma, "border lines"
+    n_side = min(len(r) for r in res_all)
+    # the centre is fixed by the four lines; each line's offset has σ_r/√n
+    sigma = max(float(np.sqrt(np.mean(rr ** 2)) / np.sqrt(max(n_side, 1))), p.sigma_floor_px)
+    return to_pixels(cam, C), sigma
 
 
 def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: MarkerHit, p: DetectorParams) -> MarkDetection:
@@ -1008,6 +1147,7 @@ def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: Marke
 # --------------------------------------------------------------------------- one image
 
 
+@_quiet
 def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[BoardModel],
                  arm_marks: Sequence[ArmMarkModel], p: DetectorParams) -> ImageDetection:
     """Detect the boards' dots and the arm marks in one image.

@@ -136,11 +136,14 @@ class ChainCovariance:
         Contributions of the rig (including its effect through the registration when the
         two are correlated), of the registration's own noise, and of the stage's
         measurements.
+    meas_jacobian : (M, Q) array
+        ``d output / d measurements`` (to split the measurement part by source).
     """
 
     rig: np.ndarray
     reg: np.ndarray
     meas: np.ndarray
+    meas_jacobian: np.ndarray
 
     @property
     def total(self) -> np.ndarray:
@@ -154,7 +157,8 @@ class ChainCovariance:
 
 def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], rig: Rig,
                      reg: Registration, meas: np.ndarray, meas_cov: np.ndarray,
-                     state: ChainState, fraction: float = 1.0) -> tuple[np.ndarray, ChainCovariance]:
+                     state: ChainState, fraction: float = 1.0,
+                     meas_steps: np.ndarray | None = None) -> tuple[np.ndarray, ChainCovariance]:
     """Propagate the chain's covariances into ``f(rig, reg, meas)``.
 
     Parameters
@@ -165,6 +169,8 @@ def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], r
         The stage's measurements (e.g. pixel coordinates), at their estimates.
     meas_cov : (Q, Q) array
         Their covariance.
+    meas_steps : (Q,) array, optional
+        Finite-difference steps of the measurements (default: ``fraction`` × their σ).
     state : ChainState
     fraction : float
         Finite-difference step in units of each parameter's σ.
@@ -176,7 +182,8 @@ def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], r
     cov : ChainCovariance
     """
     meas = np.asarray(meas, float)
-    y0, Jm = numerical_jacobian(lambda m: f(rig, reg, m), meas, sigma_steps(meas_cov, fraction))
+    steps = sigma_steps(meas_cov, fraction) if meas_steps is None else np.asarray(meas_steps, float)
+    y0, Jm = numerical_jacobian(lambda m: f(rig, reg, m), meas, steps)
     M = y0.size
     c_meas = Jm @ meas_cov @ Jm.T
     c_rig = np.zeros((M, M))
@@ -195,7 +202,7 @@ def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], r
         _, Jg = numerical_jacobian(lambda d: f(rig, perturb_registration(reg, d), meas),
                                    np.zeros(len(REG_STATE_NAMES)), sigma_steps(state.reg_cov, fraction))
         c_reg = Jg @ state.reg_cov @ Jg.T
-    return y0, ChainCovariance(c_rig, c_reg, c_meas)
+    return y0, ChainCovariance(c_rig, c_reg, c_meas, Jm)
 
 
 def radius_sigma(cov: np.ndarray) -> float:

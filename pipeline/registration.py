@@ -305,6 +305,19 @@ def _weights(R: np.ndarray, cov_osk: np.ndarray, arm_sigma_mm: float) -> np.ndar
     return np.linalg.inv(C)
 
 
+def _solve_scaled(N: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve ``N x = b`` with column scaling (least-squares: a singular direction gets the
+    minimum-norm step, so a first adjustment with undetermined terms still converges)."""
+    d = np.sqrt(np.clip(np.diag(N), 1e-300, None))
+    return np.linalg.lstsq(N / np.outer(d, d), b / d, rcond=1e-12)[0] / d
+
+
+def _inv_scaled(N: np.ndarray) -> np.ndarray:
+    """Pseudo-inverse of a normal matrix with column scaling."""
+    d = np.sqrt(np.clip(np.diag(N), 1e-300, None))
+    return np.linalg.pinv(N / np.outer(d, d), rcond=1e-12) / np.outer(d, d)
+
+
 def _free(choice: RadialChoice) -> np.ndarray:
     return np.array([True] * 6 + [choice.r_scale, choice.dr_mm])
 
@@ -409,7 +422,7 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
         N = np.einsum("nip,nij,njq->pq", J, W, J)
         b = np.einsum("nip,nij,nj->p", J, W, res)
         dx = np.zeros(8)
-        dx[free] = -np.linalg.solve(N, b)
+        dx[free] = -_solve_scaled(N, b)
         R = rotvec_to_matrix(dx[:3]) @ R
         t = t + dx[3:6]
         s += dx[6]
@@ -429,7 +442,7 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     if dof > 0 and wss > chi2.ppf(chi2_level, dof):
         vf = sigma0 ** 2
     C = np.zeros((8, 8))
-    C[np.ix_(free, free)] = np.linalg.inv(N) * vf
+    C[np.ix_(free, free)] = _inv_scaled(N) * vf
     return RegistrationFit(Transform(R, t, "osk", "oskm"), float(s), float(dr), choice, C, res,
                            sigma0, dof, vf, it)
 

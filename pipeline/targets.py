@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 import numpy as np
-from scipy.ndimage import map_coordinates
+from scipy.ndimage import map_coordinates, spline_filter
 
 from pipeline.geometry import triangulate_pixels
 from pipeline.kinematics import Command, apply_radial_error, command_to_oskm, invert_radial_error, oskm_to_command
@@ -141,10 +141,20 @@ class Refinement:
     tangent: np.ndarray
 
 
-def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bicubic samples of ``img`` at pixel points (..., 2) (x, y), edges clamped."""
-    return map_coordinates(img, [pts[..., 1].ravel(), pts[..., 0].ravel()], order=3, mode="nearest",
-                           prefilter=True).reshape(pts.shape[:-1])
+class _Spline:
+    """Bicubic spline samples of an image crop around a point (coefficients computed once)."""
+
+    def __init__(self, img: np.ndarray, centre: np.ndarray, half: int):
+        H, W = img.shape
+        self.x0 = int(max(0, math.floor(centre[0]) - half))
+        self.y0 = int(max(0, math.floor(centre[1]) - half))
+        x1, y1 = int(min(W, math.floor(centre[0]) + half + 1)), int(min(H, math.floor(centre[1]) + half + 1))
+        self.coef = spline_filter(np.asarray(img[self.y0:y1, self.x0:x1], float), order=3, mode="mirror")
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        """Samples at pixel points (..., 2) (x, y, full-image coordinates)."""
+        return map_coordinates(self.coef, [pts[..., 1].ravel() - self.y0, pts[..., 0].ravel() - self.x0], order=3,
+                               mode="mirror", prefilter=False).reshape(pts.shape[:-1])
 
 
 def _zncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -198,13 +208,15 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
         A = plane_affine(uv_left, X0, normal_osk, rig)
         if not (np.all(np.isfinite(A)) and 0.5 < abs(np.linalg.det(A)) < 2.0):
             A = np.eye(2)
-    L = _sample(img_left, uv_left + off)
+    half = int(math.ceil(1.5 * r + search_px + 8))
+    sample_l, sample_r = _Spline(img_left, uv_left, half), _Spline(img_right, uv_right, half)
+    L = sample_l(uv_left + off)
     if L.std() < 1e-4:
         return fail("no texture around the left pick")
     ss = np.arange(-search_px, search_px + 1e-9, 0.5)
     centres = curve.at(ss)
     woff = off @ A.T
-    Rk = _sample(img_right, centres[:, None, :] + woff[None, :, :])
+    Rk = sample_r(centres[:, None, :] + woff[None, :, :])
     score = _zncc(L, Rk)
     k = int(np.argmax(score))
     if k == 0 or k == len(ss) - 1:
@@ -220,9 +232,9 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
         c = curve.at(s)
         t = curve.tangent(s)
         pts = c + off @ M.T
-        Rv = _sample(img_right, pts)
-        gx = _sample(img_right, pts + [0.5, 0]) - _sample(img_right, pts - [0.5, 0])
-        gy = _sample(img_right, pts + [0, 0.5]) - _sample(img_right, pts - [0, 0.5])
+        Rv = sample_r(pts)
+        gx = sample_r(pts + [0.5, 0]) - sample_r(pts - [0.5, 0])
+        gy = sample_r(pts + [0, 0.5]) - sample_r(pts - [0, 0.5])
         return c, t, Rv, gx, gy
 
     c, t, Rv, gx, gy = model(s, M)
@@ -252,16 +264,17 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     return Refinement(True, None, c, float(s), sig, ncc, t)
 
 
-def refined_pick_covariance(sigma_left_px: float, match: Refinement) -> np.ndarray:
-    """(4, 4) covariance of ``[xl, yl, xr, yr]`` for a refined pick.
+def refined_pick_covariance(sigma_left_px: float, match: Refinement) -> tuple[np.ndarray, np.ndarray]:
+    """(4, 4) covariances of ``[xl, yl, xr, yr]`` for a refined pick: the click part and the
+    matching part.
 
     The left pick carries the click σ; the right pick follows it (matching the same surface
-    point, locally fronto-parallel) plus the matching σ along the epipolar tangent."""
-    s2 = sigma_left_px ** 2
+    point, locally fronto-parallel); the matching adds its σ along the epipolar tangent."""
     C = np.zeros((4, 4))
-    C[:2, :2] = C[2:, 2:] = C[:2, 2:] = C[2:, :2] = s2 * np.eye(2)
-    C[2:, 2:] += match.sigma_px ** 2 * np.outer(match.tangent, match.tangent)
-    return C
+    C[:2, :2] = C[2:, 2:] = C[:2, 2:] = C[2:, :2] = sigma_left_px ** 2 * np.eye(2)
+    M = np.zeros((4, 4))
+    M[2:, 2:] = match.sigma_px ** 2 * np.outer(match.tangent, match.tangent)
+    return C, M
 
 
 # --------------------------------------------------------------------------- commands

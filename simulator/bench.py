@@ -12,13 +12,17 @@ import numpy as np
 
 from . import rng as rngmod
 from .config import Board, Command, LazmaCfg, ManipulatorCfg, PlacedPose, Scene, TestObjectCfg, draw
-from .geometry import Camera, Rigid, rot_axis_angle, rot_x, rot_y, rot_z
-from .meshes import Mesh, box, cylinder
+from .geometry import Camera, Rigid, rot_x, rot_y, rot_z
+from .meshes import box, cylinder
 from .prints import Constant, GzuTop, Marker, PlanarPrint, marker_bits
 from .render import SceneObject
 from .terrain import _noise_image
 
 __all__ = [
+    "BoardWorld",
+    "LazmaTop",
+    "lazma_window_command",
+    "sun_direction",
     "Rig",
     "KinematicError",
     "build_rig",
@@ -67,7 +71,7 @@ class KinematicError:
     dr_mm: float
 
 
-def _mount(center: np.ndarray, yaw: float, depression: float) -> np.ndarray:
+def _mount(yaw: float, depression: float) -> np.ndarray:
     """Camera-to-OSKM rotation (3, 3) for a camera looking at azimuth ``yaw`` and ``depression`` (deg)."""
     a, d = np.radians(yaw), np.radians(depression)
     z = np.array([np.sin(a) * np.cos(d), np.cos(a) * np.cos(d), -np.sin(d)])
@@ -98,7 +102,7 @@ def build_rig(scene: Scene, seed: int) -> Rig:
         dist = np.array([draw(v, rng) for v in t.dist])
         trues.append(Camera(img.width, img.height, fx, fy, cx, cy, dist))
     r = scene.rig
-    R0 = _mount(np.asarray(r.center_oskm_mm), r.yaw_deg, r.depression_deg)
+    R0 = _mount(r.yaw_deg, r.depression_deg)
     x = R0[:, 0]
     C = np.asarray(r.center_oskm_mm, float)
     Cl, Cr = C - x * r.baseline_mm / 2, C + x * r.baseline_mm / 2
@@ -278,6 +282,3 @@ def sun_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
     return np.array([np.sin(a) * np.cos(e), np.cos(a) * np.cos(e), np.sin(e)])
 
-
-__all__ += ["lazma_window_command", "sun_direction", "BoardWorld", "LazmaTop"]
-_ = rot_axis_angle, Mesh

@@ -6,6 +6,7 @@ import logging
 import os
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 from .config import scene_path
@@ -42,6 +43,17 @@ def session_key(name: str, seed: int | None) -> str:
     return h.hexdigest()[:16]
 
 
+def _remove_stale(root: Path, label: str, max_age_s: float = 6 * 3600) -> None:
+    """Delete temporary render folders of ``label`` left by killed renders (older than ``max_age_s``)."""
+    now = time.time()
+    for p in root.glob(f".{label}-*"):
+        try:
+            if p.is_dir() and now - p.stat().st_mtime > max_age_s:
+                shutil.rmtree(p, ignore_errors=True)
+        except OSError:
+            pass
+
+
 def ensure_session(name: str, seed: int | None = None) -> Path:
     """Return a rendered session for a scene, rendering it only if not cached.
 
@@ -57,12 +69,14 @@ def ensure_session(name: str, seed: int | None = None) -> Path:
     """
     from .session import render_session
 
-    stem = Path(name).parent.name if str(name).endswith((".yaml", ".yml")) else Path(name).name
+    p = scene_path(name)
+    stem = p.parent.name if p.stem == "scene" else p.stem
     label = stem + (f"-s{seed}" if seed is not None else "")
     final = cache_root() / f"{label}-{session_key(name, seed)}"
     if (final / "session.yaml").is_file() and (final / "truth" / "truth.json").is_file():
         return final
     final.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale(final.parent, label)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
     try:
         render_session(name, tmp, seed=seed)

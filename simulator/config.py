@@ -50,7 +50,7 @@ class ImageCfg(_M):
     height: int
     bit_depth: Literal[8, 16] = 8
     supersample: int = Field(3, ge=1, le=6, description="sub-pixels per pixel along each axis")
-    row_chunk: int = 64
+    row_chunk: int = Field(64, description="image rows per ray batch (memory vs. overhead)")
 
 
 class Intrinsics(_M):

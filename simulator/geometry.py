@@ -20,6 +20,11 @@ __all__ = [
 ]
 
 
+def _num(v: float) -> float:
+    """A float for JSON/YAML output, rounded to 1e-12 (drops 1e-17 round-off noise)."""
+    return round(float(v), 12) + 0.0
+
+
 def rot_x(deg: float) -> np.ndarray:
     """Rotation matrix (3, 3) about +X by ``deg`` degrees (right-handed)."""
     a = np.radians(deg)
@@ -102,7 +107,7 @@ class Rigid:
 
     def to_json(self) -> dict:
         """``{"R": 3x3 row-major list, "t": [x, y, z]}`` as in the session spec."""
-        return {"R": [[float(v) for v in row] for row in self.R], "t": [float(v) for v in self.t]}
+        return {"R": [[_num(v) for v in row] for row in self.R], "t": [_num(v) for v in self.t]}
 
     def named(self, src: str, dst: str) -> "Rigid":
         """Same transform with new frame names."""
@@ -168,11 +173,11 @@ class Camera:
         return {
             "width": int(self.width),
             "height": int(self.height),
-            "fx": float(self.fx),
-            "fy": float(self.fy),
-            "cx": float(self.cx),
-            "cy": float(self.cy),
-            "dist": [float(v) for v in self.dist],
+            "fx": _num(self.fx),
+            "fy": _num(self.fy),
+            "cx": _num(self.cx),
+            "cy": _num(self.cy),
+            "dist": [_num(v) for v in self.dist],
         }
 
     def distort(self, xn: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ both in the world frame (OSKM, mm), and returns the albedo (N,) in [0, 1].
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -19,6 +19,7 @@ __all__ = [
     "GzuTop",
     "marker_bits",
     "marker_uv_to_bits",
+    "bilinear",
 ]
 
 

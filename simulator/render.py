@@ -42,19 +42,22 @@ class Lighting:
 class World:
     """A set of objects in one raycasting scene.
 
-    Geometry ids returned by open3d are indices into ``objects``.
+    Geometry ids returned by open3d are indices into ``objects``;
+    ``smooth_normals`` maps the ids of objects with vertex normals to their
+    (triangles int32 (M, 3), normals float32 (N, 3)).
     """
 
     objects: list[SceneObject]
     scene: o3d.t.geometry.RaycastingScene = field(init=False, repr=False)
-    _smooth: dict = field(init=False, repr=False)
+    smooth_normals: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.scene = o3d.t.geometry.RaycastingScene()
-        self._smooth = {}
+        self.smooth_normals = {}
         for i, obj in enumerate(self.objects):
             if obj.mesh.normals is not None:
-                self._smooth[i] = (obj.mesh.T.astype(np.int32), obj.mesh.normals.astype(np.float32))
+                self.smooth_normals[i] = (obj.mesh.T.astype(np.int32),
+                                          obj.mesh.normals.astype(np.float32))
             m = o3d.t.geometry.TriangleMesh()
             m.vertex.positions = o3d.core.Tensor(obj.mesh.V.astype(np.float32))
             m.triangle.indices = o3d.core.Tensor(obj.mesh.T.astype(np.uint32))
@@ -177,8 +180,8 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray) -> n
     for g in np.unique(gid):
         sel = np.nonzero(gid == g)[0]
         obj = world.objects[int(g)]
-        if int(g) in world._smooth:
-            T, nv = world._smooth[int(g)]
+        if int(g) in world.smooth_normals:
+            T, nv = world.smooth_normals[int(g)]
             tri = T[r["primitive_ids"][idx[sel]]]
             uv = r["primitive_uvs"][idx[sel]]
             w1, w2 = uv[:, 0:1], uv[:, 1:2]

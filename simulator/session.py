@@ -275,11 +275,6 @@ def _board_yaml(b) -> dict:
     }
 
 
-def _cam_yaml(c: Camera) -> dict:
-    d = c.to_json()
-    return d
-
-
 def manifest(scene: Scene, session_id: str, rig: Rig, st: SessionTruth, roi: list[int] | None) -> dict:
     """The ``session.yaml`` content (spec keys only)."""
     m = scene.manipulator
@@ -291,7 +286,7 @@ def manifest(scene: Scene, session_id: str, rig: Rig, st: SessionTruth, roi: lis
         "format": FORMAT,
         "id": session_id,
         "description": scene.description or f"simulated session {session_id}",
-        "cameras": {"left": _cam_yaml(rig.left_nominal), "right": _cam_yaml(rig.right_nominal)},
+        "cameras": {"left": rig.left_nominal.to_json(), "right": rig.right_nominal.to_json()},
         "rig_nominal": {"left_to_right": rig.left_to_right_nominal.to_json()},
         "test_object": {"boards": [_board_yaml(b) for b in scene.test_object.boards]},
         "manipulator": {

@@ -18,8 +18,9 @@ import numpy as np
 from pipeline.errors import StageFailure
 from pipeline.images import read_gray
 from pipeline.io import write_json
-from pipeline.kinematics import command_to_oskm, design_pskm_to_oskm, Command
-from pipeline.lazma import (final_command, lazma_geometry, match_covariance, match_gzu, roi_from_difference)
+from pipeline.kinematics import Command, design_pskm_to_oskm
+from pipeline.lazma import (expected_gzu_px, final_command, lazma_geometry, match_covariance, match_gzu,
+                            roi_from_difference)
 from pipeline.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.rig import Registration, Rig, load_registration, load_rig
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
@@ -43,6 +44,9 @@ class Params(StageParams):
     """A GZU rotation between the images larger than this is implausible (exit 2)."""
     max_fit_rms_mm: float = 0.5
     """An RMS residual of the rigid fit in the top-face plane larger than this is implausible."""
+    gzu_radius_mm: float = 65.0
+    """Without gzu_roi_px: the GZU region is sought within this radius (mm on the top face) of
+    where the design pose of the control command puts the GZU."""
     roi_margin_px: int = 8
     """Margin around the changed region when the GZU region is found from the image difference."""
     n_points_saved: int = 40
@@ -76,9 +80,12 @@ def run(ctx: StageContext) -> StageResult:
             raise StageFailure("session.yaml: lazma.gzu_roi_px", f"{[x0, y0, x1, y1]} is not a box inside the image")
         roi, roi_source = (x0, y0, x1, y1), "manifest"
     else:
-        found = roi_from_difference(ref, ctl, params.roi_margin_px)
+        centre, radius = expected_gzu_px(control, reg, rig, m.manipulator.gzu_center_pskm_mm,
+                                         m.manipulator.gzu_top_pskm_mm, params.gzu_radius_mm)
+        found = roi_from_difference(ref, ctl, centre, radius, params.roi_margin_px)
         if found is None:
             raise StageFailure("lazma", "GZU not found: the control image does not differ from the reference "
+                                        f"near where the GZU should be ({centre[0]:.0f}, {centre[1]:.0f}) px, "
                                         "and session.yaml gives no lazma.gzu_roi_px")
         roi, roi_source = found, "image difference"
     match = match_gzu(ref, ctl, roi, params.max_shift_px, params.min_inliers, params.ransac_px,
@@ -137,6 +144,7 @@ def run(ctx: StageContext) -> StageResult:
         "cov_offset_mm": cov_offset,
         "cov_placement_mm": cov_place,
         "cov_parts_mm": {"chain": cc.chain[2:, 2:], "match": c_match},
+        "cov_offset_parts_mm": {"chain": cc.chain[:2, :2], "match": c_match},
         "control_command": control.to_json(),
         "control_point_oskm_mm": realized_ctl,
         "window_centre_oskm_mm": [geom.centre_ref[0], geom.centre_ref[1], control.h_mm],

@@ -21,6 +21,8 @@ from typing import Literal
 
 import cv2
 import numpy as np
+import open3d as o3d
+import tifffile
 
 from pipeline.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.dense import MatchParams
@@ -99,7 +101,7 @@ def run(ctx: StageContext) -> StageResult:
                      refine_iterations=params.refine_iterations, min_texture=params.min_texture)
     dp = DemParams(cell_mm=params.cell_mm, jump_px=params.jump_px, fill_max_cells=params.fill_max_cells,
                    shadow_ratio=params.shadow_ratio, outlier_std=params.outlier_std,
-                   sigma_d_floor_px=params.sigma_d_floor_px, mesh_max_jump_mm=params.mesh_max_jump_mm)
+                   sigma_d_floor_px=params.sigma_d_floor_px)
     ctx.log.info("build_dem: matching the survey pair")
     dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
     if dem.stats["cells_known"] == 0:
@@ -112,11 +114,9 @@ def run(ctx: StageContext) -> StageResult:
     ortho = orthoimage(g, dem.z, tex_img, tex_cam, oskm_to_cam)
     mesh = grid_mesh(g, dem.z, ortho, params.mesh_max_jump_mm)
 
-    import open3d as o3d
     out = ctx.outputs
     write_float_tif(out["dem"], dem.z)
     write_float_tif(out["dem_sigma"], dem.sigma)
-    import tifffile
     tifffile.imwrite(out["dem_flags"], dem.flags.astype(np.uint8))
     if not o3d.io.write_triangle_mesh(str(out["mesh"]), mesh, write_ascii=False):
         raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")

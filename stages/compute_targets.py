@@ -22,7 +22,7 @@ import numpy as np
 from pipeline.errors import InputFileError
 from pipeline.images import read_gray
 from pipeline.io import read_float_tif, read_json, write_json
-from pipeline.propagation import ChainCovariance, chain_covariance, chain_state, radius_sigma
+from pipeline.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.rig import Registration, Rig, load_registration, load_rig
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
 from pipeline.targets import (DemGridInfo, command_for_point, dem_height, epipolar_residual_px, frames_of,
@@ -51,27 +51,28 @@ class Params(StageParams):
     """Smallest height σ assigned to a DEM pick, mm."""
 
 
-def _cov_entry(cov: ChainCovariance, k: slice) -> dict[str, Any]:
-    return {"rig": cov.rig[k, k], "registration": cov.reg[k, k], "picks": cov.meas[k, k]}
-
-
-def _solve(rig: Rig, reg: Registration, meas: np.ndarray, meas_cov: np.ndarray, state, limits,
+def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.ndarray], state, limits,
            s0: float, dr0: float) -> dict[str, Any]:
-    """Point, covariance, command and placement of one pick pair."""
+    """Point, covariance (split by source), command and placement of one pick pair.
+
+    ``parts`` maps a measurement source (``picks``, ``matching``) to its (4, 4) covariance."""
     def f(r: Rig, g: Registration, m: np.ndarray) -> np.ndarray:
         x = pick_to_oskm(r, g, m)
         return np.concatenate([x, placement_point(x, g, s0, dr0)])
 
-    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state)
+    meas_cov = sum(parts.values())
+    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
     X_osk, gap = triangulate_osk(meas[:2], meas[2:], rig)
     fr = frames_of(X_osk, rig, reg)
     cmd = command_for_point(fr["xyz_oskm"], reg)
     ok, why = reachability(cmd, limits)
     c = cov.total
     a, p = slice(0, 3), slice(3, 6)
+    Ja = cov.meas_jacobian[a]
+    cov_parts = {"rig": cov.rig[a, a], "registration": cov.reg[a, a],
+                 **{k: Ja @ v @ Ja.T for k, v in parts.items()}}
     out = {**fr, "cov_oskm": c[a, a], "sigma_mm": radius_sigma(c[a, a]),
-           "cov_parts_oskm": _cov_entry(cov, a), "cov_chain_oskm": cov.chain[a, a],
-           "command": cmd.to_json(), "reachable": ok,
+           "cov_parts_oskm": cov_parts, "command": cmd.to_json(), "reachable": ok,
            "placement_cov_oskm": c[p, p], "placement_sigma_mm": radius_sigma(c[p, p]),
            "placement_radius_3sigma_mm": 3.0 * radius_sigma(c[p, p]),
            "ray_gap_mm": gap, "pick_left": meas[:2], "pick_right": meas[2:]}
@@ -106,7 +107,8 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                           "flagged": "epipolar", "epipolar_residual_px": epi,
                           "pick_left": uvl, "pick_right": uvr}
             continue
-        raw = _solve(rig, reg, np.concatenate([uvl, uvr]), s2 * np.eye(4), state, m.manipulator.limits, s0, dr0)
+        raw = _solve(rig, reg, np.concatenate([uvl, uvr]), {"picks": s2 * np.eye(4)}, state, m.manipulator.limits,
+                     s0, dr0)
         entry: dict[str, Any] = {"source": "picks", "epipolar_residual_px": epi}
         final = raw
         if imgs is not None:
@@ -115,9 +117,9 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
             entry["refinement"] = {"ok": rf.ok, "reason": rf.reason, "shift_px": rf.shift_px,
                                    "sigma_px": rf.sigma_px, "ncc": rf.ncc}
             if rf.ok:
-                final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]),
-                               refined_pick_covariance(params.pick_sigma_px, rf), state,
-                               m.manipulator.limits, s0, dr0)
+                click, matching = refined_pick_covariance(params.pick_sigma_px, rf)
+                final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching},
+                               state, m.manipulator.limits, s0, dr0)
             else:
                 warnings.append(f"target {pk.id}: refinement failed ({rf.reason}); the raw pick is used")
         entry["refined"] = final is not raw

@@ -4,8 +4,8 @@ calibration and registration image (``pipeline.marks``).
 Three steps: (1) detect every calibration image with the nominal cameras; (2) refit
 each camera's interior orientation and distortion from those dots (OpenCV's
 calibrateCamera on the known 3D test object, one view per position) — only to model
-the lens when the perspective bias is removed; (3) recompute every dot centre from its
-edge points with the refitted camera, and detect the registration images with it.
+the lens for the detector (predictions, undistortion before the perspective-bias
+correction); (3) detect every image again with the refitted cameras.
 
 Outputs: ``marks/<image path>.csv`` (spec columns; dots for calibration images, arm
 marks for registration images), ``overlays/marks/<image path>`` (downscaled PNG) and
@@ -25,8 +25,8 @@ from pipeline.errors import InputFileError
 from pipeline.geometry import Camera
 from pipeline.images import read_gray
 from pipeline.io import write_dots_csv, write_json, write_marks_csv
-from pipeline.marks import (ArmMarkModel, BoardModel, DetectorParams, ImageDetection, arm_mark_models,
-                            board_model, detect_arm_mark, detect_image, overlay, refit_with_camera, MarkerHit)
+from pipeline.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
+                            detect_image, overlay)
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
 
 
@@ -51,6 +51,11 @@ class Params(StageParams):
     sigma_floor_px: float = 0.005
     min_radius_px: float = 3.0
     mark_sigma_default_px: float = 0.1
+    mark_window_cells: float = 0.5
+    ray_asym_k: float = 3.0
+    ray_asym_floor: float = 0.05
+    max_gap_deg: float = 60.0
+    level_tol: float = 0.15
     prefit_cameras: bool = True
     prefit_k3: bool = False
     overlay_max_side: int = 1024
@@ -129,6 +134,28 @@ def _image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, ov
     }
 
 
+def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, marks_dir: Path, ov_dir: Path,
+                 overlay_max_side: int) -> dict[str, Any]:
+    """Write one image's marks CSV (dots for calibration images, arm marks for registration
+    images, as the spec says) and overlay; return its detections.json entry."""
+    rel = info["rel"]
+    marks_rel = f"{rel}.csv"
+    if info["kind"] == "calibration":
+        rows = []
+        for name, bd in det.boards.items():
+            if bd.accepted and bd.dots is not None:
+                for (i, j), (x, y), sg in zip(bd.dots.ij, bd.dots.xy, bd.dots.sigma):
+                    rows.append((name, int(i), int(j), float(x), float(y), float(sg)))
+        write_dots_csv(marks_dir / marks_rel, rows)
+    else:
+        write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
+                                                for k, v in sorted(det.marks.items())])
+    ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
+    (ov_dir / ov_rel).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(ov_dir / ov_rel), overlay(img, det, overlay_max_side))
+    return _image_summary(info, det, marks_rel, ov_rel)
+
+
 def run(ctx: StageContext) -> StageResult:
     s = ctx.session
     m = s.manifest
@@ -158,7 +185,7 @@ def run(ctx: StageContext) -> StageResult:
         img = load(info["rel"])
         gray[info["rel"]] = img
         dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp)
-    # (2) camera prefit (lens model for the bias correction only)
+    # (2) camera prefit (the lens model for the detector only)
     cams = dict(nominal)
     prefit: dict[str, Any] = {}
     for side in ("left", "right"):
@@ -169,43 +196,21 @@ def run(ctx: StageContext) -> StageResult:
                 warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
         else:
             prefit[side] = {"used": False, "reason": "disabled"}
-    # (3) dot centres again with the refitted cameras; arm marks too
-    for info in calib:
-        det = dets[info["rel"]]
-        cam = cams[info["side"]]
-        for name, bd in det.boards.items():
-            if bd.dots is not None and cam is not nominal[info["side"]]:
-                bd.dots = refit_with_camera(cam, models[name], bd.dots, dp)
-        for name in list(det.marks):
-            hit = next(MarkerHit(mk["dictionary"], mk["id"], np.asarray(mk["corners"]))
-                       for mk in det.markers if mk["id"] == det.marks[name].id)
-            det.marks[name] = detect_arm_mark(gray[info["rel"]], cam, arm_by_name[name], hit, dp)
-    for info in ctx.progress(regis, "registration images"):
-        img = load(info["rel"])
-        gray[info["rel"]] = img
-        dets[info["rel"]] = detect_image(img, info["rel"], cams[info["side"]], list(models.values()), arms, dp)
-    # outputs
+    # (3) every image again with the refitted cameras; outputs image by image
     marks_dir: Path = ctx.outputs["marks"]
     ov_dir: Path = ctx.outputs["marks_overlays"]
     summary: dict[str, Any] = {}
-    for info in images:
+
+    def finish(info: dict[str, str], img: np.ndarray) -> None:
         rel = info["rel"]
-        det = dets[rel]
-        marks_rel = f"{rel}.csv"
-        if info["kind"] == "calibration":
-            rows = []
-            for name, bd in det.boards.items():
-                if bd.accepted and bd.dots is not None:
-                    for (i, j), (x, y), sg in zip(bd.dots.ij, bd.dots.xy, bd.dots.sigma):
-                        rows.append((name, int(i), int(j), float(x), float(y), float(sg)))
-            write_dots_csv(marks_dir / marks_rel, rows)
-        else:
-            write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
-                                                    for k, v in sorted(det.marks.items())])
-        ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
-        (ov_dir / ov_rel).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(ov_dir / ov_rel), overlay(gray[rel], det, p.overlay_max_side))
-        summary[rel] = _image_summary(info, det, marks_rel, ov_rel)
+        if cams[info["side"]] is not nominal[info["side"]] or rel not in dets:
+            dets[rel] = detect_image(img, rel, cams[info["side"]], list(models.values()), arms, dp)
+        summary[rel] = _write_image(info, dets[rel], img, marks_dir, ov_dir, p.overlay_max_side)
+
+    for info in ctx.progress(calib, "calibration images, refitted cameras"):
+        finish(info, gray.pop(info["rel"]))
+    for info in ctx.progress(regis, "registration images"):
+        finish(info, load(info["rel"]))
     write_json(ctx.outputs["detections"], {
         "images": summary,
         "cameras_used": {k: v.to_json() for k, v in cams.items()},

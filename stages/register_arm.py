@@ -17,7 +17,7 @@ from pipeline.errors import StageFailure
 from pipeline.io import read_json, write_json
 from pipeline.kinematics import command_to_oskm
 from pipeline.propagation import sigma_steps
-from pipeline.registration import (PoseGzu, RegistrationFit, choose_radial_terms, design_from_manifest,
+from pipeline.registration import (PoseGzu, RadialChoice, RegistrationFit, choose_radial_terms, design_from_manifest,
                                    fit_osk_to_oskm, load_pose_marks, measure_pose, pose_inconsistency,
                                    pose_problem, realized_gzu, state_difference)
 from pipeline.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
@@ -98,7 +98,12 @@ def run(ctx: StageContext) -> StageResult:
     cmds = [pm.command for pm in use]
     g = np.array([used[pm.name].gzu_osk for pm in use])
     C = np.array([used[pm.name].cov for pm in use])
-    choice = choose_radial_terms(g, C, cmds, params.estimate_r_scale, params.estimate_dr,
+    # the radial terms are chosen on the σ the residuals support: a first adjustment with the
+    # terms configs ask for gives the variance factor (1 unless the χ² test rejects the
+    # detection σ)
+    first = fit_osk_to_oskm(g, C, cmds, RadialChoice(params.estimate_r_scale, params.estimate_dr),
+                            params.arm_sigma_mm)
+    choice = choose_radial_terms(g, C * first.variance_factor, cmds, params.estimate_r_scale, params.estimate_dr,
                                  params.max_radial_sigma_mm, params.arm_sigma_mm)
     fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm)
     if fit.variance_factor > 1:

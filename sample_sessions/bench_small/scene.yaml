@@ -22,9 +22,9 @@ rig:
   depression_deg: 48.0
   baseline_mm: 200.0
   convergence_deg: 5.0
-  left_rot_err_deg: {normal: [0.0, 0.3]}
-  right_rot_err_deg: {normal: [0.0, 0.2]}
-  baseline_err_mm: {normal: [0.0, 0.6]}
+  left_rot_err_deg: {normal: [0.0, 0.15]}
+  right_rot_err_deg: {normal: [0.0, 0.15]}
+  baseline_err_mm: {normal: [0.0, 0.8]}
 test_object: &test_object
   thickness_mm: 8.0
   boards:

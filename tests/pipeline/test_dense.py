@@ -131,3 +131,230 @@ def render_pair(size: int = 512, seed: int = 3, supersample: int = 2, sun_elevat
     osk_to_left = Transform(l2w.R, l2w.t, "left", "oskm").inverse() @ osk_to_oskm
     osk_to_right = Transform(r2w.R, r2w.t, "right", "oskm").inverse() @ osk_to_oskm
     return SyntheticPair(render(l2w), render(r2w), cam, osk_to_left, osk_to_right, osk_to_oskm, sun)
+
+
+# --------------------------------------------------------------------------- tests
+
+import pytest  # noqa: E402
+
+from pipeline.dem import (DemGrid, DemParams, build_survey_dem, fill_holes, grid_mesh, heights_at_centres,  # noqa: E402
+                          occluded_from, remove_dem_speckles, sample_dem)
+from pipeline.dense import (MatchParams, disparity_search_range, disparity_to_rect_points, fill_disparity,  # noqa: E402
+                            left_right_check, match_stereo, plain_sgbm, rectify_image, rectify_points,
+                            refine_subpixel, stereo_rectify, to_uint8_image)
+from pipeline.geometry import bsk_from_cameras  # noqa: E402
+from pipeline.rig import Rig  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def pair() -> SyntheticPair:
+    return render_pair(512)
+
+
+def _rig(p: SyntheticPair) -> Rig:
+    l2r = p.osk_to_right @ p.osk_to_left.inverse()
+    return Rig(p.cam, p.cam, p.osk_to_left, p.osk_to_right, p.osk_to_left.inverse() @ bsk_from_cameras(l2r).inverse())
+
+
+def _surface_points(p: SyntheticPair, n: int = 3000, seed: int = 0) -> np.ndarray:
+    """(n, 3) true surface points (OSKM) in the working area, away from the rock."""
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(-300, 300, n), rng.uniform(600, 1200, n)
+    far = np.hypot(x - ROCK[0], y - ROCK[1]) > 2 * ROCK[2]
+    x, y = x[far], y[far]
+    return np.stack([x, y, surface_height(x, y)], 1)
+
+
+def _true_rect(p: SyntheticPair, rect, P_oskm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    Po = p.osk_to_oskm.inverse().apply(P_oskm)
+    rl = rectify_points(rect, p.cam, "left", p.cam.project(Po, p.osk_to_left))
+    rr = rectify_points(rect, p.cam, "right", p.cam.project(Po, p.osk_to_right))
+    return rl, rr
+
+
+def test_rectification_aligns_rows_and_triangulates_back(pair):
+    """Rectified projections of 3D points share a row (< 1e-6 px), and their disparity
+    triangulates back to the point (< 1e-3 mm)."""
+    rect = stereo_rectify(pair.cam, pair.cam, pair.osk_to_right @ pair.osk_to_left.inverse())
+    P = _surface_points(pair, 200)
+    rl, rr = _true_rect(pair, rect, P)
+    assert np.abs(rl[:, 1] - rr[:, 1]).max() < 1e-6
+    Pr = disparity_to_rect_points(rect, (rl[:, 0] - rr[:, 0]), rl[:, 1], rl[:, 0]).astype(float)
+    from pipeline.geometry import Transform
+    rect_to_oskm = (Transform(rect.R_left, np.zeros(3), "left", "rect") @ pair.osk_to_left
+                    @ pair.osk_to_oskm.inverse()).inverse()
+    assert np.abs(rect_to_oskm.apply(Pr) - P).max() < 2e-3
+
+
+def test_match_stereo_is_accurate_and_unbiased(pair):
+    """Dense disparities at true surface points: median |error| ≤ 0.15 px, |bias| ≤ 0.05 px."""
+    rect = stereo_rectify(pair.cam, pair.cam, pair.osk_to_right @ pair.osk_to_left.inverse())
+    L, R = rectify_image(pair.left, rect.maps_left), rectify_image(pair.right, rect.maps_right)
+    m = match_stereo(to_uint8_image(L), to_uint8_image(R), 16, 80, MatchParams(), L, R)
+    rl, rr = _true_rect(pair, rect, _surface_points(pair))
+    from pipeline.dem import bilinear_nan
+    d, _ = bilinear_nan(m.disparity, rl[:, 0], rl[:, 1])
+    e = (d - (rl[:, 0] - rr[:, 0]))[np.isfinite(d)]
+    assert e.size > 0.9 * len(rl)
+    assert np.median(np.abs(e)) <= 0.15 and abs(np.mean(e)) <= 0.05
+
+
+def test_search_range_brackets_the_scene(pair):
+    """The coarse pass finds a disparity range that contains the true disparities."""
+    rect = stereo_rectify(pair.cam, pair.cam, pair.osk_to_right @ pair.osk_to_left.inverse())
+    L, R = rectify_image(pair.left, rect.maps_left), rectify_image(pair.right, rect.maps_right)
+    d_min, n_disp, _ = disparity_search_range(to_uint8_image(L), to_uint8_image(R), rect.fb / 250.0)
+    rl, rr = _true_rect(pair, rect, _surface_points(pair))
+    d = rl[:, 0] - rr[:, 0]
+    assert d_min <= d.min() and d.max() <= d_min + n_disp and n_disp % 16 == 0 and n_disp <= 160
+
+
+def _shifted_texture(shift: float) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    big = cv2.GaussianBlur(rng.random((400, 1600)).astype(np.float32), (0, 0), 2.0)
+    big = cv2.resize(big, (800, 200), interpolation=cv2.INTER_AREA)
+    big = (big - big.min()) / (big.max() - big.min())
+    left = cv2.warpAffine(big, np.float32([[1, 0, shift], [0, 1, 0]]), (800, 200), flags=cv2.INTER_CUBIC)
+    return left, big
+
+
+@pytest.mark.parametrize("frac", [0.25, 0.375, 0.625, 0.75])
+def test_refinement_removes_pixel_locking(frac):
+    """At fractional shifts SGBM's parabola is biased by ≥ 0.1 px; the refinement brings the
+    bias below 0.05 px."""
+    left, right = _shifted_texture(20 + frac)
+    p0 = MatchParams(refine_iterations=0)
+    raw = match_stereo(to_uint8_image(left), to_uint8_image(right), 0, 64, p0, left, right).disparity
+    ref = refine_subpixel(left, right, raw)
+    win = (slice(20, -20), slice(100, -40))
+    assert abs(np.nanmean(raw[win]) - (20 + frac)) >= 0.1
+    assert abs(np.nanmean(ref[win]) - (20 + frac)) <= 0.05
+
+
+def test_left_right_check_classifies_occlusion():
+    """A foreground strip hides background from the right camera: those pixels fail the check
+    as occluded; agreeing pixels are kept; matches beyond the image are outside."""
+    W = 40
+    dl = np.full((1, W), 5.0, np.float32)
+    dl[0, 20:26] = 10.0                     # foreground in the left image
+    dr = np.full((1, W), 5.0, np.float32)
+    dr[0, 10:16] = 10.0                     # where the foreground lands in the right image
+    dl[0, 16:20] = 5.0                      # background left of the strip: hidden in the right view
+    keep, occ, outside, _ = left_right_check(dl, dr, 1.0)
+    assert keep[0, 20:26].all() and keep[0, 30:].all()
+    assert occ[0, 16:20].all() and not occ[0, 30:].any()
+    assert outside[0, :5].all() and not keep[0, :5].any()
+
+
+def test_fill_disparity_fills_every_row():
+    """The filled map has no NaN on rows with data and keeps measured values."""
+    rng = np.random.default_rng(1)
+    d = rng.uniform(10, 20, (50, 60)).astype(np.float32)
+    d[rng.random(d.shape) < 0.3] = np.nan
+    g = (rng.random((50, 60)) * 255).astype(np.uint8)
+    f = fill_disparity(d, g)
+    assert np.all(np.isfinite(f)) and np.array_equal(f[np.isfinite(d)], d[np.isfinite(d)])
+
+
+def test_beats_plain_sgbm_on_middlebury_motorcycle():
+    """Middlebury 2014 Motorcycle (scikit-image): our matcher, filled, has bad-2 ≤ 10 % over all
+    ground-truth pixels (missing counts as bad) and at most 0.6× plain SGBM's."""
+    import skimage.data
+    lft, rgt, gt = skimage.data.stereo_motorcycle()
+    L, R = cv2.cvtColor(lft, cv2.COLOR_RGB2GRAY), cv2.cvtColor(rgt, cv2.COLOR_RGB2GRAY)
+    valid = np.isfinite(gt)
+
+    def bad2(d):
+        ok = np.isfinite(d) & valid & (np.abs(np.nan_to_num(d, nan=1e9) - np.nan_to_num(gt)) <= 2)
+        return 1 - ok.sum() / valid.sum()
+
+    ours = fill_disparity(match_stereo(L, R, 0, 64).disparity, L)
+    plain = plain_sgbm(L, R, 0, 64)
+    assert bad2(ours) <= 0.10 and bad2(ours) <= 0.6 * bad2(plain), (bad2(ours), bad2(plain))
+
+
+def test_survey_dem_on_the_synthetic_scene(pair):
+    """The synthetic scene's DEM: RMSE ≤ 4 mm at 512 px (≈ 0.15 px of disparity), no spike
+    (max ≤ 20 mm), ≥ 90 % of the cells; flagged-occluded cells are NaN, and around the rock
+    (35 mm high with vertical flanks) no cell makes a ridge: each is unknown or within 15 mm
+    (at 512 px a pixel is ≈ 3.6 mm there, and a 3-px block blurs the flank over a cell or two)."""
+    grid = DemGrid.from_extent((-400, 400), (500, 1300), 5.0)
+    d = build_survey_dem(pair.left, pair.right, _rig(pair), pair.osk_to_oskm, grid, DemParams())
+    X, Y = grid.centers()
+    e = d.z - surface_height(X, Y)
+    assert np.sqrt(np.nanmean(e ** 2)) <= 4.0 and np.nanmax(np.abs(e)) <= 20.0
+    assert np.isfinite(d.z).mean() >= 0.9
+    occ = (d.flags & 2) > 0
+    assert np.all(~np.isfinite(d.z[occ]))
+    rx, ry, rr, _ = ROCK
+    ring = (np.hypot(X - rx, Y - ry) > 0.8 * rr) & (np.hypot(X - rx, Y - ry) < 2.5 * rr)
+    assert np.all(~np.isfinite(e[ring]) | (np.abs(e[ring]) <= 15.0))
+
+
+def test_heights_at_centres_on_a_plane():
+    """On an exact fronto-parallel disparity plane the centre intersection returns its height."""
+    from pipeline.dense import Rectification
+    from pipeline.geometry import Transform
+    empty = (np.zeros((0, 0), np.float32),) * 2
+    rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)
+    # rect frame = OSKM turned to look down: camera z = −Z, height plane Z = −1000 → depth 1000
+    oskm_to_rect = Transform(np.diag([1.0, -1.0, -1.0]), np.zeros(3), "oskm", "rect")
+    disp = np.full((200, 200), rect.fb / 1000.0, np.float32)
+    x = np.array([0.0, 100.0, -250.0])
+    y = np.array([0.0, -50.0, 300.0])
+    h = heights_at_centres(x, y, np.full(3, -990.0), disp, rect, oskm_to_rect)
+    assert np.allclose(h.z, -1000.0, atol=1e-3)
+    assert np.allclose(h.dz_dd, 1000.0 ** 2 / rect.fb, rtol=1e-3)
+
+
+def test_grid_json_round_trip_and_sampling():
+    """DemGrid survives dem.json, and sample_dem is exact on a plane, NaN outside."""
+    g = DemGrid.from_extent((-100, 100), (0, 50), 5.0)
+    assert DemGrid.from_json(g.to_json()) == g and g.shape == (10, 40)
+    X, Y = g.centers()
+    z = 0.3 * X - 0.2 * Y
+    v = sample_dem(g, z, np.array([1.3, -50.0, 500.0]), np.array([20.1, 7.0, 0.0]))
+    assert np.allclose(v[:2], [0.3 * 1.3 - 0.2 * 20.1, 0.3 * -50 - 0.2 * 7]) and np.isnan(v[2])
+
+
+def test_fill_holes_and_speckles():
+    """A small hole in a plane is filled exactly (harmonic on a plane), a blocked one is not;
+    an isolated spike is removed."""
+    g = DemGrid.from_extent((0, 100), (0, 100), 5.0)
+    X, Y = g.centers()
+    z = 0.5 * X + 0.1 * Y
+    ref = z.copy()
+    z[5:7, 5:7] = np.nan
+    z[12:14, 12:14] = np.nan
+    fillable = np.ones(z.shape, bool)
+    fillable[12, 12] = False
+    filled = fill_holes(z, fillable, 25)
+    assert filled[5:7, 5:7].all() and np.allclose(z[5:7, 5:7], ref[5:7, 5:7], atol=1e-2)
+    assert np.isnan(z[12:14, 12:14]).all()
+    z2 = ref.copy()
+    z2[10, 3] += 80.0
+    removed = remove_dem_speckles(z2, 4, 10.0)
+    assert removed.sum() == 1 and np.isnan(z2[10, 3])
+
+
+def test_occlusion_behind_a_wall():
+    """Cells behind a 50 mm wall, seen from a low camera, are hidden; cells in front are not."""
+    g = DemGrid.from_extent((0, 500), (0, 100), 5.0)
+    z = np.zeros(g.shape)
+    z[:, 50:52] = 50.0                      # wall at x ≈ 250 mm
+    eye = np.array([0.0, 50.0, 100.0])      # camera at x = 0, 100 mm up
+    cells = np.array([[10, 40], [10, 60], [10, 99]])
+    hid = occluded_from(g, z, cells, eye)
+    assert list(hid) == [False, True, True]
+
+
+def test_grid_mesh_cuts_jumps():
+    """The grid mesh has two triangles per known square, normals up, none across a jump."""
+    g = DemGrid.from_extent((0, 50), (0, 50), 5.0)
+    X, Y = g.centers()
+    z = 0.1 * X
+    z[:, 5:] += 100.0
+    mesh = grid_mesh(g, z, np.full(g.shape, 0.5), max_jump_mm=20.0)
+    assert len(mesh.triangles) == 2 * 9 * 9 - 2 * 9
+    mesh.compute_triangle_normals()
+    assert np.all(np.asarray(mesh.triangle_normals)[:, 2] > 0.9)

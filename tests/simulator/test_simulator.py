@@ -83,11 +83,10 @@ def board_point(board: dict, u: float, v: float) -> np.ndarray:
 
 
 def detect_aruco(img: np.ndarray) -> dict[int, np.ndarray]:
-    """id -> (4, 2) corners (sub-pixel refined)."""
+    """id -> (4, 2) corners (contour-refined: line fits to the marker border), px."""
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
     p = cv2.aruco.DetectorParameters()
-    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    p.cornerRefinementWinSize = 3
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
     corners, ids, _ = cv2.aruco.ArucoDetector(d, p).detectMarkers(img)
     if ids is None:
         return {}
@@ -103,9 +102,18 @@ def diagonal_centre(cam: dict, corners: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- geometry of the images
 
+def marker_corners_uv(m: dict) -> np.ndarray:
+    """(4, 2) board (u, v) of a marker's corners in cv2.aruco order (TL, TR, BR, BL of the marker image)."""
+    s = m["size_mm"] / 2
+    a = np.radians(m.get("rotation_deg", 0.0))
+    local = np.array([[-s, s], [s, s], [s, -s], [-s, -s]])
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return np.asarray(m["center_mm"], float) + local @ rot.T
+
+
 def test_board_marker_centres_match_truth(small):
     """Centres of fully visible ArUco markers on the boards agree with the truth projection (median < 0.15 px)."""
-    errs = []
+    errs, corner_errs = [], []
     boards = small.manifest["test_object"]["boards"]
     for pos in small.manifest["calibration"]["positions"]:
         for side in ("left", "right"):
@@ -115,22 +123,51 @@ def test_board_marker_centres_match_truth(small):
             pos_to_cam = compose(osk_to(small, side), small.truth[f"{pos}_to_osk"])
             for b in boards:
                 for m in b["aruco"]["markers"]:
-                    c = np.asarray(m["center_mm"], float)
-                    s = m["size_mm"] / 2
-                    pts = np.array([board_point(b, *(c + [du, dv])) for du, dv in
-                                    ((0, 0), (-s, -s), (s, -s), (s, s), (-s, s))])
-                    Xc = apply(pos_to_cam, pts)
+                    uvs = np.vstack([np.asarray(m["center_mm"], float), marker_corners_uv(m)])
+                    Xc = apply(pos_to_cam, np.array([board_point(b, *q) for q in uvs]))
                     uv = project(cam, Xc)
-                    n = apply({"R": rigid(pos_to_cam)[0], "t": np.zeros(3)},
-                              np.cross(b["u_axis"], b["v_axis"]))[0]
+                    n = rigid(pos_to_cam)[0] @ np.cross(b["u_axis"], b["v_axis"])
                     facing = float(n @ -Xc[0]) > 0
                     inside = np.all((uv > 5) & (uv < [img.shape[1] - 6, img.shape[0] - 6]))
                     if facing and inside and m["id"] in found:
                         errs.append(np.linalg.norm(diagonal_centre(cam, found[m["id"]]) - uv[0]))
+                        corner_errs.append(np.max(np.linalg.norm(found[m["id"]] - uv[1:], axis=1)))
     errs = np.array(errs)
     assert len(errs) >= 30, f"only {len(errs)} markers detected"
     assert np.median(errs) < 0.15, f"median {np.median(errs):.3f} px"
     assert np.percentile(errs, 90) < 0.4
+    # the marker lies on its plane as the spec says: detected corner k is the truth corner k
+    assert np.max(corner_errs) < 1.5
+
+
+def test_frontal_dot_centroids_unbiased():
+    """A fronto-parallel dot grid seen through a distorted camera: dot centroids = projected centres (bias < 0.01 px)."""
+    from simulator.geometry import Rigid
+    from simulator.meshes import box
+    from simulator.prints import PlanarPrint
+    from simulator.render import Lighting, SceneObject, World, render_radiance
+
+    cam = Camera(400, 300, 500, 500, 199.5, 149.5, np.array([-0.1, 0.02, 0.001, -0.001, 0]))
+    u, v = np.array([1.0, 0, 0]), np.array([0, -1.0, 0])  # printed side towards the camera (-z)
+    O = np.array([-400.0, 300.0, 1000.0])
+    n = np.cross(u, v)
+    pr = PlanarPrint(O, u, v, (800, 600), (23.0, 17.0, 50.0, 16, 12, 8.0), (), 0.9, 0.1, 0.5)
+    world = World([SceneObject("board", box(O + u * 400 + v * 300 - n * 2, np.stack([u, v, n], 1), [800, 600, 4]), pr)])
+    img = render_radiance(world, Lighting(np.array([0, 0, -1.0]), 1.0, 0.0), cam, Rigid(np.eye(3), np.zeros(3)), 3, 50)
+    errs = []
+    for i in range(1, 15):
+        for j in range(1, 11):
+            P = O + (23 + 50 * i) * u + (17 + 50 * j) * v
+            c = project(cam.to_json(), P[None])[0]
+            x0, y0 = int(round(c[0])) - 8, int(round(c[1])) - 8
+            if x0 < 0 or y0 < 0 or x0 + 17 > 400 or y0 + 17 > 300:
+                continue
+            wgt = 0.9 - img[y0:y0 + 17, x0:x0 + 17]
+            yy, xx = np.mgrid[y0:y0 + 17, x0:x0 + 17]
+            errs.append([(wgt * xx).sum() / wgt.sum() - c[0], (wgt * yy).sum() / wgt.sum() - c[1]])
+    e = np.array(errs)
+    assert len(e) > 100
+    assert np.all(np.abs(e.mean(0)) < 0.01) and np.abs(e).max() < 0.1
 
 
 def test_arm_mark_centres_match_truth(small):
@@ -143,7 +180,8 @@ def test_arm_mark_centres_match_truth(small):
             cam = small.truth["cameras"][side]
             img = cv2.imread(str(small.path / f"registration/{pose['name']}/{side}.png"), cv2.IMREAD_GRAYSCALE)
             found = detect_aruco(img)
-            listed = {r["mark"]: r for r in read_csv(small.path / f"truth/marks/registration/{pose['name']}/{side}.png.csv")}
+            rel = f"truth/marks/registration/{pose['name']}/{side}.png.csv"
+            listed = {r["mark"]: r for r in read_csv(small.path / rel)}
             for name, mk in marks.items():
                 uv = project(cam, apply(compose(oskm_to(small, side), p2o), np.asarray(mk["center"], float)))[0]
                 if name in listed:
@@ -166,7 +204,8 @@ def test_truth_dot_marks_are_projections(small):
             b = [boards[r["board"]] for r in rows]
             X = np.array([board_point(bb, *(np.asarray(bb["dots"]["first_mm"]) + bb["dots"]["pitch_mm"] *
                                             np.array([int(r["i"]), int(r["j"])]))) for bb, r in zip(b, rows)])
-            uv = project(small.truth["cameras"][side], apply(compose(osk_to(small, side), small.truth[f"{pos}_to_osk"]), X))
+            pos_to_cam = compose(osk_to(small, side), small.truth[f"{pos}_to_osk"])
+            uv = project(small.truth["cameras"][side], apply(pos_to_cam, X))
             got = np.array([[float(r["x"]), float(r["y"])] for r in rows])
             assert np.max(np.abs(uv - got)) < 1e-3
 
@@ -262,7 +301,7 @@ def test_truth_picks_triangulate_to_truth(small):
 
 
 def test_picks_match_image_content(small):
-    """Around each manual pick, the left image patch is found in the right image at the true projection (median < 0.3 px)."""
+    """Around each manual pick, the left patch is found in the right image at the true projection (median < 0.3 px)."""
     L = cv2.imread(str(small.path / "survey/left.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
     R = cv2.imread(str(small.path / "survey/right.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
     errs = []
@@ -311,8 +350,30 @@ def test_lazma_offset_is_a_few_mm(small):
     w = np.asarray(small.truth["lazma_window_center_oskm_mm"])
     assert np.allclose(lz["reference"]["gzu_center_oskm_mm"][:2], w[:2])
     x0, y0, x1, y1 = small.manifest["lazma"]["gzu_roi_px"]
-    top = project(small.truth["cameras"]["left"], apply(oskm_to(small, "left"), np.asarray(lz["reference"]["gzu_top_oskm_mm"])))[0]
+    top_oskm = np.asarray(lz["reference"]["gzu_top_oskm_mm"])
+    top = project(small.truth["cameras"]["left"], apply(oskm_to(small, "left"), top_oskm))[0]
     assert x0 < top[0] < x1 and y0 < top[1] < y1
+
+
+def test_lazma_images_show_the_true_gzu_shift(small):
+    """The GZU top texture moves between reference and control images by its true projected shift (< 0.5 px)."""
+    lz = small.truth["lazma"]
+    cam = small.truth["cameras"]["left"]
+    T = oskm_to(small, "left")
+    ref_uv, ctl_uv = (project(cam, apply(T, np.asarray(lz[k]["gzu_top_oskm_mm"])))[0] for k in ("reference", "control"))
+    ref = cv2.imread(str(small.path / "lazma/reference_left.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    ctl = cv2.imread(str(small.path / "lazma/control_left.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    tpl = cv2.getRectSubPix(ref, (21, 21), (float(ref_uv[0]), float(ref_uv[1])))
+    win = cv2.getRectSubPix(ctl, (81, 81), (float(ref_uv[0]), float(ref_uv[1])))
+    ncc = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
+    _, best, _, (mx, my) = cv2.minMaxLoc(ncc)
+    assert best > 0.8
+    dx = 0.5 * (ncc[my, mx - 1] - ncc[my, mx + 1]) / (ncc[my, mx - 1] - 2 * best + ncc[my, mx + 1])
+    dy = 0.5 * (ncc[my - 1, mx] - ncc[my + 1, mx]) / (ncc[my - 1, mx] - 2 * best + ncc[my + 1, mx])
+    shift = np.array([mx + dx - 30, my + dy - 30])
+    truth = ctl_uv - ref_uv
+    assert np.linalg.norm(truth) > 2
+    assert np.linalg.norm(shift - truth) < 0.5, (shift, truth)
 
 
 # ----------------------------------------------------------------------------- camera model
@@ -406,7 +467,8 @@ def test_truth_files_follow_spec(small):
         for side in ("left", "right"):
             with open(small.path / f"truth/marks/registration/{p['name']}/{side}.png.csv") as f:
                 assert f.readline().strip().split(",")[:3] == ["mark", "x", "y"]
-    assert set(json.loads((small.path / "truth/dem_truth.json").read_text())) >= {"origin_mm", "cell_mm", "shape", "frame"}
+    dem_keys = set(json.loads((small.path / "truth/dem_truth.json").read_text()))
+    assert dem_keys >= {"origin_mm", "cell_mm", "shape", "frame"}
 
 
 def test_kinematic_error_moves_the_gzu(small):
@@ -437,3 +499,21 @@ def test_same_seed_same_bytes(tmp_path):
         assert filecmp.cmp(a / f, b / f, shallow=False), f
     assert not filecmp.cmp(a / "survey/left.png", c / "survey/left.png", shallow=False)
     assert json.loads((c / "truth/truth.json").read_text())["session_id"] == "tiny-s8"
+
+
+def test_ensure_session_caches_and_survives_races(tmp_path, monkeypatch):
+    """ensure_session renders once into STEREO_CACHE; concurrent callers all get the same complete folder."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from simulator import ensure_session
+
+    monkeypatch.setenv("STEREO_CACHE", str(tmp_path))
+    scene = str(HERE / "tiny_scene.yaml")
+    with ThreadPoolExecutor(2) as ex:
+        paths = list(ex.map(lambda _: ensure_session(scene, seed=3), range(2)))
+    assert paths[0] == paths[1] and paths[0].parent == tmp_path
+    assert paths[0].name.startswith("tiny_scene-s3-")
+    stamp = (paths[0] / "truth/truth.json").stat().st_mtime_ns
+    assert ensure_session(scene, seed=3) == paths[0]
+    assert (paths[0] / "truth/truth.json").stat().st_mtime_ns == stamp
+    assert [p.name for p in tmp_path.iterdir()] == [paths[0].name]  # no temporary folders left

@@ -1,0 +1,141 @@
+"""pipeline.targets and pipeline.propagation on a synthetic rig: triangulation, epipolar
+residual, refinement along the epipolar line, commands, reachability, DEM heights and the
+propagated covariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.kinematics import Command
+from pipeline.propagation import ChainState, chain_covariance
+from pipeline.rig import Registration
+from pipeline.session import Limits
+from pipeline.targets import (DemGridInfo, command_for_point, dem_height, epipolar_residual_px, frames_of,
+                              pick_to_oskm, realized_point, reachability, refine_right_pick, triangulate_osk)
+from tests.pipeline.test_registration import OSK_TO_OSKM, synthetic_rig
+
+GROUND_Z = -750.0
+LIMITS = Limits(az_deg=[-120.0, 120.0], r_mm=[250.0, 1100.0], h_mm=[-900.0, -100.0])
+
+
+def ground_texture(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """A smooth random-looking albedo on the OSKM ground plane (deterministic)."""
+    v = np.zeros_like(x)
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        k = rng.normal(0, 0.35, 2)
+        v += np.cos(k[0] * x + k[1] * y + rng.uniform(0, 6.3))
+    return 0.5 + 0.08 * v
+
+
+def render_ground(rig, side: str) -> np.ndarray:
+    """The textured ground plane z = GROUND_Z (OSKM) seen by one camera (one sample per pixel)."""
+    cam = rig.camera(side)
+    uu, vv = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+    uv = np.stack([uu.ravel(), vv.ravel()], 1)
+    osk_to_cam = rig.osk_to(side)
+    oskm_to_cam = osk_to_cam @ OSK_TO_OSKM.inverse()
+    d = cam.rays(uv) @ oskm_to_cam.R
+    c = oskm_to_cam.src_origin_from_dst()
+    lam = (GROUND_Z - c[2]) / d[:, 2]
+    P = c + lam[:, None] * d
+    img = ground_texture(P[:, 0], P[:, 1])
+    img[lam <= 0] = 0.0
+    return img.reshape(cam.height, cam.width).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rig = synthetic_rig()
+    reg = Registration(OSK_TO_OSKM, 1.002, 2.5)
+    return rig, reg, render_ground(rig, "left"), render_ground(rig, "right")
+
+
+def project_both(rig, X_oskm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    X = OSK_TO_OSKM.inverse().apply(X_oskm[None])
+    return rig.left.project(X, rig.osk_to_left)[0], rig.right.project(X, rig.osk_to_right)[0]
+
+
+def test_triangulation_frames_roundtrip(scene):
+    """A point projected into both cameras triangulates back (1e-6 mm) in OSK, BSK and OSKM."""
+    rig, reg, _, _ = scene
+    Xm = np.array([-200.0, 800.0, GROUND_Z])
+    uvl, uvr = project_both(rig, Xm)
+    X_osk, gap = triangulate_osk(uvl, uvr, rig)
+    fr = frames_of(X_osk, rig, reg)
+    assert gap < 1e-6 and np.linalg.norm(fr["xyz_oskm"] - Xm) < 1e-6
+    assert np.linalg.norm(rig.bsk_to_osk.apply(fr["xyz_bsk"]) - X_osk) < 1e-9
+    assert np.linalg.norm(pick_to_oskm(rig, reg, np.concatenate([uvl, uvr])) - Xm) < 1e-6
+
+
+def test_epipolar_residual(scene):
+    """Corresponding picks have ~0 residual; a right pick moved 3 px across the line has ~3 px."""
+    rig, _, _, _ = scene
+    uvl, uvr = project_both(rig, np.array([100.0, 900.0, GROUND_Z]))
+    assert abs(epipolar_residual_px(uvl, uvr, rig)) < 1e-6
+    assert abs(abs(epipolar_residual_px(uvl, uvr + [0.0, 3.0], rig)) - 3.0) < 0.15
+
+
+def test_refinement_recovers_right_pick(scene):
+    """A right pick 1.3 px off along the epipolar line is refined to within 0.05 px of the truth."""
+    rig, reg, L, R = scene
+    up = reg.osk_to_oskm.R.T @ np.array([0.0, 0.0, 1.0])
+    for Xm in (np.array([-250.0, 750.0, GROUND_Z]), np.array([150.0, 1000.0, GROUND_Z])):
+        uvl, uvr = project_both(rig, Xm)
+        d = rig.right.project(OSK_TO_OSKM.inverse().apply(Xm[None] * [1, 1.002, 1]), rig.osk_to_right)[0] - uvr
+        rf = refine_right_pick(L, R, uvl, uvr + 1.3 * d / np.linalg.norm(d), rig, 7, 5.0, 0.6, 0.03, up)
+        assert rf.ok, rf.reason
+        assert np.linalg.norm(rf.uv_right - uvr) < 0.05
+        assert 0.03 <= rf.sigma_px < 0.2
+
+
+def test_refinement_fails_without_texture(scene):
+    """A blank image gives a refinement failure with a reason, never a silent result."""
+    rig, _, L, _ = scene
+    uvl, uvr = project_both(rig, np.array([-250.0, 750.0, GROUND_Z]))
+    rf = refine_right_pick(np.full_like(L, 0.5), np.full_like(L, 0.5), uvl, uvr, rig, 7, 5.0, 0.6, 0.03)
+    assert not rf.ok and rf.reason
+
+
+def test_command_compensates_radial_error(scene):
+    """The command for a point, realized by the arm with the estimated radial error, lands on it."""
+    _, reg, _, _ = scene
+    X = np.array([-300.0, 700.0, -650.0])
+    cmd = command_for_point(X, reg)
+    assert np.linalg.norm(realized_point(cmd, reg.r_scale, reg.dr_mm) - X) < 1e-9
+    assert cmd.r_mm != pytest.approx(np.hypot(X[0], X[1]))
+
+
+@pytest.mark.parametrize("cmd, word", [(Command(0, 1200, -500), "r "), (Command(130, 600, -500), "az "),
+                                       (Command(0, 600, -950), "h ")])
+def test_reachability_reasons(cmd, word):
+    """A command outside a limit is unreachable, with the limit named in the reason."""
+    ok, why = reachability(cmd, LIMITS)
+    assert not ok and why.startswith(word)
+    assert reachability(Command(0, 600, -500), LIMITS) == (True, None)
+
+
+def test_dem_height_bilinear_and_failures():
+    """Bilinear height on a tilted plane is exact; outside or NaN cells give a reason."""
+    info = DemGridInfo((-100.0, 400.0), 5.0, (20, 30))
+    r, c = np.mgrid[0:20, 0:30]
+    dem = (-700.0 + 0.5 * (c * 5.0) - 0.25 * (r * 5.0)).astype(np.float32)
+    z, spread = dem_height(dem, info, -100 + 37.3, 400 + 41.9)
+    assert z == pytest.approx(-700 + 0.5 * 37.3 - 0.25 * 41.9, abs=1e-3) and spread < 1e-3
+    assert "outside" in dem_height(dem, info, -200.0, 450.0)
+    dem[8, 7] = np.nan
+    assert "no height" in dem_height(dem, info, -100 + 7.2 * 5, 400 + 8.1 * 5)
+
+
+def test_pick_covariance_matches_monte_carlo(scene):
+    """The propagated pick covariance of a raw triangulation matches 400 perturbed picks (20 %)."""
+    rig, reg, _, _ = scene
+    uvl, uvr = project_both(rig, np.array([-100.0, 950.0, GROUND_Z]))
+    meas = np.concatenate([uvl, uvr])
+    f = lambda r, g, m: pick_to_oskm(r, g, m)  # noqa: E731
+    x0, cov = chain_covariance(f, rig, reg, meas, 0.09 * np.eye(4), ChainState(None, None, None))
+    rng = np.random.default_rng(5)
+    S = np.array([f(rig, reg, meas + rng.normal(0, 0.3, 4)) for _ in range(400)])
+    ratio = np.sqrt(np.trace(np.cov(S.T)) / np.trace(cov.total))
+    assert 0.8 < ratio < 1.2

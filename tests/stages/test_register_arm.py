@@ -1,0 +1,186 @@
+"""Stage register_arm on bench_small, fed with an orientation drawn around the simulator's
+values (its covariance) and arm marks from truth/marks plus detection noise, so that the
+stage is tested alone; and the end-to-end figures of the real pipeline (``sample_run``)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.errors import StageFailure
+from pipeline.geometry import Camera, Transform
+from pipeline.io import read_json, write_json
+from pipeline.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Rig, perturb_rig
+from pipeline.session import load_session
+from pipeline.stage import StageContext
+
+ROOT = Path(__file__).resolve().parents[2]
+MARK_SIGMA_PX = 0.05
+# rig-state σ of the fed orientation (independent per camera, about what orient reaches on
+# bench_small for the relative orientation): fx fy cx cy (px), k1 k2 p1 p2 k3, rotation (rad), t (mm)
+RIG_SIGMA = np.array([0.08, 0.08, 0.08, 0.08, 2e-4, 3e-4, 4e-5, 4e-5, 0.0, 3e-5, 3e-5, 3e-5, 0.1, 0.1, 0.1] * 2)
+
+
+def artifact_paths() -> dict[str, str]:
+    return yaml.safe_load((ROOT / "configs" / "pipeline.yaml").read_text())["artifacts"]
+
+
+def run_stage(name: str, session_root: Path, out: Path, inputs: list[str], outputs: list[str], **params):
+    """Run ``stages.<name>.run`` directly on ``out`` (inputs are artifact names under out/,
+    or ``session:<rel>``); outputs are written straight into ``out``."""
+    import importlib
+
+    mod = importlib.import_module(f"stages.{name}")
+    arts = artifact_paths()
+    session = load_session(session_root, check_images=False)
+    ins = {}
+    for a in inputs:
+        if a.startswith("session:"):
+            ins[a] = session_root / a.split(":", 1)[1]
+        elif (out / arts[a]).exists():
+            ins[a] = out / arts[a]
+    outs = {}
+    for a in outputs:
+        p = out / arts[a]
+        (p if arts[a].endswith("/") else p.parent).mkdir(parents=True, exist_ok=True)
+        outs[a] = p
+    ctx = StageContext(name, session, ins, outs, mod.Params(**params), 12345, logging.getLogger("test"))
+    return mod.run(ctx)
+
+
+def write_fed_orientation(session_root: Path, out: Path, rng: np.random.Generator) -> Rig:
+    """orientation.json: the simulator's rig moved by a draw of RIG_SIGMA, with that covariance."""
+    t = json.loads((session_root / "truth" / "truth.json").read_text())
+    cams = {s: Camera.from_json(t["cameras"][s]) for s in ("left", "right")}
+    o2l = Transform.from_json(t["osk_to_left"], "osk", "left")
+    o2r = Transform.from_json(t["osk_to_right"], "osk", "right")
+    rig = perturb_rig(Rig(cams["left"], cams["right"], o2l, o2r, Transform.from_json(t["bsk_to_osk"], "bsk", "osk")),
+                      rng.normal(0.0, 1.0, RIG_SIGMA.size) * RIG_SIGMA)
+    d = {"cameras": {s: rig.camera(s).to_json() for s in ("left", "right")},
+         "left_to_right": rig.left_to_right.to_json(), "osk_to_left": rig.osk_to_left.to_json(),
+         "osk_to_right": rig.osk_to_right.to_json(), "bsk_to_osk": rig.bsk_to_osk.to_json(),
+         "baseline_mm": float(np.linalg.norm(rig.left_to_right.t)),
+         "rig_covariance": {"names": list(RIG_STATE_NAMES), "matrix": np.diag(RIG_SIGMA ** 2)}}
+    write_json(out / "orientation.json", d, t["session_id"])
+    return rig
+
+
+def write_fed_marks(session_root: Path, out: Path, rng: np.random.Generator, sigma: float = MARK_SIGMA_PX) -> None:
+    """marks/registration/<pose>/<side>.png.csv from truth/marks plus N(0, σ) noise."""
+    src = session_root / "truth" / "marks" / "registration"
+    for pose in sorted(src.iterdir()):
+        for f in sorted(pose.glob("*.png.csv")):
+            rows = list(csv.DictReader(open(f)))
+            dst = out / "marks" / "registration" / pose.name / f.name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            with open(dst, "w") as fh:
+                fh.write("mark,x,y,sigma_px\n")
+                for r in rows:
+                    x, y = float(r["x"]) + rng.normal(0, sigma), float(r["y"]) + rng.normal(0, sigma)
+                    fh.write(f"{r['mark']},{x:.4f},{y:.4f},{sigma}\n")
+    write_json(out / "detections.json", {"images": {}}, None)
+
+
+def feed(session_root: Path, out: Path, seed: int = 7) -> Path:
+    """A fed out/ folder: orientation and marks as above, registration run on them."""
+    rng = np.random.default_rng(seed)
+    out.mkdir(parents=True, exist_ok=True)
+    write_fed_orientation(session_root, out, rng)
+    write_fed_marks(session_root, out, rng)
+    run_stage("register_arm", session_root, out, ["marks", "detections", "orientation"], ["registration"])
+    return out
+
+
+def working_area_error(out: Path, session_root: Path) -> np.ndarray:
+    """|est osk_to_oskm − true| at a grid of working-area points (mm)."""
+    t = json.loads((session_root / "truth" / "truth.json").read_text())
+    est = Transform.from_json(read_json(out / "registration.json")["osk_to_oskm"], "osk", "oskm")
+    tr = Transform.from_json(t["osk_to_oskm"], "osk", "oskm")
+    pts = np.stack(np.meshgrid(np.linspace(-600, 300, 7), np.linspace(400, 1150, 7), [-750.0]), -1).reshape(-1, 3)
+    return np.linalg.norm(est.apply(tr.inverse().apply(pts)) - pts, axis=1)
+
+
+@pytest.fixture(scope="module")
+def fed(bench_small_session: Path, tmp_path_factory) -> Path:
+    return feed(bench_small_session, tmp_path_factory.mktemp("fed_reg") / "out")
+
+
+def test_registration_accuracy(fed: Path, bench_small_session: Path):
+    """Fed marks (0.05 px): OSK → OSKM within 2 mm RMS over the working area; all six poses used."""
+    reg = read_json(fed / "registration.json")
+    err = working_area_error(fed, bench_small_session)
+    assert float(np.sqrt(np.mean(err ** 2))) < 2.0
+    assert reg["n_poses_used"] == 6 and all(p["used"] for p in reg["poses"])
+    assert 0.3 < reg["sigma0"] < 3.0
+
+
+def test_radial_error_within_sigma(fed: Path, bench_small_session: Path):
+    """The estimated r_scale and dr lie within 4σ of the simulated arm's."""
+    k = read_json(fed / "registration.json")["kinematic_error"]
+    kt = json.loads((bench_small_session / "truth" / "truth.json").read_text())["kinematic_error"]
+    assert k["estimated"]["r_scale"] and k["estimated"]["dr_mm"]
+    assert abs(k["r_scale"] - kt["r_scale"]) < 4 * k["sigma_r_scale"]
+    assert abs(k["dr_mm"] - kt["dr_mm"]) < 4 * k["sigma_dr_mm"]
+
+
+def test_registration_json_contract(fed: Path):
+    """registration.json carries the state covariance (8×8, PSD), the rig Jacobian and per-pose residuals."""
+    reg = read_json(fed / "registration.json")
+    C = np.asarray(reg["state_covariance"]["matrix"])
+    assert tuple(reg["state_covariance"]["names"]) == REG_STATE_NAMES and C.shape == (8, 8)
+    assert np.min(np.linalg.eigvalsh(C)) > -1e-12
+    assert np.asarray(reg["rig_jacobian"]["matrix"]).shape == (8, 30)
+    for p in reg["poses"]:
+        assert len(p["residual_mm"]["xyz"]) == 3 and p["residual_mm"]["norm"] >= 0
+    assert {x["name"] for x in reg["parameters"]} >= {"r_scale", "dr_mm"}
+
+
+def test_missing_mark_drops_pose(fed: Path, bench_small_session: Path, tmp_path: Path):
+    """A pose whose mark is missing in one image is dropped with that reason; the rest register."""
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    f = out / "marks" / "registration" / "pose_02" / "left.png.csv"
+    lines = [ln for ln in f.read_text().splitlines() if not ln.startswith("M2,")]
+    f.write_text("\n".join(lines) + "\n")
+    res = run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"])
+    reg = read_json(out / "registration.json")
+    p2 = next(p for p in reg["poses"] if p["name"] == "pose_02")
+    assert not p2["used"] and "M2" in p2["reason"] and "left" in p2["reason"]
+    assert res.metrics["n_poses_used"] == 5
+
+
+def test_too_few_poses_is_stage_failure(fed: Path, bench_small_session: Path, tmp_path: Path):
+    """With only two poses' marks left the stage fails (exit 2) naming registration.poses."""
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    for pose in ("pose_01", "pose_02", "pose_03", "pose_04"):
+        shutil.rmtree(out / "marks" / "registration" / pose)
+    with pytest.raises(StageFailure) as ei:
+        run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"])
+    assert ei.value.where == "registration.poses" and "only 2 usable" in ei.value.what
+
+
+def test_config_fixes_radial_terms(fed: Path, bench_small_session: Path, tmp_path: Path):
+    """estimate_r_scale/estimate_dr false: both fixed (1, 0) with the configs reason."""
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"],
+              estimate_r_scale=False, estimate_dr=False)
+    k = read_json(out / "registration.json")["kinematic_error"]
+    assert k["r_scale"] == 1.0 and k["dr_mm"] == 0.0
+    assert not k["estimated"]["r_scale"] and "configs" in k["reason"]["dr_mm"]
+
+
+def test_real_pipeline_registration(sample_run: Path):
+    """End to end on bench_small: at least 3 poses used, OSK → OSKM within 5 mm RMS over the working area."""
+    ev = read_json(sample_run / "evaluation.json")
+    reg = read_json(sample_run / "registration.json")
+    assert reg["n_poses_used"] >= 3
+    assert ev["registration"]["rms_mm"] < 5.0

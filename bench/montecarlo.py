@@ -27,6 +27,7 @@ import argparse
 import csv
 import json
 import logging
+import os
 import shutil
 import sys
 import tempfile
@@ -71,19 +72,27 @@ def perturb_marks(src: Path, dst: Path, rng: np.random.Generator, dot_scale: flo
             csv.writer(fh).writerows(out)
 
 
-def session_view(root: Path, dst: Path, picks_rel: str, rng: np.random.Generator, sigma_px: float) -> None:
-    """A session folder of symbolic links to ``root`` with the picks file perturbed."""
-    dst.mkdir(parents=True)
-    for entry in root.iterdir():
-        if entry.name in ("out", "truth"):
+def _link_tree(src: Path, dst: Path, skip: set[Path]) -> None:
+    """Replicate ``src`` under ``dst`` with hard links (copies across file systems); the
+    session loader refuses symbolic links."""
+    for f in src.rglob("*"):
+        rel = f.relative_to(src)
+        if rel.parts[0] in ("out", "truth") or rel in skip:
             continue
-        if entry.name != Path(picks_rel).parts[0]:
-            (dst / entry.name).symlink_to(entry.resolve())
-    sub = dst / Path(picks_rel).parts[0]
-    sub.mkdir(exist_ok=True)
-    for entry in (root / Path(picks_rel).parts[0]).iterdir():
-        if entry.name != Path(picks_rel).name:
-            (sub / entry.name).symlink_to(entry.resolve())
+        g = dst / rel
+        if f.is_dir():
+            g.mkdir(parents=True, exist_ok=True)
+            continue
+        g.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(f, g)
+        except OSError:
+            shutil.copy2(f, g)
+
+
+def session_view(root: Path, dst: Path, picks_rel: str, rng: np.random.Generator, sigma_px: float) -> None:
+    """A copy of the session (hard links) with the picks file perturbed by N(0, sigma_px²)."""
+    _link_tree(root, dst, {Path(picks_rel)})
     with open(root / picks_rel, newline="") as fh:
         rows = list(csv.reader(fh))
     out = [rows[0]]
@@ -161,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     offs, places = [], []
     for k in range(a.n):
         run_dir = work / f"run_{k:03d}"
+        shutil.rmtree(run_dir, ignore_errors=True)
         sess = run_dir / "session"
         out = run_dir / "out"
         session_view(root, sess, picks_rel, rng, pick_sigma)

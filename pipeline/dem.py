@@ -115,8 +115,8 @@ class DemGrid:
         return cls(x_mm[0] + cell_mm / 2, y_mm[0] + cell_mm / 2, float(cell_mm), rows, cols)
 
 
-def grid_from_points(P: np.ndarray, cell_mm: float, percentiles: tuple[float, float] = (1.0, 99.0),
-                     max_cells: int = 1600) -> DemGrid:
+def grid_from_points(P: np.ndarray, cell_mm: float, percentiles: tuple[float, float] = (2.0, 98.0),
+                     max_cells: int = 1000) -> DemGrid:
     """The default grid: the X/Y extent of the points both cameras see (robust percentiles),
     snapped to whole cells, at most ``max_cells`` cells along each axis (centred cut).
 
@@ -355,21 +355,22 @@ def occluded_from(grid: DemGrid, z_surface: np.ndarray, cells: np.ndarray, eye: 
     with np.errstate(divide="ignore", invalid="ignore"):
         t_top = np.where(d[:, 2] > 0, (zmax + tol - Z) / d[:, 2], 1.0)
     t_top = np.clip(np.nan_to_num(t_top, nan=0.0), 0.0, 1.0)
-    n_steps = int(np.ceil(np.max(t_top * horiz) / (step_cells * grid.cell_mm))) if len(cells) else 0
     hidden = np.zeros(len(cells), bool)
-    if n_steps < 2:
-        return hidden
-    dt = (step_cells * grid.cell_mm) / np.maximum(horiz, 1e-9)
-    for k in range(2, n_steps + 1):
-        t = k * dt
-        active = t <= t_top
-        if not np.any(active):
-            break
-        P = start + t[:, None] * d
+    dt = (step_cells * grid.cell_mm) / np.maximum(horiz, 1e-9)   # parameter step of one march step
+    n_max = np.ceil(t_top / dt).astype(np.int64)                   # steps until the line is above all
+    idx = np.nonzero(n_max >= 2)[0]
+    k = 2
+    while idx.size:
+        t = k * dt[idx]
+        P = start[idx] + t[:, None] * d[idx]
         col = (P[:, 0] - grid.x0) / grid.cell_mm
         row = (P[:, 1] - grid.y0) / grid.cell_mm
         zi = ndimage.map_coordinates(zs, [row, col], order=1, mode="constant", cval=-np.inf)
-        hidden |= active & (zi > P[:, 2] + tol)
+        hit = zi > P[:, 2] + tol[idx]
+        hidden[idx[hit]] = True
+        inside = (col > -1) & (col < grid.cols) & (row > -1) & (row < grid.rows)
+        idx = idx[~hit & inside & (n_max[idx] > k)]                 # the rest march on
+        k += 1
     return hidden
 
 
@@ -778,6 +779,14 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     flags = np.zeros(grid.shape, np.uint8)
     unknown = ~np.isfinite(z)
     surface = _smooth_gap_free(z, 7)
+    # only cells both cameras look at can be hidden from one of them
+    in_view = np.ones(grid.shape, bool)
+    for cam, o2c in ((rig.left, rig.osk_to_left), (rig.right, rig.osk_to_right)):
+        uv = project_cells(grid, surface, cam, o2c @ oskm_to_osk)
+        with np.errstate(invalid="ignore"):
+            in_view &= (uv[..., 0] >= 0) & (uv[..., 0] <= cam.width - 1) & (uv[..., 1] >= 0) & \
+                (uv[..., 1] <= cam.height - 1)
+    unknown &= in_view
     unk_cells = np.argwhere(unknown)
     occl = np.zeros(len(unk_cells), bool)
     sigma_d = max(params.sigma_d_floor_px, m.lr_sigma_px / np.sqrt(2.0)) if np.isfinite(m.lr_sigma_px) \

@@ -284,7 +284,44 @@ def evaluate(session_root: Path, out_dir: Path | None = None) -> dict[str, Any]:
         "dem": _guard("dem", missing, lambda: score_dem(out_dir, truth_dir)),
     }
     ev["missing"] = missing
+    ev["headline"] = headline(ev)
     return ev
+
+
+HEADLINE = {
+    # key: (section, figure, goal, bound)  — goals from the issues; the paper's are 15 mm / 4 mm
+    "dot_err_median_px": ("marks", "dot_err_px.median", "≤ 0.03 px", 0.03),
+    "dot_err_p99_px": ("marks", "dot_err_px.p99", "≤ 0.10 px", 0.10),
+    "focal_err_left_px": ("orientation", "left.focal_err_px", "≤ 0.2 px", 0.2),
+    "focal_err_right_px": ("orientation", "right.focal_err_px", "≤ 0.2 px", 0.2),
+    "pp_err_left_px": ("orientation", "left.pp_err_px", "≤ 0.3 px", 0.3),
+    "pp_err_right_px": ("orientation", "right.pp_err_px", "≤ 0.3 px", 0.3),
+    "baseline_err_mm": ("orientation", "baseline_err_mm", "≤ 0.03 mm", 0.03),
+    "rel_rotation_err_deg": ("orientation", "rel_rotation_err_deg", "≤ 0.005°", 0.005),
+    "camera_pose_err_mm": ("orientation", "pose_err_mm", "≤ 0.2 mm", 0.2),
+    "registration_rms_mm": ("registration", "rms_mm", "", None),
+    "target_err_rms_mm": ("targets", "err_mm.rms", "≤ 3 mm (paper 15)", 3.0),
+    "target_err_max_mm": ("targets", "err_mm.max", "≤ 5 mm (paper 15)", 5.0),
+    "command_miss_max_mm": ("targets", "command_miss_mm.max", "≤ 5 mm (paper 15)", 5.0),
+    "lazma_miss_mm": ("lazma", "miss_mm", "≤ 1 mm (paper 4)", 1.0),
+    "dem_rmse_mm": ("dem", "rmse_mm", "≤ 2 mm", 2.0),
+    "dem_completeness": ("dem", "completeness", "≥ 0.95", -0.95),
+}
+
+
+def headline(ev: dict[str, Any]) -> dict[str, Any]:
+    """The evaluated figures a QA reader looks at first, each with its goal and a verdict
+    (``meets``/``misses``; a negative bound means "at least")."""
+    out: dict[str, Any] = {}
+    for key, (section, fig, goal, bound) in HEADLINE.items():
+        v = ev.get(section, {}).get(fig)
+        if v is None:
+            continue
+        row: dict[str, Any] = {"value": v, "goal": goal}
+        if bound is not None:
+            row["verdict"] = "meets" if (v <= bound if bound >= 0 else v >= -bound) else "misses"
+        out[key] = row
+    return out
 
 
 def evaluate_session(session_root: Path, out_dir: Path | None = None, render: bool = True) -> Path:

@@ -435,7 +435,7 @@ def sample_rays(img: np.ndarray, cam: Camera, model: BoardModel, centers_uv: np.
     scale = np.linalg.norm(np.matmul(Jpx[:, None], dirs[None, :, :, None])[..., 0], axis=-1)   # (D, K) px/mm
     r_px = model.radius_mm * np.sqrt(np.abs(np.linalg.det(Jpx)))             # (D,)
     w_px = np.clip(p.edge_window * r_px, p.edge_window_min_px, p.edge_window_max_px)
-    M = int(np.ceil(2 * p.edge_window_max_px / p.sample_step_px)) + 1
+    M = int(np.ceil(2 * float(w_px.max(initial=p.edge_window_min_px)) / p.sample_step_px)) + 1
     t = np.linspace(-1.0, 1.0, M)
     w_mm = w_px[:, None] / scale                                             # (D, K)
     w_mm = np.minimum(w_mm, 0.8 * model.radius_mm)
@@ -698,7 +698,7 @@ def measure_dots(img: np.ndarray, cam: Camera, model: BoardModel, idx: np.ndarra
         med = np.inf
     good_ray = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med) & _symmetric(asym, p)
     xy_e = np.where(good_ray[..., None], xy_e, np.nan)
-    return _fit_from_edges(cam, model, idx, Hs, xy_e, p, np.where(good_ray, contrast, np.nan))
+    return _fit_from_edges(cam, model, idx, Hs, xy_e, p, np.where(good_ray, contrast, np.nan), rs.valid)
 
 
 def _symmetric(asym: np.ndarray, p: DetectorParams) -> np.ndarray:
@@ -725,8 +725,12 @@ def _largest_gap_deg(used: np.ndarray) -> np.ndarray:
 
 
 def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndarray, xy_e: np.ndarray,
-                    p: DetectorParams, contrast: np.ndarray) -> tuple[DotSet, np.ndarray, list[str]]:
-    """Edge points (D, K, 2) px → centre per dot (the board-plane conic, mapped forward)."""
+                    p: DetectorParams, contrast: np.ndarray, expected: np.ndarray
+                    ) -> tuple[DotSet, np.ndarray, list[str]]:
+    """Edge points (D, K, 2) px → centre per dot (the board-plane conic, mapped forward).
+
+    ``expected`` (D, K) marks the rays the board's layout allows (off the markers, on the
+    board, inside the image): completeness is judged on those only."""
     D, K = xy_e.shape[:2]
     xn = to_normalized(cam, xy_e)
     Hinv = np.linalg.inv(Hs)
@@ -749,15 +753,19 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
         sigma = np.maximum(rms * np.sqrt(2.0 / np.maximum(n_used, 1)), p.sigma_floor_px)
     ratio = fit.axes / model.radius_mm
     r_px = model.radius_mm * px_per_mm
-    gap = _largest_gap_deg(fit.used)
+    gap = _largest_gap_deg(fit.used | ~expected)
+    n_expected = expected.sum(1)
     reasons = []
     ok = np.ones(D, bool)
     for d in range(D):
         why = ""
         if r_px[d] < p.min_radius_px:
             why = f"dot too small in the image ({r_px[d]:.1f} px radius)"
-        elif n_used[d] < p.min_ray_fraction * K:
-            why = f"edge incomplete (partly occluded, low contrast or off the board): {n_used[d]}/{K} edge points"
+        elif n_expected[d] < 0.5 * K:
+            why = f"edge too close to a marker, the board's edge or the image border ({n_expected[d]}/{K} rays)"
+        elif n_used[d] < p.min_ray_fraction * n_expected[d]:
+            why = (f"edge incomplete (partly occluded or low contrast): {n_used[d]} of {n_expected[d]} "
+                   f"edge points")
         elif gap[d] > p.max_gap_deg:
             why = f"edge incomplete (partly occluded): a {gap[d]:.0f} deg stretch of its edge is missing"
         elif not np.all(np.isfinite(xy[d])) or not np.all(np.isfinite(ratio[d])):
@@ -1029,7 +1037,7 @@ def _measure_at(img: np.ndarray, cam: Camera, model: BoardModel, idx: np.ndarray
     med = np.nanmedian(contrast) if med_contrast is None else med_contrast
     good = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med) & _symmetric(asym, p)
     xy_e = np.where(good[..., None], xy_e, np.nan)
-    return _fit_from_edges(cam, model, idx, Hs, xy_e, p, np.where(good, contrast, np.nan))
+    return _fit_from_edges(cam, model, idx, Hs, xy_e, p, np.where(good, contrast, np.nan), rs.valid)
 
 
 # --------------------------------------------------------------------------- arm marks

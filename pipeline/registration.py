@@ -464,21 +464,25 @@ def design_from_manifest(manip) -> ArmDesign:
                      np.asarray(manip.gzu_center_pskm_mm, float))
 
 
-def load_pose_marks(marks_dir: Path, poses: Sequence, images: Mapping[str, Mapping[str, str]]) -> list[PoseMarks]:
+def load_pose_marks(marks_dir: Path, poses: Sequence, images: Mapping[str, Mapping[str, str]],
+                    csv_of: Mapping[str, str] | None = None) -> list[PoseMarks]:
     """Read the marks CSVs of every registration pose from the marks folder.
 
     Parameters
     ----------
     marks_dir : Path
-        The ``marks`` artifact folder (``<image path>.csv`` inside).
+        The ``marks`` artifact folder.
     poses : the manifest's registration poses
     images : pose → side → relative image path (``Session.registration_images()``)
+    csv_of : image path → CSV path inside the marks folder (``detections.json``); default
+        ``<image path>.csv`` (SESSION_FORMAT.md)
     """
     out = []
     for p in poses:
         sides: dict[str, dict[str, MarkObs] | None] = {}
         for side in ("left", "right"):
-            rel = images[p.name][side] + ".csv"
+            img = images[p.name][side]
+            rel = (csv_of or {}).get(img, img + ".csv")
             path = marks_dir / rel
             sides[side] = read_marks_csv(path, f"marks/{rel}") if path.is_file() else None
         out.append(PoseMarks(p.name, Command(p.az_deg, p.r_mm, p.h_mm), sides["left"], sides["right"]))

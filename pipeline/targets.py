@@ -11,7 +11,7 @@ midpoint is the point in OSK (eqs. 4–6); BSK and OSKM follow by the rigid tran
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import map_coordinates, spline_filter
 
@@ -130,6 +130,9 @@ class Refinement:
         Zero-mean normalized cross-correlation at the optimum.
     tangent : (2,) array
         Unit direction of the curve at the refined pick.
+    affine : (2, 2) array
+        Fitted local map of left-image offsets to right-image offsets (the surface's), i.e.
+        how the matched right point follows a move of the left pick.
     """
 
     ok: bool
@@ -139,6 +142,9 @@ class Refinement:
     sigma_px: float
     ncc: float
     tangent: np.ndarray
+    affine: np.ndarray = field(default_factory=lambda: np.eye(2))
+    mismatch: bool = False
+    """True when the failure says the two picks do not show the same thing (no correlation)."""
 
 
 class _Spline:
@@ -196,7 +202,9 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     r = int(patch_radius_px)
     g = np.arange(-r, r + 1, dtype=float)
     off = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
-    fail = lambda why: Refinement(False, why, uv_right, 0.0, math.nan, math.nan, np.array([1.0, 0.0]))  # noqa: E731
+    def fail(why: str, mismatch: bool = False) -> Refinement:
+        return Refinement(False, why, uv_right, 0.0, math.nan, math.nan, np.array([1.0, 0.0]), np.eye(2), mismatch)
+
     for img, uv, side in ((img_left, uv_left, "left"), (img_right, uv_right, "right")):
         m = 1.5 * r + search_px + 2
         if not (m <= uv[0] <= img.shape[1] - 1 - m and m <= uv[1] <= img.shape[0] - 1 - m):
@@ -220,9 +228,9 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     score = _zncc(L, Rk)
     k = int(np.argmax(score))
     if k == 0 or k == len(ss) - 1:
-        return fail(f"no correlation peak within ±{search_px:g} px along the epipolar line")
+        return fail(f"no correlation peak within ±{search_px:g} px along the epipolar line", True)
     if score[k] < min_ncc:
-        return fail(f"correlation {score[k]:.2f} below {min_ncc:g}")
+        return fail(f"correlation {score[k]:.2f} below {min_ncc:g}", True)
     y0, y1, y2 = score[k - 1], score[k], score[k + 1]
     den = y0 - 2 * y1 + y2
     s = ss[k] + (0.5 * 0.5 * (y0 - y2) / den if den < 0 else 0.0)
@@ -260,18 +268,19 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     sig = math.hypot(math.sqrt(max(cov[0, 0], 0.0)), sigma_floor_px)
     ncc = float(_zncc(L, Rv[None, :])[0])
     if ncc < min_ncc:
-        return fail(f"correlation {ncc:.2f} below {min_ncc:g} after the sub-pixel fit")
-    return Refinement(True, None, c, float(s), sig, ncc, t)
+        return fail(f"correlation {ncc:.2f} below {min_ncc:g} after the sub-pixel fit", True)
+    return Refinement(True, None, c, float(s), sig, ncc, t, M)
 
 
 def refined_pick_covariance(sigma_left_px: float, match: Refinement) -> tuple[np.ndarray, np.ndarray]:
     """(4, 4) covariances of ``[xl, yl, xr, yr]`` for a refined pick: the click part and the
     matching part.
 
-    The left pick carries the click σ; the right pick follows it (matching the same surface
-    point, locally fronto-parallel); the matching adds its σ along the epipolar tangent."""
-    C = np.zeros((4, 4))
-    C[:2, :2] = C[2:, 2:] = C[:2, 2:] = C[2:, :2] = sigma_left_px ** 2 * np.eye(2)
+    The left pick carries the click σ; the right pick follows it through the fitted local
+    affine map of the surface (matching the same surface point); the matching adds its σ
+    along the epipolar tangent."""
+    B = np.vstack([np.eye(2), match.affine])
+    C = sigma_left_px ** 2 * B @ B.T
     M = np.zeros((4, 4))
     M[2:, 2:] = match.sigma_px ** 2 * np.outer(match.tangent, match.tangent)
     return C, M

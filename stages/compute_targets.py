@@ -120,6 +120,10 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                 click, matching = refined_pick_covariance(params.pick_sigma_px, rf)
                 final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching},
                                state, m.manipulator.limits, s0, dr0)
+            elif rf.mismatch:
+                entry["flagged"] = "correlation"
+                warnings.append(f"target {pk.id}: the picks may not correspond ({rf.reason}); the raw pick "
+                                "is used, check it")
             else:
                 warnings.append(f"target {pk.id}: refinement failed ({rf.reason}); the raw pick is used")
         entry["refined"] = final is not raw

@@ -85,9 +85,10 @@ def run(ctx: StageContext) -> StageResult:
     m = ctx.session.manifest
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
-    read_json(ctx.inputs["detections"], "detections.json")
+    det = read_json(ctx.inputs["detections"], "detections.json").get("images", {})
+    csv_of = {rel: e["marks_csv"] for rel, e in det.items() if isinstance(e, dict) and e.get("marks_csv")}
     design = design_from_manifest(m.manipulator)
-    poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, ctx.session.registration_images())
+    poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, ctx.session.registration_images(), csv_of)
     used, dropped = _measure_all(poses, design, rig, params)
     warnings = [f"registration pose {n} dropped: {why}" for n, why in dropped.items()]
     if len(used) < MIN_POSES:

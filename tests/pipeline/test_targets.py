@@ -47,7 +47,7 @@ def render_ground(rig, side: str) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def scene():
-    rig = synthetic_rig()
+    rig = synthetic_rig(512, 362.5)
     reg = Registration(OSK_TO_OSKM, 1.002, 2.5)
     return rig, reg, render_ground(rig, "left"), render_ground(rig, "right")
 

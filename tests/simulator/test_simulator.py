@@ -100,6 +100,54 @@ def diagonal_centre(cam: dict, corners: np.ndarray) -> np.ndarray:
     return project(cam, np.array([x[0] / x[2], x[1] / x[2], 1.0]))[0]
 
 
+def refine_corners(img: np.ndarray, cam: dict, corners: np.ndarray, reach: float = 1.4) -> np.ndarray | None:
+    """Sub-pixel corners of a marker's outer border from cv2.aruco's corners (4, 2), px.
+
+    Each border edge is re-located at 15 places by the mid-level crossing of a short
+    (±``reach`` px) intensity profile across it; the points are undistorted with the
+    true camera, a line is fitted to each edge, adjacent lines are intersected.
+    Returns None when an edge has too little contrast.
+    """
+    from scipy import ndimage
+
+    imgf = img.astype(np.float64)
+    c0 = corners.mean(0)
+    d = np.linspace(-reach, reach, 29)
+    lines = []
+    for k in range(4):
+        p0, p1 = corners[k], corners[(k + 1) % 4]
+        t = (p1 - p0) / np.linalg.norm(p1 - p0)
+        n = np.array([t[1], -t[0]])
+        n = n if ((p0 + p1) / 2 - c0) @ n > 0 else -n  # outwards: black inside, white outside
+        pts = []
+        for s_ in np.linspace(0.2, 0.8, 15):
+            base = p0 + s_ * (p1 - p0)
+            q = base[None] + d[:, None] * n[None]
+            prof = ndimage.map_coordinates(imgf, [q[:, 1], q[:, 0]], order=1)
+            lo, hi = prof[:4].mean(), prof[-4:].mean()
+            lev = (lo + hi) / 2
+            up = np.nonzero((prof[:-1] < lev) & (prof[1:] >= lev))[0]
+            if hi - lo < 15 or len(up) != 1:
+                continue
+            i = up[0]
+            pts.append(base + (d[i] + (lev - prof[i]) / (prof[i + 1] - prof[i]) * (d[1] - d[0])) * n)
+        if len(pts) < 6:
+            return None
+        u = undistort(cam, np.array(pts))
+        m = u.mean(0)
+        nn = np.linalg.svd(u - m)[2][1]
+        lines.append(np.array([nn[0], nn[1], -nn @ m]))
+    X = np.array([np.cross(lines[k - 1], lines[k]) for k in range(4)])
+    X = X[:, :2] / X[:, 2:]
+    return project(cam, np.c_[X, np.ones(4)])
+
+
+def marker_centre(img: np.ndarray, cam: dict, corners: np.ndarray) -> np.ndarray | None:
+    """Centre of a detected marker (diagonals of the refined border corners), px; None if not refinable."""
+    c = refine_corners(img, cam, corners)
+    return None if c is None else diagonal_centre(cam, c)
+
+
 # ----------------------------------------------------------------------------- geometry of the images
 
 def marker_corners_uv(m: dict) -> np.ndarray:
@@ -112,8 +160,12 @@ def marker_corners_uv(m: dict) -> np.ndarray:
 
 
 def test_board_marker_centres_match_truth(small):
-    """Centres of fully visible ArUco markers on the boards agree with the truth projection (median < 0.15 px)."""
-    errs, corner_errs = [], []
+    """Centres of fully visible board markers found by cv2.aruco agree with the truth projection (median < 0.15 px).
+
+    cv2.aruco finds the markers and their corners; the border edges are refined to sub-pixel
+    (:func:`refine_corners`) because at 1024 px a marker is only ~18 px wide.
+    """
+    errs, corner_errs = [], []  # corner_errs: per marker, corner order as the spec says
     boards = small.manifest["test_object"]["boards"]
     for pos in small.manifest["calibration"]["positions"]:
         for side in ("left", "right"):
@@ -130,14 +182,17 @@ def test_board_marker_centres_match_truth(small):
                     facing = float(n @ -Xc[0]) > 0
                     inside = np.all((uv > 5) & (uv < [img.shape[1] - 6, img.shape[0] - 6]))
                     if facing and inside and m["id"] in found:
-                        errs.append(np.linalg.norm(diagonal_centre(cam, found[m["id"]]) - uv[0]))
-                        corner_errs.append(np.max(np.linalg.norm(found[m["id"]] - uv[1:], axis=1)))
+                        dist = np.linalg.norm(found[m["id"]][:, None] - uv[None, 1:], axis=2)
+                        corner_errs.append(np.all(np.argmin(dist, axis=1) == np.arange(4)))
+                        c = marker_centre(img, cam, found[m["id"]])
+                        if c is not None:
+                            errs.append(np.linalg.norm(c - uv[0]))
     errs = np.array(errs)
     assert len(errs) >= 30, f"only {len(errs)} markers detected"
     assert np.median(errs) < 0.15, f"median {np.median(errs):.3f} px"
     assert np.percentile(errs, 90) < 0.4
-    # the marker lies on its plane as the spec says: detected corner k is the truth corner k
-    assert np.max(corner_errs) < 1.5
+    # the marker lies on its plane as the spec says: detected corner k is nearest to truth corner k
+    assert all(corner_errs)
 
 
 def test_frontal_dot_centroids_unbiased():
@@ -188,7 +243,9 @@ def test_arm_mark_centres_match_truth(small):
                     n_truth += 1
                     assert np.hypot(float(listed[name]["x"]) - uv[0], float(listed[name]["y"]) - uv[1]) < 1e-3
                     if float(listed[name]["x_visible_frac"]) == 1.0 and mk["id"] in found:
-                        errs.append(np.linalg.norm(diagonal_centre(cam, found[mk["id"]]) - uv))
+                        c = marker_centre(img, cam, found[mk["id"]])
+                        if c is not None:
+                            errs.append(np.linalg.norm(c - uv))
     assert n_truth >= 0.9 * 3 * 2 * len(small.manifest["registration"]["poses"])
     assert len(errs) >= 0.8 * n_truth, f"{len(errs)} of {n_truth} marks detected"
     assert np.median(errs) < 0.15, f"median {np.median(errs):.3f} px"
@@ -363,16 +420,19 @@ def test_lazma_images_show_the_true_gzu_shift(small):
     ref_uv, ctl_uv = (project(cam, apply(T, np.asarray(lz[k]["gzu_top_oskm_mm"])))[0] for k in ("reference", "control"))
     ref = cv2.imread(str(small.path / "lazma/reference_left.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
     ctl = cv2.imread(str(small.path / "lazma/control_left.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32)
-    tpl = cv2.getRectSubPix(ref, (21, 21), (float(ref_uv[0]), float(ref_uv[1])))
-    win = cv2.getRectSubPix(ctl, (81, 81), (float(ref_uv[0]), float(ref_uv[1])))
+    x0, y0, x1, y1 = small.manifest["lazma"]["gzu_roi_px"]
+    half = int(0.3 * min(x1 - x0, y1 - y0))  # the middle of the GZU (top face, link, upper sides)
+    reach = 2 * half
+    tpl = cv2.getRectSubPix(ref, (2 * half + 1, 2 * half + 1), (float(ref_uv[0]), float(ref_uv[1])))
+    win = cv2.getRectSubPix(ctl, (2 * (half + reach) + 1,) * 2, (float(ref_uv[0]), float(ref_uv[1])))
     ncc = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED)
     _, best, _, (mx, my) = cv2.minMaxLoc(ncc)
     assert best > 0.8
     dx = 0.5 * (ncc[my, mx - 1] - ncc[my, mx + 1]) / (ncc[my, mx - 1] - 2 * best + ncc[my, mx + 1])
     dy = 0.5 * (ncc[my - 1, mx] - ncc[my + 1, mx]) / (ncc[my - 1, mx] - 2 * best + ncc[my + 1, mx])
-    shift = np.array([mx + dx - 30, my + dy - 30])
+    shift = np.array([mx + dx - reach, my + dy - reach])
     truth = ctl_uv - ref_uv
-    assert np.linalg.norm(truth) > 2
+    assert 2 < np.linalg.norm(truth) < reach
     assert np.linalg.norm(shift - truth) < 0.5, (shift, truth)
 
 

@@ -59,15 +59,19 @@ def test_lazma_offset(fed_lazma, bench_small_session: Path):
 
 
 def test_roi_from_difference_covers_gzu(bench_small_session: Path):
-    """Without gzu_roi_px the changed region found from the image difference covers the GZU's box."""
+    """The changed region near the GZU, found from the image difference, covers the GZU's box
+    and stays close to it (the rest of the arm, which moved too, is left out)."""
     m = yaml.safe_load((bench_small_session / "session.yaml").read_text())
     x0, y0, x1, y1 = m["lazma"]["gzu_roi_px"]
     ref = read_gray(bench_small_session / "lazma" / "reference_left.png")
     ctl = read_gray(bench_small_session / "lazma" / "control_left.png")
-    roi = roi_from_difference(ref, ctl)
+    c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    roi = roi_from_difference(ref, ctl, c, 0.75 * max(x1 - x0, y1 - y0))
     assert roi is not None
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    assert roi[0] <= cx <= roi[2] and roi[1] <= cy <= roi[3]
+    assert roi[0] <= c[0] <= roi[2] and roi[1] <= c[1] <= roi[3]
+    assert roi[2] - roi[0] <= 2 * (x1 - x0) and roi[3] - roi[1] <= 2 * (y1 - y0)
+    whole = roi_from_difference(ref, ctl)
+    assert whole[2] - whole[0] > roi[2] - roi[0]
 
 
 def test_without_roi_still_aligns(fed_lazma, bench_small_session: Path, tmp_path: Path):

@@ -8,7 +8,8 @@
    bad-1 / bad-2 are over all ground-truth pixels with a missing estimate counted as bad;
    the average error is over the pixels each method estimates.
 2. Speed on the 2048² ``bench`` survey pair, rectified: ``cv2.StereoSGBM`` (3-way) alone vs
-   our matcher with its left–right check and refinement, same range, best of 3, interleaved.
+   our matcher (build_dem's settings) with its left–right check and refinement, and with a
+   full-resolution check pass, same range, best of 3, interleaved.
 3. The whole ``build_dem`` stage on ``bench`` (child process: wall time, peak memory) on the
    true orientation (written from truth/ like the tests do, so the DEM figure is apart from
    the orientation's), scored by ``pipeline.evaluate.score_dem``.
@@ -34,8 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.dense import (MatchParams, disparity_search_range, fill_disparity, match_stereo,  # noqa: E402
-                            plain_sgbm, rectified_coverage, rectify_image, stereo_rectify, to_uint8_image)
+from pipeline.dense import (MatchParams, fill_disparity, match_stereo, plain_sgbm,  # noqa: E402
+                            rectified_coverage, rectify_image, stereo_rectify, to_uint8_image)
 
 
 def motorcycle() -> dict:
@@ -56,23 +57,29 @@ def motorcycle() -> dict:
     out = {"image": f"{L.shape[1]}x{L.shape[0]}", "gt_pixels": int(valid.sum()), "disparity_range": [0, 64]}
     best: dict[str, tuple[float, np.ndarray]] = {}
     for _ in range(3):
+        runs: dict[str, tuple[float, np.ndarray]] = {}
         t = time.perf_counter()
-        p = plain_sgbm(L, R, 0, 64)
-        tp = time.perf_counter() - t
-        t = time.perf_counter()
-        m = match_stereo(L, R, 0, 64)
-        tm = time.perf_counter() - t
-        t = time.perf_counter()
-        f = fill_disparity(m.disparity, L)
-        tf = time.perf_counter() - t
-        for k, (sec, d) in {"plain": (tp, p), "ours_lr": (tm, m.disparity), "ours": (tm + tf, f)}.items():
+        runs["plain"] = (0.0, plain_sgbm(L, R, 0, 64))
+        runs["plain"] = (time.perf_counter() - t, runs["plain"][1])
+        for name, mp in (("full", MatchParams()), ("half", MatchParams(lr_scale=2))):
+            t = time.perf_counter()
+            m = match_stereo(L, R, 0, 64, mp)
+            tm = time.perf_counter() - t
+            t = time.perf_counter()
+            f = fill_disparity(m.disparity, L)
+            runs[f"ours_{name}_lr"] = (tm, m.disparity)
+            runs[f"ours_{name}"] = (tm + time.perf_counter() - t, f)
+        for k, (sec, d) in runs.items():
             if k not in best or sec < best[k][0]:
                 best[k] = (sec, d)
     out["cv2_sgbm_3way"] = score(best["plain"][1], best["plain"][0])
-    out["ours_filled"] = score(best["ours"][1], best["ours"][0])
-    out["ours_lr_checked_unfilled"] = score(best["ours_lr"][1], best["ours_lr"][0])
-    out["note"] = ("ours_filled is the dense-output mode (holes filled from the background side + weighted "
-                   "median); the DEM uses the unfilled left-right-checked map and leaves holes NaN")
+    out["ours_filled"] = score(best["ours_full"][1], best["ours_full"][0])
+    out["ours_lr_checked_unfilled"] = score(best["ours_full_lr"][1], best["ours_full_lr"][0])
+    out["ours_filled_halfres_check"] = score(best["ours_half"][1], best["ours_half"][0])
+    out["note"] = ("ours: SGBM 3-way both ways + LR check + speckle filter + sub-pixel refinement; _filled is "
+                   "the dense-output mode (holes filled from the background side + weighted median); the DEM "
+                   "uses the unfilled checked map and leaves holes NaN; _halfres_check runs the right pass at "
+                   "half resolution as build_dem does on large images")
     return out
 
 
@@ -88,26 +95,41 @@ def _true_rig(session: Path):
 
 def speed(session: Path) -> dict:
     from pipeline.images import read_gray
-    rig, _ = _true_rig(session)
+    rig, truth = _true_rig(session)
     rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
     L = rectify_image(read_gray(session / "survey/left.png"), rect.maps_left)
     R = rectify_image(read_gray(session / "survey/right.png"), rect.maps_right)
     L8, R8 = to_uint8_image(L), to_uint8_image(R)
     cl, cr = rectified_coverage(rect.maps_left, rig.left), rectified_coverage(rect.maps_right, rig.right)
-    d_min, n_disp, _ = disparity_search_range(L8, R8, rect.fb / 250.0)
-    t_plain, t_ours = [], []
+    from pipeline.dem import DemGrid, DemParams, scene_disparity_range
+    from pipeline.geometry import Transform
+    from pipeline.session import load_session
+    from stages.build_dem import Params, match_params
+    mp = match_params(Params())
+    spec = load_session(session).manifest.survey.dem
+    grid = None if spec is None else DemGrid.from_extent(tuple(spec.x_mm), tuple(spec.y_mm), spec.cell_mm)
+    o2m = Transform.from_json(truth["osk_to_oskm"], "osk", "oskm")
+    oskm_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect") @ rig.osk_to_left @ o2m.inverse()
+    d_min, n_disp = scene_disparity_range(L8, R8, rect, oskm_to_rect, grid, DemParams(), mp)
+    times: dict[str, list[float]] = {"plain": [], "ours": [], "ours_fullres_check": []}
     for _ in range(3):
         t = time.perf_counter()
         plain_sgbm(L8, R8, d_min, n_disp)
-        t_plain.append(time.perf_counter() - t)
+        times["plain"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        match_stereo(L8, R8, d_min, n_disp, mp, L, R, cl, cr)
+        times["ours"].append(time.perf_counter() - t)
         t = time.perf_counter()
         match_stereo(L8, R8, d_min, n_disp, MatchParams(), L, R, cl, cr)
-        t_ours.append(time.perf_counter() - t)
-    p, o = min(t_plain), min(t_ours)
+        times["ours_fullres_check"].append(time.perf_counter() - t)
+    p, o, o1 = min(times["plain"]), min(times["ours"]), min(times["ours_fullres_check"])
     return {"pair": f"{L.shape[1]}x{L.shape[0]} rectified (bench survey, {rig.left.width}x{rig.left.height} raw)",
             "d_min_px": d_min, "n_disp_px": n_disp, "cv2_sgbm_3way_s": round(p, 3),
-            "ours_lr_refined_s": round(o, 3), "ratio": round(o / p, 3), "goal_ratio": 2.5,
-            "cores": os.cpu_count()}
+            "ours_s": round(o, 3), "ratio": round(o / p, 3), "goal_ratio": 2.5,
+            "ours_fullres_check_s": round(o1, 3), "ratio_fullres_check": round(o1 / p, 3),
+            "ours_settings": "build_dem defaults: SGBM 3-way left pass + right pass at 1/2 resolution, LR check, "
+                             "speckle filter, 2 sub-pixel refinement iterations",
+            "load_average_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
 
 
 def stage_child(session: Path, work: Path) -> None:

@@ -32,7 +32,7 @@ import scipy.optimize
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec, rotvec_to_matrix
+from pipeline.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec
 
 CAMERA_PARAMS: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 SIDES: tuple[str, ...] = ("left", "right")
@@ -338,15 +338,6 @@ def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray
     """:func:`jacobian` as a dense array: the problem is small (≈ 2·10³ × 40), where the
     exact trust-region solver converges in a few iterations and the iterative one does not."""
     return jacobian(x, lay, obs).toarray()
-
-
-def jacobian_sparsity(lay: Layout, obs: Observations) -> np.ndarray:
-    """(2N, P) bool: which residuals depend on which parameters."""
-    S = np.zeros((2 * len(obs), len(lay.names)), bool)
-    for p, s, idx in _groups(obs):
-        rows = np.stack([2 * idx, 2 * idx + 1], 1).ravel()
-        S[np.ix_(rows, _group_params(lay, lay.positions[p], s))] = True
-    return S
 
 
 def _steps(x: np.ndarray, lay: Layout) -> np.ndarray:

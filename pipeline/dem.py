@@ -662,6 +662,39 @@ def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: fl
     return bad[inv]
 
 
+def scene_disparity_range(left: np.ndarray, right: np.ndarray, rect: Rectification, oskm_to_rect: Transform,
+                          grid: DemGrid | None, params: DemParams, mp: MatchParams) -> tuple[int, int]:
+    """The disparity search range (d_min, n_disp), px, measured on a coarse pass: the scene's
+    disparities inside the DEM grid (with a 10 % margin) when one is given, else all.
+
+    Parameters
+    ----------
+    left, right : (H, W) uint8
+        Rectified images.
+    rect : Rectification
+    oskm_to_rect : Transform
+    grid : DemGrid or None
+    params : DemParams
+        ``min_depth_mm`` bounds the search, ``coarse_factor`` the downsampling.
+    mp : MatchParams
+    """
+    f = params.coarse_factor
+    small = rect.scaled(f)
+    rect_to_oskm = oskm_to_rect.inverse()
+
+    def in_grid(coarse) -> np.ndarray:
+        if grid is None:
+            return np.ones(coarse.disparity.shape, bool)
+        P = rect_to_oskm.apply(disparity_to_rect_points(small, coarse.disparity).reshape(-1, 3))
+        x0, x1, y0, y1 = grid.bounds
+        m = 0.1 * max(x1 - x0, y1 - y0)
+        ok = (P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
+        return ok.reshape(coarse.disparity.shape)
+
+    d_min, n_disp, _ = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid)
+    return d_min, n_disp
+
+
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
                      match_params: MatchParams | None = None) -> SurveyDem:
@@ -707,20 +740,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     oskm_to_rect = left_to_rect @ rig.osk_to_left @ oskm_to_osk
     rect_to_oskm = oskm_to_rect.inverse()
 
-    # disparity range of the scene (inside the grid when one is given), on a coarse pass
-    f = params.coarse_factor
-    small = rect.scaled(f)
-
-    def in_grid(coarse) -> np.ndarray:
-        if grid is None:
-            return np.ones(coarse.disparity.shape, bool)
-        P = rect_to_oskm.apply(disparity_to_rect_points(small, coarse.disparity).reshape(-1, 3))
-        x0, x1, y0, y1 = grid.bounds
-        m = 0.1 * max(x1 - x0, y1 - y0)
-        ok = (P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
-        return ok.reshape(coarse.disparity.shape)
-
-    d_min, n_disp, _ = disparity_search_range(Lm, Rm, rect.fb / params.min_depth_mm, f, mp, in_grid)
+    d_min, n_disp = scene_disparity_range(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
     lap("range")
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r)
     disp = m.disparity.copy()

@@ -191,6 +191,10 @@ class MatchParams:
         Pixels whose local intensity standard deviation (over the block, [0, 1] units)
         is below this are left unknown: a blank area (black sky, saturated patches)
         matches anywhere.
+    lr_scale : int
+        The right-reference pass of the left–right check runs at 1/``lr_scale``
+        resolution (1: full; 2: a quarter of the pixels, for speed on large images; the
+        agreement bound widens by ``lr_scale − 1`` px).
     """
 
     block_size: int = 3
@@ -203,6 +207,7 @@ class MatchParams:
     refine_iterations: int = 2
     refine_sigma_px: float = 2.0
     min_texture: float = 0.0015
+    lr_scale: int = 1
 
 
 def to_uint8_image(img: np.ndarray) -> np.ndarray:
@@ -215,9 +220,10 @@ def to_uint8_image(img: np.ndarray) -> np.ndarray:
 def _sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, p: MatchParams) -> np.ndarray:
     """One SGBM pass, left image as reference, (H, W) int16 disparity ×16 (< d_min·16: invalid).
 
-    The pair is padded on the left by ``d_min + n_disp`` columns (replicated border) so
-    that the leftmost columns get a disparity too (OpenCV leaves that band invalid)."""
-    pad = d_min + n_disp
+    The pair is padded on the left by ``n_disp`` columns (replicated border) so that the
+    columns ``d_min ≤ x < d_min + n_disp`` get a disparity too (OpenCV leaves that band
+    invalid; columns left of ``d_min`` have no match in the right image at all)."""
+    pad = n_disp
     lp = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
     rp = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
     bs = p.block_size
@@ -392,6 +398,26 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     return np.where(valid, d, INVALID).astype(np.float32)
 
 
+def right_disparity(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, params: MatchParams
+                    ) -> np.ndarray:
+    """Right-reference disparity (px, NaN invalid; right pixel x matches left x + d) by the
+    same SGBM on the mirrored pair, at 1/``params.lr_scale`` resolution (then upsampled:
+    it only checks the left disparities)."""
+    k = int(params.lr_scale)
+    H, W = left.shape[:2]
+    if k > 1:
+        size = (int(np.ceil(W / k)), int(np.ceil(H / k)))
+        left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+        right = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+    lo = d_min // k
+    nd = int(16 * np.ceil((d_min + n_disp - lo * k) / k / 16))
+    dr = _to_float(_sgbm(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]), lo, nd,
+                         params), lo)[:, ::-1]
+    if k > 1:
+        dr = cv2.resize(dr * np.float32(k), (W, H), interpolation=cv2.INTER_NEAREST)
+    return dr
+
+
 def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
                  params: MatchParams = MatchParams(), left_f: np.ndarray | None = None,
                  right_f: np.ndarray | None = None, left_valid: np.ndarray | None = None,
@@ -421,12 +447,10 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     """
     n_disp = int(16 * np.ceil(n_disp / 16))
     dl = _to_float(_sgbm(left, right, d_min, n_disp, params), d_min)
-    # right-reference pass: mirror both images, swap roles
-    dr = _to_float(_sgbm(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]),
-                         d_min, n_disp, params), d_min)[:, ::-1]
+    dr = right_disparity(left, right, d_min, n_disp, params)
     kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
     rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
-    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px, rv)
+    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv)
     lf = left.astype(np.float32) / 255 if left_f is None else left_f
     rf = right.astype(np.float32) / 255 if right_f is None else right_f
     textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture

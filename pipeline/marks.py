@@ -848,8 +848,11 @@ def board_homography_from_markers(model: BoardModel, hits: list[MarkerHit], cam:
 
 
 def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[MarkerHit], p: DetectorParams,
-                 image: str, det: ImageDetection) -> BoardDetection:
-    """Find and refine every dot of one board, starting from its markers (region growing)."""
+                 image: str, det: ImageDetection, quick: bool = False) -> BoardDetection:
+    """Find and refine every dot of one board, starting from its markers (region growing).
+
+    ``quick`` skips the re-sampling passes and the beyond-the-grid identity check (for a
+    first pass whose dots only serve to refit the camera)."""
     H, kept, rej = board_homography_from_markers(model, hits, cam, p)
     for h, why in rej:
         det.reject("marker", why, id=h.id, board=model.name)
@@ -911,14 +914,14 @@ def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[Mar
         if int(k) not in g.tried:
             g.reasons[int(k)] = "not reached from the board's markers (its neighbours were not found)"
     if len(g.xy) >= 4:
-        _polish(img, cam, model, g, K, p, med_contrast)
+        _polish(img, cam, model, g, K, p, med_contrast, passes=1 if quick else 2)
     n_ok = len(g.xy)
     n_pred = max(int(inside.sum()), 1)
     for k, why in sorted(g.reasons.items()):
         if why:
             det.reject("dot", why, board=model.name, i=int(model.ij[k, 0]), j=int(model.ij[k, 1]))
     bd.dots = _dotset(model, g)
-    phantom = _dots_beyond_grid(img, cam, model, g, K, p, med_contrast) if n_ok >= 6 else []
+    phantom = _dots_beyond_grid(img, cam, model, g, K, p, med_contrast) if n_ok >= 6 and not quick else []
     if len(phantom) >= 3:
         bd.reason = (f"dots found where board {model.name} has none (e.g. at i={phantom[0][0]}, j={phantom[0][1]} "
                      f"beyond its {model.count[0]}x{model.count[1]} grid): the identity is shifted "
@@ -1157,7 +1160,7 @@ def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: Marke
 
 @_quiet
 def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[BoardModel],
-                 arm_marks: Sequence[ArmMarkModel], p: DetectorParams) -> ImageDetection:
+                 arm_marks: Sequence[ArmMarkModel], p: DetectorParams, quick: bool = False) -> ImageDetection:
     """Detect the boards' dots and the arm marks in one image.
 
     Parameters
@@ -1167,6 +1170,8 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         Its path relative to the session (for the reasons).
     cam : Camera
         Camera model used for the distortion (nominal, or a prefit).
+    quick : bool
+        A first pass (see :func:`detect_board`).
     """
     det = ImageDetection(image)
     u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
@@ -1193,13 +1198,17 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         elif seen[key] > 1:
             det.reject("marker", f"ArUco id {h.id} seen {seen[key]} times in one image (ambiguous identity)", id=h.id)
         elif kind == "board":
-            by_board.setdefault(name, []).append(h)
+            # ArUco's corners can be pixels off on small markers: the border-line refinement
+            # gives the board homography its start
+            n_cells = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, h.dictionary)).markerSize + 2
+            corners, _, _ = refine_marker_corners(img, cam, h.corners, n_cells, p)
+            by_board.setdefault(name, []).append(MarkerHit(h.dictionary, h.id, corners))
         else:
             by_mark[name] = h
     for b in boards:
         if b.name not in by_board:
             continue
-        bd = detect_board(img, cam, b, by_board[b.name], p, image, det)
+        bd = detect_board(img, cam, b, by_board[b.name], p, image, det, quick)
         det.boards[b.name] = bd
         if not bd.accepted:
             det.reject("board", bd.reason, board=b.name)

@@ -30,8 +30,6 @@ from pipeline.targets import realized_point
 class Params(StageParams):
     """Parameters of ``align_lazma``."""
 
-    max_shift_px: float = 60.0
-    """Largest GZU motion between the images searched for, px."""
     min_inliers: int = 20
     """Fewest consistent GZU matches accepted."""
     ransac_px: float = 1.0
@@ -39,7 +37,8 @@ class Params(StageParams):
     reject_k: float = 3.0
     """Matches whose OSKM-plane residual exceeds this × RMS are dropped from the rigid fit."""
     max_offset_mm: float = 40.0
-    """A GZU offset from the window centre larger than this is implausible (exit 2)."""
+    """A GZU offset from the window centre larger than this is implausible (exit 2); the image
+    search covers motions up to 1.25 × this."""
     max_rotation_deg: float = 5.0
     """A GZU rotation between the images larger than this is implausible (exit 2)."""
     max_fit_rms_mm: float = 0.5
@@ -73,6 +72,9 @@ def run(ctx: StageContext) -> StageResult:
     ctl = read_gray(ctx.session.path(rels["control"]), rels["control"])
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
+    centre, radius = expected_gzu_px(control, reg, rig, m.manipulator.gzu_center_pskm_mm,
+                                     m.manipulator.gzu_top_pskm_mm, params.gzu_radius_mm)
+    max_shift_px = 1.25 * params.max_offset_mm * radius / params.gzu_radius_mm   # motions searched for
     if m.lazma.gzu_roi_px is not None:
         x0, y0, x1, y1 = m.lazma.gzu_roi_px
         H, W = ref.shape
@@ -80,15 +82,13 @@ def run(ctx: StageContext) -> StageResult:
             raise StageFailure("session.yaml: lazma.gzu_roi_px", f"{[x0, y0, x1, y1]} is not a box inside the image")
         roi, roi_source = (x0, y0, x1, y1), "manifest"
     else:
-        centre, radius = expected_gzu_px(control, reg, rig, m.manipulator.gzu_center_pskm_mm,
-                                         m.manipulator.gzu_top_pskm_mm, params.gzu_radius_mm)
         found = roi_from_difference(ref, ctl, centre, radius, params.roi_margin_px)
         if found is None:
             raise StageFailure("lazma", "GZU not found: the control image does not differ from the reference "
                                         f"near where the GZU should be ({centre[0]:.0f}, {centre[1]:.0f}) px, "
                                         "and session.yaml gives no lazma.gzu_roi_px")
         roi, roi_source = found, "image difference"
-    match = match_gzu(ref, ctl, roi, params.max_shift_px, params.min_inliers, params.ransac_px,
+    match = match_gzu(ref, ctl, roi, max_shift_px, params.min_inliers, params.ransac_px,
                       seed=int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
     z_top = _z_top(control, m.manipulator)
     geom = lazma_geometry(match.uv_ref, match.uv_ctl, rig, reg, control, z_top, reject_k=params.reject_k)

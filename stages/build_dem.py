@@ -56,6 +56,9 @@ class Params(StageParams):
     """Largest disparity blob removed as a speckle, px."""
     refine_iterations: int = 2
     """Iterations of the image-based sub-pixel refinement (0: SGBM's parabola only)."""
+    lr_scale: int = 2
+    """The right-reference pass of the left–right check runs at 1/lr_scale resolution (2: the
+    check costs an eighth of a full pass; on bench and bench_small the DEM is the same)."""
     min_texture: float = 0.0015
     """Smallest local intensity σ ([0, 1]) matched; blanker pixels stay unknown."""
     jump_px: float = 1.5
@@ -84,6 +87,14 @@ def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
     return g
 
 
+def match_params(params: Params) -> MatchParams:
+    """The matcher settings of these stage parameters."""
+    return MatchParams(block_size=params.block_size, p1=params.p1, p2=params.p2, uniqueness=params.uniqueness,
+                       lr_tol_px=params.lr_tol_px, speckle_window=params.speckle_window,
+                       refine_iterations=params.refine_iterations, min_texture=params.min_texture,
+                       lr_scale=params.lr_scale)
+
+
 def run(ctx: StageContext) -> StageResult:
     """Build the dense DEM, its σ and flags, the mesh and the orthoimage."""
     params: Params = ctx.params
@@ -96,9 +107,7 @@ def run(ctx: StageContext) -> StageResult:
             raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the orientation's camera is "
                                       f"{cam.width}x{cam.height}")
     grid = _grid(ctx, params)
-    mp = MatchParams(block_size=params.block_size, p1=params.p1, p2=params.p2, uniqueness=params.uniqueness,
-                     lr_tol_px=params.lr_tol_px, speckle_window=params.speckle_window,
-                     refine_iterations=params.refine_iterations, min_texture=params.min_texture)
+    mp = match_params(params)
     dp = DemParams(cell_mm=params.cell_mm, jump_px=params.jump_px, fill_max_cells=params.fill_max_cells,
                    shadow_ratio=params.shadow_ratio, outlier_std=params.outlier_std,
                    sigma_d_floor_px=params.sigma_d_floor_px)

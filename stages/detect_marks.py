@@ -184,7 +184,8 @@ def run(ctx: StageContext) -> StageResult:
     for info in ctx.progress(calib, "calibration images"):
         img = load(info["rel"])
         gray[info["rel"]] = img
-        dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp)
+        dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp,
+                                         quick=p.prefit_cameras)
     # (2) camera prefit (the lens model for the detector only)
     cams = dict(nominal)
     prefit: dict[str, Any] = {}

@@ -139,3 +139,14 @@ def test_pick_covariance_matches_monte_carlo(scene):
     S = np.array([f(rig, reg, meas + rng.normal(0, 0.3, 4)) for _ in range(400)])
     ratio = np.sqrt(np.trace(np.cov(S.T)) / np.trace(cov.total))
     assert 0.8 < ratio < 1.2
+
+
+def test_refinement_flags_mismatch(scene):
+    """A right pick 20 px along the epipolar line from the true point has no correlation peak
+    near it: the failure says the picks do not correspond."""
+    rig, reg, L, R = scene
+    Xm = np.array([-250.0, 750.0, GROUND_Z])
+    uvl, uvr = project_both(rig, Xm)
+    d = rig.right.project(OSK_TO_OSKM.inverse().apply(Xm[None] * [1, 1.002, 1]), rig.osk_to_right)[0] - uvr
+    rf = refine_right_pick(L, R, uvl, uvr + 20 * d / np.linalg.norm(d), rig, 7, 5.0, 0.6, 0.03)
+    assert not rf.ok and rf.mismatch

@@ -11,8 +11,9 @@ propagated for the same error sources:
 * arm marks: ``sigma_px`` × √``registration.json: variance_factor``,
 * picks: ``compute_targets.pick_sigma_px`` on each coordinate (raw), on the left pick
   (refined: the right one is matched again),
-* the image matching (refined picks, LAZMA) and the DEM are not rerun, so their parts of the
-  covariance are left out of the comparison.
+* the image matching (refined picks, LAZMA) and the DEM are not rerun, and the arm's radial
+  error is not redrawn, so their parts of the covariance (``matching``, ``match``,
+  ``fixed_radial_terms``) are left out of the comparison.
 
 The figure per quantity is the ratio of RMS radii, ``√trace(MC covariance) / √trace(propagated)``;
 the check passes when every ratio lies within ±``--tolerance`` of 1. Prints JSON.

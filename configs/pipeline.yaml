@@ -23,6 +23,7 @@ artifacts:
   ortho:            dem/ortho.png
   manual_dem:       dem/manual_dem.tif
   dem_compare:      dem/compare.json
+  dem_diff:         dem/diff.tif
   targets:          targets.json
   lazma:            lazma.json
   report:           report.html
@@ -55,7 +56,7 @@ stages:
   build_manual_dem:
     module: stages.build_manual_dem
     inputs: [session:survey, orientation, registration, dem, dem_meta]
-    outputs: [manual_dem, dem_compare]
+    outputs: [manual_dem, dem_compare, dem_diff]
     params: {}
 
   compute_targets:
@@ -73,7 +74,7 @@ stages:
   render_report:
     module: stages.render_report
     inputs: ["detections?", "marks_overlays?", "orientation?", "orient_residuals?", "registration?",
-             "dem?", "dem_meta?", "dem_sigma?", "dem_flags?", "ortho?", "manual_dem?", "dem_compare?",
+             "dem?", "dem_meta?", "dem_sigma?", "dem_flags?", "ortho?", "manual_dem?", "dem_compare?", "dem_diff?",
              "targets?", "lazma?", "session:survey/left.png", "session:lazma",
              "run:metrics/", "run:evaluation.json", "run:state.json"]
     outputs: [report]

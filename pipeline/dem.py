@@ -577,8 +577,11 @@ class DemParams:
     shadow_ratio : float
         A pixel is in shadow when its smoothed intensity is below this fraction of the
         median intensity of the imaged surface.
-    sigma_d_floor_px : float
-        Lower bound on the disparity precision used for σ, px.
+    sigma_d_px : float
+        Disparity precision used for σ (and the occlusion test's margin), px. The
+        left–right spread understates it (it is quantized at 1/16 px, and with
+        ``lr_scale`` > 1 it measures the coarse check pass instead); 0.15 px is what the
+        DEM errors on the simulated bench and bench_small sessions correspond to (both).
     """
 
     cell_mm: float = 5.0
@@ -598,7 +601,7 @@ class DemParams:
     fill_max_cells: int = 25
     occlusion_tol_mm: float = 1.0
     shadow_ratio: float = 0.4
-    sigma_d_floor_px: float = 0.05
+    sigma_d_px: float = 0.15
 
 
 @dataclass
@@ -695,6 +698,150 @@ def scene_disparity_range(left: np.ndarray, right: np.ndarray, rect: Rectificati
     return d_min, n_disp
 
 
+def _oskm_points(rect: Rectification, disp: np.ndarray, rect_to_oskm: Transform
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every known rectified left pixel → (rows (N,), cols (N,), points (N, 3) mm OSKM)."""
+    rows, cols = np.nonzero(np.isfinite(disp))
+    Pr = disparity_to_rect_points(rect, disp[rows, cols], rows, cols)
+    return rows, cols, rect_to_oskm.apply(Pr.astype(np.float64))
+
+
+def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.ndarray, disp: np.ndarray,
+                     params: DemParams, mp: MatchParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """open3d statistical outlier removal on the points near the grid, then a second speckle
+    pass on the disparity map (islands cut loose from wrong-match blobs).
+
+    Returns
+    -------
+    disp : (H, W) float32 with the rejected pixels NaN
+    keep : (N,) bool, points inside the grid and kept
+    bad : (N,) bool, points rejected
+    """
+    x0, x1, y0, y1 = grid.bounds
+    inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
+    mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
+    near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
+    bad = np.zeros(len(P), bool)
+    bad[near] = voxel_outliers(P[near], params.outlier_voxel_mm, params.outlier_neighbors, params.outlier_std)
+    disp = disp.copy()
+    disp[rows[bad], cols[bad]] = np.nan
+    before = np.isfinite(disp)
+    disp = remove_speckles(disp, mp.speckle_window, mp.speckle_range_px)
+    bad |= ~np.isfinite(disp[rows, cols]) & before[rows, cols]
+    return disp, inside & ~bad, bad
+
+
+@dataclass(frozen=True)
+class CellHeights:
+    """Heights found for the grid cells.
+
+    Attributes
+    ----------
+    z : (rows, cols) float
+        mm, OSKM (NaN unknown).
+    dz_dd : (rows, cols) float
+        The height's sensitivity to disparity, mm/px.
+    point_mean : (rows, cols) bool
+        Cells whose height is their points' robust mean (the centre intersection failed).
+    walls : (rows, cols) bool
+        Cells cleared as next to a vertical wall (not to be filled).
+    counts : dict
+        Cell counts by outcome.
+    """
+
+    z: np.ndarray
+    dz_dd: np.ndarray
+    point_mean: np.ndarray
+    walls: np.ndarray
+    counts: dict[str, int]
+
+
+def _cell_heights(grid: DemGrid, cells: CellStats, disp: np.ndarray, rect: Rectification,
+                  oskm_to_rect: Transform, params: DemParams) -> CellHeights:
+    """Heights at the cell centres: the centre intersection (seeded by the cell's robust point
+    mean, or the nearest cell's: far cells may be smaller than a pixel's footprint), checked
+    against the points; else the point mean of a well-covered cell; spikes and wall cells
+    removed."""
+    X, Y = grid.centers()
+    have = np.isfinite(cells.z)
+    z0 = _gap_free(cells.z)
+    ch = heights_at_centres(X.ravel(), Y.ravel(), z0.ravel(), disp, rect, oskm_to_rect, jump_px=params.jump_px)
+    zc = ch.z.reshape(grid.shape)
+    with np.errstate(invalid="ignore"):
+        agree = np.where(have, np.abs(zc - cells.z) <= np.maximum(4 * cells.spread, 3.0),
+                         np.abs(zc - z0) <= params.seed_gap_mm)
+    centre_ok = np.isfinite(zc) & agree
+    fallback = have & ~centre_ok & (cells.count >= params.bin_fallback_count) & \
+        (cells.spread <= params.bin_fallback_spread_mm) & (cells.offset <= params.bin_fallback_offset)
+    z = np.where(centre_ok, zc, np.where(fallback, cells.z, np.nan))
+    spikes = remove_dem_speckles(z, params.spike_max_cells, params.spike_jump_mm)
+    walls = wall_cells(z, params.wall_jump_mm)
+    z[walls] = np.nan
+    counts = {"cells_centre_intersection": int(centre_ok.sum()), "cells_point_mean": int(fallback.sum()),
+              "cells_spikes": int(spikes.sum()), "cells_walls": int(walls.sum())}
+    return CellHeights(z, ch.dz_dd.reshape(grid.shape), fallback & np.isfinite(z), walls, counts)
+
+
+def _occluded_cells(grid: DemGrid, z: np.ndarray, surface: np.ndarray, dz_dd: np.ndarray, sigma_d: float,
+                    rig: Rig, oskm_to_osk: Transform, tol_mm: float) -> np.ndarray:
+    """(rows, cols) bool: unknown cells, in both cameras' view, that the surface hides from one
+    camera. The line-of-sight margin is ``tol_mm`` plus three local height σ (the surface's
+    own noise is no wall)."""
+    in_view = np.ones(grid.shape, bool)
+    for cam, o2c in ((rig.left, rig.osk_to_left), (rig.right, rig.osk_to_right)):
+        uv = project_cells(grid, surface, cam, o2c @ oskm_to_osk)
+        with np.errstate(invalid="ignore"):
+            in_view &= (uv[..., 0] >= 0) & (uv[..., 0] <= cam.width - 1) & (uv[..., 1] >= 0) & \
+                (uv[..., 1] <= cam.height - 1)
+    unknown = ~np.isfinite(z) & in_view
+    occluded = np.zeros(grid.shape, bool)
+    if not np.any(unknown) or not np.any(np.isfinite(dz_dd)):
+        return occluded
+    cells = np.argwhere(unknown)
+    tol = tol_mm + 3.0 * sigma_d * _gap_free(dz_dd)[unknown]
+    hidden = np.zeros(len(cells), bool)
+    for o2c in (rig.osk_to_left, rig.osk_to_right):
+        hidden |= occluded_from(grid, surface, cells, camera_centre_oskm(o2c @ oskm_to_osk), tol)
+    occluded[cells[hidden, 0], cells[hidden, 1]] = True
+    return occluded
+
+
+def _shadow_cells(grid: DemGrid, z: np.ndarray, shadow: np.ndarray, rect: Rectification,
+                  oskm_to_rect: Transform) -> np.ndarray:
+    """(rows, cols) bool: known cells whose centre projects into a shadow pixel of the
+    rectified left image."""
+    X, Y = grid.centers()
+    known = np.isfinite(z)
+    Pr = oskm_to_rect.apply(np.stack([X[known], Y[known], z[known]], 1))
+    u = np.rint(rect.f_px * Pr[:, 0] / Pr[:, 2] + rect.cx).astype(np.int64)
+    v = np.rint(rect.f_px * Pr[:, 1] / Pr[:, 2] + rect.cy).astype(np.int64)
+    w, h = rect.size
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    hit = np.zeros(len(Pr), bool)
+    hit[ok] = shadow[v[ok], u[ok]]
+    out = np.zeros(grid.shape, bool)
+    out[known] = hit
+    return out
+
+
+def _sigma_map(z: np.ndarray, dz_dd: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
+               sigma_d: float) -> np.ndarray:
+    """Per-cell height σ (mm): the disparity precision through the height's sensitivity
+    (``dz/dd · σ_d``); a cell whose height is its points' mean adds their spread (σ²/n: the
+    cell's relief enters that mean); filled cells get the typical σ combined with the local
+    relief of their neighbourhood."""
+    med = float(np.nanmedian(dz_dd)) if np.any(np.isfinite(dz_dd)) else 1.0
+    sens = np.where(np.isfinite(dz_dd), dz_dd, med)
+    spread_term = np.where(point_mean & (cells.count > 0),
+                           np.nan_to_num(cells.spread) ** 2 / np.maximum(cells.count, 1), 0.0)
+    sigma = np.where(np.isfinite(z), np.sqrt((sens * sigma_d) ** 2 + spread_term), np.nan)
+    if np.any(filled):
+        measured = np.isfinite(z) & ~filled
+        base = float(np.nanmedian(sigma[measured])) if np.any(measured) else 1.0
+        sigma[filled] = np.sqrt(base ** 2 + local_std_masked(z, measured, 5)[filled] ** 2)
+    return sigma
+
+
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
                      match_params: MatchParams | None = None) -> SurveyDem:
@@ -733,135 +880,51 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     cov_l = rectified_coverage(rect.maps_left, rig.left)
     cov_r = rectified_coverage(rect.maps_right, rig.right)
     Lm, Rm = to_uint8_image(L), to_uint8_image(R)
-    lap("rectify")
-
     oskm_to_osk = osk_to_oskm.inverse()
-    left_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect")
-    oskm_to_rect = left_to_rect @ rig.osk_to_left @ oskm_to_osk
-    rect_to_oskm = oskm_to_rect.inverse()
+    oskm_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect") @ rig.osk_to_left @ oskm_to_osk
+    lap("rectify")
 
     d_min, n_disp = scene_disparity_range(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
     lap("range")
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r)
-    disp = m.disparity.copy()
-    disp[~cov_l] = np.nan
+    disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
 
-    # points: every valid rectified left pixel → OSKM
-    rows, cols = np.nonzero(np.isfinite(disp))
-    Pr = disparity_to_rect_points(rect, disp[rows, cols], rows, cols)
-    P = rect_to_oskm.apply(Pr.astype(np.float64))
+    rows, cols, P = _oskm_points(rect, disp, oskm_to_rect.inverse())
     if grid is None:
         if len(P) < 100:
             raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
         grid = grid_from_points(P, params.cell_mm)
-    x0, x1, y0, y1 = grid.bounds
-    inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
-    mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
-    near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
     lap("triangulate")
-    bad = np.zeros(len(P), bool)
-    bad[near] = voxel_outliers(P[near], params.outlier_voxel_mm, params.outlier_neighbors, params.outlier_std)
-    disp[rows[bad], cols[bad]] = np.nan
-    # islands that the filter cut loose from wrong-match blobs go too
-    before = np.isfinite(disp)
-    disp = remove_speckles(disp, mp.speckle_window, mp.speckle_range_px)
-    bad |= ~np.isfinite(disp[rows, cols]) & before[rows, cols]
-    keep = inside & ~bad
+    disp, keep, bad = _reject_outliers(grid, P, rows, cols, disp, params, mp)
     lap("outliers")
 
     cells = bin_points(grid, P[keep])
-    X, Y = grid.centers()
-    have = np.isfinite(cells.z)
-    if not np.any(have):
+    if not np.any(np.isfinite(cells.z)):
         raise StageFailure("survey/left.png", "no matched point falls inside the DEM grid")
-    # every cell centre: the vertical line meets the interpolated disparity surface; seeded
-    # by the cell's robust point mean, or the nearest cell's (cells may be smaller than
-    # the pixel footprint in the far field)
-    z0 = _gap_free(cells.z)
-    ch = heights_at_centres(X.ravel(), Y.ravel(), z0.ravel(), disp, rect, oskm_to_rect, jump_px=params.jump_px)
-    zc = ch.z.reshape(grid.shape)
-    dzdd = ch.dz_dd.reshape(grid.shape)
-    with np.errstate(invalid="ignore"):
-        agree = np.where(have, np.abs(zc - cells.z) <= np.maximum(4 * cells.spread, 3.0),
-                         np.abs(zc - z0) <= params.seed_gap_mm)
-    centre_ok = np.isfinite(zc) & agree
-    fallback = have & ~centre_ok & (cells.count >= params.bin_fallback_count) & \
-        (cells.spread <= params.bin_fallback_spread_mm) & (cells.offset <= params.bin_fallback_offset)
-    z = np.where(centre_ok, zc, np.where(fallback, cells.z, np.nan))
-    spikes = remove_dem_speckles(z, params.spike_max_cells, params.spike_jump_mm)
-    walls = wall_cells(z, params.wall_jump_mm)
-    z[walls] = np.nan
-    n_centre, n_fallback = int(centre_ok.sum()), int(fallback.sum())
+    ch = _cell_heights(grid, cells, disp, rect, oskm_to_rect, params)
+    z, dz_dd = ch.z, ch.dz_dd
     lap("heights")
 
-    # occlusion: unknown cells hidden from one camera by the surface
+    sigma_d = params.sigma_d_px
     flags = np.zeros(grid.shape, np.uint8)
-    unknown = ~np.isfinite(z)
-    surface = _smooth_gap_free(z, 7)
-    # only cells both cameras look at can be hidden from one of them
-    in_view = np.ones(grid.shape, bool)
-    for cam, o2c in ((rig.left, rig.osk_to_left), (rig.right, rig.osk_to_right)):
-        uv = project_cells(grid, surface, cam, o2c @ oskm_to_osk)
-        with np.errstate(invalid="ignore"):
-            in_view &= (uv[..., 0] >= 0) & (uv[..., 0] <= cam.width - 1) & (uv[..., 1] >= 0) & \
-                (uv[..., 1] <= cam.height - 1)
-    unknown &= in_view
-    unk_cells = np.argwhere(unknown)
-    occl = np.zeros(len(unk_cells), bool)
-    sigma_d = max(params.sigma_d_floor_px, m.lr_sigma_px / np.sqrt(2.0)) if np.isfinite(m.lr_sigma_px) \
-        else params.sigma_d_floor_px
-    med_sens = float(np.nanmedian(dzdd)) if np.any(np.isfinite(dzdd)) else 1.0
-    # the surface's own noise is no wall: the margin grows with the local height σ
-    local_sens = _gap_free(np.where(np.isfinite(dzdd), dzdd, np.nan)) if np.any(np.isfinite(dzdd)) \
-        else np.full(grid.shape, med_sens)
-    tol = params.occlusion_tol_mm + 3.0 * sigma_d * local_sens[unknown]
-    if len(unk_cells) and np.any(np.isfinite(z)):
-        for o2c in (rig.osk_to_left, rig.osk_to_right):
-            eye = camera_centre_oskm(o2c @ oskm_to_osk)
-            occl |= occluded_from(grid, surface, unk_cells, eye, tol)
-    occluded = np.zeros(grid.shape, bool)
-    occluded[unk_cells[occl, 0], unk_cells[occl, 1]] = True
+    occluded = _occluded_cells(grid, z, _smooth_gap_free(z, 7), dz_dd, sigma_d, rig, oskm_to_osk,
+                               params.occlusion_tol_mm)
     flags[occluded] |= FLAG_OCCLUDED
-    filled = fill_holes(z, ~occluded & ~walls, params.fill_max_cells)
+    filled = fill_holes(z, ~occluded & ~ch.walls, params.fill_max_cells)
     flags[filled] |= FLAG_FILLED
     lap("occlusion_fill")
 
-    # shadows: cell centres that project into a shadow of the left image
     shadow = shadow_mask(L, cov_l, params.shadow_ratio)
-    known = np.isfinite(z) | occluded
-    zs = np.where(np.isfinite(z), z, surface)
-    Pk = np.stack([X[known], Y[known], zs[known]], 1)
-    Pkr = oskm_to_rect.apply(Pk)
-    u = np.rint(rect.f_px * Pkr[:, 0] / Pkr[:, 2] + rect.cx).astype(np.int64)
-    v = np.rint(rect.f_px * Pkr[:, 1] / Pkr[:, 2] + rect.cy).astype(np.int64)
-    w, h = rect.size
-    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    in_shadow = np.zeros(len(Pk), bool)
-    in_shadow[ok] = shadow[v[ok], u[ok]]
-    sh = np.zeros(grid.shape, bool)
-    sh[known] = in_shadow
-    flags[sh & np.isfinite(z)] |= FLAG_SHADOW
-
-    # σ: disparity precision through the height sensitivity, and the points' spread
-    sens = np.where(np.isfinite(dzdd), dzdd, med_sens)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        spread_term = np.where(cells.count > 0, np.nan_to_num(cells.spread) ** 2 / np.maximum(cells.count, 1), 0.0)
-    sigma = np.where(np.isfinite(z), np.sqrt((sens * sigma_d) ** 2 + spread_term), np.nan)
-    if np.any(filled):
-        measured = np.isfinite(z) & ~filled
-        base = float(np.nanmedian(sigma[measured])) if np.any(measured) else 1.0
-        sigma[filled] = np.sqrt(base ** 2 + local_std_masked(z, measured, 5)[filled] ** 2)
+    flags[_shadow_cells(grid, z, shadow, rect, oskm_to_rect)] |= FLAG_SHADOW
+    sigma = _sigma_map(z, dz_dd, cells, ch.point_mean, filled, sigma_d)
     lap("flags_sigma")
 
-    n_cells = grid.rows * grid.cols
     stats = {
         "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
         "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
-        "points_in_grid": int(inside.sum()), "outlier_points": int(bad.sum()),
-        "cells": n_cells, "cells_known": int(np.isfinite(z).sum()),
-        "cells_centre_intersection": n_centre, "cells_point_mean": n_fallback, "cells_spikes": int(spikes.sum()),
-        "cells_walls": int(walls.sum()),
+        "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
+        "cells": grid.rows * grid.cols, "cells_known": int(np.isfinite(z).sum()), **ch.counts,
         "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),
         "cells_shadow": int((flags & FLAG_SHADOW > 0).sum()),
         "known_fraction": float(np.isfinite(z).mean()), "timings_s": timings,

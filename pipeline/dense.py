@@ -456,7 +456,7 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture
     if left_valid is not None:
         textured &= cv2.erode(left_valid.astype(np.uint8), kernel) > 0
-    # a best match on the edge of the searched range is no match: the truth may lie beyond it
+    # a best match on the edge of the searched range is no match: the real one may lie beyond it
     in_range = (dl > d_min + 1) & (dl < d_min + n_disp - 2)
     disp = np.where(keep & textured & in_range, dl, INVALID).astype(np.float32)
     disp = remove_speckles(disp, params.speckle_window, params.speckle_range_px)

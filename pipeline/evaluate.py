@@ -19,6 +19,7 @@ from pipeline.io import read_float_tif, read_json, read_table_csv, write_json
 from pipeline.kinematics import Command, command_to_oskm
 
 TRUTH = "truth"
+WALL_MM = 20.0        # true height range inside one DEM cell above which the cell is a wall
 
 
 def _T(d: dict, src: str, dst: str) -> Transform:
@@ -230,7 +231,14 @@ def score_dem(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
     Y = meta["origin_mm"][1] + np.arange(rows) * meta["cell_mm"]
     XX, YY = np.meshgrid(X, Y)
     zt = _bilinear(zt_grid, tmeta, XX, YY)
-    mask = np.isfinite(zt)
+    # a cell that straddles a vertical wall (the true height spans > WALL_MM inside it)
+    # has no single true height at its centre: it is left out of the score, and counted
+    h = meta["cell_mm"] / 2
+    subs = np.stack([_bilinear(zt_grid, tmeta, XX + dx, YY + dy)
+                     for dx in (-h, 0, h) for dy in (-h, 0, h)])
+    with np.errstate(invalid="ignore"):
+        wall = (np.nanmax(subs, 0) - np.nanmin(subs, 0)) > WALL_MM
+    mask = np.isfinite(zt) & ~wall
     for extra in ("dem_truth_valid.tif", "dem_truth_lit.tif"):
         if (truth_dir / extra).exists():
             v = _bilinear(read_float_tif(truth_dir / extra).astype(np.float32), tmeta, XX, YY)
@@ -239,7 +247,8 @@ def score_dem(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
     err = (z - zt)[have]
     res = {**_stats(np.abs(err), "abs_err_mm."), "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
            "bias_mm": float(err.mean()) if err.size else None,
-           "completeness": float(have.sum() / max(mask.sum(), 1)), "cells_scored": int(mask.sum())}
+           "completeness": float(have.sum() / max(mask.sum(), 1)), "cells_scored": int(mask.sum()),
+           "cells_at_walls_not_scored": int(wall.sum())}
     cmp = out_dir / "dem" / "compare.json"
     if cmp.exists():
         res["compare"] = {k: v for k, v in read_json(cmp).items() if isinstance(v, (int, float))}

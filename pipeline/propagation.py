@@ -85,11 +85,15 @@ class ChainState:
         ``rig_jacobian`` is known, else the whole registration covariance.
     rig_jacobian : (8, 30) array or None
         ``G = d reg_state / d rig_state`` (the registration refitted with a perturbed rig).
+    reg_fixed_cov : (8, 8) array or None
+        The part of ``reg_cov`` due to the prior σ of fixed radial terms
+        (``registration.json: state_covariance_fixed``), kept apart for reporting.
     """
 
     rig_cov: np.ndarray | None
     reg_cov: np.ndarray | None
     rig_jacobian: np.ndarray | None
+    reg_fixed_cov: np.ndarray | None = None
 
     @property
     def correlated(self) -> bool:
@@ -108,6 +112,12 @@ def chain_state(rig: Rig, reg: Registration) -> ChainState:
     raw = reg.raw or {}
     G = None
     reg_cov = registration_state_covariance(reg)
+    fixed = None
+    if "state_covariance_fixed" in raw:
+        try:
+            fixed = np.asarray(raw["state_covariance_fixed"]["matrix"], float).reshape(8, 8)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputFileError("registration.json: state_covariance_fixed", f"malformed ({exc})") from None
     if "rig_jacobian" in raw and "state_covariance_marks" in raw:
         rj, cm = raw["rig_jacobian"], raw["state_covariance_marks"]
         try:
@@ -120,10 +130,10 @@ def chain_state(rig: Rig, reg: Registration) -> ChainState:
         except (KeyError, TypeError, ValueError) as exc:
             raise InputFileError("registration.json: rig_jacobian", f"malformed ({exc})") from None
         if rig_cov is not None:
-            reg_cov = cmarks
+            reg_cov = cmarks + (fixed if fixed is not None else 0.0)
         else:
             G = None
-    return ChainState(rig_cov, reg_cov, G)
+    return ChainState(rig_cov, reg_cov, G, fixed)
 
 
 @dataclass(frozen=True)
@@ -134,8 +144,8 @@ class ChainCovariance:
     ----------
     rig, reg, meas : (M, M) arrays
         Contributions of the rig (including its effect through the registration when the
-        two are correlated), of the registration's own noise, and of the stage's
-        measurements.
+        two are correlated), of the registration (arm-mark noise and the prior of fixed
+        radial terms), and of the stage's measurements.
     meas_jacobian : (M, Q) array
         ``d output / d measurements`` (to split the measurement part by source).
     """
@@ -144,6 +154,8 @@ class ChainCovariance:
     reg: np.ndarray
     meas: np.ndarray
     meas_jacobian: np.ndarray
+    reg_fixed: np.ndarray | None = None
+    """The part of ``reg`` due to the prior σ of fixed radial terms."""
 
     @property
     def total(self) -> np.ndarray:
@@ -188,6 +200,7 @@ def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], r
     c_meas = Jm @ meas_cov @ Jm.T
     c_rig = np.zeros((M, M))
     c_reg = np.zeros((M, M))
+    c_fix = np.zeros((M, M))
     if state.rig_cov is not None:
         G = state.rig_jacobian
 
@@ -202,7 +215,9 @@ def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], r
         _, Jg = numerical_jacobian(lambda d: f(rig, perturb_registration(reg, d), meas),
                                    np.zeros(len(REG_STATE_NAMES)), sigma_steps(state.reg_cov, fraction))
         c_reg = Jg @ state.reg_cov @ Jg.T
-    return y0, ChainCovariance(c_rig, c_reg, c_meas, Jm)
+        if state.reg_fixed_cov is not None:
+            c_fix = Jg @ state.reg_fixed_cov @ Jg.T
+    return y0, ChainCovariance(c_rig, c_reg, c_meas, Jm, c_fix)
 
 
 def radius_sigma(cov: np.ndarray) -> float:

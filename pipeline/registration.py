@@ -257,6 +257,10 @@ class RegistrationFit:
     variance_factor : float
         1, or sigma0² when the χ² test rejects the a-priori σ at 99 %.
     iterations : int
+    fixed_cov : (8, 8) array
+        "Consider" covariance of the fixed radial terms: their prior σ (the arm's error is
+        not known to be zero, only not determined) and its effect on the estimated state
+        through the adjustment (zero when the priors are zero).
     """
 
     osk_to_oskm: Transform
@@ -269,6 +273,7 @@ class RegistrationFit:
     dof: int
     variance_factor: float
     iterations: int
+    fixed_cov: np.ndarray = field(default_factory=lambda: np.zeros((8, 8)))
 
 
 def realized_gzu(commands: Sequence[Command], r_scale: float, dr_mm: float) -> np.ndarray:
@@ -392,7 +397,7 @@ def choose_radial_terms(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequ
 
 def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
                     choice: RadialChoice, arm_sigma_mm: float = 0.0, max_iter: int = 30,
-                    chi2_level: float = 0.99) -> RegistrationFit:
+                    chi2_level: float = 0.99, prior_sigma: Mapping[str, float] | None = None) -> RegistrationFit:
     """Weighted Gauss–Newton adjustment of OSK → OSKM (and the chosen radial terms).
 
     Parameters
@@ -404,6 +409,9 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     choice : which radial terms are free
     arm_sigma_mm : float
         Random error of the arm's realization per axis (added to the weights).
+    prior_sigma : mapping ``r_scale`` / ``dr_mm`` → σ, optional
+        Prior σ of a radial term when it is fixed, for the consider covariance
+        (``RegistrationFit.fixed_cov``).
 
     Returns
     -------
@@ -442,9 +450,30 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     if dof > 0 and wss > chi2.ppf(chi2_level, dof):
         vf = sigma0 ** 2
     C = np.zeros((8, 8))
-    C[np.ix_(free, free)] = _inv_scaled(N) * vf
+    Ninv = _inv_scaled(N)
+    C[np.ix_(free, free)] = Ninv * vf
+    F = _consider(Ninv, _jacobian(Rg, commands), W, free, prior_sigma or {})
     return RegistrationFit(Transform(R, t, "osk", "oskm"), float(s), float(dr), choice, C, res,
-                           sigma0, dof, vf, it)
+                           sigma0, dof, vf, it, F)
+
+
+def _consider(Ninv: np.ndarray, J: np.ndarray, W: np.ndarray, free: np.ndarray,
+              prior_sigma: Mapping[str, float]) -> np.ndarray:
+    """(8, 8) consider covariance of fixed terms with prior σ: a fixed term off by δp moves
+    the estimate by ``S δp``, ``S = −N⁻¹ J_freeᵀ W J_fixed``."""
+    F = np.zeros((8, 8))
+    fixed = ~free
+    P = np.diag([prior_sigma.get(REG_STATE_NAMES[k], 0.0) ** 2 for k in np.nonzero(fixed)[0]])
+    if not np.any(P):
+        return F
+    Jf, Jc = J[:, :, free], J[:, :, fixed]
+    S = -Ninv @ np.einsum("nip,nij,njq->pq", Jf, W, Jc)
+    fi, ci = np.nonzero(free)[0], np.nonzero(fixed)[0]
+    F[np.ix_(fi, fi)] = S @ P @ S.T
+    F[np.ix_(fi, ci)] = S @ P
+    F[np.ix_(ci, fi)] = P @ S.T
+    F[np.ix_(ci, ci)] = P
+    return F
 
 
 def state_difference(a: RegistrationFit, b: RegistrationFit) -> np.ndarray:

@@ -51,6 +51,9 @@ class ImageCfg(_M):
     bit_depth: Literal[8, 16] = 8
     supersample: int = Field(3, ge=1, le=6, description="sub-pixels per pixel along each axis")
     row_chunk: int = Field(64, description="image rows per ray batch (memory vs. overhead)")
+    adaptive: bool = Field(False, description="sample smooth terrain once per pixel away from edges "
+                           "(see render.needs_supersampling); everything else is supersampled")
+    edge_contrast: float = Field(0.2, description="radiance range in a 3x3 neighbourhood that counts as an edge")
 
 
 class Intrinsics(_M):

@@ -3,30 +3,39 @@
 One ray per sub-pixel through the distorted OpenCV camera, texture (albedo)
 lookup at the hit point, Lambertian sun shading with cast shadows (a second
 ray towards the sun) and an ambient term; the sub-pixels of a pixel are
-averaged (box antialiasing). Radiance is linear, ~1 for white paper in full sun.
+averaged (box antialiasing), either everywhere or, adaptively, only where the
+pixel-centre samples show an edge. Radiance is linear, ~1 for white paper in full sun.
 """
 from __future__ import annotations
 
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
+from scipy import ndimage
 
 from .geometry import Camera, Rigid
 from .meshes import Mesh
 from .prints import Albedo
 
-__all__ = ["SceneObject", "World", "Lighting", "render_radiance", "camera_rays", "subpixel_grid"]
+__all__ = ["SceneObject", "World", "Lighting", "render_radiance", "camera_rays", "subpixel_grid",
+           "needs_supersampling"]
 
 
 @dataclass(frozen=True)
 class SceneObject:
-    """A mesh (world frame, mm) with its albedo function and a name."""
+    """A mesh (world frame, mm) with its albedo function and a name.
+
+    ``smooth`` marks objects that adaptive rendering may sample once per pixel
+    away from edges (the terrain); everything else is always supersampled.
+    """
 
     name: str
     mesh: Mesh
     albedo: Albedo
+    smooth: bool = False
 
 
 @dataclass(frozen=True)
@@ -123,6 +132,7 @@ def camera_rays(cam: Camera, rows: np.ndarray, s: int) -> tuple[np.ndarray, np.n
 
 
 _RAY_CACHE: dict = {}
+_RAY_LOCK = threading.Lock()
 
 
 def _rotate(D: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -137,23 +147,28 @@ def _rotate(D: np.ndarray, R: np.ndarray) -> np.ndarray:
 def cached_camera_rays(cam: Camera, r0: int, r1: int, s: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`camera_rays` of rows [r0, r1) flattened to (n, 3) float32 and (n,) bool, memoised.
 
-    The cache holds the rays of the most recently used camera only (the
-    renders of a session alternate between two cameras, so it keeps two).
+    The cache keeps the rays of the four most recently used (camera, s) pairs
+    (a session alternates between two cameras, each at 1 and s×s samples).
     """
     key = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, tuple(cam.dist), s)
-    per_cam = _RAY_CACHE.get(key)
-    if per_cam is None:
-        if len(_RAY_CACHE) >= 2:
-            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
-        per_cam = _RAY_CACHE[key] = {}
-    hit = per_cam.get((r0, r1))
+    with _RAY_LOCK:
+        per_cam = _RAY_CACHE.pop(key, None)
+        if per_cam is None:
+            per_cam = {}
+            while len(_RAY_CACHE) >= 4:
+                _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        _RAY_CACHE[key] = per_cam  # most recent last
+        hit = per_cam.get((r0, r1))
     if hit is None:
         d, ok = camera_rays(cam, np.arange(r0, r1), s)
-        hit = per_cam[(r0, r1)] = (d.reshape(-1, 3).astype(np.float32), ok.ravel())
+        hit = (d.reshape(-1, 3).astype(np.float32), ok.ravel())
+        with _RAY_LOCK:
+            per_cam[(r0, r1)] = hit
     return hit
 
 
-def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
+          info: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Radiance of rays from one eye point.
 
     Parameters
@@ -161,17 +176,22 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray) -> n
     world, light : scene and lighting
     eye : (3,) ray origin, world frame, mm
     dirs : (N, 3) float32 unit directions, world frame
+    info : also return what each ray hit
 
     Returns
     -------
-    (N,) float64 radiance: albedo × (sun × cos × unshadowed + ambient); 0 for misses (black sky).
+    L : (N,) float64 radiance: albedo × (sun × cos × unshadowed + ambient); 0 for misses (black sky)
+    gid : (N,) int32 geometry id hit, −1 for a miss (only with ``info``)
+    lit : (N,) bool, the hit point is in the sun (only with ``info``)
     """
     r = world.cast(np.broadcast_to(eye.astype(np.float32), dirs.shape), dirs)
     t = r["t_hit"]
     idx = np.nonzero(np.isfinite(t))[0]
     L = np.zeros(len(dirs))
+    gid_all = np.full(len(dirs), -1, np.int32)
+    lit_all = np.zeros(len(dirs), bool)
     if len(idx) == 0:
-        return L
+        return (L, gid_all, lit_all) if info else L
     D = dirs[idx]
     P = eye + t[idx, None].astype(np.float64) * D
     gid = r["geometry_ids"][idx]
@@ -200,11 +220,42 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray) -> n
         shadow = world.occluded(o, np.broadcast_to(light.sun_dir, o.shape))
         sun[li] = np.where(shadow, 0.0, cos[li])
     L[idx] = alb * (light.irradiance * sun + light.ambient)
-    return L
+    if not info:
+        return L
+    gid_all[idx] = gid.astype(np.int32)
+    lit_all[idx] = sun > 0
+    return L, gid_all, lit_all
+
+
+def needs_supersampling(L: np.ndarray, gid: np.ndarray, lit: np.ndarray, smooth: np.ndarray,
+                        contrast: float) -> np.ndarray:
+    """(H, W) bool: pixels that adaptive rendering supersamples.
+
+    From the pixel-centre samples: every pixel whose 3×3 neighbourhood touches an
+    object that is not ``smooth`` (prints, arm, boxes) or a miss, changes object or
+    sunlit state, or spans a radiance range above ``contrast``.
+
+    Parameters
+    ----------
+    L : (H, W) radiance of the centre samples
+    gid : (H, W) int geometry ids (−1 miss)
+    lit : (H, W) bool sunlit
+    smooth : (n_objects,) bool, per geometry id
+    contrast : radiance range that counts as an edge
+    """
+    size = (3, 3)
+    sm = np.append(smooth, False)[gid]  # gid −1 (miss) -> last entry, False
+    edge = ndimage.minimum_filter(sm.astype(np.uint8), size) == 0
+    edge |= ndimage.maximum_filter(gid, size) != ndimage.minimum_filter(gid, size)
+    lit8 = lit.astype(np.uint8)
+    edge |= ndimage.maximum_filter(lit8, size) != ndimage.minimum_filter(lit8, size)
+    edge |= ndimage.maximum_filter(L, size) - ndimage.minimum_filter(L, size) > contrast
+    return edge
 
 
 def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int,
-                    row_chunk: int = 64, threads: int = 2) -> np.ndarray:
+                    row_chunk: int = 64, threads: int = 2, adaptive: bool = False,
+                    contrast: float = 0.2) -> np.ndarray:
     """Render a linear radiance image (H, W) float64 with s×s supersampling.
 
     Parameters
@@ -216,20 +267,60 @@ def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Ri
     s : sub-pixels per pixel along each axis
     row_chunk : image rows per ray batch
     threads : ray batches processed concurrently (results do not depend on it)
+    adaptive : first one ray per pixel centre, then s×s only where
+        :func:`needs_supersampling` asks for it (those pixels get exactly the
+        uniform s×s mean; smooth terrain pixels keep their centre sample)
+    contrast : radiance range that counts as an edge (adaptive only)
     """
     H, W = cam.height, cam.width
     img = np.zeros((H, W))
     eye = cam_to_world.t
+    starts = range(0, H, row_chunk)
 
-    def chunk(r0: int) -> None:
+    def run(fn) -> None:
+        # two chunks in flight: one casting (open3d, GIL released) while the other shades (numpy)
+        with ThreadPoolExecutor(max_workers=threads) as ex:
+            list(ex.map(fn, starts))
+
+    if not adaptive or s == 1:
+        def chunk(r0: int) -> None:
+            r1 = min(H, r0 + row_chunk)
+            d, okf = cached_camera_rays(cam, r0, r1, s)
+            L = np.zeros(len(d))
+            if np.any(okf):
+                L[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R))
+            img[r0:r1] = L.reshape(r1 - r0, s, W, s).mean(axis=(1, 3))
+
+        run(chunk)
+        return img
+
+    gid = np.full((H, W), -1, np.int32)
+    lit = np.zeros((H, W), bool)
+
+    def centres(r0: int) -> None:
         r1 = min(H, r0 + row_chunk)
-        d, okf = cached_camera_rays(cam, r0, r1, s)
-        L = np.zeros(len(d))
+        d, okf = cached_camera_rays(cam, r0, r1, 1)
+        L, g, li = np.zeros(len(d)), np.full(len(d), -1, np.int32), np.zeros(len(d), bool)
         if np.any(okf):
-            L[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R))
-        img[r0:r1] = L.reshape(r1 - r0, s, W, s).mean(axis=(1, 3))
+            L[okf], g[okf], li[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R), info=True)
+        img[r0:r1], gid[r0:r1], lit[r0:r1] = L.reshape(-1, W), g.reshape(-1, W), li.reshape(-1, W)
 
-    # two chunks in flight: one casting (open3d, GIL released) while the other shades (numpy)
-    with ThreadPoolExecutor(max_workers=threads) as ex:
-        list(ex.map(chunk, range(0, H, row_chunk)))
+    run(centres)
+    mask = needs_supersampling(img, gid, lit, np.array([o.smooth for o in world.objects], bool), contrast)
+    sy, sx = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
+
+    def edges(r0: int) -> None:
+        r1 = min(H, r0 + row_chunk)
+        rr, cc = np.nonzero(mask[r0:r1])
+        if len(rr) == 0:
+            return
+        d, okf = cached_camera_rays(cam, r0, r1, s)
+        sub = (((rr[:, None, None] * s + sy[None]) * W + cc[:, None, None]) * s + sx[None]).reshape(-1)
+        L = np.zeros(len(sub))
+        ok = okf[sub]
+        if np.any(ok):
+            L[ok] = shade(world, light, eye, _rotate(d[sub[ok]], cam_to_world.R))
+        img[r0 + rr, cc] = L.reshape(len(rr), s * s).mean(axis=1)
+
+    run(edges)
     return img

@@ -366,7 +366,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     light = Lighting(sun_direction(sc.sun.azimuth_deg, sc.sun.elevation_deg), sc.sun.irradiance, sc.sun.ambient)
     t0 = time.perf_counter()
     terrain: Terrain = build_terrain(sc.terrain, rngmod.stream(seed, "terrain"), sc.test_object.blobs)
-    ground = [SceneObject("terrain", terrain.mesh(), terrain.albedo)]
+    ground = [SceneObject("terrain", terrain.mesh(), terrain.albedo, smooth=True)]
     ground += lazma_objects(sc.lazma, sc.terrain.base_z_mm)
     log.info("terrain built in %.1f s", time.perf_counter() - t0)
     s = sc.image.supersample
@@ -377,7 +377,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         for side, rel in names.items():
             cam, c2w = cams[side]
             t1 = time.perf_counter()
-            rad = render_radiance(world, light, cam, c2w, s, sc.image.row_chunk)
+            rad = render_radiance(world, light, cam, c2w, s, sc.image.row_chunk,
+                                  adaptive=sc.image.adaptive, contrast=sc.image.edge_contrast)
             img = expose(rad, sc.effects, rngmod.stream(seed, f"noise:{rel}"), sc.image.bit_depth)
             _write_png(out / rel, img)
             log.info("rendered %s in %.1f s", rel, time.perf_counter() - t1)

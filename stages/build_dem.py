@@ -71,8 +71,9 @@ class Params(StageParams):
     """open3d statistical outlier removal: σ multiple."""
     mesh_max_jump_mm: float = 20.0
     """No mesh triangle spans a larger height difference, mm."""
-    sigma_d_floor_px: float = 0.05
-    """Lower bound of the disparity precision used for the σ map, px."""
+    sigma_d_px: float = 0.15
+    """Disparity precision behind the σ map, px (calibrated: the DEM errors of the simulated
+    bench and bench_small sessions both correspond to 0.15 px)."""
     max_cells: int = 4_000_000
     """Refuse grids with more cells than this (a manifest typo would exhaust memory)."""
 
@@ -110,7 +111,7 @@ def run(ctx: StageContext) -> StageResult:
     mp = match_params(params)
     dp = DemParams(cell_mm=params.cell_mm, jump_px=params.jump_px, fill_max_cells=params.fill_max_cells,
                    shadow_ratio=params.shadow_ratio, outlier_std=params.outlier_std,
-                   sigma_d_floor_px=params.sigma_d_floor_px)
+                   sigma_d_px=params.sigma_d_px)
     ctx.log.info("build_dem: matching the survey pair")
     dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
     if dem.stats["cells_known"] == 0:
@@ -151,7 +152,9 @@ def run(ctx: StageContext) -> StageResult:
         "method": "rectify (adjusted orientation) → SGBM 3-way both ways + left-right check → sub-pixel "
                   "refinement → BSK/OSK/OSKM points → open3d statistical outlier removal → height at each "
                   "cell centre by intersecting its vertical with the bilinearly interpolated disparity surface",
-        "stats": st,
+        # timings go to the metrics only: an artifact's bytes must not change between
+        # identical runs, or every stage downstream of it would rerun
+        "stats": {k: v for k, v in st.items() if k != "timings_s"},
     }
     write_json(out["dem_meta"], meta, ctx.session.id)
 

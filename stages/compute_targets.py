@@ -69,7 +69,8 @@ def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.nd
     c = cov.total
     a, p = slice(0, 3), slice(3, 6)
     Ja = cov.meas_jacobian[a]
-    cov_parts = {"rig": cov.rig[a, a], "registration": cov.reg[a, a],
+    fixed = cov.reg_fixed[a, a]
+    cov_parts = {"rig": cov.rig[a, a], "registration": cov.reg[a, a] - fixed, "fixed_radial_terms": fixed,
                  **{k: Ja @ v @ Ja.T for k, v in parts.items()}}
     out = {**fr, "cov_oskm": c[a, a], "sigma_mm": radius_sigma(c[a, a]),
            "cov_parts_oskm": cov_parts, "command": cmd.to_json(), "reachable": ok,

@@ -3,7 +3,8 @@
 Reads the marks folder (``marks/<registration image>.csv``), ``detections.json`` and
 ``orientation.json``; writes ``registration.json`` (SESSION_FORMAT.md): ``osk_to_oskm``,
 ``parameters`` (name, value, sigma), ``covariance`` / ``state_covariance`` (the registration
-state :data:`pipeline.rig.REG_STATE_NAMES`, rad and mm), ``state_covariance_marks`` and
+state :data:`pipeline.rig.REG_STATE_NAMES`, rad and mm: arm marks + orientation + the prior
+of fixed radial terms), ``state_covariance_marks``, ``state_covariance_fixed`` and
 ``rig_jacobian`` (for correlated propagation, see :mod:`pipeline.propagation`),
 ``kinematic_error``, ``poses`` (per pose: used or the reason it was dropped, GZU centre
 in OSK and commanded in OSKM, residual), ``rms_mm``, ``sigma0``.
@@ -36,6 +37,11 @@ class Params(StageParams):
     max_radial_sigma_mm: float = 5.0
     """A radial term whose σ (mm of radius at the farthest pose) would not be below this (the
     few mm by which the arm misses) is not determined by the poses and is fixed."""
+    r_scale_prior_sigma: float = 0.003
+    """σ assumed for r_scale when it is fixed (the arm misses by a few mm: 3 mm at 1 m); enters
+    the covariance as a consider parameter (0: a fixed term is taken as exact)."""
+    dr_prior_sigma_mm: float = 3.0
+    """σ assumed for dr when it is fixed, mm (as above)."""
     arm_sigma_mm: float = 0.0
     """Random (non-radial) error of the arm's realization per axis, mm, added to the weights."""
     max_fit_rms_mm: float = 3.0
@@ -106,7 +112,8 @@ def run(ctx: StageContext) -> StageResult:
                             params.arm_sigma_mm)
     choice = choose_radial_terms(g, C * first.variance_factor, cmds, params.estimate_r_scale, params.estimate_dr,
                                  params.max_radial_sigma_mm, params.arm_sigma_mm)
-    fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm)
+    fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
+                          prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
     if fit.variance_factor > 1:
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")
@@ -114,10 +121,10 @@ def run(ctx: StageContext) -> StageResult:
     rig_cov = rig_state_covariance(rig)
     if rig_cov is not None:
         G = _rig_jacobian(use, design, rig, fit, C, params, rig_cov)
-        state_cov = fit.state_cov + G @ rig_cov @ G.T
+        state_cov = fit.state_cov + fit.fixed_cov + G @ rig_cov @ G.T
     else:
         G = None
-        state_cov = fit.state_cov
+        state_cov = fit.state_cov + fit.fixed_cov
         warnings.append("orientation.json has no rig_covariance: the registration covariance "
                         "omits the orientation's uncertainty")
 
@@ -156,6 +163,7 @@ def run(ctx: StageContext) -> StageResult:
         "covariance": cov_block,
         "state_covariance": cov_block,
         "state_covariance_marks": {"names": list(REG_STATE_NAMES), "matrix": fit.state_cov},
+        "state_covariance_fixed": {"names": list(REG_STATE_NAMES), "matrix": fit.fixed_cov},
         "kinematic_error": kin,
         "poses": pose_rows,
         "rms_mm": rms,

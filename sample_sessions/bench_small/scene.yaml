@@ -3,7 +3,7 @@ scene_format: simulator-scene/1
 id: bench_small
 description: Simulated bench session (small, 1024 px) - test object, arm marks, lunar-like working area, LAZMA-LR.
 seed: 1
-image: {width: 1024, height: 1024, bit_depth: 8, supersample: 2, row_chunk: 128}
+image: {width: 1024, height: 1024, bit_depth: 8, supersample: 2, row_chunk: 128, adaptive: true, edge_contrast: 0.2}
 cameras:
   nominal: {fx: 725.0, fy: 725.0, cx: 511.5, cy: 511.5}
   left_true:

@@ -161,3 +161,15 @@ def test_pose_problems():
     right["M1"], right["M3"] = pm.right["M3"], pm.right["M1"]
     pg = measure_pose(PoseMarks("p", pm.command, pm.left, right), DESIGN, rig)
     assert pose_inconsistency(pg, 3.0, 2.0) is not None
+
+
+def test_fixed_term_prior_enters_as_consider_covariance():
+    """A fixed r_scale with a prior σ keeps that variance and passes it on to the transform."""
+    rig = synthetic_rig()
+    g, C = measure(rig, POSES, np.random.default_rng(8))
+    ch = choose_radial_terms(g, C, POSES, False, True, 5.0)
+    fit = fit_osk_to_oskm(g, C, POSES, ch, prior_sigma={"r_scale": 0.003})
+    F = fit.fixed_cov
+    assert F[6, 6] == pytest.approx(0.003 ** 2) and F[7, 7] > 0
+    assert np.min(np.linalg.eigvalsh(F)) > -1e-12
+    assert not np.any(fit_osk_to_oskm(g, C, POSES, ch).fixed_cov)

@@ -195,8 +195,13 @@ def test_board_marker_centres_match_truth(small):
     assert all(corner_errs)
 
 
-def test_frontal_dot_centroids_unbiased():
-    """A fronto-parallel dot grid seen through a distorted camera: dot centroids = projected centres (bias < 0.01 px)."""
+@pytest.mark.parametrize("mode", ["uniform", "adaptive", "adaptive-smooth"])
+def test_frontal_dot_centroids_unbiased(mode):
+    """A fronto-parallel dot grid seen through a distorted camera: dot centroids = projected centres (bias < 0.01 px).
+
+    ``adaptive``: a non-smooth object is always supersampled, so the image equals the uniform one;
+    ``adaptive-smooth``: the board treated like terrain, its dot edges must still be supersampled.
+    """
     from simulator.geometry import Rigid
     from simulator.meshes import box
     from simulator.prints import PlanarPrint
@@ -207,8 +212,12 @@ def test_frontal_dot_centroids_unbiased():
     O = np.array([-400.0, 300.0, 1000.0])
     n = np.cross(u, v)
     pr = PlanarPrint(O, u, v, (800, 600), (23.0, 17.0, 50.0, 16, 12, 8.0), (), 0.9, 0.1, 0.5)
-    world = World([SceneObject("board", box(O + u * 400 + v * 300 - n * 2, np.stack([u, v, n], 1), [800, 600, 4]), pr)])
-    img = render_radiance(world, Lighting(np.array([0, 0, -1.0]), 1.0, 0.0), cam, Rigid(np.eye(3), np.zeros(3)), 3, 50)
+    mesh = box(O + u * 400 + v * 300 - n * 2, np.stack([u, v, n], 1), [800, 600, 4])
+    world = World([SceneObject("board", mesh, pr, smooth=mode == "adaptive-smooth")])
+    light, pose = Lighting(np.array([0, 0, -1.0]), 1.0, 0.0), Rigid(np.eye(3), np.zeros(3))
+    img = render_radiance(world, light, cam, pose, 3, 50, adaptive=mode != "uniform")
+    if mode == "adaptive":
+        assert np.allclose(img, render_radiance(world, light, cam, pose, 3, 50), rtol=0, atol=1e-12)
     errs = []
     for i in range(1, 15):
         for j in range(1, 11):

@@ -131,8 +131,8 @@ def test_dem_completeness(dem_score):
 
 
 def test_sigma_matches_the_errors(dem_run, bench_small_session: Path):
-    """The per-cell σ is finite where the DEM is, and its median is within a factor 3 of the
-    actual RMS error."""
+    """The per-cell σ is finite where the DEM is, and its median is within a factor 2 of the
+    actual RMS error (away from walls)."""
     out, _, _ = dem_run
     z = read_float_tif(out / "dem/dem.tif")
     s = read_float_tif(out / "dem/dem_sigma.tif")
@@ -143,7 +143,7 @@ def test_sigma_matches_the_errors(dem_run, bench_small_session: Path):
     e = (z - zt)[np.isfinite(z - zt) & ~wall]
     rms = float(np.sqrt(np.mean(e ** 2)))
     med = float(np.median(s[np.isfinite(s)]))
-    assert rms / 3 <= med <= 3 * rms, (med, rms)
+    assert rms / 2 <= med <= 2 * rms, (med, rms)
 
 
 def test_flags_are_consistent(dem_run):

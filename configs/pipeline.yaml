@@ -61,7 +61,7 @@ stages:
 
   compute_targets:
     module: stages.compute_targets
-    inputs: [session:survey, orientation, registration, "dem?", "dem_meta?"]
+    inputs: [session:survey, orientation, registration, "dem?", "dem_meta?", "dem_sigma?"]
     outputs: [targets]
     params: {}
 

@@ -11,6 +11,8 @@ image:
   height: 2048
   bit_depth: 8
   supersample: 2
+  adaptive: true
+  edge_contrast: 0.2
   row_chunk: 32
 cameras:
   nominal:

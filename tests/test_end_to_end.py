@@ -1,0 +1,98 @@
+"""The whole pipeline on the rendered bench_small session, scored by `evaluate` against the
+simulator's truth. Bounds are looser than the issues' bench figures (1024² renders, half the
+resolution of `bench`); `make bench` checks the full figures on `bench`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import run_cli
+
+# bound per evaluated figure on bench_small: (section, key, bound)
+BOUNDS = [
+    ("marks", "dot_err_px.median", 0.05),
+    ("marks", "dot_err_px.p99", 0.15),
+    ("orientation", "left.focal_err_px", 0.3),
+    ("orientation", "right.focal_err_px", 0.3),
+    ("orientation", "left.pp_err_px", 0.5),
+    ("orientation", "right.pp_err_px", 0.5),
+    ("orientation", "baseline_err_mm", 0.05),
+    ("orientation", "rel_rotation_err_deg", 0.03),
+    ("orientation", "pose_err_mm", 0.3),
+    ("registration", "rms_mm", 3.0),
+    ("targets", "err_mm.rms", 4.0),
+    ("targets", "err_mm.max", 8.0),
+    ("targets", "command_miss_mm.max", 8.0),
+    ("lazma", "miss_mm", 1.0),
+    ("dem", "rmse_mm", 3.0),
+]
+
+
+@pytest.fixture(scope="module")
+def evaluation(sample_run: Path) -> dict:
+    return json.loads((sample_run / "evaluation.json").read_text())
+
+
+def test_nothing_missing(evaluation):
+    """Every output the evaluation scores exists."""
+    assert evaluation["missing"] == []
+
+
+@pytest.mark.parametrize("section,key,bound", BOUNDS, ids=[f"{s}.{k}" for s, k, _ in BOUNDS])
+def test_accuracy_against_truth(evaluation, section, key, bound):
+    """The evaluated error is within its bench_small bound."""
+    v = evaluation[section][key]
+    assert v is not None and v <= bound, f"{section}.{key} = {v} > {bound}"
+
+
+def test_dem_completeness(evaluation):
+    """The DEM covers most of the scored cells."""
+    assert evaluation["dem"]["completeness"] >= 0.85
+
+
+def test_sigmas_honest_for_targets(evaluation):
+    """Target errors are consistent with their predicted covariance (normalized RMS in [0.3, 2.5])."""
+    z = evaluation["targets"].get("normalized_rms")
+    assert z is not None and 0.3 <= z <= 2.5
+    assert evaluation["targets"]["normalized_max"] <= 4.5
+
+
+def test_verdicts_and_metrics(sample_run: Path):
+    """metrics.json is flat key → number with the two verdicts."""
+    m = json.loads((sample_run / "metrics.json").read_text())
+    assert m["verdict.target"] in ("pass", "fail") and m["verdict.lazma"] in ("pass", "fail")
+    assert all(isinstance(v, (int, float, str)) for v in m.values())
+
+
+def test_second_run_executes_no_stage(sample_run: Path):
+    """Rerunning the real pipeline on an unchanged session skips every stage."""
+    r = run_cli("run", str(sample_run.parent))
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("[")]
+    assert lines and all("skipped: unchanged" in ln for ln in lines), "\n".join(lines)
+
+
+def test_outputs_follow_the_spec(sample_run: Path):
+    """Every output the spec names exists and carries format and session_id."""
+    for rel in ["orientation.json", "registration.json", "targets.json", "lazma.json", "metrics.json",
+                "run.json", "dem/dem.json", "dem/compare.json"]:
+        d = json.loads((sample_run / rel).read_text())
+        assert d["format"] == "stereo-session/1" and d["session_id"], rel
+    for rel in ["colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "stereo_opencv.yaml",
+                "dem/dem.tif", "dem/mesh.ply", "dem/ortho.png", "dem/manual_dem.tif", "report.html",
+                "marks/calibration/to_center/left.png.csv"]:
+        assert (sample_run / rel).stat().st_size > 0, rel
+    o = json.loads((sample_run / "orientation.json").read_text())
+    for k in ["cameras", "left_to_right", "bsk_to_osk", "osk_to_left", "osk_to_right", "to_left_to_osk",
+              "baseline_mm", "parameters", "rms_px", "n_observations", "n_rejected"]:
+        assert k in o, k
+    lz = json.loads((sample_run / "lazma.json").read_text())
+    for k in ["image_shift_px", "offset_oskm_mm", "final_command", "sigma_mm"]:
+        assert k in lz, k
+    t = json.loads((sample_run / "targets.json").read_text())["targets"]
+    for tid, rec in t.items():
+        for k in ["xyz_bsk", "xyz_osk", "xyz_oskm", "cov_oskm", "command", "reachable", "source", "raw"]:
+            assert k in rec, (tid, k)

@@ -232,7 +232,7 @@ terrain:
   rocks: 40
 sun:
   azimuth_deg: -150.0
-  elevation_deg: 40.0
+  elevation_deg: 62.0
   irradiance: 1.0
   ambient: 0.15
 lazma:

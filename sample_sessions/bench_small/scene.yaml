@@ -108,7 +108,7 @@ terrain: &terrain
   coarse_texture_cell_mm: 4.0
   craters: 12
   rocks: 40
-sun: &sun {azimuth_deg: -150.0, elevation_deg: 40.0, irradiance: 1.0, ambient: 0.15}
+sun: &sun {azimuth_deg: -150.0, elevation_deg: 62.0, irradiance: 1.0, ambient: 0.15}
 lazma: &lazma
   window_center_oskm_mm: [-560.0, 260.0, -600.0]
   box_size_mm: [220.0, 160.0]

@@ -32,7 +32,7 @@ test: setup
 	$(PY) -m pytest -q tests
 
 bench: setup
-	$(PY) bench/run_bench.py
+	$(PY) bench/run_bench.py $(BENCH_ARGS)
 
 sample: setup
 	@for s in $(SCENES); do $(PY) -m simulator ensure $$s; done

@@ -194,7 +194,8 @@ def render(fig: dict, cmd: str) -> str:
     for w, v in b.items():
         L.append(f"| {w} | {fmt(v.get('sessions_per_min'))} | {fmt(v.get('wall_s'), 4)} |")
     mc = fig.get("montecarlo", {})
-    L += ["", "## Monte Carlo check of the propagated covariance", "", "```json", json.dumps(mc, indent=1), "```", ""]
+    L += ["", f"## Monte Carlo check of the propagated covariance ({fig.get('montecarlo_runs')} reruns, bench_small)",
+          "", "```json", json.dumps(mc, indent=1), "```", ""]
     return "\n".join(L)
 
 
@@ -203,6 +204,7 @@ def main() -> None:
     ap.add_argument("--bench-seeds", type=int, default=3, help="how many bench sessions (seeds 1..N)")
     ap.add_argument("--no-hard", action="store_true")
     ap.add_argument("--batch-sessions", type=int, default=4)
+    ap.add_argument("--mc-runs", type=int, default=100, help="Monte Carlo reruns of the adjustment chain")
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     a = ap.parse_args()
     WORK.mkdir(parents=True, exist_ok=True)
@@ -216,9 +218,10 @@ def main() -> None:
         fig["sessions"][label] = session_figures(s)
         print(f"bench: {label}: {json.dumps(fig['sessions'][label]['first'])}", flush=True)
     fig["dense"] = script_json("bench/dense_bench.py")
-    fig["montecarlo"] = script_json("bench/montecarlo.py")
+    fig["montecarlo"] = script_json("bench/montecarlo.py", "bench_small", "--n", str(a.mc_runs))
+    fig["montecarlo_runs"] = a.mc_runs
     fig["batch"] = batch_throughput(a.batch_sessions)
-    cmd = "make bench"
+    cmd = "make bench" if len(sys.argv) == 1 else "python bench/run_bench.py " + " ".join(sys.argv[1:])
     text = render(fig, cmd)
     Path(a.out).write_text(text)
     (WORK / "figures.json").write_text(json.dumps(fig, indent=1, default=str))

@@ -44,7 +44,8 @@ log = logging.getLogger("pipeline")
 PACKAGES = ("numpy", "scipy", "opencv-contrib-python-headless", "open3d", "pycolmap", "scikit-image",
             "pydantic", "PyYAML", "Jinja2", "matplotlib", "tifffile", "dask", "distributed")
 REPORT_STAGE = "render_report"
-STATE_FILE = "state.json"          # run:state.json, this run's live state (not hashed)
+STATE_FILE = "state.json"
+INPUT_FOLDERS = ("calibration", "registration", "survey", "lazma")          # run:state.json, this run's live state (not hashed)
 
 
 @dataclass
@@ -379,9 +380,18 @@ class Runner:
         staging = self.out / ".staging"
         staging.mkdir(parents=True, exist_ok=True)
         state_file = staging / STATE_FILE
-        state = {"session_id": session.id, "packages": package_versions(),
-                 "stages": {n: {"status": r.status, "reason": r.reason, "seconds": round(r.seconds, 3),
-                                "cache_key": r.cache_key} for n, r in self.records.items()},
+        stages: dict[str, Any] = {}
+        for n, r in self.records.items():
+            earlier = stages_state.get(n) or {}
+            if r.status == "not_run" and earlier.get("cache_key"):
+                # not selected this time: show the result that stands from an earlier run
+                stages[n] = {"status": "stale" if earlier.get("stale") else "earlier",
+                             "reason": "not selected in this run; result of an earlier run",
+                             "seconds": earlier.get("seconds", 0.0), "cache_key": earlier.get("cache_key")}
+            else:
+                stages[n] = {"status": r.status, "reason": r.reason, "seconds": round(r.seconds, 3),
+                             "cache_key": r.cache_key}
+        state = {"session_id": session.id, "packages": package_versions(), "stages": stages,
                  "failure": None if failure is None else {"stage": next(
                      (n for n, r in self.records.items() if r.status == "failed"), None),
                      "where": failure.where, "what": failure.what},
@@ -419,12 +429,11 @@ class Runner:
                             or any(rec["inputs"].get(k) != v for k, v in now.items()))
 
     def _write_run_json(self, session: Session, stages_state: dict[str, Any]) -> None:
-        sess_inputs = {}
-        for p in sorted(self.root.rglob("*")):
-            rel = p.relative_to(self.root).as_posix()
-            top = rel.split("/", 1)[0]
-            if p.is_file() and top not in ("out", "truth") and not p.is_relative_to(self.out):
-                sess_inputs[rel] = self.hashes.file(p)
+        sess_inputs = {MANIFEST: self.hashes.file(self.root / MANIFEST)}
+        for top in INPUT_FOLDERS:        # the spec's input layout; nothing else is read
+            for p in sorted((self.root / top).rglob("*")):
+                if p.is_file() and not p.is_relative_to(self.out):
+                    sess_inputs[p.relative_to(self.root).as_posix()] = self.hashes.file(p)
         write_json(self.out / "run.json", {
             "pipeline": str(self.pipe.source), "packages": package_versions(), "inputs": sess_inputs,
             "stages": stages_state, "last_run": {n: vars(r) for n, r in self.records.items()},

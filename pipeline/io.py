@@ -83,7 +83,7 @@ def write_marks_csv(path: Path, rows: Iterable[tuple[str, float, float, float]])
 
 
 def read_table_csv(path: Path) -> list[dict[str, str]]:
-    """Rows of a CSV with a header (dots, marks, truth marks)."""
+    """Rows of a CSV with a header (dots and arm marks)."""
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
 

@@ -410,8 +410,12 @@ def section_summary(ctx: Ctx) -> Section:
                 verdict, by = v, st
         pred = {k: v for k, v in ((ctx.metrics.get(by) or {}).get("metrics") or {}).items()
                 if re.search(r"3s|3sigma|sigma3|radius|pred", k, re.I)}
-        evals = {k: v for k, v in ev_flat.items()
-                 if name in k.lower() and re.search(r"err|miss|dist", k, re.I) and "sigma" not in k.lower()}
+        head = (evaluation or {}).get("headline") or {}
+        keys = {"target": ("target_err_rms_mm", "target_err_max_mm", "command_miss_max_mm"),
+                "lazma": ("lazma_miss_mm",)}[name]
+        evals = {k: head[k]["value"] for k in keys if k in head} or {
+            k: v for k, v in ev_flat.items()
+            if name in k.lower() and re.search(r"err|miss|dist", k, re.I) and "sigma" not in k.lower()}
         ev_text = "; ".join(f"{k} = {fmt(v)} ({'pass' if v <= bound else 'fail'})" for k, v in evals.items())
         ev_cls = "" if not evals else ("pass" if all(v <= bound for v in evals.values()) else "fail")
         rows.append([
@@ -460,6 +464,13 @@ def section_summary(ctx: Ctx) -> Section:
     pk = ctx.run.data.get("packages") or {}
     vers = [("pipeline", __version__)] + sorted((str(k), str(v)) for k, v in pk.items() if k != "pipeline")
     sec.blocks.append(kv("Versions", vers))
+    head = (evaluation or {}).get("headline") or {}
+    if head:
+        sec.blocks.append(table("Evaluated against the simulation: headline figures", [
+            "figure", "value", "goal", "verdict"],
+            [[k, fmt(r.get("value")), r.get("goal", ""), cell(r.get("verdict", ""),
+              {"meets": "pass", "misses": "fail"}.get(r.get("verdict"), "muted"))] for k, r in head.items()],
+            note="From evaluation.json (simulated sessions only); goals are the issues' bench figures."))
     if evaluation is not None:
         sec.blocks.append(kv("Evaluation against the simulation (evaluation.json)", sorted(
             (k, v) for k, v in flatten(evaluation).items() if k not in ("format", "session_id"))))

@@ -7,7 +7,7 @@ A stage is a module in ``stages/`` exporting
 * ``run(ctx: StageContext) -> StageResult``: reads its declared inputs from
   ``ctx.inputs`` (artifact name → path), writes every declared output to
   ``ctx.outputs`` (artifact name → path inside a staging folder), and returns its
-  figures. It never builds another stage's path by convention, never reads ``truth/``,
+  figures. It never builds another stage's path by convention, reads only the session's input folders,
   and raises :class:`pipeline.errors.StageFailure` (or another ``SessionError``) when it
   cannot succeed on the session.
 

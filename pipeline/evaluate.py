@@ -220,7 +220,62 @@ def score_lazma(out_dir: Path, truth: dict) -> dict[str, Any]:
     return res
 
 
-def score_dem(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
+def _line_of_sight(zt_grid: np.ndarray, tmeta: dict, P: np.ndarray, dirs: np.ndarray,
+                   step_mm: float, top_z: float) -> np.ndarray:
+    """True where the ray from each surface point P (N, 3) along ``dirs`` (N, 3, unit,
+    rising) clears the true height field until it is above ``top_z``."""
+    clear = np.ones(len(P), bool)
+    rise = np.maximum(dirs[:, 2], 1e-3)
+    t_end = (top_z - P[:, 2]) / rise
+    t = np.full(len(P), 2.0 * step_mm)      # start clear of the point's own cell
+    active = t < t_end
+    while active.any():
+        idx = np.nonzero(active)[0]
+        Q = P[idx] + t[idx, None] * dirs[idx]
+        h = _bilinear(zt_grid, tmeta, Q[:, 0], Q[:, 1])
+        blocked = np.isfinite(h) & (h > Q[:, 2] + 0.5)
+        clear[idx[blocked]] = False
+        t[idx] += step_mm
+        active[idx] = ~blocked & (t[idx] < t_end[idx])
+    return clear
+
+
+def _seen_and_lit(zt_grid: np.ndarray, tmeta: dict, XX: np.ndarray, YY: np.ndarray, zt: np.ndarray,
+                  truth: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Cells whose true surface point both cameras see (inside both images, not hidden by
+    the surface) and the sun lights (facing it, not in a cast shadow); None when the
+    truth lacks the camera poses or the sun."""
+    if not all(k in truth for k in ("left_to_oskm", "right_to_oskm", "sun_dir_oskm")):
+        return None, None
+    ok = np.isfinite(zt)
+    P = np.stack([XX[ok], YY[ok], zt[ok]], -1)
+    top = float(np.nanmax(zt_grid)) + 1.0
+    step = float(tmeta["cell_mm"])
+    seen = np.ones(len(P), bool)
+    for side in ("left", "right"):
+        c2o = _T(truth[f"{side}_to_oskm"], side, "oskm")
+        cam = Camera.from_json(truth["cameras"][side])
+        uv = cam.project(P, c2o.inverse())
+        Xc = c2o.inverse().apply(P)
+        seen &= (Xc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= cam.width - 1) & \
+            (uv[:, 1] <= cam.height - 1)
+        d = c2o.t - P
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        seen &= _line_of_sight(zt_grid, tmeta, P, d, step, top)
+    sun = np.asarray(truth["sun_dir_oskm"], float)
+    sun /= np.linalg.norm(sun)
+    gy, gx = np.gradient(zt_grid.astype(float), float(tmeta["cell_mm"]))
+    nx = _bilinear(-gx, tmeta, P[:, 0], P[:, 1])
+    ny = _bilinear(-gy, tmeta, P[:, 0], P[:, 1])
+    facing = (nx * sun[0] + ny * sun[1] + sun[2]) > 0
+    lit = facing & _line_of_sight(zt_grid, tmeta, P, np.broadcast_to(sun, P.shape), step, top)
+    out_seen = np.zeros(zt.shape, bool)
+    out_lit = np.zeros(zt.shape, bool)
+    out_seen[ok], out_lit[ok] = seen, lit
+    return out_seen, out_lit
+
+
+def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict[str, Any]:
     """DEM RMSE against the true surface at the DEM cell centres, and completeness."""
     z = read_float_tif(out_dir / "dem" / "dem.tif")
     meta = read_json(out_dir / "dem" / "dem.json", "dem/dem.json")
@@ -239,16 +294,27 @@ def score_dem(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
     with np.errstate(invalid="ignore"):
         wall = (np.nanmax(subs, 0) - np.nanmin(subs, 0)) > WALL_MM
     mask = np.isfinite(zt) & ~wall
+    seen, lit = _seen_and_lit(zt_grid, tmeta, XX, YY, zt, truth or {})
     for extra in ("dem_truth_valid.tif", "dem_truth_lit.tif"):
         if (truth_dir / extra).exists():
             v = _bilinear(read_float_tif(truth_dir / extra).astype(np.float32), tmeta, XX, YY)
             mask &= np.nan_to_num(v) > 0.5
+    scored = mask.copy()
+    if seen is not None:
+        mask &= seen & lit
     have = np.isfinite(z) & mask
-    err = (z - zt)[have]
+    err = (z - zt)[np.isfinite(z) & scored]
     res = {**_stats(np.abs(err), "abs_err_mm."), "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
            "bias_mm": float(err.mean()) if err.size else None,
            "completeness": float(have.sum() / max(mask.sum(), 1)), "cells_scored": int(mask.sum()),
-           "cells_at_walls_not_scored": int(wall.sum())}
+           "cells_at_walls_not_scored": int(wall.sum()),
+           "completeness_all_cells": float((np.isfinite(z) & scored).sum() / max(scored.sum(), 1)),
+           "completeness_definition": ("cells with a height among those both cameras see and the sun lights "
+                                       "(line of sight over the true surface, true cameras and sun)"
+                                       if seen is not None else "cells with a height among all true cells")}
+    if seen is not None:
+        shadow = scored & seen & ~lit
+        res["completeness_in_shadow"] = float((np.isfinite(z) & shadow).sum() / max(shadow.sum(), 1))
     cmp = out_dir / "dem" / "compare.json"
     if cmp.exists():
         res["compare"] = {k: v for k, v in read_json(cmp).items() if isinstance(v, (int, float))}
@@ -290,7 +356,7 @@ def evaluate(session_root: Path, out_dir: Path | None = None) -> dict[str, Any]:
         "registration": _guard("registration", missing, lambda: score_registration(out_dir, truth, dem_truth)),
         "targets": _guard("targets", missing, lambda: score_targets(out_dir, truth)),
         "lazma": _guard("lazma", missing, lambda: score_lazma(out_dir, truth)),
-        "dem": _guard("dem", missing, lambda: score_dem(out_dir, truth_dir)),
+        "dem": _guard("dem", missing, lambda: score_dem(out_dir, truth_dir, truth)),
     }
     ev["missing"] = missing
     ev["headline"] = headline(ev)

@@ -269,8 +269,30 @@ class Runner:
 
     # -- the whole run ---------------------------------------------------------------
 
+    def _known_images(self) -> Any:
+        """Images checked by an earlier run in their current version → their findings."""
+        rj = self.out / "run.json"
+        try:
+            prev = read_json(rj) if rj.exists() else {}
+        except SessionError:
+            prev = {}
+        table = HashCache(prev.get("hash_cache"))
+        checked = prev.get("images_checked") or {}
+
+        def known(rel: str) -> list[str] | None:
+            rec = checked.get(rel)
+            p = self.root / rel
+            if not rec or not p.is_file():
+                return None
+            hit = table.table.get(str(p.resolve()))
+            st = p.stat()
+            if hit and hit[0] == st.st_size and hit[1] == st.st_mtime_ns and hit[2] == rec["sha256"]:
+                return list(rec["warnings"])
+            return None
+        return known
+
     def run(self) -> RunOutcome:
-        session = load_session(self.root)           # refusals: nothing written yet
+        session = load_session(self.root, known_images=self._known_images())   # refusals: nothing written yet
         self.warnings = list(session.warnings)
         for w in self.warnings:
             log.warning("warning: %s", w)
@@ -437,7 +459,16 @@ class Runner:
         write_json(self.out / "run.json", {
             "pipeline": str(self.pipe.source), "packages": package_versions(), "inputs": sess_inputs,
             "stages": stages_state, "last_run": {n: vars(r) for n, r in self.records.items()},
-            "warnings": self.warnings, "hash_cache": self.hashes.table}, session.id)
+            "warnings": self.warnings, "images_checked": self._images_checked(session, sess_inputs),
+            "hash_cache": self.hashes.table}, session.id)
+
+    def _images_checked(self, session: Session, sess_inputs: dict[str, str]) -> dict[str, Any]:
+        """Each validated image's hash and quality findings, so a rerun need not decode it."""
+        out = {}
+        for rel, sha in sess_inputs.items():
+            if rel.endswith((".png", ".tif", ".tiff")):
+                out[rel] = {"sha256": sha, "warnings": [w for w in session.warnings if w.startswith(f"{rel}: ")]}
+        return out
 
     def _write_metrics(self, session: Session) -> None:
         """``metrics.json``: every stage's figures flat as ``<stage>.<key>``, plus verdicts."""

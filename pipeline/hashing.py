@@ -67,8 +67,15 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _local_imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text(encoding="utf-8"))
+def _local_imports(path: Path) -> frozenset[str]:
+    st = path.stat()
+    return _imports_of(str(path), st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=512)
+def _imports_of(path: str, mtime_ns: int, size: int) -> frozenset[str]:
+    """Module names a source file imports (parsed once per file version)."""
+    tree = ast.parse(Path(path).read_text(encoding="utf-8"))
     names: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -76,7 +83,7 @@ def _local_imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module)
             names.update(f"{node.module}.{a.name}" for a in node.names)
-    return names
+    return frozenset(names)
 
 
 @lru_cache(maxsize=64)

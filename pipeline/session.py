@@ -14,7 +14,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Optional
+from typing import Annotated, Any, Callable, Literal, Optional
 
 import numpy as np
 import yaml
@@ -457,8 +457,12 @@ def load_manifest(root: Path) -> Manifest:
     return parse_manifest(data)
 
 
-def load_session(root: Path | str, check_images: bool = True) -> Session:
+def load_session(root: Path | str, check_images: bool = True,
+                 known_images: Callable[[str], list[str] | None] | None = None) -> Session:
     """Load and validate a session folder (manifest, paths, images, picks).
+
+    ``known_images(rel)`` may return the findings of an earlier check of the same image
+    version (the engine's record), which then is not decoded again.
 
     Raises
     ------
@@ -484,7 +488,9 @@ def load_session(root: Path | str, check_images: bool = True) -> Session:
         from pipeline.images import check_image  # local import keeps the schema light
         size = (m.cameras.left.width, m.cameras.left.height)
         for rel in rels:
-            warnings += check_image(root, rel, size)
+            known = known_images(rel) if known_images is not None else None
+            # an image already checked in this exact version keeps its findings
+            warnings += known if known is not None else check_image(root, rel, size)
     s.picks()
     s.dem_picks()
     return Session(root, m, tuple(warnings))

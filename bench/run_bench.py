@@ -102,10 +102,19 @@ def script_json(path: str, *args: str) -> dict:
     if not (ROOT / path).exists():
         return {"missing": path}
     r = sh([PY, path, *args])
-    try:
-        return json.loads(r.stdout.strip().splitlines()[-1])
-    except (ValueError, IndexError):
-        return {"error": (r.stderr.strip().splitlines() or ["no output"])[-1]}
+    return parse_json_output(r.stdout) or {"error": (r.stderr.strip().splitlines() or ["no output"])[-1]}
+
+
+def parse_json_output(text: str) -> dict | None:
+    """The JSON a benchmark script printed last: one line, or an indented block."""
+    lines = text.strip().splitlines()
+    for k in range(len(lines) - 1, -1, -1):
+        if lines[k].startswith("{"):
+            try:
+                return json.loads("\n".join(lines[k:]))
+            except ValueError:
+                continue
+    return None
 
 
 # --------------------------------------------------------------------------- the page

@@ -43,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
     v = sub.add_parser("validate", help="check the session folder and manifest only")
     v.add_argument("session")
-    e = sub.add_parser("evaluate", help="score out/ against the simulator's ground truth (simulated sessions)")
+    e = sub.add_parser("evaluate", help="score out/ against the simulator's reference values (simulated sessions)")
     e.add_argument("session")
     e.add_argument("--out", help="output folder (default SESSION/out)")
     s = sub.add_parser("summary", help="one HTML page across many sessions")

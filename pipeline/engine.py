@@ -98,6 +98,11 @@ def _input_key(ref: Any) -> str:
     return "run" if ref.name == STATE_FILE else ref.name.rstrip("/").rsplit(".", 1)[0]
 
 
+def _declared_hash(s: StageDef) -> str:
+    """Hash of the parameter values declared for a stage (YAML and preset)."""
+    return hashlib.sha256(json.dumps(s.params, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def stage_seed(session_id: str, stage: str) -> int:
     return int(hashlib.sha256(f"{session_id}/{stage}".encode()).hexdigest()[:8], 16)
 
@@ -192,8 +197,19 @@ class Runner:
                 h[ref.key] = self.hashes.path(paths[key], skip) or ""
         return h
 
-    def _cache_key(self, s: StageDef, params: Any, inputs: dict[str, str]) -> tuple[str, dict[str, str]]:
-        parts = {"stage": s.name, "params": params_hash(params), "code": code_version(s.module),
+    def _params_hash(self, s: StageDef, stages_state: dict[str, Any]) -> str:
+        """Hash of the stage's resolved parameter values. When neither the declared values
+        nor the module's code changed since the recorded run, the recorded hash stands
+        (the defaults live in the code), so an unchanged stage is not even imported."""
+        rec = stages_state.get(s.name) or {}
+        parts = rec.get("key_parts") or {}
+        if (parts.get("params") and rec.get("declared_params") == _declared_hash(s)
+                and parts.get("code") == code_version(s.module)):
+            return parts["params"]
+        return params_hash(stage_params(s, stage_module(s)))
+
+    def _cache_key(self, s: StageDef, params: str, inputs: dict[str, str]) -> tuple[str, dict[str, str]]:
+        parts = {"stage": s.name, "params": params, "code": code_version(s.module),
                  "inputs": combine(*(f"{k}={v}" for k, v in sorted(inputs.items())))}
         return combine(*(f"{k}={v}" for k, v in parts.items())), parts
 
@@ -373,12 +389,11 @@ class Runner:
             producer = self.pipe.producer(ref) if ref in self.pipe.artifacts else None
             raise StageFailure(where, f"input missing{f'; run stage {producer} first' if producer else ''}")
         inputs = self._input_hashes(s, paths)
-        mod = stage_module(s)
-        params = stage_params(s, mod)
-        key, parts = self._cache_key(s, params, inputs)
+        key, parts = self._cache_key(s, self._params_hash(s, stages_state), inputs)
         why = self._why(s, key, parts, inputs)
         if why is None:
             log.info("[%s] skipped: unchanged", s.name)
+            stages_state[s.name]["declared_params"] = _declared_hash(s)
             return StageRecord("skipped", "unchanged", stages_state[s.name].get("seconds", 0.0), key)
         log.info("[%s] running: %s", s.name, why)
         result, seconds, moves = self._execute(s, session, paths)
@@ -388,7 +403,7 @@ class Runner:
         stages_state[s.name] = {
             "status": "ran", "reason": why, "seconds": round(seconds, 3), "cache_key": key,
             "peak_rss_mb_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "key_parts": parts, "inputs": inputs, "stale": False,
+            "key_parts": parts, "declared_params": _declared_hash(s), "inputs": inputs, "stale": False,
             "outputs": {a: self.hashes.path(self.artifact_path(a)) for a in s.outputs},
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }

@@ -109,15 +109,31 @@ def bench_small_session() -> Path:
     return Path(ensure_session("bench_small"))
 
 
-@pytest.fixture(scope="session")
-def sample_run(bench_small_session: Path, tmp_path_factory) -> Path:
-    """out/ of a full pipeline run on a copy of bench_small (cached by the engine between
-    test runs in .cache/test_runs/bench_small/out)."""
-    work = ROOT / ".cache" / "test_runs" / "bench_small"
-    if work.exists() and (work / "session.yaml").read_bytes() != (bench_small_session / "session.yaml").read_bytes():
+def working_copy(src: Path, label: str) -> Path:
+    """A copy of a rendered session under .cache/test_runs/<label> (its out/ kept between
+    test runs, so the engine's cache applies; made again when the render changed)."""
+    work = ROOT / ".cache" / "test_runs" / label
+    if work.exists() and (work / "session.yaml").read_bytes() != (src / "session.yaml").read_bytes():
         shutil.rmtree(work)
     if not work.exists():
-        shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
+        shutil.copytree(src, work, ignore=shutil.ignore_patterns("out"))
+    return work
+
+
+@pytest.fixture(scope="session")
+def oriented(bench_small_session: Path) -> Path:
+    """A copy of bench_small run through detect_marks and orient (engine-cached between runs)."""
+    work = working_copy(bench_small_session, "orient_bench_small")
+    r = run_cli("run", str(work), "--until", "orient")
+    assert r.returncode == 0, r.stderr[-3000:]
+    return work
+
+
+@pytest.fixture(scope="session")
+def sample_run(bench_small_session: Path) -> Path:
+    """out/ of a full pipeline run on a copy of bench_small (cached by the engine between
+    test runs in .cache/test_runs/bench_small/out)."""
+    work = working_copy(bench_small_session, "bench_small")
     r = run_cli("run", str(work))
     assert r.returncode == 0, r.stderr[-3000:]
     r = run_cli("evaluate", str(work))

@@ -4,7 +4,6 @@ the simulator's true projections, the spec's files, identities and their rejecti
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import cv2
@@ -12,20 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline.io import read_table_csv
-from tests.conftest import ROOT, run_cli
 
-
-@pytest.fixture(scope="session")
-def oriented(bench_small_session: Path) -> Path:
-    """A copy of bench_small run through detect_marks and orient (engine-cached between runs)."""
-    work = ROOT / ".cache" / "test_runs" / "orient_bench_small"
-    if work.exists() and (work / "session.yaml").read_bytes() != (bench_small_session / "session.yaml").read_bytes():
-        shutil.rmtree(work)
-    if not work.exists():
-        shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
-    r = run_cli("run", str(work), "--until", "orient")
-    assert r.returncode == 0, r.stderr[-3000:]
-    return work
 
 
 def _errors(work: Path, kind: str) -> tuple[np.ndarray, np.ndarray, int]:

@@ -14,20 +14,7 @@ import yaml
 
 from pipeline.geometry import Transform, rotation_angle_deg
 from pipeline.rig import RIG_STATE_NAMES, load_rig, rig_state_covariance
-from tests.conftest import ROOT, run_cli
-
-
-@pytest.fixture(scope="session")
-def oriented(bench_small_session: Path) -> Path:
-    """A copy of bench_small run through detect_marks and orient (engine-cached between runs)."""
-    work = ROOT / ".cache" / "test_runs" / "orient_bench_small"
-    if work.exists() and (work / "session.yaml").read_bytes() != (bench_small_session / "session.yaml").read_bytes():
-        shutil.rmtree(work)
-    if not work.exists():
-        shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
-    r = run_cli("run", str(work), "--until", "orient")
-    assert r.returncode == 0, r.stderr[-3000:]
-    return work
+from tests.conftest import run_cli
 
 
 @pytest.fixture(scope="session")

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -57,6 +58,25 @@ def timed_run(session: Path, *extra: str) -> dict:
     except (ValueError, IndexError):
         info["peak_rss_mb"] = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     return info
+
+
+def _render(job: tuple[str, int | None]) -> tuple[str, float]:
+    from simulator import ensure_session
+    t0 = time.perf_counter()
+    ensure_session(*job)
+    return f"{job[0]}-s{job[1]}" if job[1] is not None else job[0], time.perf_counter() - t0
+
+
+def prerender(jobs: list[tuple[str, int | None]], workers: int) -> dict[str, float]:
+    """Render (or find cached) every session first, ``workers`` renders at a time.
+
+    The renderer's shading is partly GIL-bound (about 1.3 of 2 cores busy), so two
+    renders side by side finish sooner; the pipeline runs are timed afterwards, alone.
+    Returns the seconds each render took (0 when cached), by label.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as ex:
+        return dict(ex.map(_render, jobs))
 
 
 def prepare(name: str, seed: int | None) -> Path:
@@ -141,6 +161,12 @@ def render(fig: dict, cmd: str) -> str:
     L = [f"# Benchmarks", "", f"Produced by `{cmd}` on {fig['date']}: {m['cores']} cores, {m['cpu']}, "
          f"Python {m['python']}.", "",
          "Packages: " + ", ".join(f"{k} {v}" for k, v in m["packages"].items()), ""]
+    sec = fig.get("sections_s", {})
+    if sec:
+        L += ["## This run", "", "| section | wall (s) |", "|---|---|"]
+        L += [f"| {k} | {v:.0f} |" for k, v in sec.items()]
+        L += ["", "Renders (s, 0 = cached): " + ", ".join(f"{k} {v:.0f}" for k, v in fig.get("render_s", {}).items()),
+              ""]
     sessions = fig["sessions"]
     names = list(sessions)
     L += ["## Detection and orientation (evaluate against simulator truth)", "",
@@ -214,22 +240,34 @@ def main() -> None:
     ap.add_argument("--no-hard", action="store_true")
     ap.add_argument("--batch-sessions", type=int, default=4)
     ap.add_argument("--mc-runs", type=int, default=100, help="Monte Carlo reruns of the adjustment chain")
+    ap.add_argument("--render-workers", type=int, default=2, help="sessions rendered side by side")
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     a = ap.parse_args()
     WORK.mkdir(parents=True, exist_ok=True)
     fig: dict = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sessions": {}}
     plan = [("bench", k) for k in range(1, a.bench_seeds + 1)] + ([] if a.no_hard else [("hard", None)])
+    t_all = time.perf_counter()
+    sections: dict[str, float] = {}
+
+    def section(name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        out = fn()
+        sections[name] = time.perf_counter() - t0
+        print(f"bench: {name}: {sections[name]:.1f} s", flush=True)
+        return out
+
+    fig["render_s"] = section("render", lambda: prerender(plan + [("bench_small", None)], a.render_workers))
     for name, seed in plan:
         label = f"{name}-s{seed}" if seed is not None else name
-        t0 = time.perf_counter()
-        s = prepare(name, seed)
-        print(f"bench: {label}: rendered/cached in {time.perf_counter() - t0:.1f} s", flush=True)
-        fig["sessions"][label] = session_figures(s)
+        fig["sessions"][label] = section(label, lambda: session_figures(prepare(name, seed)))
         print(f"bench: {label}: {json.dumps(fig['sessions'][label]['first'])}", flush=True)
-    fig["dense"] = script_json("bench/dense_bench.py")
-    fig["montecarlo"] = script_json("bench/montecarlo.py", "bench_small", "--n", str(a.mc_runs))
+    fig["dense"] = section("dense", lambda: script_json("bench/dense_bench.py"))
+    fig["montecarlo"] = section("montecarlo", lambda: script_json("bench/montecarlo.py", "bench_small", "--n",
+                                                                   str(a.mc_runs)))
     fig["montecarlo_runs"] = a.mc_runs
-    fig["batch"] = batch_throughput(a.batch_sessions)
+    fig["batch"] = section("batch", lambda: batch_throughput(a.batch_sessions))
+    sections["total"] = time.perf_counter() - t_all
+    fig["sections_s"] = sections
     cmd = "make bench" if len(sys.argv) == 1 else "python bench/run_bench.py " + " ".join(sys.argv[1:])
     text = render(fig, cmd)
     Path(a.out).write_text(text)

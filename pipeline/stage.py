@@ -17,14 +17,16 @@ A stage is a module in ``stages/`` exporting
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from pipeline.session import Session
 
@@ -35,6 +37,49 @@ class StageParams(BaseModel):
     """Base of every stage's ``Params``: frozen, unknown keys refused."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def dataclass_params(name: str, *classes: type, defaults: Mapping[str, Any] | None = None) -> type[StageParams]:
+    """A :class:`StageParams` base whose fields are those of library settings dataclasses.
+
+    A stage that hands its parameters to library code (``MatchParams``, ``DemParams``,
+    ``DetectorParams``) derives its ``Params`` from this, so every setting keeps one
+    definition, one type and one default (the dataclass's), and ``configs/pipeline.yaml``
+    can still override each by name. Fields of the classes must not clash.
+
+    Parameters
+    ----------
+    name : the model's name (for messages)
+    classes : frozen stdlib dataclasses
+    defaults : shipped values that differ from a dataclass's default, by field name
+        (the stage says why in its docstring)
+
+    Returns
+    -------
+    A pydantic model class; :func:`settings` builds the dataclass instances back from it.
+    """
+    fields: dict[str, Any] = {}
+    over = dict(defaults or {})
+    for cls in classes:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in fields:
+                raise TypeError(f"{name}: field {f.name!r} is in more than one settings class")
+            if f.name in over:
+                default: Any = over.pop(f.name)
+            elif f.default is not dataclasses.MISSING:
+                default = f.default
+            else:
+                default = Field(default_factory=f.default_factory)  # type: ignore[arg-type]
+            fields[f.name] = (hints[f.name], default)
+    if over:
+        raise TypeError(f"{name}: defaults for unknown fields {sorted(over)}")
+    return create_model(name, __base__=StageParams, **fields)
+
+
+def settings(cls: type[T], params: BaseModel) -> T:
+    """The dataclass ``cls`` filled from the same-named fields of stage parameters."""
+    return cls(**{f.name: getattr(params, f.name) for f in dataclasses.fields(cls)})  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)

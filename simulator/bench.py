@@ -166,11 +166,11 @@ def board_objects(cfg: TestObjectCfg, obj_to_world: Rigid) -> list[SceneObject]:
         pr = PlanarPrint(bw.origin, bw.u, bw.v, tuple(b.size_mm),
                          (d.first_mm[0], d.first_mm[1], d.pitch_mm, d.count[0], d.count[1], d.diameter_mm / 2),
                          markers, cfg.white, cfg.black, cfg.side_albedo)
-        out.append(SceneObject(f"board:{b.name}", mesh, pr))
+        out.append(SceneObject(f"board:{b.name}", mesh, pr, piecewise=True))
     for k, rod in enumerate(cfg.occluders):
         m = cylinder(obj_to_world.apply(np.asarray(rod.p0_mm)), obj_to_world.apply(np.asarray(rod.p1_mm)),
                      rod.radius_mm, 32)
-        out.append(SceneObject(f"occluder:{k}", m, Constant(rod.albedo)))
+        out.append(SceneObject(f"occluder:{k}", m, Constant(rod.albedo), piecewise=True))
     return out
 
 
@@ -215,11 +215,12 @@ def arm_objects(m: ManipulatorCfg, az_deg: float, gzu_point: np.ndarray, seed: i
     grey = Constant(0.55)
     parts: list[SceneObject] = []
     # mast on the azimuth axis (OSKM), boom along -Y of PSKM back to the axis
-    parts.append(SceneObject("arm:mast", cylinder([0, 0, t[2] - 60], [0, 0, m.mast_top_z_mm], 45), Constant(0.5)))
-    parts.append(SceneObject("arm:boom", wbox([0, (-r_act + 25) / 2, 0], [40, r_act + 25, 40]), grey))
-    parts.append(SceneObject("arm:wrist", wbox([0, 0, 0], [60, 60, 60]), grey))
-    parts.append(SceneObject("arm:crossbar", wbox([0, 0, 40], [260, 30, 20]), grey))
-    parts.append(SceneObject("arm:link", cylinder(R @ np.array([0, 0, -30.0]) + t, R @ top + t, 14), grey))
+    parts.append(SceneObject("arm:mast", cylinder([0, 0, t[2] - 60], [0, 0, m.mast_top_z_mm], 45), Constant(0.5),
+                             piecewise=True))
+    parts.append(SceneObject("arm:boom", wbox([0, (-r_act + 25) / 2, 0], [40, r_act + 25, 40]), grey, piecewise=True))
+    parts.append(SceneObject("arm:wrist", wbox([0, 0, 0], [60, 60, 60]), grey, piecewise=True))
+    parts.append(SceneObject("arm:crossbar", wbox([0, 0, 40], [260, 30, 20]), grey, piecewise=True))
+    parts.append(SceneObject("arm:link", cylinder(R @ np.array([0, 0, -30.0]) + t, R @ top + t, 14), grey, piecewise=True))
     gx, gy = m.gzu_size_mm
     hz = top[2] - g[2]
     gtex, cell = gzu_texture(seed, (gx, gy))
@@ -237,11 +238,11 @@ def arm_objects(m: ManipulatorCfg, az_deg: float, gzu_point: np.ndarray, seed: i
             f"mark:{name}", wbox(c - n * 2, [side, side, 4], np.stack([right, up, n], 1)),
             PlanarPrint(R @ (c - right * side / 2 - up * side / 2) + t, R @ right, R @ up, (side, side), None,
                         (Marker((side / 2, side / 2), mk.size_mm, marker_bits(m.dictionary, mk.id)),),
-                        0.85, 0.04, 0.5)))
+                        0.85, 0.04, 0.5), piecewise=True))
         if c[2] > 80:  # a post from the crossbar up to the plate's back
             back = c - n * 6
             parts.append(SceneObject(f"post:{name}", wbox([back[0], back[1], (50 + back[2]) / 2],
-                                                          [16, 16, back[2] - 50]), grey))
+                                                          [16, 16, back[2] - 50]), grey, piecewise=True))
     return parts, T
 
 
@@ -268,7 +269,7 @@ def lazma_objects(cfg: LazmaCfg, ground_z: float) -> list[SceneObject]:
     bottom = ground_z - 150
     h = c[2] - bottom
     mesh = box([c[0], c[1], bottom + h / 2], rot_z(cfg.box_yaw_deg), [cfg.box_size_mm[0], cfg.box_size_mm[1], h])
-    return [SceneObject("lazma", mesh, LazmaTop(c, cfg.window_radius_mm, c[2]))]
+    return [SceneObject("lazma", mesh, LazmaTop(c, cfg.window_radius_mm, c[2]), piecewise=True)]
 
 
 def lazma_window_command(cfg: LazmaCfg) -> tuple[float, float]:

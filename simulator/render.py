@@ -28,14 +28,19 @@ __all__ = ["SceneObject", "World", "Lighting", "render_radiance", "camera_rays",
 class SceneObject:
     """A mesh (world frame, mm) with its albedo function and a name.
 
-    ``smooth`` marks objects that adaptive rendering may sample once per pixel
-    away from edges (the terrain); everything else is always supersampled.
+    Adaptive rendering (:func:`needs_supersampling`) may sample an object once per
+    pixel away from edges when it is ``smooth`` (smooth albedo and normals: the
+    terrain) or ``piecewise`` (planar faces with a piecewise-constant albedo whose
+    features are wider than a pixel: prints, plain parts); there an albedo step
+    between neighbouring pixel centres counts as an edge. Anything else (the GZU's
+    fine texture) is always supersampled.
     """
 
     name: str
     mesh: Mesh
     albedo: Albedo
     smooth: bool = False
+    piecewise: bool = False
 
 
 @dataclass(frozen=True)
@@ -168,7 +173,7 @@ def cached_camera_rays(cam: Camera, r0: int, r1: int, s: int) -> tuple[np.ndarra
 
 
 def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
-          info: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
+          info: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Radiance of rays from one eye point.
 
     Parameters
@@ -183,6 +188,7 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
     L : (N,) float64 radiance: albedo × (sun × cos × unshadowed + ambient); 0 for misses (black sky)
     gid : (N,) int32 geometry id hit, −1 for a miss (only with ``info``)
     lit : (N,) bool, the hit point is in the sun (only with ``info``)
+    albedo : (N,) float64 albedo at the hit point, 0 for misses (only with ``info``)
     """
     r = world.cast(np.broadcast_to(eye.astype(np.float32), dirs.shape), dirs)
     t = r["t_hit"]
@@ -190,8 +196,9 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
     L = np.zeros(len(dirs))
     gid_all = np.full(len(dirs), -1, np.int32)
     lit_all = np.zeros(len(dirs), bool)
+    alb_all = np.zeros(len(dirs))
     if len(idx) == 0:
-        return (L, gid_all, lit_all) if info else L
+        return (L, gid_all, lit_all, alb_all) if info else L
     D = dirs[idx]
     P = eye + t[idx, None].astype(np.float64) * D
     gid = r["geometry_ids"][idx]
@@ -224,16 +231,22 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
         return L
     gid_all[idx] = gid.astype(np.int32)
     lit_all[idx] = sun > 0
-    return L, gid_all, lit_all
+    alb_all[idx] = alb
+    return L, gid_all, lit_all, alb_all
 
 
 def needs_supersampling(L: np.ndarray, gid: np.ndarray, lit: np.ndarray, smooth: np.ndarray,
-                        contrast: float) -> np.ndarray:
+                        contrast: float, albedo: np.ndarray | None = None,
+                        piecewise: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: pixels that adaptive rendering supersamples.
 
     From the pixel-centre samples: every pixel whose 3×3 neighbourhood touches an
-    object that is not ``smooth`` (prints, arm, boxes) or a miss, changes object or
-    sunlit state, or spans a radiance range above ``contrast``.
+    object that is neither ``smooth`` nor ``piecewise`` (the GZU texture), changes
+    object or sunlit state, spans a radiance range above ``contrast``, or, near a
+    ``piecewise`` object (or a miss), changes albedo. A straight or convex albedo
+    edge wider than a pixel that crosses a pixel's footprint always puts a
+    neighbouring centre on its other side, so those pixels get exactly the uniform
+    s×s mean; a skipped pixel's footprint is one flat, uniformly lit albedo.
 
     Parameters
     ----------
@@ -242,10 +255,17 @@ def needs_supersampling(L: np.ndarray, gid: np.ndarray, lit: np.ndarray, smooth:
     lit : (H, W) bool sunlit
     smooth : (n_objects,) bool, per geometry id
     contrast : radiance range that counts as an edge
+    albedo : (H, W) albedo of the centre samples (needed with ``piecewise``)
+    piecewise : (n_objects,) bool, per geometry id; None: no object is
     """
     size = (3, 3)
-    sm = np.append(smooth, False)[gid]  # gid −1 (miss) -> last entry, False
+    pw = np.zeros(len(smooth) + 1, bool) if piecewise is None else np.append(piecewise, True)
+    pwm = pw[gid]  # gid −1 (miss) -> last entry: a miss is black, piecewise constant
+    sm = np.append(smooth, False)[gid] | pwm
     edge = ndimage.minimum_filter(sm.astype(np.uint8), size) == 0
+    if piecewise is not None and np.any(pwm):
+        step = ndimage.maximum_filter(albedo, size) - ndimage.minimum_filter(albedo, size) > 1e-9
+        edge |= step & (ndimage.maximum_filter(pwm.astype(np.uint8), size) > 0)
     edge |= ndimage.maximum_filter(gid, size) != ndimage.minimum_filter(gid, size)
     lit8 = lit.astype(np.uint8)
     edge |= ndimage.maximum_filter(lit8, size) != ndimage.minimum_filter(lit8, size)
@@ -296,17 +316,20 @@ def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Ri
 
     gid = np.full((H, W), -1, np.int32)
     lit = np.zeros((H, W), bool)
+    alb = np.zeros((H, W))
 
     def centres(r0: int) -> None:
         r1 = min(H, r0 + row_chunk)
         d, okf = cached_camera_rays(cam, r0, r1, 1)
-        L, g, li = np.zeros(len(d)), np.full(len(d), -1, np.int32), np.zeros(len(d), bool)
+        L, g, li, a = np.zeros(len(d)), np.full(len(d), -1, np.int32), np.zeros(len(d), bool), np.zeros(len(d))
         if np.any(okf):
-            L[okf], g[okf], li[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R), info=True)
-        img[r0:r1], gid[r0:r1], lit[r0:r1] = L.reshape(-1, W), g.reshape(-1, W), li.reshape(-1, W)
+            L[okf], g[okf], li[okf], a[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R), info=True)
+        img[r0:r1], gid[r0:r1], lit[r0:r1], alb[r0:r1] = (L.reshape(-1, W), g.reshape(-1, W), li.reshape(-1, W),
+                                                          a.reshape(-1, W))
 
     run(centres)
-    mask = needs_supersampling(img, gid, lit, np.array([o.smooth for o in world.objects], bool), contrast)
+    mask = needs_supersampling(img, gid, lit, np.array([o.smooth for o in world.objects], bool), contrast,
+                               alb, np.array([o.piecewise for o in world.objects], bool))
     sy, sx = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
 
     def edges(r0: int) -> None:

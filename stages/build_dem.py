@@ -30,50 +30,25 @@ from pipeline.errors import InputFileError, StageFailure
 from pipeline.images import read_gray, to_uint8
 from pipeline.io import write_float_tif, write_json
 from pipeline.rig import load_registration, load_rig
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
 
-class Params(StageParams):
-    """Parameters of ``build_dem``."""
+class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"lr_scale": 2})):  # type: ignore[misc]
+    """Parameters of ``build_dem``: every field of :class:`pipeline.dense.MatchParams` and
+    :class:`pipeline.dem.DemParams` (same names, types and defaults, documented there), and
+    the stage's own below.
 
-    cell_mm: float = 5.0
-    """Cell size of the default grid (when ``survey.dem`` is absent), mm."""
+    One default differs from the library's: ``lr_scale = 2``, the right-reference pass of the
+    left–right check at half resolution (it costs an eighth of a full pass; on bench and
+    bench_small the DEM is the same).
+    """
+
     texture: Literal["left", "right"] = "left"
     """Camera whose image textures the mesh and the orthoimage."""
-    block_size: int = 3
-    """SGBM block size, px."""
-    p1: float = 8.0
-    """SGBM small-step penalty per block pixel."""
-    p2: float = 32.0
-    """SGBM large-step penalty per block pixel."""
-    uniqueness: int = 10
-    """SGBM uniqueness margin, %."""
-    lr_tol_px: float = 1.0
-    """Left–right agreement bound, px."""
-    speckle_window: int = 100
-    """Largest disparity blob removed as a speckle, px."""
-    refine_iterations: int = 2
-    """Iterations of the image-based sub-pixel refinement (0: SGBM's parabola only)."""
-    lr_scale: int = 2
-    """The right-reference pass of the left–right check runs at 1/lr_scale resolution (2: the
-    check costs an eighth of a full pass; on bench and bench_small the DEM is the same)."""
-    min_texture: float = 0.0015
-    """Smallest local intensity σ ([0, 1]) matched; blanker pixels stay unknown."""
-    jump_px: float = 1.5
-    """Disparity step between neighbouring pixels treated as a depth discontinuity, px."""
-    fill_max_cells: int = 25
-    """Largest hole filled by interpolation (flag 4), cells."""
-    shadow_ratio: float = 0.4
-    """Shadow: smoothed intensity below this fraction of the surface's median."""
-    outlier_std: float = 3.0
-    """open3d statistical outlier removal: σ multiple."""
     mesh_max_jump_mm: float = 20.0
     """No mesh triangle spans a larger height difference, mm."""
-    sigma_d_px: float = 0.15
-    """Disparity precision behind the σ map, px (calibrated: the DEM errors of the simulated
-    bench and bench_small sessions both correspond to 0.15 px)."""
     max_cells: int = 4_000_000
     """Refuse grids with more cells than this (a manifest typo would exhaust memory)."""
 
@@ -90,10 +65,7 @@ def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
 
 def match_params(params: Params) -> MatchParams:
     """The matcher settings of these stage parameters."""
-    return MatchParams(block_size=params.block_size, p1=params.p1, p2=params.p2, uniqueness=params.uniqueness,
-                       lr_tol_px=params.lr_tol_px, speckle_window=params.speckle_window,
-                       refine_iterations=params.refine_iterations, min_texture=params.min_texture,
-                       lr_scale=params.lr_scale)
+    return settings(MatchParams, params)
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -109,9 +81,7 @@ def run(ctx: StageContext) -> StageResult:
                                       f"{cam.width}x{cam.height}")
     grid = _grid(ctx, params)
     mp = match_params(params)
-    dp = DemParams(cell_mm=params.cell_mm, jump_px=params.jump_px, fill_max_cells=params.fill_max_cells,
-                   shadow_ratio=params.shadow_ratio, outlier_std=params.outlier_std,
-                   sigma_d_px=params.sigma_d_px)
+    dp = settings(DemParams, params)
     ctx.log.info("build_dem: matching the survey pair")
     dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
     if dem.stats["cells_known"] == 0:

@@ -195,12 +195,14 @@ def test_board_marker_centres_match_truth(small):
     assert all(corner_errs)
 
 
-@pytest.mark.parametrize("mode", ["uniform", "adaptive", "adaptive-smooth"])
+@pytest.mark.parametrize("mode", ["uniform", "adaptive", "adaptive-smooth", "adaptive-piecewise"])
 def test_frontal_dot_centroids_unbiased(mode):
     """A fronto-parallel dot grid seen through a distorted camera: dot centroids = projected centres (bias < 0.01 px).
 
     ``adaptive``: a non-smooth object is always supersampled, so the image equals the uniform one;
-    ``adaptive-smooth``: the board treated like terrain, its dot edges must still be supersampled.
+    ``adaptive-smooth``: the board treated like terrain, its dot edges must still be supersampled;
+    ``adaptive-piecewise``: the board as a piecewise-constant print, sampled once per pixel away from
+    albedo steps; the image still equals the uniform one, with far fewer pixels supersampled.
     """
     from simulator.geometry import Rigid
     from simulator.meshes import box
@@ -213,11 +215,21 @@ def test_frontal_dot_centroids_unbiased(mode):
     n = np.cross(u, v)
     pr = PlanarPrint(O, u, v, (800, 600), (23.0, 17.0, 50.0, 16, 12, 8.0), (), 0.9, 0.1, 0.5)
     mesh = box(O + u * 400 + v * 300 - n * 2, np.stack([u, v, n], 1), [800, 600, 4])
-    world = World([SceneObject("board", mesh, pr, smooth=mode == "adaptive-smooth")])
+    world = World([SceneObject("board", mesh, pr, smooth=mode == "adaptive-smooth",
+                               piecewise=mode == "adaptive-piecewise")])
     light, pose = Lighting(np.array([0, 0, -1.0]), 1.0, 0.0), Rigid(np.eye(3), np.zeros(3))
     img = render_radiance(world, light, cam, pose, 3, 50, adaptive=mode != "uniform")
-    if mode == "adaptive":
+    if mode in ("adaptive", "adaptive-piecewise"):
         assert np.allclose(img, render_radiance(world, light, cam, pose, 3, 50), rtol=0, atol=1e-12)
+    if mode == "adaptive-piecewise":
+        from simulator.render import needs_supersampling, shade
+        from simulator.render import camera_rays
+        d, _ = camera_rays(cam, np.arange(cam.height), 1)
+        L, g, lit, alb = shade(world, light, pose.t, d.reshape(-1, 3).astype(np.float32), info=True)
+        hw = (cam.height, cam.width)
+        mask = needs_supersampling(L.reshape(hw), g.reshape(hw), lit.reshape(hw), np.array([False]), 0.2,
+                                   alb.reshape(hw), np.array([True]))
+        assert 0.02 < mask.mean() < 0.2  # the dot rims and the board's outline, not the whole board
     errs = []
     for i in range(1, 15):
         for j in range(1, 11):

@@ -74,8 +74,10 @@ def prerender(jobs: list[tuple[str, int | None]], workers: int) -> dict[str, flo
     renders side by side finish sooner; the pipeline runs are timed afterwards, alone.
     Returns the seconds each render took (0 when cached), by label.
     """
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
-    with ProcessPoolExecutor(max_workers=max(1, workers)) as ex:
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process holding open3d's threads
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as ex:
         return dict(ex.map(_render, jobs))
 
 

@@ -12,9 +12,9 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import open3d as o3d
-from scipy import ndimage
 
 from .geometry import Camera, Rigid
 from .meshes import Mesh
@@ -235,6 +235,19 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
     return L, gid_all, lit_all, alb_all
 
 
+_K3 = np.ones((3, 3), np.uint8)
+
+
+def _max3(a: np.ndarray) -> np.ndarray:
+    """3×3 maximum filter (edge pixels replicated, as scipy's 'reflect' at radius 1)."""
+    return cv2.dilate(a, _K3, borderType=cv2.BORDER_REPLICATE)
+
+
+def _range3(a: np.ndarray) -> np.ndarray:
+    """3×3 maximum minus 3×3 minimum of ``a`` (uint8 or float32 (H, W))."""
+    return cv2.dilate(a, _K3, borderType=cv2.BORDER_REPLICATE) - cv2.erode(a, _K3, borderType=cv2.BORDER_REPLICATE)
+
+
 def needs_supersampling(L: np.ndarray, gid: np.ndarray, lit: np.ndarray, smooth: np.ndarray,
                         contrast: float, albedo: np.ndarray | None = None,
                         piecewise: np.ndarray | None = None) -> np.ndarray:
@@ -258,18 +271,15 @@ def needs_supersampling(L: np.ndarray, gid: np.ndarray, lit: np.ndarray, smooth:
     albedo : (H, W) albedo of the centre samples (needed with ``piecewise``)
     piecewise : (n_objects,) bool, per geometry id; None: no object is
     """
-    size = (3, 3)
     pw = np.zeros(len(smooth) + 1, bool) if piecewise is None else np.append(piecewise, True)
     pwm = pw[gid]  # gid −1 (miss) -> last entry: a miss is black, piecewise constant
     sm = np.append(smooth, False)[gid] | pwm
-    edge = ndimage.minimum_filter(sm.astype(np.uint8), size) == 0
+    edge = cv2.erode(sm.astype(np.uint8), _K3, borderType=cv2.BORDER_REPLICATE) == 0
     if piecewise is not None and np.any(pwm):
-        step = ndimage.maximum_filter(albedo, size) - ndimage.minimum_filter(albedo, size) > 1e-9
-        edge |= step & (ndimage.maximum_filter(pwm.astype(np.uint8), size) > 0)
-    edge |= ndimage.maximum_filter(gid, size) != ndimage.minimum_filter(gid, size)
-    lit8 = lit.astype(np.uint8)
-    edge |= ndimage.maximum_filter(lit8, size) != ndimage.minimum_filter(lit8, size)
-    edge |= ndimage.maximum_filter(L, size) - ndimage.minimum_filter(L, size) > contrast
+        edge |= (_range3(albedo.astype(np.float32)) > 1e-6) & (_max3(pwm.astype(np.uint8)) > 0)
+    edge |= _range3(gid.astype(np.float32)) > 0
+    edge |= _range3(lit.astype(np.uint8)) > 0
+    edge |= _range3(L.astype(np.float32)) > contrast
     return edge
 
 

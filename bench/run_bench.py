@@ -226,6 +226,16 @@ def render(fig: dict, cmd: str) -> str:
     stage_names = list(next(iter(sessions.values()))["stages"]) if sessions else []
     for st in stage_names:
         L.append(f"| stage {st} (s) | | " + " | ".join(fmt(g(sessions[n], "stages", st, "seconds"), 3) for n in names) + " |")
+    prof = fig.get("profile", {})
+    if prof.get("stages"):
+        L += ["", f"### Where the time goes ({prof['session']}: each stage rerun alone under cProfile, "
+                  "`python bench/profile_session.py SESSION`)", "",
+              "cProfile slows Python-heavy code, so the walls here exceed the table above; the shares "
+              "say where a stage's time goes.", "",
+              "| stage | wall (s) | functions with the most own time (share of the stage) |", "|---|---|---|"]
+        for st, v in prof["stages"].items():
+            top = "; ".join(f"`{t['function']}` {100 * t['share']:.0f} %" for t in v.get("top", [])[:4])
+            L.append(f"| {st} | {fmt(v.get('wall_s'), 3)} | {top} |")
     b = fig.get("batch", {})
     L += ["", "## Batch throughput (bench_small)", "", "| workers | sessions/min | wall (s) |", "|---|---|---|"]
     for w, v in b.items():
@@ -263,6 +273,9 @@ def main() -> None:
         label = f"{name}-s{seed}" if seed is not None else name
         fig["sessions"][label] = section(label, lambda: session_figures(prepare(name, seed)))
         print(f"bench: {label}: {json.dumps(fig['sessions'][label]['first'])}", flush=True)
+    if plan:
+        first = f"{plan[0][0]}-s{plan[0][1]}" if plan[0][1] is not None else plan[0][0]
+        fig["profile"] = section("profile", lambda: script_json("bench/profile_session.py", str(WORK / first)))
     fig["dense"] = section("dense", lambda: script_json("bench/dense_bench.py"))
     fig["montecarlo"] = section("montecarlo", lambda: script_json("bench/montecarlo.py", "bench_small", "--n",
                                                                    str(a.mc_runs)))

@@ -1,0 +1,68 @@
+"""Where the time of a pipeline run goes: each stage rerun alone under cProfile.
+
+``python bench/profile_session.py SESSION [--top N]`` runs the whole pipeline once (so every
+input exists), then reruns each stage with ``--only STAGE --force`` under :mod:`cProfile`,
+and prints one JSON object: per stage its wall time and the functions with the most own
+time (native OpenCV / open3d / numpy calls included), as shares of the stage.
+Stages run in one process here, so their time is all in this thread.
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import pstats
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline.cli import main as cli  # noqa: E402
+from pipeline.config import load_pipeline  # noqa: E402
+
+
+def _label(func: tuple[str, int, str]) -> str:
+    path, line, name = func
+    if path == "~":
+        return name.strip("<>")  # a builtin or extension call, e.g. "method 'detectMarkers' of ..."
+    p = Path(path)
+    try:
+        rel = p.relative_to(ROOT)
+    except ValueError:
+        parts = p.parts
+        rel = Path(*parts[parts.index("site-packages") + 1:]) if "site-packages" in parts else Path(p.name)
+    return f"{rel}:{line}({name})"
+
+
+def profile_stage(session: Path, stage: str, top: int) -> dict:
+    """Rerun ``stage`` alone under cProfile; its wall time and top functions by own time."""
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    code = cli(["run", str(session), "--only", stage, "--force"])
+    prof.disable()
+    wall = time.perf_counter() - t0
+    st = pstats.Stats(prof)
+    rows = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]  # (cc, nc, tt, ct, callers)
+    return {"exit": code, "wall_s": round(wall, 3),
+            "top": [{"function": _label(f), "calls": v[1], "own_s": round(v[2], 3),
+                     "share": round(v[2] / wall, 3)} for f, v in rows]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("session")
+    ap.add_argument("--top", type=int, default=6)
+    a = ap.parse_args()
+    session = Path(a.session)
+    if cli(["run", str(session)]) not in (0, 3):
+        raise SystemExit(f"error: {session}: the pipeline run failed")
+    stages = list(load_pipeline(ROOT / "configs" / "pipeline.yaml").stages)
+    out = {"session": session.name, "stages": {s: profile_stage(session, s, a.top) for s in stages}}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -65,11 +65,15 @@ def ensure_session(name: str, seed: int | None = None) -> Path:
     Parameters
     ----------
     name : scene name (``sample_sessions/<name>/scene.yaml``) or path to a scene.yaml
-    seed : optional seed override
+    seed : optional seed override (the scene's own seed is no override: ``bench`` and
+        ``bench`` at seed 1 are one render when the scene's seed is 1)
     """
+    from .config import load_scene
     from .session import render_session
 
     p = scene_path(name)
+    if seed is not None and int(seed) == load_scene(p).seed:
+        seed = None
     stem = p.parent.name if p.stem == "scene" else p.stem
     label = stem + (f"-s{seed}" if seed is not None else "")
     final = cache_root() / f"{label}-{session_key(name, seed)}"

@@ -598,3 +598,6 @@ def test_ensure_session_caches_and_survives_races(tmp_path, monkeypatch):
     assert ensure_session(scene, seed=3) == paths[0]
     assert (paths[0] / "truth/truth.json").stat().st_mtime_ns == stamp
     assert [p.name for p in tmp_path.iterdir()] == [paths[0].name]  # no temporary folders left
+    from simulator.config import load_scene
+    own = load_scene(scene).seed
+    assert own != 3 and ensure_session(scene, seed=own) == ensure_session(scene)  # its own seed: one render

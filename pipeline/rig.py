@@ -162,14 +162,22 @@ def perturb_rig(rig: Rig, delta: np.ndarray) -> Rig:
     return Rig(left, right, o2l, o2r, bsk_to_osk, rig.param_names, rig.covariance, rig.raw)
 
 
+def _state_covariance(raw: dict | None, where: str, key: str, names: tuple[str, ...]) -> np.ndarray | None:
+    """A state covariance ``{names, matrix}`` stored under ``raw[key]``; None when absent.
+
+    Its names must be ``names`` in that order (else :class:`InputFileError` at ``where: key``).
+    """
+    if raw is None or key not in raw:
+        return None
+    rc = raw[key]
+    if tuple(rc["names"]) != names:
+        raise InputFileError(f"{where}: {key}", f"names differ from the expected {len(names)} state names")
+    return np.asarray(rc["matrix"], float)
+
+
 def rig_state_covariance(rig: Rig) -> np.ndarray | None:
     """The (30, 30) rig-state covariance from ``orientation.json: rig_covariance``."""
-    if rig.raw is None or "rig_covariance" not in rig.raw:
-        return None
-    rc = rig.raw["rig_covariance"]
-    if tuple(rc["names"]) != RIG_STATE_NAMES:
-        raise InputFileError("orientation.json: rig_covariance", "names differ from RIG_STATE_NAMES")
-    return np.asarray(rc["matrix"], float)
+    return _state_covariance(rig.raw, "orientation.json", "rig_covariance", RIG_STATE_NAMES)
 
 
 def perturb_registration(reg: Registration, delta: np.ndarray) -> Registration:
@@ -181,9 +189,4 @@ def perturb_registration(reg: Registration, delta: np.ndarray) -> Registration:
 
 def registration_state_covariance(reg: Registration) -> np.ndarray | None:
     """The (8, 8) covariance from ``registration.json: state_covariance``."""
-    if reg.raw is None or "state_covariance" not in reg.raw:
-        return None
-    rc = reg.raw["state_covariance"]
-    if tuple(rc["names"]) != REG_STATE_NAMES:
-        raise InputFileError("registration.json: state_covariance", "names differ from REG_STATE_NAMES")
-    return np.asarray(rc["matrix"], float)
+    return _state_covariance(reg.raw, "registration.json", "state_covariance", REG_STATE_NAMES)

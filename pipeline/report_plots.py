@@ -64,13 +64,17 @@ def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = 
 
 
 def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, dpi: int = DPI) -> str:
-    """Encode a figure: PNG for plots, JPEG (``photo=True``) when it shows an image."""
+    """Encode a figure: PNG for plots, JPEG (``photo=True``) when it shows an image.
+
+    The figures use constrained layout, so they are saved at their own size (no
+    ``bbox_inches="tight"``, which would draw each figure twice).
+    """
     buf = io.BytesIO()
     if photo:
-        fig.savefig(buf, format="jpeg", dpi=dpi, pil_kwargs={"quality": int(quality)}, bbox_inches="tight")
+        fig.savefig(buf, format="jpeg", dpi=dpi, pil_kwargs={"quality": int(quality)})
         mime = "image/jpeg"
     else:
-        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        fig.savefig(buf, format="png", dpi=dpi)
         mime = "image/png"
     return data_uri(buf.getvalue(), mime)
 

@@ -393,6 +393,8 @@ class Adjustment:
         Function evaluations over all passes.
     tau_px : float
         The additive variance component (px) added to the detection σ.
+    sigma_scale : float
+        The factor a of the detection variances (``a·σ_i² + τ²``; 1 for the additive model).
     """
 
     solution: RigSolution
@@ -405,6 +407,7 @@ class Adjustment:
     rejections: list[Rejection]
     iterations: int
     tau_px: float = 0.0
+    sigma_scale: float = 1.0
 
     @property
     def sigmas(self) -> np.ndarray:
@@ -430,7 +433,7 @@ def robust_scale(r: np.ndarray) -> float:
 
 def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], reference: str, flags: Flags,
            loss: str = "soft_l1", loss_scale: float = 3.0, reject_k: float = 5.0, max_rounds: int = 4,
-           max_nfev: int = 200, variance_component: bool = True,
+           max_nfev: int = 200, variance_component: bool = True, sigma_model: str = "scaled",
            log: Callable[[str], None] | None = None) -> Adjustment:
     """Joint adjustment: robust LM, then rejection of > ``reject_k``·σ outliers and re-solve.
 
@@ -453,6 +456,11 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
         Re-weight with ``σ_i² + τ²``, τ (px) estimated so that σ0 = 1: a detector's σ from
         its own fit residuals misses errors its model cannot see (sampling, aliasing), and
         weighting by it alone over-trusts the dots with the smallest fit residuals.
+    sigma_model : str
+        With ``variance_component``: ``additive`` (σ_i² + τ², τ from σ0 = 1) or ``scaled``
+        (a·σ_i² + τ², a and τ by maximum likelihood on the residuals, see
+        :func:`variance_components`: the data say how much of the detector's σ carries
+        information).
 
     Returns
     -------
@@ -473,26 +481,32 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
             log(f"robust pass: scale {s:.3g}, cost {res.cost:.6g}, nfev {res.nfev}")
         if robust_scale(res.fun) > 0.7 * s:
             break
-    tau = 0.0
+    tau, a = 0.0, 1.0
+    if sigma_model not in ("additive", "scaled"):
+        raise ValueError(f"unknown sigma_model {sigma_model!r}")
 
-    def reweight(x: np.ndarray, keep: np.ndarray) -> tuple[Observations, float]:
-        """Additive variance component: σ_i² + τ², τ such that σ0 = 1 on ``keep``."""
+    def reweight(x: np.ndarray, keep: np.ndarray) -> tuple[Observations, float, float]:
+        """Variance components on ``keep``: σ_i² + τ² with τ such that σ0 = 1 (additive), or
+        a·σ_i² + τ² by maximum likelihood (scaled). Returns (observations, τ, a)."""
         px = residuals(x, lay, obs).reshape(-1, 2) * obs.sigma[:, None]
-        t = additive_variance(px[keep], obs0.sigma[keep], len(x))
-        return replace(obs0, sigma=np.sqrt(obs0.sigma ** 2 + t * t)), t
+        if sigma_model == "scaled":
+            a, t = variance_components(px[keep], obs0.sigma[keep], len(x))
+        else:
+            a, t = 1.0, additive_variance(px[keep], obs0.sigma[keep], len(x))
+        return replace(obs0, sigma=np.sqrt(a * obs0.sigma ** 2 + t * t)), t, a
 
     if variance_component:
         # first on the residuals the robust passes leave below 5 robust σ
         r = residuals(x, lay, obs).reshape(-1, 2)
         core = np.hypot(r[:, 0], r[:, 1]) <= 5 * robust_scale(r.ravel())
-        obs, tau = reweight(x, core)
+        obs, tau, a = reweight(x, core)
     rej: dict[int, Rejection] = {}
     for _ in range(max_rounds):
         sub = obs.subset(keep)
         res = _solve(x, lay, sub, "linear", 1.0, max_nfev)
         x, nfev = res.x, nfev + res.nfev
         if variance_component:
-            obs, tau = reweight(x, keep)
+            obs, tau, a = reweight(x, keep)
         r = residuals(x, lay, obs).reshape(-1, 2)
         n_p = len(x)
         dof = max(2 * int(keep.sum()) - n_p, 1)
@@ -501,7 +515,7 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
         # a 2-D normal residual norm has a Rayleigh law: P(|r| > k σ) = exp(−k²/2)
         bad = keep & (norm > reject_k * s0)
         if log:
-            log(f"linear pass: sigma0 {s0:.3g}, tau {tau:.3g} px, {int(bad.sum())} new outliers")
+            log(f"linear pass: sigma0 {s0:.3g}, tau {tau:.3g} px, a {a:.3g}, {int(bad.sum())} new outliers")
         if not np.any(bad):
             break
         px = r * obs.sigma[:, None]
@@ -524,7 +538,7 @@ def adjust(init: RigSolution, obs: Observations, positions: Sequence[str], refer
     s0 = float(np.sqrt(np.sum(r_in ** 2) / dof))
     cov = s0 ** 2 * _inverse_normal(J)
     r_all = residuals(x, lay, obs).reshape(-1, 2) * obs.sigma[:, None]
-    return Adjustment(sol, lay, x, cov, s0, keep, r_all, [rej[k] for k in sorted(rej)], nfev, tau)
+    return Adjustment(sol, lay, x, cov, s0, keep, r_all, [rej[k] for k in sorted(rej)], nfev, tau, a)
 
 
 def additive_variance(r_px: np.ndarray, sigma: np.ndarray, n_params: int) -> float:
@@ -539,6 +553,37 @@ def additive_variance(r_px: np.ndarray, sigma: np.ndarray, n_params: int) -> flo
     while f(hi) > 0:
         hi *= 2
     return float(scipy.optimize.brentq(f, 0.0, hi, xtol=1e-9 * hi))
+
+
+def variance_components(r_px: np.ndarray, sigma: np.ndarray, n_params: int) -> tuple[float, float]:
+    """(a, τ) of the variance model ``v_i = a·σ_i² + τ²`` (per coordinate, px²) by maximum
+    likelihood on the residuals.
+
+    Each 2-D residual is taken as N(0, v_i I₂) after scaling by ``2N / (2N − P)`` (the mean
+    redundancy); the negative log-likelihood ``Σ log v_i + |r_i|² / (2 v_i)`` is minimized
+    over ``log a`` and ``log τ²`` (a → 0 when the a-priori σ carry no information about the
+    residuals, τ → 0 when they explain them fully).
+
+    Parameters
+    ----------
+    r_px : (N, 2) residuals, px
+    sigma : (N,) a-priori σ per coordinate, px
+    n_params : int
+    """
+    q = np.sum(r_px ** 2, axis=1) * (2 * len(r_px) / max(2 * len(r_px) - n_params, 1))
+    s2 = sigma ** 2
+    m = float(np.mean(q)) / 2
+
+    def nll(th: np.ndarray) -> float:
+        v = np.exp(th[0]) * s2 + np.exp(th[1])
+        return float(np.sum(np.log(v) + q / (2 * v)))
+
+    lo, hi = np.log(m) - 25, np.log(m) + 5
+    th0 = np.array([np.log(0.5 * m / float(np.mean(s2))), np.log(0.5 * m)])
+    res = scipy.optimize.minimize(nll, th0, method="L-BFGS-B",
+                                  bounds=[(th0[0] - 25, th0[0] + 5), (lo, hi)])
+    a, t2 = float(np.exp(res.x[0])), float(np.exp(res.x[1]))
+    return a, float(np.sqrt(t2))
 
 
 def _inverse_normal(J: np.ndarray) -> np.ndarray:

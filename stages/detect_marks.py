@@ -15,11 +15,14 @@ detections with reasons; the refitted cameras).
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+from pydantic import Field, create_model
 
 from pipeline.errors import InputFileError
 from pipeline.geometry import Camera
@@ -30,39 +33,44 @@ from pipeline.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
 
 
-class Params(StageParams):
-    """Detector settings (see :class:`pipeline.marks.DetectorParams`) and the camera prefit."""
+def _detector_fields() -> dict[str, Any]:
+    """pydantic field definitions (type, default) of every :class:`DetectorParams` field: the
+    detector's defaults live in that dataclass alone."""
+    hints = typing.get_type_hints(DetectorParams)
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(DetectorParams):
+        default = (f.default if f.default is not dataclasses.MISSING
+                   else Field(default_factory=f.default_factory))  # type: ignore[arg-type]
+        out[f.name] = (hints[f.name], default)
+    return out
 
-    rays_per_px: float = 1.0
-    min_rays: int = 32
-    max_rays: int = 128
-    edge_window: float = 0.5
-    edge_window_min_px: float = 2.5
-    edge_window_max_px: float = 8.0
-    sample_step_px: float = 0.25
-    min_ray_fraction: float = 0.7
-    ray_contrast_min: float = 0.5
-    radius_tol: float = 0.1
-    max_shift_pitch: float = 0.15
-    loo_tol_pitch: float = 0.05
-    marker_tol: float = 0.15
-    min_dots: int = 6
-    min_found_fraction: float = 0.3
-    sigma_floor_px: float = 0.005
-    min_radius_px: float = 3.0
-    mark_sigma_default_px: float = 0.1
-    mark_window_cells: float = 0.5
-    ray_asym_k: float = 3.0
-    ray_asym_floor: float = 0.05
-    max_gap_deg: float = 60.0
-    level_tol: float = 0.15
+
+DetectorSettings = create_model("DetectorSettings", __base__=StageParams, __module__=__name__,
+                                **_detector_fields())
+DetectorSettings.__doc__ = ("Every field of :class:`pipeline.marks.DetectorParams` as a stage parameter "
+                            "(same names, types and defaults; configs/pipeline.yaml may override each).")
+
+
+class Params(DetectorSettings):  # type: ignore[misc, valid-type]
+    """Detector settings (the fields of :class:`pipeline.marks.DetectorParams`, generated) and
+    the camera prefit.
+
+    Attributes
+    ----------
+    prefit_cameras : bool
+        Refit each camera's interior orientation from the first detections and detect again.
+    prefit_k3 : bool
+        ... with k3.
+    overlay_max_side : int
+        Longest side of the overlay images, px.
+    """
+
     prefit_cameras: bool = True
     prefit_k3: bool = False
     overlay_max_side: int = 1024
 
     def detector(self) -> DetectorParams:
-        fields = DetectorParams.__dataclass_fields__
-        return DetectorParams(**{k: v for k, v in self.model_dump().items() if k in fields})
+        return DetectorParams(**{f.name: getattr(self, f.name) for f in dataclasses.fields(DetectorParams)})
 
 
 def _images(ctx: StageContext) -> list[dict[str, str]]:

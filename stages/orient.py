@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Literal
 
 import numpy as np
 
@@ -29,6 +29,7 @@ from pipeline.errors import InputFileError, StageFailure
 from pipeline.geometry import Camera, Transform, rotation_angle_deg
 from pipeline.io import atomic_write_text, read_json, read_table_csv, write_json
 from pipeline.rig import RIG_STATE_NAMES
+from pipeline.session import Session
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
 
 
@@ -55,6 +56,9 @@ class Params(StageParams):
         the nominal camera) fails (wrong object or identity).
     min_dots_per_image : int
     opencv_crosscheck : bool
+    sigma_model : str
+        Variance model of the dot observations (``pipeline.adjustment.adjust``): ``additive``
+        (σ_i² + τ²) or ``scaled`` (a·σ_i² + τ², both by maximum likelihood).
     """
 
     intrinsics: list[str] = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"]
@@ -67,17 +71,20 @@ class Params(StageParams):
     max_pnp_rms_px: float = 25.0
     min_dots_per_image: int = 8
     opencv_crosscheck: bool = True
+    sigma_model: Literal["additive", "scaled"] = "scaled"
 
 
 # --------------------------------------------------------------------------- inputs
 
 
-def _observations(ctx: StageContext) -> tuple[Observations, dict[str, Any], list[str]]:
-    """Observations of every calibration image; StageFailure naming the image when one is
-    unusable or a board is never seen."""
-    s = ctx.session
+def read_observations(s: Session, detections: Path, marks: Path, min_dots: int
+                      ) -> tuple[Observations, dict[str, Any], list[str]]:
+    """Observations of every calibration image from ``detections.json`` and the ``marks/``
+    folder; StageFailure naming the image when one is unusable or a board is never seen.
+
+    Returns (observations, the detections.json content, the calibration positions)."""
     m = s.manifest
-    det = read_json(ctx.inputs["detections"], "detections.json")
+    det = read_json(detections, "detections.json")
     try:
         per_image = det["images"]
     except KeyError:
@@ -94,11 +101,11 @@ def _observations(ctx: StageContext) -> tuple[Observations, dict[str, Any], list
             info = per_image.get(rel)
             if info is None:
                 raise InputFileError("detections.json", f"no entry for {rel}")
-            path = Path(ctx.inputs["marks"]) / info["marks_csv"]
+            path = Path(marks) / info["marks_csv"]
             if not path.is_file():
                 raise InputFileError(f"marks/{info['marks_csv']}", "file is missing")
             rows = read_table_csv(path)
-            if len(rows) < ctx.params.min_dots_per_image:
+            if len(rows) < min_dots:
                 raise StageFailure(rel, _why_no_dots(info, len(rows)))
             for r in rows:
                 b = boards.get(r["board"])
@@ -215,6 +222,7 @@ def _orientation_json(adj: Adjustment, obs: Observations, positions: list[str], 
         "correlations": {"names": names, "matrix": corr.tolist()},
         "rig_covariance": {"names": list(RIG_STATE_NAMES), "matrix": rig_covariance(adj).tolist()},
         "sigma0": adj.sigma0,
+        "x_variance_model": {"model": "a·sigma_px² + tau²", "a": adj.sigma_scale, "tau_px": adj.tau_px},
         "rms_px": float(np.sqrt(np.mean(np.sum(rin ** 2, 1)))),
         "n_observations": int(adj.inliers.sum()),
         "n_rejected": int((~adj.inliers).sum()),
@@ -269,7 +277,7 @@ def _colmap(folder: Path, adj: Adjustment, obs: Observations, positions: list[st
                  {k: float(np.mean(v)) for k, v in errors.items()})
 
 
-def _crosscheck(obs: Observations, positions: list[str], reference: str, nominal: dict[str, Camera],
+def opencv_crosscheck(obs: Observations, positions: list[str], reference: str, nominal: dict[str, Camera],
                 fit_k3: bool, log) -> tuple[dict[str, Any] | None, dict[str, float]]:
     try:
         cv = opencv_stereo_calibrate(obs, positions, reference, nominal["left"], nominal["right"], fit_k3)
@@ -290,15 +298,13 @@ def _crosscheck(obs: Observations, positions: list[str], reference: str, nominal
     return d, m
 
 
-def run(ctx: StageContext) -> StageResult:
-    s = ctx.session
-    m = s.manifest
-    p: Params = ctx.params
-    bad = [c for c in p.intrinsics if c not in CAMERA_PARAMS]
-    if bad:
-        raise StageFailure("configs: orient.intrinsics", f"unknown camera parameter {bad[0]!r}")
-    obs, det, positions = _observations(ctx)
-    reference = m.calibration.reference_position
+def solve(s: Session, obs: Observations, positions: list[str], p: Params,
+          log: Callable[[str], None] | None = None) -> tuple[Adjustment, dict[tuple[str, str], PnpPose], list]:
+    """PnP per image from the nominal cameras, the stereo checks, then the joint adjustment.
+
+    Returns (adjustment, PnP poses, stereo checks); StageFailure when the images are not
+    what the manifest says or the adjustment diverges."""
+    reference = s.manifest.calibration.reference_position
     nominal = {side: s.camera(side) for side in SIDES}
     poses = _pnp(obs, positions, nominal, p.max_pnp_rms_px)
     checks = check_stereo(poses, positions, s.nominal_left_to_right(), p.swap_angle_deg, p.rel_rotation_deg)
@@ -308,12 +314,26 @@ def run(ctx: StageContext) -> StageResult:
         raise StageFailure("calibration/", str(exc)) from None
     flags = Flags(tuple(c for c in CAMERA_PARAMS if c in p.intrinsics), p.fit_baseline)
     adj = adjust(init, obs, positions, reference, flags, loss=p.loss, loss_scale=p.loss_scale,
-                 reject_k=p.reject_k, log=ctx.log.info)
+                 reject_k=p.reject_k, sigma_model=p.sigma_model, log=log)
     if not np.isfinite(adj.sigma0):
         raise StageFailure("calibration/", "the adjustment diverged")
+    return adj, poses, checks
+
+
+def run(ctx: StageContext) -> StageResult:
+    s = ctx.session
+    m = s.manifest
+    p: Params = ctx.params
+    bad = [c for c in p.intrinsics if c not in CAMERA_PARAMS]
+    if bad:
+        raise StageFailure("configs: orient.intrinsics", f"unknown camera parameter {bad[0]!r}")
+    obs, det, positions = read_observations(s, ctx.inputs["detections"], ctx.inputs["marks"], p.min_dots_per_image)
+    reference = m.calibration.reference_position
+    nominal = {side: s.camera(side) for side in SIDES}
+    adj, poses, checks = solve(s, obs, positions, p, ctx.log.info)
     cross, cross_m = (None, {})
     if p.opencv_crosscheck:
-        cross, cross_m = _crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
+        cross, cross_m = opencv_crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
     size = nominal["left"].size
     d = _orientation_json(adj, obs, positions, reference, size, poses, checks, cross)
     write_json(ctx.outputs["orientation"], d, s.id)
@@ -325,7 +345,8 @@ def run(ctx: StageContext) -> StageResult:
     pt = {q["name"]: q for q in d["parameters"]}
     metrics: dict[str, float] = {"sigma0": adj.sigma0, "rms_px": d["rms_px"], "n_observations": float(d["n_observations"]),
                                  "n_rejected": float(d["n_rejected"]), "baseline_mm": sol.baseline_mm,
-                                 "n_parameters": float(len(adj.layout.names)), "nfev": float(adj.iterations)}
+                                 "n_parameters": float(len(adj.layout.names)), "nfev": float(adj.iterations),
+                                 "variance_a": adj.sigma_scale, "variance_tau_px": adj.tau_px}
     if "baseline_mm" in pt:
         metrics["baseline_sigma_mm"] = float(pt["baseline_mm"]["sigma"])
     for side in SIDES:

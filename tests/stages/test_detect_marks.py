@@ -85,3 +85,13 @@ def test_sigma_positive_and_plausible(oriented):
     assert np.all(s > 0)
     rms = np.sqrt(np.mean(e ** 2) / 2)
     assert rms / 5 < np.median(s) < 5 * rms
+
+
+def test_arm_mark_sigma_honest(oriented):
+    """Arm-mark σ against the true errors: the RMS of error / (√2 σ) (σ per coordinate) lies in
+    [0.5, 2] (measured 1.29 here; 0.95, 1.04, 0.90 on bench-s1, bench-s2, hard), none
+    beyond 6 (measured 4.07)."""
+    e, s, _ = _errors(oriented, "mark")
+    z = e / (np.sqrt(2) * s)
+    assert 0.5 <= np.sqrt(np.mean(z ** 2)) <= 2.0, z
+    assert z.max() <= 6.0, z

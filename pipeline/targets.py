@@ -185,7 +185,8 @@ def plane_affine(uv_left: np.ndarray, X0_osk: np.ndarray, normal_osk: np.ndarray
 
 def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
                       rig: Rig, patch_radius_px: int, search_px: float, min_ncc: float,
-                      sigma_floor_px: float, normal_osk: np.ndarray | None = None) -> Refinement:
+                      sigma_floor_px: float, normal_osk: np.ndarray | None = None,
+                      second_order: bool = True) -> Refinement:
     """Refine the right pick to sub-pixel by image matching along the epipolar curve; the
     left pick stays fixed.
 
@@ -196,6 +197,14 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     match. The best is refined by Gauss–Newton on ``L ≈ a·R(c(s) + (A + D)·o) + b`` (arc
     length s along the curve, affine correction D, gain a, offset b; bicubic sampling), whose
     residual gives the matching σ of s.
+
+    With ``second_order`` the warp also has a quadratic term along the epipolar tangent,
+    ``½ oᵀ H o · t`` (H symmetric, 3 parameters; the second-order shape function of digital
+    image correlation): on a curved surface the disparity is not affine over the patch, and a
+    plane fitted to it is offset at the centre by ``½ tr(H Σ_o)`` (Σ_o the patch's second
+    moments), a bias that grows with the square of the patch size and that the residual σ
+    does not show. The quadratic term removes that bias to second order, at the cost of a
+    larger (and then honest) σ of s.
     """
     uv_left = np.asarray(uv_left, float)
     uv_right = np.asarray(uv_right, float)
@@ -235,35 +244,47 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     den = y0 - 2 * y1 + y2
     s = ss[k] + (0.5 * 0.5 * (y0 - y2) / den if den < 0 else 0.0)
     M = A.copy()
+    Hq = np.zeros(3)
+    # quadratic shape terms ½(h0·ox² + 2·h1·ox·oy + h2·oy²) along the tangent
+    Q = np.stack([0.5 * off[:, 0] ** 2, off[:, 0] * off[:, 1], 0.5 * off[:, 1] ** 2], axis=1)
 
-    def model(s: float, M: np.ndarray):
+    def model(s: float, M: np.ndarray, Hq: np.ndarray):
         c = curve.at(s)
         t = curve.tangent(s)
-        pts = c + off @ M.T
+        pts = c + off @ M.T + np.outer(Q @ Hq, t)
         Rv = sample_r(pts)
         gx = sample_r(pts + [0.5, 0]) - sample_r(pts - [0.5, 0])
         gy = sample_r(pts + [0, 0.5]) - sample_r(pts - [0, 0.5])
         return c, t, Rv, gx, gy
 
-    c, t, Rv, gx, gy = model(s, M)
+    def jacobian(t, Rv, gx, gy, a):
+        gt = a * (gx * t[0] + gy * t[1])
+        cols = [gt, a * gx * off[:, 0], a * gx * off[:, 1], a * gy * off[:, 0], a * gy * off[:, 1]]
+        if second_order:
+            cols += [gt * Q[:, 0], gt * Q[:, 1], gt * Q[:, 2]]
+        return np.stack(cols + [Rv, np.ones_like(Rv)], axis=1)
+
+    nq = 3 if second_order else 0
+    c, t, Rv, gx, gy = model(s, M, Hq)
     a, b = np.linalg.lstsq(np.stack([Rv, np.ones_like(Rv)], axis=1), L, rcond=None)[0]
     for _ in range(20):
         res = L - (a * Rv + b)
-        J = np.stack([a * (gx * t[0] + gy * t[1]), a * gx * off[:, 0], a * gx * off[:, 1],
-                      a * gy * off[:, 0], a * gy * off[:, 1], Rv, np.ones_like(Rv)], axis=1)
+        J = jacobian(t, Rv, gx, gy, a)
         dx = np.linalg.lstsq(J, res, rcond=None)[0]
         s += dx[0]
         M = M + dx[1:5].reshape(2, 2)
-        a += dx[5]
-        b += dx[6]
-        if abs(s) > search_px + 1 or not (0.5 < abs(np.linalg.det(M)) < 2.0):
+        if second_order:
+            Hq = Hq + dx[5:8]
+        a += dx[5 + nq]
+        b += dx[6 + nq]
+        if abs(s) > search_px + 1 or not (0.5 < abs(np.linalg.det(M)) < 2.0) or \
+                float(np.max(np.abs(Q @ Hq))) > 0.5 * r:
             return fail("sub-pixel fit diverged")
-        c, t, Rv, gx, gy = model(s, M)
+        c, t, Rv, gx, gy = model(s, M, Hq)
         if abs(dx[0]) < 1e-4:
             break
     res = L - (a * Rv + b)
-    J = np.stack([a * (gx * t[0] + gy * t[1]), a * gx * off[:, 0], a * gx * off[:, 1],
-                  a * gy * off[:, 0], a * gy * off[:, 1], Rv, np.ones_like(Rv)], axis=1)
+    J = jacobian(t, Rv, gx, gy, a)
     cov = np.linalg.pinv(J.T @ J) * float(res @ res) / max(1, len(res) - J.shape[1])
     sig = math.hypot(math.sqrt(max(cov[0, 0], 0.0)), sigma_floor_px)
     ncc = float(_zncc(L, Rv[None, :])[0])
@@ -357,3 +378,34 @@ def dem_height(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> tuple[
         res = zz - A @ np.linalg.lstsq(A, zz, rcond=None)[0]
         spread = float(np.sqrt(np.sum(res ** 2) / max(1, rr.size - 3)))
     return float(z), spread
+
+
+def dem_slope(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> np.ndarray:
+    """(2,) DEM slope (dz/dx, dz/dy) at OSKM (x, y) by central differences over one cell; zero
+    where a neighbour has no height."""
+    h = info.cell_mm / 2
+    v = [dem_height(dem, info, x + dx, y + dy) for dx, dy in ((h, 0), (-h, 0), (0, h), (0, -h))]
+    if any(isinstance(q, str) for q in v):
+        return np.zeros(2)
+    return np.array([(v[0][0] - v[1][0]) / (2 * h), (v[2][0] - v[3][0]) / (2 * h)])
+
+
+def dem_pick_chain(x: np.ndarray, X_osk: np.ndarray, rig: Rig, reg: Registration, slope: np.ndarray,
+                   s0: float, dr0: float):
+    """``f(rig, reg, [δz])`` → ``[z, placement (3)]`` of a DEM pick at OSKM ``x`` (3,).
+
+    The DEM's surface point there was triangulated from the pixel pair it projects to; under
+    another rig and registration that pair lands at ``P``, so the height read at the fixed
+    (x, y) moves by ``δP_z − slope · δP_xy``. The DEM's own error ``δz`` adds to it. The
+    placement (the command for the point, realized under the radial error ``s0, dr0``) shares
+    the registration with the height, so both come from one propagation."""
+    m = np.concatenate([rig.left.project(X_osk[None], rig.osk_to_left)[0],
+                        rig.right.project(X_osk[None], rig.osk_to_right)[0]])
+    P0 = pick_to_oskm(rig, reg, m)
+
+    def f(r: Rig, g: Registration, dz: np.ndarray) -> np.ndarray:
+        dP = pick_to_oskm(r, g, m) - P0
+        ze = x[2] + dz[0] + dP[2] - float(slope @ dP[:2])
+        return np.concatenate([[ze], placement_point(np.array([x[0], x[1], ze]), g, s0, dr0)])
+
+    return f

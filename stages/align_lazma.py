@@ -50,6 +50,28 @@ class Params(StageParams):
     """Margin around the changed region when the GZU region is found from the image difference."""
     n_points_saved: int = 40
     """Matched points written to lazma.json (a subsample)."""
+    propagate: bool = True
+    """Propagate the orientation and registration covariances into σ. Off only in the
+    reruns of ``bench/montecarlo.py``, which need the final command alone (``sigma_mm`` and
+    the covariances are then null and the verdict is ``fail``)."""
+
+
+_MATCH_CACHE: dict[tuple, object] = {}
+"""The last GZU match of this process, keyed by the two image files (path, size, mtime) and
+the search settings (a hard link of the same file is the same file): the match depends on
+nothing else, so a process that reruns the stage
+with the same images (the Monte Carlo reruns, which perturb detections and picks only)
+matches once."""
+
+
+def _match_cached(paths: tuple[Path, Path], ref: np.ndarray, ctl: np.ndarray, roi, max_shift_px: float,
+                  params: Params, seed: int):
+    key = tuple((q.stat().st_dev, q.stat().st_ino, q.stat().st_size, q.stat().st_mtime_ns) for q in paths) + \
+        (tuple(roi), max_shift_px, params.min_inliers, params.ransac_px, seed)
+    if key not in _MATCH_CACHE:
+        _MATCH_CACHE.clear()
+        _MATCH_CACHE[key] = match_gzu(ref, ctl, roi, max_shift_px, params.min_inliers, params.ransac_px, seed=seed)
+    return _MATCH_CACHE[key]
 
 
 def _z_top(control: Command, manip) -> float:
@@ -74,7 +96,8 @@ def run(ctx: StageContext) -> StageResult:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     centre, radius = expected_gzu_px(control, reg, rig, m.manipulator.gzu_center_pskm_mm,
                                      m.manipulator.gzu_top_pskm_mm, params.gzu_radius_mm)
-    max_shift_px = 1.25 * params.max_offset_mm * radius / params.gzu_radius_mm   # motions searched for
+    # motions searched for (whole pixels: a search range, not a measurement)
+    max_shift_px = float(math.ceil(1.25 * params.max_offset_mm * radius / params.gzu_radius_mm))
     if m.lazma.gzu_roi_px is not None:
         x0, y0, x1, y1 = m.lazma.gzu_roi_px
         H, W = ref.shape
@@ -88,8 +111,8 @@ def run(ctx: StageContext) -> StageResult:
                                         f"near where the GZU should be ({centre[0]:.0f}, {centre[1]:.0f}) px, "
                                         "and session.yaml gives no lazma.gzu_roi_px")
         roi, roi_source = found, "image difference"
-    match = match_gzu(ref, ctl, roi, max_shift_px, params.min_inliers, params.ransac_px,
-                      seed=int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
+    match = _match_cached((ctx.session.path(rels["reference"]), ctx.session.path(rels["control"])), ref, ctl, roi,
+                          max_shift_px, params, int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
     z_top = _z_top(control, m.manipulator)
     geom = lazma_geometry(match.uv_ref, match.uv_ctl, rig, reg, control, z_top, reject_k=params.reject_k)
     n_in = int(geom.inliers.sum())
@@ -120,11 +143,24 @@ def run(ctx: StageContext) -> StageResult:
         e = realized_point(fc, s0, dr0)[:2] - realized_ctl[:2] + off
         return np.concatenate([gm.offset_mm, e])
 
-    _, cc = chain_covariance(placement, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
     c_match = match_covariance(geom, match.uv_ref, rig, reg, z_top)
-    cov_offset = cc.chain[:2, :2] + c_match
-    cov_place = cc.chain[2:, 2:] + c_match
-    sigma = radius_sigma(cov_place)
+    cov: dict = {"sigma_mm": None, "radius_3sigma_mm": None, "cov_offset_mm": None, "cov_placement_mm": None,
+                 "cov_parts_mm": None, "cov_offset_parts_mm": None}
+    sigma = math.nan
+    if params.propagate:
+        _, cc = chain_covariance(placement, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
+        cov_place = cc.chain[2:, 2:] + c_match
+        sigma = radius_sigma(cov_place)
+
+        def parts(b: slice) -> dict:
+            """The chain's covariance of the offset (b = :2) or the placement (2:) by source."""
+            fix = cc.reg_fixed[b, b]
+            return {"chain": cc.chain[b, b] - fix, "rig": cc.rig[b, b], "registration": cc.reg[b, b] - fix,
+                    "fixed_radial_terms": fix, "match": c_match}
+
+        cov = {"sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma, "cov_offset_mm": cc.chain[:2, :2] + c_match,
+               "cov_placement_mm": cov_place, "cov_parts_mm": parts(slice(2, 4)),
+               "cov_offset_parts_mm": parts(slice(0, 2))}
     # image shift of the GZU top centre
     top_ctl = np.array([geom.centre_ctl[0], geom.centre_ctl[1], z_top])
     top_ref = np.array([geom.centre_ref[0], geom.centre_ref[1], z_top])
@@ -139,14 +175,7 @@ def run(ctx: StageContext) -> StageResult:
         "image_shift_px": px_ctl - px_ref,
         "offset_oskm_mm": off,
         "final_command": cmd.to_json(),
-        "sigma_mm": sigma,
-        "radius_3sigma_mm": 3 * sigma,
-        "cov_offset_mm": cov_offset,
-        "cov_placement_mm": cov_place,
-        "cov_parts_mm": {"chain": cc.chain[2:, 2:] - cc.reg_fixed[2:, 2:], "fixed_radial_terms": cc.reg_fixed[2:, 2:],
-                         "match": c_match},
-        "cov_offset_parts_mm": {"chain": cc.chain[:2, :2] - cc.reg_fixed[:2, :2],
-                                "fixed_radial_terms": cc.reg_fixed[:2, :2], "match": c_match},
+        **cov,
         "control_command": control.to_json(),
         "control_point_oskm_mm": realized_ctl,
         "window_centre_oskm_mm": [geom.centre_ref[0], geom.centre_ref[1], control.h_mm],
@@ -159,10 +188,13 @@ def run(ctx: StageContext) -> StageResult:
         "matched_points": {"reference_px": uv_r[k], "control_px": uv_c[k]},
     }
     write_json(ctx.outputs["lazma"], out, ctx.session.id)
-    metrics = {"offset_mm": float(np.linalg.norm(off)), "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma,
-               "n_inliers": float(n_in), "fit_rms_mm": rms, "rotation_deg": rot,
-               "shift_px": float(np.linalg.norm(px_ctl - px_ref))}
+    metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(n_in), "fit_rms_mm": rms,
+               "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref))}
     warnings = []
+    if params.propagate:
+        metrics.update(sigma_mm=sigma, radius_3sigma_mm=3 * sigma)
+    else:
+        warnings.append("covariance not propagated (align_lazma.propagate: false): no σ, verdict fail")
     if state.rig_cov is None:
         warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
     ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d inliers, σ %.2f mm", off[0], off[1], n_in, sigma)

@@ -25,7 +25,8 @@ from pipeline.io import read_float_tif, read_json, write_json
 from pipeline.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.rig import Registration, Rig, load_registration, load_rig
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
-from pipeline.targets import (DemGridInfo, command_for_point, dem_height, epipolar_residual_px, frames_of,
+from pipeline.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
+                              epipolar_residual_px, frames_of,
                               pick_to_oskm, placement_point, reachability, refine_right_pick,
                               refined_pick_covariance, triangulate_osk)
 
@@ -47,12 +48,22 @@ class Params(StageParams):
     """Smallest correlation accepted for a refined pick."""
     refine_sigma_floor_px: float = 0.03
     """Floor added (in quadrature) to the matching σ for model errors, px."""
-    dem_sigma_floor_mm: float = 1.0
-    """Smallest height σ assigned to a DEM pick, mm."""
+    refine_second_order: bool = True
+    """Match with a second-order warp along the epipolar line (quadratic in the patch
+    offsets) instead of an affine one: where the terrain is curved an affine patch is biased
+    by up to 0.3 px at 2048² (1.4 mm in depth), 5–10× its residual σ (bench/target_sigma.py);
+    see :func:`pipeline.targets.refine_right_pick`."""
+    dem_sigma_floor_mm: float = 0.3
+    """Smallest height σ assigned to a DEM pick from the DEM itself, mm (the DEM's own σ,
+    ``dem_sigma.tif``, and the terrain's spread about a plane over the 4×4 cells around the
+    pick are used when larger); the orientation and registration add their part on top."""
+    propagate: bool = True
+    """Propagate the covariances. Off only in the reruns of ``bench/montecarlo.py``, which
+    need the positions and commands alone (covariances and σ are then null, verdict fail)."""
 
 
 def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.ndarray], state, limits,
-           s0: float, dr0: float) -> dict[str, Any]:
+           s0: float, dr0: float, propagate: bool = True) -> dict[str, Any]:
     """Point, covariance (split by source), command and placement of one pick pair.
 
     ``parts`` maps a measurement source (``picks``, ``matching``) to its (4, 4) covariance."""
@@ -60,12 +71,19 @@ def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.nd
         x = pick_to_oskm(r, g, m)
         return np.concatenate([x, placement_point(x, g, s0, dr0)])
 
-    meas_cov = sum(parts.values())
-    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
     X_osk, gap = triangulate_osk(meas[:2], meas[2:], rig)
     fr = frames_of(X_osk, rig, reg)
     cmd = command_for_point(fr["xyz_oskm"], reg)
     ok, why = reachability(cmd, limits)
+    if not propagate:
+        out = {**fr, "cov_oskm": None, "sigma_mm": None, "cov_parts_oskm": None, "command": cmd.to_json(),
+               "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
+               "placement_radius_3sigma_mm": None, "ray_gap_mm": gap, "pick_left": meas[:2], "pick_right": meas[2:]}
+        if why:
+            out["reason"] = why
+        return out
+    meas_cov = sum(parts.values())
+    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
     c = cov.total
     a, p = slice(0, 3), slice(3, 6)
     Ja = cov.meas_jacobian[a]
@@ -109,18 +127,19 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                           "pick_left": uvl, "pick_right": uvr}
             continue
         raw = _solve(rig, reg, np.concatenate([uvl, uvr]), {"picks": s2 * np.eye(4)}, state, m.manipulator.limits,
-                     s0, dr0)
+                     s0, dr0, params.propagate)
         entry: dict[str, Any] = {"source": "picks", "epipolar_residual_px": epi}
         final = raw
         if imgs is not None:
             rf = refine_right_pick(imgs["left"], imgs["right"], uvl, uvr, rig, radius, params.search_px,
-                                   params.min_ncc, params.refine_sigma_floor_px, up_osk)
+                                   params.min_ncc, params.refine_sigma_floor_px, up_osk,
+                                   second_order=params.refine_second_order)
             entry["refinement"] = {"ok": rf.ok, "reason": rf.reason, "shift_px": rf.shift_px,
                                    "sigma_px": rf.sigma_px, "ncc": rf.ncc}
             if rf.ok:
                 click, matching = refined_pick_covariance(params.pick_sigma_px, rf)
                 final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching},
-                               state, m.manipulator.limits, s0, dr0)
+                               state, m.manipulator.limits, s0, dr0, params.propagate)
             elif rf.mismatch:
                 entry["flagged"] = "correlation"
                 warnings.append(f"target {pk.id}: the picks may not correspond ({rf.reason}); the raw pick "
@@ -180,16 +199,20 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         fr = frames_of(X_osk, rig, reg)
         cmd = command_for_point(x, reg)
         ok, why = reachability(cmd, m.manipulator.limits)
-        cov_x = np.diag([0.0, 0.0, sz ** 2])
-
-        def f(r: Rig, g: Registration, zz: np.ndarray) -> np.ndarray:
-            return placement_point(np.array([dp.x_oskm, dp.y_oskm, zz[0]]), g, s0, dr0)
-
-        _, pc = chain_covariance(f, rig, reg, np.array([z]), np.array([[sz ** 2]]), state)
-        entry = {**base, **fr, "cov_oskm": cov_x, "sigma_mm": sz, "dem_sigma_mm": sz,
-                 "command": cmd.to_json(), "reachable": ok,
-                 "placement_cov_oskm": pc.total, "placement_sigma_mm": radius_sigma(pc.total),
-                 "placement_radius_3sigma_mm": 3.0 * radius_sigma(pc.total)}
+        entry = {**base, **fr, "cov_oskm": np.diag([0.0, 0.0, sz ** 2]), "sigma_mm": sz, "dem_sigma_mm": sz,
+                 "command": cmd.to_json(), "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
+                 "placement_radius_3sigma_mm": None}
+        if params.propagate:
+            f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
+            _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
+            a = slice(1, 4)
+            cz = float(pc.total[0, 0])
+            entry.update(cov_oskm=np.diag([0.0, 0.0, cz]), sigma_mm=math.sqrt(cz),
+                         cov_parts_oskm={k: np.diag([0.0, 0.0, float(v[0, 0])]) for k, v in
+                                         (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
+                                          ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
+                         placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),
+                         placement_radius_3sigma_mm=3.0 * radius_sigma(pc.total[a, a]))
         if why:
             entry["reason"] = why
         entry["raw"] = {k: entry[k] for k in ("xyz_bsk", "xyz_osk", "xyz_oskm", "cov_oskm", "command")}
@@ -221,8 +244,10 @@ def run(ctx: StageContext) -> StageResult:
     req = ctx.session.manifest.requirements.target_error_mm
     reach = [e for e in targets.values() if e.get("reachable")]
     solved = [e for e in targets.values() if e.get("xyz_oskm") is not None]
-    radii = [e["placement_radius_3sigma_mm"] for e in reach]
-    verdict = "pass" if reach and max(radii) <= req else "fail"
+    radii = [e["placement_radius_3sigma_mm"] for e in reach if e.get("placement_radius_3sigma_mm") is not None]
+    verdict = "pass" if reach and len(radii) == len(reach) and max(radii) <= req else "fail"
+    if not params.propagate:
+        warnings.append("covariances not propagated (compute_targets.propagate: false): no σ, verdict fail")
     metrics: dict[str, float] = {
         "n_targets": float(len(targets)), "n_solved": float(len(solved)), "n_reachable": float(len(reach)),
         "n_flagged": float(sum(1 for e in targets.values() if e.get("flagged"))),
@@ -230,9 +255,11 @@ def run(ctx: StageContext) -> StageResult:
     }
     if radii:
         metrics["max_placement_radius_3sigma_mm"] = float(max(radii))
+    sigmas = [e["sigma_mm"] for e in solved if e.get("sigma_mm") is not None]
+    if sigmas:
+        metrics["max_sigma_mm"] = float(max(sigmas))
+        metrics["rms_sigma_mm"] = float(np.sqrt(np.mean(np.square(sigmas))))
     if solved:
-        metrics["max_sigma_mm"] = float(max(e["sigma_mm"] for e in solved))
-        metrics["rms_sigma_mm"] = float(np.sqrt(np.mean([e["sigma_mm"] ** 2 for e in solved])))
         eps = [abs(e["epipolar_residual_px"]) for e in solved if "epipolar_residual_px" in e]
         if eps:
             metrics["max_epipolar_residual_px"] = float(max(eps))

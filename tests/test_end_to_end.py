@@ -54,9 +54,10 @@ def test_dem_completeness(evaluation):
 
 
 def test_sigmas_honest_for_targets(evaluation):
-    """Target errors are consistent with their predicted covariance (normalized RMS in [0.3, 2.5])."""
+    """Target errors are consistent with their predicted covariance (the issue's bounds: normalized
+    RMS in [0.5, 2], none above 4.5; bench_small gave 1.06)."""
     z = evaluation["targets"].get("normalized_rms")
-    assert z is not None and 0.3 <= z <= 2.5
+    assert z is not None and 0.5 <= z <= 2
     assert evaluation["targets"]["normalized_max"] <= 4.5
 
 

@@ -7,12 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.geometry import Transform
 from pipeline.kinematics import Command
 from pipeline.propagation import ChainState, chain_covariance
 from pipeline.rig import Registration
 from pipeline.session import Limits
-from pipeline.targets import (DemGridInfo, command_for_point, dem_height, epipolar_residual_px, frames_of,
-                              pick_to_oskm, realized_point, reachability, refine_right_pick, triangulate_osk)
+from pipeline.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
+                              epipolar_residual_px, frames_of, pick_to_oskm, realized_point, reachability,
+                              refine_right_pick, triangulate_osk)
 from tests.pipeline.test_registration import OSK_TO_OSKM, synthetic_rig
 
 GROUND_Z = -750.0
@@ -150,3 +152,77 @@ def test_refinement_flags_mismatch(scene):
     d = rig.right.project(OSK_TO_OSKM.inverse().apply(Xm[None] * [1, 1.002, 1]), rig.osk_to_right)[0] - uvr
     rf = refine_right_pick(L, R, uvl, uvr + 20 * d / np.linalg.norm(d), rig, 7, 5.0, 0.6, 0.03)
     assert not rf.ok and rf.mismatch
+
+
+# --------------------------------------------------------------------------- curved surface
+
+BUMP_CENTRE, BUMP_HEIGHT, BUMP_WIDTH = np.array([-150.0, 850.0]), 20.0, 60.0   # mm, OSKM
+
+
+def bump_height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """A Gaussian mound on the ground plane (OSKM, mm): curved at the scale of a matching patch."""
+    r2 = (x - BUMP_CENTRE[0]) ** 2 + (y - BUMP_CENTRE[1]) ** 2
+    return GROUND_Z + BUMP_HEIGHT * np.exp(-r2 / (2 * BUMP_WIDTH ** 2))
+
+
+def render_bump(rig, side: str) -> np.ndarray:
+    """The textured mound seen by one camera: each pixel's ray meets the height field by bisection."""
+    cam = rig.camera(side)
+    uu, vv = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+    oskm_to_cam = rig.osk_to(side) @ OSK_TO_OSKM.inverse()
+    d = cam.rays(np.stack([uu.ravel(), vv.ravel()], 1)) @ oskm_to_cam.R
+    c = oskm_to_cam.src_origin_from_dst()
+    lo = (GROUND_Z + BUMP_HEIGHT + 1.0 - c[2]) / d[:, 2]
+    hi = (GROUND_Z - 1.0 - c[2]) / d[:, 2]
+    for _ in range(32):
+        mid = 0.5 * (lo + hi)
+        P = c + mid[:, None] * d
+        above = P[:, 2] > bump_height(P[:, 0], P[:, 1])
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    P = c + 0.5 * (lo + hi)[:, None] * d
+    return ground_texture(P[:, 0], P[:, 1]).reshape(cam.height, cam.width).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def bump_scene():
+    rig = synthetic_rig(1024, 725.0)
+    return rig, render_bump(rig, "left"), render_bump(rig, "right")
+
+
+def test_second_order_match_removes_curvature_bias(bump_scene):
+    """On a curved surface an affine patch (r = 10 px) is biased along the epipolar line by
+    far more than its σ; the second-order warp matches the true correspondence to 0.03 px and
+    its σ covers the error."""
+    rig, L, R = bump_scene
+    up = OSK_TO_OSKM.R.T @ np.array([0.0, 0.0, 1.0])
+    for dx, dy in ((0.0, 0.0), (40.0, 0.0), (-40.0, 20.0)):
+        x, y = BUMP_CENTRE[0] + dx, BUMP_CENTRE[1] + dy
+        uvl, uvr = project_both(rig, np.array([x, y, float(bump_height(x, y))]))
+        aff = refine_right_pick(L, R, uvl, uvr + [0.7, 0.1], rig, 10, 5.0, 0.6, 0.0, up, second_order=False)
+        quad = refine_right_pick(L, R, uvl, uvr + [0.7, 0.1], rig, 10, 5.0, 0.6, 0.0, up, second_order=True)
+        assert aff.ok and quad.ok, (aff.reason, quad.reason)
+        e_aff = float((aff.uv_right - uvr) @ aff.tangent)
+        e_quad = float(np.linalg.norm(quad.uv_right - uvr))
+        assert abs(e_aff) > 0.08 and abs(e_aff) > 5 * aff.sigma_px
+        assert e_quad < 0.03 and e_quad < 4 * quad.sigma_px + 0.005
+
+
+def test_dem_slope_and_chain(scene):
+    """The DEM slope of a tilted plane is exact; a DEM pick's height moves with the registration
+    (a tz shift of 1 mm moves it by 1 mm) and its placement follows."""
+    _, reg, _, _ = scene
+    rig = scene[0]
+    info = DemGridInfo((-400.0, 500.0), 5.0, (100, 120))
+    r, c = np.mgrid[0:100, 0:120]
+    dem = (GROUND_Z + 0.2 * (c * 5.0) - 0.1 * (r * 5.0)).astype(np.float32)
+    assert np.allclose(dem_slope(dem, info, -200.0, 700.0), [0.2, -0.1], atol=1e-4)
+    dem[50, 40] = np.nan
+    assert np.all(dem_slope(dem, info, -400 + 40 * 5.0, 500 + 50 * 5.0) == 0)
+    x = np.array([-150.0, 850.0, GROUND_Z])
+    f = dem_pick_chain(x, OSK_TO_OSKM.inverse().apply(x), rig, reg, np.zeros(2), reg.r_scale, reg.dr_mm)
+    y0 = f(rig, reg, np.zeros(1))
+    assert y0[0] == pytest.approx(GROUND_Z, abs=1e-6)
+    assert np.linalg.norm(y0[1:] - x) < 1e-6
+    moved = Registration(Transform(OSK_TO_OSKM.R, OSK_TO_OSKM.t + [0, 0, 1.0], "osk", "oskm"), reg.r_scale, reg.dr_mm)
+    assert f(rig, moved, np.zeros(1))[0] == pytest.approx(GROUND_Z + 1.0, abs=1e-6)
+    assert f(rig, reg, np.array([0.5]))[3] == pytest.approx(GROUND_Z + 0.5, abs=1e-6)

@@ -108,3 +108,20 @@ def test_real_pipeline_lazma(sample_run: Path):
     """End to end on bench_small: LAZMA miss through the simulated kinematics ≤ 1 mm."""
     ev = read_json(sample_run / "evaluation.json")["lazma"]
     assert ev["miss_mm"] <= 1.0
+
+
+def test_propagate_off_and_parts(fed_lazma, bench_small_session: Path, tmp_path: Path):
+    """The chain part of the σ splits into rig + registration; propagate: false (the Monte Carlo
+    reruns) gives the same final command with a null σ and a failed verdict."""
+    src, _ = fed_lazma
+    lz = read_json(src / "lazma.json")
+    for key in ("cov_parts_mm", "cov_offset_parts_mm"):
+        p = lz[key]
+        assert np.allclose(np.add(p["rig"], p["registration"]), p["chain"], atol=1e-15)
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+    res = run_stage("align_lazma", bench_small_session, out, INPUTS, ["lazma"], propagate=False)
+    lz2 = read_json(out / "lazma.json")
+    assert lz2["final_command"] == lz["final_command"] and lz2["offset_oskm_mm"] == lz["offset_oskm_mm"]
+    assert lz2["sigma_mm"] is None and lz2["cov_parts_mm"] is None
+    assert res.verdicts["lazma"] == "fail" and "sigma_mm" not in res.metrics

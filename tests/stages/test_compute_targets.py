@@ -74,16 +74,17 @@ def test_command_miss_through_true_kinematics(fed_targets, bench_small_session: 
 
 
 def test_sigma_consistent_with_errors(fed_targets, bench_small_session: Path):
-    """Normalized pick-target errors (Mahalanobis, per axis) have RMS in [0.3, 2.5], none above 4.5."""
+    """Normalized target errors (Mahalanobis per degree of freedom: 3 for a pick, 1 for a DEM
+    pick, whose x, y are exact) have RMS in [0.5, 2] (the issue's goal), none above 4.5."""
+    from pipeline.evaluate import _normalized_error
     out, _ = fed_targets
     est = read_json(out / "targets.json")["targets"]
     t = truth(bench_small_session)["targets"]
-    z = []
-    for k, e in est.items():
-        if e["source"] == "picks":
-            d = np.asarray(e["xyz_oskm"]) - t[k]["xyz_oskm"]
-            z.append(np.sqrt(d @ np.linalg.solve(np.asarray(e["cov_oskm"]), d) / 3))
-    assert 0.3 <= np.sqrt(np.mean(np.square(z))) <= 2.5 and max(z) <= 4.5
+    z = {k: _normalized_error(np.asarray(e["xyz_oskm"]) - t[k]["xyz_oskm"], np.asarray(e["cov_oskm"]))
+         for k, e in est.items() if e.get("cov_oskm") is not None}
+    assert len(z) == 8, z
+    v = np.array(list(z.values()))
+    assert 0.5 <= np.sqrt(np.mean(v ** 2)) <= 2.0 and v.max() <= 4.5, z
 
 
 def test_dem_targets(fed_targets, bench_small_session: Path):
@@ -139,3 +140,32 @@ def test_real_pipeline_targets(sample_run: Path):
     ev = read_json(sample_run / "evaluation.json")["targets"]
     assert ev["err_mm.rms"] <= 4.0 and ev["err_mm.max"] <= 7.0
     assert ev["command_miss_mm.max"] <= 8.0
+
+
+def test_propagate_off_keeps_estimates(fed_targets, bench_small_session: Path, tmp_path: Path):
+    """propagate: false (the Monte Carlo reruns) gives the same points and commands, with null
+    covariances and a failed verdict (nothing to judge the 3σ radius by)."""
+    src, _ = fed_targets
+    out = tmp_path / "out"
+    shutil.copytree(src, out)
+    res = run_stage("compute_targets", bench_small_session, out, INPUTS, ["targets"], propagate=False)
+    a, b = read_json(src / "targets.json")["targets"], read_json(out / "targets.json")["targets"]
+    assert a.keys() == b.keys()
+    for k, e in a.items():
+        f = b[k]
+        assert np.allclose(e["xyz_oskm"], f["xyz_oskm"], atol=1e-9) and e["command"] == f["command"]
+        assert f["placement_radius_3sigma_mm"] is None
+        if e["source"] == "picks":
+            assert np.allclose(e["raw"]["xyz_oskm"], f["raw"]["xyz_oskm"], atol=1e-9) and f["cov_oskm"] is None
+    assert res.verdicts["target"] == "fail" and any("propagate" in w for w in res.warnings)
+
+
+def test_cov_parts_add_up(fed_targets):
+    """The covariance split by source adds up to cov_oskm (rig, registration, fixed radial terms,
+    click, matching)."""
+    out, _ = fed_targets
+    for k, e in read_json(out / "targets.json")["targets"].items():
+        if e["source"] == "picks":
+            total = sum(np.asarray(v) for v in e["cov_parts_oskm"].values())
+            assert np.allclose(total, e["cov_oskm"], rtol=1e-9, atol=1e-12), k
+            assert set(e["cov_parts_oskm"]) >= {"rig", "registration", "picks", "matching"}

@@ -203,13 +203,15 @@ def render(fig: dict, cmd: str) -> str:
         ("target 3D error max (mm)", "≤ 5 (15)", ("targets", "err_mm.max")),
         ("  unrefined picks, RMS (mm)", "baseline", ("targets", "raw_err_mm.rms")),
         ("command miss max, true kinematics (mm)", "≤ 5 (15)", ("targets", "command_miss_mm.max")),
-        ("target normalized error RMS", "[0.5, 2]", ("targets", "normalized_rms")),
+        ("target normalized error RMS (picks and DEM picks)", "[0.5, 2]", ("targets", "normalized_rms")),
+        ("  picks only / DEM picks only", "", ("targets", "normalized_rms.picks"), ("targets", "normalized_rms.dem")),
         ("target normalized error max", "≤ 4.5", ("targets", "normalized_max")),
         ("LAZMA miss, true kinematics (mm)", "≤ 1 (4)", ("lazma", "miss_mm")),
         ("LAZMA normalized error", "", ("lazma", "normalized")),
     ]
-    for label, goal, path in rows:
-        L.append(f"| {label} | {goal} | " + " | ".join(fmt(g(sessions[n], "evaluation", *path)) for n in names) + " |")
+    for label, goal, *paths in rows:
+        L.append(f"| {label} | {goal} | " + " | ".join(
+            " / ".join(fmt(g(sessions[n], "evaluation", *path)) for path in paths) for n in names) + " |")
     L += ["", "## DEM", "", "| figure | goal | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for label, goal, path in [("DEM RMSE (mm)", "≤ 2", ("dem", "rmse_mm")),
                               ("DEM completeness", "≥ 0.95", ("dem", "completeness")),

@@ -58,17 +58,19 @@ def score_cameras(est: dict, truth: dict, key: str = "") -> dict[str, float]:
     l2r_e, l2r_t = _T(est["left_to_right"], "left", "right"), _T(truth["left_to_right"], "left", "right")
     out[f"{key}baseline_err_mm"] = abs(float(np.linalg.norm(l2r_e.t)) - float(np.linalg.norm(l2r_t.t)))
     out[f"{key}rel_rotation_err_deg"] = rotation_angle_deg(l2r_e.R @ l2r_t.R.T)
+    if all(f"osk_to_{side}" in est for side in ("left", "right")):
+        # camera poses in OSK: centre distance (mm) and rotation (deg)
+        for side in ("left", "right"):
+            e, t = _T(est[f"osk_to_{side}"], "osk", side), _T(truth[f"osk_to_{side}"], "osk", side)
+            out[f"{key}{side}.pose_err_mm"] = float(np.linalg.norm(e.src_origin_from_dst() - t.src_origin_from_dst()))
+            out[f"{key}{side}.pose_rot_err_deg"] = rotation_angle_deg(e.R @ t.R.T)
+        out[f"{key}pose_err_mm"] = max(out[f"{key}left.pose_err_mm"], out[f"{key}right.pose_err_mm"])
     return out
 
 
 def score_orientation(out_dir: Path, truth: dict) -> dict[str, Any]:
     est = read_json(out_dir / "orientation.json", "orientation.json")
     res: dict[str, Any] = score_cameras(est, truth)
-    for side in ("left", "right"):
-        e, t = _T(est[f"osk_to_{side}"], "osk", side), _T(truth[f"osk_to_{side}"], "osk", side)
-        res[f"{side}.pose_err_mm"] = float(np.linalg.norm(e.src_origin_from_dst() - t.src_origin_from_dst()))
-        res[f"{side}.pose_rot_err_deg"] = rotation_angle_deg(e.R @ t.R.T)
-    res["pose_err_mm"] = max(res["left.pose_err_mm"], res["right.pose_err_mm"])
     for k, v in truth.items():
         if k.endswith("_to_osk") and k in est and k != "bsk_to_osk":
             pos = k[: -len("_to_osk")]
@@ -177,6 +179,7 @@ def score_targets(out_dir: Path, truth: dict) -> dict[str, Any]:
     kin = truth.get("kinematic_error", {})
     per: dict[str, Any] = {}
     errs, misses, raw_errs, z = [], [], [], []
+    by_source: dict[str, list[float]] = {}
     for tid, t in truth.get("targets", {}).items():
         if tid not in est:
             per[tid] = {"missing": True}
@@ -190,13 +193,9 @@ def score_targets(out_dir: Path, truth: dict) -> dict[str, Any]:
             row["raw_err_mm"] = float(np.linalg.norm(np.asarray(e["raw"]["xyz_oskm"]) - xt))
             raw_errs.append(row["raw_err_mm"])
         if e.get("cov_oskm") is not None:
-            C = np.asarray(e["cov_oskm"], float)
-            try:
-                m2 = float(d @ np.linalg.solve(C, d))
-                row["normalized"] = math.sqrt(m2 / 3.0)
-                z.append(row["normalized"])
-            except np.linalg.LinAlgError:
-                pass
+            row["normalized"] = _normalized_error(d, np.asarray(e["cov_oskm"], float))
+            z.append(row["normalized"])
+            by_source.setdefault(str(e.get("source")), []).append(row["normalized"])
         if e.get("command"):
             row["command_miss_mm"] = float(np.linalg.norm(_realized(e["command"], kin) - xt))
             misses.append(row["command_miss_mm"])
@@ -206,7 +205,25 @@ def score_targets(out_dir: Path, truth: dict) -> dict[str, Any]:
     if z:
         res["normalized_rms"] = float(np.sqrt(np.mean(np.square(z))))
         res["normalized_max"] = float(np.max(z))
+        for src, v in sorted(by_source.items()):
+            res[f"normalized_rms.{src}"] = float(np.sqrt(np.mean(np.square(v))))
+            res[f"normalized_max.{src}"] = float(np.max(v))
     return res
+
+
+def _normalized_error(d: np.ndarray, C: np.ndarray, tol_mm: float = 1e-3) -> float:
+    """``sqrt(dᵀ C⁺ d / rank C)``: the error in units of its σ, per degree of freedom, over the
+    directions the covariance spans (a DEM pick's x, y are exact by definition: its covariance
+    has rank 1, along z). An error of more than ``tol_mm`` outside that span is infinitely
+    improbable (inf); a zero covariance gives inf too."""
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    keep = w > 1e-12 * max(float(w.max()), 1e-300)
+    if not np.any(keep):
+        return math.inf
+    c = V.T @ d
+    if float(np.linalg.norm(c[~keep])) > tol_mm:
+        return math.inf
+    return math.sqrt(float(np.sum(c[keep] ** 2 / w[keep])) / int(keep.sum()))
 
 
 def score_lazma(out_dir: Path, truth: dict) -> dict[str, Any]:

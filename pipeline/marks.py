@@ -24,7 +24,9 @@ marker size in px) and from the local contrast, never from fixed pixel counts.
 
 Arm marks: ArUco corners (sub-pixel refined, then re-located from lines fitted to the
 marker's outer border edges when that edge has contrast), undistorted, diagonals
-intersected, re-distorted.
+intersected, re-distorted. Their σ is propagated from the four lines' offsets and angles,
+with each line's residual variance inflated for the autocorrelation of its residuals
+along the side (an edge wiggle from shading or blur does not average out over the points).
 """
 
 from __future__ import annotations
@@ -847,6 +849,98 @@ def board_homography_from_markers(model: BoardModel, hits: list[MarkerHit], cam:
     return None, [], rejected
 
 
+def dark_blob_centres(img: np.ndarray, centers_px: np.ndarray, window_px: np.ndarray, radius_px: float,
+                      min_contrast: float = 0.25) -> np.ndarray:
+    """Coarse centres of the dark dots near predicted positions (a locator, ~0.1 px; not the measurement).
+
+    Around each prediction the smoothed image's darkest point within ``window_px`` is taken,
+    and the centroid of the darkness below half-way between it and the local white inside
+    a disk of 1.5 dot radii around it is returned.
+
+    Parameters
+    ----------
+    img : (H, W) float image in [0, 1]
+    centers_px : (N, 2) predicted dot centres, px
+    window_px : (N,) search half-width around each prediction, px
+    radius_px : expected dot radius, px
+    min_contrast : a blob counts when white − dark exceeds this fraction of the white
+
+    Returns
+    -------
+    (N, 2) centres, px; NaN where no dark blob stands out (or the window leaves the image).
+    """
+    h, w = img.shape
+    out = np.full((len(centers_px), 2), np.nan)
+    sig = max(0.8, 0.5 * radius_px)
+    for n, ((x, y), win) in enumerate(zip(np.asarray(centers_px, float), np.asarray(window_px, float))):
+        inner = int(np.ceil(win))
+        half = inner + int(np.ceil(2 * radius_px)) + 1
+        cx, cy = int(round(x)), int(round(y))
+        x0, y0 = cx - half, cy - half
+        if x0 < 0 or y0 < 0 or cx + half + 1 > w or cy + half + 1 > h:
+            continue
+        patch = np.ascontiguousarray(img[y0:cy + half + 1, x0:cx + half + 1], np.float32)
+        sm = cv2.GaussianBlur(patch, (0, 0), sig)
+        sub = sm[half - inner:half + inner + 1, half - inner:half + inner + 1]
+        iy, ix = np.unravel_index(int(np.argmin(sub)), sub.shape)
+        iy, ix = iy + half - inner, ix + half - inner
+        dark, white = float(sm[iy, ix]), float(np.percentile(patch, 90))
+        if white - dark < min_contrast * white:
+            continue
+        yy, xx = np.mgrid[0:patch.shape[0], 0:patch.shape[1]]
+        disk = (xx - ix) ** 2 + (yy - iy) ** 2 <= (1.5 * radius_px + 1.5) ** 2
+        wgt = np.where(disk, np.clip(0.5 * (dark + white) - patch, 0, None), 0.0)
+        tot = float(wgt.sum())
+        if tot > 0:
+            out[n] = [x0 + float((wgt * xx).sum()) / tot, y0 + float((wgt * yy).sum()) / tot]
+    return out
+
+
+def snap_homography(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, idx: np.ndarray,
+                    radius_px: float, window_pitch: float = 0.45, tol_pitch: float = 0.08) -> np.ndarray:
+    """The marker homography refit to the dots found near its predictions (the seeds).
+
+    A homography from one small marker (blurred, or a few px a cell) can predict the dots
+    around it many px off, too far for the edge-based measurement. The dark blobs within
+    ``window_pitch`` of the predictions, fitted by RANSAC (a blob can be a neighbouring dot),
+    then searched again from the refit within a quarter of that, pin it down to ~0.1 px.
+    Falls back to ``H`` unless at least 6 seeds agree with one homography to ``tol_pitch``.
+
+    Parameters
+    ----------
+    img : (H, W) float image in [0, 1]
+    cam : the camera (pixels ↔ normalized coordinates)
+    model : the board
+    H : (3, 3) board (u, v mm) → normalized image homography from the markers
+    idx : (N,) indices of the seed dots
+    radius_px : expected dot radius, px
+
+    Returns
+    -------
+    (3, 3) homography, board mm → normalized image coordinates.
+    """
+    idx = np.asarray(idx, int)
+    if len(idx) < 6:
+        return H
+    pitch = _pitch_px(np.repeat(H[None], len(idx), axis=0), model, idx, cam)
+    tol_n = tol_pitch * float(np.median(pitch)) / cam.fx
+    Hn = H
+    for window in (window_pitch, 0.25 * window_pitch):
+        xy = dark_blob_centres(img, to_pixels(cam, apply_h(Hn, model.uv[idx])), window * pitch, radius_px)
+        ok = np.isfinite(xy[:, 0])
+        if ok.sum() < 6:
+            return H
+        src, dst = model.uv[idx[ok]], to_normalized(cam, xy[ok])
+        Hr, inl = cv2.findHomography(src, dst, cv2.RANSAC, tol_n, maxIters=500, confidence=0.999)
+        if Hr is None or inl is None or int(inl.sum()) < 6 or not np.all(np.isfinite(Hr)):
+            return H
+        Hl = fit_homography(src[inl.ravel() > 0], dst[inl.ravel() > 0])
+        if Hl is None:
+            return H
+        Hn = Hl
+    return Hn
+
+
 def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[MarkerHit], p: DetectorParams,
                  image: str, det: ImageDetection, quick: bool = False) -> BoardDetection:
     """Find and refine every dot of one board, starting from its markers (region growing).
@@ -869,11 +963,12 @@ def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[Mar
         return bd
     K = ray_count(r_px0, p)
     M = len(model.uv)
-    pred_all = to_pixels(cam, apply_h(H, model.uv))
     g = _Grow()
     # seeds: the dots around each marker (within 1.6 pitch of a marker centre)
     dist_mk = np.min(np.linalg.norm(model.uv[:, None, :] - mk_uv[None], axis=-1), axis=1)
     frontier = [int(k) for k in np.flatnonzero(dist_mk <= 1.6 * model.pitch_mm)]
+    H = snap_homography(img, cam, model, H, np.array(frontier, int), r_px0)
+    pred_all = to_pixels(cam, apply_h(H, model.uv))
     med_contrast: float | None = None
     Hg = H
     while frontier:
@@ -1064,8 +1159,11 @@ def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, 
     border edges (edge points by the area rule, in undistorted coordinates), iterated from
     the ArUco corners (which can be pixels off on small markers).
 
-    Returns (corners (4, 2) px, σ of the centre (px), method). Falls back to the ArUco
-    corners when the outside of the border has too little contrast.
+    Returns (corners (4, 2) px, σ of the centre (px, per coordinate), method). The σ is
+    propagated from the offset and angle of the four border lines to the diagonal
+    intersection (:func:`center_covariance`), each line's residual variance inflated for
+    the correlation of neighbouring edge points. Falls back to the ArUco corners (σ
+    ``mark_sigma_default_px``) when the outside of the border has too little contrast.
     """
     corners = np.asarray(corners_px, float)
     sigma = p.mark_sigma_default_px
@@ -1102,8 +1200,7 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
     t = np.linspace(-w, w, M)
     # sides: (start, end, outward normal) in the unit square (x right, y down as the ArUco order)
     sides = [((0, 0), (1, 0), (0, -1)), ((1, 0), (1, 1), (1, 0)), ((1, 1), (0, 1), (0, 1)), ((0, 1), (0, 0), (-1, 0))]
-    lines = []
-    res_all = []
+    fits: list[_LineFit] = []
     h, wd = img.shape
     for a, b, nrm in sides:
         a, b, nrm = np.array(a, float), np.array(b, float), np.array(nrm, float)
@@ -1137,14 +1234,81 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
             if keep.all() or keep.sum() < 4:
                 break
             q = q[keep]
-        lines.append(np.array([nvec[0], nvec[1], -nvec @ c]))
-        res_all.append(r * cam.fx)
+        # the points kept (in their order along the side) against the line
+        fits.append(_LineFit(c, nvec, (q - c) @ np.array([-nvec[1], nvec[0]]), (q - c) @ nvec))
+    lines = np.array([f.line for f in fits])
     C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])   # corner k between side k−1 and k
-    rr = np.concatenate(res_all)
-    n_side = min(len(r) for r in res_all)
-    # the centre is fixed by the four lines; each line's offset has σ_r/√n
-    sigma = max(float(np.sqrt(np.mean(rr ** 2)) / np.sqrt(max(n_side, 1))), p.sigma_floor_px)
+    cov = center_covariance(fits)
+    sigma = max(float(np.sqrt(0.5 * (cam.fx ** 2 * cov[0, 0] + cam.fy ** 2 * cov[1, 1]))), p.sigma_floor_px)
     return to_pixels(cam, C), sigma
+
+
+@dataclass(frozen=True)
+class _LineFit:
+    """A total-least-squares line through a marker side's edge points (normalized coordinates).
+
+    Attributes
+    ----------
+    c : (2,) centroid of the points kept
+    n : (2,) unit normal
+    along : (L,) position of each point along the line, from ``c``
+    r : (L,) residual of each point (signed distance), in the order of the points along the side
+    """
+
+    c: np.ndarray
+    n: np.ndarray
+    along: np.ndarray
+    r: np.ndarray
+
+    @property
+    def line(self) -> np.ndarray:
+        return np.array([self.n[0], self.n[1], -self.n @ self.c])
+
+    def variances(self) -> tuple[float, float]:
+        """(var offset, var angle) of the line, normalized units and rad².
+
+        The residual variance ``s² = Σr² / (L − 2)`` is inflated by ``(1 + ρ)/(1 − ρ)``, ρ the
+        lag-1 autocorrelation of the residuals along the side (clipped to [0, 0.95]): neighbouring
+        edge points share pixels, blur and shading, so they are not independent, and a
+        systematic wiggle of the edge (ρ → 1) shifts the line as a whole."""
+        L = len(self.r)
+        s2 = float(np.sum(self.r ** 2)) / max(L - 2, 1)
+        rc = self.r - self.r.mean()
+        den = float(np.sum(rc ** 2))
+        rho = float(np.sum(rc[1:] * rc[:-1]) / den) if den > 0 and L > 2 else 0.0
+        rho = min(max(rho, 0.0), 0.95)
+        s2 *= (1 + rho) / (1 - rho)
+        return s2 / max(L, 1), s2 / max(float(np.sum(self.along ** 2)), 1e-30)
+
+    def moved(self, d: float, phi: float) -> np.ndarray:
+        """The line shifted by ``d`` along its normal and turned by ``phi`` (rad) about ``c``."""
+        cs, sn = np.cos(phi), np.sin(phi)
+        n = np.array([cs * self.n[0] - sn * self.n[1], sn * self.n[0] + cs * self.n[1]])
+        c = self.c + d * self.n
+        return np.array([n[0], n[1], -n @ c])
+
+
+def _center_of_lines(lines: np.ndarray) -> np.ndarray:
+    """Diagonal intersection of the quadrilateral bounded by four lines (4, 3), side k between
+    corners k and k+1."""
+    C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])
+    return diagonal_center(C)
+
+
+def center_covariance(fits: Sequence[_LineFit], step: float = 1e-6) -> np.ndarray:
+    """(2, 2) covariance of the marker centre (normalized coordinates) propagated from the
+    offset and angle of each side's line (independent between sides; offset and angle of
+    one line are uncorrelated about its centroid), by central differences."""
+    base = np.array([f.line for f in fits])
+    cov = np.zeros((2, 2))
+    for k, f in enumerate(fits):
+        var_d, var_phi = f.variances()
+        for (d, phi), var in (((step, 0.0), var_d), ((0.0, step), var_phi)):
+            lp, lm = base.copy(), base.copy()
+            lp[k], lm[k] = f.moved(d, phi), f.moved(-d, -phi)
+            g = (_center_of_lines(lp) - _center_of_lines(lm)) / (2 * step)
+            cov += var * np.outer(g, g)
+    return cov
 
 
 def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: MarkerHit, p: DetectorParams) -> MarkDetection:

@@ -1,0 +1,54 @@
+"""Dot detection that survives blur: seeds snapped to the dark blobs (pipeline.marks.snap_homography).
+
+A homography from one small blurred marker predicts the dots around it pixels off; the seeds
+are found again as dark blobs and the homography refit, so boards seen through one marker
+still yield their dots, at the usual accuracy.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.marks import dark_blob_centres
+from tests.conftest import run_cli, working_copy
+
+
+def test_dark_blob_centres_find_blurred_dots_from_far_predictions():
+    rng = np.random.default_rng(3)
+    img = np.full((240, 320), 0.85, np.float32)
+    true = np.array([[60.3 + 50 * i, 50.7 + 45 * j] for i in range(5) for j in range(4)])
+    for x, y in true:  # anti-aliased discs, radius 6 px, 8 sub-pixel bits
+        cv2.circle(img, (int(round(x * 256)), int(round(y * 256))), 6 * 256, 0.05, -1, cv2.LINE_AA, 8)
+    img = cv2.GaussianBlur(img, (0, 0), 1.3) + rng.normal(0, 0.01, img.shape).astype(np.float32)
+    pred = true + rng.uniform(-9, 9, true.shape)  # predictions up to 9 px off (pitch ~45-50 px)
+    got = dark_blob_centres(img, pred, np.full(len(pred), 18.0), 6.0)
+    err = np.linalg.norm(got - true, axis=1)
+    assert np.all(np.isfinite(err)) and np.max(err) < 0.2
+    blank = np.full_like(img, 0.85)
+    assert np.all(np.isnan(dark_blob_centres(blank, pred[:3], np.full(3, 18.0), 6.0)))
+
+
+def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
+    """bench_small with its calibration images blurred by σ = 0.9 px more (σ ≈ 1.1 px in all):
+    before the seed snapping, 'back' and 'side' were lost in most images and orient failed."""
+    work = working_copy(bench_small_session, "blurred_bench_small")
+    stamp = work / ".blurred"
+    if not stamp.exists():
+        for f in sorted((work / "calibration").rglob("*.png")):
+            im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.float64)
+            cv2.imwrite(str(f), np.clip(np.rint(cv2.GaussianBlur(im, (0, 0), 0.9)), 0, 255).astype(np.uint8))
+        stamp.write_text("calibration images blurred, sigma 0.9 px\n")
+    r = run_cli("run", str(work), "--until", "orient")
+    assert r.returncode == 0, r.stderr
+    det = json.loads((work / "out" / "detections.json").read_text())
+    cal = {k: im for k, im in det["images"].items() if k.startswith("calibration/")}
+    accepted = {k: [b for b, v in im["boards"].items() if v["accepted"]] for k, im in cal.items()}
+    assert len(cal) == 6
+    assert all(len(b) >= 1 for b in accepted.values()), accepted
+    assert sum(len(b) for b in accepted.values()) >= 11, accepted  # of 18 board views
+    from pipeline.evaluate import score_marks
+    m = score_marks(work / "out", work / "truth")
+    assert m["dot_err_px.median"] < 0.045 and m["dot_err_px.p99"] < 0.13, m

@@ -100,7 +100,8 @@ def session_figures(session: Path) -> dict:
     stages = {n: {"seconds": s.get("seconds"), "peak_rss_mb_so_far": s.get("peak_rss_mb_so_far")}
               for n, s in rj["stages"].items()}
     report = session / "out" / "report.html"
-    return {"first": first, "rerun": rerun, "evaluation": ev, "stages": stages,
+    centroid = script_json("bench/centroid_baseline.py", str(session)) if r.returncode == 0 else {}
+    return {"first": first, "rerun": rerun, "evaluation": ev, "stages": stages, "centroid": centroid,
             "report_mb": report.stat().st_size / 2 ** 20 if report.exists() else None}
 
 
@@ -195,6 +196,22 @@ def render(fig: dict, cmd: str) -> str:
     ]
     for label, goal, path in rows:
         L.append(f"| {label} | {goal} | " + " | ".join(fmt(g(sessions[n], "evaluation", *path)) for n in names) + " |")
+    L += ["", "### Beside cv2.stereoCalibrate, in the same run (`python bench/centroid_baseline.py SESSION`)", "",
+          "Each cell: ours / cv2.stereoCalibrate on our dot centres / cv2.stereoCalibrate on plain "
+          "grey-centroid centres (the issue's baseline; no bias correction).", "",
+          "| figure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    trio = ("ours", "opencv_ours", "opencv_centroid")
+    for label, key in [("focal error left (px)", "left.focal_err_px"), ("focal error right (px)", "right.focal_err_px"),
+                       ("principal point error left (px)", "left.pp_err_px"),
+                       ("principal point error right (px)", "right.pp_err_px"),
+                       ("baseline error (mm)", "baseline_err_mm"), ("relative rotation error (deg)", "rel_rotation_err_deg"),
+                       ("camera pose error (mm)", "pose_err_mm")]:
+        L.append(f"| {label} | " + " | ".join(" / ".join(fmt(g(sessions[n], "centroid", f"{w}.{key}"), 4 if "deg" in key else 3)
+                                                          for w in trio) for n in names) + " |")
+    L.append("| dot centre error median / p99 (px), ours vs grey centroid | " + " | ".join(
+        f"{fmt(g(sessions[n], 'centroid', 'ours.dot_err_px.median'))} / {fmt(g(sessions[n], 'centroid', 'ours.dot_err_px.p99'))}"
+        f" vs {fmt(g(sessions[n], 'centroid', 'centroid.dot_err_px.median'))} / "
+        f"{fmt(g(sessions[n], 'centroid', 'centroid.dot_err_px.p99'))}" for n in names) + " |")
     L += ["", "## Registration, targets, commands, LAZMA", "",
           "| figure | goal (paper) | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     rows = [

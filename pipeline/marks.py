@@ -101,10 +101,18 @@ class BoardModel:
     marker_corners: dict[int, np.ndarray]
     marker_size: dict[int, float]
     margin_mm: float = 0.0
+    placement: np.ndarray | None = None
+    """(3, 3) rows origin, u axis, v axis of the board in the test object's frame (mm), or None."""
 
     @property
     def count(self) -> tuple[int, int]:
         return int(self.ij[:, 0].max()) + 1, int(self.ij[:, 1].max()) + 1
+
+    def object_points(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) dot centres in the test object's frame, mm (all dots, or ``idx``)."""
+        uv = self.uv if idx is None else self.uv[np.asarray(idx, int)]
+        o, u, v = self.placement
+        return o + uv[:, :1] * u + uv[:, 1:2] * v
 
 
 def board_model(board: Any) -> BoardModel:
@@ -118,7 +126,8 @@ def board_model(board: Any) -> BoardModel:
     return BoardModel(board.name, board.aruco.dictionary, np.asarray(board.size_mm, float),
                       float(board.dots.pitch_mm), float(board.dots.diameter_mm) / 2.0, ij, uv,
                       tuple(m.id for m in board.aruco.markers), corners,
-                      {m.id: float(m.size_mm) for m in board.aruco.markers})
+                      {m.id: float(m.size_mm) for m in board.aruco.markers},
+                      placement=np.array([board.origin_mm, board.u_axis, board.v_axis], float))
 
 
 @dataclass(frozen=True)
@@ -954,9 +963,30 @@ def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[Mar
     if H is None:
         bd.reason = "no consistent marker"
         return bd
-    # predicted dot radius in px at the markers gives the ray count for this board
     mk_uv = np.array([model.marker_corners[h.id].mean(0) for h in kept])
-    Jm = h_jacobian(H, mk_uv) * np.array([cam.fx, cam.fy])[None, :, None]
+    # seeds: the dots around each marker (within 1.6 pitch of a marker centre)
+    dist_mk = np.min(np.linalg.norm(model.uv[:, None, :] - mk_uv[None], axis=-1), axis=1)
+    frontier = [int(k) for k in np.flatnonzero(dist_mk <= 1.6 * model.pitch_mm)]
+    return grow_board(img, cam, model, H, kept, mk_uv, frontier, p, det, bd, quick)
+
+
+def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, kept: list[MarkerHit],
+               at_uv: np.ndarray, frontier: list[int], p: DetectorParams, det: ImageDetection,
+               bd: BoardDetection, quick: bool = False) -> BoardDetection:
+    """Measure a board's dots by region growing from seed dots predicted by ``H``, and check them.
+
+    Parameters
+    ----------
+    img, cam, model, p, det, quick : as :func:`detect_board`
+    H : (3, 3) board mm → normalized image homography predicting the seeds
+    kept : the board's markers behind ``H`` (empty when ``H`` comes through the test object);
+        each must agree with the dots found
+    at_uv : (n, 2) board points (mm) where the dot size in px is taken (markers or seeds)
+    frontier : indices of the seed dots
+    bd : the board's detection record, filled in and returned
+    """
+    # predicted dot radius in px there gives the ray count for this board
+    Jm = h_jacobian(H, at_uv) * np.array([cam.fx, cam.fy])[None, :, None]
     r_px0 = model.radius_mm * float(np.sqrt(np.abs(np.linalg.det(Jm))).mean())
     if r_px0 < p.min_radius_px:
         bd.reason = f"dots too small in the image ({r_px0:.1f} px radius)"
@@ -964,9 +994,6 @@ def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[Mar
     K = ray_count(r_px0, p)
     M = len(model.uv)
     g = _Grow()
-    # seeds: the dots around each marker (within 1.6 pitch of a marker centre)
-    dist_mk = np.min(np.linalg.norm(model.uv[:, None, :] - mk_uv[None], axis=-1), axis=1)
-    frontier = [int(k) for k in np.flatnonzero(dist_mk <= 1.6 * model.pitch_mm)]
     H = snap_homography(img, cam, model, H, np.array(frontier, int), r_px0)
     pred_all = to_pixels(cam, apply_h(H, model.uv))
     med_contrast: float | None = None
@@ -1023,8 +1050,8 @@ def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[Mar
                      f"(wrong test object or manifest)")
         return bd
     if n_ok < p.min_dots or n_ok < p.min_found_fraction * n_pred:
-        bd.reason = (f"only {n_ok} of {n_pred} predicted dots agree with the board model "
-                     f"(markers {', '.join(str(h.id) for h in kept)})")
+        via = f"markers {', '.join(str(h.id) for h in kept)}" if kept else "predicted through the test object"
+        bd.reason = f"only {n_ok} of {n_pred} predicted dots agree with the board model ({via})"
         return bd
     # the markers must agree with the board homography the dots define
     f_idx = np.array(sorted(g.xy), int)
@@ -1376,10 +1403,107 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         det.boards[b.name] = bd
         if not bd.accepted:
             det.reject("board", bd.reason, board=b.name)
+    lost = [b for b in boards if b.name not in by_board and b.placement is not None]
+    pose = object_pose(cam, boards, det) if lost else None
+    for b in lost if pose is not None else []:
+        pred = predict_board(cam, b, pose, img.shape)
+        if pred is None:
+            continue
+        H, seeds = pred
+        bd = grow_board(img, cam, b, H, [], b.uv[seeds], seeds.tolist(), p, det,
+                        BoardDetection(b.name, [], {}, H, None, False), quick)
+        strays = [h.id for h in hits if (h.dictionary, h.id) not in owner and _on_board(cam, b, bd, h.corners.mean(0))]
+        if bd.accepted and strays:
+            bd.accepted = False
+            bd.reason = (f"its dots are where the other boards put them, but the markers on it carry ids "
+                         f"{', '.join(map(str, sorted(strays)))}, not the manifest's: wrong marker ids in the manifest")
+        det.boards[b.name] = bd
+        if not bd.accepted:
+            det.reject("board", f"no marker found; {bd.reason}", board=b.name)
     for m in arm_marks:
         if m.name in by_mark:
             det.marks[m.name] = detect_arm_mark(img, cam, m, by_mark[m.name], p)
     return det
+
+
+def _on_board(cam: Camera, model: BoardModel, bd: BoardDetection, xy: np.ndarray) -> bool:
+    """The image point ``xy`` (px) lies on the board's face (through its homography)."""
+    if bd.H is None:
+        return False
+    uv = apply_h(np.linalg.inv(bd.H), to_normalized(cam, np.asarray(xy, float)[None]))[0]
+    return bool(np.all(uv >= 0) and np.all(uv <= model.size_mm))
+
+
+def object_pose(cam: Camera, boards: Sequence[BoardModel], det: ImageDetection, min_points: int = 8,
+                max_rms_px: float = 2.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """The test object's pose in the camera from the boards already accepted in this image.
+
+    The boards are one rigid object (their placements in the manifest), so the dots of the
+    boards identified by their markers place the others. PnP (SQPnP, then Levenberg–Marquardt)
+    with the camera as given.
+
+    Returns
+    -------
+    (rvec (3,), tvec (3,)) object → camera (OpenCV), or None with fewer than ``min_points``
+    dots or a reprojection RMS above ``max_rms_px``.
+    """
+    X, x = [], []
+    for b in boards:
+        bd = det.boards.get(b.name)
+        if bd is None or not bd.accepted or bd.dots is None or b.placement is None:
+            continue
+        index = {(int(i), int(j)): k for k, (i, j) in enumerate(b.ij)}
+        idx = np.array([index[(int(i), int(j))] for i, j in bd.dots.ij], int)
+        X.append(b.object_points(idx))
+        x.append(bd.dots.xy)
+    if not X or sum(len(a) for a in X) < min_points:
+        return None
+    X, x = np.concatenate(X), np.concatenate(x)
+    K, dist = cam.K, np.asarray(cam.dist, float)
+    ok, rvec, tvec = cv2.solvePnP(X, x, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        return None
+    rvec, tvec = cv2.solvePnPRefineLM(X, x, K, dist, rvec, tvec)
+    proj = cv2.projectPoints(X, rvec, tvec, K, dist)[0].reshape(-1, 2)
+    if float(np.sqrt(np.mean(np.sum((proj - x) ** 2, axis=1)))) > max_rms_px:
+        return None
+    return rvec.ravel(), tvec.ravel()
+
+
+def predict_board(cam: Camera, model: BoardModel, pose: tuple[np.ndarray, np.ndarray], shape: tuple[int, int],
+                  min_dots: int = 6, min_cos: float = 0.15) -> tuple[np.ndarray, np.ndarray] | None:
+    """A board's homography and its dots inside the image, predicted through the object pose.
+
+    Parameters
+    ----------
+    cam : the camera
+    model : the board (with its placement)
+    pose : (rvec, tvec) object → camera (:func:`object_pose`)
+    shape : (H, W) of the image
+    min_dots : fewest dots inside the image worth growing from
+    min_cos : the board is skipped when seen more obliquely than this (cosine of the angle
+        between its normal and the line of sight)
+
+    Returns
+    -------
+    (H (3, 3) board mm → normalized image coordinates, indices (n,) of the dots predicted
+    inside the image), or None.
+    """
+    R = cv2.Rodrigues(np.asarray(pose[0], float))[0]
+    Xc = model.object_points() @ R.T + np.asarray(pose[1], float)
+    o, u, v = model.placement
+    n_c = R @ np.cross(u, v)
+    centre = Xc.mean(axis=0)
+    if np.any(Xc[:, 2] <= 0) or abs(float(n_c @ centre)) < min_cos * float(np.linalg.norm(centre)):
+        return None
+    xn = Xc[:, :2] / Xc[:, 2:3]
+    px = to_pixels(cam, xn)
+    h, w = shape
+    inside = np.flatnonzero((px[:, 0] >= 2) & (px[:, 0] < w - 3) & (px[:, 1] >= 2) & (px[:, 1] < h - 3))
+    if len(inside) < min_dots:
+        return None
+    Hb = fit_homography(model.uv, xn)
+    return (Hb, inside) if Hb is not None else None
 
 
 # --------------------------------------------------------------------------- overlay

@@ -33,7 +33,9 @@ def test_dark_blob_centres_find_blurred_dots_from_far_predictions():
 
 def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
     """bench_small with its calibration images blurred by σ = 0.9 px more (σ ≈ 1.1 px in all):
-    before the seed snapping, 'back' and 'side' were lost in most images and orient failed."""
+    before the seed snapping, 'back' and 'side' were lost in most images and orient failed;
+    'floor', whose markers ArUco then finds in one image of six, is placed through the other
+    boards (pipeline.marks.object_pose / predict_board). All 18 board views are found."""
     work = working_copy(bench_small_session, "blurred_bench_small")
     stamp = work / ".blurred"
     if not stamp.exists():
@@ -47,8 +49,7 @@ def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
     cal = {k: im for k, im in det["images"].items() if k.startswith("calibration/")}
     accepted = {k: [b for b, v in im["boards"].items() if v["accepted"]] for k, im in cal.items()}
     assert len(cal) == 6
-    assert all(len(b) >= 1 for b in accepted.values()), accepted
-    assert sum(len(b) for b in accepted.values()) >= 11, accepted  # of 18 board views
+    assert all(len(b) == 3 for b in accepted.values()), accepted
     from pipeline.evaluate import score_marks
     m = score_marks(work / "out", work / "truth")
     assert m["dot_err_px.median"] < 0.045 and m["dot_err_px.p99"] < 0.13, m

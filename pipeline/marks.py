@@ -326,6 +326,25 @@ def detect_aruco(img_u8: np.ndarray, dictionaries: Iterable[str]) -> list[Marker
     return out
 
 
+def retry_shadowed_marks(img_u8: np.ndarray, hits: list[MarkerHit], arm_marks: Sequence["ArmMarkModel"],
+                         gamma: float = 0.4) -> list[MarkerHit]:
+    """Arm marks ArUco missed where others of the arm were found, looked for again in a
+    brightened copy (``(I/255)^gamma``).
+
+    A shadow edge across a mark (another mark's plate in a low sun) breaks ArUco's
+    thresholding of its border; lifting the shadowed part's contrast recovers it. The corners
+    are refined on the original image afterwards, with their own σ. Only the missing marks
+    are taken, and only when the arm is in view (some mark found).
+    """
+    found = {(h.dictionary, h.id) for h in hits}
+    want = {(m.dictionary, m.id) for m in arm_marks}
+    missing = want - found
+    if not missing or not (want & found):
+        return []
+    lut = np.clip(255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
+    return [h for h in detect_aruco(cv2.LUT(img_u8, lut), {d for d, _ in missing}) if (h.dictionary, h.id) in missing]
+
+
 # --------------------------------------------------------------------------- homographies
 
 
@@ -1368,6 +1387,7 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
     u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
     hits = detect_aruco(u8, dicts)
+    hits += retry_shadowed_marks(u8, hits, arm_marks)
     owner: dict[tuple[str, int], tuple[str, str]] = {}
     for b in boards:
         for i in b.marker_ids:

@@ -53,3 +53,27 @@ def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
     from pipeline.evaluate import score_marks
     m = score_marks(work / "out", work / "truth")
     assert m["dot_err_px.median"] < 0.045 and m["dot_err_px.p99"] < 0.13, m
+
+
+def test_shadowed_arm_mark_found_again():
+    """A shadow edge across an arm mark's corner hides it from ArUco; the brightened retry finds
+    it (only while another mark of the arm is in view)."""
+    from pipeline.marks import ArmMarkModel, detect_aruco, retry_shadowed_marks
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    f = np.full((300, 400), 150, np.float32)
+    for k, x in enumerate((60, 230)):
+        pad = np.full((80, 80), 230, np.uint8)
+        pad[10:70, 10:70] = cv2.aruco.generateImageMarker(d, 40 + k, 60)
+        f[100:180, x:x + 80] = pad
+    yy, xx = np.mgrid[0:300, 0:400]
+    f = np.where(((xx - 230) + (yy - 100) < 45) & (xx >= 230), f * 0.12, f)  # the shadow of a plate
+    img = np.clip(cv2.GaussianBlur(f, (0, 0), 0.8) + np.random.default_rng(1).normal(0, 1.0, f.shape),
+                  0, 255).astype(np.uint8)
+    arms = [ArmMarkModel("M1", 40, "DICT_4X4_50", 36.0), ArmMarkModel("M2", 41, "DICT_4X4_50", 36.0)]
+    hits = detect_aruco(img, ["DICT_4X4_50"])
+    assert sorted(h.id for h in hits) == [40]
+    again = retry_shadowed_marks(img, hits, arms)
+    assert [h.id for h in again] == [41]
+    c = again[0].corners.mean(axis=0)
+    assert np.hypot(c[0] - 269.5, c[1] - 139.5) < 1.0  # the marker's centre (pixel-centre convention)
+    assert retry_shadowed_marks(img, [], arms) == []  # no arm in view: no retry

@@ -46,9 +46,16 @@ def profile_stage(session: Path, stage: str, top: int) -> dict:
     wall = time.perf_counter() - t0
     st = pstats.Stats(prof)
     rows = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]  # (cc, nc, tt, ct, callers)
+    # the project's own functions by time spent inside them and what they call, below the
+    # stage's run() (the engine, the CLI and run() itself are left out)
+    ours = [(f, v) for f, v in st.stats.items()
+            if f[0].startswith(str(ROOT / "pipeline")) and not f[0].endswith(("engine.py", "cli.py", "stage.py"))]
+    inner = sorted(ours, key=lambda kv: kv[1][3], reverse=True)[:top]
     return {"exit": code, "wall_s": round(wall, 3),
             "top": [{"function": _label(f), "calls": v[1], "own_s": round(v[2], 3),
-                     "share": round(v[2] / wall, 3)} for f, v in rows]}
+                     "share": round(v[2] / wall, 3)} for f, v in rows],
+            "inclusive": [{"function": _label(f), "calls": v[1], "cum_s": round(v[3], 3),
+                           "share": round(v[3] / wall, 3)} for f, v in inner]}
 
 
 def main() -> None:

@@ -64,7 +64,8 @@ def _render(job: tuple[str, int | None]) -> tuple[str, float]:
     from simulator import ensure_session
     t0 = time.perf_counter()
     ensure_session(*job)
-    return f"{job[0]}-s{job[1]}" if job[1] is not None else job[0], time.perf_counter() - t0
+    name = Path(job[0]).stem if job[0].endswith(".yaml") else job[0]
+    return f"{name}-s{job[1]}" if job[1] is not None else name, time.perf_counter() - t0
 
 
 def prerender(jobs: list[tuple[str, int | None]], workers: int) -> dict[str, float]:
@@ -238,27 +239,44 @@ def render(fig: dict, cmd: str) -> str:
     L += ["", "### Dense matcher: Middlebury 2014 Motorcycle (scikit-image) and 2048² speed", "",
           "```json", json.dumps(d, indent=1), "```"]
     L += ["", "## Speed and memory", "", "| figure | goal | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
-    L.append("| whole session, first run (s) | ≤ 90 (bench) | " + " | ".join(fmt(g(sessions[n], "first", "wall_s"), 4) for n in names) + " |")
-    L.append("| rerun, nothing changed (s) | ≤ 2 | " + " | ".join(fmt(g(sessions[n], "rerun", "wall_s"), 3) for n in names) + " |")
-    L.append("| peak memory (MB) | ≤ 4096 | " + " | ".join(fmt(g(sessions[n], "first", "peak_rss_mb"), 4) for n in names) + " |")
+    L.append("| whole session, first run (s) | ≤ 90 (bench) | " + " | ".join(fmt(g(sessions[n], "first", "wall_s"), 1) for n in names) + " |")
+    L.append("| rerun, nothing changed (s) | ≤ 2 | " + " | ".join(fmt(g(sessions[n], "rerun", "wall_s"), 2) for n in names) + " |")
+    L.append("| peak memory (MB) | ≤ 4096 | " + " | ".join(fmt(g(sessions[n], "first", "peak_rss_mb"), 0) for n in names) + " |")
     L.append("| report size (MB) | < 15 | " + " | ".join(fmt(sessions[n].get("report_mb")) for n in names) + " |")
     stage_names = list(next(iter(sessions.values()))["stages"]) if sessions else []
     for st in stage_names:
-        L.append(f"| stage {st} (s) | | " + " | ".join(fmt(g(sessions[n], "stages", st, "seconds"), 3) for n in names) + " |")
+        L.append(f"| stage {st} (s) | | " + " | ".join(fmt(g(sessions[n], "stages", st, "seconds"), 1) for n in names) + " |")
     prof = fig.get("profile", {})
     if prof.get("stages"):
         L += ["", f"### Where the time goes ({prof['session']}: each stage rerun alone under cProfile, "
                   "`python bench/profile_session.py SESSION`)", "",
               "cProfile slows Python-heavy code, so the walls here exceed the table above; the shares "
               "say where a stage's time goes.", "",
-              "| stage | wall (s) | functions with the most own time (share of the stage) |", "|---|---|---|"]
+              "| stage | wall (s) | library functions, with what they call (share of the stage) | "
+              "functions with the most own time (share) |", "|---|---|---|---|"]
         for st, v in prof["stages"].items():
+            inc = "; ".join(f"`{t['function']}` {100 * t['share']:.0f} %" for t in v.get("inclusive", [])[:4])
             top = "; ".join(f"`{t['function']}` {100 * t['share']:.0f} %" for t in v.get("top", [])[:4])
-            L.append(f"| {st} | {fmt(v.get('wall_s'), 3)} | {top} |")
+            L.append(f"| {st} | {fmt(v.get('wall_s'), 1)} | {inc} | {top} |")
     b = fig.get("batch", {})
     L += ["", "## Batch throughput (bench_small)", "", "| workers | sessions/min | wall (s) |", "|---|---|---|"]
     for w, v in b.items():
-        L.append(f"| {w} | {fmt(v.get('sessions_per_min'))} | {fmt(v.get('wall_s'), 4)} |")
+        L.append(f"| {w} | {fmt(v.get('sessions_per_min'))} | {fmt(v.get('wall_s'), 1)} |")
+    rb = {k: v for k, v in fig.get("robustness", {}).items() if isinstance(v, dict)}
+    if rb:
+        cols = list(rb)
+        L += ["", "## Robustness: sessions unlike bench_small (`python bench/robustness.py`)", "",
+              "See the script's docstring for the variants (blur; 16-bit, dim and noisy; wide-angle lenses, "
+              "other dot and marker sizes, low sun).", "",
+              "| figure | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
+              "| exit code | " + " | ".join(str(rb[c].get("exit")) for c in cols) + " |",
+              "| warnings | " + " | ".join(str(rb[c].get("warnings")) for c in cols) + " |"]
+        keys = list(dict.fromkeys(k for c in cols for k in rb[c].get("figures", {})))
+        for k in keys:
+            L.append(f"| {k} | " + " | ".join(fmt(rb[c].get("figures", {}).get(k)) for c in cols) + " |")
+        for c in cols:
+            if rb[c].get("error"):
+                L.append(f"\n{c}: `{rb[c]['error']}`")
     mc = fig.get("montecarlo", {})
     L += ["", f"## Monte Carlo check of the propagated covariance ({fig.get('montecarlo_runs')} reruns, bench_small)",
           "", "```json", json.dumps(mc, indent=1), "```", ""]
@@ -272,6 +290,8 @@ def main() -> None:
     ap.add_argument("--batch-sessions", type=int, default=4)
     ap.add_argument("--mc-runs", type=int, default=100, help="Monte Carlo reruns of the adjustment chain")
     ap.add_argument("--render-workers", type=int, default=2, help="sessions rendered side by side")
+    ap.add_argument("--robustness", action="store_true",
+                    help="also run bench/robustness.py (sessions unlike bench_small; about 4 min more)")
     ap.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
     a = ap.parse_args()
     WORK.mkdir(parents=True, exist_ok=True)
@@ -287,7 +307,8 @@ def main() -> None:
         print(f"bench: {name}: {sections[name]:.1f} s", flush=True)
         return out
 
-    fig["render_s"] = section("render", lambda: prerender(plan + [("bench_small", None)], a.render_workers))
+    extra = [(str(ROOT / "bench" / "scenes" / f"{v}.yaml"), None) for v in ("dim16", "wide_lowsun")] if a.robustness else []
+    fig["render_s"] = section("render", lambda: prerender(plan + [("bench_small", None)] + extra, a.render_workers))
     for name, seed in plan:
         label = f"{name}-s{seed}" if seed is not None else name
         fig["sessions"][label] = section(label, lambda: session_figures(prepare(name, seed)))
@@ -300,6 +321,8 @@ def main() -> None:
                                                                    str(a.mc_runs)))
     fig["montecarlo_runs"] = a.mc_runs
     fig["batch"] = section("batch", lambda: batch_throughput(a.batch_sessions))
+    if a.robustness:
+        fig["robustness"] = section("robustness", lambda: script_json("bench/robustness.py"))
     sections["total"] = time.perf_counter() - t_all
     fig["sections_s"] = sections
     cmd = "make bench" if len(sys.argv) == 1 else "python bench/run_bench.py " + " ".join(sys.argv[1:])

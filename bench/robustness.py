@@ -10,7 +10,9 @@
   and half the full well (``bench/scenes/dim16.yaml``);
 * ``wide_lowsun``: wide-angle lenses (k1 ≈ −0.18, k2 ≈ 0.08 against a distortion-free nominal),
   22 mm dots, 26 mm markers, the sun at 35° so the plates shadow the arm marks
-  (``bench/scenes/wide_lowsun.yaml``).
+  (``bench/scenes/wide_lowsun.yaml``);
+* ``dict5x5``: another ArUco dictionary (DICT_5X5_100, 36 mm markers) on the boards and the arm
+  (``bench/scenes/dict5x5.yaml``).
 
 Prints one JSON object: per variant the exit code, the error line when it failed, and the
 headline figures of ``evaluate``.
@@ -36,6 +38,7 @@ VARIANTS = {
     "blur": ("bench_small", 0.9),
     "dim16": (str(ROOT / "bench" / "scenes" / "dim16.yaml"), None),
     "wide_lowsun": (str(ROOT / "bench" / "scenes" / "wide_lowsun.yaml"), None),
+    "dict5x5": (str(ROOT / "bench" / "scenes" / "dict5x5.yaml"), None),
 }
 
 

@@ -267,7 +267,7 @@ def render(fig: dict, cmd: str) -> str:
         cols = list(rb)
         L += ["", "## Robustness: sessions unlike bench_small (`python bench/robustness.py`)", "",
               "See the script's docstring for the variants (blur; 16-bit, dim and noisy; wide-angle lenses, "
-              "other dot and marker sizes, low sun).", "",
+              "other dot and marker sizes, low sun; another ArUco dictionary).", "",
               "| figure | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols),
               "| exit code | " + " | ".join(str(rb[c].get("exit")) for c in cols) + " |",
               "| warnings | " + " | ".join(str(rb[c].get("warnings")) for c in cols) + " |"]
@@ -307,7 +307,8 @@ def main() -> None:
         print(f"bench: {name}: {sections[name]:.1f} s", flush=True)
         return out
 
-    extra = [(str(ROOT / "bench" / "scenes" / f"{v}.yaml"), None) for v in ("dim16", "wide_lowsun")] if a.robustness else []
+    from bench.robustness import VARIANTS
+    extra = [(scene, None) for scene, _ in VARIANTS.values() if scene.endswith(".yaml")] if a.robustness else []
     fig["render_s"] = section("render", lambda: prerender(plan + [("bench_small", None)] + extra, a.render_workers))
     for name, seed in plan:
         label = f"{name}-s{seed}" if seed is not None else name

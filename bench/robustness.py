@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -31,7 +30,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-WORK = ROOT / ".cache" / "bench_runs"
 
 VARIANTS = {
     "bench_small": ("bench_small", None),
@@ -54,13 +52,10 @@ def blur_images(root: Path, sigma_px: float) -> None:
 
 
 def prepare(name: str) -> Path:
-    """A fresh copy of the variant's rendered session (rendered on first use) under WORK."""
-    from simulator import ensure_session
+    """A fresh copy of the variant's rendered session (rendered on first use) in .cache/bench_runs/robust-NAME."""
+    from bench.run_bench import prepare as copy_session
     scene, blur = VARIANTS[name]
-    src = Path(ensure_session(scene))
-    dst = WORK / f"robust-{name}"
-    shutil.rmtree(dst, ignore_errors=True)
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("out"))
+    dst = copy_session(scene, None, f"robust-{name}")
     if blur:
         blur_images(dst, blur)
     return dst

@@ -82,10 +82,11 @@ def prerender(jobs: list[tuple[str, int | None]], workers: int) -> dict[str, flo
         return dict(ex.map(_render, jobs))
 
 
-def prepare(name: str, seed: int | None) -> Path:
+def prepare(name: str, seed: int | None, label: str | None = None) -> Path:
+    """A fresh copy (without out/) of a rendered session under WORK/<label>, rendered on first use."""
     from simulator import ensure_session
     src = Path(ensure_session(name, seed=seed))
-    dst = WORK / (f"{name}-s{seed}" if seed is not None else name)
+    dst = WORK / (label or (f"{name}-s{seed}" if seed is not None else name))
     if dst.exists():
         shutil.rmtree(dst)
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("out"))

@@ -1432,8 +1432,9 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         H, seeds = pred
         bd = grow_board(img, cam, b, H, [], b.uv[seeds], seeds.tolist(), p, det,
                         BoardDetection(b.name, [], {}, H, None, False), quick)
-        strays = [h.id for h in hits if (h.dictionary, h.id) not in owner and _on_board(cam, b, bd, h.corners.mean(0))]
-        if bd.accepted and strays:
+        strays = [h.id for h in hits if (h.dictionary, h.id) not in owner
+                  and _on_board(cam, b, bd, h.corners.mean(0))] if bd.accepted else []
+        if strays:
             bd.accepted = False
             bd.reason = (f"its dots are where the other boards put them, but the markers on it carry ids "
                          f"{', '.join(map(str, sorted(strays)))}, not the manifest's: wrong marker ids in the manifest")

@@ -15,14 +15,11 @@ detections with reasons; the refitted cameras).
 
 from __future__ import annotations
 
-import dataclasses
-import typing
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from pydantic import Field, create_model
 
 from pipeline.errors import InputFileError
 from pipeline.geometry import Camera
@@ -30,28 +27,10 @@ from pipeline.images import read_gray
 from pipeline.io import write_dots_csv, write_json, write_marks_csv
 from pipeline.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
                             detect_image, overlay)
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
 
-def _detector_fields() -> dict[str, Any]:
-    """pydantic field definitions (type, default) of every :class:`DetectorParams` field: the
-    detector's defaults live in that dataclass alone."""
-    hints = typing.get_type_hints(DetectorParams)
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(DetectorParams):
-        default = (f.default if f.default is not dataclasses.MISSING
-                   else Field(default_factory=f.default_factory))  # type: ignore[arg-type]
-        out[f.name] = (hints[f.name], default)
-    return out
-
-
-DetectorSettings = create_model("DetectorSettings", __base__=StageParams, __module__=__name__,
-                                **_detector_fields())
-DetectorSettings.__doc__ = ("Every field of :class:`pipeline.marks.DetectorParams` as a stage parameter "
-                            "(same names, types and defaults; configs/pipeline.yaml may override each).")
-
-
-class Params(DetectorSettings):  # type: ignore[misc, valid-type]
+class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
     """Detector settings (the fields of :class:`pipeline.marks.DetectorParams`, generated) and
     the camera prefit.
 
@@ -70,7 +49,7 @@ class Params(DetectorSettings):  # type: ignore[misc, valid-type]
     overlay_max_side: int = 1024
 
     def detector(self) -> DetectorParams:
-        return DetectorParams(**{f.name: getattr(self, f.name) for f in dataclasses.fields(DetectorParams)})
+        return settings(DetectorParams, self)
 
 
 def _images(ctx: StageContext) -> list[dict[str, str]]:

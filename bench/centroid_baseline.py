@@ -8,13 +8,13 @@ centroid until it stops moving. No perspective-bias correction, no conic fit, no
 model: what a plain blob detector delivers. The identities are ours (so both sets hold
 the same dots).
 
-Three solutions from the same run, scored against ``truth/`` with ``pipeline.evaluate``:
+Three solutions from the same run, scored against ``truth/`` with ``pipeline.qa.evaluate``:
 
 * ``ours``: our joint adjustment (``stages.orient.solve``) on our detections;
 * ``opencv_ours``: ``stages.orient.opencv_crosscheck`` (calibrateCamera + stereoCalibrate) on our detections;
 * ``opencv_centroid``: the same cross-check on the grey centroids.
 
-And the dot centre errors of both detectors (``pipeline.evaluate.score_marks``).
+And the dot centre errors of both detectors (``pipeline.qa.evaluate.score_marks``).
 
 Usage: ``python bench/centroid_baseline.py SESSION`` (SESSION has ``out/`` and ``truth/``).
 Prints one JSON object (flat keys, see :func:`main`).
@@ -38,11 +38,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.adjustment import Observations  # noqa: E402
-from pipeline.evaluate import score_cameras, score_marks  # noqa: E402
-from pipeline.images import read_gray  # noqa: E402
-from pipeline.io import read_json, write_dots_csv  # noqa: E402
-from pipeline.session import Session, load_session  # noqa: E402
+from pipeline.photogrammetry.adjustment import Observations  # noqa: E402
+from pipeline.qa.evaluate import score_cameras, score_marks  # noqa: E402
+from pipeline.common.images import read_gray  # noqa: E402
+from pipeline.common.io import read_json, write_dots_csv  # noqa: E402
+from pipeline.session.manifest import Session, load_session  # noqa: E402
 from stages.orient import Params, opencv_crosscheck, read_observations, solve  # noqa: E402
 
 

@@ -1,7 +1,7 @@
 """Dense-matcher and DEM benchmark: prints one JSON line of figures (the last line).
 
 1. Middlebury 2014 Motorcycle (``skimage.data.stereo_motorcycle()``, 741×500, ground-truth
-   disparity): the project's matcher (``pipeline.dense.match_stereo``: SGBM 3-way both ways,
+   disparity): the project's matcher (``pipeline.photogrammetry.dense.match_stereo``: SGBM 3-way both ways,
    left–right check, speckle filter, sub-pixel refinement; then ``fill_disparity`` for a
    full-density map) beside plain ``cv2.StereoSGBM`` (3-way, OpenCV's own LR check and
    speckle filter) in the same run, same disparity range (0–64), same grayscale input.
@@ -12,7 +12,7 @@
    full-resolution check pass, same range, best of 3, interleaved.
 3. The whole ``build_dem`` stage on ``bench`` (child process: wall time, peak memory) on the
    true orientation (written from truth/ like the tests do, so the DEM figure is apart from
-   the orientation's), scored by ``pipeline.evaluate.score_dem``.
+   the orientation's), scored by ``pipeline.qa.evaluate.score_dem``.
 
 Usage: ``python bench/dense_bench.py [--session NAME] [--skip-stage]``.
 """
@@ -35,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.dense import (MatchParams, fill_disparity, match_stereo, plain_sgbm,  # noqa: E402
+from pipeline.photogrammetry.dense import (MatchParams, fill_disparity, match_stereo, plain_sgbm,  # noqa: E402
                             rectified_coverage, rectify_image, stereo_rectify, to_uint8_image)
 
 
@@ -84,8 +84,8 @@ def motorcycle() -> dict:
 
 
 def _true_rig(session: Path):
-    from pipeline.geometry import Camera, Transform
-    from pipeline.rig import Rig
+    from pipeline.photogrammetry.geometry import Camera, Transform
+    from pipeline.photogrammetry.rig import Rig
     t = json.loads((session / "truth" / "truth.json").read_text())
     cam = lambda s: Camera.from_json(t["cameras"][s])  # noqa: E731
     return (Rig(cam("left"), cam("right"), Transform.from_json(t["osk_to_left"], "osk", "left"),
@@ -94,16 +94,16 @@ def _true_rig(session: Path):
 
 
 def speed(session: Path) -> dict:
-    from pipeline.images import read_gray
+    from pipeline.common.images import read_gray
     rig, truth = _true_rig(session)
     rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
     L = rectify_image(read_gray(session / "survey/left.png"), rect.maps_left)
     R = rectify_image(read_gray(session / "survey/right.png"), rect.maps_right)
     L8, R8 = to_uint8_image(L), to_uint8_image(R)
     cl, cr = rectified_coverage(rect.maps_left, rig.left), rectified_coverage(rect.maps_right, rig.right)
-    from pipeline.dem import DemGrid, DemParams, scene_disparity_range
-    from pipeline.geometry import Transform
-    from pipeline.session import load_session
+    from pipeline.photogrammetry.dem import DemGrid, DemParams, scene_disparity_range
+    from pipeline.photogrammetry.geometry import Transform
+    from pipeline.session.manifest import load_session
     from stages.build_dem import Params, match_params
     mp = match_params(Params())
     spec = load_session(session).manifest.survey.dem
@@ -136,8 +136,8 @@ def stage_child(session: Path, work: Path) -> None:
     """Run build_dem once in this process (true geometry) and print timing + peak RSS."""
     import logging
 
-    from pipeline.evaluate import score_dem
-    from pipeline.session import load_session
+    from pipeline.qa.evaluate import score_dem
+    from pipeline.session.manifest import load_session
     from tests.stages.test_build_dem import make_ctx, write_true_geometry
     import stages.build_dem as build_dem
 

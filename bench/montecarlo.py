@@ -57,15 +57,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.config import load_pipeline, stage_module, stage_params  # noqa: E402
-from pipeline.engine import RunOptions, run_session, stage_seed  # noqa: E402
-from pipeline.geometry import matrix_to_rotvec  # noqa: E402
-from pipeline.io import read_json  # noqa: E402
-from pipeline.kinematics import Command  # noqa: E402
-from pipeline.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig  # noqa: E402
-from pipeline.session import load_session  # noqa: E402
-from pipeline.stage import StageContext  # noqa: E402
-from pipeline.targets import realized_point  # noqa: E402
+from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
+from pipeline.engine.runner import RunOptions, run_session, stage_seed  # noqa: E402
+from pipeline.photogrammetry.geometry import matrix_to_rotvec  # noqa: E402
+from pipeline.common.io import read_json  # noqa: E402
+from pipeline.photogrammetry.kinematics import Command  # noqa: E402
+from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig  # noqa: E402
+from pipeline.session.manifest import load_session  # noqa: E402
+from pipeline.engine.stage import StageContext  # noqa: E402
+from pipeline.photogrammetry.targets import realized_point  # noqa: E402
 
 CHAIN = ("orient", "register_arm", "compute_targets", "align_lazma")
 SOURCES = ("dots", "marks", "picks")
@@ -143,13 +143,13 @@ def dot_variance(nominal: Path) -> tuple[float, float]:
     """Orient's variance components ``(a, τ px)``: its dot weights are ``1 / (a·sigma_px² + τ²)``
     and its covariance assumes those σ (times σ0). From ``orientation.json: x_variance_model``
     when written, else the additive model (a = 1) with τ recomputed the way orient computes it
-    (:func:`pipeline.adjustment.additive_variance` on the inlier residuals of
+    (:func:`pipeline.photogrammetry.adjustment.additive_variance` on the inlier residuals of
     ``orientation_residuals.csv``, whose ``sigma_px`` is the a-priori σ)."""
     o = read_json(nominal / "orientation.json")
     vm = o.get("x_variance_model")
     if isinstance(vm, dict) and isinstance(vm.get("tau_px"), (int, float)):
         return float(vm.get("a", 1.0)), float(vm["tau_px"])
-    from pipeline.adjustment import additive_variance
+    from pipeline.photogrammetry.adjustment import additive_variance
     with open(nominal / "orientation_residuals.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["status"] == "inlier"]
     r = np.array([[float(x["dx"]), float(x["dy"])] for x in rows])

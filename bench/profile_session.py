@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pipeline.cli import main as cli  # noqa: E402
-from pipeline.config import load_pipeline  # noqa: E402
+from pipeline.engine.config import load_pipeline  # noqa: E402
 
 
 def _label(func: tuple[str, int, str]) -> str:

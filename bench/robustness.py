@@ -62,7 +62,7 @@ def prepare(name: str) -> Path:
 
 
 def run_variant(name: str) -> dict:
-    from pipeline.evaluate import headline
+    from pipeline.qa.evaluate import headline
     session = prepare(name)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(session)], cwd=ROOT, env=env,

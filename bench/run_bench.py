@@ -42,7 +42,7 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    from pipeline.engine import package_versions
+    from pipeline.engine.runner import package_versions
     return {"cores": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "packages": package_versions()}
 
 

@@ -38,10 +38,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.geometry import Camera, Transform, matrix_to_rotvec, triangulate_pixels  # noqa: E402
-from pipeline.io import read_float_tif, read_json  # noqa: E402
-from pipeline.propagation import chain_state, numerical_jacobian, sigma_steps  # noqa: E402
-from pipeline.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig,  # noqa: E402
+from pipeline.photogrammetry.geometry import Camera, Transform, matrix_to_rotvec, triangulate_pixels  # noqa: E402
+from pipeline.common.io import read_float_tif, read_json  # noqa: E402
+from pipeline.photogrammetry.propagation import chain_state, numerical_jacobian, sigma_steps  # noqa: E402
+from pipeline.photogrammetry.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig,  # noqa: E402
                           perturb_rig, registration_state_covariance)
 
 
@@ -122,7 +122,7 @@ def rig_only_cov(rig: Rig, m: np.ndarray, R: np.ndarray, rig_cov: np.ndarray) ->
 def reg_cov_at(X_osk: np.ndarray, reg: Registration, C_state: np.ndarray) -> np.ndarray:
     """Covariance of ``T(X)`` from the registration state covariance (rotation about the
     rotated point: ``δ(R X + t) = −[R X]× δr + δt``)."""
-    from pipeline.rig import perturb_registration
+    from pipeline.photogrammetry.rig import perturb_registration
     f = lambda d: perturb_registration(reg, d).osk_to_oskm.apply(X_osk)  # noqa: E731
     _, J = numerical_jacobian(f, np.zeros(len(REG_STATE_NAMES)), sigma_steps(C_state))
     return J @ C_state @ J.T
@@ -162,11 +162,11 @@ def registration_refits(root: Path, reg: Registration, rig: Rig, trig: Rig, trut
     poses, weights and radial choice as the run), to split its error into the arm-mark part
     (detected marks, true rig) and the rig part (true marks, estimated rig), each against
     its own covariance (``state_covariance_marks`` and ``G C_rig Gᵀ``)."""
-    from pipeline.registration import (MarkObs, PoseMarks, RadialChoice, design_from_manifest, fit_osk_to_oskm,
+    from pipeline.photogrammetry.registration import (MarkObs, PoseMarks, RadialChoice, design_from_manifest, fit_osk_to_oskm,
                                        measure_pose, read_marks_csv)
-    from pipeline.kinematics import Command
-    from pipeline.session import load_session
-    from pipeline.io import read_table_csv
+    from pipeline.photogrammetry.kinematics import Command
+    from pipeline.session.manifest import load_session
+    from pipeline.common.io import read_table_csv
     sess = load_session(root, check_images=False)
     design = design_from_manifest(sess.manifest.manipulator)
     used = {p["name"] for p in reg.raw["poses"] if p.get("used")}
@@ -213,7 +213,7 @@ def registration_refits(root: Path, reg: Registration, rig: Rig, trig: Rig, trut
             sig = np.sqrt(np.clip(np.diag(C), 0, None))
             row["z"] = {n: float(d[k] / sig[k]) if sig[k] > 0 else None for k, n in enumerate(REG_STATE_NAMES)}
         out[label] = row
-    # the detected marks' errors against their σ (the arm-mark σ model, pipeline/marks.py)
+    # the detected marks' errors against their σ (the arm-mark σ model, pipeline/photogrammetry/marks.py)
     zz = []
     for pd, pt in zip(det, tru):
         for side in ("left", "right"):

@@ -1,6 +1,6 @@
 """Stereo-session photogrammetry pipeline (Luna-Glob sampling-arm workspace).
 
-The engine (``pipeline.engine``) runs the stages declared in ``configs/pipeline.yaml``
+The engine (``pipeline.engine.runner``) runs the stages declared in ``configs/pipeline.yaml``
 on one session folder (``../shared/spec/SESSION_FORMAT.md``).
 """
 

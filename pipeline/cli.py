@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from pipeline.errors import SessionError
+from pipeline.common.errors import SessionError
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -60,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(a: argparse.Namespace) -> int:
-    from pipeline.engine import RunOptions, run_session
+    from pipeline.engine.runner import RunOptions, run_session
     opts = RunOptions(out=Path(a.out) if a.out else None, until=a.until, only=a.only, force=a.force,
                       strict=a.strict, preset=a.preset, config=Path(a.config) if a.config else None)
     outcome = run_session(Path(a.session), opts)
@@ -78,7 +78,7 @@ def _cmd_run(a: argparse.Namespace) -> int:
 
 
 def _cmd_validate(a: argparse.Namespace) -> int:
-    from pipeline.session import load_session
+    from pipeline.session.manifest import load_session
     s = load_session(Path(a.session))
     for w in s.warnings:
         print(f"warning: {w}", file=sys.stderr)
@@ -88,14 +88,14 @@ def _cmd_validate(a: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(a: argparse.Namespace) -> int:
-    from pipeline.evaluate import evaluate_session
+    from pipeline.qa.evaluate import evaluate_session
     path = evaluate_session(Path(a.session), Path(a.out) if a.out else None)
     print(f"evaluation: {path}")
     return 0
 
 
 def _cmd_summary(a: argparse.Namespace) -> int:
-    from pipeline.summary import write_summary
+    from pipeline.qa.summary import write_summary
     outs = []
     for d in a.dirs:
         p = Path(d)
@@ -106,7 +106,7 @@ def _cmd_summary(a: argparse.Namespace) -> int:
 
 
 def _cmd_batch(a: argparse.Namespace) -> int:
-    from pipeline.batch import run_batch
+    from pipeline.engine.batch import run_batch
     return run_batch([Path(d) for d in a.dirs], workers=a.workers, scheduler=a.scheduler,
                      html=Path(a.html) if a.html else None, preset=a.preset, force=a.force)
 

@@ -15,16 +15,16 @@ import math
 
 import numpy as np
 
-from pipeline.errors import StageFailure
-from pipeline.images import read_gray
-from pipeline.io import write_json
-from pipeline.kinematics import Command, design_pskm_to_oskm
-from pipeline.lazma import (expected_gzu_px, final_command, lazma_geometry, match_covariance, match_gzu,
+from pipeline.common.errors import StageFailure
+from pipeline.common.images import read_gray
+from pipeline.common.io import write_json
+from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
+from pipeline.photogrammetry.lazma import (expected_gzu_px, final_command, lazma_geometry, match_covariance, match_gzu,
                             roi_from_difference)
-from pipeline.propagation import chain_covariance, chain_state, radius_sigma
-from pipeline.rig import Registration, Rig, load_registration, load_rig
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
-from pipeline.targets import realized_point
+from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
+from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
+from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.photogrammetry.targets import realized_point
 
 
 class Params(StageParams):

@@ -24,20 +24,20 @@ import numpy as np
 import open3d as o3d
 import tifffile
 
-from pipeline.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
-from pipeline.dense import MatchParams
-from pipeline.errors import InputFileError, StageFailure
-from pipeline.images import read_gray, to_uint8
-from pipeline.io import write_float_tif, write_json
-from pipeline.rig import load_registration, load_rig
-from pipeline.stage import StageContext, StageResult, dataclass_params, settings, stage_main
+from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
+from pipeline.photogrammetry.dense import MatchParams
+from pipeline.common.errors import InputFileError, StageFailure
+from pipeline.common.images import read_gray, to_uint8
+from pipeline.common.io import write_float_tif, write_json
+from pipeline.photogrammetry.rig import load_registration, load_rig
+from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
 
 class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"lr_scale": 2})):  # type: ignore[misc]
-    """Parameters of ``build_dem``: every field of :class:`pipeline.dense.MatchParams` and
-    :class:`pipeline.dem.DemParams` (same names, types and defaults, documented there), and
+    """Parameters of ``build_dem``: every field of :class:`pipeline.photogrammetry.dense.MatchParams` and
+    :class:`pipeline.photogrammetry.dem.DemParams` (same names, types and defaults, documented there), and
     the stage's own below.
 
     One default differs from the library's: ``lr_scale = 2``, the right-reference pass of the

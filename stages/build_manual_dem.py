@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.dem import DemGrid, finite_stats, sample_dem
-from pipeline.errors import InputFileError
-from pipeline.geometry import triangulate_pixels
-from pipeline.io import read_float_tif, read_json, write_float_tif, write_json
-from pipeline.rig import load_registration, load_rig
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
+from pipeline.common.errors import InputFileError
+from pipeline.photogrammetry.geometry import triangulate_pixels
+from pipeline.common.io import read_float_tif, read_json, write_float_tif, write_json
+from pipeline.photogrammetry.rig import load_registration, load_rig
+from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 
 
 class Params(StageParams):

@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import InputFileError
-from pipeline.images import read_gray
-from pipeline.io import read_float_tif, read_json, write_json
-from pipeline.propagation import chain_covariance, chain_state, radius_sigma
-from pipeline.rig import Registration, Rig, load_registration, load_rig
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
-from pipeline.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
+from pipeline.common.errors import InputFileError
+from pipeline.common.images import read_gray
+from pipeline.common.io import read_float_tif, read_json, write_json
+from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
+from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
+from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
                               epipolar_residual_px, frames_of,
                               pick_to_oskm, placement_point, reachability, refine_right_pick,
                               refined_pick_covariance, triangulate_osk)
@@ -52,7 +52,7 @@ class Params(StageParams):
     """Match with a second-order warp along the epipolar line (quadratic in the patch
     offsets) instead of an affine one: where the terrain is curved an affine patch is biased
     by up to 0.3 px at 2048² (1.4 mm in depth), 5–10× its residual σ (bench/target_sigma.py);
-    see :func:`pipeline.targets.refine_right_pick`."""
+    see :func:`pipeline.photogrammetry.targets.refine_right_pick`."""
     dem_sigma_floor_mm: float = 0.3
     """Smallest height σ assigned to a DEM pick from the DEM itself, mm (the DEM's own σ,
     ``dem_sigma.tif``, and the terrain's spread about a plane over the 4×4 cells around the

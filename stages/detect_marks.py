@@ -1,5 +1,5 @@
 """Stage ``detect_marks``: dot centres of the test object and arm-mark centres in every
-calibration and registration image (``pipeline.marks``).
+calibration and registration image (``pipeline.photogrammetry.marks``).
 
 Three steps: (1) detect every calibration image with the nominal cameras; (2) refit
 each camera's interior orientation and distortion from those dots (OpenCV's
@@ -21,17 +21,17 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.errors import InputFileError
-from pipeline.geometry import Camera
-from pipeline.images import read_gray
-from pipeline.io import write_dots_csv, write_json, write_marks_csv
-from pipeline.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
+from pipeline.common.errors import InputFileError
+from pipeline.photogrammetry.geometry import Camera
+from pipeline.common.images import read_gray
+from pipeline.common.io import write_dots_csv, write_json, write_marks_csv
+from pipeline.photogrammetry.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
                             detect_image, overlay)
-from pipeline.stage import StageContext, StageResult, dataclass_params, settings, stage_main
+from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
-    """Detector settings (the fields of :class:`pipeline.marks.DetectorParams`, generated) and
+    """Detector settings (the fields of :class:`pipeline.photogrammetry.marks.DetectorParams`, generated) and
     the camera prefit.
 
     Attributes

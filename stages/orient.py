@@ -1,5 +1,5 @@
 """Stage ``orient``: the joint adjustment of the stereo rig on the test object (the paper's
-orientation, ``pipeline.adjustment``).
+orientation, ``pipeline.photogrammetry.adjustment``).
 
 Reads the dot centres of the calibration images (``marks/``, ``detections.json``),
 starts from the nominal cameras alone (PnP per image, then combined), checks that the
@@ -21,16 +21,16 @@ from typing import Any, Callable, Literal
 
 import numpy as np
 
-from pipeline.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, PnpPose, adjust,
+from pipeline.photogrammetry.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, PnpPose, adjust,
                                  initial_solution, opencv_stereo_calibrate, parameter_table, pnp_pose,
                                  reporting_covariance, rig_covariance)
-from pipeline.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
-from pipeline.errors import InputFileError, StageFailure
-from pipeline.geometry import Camera, Transform, rotation_angle_deg
-from pipeline.io import atomic_write_text, read_json, read_table_csv, write_json
-from pipeline.rig import RIG_STATE_NAMES
-from pipeline.session import Session
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
+from pipeline.common.errors import InputFileError, StageFailure
+from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
+from pipeline.common.io import atomic_write_text, read_json, read_table_csv, write_json
+from pipeline.photogrammetry.rig import RIG_STATE_NAMES
+from pipeline.session.manifest import Session
+from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 
 
 class Params(StageParams):
@@ -57,7 +57,7 @@ class Params(StageParams):
     min_dots_per_image : int
     opencv_crosscheck : bool
     sigma_model : str
-        Variance model of the dot observations (``pipeline.adjustment.adjust``): ``additive``
+        Variance model of the dot observations (``pipeline.photogrammetry.adjustment.adjust``): ``additive``
         (σ_i² + τ²) or ``scaled`` (a·σ_i² + τ², both by maximum likelihood).
     """
 

@@ -3,9 +3,9 @@
 Reads the marks folder (``marks/<registration image>.csv``), ``detections.json`` and
 ``orientation.json``; writes ``registration.json`` (SESSION_FORMAT.md): ``osk_to_oskm``,
 ``parameters`` (name, value, sigma), ``covariance`` / ``state_covariance`` (the registration
-state :data:`pipeline.rig.REG_STATE_NAMES`, rad and mm: arm marks + orientation + the prior
+state :data:`pipeline.photogrammetry.rig.REG_STATE_NAMES`, rad and mm: arm marks + orientation + the prior
 of fixed radial terms), ``state_covariance_marks``, ``state_covariance_fixed`` and
-``rig_jacobian`` (for correlated propagation, see :mod:`pipeline.propagation`),
+``rig_jacobian`` (for correlated propagation, see :mod:`pipeline.photogrammetry.propagation`),
 ``kinematic_error``, ``poses`` (per pose: used or the reason it was dropped, GZU centre
 in OSK and commanded in OSKM, residual), ``rms_mm``, ``sigma0``.
 """
@@ -14,15 +14,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.errors import StageFailure
-from pipeline.io import read_json, write_json
-from pipeline.kinematics import command_to_oskm
-from pipeline.propagation import sigma_steps
-from pipeline.registration import (PoseGzu, RadialChoice, RegistrationFit, choose_radial_terms, design_from_manifest,
+from pipeline.common.errors import StageFailure
+from pipeline.common.io import read_json, write_json
+from pipeline.photogrammetry.kinematics import command_to_oskm
+from pipeline.photogrammetry.propagation import sigma_steps
+from pipeline.photogrammetry.registration import (PoseGzu, RadialChoice, RegistrationFit, choose_radial_terms, design_from_manifest,
                                    fit_osk_to_oskm, load_pose_marks, measure_pose, pose_inconsistency,
                                    pose_problem, realized_gzu, state_difference)
-from pipeline.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
+from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 
 MIN_POSES = 3
 

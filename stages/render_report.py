@@ -3,15 +3,15 @@
 Inputs (all optional; what is missing is named on the page): the outputs of the other
 stages (``configs/pipeline.yaml``), the engine's ``metrics`` folder, ``run`` record and, on
 simulated sessions, ``evaluation``; the left survey image and the LAZMA images of the
-session. The page is built by :mod:`pipeline.report`; this module only maps parameters.
+session. The page is built by :mod:`pipeline.qa.report`; this module only maps parameters.
 """
 
 from __future__ import annotations
 
 from pydantic import Field
 
-from pipeline.report import ReportOptions, write_report
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.qa.report import ReportOptions, write_report
+from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 
 
 class Params(StageParams):

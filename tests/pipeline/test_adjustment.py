@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.adjustment import (Flags, Observations, adjust, initial_solution, left_angles, left_rotation,
+from pipeline.photogrammetry.adjustment import (Flags, Observations, adjust, initial_solution, left_angles, left_rotation,
                                  opencv_stereo_calibrate, parameter_table, pnp_pose, rig_covariance)
-from pipeline.geometry import Camera, Transform, bsk_from_cameras, rotation_angle_deg, rotvec_to_matrix, transform_error
-from pipeline.rig import RIG_STATE_NAMES
+from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, rotation_angle_deg, rotvec_to_matrix, transform_error
+from pipeline.photogrammetry.rig import RIG_STATE_NAMES
 
 POSITIONS = ["to_left", "to_center", "to_right"]
 SIDES = ("left", "right")

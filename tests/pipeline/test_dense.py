@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from pipeline.geometry import Camera, Transform, rot_z_deg
+from pipeline.photogrammetry.geometry import Camera, Transform, rot_z_deg
 
 
 @dataclass(frozen=True)
@@ -137,13 +137,13 @@ def render_pair(size: int = 512, seed: int = 3, supersample: int = 2, sun_elevat
 
 import pytest  # noqa: E402
 
-from pipeline.dem import (DemGrid, DemParams, build_survey_dem, fill_holes, grid_mesh, heights_at_centres,  # noqa: E402
+from pipeline.photogrammetry.dem import (DemGrid, DemParams, build_survey_dem, fill_holes, grid_mesh, heights_at_centres,  # noqa: E402
                           occluded_from, remove_dem_speckles, sample_dem)
-from pipeline.dense import (MatchParams, disparity_search_range, disparity_to_rect_points, fill_disparity,  # noqa: E402
+from pipeline.photogrammetry.dense import (MatchParams, disparity_search_range, disparity_to_rect_points, fill_disparity,  # noqa: E402
                             left_right_check, match_stereo, plain_sgbm, rectify_image, rectify_points,
                             refine_subpixel, stereo_rectify, to_uint8_image)
-from pipeline.geometry import bsk_from_cameras  # noqa: E402
-from pipeline.rig import Rig  # noqa: E402
+from pipeline.photogrammetry.geometry import bsk_from_cameras  # noqa: E402
+from pipeline.photogrammetry.rig import Rig  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +180,7 @@ def test_rectification_aligns_rows_and_triangulates_back(pair):
     rl, rr = _true_rect(pair, rect, P)
     assert np.abs(rl[:, 1] - rr[:, 1]).max() < 1e-6
     Pr = disparity_to_rect_points(rect, (rl[:, 0] - rr[:, 0]), rl[:, 1], rl[:, 0]).astype(float)
-    from pipeline.geometry import Transform
+    from pipeline.photogrammetry.geometry import Transform
     rect_to_oskm = (Transform(rect.R_left, np.zeros(3), "left", "rect") @ pair.osk_to_left
                     @ pair.osk_to_oskm.inverse()).inverse()
     assert np.abs(rect_to_oskm.apply(Pr) - P).max() < 2e-3
@@ -192,7 +192,7 @@ def test_match_stereo_is_accurate_and_unbiased(pair):
     L, R = rectify_image(pair.left, rect.maps_left), rectify_image(pair.right, rect.maps_right)
     m = match_stereo(to_uint8_image(L), to_uint8_image(R), 16, 80, MatchParams(), L, R)
     rl, rr = _true_rect(pair, rect, _surface_points(pair))
-    from pipeline.dem import bilinear_nan
+    from pipeline.photogrammetry.dem import bilinear_nan
     d, _ = bilinear_nan(m.disparity, rl[:, 0], rl[:, 1])
     e = (d - (rl[:, 0] - rr[:, 0]))[np.isfinite(d)]
     assert e.size > 0.9 * len(rl)
@@ -293,8 +293,8 @@ def test_survey_dem_on_the_synthetic_scene(pair):
 
 def test_heights_at_centres_on_a_plane():
     """On an exact fronto-parallel disparity plane the centre intersection returns its height."""
-    from pipeline.dense import Rectification
-    from pipeline.geometry import Transform
+    from pipeline.photogrammetry.dense import Rectification
+    from pipeline.photogrammetry.geometry import Transform
     empty = (np.zeros((0, 0), np.float32),) * 2
     rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)
     # rect frame = OSKM turned to look down: camera z = −Z, height plane Z = −1000 → depth 1000

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.config import load_pipeline
-from pipeline.engine import RunOptions, run_session
-from pipeline.errors import ConfigError
+from pipeline.engine.config import load_pipeline
+from pipeline.engine.runner import RunOptions, run_session
+from pipeline.common.errors import ConfigError
 from tests.conftest import PY, ROOT, write_minimal_session
 
 TOY = {

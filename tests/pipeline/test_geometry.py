@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import Camera, Transform, bsk_from_cameras, rotvec_to_matrix, triangulate_pixels
-from pipeline.kinematics import Command, command_to_oskm, design_pskm_to_oskm, oskm_to_command
+from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, rotvec_to_matrix, triangulate_pixels
+from pipeline.photogrammetry.kinematics import Command, command_to_oskm, design_pskm_to_oskm, oskm_to_command
 
 
 def test_distortion_round_trip():

@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.geometry import Camera
-from pipeline.marks import (DetectorParams, board_model, detect_image, diagonal_center, fit_conics,
+from pipeline.photogrammetry.geometry import Camera
+from pipeline.photogrammetry.marks import (DetectorParams, board_model, detect_image, diagonal_center, fit_conics,
                             marker_corners_uv, to_normalized, to_pixels)
-from pipeline.session import Board
+from pipeline.session.manifest import Board
 
 TILT_DEG = 45.0
 

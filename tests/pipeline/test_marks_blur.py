@@ -1,4 +1,4 @@
-"""Dot detection that survives blur: seeds snapped to the dark blobs (pipeline.marks.snap_homography).
+"""Dot detection that survives blur: seeds snapped to the dark blobs (pipeline.photogrammetry.marks.snap_homography).
 
 A homography from one small blurred marker predicts the dots around it pixels off; the seeds
 are found again as dark blobs and the homography refit, so boards seen through one marker
@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.marks import dark_blob_centres
+from pipeline.photogrammetry.marks import dark_blob_centres
 from tests.conftest import run_cli, working_copy
 
 
@@ -35,7 +35,7 @@ def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
     """bench_small with its calibration images blurred by σ = 0.9 px more (σ ≈ 1.1 px in all):
     before the seed snapping, 'back' and 'side' were lost in most images and orient failed;
     'floor', whose markers ArUco then finds in one image of six, is placed through the other
-    boards (pipeline.marks.object_pose / predict_board). All 18 board views are found."""
+    boards (pipeline.photogrammetry.marks.object_pose / predict_board). All 18 board views are found."""
     work = working_copy(bench_small_session, "blurred_bench_small")
     stamp = work / ".blurred"
     if not stamp.exists():
@@ -50,7 +50,7 @@ def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
     accepted = {k: [b for b, v in im["boards"].items() if v["accepted"]] for k, im in cal.items()}
     assert len(cal) == 6
     assert all(len(b) == 3 for b in accepted.values()), accepted
-    from pipeline.evaluate import score_marks
+    from pipeline.qa.evaluate import score_marks
     m = score_marks(work / "out", work / "truth")
     assert m["dot_err_px.median"] < 0.045 and m["dot_err_px.p99"] < 0.13, m
 
@@ -58,7 +58,7 @@ def test_boards_found_in_blurred_calibration_images(bench_small_session: Path):
 def test_shadowed_arm_mark_found_again():
     """A shadow edge across an arm mark's corner hides it from ArUco; the brightened retry finds
     it (only while another mark of the arm is in view)."""
-    from pipeline.marks import ArmMarkModel, detect_aruco, retry_shadowed_marks
+    from pipeline.photogrammetry.marks import ArmMarkModel, detect_aruco, retry_shadowed_marks
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
     f = np.full((300, 400), 150, np.float32)
     for k, x in enumerate((60, 230)):

@@ -1,4 +1,4 @@
-"""The arm-mark centre σ (pipeline.marks.center_covariance): propagated from the four border
+"""The arm-mark centre σ (pipeline.photogrammetry.marks.center_covariance): propagated from the four border
 lines' offset and angle, with the residual autocorrelation along each side; checked by Monte
 Carlo on synthetic edge points (independent and correlated noise)."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.marks import _center_of_lines, _LineFit, center_covariance
+from pipeline.photogrammetry.marks import _center_of_lines, _LineFit, center_covariance
 
 # a slightly projective square in normalized coordinates (TL, TR, BR, BL)
 CORNERS = np.array([[0.00, 0.00], [0.052, 0.002], [0.050, 0.049], [0.001, 0.051]])

@@ -1,4 +1,4 @@
-"""pipeline.registration: per-pose GZU measurement and the OSK → OSKM adjustment, on a
+"""pipeline.photogrammetry.registration: per-pose GZU measurement and the OSK → OSKM adjustment, on a
 synthetic rig (known geometry, marks projected exactly plus noise)."""
 
 from __future__ import annotations
@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import Camera, Transform, bsk_from_cameras, rot_z_deg, transform_error
-from pipeline.kinematics import Command, apply_radial_error, design_pskm_to_oskm
-from pipeline.registration import (ArmDesign, MarkObs, PoseMarks, choose_radial_terms, fit_osk_to_oskm, fit_rigid,
+from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, rot_z_deg, transform_error
+from pipeline.photogrammetry.kinematics import Command, apply_radial_error, design_pskm_to_oskm
+from pipeline.photogrammetry.registration import (ArmDesign, MarkObs, PoseMarks, choose_radial_terms, fit_osk_to_oskm, fit_rigid,
                                    measure_pose, pose_inconsistency, pose_problem, realized_gzu)
-from pipeline.rig import Rig
+from pipeline.photogrammetry.rig import Rig
 
 MARKS = np.array([[-100.0, 0.0, 62.0], [100.0, 0.0, 62.0], [0.0, -15.0, 140.0]])
 GZU = np.array([0.0, 0.0, -220.0])

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from pipeline.cli import main
-from pipeline.session import load_session
+from pipeline.session.manifest import load_session
 from tests.conftest import minimal_manifest, run_cli, write_minimal_session
 
 
@@ -129,7 +129,7 @@ def test_file_refusal(case, tmp_path, capsys):
 def test_tiff_16bit_and_rgb_accepted(tmp_path):
     """16-bit TIFF and RGB PNG images are read (converted to gray)."""
     import tifffile
-    from pipeline.images import read_gray
+    from pipeline.common.images import read_gray
     root = write_minimal_session(tmp_path / "s")
     img16 = (np.random.default_rng(0).uniform(0, 60000, (64, 64))).astype(np.uint16)
     tifffile.imwrite(tmp_path / "a.tif", img16)

@@ -1,4 +1,4 @@
-"""Stage parameters generated from library settings dataclasses (pipeline.stage.dataclass_params)."""
+"""Stage parameters generated from library settings dataclasses (pipeline.engine.stage.dataclass_params)."""
 from __future__ import annotations
 
 import dataclasses
@@ -6,9 +6,9 @@ import dataclasses
 import pytest
 from pydantic import ValidationError
 
-from pipeline.dem import DemParams
-from pipeline.dense import MatchParams
-from pipeline.stage import dataclass_params, settings
+from pipeline.photogrammetry.dem import DemParams
+from pipeline.photogrammetry.dense import MatchParams
+from pipeline.engine.stage import dataclass_params, settings
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The summary page across sessions (pipeline.summary.write_summary): rows, verdicts, links, sorting."""
+"""The summary page across sessions (pipeline.qa.summary.write_summary): rows, verdicts, links, sorting."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.summary import write_summary
+from pipeline.qa.summary import write_summary
 from tests.browser import open_page
 
 

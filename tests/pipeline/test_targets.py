@@ -1,4 +1,4 @@
-"""pipeline.targets and pipeline.propagation on a synthetic rig: triangulation, epipolar
+"""pipeline.photogrammetry.targets and pipeline.photogrammetry.propagation on a synthetic rig: triangulation, epipolar
 residual, refinement along the epipolar line, commands, reachability, DEM heights and the
 propagated covariance."""
 
@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import Transform
-from pipeline.kinematics import Command
-from pipeline.propagation import ChainState, chain_covariance
-from pipeline.rig import Registration
-from pipeline.session import Limits
-from pipeline.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
+from pipeline.photogrammetry.geometry import Transform
+from pipeline.photogrammetry.kinematics import Command
+from pipeline.photogrammetry.propagation import ChainState, chain_covariance
+from pipeline.photogrammetry.rig import Registration
+from pipeline.session.manifest import Limits
+from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
                               epipolar_residual_px, frames_of, pick_to_oskm, realized_point, reachability,
                               refine_right_pick, triangulate_osk)
 from tests.pipeline.test_registration import OSK_TO_OSKM, synthetic_rig

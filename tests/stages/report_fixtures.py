@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.geometry import Camera, Transform
-from pipeline.io import write_float_tif, write_json
+from pipeline.photogrammetry.geometry import Camera, Transform
+from pipeline.common.io import write_float_tif, write_json
 
 ARTIFACTS = {
     "detections": "detections.json", "marks_overlays": "overlays/marks", "orientation": "orientation.json",

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.errors import StageFailure
-from pipeline.images import read_gray
-from pipeline.io import read_json
-from pipeline.lazma import roi_from_difference
+from pipeline.common.errors import StageFailure
+from pipeline.common.images import read_gray
+from pipeline.common.io import read_json
+from pipeline.photogrammetry.lazma import roi_from_difference
 from tests.stages.test_compute_targets import realized
 from tests.stages.test_register_arm import feed, run_stage
 

@@ -1,6 +1,6 @@
 """Stage ``build_dem`` on the rendered bench_small session, run on the true orientation and
 registration (written from truth/ here, so the DEM is tested apart from the orientation),
-and scored by pipeline.evaluate against truth/dem_truth.tif."""
+and scored by pipeline.qa.evaluate against truth/dem_truth.tif."""
 
 from __future__ import annotations
 
@@ -16,12 +16,12 @@ import open3d as o3d
 import pytest
 import tifffile
 
-from pipeline.dem import FLAG_FILLED, FLAG_OCCLUDED, FLAG_SHADOW, DemGrid, sample_dem
-from pipeline.errors import InputFileError, SessionError, StageFailure
-from pipeline.evaluate import score_dem
-from pipeline.io import read_float_tif, read_json, write_json
-from pipeline.session import SurveySpec, load_session
-from pipeline.stage import StageContext, StageResult
+from pipeline.photogrammetry.dem import FLAG_FILLED, FLAG_OCCLUDED, FLAG_SHADOW, DemGrid, sample_dem
+from pipeline.common.errors import InputFileError, SessionError, StageFailure
+from pipeline.qa.evaluate import score_dem
+from pipeline.common.io import read_float_tif, read_json, write_json
+from pipeline.session.manifest import SurveySpec, load_session
+from pipeline.engine.stage import StageContext, StageResult
 
 import stages.build_dem as build_dem
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.dem import DemGrid, sample_dem
-from pipeline.io import read_float_tif, read_json
+from pipeline.photogrammetry.dem import DemGrid, sample_dem
+from pipeline.common.io import read_float_tif, read_json
 
 import stages.build_manual_dem as build_manual_dem
 from tests.stages.test_build_dem import dem_run, make_ctx  # noqa: F401  (session fixture)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.io import read_json
-from pipeline.kinematics import Command, command_to_oskm
+from pipeline.common.io import read_json
+from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 from tests.stages.test_register_arm import feed, run_stage
 
 INPUTS = ["session:survey", "orientation", "registration", "dem", "dem_meta"]
@@ -76,7 +76,7 @@ def test_command_miss_through_true_kinematics(fed_targets, bench_small_session: 
 def test_sigma_consistent_with_errors(fed_targets, bench_small_session: Path):
     """Normalized target errors (Mahalanobis per degree of freedom: 3 for a pick, 1 for a DEM
     pick, whose x, y are exact) have RMS in [0.5, 2] (the issue's goal), none above 4.5."""
-    from pipeline.evaluate import _normalized_error
+    from pipeline.qa.evaluate import _normalized_error
     out, _ = fed_targets
     est = read_json(out / "targets.json")["targets"]
     t = truth(bench_small_session)["targets"]

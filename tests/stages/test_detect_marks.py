@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.io import read_table_csv
+from pipeline.common.io import read_table_csv
 
 
 

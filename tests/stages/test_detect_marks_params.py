@@ -1,4 +1,4 @@
-"""detect_marks.Params: the detector's fields come from pipeline.marks.DetectorParams (one
+"""detect_marks.Params: the detector's fields come from pipeline.photogrammetry.marks.DetectorParams (one
 place for the defaults), configs can override each of them, bad values are refused with the
 field's name, and the declared values are what the cache key hashes."""
 
@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import load_pipeline, stage_module, stage_params
-from pipeline.errors import ConfigError
-from pipeline.hashing import params_hash
-from pipeline.marks import DetectorParams
+from pipeline.engine.config import load_pipeline, stage_module, stage_params
+from pipeline.common.errors import ConfigError
+from pipeline.engine.hashing import params_hash
+from pipeline.photogrammetry.marks import DetectorParams
 from stages.detect_marks import Params
 
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.geometry import Transform, rotation_angle_deg
-from pipeline.rig import RIG_STATE_NAMES, load_rig, rig_state_covariance
+from pipeline.photogrammetry.geometry import Transform, rotation_angle_deg
+from pipeline.photogrammetry.rig import RIG_STATE_NAMES, load_rig, rig_state_covariance
 from tests.conftest import run_cli
 
 
@@ -78,7 +78,7 @@ def test_sigmas_honest(est_truth):
 
 def test_orientation_json_contract(est_truth, oriented):
     """orientation.json has the spec's keys, parameters with σ, a covariance and the 30×30 rig
-    covariance that pipeline.rig reads; BSK follows the spec's definition."""
+    covariance that pipeline.photogrammetry.rig reads; BSK follows the spec's definition."""
     est, _ = est_truth
     for k in ("cameras", "left_to_right", "bsk_to_osk", "osk_to_left", "osk_to_right", "to_left_to_osk",
               "to_center_to_osk", "to_right_to_osk", "baseline_mm", "parameters", "rms_px", "n_observations",

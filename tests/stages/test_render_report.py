@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.session import load_session
-from pipeline.stage import StageContext
+from pipeline.session.manifest import load_session
+from pipeline.engine.stage import StageContext
 from stages import render_report
 from tests.browser import open_page
 from tests.conftest import ROOT, minimal_manifest, write_minimal_session
@@ -232,7 +232,7 @@ def test_bench_sized_report_under_15_mb(tmp_path):
     """2048² images, 16 overlays, a 160×240 DEM: the page stays under 15 MB."""
     import numpy as np
 
-    from pipeline.io import write_float_tif
+    from pipeline.common.io import write_float_tif
 
     root = _session(tmp_path / "s", size=2048, n_overlays=16)
     dem = np.random.default_rng(0).normal(-40, 5, (160, 240)).astype(np.float32)

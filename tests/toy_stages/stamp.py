@@ -5,8 +5,8 @@ from __future__ import annotations
 import hashlib
 import time
 
-from pipeline.errors import StageFailure
-from pipeline.stage import StageContext, StageParams, StageResult
+from pipeline.common.errors import StageFailure
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):

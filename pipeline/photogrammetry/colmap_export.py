@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import Camera, Transform
+from pipeline.photogrammetry.geometry import Camera, Transform
 
 COLMAP_OFFSET = 0.5
 

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.errors import StageFailure
-from pipeline.images import to_uint8
-from pipeline.kinematics import (Command, apply_radial_error, command_to_oskm, design_pskm_to_oskm, invert_radial_error,
+from pipeline.common.errors import StageFailure
+from pipeline.common.images import to_uint8
+from pipeline.photogrammetry.kinematics import (Command, apply_radial_error, command_to_oskm, design_pskm_to_oskm, invert_radial_error,
                                  oskm_to_command)
-from pipeline.rig import Registration, Rig
+from pipeline.photogrammetry.rig import Registration, Rig
 
 
 # --------------------------------------------------------------------------- GZU region

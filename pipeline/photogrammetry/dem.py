@@ -24,12 +24,12 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.dense import (MatchParams, Rectification, disparity_search_range, disparity_to_rect_points,
+from pipeline.photogrammetry.dense import (MatchParams, Rectification, disparity_search_range, disparity_to_rect_points,
                             match_stereo, rectified_coverage, rectify_image, remove_speckles, stereo_rectify,
                             to_uint8_image)
-from pipeline.errors import StageFailure
-from pipeline.geometry import Camera, Transform
-from pipeline.rig import Rig
+from pipeline.common.errors import StageFailure
+from pipeline.photogrammetry.geometry import Camera, Transform
+from pipeline.photogrammetry.rig import Rig
 
 FLAG_SHADOW = 1
 FLAG_OCCLUDED = 2
@@ -851,7 +851,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     ----------
     left_img, right_img : (H, W) float32 arrays
         Survey images, [0, 1].
-    rig : pipeline.rig.Rig
+    rig : pipeline.photogrammetry.rig.Rig
         The adjusted orientation.
     osk_to_oskm : Transform
         The arm registration.

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.geometry import Transform, rot_z_deg
+from pipeline.photogrammetry.geometry import Transform, rot_z_deg
 
 
 @dataclass(frozen=True)

@@ -20,11 +20,11 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.stats import chi2
 
-from pipeline.errors import InputFileError
-from pipeline.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
-from pipeline.io import read_table_csv
-from pipeline.kinematics import Command
-from pipeline.rig import REG_STATE_NAMES, Rig
+from pipeline.common.errors import InputFileError
+from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
+from pipeline.common.io import read_table_csv
+from pipeline.photogrammetry.kinematics import Command
+from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig
 
 
 # --------------------------------------------------------------------------- records

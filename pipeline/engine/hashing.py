@@ -9,7 +9,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import PROJECT_ROOT
+from pipeline.engine.config import PROJECT_ROOT
 
 _CHUNK = 1 << 20
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.io import atomic_write_text
+from pipeline.common.io import atomic_write_text
 
 #: metrics.json keys shown as columns when any session has them (regular expressions, in order).
 KEY_METRICS = [
@@ -220,7 +220,7 @@ def write_summary(session_out_dirs: list[Path], out_html: Path) -> Path:
     out_html : Path
         The page to write (links to the reports are relative to its folder).
     """
-    from pipeline.report import REPORTS_DIR, jinja_env
+    from pipeline.qa.report import REPORTS_DIR, jinja_env
 
     rows = [load_row(Path(d)) for d in session_out_dirs]
     ctx = summary_context(rows, out_html)

@@ -12,7 +12,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from pipeline import FORMAT
-from pipeline.errors import InputFileError
+from pipeline.common.errors import InputFileError
 
 
 def _clean(obj: Any) -> Any:

@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import InputFileError
-from pipeline.geometry import Camera, Transform
-from pipeline.io import read_json
+from pipeline.common.errors import InputFileError
+from pipeline.photogrammetry.geometry import Camera, Transform
+from pipeline.common.io import read_json
 
 
 @dataclass(frozen=True)
@@ -142,7 +142,7 @@ def _perturb_camera(cam: Camera, d: np.ndarray) -> Camera:
 
 
 def _perturb_pose(T: Transform, d: np.ndarray) -> Transform:
-    from pipeline.geometry import rotvec_to_matrix
+    from pipeline.photogrammetry.geometry import rotvec_to_matrix
     return Transform(rotvec_to_matrix(d[:3]) @ T.R, T.t + d[3:6], T.src, T.dst)
 
 
@@ -150,7 +150,7 @@ def perturb_rig(rig: Rig, delta: np.ndarray) -> Rig:
     """The rig moved by a (30,) rig-state increment (see :data:`RIG_STATE_NAMES`).
 
     ``bsk_to_osk`` is recomputed from the perturbed cameras (BSK follows the cameras)."""
-    from pipeline.geometry import bsk_from_cameras
+    from pipeline.photogrammetry.geometry import bsk_from_cameras
     delta = np.asarray(delta, float)
     n = len(_CAM_STATE) + len(_POSE_STATE)
     dl, dr = delta[:n], delta[n:]

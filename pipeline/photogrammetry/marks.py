@@ -39,7 +39,7 @@ from typing import Any, Callable, Iterable, Sequence, TypeVar
 import cv2
 import numpy as np
 
-from pipeline.geometry import Camera
+from pipeline.photogrammetry.geometry import Camera
 
 F = TypeVar("F", bound=Callable[..., Any])
 

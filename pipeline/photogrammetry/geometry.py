@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.errors import SessionError
+from pipeline.common.errors import SessionError
 
 
 # --------------------------------------------------------------------------- rotations

@@ -21,9 +21,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline import FORMAT
-from pipeline.errors import InputFileError, ManifestError
-from pipeline.geometry import Camera, Transform
-from pipeline.kinematics import Command
+from pipeline.common.errors import InputFileError, ManifestError
+from pipeline.photogrammetry.geometry import Camera, Transform
+from pipeline.photogrammetry.kinematics import Command
 
 MANIFEST = "session.yaml"
 ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
@@ -485,7 +485,7 @@ def load_session(root: Path | str, check_images: bool = True,
         safe_path(root, m.survey.dem_picks, "survey.dem_picks")
     warnings: list[str] = []
     if check_images:
-        from pipeline.images import check_image  # local import keeps the schema light
+        from pipeline.common.images import check_image  # local import keeps the schema light
         size = (m.cameras.left.width, m.cameras.left.height)
         for rel in rels:
             known = known_images(rel) if known_images is not None else None

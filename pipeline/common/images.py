@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.errors import InputFileError
+from pipeline.common.errors import InputFileError
 
 SATURATED_FRACTION = 0.02     # warn when more than 2 % of pixels are at full scale
 BLANK_STD = 0.01              # warn when the image's std is below 1 % of full scale

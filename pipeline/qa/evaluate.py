@@ -13,10 +13,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from pipeline.errors import InputFileError, SessionError
-from pipeline.geometry import Camera, Transform, rotation_angle_deg
-from pipeline.io import read_float_tif, read_json, read_table_csv, write_json
-from pipeline.kinematics import Command, command_to_oskm
+from pipeline.common.errors import InputFileError, SessionError
+from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
+from pipeline.common.io import read_float_tif, read_json, read_table_csv, write_json
+from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 
 TRUTH = "truth"
 WALL_MM = 20.0        # true height range inside one DEM cell above which the cell is a wall
@@ -426,7 +426,7 @@ def evaluate_session(session_root: Path, out_dir: Path | None = None, render: bo
     path = out_dir / "evaluation.json"
     write_json(path, ev, truth.get("session_id"))
     if render:
-        from pipeline.engine import RunOptions, run_session
+        from pipeline.engine.runner import RunOptions, run_session
         try:
             run_session(session_root, RunOptions(out=out_dir, only="render_report", progress=False))
         except SessionError:

@@ -1,7 +1,7 @@
 """The per-session QA report: read what exists, build typed sections, render one HTML file.
 
 A QA engineer judges a session from this page alone, offline: every figure is an inline
-data URI (:mod:`pipeline.report_plots`), the style sheet is inlined, no script is needed.
+data URI (:mod:`pipeline.qa.report_plots`), the style sheet is inlined, no script is needed.
 Any input may be missing (a failed or not-yet-run stage) or unreadable: each section then
 says what is missing and why (the stage's status from the run record), and the rest of the
 page is drawn anyway. Text from the session (description, ids, reasons) is escaped by the
@@ -26,10 +26,10 @@ import cv2
 import numpy as np
 
 from pipeline import __version__
-from pipeline import report_plots as rp
-from pipeline.io import atomic_write_text, read_float_tif, read_json
+from pipeline.qa import report_plots as rp
+from pipeline.common.io import atomic_write_text, read_float_tif, read_json
 
-REPORTS_DIR = Path(__file__).resolve().parent.parent / "reports"
+REPORTS_DIR = Path(__file__).resolve().parents[2] / "reports"
 
 #: Section → the stages whose outputs it shows (for "missing because …" notes).
 SECTION_STAGES = {
@@ -160,7 +160,7 @@ def is_transform(v: Any) -> bool:
 
 def transform_summary(d: Mapping[str, Any]) -> tuple[float, list[float], list[float]]:
     """(rotation angle deg, rotation vector deg (3,), t mm (3,)) of a ``{R, t}`` record."""
-    from pipeline.geometry import matrix_to_rotvec, project_to_so3
+    from pipeline.photogrammetry.geometry import matrix_to_rotvec, project_to_so3
 
     R = project_to_so3(np.asarray(d["R"], float).reshape(3, 3))
     rv = np.degrees(matrix_to_rotvec(R))
@@ -789,7 +789,7 @@ def _vec3(rec: dict[str, Any], pattern: str) -> np.ndarray | None:
 
 
 def section_registration(ctx: Ctx) -> Section:
-    from pipeline.kinematics import Command, command_to_oskm
+    from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 
     sec = Section("registration", "Registration", SECTION_STAGES["registration"])
     _missing(ctx, sec, ["registration"])
@@ -936,7 +936,7 @@ def target_radius_3s(cov: Any) -> float | None:
 
 
 def section_targets(ctx: Ctx) -> Section:
-    from pipeline.geometry import Camera, Transform
+    from pipeline.photogrammetry.geometry import Camera, Transform
 
     sec = Section("targets", "Targets", SECTION_STAGES["targets"])
     _missing(ctx, sec, ["targets"])
@@ -1156,7 +1156,7 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
 
     Parameters
     ----------
-    session : pipeline.session.Session
+    session : pipeline.session.manifest.Session
         The session (manifest and warnings).
     inputs : mapping artifact name → Path
         The available inputs (``orientation``, ``dem``, …, ``metrics`` folder, ``run`` JSON,

@@ -32,7 +32,7 @@ import scipy.optimize
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec
+from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec
 
 CAMERA_PARAMS: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 SIDES: tuple[str, ...] = ("left", "right")
@@ -621,7 +621,7 @@ def average_transforms(Ts: Sequence[Transform], weights: Sequence[float] | None 
 
 
 def rig_state_function(lay: Layout, x: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    """g(x') → (30,) rig state (pipeline.rig.RIG_STATE_NAMES) of x' relative to x.
+    """g(x') → (30,) rig state (pipeline.photogrammetry.rig.RIG_STATE_NAMES) of x' relative to x.
 
     Per camera: fx, fy, cx, cy, k1, k2, p1, p2, k3 (absolute values), then the small
     rotation δ with ``R' = exp([δ]×) R`` of ``osk_to_<side>`` (rad) and ``t' − t`` (mm).

@@ -3,9 +3,9 @@ LAZMA stages.
 
 The chain that turns image measurements into OSKM positions has three random inputs:
 
-* the rig state (:data:`pipeline.rig.RIG_STATE_NAMES`, covariance ``C_rig`` from
+* the rig state (:data:`pipeline.photogrammetry.rig.RIG_STATE_NAMES`, covariance ``C_rig`` from
   ``orientation.json: rig_covariance``),
-* the registration state (:data:`pipeline.rig.REG_STATE_NAMES`), which is itself a function
+* the registration state (:data:`pipeline.photogrammetry.rig.REG_STATE_NAMES`), which is itself a function
   of the rig (the arm marks are triangulated with it) plus the arm-mark detection noise:
   ``reg = reg0 + G δrig + δreg_marks``, ``G`` = ``registration.json: rig_jacobian``,
   ``Cov(δreg_marks)`` = ``registration.json: state_covariance_marks``,
@@ -24,8 +24,8 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.errors import InputFileError
-from pipeline.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, perturb_registration,
+from pipeline.common.errors import InputFileError
+from pipeline.photogrammetry.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, perturb_registration,
                           perturb_rig, registration_state_covariance, rig_state_covariance)
 
 

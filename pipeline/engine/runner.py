@@ -32,12 +32,12 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import FORMAT, __version__
-from pipeline.config import PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
-from pipeline.errors import SessionError, StageFailure
-from pipeline.hashing import HashCache, code_version, combine, params_hash
-from pipeline.io import atomic_write_text, read_json, write_json
-from pipeline.session import MANIFEST, Session, load_session
-from pipeline.stage import StageContext, StageResult
+from pipeline.engine.config import PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
+from pipeline.common.errors import SessionError, StageFailure
+from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
+from pipeline.common.io import atomic_write_text, read_json, write_json
+from pipeline.session.manifest import MANIFEST, Session, load_session
+from pipeline.engine.stage import StageContext, StageResult
 
 log = logging.getLogger("pipeline")
 

@@ -14,8 +14,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.config import PROJECT_ROOT
-from pipeline.errors import SessionError
+from pipeline.engine.config import PROJECT_ROOT
+from pipeline.common.errors import SessionError
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ def run_batch(dirs: list[Path], workers: int = 2, scheduler: str | None = None, 
           f"{workers} workers)")
     out_dirs = [Path(r.session) / "out" for r in results]
     try:
-        from pipeline.summary import write_summary
+        from pipeline.qa.summary import write_summary
         page = write_summary(out_dirs, html or Path("batch_summary.html"))
         print(f"summary: {page}")
     except Exception as exc:  # the table above already holds the results

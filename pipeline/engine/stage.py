@@ -8,7 +8,7 @@ A stage is a module in ``stages/`` exporting
   ``ctx.inputs`` (artifact name → path), writes every declared output to
   ``ctx.outputs`` (artifact name → path inside a staging folder), and returns its
   figures. It never builds another stage's path by convention, reads only the session's input folders,
-  and raises :class:`pipeline.errors.StageFailure` (or another ``SessionError``) when it
+  and raises :class:`pipeline.common.errors.StageFailure` (or another ``SessionError``) when it
   cannot succeed on the session.
 
 ``python -m stages.<name> SESSION`` runs one stage alone through the engine
@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from pipeline.session import Session
+from pipeline.session.manifest import Session
 
 T = TypeVar("T")
 

@@ -22,7 +22,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from pipeline.geometry import Camera, Transform
+from pipeline.photogrammetry.geometry import Camera, Transform
 
 INVALID = np.float32(np.nan)
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import map_coordinates, spline_filter
 
-from pipeline.geometry import triangulate_pixels
-from pipeline.kinematics import Command, apply_radial_error, command_to_oskm, invert_radial_error, oskm_to_command
-from pipeline.rig import Registration, Rig
+from pipeline.photogrammetry.geometry import triangulate_pixels
+from pipeline.photogrammetry.kinematics import Command, apply_radial_error, command_to_oskm, invert_radial_error, oskm_to_command
+from pipeline.photogrammetry.rig import Registration, Rig
 
 
 # --------------------------------------------------------------------------- triangulation

@@ -1,0 +1,1 @@
+"""The session: the validated manifest (``session.yaml``) and the folder it describes."""

@@ -19,3 +19,12 @@ if [ ! -f "$stamp" ]; then
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
+# The project itself, editable (the venv imports this checkout; `lunapipe` on .venv/bin), so that
+# `python -m pipeline`, `lunapipe` and Dask workers started from any folder find it.
+estamp=".venv/.editable-$(cat pyproject.toml | sha256sum | cut -c1-16)"
+if [ ! -f "$estamp" ] || ! (cd / && "$OLDPWD/.venv/bin/python" -c 'import pipeline, sys; sys.exit(0 if pipeline.__file__.startswith(sys.argv[1]) else 1)' "$OLDPWD/") 2>/dev/null; then
+  echo "setup: installing this project into .venv/ (editable; command: .venv/bin/lunapipe)"
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
+  rm -f .venv/.editable-*
+  touch "$estamp"
+fi

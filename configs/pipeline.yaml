@@ -21,6 +21,7 @@ artifacts:
   dem_flags:        dem/dem_flags.tif
   mesh:             dem/mesh.ply
   ortho:            dem/ortho.png
+  ortho_world:      dem/ortho.pgw
   manual_dem:       dem/manual_dem.tif
   dem_compare:      dem/compare.json
   dem_diff:         dem/diff.tif
@@ -50,7 +51,7 @@ stages:
   build_dem:
     module: stages.build_dem
     inputs: [session:survey/left.png, session:survey/right.png, orientation, registration]
-    outputs: [dem, dem_meta, dem_sigma, dem_flags, mesh, ortho]
+    outputs: [dem, dem_meta, dem_sigma, dem_flags, mesh, ortho, ortho_world]
     params: {}
 
   build_manual_dem:

@@ -1,4 +1,4 @@
-"""Command line: ``python -m pipeline {run,validate,evaluate,summary,batch} ...``.
+"""Command line: ``python -m pipeline {run,validate,params,evaluate,summary,batch} ...`` (or ``lunapipe``).
 
 Exit codes (SESSION_FORMAT.md): 0 done; 2 the session is invalid or a stage cannot succeed
 (stderr ends with ``error: <file or field>: <what is wrong>``); 3 a failed QA verdict with
@@ -28,7 +28,8 @@ def _setup_logging(verbose: bool) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0])
+    prog = "lunapipe" if Path(sys.argv[0]).name == "lunapipe" else "python -m pipeline"
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run the declared stages on one session")
@@ -49,6 +50,12 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("summary", help="one HTML page across many sessions")
     s.add_argument("dirs", nargs="+", help="session folders (or their out/ folders)")
     s.add_argument("--html", default="summary.html", help="where to write the page")
+    p = sub.add_parser("params", help="print the parameter values a run of SESSION would use")
+    p.add_argument("session")
+    p.add_argument("--preset", help="parameter preset configs/presets/NAME.yaml")
+    p.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
+    p.add_argument("--out", help="output folder (default SESSION/out): compared with its run.json")
+    p.add_argument("--json", action="store_true", help="JSON {stage: {param: value}} instead of annotated YAML")
     b = sub.add_parser("batch", help="run many sessions in parallel on Dask")
     b.add_argument("dirs", nargs="+", help="session folders, or folders holding session folders")
     b.add_argument("--workers", type=int, default=2)
@@ -105,6 +112,37 @@ def _cmd_summary(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_params(a: argparse.Namespace) -> int:
+    import json
+
+    from pipeline.common.io import read_json
+    from pipeline.engine.config import effective_params
+    from pipeline.session.manifest import load_manifest
+    m = load_manifest(Path(a.session))        # the session must be one (images are not decoded)
+    eff = effective_params(Path(a.config) if a.config else None, a.preset)
+    if a.json:
+        print(json.dumps({st: {k: v.value for k, v in ps.items()} for st, ps in eff.items()}, indent=1))
+        return 0
+    rj = (Path(a.out) if a.out else Path(a.session) / "out") / "run.json"
+    last: dict = {}
+    if rj.is_file():
+        try:
+            last = read_json(rj).get("stages") or {}
+        except SessionError:
+            last = {}
+    print(f"# effective parameters of session {m.id}; preset: {a.preset or 'none'}; "
+          "after each value: where it comes from, and the value of the last run when it differs")
+    for st, ps in eff.items():
+        print(f"{st}:")
+        used = (last.get(st) or {}).get("params") or {}
+        for k, v in ps.items():
+            note = v.source
+            if k in used and used[k] != v.value:
+                note += f"; last run: {json.dumps(used[k])}"
+            print(f"  {k}: {json.dumps(v.value)}  # {note}")
+    return 0
+
+
 def _cmd_batch(a: argparse.Namespace) -> int:
     from pipeline.engine.batch import run_batch
     return run_batch([Path(d) for d in a.dirs], workers=a.workers, scheduler=a.scheduler,
@@ -115,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     _setup_logging(a.verbose)
     cmds = {"run": _cmd_run, "validate": _cmd_validate, "evaluate": _cmd_evaluate,
-            "summary": _cmd_summary, "batch": _cmd_batch}
+            "summary": _cmd_summary, "batch": _cmd_batch,
+            "params": _cmd_params}
     try:
         return cmds[a.cmd](a)
     except SessionError as exc:

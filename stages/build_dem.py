@@ -8,27 +8,29 @@ every cell centre of a regular OSKM X/Y grid (the paper: heights at the cell cen
 bilinear interpolation; NaN where there is no data). The grid is ``survey.dem`` when the
 manifest gives it, else the area both cameras see (5 mm cells).
 
-Writes ``dem/dem.tif`` (float32 OSKM Z, mm), ``dem/dem.json`` (grid, flag meanings,
+Writes ``dem/dem.tif`` (float32 OSKM Z, mm; every raster a GeoTIFF on the grid, OSKM mm), ``dem/dem.json`` (grid, flag meanings,
 figures), ``dem/dem_sigma.tif`` (height σ, mm), ``dem/dem_flags.tif`` (uint8 bits:
 1 shadow-estimated, 2 occluded from one camera, 4 interpolated), ``dem/mesh.ply`` (grid
 triangulation with vertex colours from the texture camera, open3d-readable) and
-``dem/ortho.png`` (8-bit gray on the DEM grid, row 0 = smallest Y, unknown cells 0).
+``dem/ortho.png`` (8-bit gray on the DEM grid, row 0 = smallest Y, unknown cells 0) with its
+world file ``dem/ortho.pgw``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import cv2
 import numpy as np
 import open3d as o3d
-import tifffile
+from pydantic import Field
 
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.photogrammetry.dense import MatchParams
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
-from pipeline.common.io import write_float_tif, write_json
+from pipeline.common.io import write_geotiff, write_json, write_world_file
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
@@ -51,13 +53,17 @@ class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"
     """No mesh triangle spans a larger height difference, mm."""
     max_cells: int = 4_000_000
     """Refuse grids with more cells than this (a manifest typo would exhaust memory)."""
+    coarsen: int = Field(default=1, ge=1, le=16)
+    """Cells this many times larger than the grid's (``survey.dem.cell_mm`` or ``cell_mm``), for a
+    quick look (preset ``fast``)."""
 
 
 def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
     spec = ctx.session.manifest.survey.dem
     if spec is None:
         return None
-    g = DemGrid.from_extent((spec.x_mm[0], spec.x_mm[1]), (spec.y_mm[0], spec.y_mm[1]), spec.cell_mm)
+    g = DemGrid.from_extent((spec.x_mm[0], spec.x_mm[1]), (spec.y_mm[0], spec.y_mm[1]),
+                            spec.cell_mm * params.coarsen)
     if g.rows * g.cols > params.max_cells:
         raise StageFailure("session.yaml: survey.dem", f"{g.rows}x{g.cols} cells exceed {params.max_cells}")
     return g
@@ -82,6 +88,7 @@ def run(ctx: StageContext) -> StageResult:
     grid = _grid(ctx, params)
     mp = match_params(params)
     dp = settings(DemParams, params)
+    dp = dataclasses.replace(dp, cell_mm=dp.cell_mm * params.coarsen)
     ctx.log.info("build_dem: matching the survey pair")
     dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
     if dem.stats["cells_known"] == 0:
@@ -95,9 +102,13 @@ def run(ctx: StageContext) -> StageResult:
     mesh = grid_mesh(g, dem.z, ortho, params.mesh_max_jump_mm)
 
     out = ctx.outputs
-    write_float_tif(out["dem"], dem.z)
-    write_float_tif(out["dem_sigma"], dem.sigma)
-    tifffile.imwrite(out["dem_flags"], dem.flags.astype(np.uint8))
+    at = ((g.x0, g.y0), g.cell_mm)       # GeoTIFFs on the grid, OSKM mm (dem.json says the same)
+    write_geotiff(out["dem"], dem.z, *at, description="height, OSKM Z (mm); NaN unknown")
+    write_geotiff(out["dem_sigma"], dem.sigma, *at, description="1-sigma height uncertainty (mm)")
+    write_geotiff(out["dem_flags"], dem.flags.astype(np.uint8), *at, nodata=None, units="",
+                  description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
+    if "ortho_world" in out:
+        write_world_file(out["ortho_world"], *at)
     if not o3d.io.write_triangle_mesh(str(out["mesh"]), mesh, write_ascii=False):
         raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")
     ok = cv2.imwrite(str(out["ortho"]), np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
@@ -115,6 +126,7 @@ def run(ctx: StageContext) -> StageResult:
         "sigma": {"file": "dem_sigma.tif", "meaning": "1-sigma height uncertainty per cell, mm (disparity "
                   "precision through the height's sensitivity, and the spread of the cell's points)"},
         "ortho": {"file": "ortho.png", "rows": "row 0 = smallest Y, as dem.tif", "unknown": 0,
+                  "world_file": "ortho.pgw (pixel size and the centre of pixel [0, 0], OSKM mm)",
                   "texture": params.texture},
         "mesh": {"file": "mesh.ply", "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
                  "texture": params.texture},

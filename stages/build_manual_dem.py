@@ -21,7 +21,7 @@ import numpy as np
 from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import triangulate_pixels
-from pipeline.common.io import read_float_tif, read_json, write_float_tif, write_json
+from pipeline.common.io import read_float_tif, read_json, write_geotiff, write_json
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 
@@ -142,9 +142,11 @@ def run(ctx: StageContext) -> StageResult:
     for k in ("mean", "rms", "max_abs", "p50_abs", "p90_abs", "p95_abs", "p99_abs"):
         compare[f"points_{k}_mm"] = s_pts[k]
         compare[f"cells_{k}_mm"] = s_cells[k]
-    write_float_tif(ctx.outputs["manual_dem"], manual)
+    at = ((grid.x0, grid.y0), grid.cell_mm)     # GeoTIFFs on the dense DEM's grid, OSKM mm
+    write_geotiff(ctx.outputs["manual_dem"], manual, *at, description="manual DEM height, OSKM Z (mm); NaN unknown")
     if "dem_diff" in ctx.outputs:
-        write_float_tif(ctx.outputs["dem_diff"], np.where(both, diff, np.nan))
+        write_geotiff(ctx.outputs["dem_diff"], np.where(both, diff, np.nan), *at,
+                      description="dense DEM minus manual DEM (mm); NaN where either is unknown")
     write_json(ctx.outputs["dem_compare"], compare, ctx.session.id)
     metrics = {"n_manual_points": float(len(P)), "points_rms_mm": s_pts["rms"], "points_mean_mm": s_pts["mean"],
                "points_max_abs_mm": s_pts["max_abs"], "cells_rms_mm": s_cells["rms"],

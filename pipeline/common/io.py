@@ -96,5 +96,102 @@ def write_float_tif(path: Path, arr: np.ndarray) -> None:
 
 
 def read_float_tif(path: Path) -> np.ndarray:
+    """A single-band TIFF (plain or GeoTIFF) as float32 (rows, cols), as stored."""
     import tifffile
     return tifffile.imread(path).astype(np.float32)
+
+
+OSKM_NAME = "OSKM (Luna-Glob sampling-arm fixed manipulator frame, local engineering frame)"
+"""Name of the local engineering CRS of the DEM rasters."""
+OSKM_WKT = (f'LOCAL_CS["{OSKM_NAME}",LOCAL_DATUM["OSKM",32767],'
+            'UNIT["millimetre",0.001,AUTHORITY["EPSG","1025"]],AXIS["X",EAST],AXIS["Y",NORTH]]')
+"""WKT1 of that CRS: a Cartesian X/Y frame in millimetres, no geodetic datum."""
+
+
+def grid_transform(origin_mm: tuple[float, float], cell_mm: float) -> Any:
+    """The affine pixel → OSKM transform of a DEM grid.
+
+    Parameters
+    ----------
+    origin_mm : (float, float)
+        OSKM X, Y of the centre of cell [0, 0], mm.
+    cell_mm : float
+        Cell size, mm.
+
+    Returns
+    -------
+    affine.Affine
+        Maps (col, row) of a cell's *corner* to OSKM (X, Y), mm: columns along +X, rows
+        along +Y (row 0 has the smallest Y, as ``dem.json`` says), so the y pixel size is
+        positive ("south-up" to a GIS; GDAL, rasterio and QGIS place it correctly).
+    """
+    from rasterio.transform import Affine
+    h = cell_mm / 2
+    return Affine(cell_mm, 0.0, origin_mm[0] - h, 0.0, cell_mm, origin_mm[1] - h)
+
+
+def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], cell_mm: float,
+                  nodata: float | int | None = float("nan"), description: str = "",
+                  units: str = "mm") -> None:
+    """One-band GeoTIFF on a DEM grid, in the OSKM frame (mm), with rasterio.
+
+    Parameters
+    ----------
+    path : Path
+        The file to write (its folder is created).
+    arr : ndarray (rows, cols)
+        float32 values (NaN where unknown) or uint8 codes; row 0 is the smallest OSKM Y.
+    origin_mm : (float, float)
+        OSKM X, Y of the centre of cell [0, 0], mm (``dem.json``'s ``origin_mm``).
+    cell_mm : float
+        Cell size, mm.
+    nodata : float or int or None
+        The band's nodata value (NaN for heights; None for none).
+    description : str
+        The band's description (what the values are).
+    units : str
+        The band's unit (``mm``; ``""`` for codes).
+
+    The array is stored as given (``read_float_tif`` and any TIFF reader get the same
+    array as before); the georeferencing is the transform of :func:`grid_transform`, the
+    CRS :data:`OSKM_WKT`, and the tags ``FRAME=oskm`` and ``CELL_CENTER_00_MM``.
+    """
+    import rasterio
+    from rasterio.crs import CRS
+    a = np.asarray(arr)
+    if a.ndim != 2:
+        raise ValueError(f"write_geotiff needs a 2-D array, got shape {a.shape}")
+    if a.dtype != np.uint8:
+        a = a.astype(np.float32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    profile = {"driver": "GTiff", "width": a.shape[1], "height": a.shape[0], "count": 1, "dtype": a.dtype.name,
+               "crs": CRS.from_wkt(OSKM_WKT), "transform": grid_transform(origin_mm, cell_mm),
+               "nodata": nodata, "compress": "deflate"}
+    with rasterio.Env(GDAL_PAM_ENABLED="NO"):      # everything inside the TIFF, no .aux.xml beside it
+        with rasterio.open(path, "w", **profile) as dst:
+            dst.write(a, 1)
+            dst.update_tags(FRAME="oskm", UNITS="mm", CELL_CENTER_00_MM=f"{origin_mm[0]!r} {origin_mm[1]!r}",
+                            ROWS="row 0 = smallest OSKM Y")
+            if description:
+                dst.set_band_description(1, description)
+            if units:
+                dst.set_band_unit(1, units)
+
+
+def write_world_file(path: Path, origin_mm: tuple[float, float], cell_mm: float) -> None:
+    """An ESRI world file (``.pgw`` beside a ``.png``) for an image on a DEM grid.
+
+    Parameters
+    ----------
+    path : Path
+        The world file (``dem/ortho.pgw`` for ``dem/ortho.png``).
+    origin_mm : (float, float)
+        OSKM X, Y of the centre of pixel [0, 0] (the DEM's cell [0, 0]), mm.
+    cell_mm : float
+        Pixel size, mm; row 0 is the smallest Y, so the y size is positive.
+
+    The six lines are the x pixel size, two rotation terms (0), the y pixel size and the
+    X, Y of the centre of the first pixel. A world file holds no CRS: the frame is OSKM, mm.
+    """
+    lines = [cell_mm, 0.0, 0.0, cell_mm, origin_mm[0], origin_mm[1]]
+    atomic_write_text(path, "".join(f"{float(v)!r}\n" for v in lines))

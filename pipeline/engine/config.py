@@ -4,6 +4,7 @@ stage graph built from it (unique outputs, known artifacts, no cycles)."""
 from __future__ import annotations
 
 import importlib
+import re
 from dataclasses import dataclass
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
@@ -59,6 +60,8 @@ class StageDef:
     inputs: tuple[InputRef, ...]
     outputs: tuple[str, ...]
     params: dict[str, Any]
+    preset_keys: tuple[str, ...] = ()      # parameters whose value comes from a preset
+    preset_file: str = ""                  # that preset, for messages
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,7 @@ def _parse_input(text: str, where: str) -> InputRef:
     return InputRef("artifact", body, optional)
 
 
-def load_pipeline(path: Path | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> PipelineDef:
+def load_pipeline(path: Path | None = None, overrides: dict[str, Any] | None = None) -> PipelineDef:
     """Read, check and order the pipeline declaration.
 
     Parameters
@@ -155,12 +158,14 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, dict[str, Any]]
                                   f"artifact {out!r} is also written by stage {producers[out]!r}")
             producers[out] = name
         params = dict(s.params)
-        params.update((overrides or {}).get(name, {}))
+        mine = (overrides or {}).get(name, {})
+        params.update(mine)
         stages[name] = StageDef(name, s.module, tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs),
-                                tuple(s.outputs), params)
+                                tuple(s.outputs), params, tuple(mine), str((overrides or {}).get(PRESET_FILE_KEY, "")))
     for name in (overrides or {}):
-        if name not in stages:
-            raise ConfigError(f"preset: {name}", "unknown stage")
+        if name not in stages and name != PRESET_FILE_KEY:
+            raise ConfigError(f"{(overrides or {}).get(PRESET_FILE_KEY, 'preset')}: {name}",
+                              f"unknown stage (stages: {', '.join(stages)})")
     graph: dict[str, set[str]] = {}
     for name, s in stages.items():
         deps = set()
@@ -181,17 +186,30 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, dict[str, Any]]
     return PipelineDef(dict(decl.artifacts), {n: stages[n] for n in order}, path)
 
 
-def load_preset(name: str | None) -> dict[str, dict[str, Any]]:
-    """Parameter overrides from ``configs/presets/<name>.yaml`` ({stage: {param: value}})."""
+PRESET_FILE_KEY = "__file__"      # in load_preset's result: the preset file, for messages
+
+
+def preset_names() -> list[str]:
+    """The presets shipped in ``configs/presets/``."""
+    return sorted(p.stem for p in (CONFIG_DIR / "presets").glob("*.yaml"))
+
+
+def load_preset(name: str | None) -> dict[str, Any]:
+    """Parameter overrides from ``configs/presets/<name>.yaml`` ({stage: {param: value}}, plus
+    the file's name under :data:`PRESET_FILE_KEY`)."""
     if not name:
         return {}
+    rel = f"configs/presets/{name}.yaml"
     p = CONFIG_DIR / "presets" / f"{name}.yaml"
-    if not p.is_file():
-        raise ConfigError(f"--preset {name}", f"no preset file configs/presets/{name}.yaml")
-    data = yaml.safe_load(p.read_text()) or {}
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name) or not p.is_file():
+        raise ConfigError(f"--preset {name}", f"no preset file {rel} (presets: {', '.join(preset_names()) or 'none'})")
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError(rel, f"cannot read the preset ({exc.__class__.__name__})") from None
     if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
-        raise ConfigError(f"configs/presets/{name}.yaml", "must map stage names to parameter mappings")
-    return data
+        raise ConfigError(rel, "must map stage names to parameter mappings")
+    return {**data, PRESET_FILE_KEY: rel}
 
 
 def stage_module(s: StageDef) -> Any:
@@ -212,4 +230,42 @@ def stage_params(s: StageDef, mod: Any) -> BaseModel:
         return mod.Params(**s.params)
     except ValidationError as exc:
         err = exc.errors()[0]
-        raise ConfigError(f"pipeline.yaml: stages.{s.name}.params.{'.'.join(map(str, err['loc']))}", err["msg"]) from None
+        key = '.'.join(map(str, err['loc']))
+        if err["loc"] and err["loc"][0] in s.preset_keys:
+            raise ConfigError(f"{s.preset_file}: {s.name}.{key}", err["msg"]) from None
+        raise ConfigError(f"pipeline.yaml: stages.{s.name}.params.{key}", err["msg"]) from None
+
+
+@dataclass(frozen=True)
+class ParamValue:
+    """One resolved stage parameter and where its value comes from."""
+
+    value: Any
+    source: str          # "preset" | "pipeline.yaml" (the declaration) | "default" (the stage's code)
+
+
+def effective_params(path: Path | None = None, preset: str | None = None) -> dict[str, dict[str, ParamValue]]:
+    """Every stage's parameter values as a run would use them, each with its source.
+
+    Parameters
+    ----------
+    path : Path, optional
+        The pipeline declaration (default ``configs/pipeline.yaml``).
+    preset : str, optional
+        A preset name (``configs/presets/<name>.yaml``).
+
+    Raises
+    ------
+    ConfigError
+        Unknown preset, stage or parameter, or a value of the wrong type.
+    """
+    overrides = load_preset(preset)
+    declared = load_pipeline(path)
+    pipe = load_pipeline(path, overrides)
+    out: dict[str, dict[str, ParamValue]] = {}
+    for name, s in pipe.stages.items():
+        values = stage_params(s, stage_module(s)).model_dump(mode="json")
+        mine, yaml_params = s.preset_keys, declared.stages[name].params
+        out[name] = {k: ParamValue(v, "preset" if k in mine else "pipeline.yaml" if k in yaml_params else "default")
+                     for k, v in values.items()}
+    return out

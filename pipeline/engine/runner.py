@@ -103,6 +103,12 @@ def _declared_hash(s: StageDef) -> str:
     return hashlib.sha256(json.dumps(s.params, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def resolved_params(s: StageDef) -> dict[str, Any]:
+    """Every parameter value a stage runs with (declared, preset and the module's defaults),
+    JSON-safe: what ``run.json`` records, as a lock file does."""
+    return stage_params(s, stage_module(s)).model_dump(mode="json")
+
+
 def stage_seed(session_id: str, stage: str) -> int:
     return int(hashlib.sha256(f"{session_id}/{stage}".encode()).hexdigest()[:8], 16)
 
@@ -154,6 +160,9 @@ class Runner:
         for flag, name in (("--until", self.opt.until), ("--only", self.opt.only)):
             if name is not None and name not in self.pipe.stages:
                 raise SessionError(flag, f"unknown stage {name!r} (stages: {', '.join(self.pipe.stages)})")
+        if self.opt.preset:     # a preset's typo is refused before any stage runs
+            for s in self.pipe.stages.values():
+                stage_params(s, stage_module(s))
         self.out = Path(self.opt.out) if self.opt.out else self.root / "out"
         self.hashes = HashCache()
         self.prev: dict[str, Any] = {}
@@ -356,6 +365,10 @@ class Runner:
                 failed.add(name)
                 self.records[name] = StageRecord("failed", exc.line())
                 stages_state[name] = {"status": "failed", "reason": exc.line()}
+                try:
+                    stages_state[name]["params"] = resolved_params(s)   # what the failed attempt used
+                except SessionError:
+                    pass                                               # the parameters were the failure
                 log.info("[%s] failed: %s", name, exc.line())
                 continue
             except Exception as exc:  # a bug: record, render the report, then re-raise
@@ -394,6 +407,8 @@ class Runner:
         if why is None:
             log.info("[%s] skipped: unchanged", s.name)
             stages_state[s.name]["declared_params"] = _declared_hash(s)
+            if "params" not in stages_state[s.name]:      # a run.json from before values were recorded
+                stages_state[s.name]["params"] = resolved_params(s)
             return StageRecord("skipped", "unchanged", stages_state[s.name].get("seconds", 0.0), key)
         log.info("[%s] running: %s", s.name, why)
         result, seconds, moves = self._execute(s, session, paths)
@@ -403,7 +418,8 @@ class Runner:
         stages_state[s.name] = {
             "status": "ran", "reason": why, "seconds": round(seconds, 3), "cache_key": key,
             "peak_rss_mb_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "key_parts": parts, "declared_params": _declared_hash(s), "inputs": inputs, "stale": False,
+            "key_parts": parts, "declared_params": _declared_hash(s), "params": resolved_params(s),
+            "inputs": inputs, "stale": False,
             "outputs": {a: self.hashes.path(self.artifact_path(a)) for a in s.outputs},
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
@@ -472,7 +488,7 @@ class Runner:
                 if p.is_file() and not p.is_relative_to(self.out):
                     sess_inputs[p.relative_to(self.root).as_posix()] = self.hashes.file(p)
         write_json(self.out / "run.json", {
-            "pipeline": str(self.pipe.source), "packages": package_versions(), "inputs": sess_inputs,
+            "pipeline": str(self.pipe.source), "preset": self.opt.preset, "packages": package_versions(), "inputs": sess_inputs,
             "stages": stages_state, "last_run": {n: vars(r) for n, r in self.records.items()},
             "warnings": self.warnings, "images_checked": self._images_checked(session, sess_inputs),
             "hash_cache": self.hashes.table}, session.id)

@@ -26,7 +26,8 @@ from pipeline.engine.stage import StageContext, StageResult
 import stages.build_dem as build_dem
 
 OUTPUTS = {"dem": "dem/dem.tif", "dem_meta": "dem/dem.json", "dem_sigma": "dem/dem_sigma.tif",
-           "dem_flags": "dem/dem_flags.tif", "mesh": "dem/mesh.ply", "ortho": "dem/ortho.png"}
+           "dem_flags": "dem/dem_flags.tif", "mesh": "dem/mesh.ply", "ortho": "dem/ortho.png",
+           "ortho_world": "dem/ortho.pgw"}
 
 
 def write_true_geometry(session_root: Path, folder: Path) -> tuple[Path, Path]:

@@ -43,7 +43,7 @@ def minimal_manifest(size: int = MIN_SIZE) -> dict:
             _board("side", [0, 0, 0], [0, 1, 0], [0, 0, 1], [4, 5]),
         ]},
         "manipulator": {
-            "marks_pskm_mm": {f"M{k + 1}": {"id": 40 + k, "center": [30.0 * k, 0, 100], "normal": [0, -1, 0],
+            "marks_pskm_mm": {f"M{k + 1}": {"id": 40 + k, "center": [30.0 * k, 0, 100 + 40 * (k == 2)], "normal": [0, -1, 0],
                                              "up": [0, 0, 1], "size_mm": 36} for k in range(3)},
             "dictionary": "DICT_4X4_50", "gzu_center_pskm_mm": [0, 0, 0], "gzu_top_pskm_mm": [0, 0, 60],
             "limits": {"az_deg": [-120, 120], "r_mm": [250, 1100], "h_mm": [-900, -100]}},

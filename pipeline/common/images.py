@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -35,7 +36,107 @@ def _png_is_complete(data: bytes) -> bool:
     return False
 
 
-def decode_image(path: Path, rel: str | None = None) -> np.ndarray:
+MAX_PIXELS = 8192 * 8192       # refuse (before decoding) images whose header declares more pixels
+MAX_SIDE = 65535               # and sides longer than this
+
+_SIGNATURES = ((b"\x89PNG\r\n\x1a\n", "PNG"), (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"),
+               (b"II+\x00", "BigTIFF"), (b"MM\x00+", "BigTIFF"), (b"\xff\xd8\xff", "JPEG"),
+               (b"GIF87a", "GIF"), (b"GIF89a", "GIF"), (b"BM", "BMP"), (b"RIFF", "RIFF/WebP"),
+               (b"\x00\x00\x00\x0cjP  ", "JPEG 2000"), (b"%PDF", "PDF"), (b"PK\x03\x04", "ZIP"))
+_PNG_COLOURS = {0: ("gray", 1), 2: ("RGB", 3), 3: ("palette", 1), 4: ("gray+alpha", 2), 6: ("RGBA", 4)}
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an image file's header declares (read without decoding the pixels)."""
+
+    format: str          # "PNG" | "TIFF"
+    width: int
+    height: int
+    bit_depth: int       # bits per sample
+    channels: int
+
+
+def sniff_format(data: bytes) -> str | None:
+    """The file format its first bytes announce (None: unknown)."""
+    for magic, name in _SIGNATURES:
+        if data.startswith(magic):
+            return name
+    return None
+
+
+def _png_header(data: bytes, rel: str) -> ImageHeader:
+    if len(data) < 33 or data[12:16] != b"IHDR" or int.from_bytes(data[8:12], "big") != 13:
+        raise InputFileError(rel, "truncated or corrupt PNG (no IHDR header)")
+    w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    depth, colour = data[24], data[25]
+    if colour not in _PNG_COLOURS:
+        raise InputFileError(rel, f"corrupt PNG header (colour type {colour})")
+    name, channels = _PNG_COLOURS[colour]
+    if depth not in (8, 16) or (colour == 3 and depth != 8):
+        raise InputFileError(rel, f"unsupported PNG bit depth {depth} ({name}): 8- or 16-bit images are read")
+    return ImageHeader("PNG", w, h, depth, channels)
+
+
+def _tiff_header(path: Path, rel: str) -> ImageHeader:
+    import tifffile
+    try:
+        with tifffile.TiffFile(path) as tf:
+            page = tf.pages.first
+            shape, dtype = tuple(page.shape), page.dtype
+            spp = int(page.samplesperpixel)
+    except Exception as exc:  # tifffile raises many types on corrupt input
+        raise InputFileError(rel, f"truncated or corrupt TIFF ({exc.__class__.__name__})") from None
+    if dtype is None or np.dtype(dtype) not in (np.uint8, np.uint16, np.float32):
+        raise InputFileError(rel, f"unsupported TIFF sample type {dtype}: 8- or 16-bit images are read")
+    if spp == 1 and len(shape) == 2:
+        h, w = shape
+    elif len(shape) == 3 and spp in (3, 4) and shape[2] == spp:
+        h, w = shape[:2]
+    else:
+        raise InputFileError(rel, f"unsupported TIFF layout {list(shape)} ({spp} samples per pixel)")
+    return ImageHeader("TIFF", int(w), int(h), np.dtype(dtype).itemsize * 8, spp)
+
+
+def read_header(path: Path, data: bytes, rel: str) -> ImageHeader:
+    """The header of a session image, checked: its format matches its name, its size is
+    within :data:`MAX_PIXELS` and not zero, its sample depth is one the pipeline reads.
+
+    Parameters
+    ----------
+    path : Path
+        The file (TIFFs are parsed from it).
+    data : bytes
+        The file's content.
+    rel : str
+        The name used in errors.
+
+    Raises
+    ------
+    InputFileError
+        Empty file, another format under this name, a corrupt header, zero or too many
+        pixels, an unsupported depth or layout.
+    """
+    if not data:
+        raise InputFileError(rel, "empty file (0 bytes)")
+    suffix = path.suffix.lower()
+    want = "TIFF" if suffix in (".tif", ".tiff") else "PNG" if suffix == ".png" else None
+    if want is None:
+        raise InputFileError(rel, f"unsupported image file type {suffix!r} (PNG or TIFF)")
+    got = sniff_format(data)
+    if got != want:
+        what = f"{got} data" if got else "not an image format the pipeline knows"
+        raise InputFileError(rel, f"not a {want} file ({what} under a {suffix} name)")
+    hdr = _png_header(data, rel) if want == "PNG" else _tiff_header(path, rel)
+    if hdr.width == 0 or hdr.height == 0:
+        raise InputFileError(rel, f"image header declares zero size ({hdr.width}x{hdr.height})")
+    if hdr.width > MAX_SIDE or hdr.height > MAX_SIDE or hdr.width * hdr.height > MAX_PIXELS:
+        raise InputFileError(rel, f"image header declares {hdr.width}x{hdr.height} pixels, more than the "
+                                  f"limit of {MAX_PIXELS} ({int(MAX_PIXELS ** 0.5)}²): not decoded")
+    return hdr
+
+
+def decode_image(path: Path, rel: str | None = None, size: tuple[int, int] | None = None) -> np.ndarray:
     """Decode an image file into a 2-D array of its native dtype (RGB converted to gray).
 
     Raises
@@ -51,26 +152,35 @@ def decode_image(path: Path, rel: str | None = None) -> np.ndarray:
     except OSError as exc:
         raise InputFileError(rel, f"cannot read ({exc.__class__.__name__})") from None
     suffix = path.suffix.lower()
+    hdr = read_header(path, data, rel)          # before any decoding: format, size, depth
+    if size is not None and (hdr.width, hdr.height) != tuple(size):
+        raise InputFileError(rel, f"image is {hdr.width}x{hdr.height}, the manifest's cameras say {size[0]}x{size[1]}")
     if suffix == ".png" and not _png_is_complete(data):
         raise InputFileError(rel, "truncated or corrupt PNG")
     if suffix in (".tif", ".tiff"):
         import tifffile
         try:
-            img = tifffile.imread(path)
+            img = tifffile.imread(path, key=0)
         except Exception as exc:  # tifffile raises many types on corrupt input
             raise InputFileError(rel, f"truncated or corrupt TIFF ({exc.__class__.__name__})") from None
     else:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None:
-            raise InputFileError(rel, "cannot decode image (corrupt or unsupported format)")
-    if img.ndim == 3:
-        if img.shape[2] == 4:
-            img = img[:, :, :3]
+            raise InputFileError(rel, "cannot decode image (corrupt PNG data)")
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = img[:, :, :3]
         if suffix in (".tif", ".tiff"):
             img = img[:, :, ::-1]   # tifffile gives RGB; cv2 wants BGR
         img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
+    elif img.ndim == 3 and img.shape[2] in (1, 2):
+        img = np.ascontiguousarray(img[:, :, 0])        # gray (+ alpha)
     if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16, np.float32):
         raise InputFileError(rel, f"unsupported image layout {img.shape} {img.dtype}")
+    if img.shape != (hdr.height, hdr.width):
+        raise InputFileError(rel, f"decoded {img.shape[1]}x{img.shape[0]} pixels, the header says "
+                                  f"{hdr.width}x{hdr.height}")
+    if img.dtype == np.float32 and not np.isfinite(img).all():
+        raise InputFileError(rel, "float image with NaN or infinite pixels")
     return img
 
 
@@ -125,8 +235,5 @@ def quality_warnings(img: np.ndarray, rel: str) -> list[str]:
 
 def check_image(root: Path, rel: str, size: tuple[int, int]) -> list[str]:
     """Check one session image: decodes whole, has the manifest's (width, height); return warnings."""
-    img = decode_image(root / rel, rel)
-    h, w = img.shape
-    if (w, h) != tuple(size):
-        raise InputFileError(rel, f"image is {w}x{h}, the manifest's cameras say {size[0]}x{size[1]}")
+    img = decode_image(root / rel, rel, size)     # the header's size is checked before decoding
     return quality_warnings(img, rel)

@@ -9,6 +9,7 @@ refusals (saturated, blank, blurred) are returned as warnings.
 from __future__ import annotations
 
 import csv
+import datetime
 import math
 import os
 import re
@@ -27,6 +28,13 @@ from pipeline.photogrammetry.kinematics import Command
 
 MANIFEST = "session.yaml"
 ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+MAX_MANIFEST_BYTES = 1_000_000      # a manifest is a few kB
+MAX_YAML_NODES = 200_000            # nodes after expanding aliases (refuses "billion laughs")
+MAX_DESCRIPTION = 20_000
+MAX_CAMERA_SIDE = 16384             # pixels; the images' header limit is pipeline.common.images.MAX_PIXELS
+MAX_DEM_CELLS = 50_000_000          # survey.dem: a typo must not exhaust memory (build_dem has a stricter max_cells)
+MAX_CSV_BYTES = 20_000_000
+MAX_CSV_ROWS = 100_000
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
@@ -240,7 +248,10 @@ class Requirements(_Model):
 class Manifest(_Model):
     format: Literal["stereo-session/1"]
     id: str
-    description: str = ""
+    description: str = Field(default="", max_length=MAX_DESCRIPTION)
+    taken_at: Optional[str] = None
+    """When the session's images were taken: ISO 8601 with a time zone (YAML timestamps are
+    read back to that text by :func:`_yaml_load`)."""
     cameras: Cameras
     rig_nominal: RigNominal
     test_object: TestObject
@@ -257,6 +268,37 @@ class Manifest(_Model):
         if not ID_RE.match(v):
             raise ValueError("id must match [A-Za-z0-9._-]{1,64}")
         return v
+
+    @field_validator("taken_at")
+    @classmethod
+    def _taken_at(cls, v: Optional[str]) -> Optional[str]:
+        if v is not None:
+            parse_taken_at(v)
+        return v
+
+
+def parse_taken_at(text: str) -> datetime.datetime:
+    """``taken_at`` as an aware datetime (ISO 8601 date and time with a time zone).
+
+    Raises
+    ------
+    ValueError
+        Not ISO 8601, no time, or no time zone.
+    """
+    t = text.strip()
+    if not re.fullmatch(r"\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}(:\d{2}(\.\d{1,9})?)?([Zz]|[+-]\d{2}:?\d{2})", t):
+        raise ValueError(f"{text!r} is not an ISO 8601 date and time with a time zone "
+                         "(e.g. 2026-12-17T09:30:00Z or 2026-12-17T12:30:00+03:00)")
+    frac = re.search(r"\.(\d+)", t)
+    if frac and len(frac.group(1)) > 6:          # Python keeps microseconds
+        t = t.replace(frac.group(0), "." + frac.group(1)[:6])
+    try:
+        when = datetime.datetime.fromisoformat(t.replace("z", "Z"))
+    except ValueError as exc:
+        raise ValueError(f"{text!r}: {exc}") from None
+    if when.tzinfo is None:
+        raise ValueError(f"{text!r} has no time zone")
+    return when
 
 
 # --------------------------------------------------------------------------- records
@@ -413,11 +455,100 @@ def _check_manifest_semantics(m: Manifest) -> None:
         lo, hi = getattr(lim, k)
         if hi < lo:
             raise ManifestError(f"{MANIFEST}: manipulator.limits.{k}", "limits must be [min, max]")
+    if lim.r_mm[0] < 0:
+        raise ManifestError(f"{MANIFEST}: manipulator.limits.r_mm", "a radius cannot be negative")
+    if lim.az_deg[0] < -360 or lim.az_deg[1] > 360:
+        raise ManifestError(f"{MANIFEST}: manipulator.limits.az_deg", "azimuth limits must lie in [-360, 360] degrees")
+    # every command in the manifest must be one the arm can execute
+    commands = [(f"registration.poses.{k}", p) for k, p in enumerate(m.registration.poses)]
+    commands.append(("lazma.control_command", m.lazma.control_command))
+    for where, c in commands:
+        for k in ("az_deg", "r_mm", "h_mm"):
+            lo, hi = getattr(lim, k)
+            v = getattr(c, k)
+            if not lo <= v <= hi:
+                raise ManifestError(f"{MANIFEST}: {where}.{k}",
+                                    f"{v:g} is outside manipulator.limits.{k} [{lo:g}, {hi:g}]")
+    _check_ranges(m)
     roi = m.lazma.gzu_roi_px
     if roi is not None:
         w, h = m.cameras.left.width, m.cameras.left.height
         if not (0 <= roi[0] <= roi[2] < w and 0 <= roi[1] <= roi[3] < h):
             raise ManifestError(f"{MANIFEST}: lazma.gzu_roi_px", "must be [x0, y0, x1, y1] inside the image")
+
+
+def _dictionary_size(name: str) -> int:
+    import cv2
+    return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0])
+
+
+def _check_ranges(m: Manifest) -> None:
+    """Ranges the schema's types do not carry: sizes, geometry and ids that a later stage
+    would otherwise trip over (each refusal names the field)."""
+    for side in ("left", "right"):
+        c = getattr(m.cameras, side)
+        where = f"{MANIFEST}: cameras.{side}"
+        if c.width > MAX_CAMERA_SIDE or c.height > MAX_CAMERA_SIDE:
+            raise ManifestError(f"{where}.width", f"{c.width}x{c.height} exceeds {MAX_CAMERA_SIDE} pixels a side")
+        for k in ("fx", "fy"):
+            f = getattr(c, k)
+            if not 0.01 * max(c.width, c.height) <= f <= 100 * max(c.width, c.height):
+                raise ManifestError(f"{where}.{k}", f"{f:g} px is not a focal length for a {c.width}x{c.height} "
+                                                    "image (0.01 to 100 times its larger side)")
+        if any(abs(d) > 1e4 for d in c.dist):
+            raise ManifestError(f"{where}.dist", "distortion coefficient beyond ±1e4")
+    t = np.asarray(m.rig_nominal.left_to_right.t, float)
+    if not 1.0 <= float(np.linalg.norm(t)) <= 1e5:
+        raise ManifestError(f"{MANIFEST}: rig_nominal.left_to_right.t",
+                            f"baseline {float(np.linalg.norm(t)):g} mm: must be between 1 mm and 100 m")
+    for b in m.test_object.boards:
+        where = f"{MANIFEST}: test_object.boards.{b.name}"
+        d = b.dots
+        if d.count[0] * d.count[1] > 100_000:
+            raise ManifestError(f"{where}.dots.count", f"{d.count[0]}x{d.count[1]} dots: more than 100000")
+        if d.diameter_mm >= d.pitch_mm:
+            raise ManifestError(f"{where}.dots.diameter_mm", f"{d.diameter_mm:g} mm dots would touch at a "
+                                                             f"{d.pitch_mm:g} mm pitch")
+        last = [d.first_mm[i] + d.pitch_mm * (d.count[i] - 1) for i in (0, 1)]
+        r = d.diameter_mm / 2
+        if min(d.first_mm) - r < -1e-6 or any(last[i] + r > b.size_mm[i] + 1e-6 for i in (0, 1)):
+            raise ManifestError(f"{where}.dots", f"the dot grid ({d.first_mm} + {d.pitch_mm:g} mm × {d.count}) "
+                                                 f"does not fit on the {b.size_mm} mm board")
+        if min(b.size_mm) <= 0:
+            raise ManifestError(f"{where}.size_mm", "board sides must be positive")
+        n = _dictionary_size(b.aruco.dictionary) if b.aruco.dictionary.startswith("DICT_") else 0
+        for k, mk in enumerate(b.aruco.markers):
+            if mk.id >= n:
+                raise ManifestError(f"{where}.aruco.markers.{k}.id",
+                                    f"id {mk.id} is not in {b.aruco.dictionary} (ids 0..{n - 1})")
+            h = mk.size_mm / 2
+            if not (h - 1e-6 <= mk.center_mm[0] <= b.size_mm[0] - h + 1e-6
+                    and h - 1e-6 <= mk.center_mm[1] <= b.size_mm[1] - h + 1e-6):
+                raise ManifestError(f"{where}.aruco.markers.{k}.center_mm",
+                                    f"marker {mk.id} ({mk.size_mm:g} mm) does not fit on the {b.size_mm} mm board")
+    n = _dictionary_size(m.manipulator.dictionary)
+    for name, mk in m.manipulator.marks_pskm_mm.items():
+        where = f"{MANIFEST}: manipulator.marks_pskm_mm.{name}"
+        if mk.id >= n:
+            raise ManifestError(f"{where}.id", f"id {mk.id} is not in {m.manipulator.dictionary} (ids 0..{n - 1})")
+        nv, up = np.asarray(mk.normal, float), np.asarray(mk.up, float)
+        for k, v in (("normal", nv), ("up", up)):
+            if np.linalg.norm(v) < 1e-9:
+                raise ManifestError(f"{where}.{k}", "zero vector")
+        if np.linalg.norm(np.cross(nv / np.linalg.norm(nv), up / np.linalg.norm(up))) < 0.1:
+            raise ManifestError(f"{where}.up", "parallel to the normal: the mark's orientation is undefined")
+    centres = np.asarray([mk.center for mk in m.manipulator.marks_pskm_mm.values()], float)
+    if np.linalg.matrix_rank(centres[1:] - centres[0], tol=1.0) < 2:
+        raise ManifestError(f"{MANIFEST}: manipulator.marks_pskm_mm",
+                            "the mark centres are (nearly) collinear: three marks must span a plane")
+    g = m.survey.dem
+    if g is not None:
+        cells = ((g.x_mm[1] - g.x_mm[0]) / g.cell_mm) * ((g.y_mm[1] - g.y_mm[0]) / g.cell_mm)
+        if cells > MAX_DEM_CELLS:
+            raise ManifestError(f"{MANIFEST}: survey.dem", f"{cells:.3g} cells of {g.cell_mm:g} mm: more than "
+                                                           f"{MAX_DEM_CELLS}")
+        if max(abs(v) for v in (*g.x_mm, *g.y_mm)) > 1e5:
+            raise ManifestError(f"{MANIFEST}: survey.dem", "grid bounds beyond ±100 m")
 
 
 def safe_path(root: Path, rel: str, field_name: str) -> Path:
@@ -438,6 +569,76 @@ def safe_path(root: Path, rel: str, field_name: str) -> Path:
     return full
 
 
+class _ManifestLoader(yaml.SafeLoader):
+    """PyYAML's safe loader without the implicit timestamp type: ``taken_at`` (and any other
+    date-like value) stays the text the operator wrote, so the schema checks it as text."""
+
+
+_ManifestLoader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag != "tag:yaml.org,2002:timestamp"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+
+
+def _node_key(node: yaml.Node) -> str:
+    return str(node.value) if isinstance(node, yaml.ScalarNode) else f"<{node.id} key>"
+
+
+def _check_yaml_tree(root: yaml.Node) -> None:
+    """Refuse duplicate mapping keys (naming the key's path and lines), recursive aliases,
+    and documents whose alias expansion exceeds :data:`MAX_YAML_NODES` nodes."""
+    sizes: dict[int, int] = {}
+    on_path: set[int] = set()
+
+    def walk(node: yaml.Node, path: str) -> int:
+        if id(node) in sizes:
+            return sizes[id(node)]
+        if id(node) in on_path:
+            raise ManifestError(f"{MANIFEST}: {path or '<document>'}", "recursive YAML alias")
+        on_path.add(id(node))
+        n = 1
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[str, int] = {}
+            for k, v in node.value:
+                key = _node_key(k)
+                if key != "<<" and key in seen:
+                    raise ManifestError(f"{MANIFEST}: {path + '.' if path else ''}{key}",
+                                        f"duplicate key (lines {seen[key]} and {k.start_mark.line + 1}); "
+                                        "YAML would silently keep the last value")
+                seen[key] = k.start_mark.line + 1
+                n += walk(k, path) + walk(v, f"{path + '.' if path else ''}{key}")
+        elif isinstance(node, yaml.SequenceNode):
+            for i, v in enumerate(node.value):
+                n += walk(v, f"{path}.{i}" if path else str(i))
+        on_path.discard(id(node))
+        if n > MAX_YAML_NODES:
+            raise ManifestError(f"{MANIFEST}: {path or '<document>'}",
+                                f"more than {MAX_YAML_NODES} YAML nodes once aliases are expanded")
+        sizes[id(node)] = n
+        return n
+
+    walk(root, "")
+
+
+def yaml_load_strict(text: str) -> Any:
+    """Parse one YAML document as :func:`yaml.safe_load` does, after refusing duplicate keys,
+    recursive aliases and alias bombs (:func:`_check_yaml_tree`); timestamps stay text.
+
+    Raises
+    ------
+    ManifestError
+        Those refusals; ``yaml.YAMLError`` for YAML syntax errors.
+    """
+    loader = _ManifestLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_yaml_tree(node)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
 def load_manifest(root: Path) -> Manifest:
     """Read and validate ``<root>/session.yaml``."""
     mpath = root / MANIFEST
@@ -446,14 +647,18 @@ def load_manifest(root: Path) -> Manifest:
     if not mpath.is_file():
         raise ManifestError(MANIFEST, "manifest is missing")
     try:
+        if mpath.stat().st_size > MAX_MANIFEST_BYTES:
+            raise ManifestError(MANIFEST, f"{mpath.stat().st_size} bytes: larger than {MAX_MANIFEST_BYTES} bytes")
         text = mpath.read_text(encoding="utf-8")
-        data = yaml.safe_load(text)
+        data = yaml_load_strict(text)
     except (OSError, UnicodeDecodeError) as exc:
         raise ManifestError(MANIFEST, f"cannot read the manifest ({exc.__class__.__name__})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
         raise ManifestError(MANIFEST, f"not valid YAML{where}") from None
+    except RecursionError:
+        raise ManifestError(MANIFEST, "YAML nested too deeply") from None
     return parse_manifest(data)
 
 
@@ -509,7 +714,9 @@ def _read_csv(root: Path, rel: str, header: list[str]) -> list[dict[str, str]]:
     if not path.is_file():
         raise InputFileError(rel, "file is missing")
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        if path.stat().st_size > MAX_CSV_BYTES:
+            raise InputFileError(rel, f"larger than {MAX_CSV_BYTES} bytes")
+        with open(path, newline="", encoding="utf-8-sig") as fh:     # a spreadsheet's BOM is fine
             rows = list(csv.reader(fh))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputFileError(rel, f"cannot read ({exc.__class__.__name__})") from None
@@ -519,6 +726,8 @@ def _read_csv(root: Path, rel: str, header: list[str]) -> list[dict[str, str]]:
     core = [h for h in head if not h.startswith("x_") or h in header]
     if core != header:
         raise InputFileError(rel, f"bad header {','.join(head)!r}; expected {','.join(header)!r}")
+    if len(rows) > MAX_CSV_ROWS + 1:
+        raise InputFileError(rel, f"{len(rows) - 1} rows: more than {MAX_CSV_ROWS}")
     out = []
     seen: set[str] = set()
     for n, row in enumerate(rows[1:], start=2):
@@ -568,5 +777,8 @@ def read_dem_picks(root: Path, rel: str) -> list[DemPick]:
     """Read ``survey/dem_picks.csv`` (OSKM X, Y in mm)."""
     out = []
     for rec in _read_csv(root, rel, DEM_PICKS_HEADER):
-        out.append(DemPick(rec["id"], rec["kind"], _num(rec, "x_oskm", rel), _num(rec, "y_oskm", rel)))
+        x, y = _num(rec, "x_oskm", rel), _num(rec, "y_oskm", rel)
+        if max(abs(x), abs(y)) > 1e5:
+            raise InputFileError(f"{rel}: line {rec['_line']}", f"({x:g}, {y:g}) mm is beyond ±100 m of OSKM")
+        out.append(DemPick(rec["id"], rec["kind"], x, y))
     return out

@@ -63,6 +63,11 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--html", default=None, help="summary page (default: batch_summary.html in the cwd)")
     b.add_argument("--preset")
     b.add_argument("--force", action="store_true")
+    b.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
+    b.add_argument("--session-timeout", type=float, default=None, metavar="S",
+                   help="stop and report a session whose run takes longer than S seconds")
+    b.add_argument("--worker-wait", type=float, default=60.0, metavar="S",
+                   help="with --scheduler: seconds to wait for a worker before reporting sessions lost (default 60)")
     return ap
 
 
@@ -146,7 +151,9 @@ def _cmd_params(a: argparse.Namespace) -> int:
 def _cmd_batch(a: argparse.Namespace) -> int:
     from pipeline.engine.batch import run_batch
     return run_batch([Path(d) for d in a.dirs], workers=a.workers, scheduler=a.scheduler,
-                     html=Path(a.html) if a.html else None, preset=a.preset, force=a.force)
+                     html=Path(a.html) if a.html else None, preset=a.preset, force=a.force,
+                     config=Path(a.config) if a.config else None, session_timeout=a.session_timeout,
+                     worker_wait=a.worker_wait)
 
 
 def main(argv: list[str] | None = None) -> int:

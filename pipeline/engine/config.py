@@ -160,8 +160,9 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, Any] | None = N
         params = dict(s.params)
         mine = (overrides or {}).get(name, {})
         params.update(mine)
-        stages[name] = StageDef(name, s.module, tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs),
-                                tuple(s.outputs), params, tuple(mine), str((overrides or {}).get(PRESET_FILE_KEY, "")))
+        inputs = tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs)
+        stages[name] = StageDef(name, s.module, inputs, tuple(s.outputs), params, tuple(mine),
+                                str((overrides or {}).get(PRESET_FILE_KEY, "")))
     for name in (overrides or {}):
         if name not in stages and name != PRESET_FILE_KEY:
             raise ConfigError(f"{(overrides or {}).get(PRESET_FILE_KEY, 'preset')}: {name}",

@@ -459,6 +459,10 @@ def _check_manifest_semantics(m: Manifest) -> None:
         raise ManifestError(f"{MANIFEST}: manipulator.limits.r_mm", "a radius cannot be negative")
     if lim.az_deg[0] < -360 or lim.az_deg[1] > 360:
         raise ManifestError(f"{MANIFEST}: manipulator.limits.az_deg", "azimuth limits must lie in [-360, 360] degrees")
+    distinct = {(p.az_deg, p.r_mm, p.h_mm) for p in m.registration.poses}
+    if len(distinct) < 3:
+        raise ManifestError(f"{MANIFEST}: registration.poses", f"only {len(distinct)} distinct commands among the "
+                                                               "poses: registration needs at least 3")
     # every command in the manifest must be one the arm can execute
     commands = [(f"registration.poses.{k}", p) for k, p in enumerate(m.registration.poses)]
     commands.append(("lazma.control_command", m.lazma.control_command))

@@ -27,7 +27,8 @@ def test_batch_isolates_a_broken_session(sample_run: Path, tmp_path: Path):
     row = {ln.split()[0]: ln for ln in lines if ln.startswith(str(tmp_path))}
     assert " ok " in row[str(good1)] and " ok " in row[str(good2)]
     assert "invalid" in row[str(bad)]
-    assert row[str(bad)].rstrip().endswith("error: survey/right.png: truncated or corrupt PNG")
+    assert row[str(bad)].rstrip().endswith("error: survey/right.png: not a PNG file (not an image format the "
+                                           "pipeline knows under a .png name)")
     assert "2 passed, 1 failed" in r.stdout
     assert (tmp_path / "summary.html").exists()
 

@@ -131,7 +131,8 @@ def test_fuzz_manifest(fuzz_root: Path, m: dict):
     _assert_outcome(*_validate(fuzz_root))
 
 
-NUMERIC_PATHS = [p for p in _paths(BASE) if isinstance(_get(BASE, p), (int, float)) and not isinstance(_get(BASE, p), bool)]
+NUMERIC_PATHS = [p for p in _paths(BASE)
+                 if isinstance(_get(BASE, p), (int, float)) and not isinstance(_get(BASE, p), bool)]
 NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 12, 10 ** 12),
                     st.floats(-2000, 2000), st.integers(-200, 2000),
                     st.sampled_from([0, -1, 1, 0.0, -0.0, 1e-12, 360, -360, 1e6, 2 ** 31, 2 ** 64]))

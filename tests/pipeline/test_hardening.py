@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.cli import main
 from pipeline.session.manifest import load_session, parse_taken_at
 from tests.conftest import minimal_manifest, run_cli, write_minimal_session
 from tests.pipeline.test_session import _run_expect_refusal, _set
@@ -48,7 +47,8 @@ IMAGE_CASES = {
     # name: (bytes written to IMG, expected start of the message after "error: IMG: ")
     "giant header": (make_png(100_000, 100_000), "image header declares 100000x100000 pixels"),
     "giant header 16-bit RGB": (make_png(60_000, 70_000, 16, 2), "image header declares 60000x70000 pixels"),
-    "large header not the manifest's size": (make_png(8000, 8000), "image is 8000x8000, the manifest's cameras say 64x64"),
+    "large header not the manifest's size": (make_png(8000, 8000),
+                                             "image is 8000x8000, the manifest's cameras say 64x64"),
     "zero width": (make_png(0, 64), "image header declares zero size"),
     "zero height": (make_png(64, 0), "image header declares zero size"),
     "empty file": (b"", "empty file"),
@@ -126,7 +126,8 @@ def test_duplicate_top_key_refused(tmp_path, capsys):
 
 def test_duplicate_nested_key_refused(tmp_path, capsys):
     root = write_minimal_session(tmp_path / "s")
-    text = yaml.safe_dump(minimal_manifest(), sort_keys=False).replace("    fx: 44.8\n", "    fx: 44.8\n    fx: 50.0\n", 1)
+    text = yaml.safe_dump(minimal_manifest(), sort_keys=False)
+    text = text.replace("    fx: 44.8\n", "    fx: 44.8\n    fx: 50.0\n", 1)
     assert text.count("fx: 50.0") == 1
     _write_text(root, text)
     _run_expect_refusal(root, capsys, "session.yaml: cameras.left.fx: duplicate key")
@@ -162,6 +163,13 @@ def test_deep_nesting_refused(tmp_path, capsys):
 # --------------------------------------------------------------------------- commands and ranges
 
 
+def _same_commands(m, n):
+    """The first ``n`` poses all get pose 0's command (names kept)."""
+    for p in m["registration"]["poses"][1:n]:
+        p.update({k: m["registration"]["poses"][0][k] for k in ("az_deg", "r_mm", "h_mm")})
+    return m
+
+
 def _lim(m, key, value):
     return _set(m, f"manipulator.limits.{key}", value)
 
@@ -177,16 +185,19 @@ RANGE_CASES = {
                                  "session.yaml: lazma.control_command.az_deg: 130 is outside"),
     "control r beyond limits": (lambda m: _set(m, "lazma.control_command.r_mm", 2000.0),
                                 "session.yaml: lazma.control_command.r_mm"),
+    "poses repeat one command": (lambda m: _same_commands(m, 4), "session.yaml: registration.poses: only 2 distinct"),
     "limits narrowed": (lambda m: _lim(m, "h_mm", [-400.0, -100.0]), "session.yaml: registration.poses.0.h_mm"),
     "negative radius limit": (lambda m: _lim(m, "r_mm", [-10.0, 1100.0]), "session.yaml: manipulator.limits.r_mm"),
-    "azimuth limit beyond a turn": (lambda m: _lim(m, "az_deg", [-400.0, 120.0]), "session.yaml: manipulator.limits.az_deg"),
+    "azimuth limit beyond a turn": (lambda m: _lim(m, "az_deg", [-400.0, 120.0]),
+                                    "session.yaml: manipulator.limits.az_deg"),
     "camera too large": (lambda m: _set(_set(m, "cameras.left.width", 100_000), "cameras.right.width", 100_000),
                          "session.yaml: cameras.left.width"),
     "focal length absurd": (lambda m: _set(m, "cameras.right.fy", 1e-3), "session.yaml: cameras.right.fy"),
     "zero baseline": (lambda m: _set(m, "rig_nominal.left_to_right.t", [0.0, 0.0, 0.0]),
                       "session.yaml: rig_nominal.left_to_right.t"),
     "marker id not in dictionary": (lambda m: _set(m, "test_object.boards.0.aruco.markers.1.id", 50),
-                                    "session.yaml: test_object.boards.floor.aruco.markers.1.id: id 50 is not in DICT_4X4_50"),
+                                    "session.yaml: test_object.boards.floor.aruco.markers.1.id: "
+                                    "id 50 is not in DICT_4X4_50"),
     "mark id not in dictionary": (lambda m: _set(m, "manipulator.marks_pskm_mm.M2.id", 77),
                                   "session.yaml: manipulator.marks_pskm_mm.M2.id"),
     "dots touch": (lambda m: _set(m, "test_object.boards.1.dots.diameter_mm", 50.0),

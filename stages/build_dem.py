@@ -8,7 +8,8 @@ every cell centre of a regular OSKM X/Y grid (the paper: heights at the cell cen
 bilinear interpolation; NaN where there is no data). The grid is ``survey.dem`` when the
 manifest gives it, else the area both cameras see (5 mm cells).
 
-Writes ``dem/dem.tif`` (float32 OSKM Z, mm; every raster a GeoTIFF on the grid, OSKM mm), ``dem/dem.json`` (grid, flag meanings,
+Writes ``dem/dem.tif`` (float32 OSKM Z, mm; every raster a GeoTIFF on the grid, OSKM mm),
+``dem/dem.json`` (grid, flag meanings,
 figures), ``dem/dem_sigma.tif`` (height σ, mm), ``dem/dem_flags.tif`` (uint8 bits:
 1 shadow-estimated, 2 occluded from one camera, 4 interpolated), ``dem/mesh.ply`` (grid
 triangulation with vertex colours from the texture camera, open3d-readable) and

@@ -4,6 +4,8 @@
 # An input ending in `?` is optional (quote it). Inputs named `run:<file>` are the
 # engine's own files under out/ (metrics/, evaluation.json) or this run's live state
 # (state.json, not part of the cache key); they are optional. An artifact path ending in `/` is a folder.
+# `verdicts:` names the QA verdicts a stage issues (metrics.json has `verdict.<name>`, `unknown`
+# until the stage has run); the one stage with `final: true` runs last, also after a failure.
 version: 1
 
 artifacts:
@@ -63,12 +65,14 @@ stages:
     module: stages.compute_targets
     inputs: [session:survey, orientation, registration, "dem?", "dem_meta?", "dem_sigma?"]
     outputs: [targets]
+    verdicts: [target]
     params: {}
 
   align_lazma:
     module: stages.align_lazma
     inputs: [session:lazma, orientation, registration]
     outputs: [lazma]
+    verdicts: [lazma]
     params: {}
 
   render_report:
@@ -78,4 +82,5 @@ stages:
              "targets?", "lazma?", "session:survey/left.png", "session:lazma",
              "run:metrics/", "run:evaluation.json", "run:state.json"]
     outputs: [report]
+    final: true
     params: {}

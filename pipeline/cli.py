@@ -88,8 +88,17 @@ def _cmd_validate(a: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(a: argparse.Namespace) -> int:
+    from pipeline.engine.config import load_pipeline
+    from pipeline.engine.runner import RunOptions, run_session
     from pipeline.qa.evaluate import evaluate_session
-    path = evaluate_session(Path(a.session), Path(a.out) if a.out else None)
+    out = Path(a.out) if a.out else None
+    path = evaluate_session(Path(a.session), out)
+    final = load_pipeline().final_stage
+    if final is not None:       # show the evaluation in the report
+        try:
+            run_session(Path(a.session), RunOptions(out=out, only=final, progress=False))
+        except SessionError:
+            pass                # the report's inputs are not there yet: the evaluation itself stands
     print(f"evaluation: {path}")
     return 0
 
@@ -106,9 +115,21 @@ def _cmd_summary(a: argparse.Namespace) -> int:
 
 
 def _cmd_batch(a: argparse.Namespace) -> int:
-    from pipeline.engine.batch import run_batch
+    from pipeline.batch import run_batch
     return run_batch([Path(d) for d in a.dirs], workers=a.workers, scheduler=a.scheduler,
                      html=Path(a.html) if a.html else None, preset=a.preset, force=a.force)
+
+
+def stage_main(stage_name: str, argv: list[str] | None = None) -> None:
+    """``python -m stages.<name> SESSION [--out DIR] [--force]``: run this stage alone
+    (its inputs must exist from an earlier run)."""
+    ap = argparse.ArgumentParser(prog=f"python -m stages.{stage_name}")
+    ap.add_argument("session")
+    ap.add_argument("--out")
+    ap.add_argument("--force", action="store_true")
+    a = ap.parse_args(argv)
+    args = ["run", a.session, "--only", stage_name] + (["--out", a.out] if a.out else []) + (["--force"] if a.force else [])
+    sys.exit(main(args))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.common.errors import StageFailure
 from pipeline.common.images import read_gray
 from pipeline.common.io import write_json
@@ -23,7 +24,7 @@ from pipeline.photogrammetry.lazma import (expected_gzu_px, final_command, lazma
                             roi_from_difference)
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.targets import realized_point
 
 
@@ -83,6 +84,7 @@ def _z_top(control: Command, manip) -> float:
 
 def run(ctx: StageContext) -> StageResult:
     """Match the GZU between the LAZMA images and compute the final command."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     m = ctx.session.manifest
     control = m.lazma.control_command.command()
@@ -203,4 +205,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("align_lazma")

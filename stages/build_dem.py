@@ -24,13 +24,14 @@ import numpy as np
 import open3d as o3d
 import tifffile
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.photogrammetry.dense import MatchParams
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
 from pipeline.common.io import write_float_tif, write_json
 from pipeline.photogrammetry.rig import load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
+from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
@@ -70,6 +71,7 @@ def match_params(params: Params) -> MatchParams:
 
 def run(ctx: StageContext) -> StageResult:
     """Build the dense DEM, its σ and flags, the mesh and the orthoimage."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
@@ -147,4 +149,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("build_dem")

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import triangulate_pixels
 from pipeline.common.io import read_float_tif, read_json, write_float_tif, write_json
 from pipeline.photogrammetry.rig import load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):
@@ -88,6 +89,7 @@ def coarse_map(diff: np.ndarray, max_side: int) -> tuple[list[list[float | None]
 
 def run(ctx: StageContext) -> StageResult:
     """Triangulate the manual picks, grid them, and compare with the dense DEM."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     warnings: list[str] = []
     meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
@@ -154,4 +156,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("build_manual_dem")

@@ -19,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
 from pipeline.common.io import read_float_tif, read_json, write_json
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
                               epipolar_residual_px, frames_of,
                               pick_to_oskm, placement_point, reachability, refine_right_pick,
@@ -222,6 +223,7 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
 
 def run(ctx: StageContext) -> StageResult:
     """Compute every target's position, covariance, command and reachability."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
@@ -274,4 +276,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("compute_targets")

@@ -21,13 +21,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.common.images import read_gray
 from pipeline.common.io import write_dots_csv, write_json, write_marks_csv
 from pipeline.photogrammetry.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
                             detect_image, overlay)
-from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
+from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
@@ -144,6 +145,8 @@ def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mar
 
 
 def run(ctx: StageContext) -> StageResult:
+    """Detect the test-object dots and the arm marks in every calibration and registration image."""
+    seed_opencv(ctx.seed)
     s = ctx.session
     m = s.manifest
     p: Params = ctx.params
@@ -239,4 +242,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("detect_marks")

@@ -21,6 +21,7 @@ from typing import Any, Callable, Literal
 
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.photogrammetry.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, PnpPose, adjust,
                                  initial_solution, opencv_stereo_calibrate, parameter_table, pnp_pose,
                                  reporting_covariance, rig_covariance)
@@ -30,7 +31,7 @@ from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_d
 from pipeline.common.io import atomic_write_text, read_json, read_table_csv, write_json
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
 from pipeline.session.manifest import Session
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):
@@ -321,6 +322,8 @@ def solve(s: Session, obs: Observations, positions: list[str], p: Params,
 
 
 def run(ctx: StageContext) -> StageResult:
+    """The joint adjustment: interior, relative and exterior orientation from the test object."""
+    seed_opencv(ctx.seed)
     s = ctx.session
     m = s.manifest
     p: Params = ctx.params
@@ -371,4 +374,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("orient")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.common.errors import StageFailure
 from pipeline.common.io import read_json, write_json
 from pipeline.photogrammetry.kinematics import command_to_oskm
@@ -22,7 +23,7 @@ from pipeline.photogrammetry.registration import (PoseGzu, RadialChoice, Registr
                                    fit_osk_to_oskm, load_pose_marks, measure_pose, pose_inconsistency,
                                    pose_problem, realized_gzu, state_difference)
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 MIN_POSES = 3
 
@@ -92,6 +93,7 @@ def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, p
 
 def run(ctx: StageContext) -> StageResult:
     """Register the arm: per-pose GZU centres in OSK, then OSK → OSKM (+ radial error)."""
+    seed_opencv(ctx.seed)
     m = ctx.session.manifest
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
@@ -194,4 +196,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("register_arm")

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from pipeline.qa.report import ReportOptions, write_report
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):
@@ -35,4 +35,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("render_report")

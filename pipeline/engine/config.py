@@ -29,6 +29,8 @@ class _StageDecl(BaseModel):
     outputs: list[str] = Field(min_length=1)
     params: dict[str, Any] = {}
     description: str = ""
+    verdicts: list[str] = []
+    final: bool = False
 
 
 class _PipelineDecl(BaseModel):
@@ -59,6 +61,8 @@ class StageDef:
     inputs: tuple[InputRef, ...]
     outputs: tuple[str, ...]
     params: dict[str, Any]
+    verdicts: tuple[str, ...] = ()
+    final: bool = False
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,16 @@ class PipelineDef:
 
     def is_dir(self, artifact: str) -> bool:
         return self.artifacts[artifact].endswith("/")
+
+    @property
+    def final_stage(self) -> str | None:
+        """The stage declared ``final: true`` (runs last, also after a failure), if any."""
+        return next((n for n, s in self.stages.items() if s.final), None)
+
+    @property
+    def verdict_names(self) -> list[str]:
+        """Every QA verdict some stage declares (``verdicts:``), in stage order."""
+        return [v for s in self.stages.values() for v in s.verdicts]
 
 
 def _parse_input(text: str, where: str) -> InputRef:
@@ -157,7 +171,16 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, dict[str, Any]]
         params = dict(s.params)
         params.update((overrides or {}).get(name, {}))
         stages[name] = StageDef(name, s.module, tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs),
-                                tuple(s.outputs), params)
+                                tuple(s.outputs), params, tuple(s.verdicts), s.final)
+    finals = [n for n, s in stages.items() if s.final]
+    if len(finals) > 1:
+        raise ConfigError(f"{rel}: stages", f"more than one final stage: {', '.join(finals)}")
+    seen: dict[str, str] = {}
+    for name, s in stages.items():
+        for v in s.verdicts:
+            if v in seen:
+                raise ConfigError(f"{rel}: stages.{name}.verdicts", f"verdict {v!r} is also issued by stage {seen[v]!r}")
+            seen[v] = name
     for name in (overrides or {}):
         if name not in stages:
             raise ConfigError(f"preset: {name}", "unknown stage")

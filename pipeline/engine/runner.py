@@ -20,10 +20,12 @@ import hashlib
 import json
 import logging
 import os
+import re
 import resource
 import shutil
 import sys
 import time
+import tomllib
 import traceback
 import uuid
 from dataclasses import dataclass, field
@@ -32,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import FORMAT, __version__
-from pipeline.engine.config import PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
+from pipeline.engine.config import PROJECT_ROOT, PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
 from pipeline.common.errors import SessionError, StageFailure
 from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
 from pipeline.common.io import atomic_write_text, read_json, write_json
@@ -41,11 +43,7 @@ from pipeline.engine.stage import StageContext, StageResult
 
 log = logging.getLogger("pipeline")
 
-PACKAGES = ("numpy", "scipy", "opencv-contrib-python-headless", "open3d", "pycolmap", "scikit-image",
-            "pydantic", "PyYAML", "Jinja2", "matplotlib", "tifffile", "dask", "distributed")
-REPORT_STAGE = "render_report"
-STATE_FILE = "state.json"
-INPUT_FOLDERS = ("calibration", "registration", "survey", "lazma")          # run:state.json, this run's live state (not hashed)
+STATE_FILE = "state.json"          # run:state.json, this run's live state (not hashed)
 
 
 @dataclass
@@ -78,9 +76,17 @@ class RunOutcome:
     failure: SessionError | None = None
 
 
+def project_dependencies() -> list[str]:
+    """The distribution names of the project's direct dependencies (``pyproject.toml``)."""
+    with open(PROJECT_ROOT / "pyproject.toml", "rb") as f:
+        deps = tomllib.load(f)["project"]["dependencies"]
+    return [re.split(r"[<>=!~\[; ]", d, maxsplit=1)[0] for d in deps]
+
+
 def package_versions() -> dict[str, str]:
+    """Python's, the pipeline's and every direct dependency's installed version."""
     out = {"python": sys.version.split()[0], "pipeline": __version__}
-    for p in PACKAGES:
+    for p in project_dependencies():
         try:
             out[p] = metadata.version(p)
         except metadata.PackageNotFoundError:
@@ -264,17 +270,14 @@ class Runner:
             outputs[art] = p
         ctx = StageContext(s.name, session, paths, outputs, params, stage_seed(session.id, s.name), log,
                            self.progress)
-        import cv2
-        cv2.setRNGSeed(ctx.seed % (2 ** 31))
         t0 = time.perf_counter()
         result = mod.run(ctx)
         seconds = time.perf_counter() - t0
         if not isinstance(result, StageResult):
             raise TypeError(f"stage {s.name} returned {type(result).__name__}, not StageResult")
         for art, p in outputs.items():
-            if not p.exists() or (self.pipe.is_dir(art) and not any(p.iterdir()) and art != "marks_overlays"):
-                if not p.exists():
-                    raise RuntimeError(f"stage {s.name} did not write its output {art!r}")
+            if not self.pipe.is_dir(art) and not p.is_file():
+                raise RuntimeError(f"stage {s.name} did not write its output {art!r}")
         mpath = staging / "metrics" / f"{s.name}.json"
         write_json(mpath, {"stage": s.name, "seconds": seconds, "metrics": result.metrics,
                            "verdicts": result.verdicts, "warnings": result.warnings,
@@ -337,8 +340,9 @@ class Runner:
         failure: SessionError | None = None
         failed: set[str] = set()
         bug: BaseException | None = None
+        final = self.pipe.final_stage
         for name, s in self.pipe.stages.items():
-            if name == REPORT_STAGE:
+            if name == final:
                 continue
             if name not in selected:
                 self.records[name] = StageRecord("not_run", "not selected")
@@ -366,8 +370,9 @@ class Runner:
                 log.error("[%s] internal error:\n%s", name, traceback.format_exc())
                 break
             self.records[name] = rec
-        if REPORT_STAGE in self.pipe.stages and (REPORT_STAGE in selected or failure or bug):
-            self._report(session, stages_state, failure or (SessionError("internal error", repr(bug)) if bug else None))
+        if final is not None and (final in selected or failure or bug):
+            self._final(final, session, stages_state,
+                        failure or (SessionError("internal error", repr(bug)) if bug else None))
         self._mark_stale(session, stages_state)
         self._write_run_json(session, stages_state)
         self._write_metrics(session)
@@ -412,8 +417,9 @@ class Runner:
         log.info("[%s] done in %.2f s", s.name, seconds)
         return StageRecord("ran", why, seconds, key)
 
-    def _report(self, session: Session, stages_state: dict[str, Any], failure: SessionError | None) -> None:
-        s = self.pipe.stages[REPORT_STAGE]
+    def _final(self, name: str, session: Session, stages_state: dict[str, Any], failure: SessionError | None) -> None:
+        """Run the final stage (the report) with this run's state; after a failure too, uncached."""
+        s = self.pipe.stages[name]
         staging = self.out / ".staging"
         staging.mkdir(parents=True, exist_ok=True)
         state_file = staging / STATE_FILE
@@ -438,18 +444,18 @@ class Runner:
         try:
             if failure is None:
                 rec = self._stage(s, session, stages_state, state_file)
-                self.records[REPORT_STAGE] = rec
+                self.records[name] = rec
                 return
             # after a failure: render what exists, not cached (the next run renders again)
             result, seconds, moves = self._execute(s, session, paths)
             _commit(self.out, moves)
-            stages_state[REPORT_STAGE] = {"status": "ran", "reason": "after a failure", "seconds": round(seconds, 3)}
-            self.records[REPORT_STAGE] = StageRecord("ran", "after a failure", seconds)
-            log.info("[%s] report written after a failure", REPORT_STAGE)
+            stages_state[name] = {"status": "ran", "reason": "after a failure", "seconds": round(seconds, 3)}
+            self.records[name] = StageRecord("ran", "after a failure", seconds)
+            log.info("[%s] written after a failure", name)
         except Exception as exc:  # the report must never hide the original failure
-            log.error("[%s] could not render the report: %r", REPORT_STAGE, exc)
-            self.records[REPORT_STAGE] = StageRecord("failed", repr(exc))
-            stages_state[REPORT_STAGE] = {"status": "failed", "reason": repr(exc)}
+            log.error("[%s] failed after a failure: %r", name, exc)
+            self.records[name] = StageRecord("failed", repr(exc))
+            stages_state[name] = {"status": "failed", "reason": repr(exc)}
             if failure is None and not isinstance(exc, SessionError):
                 raise
 
@@ -457,7 +463,7 @@ class Runner:
         """Outputs whose recorded inputs no longer match the current ones are stale."""
         for name, s in self.pipe.stages.items():
             rec = stages_state.get(name)
-            if not rec or not rec.get("inputs") or name == REPORT_STAGE:
+            if not rec or not rec.get("inputs") or self.pipe.stages[name].final:
                 continue
             paths, missing = self._input_paths(s, None)
             now = self._input_hashes(s, paths)
@@ -467,7 +473,7 @@ class Runner:
 
     def _write_run_json(self, session: Session, stages_state: dict[str, Any]) -> None:
         sess_inputs = {MANIFEST: self.hashes.file(self.root / MANIFEST)}
-        for top in INPUT_FOLDERS:        # the spec's input layout; nothing else is read
+        for top in session.input_folders:        # the session's declared input layout
             for p in sorted((self.root / top).rglob("*")):
                 if p.is_file() and not p.is_relative_to(self.out):
                     sess_inputs[p.relative_to(self.root).as_posix()] = self.hashes.file(p)
@@ -500,7 +506,7 @@ class Runner:
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
                     flat[f"{name}.{k}"] = v
             verdicts.update(m.get("verdicts") or {})
-        for k in ("target", "lazma"):
+        for k in self.pipe.verdict_names:
             flat[f"verdict.{k}"] = verdicts.get(k, "unknown")
         for k, v in verdicts.items():
             flat.setdefault(f"verdict.{k}", v)

@@ -12,14 +12,13 @@ A stage is a module in ``stages/`` exporting
   cannot succeed on the session.
 
 ``python -m stages.<name> SESSION`` runs one stage alone through the engine
-(:func:`stage_main`).
+(:func:`pipeline.cli.stage_main`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,22 +154,6 @@ class StageResult:
     details: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     verdicts: dict[str, str] = field(default_factory=dict)
-
-
-def stage_main(stage_name: str, argv: list[str] | None = None) -> None:
-    """``python -m stages.<name> SESSION [--out DIR] [--force]``: run this stage alone
-    (its inputs must exist from an earlier run)."""
-    import argparse
-
-    from pipeline.cli import main as cli_main
-
-    ap = argparse.ArgumentParser(prog=f"python -m stages.{stage_name}")
-    ap.add_argument("session")
-    ap.add_argument("--out")
-    ap.add_argument("--force", action="store_true")
-    a = ap.parse_args(argv)
-    args = ["run", a.session, "--only", stage_name] + (["--out", a.out] if a.out else []) + (["--force"] if a.force else [])
-    sys.exit(cli_main(args))
 
 
 RunFn = Callable[[StageContext], StageResult]

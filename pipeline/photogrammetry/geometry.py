@@ -221,34 +221,58 @@ class Camera:
         """Project world points (N, 3) through ``world_to_cam`` → pixels (N, 2)."""
         return self.project_cam(world_to_cam.apply(X))
 
-    def undistort_normalized(self, uv: np.ndarray, iterations: int = 20) -> np.ndarray:
-        """Pixels (N, 2) → undistorted normalized coordinates (N, 2) (OpenCV's iteration,
-        continued to convergence with Newton steps)."""
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        xd = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=-1)
-        if not np.any(self.dist):
-            return xd
-        x = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist,
-                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
-        for _ in range(3):  # Newton polish on the forward model
-            f = self.distort_normalized(x) - xd
-            J = self._distortion_jacobian(x)
-            x = x - np.linalg.solve(J, f[..., None])[..., 0]
-        return x
+    def normalized_to_pixels(self, xn: np.ndarray) -> np.ndarray:
+        """Undistorted normalized coordinates (..., 2) → distorted pixels (..., 2)."""
+        xd = self.distort_normalized(np.asarray(xn, float))
+        return np.stack([self.fx * xd[..., 0] + self.cx, self.fy * xd[..., 1] + self.cy], axis=-1)
 
-    def _distortion_jacobian(self, xn: np.ndarray) -> np.ndarray:
-        """d distort / d xn, (N, 2, 2), by central differences (well conditioned)."""
-        h = 1e-7
-        J = np.empty(xn.shape[:-1] + (2, 2))
-        for k in range(2):
-            e = np.zeros(2)
-            e[k] = h
-            J[..., :, k] = (self.distort_normalized(xn + e) - self.distort_normalized(xn - e)) / (2 * h)
-        return J
+    def undistort_normalized(self, uv: np.ndarray, max_steps: int = 12) -> np.ndarray:
+        """Distorted pixels (..., 2) → undistorted normalized coordinates (..., 2); NaN passes.
+
+        The one inverse of the Brown model in the project: Newton iteration with its analytic
+        2×2 Jacobian, vectorized, started from the distorted coordinates; it converges to
+        < 1e-12 in a few steps for any realistic lens (stops early once every step is below 1e-14).
+
+        Parameters
+        ----------
+        uv : (..., 2) array, px
+            Pixel coordinates (OpenCV convention).
+        max_steps : int
+            Newton steps at most.
+
+        Returns
+        -------
+        (..., 2) array
+            Undistorted normalized coordinates (x/z, y/z in this camera's frame).
+        """
+        px = np.asarray(uv, float)
+        xd = (px[..., 0] - self.cx) / self.fx
+        yd = (px[..., 1] - self.cy) / self.fy
+        if not np.any(self.dist):
+            return np.stack([xd, yd], -1)
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xd.copy(), yd.copy()
+        for _ in range(max_steps):
+            r2 = x * x + y * y
+            rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+            fx_ = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fy_ = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            a = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+            b = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+            e = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+            det = a * e - b * b
+            dx = (e * fx_ - b * fy_) / det
+            dy = (-b * fx_ + a * fy_) / det
+            x = x - dx
+            y = y - dy
+            if np.nanmax(np.abs(dx) + np.abs(dy), initial=0.0) < 1e-14:
+                break
+        return np.stack([x, y], -1)
 
     def rays(self, uv: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) → unit ray directions (N, 3) in this camera's frame."""
-        xn = self.undistort_normalized(uv)
+        xn = self.undistort_normalized(np.asarray(uv, float).reshape(-1, 2))
         d = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 

@@ -416,8 +416,8 @@ def headline(ev: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def evaluate_session(session_root: Path, out_dir: Path | None = None, render: bool = True) -> Path:
-    """Write ``out/evaluation.json`` and render the report again."""
+def evaluate_session(session_root: Path, out_dir: Path | None = None) -> Path:
+    """Write ``out/evaluation.json`` (the CLI then renders the report again)."""
     out_dir = out_dir or session_root / "out"
     truth = read_json(session_root / TRUTH / "truth.json", f"{TRUTH}/truth.json") \
         if (session_root / TRUTH / "truth.json").exists() else {}
@@ -425,10 +425,4 @@ def evaluate_session(session_root: Path, out_dir: Path | None = None, render: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "evaluation.json"
     write_json(path, ev, truth.get("session_id"))
-    if render:
-        from pipeline.engine.runner import RunOptions, run_session
-        try:
-            run_session(session_root, RunOptions(out=out_dir, only="render_report", progress=False))
-        except SessionError:
-            pass   # no report stage inputs yet: the evaluation itself stands
     return path

@@ -26,6 +26,7 @@ from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.photogrammetry.kinematics import Command
 
 MANIFEST = "session.yaml"
+INPUT_FOLDERS = ("calibration", "registration", "survey", "lazma")
 ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -314,6 +315,11 @@ class Session:
 
     def path(self, rel: str) -> Path:
         return self.root / rel
+
+    @property
+    def input_folders(self) -> tuple[str, ...]:
+        """The folders of the session's inputs (SESSION_FORMAT.md, Layout); nothing else is read."""
+        return INPUT_FOLDERS
 
     def calibration_images(self) -> dict[str, dict[str, str]]:
         """position → side → relative image path."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from pipeline.engine.batch import find_sessions
+from pipeline.batch import find_sessions
 from tests.conftest import run_cli
 
 

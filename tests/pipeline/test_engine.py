@@ -25,7 +25,8 @@ TOY = {
     "stages": {
         "make_a": {"module": "tests.toy_stages.stamp", "inputs": ["session:calibration"], "outputs": ["a"], "params": {}},
         "make_b": {"module": "tests.toy_stages.stamp", "inputs": ["a"], "outputs": ["b"], "params": {"files": 3}},
-        "make_c": {"module": "tests.toy_stages.stamp", "inputs": ["b"], "outputs": ["c"], "params": {}},
+        "make_c": {"module": "tests.toy_stages.stamp", "inputs": ["b"], "outputs": ["c"], "params": {},
+                   "verdicts": ["toy"]},
         "make_d": {"module": "tests.toy_stages.stamp", "inputs": ["session:survey"], "outputs": ["d"], "params": {}},
     },
 }
@@ -133,7 +134,8 @@ def test_run_json_provenance(minimal_session, tmp_path):
     for name in TOY["stages"]:
         assert rj["stages"][name]["cache_key"] and rj["stages"][name]["seconds"] >= 0
     m = json.loads((minimal_session / "out" / "metrics.json").read_text())
-    assert m["make_a.stamp_len"] == 16 and m["verdict.target"] == "unknown"
+    assert m["make_a.stamp_len"] == 16 and m["verdict.toy"] == "unknown"      # declared, not issued
+    assert "verdict.target" not in m                                            # the engine knows no verdict of its own
 
 
 @pytest.mark.parametrize("decl_change,message", [
@@ -141,6 +143,8 @@ def test_run_json_provenance(minimal_session, tmp_path):
     (lambda d: d["stages"]["make_a"].update(inputs=["c"]), "cycle between stages"),
     (lambda d: d["stages"]["make_c"].update(inputs=["zzz"]), "unknown artifact 'zzz'"),
     (lambda d: d["stages"]["make_c"].update(colour=1), "Extra inputs are not permitted"),
+    (lambda d: d["stages"]["make_d"].update(verdicts=["toy"]), "verdict 'toy' is also issued by stage"),
+    (lambda d: [d["stages"][n].update(final=True) for n in ("make_c", "make_d")], "more than one final stage"),
 ])
 def test_graph_refusals(tmp_path, decl_change, message):
     """Duplicate outputs, cycles, unknown artifacts and schema errors are refused by name."""
@@ -155,7 +159,8 @@ def test_shipped_pipeline_is_valid():
     p = load_pipeline()
     order = list(p.stages)
     assert order.index("detect_marks") < order.index("orient") < order.index("register_arm")
-    assert order[-1] == "render_report"
+    assert order[-1] == "render_report" and p.final_stage == "render_report"
+    assert sorted(p.verdict_names) == ["lazma", "target"]
 
 
 def _consistent(out: Path) -> bool:

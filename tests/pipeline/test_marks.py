@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.marks import (DetectorParams, board_model, detect_image, diagonal_center, fit_conics,
-                            marker_corners_uv, to_normalized, to_pixels)
+                            marker_corners_uv)
 from pipeline.session.manifest import Board
 
 TILT_DEG = 45.0
@@ -73,7 +73,7 @@ def render(cam: Camera, spec, depth_mm: float, ss: int = 3, psf: float = 0.6, se
     acc = np.zeros(xs.shape)
     for oy in offs:
         for ox in offs:
-            xn = to_normalized(cam, np.stack([xs + ox, ys + oy], -1))
+            xn = cam.undistort_normalized(np.stack([xs + ox, ys + oy], -1))
             d = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], -1)
             lam = (O @ N) / (d @ N)
             P = d * lam[..., None] - O
@@ -193,10 +193,10 @@ def test_marker_corner_order():
 
 
 def test_normalized_round_trip():
-    """to_normalized inverts to_pixels to 1e-9 px with strong distortion."""
+    """Camera.undistort_normalized inverts normalized_to_pixels to 1e-9 px with strong distortion."""
     cam = Camera(1000, 1000, 800.0, 790.0, 500.0, 490.0, np.array([-0.3, 0.1, 0.001, -0.002, 0.01]))
     xy = np.random.default_rng(0).uniform(0, 1000, (500, 2))
-    assert np.abs(to_pixels(cam, to_normalized(cam, xy)) - xy).max() < 1e-9
+    assert np.abs(cam.normalized_to_pixels(cam.undistort_normalized(xy)) - xy).max() < 1e-9
 
 
 def test_conic_fit_exact_circle():

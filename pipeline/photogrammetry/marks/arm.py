@@ -1,0 +1,200 @@
+"""Arm marks: the ArUco corners re-located from lines fitted to the marker's outer border, the
+diagonals intersected in undistorted coordinates, and the centre's covariance from the four lines.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from pipeline.photogrammetry.geometry import Camera
+
+from .aruco import MarkerHit
+from .dots import RaySamples, edge_points
+from .homography import apply_h, fit_homography
+from .models import ArmMarkModel, DetectorParams, MarkDetection
+
+# --------------------------------------------------------------------------- arm marks
+
+
+def _intersect_lines(l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
+    p = np.cross(l1, l2)
+    return p[:2] / p[2]
+
+
+def diagonal_center(corners_xn: np.ndarray) -> np.ndarray:
+    """Intersection of the diagonals (0–2, 1–3) of a quadrilateral (4, 2): the image of the
+    centre of the square (a projective invariant)."""
+    h = np.concatenate([corners_xn, np.ones((4, 1))], 1)
+    return _intersect_lines(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+
+
+def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, n_cells: int,
+                          p: DetectorParams, iterations: int = 4) -> tuple[np.ndarray, float, str]:
+    """Re-locate a marker's outer corners as intersections of lines fitted to its outer
+    border edges (edge points by the area rule, in undistorted coordinates), iterated from
+    the ArUco corners (which can be pixels off on small markers).
+
+    Returns (corners (4, 2) px, σ of the centre (px, per coordinate), method). The σ is
+    propagated from the offset and angle of the four border lines to the diagonal
+    intersection (:func:`center_covariance`), each line's residual variance inflated for
+    the correlation of neighbouring edge points. Falls back to the ArUco corners (σ
+    ``mark_sigma_default_px``) when the outside of the border has too little contrast.
+    """
+    corners = np.asarray(corners_px, float)
+    sigma = p.mark_sigma_default_px
+    side_px = float(np.mean(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1)))
+    cell_px = side_px / n_cells
+    for _ in range(iterations):
+        res = _border_lines(img, cam, corners, cell_px, p)
+        if res is None:
+            return np.asarray(corners_px, float), p.mark_sigma_default_px, "aruco"
+        new, sigma = res
+        if np.max(np.linalg.norm(new - np.asarray(corners_px, float), axis=1)) > 0.6 * cell_px:
+            return np.asarray(corners_px, float), p.mark_sigma_default_px, "aruco"
+        moved = float(np.max(np.linalg.norm(new - corners, axis=1)))
+        corners = new
+        if moved < 0.005:
+            break
+    return corners, sigma, "border lines"
+
+
+def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px: float, p: DetectorParams
+                  ) -> tuple[np.ndarray, float] | None:
+    """One pass of :func:`refine_marker_corners`: (corners, σ of the centre) or None."""
+    xn_c = cam.undistort_normalized(corners_px)
+    Hm = fit_homography(np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), xn_c)
+    side_px = float(np.mean(np.linalg.norm(np.roll(corners_px, -1, 0) - corners_px, axis=1)))
+    # the window stays inside the black border cell (inwards) and is symmetric about the edge
+    w_px = float(min(p.mark_window_cells * cell_px, p.edge_window_max_px))
+    if Hm is None or w_px < 1.0:
+        return None
+    w = w_px / side_px                          # window half-width in marker units
+    n_along = int(np.clip(round(side_px * 0.7), 8, 200))
+    s = np.linspace(0.15, 0.85, n_along)
+    M = int(np.ceil(2 * w_px / p.sample_step_px)) + 1
+    t = np.linspace(-w, w, M)
+    # sides: (start, end, outward normal) in the unit square (x right, y down as the ArUco order)
+    sides = [((0, 0), (1, 0), (0, -1)), ((1, 0), (1, 1), (1, 0)), ((1, 1), (0, 1), (0, 1)), ((0, 1), (0, 0), (-1, 0))]
+    fits: list[_LineFit] = []
+    h, wd = img.shape
+    for a, b, nrm in sides:
+        a, b, nrm = np.array(a, float), np.array(b, float), np.array(nrm, float)
+        base = a[None] + s[:, None] * (b - a)[None]                     # (L, 2)
+        pts = base[:, None, :] + t[None, :, None] * nrm[None, None, :]  # (L, M, 2): inside → outside
+        px = cam.normalized_to_pixels(apply_h(Hm, pts))
+        if not np.all((px[..., 0] >= 1) & (px[..., 0] <= wd - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2)):
+            return None
+        vals = cv2.remap(np.ascontiguousarray(img, np.float32), px[..., 0].astype(np.float32),
+                         px[..., 1].astype(np.float32), cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE).astype(float)
+        rho = np.broadcast_to(t * side_px, vals.shape)
+        rs = RaySamples(px[None], vals[None], rho[None], np.ones((1, len(s)), bool))
+        xy_e, _, contrast, _ = edge_points(rs, smooth=False)
+        xy_e, contrast = xy_e[0], contrast[0]
+        with np.errstate(invalid="ignore"):
+            med = np.nanmedian(contrast) if np.any(np.isfinite(contrast)) else np.nan
+        if not np.isfinite(med) or med <= 0:
+            return None
+        good = np.isfinite(contrast) & (contrast >= p.ray_contrast_min * med)
+        if good.sum() < 0.5 * len(s):
+            return None
+        q = cam.undistort_normalized(xy_e[good])
+        # total least squares line, trimmed
+        for _ in range(3):
+            c = q.mean(0)
+            _, _, Vt = np.linalg.svd(q - c)
+            nvec = Vt[1]
+            r = (q - c) @ nvec
+            sr = 1.4826 * np.median(np.abs(r)) + 1e-12
+            keep = np.abs(r) <= 3.5 * sr
+            if keep.all() or keep.sum() < 4:
+                break
+            q = q[keep]
+        # the points kept (in their order along the side) against the line
+        fits.append(_LineFit(c, nvec, (q - c) @ np.array([-nvec[1], nvec[0]]), (q - c) @ nvec))
+    lines = np.array([f.line for f in fits])
+    C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])   # corner k between side k−1 and k
+    cov = center_covariance(fits)
+    sigma = max(float(np.sqrt(0.5 * (cam.fx ** 2 * cov[0, 0] + cam.fy ** 2 * cov[1, 1]))), p.sigma_floor_px)
+    return cam.normalized_to_pixels(C), sigma
+
+
+@dataclass(frozen=True)
+class _LineFit:
+    """A total-least-squares line through a marker side's edge points (normalized coordinates).
+
+    Attributes
+    ----------
+    c : (2,) centroid of the points kept
+    n : (2,) unit normal
+    along : (L,) position of each point along the line, from ``c``
+    r : (L,) residual of each point (signed distance), in the order of the points along the side
+    """
+
+    c: np.ndarray
+    n: np.ndarray
+    along: np.ndarray
+    r: np.ndarray
+
+    @property
+    def line(self) -> np.ndarray:
+        return np.array([self.n[0], self.n[1], -self.n @ self.c])
+
+    def variances(self) -> tuple[float, float]:
+        """(var offset, var angle) of the line, normalized units and rad².
+
+        The residual variance ``s² = Σr² / (L − 2)`` is inflated by ``(1 + ρ)/(1 − ρ)``, ρ the
+        lag-1 autocorrelation of the residuals along the side (clipped to [0, 0.95]): neighbouring
+        edge points share pixels, blur and shading, so they are not independent, and a
+        systematic wiggle of the edge (ρ → 1) shifts the line as a whole."""
+        L = len(self.r)
+        s2 = float(np.sum(self.r ** 2)) / max(L - 2, 1)
+        rc = self.r - self.r.mean()
+        den = float(np.sum(rc ** 2))
+        rho = float(np.sum(rc[1:] * rc[:-1]) / den) if den > 0 and L > 2 else 0.0
+        rho = min(max(rho, 0.0), 0.95)
+        s2 *= (1 + rho) / (1 - rho)
+        return s2 / max(L, 1), s2 / max(float(np.sum(self.along ** 2)), 1e-30)
+
+    def moved(self, d: float, phi: float) -> np.ndarray:
+        """The line shifted by ``d`` along its normal and turned by ``phi`` (rad) about ``c``."""
+        cs, sn = np.cos(phi), np.sin(phi)
+        n = np.array([cs * self.n[0] - sn * self.n[1], sn * self.n[0] + cs * self.n[1]])
+        c = self.c + d * self.n
+        return np.array([n[0], n[1], -n @ c])
+
+
+def _center_of_lines(lines: np.ndarray) -> np.ndarray:
+    """Diagonal intersection of the quadrilateral bounded by four lines (4, 3), side k between
+    corners k and k+1."""
+    C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])
+    return diagonal_center(C)
+
+
+def center_covariance(fits: Sequence[_LineFit], step: float = 1e-6) -> np.ndarray:
+    """(2, 2) covariance of the marker centre (normalized coordinates) propagated from the
+    offset and angle of each side's line (independent between sides; offset and angle of
+    one line are uncorrelated about its centroid), by central differences."""
+    base = np.array([f.line for f in fits])
+    cov = np.zeros((2, 2))
+    for k, f in enumerate(fits):
+        var_d, var_phi = f.variances()
+        for (d, phi), var in (((step, 0.0), var_d), ((0.0, step), var_phi)):
+            lp, lm = base.copy(), base.copy()
+            lp[k], lm[k] = f.moved(d, phi), f.moved(-d, -phi)
+            g = (_center_of_lines(lp) - _center_of_lines(lm)) / (2 * step)
+            cov += var * np.outer(g, g)
+    return cov
+
+
+def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: MarkerHit, p: DetectorParams) -> MarkDetection:
+    """Centre of an arm mark: diagonal intersection of its refined corners (undistorted)."""
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, mark.dictionary))
+    corners, sigma, method = refine_marker_corners(img, cam, hit.corners, d.markerSize + 2, p)
+    c = cam.normalized_to_pixels(diagonal_center(cam.undistort_normalized(corners)))
+    return MarkDetection(mark.name, mark.id, c, sigma, corners, method)
+
+

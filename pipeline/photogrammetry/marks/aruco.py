@@ -1,0 +1,59 @@
+"""ArUco markers: detection in every dictionary the session uses, and a second look for arm marks
+hidden from ArUco by a shadow edge (a brightened copy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+from .models import ArmMarkModel
+
+# --------------------------------------------------------------------------- ArUco
+
+
+@dataclass(frozen=True)
+class MarkerHit:
+    dictionary: str
+    id: int
+    corners: np.ndarray    # (4, 2) px, ArUco order
+
+
+def detect_aruco(img_u8: np.ndarray, dictionaries: Iterable[str]) -> list[MarkerHit]:
+    """ArUco markers of the given dictionaries, corners refined with CORNER_REFINE_SUBPIX."""
+    out: list[MarkerHit] = []
+    for name in sorted(set(dictionaries)):
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+        p = cv2.aruco.DetectorParameters()
+        p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        det = cv2.aruco.ArucoDetector(d, p)
+        corners, ids, _ = det.detectMarkers(img_u8)
+        if ids is None:
+            continue
+        for c, i in zip(corners, ids.ravel()):
+            out.append(MarkerHit(name, int(i), np.asarray(c, float).reshape(4, 2)))
+    return out
+
+
+def retry_shadowed_marks(img_u8: np.ndarray, hits: list[MarkerHit], arm_marks: Sequence["ArmMarkModel"],
+                         gamma: float = 0.4) -> list[MarkerHit]:
+    """Arm marks ArUco missed where others of the arm were found, looked for again in a
+    brightened copy (``(I/255)^gamma``).
+
+    A shadow edge across a mark (another mark's plate in a low sun) breaks ArUco's
+    thresholding of its border; lifting the shadowed part's contrast recovers it. The corners
+    are refined on the original image afterwards, with their own σ. Only the missing marks
+    are taken, and only when the arm is in view (some mark found).
+    """
+    found = {(h.dictionary, h.id) for h in hits}
+    want = {(m.dictionary, m.id) for m in arm_marks}
+    missing = want - found
+    if not missing or not (want & found):
+        return []
+    lut = np.clip(255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
+    return [h for h in detect_aruco(cv2.LUT(img_u8, lut), {d for d, _ in missing}) if (h.dictionary, h.id) in missing]
+
+

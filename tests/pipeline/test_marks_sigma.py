@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.photogrammetry.marks import _center_of_lines, _LineFit, center_covariance
+from pipeline.photogrammetry.marks.arm import _center_of_lines, _LineFit, center_covariance
 
 # a slightly projective square in normalized coordinates (TL, TR, BR, BL)
 CORNERS = np.array([[0.00, 0.00], [0.052, 0.002], [0.050, 0.049], [0.001, 0.051]])

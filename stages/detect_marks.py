@@ -32,22 +32,16 @@ from pipeline.engine.stage import StageContext, StageResult, dataclass_params, s
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
-    """Detector settings (the fields of :class:`pipeline.photogrammetry.marks.DetectorParams`, generated) and
-    the camera prefit.
-
-    Attributes
-    ----------
-    prefit_cameras : bool
-        Refit each camera's interior orientation from the first detections and detect again.
-    prefit_k3 : bool
-        ... with k3.
-    overlay_max_side : int
-        Longest side of the overlay images, px.
-    """
+    """Parameters of ``detect_marks``: the detector settings (the fields of
+    :class:`pipeline.photogrammetry.marks.DetectorParams`, generated, documented there) and the
+    camera prefit below."""
 
     prefit_cameras: bool = True
+    """Refit each camera's interior orientation from the first detections and detect again."""
     prefit_k3: bool = False
+    """Include k3 in that refit."""
     overlay_max_side: int = 1024
+    """Longest side of the overlay images, px."""
 
     def detector(self) -> DetectorParams:
         return settings(DetectorParams, self)

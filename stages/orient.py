@@ -22,9 +22,10 @@ from typing import Any, Callable, Literal
 import numpy as np
 
 from pipeline.common.seeding import seed_opencv
-from pipeline.photogrammetry.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, PnpPose, adjust,
-                                 initial_solution, opencv_stereo_calibrate, parameter_table, pnp_pose,
-                                 reporting_covariance, rig_covariance)
+from pipeline.photogrammetry.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, adjust,
+                                                parameter_table, reporting_covariance, rig_covariance)
+from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution, pnp_pose
+from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
 from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
@@ -35,44 +36,34 @@ from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):
-    """Adjustment switches and checks.
-
-    Attributes
-    ----------
-    intrinsics : list of str
-        Per-camera interior parameters adjusted (self-calibration), from
-        ``fx, fy, cx, cy, k1, k2, p1, p2, k3``.
-    fit_baseline : bool
-        Adjust the baseline length (scale from the known pitch).
-    loss, loss_scale : robust loss of the first passes and its scale (robust σ units).
-    reject_k : float
-        Observations with a residual above ``reject_k`` σ are rejected.
-    swap_angle_deg : float
-        A position whose PnP baseline direction is this far from the nominal one fails
-        (left/right swap).
-    rel_rotation_deg : float
-        ... or whose relative rotation is this far from the nominal one.
-    max_pnp_rms_px : float
-        A calibration image whose dots do not fit one camera pose within this RMS (with
-        the nominal camera) fails (wrong object or identity).
-    min_dots_per_image : int
-    opencv_crosscheck : bool
-    sigma_model : str
-        Variance model of the dot observations (``pipeline.photogrammetry.adjustment.adjust``): ``additive``
-        (σ_i² + τ²) or ``scaled`` (a·σ_i² + τ², both by maximum likelihood).
-    """
+    """Parameters of ``orient``: adjustment switches and checks."""
 
     intrinsics: list[str] = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"]
+    """Per-camera interior parameters adjusted (self-calibration), from
+    ``fx, fy, cx, cy, k1, k2, p1, p2, k3``."""
     fit_baseline: bool = True
+    """Adjust the baseline length (the scale comes from the known dot pitch)."""
     loss: str = "soft_l1"
+    """Robust loss of the first passes (a ``scipy.optimize.least_squares`` loss name)."""
     loss_scale: float = 3.0
+    """Scale of the robust loss, in robust σ units."""
     reject_k: float = 5.0
+    """Observations with a residual above ``reject_k`` σ are rejected."""
     swap_angle_deg: float = 30.0
+    """A position whose PnP baseline direction is this far from the nominal one fails (left/right
+    swap), degrees."""
     rel_rotation_deg: float = 15.0
+    """A position whose relative rotation is this far from the nominal one fails, degrees."""
     max_pnp_rms_px: float = 25.0
+    """A calibration image whose dots do not fit one camera pose within this RMS (with the nominal
+    camera) fails (wrong object or identity), px."""
     min_dots_per_image: int = 8
+    """Fewest dots an image must give to take part."""
     opencv_crosscheck: bool = True
+    """Also calibrate with ``cv2.stereoCalibrate`` on the same dots and report the difference."""
     sigma_model: Literal["additive", "scaled"] = "scaled"
+    """Variance model of the dot observations (``pipeline.photogrammetry.adjustment.adjust``):
+    ``additive`` (σ_i² + τ²) or ``scaled`` (a·σ_i² + τ², both by maximum likelihood)."""
 
 
 # --------------------------------------------------------------------------- inputs

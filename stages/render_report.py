@@ -15,12 +15,17 @@ from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):
-    """Size of the page (the ``bench`` report stays under 15 MB with these)."""
+    """Parameters of ``render_report``: the size of the page (the ``bench`` report stays under
+    15 MB with these)."""
 
-    max_image_px: int = Field(900, ge=200, le=4096, description="larger side of an embedded image, px")
-    jpeg_quality: int = Field(80, ge=30, le=95, description="JPEG quality of embedded photographs")
-    max_overlays: int = Field(64, ge=0, description="most detection overlays shown")
-    surface_cells: int = Field(70, ge=10, le=300, description="grid cells per side of the 3D views")
+    max_image_px: int = Field(900, ge=200, le=4096)
+    """Larger side of an embedded image, px."""
+    jpeg_quality: int = Field(80, ge=30, le=95)
+    """JPEG quality of embedded photographs."""
+    max_overlays: int = Field(64, ge=0)
+    """Most detection overlays shown."""
+    surface_cells: int = Field(70, ge=10, le=300)
+    """Grid cells per side of the 3D views."""
 
 
 def run(ctx: StageContext) -> StageResult:

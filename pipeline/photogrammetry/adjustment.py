@@ -20,6 +20,14 @@ observation; the a-posteriori variance factor σ0² rescales the covariance
 
 Rotation increments are re-centred at the solution before the covariance is taken, so
 σ of a rotation is that of a small left-multiplied rotation about the estimate.
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The joint relative and exterior orientation from the test object at three positions
+   (23 parameters, the baseline, self-calibration).
 """
 
 from __future__ import annotations
@@ -30,9 +38,8 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.optimize
 import scipy.sparse
-from scipy.spatial.transform import Rotation
 
-from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec
+from pipeline.photogrammetry.geometry import Camera, Transform, matrix_to_rotvec
 
 CAMERA_PARAMS: tuple[str, ...] = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 SIDES: tuple[str, ...] = ("left", "right")
@@ -599,27 +606,6 @@ def _inverse_normal(J: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- initial values
 
 
-def solution_from_poses(left: Camera, right: Camera, osk_to_left: Transform, osk_to_right: Transform,
-                        positions_to_osk: dict[str, Transform]) -> RigSolution:
-    """Build a solution from camera poses in OSK (BSK from the relative orientation)."""
-    l2r = osk_to_right @ osk_to_left.inverse()
-    l2b = bsk_from_cameras(l2r)
-    b2o = osk_to_left.inverse() @ l2b.inverse()
-    r2b = l2b @ l2r.inverse()
-    # exact BSK form: right centre on +X (numerically already), left axis in XZ
-    r2b = Transform(r2b.R, np.array([np.linalg.norm(r2b.t), 0.0, 0.0]), "right", "bsk")
-    return RigSolution(left, right, l2b, r2b, b2o, dict(positions_to_osk))
-
-
-def average_transforms(Ts: Sequence[Transform], weights: Sequence[float] | None = None) -> Transform:
-    """Weighted mean of rigid transforms of the same frames (chordal mean rotation)."""
-    w = np.ones(len(Ts)) if weights is None else np.asarray(weights, float)
-    w = w / w.sum()
-    q = Rotation.from_matrix(np.stack([T.R for T in Ts])).mean(weights=w).as_matrix()
-    t = np.sum([wk * T.t for wk, T in zip(w, Ts)], axis=0)
-    return Transform(q, t, Ts[0].src, Ts[0].dst)
-
-
 def rig_state_function(lay: Layout, x: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     """g(x') → (30,) rig state (pipeline.photogrammetry.rig.RIG_STATE_NAMES) of x' relative to x.
 
@@ -661,79 +647,6 @@ def rig_covariance(adj: Adjustment) -> np.ndarray:
     return propagate(g, adj.x, adj.covariance, _steps(adj.x, adj.layout))
 
 
-# --------------------------------------------------------------------------- PnP starting values
-
-
-@dataclass(frozen=True)
-class PnpPose:
-    """Pose of one camera from one image alone (nominal interior orientation).
-
-    Attributes
-    ----------
-    position_to_cam : Transform
-        ``<position>_to_<side>``.
-    rms_px : float
-        Reprojection RMS with the nominal camera.
-    n : int
-        Points used.
-    """
-
-    image: str
-    position: str
-    side: str
-    position_to_cam: Transform
-    rms_px: float
-    n: int
-
-
-def pnp_pose(X: np.ndarray, xy: np.ndarray, cam: Camera, position: str, side: str, image: str) -> PnpPose:
-    """Camera pose from object points (N, 3), mm, and pixels (N, 2): SQPnP, then LM refinement."""
-    import cv2
-    X = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, 1, 3)
-    uv = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 1, 2)
-    ok, rvec, tvec = cv2.solvePnP(X, uv, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
-        raise ValueError("solvePnP failed")
-    rvec, tvec = cv2.solvePnPRefineLM(X, uv, cam.K, cam.dist, rvec, tvec)
-    T = Transform.from_rotvec(rvec.ravel(), tvec.ravel(), position, side)
-    proj = cam.project(X.reshape(-1, 3), T)
-    rms = float(np.sqrt(np.mean(np.sum((proj - xy) ** 2, axis=1))))
-    return PnpPose(image, position, side, T, rms, int(X.shape[0]))
-
-
-def initial_solution(poses: dict[tuple[str, str], PnpPose], left: Camera, right: Camera,
-                     positions: Sequence[str], reference: str) -> RigSolution:
-    """Combine per-image PnP poses into starting values of the joint adjustment.
-
-    The relative orientation is the mean over positions seen by both cameras; each
-    position's pose is the mean of its left estimate and its right estimate carried
-    through that relative orientation; OSK is the reference position's frame.
-    """
-    both = [p for p in positions if (p, "left") in poses and (p, "right") in poses]
-    if not both:
-        raise ValueError("no position is seen by both cameras")
-    l2r = average_transforms([poses[(p, "right")].position_to_cam @ poses[(p, "left")].position_to_cam.inverse()
-                              for p in both])
-    p_to_left: dict[str, Transform] = {}
-    for p in positions:
-        est = []
-        if (p, "left") in poses:
-            est.append(poses[(p, "left")].position_to_cam)
-        if (p, "right") in poses:
-            est.append(l2r.inverse() @ poses[(p, "right")].position_to_cam)
-        if est:
-            p_to_left[p] = average_transforms(est)
-    if reference not in p_to_left:
-        raise ValueError(f"the reference position {reference!r} is not seen")
-    osk_to_left = Transform(p_to_left[reference].R, p_to_left[reference].t, "osk", "left")
-    pos = {p: Transform((osk_to_left.inverse() @ Transform(T.R, T.t, "osk", "left")).R,
-                        (osk_to_left.inverse() @ Transform(T.R, T.t, "osk", "left")).t, p, "osk")
-           for p, T in p_to_left.items()}
-    pos[reference] = Transform.identity(reference, "osk")
-    osk_to_right = Transform(l2r.R, l2r.t, "left", "right") @ osk_to_left
-    return solution_from_poses(left, right, osk_to_left, osk_to_right, pos)
-
-
 # --------------------------------------------------------------------------- reporting
 
 
@@ -772,62 +685,3 @@ def parameter_table(adj: Adjustment) -> list[dict[str, object]]:
 def reporting_covariance(adj: Adjustment) -> np.ndarray:
     s = reporting_scale(adj.layout.names)
     return adj.covariance * np.outer(s, s)
-
-
-# --------------------------------------------------------------------------- OpenCV cross-check
-
-
-@dataclass(frozen=True)
-class OpenCvStereo:
-    """cv2.stereoCalibrate's solution on the same detections."""
-
-    left: Camera
-    right: Camera
-    left_to_right: Transform
-    osk_to_left: Transform | None
-    rms_px: float
-    n_points: int
-
-
-def opencv_stereo_calibrate(obs: Observations, positions: Sequence[str], reference: str, left: Camera,
-                            right: Camera, fit_k3: bool) -> OpenCvStereo:
-    """Calibrate each camera (calibrateCamera, intrinsic guess = nominal), then
-    stereoCalibrate jointly (intrinsic guess), on the points seen by both cameras per
-    position; object points in each position's frame."""
-    import cv2
-    obj, il, ir, views = [], [], [], []
-    for pi, p in enumerate(positions):
-        ml = (obs.position == pi) & (obs.side == 0)
-        mr = (obs.position == pi) & (obs.side == 1)
-        lab_l = {obs.label[k]: k for k in np.flatnonzero(ml)}
-        lab_r = {obs.label[k]: k for k in np.flatnonzero(mr)}
-        common = sorted(set(lab_l) & set(lab_r))
-        if len(common) < 12:
-            continue
-        kl = [lab_l[c] for c in common]
-        kr = [lab_r[c] for c in common]
-        obj.append(obs.X[kl].astype(np.float32))
-        il.append(obs.xy[kl].astype(np.float32))
-        ir.append(obs.xy[kr].astype(np.float32))
-        views.append(p)
-    if not obj:
-        raise ValueError("no position has points seen by both cameras")
-    flags = cv2.CALIB_USE_INTRINSIC_GUESS | (0 if fit_k3 else cv2.CALIB_FIX_K3)
-    size = left.size
-    _, K1, D1, _, _ = cv2.calibrateCamera(obj, il, size, left.K.copy(), left.dist.reshape(1, 5).copy(), flags=flags)
-    _, K2, D2, _, _ = cv2.calibrateCamera(obj, ir, size, right.K.copy(), right.dist.reshape(1, 5).copy(), flags=flags)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    res = cv2.stereoCalibrateExtended(obj, il, ir, K1, D1, K2, D2, size, None, None, None, None,
-                                      flags=flags, criteria=crit)
-    rms, K1, D1, K2, D2, R, T = res[:7]
-    rvecs, tvecs = res[9], res[10]
-    o2l = None
-    if reference in views:
-        k = views.index(reference)
-        o2l = Transform.from_rotvec(np.asarray(rvecs[k]).ravel(), np.asarray(tvecs[k]).ravel(), "osk", "left")
-
-    def cam(K: np.ndarray, D: np.ndarray, c: Camera) -> Camera:
-        return Camera(c.width, c.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.asarray(D).ravel()[:5])
-
-    return OpenCvStereo(cam(K1, D1, left), cam(K2, D2, right), Transform(R, np.asarray(T).ravel(), "left", "right"),
-                        o2l, float(rms), int(sum(len(o) for o in obj)))

@@ -11,6 +11,14 @@ intersected with the measured surface, i.e. the height Z is found at which the p
 (X, Y, Z) projects into the rectified left image where the bilinearly interpolated
 disparity equals the point's own disparity. The per-cell robust mean of the
 triangulated points seeds and checks that search.
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The DEM on a regular OSKM grid, heights at the cell centres; the manual DEM from the
+   operator's picks.
 """
 
 from __future__ import annotations

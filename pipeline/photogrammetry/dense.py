@@ -12,6 +12,13 @@ Conventions: pixels in the OpenCV convention (origin at the centre of the top-le
 pixel); rectified disparity ``d = x_left - x_right`` (px, > 0 for points in front);
 the rectified left frame ``rect`` has the left camera centre as origin, X along the
 baseline, and ``X_rect = R_left @ X_left``.
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The working area's dense stereo model, from which the DEM is built.
 """
 
 from __future__ import annotations

@@ -3,6 +3,13 @@
 Command ``(az_deg, r_mm, h_mm)`` puts the GZU centre at the OSKM point
 ``(r·sin az, r·cos az, h)``; azimuth is positive from +Y towards +X, i.e. a rotation
 by −az about +Z.
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The manipulator's command (azimuth, radius, height) and its frames OSKM and PSKM.
 """
 
 from __future__ import annotations

@@ -15,6 +15,13 @@ A common error of the cameras' pose in OSK moves the triangulated marks and the 
 alike, and the registration absorbs it; propagating the rig and registration covariances
 as if they were independent would count it twice. :func:`chain_covariance` keeps the
 correlation by perturbing the rig and the registration together (``δreg = G δrig``).
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The accuracy figures of the target and LAZMA chain, here with propagated covariances.
 """
 
 from __future__ import annotations

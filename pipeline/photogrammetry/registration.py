@@ -8,6 +8,13 @@ Gauss–Newton adjustment of six transform parameters plus, where the poses dete
 the radial kinematic error of the arm: it realizes the radius ``r·r_scale + dr_mm``
 (SESSION_FORMAT.md, Frames: the azimuth and height zeros belong to OSKM, so only a radial
 error remains).
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The registration of the arm: OSK → OSKM from three marks at the commanded poses.
 """
 
 from __future__ import annotations

@@ -6,6 +6,14 @@ The chain for a pick pair ``(uv_left, uv_right)``: the two pixels give two rays 
 through the oriented cameras (interior orientation, eqs. 1–3), their closest-approach
 midpoint is the point in OSK (eqs. 4–6); BSK and OSKM follow by the rigid transforms
 ``bsk_to_osk`` and ``osk_to_oskm`` (eqs. 7–8).
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: Eqs. 1–8: interior orientation, the rays and their intersection, BSK/OSK/OSKM; the
+   command from the inverse cylindrical kinematics.
 """
 
 from __future__ import annotations

@@ -8,6 +8,8 @@ import dataclasses
 from pathlib import Path
 
 import pytest
+import yaml
+from pydantic import ValidationError
 
 from pipeline.engine.config import load_pipeline, stage_module, stage_params
 from pipeline.common.errors import ConfigError
@@ -27,19 +29,18 @@ def test_fields_and_defaults_come_from_the_dataclass():
     assert {"prefit_cameras", "prefit_k3", "overlay_max_side"} <= set(Params.model_fields)
 
 
-def _pipeline_with(tmp_path: Path, params: str) -> Path:
-    text = (Path(__file__).resolve().parents[2] / "configs" / "pipeline.yaml").read_text()
-    head = "  detect_marks:\n    module: stages.detect_marks\n"
-    i = text.index(head)
-    j = text.index("    params: {}", i)
+def _pipeline_with(tmp_path: Path, params: dict) -> Path:
+    """configs/pipeline.yaml with ``params`` as detect_marks' parameters, written to ``tmp_path``."""
+    decl = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "pipeline.yaml").read_text())
+    decl["stages"]["detect_marks"]["params"] = params
     path = tmp_path / "pipeline.yaml"
-    path.write_text(text[:j] + f"    params: {params}" + text[j + len("    params: {}"):])
+    path.write_text(yaml.safe_dump(decl))
     return path
 
 
 def test_yaml_override_reaches_the_detector(tmp_path):
     """A value in configs/pipeline.yaml reaches DetectorParams and changes the params hash."""
-    pl = load_pipeline(_pipeline_with(tmp_path, "{edge_window: 0.6, min_rays: 40, prefit_k3: true}"))
+    pl = load_pipeline(_pipeline_with(tmp_path, {"edge_window": 0.6, "min_rays": 40, "prefit_k3": True}))
     s = pl.stages["detect_marks"]
     p = stage_params(s, stage_module(s))
     assert p.detector().edge_window == 0.6 and p.detector().min_rays == 40 and p.prefit_k3
@@ -47,7 +48,8 @@ def test_yaml_override_reaches_the_detector(tmp_path):
     assert params_hash(p) == params_hash(Params(edge_window=0.6, min_rays=40, prefit_k3=True))
 
 
-@pytest.mark.parametrize("params, field", [("{edge_window: fast}", "edge_window"), ("{no_such_field: 1}", "no_such_field")])
+@pytest.mark.parametrize("params, field", [({"edge_window": "fast"}, "edge_window"),
+                                           ({"no_such_field": 1}, "no_such_field")])
 def test_bad_override_is_refused_naming_the_field(tmp_path, params, field):
     pl = load_pipeline(_pipeline_with(tmp_path, params))
     s = pl.stages["detect_marks"]
@@ -57,5 +59,6 @@ def test_bad_override_is_refused_naming_the_field(tmp_path, params, field):
 
 
 def test_params_are_frozen():
-    with pytest.raises(Exception):
+    """Stage parameters cannot be changed after construction."""
+    with pytest.raises(ValidationError, match="frozen"):
         Params().edge_window = 1.0  # type: ignore[misc]

@@ -25,8 +25,9 @@ spread of the registration state (and, with ``dots``, of the rig state) is compa
 propagated covariance per component as a diagnostic. Prints JSON.
 
 The reruns run in a pool of ``--workers`` processes (default 2); each worker links the
-session once and reuses it, and the reruns skip the covariance propagation of the stages
-(``propagate: false``) and orient's OpenCV cross-check, which do not change the estimates.
+session once and reuses it, and calls each stage's ``run`` directly, as the stage is (the
+stages carry no flag for this script); the reruns only skip orient's OpenCV cross-check, an
+ordinary parameter that does not change the estimates.
 Each rerun draws its noise from ``(seed, rerun index)``, so the result does not depend on
 the number of workers.
 
@@ -69,9 +70,9 @@ from pipeline.photogrammetry.targets import realized_point  # noqa: E402
 
 CHAIN = ("orient", "register_arm", "compute_targets", "align_lazma")
 SOURCES = ("dots", "marks", "picks")
-RERUN_PARAMS = {"orient": {"opencv_crosscheck": False}, "register_arm": {"propagate": False},
-                "compute_targets": {"propagate": False}, "align_lazma": {"propagate": False}}
-"""Parameter changes of the reruns: they skip work that does not change the estimates."""
+RERUN_PARAMS = {"orient": {"opencv_crosscheck": False}}
+"""Parameter changes of the reruns (ordinary stage parameters): they skip the OpenCV cross-check,
+which does not change the estimates."""
 log = logging.getLogger("montecarlo")
 
 

@@ -58,13 +58,10 @@ class Params(StageParams):
     """Smallest height σ assigned to a DEM pick from the DEM itself, mm (the DEM's own σ,
     ``dem_sigma.tif``, and the terrain's spread about a plane over the 4×4 cells around the
     pick are used when larger); the orientation and registration add their part on top."""
-    propagate: bool = True
-    """Propagate the covariances. Off only in the reruns of ``bench/montecarlo.py``, which
-    need the positions and commands alone (covariances and σ are then null, verdict fail)."""
 
 
 def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.ndarray], state, limits,
-           s0: float, dr0: float, propagate: bool = True) -> dict[str, Any]:
+           s0: float, dr0: float) -> dict[str, Any]:
     """Point, covariance (split by source), command and placement of one pick pair.
 
     ``parts`` maps a measurement source (``picks``, ``matching``) to its (4, 4) covariance."""
@@ -76,13 +73,6 @@ def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.nd
     fr = frames_of(X_osk, rig, reg)
     cmd = command_for_point(fr["xyz_oskm"], reg)
     ok, why = reachability(cmd, limits)
-    if not propagate:
-        out = {**fr, "cov_oskm": None, "sigma_mm": None, "cov_parts_oskm": None, "command": cmd.to_json(),
-               "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
-               "placement_radius_3sigma_mm": None, "ray_gap_mm": gap, "pick_left": meas[:2], "pick_right": meas[2:]}
-        if why:
-            out["reason"] = why
-        return out
     meas_cov = sum(parts.values())
     _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
     c = cov.total
@@ -128,7 +118,7 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                           "pick_left": uvl, "pick_right": uvr}
             continue
         raw = _solve(rig, reg, np.concatenate([uvl, uvr]), {"picks": s2 * np.eye(4)}, state, m.manipulator.limits,
-                     s0, dr0, params.propagate)
+                     s0, dr0)
         entry: dict[str, Any] = {"source": "picks", "epipolar_residual_px": epi}
         final = raw
         if imgs is not None:
@@ -140,7 +130,7 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
             if rf.ok:
                 click, matching = refined_pick_covariance(params.pick_sigma_px, rf)
                 final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching},
-                               state, m.manipulator.limits, s0, dr0, params.propagate)
+                               state, m.manipulator.limits, s0, dr0)
             elif rf.mismatch:
                 entry["flagged"] = "correlation"
                 warnings.append(f"target {pk.id}: the picks may not correspond ({rf.reason}); the raw pick "
@@ -203,17 +193,16 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         entry = {**base, **fr, "cov_oskm": np.diag([0.0, 0.0, sz ** 2]), "sigma_mm": sz, "dem_sigma_mm": sz,
                  "command": cmd.to_json(), "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
                  "placement_radius_3sigma_mm": None}
-        if params.propagate:
-            f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
-            _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
-            a = slice(1, 4)
-            cz = float(pc.total[0, 0])
-            entry.update(cov_oskm=np.diag([0.0, 0.0, cz]), sigma_mm=math.sqrt(cz),
-                         cov_parts_oskm={k: np.diag([0.0, 0.0, float(v[0, 0])]) for k, v in
-                                         (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
-                                          ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
-                         placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),
-                         placement_radius_3sigma_mm=3.0 * radius_sigma(pc.total[a, a]))
+        f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
+        _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
+        a = slice(1, 4)
+        cz = float(pc.total[0, 0])
+        entry.update(cov_oskm=np.diag([0.0, 0.0, cz]), sigma_mm=math.sqrt(cz),
+                     cov_parts_oskm={k: np.diag([0.0, 0.0, float(v[0, 0])]) for k, v in
+                                     (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
+                                      ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
+                     placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),
+                     placement_radius_3sigma_mm=3.0 * radius_sigma(pc.total[a, a]))
         if why:
             entry["reason"] = why
         entry["raw"] = {k: entry[k] for k in ("xyz_bsk", "xyz_osk", "xyz_oskm", "cov_oskm", "command")}
@@ -248,8 +237,6 @@ def run(ctx: StageContext) -> StageResult:
     solved = [e for e in targets.values() if e.get("xyz_oskm") is not None]
     radii = [e["placement_radius_3sigma_mm"] for e in reach if e.get("placement_radius_3sigma_mm") is not None]
     verdict = "pass" if reach and len(radii) == len(reach) and max(radii) <= req else "fail"
-    if not params.propagate:
-        warnings.append("covariances not propagated (compute_targets.propagate: false): no σ, verdict fail")
     metrics: dict[str, float] = {
         "n_targets": float(len(targets)), "n_solved": float(len(solved)), "n_reachable": float(len(reach)),
         "n_flagged": float(sum(1 for e in targets.values() if e.get("flagged"))),

@@ -49,10 +49,6 @@ class Params(StageParams):
     """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped."""
     max_gap_px: float = 2.0
     """A pose with a mark whose left and right rays miss each other by more (px) is dropped."""
-    propagate: bool = True
-    """Propagate the orientation's covariance into the registration's (the rig Jacobian
-    ``rig_jacobian``). Off only in the reruns of ``bench/montecarlo.py``, which need the
-    estimates alone (``state_covariance`` then omits the orientation's part)."""
 
 
 def _measure_all(poses, design, rig, params: Params) -> tuple[dict[str, PoseGzu], dict[str, str]]:
@@ -124,7 +120,7 @@ def run(ctx: StageContext) -> StageResult:
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")
 
-    rig_cov = rig_state_covariance(rig) if params.propagate else None
+    rig_cov = rig_state_covariance(rig)
     if rig_cov is not None:
         G = _rig_jacobian(use, design, rig, fit, C, params, rig_cov)
         state_cov = fit.state_cov + fit.fixed_cov + G @ rig_cov @ G.T
@@ -132,8 +128,7 @@ def run(ctx: StageContext) -> StageResult:
         G = None
         state_cov = fit.state_cov + fit.fixed_cov
         warnings.append("orientation.json has no rig_covariance: the registration covariance "
-                        "omits the orientation's uncertainty" if params.propagate else
-                        "covariance of the orientation not propagated (register_arm.propagate: false)")
+                        "omits the orientation's uncertainty")
 
     sig = np.sqrt(np.clip(np.diag(state_cov), 0, None))
     rv = fit.osk_to_oskm.rotvec()

@@ -142,24 +142,6 @@ def test_real_pipeline_targets(sample_run: Path):
     assert ev["command_miss_mm.max"] <= 8.0
 
 
-def test_propagate_off_keeps_estimates(fed_targets, bench_small_session: Path, tmp_path: Path):
-    """propagate: false (the Monte Carlo reruns) gives the same points and commands, with null
-    covariances and a failed verdict (nothing to judge the 3σ radius by)."""
-    src, _ = fed_targets
-    out = tmp_path / "out"
-    shutil.copytree(src, out)
-    res = run_stage("compute_targets", bench_small_session, out, INPUTS, ["targets"], propagate=False)
-    a, b = read_json(src / "targets.json")["targets"], read_json(out / "targets.json")["targets"]
-    assert a.keys() == b.keys()
-    for k, e in a.items():
-        f = b[k]
-        assert np.allclose(e["xyz_oskm"], f["xyz_oskm"], atol=1e-9) and e["command"] == f["command"]
-        assert f["placement_radius_3sigma_mm"] is None
-        if e["source"] == "picks":
-            assert np.allclose(e["raw"]["xyz_oskm"], f["raw"]["xyz_oskm"], atol=1e-9) and f["cov_oskm"] is None
-    assert res.verdicts["target"] == "fail" and any("propagate" in w for w in res.warnings)
-
-
 def test_cov_parts_add_up(fed_targets):
     """The covariance split by source adds up to cov_oskm (rig, registration, fixed radial terms,
     click, matching)."""

@@ -184,20 +184,3 @@ def test_real_pipeline_registration(sample_run: Path):
     reg = read_json(sample_run / "registration.json")
     assert reg["n_poses_used"] >= 3
     assert ev["registration"]["rms_mm"] < 5.0
-
-
-def test_propagate_off_keeps_estimates(fed: Path, bench_small_session: Path, tmp_path: Path):
-    """propagate: false (the Monte Carlo reruns) gives the same registration without the rig
-    Jacobian; its covariance is then the arm-mark part only."""
-    out = tmp_path / "out"
-    shutil.copytree(fed, out)
-    run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"],
-              propagate=False)
-    a, b = read_json(fed / "registration.json"), read_json(out / "registration.json")
-    assert np.allclose(a["osk_to_oskm"]["R"], b["osk_to_oskm"]["R"], atol=1e-12)
-    assert np.allclose(a["osk_to_oskm"]["t"], b["osk_to_oskm"]["t"], atol=1e-9)
-    assert a["kinematic_error"]["r_scale"] == b["kinematic_error"]["r_scale"]
-    assert "rig_jacobian" in a and "rig_jacobian" not in b
-    C = np.asarray(b["state_covariance"]["matrix"])
-    Cm = np.asarray(b["state_covariance_marks"]["matrix"]) + np.asarray(b["state_covariance_fixed"]["matrix"])
-    assert np.allclose(C, Cm) and np.trace(np.asarray(a["state_covariance"]["matrix"])) > np.trace(C)

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from tests.conftest import run_cli
 
@@ -62,10 +63,18 @@ def test_sigmas_honest_for_targets(evaluation):
 
 
 def test_verdicts_and_metrics(sample_run: Path):
-    """metrics.json is flat key → number with the two verdicts."""
+    """metrics.json is flat key → number with the two verdicts; on bench_small both pass, and each
+    equals what its artifact implies: every reachable target's predicted 3σ placement radius within
+    ``requirements.target_error_mm`` (15 mm; bench_small's largest is 7.0 mm), the LAZMA 3σ within
+    ``lazma_error_mm`` (4 mm; bench_small's is 0.06 mm)."""
     m = json.loads((sample_run / "metrics.json").read_text())
-    assert m["verdict.target"] in ("pass", "fail") and m["verdict.lazma"] in ("pass", "fail")
     assert all(isinstance(v, (int, float, str)) for v in m.values())
+    assert m["verdict.target"] == "pass" and m["verdict.lazma"] == "pass"
+    req = yaml.safe_load((sample_run.parent / "session.yaml").read_text())["requirements"]
+    targets = json.loads((sample_run / "targets.json").read_text())["targets"]
+    radii = [e["placement_radius_3sigma_mm"] for e in targets.values() if e["reachable"]]
+    assert radii and max(radii) <= req["target_error_mm"]
+    assert 3 * json.loads((sample_run / "lazma.json").read_text())["sigma_mm"] <= req["lazma_error_mm"]
 
 
 def test_second_run_executes_no_stage(sample_run: Path):

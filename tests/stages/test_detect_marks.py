@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.common.io import read_table_csv
+from pipeline.common.io import read_json, read_table_csv
 
 
 
@@ -80,11 +80,23 @@ def test_spec_files(oriented):
 
 
 def test_sigma_positive_and_plausible(oriented):
-    """Every dot σ is positive and within a factor 5 of the actual error scale."""
+    """Every dot σ is positive, and the median σ is within a factor 2.5 of the actual error scale
+    (measured: 0.55 × the per-coordinate RMS error on bench_small, 0.54 blurred)."""
     e, s, _ = _errors(oriented, "board")
     assert np.all(s > 0)
     rms = np.sqrt(np.mean(e ** 2) / 2)
-    assert rms / 5 < np.median(s) < 5 * rms
+    assert rms / 2.5 < np.median(s) < 2.5 * rms
+
+
+def test_dot_sigma_honest_through_the_variance_model(oriented):
+    """The σ that orient weights each dot by, √(a·σ² + τ²) (``x_variance_model``, fitted on the
+    residuals, never on truth), matches the true errors: RMS of error / (√2 σ) in [0.8, 1.25]
+    (measured 1.00 on bench_small and on its blurred copy), none beyond 4.5 (measured 3.1)."""
+    e, s, _ = _errors(oriented, "board")
+    vm = read_json(oriented / "out" / "orientation.json")["x_variance_model"]
+    z = e / (np.sqrt(2) * np.sqrt(vm["a"] * s ** 2 + vm["tau_px"] ** 2))
+    assert 0.8 <= np.sqrt(np.mean(z ** 2)) <= 1.25
+    assert z.max() <= 4.5
 
 
 def test_arm_mark_sigma_honest(oriented):

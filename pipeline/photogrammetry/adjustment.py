@@ -32,8 +32,8 @@ References
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Callable, Sequence
 
 import numpy as np
 import scipy.optimize
@@ -86,7 +86,7 @@ class Observations:
         """(N,) int: ``2·position + side``."""
         return 2 * self.position + self.side
 
-    def subset(self, keep: np.ndarray) -> "Observations":
+    def subset(self, keep: np.ndarray) -> Observations:
         keep = np.asarray(keep, bool)
         return Observations(self.xy[keep], self.sigma[keep], self.X[keep], self.position[keep],
                             self.side[keep], tuple(l for l, k in zip(self.label, keep) if k), self.images)

@@ -7,20 +7,20 @@ a transform ``a_to_b`` maps ``X_b = R @ X_a + t``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
-import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from pipeline.common.errors import SessionError
 
-
 # --------------------------------------------------------------------------- rotations
 
 
-def rotvec_to_matrix(rotvec: Sequence[float]) -> np.ndarray:
+def rotvec_to_matrix(rotvec: ArrayLike) -> np.ndarray:
     """Rotation vector (rad, axis × angle) → (3, 3) rotation matrix."""
     return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
 
@@ -81,14 +81,14 @@ class Transform:
         return f"{self.src}_to_{self.dst}"
 
     @classmethod
-    def identity(cls, src: str, dst: str) -> "Transform":
+    def identity(cls, src: str, dst: str) -> Transform:
         return cls(np.eye(3), np.zeros(3), src, dst)
 
     @classmethod
-    def from_rotvec(cls, rotvec: Sequence[float], t: Sequence[float], src: str, dst: str) -> "Transform":
+    def from_rotvec(cls, rotvec: ArrayLike, t: ArrayLike, src: str, dst: str) -> Transform:
         return cls(rotvec_to_matrix(rotvec), np.asarray(t, float), src, dst)
 
-    def __matmul__(self, other: "Transform") -> "Transform":
+    def __matmul__(self, other: Transform) -> Transform:
         """Compose: ``(b_to_c @ a_to_b) = a_to_c``; frames must chain."""
         if not isinstance(other, Transform):
             return NotImplemented
@@ -96,7 +96,7 @@ class Transform:
             raise ValueError(f"cannot compose {self.name} @ {other.name}: {other.dst} != {self.src}")
         return Transform(self.R @ other.R, self.R @ other.t + self.t, other.src, self.dst)
 
-    def inverse(self) -> "Transform":
+    def inverse(self) -> Transform:
         """``dst_to_src``."""
         return Transform(self.R.T, -self.R.T @ self.t, self.dst, self.src)
 
@@ -113,13 +113,13 @@ class Transform:
         return {"R": self.R.tolist(), "t": self.t.tolist()}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any], src: str, dst: str, where: str = "") -> "Transform":
+    def from_json(cls, d: Mapping[str, Any], src: str, dst: str, where: str = "") -> Transform:
         """Read ``{"R", "t"}``; R must be a rotation (orthonormalised to 1e-6)."""
         try:
             R = np.asarray(d["R"], dtype=float).reshape(3, 3)
             t = np.asarray(d["t"], dtype=float).reshape(3)
         except (KeyError, TypeError, ValueError) as exc:
-            raise SessionError(where or f"{src}_to_{dst}", f"not a transform {{R: 3x3, t: [3]}} ({exc})")
+            raise SessionError(where or f"{src}_to_{dst}", f"not a transform {{R: 3x3, t: [3]}} ({exc})") from None
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             raise SessionError(where or f"{src}_to_{dst}", "transform has NaN or infinite values")
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
@@ -182,9 +182,9 @@ class Camera:
         """(width, height)."""
         return (int(self.width), int(self.height))
 
-    def with_params(self, **kw: Any) -> "Camera":
-        vals = dict(width=self.width, height=self.height, fx=self.fx, fy=self.fy,
-                    cx=self.cx, cy=self.cy, dist=self.dist)
+    def with_params(self, **kw: Any) -> Camera:
+        vals: dict[str, Any] = dict(width=self.width, height=self.height, fx=self.fx, fy=self.fy,
+                                    cx=self.cx, cy=self.cy, dist=self.dist)
         vals.update(kw)
         return Camera(**vals)
 
@@ -194,7 +194,7 @@ class Camera:
                 "dist": [float(v) for v in self.dist]}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Camera":
+    def from_json(cls, d: Mapping[str, Any]) -> Camera:
         return cls(int(d.get("width", 0)), int(d.get("height", 0)), float(d["fx"]), float(d["fy"]),
                    float(d["cx"]), float(d["cy"]), np.asarray(d.get("dist", [0] * 5), float))
 

@@ -13,8 +13,6 @@ from pipeline.photogrammetry.adjustment import Observations
 from pipeline.photogrammetry.geometry import Camera, Transform
 
 
-
-
 @dataclass(frozen=True)
 class OpenCvStereo:
     """cv2.stereoCalibrate's solution on the same detections."""

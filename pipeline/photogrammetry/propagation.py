@@ -26,14 +26,22 @@ References
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
 from pipeline.common.errors import InputFileError
-from pipeline.photogrammetry.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, perturb_registration,
-                          perturb_rig, registration_state_covariance, rig_state_covariance)
+from pipeline.photogrammetry.rig import (
+    REG_STATE_NAMES,
+    RIG_STATE_NAMES,
+    Registration,
+    Rig,
+    perturb_registration,
+    perturb_rig,
+    registration_state_covariance,
+    rig_state_covariance,
+)
 
 
 def numerical_jacobian(f: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,

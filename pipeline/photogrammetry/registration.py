@@ -20,19 +20,18 @@ References
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.stats import chi2
 
 from pipeline.common.errors import InputFileError
-from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
 from pipeline.common.io import read_table_csv
+from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig
-
 
 # --------------------------------------------------------------------------- records
 
@@ -429,7 +428,7 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
     s, dr = 1.0, 0.0
     it = 0
-    for it in range(1, max_iter + 1):
+    for _ in range(1, max_iter + 1):
         Rg = gzu_osk @ R.T
         res = Rg + t - realized_gzu(commands, s, dr)
         J = _jacobian(Rg, commands)[:, :, free]

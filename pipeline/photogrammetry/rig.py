@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from pipeline.common.errors import InputFileError
-from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.common.io import read_json
+from pipeline.photogrammetry.geometry import Camera, Transform
 
 
 @dataclass(frozen=True)

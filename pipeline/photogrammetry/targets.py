@@ -20,13 +20,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
 import numpy as np
 from scipy.ndimage import map_coordinates, spline_filter
 
 from pipeline.photogrammetry.geometry import triangulate_pixels
-from pipeline.photogrammetry.kinematics import Command, apply_radial_error, command_to_oskm, invert_radial_error, oskm_to_command
+from pipeline.photogrammetry.kinematics import (
+    Command,
+    apply_radial_error,
+    command_to_oskm,
+    invert_radial_error,
+    oskm_to_command,
+)
 from pipeline.photogrammetry.rig import Registration, Rig
-
 
 # --------------------------------------------------------------------------- triangulation
 
@@ -105,7 +111,8 @@ def epipolar_curve(uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig, half_len
         depth0 = 1000.0
     proj = lambda z: rig.right.project(c + np.outer(z, d), rig.osk_to_right)  # noqa: E731
     h = 1e-3
-    rate = np.linalg.norm(proj(np.array([depth0 * math.exp(h)]))[0] - proj(np.array([depth0 * math.exp(-h)]))[0]) / (2 * h)
+    up, down = proj(np.array([depth0 * math.exp(h)]))[0], proj(np.array([depth0 * math.exp(-h)]))[0]
+    rate = float(np.linalg.norm(up - down)) / (2 * h)
     a = min(2.0, 1.5 * half_length_px / max(rate, 1e-9))
     z = depth0 * np.exp(np.linspace(-a, a, samples))
     uv = proj(z)
@@ -393,9 +400,10 @@ def dem_slope(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> np.ndar
     where a neighbour has no height."""
     h = info.cell_mm / 2
     v = [dem_height(dem, info, x + dx, y + dy) for dx, dy in ((h, 0), (-h, 0), (0, h), (0, -h))]
-    if any(isinstance(q, str) for q in v):
+    z = [q[0] for q in v if not isinstance(q, str)]
+    if len(z) < 4:
         return np.zeros(2)
-    return np.array([(v[0][0] - v[1][0]) / (2 * h), (v[2][0] - v[3][0]) / (2 * h)])
+    return np.array([(z[0] - z[1]) / (2 * h), (z[2] - z[3]) / (2 * h)])
 
 
 def dem_pick_chain(x: np.ndarray, X_osk: np.ndarray, rig: Rig, reg: Registration, slope: np.ndarray,

@@ -4,8 +4,8 @@ diagonals intersected in undistorted coordinates, and the centre's covariance fr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -81,8 +81,8 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
     sides = [((0, 0), (1, 0), (0, -1)), ((1, 0), (1, 1), (1, 0)), ((1, 1), (0, 1), (0, 1)), ((0, 1), (0, 0), (-1, 0))]
     fits: list[_LineFit] = []
     h, wd = img.shape
-    for a, b, nrm in sides:
-        a, b, nrm = np.array(a, float), np.array(b, float), np.array(nrm, float)
+    for a0, b0, n0 in sides:
+        a, b, nrm = np.array(a0, float), np.array(b0, float), np.array(n0, float)
         base = a[None] + s[:, None] * (b - a)[None]                     # (L, 2)
         pts = base[:, None, :] + t[None, :, None] * nrm[None, None, :]  # (L, M, 2): inside → outside
         px = cam.normalized_to_pixels(apply_h(Hm, pts))
@@ -190,7 +190,8 @@ def center_covariance(fits: Sequence[_LineFit], step: float = 1e-6) -> np.ndarra
     return cov
 
 
-def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: MarkerHit, p: DetectorParams) -> MarkDetection:
+def detect_arm_mark(img: np.ndarray, cam: Camera, mark: ArmMarkModel, hit: MarkerHit,
+                    p: DetectorParams) -> MarkDetection:
     """Centre of an arm mark: diagonal intersection of its refined corners (undistorted)."""
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, mark.dictionary))
     corners, sigma, method = refine_marker_corners(img, cam, hit.corners, d.markerSize + 2, p)

@@ -4,8 +4,8 @@ hidden from ArUco by a shadow edge (a brightened copy).
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -38,7 +38,7 @@ def detect_aruco(img_u8: np.ndarray, dictionaries: Iterable[str]) -> list[Marker
     return out
 
 
-def retry_shadowed_marks(img_u8: np.ndarray, hits: list[MarkerHit], arm_marks: Sequence["ArmMarkModel"],
+def retry_shadowed_marks(img_u8: np.ndarray, hits: list[MarkerHit], arm_marks: Sequence[ArmMarkModel],
                          gamma: float = 0.4) -> list[MarkerHit]:
     """Arm marks ArUco missed where others of the arm were found, looked for again in a
     brightened copy (``(I/255)^gamma``).

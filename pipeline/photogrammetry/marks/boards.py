@@ -217,7 +217,6 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
         bd.reason = f"dots too small in the image ({r_px0:.1f} px radius)"
         return bd
     K = ray_count(r_px0, p)
-    M = len(model.uv)
     g = _Grow()
     H = snap_homography(img, cam, model, H, np.array(frontier, int), r_px0)
     pred_all = cam.normalized_to_pixels(apply_h(H, model.uv))
@@ -255,11 +254,11 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
             d = np.max(np.abs(model.ij - model.ij[k]), axis=1)
             frontier += [int(q) for q in np.flatnonzero(d == 1) if int(q) not in g.tried]
     # visible-but-untried dots (not reached by the growing) count as not found
-    h_img, w_img = img.shape
+    h_img, w_img = int(img.shape[0]), int(img.shape[1])
     inside = ((pred_all[:, 0] >= 0) & (pred_all[:, 0] < w_img) & (pred_all[:, 1] >= 0) & (pred_all[:, 1] < h_img))
-    for k in np.flatnonzero(inside):
-        if int(k) not in g.tried:
-            g.reasons[int(k)] = "not reached from the board's markers (its neighbours were not found)"
+    for q in np.flatnonzero(inside):
+        if int(q) not in g.tried:
+            g.reasons[int(q)] = "not reached from the board's markers (its neighbours were not found)"
     if len(g.xy) >= 4:
         _polish(img, cam, model, g, K, p, med_contrast, passes=1 if quick else 2)
     n_ok = len(g.xy)
@@ -283,8 +282,10 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
     Hd = fit_homography(model.uv[f_idx], cam.undistort_normalized(np.array([g.xy[k] for k in f_idx])))
     bd.H = Hd if Hd is not None else H
     for h in kept:
-        Hl = local_homographies(model, np.array([int(np.argmin(np.linalg.norm(model.uv - model.marker_corners[h.id].mean(0), axis=1)))]),
-                                model.ij[f_idx], model.uv[f_idx], cam.undistort_normalized(np.array([g.xy[k] for k in f_idx])),
+        near = int(np.argmin(np.linalg.norm(model.uv - model.marker_corners[h.id].mean(0), axis=1)))
+        Hl = local_homographies(model, np.array([near]),
+                                model.ij[f_idx], model.uv[f_idx],
+                                cam.undistort_normalized(np.array([g.xy[k] for k in f_idx])),
                                 bd.H, reach=2)[0]
         pred = cam.normalized_to_pixels(apply_h(Hl, model.marker_corners[h.id]))
         side_px = np.mean(np.linalg.norm(np.roll(h.corners, -1, 0) - h.corners, axis=1))
@@ -297,7 +298,7 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
     return bd
 
 
-def _dots_beyond_grid(img: np.ndarray, cam: Camera, model: BoardModel, g: "_Grow", K: int, p: DetectorParams,
+def _dots_beyond_grid(img: np.ndarray, cam: Camera, model: BoardModel, g: _Grow, K: int, p: DetectorParams,
                       med_contrast: float | None) -> list[tuple[int, int]]:
     """Lattice positions just outside the board's grid where a dot of the board's size is
     nevertheless found (a sign that the markers' identity or the manifest is off by a pitch)."""
@@ -321,7 +322,8 @@ def _dots_beyond_grid(img: np.ndarray, cam: Camera, model: BoardModel, g: "_Grow
 
 
 def _pitch_px(Hs: np.ndarray, model: BoardModel, idx: np.ndarray, cam: Camera) -> np.ndarray:
-    J = np.stack([h_jacobian(Hs[n], model.uv[k:k + 1])[0] for n, k in enumerate(idx)]) if len(idx) else np.zeros((0, 2, 2))
+    J = (np.stack([h_jacobian(Hs[n], model.uv[k:k + 1])[0] for n, k in enumerate(idx)]) if len(idx)
+         else np.zeros((0, 2, 2)))
     J = J * np.array([cam.fx, cam.fy])[None, :, None]
     return model.pitch_mm * np.sqrt(np.abs(np.linalg.det(J)))
 

@@ -249,7 +249,8 @@ def fit_conics(uv: np.ndarray, valid: np.ndarray, center0: np.ndarray, radius: f
     ctr[ok] = np.linalg.solve(M2[ok], -np.stack([Dd, E], -1)[ok][..., None])[..., 0]
     # semi-axes: at the centre the conic is [x y] S [x y]ᵀ = −F' with S = [[A, B/2], [B/2, C]]
     Fc = np.full(len(A), np.nan)
-    Fc[ok] = (A * ctr[:, 0] ** 2 + B * ctr[:, 0] * ctr[:, 1] + C * ctr[:, 1] ** 2 + Dd * ctr[:, 0] + E * ctr[:, 1] + F)[ok]
+    Fc[ok] = (A * ctr[:, 0] ** 2 + B * ctr[:, 0] * ctr[:, 1] + C * ctr[:, 1] ** 2
+              + Dd * ctr[:, 0] + E * ctr[:, 1] + F)[ok]
     S = np.stack([np.stack([A, B / 2], -1), np.stack([B / 2, C], -1)], -2)
     ev = np.linalg.eigvalsh(S)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -361,7 +362,8 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
     ctr_xn = apply_h_batch(Hs, np.nan_to_num(fit.center_uv, nan=0.0)[:, None, :])[:, 0]
     xy = cam.normalized_to_pixels(ctr_xn)
     # σ of the centre from the edge residuals in px (local scale along each ray)
-    Jh = np.stack([h_jacobian(Hs[d], fit.center_uv[d:d + 1] if np.all(np.isfinite(fit.center_uv[d])) else c0[d:d + 1])[0]
+    Jh = np.stack([h_jacobian(Hs[d], fit.center_uv[d:d + 1] if np.all(np.isfinite(fit.center_uv[d]))
+                              else c0[d:d + 1])[0]
                    for d in range(D)])
     Jpx = Jh * np.array([cam.fx, cam.fy])[None, :, None]
     px_per_mm = np.sqrt(np.abs(np.linalg.det(Jpx)))

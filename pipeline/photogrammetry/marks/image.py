@@ -4,7 +4,7 @@ boards found (the test object is rigid).
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -78,6 +78,7 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
     lost = [b for b in boards if b.name not in by_board and b.placement is not None]
     pose = object_pose(cam, boards, det) if lost else None
     for b in lost if pose is not None else []:
+        assert pose is not None
         pred = predict_board(cam, b, pose, img.shape)
         if pred is None:
             continue
@@ -131,14 +132,14 @@ def object_pose(cam: Camera, boards: Sequence[BoardModel], det: ImageDetection, 
         x.append(bd.dots.xy)
     if not X or sum(len(a) for a in X) < min_points:
         return None
-    X, x = np.concatenate(X), np.concatenate(x)
+    Xa, xa = np.concatenate(X), np.concatenate(x)
     K, dist = cam.K, np.asarray(cam.dist, float)
-    ok, rvec, tvec = cv2.solvePnP(X, x, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+    ok, rvec, tvec = cv2.solvePnP(Xa, xa, K, dist, flags=cv2.SOLVEPNP_SQPNP)
     if not ok:
         return None
-    rvec, tvec = cv2.solvePnPRefineLM(X, x, K, dist, rvec, tvec)
-    proj = cv2.projectPoints(X, rvec, tvec, K, dist)[0].reshape(-1, 2)
-    if float(np.sqrt(np.mean(np.sum((proj - x) ** 2, axis=1)))) > max_rms_px:
+    rvec, tvec = cv2.solvePnPRefineLM(Xa, xa, K, dist, rvec, tvec)
+    proj = cv2.projectPoints(Xa, rvec, tvec, K, dist)[0].reshape(-1, 2)
+    if float(np.sqrt(np.mean(np.sum((proj - xa) ** 2, axis=1)))) > max_rms_px:
         return None
     return rvec.ravel(), tvec.ravel()
 
@@ -164,6 +165,8 @@ def predict_board(cam: Camera, model: BoardModel, pose: tuple[np.ndarray, np.nda
     """
     R = cv2.Rodrigues(np.asarray(pose[0], float))[0]
     Xc = model.object_points() @ R.T + np.asarray(pose[1], float)
+    if model.placement is None:
+        return None
     o, u, v = model.placement
     n_c = R @ np.cross(u, v)
     centre = Xc.mean(axis=0)

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import functools
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -81,6 +82,8 @@ class BoardModel:
     def object_points(self, idx: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) dot centres in the test object's frame, mm (all dots, or ``idx``)."""
         uv = self.uv if idx is None else self.uv[np.asarray(idx, int)]
+        if self.placement is None:
+            raise ValueError(f"board {self.name}: no placement in the test object's frame")
         o, u, v = self.placement
         return o + uv[:, :1] * u + uv[:, 1:2] * v
 

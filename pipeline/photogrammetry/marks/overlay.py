@@ -21,10 +21,11 @@ def overlay(img: np.ndarray, det: ImageDetection, max_side: int = 1024) -> np.nd
     out = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
     sh = 4
     def P(xy: np.ndarray) -> tuple[int, int]:
-        return int(round((xy[0] + 0.5) * s * (1 << sh) - 0.5 * (1 << sh))), int(round((xy[1] + 0.5) * s * (1 << sh) - 0.5 * (1 << sh)))
+        f = s * (1 << sh)
+        return int(round((xy[0] + 0.5) * f - 0.5 * (1 << sh))), int(round((xy[1] + 0.5) * f - 0.5 * (1 << sh)))
     for m in det.markers:
-        pts = np.array([[P(c) for c in m["corners"]]], np.int32)
-        cv2.polylines(out, pts, True, (255, 128, 0) if m["owner"] else (0, 0, 255), 1, cv2.LINE_AA, sh)
+        pts = np.array([P(c) for c in m["corners"]], np.int32).reshape(-1, 1, 2)
+        cv2.polylines(out, [pts], True, (255, 128, 0) if m["owner"] else (0, 0, 255), 1, cv2.LINE_AA, sh)
     for bd in det.boards.values():
         if bd.dots is None:
             continue

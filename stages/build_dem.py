@@ -27,13 +27,14 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
-from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
-from pipeline.photogrammetry.dense import MatchParams
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
 from pipeline.common.io import write_geotiff, write_json, write_world_file
+from pipeline.common.seeding import seed_opencv
+from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
+from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
+from pipeline.photogrammetry.dense import MatchParams
 from pipeline.photogrammetry.rig import load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
@@ -77,6 +78,7 @@ def match_params(params: Params) -> MatchParams:
 
 def run(ctx: StageContext) -> StageResult:
     """Build the dense DEM, its σ and flags, the mesh and the orthoimage."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
@@ -160,4 +162,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("build_dem")

@@ -7,20 +7,20 @@ a transform ``a_to_b`` maps ``X_b = R @ X_a + t``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
-import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from pipeline.common.errors import SessionError
 
-
 # --------------------------------------------------------------------------- rotations
 
 
-def rotvec_to_matrix(rotvec: Sequence[float]) -> np.ndarray:
+def rotvec_to_matrix(rotvec: ArrayLike) -> np.ndarray:
     """Rotation vector (rad, axis × angle) → (3, 3) rotation matrix."""
     return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
 
@@ -81,14 +81,14 @@ class Transform:
         return f"{self.src}_to_{self.dst}"
 
     @classmethod
-    def identity(cls, src: str, dst: str) -> "Transform":
+    def identity(cls, src: str, dst: str) -> Transform:
         return cls(np.eye(3), np.zeros(3), src, dst)
 
     @classmethod
-    def from_rotvec(cls, rotvec: Sequence[float], t: Sequence[float], src: str, dst: str) -> "Transform":
+    def from_rotvec(cls, rotvec: ArrayLike, t: ArrayLike, src: str, dst: str) -> Transform:
         return cls(rotvec_to_matrix(rotvec), np.asarray(t, float), src, dst)
 
-    def __matmul__(self, other: "Transform") -> "Transform":
+    def __matmul__(self, other: Transform) -> Transform:
         """Compose: ``(b_to_c @ a_to_b) = a_to_c``; frames must chain."""
         if not isinstance(other, Transform):
             return NotImplemented
@@ -96,7 +96,7 @@ class Transform:
             raise ValueError(f"cannot compose {self.name} @ {other.name}: {other.dst} != {self.src}")
         return Transform(self.R @ other.R, self.R @ other.t + self.t, other.src, self.dst)
 
-    def inverse(self) -> "Transform":
+    def inverse(self) -> Transform:
         """``dst_to_src``."""
         return Transform(self.R.T, -self.R.T @ self.t, self.dst, self.src)
 
@@ -113,13 +113,13 @@ class Transform:
         return {"R": self.R.tolist(), "t": self.t.tolist()}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any], src: str, dst: str, where: str = "") -> "Transform":
+    def from_json(cls, d: Mapping[str, Any], src: str, dst: str, where: str = "") -> Transform:
         """Read ``{"R", "t"}``; R must be a rotation (orthonormalised to 1e-6)."""
         try:
             R = np.asarray(d["R"], dtype=float).reshape(3, 3)
             t = np.asarray(d["t"], dtype=float).reshape(3)
         except (KeyError, TypeError, ValueError) as exc:
-            raise SessionError(where or f"{src}_to_{dst}", f"not a transform {{R: 3x3, t: [3]}} ({exc})")
+            raise SessionError(where or f"{src}_to_{dst}", f"not a transform {{R: 3x3, t: [3]}} ({exc})") from None
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             raise SessionError(where or f"{src}_to_{dst}", "transform has NaN or infinite values")
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
@@ -182,9 +182,9 @@ class Camera:
         """(width, height)."""
         return (int(self.width), int(self.height))
 
-    def with_params(self, **kw: Any) -> "Camera":
-        vals = dict(width=self.width, height=self.height, fx=self.fx, fy=self.fy,
-                    cx=self.cx, cy=self.cy, dist=self.dist)
+    def with_params(self, **kw: Any) -> Camera:
+        vals: dict[str, Any] = dict(width=self.width, height=self.height, fx=self.fx, fy=self.fy,
+                                    cx=self.cx, cy=self.cy, dist=self.dist)
         vals.update(kw)
         return Camera(**vals)
 
@@ -194,7 +194,7 @@ class Camera:
                 "dist": [float(v) for v in self.dist]}
 
     @classmethod
-    def from_json(cls, d: Mapping[str, Any]) -> "Camera":
+    def from_json(cls, d: Mapping[str, Any]) -> Camera:
         return cls(int(d.get("width", 0)), int(d.get("height", 0)), float(d["fx"]), float(d["fy"]),
                    float(d["cx"]), float(d["cy"]), np.asarray(d.get("dist", [0] * 5), float))
 
@@ -221,34 +221,58 @@ class Camera:
         """Project world points (N, 3) through ``world_to_cam`` → pixels (N, 2)."""
         return self.project_cam(world_to_cam.apply(X))
 
-    def undistort_normalized(self, uv: np.ndarray, iterations: int = 20) -> np.ndarray:
-        """Pixels (N, 2) → undistorted normalized coordinates (N, 2) (OpenCV's iteration,
-        continued to convergence with Newton steps)."""
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        xd = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=-1)
-        if not np.any(self.dist):
-            return xd
-        x = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist,
-                                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
-        for _ in range(3):  # Newton polish on the forward model
-            f = self.distort_normalized(x) - xd
-            J = self._distortion_jacobian(x)
-            x = x - np.linalg.solve(J, f[..., None])[..., 0]
-        return x
+    def normalized_to_pixels(self, xn: np.ndarray) -> np.ndarray:
+        """Undistorted normalized coordinates (..., 2) → distorted pixels (..., 2)."""
+        xd = self.distort_normalized(np.asarray(xn, float))
+        return np.stack([self.fx * xd[..., 0] + self.cx, self.fy * xd[..., 1] + self.cy], axis=-1)
 
-    def _distortion_jacobian(self, xn: np.ndarray) -> np.ndarray:
-        """d distort / d xn, (N, 2, 2), by central differences (well conditioned)."""
-        h = 1e-7
-        J = np.empty(xn.shape[:-1] + (2, 2))
-        for k in range(2):
-            e = np.zeros(2)
-            e[k] = h
-            J[..., :, k] = (self.distort_normalized(xn + e) - self.distort_normalized(xn - e)) / (2 * h)
-        return J
+    def undistort_normalized(self, uv: np.ndarray, max_steps: int = 12) -> np.ndarray:
+        """Distorted pixels (..., 2) → undistorted normalized coordinates (..., 2); NaN passes.
+
+        The one inverse of the Brown model in the project: Newton iteration with its analytic
+        2×2 Jacobian, vectorized, started from the distorted coordinates; it converges to
+        < 1e-12 in a few steps for any realistic lens (stops early once every step is below 1e-14).
+
+        Parameters
+        ----------
+        uv : (..., 2) array, px
+            Pixel coordinates (OpenCV convention).
+        max_steps : int
+            Newton steps at most.
+
+        Returns
+        -------
+        (..., 2) array
+            Undistorted normalized coordinates (x/z, y/z in this camera's frame).
+        """
+        px = np.asarray(uv, float)
+        xd = (px[..., 0] - self.cx) / self.fx
+        yd = (px[..., 1] - self.cy) / self.fy
+        if not np.any(self.dist):
+            return np.stack([xd, yd], -1)
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xd.copy(), yd.copy()
+        for _ in range(max_steps):
+            r2 = x * x + y * y
+            rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+            fx_ = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fy_ = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            a = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+            b = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+            e = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+            det = a * e - b * b
+            dx = (e * fx_ - b * fy_) / det
+            dy = (-b * fx_ + a * fy_) / det
+            x = x - dx
+            y = y - dy
+            if np.nanmax(np.abs(dx) + np.abs(dy), initial=0.0) < 1e-14:
+                break
+        return np.stack([x, y], -1)
 
     def rays(self, uv: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) → unit ray directions (N, 3) in this camera's frame."""
-        xn = self.undistort_normalized(uv)
+        xn = self.undistort_normalized(np.asarray(uv, float).reshape(-1, 2))
         d = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 

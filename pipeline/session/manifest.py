@@ -27,6 +27,7 @@ from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.photogrammetry.kinematics import Command
 
 MANIFEST = "session.yaml"
+INPUT_FOLDERS = ("calibration", "registration", "survey", "lazma")
 ID_RE = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 MAX_MANIFEST_BYTES = 1_000_000      # a manifest is a few kB
 MAX_YAML_NODES = 200_000            # nodes after expanding aliases (refuses "billion laughs")
@@ -356,6 +357,11 @@ class Session:
 
     def path(self, rel: str) -> Path:
         return self.root / rel
+
+    @property
+    def input_folders(self) -> tuple[str, ...]:
+        """The folders of the session's inputs (SESSION_FORMAT.md, Layout); nothing else is read."""
+        return INPUT_FOLDERS
 
     def calibration_images(self) -> dict[str, dict[str, str]]:
         """position → side → relative image path."""

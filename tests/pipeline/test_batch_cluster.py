@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.engine.batch import run_one
+from pipeline.batch import run_one
 from tests.conftest import ROOT, write_minimal_session
 from tests.test_packaging import _clean_env
 
@@ -95,7 +95,7 @@ def cluster(tmp_path_factory):
 def two_workers(cluster):
     """Two live ``dask worker`` processes (started, or started again after a kill)."""
     live = [p for p in cluster.procs[1:] if p.poll() is None]
-    for k in range(2 - len(live)):
+    for _ in range(2 - len(live)):
         cluster.worker(f"w{len(cluster.procs)}")
     _wait_for(lambda: cluster.n_workers() == 2, 120, "two workers")
     return cluster

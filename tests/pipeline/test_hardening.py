@@ -16,7 +16,6 @@ from pipeline.session.manifest import load_session, parse_taken_at
 from tests.conftest import minimal_manifest, run_cli, write_minimal_session
 from tests.pipeline.test_session import _run_expect_refusal, _set
 
-
 # --------------------------------------------------------------------------- hand-made PNGs
 
 

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 import rasterio
 
-from pipeline.common.io import grid_transform, read_float_tif, read_json, write_geotiff
-
 import stages.build_manual_dem as build_manual_dem
+from pipeline.common.io import grid_transform, read_float_tif, read_json, write_geotiff
 from tests.stages.test_build_dem import dem_run, make_ctx  # noqa: F401  (session fixture)
 
 FLOATS = ("dem/dem.tif", "dem/dem_sigma.tif")

@@ -8,11 +8,10 @@ from pathlib import Path
 
 import pytest
 
+import stages.build_dem as build_dem
 from pipeline.common.io import read_json
 from pipeline.engine.config import load_preset
 from pipeline.qa.evaluate import score_dem
-
-import stages.build_dem as build_dem
 from tests.stages.test_build_dem import dem_run, dem_score, make_ctx  # noqa: F401  (session fixtures)
 
 

@@ -37,8 +37,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.config import PROJECT_ROOT
 from pipeline.common.errors import SessionError
+from pipeline.engine.config import PROJECT_ROOT
 
 MANIFEST_NAME = "session.yaml"
 EXIT_LOST = 4           # BatchResult.exit_code of a session no worker could finish (not a process exit code)

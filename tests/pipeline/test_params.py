@@ -32,7 +32,7 @@ def test_fast_is_coarser_and_careful_is_finer():
     assert fast["build_dem"]["coarsen"].value == 2 and base["build_dem"]["coarsen"].value == 1
     assert fast["build_dem"]["refine_iterations"].value < base["build_dem"]["refine_iterations"].value
     assert careful["build_dem"]["lr_scale"].value == 1 < base["build_dem"]["lr_scale"].value
-    assert careful["detect_marks"]["rays_per_px"].value > base["detect_marks"]["rays_per_px"].value
+    assert careful["build_dem"]["block_size"].value > base["build_dem"]["block_size"].value
 
 
 def test_bad_presets_are_refused_naming_the_file(tmp_path: Path, monkeypatch):

@@ -27,6 +27,7 @@ def _build(dem_run, preset: str, tmp_path: Path) -> tuple[dict, dict]:  # noqa: 
 def test_fast_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path: Path):  # noqa: F811
     meta, score = _build(dem_run, "fast", tmp_path)
     assert meta["cell_mm"] == 10.0
+    # measured: 1.65 mm RMSE, completeness 0.91 (defaults: 1.57 mm, 0.90)
     assert meta["shape"][0] * 2 == pytest.approx(read_json(dem_run[0] / "dem/dem.json")["shape"][0], abs=1)
     assert score["rmse_mm"] <= 4.0, score
     assert score["completeness"] >= 0.85, score
@@ -35,5 +36,6 @@ def test_fast_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path
 def test_careful_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path: Path):  # noqa: F811
     meta, score = _build(dem_run, "careful", tmp_path)
     assert meta["cell_mm"] == 5.0
-    assert score["rmse_mm"] <= dem_score["rmse_mm"] * 1.05 + 0.05, (score, dem_score)
-    assert score["completeness"] >= dem_score["completeness"] - 0.01, (score, dem_score)
+    # measured: 1.53 mm against 1.57 mm, completeness 0.902 against 0.901
+    assert score["rmse_mm"] <= dem_score["rmse_mm"], (score, dem_score)
+    assert score["completeness"] >= dem_score["completeness"] - 0.005, (score, dem_score)

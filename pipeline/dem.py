@@ -552,8 +552,15 @@ class DemParams:
         Nearest scene depth the coarse range search considers, mm.
     coarse_factor : int
         Downsampling of the coarse range search.
-    outlier_voxel_mm, outlier_neighbors, outlier_std : float, int, float
-        open3d statistical outlier removal on voxel means of the point cloud.
+    outlier_voxel_px, outlier_neighbors, outlier_std : float, int, float
+        open3d statistical outlier removal on voxel means of the point cloud. The voxel
+        edge is ``outlier_voxel_px`` pixel footprints (the median over the points near
+        the grid of ``B / d``, mm per px), so the filter sees the same cloud density
+        whatever the image size, focal length and distance: a fixed edge in mm thins a
+        2048² cloud to ~6 points per voxel but leaves a 1024² one at ~1.5, where its
+        16-neighbour distance statistics then reject whole sparsely sampled (oblique,
+        far) surfaces instead of isolated points (issue #12: 0.94 completeness at 1024²).
+        2.5 footprints is the former 2 mm edge on the 2048² bench sessions.
     jump_px : float
         Disparity jump (px) between neighbouring pixels treated as a depth discontinuity.
     bin_fallback_spread_mm : float
@@ -587,7 +594,7 @@ class DemParams:
     cell_mm: float = 5.0
     min_depth_mm: float = 250.0
     coarse_factor: int = 4
-    outlier_voxel_mm: float = 2.0
+    outlier_voxel_px: float = 2.5
     outlier_neighbors: int = 16
     outlier_std: float = 3.0
     jump_px: float = 1.5
@@ -706,29 +713,41 @@ def _oskm_points(rect: Rectification, disp: np.ndarray, rect_to_oskm: Transform
     return rows, cols, rect_to_oskm.apply(Pr.astype(np.float64))
 
 
+def pixel_footprint_mm(rect: Rectification, disp: np.ndarray) -> np.ndarray:
+    """Ground sample distance across the line of sight, ``Z / f = B / d`` (mm per px), of
+    disparities ``disp`` (px)."""
+    return rect.baseline_mm / np.asarray(disp, float)
+
+
 def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.ndarray, disp: np.ndarray,
-                     params: DemParams, mp: MatchParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """open3d statistical outlier removal on the points near the grid, then a second speckle
-    pass on the disparity map (islands cut loose from wrong-match blobs).
+                     rect: Rectification, params: DemParams, mp: MatchParams
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """open3d statistical outlier removal on the points near the grid (voxel edge in pixel
+    footprints, see :class:`DemParams`), then a second speckle pass on the disparity map
+    (islands cut loose from wrong-match blobs).
 
     Returns
     -------
     disp : (H, W) float32 with the rejected pixels NaN
     keep : (N,) bool, points inside the grid and kept
     bad : (N,) bool, points rejected
+    voxel_mm : float, the voxel edge used
     """
     x0, x1, y0, y1 = grid.bounds
     inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
     mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
     near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
     bad = np.zeros(len(P), bool)
-    bad[near] = voxel_outliers(P[near], params.outlier_voxel_mm, params.outlier_neighbors, params.outlier_std)
+    voxel = float("nan")
+    if np.any(near):
+        voxel = params.outlier_voxel_px * float(np.median(pixel_footprint_mm(rect, disp[rows[near], cols[near]])))
+        bad[near] = voxel_outliers(P[near], voxel, params.outlier_neighbors, params.outlier_std)
     disp = disp.copy()
     disp[rows[bad], cols[bad]] = np.nan
     before = np.isfinite(disp)
     disp = remove_speckles(disp, mp.speckle_window, mp.speckle_range_px)
     bad |= ~np.isfinite(disp[rows, cols]) & before[rows, cols]
-    return disp, inside & ~bad, bad
+    return disp, inside & ~bad, bad, voxel
 
 
 @dataclass(frozen=True)
@@ -896,7 +915,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
             raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
         grid = grid_from_points(P, params.cell_mm)
     lap("triangulate")
-    disp, keep, bad = _reject_outliers(grid, P, rows, cols, disp, params, mp)
+    disp, keep, bad, voxel_mm = _reject_outliers(grid, P, rows, cols, disp, rect, params, mp)
     lap("outliers")
 
     cells = bin_points(grid, P[keep])
@@ -924,6 +943,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
         "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
+        "outlier_voxel_mm": voxel_mm,
         "cells": grid.rows * grid.cols, "cells_known": int(np.isfinite(z).sum()), **ch.counts,
         "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),
         "cells_shadow": int((flags & FLAG_SHADOW > 0).sum()),

@@ -27,7 +27,7 @@ BOUNDS = [
     ("targets", "err_mm.max", 8.0),
     ("targets", "command_miss_mm.max", 8.0),
     ("lazma", "miss_mm", 1.0),
-    ("dem", "rmse_mm", 3.0),
+    ("dem", "rmse_mm", 2.0),
 ]
 
 
@@ -49,8 +49,13 @@ def test_accuracy_against_truth(evaluation, section, key, bound):
 
 
 def test_dem_completeness(evaluation):
-    """The DEM covers most of the scored cells."""
-    assert evaluation["dem"]["completeness"] >= 0.85
+    """The DEM has a height on at least 95 % of the cells both cameras see and the sun lights
+    (the issue's goal, #12; bench_small gave 0.942 before the outlier filter's voxel followed
+    the pixel footprint, 0.967 after), and its RMSE against the truth stays ≤ 2 mm (1.63)."""
+    dem = evaluation["dem"]
+    assert dem["completeness_definition"].startswith("cells with a height among those both cameras see")
+    assert dem["completeness"] >= 0.95, dem
+    assert dem["rmse_mm"] <= 2.0, dem
 
 
 def test_sigmas_honest_for_targets(evaluation):

@@ -68,8 +68,11 @@ def dem_run(bench_small_session: Path, tmp_path_factory) -> tuple[Path, StageRes
 
 @pytest.fixture(scope="session")
 def dem_score(dem_run, bench_small_session: Path) -> dict:
+    """pipeline.evaluate's DEM score (completeness over the cells both cameras see and the sun
+    lights: the truth's cameras and sun are passed)."""
     out, _, _ = dem_run
-    return score_dem(out, bench_small_session / "truth")
+    truth = json.loads((bench_small_session / "truth" / "truth.json").read_text())
+    return score_dem(out, bench_small_session / "truth", truth)
 
 
 def test_writes_every_declared_output(dem_run):
@@ -93,8 +96,9 @@ def test_dem_json_follows_the_spec(dem_run):
 
 
 def test_dem_rmse_against_truth(dem_score):
-    """RMSE of the dense DEM against the true surface on the cells with data ≤ 3 mm (bench: 2 mm)."""
-    assert dem_score["rmse_mm"] <= 3.0, dem_score
+    """RMSE of the dense DEM against the true surface on the cells with data ≤ 2 mm (measured
+    1.62 mm on bench_small with the true geometry; bench at 2048²: 0.6 mm)."""
+    assert dem_score["rmse_mm"] <= 2.0, dem_score
 
 
 def truth_on_grid(out: Path, session_root: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -125,9 +129,12 @@ def test_dem_has_no_spikes(dem_run, dem_score, bench_small_session: Path):
 
 
 def test_dem_completeness(dem_score):
-    """At least 85 % of the scored cells have a height (the bench figure, 95 %, is over the
-    cells both cameras see and the sun lights; bench_small at 1024 px scores all cells)."""
-    assert dem_score["completeness"] >= 0.85, dem_score
+    """At least 95 % of the cells both cameras see and the sun lights have a height (issue #12:
+    0.941 on bench_small before the outlier filter's voxel followed the pixel footprint, 0.967
+    after), and at least 88 % of all true cells (0.92)."""
+    assert dem_score["completeness_definition"].startswith("cells with a height among those both cameras see")
+    assert dem_score["completeness"] >= 0.95, dem_score
+    assert dem_score["completeness_all_cells"] >= 0.88, dem_score
 
 
 def test_sigma_matches_the_errors(dem_run, bench_small_session: Path):

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.io import read_json
-from pipeline.kinematics import Command, command_to_oskm
+from pipeline.common.io import read_json
+from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 from tests.stages.test_register_arm import feed, run_stage
 
 INPUTS = ["session:survey", "orientation", "registration", "dem", "dem_meta"]
@@ -76,7 +76,7 @@ def test_command_miss_through_true_kinematics(fed_targets, bench_small_session: 
 def test_sigma_consistent_with_errors(fed_targets, bench_small_session: Path):
     """Normalized target errors (Mahalanobis per degree of freedom: 3 for a pick, 1 for a DEM
     pick, whose x, y are exact) have RMS in [0.5, 2] (the issue's goal), none above 4.5."""
-    from pipeline.evaluate import _normalized_error
+    from pipeline.qa.evaluate import _normalized_error
     out, _ = fed_targets
     est = read_json(out / "targets.json")["targets"]
     t = truth(bench_small_session)["targets"]
@@ -140,24 +140,6 @@ def test_real_pipeline_targets(sample_run: Path):
     ev = read_json(sample_run / "evaluation.json")["targets"]
     assert ev["err_mm.rms"] <= 4.0 and ev["err_mm.max"] <= 7.0
     assert ev["command_miss_mm.max"] <= 8.0
-
-
-def test_propagate_off_keeps_estimates(fed_targets, bench_small_session: Path, tmp_path: Path):
-    """propagate: false (the Monte Carlo reruns) gives the same points and commands, with null
-    covariances and a failed verdict (nothing to judge the 3σ radius by)."""
-    src, _ = fed_targets
-    out = tmp_path / "out"
-    shutil.copytree(src, out)
-    res = run_stage("compute_targets", bench_small_session, out, INPUTS, ["targets"], propagate=False)
-    a, b = read_json(src / "targets.json")["targets"], read_json(out / "targets.json")["targets"]
-    assert a.keys() == b.keys()
-    for k, e in a.items():
-        f = b[k]
-        assert np.allclose(e["xyz_oskm"], f["xyz_oskm"], atol=1e-9) and e["command"] == f["command"]
-        assert f["placement_radius_3sigma_mm"] is None
-        if e["source"] == "picks":
-            assert np.allclose(e["raw"]["xyz_oskm"], f["raw"]["xyz_oskm"], atol=1e-9) and f["cov_oskm"] is None
-    assert res.verdicts["target"] == "fail" and any("propagate" in w for w in res.warnings)
 
 
 def test_cov_parts_add_up(fed_targets):

@@ -11,6 +11,14 @@ intersected with the measured surface, i.e. the height Z is found at which the p
 (X, Y, Z) projects into the rectified left image where the bilinearly interpolated
 disparity equals the point's own disparity. The per-cell robust mean of the
 triangulated points seeds and checks that search.
+
+References
+----------
+.. [1] Voronkov, Nikitin, Prokhorova, Elyashev (2018), Sovremennye problemy distantsionnogo
+   zondirovaniya Zemli iz kosmosa 15(6), 180–187, DOI 10.21046/2070-7401-2018-15-6-180-187
+   (IKI RAS: stereo photogrammetry of the Luna-Glob sampling arm's working area).
+   Used here: The DEM on a regular OSKM grid, heights at the cell centres; the manual DEM from the
+   operator's picks.
 """
 
 from __future__ import annotations
@@ -24,12 +32,12 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.dense import (MatchParams, Rectification, disparity_search_range, disparity_to_rect_points,
+from pipeline.photogrammetry.dense import (MatchParams, Rectification, disparity_search_range, disparity_to_rect_points,
                             match_stereo, rectified_coverage, rectify_image, remove_speckles, stereo_rectify,
                             to_uint8_image)
-from pipeline.errors import StageFailure
-from pipeline.geometry import Camera, Transform
-from pipeline.rig import Rig
+from pipeline.common.errors import StageFailure
+from pipeline.photogrammetry.geometry import Camera, Transform
+from pipeline.photogrammetry.rig import Rig
 
 FLAG_SHADOW = 1
 FLAG_OCCLUDED = 2
@@ -870,7 +878,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     ----------
     left_img, right_img : (H, W) float32 arrays
         Survey images, [0, 1].
-    rig : pipeline.rig.Rig
+    rig : pipeline.photogrammetry.rig.Rig
         The adjusted orientation.
     osk_to_oskm : Transform
         The arm registration.

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 import pipeline.engine.config as config
+from pipeline.cli import main
 from pipeline.common.errors import ConfigError
-from pipeline.engine.config import effective_params, load_pipeline, load_preset, preset_names
-from tests.conftest import run_cli
+from pipeline.engine.config import effective_params, load_pipeline, load_preset, preset_names, stage_module
 
 
 def test_shipped_presets_resolve():
@@ -55,26 +55,34 @@ def test_bad_presets_are_refused_naming_the_file(tmp_path: Path, monkeypatch):
     assert "no preset file" in e.value.what
 
 
-def test_params_command(minimal_session: Path):
-    r = run_cli("params", str(minimal_session), "--preset", "fast")
-    assert r.returncode == 0, r.stderr
-    assert "  coarsen: 2  # preset" in r.stdout
-    assert "  block_size: 3  # default" in r.stdout
-    r = run_cli("params", str(minimal_session), "--json")
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["build_dem"]["cell_mm"] == 5.0
-    r = run_cli("params", str(minimal_session), "--preset", "nope")
-    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("error: --preset nope: no preset")
+def _cli(capsys, *args: str) -> tuple[int, str, str]:
+    code = main(list(args))
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
 
-def test_run_json_records_resolved_parameters(minimal_session: Path):
+def test_params_command(minimal_session: Path, capsys):
+    code, out, err = _cli(capsys, "params", str(minimal_session), "--preset", "fast")
+    assert code == 0, err
+    assert "  coarsen: 2  # preset" in out
+    assert "  block_size: 3  # default" in out
+    code, out, err = _cli(capsys, "params", str(minimal_session), "--json")
+    assert code == 0, err
+    assert json.loads(out)["build_dem"]["cell_mm"] == 5.0
+    code, out, err = _cli(capsys, "params", str(minimal_session), "--preset", "nope")
+    assert code == 2 and err.strip().splitlines()[-1].startswith("error: --preset nope: no preset")
+
+
+def test_run_json_records_resolved_parameters(minimal_session: Path, capsys):
     """After a run, run.json holds every parameter value of each stage that ran (defaults
     included), and ``params`` shows where the effective values differ from it."""
-    r = run_cli("run", str(minimal_session), "--only", "detect_marks", "--preset", "fast")
+    _cli(capsys, "run", str(minimal_session), "--only", "detect_marks", "--preset", "fast")
     rj = json.loads((minimal_session / "out" / "run.json").read_text())
     assert rj["preset"] == "fast"
     rec = rj["stages"]["detect_marks"]
-    assert rec["params"] == {k: v.value for k, v in effective_params(preset="fast")["detect_marks"].items()}, \
-        r.stderr[-2000:]
-    r = run_cli("params", str(minimal_session))
-    assert "  rays_per_px: 1.0  # default; last run: 0.5" in r.stdout
+    assert rec["params"] == {k: v.value for k, v in effective_params(preset="fast")["detect_marks"].items()}
+    code, out, err = _cli(capsys, "params", str(minimal_session))
+    assert "  rays_per_px: 1.0  # default; last run: 0.5" in out
+    # the recorded values are what the stage's Params would be built from: a lock file
+    mod = stage_module(load_pipeline(None, load_preset("fast")).stages["detect_marks"])
+    assert mod.Params(**rec["params"]).model_dump(mode="json") == rec["params"]

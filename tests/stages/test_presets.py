@@ -21,13 +21,14 @@ def _build(dem_run, preset: str, tmp_path: Path) -> tuple[dict, dict]:  # noqa: 
     geom = (dem_out.parent / "geometry" / "orientation.json", dem_out.parent / "geometry" / "registration.json")
     out = tmp_path / "out"
     build_dem.run(make_ctx(session, geom, out, params))
-    return read_json(out / "dem/dem.json"), score_dem(out, session.root / "truth")
+    truth = read_json(session.root / "truth" / "truth.json")      # as dem_score: the truth's cameras and sun
+    return read_json(out / "dem/dem.json"), score_dem(out, session.root / "truth", truth)
 
 
 def test_fast_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path: Path):  # noqa: F811
     meta, score = _build(dem_run, "fast", tmp_path)
     assert meta["cell_mm"] == 10.0
-    # measured: 1.65 mm RMSE, completeness 0.91 (defaults: 1.57 mm, 0.90)
+    # measured: 1.67 mm RMSE, completeness 0.970 (defaults: 1.62 mm, 0.967)
     assert meta["shape"][0] * 2 == pytest.approx(read_json(dem_run[0] / "dem/dem.json")["shape"][0], abs=1)
     assert score["rmse_mm"] <= 4.0, score
     assert score["completeness"] >= 0.85, score
@@ -36,6 +37,6 @@ def test_fast_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path
 def test_careful_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path: Path):  # noqa: F811
     meta, score = _build(dem_run, "careful", tmp_path)
     assert meta["cell_mm"] == 5.0
-    # measured: 1.53 mm against 1.57 mm, completeness 0.902 against 0.901
+    # measured: 1.56 mm against 1.62 mm, completeness 0.971 against 0.967
     assert score["rmse_mm"] <= dem_score["rmse_mm"], (score, dem_score)
     assert score["completeness"] >= dem_score["completeness"] - 0.005, (score, dem_score)

@@ -30,7 +30,7 @@ def test_fast_preset_dem(dem_run, dem_score, bench_small_session: Path, tmp_path
     assert meta["cell_mm"] == 10.0
     # measured: 1.67 mm RMSE, completeness 0.970 (defaults: 1.62 mm, 0.967)
     assert meta["shape"][0] * 2 == pytest.approx(read_json(dem_run[0] / "dem/dem.json")["shape"][0], abs=1)
-    assert score["rmse_mm"] <= 4.0, score
+    assert score["rmse_mm"] <= 2.5, score
     assert score["completeness"] >= 0.85, score
 
 

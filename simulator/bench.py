@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import rng as rngmod
-from .config import Board, Command, LazmaCfg, ManipulatorCfg, PlacedPose, Scene, TestObjectCfg, draw
+from .config import Board, Command, LazmaCfg, ManipulatorCfg, PlacedPose, RigChange, Scene, TestObjectCfg, draw
 from .geometry import Camera, Rigid, rot_x, rot_y, rot_z
 from .meshes import box, cylinder
 from .prints import Constant, GzuTop, Marker, PlanarPrint, marker_bits
@@ -26,6 +26,8 @@ __all__ = [
     "Rig",
     "KinematicError",
     "build_rig",
+    "change_rig",
+    "change_kinematics",
     "placed_pose",
     "board_objects",
     "board_world",
@@ -116,6 +118,36 @@ def build_rig(scene: Scene, seed: int) -> Rig:
     Cr_t = Cr + np.array([draw(r.baseline_err_mm, rng) for _ in range(3)])
     return Rig(trues[0], trues[1], nom, nom, Rigid(Rl_t, Cl, "left", "oskm"),
                Rigid(Rr_t, Cr_t, "right", "oskm"), l2r_nom)
+
+
+def _rot3(deg: tuple[float, float, float]) -> np.ndarray:
+    return rot_x(deg[0]) @ rot_y(deg[1]) @ rot_z(deg[2])
+
+
+def _camera_change(cam: Camera, f_rel: float, dc: tuple[float, float]) -> Camera:
+    return Camera(cam.width, cam.height, cam.fx * (1 + f_rel), cam.fy * (1 + f_rel), cam.cx + dc[0],
+                  cam.cy + dc[1], cam.dist)
+
+
+def change_rig(rig: Rig, ch: RigChange) -> Rig:
+    """The true rig moved by a series change (nominal cameras and nominal rig unchanged)."""
+    left = _camera_change(rig.left, ch.left_f_rel, ch.left_dc_px)
+    right = _camera_change(rig.right, ch.right_f_rel, ch.right_dc_px)
+    Rl = rig.left_to_oskm.R @ _rot3(ch.left_rot_deg)
+    Rr = rig.right_to_oskm.R @ _rot3(ch.right_rot_deg)
+    Cl = rig.left_to_oskm.t
+    Cr = rig.right_to_oskm.t + np.asarray(ch.right_shift_mm, float)
+    M = _rot3(ch.rig_rot_deg)
+    mid = (Cl + Cr) / 2
+    shift = np.asarray(ch.rig_shift_mm, float)
+    l2o = Rigid(M @ Rl, mid + M @ (Cl - mid) + shift, "left", "oskm")
+    r2o = Rigid(M @ Rr, mid + M @ (Cr - mid) + shift, "right", "oskm")
+    return Rig(left, right, rig.left_nominal, rig.right_nominal, l2o, r2o, rig.left_to_right_nominal)
+
+
+def change_kinematics(kin: KinematicError, ch: RigChange) -> KinematicError:
+    """The arm's radial error moved by a series change."""
+    return KinematicError(kin.r_scale * (1 + ch.arm_r_scale_rel), kin.dr_mm + ch.arm_dr_mm)
 
 
 def placed_pose(p: PlacedPose, src: str, dst: str = "oskm") -> Rigid:

@@ -262,6 +262,38 @@ class Requirements(_M):
     lazma_error_mm: float = 4.0
 
 
+class RigChange(_M):
+    """How the true rig and arm of one session of a series differ from the series' own.
+
+    Rotations are small angles about the x, y, z axes applied in that order (deg); a camera's
+    about its own axes, the rig's (both cameras) about OSKM's axes through the midpoint of the
+    two centres. The arm's radial error becomes ``r·r_scale·(1 + arm_r_scale_rel) + dr_mm +
+    arm_dr_mm``.
+    """
+
+    left_rot_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    right_rot_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    left_dc_px: tuple[float, float] = (0.0, 0.0)
+    right_dc_px: tuple[float, float] = (0.0, 0.0)
+    left_f_rel: float = Field(0.0, description="relative change of fx and fy")
+    right_f_rel: float = 0.0
+    right_shift_mm: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="right centre, OSKM")
+    rig_rot_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rig_shift_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    arm_r_scale_rel: float = 0.0
+    arm_dr_mm: float = 0.0
+
+
+class HistoryCfg(_M):
+    """One session of a series: the rig, the arm's radial error and the terrain come from
+    ``truth_seed`` (shared by the series), everything else (sensor noise, picks, LAZMA control,
+    GZU texture) from the session seed; ``change`` then moves the true rig and arm."""
+
+    truth_seed: int
+    taken_at: str | None = Field(None, description="written to session.yaml as is")
+    change: RigChange = RigChange()
+
+
 class Scene(_M):
     """A whole scene, as read from ``scene.yaml``."""
 
@@ -284,6 +316,7 @@ class Scene(_M):
     render_survey: bool = True
     render_lazma: bool = True
     registration_limit: int | None = None
+    history: HistoryCfg | None = Field(None, description="a session of a series (absent: a lone session)")
 
 
 def scene_path(scene: str | Path) -> Path:

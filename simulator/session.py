@@ -25,6 +25,8 @@ from .bench import (
     board_objects,
     board_world,
     build_rig,
+    change_kinematics,
+    change_rig,
     lazma_objects,
     lazma_window_command,
     placed_pose,
@@ -327,8 +329,8 @@ def bsk_to(rig: Rig, left_to_x: Rigid) -> Rigid:
 
 # ----------------------------------------------------------------------------- main entry
 
-def _draw_truth(scene: Scene, seed: int) -> SessionTruth:
-    rk = rngmod.stream(seed, "kinematics")
+def _draw_truth(scene: Scene, seed: int, truth_seed: int | None = None) -> SessionTruth:
+    rk = rngmod.stream(seed if truth_seed is None else truth_seed, "kinematics")
     kin = KinematicError(draw(scene.manipulator.kinematic_error.r_scale, rk),
                          draw(scene.manipulator.kinematic_error.dr_mm, rk))
     rl = rngmod.stream(seed, "lazma")
@@ -361,11 +363,16 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     sid = session_id or (sc.id if seed == sc.seed else f"{sc.id}-s{seed}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rig = build_rig(sc, seed)
-    st = _draw_truth(sc, seed)
+    hist = sc.history
+    truth_seed = seed if hist is None else hist.truth_seed
+    rig = build_rig(sc, truth_seed)
+    st = _draw_truth(sc, seed, truth_seed)
+    if hist is not None:
+        rig = change_rig(rig, hist.change)
+        st = SessionTruth(change_kinematics(st.kin, hist.change), st.control, st.window_command, st.control_height)
     light = Lighting(sun_direction(sc.sun.azimuth_deg, sc.sun.elevation_deg), sc.sun.irradiance, sc.sun.ambient)
     t0 = time.perf_counter()
-    terrain: Terrain = build_terrain(sc.terrain, rngmod.stream(seed, "terrain"), sc.test_object.blobs)
+    terrain: Terrain = build_terrain(sc.terrain, rngmod.stream(truth_seed, "terrain"), sc.test_object.blobs)
     ground = [SceneObject("terrain", terrain.mesh(), terrain.albedo, smooth=True)]
     ground += lazma_objects(sc.lazma, sc.terrain.base_z_mm)
     log.info("terrain built in %.1f s", time.perf_counter() - t0)
@@ -444,7 +451,10 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         lz_truth["ideal_final_command"] = {"az_deg": st.window_command[0], "r_mm": float(r_final),
                                            "h_mm": st.control.h_mm}
     # --- manifest and truth
-    (out / "session.yaml").write_text(dump_yaml(manifest(sc, sid, rig, st, roi)))
+    man = manifest(sc, sid, rig, st, roi)
+    if hist is not None and hist.taken_at is not None:
+        man = {**{k: man[k] for k in ("format", "id", "description")}, "taken_at": hist.taken_at, **man}
+    (out / "session.yaml").write_text(dump_yaml(man))
     osk_to_left = (rig.left_to_oskm.inv() @ osk_to_oskm).named("osk", "left")
     osk_to_right = (rig.right_to_oskm.inv() @ osk_to_oskm).named("osk", "right")
     truth = {
@@ -470,6 +480,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         "sun_dir_oskm": light.sun_dir.tolist(),
         "seed": seed,
     }
+    if hist is not None:
+        truth["history"] = {"truth_seed": hist.truth_seed, "change": hist.change.model_dump(mode="json")}
     (out / "truth" / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     log.info("session %s rendered in %.1f s -> %s", sid, time.perf_counter() - t_start, out)
     return out

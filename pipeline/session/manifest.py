@@ -9,12 +9,13 @@ refusals (saturated, blank, blurred) are returned as warnings.
 from __future__ import annotations
 
 import csv
+import datetime
 import math
 import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, Optional
+from typing import Annotated, Any, Callable, Literal, Optional, Union
 
 import numpy as np
 import yaml
@@ -241,6 +242,7 @@ class Manifest(_Model):
     format: Literal["stereo-session/1"]
     id: str
     description: str = ""
+    taken_at: Union[str, datetime.datetime, None] = None  # ISO 8601; pipeline.qa.history orders by it
     cameras: Cameras
     rig_nominal: RigNominal
     test_object: TestObject

@@ -1,0 +1,162 @@
+"""A rendered series of sessions for the session-history check (issue #16).
+
+Each session of a series is ``bench_small`` with a ``history`` block (simulator/config.py:
+:class:`~simulator.config.HistoryCfg`): the true rig, arm and terrain come from one
+``truth_seed``, the noise (sensor, picks, LAZMA control, GZU texture) from the session's own
+seed, the test object stands a little elsewhere each time, and ``change`` moves the true rig
+or arm. Scene files are written under ``.cache/history_scenes/``, renders go to the shared
+render cache (``$STEREO_CACHE``), pipeline runs to ``.cache/history_runs/<name>/``.
+
+``python bench/history_series.py [--names A B ...]`` renders and runs the test series and
+prints the session folders (one a line).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+SCENES = ROOT / ".cache" / "history_scenes"
+RUNS = ROOT / ".cache" / "history_runs"
+UNTIL = "build_manual_dem"
+
+
+@dataclass(frozen=True)
+class SeriesSession:
+    """One session of a series.
+
+    Attributes
+    ----------
+    name : str
+        Session id and scene-file stem.
+    seed : int
+        Noise seed of this session.
+    taken_at : str
+        ISO 8601 time with zone, written to session.yaml.
+    change : dict
+        :class:`~simulator.config.RigChange` fields, cumulative truth of this session relative
+        to the series' rig (deg, px, mm, relative scale).
+    to_offset_mm : (2,) tuple
+        Shift of every test-object position in OSKM X, Y (mm): the test object stands
+        elsewhere in each session, which is no change of the rig.
+    to_yaw_deg : float
+        Extra yaw of every test-object position (deg).
+    """
+
+    name: str
+    seed: int
+    taken_at: str
+    change: dict = field(default_factory=dict)
+    to_offset_mm: tuple[float, float] = (0.0, 0.0)
+    to_yaw_deg: float = 0.0
+
+
+RIG_TILT = {"right_rot_deg": [0.1, 0.0, 0.0]}
+ARM_SCALE = {"arm_r_scale_rel": 0.006}
+LEFT_PP = {"left_dc_px": [0.8, 0.0]}
+MAST_YAW = {"rig_rot_deg": [0.0, 0.0, 0.1]}
+
+TEST_SERIES: tuple[SeriesSession, ...] = (
+    SeriesSession("hist_a", 11, "2026-03-01T08:00:00Z", {}, (0.0, 0.0), 0.0),
+    SeriesSession("hist_b", 12, "2026-03-02T08:00:00+03:00", {}, (15.0, -10.0), 1.5),
+    SeriesSession("hist_c", 13, "2026-03-03T08:00:00Z", {**RIG_TILT}, (-12.0, 8.0), -1.0),
+    SeriesSession("hist_d", 14, "2026-03-04T08:00:00Z", {**RIG_TILT, **ARM_SCALE}, (8.0, 12.0), 0.5),
+    SeriesSession("hist_e", 15, "2026-03-05T08:00:00Z", {**RIG_TILT, **ARM_SCALE, **LEFT_PP}, (-6.0, -14.0), -1.5),
+    SeriesSession("hist_f", 16, "2026-03-06T08:00:00Z", {**RIG_TILT, **ARM_SCALE, **LEFT_PP, **MAST_YAW},
+                  (10.0, 5.0), 1.0),
+)
+"""The test series: a, b unchanged; c the right camera tilted 0.1°; d the arm's radial scale
++0.6 %; e the left principal point +0.8 px; f the whole rig turned 0.1° about OSKM Z. Each
+change persists in the sessions after it."""
+
+EXPECTED_GROUPS: dict[tuple[str, str], set[str]] = {
+    ("hist_a", "hist_b"): set(),
+    ("hist_b", "hist_c"): {"relative_orientation"},
+    ("hist_c", "hist_d"): {"kinematics"},
+    ("hist_d", "hist_e"): {"interior_left"},
+    ("hist_e", "hist_f"): {"bsk_to_oskm"},
+}
+"""Which groups each consecutive pair of :data:`TEST_SERIES` changes (others are unchanged)."""
+
+
+def scene_text(s: SeriesSession, base: str = "bench_small", truth_seed: int = 1) -> str:
+    """The scene.yaml text of one series session (``base`` with a ``history`` block)."""
+    from simulator.config import scene_path
+    data = yaml.safe_load(scene_path(base).read_text())
+    data["id"] = s.name
+    data["seed"] = int(s.seed)
+    data["description"] = f"history series session {s.name} (bench_small geometry)"
+    for pos in data["test_object"]["positions"].values():
+        o = pos["origin_oskm_mm"]
+        pos["origin_oskm_mm"] = [o[0] + s.to_offset_mm[0], o[1] + s.to_offset_mm[1], o[2]]
+        pos["yaw_deg"] = float(pos.get("yaw_deg", 0.0)) + s.to_yaw_deg
+    data["history"] = {"truth_seed": truth_seed, "taken_at": s.taken_at, "change": dict(s.change)}
+    return yaml.safe_dump(data, sort_keys=False)
+
+
+def write_scene(s: SeriesSession, base: str = "bench_small") -> Path:
+    """Write the scene file (unchanged bytes when it exists already, so the render cache applies)."""
+    SCENES.mkdir(parents=True, exist_ok=True)
+    p = SCENES / f"{s.name}.yaml"
+    text = scene_text(s, base)
+    if not p.is_file() or p.read_text() != text:
+        p.write_text(text)
+    return p
+
+
+def render(s: SeriesSession) -> Path:
+    """The rendered session folder (from the render cache, rendered on first use)."""
+    from simulator import ensure_session
+    return Path(ensure_session(str(write_scene(s))))
+
+
+def working_copy(src: Path, root: Path = RUNS) -> Path:
+    """A copy of a rendered session under ``root/<name>`` (its out/ kept while the render is the same)."""
+    work = root / src.name.rsplit("-", 1)[0]
+    if work.exists() and (work / "session.yaml").read_bytes() != (src / "session.yaml").read_bytes():
+        shutil.rmtree(work)
+    if not work.exists():
+        shutil.copytree(src, work, ignore=shutil.ignore_patterns("out"))
+    return work
+
+
+def run_pipeline(session: Path, until: str = UNTIL) -> None:
+    """``python -m pipeline run SESSION --until UNTIL`` (raises on a non-zero exit)."""
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(session), "--until", until], cwd=ROOT,
+                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if r.returncode != 0:
+        raise RuntimeError(f"pipeline run {session} failed ({r.returncode}): {r.stderr[-2000:]}")
+
+
+def prepare(series: tuple[SeriesSession, ...] = TEST_SERIES) -> list[Path]:
+    """Render (cached) and run (engine-cached) every session of a series; their folders, in order."""
+    out = []
+    for s in series:
+        work = working_copy(render(s))
+        run_pipeline(work)
+        out.append(work)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--names", nargs="*", default=None, help="sessions of the test series (default: all)")
+    args = ap.parse_args(argv)
+    series = tuple(s for s in TEST_SERIES if args.names is None or s.name in args.names)
+    for p in prepare(series):
+        print(p)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

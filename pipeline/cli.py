@@ -1,4 +1,4 @@
-"""Command line: ``python -m pipeline {run,validate,evaluate,summary,batch} ...``.
+"""Command line: ``python -m pipeline {run,validate,evaluate,summary,history,batch} ...``.
 
 Exit codes (SESSION_FORMAT.md): 0 done; 2 the session is invalid or a stage cannot succeed
 (stderr ends with ``error: <file or field>: <what is wrong>``); 3 a failed QA verdict with
@@ -8,6 +8,7 @@ Exit codes (SESSION_FORMAT.md): 0 done; 2 the session is invalid or a stage cann
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -49,6 +50,12 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("summary", help="one HTML page across many sessions")
     s.add_argument("dirs", nargs="+", help="session folders (or their out/ folders)")
     s.add_argument("--html", default="summary.html", help="where to write the page")
+    h = sub.add_parser("history", help="has the rig or the arm changed between sessions? (χ² change tests)")
+    h.add_argument("dirs", nargs="+", help="session folders, run at least through register_arm")
+    h.add_argument("--html", default="history.html", help="the page to write (the JSON summary goes beside it)")
+    h.add_argument("--reference", help="session id every other session is compared with (default: the first)")
+    h.add_argument("--level", type=float, default=None, help="significance level of each test (default 0.01)")
+    h.add_argument("--inflation", type=float, default=1.0, help="variance-inflation factor on σ (default 1)")
     b = sub.add_parser("batch", help="run many sessions in parallel on Dask")
     b.add_argument("dirs", nargs="+", help="session folders, or folders holding session folders")
     b.add_argument("--workers", type=int, default=2)
@@ -105,6 +112,24 @@ def _cmd_summary(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_history(a: argparse.Namespace) -> int:
+    from pipeline.common.errors import ConfigError
+    from pipeline.qa.history import DEFAULT_LEVEL
+    from pipeline.qa.history_page import write_history
+    level = DEFAULT_LEVEL if a.level is None else a.level
+    if not 0.0 < level < 1.0:
+        raise ConfigError("--level", f"{level} is not in (0, 1)")
+    if not a.inflation > 0.0:
+        raise ConfigError("--inflation", f"{a.inflation} is not positive")
+    html, js = write_history([Path(d) for d in a.dirs], Path(a.html), a.reference, level, a.inflation)
+    summary = json.loads(js.read_text(encoding="utf-8"))
+    for p in summary["pairs"]:
+        changed = ", ".join(p["flagged"]) or "no significant change"
+        print(f"{p['a']} -> {p['b']} ({p['kind']}): {changed}")
+    print(f"history: {html} (summary {js})")
+    return 0
+
+
 def _cmd_batch(a: argparse.Namespace) -> int:
     from pipeline.engine.batch import run_batch
     return run_batch([Path(d) for d in a.dirs], workers=a.workers, scheduler=a.scheduler,
@@ -115,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     _setup_logging(a.verbose)
     cmds = {"run": _cmd_run, "validate": _cmd_validate, "evaluate": _cmd_evaluate,
-            "summary": _cmd_summary, "batch": _cmd_batch}
+            "summary": _cmd_summary, "history": _cmd_history, "batch": _cmd_batch}
     try:
         return cmds[a.cmd](a)
     except SessionError as exc:

@@ -1,0 +1,107 @@
+"""pipeline.qa.history: the χ² change test, differences of poses, taken_at, placement changes
+(pure functions on synthetic records; the rendered series is in test_history.py)."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+import numpy as np
+import pytest
+
+from pipeline.common.errors import ManifestError
+from pipeline.photogrammetry.geometry import Camera, Transform, rotvec_to_matrix
+from pipeline.qa.history import (Calibration, GroupEstimate, change_test, group_difference, parse_taken_at,
+                                 placement_change)
+
+
+def _group(value, cov, rotation=None, group="relative_orientation"):
+    k = len(value)
+    return GroupEstimate(group, tuple(f"c{i}" for i in range(k)), ("deg",) * min(k, 3) + ("mm",) * (k - 3),
+                         np.asarray(value, float), np.asarray(cov, float), rotation)
+
+
+def test_taken_at_parses_zones_and_rejects_naive_or_malformed():
+    assert parse_taken_at("2026-12-17T09:30:00Z") == dt.datetime(2026, 12, 17, 9, 30, tzinfo=dt.timezone.utc)
+    t = parse_taken_at("2026-12-17T12:30:00+03:00")
+    assert t == dt.datetime(2026, 12, 17, 9, 30, tzinfo=dt.timezone.utc)
+    assert parse_taken_at(None) is None
+    with pytest.raises(ManifestError, match="taken_at"):
+        parse_taken_at("2026-12-17T09:30:00")
+    with pytest.raises(ManifestError, match="not an ISO 8601"):
+        parse_taken_at("yesterday")
+
+
+def test_chi2_matches_the_mahalanobis_distance_and_rank():
+    C = np.array([[4.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 0.0]])   # third component fixed in both
+    a = GroupEstimate("kinematics", ("x", "y", "z"), ("mm", "mm", "mm"), np.zeros(3), C)
+    b = GroupEstimate("kinematics", ("x", "y", "z"), ("mm", "mm", "mm"), np.array([3.0, -1.0, 0.0]), C)
+    t = change_test(a, b, level=0.01)
+    d = np.array([3.0, -1.0])
+    expect = float(d @ np.linalg.inv(2 * C[:2, :2]) @ d)
+    assert t.dof == 2
+    assert t.chi2 == pytest.approx(expect, rel=1e-9)
+    assert t.top == 0 and "x +3.000 mm" in t.line
+    # a component that is a function of others (baseline = |t|) adds no degree of freedom
+    J = np.array([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+    C3 = J @ np.diag([1.0, 2.0]) @ J.T
+    a3 = GroupEstimate("kinematics", ("x", "y", "n"), ("mm",) * 3, np.zeros(3), C3)
+    b3 = GroupEstimate("kinematics", ("x", "y", "n"), ("mm",) * 3, J @ np.array([1.0, 1.0]), C3)
+    t3 = change_test(a3, b3)
+    assert t3.dof == 2
+    assert t3.chi2 == pytest.approx(1.0 / 2 + 1.0 / 4, rel=1e-6)
+
+
+def test_false_alarm_rate_on_gaussian_draws_is_the_level():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    C = A @ A.T * 1e-4 + np.diag([1e-6] * 3 + [1e-2] * 3)
+    L = np.linalg.cholesky(C)
+    n, flagged = 4000, 0
+    for _ in range(n):
+        a = _group(L @ rng.normal(size=6), C)
+        b = _group(L @ rng.normal(size=6), C)
+        flagged += change_test(a, b, level=0.05).flagged
+    # binomial σ at n = 4000, p = 0.05: 0.0034
+    assert abs(flagged / n - 0.05) < 0.012
+
+
+def test_rotation_difference_is_the_small_rotation_between_the_poses():
+    R0 = rotvec_to_matrix(np.radians([40.0, -100.0, 20.0]))
+    delta = np.radians([0.05, -0.02, 0.01])
+    R1 = rotvec_to_matrix(delta) @ R0
+    a = _group(np.concatenate([np.degrees(Transform(R0, np.zeros(3), "a", "b").rotvec()), [1, 2, 3]]),
+               np.eye(6) * 1e-4, R0, "bsk_to_oskm")
+    b = _group(np.concatenate([np.degrees(Transform(R1, np.zeros(3), "a", "b").rotvec()), [1, 2, 4]]),
+               np.eye(6) * 1e-4, R1, "bsk_to_oskm")
+    d = group_difference(a, b)
+    assert np.allclose(d[:3], np.degrees(delta), atol=1e-9)
+    assert np.allclose(d[3:], [0, 0, 1])
+
+
+def _calibration(r_scale=1.0, dr=0.0, cx=511.5, yaw_deg=0.0):
+    cam = Camera(1024, 1024, 725.0, 725.0, 511.5, 511.5, np.zeros(5))
+    left = cam.with_params(cx=cx)
+    l2r = Transform(rotvec_to_matrix(np.radians([0.0, -5.0, 0.0])), np.array([-200.0, 0.0, 0.0]), "left", "right")
+    # BSK ≈ the left camera frame: x along the baseline, z forward along +Y and 48° down (OSKM)
+    c, sn = np.cos(np.radians(48.0)), np.sin(np.radians(48.0))
+    R = np.stack([[1.0, 0.0, 0.0], [0.0, -sn, -c], [0.0, c, -sn]], 1)
+    M = rotvec_to_matrix(np.radians([0.0, 0.0, yaw_deg]))
+    b2o = Transform(M @ R, np.array([-350.0, -150.0, 100.0]), "bsk", "oskm")
+    return Calibration(left, cam, l2r, b2o, r_scale, dr)
+
+
+def test_placement_change_zero_for_the_same_calibration_and_radial_for_the_arm():
+    pts = np.array([[-400.0, 600.0, -780.0], [-150.0, 750.0, -780.0], [100.0, 950.0, -780.0]])
+    today = _calibration(r_scale=1.006)
+    assert np.abs(placement_change(today, today, pts)).max() < 1e-6
+    old = _calibration(r_scale=1.0)
+    d = placement_change(today, old, pts)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    radial = (d[:, 0] * pts[:, 0] + d[:, 1] * pts[:, 1]) / r
+    assert np.allclose(radial, r * 0.006, rtol=1e-6)
+    assert np.abs(d[:, 2]).max() < 1e-6
+    # the old principal point with today's images: a 0.8 px disparity error, δZ ≈ Z² δd / (f B)
+    d_pp = placement_change(_calibration(cx=512.3), _calibration(cx=511.5), pts)
+    c, sn = np.cos(np.radians(48.0)), np.sin(np.radians(48.0))
+    depth = (pts[1] - [-350.0, -150.0, 100.0]) @ [0.0, c, -sn]
+    assert np.linalg.norm(d_pp[1]) == pytest.approx(depth ** 2 * 0.8 / (725.0 * 200.0), rel=0.15)

@@ -6,7 +6,7 @@ SESSIONS ?=
 WORKERS ?= 2
 SCENES  := bench_small bench hard
 
-.PHONY: setup demo run test bench sample batch validate evaluate clean
+.PHONY: setup demo run test bench sample batch validate evaluate history clean
 
 setup:
 	@bash scripts/setup.sh
@@ -39,6 +39,11 @@ sample: setup
 
 batch: setup
 	$(PY) -m pipeline batch $(SESSIONS) --workers $(WORKERS)
+
+# `make history SESSIONS="a b c" [HISTORY_ARGS="--reference a --html page.html"]`
+history: setup
+	@test -n "$(SESSIONS)" || { echo 'usage: make history SESSIONS="session folders (run at least through register_arm)"'; exit 2; }
+	$(PY) -m pipeline history $(SESSIONS) $(HISTORY_ARGS)
 
 clean:
 	rm -rf .cache .pytest_cache

@@ -278,10 +278,42 @@ def render(fig: dict, cmd: str) -> str:
         for c in cols:
             if rb[c].get("error"):
                 L.append(f"\n{c}: `{rb[c]['error']}`")
+    L += render_history(fig.get("history", {}))
     mc = fig.get("montecarlo", {})
     L += ["", f"## Monte Carlo check of the propagated covariance ({fig.get('montecarlo_runs')} reruns, bench_small)",
           "", "```json", json.dumps(mc, indent=1), "```", ""]
     return "\n".join(L)
+
+
+def render_history(h: dict) -> list[str]:
+    """The session-history section (bench/history_bench.py)."""
+    if not h:
+        return []
+    if "false_alarms" not in h:
+        return ["", "## Session history change tests", "", f"`{json.dumps(h)}`"]
+    lv = h.get("level")
+    L = ["", f"## Session history change tests (`python bench/history_bench.py`, {h.get('n')} Monte Carlo reruns "
+         f"of orient + register_arm on hist_a, level {lv})", "",
+         f"False alarms over every pair of reruns (goal: within ×2 of the level, [{lv / 2:g}, {2 * lv:g}]); "
+         "√mean(χ²/dof) is the variance-inflation factor that would make the test exact.", "",
+         "| group | dof | pairs | false-alarm rate | at level 0.05 | √mean(χ²/dof) | within ×2 |", "|---|---|---|---|---|---|---|"]
+    for grp, v in h["false_alarms"].items():
+        L.append(f"| {grp} | {v['dof']} | {v['pairs']} | {fmt(v['rate'])} | {fmt(v['rate_at_0.05'])} | "
+                 f"{fmt(v['inflation'])} | {'yes' if v['within_x2'] else 'NO'} |")
+    L += ["", "Smallest change flagged in its group in 95 % of the pairs:", "",
+          "| change | group | smallest detected (95 %) |", "|---|---|---|"]
+    for kind, v in h["detection"].items():
+        L.append(f"| {kind} | {v['group']} | {fmt(v['smallest_detected_95'])} {v['unit']} |")
+    L.append(f"| dem_bias (normal power, σ of hist_a) | dem_bias | {fmt(h.get('dem_bias_smallest_detected_95_mm'))} mm |")
+    ser = h.get("series")
+    if ser:
+        L += ["", f"Rendered series (bench/history_series.py), consecutive pairs; all as expected: "
+              f"{'yes' if ser['all_ok'] else 'NO'}", "", "| pair | true change | flagged | GZU placement change, "
+              "old calibration (mm, 3 points) |", "|---|---|---|---|"]
+        for r in ser["pairs"]:
+            L.append(f"| {r['a']} → {r['b']} | {', '.join(r['expected']) or 'none'} | {', '.join(r['flagged']) or 'none'}"
+                     f" | {r['placement_all_mm'] or '—'} |")
+    return L
 
 
 def main() -> None:
@@ -290,6 +322,7 @@ def main() -> None:
     ap.add_argument("--no-hard", action="store_true")
     ap.add_argument("--batch-sessions", type=int, default=4)
     ap.add_argument("--mc-runs", type=int, default=100, help="Monte Carlo reruns of the adjustment chain")
+    ap.add_argument("--history-runs", type=int, default=40, help="Monte Carlo reruns of the history bench")
     ap.add_argument("--render-workers", type=int, default=2, help="sessions rendered side by side")
     ap.add_argument("--robustness", action="store_true",
                     help="also run bench/robustness.py (sessions unlike bench_small; about 4 min more)")
@@ -322,6 +355,7 @@ def main() -> None:
     fig["montecarlo"] = section("montecarlo", lambda: script_json("bench/montecarlo.py", "bench_small", "--n",
                                                                    str(a.mc_runs)))
     fig["montecarlo_runs"] = a.mc_runs
+    fig["history"] = section("history", lambda: script_json("bench/history_bench.py", "--n", str(a.history_runs)))
     fig["batch"] = section("batch", lambda: batch_throughput(a.batch_sessions))
     if a.robustness:
         fig["robustness"] = section("robustness", lambda: script_json("bench/robustness.py"))

@@ -60,7 +60,7 @@ from pipeline.photogrammetry.propagation import chain_covariance, chain_state
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig
 
 __all__ = ["GROUPS", "GroupEstimate", "Calibration", "SessionRecord", "ChangeTest", "PairComparison",
-           "DEFAULT_LEVEL", "parse_taken_at", "load_record", "order_records", "group_difference",
+           "DEFAULT_LEVEL", "parse_taken_at", "rig_groups", "rig_group_values", "load_record", "order_records", "group_difference",
            "change_test", "placement_change", "compare_pair", "history_summary", "working_points"]
 
 DEFAULT_LEVEL = 0.01
@@ -289,9 +289,49 @@ def _pose_vector(T: Transform, R0: np.ndarray) -> np.ndarray:
     return np.concatenate([_small_rotation_deg(T.R, R0), T.t])
 
 
+def _interior(cam: Camera) -> np.ndarray:
+    return np.array([cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist[:5]])
+
+
+def _chain_vector(rig: Rig, reg: Registration, l2r_R0: np.ndarray, b2o_R0: np.ndarray) -> np.ndarray:
+    """(15,): left_to_right δ (deg), t (mm), baseline (mm); bsk_to_oskm δ (deg), t (mm); r_scale, dr (mm)."""
+    l2r = rig.left_to_right
+    return np.concatenate([_pose_vector(l2r, l2r_R0), [np.linalg.norm(l2r.t)],
+                           _pose_vector(_bsk_to_oskm(rig, reg), b2o_R0), [reg.r_scale, reg.dr_mm]])
+
+
+_KIN_SCALE = np.diag([100.0, 1.0])
+"""(r_scale, dr_mm) → (radial scale in %, dr in mm)."""
+
+
+def rig_group_values(rig: Rig, reg: Registration, covs: dict[str, np.ndarray] | None = None
+                     ) -> dict[str, GroupEstimate]:
+    """The rig and arm groups of one session from its estimates, with the covariances
+    ``covs`` (group → (K, K); zeros when not given). See :func:`rig_groups`."""
+    covs = covs or {}
+    out: dict[str, GroupEstimate] = {}
+    for side in ("left", "right"):
+        g = f"interior_{side}"
+        out[g] = GroupEstimate(g, _CAM_LABELS, _CAM_UNITS, _interior(rig.camera(side)),
+                               covs.get(g, np.zeros((9, 9))))
+    l2r, b2o = rig.left_to_right, _bsk_to_oskm(rig, reg)
+    out["relative_orientation"] = GroupEstimate(
+        "relative_orientation", _POSE_LABELS + ("baseline",), _POSE_UNITS + ("mm",),
+        np.concatenate([_deg(l2r.rotvec()), l2r.t, [np.linalg.norm(l2r.t)]]),
+        covs.get("relative_orientation", np.zeros((7, 7))), rotation=l2r.R.copy())
+    out["bsk_to_oskm"] = _pose_group("bsk_to_oskm", b2o, covs.get("bsk_to_oskm", np.zeros((6, 6))))
+    out["kinematics"] = GroupEstimate("kinematics", ("radial_scale", "dr"), ("%", "mm"),
+                                      np.array([(reg.r_scale - 1.0) * 100.0, reg.dr_mm]),
+                                      covs.get("kinematics", np.zeros((2, 2))))
+    return out
+
+
 def rig_groups(rig: Rig, reg: Registration) -> dict[str, GroupEstimate]:
     """The rig and arm groups of one session, with covariances propagated from
-    ``rig_covariance`` and the registration (see module docstring).
+    ``rig_covariance`` and the registration (see module docstring): the interior blocks of
+    the rig-state covariance, the rest through
+    :func:`pipeline.photogrammetry.propagation.chain_covariance` (rig and registration
+    perturbed together, ``δreg = G δrig`` plus the arm-mark noise).
 
     Raises
     ------
@@ -303,34 +343,17 @@ def rig_groups(rig: Rig, reg: Registration) -> dict[str, GroupEstimate]:
         raise InputFileError("orientation.json: rig_covariance", "missing (rerun orient)")
     C = state.rig_cov
     n = len(_CAM_LABELS) + len(_POSE_LABELS)
-    out: dict[str, GroupEstimate] = {}
-    for k, side in enumerate(("left", "right")):
-        cam = rig.camera(side)
-        v = np.array([cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist[:5]])
-        sl = slice(k * n, k * n + len(_CAM_LABELS))
-        out[f"interior_{side}"] = GroupEstimate(f"interior_{side}", _CAM_LABELS, _CAM_UNITS, v, C[sl, sl].copy())
-    assert RIG_STATE_NAMES[0] == "left.fx"
-    l2r0, b2o0 = rig.left_to_right, _bsk_to_oskm(rig, reg)
-
-    def f(r: Rig, g: Registration, _m: np.ndarray) -> np.ndarray:
-        l2r = r.left_to_right
-        return np.concatenate([_pose_vector(l2r, l2r0.R), [np.linalg.norm(l2r.t)],
-                               _pose_vector(_bsk_to_oskm(r, g), b2o0.R), [g.r_scale, g.dr_mm]])
-
-    y0, cc = chain_covariance(f, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
+    if RIG_STATE_NAMES[0] != "left.fx" or RIG_STATE_NAMES[n] != "right.fx":
+        raise InputFileError("orientation.json: rig_covariance", "unexpected rig-state layout")
+    covs = {f"interior_{side}": C[k * n:k * n + 9, k * n:k * n + 9].copy() for k, side in enumerate(("left", "right"))}
+    l2r_R0, b2o_R0 = rig.left_to_right.R, _bsk_to_oskm(rig, reg).R
+    _, cc = chain_covariance(lambda r, g, _m: _chain_vector(r, g, l2r_R0, b2o_R0), rig, reg, np.zeros(0),
+                             np.zeros((0, 0)), state)
     cov = cc.chain
-    ro = slice(0, 7)
-    out["relative_orientation"] = GroupEstimate(
-        "relative_orientation", _POSE_LABELS + ("baseline",), _POSE_UNITS + ("mm",),
-        np.concatenate([_deg(l2r0.rotvec()), l2r0.t, [np.linalg.norm(l2r0.t)]]), cov[ro, ro].copy(),
-        rotation=l2r0.R.copy())
-    bo = slice(7, 13)
-    out["bsk_to_oskm"] = _pose_group("bsk_to_oskm", b2o0, cov[bo, bo].copy())
-    S = np.diag([100.0, 1.0])  # r_scale → %
-    kc = S @ cov[13:15, 13:15] @ S
-    out["kinematics"] = GroupEstimate("kinematics", ("radial_scale", "dr"), ("%", "mm"),
-                                      np.array([(reg.r_scale - 1.0) * 100.0, reg.dr_mm]), kc)
-    return out
+    covs["relative_orientation"] = cov[0:7, 0:7].copy()
+    covs["bsk_to_oskm"] = cov[7:13, 7:13].copy()
+    covs["kinematics"] = _KIN_SCALE @ cov[13:15, 13:15] @ _KIN_SCALE
+    return rig_group_values(rig, reg, covs)
 
 
 def dem_bias_group(compare: dict[str, Any]) -> GroupEstimate | None:

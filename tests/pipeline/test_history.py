@@ -1,0 +1,89 @@
+"""Session history on a rendered series (bench/history_series.py: bench_small geometry, one
+true rig and arm, other noise seeds and test-object placements; some sessions changed).
+
+Every unchanged consecutive pair must not be flagged in any group, every changed one flagged
+in exactly the groups its true change touches; the CLI writes the page and the JSON, and
+exits 2 naming a malformed ``taken_at``."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.history_series import EXPECTED_GROUPS, TEST_SERIES, prepare
+from pipeline.qa.history import DEFAULT_LEVEL, history_summary, load_record, order_records
+from tests.conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def series() -> list[Path]:
+    """The test series rendered (render cache) and run through build_manual_dem (engine cache)."""
+    return prepare(TEST_SERIES)
+
+
+@pytest.fixture(scope="module")
+def records(series):
+    return order_records([load_record(s) for s in reversed(series)])
+
+
+def test_series_is_ordered_by_taken_at(records):
+    assert [r.session_id for r in records] == [s.name for s in TEST_SERIES]
+
+
+def test_unchanged_pairs_are_not_flagged_and_changed_ones_in_the_right_groups(records):
+    _, pairs = history_summary(records, level=DEFAULT_LEVEL)
+    seen = set()
+    for p in pairs:
+        if p.kind != "consecutive":
+            continue
+        expect = EXPECTED_GROUPS[(p.a, p.b)]
+        lines = "\n".join(t.line for t in p.tests.values())
+        assert set(p.flagged) == expect, f"{p.a} -> {p.b}: flagged {p.flagged}, expected {sorted(expect)}\n{lines}"
+        assert len(p.tests) == 6   # every group, the DEM bias included
+        seen.add((p.a, p.b))
+    assert seen == set(EXPECTED_GROUPS)
+
+
+def test_reference_comparison_accumulates_the_changes(records):
+    _, pairs = history_summary(records, reference="hist_a", level=DEFAULT_LEVEL)
+    last = [p for p in pairs if p.kind == "reference" and p.b == "hist_e"][0]
+    assert {"relative_orientation", "kinematics", "interior_left", "bsk_to_oskm"} <= set(last.flagged)
+    assert "dem_bias" not in last.flagged and "interior_right" not in last.flagged
+
+
+def test_flagged_arm_scale_change_predicts_the_placement_change(records):
+    """hist_c → hist_d: the arm's radial scale changed by +0.6 %: the old radial terms with
+    today's images put the GZU short by about 0.6 % of the radius (bound: ±40 % of it, the
+    estimate's own σ on r_scale is about 0.25 %)."""
+    _, pairs = history_summary(records, level=DEFAULT_LEVEL)
+    p = [p for p in pairs if (p.a, p.b) == ("hist_c", "hist_d")][0]
+    d = p.placement_mm["kinematics"]
+    pts = records[3].work_points
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    radial = (d[:, 0] * pts[:, 0] + d[:, 1] * pts[:, 1]) / r
+    assert np.all(np.abs(radial - 0.006 * r) < 0.4 * 0.006 * r), radial
+
+
+def test_cli_writes_page_and_json_and_rejects_a_bad_taken_at(series, tmp_path):
+    page = tmp_path / "h.html"
+    r = run_cli("history", *map(str, series), "--html", str(page), "--reference", "hist_b")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(page.with_suffix(".json").read_text())
+    assert summary["ordered_by"] == "taken_at" and summary["reference"] == "hist_b"
+    assert len(summary["series"]["bsk_to_oskm"]) == len(series)
+    html = page.read_text()
+    assert "hist_c → hist_d" in html and "data:image/png;base64," in html and "http" not in html.split("<body>")[1]
+    bad = tmp_path / "bad"
+    shutil.copytree(series[0], bad, ignore=shutil.ignore_patterns("calibration", "registration", "survey", "lazma",
+                                                                   "marks", "overlays", "dem", "colmap"))
+    text = (bad / "session.yaml").read_text()
+    (bad / "session.yaml").write_text(text.replace("taken_at: '2026-03-01T08:00:00Z'", "taken_at: 2026-03-01 08:00"))
+    assert "taken_at: 2026-03-01 08:00" in (bad / "session.yaml").read_text()
+    r = run_cli("history", str(bad), str(series[1]), "--html", str(tmp_path / "x.html"))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith(f"error: {bad / 'session.yaml'}: taken_at:")
+    assert not (tmp_path / "x.html").exists() and not (tmp_path / "x.json").exists()

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import logging
 import multiprocessing
 import os
 import shutil
@@ -46,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 from bench import montecarlo as mc  # noqa: E402
 from bench.history_series import EXPECTED_GROUPS, TEST_SERIES, prepare  # noqa: E402
 from pipeline.common.io import read_json  # noqa: E402
+from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
 from pipeline.photogrammetry.geometry import Transform, rotvec_to_matrix  # noqa: E402
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig  # noqa: E402
 from pipeline.qa.history import (GROUPS, GroupEstimate, change_test, history_summary, load_record,  # noqa: E402
@@ -114,8 +116,28 @@ CHANGES: dict[str, tuple[str, str, Callable[..., tuple[Rig, Registration]], tupl
 
 
 def _init(setup: mc.Setup) -> None:
-    mc._init_worker(setup)
-    mc._W["stages"] = [s for s in mc._W["stages"] if s[0] in CHAIN]
+    """Per worker, once (as ``montecarlo._init_worker``, for orient and register_arm only):
+    the stage modules with the rerun parameters and a hard-linked session view."""
+    try:
+        import cv2
+        cv2.setNumThreads(1)
+    except ImportError:
+        pass
+    logging.getLogger().setLevel(logging.WARNING)
+    pipe = load_pipeline()
+    stages = []
+    for name in CHAIN:
+        s = pipe.stages[name]
+        mod = stage_module(s)
+        p = stage_params(s, mod)
+        extra = {k: v for k, v in mc.RERUN_PARAMS.get(name, {}).items() if k in type(p).model_fields}
+        stages.append((name, s, mod, p.model_copy(update=extra)))
+    wdir = setup.work / f"worker_{os.getpid()}"
+    shutil.rmtree(wdir, ignore_errors=True)
+    sess = wdir / "session"
+    mc.link_tree(setup.root, sess, set())
+    mc._W.update(setup=setup, pipe=pipe, stages=stages, wdir=wdir, sess=sess,
+                 session=load_session(sess, check_images=False))
 
 
 def _values(rig: Rig, reg: Registration) -> dict[str, Any]:

@@ -56,16 +56,24 @@ def test_reference_comparison_accumulates_the_changes(records):
 
 
 def test_flagged_arm_scale_change_predicts_the_placement_change(records):
-    """hist_c → hist_d: the arm's radial scale changed by +0.6 %: the old radial terms with
-    today's images put the GZU short by about 0.6 % of the radius (bound: ±40 % of it, the
-    estimate's own σ on r_scale is about 0.25 %)."""
+    """hist_c → hist_d: the arm's radial scale changed by +1 %: the old radial terms with
+    today's images put the GZU off by about 1 % of the radius, within 3σ of the estimated
+    difference (σ from both sessions' kinematics covariances) plus 0.5 mm."""
     _, pairs = history_summary(records, level=DEFAULT_LEVEL)
     p = [p for p in pairs if (p.a, p.b) == ("hist_c", "hist_d")][0]
     d = p.placement_mm["kinematics"]
-    pts = records[3].work_points
+    c, dd = records[2], records[3]
+    pts = dd.work_points
     r = np.hypot(pts[:, 0], pts[:, 1])
     radial = (d[:, 0] * pts[:, 0] + d[:, 1] * pts[:, 1]) / r
-    assert np.all(np.abs(radial - 0.006 * r) < 0.4 * 0.006 * r), radial
+    ka, kb = c.calibration, dd.calibration
+    exact = ((r - ka.dr_mm) / ka.r_scale) * kb.r_scale + kb.dr_mm - r
+    assert np.allclose(radial, exact, atol=1e-6)
+    C = c.groups["kinematics"].cov + dd.groups["kinematics"].cov      # (%, mm)
+    J = np.stack([r / 100.0, np.ones_like(r)], 1)
+    sigma = np.sqrt(np.einsum("ij,jk,ik->i", J, C, J))
+    assert np.all(np.abs(radial - 0.01 * r) < 3 * sigma + 0.5), (radial, 0.01 * r, sigma)
+    assert np.abs(d[:, 2]).max() < 1e-6
 
 
 def test_cli_writes_page_and_json_and_rejects_a_bad_taken_at(series, tmp_path):

@@ -34,10 +34,11 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -50,8 +51,15 @@ from pipeline.common.io import read_json  # noqa: E402
 from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
 from pipeline.photogrammetry.geometry import Transform, rotvec_to_matrix  # noqa: E402
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig  # noqa: E402
-from pipeline.qa.history import (GROUPS, GroupEstimate, change_test, history_summary, load_record,  # noqa: E402
-                                 order_records, rig_group_values)
+from pipeline.qa.history import (  # noqa: E402
+    GROUPS,
+    GroupEstimate,
+    change_test,
+    history_summary,
+    load_record,
+    order_records,
+    rig_group_values,
+)
 from pipeline.session.manifest import load_session  # noqa: E402
 
 CHAIN = ("orient", "register_arm")

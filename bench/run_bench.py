@@ -296,7 +296,8 @@ def render_history(h: dict) -> list[str]:
          f"of orient + register_arm on hist_a, level {lv})", "",
          f"False alarms over every pair of reruns (goal: within ×2 of the level, [{lv / 2:g}, {2 * lv:g}]); "
          "√mean(χ²/dof) is the variance-inflation factor that would make the test exact.", "",
-         "| group | dof | pairs | false-alarm rate | at level 0.05 | √mean(χ²/dof) | within ×2 |", "|---|---|---|---|---|---|---|"]
+         "| group | dof | pairs | false-alarm rate | at level 0.05 | √mean(χ²/dof) | within ×2 |",
+         "|---|---|---|---|---|---|---|"]
     for grp, v in h["false_alarms"].items():
         L.append(f"| {grp} | {v['dof']} | {v['pairs']} | {fmt(v['rate'])} | {fmt(v['rate_at_0.05'])} | "
                  f"{fmt(v['inflation'])} | {'yes' if v['within_x2'] else 'NO'} |")
@@ -304,15 +305,16 @@ def render_history(h: dict) -> list[str]:
           "| change | group | smallest detected (95 %) |", "|---|---|---|"]
     for kind, v in h["detection"].items():
         L.append(f"| {kind} | {v['group']} | {fmt(v['smallest_detected_95'])} {v['unit']} |")
-    L.append(f"| dem_bias (normal power, σ of hist_a) | dem_bias | {fmt(h.get('dem_bias_smallest_detected_95_mm'))} mm |")
+    L.append("| dem_bias (normal power, σ of hist_a) | dem_bias | "
+             f"{fmt(h.get('dem_bias_smallest_detected_95_mm'))} mm |")
     ser = h.get("series")
     if ser:
         L += ["", f"Rendered series (bench/history_series.py), consecutive pairs; all as expected: "
               f"{'yes' if ser['all_ok'] else 'NO'}", "", "| pair | true change | flagged | GZU placement change, "
               "old calibration (mm, 3 points) |", "|---|---|---|---|"]
         for r in ser["pairs"]:
-            L.append(f"| {r['a']} → {r['b']} | {', '.join(r['expected']) or 'none'} | {', '.join(r['flagged']) or 'none'}"
-                     f" | {r['placement_all_mm'] or '—'} |")
+            L.append(f"| {r['a']} → {r['b']} | {', '.join(r['expected']) or 'none'} | "
+                     f"{', '.join(r['flagged']) or 'none'} | {r['placement_all_mm'] or '—'} |")
     return L
 
 

@@ -42,9 +42,10 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -52,15 +53,14 @@ from scipy.stats import chi2
 
 from pipeline.common.errors import InputFileError, ManifestError
 from pipeline.common.io import read_json
-from pipeline.photogrammetry.geometry import (Camera, Transform, bsk_from_cameras, matrix_to_rotvec,
-                                              triangulate_pixels)
-from pipeline.photogrammetry.kinematics import (apply_radial_error, command_to_oskm, invert_radial_error,
-                                                oskm_to_command)
+from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec, triangulate_pixels
+from pipeline.photogrammetry.kinematics import apply_radial_error, command_to_oskm, invert_radial_error, oskm_to_command
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig
 
 __all__ = ["GROUPS", "GroupEstimate", "Calibration", "SessionRecord", "ChangeTest", "PairComparison",
-           "DEFAULT_LEVEL", "parse_taken_at", "rig_groups", "rig_group_values", "load_record", "order_records", "group_difference",
+           "DEFAULT_LEVEL", "parse_taken_at", "rig_groups", "rig_group_values", "load_record", "order_records",
+           "group_difference",
            "change_test", "placement_change", "compare_pair", "history_summary", "working_points"]
 
 DEFAULT_LEVEL = 0.01

@@ -10,16 +10,24 @@ from __future__ import annotations
 import datetime as _dt
 import io
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from pipeline import __version__
 from pipeline.common.io import atomic_write_text
-from pipeline.qa.history import (DEFAULT_LEVEL, GROUPS, PairComparison, SessionRecord, history_summary,
-                                 load_record, order_records)
+from pipeline.qa.history import (
+    DEFAULT_LEVEL,
+    GROUPS,
+    PairComparison,
+    SessionRecord,
+    history_summary,
+    load_record,
+    order_records,
+)
 
 REPORTS_DIR = Path(__file__).resolve().parents[2] / "reports"
 DPI = 96
@@ -89,7 +97,7 @@ def page_context(records: Sequence[SessionRecord], summary: dict[str, Any],
     return {"sessions": summary["sessions"], "groups": groups, "pairs": rows, "level": summary["level"],
             "inflation": summary["variance_inflation"], "ordered_by": summary["ordered_by"],
             "reference": summary["reference"], "version": __version__,
-            "generated": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+            "generated": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")}
 
 
 def write_history(sessions: Sequence[Path], html: Path, reference: str | None = None,

@@ -10,8 +10,14 @@ import pytest
 
 from pipeline.common.errors import ManifestError
 from pipeline.photogrammetry.geometry import Camera, Transform, rotvec_to_matrix
-from pipeline.qa.history import (Calibration, GroupEstimate, change_test, group_difference, parse_taken_at,
-                                 placement_change)
+from pipeline.qa.history import (
+    Calibration,
+    GroupEstimate,
+    change_test,
+    group_difference,
+    parse_taken_at,
+    placement_change,
+)
 
 
 def _group(value, cov, rotation=None, group="relative_orientation"):
@@ -21,9 +27,9 @@ def _group(value, cov, rotation=None, group="relative_orientation"):
 
 
 def test_taken_at_parses_zones_and_rejects_naive_or_malformed():
-    assert parse_taken_at("2026-12-17T09:30:00Z") == dt.datetime(2026, 12, 17, 9, 30, tzinfo=dt.timezone.utc)
+    assert parse_taken_at("2026-12-17T09:30:00Z") == dt.datetime(2026, 12, 17, 9, 30, tzinfo=dt.UTC)
     t = parse_taken_at("2026-12-17T12:30:00+03:00")
-    assert t == dt.datetime(2026, 12, 17, 9, 30, tzinfo=dt.timezone.utc)
+    assert t == dt.datetime(2026, 12, 17, 9, 30, tzinfo=dt.UTC)
     assert parse_taken_at(None) is None
     with pytest.raises(ManifestError, match="taken_at"):
         parse_taken_at("2026-12-17T09:30:00")

@@ -24,6 +24,7 @@ from pipeline.qa.history import (
     GROUPS,
     PairComparison,
     SessionRecord,
+    group_difference,
     history_summary,
     load_record,
     order_records,
@@ -41,7 +42,8 @@ def _png_uri(fig: Figure) -> str:
 
 
 def group_figure(records: Sequence[SessionRecord], group: str, changed_after: Sequence[int] = ()) -> str | None:
-    """Time series of one group (a PNG data URI): one panel per component with a σ, value
+    """Time series of one group (a PNG data URI): one panel per component with a σ, the value
+    minus the first session's (rotations: the small rotation from the first session's, deg)
     against the session (in order), ±σ bars; a dashed line before each session in
     ``changed_after`` (indices) marks a flagged change. None when no session has the group."""
     est = [(k, r.groups[group]) for k, r in enumerate(records) if group in r.groups]
@@ -55,16 +57,19 @@ def group_figure(records: Sequence[SessionRecord], group: str, changed_after: Se
     nrow = int(np.ceil(len(comps) / ncol))
     fig = Figure(figsize=(9.0, 2.1 * nrow), layout="constrained")
     x = [k for k, _ in est]
+    first = est[0][1]
+    rel = np.array([group_difference(first, e) for _, e in est])   # rotations: small rotation from the first
     for p, c in enumerate(comps):
         ax = fig.add_subplot(nrow, ncol, p + 1)
-        v = np.array([e.value[c] for _, e in est])
         s = np.array([e.sigma[c] for _, e in est])
-        ref = v[0]
-        ax.errorbar(x, v - ref, yerr=s, fmt="o", ms=4, capsize=3, color="#1f5fa8")
+        ax.errorbar(x, rel[:, c], yerr=s, fmt="o", ms=4, capsize=3, color="#1f5fa8")
         for k in changed_after:
             ax.axvline(k - 0.5, color="#c0392b", ls="--", lw=1)
         unit = units[c] or "1"
-        ax.set_title(f"{labels[c]} − {ref:.6g} {units[c]}".strip(), fontsize=9)
+        if first.rotation is not None and c < 3:
+            ax.set_title(f"rotation about {labels[c][1]} from the first session", fontsize=9)
+        else:
+            ax.set_title(f"{labels[c]} − {first.value[c]:.6g} {units[c]}".strip(), fontsize=9)
         ax.set_ylabel(unit, fontsize=8)
         ax.set_xticks(range(len(records)))
         ax.set_xticklabels([r.session_id for r in records], fontsize=7, rotation=30, ha="right")

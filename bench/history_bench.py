@@ -32,7 +32,6 @@ import multiprocessing
 import os
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -154,8 +153,12 @@ def _values(rig: Rig, reg: Registration) -> dict[str, Any]:
 
 
 def rerun(k: int) -> dict[str, Any]:
-    """One rerun (noise ``(seed, k)``): its group values, unchanged and under every change size."""
+    """One rerun (noise ``(seed, k)``) into ``<work>/runs/<k>/`` (orientation.json and
+    registration.json kept, so that the figures can be recomputed without rerunning)."""
     setup: mc.Setup = mc._W["setup"]
+    keep = setup.work / "runs" / str(k)
+    if (keep / "registration.json").is_file():
+        return {"k": k, "seconds": None, "dir": str(keep)}
     rng = np.random.default_rng([setup.seed, k])
     out = mc._W["wdir"] / "out"
     shutil.rmtree(out, ignore_errors=True)
@@ -164,10 +167,21 @@ def rerun(k: int) -> dict[str, Any]:
     shutil.copy(setup.nominal / "detections.json", out / "detections.json")
     t0 = time.perf_counter()
     mc.run_chain(out)
-    rig, reg = load_rig(out / "orientation.json"), load_registration(out / "registration.json")
+    tmp = keep.with_name(f".{k}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for f in ("orientation.json", "registration.json"):
+        shutil.copy(out / f, tmp / f)
+    os.replace(tmp, keep)
+    return {"k": k, "seconds": time.perf_counter() - t0, "dir": str(keep)}
+
+
+def run_values(d: Path) -> dict[str, Any]:
+    """The group values of one kept rerun, unchanged and under every change size."""
+    rig, reg = load_rig(d / "orientation.json"), load_registration(d / "registration.json")
     changed = {kind: [_values(*fn(rig, reg, *args, float(s))) for s in sizes]
                for kind, (_g, _u, fn, args, sizes) in CHANGES.items()}
-    return {"k": k, "seconds": time.perf_counter() - t0, "values": _values(rig, reg), "changed": changed}
+    return {"values": _values(rig, reg), "changed": changed}
 
 
 def _estimate(nominal: GroupEstimate, v: tuple[np.ndarray, np.ndarray | None]) -> GroupEstimate:
@@ -268,7 +282,11 @@ def main(argv: list[str] | None = None) -> int:
     orient = read_json(nominal_out / "orientation.json")
     regj = read_json(nominal_out / "registration.json")
     dot_a, dot_tau = mc.dot_variance(nominal_out)
-    work = Path(tempfile.mkdtemp(prefix="history_bench."))
+    import hashlib
+    key = hashlib.sha256((nominal_out / "orientation.json").read_bytes() + (nominal_out / "registration.json")
+                         .read_bytes() + f"seed={a.seed}".encode()).hexdigest()[:12]
+    work = ROOT / ".cache" / "history_bench" / key     # reruns kept: figures recomputed without rerunning
+    work.mkdir(parents=True, exist_ok=True)
     setup = mc.Setup(root.resolve(), nominal_out.resolve(), work.resolve(),
                      load_session(root, check_images=False).manifest.survey.picks,
                      float(orient.get("sigma0", 1.0)), float(np.sqrt(regj.get("variance_factor", 1.0))), 0.0,
@@ -285,11 +303,14 @@ def main(argv: list[str] | None = None) -> int:
             _init(setup)
             runs = [rerun(k) for k in range(a.n)]
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        for w in work.glob("worker_*"):
+            shutil.rmtree(w, ignore_errors=True)
     t_runs = time.perf_counter() - t1
+    secs = [r["seconds"] for r in runs if r["seconds"] is not None]
+    runs = [run_values(Path(r["dir"])) for r in runs]
     res: dict[str, Any] = {
         "session": str(root), "n": a.n, "level": a.level, "seconds_prepare": t_prep, "seconds_reruns": t_runs,
-        "seconds_per_rerun_median": float(np.median([r["seconds"] for r in runs])),
+        "seconds_per_rerun_median": float(np.median(secs)) if secs else None, "reruns_cached": a.n - len(secs),
         "scales": {"dots": setup.dot_scale, "dots_tau_px": dot_tau, "dots_a": dot_a, "marks": setup.mark_scale},
         "false_alarms": false_alarms(runs, nominal, a.level),
         "detection": detection(runs, nominal, a.level),

@@ -102,6 +102,10 @@ class GroupEstimate:
         Covariance in those units² (rotations: of the small rotation ``δ``, deg²).
     rotation : (3, 3) array or None
         The estimated rotation of a pose group (``value[:3]`` ≈ its rotation vector).
+    derived : int
+        How many trailing components are functions of the others (the baseline of the
+        relative orientation): shown and reported, left out of the χ² (they add no degree of
+        freedom, and linearized at two sessions' estimates they would add a spurious one).
     """
 
     group: str
@@ -110,6 +114,7 @@ class GroupEstimate:
     value: np.ndarray
     cov: np.ndarray
     rotation: np.ndarray | None = None
+    derived: int = 0
 
     @property
     def sigma(self) -> np.ndarray:
@@ -318,7 +323,7 @@ def rig_group_values(rig: Rig, reg: Registration, covs: dict[str, np.ndarray] | 
     out["relative_orientation"] = GroupEstimate(
         "relative_orientation", _POSE_LABELS + ("baseline",), _POSE_UNITS + ("mm",),
         np.concatenate([_deg(l2r.rotvec()), l2r.t, [np.linalg.norm(l2r.t)]]),
-        covs.get("relative_orientation", np.zeros((7, 7))), rotation=l2r.R.copy())
+        covs.get("relative_orientation", np.zeros((7, 7))), rotation=l2r.R.copy(), derived=1)
     out["bsk_to_oskm"] = _pose_group("bsk_to_oskm", b2o, covs.get("bsk_to_oskm", np.zeros((6, 6))))
     out["kinematics"] = GroupEstimate("kinematics", ("radial_scale", "dr"), ("%", "mm"),
                                       np.array([(reg.r_scale - 1.0) * 100.0, reg.dr_mm]),
@@ -350,7 +355,13 @@ def rig_groups(rig: Rig, reg: Registration) -> dict[str, GroupEstimate]:
     _, cc = chain_covariance(lambda r, g, _m: _chain_vector(r, g, l2r_R0, b2o_R0), rig, reg, np.zeros(0),
                              np.zeros((0, 0)), state)
     cov = cc.chain
-    covs["relative_orientation"] = cov[0:7, 0:7].copy()
+    # the baseline is |t|: its row is u·C_t (u = t/|t|) exactly, so it adds no degree of freedom
+    ro = cov[0:7, 0:7].copy()
+    t = rig.left_to_right.t
+    J = np.zeros((7, 6))
+    J[:6, :6] = np.eye(6)
+    J[6, 3:6] = t / np.linalg.norm(t)
+    covs["relative_orientation"] = J @ ro[:6, :6] @ J.T
     covs["bsk_to_oskm"] = cov[7:13, 7:13].copy()
     covs["kinematics"] = _KIN_SCALE @ cov[13:15, 13:15] @ _KIN_SCALE
     return rig_group_values(rig, reg, covs)
@@ -460,8 +471,8 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
     """χ² test of ``b ⊖ a`` against ``inflation² (C_a + C_b)``.
 
     The degrees of freedom are the rank of the combined covariance (parameters fixed in both
-    sessions, and functions of others such as the baseline, add none); the pseudo-inverse is
-    taken on the correlation matrix, so components of any unit weigh alike.
+    sessions add none; ``derived`` components such as the baseline are left out); the
+    pseudo-inverse is taken on the correlation matrix, so components of any unit weigh alike.
 
     Parameters
     ----------
@@ -476,13 +487,16 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
     C = (np.asarray(a.cov, float) + np.asarray(b.cov, float)) * inflation ** 2
     s = np.sqrt(np.clip(np.diag(C), 0.0, None))
     live = s > 0
+    tested = live.copy()
+    if a.derived:
+        tested[len(tested) - a.derived:] = False
     dof, x2 = 0, 0.0
-    if live.any():
-        sl = s[live]
-        R = C[np.ix_(live, live)] / np.outer(sl, sl)
+    if tested.any():
+        sl = s[tested]
+        R = C[np.ix_(tested, tested)] / np.outer(sl, sl)
         w, V = np.linalg.eigh(R)
         keep = w > 1e-9 * max(float(w.max()), 1e-300)
-        z = V[:, keep].T @ (d[live] / sl)
+        z = V[:, keep].T @ (d[tested] / sl)
         x2 = float(np.sum(z * z / w[keep]))
         dof = int(keep.sum())
     p = float(chi2.sf(x2, dof)) if dof else 1.0

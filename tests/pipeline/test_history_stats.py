@@ -47,14 +47,18 @@ def test_chi2_matches_the_mahalanobis_distance_and_rank():
     assert t.dof == 2
     assert t.chi2 == pytest.approx(expect, rel=1e-9)
     assert t.top == 0 and "x +3.000 mm" in t.line
-    # a component that is a function of others (baseline = |t|) adds no degree of freedom
-    J = np.array([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
-    C3 = J @ np.diag([1.0, 2.0]) @ J.T
-    a3 = GroupEstimate("kinematics", ("x", "y", "n"), ("mm",) * 3, np.zeros(3), C3)
-    b3 = GroupEstimate("kinematics", ("x", "y", "n"), ("mm",) * 3, J @ np.array([1.0, 1.0]), C3)
+    # a component that is a function of others (baseline = |t|), linearized at two different
+    # estimates, adds no degree of freedom: it is left out of the χ² but still reported
+    Ja = np.array([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+    Jb = np.array([[1.0, 0.0], [0.0, 1.0], [0.8, 0.6]])
+    a3 = GroupEstimate("kinematics", ("x", "y", "n"), ("mm",) * 3, np.zeros(3), Ja @ np.diag([1.0, 2.0]) @ Ja.T,
+                       derived=1)
+    b3 = GroupEstimate("kinematics", ("x", "y", "n"), ("mm",) * 3, np.array([1.0, 1.0, 9.0]),
+                       Jb @ np.diag([1.0, 2.0]) @ Jb.T, derived=1)
     t3 = change_test(a3, b3)
     assert t3.dof == 2
     assert t3.chi2 == pytest.approx(1.0 / 2 + 1.0 / 4, rel=1e-6)
+    assert t3.labels[t3.top] == "n"
 
 
 def test_false_alarm_rate_on_gaussian_draws_is_the_level():

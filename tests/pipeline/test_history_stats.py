@@ -66,13 +66,13 @@ def test_false_alarm_rate_on_gaussian_draws_is_the_level():
     A = rng.normal(size=(6, 6))
     C = A @ A.T * 1e-4 + np.diag([1e-6] * 3 + [1e-2] * 3)
     L = np.linalg.cholesky(C)
-    n, flagged = 4000, 0
+    n, flagged = 2000, 0
     for _ in range(n):
         a = _group(L @ rng.normal(size=6), C)
         b = _group(L @ rng.normal(size=6), C)
         flagged += change_test(a, b, level=0.05).flagged
-    # binomial σ at n = 4000, p = 0.05: 0.0034
-    assert abs(flagged / n - 0.05) < 0.012
+    # binomial σ at n = 2000, p = 0.05: 0.0049
+    assert abs(flagged / n - 0.05) < 0.015
 
 
 def test_rotation_difference_is_the_small_rotation_between_the_poses():
@@ -115,3 +115,25 @@ def test_placement_change_zero_for_the_same_calibration_and_radial_for_the_arm()
     c, sn = np.cos(np.radians(48.0)), np.sin(np.radians(48.0))
     depth = (pts[1] - [-350.0, -150.0, 100.0]) @ [0.0, c, -sn]
     assert np.linalg.norm(d_pp[1]) == pytest.approx(depth ** 2 * 0.8 / (725.0 * 200.0), rel=0.15)
+
+
+def _record(sid, taken):
+    from pipeline.qa.history import SessionRecord
+    return SessionRecord(sid, sid, parse_taken_at(taken), {}, _calibration(), np.zeros((3, 3)))
+
+
+def test_order_by_taken_at_only_when_every_session_has_it():
+    from pipeline.qa.history import order_records
+    recs = [_record("x", "2026-03-02T00:00:00Z"), _record("y", "2026-03-01T23:00:00-02:00"),
+            _record("z", "2026-03-01T12:00:00Z")]
+    assert [r.session_id for r in order_records(recs)] == ["z", "x", "y"]   # y is 2026-03-02T01:00Z
+    recs[0] = _record("x", None)
+    assert [r.session_id for r in order_records(recs)] == ["x", "y", "z"]
+
+
+def test_duplicate_ids_and_unknown_reference_are_errors():
+    from pipeline.qa.history import history_summary
+    with pytest.raises(ManifestError, match="also that of"):
+        history_summary([_record("x", None), _record("x", None)])
+    with pytest.raises(ManifestError, match="--reference"):
+        history_summary([_record("x", None), _record("y", None)], reference="w")

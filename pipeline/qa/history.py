@@ -115,6 +115,9 @@ class GroupEstimate:
     cov: np.ndarray
     rotation: np.ndarray | None = None
     derived: int = 0
+    fixed: tuple[bool, ...] = ()
+    """Per component: held at a prior value in this session rather than estimated (the arm's
+    radial terms when the poses do not determine them); such a component is not compared."""
 
     @property
     def sigma(self) -> np.ndarray:
@@ -325,9 +328,11 @@ def rig_group_values(rig: Rig, reg: Registration, covs: dict[str, np.ndarray] | 
         np.concatenate([_deg(l2r.rotvec()), l2r.t, [np.linalg.norm(l2r.t)]]),
         covs.get("relative_orientation", np.zeros((7, 7))), rotation=l2r.R.copy(), derived=1)
     out["bsk_to_oskm"] = _pose_group("bsk_to_oskm", b2o, covs.get("bsk_to_oskm", np.zeros((6, 6))))
+    est = ((reg.raw or {}).get("kinematic_error") or {}).get("estimated") or {}
     out["kinematics"] = GroupEstimate("kinematics", ("radial_scale", "dr"), ("%", "mm"),
                                       np.array([(reg.r_scale - 1.0) * 100.0, reg.dr_mm]),
-                                      covs.get("kinematics", np.zeros((2, 2))))
+                                      covs.get("kinematics", np.zeros((2, 2))),
+                                      fixed=(not est.get("r_scale", True), not est.get("dr_mm", True)))
     return out
 
 
@@ -471,7 +476,8 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
     """χ² test of ``b ⊖ a`` against ``inflation² (C_a + C_b)``.
 
     The degrees of freedom are the rank of the combined covariance (parameters fixed in both
-    sessions add none; ``derived`` components such as the baseline are left out); the
+    sessions add none; ``derived`` components such as the baseline, and components ``fixed``
+    at a prior in either session, are left out); the
     pseudo-inverse is taken on the correlation matrix, so components of any unit weigh alike.
 
     Parameters
@@ -490,6 +496,12 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
     tested = live.copy()
     if a.derived:
         tested[len(tested) - a.derived:] = False
+    fixed = np.zeros(len(d), bool)
+    for e in (a, b):
+        if e.fixed:
+            fixed |= np.asarray(e.fixed, bool)
+    tested &= ~fixed
+    live &= ~fixed
     dof, x2 = 0, 0.0
     if tested.any():
         sl = s[tested]
@@ -506,6 +518,9 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
     line = (f"{GROUPS.get(a.group, a.group)}: {'CHANGED' if flagged else 'no significant change'}; largest "
             f"{a.labels[top]} {_fmt_value(float(d[top]), a.units[top])} ({score[top]:.1f} σ); "
             f"χ² = {x2:.1f}, {dof} dof, p = {p:.2g}")
+    if fixed.any():
+        names = ", ".join(a.labels[k] for k in np.nonzero(fixed)[0])
+        line += f"; {names} held fixed (not determined) in a session: not compared"
     return ChangeTest(a.group, a.labels, a.units, d, s, x2, dof, p, level, flagged, top, line)
 
 

@@ -137,3 +137,14 @@ def test_duplicate_ids_and_unknown_reference_are_errors():
         history_summary([_record("x", None), _record("x", None)])
     with pytest.raises(ManifestError, match="--reference"):
         history_summary([_record("x", None), _record("y", None)], reference="w")
+
+
+def test_a_component_held_fixed_in_one_session_is_not_compared():
+    C = np.diag([0.09, 4.0])
+    a = GroupEstimate("kinematics", ("radial_scale", "dr"), ("%", "mm"), np.array([1.4, 3.0]), C)
+    b = GroupEstimate("kinematics", ("radial_scale", "dr"), ("%", "mm"), np.array([0.0, 12.0]), C,
+                      fixed=(True, False))
+    t = change_test(a, b)
+    assert t.dof == 1
+    assert t.chi2 == pytest.approx(81.0 / 8.0)
+    assert "radial_scale held fixed" in t.line and t.labels[t.top] == "dr"

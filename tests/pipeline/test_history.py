@@ -49,10 +49,17 @@ def test_unchanged_pairs_are_not_flagged_and_changed_ones_in_the_right_groups(re
 
 
 def test_reference_comparison_accumulates_the_changes(records):
+    """Against hist_a, every later change shows. The arm's +1 % shows against hist_d; in
+    hist_e the registration cannot determine r_scale (one arm mark fits badly after the rig
+    turned, RMS ≈ 5 mm) and holds it fixed: then it is not compared, and the line says so."""
     _, pairs = history_summary(records, reference="hist_a", level=DEFAULT_LEVEL)
-    last = [p for p in pairs if p.kind == "reference" and p.b == "hist_e"][0]
-    assert {"relative_orientation", "kinematics", "interior_left", "bsk_to_oskm"} <= set(last.flagged)
+    ref = {p.b: p for p in pairs if p.kind == "reference"}
+    assert set(ref["hist_d"].flagged) == {"relative_orientation", "kinematics"}
+    last = ref["hist_e"]
+    assert {"relative_orientation", "interior_left", "bsk_to_oskm"} <= set(last.flagged)
     assert "dem_bias" not in last.flagged and "interior_right" not in last.flagged
+    kin = last.tests["kinematics"]
+    assert kin.flagged or "radial_scale held fixed" in kin.line
 
 
 def test_flagged_arm_scale_change_predicts_the_placement_change(records):

@@ -17,7 +17,7 @@ import numpy as np
 
 from pipeline.common.errors import StageFailure
 from pipeline.common.images import read_gray
-from pipeline.common.io import write_json
+from pipeline.artifacts import Lazma, write_artifact
 from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
 from pipeline.photogrammetry.lazma import (expected_gzu_px, final_command, lazma_geometry, match_covariance, match_gzu,
                             roi_from_difference)
@@ -187,7 +187,7 @@ def run(ctx: StageContext) -> StageResult:
         "fit_rms_mm": rms,
         "matched_points": {"reference_px": uv_r[k], "control_px": uv_c[k]},
     }
-    write_json(ctx.outputs["lazma"], out, ctx.session.id)
+    write_artifact(ctx.outputs["lazma"], Lazma.build(out, ctx.session.id))
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(n_in), "fit_rms_mm": rms,
                "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref))}
     warnings = []

@@ -28,7 +28,8 @@ from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build
 from pipeline.photogrammetry.dense import MatchParams
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
-from pipeline.common.io import write_float_tif, write_json
+from pipeline.common.io import write_float_tif
+from pipeline.artifacts import DemMeta, write_artifact
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
 
@@ -126,7 +127,7 @@ def run(ctx: StageContext) -> StageResult:
         # identical runs, or every stage downstream of it would rerun
         "stats": {k: v for k, v in st.items() if k != "timings_s"},
     }
-    write_json(out["dem_meta"], meta, ctx.session.id)
+    write_artifact(out["dem_meta"], DemMeta.build(meta, ctx.session.id))
 
     n = g.rows * g.cols
     metrics = {

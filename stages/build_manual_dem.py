@@ -21,7 +21,8 @@ import numpy as np
 from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import triangulate_pixels
-from pipeline.common.io import read_float_tif, read_json, write_float_tif, write_json
+from pipeline.common.io import read_float_tif, read_json, write_float_tif
+from pipeline.artifacts import DemCompare, write_artifact
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 
@@ -145,7 +146,7 @@ def run(ctx: StageContext) -> StageResult:
     write_float_tif(ctx.outputs["manual_dem"], manual)
     if "dem_diff" in ctx.outputs:
         write_float_tif(ctx.outputs["dem_diff"], np.where(both, diff, np.nan))
-    write_json(ctx.outputs["dem_compare"], compare, ctx.session.id)
+    write_artifact(ctx.outputs["dem_compare"], DemCompare.build(compare, ctx.session.id))
     metrics = {"n_manual_points": float(len(P)), "points_rms_mm": s_pts["rms"], "points_mean_mm": s_pts["mean"],
                "points_max_abs_mm": s_pts["max_abs"], "cells_rms_mm": s_cells["rms"],
                "cells_mean_mm": s_cells["mean"], "cells_compared": float(both.sum())}

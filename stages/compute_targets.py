@@ -21,14 +21,15 @@ import numpy as np
 
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
-from pipeline.common.io import read_float_tif, read_json, write_json
+from pipeline.artifacts import Targets, overall_verdict, target_verdict, write_artifact
+from pipeline.common.io import read_float_tif, read_json
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
 from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
 from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
                               epipolar_residual_px, frames_of,
                               pick_to_oskm, placement_point, reachability, refine_right_pick,
-                              refined_pick_covariance, triangulate_osk)
+                              placement_grid, refined_pick_covariance, triangulate_osk)
 
 
 class Params(StageParams):
@@ -57,6 +58,9 @@ class Params(StageParams):
     """Smallest height σ assigned to a DEM pick from the DEM itself, mm (the DEM's own σ,
     ``dem_sigma.tif``, and the terrain's spread about a plane over the 4×4 cells around the
     pick are used when larger); the orientation and registration add their part on top."""
+    grid_nodes: int = 24
+    """Nodes along the DEM's longer side of the placement grid written for the report's target
+    explorer (``targets.json: placement_grid``; 0 writes none)."""
     propagate: bool = True
     """Propagate the covariances. Off only in the reruns of ``bench/montecarlo.py``, which
     need the positions and commands alone (covariances and σ are then null, verdict fail)."""
@@ -220,6 +224,26 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
     return out
 
 
+def _placement_grid(ctx: StageContext, rig: Rig, reg: Registration, state, params: Params, s0: float,
+                    dr0: float):
+    """The predicted placement of a DEM pick on a coarse grid over the DEM (for the report's
+    target explorer), or None without a DEM."""
+    if "dem" not in ctx.inputs or "dem_meta" not in ctx.inputs:
+        return None
+    from pipeline.artifacts import to_plain
+    from pipeline.artifacts.targets import PlacementGrid
+
+    meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
+    info = DemGridInfo((float(meta["origin_mm"][0]), float(meta["origin_mm"][1])), float(meta["cell_mm"]),
+                       (int(meta["shape"][0]), int(meta["shape"][1])))
+    dem = read_float_tif(ctx.inputs["dem"])
+    sig = read_float_tif(ctx.inputs["dem_sigma"]) if "dem_sigma" in ctx.inputs else None
+    g = placement_grid(dem, info, sig, rig, reg, state, s0, dr0, params.dem_sigma_floor_mm, params.grid_nodes)
+    return PlacementGrid.model_validate(to_plain({"origin_mm": g.origin_mm, "step_mm": g.step_mm, "shape": list(g.radius_3sigma_mm.shape),
+                                "radius_3sigma_mm": np.round(g.radius_3sigma_mm, 4),
+                                "sigma_z_mm": np.round(g.sigma_z_mm, 4)}))
+
+
 def run(ctx: StageContext) -> StageResult:
     """Compute every target's position, covariance, command and reachability."""
     params: Params = ctx.params
@@ -237,15 +261,21 @@ def run(ctx: StageContext) -> StageResult:
         if tid in targets:
             raise InputFileError("survey/dem_picks.csv", f"id {tid!r} is also a target in survey/picks.csv")
         targets[tid] = e
-    write_json(ctx.outputs["targets"], {"targets": targets, "pick_sigma_px": params.pick_sigma_px,
-                                        "kinematic_compensation": {"r_scale": s0, "dr_mm": dr0}},
-               ctx.session.id)
-
     req = ctx.session.manifest.requirements.target_error_mm
+    doc = Targets.build({"targets": targets, "pick_sigma_px": params.pick_sigma_px,
+                         "kinematic_compensation": {"r_scale": s0, "dr_mm": dr0}, "requirement_mm": req},
+                        ctx.session.id)
+    for t in doc.targets.values():
+        t.verdict = target_verdict(t, req)
+    grid = _placement_grid(ctx, rig, reg, state, params, s0, dr0) if params.propagate and params.grid_nodes > 0 else None
+    if grid is not None:
+        doc.placement_grid = grid
+    write_artifact(ctx.outputs["targets"], doc)
+
     reach = [e for e in targets.values() if e.get("reachable")]
     solved = [e for e in targets.values() if e.get("xyz_oskm") is not None]
     radii = [e["placement_radius_3sigma_mm"] for e in reach if e.get("placement_radius_3sigma_mm") is not None]
-    verdict = "pass" if reach and len(radii) == len(reach) and max(radii) <= req else "fail"
+    verdict = overall_verdict(doc.targets, req)
     if not params.propagate:
         warnings.append("covariances not propagated (compute_targets.propagate: false): no σ, verdict fail")
     metrics: dict[str, float] = {

@@ -24,7 +24,8 @@ import numpy as np
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.common.images import read_gray
-from pipeline.common.io import write_dots_csv, write_json, write_marks_csv
+from pipeline.artifacts import Detections, write_artifact
+from pipeline.common.io import write_dots_csv, write_marks_csv
 from pipeline.photogrammetry.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
                             detect_image, overlay)
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
@@ -199,13 +200,13 @@ def run(ctx: StageContext) -> StageResult:
         finish(info, gray.pop(info["rel"]))
     for info in ctx.progress(regis, "registration images"):
         finish(info, load(info["rel"]))
-    write_json(ctx.outputs["detections"], {
+    write_artifact(ctx.outputs["detections"], Detections.build({
         "images": summary,
         "cameras_used": {k: v.to_json() for k, v in cams.items()},
         "camera_prefit": prefit,
         "boards": sorted(models),
         "arm_marks": sorted(arm_by_name),
-    }, s.id)
+    }, s.id))
     # figures
     cal_counts = [summary[i["rel"]]["n_dots"] for i in calib]
     sig = [float(x) for i in calib for b in dets[i["rel"]].boards.values() if b.accepted and b.dots is not None

@@ -27,7 +27,8 @@ from pipeline.photogrammetry.adjustment import (CAMERA_PARAMS, SIDES, Adjustment
 from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
-from pipeline.common.io import atomic_write_text, read_json, read_table_csv, write_json
+from pipeline.common.io import atomic_write_text, read_json, read_table_csv
+from pipeline.artifacts import Orientation, write_artifact
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
 from pipeline.session.manifest import Session
 from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
@@ -336,7 +337,7 @@ def run(ctx: StageContext) -> StageResult:
         cross, cross_m = opencv_crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
     size = nominal["left"].size
     d = _orientation_json(adj, obs, positions, reference, size, poses, checks, cross)
-    write_json(ctx.outputs["orientation"], d, s.id)
+    write_artifact(ctx.outputs["orientation"], Orientation.build(d, s.id))
     _residuals_csv(ctx.outputs["orient_residuals"], adj, obs)
     _colmap(ctx.outputs["colmap"], adj, obs, positions)
     write_stereo_yaml(ctx.outputs["stereo_opencv"], adj.solution.left, adj.solution.right, adj.solution.left_to_right)

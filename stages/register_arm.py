@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.common.errors import StageFailure
-from pipeline.common.io import read_json, write_json
+from pipeline.common.io import read_json
+from pipeline.artifacts import Registration, write_artifact
 from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (PoseGzu, RadialChoice, RegistrationFit, choose_radial_terms, design_from_manifest,
@@ -179,7 +180,7 @@ def run(ctx: StageContext) -> StageResult:
     }
     if G is not None:
         out["rig_jacobian"] = {"rows": list(REG_STATE_NAMES), "cols": list(RIG_STATE_NAMES), "matrix": G}
-    write_json(ctx.outputs["registration"], out, ctx.session.id)
+    write_artifact(ctx.outputs["registration"], Registration.build(out, ctx.session.id))
     metrics = {"rms_mm": rms, "max_residual_mm": float(norms.max()), "sigma0": fit.sigma0,
                "n_poses_used": float(len(used)), "n_poses_dropped": float(len(dropped)),
                "sigma_rot_deg": float(np.degrees(np.linalg.norm(sig[:3]))),

@@ -19,14 +19,14 @@ class Params(StageParams):
 
     max_image_px: int = Field(900, ge=200, le=4096, description="larger side of an embedded image, px")
     jpeg_quality: int = Field(80, ge=30, le=95, description="JPEG quality of embedded photographs")
-    max_overlays: int = Field(64, ge=0, description="most detection overlays shown")
-    surface_cells: int = Field(70, ge=10, le=300, description="grid cells per side of the 3D views")
+    max_overlays: int = Field(64, ge=0, description="most detection thumbnails shown")
+    thumb_px: int = Field(240, ge=80, le=900, description="larger side of a detection thumbnail, px")
 
 
 def run(ctx: StageContext) -> StageResult:
     p: Params = ctx.params
     out = ctx.outputs["report"]
-    opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.surface_cells)
+    opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)
     problems = write_report(ctx.session, ctx.inputs, out, opts)
     size = out.stat().st_size
     ctx.log.info("render_report: %s (%.2f MB, %d problems)", out.name, size / 1e6, len(problems))

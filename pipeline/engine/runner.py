@@ -35,6 +35,7 @@ from pipeline import FORMAT, __version__
 from pipeline.engine.config import PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
 from pipeline.common.errors import SessionError, StageFailure
 from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
+from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.io import atomic_write_text, read_json, write_json
 from pipeline.session.manifest import MANIFEST, Session, load_session
 from pipeline.engine.stage import StageContext, StageResult
@@ -276,9 +277,9 @@ class Runner:
                 if not p.exists():
                     raise RuntimeError(f"stage {s.name} did not write its output {art!r}")
         mpath = staging / "metrics" / f"{s.name}.json"
-        write_json(mpath, {"stage": s.name, "seconds": seconds, "metrics": result.metrics,
-                           "verdicts": result.verdicts, "warnings": result.warnings,
-                           "details": result.details}, session.id)
+        write_artifact(mpath, StageMetrics.build({"stage": s.name, "seconds": seconds, "metrics": result.metrics,
+                                                  "verdicts": result.verdicts, "warnings": result.warnings,
+                                                  "details": result.details}, session.id))
         moves = [(outputs[a], self.artifact_path(a)) for a in s.outputs]
         moves.append((mpath, self.out / "metrics" / f"{s.name}.json"))
         return result, seconds, moves
@@ -505,7 +506,7 @@ class Runner:
         for k, v in verdicts.items():
             flat.setdefault(f"verdict.{k}", v)
         flat["warnings.count"] = len(self.warnings)
-        write_json(self.out / "metrics.json", flat, session.id)
+        write_artifact(self.out / "metrics.json", MetricsSummary.build(flat, session.id))
 
 
 def run_session(session_root: Path | str, options: RunOptions | None = None) -> RunOutcome:

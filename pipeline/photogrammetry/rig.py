@@ -14,7 +14,8 @@ import numpy as np
 
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import Camera, Transform
-from pipeline.common.io import read_json
+from pipeline.artifacts import read_orientation, read_registration
+from pipeline.artifacts.base import dump
 
 
 @dataclass(frozen=True)
@@ -56,23 +57,22 @@ class Rig:
 
 
 def load_rig(path: Path, rel: str = "orientation.json") -> Rig:
-    d = read_json(path, rel)
+    """The rig of ``orientation.json`` (read and checked by :func:`pipeline.artifacts.read_orientation`)."""
+    o = read_orientation(path, rel)
+    d = dump(o)
     try:
-        cams = d["cameras"]
-        size = d.get("image_size")
         def cam(side: str) -> Camera:
-            c = dict(cams[side])
-            if "width" not in c and size:
-                c["width"], c["height"] = size
+            c = dump(getattr(o.cameras, side))
+            if c.get("width") is None and o.image_size:
+                c["width"], c["height"] = o.image_size
             return Camera.from_json(c)
-        cov = d.get("covariance")
         return Rig(
             left=cam("left"), right=cam("right"),
             osk_to_left=Transform.from_json(d["osk_to_left"], "osk", "left", f"{rel}: osk_to_left"),
             osk_to_right=Transform.from_json(d["osk_to_right"], "osk", "right", f"{rel}: osk_to_right"),
             bsk_to_osk=Transform.from_json(d["bsk_to_osk"], "bsk", "osk", f"{rel}: bsk_to_osk"),
-            param_names=tuple(p["name"] for p in d.get("parameters", [])),
-            covariance=None if cov is None else np.asarray(cov["matrix"], float),
+            param_names=tuple(p.name for p in o.parameters),
+            covariance=None if o.covariance is None else np.asarray(o.covariance.matrix, float),
             raw=d,
         )
     except (KeyError, TypeError, ValueError) as exc:
@@ -103,15 +103,15 @@ class Registration:
 
 
 def load_registration(path: Path, rel: str = "registration.json") -> Registration:
-    d = read_json(path, rel)
+    """The registration of ``registration.json`` (:func:`pipeline.artifacts.read_registration`)."""
+    g = read_registration(path, rel)
+    d = dump(g)
     try:
-        k = d.get("kinematic_error", {})
-        cov = d.get("covariance")
         return Registration(
             osk_to_oskm=Transform.from_json(d["osk_to_oskm"], "osk", "oskm", f"{rel}: osk_to_oskm"),
-            r_scale=float(k.get("r_scale", 1.0)), dr_mm=float(k.get("dr_mm", 0.0)),
-            param_names=tuple(cov["names"]) if cov else (),
-            covariance=None if cov is None else np.asarray(cov["matrix"], float),
+            r_scale=float(g.kinematic_error.r_scale), dr_mm=float(g.kinematic_error.dr_mm),
+            param_names=tuple(g.covariance.names) if g.covariance else (),
+            covariance=None if g.covariance is None else np.asarray(g.covariance.matrix, float),
             raw=d,
         )
     except (KeyError, TypeError, ValueError) as exc:

@@ -409,3 +409,111 @@ def dem_pick_chain(x: np.ndarray, X_osk: np.ndarray, rig: Rig, reg: Registration
         return np.concatenate([[ze], placement_point(np.array([x[0], x[1], ze]), g, s0, dr0)])
 
     return f
+
+
+# --------------------------------------------------------------------------- placement grid
+
+
+@dataclass(frozen=True)
+class PlacementGridResult:
+    """Predicted DEM-pick placement on a coarse grid (see :func:`placement_grid`).
+
+    Attributes
+    ----------
+    origin_mm : (2,) OSKM X, Y of node [0, 0], mm
+    step_mm : float
+        Node spacing along X and Y, mm.
+    radius_3sigma_mm : (rows, cols) array
+        3·sqrt(trace(placement covariance)), mm; NaN where the DEM has no height.
+    sigma_z_mm : (rows, cols) array
+        σ of the height a DEM pick gets there (DEM σ, terrain spread and the chain), mm.
+    """
+
+    origin_mm: tuple[float, float]
+    step_mm: float
+    radius_3sigma_mm: np.ndarray
+    sigma_z_mm: np.ndarray
+
+
+def placement_grid(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None, rig: Rig, reg: Registration,
+                   state, s0: float, dr0: float, sigma_floor_mm: float, nodes: int = 24) -> PlacementGridResult:
+    """The σ a ``dem_picks.csv`` row would get, on a coarse grid of nodes over the DEM
+    (:func:`dem_pick_placement` at every node; NaN where the DEM has no height).
+
+    Parameters
+    ----------
+    nodes : int
+        Nodes along the DEM's longer side; the spacing is a whole number of DEM cells.
+    """
+    rows, cols = dem.shape
+    k = max(1, int(math.ceil(max(rows, cols) / max(nodes, 2))))
+    rr, cc = np.arange(0, rows, k), np.arange(0, cols, k)
+    gx, gy = np.meshgrid(info.origin_mm[0] + cc * info.cell_mm, info.origin_mm[1] + rr * info.cell_mm)
+    r3, sz = dem_pick_placement(np.stack([gx.ravel(), gy.ravel()], 1), dem, info, sig_img, rig, reg, state,
+                                s0, dr0, sigma_floor_mm)
+    return PlacementGridResult((info.origin_mm[0], info.origin_mm[1]), k * info.cell_mm,
+                               r3.reshape(gx.shape), sz.reshape(gx.shape))
+
+
+def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None, rig: Rig,
+                       reg: Registration, state, s0: float, dr0: float,
+                       sigma_floor_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted 3σ placement radius and height σ (mm) of DEM picks at OSKM ``xy`` (N, 2).
+
+    The model of a DEM pick in ``compute_targets`` (:func:`dem_pick_chain`: the DEM point's
+    height moves with the rig and registration, its own σ adds, the placement is the command
+    realized under the radial error), propagated for all points at once: one chain Jacobian
+    over the stacked outputs. The DEM's own error enters only the height (``d z / d δz = 1``,
+    ``d placement / d δz = (0, 0, 1)``), so its part is added in closed form. NaN where the
+    DEM has no height.
+    """
+    from pipeline.photogrammetry.propagation import chain_covariance
+
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    out_r = np.full(len(xy), np.nan)
+    out_z = np.full(len(xy), np.nan)
+    pts, where, sz = [], [], []
+    for i, (x, y) in enumerate(xy):
+        hz = dem_height(dem, info, x, y)
+        if isinstance(hz, str):
+            continue
+        s = max(sigma_floor_mm, hz[1])
+        if sig_img is not None:
+            sv = dem_height(sig_img, info, x, y)
+            if not isinstance(sv, str) and math.isfinite(sv[0]):
+                s = max(s, sv[0])
+        pts.append((x, y, hz[0]))
+        where.append(i)
+        sz.append(s)
+    if not pts:
+        return out_r, out_z
+    P = np.asarray(pts, float)
+    n = len(P)
+    slope = np.array([dem_slope(dem, info, x, y) for x, y, _ in P])
+    X_osk = reg.osk_to_oskm.inverse().apply(P)
+    m = np.hstack([rig.left.project(X_osk, rig.osk_to_left), rig.right.project(X_osk, rig.osk_to_right)])
+    az = np.arctan2(P[:, 0], P[:, 1])
+    rho = np.hypot(P[:, 0], P[:, 1])
+
+    def many(r: Rig, g: Registration) -> np.ndarray:
+        X, _ = triangulate_pixels(m[:, :2], m[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
+        return g.osk_to_oskm.apply(X)
+
+    P0 = many(rig, reg)
+
+    def f(r: Rig, g: Registration, _dz: np.ndarray) -> np.ndarray:
+        dP = many(r, g) - P0
+        ze = P[:, 2] + dP[:, 2] - np.einsum("ij,ij->i", slope, dP[:, :2])
+        rr_ = ((rho - g.dr_mm) / g.r_scale) * s0 + dr0
+        return np.concatenate([ze, rr_ * np.sin(az), rr_ * np.cos(az), ze])
+
+    _, cov = chain_covariance(f, rig, reg, np.zeros(1), np.zeros((1, 1)), state, meas_steps=np.zeros(1))
+    C = cov.rig + cov.reg
+    s2 = np.square(sz)
+    for i, j in enumerate(where):
+        idx = [n + i, 2 * n + i, 3 * n + i]
+        pc = C[np.ix_(idx, idx)].copy()
+        pc[2, 2] += s2[i]
+        out_r[j] = 3.0 * math.sqrt(max(0.0, float(np.trace(pc))))
+        out_z[j] = math.sqrt(max(0.0, float(C[i, i]) + s2[i]))
+    return out_r, out_z

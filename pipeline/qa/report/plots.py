@@ -201,7 +201,7 @@ def binned_vectors(xy: np.ndarray, dxy: np.ndarray, size: tuple[int, int], bins:
 
 
 def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
-                 title: str = "", max_vectors: int = 400, bins: int = 24) -> str:
+                 title: str = "", max_vectors: int = 400, bins: int = 24, fig_w: float = FIG_WIDTH_IN) -> str:
     """Residual vectors on the image, one panel per camera.
 
     Parameters
@@ -213,7 +213,7 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         Image size (the axis limits).
     """
     n = max(1, len(panels))
-    fig = _fig(h=FIG_WIDTH_IN / n * size[1] / size[0] + 0.9)
+    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 0.9)
     shown: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
     for name, (xy, dxy) in panels.items():
         if len(xy) > max_vectors:
@@ -251,7 +251,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
                  measured: dict[str, np.ndarray], residuals: dict[str, np.ndarray],
                  dem_extent: tuple[float, float, float, float] | None = None,
                  targets: dict[str, np.ndarray] | None = None,
-                 lazma_point: np.ndarray | None = None) -> str:
+                 lazma_point: np.ndarray | None = None, fig_w: float = 7.5) -> str:
     """Top view of the working area in OSKM (X, Y mm): the reach (az/r limits), registration poses.
 
     Parameters
@@ -265,7 +265,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     residuals : pose → (3,) mm
         Per-pose GZU residuals (drawn ×20 from the commanded point).
     """
-    fig = _fig(7.5, 6.0)
+    fig = _fig(fig_w, fig_w * 0.8)
     ax = fig.add_subplot()
     az0, az1 = limits.get("az_deg", [-180, 180])
     r0, r1 = limits.get("r_mm", [0, 1000])
@@ -331,15 +331,19 @@ def hillshade(dem: np.ndarray, cell_mm: float, azimuth_deg: float = 315.0, altit
 
 def map_figure(arr: np.ndarray, extent: tuple[float, float, float, float], title: str, cbar_label: str | None,
                cmap: str = "terrain", vmin: float | None = None, vmax: float | None = None,
-               gray: np.ndarray | None = None) -> str:
+               gray: np.ndarray | None = None, fig_w: float = FIG_WIDTH_IN, symmetric: bool = False) -> str:
     """A map on the OSKM grid (row 0 = smallest Y, drawn at the bottom) with axes in mm, colour bar, scale bar.
 
     ``gray``, when given, is drawn underneath (e.g. a hillshade) and ``arr`` blended on top.
     """
     w = extent[1] - extent[0]
     h = extent[3] - extent[2]
-    fig = _fig(FIG_WIDTH_IN, min(8.0, max(3.0, FIG_WIDTH_IN * 0.85 * h / max(w, 1e-9))))
+    fig = _fig(fig_w, min(8.0, max(2.5, fig_w * 0.85 * h / max(w, 1e-9))))
     ax = fig.add_subplot()
+    if symmetric:
+        fin = np.asarray(arr, float)[np.isfinite(arr)]
+        lim = float(np.percentile(np.abs(fin), 99)) if fin.size else 1.0
+        vmin, vmax = -lim, lim
     if gray is not None:
         ax.imshow(gray, origin="lower", extent=extent, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
     im = ax.imshow(np.ma.masked_invalid(arr), origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax,
@@ -351,44 +355,6 @@ def map_figure(arr: np.ndarray, extent: tuple[float, float, float, float], title
     ax.set_title(title)
     ax.set_facecolor("#e8e8e8")
     _scale_bar(ax)
-    return figure_uri(fig)
-
-
-def surface_views(dem: np.ndarray, extent: tuple[float, float, float, float], max_cells: int = 70,
-                  views: Sequence[tuple[float, float]] = ((35.0, -60.0), (35.0, 30.0), (60.0, -120.0))) -> str:
-    """Rendered perspective views of the DEM surface (decimated to ``max_cells`` per side).
-
-    Parameters
-    ----------
-    dem : (rows, cols) mm, OSKM Z; NaN where unknown
-    extent : (x0, x1, y0, y1) mm
-    views : (elevation_deg, azimuth_deg) of the viewer for each panel
-    """
-    rows, cols = dem.shape
-    step = max(1, int(np.ceil(max(rows, cols) / max_cells)))
-    z = np.asarray(dem, float)[::step, ::step]
-    xs = np.linspace(extent[0], extent[1], cols)[::step]
-    ys = np.linspace(extent[2], extent[3], rows)[::step]
-    X, Y = np.meshgrid(xs, ys)
-    fin = np.isfinite(z)
-    zmin = float(np.nanmin(z)) if fin.any() else 0.0
-    zmax = float(np.nanmax(z)) if fin.any() else 1.0
-    relief = max(zmax - zmin, 1e-6)
-    span = max(extent[1] - extent[0], extent[3] - extent[2])
-    exaggeration = float(np.clip(0.25 * span / relief, 1.0, 10.0))
-    fig = _fig(FIG_WIDTH_IN, 3.4)
-    for k, (elev, azim) in enumerate(views):
-        ax = fig.add_subplot(1, len(views), k + 1, projection="3d")
-        ax.plot_surface(X, Y, np.where(fin, z, np.nan), cmap="terrain", vmin=zmin, vmax=zmax,
-                        rstride=1, cstride=1, linewidth=0, antialiased=False)
-        ax.set_box_aspect((extent[1] - extent[0], extent[3] - extent[2], relief * exaggeration))
-        ax.view_init(elev=elev, azim=azim)
-        ax.set_xlabel("X, mm", fontsize=7)
-        ax.set_ylabel("Y, mm", fontsize=7)
-        ax.set_zlabel("Z, mm", fontsize=7)
-        ax.tick_params(labelsize=6)
-        ax.set_title(f"elev {elev:g}°, azim {azim:g}°", fontsize=8)
-    fig.suptitle(f"DEM surface, OSKM; vertical exaggeration ×{exaggeration:.1f}", fontsize=10)
     return figure_uri(fig)
 
 
@@ -446,10 +412,10 @@ def ortho_targets(ortho: np.ndarray | None, extent: tuple[float, float, float, f
 
 
 def image_targets(img: np.ndarray, targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]],
-                  max_px: int = 900, quality: int = 80, title: str = "") -> str:
+                  max_px: int = 900, quality: int = 80, title: str = "", fig_w: float = FIG_WIDTH_IN) -> str:
     """Targets on a camera image with their 3σ error ellipses (pixels, OpenCV convention)."""
     h, w = img.shape[:2]
-    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN * h / w * 0.95)
+    fig = _fig(fig_w, fig_w * h / w * 0.95)
     ax = fig.add_subplot()
     small = fit_width(as_uint8(img), max_px)
     # pixel centres at integers: the small image spans [-0.5, w-0.5] in full-image pixels
@@ -541,7 +507,7 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
 
 def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float) -> str:
     """The GZU offset at the control point in OSKM (dx, dy mm), its correction, the requirement circle."""
-    fig = _fig(5.5, 6.0)
+    fig = _fig(4.0, 4.4)
     ax = fig.add_subplot()
     dx, dy = float(offset_mm[0]), float(offset_mm[1])
     r = max(np.hypot(dx, dy), bound_mm, 3 * (sigma_mm or 0.0)) * 1.3
@@ -563,4 +529,233 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
     ax.set_ylabel("ΔY_OSKM, mm")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
+    return figure_uri(fig)
+
+
+# --------------------------------------------------------------------------- report figures (issue 14)
+
+
+def normalized_histogram(groups: dict[str, np.ndarray], fig_w: float = 4.2, bins: int = 50) -> str:
+    """Histogram (density) of normalized residuals (residual / σ, dimensionless) per camera,
+    with the N(0, 1) density drawn over it; |values| beyond 6 are counted in the legend."""
+    fig = _fig(fig_w, fig_w * 0.8)
+    ax = fig.add_subplot()
+    edges = np.linspace(-6, 6, bins + 1)
+    for name, v in groups.items():
+        v = np.asarray(v, float)
+        v = v[np.isfinite(v)]
+        out = int(np.sum(np.abs(v) > 6))
+        ax.hist(np.clip(v, -6, 6), bins=edges, density=True, histtype="step", lw=1.6,
+                label=f"{name}: n={v.size}, std {v.std():.2f}" + (f", {out} beyond ±6" if out else ""))
+    x = np.linspace(-6, 6, 300)
+    ax.plot(x, np.exp(-x ** 2 / 2) / np.sqrt(2 * np.pi), "k--", lw=1.2, label="N(0, 1)")
+    ax.set_xlabel("residual / σ (dimensionless)")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return figure_uri(fig)
+
+
+def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_w: float = 4.6) -> str:
+    """Grouped bars of the per-pose GZU residual (dX, dY, dZ, |d|, mm); unused poses hatched."""
+    names = list(residuals)
+    R = np.array([residuals[n] for n in names], float)
+    fig = _fig(fig_w, fig_w * 0.8)
+    ax = fig.add_subplot()
+    x = np.arange(len(names))
+    w = 0.2
+    for k, (lab, vals) in enumerate((("dX", R[:, 0]), ("dY", R[:, 1]), ("dZ", R[:, 2]),
+                                     ("|d|", np.linalg.norm(R, axis=1)))):
+        bars = ax.bar(x + (k - 1.5) * w, vals, w, label=lab)
+        for b, n in zip(bars, names):
+            if not used.get(n, True):
+                b.set_hatch("//")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xticks(x, names, rotation=45, fontsize=8)
+    ax.set_ylabel("GZU residual, mm")
+    ax.legend(fontsize=7, ncol=4)
+    ax.grid(axis="y", alpha=0.3)
+    return figure_uri(fig)
+
+
+def flag_map(flags: np.ndarray, bits: dict[int, str], extent: tuple[float, float, float, float],
+             fig_w: float = 4.4) -> str:
+    """DEM flag bits as categories (none, then each bit; a cell with several shows the highest)."""
+    from matplotlib.colors import ListedColormap
+    f = np.nan_to_num(np.asarray(flags, float), nan=0).astype(int)
+    cat = np.zeros(f.shape, int)
+    names = ["none"]
+    for k, (b, txt) in enumerate(sorted(bits.items()), start=1):
+        cat[(f & b) > 0] = k
+        names.append(txt.split(":")[0])
+    colors = ["#f2f2f2", "#404040", "#d95f02", "#1b9e77", "#7570b3", "#e7298a"][: len(names)]
+    w = extent[1] - extent[0]
+    h = extent[3] - extent[2]
+    fig = _fig(fig_w, min(8.0, max(2.5, fig_w * 0.85 * h / max(w, 1e-9))))
+    ax = fig.add_subplot()
+    im = ax.imshow(cat, origin="lower", extent=extent, cmap=ListedColormap(colors), vmin=-0.5,
+                   vmax=len(names) - 0.5, interpolation="nearest")
+    cb = fig.colorbar(im, ax=ax, shrink=0.85, ticks=range(len(names)))
+    cb.ax.set_yticklabels([f"{n} ({100 * np.mean(cat == i):.1f} %)" for i, n in enumerate(names)], fontsize=7)
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    _scale_bar(ax)
+    return figure_uri(fig)
+
+
+def ortho_circles(ortho: np.ndarray | None, extent: tuple[float, float, float, float],
+                  targets: dict[str, tuple[np.ndarray, float | None, str]], fig_w: float = 5.0,
+                  quality: int = 80) -> str:
+    """Targets on the orthoimage (OSKM X, Y mm) with their predicted 3σ placement circles
+    (radius ``placement_radius_3sigma_mm``; magnified ×10 dashed when under 3 % of the map)."""
+    from matplotlib.patches import Circle
+    w = extent[1] - extent[0]
+    h = extent[3] - extent[2]
+    fig = _fig(fig_w, min(8.0, max(2.5, fig_w * 0.85 * h / max(w, 1e-9))))
+    ax = fig.add_subplot()
+    if ortho is not None:
+        img = ortho if ortho.ndim == 2 else cv2.cvtColor(ortho, cv2.COLOR_BGR2RGB)
+        ax.imshow(img, origin="lower", extent=extent, cmap="gray" if img.ndim == 2 else None,
+                  interpolation="nearest")
+    for tid, (xy, r3, verdict) in targets.items():
+        color = {"pass": "lime", "fail": "red"}.get(verdict, "orange")
+        ax.plot(xy[0], xy[1], "+", color=color, ms=12, mew=2)
+        lab = f" {tid}"
+        if r3 is not None:
+            ax.add_patch(Circle((xy[0], xy[1]), r3, fill=False, color=color, lw=1.4))
+            lab += f" 3σ {r3:.1f} mm"
+            if r3 < 0.03 * w:
+                ax.add_patch(Circle((xy[0], xy[1]), 10 * r3, fill=False, color=color, lw=1.0, ls="--"))
+                lab += " (dashed ×10)"
+        ax.text(xy[0], xy[1], lab, fontsize=7, va="bottom", clip_on=True,
+                bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": color, "pad": 1})
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    _scale_bar(ax)
+    return figure_uri(fig, photo=ortho is not None, quality=quality)
+
+
+def correlation_cells(names: Sequence[str], cov: np.ndarray) -> tuple[list[str], list[list[tuple[str, str]]]]:
+    """Correlation matrix of a covariance as HTML heat-map cells: (names, rows of (text, CSS
+    background colour)); red positive, blue negative, white zero."""
+    cov = np.asarray(cov, float)
+    d = np.sqrt(np.clip(np.diag(cov), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(d, d)
+    rows = []
+    for i in range(len(names)):
+        r = []
+        for j in range(len(names)):
+            c = corr[i, j]
+            if not np.isfinite(c):
+                r.append(("", "#eeeeee"))
+                continue
+            a = min(1.0, abs(float(c)))
+            col = (255, int(255 * (1 - a)), int(255 * (1 - a))) if c >= 0 else (int(255 * (1 - a)), int(255 * (1 - a)), 255)
+            r.append((f"{c:.2f}", "#%02x%02x%02x" % col))
+        rows.append(r)
+    return list(names), rows
+
+
+def _bgr(img: np.ndarray) -> np.ndarray:
+    u = as_uint8(img)
+    return cv2.cvtColor(u, cv2.COLOR_GRAY2BGR) if u.ndim == 2 else u.copy()
+
+
+def _label(img: np.ndarray, text: str, org: tuple[int, int], color: tuple[int, int, int]) -> None:
+    (w, h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+    x, y = org
+    cv2.rectangle(img, (x, y - h - 3), (x + w + 2, y + 2), (255, 255, 255), -1)
+    cv2.putText(img, text, (x + 1, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
+
+
+def image_targets_cv(img: np.ndarray, targets: dict[str, tuple[np.ndarray, np.ndarray | None, bool]],
+                     max_px: int = 700, quality: int = 80) -> str:
+    """Targets on a camera image (cv2 drawing): cross, 3σ ellipse of the position (px; dashed
+    ×10 when under 4 px on the page), label. Green reachable, red not."""
+    h, w = img.shape[:2]
+    s = min(1.0, max_px / max(h, w))
+    out = _bgr(fit_width(img, max_px))
+    for tid, (uv, cov, ok) in targets.items():
+        col = (0, 200, 0) if ok else (0, 0, 230)
+        c = (int(round(uv[0] * s)), int(round(uv[1] * s)))
+        cv2.drawMarker(out, c, col, cv2.MARKER_CROSS, 14, 2)
+        lab = tid
+        if cov is not None and np.all(np.isfinite(cov)):
+            ew, eh, ang = ellipse_axes(cov, 3.0)
+            k = 10.0 if max(ew, eh) * s < 8 else 1.0
+            cv2.ellipse(out, c, (max(1, int(round(ew * s * k / 2))), max(1, int(round(eh * s * k / 2)))), ang, 0, 360,
+                        col, 1, cv2.LINE_AA)
+            lab += f" 3s {max(ew, eh) / 2:.1f} px" + (" (x10)" if k > 1 else "")
+        _label(out, lab, (c[0] + 6, c[1] - 6), col)
+    return image_uri(out, max_px, quality)
+
+
+def ortho_circles_cv(ortho: np.ndarray | None, shape: tuple[int, int], extent: tuple[float, float, float, float],
+                     targets: dict[str, tuple[np.ndarray, float | None, str]], width_px: int = 560,
+                     quality: int = 80) -> str:
+    """Targets on the orthoimage (row 0 = smallest Y drawn at the bottom, +Y up) with their
+    predicted 3σ placement circles (to scale; dashed ×10 when under 5 px), a 100 mm scale bar."""
+    rows, cols = shape
+    base = _bgr(ortho) if ortho is not None else np.full((rows, cols, 3), 220, np.uint8)
+    base = cv2.flip(base, 0)
+    k = width_px / base.shape[1]
+    out = cv2.resize(base, (width_px, max(1, int(round(base.shape[0] * k)))), interpolation=cv2.INTER_NEAREST)
+    mm = width_px / (extent[1] - extent[0])          # px per mm
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        return int(round((x - extent[0]) * mm)), int(round((extent[3] - y) * mm))
+
+    for tid, (xy, r3, verdict) in targets.items():
+        col = {"pass": (0, 200, 0), "fail": (0, 0, 230)}.get(verdict, (0, 140, 255))
+        c = px(xy[0], xy[1])
+        cv2.drawMarker(out, c, col, cv2.MARKER_CROSS, 12, 2)
+        lab = tid
+        if r3 is not None:
+            rp = r3 * mm
+            cv2.circle(out, c, max(1, int(round(rp))), col, 1, cv2.LINE_AA)
+            if rp < 5:
+                cv2.circle(out, c, max(1, int(round(10 * rp))), col, 1, cv2.LINE_AA)
+            lab += f" 3s {r3:.1f} mm" + (" (x10)" if rp < 5 else "")
+        _label(out, lab, (c[0] + 6, c[1] - 6), col)
+    L = 100.0
+    y0 = out.shape[0] - 12
+    cv2.line(out, (10, y0), (10 + int(L * mm), y0), (0, 0, 0), 4)
+    cv2.line(out, (10, y0), (10 + int(L * mm), y0), (255, 255, 255), 2)
+    _label(out, f"{L:g} mm", (12, y0 - 6), (0, 0, 0))
+    return image_uri(out, 10_000, quality)
+
+
+def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
+             fig_w: float = FIG_WIDTH_IN) -> str:
+    """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, imshow
+    kwargs + 'cbar' label)``; axes in OSKM mm, row 0 = smallest Y at the bottom."""
+    n = len(panels)
+    ncol = 2 if n > 1 else 1
+    nrow = (n + 1) // 2
+    w = extent[1] - extent[0]
+    h = extent[3] - extent[2]
+    fig = _fig(fig_w, nrow * (fig_w / ncol) * 0.8 * h / max(w, 1e-9) + 0.5 * nrow)
+    for k, (title, arr, kw) in enumerate(panels):
+        kw = dict(kw)
+        label = kw.pop("cbar", None)
+        ticks = kw.pop("ticks", None)
+        ax = fig.add_subplot(nrow, ncol, k + 1)
+        if kw.pop("under", None) is not None:
+            pass
+        im = ax.imshow(np.ma.masked_invalid(arr), origin="lower", extent=extent, interpolation="nearest", **kw)
+        ax.set_facecolor("#e8e8e8")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("X_OSKM, mm", fontsize=8)
+        ax.set_ylabel("Y_OSKM, mm", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if label is not None:
+            cb = fig.colorbar(im, ax=ax, shrink=0.9)
+            cb.set_label(label, fontsize=8)
+            cb.ax.tick_params(labelsize=7)
+            if ticks is not None:
+                cb.set_ticks(range(len(ticks)))
+                cb.ax.set_yticklabels(ticks, fontsize=7)
     return figure_uri(fig)

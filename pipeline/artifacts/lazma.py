@@ -1,0 +1,45 @@
+"""``lazma.json`` (stage ``align_lazma``): the GZU's offset from the LAZMA-LR window centre at
+the control point and the final command. Known fields are today's; the alignment rewrite
+adds its own as optional fields."""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+from pipeline.artifacts.base import ArtifactModel, CommandRec, Mat, Num, Record, Vec2, Vec3
+
+
+class MatchedPoints(Record):
+    """Matched features, px: ``reference_px[i]`` ↔ ``control_px[i]``."""
+
+    reference_px: list[Vec2]
+    control_px: list[Vec2]
+
+
+class Lazma(ArtifactModel):
+    """``lazma.json``."""
+
+    path = "lazma.json"
+    image_shift_px: Vec2
+    offset_oskm_mm: Vec2
+    final_command: CommandRec
+    sigma_mm: Num
+    radius_3sigma_mm: Num = None
+    cov_offset_mm: Optional[Mat] = None
+    cov_placement_mm: Optional[Mat] = None
+    cov_parts_mm: Optional[dict[str, Mat]] = None
+    cov_offset_parts_mm: Optional[dict[str, Mat]] = None
+    control_command: Optional[CommandRec] = None
+    control_point_oskm_mm: Optional[Vec3] = None
+    window_centre_oskm_mm: Optional[Vec3] = None
+    gzu_top_z_oskm_mm: Num = None
+    rotation_deg: Num = None
+    roi_px: Optional[list[float]] = None
+    """GZU box in the reference image, inclusive px ``[x0, y0, x1, y1]``."""
+    roi_source: Optional[str] = None
+    method: Optional[str] = None
+    n_candidates: Optional[int] = None
+    n_inliers: Optional[int] = None
+    fit_rms_mm: Num = None
+    matched_points: Optional[MatchedPoints] = None
+    details: Optional[dict[str, Any]] = None

@@ -1,0 +1,145 @@
+"""What the report reads: typed artifacts (:mod:`pipeline.artifacts`), rasters, images, the
+engine's records, and which stage made what (from the pipeline definition)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+import cv2
+import numpy as np
+
+from pipeline.artifacts import (ArtifactModel, Evaluation, RunState, StageMetrics, read_artifact)
+from pipeline.artifacts import SCHEMAS
+from pipeline.common.io import read_float_tif
+from pipeline.engine.config import PipelineDef, load_pipeline
+
+M = TypeVar("M", bound=ArtifactModel)
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    """Size knobs of the page (see ``stages.render_report.Params``)."""
+
+    max_image_px: int = 900
+    jpeg_quality: int = 80
+    max_overlays: int = 64
+    thumb_px: int = 240
+
+
+class Sources:
+    """Read access to the report's inputs (artifact name → path); records every problem.
+
+    JSON artifacts are read with their schema (``SCHEMAS``); an unreadable or malformed one
+    is a problem shown on the page, and the section that needs it says so."""
+
+    def __init__(self, inputs: Mapping[str, Path]):
+        self.inputs = dict(inputs)
+        self.problems: list[str] = []
+        self._cache: dict[str, Any] = {}
+
+    def path(self, name: str) -> Path | None:
+        p = self.inputs.get(name)
+        return Path(p) if p is not None and Path(p).exists() else None
+
+    def _read(self, key: str, cls: type[M], p: Path | None, rel: str) -> M | None:
+        if key in self._cache:
+            return self._cache[key]
+        out = None
+        if p is not None:
+            try:
+                out = read_artifact(cls, p, rel)
+            except Exception as exc:   # shown on the page, never raised: the report is always written
+                self.problems.append(f"{getattr(exc, 'where', rel)}: {getattr(exc, 'what', exc)}")
+        self._cache[key] = out
+        return out
+
+    def artifact(self, name: str) -> Any:
+        """The typed artifact ``name`` (configs/pipeline.yaml), or None when absent/unreadable."""
+        cls = SCHEMAS[name]
+        return self._read(name, cls, self.path(name), cls.path)
+
+    def evaluation(self) -> Evaluation | None:
+        return self._read("evaluation", Evaluation, self.path("evaluation"), "evaluation.json")
+
+    def run_state(self) -> RunState | None:
+        return self._read("run", RunState, self.path("run"), "state.json")
+
+    def tif(self, name: str) -> np.ndarray | None:
+        p = self.path(name)
+        if p is None:
+            return None
+        try:
+            return read_float_tif(p)
+        except Exception as exc:
+            self.problems.append(f"{p.name}: cannot read TIFF ({exc.__class__.__name__})")
+            return None
+
+    def image(self, p: Path | None) -> np.ndarray | None:
+        if p is None or not p.is_file():
+            return None
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            self.problems.append(f"{p.name}: cannot decode image")
+            return None
+        if img.ndim == 3 and img.shape[2] == 4:
+            img = img[:, :, :3]
+        return img
+
+    @cached_property
+    def metrics(self) -> dict[str, StageMetrics]:
+        """``metrics/<stage>.json`` by stage name."""
+        folder = self.path("metrics")
+        out: dict[str, StageMetrics] = {}
+        if folder is None or not folder.is_dir():
+            return out
+        for f in sorted(folder.glob("*.json")):
+            m = self._read(f"metrics/{f.name}", StageMetrics, f, f"metrics/{f.name}")
+            if m is not None:
+                out[m.stage] = m
+        return out
+
+
+@dataclass
+class Ctx:
+    """Everything a section builder may use."""
+
+    src: Sources
+    run: RunState
+    manifest: Any
+    session_root: Path | None
+    opts: ReportOptions
+    pipe: PipelineDef
+    session_warnings: list[str] = field(default_factory=list)
+
+    @property
+    def metrics(self) -> dict[str, StageMetrics]:
+        return {k: v for k, v in self.src.metrics.items() if k != "render_report"}
+
+    def producer(self, artifact: str) -> str | None:
+        """The stage that writes ``artifact`` (the pipeline definition)."""
+        try:
+            return self.pipe.producer(artifact)
+        except KeyError:
+            return None
+
+    def stage_line(self, stage: str | None) -> str:
+        if stage is None:
+            return "no stage writes it"
+        st = self.run.stages.get(stage)
+        if st is None:
+            return f"{stage}: no record in this run"
+        return f"{stage}: {st.status}" + (f" ({st.reason})" if st.reason else "")
+
+    def missing(self, sec: Any, names: list[str]) -> list[str]:
+        """Artifacts of ``names`` that are absent, noted on the section with their producer's status."""
+        absent = [n for n in names if self.src.path(n) is None]
+        for n in absent:
+            sec.missing.append(f"{self.pipe.artifacts.get(n, n)} — {self.stage_line(self.producer(n))}")
+        return absent
+
+
+def load_pipe() -> PipelineDef:
+    return load_pipeline()

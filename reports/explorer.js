@@ -21,6 +21,39 @@
     if (!(isFinite(q00) && isFinite(q01) && isFinite(q10) && isFinite(q11))) { return {ok: false, why: "no height"}; }
     return {ok: true, v: q00 * (1 - u) * (1 - v) + q01 * u * (1 - v) + q10 * (1 - u) * v + q11 * u * v};
   }
+  function spread(a, rows, cols, x0, y0, cell, x, y) {
+    /* the terrain's spread about a plane fitted over the 4x4 cells around the point, mm
+       (pipeline.photogrammetry.targets.dem_height) */
+    var fc = (x - x0) / cell, fr = (y - y0) / cell;
+    var c0 = Math.min(Math.floor(fc), cols - 2), r0 = Math.min(Math.floor(fr), rows - 2);
+    var ra = Math.max(r0 - 1, 0), ca = Math.max(c0 - 1, 0), rb = Math.min(r0 + 3, rows), cb = Math.min(c0 + 3, cols);
+    var S = [[0, 0, 0], [0, 0, 0], [0, 0, 0]], b = [0, 0, 0], pts = [];
+    for (var r = ra; r < rb; r++) {
+      for (var c = ca; c < cb; c++) {
+        var z = a[r * cols + c];
+        if (!isFinite(z)) { continue; }
+        var v = [r - ra, c - ca, 1];
+        pts.push([v, z]);
+        for (var i = 0; i < 3; i++) { b[i] += v[i] * z; for (var j = 0; j < 3; j++) { S[i][j] += v[i] * v[j]; } }
+      }
+    }
+    if (pts.length < 4) { return 0; }
+    function det(M) {
+      return M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1]) - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0]) +
+             M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]);
+    }
+    var D0 = det(S), coef = [0, 0, 0];
+    for (var k = 0; k < 3; k++) {
+      var M = S.map(function (row, i) { return row.map(function (e, j) { return j === k ? b[i] : e; }); });
+      coef[k] = det(M) / D0;
+    }
+    var ss = 0;
+    for (var q = 0; q < pts.length; q++) {
+      var v2 = pts[q][0], res = pts[q][1] - (coef[0] * v2[0] + coef[1] * v2[1] + coef[2]);
+      ss += res * res;
+    }
+    return Math.sqrt(ss / Math.max(1, pts.length - 3));
+  }
   function nearestFinite(a, rows, cols, x0, y0, step, x, y) {
     /* bilinear where the four nodes are known, else the nearest known node */
     var b = bilinear(a, rows, cols, x0, y0, step, x, y);
@@ -49,7 +82,8 @@
   }
   function setup(root) {
     var D = JSON.parse(root.querySelector("script[type='application/json']").textContent);
-    var G = D.grid, Z = f32(D.z), SZ = f32(D.sz), PG = D.pg, R3 = PG ? f32(PG.r3) : null, PSZ = PG ? f32(PG.sz) : null;
+    var G = D.grid, Z = f32(D.z), SZ = f32(D.sz), PG = D.pg, R3 = PG ? f32(PG.r3) : null, PSZ = PG ? f32(PG.sz) : null,
+        VZ = PG ? f32(PG.vz) : null, TR = PG ? f32(PG.tr) : null;
     var img = root.querySelector("img.ex-map"), out = root.querySelector(".ex-readout"),
         line = root.querySelector("input.ex-line"), btn = root.querySelector("button.ex-copy"),
         mark = root.querySelector(".ex-mark"), wrap = root.querySelector(".ex-wrap");
@@ -74,7 +108,15 @@
       r.reasons = reach({az: r.az, r: r.r, h: r.h}, D.limits);
       r.reachable = r.reasons.length === 0;
       if (SZ) { var s = bilinear(SZ, G.rows, G.cols, G.x0, G.y0, G.cell, x, y); r.dem_sigma = s.ok ? s.v : NaN; }
-      if (PG) {
+      if (PG && VZ && TR) {
+        /* the pick's own height σ exactly as compute_targets takes it, the chain part from the grid */
+        r.spread = spread(Z, G.rows, G.cols, G.x0, G.y0, G.cell, x, y);
+        var own = Math.max(PG.floor || 0, r.spread, isFinite(r.dem_sigma) ? r.dem_sigma : 0);
+        var vz = nearestFinite(VZ, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y),
+            tr = nearestFinite(TR, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y);
+        r.sz = Math.sqrt(vz + own * own);
+        r.r3 = 3 * Math.sqrt(tr + own * own);
+      } else if (PG) {
         r.r3 = nearestFinite(R3, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y);
         r.sz = nearestFinite(PSZ, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y);
       }
@@ -101,6 +143,7 @@
       if (r.ok) {
         root.dataset.z = r.z; root.dataset.az = r.az; root.dataset.r = r.r; root.dataset.h = r.h;
         root.dataset.reachable = r.reachable ? "1" : "0";
+        root.dataset.r3 = r.r3; root.dataset.sz = r.sz;
       }
     }
     function place(p) { mark.style.left = (p.fx * 100) + "%"; mark.style.top = (p.fy * 100) + "%"; mark.hidden = false; }

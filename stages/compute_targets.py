@@ -241,7 +241,10 @@ def _placement_grid(ctx: StageContext, rig: Rig, reg: Registration, state, param
     g = placement_grid(dem, info, sig, rig, reg, state, s0, dr0, params.dem_sigma_floor_mm, params.grid_nodes)
     return PlacementGrid.model_validate(to_plain({"origin_mm": g.origin_mm, "step_mm": g.step_mm, "shape": list(g.radius_3sigma_mm.shape),
                                 "radius_3sigma_mm": np.round(g.radius_3sigma_mm, 4),
-                                "sigma_z_mm": np.round(g.sigma_z_mm, 4)}))
+                                "sigma_z_mm": np.round(g.sigma_z_mm, 4),
+                                "chain_var_z_mm2": np.round(g.chain_var_z_mm2, 6),
+                                "chain_trace_mm2": np.round(g.chain_trace_mm2, 6),
+                                "sigma_floor_mm": params.dem_sigma_floor_mm}))
 
 
 def run(ctx: StageContext) -> StageResult:

@@ -72,6 +72,13 @@ class PlacementGrid(Record):
     shape: list[int]
     radius_3sigma_mm: Mat
     sigma_z_mm: Mat
+    chain_var_z_mm2: Optional[Mat] = None
+    """Rig + registration part of the height variance at the node, mm²."""
+    chain_trace_mm2: Optional[Mat] = None
+    """Rig + registration part of the placement covariance's trace at the node, mm²; a
+    point's radius is ``3·sqrt(chain_trace + s²)`` with its own height σ ``s``."""
+    sigma_floor_mm: Num = None
+    """compute_targets' ``dem_sigma_floor_mm``: ``s = max(floor, terrain spread, DEM σ)``."""
 
 
 class Targets(ArtifactModel):

@@ -86,9 +86,22 @@ def _imports_of(path: str, mtime_ns: int, size: int) -> frozenset[str]:
     return frozenset(names)
 
 
+@lru_cache(maxsize=512)
+def _data_of(path: str, mtime_ns: int, size: int) -> tuple[str, ...]:
+    """Project-relative data paths a source file declares in a top-level literal
+    ``CODE_DATA = [...]`` (templates, scripts: files that change what the code does)."""
+    tree = ast.parse(Path(path).read_text(encoding="utf-8"))
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "CODE_DATA" for t in node.targets):
+            v = ast.literal_eval(node.value)
+            return tuple(str(x) for x in v)
+    return ()
+
+
 @lru_cache(maxsize=64)
 def code_version(module: str) -> str:
-    """Hash of a stage module's source and every project module it imports, transitively."""
+    """Hash of a stage module's source and every project module it imports, transitively,
+    and of the data files they declare (``CODE_DATA``)."""
     seen: dict[str, Path] = {}
     todo = [module]
     while todo:
@@ -98,8 +111,14 @@ def code_version(module: str) -> str:
             continue
         seen[name] = f
         todo.extend(_local_imports(f))
+    files = {str(v) for v in seen.values()}
+    for f in list(files):
+        st = Path(f).stat()
+        for rel in _data_of(f, st.st_mtime_ns, st.st_size):
+            d = PROJECT_ROOT / rel
+            files.update(str(p) for p in ([d] if d.is_file() else sorted(d.rglob("*"))) if p.is_file())
     h = hashlib.sha256()
-    for f in sorted({str(v) for v in seen.values()}):
+    for f in sorted(files):
         h.update(Path(f).relative_to(PROJECT_ROOT).as_posix().encode() + b"\0" + Path(f).read_bytes())
     return h.hexdigest()
 

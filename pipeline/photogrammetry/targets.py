@@ -427,12 +427,19 @@ class PlacementGridResult:
         3·sqrt(trace(placement covariance)), mm; NaN where the DEM has no height.
     sigma_z_mm : (rows, cols) array
         σ of the height a DEM pick gets there (DEM σ, terrain spread and the chain), mm.
+    chain_var_z_mm2, chain_trace_mm2 : (rows, cols) arrays
+        The rig + registration part alone: variance of the height, trace of the placement
+        covariance, mm². Smooth over the area, so a viewer interpolates them and adds the
+        pick's own height variance ``s²`` (``s = max(floor, spread, DEM σ)`` at the point):
+        ``σ_z² = chain_var_z + s²``, ``radius_3σ = 3·sqrt(chain_trace + s²)``.
     """
 
     origin_mm: tuple[float, float]
     step_mm: float
     radius_3sigma_mm: np.ndarray
     sigma_z_mm: np.ndarray
+    chain_var_z_mm2: np.ndarray
+    chain_trace_mm2: np.ndarray
 
 
 def placement_grid(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None, rig: Rig, reg: Registration,
@@ -449,16 +456,18 @@ def placement_grid(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | Non
     k = max(1, int(math.ceil(max(rows, cols) / max(nodes, 2))))
     rr, cc = np.arange(0, rows, k), np.arange(0, cols, k)
     gx, gy = np.meshgrid(info.origin_mm[0] + cc * info.cell_mm, info.origin_mm[1] + rr * info.cell_mm)
-    r3, sz = dem_pick_placement(np.stack([gx.ravel(), gy.ravel()], 1), dem, info, sig_img, rig, reg, state,
-                                s0, dr0, sigma_floor_mm)
+    r3, sz, vz, tr = dem_pick_placement(np.stack([gx.ravel(), gy.ravel()], 1), dem, info, sig_img, rig, reg,
+                                        state, s0, dr0, sigma_floor_mm)
     return PlacementGridResult((info.origin_mm[0], info.origin_mm[1]), k * info.cell_mm,
-                               r3.reshape(gx.shape), sz.reshape(gx.shape))
+                               r3.reshape(gx.shape), sz.reshape(gx.shape), vz.reshape(gx.shape),
+                               tr.reshape(gx.shape))
 
 
 def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None, rig: Rig,
                        reg: Registration, state, s0: float, dr0: float,
-                       sigma_floor_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted 3σ placement radius and height σ (mm) of DEM picks at OSKM ``xy`` (N, 2).
+                       sigma_floor_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted 3σ placement radius and height σ (mm) of DEM picks at OSKM ``xy`` (N, 2),
+    and the rig + registration parts alone (height variance, placement trace, mm²).
 
     The model of a DEM pick in ``compute_targets`` (:func:`dem_pick_chain`: the DEM point's
     height moves with the rig and registration, its own σ adds, the placement is the command
@@ -472,6 +481,8 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
     xy = np.asarray(xy, float).reshape(-1, 2)
     out_r = np.full(len(xy), np.nan)
     out_z = np.full(len(xy), np.nan)
+    out_vz = np.full(len(xy), np.nan)
+    out_tr = np.full(len(xy), np.nan)
     pts, where, sz = [], [], []
     for i, (x, y) in enumerate(xy):
         hz = dem_height(dem, info, x, y)
@@ -486,7 +497,7 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
         where.append(i)
         sz.append(s)
     if not pts:
-        return out_r, out_z
+        return out_r, out_z, out_vz, out_tr
     P = np.asarray(pts, float)
     n = len(P)
     slope = np.array([dem_slope(dem, info, x, y) for x, y, _ in P])
@@ -516,4 +527,6 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
         pc[2, 2] += s2[i]
         out_r[j] = 3.0 * math.sqrt(max(0.0, float(np.trace(pc))))
         out_z[j] = math.sqrt(max(0.0, float(C[i, i]) + s2[i]))
-    return out_r, out_z
+        out_vz[j] = float(C[i, i])
+        out_tr[j] = float(np.trace(pc)) - s2[i]
+    return out_r, out_z, out_vz, out_tr

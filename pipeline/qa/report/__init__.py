@@ -33,6 +33,8 @@ from pipeline.qa.report.registration import section_registration
 from pipeline.qa.report.targets import section_targets
 
 REPORTS_DIR = Path(__file__).resolve().parents[3] / "reports"
+CODE_DATA = ["reports"]
+"""Templates, style sheet and script of the page: part of the render stage's cache key."""
 
 #: The stage sections, in no particular order: the page orders them by the pipeline's
 #: execution order of the first stage each shows.

@@ -68,8 +68,14 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
     if pg is not None:
         r3 = np.asarray([[np.nan if v is None else v for v in r] for r in pg.radius_3sigma_mm], float)
         szg = np.asarray([[np.nan if v is None else v for v in r] for r in pg.sigma_z_mm], float)
+        def grid(m: Any) -> np.ndarray:
+            return np.asarray([[np.nan if v is None else v for v in r] for r in m], float)
+
         data["pg"] = {"x0": pg.origin_mm[0], "y0": pg.origin_mm[1], "step": pg.step_mm, "rows": pg.shape[0],
-                      "cols": pg.shape[1], "r3": f32(r3), "sz": f32(szg)}
+                      "cols": pg.shape[1], "r3": f32(r3), "sz": f32(szg),
+                      "vz": f32(grid(pg.chain_var_z_mm2)) if pg.chain_var_z_mm2 is not None else None,
+                      "tr": f32(grid(pg.chain_trace_mm2)) if pg.chain_trace_mm2 is not None else None,
+                      "floor": pg.sigma_floor_mm}
     return {"data": data, "image": rp.image_uri(bg, 10_000, ctx.opts.jpeg_quality)}
 
 

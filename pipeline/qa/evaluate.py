@@ -15,7 +15,10 @@ import numpy as np
 
 from pipeline.common.errors import InputFileError, SessionError
 from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
-from pipeline.common.io import read_float_tif, read_json, read_table_csv, write_json
+from pipeline.artifacts import (Evaluation, read_dem_compare, read_dem_meta, read_lazma, read_orientation, read_registration,
+                                read_targets, write_artifact)
+from pipeline.artifacts.base import dump
+from pipeline.common.io import read_float_tif, read_json, read_table_csv
 from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 
 TRUTH = "truth"
@@ -69,15 +72,16 @@ def score_cameras(est: dict, truth: dict, key: str = "") -> dict[str, float]:
 
 
 def score_orientation(out_dir: Path, truth: dict) -> dict[str, Any]:
-    est = read_json(out_dir / "orientation.json", "orientation.json")
+    o = read_orientation(out_dir / "orientation.json")
+    est = dump(o)          # the schema's keys (score_cameras also scores truth and the OpenCV cross-check)
     res: dict[str, Any] = score_cameras(est, truth)
-    for k, v in truth.items():
-        if k.endswith("_to_osk") and k in est and k != "bsk_to_osk":
-            pos = k[: -len("_to_osk")]
-            e, t = _T(est[k], pos, "osk"), _T(truth[k], pos, "osk")
+    for pos, tr in o.position_to_osk().items():
+        k = f"{pos}_to_osk"
+        if k in truth:
+            e, t = _T(dump(tr), pos, "osk"), _T(truth[k], pos, "osk")
             res[f"{pos}.position_err_mm"] = float(np.linalg.norm(e.t - t.t))
     res.update(_normalized_orientation_errors(est, truth))
-    cross = est.get("x_opencv_crosscheck")
+    cross = o.x_opencv_crosscheck
     if cross:
         res.update({f"opencv.{k}": v for k, v in score_cameras(cross, truth).items()})
     return res
@@ -139,17 +143,17 @@ def score_marks(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
 
 
 def score_registration(out_dir: Path, truth: dict, dem_truth: tuple[np.ndarray, dict] | None) -> dict[str, Any]:
-    est = read_json(out_dir / "registration.json", "registration.json")
-    e, t = _T(est["osk_to_oskm"], "osk", "oskm"), _T(truth["osk_to_oskm"], "osk", "oskm")
+    reg = read_registration(out_dir / "registration.json")
+    e, t = _T(dump(reg.osk_to_oskm), "osk", "oskm"), _T(truth["osk_to_oskm"], "osk", "oskm")
     pts = _working_area_points(dem_truth)
     pts_osk = t.inverse().apply(pts)
     err = np.linalg.norm(e.apply(pts_osk) - pts, axis=1)
     res = {"rms_mm": float(np.sqrt(np.mean(err ** 2))), "max_mm": float(err.max()),
            "rotation_err_deg": rotation_angle_deg(e.R @ t.R.T)}
-    k_est, k_true = est.get("kinematic_error", {}), truth.get("kinematic_error", {})
+    k_est, k_true = reg.kinematic_error, truth.get("kinematic_error", {})
     for k in ("r_scale", "dr_mm"):
-        if k in k_est and k in k_true:
-            res[f"{k}_err"] = float(k_est[k] - k_true[k])
+        if k in k_est.model_fields_set and k in k_true:
+            res[f"{k}_err"] = float(getattr(k_est, k) - k_true[k])
     return res
 
 
@@ -175,7 +179,7 @@ def _realized(cmd: dict, kin: dict) -> np.ndarray:
 
 
 def score_targets(out_dir: Path, truth: dict) -> dict[str, Any]:
-    est = read_json(out_dir / "targets.json", "targets.json")["targets"]
+    est = read_targets(out_dir / "targets.json").targets
     kin = truth.get("kinematic_error", {})
     per: dict[str, Any] = {}
     errs, misses, raw_errs, z = [], [], [], []
@@ -186,18 +190,21 @@ def score_targets(out_dir: Path, truth: dict) -> dict[str, Any]:
             continue
         e = est[tid]
         xt = np.asarray(t["xyz_oskm"], float)
-        d = np.asarray(e["xyz_oskm"], float) - xt
-        row: dict[str, Any] = {"err_mm": float(np.linalg.norm(d)), "source": e.get("source")}
+        if e.xyz_oskm is None:
+            per[tid] = {"missing": True, "source": e.source, "reason": e.reason}
+            continue
+        d = np.asarray(e.xyz_oskm, float) - xt
+        row: dict[str, Any] = {"err_mm": float(np.linalg.norm(d)), "source": e.source}
         errs.append(row["err_mm"])
-        if e.get("raw", {}).get("xyz_oskm") is not None:
-            row["raw_err_mm"] = float(np.linalg.norm(np.asarray(e["raw"]["xyz_oskm"]) - xt))
+        if e.raw is not None and e.raw.xyz_oskm is not None:
+            row["raw_err_mm"] = float(np.linalg.norm(np.asarray(e.raw.xyz_oskm) - xt))
             raw_errs.append(row["raw_err_mm"])
-        if e.get("cov_oskm") is not None:
-            row["normalized"] = _normalized_error(d, np.asarray(e["cov_oskm"], float))
+        if e.cov_oskm is not None:
+            row["normalized"] = _normalized_error(d, np.asarray(e.cov_oskm, float))
             z.append(row["normalized"])
-            by_source.setdefault(str(e.get("source")), []).append(row["normalized"])
-        if e.get("command"):
-            row["command_miss_mm"] = float(np.linalg.norm(_realized(e["command"], kin) - xt))
+            by_source.setdefault(str(e.source), []).append(row["normalized"])
+        if e.command is not None:
+            row["command_miss_mm"] = float(np.linalg.norm(_realized(dump(e.command), kin) - xt))
             misses.append(row["command_miss_mm"])
         per[tid] = row
     res: dict[str, Any] = {"per_target": per, **_stats(np.array(errs), "err_mm."),
@@ -227,13 +234,13 @@ def _normalized_error(d: np.ndarray, C: np.ndarray, tol_mm: float = 1e-3) -> flo
 
 
 def score_lazma(out_dir: Path, truth: dict) -> dict[str, Any]:
-    est = read_json(out_dir / "lazma.json", "lazma.json")
+    est = read_lazma(out_dir / "lazma.json")
     win = np.asarray(truth["lazma_window_center_oskm_mm"], float)
-    p = _realized(est["final_command"], truth.get("kinematic_error", {}))
+    p = _realized(dump(est.final_command), truth.get("kinematic_error", {}))
     miss = float(np.linalg.norm(p[:2] - win[:2]))
     res = {"miss_mm": miss}
-    if est.get("sigma_mm"):
-        res["normalized"] = miss / float(est["sigma_mm"])
+    if est.sigma_mm:
+        res["normalized"] = miss / float(est.sigma_mm)
     return res
 
 
@@ -295,7 +302,7 @@ def _seen_and_lit(zt_grid: np.ndarray, tmeta: dict, XX: np.ndarray, YY: np.ndarr
 def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict[str, Any]:
     """DEM RMSE against the true surface at the DEM cell centres, and completeness."""
     z = read_float_tif(out_dir / "dem" / "dem.tif")
-    meta = read_json(out_dir / "dem" / "dem.json", "dem/dem.json")
+    meta = dump(read_dem_meta(out_dir / "dem" / "dem.json"))
     zt_grid = read_float_tif(truth_dir / "dem_truth.tif")
     tmeta = read_json(truth_dir / "dem_truth.json", "truth/dem_truth.json")
     rows, cols = z.shape
@@ -334,7 +341,8 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
         res["completeness_in_shadow"] = float((np.isfinite(z) & shadow).sum() / max(shadow.sum(), 1))
     cmp = out_dir / "dem" / "compare.json"
     if cmp.exists():
-        res["compare"] = {k: v for k, v in read_json(cmp).items() if isinstance(v, (int, float))}
+        res["compare"] = {k: v for k, v in dump(read_dem_compare(cmp)).items()
+                          if isinstance(v, (int, float)) and not isinstance(v, bool)}
     return res
 
 
@@ -424,7 +432,7 @@ def evaluate_session(session_root: Path, out_dir: Path | None = None, render: bo
     ev = evaluate(session_root, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "evaluation.json"
-    write_json(path, ev, truth.get("session_id"))
+    write_artifact(path, Evaluation.build(ev, truth.get("session_id")))
     if render:
         from pipeline.engine.runner import RunOptions, run_session
         try:

@@ -1,8 +1,10 @@
 """One HTML page across many sessions: key metrics, verdicts, links to each report, sortable.
 
 :func:`write_summary` reads, for every ``out/`` folder it is given, ``metrics.json`` (the flat
-figures and ``verdict.*``), ``run.json`` (stage statuses, failure, timings),
-``evaluation.json`` when present, and the manifest beside it for the description. A folder
+figures and ``verdict.*``), ``run.json`` (stage statuses, failure, timings), ``targets.json``
+and ``lazma.json`` (the predicted 3σ and the per-target verdicts the report's first screen
+shows), ``evaluation.json`` when present, and the manifest beside it for the description;
+all through their schemas (:mod:`pipeline.artifacts`). A folder
 that lacks some of these still gets a row, saying what is missing. The table sorts by any
 column (a few lines of inline JavaScript, no library); the page makes no network request.
 """
@@ -10,7 +12,6 @@ column (a few lines of inline JavaScript, no library); the page makes no network
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import math
 import os
 import re
@@ -45,6 +46,11 @@ class SessionRow:
     failure_reason: str = ""
     report: Path | None = None
     problems: list[str] = field(default_factory=list)
+    targets: dict[str, int] = field(default_factory=dict)
+    """Per-target verdict counts from targets.json (pass, fail, unreachable, n)."""
+    target_3s: float | None = None
+    """Largest predicted 3σ placement radius over the reachable targets, mm."""
+    lazma_3s: float | None = None
 
     @property
     def total_seconds(self) -> float | None:
@@ -56,63 +62,64 @@ class SessionRow:
         return str(v) if v is not None else "unknown"
 
 
-def _read(path: Path, row: SessionRow) -> dict[str, Any] | None:
+def _read(cls: Any, path: Path, row: SessionRow) -> Any:
+    """The typed file, or None (missing: silently; unreadable or malformed: a row problem)."""
+    from pipeline.artifacts import read_artifact
+    from pipeline.common.errors import SessionError
+
     if not path.is_file():
         return None
     try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        row.problems.append(f"{path.name}: unreadable ({exc.__class__.__name__})")
+        return read_artifact(cls, path, path.name)
+    except SessionError as exc:
+        row.problems.append(f"{exc.where}: {exc.what}")
         return None
-    if not isinstance(d, dict):
-        row.problems.append(f"{path.name}: not a JSON object")
-        return None
-    return d
-
-
-def _flat_numbers(obj: Any, prefix: str = "") -> dict[str, float]:
-    out: dict[str, float] = {}
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            out.update(_flat_numbers(v, f"{prefix}.{k}" if prefix else str(k)))
-    elif isinstance(obj, (int, float)) and not isinstance(obj, bool) and math.isfinite(obj):
-        out[prefix] = float(obj)
-    return out
 
 
 def load_row(out_dir: Path) -> SessionRow:
     """Read one session's out/ folder (never raises for missing or broken files)."""
+    from pipeline.artifacts import Evaluation, Lazma, MetricsSummary, RunState, Targets
+
     out_dir = Path(out_dir)
     row = SessionRow(out_dir, out_dir.parent.name if out_dir.name == "out" else out_dir.name)
     if not out_dir.is_dir():
         row.problems.append("output folder does not exist")
         return row
-    metrics = _read(out_dir / "metrics.json", row)
-    run = _read(out_dir / "run.json", row)
-    ev = _read(out_dir / "evaluation.json", row)
+    metrics = _read(MetricsSummary, out_dir / "metrics.json", row)
+    run = _read(RunState, out_dir / "run.json", row)
+    ev = _read(Evaluation, out_dir / "evaluation.json", row)
+    tg = _read(Targets, out_dir / "targets.json", row)
+    lz = _read(Lazma, out_dir / "lazma.json", row)
     if metrics is None:
         row.problems.append("metrics.json missing")
     else:
-        row.metrics = {k: v for k, v in metrics.items() if k not in ("format",)}
-        row.session_id = str(metrics.get("session_id") or row.session_id)
+        row.metrics = metrics.values()
+        row.session_id = str(metrics.session_id or row.session_id)
     if run is not None:
-        row.session_id = str(run.get("session_id") or row.session_id)
-        last = run.get("last_run") if isinstance(run.get("last_run"), dict) else None
-        stages = last or (run.get("stages") if isinstance(run.get("stages"), dict) else {})
-        row.stages = {str(k): v for k, v in stages.items() if isinstance(v, dict)}
-        for name, st in row.stages.items():
-            if st.get("status") == "failed":
+        row.session_id = str(run.session_id or row.session_id)
+        stages = run.last_run or run.stages
+        row.stages = {k: v.model_dump(exclude_unset=True) for k, v in stages.items()}
+        for name, st in stages.items():
+            if st.status == "failed":
                 row.failed_stage = name
-                row.failure_reason = str(st.get("reason") or "")
+                row.failure_reason = str(st.reason or "")
                 break
-        fail = run.get("failure")
-        if isinstance(fail, dict) and fail.get("stage"):
-            row.failed_stage = str(fail["stage"])
-            row.failure_reason = f"{fail.get('where', '')}: {fail.get('what', '')}"
+        if run.failure is not None and run.failure.stage:
+            row.failed_stage = run.failure.stage
+            row.failure_reason = f"{run.failure.where}: {run.failure.what}"
     else:
         row.problems.append("run.json missing")
+    if tg is not None:
+        v = [t.verdict for t in tg.targets.values()]
+        row.targets = {"pass": v.count("pass"), "fail": v.count("fail"), "unreachable": v.count("unreachable"),
+                       "n": len(v)}
+        radii = [t.placement_radius_3sigma_mm for t in tg.targets.values()
+                 if t.reachable and t.placement_radius_3sigma_mm is not None]
+        row.target_3s = max(radii) if radii else None
+    if lz is not None:
+        row.lazma_3s = lz.radius_3sigma_mm
     if ev is not None:
-        row.evaluation = {k: v for k, v in _flat_numbers(ev).items() if k != "session_id"}
+        row.evaluation = {k: float(h.value) for k, h in ev.headline.items() if h.value is not None}
     rep = out_dir / "report.html"
     row.report = rep if rep.is_file() else None
     manifest = out_dir.parent / "session.yaml"
@@ -140,12 +147,15 @@ def metric_columns(rows: list[SessionRow]) -> list[str]:
     return cols[:MAX_METRIC_COLUMNS]
 
 
+EVAL_FIRST = ("target_err_max_mm", "command_miss_max_mm", "lazma_miss_mm")
+
+
 def eval_columns(rows: list[SessionRow]) -> list[str]:
-    """evaluation.json figures shown as columns: the error-like ones present in any row."""
+    """evaluation.json headline figures shown as columns: the report's first-screen ones first."""
     keys = sorted({k for r in rows for k in r.evaluation})
-    err = [k for k in keys if re.search(r"err|miss|dist", k, re.I) and "." not in k]
-    err += [k for k in keys if re.search(r"err|miss|dist", k, re.I) and k not in err]
-    return err[:MAX_EVAL_COLUMNS]
+    cols = [k for k in EVAL_FIRST if k in keys]
+    cols += [k for k in keys if re.search(r"err|miss", k, re.I) and k not in cols]
+    return cols[:MAX_EVAL_COLUMNS]
 
 
 def _num(v: Any) -> str:
@@ -175,9 +185,11 @@ def summary_context(rows: list[SessionRow], out_html: Path) -> dict[str, Any]:
     mcols = metric_columns(rows)
     ecols = eval_columns(rows)
     base = Path(out_html).resolve().parent
-    columns = ["session", "description", "target verdict", "LAZMA verdict", "failed stage", "stages ran",
+    columns = ["session", "description", "target verdict", "targets pass / fail / unreachable",
+               "target 3σ max, mm", "LAZMA verdict", "LAZMA 3σ, mm", "failed stage", "stages ran",
                "cache hits", "run time, s"] + mcols + [f"eval: {c}" for c in ecols] + ["report"]
-    numeric = [False, False, False, False, False, True, True, True] + [True] * (len(mcols) + len(ecols)) + [False]
+    numeric = [False, False, False, False, True, False, True, False, True, True, True] + \
+        [True] * (len(mcols) + len(ecols)) + [False]
     body = []
     counts = {"target": {}, "lazma": {}}
     for r in rows:
@@ -191,7 +203,11 @@ def summary_context(rows: list[SessionRow], out_html: Path) -> dict[str, Any]:
             {"text": r.session_id, "sort": r.session_id.lower(), "cls": "mono"},
             {"text": r.description, "sort": r.description.lower(), "cls": ""},
             {"text": r.verdict("target").upper(), "sort": r.verdict("target"), "cls": r.verdict("target")},
+            {"text": (f"{r.targets['pass']} / {r.targets['fail']} / {r.targets['unreachable']}" if r.targets
+                      else "—"), "sort": _sort_value(r.targets.get("pass")), "cls": ""},
+            {"text": _num(r.target_3s), "sort": _sort_value(r.target_3s), "cls": "num"},
             {"text": r.verdict("lazma").upper(), "sort": r.verdict("lazma"), "cls": r.verdict("lazma")},
+            {"text": _num(r.lazma_3s), "sort": _sort_value(r.lazma_3s), "cls": "num"},
             {"text": (f"{r.failed_stage}: {r.failure_reason}" if r.failed_stage else "—"),
              "sort": r.failed_stage or "", "cls": "fail" if r.failed_stage else ""},
             {"text": str(n_ran), "sort": _sort_value(n_ran), "cls": "num"},

@@ -33,7 +33,9 @@ def _out(tmp: Path, sid: str, *, target: str | None, rms: float | None, failed: 
     (out / "run.json").write_text(json.dumps({"format": "stereo-session/1", "session_id": sid, "stages": {},
                                               "last_run": last}))
     if err is not None:
-        (out / "evaluation.json").write_text(json.dumps({"target_error_max_mm": err}))
+        (out / "evaluation.json").write_text(json.dumps({
+            "format": "stereo-session/1", "session_id": sid,
+            "headline": {"target_err_max_mm": {"value": err, "goal": "≤ 15 mm", "verdict": "meets"}}}))
     if report:
         (out / "report.html").write_text("<!DOCTYPE html><title>r</title>")
     return out
@@ -56,7 +58,7 @@ def test_summary_rows_verdicts_and_failure(summary):
     assert ">PASS<" in rows[0] and ">0.3<" in rows[0] and ">4<" in rows[0]
     assert ">FAIL<" in rows[1] and ">9.5<" in rows[1]
     assert "register_arm: too few usable poses: 2 &lt; 3" in rows[2] and "no report" in rows[2]
-    assert "orient.rms_px" in html and "eval: target_error_max_mm" in html
+    assert "orient.rms_px" in html and "eval: target_err_max_mm" in html
     assert "second &lt;b&gt;bold&lt;/b&gt;" in html
 
 

@@ -67,6 +67,7 @@ def write_fed_orientation(session_root: Path, out: Path, rng: np.random.Generato
          "left_to_right": rig.left_to_right.to_json(), "osk_to_left": rig.osk_to_left.to_json(),
          "osk_to_right": rig.osk_to_right.to_json(), "bsk_to_osk": rig.bsk_to_osk.to_json(),
          "baseline_mm": float(np.linalg.norm(rig.left_to_right.t)),
+         "parameters": [], "rms_px": 0.0, "n_observations": 0, "n_rejected": 0,      # spec fields (unused here)
          "rig_covariance": {"names": list(RIG_STATE_NAMES), "matrix": np.diag(RIG_SIGMA ** 2)}}
     write_json(out / "orientation.json", d, t["session_id"])
     return rig

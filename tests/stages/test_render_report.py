@@ -24,7 +24,8 @@ from tests.conftest import ROOT, minimal_manifest, write_minimal_session
 from tests.stages.report_fixtures import report_inputs, write_outputs
 
 XSS = "<script>alert(1)</script>"
-SECTIONS = ["summary", "detection", "orientation", "registration", "dem", "targets", "lazma"]
+# the first screen, then one section per stage in the pipeline's execution order (configs/pipeline.yaml)
+SECTIONS = ["summary", "detection", "orientation", "registration", "dem", "lazma", "targets"]
 
 
 class _Refs(HTMLParser):
@@ -95,41 +96,63 @@ def failed(tmp_path_factory) -> tuple[Path, object]:
 
 
 def test_report_has_every_section_without_problems(full):
-    """On complete inputs every section is drawn and nothing was reported as a problem."""
+    """On complete inputs every section is drawn, with its figures, and nothing was reported as a problem."""
     path, result = full
     html = path.read_text()
     for sid in SECTIONS:
         assert f'<section id="{sid}"' in html
     assert result.metrics["problems"] == 0, result.warnings
-    for needle in ("Correlation of the adjusted parameters", "Residual vector field per camera",
-                   "Cross-check against cv2.stereoCalibrate", "Per-pose GZU residuals", "Hillshade", "Height map",
-                   "3D view", "Dense − manual DEM", "Targets on the orthoimage", "Targets on the left survey image",
-                   "Reference and control crops", "Offset vector at the control point", "Rejected detections (6)",
-                   "Parameters: relative orientation", "Parameters: BSK → OSK", "Parameters: test-object positions",
-                   "Interior orientation", "Stage timings", "Versions"):
+    for needle in ("Detections on each image", "Residual vectors on the image", "Normalized residuals vs N(0, 1)",
+                   "Stereo check per calibration position", "Correlation of the estimated parameters",
+                   "Cross-check against cv2.stereoCalibrate", "GZU residual per pose", "Working area, top view",
+                   "DEM maps", "On the left survey image", "On the orthoimage", "Target explorer",
+                   "Reference and control crops", "Offset at the control point", "Refused detections (6)",
+                   "All adjusted parameters (42)", "Interior orientation with σ"):
         assert needle in html, needle
+    assert "no figure" not in html
+
+
+def test_section_stages_come_from_the_pipeline(full):
+    """Each section names the stages that write what it shows, as configs/pipeline.yaml declares them."""
+    html = full[0].read_text()
+    for sid, stages in (("dem", ["build_dem", "build_manual_dem"]), ("targets", ["compute_targets"]),
+                        ("lazma", ["align_lazma"]), ("orientation", ["orient"])):
+        head = html.split(f'<section id="{sid}"', 1)[1].split("</h2>", 1)[0]
+        assert re.findall(r'stage-tag">([a-z_]+):', head) == stages, head
 
 
 def test_report_verdicts_and_evaluation(full):
-    """Summary shows the stage verdicts against 15 mm / 4 mm and the evaluated errors from evaluation.json."""
+    """The first screen shows the stages' verdicts against 15 mm / 4 mm, the predicted 3σ, the evaluated
+    errors, and per target the verdict targets.json holds (never one of its own)."""
     html = full[0].read_text()
     summary = html.split('<section id="summary"', 1)[1].split("</section>", 1)[0]
     assert "15 mm" in summary and "4 mm" in summary
-    assert summary.count(">PASS<") == 2
-    assert "target_error_max_mm = 4.100 (pass)" in summary
-    assert "lazma_error_mm = 1.100 (pass)" in summary
-    assert "1 of 8 stages were cache hits" in summary
+    verdicts = summary.split('id="verdicts"', 1)[1].split("</table>", 1)[0]
+    assert re.findall(r'data-v="([a-z]+)"', verdicts) == ["fail", "pass"]      # metrics/<stage>.json
+    assert "max 16.500 mm over 2 reachable targets" in verdicts and "1.800 mm" in verdicts
+    assert "target_err_max 4.100 mm; command_miss_max 4.400 mm" in verdicts and "lazma_miss 1.100 mm" in verdicts
+    per = summary.split('id="target-verdicts"', 1)[1].split("</table>", 1)[0]
+    assert re.findall(r'data-v="([a-z]+)"', per) == ["pass", "fail", "unreachable"]    # targets.json
+    table = html.split('id="targets-table"', 1)[1].split("</table>", 1)[0]
+    assert re.findall(r'data-v="([a-z]+)"', table) == ["pass", "fail", "unreachable"]
+    assert "few matches: 15" in summary                                        # a stage's warning
 
 
 def test_report_is_self_contained(full):
-    """Every src/href is a data: URI or an in-page anchor; no script at all."""
+    """Every src/href is a data: URI or an in-page anchor; the only scripts are inline (the explorer's
+    data and code), and nothing names a network location or a fetch."""
+    html = full[0].read_text()
     p = _Refs()
-    p.feed(full[0].read_text())
+    p.feed(html)
     assert p.refs
     for tag, attr, val in p.refs:
         assert val.startswith("data:image/") or val.startswith("#"), (tag, attr, val[:80])
-    assert not p.scripts
-    assert not re.search(r"https?://", full[0].read_text())
+    assert len(p.scripts) == 2
+    code = p.scripts[1]
+    for bad in ("fetch(", "XMLHttpRequest", "WebSocket", "import(", "localStorage", "eval("):
+        assert bad not in code, bad
+    assert not re.search(r"https?://", html)
+    assert "script-src 'unsafe-inline'" in html and "default-src 'none'" in html
 
 
 def test_report_images_decode_in_python(full):
@@ -139,7 +162,7 @@ def test_report_images_decode_in_python(full):
     p = _Refs()
     p.feed(full[0].read_text())
     uris = [v for t, k, v in p.refs if t == "img"]
-    assert len(uris) >= 15
+    assert len(uris) >= 12
     for u in uris:
         head, b64 = u.split(",", 1)
         assert head in ("data:image/png;base64", "data:image/jpeg;base64"), head
@@ -162,7 +185,7 @@ def test_report_in_chromium_no_request_leaves_the_file(full_page):
 
 def test_report_in_chromium_every_image_decodes(full_page):
     """Every <img> decodes (img.decode() resolves, naturalWidth > 0)."""
-    assert len(full_page.images) >= 15
+    assert len(full_page.images) >= 12
     assert [i for i in full_page.images if not i["ok"]] == []
 
 
@@ -171,7 +194,7 @@ def test_report_in_chromium_screenshot(full_page):
     import cv2
 
     img = cv2.imread(str(full_page.screenshot))
-    assert img is not None and img.shape[1] >= 1200 and img.shape[0] > 3000
+    assert img is not None and img.shape[1] >= 1200 and 3000 < img.shape[0] <= 8 * 900
 
 
 def test_description_script_is_shown_as_text(full, full_page):
@@ -180,7 +203,7 @@ def test_description_script_is_shown_as_text(full, full_page):
     assert XSS not in html
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in html
     assert full_page.dialogs == []
-    assert full_page.evaluations["scripts"] == 0
+    assert full_page.evaluations["scripts"] == 2
     assert XSS in full_page.evaluations["text"]
 
 
@@ -197,7 +220,8 @@ def test_failure_report_names_stage_and_reason(failed, tmp_path):
     assert "Stage register_arm failed" in html
     assert "too few usable poses: 2 &lt; 3" in html
     assert "registration/pose_03/left.png" in html
-    assert "Correlation of the adjusted parameters" in html           # orient's outputs exist
+    assert "Correlation of the estimated parameters" in html          # orient's outputs exist
+    assert "resume with `python -m pipeline run" in html               # how to resume, on the first screen
     targets = html.split('<section id="targets"', 1)[1].split("</section>", 1)[0]
     assert "Not available" in targets and "compute_targets: not_run" in targets
     rep = open_page(path, tmp_path / "failed.png")
@@ -213,7 +237,7 @@ def test_report_with_no_outputs_at_all(tmp_path):
     html = path.read_text()
     for sid in SECTIONS:
         assert f'<section id="{sid}"' in html
-    assert "run record (run.json): stage statuses unknown" in html
+    assert "run state: stage statuses unknown" in html
     assert html.count("Not available") >= 6
 
 
@@ -225,7 +249,32 @@ def test_report_survives_corrupt_input(tmp_path):
     html = path.read_text()
     assert "orientation.json: cannot read JSON" in html
     assert result.metrics["problems"] >= 1
-    assert "Height map" in html and "Offset vector at the control point" in html
+    assert "DEM maps" in html and "Offset at the control point" in html
+
+
+def test_a_figure_without_data_says_why(tmp_path):
+    """No overlay images, no DEM σ: each missing figure is one line saying why, never a blank image."""
+    root = _session(tmp_path / "s", size=256, n_overlays=0)
+    (root / "out" / "dem" / "dem_sigma.tif").unlink()
+    path, _ = _render(root)
+    html = path.read_text()
+    assert "Detections on each image: no figure — no overlay image was written." in html
+    assert "height σ: no figure — dem/dem_sigma.tif is missing or empty." in html
+
+
+def test_schema_violation_is_named_on_the_page(tmp_path):
+    """A lazma.json without final_command (a spec field) is named, field and file, and the page is drawn."""
+    import json
+
+    root = _session(tmp_path / "s", size=256, n_overlays=1)
+    p = root / "out" / "lazma.json"
+    d = json.loads(p.read_text())
+    d.pop("final_command")
+    p.write_text(json.dumps(d))
+    path, result = _render(root)
+    html = path.read_text()
+    assert "lazma.json: final_command: Field required" in html
+    assert result.metrics["problems"] >= 1
 
 
 def test_bench_sized_report_under_15_mb(tmp_path):
@@ -249,23 +298,4 @@ def test_bench_sized_report_under_15_mb(tmp_path):
     assert size_mb < 15.0, size_mb
 
 
-def _pipeline_complete() -> list[str]:
-    import yaml
-
-    cfg = yaml.safe_load((ROOT / "configs" / "pipeline.yaml").read_text())
-    return [s["module"] for s in cfg["stages"].values() if importlib.util.find_spec(s["module"]) is None]
-
-
-@pytest.mark.skipif(bool(_pipeline_complete()), reason=f"stage modules not written yet: {_pipeline_complete()}")
-def test_sample_run_report_in_chromium(sample_run, tmp_path):
-    """The report of a real bench_small run: no console error, no request leaves the file, every image
-    decodes, a screenshot is written, every section is drawn without problems."""
-    path = sample_run / "report.html"
-    assert path.is_file()
-    shot = ROOT / ".cache" / "screenshots" / "bench_small_report.png"
-    rep = open_page(path, shot, evaluate={"problems": "document.querySelectorAll('section.problems').length"})
-    assert rep.errors == []
-    assert rep.external_requests == []
-    assert rep.images and all(i["ok"] for i in rep.images)
-    assert shot.is_file() and shot.stat().st_size > 50_000
-    assert rep.evaluations["problems"] == 0
+# The real bench_small report in Chromium: tests/qa/test_report_browser.py.

@@ -7,7 +7,6 @@ network) to check what a QA engineer's browser would do with them.
 from __future__ import annotations
 
 import base64
-import importlib.util
 import io
 import logging
 import re
@@ -20,7 +19,7 @@ from pipeline.session.manifest import load_session
 from pipeline.engine.stage import StageContext
 from stages import render_report
 from tests.browser import open_page
-from tests.conftest import ROOT, minimal_manifest, write_minimal_session
+from tests.conftest import minimal_manifest, write_minimal_session
 from tests.stages.report_fixtures import report_inputs, write_outputs
 
 XSS = "<script>alert(1)</script>"

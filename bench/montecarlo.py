@@ -60,7 +60,7 @@ sys.path.insert(0, str(ROOT))
 from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
 from pipeline.engine.runner import RunOptions, run_session, stage_seed  # noqa: E402
 from pipeline.photogrammetry.geometry import matrix_to_rotvec  # noqa: E402
-from pipeline.common.io import read_json  # noqa: E402
+from pipeline.artifacts import read_checked as read_json  # noqa: E402  (typed read, plain dict)
 from pipeline.photogrammetry.kinematics import Command  # noqa: E402
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig  # noqa: E402
 from pipeline.session.manifest import load_session  # noqa: E402

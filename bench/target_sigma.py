@@ -39,6 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pipeline.photogrammetry.geometry import Camera, Transform, matrix_to_rotvec, triangulate_pixels  # noqa: E402
+from pipeline.artifacts import read_checked  # noqa: E402
 from pipeline.common.io import read_float_tif, read_json  # noqa: E402
 from pipeline.photogrammetry.propagation import chain_state, numerical_jacobian, sigma_steps  # noqa: E402
 from pipeline.photogrammetry.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig,  # noqa: E402
@@ -236,7 +237,7 @@ def session_report(root: Path) -> dict:
     trig = true_rig(truth)
     Tt = _T(truth["osk_to_oskm"], "osk", "oskm")
     C_reg_state = registration_state_covariance(reg)
-    tg = read_json(out / "targets.json")["targets"]
+    tg = read_checked(out / "targets.json")["targets"]
     rows: dict = {}
     for tid, e in sorted(tg.items()):
         if e.get("source") != "picks" or e.get("xyz_oskm") is None or tid not in truth["targets"]:

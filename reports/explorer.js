@@ -129,9 +129,9 @@
         rows.push(["command az (deg), r (mm), h (mm)", f(r.az, 3) + ", " + f(r.r, 2) + ", " + f(r.h, 2)]);
         rows.push(["reachable", r.reachable ? "yes" : "no — " + r.reasons.join("; ")]);
         rows.push(["DEM height σ (dem_sigma.tif), mm", f(r.dem_sigma, 2)]);
-        rows.push(["height σ of a pick here (grid), mm", f(r.sz, 2)]);
+        rows.push(["height σ of a DEM pick here, mm", f(r.sz, 2)]);
         var pass = r.r3 <= D.bound;
-        rows.push(["predicted 3σ placement radius (grid), mm",
+        rows.push(["predicted 3σ placement radius, mm",
                    f(r.r3, 2) + (isFinite(r.r3) ? (pass ? " ≤ " : " > ") + g(D.bound) + " mm" : "")]);
       }
       out.innerHTML = "";

@@ -53,3 +53,19 @@ __all__ = ["ArtifactModel", "Record", "RigidTransform", "CommandRec", "NamedMatr
            "write_artifact", "to_plain", "DemCompare", "DemMeta", "Grid", "Detections", "Evaluation", "Lazma",
            "MetricsSummary", "RunState", "StageMetrics", "Orientation", "Registration", "Target", "Targets",
            "overall_verdict", "target_verdict", "SCHEMAS", "partial"] + [n for n in dir() if n.startswith("read_")]
+
+
+_BY_NAME: dict[str, type[ArtifactModel]] = {
+    "orientation.json": Orientation, "registration.json": Registration, "targets.json": Targets,
+    "lazma.json": Lazma, "dem.json": DemMeta, "compare.json": DemCompare, "detections.json": Detections,
+    "evaluation.json": Evaluation, "metrics.json": MetricsSummary, "run.json": RunState,
+}
+
+
+def read_checked(path: Path | str) -> dict:
+    """An artifact read through the schema its file name names, as a plain dict (the keys
+    the file set, checked): for scripts (bench/) that keep dict logic."""
+    from pipeline.artifacts.base import dump
+
+    p = Path(path)
+    return dump(read_artifact(_BY_NAME[p.name], p))

@@ -84,8 +84,12 @@ def explorer_block(ctx: Ctx, tg: Any) -> Block | None:
     if ex is None:
         return None
     pg = ex["data"]["pg"]
-    spacing = (f"predicted placement from targets.json's placement grid, {pg['step']:g} mm spacing, "
-               "interpolated" if pg else "targets.json has no placement grid: no predicted σ")
+    spacing = (f"height σ and 3σ placement radius as compute_targets would give a DEM pick there: the pick's own "
+               f"height σ (max of the σ floor, the terrain's spread, dem_sigma.tif) at the point, the orientation "
+               f"and registration part interpolated on targets.json's placement grid ({pg['step']:g} mm nodes)"
+               if pg else "targets.json has no placement grid: no predicted σ")
     return {"kind": "explorer", "title": "Target explorer", "image": ex["image"], "data": ex["data"],
-            "caption": "Point at the orthoimage (OSKM, +Y up) to read the cell; click to hold a point and get its "
-                       f"dem_picks.csv line. Height: the DEM, bilinear; {spacing}."}
+            "caption": "Point at the orthoimage (OSKM, +Y up) to read the point; click to hold it and get its "
+                       "dem_picks.csv line (x, y rounded to 0.01 mm; the command is computed from the rounded "
+                       f"values). Height: the DEM, bilinear; command: compensates {ex['data']['kin_source']}; "
+                       f"{spacing}."}

@@ -528,7 +528,7 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
     ax.set_xlabel("ΔX_OSKM, mm")
     ax.set_ylabel("ΔY_OSKM, mm")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
+    fig.legend(loc="outside lower center", ncol=2, fontsize=7)
     return figure_uri(fig)
 
 

@@ -19,13 +19,14 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
 from pipeline.artifacts import Targets, overall_verdict, target_verdict, write_artifact
 from pipeline.common.io import read_float_tif, read_json
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageParams, StageResult, stage_main
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
                               epipolar_residual_px, frames_of,
                               pick_to_oskm, placement_point, reachability, refine_right_pick,
@@ -61,13 +62,10 @@ class Params(StageParams):
     grid_nodes: int = 24
     """Nodes along the DEM's longer side of the placement grid written for the report's target
     explorer (``targets.json: placement_grid``; 0 writes none)."""
-    propagate: bool = True
-    """Propagate the covariances. Off only in the reruns of ``bench/montecarlo.py``, which
-    need the positions and commands alone (covariances and σ are then null, verdict fail)."""
 
 
 def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.ndarray], state, limits,
-           s0: float, dr0: float, propagate: bool = True) -> dict[str, Any]:
+           s0: float, dr0: float) -> dict[str, Any]:
     """Point, covariance (split by source), command and placement of one pick pair.
 
     ``parts`` maps a measurement source (``picks``, ``matching``) to its (4, 4) covariance."""
@@ -79,13 +77,6 @@ def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.nd
     fr = frames_of(X_osk, rig, reg)
     cmd = command_for_point(fr["xyz_oskm"], reg)
     ok, why = reachability(cmd, limits)
-    if not propagate:
-        out = {**fr, "cov_oskm": None, "sigma_mm": None, "cov_parts_oskm": None, "command": cmd.to_json(),
-               "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
-               "placement_radius_3sigma_mm": None, "ray_gap_mm": gap, "pick_left": meas[:2], "pick_right": meas[2:]}
-        if why:
-            out["reason"] = why
-        return out
     meas_cov = sum(parts.values())
     _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
     c = cov.total
@@ -131,7 +122,7 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                           "pick_left": uvl, "pick_right": uvr}
             continue
         raw = _solve(rig, reg, np.concatenate([uvl, uvr]), {"picks": s2 * np.eye(4)}, state, m.manipulator.limits,
-                     s0, dr0, params.propagate)
+                     s0, dr0)
         entry: dict[str, Any] = {"source": "picks", "epipolar_residual_px": epi}
         final = raw
         if imgs is not None:
@@ -143,7 +134,7 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
             if rf.ok:
                 click, matching = refined_pick_covariance(params.pick_sigma_px, rf)
                 final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching},
-                               state, m.manipulator.limits, s0, dr0, params.propagate)
+                               state, m.manipulator.limits, s0, dr0)
             elif rf.mismatch:
                 entry["flagged"] = "correlation"
                 warnings.append(f"target {pk.id}: the picks may not correspond ({rf.reason}); the raw pick "
@@ -206,17 +197,16 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         entry = {**base, **fr, "cov_oskm": np.diag([0.0, 0.0, sz ** 2]), "sigma_mm": sz, "dem_sigma_mm": sz,
                  "command": cmd.to_json(), "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
                  "placement_radius_3sigma_mm": None}
-        if params.propagate:
-            f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
-            _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
-            a = slice(1, 4)
-            cz = float(pc.total[0, 0])
-            entry.update(cov_oskm=np.diag([0.0, 0.0, cz]), sigma_mm=math.sqrt(cz),
-                         cov_parts_oskm={k: np.diag([0.0, 0.0, float(v[0, 0])]) for k, v in
-                                         (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
-                                          ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
-                         placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),
-                         placement_radius_3sigma_mm=3.0 * radius_sigma(pc.total[a, a]))
+        f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
+        _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
+        a = slice(1, 4)
+        cz = float(pc.total[0, 0])
+        entry.update(cov_oskm=np.diag([0.0, 0.0, cz]), sigma_mm=math.sqrt(cz),
+                     cov_parts_oskm={k: np.diag([0.0, 0.0, float(v[0, 0])]) for k, v in
+                                     (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
+                                      ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
+                     placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),
+                     placement_radius_3sigma_mm=3.0 * radius_sigma(pc.total[a, a]))
         if why:
             entry["reason"] = why
         entry["raw"] = {k: entry[k] for k in ("xyz_bsk", "xyz_osk", "xyz_oskm", "cov_oskm", "command")}
@@ -239,16 +229,16 @@ def _placement_grid(ctx: StageContext, rig: Rig, reg: Registration, state, param
     dem = read_float_tif(ctx.inputs["dem"])
     sig = read_float_tif(ctx.inputs["dem_sigma"]) if "dem_sigma" in ctx.inputs else None
     g = placement_grid(dem, info, sig, rig, reg, state, s0, dr0, params.dem_sigma_floor_mm, params.grid_nodes)
-    return PlacementGrid.model_validate(to_plain({"origin_mm": g.origin_mm, "step_mm": g.step_mm, "shape": list(g.radius_3sigma_mm.shape),
-                                "radius_3sigma_mm": np.round(g.radius_3sigma_mm, 4),
-                                "sigma_z_mm": np.round(g.sigma_z_mm, 4),
-                                "chain_var_z_mm2": np.round(g.chain_var_z_mm2, 6),
-                                "chain_trace_mm2": np.round(g.chain_trace_mm2, 6),
-                                "sigma_floor_mm": params.dem_sigma_floor_mm}))
+    return PlacementGrid.model_validate(to_plain({
+        "origin_mm": g.origin_mm, "step_mm": g.step_mm, "shape": list(g.radius_3sigma_mm.shape),
+        "radius_3sigma_mm": np.round(g.radius_3sigma_mm, 4), "sigma_z_mm": np.round(g.sigma_z_mm, 4),
+        "chain_var_z_mm2": np.round(g.chain_var_z_mm2, 6), "chain_trace_mm2": np.round(g.chain_trace_mm2, 6),
+        "sigma_floor_mm": params.dem_sigma_floor_mm}))
 
 
 def run(ctx: StageContext) -> StageResult:
     """Compute every target's position, covariance, command and reachability."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
@@ -270,7 +260,7 @@ def run(ctx: StageContext) -> StageResult:
                         ctx.session.id)
     for t in doc.targets.values():
         t.verdict = target_verdict(t, req)
-    grid = _placement_grid(ctx, rig, reg, state, params, s0, dr0) if params.propagate and params.grid_nodes > 0 else None
+    grid = _placement_grid(ctx, rig, reg, state, params, s0, dr0) if params.grid_nodes > 0 else None
     if grid is not None:
         doc.placement_grid = grid
     write_artifact(ctx.outputs["targets"], doc)
@@ -279,8 +269,6 @@ def run(ctx: StageContext) -> StageResult:
     solved = [e for e in targets.values() if e.get("xyz_oskm") is not None]
     radii = [e["placement_radius_3sigma_mm"] for e in reach if e.get("placement_radius_3sigma_mm") is not None]
     verdict = overall_verdict(doc.targets, req)
-    if not params.propagate:
-        warnings.append("covariances not propagated (compute_targets.propagate: false): no σ, verdict fail")
     metrics: dict[str, float] = {
         "n_targets": float(len(targets)), "n_solved": float(len(solved)), "n_reachable": float(len(reach)),
         "n_flagged": float(sum(1 for e in targets.values() if e.get("flagged"))),
@@ -307,4 +295,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("compute_targets")

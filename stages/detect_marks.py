@@ -21,6 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.common.seeding import seed_opencv
 from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.common.images import read_gray
@@ -28,26 +29,20 @@ from pipeline.artifacts import Detections, write_artifact
 from pipeline.common.io import write_dots_csv, write_marks_csv
 from pipeline.photogrammetry.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
                             detect_image, overlay)
-from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings, stage_main
+from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
-    """Detector settings (the fields of :class:`pipeline.photogrammetry.marks.DetectorParams`, generated) and
-    the camera prefit.
-
-    Attributes
-    ----------
-    prefit_cameras : bool
-        Refit each camera's interior orientation from the first detections and detect again.
-    prefit_k3 : bool
-        ... with k3.
-    overlay_max_side : int
-        Longest side of the overlay images, px.
-    """
+    """Parameters of ``detect_marks``: the detector settings (the fields of
+    :class:`pipeline.photogrammetry.marks.DetectorParams`, generated, documented there) and the
+    camera prefit below."""
 
     prefit_cameras: bool = True
+    """Refit each camera's interior orientation from the first detections and detect again."""
     prefit_k3: bool = False
+    """Include k3 in that refit."""
     overlay_max_side: int = 1024
+    """Longest side of the overlay images, px."""
 
     def detector(self) -> DetectorParams:
         return settings(DetectorParams, self)
@@ -145,6 +140,8 @@ def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mar
 
 
 def run(ctx: StageContext) -> StageResult:
+    """Detect the test-object dots and the arm marks in every calibration and registration image."""
+    seed_opencv(ctx.seed)
     s = ctx.session
     m = s.manifest
     p: Params = ctx.params
@@ -240,4 +237,6 @@ def run(ctx: StageContext) -> StageResult:
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("detect_marks")

@@ -13,11 +13,14 @@ from pipeline.qa.report.inputs import Ctx
 
 
 def stage_verdict(ctx: Ctx, name: str) -> tuple[str | None, str | None]:
-    """(verdict, stage) for a named verdict, as the stage that gives it wrote it."""
-    for st, rec in ctx.metrics.items():
-        if name in rec.verdicts:
-            return rec.verdicts[name], st
-    return None, None
+    """(verdict, stage) for a named verdict: the stage that declares it (``verdicts:`` in the
+    pipeline definition) and what that stage wrote (``metrics/<stage>.json``); ``not run``
+    when it has not written it yet."""
+    by = next((s.name for s in ctx.pipe.stages.values() if name in s.verdicts), None)
+    if by is None:
+        return None, None
+    rec = ctx.metrics.get(by)
+    return (rec.verdicts.get(name, "not run") if rec is not None else "not run"), by
 
 
 def section_first(ctx: Ctx) -> Section:
@@ -59,10 +62,10 @@ def section_first(ctx: Ctx) -> Section:
                  cell(f"{fmt(lz.radius_3sigma_mm)} mm" if lz is not None and lz.radius_3sigma_mm is not None
                       else ctx.stage_line(ctx.producer("lazma")), "num" if lz is not None else "muted"),
                  ev_cell(("lazma_miss_mm",), req.lazma_error_mm)])
-    for st, rec in ctx.metrics.items():
-        for k, val in rec.verdicts.items():
-            if k not in ("target", "lazma"):
-                rows.append([f"{k} ({st})", "—", verdict_cell(val), cell(""), cell("")])
+    for k in ctx.pipe.verdict_names:
+        if k not in ("target", "lazma"):
+            val, st = stage_verdict(ctx, k)
+            rows.append([f"{k} ({st})", "—", verdict_cell(val), cell(""), cell("")])
     sec.blocks.append(table("Requirements", ["requirement", "bound", "verdict", "predicted 3σ",
                                              "evaluated error (simulated sessions)"], rows, id="verdicts",
                             note="Verdicts are the stages' own (metrics/<stage>.json): pass when the predicted "

@@ -92,3 +92,25 @@ def test_summary_of_missing_folder(tmp_path):
     page = write_summary([tmp_path / "nowhere" / "out"], tmp_path / "s.html")
     html = page.read_text()
     assert "output folder does not exist" in html and "no report" in html
+
+
+def test_summary_shows_the_reports_verdicts(tmp_path):
+    """The row carries what the report's first screen shows: per-target verdict counts from
+    targets.json, the largest reachable 3σ placement radius, the LAZMA 3σ, evaluated errors."""
+    from pipeline.artifacts import Lazma, Targets, write_artifact
+
+    out = _out(tmp_path, "s-t", target="fail", rms=0.1, err=3.0)
+    cmd = {"az_deg": 0.0, "r_mm": 700.0, "h_mm": -500.0}
+    write_artifact(out / "targets.json", Targets.build({"targets": {
+        "T1": {"source": "picks", "reachable": True, "command": cmd, "placement_radius_3sigma_mm": 4.0,
+               "verdict": "pass"},
+        "T2": {"source": "picks", "reachable": True, "command": cmd, "placement_radius_3sigma_mm": 17.5,
+               "verdict": "fail"},
+        "T3": {"source": "dem", "reachable": False, "reason": "r outside", "placement_radius_3sigma_mm": 30.0,
+               "verdict": "unreachable"}}, "requirement_mm": 15.0}, "s-t"))
+    write_artifact(out / "lazma.json", Lazma.build({"image_shift_px": [1, 0], "offset_oskm_mm": [1, 0],
+                                                    "final_command": cmd, "sigma_mm": 0.1,
+                                                    "radius_3sigma_mm": 0.3}, "s-t"))
+    html = write_summary([out], tmp_path / "s.html").read_text()
+    row = re.findall(r"<tr>.*?</tr>", html, re.S)[1]
+    assert ">FAIL<" in row and ">1 / 1 / 1<" in row and ">17.5<" in row and ">0.3<" in row and ">3<" in row

@@ -54,9 +54,21 @@ def section_orientation(ctx: Ctx) -> Section:
                 {k: (g["xy"], g["dxy"]) for k, g in groups.items()}, size, fig_w=6.0),
                 "Vectors should point in random directions; a pattern (radial, one corner) means an unmodelled "
                 "effect. Residuals in px, magnified."))
+            vm = (o.x_variance_model or {}) if o is not None else {}
+            a, tau = vm.get("a"), vm.get("tau_px")
+
+            def sig(g: dict[str, np.ndarray]) -> np.ndarray:
+                """The σ the adjustment weighted each observation with: sqrt(a·σ_px² + τ²) when
+                orientation.json gives its variance model, else the detector's σ_px."""
+                if isinstance(a, (int, float)) and isinstance(tau, (int, float)):
+                    return np.sqrt(a * g["sigma"] ** 2 + tau ** 2)
+                return g["sigma"]
+
+            how = (f"σ = sqrt(a·σ_px² + τ²), the adjustment's variance model (a = {fmt(a)}, τ = {fmt(tau)} px)"
+                   if isinstance(a, (int, float)) and isinstance(tau, (int, float)) else "σ = the detector's σ_px")
             figs.append(figure("Normalized residuals vs N(0, 1)", rp.normalized_histogram(
-                {k: (g["dxy"] / g["sigma"][:, None]).ravel() for k, g in groups.items()}),
-                "Residual / its σ per coordinate: the histogram should follow the N(0, 1) curve; "
+                {k: (g["dxy"] / sig(g)[:, None]).ravel() for k, g in groups.items()}),
+                f"Residual / σ per coordinate, {how}: the histogram should follow the N(0, 1) curve; "
                 "wider means the σ are optimistic."))
         else:
             figs.append(no_figure("Residuals", f"{res.name} holds no inlier"))

@@ -43,7 +43,7 @@ def section_first(ctx: Ctx) -> Section:
     def ev_cell(keys: tuple[str, ...], bound: float) -> dict[str, str]:
         if ev is None:
             return cell("not evaluated (real session, or run python -m pipeline evaluate)", "muted")
-        vals = [(k, head[k].value) for k in keys if k in head and head[k].value is not None]
+        vals = [(k, float(v)) for k in keys if k in head and (v := head[k].value) is not None]
         if not vals:
             return cell("no figure in evaluation.json", "muted")
         ok = all(v <= bound for _, v in vals)

@@ -545,7 +545,7 @@ def normalized_histogram(groups: dict[str, np.ndarray], fig_w: float = 4.2, bins
         v = np.asarray(v, float)
         v = v[np.isfinite(v)]
         out = int(np.sum(np.abs(v) > 6))
-        ax.hist(np.clip(v, -6, 6), bins=edges, density=True, histtype="step", lw=1.6,
+        ax.hist(np.clip(v, -6, 6), bins=edges.tolist(), density=True, histtype="step", lw=1.6,
                 label=f"{name}: n={v.size}, std {v.std():.2f}" + (f", {out} beyond ±6" if out else ""))
     x = np.linspace(-6, 6, 300)
     ax.plot(x, np.exp(-x ** 2 / 2) / np.sqrt(2 * np.pi), "k--", lw=1.2, label="N(0, 1)")

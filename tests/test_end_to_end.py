@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from tests.conftest import run_cli
 
@@ -27,7 +28,7 @@ BOUNDS = [
     ("targets", "err_mm.max", 8.0),
     ("targets", "command_miss_mm.max", 8.0),
     ("lazma", "miss_mm", 1.0),
-    ("dem", "rmse_mm", 3.0),
+    ("dem", "rmse_mm", 2.0),
 ]
 
 
@@ -49,8 +50,13 @@ def test_accuracy_against_truth(evaluation, section, key, bound):
 
 
 def test_dem_completeness(evaluation):
-    """The DEM covers most of the scored cells."""
-    assert evaluation["dem"]["completeness"] >= 0.85
+    """The DEM has a height on at least 95 % of the cells both cameras see and the sun lights
+    (the issue's goal, #12; bench_small gave 0.942 before the outlier filter's voxel followed
+    the pixel footprint, 0.967 after), and its RMSE against the truth stays ≤ 2 mm (1.63)."""
+    dem = evaluation["dem"]
+    assert dem["completeness_definition"].startswith("cells with a height among those both cameras see")
+    assert dem["completeness"] >= 0.95, dem
+    assert dem["rmse_mm"] <= 2.0, dem
 
 
 def test_sigmas_honest_for_targets(evaluation):
@@ -62,10 +68,18 @@ def test_sigmas_honest_for_targets(evaluation):
 
 
 def test_verdicts_and_metrics(sample_run: Path):
-    """metrics.json is flat key → number with the two verdicts."""
+    """metrics.json is flat key → number with the two verdicts; on bench_small both pass, and each
+    equals what its artifact implies: every reachable target's predicted 3σ placement radius within
+    ``requirements.target_error_mm`` (15 mm; bench_small's largest is 7.0 mm), the LAZMA 3σ within
+    ``lazma_error_mm`` (4 mm; bench_small's is 0.06 mm)."""
     m = json.loads((sample_run / "metrics.json").read_text())
-    assert m["verdict.target"] in ("pass", "fail") and m["verdict.lazma"] in ("pass", "fail")
     assert all(isinstance(v, (int, float, str)) for v in m.values())
+    assert m["verdict.target"] == "pass" and m["verdict.lazma"] == "pass"
+    req = yaml.safe_load((sample_run.parent / "session.yaml").read_text())["requirements"]
+    targets = json.loads((sample_run / "targets.json").read_text())["targets"]
+    radii = [e["placement_radius_3sigma_mm"] for e in targets.values() if e["reachable"]]
+    assert radii and max(radii) <= req["target_error_mm"]
+    assert 3 * json.loads((sample_run / "lazma.json").read_text())["sigma_mm"] <= req["lazma_error_mm"]
 
 
 def test_second_run_executes_no_stage(sample_run: Path):

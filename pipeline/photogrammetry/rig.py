@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 from pipeline.common.errors import InputFileError
-from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.artifacts import read_orientation, read_registration
 from pipeline.artifacts.base import dump
+from pipeline.photogrammetry.geometry import Camera, Transform
 
 
 @dataclass(frozen=True)

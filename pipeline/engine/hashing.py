@@ -72,17 +72,49 @@ def _local_imports(path: Path) -> frozenset[str]:
     return _imports_of(str(path), st.st_mtime_ns, st.st_size)
 
 
+def _is_main_guard(node: ast.AST) -> bool:
+    """``if __name__ == "__main__":`` (what runs a module as a script is not its code)."""
+    return (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
+            and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__"
+            and any(isinstance(c, ast.Constant) and c.value == "__main__" for c in node.test.comparators))
+
+
+def _package_of(path: Path) -> list[str]:
+    """The dotted package (as parts) that a project source file belongs to."""
+    parts = list(path.resolve().relative_to(PROJECT_ROOT).with_suffix("").parts)
+    return parts[:-1] if parts[-1] != "__init__" else parts[:-1]
+
+
 @lru_cache(maxsize=512)
 def _imports_of(path: str, mtime_ns: int, size: int) -> frozenset[str]:
-    """Module names a source file imports (parsed once per file version)."""
+    """Module names a source file imports, relative imports resolved, the ``__main__`` block
+    left out (parsed once per file version)."""
     tree = ast.parse(Path(path).read_text(encoding="utf-8"))
+    try:
+        package = _package_of(Path(path))
+    except ValueError:          # outside the project: relative imports cannot be resolved
+        package = []
     names: set[str] = set()
-    for node in ast.walk(tree):
+    todo: list[ast.AST] = [tree]
+    while todo:
+        node = todo.pop()
+        if _is_main_guard(node):
+            continue
+        todo.extend(ast.iter_child_nodes(node))
         if isinstance(node, ast.Import):
             names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-            names.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                base = node.module or ""
+            else:
+                if not package or node.level - 1 > len(package):
+                    continue
+                up = package[:len(package) - (node.level - 1)]
+                base = ".".join(up + ([node.module] if node.module else []))
+            if not base:
+                continue
+            names.add(base)
+            names.update(f"{base}.{a.name}" for a in node.names)
     return frozenset(names)
 
 
@@ -99,9 +131,10 @@ def _data_of(path: str, mtime_ns: int, size: int) -> tuple[str, ...]:
 
 
 @lru_cache(maxsize=64)
-def code_version(module: str) -> str:
-    """Hash of a stage module's source and every project module it imports, transitively,
-    and of the data files they declare (``CODE_DATA``)."""
+def code_files(module: str) -> list[Path]:
+    """The project source files a stage module's code consists of: its own, every project
+    module it imports (absolute or relative), transitively, and the data files they declare
+    (``CODE_DATA``); imports in a ``__main__`` block are left out."""
     seen: dict[str, Path] = {}
     todo = [module]
     while todo:
@@ -117,6 +150,12 @@ def code_version(module: str) -> str:
         for rel in _data_of(f, st.st_mtime_ns, st.st_size):
             d = PROJECT_ROOT / rel
             files.update(str(p) for p in ([d] if d.is_file() else sorted(d.rglob("*"))) if p.is_file())
+    return sorted(Path(f) for f in files)
+
+
+def code_version(module: str) -> str:
+    """Hash of the files of :func:`code_files` (paths and contents)."""
+    files = [str(f) for f in code_files(module)]
     h = hashlib.sha256()
     for f in sorted(files):
         h.update(Path(f).relative_to(PROJECT_ROOT).as_posix().encode() + b"\0" + Path(f).read_bytes())

@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from pipeline.engine.config import load_pipeline
+from pipeline.engine.hashing import code_files
 from pipeline.engine.runner import RunOptions, run_session
 from pipeline.common.errors import ConfigError
 from tests.conftest import PY, ROOT, write_minimal_session
@@ -192,3 +193,11 @@ def test_sigkill_leaves_no_partial_output(minimal_session, tmp_path):
         c_from = (out / "c.txt").read_text()
         o = _run(minimal_session, cfg)
         assert set(_statuses(o).values()) == {"skipped"} and (out / "c.txt").read_text() == c_from
+
+
+def test_code_version_follows_relative_imports_and_skips_main():
+    """A stage's code is every project module it imports, also through a package's relative
+    imports (marks/ is a package), but not the CLI its ``__main__`` block calls."""
+    files = {f.relative_to(ROOT).as_posix() for f in code_files("stages.detect_marks")}
+    assert "pipeline/photogrammetry/marks/dots.py" in files and "pipeline/photogrammetry/geometry.py" in files
+    assert "pipeline/cli.py" not in files and "stages/orient.py" not in files

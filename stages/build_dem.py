@@ -29,8 +29,9 @@ from pydantic import Field
 
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
-from pipeline.common.io import write_geotiff, write_json, write_world_file
+from pipeline.common.io import write_geotiff, write_world_file
 from pipeline.common.seeding import seed_opencv
+from pipeline.artifacts import DemMeta, write_artifact
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.photogrammetry.dense import MatchParams
@@ -141,7 +142,7 @@ def run(ctx: StageContext) -> StageResult:
         # identical runs, or every stage downstream of it would rerun
         "stats": {k: v for k, v in st.items() if k != "timings_s"},
     }
-    write_json(out["dem_meta"], meta, ctx.session.id)
+    write_artifact(out["dem_meta"], DemMeta.build(meta, ctx.session.id))
 
     n = g.rows * g.cols
     metrics = {

@@ -19,8 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.common.errors import InputFileError
-from pipeline.common.io import read_float_tif, read_json, write_geotiff, write_json
+from pipeline.common.io import read_float_tif, read_json, write_geotiff
 from pipeline.common.seeding import seed_opencv
+from pipeline.artifacts import DemCompare, write_artifact
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
 from pipeline.photogrammetry.geometry import triangulate_pixels
@@ -149,7 +150,7 @@ def run(ctx: StageContext) -> StageResult:
     if "dem_diff" in ctx.outputs:
         write_geotiff(ctx.outputs["dem_diff"], np.where(both, diff, np.nan), *at,
                       description="dense DEM minus manual DEM (mm); NaN where either is unknown")
-    write_json(ctx.outputs["dem_compare"], compare, ctx.session.id)
+    write_artifact(ctx.outputs["dem_compare"], DemCompare.build(compare, ctx.session.id))
     metrics = {"n_manual_points": float(len(P)), "points_rms_mm": s_pts["rms"], "points_mean_mm": s_pts["mean"],
                "points_max_abs_mm": s_pts["max_abs"], "cells_rms_mm": s_cells["rms"],
                "cells_mean_mm": s_cells["mean"], "cells_compared": float(both.sum())}

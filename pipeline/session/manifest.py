@@ -15,7 +15,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, Optional
+from typing import Annotated, Any, Callable, Literal, Optional, Union
 
 import numpy as np
 import yaml
@@ -250,9 +250,9 @@ class Manifest(_Model):
     format: Literal["stereo-session/1"]
     id: str
     description: str = Field(default="", max_length=MAX_DESCRIPTION)
-    taken_at: Optional[str] = None
-    """When the session's images were taken: ISO 8601 with a time zone (YAML timestamps are
-    read back to that text by :func:`_yaml_load`)."""
+    taken_at: Union[str, datetime.datetime, None] = None
+    """When the session's images were taken: ISO 8601 with a time zone; pipeline.qa.history
+    orders by it (the manifest loader keeps YAML timestamps as the text written)."""
     cameras: Cameras
     rig_nominal: RigNominal
     test_object: TestObject
@@ -272,8 +272,11 @@ class Manifest(_Model):
 
     @field_validator("taken_at")
     @classmethod
-    def _taken_at(cls, v: Optional[str]) -> Optional[str]:
-        if v is not None:
+    def _taken_at(cls, v: Union[str, datetime.datetime, None]) -> Union[str, datetime.datetime, None]:
+        if isinstance(v, datetime.datetime):
+            if v.tzinfo is None:
+                raise ValueError(f"{v.isoformat()!r} has no time zone")
+        elif v is not None:
             parse_taken_at(v)
         return v
 

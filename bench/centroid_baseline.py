@@ -38,10 +38,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.photogrammetry.adjustment import Observations  # noqa: E402
-from pipeline.qa.evaluate import score_cameras, score_marks  # noqa: E402
 from pipeline.common.images import read_gray  # noqa: E402
 from pipeline.common.io import read_json, write_dots_csv  # noqa: E402
+from pipeline.photogrammetry.adjustment import Observations  # noqa: E402
+from pipeline.qa.evaluate import score_cameras, score_marks  # noqa: E402
 from pipeline.session.manifest import Session, load_session  # noqa: E402
 from stages.orient import Params, opencv_crosscheck, read_observations, solve  # noqa: E402
 

@@ -35,8 +35,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.photogrammetry.dense import (MatchParams, fill_disparity, match_stereo, plain_sgbm,  # noqa: E402
-                            rectified_coverage, rectify_image, stereo_rectify, to_uint8_image)
+from pipeline.photogrammetry.dense import (  # noqa: E402
+    MatchParams,
+    fill_disparity,
+    match_stereo,
+    plain_sgbm,
+    rectified_coverage,
+    rectify_image,
+    stereo_rectify,
+    to_uint8_image,
+)
 
 
 def motorcycle() -> dict:
@@ -51,7 +59,8 @@ def motorcycle() -> dict:
         err = np.abs(np.nan_to_num(d, nan=1e9) - np.nan_to_num(gt))
         return {"bad1": round(1 - float(np.sum(have & (err <= 1)) / valid.sum()), 4),
                 "bad2": round(1 - float(np.sum(have & (err <= 2)) / valid.sum()), 4),
-                "avg_err_px": round(float(err[have].mean()), 4), "missing": round(1 - float(have.sum() / valid.sum()), 4),
+                "avg_err_px": round(float(err[have].mean()), 4),
+                "missing": round(1 - float(have.sum() / valid.sum()), 4),
                 "time_s": round(seconds, 4)}
 
     out = {"image": f"{L.shape[1]}x{L.shape[0]}", "gt_pixels": int(valid.sum()), "disparity_range": [0, 64]}
@@ -136,10 +145,10 @@ def stage_child(session: Path, work: Path) -> None:
     """Run build_dem once in this process (true geometry) and print timing + peak RSS."""
     import logging
 
+    import stages.build_dem as build_dem
     from pipeline.qa.evaluate import score_dem
     from pipeline.session.manifest import load_session
     from tests.stages.test_build_dem import make_ctx, write_true_geometry
-    import stages.build_dem as build_dem
 
     s = load_session(session)
     geom = write_true_geometry(session, work / "geometry")
@@ -148,9 +157,11 @@ def stage_child(session: Path, work: Path) -> None:
     wall = time.perf_counter() - t
     logging.shutdown()
     sc = score_dem(work / "out", session / "truth")
-    print(json.dumps({"stage_s": round(wall, 2), "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+    print(json.dumps({"stage_s": round(wall, 2),
+                      "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
                       "timings_s": res.details["timings_s"], "known_fraction": res.metrics["known_fraction"],
-                      "dem_rmse_mm_true_geometry": sc.get("rmse_mm"), "dem_completeness_true_geometry": sc.get("completeness"),
+                      "dem_rmse_mm_true_geometry": sc.get("rmse_mm"),
+                      "dem_completeness_true_geometry": sc.get("completeness"),
                       "dem_abs_err_p99_mm": sc.get("abs_err_mm.p99"), "cells_scored": sc.get("cells_scored")}))
 
 

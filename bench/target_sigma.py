@@ -38,12 +38,20 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.photogrammetry.geometry import Camera, Transform, matrix_to_rotvec, triangulate_pixels  # noqa: E402
 from pipeline.artifacts import read_checked  # noqa: E402
 from pipeline.common.io import read_float_tif, read_json  # noqa: E402
+from pipeline.photogrammetry.geometry import Camera, Transform, matrix_to_rotvec, triangulate_pixels  # noqa: E402
 from pipeline.photogrammetry.propagation import chain_state, numerical_jacobian, sigma_steps  # noqa: E402
-from pipeline.photogrammetry.rig import (REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig,  # noqa: E402
-                          perturb_rig, registration_state_covariance)
+from pipeline.photogrammetry.rig import (  # noqa: E402
+    REG_STATE_NAMES,
+    RIG_STATE_NAMES,
+    Registration,
+    Rig,
+    load_registration,
+    load_rig,
+    perturb_rig,
+    registration_state_covariance,
+)
 
 
 def _T(d: dict, src: str, dst: str) -> Transform:
@@ -163,11 +171,18 @@ def registration_refits(root: Path, reg: Registration, rig: Rig, trig: Rig, trut
     poses, weights and radial choice as the run), to split its error into the arm-mark part
     (detected marks, true rig) and the rig part (true marks, estimated rig), each against
     its own covariance (``state_covariance_marks`` and ``G C_rig Gᵀ``)."""
-    from pipeline.photogrammetry.registration import (MarkObs, PoseMarks, RadialChoice, design_from_manifest, fit_osk_to_oskm,
-                                       measure_pose, read_marks_csv)
-    from pipeline.photogrammetry.kinematics import Command
-    from pipeline.session.manifest import load_session
     from pipeline.common.io import read_table_csv
+    from pipeline.photogrammetry.kinematics import Command
+    from pipeline.photogrammetry.registration import (
+        MarkObs,
+        PoseMarks,
+        RadialChoice,
+        design_from_manifest,
+        fit_osk_to_oskm,
+        measure_pose,
+        read_marks_csv,
+    )
+    from pipeline.session.manifest import load_session
     sess = load_session(root, check_images=False)
     design = design_from_manifest(sess.manifest.manipulator)
     used = {p["name"] for p in reg.raw["poses"] if p.get("used")}
@@ -202,7 +217,8 @@ def registration_refits(root: Path, reg: Registration, rig: Rig, trig: Rig, trut
     G = np.asarray(reg.raw["rig_jacobian"]["matrix"], float) if "rig_jacobian" in reg.raw else None
     rig_cov = chain_state(rig, reg).rig_cov
     C_rig = G @ rig_cov @ G.T if G is not None and rig_cov is not None else np.zeros((8, 8))
-    for label, poses, r, C in (("true_marks_true_rig", tru, trig, None), ("detected_marks_true_rig", det, trig, C_marks),
+    for label, poses, r, C in (("true_marks_true_rig", tru, trig, None),
+                               ("detected_marks_true_rig", det, trig, C_marks),
                                ("true_marks_estimated_rig", tru, rig, C_rig),
                                ("detected_marks_estimated_rig", det, rig, C_marks + C_rig)):
         d, f = fit(poses, r)

@@ -82,17 +82,17 @@ class Rigid:
         object.__setattr__(self, "t", np.asarray(self.t, float).reshape(3))
 
     @staticmethod
-    def identity(src: str = "?", dst: str = "?") -> "Rigid":
+    def identity(src: str = "?", dst: str = "?") -> Rigid:
         """The identity transform between two frame names."""
         return Rigid(np.eye(3), np.zeros(3), src, dst)
 
-    def __matmul__(self, other: "Rigid") -> "Rigid":
+    def __matmul__(self, other: Rigid) -> Rigid:
         """Compose ``self ∘ other``: ``other.src -> other.dst == self.src -> self.dst``."""
         if "?" not in (self.src, other.dst) and self.src != other.dst:
             raise ValueError(f"cannot compose {self.src}_to_{self.dst} @ {other.src}_to_{other.dst}")
         return Rigid(self.R @ other.R, self.R @ other.t + self.t, other.src, self.dst)
 
-    def inv(self) -> "Rigid":
+    def inv(self) -> Rigid:
         """The inverse transform ``dst_to_src``."""
         return Rigid(self.R.T, -self.R.T @ self.t, self.dst, self.src)
 
@@ -109,7 +109,7 @@ class Rigid:
         """``{"R": 3x3 row-major list, "t": [x, y, z]}`` as in the session spec."""
         return {"R": [[_num(v) for v in row] for row in self.R], "t": [_num(v) for v in self.t]}
 
-    def named(self, src: str, dst: str) -> "Rigid":
+    def named(self, src: str, dst: str) -> Rigid:
         """Same transform with new frame names."""
         return Rigid(self.R, self.t, src, dst)
 

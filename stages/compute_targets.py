@@ -19,18 +19,30 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.common.seeding import seed_opencv
+from pipeline.artifacts import Targets, overall_verdict, target_verdict, write_artifact
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
-from pipeline.artifacts import Targets, overall_verdict, target_verdict, write_artifact
 from pipeline.common.io import read_float_tif, read_json
+from pipeline.common.seeding import seed_opencv
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
-from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
-                              epipolar_residual_px, frames_of,
-                              pick_to_oskm, placement_point, reachability, refine_right_pick,
-                              placement_grid, refined_pick_covariance, triangulate_osk)
+from pipeline.photogrammetry.targets import (
+    DemGridInfo,
+    command_for_point,
+    dem_height,
+    dem_pick_chain,
+    dem_slope,
+    epipolar_residual_px,
+    frames_of,
+    pick_to_oskm,
+    placement_grid,
+    placement_point,
+    reachability,
+    refine_right_pick,
+    refined_pick_covariance,
+    triangulate_osk,
+)
 
 
 class Params(StageParams):
@@ -77,10 +89,11 @@ def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.nd
     fr = frames_of(X_osk, rig, reg)
     cmd = command_for_point(fr["xyz_oskm"], reg)
     ok, why = reachability(cmd, limits)
-    meas_cov = sum(parts.values())
+    meas_cov = np.sum(np.stack(list(parts.values())), axis=0)
     _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
     c = cov.total
     a, p = slice(0, 3), slice(3, 6)
+    assert cov.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
     Ja = cov.meas_jacobian[a]
     fixed = cov.reg_fixed[a, a]
     cov_parts = {"rig": cov.rig[a, a], "registration": cov.reg[a, a] - fixed, "fixed_radial_terms": fixed,
@@ -172,11 +185,12 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
     for dp in dpicks:
         base = {"source": "dem", "x_oskm_picked": dp.x_oskm, "y_oskm_picked": dp.y_oskm}
         if dem is None:
-            why = "no DEM: build_dem did not run, so the height of a DEM pick is unknown"
+            no_dem = "no DEM: build_dem did not run, so the height of a DEM pick is unknown"
             out[dp.id] = {**base, "xyz_bsk": None, "xyz_osk": None, "xyz_oskm": None, "cov_oskm": None,
-                          "command": None, "reachable": False, "reason": why}
-            warnings.append(f"target {dp.id}: {why}")
+                          "command": None, "reachable": False, "reason": no_dem}
+            warnings.append(f"target {dp.id}: {no_dem}")
             continue
+        assert info is not None     # read with the DEM
         hz = dem_height(dem, info, dp.x_oskm, dp.y_oskm)
         if isinstance(hz, str):
             out[dp.id] = {**base, "xyz_bsk": None, "xyz_osk": None, "xyz_oskm": None, "cov_oskm": None,
@@ -194,15 +208,16 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         fr = frames_of(X_osk, rig, reg)
         cmd = command_for_point(x, reg)
         ok, why = reachability(cmd, m.manipulator.limits)
-        entry = {**base, **fr, "cov_oskm": np.diag([0.0, 0.0, sz ** 2]), "sigma_mm": sz, "dem_sigma_mm": sz,
+        entry = {**base, **fr, "cov_oskm": np.diag(np.array([0.0, 0.0, sz ** 2])), "sigma_mm": sz, "dem_sigma_mm": sz,
                  "command": cmd.to_json(), "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
                  "placement_radius_3sigma_mm": None}
         f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
         _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
         a = slice(1, 4)
         cz = float(pc.total[0, 0])
-        entry.update(cov_oskm=np.diag([0.0, 0.0, cz]), sigma_mm=math.sqrt(cz),
-                     cov_parts_oskm={k: np.diag([0.0, 0.0, float(v[0, 0])]) for k, v in
+        assert pc.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
+        entry.update(cov_oskm=np.diag(np.array([0.0, 0.0, cz])), sigma_mm=math.sqrt(cz),
+                     cov_parts_oskm={k: np.diag(np.array([0.0, 0.0, float(v[0, 0])])) for k, v in
                                      (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
                                       ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
                      placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),

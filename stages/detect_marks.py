@@ -21,15 +21,22 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.common.seeding import seed_opencv
-from pipeline.common.errors import InputFileError
-from pipeline.photogrammetry.geometry import Camera
-from pipeline.common.images import read_gray
 from pipeline.artifacts import Detections, write_artifact
+from pipeline.common.errors import InputFileError
+from pipeline.common.images import read_gray
 from pipeline.common.io import write_dots_csv, write_marks_csv
-from pipeline.photogrammetry.marks import (BoardModel, DetectorParams, ImageDetection, arm_mark_models, board_model,
-                            detect_image, overlay)
+from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
+from pipeline.photogrammetry.geometry import Camera
+from pipeline.photogrammetry.marks import (
+    BoardModel,
+    DetectorParams,
+    ImageDetection,
+    arm_mark_models,
+    board_model,
+    detect_image,
+    overlay,
+)
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
@@ -82,7 +89,8 @@ def prefit_camera(nominal: Camera, dets: list[tuple[str, ImageDetection]], model
         return nominal, {"used": False, "reason": "no calibration detections"}
     flags = cv2.CALIB_USE_INTRINSIC_GUESS | (0 if fit_k3 else cv2.CALIB_FIX_K3)
     try:
-        rms, K, D, _, _ = cv2.calibrateCamera(obj, img, nominal.size, nominal.K.copy(), nominal.dist.reshape(1, 5).copy(),
+        rms, K, D, _, _ = cv2.calibrateCamera(obj, img, nominal.size, nominal.K.copy(),
+                                              nominal.dist.reshape(1, 5).copy(),
                                               flags=flags)
     except cv2.error as exc:
         return nominal, {"used": False, "reason": f"calibrateCamera failed ({str(exc).splitlines()[0][:80]})"}
@@ -95,13 +103,13 @@ def prefit_camera(nominal: Camera, dets: list[tuple[str, ImageDetection]], model
 
 
 def _image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, overlay_rel: str) -> dict[str, Any]:
-    boards = {}
+    boards: dict[str, dict[str, Any]] = {}
     for name, bd in det.boards.items():
         n = 0 if bd.dots is None else len(bd.dots.ij)
         boards[name] = {
             "accepted": bool(bd.accepted), "n_dots": n if bd.accepted else 0, "n_measured": n,
             "marker_ids": bd.marker_ids, "reason": bd.reason or None,
-            "median_sigma_px": float(np.median(bd.dots.sigma)) if n else None,
+            "median_sigma_px": float(np.median(bd.dots.sigma)) if bd.dots is not None and n else None,
             "homography": None if bd.H is None else bd.H.tolist(),
         }
     return {
@@ -110,7 +118,7 @@ def _image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, ov
         "aruco_ids": sorted({m["id"] for m in det.markers}),
         "markers": det.markers,
         "boards": boards,
-        "n_dots": int(sum(b["n_dots"] for b in boards.values())),
+        "n_dots": sum(int(b["n_dots"]) for b in boards.values()),
         "arm_marks": {k: {"id": m.id, "x": float(m.xy[0]), "y": float(m.xy[1]), "sigma_px": float(m.sigma),
                           "corners": m.corners.tolist(), "method": m.method} for k, m in det.marks.items()},
         "rejected": det.rejected,

@@ -16,24 +16,34 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from pipeline.common.seeding import seed_opencv
-from pipeline.photogrammetry.adjustment import (CAMERA_PARAMS, SIDES, Adjustment, Flags, Observations, adjust,
-                                                parameter_table, reporting_covariance, rig_covariance)
-from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution, pnp_pose
-from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
-from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
-from pipeline.common.errors import InputFileError, StageFailure
-from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
-from pipeline.common.io import atomic_write_text, read_json, read_table_csv
 from pipeline.artifacts import Orientation, write_artifact
+from pipeline.common.errors import InputFileError, StageFailure
+from pipeline.common.io import atomic_write_text, read_json, read_table_csv
+from pipeline.common.seeding import seed_opencv
+from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.photogrammetry.adjustment import (
+    CAMERA_PARAMS,
+    SIDES,
+    Adjustment,
+    Flags,
+    Observations,
+    adjust,
+    parameter_table,
+    reporting_covariance,
+    rig_covariance,
+)
+from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution, pnp_pose
+from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
+from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
+from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
 from pipeline.session.manifest import Session
-from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
 class Params(StageParams):
@@ -136,7 +146,8 @@ def _why_no_dots(info: dict[str, Any], n: int) -> str:
 # --------------------------------------------------------------------------- checks
 
 
-def _pnp(obs: Observations, positions: list[str], nominal: dict[str, Camera], max_rms: float) -> dict[tuple[str, str], PnpPose]:
+def _pnp(obs: Observations, positions: list[str], nominal: dict[str, Camera],
+         max_rms: float) -> dict[tuple[str, str], PnpPose]:
     poses = {}
     for k, img in enumerate(obs.images):
         p, side = positions[k // 2], SIDES[k % 2]
@@ -153,7 +164,7 @@ def _pnp(obs: Observations, positions: list[str], nominal: dict[str, Camera], ma
 
 
 def check_stereo(poses: dict[tuple[str, str], PnpPose], positions: list[str], nominal_l2r: Transform,
-                 swap_deg: float, rot_deg: float) -> list[dict[str, float]]:
+                 swap_deg: float, rot_deg: float) -> list[dict[str, Any]]:
     """Per position: the PnP relative orientation against the nominal one; StageFailure when
     the baseline direction or the relative rotation is far off (left/right swapped)."""
     c_nom = nominal_l2r.src_origin_from_dst()
@@ -235,7 +246,8 @@ def _residuals_csv(path: Path, adj: Adjustment, obs: Observations) -> None:
     pred = obs.xy + adj.residuals_px
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status", "reason"])
+    w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status",
+                "reason"])
     for k in range(len(obs)):
         img = obs.images[obs.image_index[k]]
         dx, dy = adj.residuals_px[k]
@@ -326,7 +338,8 @@ def run(ctx: StageContext) -> StageResult:
     reference = m.calibration.reference_position
     nominal = {side: s.camera(side) for side in SIDES}
     adj, poses, checks = solve(s, obs, positions, p, ctx.log.info)
-    cross, cross_m = (None, {})
+    cross: dict[str, Any] | None = None
+    cross_m: dict[str, float] = {}
     if p.opencv_crosscheck:
         cross, cross_m = opencv_crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
     size = nominal["left"].size
@@ -338,7 +351,8 @@ def run(ctx: StageContext) -> StageResult:
     # figures
     sol = adj.solution
     pt = {q["name"]: q for q in d["parameters"]}
-    metrics: dict[str, float] = {"sigma0": adj.sigma0, "rms_px": d["rms_px"], "n_observations": float(d["n_observations"]),
+    metrics: dict[str, float] = {"sigma0": adj.sigma0, "rms_px": d["rms_px"],
+                                 "n_observations": float(d["n_observations"]),
                                  "n_rejected": float(d["n_rejected"]), "baseline_mm": sol.baseline_mm,
                                  "n_parameters": float(len(adj.layout.names)), "nfev": float(adj.iterations),
                                  "variance_a": adj.sigma_scale, "variance_tau_px": adj.tau_px}
@@ -355,7 +369,8 @@ def run(ctx: StageContext) -> StageResult:
     iu = np.triu_indices(len(corr), 1)
     order = np.argsort(-np.abs(corr[iu]))[:10]
     details = {"per_image": d["per_image"], "rejected": d["rejected"][:200], "parameters": d["parameters"],
-               "strongest_correlations": [{"a": d["correlations"]["names"][iu[0][k]], "b": d["correlations"]["names"][iu[1][k]],
+               "strongest_correlations": [{"a": d["correlations"]["names"][iu[0][k]],
+                                           "b": d["correlations"]["names"][iu[1][k]],
                                            "r": float(corr[iu][k])} for k in order],
                "stereo_checks": checks, "opencv": cross}
     warnings = []

@@ -14,17 +14,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.common.seeding import seed_opencv
+from pipeline.artifacts import Registration, write_artifact
 from pipeline.common.errors import StageFailure
 from pipeline.common.io import read_json
-from pipeline.artifacts import Registration, write_artifact
+from pipeline.common.seeding import seed_opencv
+from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
-from pipeline.photogrammetry.registration import (PoseGzu, RadialChoice, RegistrationFit, choose_radial_terms, design_from_manifest,
-                                   fit_osk_to_oskm, load_pose_marks, measure_pose, pose_inconsistency,
-                                   pose_problem, realized_gzu, state_difference)
+from pipeline.photogrammetry.registration import (
+    PoseGzu,
+    RadialChoice,
+    RegistrationFit,
+    choose_radial_terms,
+    design_from_manifest,
+    fit_osk_to_oskm,
+    load_pose_marks,
+    measure_pose,
+    pose_inconsistency,
+    pose_problem,
+    realized_gzu,
+    state_difference,
+)
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
-from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 MIN_POSES = 3
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from pipeline.qa.report import ReportOptions, write_report
 from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.qa.report import ReportOptions, write_report
 
 
 class Params(StageParams):

@@ -11,8 +11,17 @@ from __future__ import annotations
 from functools import partial
 from pathlib import Path
 
-from pipeline.artifacts.base import (ArtifactModel, CommandRec, NamedMatrix, Parameter, Record, RigidTransform,
-                                     read_artifact, to_plain, write_artifact)
+from pipeline.artifacts.base import (
+    ArtifactModel,
+    CommandRec,
+    NamedMatrix,
+    Parameter,
+    Record,
+    RigidTransform,
+    read_artifact,
+    to_plain,
+    write_artifact,
+)
 from pipeline.artifacts.dem import DemCompare, DemMeta, Grid
 from pipeline.artifacts.detections import Detections
 from pipeline.artifacts.evaluation import Evaluation

@@ -5,7 +5,17 @@ from __future__ import annotations
 
 from typing import Any, Optional
 
-from pipeline.artifacts.base import ArtifactModel, CommandRec, Mat, NamedMatrix, Num, Parameter, Record, RigidTransform, Vec3
+from pipeline.artifacts.base import (
+    ArtifactModel,
+    CommandRec,
+    Mat,
+    NamedMatrix,
+    Num,
+    Parameter,
+    Record,
+    RigidTransform,
+    Vec3,
+)
 
 
 class KinematicError(Record):

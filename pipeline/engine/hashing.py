@@ -145,9 +145,9 @@ def code_files(module: str) -> list[Path]:
         seen[name] = f
         todo.extend(_local_imports(f))
     files = {str(v) for v in seen.values()}
-    for f in list(files):
-        st = Path(f).stat()
-        for rel in _data_of(f, st.st_mtime_ns, st.st_size):
+    for src in list(files):
+        st = Path(src).stat()
+        for rel in _data_of(src, st.st_mtime_ns, st.st_size):
             d = PROJECT_ROOT / rel
             files.update(str(p) for p in ([d] if d.is_file() else sorted(d.rglob("*"))) if p.is_file())
     return sorted(Path(f) for f in files)

@@ -23,8 +23,8 @@ References
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -77,7 +77,7 @@ class Rectification:
         """Rectified left frame → left camera frame."""
         return Transform(self.R_left.T, np.zeros(3), "rect", "left")
 
-    def scaled(self, factor: int) -> "Rectification":
+    def scaled(self, factor: int) -> Rectification:
         """The same geometry for images downsampled by an integer ``factor`` (maps dropped)."""
         w, h = self.size
         empty = (np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32))
@@ -103,7 +103,7 @@ def _rectified_normalized(cam: Camera, R: np.ndarray, uv: np.ndarray) -> np.ndar
     return cv2.undistortPoints(pts, cam.K, cam.dist, R=R, criteria=crit).reshape(-1, 2)
 
 
-def rectify_points(rect: "Rectification", cam: Camera, side: str, uv: np.ndarray) -> np.ndarray:
+def rectify_points(rect: Rectification, cam: Camera, side: str, uv: np.ndarray) -> np.ndarray:
     """Original pixels (N, 2) of camera ``side`` → rectified pixels (N, 2)."""
     R = rect.R_left if side == "left" else rect.R_right
     n = _rectified_normalized(cam, R, uv)
@@ -235,7 +235,7 @@ def _sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, p: Match
     rp = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
     bs = p.block_size
     cn = 1 if left.ndim == 2 else left.shape[2]
-    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
+    sgbm = cv2.StereoSGBM.create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
                                  P1=int(p.p1 * cn * bs * bs), P2=int(p.p2 * cn * bs * bs),
                                  disp12MaxDiff=-1, uniquenessRatio=p.uniqueness,
                                  speckleWindowSize=0, speckleRange=0, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
@@ -247,7 +247,7 @@ def plain_sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, blo
     float32 disparity (px), NaN where invalid. Used by the benchmark as the baseline."""
     bs = block_size
     cn = 1 if left.ndim == 2 else left.shape[2]
-    sgbm = cv2.StereoSGBM_create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
+    sgbm = cv2.StereoSGBM.create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
                                  P1=8 * cn * bs * bs, P2=32 * cn * bs * bs, disp12MaxDiff=1,
                                  uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
                                  mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)

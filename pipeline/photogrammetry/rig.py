@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.common.errors import InputFileError
 from pipeline.artifacts import read_orientation, read_registration
 from pipeline.artifacts.base import dump
+from pipeline.common.errors import InputFileError
 from pipeline.photogrammetry.geometry import Camera, Transform
 
 

@@ -191,7 +191,7 @@ def summary_context(rows: list[SessionRow], out_html: Path) -> dict[str, Any]:
     numeric = [False, False, False, False, True, False, True, False, True, True, True] + \
         [True] * (len(mcols) + len(ecols)) + [False]
     body = []
-    counts = {"target": {}, "lazma": {}}
+    counts: dict[str, dict[str, int]] = {"target": {}, "lazma": {}}
     for r in rows:
         for k in counts:
             v = r.verdict(k)
@@ -215,14 +215,14 @@ def summary_context(rows: list[SessionRow], out_html: Path) -> dict[str, Any]:
             {"text": _num(r.total_seconds), "sort": _sort_value(r.total_seconds), "cls": "num"},
         ]
         for c in mcols:
-            v = r.metrics.get(c)
-            cells.append({"text": _num(v), "sort": _sort_value(v), "cls": "num"})
+            mv = r.metrics.get(c)
+            cells.append({"text": _num(mv), "sort": _sort_value(mv), "cls": "num"})
         for c in ecols:
-            v = r.evaluation.get(c)
-            cells.append({"text": _num(v), "sort": _sort_value(v), "cls": "num"})
+            ev = r.evaluation.get(c)
+            cells.append({"text": _num(ev), "sort": _sort_value(ev), "cls": "num"})
         body.append({"cells": cells, "link": link, "problems": r.problems})
     return {"columns": columns, "numeric": numeric, "rows": body, "counts": counts, "n": len(rows),
-            "generated": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "generated": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "version": __version__}
 
 

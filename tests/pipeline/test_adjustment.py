@@ -6,11 +6,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.photogrammetry.adjustment import (Flags, Observations, adjust, left_angles, left_rotation,
-                                                parameter_table, rig_covariance)
+from pipeline.photogrammetry.adjustment import (
+    Flags,
+    Observations,
+    adjust,
+    left_angles,
+    left_rotation,
+    parameter_table,
+    rig_covariance,
+)
 from pipeline.photogrammetry.adjustment_start import initial_solution, pnp_pose
+from pipeline.photogrammetry.geometry import (
+    Camera,
+    Transform,
+    bsk_from_cameras,
+    rotation_angle_deg,
+    rotvec_to_matrix,
+    transform_error,
+)
 from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
-from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, rotation_angle_deg, rotvec_to_matrix, transform_error
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
 
 POSITIONS = ["to_left", "to_center", "to_right"]

@@ -11,10 +11,27 @@ import pytest
 from pydantic import ValidationError
 
 from pipeline import FORMAT
-from pipeline.artifacts import (SCHEMAS, DemCompare, DemMeta, Detections, Evaluation, Lazma, MetricsSummary,
-                                Orientation, Registration, RunState, StageMetrics, Targets, overall_verdict,
-                                read_artifact, read_lazma, read_orientation, read_targets, target_verdict,
-                                write_artifact)
+from pipeline.artifacts import (
+    SCHEMAS,
+    DemCompare,
+    DemMeta,
+    Detections,
+    Evaluation,
+    Lazma,
+    MetricsSummary,
+    Orientation,
+    Registration,
+    RunState,
+    StageMetrics,
+    Targets,
+    overall_verdict,
+    read_artifact,
+    read_lazma,
+    read_orientation,
+    read_targets,
+    target_verdict,
+    write_artifact,
+)
 from pipeline.common.errors import InputFileError
 
 T = {"R": np.eye(3), "t": np.array([1.0, 2.0, 3.0])}

@@ -137,11 +137,31 @@ def render_pair(size: int = 512, seed: int = 3, supersample: int = 2, sun_elevat
 
 import pytest  # noqa: E402
 
-from pipeline.photogrammetry.dem import (DemGrid, DemParams, build_survey_dem, fill_holes, grid_mesh, heights_at_centres,  # noqa: E402
-                          occluded_from, remove_dem_speckles, sample_dem)
-from pipeline.photogrammetry.dense import (MatchParams, disparity_search_range, disparity_to_rect_points, fill_disparity,  # noqa: E402
-                            left_right_check, match_stereo, plain_sgbm, rectify_image, rectify_points,
-                            refine_subpixel, stereo_rectify, to_uint8_image)
+from pipeline.photogrammetry.dem import (  # noqa: E402
+    DemGrid,
+    DemParams,
+    build_survey_dem,
+    fill_holes,
+    grid_mesh,
+    heights_at_centres,
+    occluded_from,
+    remove_dem_speckles,
+    sample_dem,
+)
+from pipeline.photogrammetry.dense import (  # noqa: E402
+    MatchParams,
+    disparity_search_range,
+    disparity_to_rect_points,
+    fill_disparity,
+    left_right_check,
+    match_stereo,
+    plain_sgbm,
+    rectify_image,
+    rectify_points,
+    refine_subpixel,
+    stereo_rectify,
+    to_uint8_image,
+)
 from pipeline.photogrammetry.geometry import bsk_from_cameras  # noqa: E402
 from pipeline.photogrammetry.rig import Rig  # noqa: E402
 

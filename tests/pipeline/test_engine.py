@@ -7,18 +7,17 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
 
+from pipeline.common.errors import ConfigError
 from pipeline.engine.config import load_pipeline
 from pipeline.engine.hashing import code_files
 from pipeline.engine.runner import RunOptions, run_session
-from pipeline.common.errors import ConfigError
-from tests.conftest import PY, ROOT, write_minimal_session
+from tests.conftest import PY, ROOT
 
 TOY = {
     "version": 1,

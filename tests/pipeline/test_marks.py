@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 
 from pipeline.photogrammetry.geometry import Camera
-from pipeline.photogrammetry.marks import (DetectorParams, board_model, detect_image, diagonal_center, fit_conics,
-                            marker_corners_uv)
+from pipeline.photogrammetry.marks import (
+    DetectorParams,
+    board_model,
+    detect_image,
+    diagonal_center,
+    fit_conics,
+    marker_corners_uv,
+)
 from pipeline.session.manifest import Board
 
 TILT_DEG = 45.0

@@ -8,8 +8,18 @@ import pytest
 
 from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, rot_z_deg, transform_error
 from pipeline.photogrammetry.kinematics import Command, apply_radial_error, design_pskm_to_oskm
-from pipeline.photogrammetry.registration import (ArmDesign, MarkObs, PoseMarks, choose_radial_terms, fit_osk_to_oskm, fit_rigid,
-                                   measure_pose, pose_inconsistency, pose_problem, realized_gzu)
+from pipeline.photogrammetry.registration import (
+    ArmDesign,
+    MarkObs,
+    PoseMarks,
+    choose_radial_terms,
+    fit_osk_to_oskm,
+    fit_rigid,
+    measure_pose,
+    pose_inconsistency,
+    pose_problem,
+    realized_gzu,
+)
 from pipeline.photogrammetry.rig import Rig
 
 MARKS = np.array([[-100.0, 0.0, 62.0], [100.0, 0.0, 62.0], [0.0, -15.0, 140.0]])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import cv2
@@ -129,6 +128,7 @@ def test_file_refusal(case, tmp_path, capsys):
 def test_tiff_16bit_and_rgb_accepted(tmp_path):
     """16-bit TIFF and RGB PNG images are read (converted to gray)."""
     import tifffile
+
     from pipeline.common.images import read_gray
     root = write_minimal_session(tmp_path / "s")
     img16 = (np.random.default_rng(0).uniform(0, 60000, (64, 64))).astype(np.uint16)

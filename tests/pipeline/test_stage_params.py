@@ -6,9 +6,9 @@ import dataclasses
 import pytest
 from pydantic import ValidationError
 
+from pipeline.engine.stage import dataclass_params, settings
 from pipeline.photogrammetry.dem import DemParams
 from pipeline.photogrammetry.dense import MatchParams
-from pipeline.engine.stage import dataclass_params, settings
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,10 +11,21 @@ from pipeline.photogrammetry.geometry import Transform
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.propagation import ChainState, chain_covariance
 from pipeline.photogrammetry.rig import Registration
+from pipeline.photogrammetry.targets import (
+    DemGridInfo,
+    command_for_point,
+    dem_height,
+    dem_pick_chain,
+    dem_slope,
+    epipolar_residual_px,
+    frames_of,
+    pick_to_oskm,
+    reachability,
+    realized_point,
+    refine_right_pick,
+    triangulate_osk,
+)
 from pipeline.session.manifest import Limits
-from pipeline.photogrammetry.targets import (DemGridInfo, command_for_point, dem_height, dem_pick_chain, dem_slope,
-                              epipolar_residual_px, frames_of, pick_to_oskm, realized_point, reachability,
-                              refine_right_pick, triangulate_osk)
 from tests.pipeline.test_registration import OSK_TO_OSKM, synthetic_rig
 
 GROUND_Z = -750.0

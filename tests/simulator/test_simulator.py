@@ -222,8 +222,7 @@ def test_frontal_dot_centroids_unbiased(mode):
     if mode in ("adaptive", "adaptive-piecewise"):
         assert np.allclose(img, render_radiance(world, light, cam, pose, 3, 50), rtol=0, atol=1e-12)
     if mode == "adaptive-piecewise":
-        from simulator.render import needs_supersampling, shade
-        from simulator.render import camera_rays
+        from simulator.render import camera_rays, needs_supersampling, shade
         d, _ = camera_rays(cam, np.arange(cam.height), 1)
         L, g, lit, alb = shade(world, light, pose.t, d.reshape(-1, 3).astype(np.float32), info=True)
         hw = (cam.height, cam.width)

@@ -13,8 +13,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.artifacts import (DemCompare, DemMeta, Detections, Evaluation, Lazma, Orientation, Registration,
-                                RunState, StageMetrics, Targets, write_artifact)
+from pipeline.artifacts import (
+    DemCompare,
+    DemMeta,
+    Detections,
+    Evaluation,
+    Lazma,
+    Orientation,
+    Registration,
+    RunState,
+    StageMetrics,
+    Targets,
+    write_artifact,
+)
 from pipeline.common.io import write_float_tif
 from pipeline.photogrammetry.geometry import Camera, Transform
 

@@ -9,10 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.photogrammetry.dem import DemGrid, sample_dem
-from pipeline.common.io import read_float_tif, read_json
-
 import stages.build_manual_dem as build_manual_dem
+from pipeline.common.io import read_float_tif, read_json
+from pipeline.photogrammetry.dem import DemGrid, sample_dem
 from tests.stages.test_build_dem import dem_run, make_ctx  # noqa: F401  (session fixture)
 
 OUTPUTS = {"manual_dem": "dem/manual_dem.tif", "dem_compare": "dem/compare.json"}

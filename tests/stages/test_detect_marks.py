@@ -8,10 +8,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from pipeline.common.io import read_json, read_table_csv
-
 
 
 def _errors(work: Path, kind: str) -> tuple[np.ndarray, np.ndarray, int]:

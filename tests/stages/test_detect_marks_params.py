@@ -11,8 +11,8 @@ import pytest
 import yaml
 from pydantic import ValidationError
 
-from pipeline.engine.config import load_pipeline, stage_module, stage_params
 from pipeline.common.errors import ConfigError
+from pipeline.engine.config import load_pipeline, stage_module, stage_params
 from pipeline.engine.hashing import params_hash
 from pipeline.photogrammetry.marks import DetectorParams
 from stages.detect_marks import Params

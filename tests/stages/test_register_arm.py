@@ -15,11 +15,11 @@ import pytest
 import yaml
 
 from pipeline.common.errors import StageFailure
-from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.common.io import read_json, write_json
+from pipeline.engine.stage import StageContext
+from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Rig, perturb_rig
 from pipeline.session.manifest import load_session
-from pipeline.engine.stage import StageContext
 
 ROOT = Path(__file__).resolve().parents[2]
 MARK_SIGMA_PX = 0.05

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.session.manifest import load_session
 from pipeline.engine.stage import StageContext
+from pipeline.session.manifest import load_session
 from stages import render_report
 from tests.browser import open_page
 from tests.conftest import minimal_manifest, write_minimal_session

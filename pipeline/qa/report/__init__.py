@@ -16,15 +16,16 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from pipeline import __version__
 from pipeline.artifacts import RunState
 from pipeline.common.io import atomic_write_text
 from pipeline.qa.report.blocks import Section
-from pipeline.qa.report.detection import section_detection
 from pipeline.qa.report.dem import section_dem
+from pipeline.qa.report.detection import section_detection
 from pipeline.qa.report.first_screen import section_first, stage_chips
 from pipeline.qa.report.inputs import Ctx, ReportOptions, Sources, load_pipe
 from pipeline.qa.report.lazma import section_lazma
@@ -107,7 +108,7 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
     html = jinja_env().get_template("report.html.j2").render(
         session_id=m.id, description=m.description, sections=sections, failure=run.failure,
         problems=problems, css=css, js=js, version=__version__, chips=stage_chips(ctx),
-        generated=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        generated=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         requirements=m.requirements, stages=run.stages)
     return html, problems
 

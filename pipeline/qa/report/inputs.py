@@ -3,16 +3,16 @@ engine's records, and which stage made what (from the pipeline definition)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Mapping, TypeVar
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 
-from pipeline.artifacts import (ArtifactModel, Evaluation, RunState, StageMetrics, read_artifact)
-from pipeline.artifacts import SCHEMAS
+from pipeline.artifacts import SCHEMAS, ArtifactModel, Evaluation, RunState, StageMetrics, read_artifact
 from pipeline.common.io import read_float_tif
 from pipeline.engine.config import PipelineDef, load_pipeline
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.qa.report import plots as rp
-from pipeline.qa.report.blocks import Section, details, heatmap, figure, fmt, no_figure, raw_json, row, table
+from pipeline.qa.report.blocks import Section, details, figure, fmt, heatmap, no_figure, raw_json, row, table
 from pipeline.qa.report.inputs import Ctx
 
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import base64
 import io
-from typing import Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -128,11 +129,12 @@ def histogram(groups: dict[str, np.ndarray], xlabel: str, title: str = "", bins:
     ax = fig.add_subplot()
     allv = np.concatenate([np.asarray(v, float).ravel() for v in groups.values()]) if groups else np.zeros(0)
     allv = allv[np.isfinite(allv)]
-    edges = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
+    edges: Any = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
     for name, v in groups.items():
         v = np.asarray(v, float)
         v = v[np.isfinite(v)]
-        ax.hist(v, bins=edges, alpha=0.55, label=f"{name} (n={v.size}, RMS {np.sqrt(np.mean(v ** 2)) if v.size else float('nan'):.3f})")
+        ax.hist(v, bins=edges, alpha=0.55,
+                label=f"{name} (n={v.size}, RMS {np.sqrt(np.mean(v ** 2)) if v.size else float('nan'):.3f})")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("count")
     if title:
@@ -428,8 +430,9 @@ def correlation_cells(names: Sequence[str], cov: np.ndarray) -> tuple[list[str],
                 r.append(("", "#eeeeee"))
                 continue
             a = min(1.0, abs(float(c)))
-            col = (255, int(255 * (1 - a)), int(255 * (1 - a))) if c >= 0 else (int(255 * (1 - a)), int(255 * (1 - a)), 255)
-            r.append((f"{c:.2f}", "#%02x%02x%02x" % col))
+            fade = int(255 * (1 - a))
+            col = (255, fade, fade) if c >= 0 else (fade, fade, 255)
+            r.append((f"{c:.2f}", f"#{col[0]:02x}{col[1]:02x}{col[2]:02x}"))
         rows.append(r)
     return list(names), rows
 

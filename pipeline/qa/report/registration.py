@@ -7,7 +7,7 @@ import numpy as np
 
 from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 from pipeline.qa.report import plots as rp
-from pipeline.qa.report.blocks import Section, details, heatmap, figure, fmt, no_figure, raw_json, row, table
+from pipeline.qa.report.blocks import Section, details, figure, fmt, heatmap, no_figure, raw_json, row, table
 from pipeline.qa.report.inputs import Ctx
 
 
@@ -32,7 +32,8 @@ def section_registration(ctx: Ctx) -> Section:
             if p.gzu_oskm_realized is not None:
                 measured[p.name] = np.asarray(p.gzu_oskm_realized, float)
         if residuals:
-            figs.append(figure("GZU residual per pose", rp.pose_residuals(residuals, {p.name: p.used for p in reg.poses}),
+            figs.append(figure("GZU residual per pose",
+                               rp.pose_residuals(residuals, {p.name: p.used for p in reg.poses}),
                                "Measured minus model GZU centre per pose, mm (X, Y, Z and norm); a pose far above "
                                "the others is suspect."))
         else:

@@ -62,7 +62,8 @@ def section_targets(ctx: Ctx) -> Section:
             if np.isfinite(uv).all() and -0.5 <= uv[0] < left.shape[1] and -0.5 <= uv[1] < left.shape[0]:
                 on_img[tid] = (uv, cov_px, bool(t.reachable))
         if on_img:
-            figs.append(figure("On the left survey image", rp.image_targets_cv(left, on_img, 560, ctx.opts.jpeg_quality),
+            figs.append(figure("On the left survey image",
+                               rp.image_targets_cv(left, on_img, 560, ctx.opts.jpeg_quality),
                                "xyz_osk projected with the oriented left camera; 3σ ellipses of the position, px. "
                                "Green = reachable."))
         else:

@@ -6,7 +6,7 @@ SESSIONS ?=
 WORKERS ?= 2
 SCENES  := bench_small bench hard
 
-.PHONY: setup demo run test bench sample batch validate evaluate history clean
+.PHONY: setup demo run test lint bench sample batch validate evaluate history clean
 
 setup:
 	@bash scripts/setup.sh
@@ -28,8 +28,14 @@ validate: setup
 evaluate: setup
 	$(PY) -m pipeline evaluate "$(SESSION)"
 
-test: setup
+test: setup lint
 	$(PY) -m pytest -q tests
+
+# the style, the types and the layer rules (pyproject.toml); part of `make test`
+lint: setup
+	$(PY) -m ruff check -q .
+	.venv/bin/lint-imports --no-cache
+	$(PY) -m mypy
 
 bench: setup
 	$(PY) bench/run_bench.py $(BENCH_ARGS)

@@ -198,7 +198,8 @@ def stage_main(stage_name: str, argv: list[str] | None = None) -> None:
     ap.add_argument("--out")
     ap.add_argument("--force", action="store_true")
     a = ap.parse_args(argv)
-    args = ["run", a.session, "--only", stage_name] + (["--out", a.out] if a.out else []) + (["--force"] if a.force else [])
+    args = ["run", a.session, "--only", stage_name]
+    args += (["--out", a.out] if a.out else []) + (["--force"] if a.force else [])
     sys.exit(main(args))
 
 

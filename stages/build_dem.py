@@ -27,11 +27,11 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
+from pipeline.artifacts import DemMeta, write_artifact
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
 from pipeline.common.io import write_geotiff, write_world_file
 from pipeline.common.seeding import seed_opencv
-from pipeline.artifacts import DemMeta, write_artifact
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.photogrammetry.dense import MatchParams
@@ -113,7 +113,7 @@ def run(ctx: StageContext) -> StageResult:
                   description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
     if "ortho_world" in out:
         write_world_file(out["ortho_world"], *at)
-    if not o3d.io.write_triangle_mesh(str(out["mesh"]), mesh, write_ascii=False):
+    if not o3d.io.write_triangle_mesh(out["mesh"], mesh, write_ascii=False):
         raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")
     ok = cv2.imwrite(str(out["ortho"]), np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
     if not ok:

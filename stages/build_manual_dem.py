@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.artifacts import DemCompare, write_artifact
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_float_tif, read_json, write_geotiff
 from pipeline.common.seeding import seed_opencv
-from pipeline.artifacts import DemCompare, write_artifact
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
 from pipeline.photogrammetry.geometry import triangulate_pixels
@@ -145,10 +145,11 @@ def run(ctx: StageContext) -> StageResult:
     for k in ("mean", "rms", "max_abs", "p50_abs", "p90_abs", "p95_abs", "p99_abs"):
         compare[f"points_{k}_mm"] = s_pts[k]
         compare[f"cells_{k}_mm"] = s_cells[k]
-    at = ((grid.x0, grid.y0), grid.cell_mm)     # GeoTIFFs on the dense DEM's grid, OSKM mm
-    write_geotiff(ctx.outputs["manual_dem"], manual, *at, description="manual DEM height, OSKM Z (mm); NaN unknown")
+    origin, cell = (grid.x0, grid.y0), grid.cell_mm     # GeoTIFFs on the dense DEM's grid, OSKM mm
+    write_geotiff(ctx.outputs["manual_dem"], manual, origin, cell,
+                  description="manual DEM height, OSKM Z (mm); NaN unknown")
     if "dem_diff" in ctx.outputs:
-        write_geotiff(ctx.outputs["dem_diff"], np.where(both, diff, np.nan), *at,
+        write_geotiff(ctx.outputs["dem_diff"], np.where(both, diff, np.nan), origin, cell,
                       description="dense DEM minus manual DEM (mm); NaN where either is unknown")
     write_artifact(ctx.outputs["dem_compare"], DemCompare.build(compare, ctx.session.id))
     metrics = {"n_manual_points": float(len(P)), "points_rms_mm": s_pts["rms"], "points_mean_mm": s_pts["mean"],

@@ -164,9 +164,10 @@ def decode_image(path: Path, rel: str | None = None, size: tuple[int, int] | Non
         except Exception as exc:  # tifffile raises many types on corrupt input
             raise InputFileError(rel, f"truncated or corrupt TIFF ({exc.__class__.__name__})") from None
     else:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if img is None:
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if decoded is None:
             raise InputFileError(rel, "cannot decode image (corrupt PNG data)")
+        img = decoded
     if img.ndim == 3 and img.shape[2] in (3, 4):
         img = img[:, :, :3]
         if suffix in (".tif", ".tiff"):

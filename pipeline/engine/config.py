@@ -8,7 +8,7 @@ import re
 from dataclasses import dataclass
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -177,12 +177,12 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, Any] | None = N
         inputs = tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs)
         stages[name] = StageDef(name, s.module, inputs, tuple(s.outputs), params, tuple(s.verdicts), s.final,
                                 tuple(mine), str((overrides or {}).get(PRESET_FILE_KEY, "")))
-    finals = [n for n, s in stages.items() if s.final]
+    finals = [n for n, sd in stages.items() if sd.final]
     if len(finals) > 1:
         raise ConfigError(f"{rel}: stages", f"more than one final stage: {', '.join(finals)}")
     seen: dict[str, str] = {}
-    for name, s in stages.items():
-        for v in s.verdicts:
+    for name, sd in stages.items():
+        for v in sd.verdicts:
             if v in seen:
                 raise ConfigError(f"{rel}: stages.{name}.verdicts",
                                   f"verdict {v!r} is also issued by stage {seen[v]!r}")
@@ -192,9 +192,9 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, Any] | None = N
             raise ConfigError(f"{(overrides or {}).get(PRESET_FILE_KEY, 'preset')}: {name}",
                               f"unknown stage (stages: {', '.join(stages)})")
     graph: dict[str, set[str]] = {}
-    for name, s in stages.items():
+    for name, sd in stages.items():
         deps = set()
-        for ref in s.inputs:
+        for ref in sd.inputs:
             if ref.kind != "artifact":
                 continue
             if ref.name not in decl.artifacts:

@@ -33,14 +33,22 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from pipeline import FORMAT, __version__
-from pipeline.engine.config import PROJECT_ROOT, PipelineDef, StageDef, load_pipeline, load_preset, stage_module, stage_params
-from pipeline.common.errors import SessionError, StageFailure
-from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
+from pipeline import __version__
 from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
+from pipeline.common.errors import SessionError, StageFailure
 from pipeline.common.io import atomic_write_text, read_json, write_json
-from pipeline.session.manifest import MANIFEST, Session, load_session
+from pipeline.engine.config import (
+    PROJECT_ROOT,
+    PipelineDef,
+    StageDef,
+    load_pipeline,
+    load_preset,
+    stage_module,
+    stage_params,
+)
+from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
 from pipeline.engine.stage import StageContext, StageResult
+from pipeline.session.manifest import MANIFEST, Session, load_session
 
 log = logging.getLogger("pipeline")
 
@@ -187,6 +195,7 @@ class Runner:
         paths: dict[str, Path] = {}
         missing: list[str] = []
         for ref in s.inputs:
+            p: Path | None
             if ref.kind == "artifact":
                 p = self.artifact_path(ref.name)
                 key = ref.name
@@ -264,7 +273,8 @@ class Runner:
 
     # -- one stage -------------------------------------------------------------------
 
-    def _execute(self, s: StageDef, session: Session, paths: dict[str, Path]) -> tuple[StageResult, float, list[tuple[Path, Path]]]:
+    def _execute(self, s: StageDef, session: Session,
+                 paths: dict[str, Path]) -> tuple[StageResult, float, list[tuple[Path, Path]]]:
         mod = stage_module(s)
         params = stage_params(s, mod)
         staging = self.out / ".staging" / s.name
@@ -495,7 +505,8 @@ class Runner:
                 if p.is_file() and not p.is_relative_to(self.out):
                     sess_inputs[p.relative_to(self.root).as_posix()] = self.hashes.file(p)
         write_json(self.out / "run.json", {
-            "pipeline": str(self.pipe.source), "preset": self.opt.preset, "packages": package_versions(), "inputs": sess_inputs,
+            "pipeline": str(self.pipe.source), "preset": self.opt.preset, "packages": package_versions(),
+            "inputs": sess_inputs,
             "stages": stages_state, "last_run": {n: vars(r) for n, r in self.records.items()},
             "warnings": self.warnings, "images_checked": self._images_checked(session, sess_inputs),
             "hash_cache": self.hashes.table}, session.id)

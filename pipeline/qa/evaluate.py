@@ -8,17 +8,26 @@ Outputs that are missing are reported as missing, never guessed.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from pipeline.common.errors import InputFileError, SessionError
-from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
-from pipeline.artifacts import (Evaluation, read_dem_compare, read_dem_meta, read_lazma, read_orientation, read_registration,
-                                read_targets, write_artifact)
+from pipeline.artifacts import (
+    Evaluation,
+    read_dem_compare,
+    read_dem_meta,
+    read_lazma,
+    read_orientation,
+    read_registration,
+    read_targets,
+    write_artifact,
+)
 from pipeline.artifacts.base import dump
+from pipeline.common.errors import InputFileError, SessionError
 from pipeline.common.io import read_float_tif, read_json, read_table_csv
+from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
 from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 
 TRUTH = "truth"
@@ -113,7 +122,9 @@ def _normalized_orientation_errors(est: dict, truth: dict) -> dict[str, Any]:
 def score_marks(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
     """Detected dot and arm-mark centres against the true projections of the 3D centres."""
     tm = truth_dir / "marks"
-    dots, marks, missing, extra = [], [], 0, 0
+    dots: list[float] = []
+    marks: list[float] = []
+    missing, extra = 0, 0
     per_image: dict[str, dict[str, float]] = {}
     for tf in sorted(tm.rglob("*.csv")):
         rel = tf.relative_to(tm).as_posix()
@@ -137,7 +148,7 @@ def score_marks(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
             (dots if len(k) == 3 else marks).append(e)
         missing += len(tmap) - len(errs)
         per_image[rel] = {"n": len(errs), "median_px": float(np.median(errs)) if errs else float("nan")}
-    res = {**_stats(np.array(dots), "dot_err_px."), **_stats(np.array(marks), "mark_err_px.")}
+    res: dict[str, Any] = {**_stats(np.array(dots), "dot_err_px."), **_stats(np.array(marks), "mark_err_px.")}
     res.update({"not_detected": missing, "unmatched_detections": extra, "per_image": per_image})
     return res
 
@@ -328,15 +339,17 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
         mask &= seen & lit
     have = np.isfinite(z) & mask
     err = (z - zt)[np.isfinite(z) & scored]
-    res = {**_stats(np.abs(err), "abs_err_mm."), "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
-           "bias_mm": float(err.mean()) if err.size else None,
-           "completeness": float(have.sum() / max(mask.sum(), 1)), "cells_scored": int(mask.sum()),
-           "cells_at_walls_not_scored": int(wall.sum()),
-           "completeness_all_cells": float((np.isfinite(z) & scored).sum() / max(scored.sum(), 1)),
-           "completeness_definition": ("cells with a height among those both cameras see and the sun lights "
-                                       "(line of sight over the true surface, true cameras and sun)"
-                                       if seen is not None else "cells with a height among all true cells")}
-    if seen is not None:
+    res: dict[str, Any] = {
+        **_stats(np.abs(err), "abs_err_mm."),
+        "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
+        "bias_mm": float(err.mean()) if err.size else None,
+        "completeness": float(have.sum() / max(mask.sum(), 1)), "cells_scored": int(mask.sum()),
+        "cells_at_walls_not_scored": int(wall.sum()),
+        "completeness_all_cells": float((np.isfinite(z) & scored).sum() / max(scored.sum(), 1)),
+        "completeness_definition": ("cells with a height among those both cameras see and the sun lights "
+                                    "(line of sight over the true surface, true cameras and sun)"
+                                    if seen is not None else "cells with a height among all true cells")}
+    if seen is not None and lit is not None:
         shadow = scored & seen & ~lit
         res["completeness_in_shadow"] = float((np.isfinite(z) & shadow).sum() / max(shadow.sum(), 1))
     cmp = out_dir / "dem" / "compare.json"

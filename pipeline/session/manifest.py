@@ -11,11 +11,11 @@ from __future__ import annotations
 import csv
 import datetime
 import math
-import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
 import numpy as np
 import yaml
@@ -81,7 +81,7 @@ class TransformSpec(_Model):
     t: Vec3
 
     @model_validator(mode="after")
-    def _rotation(self) -> "TransformSpec":
+    def _rotation(self) -> TransformSpec:
         R = np.asarray(self.R, float)
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
             raise ValueError("R is not a rotation matrix (orthonormal, det +1, tolerance 1e-6)")
@@ -128,7 +128,7 @@ class Board(_Model):
     aruco: Aruco
 
     @model_validator(mode="after")
-    def _orthonormal(self) -> "Board":
+    def _orthonormal(self) -> Board:
         u, v = np.asarray(self.u_axis), np.asarray(self.v_axis)
         if abs(np.linalg.norm(u) - 1) > 1e-6 or abs(np.linalg.norm(v) - 1) > 1e-6 or abs(u @ v) > 1e-6:
             raise ValueError("u_axis and v_axis must be orthonormal (tolerance 1e-6)")
@@ -193,7 +193,7 @@ class CalibrationSpec(_Model):
     reference_position: str
 
     @model_validator(mode="after")
-    def _ref(self) -> "CalibrationSpec":
+    def _ref(self) -> CalibrationSpec:
         if self.reference_position not in self.positions:
             raise ValueError(f"reference_position {self.reference_position!r} is not in positions")
         if len(set(self.positions)) != len(self.positions):
@@ -224,7 +224,7 @@ class DemGrid(_Model):
     cell_mm: float = Field(default=5.0, gt=0)
 
     @model_validator(mode="after")
-    def _order(self) -> "DemGrid":
+    def _order(self) -> DemGrid:
         if self.x_mm[1] <= self.x_mm[0] or self.y_mm[1] <= self.y_mm[0]:
             raise ValueError("grid bounds must be increasing [min, max]")
         return self
@@ -442,11 +442,11 @@ def _check_manifest_semantics(m: Manifest) -> None:
                 raise ManifestError(f"{MANIFEST}: test_object.boards.{b.name}.aruco",
                                     f"duplicate ArUco id {mk.id} (also on {ids[key]})")
             ids[key] = f"board {b.name}"
-    for name, mk in m.manipulator.marks_pskm_mm.items():
-        key = (m.manipulator.dictionary, mk.id)
+    for name, am in m.manipulator.marks_pskm_mm.items():
+        key = (m.manipulator.dictionary, am.id)
         if key in ids:
             raise ManifestError(f"{MANIFEST}: manipulator.marks_pskm_mm.{name}",
-                                f"duplicate ArUco id {mk.id} (also on {ids[key]})")
+                                f"duplicate ArUco id {am.id} (also on {ids[key]})")
         ids[key] = f"mark {name}"
     import cv2  # local: only for the dictionary names
     for where, dname in [("manipulator.dictionary", m.manipulator.dictionary)] + [
@@ -473,7 +473,8 @@ def _check_manifest_semantics(m: Manifest) -> None:
         raise ManifestError(f"{MANIFEST}: registration.poses", f"only {len(distinct)} distinct commands among the "
                                                                "poses: registration needs at least 3")
     # every command in the manifest must be one the arm can execute
-    commands = [(f"registration.poses.{k}", p) for k, p in enumerate(m.registration.poses)]
+    commands: list[tuple[str, CommandSpec]] = [(f"registration.poses.{k}", p)
+                                               for k, p in enumerate(m.registration.poses)]
     commands.append(("lazma.control_command", m.lazma.control_command))
     for where, c in commands:
         for k in ("az_deg", "r_mm", "h_mm"):
@@ -529,26 +530,27 @@ def _check_ranges(m: Manifest) -> None:
                                                  f"does not fit on the {b.size_mm} mm board")
         if min(b.size_mm) <= 0:
             raise ManifestError(f"{where}.size_mm", "board sides must be positive")
-        n = _dictionary_size(b.aruco.dictionary) if b.aruco.dictionary.startswith("DICT_") else 0
-        for k, mk in enumerate(b.aruco.markers):
-            if mk.id >= n:
-                raise ManifestError(f"{where}.aruco.markers.{k}.id",
-                                    f"id {mk.id} is not in {b.aruco.dictionary} (ids 0..{n - 1})")
+        n_ids = _dictionary_size(b.aruco.dictionary) if b.aruco.dictionary.startswith("DICT_") else 0
+        for j, mk in enumerate(b.aruco.markers):
+            if mk.id >= n_ids:
+                raise ManifestError(f"{where}.aruco.markers.{j}.id",
+                                    f"id {mk.id} is not in {b.aruco.dictionary} (ids 0..{n_ids - 1})")
             h = mk.size_mm / 2
             if not (h - 1e-6 <= mk.center_mm[0] <= b.size_mm[0] - h + 1e-6
                     and h - 1e-6 <= mk.center_mm[1] <= b.size_mm[1] - h + 1e-6):
-                raise ManifestError(f"{where}.aruco.markers.{k}.center_mm",
+                raise ManifestError(f"{where}.aruco.markers.{j}.center_mm",
                                     f"marker {mk.id} ({mk.size_mm:g} mm) does not fit on the {b.size_mm} mm board")
-    n = _dictionary_size(m.manipulator.dictionary)
-    for name, mk in m.manipulator.marks_pskm_mm.items():
+    n_ids = _dictionary_size(m.manipulator.dictionary)
+    for name, am in m.manipulator.marks_pskm_mm.items():
         where = f"{MANIFEST}: manipulator.marks_pskm_mm.{name}"
-        if mk.id >= n:
-            raise ManifestError(f"{where}.id", f"id {mk.id} is not in {m.manipulator.dictionary} (ids 0..{n - 1})")
-        nv, up = np.asarray(mk.normal, float), np.asarray(mk.up, float)
+        if am.id >= n_ids:
+            raise ManifestError(f"{where}.id",
+                                f"id {am.id} is not in {m.manipulator.dictionary} (ids 0..{n_ids - 1})")
+        nv, up = np.asarray(am.normal, dtype=np.float64), np.asarray(am.up, dtype=np.float64)
         for k, v in (("normal", nv), ("up", up)):
             if np.linalg.norm(v) < 1e-9:
                 raise ManifestError(f"{where}.{k}", "zero vector")
-        if np.linalg.norm(np.cross(nv / np.linalg.norm(nv), up / np.linalg.norm(up))) < 0.1:
+        if np.linalg.norm(np.cross(nv / float(np.linalg.norm(nv)), up / float(np.linalg.norm(up)))) < 0.1:
             raise ManifestError(f"{where}.up", "parallel to the normal: the mark's orientation is undefined")
     centres = np.asarray([mk.center for mk in m.manipulator.marks_pskm_mm.values()], float)
     if np.linalg.matrix_rank(centres[1:] - centres[0], tol=1.0) < 2:
@@ -691,9 +693,9 @@ def load_session(root: Path | str, check_images: bool = True,
     m = load_manifest(root)
     s = Session(root, m)
     rels: list[str] = []
-    for p, sides in s.calibration_images().items():
+    for sides in s.calibration_images().values():
         rels += list(sides.values())
-    for p, sides in s.registration_images().items():
+    for sides in s.registration_images().values():
         rels += list(sides.values())
     rels += list(s.survey_images().values()) + list(s.lazma_images().values())
     for rel in rels:

@@ -16,14 +16,13 @@ import open3d as o3d
 import pytest
 import tifffile
 
-from pipeline.photogrammetry.dem import FLAG_FILLED, FLAG_OCCLUDED, FLAG_SHADOW, DemGrid, sample_dem
-from pipeline.common.errors import InputFileError, SessionError, StageFailure
-from pipeline.qa.evaluate import score_dem
-from pipeline.common.io import read_float_tif, read_json, write_json
-from pipeline.session.manifest import SurveySpec, load_session
-from pipeline.engine.stage import StageContext, StageResult
-
 import stages.build_dem as build_dem
+from pipeline.common.errors import InputFileError, SessionError, StageFailure
+from pipeline.common.io import read_float_tif, read_json, write_json
+from pipeline.engine.stage import StageContext, StageResult
+from pipeline.photogrammetry.dem import FLAG_FILLED, FLAG_OCCLUDED, FLAG_SHADOW, DemGrid, sample_dem
+from pipeline.qa.evaluate import score_dem
+from pipeline.session.manifest import SurveySpec, load_session
 
 OUTPUTS = {"dem": "dem/dem.tif", "dem_meta": "dem/dem.json", "dem_sigma": "dem/dem_sigma.tif",
            "dem_flags": "dem/dem_flags.tif", "mesh": "dem/mesh.ply", "ortho": "dem/ortho.png",

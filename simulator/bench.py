@@ -14,7 +14,7 @@ from . import rng as rngmod
 from .config import Board, Command, LazmaCfg, ManipulatorCfg, PlacedPose, Scene, TestObjectCfg, draw
 from .geometry import Camera, Rigid, rot_x, rot_y, rot_z
 from .meshes import box, cylinder
-from .prints import Constant, GzuTop, Marker, PlanarPrint, marker_bits
+from .prints import Constant, GzuPainted, GzuTop, Marker, PlanarPrint, marker_bits
 from .render import SceneObject
 from .terrain import _noise_image
 
@@ -220,11 +220,15 @@ def arm_objects(m: ManipulatorCfg, az_deg: float, gzu_point: np.ndarray, seed: i
     parts.append(SceneObject("arm:boom", wbox([0, (-r_act + 25) / 2, 0], [40, r_act + 25, 40]), grey, piecewise=True))
     parts.append(SceneObject("arm:wrist", wbox([0, 0, 0], [60, 60, 60]), grey, piecewise=True))
     parts.append(SceneObject("arm:crossbar", wbox([0, 0, 40], [260, 30, 20]), grey, piecewise=True))
-    parts.append(SceneObject("arm:link", cylinder(R @ np.array([0, 0, -30.0]) + t, R @ top + t, 14), grey, piecewise=True))
+    parts.append(SceneObject("arm:link", cylinder(R @ np.array([0, 0, -30.0]) + t, R @ top + t, m.stem_radius_mm), grey,
+                             piecewise=True))
     gx, gy = m.gzu_size_mm
     hz = top[2] - g[2]
-    gtex, cell = gzu_texture(seed, (gx, gy))
-    gz = GzuTop(R.T, -R.T @ t, top[2], gtex, -gx / 2, -gy / 2, cell)
+    if m.gzu_pattern == "random":
+        gtex, cell = gzu_texture(seed, (gx, gy))
+        gz = GzuTop(R.T, -R.T @ t, top[2], gtex, -gx / 2, -gy / 2, cell)
+    else:
+        gz = GzuPainted(R.T, -R.T @ t, (float(g[0]), float(g[1]), float(g[2])), (gx, gy, hz), m.gzu_pattern)
     parts.append(SceneObject("arm:gzu", wbox([g[0], g[1], g[2] + hz / 2], [gx, gy, hz]), gz))
     for name, mk in m.marks_pskm_mm.items():
         n = np.asarray(mk.normal, float)

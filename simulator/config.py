@@ -181,6 +181,12 @@ class ManipulatorCfg(_M):
     gzu_center_pskm_mm: tuple[float, float, float]
     gzu_top_pskm_mm: tuple[float, float, float]
     gzu_size_mm: tuple[float, float] = Field((80.0, 100.0), description="GZU box extent along PSKM X, Y")
+    gzu_pattern: Literal["random", "checker_side", "stripes"] = Field(
+        "random", description="what the GZU carries: a fine random texture on the top face (random); a coarse "
+        "2 x 4 checker on each side face and a plain top (checker_side); plain faces with three painted stripes "
+        "(stripes)")
+    stem_radius_mm: float = Field(14.0, description="radius of the vertical link from the wrist down to the GZU "
+                                  "top; a thick one hides much of the top face from the cameras")
     limits: dict[str, tuple[float, float]]
     kinematic_error: KinematicErrorCfg = KinematicErrorCfg()
     mast_top_z_mm: float = 150.0

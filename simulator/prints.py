@@ -17,6 +17,7 @@ __all__ = [
     "Marker",
     "PlanarPrint",
     "GzuTop",
+    "GzuPainted",
     "marker_bits",
     "marker_uv_to_bits",
     "bilinear",
@@ -170,6 +171,55 @@ class GzuTop:
         out = np.full(len(P), self.other)
         if np.any(top):
             out[top] = bilinear(self.texture, (Q[top, 0] - self.x0) / self.cell, (Q[top, 1] - self.y0) / self.cell)
+        return out
+
+
+@dataclass(frozen=True)
+class GzuPainted:
+    """A GZU box without a fine texture: plain faces, with either a coarse checker on the side
+    faces (``pattern="checker_side"``: 2 rows over the height, 4 columns across each face) or
+    a few painted stripes across the top and the sides (``pattern="stripes"``).
+
+    Parameters
+    ----------
+    world_to_pskm_R, world_to_pskm_t : rotation (3, 3) and translation (3,) of OSKM -> PSKM
+    center : (3,) PSKM centre of the box (x, y) and its bottom height (z), mm
+    size : (3,) box extent along PSKM X, Y, Z, mm
+    pattern : "checker_side" or "stripes"
+    """
+
+    world_to_pskm_R: np.ndarray
+    world_to_pskm_t: np.ndarray
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    pattern: str
+    top: float = 0.6
+    other: float = 0.5
+    dark: float = 0.15
+    light: float = 0.75
+
+    def __call__(self, P: np.ndarray, N: np.ndarray) -> np.ndarray:
+        Q = P @ self.world_to_pskm_R.T + self.world_to_pskm_t
+        n = N @ self.world_to_pskm_R.T
+        x, y, z = Q[:, 0] - self.center[0], Q[:, 1] - self.center[1], Q[:, 2] - self.center[2]
+        gx, gy, hz = self.size
+        top = n[:, 2] > 0.9
+        side = np.abs(n[:, 2]) < 0.1
+        out = np.full(len(P), self.other)
+        out[top] = self.top
+        if self.pattern == "checker_side":
+            xface = np.abs(n[:, 0]) > np.abs(n[:, 1])
+            s = np.where(xface, (y + gy / 2) / (gy / 4), (x + gx / 2) / (gx / 4))
+            row = np.floor(np.clip(z / (hz / 2), 0, 1.999))
+            col = np.floor(np.clip(s, 0, 3.999))
+            out[side] = np.where((row + col)[side] % 2 == 1, self.light, self.dark)
+        else:
+            a = np.radians(30.0)
+            d = x * np.cos(a) + y * np.sin(a)
+            paint = np.zeros(len(P), bool)
+            for c in (-28.0, 4.0, 26.0):
+                paint |= np.abs(d - c) < 3.0
+            out[paint & (top | side)] = self.dark
         return out
 
 

@@ -4,9 +4,17 @@ Reads the two left images of ``lazma/`` (reference: GZU over the window centre; 
 GZU at ``lazma.control_command``), ``orientation.json`` and ``registration.json``; writes
 ``lazma.json`` (SESSION_FORMAT.md): ``image_shift_px``, ``offset_oskm_mm``,
 ``final_command``, ``sigma_mm`` (RMS radius of the predicted horizontal placement error),
-plus the GZU region, the method, the inlier count and a subsample of the matched points.
-A match that fails (GZU not found, too few inliers, implausible motion) is exit 2 with the
-reason, never a command. Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
+plus the alignment's method, geometry model, point counts and a subsample of the points.
+
+Two methods measure the GZU's motion between the images: the direct (intensity-based) one,
+which needs no distinctive corners (``pipeline.lazma.direct_flow``: change mask, masked NCC,
+ECC, patch Lucas–Kanade), and SIFT (at least ``min_inliers`` consistent matches); both go
+through the same OSKM geometry (``pipeline.lazma.fit_motion``: a horizontal rigid motion,
+the points that move as the top face does). The direct one gives the command; SIFT, when it
+finds enough matches, checks it, and a disagreement beyond ``max_disagreement_sigma`` of
+their σ is exit 2. A GZU that is not visible enough (hidden, out of frame, saturated, too
+few aligned patches) or an implausible motion is exit 2 with the reason, never a command.
+Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
 
 from __future__ import annotations
@@ -15,12 +23,12 @@ import math
 
 import numpy as np
 
-from pipeline.errors import StageFailure
+from pipeline.errors import ConfigError, StageFailure
 from pipeline.images import read_gray
 from pipeline.io import write_json
 from pipeline.kinematics import Command, design_pskm_to_oskm
-from pipeline.lazma import (expected_gzu_px, final_command, lazma_geometry, match_covariance, match_gzu,
-                            roi_from_difference)
+from pipeline.lazma import (MotionFit, direct_flow, final_command, fit_motion, geometry_at_heights, gzu_search,
+                            match_gzu, roi_from_difference)
 from pipeline.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.rig import Registration, Rig, load_registration, load_rig
 from pipeline.stage import StageContext, StageParams, StageResult, stage_main
@@ -31,59 +39,61 @@ class Params(StageParams):
     """Parameters of ``align_lazma``."""
 
     min_inliers: int = 20
-    """Fewest consistent GZU matches accepted."""
+    """Fewest consistent SIFT matches for the SIFT cross-check to count."""
     ransac_px: float = 1.0
-    """RANSAC threshold of the image similarity, px."""
-    reject_k: float = 3.0
-    """Matches whose OSKM-plane residual exceeds this × RMS are dropped from the rigid fit."""
+    """RANSAC threshold of the SIFT image similarity, px."""
+    min_patches: int = 12
+    """Fewest aligned GZU patches (direct method)."""
+    patch_mm: float = 10.0
+    """Patch size of the direct method, mm on the top face."""
+    block_mm: float = 30.0
+    """Blocks (mm on the top face) within which the points' errors are taken as correlated
+    (the cluster-robust covariance of the motion, when larger than the plain one)."""
+    systematic_px: float = 0.1
+    """Systematic σ (px, per axis) of the measured image motion that more points do not
+    reduce; measured on the bench_small-sized GZU variants (bench/scenes/gzu_*_small.yaml)."""
+    geometry: str = "top_plane"
+    """OSKM geometry of the points: ``top_plane`` (the points that move as the top face does,
+    by RANSAC, the rest set aside) or ``heights`` (then a height per point, the top face held
+    at its height; needs motions of tens of mm to resolve heights)."""
+    sift_check: bool = True
+    """Also run SIFT on the same images and refuse when it disagrees with the direct method."""
+    max_disagreement_sigma: float = 4.5
+    """The direct and SIFT offsets may differ by at most this many σ of their difference."""
     max_offset_mm: float = 40.0
     """A GZU offset from the window centre larger than this is implausible (exit 2); the image
     search covers motions up to 1.25 × this."""
     max_rotation_deg: float = 5.0
     """A GZU rotation between the images larger than this is implausible (exit 2)."""
     max_fit_rms_mm: float = 0.5
-    """An RMS residual of the rigid fit in the top-face plane larger than this is implausible."""
+    """An RMS residual of the rigid fit (px along what each point measures, in mm on the top face)
+    larger than this is implausible."""
     gzu_radius_mm: float = 65.0
-    """Without gzu_roi_px: the GZU region is sought within this radius (mm on the top face) of
-    where the design pose of the control command puts the GZU."""
-    roi_margin_px: int = 8
-    """Margin around the changed region when the GZU region is found from the image difference."""
+    """The GZU is sought within this horizontal radius (mm) of its axis (plus ``max_offset_mm``),
+    between its bottom and top heights, around where the design pose of the control command puts it."""
     n_points_saved: int = 40
-    """Matched points written to lazma.json (a subsample)."""
-    propagate: bool = True
-    """Propagate the orientation and registration covariances into σ. Off only in the
-    reruns of ``bench/montecarlo.py``, which need the final command alone (``sigma_mm`` and
-    the covariances are then null and the verdict is ``fail``)."""
+    """Points written to lazma.json (a subsample)."""
 
 
-_MATCH_CACHE: dict[tuple, object] = {}
-"""The last GZU match of this process, keyed by the two image files (path, size, mtime) and
-the search settings (a hard link of the same file is the same file): the match depends on
-nothing else, so a process that reruns the stage
-with the same images (the Monte Carlo reruns, which perturb detections and picks only)
-matches once."""
-
-
-def _match_cached(paths: tuple[Path, Path], ref: np.ndarray, ctl: np.ndarray, roi, max_shift_px: float,
-                  params: Params, seed: int):
-    key = tuple((q.stat().st_dev, q.stat().st_ino, q.stat().st_size, q.stat().st_mtime_ns) for q in paths) + \
-        (tuple(roi), max_shift_px, params.min_inliers, params.ransac_px, seed)
-    if key not in _MATCH_CACHE:
-        _MATCH_CACHE.clear()
-        _MATCH_CACHE[key] = match_gzu(ref, ctl, roi, max_shift_px, params.min_inliers, params.ransac_px, seed=seed)
-    return _MATCH_CACHE[key]
-
-
-def _z_top(control: Command, manip) -> float:
-    """Height (mm, OSKM) of the GZU top face at the control point: h + (top_z − centre_z) of
-    the design PSKM pose (PSKM is +Z up)."""
+def _z(control: Command, manip, which: str) -> float:
+    """Height (mm, OSKM) of the GZU top face (``gzu_top_pskm_mm``) or bottom
+    (``gzu_center_pskm_mm``) at the control point under the design PSKM pose."""
     T = design_pskm_to_oskm(control, np.asarray(manip.gzu_center_pskm_mm, float))
-    return float(T.apply(np.asarray(manip.gzu_top_pskm_mm, float))[2])
+    return float(T.apply(np.asarray(getattr(manip, which), float))[2])
+
+
+def _summary(fit: MotionFit, n_points: int) -> dict:
+    s = math.sqrt(max(float(np.trace(fit.cov_offset_mm)), 0.0))
+    return {"offset_oskm_mm": fit.geometry.offset_mm, "sigma_match_mm": s,
+            "rotation_deg": math.degrees(fit.geometry.theta_rad), "n_points": n_points,
+            "n_used": int(fit.used.sum()), "residual_scale": fit.scale, "geometry_model": fit.model}
 
 
 def run(ctx: StageContext) -> StageResult:
-    """Match the GZU between the LAZMA images and compute the final command."""
+    """Align the GZU between the LAZMA images and compute the final command."""
     params: Params = ctx.params
+    if params.geometry not in ("top_plane", "heights"):
+        raise ConfigError("align_lazma.geometry", f"{params.geometry!r} is not top_plane or heights")
     m = ctx.session.manifest
     control = m.lazma.control_command.command()
     rig = load_rig(ctx.inputs["orientation"])
@@ -94,73 +104,69 @@ def run(ctx: StageContext) -> StageResult:
     ctl = read_gray(ctx.session.path(rels["control"]), rels["control"])
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
-    centre, radius = expected_gzu_px(control, reg, rig, m.manipulator.gzu_center_pskm_mm,
-                                     m.manipulator.gzu_top_pskm_mm, params.gzu_radius_mm)
-    # motions searched for (whole pixels: a search range, not a measurement)
-    max_shift_px = float(math.ceil(1.25 * params.max_offset_mm * radius / params.gzu_radius_mm))
-    if m.lazma.gzu_roi_px is not None:
-        x0, y0, x1, y1 = m.lazma.gzu_roi_px
-        H, W = ref.shape
-        if not (0 <= x0 < x1 < W and 0 <= y0 < y1 < H):
-            raise StageFailure("session.yaml: lazma.gzu_roi_px", f"{[x0, y0, x1, y1]} is not a box inside the image")
-        roi, roi_source = (x0, y0, x1, y1), "manifest"
-    else:
-        found = roi_from_difference(ref, ctl, centre, radius, params.roi_margin_px)
-        if found is None:
-            raise StageFailure("lazma", "GZU not found: the control image does not differ from the reference "
-                                        f"near where the GZU should be ({centre[0]:.0f}, {centre[1]:.0f}) px, "
-                                        "and session.yaml gives no lazma.gzu_roi_px")
-        roi, roi_source = found, "image difference"
-    match = _match_cached((ctx.session.path(rels["reference"]), ctx.session.path(rels["control"])), ref, ctl, roi,
-                          max_shift_px, params, int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
-    z_top = _z_top(control, m.manipulator)
-    geom = lazma_geometry(match.uv_ref, match.uv_ctl, rig, reg, control, z_top, reject_k=params.reject_k)
-    n_in = int(geom.inliers.sum())
-    rms = math.sqrt(float(np.mean(np.sum(geom.residual_mm[geom.inliers] ** 2, axis=1))))
+    man = m.manipulator
+    search = gzu_search(ref.shape, control, reg, rig, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
+                        params.gzu_radius_mm, params.max_offset_mm)
+    z_top = _z(control, man, "gzu_top_pskm_mm")
+    z_bottom = _z(control, man, "gzu_center_pskm_mm")
+    heights = params.geometry == "heights"
+    flow = direct_flow(ref, ctl, search, params.patch_mm, params.min_patches)
+    init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
+    block = params.block_mm * search.px_per_mm
+    fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
+                     init_ctl=init, block_px=block, systematic_px=params.systematic_px,
+                     px_per_mm=search.px_per_mm)
+    methods: dict = {"direct": {"method": flow.method, **_summary(fit, len(flow.uv_ref)),
+                                "n_candidates": flow.n_candidates, "n_static": flow.n_static}}
+    warnings: list[str] = []
+    agreement: dict | None = None
+    if params.sift_check:
+        methods["sift"], agreement = _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights,
+                                                 fit, params, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), block,
+                                                 float(np.median(np.linalg.norm(flow.uv_ctl - flow.uv_ref, axis=1))))
+        if agreement is not None and not agreement["agree"]:
+            a, b = methods["direct"]["offset_oskm_mm"], methods["sift"]["offset_oskm_mm"]
+            raise StageFailure("lazma", f"the GZU alignment methods disagree: direct offset ({a[0]:.2f}, "
+                                        f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, {agreement['distance_sigma']:.1f} σ apart "
+                                        f"(> {params.max_disagreement_sigma:g})")
+    geom = fit.geometry
+    used = fit.used
+    uv_r, uv_p, z_u = flow.uv_ref[used], fit.pred_ctl[used], fit.heights_mm[used]
+    rms = _measured_rms_px(flow.uv_ctl[used] - uv_p, flow.info[used]) / search.px_per_mm
     off = geom.offset_mm
     rot = math.degrees(geom.theta_rad)
-    if n_in < params.min_inliers:
-        raise StageFailure("lazma", f"too few inliers in the GZU match ({n_in} < {params.min_inliers})")
     if float(np.linalg.norm(off)) > params.max_offset_mm:
         raise StageFailure("lazma", f"GZU shift implausible: offset {np.linalg.norm(off):.1f} mm from the window "
                                     f"centre > {params.max_offset_mm:g} mm")
     if abs(rot) > params.max_rotation_deg:
         raise StageFailure("lazma", f"GZU shift implausible: rotation {rot:.2f} deg > {params.max_rotation_deg:g} deg")
     if rms > params.max_fit_rms_mm:
-        raise StageFailure("lazma", f"GZU match inconsistent: the matched points do not move rigidly in the "
-                                    f"top-face plane (RMS {rms:.2f} mm > {params.max_fit_rms_mm:g} mm)")
+        raise StageFailure("lazma", f"GZU match inconsistent: the GZU points do not move rigidly and horizontally "
+                                    f"(RMS {rms:.2f} mm > {params.max_fit_rms_mm:g} mm)")
     cmd = final_command(geom, control, reg)
-    inl = geom.inliers
-    uv_r, uv_c = match.uv_ref[inl], match.uv_ctl[inl]
     s0, dr0 = reg.r_scale, reg.dr_mm
     realized_ctl = realized_point(control, s0, dr0)
 
     def placement(r: Rig, g: Registration, _m: np.ndarray) -> np.ndarray:
-        gm = lazma_geometry(uv_r, uv_c, r, g, control, z_top)
+        # the fitted image motion at fixed points and heights, through another rig/registration
+        gm = geometry_at_heights(uv_r, uv_p, z_u, r, g, control)
         fc = final_command(gm, control, g)
         # where the final command puts the GZU relative to the window centre (both on the
         # arm whose radial error is the estimate): zero at the estimate
         e = realized_point(fc, s0, dr0)[:2] - realized_ctl[:2] + off
         return np.concatenate([gm.offset_mm, e])
 
-    c_match = match_covariance(geom, match.uv_ref, rig, reg, z_top)
-    cov: dict = {"sigma_mm": None, "radius_3sigma_mm": None, "cov_offset_mm": None, "cov_placement_mm": None,
-                 "cov_parts_mm": None, "cov_offset_parts_mm": None}
-    sigma = math.nan
-    if params.propagate:
-        _, cc = chain_covariance(placement, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
-        cov_place = cc.chain[2:, 2:] + c_match
-        sigma = radius_sigma(cov_place)
+    c_match = fit.cov_offset_mm
+    _, cc = chain_covariance(placement, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
+    cov_place = cc.chain[2:, 2:] + c_match
+    sigma = radius_sigma(cov_place)
 
-        def parts(b: slice) -> dict:
-            """The chain's covariance of the offset (b = :2) or the placement (2:) by source."""
-            fix = cc.reg_fixed[b, b]
-            return {"chain": cc.chain[b, b] - fix, "rig": cc.rig[b, b], "registration": cc.reg[b, b] - fix,
-                    "fixed_radial_terms": fix, "match": c_match}
+    def parts(b: slice) -> dict:
+        """The chain's covariance of the offset (b = :2) or the placement (2:) by source."""
+        fix = cc.reg_fixed[b, b]
+        return {"chain": cc.chain[b, b] - fix, "rig": cc.rig[b, b], "registration": cc.reg[b, b] - fix,
+                "fixed_radial_terms": fix, "match": c_match}
 
-        cov = {"sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma, "cov_offset_mm": cc.chain[:2, :2] + c_match,
-               "cov_placement_mm": cov_place, "cov_parts_mm": parts(slice(2, 4)),
-               "cov_offset_parts_mm": parts(slice(0, 2))}
     # image shift of the GZU top centre
     top_ctl = np.array([geom.centre_ctl[0], geom.centre_ctl[1], z_top])
     top_ref = np.array([geom.centre_ref[0], geom.centre_ref[1], z_top])
@@ -168,6 +174,7 @@ def run(ctx: StageContext) -> StageResult:
     inv = reg.osk_to_oskm.inverse()
     px_ctl = rig.left.project(inv.apply(top_ctl)[None], o2l)[0]
     px_ref = rig.left.project(inv.apply(top_ref)[None], o2l)[0]
+    n_in = int(used.sum())
     k = np.linspace(0, n_in - 1, min(params.n_points_saved, n_in)).astype(int)
     req = m.requirements.lazma_error_mm
     verdict = "pass" if 3 * sigma <= req else "fail"
@@ -175,31 +182,83 @@ def run(ctx: StageContext) -> StageResult:
         "image_shift_px": px_ctl - px_ref,
         "offset_oskm_mm": off,
         "final_command": cmd.to_json(),
-        **cov,
+        "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma, "cov_offset_mm": cc.chain[:2, :2] + c_match,
+        "cov_placement_mm": cov_place, "cov_parts_mm": parts(slice(2, 4)), "cov_offset_parts_mm": parts(slice(0, 2)),
         "control_command": control.to_json(),
         "control_point_oskm_mm": realized_ctl,
         "window_centre_oskm_mm": [geom.centre_ref[0], geom.centre_ref[1], control.h_mm],
         "gzu_top_z_oskm_mm": z_top,
+        "gzu_bottom_z_oskm_mm": z_bottom,
         "rotation_deg": rot,
-        "roi_px": list(roi), "roi_source": roi_source,
-        "method": match.method,
-        "n_candidates": match.n_candidates, "n_inliers": n_in,
+        "method": "direct",
+        "geometry_model": fit.model,
+        "methods": methods,
+        "agreement": agreement,
+        "search_centre_px": search.centre_px,
+        "roi_px": _box(flow.uv_ref[used], ref.shape, params.patch_mm * search.px_per_mm),
+        "n_candidates": flow.n_candidates, "n_inliers": n_in,
         "fit_rms_mm": rms,
-        "matched_points": {"reference_px": uv_r[k], "control_px": uv_c[k]},
+        "residual_scale": fit.scale,
+        "matched_points": {"reference_px": uv_r[k], "control_px": flow.uv_ctl[used][k], "height_oskm_mm": z_u[k]},
     }
     write_json(ctx.outputs["lazma"], out, ctx.session.id)
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(n_in), "fit_rms_mm": rms,
-               "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref))}
-    warnings = []
-    if params.propagate:
-        metrics.update(sigma_mm=sigma, radius_3sigma_mm=3 * sigma)
-    else:
-        warnings.append("covariance not propagated (align_lazma.propagate: false): no σ, verdict fail")
+               "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref)),
+               "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma}
+    if "error" in methods.get("sift", {}):
+        warnings.append(f"SIFT cross-check not available: {methods['sift']['error']}")
     if state.rig_cov is None:
         warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
-    ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d inliers, σ %.2f mm", off[0], off[1], n_in, sigma)
-    return StageResult(metrics=metrics, details={"method": match.method, "roi_px": list(roi)},
+    ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d patches, σ %.2f mm", off[0], off[1], n_in,
+                 len(flow.uv_ref), sigma)
+    return StageResult(metrics=metrics, details={"method": flow.method, "geometry_model": fit.model},
                        warnings=warnings, verdicts={"lazma": verdict})
+
+
+def _measured_rms_px(e: np.ndarray, info: np.ndarray) -> float:
+    """RMS (px) of the residuals (N, 2) along the direction each point measures best (the
+    major axis of its information; an edge measures across itself only)."""
+    _, v = np.linalg.eigh(info)
+    return math.sqrt(float(np.mean(np.einsum("ni,ni->n", e, v[:, :, 1]) ** 2)))
+
+
+def _box(uv: np.ndarray, shape: tuple[int, int], margin: float) -> list[int]:
+    """Inclusive box [x0, y0, x1, y1] around the points, grown by ``margin`` px, inside the image."""
+    H, W = shape
+    lo = np.floor(uv.min(axis=0) - margin).astype(int)
+    hi = np.ceil(uv.max(axis=0) + margin).astype(int)
+    return [int(max(0, lo[0])), int(max(0, lo[1])), int(min(W - 1, hi[0])), int(min(H - 1, hi[1]))]
+
+
+def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights, fit, params, seed, block,
+                direct_px):
+    """The SIFT method on the same images, through the same geometry; and its agreement with
+    the direct method's offset (None when SIFT found too little)."""
+    if m.lazma.gzu_roi_px is not None:
+        roi = tuple(m.lazma.gzu_roi_px)
+    else:
+        roi = roi_from_difference(ref, ctl, search.centre_px, params.gzu_radius_mm * search.px_per_mm)
+    if roi is None:
+        return {"error": "no changed region near the GZU"}, None
+    try:
+        mg = match_gzu(ref, ctl, roi, search.max_shift_px, params.min_inliers, params.ransac_px, seed=seed)
+        info = np.repeat(np.eye(2)[None] / 0.1 ** 2, len(mg.uv_ref), axis=0)
+        moved = float(np.median(np.linalg.norm(mg.uv_ctl - mg.uv_ref, axis=1)))
+        if moved < 0.5 and direct_px > 2.0:
+            raise StageFailure("lazma", f"SIFT matched only the static background (median motion {moved:.2f} px)")
+        sf = fit_motion(mg.uv_ref, mg.uv_ctl, info, rig, reg, control, z_top, z_bottom, heights=heights,
+                        block_px=block, systematic_px=params.systematic_px, px_per_mm=search.px_per_mm)
+        if int(sf.used.sum()) < params.min_inliers:
+            raise StageFailure("lazma", f"too few inliers in the GZU match ({int(sf.used.sum())} < "
+                                        f"{params.min_inliers})")
+    except StageFailure as exc:
+        return {"error": exc.what}, None
+    res = {"method": mg.method, **_summary(sf, len(mg.uv_ref))}
+    d = fit.geometry.offset_mm - sf.geometry.offset_mm
+    C = fit.cov_offset_mm + sf.cov_offset_mm
+    dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
+    return res, {"difference_mm": d, "distance_sigma": dist, "max_sigma": params.max_disagreement_sigma,
+                 "agree": dist <= params.max_disagreement_sigma}
 
 
 if __name__ == "__main__":

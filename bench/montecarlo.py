@@ -1,7 +1,8 @@
 """Monte Carlo check of the propagated covariances of the target and LAZMA chain (issue 5).
 
 One nominal pipeline run, then N reruns of the adjustment chain (``orient``,
-``register_arm``, ``compute_targets``, ``align_lazma``; detection not rerun) on copies of
+``register_arm``, ``compute_targets``, and the LAZMA geometry by the library functions that
+``align_lazma`` calls, on the nominal image motion; detection not rerun) on copies of
 the marks folder whose centres are perturbed by their σ, with the operator picks perturbed
 by the click σ. The spread of each target's OSKM position (raw and refined) and of the
 LAZMA offset and final placement is compared with the covariance the nominal run
@@ -25,8 +26,9 @@ spread of the registration state (and, with ``dots``, of the rig state) is compa
 propagated covariance per component as a diagnostic. Prints JSON.
 
 The reruns run in a pool of ``--workers`` processes (default 2); each worker links the
-session once and reuses it, and the reruns skip the covariance propagation of the stages
-(``propagate: false``) and orient's OpenCV cross-check, which do not change the estimates.
+session once and reuses it (and measures the LAZMA image motion once), and the reruns skip
+the covariance propagation of the stages (``propagate: false``) and orient's OpenCV
+cross-check, which do not change the estimates.
 Each rerun draws its noise from ``(seed, rerun index)``, so the result does not depend on
 the number of workers.
 
@@ -67,10 +69,11 @@ from pipeline.session import load_session  # noqa: E402
 from pipeline.stage import StageContext  # noqa: E402
 from pipeline.targets import realized_point  # noqa: E402
 
-CHAIN = ("orient", "register_arm", "compute_targets", "align_lazma")
+CHAIN = ("orient", "register_arm", "compute_targets")
+"""Stages rerun; the LAZMA alignment is recomputed by ``lazma_rerun`` from the nominal image motion."""
 SOURCES = ("dots", "marks", "picks")
 RERUN_PARAMS = {"orient": {"opencv_crosscheck": False}, "register_arm": {"propagate": False},
-                "compute_targets": {"propagate": False}, "align_lazma": {"propagate": False}}
+                "compute_targets": {"propagate": False}}
 """Parameter changes of the reruns: they skip work that does not change the estimates."""
 log = logging.getLogger("montecarlo")
 
@@ -228,6 +231,36 @@ def _init_worker(setup: Setup) -> None:
               reg0=load_registration(setup.nominal / "registration.json"),
               kin0=read_json(setup.nominal / "registration.json")["kinematic_error"],
               lz0=read_json(setup.nominal / "lazma.json"))
+    _W["lazma"] = lazma_setup(pipe, _W["session"], _W["sess"], _W["rig0"], _W["reg0"])
+
+
+def lazma_setup(pipe, session, root: Path, rig: Rig, reg: Registration) -> dict[str, Any]:
+    """The LAZMA image motion of the nominal rig and registration, measured once (the reruns
+    perturb the chain, not the images), with what ``lazma_rerun`` needs."""
+    from pipeline.images import read_gray
+    from pipeline.lazma import direct_flow, gzu_search
+    s = pipe.stages["align_lazma"]
+    p = stage_params(s, stage_module(s))
+    m = session.manifest
+    control = m.lazma.control_command.command()
+    rels = session.lazma_images()
+    ref, ctl = read_gray(root / rels["reference"]), read_gray(root / rels["control"])
+    search = gzu_search(ref.shape, control, reg, rig, m.manipulator.gzu_center_pskm_mm, m.manipulator.gzu_top_pskm_mm,
+                        p.gzu_radius_mm, p.max_offset_mm)
+    flow = direct_flow(ref, ctl, search, p.patch_mm, p.min_patches)
+    return {"flow": flow, "search": search, "control": control, "params": p}
+
+
+def lazma_rerun(lzs: dict[str, Any], rig: Rig, reg: Registration) -> dict[str, Any]:
+    """What ``align_lazma`` computes from the same image motion under a rerun's rig and
+    registration: the offset, the final command and the points used (library calls, as the stage)."""
+    from pipeline.lazma import final_command, fit_motion
+    flow, search, control, p = lzs["flow"], lzs["search"], lzs["control"], lzs["params"]
+    init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
+    fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, search.z_top, search.z_bottom,
+                     heights=p.geometry == "heights", init_ctl=init)
+    return {"offset_oskm_mm": fit.geometry.offset_mm.tolist(), "n_inliers": int(fit.used.sum()),
+            "final_command": final_command(fit.geometry, control, reg).to_json()}
 
 
 def run_chain(out: Path) -> None:
@@ -270,7 +303,8 @@ def rerun(k: int) -> dict[str, Any]:
         if e.get("source") == "picks" and e.get("xyz_oskm") is not None:
             res["refined"][tid] = e["xyz_oskm"]
             res["raw"][tid] = e["raw"]["xyz_oskm"]
-    lz, lz0, kin0 = read_json(out / "lazma.json"), _W["lz0"], _W["kin0"]
+    lz = lazma_rerun(_W["lazma"], load_rig(out / "orientation.json"), load_registration(out / "registration.json"))
+    lz0, kin0 = _W["lz0"], _W["kin0"]
     ctl0 = realized_point(Command(**lz0["control_command"]), kin0["r_scale"], kin0["dr_mm"])
     fin = realized_point(Command(**lz["final_command"]), kin0["r_scale"], kin0["dr_mm"])
     res["offset"] = lz["offset_oskm_mm"]

@@ -949,9 +949,11 @@ def gzu_search(shape: tuple[int, int], control: Command, reg: Registration, rig:
     uv = rig.left.project(reg.osk_to_oskm.inverse().apply(ring), rig.osk_to_left)
     x0, y0 = np.floor(uv.min(0)).astype(int)
     x1, y1 = np.ceil(uv.max(0)).astype(int)
-    if not (0 <= centre[0] < W and 0 <= centre[1] < H) or x1 < 0 or y1 < 0 or x0 >= W or y0 >= H:
+    depth = (rig.osk_to_left @ reg.osk_to_oskm.inverse()).apply(top[None])[0, 2]
+    if depth <= 0 or not (0 <= centre[0] < W and 0 <= centre[1] < H) or x1 < 0 or y1 < 0 or x0 >= W or y0 >= H:
         raise StageFailure("lazma", f"GZU out of frame: the control command puts its top centre at "
-                                    f"({centre[0]:.0f}, {centre[1]:.0f}) px, outside the {W}x{H} left image")
+                                    f"({centre[0]:.0f}, {centre[1]:.0f}) px, outside the {W}x{H} left image"
+                                    + (" (behind the camera)" if depth <= 0 else ""))
     box = (max(0, x0), max(0, y0), min(W - 1, x1), min(H - 1, y1))
     region = gzu_volume_mask(shape, rig, reg, top[:2], R, bottom[2], top[2], box)
     return GzuSearch(centre, ppm, max_shift, float(top[2]), float(bottom[2]), region)

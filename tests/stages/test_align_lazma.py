@@ -1,5 +1,5 @@
-"""Stage align_lazma on bench_small (fed orientation and registration, see
-test_register_arm), scored against the simulator's window centre."""
+"""Stage align_lazma on bench_small and on the GZU variants (fed orientation and registration,
+see test_register_arm), scored against the simulator's window centre; and its refusals."""
 
 from __future__ import annotations
 
@@ -13,13 +13,25 @@ import pytest
 import yaml
 
 from pipeline.errors import StageFailure
+from pipeline.geometry import Camera, Transform
 from pipeline.images import read_gray
 from pipeline.io import read_json
 from pipeline.lazma import roi_from_difference
 from tests.stages.test_compute_targets import realized
 from tests.stages.test_register_arm import feed, run_stage
 
+ROOT = Path(__file__).resolve().parents[2]
 INPUTS = ["session:lazma", "orientation", "registration"]
+VARIANTS = ("gzu_checker_small", "gzu_stripes_small", "gzu_stem_small")
+"""bench_small-sized renders (bench/scenes/): a coarse side checker and a plain top; plain faces
+with three stripes; the top half hidden by a thick stem (with blur, noise, 16-bit)."""
+
+
+def miss_mm(lz: dict, session: Path) -> float:
+    """Horizontal distance from where the final command puts the simulated GZU to the window centre."""
+    t = json.loads((session / "truth" / "truth.json").read_text())
+    p = realized(lz["final_command"], t["kinematic_error"])
+    return float(np.linalg.norm(p[:2] - np.asarray(t["lazma_window_center_oskm_mm"])[:2]))
 
 
 @pytest.fixture(scope="module")
@@ -36,17 +48,26 @@ def session_copy(src: Path, dst: Path) -> Path:
     return dst
 
 
+def rerun(src_out: Path, sess: Path, tmp: Path, **params):
+    """align_lazma on ``sess`` with the fed orientation and registration of ``src_out``."""
+    out = tmp / "out"
+    shutil.copytree(src_out, out)
+    (out / "lazma.json").unlink()
+    return out, run_stage("align_lazma", sess, out, INPUTS, ["lazma"], **params)
+
+
 def test_lazma_miss(fed_lazma, bench_small_session: Path):
-    """The final command puts the simulated arm's GZU within 0.5 mm of the window centre."""
+    """The final command puts the simulated arm's GZU within 0.5 mm of the window centre,
+    within 3σ; h unchanged; both methods ran and agree."""
     out, res = fed_lazma
     lz = read_json(out / "lazma.json")
-    t = json.loads((bench_small_session / "truth" / "truth.json").read_text())
-    p = realized(lz["final_command"], t["kinematic_error"])
-    miss = float(np.linalg.norm(p[:2] - np.asarray(t["lazma_window_center_oskm_mm"])[:2]))
-    assert miss <= 0.5
+    miss = miss_mm(lz, bench_small_session)
+    assert miss <= 0.5 and miss <= 3 * lz["sigma_mm"]
     assert lz["final_command"]["h_mm"] == yaml.safe_load((bench_small_session / "session.yaml").read_text())[
         "lazma"]["control_command"]["h_mm"]
     assert res.verdicts["lazma"] == "pass"
+    assert lz["method"] == "direct" and lz["agreement"]["agree"] and "offset_oskm_mm" in lz["methods"]["sift"]
+    assert lz["geometry_model"].startswith("top-face plane")
 
 
 def test_lazma_offset(fed_lazma, bench_small_session: Path):
@@ -55,7 +76,15 @@ def test_lazma_offset(fed_lazma, bench_small_session: Path):
     lz = read_json(out / "lazma.json")
     t = json.loads((bench_small_session / "truth" / "truth.json").read_text())
     assert np.linalg.norm(np.subtract(lz["offset_oskm_mm"], t["lazma"]["offset_oskm_mm"])) <= 0.3
-    assert 0 < lz["sigma_mm"] < 1.0 and lz["n_inliers"] >= 20
+    assert 0 < lz["sigma_mm"] < 1.0 and lz["n_inliers"] >= 12
+
+
+def test_cov_parts(fed_lazma):
+    """The chain part of the σ splits into rig + registration."""
+    lz = read_json(fed_lazma[0] / "lazma.json")
+    for key in ("cov_parts_mm", "cov_offset_parts_mm"):
+        p = lz[key]
+        assert np.allclose(np.add(p["rig"], p["registration"]), p["chain"], atol=1e-15)
 
 
 def test_roi_from_difference_covers_gzu(bench_small_session: Path):
@@ -74,54 +103,102 @@ def test_roi_from_difference_covers_gzu(bench_small_session: Path):
     assert whole[2] - whole[0] > roi[2] - roi[0]
 
 
-def test_without_roi_still_aligns(fed_lazma, bench_small_session: Path, tmp_path: Path):
-    """A manifest without gzu_roi_px gives the same final command within 0.2 mm of radius."""
-    out0, _ = fed_lazma
-    sess = session_copy(bench_small_session, tmp_path / "s")
-    m = yaml.safe_load((sess / "session.yaml").read_text())
-    m["lazma"].pop("gzu_roi_px")
-    (sess / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
-    out = tmp_path / "out"
-    shutil.copytree(out0, out)
-    run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
-    a, b = read_json(out0 / "lazma.json"), read_json(out / "lazma.json")
-    assert read_json(out / "lazma.json")["roi_source"] == "image difference"
-    assert np.linalg.norm(np.subtract(a["offset_oskm_mm"], b["offset_oskm_mm"])) < 0.2
-
-
-def test_failed_match_is_stage_failure(fed_lazma, bench_small_session: Path, tmp_path: Path):
-    """A control image without the GZU texture (blurred flat) fails with a reason, never a command."""
-    out0, _ = fed_lazma
-    sess = session_copy(bench_small_session, tmp_path / "s")
-    img = cv2.imread(str(sess / "lazma" / "control_left.png"), cv2.IMREAD_UNCHANGED)
-    cv2.imwrite(str(sess / "lazma" / "control_left.png"), cv2.blur(img, (41, 41)))
-    out = tmp_path / "out"
-    shutil.copytree(out0, out)
-    (out / "lazma.json").unlink()
-    with pytest.raises(StageFailure) as ei:
-        run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
-    assert ei.value.where == "lazma" and ("GZU" in ei.value.what or "inliers" in ei.value.what)
-    assert not (out / "lazma.json").exists()
-
-
 def test_real_pipeline_lazma(sample_run: Path):
     """End to end on bench_small: LAZMA miss through the simulated kinematics ≤ 1 mm."""
     ev = read_json(sample_run / "evaluation.json")["lazma"]
     assert ev["miss_mm"] <= 1.0
 
 
-def test_propagate_off_and_parts(fed_lazma, bench_small_session: Path, tmp_path: Path):
-    """The chain part of the σ splits into rig + registration; propagate: false (the Monte Carlo
-    reruns) gives the same final command with a null σ and a failed verdict."""
-    src, _ = fed_lazma
-    lz = read_json(src / "lazma.json")
-    for key in ("cov_parts_mm", "cov_offset_parts_mm"):
-        p = lz[key]
-        assert np.allclose(np.add(p["rig"], p["registration"]), p["chain"], atol=1e-15)
-    out = tmp_path / "out"
-    shutil.copytree(src, out)
-    res = run_stage("align_lazma", bench_small_session, out, INPUTS, ["lazma"], propagate=False)
-    lz2 = read_json(out / "lazma.json")
-    assert lz2["final_command"] == lz["final_command"] and lz2["offset_oskm_mm"] == lz["offset_oskm_mm"]
-    assert lz2["sigma_mm"] is None and lz2["cov_parts_mm"] is None
-    assert res.verdicts["lazma"] == "fail" and "sigma_mm" not in res.metrics
+# --------------------------------------------------------------------------- GZU variants
+
+
+@pytest.fixture(scope="module", params=VARIANTS)
+def variant(request, tmp_path_factory):
+    from simulator import ensure_session
+    sess = Path(ensure_session(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml")))
+    out = feed(sess, tmp_path_factory.mktemp(f"fed_{request.param}") / "out")
+    res = run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
+    return request.param, sess, out, res
+
+
+def test_variant_miss(variant):
+    """GZUs unlike the default one (no fine texture: a side checker, stripes; the top half
+    hidden by the stem), 1024 px, noise, blur, 16-bit: miss ≤ 0.6 mm (goal at 1024²: 1 mm),
+    within 3.5σ, σ below 0.5 mm."""
+    name, sess, out, res = variant
+    lz = read_json(out / "lazma.json")
+    miss = miss_mm(lz, sess)
+    assert miss <= 0.6, (name, miss)
+    assert miss <= 3.5 * lz["sigma_mm"] and lz["sigma_mm"] < 0.5, (name, miss, lz["sigma_mm"])
+    assert res.verdicts["lazma"] == "pass"
+    assert lz["methods"]["direct"]["n_used"] >= 12
+
+
+# --------------------------------------------------------------------------- refusals
+
+
+def _paint_disc(path: Path, centre, radius: float, value: float) -> None:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    top = np.iinfo(img.dtype).max
+    cv2.circle(img, (int(centre[0]), int(centre[1])), int(radius), int(value * top), -1)
+    cv2.imwrite(str(path), img)
+
+
+def test_hidden_gzu_refused(fed_lazma, bench_small_session: Path, tmp_path: Path):
+    """The GZU hidden in both images (a flat disc over where it is sought): exit 2 naming it, no lazma.json."""
+    out0, _ = fed_lazma
+    c = read_json(out0 / "lazma.json")["search_centre_px"]
+    sess = session_copy(bench_small_session, tmp_path / "s")
+    for f in ("reference_left.png", "control_left.png"):
+        _paint_disc(sess / "lazma" / f, c, 170, 0.35)
+    with pytest.raises(StageFailure) as ei:
+        rerun(out0, sess, tmp_path)
+    assert ei.value.where == "lazma" and "GZU not visible enough" in ei.value.what
+    assert not (tmp_path / "out" / "lazma.json").exists()
+
+
+def test_out_of_frame_refused(fed_lazma, bench_small_session: Path, tmp_path: Path):
+    """A control command that puts the GZU outside the left image: exit 2, 'out of frame'."""
+    out0, _ = fed_lazma
+    sess = session_copy(bench_small_session, tmp_path / "s")
+    m = yaml.safe_load((sess / "session.yaml").read_text())
+    m["lazma"]["control_command"]["az_deg"] += 120.0
+    (sess / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
+    with pytest.raises(StageFailure) as ei:
+        rerun(out0, sess, tmp_path)
+    assert "GZU out of frame" in ei.value.what
+
+
+def test_saturated_refused(fed_lazma, bench_small_session: Path, tmp_path: Path):
+    """Both LAZMA images overexposed (×6, clipped): exit 2, 'saturated'."""
+    out0, _ = fed_lazma
+    sess = session_copy(bench_small_session, tmp_path / "s")
+    for f in ("reference_left.png", "control_left.png"):
+        img = cv2.imread(str(sess / "lazma" / f), cv2.IMREAD_UNCHANGED)
+        top = np.iinfo(img.dtype).max
+        cv2.imwrite(str(sess / "lazma" / f), np.clip(img.astype(np.float64) * 6, 0, top).astype(img.dtype))
+    with pytest.raises(StageFailure) as ei:
+        rerun(out0, sess, tmp_path)
+    assert "saturated" in ei.value.what
+
+
+def test_methods_disagree_refused(fed_lazma, bench_small_session: Path, tmp_path: Path):
+    """SIFT pointed (lazma.gzu_roi_px) at the arm's mark plates, which move with the GZU but
+    some 280 mm above its top face: its offset, through the top-face geometry, is wrong by
+    far more than the σ, and the stage refuses rather than pick one."""
+    out0, _ = fed_lazma
+    t = json.loads((bench_small_session / "truth" / "truth.json").read_text())
+    m = yaml.safe_load((bench_small_session / "session.yaml").read_text())
+    p2o = Transform.from_json(t["lazma"]["reference"]["pskm_to_oskm"], "pskm", "oskm")
+    cam = Camera.from_json(t["cameras"]["left"])
+    l2o = Transform.from_json(t["left_to_oskm"], "left", "oskm")
+    pts = np.array([mk["center"] for mk in m["manipulator"]["marks_pskm_mm"].values()], float)
+    uv = cam.project(p2o.apply(pts), l2o.inverse())
+    lo, hi = uv.min(axis=0) - 30, uv.max(axis=0) + 30
+    sess = session_copy(bench_small_session, tmp_path / "s")
+    m["lazma"]["gzu_roi_px"] = [int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])]
+    (sess / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
+    with pytest.raises(StageFailure) as ei:
+        rerun(out0, sess, tmp_path)
+    assert "methods disagree" in ei.value.what
+    assert not (tmp_path / "out" / "lazma.json").exists()

@@ -12,7 +12,14 @@
   22 mm dots, 26 mm markers, the sun at 35° so the plates shadow the arm marks
   (``bench/scenes/wide_lowsun.yaml``);
 * ``dict5x5``: another ArUco dictionary (DICT_5X5_100, 36 mm markers) on the boards and the arm
-  (``bench/scenes/dict5x5.yaml``).
+  (``bench/scenes/dict5x5.yaml``);
+* GZUs unlike the default finely textured one (issue 12), each at 1024 px (``_small``) and at
+  2048 px, with control offsets up to ~30 mm (``bench/scenes/gzu_*.yaml``): ``gzu_checker``
+  (a coarse 2 × 4 checker on each side face, a plain top; 16-bit, PSF 1.0 px, more read
+  noise), ``gzu_stripes`` (plain faces with three painted stripes: edges only; 16-bit, noisy),
+  ``gzu_stem`` (the top face half hidden by a thick stem; PSF 1.2 px).
+
+Per variant also the LAZMA miss of the SIFT method on the same images and the stage's time.
 
 Prints one JSON object: per variant the exit code, the error line when it failed, and the
 headline figures of ``evaluate``.
@@ -37,6 +44,8 @@ VARIANTS = {
     "dim16": (str(ROOT / "bench" / "scenes" / "dim16.yaml"), None),
     "wide_lowsun": (str(ROOT / "bench" / "scenes" / "wide_lowsun.yaml"), None),
     "dict5x5": (str(ROOT / "bench" / "scenes" / "dict5x5.yaml"), None),
+    **{g: (str(ROOT / "bench" / "scenes" / f"{g}.yaml"), None)
+       for g in ("gzu_checker_small", "gzu_stripes_small", "gzu_stem_small", "gzu_checker", "gzu_stripes", "gzu_stem")},
 }
 
 
@@ -77,6 +86,11 @@ def run_variant(name: str) -> dict:
     if e.returncode == 0:
         ev = json.loads((session / "out" / "evaluation.json").read_text())
         out["figures"] = {k: v["value"] for k, v in headline(ev).items() if isinstance(v.get("value"), (int, float))}
+        rj = session / "out" / "run.json"
+        if rj.exists():
+            sec = json.loads(rj.read_text()).get("stages", {}).get("align_lazma", {}).get("seconds")
+            if isinstance(sec, (int, float)):
+                out["figures"]["align_lazma_s"] = sec
     return out
 
 

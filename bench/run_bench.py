@@ -225,8 +225,9 @@ def render(fig: dict, cmd: str) -> str:
         ("target normalized error RMS (picks and DEM picks)", "[0.5, 2]", ("targets", "normalized_rms")),
         ("  picks only / DEM picks only", "", ("targets", "normalized_rms.picks"), ("targets", "normalized_rms.dem")),
         ("target normalized error max", "≤ 4.5", ("targets", "normalized_max")),
-        ("LAZMA miss, true kinematics (mm)", "≤ 1 (4)", ("lazma", "miss_mm")),
-        ("LAZMA normalized error", "", ("lazma", "normalized")),
+        ("LAZMA miss, true kinematics (mm)", "≤ 0.5 at 2048², ≤ 1 at 1024² (4)", ("lazma", "miss_mm")),
+        ("  SIFT method on the same images (mm)", "baseline", ("lazma", "miss_mm_sift")),
+        ("LAZMA normalized error (miss/σ)", "RMS [0.5, 2], ≤ 4.5", ("lazma", "normalized")),
     ]
     for label, goal, *paths in rows:
         L.append(f"| {label} | {goal} | " + " | ".join(

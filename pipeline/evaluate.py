@@ -234,6 +234,11 @@ def score_lazma(out_dir: Path, truth: dict) -> dict[str, Any]:
     res = {"miss_mm": miss}
     if est.get("sigma_mm"):
         res["normalized"] = miss / float(est["sigma_mm"])
+    # each alignment method's own final command (align_lazma: direct, and SIFT when it ran)
+    for name, m in (est.get("methods") or {}).items():
+        if isinstance(m, dict) and isinstance(m.get("final_command"), dict):
+            q = _realized(m["final_command"], truth.get("kinematic_error", {}))
+            res[f"miss_mm_{name}"] = float(np.linalg.norm(q[:2] - win[:2]))
     return res
 
 
@@ -396,6 +401,8 @@ HEADLINE = {
     "target_err_max_mm": ("targets", "err_mm.max", "≤ 5 mm (paper 15)", 5.0),
     "command_miss_max_mm": ("targets", "command_miss_mm.max", "≤ 5 mm (paper 15)", 5.0),
     "lazma_miss_mm": ("lazma", "miss_mm", "≤ 1 mm (paper 4)", 1.0),
+    "lazma_normalized": ("lazma", "normalized", "RMS in [0.5, 2], ≤ 4.5", 4.5),
+    "lazma_miss_sift_mm": ("lazma", "miss_mm_sift", "baseline (SIFT on the same images)", None),
     "dem_rmse_mm": ("dem", "rmse_mm", "≤ 2 mm", 2.0),
     "dem_completeness": ("dem", "completeness", "≥ 0.95", -0.95),
 }

@@ -332,8 +332,13 @@ def gzu_volume_mask(shape: tuple[int, int], rig: Rig, reg: Registration, axis_xy
     ``z_hi``: where the GZU can appear, whatever its shape inside that cylinder."""
     H, W = shape
     x0, y0, x1, y1 = box
-    yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-    uv = np.stack([xx.ravel(), yy.ravel()], 1).astype(float)
+    # the rays of a grid every ``step`` px (the volume's outline is smooth), each pixel
+    # taking its nearest grid point's answer
+    step = 4
+    gx = np.arange(x0, x1 + step, step, dtype=float)
+    gy = np.arange(y0, y1 + step, step, dtype=float)
+    yy, xx = np.meshgrid(gy, gx, indexing="ij")
+    uv = np.stack([xx.ravel(), yy.ravel()], 1)
     left_to_oskm = reg.osk_to_oskm @ rig.osk_to_left.inverse()
     d = rig.left.rays(uv) @ left_to_oskm.R.T
     c = left_to_oskm.t
@@ -343,8 +348,11 @@ def gzu_volume_mask(shape: tuple[int, int], rig: Rig, reg: Registration, axis_xy
     ab = b - a
     s = np.clip(-np.sum(a * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-12), 0.0, 1.0)
     dist = np.linalg.norm(a + s[:, None] * ab, axis=1)
+    inside = (dist <= radius_mm).reshape(yy.shape)
+    iy = np.clip(np.rint((np.arange(y0, y1 + 1) - y0) / step).astype(int), 0, len(gy) - 1)
+    ix = np.clip(np.rint((np.arange(x0, x1 + 1) - x0) / step).astype(int), 0, len(gx) - 1)
     out = np.zeros((H, W), bool)
-    out[y0:y1 + 1, x0:x1 + 1] = (dist <= radius_mm).reshape(yy.shape)
+    out[y0:y1 + 1, x0:x1 + 1] = inside[np.ix_(iy, ix)]
     return out
 
 

@@ -144,6 +144,7 @@ def run(ctx: StageContext) -> StageResult:
         raise StageFailure("lazma", f"GZU match inconsistent: the GZU points do not move rigidly and horizontally "
                                     f"(RMS {rms:.2f} mm > {params.max_fit_rms_mm:g} mm)")
     cmd = final_command(geom, control, reg)
+    methods["direct"]["final_command"] = cmd.to_json()
     s0, dr0 = reg.r_scale, reg.dr_mm
     realized_ctl = realized_point(control, s0, dr0)
 
@@ -253,7 +254,8 @@ def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights
                                         f"{params.min_inliers})")
     except StageFailure as exc:
         return {"error": exc.what}, None
-    res = {"method": mg.method, **_summary(sf, len(mg.uv_ref))}
+    res = {"method": mg.method, **_summary(sf, len(mg.uv_ref)),
+           "final_command": final_command(sf.geometry, control, reg).to_json()}
     d = fit.geometry.offset_mm - sf.geometry.offset_mm
     C = fit.cov_offset_mm + sf.cov_offset_mm
     dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))

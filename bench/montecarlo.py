@@ -59,15 +59,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.config import load_pipeline, stage_module, stage_params  # noqa: E402
-from pipeline.engine import RunOptions, run_session, stage_seed  # noqa: E402
-from pipeline.geometry import matrix_to_rotvec  # noqa: E402
-from pipeline.io import read_json  # noqa: E402
-from pipeline.kinematics import Command  # noqa: E402
-from pipeline.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig  # noqa: E402
-from pipeline.session import load_session  # noqa: E402
-from pipeline.stage import StageContext  # noqa: E402
-from pipeline.targets import realized_point  # noqa: E402
+from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
+from pipeline.engine.runner import RunOptions, run_session, stage_seed  # noqa: E402
+from pipeline.photogrammetry.geometry import matrix_to_rotvec  # noqa: E402
+from pipeline.common.io import read_json  # noqa: E402
+from pipeline.photogrammetry.kinematics import Command  # noqa: E402
+from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig  # noqa: E402
+from pipeline.session.manifest import load_session  # noqa: E402
+from pipeline.engine.stage import StageContext  # noqa: E402
+from pipeline.photogrammetry.targets import realized_point  # noqa: E402
 
 CHAIN = ("orient", "register_arm", "compute_targets")
 """Stages rerun; the LAZMA alignment is recomputed by ``lazma_rerun`` from the nominal image motion."""
@@ -146,13 +146,13 @@ def dot_variance(nominal: Path) -> tuple[float, float]:
     """Orient's variance components ``(a, τ px)``: its dot weights are ``1 / (a·sigma_px² + τ²)``
     and its covariance assumes those σ (times σ0). From ``orientation.json: x_variance_model``
     when written, else the additive model (a = 1) with τ recomputed the way orient computes it
-    (:func:`pipeline.adjustment.additive_variance` on the inlier residuals of
+    (:func:`pipeline.photogrammetry.adjustment.additive_variance` on the inlier residuals of
     ``orientation_residuals.csv``, whose ``sigma_px`` is the a-priori σ)."""
     o = read_json(nominal / "orientation.json")
     vm = o.get("x_variance_model")
     if isinstance(vm, dict) and isinstance(vm.get("tau_px"), (int, float)):
         return float(vm.get("a", 1.0)), float(vm["tau_px"])
-    from pipeline.adjustment import additive_variance
+    from pipeline.photogrammetry.adjustment import additive_variance
     with open(nominal / "orientation_residuals.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["status"] == "inlier"]
     r = np.array([[float(x["dx"]), float(x["dy"])] for x in rows])
@@ -237,8 +237,8 @@ def _init_worker(setup: Setup) -> None:
 def lazma_setup(pipe, session, root: Path, rig: Rig, reg: Registration) -> dict[str, Any]:
     """The LAZMA image motion of the nominal rig and registration, measured once (the reruns
     perturb the chain, not the images), with what ``lazma_rerun`` needs."""
-    from pipeline.images import read_gray
-    from pipeline.lazma import direct_flow, gzu_search
+    from pipeline.common.images import read_gray
+    from pipeline.photogrammetry.lazma import direct_flow, gzu_search
     s = pipe.stages["align_lazma"]
     p = stage_params(s, stage_module(s))
     m = session.manifest
@@ -254,7 +254,7 @@ def lazma_setup(pipe, session, root: Path, rig: Rig, reg: Registration) -> dict[
 def lazma_rerun(lzs: dict[str, Any], rig: Rig, reg: Registration) -> dict[str, Any]:
     """What ``align_lazma`` computes from the same image motion under a rerun's rig and
     registration: the offset, the final command and the points used (library calls, as the stage)."""
-    from pipeline.lazma import final_command, fit_motion
+    from pipeline.photogrammetry.lazma import final_command, fit_motion
     flow, search, control, p = lzs["flow"], lzs["search"], lzs["control"], lzs["params"]
     init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
     fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, search.z_top, search.z_bottom,

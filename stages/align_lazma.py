@@ -23,16 +23,17 @@ import math
 
 import numpy as np
 
-from pipeline.errors import ConfigError, StageFailure
-from pipeline.images import read_gray
-from pipeline.io import write_json
-from pipeline.kinematics import Command, design_pskm_to_oskm
-from pipeline.lazma import (MotionFit, direct_flow, final_command, fit_motion, geometry_at_heights, gzu_search,
-                            match_gzu, roi_from_difference)
-from pipeline.propagation import chain_covariance, chain_state, radius_sigma
-from pipeline.rig import Registration, Rig, load_registration, load_rig
-from pipeline.stage import StageContext, StageParams, StageResult, stage_main
-from pipeline.targets import realized_point
+from pipeline.common.errors import ConfigError, StageFailure
+from pipeline.common.images import read_gray
+from pipeline.common.io import write_json
+from pipeline.common.seeding import seed_opencv
+from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
+from pipeline.photogrammetry.lazma import (MotionFit, direct_flow, final_command, fit_motion, geometry_at_heights,
+                                           gzu_search, match_gzu, roi_from_difference)
+from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
+from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
+from pipeline.photogrammetry.targets import realized_point
 
 
 class Params(StageParams):
@@ -91,6 +92,7 @@ def _summary(fit: MotionFit, n_points: int) -> dict:
 
 def run(ctx: StageContext) -> StageResult:
     """Align the GZU between the LAZMA images and compute the final command."""
+    seed_opencv(ctx.seed)
     params: Params = ctx.params
     if params.geometry not in ("top_plane", "heights"):
         raise ConfigError("align_lazma.geometry", f"{params.geometry!r} is not top_plane or heights")
@@ -264,4 +266,6 @@ def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights
 
 
 if __name__ == "__main__":
+    from pipeline.cli import stage_main
+
     stage_main("align_lazma")

@@ -8,18 +8,17 @@ A stage is a module in ``stages/`` exporting
   ``ctx.inputs`` (artifact name → path), writes every declared output to
   ``ctx.outputs`` (artifact name → path inside a staging folder), and returns its
   figures. It never builds another stage's path by convention, reads only the session's input folders,
-  and raises :class:`pipeline.errors.StageFailure` (or another ``SessionError``) when it
+  and raises :class:`pipeline.common.errors.StageFailure` (or another ``SessionError``) when it
   cannot succeed on the session.
 
 ``python -m stages.<name> SESSION`` runs one stage alone through the engine
-(:func:`stage_main`).
+(:func:`pipeline.cli.stage_main`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from pipeline.session import Session
+from pipeline.session.manifest import Session
 
 T = TypeVar("T")
 
@@ -155,22 +154,6 @@ class StageResult:
     details: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     verdicts: dict[str, str] = field(default_factory=dict)
-
-
-def stage_main(stage_name: str, argv: list[str] | None = None) -> None:
-    """``python -m stages.<name> SESSION [--out DIR] [--force]``: run this stage alone
-    (its inputs must exist from an earlier run)."""
-    import argparse
-
-    from pipeline.cli import main as cli_main
-
-    ap = argparse.ArgumentParser(prog=f"python -m stages.{stage_name}")
-    ap.add_argument("session")
-    ap.add_argument("--out")
-    ap.add_argument("--force", action="store_true")
-    a = ap.parse_args(argv)
-    args = ["run", a.session, "--only", stage_name] + (["--out", a.out] if a.out else []) + (["--force"] if a.force else [])
-    sys.exit(cli_main(args))
 
 
 RunFn = Callable[[StageContext], StageResult]

@@ -2,13 +2,24 @@
 
 The reference image shows the GZU over the window centre (taken on the ground bench), the
 control image the GZU at the control command. The window and the spacecraft do not move
-between them, the GZU does: its textured top face is matched between the two images
-inside the GZU region (SIFT + sequential RANSAC that sets the static background aside,
-then Lucas–Kanade to sub-pixel with a forward–backward check), the matched points are
-back-projected with the oriented left camera onto the horizontal OSKM plane at the top
-face's height, and a 2-D rigid motion (rotation about the vertical by the azimuth change,
-plus a translation) fitted between them carries the GZU centre from the control pose back
-to the reference pose. The final command moves the GZU by minus that offset.
+between them, the GZU does. Two ways to measure its image motion:
+
+* direct (intensity-based; needs no distinctive corners): in the part of the image where the
+  GZU can be (rays through the volume around its design pose), the pixels that changed; a
+  masked normalized cross-correlation for the coarse shift, ECC for an affine start, then
+  inverse-compositional Lucas–Kanade of small patches, each with its structure tensor as its
+  information (an edge measures the motion across itself only; ``direct_flow``);
+* SIFT + sequential RANSAC that sets the static background aside, then Lucas–Kanade to
+  sub-pixel with a forward–backward check (``match_gzu``; needs a textured GZU).
+
+Either set of matches goes through the same OSKM geometry (``fit_motion``): the GZU moves
+horizontally (a rotation about the vertical by the azimuth change plus a translation, the
+same height); the points that move as its top face does (at the height of
+``gzu_top_pskm_mm`` under the command) are found by RANSAC and fitted, the others (side
+faces, the stem, shadows the arm casts, occlusion edges) set aside; optionally every point
+gets its own height along its ray, the top-face points anchoring the scale that one camera
+leaves free. The motion carries the GZU centre from the control pose back to the reference
+pose; the final command moves the GZU by minus that offset.
 """
 
 from __future__ import annotations

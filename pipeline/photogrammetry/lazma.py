@@ -371,18 +371,29 @@ def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: i
     """(H, W) bool: what changed between the images inside ``region`` (the arm moved, the
     window and the spacecraft did not), grown by ``grow_px`` so that the GZU's edges and
     the texture next to them are inside; and the image noise σ (robust, of the difference)."""
-    a = cv2.GaussianBlur(np.asarray(ref, np.float32), (0, 0), 1.5)
-    b = cv2.GaussianBlur(np.asarray(ctl, np.float32), (0, 0), 1.5)
+    out = np.zeros(region.shape, bool)
+    if not region.any():
+        return out, 0.0
+    x0, y0, x1, y1 = _bbox(region)
+    H, W = region.shape
+    g = 8 + int(grow_px)
+    X0, Y0, X1, Y1 = max(0, x0 - g), max(0, y0 - g), min(W - 1, x1 + g), min(H - 1, y1 + g)
+    sub = (slice(Y0, Y1 + 1), slice(X0, X1 + 1))
+    reg = region[sub]
+    r = np.asarray(ref[sub], np.float32)
+    a = cv2.GaussianBlur(r, (0, 0), 1.5)
+    b = cv2.GaussianBlur(np.asarray(ctl[sub], np.float32), (0, 0), 1.5)
     d = np.abs(a - b)
     noise_d = 1.4826 * float(np.median(np.abs(d - np.median(d))))
     thr = max(6.0 * noise_d + float(np.median(d)), 0.02)
-    m = ((d > thr) & region).astype(np.uint8)
+    m = ((d > thr) & reg).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     k = 2 * int(grow_px) + 1
     m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    hp = np.asarray(ref, np.float32) - cv2.GaussianBlur(np.asarray(ref, np.float32), (0, 0), 1.0)
-    noise = 1.4826 * float(np.median(np.abs(hp[region]))) if region.any() else 0.0
-    return (m > 0) & region, noise
+    hp = r - cv2.GaussianBlur(r, (0, 0), 1.0)
+    noise = 1.4826 * float(np.median(np.abs(hp[reg])))
+    out[sub] = (m > 0) & reg
+    return out, noise
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:

@@ -50,9 +50,9 @@ class Params(StageParams):
     block_mm: float = 30.0
     """Blocks (mm on the top face) within which the points' errors are taken as correlated
     (the cluster-robust covariance of the motion, when larger than the plain one)."""
-    systematic_px: float = 0.1
-    """Systematic σ (px, per axis) of the measured image motion that more points do not
-    reduce; measured on the bench_small-sized GZU variants (bench/scenes/gzu_*_small.yaml)."""
+    systematic_mm: float = 0.1
+    """Systematic σ (mm, per axis) of the offset that more points do not reduce: on the GZU
+    variants (bench/scenes/gzu_*.yaml) the misses stay at 0.2–0.3 mm from 1024 to 2048 px."""
     geometry: str = "top_plane"
     """OSKM geometry of the points: ``top_plane`` (the points that move as the top face does,
     by RANSAC, the rest set aside) or ``heights`` (then a height per point, the top face held
@@ -116,8 +116,7 @@ def run(ctx: StageContext) -> StageResult:
     init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
     block = params.block_mm * search.px_per_mm
     fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
-                     init_ctl=init, block_px=block, systematic_px=params.systematic_px,
-                     px_per_mm=search.px_per_mm)
+                     init_ctl=init, block_px=block, systematic_mm=params.systematic_mm)
     methods: dict = {"direct": {"method": flow.method, **_summary(fit, len(flow.uv_ref)),
                                 "n_candidates": flow.n_candidates, "n_static": flow.n_static}}
     warnings: list[str] = []
@@ -250,7 +249,7 @@ def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights
         if moved < 0.5 and direct_px > 2.0:
             raise StageFailure("lazma", f"SIFT matched only the static background (median motion {moved:.2f} px)")
         sf = fit_motion(mg.uv_ref, mg.uv_ctl, info, rig, reg, control, z_top, z_bottom, heights=heights,
-                        block_px=block, systematic_px=params.systematic_px, px_per_mm=search.px_per_mm)
+                        block_px=block, systematic_mm=params.systematic_mm)
         if int(sf.used.sum()) < params.min_inliers:
             raise StageFailure("lazma", f"too few inliers in the GZU match ({int(sf.used.sum())} < "
                                         f"{params.min_inliers})")

@@ -771,8 +771,7 @@ def consensus_top_plane(rays: _Rays, uv_ctl: np.ndarray, info: np.ndarray, pivot
 def fit_motion(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, rig: Rig, reg: Registration,
                control: Command, z_top: float, z_bottom: float, heights: bool = False, min_top: int = 6,
                max_height_sigma_mm: float = 40.0, top_tol_mm: float = 3.0,
-               init_ctl: np.ndarray | None = None, block_px: float = 0.0, systematic_px: float = 0.0,
-               px_per_mm: float = 0.0) -> MotionFit:
+               init_ctl: np.ndarray | None = None, block_px: float = 0.0, systematic_mm: float = 0.0) -> MotionFit:
     """Fit the GZU's horizontal rigid motion reference → control to point matches (see the
     section comment): first with every point on the top-face plane, then (``heights``) with
     the top-face points found as the highest dense height cluster between ``z_bottom`` − 60
@@ -780,9 +779,9 @@ def fit_motion(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, rig: Ri
     top-face set is stable. The points that move as the top face does are found by RANSAC
     (``consensus_top_plane``), the fit is robust (soft-L1) and then plain least squares on the
     inliers; the covariance is scaled by its residuals (cluster-robust over ``block_px``
-    blocks when larger), and the offset's gets a systematic part of ``systematic_px`` (px at
-    ``px_per_mm`` on the top face) that more points do not reduce (shading that changes as
-    the GZU turns, shadows the arm casts on itself, occlusion edges).
+    blocks when larger), and the offset's gets a systematic part of ``systematic_mm`` per
+    axis that more points do not reduce (shading that changes as the GZU turns, shadows the
+    arm casts on itself, occlusion edges, points a little off the top face).
 
     Raises
     ------
@@ -885,7 +884,7 @@ def fit_motion(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, rig: Ri
         Jo[:, j] = (_geometry(m + dm, pivot, control, reg, rays, z, uv_ctl).offset_mm -
                     _geometry(m - dm, pivot, control, reg, rays, z, uv_ctl).offset_mm) / (2 * h)
     pred = rays.project(_move(rays.lift(z), m, pivot))
-    cov_off = Jo @ cov_m @ Jo.T + (systematic_px / px_per_mm) ** 2 * np.eye(2) if px_per_mm > 0 else Jo @ cov_m @ Jo.T
+    cov_off = Jo @ cov_m @ Jo.T + systematic_mm ** 2 * np.eye(2)
     return MotionFit(geom, z, top, keep, cov_m, cov_off, math.sqrt(s2), pred, model)
 
 

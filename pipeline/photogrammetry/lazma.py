@@ -988,6 +988,56 @@ def gzu_search(shape: tuple[int, int], control: Command, reg: Registration, rig:
     return GzuSearch(centre, ppm, max_shift, float(top[2]), float(bottom[2]), region)
 
 
+def _ring(region: np.ndarray, grow: float) -> np.ndarray:
+    """(H, W) bool: the box around ``region`` grown by ``grow`` × its size, minus ``region``
+    (background near the GZU; mostly static)."""
+    x0, y0, x1, y1 = _bbox(region)
+    H, W = region.shape
+    gx, gy = int(grow * (x1 - x0)), int(grow * (y1 - y0))
+    out = np.zeros_like(region)
+    out[max(0, y0 - gy):min(H, y1 + gy + 1), max(0, x0 - gx):min(W, x1 + gx + 1)] = True
+    return out & ~region
+
+
+def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
+                  sigmas: tuple[float, ...] = (0.4, 0.7, 1.0, 1.4, 2.0),
+                  min_gain: float = 0.6) -> tuple[np.ndarray, np.ndarray, float]:
+    """Blur the sharper image so that both are equally sharp (the reference may come from
+    another day's focus): the Gaussian σ (px) that, applied to one image, best reproduces the
+    other on the ``static`` pixels (background that did not change), when it brings their
+    difference below ``min_gain`` × the unblurred one. Returns the two images
+    and the signed σ (> 0: the reference was blurred, < 0: the control, 0: neither)."""
+    if static.sum() < 500:
+        return ref, ctl, 0.0
+    x0, y0, x1, y1 = _bbox(static)
+    sub = (slice(y0, y1 + 1), slice(x0, x1 + 1))
+    r, c, m = np.asarray(ref[sub], np.float32), np.asarray(ctl[sub], np.float32), static[sub]
+
+    def d2(a: np.ndarray, b: np.ndarray) -> float:
+        """Mean squared difference of the band-passed, normalized images on the static pixels
+        (insensitive to a change of gain, offset or gamma)."""
+        a, b = _dog(a, 0.01, 6.0)[m], _dog(b, 0.01, 6.0)[m]
+        sa, sb = 1.4826 * np.median(np.abs(a)) + 1e-9, 1.4826 * np.median(np.abs(b)) + 1e-9
+        return float(np.median((a / sa - b / sb) ** 2))     # median: moving parts of the arm do not count
+
+    d0 = d2(r, c)
+    best, best_s = d0, 0.0
+    for sg in sigmas:
+        er = d2(cv2.GaussianBlur(r, (0, 0), sg), c)
+        ec = d2(cv2.GaussianBlur(c, (0, 0), sg), r)
+        if er < best:
+            best, best_s = er, sg
+        if ec < best:
+            best, best_s = ec, -sg
+    if best > min_gain * d0:     # noise alone makes a little blur look better: only a clear gain counts
+        return ref, ctl, 0.0
+    if best_s > 0:
+        return cv2.GaussianBlur(np.asarray(ref, np.float32), (0, 0), best_s), ctl, best_s
+    if best_s < 0:
+        return ref, cv2.GaussianBlur(np.asarray(ctl, np.float32), (0, 0), -best_s), best_s
+    return ref, ctl, 0.0
+
+
 def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: float = 10.0,
                 min_patches: int = 12, saturated_share: float = 0.5) -> PatchFlow:
     """The direct method's patch motion: change mask inside the search region, masked NCC
@@ -1010,12 +1060,15 @@ def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: f
         if sat > saturated_share:
             raise StageFailure("lazma", f"GZU not visible enough to align: {100 * sat:.0f} % of the GZU region of the "
                                         f"{name} image is saturated")
+    ref, ctl, blur = equalize_blur(ref, ctl, _ring(search.region, 0.4))
     shift, _ = coarse_shift(ref, ctl, mask, search.max_shift_px)
     A = ecc_affine(ref, ctl, mask, shift, search.max_shift_px)
     method = "direct: masked NCC, ECC affine, patch IC Lucas-Kanade"
+    if blur:
+        method += f" ({'reference' if blur > 0 else 'control'} blurred by {abs(blur):g} px to match the other)"
     if A is None or np.linalg.norm(A[:, 2] + (A[:, :2] - np.eye(2)) @ search.centre_px - shift) > 0.5 * patch:
         A = np.column_stack([np.eye(2), shift])
-        method = "direct: masked NCC, patch IC Lucas-Kanade (ECC did not converge)"
+        method = method.replace("ECC affine", "ECC did not converge")
     flow = patch_flow(ref, ctl, mask, A, patch, noise, max_dev_px=max(3.0, 0.05 * search.max_shift_px + 0.25 * patch))
     if len(flow.uv_ref) < min_patches:
         raise StageFailure("lazma", f"GZU not visible enough to align: {len(flow.uv_ref)} patches of the GZU could be "

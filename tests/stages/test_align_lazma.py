@@ -202,3 +202,17 @@ def test_methods_disagree_refused(fed_lazma, bench_small_session: Path, tmp_path
         rerun(out0, sess, tmp_path)
     assert "methods disagree" in ei.value.what
     assert not (tmp_path / "out" / "lazma.json").exists()
+
+
+def test_control_blurred_still_aligns(fed_lazma, bench_small_session: Path, tmp_path: Path):
+    """A control image 1.5 px blurrier than the reference (another day's focus): the sharper
+    one is blurred to match (named in the method) and the miss stays ≤ 0.5 mm."""
+    out0, _ = fed_lazma
+    sess = session_copy(bench_small_session, tmp_path / "s")
+    p = sess / "lazma" / "control_left.png"
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(p), np.rint(cv2.GaussianBlur(img.astype(np.float64), (0, 0), 1.5)).astype(img.dtype))
+    out, _ = rerun(out0, sess, tmp_path)
+    lz = read_json(out / "lazma.json")
+    assert "reference blurred" in lz["methods"]["direct"]["method"]
+    assert miss_mm(lz, bench_small_session) <= 0.5

@@ -25,7 +25,7 @@ import numpy as np
 
 from pipeline.common.errors import ConfigError, StageFailure
 from pipeline.common.images import read_gray
-from pipeline.common.io import write_json
+from pipeline.artifacts import Lazma, write_artifact
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
@@ -203,7 +203,7 @@ def run(ctx: StageContext) -> StageResult:
         "residual_scale": fit.scale,
         "matched_points": {"reference_px": uv_r[k], "control_px": flow.uv_ctl[used][k], "height_oskm_mm": z_u[k]},
     }
-    write_json(ctx.outputs["lazma"], out, ctx.session.id)
+    write_artifact(ctx.outputs["lazma"], Lazma.build(out, ctx.session.id))
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(n_in), "fit_rms_mm": rms,
                "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref)),
                "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma}

@@ -23,15 +23,15 @@ class Params(StageParams):
     jpeg_quality: int = Field(80, ge=30, le=95)
     """JPEG quality of embedded photographs."""
     max_overlays: int = Field(64, ge=0)
-    """Most detection overlays shown."""
-    surface_cells: int = Field(70, ge=10, le=300)
-    """Grid cells per side of the 3D views."""
+    """Most detection thumbnails shown."""
+    thumb_px: int = Field(240, ge=80, le=900)
+    """Larger side of a detection thumbnail, px."""
 
 
 def run(ctx: StageContext) -> StageResult:
     p: Params = ctx.params
     out = ctx.outputs["report"]
-    opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.surface_cells)
+    opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)
     problems = write_report(ctx.session, ctx.inputs, out, opts)
     size = out.stat().st_size
     ctx.log.info("render_report: %s (%.2f MB, %d problems)", out.name, size / 1e6, len(problems))

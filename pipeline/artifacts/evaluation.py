@@ -28,6 +28,9 @@ class TargetEval(Record):
 class LazmaEval(Record):
     miss_mm: Num = None
     normalized: Num = None
+    miss_mm_direct: Num = None
+    """Miss of each alignment method's own final command (align_lazma's ``methods``)."""
+    miss_mm_sift: Num = None
 
 
 class Evaluation(ArtifactModel):

@@ -14,6 +14,8 @@ class MatchedPoints(Record):
 
     reference_px: list[Vec2]
     control_px: list[Vec2]
+    height_oskm_mm: Optional[list[float]] = None
+    """OSKM height of each point in the geometry (the top-face height for top-face points)."""
 
 
 class Lazma(ArtifactModel):
@@ -43,3 +45,15 @@ class Lazma(ArtifactModel):
     fit_rms_mm: Num = None
     matched_points: Optional[MatchedPoints] = None
     details: Optional[dict[str, Any]] = None
+    # the alignment of issue 12 (stage align_lazma)
+    gzu_bottom_z_oskm_mm: Num = None
+    geometry_model: Optional[str] = None
+    """``top-face plane`` or ``per-point heights, top face held at gzu_top``."""
+    methods: Optional[dict[str, Any]] = None
+    """Per method (``direct``, ``sift``): offset_oskm_mm, sigma_match_mm, rotation_deg, n_points,
+    n_used, residual_scale, geometry_model, final_command (+ n_candidates, n_static for direct),
+    or ``{error}`` when the method found too little."""
+    agreement: Optional[dict[str, Any]] = None
+    """difference_mm, distance_sigma, max_sigma, agree (null without a SIFT result)."""
+    search_centre_px: Optional[Vec2] = None
+    residual_scale: Num = None

@@ -61,15 +61,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from pipeline.artifacts import read_checked as read_json  # noqa: E402  (typed read, plain dict)
 from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
 from pipeline.engine.runner import RunOptions, run_session, stage_seed  # noqa: E402
+from pipeline.engine.stage import StageContext  # noqa: E402
 from pipeline.photogrammetry.geometry import matrix_to_rotvec  # noqa: E402
-from pipeline.artifacts import read_checked as read_json  # noqa: E402  (typed read, plain dict)
 from pipeline.photogrammetry.kinematics import Command  # noqa: E402
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, Registration, Rig, load_registration, load_rig  # noqa: E402
-from pipeline.session.manifest import load_session  # noqa: E402
-from pipeline.engine.stage import StageContext  # noqa: E402
 from pipeline.photogrammetry.targets import realized_point  # noqa: E402
+from pipeline.session.manifest import load_session  # noqa: E402
 
 CHAIN = ("orient", "register_arm", "compute_targets")
 """Stages rerun; the LAZMA alignment is recomputed by ``lazma_rerun`` from the nominal image motion."""

@@ -62,7 +62,7 @@ def blur_images(root: Path, sigma_px: float) -> None:
 
 def prepare(name: str) -> Path:
     """A fresh copy of the variant's rendered session (rendered on first use) in .cache/bench_runs/robust-NAME."""
-    from bench.run_bench import prepare as copy_session
+    from bench.sessions import prepare as copy_session
     scene, blur = VARIANTS[name]
     dst = copy_session(scene, None, f"robust-{name}")
     if blur:

@@ -17,15 +17,15 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
-
-import numpy as np
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from bench.sessions import WORK, prepare  # noqa: E402
+
 PY = sys.executable
-WORK = ROOT / ".cache" / "bench_runs"
 
 
 def sh(args: list[str], **kw) -> subprocess.CompletedProcess:
@@ -82,17 +82,6 @@ def prerender(jobs: list[tuple[str, int | None]], workers: int) -> dict[str, flo
         return dict(ex.map(_render, jobs))
 
 
-def prepare(name: str, seed: int | None, label: str | None = None) -> Path:
-    """A fresh copy (without out/) of a rendered session under WORK/<label>, rendered on first use."""
-    from simulator import ensure_session
-    src = Path(ensure_session(name, seed=seed))
-    dst = WORK / (label or (f"{name}-s{seed}" if seed is not None else name))
-    if dst.exists():
-        shutil.rmtree(dst)
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("out"))
-    return dst
-
-
 def session_figures(session: Path) -> dict:
     first = timed_run(session)
     rerun = timed_run(session)
@@ -117,7 +106,8 @@ def batch_throughput(n_sessions: int) -> dict:
         for k in range(n_sessions):
             shutil.copytree(src, root / f"s{k}", ignore=shutil.ignore_patterns("out"))
         t0 = time.perf_counter()
-        r = sh([PY, "-m", "pipeline", "batch", str(root), "--workers", str(workers), "--html", str(root / "summary.html")])
+        r = sh([PY, "-m", "pipeline", "batch", str(root), "--workers", str(workers), "--html",
+                str(root / "summary.html")])
         wall = time.perf_counter() - t0
         out[workers] = {"exit": r.returncode, "wall_s": wall, "sessions_per_min": 60 * n_sessions / wall}
     return out
@@ -163,7 +153,7 @@ def fmt(v, nd=3) -> str:
 
 def render(fig: dict, cmd: str) -> str:
     m = fig["machine"]
-    L = [f"# Benchmarks", "", f"Produced by `{cmd}` on {fig['date']}: {m['cores']} cores, {m['cpu']}, "
+    L = ["# Benchmarks", "", f"Produced by `{cmd}` on {fig['date']}: {m['cores']} cores, {m['cpu']}, "
          f"Python {m['python']}.", "",
          "Packages: " + ", ".join(f"{k} {v}" for k, v in m["packages"].items()), ""]
     sec = fig.get("sections_s", {})
@@ -206,12 +196,15 @@ def render(fig: dict, cmd: str) -> str:
     for label, key in [("focal error left (px)", "left.focal_err_px"), ("focal error right (px)", "right.focal_err_px"),
                        ("principal point error left (px)", "left.pp_err_px"),
                        ("principal point error right (px)", "right.pp_err_px"),
-                       ("baseline error (mm)", "baseline_err_mm"), ("relative rotation error (deg)", "rel_rotation_err_deg"),
+                       ("baseline error (mm)", "baseline_err_mm"), ("relative rotation error (deg)",
+                                                                    "rel_rotation_err_deg"),
                        ("camera pose error (mm)", "pose_err_mm")]:
-        L.append(f"| {label} | " + " | ".join(" / ".join(fmt(g(sessions[n], "centroid", f"{w}.{key}"), 4 if "deg" in key else 3)
+        L.append(f"| {label} | " + " | ".join(" / ".join(fmt(g(sessions[n], "centroid", f"{w}.{key}"),
+                                                             4 if "deg" in key else 3)
                                                           for w in trio) for n in names) + " |")
     L.append("| dot centre error median / p99 (px), ours vs grey centroid | " + " | ".join(
-        f"{fmt(g(sessions[n], 'centroid', 'ours.dot_err_px.median'))} / {fmt(g(sessions[n], 'centroid', 'ours.dot_err_px.p99'))}"
+        f"{fmt(g(sessions[n], 'centroid', 'ours.dot_err_px.median'))} / "
+        f"{fmt(g(sessions[n], 'centroid', 'ours.dot_err_px.p99'))}"
         f" vs {fmt(g(sessions[n], 'centroid', 'centroid.dot_err_px.median'))} / "
         f"{fmt(g(sessions[n], 'centroid', 'centroid.dot_err_px.p99'))}" for n in names) + " |")
     L += ["", "## Registration, targets, commands, LAZMA", "",
@@ -240,14 +233,19 @@ def render(fig: dict, cmd: str) -> str:
     d = fig.get("dense", {})
     L += ["", "### Dense matcher: Middlebury 2014 Motorcycle (scikit-image) and 2048² speed", "",
           "```json", json.dumps(d, indent=1), "```"]
-    L += ["", "## Speed and memory", "", "| figure | goal | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
-    L.append("| whole session, first run (s) | ≤ 90 (bench) | " + " | ".join(fmt(g(sessions[n], "first", "wall_s"), 1) for n in names) + " |")
-    L.append("| rerun, nothing changed (s) | ≤ 2 | " + " | ".join(fmt(g(sessions[n], "rerun", "wall_s"), 2) for n in names) + " |")
-    L.append("| peak memory (MB) | ≤ 4096 | " + " | ".join(fmt(g(sessions[n], "first", "peak_rss_mb"), 0) for n in names) + " |")
+    L += ["", "## Speed and memory", "", "| figure | goal | " + " | ".join(names) + " |",
+          "|---|---|" + "---|" * len(names)]
+    L.append("| whole session, first run (s) | ≤ 90 (bench) | " + " | ".join(fmt(g(sessions[n], "first", "wall_s"),
+                                                                                 1) for n in names) + " |")
+    L.append("| rerun, nothing changed (s) | ≤ 2 | " + " | ".join(fmt(g(sessions[n], "rerun", "wall_s"),
+                                                                      2) for n in names) + " |")
+    L.append("| peak memory (MB) | ≤ 4096 | " + " | ".join(fmt(g(sessions[n], "first", "peak_rss_mb"),
+                                                               0) for n in names) + " |")
     L.append("| report size (MB) | < 15 | " + " | ".join(fmt(sessions[n].get("report_mb")) for n in names) + " |")
     stage_names = list(next(iter(sessions.values()))["stages"]) if sessions else []
     for st in stage_names:
-        L.append(f"| stage {st} (s) | | " + " | ".join(fmt(g(sessions[n], "stages", st, "seconds"), 1) for n in names) + " |")
+        L.append(f"| stage {st} (s) | | " + " | ".join(fmt(g(sessions[n], "stages", st, "seconds"),
+                                                           1) for n in names) + " |")
     prof = fig.get("profile", {})
     if prof.get("stages"):
         L += ["", f"### Where the time goes ({prof['session']}: each stage rerun alone under cProfile, "
@@ -349,7 +347,7 @@ def main() -> None:
     fig["render_s"] = section("render", lambda: prerender(plan + [("bench_small", None)] + extra, a.render_workers))
     for name, seed in plan:
         label = f"{name}-s{seed}" if seed is not None else name
-        fig["sessions"][label] = section(label, lambda: session_figures(prepare(name, seed)))
+        fig["sessions"][label] = section(label, lambda n=name, s=seed: session_figures(prepare(n, s)))
         print(f"bench: {label}: {json.dumps(fig['sessions'][label]['first'])}", flush=True)
     if plan:
         first = f"{plan[0][0]}-s{plan[0][1]}" if plan[0][1] is not None else plan[0][0]

@@ -23,14 +23,22 @@ import math
 
 import numpy as np
 
+from pipeline.artifacts import Lazma, write_artifact
 from pipeline.common.errors import ConfigError, StageFailure
 from pipeline.common.images import read_gray
-from pipeline.artifacts import Lazma, write_artifact
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
-from pipeline.photogrammetry.lazma import (MotionFit, direct_flow, final_command, fit_motion, geometry_at_heights,
-                                           gzu_search, match_gzu, roi_from_difference)
+from pipeline.photogrammetry.lazma import (
+    MotionFit,
+    direct_flow,
+    final_command,
+    fit_motion,
+    geometry_at_heights,
+    gzu_search,
+    match_gzu,
+    roi_from_difference,
+)
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
 from pipeline.photogrammetry.targets import realized_point
@@ -128,7 +136,8 @@ def run(ctx: StageContext) -> StageResult:
         if agreement is not None and not agreement["agree"]:
             a, b = methods["direct"]["offset_oskm_mm"], methods["sift"]["offset_oskm_mm"]
             raise StageFailure("lazma", f"the GZU alignment methods disagree: direct offset ({a[0]:.2f}, "
-                                        f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, {agreement['distance_sigma']:.1f} σ apart "
+                                        f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, "
+                                        f"{agreement['distance_sigma']:.1f} σ apart "
                                         f"(> {params.max_disagreement_sigma:g})")
     geom = fit.geometry
     used = fit.used
@@ -165,6 +174,7 @@ def run(ctx: StageContext) -> StageResult:
 
     def parts(b: slice) -> dict:
         """The chain's covariance of the offset (b = :2) or the placement (2:) by source."""
+        assert cc.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
         fix = cc.reg_fixed[b, b]
         return {"chain": cc.chain[b, b] - fix, "rig": cc.rig[b, b], "registration": cc.reg[b, b] - fix,
                 "fixed_radial_terms": fix, "match": c_match}
@@ -236,8 +246,10 @@ def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights
                 direct_px):
     """The SIFT method on the same images, through the same geometry; and its agreement with
     the direct method's offset (None when SIFT found too little)."""
+    roi: tuple[int, int, int, int] | None
     if m.lazma.gzu_roi_px is not None:
-        roi = tuple(m.lazma.gzu_roi_px)
+        x0, y0, x1, y1 = m.lazma.gzu_roi_px
+        roi = (x0, y0, x1, y1)
     else:
         roi = roi_from_difference(ref, ctl, search.centre_px, params.gzu_radius_mm * search.px_per_mm)
     if roi is None:

@@ -29,13 +29,19 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pipeline.common.errors import StageFailure
 from pipeline.common.images import to_uint8
-from pipeline.photogrammetry.kinematics import (Command, apply_radial_error, command_to_oskm, design_pskm_to_oskm, invert_radial_error,
-                                 oskm_to_command)
+from pipeline.photogrammetry.kinematics import (
+    Command,
+    apply_radial_error,
+    command_to_oskm,
+    design_pskm_to_oskm,
+    invert_radial_error,
+    oskm_to_command,
+)
 from pipeline.photogrammetry.rig import Registration, Rig
-
 
 # --------------------------------------------------------------------------- GZU region
 
@@ -111,7 +117,7 @@ class GzuMatch:
 
 
 def _sift(img8: np.ndarray, mask: np.ndarray, n: int):
-    sift = cv2.SIFT_create(nfeatures=n, contrastThreshold=0.01)
+    sift = cv2.SIFT.create(nfeatures=n, contrastThreshold=0.01)
     return sift.detectAndCompute(img8, mask)
 
 
@@ -162,8 +168,8 @@ def match_gzu(ref: np.ndarray, ctl: np.ndarray, roi: tuple[int, int, int, int], 
                                     f"({0 if dr is None else len(kr)} in the reference image)")
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dr, dc, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
-    pr = np.float64([kr[m.queryIdx].pt for m in good]).reshape(-1, 2)
-    pc = np.float64([kc[m.trainIdx].pt for m in good]).reshape(-1, 2)
+    pr = np.array([kr[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2)
+    pc = np.array([kc[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2)
     ok = np.linalg.norm(pc - pr, axis=1) <= max_shift_px if len(good) else np.zeros(0, bool)
     pr, pc = pr[ok], pc[ok]
     if len(pr) < min_inliers:
@@ -955,8 +961,8 @@ class GzuSearch:
     region: np.ndarray
 
 
-def gzu_search(shape: tuple[int, int], control: Command, reg: Registration, rig: Rig, gzu_center_pskm: np.ndarray,
-               gzu_top_pskm: np.ndarray, radius_mm: float, max_offset_mm: float) -> GzuSearch:
+def gzu_search(shape: tuple[int, int], control: Command, reg: Registration, rig: Rig, gzu_center_pskm: ArrayLike,
+               gzu_top_pskm: ArrayLike, radius_mm: float, max_offset_mm: float) -> GzuSearch:
     """The search for the GZU in the left images.
 
     Raises
@@ -968,7 +974,8 @@ def gzu_search(shape: tuple[int, int], control: Command, reg: Registration, rig:
     T = design_pskm_to_oskm(apply_radial_error(control, reg.r_scale, reg.dr_mm), np.asarray(gzu_center_pskm, float))
     top = T.apply(np.asarray(gzu_top_pskm, float))
     bottom = T.apply(np.asarray(gzu_center_pskm, float))
-    centre, radius_px = expected_gzu_px(control, reg, rig, gzu_center_pskm, gzu_top_pskm, radius_mm)
+    centre, radius_px = expected_gzu_px(control, reg, rig, np.asarray(gzu_center_pskm, float),
+                                        np.asarray(gzu_top_pskm, float), radius_mm)
     ppm = radius_px / radius_mm
     max_shift = float(math.ceil(1.25 * max_offset_mm * ppm))
     R = radius_mm + max_offset_mm

@@ -77,3 +77,32 @@ def test_shadowed_arm_mark_found_again():
     c = again[0].corners.mean(axis=0)
     assert np.hypot(c[0] - 269.5, c[1] - 139.5) < 1.0  # the marker's centre (pixel-centre convention)
     assert retry_shadowed_marks(img, [], arms) == []  # no arm in view: no retry
+
+
+def _blurred_markers(cell_px: float, sigma_px: float, ids: tuple[int, ...]) -> np.ndarray:
+    """Three DICT_4X4_50 markers of ``cell_px`` px per cell on white, blurred by ``sigma_px``, with noise."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    img = np.full((200, 400), 255, np.uint8)
+    n = int(round(6 * cell_px))
+    for k, mid in enumerate(ids):
+        m = cv2.resize(cv2.aruco.generateImageMarker(d, mid, n * 8, borderBits=1), (n, n),
+                       interpolation=cv2.INTER_AREA)
+        img[80:80 + n, 60 + k * 110:60 + k * 110 + n] = m
+    b = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma_px)
+    return np.clip(b + np.random.default_rng(0).normal(0, 2, b.shape), 0, 255).astype(np.uint8)
+
+
+def test_blurred_markers_found_again_in_a_sharpened_copy():
+    """At 3 px per cell and a 1.6 px PSF ArUco finds none of three markers; the unsharp-masked copy
+    finds two of them (measured: ids 3 and 11), only ids that were expected, at their true place."""
+    from pipeline.photogrammetry.marks import detect_aruco, retry_blurred_markers
+    img = _blurred_markers(3.0, 1.6, (3, 7, 11))
+    hits = detect_aruco(img, ["DICT_4X4_50"])
+    again = retry_blurred_markers(img, hits, {("DICT_4X4_50", 3), ("DICT_4X4_50", 7), ("DICT_4X4_50", 11)})
+    assert not hits and len(again) >= 2 and {h.id for h in again} <= {3, 7, 11}
+    for h in again:
+        k = (3, 7, 11).index(h.id)
+        centre = np.array([60 + k * 110 + 9 - 0.5, 80 + 9 - 0.5])
+        assert np.linalg.norm(h.corners.mean(axis=0) - centre) < 1.0
+    # an id the manifest does not name is never taken from the sharpened copy
+    assert [h.id for h in retry_blurred_markers(img, hits, {("DICT_4X4_50", 3)})] == [3]

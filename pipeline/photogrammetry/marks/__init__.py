@@ -29,7 +29,7 @@ with each line's residual variance inflated for the autocorrelation of its resid
 along the side (an edge wiggle from shading or blur does not average out over the points)."""
 
 from .arm import center_covariance, detect_arm_mark, diagonal_center, refine_marker_corners
-from .aruco import MarkerHit, detect_aruco, retry_shadowed_marks
+from .aruco import MarkerHit, detect_aruco, retry_blurred_markers, retry_shadowed_marks
 from .boards import board_homography_from_markers, dark_blob_centres, detect_board, grow_board, snap_homography
 from .dots import (
     ConicFit,
@@ -95,6 +95,7 @@ __all__ = [
     "predict_board",
     "ray_count",
     "refine_marker_corners",
+    "retry_blurred_markers",
     "retry_shadowed_marks",
     "sample_rays",
     "snap_homography",

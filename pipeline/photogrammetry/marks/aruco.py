@@ -57,3 +57,30 @@ def retry_shadowed_marks(img_u8: np.ndarray, hits: list[MarkerHit], arm_marks: S
     return [h for h in detect_aruco(cv2.LUT(img_u8, lut), {d for d, _ in missing}) if (h.dictionary, h.id) in missing]
 
 
+def retry_blurred_markers(img_u8: np.ndarray, hits: list[MarkerHit], expected: set[tuple[str, int]],
+                          sigma_px: float = 1.5, amount: float = 1.0) -> list[MarkerHit]:
+    """Markers of the manifest that ArUco missed, looked for again in a sharpened copy.
+
+    A blurred image (a soft lens, defocus, motion; at 1024² a 1.2 px PSF already) smears a
+    marker's cells below ArUco's thresholding; an unsharp mask (``I + amount·(I − G_σ * I)``,
+    symmetric, so it moves no edge) brings many back. Only the expected markers that were
+    missing are taken, so the copy cannot add a stray id; their corners only seed the board
+    homography (the dots are snapped to the image) or are refined on the original image (arm
+    marks).
+
+    Parameters
+    ----------
+    img_u8 : (H, W) uint8 array
+        The image as ArUco saw it.
+    hits : list of MarkerHit
+        What ArUco found in it.
+    expected : set of (dictionary name, id)
+        Every marker the manifest puts on the boards and the arm.
+    sigma_px, amount : float
+        The unsharp mask's Gaussian σ (px) and gain.
+    """
+    missing = expected - {(h.dictionary, h.id) for h in hits}
+    if not missing:
+        return []
+    sharp = cv2.addWeighted(img_u8, 1.0 + amount, cv2.GaussianBlur(img_u8, (0, 0), sigma_px), -amount, 0)
+    return [h for h in detect_aruco(sharp, {d for d, _ in missing}) if (h.dictionary, h.id) in missing]

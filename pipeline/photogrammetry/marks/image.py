@@ -12,7 +12,7 @@ import numpy as np
 from pipeline.photogrammetry.geometry import Camera
 
 from .arm import detect_arm_mark
-from .aruco import MarkerHit, detect_aruco, retry_shadowed_marks
+from .aruco import MarkerHit, detect_aruco, retry_blurred_markers, retry_shadowed_marks
 from .boards import detect_board, grow_board
 from .homography import apply_h, fit_homography
 from .models import ArmMarkModel, BoardDetection, BoardModel, DetectorParams, ImageDetection, _quiet
@@ -39,6 +39,8 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
     u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
     hits = detect_aruco(u8, dicts)
+    expected = {(b.dictionary, i) for b in boards for i in b.marker_ids} | {(m.dictionary, m.id) for m in arm_marks}
+    hits += retry_blurred_markers(u8, hits, expected)
     hits += retry_shadowed_marks(u8, hits, arm_marks)
     owner: dict[tuple[str, int], tuple[str, str]] = {}
     for b in boards:

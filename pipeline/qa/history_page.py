@@ -35,7 +35,7 @@ DPI = 96
 
 
 def _png_uri(fig: Figure) -> str:
-    from pipeline.qa.report_plots import data_uri
+    from pipeline.qa.report.plots import data_uri
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
     return data_uri(buf.getvalue(), "image/png")

@@ -39,8 +39,10 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
     u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
     hits = detect_aruco(u8, dicts)
-    expected = {(b.dictionary, i) for b in boards for i in b.marker_ids} | {(m.dictionary, m.id) for m in arm_marks}
-    hits += retry_blurred_markers(u8, hits, expected)
+    if not hits:    # a blurred image: with any marker found, boards ArUco misses are placed by PnP instead
+        expected = {(b.dictionary, i) for b in boards for i in b.marker_ids} | {(m.dictionary, m.id)
+                                                                               for m in arm_marks}
+        hits = retry_blurred_markers(u8, hits, expected)
     hits += retry_shadowed_marks(u8, hits, arm_marks)
     owner: dict[tuple[str, int], tuple[str, str]] = {}
     for b in boards:

@@ -28,8 +28,11 @@ validate: setup
 evaluate: setup
 	$(PY) -m pipeline evaluate "$(SESSION)"
 
+# the suite on TEST_WORKERS processes (pytest-xdist), one test file per worker at a time, so a
+# module's rendered sessions are made once; renders and working copies are locked (tests/conftest.py)
+TEST_WORKERS ?= 2
 test: setup lint
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 # the style, the types and the layer rules (pyproject.toml); part of `make test`
 lint: setup

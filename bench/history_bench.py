@@ -5,10 +5,13 @@
    dots by ``sigma_px`` under orient's variance components × σ0, arm marks by ``sigma_px`` ×
    √variance_factor). Every pair of reruns is an unchanged pair; each group is tested with
    twice the nominal session's propagated covariance (both reruns have it) at the stated
-   level. Reported per group: the false-alarm rate (it should be the level; the check asks
-   for it within a factor of 2), and ``√mean(χ²/dof)``, the variance-inflation factor that
-   would make the tests exact.
-2. Detection: the same pairs with one physical change applied to the newer rerun's estimates
+   level, with each rerun's own fixed components (a rerun may hold a radial term at its prior).
+   Reported per group: the false-alarm rate (it should be the level; the check asks for it
+   within a factor of 2) with its jackknife standard error over the reruns (the pairs share
+   reruns: on Gaussian draws, 40 reruns (780 pairs) leave a 1 % rate uncertain by ±0.9 %, and
+   one bench in ten shows more than 2 %; hence 200 reruns), and
+   ``√mean(χ²/dof)``, the variance-inflation factor that would make the tests exact.
+2. Detection: 600 of the pairs with one physical change applied to the newer rerun's estimates
    (the right camera turned about each of its axes, the left principal point moved, the
    arm's radial scale and offset changed, the whole rig turned about OSKM Z, the DEM bias
    moved); per kind the smallest change flagged in its group in 95 % of the pairs (a grid of
@@ -19,7 +22,7 @@
 The DEM bias is not rerun (the DEM does not depend on the detections); its false-alarm rate
 comes from the series only, and its detection size from its own σ.
 
-Usage: ``python bench/history_bench.py [--n 40] [--workers 2] [--level 0.01] [--no-series]``
+Usage: ``python bench/history_bench.py [--n 200] [--workers 2] [--level 0.01] [--no-series]``
 (prints JSON).
 """
 from __future__ import annotations
@@ -27,7 +30,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import logging
 import multiprocessing
 import os
 import shutil
@@ -47,7 +49,6 @@ sys.path.insert(0, str(ROOT))
 from bench import montecarlo as mc  # noqa: E402
 from bench.history_series import EXPECTED_GROUPS, TEST_SERIES, prepare  # noqa: E402
 from pipeline.common.io import read_json  # noqa: E402
-from pipeline.engine.config import load_pipeline, stage_module, stage_params  # noqa: E402
 from pipeline.photogrammetry.geometry import Transform, rotvec_to_matrix  # noqa: E402
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig  # noqa: E402
 from pipeline.qa.history import (  # noqa: E402
@@ -122,34 +123,10 @@ CHANGES: dict[str, tuple[str, str, Callable[..., tuple[Rig, Registration]], tupl
 # --------------------------------------------------------------------------- reruns
 
 
-def _init(setup: mc.Setup) -> None:
-    """Per worker, once (as ``montecarlo._init_worker``, for orient and register_arm only):
-    the stage modules with the rerun parameters and a hard-linked session view."""
-    try:
-        import cv2
-        cv2.setNumThreads(1)
-    except ImportError:
-        pass
-    logging.getLogger().setLevel(logging.WARNING)
-    pipe = load_pipeline()
-    stages = []
-    for name in CHAIN:
-        s = pipe.stages[name]
-        mod = stage_module(s)
-        p = stage_params(s, mod)
-        extra = {k: v for k, v in mc.RERUN_PARAMS.get(name, {}).items() if k in type(p).model_fields}
-        stages.append((name, s, mod, p.model_copy(update=extra)))
-    wdir = setup.work / f"worker_{os.getpid()}"
-    shutil.rmtree(wdir, ignore_errors=True)
-    sess = wdir / "session"
-    mc.link_tree(setup.root, sess, set())
-    mc._W.update(setup=setup, pipe=pipe, stages=stages, wdir=wdir, sess=sess,
-                 session=load_session(sess, check_images=False))
-
-
 def _values(rig: Rig, reg: Registration) -> dict[str, Any]:
-    """Picklable group values: {group: (value, rotation)}."""
-    return {g: (e.value, e.rotation) for g, e in rig_group_values(rig, reg).items()}
+    """Picklable group values: {group: (value, rotation, fixed)}; ``fixed``: the components this
+    rerun held at a prior (a rerun may fix a radial term the nominal run estimated)."""
+    return {g: (e.value, e.rotation, e.fixed) for g, e in rig_group_values(rig, reg).items()}
 
 
 def rerun(k: int) -> dict[str, Any]:
@@ -184,33 +161,65 @@ def run_values(d: Path) -> dict[str, Any]:
     return {"values": _values(rig, reg), "changed": changed}
 
 
-def _estimate(nominal: GroupEstimate, v: tuple[np.ndarray, np.ndarray | None]) -> GroupEstimate:
-    return replace(nominal, value=np.asarray(v[0], float), rotation=v[1])
+def _estimate(nominal: GroupEstimate, v: tuple[np.ndarray, np.ndarray | None, tuple[bool, ...]]) -> GroupEstimate:
+    """A rerun's estimate of a group: its own value, rotation and fixed components, the
+    nominal session's covariance."""
+    return replace(nominal, value=np.asarray(v[0], float), rotation=v[1], fixed=tuple(v[2]))
+
+
+def _pair_rate(flag: np.ndarray) -> tuple[float, float]:
+    """Rate of ``True`` over every pair ``i < j`` of an (n, n) symmetric flag matrix, and its
+    jackknife standard error (each rerun left out in turn: the pairs share reruns, so they are
+    not independent and a binomial error would be too small)."""
+    n = flag.shape[0]
+    f = np.triu(flag, 1).astype(float)
+    total, pairs = f.sum(), n * (n - 1) / 2
+    per = f.sum(axis=0) + f.sum(axis=1)
+    loo = (total - per) / (pairs - (n - 1))
+    se = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2)))
+    return float(total / pairs), se
 
 
 def false_alarms(runs: list[dict], nominal: dict[str, GroupEstimate], level: float) -> dict[str, Any]:
-    """Per group, over every pair of reruns: the rate flagged at ``level`` (and at 0.05), and
-    ``√mean(χ²/dof)``."""
+    """Per group, over every pair of reruns: the rate flagged at ``level`` (with its jackknife
+    standard error) and at 0.05, and ``√mean(χ²/dof)``."""
     out: dict[str, Any] = {}
-    pairs = list(itertools.combinations(range(len(runs)), 2))
+    n = len(runs)
     for g, e in nominal.items():
         if g == "dem_bias":
             continue
-        tests = [change_test(_estimate(e, runs[i]["values"][g]), _estimate(e, runs[j]["values"][g]), level)
-                 for i, j in pairs]
-        x2 = np.array([t.chi2 / t.dof for t in tests])
-        p = np.array([t.p_value for t in tests])
-        out[g] = {"pairs": len(tests), "dof": tests[0].dof, "rate": float(np.mean(p < level)),
-                  "rate_at_0.05": float(np.mean(p < 0.05)), "inflation": float(np.sqrt(np.mean(x2))),
-                  "within_x2": bool(level / 2 <= float(np.mean(p < level)) <= 2 * level)}
+        p = np.ones((n, n))
+        x2 = np.zeros((n, n))
+        dof = 0
+        for i, j in itertools.combinations(range(n), 2):
+            t = change_test(_estimate(e, runs[i]["values"][g]), _estimate(e, runs[j]["values"][g]), level)
+            p[i, j] = p[j, i] = t.p_value
+            x2[i, j] = t.chi2 / t.dof if t.dof else 0.0
+            dof = max(dof, t.dof)
+        rate, se = _pair_rate(p < level)
+        rate05, se05 = _pair_rate(p < 0.05)
+        out[g] = {"pairs": n * (n - 1) // 2, "dof": dof, "rate": rate, "rate_se": se, "rate_at_0.05": rate05,
+                  "rate_at_0.05_se": se05, "inflation": float(np.sqrt(np.sum(np.triu(x2, 1)) / (n * (n - 1) / 2))),
+                  "within_x2": bool(level / 2 <= rate <= 2 * level)}
     return out
+
+
+def _detection_pairs(n: int, k: int = 600, seed: int = 0) -> list[tuple[int, int]]:
+    """Up to ``k`` distinct pairs of reruns, drawn once (the detection grid tests every change
+    size on the same pairs)."""
+    pairs = list(itertools.combinations(range(n), 2))
+    if len(pairs) <= k:
+        return pairs
+    pick = np.random.default_rng(seed).choice(len(pairs), k, replace=False)
+    return [pairs[int(q)] for q in np.sort(pick)]
 
 
 def detection(runs: list[dict], nominal: dict[str, GroupEstimate], level: float, target: float = 0.95
               ) -> dict[str, Any]:
     """Per change kind: the detection rate in its group for each size, and the smallest size
-    detected in ``target`` of the pairs (linear interpolation on the grid; None beyond it)."""
-    pairs = list(itertools.combinations(range(len(runs)), 2))
+    detected in ``target`` of the pairs (linear interpolation on the grid; None beyond it), on
+    :func:`_detection_pairs`."""
+    pairs = _detection_pairs(len(runs))
     out: dict[str, Any] = {}
     for kind, (g, unit, _fn, _args, sizes) in CHANGES.items():
         e = nominal[g]
@@ -267,7 +276,7 @@ def series_figures(sessions: list[Path], level: float) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=40, help="Monte Carlo reruns")
+    ap.add_argument("--n", type=int, default=200, help="Monte Carlo reruns")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--level", type=float, default=0.01)
@@ -297,10 +306,10 @@ def main(argv: list[str] | None = None) -> int:
             for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ[v] = "1"
             with ProcessPoolExecutor(a.workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_init, initargs=(setup,)) as ex:
+                                     initializer=mc.init_chain_worker, initargs=(setup, CHAIN)) as ex:
                 runs = list(ex.map(rerun, range(a.n)))
         else:
-            _init(setup)
+            mc.init_chain_worker(setup, CHAIN)
             runs = [rerun(k) for k in range(a.n)]
     finally:
         for w in work.glob("worker_*"):

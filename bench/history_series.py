@@ -26,6 +26,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from pipeline.common.io import file_lock  # noqa: E402
+
 SCENES = ROOT / ".cache" / "history_scenes"
 RUNS = ROOT / ".cache" / "history_runs"
 UNTIL = "build_manual_dem"
@@ -117,18 +119,21 @@ def write_scene(s: SeriesSession, base: str = "bench_small") -> Path:
 
 
 def render(s: SeriesSession) -> Path:
-    """The rendered session folder (from the render cache, rendered on first use)."""
+    """The rendered session folder (from the render cache, rendered on first use; one process
+    at a time writes the scene and renders it)."""
     from simulator import ensure_session
-    return Path(ensure_session(str(write_scene(s))))
+    with file_lock(SCENES / f".{s.name}.lock"):
+        return Path(ensure_session(str(write_scene(s))))
 
 
 def working_copy(src: Path, root: Path = RUNS) -> Path:
     """A copy of a rendered session under ``root/<name>`` (its out/ kept while the render is the same)."""
     work = root / src.name.rsplit("-", 1)[0]
-    if work.exists() and (work / "session.yaml").read_bytes() != (src / "session.yaml").read_bytes():
-        shutil.rmtree(work)
-    if not work.exists():
-        shutil.copytree(src, work, ignore=shutil.ignore_patterns("out"))
+    with file_lock(root / f".{work.name}.lock"):
+        if work.exists() and (work / "session.yaml").read_bytes() != (src / "session.yaml").read_bytes():
+            shutil.rmtree(work)
+        if not work.exists():
+            shutil.copytree(src, work, ignore=shutil.ignore_patterns("out"))
     return work
 
 

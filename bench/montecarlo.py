@@ -205,9 +205,10 @@ class Setup:
 _W: dict[str, Any] = {}
 
 
-def _init_worker(setup: Setup) -> None:
-    """Per worker, once: the stage modules and rerun parameters, a linked session view, the
-    nominal rig and registration."""
+def init_chain_worker(setup: Setup, chain: tuple[str, ...], copied: tuple[str, ...] = ()) -> None:
+    """Per worker, once: OpenCV on one thread, the stage modules of ``chain`` with the rerun
+    parameters, and a hard-linked view of the session in ``<work>/worker_<pid>/session``
+    (the relative paths ``copied`` are real copies, for files a rerun rewrites). Fills ``_W``."""
     try:
         import cv2
         cv2.setNumThreads(1)
@@ -216,7 +217,7 @@ def _init_worker(setup: Setup) -> None:
     logging.getLogger().setLevel(logging.WARNING)
     pipe = load_pipeline()
     stages = []
-    for name in CHAIN:
+    for name in chain:
         s = pipe.stages[name]
         mod = stage_module(s)
         p = stage_params(s, mod)
@@ -225,15 +226,22 @@ def _init_worker(setup: Setup) -> None:
     wdir = setup.work / f"worker_{os.getpid()}"
     shutil.rmtree(wdir, ignore_errors=True)
     sess = wdir / "session"
-    link_tree(setup.root, sess, {Path(setup.picks_rel)})
-    shutil.copy(setup.root / setup.picks_rel, sess / setup.picks_rel)
+    link_tree(setup.root, sess, {Path(c) for c in copied})
+    for c in copied:
+        shutil.copy(setup.root / c, sess / c)
     _W.update(setup=setup, pipe=pipe, stages=stages, wdir=wdir, sess=sess,
-              session=load_session(sess, check_images=False),
-              rig0=load_rig(setup.nominal / "orientation.json"),
+              session=load_session(sess, check_images=False))
+
+
+def _init_worker(setup: Setup) -> None:
+    """Per worker, once: :func:`init_chain_worker` for :data:`CHAIN` (the picks copied: each
+    rerun rewrites them), the nominal rig and registration, the LAZMA image motion."""
+    init_chain_worker(setup, CHAIN, (setup.picks_rel,))
+    _W.update(rig0=load_rig(setup.nominal / "orientation.json"),
               reg0=load_registration(setup.nominal / "registration.json"),
               kin0=read_json(setup.nominal / "registration.json")["kinematic_error"],
               lz0=read_json(setup.nominal / "lazma.json"))
-    _W["lazma"] = lazma_setup(pipe, _W["session"], _W["sess"], _W["rig0"], _W["reg0"])
+    _W["lazma"] = lazma_setup(_W["pipe"], _W["session"], _W["sess"], _W["rig0"], _W["reg0"])
 
 
 def lazma_setup(pipe, session, root: Path, rig: Rig, reg: Registration) -> dict[str, Any]:

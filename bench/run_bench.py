@@ -293,12 +293,14 @@ def render_history(h: dict) -> list[str]:
     lv = h.get("level")
     L = ["", f"## Session history change tests (`python bench/history_bench.py`, {h.get('n')} Monte Carlo reruns "
          f"of orient + register_arm on hist_a, level {lv})", "",
-         f"False alarms over every pair of reruns (goal: within ×2 of the level, [{lv / 2:g}, {2 * lv:g}]); "
-         "√mean(χ²/dof) is the variance-inflation factor that would make the test exact.", "",
+         f"False alarms over every pair of reruns (goal: within ×2 of the level, [{lv / 2:g}, {2 * lv:g}]), ± "
+         "the jackknife standard error over the reruns; √mean(χ²/dof) is the variance-inflation factor that "
+         "would make the test exact. Detection sizes on 600 of the pairs.", "",
          "| group | dof | pairs | false-alarm rate | at level 0.05 | √mean(χ²/dof) | within ×2 |",
          "|---|---|---|---|---|---|---|"]
     for grp, v in h["false_alarms"].items():
-        L.append(f"| {grp} | {v['dof']} | {v['pairs']} | {fmt(v['rate'])} | {fmt(v['rate_at_0.05'])} | "
+        L.append(f"| {grp} | {v['dof']} | {v['pairs']} | {fmt(v['rate'])} ± {fmt(v.get('rate_se'))} | "
+                 f"{fmt(v['rate_at_0.05'])} ± {fmt(v.get('rate_at_0.05_se'))} | "
                  f"{fmt(v['inflation'])} | {'yes' if v['within_x2'] else 'NO'} |")
     L += ["", "Smallest change flagged in its group in 95 % of the pairs:", "",
           "| change | group | smallest detected (95 %) |", "|---|---|---|"]
@@ -323,7 +325,7 @@ def main() -> None:
     ap.add_argument("--no-hard", action="store_true")
     ap.add_argument("--batch-sessions", type=int, default=4)
     ap.add_argument("--mc-runs", type=int, default=100, help="Monte Carlo reruns of the adjustment chain")
-    ap.add_argument("--history-runs", type=int, default=40, help="Monte Carlo reruns of the history bench")
+    ap.add_argument("--history-runs", type=int, default=200, help="Monte Carlo reruns of the history bench")
     ap.add_argument("--render-workers", type=int, default=2, help="sessions rendered side by side")
     ap.add_argument("--robustness", action="store_true",
                     help="also run bench/robustness.py (sessions unlike bench_small; about 4 min more)")

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import yaml
 
+from pipeline.common.io import file_lock
+
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
@@ -102,21 +104,34 @@ def run_cli(*args: str, cwd: Path = ROOT, env: dict | None = None, timeout: floa
 # --------------------------------------------------------------------------- rendered sessions
 
 
+LOCKS = ROOT / ".cache" / "locks"
+"""Lock files: the test workers (``pytest -n``) render a scene and make a working copy in turn."""
+
+
+def rendered(scene: str) -> Path:
+    """A rendered scene (``simulator.ensure_session``), rendered by one test worker at a time:
+    the others wait and take it from the render cache."""
+    from simulator import ensure_session
+    with file_lock(LOCKS / f"render-{Path(scene).stem}.lock"):
+        return Path(ensure_session(scene))
+
+
 @pytest.fixture(scope="session")
 def bench_small_session() -> Path:
     """The rendered bench_small session (cached under .cache/sessions between test runs)."""
-    from simulator import ensure_session
-    return Path(ensure_session("bench_small"))
+    return rendered("bench_small")
 
 
 def working_copy(src: Path, label: str) -> Path:
     """A copy of a rendered session under .cache/test_runs/<label> (its out/ kept between
-    test runs, so the engine's cache applies; made again when the render changed)."""
+    test runs, so the engine's cache applies; made again when the render changed). Test
+    workers make it in turn; the engine itself locks a session's out/ while it runs."""
     work = ROOT / ".cache" / "test_runs" / label
-    if work.exists() and (work / "session.yaml").read_bytes() != (src / "session.yaml").read_bytes():
-        shutil.rmtree(work)
-    if not work.exists():
-        shutil.copytree(src, work, ignore=shutil.ignore_patterns("out"))
+    with file_lock(LOCKS / f"copy-{label}.lock"):
+        if work.exists() and (work / "session.yaml").read_bytes() != (src / "session.yaml").read_bytes():
+            shutil.rmtree(work)
+        if not work.exists():
+            shutil.copytree(src, work, ignore=shutil.ignore_patterns("out"))
     return work
 
 

@@ -15,7 +15,6 @@ atomic outputs.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import logging
@@ -36,7 +35,7 @@ from typing import Any
 from pipeline import __version__
 from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.errors import SessionError, StageFailure
-from pipeline.common.io import atomic_write_text, read_json, write_json
+from pipeline.common.io import atomic_write_text, file_lock, read_json, write_json
 from pipeline.engine.config import (
     PROJECT_ROOT,
     PipelineDef,
@@ -336,16 +335,11 @@ class Runner:
         for w in self.warnings:
             log.warning("warning: %s", w)
         self.out.mkdir(parents=True, exist_ok=True)
-        lock = open(self.out / ".lock", "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX)
+        with file_lock(self.out / ".lock"):
             if _apply_journal(self.out):
                 log.info("completed an interrupted commit from an earlier run")
             shutil.rmtree(self.out / ".staging", ignore_errors=True)
             return self._run_locked(session)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-            lock.close()
 
     def _run_locked(self, session: Session) -> RunOutcome:
         rj = self.out / "run.json"

@@ -148,3 +148,27 @@ def test_a_component_held_fixed_in_one_session_is_not_compared():
     assert t.dof == 1
     assert t.chi2 == pytest.approx(81.0 / 8.0)
     assert "radial_scale held fixed" in t.line and t.labels[t.top] == "dr"
+
+
+def test_pair_rate_jackknife_error_matches_the_spread_of_repeated_benches():
+    """bench/history_bench.py: every pair of n reruns shares reruns, so the false-alarm rate over
+    the pairs varies far more than a binomial over n(n−1)/2 pairs says; the jackknife error
+    must follow the rate's real spread over repeated benches (2 dof, level 0.05)."""
+    from scipy.stats import chi2
+
+    from bench.history_bench import _pair_rate
+    rng = np.random.default_rng(5)
+    n, repeats = 40, 300
+    thr = chi2.isf(0.05, 2)
+    rates, ses = [], []
+    for _ in range(repeats):
+        x = rng.normal(size=(n, 2))
+        d = x[:, None, :] - x[None, :, :]
+        rate, se = _pair_rate(np.sum(d * d, axis=2) / 2.0 > thr)
+        rates.append(rate)
+        ses.append(se)
+    spread = float(np.std(rates, ddof=1))
+    binomial = float(np.sqrt(0.05 * 0.95 / (n * (n - 1) / 2)))
+    assert abs(float(np.mean(rates)) - 0.05) < 3 * spread / np.sqrt(repeats)
+    assert spread > 2 * binomial                       # the pairs are far from independent
+    assert 0.75 < float(np.mean(ses)) / spread < 1.3

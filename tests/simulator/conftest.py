@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from simulator import ensure_session
+from tests.conftest import rendered
 
 
 class Session:
@@ -22,4 +22,4 @@ class Session:
 @pytest.fixture(scope="session")
 def small() -> Session:
     """The bench_small session (rendered once, then cached under .cache/sessions)."""
-    return Session(ensure_session("bench_small"))
+    return Session(rendered("bench_small"))

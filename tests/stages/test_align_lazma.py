@@ -17,6 +17,7 @@ from pipeline.common.images import read_gray
 from pipeline.common.io import read_json
 from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.photogrammetry.lazma import roi_from_difference
+from tests.conftest import rendered
 from tests.stages.test_compute_targets import realized
 from tests.stages.test_register_arm import feed, run_stage
 
@@ -114,8 +115,7 @@ def test_real_pipeline_lazma(sample_run: Path):
 
 @pytest.fixture(scope="module", params=VARIANTS)
 def variant(request, tmp_path_factory):
-    from simulator import ensure_session
-    sess = Path(ensure_session(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml")))
+    sess = rendered(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml"))
     out = feed(sess, tmp_path_factory.mktemp(f"fed_{request.param}") / "out")
     res = run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
     return request.param, sess, out, res

@@ -55,6 +55,14 @@ from pipeline.photogrammetry.dem_grid import (
     grid_from_points,
 )
 from pipeline.photogrammetry.dem_products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
+from pipeline.photogrammetry.dem_sigma import (
+    disparity_sigma_map,
+    filled_sigma,
+    height_per_disparity,
+    measured_sigma,
+    sample_at_cells,
+    surface_gradient,
+)
 from pipeline.photogrammetry.dense import (
     MatchParams,
     Rectification,
@@ -376,22 +384,44 @@ def _shadow_cells(grid: DemGrid, z: np.ndarray, shadow: np.ndarray, rect: Rectif
     return out
 
 
-def _sigma_map(z: np.ndarray, dz_dd: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
-               sigma_d: float) -> np.ndarray:
-    """Per-cell height σ (mm): the disparity precision through the height's sensitivity
-    (``dz/dd · σ_d``); a cell whose height is its points' mean adds their spread (σ²/n: the
-    cell's relief enters that mean); filled cells get the typical σ combined with the local
-    relief of their neighbourhood."""
-    med = float(np.nanmedian(dz_dd)) if np.any(np.isfinite(dz_dd)) else 1.0
-    sens = np.where(np.isfinite(dz_dd), dz_dd, med)
-    spread_term = np.where(point_mean & (cells.count > 0),
-                           np.nan_to_num(cells.spread) ** 2 / np.maximum(cells.count, 1), 0.0)
-    sigma = np.where(np.isfinite(z), np.sqrt((sens * sigma_d) ** 2 + spread_term), np.nan)
-    if np.any(filled):
-        measured = np.isfinite(z) & ~filled
-        base = float(np.nanmedian(sigma[measured])) if np.any(measured) else 1.0
-        sigma[filled] = np.sqrt(base ** 2 + local_std_masked(z, measured, 5)[filled] ** 2)
-    return sigma
+def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
+               disp: np.ndarray, rect: Rectification, oskm_to_rect: Transform, scale_px: float
+               ) -> tuple[np.ndarray, dict[str, float]]:
+    """Per-cell height σ (mm) by the model of :mod:`pipeline.photogrammetry.dem_sigma`: the
+    disparity's local precision (measured on the disparity map at the scale ``scale_px``) through
+    the height's geometric sensitivity to disparity (range, depth, baseline, the ray against
+    the DEM's own surface normal), the standard error of the point mean where that is the
+    height, and for filled cells the σ and relief of the measured cells around them.
+
+    Returns
+    -------
+    sigma : (rows, cols) float, mm (NaN where z is NaN)
+    stats : dict, the medians of σ_d (px) and of the sensitivity (mm/px) over the measured cells
+    """
+    known = np.isfinite(z)
+    measured = known & ~filled
+    gx, gy = surface_gradient(np.where(measured, z, np.nan), grid.cell_mm)
+    s_h = height_per_disparity(grid, np.where(measured, z, np.nan), gx, gy, rect, oskm_to_rect)
+    sd_map = disparity_sigma_map(disp, scale_px)
+    sd = sample_at_cells(grid, np.where(measured, z, np.nan), sd_map, rect, oskm_to_rect)
+    sigma = measured_sigma(s_h, sd, cells.spread, cells.count, point_mean)
+    own = measured & np.isfinite(sigma)
+    if np.any(known & ~own):
+        sigma = np.where(known & ~own, filled_sigma(z, sigma, own), sigma)
+    sigma = np.where(known, sigma, np.nan)
+    stats = {"sigma_d_px_median": float(np.median(sd[own])) if np.any(own) else float("nan"),
+             "height_per_disparity_mm_median": float(np.median(s_h[own])) if np.any(own) else float("nan"),
+             "sigma_scale_px": float(scale_px)}
+    return sigma, stats
+
+
+def sigma_scale_px(mp: MatchParams) -> float:
+    """The scale (px) at which the disparity's precision is measured (:func:`disparity_sigma_map`):
+    twice the matcher's own window (the sub-pixel refinement's Gaussian σ, or half the SGBM block
+    without refinement), over which its errors are correlated, so that the smoothed reference
+    surface does not follow them."""
+    own = mp.refine_sigma_px if mp.refine_iterations > 0 else mp.block_size / 2
+    return 2.0 * max(float(own), 1.0)
 
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
@@ -469,7 +499,8 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
 
     shadow = shadow_mask(L, cov_l, params.shadow_ratio)
     flags[_shadow_cells(grid, z, shadow, rect, oskm_to_rect)] |= FLAG_SHADOW
-    sigma = _sigma_map(z, dz_dd, cells, ch.point_mean, filled, sigma_d)
+    sigma, sigma_stats = _sigma_map(grid, z, cells, ch.point_mean, filled, disp, rect, oskm_to_rect,
+                                    sigma_scale_px(mp))
     lap("flags_sigma")
 
     stats = {
@@ -480,7 +511,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "cells": grid.rows * grid.cols, "cells_known": int(np.isfinite(z).sum()), **ch.counts,
         "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),
         "cells_shadow": int((flags & FLAG_SHADOW > 0).sum()),
-        "known_fraction": float(np.isfinite(z).mean()), "timings_s": timings,
+        "known_fraction": float(np.isfinite(z).mean()), **sigma_stats, "timings_s": timings,
     }
     return SurveyDem(grid, z.astype(np.float32), sigma.astype(np.float32), flags, stats, rect, disp)
 

@@ -1,0 +1,231 @@
+"""The per-cell height σ of the DEM (``dem/dem_sigma.tif``): a model from the measurement's physics.
+
+A cell's height is where the vertical through its centre meets the surface measured by the
+disparity map (:func:`pipeline.photogrammetry.dem_cells.heights_at_centres`). Its 1σ is
+
+.. math::
+
+    σ_h = \\sqrt{(s_h\\,σ_d)^2 + σ_{bin}^2}, \\qquad
+    s_h = \\frac{ρ\\,z}{f\\,B}\\;\\frac{|\\mathbf n \\cdot \\hat{\\mathbf r}|}{n_z}
+
+with the terms
+
+- ``σ_d`` (px): the disparity's own precision at the pixel where the cell centre is seen,
+  measured on the disparity map itself (:func:`disparity_sigma_map`): the local RMS of the
+  disparity's departure from its smoothed surface. It follows whatever limits the match
+  there (image noise, low contrast, blur, foreshortening on slopes, shadow), without any
+  assumption on the texture.
+- ``s_h`` (mm/px, :func:`height_per_disparity`): the height change of the cell for one pixel
+  of disparity. A disparity error moves the measured point along the left camera's ray by
+  ``ρ z / (f B)`` mm per px (``z = f B / d`` the depth along the optical axis, ``ρ`` the range
+  from the camera, both mm; ``f`` px, ``B`` mm); a locally planar surface with unit normal
+  ``n`` (OSKM, from the DEM's own gradient) shifted by ``δ`` along the unit ray ``r̂`` moves
+  its height at a fixed (X, Y) by ``δ |n·r̂| / n_z``. On flat ground this is ``δ cos θ`` (θ
+  the ray's zenith angle); on a face turned towards the camera ``|∇z|`` enters through
+  ``n·r̂ / n_z = r̂_z − ∇z · r̂_xy``: the horizontal part of the point's displacement
+  (the pixel footprint moving across the surface) times the slope.
+- ``σ_bin`` (mm): a cell whose height is its points' robust mean (the centre intersection
+  failed) adds the standard error of that mean, ``spread / √n`` (the cell's relief enters
+  the mean as well as the noise).
+
+Filled cells (flag 4: interpolated across a hole) have no measurement of their own:
+:func:`filled_sigma` combines the σ of the measured cells around them with the local relief
+the interpolation may have missed (the standard deviation of the measured heights around).
+
+The height sensitivity used before this model was the secant slope of the intersection's
+residual, ``1 / |∂r/∂Z|``, which contains the bilinear gradient of the noisy disparity map
+within one pixel and so varied by two orders of magnitude between neighbouring cells of the
+same surface (on bench_small its correlation with the geometric ``s_h`` was 0.25): cells with a
+small value got a σ of ~0.5 mm for errors of ~2 mm. It still serves the line-of-sight margin.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipeline.photogrammetry.dem_cells import _gap_free, bilinear_nan, camera_centre_oskm, local_std_masked
+from pipeline.photogrammetry.dem_grid import DemGrid
+from pipeline.photogrammetry.dense import Rectification
+from pipeline.photogrammetry.geometry import Transform
+
+
+def _masked_blur(a: np.ndarray, known: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian mean of ``a`` over the ``known`` pixels (normalized convolution), and the
+    kernel weight of known pixels at each pixel ((H, W) each)."""
+    w = known.astype(np.float32)
+    ws = cv2.GaussianBlur(w, (0, 0), sigma_px)
+    m = cv2.GaussianBlur(np.where(known, a, 0).astype(np.float32), (0, 0), sigma_px) / np.maximum(ws, 1e-6)
+    return m, ws
+
+
+def disparity_sigma_map(disp: np.ndarray, scale_px: float) -> np.ndarray:
+    """The disparity's local precision σ_d, px, measured on the disparity map itself.
+
+    ``r = d − G_s * d`` is the departure of each disparity from the Gaussian-smoothed
+    disparity surface (scale ``s`` = ``scale_px``; a plane passes a symmetric smoothing
+    unchanged, so ``r`` is the measurement's scatter, plus relief finer than ``s``); σ_d is the
+    Gaussian-weighted RMS of ``r`` over the same scale, divided by ``√(1 − 2 w₀ + Σw²)`` =
+    ``√(1 − 1 / (4π s²))``, the fraction of a white error's variance that the subtraction of
+    its own smoothed value leaves (``w₀ = 1 / (2π s²)`` the kernel's centre weight,
+    ``Σw² = 1 / (4π s²)``). Unknown pixels take no part (normalized convolution).
+
+    Parameters
+    ----------
+    disp : (H, W) float32
+        Rectified left disparity, px, NaN unknown.
+    scale_px : float
+        Smoothing and averaging scale ``s``, px. It must exceed the matcher's own window
+        (over which the disparity errors are correlated: a smoother reference would follow
+        them); :func:`pipeline.photogrammetry.dem.build_survey_dem` uses twice the
+        sub-pixel refinement's Gaussian window.
+
+    Returns
+    -------
+    (H, W) float32
+        σ_d, px; NaN where no known pixel lies within the window (kernel weight < 1 %).
+    """
+    known = np.isfinite(disp)
+    smooth, ws = _masked_blur(disp, known, scale_px)
+    r = np.where(known, disp - smooth, 0.0).astype(np.float32)
+    var, _ = _masked_blur(r * r, known, scale_px)
+    white = 1.0 - 1.0 / (4.0 * np.pi * scale_px ** 2)
+    return np.where(ws > 0.01, np.sqrt(np.maximum(var, 0.0) / white), np.nan).astype(np.float32)
+
+
+def surface_gradient(z: np.ndarray, cell_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(∂z/∂x, ∂z/∂y) of the DEM by central differences (unknown neighbours replaced by the
+    nearest known height, so a cell next to a hole takes a one-sided difference), then
+    averaged over 3×3 cells (the single-cell noise would otherwise tilt the normal).
+
+    Parameters
+    ----------
+    z : (rows, cols) float
+        Heights, mm, OSKM (NaN unknown).
+    cell_mm : float
+
+    Returns
+    -------
+    gx, gy : (rows, cols) float
+        Slopes along OSKM X (columns) and Y (rows), mm/mm.
+    """
+    zf = _gap_free(np.asarray(z, float))
+    gy, gx = np.gradient(zf, float(cell_mm))
+    k = np.ones((3, 3), np.float32) / 9.0
+    return (cv2.filter2D(gx.astype(np.float32), -1, k, borderType=cv2.BORDER_REPLICATE).astype(float),
+            cv2.filter2D(gy.astype(np.float32), -1, k, borderType=cv2.BORDER_REPLICATE).astype(float))
+
+
+def height_per_disparity(grid: DemGrid, z: np.ndarray, gx: np.ndarray, gy: np.ndarray, rect: Rectification,
+                         oskm_to_rect: Transform) -> np.ndarray:
+    """``s_h = ρ z_r / (f B) · |n·r̂| / n_z``: the height change of each cell for one pixel of
+    disparity error (mm/px), see the module docstring.
+
+    Parameters
+    ----------
+    grid : DemGrid
+    z : (rows, cols) float
+        Heights, mm, OSKM (NaN: no value).
+    gx, gy : (rows, cols) float
+        Surface slopes along OSKM X and Y (:func:`surface_gradient`).
+    rect : Rectification
+        ``f_px`` and ``baseline_mm``.
+    oskm_to_rect : Transform
+        OSKM → rectified left camera frame (its origin is the left camera centre).
+
+    Returns
+    -------
+    (rows, cols) float
+        mm/px; NaN where z is NaN or the cell is behind the camera.
+    """
+    X, Y = grid.centers()
+    P = np.stack([X, Y, z], -1).reshape(-1, 3)
+    ok = np.isfinite(P[:, 2])
+    out = np.full(len(P), np.nan)
+    Pr = oskm_to_rect.apply(P[ok])
+    depth = Pr[:, 2]
+    rng = np.linalg.norm(Pr, axis=1)
+    ray = P[ok] - camera_centre_oskm(oskm_to_rect)[None, :]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    # n ∝ (−gx, −gy, 1): n·r̂ / n_z = r̂_z − gx r̂_x − gy r̂_y
+    tilt = np.abs(ray[:, 2] - gx.ravel()[ok] * ray[:, 0] - gy.ravel()[ok] * ray[:, 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        along_ray = rng * depth / rect.fb                       # mm along the ray per px
+        out[ok] = np.where(depth > 0, along_ray * tilt, np.nan)
+    return out.reshape(grid.shape)
+
+
+def sample_at_cells(grid: DemGrid, z: np.ndarray, img: np.ndarray, rect: Rectification,
+                    oskm_to_rect: Transform) -> np.ndarray:
+    """A rectified-left image (e.g. :func:`disparity_sigma_map`) sampled bilinearly where each
+    cell's surface point (X, Y, z) projects; (rows, cols) float, NaN where z is NaN, the point
+    projects outside, or a neighbouring pixel is NaN."""
+    X, Y = grid.centers()
+    P = np.stack([X, Y, z], -1).reshape(-1, 3)
+    ok = np.isfinite(P[:, 2])
+    out = np.full(len(P), np.nan)
+    Pr = oskm_to_rect.apply(P[ok])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = rect.f_px * Pr[:, 0] / Pr[:, 2] + rect.cx
+        v = rect.f_px * Pr[:, 1] / Pr[:, 2] + rect.cy
+    out[ok], _ = bilinear_nan(np.asarray(img, float), u, v)
+    return out.reshape(grid.shape)
+
+
+def measured_sigma(s_h: np.ndarray, sigma_d: np.ndarray, spread: np.ndarray, count: np.ndarray,
+                   point_mean: np.ndarray) -> np.ndarray:
+    """σ_h of measured cells, mm: ``√((s_h σ_d)² + σ_bin²)`` with ``σ_bin = spread / √n`` for
+    the cells whose height is their points' mean (0 otherwise).
+
+    Parameters
+    ----------
+    s_h : (rows, cols) float
+        Height per disparity, mm/px (:func:`height_per_disparity`).
+    sigma_d : (rows, cols) float
+        Disparity σ at the cells, px (:func:`disparity_sigma_map`, :func:`sample_at_cells`).
+    spread : (rows, cols) float
+        Standard deviation of the cell's points' heights, mm (NaN: no point).
+    count : (rows, cols) int
+        Number of the cell's points.
+    point_mean : (rows, cols) bool
+        Cells whose height is the points' robust mean.
+
+    Returns
+    -------
+    (rows, cols) float, mm (NaN where s_h or σ_d is NaN)
+    """
+    n = np.maximum(np.asarray(count, float), 1.0)
+    bin_var = np.where(point_mean & (count > 0), np.nan_to_num(spread) ** 2 / n, 0.0)
+    return np.sqrt((s_h * sigma_d) ** 2 + bin_var)
+
+
+def filled_sigma(z: np.ndarray, sigma: np.ndarray, measured: np.ndarray, window: int = 5) -> np.ndarray:
+    """σ of cells without a measurement of their own (interpolated or unknown σ), mm: the RMS σ
+    of the measured cells in the ``window``×``window`` neighbourhood (the median σ of all
+    measured cells where none is near) combined with the standard deviation of their heights
+    (the relief the interpolation may have missed).
+
+    Parameters
+    ----------
+    z, sigma : (rows, cols) float
+        Heights and σ, mm (σ used where ``measured``).
+    measured : (rows, cols) bool
+        Cells with their own measurement and a finite σ.
+    window : int
+        Neighbourhood, cells.
+
+    Returns
+    -------
+    (rows, cols) float, mm, for every cell.
+    """
+    base_all = float(np.median(sigma[measured])) if np.any(measured) else 1.0
+    w = measured.astype(np.float32)
+    k = np.ones((window, window), np.float32)
+    n = cv2.filter2D(w, -1, k, borderType=cv2.BORDER_CONSTANT)
+    s2 = cv2.filter2D(np.where(measured, sigma, 0.0).astype(np.float32) ** 2, -1, k, borderType=cv2.BORDER_CONSTANT)
+    base = np.where(n > 0.5, np.sqrt(s2 / np.maximum(n, 1e-6)), base_all)
+    return np.sqrt(base ** 2 + local_std_masked(z, measured, window) ** 2)
+
+
+__all__ = ["disparity_sigma_map", "filled_sigma", "height_per_disparity", "measured_sigma", "sample_at_cells",
+           "surface_gradient"]

@@ -127,8 +127,13 @@ def run(ctx: StageContext) -> StageResult:
         "units": "mm",
         "nan_means": "unknown (no measurement, or occluded from one camera)",
         "flags": {"file": "dem_flags.tif", "bits": FLAG_MEANINGS},
-        "sigma": {"file": "dem_sigma.tif", "meaning": "1-sigma height uncertainty per cell, mm (disparity "
-                  "precision through the height's sensitivity, and the spread of the cell's points)"},
+        "sigma": {"file": "dem_sigma.tif", "meaning": "1-sigma height uncertainty per cell, mm: the disparity's "
+                  "local precision (measured on the disparity map) times the height change per pixel of "
+                  "disparity (range, depth, baseline, the ray against the DEM's surface normal), plus the "
+                  "standard error of the point mean where that is the height; filled cells: the sigma and "
+                  "relief of the measured cells around them",
+                  "sigma_d_px_median": st.get("sigma_d_px_median"),
+                  "height_per_disparity_mm_median": st.get("height_per_disparity_mm_median")},
         "ortho": {"file": "ortho.png", "rows": "row 0 = smallest Y, as dem.tif", "unknown": 0,
                   "world_file": "ortho.pgw (pixel size and the centre of pixel [0, 0], OSKM mm)",
                   "texture": params.texture},

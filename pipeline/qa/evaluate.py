@@ -316,7 +316,8 @@ def _seen_and_lit(zt_grid: np.ndarray, tmeta: dict, XX: np.ndarray, YY: np.ndarr
 
 
 def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict[str, Any]:
-    """DEM RMSE against the true surface at the DEM cell centres, and completeness."""
+    """DEM RMSE against the true surface at the DEM cell centres, completeness, and the honesty of
+    the per-cell σ (:func:`normalized_errors`, when ``dem_sigma.tif`` exists)."""
     z = read_float_tif(out_dir / "dem" / "dem.tif")
     meta = dump(read_dem_meta(out_dir / "dem" / "dem.json"))
     zt_grid = read_float_tif(truth_dir / "dem_truth.tif")
@@ -344,6 +345,8 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
         mask &= seen & lit
     have = np.isfinite(z) & mask
     err = (z - zt)[np.isfinite(z) & scored]
+    sigma_file = out_dir / "dem" / "dem_sigma.tif"
+    sigma = read_float_tif(sigma_file)[np.isfinite(z) & scored] if sigma_file.exists() else None
     res: dict[str, Any] = {
         **_stats(np.abs(err), "abs_err_mm."),
         "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
@@ -354,6 +357,8 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
         "completeness_definition": ("cells with a height among those both cameras see and the sun lights "
                                     "(line of sight over the true surface, true cameras and sun)"
                                     if seen is not None else "cells with a height among all true cells")}
+    if sigma is not None:
+        res.update(normalized_errors(err, sigma))
     if seen is not None and lit is not None:
         shadow = scored & seen & ~lit
         res["completeness_in_shadow"] = float((np.isfinite(z) & shadow).sum() / max(shadow.sum(), 1))
@@ -362,6 +367,24 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
         res["compare"] = {k: v for k, v in dump(read_dem_compare(cmp)).items()
                           if isinstance(v, (int, float)) and not isinstance(v, bool)}
     return res
+
+
+def normalized_errors(err: np.ndarray, sigma: np.ndarray) -> dict[str, Any]:
+    """How honest the DEM's σ (``dem_sigma.tif``) is: RMS and median |·| of err/σ over the scored
+    cells with a finite positive σ (1 and 0.67 for Gaussian errors with that σ), and the fraction
+    of them with |err| > 3σ (0.27 % for Gaussian errors).
+
+    Parameters
+    ----------
+    err, sigma : (N,) float
+        Height error against the truth and the DEM's 1σ of the same cells, mm.
+    """
+    ok = np.isfinite(err) & np.isfinite(sigma) & (sigma > 0)
+    if not np.any(ok):
+        return {"normalized_rms": None, "normalized_median_abs": None, "frac_over_3sigma": None}
+    r = err[ok] / sigma[ok]
+    return {"normalized_rms": float(np.sqrt(np.mean(r * r))), "normalized_median_abs": float(np.median(np.abs(r))),
+            "frac_over_3sigma": float(np.mean(np.abs(r) > 3.0)), "normalized_n": int(r.size)}
 
 
 def _bilinear(grid: np.ndarray, meta: dict, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -406,8 +429,9 @@ def evaluate(session_root: Path, out_dir: Path | None = None) -> dict[str, Any]:
     return ev
 
 
-HEADLINE = {
-    # key: (section, figure, goal, bound)  — goals from the issues; the paper's are 15 mm / 4 mm
+HEADLINE: dict[str, tuple[str, str, str, float | tuple[float, float] | None]] = {
+    # key: (section, figure, goal, bound)  — goals from the issues; the paper's are 15 mm / 4 mm;
+    # a bound (lo, hi) is a range
     "dot_err_median_px": ("marks", "dot_err_px.median", "≤ 0.03 px", 0.03),
     "dot_err_p99_px": ("marks", "dot_err_px.p99", "≤ 0.10 px", 0.10),
     "focal_err_left_px": ("orientation", "left.focal_err_px", "≤ 0.2 px", 0.2),
@@ -426,19 +450,23 @@ HEADLINE = {
     "lazma_miss_sift_mm": ("lazma", "miss_mm_sift", "baseline (SIFT on the same images)", None),
     "dem_rmse_mm": ("dem", "rmse_mm", "≤ 2 mm", 2.0),
     "dem_completeness": ("dem", "completeness", "≥ 0.95", -0.95),
+    "dem_sigma_normalized_rms": ("dem", "normalized_rms", "in [0.5, 2]", (0.5, 2.0)),
+    "dem_frac_over_3sigma": ("dem", "frac_over_3sigma", "≤ 0.02", 0.02),
 }
 
 
 def headline(ev: dict[str, Any]) -> dict[str, Any]:
     """The evaluated figures a QA reader looks at first, each with its goal and a verdict
-    (``meets``/``misses``; a negative bound means "at least")."""
+    (``meets``/``misses``; a negative bound means "at least", a pair a range)."""
     out: dict[str, Any] = {}
     for key, (section, fig, goal, bound) in HEADLINE.items():
         v = ev.get(section, {}).get(fig)
         if v is None:
             continue
         row: dict[str, Any] = {"value": v, "goal": goal}
-        if bound is not None:
+        if isinstance(bound, tuple):
+            row["verdict"] = "meets" if bound[0] <= v <= bound[1] else "misses"
+        elif bound is not None:
             row["verdict"] = "meets" if (v <= bound if bound >= 0 else v >= -bound) else "misses"
         out[key] = row
     return out

@@ -153,6 +153,16 @@ def test_sigma_matches_the_errors(dem_run, bench_small_session: Path):
     assert rms / 2 <= med <= 2 * rms, (med, rms)
 
 
+def test_sigma_is_honest_against_truth(dem_score):
+    """The per-cell σ describes the actual errors: the RMS of err/σ over the scored cells is in
+    [0.5, 2] and at most 2 % of them are off by more than 3σ (measured on bench_small with the
+    true geometry: 0.96 and 0.1 %; the former σ, disparity noise through the secant slope of
+    the centre intersection: 2.85 and 16 %)."""
+    assert dem_score["normalized_n"] > 0.9 * dem_score["abs_err_mm.n"], dem_score
+    assert 0.5 <= dem_score["normalized_rms"] <= 2.0, dem_score
+    assert dem_score["frac_over_3sigma"] <= 0.02, dem_score
+
+
 def test_flags_are_consistent(dem_run):
     """Flags are uint8 bits 1/2/4 only; occluded cells without a height are NaN, filled and
     shadow cells have one; some shadow is found (the LAZMA box casts one)."""

@@ -162,7 +162,9 @@ def stage_child(session: Path, work: Path) -> None:
                       "timings_s": res.details["timings_s"], "known_fraction": res.metrics["known_fraction"],
                       "dem_rmse_mm_true_geometry": sc.get("rmse_mm"),
                       "dem_completeness_true_geometry": sc.get("completeness"),
-                      "dem_abs_err_p99_mm": sc.get("abs_err_mm.p99"), "cells_scored": sc.get("cells_scored")}))
+                      "dem_abs_err_p99_mm": sc.get("abs_err_mm.p99"), "cells_scored": sc.get("cells_scored"),
+                      "dem_sigma_normalized_rms": sc.get("normalized_rms"),
+                      "dem_frac_over_3sigma": sc.get("frac_over_3sigma")}))
 
 
 def stage(session: Path) -> dict:

@@ -126,10 +126,10 @@ class DemParams:
         A pixel is in shadow when its smoothed intensity is below this fraction of the
         median intensity of the imaged surface.
     sigma_d_px : float
-        Disparity precision used for σ (and the occlusion test's margin), px. The
-        left–right spread understates it (it is quantized at 1/16 px, and with
-        ``lr_scale`` > 1 it measures the coarse check pass instead); 0.15 px is what the
-        DEM errors on the simulated bench and bench_small sessions correspond to (both).
+        A typical disparity precision, px, for the occlusion test's line-of-sight margin only
+        (three height σ of it). The DEM's σ map measures the precision itself, pixel by
+        pixel, on the disparity map (:mod:`pipeline.photogrammetry.dem_sigma`; its median,
+        ``sigma_d_px_median`` in the stats, is 0.18 px on bench_small).
     """
 
     cell_mm: float = 5.0

@@ -391,7 +391,8 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     disparity's local precision (measured on the disparity map at the scale ``scale_px``) through
     the height's geometric sensitivity to disparity (range, depth, baseline, the ray against
     the DEM's own surface normal), the standard error of the point mean where that is the
-    height, and for filled cells the σ and relief of the measured cells around them.
+    height (their spread, and the slope times their centroid's distance from the centre), and for
+    filled cells the σ and relief of the measured cells around them.
 
     Returns
     -------
@@ -404,7 +405,7 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     s_h = height_per_disparity(grid, np.where(measured, z, np.nan), gx, gy, rect, oskm_to_rect)
     sd_map = disparity_sigma_map(disp, scale_px)
     sd = sample_at_cells(grid, np.where(measured, z, np.nan), sd_map, rect, oskm_to_rect)
-    sigma = measured_sigma(s_h, sd, cells.spread, cells.count, point_mean)
+    sigma = measured_sigma(s_h, sd, cells, point_mean, np.hypot(gx, gy), grid.cell_mm)
     own = measured & np.isfinite(sigma)
     if np.any(known & ~own):
         sigma = np.where(known & ~own, filled_sigma(z, sigma, own), sigma)

@@ -25,8 +25,8 @@ with the terms
   ``n·r̂ / n_z = r̂_z − ∇z · r̂_xy``: the horizontal part of the point's displacement
   (the pixel footprint moving across the surface) times the slope.
 - ``σ_bin`` (mm): a cell whose height is its points' robust mean (the centre intersection
-  failed) adds the standard error of that mean, ``spread / √n`` (the cell's relief enters
-  the mean as well as the noise).
+  failed) adds the spread of those points and the slope times the distance of their centroid
+  from the cell centre (:func:`measured_sigma`).
 
 Filled cells (flag 4: interpolated across a hole) have no measurement of their own:
 :func:`filled_sigma` combines the σ of the measured cells around them with the local relief
@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from pipeline.photogrammetry.dem_cells import _gap_free, bilinear_nan, camera_centre_oskm, local_std_masked
-from pipeline.photogrammetry.dem_grid import DemGrid
+from pipeline.photogrammetry.dem_grid import CellStats, DemGrid
 from pipeline.photogrammetry.dense import Rectification
 from pipeline.photogrammetry.geometry import Transform
 
@@ -172,10 +172,14 @@ def sample_at_cells(grid: DemGrid, z: np.ndarray, img: np.ndarray, rect: Rectifi
     return out.reshape(grid.shape)
 
 
-def measured_sigma(s_h: np.ndarray, sigma_d: np.ndarray, spread: np.ndarray, count: np.ndarray,
-                   point_mean: np.ndarray) -> np.ndarray:
-    """σ_h of measured cells, mm: ``√((s_h σ_d)² + σ_bin²)`` with ``σ_bin = spread / √n`` for
-    the cells whose height is their points' mean (0 otherwise).
+def measured_sigma(s_h: np.ndarray, sigma_d: np.ndarray, cells: CellStats, point_mean: np.ndarray,
+                   slope: np.ndarray, cell_mm: float) -> np.ndarray:
+    """σ_h of measured cells, mm: ``√((s_h σ_d)² + σ_bin²)``, where ``σ_bin`` is 0 for a centre
+    intersection and, for a cell whose height is its points' mean, ``σ_bin² = spread² + (|∇z| ·
+    offset · cell)²``: the spread of the points' heights (noise and the relief in the cell; not
+    divided by √n: the cell spans about one matching window, so its points' errors are correlated
+    and their mean is no more precise than one of them) and the slope times the horizontal distance
+    between the points' centroid and the cell centre (the mean is the height of the centroid).
 
     Parameters
     ----------
@@ -183,19 +187,21 @@ def measured_sigma(s_h: np.ndarray, sigma_d: np.ndarray, spread: np.ndarray, cou
         Height per disparity, mm/px (:func:`height_per_disparity`).
     sigma_d : (rows, cols) float
         Disparity σ at the cells, px (:func:`disparity_sigma_map`, :func:`sample_at_cells`).
-    spread : (rows, cols) float
-        Standard deviation of the cell's points' heights, mm (NaN: no point).
-    count : (rows, cols) int
-        Number of the cell's points.
+    cells : CellStats
+        The binned points: ``spread`` (mm), ``offset`` (cells).
     point_mean : (rows, cols) bool
         Cells whose height is the points' robust mean.
+    slope : (rows, cols) float
+        ``|∇z|`` (mm/mm, :func:`surface_gradient`).
+    cell_mm : float
 
     Returns
     -------
     (rows, cols) float, mm (NaN where s_h or σ_d is NaN)
     """
-    n = np.maximum(np.asarray(count, float), 1.0)
-    bin_var = np.where(point_mean & (count > 0), np.nan_to_num(spread) ** 2 / n, 0.0)
+    pm = point_mean & (cells.count > 0)
+    bin_var = np.where(pm, np.nan_to_num(cells.spread) ** 2
+                       + (np.nan_to_num(slope) * np.nan_to_num(cells.offset) * cell_mm) ** 2, 0.0)
     return np.sqrt((s_h * sigma_d) ** 2 + bin_var)
 
 

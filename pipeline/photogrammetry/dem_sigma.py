@@ -30,7 +30,8 @@ with the terms
 
 Filled cells (flag 4: interpolated across a hole) have no measurement of their own:
 :func:`filled_sigma` combines the σ of the measured cells around them with the local relief
-the interpolation may have missed (the standard deviation of the measured heights around).
+the interpolation may have missed (the scatter of the measured heights around about their
+plane, :func:`plane_residual_std`).
 
 The height sensitivity used before this model was the secant slope of the intersection's
 residual, ``1 / |∂r/∂Z|``, which contains the bilinear gradient of the noisy disparity map
@@ -205,11 +206,50 @@ def measured_sigma(s_h: np.ndarray, sigma_d: np.ndarray, cells: CellStats, point
     return np.sqrt((s_h * sigma_d) ** 2 + bin_var)
 
 
+def plane_residual_std(z: np.ndarray, mask: np.ndarray, window: int) -> np.ndarray:
+    """(rows, cols) RMS residual of the ``mask`` cells' heights about the least-squares plane
+    through them in each ``window``×``window`` neighbourhood (``√(RSS / (n − 3))``, mm): the relief
+    a smooth interpolation misses (a plane it reproduces exactly, so the slope does not count).
+    Where the window has fewer than 6 such cells, their plain standard deviation; 0 where none.
+
+    Parameters
+    ----------
+    z : (rows, cols) float
+        Heights, mm.
+    mask : (rows, cols) bool
+        Cells taking part (finite z).
+    window : int
+        Neighbourhood, cells (odd).
+    """
+    rows, cols = z.shape
+    w = mask.astype(float)
+    zc = np.where(mask, z - (float(np.median(z[mask])) if np.any(mask) else 0.0), 0.0)
+    y, x = np.mgrid[0:rows, 0:cols].astype(float)
+    x -= cols / 2
+    y -= rows / 2
+
+    def box(a: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(a, cv2.CV_64F, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    n, sx, sy = box(w), box(w * x), box(w * y)
+    sxx, sxy, syy = box(w * x * x), box(w * x * y), box(w * y * y)
+    sz, sxz, syz, szz = box(zc), box(zc * x), box(zc * y), box(zc * zc)
+    A = np.stack([np.stack([n, sx, sy], -1), np.stack([sx, sxx, sxy], -1), np.stack([sy, sxy, syy], -1)], -2)
+    b = np.stack([sz, sxz, syz], -1)
+    fit = n >= 6
+    rss = np.zeros(z.shape)
+    if np.any(fit):
+        beta = np.linalg.solve(A[fit], b[fit][..., None])[..., 0]
+        rss[fit] = szz[fit] - np.sum(beta * b[fit], -1)
+    out = np.sqrt(np.maximum(rss, 0.0) / np.maximum(n - 3, 1.0))
+    return np.where(fit, out, local_std_masked(z, mask, window))
+
+
 def filled_sigma(z: np.ndarray, sigma: np.ndarray, measured: np.ndarray, window: int = 5) -> np.ndarray:
     """σ of cells without a measurement of their own (interpolated or unknown σ), mm: the RMS σ
     of the measured cells in the ``window``×``window`` neighbourhood (the median σ of all
-    measured cells where none is near) combined with the standard deviation of their heights
-    (the relief the interpolation may have missed).
+    measured cells where none is near) combined with the relief the interpolation may have
+    missed (:func:`plane_residual_std` of the measured heights around).
 
     Parameters
     ----------
@@ -230,8 +270,8 @@ def filled_sigma(z: np.ndarray, sigma: np.ndarray, measured: np.ndarray, window:
     n = cv2.filter2D(w, -1, k, borderType=cv2.BORDER_CONSTANT)
     s2 = cv2.filter2D(np.where(measured, sigma, 0.0).astype(np.float32) ** 2, -1, k, borderType=cv2.BORDER_CONSTANT)
     base = np.where(n > 0.5, np.sqrt(s2 / np.maximum(n, 1e-6)), base_all)
-    return np.sqrt(base ** 2 + local_std_masked(z, measured, window) ** 2)
+    return np.sqrt(base ** 2 + plane_residual_std(z, measured, window) ** 2)
 
 
-__all__ = ["disparity_sigma_map", "filled_sigma", "height_per_disparity", "measured_sigma", "sample_at_cells",
-           "surface_gradient"]
+__all__ = ["disparity_sigma_map", "filled_sigma", "height_per_disparity", "measured_sigma", "plane_residual_std",
+           "sample_at_cells", "surface_gradient"]

@@ -1,0 +1,82 @@
+"""The DEM's σ model (pipeline.photogrammetry.dem_sigma) on cases with a known answer."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.photogrammetry.dem_grid import DemGrid
+from pipeline.photogrammetry.dem_sigma import (
+    disparity_sigma_map,
+    height_per_disparity,
+    plane_residual_std,
+    surface_gradient,
+)
+from pipeline.photogrammetry.dense import Rectification
+from pipeline.photogrammetry.geometry import Transform
+
+
+def _looking_down() -> tuple[Rectification, Transform]:
+    """A rectified camera 1000 mm above the OSKM plane Z = 0, looking straight down
+    (f = 100 px, B = 100 mm)."""
+    empty = (np.zeros((0, 0), np.float32),) * 2
+    rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)
+    return rect, Transform(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1000.0]), "oskm", "rect")
+
+
+def test_disparity_sigma_recovers_white_noise_on_a_slanted_plane():
+    """A slanted disparity plane plus white noise of 0.2 px: σ_d ≈ 0.2 px (median within 10 %);
+    the plane alone gives ≈ 0; unknown pixels far from data are NaN."""
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:300, 0:300].astype(np.float32)
+    plane = 80.0 + 0.05 * xx - 0.02 * yy
+    noisy = plane + rng.normal(0, 0.2, plane.shape).astype(np.float32)
+    noisy[:, 200:] = np.nan
+    s = disparity_sigma_map(noisy, 4.0)
+    assert abs(float(np.median(s[20:-20, 20:180])) - 0.2) <= 0.02
+    assert np.all(np.isnan(s[:, 240:]))
+    assert float(np.median(disparity_sigma_map(plane, 4.0)[20:-20, 20:-20])) < 1e-3
+
+
+def test_height_per_disparity_flat_and_tilted():
+    """Straight down on flat ground: ρ z / (f B) = 1000² / (f B) at the nadir. On a plane
+    tilted towards the camera the height moves more per px (n·r̂ / n_z = r̂_z − ∇z·r̂_xy)."""
+    rect, o2r = _looking_down()
+    g = DemGrid(-10.0, -10.0, 10.0, 3, 3)
+    z = np.zeros(g.shape)
+    zero = np.zeros(g.shape)
+    s = height_per_disparity(g, z, zero, zero, rect, o2r)
+    assert np.isclose(s[1, 1], 1000.0 ** 2 / rect.fb, rtol=1e-9)
+    # off nadir at (x, 0): r̂ = (x, 0, −1000)/ρ, depth 1000 → ρ·1000/fB · 1000/ρ: the same
+    assert np.allclose(s, 1000.0 ** 2 / rect.fb, rtol=1e-9)
+    gx = np.full(g.shape, 0.5)
+    st = height_per_disparity(g, z, gx, zero, rect, o2r)
+    X = g.centers()[0]
+    rho = np.hypot(X, 1000.0)
+    expected = rho * 1000.0 / rect.fb * np.abs(-1000.0 / rho - 0.5 * X / rho)
+    assert np.allclose(st, expected, rtol=1e-9)
+
+
+def test_surface_gradient_of_a_plane():
+    """The smoothed central differences return a plane's slopes, also next to a hole."""
+    g = DemGrid(0.0, 0.0, 5.0, 20, 30)
+    X, Y = g.centers()
+    z = 0.3 * X - 0.1 * Y
+    z[8:11, 12:15] = np.nan
+    gx, gy = surface_gradient(z, g.cell_mm)
+    inner = np.isfinite(z)
+    inner[:2] = inner[-2:] = False
+    inner[:, :2] = inner[:, -2:] = False
+    inner[6:13, 10:17] = False
+    assert np.allclose(gx[inner], 0.3) and np.allclose(gy[inner], -0.1)
+
+
+def test_plane_residual_std_ignores_the_slope():
+    """A steep plane has no relief (0 to rounding: < 1e-4 mm); a plane plus white noise σ = 1 mm
+    gives ≈ 1 mm."""
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[0:60, 0:60].astype(float)
+    plane = 3.0 * xx + 2.0 * yy
+    mask = np.ones(plane.shape, bool)
+    assert float(np.max(plane_residual_std(plane, mask, 5)[2:-2, 2:-2])) < 1e-4
+    noisy = plane + rng.normal(0, 1.0, plane.shape)
+    assert abs(float(np.median(plane_residual_std(noisy, mask, 5)[2:-2, 2:-2])) - 1.0) <= 0.1

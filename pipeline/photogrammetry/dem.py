@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -54,6 +54,7 @@ from pipeline.photogrammetry.dem_grid import (
     bin_points,
     grid_from_points,
 )
+from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, voxel_outliers
 from pipeline.photogrammetry.dem_products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
 from pipeline.photogrammetry.dem_sigma import (
     disparity_sigma_map,
@@ -93,8 +94,18 @@ class DemParams:
         Nearest scene depth the coarse range search considers, mm.
     coarse_factor : int
         Downsampling of the coarse range search.
+    outlier_test : {"plane", "voxel"}
+        The outlier test of the points: ``"plane"`` the local-plane consistency test in
+        disparity space (:func:`pipeline.photogrammetry.dem_outliers.disparity_plane_outliers`),
+        ``"voxel"`` the former open3d statistical outlier removal on the point cloud (it
+        rejected whole faces seen at grazing angles, whose points are sparse in 3-D).
+    outlier_window_px, outlier_k, outlier_floor_px : int, float, float
+        The plane test: a pixel is rejected when its disparity departs from the least-squares
+        plane of the other pixels of its ``outlier_window_px``² window by more than
+        ``outlier_k`` standard deviations (the neighbours' scatter about their plane and the
+        plane's error at the pixel, at least ``outlier_floor_px``).
     outlier_voxel_px, outlier_neighbors, outlier_std : float, int, float
-        open3d statistical outlier removal on voxel means of the point cloud. The voxel
+        The voxel test: open3d statistical outlier removal on voxel means of the point cloud. The voxel
         edge is ``outlier_voxel_px`` pixel footprints (the median over the points near
         the grid of ``B / d``, mm per px), so the filter sees the same cloud density
         whatever the image size, focal length and distance: a fixed edge in mm thins a
@@ -135,6 +146,10 @@ class DemParams:
     cell_mm: float = 5.0
     min_depth_mm: float = 250.0
     coarse_factor: int = 4
+    outlier_test: Literal["plane", "voxel"] = "plane"
+    outlier_window_px: int = 9
+    outlier_k: float = 5.0
+    outlier_floor_px: float = 0.05
     outlier_voxel_px: float = 2.5
     outlier_neighbors: int = 16
     outlier_std: float = 3.0
@@ -191,28 +206,6 @@ def shadow_mask(img: np.ndarray, coverage: np.ndarray, ratio: float, sigma_px: f
     return coverage & (sm < ratio * float(np.median(vals)))
 
 
-def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: float) -> np.ndarray:
-    """(N,) bool: points whose voxel mean open3d's statistical outlier removal rejects.
-
-    The cloud is reduced to voxel means first (one point per ``voxel_mm`` cube) so that
-    the open3d filter runs on a few hundred thousand points, not millions."""
-    import open3d as o3d
-
-    if len(P) < neighbors + 1:
-        return np.zeros(len(P), bool)
-    key = np.floor((P - P.min(0)) / voxel_mm).astype(np.int64)
-    dims = key.max(0) + 1
-    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
-    uniq, inv = np.unique(flat, return_inverse=True)
-    n = np.bincount(inv)
-    means = np.stack([np.bincount(inv, weights=P[:, k]) for k in range(3)], 1) / n[:, None]
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(means))
-    _, kept = pc.remove_statistical_outlier(int(neighbors), float(std_ratio))
-    bad = np.ones(len(uniq), bool)
-    bad[np.asarray(kept, np.int64)] = False
-    return bad[inv]
-
-
 def scene_disparity_range(left: np.ndarray, right: np.ndarray, rect: Rectification, oskm_to_rect: Transform,
                           grid: DemGrid | None, params: DemParams, mp: MatchParams) -> tuple[int, int]:
     """The disparity search range (d_min, n_disp), px, measured on a coarse pass: the scene's
@@ -263,26 +256,31 @@ def pixel_footprint_mm(rect: Rectification, disp: np.ndarray) -> np.ndarray:
 def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.ndarray, disp: np.ndarray,
                      rect: Rectification, params: DemParams, mp: MatchParams
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """open3d statistical outlier removal on the points near the grid (voxel edge in pixel
-    footprints, see :class:`DemParams`), then a second speckle pass on the disparity map
-    (islands cut loose from wrong-match blobs).
+    """The outlier test of :class:`DemParams` (``outlier_test``: the local-plane test on the
+    disparity map, or open3d's statistical outlier removal on the points near the grid with its
+    voxel edge in pixel footprints), then a second speckle pass on the disparity map (islands cut
+    loose from wrong-match blobs).
 
     Returns
     -------
     disp : (H, W) float32 with the rejected pixels NaN
     keep : (N,) bool, points inside the grid and kept
     bad : (N,) bool, points rejected
-    voxel_mm : float, the voxel edge used
+    voxel_mm : float, the voxel edge used (NaN for the plane test)
     """
     x0, x1, y0, y1 = grid.bounds
     inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
-    mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
-    near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
     bad = np.zeros(len(P), bool)
     voxel = float("nan")
-    if np.any(near):
-        voxel = params.outlier_voxel_px * float(np.median(pixel_footprint_mm(rect, disp[rows[near], cols[near]])))
-        bad[near] = voxel_outliers(P[near], voxel, params.outlier_neighbors, params.outlier_std)
+    if params.outlier_test == "plane":
+        bad = disparity_plane_outliers(disp, params.outlier_window_px, params.outlier_k,
+                                       params.outlier_floor_px)[rows, cols]
+    else:
+        mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
+        near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
+        if np.any(near):
+            voxel = params.outlier_voxel_px * float(np.median(pixel_footprint_mm(rect, disp[rows[near], cols[near]])))
+            bad[near] = voxel_outliers(P[near], voxel, params.outlier_neighbors, params.outlier_std)
     disp = disp.copy()
     disp[rows[bad], cols[bad]] = np.nan
     before = np.isfinite(disp)
@@ -532,6 +530,7 @@ __all__ = [
     "bin_points",
     "build_survey_dem",
     "camera_centre_oskm",
+    "disparity_plane_outliers",
     "fill_holes",
     "finite_stats",
     "grid_from_points",

@@ -1,0 +1,156 @@
+"""Outlier rejection of the dense DEM's points: a local-plane consistency test in disparity space
+(the default), and the former statistical test on the point cloud (open3d).
+
+Why disparity space: a plane in the scene is a plane in the rectified disparity map (for a
+rectified pinhole pair ``d = f B / z`` and ``1 / z`` is affine in the pixel coordinates on a
+plane), and the map samples every surface on the same pixel lattice whatever its tilt. A surface
+seen at a grazing angle is sparse in 3-D (its points lie several mm apart along the slope), so
+the neighbour-distance statistics of open3d's statistical outlier removal take its points for
+outliers (on bench_small it rejected every point of 224 scored cells, 0.6 % of the DEM, most of
+them on faces seen at 65–85° from their normal); in the disparity map the same face is an
+ordinary, if steep, plane. A pixel is rejected when its disparity departs from the least-squares
+plane of its neighbours by more than ``k`` times the standard deviation that departure should
+have: the neighbours' own scatter about the plane (the disparity's local precision, plus relief
+finer than the window) and the plane's prediction error at the pixel. Where the window straddles
+a depth edge the scatter is large and nothing is rejected (edges are the left–right check's and
+the speckle filter's business).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["disparity_plane_outliers", "plane_residuals", "voxel_outliers"]
+
+
+def _box(a: np.ndarray, window: int) -> np.ndarray:
+    """Unnormalized ``window`` × ``window`` box sum (float64, zero outside the image)."""
+    return cv2.boxFilter(a, cv2.CV_64F, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+
+def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbors: int = 8
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out local-plane residuals of a disparity map.
+
+    For every known pixel the plane ``d ≈ a + b Δu + c Δv`` is fitted by least squares to the
+    ``use`` pixels of the ``window`` × ``window`` square around it, the pixel itself excluded (its
+    own term is taken out of the box-filtered moments), and the pixel's disparity is compared
+    with the plane's value ``a`` at it.
+
+    Parameters
+    ----------
+    disp : (H, W) float32
+        Rectified disparity, px, NaN unknown.
+    use : (H, W) bool
+        Pixels that take part in the fits (known and not yet rejected).
+    window : int
+        Odd side of the square, px.
+    min_neighbors : int
+        Fewer usable neighbours: no test (NaN).
+
+    Returns
+    -------
+    r : (H, W) float64
+        ``d − a``, px; NaN where unknown or not testable.
+    s : (H, W) float64
+        The standard deviation ``r`` should have: ``σ √(1 + (AᵀA)⁻¹₀₀)``, ``σ`` the neighbours'
+        RMS about their plane (``n − 3`` degrees of freedom), px; NaN likewise.
+    """
+    known = np.isfinite(disp)
+    w = (use & known).astype(np.float64)
+    d = np.where(known, disp, 0.0).astype(np.float64)
+    H, W = disp.shape
+    u = np.arange(W, dtype=np.float64)[None, :]
+    v = np.arange(H, dtype=np.float64)[:, None]
+    wd = w * d
+    # window sums of the raw moments, the pixel's own term left out (at its own position every
+    # centred Δu, Δv term vanishes, so only the sums of 1, d and d² lose it)
+    n = _box(w, window) - w
+    su, sv = _box(w * u, window) - w * u, _box(w * v, window) - w * v
+    suu, svv = _box(w * u * u, window) - w * u * u, _box(w * v * v, window) - w * v * v
+    suv = _box(w * u * v, window) - w * u * v
+    sd = _box(wd, window) - wd
+    sdd = _box(wd * d, window) - wd * d
+    sud, svd = _box(wd * u, window) - wd * u, _box(wd * v, window) - wd * v
+    # centred on the pixel: Δu = u − u_i, Δv = v − v_i (normal equations [[n, a, b], [a, p, q], [b, q, t]])
+    a = su - n * u
+    b = sv - n * v
+    p = suu - 2 * u * su + n * u * u
+    t = svv - 2 * v * sv + n * v * v
+    q = suv - u * sv - v * su + n * u * v
+    g0 = sd
+    g1 = sud - u * sd
+    g2 = svd - v * sd
+    # the symmetric 3×3 inverse by cofactors
+    c00, c01, c02 = p * t - q * q, b * q - a * t, a * q - p * b
+    c11, c12, c22 = n * t - b * b, a * b - n * q, n * p - a * a
+    det = n * c00 + a * c01 + b * c02
+    test = known & (n >= max(min_neighbors, 4)) & (det > 1e-9 * np.maximum(n, 1.0) ** 3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv_det = np.where(test, 1.0 / det, np.nan)
+        plane = (c00 * g0 + c01 * g1 + c02 * g2) * inv_det
+        fit = (c00 * g0 * g0 + c11 * g1 * g1 + c22 * g2 * g2
+               + 2 * (c01 * g0 * g1 + c02 * g0 * g2 + c12 * g1 * g2)) * inv_det
+        # the neighbours' residual sum of squares about their plane: Σd² − gᵀA⁻¹g
+        sigma = np.sqrt(np.maximum(sdd - fit, 0.0) / np.maximum(n - 3.0, 1.0))
+        r = np.where(test, d - plane, np.nan)
+        s = np.where(test, sigma * np.sqrt(1.0 + np.maximum(c00 * inv_det, 0.0)), np.nan)
+    return r, s
+
+
+def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, floor_px: float = 0.05,
+                             iterations: int = 2) -> np.ndarray:
+    """(H, W) bool: known pixels whose disparity is inconsistent with the local plane of their
+    neighbours, ``|r| > k √(s² + floor²)`` (:func:`plane_residuals`).
+
+    The test is iterated: pixels rejected by one pass take no part in the next pass's fits (a
+    cluster of outliers does not hide itself by inflating its neighbours' scatter), and every
+    known pixel is judged again against the cleaner planes.
+
+    Parameters
+    ----------
+    disp : (H, W) float32
+        Rectified disparity, px, NaN unknown.
+    window : int
+        Odd side of the neighbourhood, px.
+    k : float
+        Rejection threshold in standard deviations.
+    floor_px : float
+        Smallest standard deviation, px (the sub-pixel refinement's own resolution: a perfectly
+        smooth neighbourhood does not make a pixel's quantization an outlier).
+    iterations : int
+        Passes.
+    """
+    known = np.isfinite(disp)
+    bad = np.zeros(disp.shape, bool)
+    for _ in range(max(int(iterations), 1)):
+        r, s = plane_residuals(disp, known & ~bad, window)
+        with np.errstate(invalid="ignore"):
+            now = known & (np.abs(r) > k * np.sqrt(s * s + floor_px * floor_px))
+        if np.array_equal(now, bad):
+            break
+        bad = now
+    return bad
+
+
+def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: float) -> np.ndarray:
+    """(N,) bool: points whose voxel mean open3d's statistical outlier removal rejects.
+
+    The cloud is reduced to voxel means first (one point per ``voxel_mm`` cube) so that
+    the open3d filter runs on a few hundred thousand points, not millions."""
+    import open3d as o3d
+
+    if len(P) < neighbors + 1:
+        return np.zeros(len(P), bool)
+    key = np.floor((P - P.min(0)) / voxel_mm).astype(np.int64)
+    dims = key.max(0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    uniq, inv = np.unique(flat, return_inverse=True)
+    n = np.bincount(inv)
+    means = np.stack([np.bincount(inv, weights=P[:, k]) for k in range(3)], 1) / n[:, None]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(means))
+    _, kept = pc.remove_statistical_outlier(int(neighbors), float(std_ratio))
+    bad = np.ones(len(uniq), bool)
+    bad[np.asarray(kept, np.int64)] = False
+    return bad[inv]

@@ -13,8 +13,8 @@ that lost it:
 Also the fraction of each session's points near the grid that the outlier filter rejects, and
 its time. Prints one JSON line per session.
 
-Usage: ``python bench/dem_completeness.py SESSION_FOLDER...`` (rendered session folders, e.g. under
-``$STEREO_CACHE``; nothing is rendered here).
+Usage: ``python bench/dem_completeness.py SESSION_FOLDER... [--param outlier_test='"voxel"']``
+(rendered session folders, e.g. under ``$STEREO_CACHE``; nothing is rendered here).
 """
 
 from __future__ import annotations
@@ -74,15 +74,17 @@ def _cell_counts(grid: DemGrid, P: np.ndarray) -> np.ndarray:
     return n.reshape(grid.shape)
 
 
-def score(session: Path, out_keep: Path | None = None, npz: Path | None = None) -> dict:
-    """build_dem on ``session`` with its true geometry; the score and the lost cells by reason."""
+def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
+          params: dict[str, Any] | None = None) -> dict:
+    """build_dem on ``session`` with its true geometry (stage parameters ``params`` over the
+    defaults); the score and the lost cells by reason."""
     seen = _capture()
     try:
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(tmp) if out_keep is None else out_keep
             geom = write_true_geometry(session, work / "geometry")
             t0 = time.perf_counter()
-            res = build_dem.run(make_ctx(load_session(session), geom, work / "out"))
+            res = build_dem.run(make_ctx(load_session(session), geom, work / "out", build_dem.Params(**(params or {}))))
             seconds = time.perf_counter() - t0
             truth = read_json(session / "truth" / "truth.json")
             sc = evaluate.score_dem(work / "out", session / "truth", truth)
@@ -143,9 +145,12 @@ def main() -> None:
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--keep", type=Path, help="keep the outputs in this folder (one session only)")
     ap.add_argument("--npz", type=Path, help="save the cell maps (lost by reason, counts) here (one session only)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=JSON",
+                    help="a build_dem parameter, e.g. outlier_test='\"voxel\"' (repeatable)")
     a = ap.parse_args()
+    params = {k: json.loads(v) for k, v in (p.split("=", 1) for p in a.param)}
     for s in a.sessions:
-        print(json.dumps(score(s, a.keep, a.npz)), flush=True)
+        print(json.dumps({**score(s, a.keep, a.npz, params), "params": params}), flush=True)
 
 
 if __name__ == "__main__":

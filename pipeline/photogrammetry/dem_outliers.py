@@ -24,9 +24,9 @@ import numpy as np
 __all__ = ["disparity_plane_outliers", "plane_residuals", "voxel_outliers"]
 
 
-def _box(a: np.ndarray, window: int) -> np.ndarray:
-    """Unnormalized ``window`` × ``window`` box sum (float64, zero outside the image)."""
-    return cv2.boxFilter(a, cv2.CV_64F, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+def _window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+    """``Σ ky[Δv] kx[Δu] a[v + Δv, u + Δu]`` over the window (float64, zero outside the image)."""
+    return cv2.sepFilter2D(a, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
 
 
 def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbors: int = 8
@@ -34,9 +34,10 @@ def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbor
     """Leave-one-out local-plane residuals of a disparity map.
 
     For every known pixel the plane ``d ≈ a + b Δu + c Δv`` is fitted by least squares to the
-    ``use`` pixels of the ``window`` × ``window`` square around it, the pixel itself excluded (its
-    own term is taken out of the box-filtered moments), and the pixel's disparity is compared
-    with the plane's value ``a`` at it.
+    ``use`` pixels of the ``window`` × ``window`` square around it, the pixel itself excluded, and
+    the pixel's disparity is compared with the plane's value ``a`` at it. The normal equations'
+    sums are separable window filters of the pixel offsets (``Δu``, ``Δv``, their squares and
+    product), so the fit costs a dozen filters of the image.
 
     Parameters
     ----------
@@ -55,34 +56,25 @@ def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbor
         ``d − a``, px; NaN where unknown or not testable.
     s : (H, W) float64
         The standard deviation ``r`` should have: ``σ √(1 + (AᵀA)⁻¹₀₀)``, ``σ`` the neighbours'
-        RMS about their plane (``n − 3`` degrees of freedom), px; NaN likewise.
+        RMS about their plane (``n − 3`` degrees of freedom), ``A`` the design matrix, px; NaN
+        likewise.
     """
     known = np.isfinite(disp)
     w = (use & known).astype(np.float64)
     d = np.where(known, disp, 0.0).astype(np.float64)
-    H, W = disp.shape
-    u = np.arange(W, dtype=np.float64)[None, :]
-    v = np.arange(H, dtype=np.float64)[:, None]
+    h = window // 2
+    one = np.ones(2 * h + 1)
+    lin = np.arange(-h, h + 1, dtype=np.float64)
+    sq = lin * lin
     wd = w * d
-    # window sums of the raw moments, the pixel's own term left out (at its own position every
-    # centred Δu, Δv term vanishes, so only the sums of 1, d and d² lose it)
-    n = _box(w, window) - w
-    su, sv = _box(w * u, window) - w * u, _box(w * v, window) - w * v
-    suu, svv = _box(w * u * u, window) - w * u * u, _box(w * v * v, window) - w * v * v
-    suv = _box(w * u * v, window) - w * u * v
-    sd = _box(wd, window) - wd
-    sdd = _box(wd * d, window) - wd * d
-    sud, svd = _box(wd * u, window) - wd * u, _box(wd * v, window) - wd * v
-    # centred on the pixel: Δu = u − u_i, Δv = v − v_i (normal equations [[n, a, b], [a, p, q], [b, q, t]])
-    a = su - n * u
-    b = sv - n * v
-    p = suu - 2 * u * su + n * u * u
-    t = svv - 2 * v * sv + n * v * v
-    q = suv - u * sv - v * su + n * u * v
-    g0 = sd
-    g1 = sud - u * sd
-    g2 = svd - v * sd
-    # the symmetric 3×3 inverse by cofactors
+    # the pixel's own term is left out: at Δu = Δv = 0 only the sums of 1, d and d² have one
+    n = _window_sum(w, one, one) - w
+    a, b = _window_sum(w, lin, one), _window_sum(w, one, lin)
+    p, t, q = _window_sum(w, sq, one), _window_sum(w, one, sq), _window_sum(w, lin, lin)
+    g0 = _window_sum(wd, one, one) - wd
+    g1, g2 = _window_sum(wd, lin, one), _window_sum(wd, one, lin)
+    sdd = _window_sum(wd * d, one, one) - wd * d
+    # normal equations [[n, a, b], [a, p, q], [b, q, t]] θ = g; their symmetric inverse by cofactors
     c00, c01, c02 = p * t - q * q, b * q - a * t, a * q - p * b
     c11, c12, c22 = n * t - b * b, a * b - n * q, n * p - a * a
     det = n * c00 + a * c01 + b * c02
@@ -94,19 +86,20 @@ def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbor
                + 2 * (c01 * g0 * g1 + c02 * g0 * g2 + c12 * g1 * g2)) * inv_det
         # the neighbours' residual sum of squares about their plane: Σd² − gᵀA⁻¹g
         sigma = np.sqrt(np.maximum(sdd - fit, 0.0) / np.maximum(n - 3.0, 1.0))
-        r = np.where(test, d - plane, np.nan)
-        s = np.where(test, sigma * np.sqrt(1.0 + np.maximum(c00 * inv_det, 0.0)), np.nan)
+        r = d - plane
+        s = sigma * np.sqrt(1.0 + np.maximum(c00 * inv_det, 0.0))
     return r, s
 
 
 def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, floor_px: float = 0.05,
-                             iterations: int = 2) -> np.ndarray:
+                             iterations: int = 2, tile: int = 128) -> np.ndarray:
     """(H, W) bool: known pixels whose disparity is inconsistent with the local plane of their
     neighbours, ``|r| > k √(s² + floor²)`` (:func:`plane_residuals`).
 
     The test is iterated: pixels rejected by one pass take no part in the next pass's fits (a
-    cluster of outliers does not hide itself by inflating its neighbours' scatter), and every
-    known pixel is judged again against the cleaner planes.
+    cluster of outliers does not hide itself by inflating its neighbours' scatter), and the
+    pixels near them are judged again against the cleaner planes (only the ``tile``² blocks
+    that hold a newly rejected pixel are recomputed, with a margin of one window).
 
     Parameters
     ----------
@@ -121,15 +114,33 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
         smooth neighbourhood does not make a pixel's quantization an outlier).
     iterations : int
         Passes.
+    tile : int
+        Block size of the later passes, px.
     """
     known = np.isfinite(disp)
-    bad = np.zeros(disp.shape, bool)
-    for _ in range(max(int(iterations), 1)):
-        r, s = plane_residuals(disp, known & ~bad, window)
+
+    def judge(d: np.ndarray, use: np.ndarray) -> np.ndarray:
+        r, s = plane_residuals(d, use, window)
         with np.errstate(invalid="ignore"):
-            now = known & (np.abs(r) > k * np.sqrt(s * s + floor_px * floor_px))
-        if np.array_equal(now, bad):
+            return np.isfinite(d) & (np.abs(r) > k * np.sqrt(s * s + floor_px * floor_px))
+
+    bad = judge(disp, known)
+    new = bad.copy()
+    H, W = disp.shape
+    m = 2 * window
+    for _ in range(max(int(iterations), 1) - 1):
+        if not np.any(new):
             break
+        now = bad.copy()
+        for i0 in range(0, H, tile):
+            for j0 in range(0, W, tile):
+                if not np.any(new[max(i0 - window, 0):i0 + tile + window, max(j0 - window, 0):j0 + tile + window]):
+                    continue
+                a0, b0 = max(i0 - m, 0), max(j0 - m, 0)
+                blk = (slice(a0, min(i0 + tile + m, H)), slice(b0, min(j0 + tile + m, W)))
+                res = judge(disp[blk], known[blk] & ~bad[blk])
+                now[i0:i0 + tile, j0:j0 + tile] = res[i0 - a0:i0 - a0 + tile, j0 - b0:j0 - b0 + tile]
+        new = now & ~bad
         bad = now
     return bad
 

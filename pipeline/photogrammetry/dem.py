@@ -54,7 +54,7 @@ from pipeline.photogrammetry.dem_grid import (
     bin_points,
     grid_from_points,
 )
-from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, voxel_outliers
+from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, hole_edge_pixels, voxel_outliers
 from pipeline.photogrammetry.dem_products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
 from pipeline.photogrammetry.dem_sigma import (
     disparity_sigma_map,
@@ -104,6 +104,13 @@ class DemParams:
         plane of the other pixels of its ``outlier_window_px``² window by more than
         ``outlier_k`` standard deviations (the neighbours' scatter about their plane and the
         plane's error at the pixel, at least ``outlier_floor_px``).
+    hole_margin_px, hole_min_px : int, int
+        Pixels within ``hole_margin_px`` of a hole of the disparity map of at least
+        ``hole_min_px`` pixels are dropped (:func:`pipeline.photogrammetry.dem_outliers.hole_edge_pixels`):
+        the matcher carries a wall top's disparity into the edge of the hole that the
+        left–right check leaves behind the wall, which puts the top's height on cells over the
+        wall's foot (on gzu_checker_small and gzu_stem_small cells 50–213 mm off; none left with
+        a margin of 1 or 2 px).
     outlier_voxel_px, outlier_neighbors, outlier_std : float, int, float
         The voxel test: open3d statistical outlier removal on voxel means of the point cloud. The voxel
         edge is ``outlier_voxel_px`` pixel footprints (the median over the points near
@@ -150,6 +157,8 @@ class DemParams:
     outlier_window_px: int = 9
     outlier_k: float = 5.0
     outlier_floor_px: float = 0.05
+    hole_margin_px: int = 2
+    hole_min_px: int = 200
     outlier_voxel_px: float = 2.5
     outlier_neighbors: int = 16
     outlier_std: float = 3.0
@@ -255,11 +264,11 @@ def pixel_footprint_mm(rect: Rectification, disp: np.ndarray) -> np.ndarray:
 
 def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.ndarray, disp: np.ndarray,
                      rect: Rectification, params: DemParams, mp: MatchParams
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
     """The outlier test of :class:`DemParams` (``outlier_test``: the local-plane test on the
     disparity map, or open3d's statistical outlier removal on the points near the grid with its
-    voxel edge in pixel footprints), then a second speckle pass on the disparity map (islands cut
-    loose from wrong-match blobs).
+    voxel edge in pixel footprints), the edges of the map's large holes, then a second speckle
+    pass on the disparity map (islands cut loose from wrong-match blobs).
 
     Returns
     -------
@@ -267,6 +276,7 @@ def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.nd
     keep : (N,) bool, points inside the grid and kept
     bad : (N,) bool, points rejected
     voxel_mm : float, the voxel edge used (NaN for the plane test)
+    edge : (N,) bool, points rejected as at the edge of a hole
     """
     x0, x1, y0, y1 = grid.bounds
     inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
@@ -281,12 +291,14 @@ def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.nd
         if np.any(near):
             voxel = params.outlier_voxel_px * float(np.median(pixel_footprint_mm(rect, disp[rows[near], cols[near]])))
             bad[near] = voxel_outliers(P[near], voxel, params.outlier_neighbors, params.outlier_std)
+    edge = hole_edge_pixels(disp, params.hole_margin_px, params.hole_min_px)[rows, cols]
+    bad |= edge
     disp = disp.copy()
     disp[rows[bad], cols[bad]] = np.nan
     before = np.isfinite(disp)
     disp = remove_speckles(disp, mp.speckle_window, mp.speckle_range_px)
     bad |= ~np.isfinite(disp[rows, cols]) & before[rows, cols]
-    return disp, inside & ~bad, bad, voxel
+    return disp, inside & ~bad, bad, voxel, edge
 
 
 @dataclass(frozen=True)
@@ -477,7 +489,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
             raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
         grid = grid_from_points(P, params.cell_mm)
     lap("triangulate")
-    disp, keep, bad, voxel_mm = _reject_outliers(grid, P, rows, cols, disp, rect, params, mp)
+    disp, keep, bad, voxel_mm, edge = _reject_outliers(grid, P, rows, cols, disp, rect, params, mp)
     lap("outliers")
 
     cells = bin_points(grid, P[keep])
@@ -506,6 +518,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
         "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
+        "hole_edge_points": int(edge.sum()),
         "outlier_voxel_mm": voxel_mm,
         "cells": grid.rows * grid.cols, "cells_known": int(np.isfinite(z).sum()), **ch.counts,
         "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),

@@ -14,6 +14,14 @@ have: the neighbours' own scatter about the plane (the disparity's local precisi
 finer than the window) and the plane's prediction error at the pixel. Where the window straddles
 a depth edge the scatter is large and nothing is rejected (edges are the left–right check's and
 the speckle filter's business).
+
+Neither test sees the one blunder left at a wall's top edge (:func:`hole_edge_pixels`): behind a
+wall the ground is hidden from one camera, the left–right check leaves a hole in the disparity
+map there, and the matcher carries the wall top's disparity a pixel or two into the hole's edge
+(foreground fattening). Those pixels continue the top face smoothly, so they pass the plane test,
+and triangulated they put the top's height on cells over the wall's foot (gzu_checker_small cell
+(8, 10): 164 mm off at a 165 mm step; gzu_stem_small: 13 cells 50–213 mm off). The pixels along
+the edge of every large hole are dropped.
 """
 
 from __future__ import annotations
@@ -21,7 +29,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["disparity_plane_outliers", "plane_residuals", "voxel_outliers"]
+__all__ = ["disparity_plane_outliers", "hole_edge_pixels", "plane_residuals", "voxel_outliers"]
 
 
 def _window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
@@ -143,6 +151,30 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
         new = now & ~bad
         bad = now
     return bad
+
+
+def hole_edge_pixels(disp: np.ndarray, margin_px: int, min_hole_px: int) -> np.ndarray:
+    """(H, W) bool: known pixels within ``margin_px`` (8-connected steps) of a hole of the
+    disparity map (a connected unknown region) of at least ``min_hole_px`` pixels.
+
+    Parameters
+    ----------
+    disp : (H, W) float32
+        Rectified disparity, px, NaN unknown.
+    margin_px : int
+        Width of the dropped band, px (0: none).
+    min_hole_px : int
+        Smaller holes (isolated unmatched pixels, small textureless spots) keep their edges.
+    """
+    known = np.isfinite(disp)
+    if margin_px <= 0 or known.all():
+        return np.zeros(disp.shape, bool)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~known).astype(np.uint8), connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= min_hole_px
+    big[0] = False                                   # label 0: the known pixels
+    holes = big[labels].astype(np.uint8)
+    near = cv2.dilate(holes, np.ones((3, 3), np.uint8), iterations=int(margin_px)) > 0
+    return near & known
 
 
 def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: float) -> np.ndarray:

@@ -40,7 +40,8 @@ from pipeline.qa import evaluate  # noqa: E402
 from pipeline.session.manifest import load_session  # noqa: E402
 from tests.stages.test_build_dem import make_ctx, write_true_geometry  # noqa: E402
 
-KEYS = ("rmse_mm", "completeness", "completeness_all_cells", "normalized_rms", "frac_over_3sigma",
+KEYS = ("rmse_mm", "completeness", "completeness_all_cells", "completeness_in_shadow", "normalized_rms",
+        "frac_over_3sigma",
         "abs_err_mm.p99", "abs_err_mm.max", "cells_scored")
 
 

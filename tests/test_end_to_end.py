@@ -50,12 +50,13 @@ def test_accuracy_against_truth(evaluation, section, key, bound):
 
 
 def test_dem_completeness(evaluation):
-    """The DEM has a height on at least 95 % of the cells both cameras see and the sun lights
-    (the issue's goal, #12; bench_small gave 0.942 before the outlier filter's voxel followed
-    the pixel footprint, 0.967 after), and its RMSE against the truth stays ≤ 2 mm (1.63)."""
+    """The DEM has a height on at least 97 % of the cells both cameras see and the sun lights
+    (the issue's goal, #12, was 95 %; bench_small gave 0.942 before the outlier filter's voxel
+    followed the pixel footprint, 0.967 after, 0.980 with the local-plane test in disparity space
+    that replaced the voxel filter), and its RMSE against the truth stays ≤ 2 mm (1.65)."""
     dem = evaluation["dem"]
     assert dem["completeness_definition"].startswith("cells with a height among those both cameras see")
-    assert dem["completeness"] >= 0.95, dem
+    assert dem["completeness"] >= 0.97, dem
     assert dem["rmse_mm"] <= 2.0, dem
 
 

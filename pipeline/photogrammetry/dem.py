@@ -54,7 +54,7 @@ from pipeline.photogrammetry.dem_grid import (
     bin_points,
     grid_from_points,
 )
-from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, hole_edge_pixels, voxel_outliers
+from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, step_edge_pixels, voxel_outliers
 from pipeline.photogrammetry.dem_products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
 from pipeline.photogrammetry.dem_sigma import (
     disparity_sigma_map,
@@ -104,13 +104,12 @@ class DemParams:
         plane of the other pixels of its ``outlier_window_px``² window by more than
         ``outlier_k`` standard deviations (the neighbours' scatter about their plane and the
         plane's error at the pixel, at least ``outlier_floor_px``).
-    hole_margin_px, hole_min_px : int, int
-        Pixels within ``hole_margin_px`` of a hole of the disparity map of at least
-        ``hole_min_px`` pixels are dropped (:func:`pipeline.photogrammetry.dem_outliers.hole_edge_pixels`):
-        the matcher carries a wall top's disparity into the edge of the hole that the
-        left–right check leaves behind the wall, which puts the top's height on cells over the
-        wall's foot (on gzu_checker_small and gzu_stem_small cells 50–213 mm off; none left with
-        a margin of 1 or 2 px).
+    step_margin_px, step_px, step_reach_px : int, float, int
+        Pixels within ``step_margin_px`` of the near side of a disparity step of more than
+        ``step_px`` (across a hole: within ``step_reach_px``) are dropped
+        (:func:`pipeline.photogrammetry.dem_outliers.step_edge_pixels`): the matcher carries a
+        wall top's disparity a pixel or two across the step, which puts the top's height on
+        cells over the wall's foot (on gzu_checker_small and gzu_stem_small cells 50–213 mm off).
     outlier_voxel_px, outlier_neighbors, outlier_std : float, int, float
         The voxel test: open3d statistical outlier removal on voxel means of the point cloud. The voxel
         edge is ``outlier_voxel_px`` pixel footprints (the median over the points near
@@ -157,8 +156,9 @@ class DemParams:
     outlier_window_px: int = 9
     outlier_k: float = 5.0
     outlier_floor_px: float = 0.05
-    hole_margin_px: int = 2
-    hole_min_px: int = 200
+    step_margin_px: int = 2
+    step_px: float = 4.0
+    step_reach_px: int = 8
     outlier_voxel_px: float = 2.5
     outlier_neighbors: int = 16
     outlier_std: float = 3.0
@@ -267,7 +267,7 @@ def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.nd
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
     """The outlier test of :class:`DemParams` (``outlier_test``: the local-plane test on the
     disparity map, or open3d's statistical outlier removal on the points near the grid with its
-    voxel edge in pixel footprints), the edges of the map's large holes, then a second speckle
+    voxel edge in pixel footprints), the near sides of depth steps, then a second speckle
     pass on the disparity map (islands cut loose from wrong-match blobs).
 
     Returns
@@ -276,7 +276,7 @@ def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.nd
     keep : (N,) bool, points inside the grid and kept
     bad : (N,) bool, points rejected
     voxel_mm : float, the voxel edge used (NaN for the plane test)
-    edge : (N,) bool, points rejected as at the edge of a hole
+    edge : (N,) bool, points rejected as on the near side of a depth step
     """
     x0, x1, y0, y1 = grid.bounds
     inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
@@ -291,7 +291,7 @@ def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.nd
         if np.any(near):
             voxel = params.outlier_voxel_px * float(np.median(pixel_footprint_mm(rect, disp[rows[near], cols[near]])))
             bad[near] = voxel_outliers(P[near], voxel, params.outlier_neighbors, params.outlier_std)
-    edge = hole_edge_pixels(disp, params.hole_margin_px, params.hole_min_px)[rows, cols]
+    edge = step_edge_pixels(disp, params.step_margin_px, params.step_px, params.step_reach_px)[rows, cols]
     bad |= edge
     disp = disp.copy()
     disp[rows[bad], cols[bad]] = np.nan
@@ -518,7 +518,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
         "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
-        "hole_edge_points": int(edge.sum()),
+        "step_edge_points": int(edge.sum()),
         "outlier_voxel_mm": voxel_mm,
         "cells": grid.rows * grid.cols, "cells_known": int(np.isfinite(z).sum()), **ch.counts,
         "cells_filled": int(filled.sum()), "cells_occluded": int((flags & FLAG_OCCLUDED > 0).sum()),

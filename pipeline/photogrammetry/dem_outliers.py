@@ -15,13 +15,13 @@ finer than the window) and the plane's prediction error at the pixel. Where the 
 a depth edge the scatter is large and nothing is rejected (edges are the left–right check's and
 the speckle filter's business).
 
-Neither test sees the one blunder left at a wall's top edge (:func:`hole_edge_pixels`): behind a
+Neither test sees the one blunder left at a wall's top edge (:func:`step_edge_pixels`): behind a
 wall the ground is hidden from one camera, the left–right check leaves a hole in the disparity
 map there, and the matcher carries the wall top's disparity a pixel or two into the hole's edge
 (foreground fattening). Those pixels continue the top face smoothly, so they pass the plane test,
 and triangulated they put the top's height on cells over the wall's foot (gzu_checker_small cell
-(8, 10): 164 mm off at a 165 mm step; gzu_stem_small: 13 cells 50–213 mm off). The pixels along
-the edge of every large hole are dropped.
+(8, 10): 164 mm off at a 165 mm step; gzu_stem_small: 13 cells 50–213 mm off). The pixels on the
+near side of every depth step are dropped.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["disparity_plane_outliers", "hole_edge_pixels", "plane_residuals", "voxel_outliers"]
+__all__ = ["disparity_plane_outliers", "step_edge_pixels", "plane_residuals", "voxel_outliers"]
 
 
 def _window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
@@ -153,28 +153,72 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
     return bad
 
 
-def hole_edge_pixels(disp: np.ndarray, margin_px: int, min_hole_px: int) -> np.ndarray:
-    """(H, W) bool: known pixels within ``margin_px`` (8-connected steps) of a hole of the
-    disparity map (a connected unknown region) of at least ``min_hole_px`` pixels.
+def _row_gap_near_side(disp: np.ndarray, known: np.ndarray, margin_px: int, step_px: float) -> np.ndarray:
+    """(H, W) bool: the first ``margin_px`` known pixels on the near side of every gap of unknown
+    pixels along a row (however wide: an occlusion gap is as wide as the disparity step) whose
+    two sides differ by more than ``step_px``."""
+    out = np.zeros(disp.shape, bool)
+    dk = np.diff(known.astype(np.int8), axis=1)     # −1: known → unknown after column j; +1: unknown → known
+    r, c = np.nonzero(dk)
+    t = dk[r, c]
+    # events are in row-major order and alternate within a row: a −1 followed by a +1 in the same
+    # row is a gap with a known pixel on either side (left at c, right at c' + 1)
+    i = np.nonzero((t[:-1] == -1) & (t[1:] == 1) & (r[:-1] == r[1:]))[0]
+    row, left, right = r[i], c[i], c[i + 1] + 1
+    dl, dr = disp[row, left], disp[row, right]
+    near_right, near_left = dr - dl > step_px, dl - dr > step_px
+    W = disp.shape[1]
+    for k in range(int(margin_px)):
+        out[row[near_right], np.minimum(right[near_right] + k, W - 1)] = True
+        out[row[near_left], np.maximum(left[near_left] - k, 0)] = True
+    return out & known
+
+
+def step_edge_pixels(disp: np.ndarray, margin_px: int, step_px: float, reach_px: int = 8,
+                     min_hole_px: int = 200) -> np.ndarray:
+    """(H, W) bool: known pixels on the near side of a depth step, within ``margin_px`` of it.
+
+    A step is a known pixel within ``margin_px`` whose disparity is more than ``step_px``
+    smaller; across a hole of the map (a connected unknown region of at least ``min_hole_px``
+    pixels: the left–right check's rejections behind a wall, a strip the matcher gave up on),
+    one within ``reach_px``; across a gap along a row (an occlusion: as wide as the step), the
+    known pixel on its other side. The matcher carries the near surface's
+    disparity a pixel or two across the step (foreground fattening, along the rows and across
+    them), and those pixels continue the near surface smoothly, so no plane test sees them.
+    Holes between equal disparities (a textureless spot, the unmatched dark of a cast shadow on
+    the ground) keep their edges.
 
     Parameters
     ----------
     disp : (H, W) float32
         Rectified disparity, px, NaN unknown.
     margin_px : int
-        Width of the dropped band, px (0: none).
+        Width of the marked band, px (0: none).
+    step_px : float
+        Smallest disparity drop that makes a step, px (above the drop of the steepest surface
+        over ``reach_px``).
+    reach_px : int
+        How far across a hole the far side is looked for, px.
     min_hole_px : int
-        Smaller holes (isolated unmatched pixels, small textureless spots) keep their edges.
+        Smaller holes are looked across only within ``margin_px``.
     """
     known = np.isfinite(disp)
-    if margin_px <= 0 or known.all():
+    if margin_px <= 0 or not np.any(known):
         return np.zeros(disp.shape, bool)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((~known).astype(np.uint8), connectivity=8)
-    big = stats[:, cv2.CC_STAT_AREA] >= min_hole_px
-    big[0] = False                                   # label 0: the known pixels
-    holes = big[labels].astype(np.uint8)
-    near = cv2.dilate(holes, np.ones((3, 3), np.uint8), iterations=int(margin_px)) > 0
-    return near & known
+    far = np.where(known, disp, np.inf).astype(np.float32)
+
+    def lowest_within(r: int) -> np.ndarray:
+        return cv2.erode(far, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+
+    with np.errstate(invalid="ignore"):
+        out = known & (disp - lowest_within(int(margin_px)) > step_px)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats((~known).astype(np.uint8), connectivity=8)
+        big = stats[:, cv2.CC_STAT_AREA] >= min_hole_px
+        big[0] = False                               # label 0: the known pixels
+        near_hole = cv2.dilate(big[labels].astype(np.uint8), np.ones((3, 3), np.uint8),
+                               iterations=int(margin_px)) > 0
+        out |= known & near_hole & (disp - lowest_within(int(reach_px)) > step_px)
+    return out | _row_gap_near_side(disp, known, margin_px, step_px)
 
 
 def voxel_outliers(P: np.ndarray, voxel_mm: float, neighbors: int, std_ratio: float) -> np.ndarray:

@@ -6,7 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, plane_residuals, voxel_outliers
+from pipeline.photogrammetry.dem_outliers import (
+    disparity_plane_outliers,
+    plane_residuals,
+    step_edge_pixels,
+    voxel_outliers,
+)
 from pipeline.photogrammetry.dense import MatchParams, remove_speckles
 
 F_PX, B_MM, H_MM = 1000.0, 100.0, 300.0     # focal length, baseline, camera height above the floor
@@ -80,3 +85,22 @@ def test_the_voxel_test_rejects_the_grazing_rows():
     bad = voxel_outliers(P, voxel, 16, 3.0).reshape(d.shape)
     assert bad[:10].mean() > 0.3, bad[:10].mean()
     assert not np.any(disparity_plane_outliers(d)[:10])
+
+
+def test_step_edges_drop_the_near_side_only():
+    """A box top (disparity 60 px) over a floor (40 px): the first 2 known pixels of the top next
+    to the floor across a row gap (an occlusion, 20 px wide), across a hole strip of 2 rows and
+    at a direct step are marked; the floor, a shadow-like hole on the floor (equal sides) and the
+    top's interior are not."""
+    d = np.full((80, 120), 40.0, np.float32)
+    d[20:60, 50:100] = 60.0                      # the top
+    d[20:60, 30:50] = np.nan                     # occlusion gap along the rows, left of the top
+    d[18:20, 50:100] = np.nan                    # a hole strip above it
+    d[65:75, 5:40] = np.nan                      # a hole on the floor (a shadow)
+    bad = step_edge_pixels(d, margin_px=2, step_px=4.0)
+    top = np.zeros(d.shape, bool)
+    top[20:60, 50:100] = True
+    assert np.all(bad[22:58, 50:52]) and not np.any(bad[22:58, 52:98])     # behind the row gap
+    assert np.all(bad[20:22, 55:95])                                         # below the strip
+    assert np.all(bad[30:50, 98:100])                                        # the direct step
+    assert not np.any(bad & ~top)

@@ -23,6 +23,7 @@ from pipeline.engine.stage import StageContext, StageResult
 from pipeline.photogrammetry.dem import FLAG_FILLED, FLAG_OCCLUDED, FLAG_SHADOW, DemGrid, sample_dem
 from pipeline.qa.evaluate import score_dem
 from pipeline.session.manifest import SurveySpec, load_session
+from tests.conftest import ROOT, rendered
 
 OUTPUTS = {"dem": "dem/dem.tif", "dem_meta": "dem/dem.json", "dem_sigma": "dem/dem_sigma.tif",
            "dem_flags": "dem/dem_flags.tif", "mesh": "dem/mesh.ply", "ortho": "dem/ortho.png",
@@ -129,12 +130,13 @@ def test_dem_has_no_spikes(dem_run, dem_score, bench_small_session: Path):
 
 
 def test_dem_completeness(dem_score):
-    """At least 95 % of the cells both cameras see and the sun lights have a height (issue #12:
+    """At least 97 % of the cells both cameras see and the sun lights have a height (issue #12:
     0.941 on bench_small before the outlier filter's voxel followed the pixel footprint, 0.967
-    after), and at least 88 % of all true cells (0.92)."""
+    after; 0.981 with the local-plane test in disparity space that replaced the voxel filter), and
+    at least 91 % of all true cells (0.940; 0.926 before)."""
     assert dem_score["completeness_definition"].startswith("cells with a height among those both cameras see")
-    assert dem_score["completeness"] >= 0.95, dem_score
-    assert dem_score["completeness_all_cells"] >= 0.88, dem_score
+    assert dem_score["completeness"] >= 0.97, dem_score
+    assert dem_score["completeness_all_cells"] >= 0.91, dem_score
 
 
 def test_sigma_matches_the_errors(dem_run, bench_small_session: Path):
@@ -254,3 +256,17 @@ def test_blank_survey_is_a_stage_failure(dem_run, tmp_path: Path):
     with pytest.raises(SessionError) as ei:
         build_dem.run(make_ctx(s2, geom, tmp_path / "out"))
     assert isinstance(ei.value, StageFailure) and "survey/left.png" in ei.value.where
+
+
+def test_no_wall_top_blunder_at_occlusion_edges(tmp_path: Path):
+    """On gzu_checker_small (a GZU with 165 mm walls on the survey area, another texture) no scored
+    cell is more than 30 mm off the truth (measured: 14.8 mm). The matcher carries a wall top's
+    disparity into the edge of the hole that the left–right check leaves behind the wall; before
+    the edges of the disparity map's large holes were dropped, cell (8, 10) had the top of a wall
+    where the truth has its foot (164 mm off, σ 2 mm), and gzu_stem_small had 13 such cells."""
+    root = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"))
+    geom = write_true_geometry(root, tmp_path / "geometry")
+    build_dem.run(make_ctx(load_session(root), geom, tmp_path / "out"))
+    score = score_dem(tmp_path / "out", root / "truth", read_json(root / "truth" / "truth.json"))
+    assert score["abs_err_mm.max"] <= 30.0, score
+    assert score["completeness"] >= 0.97, score

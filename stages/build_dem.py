@@ -3,7 +3,8 @@
 Reads ``survey/left.png``, ``survey/right.png``, ``orientation.json`` and
 ``registration.json``. Rectifies the pair with the adjusted orientation, matches it
 densely (SGBM both ways, left–right check, sub-pixel refinement), triangulates every
-matched pixel to BSK → OSK → OSKM, drops outliers (open3d), and finds the height at
+matched pixel to BSK → OSK → OSKM, drops outliers (pixels inconsistent with the local plane of
+their neighbours in the disparity map, and the near side of depth steps), and finds the height at
 every cell centre of a regular OSKM X/Y grid (the paper: heights at the cell centres by
 bilinear interpolation; NaN where there is no data). The grid is ``survey.dem`` when the
 manifest gives it, else the area both cameras see (5 mm cells).
@@ -141,7 +142,8 @@ def run(ctx: StageContext) -> StageResult:
                  "texture": params.texture},
         "grid_source": "survey.dem" if grid is not None else "area both cameras see",
         "method": "rectify (adjusted orientation) → SGBM 3-way both ways + left-right check → sub-pixel "
-                  "refinement → BSK/OSK/OSKM points → open3d statistical outlier removal → height at each "
+                  "refinement → BSK/OSK/OSKM points → outliers: local-plane test in disparity space, near "
+                  "side of depth steps → height at each "
                   "cell centre by intersecting its vertical with the bilinearly interpolated disparity surface",
         # timings go to the metrics only: an artifact's bytes must not change between
         # identical runs, or every stage downstream of it would rerun

@@ -20,7 +20,8 @@
    true changes.
 
 The DEM bias is not rerun (the DEM does not depend on the detections); its false-alarm rate
-comes from the series only, and its detection size from its own σ.
+comes from pairs of bootstrap resamples of hist_a's own dense − manual differences
+(:func:`dem_bias_false_alarms`), and its detection size from its own σ.
 
 Usage: ``python bench/history_bench.py [--n 200] [--workers 2] [--level 0.01] [--no-series]``
 (prints JSON).
@@ -55,6 +56,7 @@ from pipeline.qa.history import (  # noqa: E402
     GROUPS,
     GroupEstimate,
     change_test,
+    dem_bias_group,
     history_summary,
     load_record,
     order_records,
@@ -253,6 +255,32 @@ def dem_bias_detection(nominal: dict[str, GroupEstimate], level: float, target: 
     return float((norm.isf(level / 2) + norm.ppf(target)) * e.sigma[0] * np.sqrt(2.0))
 
 
+def dem_bias_false_alarms(root: Path, level: float, n: int = 4000, seed: int = 0) -> dict[str, Any] | None:
+    """False alarms of the DEM-bias test on unchanged pairs made by resampling one session's
+    own (dense − manual) differences (``dem/compare.json``): each pair is two bootstrap draws
+    of as many points, so both have the same true bias and the points' real, possibly
+    non-Gaussian, scatter. Binomial standard error (the pairs are independent)."""
+    cmp = root / "out" / "dem" / "compare.json"
+    if not cmp.is_file():
+        return None
+    pts = read_json(cmp).get("dense_at_points", {}).get("points", {})
+    d = np.array([float(v["dense_minus_point_mm"]) for v in pts.values() if v.get("dense_minus_point_mm") is not None])
+    if d.size < 3:
+        return None
+    rng = np.random.default_rng(seed)
+
+    def draw() -> GroupEstimate:
+        g = dem_bias_group({"dense_at_points": {"points": {str(i): {"dense_minus_point_mm": float(v)}
+                                                           for i, v in enumerate(rng.choice(d, d.size))}}})
+        assert g is not None
+        return g
+
+    flags = np.array([change_test(draw(), draw(), level).flagged for _ in range(n)])
+    rate = float(flags.mean())
+    return {"pairs": n, "points": int(d.size), "rate": rate, "rate_se": float(np.sqrt(rate * (1 - rate) / n)),
+            "within_x2": bool(level / 2 <= rate <= 2 * level)}
+
+
 # --------------------------------------------------------------------------- the series
 
 
@@ -324,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         "false_alarms": false_alarms(runs, nominal, a.level),
         "detection": detection(runs, nominal, a.level),
         "dem_bias_smallest_detected_95_mm": dem_bias_detection(nominal, a.level),
+        "dem_bias_false_alarms": dem_bias_false_alarms(root, a.level),
         "groups": GROUPS,
     }
     if not a.no_series:

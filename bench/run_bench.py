@@ -302,6 +302,11 @@ def render_history(h: dict) -> list[str]:
         L.append(f"| {grp} | {v['dof']} | {v['pairs']} | {fmt(v['rate'])} ± {fmt(v.get('rate_se'))} | "
                  f"{fmt(v['rate_at_0.05'])} ± {fmt(v.get('rate_at_0.05_se'))} | "
                  f"{fmt(v['inflation'])} | {'yes' if v['within_x2'] else 'NO'} |")
+    db = h.get("dem_bias_false_alarms")
+    if db:
+        L.append(f"| dem_bias (Welch t; {db['pairs']} pairs of bootstrap resamples of hist_a's {db['points']} "
+                 f"dense − manual differences) | 1 | {db['pairs']} | {fmt(db['rate'])} ± {fmt(db['rate_se'])} | | | "
+                 f"{'yes' if db['within_x2'] else 'NO'} |")
     L += ["", "Smallest change flagged in its group in 95 % of the pairs:", "",
           "| change | group | smallest detected (95 %) |", "|---|---|---|"]
     for kind, v in h["detection"].items():

@@ -1,2 +1,3 @@
-"""Quality assurance: the HTML report, the summary across sessions, evaluation against a
-simulated session's truth. It reads artifacts; it never imports the engine's runner."""
+"""Quality assurance: the HTML report, the summary across sessions, evaluation of a simulated
+session against the simulator's reference values. It reads artifacts; it never imports the
+engine's runner."""

@@ -31,6 +31,14 @@ from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_d
 from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 
 TRUTH = "truth"
+
+
+def is_simulated(session_root: Path) -> bool:
+    """Whether a session folder carries the simulator's reference values (``truth/truth.json``),
+    so that :func:`evaluate` can score it."""
+    return (session_root / TRUTH / "truth.json").is_file()
+
+
 WALL_MM = 20.0        # true height range inside one DEM cell above which the cell is a wall
 
 
@@ -475,8 +483,7 @@ def headline(ev: dict[str, Any]) -> dict[str, Any]:
 def evaluate_session(session_root: Path, out_dir: Path | None = None) -> Path:
     """Write ``out/evaluation.json`` (the CLI then renders the report again)."""
     out_dir = out_dir or session_root / "out"
-    truth = read_json(session_root / TRUTH / "truth.json", f"{TRUTH}/truth.json") \
-        if (session_root / TRUTH / "truth.json").exists() else {}
+    truth = read_json(session_root / TRUTH / "truth.json", f"{TRUTH}/truth.json") if is_simulated(session_root) else {}
     ev = evaluate(session_root, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "evaluation.json"

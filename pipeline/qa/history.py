@@ -34,7 +34,8 @@ Groups (their components and units):
     ``dr`` (mm).
 ``dem_bias``
     mean of (dense DEM − manual point height) over the manual points (mm), σ = their
-    standard deviation / √n.
+    standard deviation / √n; two sessions' biases are compared by Welch's t test (the σ are
+    estimated from the points themselves, with n − 1 degrees of freedom each).
 
 The functions are pure (records in, records out); :func:`load_record` reads one session.
 """
@@ -50,6 +51,7 @@ from typing import Any
 import numpy as np
 import yaml
 from scipy.stats import chi2
+from scipy.stats import t as student_t
 
 from pipeline.common.errors import InputFileError, ManifestError
 from pipeline.common.io import read_json
@@ -118,6 +120,10 @@ class GroupEstimate:
     fixed: tuple[bool, ...] = ()
     """Per component: held at a prior value in this session rather than estimated (the arm's
     radial terms when the poses do not determine them); such a component is not compared."""
+    sample_dof: float = 0.0
+    """Degrees of freedom of the variance when it is estimated from this session's own scatter
+    (the DEM bias: its points' standard error, ``n − 1``); 0 when the covariance is propagated.
+    A one-component test of two such estimates is Welch's t test (:func:`change_test`)."""
 
     @property
     def sigma(self) -> np.ndarray:
@@ -380,7 +386,8 @@ def dem_bias_group(compare: dict[str, Any]) -> GroupEstimate | None:
     if d.size < 3:
         return None
     s = float(np.std(d, ddof=1) / math.sqrt(d.size))
-    return GroupEstimate("dem_bias", ("bias",), ("mm",), np.array([float(np.mean(d))]), np.array([[s * s]]))
+    return GroupEstimate("dem_bias", ("bias",), ("mm",), np.array([float(np.mean(d))]), np.array([[s * s]]),
+                         sample_dof=float(d.size - 1))
 
 
 def working_points(manifest: dict[str, Any], compare: dict[str, Any] | None) -> np.ndarray:
@@ -471,6 +478,17 @@ def _fmt_value(v: float, unit: str) -> str:
     return f"{v:+.2e}"
 
 
+def welch_dof(a: GroupEstimate, b: GroupEstimate) -> float:
+    """Welch–Satterthwaite degrees of freedom of ``var_a + var_b`` for a one-component group
+    whose variances both come from the sessions' own scatter (``sample_dof`` > 0); ``inf`` when
+    either is a propagated covariance (then the χ² test applies as it is)."""
+    if not (a.sample_dof > 0 and b.sample_dof > 0):
+        return math.inf
+    va, vb = float(np.asarray(a.cov)[0, 0]), float(np.asarray(b.cov)[0, 0])
+    den = va * va / a.sample_dof + vb * vb / b.sample_dof
+    return (va + vb) ** 2 / den if den > 0 else math.inf
+
+
 def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL,
                 inflation: float = 1.0) -> ChangeTest:
     """χ² test of ``b ⊖ a`` against ``inflation² (C_a + C_b)``.
@@ -479,6 +497,9 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
     sessions add none; ``derived`` components such as the baseline, and components ``fixed``
     at a prior in either session, are left out); the
     pseudo-inverse is taken on the correlation matrix, so components of any unit weigh alike.
+    A one-component group whose variances are both estimated from the sessions' own scatter
+    (``sample_dof``: the DEM bias) is tested with Welch's t (:func:`welch_dof`): with few
+    points the normal test would flag an unchanged bias far more often than ``level``.
 
     Parameters
     ----------
@@ -512,12 +533,15 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
         x2 = float(np.sum(z * z / w[keep]))
         dof = int(keep.sum())
     p = float(chi2.sf(x2, dof)) if dof else 1.0
+    nu = welch_dof(a, b) if dof == 1 else math.inf
+    if math.isfinite(nu):
+        p = float(2.0 * student_t.sf(math.sqrt(x2), nu))
     score = np.where(live, np.abs(d) / np.where(live, s, 1.0), 0.0)
     top = int(np.argmax(score))
     flagged = dof > 0 and p < level
     line = (f"{GROUPS.get(a.group, a.group)}: {'CHANGED' if flagged else 'no significant change'}; largest "
             f"{a.labels[top]} {_fmt_value(float(d[top]), a.units[top])} ({score[top]:.1f} σ); "
-            f"χ² = {x2:.1f}, {dof} dof, p = {p:.2g}")
+            f"χ² = {x2:.1f}, {dof} dof, p = {p:.2g}" + (f" (Welch t, {nu:.0f} dof)" if math.isfinite(nu) else ""))
     if fixed.any():
         names = ", ".join(a.labels[k] for k in np.nonzero(fixed)[0])
         line += f"; {names} held fixed (not determined) in a session: not compared"

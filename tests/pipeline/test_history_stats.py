@@ -172,3 +172,28 @@ def test_pair_rate_jackknife_error_matches_the_spread_of_repeated_benches():
     assert abs(float(np.mean(rates)) - 0.05) < 3 * spread / np.sqrt(repeats)
     assert spread > 2 * binomial                       # the pairs are far from independent
     assert 0.75 < float(np.mean(ses)) / spread < 1.3
+
+
+def test_dem_bias_from_few_points_keeps_its_false_alarm_rate():
+    """The DEM bias's σ is its points' own standard error: with 6 and 8 points the normal test
+    would flag an unchanged bias almost 3 times too often at level 0.01 (measured with this
+    test's draws: 0.027); Welch's t keeps the level."""
+    from pipeline.qa.history import dem_bias_group, welch_dof
+
+    rng = np.random.default_rng(11)
+    n, welch, normal = 4000, 0, 0
+    for _ in range(n):
+        groups = []
+        for k in (6, 8):
+            pts = {f"P{i}": {"dense_minus_point_mm": float(v)} for i, v in enumerate(rng.normal(0.7, 3.0, k))}
+            groups.append(dem_bias_group({"dense_at_points": {"points": pts}}))
+        a, b = groups
+        assert a.sample_dof == 5 and b.sample_dof == 7
+        t = change_test(a, b, level=0.01)
+        welch += t.flagged
+        normal += t.chi2 > 6.635   # χ²₁ at 0.01: the test without the points' degrees of freedom
+        assert "Welch t" in t.line and t.dof == 1
+    assert 4.0 < welch_dof(a, b) < 13.0
+    # binomial σ at n = 4000, p = 0.01: 0.0016
+    assert abs(welch / n - 0.01) < 0.005
+    assert normal / n > 0.02

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from pipeline.qa.evaluate import is_simulated
 from pipeline.qa.report.blocks import Section, cell, fmt, listing, note, table, verdict_cell
 from pipeline.qa.report.inputs import Ctx
 
@@ -97,7 +98,7 @@ def section_first(ctx: Ctx) -> Section:
             sec.blocks.append(details(f"{len(warnings) - 6} more warnings", [listing("", warnings[6:])]))
     else:
         sec.blocks.append(note("No warnings."))
-    if ev is None and ctx.session_root is not None and (ctx.session_root / "truth").is_dir():
+    if ev is None and ctx.session_root is not None and is_simulated(ctx.session_root):
         sec.blocks.append(note(f"This is a simulated session: `python -m pipeline evaluate "
                                f"{ctx.session_root.as_posix()}` adds the evaluated errors.", "muted"))
     return sec

@@ -83,7 +83,7 @@ class TransformSpec(_Model):
     @model_validator(mode="after")
     def _rotation(self) -> TransformSpec:
         R = np.asarray(self.R, float)
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        if np.abs(R).max() > 1 + 1e-6 or np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
             raise ValueError("R is not a rotation matrix (orthonormal, det +1, tolerance 1e-6)")
         return self
 
@@ -130,7 +130,7 @@ class Board(_Model):
     @model_validator(mode="after")
     def _orthonormal(self) -> Board:
         u, v = np.asarray(self.u_axis), np.asarray(self.v_axis)
-        if abs(np.linalg.norm(u) - 1) > 1e-6 or abs(np.linalg.norm(v) - 1) > 1e-6 or abs(u @ v) > 1e-6:
+        if abs(math.hypot(*u) - 1) > 1e-6 or abs(math.hypot(*v) - 1) > 1e-6 or abs(u @ v) > 1e-6:
             raise ValueError("u_axis and v_axis must be orthonormal (tolerance 1e-6)")
         return self
 
@@ -512,9 +512,9 @@ def _check_ranges(m: Manifest) -> None:
         if any(abs(d) > 1e4 for d in c.dist):
             raise ManifestError(f"{where}.dist", "distortion coefficient beyond ±1e4")
     t = np.asarray(m.rig_nominal.left_to_right.t, float)
-    if not 1.0 <= float(np.linalg.norm(t)) <= 1e5:
+    if not 1.0 <= math.hypot(*t) <= 1e5:
         raise ManifestError(f"{MANIFEST}: rig_nominal.left_to_right.t",
-                            f"baseline {float(np.linalg.norm(t)):g} mm: must be between 1 mm and 100 m")
+                            f"baseline {math.hypot(*t):g} mm: must be between 1 mm and 100 m")
     for b in m.test_object.boards:
         where = f"{MANIFEST}: test_object.boards.{b.name}"
         d = b.dots

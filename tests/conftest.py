@@ -154,3 +154,18 @@ def sample_run(bench_small_session: Path) -> Path:
     r = run_cli("evaluate", str(work))
     assert r.returncode == 0, r.stderr[-3000:]
     return work / "out"
+
+
+# --------------------------------------------------------------------------- order
+
+RENDER_HEAVY = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py")
+"""Test files that render several sessions of their own: collected first, so that with
+``pytest -n 2 --dist loadfile`` (``make test``) their renders start at once, beside the rest."""
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Put :data:`RENDER_HEAVY` files first (the order within a file is kept)."""
+    def heavy(item) -> int:
+        rel = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
+        return RENDER_HEAVY.index(rel) if rel in RENDER_HEAVY else len(RENDER_HEAVY)
+    items.sort(key=heavy)

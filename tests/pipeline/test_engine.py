@@ -200,3 +200,16 @@ def test_code_version_follows_relative_imports_and_skips_main():
     files = {f.relative_to(ROOT).as_posix() for f in code_files("stages.detect_marks")}
     assert "pipeline/photogrammetry/marks/dots.py" in files and "pipeline/photogrammetry/geometry.py" in files
     assert "pipeline/cli.py" not in files and "stages/orient.py" not in files
+
+
+def test_two_runs_of_one_session_at_once_take_turns(minimal_session, tmp_path):
+    """Two runs started together on one session: the out/ lock makes the second wait, then find
+    every stage cached (each stage runs once, both exit 0, the outputs are whole)."""
+    from concurrent.futures import ThreadPoolExecutor
+    cfg = _config(tmp_path, make_b={"sleep_s": 0.3})
+    with ThreadPoolExecutor(2) as ex:
+        outcomes = list(ex.map(lambda _: _run(minimal_session, cfg), range(2)))
+    assert [o.exit_code for o in outcomes] == [0, 0]
+    ran = [sorted(n for n, s in _statuses(o).items() if s == "ran") for o in outcomes]
+    assert sorted(ran, key=len) == [[], ["make_a", "make_b", "make_c", "make_d"]], ran
+    assert len(list((minimal_session / "out" / "b").glob("part*.txt"))) == 3

@@ -22,6 +22,7 @@ from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
+    MarksTest,
     PoseGzu,
     RadialChoice,
     RegistrationFit,
@@ -29,6 +30,8 @@ from pipeline.photogrammetry.registration import (
     design_from_manifest,
     fit_osk_to_oskm,
     load_pose_marks,
+    marks_rejection,
+    marks_test,
     measure_pose,
     pose_inconsistency,
     pose_problem,
@@ -58,24 +61,38 @@ class Params(StageParams):
     arm_sigma_mm: float = 0.0
     """Random (non-radial) error of the arm's realization per axis, mm, added to the weights."""
     max_fit_rms_mm: float = 3.0
-    """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped."""
+    """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped (a gross check)."""
     max_gap_px: float = 2.0
-    """A pose with a mark whose left and right rays miss each other by more (px) is dropped."""
+    """A pose with a mark whose left and right rays miss each other by more (px) is dropped (a gross check)."""
+    marks_chi2_level: float = 0.9999
+    """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
+    test :func:`pipeline.photogrammetry.registration.marks_test`, 6 dof with three marks) at
+    this level is dropped, naming the suspect mark (1: no test). On the 90 poses of 15 rendered
+    sessions the good poses reached χ² 22.5 (p 0.001: the σ of the marks is a little
+    optimistic), a misdetected mark 75–86; the level's bound is 27.9."""
 
 
-def _measure_all(poses, design, rig, params: Params) -> tuple[dict[str, PoseGzu], dict[str, str]]:
+def _measure_all(poses, design, rig, params: Params
+                 ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest]]:
+    """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
+    marks' χ² test of the measured ones."""
     used: dict[str, PoseGzu] = {}
     dropped: dict[str, str] = {}
+    tests: dict[str, MarksTest] = {}
     for pm in poses:
         why = pose_problem(pm, design, rig)
         if why is None:
             pg = measure_pose(pm, design, rig)
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
+            if np.all(np.isfinite(pg.gzu_osk)):
+                tests[pm.name] = marks_test(pm, design, rig, pg)
+                if why is None and params.marks_chi2_level < 1:
+                    why = marks_rejection(tests[pm.name], params.marks_chi2_level)
             if why is None:
                 used[pm.name] = pg
         if why is not None:
             dropped[pm.name] = why
-    return used, dropped
+    return used, dropped, tests
 
 
 def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, params: Params,
@@ -109,7 +126,7 @@ def run(ctx: StageContext) -> StageResult:
     csv_of = {rel: e["marks_csv"] for rel, e in det.items() if isinstance(e, dict) and e.get("marks_csv")}
     design = design_from_manifest(m.manipulator)
     poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, ctx.session.registration_images(), csv_of)
-    used, dropped = _measure_all(poses, design, rig, params)
+    used, dropped, tests = _measure_all(poses, design, rig, params)
     warnings = [f"registration pose {n} dropped: {why}" for n, why in dropped.items()]
     if len(used) < MIN_POSES:
         detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
@@ -163,6 +180,9 @@ def run(ctx: StageContext) -> StageResult:
                        marks_fit_rms_mm=pg.fit_rms_mm, marks_gap_px=pg.gap_px)
         else:
             row["reason"] = dropped[pm.name]
+        if pm.name in tests:
+            mt = tests[pm.name]
+            row.update(marks_chi2=mt.chi2, marks_chi2_dof=mt.dof, marks_suspect=mt.worst_mark)
         pose_rows.append(row)
     kin = {"r_scale": fit.r_scale, "dr_mm": fit.dr_mm,
            "sigma_r_scale": float(sig[6]), "sigma_dr_mm": float(sig[7]),

@@ -48,6 +48,11 @@ class PoseRec(Record):
     residual_mm: Optional[Residual] = None
     marks_fit_rms_mm: Num = None
     marks_gap_px: Optional[list[Optional[float]]] = None
+    marks_chi2: Num = None
+    """χ² of the pose's marks against the design geometry in units of their σ (``marks_chi2_dof`` dof)."""
+    marks_chi2_dof: Optional[int] = None
+    marks_suspect: Optional[str] = None
+    """The mark whose removal lowers ``marks_chi2`` most."""
 
 
 class Jacobian(Record):

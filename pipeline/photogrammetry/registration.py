@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import least_squares
 from scipy.stats import chi2
 
 from pipeline.common.errors import InputFileError
@@ -228,6 +229,80 @@ def pose_inconsistency(pg: PoseGzu, max_fit_rms_mm: float, max_gap_px: float) ->
     if worst > max_gap_px:
         return f"left and right marks do not correspond (ray gap {worst:.2f} px > {max_gap_px:g} px)"
     return None
+
+
+@dataclass(frozen=True)
+class MarksTest:
+    """χ² test of one pose's marks against the design geometry, in units of their σ.
+
+    The arm's pose PSKM → OSK is adjusted to the 4M pixel coordinates of the M design marks
+    in both images (the rig as oriented, each coordinate weighted by its detection σ): with
+    ``dof = 4M − 6`` the weighted residual square sum ``chi2`` follows χ²(dof) when the marks
+    and their σ are right (shape and epipolar disagreements in one figure, in σ rather than mm).
+
+    Attributes
+    ----------
+    chi2 : float
+        Weighted residual square sum (σ units squared).
+    dof : int
+    p_value : float
+        ``P(χ²(dof) > chi2)``.
+    worst_mark : str
+        The mark whose removal lowers ``chi2`` most (the suspect when the test fails).
+    worst_drop : float
+        That lowering (σ units squared; the other marks then fit with ``chi2 − worst_drop``).
+    residual_px : dict
+        Mark name → (xl, yl, xr, yr) residual of the adjustment with every mark, px.
+    """
+
+    chi2: float
+    dof: int
+    p_value: float
+    worst_mark: str
+    worst_drop: float
+    residual_px: dict[str, tuple[float, float, float, float]]
+
+
+def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, sg: np.ndarray, rig: Rig, R0: np.ndarray,
+                  t0: np.ndarray) -> tuple[float, np.ndarray]:
+    """Least-squares PSKM → OSK pose to the marks' pixels (4M,) with σ (4M,), from (R0, t0):
+    (χ², residuals (4M,) px)."""
+    def resid(x: np.ndarray) -> np.ndarray:
+        X = marks_pskm @ (rotvec_to_matrix(x[:3]) @ R0).T + t0 + x[3:]
+        uv = np.concatenate([rig.left.project(X, rig.osk_to_left), rig.right.project(X, rig.osk_to_right)], 1)
+        return (uv.reshape(-1) - px) / sg
+
+    sol = least_squares(resid, np.zeros(6), method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
+    r = resid(sol.x)
+    return float(r @ r), r * sg
+
+
+def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu) -> MarksTest:
+    """:class:`MarksTest` of a measured pose (``pg`` from :func:`measure_pose` gives the start)."""
+    px, sg = pose_pixels(pm, design)
+    R0, t0 = fit_rigid(design.marks_pskm, pg.marks_osk)
+    c2, r = _adjust_marks(design.marks_pskm, px, sg, rig, R0, t0)
+    M = len(design.mark_names)
+    dof = 4 * M - 6
+    drops = {}
+    for k, name in enumerate(design.mark_names):
+        keep = np.ones(M, bool)
+        keep[k] = False
+        sel = np.repeat(keep, 4)
+        c2k, _ = _adjust_marks(design.marks_pskm[keep], px[sel], sg[sel], rig, R0, t0)
+        drops[name] = c2 - c2k
+    worst = max(drops, key=lambda n: drops[n])
+    res = {n: tuple(float(v) for v in r[4 * k:4 * k + 4]) for k, n in enumerate(design.mark_names)}
+    return MarksTest(c2, dof, float(chi2.sf(c2, dof)), worst, float(drops[worst]), res)  # type: ignore[arg-type]
+
+
+def marks_rejection(mt: MarksTest, level: float) -> str | None:
+    """Why a pose's marks fail :class:`MarksTest` at ``level`` (e.g. 0.999), naming the suspect mark, or None."""
+    if mt.dof <= 0 or mt.chi2 <= chi2.ppf(level, mt.dof):
+        return None
+    return (f"the marks disagree with their design geometry beyond their σ (χ² {mt.chi2:.1f} > "
+            f"{chi2.ppf(level, mt.dof):.1f}, {mt.dof} dof, level {level:g}); mark {mt.worst_mark} is the suspect "
+            f"(without it χ² {mt.chi2 - mt.worst_drop:.1f})")
 
 
 # --------------------------------------------------------------------------- OSK → OSKM

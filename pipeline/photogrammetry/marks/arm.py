@@ -41,25 +41,66 @@ def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, 
     Returns (corners (4, 2) px, σ of the centre (px, per coordinate), method). The σ is
     propagated from the offset and angle of the four border lines to the diagonal
     intersection (:func:`center_covariance`), each line's residual variance inflated for
-    the correlation of neighbouring edge points. Falls back to the ArUco corners (σ
-    ``mark_sigma_default_px``) when the outside of the border has too little contrast.
+    the correlation of neighbouring edge points. The refined border must be the one ArUco
+    found (:func:`_same_border`: each side within ``0.6`` cell of ArUco's at its middle, a
+    single ArUco corner may be off by more). Falls back to the ArUco corners when the outside
+    of the border has too little contrast or the lines lock onto another edge; their centre
+    then gets the σ ArUco's corners support, ``max(mark_sigma_default_px,
+    mark_sigma_aruco_cells · cell)`` (:func:`aruco_center_sigma_px`).
     """
-    corners = np.asarray(corners_px, float)
-    sigma = p.mark_sigma_default_px
-    side_px = float(np.mean(np.linalg.norm(np.roll(corners, -1, 0) - corners, axis=1)))
+    aruco = np.asarray(corners_px, float)
+    corners = aruco
+    side_px = float(np.mean(np.linalg.norm(np.roll(aruco, -1, 0) - aruco, axis=1)))
     cell_px = side_px / n_cells
+    fallback = (aruco, aruco_center_sigma_px(cell_px, p), "aruco")
+    sigma = fallback[1]
     for _ in range(iterations):
         res = _border_lines(img, cam, corners, cell_px, p)
         if res is None:
-            return np.asarray(corners_px, float), p.mark_sigma_default_px, "aruco"
+            return fallback
         new, sigma = res
-        if np.max(np.linalg.norm(new - np.asarray(corners_px, float), axis=1)) > 0.6 * cell_px:
-            return np.asarray(corners_px, float), p.mark_sigma_default_px, "aruco"
+        if not _same_border(new, aruco, cell_px):
+            return fallback
         moved = float(np.max(np.linalg.norm(new - corners, axis=1)))
         corners = new
         if moved < 0.005:
             break
     return corners, sigma, "border lines"
+
+
+def aruco_center_sigma_px(cell_px: float, p: DetectorParams) -> float:
+    """σ (px, per coordinate) of a mark centre from ArUco's own corners, for a marker whose
+    cells measure ``cell_px``.
+
+    ArUco's sub-pixel corners are pulled by the nearby edges of the white margin on small or
+    turned markers: on the registration marks of 24 rendered sessions (1042 marks, cells
+    3.2–12 px) the centre from ArUco's corners missed the true one by 0.079 cells RMS, up to
+    0.37 cells, and by 0.05–0.37 cells (0.2–1.24 px) in the seven marks whose border lines
+    had not been accepted; a fixed 0.1 px claimed 10 σ for a 1.2 px miss.
+    """
+    return max(p.mark_sigma_default_px, p.mark_sigma_aruco_cells * cell_px)
+
+
+def _same_border(new: np.ndarray, aruco: np.ndarray, cell_px: float, tol_cells: float = 0.6,
+                 max_corner_cells: float = 1.5) -> bool:
+    """The refined corners (4, 2) outline the border ArUco found (px, both).
+
+    A line that locked onto another edge (the white margin's outer edge, a cell edge inside)
+    sits a whole cell off ArUco's side along all of it; one of ArUco's corners pulled off by
+    a nearby edge (a turned marker's pointed corner) moves the middle of its two sides by
+    only half as much. So: the middle of each of ArUco's sides lies within ``tol_cells`` of
+    the refined side's line, and no corner moved by more than ``max_corner_cells``.
+    """
+    if np.max(np.linalg.norm(new - aruco, axis=1)) > max_corner_cells * cell_px:
+        return False
+    for k in range(4):
+        a, b = new[k], new[(k + 1) % 4]
+        d = b - a
+        n = np.array([-d[1], d[0]]) / (np.linalg.norm(d) + 1e-12)
+        mid = 0.5 * (aruco[k] + aruco[(k + 1) % 4])
+        if abs(float((mid - a) @ n)) > tol_cells * cell_px:
+            return False
+    return True
 
 
 def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px: float, p: DetectorParams

@@ -175,6 +175,14 @@ class DetectorParams:
         Lower bound of a dot's σ, px.
     min_radius_px : float
         Dots smaller than this in the image are not measured.
+    mark_sigma_default_px : float
+        Lower bound of the σ (px) of an arm mark's centre taken from ArUco's corners (when its
+        border lines are not usable).
+    mark_sigma_aruco_cells : float
+        σ of such a centre in cells of the marker (see
+        :func:`pipeline.photogrammetry.marks.arm.aruco_center_sigma_px`).
+    mark_window_cells : float
+        Half-width of the edge window across an arm mark's border, in cells.
     """
 
     rays_per_px: float = 1.0
@@ -195,6 +203,7 @@ class DetectorParams:
     sigma_floor_px: float = 0.005
     min_radius_px: float = 3.0
     mark_sigma_default_px: float = 0.1
+    mark_sigma_aruco_cells: float = 0.15
     mark_window_cells: float = 0.5
     ray_asym_k: float = 3.0
     ray_asym_floor: float = 0.05

@@ -228,3 +228,84 @@ def test_deterministic(tilted):
     cam, spec, img, _, det = tilted
     again = detect_image(img, "tilted.png", cam, [board_model(spec)], [], DetectorParams())
     assert np.array_equal(again.boards["tilted"].dots.xy, det.boards["tilted"].dots.xy)
+
+
+# --------------------------------------------------------------------------- arm marks: one ArUco corner pulled off
+
+
+def _turned_arm_mark(cell_px: float = 4.4, turn_deg: float = 45.0, size: int = 160, seed: int = 3):
+    """An ArUco arm mark (DICT_4X4_50 id 41, one white cell of margin on a mid-grey ground)
+    turned by ``turn_deg`` with cells of ``cell_px``, drawn by OpenCV at 8× and area-averaged,
+    blurred (σ 0.7 px) with noise: (image in [0, 1], true centre px, camera)."""
+    k = 8
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    marker = cv2.aruco.generateImageMarker(d, 41, 6 * 40)
+    plate = np.pad(marker, 40, constant_values=255)          # one cell of white margin
+    big = np.full((size * k, size * k), 110, np.uint8)
+    centre = np.array([size / 2 + 0.3, size / 2 - 0.2])
+    s = cell_px * k / 40
+    A = cv2.getRotationMatrix2D((plate.shape[1] / 2, plate.shape[0] / 2), turn_deg, s)
+    A[:, 2] += centre * k - (plate.shape[1] / 2, plate.shape[0] / 2)
+    cv2.warpAffine(plate, A, big.shape[::-1], dst=big, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+    img = cv2.resize(big.astype(np.float32) / 255.0, (size, size), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7) + np.random.default_rng(seed).normal(0, 0.01, img.shape)
+    cam = Camera(size, size, 700.0, 700.0, (size - 1) / 2, (size - 1) / 2, np.zeros(5))
+    # pixel centres at integers: the plate's centre ((W − 1)/2 in its pixels) lands at A·it in the 8× image,
+    # whose pixels k i … k i + k − 1 average into pixel i, centred at k i + (k − 1)/2
+    w = plate.shape[1]
+    true_big = A @ np.array([(w - 1) / 2, (w - 1) / 2, 1.0])
+    return np.clip(img, 0, 1).astype(np.float32), (true_big - (k - 1) / 2) / k, cam
+
+
+def _aruco_hit(img):
+    from pipeline.photogrammetry.marks.aruco import detect_aruco
+    hits = [h for h in detect_aruco(np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8), ["DICT_4X4_50"]) if h.id == 41]
+    assert len(hits) == 1
+    return hits[0]
+
+
+@pytest.mark.parametrize("pull_cells", [0.62, 0.9])
+def test_arm_mark_survives_one_pulled_aruco_corner(pull_cells):
+    """One of ArUco's corners pulled along a side by more than 0.6 cell (as ArUco's sub-pixel
+    corner at a turned small marker's pointed corner, hist_e/pose_04 left M2: 2.7 px at 4.4 px
+    cells): the border lines are still accepted and the centre stays within 0.05 px of the truth
+    (the ArUco corners alone miss it by a quarter pixel or more)."""
+    from pipeline.photogrammetry.marks.arm import detect_arm_mark
+    from pipeline.photogrammetry.marks.aruco import MarkerHit
+    from pipeline.photogrammetry.marks.models import ArmMarkModel
+    img, centre, cam = _turned_arm_mark()
+    hit = _aruco_hit(img)
+    c = hit.corners.copy()
+    cell = float(np.mean(np.linalg.norm(np.roll(c, -1, 0) - c, axis=1))) / 6
+    along = (c[0] - c[1]) / np.linalg.norm(c[0] - c[1])
+    c[1] += pull_cells * cell * along
+    pulled = MarkerHit(hit.dictionary, hit.id, c)
+    mark = ArmMarkModel("M2", 41, "DICT_4X4_50", 30.0)
+    good = detect_arm_mark(img, cam, mark, hit, DetectorParams())
+    det = detect_arm_mark(img, cam, mark, pulled, DetectorParams())
+    assert good.method == det.method == "border lines"
+    assert np.linalg.norm(good.xy - centre) < 0.05
+    assert np.linalg.norm(det.xy - centre) < 0.05
+    assert np.linalg.norm(diagonal_center(c) - centre) > 0.25
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 30.0, 45.0])
+def test_arm_mark_fallback_sigma_is_honest(turn_deg):
+    """When the border lines are not accepted (here: a corner pulled along a side by 1.3 cells,
+    so the middle of the next side is off by more than 0.6 cell), the centre comes from
+    ArUco's corners with σ 0.15 cell; that σ covers the miss of the centre of ArUco's own
+    corners (within 3σ), which the fixed 0.1 px claimed before did not always."""
+    from pipeline.photogrammetry.marks.arm import aruco_center_sigma_px, detect_arm_mark
+    from pipeline.photogrammetry.marks.aruco import MarkerHit
+    from pipeline.photogrammetry.marks.models import ArmMarkModel
+    img, centre, cam = _turned_arm_mark(turn_deg=turn_deg)
+    hit = _aruco_hit(img)
+    p = DetectorParams()
+    c = hit.corners.copy()
+    cell = float(np.mean(np.linalg.norm(np.roll(c, -1, 0) - c, axis=1))) / 6
+    assert np.linalg.norm(diagonal_center(c) - centre) < 3 * np.sqrt(2) * aruco_center_sigma_px(cell, p)
+    c[1] += 1.3 * cell * (c[0] - c[1]) / np.linalg.norm(c[0] - c[1])
+    det = detect_arm_mark(img, cam, ArmMarkModel("M2", 41, "DICT_4X4_50", 30.0), MarkerHit(hit.dictionary, 41, c), p)
+    assert det.method == "aruco"
+    cell_seen = float(np.mean(np.linalg.norm(np.roll(c, -1, 0) - c, axis=1))) / 6   # from the corners it got
+    assert det.sigma == pytest.approx(0.15 * cell_seen)

@@ -185,3 +185,63 @@ def test_real_pipeline_registration(sample_run: Path):
     reg = read_json(sample_run / "registration.json")
     assert reg["n_poses_used"] >= 3
     assert ev["registration"]["rms_mm"] < 5.0
+
+
+# --------------------------------------------------------------------------- one misdetected mark
+
+PULLED_M2_PX = (-1.18, -0.25)
+"""hist_x15 (bench/history_series.py: hist_e at seed 15, 0.3° of yaw), pose_04 left M2: the
+centre from ArUco's corners minus the true one (one corner pulled 2.7 px along a side), which
+the detector used to report with σ 0.1 px."""
+
+
+def registration_state_error(out: Path, session_root: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(estimated − true registration state (8,), its state covariance (8, 8)) (rad, mm, 1, mm)."""
+    from pipeline.photogrammetry.geometry import matrix_to_rotvec
+    reg = read_json(out / "registration.json")
+    t = json.loads((session_root / "truth" / "truth.json").read_text())
+    est = Transform.from_json(reg["osk_to_oskm"], "osk", "oskm")
+    tr = Transform.from_json(t["osk_to_oskm"], "osk", "oskm")
+    k, kt = reg["kinematic_error"], t["kinematic_error"]
+    d = np.r_[matrix_to_rotvec(est.R @ tr.R.T), est.t - tr.t, k["r_scale"] - kt["r_scale"], k["dr_mm"] - kt["dr_mm"]]
+    return d, np.asarray(reg["state_covariance"]["matrix"])
+
+
+def test_misdetected_mark_drops_its_pose(oriented: Path, tmp_path: Path):
+    """Real marks and orientation of bench_small (detect_marks, orient), one mark moved by the
+    error the ArUco fallback made (pose_04 left M2, σ 0.1 px): the pose's marks fail the χ²
+    test against the design geometry, the pose is dropped with a warning naming it and M2,
+    and the registration matches the truth within its σ (Mahalanobis², 8 dof, below the 99.9 %
+    point); without the test the same marks corrupt it (σ0 inflated)."""
+    from scipy.stats import chi2
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("marks", "detections.json", "orientation.json"):
+        src = oriented / "out" / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, out / name)
+    clean = run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"])
+    reg = read_json(out / "registration.json")
+    assert reg["n_poses_used"] == 6 and not any("dropped" in w for w in clean.warnings)
+    f = out / "marks" / "registration" / "pose_04" / "left.png.csv"
+    rows = list(csv.DictReader(open(f)))
+    with open(f, "w") as fh:
+        fh.write("mark,x,y,sigma_px\n")
+        for r in rows:
+            x, y, s = float(r["x"]), float(r["y"]), float(r["sigma_px"])
+            if r["mark"] == "M2":
+                x, y, s = x + PULLED_M2_PX[0], y + PULLED_M2_PX[1], 0.1
+            fh.write(f"{r['mark']},{x:.4f},{y:.4f},{s}\n")
+    res = run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"])
+    reg = read_json(out / "registration.json")
+    p4 = next(p for p in reg["poses"] if p["name"] == "pose_04")
+    assert not p4["used"] and "M2" in p4["reason"] and "χ²" in p4["reason"]
+    assert p4["marks_suspect"] == "M2" and p4["marks_chi2"] > 30
+    assert any("pose_04" in w and "M2" in w for w in res.warnings)
+    assert reg["n_poses_used"] == 5 and reg["variance_factor"] == 1.0
+    d, C = registration_state_error(out, oriented)
+    m2 = float(d @ np.linalg.pinv(C) @ d)
+    assert m2 < chi2.ppf(0.999, 8)
+    run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"],
+              marks_chi2_level=1.0)
+    bad = read_json(out / "registration.json")
+    assert bad["n_poses_used"] == 6 and bad["sigma0"] > 2 * reg["sigma0"]

@@ -66,10 +66,15 @@ class Params(StageParams):
     """A pose with a mark whose left and right rays miss each other by more (px) is dropped (a gross check)."""
     marks_chi2_level: float = 0.9999
     """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
-    test :func:`pipeline.photogrammetry.registration.marks_test`, 6 dof with three marks) at
-    this level is dropped, naming the suspect mark (1: no test). On the 90 poses of 15 rendered
-    sessions the good poses reached χ² 22.5 (p 0.001: the σ of the marks is a little
-    optimistic), a misdetected mark 75–86; the level's bound is 27.9."""
+    test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
+    orientation's covariance, 6 dof with three marks) at this level (bound 27.9) is dropped,
+    naming the suspect mark (1: no test). Measured on rendered sessions: the good poses of
+    bench_small, hist_a–e and the 2048² bench reach χ² 20.8; the misdetected marks of hist_e
+    and hist_x15 (pose_04, before the detector kept their border lines) 75–86; on variants
+    (dim16, small GZU scenes) 4 of 60 poses exceed the bound, each with the suspect mark
+    0.08–0.18 px (2.5–5σ per coordinate, in one image or both) off the truth; dropping them
+    moved the registration closer to the truth in two of those three sessions (working-area
+    RMS 1.09 → 0.36 mm, 0.42 → 0.18 mm) and farther, within its σ, in one (0.20 → 0.42 mm)."""
 
 
 def _measure_all(poses, design, rig, params: Params

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
 from scipy.stats import chi2
 
@@ -32,7 +33,7 @@ from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_table_csv
 from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
 from pipeline.photogrammetry.kinematics import Command
-from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig
+from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig, perturb_rig, rig_state_covariance
 
 # --------------------------------------------------------------------------- records
 
@@ -236,9 +237,11 @@ class MarksTest:
     """χ² test of one pose's marks against the design geometry, in units of their σ.
 
     The arm's pose PSKM → OSK is adjusted to the 4M pixel coordinates of the M design marks
-    in both images (the rig as oriented, each coordinate weighted by its detection σ): with
-    ``dof = 4M − 6`` the weighted residual square sum ``chi2`` follows χ²(dof) when the marks
-    and their σ are right (shape and epipolar disagreements in one figure, in σ rather than mm).
+    in both images (the rig as oriented), weighted by the inverse of their covariance: the
+    detection σ of each mark plus the orientation's uncertainty projected into the pixels
+    (``orientation.json: rig_covariance``, when there is one). With ``dof = 4M − 6`` the
+    weighted residual square sum ``chi2`` follows χ²(dof) when the marks and their σ are right:
+    shape and epipolar disagreements in one figure, in σ rather than mm.
 
     Attributes
     ----------
@@ -263,25 +266,49 @@ class MarksTest:
     residual_px: dict[str, tuple[float, float, float, float]]
 
 
-def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, sg: np.ndarray, rig: Rig, R0: np.ndarray,
+def _project_marks(X: np.ndarray, rig: Rig) -> np.ndarray:
+    """Flattened pixels ``[xl, yl, xr, yr] × marks`` (4M,) of OSK points (M, 3)."""
+    return np.concatenate([rig.left.project(X, rig.osk_to_left), rig.right.project(X, rig.osk_to_right)], 1).reshape(-1)
+
+
+def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: Rig, R0: np.ndarray,
                   t0: np.ndarray) -> tuple[float, np.ndarray]:
-    """Least-squares PSKM → OSK pose to the marks' pixels (4M,) with σ (4M,), from (R0, t0):
-    (χ², residuals (4M,) px)."""
+    """Generalized least-squares PSKM → OSK pose to the marks' pixels (4M,) with covariance
+    (4M, 4M), from (R0, t0): (χ², residuals (4M,) px)."""
+    L = np.linalg.cholesky(cov)
+
     def resid(x: np.ndarray) -> np.ndarray:
         X = marks_pskm @ (rotvec_to_matrix(x[:3]) @ R0).T + t0 + x[3:]
-        uv = np.concatenate([rig.left.project(X, rig.osk_to_left), rig.right.project(X, rig.osk_to_right)], 1)
-        return (uv.reshape(-1) - px) / sg
+        return solve_triangular(L, _project_marks(X, rig) - px, lower=True)
 
     sol = least_squares(resid, np.zeros(6), method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
     r = resid(sol.x)
-    return float(r @ r), r * sg
+    return float(r @ r), L @ r
+
+
+def _rig_pixel_covariance(X: np.ndarray, rig: Rig, rig_cov: np.ndarray) -> np.ndarray:
+    """(4M, 4M) covariance of the projected marks (OSK points X (M, 3)) from the rig state's
+    covariance (30, 30): ``J C Jᵀ``, J by ±1σ secants of each rig-state component."""
+    steps = np.sqrt(np.clip(np.diag(rig_cov), 0.0, None))
+    J = np.zeros((4 * len(X), len(steps)))
+    for k, h in enumerate(steps):
+        if h <= 0:
+            continue
+        d = np.zeros(len(steps))
+        d[k] = h
+        J[:, k] = (_project_marks(X, perturb_rig(rig, d)) - _project_marks(X, perturb_rig(rig, -d))) / (2 * h)
+    return J @ rig_cov @ J.T
 
 
 def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu) -> MarksTest:
     """:class:`MarksTest` of a measured pose (``pg`` from :func:`measure_pose` gives the start)."""
     px, sg = pose_pixels(pm, design)
     R0, t0 = fit_rigid(design.marks_pskm, pg.marks_osk)
-    c2, r = _adjust_marks(design.marks_pskm, px, sg, rig, R0, t0)
+    cov = np.diag(sg ** 2)
+    rig_cov = rig_state_covariance(rig)
+    if rig_cov is not None:
+        cov = cov + _rig_pixel_covariance(design.marks_pskm @ R0.T + t0, rig, rig_cov)
+    c2, r = _adjust_marks(design.marks_pskm, px, cov, rig, R0, t0)
     M = len(design.mark_names)
     dof = 4 * M - 6
     drops = {}
@@ -289,11 +316,12 @@ def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu) -> Marks
         keep = np.ones(M, bool)
         keep[k] = False
         sel = np.repeat(keep, 4)
-        c2k, _ = _adjust_marks(design.marks_pskm[keep], px[sel], sg[sel], rig, R0, t0)
+        c2k, _ = _adjust_marks(design.marks_pskm[keep], px[sel], cov[np.ix_(sel, sel)], rig, R0, t0)
         drops[name] = c2 - c2k
     worst = max(drops, key=lambda n: drops[n])
-    res = {n: tuple(float(v) for v in r[4 * k:4 * k + 4]) for k, n in enumerate(design.mark_names)}
-    return MarksTest(c2, dof, float(chi2.sf(c2, dof)), worst, float(drops[worst]), res)  # type: ignore[arg-type]
+    res = {n: (float(r[4 * k]), float(r[4 * k + 1]), float(r[4 * k + 2]), float(r[4 * k + 3]))
+           for k, n in enumerate(design.mark_names)}
+    return MarksTest(c2, dof, float(chi2.sf(c2, dof)), worst, float(drops[worst]), res)
 
 
 def marks_rejection(mt: MarksTest, level: float) -> str | None:

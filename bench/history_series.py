@@ -82,7 +82,12 @@ OSKM Z (the mast). Each change persists in the sessions after it. The sizes are 
 smallest change each group detects in 95 % of the pairs on bench_small (bench/history_bench.py):
 0.2 % of arm scale would go unnoticed there. (hist_e at seed 15 with a 0.3° yaw had one arm mark
 misdetected in pose_04, registration RMS 5.5 mm: r_scale fell back to fixed and the yaw was lost
-in the σ inflated by the variance factor 14.6.)"""
+in the σ inflated by the variance factor 14.6. The cause: ArUco's corner of the turned M2 in the
+left image was 2.7 px off, the detector then discarded its right border lines and kept ArUco's
+centre, 1.2 px off, with σ 0.1 px; hist_e itself had the same in pose_04, 0.96 px off. Since the
+detector keeps those border lines, gives ArUco's centre a σ from the cell size, and register_arm
+drops a pose whose marks fail a χ² test against the design geometry, that session registers with
+RMS 1.47 mm, σ0 1.06, r_scale estimated, and the history flags bsk_to_oskm.)"""
 
 EXPECTED_GROUPS: dict[tuple[str, str], set[str]] = {
     ("hist_a", "hist_b"): set(),

@@ -31,6 +31,7 @@ from pipeline.photogrammetry.registration import (
     fit_osk_to_oskm,
     load_pose_marks,
     marks_rejection,
+    marks_scale,
     marks_test,
     measure_pose,
     pose_inconsistency,
@@ -67,37 +68,43 @@ class Params(StageParams):
     marks_chi2_level: float = 0.9999
     """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
     test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
-    orientation's covariance, 6 dof with three marks) at this level (bound 27.9) is dropped,
-    naming the suspect mark (1: no test). Measured on rendered sessions: the good poses of
-    bench_small, hist_a–e and the 2048² bench reach χ² 20.8; the misdetected marks of hist_e
-    and hist_x15 (pose_04, before the detector kept their border lines) 75–86; on variants
-    (dim16, small GZU scenes) 4 of 60 poses exceed the bound, each with the suspect mark
-    0.08–0.18 px (2.5–5σ per coordinate, in one image or both) off the truth; dropping them
-    moved the registration closer to the truth in two of those three sessions (working-area
-    RMS 1.09 → 0.36 mm, 0.42 → 0.18 mm) and farther, within its σ, in one (0.20 → 0.42 mm)."""
+    orientation's covariance, 6 dof with three marks) at this level (bound 27.9, scaled up by
+    the session's median χ² over 5.35 when that is above 1) is dropped, naming the suspect mark
+    (1: no test). Measured on rendered sessions (marks of the current detector): the poses
+    of bench_small, hist_a–e and the 2048² bench reach χ² 20.8 and none is dropped; the
+    misdetected marks of hist_e and hist_x15 (pose_04, before the detector kept their border
+    lines) gave 75–86; of 60 poses of variants (dim16, blur, dict5x5, low sun, GZU scenes) one
+    is dropped (gzu_stem_small pose_02, its M1 5σ off the truth in the left image); without
+    the median's scale three more would be (dim16, gzu_checker_small: marks 2.5–3.5σ off)."""
 
 
 def _measure_all(poses, design, rig, params: Params
                  ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest]]:
     """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
-    marks' χ² test of the measured ones."""
-    used: dict[str, PoseGzu] = {}
+    marks' χ² test of the measured ones (its bound scaled by the session's median, see
+    :func:`~pipeline.photogrammetry.registration.marks_scale`)."""
+    measured: dict[str, PoseGzu] = {}
     dropped: dict[str, str] = {}
     tests: dict[str, MarksTest] = {}
     for pm in poses:
         why = pose_problem(pm, design, rig)
         if why is None:
             pg = measure_pose(pm, design, rig)
-            why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if np.all(np.isfinite(pg.gzu_osk)):
                 tests[pm.name] = marks_test(pm, design, rig, pg)
-                if why is None and params.marks_chi2_level < 1:
-                    why = marks_rejection(tests[pm.name], params.marks_chi2_level)
+            why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if why is None:
-                used[pm.name] = pg
+                measured[pm.name] = pg
         if why is not None:
             dropped[pm.name] = why
-    return used, dropped, tests
+    if params.marks_chi2_level < 1:
+        scale = marks_scale([tests[n] for n in measured])
+        for n in list(measured):
+            why = marks_rejection(tests[n], params.marks_chi2_level, scale)
+            if why is not None:
+                dropped[n] = why
+                del measured[n]
+    return measured, dropped, tests
 
 
 def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, params: Params,

@@ -324,12 +324,29 @@ def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu) -> Marks
     return MarksTest(c2, dof, float(chi2.sf(c2, dof)), worst, float(drops[worst]), res)
 
 
-def marks_rejection(mt: MarksTest, level: float) -> str | None:
-    """Why a pose's marks fail :class:`MarksTest` at ``level`` (e.g. 0.999), naming the suspect mark, or None."""
-    if mt.dof <= 0 or mt.chi2 <= chi2.ppf(level, mt.dof):
+def marks_scale(tests: Sequence[MarksTest]) -> float:
+    """Robust variance factor of the marks' σ over a session's poses: the median χ² over the
+    median of χ²(dof), at least 1.
+
+    The design geometry of another arm, or a detector whose σ is optimistic in some world,
+    lifts every pose's χ² alike; one misdetected mark lifts one pose's. Scaling the bound by
+    the median keeps the test on the pose that stands out (a single bad pose of six does not
+    move the median much)."""
+    ok = [t for t in tests if t.dof > 0 and math.isfinite(t.chi2)]
+    if not ok:
+        return 1.0
+    return max(1.0, float(np.median([t.chi2 / chi2.median(t.dof) for t in ok])))
+
+
+def marks_rejection(mt: MarksTest, level: float, scale: float = 1.0) -> str | None:
+    """Why a pose's marks fail :class:`MarksTest` at ``level`` (e.g. 0.9999) with the bound
+    scaled by ``scale`` (:func:`marks_scale`), naming the suspect mark, or None."""
+    bound = scale * chi2.ppf(level, mt.dof) if mt.dof > 0 else math.inf
+    if mt.chi2 <= bound:
         return None
-    return (f"the marks disagree with their design geometry beyond their σ (χ² {mt.chi2:.1f} > "
-            f"{chi2.ppf(level, mt.dof):.1f}, {mt.dof} dof, level {level:g}); mark {mt.worst_mark} is the suspect "
+    scaled = f", × {scale:.2f} the session's median" if scale > 1 else ""
+    return (f"the marks disagree with their design geometry beyond their σ (χ² {mt.chi2:.1f} > {bound:.1f}: "
+            f"{mt.dof} dof, level {level:g}{scaled}); mark {mt.worst_mark} is the suspect "
             f"(without it χ² {mt.chi2 - mt.worst_drop:.1f})")
 
 

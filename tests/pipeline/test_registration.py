@@ -183,3 +183,55 @@ def test_fixed_term_prior_enters_as_consider_covariance():
     assert F[6, 6] == pytest.approx(0.003 ** 2) and F[7, 7] > 0
     assert np.min(np.linalg.eigvalsh(F)) > -1e-12
     assert not np.any(fit_osk_to_oskm(g, C, POSES, ch).fixed_cov)
+
+
+def _marks_tests(rig, design, rng, moved=None, sigma=0.05):
+    """MarksTest of the six POSES (marks projected from the true design, noise σ); ``moved``:
+    (pose index, mark, side, (dx, dy) px) added to one observation."""
+    from pipeline.photogrammetry.registration import marks_test
+    out = []
+    for k, c in enumerate(POSES):
+        pm = pose_marks(rig, c, f"p{k}", rng, sigma=sigma)
+        if moved is not None and moved[0] == k:
+            _, name, side, (dx, dy) = moved
+            obs = dict(getattr(pm, side))
+            o = obs[name]
+            obs[name] = MarkObs(o.x + dx, o.y + dy, o.sigma_px)
+            pm = PoseMarks(pm.name, pm.command, obs if side == "left" else pm.left, obs if side == "right" else pm.right)
+        out.append(marks_test(pm, design, rig, measure_pose(pm, design, rig)))
+    return out
+
+
+def test_marks_chi2_flags_the_moved_mark():
+    """One mark moved by 1.2 px (σ 0.05 px) in one of six poses: that pose fails the marks' χ²
+    test naming the mark; the others pass, and over many draws a good pose's χ² follows
+    χ²(6) (mean 6 ± 0.5)."""
+    from pipeline.photogrammetry.registration import marks_rejection, marks_scale
+    rig = synthetic_rig()
+    rng = np.random.default_rng(11)
+    tests = _marks_tests(rig, DESIGN, rng, moved=(3, "M2", "left", (-1.18, -0.25)))
+    scale = marks_scale(tests)
+    why = [marks_rejection(t, 0.9999, scale) for t in tests]
+    assert why[3] is not None and "mark M2 is the suspect" in why[3]
+    assert tests[3].worst_mark == "M2" and tests[3].chi2 - tests[3].worst_drop < 20
+    assert all(w is None for k, w in enumerate(why) if k != 3)
+    c2 = [t.chi2 for _ in range(12) for t in _marks_tests(rig, DESIGN, rng)]
+    assert all(t.dof == 6 for t in tests) and abs(np.mean(c2) - 6.0) < 1.5
+
+
+def test_marks_chi2_scale_absorbs_a_design_off_for_every_pose():
+    """The arm's marks 0.6 mm off their design positions (another arm, the same design): every
+    pose's χ² rises alike (most beyond the bound of level 0.9999), the session's median scales
+    the bound and no pose is dropped, while a moved mark still stands out."""
+    from pipeline.photogrammetry.registration import marks_rejection, marks_scale
+    rig = synthetic_rig()
+    off = ArmDesign(DESIGN.mark_names, MARKS + np.array([[0.6, 0.0, 0.0], [0.0, -0.6, 0.0], [0.0, 0.0, 0.6]]), GZU)
+    rng = np.random.default_rng(12)
+    tests = _marks_tests(rig, off, rng)
+    scale = marks_scale(tests)
+    assert sum(marks_rejection(t, 0.9999, 1.0) is not None for t in tests) >= 4
+    assert all(marks_rejection(t, 0.9999, scale) is None for t in tests)
+    tests = _marks_tests(rig, off, rng, moved=(2, "M3", "right", (2.0, 0.5)))
+    scale = marks_scale(tests)
+    why = [marks_rejection(t, 0.9999, scale) for t in tests]
+    assert why[2] is not None and "M3" in why[2] and sum(w is not None for w in why) == 1

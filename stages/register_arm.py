@@ -192,7 +192,7 @@ def run(ctx: StageContext) -> StageResult:
                        marks_fit_rms_mm=pg.fit_rms_mm, marks_gap_px=pg.gap_px)
         else:
             row["reason"] = dropped[pm.name]
-        if pm.name in tests:
+        if pm.name in tests and np.isfinite(tests[pm.name].chi2):
             mt = tests[pm.name]
             row.update(marks_chi2=mt.chi2, marks_chi2_dof=mt.dof, marks_suspect=mt.worst_mark)
         pose_rows.append(row)

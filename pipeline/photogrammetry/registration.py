@@ -281,6 +281,9 @@ def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: 
         X = marks_pskm @ (rotvec_to_matrix(x[:3]) @ R0).T + t0 + x[3:]
         return solve_triangular(L, _project_marks(X, rig) - px, lower=True)
 
+    r0 = resid(np.zeros(6))
+    if not np.all(np.isfinite(r0)):            # a mark behind a camera: no test, the pose is degenerate
+        return math.inf, np.full(px.shape, np.nan)
     sol = least_squares(resid, np.zeros(6), method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
     r = resid(sol.x)
     return float(r @ r), L @ r

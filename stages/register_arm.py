@@ -22,6 +22,7 @@ from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
+    MarksTest,
     PoseGzu,
     RadialChoice,
     RegistrationFit,
@@ -29,6 +30,9 @@ from pipeline.photogrammetry.registration import (
     design_from_manifest,
     fit_osk_to_oskm,
     load_pose_marks,
+    marks_rejection,
+    marks_scale,
+    marks_test,
     measure_pose,
     pose_inconsistency,
     pose_problem,
@@ -58,24 +62,49 @@ class Params(StageParams):
     arm_sigma_mm: float = 0.0
     """Random (non-radial) error of the arm's realization per axis, mm, added to the weights."""
     max_fit_rms_mm: float = 3.0
-    """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped."""
+    """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped (a gross check)."""
     max_gap_px: float = 2.0
-    """A pose with a mark whose left and right rays miss each other by more (px) is dropped."""
+    """A pose with a mark whose left and right rays miss each other by more (px) is dropped (a gross check)."""
+    marks_chi2_level: float = 0.9999
+    """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
+    test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
+    orientation's covariance, 6 dof with three marks) at this level (bound 27.9, scaled up by
+    the session's median χ² over 5.35 when that is above 1) is dropped, naming the suspect mark
+    (1: no test). Measured on rendered sessions (marks of the current detector): the poses
+    of bench_small, hist_a–e and the 2048² bench reach χ² 20.8 and none is dropped; the
+    misdetected marks of hist_e and hist_x15 (pose_04, before the detector kept their border
+    lines) gave 75–86; of 60 poses of variants (dim16, blur, dict5x5, low sun, GZU scenes) one
+    is dropped (gzu_stem_small pose_02, its M1 5σ off the truth in the left image); without
+    the median's scale three more would be (dim16, gzu_checker_small: marks 2.5–3.5σ off)."""
 
 
-def _measure_all(poses, design, rig, params: Params) -> tuple[dict[str, PoseGzu], dict[str, str]]:
-    used: dict[str, PoseGzu] = {}
+def _measure_all(poses, design, rig, params: Params
+                 ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest]]:
+    """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
+    marks' χ² test of the measured ones (its bound scaled by the session's median, see
+    :func:`~pipeline.photogrammetry.registration.marks_scale`)."""
+    measured: dict[str, PoseGzu] = {}
     dropped: dict[str, str] = {}
+    tests: dict[str, MarksTest] = {}
     for pm in poses:
         why = pose_problem(pm, design, rig)
         if why is None:
             pg = measure_pose(pm, design, rig)
+            if np.all(np.isfinite(pg.gzu_osk)):
+                tests[pm.name] = marks_test(pm, design, rig, pg)
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if why is None:
-                used[pm.name] = pg
+                measured[pm.name] = pg
         if why is not None:
             dropped[pm.name] = why
-    return used, dropped
+    if params.marks_chi2_level < 1:
+        scale = marks_scale([tests[n] for n in measured])
+        for n in list(measured):
+            why = marks_rejection(tests[n], params.marks_chi2_level, scale)
+            if why is not None:
+                dropped[n] = why
+                del measured[n]
+    return measured, dropped, tests
 
 
 def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, params: Params,
@@ -109,7 +138,7 @@ def run(ctx: StageContext) -> StageResult:
     csv_of = {rel: e["marks_csv"] for rel, e in det.items() if isinstance(e, dict) and e.get("marks_csv")}
     design = design_from_manifest(m.manipulator)
     poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, ctx.session.registration_images(), csv_of)
-    used, dropped = _measure_all(poses, design, rig, params)
+    used, dropped, tests = _measure_all(poses, design, rig, params)
     warnings = [f"registration pose {n} dropped: {why}" for n, why in dropped.items()]
     if len(used) < MIN_POSES:
         detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
@@ -163,6 +192,9 @@ def run(ctx: StageContext) -> StageResult:
                        marks_fit_rms_mm=pg.fit_rms_mm, marks_gap_px=pg.gap_px)
         else:
             row["reason"] = dropped[pm.name]
+        if pm.name in tests and np.isfinite(tests[pm.name].chi2):
+            mt = tests[pm.name]
+            row.update(marks_chi2=mt.chi2, marks_chi2_dof=mt.dof, marks_suspect=mt.worst_mark)
         pose_rows.append(row)
     kin = {"r_scale": fit.r_scale, "dr_mm": fit.dr_mm,
            "sigma_r_scale": float(sig[6]), "sigma_dr_mm": float(sig[7]),

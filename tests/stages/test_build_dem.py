@@ -98,7 +98,7 @@ def test_dem_json_follows_the_spec(dem_run):
 
 def test_dem_rmse_against_truth(dem_score):
     """RMSE of the dense DEM against the true surface on the cells with data ≤ 2 mm (measured
-    1.62 mm on bench_small with the true geometry; bench at 2048²: 0.6 mm)."""
+    1.63 mm on bench_small with the true geometry; bench at 2048²: 0.64 mm)."""
     assert dem_score["rmse_mm"] <= 2.0, dem_score
 
 

@@ -4,14 +4,15 @@ orientation and registration (as ``bench/dem_sigma.py``), scored by
 that lost it:
 
 * ``no_points``: no matched pixel triangulates into the cell (a matching gap);
-* ``outlier_voxel`` / ``outlier_speckle``: it had points, but the outlier filter rejected all of them
-  (the statistical / local-surface test, or the speckle pass after it);
+* ``outlier_all_rejected``: it had points, but the outlier tests (the plane or voxel test, the
+  near side of depth steps, the speckle pass after them) rejected all of them;
 * ``centre_refused``: it kept points, but the centre intersection failed or disagreed with them
-  and the point mean was not good enough for the fallback;
-* ``spike`` / ``wall``: cleared afterwards by the spike or wall rule.
+  and the point mean was not good enough for the fallback (spikes included);
+* ``wall``: cleared by the wall rule.
 
-Also the fraction of each session's points near the grid that the outlier filter rejects, and
-its time. Prints one JSON line per session.
+Also the fraction of the points inside the grid that the outlier tests reject, and their time.
+Prints one JSON line per session. The former filter is
+``--param outlier_test='"voxel"' --param step_margin_px=0``.
 
 Usage: ``python bench/dem_completeness.py SESSION_FOLDER... [--param outlier_test='"voxel"']``
 (rendered session folders, e.g. under ``$STEREO_CACHE``; nothing is rendered here).
@@ -94,7 +95,6 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
     finally:
         seen["restore"]()
     grid, P, bad = seen["grid"], seen["P"], seen["bad"]
-    # the speckle pass's rejections: points bad whose pixel the voxel/local test alone kept
     raw = _cell_counts(grid, P)
     kept = _cell_counts(grid, P[~bad])
     ch = seen["ch"]

@@ -107,7 +107,9 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
     The test is iterated: pixels rejected by one pass take no part in the next pass's fits (a
     cluster of outliers does not hide itself by inflating its neighbours' scatter), and the
     pixels near them are judged again against the cleaner planes (only the ``tile``² blocks
-    that hold a newly rejected pixel are recomputed, with a margin of one window).
+    that hold a newly rejected pixel are recomputed, with a margin of one window). The first
+    pass runs on strips of ``4·tile`` rows with the same margin (the same result, with the
+    memory of a strip: at 2048² the whole image's sums took about 0.8 GB).
 
     Parameters
     ----------
@@ -132,10 +134,14 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
         with np.errstate(invalid="ignore"):
             return np.isfinite(d) & (np.abs(r) > k * np.sqrt(s * s + floor_px * floor_px))
 
-    bad = judge(disp, known)
-    new = bad.copy()
     H, W = disp.shape
     m = 2 * window
+    bad = np.zeros(disp.shape, bool)
+    strip = 4 * tile
+    for i0 in range(0, H, strip):          # the first pass in strips of rows: a dozen float64 sums
+        a0, a1 = max(i0 - m, 0), min(i0 + strip + m, H)     # of the strip only, not of the image
+        bad[i0:i0 + strip] = judge(disp[a0:a1], known[a0:a1])[i0 - a0:i0 - a0 + strip]
+    new = bad.copy()
     for _ in range(max(int(iterations), 1) - 1):
         if not np.any(new):
             break

@@ -104,3 +104,20 @@ def test_step_edges_drop_the_near_side_only():
     assert np.all(bad[20:22, 55:95])                                         # below the strip
     assert np.all(bad[30:50, 98:100])                                        # the direct step
     assert not np.any(bad & ~top)
+
+
+def test_the_first_pass_in_strips_equals_the_whole_image():
+    """disparity_plane_outliers runs its first pass on strips of rows (for memory): the same
+    rejections as one pass over the whole map, holes and outliers across the strip borders."""
+    rng = np.random.default_rng(0)
+    H, W = 1100, 700
+    v, u = np.mgrid[0:H, 0:W]
+    d = (50 + 0.02 * u + 0.01 * v + rng.normal(0, 0.1, (H, W))).astype(np.float32)
+    out = rng.random((H, W)) < 0.002
+    d[out] += rng.choice([-3.0, 3.0], int(out.sum())).astype(np.float32)
+    d[rng.random((H, W)) < 0.05] = np.nan
+    d[480:560, 200:500] = np.nan                      # a hole across the first strip border (512)
+    strips = disparity_plane_outliers(d, tile=128)
+    whole = disparity_plane_outliers(d, tile=10 ** 6)
+    assert np.array_equal(strips, whole)
+    assert strips[out & np.isfinite(d)].mean() > 0.9

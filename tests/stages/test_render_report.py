@@ -135,6 +135,10 @@ def test_report_verdicts_and_evaluation(full):
     table = html.split('id="targets-table"', 1)[1].split("</table>", 1)[0]
     assert re.findall(r'data-v="([a-z]+)"', table) == ["pass", "fail", "unreachable"]
     assert "few matches: 15" in summary                                        # a stage's warning
+    # every evaluated figure folded under one line that counts them and names the misses
+    assert "Evaluated against the simulator: 2 of 3 figures meet their goals; misses: lazma_miss_mm" in summary
+    ev = summary.split('id="evaluated"', 1)[1].split("</table>", 1)[0]
+    assert re.findall(r'data-v="([a-z]+)"', ev) == ["meets", "meets", "misses"]       # evaluation.json
 
 
 def test_report_is_self_contained(full):
@@ -238,6 +242,8 @@ def test_report_with_no_outputs_at_all(tmp_path):
         assert f'<section id="{sid}"' in html
     assert "run state: stage statuses unknown" in html
     assert html.count("Not available") >= 6
+    # the final stage draws this very page: it has no record yet, and its chip says so
+    assert "render_report: this page</span>" in html and "orient: no record</span>" in html
 
 
 def test_report_survives_corrupt_input(tmp_path):

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from pipeline.qa.evaluate import is_simulated
-from pipeline.qa.report.blocks import Section, cell, fmt, listing, note, table, verdict_cell
+from pipeline.qa.report.blocks import Section, cell, details, fmt, listing, note, table, verdict_cell
 from pipeline.qa.report.inputs import Ctx
 
 
@@ -86,6 +86,8 @@ def section_first(ctx: Ctx) -> Section:
                                 trows, id="target-verdicts",
                                 note="verdict and 3σ from targets.json; evaluated miss: where the command "
                                      "puts the GZU vs the true target (evaluation.json)."))
+    if head:
+        sec.blocks.append(evaluated_figures(head))
     warnings = list(ctx.run.warnings)
     for st, rec in ctx.metrics.items():
         warnings += [f"{st}: {w}" for w in rec.warnings]
@@ -94,7 +96,6 @@ def section_first(ctx: Ctx) -> Section:
     if warnings:
         sec.blocks.append(listing(f"Warnings ({len(warnings)})", warnings[:6]))
         if len(warnings) > 6:
-            from pipeline.qa.report.blocks import details
             sec.blocks.append(details(f"{len(warnings) - 6} more warnings", [listing("", warnings[6:])]))
     else:
         sec.blocks.append(note("No warnings."))
@@ -104,12 +105,26 @@ def section_first(ctx: Ctx) -> Section:
     return sec
 
 
+def evaluated_figures(head: dict[str, Any]) -> dict[str, Any]:
+    """``evaluation.json: headline`` folded: every evaluated figure with its goal and the verdict
+    the evaluation gave it; the title counts them and names the misses."""
+    judged = {k: h for k, h in head.items() if h.verdict in ("meets", "misses")}
+    misses = [k for k, h in judged.items() if h.verdict == "misses"]
+    rows = [[k, h.value, h.goal, cell(h.verdict or "—", {"meets": "pass", "misses": "fail"}.get(h.verdict, "muted"),
+                                      h.verdict)] for k, h in head.items()]
+    title = (f"Evaluated against the simulator: {len(judged) - len(misses)} of {len(judged)} figures meet "
+             f"their goals" + (f"; misses: {', '.join(misses)}" if misses else ""))
+    return details(title, [table("", ["figure", "value", "goal", "verdict"], rows, id="evaluated",
+                                 note="From evaluation.json (python -m pipeline evaluate), with its verdicts.")])
+
+
 def stage_chips(ctx: Ctx) -> list[dict[str, Any]]:
-    """One chip per declared stage: status, seconds."""
+    """One chip per declared stage: status, seconds (the final stage, which draws this page, has
+    no record of its own yet)."""
     out = []
     for name in ctx.pipe.stages:
         st = ctx.run.stages.get(name)
-        status = st.status if st else "no record"
+        status = st.status if st else ("this page" if name == ctx.pipe.final_stage else "no record")
         cls = {"failed": "fail", "ran": "pass", "skipped": "pass", "earlier": "pass", "stale": "warn"}.get(status,
                                                                                                         "muted")
         secs = f" {st.seconds:.1f} s" if st and st.seconds else ""

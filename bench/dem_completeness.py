@@ -10,8 +10,10 @@ that lost it:
   and the point mean was not good enough for the fallback (spikes included);
 * ``wall``: cleared by the wall rule.
 
-Also the fraction of the points inside the grid that the outlier tests reject, and their time.
-Prints one JSON line per session. The former filter is
+Also the same counts over the scored cells seen at low incidence (``lost_low_incidence_by_reason``:
+the true surface normal within ``LOW_INCIDENCE_DEG`` of the rays to both cameras' centres), where
+a cell should seldom be lost, the fraction of the points inside the grid that the outlier tests
+reject, and their time. Prints one JSON line per session. The former filter is
 ``--param outlier_test='"voxel"' --param step_margin_px=0``.
 
 Usage: ``python bench/dem_completeness.py SESSION_FOLDER... [--param outlier_test='"voxel"']``
@@ -44,6 +46,8 @@ from tests.stages.test_build_dem import make_ctx, write_true_geometry  # noqa: E
 KEYS = ("rmse_mm", "completeness", "completeness_all_cells", "completeness_in_shadow", "normalized_rms",
         "frac_over_3sigma",
         "abs_err_mm.p99", "abs_err_mm.max", "cells_scored")
+LOW_INCIDENCE_DEG = 40.0
+"""Cells whose true surface faces both cameras within this angle (degrees) are seen at low incidence."""
 
 
 def _capture() -> dict[str, Any]:
@@ -92,6 +96,7 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
             sc = evaluate.score_dem(work / "out", session / "truth", truth)
             z = read_float_tif(work / "out" / "dem" / "dem.tif")
             mask = _scored_mask(work / "out", session / "truth", truth)
+            incidence = _incidence_deg(work / "out", session / "truth", truth)
     finally:
         seen["restore"]()
     grid, P, bad = seen["grid"], seen["P"], seen["bad"]
@@ -109,6 +114,7 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
         np.savez_compressed(npz, z=z, mask=mask, raw=raw, kept=kept, walls=ch.walls, zc=ch.z,
                             cz=seen["cells"].z, spread=seen["cells"].spread, count=seen["cells"].count,
                             **{f"lost_{k}": v for k, v in reasons.items()})
+    low = mask & (incidence <= LOW_INCIDENCE_DEG)
     x0, x1, y0, y1 = grid.bounds
     near = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
     return {"session": session.name, **{k: sc.get(k) for k in KEYS},
@@ -116,7 +122,9 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
             "timings_s": res.details["timings_s"],
             "rejected_fraction_in_grid": float(bad[near].mean()),
             "lost_cells": int(lost.sum()), "lost_by_reason": {k: int(v.sum()) for k, v in reasons.items()},
-            "lost_partly_rejected": int((lost & (kept > 0) & (kept < raw)).sum())}
+            "lost_partly_rejected": int((lost & (kept > 0) & (kept < raw)).sum()),
+            "cells_scored_low_incidence": int(low.sum()),
+            "lost_low_incidence_by_reason": {k: int((v & low).sum()) for k, v in reasons.items()}}
 
 
 def _scored_mask(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
@@ -139,6 +147,27 @@ def _scored_mask(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
     if seen is not None and lit is not None:
         mask &= seen & lit
     return mask
+
+
+def _incidence_deg(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
+    """(rows, cols) the larger over the two cameras of the angle (degrees) between the true surface
+    normal at each DEM cell centre and the ray from its true surface point to the camera centre
+    (NaN off the truth)."""
+    g = DemGrid.from_json(read_json(out / "dem" / "dem.json"))
+    tz = read_float_tif(truth_dir / "dem_truth.tif").astype(float)
+    tmeta = read_json(truth_dir / "dem_truth.json")
+    XX, YY = g.centers()
+    gy, gx = np.gradient(tz, float(tmeta["cell_mm"]))
+    n = np.stack([evaluate._bilinear(-gx, tmeta, XX, YY), evaluate._bilinear(-gy, tmeta, XX, YY),
+                  np.ones(XX.shape)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    P = np.stack([XX, YY, evaluate._bilinear(tz, tmeta, XX, YY)], -1)
+    angle = np.zeros(XX.shape)
+    for side in ("left", "right"):
+        ray = np.asarray(truth[f"{side}_to_oskm"]["t"], float) - P
+        ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+        angle = np.maximum(angle, np.degrees(np.arccos(np.clip((ray * n).sum(-1), -1.0, 1.0))))
+    return angle
 
 
 def main() -> None:

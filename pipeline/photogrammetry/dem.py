@@ -121,10 +121,6 @@ class DemParams:
         2.5 footprints is the former 2 mm edge on the 2048² bench sessions.
     jump_px : float
         Disparity jump (px) between neighbouring pixels treated as a depth discontinuity.
-    centre_known_weight : float
-        The centre intersection samples the disparity map from the known pixels of the four
-        around it when they carry at least this share of the bilinear weight (1: refuse any
-        sample beside an unknown pixel; 0.5: the sample lies nearer known pixels).
     bin_fallback_spread_mm : float
         A cell whose centre intersection fails keeps its robust point mean when the
         points spread less than this (mm) and there are at least ``bin_fallback_count``.
@@ -167,7 +163,6 @@ class DemParams:
     outlier_neighbors: int = 16
     outlier_std: float = 3.0
     jump_px: float = 1.5
-    centre_known_weight: float = 0.5
     bin_fallback_spread_mm: float = 2.0
     bin_fallback_count: int = 3
     bin_fallback_offset: float = 0.2
@@ -340,8 +335,7 @@ def _cell_heights(grid: DemGrid, cells: CellStats, disp: np.ndarray, rect: Recti
     X, Y = grid.centers()
     have = np.isfinite(cells.z)
     z0 = _gap_free(cells.z)
-    ch = heights_at_centres(X.ravel(), Y.ravel(), z0.ravel(), disp, rect, oskm_to_rect, jump_px=params.jump_px,
-                            min_known_weight=params.centre_known_weight)
+    ch = heights_at_centres(X.ravel(), Y.ravel(), z0.ravel(), disp, rect, oskm_to_rect, jump_px=params.jump_px)
     zc = ch.z.reshape(grid.shape)
     with np.errstate(invalid="ignore"):
         agree = np.where(have, np.abs(zc - cells.z) <= np.maximum(4 * cells.spread, 3.0),

@@ -20,13 +20,9 @@ from pipeline.photogrammetry.geometry import Transform
 # --------------------------------------------------------------------------- heights at cell centres
 
 
-def bilinear_nan(img: np.ndarray, u: np.ndarray, v: np.ndarray, min_known_weight: float = 1.0
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear sample of ``img`` (H, W) at pixels (u = x, v = y) (N,). Unknown (NaN)
-    neighbours are left out and the known ones' weights renormalised; the sample is NaN when
-    the known neighbours carry less than ``min_known_weight`` of the bilinear weight (1: NaN
-    if any of the four is NaN) or it lies outside. Also returns the span (max − min) of the
-    known neighbours."""
+def bilinear_nan(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear sample of ``img`` (H, W) at pixels (u = x, v = y) (N,); NaN if any of the
+    four neighbours is NaN or outside. Also returns the span (max − min) of the four."""
     H, W = img.shape
     x0 = np.floor(u).astype(np.int64)
     y0 = np.floor(v).astype(np.int64)
@@ -34,19 +30,15 @@ def bilinear_nan(img: np.ndarray, u: np.ndarray, v: np.ndarray, min_known_weight
     x0c = np.where(ok, x0, 0)
     y0c = np.where(ok, y0, 0)
     a, b = (u - x0c), (v - y0c)
-    q = np.stack([img[y0c, x0c], img[y0c, x0c + 1], img[y0c + 1, x0c], img[y0c + 1, x0c + 1]]).astype(float)
-    w = np.stack([(1 - b) * (1 - a), (1 - b) * a, b * (1 - a), b * a])
-    known = np.isfinite(q)
-    wk = np.where(known, w, 0.0)
-    wsum = wk.sum(0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        val = (wk * np.where(known, q, 0.0)).sum(0) / wsum
-        span = np.where(known, q, -np.inf).max(0) - np.where(known, q, np.inf).min(0)
-    if min_known_weight >= 1.0:
-        ok &= known.all(0)
-    else:
-        ok &= (wsum >= min_known_weight - 1e-12) & known.any(0)
-    return np.where(ok, val, np.nan), np.where(ok, span, np.nan)
+    q00 = img[y0c, x0c].astype(float)
+    q01 = img[y0c, x0c + 1].astype(float)
+    q10 = img[y0c + 1, x0c].astype(float)
+    q11 = img[y0c + 1, x0c + 1].astype(float)
+    val = (1 - b) * ((1 - a) * q00 + a * q01) + b * ((1 - a) * q10 + a * q11)
+    q = np.stack([q00, q01, q10, q11])
+    span = q.max(0) - q.min(0)
+    val = np.where(ok, val, np.nan)
+    return val, np.where(ok, span, np.nan)
 
 
 @dataclass(frozen=True)
@@ -72,19 +64,19 @@ class CentreHeights:
 
 def heights_at_centres(x: np.ndarray, y: np.ndarray, z0: np.ndarray, disp: np.ndarray, rect: Rectification,
                        oskm_to_rect: Transform, iterations: int = 8, jump_px: float = 1.5,
-                       tol_px: float = 0.02, max_step_mm: float = 20.0, min_known_weight: float = 1.0
-                       ) -> CentreHeights:
+                       tol_px: float = 0.02, max_step_mm: float = 20.0) -> CentreHeights:
     """Intersect the vertical lines through OSKM (x, y) with the measured surface.
 
     Solves ``r(Z) = d_meas(u(Z), v(Z)) − f B / z_rect(Z) = 0`` by the secant method, where
     ``(u, v)`` is the rectified left projection of ``(x, y, Z)`` and ``d_meas`` the disparity
     map sampled bilinearly. Intersections that interpolate across a depth discontinuity
-    (the known disparities of the four around the sample span more than ``jump_px``) or whose
-    known neighbours carry less than ``min_known_weight`` of the bilinear weight are refused
-    (NaN): no ridge or spike is made across occlusion edges. An unknown pixel alone is no
-    evidence of a step (the matcher leaves pixels unknown for many reasons: uniqueness, the
-    left–right check, speckles), so with ``min_known_weight`` < 1 a sample nearer known
-    pixels than unknown ones is taken from the known ones.
+    (the four disparities around the sample span more than ``jump_px``) or touch an unknown
+    pixel are refused (NaN): no ridge or spike is made across occlusion edges. An unknown pixel
+    is no step, but unknown pixels gather where the matcher fails (a plain surface, the edges of
+    occlusions and shadows) and the disparities beside them are the least reliable: taking such
+    samples from their known neighbours (when these carry half the bilinear weight) added 8–56
+    cells per small bench session at 3.3–6.6 mm RMS against truth, on dict5x5 4 of 19 beyond
+    3σ, its maximum error 12.1 → 14.3 mm (``bench/dem_completeness.py``, commit 7a256c1).
 
     Parameters
     ----------
@@ -97,8 +89,6 @@ def heights_at_centres(x: np.ndarray, y: np.ndarray, z0: np.ndarray, disp: np.nd
     rect : Rectification
     oskm_to_rect : Transform
         OSKM → rectified left frame.
-    min_known_weight : float
-        Least bilinear weight of the known neighbours (1: all four must be known).
 
     Returns
     -------
@@ -113,7 +103,7 @@ def heights_at_centres(x: np.ndarray, y: np.ndarray, z0: np.ndarray, disp: np.nd
         P = p0 + Z[:, None] * a
         u = f * P[:, 0] / P[:, 2] + cx
         v = f * P[:, 1] / P[:, 2] + cy
-        d, span = bilinear_nan(disp, u, v, min_known_weight)
+        d, span = bilinear_nan(disp, u, v)
         return d - fb / P[:, 2], span, u, v
 
     Za = np.asarray(z0, float).copy()

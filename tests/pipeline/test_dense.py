@@ -341,31 +341,22 @@ def test_heights_at_centres_on_a_plane():
     assert np.allclose(h.dz_dd, 1000.0 ** 2 / rect.fb, rtol=1e-3)
 
 
-def test_centre_intersection_beside_an_unknown_pixel():
-    """An unknown pixel among the four around the sample is no evidence of a depth step: the
-    intersection uses the known neighbours when they carry at least ``min_known_weight`` of the
-    bilinear weight (and still refuses a step among them, and a sample nearer the unknown one)."""
+def test_centre_intersection_refused_beside_an_unknown_pixel_or_a_step():
+    """A sample with an unknown pixel or a depth step among its four neighbours is refused; the
+    same sample beside known, smooth pixels is taken."""
     from pipeline.photogrammetry.dense import Rectification
     from pipeline.photogrammetry.geometry import Transform
     empty = (np.zeros((0, 0), np.float32),) * 2
     rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)
     oskm_to_rect = Transform(np.diag([1.0, -1.0, -1.0]), np.zeros(3), "oskm", "rect")
-    disp = np.full((200, 200), rect.fb / 1000.0, np.float32)
-    # centres (0, 0) and (100, -50) project to (99.5, 99.5) and (109.5, 104.5) at depth 1000
-    disp[100, 100] = np.nan          # the lower-right neighbour of the first: weight 0.25
-    disp[105, 110] = np.nan          # the lower-right neighbour of the second
-    disp[104, 109] = rect.fb / 500.0  # and a step among its known ones
+    plane = np.full((200, 200), rect.fb / 1000.0, np.float32)
+    # the centres (0, 0) and (100, -50) project to (99.5, 99.5) and (109.5, 104.5) at depth 1000
+    disp = plane.copy()
+    disp[100, 100] = np.nan               # an unknown neighbour of the first (bilinear weight 0.25)
+    disp[104, 109] = rect.fb / 500.0      # a step among the neighbours of the second
     x, y = np.array([0.0, 100.0]), np.array([0.0, -50.0])
-    strict = heights_at_centres(x, y, np.full(2, -990.0), disp, rect, oskm_to_rect)
-    assert np.all(np.isnan(strict.z))
-    h = heights_at_centres(x, y, np.full(2, -990.0), disp, rect, oskm_to_rect, min_known_weight=0.5)
-    assert abs(h.z[0] + 1000.0) < 1e-3 and np.isnan(h.z[1])
-    from pipeline.photogrammetry.dem_cells import bilinear_nan
-    img = np.array([[1.0, 2.0], [3.0, np.nan]])
-    val, span = bilinear_nan(img, np.array([0.25, 0.75]), np.array([0.25, 0.75]), 0.5)
-    w = np.array([0.75 * 0.75, 0.75 * 0.25, 0.25 * 0.75])
-    assert abs(val[0] - (w @ [1.0, 2.0, 3.0]) / w.sum()) < 1e-12 and span[0] == 2.0
-    assert np.isnan(val[1])          # the known three carry 1 − 0.5625 < 0.5
+    assert np.all(np.isnan(heights_at_centres(x, y, np.full(2, -990.0), disp, rect, oskm_to_rect).z))
+    assert np.allclose(heights_at_centres(x, y, np.full(2, -990.0), plane, rect, oskm_to_rect).z, -1000.0, atol=1e-3)
 
 
 def test_grid_json_round_trip_and_sampling():

@@ -97,6 +97,8 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
             z = read_float_tif(work / "out" / "dem" / "dem.tif")
             mask = _scored_mask(work / "out", session / "truth", truth)
             incidence = _incidence_deg(work / "out", session / "truth", truth)
+            sigma = read_float_tif(work / "out" / "dem" / "dem_sigma.tif")
+            z_true = _truth_at_cells(work / "out", session / "truth")
     finally:
         seen["restore"]()
     grid, P, bad = seen["grid"], seen["P"], seen["bad"]
@@ -111,7 +113,8 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
         "wall": lost & ch.walls,
     }
     if npz is not None:
-        np.savez_compressed(npz, z=z, mask=mask, raw=raw, kept=kept, walls=ch.walls, zc=ch.z,
+        np.savez_compressed(npz, z=z, z_true=z_true, sigma=sigma, incidence=incidence, mask=mask, raw=raw,
+                            kept=kept, walls=ch.walls, zc=ch.z,
                             cz=seen["cells"].z, spread=seen["cells"].spread, count=seen["cells"].count,
                             **{f"lost_{k}": v for k, v in reasons.items()})
     low = mask & (incidence <= LOW_INCIDENCE_DEG)
@@ -149,6 +152,14 @@ def _scored_mask(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
     return mask
 
 
+def _truth_at_cells(out: Path, truth_dir: Path) -> np.ndarray:
+    """(rows, cols) the true height at the DEM cell centres, mm OSKM (NaN off the truth)."""
+    g = DemGrid.from_json(read_json(out / "dem" / "dem.json"))
+    XX, YY = g.centers()
+    tz = read_float_tif(truth_dir / "dem_truth.tif")
+    return evaluate._bilinear(tz, read_json(truth_dir / "dem_truth.json"), XX, YY)
+
+
 def _incidence_deg(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
     """(rows, cols) the larger over the two cameras of the angle (degrees) between the true surface
     normal at each DEM cell centre and the ray from its true surface point to the camera centre
@@ -174,7 +185,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--keep", type=Path, help="keep the outputs in this folder (one session only)")
-    ap.add_argument("--npz", type=Path, help="save the cell maps (lost by reason, counts) here (one session only)")
+    ap.add_argument("--npz", type=Path, help="save the cell maps (heights, true heights, σ, incidence, lost by "
+                    "reason, counts) here (one session only)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=JSON",
                     help="a build_dem parameter, e.g. outlier_test='\"voxel\"' (repeatable)")
     a = ap.parse_args()

@@ -74,9 +74,10 @@ def heights_at_centres(x: np.ndarray, y: np.ndarray, z0: np.ndarray, disp: np.nd
     pixel are refused (NaN): no ridge or spike is made across occlusion edges. An unknown pixel
     is no step, but unknown pixels gather where the matcher fails (a plain surface, the edges of
     occlusions and shadows) and the disparities beside them are the least reliable: taking such
-    samples from their known neighbours (when these carry half the bilinear weight) added 8–56
-    cells per small bench session at 3.3–6.6 mm RMS against truth, on dict5x5 4 of 19 beyond
-    3σ, its maximum error 12.1 → 14.3 mm (``bench/dem_completeness.py``, commit 7a256c1).
+    samples from their known neighbours (when these carry half the bilinear weight; commit
+    7a256c1) added 8–56 cells on each of seven small bench sessions (completeness +0.0002 to
+    +0.0015), 3.3–6.6 mm RMS against truth, on dict5x5 4 of its 19 beyond 3σ and the maximum
+    error 12.05 → 14.26 mm (``bench/dem_completeness.py --npz``, both runs' maps compared).
 
     Parameters
     ----------

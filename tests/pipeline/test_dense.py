@@ -341,6 +341,24 @@ def test_heights_at_centres_on_a_plane():
     assert np.allclose(h.dz_dd, 1000.0 ** 2 / rect.fb, rtol=1e-3)
 
 
+def test_centre_intersection_refused_beside_an_unknown_pixel_or_a_step():
+    """A sample with an unknown pixel or a depth step among its four neighbours is refused; the
+    same sample beside known, smooth pixels is taken."""
+    from pipeline.photogrammetry.dense import Rectification
+    from pipeline.photogrammetry.geometry import Transform
+    empty = (np.zeros((0, 0), np.float32),) * 2
+    rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)
+    oskm_to_rect = Transform(np.diag([1.0, -1.0, -1.0]), np.zeros(3), "oskm", "rect")
+    plane = np.full((200, 200), rect.fb / 1000.0, np.float32)
+    # the centres (0, 0) and (100, -50) project to (99.5, 99.5) and (109.5, 104.5) at depth 1000
+    disp = plane.copy()
+    disp[100, 100] = np.nan               # an unknown neighbour of the first (bilinear weight 0.25)
+    disp[104, 109] = rect.fb / 500.0      # a step among the neighbours of the second
+    x, y = np.array([0.0, 100.0]), np.array([0.0, -50.0])
+    assert np.all(np.isnan(heights_at_centres(x, y, np.full(2, -990.0), disp, rect, oskm_to_rect).z))
+    assert np.allclose(heights_at_centres(x, y, np.full(2, -990.0), plane, rect, oskm_to_rect).z, -1000.0, atol=1e-3)
+
+
 def test_grid_json_round_trip_and_sampling():
     """DemGrid survives dem.json, and sample_dem is exact on a plane, NaN outside."""
     g = DemGrid.from_extent((-100, 100), (0, 50), 5.0)

@@ -97,11 +97,56 @@ def test_dot_sigma_honest_through_the_variance_model(oriented):
     assert z.max() <= 4.5
 
 
+def _mark_z(marks_dir: Path, truth_dir: Path) -> np.ndarray:
+    """(2N,) err/σ per coordinate of the registration-image arm marks (marks CSVs against the truth's)."""
+    z = []
+    for tf in sorted((truth_dir / "marks" / "registration").rglob("*.csv")):
+        t = {r["mark"]: (float(r["x"]), float(r["y"])) for r in read_table_csv(tf)}
+        for r in read_table_csv(marks_dir / tf.relative_to(truth_dir / "marks")):
+            if r["mark"] in t:
+                z += [(float(r["x"]) - t[r["mark"]][0]) / float(r["sigma_px"]),
+                      (float(r["y"]) - t[r["mark"]][1]) / float(r["sigma_px"])]
+    return np.array(z)
+
+
 def test_arm_mark_sigma_honest(oriented):
-    """Arm-mark σ against the true errors: the RMS of error / (√2 σ) (σ per coordinate) lies in
-    [0.5, 2] (measured 1.29 here; 0.95, 1.04, 0.90 on bench-s1, bench-s2, hard), none
-    beyond 6 (measured 4.07)."""
-    e, s, _ = _errors(oriented, "mark")
-    z = e / (np.sqrt(2) * s)
-    assert 0.5 <= np.sqrt(np.mean(z ** 2)) <= 2.0, z
-    assert z.max() <= 6.0, z
+    """Arm-mark σ (``sigma_px``, per coordinate) against the true errors of the 36 registration
+    marks: RMS of err/σ in [0.7, 1.4] (measured 0.90; 1.20 before the side systematics of
+    :func:`pipeline.photogrammetry.marks.arm.center_covariance`), at most 2 of the 72
+    coordinates beyond 3σ and none beyond 4σ (measured 1 and 3.17; before: 4 and 4.69, the
+    marks with a side along a pixel row, column or diagonal)."""
+    z = np.abs(_mark_z(oriented / "out" / "marks", oriented / "truth"))
+    assert len(z) >= 0.8 * 72
+    assert 0.7 <= np.sqrt(np.mean(z ** 2)) <= 1.4, z
+    assert np.sum(z > 3) <= 2 and z.max() <= 4.0, np.sort(z)[-5:]
+
+
+def test_arm_mark_sigma_honest_blurred(oriented, tmp_path: Path):
+    """The same on bench_small's registration images blurred by a further σ 0.9 px (as
+    bench/robustness.py), detected with the stage's cameras: RMS of err/σ in [0.7, 1.4]
+    (measured 0.83; 1.62 before), at most 2 of 72 coordinates beyond 3σ, none beyond 4σ
+    (measured 0 and 2.65; before: 6 and 4.51): the neighbouring edges' blur in the window
+    (:func:`pipeline.photogrammetry.marks.arm.neighbour_tail_sigma_px`)."""
+    from pipeline.common.images import read_gray
+    from pipeline.common.io import write_marks_csv
+    from pipeline.photogrammetry.geometry import Camera
+    from pipeline.photogrammetry.marks import arm_mark_models, detect_image
+    from pipeline.session.manifest import load_session
+    from stages.detect_marks import Params
+    s = load_session(oriented)
+    cams = {k: Camera.from_json(v) for k, v in read_json(oriented / "out" / "detections.json")["cameras_used"].items()}
+    arms = arm_mark_models(s.manifest.manipulator)
+    for sides in s.registration_images().values():
+        for side, rel in sides.items():
+            im = cv2.imread(str(s.path(rel)), cv2.IMREAD_UNCHANGED).astype(np.float64)
+            blurred = np.clip(np.rint(cv2.GaussianBlur(im, (0, 0), 0.9)), 0, 255).astype(np.uint8)
+            f = tmp_path / "images" / rel
+            f.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(f), blurred)
+            det = detect_image(read_gray(f, rel), rel, cams[side], [], arms, Params().detector())
+            write_marks_csv(tmp_path / "marks" / f"{rel}.csv",
+                            [(k, float(m.xy[0]), float(m.xy[1]), float(m.sigma)) for k, m in sorted(det.marks.items())])
+    z = np.abs(_mark_z(tmp_path / "marks", oriented / "truth"))
+    assert len(z) >= 0.8 * 72
+    assert 0.7 <= np.sqrt(np.mean(z ** 2)) <= 1.4, z
+    assert np.sum(z > 3) <= 2 and z.max() <= 4.0, np.sort(z)[-5:]

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.special import ndtr
 
 from pipeline.photogrammetry.geometry import Camera
 
@@ -41,7 +42,10 @@ def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, 
     Returns (corners (4, 2) px, σ of the centre (px, per coordinate), method). The σ is
     propagated from the offset and angle of the four border lines to the diagonal
     intersection (:func:`center_covariance`), each line's residual variance inflated for
-    the correlation of neighbouring edge points. The refined border must be the one ArUco
+    the correlation of neighbouring edge points, plus two errors of a whole side that its
+    residuals cannot show (:class:`SideSystematics`): the pixel-lattice error of a side that
+    runs along a pixel row, column or diagonal (:func:`lattice_sigma_px`) and the pull of the
+    neighbouring edges' blur (:func:`neighbour_tail_sigma_px`). The refined border must be the one ArUco
     found (:func:`_same_border`: each side within ``0.6`` cell of ArUco's at its middle, a
     single ArUco corner may be off by more). Falls back to the ArUco corners when the outside
     of the border has too little contrast or the lines lock onto another edge; their centre
@@ -121,6 +125,7 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
     # sides: (start, end, outward normal) in the unit square (x right, y down as the ArUco order)
     sides = [((0, 0), (1, 0), (0, -1)), ((1, 0), (1, 1), (1, 0)), ((1, 1), (0, 1), (0, 1)), ((0, 1), (0, 0), (-1, 0))]
     fits: list[_LineFit] = []
+    systematics: list[SideSystematics] = []
     h, wd = img.shape
     for a0, b0, n0 in sides:
         a, b, nrm = np.array(a0, float), np.array(b0, float), np.array(n0, float)
@@ -156,11 +161,121 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
             q = q[keep]
         # the points kept (in their order along the side) against the line
         fits.append(_LineFit(c, nvec, (q - c) @ np.array([-nvec[1], nvec[0]]), (q - c) @ nvec))
+        blur = blur_sigma_px(float(np.median(edge_width_px(vals[good], rho[good]))), t * side_px)
+        mid = px[:, M // 2]                                             # the side's points on the edge, (L, 2) px
+        systematics.append(SideSystematics(
+            lattice_sigma_px(lattice_sweep_px(mid[-1] - mid[0]), p),
+            neighbour_tail_sigma_px(cell_px, w_px, blur, p)))
     lines = np.array([f.line for f in fits])
     C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])   # corner k between side k−1 and k
-    cov = center_covariance(fits)
+    cov = center_covariance(fits, systematics, float(np.sqrt(cam.fx * cam.fy)))
     sigma = max(float(np.sqrt(0.5 * (cam.fx ** 2 * cov[0, 0] + cam.fy ** 2 * cov[1, 1]))), p.sigma_floor_px)
     return cam.normalized_to_pixels(C), sigma
+
+
+def edge_width_px(vals: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Width of dark → bright edges as measured in their window: ``√π ∫ q (1 − q) dρ``, ``q``
+    each profile normalized to 1 at its window start and 0 at its end (the levels as
+    :func:`~.dots.edge_points` takes them).
+
+    For a step blurred by a Gaussian of σ this is σ when the window holds the blur, less in a
+    narrower window (the levels at its ends are not yet the step's): 0.71 σ in ±1.5 σ; see
+    :func:`blur_sigma_px`.
+
+    Parameters
+    ----------
+    vals : (N, M) grey values along N profiles, inside → outside
+    rho : (N, M) position along each profile, px
+
+    Returns
+    -------
+    (N,) width, px (NaN for a profile without contrast)
+    """
+    n_end = max(2, vals.shape[1] // 8)
+    i_in = vals[:, :n_end].mean(1)
+    i_out = vals[:, -n_end:].mean(1)
+    contrast = i_out - i_in
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.clip((i_out[:, None] - vals) / np.where(np.abs(contrast) > 1e-9, contrast, np.nan)[:, None], 0.0, 1.0)
+    g = q * (1 - q)
+    return np.sqrt(np.pi) * np.sum(0.5 * (g[:, 1:] + g[:, :-1]) * np.diff(rho, axis=1), axis=1)
+
+
+def blur_sigma_px(width_px: float, rho: np.ndarray, iterations: int = 30) -> float:
+    """σ (px) of the Gaussian blur of a step centred in the window ``rho`` (M,) px whose
+    :func:`edge_width_px` is ``width_px``: the window's truncation undone, by fixed-point
+    iteration on the model step sampled like the data (at most twice the window's half-width)."""
+    if not (width_px > 0 and np.isfinite(width_px)):
+        return float("nan")
+    cap = float(np.max(np.abs(rho)))
+    sigma = width_px
+    for _ in range(iterations):
+        model = float(edge_width_px(ndtr(rho[None] / sigma), rho[None])[0])
+        new = min(sigma * width_px / max(model, 1e-12), 2.0 * cap)
+        if abs(new - sigma) < 1e-4 * sigma:
+            return new
+        sigma = new
+    return sigma
+
+
+def lattice_sweep_px(d_px: np.ndarray) -> float:
+    """How far (px) a side spanning ``d_px`` (2,) sweeps across the nearest direction of the
+    pixel lattice along which every point meets the lattice at the same phase: a row or a
+    column (its extent across it, ``min(|dx|, |dy|)``) or a diagonal (``||dx| − |dy||``,
+    in units of the diagonal lattice's spacing)."""
+    a, b = sorted((abs(float(d_px[0])), abs(float(d_px[1]))))
+    return min(a, b - a)
+
+
+def lattice_sigma_px(sweep_px: float, p: DetectorParams) -> float:
+    """σ (px) of the error at each end of a side from the pixel sampling of its edge, for a side
+    that sweeps ``sweep_px`` across the nearest lattice direction (:func:`lattice_sweep_px`).
+
+    The area rule's edge carries an error that depends on the edge's phase against the pixel
+    lattice. Along a side that sweeps a pixel or more, the phases vary: the error averages
+    out and what is left shows in the residuals. Along a side aligned with a row, a column or a
+    diagonal, every point has the same phase: the whole side is off, and its residuals are the
+    smallest of all. ``mark_lattice_px`` (at no sweep), tapering linearly to nothing at a sweep
+    of ``mark_lattice_sweep_px``.
+    """
+    if p.mark_lattice_sweep_px <= 0:
+        return 0.0
+    return p.mark_lattice_px * max(0.0, 1.0 - sweep_px / p.mark_lattice_sweep_px)
+
+
+def neighbour_tail_sigma_px(cell_px: float, w_px: float, blur_px: float, p: DetectorParams) -> float:
+    """σ (px) of an offset of a side's edge from the blur of the neighbouring edges reaching into
+    its window: the marker's bits one cell inside the border, the white margin's outer edge one
+    cell outside.
+
+    A step of contrast ``ΔI`` at ``D = cell_px`` from the edge, blurred by a Gaussian of ``σ_e =
+    blur_px`` (:func:`blur_sigma_px`), adds a fraction ``Φ(−(D − w)/σ_e)`` of ``ΔI`` at the end of
+    the window of half-width ``w = w_px``, which moves the area-rule edge by up to ``w`` times that
+    fraction of the edge's contrast. The neighbour's contrast (bits, plate, background) is not
+    known and of the order of the edge's, so: ``mark_neighbour_k · w · Φ(−(D − w)/σ_e)``. The
+    error is common to the stretch of the side the neighbour runs along: the residuals do not
+    show it.
+    """
+    if not (blur_px > 0 and np.isfinite(blur_px)):
+        return 0.0
+    return p.mark_neighbour_k * w_px * float(ndtr(-(cell_px - w_px) / blur_px))
+
+
+@dataclass(frozen=True)
+class SideSystematics:
+    """Errors of one border side that its edge points' residuals cannot show.
+
+    Attributes
+    ----------
+    end_px : float
+        σ (px) of the error at each end of the fitted stretch, independent between the ends
+        (:func:`lattice_sigma_px`): it moves the line's offset and turns it.
+    offset_px : float
+        σ (px) of an offset common to the whole side (:func:`neighbour_tail_sigma_px`).
+    """
+
+    end_px: float = 0.0
+    offset_px: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -215,14 +330,30 @@ def _center_of_lines(lines: np.ndarray) -> np.ndarray:
     return diagonal_center(C)
 
 
-def center_covariance(fits: Sequence[_LineFit], step: float = 1e-6) -> np.ndarray:
+def center_covariance(fits: Sequence[_LineFit], systematics: Sequence[SideSystematics] | None = None,
+                      px_per_unit: float = 1.0, step: float = 1e-6) -> np.ndarray:
     """(2, 2) covariance of the marker centre (normalized coordinates) propagated from the
     offset and angle of each side's line (independent between sides; offset and angle of
-    one line are uncorrelated about its centroid), by central differences."""
+    one line are uncorrelated about its centroid), by central differences.
+
+    Parameters
+    ----------
+    fits : the four sides' line fits, normalized coordinates
+    systematics : per side, errors its residuals cannot show (px), or None: an error
+        ``end_px`` at each end of the fitted stretch (length ``ℓ``) adds ``end_px²/2`` to the
+        offset variance and ``2 end_px²/ℓ²`` to the angle variance; ``offset_px`` adds
+        ``offset_px²`` to the offset variance
+    px_per_unit : focal length (px) converting those σ to normalized units
+    """
     base = np.array([f.line for f in fits])
     cov = np.zeros((2, 2))
     for k, f in enumerate(fits):
         var_d, var_phi = f.variances()
+        if systematics is not None:
+            e, o = systematics[k].end_px / px_per_unit, systematics[k].offset_px / px_per_unit
+            ell = float(np.ptp(f.along)) if len(f.along) else 0.0
+            var_d += 0.5 * e * e + o * o
+            var_phi += 2.0 * e * e / max(ell * ell, 1e-30) if e > 0 else 0.0
         for (d, phi), var in (((step, 0.0), var_d), ((0.0, step), var_phi)):
             lp, lm = base.copy(), base.copy()
             lp[k], lm[k] = f.moved(d, phi), f.moved(-d, -phi)

@@ -183,6 +183,31 @@ class DetectorParams:
         :func:`pipeline.photogrammetry.marks.arm.aruco_center_sigma_px`).
     mark_window_cells : float
         Half-width of the edge window across an arm mark's border, in cells.
+    mark_lattice_px : float
+        σ (px) of the error at each end of an arm mark's border side that runs along a pixel
+        row, column or diagonal, from the pixel sampling of its edge (see
+        :func:`pipeline.photogrammetry.marks.arm.lattice_sigma_px`). Measured with
+        bench/mark_sigma.py on bench_small, its blurred copy, dim16, wide_lowsun, dict5x5,
+        gzu_checker_small and gzu_stem_small: the 90 sides that sweep less than 0.1 px are off
+        their true border by 0.098 px RMS (end errors of 0.14 px); the 86 marks with a side
+        sweeping less than ``mark_lattice_sweep_px`` miss by 0.103 px per coordinate RMS,
+        err/σ RMS 2.05 (max 7.2) with the residuals' σ alone, 1.02 (max 2.95) with this. That
+        is our renderer's 2×2 supersampling of edge pixels: rendered 4×4
+        (bench/scenes/bench_small_ss4.yaml), such marks miss by 0.026 px and this σ is twice
+        too large (err/σ RMS 0.48); lower it for a sensor that samples its edges finer.
+    mark_lattice_sweep_px : float
+        ... tapering to nothing for a side that sweeps this far across that direction (px):
+        the sides sweeping 0.25–0.5 px are off by 0.052 px RMS, 0.5–1 px by 0.027 px, which
+        their residuals' σ covers.
+    mark_neighbour_k : float
+        Scale of the σ of a border side's offset from the blur of the neighbouring edges (the
+        bits inside, the margin's outer edge outside) reaching into its window (see
+        :func:`pipeline.photogrammetry.marks.arm.neighbour_tail_sigma_px`). The sides sweeping
+        1 px or more are off by 0.026–0.059 px RMS on the blurred sessions (PSF 1–1.2 px:
+        dim16, gzu_checker_small, gzu_stem_small, blurred bench_small), 0.012–0.016 px on the
+        sharp ones; 0.6 brings the blurred sessions' err/σ RMS to 0.99, 0.94, 0.94, 0.83
+        (1.92, 1.76, 2.02, 1.62 without; 0.8 and 1 give 0.77–0.91 and 0.72–0.85), and
+        gzu_stripes_small's, not used to choose it, to 0.96 (1.55).
     """
 
     rays_per_px: float = 1.0
@@ -205,6 +230,9 @@ class DetectorParams:
     mark_sigma_default_px: float = 0.1
     mark_sigma_aruco_cells: float = 0.15
     mark_window_cells: float = 0.5
+    mark_lattice_px: float = 0.15
+    mark_lattice_sweep_px: float = 0.5
+    mark_neighbour_k: float = 0.6
     ray_asym_k: float = 3.0
     ray_asym_floor: float = 0.05
     max_gap_deg: float = 60.0

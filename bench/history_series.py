@@ -89,6 +89,11 @@ detector keeps those border lines, gives ArUco's centre a σ from the cell size,
 drops a pose whose marks fail a χ² test against the design geometry, that session registers with
 RMS 1.47 mm, σ0 1.06, r_scale estimated, and the history flags bsk_to_oskm.)"""
 
+HIST_X15 = SeriesSession("hist_x15", 15, "2026-03-05T08:00:00Z",
+                         {**RIG_TILT, **ARM_SCALE, **LEFT_PP, "rig_rot_deg": [0.0, 0.0, 0.3]}, (-6.0, -14.0), -1.5)
+"""hist_e at seed 15 with 0.3° of mast yaw (not part of the test series): the session whose
+pose_04 left M2 ArUco placed 1.2 px off (see :data:`TEST_SERIES`); used by bench/mark_sigma.py."""
+
 EXPECTED_GROUPS: dict[tuple[str, str], set[str]] = {
     ("hist_a", "hist_b"): set(),
     ("hist_b", "hist_c"): {"relative_orientation"},

@@ -70,12 +70,15 @@ class Params(StageParams):
     test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
     orientation's covariance, 6 dof with three marks) at this level (bound 27.9, scaled up by
     the session's median χ² over 5.35 when that is above 1) is dropped, naming the suspect mark
-    (1: no test). Measured on rendered sessions (marks of the current detector): the poses
-    of bench_small, hist_a–e and the 2048² bench reach χ² 20.8 and none is dropped; the
-    misdetected marks of hist_e and hist_x15 (pose_04, before the detector kept their border
-    lines) gave 75–86; of 60 poses of variants (dim16, blur, dict5x5, low sun, GZU scenes) one
-    is dropped (gzu_stem_small pose_02, its M1 5σ off the truth in the left image); without
-    the median's scale three more would be (dim16, gzu_checker_small: marks 2.5–3.5σ off)."""
+    (1: no test). Measured on rendered sessions with the arm-mark σ that includes the errors
+    of whole border sides (pipeline.photogrammetry.marks.arm.SideSystematics; bench/mark_sigma.py
+    for the σ, the poses through register_arm): the poses of bench_small, hist_a–e and hist_x15
+    reach χ² 14.8 (20.8 with the residual-only σ before), the 40 measured poses of dim16,
+    blurred bench_small, dict5x5, wide_lowsun and gzu_checker/stem/stripes_small 14.2 (64.4
+    before): none is dropped, nor would be without the median's scale (before, gzu_stem_small
+    pose_02 was dropped: its M1 0.115 px off the truth with σ 0.016 px; the 2048² sessions were
+    not measured again). The misdetected marks of hist_e and hist_x15 (pose_04, before the
+    detector kept their border lines) gave 75–86."""
 
 
 def _measure_all(poses, design, rig, params: Params

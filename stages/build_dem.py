@@ -129,8 +129,10 @@ def run(ctx: StageContext) -> StageResult:
         "nan_means": "unknown (no measurement, or occluded from one camera)",
         "flags": {"file": "dem_flags.tif", "bits": FLAG_MEANINGS},
         "sigma": {"file": "dem_sigma.tif", "meaning": "1-sigma height uncertainty per cell, mm: the disparity's "
-                  "local precision (measured on the disparity map) times the height change per pixel of "
-                  "disparity (range, depth, baseline, the ray against the DEM's surface normal), plus the "
+                  "local precision (measured on the disparity map, at least the precision the image's "
+                  "texture allows against its noise) times the height change per pixel of "
+                  "disparity (range, depth, baseline, the ray against the DEM's surface normal and the "
+                  "slope's uncertainty), plus the "
                   "standard error of the point mean where that is the height; filled cells: the sigma and "
                   "relief of the measured cells around them",
                   "sigma_d_px_median": st.get("sigma_d_px_median"),
@@ -141,7 +143,8 @@ def run(ctx: StageContext) -> StageResult:
         "mesh": {"file": "mesh.ply", "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
                  "texture": params.texture},
         "grid_source": "survey.dem" if grid is not None else "area both cameras see",
-        "method": "rectify (adjusted orientation) → SGBM 3-way both ways + left-right check → sub-pixel "
+        "method": "rectify (adjusted orientation) → SGBM 3-way both ways + left-right check; pixels whose "
+                  "neighbourhood carries no epipolar signal above the image noise left unknown → sub-pixel "
                   "refinement → BSK/OSK/OSKM points → outliers: local-plane test in disparity space, near "
                   "side of depth steps → height at each "
                   "cell centre by intersecting its vertical with the bilinearly interpolated disparity surface",

@@ -62,6 +62,7 @@ from pipeline.photogrammetry.dem_sigma import (
     height_per_disparity,
     measured_sigma,
     sample_at_cells,
+    slope_standard_error,
     surface_gradient,
 )
 from pipeline.photogrammetry.dense import (
@@ -78,6 +79,13 @@ from pipeline.photogrammetry.dense import (
 )
 from pipeline.photogrammetry.geometry import Transform
 from pipeline.photogrammetry.rig import Rig
+from pipeline.photogrammetry.texture import (
+    EpipolarTexture,
+    disparity_bound,
+    epipolar_texture,
+    estimate_noise,
+    signal_significance,
+)
 
 # --------------------------------------------------------------------------- the survey DEM
 
@@ -142,6 +150,18 @@ class DemParams:
     shadow_ratio : float
         A pixel is in shadow when its smoothed intensity is below this fraction of the
         median intensity of the imaged surface.
+    min_signal_z : float
+        A pixel keeps no disparity when the rectified left image around it carries no epipolar
+        signal above the image noise at this significance (standard deviations of the noise's
+        share; :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
+        on the raw survey images), tested over the window of the DEM's σ map
+        (:func:`sigma_scale_px`, twice the refinement's). On a plain surface SGBM fills the
+        disparity by its smoothness penalties, smoothly, so the disparity map's scatter (the σ)
+        is small there, and biased: on the LAZMA box's grey top the cells kept were 2.0–4.5 mm
+        low on average. Over the refinement's own window the test's sampling noise is as large as
+        a weak texture's signal and it refuses a speckle of about half the pixels of a uniform
+        weak texture (on ``bench/scenes/lowtex10_small.yaml`` completeness 0.975 → 0.609, though
+        those cells had an honest σ); over twice that window 0.974. ``-inf``: no such test.
     sigma_d_px : float
         A typical disparity precision, px, for the occlusion test's line-of-sight margin only
         (three height σ of it). The DEM's σ map measures the precision itself, pixel by
@@ -173,6 +193,7 @@ class DemParams:
     fill_max_cells: int = 25
     occlusion_tol_mm: float = 1.0
     shadow_ratio: float = 0.4
+    min_signal_z: float = 3.0
     sigma_d_px: float = 0.15
 
 
@@ -395,10 +416,12 @@ def _shadow_cells(grid: DemGrid, z: np.ndarray, shadow: np.ndarray, rect: Rectif
 
 
 def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
-               disp: np.ndarray, rect: Rectification, oskm_to_rect: Transform, scale_px: float
-               ) -> tuple[np.ndarray, dict[str, float]]:
+               disp: np.ndarray, rect: Rectification, oskm_to_rect: Transform, scale_px: float,
+               texture_sigma_px: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
     """Per-cell height σ (mm) by the model of :mod:`pipeline.photogrammetry.dem_sigma`: the
-    disparity's local precision (measured on the disparity map at the scale ``scale_px``) through
+    disparity's local precision (measured on the disparity map at the scale ``scale_px``, and at
+    least the precision that the image's texture and noise allow, ``texture_sigma_px``:
+    :func:`disparity_precision`) through
     the height's geometric sensitivity to disparity (range, depth, baseline, the ray against
     the DEM's own surface normal), the standard error of the point mean where that is the
     height (their spread, and the slope times their centroid's distance from the centre), and for
@@ -407,14 +430,16 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     Returns
     -------
     sigma : (rows, cols) float, mm (NaN where z is NaN)
-    stats : dict, the medians of σ_d (px) and of the sensitivity (mm/px) over the measured cells
+    stats : dict, the medians of σ_d (px) and of the sensitivity (mm/px) over the measured cells; with a
+        texture bound also its median there (px) and how many cells it sets the σ of
     """
     known = np.isfinite(z)
     measured = known & ~filled
-    gx, gy = surface_gradient(np.where(measured, z, np.nan), grid.cell_mm)
-    s_h = height_per_disparity(grid, np.where(measured, z, np.nan), gx, gy, rect, oskm_to_rect)
-    sd_map = disparity_sigma_map(disp, scale_px)
-    sd = sample_at_cells(grid, np.where(measured, z, np.nan), sd_map, rect, oskm_to_rect)
+    zm = np.where(measured, z, np.nan)
+    gx, gy = surface_gradient(zm, grid.cell_mm)
+    s_h = height_per_disparity(grid, zm, gx, gy, rect, oskm_to_rect, slope_standard_error(zm, grid.cell_mm))
+    sd_measured = disparity_sigma_map(disp, scale_px)
+    sd = sample_at_cells(grid, zm, disparity_precision(sd_measured, texture_sigma_px), rect, oskm_to_rect)
     sigma = measured_sigma(s_h, sd, cells, point_mean, np.hypot(gx, gy), grid.cell_mm)
     own = measured & np.isfinite(sigma)
     if np.any(known & ~own):
@@ -423,16 +448,78 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     stats = {"sigma_d_px_median": float(np.median(sd[own])) if np.any(own) else float("nan"),
              "height_per_disparity_mm_median": float(np.median(s_h[own])) if np.any(own) else float("nan"),
              "sigma_scale_px": float(scale_px)}
+    if texture_sigma_px is not None and np.any(own):
+        scatter = sample_at_cells(grid, zm, sd_measured, rect, oskm_to_rect)[own]
+        bound = sample_at_cells(grid, zm, np.where(np.isfinite(texture_sigma_px), texture_sigma_px, np.nan),
+                                rect, oskm_to_rect)[own]
+        stats["sigma_d_texture_bound_px_median"] = float(np.nanmedian(bound)) if np.any(np.isfinite(bound)) \
+            else float("nan")
+        with np.errstate(invalid="ignore"):
+            stats["cells_sigma_from_texture_bound"] = int(np.sum(bound > scatter))
     return sigma, stats
+
+
+def disparity_precision(measured_px: np.ndarray, texture_px: np.ndarray | None) -> np.ndarray:
+    """(H, W) the disparity's σ, px: the scatter measured on the disparity map
+    (:func:`disparity_sigma_map`), but never below the precision the matching window's texture
+    allows against the image noise (:func:`pipeline.photogrammetry.texture.disparity_bound`, a
+    Cramér–Rao bound: no estimate from that window is more precise). Where the matcher fills a
+    plain area by its smoothness penalties the fill is smooth and the measured scatter small; the
+    bound then is what is honest. Where the texture is strong the bound is far below the scatter
+    (at bench_small's measured cells a median 0.075 px against 0.18 px; on
+    ``bench/scenes/lowtex10_small.yaml``, the terrain's albedo contrast at a tenth, 0.38 against
+    0.44: the RMS of err/σ over the cells both cameras see falls from 1.36 to 1.29, and to 0.97
+    with the slopes' uncertainty in :func:`height_per_disparity`). NaN in ``measured_px`` stays NaN;
+    a non-finite bound is ignored."""
+    if texture_px is None:
+        return measured_px
+    bound = np.where(np.isfinite(texture_px), texture_px, np.nan).astype(np.float32)
+    return np.where(np.isfinite(measured_px), np.fmax(measured_px, bound), np.nan).astype(np.float32)
+
+
+def refinement_window_px(mp: MatchParams) -> float:
+    """The matcher's own window, px: the sub-pixel refinement's Gaussian σ, or half the SGBM block
+    without refinement (at least 1)."""
+    own = mp.refine_sigma_px if mp.refine_iterations > 0 else mp.block_size / 2
+    return max(float(own), 1.0)
 
 
 def sigma_scale_px(mp: MatchParams) -> float:
     """The scale (px) at which the disparity's precision is measured (:func:`disparity_sigma_map`):
-    twice the matcher's own window (the sub-pixel refinement's Gaussian σ, or half the SGBM block
-    without refinement), over which its errors are correlated, so that the smoothed reference
-    surface does not follow them."""
-    own = mp.refine_sigma_px if mp.refine_iterations > 0 else mp.block_size / 2
-    return 2.0 * max(float(own), 1.0)
+    twice the matcher's own window (:func:`refinement_window_px`), over which its errors are
+    correlated, so that the smoothed reference surface does not follow them."""
+    return 2.0 * refinement_window_px(mp)
+
+
+def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification
+                   ) -> tuple[EpipolarTexture, dict[str, float]]:
+    """The rectified left image's epipolar texture against the noise of the raw survey images
+    (:func:`pipeline.photogrammetry.texture.estimate_noise`,
+    :func:`~pipeline.photogrammetry.texture.epipolar_texture`).
+
+    Returns
+    -------
+    EpipolarTexture
+    stats : dict
+        The noise models (``noise_a_left``, ``noise_b_left``, … : ``σ² = a + b I``, [0, 1] units) and the
+        noise σ at half scale (``noise_sigma_dn8_at_half``, in 8-bit DN, left camera).
+
+    Raises
+    ------
+    StageFailure
+        An image with too few unclipped pixels to estimate its noise from.
+    """
+    models = []
+    for rel, img in (("survey/left.png", left_img), ("survey/right.png", right_img)):
+        try:
+            models.append(estimate_noise(img))
+        except ValueError as exc:
+            raise StageFailure(rel, str(exc)) from None
+    nl, nr = models
+    tex = epipolar_texture(L, rect.maps_left, nl, nr)
+    half = float(np.sqrt(nl.variance(np.array(0.5))) * 255)
+    return tex, {"noise_a_left": nl.a, "noise_b_left": nl.b, "noise_a_right": nr.a, "noise_b_right": nr.b,
+                 "noise_sigma_dn8_at_half": half}
 
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
@@ -479,7 +566,10 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
 
     d_min, n_disp = scene_disparity_range(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
     lap("range")
-    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r)
+    tex, noise_stats = survey_texture(left_img, right_img, L, rect)
+    supported = signal_significance(tex, sigma_scale_px(mp)) >= params.min_signal_z
+    lap("texture")
+    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported)
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
 
@@ -510,13 +600,15 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
 
     shadow = shadow_mask(L, cov_l, params.shadow_ratio)
     flags[_shadow_cells(grid, z, shadow, rect, oskm_to_rect)] |= FLAG_SHADOW
+    bound = disparity_bound(tex, np.isfinite(m.disparity), refinement_window_px(mp))
     sigma, sigma_stats = _sigma_map(grid, z, cells, ch.point_mean, filled, disp, rect, oskm_to_rect,
-                                    sigma_scale_px(mp))
+                                    sigma_scale_px(mp), bound)
     lap("flags_sigma")
 
     stats = {
         "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
         "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
+        "texture_refused_fraction": float((~supported)[cov_l].mean()), **noise_stats,
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
         "step_edge_points": int(edge.sum()),
         "outlier_voxel_mm": voxel_mm,

@@ -117,10 +117,45 @@ def surface_gradient(z: np.ndarray, cell_mm: float) -> tuple[np.ndarray, np.ndar
             cv2.filter2D(gy.astype(np.float32), -1, k, borderType=cv2.BORDER_REPLICATE).astype(float))
 
 
+def slope_standard_error(z: np.ndarray, cell_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """How well :func:`surface_gradient` knows the slope: the standard deviation of the nine central
+    differences it averages, over 3 (the standard error of their mean were they independent; the
+    differences two cells apart share a height with opposite signs, so the true error of the mean
+    is about 20 % smaller on white height noise). It grows with the heights' noise and with the
+    steps that the nearest-height fill of holes leaves, and with real curvature.
+
+    Parameters
+    ----------
+    z : (rows, cols) float
+        Heights, mm, OSKM (NaN unknown).
+    cell_mm : float
+
+    Returns
+    -------
+    se_x, se_y : (rows, cols) float
+        mm/mm, along OSKM X (columns) and Y (rows).
+    """
+    zf = _gap_free(np.asarray(z, float))
+    gy, gx = np.gradient(zf, float(cell_mm))
+    return (local_std_masked(gx, np.ones(gx.shape, bool), 3) / 3.0,
+            local_std_masked(gy, np.ones(gy.shape, bool), 3) / 3.0)
+
+
 def height_per_disparity(grid: DemGrid, z: np.ndarray, gx: np.ndarray, gy: np.ndarray, rect: Rectification,
-                         oskm_to_rect: Transform) -> np.ndarray:
+                         oskm_to_rect: Transform, slope_se: tuple[np.ndarray, np.ndarray] | None = None
+                         ) -> np.ndarray:
     """``s_h = ρ z_r / (f B) · |n·r̂| / n_z``: the height change of each cell for one pixel of
     disparity error (mm/px), see the module docstring.
+
+    With ``slope_se`` the tilt ``T = n·r̂ / n_z = r̂_z − gx r̂_x − gy r̂_y`` is taken as uncertain as
+    the slope it is made of, and its RMS ``√(T² + se_x² r̂_x² + se_y² r̂_y²)`` is used: on a noisy or
+    sparse DEM the estimated slope can make the ray graze the surface (``T ≈ 0``: a height that no
+    disparity error moves) where the true surface is met at a fair angle. On the noisy DEM of a dim
+    low-texture session (``bench/scenes/lowtex10_flat16.yaml``, the texture test off) the 16 cells
+    beyond 10σ had ``s_h`` of 0.05–1.3 mm/px (12 of them below 0.5) against a median of 7.6; with the
+    slopes' standard error the RMS of err/σ over its cells both cameras see fell from 1.85 to 0.98
+    (``bench/dem_texture.py``), on ``bench/scenes/lowtex10_small.yaml`` from 1.29 to 0.97, on bench_small
+    from 0.959 to 0.954.
 
     Parameters
     ----------
@@ -133,6 +168,8 @@ def height_per_disparity(grid: DemGrid, z: np.ndarray, gx: np.ndarray, gy: np.nd
         ``f_px`` and ``baseline_mm``.
     oskm_to_rect : Transform
         OSKM → rectified left camera frame (its origin is the left camera centre).
+    slope_se : (se_x, se_y) of (rows, cols) float, or None
+        The slopes' standard errors (:func:`slope_standard_error`); None: the slopes are exact.
 
     Returns
     -------
@@ -150,6 +187,9 @@ def height_per_disparity(grid: DemGrid, z: np.ndarray, gx: np.ndarray, gy: np.nd
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     # n ∝ (−gx, −gy, 1): n·r̂ / n_z = r̂_z − gx r̂_x − gy r̂_y
     tilt = np.abs(ray[:, 2] - gx.ravel()[ok] * ray[:, 0] - gy.ravel()[ok] * ray[:, 1])
+    if slope_se is not None:
+        tilt = np.sqrt(tilt ** 2 + (slope_se[0].ravel()[ok] * ray[:, 0]) ** 2
+                       + (slope_se[1].ravel()[ok] * ray[:, 1]) ** 2)
     with np.errstate(invalid="ignore", divide="ignore"):
         along_ray = rng * depth / rect.fb                       # mm along the ray per px
         out[ok] = np.where(depth > 0, along_ray * tilt, np.nan)
@@ -274,4 +314,4 @@ def filled_sigma(z: np.ndarray, sigma: np.ndarray, measured: np.ndarray, window:
 
 
 __all__ = ["disparity_sigma_map", "filled_sigma", "height_per_disparity", "measured_sigma", "plane_residual_std",
-           "sample_at_cells", "surface_gradient"]
+           "sample_at_cells", "slope_standard_error", "surface_gradient"]

@@ -428,7 +428,7 @@ def right_disparity(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int
 def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
                  params: MatchParams = MatchParams(), left_f: np.ndarray | None = None,
                  right_f: np.ndarray | None = None, left_valid: np.ndarray | None = None,
-                 right_valid: np.ndarray | None = None) -> StereoMatch:
+                 right_valid: np.ndarray | None = None, supported: np.ndarray | None = None) -> StereoMatch:
     """Dense matching with a left–right check and sub-pixel refinement.
 
     Parameters
@@ -442,6 +442,10 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
         Where each rectified image has data (inside the original image); a match that
         lands outside ``right_valid`` counts as outside the right image. Both are eroded
         by the block size, since a block straddling the edge matches the black border.
+    supported : (H, W) bool array or None
+        Left pixels whose matching window carries a signal above the image noise
+        (:func:`pipeline.photogrammetry.texture.signal_significance`); the others are left
+        unknown (before the speckle filter and the refinement). None: no such test.
     d_min : int
         Smallest disparity searched, px (≥ 0).
     n_disp : int
@@ -463,6 +467,8 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture
     if left_valid is not None:
         textured &= cv2.erode(left_valid.astype(np.uint8), kernel) > 0
+    if supported is not None:
+        textured &= supported
     # a best match on the edge of the searched range is no match: the real one may lie beyond it
     in_range = (dl > d_min + 1) & (dl < d_min + n_disp - 2)
     disp = np.where(keep & textured & in_range, dl, INVALID).astype(np.float32)

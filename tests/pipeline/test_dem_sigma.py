@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from pipeline.photogrammetry.dem import disparity_precision
 from pipeline.photogrammetry.dem_grid import DemGrid
 from pipeline.photogrammetry.dem_sigma import (
     disparity_sigma_map,
     height_per_disparity,
     plane_residual_std,
+    slope_standard_error,
     surface_gradient,
 )
 from pipeline.photogrammetry.dense import Rectification
@@ -54,6 +57,50 @@ def test_height_per_disparity_flat_and_tilted():
     rho = np.hypot(X, 1000.0)
     expected = rho * 1000.0 / rect.fb * np.abs(-1000.0 / rho - 0.5 * X / rho)
     assert np.allclose(st, expected, rtol=1e-9)
+
+
+def test_slope_uncertainty_keeps_a_grazing_ray_sensitive():
+    """A slope that makes the ray graze the surface gives no height change per px (T = 0); with the
+    slope's standard error the tilt is its RMS, √(T² + se_x² r̂_x²), and on a flat cell it only adds
+    in quadrature."""
+    rect, o2r = _looking_down()
+    g = DemGrid(-10.0, -10.0, 10.0, 3, 3)
+    z, zero = np.zeros(g.shape), np.zeros(g.shape)
+    gx = np.full(g.shape, -100.0)              # at X = 10: r̂_z − gx r̂_x = (−1000 + 100·10)/ρ = 0
+    rho = np.hypot(10.0, 1000.0)
+    assert height_per_disparity(g, z, gx, zero, rect, o2r)[1, 2] < 1e-9
+    se = (np.full(g.shape, 0.5), zero)
+    s = height_per_disparity(g, z, gx, zero, rect, o2r, se)
+    assert np.isclose(s[1, 2], rho * 1000.0 / rect.fb * 0.5 * 10.0 / rho, rtol=1e-9)
+    flat = height_per_disparity(g, z, zero, zero, rect, o2r, se)
+    assert np.isclose(flat[1, 2], rho * 1000.0 / rect.fb * np.hypot(1000.0 / rho, 0.5 * 10.0 / rho), rtol=1e-9)
+
+
+def test_slope_standard_error_of_noisy_heights():
+    """A plane has no slope error (< 1e-6 inside: rounding); white height noise of 1 mm on 5 mm cells gives the
+    spread of the central differences over 3, 0.047, about 1.2 times the true scatter of the smoothed
+    gradient (0.0385 = 1 / (√27 · 5))."""
+    rng = np.random.default_rng(7)
+    g = DemGrid(0.0, 0.0, 5.0, 120, 120)
+    X, Y = g.centers()
+    plane = 0.3 * X - 0.1 * Y
+    se_x, se_y = slope_standard_error(plane, g.cell_mm)
+    assert float(np.max(se_x[3:-3, 3:-3])) < 1e-6 and float(np.max(se_y[3:-3, 3:-3])) < 1e-6
+    noisy = plane + rng.normal(0, 1.0, plane.shape)
+    se_x, _ = slope_standard_error(noisy, g.cell_mm)
+    gx, _ = surface_gradient(noisy, g.cell_mm)
+    assert float(np.median(se_x[3:-3, 3:-3])) == pytest.approx(np.sqrt(2) / 10 / 3, rel=0.1)
+    assert float(np.std(gx[3:-3, 3:-3])) == pytest.approx(1 / (np.sqrt(27) * 5), rel=0.1)
+
+
+def test_disparity_precision_takes_the_larger_and_keeps_unknowns():
+    """The σ used is the measured scatter or the texture's bound, whichever is larger; an unknown
+    scatter stays unknown and a bound that is not finite (no signal) is ignored."""
+    measured = np.array([[0.2, 0.2, np.nan, 0.3]], np.float32)
+    bound = np.array([[0.1, 0.5, 0.5, np.inf]], np.float32)
+    out = disparity_precision(measured, bound)
+    assert np.allclose(out[0, [0, 1, 3]], [0.2, 0.5, 0.3]) and np.isnan(out[0, 2])
+    assert disparity_precision(measured, None) is measured
 
 
 def test_surface_gradient_of_a_plane():

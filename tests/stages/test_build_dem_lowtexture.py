@@ -1,0 +1,76 @@
+"""build_dem on a low-texture render (``bench/scenes/lowtex10_small.yaml``: bench_small with the
+terrain's albedo contrast at a tenth), with the true geometry: the DEM keeps its completeness with an
+honest σ, and the LAZMA box's plain grey top, where SGBM fills the disparity by its smoothness
+penalties, gets (almost) no height. Bounds from ``bench/dem_texture.py`` and
+``bench/dem_completeness.py`` on this render (BENCHMARKS.md, "Low texture")."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stages.build_dem as build_dem
+from pipeline.common.io import read_float_tif
+from pipeline.qa.evaluate import score_dem
+from pipeline.session.manifest import load_session
+from tests.conftest import ROOT, rendered
+from tests.stages.test_build_dem import make_ctx, truth_on_grid, write_true_geometry
+
+SCENE = ROOT / "bench" / "scenes" / "lowtex10_small.yaml"
+BOX_TOP_Z = -600.0
+"""The LAZMA box's top face, OSKM Z (mm): ``lazma.window_center_oskm_mm`` of the scene."""
+
+
+@pytest.fixture(scope="module")
+def lowtex(tmp_path_factory) -> Path:
+    """The rendered low-texture session (rendered once, then taken from the render cache)."""
+    return rendered(str(SCENE))
+
+
+def _run(session_root: Path, work: Path, **params) -> tuple[dict, np.ndarray, np.ndarray]:
+    """build_dem with the true geometry and ``params``: the DEM score, heights and true heights."""
+    geom = write_true_geometry(session_root, work / "geometry")
+    out = work / "out"
+    build_dem.run(make_ctx(load_session(session_root), geom, out, build_dem.Params(**params)))
+    truth = json.loads((session_root / "truth" / "truth.json").read_text())
+    zt, _ = truth_on_grid(out, session_root)
+    return score_dem(out, session_root / "truth", truth), read_float_tif(out / "dem" / "dem.tif"), zt
+
+
+@pytest.fixture(scope="module")
+def default_run(lowtex: Path, tmp_path_factory):
+    return _run(lowtex, tmp_path_factory.mktemp("lowtex_default"))
+
+
+@pytest.fixture(scope="module")
+def untested_run(lowtex: Path, tmp_path_factory):
+    """The same without the texture test (``min_signal_z = -inf``): the σ floor alone."""
+    return _run(lowtex, tmp_path_factory.mktemp("lowtex_untested"), min_signal_z=float("-inf"))
+
+
+def test_low_texture_dem_is_complete_and_its_sigma_honest(default_run):
+    """Completeness ≥ 0.96 (measured 0.974; 0.975 before the texture test), RMSE ≤ 4 mm (3.56),
+    err/σ RMS in [0.85, 1.10] (0.97; 1.36 before the texture bound on σ: cells the matcher had
+    filled smoothly, with σ of 0.04–2 mm for errors of 6–15 mm), beyond 3σ ≤ 0.8 % (0.37 %)."""
+    sc, _, _ = default_run
+    assert sc["completeness"] >= 0.96, sc
+    assert sc["rmse_mm"] <= 4.0, sc
+    assert 0.85 <= sc["normalized_rms"] <= 1.10, sc
+    assert sc["frac_over_3sigma"] <= 0.008, sc
+
+
+def test_plain_box_top_gets_no_guessed_heights(default_run, untested_run):
+    """Of the 310 cells on the box's plain top, ≤ 12 % get a height with the texture test (measured
+    28: 9.0 %, at the top's edges, 0.7 mm low on average), against ≥ 15 % without it (61: 19.7 %),
+    which are low on average by more than 1.5 mm (2.83 mm: the smoothness fill's bias)."""
+    _, z, zt = default_run
+    _, z_off, _ = untested_run
+    top = np.abs(zt - BOX_TOP_Z) < 0.5
+    assert top.sum() >= 300
+    assert np.isfinite(z[top]).mean() <= 0.12
+    kept = top & np.isfinite(z_off)
+    assert kept.mean() / top.mean() >= 0.15
+    assert float(np.mean(z_off[kept] - zt[kept])) < -1.5

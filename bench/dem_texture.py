@@ -15,8 +15,8 @@ variance; rectification only resamples it (near 1:1).
 
 Per class: scored cells, completeness, the mean and RMS of the error (mm), the RMS of err/σ and
 the fraction beyond 3σ. Also the figures of the whole DEM (completeness, RMSE, max |err|, err/σ
-RMS, frac > 3σ) and, when the DEM code provides one, the pipeline's own noise estimate against the
-true noise (the median ratio over the left image).
+RMS, frac > 3σ) and, when ``dem.json`` gives the pipeline's own noise model (``noise_a_left``,
+``noise_b_left``), its σ over the true one at the left image's median intensity.
 
 Usage: ``python bench/dem_texture.py SESSION_FOLDER... [--scene SCENE.yaml]... [--param NAME=JSON]
 [--npz FILE]`` (rendered session folders, e.g. under ``$STEREO_CACHE``; the scene of each is
@@ -130,7 +130,11 @@ def score(session: Path, scene: Path, params: dict[str, Any], npz: Path | None =
         np.savez_compressed(npz, z=z, z_true=zt, sigma=sigma, mask=mask, texture=t)
     res = {"session": session.name, "params": params, **{k: sc.get(k) for k in KEYS},
            "by_texture": _classes(t, mask, z, zt, sigma),
-           "stats": {k: v for k, v in stats.items() if k.startswith(("noise", "texture", "sigma_d"))}}
+           "stats": {k: v for k, v in stats.items() if k.startswith(("noise", "texture", "sigma_d", "cells_sigma"))}}
+    if "noise_b_left" in stats:
+        mid = np.float32(np.median(left))
+        est = np.sqrt(stats["noise_a_left"] + stats["noise_b_left"] * float(mid))
+        res["noise_estimate_over_true"] = round(float(est / true_noise_sigma(np.array([mid]), scene)[0]), 3)
     return res
 
 

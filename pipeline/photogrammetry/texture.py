@@ -60,8 +60,9 @@ def estimate_noise(img: np.ndarray, n_bins: int = 16) -> NoiseModel:
     The response ``h`` of :data:`IMMERKAER` is the noise (the operator removes the image's smooth
     content); in ``n_bins`` equal-count classes of the local (3×3) mean intensity its variance is
     ``median(h²) / 0.4549`` (the median, so that the few textured pixels of a class do not inflate
-    it), and ``a + b I`` is fitted to these by least squares with ``a, b ≥ 0``. Pixels whose 3×3
-    neighbourhood touches 0 or full scale (clipped, where the noise is cut) take no part.
+    it), and ``a + b I`` is fitted to these by least squares with ``a, b ≥ 0``, over every other
+    pixel of every other row. Pixels whose 3×3 neighbourhood touches 0 or full scale (clipped,
+    where the noise is cut) take no part.
     On a strongly textured image the fine texture leaks into ``h`` and the noise comes out too
     large; there the texture stands far above it anyway.
 
@@ -83,9 +84,10 @@ def estimate_noise(img: np.ndarray, n_bins: int = 16) -> NoiseModel:
     ok = (cv2.erode(I, k) > 0) & (cv2.dilate(I, k) < 1)
     ok[[0, -1], :] = False
     ok[:, [0, -1]] = False
-    m, v = mu[ok], h[ok] ** 2
+    sub = (slice(None, None, 2), slice(None, None, 2))      # every 4th pixel is plenty, and 4× faster
+    m, v = mu[sub][ok[sub]], h[sub][ok[sub]] ** 2
     if m.size < 100 * n_bins:
-        raise ValueError(f"too few unclipped pixels ({m.size}) to estimate the image noise")
+        raise ValueError(f"too few unclipped pixels ({4 * m.size}) to estimate the image noise")
     order = np.argsort(m, kind="stable")
     parts = np.array_split(order, n_bins)
     xm = np.array([float(np.median(m[p])) for p in parts])

@@ -155,13 +155,14 @@ class DemParams:
         signal above the image noise at this significance (standard deviations of the noise's
         share; :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
         on the raw survey images), tested over the window of the DEM's σ map
-        (:func:`sigma_scale_px`, twice the refinement's). On a plain surface SGBM fills the
+        (:func:`sigma_scale_px`, twice the refinement's), or when the refinement's own window
+        holds no signal at all (:func:`texture_support`). On a plain surface SGBM fills the
         disparity by its smoothness penalties, smoothly, so the disparity map's scatter (the σ)
         is small there, and biased: on the LAZMA box's grey top the cells kept were 2.0–4.5 mm
         low on average. Over the refinement's own window the test's sampling noise is as large as
         a weak texture's signal and it refuses a speckle of about half the pixels of a uniform
-        weak texture (on ``bench/scenes/lowtex10_small.yaml`` completeness 0.975 → 0.609, though
-        those cells had an honest σ); over twice that window 0.974. ``-inf``: no such test.
+        weak texture (on ``bench/scenes/lowtex10_small.yaml`` completeness 0.975 → 0.61, though
+        those cells had an honest σ); over twice that window 0.973. ``-inf``: no such test.
     sigma_d_px : float
         A typical disparity precision, px, for the occlusion test's line-of-sight margin only
         (three height σ of it). The DEM's σ map measures the precision itself, pixel by
@@ -522,6 +523,25 @@ def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, r
                  "noise_sigma_dn8_at_half": half}
 
 
+def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float) -> np.ndarray:
+    """(H, W) bool: rectified left pixels whose disparity the image texture can carry.
+
+    Two tests (:func:`pipeline.photogrammetry.texture.signal_significance`): the neighbourhood
+    over which the DEM measures the disparity's scatter (:func:`sigma_scale_px`) carries an
+    epipolar signal significant at ``min_z``; and the refinement's own window
+    (:func:`refinement_window_px`) holds more gradient energy than its noise alone would (``z > 0``
+    there; else the refinement's step is noise and its bound, :func:`disparity_bound`, infinite).
+    The first alone would keep pixels whose own window is blank beside a textured edge (on the
+    LAZMA box's plain top, along its edges: 11–26 of 285 cells on bench_small, wide_lowsun and
+    dict5x5, 1.0–2.3 mm low on average); with the second none is kept. ``min_z = -inf``: every
+    pixel.
+    """
+    if min_z == float("-inf"):
+        return np.ones(tex.g.shape, bool)
+    return (signal_significance(tex, sigma_scale_px(mp)) >= min_z) & \
+        (signal_significance(tex, refinement_window_px(mp)) > 0)
+
+
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
                      match_params: MatchParams | None = None) -> SurveyDem:
@@ -567,7 +587,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     d_min, n_disp = scene_disparity_range(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
     lap("range")
     tex, noise_stats = survey_texture(left_img, right_img, L, rect)
-    supported = signal_significance(tex, sigma_scale_px(mp)) >= params.min_signal_z
+    supported = texture_support(tex, mp, params.min_signal_z)
     lap("texture")
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported)
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)

@@ -217,8 +217,9 @@ def signal_significance(tex: EpipolarTexture, window_px: float) -> np.ndarray:
     ``S₁ = Σ w (G − Ḡ)² − Σ w k0 σ_L²`` (centred, as the refinement removes the window means: a
     brightness ramp carries no disparity), and ``z = S₁ / √(2 Σw² Σ w k2 σ_L⁴)`` divides it by the
     share's own standard deviation over the window (:func:`interpolated_noise_factors`). On pure
-    noise ``z`` has mean 0 and standard deviation 0.92; 0.8 % of the pixels reach 3 (a 400²
-    image of white noise, resampled with a 2° turn; ``tests/pipeline/test_texture.py``).
+    noise ``z`` has mean 0 and standard deviation 0.92, and 0.8 % of the pixels reach 3 (measured
+    on a 400² image of white noise resampled with a 2° turn; ``tests/pipeline/test_texture.py``
+    checks a smaller one).
     """
     s = float(window_px)
     sw2 = 1.0 / (4.0 * np.pi * s * s)

@@ -52,9 +52,10 @@ def untested_run(lowtex: Path, tmp_path_factory):
 
 
 def test_low_texture_dem_is_complete_and_its_sigma_honest(default_run):
-    """Completeness ≥ 0.96 (measured 0.974; 0.975 before the texture test), RMSE ≤ 4 mm (3.56),
-    err/σ RMS in [0.85, 1.10] (0.97; 1.36 before the texture bound on σ: cells the matcher had
-    filled smoothly, with σ of 0.04–2 mm for errors of 6–15 mm), beyond 3σ ≤ 0.8 % (0.37 %)."""
+    """Completeness ≥ 0.96 (measured 0.973; 0.975 before the texture test), RMSE ≤ 4 mm (3.54),
+    err/σ RMS in [0.85, 1.10] (0.97; 1.36 before the texture bound on σ and the slopes'
+    uncertainty: cells the matcher had filled smoothly, with σ of 0.04–2 mm for errors of 6–15 mm),
+    beyond 3σ ≤ 0.8 % (0.36 %)."""
     sc, _, _ = default_run
     assert sc["completeness"] >= 0.96, sc
     assert sc["rmse_mm"] <= 4.0, sc
@@ -63,14 +64,14 @@ def test_low_texture_dem_is_complete_and_its_sigma_honest(default_run):
 
 
 def test_plain_box_top_gets_no_guessed_heights(default_run, untested_run):
-    """Of the 310 cells on the box's plain top, ≤ 12 % get a height with the texture test (measured
-    28: 9.0 %, at the top's edges, 0.7 mm low on average), against ≥ 15 % without it (61: 19.7 %),
-    which are low on average by more than 1.5 mm (2.83 mm: the smoothness fill's bias)."""
+    """Of the 310 cells on the box's plain top, ≤ 2 % get a height with the texture test (measured
+    none), against ≥ 15 % without it (61: 19.7 %), which are low on average by more than 1.5 mm
+    (2.83 mm: the smoothness fill's bias)."""
     _, z, zt = default_run
     _, z_off, _ = untested_run
     top = np.abs(zt - BOX_TOP_Z) < 0.5
     assert top.sum() >= 300
-    assert np.isfinite(z[top]).mean() <= 0.12
+    assert np.isfinite(z[top]).mean() <= 0.02
     kept = top & np.isfinite(z_off)
     assert kept.mean() / top.mean() >= 0.15
     assert float(np.mean(z_off[kept] - zt[kept])) < -1.5

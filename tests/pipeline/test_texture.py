@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.photogrammetry.dense import refine_subpixel
+from pipeline.photogrammetry.dem import DemParams, texture_support
+from pipeline.photogrammetry.dense import MatchParams, refine_subpixel
 from pipeline.photogrammetry.texture import (
     NoiseModel,
     disparity_bound,
@@ -152,3 +153,21 @@ def test_disparity_bound_grows_where_the_window_loses_pixels():
         ratio = b_hole[20:-20, 119] / b_open[20:-20, 119]
     assert float(np.median(ratio[np.isfinite(ratio)])) > 1.1       # measured 1.24 (1.0 were the hole ignored)
     assert np.all(np.isnan(b_hole[:, 150:]))
+
+
+def test_texture_support_refuses_a_plain_patch_beside_texture():
+    """The DEM's rule (:func:`pipeline.photogrammetry.dem.texture_support`, default settings): on an
+    image whose right half is plain grey with noise, at most 0.1 % of the pixels more than 8 px into
+    the plain half keep their disparity (measured 1 of 18,360; the textured edge's reach ends 7 px in),
+    and at least 97 % of the textured half (1.5 noise σ) do (98.7 %); ``-inf`` keeps all."""
+    rng = np.random.default_rng(8)
+    sig_n = 0.01
+    img = _texture(rng, (H, W), 1.5 * sig_n)
+    img[:, W // 2:] = 0.4
+    img = img + rng.normal(0, sig_n, (H, W)).astype(np.float32)
+    nm = NoiseModel(sig_n ** 2, 0.0)
+    tex = epipolar_texture(img, _maps(0.0, 0.0), nm, nm)
+    ok = texture_support(tex, MatchParams(), DemParams().min_signal_z)
+    assert float(np.mean(ok[10:-10, W // 2 + 8:-10])) <= 0.001
+    assert float(np.mean(ok[10:-10, 10:W // 2 - 10])) >= 0.97
+    assert np.all(texture_support(tex, MatchParams(), float("-inf")))

@@ -171,8 +171,8 @@ class EpipolarTexture:
     g : (H, W) float32
         Gradient along the rectified X (Sobel / 8), [0, 1] per px.
     var_left, var_right : (H, W) float32
-        Noise variance of the left and the right raw image at the left image's intensity
-        (smoothed over the window), [0, 1]² units.
+        Noise variance of the left and the right raw image at each left pixel's intensity
+        ([0, 1]² units; the functions average it over their windows).
     k0, k2 : (H, W) float32
         :func:`interpolated_noise_factors` of the left image's rectification.
     """

@@ -150,10 +150,10 @@ class DemParams:
     shadow_ratio : float
         A pixel is in shadow when its smoothed intensity is below this fraction of the
         median intensity of the imaged surface.
-    min_signal_z : float
-        A pixel keeps no disparity when the rectified left image around it carries no epipolar
-        signal above the image noise at this significance (standard deviations of the noise's
-        share; :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
+    min_signal_z : float or None
+        None (the default): no such test. Otherwise a pixel keeps no disparity when the
+        rectified left image around it carries no epipolar signal above the image noise at
+        this significance (standard deviations of the noise's share; :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
         on the raw survey images), tested over the window of the DEM's σ map
         (:func:`sigma_scale_px`, twice the refinement's), or when the refinement's own window
         holds no signal at all (:func:`texture_support`). On a plain surface SGBM fills the
@@ -162,7 +162,11 @@ class DemParams:
         low on average. Over the refinement's own window the test's sampling noise is as large as
         a weak texture's signal and it refuses a speckle of about half the pixels of a uniform
         weak texture (on ``bench/scenes/lowtex10_small.yaml`` completeness 0.975 → 0.61, though
-        those cells had an honest σ); over twice that window 0.973. ``-inf``: no such test.
+        those cells had an honest σ); over twice that window 0.973. It is off by default: on a
+        dim, flatly lit, weakly textured 16-bit render (``bench/scenes/lowtex10_flat16.yaml``) it
+        refuses 74 % of the pixels (completeness 0.697 → 0.133, err/σ RMS 1.29 → 2.63), while
+        without it the σ floor and the slopes' uncertainty keep the σ honest on every session
+        measured (lowtex10_small err/σ 0.976 at completeness 0.975; BENCHMARKS.md, "Low texture").
     sigma_d_px : float
         A typical disparity precision, px, for the occlusion test's line-of-sight margin only
         (three height σ of it). The DEM's σ map measures the precision itself, pixel by
@@ -194,7 +198,7 @@ class DemParams:
     fill_max_cells: int = 25
     occlusion_tol_mm: float = 1.0
     shadow_ratio: float = 0.4
-    min_signal_z: float = 3.0
+    min_signal_z: float | None = None
     sigma_d_px: float = 0.15
 
 
@@ -523,7 +527,7 @@ def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, r
                  "noise_sigma_dn8_at_half": half}
 
 
-def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float) -> np.ndarray:
+def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float | None) -> np.ndarray:
     """(H, W) bool: rectified left pixels whose disparity the image texture can carry.
 
     Two tests (:func:`pipeline.photogrammetry.texture.signal_significance`): the neighbourhood
@@ -533,10 +537,10 @@ def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float) -> np.n
     there; else the refinement's step is noise and its bound, :func:`disparity_bound`, infinite).
     The first alone would keep pixels whose own window is blank beside a textured edge (on the
     LAZMA box's plain top, along its edges: 11–26 of 285 cells on bench_small, wide_lowsun and
-    dict5x5, 1.0–2.3 mm low on average); with the second none is kept. ``min_z = -inf``: every
-    pixel.
+    dict5x5, 1.0–2.3 mm low on average); with the second none is kept. ``min_z`` None (or
+    ``-inf``): every pixel.
     """
-    if min_z == float("-inf"):
+    if min_z is None or min_z == float("-inf"):
         return np.ones(tex.g.shape, bool)
     return (signal_significance(tex, sigma_scale_px(mp)) >= min_z) & \
         (signal_significance(tex, refinement_window_px(mp)) > 0)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.photogrammetry.dem import DemParams, texture_support
+from pipeline.photogrammetry.dem import texture_support
 from pipeline.photogrammetry.dense import MatchParams, refine_subpixel
 from pipeline.photogrammetry.texture import (
     NoiseModel,
@@ -167,7 +167,7 @@ def test_texture_support_refuses_a_plain_patch_beside_texture():
     img = img + rng.normal(0, sig_n, (H, W)).astype(np.float32)
     nm = NoiseModel(sig_n ** 2, 0.0)
     tex = epipolar_texture(img, _maps(0.0, 0.0), nm, nm)
-    ok = texture_support(tex, MatchParams(), DemParams().min_signal_z)
+    ok = texture_support(tex, MatchParams(), 3.0)
     assert float(np.mean(ok[10:-10, W // 2 + 8:-10])) <= 0.001
     assert float(np.mean(ok[10:-10, 10:W // 2 - 10])) >= 0.97
     assert np.all(texture_support(tex, MatchParams(), float("-inf")))

@@ -1,7 +1,8 @@
 """build_dem on a low-texture render (``bench/scenes/lowtex10_small.yaml``: bench_small with the
 terrain's albedo contrast at a tenth), with the true geometry: the DEM keeps its completeness with an
-honest σ, and the LAZMA box's plain grey top, where SGBM fills the disparity by its smoothness
-penalties, gets (almost) no height. Bounds from ``bench/dem_texture.py`` and
+honest σ (the σ floor of the texture's bound and the slopes' uncertainty), and with the texture
+test (``min_signal_z = 3``, off by default) the LAZMA box's plain grey top, where SGBM fills the
+disparity by its smoothness penalties, gets (almost) no height. Bounds from ``bench/dem_texture.py`` and
 ``bench/dem_completeness.py`` on this render (BENCHMARKS.md, "Low texture")."""
 
 from __future__ import annotations
@@ -46,29 +47,29 @@ def default_run(lowtex: Path, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def untested_run(lowtex: Path, tmp_path_factory):
-    """The same without the texture test (``min_signal_z = -inf``): the σ floor alone."""
-    return _run(lowtex, tmp_path_factory.mktemp("lowtex_untested"), min_signal_z=float("-inf"))
+def tested_run(lowtex: Path, tmp_path_factory):
+    """The same with the texture test (``min_signal_z = 3``)."""
+    return _run(lowtex, tmp_path_factory.mktemp("lowtex_tested"), min_signal_z=3.0)
 
 
-def test_low_texture_dem_is_complete_and_its_sigma_honest(default_run):
-    """Completeness ≥ 0.96 (measured 0.973; 0.975 before the texture test), RMSE ≤ 4 mm (3.54),
-    err/σ RMS in [0.85, 1.10] (0.97; 1.36 before the texture bound on σ and the slopes'
-    uncertainty: cells the matcher had filled smoothly, with σ of 0.04–2 mm for errors of 6–15 mm),
-    beyond 3σ ≤ 0.8 % (0.36 %)."""
-    sc, _, _ = default_run
-    assert sc["completeness"] >= 0.96, sc
-    assert sc["rmse_mm"] <= 4.0, sc
-    assert 0.85 <= sc["normalized_rms"] <= 1.10, sc
-    assert sc["frac_over_3sigma"] <= 0.008, sc
+def test_low_texture_dem_is_complete_and_its_sigma_honest(default_run, tested_run):
+    """Completeness ≥ 0.96 (measured 0.975), RMSE ≤ 4 mm (3.57), err/σ RMS in [0.85, 1.10] (0.976;
+    1.36 before the texture bound on σ and the slopes' uncertainty: cells the matcher had filled
+    smoothly, with σ of 0.04–2 mm for errors of 6–15 mm), beyond 3σ ≤ 0.8 % (0.37 %); with the
+    texture test the same bounds hold (0.973, 3.54, 0.97, 0.36 %)."""
+    for sc, _, _ in (default_run, tested_run):
+        assert sc["completeness"] >= 0.96, sc
+        assert sc["rmse_mm"] <= 4.0, sc
+        assert 0.85 <= sc["normalized_rms"] <= 1.10, sc
+        assert sc["frac_over_3sigma"] <= 0.008, sc
 
 
-def test_plain_box_top_gets_no_guessed_heights(default_run, untested_run):
+def test_plain_box_top_gets_no_guessed_heights_with_the_texture_test(default_run, tested_run):
     """Of the 310 cells on the box's plain top, ≤ 2 % get a height with the texture test (measured
-    none), against ≥ 15 % without it (61: 19.7 %), which are low on average by more than 1.5 mm
-    (2.83 mm: the smoothness fill's bias)."""
-    _, z, zt = default_run
-    _, z_off, _ = untested_run
+    none), against ≥ 15 % without it, the default (61: 19.7 %), which are low on average by more
+    than 1.5 mm (2.83 mm: the smoothness fill's bias)."""
+    _, z, zt = tested_run
+    _, z_off, _ = default_run
     top = np.abs(zt - BOX_TOP_Z) < 0.5
     assert top.sum() >= 300
     assert np.isfinite(z[top]).mean() <= 0.02

@@ -153,7 +153,8 @@ class DemParams:
     min_signal_z : float or None
         None (the default): no such test. Otherwise a pixel keeps no disparity when the
         rectified left image around it carries no epipolar signal above the image noise at
-        this significance (standard deviations of the noise's share; :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
+        this significance (standard deviations of the noise's share;
+        :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
         on the raw survey images), tested over the window of the DEM's σ map
         (:func:`sigma_scale_px`, twice the refinement's), or when the refinement's own window
         holds no signal at all (:func:`texture_support`). On a plain surface SGBM fills the

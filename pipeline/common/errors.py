@@ -41,5 +41,9 @@ class StageFailure(SessionError):
     """A stage cannot succeed on this session (e.g. too few usable poses)."""
 
 
+class OutputError(SessionError):
+    """The output folder cannot be used: not a folder, not writable, or inside the inputs."""
+
+
 class ConfigError(SessionError):
     """``configs/pipeline.yaml`` or a parameter preset is invalid."""

@@ -146,7 +146,7 @@ def decode_image(path: Path, rel: str | None = None, size: tuple[int, int] | Non
     """
     rel = rel or str(path)
     if not path.is_file():
-        raise InputFileError(rel, "image is missing")
+        raise InputFileError(rel, "a folder, not an image file" if path.is_dir() else "image is missing")
     try:
         data = path.read_bytes()
     except OSError as exc:

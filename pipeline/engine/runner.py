@@ -34,7 +34,7 @@ from typing import Any
 
 from pipeline import __version__
 from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
-from pipeline.common.errors import SessionError, StageFailure
+from pipeline.common.errors import OutputError, SessionError, StageFailure
 from pipeline.common.io import atomic_write_text, file_lock, read_json, write_json
 from pipeline.engine.config import (
     PROJECT_ROOT,
@@ -154,11 +154,124 @@ def _apply_journal(out: Path) -> bool:
     return True
 
 
+_TEMPORARY = re.compile(r"^\..+\.tmp(\d+)$")
+"""The name :func:`pipeline.common.io.atomic_write_text` writes first: ``.<name>.tmp<pid>``."""
+
+
+def _remove_orphan_temporaries(out: Path) -> None:
+    """Delete the temporary files of writers that died before their rename (a killed run);
+    a live process's file is left alone (``evaluate`` may be writing beside a run)."""
+    for p in out.rglob(".*.tmp*"):
+        m = _TEMPORARY.match(p.name)
+        if m and p.is_file() and not Path(f"/proc/{m.group(1)}").exists():
+            p.unlink(missing_ok=True)
+
+
 def _commit(out: Path, moves: list[tuple[Path, Path]]) -> None:
     """Move staged outputs into place together (journal, then renames)."""
     rel = [[str(s.relative_to(out)), str(d.relative_to(out))] for s, d in moves]
     atomic_write_text(out / ".journal.json", json.dumps({"moves": rel}))
     _apply_journal(out)
+
+
+# --------------------------------------------------------------------------- the earlier run's state
+
+
+_RECORD_TYPES: dict[str, type | tuple[type, ...]] = {
+    "status": str, "reason": str, "cache_key": str, "declared_params": str, "finished": str, "stale": bool,
+    "seconds": (int, float), "peak_rss_mb_so_far": (int, float), "key_parts": dict, "params": dict,
+    "inputs": dict, "outputs": dict}
+"""The types of the fields of a stage's record in ``run.json`` that the runner reads."""
+
+
+def _json_object(path: Path) -> dict[str, Any] | None:
+    """The JSON object in a file; None when the file is absent, unreadable or holds something else."""
+    try:
+        data = read_json(path) if path.is_file() else None
+    except SessionError:
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _hash_entry(v: Any) -> bool:
+    return (isinstance(v, list) and len(v) == 3 and isinstance(v[0], int) and isinstance(v[1], int)
+            and isinstance(v[2], str))
+
+
+def _image_entry(v: Any) -> bool:
+    return (isinstance(v, dict) and isinstance(v.get("sha256"), str) and isinstance(v.get("warnings"), list)
+            and all(isinstance(w, str) for w in v["warnings"]))
+
+
+def earlier_state(path: Path) -> dict[str, Any]:
+    """``run.json`` of the earlier run, as far as the runner can trust it.
+
+    An absent or unreadable file, or one that is not a JSON object, counts as no earlier run
+    (every stage runs); a stage record whose fields have the wrong types is dropped (that
+    stage runs); hash-table and image entries of the wrong shape are dropped (those files are
+    hashed or checked again). A hand-edited or foreign ``run.json`` therefore costs reruns,
+    never a crash or a wrongly skipped stage.
+    """
+    try:
+        prev = read_json(path) if path.is_file() else {}
+    except SessionError:
+        return {}
+    if not isinstance(prev, dict):
+        return {}
+    stages = prev.get("stages")
+    prev["stages"] = {n: r for n, r in stages.items() if isinstance(r, dict) and all(
+        isinstance(r[k], t) for k, t in _RECORD_TYPES.items() if r.get(k) is not None)} \
+        if isinstance(stages, dict) else {}
+    table = prev.get("hash_cache")
+    prev["hash_cache"] = {k: v for k, v in table.items() if _hash_entry(v)} if isinstance(table, dict) else {}
+    checked = prev.get("images_checked")
+    prev["images_checked"] = {k: v for k, v in checked.items() if _image_entry(v)} \
+        if isinstance(checked, dict) else {}
+    return prev
+
+
+# --------------------------------------------------------------------------- the output folder
+
+
+def prepare_out(out: Path, root: Path, input_folders: tuple[str, ...]) -> None:
+    """Create the output folder, or refuse one a run cannot use, before any stage runs.
+
+    Parameters
+    ----------
+    out : Path
+        The output folder (``SESSION/out`` or ``--out``).
+    root : Path
+        The session folder.
+    input_folders : tuple of str
+        The session's input folders (SESSION_FORMAT.md, Layout), which outputs must stay out of.
+
+    Raises
+    ------
+    OutputError
+        ``out`` is the session folder or inside one of its input folders (the outputs would
+        become inputs), a file or something else that is not a folder is in the way (``out``
+        itself or its lock file), or it cannot be created or written.
+    """
+    where = str(out)
+    real, real_root = out.resolve(), root.resolve()
+    if real == real_root:
+        raise OutputError(where, "is the session folder itself: the outputs would mix with the inputs "
+                                 "(the default is SESSION/out)")
+    for top in (*input_folders, "truth"):
+        if real == real_root / top or (real_root / top) in real.parents:
+            raise OutputError(where, f"is inside the session's input folder {top}/: the outputs would become inputs")
+    if out.exists() and not out.is_dir():
+        raise OutputError(where, "exists and is not a folder")
+    lock = out / ".lock"
+    if (lock.exists() or lock.is_symlink()) and not lock.is_file():
+        raise OutputError(str(lock), "the run's lock file is not a regular file")
+    probe = out / f".write-test-{os.getpid()}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(where, f"cannot write the output folder ({exc.strerror or exc.__class__.__name__})") from None
 
 
 # --------------------------------------------------------------------------- the runner
@@ -251,6 +364,9 @@ class Runner:
             want = rec.get("outputs", {}).get(art)
             if not p.exists() or (want and self.hashes.path(p) != want):
                 return f"output {self.pipe.artifacts[art]} missing or changed"
+        metrics = self.out / "metrics" / f"{s.name}.json"
+        if not _json_object(metrics):
+            return f"metrics/{s.name}.json missing or unreadable"
         if rec["cache_key"] == key:
             return None
         old = rec.get("key_parts", {})
@@ -309,11 +425,7 @@ class Runner:
 
     def _known_images(self) -> Any:
         """Images checked by an earlier run in their current version → their findings."""
-        rj = self.out / "run.json"
-        try:
-            prev = read_json(rj) if rj.exists() else {}
-        except SessionError:
-            prev = {}
+        prev = earlier_state(self.out / "run.json")
         table = HashCache(prev.get("hash_cache"))
         checked = prev.get("images_checked") or {}
 
@@ -334,20 +446,20 @@ class Runner:
         self.warnings = list(session.warnings)
         for w in self.warnings:
             log.warning("warning: %s", w)
-        self.out.mkdir(parents=True, exist_ok=True)
+        prepare_out(self.out, self.root, session.input_folders)
         with file_lock(self.out / ".lock"):
             if _apply_journal(self.out):
                 log.info("completed an interrupted commit from an earlier run")
             shutil.rmtree(self.out / ".staging", ignore_errors=True)
-            return self._run_locked(session)
+            _remove_orphan_temporaries(self.out)
+            try:
+                return self._run_locked(session)
+            finally:     # the scratch space goes with the run (unless a commit is pending: its files are there)
+                if not (self.out / ".journal.json").exists():
+                    shutil.rmtree(self.out / ".staging", ignore_errors=True)
 
     def _run_locked(self, session: Session) -> RunOutcome:
-        rj = self.out / "run.json"
-        if rj.exists():
-            try:
-                self.prev = read_json(rj)
-            except SessionError:
-                self.prev = {}
+        self.prev = earlier_state(self.out / "run.json")
         self.hashes = HashCache(self.prev.get("hash_cache"))
         stages_state: dict[str, Any] = dict(self.prev.get("stages", {}))
         selected = set(self._selected())
@@ -519,15 +631,15 @@ class Runner:
         verdicts: dict[str, str] = {}
         mdir = self.out / "metrics"
         for name in self.pipe.stages:
-            p = mdir / f"{name}.json"
-            if not p.exists():
+            m = _json_object(mdir / f"{name}.json")
+            if m is None:       # absent, or broken since (its stage reruns next time: Runner._why)
                 continue
-            m = read_json(p)
             flat[f"{name}.seconds"] = m.get("seconds")
-            for k, v in (m.get("metrics") or {}).items():
+            figures, said = m.get("metrics"), m.get("verdicts")
+            for k, v in (figures if isinstance(figures, dict) else {}).items():
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
                     flat[f"{name}.{k}"] = v
-            verdicts.update(m.get("verdicts") or {})
+            verdicts.update(said if isinstance(said, dict) else {})
         for k in self.pipe.verdict_names:
             flat[f"verdict.{k}"] = verdicts.get(k, "unknown")
         for k, v in verdicts.items():

@@ -22,7 +22,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline import FORMAT
-from pipeline.common.errors import InputFileError, ManifestError
+from pipeline.common.errors import InputFileError, ManifestError, SessionError
 from pipeline.photogrammetry.geometry import Camera, Transform
 from pipeline.photogrammetry.kinematics import Command
 
@@ -33,7 +33,9 @@ MAX_MANIFEST_BYTES = 1_000_000      # a manifest is a few kB
 MAX_YAML_NODES = 200_000            # nodes after expanding aliases (refuses "billion laughs")
 MAX_DESCRIPTION = 20_000
 MAX_CAMERA_SIDE = 16384             # pixels; the images' header limit is pipeline.common.images.MAX_PIXELS
+MIN_DEM_SIDE = 2                    # survey.dem: cells along X and Y (slopes need two)
 MAX_DEM_CELLS = 50_000_000          # survey.dem: a typo must not exhaust memory (build_dem has a stricter max_cells)
+MAX_PSKM_MM = 10_000.0             # marks and GZU on the arm's last link: within 10 m of PSKM
 MAX_CSV_BYTES = 20_000_000
 MAX_CSV_ROWS = 100_000
 
@@ -397,14 +399,27 @@ class Session:
 # --------------------------------------------------------------------------- loading
 
 
+_UNION_TAGS = {"str", "datetime", "int", "float", "list", "dict", "bool", "none"}
+"""Names pydantic adds to an error's location for the member of a union that was tried."""
+
+
 def _loc(loc: tuple[Any, ...]) -> str:
-    return ".".join(str(p) for p in loc if not str(p).startswith("function-after"))
+    parts = [str(p) for p in loc if not str(p).startswith("function-after")]
+    return ".".join(p for k, p in enumerate(parts) if not (k and p in _UNION_TAGS))
+
+
+def _plain(msg: str) -> str:
+    """A pydantic message without its internals: "Value error, " and "or instance of <Model>"."""
+    msg = re.sub(r"^(Value|Assertion) error, ", "", msg)
+    return re.sub(r" or instance of [A-Za-z_]+", "", msg)
 
 
 def parse_manifest(data: Any) -> Manifest:
     """Validate a manifest mapping; the first problem becomes a :class:`ManifestError`."""
+    if data is None:
+        raise ManifestError(MANIFEST, "empty manifest (expected a mapping with format: stereo-session/1, ...)")
     if not isinstance(data, dict):
-        raise ManifestError(MANIFEST, "the manifest must be a mapping")
+        raise ManifestError(MANIFEST, f"the manifest must be a mapping, not a {type(data).__name__}")
     if data.get("format") != FORMAT:
         raise ManifestError(f"{MANIFEST}: format", f"expected {FORMAT!r}, got {data.get('format')!r}")
     try:
@@ -412,7 +427,7 @@ def parse_manifest(data: Any) -> Manifest:
     except ValidationError as exc:
         err = exc.errors()[0]
         where = _loc(err["loc"])
-        msg = err["msg"]
+        msg = _plain(err["msg"])
         if err["type"] == "extra_forbidden":
             msg = "unknown key (extensions must start with x_)"
         raise ManifestError(f"{MANIFEST}: {where}" if where else MANIFEST, msg) from None
@@ -431,9 +446,12 @@ def _check_manifest_semantics(m: Manifest) -> None:
         raise ManifestError(f"{MANIFEST}: registration.poses", f"duplicate pose name {dup[0]!r}")
     if len(poses) < 3:
         raise ManifestError(f"{MANIFEST}: registration.poses", f"at least 3 poses are needed, got {len(poses)}")
-    for name in poses + list(m.calibration.positions):
-        if not ID_RE.match(name):
-            raise ManifestError(f"{MANIFEST}: {name}", "pose/position names must match [A-Za-z0-9._-]{1,64}")
+    named = [(f"registration.poses.{k}.name", n) for k, n in enumerate(poses)]
+    named += [(f"calibration.positions.{k}", n) for k, n in enumerate(m.calibration.positions)]
+    for where, name in named:       # each is a folder name (calibration/<position>/, registration/<pose>/)
+        if not ID_RE.match(name) or set(name) == {"."}:
+            raise ManifestError(f"{MANIFEST}: {where}", f"{name!r}: pose and position names are folder names: "
+                                                        "[A-Za-z0-9._-]{1,64}, not . or ..")
     ids: dict[tuple[str, int], str] = {}
     for b in m.test_object.boards:
         for mk in b.aruco.markers:
@@ -496,6 +514,41 @@ def _dictionary_size(name: str) -> int:
     return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0])
 
 
+RADIAL_FACTOR = (0.2, 5.0)
+"""Bounds of the radial distortion factor 1 + k1 r² + k2 r⁴ + k3 r⁶ inside the image: beyond
+them a nominal camera is not a lens (a coefficient in other units, a typo)."""
+
+
+def _check_radial(c: CameraSpec, where: str) -> None:
+    """The nominal radial distortion over the image (out to its farthest corner): the factor
+    stays within :data:`RADIAL_FACTOR` and the distorted radius grows with the radius (a model
+    that folds over inside the image maps two image points onto one).
+
+    Raises
+    ------
+    ManifestError
+        Naming ``where`` (``cameras.<side>.dist``).
+    """
+    d = list(c.dist) + [0.0] * (5 - len(c.dist))
+    k1, k2, k3 = d[0], d[1], d[4]
+    corners = [((x - c.cx) / c.fx, (y - c.cy) / c.fy) for x in (-0.5, c.width - 0.5) for y in (-0.5, c.height - 0.5)]
+    r_max = max(math.hypot(*p) for p in corners)
+    r = np.linspace(0.0, r_max, 256)
+    factor = 1 + k1 * r ** 2 + k2 * r ** 4 + k3 * r ** 6
+    slope = 1 + 3 * k1 * r ** 2 + 5 * k2 * r ** 4 + 7 * k3 * r ** 6     # d(r·factor)/dr
+    lo, hi = RADIAL_FACTOR
+    bad = (factor < lo) | (factor > hi)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ManifestError(where, f"radial distortion factor {factor[i]:.3g} at normalized radius {r[i]:.2f} "
+                                   f"(the image reaches {r_max:.2f}): outside [{lo:g}, {hi:g}], not a lens "
+                                   "(coefficients in other units?)")
+    if (slope <= 0).any():
+        i = int(np.argmax(slope <= 0))
+        raise ManifestError(where, f"the radial distortion folds over at normalized radius {r[i]:.2f} inside the "
+                                   f"image (which reaches {r_max:.2f}): the model is not invertible there")
+
+
 def _check_ranges(m: Manifest) -> None:
     """Ranges the schema's types do not carry: sizes, geometry and ids that a later stage
     would otherwise trip over (each refusal names the field)."""
@@ -511,6 +564,7 @@ def _check_ranges(m: Manifest) -> None:
                                                     "image (0.01 to 100 times its larger side)")
         if any(abs(d) > 1e4 for d in c.dist):
             raise ManifestError(f"{where}.dist", "distortion coefficient beyond ±1e4")
+        _check_radial(c, f"{where}.dist")
     t = np.asarray(m.rig_nominal.left_to_right.t, float)
     if not 1.0 <= math.hypot(*t) <= 1e5:
         raise ManifestError(f"{MANIFEST}: rig_nominal.left_to_right.t",
@@ -552,6 +606,12 @@ def _check_ranges(m: Manifest) -> None:
                 raise ManifestError(f"{where}.{k}", "zero vector")
         if np.linalg.norm(np.cross(nv / float(np.linalg.norm(nv)), up / float(np.linalg.norm(up)))) < 0.1:
             raise ManifestError(f"{where}.up", "parallel to the normal: the mark's orientation is undefined")
+    pskm = [(f"marks_pskm_mm.{name}.center", am.center) for name, am in m.manipulator.marks_pskm_mm.items()]
+    pskm += [(k, getattr(m.manipulator, k)) for k in ("gzu_center_pskm_mm", "gzu_top_pskm_mm")]
+    for where, point in pskm:
+        if max(abs(x) for x in point) > MAX_PSKM_MM:
+            raise ManifestError(f"{MANIFEST}: manipulator.{where}", f"{list(point)} mm: a point on the arm's last "
+                                                                   f"link beyond ±{MAX_PSKM_MM / 1000:g} m of PSKM")
     centres = np.asarray([mk.center for mk in m.manipulator.marks_pskm_mm.values()], float)
     if np.linalg.matrix_rank(centres[1:] - centres[0], tol=1.0) < 2:
         raise ManifestError(f"{MANIFEST}: manipulator.marks_pskm_mm",
@@ -564,23 +624,50 @@ def _check_ranges(m: Manifest) -> None:
                                                            f"{MAX_DEM_CELLS}")
         if max(abs(v) for v in (*g.x_mm, *g.y_mm)) > 1e5:
             raise ManifestError(f"{MANIFEST}: survey.dem", "grid bounds beyond ±100 m")
+        rows = max(1, round((g.y_mm[1] - g.y_mm[0]) / g.cell_mm))     # as DemGrid.from_extent tiles it
+        cols = max(1, round((g.x_mm[1] - g.x_mm[0]) / g.cell_mm))
+        if min(rows, cols) < MIN_DEM_SIDE:
+            raise ManifestError(f"{MANIFEST}: survey.dem", f"{rows}x{cols} cells of {g.cell_mm:g} mm: a DEM needs "
+                                                           f"at least {MIN_DEM_SIDE} cells along X and along Y")
 
 
-def safe_path(root: Path, rel: str, field_name: str) -> Path:
-    """Resolve a manifest path; it must be relative and stay inside the session (symlinks too)."""
+def safe_path(root: Path, rel: str, field_name: str | None = None) -> Path:
+    """Resolve a path of the session; it must be relative and stay inside the session (symlinks too).
+
+    Parameters
+    ----------
+    root : Path
+        The session folder.
+    rel : str
+        The path, relative to ``root``.
+    field_name : str, optional
+        The manifest field that gave the path (its refusals name ``session.yaml: <field>``);
+        None for a path of the layout (``calibration/<position>/left.png``): its refusals name the path.
+
+    Raises
+    ------
+    ManifestError, InputFileError
+        An absolute path, ``..``, a backslash, or a symlink that leaves the session folder.
+    """
+    def refuse(what: str) -> SessionError:
+        return ManifestError(f"{MANIFEST}: {field_name}", what) if field_name else InputFileError(rel, what)
+
     if not isinstance(rel, str) or not rel:
-        raise ManifestError(f"{MANIFEST}: {field_name}", "path must be a non-empty string")
+        raise refuse("path must be a non-empty string")
     p = Path(rel)
     if p.is_absolute() or rel.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", rel):
-        raise ManifestError(f"{MANIFEST}: {field_name}", f"path {rel!r} is absolute")
+        raise refuse(f"path {rel!r} is absolute")
     if ".." in p.parts:
-        raise ManifestError(f"{MANIFEST}: {field_name}", f"path {rel!r} leaves the session folder")
+        raise refuse(f"path {rel!r} leaves the session folder")
+    if "\\" in rel:
+        raise refuse(f"path {rel!r} has a backslash: paths are separated by /")
     full = root / p
     real_root = root.resolve()
     if full.exists() or full.is_symlink():
         real = full.resolve()
         if real != real_root and real_root not in real.parents:
-            raise ManifestError(f"{MANIFEST}: {field_name}", f"path {rel!r} leaves the session folder (symlink)")
+            raise refuse(f"path {rel!r} leaves the session folder (symlink)" if field_name else
+                         "a symlink (or a folder on its path) that leaves the session folder")
     return full
 
 
@@ -658,20 +745,28 @@ def load_manifest(root: Path) -> Manifest:
     """Read and validate ``<root>/session.yaml``."""
     mpath = root / MANIFEST
     if not root.is_dir():
-        raise ManifestError(str(root), "session folder does not exist")
+        raise ManifestError(str(root), "not a folder: a session is a folder (with session.yaml)"
+                            if root.exists() else "session folder does not exist")
     if not mpath.is_file():
-        raise ManifestError(MANIFEST, "manifest is missing")
+        raise ManifestError(MANIFEST, "manifest is missing" if not mpath.exists() else "not a file")
+    real_root = root.resolve()
+    if real_root not in mpath.resolve().parents:
+        raise ManifestError(MANIFEST, "a symlink to a file outside the session folder (nothing outside it is read)")
     try:
         if mpath.stat().st_size > MAX_MANIFEST_BYTES:
             raise ManifestError(MANIFEST, f"{mpath.stat().st_size} bytes: larger than {MAX_MANIFEST_BYTES} bytes")
         text = mpath.read_text(encoding="utf-8")
         data = yaml_load_strict(text)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ManifestError(MANIFEST, f"cannot read the manifest ({exc.__class__.__name__})") from None
+    except UnicodeDecodeError as exc:
+        raise ManifestError(MANIFEST, f"not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start})") \
+            from None
+    except OSError as exc:
+        raise ManifestError(MANIFEST, f"cannot read the manifest ({exc.strerror or exc.__class__.__name__})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ManifestError(MANIFEST, f"not valid YAML{where}") from None
+        problem = getattr(exc, "problem", None)
+        raise ManifestError(MANIFEST, f"not valid YAML{where}{f': {problem}' if problem else ''}") from None
     except RecursionError:
         raise ManifestError(MANIFEST, "YAML nested too deeply") from None
     return parse_manifest(data)
@@ -699,7 +794,7 @@ def load_session(root: Path | str, check_images: bool = True,
         rels += list(sides.values())
     rels += list(s.survey_images().values()) + list(s.lazma_images().values())
     for rel in rels:
-        safe_path(root, rel, rel)
+        safe_path(root, rel)
     safe_path(root, m.survey.picks, "survey.picks")
     if m.survey.dem_picks is not None:
         safe_path(root, m.survey.dem_picks, "survey.dem_picks")
@@ -711,8 +806,11 @@ def load_session(root: Path | str, check_images: bool = True,
             known = known_images(rel) if known_images is not None else None
             # an image already checked in this exact version keeps its findings
             warnings += known if known is not None else check_image(root, rel, size)
-    s.picks()
-    s.dem_picks()
+    targets = {p.id for p in s.picks() if p.kind == "target"}
+    for dp in s.dem_picks():          # one target id, one target (targets.json is keyed by id)
+        if dp.id in targets:
+            raise InputFileError(m.survey.dem_picks or "survey/dem_picks.csv",
+                                 f"id {dp.id!r} is also a target in {m.survey.picks}")
     return Session(root, m, tuple(warnings))
 
 
@@ -725,16 +823,18 @@ PICK_KINDS = ("target", "manual")
 
 
 def _read_csv(root: Path, rel: str, header: list[str]) -> list[dict[str, str]]:
-    path = safe_path(root, rel, rel)
+    path = safe_path(root, rel)
     if not path.is_file():
-        raise InputFileError(rel, "file is missing")
+        raise InputFileError(rel, "a folder, not a CSV file" if path.is_dir() else "file is missing")
     try:
         if path.stat().st_size > MAX_CSV_BYTES:
             raise InputFileError(rel, f"larger than {MAX_CSV_BYTES} bytes")
         with open(path, newline="", encoding="utf-8-sig") as fh:     # a spreadsheet's BOM is fine
             rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise InputFileError(rel, f"cannot read ({exc.__class__.__name__})") from None
+    except UnicodeDecodeError as exc:
+        raise InputFileError(rel, f"not UTF-8 text (a byte {exc.object[exc.start]:#04x})") from None
+    except (OSError, csv.Error) as exc:
+        raise InputFileError(rel, f"cannot read ({exc.__class__.__name__}: {exc})") from None
     if not rows:
         raise InputFileError(rel, "empty file (expected header " + ",".join(header) + ")")
     head = [h.strip() for h in rows[0]]

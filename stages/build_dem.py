@@ -70,6 +70,11 @@ def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
                             spec.cell_mm * params.coarsen)
     if g.rows * g.cols > params.max_cells:
         raise StageFailure("session.yaml: survey.dem", f"{g.rows}x{g.cols} cells exceed {params.max_cells}")
+    if g.rows * g.cols <= params.spike_max_cells:     # measured: a 3x3 grid of 5 mm cells on bench_small
+        raise StageFailure("session.yaml: survey.dem",   # ends with no cell, a 4x4 one is whole
+                           f"{g.rows}x{g.cols} cells: the spike filter removes a group of at most "
+                           f"spike_max_cells ({params.spike_max_cells}) cells, i.e. this whole grid; "
+                           f"the grid needs more than {params.spike_max_cells} cells")
     return g
 
 

@@ -65,6 +65,13 @@ class Params(StageParams):
     """A pose whose marks fit their design geometry worse than this (RMS, mm) is dropped (a gross check)."""
     max_gap_px: float = 2.0
     """A pose with a mark whose left and right rays miss each other by more (px) is dropped (a gross check)."""
+    max_residual_mm: float = 20.0
+    """A registration whose largest GZU residual after the fit (mm) exceeds this is refused (exit 2):
+    the poses' images and commands do not agree (pose folders swapped or renamed, a command
+    mistyped). The arm misses a command by a few mm (SESSION_FORMAT.md), which the radial terms
+    mostly absorb: on bench_small the residuals reach 1.7 mm (RMS 1.2 mm); with the images of
+    pose_01 and pose_02 swapped they are 111–630 mm (RMS 384 mm, sigma0 921), which the fit
+    otherwise only reported as a warning (``bench/bad_inputs.py``)."""
     marks_chi2_level: float = 0.9999
     """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
     test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
@@ -157,6 +164,14 @@ def run(ctx: StageContext) -> StageResult:
                                  params.max_radial_sigma_mm, params.arm_sigma_mm)
     fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
                           prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
+    gross = np.linalg.norm(fit.residuals, axis=1)
+    if gross.max() > params.max_residual_mm:
+        worst = sorted(zip(gross, (pm.name for pm in use)), reverse=True)[:3]
+        raise StageFailure("registration.poses",
+                           f"the GZU residuals of the fit reach {gross.max():.0f} mm (RMS "
+                           f"{np.sqrt(np.mean(gross ** 2)):.0f} mm; {', '.join(f'{n} {v:.0f} mm' for v, n in worst)}), "
+                           f"more than {params.max_residual_mm:g} mm: the poses' images and commands do not agree "
+                           "(pose folders swapped or renamed, a command mistyped?)")
     if fit.variance_factor > 1:
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")

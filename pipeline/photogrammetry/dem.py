@@ -484,6 +484,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     lap("match")
 
     rows, cols, P = _oskm_points(rect, disp, oskm_to_rect.inverse())
+    given = grid is not None
     if grid is None:
         if len(P) < 100:
             raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
@@ -494,6 +495,16 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
 
     cells = bin_points(grid, P[keep])
     if not np.any(np.isfinite(cells.z)):
+        lo, hi = (np.percentile(P[:, :2], 2, axis=0), np.percentile(P[:, :2], 98, axis=0)) \
+            if len(P) >= 100 else (None, None)
+        x0, y0 = grid.x0 - grid.cell_mm / 2, grid.y0 - grid.cell_mm / 2
+        x1, y1 = x0 + grid.cols * grid.cell_mm, y0 + grid.rows * grid.cell_mm
+        if given and lo is not None and hi is not None and (x1 < lo[0] or x0 > hi[0] or y1 < lo[1] or y0 > hi[1]):
+            # the manifest's grid lies apart from what the cameras see (rather than nothing matching)
+            raise StageFailure("session.yaml: survey.dem", f"no matched point falls inside the grid X [{x0:.0f}, "
+                                                           f"{x1:.0f}] Y [{y0:.0f}, {y1:.0f}] mm (OSKM); the survey "
+                                                           f"pair's points lie in X [{lo[0]:.0f}, {hi[0]:.0f}] Y "
+                                                           f"[{lo[1]:.0f}, {hi[1]:.0f}] mm")
         raise StageFailure("survey/left.png", "no matched point falls inside the DEM grid")
     ch = _cell_heights(grid, cells, disp, rect, oskm_to_rect, params)
     z, dz_dd = ch.z, ch.dz_dd

@@ -270,3 +270,42 @@ def test_no_wall_top_blunder_at_occlusion_edges(tmp_path: Path):
     score = score_dem(tmp_path / "out", root / "truth", read_json(root / "truth" / "truth.json"))
     assert score["abs_err_mm.max"] <= 30.0, score
     assert score["completeness"] >= 0.97, score
+
+
+def _with_grid(session, x_mm, y_mm, cell_mm=5.0):
+    from pipeline.session.manifest import DemGrid as GridSpec
+    m = session.manifest
+    grid = GridSpec(x_mm=list(x_mm), y_mm=list(y_mm), cell_mm=cell_mm)
+    return replace(session, manifest=m.model_copy(update={"survey": m.survey.model_copy(update={"dem": grid})}))
+
+
+def test_grid_away_from_the_survey_names_the_grid(dem_run, tmp_path: Path):
+    """survey.dem where the cameras do not look: the refusal names session.yaml: survey.dem and
+    says where the survey pair's points are (it used to blame survey/left.png)."""
+    out0, _, session = dem_run
+    geom = (out0.parent / "geometry" / "orientation.json", out0.parent / "geometry" / "registration.json")
+    with pytest.raises(StageFailure) as ei:
+        build_dem.run(make_ctx(_with_grid(session, (50000.0, 51000.0), (50000.0, 51000.0)), geom, tmp_path / "out"))
+    assert ei.value.where == "session.yaml: survey.dem"
+    assert "X [50000, 51000] Y [50000, 51000] mm" in ei.value.what and "points lie in X [" in ei.value.what
+
+
+@pytest.mark.parametrize("side", [1, 3])
+def test_grid_the_spike_filter_would_remove_whole(dem_run, tmp_path: Path, side):
+    """A grid of at most spike_max_cells cells (3x3 of 5 mm on bench_small ended with no cell;
+    1x1 crashed in np.gradient) is refused before matching, naming survey.dem."""
+    out0, _, session = dem_run
+    geom = (out0.parent / "geometry" / "orientation.json", out0.parent / "geometry" / "registration.json")
+    s2 = _with_grid(session, (-200.0, -200.0 + 5 * side), (800.0, 800.0 + 5 * side))
+    with pytest.raises(StageFailure) as ei:
+        build_dem.run(make_ctx(s2, geom, tmp_path / "out"))
+    assert ei.value.where == "session.yaml: survey.dem" and f"{side}x{side} cells" in ei.value.what
+
+
+def test_small_grid_is_built(dem_run, tmp_path: Path):
+    """The smallest square grid the default spike filter keeps, 4x4 cells of 5 mm, is built whole."""
+    out0, _, session = dem_run
+    geom = (out0.parent / "geometry" / "orientation.json", out0.parent / "geometry" / "registration.json")
+    res = build_dem.run(make_ctx(_with_grid(session, (-200.0, -180.0), (800.0, 820.0)), geom, tmp_path / "out"))
+    assert read_json(tmp_path / "out/dem/dem.json")["shape"] == [4, 4]
+    assert res.metrics["known_fraction"] > 0.9

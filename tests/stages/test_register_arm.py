@@ -245,3 +245,20 @@ def test_misdetected_mark_drops_its_pose(oriented: Path, tmp_path: Path):
               marks_chi2_level=1.0)
     bad = read_json(out / "registration.json")
     assert bad["n_poses_used"] == 6 and bad["sigma0"] > 2 * reg["sigma0"]
+
+
+def test_swapped_pose_images_refused(fed: Path, bench_small_session: Path, tmp_path: Path):
+    """The marks of pose_01 and pose_02 swapped (their images in each other's folders): the GZU
+    residuals of the fit are hundreds of mm, far beyond what the arm misses by, so the stage
+    refuses (exit 2) instead of writing a registration with only a sigma0 warning."""
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    assert max(p["residual_mm"]["norm"] for p in read_json(out / "registration.json")["poses"]) < 5.0
+    reg_marks = out / "marks" / "registration"
+    (reg_marks / "pose_01").rename(reg_marks / "tmp")
+    (reg_marks / "pose_02").rename(reg_marks / "pose_01")
+    (reg_marks / "tmp").rename(reg_marks / "pose_02")
+    with pytest.raises(StageFailure) as ei:
+        run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"])
+    assert ei.value.where == "registration.poses"
+    assert "do not agree" in ei.value.what and "more than 20 mm" in ei.value.what

@@ -69,9 +69,11 @@ class Params(StageParams):
     """A registration whose largest GZU residual after the fit (mm) exceeds this is refused (exit 2):
     the poses' images and commands do not agree (pose folders swapped or renamed, a command
     mistyped). The arm misses a command by a few mm (SESSION_FORMAT.md), which the radial terms
-    mostly absorb: on bench_small the residuals reach 1.7 mm (RMS 1.2 mm); with the images of
-    pose_01 and pose_02 swapped they are 111–630 mm (RMS 384 mm, sigma0 921), which the fit
-    otherwise only reported as a warning (``bench/bad_inputs.py``)."""
+    mostly absorb: on bench_small the residuals reach 1.7 mm (RMS 1.2 mm), and 12.6 mm with one
+    mark 1.2 px off and the marks' χ² test off (``test_misdetected_mark_drops_its_pose``); with the
+    images of pose_01 and pose_02 swapped they are 111–630 mm (RMS 384 mm, sigma0 921), with
+    pose_03's r mistyped 620 for 520 mm up to 97 mm, which the fit otherwise only reported as a
+    warning or not at all (``bench/bad_inputs.py``)."""
     marks_chi2_level: float = 0.9999
     """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
     test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the

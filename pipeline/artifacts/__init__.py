@@ -13,6 +13,7 @@ from pathlib import Path
 
 from pipeline.artifacts.base import (
     ArtifactModel,
+    CheckRec,
     CommandRec,
     NamedMatrix,
     Parameter,
@@ -58,8 +59,9 @@ SCHEMAS: dict[str, type[ArtifactModel]] = {
     "dem_meta": DemMeta, "dem_compare": DemCompare, "targets": Targets, "lazma": Lazma,
 }
 
-__all__ = ["ArtifactModel", "Record", "RigidTransform", "CommandRec", "NamedMatrix", "Parameter", "read_artifact",
-           "write_artifact", "to_plain", "DemCompare", "DemMeta", "Grid", "Detections", "Evaluation", "Lazma",
+__all__ = ["ArtifactModel", "CheckRec", "Record", "RigidTransform", "CommandRec", "NamedMatrix", "Parameter",
+           "read_artifact", "write_artifact", "to_plain", "DemCompare", "DemMeta", "Grid", "Detections", "Evaluation",
+           "Lazma",
            "MetricsSummary", "RunState", "StageMetrics", "Orientation", "Registration", "Target", "Targets",
            "overall_verdict", "target_verdict", "SCHEMAS", "partial"] + [n for n in dir() if n.startswith("read_")]
 

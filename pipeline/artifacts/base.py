@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, ClassVar, Optional, TypeVar
+from typing import Any, ClassVar, Literal, Optional, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, model_validator
@@ -70,11 +70,41 @@ class Record(BaseModel):
         return self
 
 
+class CheckRec(Record):
+    """One consistency check of a stage (issue 20): what the stage could predict from what came
+    before it, against what its inputs show. Built by the pure functions of
+    :mod:`pipeline.photogrammetry.checks`; every artifact lists its stage's checks under ``checks``.
+
+    ``result``: ``pass``; ``warn`` (the run goes on, the stage adds a warning naming it);
+    ``fail`` (the stage refuses the input: exit 2 naming ``files`` and the evidence);
+    ``skipped`` (nothing to measure; ``evidence`` says why).
+    """
+
+    name: str
+    """Dotted, stage first: ``align_lazma.control_position``."""
+    compares: str
+    """What is compared with what, in words."""
+    measured: Optional[float]
+    threshold: Optional[float]
+    unit: str
+    result: Literal["pass", "warn", "fail", "skipped"]
+    sense: Literal["at_most", "at_least"] = "at_most"
+    """``at_most``: the check passes when measured <= threshold; ``at_least``: measured >= threshold."""
+    threshold_basis: str = ""
+    """Where the threshold comes from (e.g. ``5 sigma of the predicted position``)."""
+    evidence: str = ""
+    """One sentence for the operator when the result is not pass (what it suggests)."""
+    files: list[str] = Field(default_factory=list)
+    """The input files the check is about (session-relative)."""
+
+
 class ArtifactModel(Record):
     """An output JSON file: ``format: stereo-session/1`` and ``session_id`` first."""
 
     format: str = FORMAT
     session_id: Optional[str] = None
+    checks: Optional[list[CheckRec]] = None
+    """The producing stage's consistency checks (:class:`CheckRec`), when it runs any."""
     path: ClassVar[str] = ""
     """The file's path under ``out/`` (configs/pipeline.yaml), for error messages."""
 
@@ -168,5 +198,5 @@ Vec3 = list[float]
 Mat = list[list[Optional[float]]]
 Num = Optional[float]
 
-__all__ = ["ArtifactModel", "Record", "RigidTransform", "CommandRec", "NamedMatrix", "Parameter", "Vec2", "Vec3",
-           "Mat", "Num", "write_artifact", "read_artifact", "to_plain", "dump", "Field", "READ"]
+__all__ = ["ArtifactModel", "CheckRec", "Record", "RigidTransform", "CommandRec", "NamedMatrix", "Parameter", "Vec2",
+           "Vec3", "Mat", "Num", "write_artifact", "read_artifact", "to_plain", "dump", "Field", "READ"]

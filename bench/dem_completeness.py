@@ -36,7 +36,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import stages.build_dem as build_dem  # noqa: E402
-from pipeline.common.io import read_float_tif, read_json  # noqa: E402
+from pipeline.artifacts import read_dem_raster  # noqa: E402
+from pipeline.common.io import read_json  # noqa: E402
 from pipeline.photogrammetry import dem as dem_mod  # noqa: E402
 from pipeline.photogrammetry.dem_grid import DemGrid  # noqa: E402
 from pipeline.qa import evaluate  # noqa: E402
@@ -94,10 +95,11 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
             seconds = time.perf_counter() - t0
             truth = read_json(session / "truth" / "truth.json")
             sc = evaluate.score_dem(work / "out", session / "truth", truth)
-            z = read_float_tif(work / "out" / "dem" / "dem.tif")
+            dmeta = read_json(work / "out" / "dem" / "dem.json")
+            z = read_dem_raster(work / "out" / "dem" / "dem.tif", dmeta)
             mask = _scored_mask(work / "out", session / "truth", truth)
             incidence = _incidence_deg(work / "out", session / "truth", truth)
-            sigma = read_float_tif(work / "out" / "dem" / "dem_sigma.tif")
+            sigma = read_dem_raster(work / "out" / "dem" / "dem_sigma.tif", dmeta)
             z_true = _truth_at_cells(work / "out", session / "truth")
     finally:
         seen["restore"]()
@@ -133,8 +135,7 @@ def score(session: Path, out_keep: Path | None = None, npz: Path | None = None,
 def _scored_mask(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
     """The cells over which :func:`pipeline.qa.evaluate.score_dem` counts completeness."""
     g = DemGrid.from_json(read_json(out / "dem" / "dem.json"))
-    tz = read_float_tif(truth_dir / "dem_truth.tif")
-    tmeta = read_json(truth_dir / "dem_truth.json")
+    tz, tmeta = evaluate.read_truth_dem(truth_dir)
     XX, YY = g.centers()
     zt = evaluate._bilinear(tz, tmeta, XX, YY)
     h = g.cell_mm / 2
@@ -145,7 +146,7 @@ def _scored_mask(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
     seen, lit = evaluate._seen_and_lit(tz, tmeta, XX, YY, zt, truth)
     for extra in ("dem_truth_valid.tif", "dem_truth_lit.tif"):
         if (truth_dir / extra).exists():
-            v = evaluate._bilinear(read_float_tif(truth_dir / extra).astype(np.float32), tmeta, XX, YY)
+            v = evaluate._bilinear(read_dem_raster(truth_dir / extra, tmeta["file_grid"]), tmeta, XX, YY)
             mask &= np.nan_to_num(v) > 0.5
     if seen is not None and lit is not None:
         mask &= seen & lit
@@ -156,8 +157,8 @@ def _truth_at_cells(out: Path, truth_dir: Path) -> np.ndarray:
     """(rows, cols) the true height at the DEM cell centres, mm OSKM (NaN off the truth)."""
     g = DemGrid.from_json(read_json(out / "dem" / "dem.json"))
     XX, YY = g.centers()
-    tz = read_float_tif(truth_dir / "dem_truth.tif")
-    return evaluate._bilinear(tz, read_json(truth_dir / "dem_truth.json"), XX, YY)
+    tz, tmeta = evaluate.read_truth_dem(truth_dir)
+    return evaluate._bilinear(tz, tmeta, XX, YY)
 
 
 def _incidence_deg(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
@@ -165,8 +166,8 @@ def _incidence_deg(out: Path, truth_dir: Path, truth: dict) -> np.ndarray:
     normal at each DEM cell centre and the ray from its true surface point to the camera centre
     (NaN off the truth)."""
     g = DemGrid.from_json(read_json(out / "dem" / "dem.json"))
-    tz = read_float_tif(truth_dir / "dem_truth.tif").astype(float)
-    tmeta = read_json(truth_dir / "dem_truth.json")
+    tz, tmeta = evaluate.read_truth_dem(truth_dir)
+    tz = tz.astype(float)
     XX, YY = g.centers()
     gy, gx = np.gradient(tz, float(tmeta["cell_mm"]))
     n = np.stack([evaluate._bilinear(-gx, tmeta, XX, YY), evaluate._bilinear(-gy, tmeta, XX, YY),

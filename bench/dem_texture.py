@@ -41,8 +41,9 @@ sys.path.insert(0, str(ROOT))
 
 import stages.build_dem as build_dem  # noqa: E402
 from bench.dem_completeness import _scored_mask, _truth_at_cells  # noqa: E402
+from pipeline.artifacts import read_dem_raster  # noqa: E402
 from pipeline.common.images import read_gray  # noqa: E402
-from pipeline.common.io import read_float_tif, read_json  # noqa: E402
+from pipeline.common.io import read_json  # noqa: E402
 from pipeline.photogrammetry.dem_grid import DemGrid  # noqa: E402
 from pipeline.photogrammetry.dem_products import project_cells  # noqa: E402
 from pipeline.photogrammetry.rig import load_registration, load_rig  # noqa: E402
@@ -112,8 +113,9 @@ def score(session: Path, scene: Path, params: dict[str, Any], npz: Path | None =
         truth = read_json(session / "truth" / "truth.json")
         sc = evaluate.score_dem(work / "out", session / "truth", truth)
         out = work / "out"
-        z = read_float_tif(out / "dem" / "dem.tif")
-        sigma = read_float_tif(out / "dem" / "dem_sigma.tif")
+        dmeta = read_json(out / "dem" / "dem.json")
+        z = read_dem_raster(out / "dem" / "dem.tif", dmeta)
+        sigma = read_dem_raster(out / "dem" / "dem_sigma.tif", dmeta)
         mask = _scored_mask(out, session / "truth", truth)
         zt = _truth_at_cells(out, session / "truth")
         grid = DemGrid.from_json(read_json(out / "dem" / "dem.json"))

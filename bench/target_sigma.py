@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pipeline.artifacts import read_checked  # noqa: E402
-from pipeline.common.io import read_float_tif, read_json  # noqa: E402
+from pipeline.common.io import read_json  # noqa: E402
 from pipeline.photogrammetry.geometry import Camera, Transform, matrix_to_rotvec, triangulate_pixels  # noqa: E402
 from pipeline.photogrammetry.propagation import chain_state, numerical_jacobian, sigma_steps  # noqa: E402
 from pipeline.photogrammetry.rig import (  # noqa: E402
@@ -52,6 +52,7 @@ from pipeline.photogrammetry.rig import (  # noqa: E402
     perturb_rig,
     registration_state_covariance,
 )
+from pipeline.qa.evaluate import read_truth_dem  # noqa: E402
 
 
 def _T(d: dict, src: str, dst: str) -> Transform:
@@ -245,8 +246,7 @@ def registration_refits(root: Path, reg: Registration, rig: Rig, trig: Rig, trut
 def session_report(root: Path) -> dict:
     out, tdir = root / "out", root / "truth"
     truth = read_json(tdir / "truth.json")
-    grid = read_float_tif(tdir / "dem_truth.tif")
-    meta = read_json(tdir / "dem_truth.json")
+    grid, meta = read_truth_dem(tdir)
     rig = load_rig(out / "orientation.json")
     reg = load_registration(out / "registration.json")
     state = chain_state(rig, reg)

@@ -28,6 +28,7 @@ artifacts:
   dem_compare:      dem/compare.json
   dem_diff:         dem/diff.tif
   targets:          targets.json
+  placement_map:    dem/placement_3sigma.tif
   lazma:            lazma.json
   report:           report.html
 
@@ -69,6 +70,12 @@ stages:
     verdicts: [target]
     params: {}
 
+  map_placement:
+    module: stages.map_placement
+    inputs: [orientation, registration, dem, dem_meta, "dem_sigma?", targets]
+    outputs: [placement_map]
+    params: {}
+
   align_lazma:
     module: stages.align_lazma
     inputs: [session:lazma, orientation, registration]
@@ -80,7 +87,7 @@ stages:
     module: stages.render_report
     inputs: ["detections?", "marks_overlays?", "orientation?", "orient_residuals?", "registration?",
              "dem?", "dem_meta?", "dem_sigma?", "dem_flags?", "ortho?", "manual_dem?", "dem_compare?", "dem_diff?",
-             "targets?", "lazma?", "session:survey/left.png", "session:lazma",
+             "targets?", "placement_map?", "lazma?", "session:survey/left.png", "session:lazma",
              "run:metrics/", "run:evaluation.json", "run:state.json"]
     outputs: [report]
     final: true

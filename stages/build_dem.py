@@ -9,12 +9,12 @@ every cell centre of a regular OSKM X/Y grid (the paper: heights at the cell cen
 bilinear interpolation; NaN where there is no data). The grid is ``survey.dem`` when the
 manifest gives it, else the area both cameras see (5 mm cells).
 
-Writes ``dem/dem.tif`` (float32 OSKM Z, mm; every raster a GeoTIFF on the grid, OSKM mm),
+Writes ``dem/dem.tif`` (float32 OSKM Z, mm; every raster a north-up GeoTIFF on the grid, OSKM mm),
 ``dem/dem.json`` (grid, flag meanings,
 figures), ``dem/dem_sigma.tif`` (height σ, mm), ``dem/dem_flags.tif`` (uint8 bits:
 1 shadow-estimated, 2 occluded from one camera, 4 interpolated), ``dem/mesh.ply`` (grid
 triangulation with vertex colours from the texture camera, open3d-readable) and
-``dem/ortho.png`` (8-bit gray on the DEM grid, row 0 = smallest Y, unknown cells 0) with its
+``dem/ortho.png`` (8-bit gray on the DEM grid, north-up as the GeoTIFFs, unknown cells 0) with its
 world file ``dem/ortho.pgw``.
 """
 
@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-import cv2
 import numpy as np
 import open3d as o3d
 from pydantic import Field
@@ -31,7 +30,7 @@ from pydantic import Field
 from pipeline.artifacts import DemMeta, write_artifact
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
-from pipeline.common.io import write_geotiff, write_world_file
+from pipeline.common.io import write_geotiff, write_grid_png, write_world_file
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
@@ -118,10 +117,10 @@ def run(ctx: StageContext) -> StageResult:
     write_geotiff(out["dem_flags"], dem.flags.astype(np.uint8), *at, nodata=None, units="",
                   description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
     if "ortho_world" in out:
-        write_world_file(out["ortho_world"], *at)
+        write_world_file(out["ortho_world"], *at, g.rows)
     if not o3d.io.write_triangle_mesh(out["mesh"], mesh, write_ascii=False):
         raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")
-    ok = cv2.imwrite(str(out["ortho"]), np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
+    ok = write_grid_png(out["ortho"], np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
     if not ok:
         raise StageFailure("dem/ortho.png", "could not write the orthoimage")
 
@@ -142,8 +141,9 @@ def run(ctx: StageContext) -> StageResult:
                   "relief of the measured cells around them",
                   "sigma_d_px_median": st.get("sigma_d_px_median"),
                   "height_per_disparity_mm_median": st.get("height_per_disparity_mm_median")},
-        "ortho": {"file": "ortho.png", "rows": "row 0 = smallest Y, as dem.tif", "unknown": 0,
-                  "world_file": "ortho.pgw (pixel size and the centre of pixel [0, 0], OSKM mm)",
+        "ortho": {"file": "ortho.png", "rows": "north-up: row 0 = largest Y, as dem.tif", "unknown": 0,
+                  "world_file": "ortho.pgw (pixel sizes, the y one negative, and the centre of the first "
+                                "pixel, OSKM mm)",
                   "texture": params.texture},
         "mesh": {"file": "mesh.ply", "vertices": len(mesh.vertices), "triangles": len(mesh.triangles),
                  "texture": params.texture},

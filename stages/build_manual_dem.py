@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.artifacts import DemCompare, write_artifact
+from pipeline.artifacts import DemCompare, read_dem_raster, write_artifact
 from pipeline.common.errors import InputFileError
-from pipeline.common.io import read_float_tif, read_json, write_geotiff
+from pipeline.common.io import read_json, write_geotiff
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.dem import DemGrid, finite_stats, sample_dem
@@ -98,9 +98,10 @@ def run(ctx: StageContext) -> StageResult:
         grid = DemGrid.from_json(meta)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise InputFileError("dem/dem.json", f"malformed DEM grid ({exc})") from None
-    dense = read_float_tif(ctx.inputs["dem"])
-    if dense.shape != grid.shape:
-        raise InputFileError("dem/dem.tif", f"shape {list(dense.shape)} differs from dem.json's {list(grid.shape)}")
+    try:
+        dense = read_dem_raster(ctx.inputs["dem"], meta, "dem/dem.tif")
+    except (KeyError, TypeError, ValueError, IndexError) as exc:   # InputFileError passes through
+        raise InputFileError("dem/dem.json", f"malformed DEM grid ({exc})") from None
     ids, P = manual_points(ctx, params, warnings)
     if len(P) >= params.min_points:
         manual = interpolate_points(grid, P)
@@ -139,7 +140,8 @@ def run(ctx: StageContext) -> StageResult:
                        "the cells both cover, mm. It mostly measures the interpolation between the few manual "
                        "points, which cuts through every rock and crater between them, not the dense DEM",
             "coarse_map": {"block_cells": block, "values_mm": cmap,
-                           "rows": "row 0 = smallest Y, as dem.tif; each value the mean over block_cells^2 cells"},
+                           "rows": "row 0 = smallest Y (dem.tif is north-up: its row 0 is the largest Y); "
+                                   "each value the mean over block_cells^2 cells"},
         },
     }
     for k in ("mean", "rms", "max_abs", "p50_abs", "p90_abs", "p95_abs", "p99_abs"):

@@ -18,11 +18,12 @@ import math
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
-from pipeline.artifacts import Targets, overall_verdict, target_verdict, write_artifact
+from pipeline.artifacts import Targets, as_grid, overall_verdict, read_dem_raster, target_verdict, write_artifact
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
-from pipeline.common.io import read_float_tif, read_json
+from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
@@ -161,6 +162,20 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
     return out
 
 
+def _read_dem(ctx: StageContext) -> tuple[np.ndarray, DemGridInfo, np.ndarray | None]:
+    """The DEM, its grid and its σ raster (None without ``dem_sigma``), in memory order (row 0 the
+    smallest Y) whatever the files' order (``dem.json`` ``row_axis``)."""
+    meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
+    try:
+        g = as_grid(meta).memory()
+        info = DemGridInfo((g.origin_mm[0], g.origin_mm[1]), g.cell_mm, (g.shape[0], g.shape[1]))
+    except (KeyError, TypeError, ValueError, IndexError, ValidationError) as exc:
+        raise InputFileError("dem/dem.json", f"malformed DEM grid ({exc})") from None
+    dem = read_dem_raster(ctx.inputs["dem"], meta, "dem/dem.tif")
+    sig = read_dem_raster(ctx.inputs["dem_sigma"], meta, "dem/dem_sigma.tif") if "dem_sigma" in ctx.inputs else None
+    return dem, info, sig
+
+
 def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: Params,
                  s0: float, dr0: float, warnings: list[str]) -> dict[str, dict[str, Any]]:
     m = ctx.session.manifest
@@ -170,17 +185,7 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         return out
     dem = info = sig_img = None
     if "dem" in ctx.inputs and "dem_meta" in ctx.inputs:
-        meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
-        try:
-            info = DemGridInfo((float(meta["origin_mm"][0]), float(meta["origin_mm"][1])), float(meta["cell_mm"]),
-                               (int(meta["shape"][0]), int(meta["shape"][1])))
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise InputFileError("dem/dem.json", f"malformed DEM grid ({exc})") from None
-        dem = read_float_tif(ctx.inputs["dem"])
-        if tuple(dem.shape) != info.shape:
-            raise InputFileError("dem/dem.tif", f"shape {dem.shape} differs from dem.json's {list(info.shape)}")
-        if "dem_sigma" in ctx.inputs:
-            sig_img = read_float_tif(ctx.inputs["dem_sigma"])
+        dem, info, sig_img = _read_dem(ctx)
     inv = reg.osk_to_oskm.inverse()
     for dp in dpicks:
         base = {"source": "dem", "x_oskm_picked": dp.x_oskm, "y_oskm_picked": dp.y_oskm}
@@ -238,11 +243,7 @@ def _placement_grid(ctx: StageContext, rig: Rig, reg: Registration, state, param
     from pipeline.artifacts import to_plain
     from pipeline.artifacts.targets import PlacementGrid
 
-    meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
-    info = DemGridInfo((float(meta["origin_mm"][0]), float(meta["origin_mm"][1])), float(meta["cell_mm"]),
-                       (int(meta["shape"][0]), int(meta["shape"][1])))
-    dem = read_float_tif(ctx.inputs["dem"])
-    sig = read_float_tif(ctx.inputs["dem_sigma"]) if "dem_sigma" in ctx.inputs else None
+    dem, info, sig = _read_dem(ctx)
     g = placement_grid(dem, info, sig, rig, reg, state, s0, dr0, params.dem_sigma_floor_mm, params.grid_nodes)
     return PlacementGrid.model_validate(to_plain({
         "origin_mm": g.origin_mm, "step_mm": g.step_mm, "shape": list(g.radius_3sigma_mm.shape),
@@ -271,7 +272,8 @@ def run(ctx: StageContext) -> StageResult:
         targets[tid] = e
     req = ctx.session.manifest.requirements.target_error_mm
     doc = Targets.build({"targets": targets, "pick_sigma_px": params.pick_sigma_px,
-                         "kinematic_compensation": {"r_scale": s0, "dr_mm": dr0}, "requirement_mm": req},
+                         "kinematic_compensation": {"r_scale": s0, "dr_mm": dr0}, "requirement_mm": req,
+                         "dem_sigma_floor_mm": params.dem_sigma_floor_mm},
                         ctx.session.id)
     for t in doc.targets.values():
         t.verdict = target_verdict(t, req)

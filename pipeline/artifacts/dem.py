@@ -2,25 +2,91 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import numpy as np
 
 from pipeline.artifacts.base import ArtifactModel, Mat, Num, Record, Vec2, Vec3
+from pipeline.common.errors import InputFileError
+from pipeline.common.io import memory_origin, read_grid_tif, row_axis_of
 
 
 class Grid(Record):
-    """The DEM grid: OSKM X, Y of the centre of cell [0, 0], cell size, [rows, cols];
-    columns along +X, rows along +Y (row 0 has the smallest Y)."""
+    """The DEM grid as ``dem.json`` holds it: OSKM X, Y of the centre of the file's first cell
+    (row 0, column 0), cell size, [rows, cols], and the files' row order ``row_axis``: ``"-y"``
+    north-up (row 0 the largest Y; what the pipeline writes), ``"+y"`` or absent the version-1
+    order (row 0 the smallest Y). Columns run along +X.
+
+    Code works on rasters in memory order (row 0 the smallest Y): :meth:`memory` is this grid
+    in that order, and :func:`read_dem_raster` reads any raster of the grid in it."""
 
     origin_mm: Vec2
     cell_mm: float
     shape: list[int]
     frame: str = "oskm"
+    row_axis: Optional[Literal["-y", "+y"]] = None
+
+    def memory(self) -> Grid:
+        """The same cells with ``origin_mm`` the centre of the smallest-Y cell, rows along +Y."""
+        ax = row_axis_of(self)
+        o = memory_origin((self.origin_mm[0], self.origin_mm[1]), self.cell_mm, self.shape[0], ax)
+        return Grid(origin_mm=[o[0], o[1]], cell_mm=self.cell_mm, shape=list(self.shape), frame=self.frame,
+                    row_axis="+y")
 
     def extent(self) -> tuple[float, float, float, float]:
-        """(x0, x1, y0, y1) of the cell edges, mm."""
+        """(x0, x1, y0, y1) of the cell edges, mm (x0 < x1, y0 < y1)."""
+        m = self.memory()
         h = self.cell_mm / 2
-        return (self.origin_mm[0] - h, self.origin_mm[0] + (self.shape[1] - 1) * self.cell_mm + h,
-                self.origin_mm[1] - h, self.origin_mm[1] + (self.shape[0] - 1) * self.cell_mm + h)
+        return (m.origin_mm[0] - h, m.origin_mm[0] + (self.shape[1] - 1) * self.cell_mm + h,
+                m.origin_mm[1] - h, m.origin_mm[1] + (self.shape[0] - 1) * self.cell_mm + h)
+
+
+def as_grid(meta: Grid | Mapping[str, Any]) -> Grid:
+    """A ``dem.json``-like grid (record or mapping: ``dem.json``, the truth's ``dem_truth.json``)
+    as a :class:`Grid` record, in the file's terms."""
+    if isinstance(meta, Grid):
+        return Grid(origin_mm=list(meta.origin_mm), cell_mm=meta.cell_mm, shape=list(meta.shape),
+                    frame=meta.frame, row_axis=meta.row_axis)
+    return Grid(origin_mm=[float(v) for v in meta["origin_mm"]], cell_mm=float(meta["cell_mm"]),
+                shape=[int(v) for v in meta["shape"]], frame=str(meta.get("frame", "oskm")),
+                row_axis=meta.get("row_axis"))
+
+
+def read_dem_raster(path: Path, meta: Grid | Mapping[str, Any], rel: str | None = None,
+                    keep_dtype: bool = False) -> np.ndarray:
+    """Any raster on a DEM grid (``dem.tif``, ``dem_sigma.tif``, ``dem_flags.tif``,
+    ``manual_dem.tif``, ``diff.tif``, ``placement_3sigma.tif``, the truth's ``dem_truth*.tif``)
+    in memory order: row 0 the smallest OSKM Y, whatever order the file is in.
+
+    The one reader every consumer uses (stages, report, explorer, evaluation, bench).
+
+    Parameters
+    ----------
+    path : Path
+    meta : Grid or mapping
+        The grid's ``dem.json`` (or ``dem_truth.json``): its ``row_axis`` gives the file's order.
+    rel : str, optional
+        The file's name in error messages.
+    keep_dtype : bool
+        Keep the stored dtype (uint8 flags); otherwise float32.
+
+    Raises
+    ------
+    InputFileError
+        Unreadable file, a shape other than the grid's, or georeferencing contradicting ``row_axis``.
+    """
+    name = rel or Path(path).name
+    try:
+        g = as_grid(meta)
+        ax = row_axis_of(g)
+    except (ValueError, KeyError, TypeError, IndexError) as exc:   # pydantic's ValidationError is a ValueError
+        raise InputFileError(name, f"its grid: {exc}") from None
+    a = read_grid_tif(Path(path), ax, name, keep_dtype)
+    if list(a.shape) != list(g.shape):
+        raise InputFileError(name, f"shape {list(a.shape)} differs from dem.json's {list(g.shape)}")
+    return a
 
 
 class DemMeta(Grid, ArtifactModel):
@@ -42,7 +108,9 @@ class DemMeta(Grid, ArtifactModel):
     stats: Optional[dict[str, Any]] = None
 
     def grid(self) -> Grid:
-        return Grid(origin_mm=self.origin_mm, cell_mm=self.cell_mm, shape=self.shape, frame=self.frame)
+        """The grid in the file's terms (``row_axis`` as written); ``.memory()`` for memory order."""
+        return Grid(origin_mm=self.origin_mm, cell_mm=self.cell_mm, shape=self.shape, frame=self.frame,
+                    row_axis=self.row_axis)
 
     def flag_bits(self) -> dict[int, str]:
         bits = (self.flags or {}).get("bits") or {}

@@ -90,6 +90,9 @@ class Targets(ArtifactModel):
     kinematic_compensation: Optional[KinematicCompensation] = None
     placement_grid: Optional[PlacementGrid] = None
     requirement_mm: Num = None
+    dem_sigma_floor_mm: Num = None
+    """The least height σ (mm) a DEM pick gets (``compute_targets``' parameter; the placement map
+    ``dem/placement_3sigma.tif`` uses the same)."""
 
 
 def target_verdict(t: Target, bound_mm: float) -> str:

@@ -106,16 +106,136 @@ def read_table_csv(path: Path) -> list[dict[str, str]]:
 
 
 def write_float_tif(path: Path, arr: np.ndarray) -> None:
-    """float32 (rows, cols) TIFF (NaN where unknown)."""
+    """float32 (rows, cols) TIFF (NaN where unknown), stored as given, no georeferencing."""
     import tifffile
     path.parent.mkdir(parents=True, exist_ok=True)
     tifffile.imwrite(path, np.asarray(arr, dtype=np.float32))
 
 
 def read_float_tif(path: Path) -> np.ndarray:
-    """A single-band TIFF (plain or GeoTIFF) as float32 (rows, cols), as stored."""
+    """A single-band TIFF (plain or GeoTIFF) as float32 (rows, cols), in the file's row order.
+
+    For a raster on a DEM grid use :func:`read_grid_tif` (or
+    :func:`pipeline.artifacts.dem.read_dem_raster`), which knows the row order."""
     import tifffile
     return tifffile.imread(path).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- rasters on a DEM grid
+#
+# In memory every raster on a DEM grid has row 0 at the smallest OSKM Y (rows along +Y, the
+# order the pipeline's algorithms index), and its grid origin is the centre of that cell. In
+# files (SESSION_FORMAT.md, dem/dem.tif) they are north-up: row 0 at the largest Y, a negative
+# y pixel size, and dem.json's origin_mm is the centre of the file's first row and column, with
+# row_axis "-y". Files of version 1 (no row_axis, or "+y") have rows along +Y. The functions
+# below are the only place that turns one order into the other.
+
+ROW_AXIS_NORTH_UP = "-y"
+"""``dem.json``'s ``row_axis`` of a north-up file (row 0 the largest Y): what the pipeline writes."""
+ROW_AXIS_SOUTH_UP = "+y"
+"""``row_axis`` of version-1 files (row 0 the smallest Y); a ``dem.json`` without it means this."""
+ROW_AXES = (ROW_AXIS_NORTH_UP, ROW_AXIS_SOUTH_UP)
+
+
+def row_axis_of(meta: Any) -> str:
+    """The row order (``"-y"`` or ``"+y"``) a ``dem.json``-like grid (mapping or record) gives.
+
+    Raises
+    ------
+    ValueError
+        For a ``row_axis`` that is neither.
+    """
+    ax = meta.get("row_axis") if isinstance(meta, dict) else getattr(meta, "row_axis", None)
+    ax = ROW_AXIS_SOUTH_UP if ax is None else str(ax)
+    if ax not in ROW_AXES:
+        raise ValueError(f"row_axis is {ax!r}, expected '-y' (north-up) or '+y' (version 1)")
+    return ax
+
+
+def file_rows(arr: np.ndarray, row_axis: str) -> np.ndarray:
+    """A grid raster's rows between memory order (row 0 the smallest Y) and a file's order.
+
+    The same flip in both directions: memory → file before writing, file → memory after
+    reading. ``row_axis`` is the file's (``"-y"``: north-up, rows reversed; ``"+y"``: as is).
+    """
+    if row_axis not in ROW_AXES:
+        raise ValueError(f"row_axis is {row_axis!r}, expected '-y' or '+y'")
+    return arr[::-1] if row_axis == ROW_AXIS_NORTH_UP else arr
+
+
+def file_origin(origin_mm: tuple[float, float], cell_mm: float, rows: int,
+                row_axis: str = ROW_AXIS_NORTH_UP) -> tuple[float, float]:
+    """The centre of a file's first cell from the memory origin (centre of the smallest-Y cell)."""
+    if row_axis == ROW_AXIS_NORTH_UP:
+        return (float(origin_mm[0]), float(origin_mm[1]) + (rows - 1) * float(cell_mm))
+    return (float(origin_mm[0]), float(origin_mm[1]))
+
+
+def memory_origin(origin_mm: tuple[float, float], cell_mm: float, rows: int,
+                  row_axis: str) -> tuple[float, float]:
+    """The centre of the smallest-Y cell from a file's ``origin_mm`` (its first cell's centre)."""
+    if row_axis == ROW_AXIS_NORTH_UP:
+        return (float(origin_mm[0]), float(origin_mm[1]) - (rows - 1) * float(cell_mm))
+    return (float(origin_mm[0]), float(origin_mm[1]))
+
+
+def _geotiff_row_axis(path: Path) -> str | None:
+    """The row order a TIFF's own georeferencing says (sign of its y pixel size), None without one."""
+    import tifffile
+    with tifffile.TiffFile(path) as tf:
+        tags = tf.pages[0].tags
+        scale, matrix = tags.get("ModelPixelScaleTag"), tags.get("ModelTransformationTag")
+        if matrix is not None:
+            e = float(matrix.value[5])
+        elif scale is not None and tags.get("ModelTiepointTag") is not None:
+            e = -float(scale.value[1])      # GeoTIFF: the y pixel size is minus ScaleY
+        else:
+            return None
+    if e == 0.0:
+        return None
+    return ROW_AXIS_NORTH_UP if e < 0 else ROW_AXIS_SOUTH_UP
+
+
+def read_grid_tif(path: Path, row_axis: str, rel: str | None = None, keep_dtype: bool = False) -> np.ndarray:
+    """A one-band TIFF on a DEM grid, rows in memory order (row 0 the smallest OSKM Y).
+
+    Parameters
+    ----------
+    path : Path
+        The raster (GeoTIFF, or a plain TIFF such as the simulator's truth).
+    row_axis : str
+        The row order ``dem.json`` (or the truth's ``dem_truth.json``) gives for its files
+        (:func:`row_axis_of`): ``"-y"`` north-up, ``"+y"`` version 1.
+    rel : str, optional
+        The file's name in error messages.
+    keep_dtype : bool
+        Keep the stored dtype (uint8 flag codes); otherwise float32.
+
+    Returns
+    -------
+    ndarray (rows, cols)
+
+    Raises
+    ------
+    InputFileError
+        When the GeoTIFF's own georeferencing (the sign of its y pixel size) contradicts
+        ``row_axis``: the raster and its ``dem.json`` are of different writers.
+    """
+    import tifffile
+    name = rel or Path(path).name
+    try:
+        own = _geotiff_row_axis(path)
+        a = tifffile.imread(path)
+    except (OSError, ValueError, KeyError, IndexError) as exc:
+        raise InputFileError(name, f"cannot read TIFF ({exc.__class__.__name__}: {exc})") from None
+    if own is not None and own != row_axis:
+        raise InputFileError(name, f"its georeferencing has rows along {own[0]}Y (y pixel size "
+                                   f"{'negative' if own == ROW_AXIS_NORTH_UP else 'positive'}) but the grid's "
+                                   f"row_axis says {row_axis!r}: the raster and dem.json do not belong together")
+    if a.ndim != 2:
+        raise InputFileError(name, f"expected one band (rows, cols), got shape {list(a.shape)}")
+    a = file_rows(a, row_axis)
+    return np.ascontiguousarray(a if keep_dtype else a.astype(np.float32))
 
 
 OSKM_NAME = "OSKM (Luna-Glob sampling-arm fixed manipulator frame, local engineering frame)"
@@ -125,41 +245,44 @@ OSKM_WKT = (f'LOCAL_CS["{OSKM_NAME}",LOCAL_DATUM["OSKM",32767],'
 """WKT1 of that CRS: a Cartesian X/Y frame in millimetres, no geodetic datum."""
 
 
-def grid_transform(origin_mm: tuple[float, float], cell_mm: float) -> Any:
-    """The affine pixel → OSKM transform of a DEM grid.
+def grid_transform(origin_mm: tuple[float, float], cell_mm: float, rows: int) -> Any:
+    """The affine pixel → OSKM transform of a north-up file of a DEM grid.
 
     Parameters
     ----------
     origin_mm : (float, float)
-        OSKM X, Y of the centre of cell [0, 0], mm.
+        OSKM X, Y of the centre of the smallest-Y cell (memory order), mm.
     cell_mm : float
         Cell size, mm.
+    rows : int
+        Number of rows.
 
     Returns
     -------
     affine.Affine
-        Maps (col, row) of a cell's *corner* to OSKM (X, Y), mm: columns along +X, rows
-        along +Y (row 0 has the smallest Y, as ``dem.json`` says), so the y pixel size is
-        positive ("south-up" to a GIS; GDAL, rasterio and QGIS place it correctly).
+        Maps (col, row) of a file cell's *corner* to OSKM (X, Y), mm: columns along +X, rows
+        along −Y (row 0 has the largest Y), so the y pixel size is negative (north-up).
     """
     from rasterio.transform import Affine
     h = cell_mm / 2
-    return Affine(cell_mm, 0.0, origin_mm[0] - h, 0.0, cell_mm, origin_mm[1] - h)
+    x0, ytop = file_origin(origin_mm, cell_mm, rows)
+    return Affine(cell_mm, 0.0, x0 - h, 0.0, -cell_mm, ytop + h)
 
 
 def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], cell_mm: float,
                   nodata: float | int | None = float("nan"), description: str = "",
                   units: str = "mm") -> None:
-    """One-band GeoTIFF on a DEM grid, in the OSKM frame (mm), with rasterio.
+    """One-band north-up GeoTIFF on a DEM grid, in the OSKM frame (mm), with rasterio.
 
     Parameters
     ----------
     path : Path
         The file to write (its folder is created).
     arr : ndarray (rows, cols)
-        float32 values (NaN where unknown) or uint8 codes; row 0 is the smallest OSKM Y.
+        float32 values (NaN where unknown) or uint8 codes, in memory order (row 0 the
+        smallest OSKM Y).
     origin_mm : (float, float)
-        OSKM X, Y of the centre of cell [0, 0], mm (``dem.json``'s ``origin_mm``).
+        OSKM X, Y of the centre of cell [0, 0] of ``arr`` (the smallest-Y cell), mm.
     cell_mm : float
         Cell size, mm.
     nodata : float or int or None
@@ -169,9 +292,11 @@ def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], c
     units : str
         The band's unit (``mm``; ``""`` for codes).
 
-    The array is stored as given (``read_float_tif`` and any TIFF reader get the same
-    array as before); the georeferencing is the transform of :func:`grid_transform`, the
-    CRS :data:`OSKM_WKT`, and the tags ``FRAME=oskm`` and ``CELL_CENTER_00_MM``.
+    The file is north-up (SESSION_FORMAT.md): its row 0 is the largest Y, the y pixel size
+    negative (:func:`grid_transform`); :func:`read_grid_tif` with ``row_axis="-y"`` gives
+    ``arr`` back. The CRS is :data:`OSKM_WKT`, written as an ESRI PE string beside the
+    standard GeoKeys so that GDAL names its unit (millimetre); the tags are ``FRAME=oskm``,
+    ``CELL_CENTER_00_MM`` (the centre of the file's first cell) and ``ROWS``.
     """
     import rasterio
     from rasterio.crs import CRS
@@ -180,35 +305,48 @@ def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], c
         raise ValueError(f"write_geotiff needs a 2-D array, got shape {a.shape}")
     if a.dtype != np.uint8:
         a = a.astype(np.float32)
+    x0, ytop = file_origin(origin_mm, cell_mm, a.shape[0])
     path.parent.mkdir(parents=True, exist_ok=True)
     profile = {"driver": "GTiff", "width": a.shape[1], "height": a.shape[0], "count": 1, "dtype": a.dtype.name,
-               "crs": CRS.from_wkt(OSKM_WKT), "transform": grid_transform(origin_mm, cell_mm),
-               "nodata": nodata, "compress": "deflate"}
+               "crs": CRS.from_wkt(OSKM_WKT), "transform": grid_transform(origin_mm, cell_mm, a.shape[0]),
+               "nodata": nodata, "compress": "deflate", "GEOTIFF_KEYS_FLAVOR": "ESRI_PE"}
     with rasterio.Env(GDAL_PAM_ENABLED="NO"):      # everything inside the TIFF, no .aux.xml beside it
         with rasterio.open(path, "w", **profile) as dst:
-            dst.write(a, 1)
-            dst.update_tags(FRAME="oskm", UNITS="mm", CELL_CENTER_00_MM=f"{origin_mm[0]!r} {origin_mm[1]!r}",
-                            ROWS="row 0 = smallest OSKM Y")
+            dst.write(np.ascontiguousarray(file_rows(a, ROW_AXIS_NORTH_UP)), 1)
+            dst.update_tags(FRAME="oskm", UNITS="mm", CELL_CENTER_00_MM=f"{x0!r} {ytop!r}",
+                            ROWS="north-up: row 0 = largest OSKM Y, columns along +X")
             if description:
                 dst.set_band_description(1, description)
             if units:
                 dst.set_band_unit(1, units)
 
 
-def write_world_file(path: Path, origin_mm: tuple[float, float], cell_mm: float) -> None:
-    """An ESRI world file (``.pgw`` beside a ``.png``) for an image on a DEM grid.
+def write_grid_png(path: Path, img: np.ndarray) -> bool:
+    """An 8-bit image on a DEM grid (memory order, row 0 the smallest Y) as a north-up PNG.
+
+    Returns OpenCV's success flag. Its world file is :func:`write_world_file`."""
+    import cv2
+    return bool(cv2.imwrite(str(path), np.ascontiguousarray(file_rows(np.asarray(img), ROW_AXIS_NORTH_UP))))
+
+
+def write_world_file(path: Path, origin_mm: tuple[float, float], cell_mm: float, rows: int) -> None:
+    """An ESRI world file (``.pgw`` beside a ``.png``) for a north-up image on a DEM grid.
 
     Parameters
     ----------
     path : Path
         The world file (``dem/ortho.pgw`` for ``dem/ortho.png``).
     origin_mm : (float, float)
-        OSKM X, Y of the centre of pixel [0, 0] (the DEM's cell [0, 0]), mm.
+        OSKM X, Y of the centre of the smallest-Y cell (memory order), mm.
     cell_mm : float
-        Pixel size, mm; row 0 is the smallest Y, so the y size is positive.
+        Pixel size, mm.
+    rows : int
+        Number of rows: the image is north-up (:func:`write_grid_png`), so the first pixel is
+        the largest-Y cell and the y pixel size is negative.
 
     The six lines are the x pixel size, two rotation terms (0), the y pixel size and the
     X, Y of the centre of the first pixel. A world file holds no CRS: the frame is OSKM, mm.
     """
-    lines = [cell_mm, 0.0, 0.0, cell_mm, origin_mm[0], origin_mm[1]]
+    x0, ytop = file_origin(origin_mm, cell_mm, rows)
+    lines = [cell_mm, 0.0, 0.0, -cell_mm, x0, ytop]
     atomic_write_text(path, "".join(f"{float(v)!r}\n" for v in lines))

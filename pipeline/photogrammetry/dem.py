@@ -1,9 +1,11 @@
 """The digital elevation model: a regular OSKM X/Y grid of heights, built from a dense
 rectified disparity map, and its products (σ map, flags, mesh, orthoimage).
 
-Grid convention (SESSION_FORMAT.md, ``dem/dem.json``): ``origin_mm`` is the OSKM (X, Y)
-of the centre of cell [0, 0]; columns run along +X, rows along +Y (row 0 has the
-smallest Y); heights are OSKM Z in mm, NaN where unknown.
+Grid convention in memory (:class:`DemGrid`): ``(x0, y0)`` is the OSKM (X, Y) of the centre of
+cell [0, 0]; columns run along +X, rows along +Y (row 0 has the smallest Y); heights are OSKM Z
+in mm, NaN where unknown. The files are north-up (SESSION_FORMAT.md, ``dem/dem.json``
+``row_axis: "-y"``); :meth:`DemGrid.to_json`/:meth:`~DemGrid.from_json` and
+:func:`pipeline.common.io.write_geotiff`/:func:`pipeline.artifacts.read_dem_raster` convert.
 
 Heights are taken at the cell centres (the paper: heights at the cell centres by
 bilinear interpolation): for each cell centre the vertical line through it is

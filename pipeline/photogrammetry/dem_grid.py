@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.common.io import ROW_AXIS_NORTH_UP, file_origin, memory_origin, row_axis_of
+
 FLAG_SHADOW = 1
 FLAG_OCCLUDED = 2
 FLAG_FILLED = 4
@@ -31,7 +33,8 @@ class DemGrid:
     Attributes
     ----------
     x0, y0 : float
-        OSKM X, Y of the centre of cell [0, 0], mm.
+        OSKM X, Y of the centre of cell [0, 0] in memory order (the smallest-Y cell), mm; the
+        files are north-up (:meth:`to_json`).
     cell_mm : float
         Cell size, mm.
     rows, cols : int
@@ -77,14 +80,19 @@ class DemGrid:
         return r, c, inside
 
     def to_json(self) -> dict[str, Any]:
-        """The ``dem.json`` grid keys."""
-        return {"origin_mm": [self.x0, self.y0], "cell_mm": self.cell_mm, "shape": [self.rows, self.cols],
-                "frame": "oskm"}
+        """The ``dem.json`` grid keys of the north-up files the pipeline writes: ``origin_mm`` the
+        centre of the file's first cell (the largest-Y row), ``row_axis`` ``"-y"``."""
+        o = file_origin((self.x0, self.y0), self.cell_mm, self.rows, ROW_AXIS_NORTH_UP)
+        return {"origin_mm": [o[0], o[1]], "cell_mm": self.cell_mm, "shape": [self.rows, self.cols],
+                "frame": "oskm", "row_axis": ROW_AXIS_NORTH_UP}
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> DemGrid:
-        return cls(float(d["origin_mm"][0]), float(d["origin_mm"][1]), float(d["cell_mm"]),
-                   int(d["shape"][0]), int(d["shape"][1]))
+        """The grid of a ``dem.json`` of either row order (``row_axis``; absent: version 1, ``"+y"``)."""
+        rows = int(d["shape"][0])
+        x0, y0 = memory_origin((float(d["origin_mm"][0]), float(d["origin_mm"][1])), float(d["cell_mm"]), rows,
+                               row_axis_of(dict(d)))
+        return cls(x0, y0, float(d["cell_mm"]), rows, int(d["shape"][1]))
 
     @classmethod
     def from_extent(cls, x_mm: tuple[float, float], y_mm: tuple[float, float], cell_mm: float) -> DemGrid:

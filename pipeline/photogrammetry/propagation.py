@@ -238,3 +238,39 @@ def chain_covariance(f: Callable[[Rig, Registration, np.ndarray], np.ndarray], r
 def radius_sigma(cov: np.ndarray) -> float:
     """RMS radius ``sqrt(trace(cov))`` of an error with covariance ``cov`` (mm)."""
     return float(np.sqrt(max(0.0, float(np.trace(np.asarray(cov, float))))))
+
+
+def chain_variances(f: Callable[[Rig, Registration], np.ndarray], rig: Rig, reg: Registration,
+                    state: ChainState, fraction: float = 1.0) -> np.ndarray:
+    """The diagonal of the rig + registration covariance of ``f(rig, reg)`` (M,), without the
+    (M, M) matrix :func:`chain_covariance` builds: the same Jacobians and steps, so the same
+    variances, for outputs of many points at once (a map over every DEM cell).
+
+    Parameters
+    ----------
+    f : callable (Rig, Registration) → (M,) output
+    rig, reg : the estimates
+    state : ChainState
+    fraction : float
+        Finite-difference step in units of each parameter's σ.
+
+    Returns
+    -------
+    (M,) array
+        Variance of each output, in its unit squared.
+    """
+    y0 = np.asarray(f(rig, reg), float).ravel()
+    var = np.zeros(y0.size)
+    if state.rig_cov is not None:
+        G = state.rig_jacobian
+
+        def f_rig(d: np.ndarray) -> np.ndarray:
+            return f(perturb_rig(rig, d), perturb_registration(reg, G @ d) if G is not None else reg)
+
+        _, Jr = numerical_jacobian(f_rig, np.zeros(len(RIG_STATE_NAMES)), sigma_steps(state.rig_cov, fraction))
+        var += np.einsum("ij,jk,ik->i", Jr, state.rig_cov, Jr)
+    if state.reg_cov is not None:
+        _, Jg = numerical_jacobian(lambda d: f(rig, perturb_registration(reg, d)),
+                                   np.zeros(len(REG_STATE_NAMES)), sigma_steps(state.reg_cov, fraction))
+        var += np.einsum("ij,jk,ik->i", Jg, state.reg_cov, Jg)
+    return var

@@ -16,8 +16,10 @@ import numpy as np
 
 from pipeline.artifacts import (
     Evaluation,
+    as_grid,
     read_dem_compare,
     read_dem_meta,
+    read_dem_raster,
     read_lazma,
     read_orientation,
     read_registration,
@@ -26,7 +28,7 @@ from pipeline.artifacts import (
 )
 from pipeline.artifacts.base import dump
 from pipeline.common.errors import InputFileError, SessionError
-from pipeline.common.io import read_float_tif, read_json, read_table_csv
+from pipeline.common.io import read_json, read_table_csv
 from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
 from pipeline.photogrammetry.kinematics import Command, command_to_oskm
 
@@ -326,10 +328,10 @@ def _seen_and_lit(zt_grid: np.ndarray, tmeta: dict, XX: np.ndarray, YY: np.ndarr
 def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict[str, Any]:
     """DEM RMSE against the true surface at the DEM cell centres, completeness, and the honesty of
     the per-cell σ (:func:`normalized_errors`, when ``dem_sigma.tif`` exists)."""
-    z = read_float_tif(out_dir / "dem" / "dem.tif")
-    meta = dump(read_dem_meta(out_dir / "dem" / "dem.json"))
-    zt_grid = read_float_tif(truth_dir / "dem_truth.tif")
-    tmeta = read_json(truth_dir / "dem_truth.json", "truth/dem_truth.json")
+    dem_meta = read_dem_meta(out_dir / "dem" / "dem.json")
+    meta = dump(dem_meta.grid().memory())
+    z = read_dem_raster(out_dir / "dem" / "dem.tif", dem_meta, "dem/dem.tif")
+    zt_grid, tmeta = read_truth_dem(truth_dir)
     rows, cols = z.shape
     X = meta["origin_mm"][0] + np.arange(cols) * meta["cell_mm"]
     Y = meta["origin_mm"][1] + np.arange(rows) * meta["cell_mm"]
@@ -346,7 +348,7 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
     seen, lit = _seen_and_lit(zt_grid, tmeta, XX, YY, zt, truth or {})
     for extra in ("dem_truth_valid.tif", "dem_truth_lit.tif"):
         if (truth_dir / extra).exists():
-            v = _bilinear(read_float_tif(truth_dir / extra).astype(np.float32), tmeta, XX, YY)
+            v = _bilinear(read_dem_raster(truth_dir / extra, tmeta["file_grid"], f"{TRUTH}/{extra}"), tmeta, XX, YY)
             mask &= np.nan_to_num(v) > 0.5
     scored = mask.copy()
     if seen is not None:
@@ -354,7 +356,8 @@ def score_dem(out_dir: Path, truth_dir: Path, truth: dict | None = None) -> dict
     have = np.isfinite(z) & mask
     err = (z - zt)[np.isfinite(z) & scored]
     sigma_file = out_dir / "dem" / "dem_sigma.tif"
-    sigma = read_float_tif(sigma_file)[np.isfinite(z) & scored] if sigma_file.exists() else None
+    sigma = (read_dem_raster(sigma_file, dem_meta, "dem/dem_sigma.tif")[np.isfinite(z) & scored]
+             if sigma_file.exists() else None)
     res: dict[str, Any] = {
         **_stats(np.abs(err), "abs_err_mm."),
         "rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else None,
@@ -395,8 +398,19 @@ def normalized_errors(err: np.ndarray, sigma: np.ndarray) -> dict[str, Any]:
             "frac_over_3sigma": float(np.mean(np.abs(r) > 3.0)), "normalized_n": int(r.size)}
 
 
+def read_truth_dem(truth_dir: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """The simulator's true surface (``dem_truth.tif``) in memory order and its grid (memory order:
+    ``origin_mm`` the smallest-Y cell), read with ``dem_truth.json``'s row order like every DEM
+    raster (the simulator writes the version-1 order, rows along +Y, without ``row_axis``). The grid
+    keeps the file's keys under ``file_grid``, to read the truth's other rasters with."""
+    tj = read_json(truth_dir / "dem_truth.json", f"{TRUTH}/dem_truth.json")
+    z = read_dem_raster(truth_dir / "dem_truth.tif", tj, f"{TRUTH}/dem_truth.tif")
+    return z, {**tj, **dump(as_grid(tj).memory()), "file_grid": tj}
+
+
 def _bilinear(grid: np.ndarray, meta: dict, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-    """Sample a DEM-like grid (origin = centre of cell [0, 0]) at OSKM X, Y; NaN outside."""
+    """Sample a DEM-like grid in memory order (``meta``'s origin = centre of the smallest-Y cell
+    [0, 0], rows along +Y) at OSKM X, Y; NaN outside."""
     c = (X - meta["origin_mm"][0]) / meta["cell_mm"]
     r = (Y - meta["origin_mm"][1]) / meta["cell_mm"]
     h, w = grid.shape
@@ -422,7 +436,7 @@ def evaluate(session_root: Path, out_dir: Path | None = None) -> dict[str, Any]:
     truth = read_json(truth_dir / "truth.json", f"{TRUTH}/truth.json")
     dem_truth = None
     if (truth_dir / "dem_truth.tif").exists():
-        dem_truth = (read_float_tif(truth_dir / "dem_truth.tif"), read_json(truth_dir / "dem_truth.json"))
+        dem_truth = read_truth_dem(truth_dir)
     missing: list[str] = []
     ev: dict[str, Any] = {
         "marks": _guard("marks", missing, lambda: score_marks(out_dir, truth_dir)),

@@ -14,11 +14,11 @@ import cv2
 import numpy as np
 import open3d as o3d
 import pytest
-import tifffile
 
 import stages.build_dem as build_dem
+from pipeline.artifacts import read_dem_raster
 from pipeline.common.errors import InputFileError, SessionError, StageFailure
-from pipeline.common.io import read_float_tif, read_json, write_json
+from pipeline.common.io import read_json, write_json
 from pipeline.engine.stage import StageContext, StageResult
 from pipeline.photogrammetry.dem import FLAG_FILLED, FLAG_OCCLUDED, FLAG_SHADOW, DemGrid, sample_dem
 from pipeline.qa.evaluate import score_dem
@@ -76,6 +76,11 @@ def dem_score(dem_run, bench_small_session: Path) -> dict:
     return score_dem(out, bench_small_session / "truth", truth)
 
 
+def raster(out: Path, name: str, keep_dtype: bool = False) -> np.ndarray:
+    """``dem/<name>`` in memory order (row 0 the smallest Y), read as every consumer reads it."""
+    return read_dem_raster(out / "dem" / name, read_json(out / "dem/dem.json"), keep_dtype=keep_dtype)
+
+
 def test_writes_every_declared_output(dem_run):
     """Every output of configs/pipeline.yaml exists and is non-empty."""
     out, _, _ = dem_run
@@ -84,15 +89,17 @@ def test_writes_every_declared_output(dem_run):
 
 
 def test_dem_json_follows_the_spec(dem_run):
-    """dem.json: origin (centre of cell [0,0]), cell, shape, frame, format, session id, flag meanings."""
+    """dem.json: origin (centre of the file's first cell, north-up), row_axis, cell, shape, frame, format, session id, flag meanings."""
     out, _, session = dem_run
     meta = read_json(out / "dem/dem.json")
-    z = read_float_tif(out / "dem/dem.tif")
+    z = raster(out, "dem.tif")
     assert meta["format"] == "stereo-session/1" and meta["session_id"] == session.id
     assert meta["frame"] == "oskm" and list(z.shape) == meta["shape"]
     spec = session.manifest.survey.dem
     assert meta["cell_mm"] == spec.cell_mm
-    assert meta["origin_mm"] == [spec.x_mm[0] + spec.cell_mm / 2, spec.y_mm[0] + spec.cell_mm / 2]
+    # north-up: origin_mm is the centre of the file's first row (the largest Y) and column
+    assert meta["row_axis"] == "-y"
+    assert meta["origin_mm"] == pytest.approx([spec.x_mm[0] + spec.cell_mm / 2, spec.y_mm[1] - spec.cell_mm / 2])
     assert set(meta["flags"]["bits"]) == {"1", "2", "4"}
 
 
@@ -108,7 +115,7 @@ def truth_on_grid(out: Path, session_root: Path) -> tuple[np.ndarray, np.ndarray
     around the centre, so the height at the centre is not defined to better than that)."""
     g = DemGrid.from_json(read_json(out / "dem/dem.json"))
     tj = read_json(session_root / "truth/dem_truth.json")
-    tg, tz = DemGrid.from_json(tj), read_float_tif(session_root / "truth/dem_truth.tif")
+    tg, tz = DemGrid.from_json(tj), read_dem_raster(session_root / "truth/dem_truth.tif", tj)
     X, Y = (a.ravel() for a in g.centers())
     zt = sample_dem(tg, tz, X, Y).reshape(g.shape)
     h = tg.cell_mm
@@ -122,7 +129,7 @@ def test_dem_has_no_spikes(dem_run, dem_score, bench_small_session: Path):
     truth itself is blended) the largest |error| ≤ 25 mm."""
     assert dem_score["abs_err_mm.p99"] <= 6.0, dem_score
     out, _, _ = dem_run
-    z = read_float_tif(out / "dem/dem.tif")
+    z = raster(out, "dem.tif")
     zt, wall = truth_on_grid(out, bench_small_session)
     e = np.abs(z - zt)[np.isfinite(z - zt) & ~wall]
     assert e.size > 0.8 * np.isfinite(z).sum()
@@ -143,8 +150,8 @@ def test_sigma_matches_the_errors(dem_run, bench_small_session: Path):
     """The per-cell σ is finite where the DEM is, and its median is within a factor 2 of the
     actual RMS error (away from walls)."""
     out, _, _ = dem_run
-    z = read_float_tif(out / "dem/dem.tif")
-    s = read_float_tif(out / "dem/dem_sigma.tif")
+    z = raster(out, "dem.tif")
+    s = raster(out, "dem_sigma.tif")
     assert s.shape == z.shape
     assert np.all(np.isfinite(s) == np.isfinite(z))
     assert np.all(s[np.isfinite(s)] > 0)
@@ -169,8 +176,8 @@ def test_flags_are_consistent(dem_run):
     """Flags are uint8 bits 1/2/4 only; occluded cells without a height are NaN, filled and
     shadow cells have one; some shadow is found (the LAZMA box casts one)."""
     out, _, _ = dem_run
-    f = tifffile.imread(out / "dem/dem_flags.tif")
-    z = read_float_tif(out / "dem/dem.tif")
+    f = raster(out, "dem_flags.tif", keep_dtype=True)
+    z = raster(out, "dem.tif")
     assert f.dtype == np.uint8 and f.shape == z.shape
     assert not np.any(f & ~np.uint8(FLAG_SHADOW | FLAG_OCCLUDED | FLAG_FILLED))
     assert np.all(np.isfinite(z[(f & FLAG_FILLED) > 0]))
@@ -183,8 +190,8 @@ def test_flags_are_consistent(dem_run):
 def test_shadowed_cells_are_accurate(dem_run, bench_small_session: Path):
     """Cells estimated in shadow are within 3 mm RMS of the truth."""
     out, _, _ = dem_run
-    f = tifffile.imread(out / "dem/dem_flags.tif")
-    z = read_float_tif(out / "dem/dem.tif")
+    f = raster(out, "dem_flags.tif", keep_dtype=True)
+    z = raster(out, "dem.tif")
     zt, wall = truth_on_grid(out, bench_small_session)
     e = (z - zt)[((f & FLAG_SHADOW) > 0) & np.isfinite(zt) & ~wall]
     assert e.size > 100
@@ -196,7 +203,7 @@ def test_mesh_reads_back_with_open3d(dem_run):
     vertex colours, normals pointing up."""
     out, _, _ = dem_run
     mesh = o3d.io.read_triangle_mesh(str(out / "dem/mesh.ply"))
-    z = read_float_tif(out / "dem/dem.tif")
+    z = raster(out, "dem.tif")
     V = np.asarray(mesh.vertices)
     assert len(V) > 1000 and len(mesh.triangles) > 1000 and mesh.has_vertex_colors()
     assert np.nanmin(z) - 1e-3 <= V[:, 2].min() and V[:, 2].max() <= np.nanmax(z) + 1e-3
@@ -207,8 +214,8 @@ def test_mesh_reads_back_with_open3d(dem_run):
 def test_ortho_is_on_the_dem_grid(dem_run):
     """ortho.png: 8-bit gray with the DEM's shape, black where the DEM is unknown."""
     out, _, _ = dem_run
-    img = cv2.imread(str(out / "dem/ortho.png"), cv2.IMREAD_UNCHANGED)
-    z = read_float_tif(out / "dem/dem.tif")
+    img = cv2.imread(str(out / "dem/ortho.png"), cv2.IMREAD_UNCHANGED)[::-1]     # north-up file
+    z = raster(out, "dem.tif")
     assert img.dtype == np.uint8 and img.shape == z.shape
     assert np.all(img[~np.isfinite(z)] == 0)
     assert img[np.isfinite(z)].mean() > 10

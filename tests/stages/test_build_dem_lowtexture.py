@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 import stages.build_dem as build_dem
-from pipeline.common.io import read_float_tif
+from pipeline.artifacts import read_dem_raster
+from pipeline.common.io import read_json
 from pipeline.qa.evaluate import score_dem
 from pipeline.session.manifest import load_session
 from tests.conftest import ROOT, rendered
@@ -38,7 +39,8 @@ def _run(session_root: Path, work: Path, **params) -> tuple[dict, np.ndarray, np
     build_dem.run(make_ctx(load_session(session_root), geom, out, build_dem.Params(**params)))
     truth = json.loads((session_root / "truth" / "truth.json").read_text())
     zt, _ = truth_on_grid(out, session_root)
-    return score_dem(out, session_root / "truth", truth), read_float_tif(out / "dem" / "dem.tif"), zt
+    z = read_dem_raster(out / "dem" / "dem.tif", read_json(out / "dem" / "dem.json"))
+    return score_dem(out, session_root / "truth", truth), z, zt
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import stages.build_manual_dem as build_manual_dem
-from pipeline.common.io import read_float_tif, read_json
+from pipeline.artifacts import read_dem_raster
+from pipeline.common.io import read_json
 from pipeline.photogrammetry.dem import DemGrid, sample_dem
 from tests.stages.test_build_dem import dem_run, make_ctx  # noqa: F401  (session fixture)
 
@@ -70,8 +71,9 @@ def test_dense_dem_agrees_with_manual_points(manual_run):
 def test_manual_dem_interpolates_the_points(manual_run):
     """The manual DEM passes through its points and is NaN outside their convex hull."""
     out, _, dem_out, _ = manual_run
-    m = read_float_tif(out / "dem/manual_dem.tif")
-    grid = DemGrid.from_json(read_json(dem_out / "dem/dem.json"))
+    meta = read_json(dem_out / "dem/dem.json")
+    m = read_dem_raster(out / "dem/manual_dem.tif", meta)
+    grid = DemGrid.from_json(meta)
     assert m.shape == grid.shape
     pts = read_json(out / "dem/compare.json")["dense_at_points"]["points"]
     P = np.array([p["xyz_oskm"] for p in pts.values()])
@@ -99,6 +101,6 @@ def test_too_few_manual_picks_give_an_empty_manual_dem(dem_run, tmp_path: Path):
     (root / "survey/picks.csv").write_text("\n".join(keep) + "\n")
     s2 = replace(session, root=root)
     res = build_manual_dem.run(_ctx(dem_out, s2, tmp_path / "out"))
-    assert np.all(~np.isfinite(read_float_tif(tmp_path / "out/dem/manual_dem.tif")))
+    assert np.all(~np.isfinite(read_dem_raster(tmp_path / "out/dem/manual_dem.tif", read_json(dem_out / "dem/dem.json"))))
     assert any("manual DEM is empty" in w for w in res.warnings)
     assert read_json(tmp_path / "out/dem/compare.json")["n_manual_points"] == 2

@@ -290,7 +290,7 @@ def test_bench_sized_report_under_15_mb(tmp_path):
 
     root = _session(tmp_path / "s", size=2048, n_overlays=16)
     dem = np.random.default_rng(0).normal(-40, 5, (160, 240)).astype(np.float32)
-    for name in ("dem.tif", "manual_dem.tif", "dem_sigma.tif", "dem_flags.tif"):
+    for name in ("dem.tif", "manual_dem.tif", "dem_sigma.tif", "dem_flags.tif", "diff.tif"):
         write_float_tif(root / "out" / "dem" / name, dem if name != "dem_flags.tif" else np.zeros_like(dem))
     (root / "out" / "dem" / "dem.json").write_text(
         '{"format": "stereo-session/1", "origin_mm": [-600, 450], "cell_mm": 5, "shape": [160, 240], "frame": "oskm"}')

@@ -19,7 +19,7 @@ def section_dem(ctx: Ctx) -> Section:
     meta = ctx.src.artifact("dem_meta")
     comp = ctx.src.artifact("dem_compare")
     if dem is None or meta is None:
-        if dem is not None:
+        if ctx.src.path("dem") is not None and meta is None:
             sec.problems.append("dem.tif exists but dem/dem.json is missing or unreadable: the grid is unknown")
         return sec
     if tuple(dem.shape) != tuple(meta.shape):

@@ -1,7 +1,8 @@
 """The target explorer: the data the inline script (``reports/explorer.js``) needs, taken
 from the artifacts and nothing else.
 
-* the DEM heights (``dem/dem.tif``, float32, row 0 = smallest Y) at full resolution, so that
+* the DEM heights (``dem/dem.tif``, float32, read in memory order: row 0 = smallest Y) at full
+  resolution, so that
   the script's bilinear height equals :func:`pipeline.photogrammetry.targets.dem_height`;
 * the DEM's own σ (``dem/dem_sigma.tif``), same grid;
 * the predicted 3σ placement radius and height σ of a DEM pick on the coarse grid
@@ -40,7 +41,7 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
         return None
     rows, cols = dem.shape
     sig = ctx.src.tif("dem_sigma")
-    ortho = ctx.src.image(ctx.src.path("ortho"))
+    ortho = ctx.src.grid_image("ortho")
     if ortho is not None:
         bg = rp.as_uint8(ortho)
     else:

@@ -12,8 +12,17 @@ from typing import Any, TypeVar
 import cv2
 import numpy as np
 
-from pipeline.artifacts import SCHEMAS, ArtifactModel, Evaluation, RunState, StageMetrics, read_artifact
-from pipeline.common.io import read_float_tif
+from pipeline.artifacts import (
+    SCHEMAS,
+    ArtifactModel,
+    Evaluation,
+    RunState,
+    StageMetrics,
+    read_artifact,
+    read_dem_raster,
+)
+from pipeline.common.errors import InputFileError
+from pipeline.common.io import file_rows, row_axis_of
 from pipeline.engine.config import PipelineDef, load_pipeline
 
 M = TypeVar("M", bound=ArtifactModel)
@@ -67,14 +76,34 @@ class Sources:
     def run_state(self) -> RunState | None:
         return self._read("run", RunState, self.path("run"), "state.json")
 
+    def _grid(self) -> Any:
+        """The DEM grid (``dem.json``) the rasters of ``dem/`` are on, None when it is unreadable."""
+        return self.artifact("dem_meta")
+
     def tif(self, name: str) -> np.ndarray | None:
-        p = self.path(name)
-        if p is None:
+        """A raster on the DEM grid in memory order (row 0 the smallest Y; :func:`read_dem_raster`),
+        or None when it, or the ``dem.json`` that says its row order, is absent or unreadable."""
+        p, grid = self.path(name), self._grid()
+        if p is None or grid is None:
             return None
         try:
-            return read_float_tif(p)
-        except Exception as exc:
+            return read_dem_raster(p, grid, f"dem/{p.name}")
+        except InputFileError as exc:
+            self.problems.append(exc.line().removeprefix("error: "))
+            return None
+        except Exception as exc:   # shown on the page, never raised: the report is always written
             self.problems.append(f"{p.name}: cannot read TIFF ({exc.__class__.__name__})")
+            return None
+
+    def grid_image(self, name: str) -> np.ndarray | None:
+        """An image on the DEM grid (``ortho``) in memory order, like :meth:`tif`."""
+        img, grid = self.image(self.path(name)), self._grid()
+        if img is None or grid is None:
+            return None
+        try:
+            return np.ascontiguousarray(file_rows(img, row_axis_of(grid)))
+        except ValueError as exc:
+            self.problems.append(f"dem/dem.json: {exc}")
             return None
 
     def image(self, p: Path | None) -> np.ndarray | None:

@@ -71,7 +71,7 @@ def section_targets(ctx: Ctx) -> Section:
     else:
         figs.append(no_figure("On the left survey image", "orientation.json or survey/left.png is missing"))
     meta = ctx.src.artifact("dem_meta")
-    ortho = ctx.src.image(ctx.src.path("ortho"))
+    ortho = ctx.src.grid_image("ortho")
     if meta is not None:
         ext = meta.extent()
         pts = {tid: (np.asarray(t.xyz_oskm[:2], float), t.placement_radius_3sigma_mm, t.verdict or "")

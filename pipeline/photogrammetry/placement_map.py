@@ -1,0 +1,176 @@
+"""The placement-accuracy map: at every DEM cell, the predicted 3σ placement radius (mm) of a
+command to that point, as ``compute_targets`` predicts it for a DEM pick there
+(``dem/placement_3sigma.tif``, stage ``map_placement``).
+
+The model is the one of a ``survey/dem_picks.csv`` row (:func:`~pipeline.photogrammetry.targets.
+dem_height`, :func:`~pipeline.photogrammetry.targets.dem_pick_chain`): the pick's height is the
+DEM's bilinear height, its own σ ``s = max(floor, terrain spread, DEM σ)``; the rig and the
+registration move the DEM point (its height read at the fixed X, Y: ``δP_z − slope · δP_xy``)
+and the command computed for it (realized under the estimated radial error); the pick's σ adds
+to the height. Here it runs on every cell centre at once: the heights, spreads, slopes and σ as
+array operations that reproduce the per-point functions, and only the diagonal of the chain's
+covariance (:func:`~pipeline.photogrammetry.propagation.chain_variances`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.photogrammetry.geometry import triangulate_pixels
+from pipeline.photogrammetry.kinematics import Command
+from pipeline.photogrammetry.propagation import chain_variances
+from pipeline.photogrammetry.rig import Registration, Rig
+from pipeline.photogrammetry.targets import DemGridInfo, reachability
+
+
+@dataclass(frozen=True)
+class PlacementMap:
+    """The map on the DEM grid (memory order: row 0 the smallest Y).
+
+    Attributes
+    ----------
+    radius_3sigma_mm : (rows, cols) float32
+        Predicted 3σ placement radius, mm; NaN where the DEM gives no height (the cell or a
+        neighbour of its bilinear block unknown) or the command is outside the arm's limits.
+    sigma_z_mm : (rows, cols) float32
+        σ of the height a DEM pick gets there, mm (NaN as above).
+    reachable : (rows, cols) bool
+        The command to the cell's point is inside the limits (False where the height is unknown).
+    """
+
+    radius_3sigma_mm: np.ndarray
+    sigma_z_mm: np.ndarray
+    reachable: np.ndarray
+
+
+def bilinear_many(img: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:func:`~pipeline.photogrammetry.targets.dem_height`'s bilinear value at many OSKM points
+    (N,): NaN outside the grid or where a cell of the 2×2 block is unknown."""
+    rows, cols = img.shape
+    fc = (np.asarray(x, float) - info.origin_mm[0]) / info.cell_mm
+    fr = (np.asarray(y, float) - info.origin_mm[1]) / info.cell_mm
+    inside = (fc >= 0) & (fc <= cols - 1) & (fr >= 0) & (fr <= rows - 1)
+    c0 = np.minimum(np.floor(np.where(inside, fc, 0)).astype(int), cols - 2)
+    r0 = np.minimum(np.floor(np.where(inside, fr, 0)).astype(int), rows - 2)
+    u, v = fc - c0, fr - r0
+    g = img.astype(float)
+    z = (g[r0, c0] * (1 - u) * (1 - v) + g[r0, c0 + 1] * u * (1 - v) + g[r0 + 1, c0] * (1 - u) * v
+         + g[r0 + 1, c0 + 1] * u * v)
+    block_ok = (np.isfinite(g[r0, c0]) & np.isfinite(g[r0, c0 + 1]) & np.isfinite(g[r0 + 1, c0])
+                & np.isfinite(g[r0 + 1, c0 + 1]))
+    return np.where(inside & block_ok, z, np.nan)
+
+
+def spread_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The terrain spread (mm) ``dem_height`` gives at many points (N,): the RMS residual, with
+    ``n − 3`` degrees of freedom, of the known cells of the 4×4 neighbourhood about a fitted
+    plane (0 with fewer than 4 cells). Points outside the grid get 0 (they have no height)."""
+    rows, cols = dem.shape
+    fc = np.clip((np.asarray(x, float) - info.origin_mm[0]) / info.cell_mm, 0, cols - 1)
+    fr = np.clip((np.asarray(y, float) - info.origin_mm[1]) / info.cell_mm, 0, rows - 1)
+    c0 = np.minimum(np.floor(fc).astype(int), cols - 2)
+    r0 = np.minimum(np.floor(fr).astype(int), rows - 2)
+    pad = np.pad(dem.astype(float), ((1, 2), (1, 2)), constant_values=np.nan)   # the window clipped = NaN
+    k = np.arange(4)
+    win = pad[r0[:, None, None] + k[None, :, None], c0[:, None, None] + k[None, None, :]].reshape(len(r0), 16)
+    w = np.isfinite(win)
+    zz = np.where(w, win, 0.0)
+    A = np.stack([np.repeat(k, 4), np.tile(k, 4), np.ones(16)], 1).astype(float)       # (16, 3)
+    N = np.einsum("ka,nk,kb->nab", A, w.astype(float), A)
+    b = np.einsum("ka,nk->na", A, zz)
+    beta = np.einsum("nab,nb->na", np.linalg.pinv(N), b)        # = lstsq on the known cells
+    res = np.where(w, zz - beta @ A.T, 0.0)
+    n = w.sum(1)
+    out = np.sqrt(np.sum(res ** 2, 1) / np.maximum(1, n - 3))
+    return np.where(n >= 4, out, 0.0)
+
+
+def slope_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, 2) ``dem_slope`` at many points: central differences over one cell, zero where a
+    neighbour has no height."""
+    h = info.cell_mm / 2
+    zs = [bilinear_many(dem, info, x + dx, y + dy) for dx, dy in ((h, 0), (-h, 0), (0, h), (0, -h))]
+    ok = np.all(np.isfinite(np.stack(zs)), 0)
+    s = np.stack([(zs[0] - zs[1]) / (2 * h), (zs[2] - zs[3]) / (2 * h)], 1)
+    return np.where(ok[:, None], s, 0.0)
+
+
+def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None, rig: Rig, reg: Registration,
+                  state, s0: float, dr0: float, sigma_floor_mm: float, limits) -> PlacementMap:
+    """The predicted 3σ placement radius of a DEM pick at every cell centre of the DEM.
+
+    Parameters
+    ----------
+    dem : (rows, cols) float
+        Heights, mm, OSKM Z, memory order (row 0 the smallest Y); NaN unknown.
+    info : DemGridInfo
+        Its grid (memory order).
+    sig_img : (rows, cols) float or None
+        The DEM's 1σ (``dem_sigma.tif``), mm.
+    rig, reg, state
+        The estimates and the chain's state covariance (:func:`~pipeline.photogrammetry.
+        propagation.chain_state`).
+    s0, dr0 : float
+        The radial error the arm is assumed to have (the registration's estimate), as in
+        ``compute_targets``.
+    sigma_floor_mm : float
+        The least height σ of a DEM pick (``compute_targets``' ``dem_sigma_floor_mm``).
+    limits
+        The arm's limits (manifest ``manipulator.limits``).
+    """
+    rows, cols = dem.shape
+    cc, rr = np.meshgrid(np.arange(cols), np.arange(rows))
+    x = info.origin_mm[0] + cc.ravel() * info.cell_mm
+    y = info.origin_mm[1] + rr.ravel() * info.cell_mm
+    z = bilinear_many(dem, info, x, y)
+    known = np.isfinite(z)
+    s = np.maximum(sigma_floor_mm, spread_many(dem, info, x, y))
+    if sig_img is not None:
+        sv = bilinear_many(sig_img, info, x, y)
+        s = np.where(np.isfinite(sv), np.maximum(s, sv), s)
+    r3 = np.full(x.size, np.nan)
+    szo = np.full(x.size, np.nan)
+    reach = np.zeros(x.size, bool)
+    idx = np.flatnonzero(known)
+    if idx.size:
+        P = np.stack([x[idx], y[idx], z[idx]], 1)
+        for j, p in zip(idx, P):
+            cmd = Command(float(np.degrees(np.arctan2(p[0], p[1]))), (float(np.hypot(p[0], p[1])) - reg.dr_mm)
+                          / reg.r_scale, float(p[2]))           # command_for_point
+            reach[j] = reachability(cmd, limits)[0]
+        vz, tr = _chain_parts(P, slope_many(dem, info, P[:, 0], P[:, 1]), rig, reg, state, s0, dr0)
+        s2 = np.square(s[idx])
+        r3[idx] = 3.0 * np.sqrt(np.maximum(0.0, tr + s2))
+        szo[idx] = np.sqrt(np.maximum(0.0, vz + s2))
+    r3[~reach] = np.nan
+    shape = (rows, cols)
+    return PlacementMap(r3.reshape(shape).astype(np.float32), szo.reshape(shape).astype(np.float32),
+                        reach.reshape(shape))
+
+
+def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
+                 dr0: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rig + registration variance of the height and the trace of the placement covariance
+    (mm²) of DEM picks at OSKM ``P`` (N, 3) with DEM slopes ``slope`` (N, 2)."""
+    X_osk = reg.osk_to_oskm.inverse().apply(P)
+    m = np.hstack([rig.left.project(X_osk, rig.osk_to_left), rig.right.project(X_osk, rig.osk_to_right)])
+    az = np.arctan2(P[:, 0], P[:, 1])
+    rho = np.hypot(P[:, 0], P[:, 1])
+
+    def many(r: Rig, g: Registration) -> np.ndarray:
+        X, _ = triangulate_pixels(m[:, :2], m[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
+        return g.osk_to_oskm.apply(X)
+
+    P0 = many(rig, reg)
+
+    def f(r: Rig, g: Registration) -> np.ndarray:
+        dP = many(r, g) - P0
+        ze = P[:, 2] + dP[:, 2] - np.einsum("ij,ij->i", slope, dP[:, :2])
+        rr_ = ((rho - g.dr_mm) / g.r_scale) * s0 + dr0
+        return np.concatenate([ze, rr_ * np.sin(az), rr_ * np.cos(az), ze])
+
+    n = len(P)
+    var = chain_variances(f, rig, reg, state).reshape(4, n)
+    return var[0], var[1] + var[2] + var[3]

@@ -28,12 +28,70 @@ def _setup_logging(verbose: bool) -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
+DESCRIPTION = """\
+The Luna-Glob stereo session pipeline: calibrates the stereo pair, registers the sampling arm,
+builds the DEM of the working area, computes the arm commands for the chosen targets, aligns
+the LAZMA window, and writes an HTML QA report, all from one session folder.
+
+Exit codes: 0 done; 2 the session is invalid or a stage cannot succeed (the last line of
+stderr is "error: <file or field>: <what is wrong>"); 3 a QA verdict failed (with --strict);
+1 a bug.
+
+Run "%(prog)s COMMAND --help" for the options and an example of each command."""
+
+EXAMPLES = {
+    "run": "%(prog)s sample_sessions/bench    (outputs in sample_sessions/bench/out/, report.html among them)",
+    "validate": "%(prog)s sample_sessions/bench    (checks session.yaml and the files it names, runs nothing)",
+    "evaluate": "%(prog)s sample_sessions/bench    (simulated sessions only: writes out/evaluation.json)",
+    "summary": "%(prog)s sessions/*/ --html summary.html",
+    "params": "%(prog)s sample_sessions/bench --preset fast",
+    "history": "%(prog)s sessions/2026-*/ --html history.html",
+    "batch": "%(prog)s sessions/ --workers 2 --html batch_summary.html",
+}
+
+
+def version_text() -> str:
+    """``lunapipe --version``: the package version and the git commit of the checkout, when known."""
+    import subprocess
+
+    from pipeline import __version__
+    here = Path(__file__).resolve().parent
+    commit = None
+    try:
+        out = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty", "--abbrev=12"],
+                             capture_output=True, text=True, timeout=5)
+        if out.returncode == 0 and out.stdout.strip():
+            commit = out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return f"lunapipe {__version__} (" + (f"git commit {commit}" if commit else "git commit unknown") + ")"
+
+
+class _Version(argparse.Action):
+    """``--version``, asking git only when it is given."""
+
+    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
+        print(version_text())
+        parser.exit()
+
+
+def _sub(sub, name: str, help_text: str) -> argparse.ArgumentParser:
+    """A subcommand whose help ends with its example."""
+    return sub.add_parser(name, help=help_text, description=help_text[:1].upper() + help_text[1:] + ".",
+                          epilog="example:\n  " + EXAMPLES[name],
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
 def _parser() -> argparse.ArgumentParser:
     prog = "lunapipe" if Path(sys.argv[0]).name == "lunapipe" else "python -m pipeline"
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
-    ap.add_argument("-v", "--verbose", action="store_true")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="run the declared stages on one session")
+    ap = argparse.ArgumentParser(prog=prog, description=DESCRIPTION,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="examples:\n" + "\n".join(f"  {prog} {k} {v.split(' ', 1)[1]}"
+                                                                    for k, v in EXAMPLES.items()))
+    ap.add_argument("-v", "--verbose", action="store_true", help="log every step (debug level)")
+    ap.add_argument("--version", action=_Version, nargs=0, help="print the version and the git commit, then exit")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    r = _sub(sub, "run", "run the declared stages on one session")
     r.add_argument("session")
     r.add_argument("--out", help="output folder (default SESSION/out)")
     g = r.add_mutually_exclusive_group()
@@ -43,27 +101,27 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--strict", action="store_true", help="exit 3 when a QA verdict fails")
     r.add_argument("--preset", help="parameter preset configs/presets/NAME.yaml")
     r.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
-    v = sub.add_parser("validate", help="check the session folder and manifest only")
+    v = _sub(sub, "validate", "check the session folder and manifest only")
     v.add_argument("session")
-    e = sub.add_parser("evaluate", help="score out/ against the simulator's reference values (simulated sessions)")
+    e = _sub(sub, "evaluate", "score out/ against the simulator's reference values (simulated sessions)")
     e.add_argument("session")
     e.add_argument("--out", help="output folder (default SESSION/out)")
-    s = sub.add_parser("summary", help="one HTML page across many sessions")
+    s = _sub(sub, "summary", "one HTML page across many sessions")
     s.add_argument("dirs", nargs="+", help="session folders (or their out/ folders)")
     s.add_argument("--html", default="summary.html", help="where to write the page")
-    p = sub.add_parser("params", help="print the parameter values a run of SESSION would use")
+    p = _sub(sub, "params", "print the parameter values a run of SESSION would use")
     p.add_argument("session")
     p.add_argument("--preset", help="parameter preset configs/presets/NAME.yaml")
     p.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
     p.add_argument("--out", help="output folder (default SESSION/out): compared with its run.json")
     p.add_argument("--json", action="store_true", help="JSON {stage: {param: value}} instead of annotated YAML")
-    h = sub.add_parser("history", help="has the rig or the arm changed between sessions? (χ² change tests)")
+    h = _sub(sub, "history", "has the rig or the arm changed between sessions? (χ² change tests)")
     h.add_argument("dirs", nargs="+", help="session folders, run at least through register_arm")
     h.add_argument("--html", default="history.html", help="the page to write (the JSON summary goes beside it)")
     h.add_argument("--reference", help="session id every other session is compared with (default: the first)")
     h.add_argument("--level", type=float, default=None, help="significance level of each test (default 0.01)")
     h.add_argument("--inflation", type=float, default=1.0, help="variance-inflation factor on σ (default 1)")
-    b = sub.add_parser("batch", help="run many sessions in parallel on Dask")
+    b = _sub(sub, "batch", "run many sessions in parallel on Dask")
     b.add_argument("dirs", nargs="+", help="session folders, or folders holding session folders")
     b.add_argument("--workers", type=int, default=2)
     b.add_argument("--scheduler", help="address of an existing dask.distributed scheduler")

@@ -9,7 +9,8 @@ from pipeline.qa.report import plots as rp
 from pipeline.qa.report.blocks import Section, details, figure, fmt, kv, no_figure, raw_json, table
 from pipeline.qa.report.inputs import Ctx
 
-ARTS = ["dem", "dem_meta", "dem_sigma", "dem_flags", "ortho", "manual_dem", "dem_compare", "dem_diff"]
+ARTS = ["dem", "dem_meta", "dem_sigma", "dem_flags", "ortho", "manual_dem", "dem_compare", "dem_diff",
+        "placement_map"]
 
 
 def section_dem(ctx: Ctx) -> Section:
@@ -68,12 +69,27 @@ def section_dem(ctx: Ctx) -> Section:
                                                     "cbar": "dense − manual, mm"}))
     else:
         why.append("dense − manual: no cell is covered by both DEMs (dem/diff.tif)")
+    pmap = ctx.src.tif("placement_map")
+    req = ctx.manifest.requirements.target_error_mm if ctx.manifest is not None else None
+    if pmap is not None and pmap.shape == dem.shape and np.isfinite(pmap).any():
+        top = float(np.nanpercentile(pmap, 99))
+        kw = {"cmap": "viridis", "vmin": float(np.nanmin(pmap)), "vmax": max(top, (req or 0) * 1.2),
+              "cbar": "3σ placement radius, mm"}
+        if req is not None:
+            kw["contour"] = (float(req), f"{req:g} mm")
+        ok = float(np.mean(pmap[np.isfinite(pmap)] <= req)) if req is not None else None
+        panels.append(("placement 3σ of a command there" + (f" ({100 * ok:.0f} % ≤ {req:g} mm)" if ok is not None
+                                                              else ""), pmap, kw))
+    else:
+        why.append("placement 3σ: dem/placement_3sigma.tif is missing or empty (stage map_placement)")
     if panels:
         sec.blocks.append(figure("DEM maps (OSKM, +Y up)", rp.dem_maps(panels, ext),
                                  "Hillshade: stripes or steps are matching artefacts. σ: predicted 1σ of each cell's "
                                  "height, mm. Flags: cast shadow, occluded from one camera, filled without a "
                                  "measurement. Dense − manual: mostly the interpolation between the few manual "
-                                 "points, mm (red: dense higher)."))
+                                 "points, mm (red: dense higher). Placement 3σ: the predicted 3σ radius of a "
+                                 "command to each cell's point (dem/placement_3sigma.tif), blank where the arm "
+                                 "cannot reach or the height is unknown; the cyan line is the requirement."))
     for w in why:
         sec.blocks.append(no_figure(w.split(":")[0], w.split(": ", 1)[1]))
     folded = [kv("Grid", [("frame", meta.frame), ("cell, mm", meta.cell_mm), ("shape (rows, cols)", meta.shape),

@@ -509,7 +509,8 @@ def ortho_circles_cv(ortho: np.ndarray | None, shape: tuple[int, int], extent: t
 def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
              fig_w: float = FIG_WIDTH_IN) -> str:
     """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, imshow
-    kwargs + 'cbar' label)``; axes in OSKM mm, row 0 = smallest Y at the bottom."""
+    kwargs + 'cbar' label, and optionally ``'contour': (level, label)``: a line at that value);
+    axes in OSKM mm, row 0 = smallest Y at the bottom."""
     n = len(panels)
     ncol = 2 if n > 1 else 1
     nrow = (n + 1) // 2
@@ -520,11 +521,18 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
         kw = dict(kw)
         label = kw.pop("cbar", None)
         ticks = kw.pop("ticks", None)
+        contour = kw.pop("contour", None)
         ax = fig.add_subplot(nrow, ncol, k + 1)
         if kw.pop("under", None) is not None:
             pass
         im = ax.imshow(np.ma.masked_invalid(arr), origin="lower", extent=extent, interpolation="nearest", **kw)
         ax.set_facecolor("#e8e8e8")
+        if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
+            rows, cols = arr.shape
+            xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
+            ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
+            cs = ax.contour(xs, ys, np.ma.masked_invalid(arr), levels=[contour[0]], colors="cyan", linewidths=1.2)
+            ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("X_OSKM, mm", fontsize=8)
         ax.set_ylabel("Y_OSKM, mm", fontsize=8)

@@ -83,7 +83,7 @@
   function setup(root) {
     var D = JSON.parse(root.querySelector("script[type='application/json']").textContent);
     var G = D.grid, Z = f32(D.z), SZ = f32(D.sz), PG = D.pg, R3 = PG ? f32(PG.r3) : null, PSZ = PG ? f32(PG.sz) : null,
-        VZ = PG ? f32(PG.vz) : null, TR = PG ? f32(PG.tr) : null;
+        VZ = PG ? f32(PG.vz) : null, TR = PG ? f32(PG.tr) : null, PM = D.pm ? f32(D.pm) : null;
     var img = root.querySelector("img.ex-map"), out = root.querySelector(".ex-readout"),
         line = root.querySelector("input.ex-line"), btn = root.querySelector("button.ex-copy"),
         mark = root.querySelector(".ex-mark"), wrap = root.querySelector(".ex-wrap");
@@ -120,6 +120,10 @@
         r.r3 = nearestFinite(R3, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y);
         r.sz = nearestFinite(PSZ, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y);
       }
+      if (PM) {   /* dem/placement_3sigma.tif at the nearest cell centre */
+        var pc = Math.round((x - G.x0) / G.cell), pr = Math.round((y - G.y0) / G.cell);
+        r.pm = (pr >= 0 && pc >= 0 && pr < G.rows && pc < G.cols) ? PM[pr * G.cols + pc] : NaN;
+      }
       return r;
     }
     function f(v, d) { return (v === undefined || !isFinite(v)) ? "—" : v.toFixed(d); }
@@ -133,6 +137,10 @@
         var pass = r.r3 <= D.bound;
         rows.push(["predicted 3σ placement radius, mm",
                    f(r.r3, 2) + (isFinite(r.r3) ? (pass ? " ≤ " : " > ") + g(D.bound) + " mm" : "")]);
+        if (PM) {
+          rows.push(["placement_3sigma.tif at the nearest cell, mm",
+                     isFinite(r.pm) ? f(r.pm, 2) : "— (out of reach or no height)"]);
+        }
       }
       out.innerHTML = "";
       for (var i = 0; i < rows.length; i++) {
@@ -144,6 +152,7 @@
         root.dataset.z = r.z; root.dataset.az = r.az; root.dataset.r = r.r; root.dataset.h = r.h;
         root.dataset.reachable = r.reachable ? "1" : "0";
         root.dataset.r3 = r.r3; root.dataset.sz = r.sz;
+        if (PM) { root.dataset.pm = r.pm; }
       }
     }
     function place(p) { mark.style.left = (p.fx * 100) + "%"; mark.style.top = (p.fy * 100) + "%"; mark.hidden = false; }

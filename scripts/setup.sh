@@ -1,11 +1,27 @@
 #!/usr/bin/env bash
-# Create or reuse .venv/ with the pinned packages, and Debian's libusb-1.0-0 (open3d needs it).
+# Create or reuse .venv/ with the pinned packages, Debian's libusb-1.0-0 (open3d needs it) and Debian's
+# chromium (the report tests' browser).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   echo "setup: installing Debian's libusb-1.0-0 (needed by open3d)"
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
   $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libusb-1.0-0; }
+fi
+# Debian's chromium: the browser the report tests drive with Playwright (executable_path; Playwright
+# downloads no browser of its own)
+if [ ! -x /usr/bin/chromium ]; then
+  echo "setup: installing Debian's chromium (for the report tests)"
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get install -y -qq --no-install-recommends chromium >/dev/null 2>&1 || \
+    { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq --no-install-recommends chromium; }
+fi
+# Debian's gdal-bin: gdalinfo, GDAL's own view of the DEM GeoTIFFs (tests/stages/test_geotiff.py)
+if ! command -v gdalinfo >/dev/null 2>&1; then
+  echo "setup: installing Debian's gdal-bin (gdalinfo, for the GeoTIFF tests)"
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get install -y -qq --no-install-recommends gdal-bin >/dev/null 2>&1 || \
+    { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq --no-install-recommends gdal-bin; }
 fi
 PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then

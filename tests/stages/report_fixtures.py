@@ -35,15 +35,17 @@ ARTIFACTS = {
     "dem": "dem/dem.tif", "dem_meta": "dem/dem.json", "dem_sigma": "dem/dem_sigma.tif",
     "dem_flags": "dem/dem_flags.tif", "ortho": "dem/ortho.png", "manual_dem": "dem/manual_dem.tif",
     "dem_compare": "dem/compare.json", "dem_diff": "dem/diff.tif", "targets": "targets.json", "lazma": "lazma.json",
+    "placement_map": "dem/placement_3sigma.tif",
     "metrics": "metrics", "evaluation": "evaluation.json", "run": "state.json",
 }
 STAGES = ["detect_marks", "orient", "register_arm", "build_dem", "build_manual_dem", "compute_targets",
-          "align_lazma", "render_report"]
+          "map_placement", "align_lazma", "render_report"]
 # which outputs each stage writes (for simulating a failure: later stages' outputs are absent)
 STAGE_OUTPUTS = {
     "detect_marks": ["detections", "marks_overlays"], "orient": ["orientation", "orient_residuals"],
     "register_arm": ["registration"], "build_dem": ["dem", "dem_meta", "dem_sigma", "dem_flags", "ortho"],
     "build_manual_dem": ["manual_dem", "dem_compare", "dem_diff"], "compute_targets": ["targets"], "align_lazma": ["lazma"],
+    "map_placement": ["placement_map"],
 }
 
 
@@ -194,6 +196,12 @@ def write_outputs(root: Path, size: int, *, n_overlays: int = 4, upto: str | Non
                 tg[f"T{k + 1}"]["reason"] = "r 1910 mm beyond the limit 1100 mm"
         write_artifact(out / "targets.json", Targets.build({
             "targets": tg, "kinematic_compensation": {"r_scale": 1.002, "dr_mm": -1.5}, "requirement_mm": 15.0}, sid))
+
+    if "map_placement" in done:
+        X, Y = np.meshgrid(origin[0] + cell * np.arange(grid_cols), origin[1] + cell * np.arange(grid_rows))
+        r3 = (6.0 + 0.02 * np.hypot(X, Y - 300.0) ** 0.9).astype(np.float32)
+        r3[np.hypot(X, Y) > 1100] = np.nan
+        write_float_tif(out / "dem" / "placement_3sigma.tif", r3)
 
     if "align_lazma" in done:
         write_artifact(out / "lazma.json", Lazma.build({

@@ -114,7 +114,7 @@ def test_report_has_every_section_without_problems(full):
 def test_section_stages_come_from_the_pipeline(full):
     """Each section names the stages that write what it shows, as configs/pipeline.yaml declares them."""
     html = full[0].read_text()
-    for sid, stages in (("dem", ["build_dem", "build_manual_dem"]), ("targets", ["compute_targets"]),
+    for sid, stages in (("dem", ["build_dem", "build_manual_dem", "map_placement"]), ("targets", ["compute_targets"]),
                         ("lazma", ["align_lazma"]), ("orientation", ["orient"])):
         head = html.split(f'<section id="{sid}"', 1)[1].split("</h2>", 1)[0]
         assert re.findall(r'stage-tag">([a-z_]+):', head) == stages, head
@@ -290,7 +290,7 @@ def test_bench_sized_report_under_15_mb(tmp_path):
 
     root = _session(tmp_path / "s", size=2048, n_overlays=16)
     dem = np.random.default_rng(0).normal(-40, 5, (160, 240)).astype(np.float32)
-    for name in ("dem.tif", "manual_dem.tif", "dem_sigma.tif", "dem_flags.tif", "diff.tif"):
+    for name in ("dem.tif", "manual_dem.tif", "dem_sigma.tif", "dem_flags.tif", "diff.tif", "placement_3sigma.tif"):
         write_float_tif(root / "out" / "dem" / name, dem if name != "dem_flags.tif" else np.zeros_like(dem))
     (root / "out" / "dem" / "dem.json").write_text(
         '{"format": "stereo-session/1", "origin_mm": [-600, 450], "cell_mm": 5, "shape": [160, 240], "frame": "oskm"}')

@@ -51,6 +51,12 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
     k = max(1, int(round(720 / max(bg.shape[1], 1))))
     if k > 1:
         bg = cv2.resize(bg, (bg.shape[1] * k, bg.shape[0] * k), interpolation=cv2.INTER_NEAREST)
+    bound = tg.requirement_mm if tg.requirement_mm is not None else ctx.manifest.requirements.target_error_mm
+    pmap = ctx.src.tif("placement_map")
+    if pmap is not None and pmap.shape != dem.shape:
+        pmap = None
+    if pmap is not None:
+        bg = requirement_contour(bg, pmap, float(bound), k)
     lim = ctx.manifest.manipulator.limits
     kin = tg.kinematic_compensation
     pg = tg.placement_grid
@@ -61,8 +67,9 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
         "kin": {"r_scale": kin.r_scale, "dr_mm": kin.dr_mm} if kin is not None else {"r_scale": 1.0, "dr_mm": 0.0},
         "kin_source": "targets.json: kinematic_compensation" if kin is not None else "none (r_scale 1, dr 0)",
         "limits": {"az_deg": list(lim.az_deg), "r_mm": list(lim.r_mm), "h_mm": list(lim.h_mm)},
-        "bound": tg.requirement_mm if tg.requirement_mm is not None else ctx.manifest.requirements.target_error_mm,
+        "bound": bound,
         "pg": None,
+        "pm": f32(pmap) if pmap is not None else None,
         "targets": [{"id": tid, "x": t.xyz_oskm[0], "y": t.xyz_oskm[1], "verdict": t.verdict or ""}
                     for tid, t in tg.targets.items() if t.xyz_oskm is not None],
     }
@@ -80,6 +87,19 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
     return {"data": data, "image": rp.image_uri(bg, 10_000, ctx.opts.jpeg_quality)}
 
 
+def requirement_contour(bg: np.ndarray, pmap: np.ndarray, bound_mm: float, k: int) -> np.ndarray:
+    """The explorer's background (BGR, already flipped to +Y up and scaled by ``k``) with the line
+    around the cells of ``dem/placement_3sigma.tif`` within the requirement drawn in cyan."""
+    ok = np.nan_to_num(pmap, nan=np.inf) <= bound_mm
+    m = cv2.flip(ok.astype(np.uint8) * 255, 0)
+    if k > 1:
+        m = cv2.resize(m, (m.shape[1] * k, m.shape[0] * k), interpolation=cv2.INTER_NEAREST)
+    out = cv2.cvtColor(bg, cv2.COLOR_GRAY2BGR) if bg.ndim == 2 else bg.copy()
+    contours, _ = cv2.findContours(m, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, (255, 255, 0), max(1, k // 2))
+    return out
+
+
 def explorer_block(ctx: Ctx, tg: Any) -> Block | None:
     ex = explorer_data(ctx, tg)
     if ex is None:
@@ -93,4 +113,7 @@ def explorer_block(ctx: Ctx, tg: Any) -> Block | None:
             "caption": "Point at the orthoimage (OSKM, +Y up) to read the point; click to hold it and get its "
                        "dem_picks.csv line (x, y rounded to 0.01 mm; the command is computed from the rounded "
                        f"values). Height: the DEM, bilinear; command: compensates {ex['data']['kin_source']}; "
-                       f"{spacing}."}
+                       f"{spacing}."
+                       + (f" Cyan line: where dem/placement_3sigma.tif (the same prediction at every cell centre) "
+                          f"is within the requirement, {ex['data']['bound']:g} mm; the readout gives its value at "
+                          "the nearest cell." if ex["data"]["pm"] is not None else "")}

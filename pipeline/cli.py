@@ -12,6 +12,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 from pipeline.common.errors import SessionError
 
@@ -70,7 +71,8 @@ def version_text() -> str:
 class _Version(argparse.Action):
     """``--version``, asking git only when it is given."""
 
-    def __call__(self, parser, namespace, values, option_string=None):  # type: ignore[no-untyped-def]
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
         print(version_text())
         parser.exit()
 

@@ -183,7 +183,7 @@ def _geotiff_row_axis(path: Path) -> str | None:
     """The row order a TIFF's own georeferencing says (sign of its y pixel size), None without one."""
     import tifffile
     with tifffile.TiffFile(path) as tf:
-        tags = tf.pages[0].tags
+        tags = tf.pages.first.tags
         scale, matrix = tags.get("ModelPixelScaleTag"), tags.get("ModelTransformationTag")
         if matrix is not None:
             e = float(matrix.value[5])

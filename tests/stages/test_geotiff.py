@@ -6,6 +6,7 @@ version-1 (rows along +Y) DEM the same way (:func:`pipeline.artifacts.read_dem_r
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import shutil
@@ -261,6 +262,17 @@ def test_every_consumer_reads_either_order(tmp_path: Path, order: str):
     img = src.grid_image("ortho")
     assert img is not None and img[:, 0].tolist() == [r * 8 % 256 for r in range(ROWS)]
     assert src.problems == []
+    # the explorer: its grid and heights are the memory order the page's script indexes
+    from pipeline.qa.report.explorer import explorer_data
+    lim = SimpleNamespace(az_deg=(-180.0, 180.0), r_mm=(0.0, 2000.0), h_mm=(-2000.0, 0.0))
+    ctx = SimpleNamespace(src=src, opts=SimpleNamespace(jpeg_quality=80),
+                          manifest=SimpleNamespace(manipulator=SimpleNamespace(limits=lim),
+                                                   requirements=SimpleNamespace(target_error_mm=15.0)))
+    tg = SimpleNamespace(kinematic_compensation=None, placement_grid=None, requirement_mm=15.0, targets={})
+    ex = explorer_data(ctx, tg)
+    assert ex is not None and ex["data"]["grid"]["x0"] == X0 and ex["data"]["grid"]["y0"] == Y0
+    zz = np.frombuffer(base64.b64decode(ex["data"]["z"]), "<f4").reshape(ROWS, COLS)
+    np.testing.assert_array_equal(zz, z)
     # evaluation: the DEM against the true surface (the same plane) is exact wherever both exist
     sc = score_dem(out, tmp_path / "truth")
     assert sc["rmse_mm"] is not None and sc["rmse_mm"] < 1e-3 and sc["cells_scored"] == ROWS * COLS, sc

@@ -40,6 +40,7 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
     if dem is None or meta is None or tuple(dem.shape) != tuple(meta.shape):
         return None
     rows, cols = dem.shape
+    mem = meta.grid().memory()              # the arrays' order: row 0 the smallest Y, origin its centre
     sig = ctx.src.tif("dem_sigma")
     ortho = ctx.src.grid_image("ortho")
     if ortho is not None:
@@ -61,7 +62,7 @@ def explorer_data(ctx: Ctx, tg: Any) -> dict[str, Any] | None:
     kin = tg.kinematic_compensation
     pg = tg.placement_grid
     data: dict[str, Any] = {
-        "grid": {"x0": meta.origin_mm[0], "y0": meta.origin_mm[1], "cell": meta.cell_mm, "rows": rows, "cols": cols},
+        "grid": {"x0": mem.origin_mm[0], "y0": mem.origin_mm[1], "cell": meta.cell_mm, "rows": rows, "cols": cols},
         "z": f32(dem),
         "sz": f32(sig) if sig is not None and sig.shape == dem.shape else None,
         "kin": {"r_scale": kin.r_scale, "dr_mm": kin.dr_mm} if kin is not None else {"r_scale": 1.0, "dr_mm": 0.0},

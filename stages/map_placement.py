@@ -53,10 +53,10 @@ def run(ctx: StageContext) -> StageResult:
     dem = read_dem_raster(ctx.inputs["dem"], meta, "dem/dem.tif")
     sig = read_dem_raster(ctx.inputs["dem_sigma"], meta, "dem/dem_sigma.tif") if "dem_sigma" in ctx.inputs else None
     info = DemGridInfo((g.origin_mm[0], g.origin_mm[1]), g.cell_mm, (g.shape[0], g.shape[1]))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pm = placement_map(dem, info, sig, rig, reg, chain_state(rig, reg), reg.r_scale, reg.dr_mm,
                        float(tg.dem_sigma_floor_mm), ctx.session.manifest.manipulator.limits)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     req = ctx.session.manifest.requirements.target_error_mm
     write_geotiff(ctx.outputs["placement_map"], pm.radius_3sigma_mm, (info.origin_mm[0], info.origin_mm[1]),
                   info.cell_mm, description=f"predicted 3-sigma placement radius of a command to the point (mm); "
@@ -66,7 +66,7 @@ def run(ctx: StageContext) -> StageResult:
     metrics = {"cells": float(dem.size), "cells_mapped": float(r.size),
                "reachable_fraction_of_known": float(pm.reachable.sum() / max(known, 1)),
                "within_requirement_fraction": float((r <= req).sum() / max(r.size, 1)),
-               "map_seconds": round(seconds, 3)}
+               "map_seconds": round(seconds, 3), "map_cpu_seconds": round(cpu, 3)}
     if r.size:
         metrics.update(radius_3sigma_min_mm=float(r.min()), radius_3sigma_median_mm=float(np.median(r)),
                        radius_3sigma_max_mm=float(r.max()))

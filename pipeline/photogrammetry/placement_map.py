@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.photogrammetry.geometry import triangulate_pixels
-from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.propagation import chain_variances
 from pipeline.photogrammetry.rig import Registration, Rig
-from pipeline.photogrammetry.targets import DemGridInfo, reachability
+from pipeline.photogrammetry.targets import DemGridInfo
 
 
 @dataclass(frozen=True)
@@ -136,10 +135,7 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     idx = np.flatnonzero(known)
     if idx.size:
         P = np.stack([x[idx], y[idx], z[idx]], 1)
-        for j, p in zip(idx, P):
-            cmd = Command(float(np.degrees(np.arctan2(p[0], p[1]))), (float(np.hypot(p[0], p[1])) - reg.dr_mm)
-                          / reg.r_scale, float(p[2]))           # command_for_point
-            reach[j] = reachability(cmd, limits)[0]
+        reach[idx] = reachable_many(P, reg, limits)
         vz, tr = _chain_parts(P, slope_many(dem, info, P[:, 0], P[:, 1]), rig, reg, state, s0, dr0)
         s2 = np.square(s[idx])
         r3[idx] = 3.0 * np.sqrt(np.maximum(0.0, tr + s2))
@@ -148,6 +144,20 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     shape = (rows, cols)
     return PlacementMap(r3.reshape(shape).astype(np.float32), szo.reshape(shape).astype(np.float32),
                         reach.reshape(shape))
+
+
+def reachable_many(P: np.ndarray, reg: Registration, limits) -> np.ndarray:
+    """(N,) whether the command to each OSKM point (N, 3) is inside the arm's limits: the command of
+    :func:`~pipeline.photogrammetry.targets.command_for_point` (az = atan2(x, y), r compensated
+    for the radial error, h = z) against :func:`~pipeline.photogrammetry.targets.reachability`'s
+    closed intervals."""
+    cmd = {"az_deg": np.degrees(np.arctan2(P[:, 0], P[:, 1])),
+           "r_mm": (np.hypot(P[:, 0], P[:, 1]) - reg.dr_mm) / reg.r_scale, "h_mm": P[:, 2]}
+    ok = np.ones(len(P), bool)
+    for name, v in cmd.items():
+        lo, hi = getattr(limits, name)
+        ok &= (lo <= v) & (v <= hi)
+    return ok
 
 
 def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
@@ -159,7 +169,11 @@ def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, 
     az = np.arctan2(P[:, 0], P[:, 1])
     rho = np.hypot(P[:, 0], P[:, 1])
 
+    X0, _ = triangulate_pixels(m[:, :2], m[:, 2:], rig.left, rig.right, rig.osk_to_left, rig.osk_to_right)
+
     def many(r: Rig, g: Registration) -> np.ndarray:
+        if r is rig:            # a registration-only perturbation: the OSK points stay
+            return g.osk_to_oskm.apply(X0)
         X, _ = triangulate_pixels(m[:, :2], m[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
         return g.osk_to_oskm.apply(X)
 

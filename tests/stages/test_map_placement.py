@@ -14,8 +14,8 @@ import rasterio
 from pipeline.artifacts import read_dem_raster
 from pipeline.common.io import read_json
 from pipeline.photogrammetry.dem import DemGrid
-from pipeline.photogrammetry.placement_map import bilinear_many, spread_many
-from pipeline.photogrammetry.targets import DemGridInfo, dem_height
+from pipeline.photogrammetry.placement_map import bilinear_many, reachable_many, spread_many
+from pipeline.photogrammetry.targets import DemGridInfo, command_for_point, dem_height, reachability
 from tests.stages.test_build_dem import dem_run  # noqa: F401  (session fixture)
 from tests.stages.test_register_arm import feed, run_stage
 
@@ -116,6 +116,20 @@ def test_vectorized_height_and_spread_equal_dem_height(dem_run):  # noqa: F811
             assert not np.isfinite(zb[i])
         else:
             assert zb[i] == pytest.approx(h[0], abs=1e-6) and sp[i] == pytest.approx(h[1], abs=1e-6)
+
+
+def test_vectorized_reachability_equals_reachability(bench_small_session: Path):
+    """reachable_many is reachability(command_for_point) at 500 points around the arm's limits."""
+    from pipeline.photogrammetry.rig import Registration
+    from pipeline.session.manifest import load_session
+
+    lim = load_session(bench_small_session, check_images=False).manifest.manipulator.limits
+    reg = Registration(osk_to_oskm=None, r_scale=1.003, dr_mm=-2.0)     # type: ignore[arg-type]
+    rng = np.random.default_rng(3)
+    P = np.stack([rng.uniform(-1500, 1500, 500), rng.uniform(-500, 1800, 500), rng.uniform(-1200, 200, 500)], 1)
+    want = [reachability(command_for_point(p, reg), lim)[0] for p in P]
+    assert reachable_many(P, reg, lim).tolist() == want
+    assert 50 < sum(want) < 450
 
 
 def test_map_cost(mapped):

@@ -98,7 +98,8 @@ def test_outputs_follow_the_spec(sample_run: Path):
         d = json.loads((sample_run / rel).read_text())
         assert d["format"] == "stereo-session/1" and d["session_id"], rel
     for rel in ["colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "stereo_opencv.yaml",
-                "dem/dem.tif", "dem/mesh.ply", "dem/ortho.png", "dem/manual_dem.tif", "report.html",
+                "dem/dem.tif", "dem/mesh.ply", "dem/ortho.png", "dem/manual_dem.tif", "dem/placement_3sigma.tif",
+                "report.html",
                 "marks/calibration/to_center/left.png.csv"]:
         assert (sample_run / rel).stat().st_size > 0, rel
     o = json.loads((sample_run / "orientation.json").read_text())

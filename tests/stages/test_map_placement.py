@@ -133,6 +133,7 @@ def test_vectorized_reachability_equals_reachability(bench_small_session: Path):
 
 
 def test_map_cost(mapped):
-    """bench_small's DEM grid (the 5 mm grid of every session) maps in seconds, not minutes."""
+    """bench_small's DEM grid (180 × 220 cells of 5 mm, as bench's) maps in seconds of CPU (measured
+    1.2 s; the bench session 2.55 s), whatever the machine's load does to the wall time."""
     out, res, seconds = mapped
-    assert res.metrics["map_seconds"] < 20.0 and seconds < 30.0, (res.metrics, seconds)
+    assert res.metrics["map_cpu_seconds"] < 10.0, (res.metrics, seconds)

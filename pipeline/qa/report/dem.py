@@ -78,8 +78,8 @@ def section_dem(ctx: Ctx) -> Section:
         if req is not None:
             kw["contour"] = (float(req), f"{req:g} mm")
         ok = float(np.mean(pmap[np.isfinite(pmap)] <= req)) if req is not None else None
-        panels.append(("placement 3σ of a command there" + (f" ({100 * ok:.0f} % ≤ {req:g} mm)" if ok is not None
-                                                              else ""), pmap, kw))
+        panels.append(("placement 3σ" + (f" ({100 * ok:.1f} % ≤ {req:g} mm)" if ok is not None else ""),
+                       pmap, kw))
     else:
         why.append("placement 3σ: dem/placement_3sigma.tif is missing or empty (stage map_placement)")
     if panels:
@@ -89,7 +89,7 @@ def section_dem(ctx: Ctx) -> Section:
                                  "measurement. Dense − manual: mostly the interpolation between the few manual "
                                  "points, mm (red: dense higher). Placement 3σ: the predicted 3σ radius of a "
                                  "command to each cell's point (dem/placement_3sigma.tif), blank where the arm "
-                                 "cannot reach or the height is unknown; the cyan line is the requirement."))
+                                 "cannot reach or the height is unknown; the red line is the requirement."))
     for w in why:
         sec.blocks.append(no_figure(w.split(":")[0], w.split(": ", 1)[1]))
     folded = [kv("Grid", [("frame", meta.frame), ("cell, mm", meta.cell_mm), ("shape (rows, cols)", meta.shape),

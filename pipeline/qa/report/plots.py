@@ -531,7 +531,7 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
             rows, cols = arr.shape
             xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
             ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
-            cs = ax.contour(xs, ys, np.ma.masked_invalid(arr), levels=[contour[0]], colors="cyan", linewidths=1.2)
+            cs = ax.contour(xs, ys, np.ma.masked_invalid(arr), levels=[contour[0]], colors="red", linewidths=1.2)
             ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("X_OSKM, mm", fontsize=8)

@@ -34,9 +34,11 @@ from pipeline.common.images import read_gray, to_uint8
 from pipeline.common.io import write_geotiff, write_world_file
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
+from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.photogrammetry.dense import MatchParams
 from pipeline.photogrammetry.rig import load_registration, load_rig
+from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check_survey_pair
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
@@ -60,6 +62,17 @@ class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"
     coarsen: int = Field(default=1, ge=1, le=16)
     """Cells this many times larger than the grid's (``survey.dem.cell_mm`` or ``cell_mm``), for a
     quick look (preset ``fast``)."""
+    pair_check: bool = True
+    """Check the survey pair against the rig before matching it densely
+    (:mod:`pipeline.photogrammetry.survey_checks`): a copy, a swapped pair, an image of another
+    session or noise is refused."""
+    pick_sigma_px: float = 0.3
+    """σ of an operator pick, px per coordinate (as ``compute_targets.pick_sigma_px``): the picks
+    check's σ of a pick's height."""
+    picks_k_sigma: float = 3.0
+    """A pick disagrees with the DEM beyond this many combined σ (pick ⊕ DEM)."""
+    picks_refuse_fraction: float = 0.5
+    """The DEM is refused when more than this fraction of the picks disagree with it."""
 
 
 def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
@@ -98,12 +111,20 @@ def run(ctx: StageContext) -> StageResult:
     grid = _grid(ctx, params)
     mp = match_params(params)
     dp = settings(DemParams, params)
+    checks = []
+    if params.pair_check:
+        ctx.log.info("build_dem: checking the survey pair against the rig")
+        checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams()))
     dp = dataclasses.replace(dp, cell_mm=dp.cell_mm * params.coarsen)
     ctx.log.info("build_dem: matching the survey pair")
     dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
     if dem.stats["cells_known"] == 0:
         raise StageFailure(LEFT, "no DEM cell could be measured (no texture matched inside the grid)")
     g = dem.grid
+    picks = [p for p in ctx.session.picks() if p.kind in ("manual", "target")]
+    uv_l, uv_r = (np.array([getattr(p, s) for p in picks], float).reshape(-1, 2) for s in ("left", "right"))
+    checks += enforce(check_picks([p.id for p in picks], uv_l, uv_r, rig, reg.osk_to_oskm, g, dem.z, dem.sigma,
+                                  params.pick_sigma_px, params.picks_k_sigma, params.picks_refuse_fraction))
 
     tex_img, tex_cam, tex_pose = (left, rig.left, rig.osk_to_left) if params.texture == "left" else \
         (right, rig.right, rig.osk_to_right)
@@ -156,6 +177,7 @@ def run(ctx: StageContext) -> StageResult:
         # timings go to the metrics only: an artifact's bytes must not change between
         # identical runs, or every stage downstream of it would rerun
         "stats": {k: v for k, v in st.items() if k != "timings_s"},
+        "checks": checks,
     }
     write_artifact(out["dem_meta"], DemMeta.build(meta, ctx.session.id))
 
@@ -170,7 +192,7 @@ def run(ctx: StageContext) -> StageResult:
         "lr_sigma_px": float(st["lr_sigma_px"]), "matched_fraction": st["matched_fraction"],
         "n_disp_px": float(st["n_disp_px"]),
     }
-    warnings = []
+    warnings = warnings_of(checks)
     if st["known_fraction"] < 0.5:
         warnings.append(f"dem: only {100 * st['known_fraction']:.0f} % of the grid cells have a height")
     details = {"timings_s": st["timings_s"], "grid": g.to_json(), "stats": st}

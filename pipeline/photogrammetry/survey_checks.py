@@ -1,0 +1,405 @@
+"""Consistency checks of the survey pair and of the DEM against the operator's picks (issue 20).
+
+Two groups, each check a pure function returning :class:`pipeline.artifacts.CheckRec` records
+through :mod:`pipeline.photogrammetry.checks`:
+
+* **The survey pair** (before the dense matching, cheaply): sparse SIFT matches on a pair
+  downscaled to at most ``max_side`` px, their positions mapped into the rig's rectified frame.
+  The rig predicts that a true match lies on the same rectified row (vertical residual within
+  the features' σ) and at a positive disparity within the range of depths the DEM may have
+  (``DemParams.min_depth_mm`` to ``PairParams.max_depth_mm``). A copy of the left image in the right slot, a swapped pair, an image of
+  another session or pure noise contradict this: few matches are consistent with the rig, their
+  rows disagree, or the pair is as consistent (a copy) or more (a swapped pair) when tried the
+  other way round.
+* **The DEM against the picks**: the ``manual`` and ``target`` picks of ``survey/picks.csv``
+  triangulated with the rig; a DEM whose height at a pick's X, Y departs from the pick's height
+  by more than ``k`` times their combined σ (the pick's, propagated from its pixel σ through the
+  triangulation and the DEM's slope, and the DEM's ``dem_sigma``) disagrees with the operator.
+
+Frames: pixels in the OpenCV convention (original, distorted images); the rectified frame of
+:mod:`pipeline.photogrammetry.dense`; points in OSK and OSKM, mm.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.artifacts.base import CheckRec
+from pipeline.photogrammetry.checks import at_least, at_most, skipped
+from pipeline.photogrammetry.dem_grid import DemGrid
+from pipeline.photogrammetry.dem_products import sample_dem
+from pipeline.photogrammetry.dense import Rectification, rectify_points
+from pipeline.photogrammetry.geometry import Transform, triangulate_pixels
+from pipeline.photogrammetry.rig import Rig
+
+__all__ = ["PairParams", "SparseMatches", "PairGeometry", "sparse_matches", "pair_geometry", "survey_pair_checks",
+           "check_survey_pair", "check_picks",
+           "PickComparison", "compare_picks", "picks_checks"]
+
+PAIR_FILES = ("survey/left.png", "survey/right.png")
+
+
+def _quiet(c: CheckRec) -> CheckRec:
+    """The record without its evidence when it passed (the evidence explains a refusal or warning)."""
+    return c if c.result != "pass" else c.model_copy(update={"evidence": ""})
+
+
+# --------------------------------------------------------------------------- the survey pair
+
+
+@dataclass(frozen=True)
+class PairParams:
+    """Settings of the survey-pair checks.
+
+    Attributes
+    ----------
+    max_side : int
+        The pair is downscaled (area average, integer factor) to at most this many px a side.
+    n_features : int
+        SIFT features per image.
+    ratio : float
+        Lowe's ratio test on the two nearest descriptors; matches are also mutual.
+    feature_sigma_px : float
+        σ of a SIFT position at the downscaled level, px (a feature's row in each image: the
+        vertical residual's σ is ``√2 · feature_sigma_px · scale`` at full resolution).
+    rig_sigma_px : float
+        σ of the rectified rows from the rig's orientation, px at full resolution.
+    k_sigma : float
+        A match is on its row when its vertical residual is within ``k_sigma`` σ.
+    max_depth_mm : float
+        Farthest depth a surface point of the survey may have, mm (with ``DemParams.min_depth_mm``
+        the disparity range a match must have).
+    min_consistent_fraction : float
+        Fewest of the mutual matches consistent with the rig (the pair is refused below).
+    min_consistent : int
+        Fewest consistent matches.
+    max_reversed_ratio : float
+        The pair tried the other way round (left image as the right camera's): at most this
+        many consistent matches per consistent match of the pair as given.
+    """
+
+    max_side: int = 1024
+    n_features: int = 4000
+    ratio: float = 0.8
+    feature_sigma_px: float = 0.25
+    rig_sigma_px: float = 0.3
+    k_sigma: float = 4.0
+    max_depth_mm: float = 10_000.0
+    min_consistent_fraction: float = 0.3
+    min_consistent: int = 20
+    max_reversed_ratio: float = 0.5
+
+
+@dataclass(frozen=True)
+class SparseMatches:
+    """Mutual SIFT matches of a pair, at full resolution.
+
+    Attributes
+    ----------
+    uv_left, uv_right : (N, 2) float arrays
+        Matched positions in the original left and right images, px.
+    n_left, n_right : int
+        Features found in each image.
+    scale : int
+        The downscaling factor the features were found at.
+    """
+
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    n_left: int
+    n_right: int
+    scale: int
+
+
+def _to_u8(img: np.ndarray) -> np.ndarray:
+    """A float image stretched to uint8 between its 0.5 and 99.5 percentiles."""
+    a = np.asarray(img, np.float32)
+    lo, hi = np.percentile(a, [0.5, 99.5])
+    if not hi > lo:
+        return np.zeros(a.shape, np.uint8)
+    return np.clip((a - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+
+
+def _features(img: np.ndarray, scale: int, n_features: int) -> tuple[np.ndarray, np.ndarray | None]:
+    h, w = img.shape
+    small = img if scale == 1 else cv2.resize(img, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=0.01)
+    kp, desc = sift.detectAndCompute(_to_u8(small), None)
+    uv = np.array([k.pt for k in kp], float).reshape(-1, 2)
+    return (uv + 0.5) * scale - 0.5, desc
+
+
+def sparse_matches(left: np.ndarray, right: np.ndarray, p: PairParams = PairParams()) -> SparseMatches:
+    """Mutual, ratio-tested SIFT matches of two images (H, W) (any float or integer scale)."""
+    scale = max(1, int(np.ceil(max(left.shape + right.shape) / p.max_side)))
+    uv_l, d_l = _features(left, scale, p.n_features)
+    uv_r, d_r = _features(right, scale, p.n_features)
+    empty = np.zeros((0, 2))
+    if d_l is None or d_r is None or len(uv_l) < 2 or len(uv_r) < 2:
+        return SparseMatches(empty, empty, len(uv_l), len(uv_r), scale)
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    fwd = bf.knnMatch(d_l, d_r, k=2)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(d_r, d_l)}
+    pairs = [(m.queryIdx, m.trainIdx) for m, n in (x for x in fwd if len(x) == 2)
+             if m.distance < p.ratio * n.distance and back.get(m.trainIdx) == m.queryIdx]
+    if not pairs:
+        return SparseMatches(empty, empty, len(uv_l), len(uv_r), scale)
+    i, j = np.array(pairs).T
+    return SparseMatches(uv_l[i], uv_r[j], len(uv_l), len(uv_r), scale)
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """What the rig makes of a set of matches.
+
+    Attributes
+    ----------
+    dy : (N,) float
+        Vertical residual after rectification (left row − right row), px at full resolution.
+    disparity : (N,) float
+        Rectified disparity (left column − right column), px.
+    in_area : (N,) bool
+        A disparity in the range the DEM's depths allow (positive: the point in front).
+    on_row : (N,) bool
+        ``|dy|`` within the tolerance.
+    tol_px : float
+        That tolerance, px.
+    """
+
+    dy: np.ndarray
+    disparity: np.ndarray
+    in_area: np.ndarray
+    on_row: np.ndarray
+    tol_px: float
+
+    @property
+    def consistent(self) -> np.ndarray:
+        return self.on_row & self.in_area
+
+
+def _tolerance_px(p: PairParams, scale: int) -> float:
+    return p.k_sigma * float(np.hypot(np.sqrt(2.0) * p.feature_sigma_px * scale, p.rig_sigma_px))
+
+
+def pair_geometry(uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig, rect: Rectification, scale: int,
+                  depth_mm: tuple[float, float], p: PairParams = PairParams()) -> PairGeometry:
+    """Rectified rows and disparities of matches (N, 2) + (N, 2) and whether their points lie at a
+    depth the DEM can have.
+
+    Parameters
+    ----------
+    uv_left, uv_right : (N, 2) arrays
+        Original pixels in the image given as left and as right.
+    rig, rect : the rig and its rectification
+    scale : the features' downscaling factor (sets the row tolerance)
+    depth_mm : (nearest, farthest) depth along the rectified axis that a surface point may have, mm
+    """
+    tol = _tolerance_px(p, scale)
+    if len(uv_left) == 0:
+        z = np.zeros(0)
+        return PairGeometry(z, z, z.astype(bool), z.astype(bool), tol)
+    rl = rectify_points(rect, rig.left, "left", uv_left)
+    rr = rectify_points(rect, rig.right, "right", uv_right)
+    dy = rl[:, 1] - rr[:, 1]
+    d = rl[:, 0] - rr[:, 0]
+    lo, hi = depth_mm
+    in_range = (d >= rect.fb / hi) & (d <= rect.fb / lo)
+    return PairGeometry(dy, d, in_range, np.abs(dy) <= tol, tol)
+
+
+def _median(a: np.ndarray) -> float:
+    return float(np.median(a)) if a.size else float("nan")
+
+
+def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
+                       p: PairParams = PairParams(), files: Sequence[str] = PAIR_FILES) -> list[CheckRec]:
+    """The survey pair's checks from its matches tried as given (``fwd``) and the other way round
+    (``rev``: the right image's positions as the left camera's and vice versa).
+
+    Returns
+    -------
+    list of CheckRec
+        ``build_dem.survey_matches`` (the fraction of mutual matches the rig accepts),
+        ``build_dem.survey_rows`` (median vertical residual of the matches in the depth range),
+        ``build_dem.survey_reversed`` (consistent matches reversed per consistent match as given).
+    """
+    n = len(m.uv_left)
+    n_fwd, n_rev = int(fwd.consistent.sum()), int(rev.consistent.sum())
+    frac = n_fwd / n if n else 0.0
+    same = n > 0 and float(np.median(np.linalg.norm(m.uv_left - m.uv_right, axis=1))) < 0.5 * m.scale
+    if same:
+        why = (f"the two images coincide: the median displacement of {n} matches is under {0.5 * m.scale:g} px "
+               "where the rig predicts parallax: is survey/right.png a copy of survey/left.png?")
+    elif n_rev > n_fwd:
+        why = (f"the pair matches better the other way round ({n_rev} consistent matches reversed, {n_fwd} as "
+               "given; disparities of the wrong sign): are survey/left.png and survey/right.png swapped?")
+    else:
+        why = (f"{n_fwd} of {n} mutual SIFT matches ({m.n_left}, {m.n_right} features) fit the rig's rows and "
+               "the DEM's depth range: an image of another session or pose, or no image of the scene?")
+    c1 = at_least("build_dem.survey_matches",
+                  "mutual SIFT matches of the survey pair that the rig accepts (on their rectified row within "
+                  f"{fwd.tol_px:.2g} px, at a disparity in the DEM's depth range), against "
+                  "all mutual matches", frac, p.min_consistent_fraction, "fraction", refuse=True,
+                  threshold_basis=f"row tolerance {p.k_sigma:g} σ of the feature positions and the rig; "
+                                  "a pair of this scene and rig measured 0.5–0.9 (BENCHMARKS.md)",
+                  evidence=why, files=files)
+    if n_fwd < p.min_consistent and c1.result == "pass":
+        c1 = at_least("build_dem.survey_matches", "mutual SIFT matches of the survey pair that the rig accepts",
+                      float(n_fwd), float(p.min_consistent), "matches", threshold_basis="fewest to judge the pair",
+                      evidence=why, files=files)
+    area = fwd.in_area
+    rows = _median(np.abs(fwd.dy[area]))
+    sig = fwd.tol_px / p.k_sigma
+    c2 = at_most("build_dem.survey_rows",
+                 "median vertical residual after rectification of the matches at a disparity in the DEM's depth range, "
+                 "against the σ of the feature positions and the rig", rows, 2.0 * sig, "px",
+                 threshold_basis=f"2 σ ({sig:.2g} px: √2 × {p.feature_sigma_px:g} px × scale {m.scale} ⊕ "
+                                 f"{p.rig_sigma_px:g} px of the rig); the median of |N(0, σ)| is 0.67 σ",
+                 evidence=why, files=files)
+    ratio = n_rev / max(n_fwd, 1)
+    c3 = at_most("build_dem.survey_reversed",
+                 "consistent matches of the pair tried the other way round (left image as the right camera's) "
+                 "per consistent match as given", ratio, p.max_reversed_ratio, "ratio",
+                 threshold_basis="a pair the right way round has almost none reversed (disparities of the wrong "
+                                 "sign); a copy has as many, a swapped pair more",
+                 evidence=why, files=files)
+    return [_quiet(c) for c in (c1, c2, c3)]
+
+
+# --------------------------------------------------------------------------- the DEM against the picks
+
+
+@dataclass(frozen=True)
+class PickComparison:
+    """The DEM at each pick against the pick's height.
+
+    Attributes
+    ----------
+    ids : list of str
+    xyz_oskm : (N, 3) float
+        Triangulated picks, OSKM mm.
+    dz_mm : (N,) float
+        DEM height at the pick's X, Y minus its Z (NaN outside the grid or on unknown cells).
+    sigma_mm : (N,) float
+        Their combined σ: the pick's height along the DEM's slope ⊕ the DEM's σ.
+    ray_gap_mm : (N,) float
+        Distance between the pick's two rays (a bad pick when large).
+    """
+
+    ids: list[str]
+    xyz_oskm: np.ndarray
+    dz_mm: np.ndarray
+    sigma_mm: np.ndarray
+    ray_gap_mm: np.ndarray
+
+
+def _pick_covariance(uv_l: np.ndarray, uv_r: np.ndarray, rig: Rig, sigma_px: float) -> np.ndarray:
+    """(N, 3, 3) OSK covariance of triangulated picks from independent pixel σ (finite differences)."""
+    def tri(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return triangulate_pixels(a, b, rig.left, rig.right, rig.osk_to_left, rig.osk_to_right)[0]
+    h = 0.05
+    J = []
+    for side in (0, 1):
+        for k in (0, 1):
+            a, b = uv_l.copy(), uv_r.copy()
+            (a if side == 0 else b)[:, k] += h
+            a2, b2 = uv_l.copy(), uv_r.copy()
+            (a2 if side == 0 else b2)[:, k] -= h
+            J.append((tri(a, b) - tri(a2, b2)) / (2 * h))
+    Jm = np.stack(J, 2)                                   # (N, 3, 4)
+    return sigma_px ** 2 * Jm @ np.transpose(Jm, (0, 2, 1))
+
+
+def compare_picks(ids: Sequence[str], uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig, osk_to_oskm: Transform,
+                  grid: DemGrid, z: np.ndarray, sigma: np.ndarray, pick_sigma_px: float) -> PickComparison:
+    """Triangulate picks (N, 2) + (N, 2) px and compare the DEM (rows, cols; OSKM Z mm, σ mm) with them."""
+    uv_l, uv_r = np.asarray(uv_left, float).reshape(-1, 2), np.asarray(uv_right, float).reshape(-1, 2)
+    if len(uv_l) == 0:
+        e = np.zeros(0)
+        return PickComparison([], np.zeros((0, 3)), e, e, e)
+    X_osk, gap = triangulate_pixels(uv_l, uv_r, rig.left, rig.right, rig.osk_to_left, rig.osk_to_right)
+    X = osk_to_oskm.apply(X_osk)
+    R = osk_to_oskm.R
+    C = R @ _pick_covariance(uv_l, uv_r, rig, pick_sigma_px) @ R.T
+    x, y = X[:, 0], X[:, 1]
+    zd = sample_dem(grid, z, x, y)
+    sd = sample_dem(grid, sigma, x, y)
+    c = grid.cell_mm
+    gx = (sample_dem(grid, z, x + c, y) - sample_dem(grid, z, x - c, y)) / (2 * c)
+    gy = (sample_dem(grid, z, x, y + c) - sample_dem(grid, z, x, y - c)) / (2 * c)
+    g = np.stack([-np.nan_to_num(gx), -np.nan_to_num(gy), np.ones(len(x))], 1)   # d(dz)/d(pick) = -(∇z, -1)
+    var_pick = np.einsum("ni,nij,nj->n", g, C, g)
+    s = np.sqrt(var_pick + np.nan_to_num(sd) ** 2)
+    return PickComparison(list(ids), X, zd - X[:, 2], s, gap)
+
+
+def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: float = 5.0, min_points: int = 5,
+                 refuse_fraction: float = 0.5, warn_fraction: float = 0.1, worst_k_sigma: float = 5.0,
+                 files: Sequence[str] = ("survey/picks.csv",)) -> list[CheckRec]:
+    """The DEM against the picks.
+
+    ``build_dem.picks_agree``: the fraction of the picks inside the grid (on known cells, rays
+    within ``max_ray_gap_mm``) whose DEM height departs by more than ``k_sigma`` combined σ; a
+    warning above ``warn_fraction``, a refusal above ``refuse_fraction`` (with at least
+    ``min_points`` compared; fewer: a warning). ``build_dem.picks_worst``: the largest departure
+    in σ, a warning above ``worst_k_sigma``."""
+    name = "build_dem.picks_agree"
+    what = (f"the DEM's height at each manual and target pick of survey/picks.csv against the pick's triangulated "
+            f"height: the fraction departing by more than {k_sigma:g} σ (the pick's σ along the DEM's slope ⊕ "
+            "the DEM's σ)")
+    use = np.isfinite(cmp.dz_mm) & (cmp.ray_gap_mm <= max_ray_gap_mm) & np.isfinite(cmp.sigma_mm)
+    n = int(use.sum())
+    if n == 0:
+        return [skipped(name, what, "fraction", f"no pick inside the grid on a known cell ({len(cmp.ids)} picks)",
+                        files)]
+    r = np.abs(cmp.dz_mm[use]) / np.maximum(cmp.sigma_mm[use], 1e-6)
+    bad = r > k_sigma
+    nb = int(bad.sum())
+    ids = [i for i, u in zip(cmp.ids, use) if u]
+    worst = [f"{ids[j]} {cmp.dz_mm[use][j]:+.1f} mm (σ {cmp.sigma_mm[use][j]:.1f})"
+             for j in np.argsort(-r)[:3] if bad[j]]
+    med = float(np.median(np.abs(cmp.dz_mm[use])))
+    why = (f"the DEM departs from {nb} of {n} picks by more than {k_sigma:g} σ (median |DEM − pick| {med:.1f} mm; "
+           f"worst {', '.join(worst)})")
+    if nb / n > refuse_fraction:
+        why += ": is the survey pair of this session, and are the picks?"
+    refuse = n >= min_points
+    worst_z = float(r.max())
+    return [_quiet(at_most(name, what, nb / n, refuse_fraction, "fraction", warn_at=warn_fraction, refuse=refuse,
+                           threshold_basis=f"{k_sigma:g} σ per pick (σ from pick_sigma_px through the triangulation "
+                                           f"and dem_sigma.tif); a warning above {warn_fraction:g} of the picks "
+                                           "beyond it, a refusal when most are",
+                           evidence=why, files=files)),
+            _quiet(at_most("build_dem.picks_worst", "the largest |DEM − pick| of the picks in units of their combined "
+                           "σ (pick ⊕ DEM)", worst_z, worst_k_sigma, "σ", refuse=False,
+                           threshold_basis=f"{worst_k_sigma:g} σ: a gross disagreement at one pick (a warning only)",
+                           evidence=why, files=files))]
+
+
+# --------------------------------------------------------------------------- the stage's entry points
+
+
+def check_survey_pair(left: np.ndarray, right: np.ndarray, rig: Rig, min_depth_mm: float,
+                      p: PairParams = PairParams()) -> list[CheckRec]:
+    """The survey pair's checks (:func:`survey_pair_checks`) from the two images (H, W) and the
+    rig; ``min_depth_mm`` the DEM's nearest depth (``DemParams.min_depth_mm``)."""
+    from pipeline.photogrammetry.dense import stereo_rectify
+    rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
+    m = sparse_matches(left, right, p)
+    depth = (min_depth_mm, p.max_depth_mm)
+    fwd = pair_geometry(m.uv_left, m.uv_right, rig, rect, m.scale, depth, p)
+    rev = pair_geometry(m.uv_right, m.uv_left, rig, rect, m.scale, depth, p)
+    return survey_pair_checks(m, fwd, rev, p)
+
+
+def check_picks(ids: Sequence[str], uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig, osk_to_oskm: Transform,
+                grid: DemGrid, z: np.ndarray, sigma: np.ndarray, pick_sigma_px: float, k_sigma: float = 3.0,
+                refuse_fraction: float = 0.5) -> list[CheckRec]:
+    """The DEM (rows, cols; OSKM Z and σ, mm) against the picks (:func:`compare_picks`,
+    :func:`picks_checks`)."""
+    cmp = compare_picks(ids, uv_left, uv_right, rig, osk_to_oskm, grid, z, sigma, pick_sigma_px)
+    return picks_checks(cmp, k_sigma, refuse_fraction=refuse_fraction)

@@ -234,12 +234,14 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
     if same:
         why = (f"the two images coincide: the median displacement of {n} matches is under {0.5 * m.scale:g} px "
                "where the rig predicts parallax: is survey/right.png a copy of survey/left.png?")
-    elif n_rev > n_fwd:
-        why = (f"the pair matches better the other way round ({n_rev} consistent matches reversed, {n_fwd} as "
-               "given; disparities of the wrong sign): are survey/left.png and survey/right.png swapped?")
+    elif n_rev > n_fwd and n_rev >= p.min_consistent_fraction * n:
+        why = (f"the pair matches better the other way round ({n_rev} of {n} matches consistent reversed, median "
+               f"row residual {_median(np.abs(rev.dy[rev.in_area])):.2g} px; {n_fwd} as given, disparities of the "
+               "wrong sign): are survey/left.png and survey/right.png swapped?")
     else:
         why = (f"{n_fwd} of {n} mutual SIFT matches ({m.n_left}, {m.n_right} features) fit the rig's rows and "
-               "the DEM's depth range: an image of another session or pose, or no image of the scene?")
+               f"the DEM's depth range ({n_rev} reversed): an image of another session or pose, or no image of "
+               "the scene?")
     c1 = at_least("build_dem.survey_matches",
                   "mutual SIFT matches of the survey pair that the rig accepts (on their rectified row within "
                   f"{fwd.tol_px:.2g} px, at a disparity in the DEM's depth range), against "

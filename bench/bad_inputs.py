@@ -647,9 +647,13 @@ def cases() -> list[Case]:
         "registration.poses", upfront=False)
     add("survey images all black", "stage", both(img("survey/left.png", black), img("survey/right.png", black)),
         "refuse", "survey/left.png", upfront=False)
-    add("survey images noise", "stage", both(img("survey/left.png", noise), img("survey/right.png", noise)), "either",
-        upfront=False)
-    add("survey left/right swapped", "stage", swap("survey/left.png", "survey/right.png"), "either", upfront=False)
+    # issue 20: build_dem checks the survey pair against the rig before matching it (survey_checks.py)
+    add("survey images noise", "stage", both(img("survey/left.png", noise), img("survey/right.png", noise)), "refuse",
+        "survey/left.png, survey/right.png", upfront=False)
+    add("survey left/right swapped", "stage", swap("survey/left.png", "survey/right.png"), "refuse",
+        "survey/left.png, survey/right.png", upfront=False)
+    add("survey right = left", "stage", copy_over("survey/left.png", "survey/right.png"), "refuse",
+        "survey/left.png, survey/right.png", upfront=False)
     add("lazma control noise", "stage", img("lazma/control_left.png", noise), "refuse", upfront=False)
     add("lazma control all white", "stage", img("lazma/control_left.png", white), "refuse", upfront=False)
     add("lazma control = reference", "stage", copy_over("lazma/reference_left.png", "lazma/control_left.png"),

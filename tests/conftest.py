@@ -159,7 +159,7 @@ def sample_run(bench_small_session: Path) -> Path:
 # --------------------------------------------------------------------------- order
 
 RENDER_HEAVY = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py",
-                "tests/stages/test_build_dem_lowtexture.py")
+                "tests/stages/test_build_dem_lowtexture.py", "tests/stages/test_build_dem_checks.py")
 """Test files that render several sessions of their own: collected first, so that with
 ``pytest -n 2 --dist loadfile`` (``make test``) their renders start at once, beside the rest."""
 

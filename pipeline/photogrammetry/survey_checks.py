@@ -228,6 +228,11 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
         ``build_dem.survey_reversed`` (consistent matches reversed per consistent match as given).
     """
     n = len(m.uv_left)
+    if min(m.n_left, m.n_right) < p.min_consistent:
+        why = (f"{m.n_left} and {m.n_right} features in the two images: nothing to match (the dense matching "
+               "judges a blank pair)")
+        return [skipped(k, "the survey pair against the rig", "", why, files)
+                for k in ("build_dem.survey_matches", "build_dem.survey_rows", "build_dem.survey_reversed")]
     n_fwd, n_rev = int(fwd.consistent.sum()), int(rev.consistent.sum())
     frac = n_fwd / n if n else 0.0
     same = n > 0 and float(np.median(np.linalg.norm(m.uv_left - m.uv_right, axis=1))) < 0.5 * m.scale
@@ -236,8 +241,9 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
                "where the rig predicts parallax: is survey/right.png a copy of survey/left.png?")
     elif n_rev > n_fwd and n_rev >= p.min_consistent_fraction * n:
         why = (f"the pair matches better the other way round ({n_rev} of {n} matches consistent reversed, median "
-               f"row residual {_median(np.abs(rev.dy[rev.in_area])):.2g} px; {n_fwd} as given, disparities of the "
-               "wrong sign): are survey/left.png and survey/right.png swapped?")
+               f"row residual {_median(np.abs(rev.dy[rev.in_area])):.2g} px; {n_fwd} as given, median disparity "
+               f"{_median(fwd.disparity[fwd.on_row]):.0f} px, reversed {_median(rev.disparity[rev.on_row]):+.0f} "
+               "px): are survey/left.png and survey/right.png swapped?")
     else:
         why = (f"{n_fwd} of {n} mutual SIFT matches ({m.n_left}, {m.n_right} features) fit the rig's rows and "
                f"the DEM's depth range ({n_rev} reversed): an image of another session or pose, or no image of "
@@ -339,6 +345,32 @@ def compare_picks(ids: Sequence[str], uv_left: np.ndarray, uv_right: np.ndarray,
     return PickComparison(list(ids), X, zd - X[:, 2], s, gap)
 
 
+def _rays_check(cmp: PickComparison, max_ray_gap_mm: float, min_points: int, refuse_fraction: float,
+                warn_fraction: float, files: Sequence[str]) -> CheckRec:
+    """``build_dem.picks_rays``: the fraction of picks whose two rays miss each other by more than
+    ``max_ray_gap_mm`` (a pick pair that does not fit the rig: picks of another session, or a typo)."""
+    name = "build_dem.picks_rays"
+    what = (f"the manual and target picks of survey/picks.csv whose left and right rays pass farther apart than "
+            f"{max_ray_gap_mm:g} mm (the rig's epipolar geometry)")
+    n = len(cmp.ids)
+    if n == 0:
+        return skipped(name, what, "fraction", "no manual or target pick", files)
+    far = ~(cmp.ray_gap_mm <= max_ray_gap_mm)
+    nf = int(far.sum())
+    worst = ", ".join(f"{cmp.ids[j]} {cmp.ray_gap_mm[j]:.1f} mm" for j in np.argsort(-np.nan_to_num(cmp.ray_gap_mm,
+                                                                                                  nan=np.inf))[:3]
+                      if far[j])
+    why = (f"{nf} of {n} picks have rays {max_ray_gap_mm:g} mm or more apart (median {np.nanmedian(cmp.ray_gap_mm):.1f} "
+           f"mm; worst {worst})")
+    if nf / n > refuse_fraction:
+        why += ": are the picks of this session and this survey pair?"
+    return _quiet(at_most(name, what, nf / n, refuse_fraction, "fraction", warn_at=warn_fraction,
+                          refuse=n >= min_points,
+                          threshold_basis=f"{max_ray_gap_mm:g} mm, about 8 σ of the gap of a 0.3 px pick at 1 m; a "
+                                          f"warning above {warn_fraction:g} of the picks, a refusal when most are",
+                          evidence=why, files=files))
+
+
 def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: float = 5.0, min_points: int = 5,
                  refuse_fraction: float = 0.5, warn_fraction: float = 0.1, worst_k_sigma: float = 5.0,
                  files: Sequence[str] = ("survey/picks.csv",)) -> list[CheckRec]:
@@ -348,16 +380,17 @@ def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: floa
     within ``max_ray_gap_mm``) whose DEM height departs by more than ``k_sigma`` combined σ; a
     warning above ``warn_fraction``, a refusal above ``refuse_fraction`` (with at least
     ``min_points`` compared; fewer: a warning). ``build_dem.picks_worst``: the largest departure
-    in σ, a warning above ``worst_k_sigma``."""
+    in σ, a warning above ``worst_k_sigma``. ``build_dem.picks_rays`` (:func:`_rays_check`) first."""
     name = "build_dem.picks_agree"
     what = (f"the DEM's height at each manual and target pick of survey/picks.csv against the pick's triangulated "
             f"height: the fraction departing by more than {k_sigma:g} σ (the pick's σ along the DEM's slope ⊕ "
             "the DEM's σ)")
+    rays = _rays_check(cmp, max_ray_gap_mm, min_points, refuse_fraction, warn_fraction, files)
     use = np.isfinite(cmp.dz_mm) & (cmp.ray_gap_mm <= max_ray_gap_mm) & np.isfinite(cmp.sigma_mm)
     n = int(use.sum())
     if n == 0:
-        return [skipped(name, what, "fraction", f"no pick inside the grid on a known cell ({len(cmp.ids)} picks)",
-                        files)]
+        return [rays, skipped(name, what, "fraction", f"no pick with meeting rays inside the grid on a known cell "
+                                                       f"({len(cmp.ids)} picks)", files)]
     r = np.abs(cmp.dz_mm[use]) / np.maximum(cmp.sigma_mm[use], 1e-6)
     bad = r > k_sigma
     nb = int(bad.sum())
@@ -371,7 +404,7 @@ def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: floa
         why += ": is the survey pair of this session, and are the picks?"
     refuse = n >= min_points
     worst_z = float(r.max())
-    return [_quiet(at_most(name, what, nb / n, refuse_fraction, "fraction", warn_at=warn_fraction, refuse=refuse,
+    return [rays, _quiet(at_most(name, what, nb / n, refuse_fraction, "fraction", warn_at=warn_fraction, refuse=refuse,
                            threshold_basis=f"{k_sigma:g} σ per pick (σ from pick_sigma_px through the triangulation "
                                            f"and dem_sigma.tif); a warning above {warn_fraction:g} of the picks "
                                            "beyond it, a refusal when most are",

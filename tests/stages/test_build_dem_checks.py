@@ -25,7 +25,7 @@ from tests.stages.test_build_dem import dem_run, make_ctx, write_true_geometry  
 
 PAIR = "survey/left.png, survey/right.png"
 CHECKS = ("build_dem.survey_matches", "build_dem.survey_rows", "build_dem.survey_reversed",
-          "build_dem.picks_agree", "build_dem.picks_worst")
+          "build_dem.picks_rays", "build_dem.picks_agree", "build_dem.picks_worst")
 
 
 def _copy_survey(session, root: Path):
@@ -135,6 +135,19 @@ def test_picks_that_disagree_warn_and_most_refuse(dem_run, tmp_path: Path):  # n
     assert not (tmp_path / "out_all" / "dem" / "dem.tif").exists()
 
 
+def test_picks_of_another_session_are_refused(dem_run, tmp_path: Path):  # noqa: F811
+    """bench_small's survey pair with the picks.csv of bench_small at seed 2 (another terrain and rig):
+    their rays miss each other (measured: all 45, median 9.1 mm) → InputFileError naming survey/picks.csv."""
+    from simulator import ensure_session
+    _, _, session = dem_run
+    s2 = _copy_survey(session, tmp_path / "s")
+    shutil.copyfile(Path(ensure_session("bench_small", seed=2)) / "survey/picks.csv", s2.root / "survey/picks.csv")
+    with pytest.raises(InputFileError) as ei:
+        build_dem.run(make_ctx(s2, _geometry(dem_run), tmp_path / "out"))
+    assert ei.value.where == "survey/picks.csv" and "build_dem.picks_rays" in ei.value.what
+    assert "are the picks of this session" in ei.value.what
+
+
 @pytest.mark.parametrize("scene", ["lowtex10_512"])
 def test_no_false_refusal_on_low_texture(scene, tmp_path: Path):
     """The hardest good session for the pair check, low texture (measured on lowtex10_512: 0.967
@@ -144,3 +157,18 @@ def test_no_false_refusal_on_low_texture(scene, tmp_path: Path):
     build_dem.run(make_ctx(load_session(root), geom, tmp_path / "out"))
     checks = json.loads((tmp_path / "out/dem/dem.json").read_text())["checks"]
     assert [c["result"] for c in checks] == ["pass"] * len(CHECKS), checks
+
+
+def test_copied_right_image_exits_2_from_the_cli(bench_small_session: Path, tmp_path: Path):
+    """The issue's case, through the CLI: survey/right.png a copy of survey/left.png (it was exit 0,
+    0.15 % of the DEM known): exit 2, one error line naming both survey images and the copy."""
+    from tests.conftest import run_cli
+    root = tmp_path / "s"
+    shutil.copytree(bench_small_session, root, ignore=shutil.ignore_patterns("out"))
+    shutil.copyfile(root / "survey/left.png", root / "survey/right.png")
+    write_true_geometry(root, root / "out")        # orientation.json, registration.json: build_dem's inputs
+    r = run_cli("run", str(root), "--only", "build_dem")
+    assert r.returncode == 2, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {PAIR}: the two images coincide") and "a copy of survey/left.png" in last
+    assert not (root / "out/dem/dem.tif").exists()

@@ -28,7 +28,7 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
-from pipeline.artifacts import DemMeta, write_artifact
+from pipeline.artifacts import CheckRec, DemMeta, write_artifact
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
 from pipeline.common.io import write_geotiff, write_world_file
@@ -111,7 +111,7 @@ def run(ctx: StageContext) -> StageResult:
     grid = _grid(ctx, params)
     mp = match_params(params)
     dp = settings(DemParams, params)
-    checks = []
+    checks: list[CheckRec] = []
     if params.pair_check:
         ctx.log.info("build_dem: checking the survey pair against the rig")
         checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams()))

@@ -7,10 +7,10 @@ through :mod:`pipeline.photogrammetry.checks`:
   downscaled to at most ``max_side`` px, their positions mapped into the rig's rectified frame.
   The rig predicts that a true match lies on the same rectified row (vertical residual within
   the features' σ) and at a positive disparity within the range of depths the DEM may have
-  (``DemParams.min_depth_mm`` to ``PairParams.max_depth_mm``). A copy of the left image in the right slot, a swapped pair, an image of
-  another session or pure noise contradict this: few matches are consistent with the rig, their
-  rows disagree, or the pair is as consistent (a copy) or more (a swapped pair) when tried the
-  other way round.
+  (``DemParams.min_depth_mm`` to ``PairParams.max_depth_mm``). A copy of the left image in the
+  right slot, a swapped pair, an image of another session or pure noise contradict this: few
+  matches are consistent with the rig, their rows disagree, or the pair is as consistent (a copy)
+  or more (a swapped pair) when tried the other way round.
 * **The DEM against the picks**: the ``manual`` and ``target`` picks of ``survey/picks.csv``
   triangulated with the rig; a DEM whose height at a pick's X, Y departs from the pick's height
   by more than ``k`` times their combined σ (the pick's, propagated from its pixel σ through the
@@ -127,7 +127,7 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
 def _features(img: np.ndarray, scale: int, n_features: int) -> tuple[np.ndarray, np.ndarray | None]:
     h, w = img.shape
     small = img if scale == 1 else cv2.resize(img, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
-    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=0.01)
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=0.01)  # type: ignore[attr-defined]
     kp, desc = sift.detectAndCompute(_to_u8(small), None)
     uv = np.array([k.pt for k in kp], float).reshape(-1, 2)
     return (uv + 0.5) * scale - 0.5, desc
@@ -357,11 +357,10 @@ def _rays_check(cmp: PickComparison, max_ray_gap_mm: float, min_points: int, ref
         return skipped(name, what, "fraction", "no manual or target pick", files)
     far = ~(cmp.ray_gap_mm <= max_ray_gap_mm)
     nf = int(far.sum())
-    worst = ", ".join(f"{cmp.ids[j]} {cmp.ray_gap_mm[j]:.1f} mm" for j in np.argsort(-np.nan_to_num(cmp.ray_gap_mm,
-                                                                                                  nan=np.inf))[:3]
-                      if far[j])
-    why = (f"{nf} of {n} picks have rays {max_ray_gap_mm:g} mm or more apart (median {np.nanmedian(cmp.ray_gap_mm):.1f} "
-           f"mm; worst {worst})")
+    order = np.argsort(-np.nan_to_num(cmp.ray_gap_mm, nan=np.inf))[:3]
+    worst = ", ".join(f"{cmp.ids[j]} {cmp.ray_gap_mm[j]:.1f} mm" for j in order if far[j])
+    gap = float(np.nanmedian(cmp.ray_gap_mm))
+    why = f"{nf} of {n} picks have rays {max_ray_gap_mm:g} mm or more apart (median {gap:.1f} mm; worst {worst})"
     if nf / n > refuse_fraction:
         why += ": are the picks of this session and this survey pair?"
     return _quiet(at_most(name, what, nf / n, refuse_fraction, "fraction", warn_at=warn_fraction,

@@ -52,7 +52,7 @@ stages:
 
   build_dem:
     module: stages.build_dem
-    inputs: [session:survey/left.png, session:survey/right.png, orientation, registration]
+    inputs: [session:survey/left.png, session:survey/right.png, session:survey/picks.csv, orientation, registration]
     outputs: [dem, dem_meta, dem_sigma, dem_flags, mesh, ortho, ortho_world]
     params: {}
 

@@ -85,7 +85,7 @@ class PairParams:
     max_side: int = 1024
     n_features: int = 4000
     ratio: float = 0.8
-    feature_sigma_px: float = 0.25
+    feature_sigma_px: float = 0.3
     rig_sigma_px: float = 0.3
     k_sigma: float = 4.0
     max_depth_mm: float = 10_000.0

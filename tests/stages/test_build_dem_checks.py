@@ -86,7 +86,7 @@ def test_wrong_survey_pair_is_refused_before_matching(dem_run, tmp_path: Path, c
 
 def test_good_pair_passes_every_check(dem_run):  # noqa: F811
     """bench_small: every check in dem.json, every one passing, with margin (measured: 0.995 of
-    the matches consistent, median row residual 0.063 px, 0.037 reversed, 1 of 44 picks beyond 3 σ)."""
+    the matches consistent, median row residual 0.063 px, 0.042 reversed, 1 of 44 picks beyond 3 σ)."""
     out, res, _ = dem_run
     checks = {c["name"]: c for c in json.loads((out / "dem/dem.json").read_text())["checks"]}
     assert set(checks) == set(CHECKS)
@@ -150,8 +150,8 @@ def test_picks_of_another_session_are_refused(dem_run, tmp_path: Path):  # noqa:
 
 @pytest.mark.parametrize("scene", ["lowtex10_512"])
 def test_no_false_refusal_on_low_texture(scene, tmp_path: Path):
-    """The hardest good session for the pair check, low texture (measured on lowtex10_512: 0.967
-    consistent, rows 0.26 px, 0.11 reversed): every check passes."""
+    """A hard good session for the pair check, low texture at 512 px (measured on lowtex10_512: 0.973
+    consistent, rows 0.26 px against 1.04, 0.13 reversed against 0.5): every check passes."""
     root = rendered(str(ROOT / "bench" / "scenes" / f"{scene}.yaml"))
     geom = write_true_geometry(root, tmp_path / "geometry")
     build_dem.run(make_ctx(load_session(root), geom, tmp_path / "out"))

@@ -242,8 +242,8 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
     elif n_rev > n_fwd and n_rev >= p.min_consistent_fraction * n:
         why = (f"the pair matches better the other way round ({n_rev} of {n} matches consistent reversed, median "
                f"row residual {_median(np.abs(rev.dy[rev.in_area])):.2g} px; {n_fwd} as given, median disparity "
-               f"{_median(fwd.disparity[fwd.on_row]):.0f} px, reversed {_median(rev.disparity[rev.on_row]):+.0f} "
-               "px): are survey/left.png and survey/right.png swapped?")
+               f"{_median(fwd.disparity):+.0f} px, reversed {_median(rev.disparity):+.0f} px): are survey/left.png "
+               "and survey/right.png swapped?")
     else:
         why = (f"{n_fwd} of {n} mutual SIFT matches ({m.n_left}, {m.n_right} features) fit the rig's rows and "
                f"the DEM's depth range ({n_rev} reversed): an image of another session or pose, or no image of "
@@ -253,7 +253,7 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
                   f"{fwd.tol_px:.2g} px, at a disparity in the DEM's depth range), against "
                   "all mutual matches", frac, p.min_consistent_fraction, "fraction", refuse=True,
                   threshold_basis=f"row tolerance {p.k_sigma:g} σ of the feature positions and the rig; "
-                                  "a pair of this scene and rig measured 0.5–0.9 (BENCHMARKS.md)",
+                                  "good pairs measured 0.87–0.998 on the small bench scenes (BENCHMARKS.md)",
                   evidence=why, files=files)
     if n_fwd < p.min_consistent and c1.result == "pass":
         c1 = at_least("build_dem.survey_matches", "mutual SIFT matches of the survey pair that the rig accepts",
@@ -272,8 +272,9 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
     c3 = at_most("build_dem.survey_reversed",
                  "consistent matches of the pair tried the other way round (left image as the right camera's) "
                  "per consistent match as given", ratio, p.max_reversed_ratio, "ratio",
-                 threshold_basis="a pair the right way round has almost none reversed (disparities of the wrong "
-                                 "sign); a copy has as many, a swapped pair more",
+                 threshold_basis="a pair the right way round has few reversed (0.03-0.13 on the small bench "
+                                 "scenes: off their rows, or out of the depth range); a copy has as many, a "
+                                 "swapped pair more",
                  evidence=why, files=files)
     return [_quiet(c) for c in (c1, c2, c3)]
 

@@ -24,9 +24,10 @@ import numpy as np
 from pipeline.artifacts import Detections, write_artifact
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
-from pipeline.common.io import write_dots_csv, write_marks_csv
+from pipeline.common.io import write_dots_csv, write_marks_csv, write_png
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
+from pipeline.photogrammetry.checks import enforce
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.marks import (
     BoardModel,
@@ -37,6 +38,7 @@ from pipeline.photogrammetry.marks import (
     detect_image,
     overlay,
 )
+from pipeline.photogrammetry.slot_checks import distinct_images, pixel_digest
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
@@ -142,8 +144,7 @@ def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mar
         write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
                                                 for k, v in sorted(det.marks.items())])
     ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
-    (ov_dir / ov_rel).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(ov_dir / ov_rel), overlay(img, det, overlay_max_side))
+    write_png(ov_dir / ov_rel, overlay(img, det, overlay_max_side))
     return _image_summary(info, det, marks_rel, ov_rel)
 
 
@@ -163,12 +164,14 @@ def run(ctx: StageContext) -> StageResult:
     warnings: list[str] = []
     dets: dict[str, ImageDetection] = {}
     gray: dict[str, np.ndarray] = {}
+    digests: dict[str, str] = {}
 
     def load(rel: str) -> np.ndarray:
         img = read_gray(s.path(rel), rel)
         if img.shape != (nominal["left"].height, nominal["left"].width):
             raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
                                       f"{nominal['left'].width}x{nominal['left'].height}")
+        digests[rel] = pixel_digest(img)
         return img
 
     calib = [i for i in images if i["kind"] == "calibration"]
@@ -205,12 +208,14 @@ def run(ctx: StageContext) -> StageResult:
         finish(info, gray.pop(info["rel"]))
     for info in ctx.progress(regis, "registration images"):
         finish(info, load(info["rel"]))
+    checks = enforce([distinct_images(digests, "detect_marks")])
     write_artifact(ctx.outputs["detections"], Detections.build({
         "images": summary,
         "cameras_used": {k: v.to_json() for k, v in cams.items()},
         "camera_prefit": prefit,
         "boards": sorted(models),
         "arm_marks": sorted(arm_by_name),
+        "checks": checks,
     }, s.id))
     # figures
     cal_counts = [summary[i["rel"]]["n_dots"] for i in calib]

@@ -23,6 +23,7 @@ from typing import Any, Literal
 import numpy as np
 
 from pipeline.artifacts import Orientation, write_artifact
+from pipeline.artifacts.base import CheckRec
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.io import atomic_write_text, read_json, read_table_csv
 from pipeline.common.seeding import seed_opencv
@@ -38,11 +39,13 @@ from pipeline.photogrammetry.adjustment import (
     reporting_covariance,
     rig_covariance,
 )
-from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution, pnp_pose
+from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution
+from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
-from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
+from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
+from pipeline.photogrammetry.slot_checks import calibration_pnp, image_fit, image_rms, stereo_row, stereo_vs_nominal
 from pipeline.session.manifest import Session
 
 
@@ -68,6 +71,12 @@ class Params(StageParams):
     max_pnp_rms_px: float = 25.0
     """A calibration image whose dots do not fit one camera pose within this RMS (with the nominal
     camera) fails (wrong object or identity), px."""
+    image_fit_k: float = 10.0
+    """A calibration image whose residual RMS after the joint adjustment (all its dots, rejected
+    ones too) is this many times the median image's is refused (an image of another position or
+    session the rig cannot explain; ``pipeline.photogrammetry.slot_checks.image_fit``)."""
+    image_fit_warn_k: float = 4.0
+    """... and one above this many times warns."""
     min_dots_per_image: int = 8
     """Fewest dots an image must give to take part."""
     opencv_crosscheck: bool = True
@@ -141,53 +150,6 @@ def _why_no_dots(info: dict[str, Any], n: int) -> str:
                 f"wrong test object")
     reasons = [f"{k}: {v['reason']}" for k, v in info.get("boards", {}).items() if v.get("reason")]
     return f"only {n} dots agree with the board models" + (f" ({'; '.join(reasons)})" if reasons else "")
-
-
-# --------------------------------------------------------------------------- checks
-
-
-def _pnp(obs: Observations, positions: list[str], nominal: dict[str, Camera],
-         max_rms: float) -> dict[tuple[str, str], PnpPose]:
-    poses = {}
-    for k, img in enumerate(obs.images):
-        p, side = positions[k // 2], SIDES[k % 2]
-        sel = obs.image_index == k
-        try:
-            pose = pnp_pose(obs.X[sel], obs.xy[sel], nominal[side], p, side, img)
-        except Exception as exc:  # cv2.error on degenerate input
-            raise StageFailure(img, f"no camera pose fits its dots ({exc.__class__.__name__})") from None
-        if not np.isfinite(pose.rms_px) or pose.rms_px > max_rms or pose.position_to_cam.t[2] <= 0:
-            raise StageFailure(img, f"its {pose.n} dots do not fit one camera pose (PnP rms {pose.rms_px:.1f} px "
-                                    f"with the nominal camera): wrong test object or wrong identities")
-        poses[(p, side)] = pose
-    return poses
-
-
-def check_stereo(poses: dict[tuple[str, str], PnpPose], positions: list[str], nominal_l2r: Transform,
-                 swap_deg: float, rot_deg: float) -> list[dict[str, Any]]:
-    """Per position: the PnP relative orientation against the nominal one; StageFailure when
-    the baseline direction or the relative rotation is far off (left/right swapped)."""
-    c_nom = nominal_l2r.src_origin_from_dst()
-    out = []
-    for p in positions:
-        if (p, "left") not in poses or (p, "right") not in poses:
-            continue
-        l2r = poses[(p, "right")].position_to_cam @ poses[(p, "left")].position_to_cam.inverse()
-        c = l2r.src_origin_from_dst()
-        ang = float(np.degrees(np.arccos(np.clip(c @ c_nom / (np.linalg.norm(c) * np.linalg.norm(c_nom)), -1, 1))))
-        rot = rotation_angle_deg(l2r.R @ nominal_l2r.R.T)
-        ratio = float(np.linalg.norm(c) / np.linalg.norm(c_nom))
-        left, right = poses[(p, "left")].image, poses[(p, "right")].image
-        if ang > swap_deg or rot > rot_deg:
-            hint = " (left and right images swapped?)" if ang > 90 else ""
-            raise StageFailure(left, f"with {right}, the right camera is {ang:.0f} deg off its nominal direction "
-                                     f"and the relative rotation {rot:.1f} deg off the nominal{hint}")
-        if not 0.5 < ratio < 2.0:
-            raise StageFailure(left, f"with {right}, the baseline is {ratio:.2f} x the nominal one "
-                                     f"(wrong images or wrong test object)")
-        out.append({"position": p, "baseline_direction_err_deg": ang, "rel_rotation_vs_nominal_deg": rot,
-                    "baseline_ratio": ratio})
-    return out
 
 
 # --------------------------------------------------------------------------- outputs
@@ -304,15 +266,24 @@ def opencv_crosscheck(obs: Observations, positions: list[str], reference: str, n
 
 
 def solve(s: Session, obs: Observations, positions: list[str], p: Params,
-          log: Callable[[str], None] | None = None) -> tuple[Adjustment, dict[tuple[str, str], PnpPose], list]:
-    """PnP per image from the nominal cameras, the stereo checks, then the joint adjustment.
+          log: Callable[[str], None] | None = None
+          ) -> tuple[Adjustment, dict[tuple[str, str], PnpPose], list[CheckRec]]:
+    """PnP per image from the nominal cameras, the slot checks, then the joint adjustment.
 
-    Returns (adjustment, PnP poses, stereo checks); StageFailure when the images are not
-    what the manifest says or the adjustment diverges."""
+    Returns (adjustment, PnP poses, the checks: PnP fit per image, stereo pose per position
+    against the nominal rig, residual RMS per image after the adjustment); InputFileError
+    naming the images when a check fails (images not what the manifest says: left and right
+    swapped, an image of another position or session), StageFailure when the adjustment diverges."""
     reference = s.manifest.calibration.reference_position
     nominal = {side: s.camera(side) for side in SIDES}
-    poses = _pnp(obs, positions, nominal, p.max_pnp_rms_px)
-    checks = check_stereo(poses, positions, s.nominal_left_to_right(), p.swap_angle_deg, p.rel_rotation_deg)
+    poses, checks = calibration_pnp(obs, positions, nominal, p.max_pnp_rms_px)
+    enforce(checks)
+    l2r = s.nominal_left_to_right()
+    for pos in positions:
+        checks += enforce(stereo_vs_nominal(pos, poses[(pos, "left")].image, poses[(pos, "right")].image,
+                                            poses[(pos, "left")].position_to_cam,
+                                            poses[(pos, "right")].position_to_cam, l2r, p.swap_angle_deg,
+                                            p.rel_rotation_deg))
     try:
         init = initial_solution(poses, nominal["left"], nominal["right"], positions, reference)
     except ValueError as exc:
@@ -322,7 +293,16 @@ def solve(s: Session, obs: Observations, positions: list[str], p: Params,
                  reject_k=p.reject_k, sigma_model=p.sigma_model, log=log)
     if not np.isfinite(adj.sigma0):
         raise StageFailure("calibration/", "the adjustment diverged")
+    rms = image_rms(adj.residuals_px, obs.image_index, len(obs.images))
+    checks += enforce(image_fit(obs.images, rms, p.image_fit_k, p.image_fit_warn_k))
     return adj, poses, checks
+
+
+def stereo_rows(s: Session, adj: Adjustment, poses: dict[tuple[str, str], PnpPose],
+                positions: list[str]) -> list[dict[str, Any]]:
+    """Per position: its own PnP stereo pose against the nominal rig and the adjusted one (the report's table)."""
+    return [stereo_row(p, poses[(p, "left")].position_to_cam, poses[(p, "right")].position_to_cam,
+                       s.nominal_left_to_right(), adj.solution.left_to_right) for p in positions]
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -338,12 +318,14 @@ def run(ctx: StageContext) -> StageResult:
     reference = m.calibration.reference_position
     nominal = {side: s.camera(side) for side in SIDES}
     adj, poses, checks = solve(s, obs, positions, p, ctx.log.info)
+    rows = stereo_rows(s, adj, poses, positions)
     cross: dict[str, Any] | None = None
     cross_m: dict[str, float] = {}
     if p.opencv_crosscheck:
         cross, cross_m = opencv_crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
     size = nominal["left"].size
-    d = _orientation_json(adj, obs, positions, reference, size, poses, checks, cross)
+    d = _orientation_json(adj, obs, positions, reference, size, poses, rows, cross)
+    d["checks"] = checks
     write_artifact(ctx.outputs["orientation"], Orientation.build(d, s.id))
     _residuals_csv(ctx.outputs["orient_residuals"], adj, obs)
     _colmap(ctx.outputs["colmap"], adj, obs, positions)
@@ -372,8 +354,8 @@ def run(ctx: StageContext) -> StageResult:
                "strongest_correlations": [{"a": d["correlations"]["names"][iu[0][k]],
                                            "b": d["correlations"]["names"][iu[1][k]],
                                            "r": float(corr[iu][k])} for k in order],
-               "stereo_checks": checks, "opencv": cross}
-    warnings = []
+               "stereo_checks": rows, "opencv": cross}
+    warnings = warnings_of(checks)
     frac = d["n_rejected"] / max(len(obs), 1)
     if frac > 0.05:
         warnings.append(f"orient: {d['n_rejected']} of {len(obs)} dots rejected as outliers ({100 * frac:.1f} %)")

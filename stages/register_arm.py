@@ -15,11 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.artifacts import Registration, write_artifact
+from pipeline.artifacts.base import CheckRec
 from pipeline.common.errors import StageFailure
 from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import command_to_oskm
+from pipeline.photogrammetry.checks import enforce
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
     MarksTest,
@@ -40,6 +42,7 @@ from pipeline.photogrammetry.registration import (
     state_difference,
 )
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
+from pipeline.photogrammetry.slot_checks import chi2_bound, gzu_residual, pose_checks
 
 MIN_POSES = 3
 
@@ -90,33 +93,47 @@ class Params(StageParams):
     detector kept their border lines) gave 75–86."""
 
 
-def _measure_all(poses, design, rig, params: Params
-                 ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest]]:
+def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str, str]]
+                 ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest], list[CheckRec]]:
     """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
     marks' χ² test of the measured ones (its bound scaled by the session's median, see
-    :func:`~pipeline.photogrammetry.registration.marks_scale`)."""
+    :func:`~pipeline.photogrammetry.registration.marks_scale`), and each pose's checks
+    (:func:`~pipeline.photogrammetry.slot_checks.pose_checks`: a pose that misses one is set aside)."""
     measured: dict[str, PoseGzu] = {}
     dropped: dict[str, str] = {}
     tests: dict[str, MarksTest] = {}
+    problems: dict[str, str] = {}
+    gauged: dict[str, PoseGzu] = {}
     for pm in poses:
         why = pose_problem(pm, design, rig)
         if why is None:
-            pg = measure_pose(pm, design, rig)
+            pg = gauged[pm.name] = measure_pose(pm, design, rig)
             if np.all(np.isfinite(pg.gzu_osk)):
                 tests[pm.name] = marks_test(pm, design, rig, pg)
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if why is None:
                 measured[pm.name] = pg
+        else:
+            problems[pm.name] = why
         if why is not None:
             dropped[pm.name] = why
+    scale = marks_scale([tests[n] for n in measured]) if params.marks_chi2_level < 1 else 1.0
+    chi2_why: dict[str, str] = {}
     if params.marks_chi2_level < 1:
-        scale = marks_scale([tests[n] for n in measured])
         for n in list(measured):
             why = marks_rejection(tests[n], params.marks_chi2_level, scale)
             if why is not None:
-                dropped[n] = why
+                dropped[n] = chi2_why[n] = why
                 del measured[n]
-    return measured, dropped, tests
+    checks: list[CheckRec] = []
+    for pm in poses:
+        pg, mt = gauged.get(pm.name), tests.get(pm.name)
+        checks += pose_checks(
+            pm.name, [images[pm.name]["left"], images[pm.name]["right"]], problems.get(pm.name),
+            None if pg is None else pg.fit_rms_mm, None if pg is None else float(np.max(pg.gap_px)),
+            params.max_fit_rms_mm, params.max_gap_px, None if mt is None or params.marks_chi2_level >= 1 else mt.chi2,
+            None if mt is None else chi2_bound(mt.dof, params.marks_chi2_level, scale), chi2_why.get(pm.name))
+    return measured, dropped, tests, checks
 
 
 def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, params: Params,
@@ -149,9 +166,11 @@ def run(ctx: StageContext) -> StageResult:
     det = read_json(ctx.inputs["detections"], "detections.json").get("images", {})
     csv_of = {rel: e["marks_csv"] for rel, e in det.items() if isinstance(e, dict) and e.get("marks_csv")}
     design = design_from_manifest(m.manipulator)
-    poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, ctx.session.registration_images(), csv_of)
-    used, dropped, tests = _measure_all(poses, design, rig, params)
-    warnings = [f"registration pose {n} dropped: {why}" for n, why in dropped.items()]
+    images = ctx.session.registration_images()
+    poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, images, csv_of)
+    used, dropped, tests, checks = _measure_all(poses, design, rig, params, images)
+    warnings = [f"registration pose {n} dropped ({images[n]['left']}, {images[n]['right']} set aside): {why}"
+                for n, why in dropped.items()]
     if len(used) < MIN_POSES:
         detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
         raise StageFailure("registration.poses",
@@ -169,14 +188,7 @@ def run(ctx: StageContext) -> StageResult:
                                  params.max_radial_sigma_mm, params.arm_sigma_mm)
     fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
                           prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
-    gross = np.linalg.norm(fit.residuals, axis=1)
-    if gross.max() > params.max_residual_mm:
-        worst = sorted(zip(gross, (pm.name for pm in use)), reverse=True)[:3]
-        raise StageFailure("registration.poses",
-                           f"the GZU residuals of the fit reach {gross.max():.0f} mm (RMS "
-                           f"{np.sqrt(np.mean(gross ** 2)):.0f} mm; {', '.join(f'{n} {v:.0f} mm' for v, n in worst)}), "
-                           f"more than {params.max_residual_mm:g} mm: the poses' images and commands do not agree "
-                           "(pose folders swapped or renamed, a command mistyped?)")
+    checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm)])
     if fit.variance_factor > 1:
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")
@@ -237,6 +249,7 @@ def run(ctx: StageContext) -> StageResult:
         "dof": fit.dof,
         "variance_factor": fit.variance_factor,
         "n_poses_used": len(used),
+        "checks": checks,
     }
     if G is not None:
         out["rig_jacobian"] = {"rows": list(REG_STATE_NAMES), "cols": list(RIG_STATE_NAMES), "matrix": G}

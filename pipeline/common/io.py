@@ -1,12 +1,25 @@
-"""Paired read/write functions for the pipeline's files (JSON, marks CSV, float TIFF)."""
+"""Paired read/write functions for the pipeline's files (JSON, marks CSV, PNG, float TIFF,
+GeoTIFF, PLY).
+
+Every writer is checked (issue 20, "faults while writing, never silent"): the bytes are made in
+memory (OpenCV's encoder, rasterio's MemoryFile, tifffile into a buffer), then written by
+:func:`atomic_write_bytes` into a temporary file beside the target and renamed over it. A
+failed write (a full disk, a read-only file system, a file-size limit) removes the temporary
+file and raises :class:`~pipeline.common.errors.OutputError` naming the path with the OS's own
+words (``No space left on device``), so the CLI prints ``error: <path>: <words>`` and exits 2,
+and no partial file is ever left under the target's name.
+"""
 
 from __future__ import annotations
 
 import csv
+import errno
 import fcntl
+import io
 import json
 import math
 import os
+import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,7 +28,61 @@ from typing import Any
 import numpy as np
 
 from pipeline import FORMAT
-from pipeline.common.errors import InputFileError
+from pipeline.common.errors import InputFileError, OutputError
+
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.EIO, errno.EACCES,
+                          errno.EPERM})
+"""The errors of a write that are the output folder's fault, not the pipeline's (full disk,
+quota, read-only, file-size limit, I/O error, permissions)."""
+
+
+def os_words(exc: OSError) -> str:
+    """The OS's own words for an OSError (``No space left on device``)."""
+    if exc.strerror:
+        return exc.strerror
+    if exc.errno:
+        return os.strerror(exc.errno)
+    return str(exc) or exc.__class__.__name__
+
+
+def output_error(path: Path | str, exc: OSError) -> OutputError:
+    """The :class:`OutputError` of a failed write of ``path``."""
+    return OutputError(str(path), os_words(exc))
+
+
+def make_dirs(path: Path) -> None:
+    """``mkdir -p``, an OSError as :class:`OutputError` naming the folder."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputError(str(path), "exists and is not a folder") from None
+    except OSError as exc:
+        raise output_error(path, exc) from None
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all (temporary file beside it, then rename).
+
+    Raises
+    ------
+    OutputError
+        The write failed (``error: <path>: No space left on device``); the temporary file is
+        removed and ``path`` is as it was.
+    """
+    path = Path(path)
+    make_dirs(path.parent)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise output_error(path, exc) from None
 
 
 def _clean(obj: Any) -> Any:
@@ -46,10 +113,45 @@ def write_json(path: Path, data: dict[str, Any], session_id: str | None = None) 
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    """UTF-8 text, whole or not at all (:func:`atomic_write_bytes`)."""
+    atomic_write_bytes(Path(path), text.encode("utf-8"))
+
+
+def write_png(path: Path, img: np.ndarray) -> None:
+    """A PNG (8- or 16-bit, gray or BGR), encoded in memory by OpenCV and written checked.
+
+    Raises
+    ------
+    OutputError
+        OpenCV cannot encode the array, or the write failed (the OS's words).
+    """
+    import cv2
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    if not ok:
+        raise OutputError(str(path), f"OpenCV cannot encode a PNG of a {img.dtype} array of shape {img.shape}")
+    atomic_write_bytes(Path(path), buf.tobytes())
+
+
+def write_mesh_ply(path: Path, mesh: Any) -> None:
+    """An open3d triangle mesh as binary PLY: open3d writes into a private temporary folder
+    (it gives no reason when it fails), then the bytes are written checked to ``path``.
+
+    Raises
+    ------
+    OutputError
+        open3d could not write the mesh, or the write failed (the OS's words).
+    """
+    import open3d as o3d
+    try:
+        with tempfile.TemporaryDirectory(prefix="mesh-") as d:
+            tmp = Path(d) / "mesh.ply"
+            if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False) or not tmp.is_file():
+                raise OutputError(str(path), "open3d could not write the mesh (temporary folder "
+                                             f"{tempfile.gettempdir()} full?)")
+            data = tmp.read_bytes()
+    except OSError as exc:
+        raise output_error(path, exc) from None
+    atomic_write_bytes(Path(path), data)
 
 
 @contextmanager
@@ -80,23 +182,23 @@ MARK_COLUMNS = ["mark", "x", "y", "sigma_px"]
 
 
 def write_dots_csv(path: Path, rows: Iterable[tuple[str, int, int, float, float, float]]) -> None:
-    """``board,i,j,x,y,sigma_px`` (pixels, OpenCV convention)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(DOT_COLUMNS)
-        for b, i, j, x, y, s in rows:
-            w.writerow([b, int(i), int(j), f"{x:.4f}", f"{y:.4f}", f"{s:.4f}"])
+    """``board,i,j,x,y,sigma_px`` (pixels, OpenCV convention), written checked."""
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(DOT_COLUMNS)
+    for b, i, j, x, y, s in rows:
+        w.writerow([b, int(i), int(j), f"{x:.4f}", f"{y:.4f}", f"{s:.4f}"])
+    atomic_write_text(path, fh.getvalue())
 
 
 def write_marks_csv(path: Path, rows: Iterable[tuple[str, float, float, float]]) -> None:
-    """``mark,x,y,sigma_px``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(MARK_COLUMNS)
-        for m, x, y, s in rows:
-            w.writerow([m, f"{x:.4f}", f"{y:.4f}", f"{s:.4f}"])
+    """``mark,x,y,sigma_px``, written checked."""
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(MARK_COLUMNS)
+    for m, x, y, s in rows:
+        w.writerow([m, f"{x:.4f}", f"{y:.4f}", f"{s:.4f}"])
+    atomic_write_text(path, fh.getvalue())
 
 
 def read_table_csv(path: Path) -> list[dict[str, str]]:
@@ -106,10 +208,11 @@ def read_table_csv(path: Path) -> list[dict[str, str]]:
 
 
 def write_float_tif(path: Path, arr: np.ndarray) -> None:
-    """float32 (rows, cols) TIFF (NaN where unknown)."""
+    """float32 (rows, cols) TIFF (NaN where unknown), encoded in memory and written checked."""
     import tifffile
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tifffile.imwrite(path, np.asarray(arr, dtype=np.float32))
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, np.asarray(arr, dtype=np.float32))
+    atomic_write_bytes(Path(path), buf.getvalue())
 
 
 def read_float_tif(path: Path) -> np.ndarray:
@@ -175,24 +278,29 @@ def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], c
     """
     import rasterio
     from rasterio.crs import CRS
+    from rasterio.io import MemoryFile
     a = np.asarray(arr)
     if a.ndim != 2:
         raise ValueError(f"write_geotiff needs a 2-D array, got shape {a.shape}")
     if a.dtype != np.uint8:
         a = a.astype(np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
     profile = {"driver": "GTiff", "width": a.shape[1], "height": a.shape[0], "count": 1, "dtype": a.dtype.name,
                "crs": CRS.from_wkt(OSKM_WKT), "transform": grid_transform(origin_mm, cell_mm),
                "nodata": nodata, "compress": "deflate"}
+    # GDAL writes into memory (/vsimem: a full disk cannot half-write it, and GDAL's errors
+    # there are rasterio exceptions), then the bytes are written checked
     with rasterio.Env(GDAL_PAM_ENABLED="NO"):      # everything inside the TIFF, no .aux.xml beside it
-        with rasterio.open(path, "w", **profile) as dst:
-            dst.write(a, 1)
-            dst.update_tags(FRAME="oskm", UNITS="mm", CELL_CENTER_00_MM=f"{origin_mm[0]!r} {origin_mm[1]!r}",
-                            ROWS="row 0 = smallest OSKM Y")
-            if description:
-                dst.set_band_description(1, description)
-            if units:
-                dst.set_band_unit(1, units)
+        with MemoryFile(ext=".tif") as mem:
+            with mem.open(**profile) as dst:
+                dst.write(a, 1)
+                dst.update_tags(FRAME="oskm", UNITS="mm", CELL_CENTER_00_MM=f"{origin_mm[0]!r} {origin_mm[1]!r}",
+                                ROWS="row 0 = smallest OSKM Y")
+                if description:
+                    dst.set_band_description(1, description)
+                if units:
+                    dst.set_band_unit(1, units)
+            data = mem.read()
+    atomic_write_bytes(Path(path), data)
 
 
 def write_world_file(path: Path, origin_mm: tuple[float, float], cell_mm: float) -> None:

@@ -35,7 +35,7 @@ from typing import Any
 from pipeline import __version__
 from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.errors import OutputError, SessionError, StageFailure
-from pipeline.common.io import atomic_write_text, file_lock, read_json, write_json
+from pipeline.common.io import WRITE_ERRNOS, atomic_write_text, file_lock, output_error, read_json, write_json
 from pipeline.engine.config import (
     PROJECT_ROOT,
     PipelineDef,
@@ -480,7 +480,12 @@ class Runner:
                 failed.add(name)
                 continue
             try:
-                rec = self._stage(s, session, stages_state)
+                try:
+                    rec = self._stage(s, session, stages_state)
+                except OSError as exc:      # a write no checked writer made (a library's own), failing
+                    if exc.errno not in WRITE_ERRNOS:
+                        raise
+                    raise output_error(exc.filename or self.out, exc) from None
             except SessionError as exc:
                 failure = failure or exc
                 failed.add(name)
@@ -501,11 +506,16 @@ class Runner:
                 break
             self.records[name] = rec
         if final is not None and (final in selected or failure or bug):
-            self._final(final, session, stages_state,
-                        failure or (SessionError("internal error", repr(bug)) if bug else None))
+            late = self._final(final, session, stages_state,
+                               failure or (SessionError("internal error", repr(bug)) if bug else None))
+            failure = failure or late
         self._mark_stale(session, stages_state)
-        self._write_run_json(session, stages_state)
-        self._write_metrics(session)
+        try:
+            self._write_run_json(session, stages_state)
+            self._write_metrics(session)
+        except SessionError as exc:     # a full disk at the very end: the stages' own outputs stand
+            log.info("run.json / metrics.json not written: %s", exc.line())
+            failure = failure or exc
         if bug is not None:
             raise bug
         code = 2 if failure else 0
@@ -550,8 +560,11 @@ class Runner:
         log.info("[%s] done in %.2f s", s.name, seconds)
         return StageRecord("ran", why, seconds, key)
 
-    def _final(self, name: str, session: Session, stages_state: dict[str, Any], failure: SessionError | None) -> None:
-        """Run the final stage (the report) with this run's state; after a failure too, uncached."""
+    def _final(self, name: str, session: Session, stages_state: dict[str, Any],
+               failure: SessionError | None) -> SessionError | None:
+        """Run the final stage (the report) with this run's state; after a failure too, uncached.
+
+        Returns the report's own failure (a full disk, say) when the run had none before, else None."""
         s = self.pipe.stages[name]
         staging = self.out / ".staging"
         staging.mkdir(parents=True, exist_ok=True)
@@ -572,13 +585,13 @@ class Runner:
                      (n for n, r in self.records.items() if r.status == "failed"), None),
                      "where": failure.where, "what": failure.what},
                  "warnings": self.warnings}
-        atomic_write_text(state_file, json.dumps(state, indent=1))
-        paths, missing = self._input_paths(s, state_file)
         try:
+            atomic_write_text(state_file, json.dumps(state, indent=1))
+            paths, missing = self._input_paths(s, state_file)
             if failure is None:
                 rec = self._stage(s, session, stages_state, state_file)
                 self.records[name] = rec
-                return
+                return None
             # after a failure: render what exists, not cached (the next run renders again)
             result, seconds, moves = self._execute(s, session, paths)
             _commit(self.out, moves)
@@ -586,11 +599,17 @@ class Runner:
             self.records[name] = StageRecord("ran", "after a failure", seconds)
             log.info("[%s] written after a failure", name)
         except Exception as exc:  # the report must never hide the original failure
-            log.error("[%s] failed after a failure: %r", name, exc)
-            self.records[name] = StageRecord("failed", repr(exc))
-            stages_state[name] = {"status": "failed", "reason": repr(exc)}
-            if failure is None and not isinstance(exc, SessionError):
-                raise
+            if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:
+                exc = output_error(exc.filename or self.out, exc)
+            line = exc.line() if isinstance(exc, SessionError) else repr(exc)
+            log.error("[%s] failed%s: %s", name, " after a failure" if failure else "", line)
+            self.records[name] = StageRecord("failed", line)
+            stages_state[name] = {"status": "failed", "reason": line}
+            if failure is None:
+                if not isinstance(exc, SessionError):
+                    raise
+                return exc          # the report could not be written: the run says so (exit 2)
+        return None
 
     def _mark_stale(self, session: Session, stages_state: dict[str, Any]) -> None:
         """Outputs whose recorded inputs no longer match the current ones are stale."""
@@ -629,11 +648,14 @@ class Runner:
         """``metrics.json``: every stage's figures flat as ``<stage>.<key>``, plus verdicts."""
         flat: dict[str, Any] = {}
         verdicts: dict[str, str] = {}
+        n_warnings = len(self.warnings)      # the session's and its images' warnings
         mdir = self.out / "metrics"
         for name in self.pipe.stages:
             m = _json_object(mdir / f"{name}.json")
             if m is None:       # absent, or broken since (its stage reruns next time: Runner._why)
                 continue
+            said_w = m.get("warnings")
+            n_warnings += len(said_w) if isinstance(said_w, list) else 0   # each stage's, cached ones too
             flat[f"{name}.seconds"] = m.get("seconds")
             figures, said = m.get("metrics"), m.get("verdicts")
             for k, v in (figures if isinstance(figures, dict) else {}).items():
@@ -644,7 +666,7 @@ class Runner:
             flat[f"verdict.{k}"] = verdicts.get(k, "unknown")
         for k, v in verdicts.items():
             flat.setdefault(f"verdict.{k}", v)
-        flat["warnings.count"] = len(self.warnings)
+        flat["warnings.count"] = n_warnings
         write_artifact(self.out / "metrics.json", MetricsSummary.build(flat, session.id))
 
 

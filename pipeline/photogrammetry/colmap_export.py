@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.common.io import atomic_write_text, make_dirs
 from pipeline.photogrammetry.geometry import Camera, Transform
 
 COLMAP_OFFSET = 0.5
@@ -56,12 +57,12 @@ def write_colmap(folder: Path, cameras: dict[int, Camera], images: list[ColmapIm
     points : 3D point id → (3,) OSK, mm
     errors : 3D point id → mean reprojection error, px
     """
-    folder.mkdir(parents=True, exist_ok=True)
+    make_dirs(folder)
     lines = ["# Camera list with one line of data per camera:",
              "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
              f"# Number of cameras: {len(cameras)}"]
     lines += [camera_line(k, c) for k, c in sorted(cameras.items())]
-    (folder / "cameras.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(folder / "cameras.txt", "\n".join(lines) + "\n")
     tracks: dict[int, list[tuple[int, int]]] = {k: [] for k in points}
     lines = ["# Image list with two lines of data per image:",
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
@@ -78,7 +79,7 @@ def write_colmap(folder: Path, cameras: dict[int, Camera], images: list[ColmapIm
             if int(pid) in tracks:
                 tracks[int(pid)].append((image_id, k))
         lines.append(" ".join(pts))
-    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(folder / "images.txt", "\n".join(lines) + "\n")
     lines = ["# 3D point list with one line of data per point:",
              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
              f"# Number of points: {len(points)}"]
@@ -86,13 +87,13 @@ def write_colmap(folder: Path, cameras: dict[int, Camera], images: list[ColmapIm
         e = (errors or {}).get(pid, 0.0)
         tr = " ".join(f"{i} {k}" for i, k in tracks[pid])
         lines.append(f"{pid} {X[0]:.9g} {X[1]:.9g} {X[2]:.9g} 0 0 0 {e:.6g} {tr}")
-    (folder / "points3D.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(folder / "points3D.txt", "\n".join(lines) + "\n")
 
 
 def write_stereo_yaml(path: Path, left: Camera, right: Camera, left_to_right: Transform) -> None:
     """``K1, D1, K2, D2, R, T, image_size`` (OpenCV's stereo calibration form; T in mm)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    # OpenCV writes into memory (it gives no reason when a file write fails); the text is written checked
+    fs = cv2.FileStorage("", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | cv2.FILE_STORAGE_FORMAT_YAML)
     try:
         fs.write("image_size", np.array([[left.width, left.height]], np.int32))
         fs.write("K1", left.K)
@@ -102,7 +103,8 @@ def write_stereo_yaml(path: Path, left: Camera, right: Camera, left_to_right: Tr
         fs.write("R", left_to_right.R)
         fs.write("T", left_to_right.t.reshape(3, 1))
     finally:
-        fs.release()
+        text = fs.releaseAndGetString()
+    atomic_write_text(Path(path), text)
 
 
 def read_stereo_yaml(path: Path) -> dict[str, np.ndarray]:

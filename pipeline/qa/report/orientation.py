@@ -77,12 +77,22 @@ def section_orientation(ctx: Ctx) -> Section:
     if o is not None:
         ck = (o.initial or {}).get("stereo_checks") or []
         if ck:
-            sec.blocks.append(table("Stereo check per calibration position (each position's own stereo pose "
-                                    "vs the adjusted rig)", ["position", "baseline direction error, deg",
-                                                             "relative rotation vs nominal, deg",
-                                                             "baseline ratio"],
-                                    [[c.get("position"), c.get("baseline_direction_err_deg"),
-                                      c.get("rel_rotation_vs_nominal_deg"), c.get("baseline_ratio")] for c in ck]))
+            adj = any("baseline_direction_vs_adjusted_deg" in c for c in ck)
+            head = ["position", "baseline direction vs nominal, deg", "relative rotation vs nominal, deg",
+                    "baseline ratio to nominal"]
+            head += ["baseline direction vs adjusted, deg", "relative rotation vs adjusted, deg",
+                     "baseline ratio to adjusted"] if adj else []
+            keys = ["position", "baseline_direction_err_deg", "rel_rotation_vs_nominal_deg", "baseline_ratio"]
+            keys += ["baseline_direction_vs_adjusted_deg", "rel_rotation_vs_adjusted_deg",
+                     "baseline_ratio_vs_adjusted"] if adj else []
+            sec.blocks.append(table(
+                "Stereo check per calibration position: each position's own stereo pose (PnP with the nominal "
+                "cameras) vs the nominal rig of session.yaml" + (" and vs the adjusted rig" if adj else ""),
+                head, [[c.get(k) for k in keys] for c in ck],
+                note="The nominal rig is a starting value: a few degrees from it are expected, and only a gross "
+                     "miss (left and right swapped: ~180 deg) refuses the images (orient.stereo_* checks). "
+                     "Against the adjusted rig the figures show how far each position's own pose, with the "
+                     "nominal cameras, is from the final answer."))
         folded = []
         rows = []
         for side in ("left", "right"):

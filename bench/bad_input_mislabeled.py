@@ -1,0 +1,82 @@
+"""Mislabeled inputs (issue 20): files that parse but are the wrong ones. Every case is a file
+manipulation of the bench_small copy; "another session" is the same bench rendered with
+another seed (``simulator.ensure_session("bench_small", seed=2)``: another rig, arm error,
+terrain and noise), rendered on first use.
+
+The issue's goal for each: exit 2 naming the files (``where``), or, for an image a stage can
+set aside, exit 0 with a warning naming it (``warns``) and the accuracy still within its goal.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+from bad_input_breakers import Case, both, copy_over, img, noise, swap
+
+OTHER_SEED = 2
+"""The seed of "another session" of the bench."""
+
+
+@functools.cache
+def other_session() -> Path:
+    """bench_small rendered with :data:`OTHER_SEED` (the shared render cache applies)."""
+    from simulator import ensure_session
+    return Path(ensure_session(os.environ.get("BAD_INPUTS_OTHER_SCENE", "bench_small"), seed=OTHER_SEED))
+
+
+def from_other(rel: str, dst: str | None = None) -> Callable[[Path], None]:
+    """Replace ``dst`` (default ``rel``) by the other session's ``rel``."""
+    def f(root: Path) -> None:
+        (root / (dst or rel)).unlink()
+        shutil.copyfile(other_session() / rel, root / (dst or rel))
+    return f
+
+
+def _pair(top: str) -> tuple[str, str]:
+    return f"{top}/left.png", f"{top}/right.png"
+
+
+def mislabeled_cases() -> list[Case]:
+    """One case per mislabeled-input class of issue 20 (calibration, registration, survey, LAZMA)."""
+    C: list[Case] = []
+
+    def add(name: str, breaker: Callable[[Path], None], where: str, warns: str = "") -> None:
+        C.append(Case(f"mislabeled: {name}", "mislabeled", breaker, "either" if warns else "refuse", where,
+                      upfront=False, warns=warns))
+
+    cal_l, cal_r = _pair("calibration/to_left")
+    ctr_l, ctr_r = _pair("calibration/to_center")
+    p2_l, p2_r = _pair("registration/pose_02")
+    p3_l, p3_r = _pair("registration/pose_03")
+    ref, ctl = "lazma/reference_left.png", "lazma/control_left.png"
+    # ---- calibration (detect_marks / orient)
+    add("calibration left/right swapped in one position", swap(cal_l, cal_r), "calibration/to_left/")
+    add("calibration same image in two slots (right = left)", copy_over(ctr_l, ctr_r), ctr_l)
+    add("calibration same image in two positions", copy_over(cal_l, ctr_l), cal_l)
+    add("calibration image of another session", from_other(ctr_l), "calibration/to_center/")
+    add("calibration position of another session (both images)", both(from_other(ctr_l), from_other(ctr_r)),
+        "calibration/")
+    # ---- registration (detect_marks / register_arm)
+    add("registration pose's images from another pose", both(copy_over(p2_l, p3_l), copy_over(p2_r, p3_r)), p2_l)
+    add("registration same image in two slots (right = left)", copy_over(p3_l, p3_r), p3_l)
+    add("registration left/right swapped in one pose", swap(p3_l, p3_r), "registration/pose_03/", warns="pose_03")
+    add("registration left image of another pose", copy_over(p2_l, p3_l), p2_l)
+    add("registration image of another session", from_other(p3_l), "registration/pose_03/", warns="pose_03")
+    add("registration pose of another session (both images)", both(from_other(p3_l), from_other(p3_r)),
+        "registration", warns="pose_03")
+    # ---- survey (build_dem: another helper implements the refusals)
+    add("survey right = copy of left", copy_over("survey/left.png", "survey/right.png"), "survey/")
+    add("survey swapped", swap("survey/left.png", "survey/right.png"), "survey/")
+    add("survey of another session", both(from_other("survey/left.png"), from_other("survey/right.png")),
+        "survey/")
+    add("survey right of another session", from_other("survey/right.png"), "survey/")
+    add("survey noise", both(img("survey/left.png", noise), img("survey/right.png", noise)), "survey/")
+    # ---- LAZMA (align_lazma: another helper implements the refusals)
+    add("lazma reference and control swapped", swap(ref, ctl), "lazma/")
+    add("lazma reference given twice (control = reference)", copy_over(ref, ctl), "lazma/")
+    add("lazma control of another session", from_other(ctl), "lazma/")
+    add("lazma reference of another session", from_other(ref), "lazma/")
+    return C

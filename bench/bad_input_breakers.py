@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import yaml
 
+
 @dataclass
 class Case:
     """One broken copy.

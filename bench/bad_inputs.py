@@ -47,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bad_input_breakers import Case  # noqa: E402
 from bad_input_cases import cases  # noqa: E402
+
 from pipeline.common.images import _png_is_complete  # noqa: E402  (the reader's own check of a whole PNG)
 
 WORK = ROOT / ".cache" / "bad_inputs"

@@ -171,15 +171,20 @@ def run(ctx: StageContext) -> StageResult:
         if img.shape != (nominal["left"].height, nominal["left"].width):
             raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
                                       f"{nominal['left'].width}x{nominal['left'].height}")
-        digests[rel] = pixel_digest(img)
         return img
 
     calib = [i for i in images if i["kind"] == "calibration"]
     regis = [i for i in images if i["kind"] == "registration"]
+    # (0) every image in its own slot (no copy in two slots), before any detection
+    for info in images:
+        img = load(info["rel"])
+        digests[info["rel"]] = pixel_digest(img)
+        if info["kind"] == "calibration":
+            gray[info["rel"]] = img
+    checks = enforce([distinct_images(digests, "detect_marks")])
     # (1) calibration images with the nominal cameras
     for info in ctx.progress(calib, "calibration images"):
-        img = load(info["rel"])
-        gray[info["rel"]] = img
+        img = gray[info["rel"]]
         dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp,
                                          quick=p.prefit_cameras)
     # (2) camera prefit (the lens model for the detector only)
@@ -208,7 +213,6 @@ def run(ctx: StageContext) -> StageResult:
         finish(info, gray.pop(info["rel"]))
     for info in ctx.progress(regis, "registration images"):
         finish(info, load(info["rel"]))
-    checks = enforce([distinct_images(digests, "detect_marks")])
     write_artifact(ctx.outputs["detections"], Detections.build({
         "images": summary,
         "cameras_used": {k: v.to_json() for k, v in cams.items()},

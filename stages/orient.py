@@ -294,7 +294,9 @@ def solve(s: Session, obs: Observations, positions: list[str], p: Params,
     if not np.isfinite(adj.sigma0):
         raise StageFailure("calibration/", "the adjustment diverged")
     rms = image_rms(adj.residuals_px, obs.image_index, len(obs.images))
-    checks += enforce(image_fit(obs.images, rms, p.image_fit_k, p.image_fit_warn_k))
+    fits = image_fit(obs.images, rms, p.image_fit_k, p.image_fit_warn_k)
+    enforce(sorted(fits, key=lambda c: -(c.measured or 0.0)))      # the worst image is the one named
+    checks += fits
     return adj, poses, checks
 
 

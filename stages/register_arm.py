@@ -20,8 +20,8 @@ from pipeline.common.errors import StageFailure
 from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.checks import enforce
+from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
     MarksTest,
@@ -127,10 +127,10 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
                 del measured[n]
     checks: list[CheckRec] = []
     for pm in poses:
-        pg, mt = gauged.get(pm.name), tests.get(pm.name)
+        g, mt = gauged.get(pm.name), tests.get(pm.name)
         checks += pose_checks(
             pm.name, [images[pm.name]["left"], images[pm.name]["right"]], problems.get(pm.name),
-            None if pg is None else pg.fit_rms_mm, None if pg is None else float(np.max(pg.gap_px)),
+            None if g is None else g.fit_rms_mm, None if g is None else float(np.max(g.gap_px)),
             params.max_fit_rms_mm, params.max_gap_px, None if mt is None or params.marks_chi2_level >= 1 else mt.chi2,
             None if mt is None else chi2_bound(mt.dof, params.marks_chi2_level, scale), chi2_why.get(pm.name))
     return measured, dropped, tests, checks

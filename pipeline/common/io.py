@@ -145,7 +145,7 @@ def write_mesh_ply(path: Path, mesh: Any) -> None:
     try:
         with tempfile.TemporaryDirectory(prefix="mesh-") as d:
             tmp = Path(d) / "mesh.ply"
-            if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False) or not tmp.is_file():
+            if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False) or not tmp.is_file():
                 raise OutputError(str(path), "open3d could not write the mesh (temporary folder "
                                              f"{tempfile.gettempdir()} full?)")
             data = tmp.read_bytes()

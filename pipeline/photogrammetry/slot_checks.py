@@ -78,12 +78,18 @@ def distinct_images(digests: Mapping[str, str], stage: str, what: str = "calibra
 # --------------------------------------------------------------------------- calibration: one image
 
 
+def _short(image: str) -> str:
+    """``calibration/to_left/left.png`` → ``to_left.left`` (for check names)."""
+    return image.removeprefix("calibration/").rsplit(".", 1)[0].replace("/", ".")
+
+
 def pnp_fit(image: str, rms_px: float, n: int, in_front: bool, max_rms_px: float) -> CheckRec:
     """An image's dots fit one camera pose (PnP with the nominal camera), in front of the camera.
 
     A non-finite ``rms_px`` (no pose found) or a pose behind the camera fails."""
     ok = in_front and np.isfinite(rms_px)
-    return at_most("orient.pnp_fit", f"the {n} dots of {image} against one camera pose with the nominal camera",
+    return at_most(f"orient.pnp_fit.{_short(image)}",
+                   f"the {n} dots of {image} against one camera pose with the nominal camera",
                    rms_px if ok else float("nan"), max_rms_px, "px",
                    threshold_basis="the nominal camera's misfit (focal and distortion a few % off) with margin: "
                                    "a gross test of the dots' identities",
@@ -212,7 +218,7 @@ def image_fit(images: Sequence[str], rms_px: np.ndarray, k: float, warn_k: float
     med = float(np.nanmedian(rms_px)) if np.isfinite(rms_px).any() else float("nan")
     out = []
     for img, r in zip(images, rms_px):
-        name = f"orient.image_fit.{img.removeprefix('calibration/').rsplit('.', 1)[0].replace('/', '.')}"
+        name = f"orient.image_fit.{_short(img)}"
         if not np.isfinite(r) or not np.isfinite(med) or med <= 0:
             out.append(skipped(name, f"the residual RMS of {img} against the median image's", "x median",
                                "no residuals to compare", [img]))

@@ -176,3 +176,36 @@ def test_full_disk_mid_run_keeps_the_earlier_stages(oriented: Path, tmp_path: Pa
         json.loads((out / "run.json").read_text())      # whole (the old one, or the new one if it fit)
     finally:
         next(gen, None)
+
+
+# --------------------------------------------------------------------------- the engine (toy stages)
+
+
+def test_stage_warnings_count_in_metrics(minimal_session: Path, tmp_path: Path):
+    """``warnings.count`` counts every warning of the run: the session's and each stage's (here
+    3 of make_b and 2 of make_d), also when those stages are skipped on a rerun."""
+    from tests.pipeline.test_engine import _config, _run
+    cfg = _config(tmp_path, make_b={"warn": 3}, make_d={"warn": 2})
+    for _ in range(2):
+        o = _run(minimal_session, cfg)
+        assert o.exit_code == 0
+        m = json.loads((minimal_session / "out" / "metrics.json").read_text())
+        session_w = json.loads((minimal_session / "out" / "run.json").read_text())["warnings"]
+        assert m["warnings.count"] == 5 + len(session_w)
+
+
+def test_a_stage_writing_on_a_full_disk_is_exit_2(minimal_session: Path, tiny_fs: Path, tmp_path: Path, capsys):
+    """A stage's own unchecked write (the toy's ``write_text``) on a full ``--out``: the runner
+    turns ENOSPC into ``error: <path>: No space left on device`` (exit 2, not a traceback), the
+    stages before it stay committed whole and nothing partial is left."""
+    from pipeline.cli import main
+    from tests.pipeline.test_engine import _config
+    cfg = _config(tmp_path, make_b={"files": 40})      # 40 files of 16 kB: more than the tmpfs holds
+    out = tiny_fs / "out"
+    code = main(["run", str(minimal_session), "--config", str(cfg), "--out", str(out)])
+    assert code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == f"error: {out}: {NOSPACE}"              # a write(2) error names no file: the folder
+    assert len((out / "a.txt").read_text()) == 16          # make_a, committed before, whole
+    assert not (out / "b").exists()
+    assert _leftovers(out) == []

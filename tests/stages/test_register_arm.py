@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.common.errors import StageFailure
+from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.io import read_json, write_json
 from pipeline.engine.stage import StageContext
 from pipeline.photogrammetry.geometry import Camera, Transform
@@ -258,7 +258,8 @@ def test_swapped_pose_images_refused(fed: Path, bench_small_session: Path, tmp_p
     (reg_marks / "pose_01").rename(reg_marks / "tmp")
     (reg_marks / "pose_02").rename(reg_marks / "pose_01")
     (reg_marks / "tmp").rename(reg_marks / "pose_02")
-    with pytest.raises(StageFailure) as ei:
+    with pytest.raises(InputFileError) as ei:
         run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"])
-    assert ei.value.where == "registration.poses"
+    assert ei.value.where == "registration.poses, registration/"
     assert "do not agree" in ei.value.what and "more than 20 mm" in ei.value.what
+    assert "register_arm.gzu_residual" in ei.value.what

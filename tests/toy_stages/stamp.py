@@ -15,6 +15,7 @@ class Params(StageParams):
     sleep_s: float = 0.0
     fail: bool = False
     crash: bool = False
+    warn: int = 0
 
 
 def _digest(ctx: StageContext) -> str:
@@ -40,4 +41,5 @@ def run(ctx: StageContext) -> StageResult:
                 time.sleep(ctx.params.sleep_s)
         else:
             path.write_text(stamp)
-    return StageResult(metrics={"stamp_len": len(stamp)}, details={"stamp": stamp})
+    return StageResult(metrics={"stamp_len": len(stamp)}, details={"stamp": stamp},
+                       warnings=[f"toy warning {k}" for k in range(ctx.params.warn)])

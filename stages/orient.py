@@ -45,7 +45,14 @@ from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, wri
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
-from pipeline.photogrammetry.slot_checks import calibration_pnp, image_fit, image_rms, stereo_row, stereo_vs_nominal
+from pipeline.photogrammetry.slot_checks import (
+    calibration_pnp,
+    dot_fit,
+    image_fit,
+    image_rms,
+    stereo_row,
+    stereo_vs_nominal,
+)
 from pipeline.session.manifest import Session
 
 
@@ -71,12 +78,16 @@ class Params(StageParams):
     max_pnp_rms_px: float = 25.0
     """A calibration image whose dots do not fit one camera pose within this RMS (with the nominal
     camera) fails (wrong object or identity), px."""
-    image_fit_k: float = 10.0
-    """A calibration image whose residual RMS after the joint adjustment (all its dots, rejected
-    ones too) is this many times the median image's is refused (an image of another position or
-    session the rig cannot explain; ``pipeline.photogrammetry.slot_checks.image_fit``)."""
-    image_fit_warn_k: float = 4.0
-    """... and one above this many times warns."""
+    dot_fit_k: float = 10.0
+    """The calibration is refused when the joint adjustment's residual RMS (all dots, rejected ones
+    too) exceeds this many times the expected residual length from the detector's σ (an image of
+    another position or session the rig cannot explain together with the others; the position
+    whose images fit worst is named: ``pipeline.photogrammetry.slot_checks.dot_fit``).
+    bench_small fits at 1.8; one image's dots moved by 3-8 px or turned by 0.5-2 deg: 49-85."""
+    dot_fit_warn_k: float = 4.0
+    """... and warns above this many times."""
+    image_fit_warn_k: float = 3.0
+    """A calibration image whose residual RMS is this many times the other positions' median warns."""
     min_dots_per_image: int = 8
     """Fewest dots an image must give to take part."""
     opencv_crosscheck: bool = True
@@ -294,8 +305,8 @@ def solve(s: Session, obs: Observations, positions: list[str], p: Params,
     if not np.isfinite(adj.sigma0):
         raise StageFailure("calibration/", "the adjustment diverged")
     rms = image_rms(adj.residuals_px, obs.image_index, len(obs.images))
-    fits = image_fit(obs.images, rms, p.image_fit_k, p.image_fit_warn_k)
-    enforce(sorted(fits, key=lambda c: -(c.measured or 0.0)))      # the worst image is the one named
+    fits = image_fit(obs.images, rms, p.image_fit_warn_k)
+    checks += enforce([dot_fit(obs.images, rms, float(np.median(obs.sigma)), p.dot_fit_k, p.dot_fit_warn_k)])
     checks += fits
     return adj, poses, checks
 

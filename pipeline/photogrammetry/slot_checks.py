@@ -36,7 +36,7 @@ from pipeline.photogrammetry.checks import at_least, at_most, skipped
 from pipeline.photogrammetry.geometry import Camera, Transform, rotation_angle_deg
 
 __all__ = ["pixel_digest", "distinct_images", "pnp_fit", "calibration_pnp", "stereo_vs_nominal", "stereo_row",
-           "image_rms", "image_fit", "pose_checks", "chi2_bound", "gzu_residual"]
+           "image_rms", "image_fit", "dot_fit", "pose_checks", "chi2_bound", "gzu_residual"]
 
 
 # --------------------------------------------------------------------------- the same image twice
@@ -199,39 +199,77 @@ def image_rms(residuals_px: np.ndarray, image_index: np.ndarray, n_images: int) 
     return out
 
 
-def image_fit(images: Sequence[str], rms_px: np.ndarray, k: float, warn_k: float) -> list[CheckRec]:
-    """Per calibration image: its residual RMS after the joint adjustment against the median
-    image's (all dots, rejected ones too).
+def _others_median(rms_px: np.ndarray, k: int) -> float:
+    """The median RMS of the images of every other position than image ``k``'s (two images a position)."""
+    others = [r for j, r in enumerate(rms_px) if j // 2 != k // 2 and np.isfinite(r)]
+    return float(np.median(others)) if others else float("nan")
+
+
+def image_fit(images: Sequence[str], rms_px: np.ndarray, warn_k: float) -> list[CheckRec]:
+    """Per calibration image: its residual RMS after the joint adjustment (all its dots,
+    rejected ones too) against the median of the other positions' images. Warnings only: the
+    refusal is :func:`dot_fit`'s, which these records explain.
 
     Parameters
     ----------
-    images : the image paths, in the adjustment's order (``Observations.images``)
+    images : the image paths, in the adjustment's order (``Observations.images``: two per position)
     rms_px : (n,) :func:`image_rms`
-    k, warn_k : refusal and warning levels, in units of the median image's RMS
+    warn_k : the ratio above which an image warns
 
-    An image of another session or position the rig cannot explain together with the others
-    keeps residuals of many px where every other image's are a fraction of one: its dots are
-    rejected as outliers by the robust adjustment, which would otherwise carry on silently.
-    The median image's RMS is the σ of a dot as the adjustment measures it (the threshold
-    scales with it); ``k`` allows for images seen less well than the median (far, oblique).
+    A wrong image spoils the adjusted rig for every image (on bench_small one image moved by 8 px
+    raised every image's RMS from 0.04 px to 1.2-2.4 px), so this ratio stays near 2 for the
+    wrong position's two images; it says which position, not whether.
     """
-    med = float(np.nanmedian(rms_px)) if np.isfinite(rms_px).any() else float("nan")
     out = []
-    for img, r in zip(images, rms_px):
+    for k, (img, r) in enumerate(zip(images, rms_px)):
         name = f"orient.image_fit.{_short(img)}"
+        med = _others_median(rms_px, k)
         if not np.isfinite(r) or not np.isfinite(med) or med <= 0:
-            out.append(skipped(name, f"the residual RMS of {img} against the median image's", "x median",
+            out.append(skipped(name, f"the residual RMS of {img} against the other positions' images", "x",
                                "no residuals to compare", [img]))
             continue
         ratio = float(r / med)
-        out.append(at_most(name, f"the residual RMS of {img} after the joint adjustment (all its dots, "
-                           "rejected ones too) against the median calibration image's", ratio, k, "x median",
-                           warn_at=warn_k, threshold_basis=f"{k:g} x the median image's RMS ({med:.3g} px, "
-                                                           "the dots' σ as adjusted)",
-                           evidence=f"its dots miss the adjusted rig by {r:.2f} px RMS, {ratio:.1f} x the "
-                                    f"median image's {med:.3g} px: an image of another position or session?",
-                           files=[img]))
+        out.append(at_most(name, f"the residual RMS of {img} after the joint adjustment (all its dots, rejected "
+                           "ones too) against the median of the other positions' images", ratio, warn_k, "x",
+                           refuse=False, threshold_basis="the other positions' images' RMS (the dots' σ as adjusted)",
+                           evidence=f"its dots miss the adjusted rig by {r:.3g} px RMS, {ratio:.1f} x the other "
+                                    f"positions' {med:.3g} px", files=[img]))
     return out
+
+
+def dot_fit(images: Sequence[str], rms_px: np.ndarray, dot_sigma_px: float, k: float, warn_k: float) -> CheckRec:
+    """The joint adjustment's residual RMS against the detector's σ of a dot: one check for the
+    whole calibration, naming the position whose images fit worst.
+
+    Parameters
+    ----------
+    images : the image paths (two per position); rms_px : (n,) :func:`image_rms`, px
+    dot_sigma_px : the detector's median σ of a dot coordinate, px
+    k, warn_k : refusal and warning levels, in units of ``sqrt(2)·dot_sigma_px`` (the expected
+        length of a residual)
+
+    Every image of one test object seen by one rig is explained by the rig and the positions'
+    poses within a small multiple of the detection σ (bench_small: 0.043 px RMS, 1.8 x the
+    detector's 0.017 px), whatever the session; an image of another position or session in a
+    slot cannot be, and it drags the whole rig off (bench_small with one image's dots moved by
+    8 px or turned by 2 deg: 1.2-2.0 px RMS, 50-85 x).
+    """
+    r = np.asarray(rms_px, float)
+    fin = np.isfinite(r)
+    total = float(np.sqrt(np.mean(r[fin] ** 2))) if fin.any() else float("nan")
+    unit = float(np.sqrt(2.0) * dot_sigma_px)
+    ratios = [r[j] / _others_median(r, j) if fin[j] else -1.0 for j in range(len(r))]
+    worst = int(np.argmax(ratios)) if len(r) else 0
+    pair = [images[2 * (worst // 2)], images[2 * (worst // 2) + 1]] if len(images) >= 2 else list(images)
+    per = ", ".join(f"{_short(images[j]).split('.')[0]} {r[j]:.3g}/{r[j + 1]:.3g} px" for j in range(0, len(r) - 1, 2))
+    return at_most("orient.dot_fit", "the joint adjustment's residual RMS over every calibration dot (rejected "
+                   "ones too) against the detector's σ of a dot", total / unit if unit > 0 else float("nan"), k,
+                   "x σ", warn_at=warn_k,
+                   threshold_basis=f"{k:g} x the expected residual length sqrt(2)·{dot_sigma_px:.3g} px (the "
+                                   "detector's median σ); bench_small fits at 1.8 x",
+                   evidence=f"the rig cannot explain the images together ({total:.3g} px RMS; per position left/"
+                            f"right {per}); {' and '.join(pair)} fit worst: an image of another position or session?",
+                   files=pair)
 
 
 # --------------------------------------------------------------------------- registration

@@ -11,6 +11,7 @@ from pipeline.photogrammetry.checks import enforce
 from pipeline.photogrammetry.geometry import Transform, rotvec_to_matrix
 from pipeline.photogrammetry.slot_checks import (
     distinct_images,
+    dot_fit,
     gzu_residual,
     image_fit,
     image_rms,
@@ -96,24 +97,34 @@ def test_stereo_row_compares_with_nominal_and_adjusted():
     assert row["rel_rotation_vs_adjusted_deg"] == pytest.approx(0.0, abs=1e-6)
 
 
-def test_image_fit_refuses_the_image_the_rig_cannot_explain():
-    """Five images at ~0.05 px, one at 2 px: that one fails (40 x the median), the rest pass."""
+def _residuals(bad_sd: float | None) -> tuple[np.ndarray, list[str]]:
+    """Residuals of six images (three positions) at 0.035 px per coordinate; image 4 at ``bad_sd``."""
     rng = np.random.default_rng(0)
     n = 60
     idx = np.repeat(np.arange(6), n)
     res = rng.normal(0, 0.035, (6 * n, 2))
-    res[idx == 4] = rng.normal(0, 1.4, (n, 2))
-    rms = image_rms(res, idx, 6)
-    imgs = [f"calibration/p{k // 2}/{'lr'[k % 2]}.png" for k in range(6)]
-    cs = image_fit(imgs, rms, 10.0, 4.0)
-    assert [c.result for c in cs] == ["pass"] * 4 + ["fail", "pass"]
-    assert cs[4].files == [imgs[4]] and cs[4].measured > 20
+    if bad_sd is not None:
+        res[idx >= 4] = rng.normal(0, bad_sd, (2 * n, 2))
+    return image_rms(res, idx, 6), [f"calibration/p{k // 2}/{'lr'[k % 2]}.png" for k in range(6)]
 
 
-def test_image_fit_warns_between_the_levels():
-    """An image at 5 x the median warns (level 4), refuses nothing (level 10)."""
-    cs = image_fit(["a", "b", "c", "d"], np.array([0.05, 0.05, 0.05, 0.25]), 10.0, 4.0)
-    assert [c.result for c in cs] == ["pass", "pass", "pass", "warn"]
+def test_dot_fit_passes_residuals_at_the_detection_sigma():
+    """Residuals at 0.035 px per coordinate, detector σ 0.02 px: ~1.75 x σ, pass."""
+    rms, imgs = _residuals(None)
+    c = dot_fit(imgs, rms, 0.02, 10.0, 4.0)
+    assert c.result == "pass" and 1.5 < c.measured < 2.0
+
+
+def test_dot_fit_refuses_naming_the_worst_position():
+    """One position's images at 1.4 px (an image the rig cannot explain): refused, naming that
+    position's two images; the per-image records warn on those two only."""
+    rms, imgs = _residuals(1.4)
+    c = dot_fit(imgs, rms, 0.02, 10.0, 4.0)
+    assert c.result == "fail" and c.files == ["calibration/p2/l.png", "calibration/p2/r.png"]
+    with pytest.raises(InputFileError) as ei:
+        enforce([c])
+    assert ei.value.where == "calibration/p2/l.png, calibration/p2/r.png"
+    assert [x.result for x in image_fit(imgs, rms, 3.0)] == ["pass"] * 4 + ["warn"] * 2
 
 
 def test_pose_checks_set_a_pose_aside_never_refuse():

@@ -43,7 +43,9 @@ def test_the_nominal_session_passes_every_slot_check(oriented: Path):
     assert [c["result"] for c in det["checks"]] == ["pass"]
     assert ori["checks"] and all(c["result"] == "pass" for c in ori["checks"])
     fits = [c["measured"] for c in ori["checks"] if c["name"].startswith("orient.image_fit.")]
-    assert len(fits) == 6 and max(fits) < 2.0
+    assert len(fits) == 6 and max(fits) < 1.5
+    dot_fit = next(c for c in ori["checks"] if c["name"] == "orient.dot_fit")
+    assert dot_fit["measured"] < 3.0 < dot_fit["threshold"]
     rows = ori["initial"]["stereo_checks"]
     assert all("rel_rotation_vs_adjusted_deg" in r for r in rows)
 
@@ -89,15 +91,16 @@ def _orient_inputs(oriented: Path, out: Path) -> None:
 def test_calibration_image_of_another_session_refused(oriented: Path, tmp_path: Path):
     """One calibration image whose dots sit as a camera 0.5 deg turned and 3 px shifted would
     see them (another session's image in that slot; the stereo pose vs the nominal rig still
-    passes): the joint adjustment cannot fit it with the others, and orient refuses naming it."""
+    passes): the joint adjustment cannot fit it with the others (49 x the detector's σ), and
+    orient refuses naming that position's two images."""
     out = tmp_path / "out"
     _orient_inputs(oriented, out)
     _shift_marks(out / "marks/calibration/to_center/left.png.csv", 3.0, -2.0, 0.5)
     with pytest.raises(InputFileError) as ei:
         run_stage("orient", oriented, out, ["detections", "marks"],
                   ["orientation", "orient_residuals", "colmap", "stereo_opencv"], opencv_crosscheck=False)
-    assert "calibration/to_center/left.png" in ei.value.where
-    assert "orient.image_fit.to_center" in ei.value.what and "x the median" in ei.value.what
+    assert ei.value.where == "calibration/to_center/left.png, calibration/to_center/right.png"
+    assert "orient.dot_fit" in ei.value.what and "another position or session" in ei.value.what
 
 
 def test_calibration_left_images_of_two_positions_swapped_refused(oriented: Path, tmp_path: Path):

@@ -155,7 +155,7 @@ def test_full_disk_mid_run_keeps_the_earlier_stages(oriented: Path, tmp_path: Pa
     detect_marks' and orient's outputs byte for byte as they were, nothing of register_arm, no
     temporary or staging file, no traceback."""
     work = working_copy(oriented, "write_faults_oriented")
-    gen = _mount(tmp_path / "fs", "24m")
+    gen = _mount(tmp_path / "fs", "64m")          # the overlays alone are 32 MB
     fs = next(gen)
     try:
         out = fs / "out"

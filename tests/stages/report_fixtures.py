@@ -125,7 +125,10 @@ def write_outputs(root: Path, size: int, *, n_overlays: int = 4, upto: str | Non
             "x_opencv_crosscheck": {"rms_px": 0.25, "baseline_mm": 200.3, "rotation_diff_deg": 0.01,
                                     "translation_diff_mm": 0.4, "fx_diff_px": [0.3, -0.2]},
             "initial": {"stereo_checks": [{"position": "to_left", "baseline_direction_err_deg": 0.5,
-                                           "rel_rotation_vs_nominal_deg": 0.3, "baseline_ratio": 1.002}]},
+                                           "rel_rotation_vs_nominal_deg": 0.3, "baseline_ratio": 1.002,
+                                           "baseline_direction_vs_adjusted_deg": 0.7,
+                                           "rel_rotation_vs_adjusted_deg": 0.1,
+                                           "baseline_ratio_vs_adjusted": 1.003}]},
         }, sid))
         with open(out / "orientation_residuals.csv", "w") as fh:
             fh.write("image,point,x,y,x_fit,y_fit,dx,dy,residual_px,sigma_px,status,reason\n")

@@ -101,6 +101,8 @@ def test_report_has_every_section_without_problems(full):
     for sid in SECTIONS:
         assert f'<section id="{sid}"' in html
     assert result.metrics["problems"] == 0, result.warnings
+    assert "vs the nominal rig of session.yaml and vs the adjusted rig" in html    # what the stereo check compares
+    assert "vs the adjusted rig)" not in html
     for needle in ("Detections on each image", "Residual vectors on the image", "Normalized residuals vs N(0, 1)",
                    "Stereo check per calibration position", "Correlation of the estimated parameters",
                    "Cross-check against cv2.stereoCalibrate", "GZU residual per pose", "Working area, top view",

@@ -3,10 +3,13 @@ orientation, ``pipeline.photogrammetry.adjustment``).
 
 Reads the dot centres of the calibration images (``marks/``, ``detections.json``),
 starts from the nominal cameras alone (PnP per image, then combined), checks that the
-images are what the manifest says (every board seen, every position identified, left
-and right not swapped), adjusts the 23 orientation parameters + baseline +
-self-calibration with a robust loss, rejects outliers with reasons, and writes
-``orientation.json`` (with the parameter covariance and the rig-state covariance),
+images are what the manifest says (every board seen; the slot checks of
+``pipeline.photogrammetry.slot_checks``: each image's dots fit one pose, each position's own
+stereo pose is near the nominal rig, so left and right are not swapped), adjusts the 23
+orientation parameters + baseline + self-calibration with a robust loss, rejects outliers with
+reasons, checks that the rig explains every image together (``orient.dot_fit``: no image of
+another position or session), and writes ``orientation.json`` (with the parameter covariance,
+the rig-state covariance and the checks),
 ``orientation_residuals.csv``, ``colmap/`` and ``stereo_opencv.yaml``. A
 cv2.stereoCalibrate solution on the same detections is written beside it
 (``x_opencv_crosscheck``).

@@ -93,6 +93,12 @@ class Params(StageParams):
     detector kept their border lines) gave 75–86."""
 
 
+def _behind(pg: PoseGzu, rig) -> bool:
+    """The pose's triangulated marks lie behind the left camera (left and right images swapped)."""
+    z = rig.osk_to_left.apply(np.asarray(pg.marks_osk, float))[:, 2]
+    return bool(np.isfinite(z).any() and np.nanmedian(z) < 0)
+
+
 def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str, str]]
                  ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest], list[CheckRec]]:
     """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
@@ -111,6 +117,8 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
             if np.all(np.isfinite(pg.gzu_osk)):
                 tests[pm.name] = marks_test(pm, design, rig, pg)
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
+            if why is not None and _behind(pg, rig):
+                why += " (the marks triangulate behind the cameras: left and right images swapped?)"
             if why is None:
                 measured[pm.name] = pg
         else:
@@ -132,7 +140,8 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
             pm.name, [images[pm.name]["left"], images[pm.name]["right"]], problems.get(pm.name),
             None if g is None else g.fit_rms_mm, None if g is None else float(np.max(g.gap_px)),
             params.max_fit_rms_mm, params.max_gap_px, None if mt is None or params.marks_chi2_level >= 1 else mt.chi2,
-            None if mt is None else chi2_bound(mt.dof, params.marks_chi2_level, scale), chi2_why.get(pm.name))
+            None if mt is None else chi2_bound(mt.dof, params.marks_chi2_level, scale), chi2_why.get(pm.name),
+            behind=g is not None and _behind(g, rig))
     return measured, dropped, tests, checks
 
 

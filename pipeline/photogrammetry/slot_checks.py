@@ -278,7 +278,7 @@ def dot_fit(images: Sequence[str], rms_px: np.ndarray, dot_sigma_px: float, k: f
 def pose_checks(pose: str, files: Sequence[str], problem: str | None, fit_rms_mm: float | None,
                 gap_px: float | None, max_fit_rms_mm: float, max_gap_px: float,
                 chi2: float | None = None, chi2_bound: float | None = None,
-                chi2_why: str | None = None) -> list[CheckRec]:
+                chi2_why: str | None = None, behind: bool = False) -> list[CheckRec]:
     """A registration pose's own checks; a miss sets the pose aside (``warn``), it never refuses.
 
     Parameters
@@ -290,6 +290,7 @@ def pose_checks(pose: str, files: Sequence[str], problem: str | None, fit_rms_mm
     max_fit_rms_mm, max_gap_px : the levels that set the pose aside
     chi2, chi2_bound, chi2_why : the marks' χ² test (:class:`~pipeline.photogrammetry.registration.MarksTest`)
         and its bound, with its reason when it fails
+    behind : the triangulated marks lie behind the left camera (what left and right swapped give)
 
     An image of another pose or session in one of the pose's slots: the left and right marks
     no longer meet (ray gap of many px) or their triangulation is not the design's shape.
@@ -307,7 +308,9 @@ def pose_checks(pose: str, files: Sequence[str], problem: str | None, fit_rms_mm
            at_most(f"register_arm.marks_shape.{pose}", f"the triangulated arm marks of {pose} against their "
                    "design geometry, RMS", float("nan") if fit_rms_mm is None else fit_rms_mm, max_fit_rms_mm, "mm",
                    refuse=False, threshold_basis="a gross test: the marks' σ is a fraction of a mm",
-                   evidence="set aside: the marks do not fit their design geometry", files=fs)]
+                   evidence="set aside: the marks do not fit their design geometry"
+                            + (" (they triangulate behind the cameras: left and right images swapped?)" if behind
+                               else ""), files=fs)]
     if chi2 is not None and chi2_bound is not None and np.isfinite(chi2):
         out.append(at_most(f"register_arm.marks_chi2.{pose}", f"the arm marks of {pose} against the design "
                            "geometry, in their σ (χ²)", chi2, chi2_bound, "", refuse=False,

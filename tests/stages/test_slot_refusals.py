@@ -148,3 +148,21 @@ def test_checks_in_metrics_warnings_count(oriented: Path):
                   for p in (oriented / "out" / "metrics").glob("*.json"))
     run = json.loads((oriented / "out" / "run.json").read_text())
     assert m["warnings.count"] == stage_w + len(run.get("warnings") or [])
+
+
+def test_registration_left_right_swapped_set_aside_with_the_hint(oriented: Path, tmp_path: Path):
+    """pose_03's left and right marks swapped: the marks triangulate behind the cameras, the pose
+    is set aside with a warning naming its files and suggesting the swap; five poses register."""
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("marks", "detections.json", "orientation.json"):
+        src = oriented / "out" / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, out / name)
+    d = out / "marks/registration/pose_03"
+    (d / "left.png.csv").rename(d / "x.csv")
+    (d / "right.png.csv").rename(d / "left.png.csv")
+    (d / "x.csv").rename(d / "right.png.csv")
+    res = run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"])
+    w = [x for x in res.warnings if "pose_03" in x]
+    assert w and "registration/pose_03/right.png" in w[0] and "swapped" in w[0], res.warnings
+    assert read_json(out / "registration.json")["n_poses_used"] == 5

@@ -17,8 +17,6 @@ cv2.stereoCalibrate solution on the same detections is written beside it
 
 from __future__ import annotations
 
-import csv
-import io
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
@@ -44,7 +42,7 @@ from pipeline.photogrammetry.adjustment import (
 )
 from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution
 from pipeline.photogrammetry.checks import enforce, warnings_of
-from pipeline.photogrammetry.colmap_export import ColmapImage, write_colmap, write_stereo_yaml
+from pipeline.photogrammetry.colmap_export import residuals_csv, write_adjustment_colmap, write_stereo_yaml
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
@@ -217,47 +215,6 @@ def _orientation_json(adj: Adjustment, obs: Observations, positions: list[str], 
     return d
 
 
-def _residuals_csv(path: Path, adj: Adjustment, obs: Observations) -> None:
-    rejected = {(q.image, q.label): q.reason for q in adj.rejections}
-    pred = obs.xy + adj.residuals_px
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status",
-                "reason"])
-    for k in range(len(obs)):
-        img = obs.images[obs.image_index[k]]
-        dx, dy = adj.residuals_px[k]
-        ok = bool(adj.inliers[k])
-        w.writerow([img, obs.label[k], f"{obs.xy[k, 0]:.4f}", f"{obs.xy[k, 1]:.4f}", f"{pred[k, 0]:.4f}",
-                    f"{pred[k, 1]:.4f}", f"{dx:.4f}", f"{dy:.4f}", f"{np.hypot(dx, dy):.4f}",
-                    f"{obs.sigma[k] * adj.sigma0:.4f}", "inlier" if ok else "rejected",
-                    "" if ok else rejected.get((img, obs.label[k]), "")])
-    atomic_write_text(path, buf.getvalue())
-
-
-def _colmap(folder: Path, adj: Adjustment, obs: Observations, positions: list[str]) -> None:
-    sol = adj.solution
-    points: dict[int, np.ndarray] = {}
-    errors: dict[int, list[float]] = {}
-    key_to_id: dict[tuple[int, str], int] = {}
-    images = []
-    for k, img in enumerate(obs.images):
-        pi, si = k // 2, k % 2
-        sel = np.flatnonzero((obs.image_index == k) & adj.inliers)
-        ids = []
-        for q in sel:
-            key = (pi, obs.label[q])
-            if key not in key_to_id:
-                key_to_id[key] = len(key_to_id) + 1
-                points[key_to_id[key]] = sol.positions_to_osk[positions[pi]].apply(obs.X[q])
-            pid = key_to_id[key]
-            ids.append(pid)
-            errors.setdefault(pid, []).append(float(np.hypot(*adj.residuals_px[q])))
-        images.append(ColmapImage(img, si + 1, sol.osk_to(SIDES[si]), obs.xy[sel], np.asarray(ids, int)))
-    write_colmap(folder, {1: sol.left, 2: sol.right}, images, points,
-                 {k: float(np.mean(v)) for k, v in errors.items()})
-
-
 def opencv_crosscheck(obs: Observations, positions: list[str], reference: str, nominal: dict[str, Camera],
                 fit_k3: bool, log) -> tuple[dict[str, Any] | None, dict[str, float]]:
     try:
@@ -343,8 +300,8 @@ def run(ctx: StageContext) -> StageResult:
     d = _orientation_json(adj, obs, positions, reference, size, poses, rows, cross)
     d["checks"] = checks
     write_artifact(ctx.outputs["orientation"], Orientation.build(d, s.id))
-    _residuals_csv(ctx.outputs["orient_residuals"], adj, obs)
-    _colmap(ctx.outputs["colmap"], adj, obs, positions)
+    atomic_write_text(ctx.outputs["orient_residuals"], residuals_csv(adj, obs))
+    write_adjustment_colmap(ctx.outputs["colmap"], adj, obs, positions)
     write_stereo_yaml(ctx.outputs["stereo_opencv"], adj.solution.left, adj.solution.right, adj.solution.left_to_right)
     # figures
     sol = adj.solution

@@ -10,6 +10,9 @@ pixel coordinate (SESSION_FORMAT.md).
 
 from __future__ import annotations
 
+import csv
+import io
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.common.io import atomic_write_text, make_dirs
+from pipeline.photogrammetry.adjustment import SIDES, Adjustment, Observations
 from pipeline.photogrammetry.geometry import Camera, Transform
 
 COLMAP_OFFSET = 0.5
@@ -114,3 +118,50 @@ def read_stereo_yaml(path: Path) -> dict[str, np.ndarray]:
         return {k: fs.getNode(k).mat() for k in ("image_size", "K1", "D1", "K2", "D2", "R", "T")}
     finally:
         fs.release()
+
+
+# --------------------------------------------------------------------------- from the joint adjustment
+
+
+def residuals_csv(adj: Adjustment, obs: Observations) -> str:
+    """``orientation_residuals.csv``: one row per dot observation (image, point, measured and
+    fitted pixel, residual, σ as adjusted, inlier or rejected with its reason)."""
+    rejected = {(q.image, q.label): q.reason for q in adj.rejections}
+    pred = obs.xy + adj.residuals_px
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status",
+                "reason"])
+    for k in range(len(obs)):
+        img = obs.images[obs.image_index[k]]
+        dx, dy = adj.residuals_px[k]
+        ok = bool(adj.inliers[k])
+        w.writerow([img, obs.label[k], f"{obs.xy[k, 0]:.4f}", f"{obs.xy[k, 1]:.4f}", f"{pred[k, 0]:.4f}",
+                    f"{pred[k, 1]:.4f}", f"{dx:.4f}", f"{dy:.4f}", f"{np.hypot(dx, dy):.4f}",
+                    f"{obs.sigma[k] * adj.sigma0:.4f}", "inlier" if ok else "rejected",
+                    "" if ok else rejected.get((img, obs.label[k]), "")])
+    return buf.getvalue()
+
+
+def write_adjustment_colmap(folder: Path, adj: Adjustment, obs: Observations, positions: Sequence[str]) -> None:
+    """The joint adjustment's rig, images and dots (inliers) as a COLMAP text model in ``folder``."""
+    sol = adj.solution
+    points: dict[int, np.ndarray] = {}
+    errors: dict[int, list[float]] = {}
+    key_to_id: dict[tuple[int, str], int] = {}
+    images = []
+    for k, img in enumerate(obs.images):
+        pi, si = k // 2, k % 2
+        sel = np.flatnonzero((obs.image_index == k) & adj.inliers)
+        ids = []
+        for q in sel:
+            key = (pi, obs.label[q])
+            if key not in key_to_id:
+                key_to_id[key] = len(key_to_id) + 1
+                points[key_to_id[key]] = sol.positions_to_osk[positions[pi]].apply(obs.X[q])
+            pid = key_to_id[key]
+            ids.append(pid)
+            errors.setdefault(pid, []).append(float(np.hypot(*adj.residuals_px[q])))
+        images.append(ColmapImage(img, si + 1, sol.osk_to(SIDES[si]), obs.xy[sel], np.asarray(ids, int)))
+    write_colmap(folder, {1: sol.left, 2: sol.right}, images, points,
+                 {k: float(np.mean(v)) for k, v in errors.items()})

@@ -71,7 +71,7 @@ def distinct_images(digests: Mapping[str, str], stage: str, what: str = "calibra
     files = [f for g in groups for f in g]
     ev = "; ".join(f"{' and '.join(g)} hold the same pixels" for g in groups)
     return at_most(f"{stage}.distinct_images", f"the decoded pixels of every {what} image against every other",
-                   dup, 0, "images", threshold_basis="two exposures are never equal pixel for pixel (sensor noise)",
+                   dup, 0, "copies", threshold_basis="two exposures are never equal pixel for pixel (sensor noise)",
                    evidence=f"{ev}: the same image in two slots" if groups else "", files=files)
 
 

@@ -24,13 +24,12 @@ import dataclasses
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 from pydantic import Field
 
 from pipeline.artifacts import CheckRec, DemMeta, write_artifact
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
-from pipeline.common.io import write_geotiff, write_grid_png, write_world_file
+from pipeline.common.io import write_geotiff, write_grid_png, write_mesh_ply, write_world_file
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
@@ -139,11 +138,8 @@ def run(ctx: StageContext) -> StageResult:
                   description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
     if "ortho_world" in out:
         write_world_file(out["ortho_world"], *at, g.rows)
-    if not o3d.io.write_triangle_mesh(out["mesh"], mesh, write_ascii=False):
-        raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")
-    ok = write_grid_png(out["ortho"], np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
-    if not ok:
-        raise StageFailure("dem/ortho.png", "could not write the orthoimage")
+    write_mesh_ply(out["mesh"], mesh)
+    write_grid_png(out["ortho"], np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
 
     z = dem.z[np.isfinite(dem.z)]
     s = dem.sigma[np.isfinite(dem.sigma)]

@@ -24,9 +24,10 @@ import numpy as np
 from pipeline.artifacts import Detections, write_artifact
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
-from pipeline.common.io import write_dots_csv, write_marks_csv
+from pipeline.common.io import write_dots_csv, write_marks_csv, write_png
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
+from pipeline.photogrammetry.checks import enforce
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.marks import (
     BoardModel,
@@ -37,6 +38,7 @@ from pipeline.photogrammetry.marks import (
     detect_image,
     overlay,
 )
+from pipeline.photogrammetry.slot_checks import distinct_images, pixel_digest
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
@@ -142,8 +144,7 @@ def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mar
         write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
                                                 for k, v in sorted(det.marks.items())])
     ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
-    (ov_dir / ov_rel).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(ov_dir / ov_rel), overlay(img, det, overlay_max_side))
+    write_png(ov_dir / ov_rel, overlay(img, det, overlay_max_side))
     return _image_summary(info, det, marks_rel, ov_rel)
 
 
@@ -163,6 +164,7 @@ def run(ctx: StageContext) -> StageResult:
     warnings: list[str] = []
     dets: dict[str, ImageDetection] = {}
     gray: dict[str, np.ndarray] = {}
+    digests: dict[str, str] = {}
 
     def load(rel: str) -> np.ndarray:
         img = read_gray(s.path(rel), rel)
@@ -173,10 +175,16 @@ def run(ctx: StageContext) -> StageResult:
 
     calib = [i for i in images if i["kind"] == "calibration"]
     regis = [i for i in images if i["kind"] == "registration"]
+    # (0) every image in its own slot (no copy in two slots), before any detection
+    for info in images:
+        img = load(info["rel"])
+        digests[info["rel"]] = pixel_digest(img)
+        if info["kind"] == "calibration":
+            gray[info["rel"]] = img
+    checks = enforce([distinct_images(digests, "detect_marks")])
     # (1) calibration images with the nominal cameras
     for info in ctx.progress(calib, "calibration images"):
-        img = load(info["rel"])
-        gray[info["rel"]] = img
+        img = gray[info["rel"]]
         dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp,
                                          quick=p.prefit_cameras)
     # (2) camera prefit (the lens model for the detector only)
@@ -211,6 +219,7 @@ def run(ctx: StageContext) -> StageResult:
         "camera_prefit": prefit,
         "boards": sorted(models),
         "arm_marks": sorted(arm_by_name),
+        "checks": checks,
     }, s.id))
     # figures
     cal_counts = [summary[i["rel"]]["n_dots"] for i in calib]

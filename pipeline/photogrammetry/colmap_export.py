@@ -10,6 +10,9 @@ pixel coordinate (SESSION_FORMAT.md).
 
 from __future__ import annotations
 
+import csv
+import io
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +20,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.common.io import atomic_write_text, make_dirs
+from pipeline.photogrammetry.adjustment import SIDES, Adjustment, Observations
 from pipeline.photogrammetry.geometry import Camera, Transform
 
 COLMAP_OFFSET = 0.5
@@ -56,12 +61,12 @@ def write_colmap(folder: Path, cameras: dict[int, Camera], images: list[ColmapIm
     points : 3D point id → (3,) OSK, mm
     errors : 3D point id → mean reprojection error, px
     """
-    folder.mkdir(parents=True, exist_ok=True)
+    make_dirs(folder)
     lines = ["# Camera list with one line of data per camera:",
              "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
              f"# Number of cameras: {len(cameras)}"]
     lines += [camera_line(k, c) for k, c in sorted(cameras.items())]
-    (folder / "cameras.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(folder / "cameras.txt", "\n".join(lines) + "\n")
     tracks: dict[int, list[tuple[int, int]]] = {k: [] for k in points}
     lines = ["# Image list with two lines of data per image:",
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
@@ -78,7 +83,7 @@ def write_colmap(folder: Path, cameras: dict[int, Camera], images: list[ColmapIm
             if int(pid) in tracks:
                 tracks[int(pid)].append((image_id, k))
         lines.append(" ".join(pts))
-    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(folder / "images.txt", "\n".join(lines) + "\n")
     lines = ["# 3D point list with one line of data per point:",
              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
              f"# Number of points: {len(points)}"]
@@ -86,13 +91,13 @@ def write_colmap(folder: Path, cameras: dict[int, Camera], images: list[ColmapIm
         e = (errors or {}).get(pid, 0.0)
         tr = " ".join(f"{i} {k}" for i, k in tracks[pid])
         lines.append(f"{pid} {X[0]:.9g} {X[1]:.9g} {X[2]:.9g} 0 0 0 {e:.6g} {tr}")
-    (folder / "points3D.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(folder / "points3D.txt", "\n".join(lines) + "\n")
 
 
 def write_stereo_yaml(path: Path, left: Camera, right: Camera, left_to_right: Transform) -> None:
     """``K1, D1, K2, D2, R, T, image_size`` (OpenCV's stereo calibration form; T in mm)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    # OpenCV writes into memory (it gives no reason when a file write fails); the text is written checked
+    fs = cv2.FileStorage("", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | cv2.FILE_STORAGE_FORMAT_YAML)
     try:
         fs.write("image_size", np.array([[left.width, left.height]], np.int32))
         fs.write("K1", left.K)
@@ -102,7 +107,8 @@ def write_stereo_yaml(path: Path, left: Camera, right: Camera, left_to_right: Tr
         fs.write("R", left_to_right.R)
         fs.write("T", left_to_right.t.reshape(3, 1))
     finally:
-        fs.release()
+        text = fs.releaseAndGetString()
+    atomic_write_text(Path(path), text)
 
 
 def read_stereo_yaml(path: Path) -> dict[str, np.ndarray]:
@@ -112,3 +118,50 @@ def read_stereo_yaml(path: Path) -> dict[str, np.ndarray]:
         return {k: fs.getNode(k).mat() for k in ("image_size", "K1", "D1", "K2", "D2", "R", "T")}
     finally:
         fs.release()
+
+
+# --------------------------------------------------------------------------- from the joint adjustment
+
+
+def residuals_csv(adj: Adjustment, obs: Observations) -> str:
+    """``orientation_residuals.csv``: one row per dot observation (image, point, measured and
+    fitted pixel, residual, σ as adjusted, inlier or rejected with its reason)."""
+    rejected = {(q.image, q.label): q.reason for q in adj.rejections}
+    pred = obs.xy + adj.residuals_px
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status",
+                "reason"])
+    for k in range(len(obs)):
+        img = obs.images[obs.image_index[k]]
+        dx, dy = adj.residuals_px[k]
+        ok = bool(adj.inliers[k])
+        w.writerow([img, obs.label[k], f"{obs.xy[k, 0]:.4f}", f"{obs.xy[k, 1]:.4f}", f"{pred[k, 0]:.4f}",
+                    f"{pred[k, 1]:.4f}", f"{dx:.4f}", f"{dy:.4f}", f"{np.hypot(dx, dy):.4f}",
+                    f"{obs.sigma[k] * adj.sigma0:.4f}", "inlier" if ok else "rejected",
+                    "" if ok else rejected.get((img, obs.label[k]), "")])
+    return buf.getvalue()
+
+
+def write_adjustment_colmap(folder: Path, adj: Adjustment, obs: Observations, positions: Sequence[str]) -> None:
+    """The joint adjustment's rig, images and dots (inliers) as a COLMAP text model in ``folder``."""
+    sol = adj.solution
+    points: dict[int, np.ndarray] = {}
+    errors: dict[int, list[float]] = {}
+    key_to_id: dict[tuple[int, str], int] = {}
+    images = []
+    for k, img in enumerate(obs.images):
+        pi, si = k // 2, k % 2
+        sel = np.flatnonzero((obs.image_index == k) & adj.inliers)
+        ids = []
+        for q in sel:
+            key = (pi, obs.label[q])
+            if key not in key_to_id:
+                key_to_id[key] = len(key_to_id) + 1
+                points[key_to_id[key]] = sol.positions_to_osk[positions[pi]].apply(obs.X[q])
+            pid = key_to_id[key]
+            ids.append(pid)
+            errors.setdefault(pid, []).append(float(np.hypot(*adj.residuals_px[q])))
+        images.append(ColmapImage(img, si + 1, sol.osk_to(SIDES[si]), obs.xy[sel], np.asarray(ids, int)))
+    write_colmap(folder, {1: sol.left, 2: sol.right}, images, points,
+                 {k: float(np.mean(v)) for k, v in errors.items()})

@@ -14,7 +14,7 @@ from . import rng as rngmod
 from .config import Board, Command, LazmaCfg, ManipulatorCfg, PlacedPose, RigChange, Scene, TestObjectCfg, draw
 from .geometry import Camera, Rigid, rot_x, rot_y, rot_z
 from .meshes import box, cylinder
-from .prints import Constant, GzuPainted, GzuTop, Marker, PlanarPrint, marker_bits
+from .prints import BoxTexture, Constant, GzuPainted, GzuTop, Marker, PlanarPrint, marker_bits
 from .render import SceneObject
 from .terrain import _noise_image
 
@@ -260,8 +260,16 @@ def arm_objects(m: ManipulatorCfg, az_deg: float, gzu_point: np.ndarray, seed: i
         gtex, cell = gzu_texture(seed, (gx, gy))
         gz = GzuTop(R.T, -R.T @ t, top[2], gtex, -gx / 2, -gy / 2, cell)
     else:
-        gz = GzuPainted(R.T, -R.T @ t, (float(g[0]), float(g[1]), float(g[2])), (gx, gy, hz), m.gzu_pattern)
+        gz = GzuPainted(R.T, -R.T @ t, (float(g[0]), float(g[1]), float(g[2])), (gx, gy, hz), m.gzu_pattern,
+                        n_sectors=m.gzu_sectors)
     parts.append(SceneObject("arm:gzu", wbox([g[0], g[1], g[2] + hz / 2], [gx, gy, hz]), gz))
+    for i, br in enumerate(m.brackets):
+        lo = min(min(br.center_pskm_mm), 0.0) - max(br.size_mm) - 10
+        hi = max(max(br.center_pskm_mm), 0.0) + max(br.size_mm) + 10
+        tex, cell = gzu_texture(seed + 101 * (i + 1), (hi - lo, hi - lo), cell=0.5)
+        tex = (0.5 + (tex - 0.5) * br.albedo_contrast / 0.4).astype(np.float32)
+        parts.append(SceneObject(f"arm:bracket{i}", wbox(br.center_pskm_mm, br.size_mm),
+                                 BoxTexture(R.T, -R.T @ t, tex, lo, cell)))
     for name, mk in m.marks_pskm_mm.items():
         n = np.asarray(mk.normal, float)
         n /= np.linalg.norm(n)

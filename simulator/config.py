@@ -175,16 +175,28 @@ class KinematicErrorCfg(_M):
     dr_mm: Rand = 0.0
 
 
+class BracketCfg(_M):
+    """A box fixed to the arm beside the GZU (PSKM), with a fine random texture on every face."""
+
+    center_pskm_mm: tuple[float, float, float]
+    size_mm: tuple[float, float, float]
+    albedo_contrast: float = Field(0.35, description="half-range of the texture's albedo about 0.5")
+
+
 class ManipulatorCfg(_M):
     marks_pskm_mm: dict[str, MarkCfg]
     dictionary: str = "DICT_4X4_50"
     gzu_center_pskm_mm: tuple[float, float, float]
     gzu_top_pskm_mm: tuple[float, float, float]
     gzu_size_mm: tuple[float, float] = Field((80.0, 100.0), description="GZU box extent along PSKM X, Y")
-    gzu_pattern: Literal["random", "checker_side", "stripes"] = Field(
+    gzu_pattern: Literal["random", "checker_side", "stripes", "sectors"] = Field(
         "random", description="what the GZU carries: a fine random texture on the top face (random); a coarse "
         "2 x 4 checker on each side face and a plain top (checker_side); plain faces with three painted stripes "
-        "(stripes)")
+        "(stripes); a top face of a few large plain sectors whose straight edges run through the axis, and the "
+        "side checker (sectors)")
+    gzu_sectors: int = Field(4, ge=2, description="number of sectors on the top face (gzu_pattern sectors)")
+    brackets: list[BracketCfg] = Field([], description="boxes fixed to the GZU (they move with it), e.g. a "
+                                       "textured bracket beside it some tens of mm below its top face")
     stem_radius_mm: float = Field(14.0, description="radius of the vertical link from the wrist down to the GZU "
                                   "top; a thick one hides much of the top face from the cameras")
     limits: dict[str, tuple[float, float]]

@@ -185,7 +185,8 @@ class GzuPainted:
     world_to_pskm_R, world_to_pskm_t : rotation (3, 3) and translation (3,) of OSKM -> PSKM
     center : (3,) PSKM centre of the box (x, y) and its bottom height (z), mm
     size : (3,) box extent along PSKM X, Y, Z, mm
-    pattern : "checker_side" or "stripes"
+    pattern : "checker_side", "stripes" or "sectors" (``n_sectors`` plain sectors on the top
+        face, alternately dark and light, their edges straight through the axis; the side checker)
     """
 
     world_to_pskm_R: np.ndarray
@@ -197,6 +198,7 @@ class GzuPainted:
     other: float = 0.5
     dark: float = 0.15
     light: float = 0.75
+    n_sectors: int = 4
 
     def __call__(self, P: np.ndarray, N: np.ndarray) -> np.ndarray:
         Q = P @ self.world_to_pskm_R.T + self.world_to_pskm_t
@@ -207,7 +209,10 @@ class GzuPainted:
         side = np.abs(n[:, 2]) < 0.1
         out = np.full(len(P), self.other)
         out[top] = self.top
-        if self.pattern == "checker_side":
+        if self.pattern == "sectors":
+            k = np.floor((np.arctan2(y, x) + np.pi + 0.3) / (2 * np.pi / self.n_sectors)).astype(int)
+            out[top] = np.where(k[top] % 2 == 1, self.light, self.dark)
+        if self.pattern in ("checker_side", "sectors"):
             xface = np.abs(n[:, 0]) > np.abs(n[:, 1])
             s = np.where(xface, (y + gy / 2) / (gy / 4), (x + gx / 2) / (gx / 4))
             row = np.floor(np.clip(z / (hz / 2), 0, 1.999))
@@ -221,6 +226,34 @@ class GzuPainted:
                 paint |= np.abs(d - c) < 3.0
             out[paint & (top | side)] = self.dark
         return out
+
+
+@dataclass(frozen=True)
+class BoxTexture:
+    """A fine random texture on every face of a box fixed to the arm (a bracket): each face
+    samples the texture in its own two in-plane PSKM coordinates.
+
+    Parameters
+    ----------
+    world_to_pskm_R, world_to_pskm_t : rotation (3, 3) and translation (3,) of OSKM -> PSKM
+    texture : (H, W) float array, albedo; texel [0, 0] at PSKM coordinate ``origin`` on each axis pair
+    origin : float, mm
+    cell : texel size, mm
+    """
+
+    world_to_pskm_R: np.ndarray
+    world_to_pskm_t: np.ndarray
+    texture: np.ndarray
+    origin: float
+    cell: float
+
+    def __call__(self, P: np.ndarray, N: np.ndarray) -> np.ndarray:
+        Q = P @ self.world_to_pskm_R.T + self.world_to_pskm_t
+        n = np.abs(N @ self.world_to_pskm_R.T)
+        ax = np.argmax(n, axis=1)
+        u = np.where(ax == 0, Q[:, 1], Q[:, 0])
+        v = np.where(ax == 2, Q[:, 1], Q[:, 2])
+        return bilinear(self.texture, (u - self.origin) / self.cell, (v - self.origin) / self.cell)
 
 
 def bilinear(tex: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:

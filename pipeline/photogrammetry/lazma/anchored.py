@@ -1,0 +1,245 @@
+"""The GZU's horizontal motion from points of known and of unknown height: the arm marks (their
+heights known from the manifest) fix the motion's scale that one camera leaves free; every
+other point then gets its own height along its ray, and the points whose height is the top
+face's (within their σ) are held there.
+
+Why: a point that moves with the GZU but lies below its top face (a bracket, the side face, a
+shadow on the arm) and is taken to be on the top face biases the offset by the motion times
+its height difference over its depth: 30 mm below the top, some 3 % of a 30 mm motion, about
+1 mm, and a tolerance in mm on the residuals cannot see it, since such a point still moves
+rigidly. Its height can be measured, though, once the motion is known at the scale the marks
+give; the offset's bias left by a height error is then of the order of the marks' own
+precision, whatever the motion (a larger motion resolves the heights better by as much as it
+magnifies their errors).
+
+The module also measures the alignment's internal consistency (``halves_systematic``): the
+same model fitted to two halves of the points, whose difference beyond its own σ is an error
+that the data show, and which the σ must hold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.common.errors import StageFailure
+from pipeline.photogrammetry.kinematics import Command
+from pipeline.photogrammetry.rig import Registration, Rig
+
+from .geometry import LazmaGeometry
+from .heights import _geometry, _move, _Rays, _solve, _whiten, point_heights, rays_sub
+from .geometry import control_centre
+
+SURFACE_MARK, SURFACE_TOP, SURFACE_OWN = "mark", "top face", "own height"
+
+
+@dataclass(frozen=True)
+class AnchoredFit:
+    """The motion fitted to points of known (the marks) and unknown height.
+
+    Attributes
+    ----------
+    geometry : LazmaGeometry
+    motion : (3,) array
+        (θ rad, tx mm, ty mm) about the vertical through the control centre.
+    heights_mm : (N,) array
+        OSKM height of each point: a mark's known one, the top face's, or its own fitted one.
+    height_sigma_mm : (N,) array
+        σ of each non-mark point's height measured under the marks' motion (0 for marks).
+    surface : (N,) array of str
+        ``mark``, ``top face`` or ``own height``.
+    used : (N,) bool array
+        Points kept by the robust fit.
+    cov_motion : (3, 3) array
+    cov_offset_mm : (2, 2) array
+        Of the offset, from the points' scatter (no systematic part).
+    scale_points, scale_marks : float
+        RMS whitened residual of the patches and of the marks (their information was divided
+        by its square when larger than 1).
+    pred_ctl : (N, 2) array, px
+    model : str
+    """
+
+    geometry: LazmaGeometry
+    motion: np.ndarray
+    heights_mm: np.ndarray
+    height_sigma_mm: np.ndarray
+    surface: np.ndarray
+    used: np.ndarray
+    cov_motion: np.ndarray
+    cov_offset_mm: np.ndarray
+    scale_points: float
+    scale_marks: float
+    pred_ctl: np.ndarray
+    model: str
+
+
+def _offset_jacobian(m: np.ndarray, pivot: np.ndarray, control: Command, reg: Registration, rays: _Rays,
+                     z: np.ndarray, uv_ctl: np.ndarray) -> np.ndarray:
+    Jo = np.zeros((2, 3))
+    for j, h in enumerate((1e-5, 1e-3, 1e-3)):
+        dm = np.zeros(3)
+        dm[j] = h
+        Jo[:, j] = (_geometry(m + dm, pivot, control, reg, rays, z, uv_ctl).offset_mm -
+                    _geometry(m - dm, pivot, control, reg, rays, z, uv_ctl).offset_mm) / (2 * h)
+    return Jo
+
+
+def fit_fixed(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.ndarray, free: np.ndarray, rig: Rig,
+              reg: Registration, control: Command, m0: np.ndarray, z_prior: float = 0.0,
+              sz_prior: float = 300.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Least squares for the motion (and the ``free`` heights, the others held at ``z``).
+
+    Returns the motion (3,), the heights (N,), the offset (2,), its covariance (2, 2) (scaled by
+    the residuals when their RMS exceeds 1), and that RMS."""
+    rays = _Rays(uv_ref, rig, reg)
+    L = _whiten(info)
+    pivot = control_centre(control, reg)[:2]
+    m, zz, r, res = _solve(rays, uv_ctl, L, pivot, np.asarray(m0, float), np.asarray(z, float), free, z_prior,
+                           sz_prior, "linear", 1.0)
+    dof = max(1, r.size - 3 - int(free.sum()))
+    s2 = float(np.sum(r ** 2)) / dof
+    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+    cov_m = np.linalg.pinv(J.T @ J)[:3, :3] * max(1.0, s2)
+    geom = _geometry(m, pivot, control, reg, rays, zz, uv_ctl)
+    Jo = _offset_jacobian(m, pivot, control, reg, rays, zz, uv_ctl)
+    return m, zz, geom.offset_mm, Jo @ cov_m @ Jo.T, math.sqrt(s2)
+
+
+def fit_anchored(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z_known: np.ndarray, rig: Rig,
+                 reg: Registration, control: Command, z_top: float, m0: np.ndarray, top_tol_mm: float = 3.0,
+                 top_k: float = 2.5, min_top: int = 3) -> AnchoredFit:
+    """Fit the motion to points of which some (``z_known`` finite: the marks) have known heights.
+
+    1. The motion from the known-height points alone (at least two).
+    2. Every other point's height along its ray under that motion, with its σ (its own and
+       the motion's, propagated).
+    3. The points whose height is the top face's within ``max(top_k σ, top_tol_mm)`` are held
+       at ``z_top``; the rest keep a free height of their own.
+    4. All points together: robust (soft-L1), outliers (> 3 robust σ) out, then plain least
+       squares with each group's information scaled by its own residual RMS (when > 1).
+
+    Raises
+    ------
+    StageFailure
+        Fewer than two known-height points.
+    """
+    N = len(uv_ref)
+    known = np.isfinite(z_known)
+    if known.sum() < 2:
+        raise StageFailure("lazma", f"{int(known.sum())} arm marks seen in both LAZMA images (< 2)")
+    pivot = control_centre(control, reg)[:2]
+    rays = _Rays(uv_ref, rig, reg)
+    zk = np.where(known, z_known, z_top)
+    none = np.zeros(N, bool)
+    # 1. the marks alone
+    sub = rays_sub(rays, known)
+    Lk = _whiten(info[known])
+    m_a, _, rk, res_a = _solve(sub, uv_ctl[known], Lk, pivot, m0, zk[known], none[known], 0.0, 1.0, "linear", 1.0)
+    s2k = float(np.sum(rk ** 2)) / max(1, rk.size - 3)
+    Ja = res_a.jac.toarray() if hasattr(res_a.jac, "toarray") else np.asarray(res_a.jac)
+    cov_a = np.linalg.pinv(Ja.T @ Ja) * max(1.0, s2k)
+    # 2. heights of the others under the marks' motion, σ with the motion's part
+    unk = ~known
+    ru = rays_sub(rays, unk)
+    zh, sz = point_heights(ru, uv_ctl[unk], info[unk], m_a, pivot, np.full(int(unk.sum()), z_top))
+    G = np.zeros((int(unk.sum()), 3))
+    for j, h in enumerate((1e-4, 0.05, 0.05)):
+        dm = np.zeros(3)
+        dm[j] = h
+        G[:, j] = (point_heights(ru, uv_ctl[unk], info[unk], m_a + dm, pivot, zh, iters=2)[0] - zh) / h
+    sz_tot = np.sqrt(sz ** 2 + np.einsum("ni,ij,nj->n", G, cov_a, G))
+    z_all = zk.copy()
+    z_all[unk] = zh
+    hs = np.zeros(N)
+    hs[unk] = sz_tot
+    top = unk & (np.abs(z_all - z_top) <= np.maximum(top_k * hs, top_tol_mm))
+    if top.sum() < min_top:
+        top[:] = False
+    z_all[top] = z_top
+    free = unk & ~top
+    # 4. all together, robust, then plain on the inliers with each group's scale
+    L = _whiten(info)
+    m = m_a
+    zmid = float(z_top)
+    for _ in range(2):
+        e = uv_ctl - rays.project(_move(rays.lift(z_all), m, pivot))
+        s = 1.4826 * float(np.median(np.abs(np.einsum("nji,nj->ni", L, e)[unk]))) + 1e-9
+        m, z_all, r, _ = _solve(rays, uv_ctl, L, pivot, m, z_all, free, zmid, 300.0, "soft_l1", 2.0 * s)
+    s = 1.4826 * float(np.median(np.abs(r[unk]))) + 1e-9
+    used = known | (np.sqrt(np.sum(r ** 2, axis=1) / 2) <= 3.0 * s)
+    s_p = math.sqrt(float(np.sum(r[used & unk] ** 2)) / max(1, 2 * int((used & unk).sum()) - int(free[used].sum())))
+    s_m = math.sqrt(max(s2k, 0.0))
+    w = np.where(known, 1.0 / max(1.0, s_m), 1.0 / max(1.0, s_p))
+    Lw = L * w[:, None, None]
+    keep = used
+    m, zk2, r, res = _solve(rays_sub(rays, keep), uv_ctl[keep], Lw[keep], pivot, m, z_all[keep], free[keep], zmid,
+                            300.0, "linear", 1.0)
+    z_all = z_all.copy()
+    z_all[keep] = zk2
+    J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
+    cov_m = np.linalg.pinv(J.T @ J)[:3, :3]
+    geom = _geometry(m, pivot, control, reg, rays, z_all, uv_ctl)
+    Jo = _offset_jacobian(m, pivot, control, reg, rays, z_all, uv_ctl)
+    surface = np.where(known, SURFACE_MARK, np.where(top, SURFACE_TOP, SURFACE_OWN))
+    pred = rays.project(_move(rays.lift(z_all), m, pivot))
+    model = ("arm marks at their known heights; GZU points on the top face held there "
+             f"({int((top & keep).sum())}), the others at their own heights ({int((free & keep).sum())})")
+    return AnchoredFit(geom, m, z_all, hs, surface, keep, cov_m, Jo @ cov_m @ Jo.T, s_p, s_m, pred, model)
+
+
+def halves_systematic(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.ndarray, free: np.ndarray,
+                      anchor: np.ndarray, rig: Rig, reg: Registration, control: Command, m0: np.ndarray,
+                      min_points: int = 4) -> tuple[float, list[dict]]:
+    """The alignment's internal consistency: the same model (heights ``z`` held, ``free`` ones
+    fitted) on two halves of the points (split at the median along each principal axis of
+    their reference positions; the ``anchor`` points, the marks, in both halves), each
+    half's offset against the other's.
+
+    Returns the systematic σ (mm, per axis) that their differences show beyond their own
+    σ (``sqrt(max(0, |Δ|² − tr C_Δ) / 8)``: half the difference, over two axes; the larger
+    of the two splits) and one record per split."""
+    pts = ~anchor
+    uv = uv_ref[pts]
+    out: list[dict] = []
+    worst = 0.0
+    if pts.sum() < 2 * min_points:
+        return 0.0, out
+    c = uv - uv.mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    idx = np.nonzero(pts)[0]
+    for k, axis in enumerate(vt[:2]):
+        t = c @ axis
+        lo = np.zeros(len(uv_ref), bool)
+        hi = np.zeros(len(uv_ref), bool)
+        lo[idx[t <= np.median(t)]] = True
+        hi[idx[t > np.median(t)]] = True
+        res = []
+        for part in (lo, hi):
+            sel = part | anchor
+            if part.sum() < min_points:
+                break
+            _, _, off, cov, _ = fit_fixed(uv_ref[sel], uv_ctl[sel], info[sel], z[sel], free[sel], rig, reg, control,
+                                          m0)
+            res.append((off, cov))
+        if len(res) < 2:
+            continue
+        d = res[0][0] - res[1][0]
+        C = res[0][1] + res[1][1]
+        sys = math.sqrt(max(0.0, float(d @ d) - float(np.trace(C))) / 8.0)
+        worst = max(worst, sys)
+        out.append({"split": "major axis" if k == 0 else "minor axis", "difference_mm": d,
+                    "sigma_difference_mm": math.sqrt(float(np.trace(C))), "systematic_mm": sys})
+    return worst, out
+
+
+def method_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray) -> tuple[float, float]:
+    """Two methods' offsets (2,) and covariances (2, 2): their distance in σ of the difference,
+    and the systematic σ (mm, per axis) their difference shows beyond it
+    (``sqrt(max(0, |Δ|² − tr C_Δ) / 2)``)."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    C = np.asarray(ca, float) + np.asarray(cb, float)
+    dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
+    return dist, math.sqrt(max(0.0, float(d @ d) - float(np.trace(C))) / 2.0)

@@ -29,8 +29,14 @@ from pipeline.common.images import read_gray
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
+from pipeline.photogrammetry.checks import warnings_of
 from pipeline.photogrammetry.lazma import (
     MotionFit,
+    PatchFlow,
+    combine_with_marks,
+    lazma_marks,
+    method_check,
+    systematic_parts,
     direct_flow,
     final_command,
     fit_motion,
@@ -59,8 +65,10 @@ class Params(StageParams):
     """Blocks (mm on the top face) within which the points' errors are taken as correlated
     (the cluster-robust covariance of the motion, when larger than the plain one)."""
     systematic_mm: float = 0.1
-    """Systematic σ (mm, per axis) of the offset that more points do not reduce: on the GZU
-    variants (bench/scenes/gzu_*.yaml) the misses stay at 0.2–0.3 mm from 1024 to 2048 px."""
+    """Floor of the systematic σ (mm, per axis) of the offset that more points do not reduce
+    (on the GZU variants, bench/scenes/gzu_*.yaml, the misses stay at 0.2–0.3 mm from 1024 to
+    2048 px); the errors the alignment's own consistency shows are added to it
+    (``pipeline.lazma.systematic_parts``)."""
     geometry: str = "top_plane"
     """OSKM geometry of the points: ``top_plane`` (the points that move as the top face does,
     by RANSAC, the rest set aside) or ``heights`` (then a height per point, the top face held
@@ -82,6 +90,16 @@ class Params(StageParams):
     between its bottom and top heights, around where the design pose of the control command puts it."""
     n_points_saved: int = 40
     """Points written to lazma.json (a subsample)."""
+    marks: bool = True
+    """Use the arm marks seen in both LAZMA images (their heights known from the manifest) as
+    points of known height: the GZU's points then each get the top face's height or their own
+    (``pipeline.lazma.combine_with_marks``)."""
+    gzu_radius_marks_mm: float = 130.0
+    """``gzu_radius_mm`` when at least two marks are seen in both images (the points need not
+    be on the top face then, so the search region may hold all of a large top face)."""
+    max_method_sigma: float = 3.0
+    """Two methods (marks alone, the GZU points alone, SIFT) farther apart than this many σ of
+    their difference: a warning; their difference enters the σ's systematic part anyway."""
 
 
 def _z(control: Command, manip, which: str) -> float:
@@ -115,34 +133,67 @@ def run(ctx: StageContext) -> StageResult:
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     man = m.manipulator
+    marks = lazma_marks(ref, ctl, rig.left, {n: (a.id, np.asarray(a.center, float)) for n, a in
+                                            man.marks_pskm_mm.items()} if params.marks else {},
+                        man.dictionary, control, np.asarray(man.gzu_center_pskm_mm, float))
+    radius = params.gzu_radius_marks_mm if len(marks.names) >= 2 else params.gzu_radius_mm
     search = gzu_search(ref.shape, control, reg, rig, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
-                        params.gzu_radius_mm, params.max_offset_mm)
+                        radius, params.max_offset_mm)
     z_top = _z(control, man, "gzu_top_pskm_mm")
     z_bottom = _z(control, man, "gzu_center_pskm_mm")
     heights = params.geometry == "heights"
     flow = direct_flow(ref, ctl, search, params.patch_mm, params.min_patches)
     init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
     block = params.block_mm * search.px_per_mm
-    fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
-                     init_ctl=init, block_px=block, systematic_mm=params.systematic_mm)
-    methods: dict = {"direct": {"method": flow.method, **_summary(fit, len(flow.uv_ref)),
-                                "n_candidates": flow.n_candidates, "n_static": flow.n_static}}
+    direct = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
+                        init_ctl=init, block_px=block)
+    comb = combine_with_marks(flow, marks, direct, rig, reg, control, z_top)
+    fit, pts = comb.fit, comb.points
+    methods: dict = {"direct": {"method": flow.method, **_summary(direct, len(flow.uv_ref)),
+                                "n_candidates": flow.n_candidates, "n_static": flow.n_static,
+                                "final_command": final_command(direct.geometry, control, reg).to_json()}}
+    if comb.marks_only is not None:
+        methods["marks"] = {"method": "arm marks at their known heights", **comb.marks_only}
+        methods["combined"] = {"method": pts.method, **_summary(fit, len(pts.uv_ref))}
+    elif params.marks:
+        methods["marks"] = {"error": f"{len(marks.names)} arm marks seen in both images (< 2): "
+                                     + "; ".join(f"{k} {v}" for k, v in marks.missing.items())}
     warnings: list[str] = []
     agreement: dict | None = None
     if params.sift_check:
         methods["sift"], agreement = _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights,
                                                  fit, params, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), block,
-                                                 float(np.median(np.linalg.norm(flow.uv_ctl - flow.uv_ref, axis=1))))
+                                                 float(np.median(np.linalg.norm(flow.uv_ctl - flow.uv_ref, axis=1))),
+                                                 marks)
         if agreement is not None and not agreement["agree"]:
-            a, b = methods["direct"]["offset_oskm_mm"], methods["sift"]["offset_oskm_mm"]
+            a, b = fit.geometry.offset_mm, methods["sift"]["offset_oskm_mm"]
             raise StageFailure("lazma", f"the GZU alignment methods disagree: direct offset ({a[0]:.2f}, "
                                         f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, "
                                         f"{agreement['distance_sigma']:.1f} σ apart "
                                         f"(> {params.max_disagreement_sigma:g})")
+    final_rec = {"offset_oskm_mm": fit.geometry.offset_mm, "cov_offset_mm": fit.cov_offset_mm}
+    sys_parts, halves = systematic_parts(comb, rig, reg, control, params.systematic_mm, methods.get("sift"))
+    files = [rels["reference"], rels["control"]]
+    checks = [
+        method_check("align_lazma.marks_vs_points", "the GZU's offset from the arm marks alone (known heights) "
+                     "against the GZU's own points alone (at the heights the fit gave them)", comb.marks_only,
+                     comb.points_only, params.max_method_sigma, files,
+                     "fewer than two arm marks seen in both LAZMA images, or fewer than three GZU points"),
+        method_check("align_lazma.direct_top_face_vs_marks", "the direct method with every point on the top face "
+                     "against the arm marks alone: points kept as top-face points that are not on it",
+                     {"offset_oskm_mm": direct.geometry.offset_mm, "cov_offset_mm": direct.cov_offset_mm},
+                     comb.marks_only, params.max_method_sigma, files,
+                     "fewer than two arm marks seen in both LAZMA images"),
+        method_check("align_lazma.sift_vs_result", "the SIFT method (same geometry) against the result",
+                     methods.get("sift"), final_rec, params.max_method_sigma, files,
+                     "SIFT found too little: " + str(methods.get("sift", {}).get("error", "not run"))),
+    ]
+    fit = MotionFit(fit.geometry, fit.heights_mm, fit.top, fit.used, fit.cov_motion,
+                    fit.cov_offset_mm + sys_parts["total"] ** 2 * np.eye(2), fit.scale, fit.pred_ctl, fit.model)
     geom = fit.geometry
     used = fit.used
-    uv_r, uv_p, z_u = flow.uv_ref[used], fit.pred_ctl[used], fit.heights_mm[used]
-    rms = _measured_rms_px(flow.uv_ctl[used] - uv_p, flow.info[used]) / search.px_per_mm
+    uv_r, uv_p, z_u = pts.uv_ref[used], fit.pred_ctl[used], fit.heights_mm[used]
+    rms = _measured_rms_px(pts.uv_ctl[used] - uv_p, pts.info[used]) / search.px_per_mm
     off = geom.offset_mm
     rot = math.degrees(geom.theta_rad)
     if float(np.linalg.norm(off)) > params.max_offset_mm:
@@ -154,7 +205,8 @@ def run(ctx: StageContext) -> StageResult:
         raise StageFailure("lazma", f"GZU match inconsistent: the GZU points do not move rigidly and horizontally "
                                     f"(RMS {rms:.2f} mm > {params.max_fit_rms_mm:g} mm)")
     cmd = final_command(geom, control, reg)
-    methods["direct"]["final_command"] = cmd.to_json()
+    if "combined" in methods:
+        methods["combined"]["final_command"] = cmd.to_json()
     s0, dr0 = reg.r_scale, reg.dr_mm
     realized_ctl = realized_point(control, s0, dr0)
 
@@ -202,27 +254,32 @@ def run(ctx: StageContext) -> StageResult:
         "gzu_top_z_oskm_mm": z_top,
         "gzu_bottom_z_oskm_mm": z_bottom,
         "rotation_deg": rot,
-        "method": "direct",
+        "method": "combined" if "combined" in methods else "direct",
         "geometry_model": fit.model,
         "methods": methods,
         "agreement": agreement,
         "search_centre_px": search.centre_px,
-        "roi_px": _box(flow.uv_ref[used], ref.shape, params.patch_mm * search.px_per_mm),
+        "roi_px": _box(pts.uv_ref[used & (comb.surface != "mark")], ref.shape, params.patch_mm * search.px_per_mm),
         "n_candidates": flow.n_candidates, "n_inliers": n_in,
         "fit_rms_mm": rms,
         "residual_scale": fit.scale,
-        "matched_points": {"reference_px": uv_r[k], "control_px": flow.uv_ctl[used][k], "height_oskm_mm": z_u[k]},
+        "matched_points": {"reference_px": uv_r[k], "control_px": pts.uv_ctl[used][k], "height_oskm_mm": z_u[k],
+                           "surface": [str(v) for v in comb.surface[used][k]]},
+        "surfaces": {str(a): int(b) for a, b in zip(*np.unique(comb.surface[used], return_counts=True))},
+        "systematic_mm": sys_parts, "consistency": halves,
+        "checks": checks,
     }
     write_artifact(ctx.outputs["lazma"], Lazma.build(out, ctx.session.id))
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(n_in), "fit_rms_mm": rms,
                "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref)),
                "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma}
+    warnings += warnings_of(checks)
     if "error" in methods.get("sift", {}):
         warnings.append(f"SIFT cross-check not available: {methods['sift']['error']}")
     if state.rig_cov is None:
         warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
-    ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d patches, σ %.2f mm", off[0], off[1], n_in,
-                 len(flow.uv_ref), sigma)
+    ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d points, σ %.2f mm", off[0], off[1], n_in,
+                 len(pts.uv_ref), sigma)
     return StageResult(metrics=metrics, details={"method": flow.method, "geometry_model": fit.model},
                        warnings=warnings, verdicts={"lazma": verdict})
 
@@ -243,7 +300,7 @@ def _box(uv: np.ndarray, shape: tuple[int, int], margin: float) -> list[int]:
 
 
 def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights, fit, params, seed, block,
-                direct_px):
+                direct_px, marks):
     """The SIFT method on the same images, through the same geometry; and its agreement with
     the direct method's offset (None when SIFT found too little)."""
     roi: tuple[int, int, int, int] | None
@@ -261,16 +318,19 @@ def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights
         if moved < 0.5 and direct_px > 2.0:
             raise StageFailure("lazma", f"SIFT matched only the static background (median motion {moved:.2f} px)")
         sf = fit_motion(mg.uv_ref, mg.uv_ctl, info, rig, reg, control, z_top, z_bottom, heights=heights,
-                        block_px=block, systematic_mm=params.systematic_mm)
+                        block_px=block)
+        if len(marks.names) >= 2:
+            pf = PatchFlow(mg.uv_ref, mg.uv_ctl, info, len(mg.uv_ref), 0, np.zeros((2, 3)), mg.method)
+            sf = combine_with_marks(pf, marks, sf, rig, reg, control, z_top).fit
         if int(sf.used.sum()) < params.min_inliers:
             raise StageFailure("lazma", f"too few inliers in the GZU match ({int(sf.used.sum())} < "
                                         f"{params.min_inliers})")
     except StageFailure as exc:
         return {"error": exc.what}, None
-    res = {"method": mg.method, **_summary(sf, len(mg.uv_ref)),
+    res = {"method": mg.method, **_summary(sf, len(mg.uv_ref)), "cov_offset_mm": sf.cov_offset_mm,
            "final_command": final_command(sf.geometry, control, reg).to_json()}
     d = fit.geometry.offset_mm - sf.geometry.offset_mm
-    C = fit.cov_offset_mm + sf.cov_offset_mm
+    C = fit.cov_offset_mm + sf.cov_offset_mm + 2 * params.systematic_mm ** 2 * np.eye(2)
     dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
     return res, {"difference_mm": d, "distance_sigma": dist, "max_sigma": params.max_disagreement_sigma,
                  "agree": dist <= params.max_disagreement_sigma}

@@ -16,6 +16,9 @@ class MatchedPoints(Record):
     control_px: list[Vec2]
     height_oskm_mm: Optional[list[float]] = None
     """OSKM height of each point in the geometry (the top-face height for top-face points)."""
+    surface: Optional[list[str]] = None
+    """Where each point is taken to be: ``mark`` (an arm mark, its height known), ``top face``
+    (held at the top-face height) or ``own height`` (its height fitted)."""
 
 
 class Lazma(ArtifactModel):
@@ -57,3 +60,11 @@ class Lazma(ArtifactModel):
     """difference_mm, distance_sigma, max_sigma, agree (null without a SIFT result)."""
     search_centre_px: Optional[Vec2] = None
     residual_scale: Num = None
+    # issue 21: the points' surfaces, the marks as a method, the σ's systematic part
+    surfaces: Optional[dict[str, int]] = None
+    """Points used, by surface (``mark``, ``top face``, ``own height``)."""
+    systematic_mm: Optional[dict[str, float]] = None
+    """Systematic σ (mm, per axis) of the offset by source: ``floor``, ``halves`` (the model on
+    two halves of the points), ``marks_vs_points``, ``sift``, and ``total`` (quadrature)."""
+    consistency: Optional[list[dict[str, Any]]] = None
+    """The halves of the points: split, difference_mm, sigma_difference_mm, systematic_mm."""

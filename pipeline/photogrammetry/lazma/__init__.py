@@ -30,6 +30,8 @@ References
    matched to a reference image; the offset at the GZU's height gives the final command.
 """
 
+from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
+from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
 from .direct import PatchFlow, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 from .geometry import (
     LazmaGeometry,
@@ -49,11 +51,25 @@ from .heights import (
     rays_sub,
     top_cluster,
 )
+from .marks import MarkPoints, lazma_marks, mark_heights
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
 
 __all__ = [
+    "AnchoredFit",
+    "Combined",
+    "MarkPoints",
+    "combine_with_marks",
+    "fit_anchored",
+    "fit_fixed",
+    "halves_systematic",
+    "lazma_marks",
+    "mark_heights",
+    "method_check",
+    "method_systematic",
+    "motion_of",
+    "systematic_parts",
     "GzuMatch",
     "GzuSearch",
     "LazmaGeometry",

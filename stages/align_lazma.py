@@ -35,6 +35,7 @@ from pipeline.photogrammetry.lazma import (
     PatchFlow,
     combine_with_marks,
     lazma_marks,
+    marks_search_box,
     method_check,
     systematic_parts,
     direct_flow,
@@ -133,9 +134,12 @@ def run(ctx: StageContext) -> StageResult:
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     man = m.manipulator
+    centres = np.array([a.center for a in man.marks_pskm_mm.values()], float)
+    mbox = marks_search_box(ref.shape, control, reg, rig, np.asarray(man.gzu_center_pskm_mm, float), centres,
+                            max(a.size_mm for a in man.marks_pskm_mm.values()), params.max_offset_mm)
     marks = lazma_marks(ref, ctl, rig.left, {n: (a.id, np.asarray(a.center, float)) for n, a in
-                                            man.marks_pskm_mm.items()} if params.marks else {},
-                        man.dictionary, control, np.asarray(man.gzu_center_pskm_mm, float))
+                                            man.marks_pskm_mm.items()} if params.marks and mbox else {},
+                        man.dictionary, control, np.asarray(man.gzu_center_pskm_mm, float), box=mbox)
     radius = params.gzu_radius_marks_mm if len(marks.names) >= 2 else params.gzu_radius_mm
     search = gzu_search(ref.shape, control, reg, rig, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
                         radius, params.max_offset_mm)

@@ -51,7 +51,7 @@ from .heights import (
     rays_sub,
     top_cluster,
 )
-from .marks import MarkPoints, lazma_marks, mark_heights
+from .marks import MarkPoints, lazma_marks, mark_heights, marks_box, marks_search_box
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
@@ -66,6 +66,8 @@ __all__ = [
     "halves_systematic",
     "lazma_marks",
     "mark_heights",
+    "marks_box",
+    "marks_search_box",
     "method_check",
     "method_systematic",
     "motion_of",

@@ -76,6 +76,16 @@ class AnchoredFit:
     model: str
 
 
+def _motion_cov(J: np.ndarray) -> np.ndarray:
+    """(3, 3) covariance of the motion from the Jacobian (rows: residuals, columns: the motion,
+    then one height per free point, each touching its own rows only): the Schur complement of
+    the (diagonal) heights' block."""
+    H = J.T @ J
+    A, B = H[:3, :3], H[:3, 3:]
+    d = np.maximum(np.diag(H)[3:], 1e-12)
+    return np.linalg.pinv(A - (B / d) @ B.T)
+
+
 def _offset_jacobian(m: np.ndarray, pivot: np.ndarray, control: Command, reg: Registration, rays: _Rays,
                      z: np.ndarray, uv_ctl: np.ndarray) -> np.ndarray:
     Jo = np.zeros((2, 3))
@@ -102,7 +112,7 @@ def fit_fixed(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.nd
     dof = max(1, r.size - 3 - int(free.sum()))
     s2 = float(np.sum(r ** 2)) / dof
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-    cov_m = np.linalg.pinv(J.T @ J)[:3, :3] * max(1.0, s2)
+    cov_m = _motion_cov(J) * max(1.0, s2)
     geom = _geometry(m, pivot, control, reg, rays, zz, uv_ctl)
     Jo = _offset_jacobian(m, pivot, control, reg, rays, zz, uv_ctl)
     return m, zz, geom.offset_mm, Jo @ cov_m @ Jo.T, math.sqrt(s2)
@@ -140,7 +150,7 @@ def fit_anchored(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z_kno
     m_a, _, rk, res_a = _solve(sub, uv_ctl[known], Lk, pivot, m0, zk[known], none[known], 0.0, 1.0, "linear", 1.0)
     s2k = float(np.sum(rk ** 2)) / max(1, rk.size - 3)
     Ja = res_a.jac.toarray() if hasattr(res_a.jac, "toarray") else np.asarray(res_a.jac)
-    cov_a = np.linalg.pinv(Ja.T @ Ja) * max(1.0, s2k)
+    cov_a = _motion_cov(Ja) * max(1.0, s2k)
     # 2. heights of the others under the marks' motion, σ with the motion's part
     unk = ~known
     ru = rays_sub(rays, unk)
@@ -180,7 +190,7 @@ def fit_anchored(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z_kno
     z_all = z_all.copy()
     z_all[keep] = zk2
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else np.asarray(res.jac)
-    cov_m = np.linalg.pinv(J.T @ J)[:3, :3]
+    cov_m = _motion_cov(J)
     geom = _geometry(m, pivot, control, reg, rays, z_all, uv_ctl)
     Jo = _offset_jacobian(m, pivot, control, reg, rays, z_all, uv_ctl)
     surface = np.where(known, SURFACE_MARK, np.where(top, SURFACE_TOP, SURFACE_OWN))

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.photogrammetry.geometry import Camera
-from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
-from pipeline.photogrammetry.marks import ArmMarkModel, DetectorParams, detect_image
+from pipeline.photogrammetry.kinematics import Command, apply_radial_error, design_pskm_to_oskm
+from pipeline.photogrammetry.rig import Registration, Rig
+from pipeline.photogrammetry.marks import ArmMarkModel, DetectorParams, MarkDetection, detect_arm_mark, detect_aruco
 
 
 @dataclass(frozen=True)
@@ -56,9 +57,62 @@ def mark_heights(control: Command, gzu_center_pskm: np.ndarray, centres_pskm: np
     return T.apply(np.asarray(centres_pskm, float).reshape(-1, 3))[:, 2]
 
 
+def _detect(img: np.ndarray, cam: Camera, models: list[ArmMarkModel], box: tuple[int, int, int, int] | None,
+            p: DetectorParams) -> dict[str, MarkDetection]:
+    """The arm marks in one image: ArUco in ``box`` (x0, y0, x1, y1; the whole image when None),
+    corners refined and centres found on the whole image (``detect_arm_mark``)."""
+    H, W = img.shape
+    x0, y0, x1, y1 = box if box is not None else (0, 0, W - 1, H - 1)
+    u8 = np.clip(img[y0:y1 + 1, x0:x1 + 1] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    hits = detect_aruco(u8, {m.dictionary for m in models})
+    by_id = {m.id: m for m in models}
+    seen: dict[int, int] = {}
+    for h in hits:
+        seen[h.id] = seen.get(h.id, 0) + 1
+    out: dict[str, MarkDetection] = {}
+    for h in hits:
+        m = by_id.get(h.id)
+        if m is None or seen[h.id] > 1:
+            continue
+        hit = type(h)(h.dictionary, h.id, h.corners + np.array([x0, y0], float))
+        out[m.name] = detect_arm_mark(img, cam, m, hit, p)
+    return out
+
+
+def marks_box(shape: tuple[int, int], uv: np.ndarray, margin_px: float) -> tuple[int, int, int, int] | None:
+    """Box around predicted mark centres (M, 2) px, grown by ``margin_px``, inside the image
+    (None when it is empty)."""
+    H, W = shape
+    if len(uv) == 0 or not np.all(np.isfinite(uv)):
+        return None
+    lo = np.floor(uv.min(axis=0) - margin_px).astype(int)
+    hi = np.ceil(uv.max(axis=0) + margin_px).astype(int)
+    x0, y0, x1, y1 = max(0, lo[0]), max(0, lo[1]), min(W - 1, hi[0]), min(H - 1, hi[1])
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def marks_search_box(shape: tuple[int, int], control: Command, reg: Registration, rig: Rig,
+                     gzu_center_pskm: np.ndarray, centres_pskm: np.ndarray, size_mm: float,
+                     max_offset_mm: float) -> tuple[int, int, int, int] | None:
+    """Where the marks can be in the left LAZMA images: their centres under the design pose of
+    the control command, grown by the image size of ``1.25 max_offset_mm + size_mm`` there
+    (the reference pose is within the offset of it)."""
+    T = design_pskm_to_oskm(apply_radial_error(control, reg.r_scale, reg.dr_mm), np.asarray(gzu_center_pskm, float))
+    P = T.apply(np.asarray(centres_pskm, float).reshape(-1, 3))
+    o2l = rig.osk_to_left
+    inv = reg.osk_to_oskm.inverse()
+    uv = rig.left.project(inv.apply(P), o2l)
+    d = 1.25 * max_offset_mm + size_mm
+    ppm = [float(np.linalg.norm(rig.left.project(inv.apply(p[None] + np.array([[d, 0, 0]])), o2l)[0] - u)) / d
+           for p, u in zip(P, uv)]
+    return marks_box(shape, uv, d * max(ppm))
+
+
 def lazma_marks(ref: np.ndarray, ctl: np.ndarray, cam: Camera, marks: Mapping[str, tuple[int, np.ndarray]],
                 dictionary: str, control: Command, gzu_center_pskm: np.ndarray,
-                floor_px: float = 0.03) -> MarkPoints:
+                floor_px: float = 0.03, box: tuple[int, int, int, int] | None = None) -> MarkPoints:
     """Detect the arm marks in both LAZMA left images (the detector of ``detect_marks``).
 
     Parameters
@@ -71,14 +125,16 @@ def lazma_marks(ref: np.ndarray, ctl: np.ndarray, cam: Camera, marks: Mapping[st
         The marks' ArUco dictionary.
     floor_px : float
         Added in quadrature to each detection's σ (the centre σ of a small mark is optimistic).
+    box : (x0, y0, x1, y1) or None
+        Where ArUco looks (``marks_box`` around the predicted marks); the whole image when None.
     """
     models = [ArmMarkModel(n, int(i), dictionary, 1.0) for n, (i, _) in marks.items()]
     p = DetectorParams()
-    dr = detect_image(ref, "lazma/reference_left.png", cam, [], models, p)
-    dc = detect_image(ctl, "lazma/control_left.png", cam, [], models, p)
+    dr = _detect(ref, cam, models, box, p) if marks else {}
+    dc = _detect(ctl, cam, models, box, p) if marks else {}
     names, ur, uc, sg, cen, missing = [], [], [], [], [], {}
     for n, (_, c) in marks.items():
-        a, b = dr.marks.get(n), dc.marks.get(n)
+        a, b = dr.get(n), dc.get(n)
         if a is None or b is None:
             missing[n] = "not found in the " + ("reference" if a is None else "control") + " image"
             continue

@@ -14,12 +14,13 @@ the points that move as the top face does). The direct one gives the command; SI
 finds enough matches, checks it, and a disagreement beyond ``max_disagreement_sigma`` of
 their σ is exit 2. A GZU that is not visible enough (hidden, out of frame, saturated, too
 few aligned patches) or an implausible motion is exit 2 with the reason, never a command.
+The alignment itself is ``pipeline.photogrammetry.lazma.align_gzu``.
 Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 
 import numpy as np
 
@@ -28,20 +29,9 @@ from pipeline.common.errors import ConfigError, StageFailure
 from pipeline.common.images import read_gray
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
-from pipeline.photogrammetry.lazma import (
-    MotionFit,
-    direct_flow,
-    final_command,
-    fit_motion,
-    geometry_at_heights,
-    gzu_search,
-    match_gzu,
-    roi_from_difference,
-)
-from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
-from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
-from pipeline.photogrammetry.targets import realized_point
+from pipeline.photogrammetry.lazma import AlignOptions, align_gzu
+from pipeline.photogrammetry.propagation import chain_state
+from pipeline.photogrammetry.rig import load_registration, load_rig
 
 
 class Params(StageParams):
@@ -84,196 +74,40 @@ class Params(StageParams):
     """Points written to lazma.json (a subsample)."""
 
 
-def _z(control: Command, manip, which: str) -> float:
-    """Height (mm, OSKM) of the GZU top face (``gzu_top_pskm_mm``) or bottom
-    (``gzu_center_pskm_mm``) at the control point under the design PSKM pose."""
-    T = design_pskm_to_oskm(control, np.asarray(manip.gzu_center_pskm_mm, float))
-    return float(T.apply(np.asarray(getattr(manip, which), float))[2])
-
-
-def _summary(fit: MotionFit, n_points: int) -> dict:
-    s = math.sqrt(max(float(np.trace(fit.cov_offset_mm)), 0.0))
-    return {"offset_oskm_mm": fit.geometry.offset_mm, "sigma_match_mm": s,
-            "rotation_deg": math.degrees(fit.geometry.theta_rad), "n_points": n_points,
-            "n_used": int(fit.used.sum()), "residual_scale": fit.scale, "geometry_model": fit.model}
+def options(params: Params) -> AlignOptions:
+    """The library's alignment settings from the stage's parameters (same names)."""
+    if params.geometry not in ("top_plane", "heights"):
+        raise ConfigError("align_lazma.geometry", f"{params.geometry!r} is not top_plane or heights")
+    return AlignOptions(**{f.name: getattr(params, f.name) for f in dataclasses.fields(AlignOptions)})
 
 
 def run(ctx: StageContext) -> StageResult:
     """Align the GZU between the LAZMA images and compute the final command."""
     seed_opencv(ctx.seed)
-    params: Params = ctx.params
-    if params.geometry not in ("top_plane", "heights"):
-        raise ConfigError("align_lazma.geometry", f"{params.geometry!r} is not top_plane or heights")
+    opts = options(ctx.params)
     m = ctx.session.manifest
     control = m.lazma.control_command.command()
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
-    state = chain_state(rig, reg)
     rels = ctx.session.lazma_images()
     ref = read_gray(ctx.session.path(rels["reference"]), rels["reference"])
     ctl = read_gray(ctx.session.path(rels["control"]), rels["control"])
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     man = m.manipulator
-    search = gzu_search(ref.shape, control, reg, rig, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
-                        params.gzu_radius_mm, params.max_offset_mm)
-    z_top = _z(control, man, "gzu_top_pskm_mm")
-    z_bottom = _z(control, man, "gzu_center_pskm_mm")
-    heights = params.geometry == "heights"
-    flow = direct_flow(ref, ctl, search, params.patch_mm, params.min_patches)
-    init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
-    block = params.block_mm * search.px_per_mm
-    fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
-                     init_ctl=init, block_px=block, systematic_mm=params.systematic_mm)
-    methods: dict = {"direct": {"method": flow.method, **_summary(fit, len(flow.uv_ref)),
-                                "n_candidates": flow.n_candidates, "n_static": flow.n_static}}
-    warnings: list[str] = []
-    agreement: dict | None = None
-    if params.sift_check:
-        methods["sift"], agreement = _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights,
-                                                 fit, params, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), block,
-                                                 float(np.median(np.linalg.norm(flow.uv_ctl - flow.uv_ref, axis=1))))
-        if agreement is not None and not agreement["agree"]:
-            a, b = methods["direct"]["offset_oskm_mm"], methods["sift"]["offset_oskm_mm"]
-            raise StageFailure("lazma", f"the GZU alignment methods disagree: direct offset ({a[0]:.2f}, "
-                                        f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, "
-                                        f"{agreement['distance_sigma']:.1f} σ apart "
-                                        f"(> {params.max_disagreement_sigma:g})")
-    geom = fit.geometry
-    used = fit.used
-    uv_r, uv_p, z_u = flow.uv_ref[used], fit.pred_ctl[used], fit.heights_mm[used]
-    rms = _measured_rms_px(flow.uv_ctl[used] - uv_p, flow.info[used]) / search.px_per_mm
-    off = geom.offset_mm
-    rot = math.degrees(geom.theta_rad)
-    if float(np.linalg.norm(off)) > params.max_offset_mm:
-        raise StageFailure("lazma", f"GZU shift implausible: offset {np.linalg.norm(off):.1f} mm from the window "
-                                    f"centre > {params.max_offset_mm:g} mm")
-    if abs(rot) > params.max_rotation_deg:
-        raise StageFailure("lazma", f"GZU shift implausible: rotation {rot:.2f} deg > {params.max_rotation_deg:g} deg")
-    if rms > params.max_fit_rms_mm:
-        raise StageFailure("lazma", f"GZU match inconsistent: the GZU points do not move rigidly and horizontally "
-                                    f"(RMS {rms:.2f} mm > {params.max_fit_rms_mm:g} mm)")
-    cmd = final_command(geom, control, reg)
-    methods["direct"]["final_command"] = cmd.to_json()
-    s0, dr0 = reg.r_scale, reg.dr_mm
-    realized_ctl = realized_point(control, s0, dr0)
-
-    def placement(r: Rig, g: Registration, _m: np.ndarray) -> np.ndarray:
-        # the fitted image motion at fixed points and heights, through another rig/registration
-        gm = geometry_at_heights(uv_r, uv_p, z_u, r, g, control)
-        fc = final_command(gm, control, g)
-        # where the final command puts the GZU relative to the window centre (both on the
-        # arm whose radial error is the estimate): zero at the estimate
-        e = realized_point(fc, s0, dr0)[:2] - realized_ctl[:2] + off
-        return np.concatenate([gm.offset_mm, e])
-
-    c_match = fit.cov_offset_mm
-    _, cc = chain_covariance(placement, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
-    cov_place = cc.chain[2:, 2:] + c_match
-    sigma = radius_sigma(cov_place)
-
-    def parts(b: slice) -> dict:
-        """The chain's covariance of the offset (b = :2) or the placement (2:) by source."""
-        assert cc.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
-        fix = cc.reg_fixed[b, b]
-        return {"chain": cc.chain[b, b] - fix, "rig": cc.rig[b, b], "registration": cc.reg[b, b] - fix,
-                "fixed_radial_terms": fix, "match": c_match}
-
-    # image shift of the GZU top centre
-    top_ctl = np.array([geom.centre_ctl[0], geom.centre_ctl[1], z_top])
-    top_ref = np.array([geom.centre_ref[0], geom.centre_ref[1], z_top])
-    o2l = rig.osk_to_left
-    inv = reg.osk_to_oskm.inverse()
-    px_ctl = rig.left.project(inv.apply(top_ctl)[None], o2l)[0]
-    px_ref = rig.left.project(inv.apply(top_ref)[None], o2l)[0]
-    n_in = int(used.sum())
-    k = np.linspace(0, n_in - 1, min(params.n_points_saved, n_in)).astype(int)
-    req = m.requirements.lazma_error_mm
-    verdict = "pass" if 3 * sigma <= req else "fail"
-    out = {
-        "image_shift_px": px_ctl - px_ref,
-        "offset_oskm_mm": off,
-        "final_command": cmd.to_json(),
-        "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma, "cov_offset_mm": cc.chain[:2, :2] + c_match,
-        "cov_placement_mm": cov_place, "cov_parts_mm": parts(slice(2, 4)), "cov_offset_parts_mm": parts(slice(0, 2)),
-        "control_command": control.to_json(),
-        "control_point_oskm_mm": realized_ctl,
-        "window_centre_oskm_mm": [geom.centre_ref[0], geom.centre_ref[1], control.h_mm],
-        "gzu_top_z_oskm_mm": z_top,
-        "gzu_bottom_z_oskm_mm": z_bottom,
-        "rotation_deg": rot,
-        "method": "direct",
-        "geometry_model": fit.model,
-        "methods": methods,
-        "agreement": agreement,
-        "search_centre_px": search.centre_px,
-        "roi_px": _box(flow.uv_ref[used], ref.shape, params.patch_mm * search.px_per_mm),
-        "n_candidates": flow.n_candidates, "n_inliers": n_in,
-        "fit_rms_mm": rms,
-        "residual_scale": fit.scale,
-        "matched_points": {"reference_px": uv_r[k], "control_px": flow.uv_ctl[used][k], "height_oskm_mm": z_u[k]},
-    }
-    write_artifact(ctx.outputs["lazma"], Lazma.build(out, ctx.session.id))
-    metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(n_in), "fit_rms_mm": rms,
-               "rotation_deg": rot, "shift_px": float(np.linalg.norm(px_ctl - px_ref)),
-               "sigma_mm": sigma, "radius_3sigma_mm": 3 * sigma}
-    if "error" in methods.get("sift", {}):
-        warnings.append(f"SIFT cross-check not available: {methods['sift']['error']}")
-    if state.rig_cov is None:
-        warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
-    ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d patches, σ %.2f mm", off[0], off[1], n_in,
-                 len(flow.uv_ref), sigma)
-    return StageResult(metrics=metrics, details={"method": flow.method, "geometry_model": fit.model},
-                       warnings=warnings, verdicts={"lazma": verdict})
-
-
-def _measured_rms_px(e: np.ndarray, info: np.ndarray) -> float:
-    """RMS (px) of the residuals (N, 2) along the direction each point measures best (the
-    major axis of its information; an edge measures across itself only)."""
-    _, v = np.linalg.eigh(info)
-    return math.sqrt(float(np.mean(np.einsum("ni,ni->n", e, v[:, :, 1]) ** 2)))
-
-
-def _box(uv: np.ndarray, shape: tuple[int, int], margin: float) -> list[int]:
-    """Inclusive box [x0, y0, x1, y1] around the points, grown by ``margin`` px, inside the image."""
-    H, W = shape
-    lo = np.floor(uv.min(axis=0) - margin).astype(int)
-    hi = np.ceil(uv.max(axis=0) + margin).astype(int)
-    return [int(max(0, lo[0])), int(max(0, lo[1])), int(min(W - 1, hi[0])), int(min(H - 1, hi[1]))]
-
-
-def _sift_check(ref, ctl, m, search, rig, reg, control, z_top, z_bottom, heights, fit, params, seed, block,
-                direct_px):
-    """The SIFT method on the same images, through the same geometry; and its agreement with
-    the direct method's offset (None when SIFT found too little)."""
-    roi: tuple[int, int, int, int] | None
-    if m.lazma.gzu_roi_px is not None:
-        x0, y0, x1, y1 = m.lazma.gzu_roi_px
-        roi = (x0, y0, x1, y1)
-    else:
-        roi = roi_from_difference(ref, ctl, search.centre_px, params.gzu_radius_mm * search.px_per_mm)
-    if roi is None:
-        return {"error": "no changed region near the GZU"}, None
-    try:
-        mg = match_gzu(ref, ctl, roi, search.max_shift_px, params.min_inliers, params.ransac_px, seed=seed)
-        info = np.repeat(np.eye(2)[None] / 0.1 ** 2, len(mg.uv_ref), axis=0)
-        moved = float(np.median(np.linalg.norm(mg.uv_ctl - mg.uv_ref, axis=1)))
-        if moved < 0.5 and direct_px > 2.0:
-            raise StageFailure("lazma", f"SIFT matched only the static background (median motion {moved:.2f} px)")
-        sf = fit_motion(mg.uv_ref, mg.uv_ctl, info, rig, reg, control, z_top, z_bottom, heights=heights,
-                        block_px=block, systematic_mm=params.systematic_mm)
-        if int(sf.used.sum()) < params.min_inliers:
-            raise StageFailure("lazma", f"too few inliers in the GZU match ({int(sf.used.sum())} < "
-                                        f"{params.min_inliers})")
-    except StageFailure as exc:
-        return {"error": exc.what}, None
-    res = {"method": mg.method, **_summary(sf, len(mg.uv_ref)),
-           "final_command": final_command(sf.geometry, control, reg).to_json()}
-    d = fit.geometry.offset_mm - sf.geometry.offset_mm
-    C = fit.cov_offset_mm + sf.cov_offset_mm
-    dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
-    return res, {"difference_mm": d, "distance_sigma": dist, "max_sigma": params.max_disagreement_sigma,
-                 "agree": dist <= params.max_disagreement_sigma}
+    sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
+                    m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
+    verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
+    write_artifact(ctx.outputs["lazma"], Lazma.build(sol.body, ctx.session.id))
+    off = sol.body["offset_oskm_mm"]
+    metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(sol.n_used), "fit_rms_mm": sol.fit_rms_mm,
+               "rotation_deg": sol.rotation_deg, "shift_px": float(np.linalg.norm(sol.shift_px)),
+               "sigma_mm": sol.sigma_mm, "radius_3sigma_mm": 3 * sol.sigma_mm}
+    ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d patches, σ %.2f mm", off[0], off[1], sol.n_used,
+                 len(sol.uv_ref), sol.sigma_mm)
+    return StageResult(metrics=metrics, details={"method": sol.body["methods"]["direct"]["method"],
+                                                 "geometry_model": sol.fit.model},
+                       warnings=sol.warnings, verdicts={"lazma": verdict})
 
 
 if __name__ == "__main__":

@@ -52,8 +52,32 @@ from .heights import (
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
+from .solve import (
+    AlignOptions,
+    LazmaSolution,
+    PlacementCov,
+    align_gzu,
+    gzu_heights,
+    measured_rms_px,
+    method_summary,
+    placement_covariance,
+    plausibility,
+    points_box,
+    sift_crosscheck,
+)
 
 __all__ = [
+    "AlignOptions",
+    "LazmaSolution",
+    "PlacementCov",
+    "align_gzu",
+    "gzu_heights",
+    "measured_rms_px",
+    "method_summary",
+    "placement_covariance",
+    "plausibility",
+    "points_box",
+    "sift_crosscheck",
     "GzuMatch",
     "GzuSearch",
     "LazmaGeometry",

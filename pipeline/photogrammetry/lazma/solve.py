@@ -1,0 +1,321 @@
+"""The LAZMA alignment end to end: the direct method's motion through the OSKM geometry, the SIFT
+cross-check, the plausibility tests, the final command and its placement covariance; one record
+(:class:`LazmaSolution`) that the stage writes as ``lazma.json``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from pipeline.common.errors import StageFailure
+from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
+from pipeline.photogrammetry.propagation import ChainState, chain_covariance, radius_sigma
+from pipeline.photogrammetry.rig import Registration, Rig
+from pipeline.photogrammetry.targets import realized_point
+
+from .geometry import final_command
+from .heights import MotionFit, fit_motion, geometry_at_heights
+from .region import roi_from_difference
+from .search import GzuSearch, direct_flow, gzu_search
+from .sift import match_gzu
+
+__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "method_summary",
+           "measured_rms_px", "placement_covariance", "plausibility", "points_box", "sift_crosscheck"]
+
+
+@dataclass(frozen=True)
+class AlignOptions:
+    """Settings of the alignment (the stage's ``Params``; see ``stages/align_lazma.py`` for each)."""
+
+    min_inliers: int = 20
+    ransac_px: float = 1.0
+    min_patches: int = 12
+    patch_mm: float = 10.0
+    block_mm: float = 30.0
+    systematic_mm: float = 0.1
+    geometry: str = "top_plane"
+    sift_check: bool = True
+    max_disagreement_sigma: float = 4.5
+    max_offset_mm: float = 40.0
+    max_rotation_deg: float = 5.0
+    max_fit_rms_mm: float = 0.5
+    gzu_radius_mm: float = 65.0
+    n_points_saved: int = 40
+
+
+def gzu_heights(control: Command, gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike) -> tuple[float, float]:
+    """Heights (mm, OSKM) of the GZU top face (``gzu_top_pskm_mm``) and bottom
+    (``gzu_center_pskm_mm``) at the control point under the design PSKM pose."""
+    c = np.asarray(gzu_center_pskm, float)
+    T = design_pskm_to_oskm(control, c)
+    return float(T.apply(np.asarray(gzu_top_pskm, float))[2]), float(T.apply(c)[2])
+
+
+def method_summary(fit: MotionFit, n_points: int) -> dict[str, Any]:
+    """One method's figures for ``lazma.json`` ``methods``: offset (mm, OSKM), its matching σ (mm,
+    RMS radius), rotation (deg), point counts, residual scale and geometry model."""
+    s = math.sqrt(max(float(np.trace(fit.cov_offset_mm)), 0.0))
+    return {"offset_oskm_mm": fit.geometry.offset_mm, "sigma_match_mm": s,
+            "rotation_deg": math.degrees(fit.geometry.theta_rad), "n_points": n_points,
+            "n_used": int(fit.used.sum()), "residual_scale": fit.scale, "geometry_model": fit.model}
+
+
+def measured_rms_px(e: np.ndarray, info: np.ndarray) -> float:
+    """RMS (px) of the residuals (N, 2) along the direction each point measures best (the
+    major axis of its information (N, 2, 2); an edge measures across itself only)."""
+    _, v = np.linalg.eigh(info)
+    return math.sqrt(float(np.mean(np.einsum("ni,ni->n", e, v[:, :, 1]) ** 2)))
+
+
+def points_box(uv: np.ndarray, shape: tuple[int, int], margin: float) -> list[int]:
+    """Inclusive box [x0, y0, x1, y1] (px) around the points (N, 2), grown by ``margin`` px, inside the image."""
+    H, W = shape
+    lo = np.floor(uv.min(axis=0) - margin).astype(int)
+    hi = np.ceil(uv.max(axis=0) + margin).astype(int)
+    return [int(max(0, lo[0])), int(max(0, lo[1])), int(min(W - 1, hi[0])), int(min(H - 1, hi[1]))]
+
+
+def sift_crosscheck(ref: np.ndarray, ctl: np.ndarray, roi_px: ArrayLike | None, search: GzuSearch, rig: Rig,
+                    reg: Registration, control: Command, z_top: float, z_bottom: float, fit: MotionFit,
+                    opts: AlignOptions, seed: int, block_px: float,
+                    direct_px: float) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The SIFT method on the same images, through the same geometry; and its agreement with
+    the direct method's offset (None when SIFT found too little: the first dict is then ``{error}``).
+
+    Parameters
+    ----------
+    roi_px : the manifest's ``lazma.gzu_roi_px`` (inclusive px box in the reference), or None
+        (then the changed region near the GZU)
+    z_top, z_bottom : OSKM heights (mm) of the GZU top face and bottom at the control point
+    direct_px : the direct method's median image motion, px
+    """
+    roi: tuple[int, int, int, int] | None
+    if roi_px is not None:
+        x0, y0, x1, y1 = (int(v) for v in np.asarray(roi_px, float).ravel()[:4])
+        roi = (x0, y0, x1, y1)
+    else:
+        roi = roi_from_difference(ref, ctl, search.centre_px, opts.gzu_radius_mm * search.px_per_mm)
+    if roi is None:
+        return {"error": "no changed region near the GZU"}, None
+    heights = opts.geometry == "heights"
+    try:
+        mg = match_gzu(ref, ctl, roi, search.max_shift_px, opts.min_inliers, opts.ransac_px, seed=seed)
+        info = np.repeat(np.eye(2)[None] / 0.1 ** 2, len(mg.uv_ref), axis=0)
+        moved = float(np.median(np.linalg.norm(mg.uv_ctl - mg.uv_ref, axis=1)))
+        if moved < 0.5 and direct_px > 2.0:
+            raise StageFailure("lazma", f"SIFT matched only the static background (median motion {moved:.2f} px)")
+        sf = fit_motion(mg.uv_ref, mg.uv_ctl, info, rig, reg, control, z_top, z_bottom,
+                        heights=heights, block_px=block_px, systematic_mm=opts.systematic_mm)
+        if int(sf.used.sum()) < opts.min_inliers:
+            raise StageFailure("lazma", f"too few inliers in the GZU match ({int(sf.used.sum())} < "
+                                        f"{opts.min_inliers})")
+    except StageFailure as exc:
+        return {"error": exc.what}, None
+    res = {"method": mg.method, **method_summary(sf, len(mg.uv_ref)),
+           "final_command": final_command(sf.geometry, control, reg).to_json()}
+    d = fit.geometry.offset_mm - sf.geometry.offset_mm
+    C = fit.cov_offset_mm + sf.cov_offset_mm
+    dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
+    return res, {"difference_mm": d, "distance_sigma": dist, "max_sigma": opts.max_disagreement_sigma,
+                 "agree": dist <= opts.max_disagreement_sigma}
+
+
+def plausibility(offset_mm: np.ndarray, rotation_deg: float, fit_rms_mm: float, opts: AlignOptions) -> None:
+    """The motion a GZU can make between the images: offset (mm) from the window centre,
+    rotation (deg) and the RMS (mm) of the rigid fit within their limits.
+
+    Raises
+    ------
+    StageFailure
+        Naming the figure and its limit.
+    """
+    if float(np.linalg.norm(offset_mm)) > opts.max_offset_mm:
+        raise StageFailure("lazma", f"GZU shift implausible: offset {np.linalg.norm(offset_mm):.1f} mm from the "
+                                    f"window centre > {opts.max_offset_mm:g} mm")
+    if abs(rotation_deg) > opts.max_rotation_deg:
+        raise StageFailure("lazma", f"GZU shift implausible: rotation {rotation_deg:.2f} deg > "
+                                    f"{opts.max_rotation_deg:g} deg")
+    if fit_rms_mm > opts.max_fit_rms_mm:
+        raise StageFailure("lazma", f"GZU match inconsistent: the GZU points do not move rigidly and horizontally "
+                                    f"(RMS {fit_rms_mm:.2f} mm > {opts.max_fit_rms_mm:g} mm)")
+
+
+@dataclass(frozen=True)
+class PlacementCov:
+    """Covariance of the offset and of the final placement.
+
+    Attributes
+    ----------
+    sigma_mm : float
+        RMS radius of the predicted horizontal placement error (mm).
+    cov_offset, cov_placement : (2, 2) arrays, mm², OSKM
+        Chain (rig + registration) plus matching covariance of the offset and of where the
+        final command puts the GZU relative to the window centre.
+    parts_offset, parts_placement : dict of (2, 2) arrays
+        By source: chain, rig, registration, fixed_radial_terms, match.
+    """
+
+    sigma_mm: float
+    cov_offset: np.ndarray
+    cov_placement: np.ndarray
+    parts_offset: dict[str, np.ndarray]
+    parts_placement: dict[str, np.ndarray]
+
+
+def placement_covariance(uv_ref: np.ndarray, uv_pred: np.ndarray, z_mm: np.ndarray, offset_mm: np.ndarray,
+                         c_match: np.ndarray, control: Command, rig: Rig, reg: Registration,
+                         state: ChainState) -> PlacementCov:
+    """The offset's and the placement's covariance: the fitted image motion (points ``uv_ref``
+    (N, 2) px → ``uv_pred`` (N, 2) px at heights ``z_mm`` (N,), OSKM) at fixed points and heights,
+    through the rig and registration's covariance (``chain_covariance``), plus the matching
+    covariance ``c_match`` (2, 2) mm² of the offset."""
+    s0, dr0 = reg.r_scale, reg.dr_mm
+    realized_ctl = realized_point(control, s0, dr0)
+
+    def placement(r: Rig, g: Registration, _m: np.ndarray) -> np.ndarray:
+        # the fitted image motion at fixed points and heights, through another rig/registration
+        gm = geometry_at_heights(uv_ref, uv_pred, z_mm, r, g, control)
+        fc = final_command(gm, control, g)
+        # where the final command puts the GZU relative to the window centre (both on the
+        # arm whose radial error is the estimate): zero at the estimate
+        e = realized_point(fc, s0, dr0)[:2] - realized_ctl[:2] + offset_mm
+        return np.concatenate([gm.offset_mm, e])
+
+    _, cc = chain_covariance(placement, rig, reg, np.zeros(0), np.zeros((0, 0)), state)
+    cov_place = cc.chain[2:, 2:] + c_match
+
+    def parts(b: slice) -> dict[str, np.ndarray]:
+        """The chain's covariance of the offset (b = :2) or the placement (2:) by source."""
+        assert cc.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
+        fix = cc.reg_fixed[b, b]
+        return {"chain": cc.chain[b, b] - fix, "rig": cc.rig[b, b], "registration": cc.reg[b, b] - fix,
+                "fixed_radial_terms": fix, "match": c_match}
+
+    return PlacementCov(radius_sigma(cov_place), cc.chain[:2, :2] + c_match, cov_place, parts(slice(0, 2)),
+                        parts(slice(2, 4)))
+
+
+@dataclass(frozen=True)
+class LazmaSolution:
+    """The alignment's result.
+
+    Attributes
+    ----------
+    body : dict
+        The fields of ``lazma.json`` (numpy allowed; ``pipeline.artifacts.Lazma``).
+    search : GzuSearch
+        Where the GZU was sought (from the design pose of the control command).
+    fit : MotionFit
+        The direct method's motion fit.
+    uv_ref, uv_ctl : (N, 2) arrays, px
+        The direct method's patch centres in the reference and the control image (all, ``fit.used`` marks
+        the points the fit kept).
+    shift_px : (2,) array
+        Image shift of the GZU top centre, control minus reference (px).
+    sigma_mm, fit_rms_mm, rotation_deg : float
+    n_used : int
+    warnings : list of str
+    """
+
+    body: dict[str, Any]
+    search: GzuSearch
+    fit: MotionFit
+    uv_ref: np.ndarray
+    uv_ctl: np.ndarray
+    shift_px: np.ndarray
+    sigma_mm: float
+    fit_rms_mm: float
+    rotation_deg: float
+    n_used: int
+    warnings: list[str]
+
+
+def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg: Registration, state: ChainState,
+              gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike, roi_px: ArrayLike | None, opts: AlignOptions,
+              seed: int) -> LazmaSolution:
+    """Align the GZU between the reference and the control image (both (H, W) floats in [0, 1])
+    and compute the final command and its σ.
+
+    Raises
+    ------
+    StageFailure
+        The GZU is out of frame, not visible enough, its motion implausible, or the SIFT
+        cross-check disagrees with the direct method beyond ``max_disagreement_sigma``.
+    """
+    search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm,
+                        opts.max_offset_mm)
+    z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
+    heights = opts.geometry == "heights"
+    flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches)
+    init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
+    block = opts.block_mm * search.px_per_mm
+    fit = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
+                     init_ctl=init, block_px=block, systematic_mm=opts.systematic_mm)
+    methods: dict[str, Any] = {"direct": {"method": flow.method, **method_summary(fit, len(flow.uv_ref)),
+                                          "n_candidates": flow.n_candidates, "n_static": flow.n_static}}
+    agreement: dict[str, Any] | None = None
+    if opts.sift_check:
+        methods["sift"], agreement = sift_crosscheck(
+            ref, ctl, roi_px, search, rig, reg, control, z_top, z_bottom, fit, opts, seed, block,
+            float(np.median(np.linalg.norm(flow.uv_ctl - flow.uv_ref, axis=1))))
+        if agreement is not None and not agreement["agree"]:
+            a, b = methods["direct"]["offset_oskm_mm"], methods["sift"]["offset_oskm_mm"]
+            raise StageFailure("lazma", f"the GZU alignment methods disagree: direct offset ({a[0]:.2f}, "
+                                        f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, "
+                                        f"{agreement['distance_sigma']:.1f} σ apart "
+                                        f"(> {opts.max_disagreement_sigma:g})")
+    geom = fit.geometry
+    used = fit.used
+    uv_r, uv_p, z_u = flow.uv_ref[used], fit.pred_ctl[used], fit.heights_mm[used]
+    rms = measured_rms_px(flow.uv_ctl[used] - uv_p, flow.info[used]) / search.px_per_mm
+    off = geom.offset_mm
+    rot = math.degrees(geom.theta_rad)
+    plausibility(off, rot, rms, opts)
+    cmd = final_command(geom, control, reg)
+    methods["direct"]["final_command"] = cmd.to_json()
+    pc = placement_covariance(uv_r, uv_p, z_u, off, fit.cov_offset_mm, control, rig, reg, state)
+
+    # image shift of the GZU top centre
+    top_ctl = np.array([geom.centre_ctl[0], geom.centre_ctl[1], z_top])
+    top_ref = np.array([geom.centre_ref[0], geom.centre_ref[1], z_top])
+    inv = reg.osk_to_oskm.inverse()
+    px_ctl = rig.left.project(inv.apply(top_ctl)[None], rig.osk_to_left)[0]
+    px_ref = rig.left.project(inv.apply(top_ref)[None], rig.osk_to_left)[0]
+    n_in = int(used.sum())
+    k = np.linspace(0, n_in - 1, min(opts.n_points_saved, n_in)).astype(int)
+    body = {
+        "image_shift_px": px_ctl - px_ref,
+        "offset_oskm_mm": off,
+        "final_command": cmd.to_json(),
+        "sigma_mm": pc.sigma_mm, "radius_3sigma_mm": 3 * pc.sigma_mm, "cov_offset_mm": pc.cov_offset,
+        "cov_placement_mm": pc.cov_placement, "cov_parts_mm": pc.parts_placement,
+        "cov_offset_parts_mm": pc.parts_offset,
+        "control_command": control.to_json(),
+        "control_point_oskm_mm": realized_point(control, reg.r_scale, reg.dr_mm),
+        "window_centre_oskm_mm": [geom.centre_ref[0], geom.centre_ref[1], control.h_mm],
+        "gzu_top_z_oskm_mm": z_top,
+        "gzu_bottom_z_oskm_mm": z_bottom,
+        "rotation_deg": rot,
+        "method": "direct",
+        "geometry_model": fit.model,
+        "methods": methods,
+        "agreement": agreement,
+        "search_centre_px": search.centre_px,
+        "roi_px": points_box(uv_r, ref.shape, opts.patch_mm * search.px_per_mm),
+        "n_candidates": flow.n_candidates, "n_inliers": n_in,
+        "fit_rms_mm": rms,
+        "residual_scale": fit.scale,
+        "matched_points": {"reference_px": uv_r[k], "control_px": flow.uv_ctl[used][k], "height_oskm_mm": z_u[k]},
+    }
+    warnings: list[str] = []
+    if "error" in methods.get("sift", {}):
+        warnings.append(f"SIFT cross-check not available: {methods['sift']['error']}")
+    if state.rig_cov is None:
+        warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
+    return LazmaSolution(body, search, fit, flow.uv_ref, flow.uv_ctl, px_ctl - px_ref, pc.sigma_mm, rms, rot, n_in,
+                         warnings)

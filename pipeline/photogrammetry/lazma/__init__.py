@@ -51,13 +51,27 @@ from .heights import (
     rays_sub,
     top_cluster,
 )
-from .marks import MarkPoints, lazma_marks, mark_heights, marks_box, marks_search_box
+from .marks import ArmMarks, MarkPoints, lazma_marks, mark_heights, marks_box, marks_search_box
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
+from .solve import (
+    AlignOptions,
+    LazmaSolution,
+    PlacementCov,
+    align_gzu,
+    gzu_heights,
+    measured_rms_px,
+    method_summary,
+    placement_covariance,
+    plausibility,
+    points_box,
+    sift_crosscheck,
+)
 
 __all__ = [
     "AnchoredFit",
+    "ArmMarks",
     "Combined",
     "MarkPoints",
     "combine_with_marks",
@@ -72,6 +86,17 @@ __all__ = [
     "method_systematic",
     "motion_of",
     "systematic_parts",
+    "AlignOptions",
+    "LazmaSolution",
+    "PlacementCov",
+    "align_gzu",
+    "gzu_heights",
+    "measured_rms_px",
+    "method_summary",
+    "placement_covariance",
+    "plausibility",
+    "points_box",
+    "sift_crosscheck",
     "GzuMatch",
     "GzuSearch",
     "LazmaGeometry",

@@ -23,6 +23,21 @@ from pipeline.photogrammetry.marks import ArmMarkModel, DetectorParams, MarkDete
 
 
 @dataclass(frozen=True)
+class ArmMarks:
+    """The manifest's arm marks: name → (ArUco id, PSKM centre (3,), mm), their dictionary and
+    their largest size (mm)."""
+
+    marks: dict[str, tuple[int, np.ndarray]]
+    dictionary: str
+    size_mm: float
+
+    @property
+    def centres(self) -> np.ndarray:
+        """(M, 3) PSKM centres, mm."""
+        return np.array([c for _, c in self.marks.values()], float).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
 class MarkPoints:
     """The arm marks seen in both LAZMA images.
 

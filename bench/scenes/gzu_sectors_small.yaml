@@ -1,8 +1,8 @@
-# LAZMA variant of bench_small (1024 px, issue 21): a large GZU (190 x 150 mm, part of its top face beyond the 65 mm search radius) whose top carries only four large plain sectors with straight edges through the axis, a side checker, and two finely textured brackets beside it 30 mm below its top face (they move with it); 16-bit; control offsets up to ~35 mm.
+# LAZMA variant of bench_small (1024 px, issue 21): a GZU (130 x 110 mm) whose top carries only four large plain sectors with straight edges through the axis, a side checker, and two finely textured brackets against two of its sides, 30 mm below its top face (they move with it, inside the search region); 16-bit; control offsets up to ~35 mm.
 # Made from sample_sessions/bench_small/scene.yaml (issue 12). Schema: simulator/README.md
 scene_format: simulator-scene/1
 id: gzu_sectors_small
-description: 'LAZMA variant of bench_small (1024 px, issue 21): a large GZU (190 x 150 mm, part of its top face beyond the 65 mm search radius) whose top carries only four large plain sectors with straight edges through the axis, a side checker, and two finely textured brackets beside it 30 mm below its top face (they move with it); 16-bit; control offsets up to ~35 mm.'
+description: 'LAZMA variant of bench_small (1024 px, issue 21): a GZU (130 x 110 mm) whose top carries only four large plain sectors with straight edges through the axis, a side checker, and two finely textured brackets against two of its sides, 30 mm below its top face (they move with it, inside the search region); 16-bit; control offsets up to ~35 mm.'
 seed: 5
 image: {width: 1024, height: 1024, bit_depth: 16, supersample: 2, row_chunk: 128, adaptive: true, edge_contrast: 0.2}
 cameras:
@@ -163,7 +163,7 @@ manipulator:
       size_mm: 36
   gzu_center_pskm_mm: [0.0, 0.0, -220.0]
   gzu_top_pskm_mm: [0.0, 0.0, -160.0]
-  gzu_size_mm: [190.0, 150.0]
+  gzu_size_mm: [130.0, 110.0]
   limits:
     az_deg: [-120.0, 120.0]
     r_mm: [250.0, 1100.0]
@@ -176,8 +176,8 @@ manipulator:
   gzu_pattern: sectors
   gzu_sectors: 4
   brackets:
-  - {center_pskm_mm: [-130.0, 0.0, -205.0], size_mm: [70.0, 90.0, 30.0]}
-  - {center_pskm_mm: [0.0, -110.0, -205.0], size_mm: [90.0, 70.0, 30.0]}
+  - {center_pskm_mm: [-90.0, 0.0, -205.0], size_mm: [50.0, 80.0, 30.0]}
+  - {center_pskm_mm: [0.0, -80.0, -205.0], size_mm: [80.0, 50.0, 30.0]}
 registration_poses:
 - {name: pose_01, az_deg: -30.0, r_mm: 600.0, h_mm: -560.0}
 - {name: pose_02, az_deg: -8.0, r_mm: 900.0, h_mm: -700.0}

@@ -138,7 +138,8 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
 
 
 def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: float = 10.0,
-                min_patches: int = 12, saturated_share: float = 0.5) -> PatchFlow:
+                min_patches: int = 12, saturated_share: float = 0.5,
+                blur_region: np.ndarray | None = None) -> PatchFlow:
     """The direct method's patch motion: change mask inside the search region, masked NCC
     shift, ECC affine start, patch IC Lucas–Kanade (``patch_flow``).
 
@@ -159,7 +160,9 @@ def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: f
         if sat > saturated_share:
             raise StageFailure("lazma", f"GZU not visible enough to align: {100 * sat:.0f} % of the GZU region of the "
                                         f"{name} image is saturated")
-    ref, ctl, blur = equalize_blur(ref, ctl, _ring(search.region, 0.4))
+    # the blur is compared on the background around ``blur_region`` (default: the search
+    # region; a smaller core region keeps this fast when the search region is large)
+    ref, ctl, blur = equalize_blur(ref, ctl, _ring(search.region if blur_region is None else blur_region, 0.4))
     shift, _ = coarse_shift(ref, ctl, mask, search.max_shift_px)
     A = ecc_affine(ref, ctl, mask, shift, search.max_shift_px)
     method = "direct: masked NCC, ECC affine, patch IC Lucas-Kanade"

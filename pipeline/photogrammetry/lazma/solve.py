@@ -280,7 +280,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, radius, opts.max_offset_mm)
     z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
     heights = opts.geometry == "heights"
-    flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches)
+    core = search.region if radius == opts.gzu_radius_mm else gzu_search(
+        ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm, opts.max_offset_mm).region
+    flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core)
     init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
     block = opts.block_mm * search.px_per_mm
     direct = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,

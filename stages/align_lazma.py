@@ -48,7 +48,7 @@ class Params(StageParams):
     block_mm: float = 30.0
     """Blocks (mm on the top face) within which the points' errors are taken as correlated
     (the cluster-robust covariance of the motion, when larger than the plain one)."""
-    systematic_mm: float = 0.1
+    systematic_mm: float = 0.03
     """Floor of the systematic σ (mm, per axis) of the offset that more points do not reduce;
     the errors the alignment's own consistency shows are added to it
     (``pipeline.lazma.systematic_parts``)."""

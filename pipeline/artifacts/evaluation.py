@@ -31,6 +31,8 @@ class LazmaEval(Record):
     miss_mm_direct: Num = None
     """Miss of each alignment method's own final command (align_lazma's ``methods``)."""
     miss_mm_sift: Num = None
+    miss_mm_combined: Num = None
+    """The direct method's points fitted with the arm marks (issue 21)."""
 
 
 class Evaluation(ArtifactModel):

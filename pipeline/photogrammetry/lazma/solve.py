@@ -43,7 +43,7 @@ class AlignOptions:
     min_patches: int = 12
     patch_mm: float = 10.0
     block_mm: float = 30.0
-    systematic_mm: float = 0.1
+    systematic_mm: float = 0.03
     geometry: str = "top_plane"
     sift_check: bool = True
     max_disagreement_sigma: float = 4.5

@@ -4,11 +4,12 @@ offset arrow; the offset against the requirement."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
 from pipeline.qa.report import plots as rp
-from pipeline.qa.report.blocks import Section, details, figure, fmt, no_figure, raw_json, row, table
+from pipeline.qa.report.blocks import Block, Section, details, figure, fmt, no_figure, raw_json, row, table
 from pipeline.qa.report.inputs import Ctx
 
 
@@ -27,6 +28,9 @@ def section_lazma(ctx: Ctx) -> Section:
         sec.reading = (f"GZU {fmt(float(np.hypot(*off)))} mm from the window centre at the control point "
                        f"(predicted 3σ {fmt(lz.radius_3sigma_mm)} mm, {lz.n_inliers} inlier matches, method "
                        f"{lz.method}); the final command moves it by −offset.")
+        if lz.surfaces:
+            sec.reading += (" Points used: " + ", ".join(f"{n} on {k}" if k != "own height" else f"{n} at their own "
+                                                         "heights" for k, n in lz.surfaces.items()) + ".")
     if ref is not None and ctl is not None:
         roi = lz.roi_px if lz is not None and lz.roi_px else m.lazma.gzu_roi_px
         h, w = ref.shape[:2]
@@ -51,9 +55,11 @@ def section_lazma(ctx: Ctx) -> Section:
         if rc.size and kc.size:
             figs.append(figure("Reference and control crops", rp.lazma_figure(
                 rc, kc, (x0, y0, x1, y1), cbox, ro, ko, matches, s if lz is not None else None,
-                ctx.opts.jpeg_quality),
+                ctx.opts.jpeg_quality, mp.surface if mp is not None else None),
                 "Box: the matched GZU region (roi_px) in the reference, moved by the measured shift in the control; "
-                f"lines: {len(matches) if matches is not None else 0} matched features; arrow: the image shift."))
+                f"lines: {len(matches) if matches is not None else 0} matched features (a subsample; colour: the "
+                "surface each is taken on: green the top face, orange its own fitted height, magenta an arm mark); "
+                "arrow: the image shift."))
         else:
             sec.problems.append("the GZU box lies outside the LAZMA images")
     else:
@@ -70,5 +76,23 @@ def section_lazma(ctx: Ctx) -> Section:
         folded = [table("Commands", ["", "az, deg", "r, mm", "h, mm"],
                         [["control", cc.az_deg, cc.r_mm, cc.h_mm], ["final", fc.az_deg, fc.r_mm, fc.h_mm]]),
                   raw_json("lazma.json", lz.model_dump(exclude_unset=True))]
+        sec.blocks.append(_sigma_table(lz))
         sec.blocks.append(details("Commands, raw lazma.json", folded))
     return sec
+
+
+def _sigma_table(lz: Any) -> Block:
+    """The offset's σ by source and the methods' offsets (what lazma.json holds)."""
+    rows = []
+    for name, mm in (lz.methods or {}).items():
+        if isinstance(mm, dict) and "offset_oskm_mm" in mm:
+            o = mm["offset_oskm_mm"]
+            rows.append([name, fmt(float(o[0])), fmt(float(o[1])), fmt(mm.get("sigma_match_mm")),
+                         mm.get("n_used", mm.get("n_marks", ""))])
+        elif isinstance(mm, dict):
+            rows.append([name, "", "", "", mm.get("error", "")])
+    sysr = [[k, fmt(v)] for k, v in (lz.systematic_mm or {}).items()]
+    blocks = [table("Methods: offset (OSKM mm) and matching σ (mm)", ["method", "dx", "dy", "σ match", "points"], rows)]
+    if sysr:
+        blocks.append(table("Systematic σ of the offset, mm per axis, by source (in the σ)", ["source", "σ"], sysr))
+    return details("Methods and the σ's systematic part", blocks)

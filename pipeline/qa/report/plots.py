@@ -295,7 +295,7 @@ def hillshade(dem: np.ndarray, cell_mm: float, azimuth_deg: float = 315.0, altit
 def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, float, float],
                  ctl_box: tuple[float, float, float, float], origin_ref: tuple[float, float],
                  origin_ctl: tuple[float, float], matches: np.ndarray | None, shift_px: np.ndarray | None,
-                 quality: int = 80) -> str:
+                 quality: int = 80, surfaces: list[str] | None = None) -> str:
     """Reference and control crops side by side, matched features joined, the image shift drawn.
 
     Parameters
@@ -305,6 +305,8 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
     origin_ref, origin_ctl : full-image (x, y) px of each crop's pixel (0, 0)
     matches : (N, 4) full-image px ``x_ref, y_ref, x_ctl, y_ctl``, or None
     shift_px : (2,) control − reference position of the GZU, px, or None
+    surfaces : per match, the surface it was taken on (``top face``, ``own height``, ``mark``;
+        lazma.json ``matched_points.surface``), drawn in its own colour; None: all cyan
     """
     from matplotlib.patches import ConnectionPatch
 
@@ -324,8 +326,15 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
         ax.set_ylim(ext[2], ext[3])
     if matches is not None and len(matches):
         m = np.asarray(matches, float)
-        axes[0].plot(m[:, 0], m[:, 1], ".", color="cyan", ms=3)
-        axes[1].plot(m[:, 2], m[:, 3], ".", color="cyan", ms=3)
+        lab = np.asarray(surfaces if surfaces is not None and len(surfaces) == len(m) else ["point"] * len(m))
+        colours = {"top face": "lime", "own height": "orange", "mark": "magenta", "point": "cyan"}
+        for name in dict.fromkeys(lab.tolist()):
+            k = lab == name
+            c = colours.get(name, "cyan")
+            axes[0].plot(m[k, 0], m[k, 1], ".", color=c, ms=3, label=name if name != "point" else None)
+            axes[1].plot(m[k, 2], m[k, 3], ".", color=c, ms=3)
+        if surfaces is not None:
+            axes[0].legend(loc="lower left", fontsize=7, framealpha=0.6)
         step = max(1, len(m) // 40)
         for row in m[::step]:
             fig.add_artist(ConnectionPatch(xyA=(row[0], row[1]), coordsA=axes[0].transData,

@@ -59,7 +59,8 @@ def rerun(src_out: Path, sess: Path, tmp: Path, **params):
 
 def test_lazma_miss(fed_lazma, bench_small_session: Path):
     """The final command puts the simulated arm's GZU within 0.5 mm of the window centre,
-    within 3σ; h unchanged; both methods ran and agree."""
+    within 3σ; h unchanged; both methods ran and agree; the direct method's points were fitted
+    with the arm marks (issue 21), its own top-face fit kept beside."""
     out, res = fed_lazma
     lz = read_json(out / "lazma.json")
     miss = miss_mm(lz, bench_small_session)
@@ -67,8 +68,9 @@ def test_lazma_miss(fed_lazma, bench_small_session: Path):
     assert lz["final_command"]["h_mm"] == yaml.safe_load((bench_small_session / "session.yaml").read_text())[
         "lazma"]["control_command"]["h_mm"]
     assert res.verdicts["lazma"] == "pass"
-    assert lz["method"] == "direct" and lz["agreement"]["agree"] and "offset_oskm_mm" in lz["methods"]["sift"]
-    assert lz["geometry_model"].startswith("top-face plane")
+    assert lz["method"] == "combined" and lz["agreement"]["agree"] and "offset_oskm_mm" in lz["methods"]["sift"]
+    assert lz["geometry_model"].startswith("arm marks at their known heights")
+    assert lz["methods"]["direct"]["geometry_model"].startswith("top-face plane")
 
 
 def test_lazma_offset(fed_lazma, bench_small_session: Path):
@@ -184,8 +186,9 @@ def test_saturated_refused(fed_lazma, bench_small_session: Path, tmp_path: Path)
 
 def test_methods_disagree_refused(fed_lazma, bench_small_session: Path, tmp_path: Path):
     """SIFT pointed (lazma.gzu_roi_px) at the arm's mark plates, which move with the GZU but
-    some 280 mm above its top face: its offset, through the top-face geometry, is wrong by
-    far more than the σ, and the stage refuses rather than pick one."""
+    some 280 mm above its top face: its offset, through the top-face geometry (the marks not
+    used, ``marks=False``), is wrong by far more than the σ, and the stage refuses rather than
+    pick one. (With the marks, those points get their own heights and agree.)"""
     out0, _ = fed_lazma
     t = json.loads((bench_small_session / "truth" / "truth.json").read_text())
     m = yaml.safe_load((bench_small_session / "session.yaml").read_text())
@@ -199,7 +202,7 @@ def test_methods_disagree_refused(fed_lazma, bench_small_session: Path, tmp_path
     m["lazma"]["gzu_roi_px"] = [int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])]
     (sess / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
     with pytest.raises(StageFailure) as ei:
-        rerun(out0, sess, tmp_path)
+        rerun(out0, sess, tmp_path, marks=False)
     assert "methods disagree" in ei.value.what
     assert not (tmp_path / "out" / "lazma.json").exists()
 

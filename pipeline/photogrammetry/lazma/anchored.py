@@ -28,9 +28,8 @@ from pipeline.common.errors import StageFailure
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import Registration, Rig
 
-from .geometry import LazmaGeometry
+from .geometry import LazmaGeometry, control_centre
 from .heights import _geometry, _move, _Rays, _solve, _whiten, point_heights, rays_sub
-from .geometry import control_centre
 
 SURFACE_MARK, SURFACE_TOP, SURFACE_OWN = "mark", "top face", "own height"
 

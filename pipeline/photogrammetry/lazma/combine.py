@@ -24,8 +24,15 @@ from pipeline.photogrammetry.checks import at_most, skipped
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import Registration, Rig
 
-from .anchored import SURFACE_MARK, SURFACE_OWN, SURFACE_TOP, fit_anchored, fit_fixed, halves_systematic, \
-    method_systematic
+from .anchored import (
+    SURFACE_MARK,
+    SURFACE_OWN,
+    SURFACE_TOP,
+    fit_anchored,
+    fit_fixed,
+    halves_systematic,
+    method_systematic,
+)
 from .direct import PatchFlow
 from .geometry import _rot2, control_centre
 from .heights import MotionFit

@@ -18,8 +18,8 @@ import numpy as np
 
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.kinematics import Command, apply_radial_error, design_pskm_to_oskm
-from pipeline.photogrammetry.rig import Registration, Rig
 from pipeline.photogrammetry.marks import ArmMarkModel, DetectorParams, MarkDetection, detect_arm_mark, detect_aruco
+from pipeline.photogrammetry.rig import Registration, Rig
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from pipeline.common.errors import StageFailure
+from pipeline.photogrammetry.checks import warnings_of
 from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
 from pipeline.photogrammetry.propagation import ChainState, chain_covariance, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig
 from pipeline.photogrammetry.targets import realized_point
-
-from pipeline.photogrammetry.checks import warnings_of
 
 from .combine import combine_with_marks, method_check, systematic_parts
 from .direct import PatchFlow
@@ -364,6 +363,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     warnings: list[str] = warnings_of(checks)
     if "error" in methods.get("sift", {}):
         warnings.append(f"SIFT cross-check not available: {methods['sift']['error']}")
+    if "error" in methods.get("marks", {}):
+        warnings.append(f"arm marks not used: {methods['marks']['error']}; the GZU points are all taken to be on its "
+                        "top face, and a point that is not biases the offset beyond what the σ can show")
     if state.rig_cov is None:
         warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
     return LazmaSolution(body, search, fit, pts.uv_ref, pts.uv_ctl, px_ctl - px_ref, pc.sigma_mm, rms, rot, n_in,

@@ -1,0 +1,83 @@
+"""Stage align_lazma on GZUs unlike ours (issue 21), fed orientation and registration (see
+test_register_arm), scored against the simulator's window centre.
+
+bench/scenes/gzu_sectors_small.yaml reproduces the issue's failure: a GZU whose top carries only
+four large plain sectors, and two finely textured brackets 30 mm below its top face inside the
+search region. The direct method with every point on the top face (the method before issue 21)
+missed by 0.67 mm with σ 0.16 mm (4.1 σ) on its seed-1 render; the SIFT method agreed with it.
+gzu_sectors_wide_small: a strong wide-angle lens (fx 480 px, k1 −0.2), six sectors, the brackets
+45 mm below the top, 8-bit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.common.io import read_json
+from tests.conftest import rendered
+from tests.stages.test_align_lazma import INPUTS, miss_mm
+from tests.stages.test_register_arm import feed, run_stage
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENES = ("gzu_sectors_small", "gzu_sectors_wide_small")
+CHECKS = ("align_lazma.marks_vs_points", "align_lazma.direct_top_face_vs_marks", "align_lazma.sift_vs_result")
+
+
+@pytest.fixture(scope="module", params=SCENES)
+def sectors(request, tmp_path_factory):
+    sess = rendered(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml"))
+    out = feed(sess, tmp_path_factory.mktemp(f"fed_{request.param}") / "out")
+    res = run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
+    return request.param, sess, out, res
+
+
+def test_sectors_miss_within_sigma(sectors):
+    """Miss ≤ 0.25 mm (goal at 1024²: 1 mm; measured 0.03–0.06 mm), within 3σ, σ below 0.3 mm;
+    the result is the GZU points fitted with the arm marks."""
+    name, sess, out, res = sectors
+    lz = read_json(out / "lazma.json")
+    miss = miss_mm(lz, sess)
+    assert miss <= 0.25, (name, miss)
+    assert miss <= 3 * lz["sigma_mm"] and lz["sigma_mm"] < 0.3, (name, miss, lz["sigma_mm"])
+    assert lz["method"] == "combined" and lz["surfaces"]["mark"] >= 2, (name, lz["surfaces"])
+    assert res.verdicts["lazma"] == "pass"
+
+
+def test_sectors_points_and_surfaces(sectors):
+    """lazma.json says which points were used and on which surface: the saved points carry a
+    surface each, the counts add up to the points used, and the points at their own heights are
+    where the brackets are (tens of mm below the top face) or above it (the arm), not on it."""
+    name, sess, out, _ = sectors
+    lz = read_json(out / "lazma.json")
+    mp = lz["matched_points"]
+    assert len(mp["surface"]) == len(mp["reference_px"]) and set(mp["surface"]) <= {"mark", "top face", "own height"}
+    assert sum(lz["surfaces"].values()) == lz["n_inliers"]
+    z = np.asarray(mp["height_oskm_mm"], float)
+    own = np.asarray(mp["surface"]) == "own height"
+    assert own.sum() >= 5, name
+    assert np.median(np.abs(z[own] - lz["gzu_top_z_oskm_mm"])) > 15.0, (name, z[own] - lz["gzu_top_z_oskm_mm"])
+
+
+def test_sectors_checks_and_sigma_parts(sectors):
+    """One check per method comparison in lazma.json; the top-face-only direct method, which the
+    brackets bias, is flagged against the marks (a warning, not a refusal: the result does not
+    use that model); the σ's systematic part is recorded by source."""
+    name, sess, out, res = sectors
+    lz = read_json(out / "lazma.json")
+    by = {c["name"]: c for c in lz["checks"]}
+    assert set(CHECKS) <= set(by), sorted(by)
+    t = read_json(sess / "truth" / "truth.json")
+    err_direct = float(np.linalg.norm(np.subtract(lz["methods"]["direct"]["offset_oskm_mm"],
+                                                  t["lazma"]["offset_oskm_mm"])))
+    if err_direct > 0.3:        # the old model's error is there: the check must see it
+        assert by["align_lazma.direct_top_face_vs_marks"]["result"] == "warn", (name, err_direct, by)
+        assert any("direct_top_face_vs_marks" in w or "top face" in w for w in res.warnings), res.warnings
+    err_marks = float(np.linalg.norm(np.subtract(lz["methods"]["marks"]["offset_oskm_mm"],
+                                                 t["lazma"]["offset_oskm_mm"])))
+    assert err_marks <= 0.15, (name, err_marks)
+    s = lz["systematic_mm"]
+    assert s["total"] >= s["floor"] > 0
+    assert s["total"] ** 2 == pytest.approx(sum(v ** 2 for k, v in s.items() if k != "total"))

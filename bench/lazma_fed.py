@@ -1,0 +1,84 @@
+"""align_lazma alone on rendered sessions, fed orientation and registration (the tests' ``feed``:
+the simulator's rig and marks with 0.05 px noise, register_arm run on them), scored against the
+simulator's window centre: miss (mm), sigma_mm, miss/σ, each method's offset error, CPU time.
+
+    STEREO_CACHE=/work/render_cache python bench/lazma_fed.py SESSION... [--param key=value ...]
+
+SESSION: a rendered session folder or a scene (``bench/scenes/gzu_sectors_small.yaml``, rendered
+into the cache when needed). ``--root DIR`` runs another checkout's code (e.g. the commit
+before, for a before/after table; the fed inputs are the same for the same session).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if "--root" in sys.argv:     # another checkout's pipeline, stages and tests (e.g. main, for "before")
+    ROOT = Path(sys.argv[sys.argv.index("--root") + 1]).resolve()
+sys.path.insert(0, str(ROOT))
+
+
+def _value(v: str):
+    for f in (int, float):
+        try:
+            return f(v)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(v, v)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline.common.io import read_json
+    from tests.stages.test_align_lazma import INPUTS, miss_mm
+    from tests.stages.test_register_arm import feed, run_stage
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sessions", nargs="+")
+    ap.add_argument("--param", action="append", default=[], help="align_lazma parameter key=value")
+    ap.add_argument("--root", default=str(ROOT), help="checkout whose code runs (default: this one)")
+    a = ap.parse_args(argv)
+    params = {k: _value(v) for k, v in (p.split("=", 1) for p in a.param)}
+    print("| session | miss, mm | sigma_mm | miss/σ | method | points (surfaces) | offset error by method, mm | CPU, s |")
+    print("|---|---|---|---|---|---|---|---|")
+    ratios = []
+    for s in a.sessions:
+        p = Path(s)
+        if p.suffix in (".yaml", ".yml"):
+            from simulator import ensure_session
+            p = Path(ensure_session(str(p)))
+        t = json.loads((p / "truth" / "truth.json").read_text())
+        with tempfile.TemporaryDirectory() as tmp:
+            out = feed(p, Path(tmp) / "out")
+            c0 = time.process_time()
+            try:
+                run_stage("align_lazma", p, out, INPUTS, ["lazma"], **params)
+            except Exception as exc:  # a refusal is a result of the bench
+                print(f"| {p.name} | refused: {type(exc).__name__}: {str(exc)[:120]} | | | | | | |")
+                continue
+            cpu = time.process_time() - c0
+            lz = read_json(out / "lazma.json")
+        miss = miss_mm(lz, p)
+        r = miss / lz["sigma_mm"]
+        ratios.append(r)
+        errs = ", ".join(f"{k} {np.linalg.norm(np.subtract(v['offset_oskm_mm'], t['lazma']['offset_oskm_mm'])):.3f}"
+                         for k, v in lz["methods"].items() if isinstance(v, dict) and "offset_oskm_mm" in v)
+        surf = ", ".join(f"{k} {n}" for k, n in (lz.get("surfaces") or {}).items())
+        print(f"| {p.name} | {miss:.3f} | {lz['sigma_mm']:.3f} | {r:.2f} | {lz['method']} | {lz['n_inliers']}"
+              f"{' (' + surf + ')' if surf else ''} | {errs} | {cpu:.1f} |")
+    if ratios:
+        print(f"\nmiss/σ: RMS {math.sqrt(float(np.mean(np.square(ratios)))):.2f}, max {max(ratios):.2f} "
+              f"over {len(ratios)} sessions")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", default=str(ROOT), help="checkout whose code runs (default: this one)")
     a = ap.parse_args(argv)
     params = {k: _value(v) for k, v in (p.split("=", 1) for p in a.param)}
-    print("| session | miss, mm | sigma_mm | miss/σ | method | points (surfaces) | offset error by method, mm | CPU, s |")
+    print("| session | miss, mm | sigma_mm | miss/σ | method | points (surfaces) | offset error by method, mm "
+          "| CPU, s |")
     print("|---|---|---|---|---|---|---|---|")
     ratios = []
     for s in a.sessions:

@@ -81,3 +81,48 @@ def test_sectors_checks_and_sigma_parts(sectors):
     s = lz["systematic_mm"]
     assert s["total"] >= s["floor"] > 0
     assert s["total"] ** 2 == pytest.approx(sum(v ** 2 for k, v in s.items() if k != "total"))
+
+
+def test_anchored_fit_against_top_plane_on_synthetic_points(bench_small_session: Path, tmp_path: Path):
+    """The mechanism, on exact projections through bench_small's fed rig: a horizontal motion of
+    14 mm and 1°, two marks at their known heights, 10 GZU points on the top face and 40 on a
+    bracket 30 mm below it (0.03 px noise). The top-face model takes them all for the top face
+    and is biased by ≈ 3 % of the motion (> 0.3 mm); the fit anchored by the marks gives each
+    bracket point its own height and the offset within 0.05 mm."""
+    from pipeline.photogrammetry.kinematics import Command
+    from pipeline.photogrammetry.lazma import fit_anchored, fit_motion
+    from pipeline.photogrammetry.lazma.geometry import control_centre
+    from pipeline.photogrammetry.rig import load_registration, load_rig
+
+    out = feed(bench_small_session, tmp_path / "out")
+    rig, reg = load_rig(out / "orientation.json"), load_registration(out / "registration.json")
+    control = Command(-65.0, 620.0, -560.0)
+    z_top = -500.0
+    pivot = control_centre(control, reg)[:2]
+    rng = np.random.default_rng(3)
+    th, t = np.radians(1.0), np.array([-9.0, 10.7])
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+    def pts(n, z, spread):
+        xy = pivot + rng.uniform(-spread, spread, (n, 2))
+        return np.column_stack([xy, np.full(n, z)])
+
+    marks = np.array([[pivot[0] - 90, pivot[1], z_top + 220.0], [pivot[0] + 20, pivot[1] - 15, z_top + 300.0]])
+    P = np.concatenate([marks, pts(10, z_top, 40.0), pts(40, z_top - 30.0, 60.0)])
+    Q = P.copy()
+    Q[:, :2] = (P[:, :2] - pivot) @ R.T + pivot + t
+    inv = reg.osk_to_oskm.inverse()
+    uv_ref = rig.left.project(inv.apply(P), rig.osk_to_left)
+    uv_ctl = rig.left.project(inv.apply(Q), rig.osk_to_left) + rng.normal(0, 0.03, (len(P), 2))
+    info = np.repeat(np.eye(2)[None] / 0.03 ** 2, len(P), axis=0)
+    true_off = R.T @ t
+    top = fit_motion(uv_ref[2:], uv_ctl[2:], info[2:], rig, reg, control, z_top, z_top - 60.0)
+    assert np.linalg.norm(top.geometry.offset_mm - true_off) > 0.3
+    zk = np.concatenate([marks[:, 2], np.full(len(P) - 2, np.nan)])
+    m0 = np.array([top.geometry.theta_rad, *(top.geometry.tau_mm - pivot + R @ pivot)])
+    af = fit_anchored(uv_ref, uv_ctl, info, zk, rig, reg, control, z_top, m0)
+    assert np.linalg.norm(af.geometry.offset_mm - true_off) < 0.05, af.geometry.offset_mm - true_off
+    own = af.surface == "own height"
+    assert own[12:].mean() > 0.9 and not own[2:12].any(), af.surface
+    dz = af.heights_mm[12:][own[12:]] - (z_top - 30.0)     # height σ ≈ 2 mm at 0.03 px over 14 mm
+    assert abs(float(np.median(dz))) < 1.5 and np.all(np.abs(dz) < 8.0), dz

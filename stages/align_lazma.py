@@ -29,7 +29,8 @@ from pipeline.common.errors import ConfigError, StageFailure
 from pipeline.common.images import read_gray
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.lazma import AlignOptions, align_gzu
+from pipeline.photogrammetry.checks import enforce, warnings_of
+from pipeline.photogrammetry.lazma import AlignOptions, ArmMarks, align_gzu, checks_after, checks_before, lazma_search
 from pipeline.photogrammetry.propagation import chain_state
 from pipeline.photogrammetry.rig import load_registration, load_rig
 
@@ -95,10 +96,19 @@ def run(ctx: StageContext) -> StageResult:
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     man = m.manipulator
+    files = [rels["reference"], rels["control"]]
+    identical = ctx.session.path(files[0]).read_bytes() == ctx.session.path(files[1]).read_bytes()
+    arm = ArmMarks(man.dictionary, {n: mk.id for n, mk in man.marks_pskm_mm.items()},
+                   {n: np.asarray(mk.center, float) for n, mk in man.marks_pskm_mm.items()})
+    search = lazma_search(ref.shape, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm, opts)
+    before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, (reg.raw or {}).get("rms_mm"),
+                                 man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
+    enforce(before)
     sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
-                    m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
+                    m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), search)
+    checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
-    write_artifact(ctx.outputs["lazma"], Lazma.build(sol.body, ctx.session.id))
+    write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))
     off = sol.body["offset_oskm_mm"]
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(sol.n_used), "fit_rms_mm": sol.fit_rms_mm,
                "rotation_deg": sol.rotation_deg, "shift_px": float(np.linalg.norm(sol.shift_px)),
@@ -107,7 +117,7 @@ def run(ctx: StageContext) -> StageResult:
                  len(sol.uv_ref), sol.sigma_mm)
     return StageResult(metrics=metrics, details={"method": sol.body["methods"]["direct"]["method"],
                                                  "geometry_model": sol.fit.model},
-                       warnings=sol.warnings, verdicts={"lazma": verdict})
+                       warnings=sol.warnings + warnings_of(checks), verdicts={"lazma": verdict})
 
 
 if __name__ == "__main__":

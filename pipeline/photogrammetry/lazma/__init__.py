@@ -30,6 +30,7 @@ References
    matched to a reference image; the offset at the GZU's height gives the final command.
 """
 
+from .consistency import ArmMarks, MarksSeen, checks_after, checks_before
 from .direct import PatchFlow, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 from .geometry import (
     LazmaGeometry,
@@ -58,6 +59,7 @@ from .solve import (
     PlacementCov,
     align_gzu,
     gzu_heights,
+    lazma_search,
     measured_rms_px,
     method_summary,
     placement_covariance,
@@ -67,11 +69,16 @@ from .solve import (
 )
 
 __all__ = [
+    "ArmMarks",
+    "MarksSeen",
+    "checks_after",
+    "checks_before",
     "AlignOptions",
     "LazmaSolution",
     "PlacementCov",
     "align_gzu",
     "gzu_heights",
+    "lazma_search",
     "measured_rms_px",
     "method_summary",
     "placement_covariance",

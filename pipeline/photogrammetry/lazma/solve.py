@@ -24,8 +24,8 @@ from .region import roi_from_difference
 from .search import GzuSearch, direct_flow, gzu_search
 from .sift import match_gzu
 
-__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "method_summary",
-           "measured_rms_px", "placement_covariance", "plausibility", "points_box", "sift_crosscheck"]
+__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "lazma_search",
+           "method_summary", "measured_rms_px", "placement_covariance", "plausibility", "points_box", "sift_crosscheck"]
 
 
 @dataclass(frozen=True)
@@ -235,11 +235,17 @@ class LazmaSolution:
     warnings: list[str]
 
 
+def lazma_search(shape: tuple[int, int], control: Command, rig: Rig, reg: Registration, gzu_center_pskm: ArrayLike,
+                 gzu_top_pskm: ArrayLike, opts: AlignOptions) -> GzuSearch:
+    """Where the GZU is sought in the left images (:func:`gzu_search` with the options' radius and offset)."""
+    return gzu_search(shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm, opts.max_offset_mm)
+
+
 def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg: Registration, state: ChainState,
               gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike, roi_px: ArrayLike | None, opts: AlignOptions,
-              seed: int) -> LazmaSolution:
+              seed: int, search: GzuSearch | None = None) -> LazmaSolution:
     """Align the GZU between the reference and the control image (both (H, W) floats in [0, 1])
-    and compute the final command and its σ.
+    and compute the final command and its σ (``search``: :func:`lazma_search`'s, when already made).
 
     Raises
     ------
@@ -247,8 +253,8 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         The GZU is out of frame, not visible enough, its motion implausible, or the SIFT
         cross-check disagrees with the direct method beyond ``max_disagreement_sigma``.
     """
-    search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm,
-                        opts.max_offset_mm)
+    if search is None:
+        search = lazma_search(ref.shape, control, rig, reg, gzu_center_pskm, gzu_top_pskm, opts)
     z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
     heights = opts.geometry == "heights"
     flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches)

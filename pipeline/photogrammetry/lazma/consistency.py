@@ -1,0 +1,305 @@
+"""Consistency checks of the LAZMA alignment (issue 20): what the earlier stages predict the two
+images must show, against what they show. Each check is one :class:`pipeline.artifacts.CheckRec`
+(:mod:`pipeline.photogrammetry.checks`).
+
+What can be predicted without the alignment:
+
+* the control image differs from the reference (the arm moved between them): a copy of one
+  image in both slots, or two near-identical files, changes no pixel beyond the noise;
+* where the arm is in the control image: the control command, the estimated radial error, the
+  design PSKM pose and the registration (``osk_to_oskm``) put the arm marks (``marks_pskm_mm``)
+  at known OSKM points, and the rig projects them. A control image taken at another command,
+  of another session, or the two images swapped, shows the marks elsewhere (by the control
+  offset when swapped, and then the reference image shows them where the control command puts
+  them).
+
+And with it: the measured motion carries the arm from the control pose back to the reference
+pose, so the marks in the reference image, and the GZU there within ``lazma.gzu_roi_px`` when
+the manifest gives it.
+
+σ of the prediction: the registration's residual at its own poses (``registration.json``
+``rms_mm``: the GZU centre realized by the commands against where the images put it, so it holds
+the registration's and the kinematic model's error at a pose) and the mark detection's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from pipeline.artifacts.base import CheckRec
+from pipeline.photogrammetry.checks import at_least, at_most, skipped
+from pipeline.photogrammetry.kinematics import Command, apply_radial_error, design_pskm_to_oskm
+from pipeline.photogrammetry.marks.arm import diagonal_center
+from pipeline.photogrammetry.marks.aruco import detect_aruco
+from pipeline.photogrammetry.rig import Registration, Rig
+
+from .direct import change_mask
+from .geometry import LazmaGeometry, backproject_to_plane
+from .search import GzuSearch
+from .solve import LazmaSolution
+
+__all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
+           "checks_before", "control_marks_check",
+           "mark_errors", "marks_at_command", "marks_moved_back", "prediction_sigma_mm", "reference_marks_check",
+           "reference_roi_check"]
+
+K_SIGMA = 5.0
+"""Refusal level of the position checks, in σ of the prediction (a 2-D error of 5σ has a
+probability of e^(−12.5) ≈ 4e-6 under a Gaussian prediction error)."""
+MARK_SIGMA_PX = 0.3
+"""σ (px) of an ArUco marker centre from its four sub-pixel corners (the diagonals' intersection),
+a conservative bound of what ``detect_marks`` measures on the arm marks (0.05–0.2 px)."""
+
+
+# --------------------------------------------------------------------------- measurements
+
+
+def arm_marks_px(img: np.ndarray, dictionary: str, marks: Mapping[str, int], rig: Rig) -> dict[str, np.ndarray]:
+    """The arm marks found in a left image: name → centre (2,) px (the intersection of the
+    ArUco marker's diagonals, in undistorted coordinates, mapped back to pixels).
+
+    Parameters
+    ----------
+    img : (H, W) float image in [0, 1]
+    dictionary : the ArUco dictionary name (``cv2.aruco`` constant, e.g. ``DICT_4X4_50``)
+    marks : mark name → ArUco id; an id seen more than once is ambiguous and left out
+    """
+    u8 = np.clip(np.rint(np.asarray(img, float) * 255.0), 0, 255).astype(np.uint8)
+    hits = detect_aruco(u8, [dictionary])
+    cam = rig.left
+    out: dict[str, np.ndarray] = {}
+    for name, mid in marks.items():
+        h = [x for x in hits if x.id == mid]
+        if len(h) != 1:
+            continue
+        c = diagonal_center(cam.undistort_normalized(h[0].corners))
+        out[name] = cam.normalized_to_pixels(c[None])[0]
+    return out
+
+
+def marks_at_command(control: Command, reg: Registration, gzu_center_pskm: ArrayLike,
+                     marks_pskm: Mapping[str, ArrayLike]) -> dict[str, np.ndarray]:
+    """Where the arm marks are (name → (3,) mm, OSKM) when the arm realizes ``control`` under the
+    estimated radial error, in the design PSKM pose."""
+    T = design_pskm_to_oskm(apply_radial_error(control, reg.r_scale, reg.dr_mm), np.asarray(gzu_center_pskm, float))
+    return {n: T.apply(np.asarray(x, float)[None])[0] for n, x in marks_pskm.items()}
+
+
+def marks_moved_back(marks_oskm: Mapping[str, np.ndarray], geom: LazmaGeometry) -> dict[str, np.ndarray]:
+    """The marks carried from the control pose back to the reference pose by the measured GZU
+    motion (``Q = R(θ) P + τ`` horizontally, reference → control; heights unchanged)."""
+    c, s = math.cos(geom.theta_rad), math.sin(geom.theta_rad)
+    R = np.array([[c, -s], [s, c]])
+    return {n: np.array([*(R.T @ (x[:2] - geom.tau_mm)), x[2]]) for n, x in marks_oskm.items()}
+
+
+@dataclass(frozen=True)
+class MarkPositions:
+    """Arm marks seen in one image against where they are predicted.
+
+    Attributes
+    ----------
+    names : the marks seen (and predicted)
+    error_mm : (M, 2) array, mm, OSKM
+        Seen minus predicted, horizontally, at the predicted mark's height.
+    px_per_mm : float
+        Image scale at the marks (mean), px per mm.
+    """
+
+    names: list[str]
+    error_mm: np.ndarray
+    px_per_mm: float
+
+    @property
+    def rms_mm(self) -> float:
+        """RMS horizontal distance (mm) of the marks from their predicted places (nan without marks)."""
+        if not self.names:
+            return float("nan")
+        return math.sqrt(float(np.mean(np.sum(self.error_mm ** 2, axis=1))))
+
+
+def mark_errors(seen_px: Mapping[str, np.ndarray], pred_oskm: Mapping[str, np.ndarray], rig: Rig,
+                reg: Registration) -> MarkPositions:
+    """Each seen mark back-projected onto the horizontal plane of its predicted centre, minus the
+    predicted centre (mm, OSKM)."""
+    names = [n for n in seen_px if n in pred_oskm]
+    err = np.zeros((len(names), 2))
+    ppm = []
+    for i, n in enumerate(names):
+        X = pred_oskm[n]
+        err[i] = backproject_to_plane(np.asarray(seen_px[n])[None], rig, reg, float(X[2]))[0, :2] - X[:2]
+        Xc = (rig.osk_to_left @ reg.osk_to_oskm.inverse()).apply(X[None])[0]
+        ppm.append(rig.left.fx / max(Xc[2], 1e-6))
+    return MarkPositions(names, err, float(np.mean(ppm)) if ppm else float("nan"))
+
+
+def prediction_sigma_mm(registration_rms_mm: float | None, px_per_mm: float) -> float:
+    """σ (mm, horizontal RMS radius) of where a mark is predicted at a command: the registration's
+    GZU residual at its poses (``rms_mm``, registration and kinematic model) and the detection's
+    (``MARK_SIGMA_PX`` through the image scale, √2 for two axes)."""
+    reg_s = float(registration_rms_mm) if registration_rms_mm is not None and math.isfinite(registration_rms_mm) \
+        else 2.0
+    det = math.sqrt(2.0) * MARK_SIGMA_PX / px_per_mm if math.isfinite(px_per_mm) and px_per_mm > 0 else 0.0
+    return math.hypot(reg_s, det)
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def changed_area_check(ref: np.ndarray, ctl: np.ndarray, grow_px: int, min_area_px: float, identical: bool,
+                       files: Sequence[str]) -> CheckRec:
+    """``align_lazma.images_differ``: the pixels that differ between the two images beyond 6σ of
+    their noise (``change_mask`` over the whole image), against the fewest the direct method needs
+    near the GZU (``min_area_px``: four patches). ``identical``: the two files hold the same bytes."""
+    full = np.ones(ref.shape, bool)
+    mask, _ = change_mask(ref, ctl, full, grow_px)
+    n = float(mask.sum())
+    if identical:
+        ev = f"{files[0]} and {files[1]} are the same file content: is the reference image given twice?"
+    else:
+        ev = (f"{files[1]} differs from {files[0]} nowhere beyond the noise ({n:.0f} px changed), although the arm "
+              "moved between them: is the same image given twice (a copy)?")
+    return at_least("align_lazma.images_differ", "pixels that differ between the reference and the control image "
+                    "(beyond 6σ of the noise) against the area the direct method needs near the GZU",
+                    0.0 if identical else n, min_area_px, "px",
+                    threshold_basis="change beyond 6σ of the image noise; at least 4 patches (the direct "
+                                    "method's own minimum inside the GZU region)", evidence=ev, files=files)
+
+
+def control_marks_check(ctl: MarkPositions, ref_at_control: MarkPositions, sigma_mm: float,
+                        files: Sequence[str]) -> CheckRec:
+    """``align_lazma.control_marks``: the arm marks in the control image against where
+    ``control_command`` puts them (RMS horizontal distance, mm), at most ``K_SIGMA`` σ of the
+    prediction. The evidence says what the reference image shows there (swapped, or neither)."""
+    name = "align_lazma.control_marks"
+    what = "arm marks seen in the control image against where control_command, the registration and the rig put them"
+    if not ctl.names:
+        return skipped(name, what, "mm", "no arm mark found in the control image", files)
+    e = ctl.rms_mm
+    thr = K_SIGMA * sigma_mm
+    if ref_at_control.names and ref_at_control.rms_mm <= thr < e:
+        hint = (f"the reference image shows them where control_command puts them ({ref_at_control.rms_mm:.1f} mm): "
+                "are reference and control swapped?")
+    else:
+        hint = "was the control image taken at another command, or in another session?"
+    ev = (f"the arm marks ({', '.join(ctl.names)}) in {files[1]} are {e:.1f} mm from where control_command puts "
+          f"them, σ {sigma_mm:.2f} mm: {hint}")
+    return at_most(name, what, e, thr, "mm", threshold_basis=f"{K_SIGMA:g}σ of the prediction (σ {sigma_mm:.2f} mm: "
+                   "the registration's GZU residual at its poses, registration and kinematic model, with the mark "
+                   "detection's)", evidence=ev, files=files)
+
+
+def reference_marks_check(ref: MarkPositions, sigma_mm: float, offset_sigma_mm: float,
+                          files: Sequence[str]) -> CheckRec:
+    """``align_lazma.reference_marks``: the arm marks in the reference image against where the
+    measured GZU motion carries them back from the control pose (RMS horizontal distance, mm)."""
+    name = "align_lazma.reference_marks"
+    what = ("arm marks seen in the reference image against where the measured GZU motion carries them back "
+            "from the control command")
+    if not ref.names:
+        return skipped(name, what, "mm", "no arm mark found in the reference image", files)
+    s = math.hypot(sigma_mm, offset_sigma_mm)
+    ev = (f"the arm marks ({', '.join(ref.names)}) in {files[0]} are {ref.rms_mm:.1f} mm from where the measured GZU "
+          f"motion puts them, σ {s:.2f} mm: does {files[0]} show the arm over the window, in this session?")
+    return at_most(name, what, ref.rms_mm, K_SIGMA * s, "mm",
+                   threshold_basis=f"{K_SIGMA:g}σ of the prediction (σ {s:.2f} mm: the control-pose prediction's and "
+                                   "the measured offset's)", evidence=ev, files=files)
+
+
+def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLike | None, margin_px: float,
+                        px_per_mm: float, files: Sequence[str]) -> CheckRec:
+    """``align_lazma.reference_roi``: how far (mm on the top face, 90th percentile) the GZU points
+    of the reference image lie outside ``lazma.gzu_roi_px`` (grown by ``margin_px``, half a
+    patch), at most 2 mm; the evidence says whether the control image's points fit the box better."""
+    name = "align_lazma.reference_roi"
+    what = "GZU points of the reference image against lazma.gzu_roi_px (the GZU's box in the reference image)"
+    if roi_px is None:
+        return skipped(name, what, "mm", "lazma.gzu_roi_px not given", files)
+    if len(uv_ref) == 0:
+        return skipped(name, what, "mm", "no GZU points", files)
+    x0, y0, x1, y1 = (float(v) for v in np.asarray(roi_px, float).ravel()[:4])
+
+    def outside(uv: np.ndarray) -> float:
+        dx = np.maximum(0.0, np.maximum(x0 - margin_px - uv[:, 0], uv[:, 0] - x1 - margin_px))
+        dy = np.maximum(0.0, np.maximum(y0 - margin_px - uv[:, 1], uv[:, 1] - y1 - margin_px))
+        return float(np.percentile(np.hypot(dx, dy), 90)) / px_per_mm
+
+    e_ref, e_ctl = outside(uv_ref), outside(uv_ctl)
+    hint = ("the control image's GZU lies inside it: are reference and control swapped?" if e_ctl < e_ref
+            else "is gzu_roi_px of this reference image?")
+    ev = f"the GZU in {files[0]} lies {e_ref:.1f} mm outside lazma.gzu_roi_px: {hint}"
+    return at_most(name, what, e_ref, 2.0, "mm", threshold_basis="the box's own rounding and the patch half size "
+                   "(margin), plus 2 mm", evidence=ev, files=files)
+
+
+# --------------------------------------------------------------------------- the stage's checks
+
+
+@dataclass(frozen=True)
+class ArmMarks:
+    """The arm marks of the manifest: ArUco ``dictionary``, name → id, name → centre (3,) mm, PSKM."""
+
+    dictionary: str
+    ids: dict[str, int]
+    centres_pskm: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class MarksSeen:
+    """Arm marks found in the two images (name → centre px), and the σ (mm) of their predicted places."""
+
+    reference: dict[str, np.ndarray]
+    control: dict[str, np.ndarray]
+    sigma_mm: float
+    at_control: dict[str, np.ndarray]
+
+
+def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: GzuSearch, control: Command, rig: Rig,
+                  reg: Registration, registration_rms_mm: float | None, gzu_center_pskm: ArrayLike, arm: ArmMarks,
+                  patch_mm: float, files: Sequence[str]) -> tuple[list[CheckRec], MarksSeen]:
+    """The checks that need no alignment (``images_differ``, ``control_marks``), run before it.
+
+    Parameters
+    ----------
+    ref, ctl : (H, W) float images in [0, 1] (reference, control)
+    identical : the two files hold the same bytes
+    files : the two images' session-relative paths (reference, control)
+    """
+    patch = max(9, int(round(patch_mm * search.px_per_mm)) | 1)
+    out = [changed_area_check(ref, ctl, patch // 2, 4 * patch * patch, identical, files)]
+    pred = marks_at_command(control, reg, gzu_center_pskm, arm.centres_pskm)
+    seen_ctl = arm_marks_px(ctl, arm.dictionary, arm.ids, rig)
+    seen_ref = arm_marks_px(ref, arm.dictionary, arm.ids, rig)
+    e_ctl = mark_errors(seen_ctl, pred, rig, reg)
+    e_ref = mark_errors(seen_ref, pred, rig, reg)
+    ppm = e_ctl.px_per_mm if e_ctl.names else e_ref.px_per_mm
+    sigma = prediction_sigma_mm(registration_rms_mm, ppm)
+    out.append(control_marks_check(e_ctl, e_ref, sigma, files))
+    return out, MarksSeen(seen_ref, seen_ctl, sigma, pred)
+
+
+def checks_after(sol: LazmaSolution, seen: MarksSeen, rig: Rig, reg: Registration, roi_px: ArrayLike | None,
+                 patch_mm: float, files: Sequence[str]) -> list[CheckRec]:
+    """The checks of the alignment's result (``reference_marks``, ``reference_roi``, and the
+    direct/SIFT agreement as a record)."""
+    geom = sol.fit.geometry
+    used = sol.fit.used
+    e_ref = mark_errors(seen.reference, marks_moved_back(seen.at_control, geom), rig, reg)
+    off_s = math.sqrt(max(float(np.trace(np.asarray(sol.body["cov_offset_mm"], float))), 0.0))
+    out = [reference_marks_check(e_ref, seen.sigma_mm, off_s, files)]
+    ppm = sol.search.px_per_mm
+    out.append(reference_roi_check(sol.uv_ref[used], sol.uv_ctl[used], roi_px, 0.5 * patch_mm * ppm, ppm, files))
+    ag = sol.body.get("agreement")
+    what = "the direct method's GZU offset against SIFT's, in σ of their difference"
+    if ag is None:
+        out.append(skipped("align_lazma.methods_agree", what, "sigma", "SIFT found too little to compare", files))
+    else:
+        out.append(at_most("align_lazma.methods_agree", what, float(ag["distance_sigma"]), float(ag["max_sigma"]),
+                           "sigma", threshold_basis="max_disagreement_sigma σ of the two offsets' difference "
+                           "(their matching covariances)", evidence="the two alignment methods disagree", files=files))
+    return out

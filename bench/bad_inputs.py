@@ -652,10 +652,14 @@ def cases() -> list[Case]:
     add("survey left/right swapped", "stage", swap("survey/left.png", "survey/right.png"), "either", upfront=False)
     add("lazma control noise", "stage", img("lazma/control_left.png", noise), "refuse", upfront=False)
     add("lazma control all white", "stage", img("lazma/control_left.png", white), "refuse", upfront=False)
+    # align_lazma's consistency checks (issue 20): both LAZMA images named
+    LZ = "lazma/reference_left.png, lazma/control_left.png"
     add("lazma control = reference", "stage", copy_over("lazma/reference_left.png", "lazma/control_left.png"),
-        "either", upfront=False)
+        "refuse", LZ, upfront=False)
     add("lazma reference and control swapped", "stage", swap("lazma/reference_left.png", "lazma/control_left.png"),
-        "either", upfront=False)
+        "refuse", LZ, upfront=False)
+    add("lazma control at another command", "stage", man("lazma.control_command.r_mm", 635.29), "refuse", LZ,
+        upfront=False)
 
     # ---- picks
     def picks(fn: Callable[[str], str]) -> Callable[[Path], None]:

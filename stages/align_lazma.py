@@ -15,6 +15,13 @@ finds enough matches, checks it, and a disagreement beyond ``max_disagreement_si
 their σ is exit 2. A GZU that is not visible enough (hidden, out of frame, saturated, too
 few aligned patches) or an implausible motion is exit 2 with the reason, never a command.
 The alignment itself is ``pipeline.photogrammetry.lazma.align_gzu``.
+
+Consistency checks (``pipeline.photogrammetry.lazma.consistency``, written into ``lazma.json``
+``checks``): the two images must differ (not the same image twice); the arm marks in the control
+image must be where ``control_command``, the registration and the rig put them (else swapped,
+another command or another session); the marks in the reference image where the measured GZU
+motion carries the control image's back; the reference image's GZU inside ``gzu_roi_px``. A
+failed check is exit 2 naming both images and the evidence.
 Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
 

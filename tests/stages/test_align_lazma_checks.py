@@ -113,6 +113,17 @@ def test_control_of_another_session_refused(fed_small: Path, bench_small_session
     assert "align_lazma.control_marks" in e.what, e.line()
 
 
+def test_reference_of_another_session_refused(fed_small: Path, bench_small_session: Path, tmp_path: Path):
+    """The reference image of another session (gzu_checker_small) in bench_small: the alignment
+    runs (before: exit 0, verdict pass, a final command 5.6 mm off), the arm marks of the reference
+    image are not where the measured GZU motion carries the control image's: exit 2 naming both files."""
+    other = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"))
+    sess = session_copy(bench_small_session, tmp_path / "s")
+    shutil.copy(other / REF, sess / REF)
+    e = _refused(fed_small, sess, tmp_path)
+    assert "align_lazma.reference_marks" in e.what and "of this session" in e.what, e.line()
+
+
 def test_swapped_exit_2_cli(sample_run: Path, tmp_path: Path):
     """End to end through the command line: a full run's session with the LAZMA images swapped,
     rerun: exit 2, stderr ends with one line naming both files; the earlier lazma.json intact."""

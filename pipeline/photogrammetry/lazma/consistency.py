@@ -19,7 +19,8 @@ the manifest gives it.
 
 σ of the prediction: the registration's residual at its own poses (``registration.json``
 ``rms_mm``: the GZU centre realized by the commands against where the images put it, so it holds
-the registration's and the kinematic model's error at a pose) and the mark detection's.
+the registration's and the kinematic model's error at a pose) and the mark detection's; the
+refusal level is ``K_SIGMA`` (4) of it.
 """
 
 from __future__ import annotations
@@ -48,9 +49,9 @@ __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_ar
            "mark_errors", "marks_at_command", "marks_moved_back", "prediction_sigma_mm", "reference_marks_check",
            "reference_roi_check"]
 
-K_SIGMA = 5.0
-"""Refusal level of the position checks, in σ of the prediction (a 2-D error of 5σ has a
-probability of e^(−12.5) ≈ 4e-6 under a Gaussian prediction error)."""
+K_SIGMA = 4.0
+"""Refusal level of the position checks, in σ of the prediction (σ: the RMS radius of a horizontal
+error; a 2-D Gaussian error exceeds k times its RMS radius with probability exp(−k²): 1e-7 at 4)."""
 MARK_SIGMA_PX = 0.3
 """σ (px) of an ArUco marker centre from its four sub-pixel corners (the diagonals' intersection),
 a conservative bound of what ``detect_marks`` measures on the arm marks (0.05–0.2 px)."""
@@ -139,11 +140,12 @@ def mark_errors(seen_px: Mapping[str, np.ndarray], pred_oskm: Mapping[str, np.nd
 
 
 def prediction_sigma_mm(registration_rms_mm: float | None, px_per_mm: float) -> float:
-    """σ (mm, horizontal RMS radius) of where a mark is predicted at a command: the registration's
-    GZU residual at its poses (``rms_mm``, registration and kinematic model) and the detection's
-    (``MARK_SIGMA_PX`` through the image scale, √2 for two axes)."""
-    reg_s = float(registration_rms_mm) if registration_rms_mm is not None and math.isfinite(registration_rms_mm) \
-        else 2.0
+    """σ (mm, RMS radius of the horizontal error) of where a mark is predicted at a command: the
+    registration's GZU residual at its poses (``rms_mm``, the RMS of 3-D residuals: registration and
+    kinematic model; its horizontal part √(2/3) of it; 2 mm when the registration gives none) and
+    the detection's (``MARK_SIGMA_PX`` per axis through the image scale)."""
+    ok = registration_rms_mm is not None and math.isfinite(registration_rms_mm)
+    reg_s = math.sqrt(2.0 / 3.0) * float(registration_rms_mm) if ok else 2.0  # type: ignore[arg-type]
     det = math.sqrt(2.0) * MARK_SIGMA_PX / px_per_mm if math.isfinite(px_per_mm) and px_per_mm > 0 else 0.0
     return math.hypot(reg_s, det)
 
@@ -154,10 +156,14 @@ def prediction_sigma_mm(registration_rms_mm: float | None, px_per_mm: float) -> 
 def changed_area_check(ref: np.ndarray, ctl: np.ndarray, grow_px: int, min_area_px: float, identical: bool,
                        files: Sequence[str]) -> CheckRec:
     """``align_lazma.images_differ``: the pixels that differ between the two images beyond 6σ of
-    their noise (``change_mask`` over the whole image), against the fewest the direct method needs
-    near the GZU (``min_area_px``: four patches). ``identical``: the two files hold the same bytes."""
+    their noise (``change_mask`` over the whole image, after a global gain and offset), against
+    the fewest the direct method needs near the GZU (``min_area_px``: four patches).
+    ``identical``: the two files hold the same bytes."""
     full = np.ones(ref.shape, bool)
-    mask, _ = change_mask(ref, ctl, full, grow_px)
+    # a global gain and offset between the two (another day's exposure) is not a change
+    r, c = np.asarray(ref, np.float64).ravel()[::7], np.asarray(ctl, np.float64).ravel()[::7]
+    gain, bias = np.polyfit(r, c, 1) if float(np.std(r)) > 0 else (1.0, 0.0)
+    mask, _ = change_mask(np.asarray(gain * np.asarray(ref, np.float64) + bias, np.float32), ctl, full, grow_px)
     n = float(mask.sum())
     if identical:
         ev = f"{files[0]} and {files[1]} are the same file content: is the reference image given twice?"
@@ -194,21 +200,21 @@ def control_marks_check(ctl: MarkPositions, ref_at_control: MarkPositions, sigma
                    "detection's)", evidence=ev, files=files)
 
 
-def reference_marks_check(ref: MarkPositions, sigma_mm: float, offset_sigma_mm: float,
-                          files: Sequence[str]) -> CheckRec:
+def reference_marks_check(ref: MarkPositions, sigma_mm: float, files: Sequence[str]) -> CheckRec:
     """``align_lazma.reference_marks``: the arm marks in the reference image against where the
-    measured GZU motion carries them back from the control pose (RMS horizontal distance, mm)."""
+    measured GZU motion carries the same marks of the control image back (RMS horizontal distance,
+    mm): the arm's motion that the marks show against the GZU's that the alignment measured."""
     name = "align_lazma.reference_marks"
-    what = ("arm marks seen in the reference image against where the measured GZU motion carries them back "
-            "from the control command")
+    what = ("arm marks seen in the reference image against the control image's, carried back by the measured "
+            "GZU motion")
     if not ref.names:
-        return skipped(name, what, "mm", "no arm mark found in the reference image", files)
-    s = math.hypot(sigma_mm, offset_sigma_mm)
-    ev = (f"the arm marks ({', '.join(ref.names)}) in {files[0]} are {ref.rms_mm:.1f} mm from where the measured GZU "
-          f"motion puts them, σ {s:.2f} mm: does {files[0]} show the arm over the window, in this session?")
-    return at_most(name, what, ref.rms_mm, K_SIGMA * s, "mm",
-                   threshold_basis=f"{K_SIGMA:g}σ of the prediction (σ {s:.2f} mm: the control-pose prediction's and "
-                                   "the measured offset's)", evidence=ev, files=files)
+        return skipped(name, what, "mm", "no arm mark found in both images", files)
+    ev = (f"the arm marks ({', '.join(ref.names)}) in {files[0]} are {ref.rms_mm:.1f} mm from where the GZU motion "
+          f"measured between the images puts them, σ {sigma_mm:.2f} mm: are both images of this session, is the "
+          f"GZU in {files[0]} over the window?")
+    return at_most(name, what, ref.rms_mm, K_SIGMA * sigma_mm, "mm",
+                   threshold_basis=f"{K_SIGMA:g}σ (σ {sigma_mm:.2f} mm: the mark detection's in both images and the "
+                                   "measured offset's)", evidence=ev, files=files)
 
 
 def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLike | None, margin_px: float,
@@ -289,9 +295,13 @@ def checks_after(sol: LazmaSolution, seen: MarksSeen, rig: Rig, reg: Registratio
     direct/SIFT agreement as a record)."""
     geom = sol.fit.geometry
     used = sol.fit.used
-    e_ref = mark_errors(seen.reference, marks_moved_back(seen.at_control, geom), rig, reg)
+    both = [n for n in seen.reference if n in seen.control]
+    ctl_at = mark_errors({n: seen.control[n] for n in both}, seen.at_control, rig, reg)
+    seen_ctl = {n: seen.at_control[n] + np.array([*ctl_at.error_mm[i], 0.0]) for i, n in enumerate(ctl_at.names)}
+    e_ref = mark_errors({n: seen.reference[n] for n in both}, marks_moved_back(seen_ctl, geom), rig, reg)
     off_s = math.sqrt(max(float(np.trace(np.asarray(sol.body["cov_offset_mm"], float))), 0.0))
-    out = [reference_marks_check(e_ref, seen.sigma_mm, off_s, files)]
+    det = 2.0 * MARK_SIGMA_PX / e_ref.px_per_mm if e_ref.names else 0.0
+    out = [reference_marks_check(e_ref, math.hypot(det, off_s), files)]
     ppm = sol.search.px_per_mm
     out.append(reference_roi_check(sol.uv_ref[used], sol.uv_ctl[used], roi_px, 0.5 * patch_mm * ppm, ppm, files))
     ag = sol.body.get("agreement")

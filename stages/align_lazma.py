@@ -106,7 +106,8 @@ def run(ctx: StageContext) -> StageResult:
     files = [rels["reference"], rels["control"]]
     identical = ctx.session.path(files[0]).read_bytes() == ctx.session.path(files[1]).read_bytes()
     arm = ArmMarks(man.dictionary, {n: mk.id for n, mk in man.marks_pskm_mm.items()},
-                   {n: np.asarray(mk.center, float) for n, mk in man.marks_pskm_mm.items()})
+                   {n: np.asarray(mk.center, float) for n, mk in man.marks_pskm_mm.items()},
+                   {n: mk.size_mm for n, mk in man.marks_pskm_mm.items()})
     search = lazma_search(ref.shape, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm, opts)
     before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, (reg.raw or {}).get("rms_mm"),
                                  man.gzu_center_pskm_mm, arm, opts.patch_mm, files)

@@ -60,7 +60,8 @@ a conservative bound of what ``detect_marks`` measures on the arm marks (0.05–
 # --------------------------------------------------------------------------- measurements
 
 
-def arm_marks_px(img: np.ndarray, dictionary: str, marks: Mapping[str, int], rig: Rig) -> dict[str, np.ndarray]:
+def arm_marks_px(img: np.ndarray, dictionary: str, marks: Mapping[str, int], rig: Rig,
+                 size_px: Mapping[str, float] | None = None) -> dict[str, np.ndarray]:
     """The arm marks found in a left image: name → centre (2,) px (the intersection of the
     ArUco marker's diagonals, in undistorted coordinates, mapped back to pixels).
 
@@ -69,6 +70,8 @@ def arm_marks_px(img: np.ndarray, dictionary: str, marks: Mapping[str, int], rig
     img : (H, W) float image in [0, 1]
     dictionary : the ArUco dictionary name (``cv2.aruco`` constant, e.g. ``DICT_4X4_50``)
     marks : mark name → ArUco id; an id seen more than once is ambiguous and left out
+    size_px : mark name → its expected side (px, size over depth, face on); a marker whose mean
+        diagonal / √2 is outside 0.5–1.6 times it is not that mark (a false decode) and left out
     """
     u8 = np.clip(np.rint(np.asarray(img, float) * 255.0), 0, 255).astype(np.uint8)
     hits = detect_aruco(u8, [dictionary])
@@ -78,6 +81,11 @@ def arm_marks_px(img: np.ndarray, dictionary: str, marks: Mapping[str, int], rig
         h = [x for x in hits if x.id == mid]
         if len(h) != 1:
             continue
+        if size_px is not None and name in size_px:
+            q = h[0].corners
+            side = 0.5 * (np.linalg.norm(q[0] - q[2]) + np.linalg.norm(q[1] - q[3])) / math.sqrt(2.0)
+            if not 0.5 <= side / size_px[name] <= 1.6:
+                continue
         c = diagonal_center(cam.undistort_normalized(h[0].corners))
         out[name] = cam.normalized_to_pixels(c[None])[0]
     return out
@@ -248,11 +256,13 @@ def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLik
 
 @dataclass(frozen=True)
 class ArmMarks:
-    """The arm marks of the manifest: ArUco ``dictionary``, name → id, name → centre (3,) mm, PSKM."""
+    """The arm marks of the manifest: ArUco ``dictionary``, name → id, name → centre (3,) mm, PSKM,
+    name → side (mm)."""
 
     dictionary: str
     ids: dict[str, int]
     centres_pskm: dict[str, np.ndarray]
+    sizes_mm: dict[str, float]
 
 
 @dataclass(frozen=True)
@@ -279,8 +289,11 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
     patch = max(9, int(round(patch_mm * search.px_per_mm)) | 1)
     out = [changed_area_check(ref, ctl, patch // 2, 4 * patch * patch, identical, files)]
     pred = marks_at_command(control, reg, gzu_center_pskm, arm.centres_pskm)
-    seen_ctl = arm_marks_px(ctl, arm.dictionary, arm.ids, rig)
-    seen_ref = arm_marks_px(ref, arm.dictionary, arm.ids, rig)
+    to_left = rig.osk_to_left @ reg.osk_to_oskm.inverse()
+    size = {n: arm.sizes_mm[n] * rig.left.fx / max(float(to_left.apply(x[None])[0, 2]), 1e-6)
+            for n, x in pred.items() if n in arm.sizes_mm}
+    seen_ctl = arm_marks_px(ctl, arm.dictionary, arm.ids, rig, size)
+    seen_ref = arm_marks_px(ref, arm.dictionary, arm.ids, rig, size)
     e_ctl = mark_errors(seen_ctl, pred, rig, reg)
     e_ref = mark_errors(seen_ref, pred, rig, reg)
     ppm = e_ctl.px_per_mm if e_ctl.names else e_ref.px_per_mm

@@ -219,7 +219,7 @@ def reference_marks_check(ref: MarkPositions, sigma_mm: float, files: Sequence[s
         return skipped(name, what, "mm", "no arm mark found in both images", files)
     ev = (f"the arm marks ({', '.join(ref.names)}) in {files[0]} are {ref.rms_mm:.1f} mm from where the GZU motion "
           f"measured between the images puts them, σ {sigma_mm:.2f} mm: are both images of this session, is the "
-          f"GZU in {files[0]} over the window?")
+          f"GZU in {files[0]} over the window? (else the GZU alignment is off by as much)")
     return at_most(name, what, ref.rms_mm, K_SIGMA * sigma_mm, "mm",
                    threshold_basis=f"{K_SIGMA:g}σ (σ {sigma_mm:.2f} mm: the mark detection's in both images and the "
                                    "measured offset's)", evidence=ev, files=files)

@@ -221,8 +221,9 @@ def reference_marks_check(ref: MarkPositions, sigma_mm: float, files: Sequence[s
           f"measured between the images puts them, σ {sigma_mm:.2f} mm: are both images of this session, is the "
           f"GZU in {files[0]} over the window? (else the GZU alignment is off by as much)")
     return at_most(name, what, ref.rms_mm, K_SIGMA * sigma_mm, "mm",
-                   threshold_basis=f"{K_SIGMA:g}σ (σ {sigma_mm:.2f} mm: the mark detection's in both images and the "
-                                   "measured offset's)", evidence=ev, files=files)
+                   threshold_basis=f"{K_SIGMA:g}σ (σ {sigma_mm:.2f} mm: the mark detection's in both images, the "
+                                   "measured offset's and its rotation's at the marks' lever arm)", evidence=ev,
+                   files=files)
 
 
 def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLike | None, margin_px: float,
@@ -314,7 +315,11 @@ def checks_after(sol: LazmaSolution, seen: MarksSeen, rig: Rig, reg: Registratio
     e_ref = mark_errors({n: seen.reference[n] for n in both}, marks_moved_back(seen_ctl, geom), rig, reg)
     off_s = math.sqrt(max(float(np.trace(np.asarray(sol.body["cov_offset_mm"], float))), 0.0))
     det = 2.0 * MARK_SIGMA_PX / e_ref.px_per_mm if e_ref.names else 0.0
-    out = [reference_marks_check(e_ref, math.hypot(det, off_s), files)]
+    # the motion's rotation error at the marks' lever arm from the GZU centre
+    lever = [float(np.linalg.norm(seen.at_control[n][:2] - geom.centre_ctl)) for n in e_ref.names]
+    rot_s = math.sqrt(max(float(sol.fit.cov_motion[0, 0]), 0.0)) * (math.sqrt(float(np.mean(np.square(lever))))
+                                                                    if lever else 0.0)
+    out = [reference_marks_check(e_ref, math.sqrt(det ** 2 + off_s ** 2 + rot_s ** 2), files)]
     ppm = sol.search.px_per_mm
     out.append(reference_roi_check(sol.uv_ref[used], sol.uv_ctl[used], roi_px, 0.5 * patch_mm * ppm, ppm, files))
     ag = sol.body.get("agreement")

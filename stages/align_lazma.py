@@ -15,6 +15,13 @@ finds enough matches, checks it, and a disagreement beyond ``max_disagreement_si
 their σ is exit 2. A GZU that is not visible enough (hidden, out of frame, saturated, too
 few aligned patches) or an implausible motion is exit 2 with the reason, never a command.
 The alignment itself is ``pipeline.photogrammetry.lazma.align_gzu``.
+
+Consistency checks (``pipeline.photogrammetry.lazma.consistency``, written into ``lazma.json``
+``checks``): the two images must differ (not the same image twice); the arm marks in the control
+image must be where ``control_command``, the registration and the rig put them (else swapped,
+another command or another session); the marks in the reference image where the measured GZU
+motion carries the control image's back; the reference image's GZU inside ``gzu_roi_px``. A
+failed check is exit 2 naming both images and the evidence.
 Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
 
@@ -29,7 +36,16 @@ from pipeline.common.errors import ConfigError, StageFailure
 from pipeline.common.images import read_gray
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.lazma import AlignOptions, ArmMarks, align_gzu
+from pipeline.photogrammetry.checks import enforce, warnings_of
+from pipeline.photogrammetry.lazma import (
+    AlignOptions,
+    ArmMarks,
+    MarkSet,
+    align_gzu,
+    checks_after,
+    checks_before,
+    lazma_search,
+)
 from pipeline.photogrammetry.propagation import chain_state
 from pipeline.photogrammetry.rig import load_registration, load_rig
 
@@ -51,7 +67,7 @@ class Params(StageParams):
     systematic_mm: float = 0.03
     """Floor of the systematic σ (mm, per axis) of the offset that more points do not reduce;
     the errors the alignment's own consistency shows are added to it
-    (``pipeline.lazma.systematic_parts``)."""
+    (``pipeline.lazma.systematic_parts``; BENCHMARKS.md, issue 21)."""
     geometry: str = "top_plane"
     """OSKM geometry of the points: ``top_plane`` (the points that move as the top face does,
     by RANSAC, the rest set aside) or ``heights`` (then a height per point, the top face held
@@ -81,8 +97,9 @@ class Params(StageParams):
     """``gzu_radius_mm`` when at least two marks are seen in both images (the points need not
     be on the top face then, so the search region may hold all of a large top face)."""
     max_method_sigma: float = 3.0
-    """Two methods (marks alone, the GZU points alone, SIFT) farther apart than this many σ of
-    their difference: a warning; their difference enters the σ's systematic part anyway."""
+    """Two methods (the marks alone, the GZU points alone, the direct method's top-face fit)
+    farther apart than this many σ of their difference: a warning; their difference enters the
+    σ's systematic part anyway."""
 
 
 def options(params: Params) -> AlignOptions:
@@ -106,13 +123,23 @@ def run(ctx: StageContext) -> StageResult:
     if ref.shape != ctl.shape:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     man = m.manipulator
-    marks = ArmMarks({n: (a.id, np.asarray(a.center, float)) for n, a in man.marks_pskm_mm.items()},
-                     man.dictionary, max(a.size_mm for a in man.marks_pskm_mm.values()))
+    files = [rels["reference"], rels["control"]]
+    identical = ctx.session.path(files[0]).read_bytes() == ctx.session.path(files[1]).read_bytes()
+    arm = ArmMarks(man.dictionary, {n: mk.id for n, mk in man.marks_pskm_mm.items()},
+                   {n: np.asarray(mk.center, float) for n, mk in man.marks_pskm_mm.items()},
+                   {n: mk.size_mm for n, mk in man.marks_pskm_mm.items()})
+    search = lazma_search(ref.shape, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm, opts)
+    before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, (reg.raw or {}).get("rms_mm"),
+                                 man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
+    enforce(before)
     sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
-                    m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), marks,
-                    (rels["reference"], rels["control"]))
+                    m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), search, MarkSet.of(arm),
+                    (files[0], files[1]))
+    # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
+    checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
+                     + list(sol.body.get("checks", [])))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
-    write_artifact(ctx.outputs["lazma"], Lazma.build(sol.body, ctx.session.id))
+    write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))
     off = sol.body["offset_oskm_mm"]
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(sol.n_used), "fit_rms_mm": sol.fit_rms_mm,
                "rotation_deg": sol.rotation_deg, "shift_px": float(np.linalg.norm(sol.shift_px)),
@@ -121,7 +148,7 @@ def run(ctx: StageContext) -> StageResult:
                  len(sol.uv_ref), sol.sigma_mm)
     return StageResult(metrics=metrics, details={"method": sol.body["methods"][sol.body["method"]]["method"],
                                                  "geometry_model": sol.fit.model},
-                       warnings=sol.warnings, verdicts={"lazma": verdict})
+                       warnings=sol.warnings + warnings_of(checks), verdicts={"lazma": verdict})
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from tests.stages.test_register_arm import feed, run_stage
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENES = ("gzu_sectors_small", "gzu_sectors_wide_small")
-CHECKS = ("align_lazma.marks_vs_points", "align_lazma.direct_top_face_vs_marks", "align_lazma.sift_vs_result")
+CHECKS = ("align_lazma.marks_vs_points", "align_lazma.direct_top_face_vs_marks", "align_lazma.methods_agree")
 
 
 @pytest.fixture(scope="module", params=SCENES)

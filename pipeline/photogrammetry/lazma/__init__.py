@@ -32,6 +32,7 @@ References
 
 from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
 from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
+from .consistency import ArmMarks, MarksSeen, checks_after, checks_before
 from .direct import PatchFlow, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 from .geometry import (
     LazmaGeometry,
@@ -51,7 +52,7 @@ from .heights import (
     rays_sub,
     top_cluster,
 )
-from .marks import ArmMarks, MarkPoints, lazma_marks, mark_heights, marks_box, marks_search_box
+from .marks import MarkPoints, MarkSet, lazma_marks, mark_heights, marks_box, marks_search_box
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
@@ -61,6 +62,7 @@ from .solve import (
     PlacementCov,
     align_gzu,
     gzu_heights,
+    lazma_search,
     measured_rms_px,
     method_summary,
     placement_covariance,
@@ -71,8 +73,8 @@ from .solve import (
 
 __all__ = [
     "AnchoredFit",
-    "ArmMarks",
     "Combined",
+    "MarkSet",
     "MarkPoints",
     "combine_with_marks",
     "fit_anchored",
@@ -86,11 +88,16 @@ __all__ = [
     "method_systematic",
     "motion_of",
     "systematic_parts",
+    "ArmMarks",
+    "MarksSeen",
+    "checks_after",
+    "checks_before",
     "AlignOptions",
     "LazmaSolution",
     "PlacementCov",
     "align_gzu",
     "gzu_heights",
+    "lazma_search",
     "measured_rms_px",
     "method_summary",
     "placement_covariance",

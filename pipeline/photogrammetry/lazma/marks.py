@@ -23,13 +23,19 @@ from pipeline.photogrammetry.rig import Registration, Rig
 
 
 @dataclass(frozen=True)
-class ArmMarks:
+class MarkSet:
     """The manifest's arm marks: name → (ArUco id, PSKM centre (3,), mm), their dictionary and
     their largest size (mm)."""
 
     marks: dict[str, tuple[int, np.ndarray]]
     dictionary: str
     size_mm: float
+
+    @classmethod
+    def of(cls, arm) -> MarkSet:
+        """From ``consistency.ArmMarks`` (dictionary, ids, centres_pskm, sizes_mm)."""
+        return cls({n: (int(i), np.asarray(arm.centres_pskm[n], float)) for n, i in arm.ids.items()},
+                   arm.dictionary, float(max(arm.sizes_mm.values())) if arm.sizes_mm else 0.0)
 
     @property
     def centres(self) -> np.ndarray:

@@ -5,6 +5,7 @@ cross-check, the plausibility tests, the final command and its placement covaria
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -13,7 +14,6 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from pipeline.common.errors import StageFailure
-from pipeline.photogrammetry.checks import warnings_of
 from pipeline.photogrammetry.kinematics import Command, design_pskm_to_oskm
 from pipeline.photogrammetry.propagation import ChainState, chain_covariance, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig
@@ -23,13 +23,13 @@ from .combine import combine_with_marks, method_check, systematic_parts
 from .direct import PatchFlow
 from .geometry import final_command
 from .heights import MotionFit, fit_motion, geometry_at_heights
-from .marks import ArmMarks, MarkPoints, lazma_marks, marks_search_box
+from .marks import MarkPoints, MarkSet, lazma_marks, marks_search_box
 from .region import roi_from_difference
 from .search import GzuSearch, direct_flow, gzu_search
 from .sift import match_gzu
 
-__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "method_summary",
-           "measured_rms_px", "method_checks", "placement_covariance", "plausibility", "points_box",
+__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "lazma_search",
+           "method_checks", "method_summary", "measured_rms_px", "placement_covariance", "plausibility", "points_box",
            "sift_crosscheck"]
 
 
@@ -249,12 +249,18 @@ class LazmaSolution:
     warnings: list[str]
 
 
+def lazma_search(shape: tuple[int, int], control: Command, rig: Rig, reg: Registration, gzu_center_pskm: ArrayLike,
+                 gzu_top_pskm: ArrayLike, opts: AlignOptions) -> GzuSearch:
+    """Where the GZU is sought in the left images (:func:`gzu_search` with the options' radius and offset)."""
+    return gzu_search(shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm, opts.max_offset_mm)
+
+
 def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg: Registration, state: ChainState,
               gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike, roi_px: ArrayLike | None, opts: AlignOptions,
-              seed: int, arm_marks: ArmMarks | None = None,
+              seed: int, search: GzuSearch | None = None, arm_marks: MarkSet | None = None,
               files: tuple[str, str] = ("lazma/reference_left.png", "lazma/control_left.png")) -> LazmaSolution:
     """Align the GZU between the reference and the control image (both (H, W) floats in [0, 1])
-    and compute the final command and its σ.
+    and compute the final command and its σ (``search``: :func:`lazma_search`'s, when already made).
 
     With ``arm_marks`` (and ``opts.marks``), the marks seen in both images are points of known
     height: the GZU's points are then fitted with them, each on the top face or at its own
@@ -268,6 +274,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         The GZU is out of frame, not visible enough, its motion implausible, or the SIFT
         cross-check disagrees with the result beyond ``max_disagreement_sigma``.
     """
+    if search is None:
+        search = lazma_search(ref.shape, control, rig, reg, gzu_center_pskm, gzu_top_pskm, opts)
+    core = search.region
     gc = np.asarray(gzu_center_pskm, float)
     mbox = None
     if arm_marks is not None and opts.marks and arm_marks.marks:
@@ -275,12 +284,11 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                                 opts.max_offset_mm)
     marks = lazma_marks(ref, ctl, rig.left, arm_marks.marks if (arm_marks is not None and mbox) else {},
                         arm_marks.dictionary if arm_marks is not None else "DICT_4X4_50", control, gc, box=mbox)
-    radius = opts.gzu_radius_marks_mm if len(marks.names) >= 2 else opts.gzu_radius_mm
-    search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, radius, opts.max_offset_mm)
+    if len(marks.names) >= 2 and opts.gzu_radius_marks_mm != opts.gzu_radius_mm:
+        search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_marks_mm,
+                            opts.max_offset_mm)
     z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
     heights = opts.geometry == "heights"
-    core = search.region if radius == opts.gzu_radius_mm else gzu_search(
-        ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm, opts.max_offset_mm).region
     flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core)
     init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
     block = opts.block_mm * search.px_per_mm
@@ -360,7 +368,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         "systematic_mm": sys_parts, "consistency": halves,
         "checks": checks,
     }
-    warnings: list[str] = warnings_of(checks)
+    warnings: list[str] = []
     if "error" in methods.get("sift", {}):
         warnings.append(f"SIFT cross-check not available: {methods['sift']['error']}")
     if "error" in methods.get("marks", {}):
@@ -368,14 +376,19 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                         "top face, and a point that is not biases the offset beyond what the σ can show")
     if state.rig_cov is None:
         warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
-    return LazmaSolution(body, search, fit, pts.uv_ref, pts.uv_ctl, px_ctl - px_ref, pc.sigma_mm, rms, rot, n_in,
+    # the solution's fit marks the points known to be on the GZU, those on its top face (for the
+    # consistency checks against gzu_roi_px; the others may be on brackets, the stem or the arm,
+    # and the marks are reported in body): none when fewer than three
+    on_top = used & (comb.surface == "top face")
+    gzu_fit = dataclasses.replace(fit, used=on_top if on_top.sum() >= 3 else np.zeros_like(on_top))
+    return LazmaSolution(body, search, gzu_fit, pts.uv_ref, pts.uv_ctl, px_ctl - px_ref, pc.sigma_mm, rms, rot, n_in,
                          warnings)
 
 
 def method_checks(comb, direct: MotionFit, methods: dict[str, Any], fit: MotionFit, opts: AlignOptions,
                   files: list[str]) -> list:
-    """The methods' comparisons, one check record each (warnings: their differences enter the σ)."""
-    final_rec = {"offset_oskm_mm": fit.geometry.offset_mm, "cov_offset_mm": fit.cov_offset_mm}
+    """The methods' comparisons with the arm marks, one check record each (warnings: their
+    differences enter the σ); direct against SIFT is ``align_lazma.methods_agree``."""
     no_marks = "fewer than two arm marks seen in both LAZMA images"
     return [
         method_check("align_lazma.marks_vs_points", "the GZU's offset from the arm marks alone (known heights) "
@@ -385,7 +398,4 @@ def method_checks(comb, direct: MotionFit, methods: dict[str, Any], fit: MotionF
                      "against the arm marks alone (points taken for the top face that are not on it)",
                      {"offset_oskm_mm": direct.geometry.offset_mm, "cov_offset_mm": direct.cov_offset_mm},
                      comb.marks_only, opts.max_method_sigma, files, no_marks),
-        method_check("align_lazma.sift_vs_result", "the SIFT method (same geometry) against the result",
-                     methods.get("sift"), final_rec, opts.max_method_sigma, files,
-                     "SIFT found too little: " + str(methods.get("sift", {}).get("error", "not run"))),
     ]

@@ -96,10 +96,10 @@ class Params(StageParams):
     gzu_radius_marks_mm: float = 130.0
     """``gzu_radius_mm`` when at least two marks are seen in both images (the points need not
     be on the top face then, so the search region may hold all of a large top face)."""
-    max_method_sigma: float = 3.0
-    """Two methods (the marks alone, the GZU points alone, the direct method's top-face fit)
-    farther apart than this many σ of their difference: a warning; their difference enters the
-    σ's systematic part anyway."""
+    max_method_sigma: float = 4.5
+    """The arm marks alone and the GZU's points alone farther apart than this many σ of their
+    difference (with the systematic floor; as ``max_disagreement_sigma``): a warning; their
+    difference enters the σ's systematic part anyway."""
 
 
 def options(params: Params) -> AlignOptions:
@@ -147,7 +147,7 @@ def run(ctx: StageContext) -> StageResult:
     ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d patches, σ %.2f mm", off[0], off[1], sol.n_used,
                  len(sol.uv_ref), sol.sigma_mm)
     return StageResult(metrics=metrics, details={"method": sol.body["methods"][sol.body["method"]]["method"],
-                                                 "geometry_model": sol.fit.model},
+                                                 "geometry_model": sol.body["geometry_model"]},
                        warnings=sol.warnings + warnings_of(checks), verdicts={"lazma": verdict})
 
 

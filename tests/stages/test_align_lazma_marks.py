@@ -23,7 +23,7 @@ from tests.stages.test_register_arm import feed, run_stage
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENES = ("gzu_sectors_small", "gzu_sectors_wide_small")
-CHECKS = ("align_lazma.marks_vs_points", "align_lazma.direct_top_face_vs_marks", "align_lazma.methods_agree")
+CHECKS = ("align_lazma.marks_vs_points", "align_lazma.methods_agree", "align_lazma.reference_marks")
 
 
 @pytest.fixture(scope="module", params=SCENES)
@@ -62,9 +62,9 @@ def test_sectors_points_and_surfaces(sectors):
 
 
 def test_sectors_checks_and_sigma_parts(sectors):
-    """One check per method comparison in lazma.json; the top-face-only direct method, which the
-    brackets bias, is flagged against the marks (a warning, not a refusal: the result does not
-    use that model); the σ's systematic part is recorded by source."""
+    """The method comparisons are check records in lazma.json; the top-face-only direct method,
+    which the brackets bias, is far from the marks in σ (a figure, the result does not use that
+    model); the σ's systematic part is recorded by source."""
     name, sess, out, res = sectors
     lz = read_json(out / "lazma.json")
     by = {c["name"]: c for c in lz["checks"]}
@@ -72,9 +72,8 @@ def test_sectors_checks_and_sigma_parts(sectors):
     t = read_json(sess / "truth" / "truth.json")
     err_direct = float(np.linalg.norm(np.subtract(lz["methods"]["direct"]["offset_oskm_mm"],
                                                   t["lazma"]["offset_oskm_mm"])))
-    if err_direct > 0.3:        # the old model's error is there: the check must see it
-        assert by["align_lazma.direct_top_face_vs_marks"]["result"] == "warn", (name, err_direct, by)
-        assert any("direct_top_face_vs_marks" in w or "top face" in w for w in res.warnings), res.warnings
+    if err_direct > 0.3:        # the old model's error is there: the comparison must see it
+        assert lz["methods"]["direct"]["vs_marks_sigma"] > 4.5, (name, err_direct, lz["methods"]["direct"])
     err_marks = float(np.linalg.norm(np.subtract(lz["methods"]["marks"]["offset_oskm_mm"],
                                                  t["lazma"]["offset_oskm_mm"])))
     assert err_marks <= 0.15, (name, err_marks)

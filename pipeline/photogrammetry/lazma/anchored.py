@@ -98,11 +98,13 @@ def _offset_jacobian(m: np.ndarray, pivot: np.ndarray, control: Command, reg: Re
 
 def fit_fixed(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.ndarray, free: np.ndarray, rig: Rig,
               reg: Registration, control: Command, m0: np.ndarray, z_prior: float = 0.0,
-              sz_prior: float = 300.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+              sz_prior: float = 300.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray,
+                                                LazmaGeometry]:
     """Least squares for the motion (and the ``free`` heights, the others held at ``z``).
 
     Returns the motion (3,), the heights (N,), the offset (2,), its covariance (2, 2) (scaled by
-    the residuals when their RMS exceeds 1), and that RMS."""
+    the residuals when their RMS exceeds 1), that RMS, the motion's covariance (3, 3) and the
+    geometry."""
     rays = _Rays(uv_ref, rig, reg)
     L = _whiten(info)
     pivot = control_centre(control, reg)[:2]
@@ -114,7 +116,7 @@ def fit_fixed(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.nd
     cov_m = _motion_cov(J) * max(1.0, s2)
     geom = _geometry(m, pivot, control, reg, rays, zz, uv_ctl)
     Jo = _offset_jacobian(m, pivot, control, reg, rays, zz, uv_ctl)
-    return m, zz, geom.offset_mm, Jo @ cov_m @ Jo.T, math.sqrt(s2)
+    return m, zz, geom.offset_mm, Jo @ cov_m @ Jo.T, math.sqrt(s2), cov_m, geom
 
 
 def fit_anchored(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z_known: np.ndarray, rig: Rig,
@@ -230,8 +232,8 @@ def halves_systematic(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, 
             sel = part | anchor
             if part.sum() < min_points:
                 break
-            _, _, off, cov, _ = fit_fixed(uv_ref[sel], uv_ctl[sel], info[sel], z[sel], free[sel], rig, reg, control,
-                                          m0)
+            _, _, off, cov, _, _, _ = fit_fixed(uv_ref[sel], uv_ctl[sel], info[sel], z[sel], free[sel], rig, reg,
+                                                control, m0)
             res.append((off, cov))
         if len(res) < 2:
             continue

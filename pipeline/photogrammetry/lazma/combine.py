@@ -57,6 +57,9 @@ class Combined:
         The marks alone: offset_oskm_mm, cov_offset_mm, sigma_match_mm, n_marks, names, rms.
     points_only : dict or None
         The GZU points alone at the heights the combined fit gave them (free ones fitted again).
+    points_fit : MotionFit or None
+        That fit of the GZU points alone (its ``used``: the top-face points), for checks that
+        compare the marks with the motion the GZU's own points show.
     """
 
     points: PatchFlow
@@ -65,6 +68,7 @@ class Combined:
     free: np.ndarray
     marks_only: dict | None
     points_only: dict | None
+    points_fit: MotionFit | None = None
 
 
 def motion_of(fit: MotionFit, control: Command, reg: Registration) -> np.ndarray:
@@ -107,12 +111,14 @@ def combine_with_marks(flow: PatchFlow, marks: MarkPoints, direct: MotionFit, ri
                     flow.method + f" + {n_m} arm marks ({', '.join(marks.names)})")
     # the points alone (no marks) at their heights: the top-face ones held, the others fitted
     k = af.used & (af.surface != SURFACE_MARK)
-    points_only = None
+    points_only, points_fit = None, None
     if int((k & ~free).sum()) >= 3:
         po = fit_fixed(uv_r[k], uv_c[k], info[k], af.heights_mm[k], free[k], rig, reg, control, af.motion)
         points_only = _summary(po[2], po[3], po[4], n_points=int(k.sum()))
+        points_fit = MotionFit(po[6], af.heights_mm, top, af.used & (af.surface == SURFACE_TOP), po[5], po[3],
+                               po[4], af.pred_ctl, "the GZU points alone at their heights")
     del n
-    return Combined(pts, fit, af.surface, free, marks_only, points_only)
+    return Combined(pts, fit, af.surface, free, marks_only, points_only, points_fit)
 
 
 def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command, floor_mm: float,
@@ -141,14 +147,16 @@ def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command,
 
 
 def method_check(name: str, compares: str, a: dict | None, b: dict | None, max_sigma: float, files: list[str],
-                 why_skipped: str, refuse: bool = False, evidence: str = "") -> CheckRec:
+                 why_skipped: str, refuse: bool = False, evidence: str = "", floor_mm: float = 0.0) -> CheckRec:
     """One comparison of two methods' offsets: their distance in σ of their difference (each
-    method's matching σ) against ``max_sigma``."""
+    method's matching σ and the systematic floor ``floor_mm`` per axis of each) against ``max_sigma``."""
     if a is None or b is None or "offset_oskm_mm" not in a or "offset_oskm_mm" not in b:
         return skipped(name, compares, "σ", why_skipped, files)
-    dist, _ = method_systematic(np.asarray(a["offset_oskm_mm"]), np.asarray(a["cov_offset_mm"]),
-                                np.asarray(b["offset_oskm_mm"]), np.asarray(b["cov_offset_mm"]))
+    f2 = floor_mm ** 2 * np.eye(2)
+    dist, _ = method_systematic(np.asarray(a["offset_oskm_mm"]), np.asarray(a["cov_offset_mm"]) + f2,
+                                np.asarray(b["offset_oskm_mm"]), np.asarray(b["cov_offset_mm"]) + f2)
     d = np.subtract(a["offset_oskm_mm"], b["offset_oskm_mm"])
     ev = evidence or (f"the offsets differ by ({d[0]:.2f}, {d[1]:.2f}) mm, {dist:.1f} σ of their difference")
     return at_most(name, compares, dist, max_sigma, "σ", refuse=refuse, files=files, evidence=ev,
-                   threshold_basis=f"{max_sigma:g} σ of the difference (each method's matching σ)")
+                   threshold_basis=f"{max_sigma:g} σ of the difference (each method's matching σ and the "
+                                   f"systematic floor {floor_mm:g} mm)")

@@ -19,6 +19,7 @@ from pipeline.photogrammetry.propagation import ChainState, chain_covariance, ra
 from pipeline.photogrammetry.rig import Registration, Rig
 from pipeline.photogrammetry.targets import realized_point
 
+from .anchored import method_systematic
 from .combine import combine_with_marks, method_check, systematic_parts
 from .direct import PatchFlow
 from .geometry import final_command
@@ -53,7 +54,7 @@ class AlignOptions:
     n_points_saved: int = 40
     marks: bool = True
     gzu_radius_marks_mm: float = 130.0
-    max_method_sigma: float = 3.0
+    max_method_sigma: float = 4.5
 
 
 def gzu_heights(control: Command, gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike) -> tuple[float, float]:
@@ -276,7 +277,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     """
     if search is None:
         search = lazma_search(ref.shape, control, rig, reg, gzu_center_pskm, gzu_top_pskm, opts)
-    core = search.region
+    core = search
     gc = np.asarray(gzu_center_pskm, float)
     mbox = None
     if arm_marks is not None and opts.marks and arm_marks.marks:
@@ -284,23 +285,48 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                                 opts.max_offset_mm)
     marks = lazma_marks(ref, ctl, rig.left, arm_marks.marks if (arm_marks is not None and mbox) else {},
                         arm_marks.dictionary if arm_marks is not None else "DICT_4X4_50", control, gc, box=mbox)
-    if len(marks.names) >= 2 and opts.gzu_radius_marks_mm != opts.gzu_radius_mm:
-        search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_marks_mm,
-                            opts.max_offset_mm)
+    with_marks = len(marks.names) >= 2
     z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
     heights = opts.geometry == "heights"
-    flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core)
-    init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
+    # the direct method as it is (core search region, every point on the top face): its own record,
+    # and the motion the consistency checks compare the marks with
+    direct: MotionFit | None = None
+    flow_core: PatchFlow | None = None
+    try:
+        flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches)
+        init = flow_core.uv_ref @ flow_core.init[:, :2].T + flow_core.init[:, 2]
+        direct = fit_motion(flow_core.uv_ref, flow_core.uv_ctl, flow_core.info, rig, reg, control, z_top, z_bottom,
+                            heights=heights, init_ctl=init, block_px=opts.block_mm * core.px_per_mm)
+    except StageFailure:
+        if not with_marks:
+            raise
+    flow, fit0 = flow_core, direct
+    if with_marks and opts.gzu_radius_marks_mm != opts.gzu_radius_mm:
+        # the marks give the points their heights: the search region may hold all of a large top face
+        search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_marks_mm,
+                            opts.max_offset_mm)
+        flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core.region)
+        init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
+        fit0 = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
+                          init_ctl=init, block_px=opts.block_mm * search.px_per_mm)
+    assert flow is not None and fit0 is not None
     block = opts.block_mm * search.px_per_mm
-    direct = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
-                        init_ctl=init, block_px=block)
-    comb = combine_with_marks(flow, marks, direct, rig, reg, control, z_top)
+    comb = combine_with_marks(flow, marks, fit0, rig, reg, control, z_top)
     fit, pts = comb.fit, comb.points
-    methods: dict[str, Any] = {"direct": {"method": flow.method, **method_summary(direct, len(flow.uv_ref)),
-                                          "n_candidates": flow.n_candidates, "n_static": flow.n_static,
-                                          "final_command": final_command(direct.geometry, control, reg).to_json()}}
+    methods: dict[str, Any] = {}
+    if direct is not None and flow_core is not None:
+        methods["direct"] = {"method": flow_core.method, **method_summary(direct, len(flow_core.uv_ref)),
+                             "n_candidates": flow_core.n_candidates, "n_static": flow_core.n_static,
+                             "final_command": final_command(direct.geometry, control, reg).to_json()}
+    else:
+        methods["direct"] = {"error": "too few GZU patches in the core search region (gzu_radius_mm)"}
     if comb.marks_only is not None:
         methods["marks"] = {"method": "arm marks at their known heights", **comb.marks_only}
+        if direct is not None:
+            f2 = 2 * opts.systematic_mm ** 2 * np.eye(2)
+            methods["direct"]["vs_marks_sigma"] = method_systematic(
+                direct.geometry.offset_mm, direct.cov_offset_mm + f2, comb.marks_only["offset_oskm_mm"],
+                comb.marks_only["cov_offset_mm"])[0]
         methods["combined"] = {"method": pts.method, **method_summary(fit, len(pts.uv_ref))}
     elif arm_marks is not None and opts.marks:
         methods["marks"] = {"error": f"{len(marks.names)} arm marks seen in both images (< 2)"
@@ -317,7 +343,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                                         f"{agreement['distance_sigma']:.1f} σ apart "
                                         f"(> {opts.max_disagreement_sigma:g})")
     sys_parts, halves = systematic_parts(comb, rig, reg, control, opts.systematic_mm, methods.get("sift"))
-    checks = method_checks(comb, direct, methods, fit, opts, list(files))
+    checks = method_checks(comb, direct, opts, list(files))
     geom = fit.geometry
     used = fit.used
     uv_r, uv_p, z_u = pts.uv_ref[used], fit.pred_ctl[used], fit.heights_mm[used]
@@ -376,26 +402,25 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                         "top face, and a point that is not biases the offset beyond what the σ can show")
     if state.rig_cov is None:
         warnings.append("orientation.json has no rig_covariance: the LAZMA σ omits the orientation's")
-    # the solution's fit marks the points known to be on the GZU, those on its top face (for the
-    # consistency checks against gzu_roi_px; the others may be on brackets, the stem or the arm,
-    # and the marks are reported in body): none when fewer than three
+    # the solution's fit, for the consistency checks (consistency.checks_after): the motion of the
+    # direct method in the core region (every point on the top face), without the marks, so that
+    # the marks can check it (the combined fit when the direct method found too little); its
+    # points: those of the result on the GZU's top face (the others may be on brackets, the stem
+    # or the arm, outside the GZU's box)
     on_top = used & (comb.surface == "top face")
-    gzu_fit = dataclasses.replace(fit, used=on_top if on_top.sum() >= 3 else np.zeros_like(on_top))
-    return LazmaSolution(body, search, gzu_fit, pts.uv_ref, pts.uv_ctl, px_ctl - px_ref, pc.sigma_mm, rms, rot, n_in,
+    gzu = dataclasses.replace(direct if direct is not None else fit, used=on_top if on_top.sum() >= 3
+                              else np.zeros_like(on_top))
+    return LazmaSolution(body, search, gzu, pts.uv_ref, pts.uv_ctl, px_ctl - px_ref, pc.sigma_mm, rms, rot, n_in,
                          warnings)
 
 
-def method_checks(comb, direct: MotionFit, methods: dict[str, Any], fit: MotionFit, opts: AlignOptions,
-                  files: list[str]) -> list:
-    """The methods' comparisons with the arm marks, one check record each (warnings: their
-    differences enter the σ); direct against SIFT is ``align_lazma.methods_agree``."""
-    no_marks = "fewer than two arm marks seen in both LAZMA images"
-    return [
-        method_check("align_lazma.marks_vs_points", "the GZU's offset from the arm marks alone (known heights) "
-                     "against the GZU's own points alone (at the heights the fit gave them)", comb.marks_only,
-                     comb.points_only, opts.max_method_sigma, files, no_marks + ", or fewer than three GZU points"),
-        method_check("align_lazma.direct_top_face_vs_marks", "the direct method with every point on the top face "
-                     "against the arm marks alone (points taken for the top face that are not on it)",
-                     {"offset_oskm_mm": direct.geometry.offset_mm, "cov_offset_mm": direct.cov_offset_mm},
-                     comb.marks_only, opts.max_method_sigma, files, no_marks),
-    ]
+def method_checks(comb, direct: MotionFit | None, opts: AlignOptions, files: list[str]) -> list:
+    """The comparison of the arm marks alone with the GZU's points alone, one check record (a
+    warning: their difference enters the σ); direct against SIFT is ``align_lazma.methods_agree``.
+    The direct method's top-face fit against the marks is a figure in ``methods["direct"]``
+    (``vs_marks_sigma``): the result does not use that fit when the marks are seen."""
+    return [method_check("align_lazma.marks_vs_points", "the GZU's offset from the arm marks alone (known heights) "
+                         "against the GZU's own points alone (at the heights the fit gave them)", comb.marks_only,
+                         comb.points_only, opts.max_method_sigma, files,
+                         "fewer than two arm marks seen in both LAZMA images, or fewer than three GZU points on "
+                         "its top face", floor_mm=opts.systematic_mm)]

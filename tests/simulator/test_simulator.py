@@ -600,3 +600,26 @@ def test_ensure_session_caches_and_survives_races(tmp_path, monkeypatch):
     from simulator.config import load_scene
     own = load_scene(scene).seed
     assert own != 3 and ensure_session(scene, seed=own) == ensure_session(scene)  # its own seed: one render
+
+
+def test_gzu_sectors_and_brackets():
+    """The sectors GZU (issue 21): the top face's albedo takes two values, alternating across
+    ``gzu_sectors`` straight edges through the axis; a bracket carries a fine texture on its faces."""
+    import numpy as np
+
+    from simulator.prints import BoxTexture, GzuPainted
+
+    g = GzuPainted(np.eye(3), np.zeros(3), (0.0, 0.0, 0.0), (100.0, 100.0, 60.0), "sectors", n_sectors=4)
+    ang = np.radians(np.arange(0, 360, 5) + 2.5)
+    P = np.column_stack([30 * np.cos(ang), 30 * np.sin(ang), np.full(len(ang), 60.0)])
+    up = np.tile([0.0, 0.0, 1.0], (len(ang), 1))
+    a = g(P, up)
+    assert set(np.round(a, 3)) == {round(g.dark, 3), round(g.light, 3)}
+    assert int(np.sum(np.diff(a) != 0)) + int(a[0] != a[-1]) == 4          # four edges around the axis
+    # the same direction farther out: the same sector (edges run through the axis)
+    assert np.array_equal(g(P * [1.5, 1.5, 1.0], up), a)
+    tex = np.random.default_rng(0).uniform(0.2, 0.8, (400, 400)).astype(np.float32)
+    b = BoxTexture(np.eye(3), np.zeros(3), tex, -100.0, 0.5)
+    side = np.tile([1.0, 0.0, 0.0], (50, 1))
+    Q = np.column_stack([np.full(50, 20.0), np.linspace(-20, 20, 50), np.full(50, -10.0)])
+    assert np.std(b(Q, side)) > 0.05

@@ -109,7 +109,9 @@ def run(ctx: StageContext) -> StageResult:
                    {n: np.asarray(mk.center, float) for n, mk in man.marks_pskm_mm.items()},
                    {n: mk.size_mm for n, mk in man.marks_pskm_mm.items()})
     search = lazma_search(ref.shape, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm, opts)
-    before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, (reg.raw or {}).get("rms_mm"),
+    raw = reg.raw or {}
+    res = [p["residual_mm"]["norm"] for p in raw.get("poses", []) if p.get("used") and p.get("residual_mm")]
+    before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
                                  man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
     enforce(before)
     sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,

@@ -45,9 +45,8 @@ from .search import GzuSearch
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
-           "checks_before", "control_marks_check",
-           "mark_errors", "marks_at_command", "marks_moved_back", "prediction_sigma_mm", "reference_marks_check",
-           "reference_roi_check"]
+           "checks_before", "control_marks_check", "mark_errors", "marks_at_command", "marks_moved_back",
+           "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm"]
 
 K_SIGMA = 4.0
 """Refusal level of the position checks, in σ of the prediction (σ: the RMS radius of a horizontal
@@ -147,11 +146,23 @@ def mark_errors(seen_px: Mapping[str, np.ndarray], pred_oskm: Mapping[str, np.nd
     return MarkPositions(names, err, float(np.mean(ppm)) if ppm else float("nan"))
 
 
+def registration_sigma_mm(pose_residuals_mm: Sequence[float], rms_mm: float | None) -> float | None:
+    """RMS (mm, 3-D) of the registration's GZU residuals at its poses, the largest left out when
+    there are more than three (one pose with a bad mark does not set the σ of every prediction);
+    ``rms_mm`` when the poses' residuals are not given."""
+    r = np.asarray([v for v in pose_residuals_mm if v is not None and math.isfinite(v)], float)
+    if r.size == 0:
+        return rms_mm
+    if r.size > 3:
+        r = np.sort(r)[:-1]
+    return math.sqrt(float(np.mean(r ** 2)))
+
+
 def prediction_sigma_mm(registration_rms_mm: float | None, px_per_mm: float) -> float:
     """σ (mm, RMS radius of the horizontal error) of where a mark is predicted at a command: the
-    registration's GZU residual at its poses (``rms_mm``, the RMS of 3-D residuals: registration and
-    kinematic model; its horizontal part √(2/3) of it; 2 mm when the registration gives none) and
-    the detection's (``MARK_SIGMA_PX`` per axis through the image scale)."""
+    registration's GZU residual at its poses (:func:`registration_sigma_mm`, an RMS of 3-D residuals:
+    registration and kinematic model; its horizontal part √(2/3) of it; 2 mm when the registration
+    gives none) and the detection's (``MARK_SIGMA_PX`` per axis through the image scale)."""
     ok = registration_rms_mm is not None and math.isfinite(registration_rms_mm)
     reg_s = math.sqrt(2.0 / 3.0) * float(registration_rms_mm) if ok else 2.0  # type: ignore[arg-type]
     det = math.sqrt(2.0) * MARK_SIGMA_PX / px_per_mm if math.isfinite(px_per_mm) and px_per_mm > 0 else 0.0
@@ -204,8 +215,8 @@ def control_marks_check(ctl: MarkPositions, ref_at_control: MarkPositions, sigma
     ev = (f"the arm marks ({', '.join(ctl.names)}) in {files[1]} are {e:.1f} mm from where control_command puts "
           f"them, σ {sigma_mm:.2f} mm: {hint}")
     return at_most(name, what, e, thr, "mm", threshold_basis=f"{K_SIGMA:g}σ of the prediction (σ {sigma_mm:.2f} mm: "
-                   "the registration's GZU residual at its poses, registration and kinematic model, with the mark "
-                   "detection's)", evidence=ev, files=files)
+                   "the registration's GZU residual RMS at its poses without the largest, registration and "
+                   "kinematic model, with the mark detection's)", evidence=ev, files=files)
 
 
 def reference_marks_check(ref: MarkPositions, sigma_mm: float, files: Sequence[str]) -> CheckRec:
@@ -277,7 +288,8 @@ class MarksSeen:
 
 
 def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: GzuSearch, control: Command, rig: Rig,
-                  reg: Registration, registration_rms_mm: float | None, gzu_center_pskm: ArrayLike, arm: ArmMarks,
+                  reg: Registration, pose_residuals_mm: Sequence[float], registration_rms_mm: float | None,
+                  gzu_center_pskm: ArrayLike, arm: ArmMarks,
                   patch_mm: float, files: Sequence[str]) -> tuple[list[CheckRec], MarksSeen]:
     """The checks that need no alignment (``images_differ``, ``control_marks``), run before it.
 
@@ -285,6 +297,8 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
     ----------
     ref, ctl : (H, W) float images in [0, 1] (reference, control)
     identical : the two files hold the same bytes
+    pose_residuals_mm, registration_rms_mm : the registration's GZU residual (mm) at each pose it
+        used, and their RMS (``registration.json``)
     files : the two images' session-relative paths (reference, control)
     """
     patch = max(9, int(round(patch_mm * search.px_per_mm)) | 1)
@@ -298,7 +312,7 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
     e_ctl = mark_errors(seen_ctl, pred, rig, reg)
     e_ref = mark_errors(seen_ref, pred, rig, reg)
     ppm = e_ctl.px_per_mm if e_ctl.names else e_ref.px_per_mm
-    sigma = prediction_sigma_mm(registration_rms_mm, ppm)
+    sigma = prediction_sigma_mm(registration_sigma_mm(pose_residuals_mm, registration_rms_mm), ppm)
     out.append(control_marks_check(e_ctl, e_ref, sigma, files))
     return out, MarksSeen(seen_ref, seen_ctl, sigma, pred)
 

@@ -30,6 +30,9 @@ References
    matched to a reference image; the offset at the GZU's height gives the final command.
 """
 
+from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
+from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
+from .consistency import ArmMarks, MarksSeen, checks_after, checks_before
 from .direct import PatchFlow, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 from .geometry import (
     LazmaGeometry,
@@ -49,11 +52,58 @@ from .heights import (
     rays_sub,
     top_cluster,
 )
+from .marks import MarkPoints, MarkSet, lazma_marks, mark_heights, marks_box, marks_search_box
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
+from .solve import (
+    AlignOptions,
+    LazmaSolution,
+    PlacementCov,
+    align_gzu,
+    gzu_heights,
+    lazma_search,
+    measured_rms_px,
+    method_summary,
+    placement_covariance,
+    plausibility,
+    points_box,
+    sift_crosscheck,
+)
 
 __all__ = [
+    "AnchoredFit",
+    "Combined",
+    "MarkSet",
+    "MarkPoints",
+    "combine_with_marks",
+    "fit_anchored",
+    "fit_fixed",
+    "halves_systematic",
+    "lazma_marks",
+    "mark_heights",
+    "marks_box",
+    "marks_search_box",
+    "method_check",
+    "method_systematic",
+    "motion_of",
+    "systematic_parts",
+    "ArmMarks",
+    "MarksSeen",
+    "checks_after",
+    "checks_before",
+    "AlignOptions",
+    "LazmaSolution",
+    "PlacementCov",
+    "align_gzu",
+    "gzu_heights",
+    "lazma_search",
+    "measured_rms_px",
+    "method_summary",
+    "placement_covariance",
+    "plausibility",
+    "points_box",
+    "sift_crosscheck",
     "GzuMatch",
     "GzuSearch",
     "LazmaGeometry",

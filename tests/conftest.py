@@ -137,8 +137,10 @@ def working_copy(src: Path, label: str) -> Path:
 
 @pytest.fixture(scope="session")
 def oriented(bench_small_session: Path) -> Path:
-    """A copy of bench_small run through detect_marks and orient (engine-cached between runs)."""
-    work = working_copy(bench_small_session, "orient_bench_small")
+    """A copy of bench_small run through detect_marks and orient (engine-cached between runs).
+    The same working copy as :func:`sample_run`: whichever runs first, the other reuses its
+    detect_marks and orient (the engine's cache), so bench_small is detected once per suite."""
+    work = working_copy(bench_small_session, "bench_small")
     r = run_cli("run", str(work), "--until", "orient")
     assert r.returncode == 0, r.stderr[-3000:]
     return work

@@ -29,10 +29,12 @@ evaluate: setup
 	$(PY) -m pipeline evaluate "$(SESSION)"
 
 # the suite on TEST_WORKERS processes (pytest-xdist), one test file per worker at a time, so a
-# module's rendered sessions are made once; renders and working copies are locked (tests/conftest.py)
+# module's rendered sessions are made once; renders and working copies are locked (tests/conftest.py).
+# --no-loadscope-reorder keeps tests/conftest.py's order (the longest files first) instead of
+# xdist's (the files with the most tests first).
 TEST_WORKERS ?= 2
 test: setup lint
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=10 tests
 
 # the style, the types and the layer rules (pyproject.toml); part of `make test`
 lint: setup

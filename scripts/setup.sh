@@ -8,6 +8,7 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libusb-1.0-0; }
 fi
 PY=${PYTHON:-python3}
+UV_VERSION=0.13.15
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv/"
   "$PY" -m venv .venv
@@ -15,7 +16,15 @@ fi
 stamp=".venv/.installed-$(sha256sum requirements.lock | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "setup: installing pinned packages (requirements.lock)"
-  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.lock
+  # uv (from PyPI, pinned) installs the lock with parallel downloads and no byte-compiling: 51 s
+  # against pip's 5 min 53 s on the shared 2-core machine, cold caches (BENCHMARKS.md, "Test suite").
+  # pip stays the fallback if uv cannot be installed or fails.
+  if .venv/bin/python -m pip install -q --disable-pip-version-check "uv==$UV_VERSION" \
+      && .venv/bin/uv pip install -q --python .venv/bin/python -r requirements.lock; then :
+  else
+    echo "setup: uv failed; installing with pip"
+    .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.lock
+  fi
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
@@ -24,7 +33,11 @@ fi
 estamp=".venv/.editable-$(cat pyproject.toml | sha256sum | cut -c1-16)"
 if [ ! -f "$estamp" ] || ! (cd / && "$OLDPWD/.venv/bin/python" -c 'import pipeline, sys; sys.exit(0 if pipeline.__file__.startswith(sys.argv[1]) else 1)' "$OLDPWD/") 2>/dev/null; then
   echo "setup: installing this project into .venv/ (editable; command: .venv/bin/lunapipe)"
-  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
+  if [ -x .venv/bin/uv ]; then
+    .venv/bin/uv pip install -q --python .venv/bin/python --no-deps -e .
+  else
+    .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
+  fi
   rm -f .venv/.editable-*
   touch "$estamp"
 fi

@@ -160,15 +160,33 @@ def sample_run(bench_small_session: Path) -> Path:
 
 # --------------------------------------------------------------------------- order
 
-RENDER_HEAVY = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py",
-                "tests/stages/test_build_dem_lowtexture.py")
-"""Test files that render several sessions of their own: collected first, so that with
-``pytest -n 2 --dist loadfile`` (``make test``) their renders start at once, beside the rest."""
+LONG_FILES = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py",
+              "tests/stages/test_build_dem_lowtexture.py", "tests/stages/test_orient.py",
+              "tests/pipeline/test_adjustment.py", "tests/stages/test_build_dem.py",
+              "tests/pipeline/test_marks_sigma.py", "tests/pipeline/test_artifacts.py",
+              "tests/stages/test_render_report.py")
+"""The files that take longest from a fresh clone, longest first (CPU s measured at commit
+79635d6, BENCHMARKS.md "Test suite"): the history series (five renders and five runs), the
+LAZMA variants (three renders), the low-texture render, orient's bad-input runs, the
+adjustment's Monte Carlo, build_dem's GZU render, the mark-σ Monte Carlo, the full run on
+bench_small. Collected first, then the other files, those with more tests first; with
+``pytest -n 2 --dist loadfile --no-loadscope-reorder`` (``make test``) each worker takes the
+next file when it is done with one (longest first keeps the two workers' ends close)."""
+
+RENDER_HEAVY = LONG_FILES[:3]
+"""The files that render sessions of their own (kept for callers of the old name)."""
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """Put :data:`RENDER_HEAVY` files first (the order within a file is kept)."""
-    def heavy(item) -> int:
-        rel = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
-        return RENDER_HEAVY.index(rel) if rel in RENDER_HEAVY else len(RENDER_HEAVY)
-    items.sort(key=heavy)
+    """Order the files: :data:`LONG_FILES` first, in their order, then the others by their
+    number of tests, most first (the order within a file is kept)."""
+    def rel(item) -> str:
+        return Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
+    count: dict[str, int] = {}
+    for it in items:
+        count[rel(it)] = count.get(rel(it), 0) + 1
+
+    def rank(item) -> tuple[int, int, str]:
+        r = rel(item)
+        return (LONG_FILES.index(r), 0, r) if r in LONG_FILES else (len(LONG_FILES), -count[r], r)
+    items.sort(key=rank)

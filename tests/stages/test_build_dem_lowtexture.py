@@ -20,7 +20,10 @@ from pipeline.session.manifest import load_session
 from tests.conftest import ROOT, rendered
 from tests.stages.test_build_dem import make_ctx, truth_on_grid, write_true_geometry
 
-SCENE = ROOT / "bench" / "scenes" / "lowtex10_small.yaml"
+SCENE = ROOT / "tests" / "scenes" / "lowtex10_survey.yaml"
+"""``bench/scenes/lowtex10_small.yaml`` with three registration poses instead of six: its survey pair,
+picks and true DEM are byte-identical to lowtex10_small's (the test uses no registration image),
+and it renders 14 images, not 20 (32.8 s CPU)."""
 BOX_TOP_Z = -600.0
 """The LAZMA box's top face, OSKM Z (mm): ``lazma.window_center_oskm_mm`` of the scene."""
 

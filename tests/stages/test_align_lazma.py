@@ -23,9 +23,10 @@ from tests.stages.test_register_arm import feed, run_stage
 
 ROOT = Path(__file__).resolve().parents[2]
 INPUTS = ["session:lazma", "orientation", "registration"]
-VARIANTS = ("gzu_checker_small", "gzu_stripes_small", "gzu_stem_small")
-"""bench_small-sized renders (bench/scenes/): a coarse side checker and a plain top; plain faces
-with three stripes; the top half hidden by a thick stem (with blur, noise, 16-bit)."""
+VARIANTS = ("gzu_checker_768", "gzu_stripes_768", "gzu_stem_768")
+"""bench/scenes/gzu_*_small.yaml at 768² (tests/scenes/: focal length and principal point scaled,
+0.75× the render time): a coarse side checker and a plain top; plain faces with three stripes;
+the top half hidden by a thick stem (with blur, noise, 16-bit)."""
 
 
 def miss_mm(lz: dict, session: Path) -> float:
@@ -115,7 +116,7 @@ def test_real_pipeline_lazma(sample_run: Path):
 
 @pytest.fixture(scope="module", params=VARIANTS)
 def variant(request, tmp_path_factory):
-    sess = rendered(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml"))
+    sess = rendered(str(ROOT / "tests" / "scenes" / f"{request.param}.yaml"))
     out = feed(sess, tmp_path_factory.mktemp(f"fed_{request.param}") / "out")
     res = run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
     return request.param, sess, out, res
@@ -123,8 +124,10 @@ def variant(request, tmp_path_factory):
 
 def test_variant_miss(variant):
     """GZUs unlike the default one (no fine texture: a side checker, stripes; the top half
-    hidden by the stem), 1024 px, noise, blur, 16-bit: miss ≤ 0.6 mm (goal at 1024²: 1 mm),
-    within 3.5σ, σ below 0.5 mm."""
+    hidden by the stem), 768 px, noise, blur, 16-bit: miss ≤ 0.6 mm (goal at 1024²: 1 mm),
+    within 3.5σ, σ below 0.5 mm. Measured at 768² (checker, stripes, stem): miss 0.116, 0.118,
+    0.069 mm, σ 0.160, 0.184, 0.168 mm, 31, 19, 24 points used; at 1024² 0.221, 0.086, 0.064 mm,
+    σ 0.154, 0.160, 0.156 mm, 30, 23, 23."""
     name, sess, out, res = variant
     lz = read_json(out / "lazma.json")
     miss = miss_mm(lz, sess)

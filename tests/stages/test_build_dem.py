@@ -259,12 +259,13 @@ def test_blank_survey_is_a_stage_failure(dem_run, tmp_path: Path):
 
 
 def test_no_wall_top_blunder_at_occlusion_edges(tmp_path: Path):
-    """On gzu_checker_small (a GZU with 165 mm walls on the survey area, another texture) no scored
-    cell is more than 30 mm off the truth (measured: 14.8 mm). The matcher carries a wall top's
+    """On gzu_checker_768 (gzu_checker_small at 768², the LAZMA tests' render: a GZU with 165 mm
+    walls on the survey area, another texture) no scored cell is more than 30 mm off the truth
+    (measured: 17.1 mm, completeness 0.985; at 1024² 14.8 mm, 0.984). The matcher carries a wall top's
     disparity into the edge of the hole that the left–right check leaves behind the wall; before
     the edges of the disparity map's large holes were dropped, cell (8, 10) had the top of a wall
     where the truth has its foot (164 mm off, σ 2 mm), and gzu_stem_small had 13 such cells."""
-    root = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"))
+    root = rendered(str(ROOT / "tests" / "scenes" / "gzu_checker_768.yaml"))
     geom = write_true_geometry(root, tmp_path / "geometry")
     build_dem.run(make_ctx(load_session(root), geom, tmp_path / "out"))
     score = score_dem(tmp_path / "out", root / "truth", read_json(root / "truth" / "truth.json"))

@@ -16,9 +16,9 @@ fi
 stamp=".venv/.installed-$(sha256sum requirements.lock | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "setup: installing pinned packages (requirements.lock)"
-  # uv (from PyPI, pinned) installs the lock with parallel downloads and no byte-compiling: 51 s
-  # against pip's 5 min 53 s on the shared 2-core machine, cold caches (BENCHMARKS.md, "Test suite").
-  # pip stays the fallback if uv cannot be installed or fails.
+  # uv (from PyPI, pinned) installs the lock with parallel downloads and no byte-compiling: this
+  # whole script from a fresh clone took 21.8 s CPU with uv (cold caches), 81.9 s with pip
+  # (BENCHMARKS.md, "Test suite"). pip stays the fallback if uv cannot be installed or fails.
   if .venv/bin/python -m pip install -q --disable-pip-version-check "uv==$UV_VERSION" \
       && .venv/bin/uv pip install -q --python .venv/bin/python -r requirements.lock; then :
   else

@@ -155,7 +155,15 @@ def test_residuals_csv(oriented):
 
 
 def _bad_copy(src: Path, dst: Path) -> Path:
+    """A copy of the session without out/ and truth/, and with its first three registration poses
+    only: each bad input here is in the calibration, and three poses (the fewest the manifest
+    allows) leave detect_marks 12 images to read before orient instead of 18."""
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("out", "truth"))
+    m = yaml.safe_load((dst / "session.yaml").read_text())
+    for pose in m["registration"]["poses"][3:]:
+        shutil.rmtree(dst / "registration" / pose["name"])
+    m["registration"]["poses"] = m["registration"]["poses"][:3]
+    (dst / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
     return dst
 
 

@@ -137,8 +137,10 @@ def working_copy(src: Path, label: str) -> Path:
 
 @pytest.fixture(scope="session")
 def oriented(bench_small_session: Path) -> Path:
-    """A copy of bench_small run through detect_marks and orient (engine-cached between runs)."""
-    work = working_copy(bench_small_session, "orient_bench_small")
+    """A copy of bench_small run through detect_marks and orient (engine-cached between runs).
+    The same working copy as :func:`sample_run`: whichever runs first, the other reuses its
+    detect_marks and orient (the engine's cache), so bench_small is detected once per suite."""
+    work = working_copy(bench_small_session, "bench_small")
     r = run_cli("run", str(work), "--until", "orient")
     assert r.returncode == 0, r.stderr[-3000:]
     return work
@@ -158,15 +160,36 @@ def sample_run(bench_small_session: Path) -> Path:
 
 # --------------------------------------------------------------------------- order
 
-RENDER_HEAVY = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py",
-                "tests/stages/test_build_dem_lowtexture.py", "tests/stages/test_build_dem_checks.py")
-"""Test files that render several sessions of their own: collected first, so that with
-``pytest -n 2 --dist loadfile`` (``make test``) their renders start at once, beside the rest."""
+LONG_FILES = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py",
+              "tests/stages/test_align_lazma_marks.py", "tests/stages/test_build_dem_lowtexture.py",
+              "tests/stages/test_build_dem_checks.py", "tests/stages/test_orient.py",
+              "tests/stages/test_slot_refusals.py", "tests/stages/test_align_lazma_checks.py",
+              "tests/pipeline/test_adjustment.py", "tests/stages/test_build_dem.py",
+              "tests/pipeline/test_marks_sigma.py", "tests/pipeline/test_artifacts.py",
+              "tests/stages/test_render_report.py")
+"""The files that take longest from a fresh clone, longest first (CPU s measured at commit
+79635d6, BENCHMARKS.md "Test suite"): the history series (five renders and five runs), the
+LAZMA variants (three renders), the low-texture render, orient's bad-input runs, the
+adjustment's Monte Carlo, build_dem's GZU render, the mark-σ Monte Carlo, the full run on
+bench_small (issue 20's and 21's files, not measured at 79635d6, placed by their renders: the
+sectors GZUs, a second bench_small seed, the low-texture 512² scene). Collected first, then the other files, those with more tests first; with
+``pytest -n 2 --dist loadfile --no-loadscope-reorder`` (``make test``) each worker takes the
+next file when it is done with one (longest first keeps the two workers' ends close)."""
+
+RENDER_HEAVY = LONG_FILES[:5]
+"""The files that render sessions of their own (kept for callers of the old name)."""
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """Put :data:`RENDER_HEAVY` files first (the order within a file is kept)."""
-    def heavy(item) -> int:
-        rel = Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
-        return RENDER_HEAVY.index(rel) if rel in RENDER_HEAVY else len(RENDER_HEAVY)
-    items.sort(key=heavy)
+    """Order the files: :data:`LONG_FILES` first, in their order, then the others by their
+    number of tests, most first (the order within a file is kept)."""
+    def rel(item) -> str:
+        return Path(str(item.fspath)).resolve().relative_to(ROOT).as_posix()
+    count: dict[str, int] = {}
+    for it in items:
+        count[rel(it)] = count.get(rel(it), 0) + 1
+
+    def rank(item) -> tuple[int, int, str]:
+        r = rel(item)
+        return (LONG_FILES.index(r), 0, r) if r in LONG_FILES else (len(LONG_FILES), -count[r], r)
+    items.sort(key=rank)

@@ -159,7 +159,10 @@ def test_full_disk_mid_run_keeps_the_earlier_stages(oriented: Path, tmp_path: Pa
     fs = next(gen)
     try:
         out = fs / "out"
-        shutil.copytree(oriented / "out", out, ignore=shutil.ignore_patterns(".lock", "report.html"))
+        # ``oriented`` may be a full run (it shares sample_run's copy): register_arm's own outputs
+        # are left out, so that the stage runs again here and meets the full disk
+        shutil.copytree(oriented / "out", out, ignore=shutil.ignore_patterns(".lock", "report.html",
+                                                                            "registration.json", "register_arm.json"))
         before = _tree(out)
         assert "orientation.json" in before
         _fill(fs, 4096)

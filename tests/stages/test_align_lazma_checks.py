@@ -143,7 +143,7 @@ def test_swapped_exit_2_cli(sample_run: Path, tmp_path: Path):
 
 @pytest.fixture(scope="module", params=VARIANTS)
 def variant_fed(request, tmp_path_factory):
-    sess = rendered(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml"))
+    sess = rendered(str(ROOT / "tests" / "scenes" / f"{request.param}.yaml"))
     out = feed(sess, tmp_path_factory.mktemp(f"fed_c_{request.param}") / "out")
     run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
     return request.param, sess, out

@@ -8,7 +8,8 @@ from typing import Any
 
 from pipeline.artifacts import SCHEMAS
 from pipeline.artifacts.base import CheckRec
-from pipeline.qa.report.blocks import cell, fmt, table
+from pipeline.photogrammetry.checks import check_line
+from pipeline.qa.report.blocks import cell, details, fmt, listing, table
 from pipeline.qa.report.inputs import Ctx
 
 _CLS = {"pass": "pass", "fail": "fail", "warn": "warn", "skipped": "muted"}
@@ -34,13 +35,26 @@ def check_row(path: str, c: CheckRec) -> list[Any]:
             cell(c.evidence if c.result != "pass" else (c.threshold_basis or ""), "muted"), cell(path, "muted")]
 
 
-def checks_block(ctx: Ctx) -> dict[str, Any] | None:
-    """The table of every consistency check, or None when no artifact holds any."""
-    rows = [check_row(p, c) for p, c in collected_checks(ctx)]
-    if not rows:
-        return None
-    bad = sum(1 for r in rows if r[4]["data"] in ("fail", "warn"))
-    title = f"Consistency checks ({len(rows)}" + (f", {bad} not passed)" if bad else ", all passed)")
-    return table(title, ["check", "compares", "measured", "threshold", "result", "evidence / basis", "artifact"],
-                 rows, id="checks", note="Each stage checks what it can predict from what came before it; "
-                                         "the results are the stages' own (the artifact's checks).")
+def checks_blocks(ctx: Ctx) -> list[dict[str, Any]]:
+    """Every consistency check: the title counts them and how many did not pass; the checks that
+    warn or fail are listed one line each (:func:`~pipeline.photogrammetry.checks.check_line`'s
+    words, from the record); the whole table (one row per check) is folded beneath, so the
+    first screen stays short. Nothing when no artifact holds any."""
+    found = collected_checks(ctx)
+    if not found:
+        return []
+    rows = [check_row(p, c) for p, c in found]
+    bad = [(p, c) for p, c in found if c.result in ("fail", "warn")]
+    n_pass = sum(1 for _, c in found if c.result == "pass")
+    n_skip = sum(1 for _, c in found if c.result == "skipped")
+    title = (f"Consistency checks: {n_pass} of {len(found)} passed"
+             + (f", {n_skip} not measured" if n_skip else "")
+             + (f", {len(bad)} warn or fail" if bad else ""))
+    tab = table("", ["check", "compares", "measured", "threshold", "result", "evidence / basis", "artifact"],
+                rows, id="checks", note="Each stage checks what it can predict from what came before it; "
+                                        "the results are the stages' own (the artifact's checks).")
+    blocks = []
+    if bad:
+        blocks.append(listing(title, [f"{c.result.upper()} {check_line(c)}" for _, c in bad]))
+    blocks.append(details(title if not bad else f"All {len(found)} checks", [tab]))
+    return blocks

@@ -10,7 +10,7 @@ from typing import Any
 
 from pipeline.qa.evaluate import is_simulated
 from pipeline.qa.report.blocks import Section, cell, details, fmt, listing, note, table, verdict_cell
-from pipeline.qa.report.checks import checks_block
+from pipeline.qa.report.checks import checks_blocks
 from pipeline.qa.report.inputs import Ctx
 
 
@@ -89,9 +89,7 @@ def section_first(ctx: Ctx) -> Section:
                                      "puts the GZU vs the true target (evaluation.json)."))
     if head:
         sec.blocks.append(evaluated_figures(head))
-    cb = checks_block(ctx)
-    if cb is not None:
-        sec.blocks.append(cb)
+    sec.blocks += checks_blocks(ctx)
     warnings = list(ctx.run.warnings)
     for st, rec in ctx.metrics.items():
         warnings += [f"{st}: {w}" for w in rec.warnings]

@@ -15,6 +15,9 @@ detections with reasons; the refitted cameras).
 
 from __future__ import annotations
 
+import hashlib
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +25,15 @@ import cv2
 import numpy as np
 
 from pipeline.artifacts import Detections, write_artifact
-from pipeline.common.errors import InputFileError
+from pipeline.common.errors import InputFileError, SessionError
 from pipeline.common.images import read_gray
 from pipeline.common.io import write_dots_csv, write_marks_csv
 from pipeline.common.seeding import seed_opencv
+from pipeline.common.workers import process_workers
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.marks import (
+    ArmMarkModel,
     BoardModel,
     DetectorParams,
     ImageDetection,
@@ -147,8 +152,96 @@ def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mar
     return _image_summary(info, det, marks_rel, ov_rel)
 
 
+@dataclass(frozen=True)
+class _Task:
+    """One image to detect (and, in the last pass, to write), as sent to a worker."""
+
+    info: dict[str, str]
+    path: str
+    cam: Camera
+    quick: bool
+    seed: int
+    write: bool
+
+
+@dataclass(frozen=True)
+class _Shared:
+    """What every task of one stage run shares (sent once to each worker)."""
+
+    models: list[BoardModel]
+    arms: list[ArmMarkModel]
+    dp: DetectorParams
+    size: tuple[int, int]            # (width, height) the manifest gives
+    marks_dir: str
+    ov_dir: str
+    overlay_max_side: int
+
+
+_SHARED: _Shared | None = None
+
+
+def _init_worker(shared: _Shared) -> None:
+    global _SHARED
+    _SHARED = shared
+    cv2.setNumThreads(1)             # one image per process: no threads fighting over the cores
+
+
+def _image_seed(seed: int, rel: str, quick: bool) -> int:
+    """A seed per image and pass (OpenCV's RANSAC), so a detection does not depend on which
+    images ran before it in the same process, nor on the number of workers."""
+    return int(hashlib.sha256(f"{seed}/{rel}/{int(quick)}".encode()).hexdigest()[:8], 16)
+
+
+_Result = tuple[str, ImageDetection | None, dict[str, Any] | None, tuple[type, str, str] | None, float]
+
+
+def _detect_task(task: _Task) -> _Result:
+    """Decode, detect and (``task.write``) write one image; errors come back as values
+    (a SessionError does not survive pickling); the last item is the task's CPU time, s."""
+    t0 = time.process_time()
+    sh = _SHARED
+    assert sh is not None
+    rel = task.info["rel"]
+    try:
+        img = read_gray(Path(task.path), rel)
+        if img.shape != (sh.size[1], sh.size[0]):
+            raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
+                                      f"{sh.size[0]}x{sh.size[1]}")
+        seed_opencv(task.seed)
+        det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick)
+        summary = _write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir),
+                               sh.overlay_max_side) if task.write else None
+    except SessionError as exc:
+        return rel, None, None, (type(exc), exc.where, exc.what), time.process_time() - t0
+    return rel, det, summary, None, time.process_time() - t0
+
+
+def _run_tasks(tasks: list[_Task], shared: _Shared, pool: Any, cpu: list[float]
+               ) -> list[tuple[ImageDetection, dict[str, Any] | None]]:
+    """The tasks' detections (and summaries) in order: in the pool's processes, or here
+    (``cpu`` collects each task's CPU time, s)."""
+    if pool is None:
+        _init_worker(shared)
+        results = [_detect_task(t) for t in tasks]
+    else:
+        results = list(pool.map(_detect_task, tasks))
+    out = []
+    for _rel, det, summary, err, seconds in results:
+        cpu.append(seconds)
+        if err is not None:
+            cls, where, what = err
+            raise cls(where, what)
+        assert det is not None
+        out.append((det, summary))
+    return out
+
+
 def run(ctx: StageContext) -> StageResult:
-    """Detect the test-object dots and the arm marks in every calibration and registration image."""
+    """Detect the test-object dots and the arm marks in every calibration and registration image.
+
+    The images are independent: they are detected in a pool of processes
+    (:func:`pipeline.common.workers.process_workers`; ``LUNAPIPE_WORKERS=1`` runs them here), each
+    with its own seed, so the outputs are the same whatever the number of workers."""
     seed_opencv(ctx.seed)
     s = ctx.session
     m = s.manifest
@@ -162,49 +255,70 @@ def run(ctx: StageContext) -> StageResult:
     nominal = {side: s.camera(side) for side in ("left", "right")}
     warnings: list[str] = []
     dets: dict[str, ImageDetection] = {}
-    gray: dict[str, np.ndarray] = {}
-
-    def load(rel: str) -> np.ndarray:
-        img = read_gray(s.path(rel), rel)
-        if img.shape != (nominal["left"].height, nominal["left"].width):
-            raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
-                                      f"{nominal['left'].width}x{nominal['left'].height}")
-        return img
+    marks_dir: Path = ctx.outputs["marks"]
+    ov_dir: Path = ctx.outputs["marks_overlays"]
+    shared = _Shared(list(models.values()), list(arms), dp, (nominal["left"].width, nominal["left"].height),
+                     str(marks_dir), str(ov_dir), p.overlay_max_side)
 
     calib = [i for i in images if i["kind"] == "calibration"]
     regis = [i for i in images if i["kind"] == "registration"]
-    # (1) calibration images with the nominal cameras
-    for info in ctx.progress(calib, "calibration images"):
-        img = load(info["rel"])
-        gray[info["rel"]] = img
-        dets[info["rel"]] = detect_image(img, info["rel"], nominal[info["side"]], list(models.values()), arms, dp,
-                                         quick=p.prefit_cameras)
-    # (2) camera prefit (the lens model for the detector only)
-    cams = dict(nominal)
-    prefit: dict[str, Any] = {}
-    for side in ("left", "right"):
-        sd = [(i["rel"], dets[i["rel"]]) for i in calib if i["side"] == side]
-        if p.prefit_cameras:
-            cams[side], prefit[side] = prefit_camera(nominal[side], sd, models, boards, p.prefit_k3)
-            if not prefit[side]["used"]:
-                warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
-        else:
-            prefit[side] = {"used": False, "reason": "disabled"}
-    # (3) every image again with the refitted cameras; outputs image by image
-    marks_dir: Path = ctx.outputs["marks"]
-    ov_dir: Path = ctx.outputs["marks_overlays"]
+
+    def task(info: dict[str, str], cam: Camera, quick: bool, write: bool) -> _Task:
+        return _Task(info, str(s.path(info["rel"])), cam, quick, _image_seed(ctx.seed, info["rel"], quick), write)
+
+    n_workers = process_workers(len(calib) + len(regis))
+    pool = None
+    if n_workers > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # not fork: a lock another thread of this process holds (OpenCV's, a BLAS pool's) would
+        # stay locked in the child for ever; the fork server imports this module once and forks
+        # the workers from it
+        mp = multiprocessing.get_context("forkserver")
+        mp.set_forkserver_preload([__name__])
+        pool = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_init_worker, initargs=(shared,))
     summary: dict[str, Any] = {}
-
-    def finish(info: dict[str, str], img: np.ndarray) -> None:
-        rel = info["rel"]
-        if cams[info["side"]] is not nominal[info["side"]] or rel not in dets:
-            dets[rel] = detect_image(img, rel, cams[info["side"]], list(models.values()), arms, dp)
-        summary[rel] = _write_image(info, dets[rel], img, marks_dir, ov_dir, p.overlay_max_side)
-
-    for info in ctx.progress(calib, "calibration images, refitted cameras"):
-        finish(info, gray.pop(info["rel"]))
-    for info in ctx.progress(regis, "registration images"):
-        finish(info, load(info["rel"]))
+    cpu: list[float] = []
+    try:
+        # (1) calibration images with the nominal cameras
+        ctx.log.info("detect_marks: %d calibration images, %d worker(s)", len(calib), n_workers)
+        first = _run_tasks([task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras) for i in calib],
+                           shared, pool, cpu)
+        for info, (det, summ) in zip(calib, first):
+            dets[info["rel"]] = det
+            if summ is not None:
+                summary[info["rel"]] = summ
+        # (2) camera prefit (the lens model for the detector only)
+        cams = dict(nominal)
+        prefit: dict[str, Any] = {}
+        for side in ("left", "right"):
+            sd = [(i["rel"], dets[i["rel"]]) for i in calib if i["side"] == side]
+            if p.prefit_cameras:
+                cams[side], prefit[side] = prefit_camera(nominal[side], sd, models, boards, p.prefit_k3)
+                if not prefit[side]["used"]:
+                    warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
+            else:
+                prefit[side] = {"used": False, "reason": "disabled"}
+        # (3) every image again with the refitted cameras (a calibration image whose camera is
+        # unchanged keeps its first detection); outputs image by image
+        again = [i for i in calib if i["rel"] not in summary and cams[i["side"]] is not nominal[i["side"]]]
+        keep = [i for i in calib if i["rel"] not in summary and i not in again]
+        ctx.log.info("detect_marks: %d calibration images again, %d registration images",
+                     len(again), len(regis))
+        todo = again + regis
+        for info, (det, summ) in zip(todo, _run_tasks([task(i, cams[i["side"]], False, True) for i in todo],
+                                                      shared, pool, cpu)):
+            dets[info["rel"]] = det
+            assert summ is not None
+            summary[info["rel"]] = summ
+        for info in keep:        # the first pass stands: its image is written here
+            img = read_gray(s.path(info["rel"]), info["rel"])
+            summary[info["rel"]] = _write_image(info, dets[info["rel"]], img, marks_dir, ov_dir, p.overlay_max_side)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    summary = {i["rel"]: summary[i["rel"]] for i in calib + regis}
     write_artifact(ctx.outputs["detections"], Detections.build({
         "images": summary,
         "cameras_used": {k: v.to_json() for k, v in cams.items()},
@@ -240,7 +354,8 @@ def run(ctx: StageContext) -> StageResult:
     details = {"per_image": {rel: {"n_dots": v["n_dots"], "boards": {b: v["boards"][b]["n_dots"] for b in v["boards"]},
                                    "aruco_ids": v["aruco_ids"], "arm_marks": sorted(v["arm_marks"]),
                                    "n_rejected": len(v["rejected"])} for rel, v in summary.items()},
-               "camera_prefit": prefit}
+               "camera_prefit": prefit,
+               "workers": n_workers, "tasks_cpu_s": round(sum(cpu), 3), "tasks": len(cpu)}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

@@ -26,8 +26,12 @@ near side of every depth step are dropped.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
+
+from pipeline.common.workers import worker_count
 
 __all__ = ["disparity_plane_outliers", "step_edge_pixels", "plane_residuals", "voxel_outliers"]
 
@@ -100,7 +104,7 @@ def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbor
 
 
 def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, floor_px: float = 0.05,
-                             iterations: int = 2, tile: int = 128) -> np.ndarray:
+                             iterations: int = 2, tile: int = 128, threads: int | None = None) -> np.ndarray:
     """(H, W) bool: known pixels whose disparity is inconsistent with the local plane of their
     neighbours, ``|r| > k √(s² + floor²)`` (:func:`plane_residuals`).
 
@@ -126,6 +130,9 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
         Passes.
     tile : int
         Block size of the later passes, px.
+    threads : int or None
+        Threads of the first pass (its strips are independent); None:
+        :func:`pipeline.common.workers.worker_count`.
     """
     known = np.isfinite(disp)
 
@@ -138,9 +145,19 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
     m = 2 * window
     bad = np.zeros(disp.shape, bool)
     strip = 4 * tile
-    for i0 in range(0, H, strip):          # the first pass in strips of rows: a dozen float64 sums
+
+    def first_pass(i0: int) -> None:     # the first pass in strips of rows: a dozen float64 sums
         a0, a1 = max(i0 - m, 0), min(i0 + strip + m, H)     # of the strip only, not of the image
         bad[i0:i0 + strip] = judge(disp[a0:a1], known[a0:a1])[i0 - a0:i0 - a0 + strip]
+
+    starts = list(range(0, H, strip))
+    n_threads = worker_count(len(starts)) if threads is None else max(1, min(int(threads), len(starts)))
+    if n_threads > 1:    # the strips are independent; OpenCV's filters and numpy's array ops release the GIL
+        with ThreadPoolExecutor(n_threads) as ex:
+            list(ex.map(first_pass, starts))
+    else:
+        for i0 in starts:
+            first_pass(i0)
     new = bad.copy()
     for _ in range(max(int(iterations), 1) - 1):
         if not np.any(new):

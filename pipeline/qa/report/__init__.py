@@ -17,17 +17,19 @@ from __future__ import annotations
 import datetime as _dt
 import json
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
 from pipeline.artifacts import RunState
 from pipeline.common.io import atomic_write_text
+from pipeline.common.workers import worker_count
 from pipeline.qa.report.blocks import Section
 from pipeline.qa.report.dem import section_dem
 from pipeline.qa.report.detection import section_detection
 from pipeline.qa.report.first_screen import section_first, stage_chips
-from pipeline.qa.report.inputs import Ctx, ReportOptions, Sources, load_pipe
+from pipeline.qa.report.inputs import SCHEMAS, Ctx, ReportOptions, Sources, load_pipe
 from pipeline.qa.report.lazma import section_lazma
 from pipeline.qa.report.orientation import section_orientation
 from pipeline.qa.report.registration import section_registration
@@ -45,17 +47,36 @@ BUILDERS: list[Callable[[Ctx], Section]] = [section_detection, section_orientati
 __all__ = ["ReportOptions", "render_report", "write_report", "jinja_env", "REPORTS_DIR"]
 
 
-def build_sections(ctx: Ctx) -> list[Section]:
+def build_sections(ctx: Ctx, threads: int | None = None) -> list[Section]:
     """First screen, then the stage sections in pipeline order; a builder that raises yields a
-    section that says so (the page is still written)."""
-    out = []
-    for fn in [section_first] + BUILDERS:
+    section that says so (the page is still written). The builders run in ``threads`` threads
+    (None: :func:`pipeline.common.workers.worker_count`)."""
+    def build(fn: Callable[[Ctx], Section]) -> Section:
         try:
-            sec = fn(ctx)
+            return fn(ctx)
         except Exception as exc:   # the report is written whatever happens; the error is shown on it
             name = fn.__name__.replace("section_", "")
             sec = Section(name, name.capitalize(), [])
             sec.problems.append(f"this section could not be drawn: {exc.__class__.__name__}: {exc}")
+            return sec
+
+    builders = [section_first] + BUILDERS
+    n = worker_count(len(builders)) if threads is None else max(1, int(threads))
+    if n > 1:
+        # the sections are independent; their figures' image decoding, resizing and encoding
+        # release the GIL. The artifacts are read first, here, so that the problems met
+        # reading them are listed in the same order whatever the threads do.
+        for name in SCHEMAS:
+            if ctx.src.path(name) is not None:
+                ctx.src.artifact(name)
+        ctx.src.evaluation()
+        _ = ctx.src.metrics, ctx.metrics
+        with ThreadPoolExecutor(n) as ex:
+            built = list(ex.map(build, builders))
+    else:
+        built = [build(fn) for fn in builders]
+    out = []
+    for sec in built:
         sec.stages = [s for s in sec.stages if s]
         if sec.problems:
             sec.status = "partial" if sec.blocks else "failed"

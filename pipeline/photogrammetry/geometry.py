@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.spatial.transform import Rotation
 
 from pipeline.common.errors import SessionError
 
@@ -22,11 +21,15 @@ from pipeline.common.errors import SessionError
 
 def rotvec_to_matrix(rotvec: ArrayLike) -> np.ndarray:
     """Rotation vector (rad, axis × angle) → (3, 3) rotation matrix."""
+    from scipy.spatial.transform import Rotation  # here: importing scipy costs a rerun ~0.3 s
+
     return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix → rotation vector (3,), rad."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
 
 

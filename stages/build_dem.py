@@ -25,7 +25,6 @@ from typing import Literal
 
 import cv2
 import numpy as np
-import open3d as o3d
 from pydantic import Field
 
 from pipeline.artifacts import DemMeta, write_artifact
@@ -119,6 +118,8 @@ def run(ctx: StageContext) -> StageResult:
                   description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
     if "ortho_world" in out:
         write_world_file(out["ortho_world"], *at)
+    import open3d as o3d  # here, not at the top: every run imports the stages, a rerun too (~1 s)
+
     if not o3d.io.write_triangle_mesh(out["mesh"], mesh, write_ascii=False):
         raise StageFailure("dem/mesh.ply", "open3d could not write the mesh")
     ok = cv2.imwrite(str(out["ortho"]), np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))

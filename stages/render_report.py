@@ -11,7 +11,6 @@ from __future__ import annotations
 from pydantic import Field
 
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.qa.report import ReportOptions, write_report
 
 
 class Params(StageParams):
@@ -29,6 +28,8 @@ class Params(StageParams):
 
 
 def run(ctx: StageContext) -> StageResult:
+    from pipeline.qa.report import ReportOptions, write_report  # matplotlib: only when the page is drawn
+
     p: Params = ctx.params
     out = ctx.outputs["report"]
     opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)

@@ -113,7 +113,8 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
     pixels near them are judged again against the cleaner planes (only the ``tile``² blocks
     that hold a newly rejected pixel are recomputed, with a margin of one window). The first
     pass runs on strips of ``4·tile`` rows with the same margin (the same result, with the
-    memory of a strip: at 2048² the whole image's sums took about 0.8 GB).
+    memory of a strip: at 2048² the whole image's sums took about 0.8 GB); with several threads the
+    strips are as much narrower, so that those running at once hold the memory of one.
 
     Parameters
     ----------
@@ -144,14 +145,14 @@ def disparity_plane_outliers(disp: np.ndarray, window: int = 9, k: float = 5.0, 
     H, W = disp.shape
     m = 2 * window
     bad = np.zeros(disp.shape, bool)
-    strip = 4 * tile
+    n_threads = worker_count(H // tile) if threads is None else max(1, int(threads))
+    strip = max(tile, 4 * tile // n_threads)    # n strips at a time hold the memory of one
 
     def first_pass(i0: int) -> None:     # the first pass in strips of rows: a dozen float64 sums
         a0, a1 = max(i0 - m, 0), min(i0 + strip + m, H)     # of the strip only, not of the image
         bad[i0:i0 + strip] = judge(disp[a0:a1], known[a0:a1])[i0 - a0:i0 - a0 + strip]
 
     starts = list(range(0, H, strip))
-    n_threads = worker_count(len(starts)) if threads is None else max(1, min(int(threads), len(starts)))
     if n_threads > 1:    # the strips are independent; OpenCV's filters and numpy's array ops release the GIL
         with ThreadPoolExecutor(n_threads) as ex:
             list(ex.map(first_pass, starts))

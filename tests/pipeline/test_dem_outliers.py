@@ -121,3 +121,21 @@ def test_the_first_pass_in_strips_equals_the_whole_image():
     whole = disparity_plane_outliers(d, tile=10 ** 6)
     assert np.array_equal(strips, whole)
     assert strips[out & np.isfinite(d)].mean() > 0.9
+
+
+def test_plane_test_threads_reject_the_same_pixels():
+    """The first pass on narrower strips in two threads rejects exactly the pixels one thread
+    rejects (a sloping map with 0.5 % blunders and 5 % holes, several strips)."""
+    import numpy as np
+
+    from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers
+
+    rng = np.random.default_rng(7)
+    yy, xx = np.mgrid[0:700, 0:600]
+    d = (150 + 0.02 * xx - 0.01 * yy + rng.normal(0, 0.05, xx.shape)).astype(np.float32)
+    d[rng.random(d.shape) < 0.005] += 4.0
+    d[rng.random(d.shape) < 0.05] = np.nan
+    one = disparity_plane_outliers(d, tile=64, threads=1)
+    two = disparity_plane_outliers(d, tile=64, threads=2)
+    assert one.sum() > 1000
+    assert np.array_equal(one, two)

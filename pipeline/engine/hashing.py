@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import json
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -67,9 +68,54 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
+CODE_INDEX = PROJECT_ROOT / ".cache" / "code_index.json"
+"""Each project source file's imports and ``CODE_DATA`` by file version (path, mtime, size),
+kept between runs: parsing the ~75 files of the stages is most of a rerun's time (about 1 s)."""
+_index: dict[str, list[list[str]]] | None = None
+_index_dirty = False
+
+
+def _version_key(path: str, mtime_ns: int, size: int) -> str:
+    return f"{path}|{mtime_ns}|{size}"
+
+
+def _indexed(path: str, mtime_ns: int, size: int) -> tuple[frozenset[str], tuple[str, ...]]:
+    """(imports, CODE_DATA) of one file version: from :data:`CODE_INDEX`, else parsed (and added)."""
+    global _index, _index_dirty
+    if _index is None:
+        try:
+            loaded = json.loads(CODE_INDEX.read_text(encoding="utf-8"))
+            _index = loaded if isinstance(loaded, dict) else {}
+        except (OSError, ValueError):
+            _index = {}
+    key = _version_key(path, mtime_ns, size)
+    hit = _index.get(key)
+    if isinstance(hit, list) and len(hit) == 2 and all(isinstance(x, list) for x in hit):
+        return frozenset(hit[0]), tuple(hit[1])
+    imports, data = _imports_of(path, mtime_ns, size), _data_of(path, mtime_ns, size)
+    _index[key] = [sorted(imports), list(data)]
+    _index_dirty = True
+    return imports, data
+
+
+def _save_index() -> None:
+    """Write :data:`CODE_INDEX` (atomically; a read-only checkout just parses every run)."""
+    global _index_dirty
+    if not _index_dirty or _index is None:
+        return
+    try:
+        CODE_INDEX.parent.mkdir(parents=True, exist_ok=True)
+        tmp = CODE_INDEX.with_name(f"{CODE_INDEX.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(_index), encoding="utf-8")
+        os.replace(tmp, CODE_INDEX)
+        _index_dirty = False
+    except OSError:
+        pass
+
+
 def _local_imports(path: Path) -> frozenset[str]:
     st = path.stat()
-    return _imports_of(str(path), st.st_mtime_ns, st.st_size)
+    return _indexed(str(path), st.st_mtime_ns, st.st_size)[0]
 
 
 def _is_main_guard(node: ast.AST) -> bool:
@@ -86,10 +132,17 @@ def _package_of(path: Path) -> list[str]:
 
 
 @lru_cache(maxsize=512)
+def _parsed(path: str, mtime_ns: int, size: int) -> ast.Module:
+    """A source file's syntax tree, parsed once per file version (its imports and its
+    ``CODE_DATA`` are read from the same tree: parsing is most of a rerun's time)."""
+    return ast.parse(Path(path).read_text(encoding="utf-8"))
+
+
+@lru_cache(maxsize=512)
 def _imports_of(path: str, mtime_ns: int, size: int) -> frozenset[str]:
     """Module names a source file imports, relative imports resolved, the ``__main__`` block
     left out (parsed once per file version)."""
-    tree = ast.parse(Path(path).read_text(encoding="utf-8"))
+    tree = _parsed(path, mtime_ns, size)
     try:
         package = _package_of(Path(path))
     except ValueError:          # outside the project: relative imports cannot be resolved
@@ -122,7 +175,7 @@ def _imports_of(path: str, mtime_ns: int, size: int) -> frozenset[str]:
 def _data_of(path: str, mtime_ns: int, size: int) -> tuple[str, ...]:
     """Project-relative data paths a source file declares in a top-level literal
     ``CODE_DATA = [...]`` (templates, scripts: files that change what the code does)."""
-    tree = ast.parse(Path(path).read_text(encoding="utf-8"))
+    tree = _parsed(path, mtime_ns, size)
     for node in tree.body:
         if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "CODE_DATA" for t in node.targets):
             v = ast.literal_eval(node.value)
@@ -147,9 +200,10 @@ def code_files(module: str) -> list[Path]:
     files = {str(v) for v in seen.values()}
     for src in list(files):
         st = Path(src).stat()
-        for rel in _data_of(src, st.st_mtime_ns, st.st_size):
+        for rel in _indexed(src, st.st_mtime_ns, st.st_size)[1]:
             d = PROJECT_ROOT / rel
             files.update(str(p) for p in ([d] if d.is_file() else sorted(d.rglob("*"))) if p.is_file())
+    _save_index()
     return sorted(Path(f) for f in files)
 
 

@@ -118,6 +118,7 @@ def run_one(session: str, extra: tuple[str, ...] = (), timeout: float | None = N
                                             "worker to see the sessions at the same path: a shared filesystem)", where)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(PROJECT_ROOT) + os.pathsep + env.get("PYTHONPATH", "")  # for a checkout not installed
+    env.setdefault("LUNAPIPE_WORKERS", "1")    # the batch runs sessions side by side: one core each
     popen: dict[str, Any] = {"preexec_fn": _die_with_parent} if _PRCTL is not None else {}
     try:
         r = subprocess.run([sys.executable, "-m", "pipeline", "run", session, *extra], cwd=PROJECT_ROOT,

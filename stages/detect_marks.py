@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -216,15 +217,25 @@ def _detect_task(task: _Task) -> _Result:
     return rel, det, summary, None, time.process_time() - t0
 
 
-def _run_tasks(tasks: list[_Task], shared: _Shared, pool: Any, cpu: list[float]
+def _run_tasks(tasks: list[_Task], shared: _Shared, pools: list[Any], cpu: list[float], log: Any
                ) -> list[tuple[ImageDetection, dict[str, Any] | None]]:
-    """The tasks' detections (and summaries) in order: in the pool's processes, or here
-    (``cpu`` collects each task's CPU time, s)."""
-    if pool is None:
-        _init_worker(shared)
+    """The tasks' detections (and summaries) in order: in the pool's processes (``pools[0]``),
+    or here when there is none (``cpu`` collects each task's CPU time, s).
+
+    A pool whose workers cannot start (they import the parent's ``__main__``: a script read
+    from stdin has none) is dropped and the images are detected here."""
+    results = None
+    if pools[0] is not None:
+        try:
+            results = list(pools[0].map(_detect_task, tasks))
+        except BrokenProcessPool as exc:
+            log.warning("detect_marks: the worker processes failed (%s); detecting in this process", exc)
+            pools[0].shutdown(cancel_futures=True)
+            pools[0] = None
+    if results is None:
+        global _SHARED
+        _SHARED = shared              # OpenCV keeps its threads here: this process runs the other stages
         results = [_detect_task(t) for t in tasks]
-    else:
-        results = list(pool.map(_detect_task, tasks))
     out = []
     for _rel, det, summary, err, seconds in results:
         cpu.append(seconds)
@@ -267,7 +278,7 @@ def run(ctx: StageContext) -> StageResult:
         return _Task(info, str(s.path(info["rel"])), cam, quick, _image_seed(ctx.seed, info["rel"], quick), write)
 
     n_workers = process_workers(len(calib) + len(regis))
-    pool = None
+    pools: list[Any] = [None]
     if n_workers > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -277,14 +288,14 @@ def run(ctx: StageContext) -> StageResult:
         # the workers from it
         mp = multiprocessing.get_context("forkserver")
         mp.set_forkserver_preload([__name__])
-        pool = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_init_worker, initargs=(shared,))
+        pools[0] = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_init_worker, initargs=(shared,))
     summary: dict[str, Any] = {}
     cpu: list[float] = []
     try:
         # (1) calibration images with the nominal cameras
         ctx.log.info("detect_marks: %d calibration images, %d worker(s)", len(calib), n_workers)
         first = _run_tasks([task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras) for i in calib],
-                           shared, pool, cpu)
+                           shared, pools, cpu, ctx.log)
         for info, (det, summ) in zip(calib, first):
             dets[info["rel"]] = det
             if summ is not None:
@@ -308,7 +319,7 @@ def run(ctx: StageContext) -> StageResult:
                      len(again), len(regis))
         todo = again + regis
         for info, (det, summ) in zip(todo, _run_tasks([task(i, cams[i["side"]], False, True) for i in todo],
-                                                      shared, pool, cpu)):
+                                                      shared, pools, cpu, ctx.log)):
             dets[info["rel"]] = det
             assert summ is not None
             summary[info["rel"]] = summ
@@ -316,8 +327,8 @@ def run(ctx: StageContext) -> StageResult:
             img = read_gray(s.path(info["rel"]), info["rel"])
             summary[info["rel"]] = _write_image(info, dets[info["rel"]], img, marks_dir, ov_dir, p.overlay_max_side)
     finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+        if pools[0] is not None:
+            pools[0].shutdown(cancel_futures=True)
     summary = {i["rel"]: summary[i["rel"]] for i in calib + regis}
     write_artifact(ctx.outputs["detections"], Detections.build({
         "images": summary,
@@ -355,7 +366,7 @@ def run(ctx: StageContext) -> StageResult:
                                    "aruco_ids": v["aruco_ids"], "arm_marks": sorted(v["arm_marks"]),
                                    "n_rejected": len(v["rejected"])} for rel, v in summary.items()},
                "camera_prefit": prefit,
-               "workers": n_workers, "tasks_cpu_s": round(sum(cpu), 3), "tasks": len(cpu)}
+               "workers": n_workers if pools[0] is not None else 1, "tasks_cpu_s": round(sum(cpu), 3), "tasks": len(cpu)}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

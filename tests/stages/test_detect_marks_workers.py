@@ -51,3 +51,33 @@ def test_worker_count_rules(monkeypatch: pytest.MonkeyPatch):
     monkeypatch.delenv("LUNAPIPE_WORKERS")
     monkeypatch.delenv("PYTEST_XDIST_WORKER_COUNT")
     assert workers.worker_count(100) == workers.MAX_WORKERS
+
+
+def _failing_initializer() -> None:
+    raise SystemExit("this worker cannot start")
+
+
+def test_a_pool_that_cannot_start_falls_back_to_this_process():
+    """Worker processes that die at start (a __main__ they cannot import, say) are dropped; the
+    images are detected in the stage's own process, and its errors keep their file and line."""
+    import logging
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import numpy as np
+
+    import stages.detect_marks as dm
+    from pipeline.common.errors import InputFileError
+    from pipeline.photogrammetry.geometry import Camera
+    from pipeline.photogrammetry.marks import DetectorParams
+
+    shared = dm._Shared([], [], DetectorParams(), (64, 64), "/nonexistent/marks", "/nonexistent/ov", 64)
+    cam = Camera(64, 64, 50.0, 50.0, 32.0, 32.0, np.zeros(5))
+    task = dm._Task({"rel": "calibration/a/left.png", "kind": "calibration", "side": "left"},
+                    "/nonexistent/left.png", cam, True, 1, False)
+    mp = multiprocessing.get_context("forkserver")
+    pools = [ProcessPoolExecutor(2, mp_context=mp, initializer=_failing_initializer)]
+    with pytest.raises(InputFileError) as err:
+        dm._run_tasks([task], shared, pools, [], logging.getLogger("test"))
+    assert err.value.line() == "error: calibration/a/left.png: image is missing"
+    assert pools[0] is None

@@ -366,7 +366,8 @@ def run(ctx: StageContext) -> StageResult:
                                    "aruco_ids": v["aruco_ids"], "arm_marks": sorted(v["arm_marks"]),
                                    "n_rejected": len(v["rejected"])} for rel, v in summary.items()},
                "camera_prefit": prefit,
-               "workers": n_workers if pools[0] is not None else 1, "tasks_cpu_s": round(sum(cpu), 3), "tasks": len(cpu)}
+               "workers": n_workers if pools[0] is not None else 1, "tasks_cpu_s": round(sum(cpu), 3),
+               "tasks": len(cpu)}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

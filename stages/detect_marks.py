@@ -5,7 +5,9 @@ Three steps: (1) detect every calibration image with the nominal cameras; (2) re
 each camera's interior orientation and distortion from those dots (OpenCV's
 calibrateCamera on the known 3D test object, one view per position) — only to model
 the lens for the detector (predictions, undistortion before the perspective-bias
-correction); (3) detect every image again with the refitted cameras.
+correction); (3) detect every image again with the refitted cameras. Steps (1) and (3) run
+their images in a pool of processes (:mod:`pipeline.common.workers`), each image with a seed
+of its own, so the outputs do not depend on the number of workers.
 
 Outputs: ``marks/<image path>.csv`` (spec columns; dots for calibration images, arm
 marks for registration images), ``overlays/marks/<image path>`` (downscaled PNG) and

@@ -22,13 +22,13 @@ sys.path.insert(0, str(ROOT))
 from pipeline.artifacts import read_dem_raster  # noqa: E402
 from pipeline.common.io import read_json  # noqa: E402
 from pipeline.photogrammetry.dem import DemGrid  # noqa: E402
-from pipeline.photogrammetry.placement_map import bilinear_many  # noqa: E402
+from pipeline.photogrammetry.placement_map import nearest_many  # noqa: E402
 from pipeline.photogrammetry.targets import DemGridInfo  # noqa: E402
 from pipeline.session.manifest import load_session  # noqa: E402
 
 
 def compare(out: Path) -> list[dict]:
-    """Per DEM-sourced target: targets.json's 3σ radius and the map's bilinear value there."""
+    """Per DEM-sourced target: targets.json's 3σ radius and the map's pixel there (nearest cell)."""
     meta = read_json(out / "dem" / "dem.json")
     g = DemGrid.from_json(meta)
     pm = read_dem_raster(out / "dem" / "placement_3sigma.tif", meta)
@@ -37,7 +37,7 @@ def compare(out: Path) -> list[dict]:
     for k, t in read_json(out / "targets.json")["targets"].items():
         if t.get("source") != "dem":
             continue
-        v = float(bilinear_many(pm, info, np.array([t["x_oskm_picked"]]), np.array([t["y_oskm_picked"]]))[0])
+        v = float(nearest_many(pm, info, np.array([t["x_oskm_picked"]]), np.array([t["y_oskm_picked"]]))[0])
         rows.append({"id": k, "targets_json_mm": t.get("placement_radius_3sigma_mm"), "map_mm": v,
                      "reachable": t.get("reachable")})
     return rows

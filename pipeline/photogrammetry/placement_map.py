@@ -62,6 +62,16 @@ def bilinear_many(img: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarr
     return np.where(inside & block_ok, z, np.nan)
 
 
+def nearest_many(img: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The value of the pixel holding each OSKM point (N,) (the nearest cell centre: what a GIS
+    samples there); NaN outside the grid."""
+    rows, cols = img.shape
+    c = np.floor((np.asarray(x, float) - info.origin_mm[0]) / info.cell_mm + 0.5).astype(int)
+    r = np.floor((np.asarray(y, float) - info.origin_mm[1]) / info.cell_mm + 0.5).astype(int)
+    inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
+    return np.where(inside, img.astype(float)[np.clip(r, 0, rows - 1), np.clip(c, 0, cols - 1)], np.nan)
+
+
 def spread_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The terrain spread (mm) ``dem_height`` gives at many points (N,): the RMS residual, with
     ``n − 3`` degrees of freedom, of the known cells of the 4×4 neighbourhood about a fitted
@@ -69,8 +79,8 @@ def spread_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray
     rows, cols = dem.shape
     fc = np.clip((np.asarray(x, float) - info.origin_mm[0]) / info.cell_mm, 0, cols - 1)
     fr = np.clip((np.asarray(y, float) - info.origin_mm[1]) / info.cell_mm, 0, rows - 1)
-    c0 = np.minimum(np.floor(fc).astype(int), cols - 2)
-    r0 = np.minimum(np.floor(fr).astype(int), rows - 2)
+    c0 = np.minimum(np.floor(fc + 0.5).astype(int), cols - 2)     # the nearest cell, as dem_height
+    r0 = np.minimum(np.floor(fr + 0.5).astype(int), rows - 2)
     pad = np.pad(dem.astype(float), ((1, 2), (1, 2)), constant_values=np.nan)   # the window clipped = NaN
     k = np.arange(4)
     win = pad[r0[:, None, None] + k[None, :, None], c0[:, None, None] + k[None, None, :]].reshape(len(r0), 16)

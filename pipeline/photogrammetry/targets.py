@@ -369,10 +369,12 @@ class DemGridInfo:
 
 
 def dem_height(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> tuple[float, float] | str:
-    """Bilinear DEM height at OSKM (x, y) and the spread (mm) of the 4×4 neighbourhood about a
-    fitted plane; a reason string when the point is outside the DEM or its cells are unknown.
+    """Bilinear DEM height at OSKM (x, y) and the spread (mm) of the 4×4 neighbourhood of the
+    nearest cell (one cell before it, two after, per axis) about a fitted plane; a reason string
+    when the point is outside the DEM or its cells are unknown.
 
-    Columns run along +X, rows along +Y (SESSION_FORMAT.md, dem.json)."""
+    ``dem`` in memory order: columns along +X, rows along +Y (the files are north-up; their
+    reader, ``pipeline.artifacts.read_dem_raster``, returns this order)."""
     fc = (x - info.origin_mm[0]) / info.cell_mm
     fr = (y - info.origin_mm[1]) / info.cell_mm
     rows, cols = dem.shape
@@ -384,7 +386,10 @@ def dem_height(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> tuple[
     if not np.all(np.isfinite(q)):
         return f"the DEM has no height at ({x:.1f}, {y:.1f}) mm"
     z = (q[0, 0] * (1 - u) * (1 - v) + q[0, 1] * u * (1 - v) + q[1, 0] * (1 - u) * v + q[1, 1] * u * v)
-    nb = dem[max(r0 - 1, 0):r0 + 3, max(c0 - 1, 0):c0 + 3].astype(float)
+    # the spread's window is anchored at the nearest cell, so it is the same over the whole area of
+    # a raster pixel (what a GIS samples there: dem/placement_3sigma.tif at the point)
+    rn, cn = min(int(np.floor(fr + 0.5)), rows - 2), min(int(np.floor(fc + 0.5)), cols - 2)
+    nb = dem[max(rn - 1, 0):rn + 3, max(cn - 1, 0):cn + 3].astype(float)
     rr, cc = np.nonzero(np.isfinite(nb))
     spread = 0.0
     if rr.size >= 4:

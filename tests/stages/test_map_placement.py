@@ -14,7 +14,7 @@ import rasterio
 from pipeline.artifacts import read_dem_raster
 from pipeline.common.io import read_json
 from pipeline.photogrammetry.dem import DemGrid
-from pipeline.photogrammetry.placement_map import bilinear_many, reachable_many, spread_many
+from pipeline.photogrammetry.placement_map import bilinear_many, nearest_many, reachable_many, spread_many
 from pipeline.photogrammetry.targets import DemGridInfo, command_for_point, dem_height, reachability
 from tests.stages.test_build_dem import dem_run  # noqa: F401  (session fixture)
 from tests.stages.test_register_arm import feed, run_stage
@@ -54,10 +54,10 @@ def mapped(dem_run, bench_small_session: Path, tmp_path_factory):  # noqa: F811
 
 def test_map_equals_the_targets_prediction(mapped):
     """At the 20 DEM picks on cell centres, the map's cell is within 1 % of targets.json's
-    placement_radius_3sigma_mm (NaN where unreachable). Between cell centres the map is an
-    interpolation of a field that is rough at the cell scale (the pick's σ is the larger of the
-    terrain spread of its 4×4 cells and the DEM σ): at bench_small's own three off-centre picks
-    the bilinear value differs by up to 7.1 % (measured), so that is bounded at 10 % only."""
+    placement_radius_3sigma_mm (NaN where unreachable). At bench_small's own off-centre picks the
+    map's pixel there (the nearest cell, as a GIS samples it) is within 1 % too: the pick's terrain
+    spread is that of its nearest cell's window (before that change, the bilinear value of the
+    map was up to 7.1 % off, and 11.5 % on bench)."""
     out, _, _ = mapped
     meta = read_json(out / "dem/dem.json")
     g = DemGrid.from_json(meta)
@@ -78,8 +78,8 @@ def test_map_equals_the_targets_prediction(mapped):
     own = {k: t for k, t in tg.items() if k.startswith("D") and t.get("placement_radius_3sigma_mm")}
     assert len(own) >= 3
     for k, t in own.items():
-        got = float(bilinear_many(pm, info, np.array([t["x_oskm_picked"]]), np.array([t["y_oskm_picked"]]))[0])
-        assert got == pytest.approx(t["placement_radius_3sigma_mm"], rel=0.10), (k, got, t)
+        got = float(nearest_many(pm, info, np.array([t["x_oskm_picked"]]), np.array([t["y_oskm_picked"]]))[0])
+        assert got == pytest.approx(t["placement_radius_3sigma_mm"], rel=0.01), (k, got, t)
 
 
 def test_map_is_a_north_up_raster_on_the_dem_grid(mapped):

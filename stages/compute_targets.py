@@ -36,6 +36,7 @@ from pipeline.photogrammetry.targets import (
     dem_slope,
     epipolar_residual_px,
     frames_of,
+    nearest_cell_centre,
     pick_to_oskm,
     placement_grid,
     placement_point,
@@ -203,9 +204,10 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
             warnings.append(f"target {dp.id}: {hz}")
             continue
         z, spread = hz
+        xc, yc = nearest_cell_centre(info, dp.x_oskm, dp.y_oskm)   # σ and slope: the pick's cell's
         sz = max(params.dem_sigma_floor_mm, spread)
         if sig_img is not None:
-            sv = dem_height(sig_img, info, dp.x_oskm, dp.y_oskm)
+            sv = dem_height(sig_img, info, xc, yc)
             if not isinstance(sv, str) and math.isfinite(sv[0]):
                 sz = max(sz, sv[0])
         x = np.array([dp.x_oskm, dp.y_oskm, z])
@@ -216,7 +218,7 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         entry = {**base, **fr, "cov_oskm": np.diag(np.array([0.0, 0.0, sz ** 2])), "sigma_mm": sz, "dem_sigma_mm": sz,
                  "command": cmd.to_json(), "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
                  "placement_radius_3sigma_mm": None}
-        f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, dp.x_oskm, dp.y_oskm), s0, dr0)
+        f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, xc, yc), s0, dr0)
         _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
         a = slice(1, 4)
         cz = float(pc.total[0, 0])

@@ -400,6 +400,18 @@ def dem_height(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> tuple[
     return float(z), spread
 
 
+def nearest_cell_centre(info: DemGridInfo, x: float, y: float) -> tuple[float, float]:
+    """OSKM (x, y) of the centre of the DEM cell whose pixel holds (x, y), mm (clipped to the grid).
+
+    A DEM pick's uncertainty terms (its σ from ``dem_sigma``, the slope, the terrain spread) are
+    those of this cell: the same values ``dem/placement_3sigma.tif`` holds in that pixel, so a
+    GIS sampling the map at a target reads the target's own predicted radius."""
+    rows, cols = info.shape
+    c = min(max(int(np.floor((x - info.origin_mm[0]) / info.cell_mm + 0.5)), 0), cols - 1)
+    r = min(max(int(np.floor((y - info.origin_mm[1]) / info.cell_mm + 0.5)), 0), rows - 1)
+    return info.origin_mm[0] + c * info.cell_mm, info.origin_mm[1] + r * info.cell_mm
+
+
 def dem_slope(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> np.ndarray:
     """(2,) DEM slope (dz/dx, dz/dy) at OSKM (x, y) by central differences over one cell; zero
     where a neighbour has no height."""

@@ -22,10 +22,10 @@
     return {ok: true, v: q00 * (1 - u) * (1 - v) + q01 * u * (1 - v) + q10 * (1 - u) * v + q11 * u * v};
   }
   function spread(a, rows, cols, x0, y0, cell, x, y) {
-    /* the terrain's spread about a plane fitted over the 4x4 cells around the point, mm
-       (pipeline.photogrammetry.targets.dem_height) */
+    /* the terrain's spread about a plane fitted over the 4x4 cells around the point's nearest cell,
+       mm (pipeline.photogrammetry.targets.dem_height) */
     var fc = (x - x0) / cell, fr = (y - y0) / cell;
-    var c0 = Math.min(Math.floor(fc), cols - 2), r0 = Math.min(Math.floor(fr), rows - 2);
+    var c0 = Math.min(Math.floor(fc + 0.5), cols - 2), r0 = Math.min(Math.floor(fr + 0.5), rows - 2);
     var ra = Math.max(r0 - 1, 0), ca = Math.max(c0 - 1, 0), rb = Math.min(r0 + 3, rows), cb = Math.min(c0 + 3, cols);
     var S = [[0, 0, 0], [0, 0, 0], [0, 0, 0]], b = [0, 0, 0], pts = [];
     for (var r = ra; r < rb; r++) {
@@ -107,9 +107,12 @@
       r.h = r.z;
       r.reasons = reach({az: r.az, r: r.r, h: r.h}, D.limits);
       r.reachable = r.reasons.length === 0;
-      if (SZ) { var s = bilinear(SZ, G.rows, G.cols, G.x0, G.y0, G.cell, x, y); r.dem_sigma = s.ok ? s.v : NaN; }
+      /* a DEM pick's σ terms are those of its cell (targets.nearest_cell_centre) */
+      var xc = G.x0 + G.cell * Math.min(Math.max(Math.floor((x - G.x0) / G.cell + 0.5), 0), G.cols - 1),
+          yc = G.y0 + G.cell * Math.min(Math.max(Math.floor((y - G.y0) / G.cell + 0.5), 0), G.rows - 1);
+      if (SZ) { var s = bilinear(SZ, G.rows, G.cols, G.x0, G.y0, G.cell, xc, yc); r.dem_sigma = s.ok ? s.v : NaN; }
       if (PG && VZ && TR) {
-        /* the pick's own height σ exactly as compute_targets takes it, the chain part from the grid */
+        /* the pick's own height σ as compute_targets takes it (its cell's), the chain part from the grid */
         r.spread = spread(Z, G.rows, G.cols, G.x0, G.y0, G.cell, x, y);
         var own = Math.max(PG.floor || 0, r.spread, isFinite(r.dem_sigma) ? r.dem_sigma : 0);
         var vz = nearestFinite(VZ, PG.rows, PG.cols, PG.x0, PG.y0, PG.step, x, y),

@@ -523,7 +523,7 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
             continue
         s = max(sigma_floor_mm, hz[1])
         if sig_img is not None:
-            sv = dem_height(sig_img, info, x, y)
+            sv = dem_height(sig_img, info, *nearest_cell_centre(info, x, y))   # the pick's cell's, as compute_targets
             if not isinstance(sv, str) and math.isfinite(sv[0]):
                 s = max(s, sv[0])
         pts.append((x, y, hz[0]))
@@ -533,7 +533,7 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
         return out_r, out_z, out_vz, out_tr
     P = np.asarray(pts, float)
     n = len(P)
-    slope = np.array([dem_slope(dem, info, x, y) for x, y, _ in P])
+    slope = np.array([dem_slope(dem, info, *nearest_cell_centre(info, x, y)) for x, y, _ in P])
     X_osk = reg.osk_to_oskm.inverse().apply(P)
     m = np.hstack([rig.left.project(X_osk, rig.osk_to_left), rig.right.project(X_osk, rig.osk_to_right)])
     az = np.arctan2(P[:, 0], P[:, 1])

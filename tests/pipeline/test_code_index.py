@@ -18,6 +18,7 @@ def fresh_index(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     monkeypatch.setattr(hashing, "CODE_INDEX", idx)
     monkeypatch.setattr(hashing, "_index", None)
     monkeypatch.setattr(hashing, "_index_dirty", False)
+    hashing.code_files.cache_clear()        # an earlier test in this process may have asked already
     return idx
 
 

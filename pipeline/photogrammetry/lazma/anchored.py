@@ -29,7 +29,7 @@ from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import Registration, Rig
 
 from .geometry import LazmaGeometry, control_centre
-from .heights import _geometry, _move, _Rays, _solve, _whiten, point_heights, rays_sub
+from .heights import _geometry, _move, _offset_jacobian, _Rays, _solve, _whiten, point_heights, rays_sub
 
 SURFACE_MARK, SURFACE_TOP, SURFACE_OWN = "mark", "top face", "own height"
 
@@ -83,17 +83,6 @@ def _motion_cov(J: np.ndarray) -> np.ndarray:
     A, B = H[:3, :3], H[:3, 3:]
     d = np.maximum(np.diag(H)[3:], 1e-12)
     return np.linalg.pinv(A - (B / d) @ B.T)
-
-
-def _offset_jacobian(m: np.ndarray, pivot: np.ndarray, control: Command, reg: Registration, rays: _Rays,
-                     z: np.ndarray, uv_ctl: np.ndarray) -> np.ndarray:
-    Jo = np.zeros((2, 3))
-    for j, h in enumerate((1e-5, 1e-3, 1e-3)):
-        dm = np.zeros(3)
-        dm[j] = h
-        Jo[:, j] = (_geometry(m + dm, pivot, control, reg, rays, z, uv_ctl).offset_mm -
-                    _geometry(m - dm, pivot, control, reg, rays, z, uv_ctl).offset_mm) / (2 * h)
-    return Jo
 
 
 def fit_fixed(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.ndarray, free: np.ndarray, rig: Rig,

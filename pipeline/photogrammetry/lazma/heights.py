@@ -314,12 +314,7 @@ def fit_motion(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, rig: Ri
             if np.trace(cov_s) > np.trace(cov_m):
                 cov_m = cov_s
     geom = _geometry(m, pivot, control, reg, rays, z, uv_ctl)
-    Jo = np.zeros((2, 3))
-    for j, h in enumerate((1e-5, 1e-3, 1e-3)):
-        dm = np.zeros(3)
-        dm[j] = h
-        Jo[:, j] = (_geometry(m + dm, pivot, control, reg, rays, z, uv_ctl).offset_mm -
-                    _geometry(m - dm, pivot, control, reg, rays, z, uv_ctl).offset_mm) / (2 * h)
+    Jo = _offset_jacobian(m, pivot, control, reg, rays, z, uv_ctl)
     pred = rays.project(_move(rays.lift(z), m, pivot))
     cov_off = Jo @ cov_m @ Jo.T + systematic_mm ** 2 * np.eye(2)
     return MotionFit(geom, z, top, keep, cov_m, cov_off, math.sqrt(s2), pred, model)
@@ -336,6 +331,18 @@ def _scale(rays, uv_ctl, L, m, pivot, z, used) -> float:
     e = uv_ctl - rays.project(_move(rays.lift(z), m, pivot))
     r = np.einsum("nji,nj->ni", L, e)[used]
     return math.sqrt(float(np.sum(r ** 2)) / max(1, 2 * len(r) - 3))
+
+
+def _offset_jacobian(m: np.ndarray, pivot: np.ndarray, control: Command, reg: Registration, rays: _Rays,
+                     z: np.ndarray, uv_ctl: np.ndarray) -> np.ndarray:
+    """(2, 3) derivative of the offset (mm) by the motion's three parameters ``m``, by central differences."""
+    Jo = np.zeros((2, 3))
+    for j, h in enumerate((1e-5, 1e-3, 1e-3)):
+        dm = np.zeros(3)
+        dm[j] = h
+        Jo[:, j] = (_geometry(m + dm, pivot, control, reg, rays, z, uv_ctl).offset_mm -
+                    _geometry(m - dm, pivot, control, reg, rays, z, uv_ctl).offset_mm) / (2 * h)
+    return Jo
 
 
 def _geometry(m: np.ndarray, pivot: np.ndarray, control: Command, reg: Registration, rays: _Rays, z: np.ndarray,

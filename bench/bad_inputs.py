@@ -172,7 +172,8 @@ def run_case(case: Case, base: Path, good: Path, outputs: dict[str, list[str]]) 
             m = ERROR_LINE.match(x["last"])
             if not m:
                 problems.append(f"{label}: last line not 'error: <where>: <what>'")
-            elif case.where and not x["last"].startswith(f"error: {case.where}"):
+            elif case.where and not (x["last"].startswith(f"error: {case.where}") or
+                                     case.where in m.group("where").split(", ")):   # one of the files named
                 problems.append(f"{label}: names {m.group('where')!r}, not {case.where!r}")
     if case.expect == "ok" and r["code"] != 0:
         problems.append(f"run exit {r['code']}, expected 0")

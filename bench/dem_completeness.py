@@ -38,8 +38,8 @@ sys.path.insert(0, str(ROOT))
 import stages.build_dem as build_dem  # noqa: E402
 from pipeline.artifacts import read_dem_raster  # noqa: E402
 from pipeline.common.io import read_json  # noqa: E402
-from pipeline.photogrammetry import dem as dem_mod  # noqa: E402
-from pipeline.photogrammetry.dem_grid import DemGrid  # noqa: E402
+from pipeline.photogrammetry.dem import survey as dem_mod  # noqa: E402
+from pipeline.photogrammetry.dem.grid import DemGrid  # noqa: E402
 from pipeline.qa import evaluate  # noqa: E402
 from pipeline.session.manifest import load_session  # noqa: E402
 from tests.stages.test_build_dem import make_ctx, write_true_geometry  # noqa: E402

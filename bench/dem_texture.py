@@ -44,8 +44,8 @@ from bench.dem_completeness import _scored_mask, _truth_at_cells  # noqa: E402
 from pipeline.artifacts import read_dem_raster  # noqa: E402
 from pipeline.common.images import read_gray  # noqa: E402
 from pipeline.common.io import read_json  # noqa: E402
-from pipeline.photogrammetry.dem_grid import DemGrid  # noqa: E402
-from pipeline.photogrammetry.dem_products import project_cells  # noqa: E402
+from pipeline.photogrammetry.dem.grid import DemGrid  # noqa: E402
+from pipeline.photogrammetry.dem.products import project_cells  # noqa: E402
 from pipeline.photogrammetry.rig import load_registration, load_rig  # noqa: E402
 from pipeline.qa import evaluate  # noqa: E402
 from pipeline.session.manifest import load_session  # noqa: E402

@@ -1,7 +1,7 @@
 """Dense-matcher and DEM benchmark: prints one JSON line of figures (the last line).
 
 1. Middlebury 2014 Motorcycle (``skimage.data.stereo_motorcycle()``, 741×500, ground-truth
-   disparity): the project's matcher (``pipeline.photogrammetry.dense.match_stereo``: SGBM 3-way both ways,
+   disparity): the project's matcher (``pipeline.photogrammetry.dem.dense.match_stereo``: SGBM 3-way both ways,
    left–right check, speckle filter, sub-pixel refinement; then ``fill_disparity`` for a
    full-density map) beside plain ``cv2.StereoSGBM`` (3-way, OpenCV's own LR check and
    speckle filter) in the same run, same disparity range (0–64), same grayscale input.
@@ -35,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.photogrammetry.dense import (  # noqa: E402
+from pipeline.photogrammetry.dem.dense import (  # noqa: E402
     MatchParams,
     fill_disparity,
     match_stereo,

@@ -34,7 +34,7 @@ from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
-from pipeline.photogrammetry.dense import MatchParams
+from pipeline.photogrammetry.dem.dense import MatchParams
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check_survey_pair
 
@@ -42,7 +42,7 @@ LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
 
 class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"lr_scale": 2})):  # type: ignore[misc]
-    """Parameters of ``build_dem``: every field of :class:`pipeline.photogrammetry.dense.MatchParams` and
+    """Parameters of ``build_dem``: every field of :class:`pipeline.photogrammetry.dem.dense.MatchParams` and
     :class:`pipeline.photogrammetry.dem.DemParams` (same names, types and defaults, documented there), and
     the stage's own below.
 

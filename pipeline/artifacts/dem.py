@@ -100,7 +100,7 @@ class DemMeta(Grid, ArtifactModel):
     sigma: Optional[dict[str, Any]] = None
     """``{file, meaning}`` and, optionally, ``sigma_d_px_median`` (the median disparity σ at the
     measured cells, px) and ``height_per_disparity_mm_median`` (the median height change per px of
-    disparity, mm/px) of the σ model (:mod:`pipeline.photogrammetry.dem_sigma`)."""
+    disparity, mm/px) of the σ model (:mod:`pipeline.photogrammetry.dem.sigma`)."""
     ortho: Optional[dict[str, Any]] = None
     mesh: Optional[dict[str, Any]] = None
     grid_source: Optional[str] = None

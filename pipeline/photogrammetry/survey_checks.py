@@ -17,7 +17,7 @@ through :mod:`pipeline.photogrammetry.checks`:
   triangulation and the DEM's slope, and the DEM's ``dem_sigma``) disagrees with the operator.
 
 Frames: pixels in the OpenCV convention (original, distorted images); the rectified frame of
-:mod:`pipeline.photogrammetry.dense`; points in OSK and OSKM, mm.
+:mod:`pipeline.photogrammetry.dem.dense`; points in OSK and OSKM, mm.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ import numpy as np
 
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_least, at_most, skipped
-from pipeline.photogrammetry.dem_grid import DemGrid
-from pipeline.photogrammetry.dem_products import sample_dem
-from pipeline.photogrammetry.dense import Rectification, rectify_points
+from pipeline.photogrammetry.dem.dense import Rectification, rectify_points
+from pipeline.photogrammetry.dem.grid import DemGrid
+from pipeline.photogrammetry.dem.products import sample_dem
 from pipeline.photogrammetry.geometry import Transform, triangulate_pixels
 from pipeline.photogrammetry.rig import Rig
 
@@ -422,7 +422,7 @@ def check_survey_pair(left: np.ndarray, right: np.ndarray, rig: Rig, min_depth_m
                       p: PairParams = PairParams()) -> list[CheckRec]:
     """The survey pair's checks (:func:`survey_pair_checks`) from the two images (H, W) and the
     rig; ``min_depth_mm`` the DEM's nearest depth (``DemParams.min_depth_mm``)."""
-    from pipeline.photogrammetry.dense import stereo_rectify
+    from pipeline.photogrammetry.dem.dense import stereo_rectify
     rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
     m = sparse_matches(left, right, p)
     depth = (min_depth_mm, p.max_depth_mm)

@@ -1,4 +1,4 @@
-"""The DEM's outlier test (pipeline.photogrammetry.dem_outliers) on a synthetic disparity map: a
+"""The DEM's outlier test (pipeline.photogrammetry.dem.outliers) on a synthetic disparity map: a
 floor seen from a rectified pair, its far rows at grazing incidence (points tens of mm apart in
 3-D), with white disparity noise and planted gross outliers."""
 
@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.photogrammetry.dem_outliers import (
+from pipeline.photogrammetry.dem.dense import MatchParams, remove_speckles
+from pipeline.photogrammetry.dem.outliers import (
     disparity_plane_outliers,
     plane_residuals,
     step_edge_pixels,
     voxel_outliers,
 )
-from pipeline.photogrammetry.dense import MatchParams, remove_speckles
 
 F_PX, B_MM, H_MM = 1000.0, 100.0, 300.0     # focal length, baseline, camera height above the floor
 SIGMA_D = 0.15                              # disparity noise, px
@@ -128,7 +128,7 @@ def test_plane_test_threads_reject_the_same_pixels():
     rejects (a sloping map with 0.5 % blunders and 5 % holes, several strips)."""
     import numpy as np
 
-    from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers
+    from pipeline.photogrammetry.dem.outliers import disparity_plane_outliers
 
     rng = np.random.default_rng(7)
     yy, xx = np.mgrid[0:700, 0:600]

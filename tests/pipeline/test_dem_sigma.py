@@ -1,4 +1,4 @@
-"""The DEM's σ model (pipeline.photogrammetry.dem_sigma) on cases with a known answer."""
+"""The DEM's σ model (pipeline.photogrammetry.dem.sigma) on cases with a known answer."""
 
 from __future__ import annotations
 
@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from pipeline.photogrammetry.dem import disparity_precision
-from pipeline.photogrammetry.dem_grid import DemGrid
-from pipeline.photogrammetry.dem_sigma import (
+from pipeline.photogrammetry.dem.dense import Rectification
+from pipeline.photogrammetry.dem.grid import DemGrid
+from pipeline.photogrammetry.dem.sigma import (
     disparity_sigma_map,
     height_per_disparity,
     plane_residual_std,
     slope_standard_error,
     surface_gradient,
 )
-from pipeline.photogrammetry.dense import Rectification
 from pipeline.photogrammetry.geometry import Transform
 
 

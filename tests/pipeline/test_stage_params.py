@@ -8,7 +8,7 @@ from pydantic import ValidationError
 
 from pipeline.engine.stage import dataclass_params, settings
 from pipeline.photogrammetry.dem import DemParams
-from pipeline.photogrammetry.dense import MatchParams
+from pipeline.photogrammetry.dem.dense import MatchParams
 
 
 @dataclasses.dataclass(frozen=True)

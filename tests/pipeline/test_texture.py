@@ -1,4 +1,4 @@
-"""Image noise and matching texture (pipeline.photogrammetry.texture) on synthetic images with a known answer."""
+"""Image noise and matching texture (pipeline.photogrammetry.dem.texture) on synthetic images with a known answer."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.photogrammetry.dem import texture_support
-from pipeline.photogrammetry.dense import MatchParams, refine_subpixel
-from pipeline.photogrammetry.texture import (
+from pipeline.photogrammetry.dem.dense import MatchParams, refine_subpixel
+from pipeline.photogrammetry.dem.texture import (
     NoiseModel,
     disparity_bound,
     epipolar_texture,

@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.photogrammetry.dem_grid import DemGrid
-from pipeline.photogrammetry.dense import (
+from pipeline.photogrammetry.dem.dense import (
     Rectification,
 )
+from pipeline.photogrammetry.dem.grid import DemGrid
 from pipeline.photogrammetry.geometry import Transform
 
 # --------------------------------------------------------------------------- heights at cell centres

@@ -15,7 +15,7 @@ and their noise alone (no constant tuned to a renderer):
   pixels: :func:`interpolated_noise_factors`), and its significance ``z`` in standard deviations of
   that share (:func:`signal_significance`);
 * the precision that the sub-pixel refinement's window allows
-  (:func:`pipeline.photogrammetry.dense.refine_subpixel`, whose estimate is the disparity the DEM
+  (:func:`pipeline.photogrammetry.dem.dense.refine_subpixel`, whose estimate is the disparity the DEM
   uses): the Cramér–Rao bound of its windowed least squares (:func:`disparity_bound`), a floor
   under the σ measured on the disparity map.
 """
@@ -232,7 +232,7 @@ def signal_significance(tex: EpipolarTexture, window_px: float) -> np.ndarray:
 def disparity_bound(tex: EpipolarTexture, valid: np.ndarray, window_px: float) -> np.ndarray:
     """(H, W) float32: the disparity's 1σ (px) that each pixel's window allows against the noise.
 
-    The refinement (:func:`pipeline.photogrammetry.dense.refine_subpixel`) moves a disparity by
+    The refinement (:func:`pipeline.photogrammetry.dem.dense.refine_subpixel`) moves a disparity by
     ``δd = Σ w Gc e / Σ w Gc²`` over the window's ``valid`` pixels (``Gc`` the gradient less its window
     mean, ``e`` the left–right intensity difference, which carries the noise of both images); its
     variance, the Cramér–Rao bound of the windowed least squares for Gaussian noise, is

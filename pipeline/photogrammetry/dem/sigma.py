@@ -1,7 +1,7 @@
 """The per-cell height σ of the DEM (``dem/dem_sigma.tif``): a model from the measurement's physics.
 
 A cell's height is where the vertical through its centre meets the surface measured by the
-disparity map (:func:`pipeline.photogrammetry.dem_cells.heights_at_centres`). Its 1σ is
+disparity map (:func:`pipeline.photogrammetry.dem.cells.heights_at_centres`). Its 1σ is
 
 .. math::
 
@@ -45,9 +45,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.photogrammetry.dem_cells import _gap_free, bilinear_nan, camera_centre_oskm, local_std_masked
-from pipeline.photogrammetry.dem_grid import CellStats, DemGrid
-from pipeline.photogrammetry.dense import Rectification
+from pipeline.photogrammetry.dem.cells import _gap_free, bilinear_nan, camera_centre_oskm, local_std_masked
+from pipeline.photogrammetry.dem.dense import Rectification
+from pipeline.photogrammetry.dem.grid import CellStats, DemGrid
 from pipeline.photogrammetry.geometry import Transform
 
 

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from pipeline.common.errors import StageFailure
-from pipeline.photogrammetry.dem_cells import (
+from pipeline.photogrammetry.dem.cells import (
     CentreHeights,
     _gap_free,
     _smooth_gap_free,
@@ -46,28 +46,7 @@ from pipeline.photogrammetry.dem_cells import (
     remove_dem_speckles,
     wall_cells,
 )
-from pipeline.photogrammetry.dem_grid import (
-    FLAG_FILLED,
-    FLAG_MEANINGS,
-    FLAG_OCCLUDED,
-    FLAG_SHADOW,
-    CellStats,
-    DemGrid,
-    bin_points,
-    grid_from_points,
-)
-from pipeline.photogrammetry.dem_outliers import disparity_plane_outliers, step_edge_pixels, voxel_outliers
-from pipeline.photogrammetry.dem_products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
-from pipeline.photogrammetry.dem_sigma import (
-    disparity_sigma_map,
-    filled_sigma,
-    height_per_disparity,
-    measured_sigma,
-    sample_at_cells,
-    slope_standard_error,
-    surface_gradient,
-)
-from pipeline.photogrammetry.dense import (
+from pipeline.photogrammetry.dem.dense import (
     MatchParams,
     Rectification,
     disparity_search_range,
@@ -79,15 +58,36 @@ from pipeline.photogrammetry.dense import (
     stereo_rectify,
     to_uint8_image,
 )
-from pipeline.photogrammetry.geometry import Transform
-from pipeline.photogrammetry.rig import Rig
-from pipeline.photogrammetry.texture import (
+from pipeline.photogrammetry.dem.grid import (
+    FLAG_FILLED,
+    FLAG_MEANINGS,
+    FLAG_OCCLUDED,
+    FLAG_SHADOW,
+    CellStats,
+    DemGrid,
+    bin_points,
+    grid_from_points,
+)
+from pipeline.photogrammetry.dem.outliers import disparity_plane_outliers, step_edge_pixels, voxel_outliers
+from pipeline.photogrammetry.dem.products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
+from pipeline.photogrammetry.dem.sigma import (
+    disparity_sigma_map,
+    filled_sigma,
+    height_per_disparity,
+    measured_sigma,
+    sample_at_cells,
+    slope_standard_error,
+    surface_gradient,
+)
+from pipeline.photogrammetry.dem.texture import (
     EpipolarTexture,
     disparity_bound,
     epipolar_texture,
     estimate_noise,
     signal_significance,
 )
+from pipeline.photogrammetry.geometry import Transform
+from pipeline.photogrammetry.rig import Rig
 
 # --------------------------------------------------------------------------- the survey DEM
 
@@ -106,7 +106,7 @@ class DemParams:
         Downsampling of the coarse range search.
     outlier_test : {"plane", "voxel"}
         The outlier test of the points: ``"plane"`` the local-plane consistency test in
-        disparity space (:func:`pipeline.photogrammetry.dem_outliers.disparity_plane_outliers`),
+        disparity space (:func:`pipeline.photogrammetry.dem.outliers.disparity_plane_outliers`),
         ``"voxel"`` the former open3d statistical outlier removal on the point cloud (it
         rejected whole faces seen at grazing angles, whose points are sparse in 3-D).
     outlier_window_px, outlier_k, outlier_floor_px : int, float, float
@@ -117,7 +117,7 @@ class DemParams:
     step_margin_px, step_px, step_reach_px : int, float, int
         Pixels within ``step_margin_px`` of the near side of a disparity step of more than
         ``step_px`` (across a hole: within ``step_reach_px``) are dropped
-        (:func:`pipeline.photogrammetry.dem_outliers.step_edge_pixels`): the matcher carries a
+        (:func:`pipeline.photogrammetry.dem.outliers.step_edge_pixels`): the matcher carries a
         wall top's disparity a pixel or two across the step, which puts the top's height on
         cells over the wall's foot (on gzu_checker_small and gzu_stem_small cells 50–213 mm off).
     outlier_voxel_px, outlier_neighbors, outlier_std : float, int, float
@@ -156,7 +156,7 @@ class DemParams:
         None (the default): no such test. Otherwise a pixel keeps no disparity when the
         rectified left image around it carries no epipolar signal above the image noise at
         this significance (standard deviations of the noise's share;
-        :func:`pipeline.photogrammetry.texture.signal_significance`, the noise estimated
+        :func:`pipeline.photogrammetry.dem.texture.signal_significance`, the noise estimated
         on the raw survey images), tested over the window of the DEM's σ map
         (:func:`sigma_scale_px`, twice the refinement's), or when the refinement's own window
         holds no signal at all (:func:`texture_support`). On a plain surface SGBM fills the
@@ -173,7 +173,7 @@ class DemParams:
     sigma_d_px : float
         A typical disparity precision, px, for the occlusion test's line-of-sight margin only
         (three height σ of it). The DEM's σ map measures the precision itself, pixel by
-        pixel, on the disparity map (:mod:`pipeline.photogrammetry.dem_sigma`; its median,
+        pixel, on the disparity map (:mod:`pipeline.photogrammetry.dem.sigma`; its median,
         ``sigma_d_px_median`` in the stats, is 0.18 px on bench_small).
     """
 
@@ -426,7 +426,7 @@ def _shadow_cells(grid: DemGrid, z: np.ndarray, shadow: np.ndarray, rect: Rectif
 def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
                disp: np.ndarray, rect: Rectification, oskm_to_rect: Transform, scale_px: float,
                texture_sigma_px: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
-    """Per-cell height σ (mm) by the model of :mod:`pipeline.photogrammetry.dem_sigma`: the
+    """Per-cell height σ (mm) by the model of :mod:`pipeline.photogrammetry.dem.sigma`: the
     disparity's local precision (measured on the disparity map at the scale ``scale_px``, and at
     least the precision that the image's texture and noise allow, ``texture_sigma_px``:
     :func:`disparity_precision`) through
@@ -470,7 +470,7 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
 def disparity_precision(measured_px: np.ndarray, texture_px: np.ndarray | None) -> np.ndarray:
     """(H, W) the disparity's σ, px: the scatter measured on the disparity map
     (:func:`disparity_sigma_map`), but never below the precision the matching window's texture
-    allows against the image noise (:func:`pipeline.photogrammetry.texture.disparity_bound`, a
+    allows against the image noise (:func:`pipeline.photogrammetry.dem.texture.disparity_bound`, a
     Cramér–Rao bound: no estimate from that window is more precise). Where the matcher fills a
     plain area by its smoothness penalties the fill is smooth and the measured scatter small; the
     bound then is what is honest. Where the texture is strong the bound is far below the scatter
@@ -502,8 +502,8 @@ def sigma_scale_px(mp: MatchParams) -> float:
 def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification
                    ) -> tuple[EpipolarTexture, dict[str, float]]:
     """The rectified left image's epipolar texture against the noise of the raw survey images
-    (:func:`pipeline.photogrammetry.texture.estimate_noise`,
-    :func:`~pipeline.photogrammetry.texture.epipolar_texture`).
+    (:func:`pipeline.photogrammetry.dem.texture.estimate_noise`,
+    :func:`~pipeline.photogrammetry.dem.texture.epipolar_texture`).
 
     Returns
     -------
@@ -533,7 +533,7 @@ def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, r
 def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float | None) -> np.ndarray:
     """(H, W) bool: rectified left pixels whose disparity the image texture can carry.
 
-    Two tests (:func:`pipeline.photogrammetry.texture.signal_significance`): the neighbourhood
+    Two tests (:func:`pipeline.photogrammetry.dem.texture.signal_significance`): the neighbourhood
     over which the DEM measures the disparity's scatter (:func:`sigma_scale_px`) carries an
     epipolar signal significant at ``min_z``; and the refinement's own window
     (:func:`refinement_window_px`) holds more gradient energy than its noise alone would (``z > 0``

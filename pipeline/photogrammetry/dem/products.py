@@ -10,8 +10,8 @@ import math
 import cv2
 import numpy as np
 
-from pipeline.photogrammetry.dem_cells import bilinear_nan
-from pipeline.photogrammetry.dem_grid import DemGrid
+from pipeline.photogrammetry.dem.cells import bilinear_nan
+from pipeline.photogrammetry.dem.grid import DemGrid
 from pipeline.photogrammetry.geometry import Camera, Transform
 
 # --------------------------------------------------------------------------- sampling, products

@@ -444,7 +444,7 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
         by the block size, since a block straddling the edge matches the black border.
     supported : (H, W) bool array or None
         Left pixels whose matching window carries a signal above the image noise
-        (:func:`pipeline.photogrammetry.texture.signal_significance`); the others are left
+        (:func:`pipeline.photogrammetry.dem.texture.signal_significance`); the others are left
         unknown (before the speckle filter and the refinement). None: no such test.
     d_min : int
         Smallest disparity searched, px (≥ 0).

@@ -21,6 +21,7 @@ world file ``dem/ortho.pgw``.
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
 import numpy as np
@@ -31,6 +32,7 @@ from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.images import read_gray, to_uint8
 from pipeline.common.io import write_geotiff, write_grid_png, write_mesh_ply, write_world_file
 from pipeline.common.seeding import seed_opencv
+from pipeline.common.workers import worker_count
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
@@ -110,12 +112,20 @@ def run(ctx: StageContext) -> StageResult:
     mp = match_params(params)
     dp = settings(DemParams, params)
     checks: list[CheckRec] = []
-    if params.pair_check:
-        ctx.log.info("build_dem: checking the survey pair against the rig")
+    # the pair check runs on a thread beside the matching (OpenCV and numpy release the GIL); its
+    # verdict is enforced first, so a refused pair is refused as before whatever the matching made of it
+    pool = ThreadPoolExecutor(max_workers=1) if params.pair_check and worker_count(2) > 1 else None
+    if params.pair_check and pool is None:
         checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams()))
+    pair = pool.submit(check_survey_pair, left, right, rig, dp.min_depth_mm, PairParams()) if pool else None
     dp = dataclasses.replace(dp, cell_mm=dp.cell_mm * params.coarsen)
-    ctx.log.info("build_dem: matching the survey pair")
-    dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
+    ctx.log.info("build_dem: checking the survey pair against the rig and matching it")
+    try:
+        dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
+    finally:
+        if pool is not None and pair is not None:
+            checks += enforce(pair.result())
+            pool.shutdown()
     if dem.stats["cells_known"] == 0:
         raise StageFailure(LEFT, "no DEM cell could be measured (no texture matched inside the grid)")
     g = dem.grid

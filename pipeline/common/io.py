@@ -19,7 +19,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -132,25 +131,63 @@ def write_png(path: Path, img: np.ndarray) -> None:
     atomic_write_bytes(Path(path), buf.tobytes())
 
 
+def ply_bytes(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray | None = None,
+              colors: np.ndarray | None = None) -> bytes:
+    """A triangle mesh as binary little-endian PLY (the layout open3d writes: double x y z, nx ny nz,
+    uchar red green blue; faces as a uchar-counted list of int indices).
+
+    Parameters
+    ----------
+    vertices : (N, 3) float
+    triangles : (M, 3) int
+        Vertex indices, counter-clockwise.
+    normals : (N, 3) float or None
+    colors : (N, 3) float in [0, 1] or None
+    """
+    V = np.asarray(vertices, np.float64).reshape(-1, 3)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    nrm = None if normals is None or len(normals) != len(V) else np.asarray(normals, np.float64)
+    col = None if colors is None or len(colors) != len(V) else np.asarray(colors, np.float64)
+    if nrm is not None:
+        fields += [("nx", "<f8"), ("ny", "<f8"), ("nz", "<f8")]
+    if col is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vert = np.empty(len(V), np.dtype(fields))
+    for i, a in enumerate("xyz"):
+        vert[a] = V[:, i]
+    if nrm is not None:
+        for i, a in enumerate(("nx", "ny", "nz")):
+            vert[a] = nrm[:, i]
+    if col is not None:
+        c = np.clip(np.rint(col * 255.0), 0, 255).astype(np.uint8)
+        for i, a in enumerate(("red", "green", "blue")):
+            vert[a] = c[:, i]
+    T = np.asarray(triangles, np.int32).reshape(-1, 3)
+    face = np.empty(len(T), np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    face["n"], face["v"] = 3, T
+    props = {"<f8": "double", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(V)}"]
+    header += [f"property {props[t]} {name}" for name, t in fields]
+    header += [f"element face {len(T)}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
+
+
 def write_mesh_ply(path: Path, mesh: Any) -> None:
-    """An open3d triangle mesh as binary PLY: open3d writes into a private temporary folder
-    (it gives no reason when it fails), then the bytes are written checked to ``path``.
+    """A triangle mesh as binary PLY (:func:`ply_bytes`), written checked. ``mesh`` has
+    ``vertices`` and ``triangles`` and optionally ``vertex_normals`` and ``vertex_colors`` (arrays, or
+    an open3d TriangleMesh's vectors).
 
     Raises
     ------
     OutputError
-        open3d could not write the mesh, or the write failed (the OS's words).
+        The write failed (the OS's words).
     """
-    import open3d as o3d
-    try:
-        with tempfile.TemporaryDirectory(prefix="mesh-") as d:
-            tmp = Path(d) / "mesh.ply"
-            if not o3d.io.write_triangle_mesh(tmp, mesh, write_ascii=False) or not tmp.is_file():
-                raise OutputError(str(path), "open3d could not write the mesh (temporary folder "
-                                             f"{tempfile.gettempdir()} full?)")
-            data = tmp.read_bytes()
-    except OSError as exc:
-        raise output_error(path, exc) from None
+    def arr(name: str) -> np.ndarray | None:
+        a = getattr(mesh, name, None)
+        return None if a is None else np.asarray(a)
+
+    data = ply_bytes(np.asarray(mesh.vertices), np.asarray(mesh.triangles), arr("vertex_normals"),
+                     arr("vertex_colors"))
     atomic_write_bytes(Path(path), data)
 
 

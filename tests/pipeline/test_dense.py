@@ -408,5 +408,5 @@ def test_grid_mesh_cuts_jumps():
     z[:, 5:] += 100.0
     mesh = grid_mesh(g, z, np.full(g.shape, 0.5), max_jump_mm=20.0)
     assert len(mesh.triangles) == 2 * 9 * 9 - 2 * 9
-    mesh.compute_triangle_normals()
-    assert np.all(np.asarray(mesh.triangle_normals)[:, 2] > 0.9)
+    assert np.all(mesh.triangle_normals()[:, 2] > 0.9)
+    assert np.all(mesh.vertex_normals[:, 2] > 0.9) and np.allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1)

@@ -242,6 +242,134 @@ def _sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, p: Match
     return sgbm.compute(lp, rp)[:, pad:]
 
 
+@dataclass(frozen=True)
+class DisparityBands:
+    """Row bands of the rectified pair, each searched over its own disparity range.
+
+    The scene's disparity changes mostly from row to row (the ground recedes up the image), so a
+    band of rows spans a fraction of the whole pair's range: SGBM's cost is proportional to the
+    disparities searched, and per band it searches only those.
+
+    Attributes
+    ----------
+    starts : (n + 1,) tuple of int
+        Band ``i`` holds rows ``starts[i] ≤ y < starts[i + 1]`` (``starts[0] = 0``, the last the
+        image height).
+    d_min, n_disp : (n,) tuple of int
+        Each band's search range, px (``n_disp`` a multiple of 16).
+    """
+
+    starts: tuple[int, ...]
+    d_min: tuple[int, ...]
+    n_disp: tuple[int, ...]
+
+    @staticmethod
+    def whole(height: int, d_min: int, n_disp: int) -> DisparityBands:
+        """One band: the whole pair over one range."""
+        return DisparityBands((0, int(height)), (int(d_min),), (int(16 * np.ceil(n_disp / 16)),))
+
+    def __len__(self) -> int:
+        return len(self.d_min)
+
+    def row_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each row's search range: (H,) int d_min, (H,) int d_min + n_disp."""
+        reps = np.diff(self.starts)
+        lo = np.repeat(np.asarray(self.d_min, np.int64), reps)
+        return lo, lo + np.repeat(np.asarray(self.n_disp, np.int64), reps)
+
+    def disparities_searched(self) -> int:
+        """Σ over the bands of rows × disparities: the SGBM work, against ``H × n_disp`` for one band."""
+        return int(np.sum(np.diff(self.starts) * np.asarray(self.n_disp)))
+
+
+def band_ranges(coarse_disp: np.ndarray, factor: int, height: int, d_min: int, n_disp: int,
+                band_rows: int = 256, reach_rows: int = 64, percentiles: tuple[float, float] = (0.5, 99.5),
+                margin: float = 0.08, min_values: int = 50, fallback_disp: np.ndarray | None = None
+                ) -> DisparityBands:
+    """Per-band search ranges from a coarse disparity map, inside the pair's range.
+
+    Parameters
+    ----------
+    coarse_disp : (h, w) float
+        Disparities of the coarse pass, full-resolution px, NaN where unknown or not wanted (e.g.
+        outside the DEM grid).
+    factor : int
+        Downsampling of the coarse pass (coarse row ``i`` covers full rows ``i·factor …``).
+    height : int
+        Rows of the full-resolution pair.
+    d_min, n_disp : int
+        The pair's range (:func:`disparity_search_range`); no band searches beyond it.
+    band_rows : int
+        Rows per band (rounded to a multiple of 16); 0 or ≥ ``height``: one band.
+    reach_rows : int
+        A band's range covers the coarse disparities up to this many rows above and below it too.
+    percentiles, margin : as :func:`disparity_search_range`
+        Robust bounds of each band's coarse disparities, widened by ``margin`` of their span plus
+        two coarse pixels each side.
+    min_values : int
+        A band with fewer coarse disparities takes those of ``fallback_disp`` (same shape; e.g. all
+        the coarse pass found, where the grid leaves out the band), and with as few of those too
+        the pair's range.
+    fallback_disp : (h, w) float or None
+    """
+    n_disp = int(16 * np.ceil(n_disp / 16))
+    if band_rows <= 0 or band_rows >= height:
+        return DisparityBands.whole(height, d_min, n_disp)
+    step = max(16, int(16 * round(band_rows / 16)))
+    starts = list(range(0, height, step))
+    if height - starts[-1] < step // 2 and len(starts) > 1:
+        starts.pop()                       # a short last band joins the one above it
+    starts.append(height)
+    lows, counts = [], []
+    top = d_min + n_disp
+    for r0, r1 in zip(starts[:-1], starts[1:]):
+        c0 = max(0, (r0 - reach_rows) // factor)
+        c1 = min(coarse_disp.shape[0], -(-(r1 + reach_rows) // factor))
+        v = coarse_disp[c0:c1]
+        v = v[np.isfinite(v)]
+        if v.size < min_values and fallback_disp is not None:
+            v = fallback_disp[c0:c1]
+            v = v[np.isfinite(v)]
+        if v.size < min_values:
+            lows.append(d_min)
+            counts.append(n_disp)
+            continue
+        lo, hi = np.percentile(v, percentiles)
+        span = hi - lo
+        lo = max(float(d_min), lo - margin * span - 2 * factor)
+        hi = min(float(top), hi + margin * span + 2 * factor)
+        b_min = int(np.floor(lo))
+        b_n = int(16 * np.ceil(max(hi - b_min, 16) / 16))
+        if b_min + b_n > top:              # rounding up past the pair's range: shift down into it
+            b_min = max(d_min, top - b_n)
+        lows.append(b_min)
+        counts.append(b_n)
+    return DisparityBands(tuple(starts), tuple(lows), tuple(counts))
+
+
+def _banded(fn: Callable[[int, int, int, int], np.ndarray], bands: DisparityBands, height: int, above: int,
+            below: int, scale: int = 1) -> np.ndarray:
+    """Run ``fn(r0, r1, d_min, n_disp) -> (r1 - r0, W) float32`` over each band, the band widened by
+    ``above``/``below`` rows (SGBM's top-down path and its block need the rows around), the widened
+    rows cut off again; the bands on threads (OpenCV releases the GIL). ``scale``: rows and
+    disparities at 1/scale (the bands' rows then rounded to it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.common.workers import worker_count
+
+    def one(i: int) -> tuple[int, np.ndarray]:
+        r0, r1 = bands.starts[i] // scale, min(height, -(-bands.starts[i + 1] // scale))
+        w0, w1 = max(0, r0 - above), min(height, r1 + below)
+        out = fn(w0, w1, bands.d_min[i], bands.n_disp[i])
+        return r0, out[r0 - w0:r1 - w0]
+
+    if len(bands) == 1:
+        return one(0)[1]
+    with ThreadPoolExecutor(max_workers=worker_count(len(bands))) as pool:
+        parts = list(pool.map(one, range(len(bands))))
+    return np.concatenate([p for _, p in parts], axis=0)
+
+
 def plain_sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, block_size: int = 3) -> np.ndarray:
     """Reference: plain ``cv2.StereoSGBM`` (3-way, OpenCV's own LR check and speckle filter),
     float32 disparity (px), NaN where invalid. Used by the benchmark as the baseline."""
@@ -405,21 +533,43 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     return np.where(valid, d, INVALID).astype(np.float32)
 
 
-def right_disparity(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, params: MatchParams
-                    ) -> np.ndarray:
+BAND_ROWS_ABOVE = 32
+"""Rows above a band that its SGBM pass sees too (the top-down path settles over them)."""
+BAND_ROWS_BELOW = 8
+"""Rows below a band that its SGBM pass sees too (the block and the prefilter reach into them)."""
+
+
+def left_disparity(left: np.ndarray, right: np.ndarray, bands: DisparityBands, params: MatchParams) -> np.ndarray:
+    """Left-reference SGBM disparity (px, NaN invalid) over each band's range."""
+    H = left.shape[0]
+
+    def band(r0: int, r1: int, lo: int, nd: int) -> np.ndarray:
+        return _to_float(_sgbm(left[r0:r1], right[r0:r1], lo, nd, params), lo)
+
+    return _banded(band, bands, H, BAND_ROWS_ABOVE, BAND_ROWS_BELOW)
+
+
+def right_disparity(left: np.ndarray, right: np.ndarray, d_min: int | DisparityBands, n_disp: int,
+                    params: MatchParams) -> np.ndarray:
     """Right-reference disparity (px, NaN invalid; right pixel x matches left x + d) by the
     same SGBM on the mirrored pair, at 1/``params.lr_scale`` resolution (then upsampled:
-    it only checks the left disparities)."""
+    it only checks the left disparities). ``d_min`` a :class:`DisparityBands`: each band over its
+    own range (``n_disp`` then unused)."""
     k = int(params.lr_scale)
     H, W = left.shape[:2]
+    bands = d_min if isinstance(d_min, DisparityBands) else DisparityBands.whole(H, d_min, n_disp)
     if k > 1:
         size = (int(np.ceil(W / k)), int(np.ceil(H / k)))
         left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
         right = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
-    lo = d_min // k
-    nd = int(16 * np.ceil((d_min + n_disp - lo * k) / k / 16))
-    dr = _to_float(_sgbm(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]), lo, nd,
-                         params), lo)[:, ::-1]
+    lm, rm = np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1])
+
+    def band(r0: int, r1: int, b_min: int, b_n: int) -> np.ndarray:
+        lo = b_min // k
+        nd = int(16 * np.ceil((b_min + b_n - lo * k) / k / 16))
+        return _to_float(_sgbm(lm[r0:r1], rm[r0:r1], lo, nd, params), lo)
+
+    dr = _banded(band, bands, lm.shape[0], -(-BAND_ROWS_ABOVE // k), -(-BAND_ROWS_BELOW // k), k)[:, ::-1]
     if k > 1:
         dr = cv2.resize(dr * np.float32(k), (W, H), interpolation=cv2.INTER_NEAREST)
     return dr
@@ -428,7 +578,8 @@ def right_disparity(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int
 def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
                  params: MatchParams = MatchParams(), left_f: np.ndarray | None = None,
                  right_f: np.ndarray | None = None, left_valid: np.ndarray | None = None,
-                 right_valid: np.ndarray | None = None, supported: np.ndarray | None = None) -> StereoMatch:
+                 right_valid: np.ndarray | None = None, supported: np.ndarray | None = None,
+                 bands: DisparityBands | None = None) -> StereoMatch:
     """Dense matching with a left–right check and sub-pixel refinement.
 
     Parameters
@@ -451,14 +602,18 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     n_disp : int
         Number of disparities searched (multiple of 16).
     params : MatchParams
+    bands : DisparityBands or None
+        Row bands searched each over its own range inside ``d_min … d_min + n_disp``
+        (:func:`band_ranges`); None: the whole pair over that range.
 
     Returns
     -------
     StereoMatch
     """
     n_disp = int(16 * np.ceil(n_disp / 16))
-    dl = _to_float(_sgbm(left, right, d_min, n_disp, params), d_min)
-    dr = right_disparity(left, right, d_min, n_disp, params)
+    bands = bands or DisparityBands.whole(left.shape[0], d_min, n_disp)
+    dl = left_disparity(left, right, bands, params)
+    dr = right_disparity(left, right, bands, n_disp, params)
     kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
     rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
     keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv)
@@ -470,7 +625,8 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     if supported is not None:
         textured &= supported
     # a best match on the edge of the searched range is no match: the real one may lie beyond it
-    in_range = (dl > d_min + 1) & (dl < d_min + n_disp - 2)
+    lo, hi = (r[:, None] for r in bands.row_ranges())
+    in_range = (dl > lo + 1) & (dl < hi - 2)
     disp = np.where(keep & textured & in_range, dl, INVALID).astype(np.float32)
     disp = remove_speckles(disp, params.speckle_window, params.speckle_range_px)
     if params.refine_iterations > 0:

@@ -6,6 +6,7 @@ textured mesh, statistics.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -54,7 +55,40 @@ def orthoimage(grid: DemGrid, z: np.ndarray, img: np.ndarray, cam: Camera, oskm_
     return np.where(inside, val, np.nan).astype(np.float32)
 
 
-def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float):
+@dataclass(frozen=True)
+class GridMesh:
+    """A triangle mesh of the DEM (the attribute names of an open3d TriangleMesh's, as arrays).
+
+    Attributes
+    ----------
+    vertices : (N, 3) float64
+        mm, OSKM.
+    triangles : (M, 3) int32
+        Vertex indices, counter-clockwise seen from +Z.
+    vertex_colors : (N, 3) float64
+        Gray in [0, 1], three times.
+    vertex_normals : (N, 3) float64
+        Unit normals: the area-weighted sum of the normals of the triangles at the vertex.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    vertex_colors: np.ndarray
+    vertex_normals: np.ndarray
+
+    def triangle_normals(self) -> np.ndarray:
+        """(M, 3) unit normal of each triangle."""
+        n = _triangle_cross(self.vertices, self.triangles)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def _triangle_cross(V: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(M, 3) (b − a) × (c − a) of each triangle: twice its area along its normal."""
+    a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    return np.cross(b - a, c - a)
+
+
+def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float) -> GridMesh:
     """A triangle mesh of the DEM: a vertex at every known cell centre, two triangles per
     grid square whose corners are known (or one, when three are), none across a height
     jump larger than ``max_jump_mm`` (so the mesh is cropped to the data and has no skirt
@@ -62,10 +96,9 @@ def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float
 
     Returns
     -------
-    open3d.geometry.TriangleMesh (mm, OSKM), with vertex normals.
+    GridMesh
+        mm, OSKM; only the vertices of some triangle, with vertex normals.
     """
-    import open3d as o3d
-
     X, Y = grid.centers()
     known = np.isfinite(z)
     vid = -np.ones(grid.shape, np.int64)
@@ -92,11 +125,16 @@ def grid_mesh(grid: DemGrid, z: np.ndarray, gray: np.ndarray, max_jump_mm: float
                         np.stack([a[abc], b[abc], c[abc]], 1),
                         np.stack([b[bdc], d[bdc], c[bdc]], 1)]).astype(np.int32)
     # all counter-clockwise seen from +Z (normals up): a = (x, y), b = (x+1, y), c = (x, y+1)
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(T))
-    mesh.vertex_colors = o3d.utility.Vector3dVector(C)
-    mesh.remove_unreferenced_vertices()
-    mesh.compute_vertex_normals()
-    return mesh
+    used = np.zeros(len(V), bool)
+    used[T.ravel()] = True
+    new_id = np.cumsum(used) - 1                 # unreferenced vertices dropped, the others renumbered
+    V, C, T = V[used], C[used], new_id[T].astype(np.int32)
+    N = np.zeros_like(V)
+    cross = _triangle_cross(V, T)
+    for k in range(3):
+        np.add.at(N, T[:, k], cross)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
+    return GridMesh(V, T, C, N)
 
 
 def finite_stats(values: np.ndarray) -> dict[str, float]:

@@ -26,13 +26,16 @@ References
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import cv2
 import numpy as np
 
 from pipeline.common.errors import StageFailure
+from pipeline.common.workers import worker_count
 from pipeline.photogrammetry.dem.cells import (
     CentreHeights,
     _gap_free,
@@ -47,8 +50,10 @@ from pipeline.photogrammetry.dem.cells import (
     wall_cells,
 )
 from pipeline.photogrammetry.dem.dense import (
+    DisparityBands,
     MatchParams,
     Rectification,
+    band_ranges,
     disparity_search_range,
     disparity_to_rect_points,
     match_stereo,
@@ -88,6 +93,8 @@ from pipeline.photogrammetry.dem.texture import (
 )
 from pipeline.photogrammetry.geometry import Transform
 from pipeline.photogrammetry.rig import Rig
+
+T = TypeVar("T")
 
 # --------------------------------------------------------------------------- the survey DEM
 
@@ -175,6 +182,12 @@ class DemParams:
         (three height σ of it). The DEM's σ map measures the precision itself, pixel by
         pixel, on the disparity map (:mod:`pipeline.photogrammetry.dem.sigma`; its median,
         ``sigma_d_px_median`` in the stats, is 0.18 px on bench_small).
+    band_rows : int
+        The full-resolution matching runs in bands of this many rows, each over the disparity
+        range the coarse pass found in and near it (inside the DEM grid), not the whole pair's
+        range (:func:`pipeline.photogrammetry.dem.dense.band_ranges`): the ground recedes up the
+        image, so a band spans a fraction of the range (on the 2048² bench session a third of the
+        disparities searched). 0: one band over the pair's range.
     """
 
     cell_mm: float = 5.0
@@ -203,6 +216,7 @@ class DemParams:
     shadow_ratio: float = 0.4
     min_signal_z: float | None = None
     sigma_d_px: float = 0.15
+    band_rows: int = 256
 
 
 @dataclass
@@ -260,21 +274,39 @@ def scene_disparity_range(left: np.ndarray, right: np.ndarray, rect: Rectificati
         ``min_depth_mm`` bounds the search, ``coarse_factor`` the downsampling.
     mp : MatchParams
     """
+    d_min, n_disp, _ = scene_disparity_bands(left, right, rect, oskm_to_rect, grid, params, mp)
+    return d_min, n_disp
+
+
+def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectification, oskm_to_rect: Transform,
+                          grid: DemGrid | None, params: DemParams, mp: MatchParams
+                          ) -> tuple[int, int, DisparityBands]:
+    """:func:`scene_disparity_range` and, from the same coarse pass, the row bands of
+    ``params.band_rows`` rows, each searched over the range of the coarse disparities in and near
+    it (:func:`pipeline.photogrammetry.dem.dense.band_ranges`; inside the DEM grid, with its 10 %
+    margin, when one is given)."""
     f = params.coarse_factor
     small = rect.scaled(f)
     rect_to_oskm = oskm_to_rect.inverse()
+    masks: list[np.ndarray] = []
 
     def in_grid(coarse) -> np.ndarray:
         if grid is None:
-            return np.ones(coarse.disparity.shape, bool)
-        P = rect_to_oskm.apply(disparity_to_rect_points(small, coarse.disparity).reshape(-1, 3))
-        x0, x1, y0, y1 = grid.bounds
-        m = 0.1 * max(x1 - x0, y1 - y0)
-        ok = (P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
-        return ok.reshape(coarse.disparity.shape)
+            ok = np.ones(coarse.disparity.shape, bool)
+        else:
+            P = rect_to_oskm.apply(disparity_to_rect_points(small, coarse.disparity).reshape(-1, 3))
+            x0, x1, y0, y1 = grid.bounds
+            m = 0.1 * max(x1 - x0, y1 - y0)
+            ok = ((P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
+                  ).reshape(coarse.disparity.shape)
+        masks.append(ok)
+        return ok
 
-    d_min, n_disp, _ = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid)
-    return d_min, n_disp
+    d_min, n_disp, coarse = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid)
+    wanted = masks[0] & np.isfinite(coarse.disparity)
+    bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan), f, left.shape[0], d_min, n_disp,
+                        params.band_rows, fallback_disp=coarse.disparity * f)
+    return d_min, n_disp, bands
 
 
 def _oskm_points(rect: Rectification, disp: np.ndarray, rect_to_oskm: Transform
@@ -549,6 +581,15 @@ def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float | None) 
         (signal_significance(tex, refinement_window_px(mp)) > 0)
 
 
+def _start(pool: ThreadPoolExecutor | None, fn: Callable[..., T], *args: Any) -> Future[T]:
+    """``fn(*args)`` on ``pool``'s thread, or at once in this one when there is no pool."""
+    if pool is not None:
+        return pool.submit(fn, *args)
+    done: Future[T] = Future()
+    done.set_result(fn(*args))
+    return done
+
+
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
                      match_params: MatchParams | None = None) -> SurveyDem:
@@ -591,14 +632,21 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     oskm_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect") @ rig.osk_to_left @ oskm_to_osk
     lap("rectify")
 
-    d_min, n_disp = scene_disparity_range(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
+    # the image texture on a thread beside the range and the matching (OpenCV and numpy release the
+    # GIL); the matching waits for it only when it refuses pixels by it (min_signal_z)
+    pool = ThreadPoolExecutor(max_workers=1) if worker_count(2) > 1 else None
+    texture = _start(pool, survey_texture, left_img, right_img, L, rect)
+    d_min, n_disp, bands = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
     lap("range")
-    tex, noise_stats = survey_texture(left_img, right_img, L, rect)
-    supported = texture_support(tex, mp, params.min_signal_z)
-    lap("texture")
-    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported)
+    supported = np.ones(L.shape, bool) if params.min_signal_z is None else \
+        texture_support(texture.result()[0], mp, params.min_signal_z)
+    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands)
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
+    tex, noise_stats = texture.result()
+    if pool is not None:
+        pool.shutdown()
+    lap("texture")
 
     rows, cols, P = _oskm_points(rect, disp, oskm_to_rect.inverse())
     given = grid is not None
@@ -644,7 +692,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     lap("flags_sigma")
 
     stats = {
-        "d_min_px": d_min, "n_disp_px": n_disp, "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
+        "d_min_px": d_min, "n_disp_px": n_disp, "disparity_bands": len(bands),
+        "sgbm_work_fraction": round(bands.disparities_searched() / (rect.size[1] * n_disp), 4),
+        "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
         "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
         "texture_refused_fraction": float((~supported)[cov_l].mean()), **noise_stats,
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),

@@ -14,11 +14,13 @@ covariance (:func:`~pipeline.photogrammetry.propagation.chain_variances`).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.photogrammetry.geometry import triangulate_pixels
+from pipeline.common.workers import worker_count
+from pipeline.photogrammetry.geometry import Camera, triangulate_rays
 from pipeline.photogrammetry.propagation import chain_variances
 from pipeline.photogrammetry.rig import Registration, Rig
 from pipeline.photogrammetry.targets import DemGridInfo
@@ -34,7 +36,7 @@ class PlacementMap:
         Predicted 3σ placement radius, mm; NaN where the DEM gives no height (the cell or a
         neighbour of its bilinear block unknown) or the command is outside the arm's limits.
     sigma_z_mm : (rows, cols) float32
-        σ of the height a DEM pick gets there, mm (NaN as above).
+        σ of the height a DEM pick gets there, mm (NaN as above, out of reach too).
     reachable : (rows, cols) bool
         The command to the cell's point is inside the limits (False where the height is unknown).
     """
@@ -144,13 +146,14 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     reach = np.zeros(x.size, bool)
     idx = np.flatnonzero(known)
     if idx.size:
+        reach[idx] = reachable_many(np.stack([x[idx], y[idx], z[idx]], 1), reg, limits)
+    idx = np.flatnonzero(reach)            # the chain only where a command is possible
+    if idx.size:
         P = np.stack([x[idx], y[idx], z[idx]], 1)
-        reach[idx] = reachable_many(P, reg, limits)
-        vz, tr = _chain_parts(P, slope_many(dem, info, P[:, 0], P[:, 1]), rig, reg, state, s0, dr0)
+        vz, tr = _chain_parts_parallel(P, slope_many(dem, info, P[:, 0], P[:, 1]), rig, reg, state, s0, dr0)
         s2 = np.square(s[idx])
         r3[idx] = 3.0 * np.sqrt(np.maximum(0.0, tr + s2))
         szo[idx] = np.sqrt(np.maximum(0.0, vz + s2))
-    r3[~reach] = np.nan
     shape = (rows, cols)
     return PlacementMap(r3.reshape(shape).astype(np.float32), szo.reshape(shape).astype(np.float32),
                         reach.reshape(shape))
@@ -170,6 +173,51 @@ def reachable_many(P: np.ndarray, reg: Registration, limits) -> np.ndarray:
     return ok
 
 
+class _RayCache:
+    """:func:`~pipeline.photogrammetry.geometry.triangulate_pixels` of fixed pixel pairs under many
+    rigs: a camera's rays (its undistortion, the costly part) are computed once per interior
+    orientation, so a perturbation of one camera's pose, or of the other camera, reuses them. The
+    same arithmetic as ``triangulate_pixels``, so the same points."""
+
+    def __init__(self, uv_left: np.ndarray, uv_right: np.ndarray) -> None:
+        self.uv = (uv_left, uv_right)
+        self.seen: dict[tuple[int, tuple[float, ...]], np.ndarray] = {}
+
+    def _rays(self, side: int, cam: Camera) -> np.ndarray:
+        key = (side, (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist.tolist()))
+        if key not in self.seen:
+            if len(self.seen) >= 8:         # a perturbed camera is seen twice at most (±step)
+                self.seen.pop(next(k for k in self.seen if k != self._base[side]))
+            self.seen[key] = cam.rays(self.uv[side])
+        return self.seen[key]
+
+    def triangulate(self, r: Rig) -> np.ndarray:
+        """(N, 3) OSK points of the pixel pairs under rig ``r``."""
+        if not hasattr(self, "_base"):
+            self._base = {s: (s, (c.width, c.height, c.fx, c.fy, c.cx, c.cy, *c.dist.tolist()))
+                          for s, c in ((0, r.left), (1, r.right))}
+        if r.osk_to_left.src != r.osk_to_right.src:
+            raise ValueError("left and right transforms must start from the same frame")
+        dl = self._rays(0, r.left) @ r.osk_to_left.R
+        dr = self._rays(1, r.right) @ r.osk_to_right.R
+        X, _ = triangulate_rays(r.osk_to_left.src_origin_from_dst(), dl, r.osk_to_right.src_origin_from_dst(), dr)
+        return X
+
+
+def _chain_parts_parallel(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
+                          dr0: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_chain_parts` on the points split into blocks, one per worker thread (numpy releases the
+    GIL; every point's terms are its own, so the blocks give the same values)."""
+    n = worker_count(max(1, len(P) // 4000))
+    if n == 1:
+        return _chain_parts(P, slope, rig, reg, state, s0, dr0)
+    cuts = np.linspace(0, len(P), n + 1).astype(int)
+    with ThreadPoolExecutor(n) as pool:
+        parts = list(pool.map(lambda ab: _chain_parts(P[ab[0]:ab[1]], slope[ab[0]:ab[1]], rig, reg, state, s0, dr0),
+                              zip(cuts[:-1], cuts[1:])))
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
 def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
                  dr0: float) -> tuple[np.ndarray, np.ndarray]:
     """The rig + registration variance of the height and the trace of the placement covariance
@@ -179,13 +227,13 @@ def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, 
     az = np.arctan2(P[:, 0], P[:, 1])
     rho = np.hypot(P[:, 0], P[:, 1])
 
-    X0, _ = triangulate_pixels(m[:, :2], m[:, 2:], rig.left, rig.right, rig.osk_to_left, rig.osk_to_right)
+    rays = _RayCache(m[:, :2], m[:, 2:])
+    X0 = rays.triangulate(rig)
 
     def many(r: Rig, g: Registration) -> np.ndarray:
         if r is rig:            # a registration-only perturbation: the OSK points stay
             return g.osk_to_oskm.apply(X0)
-        X, _ = triangulate_pixels(m[:, :2], m[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
-        return g.osk_to_oskm.apply(X)
+        return g.osk_to_oskm.apply(rays.triangulate(r))
 
     P0 = many(rig, reg)
 

@@ -410,3 +410,67 @@ def test_grid_mesh_cuts_jumps():
     assert len(mesh.triangles) == 2 * 9 * 9 - 2 * 9
     assert np.all(mesh.triangle_normals()[:, 2] > 0.9)
     assert np.all(mesh.vertex_normals[:, 2] > 0.9) and np.allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1)
+
+
+def test_band_ranges_follow_the_rows_inside_the_pair_range():
+    """Each band's range holds the coarse disparities of its rows (and of ``reach_rows`` around),
+    stays inside the pair's range, and spans a fraction of it when the disparity changes down the
+    image; a band without coarse values takes the fallback's, and with none there the pair's range."""
+    from pipeline.photogrammetry.dem.dense import band_ranges
+    f, H = 4, 1024
+    rows = (np.arange(H // f) * f)[:, None]
+    coarse = np.broadcast_to(40.0 + 0.2 * rows, (H // f, 64)).astype(float).copy()   # 40 → 244 px
+    fallback = coarse.copy()
+    coarse[:64] = np.nan                      # the first band outside the "grid": the fallback's values
+    fallback[:32] = np.nan
+    b = band_ranges(coarse, f, H, 32, 224, band_rows=256, reach_rows=32, fallback_disp=fallback)
+    assert b.starts == (0, 256, 512, 768, 1024) and all(n % 16 == 0 for n in b.n_disp)
+    lo, hi = b.row_ranges()
+    assert np.all(lo >= 32) and np.all(hi <= 32 + 224)
+    for i in range(1, 4):                     # the band's own rows are inside its range
+        r0, r1 = b.starts[i], b.starts[i + 1]
+        assert b.d_min[i] <= 40 + 0.2 * r0 and 40 + 0.2 * (r1 - 1) <= b.d_min[i] + b.n_disp[i]
+    assert b.disparities_searched() < 0.5 * H * 224
+    empty = band_ranges(np.full((H // f, 64), np.nan), f, H, 32, 224, band_rows=256)
+    assert set(empty.d_min) == {32} and set(empty.n_disp) == {224}
+    whole = band_ranges(coarse, f, H, 32, 224, band_rows=0)
+    assert whole.starts == (0, H) and whole.d_min == (32,) and whole.n_disp == (224,)
+
+
+def test_banded_matching_keeps_the_dem(pair):
+    """The DEM matched in bands of 128 rows (each over its own range) against one band over the
+    whole range, on the synthetic scene at 512 px: fewer disparities searched, the same errors
+    against the true surface (RMSE within 0.1 mm of each other, and within the 4 mm of the DEM
+    test), the same completeness within 1 %."""
+    grid = DemGrid.from_extent((-400, 400), (500, 1300), 5.0)
+    X, Y = grid.centers()
+    res = {}
+    for rows in (0, 128):
+        d = build_survey_dem(pair.left, pair.right, _rig(pair), pair.osk_to_oskm, grid, DemParams(band_rows=rows))
+        e = d.z - surface_height(X, Y)
+        res[rows] = (float(np.sqrt(np.nanmean(e ** 2))), float(np.isfinite(d.z).mean()), d.stats)
+    assert res[0][2]["disparity_bands"] == 1 and res[128][2]["disparity_bands"] == 4
+    assert res[128][2]["sgbm_work_fraction"] < 0.9 * res[0][2]["sgbm_work_fraction"]
+    assert abs(res[128][0] - res[0][0]) <= 0.1 and res[128][0] <= 4.0
+    assert abs(res[128][1] - res[0][1]) <= 0.01
+
+
+def test_mesh_ply_reads_back_with_open3d(tmp_path):
+    """The PLY writer's file as open3d reads it: the same vertices, triangles, normals and colours
+    (8-bit), and the normals are open3d's own (area-weighted, unit)."""
+    from pathlib import Path
+
+    from pipeline.common.io import write_mesh_ply
+    g = DemGrid.from_extent((0, 100), (0, 80), 5.0)
+    X, Y = g.centers()
+    z = 0.2 * X + 0.01 * Y ** 1.5
+    z[3:5, 6:9] = np.nan
+    mesh = grid_mesh(g, z, np.random.default_rng(0).random(g.shape), max_jump_mm=20.0)
+    write_mesh_ply(Path(tmp_path / "m.ply"), mesh)
+    r = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
+    assert np.array_equal(np.asarray(r.vertices), mesh.vertices)
+    assert np.array_equal(np.asarray(r.triangles), mesh.triangles)
+    assert np.abs(np.asarray(r.vertex_normals) - mesh.vertex_normals).max() < 1e-12
+    assert np.abs(np.asarray(r.vertex_colors) - mesh.vertex_colors).max() <= 0.5 / 255 + 1e-9
+    r.compute_vertex_normals()
+    assert np.abs(np.asarray(r.vertex_normals) - mesh.vertex_normals).max() < 1e-9

@@ -154,14 +154,18 @@ def _mutual_ratio_matches(d_l: np.ndarray, d_r: np.ndarray, ratio: float) -> tup
     ``match`` give, from one matrix of squared distances (a matrix product) instead of two
     brute-force searches (the same pairs on the 2048² bench pair, at half the CPU time)."""
     a, b = np.asarray(d_l, np.float32), np.asarray(d_r, np.float32)
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    d2 = a @ b.T                          # one (N, M) float32 matrix, updated in place
+    d2 *= -2.0
+    d2 += (a * a).sum(1)[:, None]
+    d2 += (b * b).sum(1)[None, :]
     np.maximum(d2, 0.0, out=d2)
     rows = np.arange(len(a))
-    two = np.argpartition(d2, 1, axis=1)[:, :2]
-    t0, t1 = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
-    nearest = np.where(t0 <= t1, two[:, 0], two[:, 1])
-    ok = (np.sqrt(np.minimum(t0, t1)) < ratio * np.sqrt(np.maximum(t0, t1))) & \
-        (np.argmin(d2, axis=0)[nearest] == rows)
+    back = np.argmin(d2, axis=0)          # each right descriptor's nearest left one
+    nearest = np.argmin(d2, axis=1)
+    t0 = d2[rows, nearest]
+    d2[rows, nearest] = np.inf
+    t1 = d2.min(axis=1)                   # the second-nearest
+    ok = (np.sqrt(t0) < ratio * np.sqrt(t1)) & (back[nearest] == rows)
     return rows[ok], nearest[ok]
 
 

@@ -592,7 +592,7 @@ def _start(pool: ThreadPoolExecutor | None, fn: Callable[..., T], *args: Any) ->
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
-                     match_params: MatchParams | None = None) -> SurveyDem:
+                     match_params: MatchParams | None = None, parallel_texture: bool = False) -> SurveyDem:
     """Rectify, match, triangulate to OSKM, filter, and grid the survey pair.
 
     Parameters
@@ -607,6 +607,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         The DEM grid (``survey.dem``); None: the area both cameras see.
     params : DemParams
     match_params : MatchParams or None
+    parallel_texture : bool
+        Estimate the image texture on a second thread beside the matching (faster on two idle
+        cores, +0.4 GB of peak memory at 2048²; the same result).
 
     Returns
     -------
@@ -633,8 +636,8 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     lap("rectify")
 
     # the image texture on a thread beside the range and the matching (OpenCV and numpy release the
-    # GIL); the matching waits for it only when it refuses pixels by it (min_signal_z)
-    pool = ThreadPoolExecutor(max_workers=1) if worker_count(2) > 1 else None
+    # GIL) when asked: it holds a dozen full-size maps beside the matcher's (+0.4 GB at 2048²)
+    pool = ThreadPoolExecutor(max_workers=1) if parallel_texture and worker_count(2) > 1 else None
     texture = _start(pool, survey_texture, left_img, right_img, L, rect)
     d_min, n_disp, bands = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
     lap("range")

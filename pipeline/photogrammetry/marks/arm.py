@@ -21,16 +21,21 @@ from .models import ArmMarkModel, DetectorParams, MarkDetection
 # --------------------------------------------------------------------------- arm marks
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, written out (the same products; ~10× faster on one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _intersect_lines(l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
-    p = np.cross(l1, l2)
+    p = _cross3(l1, l2)
     return p[:2] / p[2]
 
 
 def diagonal_center(corners_xn: np.ndarray) -> np.ndarray:
     """Intersection of the diagonals (0–2, 1–3) of a quadrilateral (4, 2): the image of the
     centre of the square (a projective invariant)."""
-    h = np.concatenate([corners_xn, np.ones((4, 1))], 1)
-    return _intersect_lines(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+    h = np.concatenate([np.asarray(corners_xn, float), np.ones((4, 1))], 1)
+    return _intersect_lines(_cross3(h[0], h[2]), _cross3(h[1], h[3]))
 
 
 def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, n_cells: int,

@@ -13,7 +13,7 @@ from pipeline.photogrammetry.geometry import Camera
 
 from .aruco import MarkerHit
 from .dots import _fit_from_edges, _symmetric, edge_points, local_homographies, measure_dots, ray_count, sample_rays
-from .homography import apply_h, apply_h_batch, fit_homography, h_jacobian
+from .homography import apply_h, apply_h_batch, fit_homography, h_jacobian, h_jacobian_batch
 from .models import BoardDetection, BoardModel, DetectorParams, DotSet, ImageDetection, extended_ring
 
 # --------------------------------------------------------------------------- one board
@@ -322,8 +322,7 @@ def _dots_beyond_grid(img: np.ndarray, cam: Camera, model: BoardModel, g: _Grow,
 
 
 def _pitch_px(Hs: np.ndarray, model: BoardModel, idx: np.ndarray, cam: Camera) -> np.ndarray:
-    J = (np.stack([h_jacobian(Hs[n], model.uv[k:k + 1])[0] for n, k in enumerate(idx)]) if len(idx)
-         else np.zeros((0, 2, 2)))
+    J = h_jacobian_batch(Hs, model.uv[np.asarray(idx, int)]) if len(idx) else np.zeros((0, 2, 2))
     J = J * np.array([cam.fx, cam.fy])[None, :, None]
     return model.pitch_mm * np.sqrt(np.abs(np.linalg.det(J)))
 

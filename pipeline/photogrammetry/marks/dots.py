@@ -11,8 +11,9 @@ import numpy as np
 
 from pipeline.photogrammetry.geometry import Camera
 
-from .homography import apply_h_batch, fit_homography, h_jacobian
+from .homography import apply_h_batch, fit_homography, h_jacobian_batch
 from .models import BoardModel, DetectorParams, DotSet
+from .stats import nanmedian_rows, nanpercentile_rows
 
 # --------------------------------------------------------------------------- dot refinement
 
@@ -49,7 +50,7 @@ def sample_rays(img: np.ndarray, cam: Camera, model: BoardModel, centers_uv: np.
     theta = 2 * np.pi * (np.arange(n_rays) + 0.5) / n_rays
     dirs = np.stack([np.cos(theta), np.sin(theta)], 1)                       # (K, 2)
     # local scale px per mm along each ray direction, from the homography and the camera
-    Jh = np.stack([h_jacobian(Hs[d], centers_uv[d:d + 1])[0] for d in range(D)])     # (D, 2, 2)
+    Jh = h_jacobian_batch(Hs, centers_uv)                                     # (D, 2, 2)
     Jpx = Jh * np.array([cam.fx, cam.fy])[None, :, None]
     scale = np.linalg.norm(np.matmul(Jpx[:, None], dirs[None, :, :, None])[..., 0], axis=-1)   # (D, K) px/mm
     r_px = model.radius_mm * np.sqrt(np.abs(np.linalg.det(Jpx)))             # (D,)
@@ -67,16 +68,23 @@ def sample_rays(img: np.ndarray, cam: Camera, model: BoardModel, centers_uv: np.
     lo, hi = -model.margin_mm, model.size_mm + model.margin_mm
     on_board = np.all((uv[..., 0] >= lo) & (uv[..., 0] <= hi[0]) & (uv[..., 1] >= lo) & (uv[..., 1] <= hi[1]), axis=-1)
     off_marker = np.ones((D, n_rays), bool)
-    margin = w_mm.max(axis=1)[:, None, None] if D else 0.0
+    margin = w_mm.max(axis=1) if D else np.zeros(0)                          # (D,)
+    reach = np.max(np.abs(rho), axis=(1, 2)) if D else np.zeros(0)            # (D,) farthest sample, mm
     for mid, corners in model.marker_corners.items():
         c = corners.mean(0)
         e1 = (corners[1] - corners[0]) / np.linalg.norm(corners[1] - corners[0])
         e2 = np.array([-e1[1], e1[0]])
-        d = uv - c
+        half = model.marker_size[mid] / 2
+        # only the dots whose rays can reach the marker's (widened) square are tested
+        near = np.flatnonzero(np.linalg.norm(centers_uv - c, axis=1)
+                              <= np.sqrt(2.0) * (half + margin) + reach + 1e-6)
+        if len(near) == 0:
+            continue
+        d = uv[near] - c
         a = np.abs(d @ e1)
         b = np.abs(d @ e2)
-        half = model.marker_size[mid] / 2
-        off_marker &= ~np.any((a <= half + margin) & (b <= half + margin), axis=-1)
+        mg = margin[near][:, None, None]
+        off_marker[near] &= ~np.any((a <= half + mg) & (b <= half + mg), axis=-1)
     mx = px[..., 0].reshape(D * n_rays, M).astype(np.float32)
     my = px[..., 1].reshape(D * n_rays, M).astype(np.float32)
     vals = cv2.remap(np.ascontiguousarray(img, np.float32), mx, my, cv2.INTER_CUBIC,
@@ -111,7 +119,7 @@ def edge_points(rs: RaySamples, smooth: bool = True, level_tol: float = 0.15
     I_out = rs.values[..., -n_end:].mean(-1)
     off = np.zeros(I_in.shape, bool)
     if smooth:      # rays around a dot: levels vary smoothly with the ray angle
-        tol = level_tol * np.abs(np.nanmedian(np.where(rs.valid, I_out - I_in, np.nan), axis=1, keepdims=True))
+        tol = level_tol * np.abs(nanmedian_rows(np.where(rs.valid, I_out - I_in, np.nan), keepdims=True))
         tol = np.nan_to_num(tol, nan=np.inf)
         I_in, off_in = _smooth_levels(I_in, rs.valid, tol)
         I_out, off_out = _smooth_levels(I_out, rs.valid, tol)
@@ -153,7 +161,7 @@ def _smooth_levels(level: np.ndarray, valid: np.ndarray, tol: np.ndarray | float
     th = 2 * np.pi * (np.arange(K) + 0.5) / K
     B = np.stack([np.ones(K), np.cos(th), np.sin(th)], 1)               # (K, 3)
     good = valid & np.isfinite(level)
-    med = np.nanmedian(np.where(good, level, np.nan), axis=1, keepdims=True)
+    med = nanmedian_rows(np.where(good, level, np.nan), keepdims=True)
     off = good & (np.abs(level - np.nan_to_num(med)) > tol)
     w = (good & ~off).astype(float)
     y = np.nan_to_num(level)
@@ -237,7 +245,7 @@ def fit_conics(uv: np.ndarray, valid: np.ndarray, center0: np.ndarray, radius: f
         if rnd == rounds:
             break
         r_in = np.where(used, np.abs(res), np.nan)
-        s = 1.4826 * np.nanmedian(np.where(used, r_in, np.nan), axis=1)
+        s = 1.4826 * nanmedian_rows(np.where(used, r_in, np.nan))
         s = np.maximum(np.nan_to_num(s, nan=1.0), 1e-4)
         used = used & (np.abs(res) <= trim_k * s[:, None])
     A, B, Dd, E, F = coef.T
@@ -326,7 +334,7 @@ def _symmetric(asym: np.ndarray, p: DetectorParams) -> np.ndarray:
     the lower quartile of the dot's rays (its noise level: noise raises all of a dot's rays
     alike, a shadow edge or an occluder only some), or below ``ray_asym_floor`` (a fraction
     of the contrast)."""
-    ref = np.nan_to_num(np.nanpercentile(asym, 25, axis=-1, keepdims=True), nan=0.0)
+    ref = np.nan_to_num(nanpercentile_rows(asym, 25, keepdims=True), nan=0.0)
     return np.isfinite(asym) & (asym <= np.maximum(p.ray_asym_k * ref, p.ray_asym_floor))
 
 
@@ -362,9 +370,8 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
     ctr_xn = apply_h_batch(Hs, np.nan_to_num(fit.center_uv, nan=0.0)[:, None, :])[:, 0]
     xy = cam.normalized_to_pixels(ctr_xn)
     # σ of the centre from the edge residuals in px (local scale along each ray)
-    Jh = np.stack([h_jacobian(Hs[d], fit.center_uv[d:d + 1] if np.all(np.isfinite(fit.center_uv[d]))
-                              else c0[d:d + 1])[0]
-                   for d in range(D)])
+    Jh = h_jacobian_batch(Hs, np.where(np.all(np.isfinite(fit.center_uv), axis=1, keepdims=True),
+                                       fit.center_uv, c0))
     Jpx = Jh * np.array([cam.fx, cam.fy])[None, :, None]
     px_per_mm = np.sqrt(np.abs(np.linalg.det(Jpx)))
     n_used = fit.used.sum(1)
@@ -396,7 +403,7 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
                    f"of the design radius")
         reasons.append(why)
         ok[d] = not why
-    ds = DotSet(model.ij[idx].copy(), xy, sigma, xy_e, ratio, n_used, np.nanmedian(contrast, axis=1)
+    ds = DotSet(model.ij[idx].copy(), xy, sigma, xy_e, ratio, n_used, nanmedian_rows(contrast)
                 if D else np.zeros(0))
     return ds, ok, reasons
 

@@ -48,3 +48,16 @@ def h_jacobian(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     return J
 
 
+
+
+def h_jacobian_batch(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Per-item homographies (D, 3, 3) differentiated at one point each (D, 2) → (D, 2, 2)
+    (:func:`h_jacobian` of item d at point d, for all d at once)."""
+    H = np.asarray(H, float)
+    p = np.asarray(p, float).reshape(-1, 2)
+    if len(p) == 0:
+        return np.zeros((0, 2, 2))
+    q = H[:, :, 0] * p[:, :1] + H[:, :, 1] * p[:, 1:2] + H[:, :, 2]                 # (D, 3)
+    w = q[:, 2]
+    J = (H[:, :2, :2] * w[:, None, None] - q[:, :2, None] * H[:, 2:3, :2]) / (w ** 2)[:, None, None]
+    return J

@@ -29,7 +29,7 @@ import numpy as np
 
 from pipeline.artifacts import Detections, write_artifact
 from pipeline.common.errors import InputFileError, SessionError
-from pipeline.common.images import read_gray
+from pipeline.common.images import decode_image, full_scale
 from pipeline.common.io import write_dots_csv, write_marks_csv, write_png
 from pipeline.common.seeding import seed_opencv
 from pipeline.common.workers import process_workers
@@ -41,9 +41,11 @@ from pipeline.photogrammetry.marks import (
     BoardModel,
     DetectorParams,
     ImageDetection,
+    MarkerHit,
     arm_mark_models,
     board_model,
     detect_image,
+    find_markers,
     overlay,
 )
 from pipeline.photogrammetry.slot_checks import distinct_images, pixel_digest
@@ -158,7 +160,11 @@ def _write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mar
 
 @dataclass(frozen=True)
 class _Task:
-    """One image to detect (and, in the last pass, to write), as sent to a worker."""
+    """One image to detect (and, in the last pass, to write), as sent to a worker.
+
+    ``pixels`` (the decoded file, its own dtype) and ``hits`` (its ArUco markers) come from the
+    first pass, so that no image is decoded or searched for markers twice; ``markers_only``
+    (a first look at a registration image) decodes it, takes its digest and finds its markers."""
 
     info: dict[str, str]
     path: str
@@ -166,6 +172,9 @@ class _Task:
     quick: bool
     seed: int
     write: bool
+    pixels: np.ndarray | None = None
+    hits: list[MarkerHit] | None = None
+    markers_only: bool = False
 
 
 @dataclass(frozen=True)
@@ -179,6 +188,19 @@ class _Shared:
     marks_dir: str
     ov_dir: str
     overlay_max_side: int
+
+
+@dataclass
+class _Out:
+    """What a task gives back: the detection (None for ``markers_only``), the image's
+    detections.json entry (when written), and, from a first look, the pixels' digest, the
+    decoded pixels and the markers, for the next pass."""
+
+    det: ImageDetection | None
+    summary: dict[str, Any] | None
+    digest: str | None
+    pixels: np.ndarray | None
+    hits: list[MarkerHit] | None
 
 
 _SHARED: _Shared | None = None
@@ -196,34 +218,48 @@ def _image_seed(seed: int, rel: str, quick: bool) -> int:
     return int(hashlib.sha256(f"{seed}/{rel}/{int(quick)}".encode()).hexdigest()[:8], 16)
 
 
-_Result = tuple[str, ImageDetection | None, dict[str, Any] | None, tuple[type, str, str] | None, float]
+def _gray(raw: np.ndarray) -> np.ndarray:
+    """Decoded pixels → float32 in [0, 1], as :func:`pipeline.common.images.read_gray` gives them."""
+    return raw.astype(np.float32) / np.float32(full_scale(raw))
+
+
+_Result = tuple[str, _Out | None, tuple[type, str, str] | None, float]
 
 
 def _detect_task(task: _Task) -> _Result:
-    """Decode, detect and (``task.write``) write one image; errors come back as values
-    (a SessionError does not survive pickling); the last item is the task's CPU time, s."""
+    """Decode (unless the pixels come with the task), detect and (``task.write``) write one
+    image; errors come back as values (a SessionError does not survive pickling); the last
+    item is the task's CPU time, s."""
     t0 = time.process_time()
     sh = _SHARED
     assert sh is not None
     rel = task.info["rel"]
     try:
-        img = read_gray(Path(task.path), rel)
-        if img.shape != (sh.size[1], sh.size[0]):
-            raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
+        first = task.pixels is None
+        raw = decode_image(Path(task.path), rel) if first else task.pixels
+        assert raw is not None
+        if raw.shape != (sh.size[1], sh.size[0]):
+            raise InputFileError(rel, f"image is {raw.shape[1]}x{raw.shape[0]}, the manifest says "
                                       f"{sh.size[0]}x{sh.size[1]}")
-        seed_opencv(task.seed)
-        det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick)
-        summary = _write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir),
-                               sh.overlay_max_side) if task.write else None
+        img = _gray(raw)
+        digest = pixel_digest(img) if first else None
+        hits = find_markers(img, sh.models, sh.arms) if task.hits is None else task.hits
+        det = summary = None
+        if not task.markers_only:
+            seed_opencv(task.seed)
+            det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick, hits=hits)
+            if task.write:
+                summary = _write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir), sh.overlay_max_side)
+        keep = first and not task.write          # a later pass needs the pixels
+        out = _Out(det, summary, digest, raw if keep else None, hits if keep else None)
     except SessionError as exc:
-        return rel, None, None, (type(exc), exc.where, exc.what), time.process_time() - t0
-    return rel, det, summary, None, time.process_time() - t0
+        return rel, None, (type(exc), exc.where, exc.what), time.process_time() - t0
+    return rel, out, None, time.process_time() - t0
 
 
-def _run_tasks(tasks: list[_Task], shared: _Shared, pools: list[Any], cpu: list[float], log: Any
-               ) -> list[tuple[ImageDetection, dict[str, Any] | None]]:
-    """The tasks' detections (and summaries) in order: in the pool's processes (``pools[0]``),
-    or here when there is none (``cpu`` collects each task's CPU time, s).
+def _run_tasks(tasks: list[_Task], shared: _Shared, pools: list[Any], cpu: list[float], log: Any) -> list[_Out]:
+    """The tasks' outputs in order: in the pool's processes (``pools[0]``), or here when there
+    is none (``cpu`` collects each task's CPU time, s).
 
     A pool whose workers cannot start (they import the parent's ``__main__``: a script read
     from stdin has none) is dropped and the images are detected here."""
@@ -240,13 +276,13 @@ def _run_tasks(tasks: list[_Task], shared: _Shared, pools: list[Any], cpu: list[
         _SHARED = shared              # OpenCV keeps its threads here: this process runs the other stages
         results = [_detect_task(t) for t in tasks]
     out = []
-    for _rel, det, summary, err, seconds in results:
+    for _rel, res, err, seconds in results:
         cpu.append(seconds)
         if err is not None:
             cls, where, what = err
             raise cls(where, what)
-        assert det is not None
-        out.append((det, summary))
+        assert res is not None
+        out.append(res)
     return out
 
 
@@ -269,16 +305,6 @@ def run(ctx: StageContext) -> StageResult:
     nominal = {side: s.camera(side) for side in ("left", "right")}
     warnings: list[str] = []
     dets: dict[str, ImageDetection] = {}
-    digests: dict[str, str] = {}
-    # (0) every image in its own slot (no copy in two slots), before any detection: each image
-    # decoded here once for its pixels' digest (the workers decode their own again)
-    for info in images:
-        img = read_gray(s.path(info["rel"]), info["rel"])
-        if img.shape != (nominal["left"].height, nominal["left"].width):
-            raise InputFileError(info["rel"], f"image is {img.shape[1]}x{img.shape[0]}, the manifest says "
-                                              f"{nominal['left'].width}x{nominal['left'].height}")
-        digests[info["rel"]] = pixel_digest(img)
-    checks = enforce([distinct_images(digests, "detect_marks")])
     marks_dir: Path = ctx.outputs["marks"]
     ov_dir: Path = ctx.outputs["marks_overlays"]
     shared = _Shared(list(models.values()), list(arms), dp, (nominal["left"].width, nominal["left"].height),
@@ -287,8 +313,10 @@ def run(ctx: StageContext) -> StageResult:
     calib = [i for i in images if i["kind"] == "calibration"]
     regis = [i for i in images if i["kind"] == "registration"]
 
-    def task(info: dict[str, str], cam: Camera, quick: bool, write: bool) -> _Task:
-        return _Task(info, str(s.path(info["rel"])), cam, quick, _image_seed(ctx.seed, info["rel"], quick), write)
+    def task(info: dict[str, str], cam: Camera, quick: bool, write: bool, first: _Out | None = None,
+             markers_only: bool = False) -> _Task:
+        return _Task(info, str(s.path(info["rel"])), cam, quick, _image_seed(ctx.seed, info["rel"], quick), write,
+                     None if first is None else first.pixels, None if first is None else first.hits, markers_only)
 
     n_workers = process_workers(len(calib) + len(regis))
     pools: list[Any] = [None]
@@ -305,14 +333,22 @@ def run(ctx: StageContext) -> StageResult:
     summary: dict[str, Any] = {}
     cpu: list[float] = []
     try:
-        # (1) calibration images with the nominal cameras
+        # (1) every image decoded once: the calibration images detected with the nominal
+        # cameras, the registration images' markers found; each image's pixel digest
         ctx.log.info("detect_marks: %d calibration images, %d worker(s)", len(calib), n_workers)
-        first = _run_tasks([task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras) for i in calib],
+        first = _run_tasks([task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras) for i in calib]
+                           + [task(i, nominal[i["side"]], False, False, markers_only=True) for i in regis],
                            shared, pools, cpu, ctx.log)
-        for info, (det, summ) in zip(calib, first):
-            dets[info["rel"]] = det
-            if summ is not None:
-                summary[info["rel"]] = summ
+        looks = {info["rel"]: out for info, out in zip(calib + regis, first)}
+        # every image in its own slot (no copy in two slots), before anything is written from
+        # the refitted cameras
+        checks = enforce([distinct_images({rel: str(o.digest) for rel, o in looks.items()}, "detect_marks")])
+        for info in calib:
+            out = looks[info["rel"]]
+            assert out.det is not None
+            dets[info["rel"]] = out.det
+            if out.summary is not None:
+                summary[info["rel"]] = out.summary
         # (2) camera prefit (the lens model for the detector only)
         cams = dict(nominal)
         prefit: dict[str, Any] = {}
@@ -325,20 +361,24 @@ def run(ctx: StageContext) -> StageResult:
             else:
                 prefit[side] = {"used": False, "reason": "disabled"}
         # (3) every image again with the refitted cameras (a calibration image whose camera is
-        # unchanged keeps its first detection); outputs image by image
+        # unchanged keeps its first detection), from the pixels and markers of (1); outputs
+        # image by image
         again = [i for i in calib if i["rel"] not in summary and cams[i["side"]] is not nominal[i["side"]]]
         keep = [i for i in calib if i["rel"] not in summary and i not in again]
         ctx.log.info("detect_marks: %d calibration images again, %d registration images",
                      len(again), len(regis))
         todo = again + regis
-        for info, (det, summ) in zip(todo, _run_tasks([task(i, cams[i["side"]], False, True) for i in todo],
-                                                      shared, pools, cpu, ctx.log)):
-            dets[info["rel"]] = det
-            assert summ is not None
-            summary[info["rel"]] = summ
+        for info, out in zip(todo, _run_tasks([task(i, cams[i["side"]], False, True, looks[i["rel"]]) for i in todo],
+                                              shared, pools, cpu, ctx.log)):
+            assert out.det is not None and out.summary is not None
+            dets[info["rel"]] = out.det
+            summary[info["rel"]] = out.summary
         for info in keep:        # the first pass stands: its image is written here
-            img = read_gray(s.path(info["rel"]), info["rel"])
-            summary[info["rel"]] = _write_image(info, dets[info["rel"]], img, marks_dir, ov_dir, p.overlay_max_side)
+            raw = looks[info["rel"]].pixels
+            assert raw is not None
+            summary[info["rel"]] = _write_image(info, dets[info["rel"]], _gray(raw), marks_dir, ov_dir,
+                                                p.overlay_max_side)
+        looks.clear()
     finally:
         if pools[0] is not None:
             pools[0].shutdown(cancel_futures=True)

@@ -42,7 +42,7 @@ from .dots import (
     sample_rays,
 )
 from .homography import apply_h, apply_h_batch, fit_homography, h_jacobian
-from .image import detect_image, object_pose, predict_board
+from .image import detect_image, find_markers, object_pose, predict_board
 from .models import (
     ArmMarkModel,
     BoardDetection,
@@ -84,6 +84,7 @@ __all__ = [
     "edge_points",
     "extended_ring",
     "fit_conics",
+    "find_markers",
     "fit_homography",
     "grow_board",
     "h_jacobian",

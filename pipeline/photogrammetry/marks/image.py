@@ -20,9 +20,33 @@ from .models import ArmMarkModel, BoardDetection, BoardModel, DetectorParams, Im
 # --------------------------------------------------------------------------- one image
 
 
+def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Sequence[ArmMarkModel]
+                 ) -> list[MarkerHit]:
+    """The ArUco markers of one image (every dictionary the boards and the arm use), with the
+    second looks for a blurred image and for shadowed arm marks.
+
+    They depend on the pixels only (no camera model), so a second detection pass of the same
+    image with another camera can reuse them (:func:`detect_image`'s ``hits``).
+
+    Parameters
+    ----------
+    img : (H, W) float32 image in [0, 1]
+    """
+    u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
+    hits = detect_aruco(u8, dicts)
+    if not hits:    # a blurred image: with any marker found, boards ArUco misses are placed by PnP instead
+        expected = {(b.dictionary, i) for b in boards for i in b.marker_ids} | {(m.dictionary, m.id)
+                                                                               for m in arm_marks}
+        hits = retry_blurred_markers(u8, hits, expected)
+    hits += retry_shadowed_marks(u8, hits, arm_marks)
+    return hits
+
+
 @_quiet
 def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[BoardModel],
-                 arm_marks: Sequence[ArmMarkModel], p: DetectorParams, quick: bool = False) -> ImageDetection:
+                 arm_marks: Sequence[ArmMarkModel], p: DetectorParams, quick: bool = False,
+                 hits: Sequence[MarkerHit] | None = None) -> ImageDetection:
     """Detect the boards' dots and the arm marks in one image.
 
     Parameters
@@ -34,16 +58,11 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         Camera model used for the distortion (nominal, or a prefit).
     quick : bool
         A first pass (see :func:`detect_board`).
+    hits : list of MarkerHit, optional
+        This image's markers from :func:`find_markers` (an earlier pass); found here when None.
     """
     det = ImageDetection(image)
-    u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
-    hits = detect_aruco(u8, dicts)
-    if not hits:    # a blurred image: with any marker found, boards ArUco misses are placed by PnP instead
-        expected = {(b.dictionary, i) for b in boards for i in b.marker_ids} | {(m.dictionary, m.id)
-                                                                               for m in arm_marks}
-        hits = retry_blurred_markers(u8, hits, expected)
-    hits += retry_shadowed_marks(u8, hits, arm_marks)
+    hits = find_markers(img, boards, arm_marks) if hits is None else list(hits)
     owner: dict[tuple[str, int], tuple[str, str]] = {}
     for b in boards:
         for i in b.marker_ids:

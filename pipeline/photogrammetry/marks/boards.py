@@ -106,6 +106,7 @@ def dark_blob_centres(img: np.ndarray, centers_px: np.ndarray, window_px: np.nda
     h, w = img.shape
     out = np.full((len(centers_px), 2), np.nan)
     sig = max(0.8, 0.5 * radius_px)
+    grids: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     for n, ((x, y), win) in enumerate(zip(np.asarray(centers_px, float), np.asarray(window_px, float))):
         inner = int(np.ceil(win))
         half = inner + int(np.ceil(2 * radius_px)) + 1
@@ -118,16 +119,32 @@ def dark_blob_centres(img: np.ndarray, centers_px: np.ndarray, window_px: np.nda
         sub = sm[half - inner:half + inner + 1, half - inner:half + inner + 1]
         iy, ix = np.unravel_index(int(np.argmin(sub)), sub.shape)
         iy, ix = iy + half - inner, ix + half - inner
-        dark, white = float(sm[iy, ix]), float(np.percentile(patch, 90))
+        dark, white = float(sm[iy, ix]), _percentile90(patch)
         if white - dark < min_contrast * white:
             continue
-        yy, xx = np.mgrid[0:patch.shape[0], 0:patch.shape[1]]
+        if patch.shape not in grids:
+            grids[patch.shape] = tuple(np.mgrid[0:patch.shape[0], 0:patch.shape[1]])  # type: ignore[assignment]
+        yy, xx = grids[patch.shape]
         disk = (xx - ix) ** 2 + (yy - iy) ** 2 <= (1.5 * radius_px + 1.5) ** 2
         wgt = np.where(disk, np.clip(0.5 * (dark + white) - patch, 0, None), 0.0)
         tot = float(wgt.sum())
         if tot > 0:
             out[n] = [x0 + float((wgt * xx).sum()) / tot, y0 + float((wgt * yy).sum()) / tot]
     return out
+
+
+def _percentile90(a: np.ndarray) -> float:
+    """``np.percentile(a, 90)`` (numpy's linear method, its interpolation formula) from one
+    partial sort."""
+    flat = a.ravel()
+    n = flat.size
+    virtual = n * 0.9 + (1.0 + 0.9 * (1.0 - 1.0 - 1.0)) - 1
+    i0 = int(np.floor(virtual))
+    i1 = min(i0 + 1, n - 1)
+    part = np.partition(flat, [i0, i1])
+    lo, hi = part[i0], part[i1]
+    g = virtual - i0
+    return float(hi - (hi - lo) * (1 - g)) if g >= 0.5 else float(lo + (hi - lo) * g)
 
 
 def snap_homography(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, idx: np.ndarray,

@@ -296,15 +296,20 @@ def local_homographies(model: BoardModel, idx: np.ndarray, found_ij: np.ndarray,
         Leave the dot itself out (for the leave-one-out check).
     """
     out = np.repeat(fallback[None], len(idx), axis=0)
-    for n, k in enumerate(idx):
-        d = np.max(np.abs(found_ij - model.ij[k]), axis=1)
+    if len(idx) == 0 or len(found_ij) == 0:
+        return out
+    found_ij = np.asarray(found_ij)
+    # (D, F) Chebyshev grid distances, once for all the requested dots
+    dist = np.max(np.abs(found_ij[None, :, :] - model.ij[np.asarray(idx, int)][:, None, :]), axis=2)
+    for n in range(len(idx)):
+        d = dist[n]
         for r in (reach, 2 * reach):
             sel = d <= r
             if exclude_self:
                 sel &= d > 0
-            if sel.sum() >= 6:
+            if np.count_nonzero(sel) >= 6:
                 ij = found_ij[sel]
-                if np.ptp(ij[:, 0]) > 0 and np.ptp(ij[:, 1]) > 0:
+                if ij[:, 0].min() < ij[:, 0].max() and ij[:, 1].min() < ij[:, 1].max():
                     H = fit_homography(found_uv[sel], found_xn[sel])
                     if H is not None:
                         out[n] = H

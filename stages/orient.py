@@ -28,6 +28,7 @@ from pipeline.artifacts.base import CheckRec
 from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.io import atomic_write_text, read_json, read_table_csv
 from pipeline.common.seeding import seed_opencv
+from pipeline.common.workers import blas_threads
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.adjustment import (
     CAMERA_PARAMS,
@@ -279,6 +280,12 @@ def stereo_rows(s: Session, adj: Adjustment, poses: dict[tuple[str, str], PnpPos
 
 
 def run(ctx: StageContext) -> StageResult:
+    """The joint adjustment: interior, relative and exterior orientation from the test object."""
+    with blas_threads(1):       # small dense solves: a BLAS thread pool only spins (workers.blas_threads)
+        return _run(ctx)
+
+
+def _run(ctx: StageContext) -> StageResult:
     """The joint adjustment: interior, relative and exterior orientation from the test object."""
     seed_opencv(ctx.seed)
     s = ctx.session

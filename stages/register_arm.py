@@ -19,6 +19,7 @@ from pipeline.artifacts.base import CheckRec
 from pipeline.common.errors import StageFailure
 from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
+from pipeline.common.workers import blas_threads
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.checks import enforce
 from pipeline.photogrammetry.kinematics import command_to_oskm
@@ -167,6 +168,12 @@ def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, p
 
 
 def run(ctx: StageContext) -> StageResult:
+    """Register the arm: per-pose GZU centres in OSK, then OSK → OSKM (+ radial error)."""
+    with blas_threads(1):       # small dense solves: a BLAS thread pool only spins (workers.blas_threads)
+        return _run(ctx)
+
+
+def _run(ctx: StageContext) -> StageResult:
     """Register the arm: per-pose GZU centres in OSK, then OSK → OSKM (+ radial error)."""
     seed_opencv(ctx.seed)
     m = ctx.session.manifest

@@ -15,8 +15,12 @@ use it seed every task on its own).
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 MAX_WORKERS = 8
 """Most workers used however many cores there are (the stages have 18-30 independent tasks)."""
@@ -59,3 +63,53 @@ def process_workers(tasks: int | None = None) -> int:
     if multiprocessing.current_process().daemon:
         return 1
     return worker_count(tasks)
+
+
+# --------------------------------------------------------------------------- BLAS threads
+
+_BLAS_SYMBOLS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+                 ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+                 ("openblas_set_num_threads", "openblas_get_num_threads"))
+
+
+def _openblas_handles() -> list[tuple[Any, Any]]:
+    """(set, get) thread-count functions of every OpenBLAS this process has loaded (numpy's,
+    scipy's, OpenCV's each bundle one); empty where /proc/self/maps is not available."""
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.split()[-1].lower()})
+    except OSError:
+        return []
+    out = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for set_name, get_name in _BLAS_SYMBOLS:
+            fset, fget = getattr(lib, set_name, None), getattr(lib, get_name, None)
+            if fset is not None and fget is not None:
+                fset.argtypes = [ctypes.c_int]
+                out.append((fset, fget))
+                break
+    return out
+
+
+@contextmanager
+def blas_threads(n: int = 1) -> Iterator[None]:
+    """Run the block with OpenBLAS limited to ``n`` threads, then restore the counts.
+
+    For small dense problems (an adjustment's 3·10³ × 40 Jacobian, SVD'd at every trust-region
+    step) a BLAS thread pool costs more than it gives: its threads spin waiting for work, and
+    on a shared 2-core machine they wait for the core the other thread holds (15 SVDs: 0.15 s
+    CPU with one thread, 5 s CPU and 18 s wall with two, measured under load). The results
+    are the same to rounding."""
+    handles = _openblas_handles()
+    before = [int(get()) for _, get in handles]
+    try:
+        for fset, _ in handles:
+            fset(int(n))
+        yield
+    finally:
+        for (fset, _), k in zip(handles, before):
+            fset(k)

@@ -23,19 +23,23 @@ import re
 import resource
 import shutil
 import sys
+import threading
 import time
 import tomllib
 import traceback
 import uuid
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pipeline import __version__
 from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.errors import OutputError, SessionError, StageFailure
 from pipeline.common.io import WRITE_ERRNOS, atomic_write_text, file_lock, output_error, read_json, write_json
+from pipeline.common.workers import worker_count
 from pipeline.engine.config import (
     PROJECT_ROOT,
     PipelineDef,
@@ -50,6 +54,7 @@ from pipeline.engine.stage import StageContext, StageResult
 from pipeline.session.manifest import MANIFEST, Session, load_session
 
 log = logging.getLogger("pipeline")
+_T = TypeVar("_T")
 
 STATE_FILE = "state.json"          # run:state.json, this run's live state (not hashed)
 
@@ -74,6 +79,18 @@ class StageRecord:
     reason: str = ""
     seconds: float = 0.0
     cache_key: str | None = None
+
+
+@dataclass
+class _Pending:
+    """A stage that must run: its inputs, cache key and why (``Runner._prepare``)."""
+
+    stage: StageDef
+    paths: dict[str, Path]
+    inputs: dict[str, str]
+    key: str
+    parts: dict[str, str]
+    why: str
 
 
 @dataclass
@@ -277,6 +294,30 @@ def prepare_out(out: Path, root: Path, input_folders: tuple[str, ...]) -> None:
 # --------------------------------------------------------------------------- the runner
 
 
+def _in_order(d: dict[str, Any], order: Any) -> dict[str, Any]:
+    """``d`` with the keys in ``order`` first, in that order (stages finish in any order)."""
+    return {**{n: d[n] for n in order if n in d}, **{n: v for n, v in d.items() if n not in order}}
+
+
+def _call(in_thread: bool, fn: Callable[..., _T], *args: Any) -> Future[_T]:
+    """``fn(*args)`` as a future: run here at once, or in a new daemon thread (so that an
+    interrupted run exits without waiting for a stage to end, as it did with one thread)."""
+    fut: Future[_T] = Future()
+
+    def target() -> None:
+        fut.set_running_or_notify_cancel()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed over to the caller with the result
+            fut.set_exception(exc)
+
+    if in_thread:
+        threading.Thread(target=target, daemon=True, name=f"stage-{getattr(args[0], 'name', '')}").start()
+    else:
+        target()
+    return fut
+
+
 class Runner:
     """Runs the pipeline on one session folder."""
 
@@ -463,48 +504,8 @@ class Runner:
         self.hashes = HashCache(self.prev.get("hash_cache"))
         stages_state: dict[str, Any] = dict(self.prev.get("stages", {}))
         selected = set(self._selected())
-        failure: SessionError | None = None
-        failed: set[str] = set()
-        bug: BaseException | None = None
         final = self.pipe.final_stage
-        for name, s in self.pipe.stages.items():
-            if name == final:
-                continue
-            if name not in selected:
-                self.records[name] = StageRecord("not_run", "not selected")
-                continue
-            blocked = [u for u in self.pipe.upstream(name) if u in failed]
-            if blocked:
-                self.records[name] = StageRecord("blocked", f"upstream stage {blocked[0]} failed")
-                log.info("[%s] not run: upstream stage %s failed", name, blocked[0])
-                failed.add(name)
-                continue
-            try:
-                try:
-                    rec = self._stage(s, session, stages_state)
-                except OSError as exc:      # a write no checked writer made (a library's own), failing
-                    if exc.errno not in WRITE_ERRNOS:
-                        raise
-                    raise output_error(exc.filename or self.out, exc) from None
-            except SessionError as exc:
-                failure = failure or exc
-                failed.add(name)
-                self.records[name] = StageRecord("failed", exc.line())
-                stages_state[name] = {"status": "failed", "reason": exc.line()}
-                try:
-                    stages_state[name]["params"] = resolved_params(s)   # what the failed attempt used
-                except SessionError:
-                    pass                                               # the parameters were the failure
-                log.info("[%s] failed: %s", name, exc.line())
-                continue
-            except Exception as exc:  # a bug: record, render the report, then re-raise
-                bug = exc
-                failed.add(name)
-                self.records[name] = StageRecord("failed", f"internal error: {exc!r}")
-                stages_state[name] = {"status": "failed", "reason": f"internal error: {exc!r}"}
-                log.error("[%s] internal error:\n%s", name, traceback.format_exc())
-                break
-            self.records[name] = rec
+        failure, bug = self._run_stages(session, stages_state, selected)
         if final is not None and (final in selected or failure or bug):
             late = self._final(final, session, stages_state,
                                failure or (SessionError("internal error", repr(bug)) if bug else None))
@@ -525,8 +526,97 @@ class Runner:
                 code = 3
         return RunOutcome(code, self.out, self.records, failure)
 
-    def _stage(self, s: StageDef, session: Session, stages_state: dict[str, Any],
-               state_file: Path | None = None) -> StageRecord:
+    def _run_stages(self, session: Session, stages_state: dict[str, Any],
+                    selected: set[str]) -> tuple[SessionError | None, BaseException | None]:
+        """Run every selected stage but the final one; independent stages side by side.
+
+        A stage starts when every stage it depends on (``PipelineDef.upstream``) has finished;
+        at most :func:`pipeline.common.workers.worker_count` stages run at once (``LUNAPIPE_WORKERS``;
+        1: one after another, in the pipeline's order). Stages run in worker threads; everything
+        else (cache keys, commits, ``run.json``) happens here, in this thread, one stage at a
+        time. Outputs do not depend on the order: a stage reads only its declared inputs and
+        seeds its own generators (OpenCV's is per thread). Returns (the failure of the earliest
+        failed stage in pipeline order, the internal error that stopped the run, if any).
+        """
+        final = self.pipe.final_stage
+        order = [n for n in self.pipe.stages if n != final]
+        todo = [n for n in order if n in selected]
+        for n in order:
+            if n not in selected:
+                self.records[n] = StageRecord("not_run", "not selected")
+        ups = {n: [u for u in self.pipe.upstream(n) if u in todo] for n in todo}
+        done: set[str] = set()
+        failed: set[str] = set()
+        failures: dict[str, SessionError] = {}
+        bug: BaseException | None = None
+        budget = worker_count()
+        running: dict[Future[tuple[StageResult, float, list[tuple[Path, Path]]]], tuple[str, _Pending]] = {}
+
+        def settle(name: str, exc: BaseException) -> None:
+            nonlocal bug
+            failed.add(name)
+            done.add(name)
+            if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:   # a library's own write, failing
+                exc = output_error(exc.filename or self.out, exc)
+            if isinstance(exc, SessionError):
+                failures[name] = exc
+                self.records[name] = StageRecord("failed", exc.line())
+                stages_state[name] = {"status": "failed", "reason": exc.line()}
+                try:
+                    stages_state[name]["params"] = resolved_params(self.pipe.stages[name])   # what it used
+                except SessionError:
+                    pass                                               # the parameters were the failure
+                log.info("[%s] failed: %s", name, exc.line())
+                return
+            bug = bug or exc   # a bug: record, let running stages finish, render the report, re-raise
+            self.records[name] = StageRecord("failed", f"internal error: {exc!r}")
+            stages_state[name] = {"status": "failed", "reason": f"internal error: {exc!r}"}
+            log.error("[%s] internal error:\n%s", name,
+                      "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
+
+        while todo or running:
+            for name in list(todo):
+                if bug is not None or len(running) >= budget:
+                    break
+                if not all(u in done for u in ups[name]):
+                    continue
+                todo.remove(name)
+                blocked = [u for u in ups[name] if u in failed]
+                if blocked:
+                    self.records[name] = StageRecord("blocked", f"upstream stage {blocked[0]} failed")
+                    log.info("[%s] not run: upstream stage %s failed", name, blocked[0])
+                    failed.add(name)
+                    done.add(name)
+                    continue
+                try:
+                    job = self._prepare(self.pipe.stages[name], stages_state)
+                except Exception as exc:
+                    settle(name, exc)
+                    continue
+                if isinstance(job, StageRecord):
+                    self.records[name] = job
+                    done.add(name)
+                    continue
+                running[_call(budget > 1, self._execute, job.stage, session, job.paths)] = (name, job)
+            if not running:
+                if bug is not None or not todo or not any(all(u in done for u in ups[n]) for n in todo):
+                    break          # (the last: cannot happen, the stages are in execution order)
+                continue           # a stage settled in this thread: its dependents may be ready
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in sorted(finished, key=lambda f: order.index(running[f][0])):
+                name, job = running.pop(fut)
+                try:
+                    self.records[name] = self._finish(job, *fut.result(), session, stages_state)
+                    done.add(name)
+                except Exception as exc:
+                    settle(name, exc)
+        self.records = {n: self.records[n] for n in self.pipe.stages if n in self.records}
+        first = next((failures[n] for n in order if n in failures), None)
+        return first, bug
+
+    def _prepare(self, s: StageDef, stages_state: dict[str, Any],
+                 state_file: Path | None = None) -> _Pending | StageRecord:
+        """The stage's inputs and cache key: a record when it may be skipped, else what to run."""
         paths, missing = self._input_paths(s, state_file)
         if missing:
             ref = missing[0]
@@ -543,22 +633,35 @@ class Runner:
                 stages_state[s.name]["params"] = resolved_params(s)
             return StageRecord("skipped", "unchanged", stages_state[s.name].get("seconds", 0.0), key)
         log.info("[%s] running: %s", s.name, why)
-        result, seconds, moves = self._execute(s, session, paths)
+        return _Pending(s, paths, inputs, key, parts, why)
+
+    def _finish(self, job: _Pending, result: StageResult, seconds: float, moves: list[tuple[Path, Path]],
+                session: Session, stages_state: dict[str, Any]) -> StageRecord:
+        """Commit a stage's staged outputs and record it (``run.json`` is written at once)."""
+        s = job.stage
         _commit(self.out, moves)
         for w in result.warnings:
             log.warning("warning: %s: %s", s.name, w)
         stages_state[s.name] = {
-            "status": "ran", "reason": why, "seconds": round(seconds, 3), "cache_key": key,
+            "status": "ran", "reason": job.why, "seconds": round(seconds, 3), "cache_key": job.key,
             "peak_rss_mb_so_far": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "key_parts": parts, "declared_params": _declared_hash(s), "params": resolved_params(s),
-            "inputs": inputs, "stale": False,
+            "key_parts": job.parts, "declared_params": _declared_hash(s), "params": resolved_params(s),
+            "inputs": job.inputs, "stale": False,
             "outputs": {a: self.hashes.path(self.artifact_path(a)) for a in s.outputs},
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
         # persist after every stage: a later kill keeps this stage's cache entry
         self._write_run_json(session, stages_state)
         log.info("[%s] done in %.2f s", s.name, seconds)
-        return StageRecord("ran", why, seconds, key)
+        return StageRecord("ran", job.why, seconds, job.key)
+
+    def _stage(self, s: StageDef, session: Session, stages_state: dict[str, Any],
+               state_file: Path | None = None) -> StageRecord:
+        """Prepare, run (in this thread) and commit one stage."""
+        job = self._prepare(s, stages_state, state_file)
+        if isinstance(job, StageRecord):
+            return job
+        return self._finish(job, *self._execute(s, session, job.paths), session, stages_state)
 
     def _final(self, name: str, session: Session, stages_state: dict[str, Any],
                failure: SessionError | None) -> SessionError | None:
@@ -631,8 +734,8 @@ class Runner:
                     sess_inputs[p.relative_to(self.root).as_posix()] = self.hashes.file(p)
         write_json(self.out / "run.json", {
             "pipeline": str(self.pipe.source), "preset": self.opt.preset, "packages": package_versions(),
-            "inputs": sess_inputs,
-            "stages": stages_state, "last_run": {n: vars(r) for n, r in self.records.items()},
+            "inputs": sess_inputs, "stages": _in_order(stages_state, self.pipe.stages),
+            "last_run": {n: vars(r) for n, r in self.records.items()},
             "warnings": self.warnings, "images_checked": self._images_checked(session, sess_inputs),
             "hash_cache": self.hashes.table}, session.id)
 

@@ -368,6 +368,22 @@ class DemGridInfo:
     shape: tuple[int, int]
 
 
+def _bilinear(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> float | None:
+    """Bilinear DEM value at OSKM (x, y) (as :func:`dem_height`, without the spread); None when
+    the point is outside the DEM or one of its four cells is unknown."""
+    fc = (x - info.origin_mm[0]) / info.cell_mm
+    fr = (y - info.origin_mm[1]) / info.cell_mm
+    rows, cols = dem.shape
+    if not (0 <= fc <= cols - 1 and 0 <= fr <= rows - 1):
+        return None
+    c0, r0 = min(int(fc), cols - 2), min(int(fr), rows - 2)
+    u, v = fc - c0, fr - r0
+    q = dem[r0:r0 + 2, c0:c0 + 2].astype(float)
+    if not np.all(np.isfinite(q)):
+        return None
+    return float(q[0, 0] * (1 - u) * (1 - v) + q[0, 1] * u * (1 - v) + q[1, 0] * (1 - u) * v + q[1, 1] * u * v)
+
+
 def dem_height(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> tuple[float, float] | str:
     """Bilinear DEM height at OSKM (x, y) and the spread (mm) of the 4×4 neighbourhood of the
     nearest cell (one cell before it, two after, per axis) about a fitted plane; a reason string
@@ -416,8 +432,8 @@ def dem_slope(dem: np.ndarray, info: DemGridInfo, x: float, y: float) -> np.ndar
     """(2,) DEM slope (dz/dx, dz/dy) at OSKM (x, y) by central differences over one cell; zero
     where a neighbour has no height."""
     h = info.cell_mm / 2
-    v = [dem_height(dem, info, x + dx, y + dy) for dx, dy in ((h, 0), (-h, 0), (0, h), (0, -h))]
-    z = [q[0] for q in v if not isinstance(q, str)]
+    v = [_bilinear(dem, info, x + dx, y + dy) for dx, dy in ((h, 0), (-h, 0), (0, h), (0, -h))]
+    z = [q for q in v if q is not None]
     if len(z) < 4:
         return np.zeros(2)
     return np.array([(z[0] - z[1]) / (2 * h), (z[2] - z[3]) / (2 * h)])
@@ -523,9 +539,9 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
             continue
         s = max(sigma_floor_mm, hz[1])
         if sig_img is not None:
-            sv = dem_height(sig_img, info, *nearest_cell_centre(info, x, y))   # the pick's cell's, as compute_targets
-            if not isinstance(sv, str) and math.isfinite(sv[0]):
-                s = max(s, sv[0])
+            sv = _bilinear(sig_img, info, *nearest_cell_centre(info, x, y))   # the pick's cell's, as compute_targets
+            if sv is not None and math.isfinite(sv):
+                s = max(s, sv)
         pts.append((x, y, hz[0]))
         where.append(i)
         sz.append(s)

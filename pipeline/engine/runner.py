@@ -40,6 +40,7 @@ from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.errors import OutputError, SessionError, StageFailure
 from pipeline.common.io import WRITE_ERRNOS, atomic_write_text, file_lock, output_error, read_json, write_json
 from pipeline.common.workers import worker_count
+from pipeline.engine.ahead import checked_ahead
 from pipeline.engine.config import (
     PROJECT_ROOT,
     PipelineDef,
@@ -483,7 +484,8 @@ class Runner:
         return known
 
     def run(self) -> RunOutcome:
-        session = load_session(self.root, known_images=self._known_images())   # refusals: nothing written yet
+        session = load_session(self.root, known_images=checked_ahead(self.root, self._known_images()))
+        # (refusals: nothing written yet)
         self.warnings = list(session.warnings)
         for w in self.warnings:
             log.warning("warning: %s", w)

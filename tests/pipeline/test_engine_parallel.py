@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from pipeline.common.errors import InputFileError
 from pipeline.engine.config import load_pipeline
 from pipeline.engine.runner import RunOptions, run_session
 from tests.conftest import write_minimal_session
@@ -123,3 +124,33 @@ def test_internal_error_lets_running_stages_finish(tmp_path, monkeypatch):
     assert rj["stages"]["make_b"]["status"] == "failed" and rj["stages"]["make_d"]["status"] == "ran"
     assert (session / "out" / "d.txt").is_file() and (session / "out" / "r.txt").is_file()
     assert "make_c" not in rj["stages"]
+
+
+def test_images_checked_ahead_refuse_as_one_thread(tmp_path, monkeypatch):
+    """The session's images are checked side by side before the run; with two broken images
+    the refusal names the one a single thread names (the first in the manifest's order), and a
+    quality warning is the same whatever the worker count."""
+    import cv2
+    import numpy as np
+
+    from pipeline.engine.ahead import checked_ahead
+    from pipeline.session.manifest import load_session
+
+    cfg = _config(tmp_path)
+    lines = {}
+    for workers in (1, 2):
+        s = write_minimal_session(tmp_path / f"w{workers}")
+        flat = cv2.imread(str(s / "survey" / "left.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(s / "survey" / "left.png"), np.zeros_like(flat))     # black: a quality warning
+        plain = load_session(s).warnings
+        monkeypatch.setenv("LUNAPIPE_WORKERS", str(workers))
+        assert load_session(s, known_images=checked_ahead(s, lambda rel: None)).warnings == plain and plain
+        rels = sorted(p.relative_to(s).as_posix() for p in (s / "registration").rglob("*.png"))
+        rels += sorted(p.relative_to(s).as_posix() for p in (s / "calibration").rglob("*.png"))
+        for rel in (rels[-1], rels[0]):
+            (s / rel).write_bytes(b"not a png")
+        with pytest.raises(InputFileError) as err:
+            _run(s, cfg, workers, monkeypatch)
+        assert not (s / "out").exists()
+        lines[workers] = err.value.line()
+    assert lines[1] == lines[2] and "calibration/" in lines[1], lines

@@ -11,6 +11,9 @@ atomic outputs.
   so outputs are never partial or mixed. A failed stage leaves earlier outputs as they were.
 * Stages downstream of a stage that failed are not run; independent stages still are. The
   report is rendered whatever happens.
+* Independent stages run side by side (:meth:`Runner._run_stages`): at most
+  :func:`pipeline.common.workers.worker_count` at once (``LUNAPIPE_WORKERS``; 1: one after
+  another, in the pipeline's order, as before); the outputs, cache keys and records are the same.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ from pipeline.common.images import read_gray
 from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.photogrammetry.geometry import triangulate_pixels
 from pipeline.photogrammetry.propagation import chain_covariance, chain_state, radius_sigma
 from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
 from pipeline.photogrammetry.targets import (
@@ -37,7 +38,6 @@ from pipeline.photogrammetry.targets import (
     epipolar_residual_px,
     frames_of,
     nearest_cell_centre,
-    pick_to_oskm,
     placement_grid,
     placement_point,
     reachability,
@@ -78,35 +78,51 @@ class Params(StageParams):
     explorer (``targets.json: placement_grid``; 0 writes none)."""
 
 
-def _solve(rig: Rig, reg: Registration, meas: np.ndarray, parts: dict[str, np.ndarray], state, limits,
-           s0: float, dr0: float) -> dict[str, Any]:
-    """Point, covariance (split by source), command and placement of one pick pair.
+def _solve_many(rig: Rig, reg: Registration, picks: list[tuple[np.ndarray, dict[str, np.ndarray]]], state, limits,
+                s0: float, dr0: float) -> list[dict[str, Any]]:
+    """Point, covariance (split by source), command and placement of each pick pair.
 
-    ``parts`` maps a measurement source (``picks``, ``matching``) to its (4, 4) covariance."""
+    ``picks`` holds per pair its measurements ``[xl, yl, xr, yr]`` px and a map from each
+    measurement source (``picks``, ``matching``) to its (4, 4) covariance. The pairs are
+    propagated together: one chain Jacobian over the stacked outputs (each pair's outputs
+    depend on its own pixels only, so each pair's block is its own propagation), so the rig
+    and registration are perturbed once for all pairs, not once per pair."""
+    if not picks:
+        return []
+    n = len(picks)
+    meas = np.concatenate([m for m, _ in picks])
+    meas_cov = np.zeros((4 * n, 4 * n))
+    for i, (_, parts) in enumerate(picks):
+        meas_cov[4 * i:4 * i + 4, 4 * i:4 * i + 4] = np.sum(np.stack(list(parts.values())), axis=0)
+
     def f(r: Rig, g: Registration, m: np.ndarray) -> np.ndarray:
-        x = pick_to_oskm(r, g, m)
-        return np.concatenate([x, placement_point(x, g, s0, dr0)])
+        q = m.reshape(n, 4)
+        X, _ = triangulate_pixels(q[:, :2], q[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
+        x = g.osk_to_oskm.apply(X)
+        return np.hstack([x, np.stack([placement_point(xi, g, s0, dr0) for xi in x])]).ravel()
 
-    X_osk, gap = triangulate_osk(meas[:2], meas[2:], rig)
-    fr = frames_of(X_osk, rig, reg)
-    cmd = command_for_point(fr["xyz_oskm"], reg)
-    ok, why = reachability(cmd, limits)
-    meas_cov = np.sum(np.stack(list(parts.values())), axis=0)
-    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4, 0.3))
-    c = cov.total
-    a, p = slice(0, 3), slice(3, 6)
+    _, cov = chain_covariance(f, rig, reg, meas, meas_cov, state, meas_steps=np.full(4 * n, 0.3))
     assert cov.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
-    Ja = cov.meas_jacobian[a]
-    fixed = cov.reg_fixed[a, a]
-    cov_parts = {"rig": cov.rig[a, a], "registration": cov.reg[a, a] - fixed, "fixed_radial_terms": fixed,
-                 **{k: Ja @ v @ Ja.T for k, v in parts.items()}}
-    out = {**fr, "cov_oskm": c[a, a], "sigma_mm": radius_sigma(c[a, a]),
-           "cov_parts_oskm": cov_parts, "command": cmd.to_json(), "reachable": ok,
-           "placement_cov_oskm": c[p, p], "placement_sigma_mm": radius_sigma(c[p, p]),
-           "placement_radius_3sigma_mm": 3.0 * radius_sigma(c[p, p]),
-           "ray_gap_mm": gap, "pick_left": meas[:2], "pick_right": meas[2:]}
-    if why:
-        out["reason"] = why
+    c = cov.total
+    out = []
+    for i, (m, parts) in enumerate(picks):
+        a, p = slice(6 * i, 6 * i + 3), slice(6 * i + 3, 6 * i + 6)
+        X_osk, gap = triangulate_osk(m[:2], m[2:], rig)
+        fr = frames_of(X_osk, rig, reg)
+        cmd = command_for_point(fr["xyz_oskm"], reg)
+        ok, why = reachability(cmd, limits)
+        Ja = cov.meas_jacobian[a, 4 * i:4 * i + 4]
+        fixed = cov.reg_fixed[a, a]
+        cov_parts = {"rig": cov.rig[a, a], "registration": cov.reg[a, a] - fixed, "fixed_radial_terms": fixed,
+                     **{k: Ja @ v @ Ja.T for k, v in parts.items()}}
+        e = {**fr, "cov_oskm": c[a, a], "sigma_mm": radius_sigma(c[a, a]),
+             "cov_parts_oskm": cov_parts, "command": cmd.to_json(), "reachable": ok,
+             "placement_cov_oskm": c[p, p], "placement_sigma_mm": radius_sigma(c[p, p]),
+             "placement_radius_3sigma_mm": 3.0 * radius_sigma(c[p, p]),
+             "ray_gap_mm": gap, "pick_left": m[:2], "pick_right": m[2:]}
+        if why:
+            e["reason"] = why
+        out.append(e)
     return out
 
 
@@ -124,6 +140,9 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
     s2 = params.pick_sigma_px ** 2
     radius = max(3, int(round(params.patch_radius_px * rig.left.width / 1024)))
     up_osk = reg.osk_to_oskm.R.T @ np.array([0.0, 0.0, 1.0])   # the working area is roughly level
+    raw_in: list[tuple[np.ndarray, dict[str, np.ndarray]]] = []
+    refined_in: list[tuple[np.ndarray, dict[str, np.ndarray]]] = []
+    todo: list[tuple[str, dict[str, Any], bool]] = []       # (id, entry, refined) of the solved pairs
     for pk in ctx.progress(picks, "targets"):
         uvl, uvr = np.asarray(pk.left, float), np.asarray(pk.right, float)
         epi = epipolar_residual_px(uvl, uvr, rig)
@@ -136,10 +155,9 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                           "flagged": "epipolar", "epipolar_residual_px": epi,
                           "pick_left": uvl, "pick_right": uvr}
             continue
-        raw = _solve(rig, reg, np.concatenate([uvl, uvr]), {"picks": s2 * np.eye(4)}, state, m.manipulator.limits,
-                     s0, dr0)
+        raw_in.append((np.concatenate([uvl, uvr]), {"picks": s2 * np.eye(4)}))
         entry: dict[str, Any] = {"source": "picks", "epipolar_residual_px": epi}
-        final = raw
+        refined = False
         if imgs is not None:
             rf = refine_right_pick(imgs["left"], imgs["right"], uvl, uvr, rig, radius, params.search_px,
                                    params.min_ncc, params.refine_sigma_floor_px, up_osk,
@@ -148,18 +166,24 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
                                    "sigma_px": rf.sigma_px, "ncc": rf.ncc}
             if rf.ok:
                 click, matching = refined_pick_covariance(params.pick_sigma_px, rf)
-                final = _solve(rig, reg, np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching},
-                               state, m.manipulator.limits, s0, dr0)
+                refined_in.append((np.concatenate([uvl, rf.uv_right]), {"picks": click, "matching": matching}))
+                refined = True
             elif rf.mismatch:
                 entry["flagged"] = "correlation"
                 warnings.append(f"target {pk.id}: the picks may not correspond ({rf.reason}); the raw pick "
                                 "is used, check it")
             else:
                 warnings.append(f"target {pk.id}: refinement failed ({rf.reason}); the raw pick is used")
-        entry["refined"] = final is not raw
-        entry.update(final)
-        entry["raw"] = raw
         out[pk.id] = entry
+        todo.append((pk.id, entry, refined))
+    limits = m.manipulator.limits
+    raws = iter(_solve_many(rig, reg, raw_in, state, limits, s0, dr0))
+    finals = iter(_solve_many(rig, reg, refined_in, state, limits, s0, dr0))
+    for _, entry, refined in todo:
+        raw = next(raws)
+        entry["refined"] = refined
+        entry.update(next(finals) if refined else raw)
+        entry["raw"] = raw
     return out
 
 

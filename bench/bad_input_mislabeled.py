@@ -14,6 +14,9 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
+import numpy as np
+import yaml
 from bad_input_breakers import Case, both, copy_over, img, noise, swap
 
 OTHER_SEED = 2
@@ -32,6 +35,18 @@ def from_other(rel: str, dst: str | None = None) -> Callable[[Path], None]:
     def f(root: Path) -> None:
         (root / (dst or rel)).unlink()
         shutil.copyfile(other_session() / rel, root / (dst or rel))
+    return f
+
+
+def yawed(deg: float) -> Callable[[Path], None]:
+    """survey/right.png as the right camera turned ``deg`` about its vertical axis, about its centre:
+    warped by the homography of the pure rotation ``K R K⁻¹`` (K: the manifest's nominal right camera)."""
+    def f(root: Path) -> None:
+        c = yaml.safe_load((root / "session.yaml").read_text())["cameras"]["right"]
+        K = np.array([[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
+        R = cv2.Rodrigues(np.array([0.0, np.radians(deg), 0.0]))[0]
+        H = K @ R @ np.linalg.inv(K)
+        img("survey/right.png", lambda a: cv2.warpPerspective(a, H, a.shape[1::-1], flags=cv2.INTER_LINEAR))(root)
     return f
 
 
@@ -67,13 +82,15 @@ def mislabeled_cases() -> list[Case]:
     add("registration image of another session", from_other(p3_l), "registration/pose_03/", warns="pose_03")
     add("registration pose of another session (both images)", both(from_other(p3_l), from_other(p3_r)),
         "registration", warns="pose_03")
-    # ---- survey (build_dem: another helper implements the refusals)
+    # ---- survey (build_dem)
     add("survey right = copy of left", copy_over("survey/left.png", "survey/right.png"), "survey/")
     add("survey swapped", swap("survey/left.png", "survey/right.png"), "survey/")
     add("survey of another session", both(from_other("survey/left.png"), from_other("survey/right.png")),
         "survey/")
     add("survey right of another session", from_other("survey/right.png"), "survey/")
     add("survey noise", both(img("survey/left.png", noise), img("survey/right.png", noise)), "survey/")
+    add("survey right camera yawed 0.3 deg", yawed(0.3), "survey/")
+    add("survey right camera yawed -1 deg", yawed(-1.0), "survey/")
     # ---- LAZMA (align_lazma: another helper implements the refusals)
     add("lazma reference and control swapped", swap(ref, ctl), "lazma/")
     add("lazma reference given twice (control = reference)", copy_over(ref, ctl), "lazma/")

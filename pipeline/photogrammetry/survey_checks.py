@@ -37,7 +37,7 @@ from pipeline.photogrammetry.geometry import Transform, triangulate_pixels
 from pipeline.photogrammetry.rig import Rig
 
 __all__ = ["PairParams", "SparseMatches", "PairGeometry", "sparse_matches", "pair_geometry", "survey_pair_checks",
-           "check_survey_pair", "check_picks",
+           "TurnFit", "fit_turn", "rig_turn_sigma_deg", "turn_check", "check_survey_pair", "check_picks",
            "PickComparison", "compare_picks", "picks_checks"]
 
 PAIR_FILES = ("survey/left.png", "survey/right.png")
@@ -80,6 +80,17 @@ class PairParams:
     max_reversed_ratio : float
         The pair tried the other way round (left image as the right camera's): at most this
         many consistent matches per consistent match of the pair as given.
+    yaw_window_px : float
+        The turn check (:func:`fit_turn`) fits the matches within this many px of their row
+        (a 2° yaw moves a 1024² image's corner rows by about 9 px).
+    yaw_k_sigma : float
+        The right camera's turn about the rectified vertical is refused beyond this many σ.
+    yaw_floor_deg : float
+        σ floor of the turn estimate, deg: what the row model leaves unmodelled (the residual
+        distortion, the terrain), measured on the good bench pairs (BENCHMARKS.md).
+    yaw_rig_sigma_deg : float
+        σ of the rig's relative rotation about that axis when ``orientation.json`` carries no
+        ``rig_covariance``, deg.
     """
 
     max_side: int = 1024
@@ -92,6 +103,10 @@ class PairParams:
     min_consistent_fraction: float = 0.3
     min_consistent: int = 20
     max_reversed_ratio: float = 0.5
+    yaw_window_px: float = 40.0
+    yaw_k_sigma: float = 5.0
+    yaw_floor_deg: float = 0.02
+    yaw_rig_sigma_deg: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -279,6 +294,114 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
     return [_quiet(c) for c in (c1, c2, c3)]
 
 
+# --------------------------------------------------------------------------- a turned right camera
+
+
+@dataclass(frozen=True)
+class TurnFit:
+    """The right camera's turn about the rectified vertical, estimated from the rows of matches.
+
+    A right camera turned by a small angle θ about the rectified y axis (a yaw: another pointing,
+    same centre) moves a rectified point at normalized (x, y) by ``(θ(1 + x²), θ x y)``: the
+    disparities change by nearly a constant (what a different terrain height would do too), the
+    rows by ``θ x y``. With the rig right, the vertical residual ``dy`` (left row − right row) has
+    no ``x y`` term; the fit ``dy = c0 + c1 x + c2 y + c3 x y + c4 y²`` (the other terms take a
+    pitch, a roll, a focal or principal-point difference) gives ``θ = −c3 / f``.
+
+    Attributes
+    ----------
+    yaw_deg : float
+        θ, deg (NaN when too few matches).
+    sigma_fit_deg : float
+        Its σ from the fit's residuals (least squares), deg.
+    n_used : int
+        Matches in the fit after the robust trimming.
+    residual_px : float
+        Robust σ of the fit's residuals (1.4826 × MAD), px.
+    """
+
+    yaw_deg: float
+    sigma_fit_deg: float
+    n_used: int
+    residual_px: float
+
+
+def fit_turn(dy: np.ndarray, uv_right_rect: np.ndarray, in_area: np.ndarray, rect: Rectification,
+             p: PairParams = PairParams(), iterations: int = 5) -> TurnFit:
+    """Fit the row model of :class:`TurnFit` to matches: ``dy`` (N,) px, their rectified right
+    positions (N, 2) px, ``in_area`` (N,) the matches at a disparity in the DEM's depth range;
+    matches within ``p.yaw_window_px`` of their row, trimmed at 4 robust σ of the fit (at least
+    0.3 px) ``iterations`` times."""
+    f = rect.f_px
+    x = (uv_right_rect[:, 0] - rect.cx) / f
+    y = (uv_right_rect[:, 1] - rect.cy) / f
+    A = np.stack([np.ones_like(x), x, y, x * y, y * y], 1)
+    cand = in_area & (np.abs(dy) <= p.yaw_window_px)
+    use = cand.copy()
+    nan = TurnFit(float("nan"), float("nan"), int(cand.sum()), float("nan"))
+    s = float("nan")
+    c = np.zeros(5)
+    for _ in range(iterations):
+        if use.sum() < max(p.min_consistent, 3 * A.shape[1]):
+            return nan
+        c, *_ = np.linalg.lstsq(A[use], dy[use], rcond=None)
+        r = dy - A @ c
+        s = float(1.4826 * np.median(np.abs(r[use])))
+        use = cand & (np.abs(r) <= max(4.0 * s, 0.3))
+    if use.sum() < max(p.min_consistent, 3 * A.shape[1]):
+        return nan
+    c, *_ = np.linalg.lstsq(A[use], dy[use], rcond=None)
+    N = A[use].T @ A[use]
+    try:
+        var = float(np.linalg.inv(N)[3, 3])
+    except np.linalg.LinAlgError:
+        return nan
+    return TurnFit(float(np.degrees(-c[3] / f)), float(np.degrees(np.sqrt(max(s, 1e-6) ** 2 * var) / f)),
+                   int(use.sum()), s)
+
+
+def rig_turn_sigma_deg(rig: Rig, rect: Rectification) -> float | None:
+    """σ of the rig's relative rotation about the rectified vertical (deg), from the rig-state
+    covariance (``orientation.json: rig_covariance``); None without one.
+
+    A rotation δ_r of ``osk_to_right`` and δ_l of ``osk_to_left`` (rad, left-multiplied) turn the
+    right camera against the left by ``δ_r − R_lr δ_l`` (right camera frame); its component
+    along the rectified y axis ``a = R_right_rectᵀ e_y``."""
+    from pipeline.photogrammetry.rig import RIG_STATE_NAMES, rig_state_covariance
+    C = rig_state_covariance(rig)
+    if C is None:
+        return None
+    a = rect.R_right.T @ np.array([0.0, 1.0, 0.0])
+    J = np.zeros(len(RIG_STATE_NAMES))
+    i_l, i_r = RIG_STATE_NAMES.index("left.rx"), RIG_STATE_NAMES.index("right.rx")
+    J[i_r:i_r + 3] = a
+    J[i_l:i_l + 3] = -(a @ rig.left_to_right.R)
+    v = float(J @ C @ J)
+    return float(np.degrees(np.sqrt(v))) if np.isfinite(v) and v >= 0 else None
+
+
+def turn_check(t: TurnFit, rig_sigma_deg: float | None, p: PairParams = PairParams(),
+               files: Sequence[str] = PAIR_FILES) -> CheckRec:
+    """``build_dem.survey_yaw``: the right camera's turn about the rectified vertical that the
+    survey pair's rows show (:func:`fit_turn`), against the rig's orientation; refused beyond
+    ``p.yaw_k_sigma`` × (the fit's σ ⊕ the rig's ⊕ ``p.yaw_floor_deg``)."""
+    name = "build_dem.survey_yaw"
+    what = ("the right survey camera's turn about the vertical against the calibrated rig, from the rectified "
+            "rows of the survey pair's matches (the x·y term a yaw leaves in them)")
+    if not np.isfinite(t.yaw_deg):
+        return skipped(name, what, "deg", f"too few matches near their rows to fit ({t.n_used})", files)
+    rs = p.yaw_rig_sigma_deg if rig_sigma_deg is None else rig_sigma_deg
+    sig = float(np.sqrt(t.sigma_fit_deg ** 2 + rs ** 2 + p.yaw_floor_deg ** 2))
+    src = "orientation.json rig_covariance" if rig_sigma_deg is not None else "default, no rig_covariance"
+    why = (f"the survey pair's rows show the right camera turned {t.yaw_deg:+.2f}° about the vertical from where "
+           f"the calibration puts it ({t.n_used} matches, σ {sig:.3f}°): was the right camera moved since the "
+           "calibration, or is survey/right.png of another pointing?")
+    return _quiet(at_most(name, what, abs(t.yaw_deg), p.yaw_k_sigma * sig, "deg",
+                          threshold_basis=f"{p.yaw_k_sigma:g} σ; σ {sig:.3f}° = fit {t.sigma_fit_deg:.4f}° ⊕ rig "
+                                          f"{rs:.4f}° ({src}) ⊕ model floor {p.yaw_floor_deg:g}°",
+                          evidence=why, files=files))
+
+
 # --------------------------------------------------------------------------- the DEM against the picks
 
 
@@ -428,7 +551,13 @@ def check_survey_pair(left: np.ndarray, right: np.ndarray, rig: Rig, min_depth_m
     depth = (min_depth_mm, p.max_depth_mm)
     fwd = pair_geometry(m.uv_left, m.uv_right, rig, rect, m.scale, depth, p)
     rev = pair_geometry(m.uv_right, m.uv_left, rig, rect, m.scale, depth, p)
-    return survey_pair_checks(m, fwd, rev, p)
+    checks = survey_pair_checks(m, fwd, rev, p)
+    if all(c.result == "skipped" for c in checks):
+        return checks + [skipped("build_dem.survey_yaw", "the right survey camera's turn about the vertical "
+                                 "against the calibrated rig", "deg", checks[0].evidence, PAIR_FILES)]
+    uv_r = rectify_points(rect, rig.right, "right", m.uv_right) if len(m.uv_right) else np.zeros((0, 2))
+    turn = fit_turn(fwd.dy, uv_r, fwd.in_area, rect, p)
+    return checks + [turn_check(turn, rig_turn_sigma_deg(rig, rect), p)]
 
 
 def check_picks(ids: Sequence[str], uv_left: np.ndarray, uv_right: np.ndarray, rig: Rig, osk_to_oskm: Transform,

@@ -24,7 +24,7 @@ from tests.conftest import ROOT, rendered
 from tests.stages.test_build_dem import dem_run, make_ctx, write_true_geometry  # noqa: F401 (fixture)
 
 PAIR = "survey/left.png, survey/right.png"
-CHECKS = ("build_dem.survey_matches", "build_dem.survey_rows", "build_dem.survey_reversed",
+CHECKS = ("build_dem.survey_matches", "build_dem.survey_rows", "build_dem.survey_reversed", "build_dem.survey_yaw",
           "build_dem.picks_rays", "build_dem.picks_agree", "build_dem.picks_worst")
 
 
@@ -61,6 +61,9 @@ CASES = {
     "right camera pitched 0.5 deg": (lambda L, R, K: (L, _turned(R, K, [1, 0, 0], 0.5)), "another session"),
     "right camera rolled 1 deg": (lambda L, R, K: (L, _turned(R, K, [0, 0, 1], 1.0)), "another session"),
     "right of another session": (lambda L, R, K: (L, _other_session_right()), "another session"),
+    # a yaw changes only the disparities (and the rows by θ·x·y): build_dem.survey_yaw
+    "right camera yawed 0.3 deg": (lambda L, R, K: (L, _turned(R, K, [0, 1, 0], 0.3)), "right camera moved"),
+    "right camera yawed -1 deg": (lambda L, R, K: (L, _turned(R, K, [0, 1, 0], -1.0)), "right camera moved"),
 }
 
 
@@ -94,6 +97,7 @@ def test_good_pair_passes_every_check(dem_run):  # noqa: F811
     assert checks["build_dem.survey_matches"]["measured"] >= 2 * checks["build_dem.survey_matches"]["threshold"]
     assert checks["build_dem.survey_rows"]["measured"] <= checks["build_dem.survey_rows"]["threshold"] / 4
     assert checks["build_dem.survey_reversed"]["measured"] <= checks["build_dem.survey_reversed"]["threshold"] / 4
+    assert checks["build_dem.survey_yaw"]["measured"] <= checks["build_dem.survey_yaw"]["threshold"] / 4
     assert not any("build_dem." in w for w in res.warnings)
 
 

@@ -1,0 +1,142 @@
+"""Issue 20's "never confidently wrong" goals on good sessions: every check's result, and each
+target command's miss against its own stated 3σ.
+
+``python bench/trust_runs.py [--json FILE] [NAME ...]``
+
+For each session (default: the small bench sessions and robustness variants, ``SESSIONS``) a
+fresh copy (``.cache/bench_runs/trust-NAME``, as ``bench/robustness.py``) goes through
+``python -m pipeline run`` and ``python -m pipeline evaluate``. Per session it records
+
+* the run's exit code and last error line (a refusal of a good session is a false refusal);
+* every consistency check of every artifact (``checks`` fields of the JSON files in ``out/``):
+  name, result, measured, threshold;
+* per target with a command: the command's miss against the simulator's truth
+  (``evaluation.json`` ``targets.per_target.*.command_miss_mm``) over the target's stated
+  ``placement_radius_3sigma_mm`` (``targets.json``): the goal is no exit-0 run with a ratio above 1.
+
+Prints the per-session summary (JSON) and writes everything to ``--json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+SCENES = ROOT / "bench" / "scenes"
+SESSIONS: dict[str, tuple[str, int | None, float | None]] = {
+    "bench_small": ("bench_small", None, None),
+    "bench_small-s2": ("bench_small", 2, None),
+    "blur": ("bench_small", None, 0.9),
+    **{n: (str(SCENES / f"{n}.yaml"), None, None)
+       for n in ("dim16", "wide_lowsun", "dict5x5", "gzu_checker_small", "gzu_stripes_small", "gzu_stem_small",
+                 "gzu_sectors_small", "lowtex_small", "lowtex10_small", "lowtex10_512")},
+}
+"""Name → (scene, seed, extra blur σ px)."""
+BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
+
+
+def prepare(name: str) -> Path:
+    from robustness import blur_images
+    from sessions import prepare as copy_session
+    scene, seed, blur = {**SESSIONS, **BIG}[name]
+    dst = copy_session(scene, seed, f"trust-{name}")
+    if blur:
+        blur_images(dst, blur)
+    return dst
+
+
+def artifact_checks(out: Path) -> list[dict[str, Any]]:
+    """Every CheckRec of every JSON artifact under out/ (with the artifact's path)."""
+    found = []
+    for p in sorted(out.rglob("*.json")):
+        rel = p.relative_to(out).as_posix()
+        if rel.startswith((".staging", "metrics/")) or rel in ("evaluation.json", "run.json", "metrics.json"):
+            continue
+        try:
+            data = json.loads(p.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(data, dict) and isinstance(data.get("checks"), list):
+            for c in data["checks"]:
+                found.append({"artifact": rel, "name": c.get("name"), "result": c.get("result"),
+                              "measured": c.get("measured"), "threshold": c.get("threshold"), "unit": c.get("unit")})
+    return found
+
+
+def target_ratios(out: Path) -> list[dict[str, Any]]:
+    """Per target with a command: command miss (truth) / stated placement 3σ radius."""
+    ev = json.loads((out / "evaluation.json").read_text())
+    per = (ev.get("targets") or {}).get("per_target", {})
+    tg = json.loads((out / "targets.json").read_text()).get("targets", {})
+    rows = []
+    for tid, r in per.items():
+        miss = r.get("command_miss_mm")
+        rad = (tg.get(tid) or {}).get("placement_radius_3sigma_mm")
+        if miss is None or rad is None:
+            continue
+        rows.append({"id": tid, "source": r.get("source"), "miss_mm": miss, "radius_3sigma_mm": rad,
+                     "ratio": miss / rad if rad else None, "err_mm": r.get("err_mm")})
+    return rows
+
+
+def run_one(name: str) -> dict[str, Any]:
+    session = prepare(name)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(session)], cwd=ROOT, env=env,
+                       capture_output=True, text=True)
+    res: dict[str, Any] = {"name": name, "exit": r.returncode, "run_s": round(time.perf_counter() - t0, 1),
+                           "warnings": [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]}
+    if r.returncode != 0:
+        res["error"] = (r.stderr.strip().splitlines() or [""])[-1]
+    out = session / "out"
+    res["checks"] = artifact_checks(out)
+    e = subprocess.run([sys.executable, "-m", "pipeline", "evaluate", str(session)], cwd=ROOT, env=env,
+                       capture_output=True, text=True)
+    if e.returncode == 0 and r.returncode == 0:
+        res["targets"] = target_ratios(out)
+        ratios = [t["ratio"] for t in res["targets"] if t["ratio"] is not None]
+        res["max_ratio"] = max(ratios) if ratios else None
+        res["n_over_1"] = sum(1 for x in ratios if x > 1.0)
+    else:
+        res["evaluate_error"] = (e.stderr.strip().splitlines() or [""])[-1]
+    return res
+
+
+def summary(res: dict[str, Any]) -> dict[str, Any]:
+    counts: dict[str, int] = {}
+    for c in res["checks"]:
+        counts[c["result"]] = counts.get(c["result"], 0) + 1
+    worst = max(res.get("targets", []), key=lambda t: t["ratio"] or 0, default=None)
+    return {"exit": res["exit"], "error": res.get("error"), "checks": counts,
+            "not_pass": [f"{c['name']}={c['result']}" for c in res["checks"] if c["result"] not in ("pass", "skipped")],
+            "targets": len(res.get("targets", [])), "max_ratio": res.get("max_ratio"), "n_over_1": res.get("n_over_1"),
+            "worst": worst, "run_s": res["run_s"]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("names", nargs="*")
+    ap.add_argument("--json", type=Path, default=ROOT / ".cache" / "trust_runs.json")
+    a = ap.parse_args(argv)
+    names = a.names or list(SESSIONS)
+    done: dict[str, Any] = json.loads(a.json.read_text()) if a.json.exists() else {}
+    for n in names:
+        done[n] = run_one(n)
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(done, indent=1))
+        print(json.dumps({n: summary(done[n])}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,7 +1,7 @@
 """Adversarial sweep: broken copies of a rendered session, the way another renderer or a
 careless operator would make them, through ``python -m pipeline validate`` and ``run``.
 
-``python bench/bad_inputs.py [--cases REGEX] [--table FILE] [--json FILE]``
+``python bench/bad_inputs.py [--cases REGEX] [--groups G1,G2,...] [--table FILE] [--json FILE]``
 
 Takes ``bench_small`` (``simulator.ensure_session``; set ``STEREO_CACHE`` for the shared render
 cache), runs the pipeline on one copy of it once (``.cache/bad_inputs/_good``), then for every
@@ -287,6 +287,8 @@ def compare(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", help="only the cases whose name matches this regular expression")
+    ap.add_argument("--groups", help="only these groups (comma-separated: manifest, image, picks, folder, stage, "
+                                     "mislabeled), run in this order")
     ap.add_argument("--list", action="store_true", help="list the cases and exit")
     ap.add_argument("--table", type=Path, help="also write the markdown table here")
     ap.add_argument("--json", type=Path, default=WORK / "results.json")
@@ -302,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     if dup:
         raise SystemExit(f"duplicate case names: {sorted(dup)}")
     sel = [c for c in all_cases if not a.cases or re.search(a.cases, c.name)]
+    if a.groups:
+        order = [g.strip() for g in a.groups.split(",") if g.strip()]
+        sel = [c for g in order for c in sel if c.group == g]
     if a.list:
         for c in sel:
             print(f"{c.group:9s} {c.expect:7s} {c.name}")

@@ -32,7 +32,7 @@ from tests.stages.test_build_dem import make_ctx, write_true_geometry  # noqa: E
 
 SMALL = ["bench_small", "bench_small@2", "lowtex10_512", "lowtex10_small", "lowtex_small", "lowtex10_flat16", "dict5x5",
          "gzu_checker_small", "gzu_stem_small", "gzu_stripes_small", "bench_small_ss4"]
-GOOD = ("survey_matches", "survey_rows", "survey_reversed", "picks_rays", "picks_agree", "picks_worst")
+GOOD = ("survey_matches", "survey_rows", "survey_reversed", "survey_yaw", "picks_rays", "picks_agree", "picks_worst")
 
 
 def _scene(name: str) -> Path:
@@ -53,9 +53,10 @@ def _fmt(v) -> str:
 
 def main(names: list[str]) -> None:
     other = _scene("bench_small@2")
-    print("| scene | px | good: matches / rows px / reversed / picks rays / picks agree / picks worst σ | "
-          "copy | swapped | noise | right pitched 0.5° | right rolled 1° | right of bench_small s2 | pair check s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| scene | px | good: matches / rows px / reversed / yaw ° / picks rays / picks agree / picks worst σ | "
+          "copy | swapped | noise | right pitched 0.5° | right rolled 1° | right yawed 0.3° | right of bench_small s2 | "
+          "pair check s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         root = _scene(name)
         with tempfile.TemporaryDirectory() as tmp:
@@ -77,6 +78,7 @@ def main(names: list[str]) -> None:
                "noise": (rng.random(L.shape).astype(np.float32), rng.random(L.shape).astype(np.float32)),
                "pitch": (L, _turned(R, rig.right.K, [1, 0, 0], 0.5)),
                "roll": (L, _turned(R, rig.right.K, [0, 0, 1], 1.0)),
+               "yaw": (L, _turned(R, rig.right.K, [0, 1, 0], 0.3)),
                "other": (L, oR) if root != other else None}
         cells, secs = [], []
         for _, pair in bad.items():

@@ -36,7 +36,7 @@ def test_fit_recovers_the_turn(yaw: float):
     """The estimate is within 5 of its own σ plus 2 % of the turn (the small-angle model) of the
     true turn, and σ is about what 2500 matches at 0.14 px give (below 0.005°)."""
     uv, dy = _pair_rows(yaw)
-    fit = fit_turn(dy, uv, np.ones(len(dy), bool), RECT)                      # type: ignore[arg-type]
+    fit = fit_turn(dy, uv, np.ones(len(dy), bool), RECT)
     assert fit.sigma_fit_deg < 0.005
     assert abs(fit.yaw_deg - yaw) <= 5 * fit.sigma_fit_deg + 0.02 * abs(yaw), fit
     assert fit.n_used >= 0.9 * len(dy)
@@ -47,7 +47,7 @@ def test_check_separates_a_turn_of_0_3_deg_from_none():
     covariance: 0.02° ⊕ 0.02° floor, threshold 5 σ ≈ 0.14°), naming both survey images."""
     for yaw, want in ((0.0, "pass"), (0.3, "fail"), (-0.3, "fail")):
         uv, dy = _pair_rows(yaw, seed=3)
-        c = turn_check(fit_turn(dy, uv, np.ones(len(dy), bool), RECT), None)   # type: ignore[arg-type]
+        c = turn_check(fit_turn(dy, uv, np.ones(len(dy), bool), RECT), None)
         assert c.result == want, c
         assert c.name == "build_dem.survey_yaw" and c.files == ["survey/left.png", "survey/right.png"]
     assert 0.1 < c.threshold < 0.2
@@ -56,5 +56,5 @@ def test_check_separates_a_turn_of_0_3_deg_from_none():
 
 def test_too_few_matches_is_skipped_not_refused():
     uv, dy = _pair_rows(0.0, n=10)
-    c = turn_check(fit_turn(dy, uv, np.ones(len(dy), bool), RECT, PairParams()), 0.01)  # type: ignore[arg-type]
+    c = turn_check(fit_turn(dy, uv, np.ones(len(dy), bool), RECT, PairParams()), 0.01)
     assert c.result == "skipped"

@@ -54,8 +54,8 @@ def _fmt(v) -> str:
 def main(names: list[str]) -> None:
     other = _scene("bench_small@2")
     print("| scene | px | good: matches / rows px / reversed / yaw ° / picks rays / picks agree / picks worst σ | "
-          "copy | swapped | noise | right pitched 0.5° | right rolled 1° | right yawed 0.3° | right of bench_small s2 | "
-          "pair check s |")
+          "copy | swapped | noise | right pitched 0.5° | right rolled 1° | right yawed 0.3° | right of bench_small s2 "
+          "| pair check s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         root = _scene(name)

@@ -14,7 +14,8 @@ fresh copy (``.cache/bench_runs/trust-NAME``, as ``bench/robustness.py``) goes t
   (``evaluation.json`` ``targets.per_target.*.command_miss_mm``) over the target's stated
   ``placement_radius_3sigma_mm`` (``targets.json``): the goal is no exit-0 run with a ratio above 1.
 
-Prints the per-session summary (JSON) and writes everything to ``--json``.
+Prints the per-session summary (JSON) and writes everything to ``--json``; ``--tables JSON ...``
+prints the markdown tables of BENCHMARKS.md from result files.
 """
 from __future__ import annotations
 
@@ -68,7 +69,8 @@ def artifact_checks(out: Path) -> list[dict[str, Any]]:
         if isinstance(data, dict) and isinstance(data.get("checks"), list):
             for c in data["checks"]:
                 found.append({"artifact": rel, "name": c.get("name"), "result": c.get("result"),
-                              "measured": c.get("measured"), "threshold": c.get("threshold"), "unit": c.get("unit")})
+                              "measured": c.get("measured"), "threshold": c.get("threshold"), "unit": c.get("unit"),
+                              "sense": c.get("sense")})
     return found
 
 
@@ -123,11 +125,70 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
             "worst": worst, "run_s": res["run_s"]}
 
 
+def tables(done: dict[str, Any]) -> str:
+    """Markdown: per session the exit code, check counts and the worst command miss / stated 3σ;
+    per check the sessions where it did not pass (a fail on a good session is a false refusal)."""
+    rows = ["| session | exit | checks pass / warn / fail / skipped | not passing | targets with a command | "
+            "max miss / 3σ (target: miss, 3σ radius mm) |", "|---|---|---|---|---|---|"]
+    per_check: dict[str, dict[str, list[str]]] = {}
+    margins: dict[str, tuple[float, float, float, str]] = {}
+    for name, res in done.items():
+        sm = summary(res)
+        c = sm["checks"]
+        w = sm["worst"]
+        worst = (f"{sm['max_ratio']:.2f} ({w['id']}: {w['miss_mm']:.2f}, {w['radius_3sigma_mm']:.2f})"
+                 if w and sm["max_ratio"] is not None else "–")
+        rows.append(f"| {name} | {sm['exit']} | {c.get('pass', 0)} / {c.get('warn', 0)} / {c.get('fail', 0)} / "
+                    f"{c.get('skipped', 0)} | {', '.join(sm['not_pass']) or '–'} | {sm['targets']} | {worst} |")
+        for ch in res["checks"]:
+            g = _group(ch["name"])
+            per_check.setdefault(g, {}).setdefault(ch["result"], []).append(name)
+            k = _closeness(ch)
+            if k is not None and (g not in margins or k > margins[g][0]):
+                margins[g] = (k, ch["measured"], ch["threshold"], name)
+    rows += ["", "| check (per position / pose: all of them) | records | sessions | pass | warn | "
+             "fail (false refusal) | skipped | closest to its threshold: measured / threshold (session) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for cname in sorted(per_check):
+        r = per_check[cname]
+        n = sum(len(v) for v in r.values())
+        sess = {x for v in r.values() for x in v}
+        m = margins.get(cname)
+        close = f"{m[1]:.3g} / {m[2]:.3g} ({m[3]})" if m else "–"
+        warn, fail = (", ".join(sorted(set(r.get(k, [])))) or "0" for k in ("warn", "fail"))
+        rows.append(f"| {cname} | {n} | {len(sess)} | {len(r.get('pass', []))} | {warn} | {fail} | "
+                    f"{len(r.get('skipped', []))} | {close} |")
+    return "\n".join(rows)
+
+
+def _group(name: str) -> str:
+    """orient.image_fit.to_left.left → orient.image_fit (the per-position and per-pose records together)."""
+    return ".".join(name.split(".")[:2])
+
+
+def _closeness(c: dict[str, Any]) -> float | None:
+    """How near a record is to its threshold: measured / threshold (at_most), threshold / measured (at_least)."""
+    m, t = c.get("measured"), c.get("threshold")
+    if m is None or t is None:
+        return None
+    if c.get("sense") == "at_least":
+        return t / m if m > 0 else float("inf")
+    return m / t if t > 0 else (0.0 if m <= 0 else float("inf"))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("names", nargs="*")
     ap.add_argument("--json", type=Path, default=ROOT / ".cache" / "trust_runs.json")
+    ap.add_argument("--tables", nargs="+", type=Path, metavar="JSON",
+                    help="print the markdown tables of these result files (merged) and exit")
     a = ap.parse_args(argv)
+    if a.tables:
+        merged: dict[str, Any] = {}
+        for p in a.tables:
+            merged.update(json.loads(p.read_text()))
+        print(tables(merged))
+        return 0
     names = a.names or list(SESSIONS)
     done: dict[str, Any] = json.loads(a.json.read_text()) if a.json.exists() else {}
     for n in names:

@@ -78,7 +78,7 @@ stages:
 
   align_lazma:
     module: stages.align_lazma
-    inputs: [session:lazma, orientation, registration]
+    inputs: [session:lazma, "session:survey/left.png", orientation, registration]
     outputs: [lazma]
     verdicts: [lazma]
     params: {}

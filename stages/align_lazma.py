@@ -20,8 +20,10 @@ Consistency checks (``pipeline.photogrammetry.lazma.consistency``, written into 
 ``checks``): the two images must differ (not the same image twice); the arm marks in the control
 image must be where ``control_command``, the registration and the rig put them (else swapped,
 another command or another session); the marks in the reference image where the measured GZU
-motion carries the control image's back; the reference image's GZU inside ``gzu_roi_px``. A
-failed check is exit 2 naming both images and the evidence.
+motion carries the control image's back; the reference image's GZU inside ``gzu_roi_px``; without
+marks, the GZU's top-face points reflected about where the control command puts its axis must land
+on the arm (against ``survey/left.png``, the background) better than about where a swapped pair
+puts it (``gzu_order``). A failed check is exit 2 naming both images and the evidence.
 Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
 
@@ -44,6 +46,7 @@ from pipeline.photogrammetry.lazma import (
     align_gzu,
     checks_after,
     checks_before,
+    gzu_order,
     lazma_search,
 )
 from pipeline.photogrammetry.propagation import chain_state
@@ -138,7 +141,10 @@ def run(ctx: StageContext) -> StageResult:
                     m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), search, MarkSet.of(arm),
                     (files[0], files[1]))
     # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
+    bg_rel = ctx.session.survey_images()["left"]
+    background = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
     checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
+                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found")]
                      + list(sol.body.get("checks", [])))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
     write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))

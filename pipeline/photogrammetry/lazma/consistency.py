@@ -42,10 +42,11 @@ from pipeline.photogrammetry.rig import Registration, Rig
 from .direct import change_mask
 from .geometry import LazmaGeometry, backproject_to_plane
 from .search import GzuSearch
+from .silhouette import MIN_POINTS, arm_evidence, gzu_order_check, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
-           "checks_before", "control_marks_check", "mark_errors", "marks_at_command", "marks_moved_back",
+           "checks_before", "control_marks_check", "gzu_order", "mark_errors", "marks_at_command", "marks_moved_back",
            "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm"]
 
 K_SIGMA = 4.0
@@ -317,10 +318,44 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
     return out, MarksSeen(seen_ref, seen_ctl, sigma, pred)
 
 
+def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, seen: MarksSeen,
+              rig: Rig, reg: Registration, files: Sequence[str], why_not: str = "") -> CheckRec:
+    """``align_lazma.gzu_order`` (:mod:`.silhouette`): which image shows the GZU where the control
+    command puts it, from the GZU's own top-face points and silhouette (no marks, no GZU size).
+
+    Parameters
+    ----------
+    ref, ctl : (H, W) float images in [0, 1] (reference, control)
+    background : (H, W) float image in [0, 1], the survey's left image (None: ``why_not`` says why)
+    """
+    marks = bool(seen.control)
+    used = sol.fit.used
+    if background is None or background.shape != ref.shape:
+        why = why_not or f"the survey's left image is {None if background is None else background.shape}, " \
+                         f"not {ref.shape}"
+        return gzu_order_check(None, seen.sigma_mm, marks, files, why)
+    if int(used.sum()) < MIN_POINTS:
+        return gzu_order_check(None, seen.sigma_mm, marks, files,
+                               f"{int(used.sum())} GZU points on its top face (< {MIN_POINTS})")
+    z = sol.search.z_top
+    to_cam = reg.osk_to_oskm.inverse()
+
+    def uv_of(xy: np.ndarray) -> np.ndarray:
+        return rig.left.project(to_cam.apply(np.column_stack([xy, np.full(len(xy), z)])), rig.osk_to_left)
+
+    uv_r, uv_c = sol.uv_ref[used], sol.uv_ctl[used]
+    fig = order_figures(arm_evidence(ref, background, sol.search.region, uv_r),
+                        arm_evidence(ctl, background, sol.search.region, uv_c), uv_of,
+                        backproject_to_plane(uv_r, rig, reg, z)[:, :2], backproject_to_plane(uv_c, rig, reg, z)[:, :2],
+                        sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2],
+                        sol.search.px_per_mm)
+    return gzu_order_check(fig, seen.sigma_mm, marks, files)
+
+
 def checks_after(sol: LazmaSolution, seen: MarksSeen, rig: Rig, reg: Registration, roi_px: ArrayLike | None,
                  patch_mm: float, files: Sequence[str]) -> list[CheckRec]:
     """The checks of the alignment's result (``reference_marks``, ``reference_roi``, and the
-    direct/SIFT agreement as a record)."""
+    direct/SIFT agreement as a record); ``gzu_order`` is :func:`gzu_order`."""
     geom = sol.fit.geometry
     used = sol.fit.used
     both = [n for n in seen.reference if n in seen.control]

@@ -14,6 +14,8 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
+import numpy as np
 from bad_input_breakers import Case, both, copy_over, img, noise, swap
 
 OTHER_SEED = 2
@@ -33,6 +35,22 @@ def from_other(rel: str, dst: str | None = None) -> Callable[[Path], None]:
         (root / (dst or rel)).unlink()
         shutil.copyfile(other_session() / rel, root / (dst or rel))
     return f
+
+
+def hide_arm_marks(a: np.ndarray) -> np.ndarray:
+    """The image with every ArUco marker of the arm's dictionary (DICT_4X4_50) painted over, grown
+    by half its side, with the median grey of the image: the LAZMA images of a session whose arm
+    marks are out of view (as on bench/scenes/gzu_nomarks_small.yaml)."""
+    u8 = a if a.dtype == np.uint8 else (a // 257).astype(np.uint8)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    corners, _, _ = det.detectMarkers(u8)
+    out = a.copy()
+    fill = int(np.median(a))
+    for q in corners:
+        q = q.reshape(4, 2)
+        c = q.mean(0)
+        cv2.fillConvexPoly(out, np.rint(c + 1.5 * (q - c)).astype(np.int32), fill)
+    return out
 
 
 def _pair(top: str) -> tuple[str, str]:
@@ -79,4 +97,8 @@ def mislabeled_cases() -> list[Case]:
     add("lazma reference given twice (control = reference)", copy_over(ref, ctl), "lazma/")
     add("lazma control of another session", from_other(ctl), "lazma/")
     add("lazma reference of another session", from_other(ref), "lazma/")
+    # no arm mark visible: only the GZU tells the order (align_lazma.gzu_order); on bench_small's
+    # 7.5 mm offset the two orders may be too close to tell: then a warning naming both files
+    add("lazma swapped, arm marks hidden in both images",
+        both(img(ref, hide_arm_marks), img(ctl, hide_arm_marks), swap(ref, ctl)), "lazma/", warns=ref)
     return C

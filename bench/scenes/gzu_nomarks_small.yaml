@@ -1,14 +1,14 @@
-# LAZMA variant (768 px, issue 20): no arm mark in the LAZMA images. The three marks sit on plates 260-360 mm out along the
+# LAZMA variant (1024 px, issue 20): no arm mark in the LAZMA images. The three marks sit on plates 260-360 mm out along the
 # wrist's -X (outside the left image edge at the LAZMA-LR window, in view at the registration poses); GZU with the
 # default fine random top texture. A swapped reference/control pair can only be told by the GZU itself.
-# Made from tests/scenes/gzu_stem_768.yaml. Schema: simulator/README.md
+# Made from bench/scenes/gzu_stem_small.yaml (the default stem and GZU texture). Schema: simulator/README.md
 scene_format: simulator-scene/1
 id: gzu_nomarks_small
-description: 'LAZMA variant (768 px, issue 20): no arm mark in the LAZMA images (the marks 260-360 mm out along the wrist''s -X, outside the image at the window); fine random GZU top texture; control offsets up to ~30 mm.'
+description: 'LAZMA variant (1024 px, issue 20): no arm mark in the LAZMA images (the marks 260-360 mm out along the wrist''s -X, outside the image at the window); fine random GZU top texture; control offsets up to ~30 mm.'
 seed: 11
-image: {width: 768, height: 768, bit_depth: 8, supersample: 2, row_chunk: 128, adaptive: true, edge_contrast: 0.2}
+image: {width: 1024, height: 1024, bit_depth: 8, supersample: 2, row_chunk: 128, adaptive: true, edge_contrast: 0.2}
 cameras:
-  nominal: {fx: 543.75, fy: 543.75, cx: 383.5, cy: 383.5}
+  nominal: {fx: 725.0, fy: 725.0, cx: 511.5, cy: 511.5}
   left_true:
     fx_rel:
       normal: [1.0, 0.006]

@@ -30,7 +30,6 @@ reflections land beside the GZU, on the background.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 

@@ -1,10 +1,10 @@
-# LAZMA variant (1024 px, issue 20): no arm mark in the LAZMA images. The three marks sit on plates 260-360 mm out along the
+# LAZMA variant (1024 px, issue 20): no arm mark in the LAZMA images. The three marks sit on plates 270-430 mm out along the
 # wrist's -X (outside the left image edge at the LAZMA-LR window, in view at the registration poses); GZU with the
 # default fine random top texture. A swapped reference/control pair can only be told by the GZU itself.
 # Made from bench/scenes/gzu_stem_small.yaml (the default stem and GZU texture). Schema: simulator/README.md
 scene_format: simulator-scene/1
 id: gzu_nomarks_small
-description: 'LAZMA variant (1024 px, issue 20): no arm mark in the LAZMA images (the marks 260-360 mm out along the wrist''s -X, outside the image at the window); fine random GZU top texture; control offsets up to ~30 mm.'
+description: 'LAZMA variant (1024 px, issue 20): no arm mark in the LAZMA images (the marks 270-430 mm out along the wrist''s -X, outside the image at the window); fine random GZU top texture; control offsets up to ~30 mm.'
 seed: 11
 image: {width: 1024, height: 1024, bit_depth: 8, supersample: 2, row_chunk: 128, adaptive: true, edge_contrast: 0.2}
 cameras:
@@ -147,19 +147,19 @@ manipulator:
   marks_pskm_mm:
     M1:
       id: 40
-      center: [-360.0, 0.0, 62.0]
+      center: [-430.0, 0.0, 62.0]
       normal: [0.0, -0.5, 0.8660254]
       up: [0.0, 0.8660254, 0.5]
       size_mm: 36
     M2:
       id: 41
-      center: [-260.0, 0.0, 62.0]
+      center: [-270.0, 0.0, 62.0]
       normal: [0.0, -0.5, 0.8660254]
       up: [0.0, 0.8660254, 0.5]
       size_mm: 36
     M3:
       id: 42
-      center: [-310.0, -15.0, 140.0]
+      center: [-350.0, -15.0, 140.0]
       normal: [0.0, -0.5, 0.8660254]
       up: [0.0, 0.8660254, 0.5]
       size_mm: 36
@@ -176,12 +176,12 @@ manipulator:
     dr_mm:
       uniform: [-5.0, 5.0]
 registration_poses:
-- {name: pose_01, az_deg: -30.0, r_mm: 600.0, h_mm: -560.0}
+- {name: pose_01, az_deg: -5.0, r_mm: 600.0, h_mm: -560.0}
 - {name: pose_02, az_deg: -8.0, r_mm: 900.0, h_mm: -700.0}
 - {name: pose_03, az_deg: 12.0, r_mm: 520.0, h_mm: -600.0}
 - {name: pose_04, az_deg: -15.0, r_mm: 700.0, h_mm: -640.0}
 - {name: pose_05, az_deg: 18.0, r_mm: 760.0, h_mm: -520.0}
-- {name: pose_06, az_deg: -22.0, r_mm: 1000.0, h_mm: -620.0}
+- {name: pose_06, az_deg: 5.0, r_mm: 950.0, h_mm: -620.0}
 survey:
   dem_x_mm: [-700.0, 400.0]
   dem_y_mm: [300.0, 1200.0]

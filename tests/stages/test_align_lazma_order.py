@@ -1,7 +1,7 @@
 """align_lazma without arm marks in the LAZMA images (issue 20): the GZU itself tells which image is
 which (``align_lazma.gzu_order``, ``pipeline.photogrammetry.lazma.silhouette``).
 
-tests/scenes/gzu_nomarks_768.yaml puts the three arm marks outside the left image at the LAZMA-LR
+bench/scenes/gzu_nomarks_small.yaml (1024²) puts the three arm marks outside the left image at the LAZMA-LR
 window (they are seen at the registration poses): ``control_marks`` has nothing to measure. Before
 ``gzu_order``, the swapped pair ran to exit 0 with a final command 30.8 mm from the window (twice
 the 15.4 mm control offset) and ``sigma_mm`` 0.12.
@@ -23,7 +23,7 @@ from tests.stages.test_align_lazma import INPUTS, miss_mm, session_copy
 from tests.stages.test_register_arm import feed, run_stage
 
 ROOT = Path(__file__).resolve().parents[2]
-SCENE = ROOT / "tests" / "scenes" / "gzu_nomarks_768.yaml"
+SCENE = ROOT / "bench" / "scenes" / "gzu_nomarks_small.yaml"
 REF, CTL = "lazma/reference_left.png", "lazma/control_left.png"
 FILES = [REF, CTL]
 

@@ -156,8 +156,9 @@ def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measur
     Pass when Δ is at most minus the threshold (the predicted order fits better, by more than
     its σ can explain); warn between (the two orders cannot be told apart: the offset is small
     against the GZU's top-face points, or their reflections land on the arm either way); refuse
-    above. When the arm marks were measured (``control_marks`` checked the order), the figure is
-    recorded without a warning level; without marks a figure that cannot be made is a warning.
+    above. When the arm marks were measured (``control_marks`` checked the order, and refuses a
+    swapped pair itself), the figure is recorded without a warning level and a figure above the
+    threshold is a warning, not a refusal; without marks a figure that cannot be made is a warning.
     """
     name = "align_lazma.gzu_order"
     what = ("the GZU's top-face points reflected about where control_command puts its axis, against about where a "
@@ -178,7 +179,7 @@ def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measur
           f"σ of the axis {sigma_axis_mm:.2f} mm): ")
     ev += ("are reference and control swapped?" if d > thr else
            "the two orders cannot be told apart (a small offset against the GZU, or a GZU of another shape)")
-    return at_most(name, what, d, thr, "mm", warn_at=None if marks_measured else -thr,
+    return at_most(name, what, d, thr, "mm", warn_at=None if marks_measured else -thr, refuse=not marks_measured,
                    threshold_basis=f"2·{ORDER_K:g}σ of the predicted GZU axis (σ {sigma_axis_mm:.2f} mm: the "
                                    "registration's GZU residual at its poses; a reflection about an axis off by e "
                                    "moves by 2e); without arm marks, a warning above minus the threshold",

@@ -20,6 +20,7 @@ that the data show, and which the σ must hold.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +29,7 @@ from pipeline.common.errors import StageFailure
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import Registration, Rig
 
-from .geometry import LazmaGeometry, control_centre
+from .geometry import LazmaGeometry, _rot2, control_centre
 from .heights import _geometry, _move, _offset_jacobian, _Rays, _solve, _whiten, point_heights, rays_sub
 
 SURFACE_MARK, SURFACE_TOP, SURFACE_OWN = "mark", "top face", "own height"
@@ -243,3 +244,59 @@ def method_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarr
     C = np.asarray(ca, float) + np.asarray(cb, float)
     dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
     return dist, math.sqrt(max(0.0, float(d @ d) - float(np.trace(C))) / 2.0)
+
+
+def refit_geometry(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.ndarray, free: np.ndarray,
+                   rig: Rig, reg: Registration, control: Command, m: np.ndarray,
+                   z_prior: float = 0.0, sz_prior: float = 300.0) -> Callable[[Rig, Registration], LazmaGeometry]:
+    """The fit's motion as a function of the rig and registration, at fixed measurements: for
+    the chain's propagation (``placement_covariance``) of the estimator as it is.
+
+    The points (N, 2) px ``uv_ref`` → ``uv_ctl`` with their information (N, 2, 2), heights ``z``
+    (N,) mm OSKM (the marks' known ones and the top face's held, the ``free`` ones fitted: their
+    values at the estimate), motion ``m`` (θ rad, tx, ty mm; the fit's). Through another rig or
+    registration the points' rays move; the fit then finds another motion **and other free
+    heights**: the marks (heights known in OSKM from the command) and the top-face points fix
+    the motion's scale again. Holding the free heights at their fitted values instead (as
+    ``geometry_at_heights`` does) lets the many points of their own height act as points of
+    known height, which they are not. The returned function takes one Gauss–Newton step from
+    the estimate (the perturbations are small: the residuals are linear in them over 1 σ).
+    """
+    zz = np.asarray(z, float)
+    idx = np.nonzero(free)[0]
+    L = _whiten(info)
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        zv = zz.copy()
+        zv[idx] = x[3:]
+        return x[:3], zv
+
+    def resid(x: np.ndarray, rays: _Rays, pivot: np.ndarray) -> np.ndarray:
+        mm, zv = unpack(x)
+        e = uv_ctl - rays.project(_move(rays.lift(zv), mm, pivot))
+        return np.concatenate([np.einsum("nji,nj->ni", L, e).ravel(), (x[3:] - z_prior) / sz_prior])
+
+    rays0 = _Rays(uv_ref, rig, reg)
+    piv0 = control_centre(control, reg)[:2]
+    x0 = np.concatenate([np.asarray(m, float), zz[idx]])
+    r0 = resid(x0, rays0, piv0)
+    steps = np.concatenate([[1e-6, 1e-3, 1e-3], np.full(idx.size, 1e-2)])
+    J = np.zeros((r0.size, x0.size))
+    for j, h in enumerate(steps):
+        e = np.zeros_like(x0)
+        e[j] = h
+        J[:, j] = (resid(x0 + e, rays0, piv0) - resid(x0 - e, rays0, piv0)) / (2 * h)
+    P = np.linalg.pinv(J)
+
+    def geometry(r: Rig, g: Registration) -> LazmaGeometry:
+        rays = _Rays(uv_ref, r, g)
+        piv = control_centre(control, g)[:2]
+        # the same physical motion about the other pivot, then the step that the moved rays ask for
+        R = _rot2(float(x0[0]))
+        x = x0.copy()
+        x[1:3] = x0[1:3] + (piv0 - piv) - R @ (piv0 - piv)
+        x = x - P @ (resid(x, rays, piv) - r0)
+        mm, zv = unpack(x)
+        return _geometry(mm, piv, control, g, rays, zv, uv_ctl)
+
+    return geometry

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,10 +20,10 @@ from pipeline.photogrammetry.propagation import ChainState, chain_covariance, ra
 from pipeline.photogrammetry.rig import Registration, Rig
 from pipeline.photogrammetry.targets import realized_point
 
-from .anchored import method_systematic
-from .combine import combine_with_marks, method_check, systematic_parts
+from .anchored import method_systematic, refit_geometry
+from .combine import combine_with_marks, method_check, motion_of, systematic_parts
 from .direct import PatchFlow
-from .geometry import final_command
+from .geometry import LazmaGeometry, final_command
 from .heights import MotionFit, fit_motion, geometry_at_heights
 from .marks import MarkPoints, MarkSet, lazma_marks, marks_search_box
 from .region import roi_from_difference
@@ -184,17 +185,20 @@ class PlacementCov:
 
 def placement_covariance(uv_ref: np.ndarray, uv_pred: np.ndarray, z_mm: np.ndarray, offset_mm: np.ndarray,
                          c_match: np.ndarray, control: Command, rig: Rig, reg: Registration,
-                         state: ChainState) -> PlacementCov:
-    """The offset's and the placement's covariance: the fitted image motion (points ``uv_ref``
-    (N, 2) px → ``uv_pred`` (N, 2) px at heights ``z_mm`` (N,), OSKM) at fixed points and heights,
-    through the rig and registration's covariance (``chain_covariance``), plus the matching
-    covariance ``c_match`` (2, 2) mm² of the offset."""
+                         state: ChainState,
+                         refit: Callable[[Rig, Registration], LazmaGeometry] | None = None) -> PlacementCov:
+    """The offset's and the placement's covariance: the motion through the rig and registration's
+    covariance (``chain_covariance``), plus the matching covariance ``c_match`` (2, 2) mm² of the
+    offset. The motion under another rig and registration: ``refit`` (the fit run again on the
+    same measurements, its free heights fitted again: ``anchored.refit_geometry``), or without
+    it the fitted image motion (points ``uv_ref`` (N, 2) px → ``uv_pred`` (N, 2) px) at fixed
+    points and heights ``z_mm`` (N,), OSKM."""
     s0, dr0 = reg.r_scale, reg.dr_mm
     realized_ctl = realized_point(control, s0, dr0)
 
     def placement(r: Rig, g: Registration, _m: np.ndarray) -> np.ndarray:
-        # the fitted image motion at fixed points and heights, through another rig/registration
-        gm = geometry_at_heights(uv_ref, uv_pred, z_mm, r, g, control)
+        # the motion through another rig/registration
+        gm = refit(r, g) if refit is not None else geometry_at_heights(uv_ref, uv_pred, z_mm, r, g, control)
         fc = final_command(gm, control, g)
         # where the final command puts the GZU relative to the window centre (both on the
         # arm whose radial error is the estimate): zero at the estimate
@@ -355,7 +359,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     if "combined" in methods:
         methods["combined"]["final_command"] = cmd.to_json()
     c_match = fit.cov_offset_mm + sys_parts["total"] ** 2 * np.eye(2)
-    pc = placement_covariance(uv_r, uv_p, z_u, off, c_match, control, rig, reg, state)
+    refit = refit_geometry(uv_r, pts.uv_ctl[used], pts.info[used], z_u, comb.free[used], rig, reg, control,
+                           motion_of(fit, control, reg))
+    pc = placement_covariance(uv_r, uv_p, z_u, off, c_match, control, rig, reg, state, refit)
 
     # image shift of the GZU top centre
     top_ctl = np.array([geom.centre_ctl[0], geom.centre_ctl[1], z_top])

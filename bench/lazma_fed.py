@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ratios = []
     for s in a.sessions:
         p = Path(s)
-        if p.suffix in (".yaml", ".yml"):
+        if p.suffix in (".yaml", ".yml") or not p.exists():
             from simulator import ensure_session
             p = Path(ensure_session(str(p)))
         t = json.loads((p / "truth" / "truth.json").read_text())

@@ -238,12 +238,14 @@ def halves_systematic(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, 
 
 def method_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray) -> tuple[float, float]:
     """Two methods' offsets (2,) and covariances (2, 2): their distance in σ of the difference,
-    and the systematic σ (mm, per axis) their difference shows beyond it
-    (``sqrt(max(0, |Δ|² − tr C_Δ) / 2)``)."""
+    and the systematic σ (mm, per axis) that the difference's excess over its σ,
+    ``|u|² = max(0, |Δ|² − tr C_Δ)``, puts on ``a`` (the result) when ``b`` is a method beside
+    it: one of the two is off by ``u``, either as likely, so ``a``'s mean square error is
+    ``|u|² / 2``, ``|u|² / 4`` per axis."""
     d = np.asarray(a, float) - np.asarray(b, float)
     C = np.asarray(ca, float) + np.asarray(cb, float)
     dist = math.sqrt(max(float(d @ np.linalg.solve(C, d)), 0.0))
-    return dist, math.sqrt(max(0.0, float(d @ d) - float(np.trace(C))) / 2.0)
+    return dist, math.sqrt(max(0.0, float(d @ d) - float(np.trace(C))) / 4.0)
 
 
 def refit_geometry(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: np.ndarray, free: np.ndarray,
@@ -300,3 +302,28 @@ def refit_geometry(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: 
         return _geometry(mm, piv, control, g, rays, zv, uv_ctl)
 
     return geometry
+
+
+def combination_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray) -> float:
+    """The systematic σ (mm, per axis) that two parts of one fit (offsets (2,), covariances
+    (2, 2): the marks alone and the GZU's points alone) leave in the fit of both together,
+    when they differ beyond their σ.
+
+    Their difference shows that one of them is off, by the excess ``u`` of the difference over
+    its σ (along the difference, ``|u|² = max(0, |Δ|² − tr C_Δ)``), not which one. The joint fit
+    weights them by their information (``W_a = (C_a⁻¹ + C_b⁻¹)⁻¹ C_a⁻¹``, ``W_b = I − W_a``): it
+    is off by ``W_a u`` if ``a`` is the one off, by ``W_b u`` if ``b`` is; taking either as
+    likely, its mean square error is ``(|W_a u|² + |W_b u|²) / 2``. (The whole difference, as
+    ``method_systematic`` gives, bounds that error; it is no σ of it.)"""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    ca, cb = np.asarray(ca, float), np.asarray(cb, float)
+    n2 = float(d @ d)
+    ex2 = max(0.0, n2 - float(np.trace(ca + cb)))
+    if ex2 <= 0.0 or n2 <= 0.0:
+        return 0.0
+    u = d * math.sqrt(ex2 / n2)
+    ia, ib = np.linalg.pinv(ca), np.linalg.pinv(cb)
+    wa = np.linalg.pinv(ia + ib) @ ia
+    wb = np.eye(2) - wa
+    e2 = (float(np.sum((wa @ u) ** 2)) + float(np.sum((wb @ u) ** 2))) / 2.0
+    return math.sqrt(e2 / 2.0)

@@ -28,6 +28,7 @@ from .anchored import (
     SURFACE_MARK,
     SURFACE_OWN,
     SURFACE_TOP,
+    combination_systematic,
     fit_anchored,
     fit_fixed,
     halves_systematic,
@@ -126,7 +127,8 @@ def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command,
     """The offset's systematic σ (mm, per axis) by source, and the halves' records.
 
     Sources: ``floor``; ``halves`` (the model on two halves of the points); ``marks_vs_points``
-    (the marks alone against the GZU points alone); ``sift`` (SIFT against the result);
+    (the marks alone against the GZU points alone: the share of their disagreement that the
+    result, their joint fit, carries, ``combination_systematic``); ``sift`` (SIFT against the result);
     ``total`` their quadrature sum."""
     f = c.fit
     used = f.used
@@ -136,9 +138,11 @@ def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command,
                                 f.heights_mm[used], c.free[used], anchor[used], rig, reg, control, m)
     parts = {"floor": float(floor_mm), "halves": h, "marks_vs_points": 0.0, "sift": 0.0}
     if c.marks_only is not None and c.points_only is not None:
-        parts["marks_vs_points"] = method_systematic(c.marks_only["offset_oskm_mm"], c.marks_only["cov_offset_mm"],
-                                                     c.points_only["offset_oskm_mm"],
-                                                     c.points_only["cov_offset_mm"])[1]
+        # the result is the fit of both: it carries the share of their disagreement its weights give
+        parts["marks_vs_points"] = combination_systematic(c.marks_only["offset_oskm_mm"],
+                                                          c.marks_only["cov_offset_mm"],
+                                                          c.points_only["offset_oskm_mm"],
+                                                          c.points_only["cov_offset_mm"])
     if sift is not None and "offset_oskm_mm" in sift:
         parts["sift"] = method_systematic(f.geometry.offset_mm, f.cov_offset_mm, np.asarray(sift["offset_oskm_mm"]),
                                           np.asarray(sift["cov_offset_mm"]))[1]

@@ -24,13 +24,13 @@ from tests.stages.test_register_arm import RIG_SIGMA, feed, run_stage
 ROOT = Path(__file__).resolve().parents[2]
 
 # tests/scenes/lazma_*_768.yaml: (miss bound, mm; σ bound, mm). Measured (fed, seed 7; BENCHMARKS.md,
-# "LAZMA σ parts"): tele 0.040 / 0.100, strong wide-angle 0.111 / 0.131, azimuth-only 36 mm offset
-# 0.101 / 0.098, small offset ... (miss / σ, mm).
+# "LAZMA σ, its parts against truth"): miss / σ 0.040 / 0.099 mm (tele), 0.111 / 0.131 (strong
+# wide-angle), 0.101 / 0.089 (azimuth-only offset). lazma_offset_small_768 (a 3.4 mm offset) is a
+# bench session only: the issue-20 check reference_roi refuses it (see BENCHMARKS.md).
 VARIANTS = {
     "lazma_tele_768": (0.3, 0.3),           # fx 900 px at 768² (46° field), sectors GZU with brackets, 16-bit
     "lazma_fisheye_768": (0.5, 0.4),        # fx 340 px (97° field), k1 -0.30, stripes GZU, 8-bit
     "lazma_offset_az_768": (0.4, 0.3),      # sectors, brackets 45 mm below the top, 8-bit, -3.3° az offset
-    "lazma_offset_small_768": (0.3, 0.3),   # fine random texture, 16-bit, a 3.4 mm offset
 }
 
 
@@ -43,7 +43,7 @@ def lens_variant(request, tmp_path_factory):
 
 
 def test_variant_miss_within_sigma(lens_variant):
-    """Tele, strong wide-angle, an azimuth-only large offset, a small offset (768²): the final
+    """Tele, strong wide-angle, an azimuth-only large offset (768²): the final
     command puts the simulated GZU within the variant's bound and within 3σ; σ below its bound;
     the result fitted with the arm marks."""
     name, sess, out, res = lens_variant

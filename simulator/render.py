@@ -5,6 +5,11 @@ lookup at the hit point, Lambertian sun shading with cast shadows (a second
 ray towards the sun) and an ambient term; the sub-pixels of a pixel are
 averaged (box antialiasing), either everywhere or, adaptively, only where the
 pixel-centre samples show an edge. Radiance is linear, ~1 for white paper in full sun.
+
+The camera of a session never moves, only the objects in front of it (test object, arm):
+:func:`render_ground` renders the ground alone once per camera, and :func:`render_radiance`
+with that ``base`` then casts the full scene only where the objects or their shadows can
+change a sample (:func:`affected_pixels`); everywhere else the image is the ground's.
 """
 from __future__ import annotations
 
@@ -20,8 +25,8 @@ from .geometry import Camera, Rigid
 from .meshes import Mesh
 from .prints import Albedo
 
-__all__ = ["SceneObject", "World", "Lighting", "render_radiance", "camera_rays", "subpixel_grid",
-           "needs_supersampling"]
+__all__ = ["SceneObject", "World", "Lighting", "GroundBase", "render_radiance", "render_ground",
+           "affected_pixels", "camera_rays", "subpixel_grid", "needs_supersampling"]
 
 
 @dataclass(frozen=True)
@@ -173,7 +178,7 @@ def cached_camera_rays(cam: Camera, r0: int, r1: int, s: int) -> tuple[np.ndarra
 
 
 def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
-          info: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+          info: bool = False, points: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
     """Radiance of rays from one eye point.
 
     Parameters
@@ -189,6 +194,7 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
     gid : (N,) int32 geometry id hit, −1 for a miss (only with ``info``)
     lit : (N,) bool, the hit point is in the sun (only with ``info``)
     albedo : (N,) float64 albedo at the hit point, 0 for misses (only with ``info``)
+    P : (N, 3) float32 hit points, world frame, mm, NaN for misses (only with ``info`` and ``points``)
     """
     r = world.cast(np.broadcast_to(eye.astype(np.float32), dirs.shape), dirs)
     t = r["t_hit"]
@@ -197,8 +203,9 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
     gid_all = np.full(len(dirs), -1, np.int32)
     lit_all = np.zeros(len(dirs), bool)
     alb_all = np.zeros(len(dirs))
+    P_all = np.full((len(dirs) if points else 0, 3), np.nan, np.float32)
     if len(idx) == 0:
-        return (L, gid_all, lit_all, alb_all) if info else L
+        return ((L, gid_all, lit_all, alb_all) + ((P_all,) if points else ())) if info else L
     D = dirs[idx]
     P = eye + t[idx, None].astype(np.float64) * D
     gid = r["geometry_ids"][idx]
@@ -232,6 +239,9 @@ def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
     gid_all[idx] = gid.astype(np.int32)
     lit_all[idx] = sun > 0
     alb_all[idx] = alb
+    if points:
+        P_all[idx] = P
+        return L, gid_all, lit_all, alb_all, P_all
     return L, gid_all, lit_all, alb_all
 
 
@@ -283,9 +293,31 @@ def needs_supersampling(L: np.ndarray, gid: np.ndarray, lit: np.ndarray, smooth:
     return edge
 
 
+@dataclass
+class GroundBase:
+    """One camera's render of the ground alone (:func:`render_ground`), the base of every image
+    with objects in front of the same camera.
+
+    Attributes
+    ----------
+    img : (H, W) float64 radiance, as :func:`render_radiance` of the ground world
+    L, gid, lit, alb : (H, W) the pixel-centre samples (radiance, geometry id −1 miss, sunlit,
+        albedo; see :func:`shade`)
+    P : (H, W, 3) float32 centre hit points, world frame, mm (NaN: miss)
+    """
+
+    img: np.ndarray
+    L: np.ndarray
+    gid: np.ndarray
+    lit: np.ndarray
+    alb: np.ndarray
+    P: np.ndarray
+
+
 def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int,
                     row_chunk: int = 64, threads: int = 2, adaptive: bool = False,
-                    contrast: float = 0.2) -> np.ndarray:
+                    contrast: float = 0.2, base: GroundBase | None = None,
+                    parts: World | None = None) -> np.ndarray:
     """Render a linear radiance image (H, W) float64 with s×s supersampling.
 
     Parameters
@@ -301,18 +333,169 @@ def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Ri
         :func:`needs_supersampling` asks for it (those pixels get exactly the
         uniform s×s mean; smooth terrain pixels keep their centre sample)
     contrast : radiance range that counts as an edge (adaptive only)
+    base : the ground's render by the same camera, sampled the same way (:func:`render_ground`);
+        ``world`` must then be the ground's objects followed by those of ``parts``
+    parts : the objects in front of the ground, alone (with ``base``): the full scene is cast
+        only at :func:`affected_pixels`, the other pixels are the base's
+    """
+    region = None
+    if base is not None:
+        if parts is None:
+            raise ValueError("render_radiance: base needs parts")
+        region = affected_pixels(parts, light, cam, cam_to_world, s, base, row_chunk)
+    return _render(world, light, cam, cam_to_world, s, row_chunk, threads, adaptive, contrast, region, base)[0]
+
+
+def render_ground(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int,
+                  row_chunk: int = 64, threads: int = 2, adaptive: bool = False,
+                  contrast: float = 0.2) -> GroundBase:
+    """:func:`render_radiance` of the ground alone, with its centre samples and hit points kept
+    (the parameters are :func:`render_radiance`'s); its ``img`` is that render."""
+    img, base = _render(world, light, cam, cam_to_world, s, row_chunk, threads, adaptive, contrast, None, None,
+                        keep=True)
+    assert base is not None
+    return base
+
+
+def affected_pixels(parts: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int, base: GroundBase,
+                    row_chunk: int = 64, margin_px: int = 2) -> np.ndarray:
+    """(H, W) bool: the pixels where objects in front of the ground can change the render.
+
+    A pixel is affected when its centre ray or one of its s×s sub-pixel rays hits one of
+    ``parts`` (exact: the very rays the render casts), or when the sun ray from the ground's
+    centre hit point of a pixel within ``margin_px`` hits one (a shadow; the margin covers the
+    sub-pixel samples between centres, for shadows wider than a pixel). Everywhere else every
+    sample and its shadow ray see the ground alone, so the render with the objects equals the
+    ground's there (adaptive sampling: a pixel whose 3×3 neighbourhood is unaffected keeps the
+    ground's decision too, see :func:`render_radiance`).
     """
     H, W = cam.height, cam.width
-    img = np.zeros((H, W))
+    eye = cam_to_world.t.astype(np.float32)
+    hit = np.zeros((H, W), bool)
+    hulls = _hulls(parts, cam_to_world)
+    for r0 in range(0, H, row_chunk):
+        r1 = min(H, r0 + row_chunk)
+        d1, ok1 = cached_camera_rays(cam, r0, r1, 1)
+        cand = ok1 & _in_hulls(d1.reshape(r1 - r0, W, 3), hulls).ravel()
+        if not np.any(cand):
+            continue
+        pix = np.nonzero(cand)[0]
+        for ss in sorted({1, s}):
+            d, okf = cached_camera_rays(cam, r0, r1, ss)
+            if ss == 1:
+                k = pix
+            else:
+                sy, sx = np.meshgrid(np.arange(ss), np.arange(ss), indexing="ij")
+                k = ((((pix // W)[:, None, None] * ss + sy[None]) * W + (pix % W)[:, None, None]) * ss
+                     + sx[None]).ravel()
+                k = k[okf[k]]
+            if len(k) == 0:
+                continue
+            t = parts.cast(np.broadcast_to(eye, (len(k), 3)), _rotate(d[k], cam_to_world.R))["t_hit"]
+            k = k[np.isfinite(t)]
+            rr, _, cc, _ = np.unravel_index(k, (r1 - r0, ss, W, ss))
+            hit[r0 + rr, cc] = True
+    shadow = np.zeros((H, W), bool)
+    li = np.nonzero(base.lit.ravel())[0]
+    if len(li):
+        P = base.P.reshape(-1, 3)[li].astype(np.float64)
+        shadow.ravel()[li] = parts.occluded(P, np.broadcast_to(light.sun_dir, P.shape))
+    k = 2 * margin_px + 1
+    shadow = cv2.dilate(shadow.astype(np.uint8), np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
+    return hit | shadow
+
+
+def _hulls(parts: World, cam_to_world: Rigid) -> list[np.ndarray | None]:
+    """Per object: the convex hull (n, 2) of its vertices in normalized (undistorted pinhole)
+    coordinates x/z, y/z of the camera frame, counter-clockwise; None when a vertex is not in
+    front of the camera (then the object may be anywhere). The object is inside the cone of
+    rays through its hull (the cone over the convex hull of its vertices)."""
+    out: list[np.ndarray | None] = []
+    for obj in parts.objects:
+        Vc = (np.asarray(obj.mesh.V, float) - cam_to_world.t) @ cam_to_world.R
+        if np.any(Vc[:, 2] <= 1e-6):
+            out.append(None)
+            continue
+        xy = (Vc[:, :2] / Vc[:, 2:3]).astype(np.float32)
+        out.append(cv2.convexHull(xy, clockwise=False).reshape(-1, 2).astype(np.float64))
+    return out
+
+
+def _in_hulls(d: np.ndarray, hulls: list[np.ndarray | None]) -> np.ndarray:
+    """(nr, W) bool: the pixels whose centre ray d (nr, W, 3) (unit, camera frame) is within one
+    of ``hulls`` widened by twice the largest distance between neighbouring centre rays in
+    normalized coordinates (so no sub-pixel ray of a pixel outside can hit the object)."""
+    z = np.where(d[..., 2] > 1e-9, d[..., 2], np.nan)
+    xn, yn = d[..., 0] / z, d[..., 1] / z
+    step = max(float(np.nanmax(np.hypot(np.diff(xn, axis=1), np.diff(yn, axis=1)))),
+               float(np.nanmax(np.hypot(np.diff(xn, axis=0), np.diff(yn, axis=0)))) if len(d) > 1 else 0.0)
+    m = 2 * step
+    out = np.zeros(d.shape[:2], bool)
+    front = np.isfinite(z)
+    for h in hulls:
+        if h is None:
+            out[:] = True
+            break
+        lo, hi = h.min(0) - m, h.max(0) + m
+        sel = front & (xn >= lo[0]) & (xn <= hi[0]) & (yn >= lo[1]) & (yn <= hi[1])
+        rr, cc = np.nonzero(sel)
+        if len(rr) == 0:
+            continue
+        px, py = xn[rr, cc], yn[rr, cc]
+        inside = np.ones(len(rr), bool)
+        if len(h) >= 3:
+            e = np.roll(h, -1, axis=0) - h
+            ln = np.hypot(e[:, 0], e[:, 1])
+            for k in np.nonzero(ln > 0)[0]:
+                # left of a counter-clockwise edge (image axes: x right, y down) within m
+                cross = (e[k, 0] * (py - h[k, 1]) - e[k, 1] * (px - h[k, 0])) / ln[k]
+                inside &= cross >= -m
+        out[rr[inside], cc[inside]] = True
+    return out
+
+
+def _render(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int, row_chunk: int,
+            threads: int, adaptive: bool, contrast: float, region: np.ndarray | None, base: GroundBase | None,
+            keep: bool = False) -> tuple[np.ndarray, GroundBase | None]:
+    """:func:`render_radiance` (``region``: cast only there, the rest from ``base``); with ``keep``
+    also the centre samples as a :class:`GroundBase` (adaptive or not)."""
+    H, W = cam.height, cam.width
     eye = cam_to_world.t
     starts = range(0, H, row_chunk)
+    sy, sx = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
 
     def run(fn) -> None:
         # two chunks in flight: one casting (open3d, GIL released) while the other shades (numpy)
         with ThreadPoolExecutor(max_workers=threads) as ex:
             list(ex.map(fn, starts))
 
-    if not adaptive or s == 1:
+    def supersample(todo: np.ndarray, img: np.ndarray) -> None:
+        """img[todo] = the s×s mean of the full scene's sub-pixel samples."""
+        def edges(r0: int) -> None:
+            r1 = min(H, r0 + row_chunk)
+            rr, cc = np.nonzero(todo[r0:r1])
+            if len(rr) == 0:
+                return
+            d, okf = cached_camera_rays(cam, r0, r1, s)
+            sub = (((rr[:, None, None] * s + sy[None]) * W + cc[:, None, None]) * s + sx[None]).reshape(-1)
+            L = np.zeros(len(sub))
+            ok = okf[sub]
+            if np.any(ok):
+                L[ok] = shade(world, light, eye, _rotate(d[sub[ok]], cam_to_world.R))
+            img[r0 + rr, cc] = L.reshape(len(rr), s * s).mean(axis=1)
+
+        run(edges)
+
+    if base is not None:
+        cen, gid, lit, alb = base.L.copy(), base.gid.copy(), base.lit.copy(), base.alb.copy()
+    else:
+        cen, gid, lit, alb = np.zeros((H, W)), np.full((H, W), -1, np.int32), np.zeros((H, W), bool), np.zeros((H, W))
+    P = np.full((H, W, 3), np.nan, np.float32) if keep else None
+    uniform = not adaptive or s == 1
+
+    if uniform and not keep and region is None:
+        img = np.zeros((H, W))
+
         def chunk(r0: int) -> None:
             r1 = min(H, r0 + row_chunk)
             d, okf = cached_camera_rays(cam, r0, r1, s)
@@ -322,38 +505,46 @@ def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Ri
             img[r0:r1] = L.reshape(r1 - r0, s, W, s).mean(axis=(1, 3))
 
         run(chunk)
-        return img
-
-    gid = np.full((H, W), -1, np.int32)
-    lit = np.zeros((H, W), bool)
-    alb = np.zeros((H, W))
+        return img, None
 
     def centres(r0: int) -> None:
         r1 = min(H, r0 + row_chunk)
         d, okf = cached_camera_rays(cam, r0, r1, 1)
-        L, g, li, a = np.zeros(len(d)), np.full(len(d), -1, np.int32), np.zeros(len(d), bool), np.zeros(len(d))
-        if np.any(okf):
-            L[okf], g[okf], li[okf], a[okf] = shade(world, light, eye, _rotate(d[okf], cam_to_world.R), info=True)
-        img[r0:r1], gid[r0:r1], lit[r0:r1], alb[r0:r1] = (L.reshape(-1, W), g.reshape(-1, W), li.reshape(-1, W),
-                                                          a.reshape(-1, W))
-
-    run(centres)
-    mask = needs_supersampling(img, gid, lit, np.array([o.smooth for o in world.objects], bool), contrast,
-                               alb, np.array([o.piecewise for o in world.objects], bool))
-    sy, sx = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
-
-    def edges(r0: int) -> None:
-        r1 = min(H, r0 + row_chunk)
-        rr, cc = np.nonzero(mask[r0:r1])
-        if len(rr) == 0:
+        sel = okf if region is None else okf & region[r0:r1].ravel()
+        k = np.nonzero(sel)[0]
+        if len(k) == 0:
             return
-        d, okf = cached_camera_rays(cam, r0, r1, s)
-        sub = (((rr[:, None, None] * s + sy[None]) * W + cc[:, None, None]) * s + sx[None]).reshape(-1)
-        L = np.zeros(len(sub))
-        ok = okf[sub]
-        if np.any(ok):
-            L[ok] = shade(world, light, eye, _rotate(d[sub[ok]], cam_to_world.R))
-        img[r0 + rr, cc] = L.reshape(len(rr), s * s).mean(axis=1)
+        out = shade(world, light, eye, _rotate(d[k], cam_to_world.R), info=True, points=keep)
+        rr, cc = r0 + k // W, k % W
+        cen[rr, cc], gid[rr, cc], lit[rr, cc], alb[rr, cc] = out[:4]
+        if P is not None:
+            P[rr, cc] = out[4]
 
-    run(edges)
-    return img
+    if not uniform or keep:
+        run(centres)
+    kept = GroundBase(cen, cen, gid, lit, alb, P) if keep and P is not None else None
+    if uniform:
+        if base is not None and region is not None:
+            img = base.img.copy()
+            supersample(region, img)
+        else:
+            img = np.zeros((H, W))
+            supersample(np.ones((H, W), bool), img)
+        if kept is not None:
+            kept.img = img
+        return img, kept
+    mask = needs_supersampling(cen, gid, lit, np.array([o.smooth for o in world.objects], bool), contrast,
+                               alb, np.array([o.piecewise for o in world.objects], bool))
+    if base is None or region is None:
+        img = cen.copy()
+        todo = mask
+    else:
+        img = base.img.copy()
+        near = cv2.dilate(region.astype(np.uint8), _K3, borderType=cv2.BORDER_REPLICATE) > 0
+        flat = near & ~mask
+        img[flat] = cen[flat]
+        todo = mask & near
+    supersample(todo, img)
+    if kept is not None:
+        kept.img = img
+    return img, kept

@@ -34,7 +34,7 @@ from .bench import (
 )
 from .config import Command, Scene, draw, load_scene
 from .geometry import Camera, Rigid
-from .render import Lighting, SceneObject, World, render_radiance
+from .render import GroundBase, Lighting, SceneObject, World, render_ground, render_radiance
 from .sensor import expose
 from .terrain import Terrain, build_terrain
 
@@ -379,13 +379,29 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     s = sc.image.supersample
     cams = {"left": (rig.left, rig.left_to_oskm), "right": (rig.right, rig.right_to_oskm)}
 
-    def shoot(world: World, names: dict[str, str]) -> None:
-        """Render and write one image per camera side; ``names`` maps side -> relative path."""
+    bases: dict[str, GroundBase] = {}
+
+    def ground_base(side: str) -> GroundBase:
+        """The ground alone through one camera, rendered on first use (it stands still all session)."""
+        if side not in bases:
+            cam, c2w = cams[side]
+            t1 = time.perf_counter()
+            bases[side] = render_ground(World(ground), light, cam, c2w, s, sc.image.row_chunk,
+                                        adaptive=sc.image.adaptive, contrast=sc.image.edge_contrast)
+            log.info("rendered the ground through the %s camera in %.1f s", side, time.perf_counter() - t1)
+        return bases[side]
+
+    def shoot(world: World, parts: list[SceneObject], names: dict[str, str]) -> None:
+        """Render and write one image per camera side of ``world``: the ground with ``parts`` in
+        front; ``names`` maps side -> relative path."""
+        alone = World(parts) if parts else None
         for side, rel in names.items():
             cam, c2w = cams[side]
             t1 = time.perf_counter()
-            rad = render_radiance(world, light, cam, c2w, s, sc.image.row_chunk,
-                                  adaptive=sc.image.adaptive, contrast=sc.image.edge_contrast)
+            base = ground_base(side)
+            rad = base.img if alone is None else render_radiance(
+                world, light, cam, c2w, s, sc.image.row_chunk, adaptive=sc.image.adaptive,
+                contrast=sc.image.edge_contrast, base=base, parts=alone)
             img = expose(rad, sc.effects, rngmod.stream(seed, f"noise:{rel}"), sc.image.bit_depth)
             _write_png(out / rel, img)
             log.info("rendered %s in %.1f s", rel, time.perf_counter() - t1)
@@ -399,8 +415,9 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     for pos, pp in sc.test_object.positions.items():
         p2w = placed_pose(pp, pos)
         frames[f"{pos}_to_osk"] = (osk_to_oskm.inv() @ p2w).named(pos, "osk")
-        world = World(ground + board_objects(sc.test_object, p2w))
-        shoot(world, pair(f"calibration/{pos}"))
+        parts = board_objects(sc.test_object, p2w)
+        world = World(ground + parts)
+        shoot(world, parts, pair(f"calibration/{pos}"))
         for side, (cam, c2w) in cams.items():
             rows = dot_marks(world, sc, p2w, cam, c2w)
             _write_csv(out / "truth" / "marks" / f"calibration/{pos}/{side}.png.csv",
@@ -411,7 +428,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         G = actual_gzu_point(pose, st.kin)
         parts, p2o = arm_objects(sc.manipulator, pose.az_deg, G, seed)
         world = World(ground + parts)
-        shoot(world, pair(f"registration/{pose.name}"))
+        shoot(world, parts, pair(f"registration/{pose.name}"))
         for side, (cam, c2w) in cams.items():
             rows = arm_marks(world, sc, p2o, cam, c2w)
             _write_csv(out / "truth" / "marks" / f"registration/{pose.name}/{side}.png.csv",
@@ -421,7 +438,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     world = World(ground)
     truth_pts: dict = {}
     if sc.render_survey:
-        shoot(world, pair("survey"))
+        shoot(world, [], pair("survey"))
         rows, truth_pts, dem_rows = make_picks(world, sc, rig, light, seed)
         _write_csv(out / "survey" / "picks.csv", ["id", "kind", "x_left", "y_left", "x_right", "y_right"], rows)
         _write_csv(out / "survey" / "dem_picks.csv", ["id", "kind", "x_oskm", "y_oskm"], dem_rows)
@@ -439,8 +456,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         ctl_point = actual_gzu_point(st.control, st.kin)
         for tag, az, G in (("reference", st.window_command[0], ref_point), ("control", st.control.az_deg, ctl_point)):
             parts, p2o = arm_objects(sc.manipulator, az, G, seed)
-            world_l = World(ground + parts)
-            shoot(world_l, {"left": f"lazma/{tag}_left.png"})
+            shoot(World(ground + parts), parts, {"left": f"lazma/{tag}_left.png"})
             top = p2o.apply(np.asarray(sc.manipulator.gzu_top_pskm_mm, float))
             lz_truth[tag] = {"gzu_center_oskm_mm": G.tolist(), "gzu_top_oskm_mm": top.tolist(),
                              "pskm_to_oskm": p2o.to_json(), "az_deg": float(az)}

@@ -158,6 +158,30 @@ def sample_run(bench_small_session: Path) -> Path:
     return work / "out"
 
 
+# --------------------------------------------------------------------------- CPU seconds per test
+
+CPU_LOG = os.environ.get("SUITE_CPU_LOG")
+"""If set, a file prefix: each test worker appends ``nodeid<TAB>cpu_s<TAB>wall_s`` per test to
+``$SUITE_CPU_LOG.<worker>.tsv`` (CPU: user + system of the worker's threads and of the
+subprocesses it waited for, set-up and tear-down included, so a shared fixture counts in the
+first test that asks for it). ``scripts/suite_cpu.py`` sums them (BENCHMARKS.md "Test suite")."""
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not CPU_LOG:
+        yield
+        return
+    import time
+    t0, w0 = os.times(), time.perf_counter()
+    yield
+    t1, w1 = os.times(), time.perf_counter()
+    cpu = sum(b - a for a, b in zip(t0[:4], t1[:4]))
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    with open(f"{CPU_LOG}.{worker}.tsv", "a") as f:
+        f.write(f"{item.nodeid}\t{cpu:.2f}\t{w1 - w0:.2f}\n")
+
+
 # --------------------------------------------------------------------------- order
 
 LONG_FILES = ("tests/pipeline/test_history.py", "tests/stages/test_align_lazma.py",

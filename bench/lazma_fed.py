@@ -1,6 +1,7 @@
 """align_lazma alone on rendered sessions, fed orientation and registration (the tests' ``feed``:
 the simulator's rig and marks with 0.05 px noise, register_arm run on them), scored against the
-simulator's window centre: miss (mm), sigma_mm, miss/σ, each method's offset error, CPU time.
+simulator's window centre: miss (mm), sigma_mm, miss/σ, each method's offset error, the σ's
+parts (``sigma_parts``), CPU time.
 
     STEREO_CACHE=/work/render_cache python bench/lazma_fed.py SESSION... [--param key=value ...]
 
@@ -36,6 +37,23 @@ def _value(v: str):
     return {"true": True, "false": False}.get(v, v)
 
 
+def sigma_parts(lz: dict) -> str:
+    """The placement σ's parts as radii (mm): the rig, the registration (with its fixed radial
+    terms), the fit's own matching σ, and the systematic parts (each per axis × √2)."""
+    c = lz.get("cov_parts_mm") or {}
+
+    def rad(*keys: str) -> float:
+        return math.sqrt(max(0.0, sum(float(np.trace(np.asarray(c[k]))) for k in keys if k in c)))
+
+    sysm = lz.get("systematic_mm") or {}
+    st = sysm.get("total", 0.0)
+    fit = math.sqrt(max(0.0, rad("match") ** 2 - 2 * st ** 2))
+    each = ", ".join(f"{math.sqrt(2) * float(sysm.get(k, 0.0)):.3f}" for k in ("floor", "halves", "marks_vs_points",
+                                                                            "sift"))
+    return (f"{rad('rig'):.3f} / {rad('registration', 'fixed_radial_terms'):.3f} / {fit:.3f} / "
+            f"{math.sqrt(2) * st:.3f} ({each})")
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.common.io import read_json
     from tests.stages.test_align_lazma import INPUTS, miss_mm
@@ -48,8 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     params = {k: _value(v) for k, v in (p.split("=", 1) for p in a.param)}
     print("| session | miss, mm | sigma_mm | miss/σ | method | points (surfaces) | offset error by method, mm "
+          "| σ parts (radius, mm): rig / registration / fit / systematic (floor, halves, marks_vs_points, sift) "
           "| CPU, s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     ratios = []
     for s in a.sessions:
         p = Path(s)
@@ -63,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 run_stage("align_lazma", p, out, INPUTS, ["lazma"], **params)
             except Exception as exc:  # a refusal is a result of the bench
-                print(f"| {p.name} | refused: {type(exc).__name__}: {str(exc)[:120]} | | | | | | |")
+                print(f"| {p.name} | refused: {type(exc).__name__}: {str(exc)[:120]} | | | | | | | |")
                 continue
             cpu = time.process_time() - c0
             lz = read_json(out / "lazma.json")
@@ -74,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                          for k, v in lz["methods"].items() if isinstance(v, dict) and "offset_oskm_mm" in v)
         surf = ", ".join(f"{k} {n}" for k, n in (lz.get("surfaces") or {}).items())
         print(f"| {p.name} | {miss:.3f} | {lz['sigma_mm']:.3f} | {r:.2f} | {lz['method']} | {lz['n_inliers']}"
-              f"{' (' + surf + ')' if surf else ''} | {errs} | {cpu:.1f} |")
+              f"{' (' + surf + ')' if surf else ''} | {errs} | {sigma_parts(lz)} | {cpu:.1f} |")
     if ratios:
         print(f"\nmiss/σ: RMS {math.sqrt(float(np.mean(np.square(ratios)))):.2f}, max {max(ratios):.2f} "
               f"over {len(ratios)} sessions")

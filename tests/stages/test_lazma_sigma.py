@@ -118,3 +118,15 @@ def test_refit_matches_a_full_fit(bench_small_session: Path):
     one = refit(r2, g2).offset_mm
     assert np.linalg.norm(full - off0) > 0.01
     assert np.linalg.norm(one - full) < 0.002, (one - off0, full - off0)
+
+
+def test_combination_systematic_is_the_joint_fits_share():
+    """Marks and points 0.4 mm apart (σ 0.01 mm each): the joint fit halfway between them is off
+    by 0.2 mm whichever is right (σ per axis √(0.2² / 2) less the noise's share); the joint fit on
+    one of them is off by 0 or 0.4 mm (mean square 0.08 mm²); within the noise, no systematic part."""
+    from pipeline.photogrammetry.lazma.anchored import combination_systematic
+    a, b, C = np.array([1.0, 2.0]), np.array([0.6, 2.0]), 1e-4 * np.eye(2)
+    share = (0.16 - 4e-4) / 0.16
+    assert combination_systematic(a, C, b, C, (a + b) / 2) == pytest.approx(np.sqrt(0.04 * share / 2), rel=1e-9)
+    assert combination_systematic(a, C, b, C, a) == pytest.approx(np.sqrt(0.08 * share / 2), rel=1e-9)
+    assert combination_systematic(a, C, a + 0.01, C, a) == 0.0

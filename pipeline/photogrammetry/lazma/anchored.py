@@ -304,26 +304,22 @@ def refit_geometry(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: 
     return geometry
 
 
-def combination_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray) -> float:
+def combination_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray, c: np.ndarray) -> float:
     """The systematic σ (mm, per axis) that two parts of one fit (offsets (2,), covariances
-    (2, 2): the marks alone and the GZU's points alone) leave in the fit of both together,
-    when they differ beyond their σ.
+    (2, 2): the marks alone and the GZU's points alone) leave in the fit of both together
+    (offset ``c`` (2,)), when they differ beyond their σ.
 
-    Their difference shows that one of them is off, by the excess ``u`` of the difference over
-    its σ (along the difference, ``|u|² = max(0, |Δ|² − tr C_Δ)``), not which one. The joint fit
-    weights them by their information (``W_a = (C_a⁻¹ + C_b⁻¹)⁻¹ C_a⁻¹``, ``W_b = I − W_a``): it
-    is off by ``W_a u`` if ``a`` is the one off, by ``W_b u`` if ``b`` is; taking either as
-    likely, its mean square error is ``(|W_a u|² + |W_b u|²) / 2``. (The whole difference, as
-    ``method_systematic`` gives, bounds that error; it is no σ of it.)"""
+    Their difference shows that one of them is off, not which one. If ``b`` is the one off,
+    the joint fit is off by ``c − a``; if ``a`` is, by ``c − b``; taking either as likely, its
+    mean square error is ``(|c − a|² + |c − b|²) / 2``, of which the part beyond the noise is
+    the difference's excess share ``max(0, |Δ|² − tr C_Δ) / |Δ|²``. (The whole difference, as
+    the previous model took it, bounds that error; it is no σ of it.)"""
     d = np.asarray(a, float) - np.asarray(b, float)
-    ca, cb = np.asarray(ca, float), np.asarray(cb, float)
     n2 = float(d @ d)
-    ex2 = max(0.0, n2 - float(np.trace(ca + cb)))
+    ex2 = max(0.0, n2 - float(np.trace(np.asarray(ca, float) + np.asarray(cb, float))))
     if ex2 <= 0.0 or n2 <= 0.0:
         return 0.0
-    u = d * math.sqrt(ex2 / n2)
-    ia, ib = np.linalg.pinv(ca), np.linalg.pinv(cb)
-    wa = np.linalg.pinv(ia + ib) @ ia
-    wb = np.eye(2) - wa
-    e2 = (float(np.sum((wa @ u) ** 2)) + float(np.sum((wb @ u) ** 2))) / 2.0
+    cc = np.asarray(c, float)
+    e2 = (float(np.sum((cc - np.asarray(a, float)) ** 2)) + float(np.sum((cc - np.asarray(b, float)) ** 2))) / 2.0
+    e2 *= ex2 / n2
     return math.sqrt(e2 / 2.0)

@@ -142,7 +142,7 @@ def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command,
         parts["marks_vs_points"] = combination_systematic(c.marks_only["offset_oskm_mm"],
                                                           c.marks_only["cov_offset_mm"],
                                                           c.points_only["offset_oskm_mm"],
-                                                          c.points_only["cov_offset_mm"])
+                                                          c.points_only["cov_offset_mm"], f.geometry.offset_mm)
     if sift is not None and "offset_oskm_mm" in sift:
         parts["sift"] = method_systematic(f.geometry.offset_mm, f.cov_offset_mm, np.asarray(sift["offset_oskm_mm"]),
                                           np.asarray(sift["cov_offset_mm"]))[1]

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # tests/scenes/lazma_*_768.yaml: (miss bound, mm; σ bound, mm). Measured (fed, seed 7; BENCHMARKS.md,
 # "LAZMA σ, its parts against truth"): miss / σ 0.040 / 0.099 mm (tele), 0.111 / 0.131 (strong
 # wide-angle), 0.101 / 0.089 (azimuth-only offset). lazma_offset_small_768 (a 3.4 mm offset) is a
-# bench session only: the issue-20 check reference_roi refuses it (see BENCHMARKS.md).
+# bench session only (0.058 / 0.056 mm); its reference_roi case is tests/pipeline/test_lazma_roi_check.py.
 VARIANTS = {
     "lazma_tele_768": (0.3, 0.3),           # fx 900 px at 768² (46° field), sectors GZU with brackets, 16-bit
     "lazma_fisheye_768": (0.5, 0.4),        # fx 340 px (97° field), k1 -0.30, stripes GZU, 8-bit

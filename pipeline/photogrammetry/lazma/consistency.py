@@ -239,10 +239,16 @@ def reference_marks_check(ref: MarkPositions, sigma_mm: float, files: Sequence[s
 
 
 def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLike | None, margin_px: float,
-                        px_per_mm: float, files: Sequence[str]) -> CheckRec:
+                        px_per_mm: float, files: Sequence[str], min_near: float = 0.2) -> CheckRec:
     """``align_lazma.reference_roi``: how far (mm on the top face, 90th percentile) the GZU points
     of the reference image lie outside ``lazma.gzu_roi_px`` (grown by ``margin_px``, half a
-    patch), at most 2 mm; the evidence says whether the control image's points fit the box better."""
+    patch), at most 2 mm; the evidence says whether the control image's points fit the box better.
+
+    Only the points that lie in the box in one image at least count, when they are at least
+    ``min_near`` of all: at a small motion the points' heights are resolved too coarsely to tell
+    the top face from the arm beside it, and those of the arm lie outside the box in both images
+    (they say nothing of which image is which). A box that holds too few points in either image
+    is judged on all of them (a box of another image)."""
     name = "align_lazma.reference_roi"
     what = "GZU points of the reference image against lazma.gzu_roi_px (the GZU's box in the reference image)"
     if roi_px is None:
@@ -251,15 +257,19 @@ def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLik
         return skipped(name, what, "mm", "no GZU points", files)
     x0, y0, x1, y1 = (float(v) for v in np.asarray(roi_px, float).ravel()[:4])
 
-    def outside(uv: np.ndarray) -> float:
+    def outside(uv: np.ndarray) -> np.ndarray:
         dx = np.maximum(0.0, np.maximum(x0 - margin_px - uv[:, 0], uv[:, 0] - x1 - margin_px))
         dy = np.maximum(0.0, np.maximum(y0 - margin_px - uv[:, 1], uv[:, 1] - y1 - margin_px))
-        return float(np.percentile(np.hypot(dx, dy), 90)) / px_per_mm
+        return np.hypot(dx, dy) / px_per_mm
 
-    e_ref, e_ctl = outside(uv_ref), outside(uv_ctl)
+    o_ref, o_ctl = outside(np.asarray(uv_ref, float)), outside(np.asarray(uv_ctl, float))
+    near = (o_ref == 0.0) | (o_ctl == 0.0)
+    keep = near if near.sum() >= max(3, min_near * len(near)) else np.ones_like(near)
+    e_ref, e_ctl = (float(np.percentile(o[keep], 90)) for o in (o_ref, o_ctl))
     hint = ("the control image's GZU lies inside it: are reference and control swapped?" if e_ctl < e_ref
             else "is gzu_roi_px of this reference image?")
-    ev = f"the GZU in {files[0]} lies {e_ref:.1f} mm outside lazma.gzu_roi_px: {hint}"
+    ev = (f"the GZU in {files[0]} lies {e_ref:.1f} mm outside lazma.gzu_roi_px ({int(keep.sum())} of {len(keep)} "
+          f"points, those in the box in either image): {hint}")
     return at_most(name, what, e_ref, 2.0, "mm", threshold_basis="the box's own rounding and the patch half size "
                    "(margin), plus 2 mm", evidence=ev, files=files)
 

@@ -17,6 +17,10 @@ And with it: the measured motion carries the arm from the control pose back to t
 pose, so the marks in the reference image, and the GZU there within ``lazma.gzu_roi_px`` when
 the manifest gives it.
 
+Without marks (and without the GZU's size): which image shows the GZU where the control command
+puts it, from the GZU's own top-face points reflected about the predicted axis against the arm's
+silhouette on ``survey/left.png`` (:func:`gzu_order`, :mod:`.silhouette`).
+
 σ of the prediction: the registration's residual at its own poses (``registration.json``
 ``rms_mm``: the GZU centre realized by the commands against where the images put it, so it holds
 the registration's and the kinematic model's error at a pose) and the mark detection's; the

@@ -6,6 +6,8 @@
 # (state.json, not part of the cache key); they are optional. An artifact path ending in `/` is a folder.
 # `verdicts:` names the QA verdicts a stage issues (metrics.json has `verdict.<name>`, `unknown`
 # until the stage has run); the one stage with `final: true` runs last, also after a failure.
+# Stages that do not depend on each other run side by side (LUNAPIPE_WORKERS at once); one with
+# `alone: true` runs with no other stage beside it.
 version: 1
 
 artifacts:
@@ -55,6 +57,7 @@ stages:
     module: stages.build_dem
     inputs: [session:survey/left.png, session:survey/right.png, session:survey/picks.csv, orientation, registration]
     outputs: [dem, dem_meta, dem_sigma, dem_flags, mesh, ortho, ortho_world]
+    alone: true       # 1.4 GB peak at 2048²: align_lazma beside it took the run to 1.6 GB (issue 22)
     params: {}
 
   build_manual_dem:

@@ -32,6 +32,8 @@ class _StageDecl(BaseModel):
     description: str = ""
     verdicts: list[str] = []
     final: bool = False
+    alone: bool = False
+    """Run with no other stage beside it (a stage whose peak memory leaves no room for another)."""
 
 
 class _PipelineDecl(BaseModel):
@@ -66,6 +68,7 @@ class StageDef:
     final: bool = False
     preset_keys: tuple[str, ...] = ()      # parameters whose value comes from a preset
     preset_file: str = ""                  # that preset, for messages
+    alone: bool = False                    # no other stage runs beside it (its memory)
 
 
 @dataclass(frozen=True)
@@ -176,7 +179,7 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, Any] | None = N
         params.update(mine)
         inputs = tuple(_parse_input(i, f"{rel}: stages.{name}.inputs") for i in s.inputs)
         stages[name] = StageDef(name, s.module, inputs, tuple(s.outputs), params, tuple(s.verdicts), s.final,
-                                tuple(mine), str((overrides or {}).get(PRESET_FILE_KEY, "")))
+                                tuple(mine), str((overrides or {}).get(PRESET_FILE_KEY, "")), s.alone)
     finals = [n for n, sd in stages.items() if sd.final]
     if len(finals) > 1:
         raise ConfigError(f"{rel}: stages", f"more than one final stage: {', '.join(finals)}")

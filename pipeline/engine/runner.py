@@ -537,7 +537,8 @@ class Runner:
 
         A stage starts when every stage it depends on (``PipelineDef.upstream``) has finished;
         at most :func:`pipeline.common.workers.worker_count` stages run at once (``LUNAPIPE_WORKERS``;
-        1: one after another, in the pipeline's order). Stages run in worker threads; everything
+        1: one after another, in the pipeline's order); a stage declared ``alone`` runs with no
+        other beside it (its peak memory). Stages run in worker threads; everything
         else (cache keys, commits, ``run.json``) happens here, in this thread, one stage at a
         time. Outputs do not depend on the order: a stage reads only its declared inputs and
         seeds its own generators (OpenCV's is per thread). Returns (the failure of the earliest
@@ -581,10 +582,12 @@ class Runner:
 
         while todo or running:
             for name in list(todo):
-                if bug is not None or len(running) >= budget:
+                if bug is not None or len(running) >= budget or any(j.stage.alone for _, j in running.values()):
                     break
                 if not all(u in done for u in ups[name]):
                     continue
+                if self.pipe.stages[name].alone and running:
+                    break        # it waits for the running stages, and nothing starts before it
                 todo.remove(name)
                 blocked = [u for u in ups[name] if u in failed]
                 if blocked:

@@ -154,3 +154,24 @@ def test_images_checked_ahead_refuse_as_one_thread(tmp_path, monkeypatch):
         assert not (s / "out").exists()
         lines[workers] = err.value.line()
     assert lines[1] == lines[2] and "calibration/" in lines[1], lines
+
+
+def test_a_stage_declared_alone_runs_with_none_beside_it(tmp_path, monkeypatch):
+    """``alone: true`` (build_dem's memory): make_b overlaps no other stage, the others still
+    overlap each other, and the outputs are those of the run without it."""
+    d = json.loads(json.dumps(DECL))
+    d["stages"]["make_b"]["alone"] = True
+    cfg = tmp_path / "alone.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    session = write_minimal_session(tmp_path / "s")
+    assert _run(session, cfg, 2, monkeypatch).exit_code == 0
+    names = [n for n in load_pipeline(cfg).stages]
+    sp = _spans(session, names)
+    b0, b1 = sp["make_b"]
+    assert all(t1 <= b0 or t0 >= b1 for n, (t0, t1) in sp.items() if n != "make_b")
+    assert _most_at_once(sp) == 2
+    other = write_minimal_session(tmp_path / "t")
+    assert _run(other, _config(tmp_path), 2, monkeypatch).exit_code == 0
+    for art in ("a", "b", "c", "d", "e"):
+        assert (session / "out" / f"{art}.txt").read_text() == (other / "out" / f"{art}.txt").read_text()
+    assert load_pipeline().stages["build_dem"].alone

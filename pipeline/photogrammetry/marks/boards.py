@@ -138,7 +138,7 @@ def _percentile90(a: np.ndarray) -> float:
     partial sort."""
     flat = a.ravel()
     n = flat.size
-    virtual = n * 0.9 + (1.0 + 0.9 * (1.0 - 1.0 - 1.0)) - 1
+    virtual = (n - 1) * 0.9
     i0 = int(np.floor(virtual))
     i1 = min(i0 + 1, n - 1)
     part = np.partition(flat, [i0, i1])

@@ -60,7 +60,7 @@ def nanpercentile_rows(a: np.ndarray, q: float, keepdims: bool = False) -> np.nd
         out = np.full(s.shape[:-1], np.nan)
         return out[..., None] if keepdims else out
     qf = np.float64(q) / 100.0
-    virtual = n * qf + (1.0 + qf * (1.0 - 1.0 - 1.0)) - 1          # numpy's _compute_virtual_index
+    virtual = (n - 1) * qf                                           # numpy's 'linear' virtual index
     prev = np.floor(virtual)
     nxt = prev + 1
     last = np.maximum(n - 1, 0)

@@ -1,0 +1,121 @@
+"""The detector's speed-ups give the same numbers as what they replace (issue 22): the row-wise
+NaN median/percentile and the 90th percentile against numpy's, the batched homography Jacobian
+against the per-item one, a second pass from the first pass's markers against a fresh one, one
+decode per image in detect_marks, and the BLAS thread limit restored after its block."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.photogrammetry.marks.boards import _percentile90
+from pipeline.photogrammetry.marks.homography import h_jacobian, h_jacobian_batch
+from pipeline.photogrammetry.marks.stats import nanmedian_rows, nanpercentile_rows
+
+
+def _rows_with_nans(rng: np.random.Generator) -> np.ndarray:
+    D, K = int(rng.integers(1, 25)), int(rng.integers(1, 60))
+    a = rng.normal(size=(D, K))
+    a[rng.random((D, K)) < rng.random()] = np.nan
+    a[0] = np.nan if rng.random() < 0.3 else a[0]          # an all-NaN row now and then
+    return np.round(a, 1) if rng.random() < 0.3 else a      # ties
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_row_statistics_equal_numpys():
+    rng = np.random.default_rng(22)
+    for _ in range(400):
+        a = _rows_with_nans(rng)
+        assert np.array_equal(nanmedian_rows(a), np.nanmedian(a, axis=1), equal_nan=True)
+        assert np.array_equal(nanmedian_rows(a, keepdims=True), np.nanmedian(a, axis=1, keepdims=True),
+                              equal_nan=True)
+        for q in (25, 50, 90):
+            assert np.array_equal(nanpercentile_rows(a, q), np.nanpercentile(a, q, axis=-1), equal_nan=True)
+
+
+def test_percentile90_equals_numpys():
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        h, w = int(rng.integers(3, 40)), int(rng.integers(3, 40))
+        patch = rng.random((h, w)).astype(np.float32)
+        if rng.random() < 0.5:
+            patch = np.round(patch * 255) / np.float32(255)
+        assert _percentile90(patch) == float(np.percentile(patch, 90))
+
+
+def test_batched_jacobian_equals_per_item():
+    rng = np.random.default_rng(3)
+    H = np.eye(3)[None] + 0.05 * rng.normal(size=(50, 3, 3))
+    p = rng.normal(scale=20.0, size=(50, 2))
+    one = np.stack([h_jacobian(H[d], p[d:d + 1])[0] for d in range(50)])
+    np.testing.assert_allclose(h_jacobian_batch(H, p), one, rtol=1e-12, atol=1e-15)
+
+
+def test_blas_threads_limits_the_block_and_restores():
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS too)
+
+    from pipeline.common import workers
+
+    handles = workers._openblas_handles()
+    if not handles:
+        pytest.skip("no OpenBLAS found in /proc/self/maps")
+    before = [g() for _, g in handles]
+    with workers.blas_threads(1):
+        assert [g() for _, g in handles] == [1] * len(handles)
+    assert [g() for _, g in handles] == before
+
+
+def test_second_pass_from_first_pass_markers_equals_a_fresh_detection(bench_small_session: Path):
+    """detect_image with the markers find_markers gave (as the stage's second pass reuses them)
+    measures exactly the dots and marks of a detection that looks for the markers itself."""
+    from pipeline.common.images import read_gray
+    from pipeline.photogrammetry.marks import DetectorParams, arm_mark_models, board_model, detect_image, find_markers
+    from pipeline.session.manifest import load_session
+
+    s = load_session(bench_small_session)
+    models = [board_model(b) for b in s.manifest.test_object.boards]
+    arms = arm_mark_models(s.manifest.manipulator)
+    rel_cal = s.calibration_images()["to_center"]["left"]
+    rel_reg = next(iter(s.registration_images().values()))["left"]
+    for rel in (rel_cal, rel_reg):
+        img = read_gray(s.path(rel))
+        cam = s.camera("left")
+        fresh = detect_image(img, rel, cam, models, arms, DetectorParams())
+        again = detect_image(img, rel, cam, models, arms, DetectorParams(), hits=find_markers(img, models, arms))
+        assert fresh.markers == again.markers and fresh.rejected == again.rejected
+        assert sorted(fresh.boards) == sorted(again.boards) and sorted(fresh.marks) == sorted(again.marks)
+        for name, bd in fresh.boards.items():
+            assert bd.dots is not None and again.boards[name].dots is not None
+            assert np.array_equal(bd.dots.xy, again.boards[name].dots.xy)
+        for name, mk in fresh.marks.items():
+            assert np.array_equal(mk.xy, again.marks[name].xy)
+    assert any(b.accepted for b in fresh.boards.values()) or fresh.marks
+
+
+def test_detect_marks_decodes_each_image_once(bench_small_session: Path, monkeypatch: pytest.MonkeyPatch,
+                                              tmp_path: Path):
+    """One process (LUNAPIPE_WORKERS=1): the stage decodes every calibration and registration
+    image exactly once, though the calibration images are detected twice."""
+    import shutil
+
+    import stages.detect_marks as dm
+    from pipeline.cli import main
+
+    work = tmp_path / "session"
+    shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
+    decoded: list[str] = []
+    real = dm.decode_image
+
+    def counting(path: Path, rel: str | None = None, *a: object, **k: object) -> np.ndarray:
+        decoded.append(str(rel))
+        return real(path, rel, *a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(dm, "decode_image", counting)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "1")
+    assert main(["run", str(work), "--until", "detect_marks"]) in (0, None)
+    import json
+    summary = json.loads((work / "out" / "detections.json").read_text())["images"]
+    assert len(summary) == 18
+    assert sorted(decoded) == sorted(summary)          # each image once, no other file

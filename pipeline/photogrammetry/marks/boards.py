@@ -123,7 +123,8 @@ def dark_blob_centres(img: np.ndarray, centers_px: np.ndarray, window_px: np.nda
         if white - dark < min_contrast * white:
             continue
         if patch.shape not in grids:
-            grids[patch.shape] = tuple(np.mgrid[0:patch.shape[0], 0:patch.shape[1]])  # type: ignore[assignment]
+            gy, gx = np.mgrid[0:patch.shape[0], 0:patch.shape[1]]
+            grids[patch.shape] = (gy, gx)
         yy, xx = grids[patch.shape]
         disk = (xx - ix) ** 2 + (yy - iy) ** 2 <= (1.5 * radius_px + 1.5) ** 2
         wgt = np.where(disk, np.clip(0.5 * (dark + white) - patch, 0, None), 0.0)

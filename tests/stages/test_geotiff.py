@@ -101,13 +101,20 @@ def test_dem_rasters_carry_the_grid(dem_run):  # noqa: F811
 
 
 def test_heights_at_20_known_cells_by_coordinates(dem_run):  # noqa: F811
-    """rasterio's sample at the OSKM X, Y of 20 random known cells (the memory grid's centres)
+    """rasterio's sample at the OSKM X, Y of 20 random known cells with known neighbours (the memory grid's centres)
     equals the DEM's value there, and so does the pipeline's own bilinear sampling."""
     out, _, _ = dem_run
     meta = read_json(out / "dem/dem.json")
     g = DemGrid.from_json(meta)
     z = read_dem_raster(out / "dem/dem.tif", meta)
-    known = np.argwhere(np.isfinite(z))
+    # cells whose 3×3 neighbourhood is known: the bilinear sampling at a centre reads its neighbours
+    # too (a centre at x0 + c·cell lands a rounding error off the cell), NaN beside an unknown one
+    fin = np.pad(np.isfinite(z), 1)
+    inner = np.ones(z.shape, bool)
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            inner &= fin[dr:dr + z.shape[0], dc:dc + z.shape[1]]
+    known = np.argwhere(inner)
     pick = known[np.random.default_rng(23).choice(len(known), 20, replace=False)]
     xy = [(g.x0 + c * g.cell_mm, g.y0 + r * g.cell_mm) for r, c in pick]
     with rasterio.open(out / "dem/dem.tif") as ds:

@@ -198,6 +198,28 @@ def plane_affine(uv_left: np.ndarray, X0_osk: np.ndarray, normal_osk: np.ndarray
     return np.stack([(q[0] - q[1]) / 2, (q[2] - q[3]) / 2], axis=1)
 
 
+def residual_correlation_factor(res: np.ndarray, max_rho: float = 0.9) -> float:
+    """Variance inflation of a least-squares fit whose residuals are correlated between
+    neighbouring pixels: ``(1 + ρx)/(1 − ρx) · (1 + ρy)/(1 − ρy)``, ρ the lag-1 correlations of
+    the (H, W) residual field along its rows and columns (a first-order autoregressive field's
+    loss of independent samples; 1 for white residuals, negative ρ counted as 0, ρ at most
+    ``max_rho``).
+
+    The fit's σ from ``res @ res / (n − p)`` assumes every pixel's residual independent; on a
+    rendered or real image the noise, the texture the warp leaves unmodelled and the lens blur
+    are correlated over a few pixels, and the σ is then too small by about this factor's root
+    (low-texture picks: errors 2.4–3.4 times the uninflated σ, bench/trust_runs.py)."""
+    res = np.asarray(res, float)
+    res = res - res.mean()
+
+    def rho(a: np.ndarray, b: np.ndarray) -> float:
+        den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
+        return float(np.clip((a * b).sum() / den, 0.0, max_rho)) if den > 0 else 0.0
+
+    rx, ry = rho(res[:, :-1], res[:, 1:]), rho(res[:-1, :], res[1:, :])
+    return (1 + rx) / (1 - rx) * (1 + ry) / (1 - ry)
+
+
 def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
                       rig: Rig, patch_radius_px: int, search_px: float, min_ncc: float,
                       sigma_floor_px: float, normal_osk: np.ndarray | None = None,
@@ -301,6 +323,7 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     res = L - (a * Rv + b)
     J = jacobian(t, Rv, gx, gy, a)
     cov = np.linalg.pinv(J.T @ J) * float(res @ res) / max(1, len(res) - J.shape[1])
+    cov *= residual_correlation_factor(res.reshape(2 * r + 1, 2 * r + 1))
     sig = math.hypot(math.sqrt(max(cov[0, 0], 0.0)), sigma_floor_px)
     ncc = float(_zncc(L, Rv[None, :])[0])
     if ncc < min_ncc:

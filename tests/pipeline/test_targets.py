@@ -237,3 +237,21 @@ def test_dem_slope_and_chain(scene):
     moved = Registration(Transform(OSK_TO_OSKM.R, OSK_TO_OSKM.t + [0, 0, 1.0], "osk", "oskm"), reg.r_scale, reg.dr_mm)
     assert f(rig, moved, np.zeros(1))[0] == pytest.approx(GROUND_Z + 1.0, abs=1e-6)
     assert f(rig, reg, np.array([0.5]))[3] == pytest.approx(GROUND_Z + 0.5, abs=1e-6)
+
+
+def test_residual_correlation_factor_white_and_blurred():
+    """White residuals: the factor stays near 1; residuals blurred over a few pixels (as a
+    rendered or real image's noise and texture misfit are): well above 2, so the matching σ
+    grows by its root; a field constant along rows is capped at ρ 0.9."""
+    import cv2
+
+    from pipeline.photogrammetry.targets import residual_correlation_factor
+
+    rng = np.random.default_rng(3)
+    white = [residual_correlation_factor(rng.normal(size=(15, 15))) for _ in range(200)]
+    assert 0.9 < float(np.mean(white)) < 1.5 and max(white) < 2.5
+    blurred = [residual_correlation_factor(cv2.GaussianBlur(rng.normal(size=(31, 31)), (0, 0), 1.2)[8:-8, 8:-8])
+               for _ in range(50)]
+    assert min(blurred) > 2.5
+    rows = np.repeat((-1.0) ** np.arange(15)[:, None], 15, axis=1)   # ρ 1 along rows, −1 across
+    assert abs(residual_correlation_factor(rows) - 19.0) < 1e-6      # ρx capped at 0.9, ρy at 0: 1.9/0.1

@@ -173,7 +173,8 @@ def run_case(case: Case, base: Path, good: Path, outputs: dict[str, list[str]]) 
             if not m:
                 problems.append(f"{label}: last line not 'error: <where>: <what>'")
             elif case.where and not (x["last"].startswith(f"error: {case.where}") or
-                                     case.where in m.group("where").split(", ")):   # one of the files named
+                                     case.where in m.group("where").split(", ") or   # one of the files named
+                                     f", {case.where}: " in x["last"]):   # a manifest field among them
                 problems.append(f"{label}: names {m.group('where')!r}, not {case.where!r}")
     if case.expect == "ok" and r["code"] != 0:
         problems.append(f"run exit {r['code']}, expected 0")

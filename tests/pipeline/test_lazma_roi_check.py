@@ -48,3 +48,4 @@ def test_box_of_another_image_refused():
     ref, ctl = _points(5.0, 0)
     c = reference_roi_check(ref, ctl, [400, 400, 520, 520], 4.0, PPM, FILES)
     assert c.result == "fail" and c.measured > 50, c
+    assert c.files == [*FILES, "session.yaml: lazma.gzu_roi_px"] and "is gzu_roi_px of this reference image?" in c.evidence

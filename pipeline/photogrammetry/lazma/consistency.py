@@ -242,6 +242,10 @@ def reference_marks_check(ref: MarkPositions, sigma_mm: float, files: Sequence[s
                    files=files)
 
 
+ROI_FIELD = "session.yaml: lazma.gzu_roi_px"
+"""The manifest field a reference_roi refusal names beside the two images (either may be wrong)."""
+
+
 def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLike | None, margin_px: float,
                         px_per_mm: float, files: Sequence[str], min_near: float = 0.2) -> CheckRec:
     """``align_lazma.reference_roi``: how far (mm on the top face, 90th percentile) the GZU points
@@ -268,14 +272,16 @@ def reference_roi_check(uv_ref: np.ndarray, uv_ctl: np.ndarray, roi_px: ArrayLik
 
     o_ref, o_ctl = outside(np.asarray(uv_ref, float)), outside(np.asarray(uv_ctl, float))
     near = (o_ref == 0.0) | (o_ctl == 0.0)
-    keep = near if near.sum() >= max(3, min_near * len(near)) else np.ones_like(near)
+    enough = bool(near.sum() >= max(3, min_near * len(near)))
+    keep = near if enough else np.ones_like(near)
     e_ref, e_ctl = (float(np.percentile(o[keep], 90)) for o in (o_ref, o_ctl))
-    hint = ("the control image's GZU lies inside it: are reference and control swapped?" if e_ctl < e_ref
+    hint = ("the control image's GZU lies inside it: are reference and control swapped?" if enough and e_ctl < e_ref
             else "is gzu_roi_px of this reference image?")
-    ev = (f"the GZU in {files[0]} lies {e_ref:.1f} mm outside lazma.gzu_roi_px ({int(keep.sum())} of {len(keep)} "
-          f"points, those in the box in either image): {hint}")
+    used = (f"{int(keep.sum())} of {len(keep)} points, those in the box in either image" if enough
+            else f"all {len(keep)} points: too few lie in the box in either image")
+    ev = f"the GZU in {files[0]} lies {e_ref:.1f} mm outside lazma.gzu_roi_px ({used}): {hint}"
     return at_most(name, what, e_ref, 2.0, "mm", threshold_basis="the box's own rounding and the patch half size "
-                   "(margin), plus 2 mm", evidence=ev, files=files)
+                   "(margin), plus 2 mm", evidence=ev, files=[*files, ROI_FIELD])
 
 
 # --------------------------------------------------------------------------- the stage's checks

@@ -449,7 +449,10 @@ def test_banded_matching_keeps_the_dem(pair):
         d = build_survey_dem(pair.left, pair.right, _rig(pair), pair.osk_to_oskm, grid, DemParams(band_rows=rows))
         e = d.z - surface_height(X, Y)
         res[rows] = (float(np.sqrt(np.nanmean(e ** 2))), float(np.isfinite(d.z).mean()), d.stats)
-    assert res[0][2]["disparity_bands"] == 1 and res[128][2]["disparity_bands"] == 4
+    r0, r1 = res[128][2]["matched_rows"]           # the rows that see the grid, in bands of 128
+    n = r1 - r0
+    assert res[0][2]["disparity_bands"] == 1
+    assert res[128][2]["disparity_bands"] == len(range(0, n, 128)) - (0 < n % 128 < 64 and n > 128)
     assert res[128][2]["sgbm_work_fraction"] < 0.9 * res[0][2]["sgbm_work_fraction"]
     assert abs(res[128][0] - res[0][0]) <= 0.1 and res[128][0] <= 4.0
     assert abs(res[128][1] - res[0][1]) <= 0.01
@@ -474,3 +477,29 @@ def test_mesh_ply_reads_back_with_open3d(tmp_path):
     assert np.abs(np.asarray(r.vertex_colors) - mesh.vertex_colors).max() <= 0.5 / 255 + 1e-9
     r.compute_vertex_normals()
     assert np.abs(np.asarray(r.vertex_normals) - mesh.vertex_normals).max() < 1e-9
+
+
+def test_matching_only_the_rows_that_see_the_grid_keeps_the_dem(pair):
+    """The rows matched are those that see the grid (``DemParams.grid_rows_margin_px``): on the
+    synthetic scene at 512 px fewer rows than the image's, and against every row the same errors
+    against the true surface (RMSE within 0.1 mm), completeness within 1 %; the disparity map is
+    returned at the full rectified size, unknown outside those rows."""
+    from pipeline.photogrammetry.dem.survey import grid_rows
+    grid = DemGrid.from_extent((-400, 400), (500, 1300), 5.0)
+    X, Y = grid.centers()
+    res = {}
+    for margin in (-1, 64):
+        d = build_survey_dem(pair.left, pair.right, _rig(pair), pair.osk_to_oskm, grid,
+                             DemParams(grid_rows_margin_px=margin))
+        e = d.z - surface_height(X, Y)
+        res[margin] = (float(np.sqrt(np.nanmean(e ** 2))), float(np.isfinite(d.z).mean()), d)
+    W, H = res[64][2].rect.size
+    r0, r1 = res[64][2].stats["matched_rows"]
+    assert res[-1][2].stats["matched_rows"] == [0, H] and 0 < r1 - r0 < H
+    assert res[64][2].disparity.shape == (H, W)
+    assert not np.any(np.isfinite(res[64][2].disparity[:r0])) and not np.any(np.isfinite(res[64][2].disparity[r1:]))
+    assert abs(res[64][0] - res[-1][0]) <= 0.1 and abs(res[64][1] - res[-1][1]) <= 0.01
+    wanted = np.zeros((100, 40), bool)
+    wanted[30:41, 5] = True
+    assert grid_rows(wanted, 4, 400, 10) == (108, 174) and grid_rows(wanted, 4, 400, -1) == (0, 400)
+    assert grid_rows(np.zeros((100, 40), bool), 4, 400, 10) == (0, 400)

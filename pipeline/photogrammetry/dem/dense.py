@@ -77,6 +77,18 @@ class Rectification:
         """Rectified left frame → left camera frame."""
         return Transform(self.R_left.T, np.zeros(3), "rect", "left")
 
+    def rows(self, r0: int, r1: int) -> Rectification:
+        """The same geometry for the rows ``r0 … r1 − 1`` of the rectified images (a crop: the
+        principal point moves up by ``r0``; the maps are views of those rows)."""
+        w, h = self.size
+        r0, r1 = max(0, int(r0)), min(h, int(r1))
+
+        def crop(m: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+            return (m[0][r0:r1], m[1][r0:r1]) if m[0].size else m
+
+        return Rectification((w, r1 - r0), self.f_px, self.cx, self.cy - r0, self.baseline_mm, self.R_left,
+                             self.R_right, crop(self.maps_left), crop(self.maps_right))
+
     def scaled(self, factor: int) -> Rectification:
         """The same geometry for images downsampled by an integer ``factor`` (maps dropped)."""
         w, h = self.size

@@ -182,6 +182,12 @@ class DemParams:
         (three height σ of it). The DEM's σ map measures the precision itself, pixel by
         pixel, on the disparity map (:mod:`pipeline.photogrammetry.dem.sigma`; its median,
         ``sigma_d_px_median`` in the stats, is 0.18 px on bench_small).
+    grid_rows_margin_px : int
+        With a DEM grid, only the rectified rows that can see it are matched and processed: the
+        rows of the coarse pass's disparities inside the grid (with its 10 % margin), widened by
+        this many rows each side (more than the widest window after the matching: the SGBM band's
+        32 rows above, the plane test's 18, the σ map's Gaussian); the other rows stay unknown
+        (:data:`ROWS_MARGIN_CELLS`). Negative: every row.
     band_rows : int
         The full-resolution matching runs in bands of this many rows, each over the disparity
         range the coarse pass found in and near it (inside the DEM grid), not the whole pair's
@@ -217,6 +223,7 @@ class DemParams:
     min_signal_z: float | None = None
     sigma_d_px: float = 0.15
     band_rows: int = 256
+    grid_rows_margin_px: int = 64
 
 
 @dataclass
@@ -274,39 +281,68 @@ def scene_disparity_range(left: np.ndarray, right: np.ndarray, rect: Rectificati
         ``min_depth_mm`` bounds the search, ``coarse_factor`` the downsampling.
     mp : MatchParams
     """
-    d_min, n_disp, _ = scene_disparity_bands(left, right, rect, oskm_to_rect, grid, params, mp)
+    d_min, n_disp, _, _ = scene_disparity_bands(left, right, rect, oskm_to_rect, grid, params, mp)
     return d_min, n_disp
 
 
 def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectification, oskm_to_rect: Transform,
                           grid: DemGrid | None, params: DemParams, mp: MatchParams
-                          ) -> tuple[int, int, DisparityBands]:
-    """:func:`scene_disparity_range` and, from the same coarse pass, the row bands of
-    ``params.band_rows`` rows, each searched over the range of the coarse disparities in and near
-    it (:func:`pipeline.photogrammetry.dem.dense.band_ranges`; inside the DEM grid, with its 10 %
+                          ) -> tuple[int, int, DisparityBands, tuple[int, int]]:
+    """:func:`scene_disparity_range` and, from the same coarse pass, the rectified rows to match
+    ``(r0, r1)`` (:func:`grid_rows`: those that see the DEM grid when one is given, else all) and
+    their row bands of ``params.band_rows`` rows (row 0 of the bands = row ``r0``), each searched
+    over the range of the coarse disparities in and near it
+    (:func:`pipeline.photogrammetry.dem.dense.band_ranges`; inside the DEM grid, with its 10 %
     margin, when one is given)."""
     f = params.coarse_factor
     small = rect.scaled(f)
     rect_to_oskm = oskm_to_rect.inverse()
     masks: list[np.ndarray] = []
+    tight: list[np.ndarray] = []
 
     def in_grid(coarse) -> np.ndarray:
         if grid is None:
             ok = np.ones(coarse.disparity.shape, bool)
+            tight.append(ok)
         else:
             P = rect_to_oskm.apply(disparity_to_rect_points(small, coarse.disparity).reshape(-1, 3))
             x0, x1, y0, y1 = grid.bounds
-            m = 0.1 * max(x1 - x0, y1 - y0)
-            ok = ((P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
-                  ).reshape(coarse.disparity.shape)
+
+            def within(m: float) -> np.ndarray:
+                return ((P[:, 0] > x0 - m) & (P[:, 0] < x1 + m) & (P[:, 1] > y0 - m) & (P[:, 1] < y1 + m)
+                        ).reshape(coarse.disparity.shape)
+
+            ok = within(0.1 * max(x1 - x0, y1 - y0))
+            tight.append(within(ROWS_MARGIN_CELLS * grid.cell_mm))
         masks.append(ok)
         return ok
 
     d_min, n_disp, coarse = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid)
     wanted = masks[0] & np.isfinite(coarse.disparity)
-    bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan), f, left.shape[0], d_min, n_disp,
-                        params.band_rows, fallback_disp=coarse.disparity * f)
-    return d_min, n_disp, bands
+    H = left.shape[0]
+    r0, r1 = grid_rows(tight[0] & wanted, f, H, params.grid_rows_margin_px) if grid is not None else (0, H)
+    sub = slice(r0 // f, min(wanted.shape[0], -(-r1 // f)))
+    bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan)[sub], f, r1 - r0, d_min, n_disp,
+                        params.band_rows, fallback_disp=(coarse.disparity * f)[sub])
+    return d_min, n_disp, bands, (r0, r1)
+
+
+ROWS_MARGIN_CELLS = 4
+"""The rows matched (:func:`grid_rows`) are those of the coarse points within this many cells of the
+DEM grid (their own error at 1/4 scale is a few mm), widened by ``DemParams.grid_rows_margin_px``."""
+
+
+def grid_rows(wanted: np.ndarray, factor: int, height: int, margin_px: int) -> tuple[int, int]:
+    """The full-resolution rows ``r0 … r1 − 1`` that span the coarse rows holding a ``wanted``
+    pixel ((h, w) bool, coarse pass at 1/``factor``), widened by ``margin_px`` each side; ``r0`` a
+    multiple of ``factor`` (so that the crop's coarse rows are whole). Every row (``0, height``)
+    when nothing is wanted or ``margin_px`` is negative."""
+    rows = np.nonzero(np.any(wanted, axis=1))[0]
+    if margin_px < 0 or rows.size == 0:
+        return 0, height
+    r0 = max(0, int(rows[0]) * factor - int(margin_px)) // factor * factor
+    r1 = min(height, (int(rows[-1]) + 1) * factor + int(margin_px))
+    return r0, r1
 
 
 def _oskm_points(rect: Rectification, disp: np.ndarray, rect_to_oskm: Transform
@@ -635,12 +671,17 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     oskm_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect") @ rig.osk_to_left @ oskm_to_osk
     lap("rectify")
 
-    # the image texture on a thread beside the range and the matching (OpenCV and numpy release the
-    # GIL) when asked: it holds a dozen full-size maps beside the matcher's (+0.4 GB at 2048²)
+    d_min, n_disp, bands, (r0, r1) = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
+    # the shadows against the median of the whole imaged surface; then only the rows that see the grid
+    shadow = shadow_mask(L, cov_l, params.shadow_ratio)[r0:r1]
+    full_rect, full_shape, n_coverage = rect, L.shape, int(cov_l.sum())
+    rect = rect.rows(r0, r1)
+    L, R, Lm, Rm, cov_l, cov_r = (a[r0:r1] for a in (L, R, Lm, Rm, cov_l, cov_r))
+    lap("range")
+    # the image texture on a thread beside the matching (OpenCV and numpy release the GIL) when
+    # asked: it holds a dozen maps of the matched rows beside the matcher's (+0.4 GB at 2048²)
     pool = ThreadPoolExecutor(max_workers=1) if parallel_texture and worker_count(2) > 1 else None
     texture = _start(pool, survey_texture, left_img, right_img, L, rect)
-    d_min, n_disp, bands = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
-    lap("range")
     supported = np.ones(L.shape, bool) if params.min_signal_z is None else \
         texture_support(texture.result()[0], mp, params.min_signal_z)
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands)
@@ -687,7 +728,6 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     flags[filled] |= FLAG_FILLED
     lap("occlusion_fill")
 
-    shadow = shadow_mask(L, cov_l, params.shadow_ratio)
     flags[_shadow_cells(grid, z, shadow, rect, oskm_to_rect)] |= FLAG_SHADOW
     bound = disparity_bound(tex, np.isfinite(m.disparity), refinement_window_px(mp))
     sigma, sigma_stats = _sigma_map(grid, z, cells, ch.point_mean, filled, disp, rect, oskm_to_rect,
@@ -696,9 +736,10 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
 
     stats = {
         "d_min_px": d_min, "n_disp_px": n_disp, "disparity_bands": len(bands),
-        "sgbm_work_fraction": round(bands.disparities_searched() / (rect.size[1] * n_disp), 4),
-        "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d,
-        "rectified_size": list(rect.size), "matched_fraction": float(np.isfinite(m.disparity)[cov_l].mean()),
+        "sgbm_work_fraction": round(bands.disparities_searched() / (full_rect.size[1] * n_disp), 4),
+        "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d, "rectified_size": list(full_rect.size),
+        "matched_rows": [r0, r1],
+        "matched_fraction": float(np.isfinite(m.disparity)[cov_l].sum() / max(n_coverage, 1)),
         "texture_refused_fraction": float((~supported)[cov_l].mean()), **noise_stats,
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
         "step_edge_points": int(edge.sum()),
@@ -708,7 +749,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "cells_shadow": int((flags & FLAG_SHADOW > 0).sum()),
         "known_fraction": float(np.isfinite(z).mean()), **sigma_stats, "timings_s": timings,
     }
-    return SurveyDem(grid, z.astype(np.float32), sigma.astype(np.float32), flags, stats, rect, disp)
+    disp_full = np.full(full_shape, np.nan, np.float32)
+    disp_full[r0:r1] = disp
+    return SurveyDem(grid, z.astype(np.float32), sigma.astype(np.float32), flags, stats, full_rect, disp_full)
 
 
 __all__ = [

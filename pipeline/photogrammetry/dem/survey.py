@@ -350,7 +350,22 @@ def _oskm_points(rect: Rectification, disp: np.ndarray, rect_to_oskm: Transform
     """Every known rectified left pixel → (rows (N,), cols (N,), points (N, 3) mm OSKM)."""
     rows, cols = np.nonzero(np.isfinite(disp))
     Pr = disparity_to_rect_points(rect, disp[rows, cols], rows, cols)
-    return rows, cols, rect_to_oskm.apply(Pr.astype(np.float64))
+    return rows, cols, apply_by_columns(rect_to_oskm, Pr)
+
+
+def apply_by_columns(T: Transform, X: np.ndarray) -> np.ndarray:
+    """``T.apply(X)`` for many points (N, 3) (float64 out; the same values to rounding), one output
+    column at a time: numpy's matrix product of an (N, 3) by a 3 × 3 matrix takes 3–4 times as
+    long (0.3 s CPU for the 1.8 M points of the 2048² bench pair)."""
+    X = np.asarray(X)
+    out = np.empty((len(X), 3), np.float64)
+    for k in range(3):
+        col = out[:, k]
+        np.multiply(X[:, 0], T.R[k, 0], out=col)
+        col += X[:, 1] * T.R[k, 1]
+        col += X[:, 2] * T.R[k, 2]
+        col += T.t[k]
+    return out
 
 
 def pixel_footprint_mm(rect: Rectification, disp: np.ndarray) -> np.ndarray:

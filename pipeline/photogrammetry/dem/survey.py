@@ -613,6 +613,17 @@ def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, r
                  "noise_sigma_dn8_at_half": half}
 
 
+def texture_bound(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification,
+                  valid: np.ndarray, window_px: float,
+                  texture: tuple[EpipolarTexture, dict[str, float]] | None = None
+                  ) -> tuple[np.ndarray, dict[str, float]]:
+    """(H, W) the disparity's σ bound from the texture (:func:`disparity_bound` over the
+    ``valid`` pixels of the rectified left image ``L``, window ``window_px``) and the noise
+    models' figures (:func:`survey_texture`, computed unless ``texture`` gives them)."""
+    tex, stats = texture if texture is not None else survey_texture(left_img, right_img, L, rect)
+    return disparity_bound(tex, valid, window_px), stats
+
+
 def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float | None) -> np.ndarray:
     """(H, W) bool: rectified left pixels whose disparity the image texture can carry.
 
@@ -643,7 +654,7 @@ def _start(pool: ThreadPoolExecutor | None, fn: Callable[..., T], *args: Any) ->
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
-                     match_params: MatchParams | None = None, parallel_texture: bool = False) -> SurveyDem:
+                     match_params: MatchParams | None = None, parallel_texture: bool = True) -> SurveyDem:
     """Rectify, match, triangulate to OSKM, filter, and grid the survey pair.
 
     Parameters
@@ -659,8 +670,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     params : DemParams
     match_params : MatchParams or None
     parallel_texture : bool
-        Estimate the image texture on a second thread beside the matching (faster on two idle
-        cores, +0.4 GB of peak memory at 2048²; the same result).
+        Estimate the image texture and its bound on the disparity on a second thread beside the
+        outlier test, the heights and the occlusion test (the same result; with one worker,
+        :func:`pipeline.common.workers.worker_count`, in this thread).
 
     Returns
     -------
@@ -693,18 +705,16 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     rect = rect.rows(r0, r1)
     L, R, Lm, Rm, cov_l, cov_r = (a[r0:r1] for a in (L, R, Lm, Rm, cov_l, cov_r))
     lap("range")
-    # the image texture on a thread beside the matching (OpenCV and numpy release the GIL) when
-    # asked: it holds a dozen maps of the matched rows beside the matcher's (+0.4 GB at 2048²)
-    pool = ThreadPoolExecutor(max_workers=1) if parallel_texture and worker_count(2) > 1 else None
-    texture = _start(pool, survey_texture, left_img, right_img, L, rect)
-    supported = np.ones(L.shape, bool) if params.min_signal_z is None else \
-        texture_support(texture.result()[0], mp, params.min_signal_z)
+    early = survey_texture(left_img, right_img, L, rect) if params.min_signal_z is not None else None
+    supported = np.ones(L.shape, bool) if early is None else texture_support(early[0], mp, params.min_signal_z)
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands)
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
-    tex, noise_stats = texture.result()
-    if pool is not None:
-        pool.shutdown()
+    # the texture's bound on the disparity on a thread beside the outlier test, the heights and the
+    # occlusion test (OpenCV and numpy release the GIL; it needs only the matched pixels)
+    pool = ThreadPoolExecutor(max_workers=1) if parallel_texture and worker_count(2) > 1 else None
+    texture = _start(pool, texture_bound, left_img, right_img, L, rect, np.isfinite(m.disparity),
+                     refinement_window_px(mp), early)
     lap("texture")
 
     rows, cols, P = _oskm_points(rect, disp, oskm_to_rect.inverse())
@@ -744,7 +754,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     lap("occlusion_fill")
 
     flags[_shadow_cells(grid, z, shadow, rect, oskm_to_rect)] |= FLAG_SHADOW
-    bound = disparity_bound(tex, np.isfinite(m.disparity), refinement_window_px(mp))
+    bound, noise_stats = texture.result()
+    if pool is not None:
+        pool.shutdown()
     sigma, sigma_stats = _sigma_map(grid, z, cells, ch.point_mean, filled, disp, rect, oskm_to_rect,
                                     sigma_scale_px(mp), bound)
     lap("flags_sigma")

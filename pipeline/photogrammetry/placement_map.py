@@ -91,11 +91,26 @@ def spread_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray
     A = np.stack([np.repeat(k, 4), np.tile(k, 4), np.ones(16)], 1).astype(float)       # (16, 3)
     N = np.einsum("ka,nk,kb->nab", A, w.astype(float), A)
     b = np.einsum("ka,nk->na", A, zz)
-    beta = np.einsum("nab,nb->na", np.linalg.pinv(N), b)        # = lstsq on the known cells
+    beta = np.einsum("nab,nb->na", _pinv3(N), b)        # = lstsq on the known cells
     res = np.where(w, zz - beta @ A.T, 0.0)
     n = w.sum(1)
     out = np.sqrt(np.sum(res ** 2, 1) / np.maximum(1, n - 3))
     return np.where(n >= 4, out, 0.0)
+
+
+def _pinv3(N: np.ndarray) -> np.ndarray:
+    """``np.linalg.pinv`` of many symmetric 3×3 matrices (n, 3, 3): the inverse where well
+    conditioned (the same matrix to rounding, without an SVD each), the SVD's pseudo-inverse on the
+    others (too few known cells, or all on a line)."""
+    out = np.zeros_like(N)
+    det = np.linalg.det(N)
+    scale = np.einsum("nii->n", N) ** 3
+    ok = np.abs(det) > 1e-9 * np.maximum(scale, 1e-300)
+    if np.any(ok):
+        out[ok] = np.linalg.inv(N[ok])
+    if np.any(~ok):
+        out[~ok] = np.linalg.pinv(N[~ok])
+    return out
 
 
 def slope_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -177,7 +192,10 @@ class _RayCache:
     """:func:`~pipeline.photogrammetry.geometry.triangulate_pixels` of fixed pixel pairs under many
     rigs: a camera's rays (its undistortion, the costly part) are computed once per interior
     orientation, so a perturbation of one camera's pose, or of the other camera, reuses them. The
-    same arithmetic as ``triangulate_pixels``, so the same points."""
+    same arithmetic as ``triangulate_pixels`` (the midpoint of
+    :func:`~pipeline.photogrammetry.geometry.triangulate_rays`), so the same points to rounding, on
+    arrays of one coordinate each ((3, N), :func:`_rotate`): numpy's products and row sums of
+    (N, 3) arrays took most of the map's time."""
 
     def __init__(self, uv_left: np.ndarray, uv_right: np.ndarray) -> None:
         self.uv = (uv_left, uv_right)
@@ -188,20 +206,45 @@ class _RayCache:
         if key not in self.seen:
             if len(self.seen) >= 8:         # a perturbed camera is seen twice at most (±step)
                 self.seen.pop(next(k for k in self.seen if k != self._base[side]))
-            self.seen[key] = cam.rays(self.uv[side])
+            self.seen[key] = np.ascontiguousarray(cam.rays(self.uv[side]).T)
         return self.seen[key]
 
     def triangulate(self, r: Rig) -> np.ndarray:
-        """(N, 3) OSK points of the pixel pairs under rig ``r``."""
+        """(3, N) OSK points of the pixel pairs under rig ``r``."""
         if not hasattr(self, "_base"):
             self._base = {s: (s, (c.width, c.height, c.fx, c.fy, c.cx, c.cy, *c.dist.tolist()))
                           for s, c in ((0, r.left), (1, r.right))}
         if r.osk_to_left.src != r.osk_to_right.src:
             raise ValueError("left and right transforms must start from the same frame")
-        dl = self._rays(0, r.left) @ r.osk_to_left.R
-        dr = self._rays(1, r.right) @ r.osk_to_right.R
-        X, _ = triangulate_rays(r.osk_to_left.src_origin_from_dst(), dl, r.osk_to_right.src_origin_from_dst(), dr)
-        return X
+        d1 = _rotate(r.osk_to_left.R.T, self._rays(0, r.left))         # camera → OSK: R^T d
+        d2 = _rotate(r.osk_to_right.R.T, self._rays(1, r.right))
+        c1, c2 = r.osk_to_left.src_origin_from_dst(), r.osk_to_right.src_origin_from_dst()
+        w0 = c1 - c2
+        a, b, c = _dot(d1, d1), _dot(d1, d2), _dot(d2, d2)
+        d = d1[0] * w0[0] + d1[1] * w0[1] + d1[2] * w0[2]
+        e = d2[0] * w0[0] + d2[1] * w0[1] + d2[2] * w0[2]
+        den = a * c - b * b
+        s = (b * e - c * d) / den
+        u = (a * e - b * d) / den
+        return np.stack([0.5 * ((c1[k] + s * d1[k]) + (c2[k] + u * d2[k])) for k in range(3)])
+
+
+def _rotate(R: np.ndarray, X: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
+    """``R X + t`` for points (3, N), one output coordinate at a time."""
+    out = np.empty_like(X)
+    for k in range(3):
+        row = out[k]
+        np.multiply(X[0], R[k, 0], out=row)
+        row += X[1] * R[k, 1]
+        row += X[2] * R[k, 2]
+        if t is not None:
+            row += t[k]
+    return out
+
+
+def _dot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Per-point dot products of vectors (3, N)."""
+    return A[0] * B[0] + A[1] * B[1] + A[2] * B[2]
 
 
 def _chain_parts_parallel(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
@@ -231,17 +274,18 @@ def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, 
     X0 = rays.triangulate(rig)
 
     def many(r: Rig, g: Registration) -> np.ndarray:
-        if r is rig:            # a registration-only perturbation: the OSK points stay
-            return g.osk_to_oskm.apply(X0)
-        return g.osk_to_oskm.apply(rays.triangulate(r))
+        T = g.osk_to_oskm
+        return _rotate(T.R, X0 if r is rig else rays.triangulate(r), T.t)   # rig unchanged: the OSK points stay
 
     P0 = many(rig, reg)
+    zP, sx, sy = P[:, 2], slope[:, 0], slope[:, 1]
+    sin_az, cos_az = np.sin(az), np.cos(az)
 
     def f(r: Rig, g: Registration) -> np.ndarray:
         dP = many(r, g) - P0
-        ze = P[:, 2] + dP[:, 2] - np.einsum("ij,ij->i", slope, dP[:, :2])
+        ze = zP + dP[2] - (sx * dP[0] + sy * dP[1])
         rr_ = ((rho - g.dr_mm) / g.r_scale) * s0 + dr0
-        return np.concatenate([ze, rr_ * np.sin(az), rr_ * np.cos(az), ze])
+        return np.concatenate([ze, rr_ * sin_az, rr_ * cos_az, ze])
 
     n = len(P)
     var = chain_variances(f, rig, reg, state).reshape(4, n)

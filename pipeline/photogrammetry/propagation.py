@@ -268,9 +268,9 @@ def chain_variances(f: Callable[[Rig, Registration], np.ndarray], rig: Rig, reg:
             return f(perturb_rig(rig, d), perturb_registration(reg, G @ d) if G is not None else reg)
 
         _, Jr = numerical_jacobian(f_rig, np.zeros(len(RIG_STATE_NAMES)), sigma_steps(state.rig_cov, fraction))
-        var += np.einsum("ij,jk,ik->i", Jr, state.rig_cov, Jr)
+        var += np.einsum("ij,ij->i", Jr @ state.rig_cov, Jr)     # a matrix product, not einsum's triple loop
     if state.reg_cov is not None:
         _, Jg = numerical_jacobian(lambda d: f(rig, perturb_registration(reg, d)),
                                    np.zeros(len(REG_STATE_NAMES)), sigma_steps(state.reg_cov, fraction))
-        var += np.einsum("ij,jk,ik->i", Jg, state.reg_cov, Jg)
+        var += np.einsum("ij,ij->i", Jg @ state.reg_cov, Jg)     # a matrix product, not einsum's triple loop
     return var

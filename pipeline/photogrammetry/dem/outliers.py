@@ -36,9 +36,10 @@ from pipeline.common.workers import worker_count
 __all__ = ["disparity_plane_outliers", "step_edge_pixels", "plane_residuals", "voxel_outliers"]
 
 
-def _window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
-    """``Σ ky[Δv] kx[Δu] a[v + Δv, u + Δu]`` over the window (float64, zero outside the image)."""
-    return cv2.sepFilter2D(a, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+def _window_sum(a: np.ndarray, kx: np.ndarray, ky: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    """``Σ ky[Δv] kx[Δu] a[v + Δv, u + Δu]`` over the window (``dtype``, zero outside the image)."""
+    return cv2.sepFilter2D(a, cv2.CV_32F if dtype == np.float32 else cv2.CV_64F, kx, ky,
+                           borderType=cv2.BORDER_CONSTANT)
 
 
 def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbors: int = 8
@@ -72,24 +73,30 @@ def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbor
         likewise.
     """
     known = np.isfinite(disp)
-    w = (use & known).astype(np.float64)
-    d = np.where(known, disp, 0.0).astype(np.float64)
     h = window // 2
-    one = np.ones(2 * h + 1)
-    lin = np.arange(-h, h + 1, dtype=np.float64)
+    # the design's sums (window counts and moments of the pixel offsets) and their cofactors are
+    # integers; below 2^24 (windows up to 11 px) they are exact in float32 (half the memory traffic
+    # of float64, the same values); the disparities' sums in float64
+    moment = window * 2 * sum(k * k for k in range(1, h + 1))        # the largest Σ Δu²
+    design = np.float32 if moment * moment < 2 ** 24 else np.float64
+    w = (use & known).astype(design)
+    d = np.where(known, disp, 0.0).astype(np.float64)
+    one = np.ones(2 * h + 1, design)
+    lin = np.arange(-h, h + 1, dtype=design)
     sq = lin * lin
     wd = w * d
     # the pixel's own term is left out: at Δu = Δv = 0 only the sums of 1, d and d² have one
-    n = _window_sum(w, one, one) - w
-    a, b = _window_sum(w, lin, one), _window_sum(w, one, lin)
-    p, t, q = _window_sum(w, sq, one), _window_sum(w, one, sq), _window_sum(w, lin, lin)
+    n = _window_sum(w, one, one, design) - w
+    a, b = _window_sum(w, lin, one, design), _window_sum(w, one, lin, design)
+    p, t, q = _window_sum(w, sq, one, design), _window_sum(w, one, sq, design), _window_sum(w, lin, lin, design)
     g0 = _window_sum(wd, one, one) - wd
     g1, g2 = _window_sum(wd, lin, one), _window_sum(wd, one, lin)
     sdd = _window_sum(wd * d, one, one) - wd * d
     # normal equations [[n, a, b], [a, p, q], [b, q, t]] θ = g; their symmetric inverse by cofactors
     c00, c01, c02 = p * t - q * q, b * q - a * t, a * q - p * b
     c11, c12, c22 = n * t - b * b, a * b - n * q, n * p - a * a
-    det = n * c00 + a * c01 + b * c02
+    n = n.astype(np.float64)
+    det = n * c00 + a.astype(np.float64) * c01 + b.astype(np.float64) * c02
     test = known & (n >= max(min_neighbors, 4)) & (det > 1e-9 * np.maximum(n, 1.0) ** 3)
     with np.errstate(invalid="ignore", divide="ignore"):
         inv_det = np.where(test, 1.0 / det, np.nan)

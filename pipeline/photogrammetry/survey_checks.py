@@ -175,12 +175,20 @@ def _mutual_ratio_matches(d_l: np.ndarray, d_r: np.ndarray, ratio: float) -> tup
     d2 += (b * b).sum(1)[None, :]
     np.maximum(d2, 0.0, out=d2)
     rows = np.arange(len(a))
-    back = np.argmin(d2, axis=0)          # each right descriptor's nearest left one
     nearest = np.argmin(d2, axis=1)
     t0 = d2[rows, nearest]
+    # d2[i, nearest[i]] is the nearest left descriptor of right one nearest[i] when it is its
+    # column's minimum, reached first in row i (what argmin along the columns gives; a column
+    # minimum over contiguous rows is a fraction of the time of that strided argmin)
+    col_min = d2.min(axis=0)
+    ties = (d2 == col_min[None, :]).sum(axis=0)
+    back_ok = t0 == col_min[nearest]
+    for j in np.unique(nearest[back_ok & (ties[nearest] > 1)]):   # several rows at a column's minimum
+        first = int(np.argmin(d2[:, j]))
+        back_ok[(nearest == j) & (rows != first)] = False
     d2[rows, nearest] = np.inf
     t1 = d2.min(axis=1)                   # the second-nearest
-    ok = (np.sqrt(t0) < ratio * np.sqrt(t1)) & (back[nearest] == rows)
+    ok = (np.sqrt(t0) < ratio * np.sqrt(t1)) & back_ok
     return rows[ok], nearest[ok]
 
 

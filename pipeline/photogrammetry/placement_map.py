@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.common.workers import worker_count
-from pipeline.photogrammetry.geometry import Camera, triangulate_rays
+from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.propagation import chain_variances
 from pipeline.photogrammetry.rig import Registration, Rig
 from pipeline.photogrammetry.targets import DemGridInfo

@@ -78,11 +78,11 @@ def plane_residuals(disp: np.ndarray, use: np.ndarray, window: int, min_neighbor
     # integers; below 2^24 (windows up to 11 px) they are exact in float32 (half the memory traffic
     # of float64, the same values); the disparities' sums in float64
     moment = window * 2 * sum(k * k for k in range(1, h + 1))        # the largest Σ Δu²
-    design = np.float32 if moment * moment < 2 ** 24 else np.float64
+    design: type[np.floating] = np.float32 if moment * moment < 2 ** 24 else np.float64
     w = (use & known).astype(design)
     d = np.where(known, disp, 0.0).astype(np.float64)
     one = np.ones(2 * h + 1, design)
-    lin = np.arange(-h, h + 1, dtype=design)
+    lin = np.arange(-h, h + 1).astype(design)
     sq = lin * lin
     wd = w * d
     # the pixel's own term is left out: at Δu = Δv = 0 only the sums of 1, d and d² have one

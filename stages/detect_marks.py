@@ -164,7 +164,9 @@ class _Task:
 
     ``pixels`` (the decoded file, its own dtype) and ``hits`` (its ArUco markers) come from the
     first pass, so that no image is decoded or searched for markers twice; ``markers_only``
-    (a first look at a registration image) decodes it, takes its digest and finds its markers."""
+    (a first look at a registration image) decodes it, takes its digest and finds its markers;
+    ``start`` (the first pass's detection of a calibration image) is where the second pass starts
+    from (:func:`pipeline.photogrammetry.marks.detect_image`'s ``seed``)."""
 
     info: dict[str, str]
     path: str
@@ -175,6 +177,7 @@ class _Task:
     pixels: np.ndarray | None = None
     hits: list[MarkerHit] | None = None
     markers_only: bool = False
+    start: ImageDetection | None = None
 
 
 @dataclass(frozen=True)
@@ -247,7 +250,8 @@ def _detect_task(task: _Task) -> _Result:
         det = summary = None
         if not task.markers_only:
             seed_opencv(task.seed)
-            det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick, hits=hits)
+            det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick, hits=hits,
+                               seed=task.start)
             if task.write:
                 summary = _write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir), sh.overlay_max_side)
         keep = first and not task.write          # a later pass needs the pixels
@@ -316,7 +320,8 @@ def run(ctx: StageContext) -> StageResult:
     def task(info: dict[str, str], cam: Camera, quick: bool, write: bool, first: _Out | None = None,
              markers_only: bool = False) -> _Task:
         return _Task(info, str(s.path(info["rel"])), cam, quick, _image_seed(ctx.seed, info["rel"], quick), write,
-                     None if first is None else first.pixels, None if first is None else first.hits, markers_only)
+                     None if first is None else first.pixels, None if first is None else first.hits, markers_only,
+                     None if first is None else first.det)
 
     n_workers = process_workers(len(calib) + len(regis))
     pools: list[Any] = [None]

@@ -119,3 +119,44 @@ def test_detect_marks_decodes_each_image_once(bench_small_session: Path, monkeyp
     summary = json.loads((work / "out" / "detections.json").read_text())["images"]
     assert len(summary) == 18
     assert sorted(decoded) == sorted(summary)          # each image once, no other file
+
+
+def test_batched_homographies_are_the_least_squares_opencv_converges_to():
+    """fit_homographies (all local homographies at once) against cv2.findHomography (method 0)
+    item by item: on exact correspondences the same homography; on noisy ones a reprojection
+    error never above OpenCV's (its Levenberg–Marquardt stops after 10 steps) and the same
+    points to well below the noise; degenerate items come back NaN."""
+    from pipeline.photogrammetry.marks.homography import fit_homographies, fit_homography
+
+    rng = np.random.default_rng(22)
+    E, N = 300, 25
+    grid = np.stack(np.meshgrid(np.arange(5), np.arange(5)), -1).reshape(-1, 2) * 4.0
+    src = grid[None] + rng.uniform(-60, 60, (E, 1, 2))
+    H = np.zeros((E, 3, 3))
+    H[:, 0, 0] = H[:, 1, 1] = 0.004
+    H += 0.0005 * rng.normal(size=(E, 3, 3))
+    H[:, 2, :2] *= 0.02
+    H[:, 2, 2] = 1.0
+    q = np.einsum("eij,enj->eni", H, np.concatenate([src, np.ones((E, N, 1))], -1))
+    exact = q[..., :2] / q[..., 2:]
+    use = rng.random((E, N)) > 0.25
+    use[:, :6] = True
+
+    def project(Hs: np.ndarray) -> np.ndarray:
+        p = np.einsum("eij,enj->eni", Hs, np.concatenate([src, np.ones((E, N, 1))], -1))
+        return p[..., :2] / p[..., 2:]
+
+    np.testing.assert_allclose(fit_homographies(src, exact, use), H, rtol=1e-7, atol=1e-10)
+    noisy = exact + rng.normal(scale=1e-5, size=exact.shape)
+    ours = fit_homographies(src, noisy, use)
+    cv = np.stack([fit_homography(src[e][use[e]], noisy[e][use[e]]) for e in range(E)])
+    cost = lambda Hs: np.sum(np.where(use, np.sum((project(Hs) - noisy) ** 2, -1), 0.0), 1)  # noqa: E731
+    assert np.all(cost(ours) <= cost(cv) * (1 + 1e-9))
+    assert np.max(np.abs(project(ours) - project(cv))[use]) < 0.2e-5       # a fifth of the noise
+    few = use.copy()
+    few[0] = False
+    few[0, :3] = True                                                       # 3 points
+    line = src.copy()
+    line[1, :, 1] = 7.0                                                     # all on one row
+    out = fit_homographies(line, noisy, few)
+    assert np.all(np.isnan(out[:2])) and np.all(np.isfinite(out[2:]))

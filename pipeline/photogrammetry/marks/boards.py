@@ -194,11 +194,14 @@ def snap_homography(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarr
 
 
 def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[MarkerHit], p: DetectorParams,
-                 image: str, det: ImageDetection, quick: bool = False) -> BoardDetection:
+                 image: str, det: ImageDetection, quick: bool = False,
+                 start: BoardDetection | None = None) -> BoardDetection:
     """Find and refine every dot of one board, starting from its markers (region growing).
 
     ``quick`` skips the re-sampling passes and the beyond-the-grid identity check (for a
-    first pass whose dots only serve to refit the camera)."""
+    first pass whose dots only serve to refit the camera). ``start``, the same board
+    accepted in an earlier pass of this image (another camera model), starts from its dots
+    instead (see :func:`grow_board`)."""
     H, kept, rej = board_homography_from_markers(model, hits, cam, p)
     for h, why in rej:
         det.reject("marker", why, id=h.id, board=model.name)
@@ -210,13 +213,42 @@ def detect_board(img: np.ndarray, cam: Camera, model: BoardModel, hits: list[Mar
     # seeds: the dots around each marker (within 1.6 pitch of a marker centre)
     dist_mk = np.min(np.linalg.norm(model.uv[:, None, :] - mk_uv[None], axis=-1), axis=1)
     frontier = [int(k) for k in np.flatnonzero(dist_mk <= 1.6 * model.pitch_mm)]
-    return grow_board(img, cam, model, H, kept, mk_uv, frontier, p, det, bd, quick)
+    return grow_board(img, cam, model, H, kept, mk_uv, frontier, p, det, bd, quick, start)
+
+
+def _started(model: BoardModel, start: BoardDetection | None) -> bool:
+    return (start is not None and start.accepted and start.dots is not None and len(start.dots.ij) >= 4
+            and start.median_contrast is not None)
+
+
+def _start_state(model: BoardModel, start: BoardDetection) -> tuple[_Grow, list[int]]:
+    """The growing's state from an earlier pass's dots (``start``): those dots accepted (they
+    are measured again by the polish), and the frontier their grid neighbours it did not
+    accept (measured again here, and grown from when accepted)."""
+    assert start.dots is not None
+    index = {(int(i), int(j)): k for k, (i, j) in enumerate(model.ij)}
+    ds = start.dots
+    g = _Grow()
+    ks = np.array([index[(int(i), int(j))] for i, j in ds.ij], int)
+    g.keep(ds, ks, np.ones(len(ks), bool), [""] * len(ks))
+    g.tried |= set(ks.tolist())
+    near = np.zeros(len(model.ij), bool)
+    for k in ks:
+        near |= np.max(np.abs(model.ij - model.ij[k]), axis=1) == 1
+    near[ks] = False
+    return g, [int(q) for q in np.flatnonzero(near)]
 
 
 def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, kept: list[MarkerHit],
                at_uv: np.ndarray, frontier: list[int], p: DetectorParams, det: ImageDetection,
-               bd: BoardDetection, quick: bool = False) -> BoardDetection:
+               bd: BoardDetection, quick: bool = False, start: BoardDetection | None = None) -> BoardDetection:
     """Measure a board's dots by region growing from seed dots predicted by ``H``, and check them.
+
+    With ``start`` (this board accepted by an earlier pass of the same image, with another
+    camera model), the growing starts from its dots (:func:`_start_state`): they are
+    re-measured by the polish with this camera, the dots next to them it did not accept are
+    tried again, and the seeds are not snapped to the image again. Every check below runs as
+    without it.
 
     Parameters
     ----------
@@ -235,10 +267,20 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
         bd.reason = f"dots too small in the image ({r_px0:.1f} px radius)"
         return bd
     K = ray_count(r_px0, p)
-    g = _Grow()
-    H = snap_homography(img, cam, model, H, np.array(frontier, int), r_px0)
-    pred_all = cam.normalized_to_pixels(apply_h(H, model.uv))
     med_contrast: float | None = None
+    started = start is not None and _started(model, start)
+    if start is not None and started:
+        g, around = _start_state(model, start)
+        frontier = sorted((set(frontier) | set(around)) - g.tried)
+        med_contrast = start.median_contrast
+        f_idx = np.array(sorted(g.xy), int)
+        Hs0 = fit_homography(model.uv[f_idx], cam.undistort_normalized(np.array([g.xy[k] for k in f_idx])))
+        H = Hs0 if Hs0 is not None else H
+    else:
+        g = _Grow()
+        H = snap_homography(img, cam, model, H, np.array(frontier, int), r_px0)
+    pred_all = cam.normalized_to_pixels(apply_h(H, model.uv))
+    bd.median_contrast = med_contrast
     Hg = H
     while frontier:
         idx = np.array(sorted(set(frontier) - g.tried), int)
@@ -266,6 +308,7 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
         new = g.keep(ds, idx, ok, reasons)
         if med_contrast is None and new:
             med_contrast = float(np.median([g.contrast[k] for k in new]))
+            bd.median_contrast = med_contrast
         # next ring: grid neighbours of the newly accepted dots
         frontier = []
         for k in new:
@@ -277,8 +320,8 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
     for q in np.flatnonzero(inside):
         if int(q) not in g.tried:
             g.reasons[int(q)] = "not reached from the board's markers (its neighbours were not found)"
-    if len(g.xy) >= 4:
-        _polish(img, cam, model, g, K, p, med_contrast, passes=1 if quick else 2)
+    if len(g.xy) >= 4:       # dots from an earlier pass were polished there: once more is the second polish
+        _polish(img, cam, model, g, K, p, med_contrast, passes=1 if quick or started else 2)
     n_ok = len(g.xy)
     n_pred = max(int(inside.sum()), 1)
     for k, why in sorted(g.reasons.items()):

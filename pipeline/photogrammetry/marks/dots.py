@@ -11,7 +11,7 @@ import numpy as np
 
 from pipeline.photogrammetry.geometry import Camera
 
-from .homography import apply_h_batch, fit_homography, h_jacobian_batch
+from .homography import apply_h_batch, fit_homographies, h_jacobian_batch
 from .models import BoardModel, DetectorParams, DotSet
 from .stats import nanmedian_rows, nanpercentile_rows
 
@@ -285,11 +285,15 @@ def local_homographies(model: BoardModel, idx: np.ndarray, found_ij: np.ndarray,
                        exclude_self: bool = False) -> np.ndarray:
     """Homography (board mm → normalized) per requested dot from its found grid neighbours.
 
+    All the dots' fits at once (:func:`~.homography.fit_homographies`, the least squares
+    ``cv2.findHomography`` converges to), not one OpenCV call per dot.
+
     Parameters
     ----------
     idx : (D,) indices into ``model.ij`` of the dots that need one
     found_ij, found_uv, found_xn : (F, 2) the measured dots: indices, board mm, normalized coords
-    fallback : (3, 3) homography used when fewer than 6 neighbours are found
+    fallback : (3, 3) homography used when fewer than 6 neighbours are found (or they span one
+        grid row or column only)
     reach : int
         Grid (Chebyshev) radius of the neighbourhood; doubled once when too few are found.
     exclude_self : bool
@@ -299,21 +303,37 @@ def local_homographies(model: BoardModel, idx: np.ndarray, found_ij: np.ndarray,
     if len(idx) == 0 or len(found_ij) == 0:
         return out
     found_ij = np.asarray(found_ij)
+    found_uv = np.asarray(found_uv, float)
+    found_xn = np.asarray(found_xn, float)
     # (D, F) Chebyshev grid distances, once for all the requested dots
     dist = np.max(np.abs(found_ij[None, :, :] - model.ij[np.asarray(idx, int)][:, None, :]), axis=2)
-    for n in range(len(idx)):
-        d = dist[n]
-        for r in (reach, 2 * reach):
-            sel = d <= r
-            if exclude_self:
-                sel &= d > 0
-            if np.count_nonzero(sel) >= 6:
-                ij = found_ij[sel]
-                if ij[:, 0].min() < ij[:, 0].max() and ij[:, 1].min() < ij[:, 1].max():
-                    H = fit_homography(found_uv[sel], found_xn[sel])
-                    if H is not None:
-                        out[n] = H
-                        break
+    todo = np.ones(len(idx), bool)
+    big = np.iinfo(np.int64).max
+    for r in (reach, 2 * reach):
+        sel = (dist <= r) & todo[:, None]
+        if exclude_self:
+            sel &= dist > 0
+        cnt = sel.sum(1)
+        span = np.ones(len(idx), bool)
+        for c in (0, 1):
+            lo = np.where(sel, found_ij[None, :, c], big).min(1)
+            hi = np.where(sel, found_ij[None, :, c], -big).max(1)
+            span &= lo < hi
+        rows = np.flatnonzero(todo & (cnt >= 6) & span)
+        if len(rows) == 0:
+            continue
+        # each row's neighbours packed to the left of a (R, P) index array
+        r_nz, c_nz = np.nonzero(sel[rows])
+        start = np.concatenate([[0], np.cumsum(cnt[rows])[:-1]])
+        pos = np.arange(len(r_nz)) - start[r_nz]
+        nb = np.zeros((len(rows), int(cnt[rows].max())), int)
+        use = np.zeros(nb.shape, bool)
+        nb[r_nz, pos] = c_nz
+        use[r_nz, pos] = True
+        H = fit_homographies(found_uv[nb], found_xn[nb], use)
+        good = np.all(np.isfinite(H), axis=(1, 2))
+        out[rows[good]] = H[good]
+        todo[rows[good]] = False
     return out
 
 

@@ -46,7 +46,7 @@ def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Seque
 @_quiet
 def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[BoardModel],
                  arm_marks: Sequence[ArmMarkModel], p: DetectorParams, quick: bool = False,
-                 hits: Sequence[MarkerHit] | None = None) -> ImageDetection:
+                 hits: Sequence[MarkerHit] | None = None, seed: ImageDetection | None = None) -> ImageDetection:
     """Detect the boards' dots and the arm marks in one image.
 
     Parameters
@@ -60,6 +60,10 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         A first pass (see :func:`detect_board`).
     hits : list of MarkerHit, optional
         This image's markers from :func:`find_markers` (an earlier pass); found here when None.
+    seed : ImageDetection, optional
+        An earlier pass of this image (another camera model): each board it accepted starts
+        from its dots (:func:`~.boards.grow_board`'s ``start``) instead of growing again from
+        the markers.
     """
     det = ImageDetection(image)
     hits = find_markers(img, boards, arm_marks) if hits is None else list(hits)
@@ -94,7 +98,8 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
     for b in boards:
         if b.name not in by_board:
             continue
-        bd = detect_board(img, cam, b, by_board[b.name], p, image, det, quick)
+        bd = detect_board(img, cam, b, by_board[b.name], p, image, det, quick,
+                          None if seed is None else seed.boards.get(b.name))
         det.boards[b.name] = bd
         if not bd.accepted:
             det.reject("board", bd.reason, board=b.name)
@@ -107,7 +112,8 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
             continue
         H, seeds = pred
         bd = grow_board(img, cam, b, H, [], b.uv[seeds], seeds.tolist(), p, det,
-                        BoardDetection(b.name, [], {}, H, None, False), quick)
+                        BoardDetection(b.name, [], {}, H, None, False), quick,
+                        None if seed is None else seed.boards.get(b.name))
         strays = [h.id for h in hits if (h.dictionary, h.id) not in owner
                   and _on_board(cam, b, bd, h.corners.mean(0))] if bd.accepted else []
         if strays:

@@ -282,6 +282,9 @@ class BoardDetection:
     dots: DotSet | None
     accepted: bool
     reason: str = ""
+    median_contrast: float | None = None
+    """The board's reference Weber contrast (median of the first ring of dots measured): the
+    rays of every later dot are judged against it."""
 
 
 @dataclass(frozen=True)

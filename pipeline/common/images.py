@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
@@ -238,3 +239,13 @@ def check_image(root: Path, rel: str, size: tuple[int, int]) -> list[str]:
     """Check one session image: decodes whole, has the manifest's (width, height); return warnings."""
     img = decode_image(root / rel, rel, size)     # the header's size is checked before decoding
     return quality_warnings(img, rel)
+
+
+def pixel_digest(img: np.ndarray) -> str:
+    """sha256 of an image's decoded pixels (shape and dtype included): the same picture saved
+    twice, or re-encoded losslessly, gives the same digest (the slot check
+    :func:`pipeline.photogrammetry.slot_checks.distinct_images` compares them)."""
+    a = np.ascontiguousarray(img)
+    h = hashlib.sha256(f"{a.shape}{a.dtype.str}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()

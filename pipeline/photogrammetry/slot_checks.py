@@ -24,12 +24,12 @@ What each slot mistake does to them:
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from pipeline.artifacts.base import CheckRec
+from pipeline.common.images import pixel_digest  # the digest lives beside the decoder (detect_marks' workers)
 from pipeline.photogrammetry.adjustment import SIDES, Observations
 from pipeline.photogrammetry.adjustment_start import PnpPose, pnp_pose
 from pipeline.photogrammetry.checks import at_least, at_most, skipped
@@ -40,15 +40,6 @@ __all__ = ["pixel_digest", "distinct_images", "pnp_fit", "calibration_pnp", "ste
 
 
 # --------------------------------------------------------------------------- the same image twice
-
-
-def pixel_digest(img: np.ndarray) -> str:
-    """sha256 of an image's decoded pixels (shape and dtype included): the same picture saved
-    twice, or re-encoded losslessly, gives the same digest."""
-    a = np.ascontiguousarray(img)
-    h = hashlib.sha256(f"{a.shape}{a.dtype.str}".encode())
-    h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def distinct_images(digests: Mapping[str, str], stage: str, what: str = "calibration and registration") -> CheckRec:

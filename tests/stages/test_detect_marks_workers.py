@@ -71,13 +71,13 @@ def test_a_pool_that_cannot_start_falls_back_to_this_process():
     from pipeline.photogrammetry.geometry import Camera
     from pipeline.photogrammetry.marks import DetectorParams
 
-    shared = dm._Shared([], [], DetectorParams(), (64, 64), "/nonexistent/marks", "/nonexistent/ov", 64)
+    shared = dm.TaskSetup([], [], DetectorParams(), (64, 64), "/nonexistent/marks", "/nonexistent/ov", 64)
     cam = Camera(64, 64, 50.0, 50.0, 32.0, 32.0, np.zeros(5))
-    task = dm._Task({"rel": "calibration/a/left.png", "kind": "calibration", "side": "left"},
+    task = dm.ImageTask({"rel": "calibration/a/left.png", "kind": "calibration", "side": "left"},
                     "/nonexistent/left.png", cam, True, 1, False)
     mp = multiprocessing.get_context("forkserver")
     pools = [ProcessPoolExecutor(2, mp_context=mp, initializer=_failing_initializer)]
     with pytest.raises(InputFileError) as err:
-        dm._run_tasks([task], shared, pools, [], logging.getLogger("test"))
+        dm.run_tasks([task], shared, pools, [], logging.getLogger("test"))
     assert err.value.line() == "error: calibration/a/left.png: image is missing"
     assert pools[0] is None

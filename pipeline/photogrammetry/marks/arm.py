@@ -4,12 +4,12 @@ diagonals intersected in undistorted coordinates, and the centre's covariance fr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.special import ndtr
 
 from pipeline.photogrammetry.geometry import Camera
 
@@ -19,6 +19,19 @@ from .homography import apply_h, fit_homography
 from .models import ArmMarkModel, DetectorParams, MarkDetection
 
 # --------------------------------------------------------------------------- arm marks
+
+_erf = np.frompyfunc(math.erf, 1, 1)
+_erfc = np.frompyfunc(math.erfc, 1, 1)
+
+
+def ndtr(a: np.ndarray | float) -> np.ndarray:
+    """The standard normal CDF Φ (``scipy.special.ndtr``'s formula: ``½ + ½ erf(x/√2)`` near 0,
+    ``½ erfc(|x|/√2)`` in the tails), from :mod:`math` so that detection imports no scipy (the
+    worker processes start faster)."""
+    x = np.asarray(a, float) * math.sqrt(0.5)
+    z = np.abs(x)
+    tail = 0.5 * np.asarray(_erfc(z), float)
+    return np.where(z < math.sqrt(0.5), 0.5 + 0.5 * np.asarray(_erf(x), float), np.where(x > 0, 1.0 - tail, tail))
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,0 +1,204 @@
+"""Detection of one image as a task for a pool of worker processes (``detect_marks``): decode the
+file, take its pixel digest, find its markers, detect its dots and arm marks, write its marks CSV
+and overlay.
+
+This module imports only what a worker needs (numpy, OpenCV, this package and
+:mod:`pipeline.common`; no scipy, no pydantic), so that the fork server that starts the workers
+is ready in a fraction of the stage's time.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.common.errors import InputFileError, SessionError
+from pipeline.common.images import decode_image, full_scale, pixel_digest
+from pipeline.common.io import write_dots_csv, write_marks_csv, write_png
+from pipeline.common.seeding import seed_opencv
+from pipeline.photogrammetry.geometry import Camera
+
+from .aruco import MarkerHit
+from .image import detect_image, find_markers
+from .models import ArmMarkModel, BoardModel, DetectorParams, ImageDetection
+from .overlay import overlay
+
+__all__ = ["ImageTask", "TaskOutput", "TaskSetup", "detect_task", "gray", "image_summary", "init_worker",
+           "run_tasks", "write_image"]
+
+
+def image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, overlay_rel: str) -> dict[str, Any]:
+    boards: dict[str, dict[str, Any]] = {}
+    for name, bd in det.boards.items():
+        n = 0 if bd.dots is None else len(bd.dots.ij)
+        boards[name] = {
+            "accepted": bool(bd.accepted), "n_dots": n if bd.accepted else 0, "n_measured": n,
+            "marker_ids": bd.marker_ids, "reason": bd.reason or None,
+            "median_sigma_px": float(np.median(bd.dots.sigma)) if bd.dots is not None and n else None,
+            "homography": None if bd.H is None else bd.H.tolist(),
+        }
+    return {
+        **info,
+        "marks_csv": marks_rel, "overlay": overlay_rel,
+        "aruco_ids": sorted({m["id"] for m in det.markers}),
+        "markers": det.markers,
+        "boards": boards,
+        "n_dots": sum(int(b["n_dots"]) for b in boards.values()),
+        "arm_marks": {k: {"id": m.id, "x": float(m.xy[0]), "y": float(m.xy[1]), "sigma_px": float(m.sigma),
+                          "corners": m.corners.tolist(), "method": m.method} for k, m in det.marks.items()},
+        "rejected": det.rejected,
+    }
+
+
+def write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, marks_dir: Path, ov_dir: Path,
+                 overlay_max_side: int) -> dict[str, Any]:
+    """Write one image's marks CSV (dots for calibration images, arm marks for registration
+    images, as the spec says) and overlay; return its detections.json entry."""
+    rel = info["rel"]
+    marks_rel = f"{rel}.csv"
+    if info["kind"] == "calibration":
+        rows = []
+        for name, bd in det.boards.items():
+            if bd.accepted and bd.dots is not None:
+                for (i, j), (x, y), sg in zip(bd.dots.ij, bd.dots.xy, bd.dots.sigma):
+                    rows.append((name, int(i), int(j), float(x), float(y), float(sg)))
+        write_dots_csv(marks_dir / marks_rel, rows)
+    else:
+        write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
+                                                for k, v in sorted(det.marks.items())])
+    ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
+    write_png(ov_dir / ov_rel, overlay(img, det, overlay_max_side))
+    return image_summary(info, det, marks_rel, ov_rel)
+
+
+@dataclass(frozen=True)
+class ImageTask:
+    """One image to detect (and, in the last pass, to write), as sent to a worker.
+
+    ``pixels`` (the decoded file, its own dtype) and ``hits`` (its ArUco markers) come from the
+    first pass, so that no image is decoded or searched for markers twice; ``markers_only``
+    (a first look at a registration image) decodes it, takes its digest and finds its markers;
+    ``start`` (the first pass's detection of a calibration image) is where the second pass starts
+    from (:func:`pipeline.photogrammetry.marks.detect_image`'s ``seed``)."""
+
+    info: dict[str, str]
+    path: str
+    cam: Camera
+    quick: bool
+    seed: int
+    write: bool
+    pixels: np.ndarray | None = None
+    hits: list[MarkerHit] | None = None
+    markers_only: bool = False
+    start: ImageDetection | None = None
+
+
+@dataclass(frozen=True)
+class TaskSetup:
+    """What every task of one stage run shares (sent once to each worker)."""
+
+    models: list[BoardModel]
+    arms: list[ArmMarkModel]
+    dp: DetectorParams
+    size: tuple[int, int]            # (width, height) the manifest gives
+    marks_dir: str
+    ov_dir: str
+    overlay_max_side: int
+
+
+@dataclass
+class TaskOutput:
+    """What a task gives back: the detection (None for ``markers_only``), the image's
+    detections.json entry (when written), and, from a first look, the pixels' digest, the
+    decoded pixels and the markers, for the next pass."""
+
+    det: ImageDetection | None
+    summary: dict[str, Any] | None
+    digest: str | None
+    pixels: np.ndarray | None
+    hits: list[MarkerHit] | None
+
+
+_SETUP: TaskSetup | None = None
+
+
+def init_worker(shared: TaskSetup) -> None:
+    global _SETUP
+    _SETUP = shared
+    cv2.setNumThreads(1)             # one image per process: no threads fighting over the cores
+
+
+def gray(raw: np.ndarray) -> np.ndarray:
+    """Decoded pixels → float32 in [0, 1], as :func:`pipeline.common.images.read_gray` gives them."""
+    return raw.astype(np.float32) / np.float32(full_scale(raw))
+
+
+TaskResult = tuple[str, TaskOutput | None, tuple[type, str, str] | None, float]
+
+
+def detect_task(task: ImageTask) -> TaskResult:
+    """Decode (unless the pixels come with the task), detect and (``task.write``) write one
+    image; errors come back as values (a SessionError does not survive pickling); the last
+    item is the task's CPU time, s."""
+    t0 = time.process_time()
+    sh = _SETUP
+    assert sh is not None
+    rel = task.info["rel"]
+    try:
+        first = task.pixels is None
+        raw = decode_image(Path(task.path), rel) if first else task.pixels
+        assert raw is not None
+        if raw.shape != (sh.size[1], sh.size[0]):
+            raise InputFileError(rel, f"image is {raw.shape[1]}x{raw.shape[0]}, the manifest says "
+                                      f"{sh.size[0]}x{sh.size[1]}")
+        img = gray(raw)
+        digest = pixel_digest(img) if first else None
+        hits = find_markers(img, sh.models, sh.arms) if task.hits is None else task.hits
+        det = summary = None
+        if not task.markers_only:
+            seed_opencv(task.seed)
+            det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick, hits=hits,
+                               seed=task.start)
+            if task.write:
+                summary = write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir), sh.overlay_max_side)
+        keep = first and not task.write          # a later pass needs the pixels
+        out = TaskOutput(det, summary, digest, raw if keep else None, hits if keep else None)
+    except SessionError as exc:
+        return rel, None, (type(exc), exc.where, exc.what), time.process_time() - t0
+    return rel, out, None, time.process_time() - t0
+
+
+def run_tasks(tasks: list[ImageTask], shared: TaskSetup, pools: list[Any], cpu: list[float],
+              log: Any) -> list[TaskOutput]:
+    """The tasks' outputs in order: in the pool's processes (``pools[0]``), or here when there
+    is none (``cpu`` collects each task's CPU time, s).
+
+    A pool whose workers cannot start (they import the parent's ``__main__``: a script read
+    from stdin has none) is dropped and the images are detected here."""
+    results = None
+    if pools[0] is not None:
+        try:
+            results = list(pools[0].map(detect_task, tasks))
+        except BrokenProcessPool as exc:
+            log.warning("detect_marks: the worker processes failed (%s); detecting in this process", exc)
+            pools[0].shutdown(cancel_futures=True)
+            pools[0] = None
+    if results is None:
+        global _SETUP
+        _SETUP = shared              # OpenCV keeps its threads here: this process runs the other stages
+        results = [detect_task(t) for t in tasks]
+    out = []
+    for _rel, res, err, seconds in results:
+        cpu.append(seconds)
+        if err is not None:
+            cls, where, what = err
+            raise cls(where, what)
+        assert res is not None
+        out.append(res)
+    return out

@@ -75,19 +75,20 @@ def refine_marker_corners(img: np.ndarray, cam: Camera, corners_px: np.ndarray, 
     side_px = float(np.mean(np.linalg.norm(np.roll(aruco, -1, 0) - aruco, axis=1)))
     cell_px = side_px / n_cells
     fallback = (aruco, aruco_center_sigma_px(cell_px, p), "aruco")
-    sigma = fallback[1]
+    last = None
     for _ in range(iterations):
         res = _border_lines(img, cam, corners, cell_px, p)
         if res is None:
             return fallback
-        new, sigma = res
+        new, last = res
         if not _same_border(new, aruco, cell_px):
             return fallback
         moved = float(np.max(np.linalg.norm(new - corners, axis=1)))
         corners = new
         if moved < 0.005:
             break
-    return corners, sigma, "border lines"
+    assert last is not None
+    return corners, _border_sigma(cam, cell_px, p, *last), "border lines"
 
 
 def aruco_center_sigma_px(cell_px: float, p: DetectorParams) -> float:
@@ -126,8 +127,12 @@ def _same_border(new: np.ndarray, aruco: np.ndarray, cell_px: float, tol_cells: 
 
 
 def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px: float, p: DetectorParams
-                  ) -> tuple[np.ndarray, float] | None:
-    """One pass of :func:`refine_marker_corners`: (corners, σ of the centre) or None."""
+                  ) -> tuple[np.ndarray, tuple[list[_LineFit], list[_SideSamples]]] | None:
+    """One pass of :func:`refine_marker_corners`: the corners (4, 2) px where the four border
+    lines meet, with the lines and what their σ needs (:func:`_border_sigma`), or None.
+
+    The four sides are sampled at once (one remap, one :func:`~.dots.edge_points` call over
+    their 4 × L profiles); each side's line is fitted on its own."""
     xn_c = cam.undistort_normalized(corners_px)
     Hm = fit_homography(np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), xn_c)
     side_px = float(np.mean(np.linalg.norm(np.roll(corners_px, -1, 0) - corners_px, axis=1)))
@@ -141,23 +146,26 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
     M = int(np.ceil(2 * w_px / p.sample_step_px)) + 1
     t = np.linspace(-w, w, M)
     # sides: (start, end, outward normal) in the unit square (x right, y down as the ArUco order)
-    sides = [((0, 0), (1, 0), (0, -1)), ((1, 0), (1, 1), (1, 0)), ((1, 1), (0, 1), (0, 1)), ((0, 1), (0, 0), (-1, 0))]
-    fits: list[_LineFit] = []
-    systematics: list[SideSystematics] = []
+    a = np.array([(0, 0), (1, 0), (1, 1), (0, 1)], float)
+    b = np.array([(1, 0), (1, 1), (0, 1), (0, 0)], float)
+    nrm = np.array([(0, -1), (1, 0), (0, 1), (-1, 0)], float)
+    base = a[:, None] + s[None, :, None] * (b - a)[:, None]                     # (4, L, 2)
+    pts = base[:, :, None, :] + t[None, None, :, None] * nrm[:, None, None, :]  # (4, L, M, 2): inside → outside
+    px = cam.normalized_to_pixels(apply_h(Hm, pts))
     h, wd = img.shape
-    for a0, b0, n0 in sides:
-        a, b, nrm = np.array(a0, float), np.array(b0, float), np.array(n0, float)
-        base = a[None] + s[:, None] * (b - a)[None]                     # (L, 2)
-        pts = base[:, None, :] + t[None, :, None] * nrm[None, None, :]  # (L, M, 2): inside → outside
-        px = cam.normalized_to_pixels(apply_h(Hm, pts))
-        if not np.all((px[..., 0] >= 1) & (px[..., 0] <= wd - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2)):
-            return None
-        vals = cv2.remap(np.ascontiguousarray(img, np.float32), px[..., 0].astype(np.float32),
-                         px[..., 1].astype(np.float32), cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE).astype(float)
-        rho = np.broadcast_to(t * side_px, vals.shape)
-        rs = RaySamples(px[None], vals[None], rho[None], np.ones((1, len(s)), bool))
-        xy_e, _, contrast, _ = edge_points(rs, smooth=False)
-        xy_e, contrast = xy_e[0], contrast[0]
+    if not np.all((px[..., 0] >= 1) & (px[..., 0] <= wd - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2)):
+        return None
+    n_side = len(s)
+    vals = cv2.remap(np.ascontiguousarray(img, np.float32), px[..., 0].reshape(4 * n_side, M).astype(np.float32),
+                     px[..., 1].reshape(4 * n_side, M).astype(np.float32), cv2.INTER_CUBIC,
+                     borderMode=cv2.BORDER_REPLICATE).astype(float).reshape(4, n_side, M)
+    rho = np.broadcast_to(t * side_px, vals.shape)
+    rs = RaySamples(px, vals, rho, np.ones((4, n_side), bool))
+    xy_all, _, contrast_all, _ = edge_points(rs, smooth=False)
+    fits: list[_LineFit] = []
+    samples: list[_SideSamples] = []
+    for k in range(4):
+        xy_e, contrast = xy_all[k], contrast_all[k]
         with np.errstate(invalid="ignore"):
             med = np.nanmedian(contrast) if np.any(np.isfinite(contrast)) else np.nan
         if not np.isfinite(med) or med <= 0:
@@ -179,16 +187,37 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
             q = q[keep]
         # the points kept (in their order along the side) against the line
         fits.append(_LineFit(c, nvec, (q - c) @ np.array([-nvec[1], nvec[0]]), (q - c) @ nvec))
-        blur = blur_sigma_px(float(np.median(edge_width_px(vals[good], rho[good]))), t * side_px)
-        mid = px[:, M // 2]                                             # the side's points on the edge, (L, 2) px
-        systematics.append(SideSystematics(
-            lattice_sigma_px(lattice_sweep_px(mid[-1] - mid[0]), p),
-            neighbour_tail_sigma_px(cell_px, w_px, blur, p)))
+        mid = px[k, :, M // 2]                                          # the side's points on the edge, (L, 2) px
+        samples.append(_SideSamples(vals[k][good], rho[k][good], t * side_px, mid[-1] - mid[0], w_px))
     lines = np.array([f.line for f in fits])
     C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])   # corner k between side k−1 and k
+    return cam.normalized_to_pixels(C), (fits, samples)
+
+
+@dataclass(frozen=True)
+class _SideSamples:
+    """What a border side's systematic errors (:class:`SideSystematics`) are taken from: its
+    usable profiles ``vals`` (N, M) at positions ``rho`` (N, M) px, the window's positions
+    ``window`` (M,) px, the side's extent ``d_px`` (2,) px and the window's half-width, px."""
+
+    vals: np.ndarray
+    rho: np.ndarray
+    window: np.ndarray
+    d_px: np.ndarray
+    w_px: float
+
+
+def _border_sigma(cam: Camera, cell_px: float, p: DetectorParams, fits: list[_LineFit],
+                  samples: list[_SideSamples]) -> float:
+    """σ (px, per coordinate) of the centre of the refined border (:func:`center_covariance`),
+    from the last pass's four lines and their sides' systematic errors."""
+    systematics = []
+    for sd in samples:
+        blur = blur_sigma_px(float(np.median(edge_width_px(sd.vals, sd.rho))), sd.window)
+        systematics.append(SideSystematics(lattice_sigma_px(lattice_sweep_px(sd.d_px), p),
+                                           neighbour_tail_sigma_px(cell_px, sd.w_px, blur, p)))
     cov = center_covariance(fits, systematics, float(np.sqrt(cam.fx * cam.fy)))
-    sigma = max(float(np.sqrt(0.5 * (cam.fx ** 2 * cov[0, 0] + cam.fy ** 2 * cov[1, 1]))), p.sigma_floor_px)
-    return cam.normalized_to_pixels(C), sigma
+    return max(float(np.sqrt(0.5 * (cam.fx ** 2 * cov[0, 0] + cam.fy ** 2 * cov[1, 1]))), p.sigma_floor_px)
 
 
 def edge_width_px(vals: np.ndarray, rho: np.ndarray) -> np.ndarray:

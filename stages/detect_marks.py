@@ -203,7 +203,7 @@ def run(ctx: StageContext) -> StageResult:
             raw = looks[info["rel"]].pixels
             assert raw is not None
             summary[info["rel"]] = write_image(info, dets[info["rel"]], gray(raw), marks_dir, ov_dir,
-                                                p.overlay_max_side)
+                                               p.overlay_max_side, raw)
         looks.clear()
     finally:
         if pools[0] is not None:

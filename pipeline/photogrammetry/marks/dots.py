@@ -66,7 +66,9 @@ def sample_rays(img: np.ndarray, cam: Camera, model: BoardModel, centers_uv: np.
     h, w = img.shape
     inside = np.all((px[..., 0] >= 1) & (px[..., 0] <= w - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2), axis=-1)
     lo, hi = -model.margin_mm, model.size_mm + model.margin_mm
-    on_board = np.all((uv[..., 0] >= lo) & (uv[..., 0] <= hi[0]) & (uv[..., 1] >= lo) & (uv[..., 1] <= hi[1]), axis=-1)
+    ends = uv[:, :, [0, -1]]              # a ray is a segment in the board plane, the board a rectangle
+    on_board = np.all((ends[..., 0] >= lo) & (ends[..., 0] <= hi[0]) & (ends[..., 1] >= lo) & (ends[..., 1] <= hi[1]),
+                      axis=-1)
     off_marker = np.ones((D, n_rays), bool)
     margin = w_mm.max(axis=1) if D else np.zeros(0)                          # (D,)
     reach = np.max(np.abs(rho), axis=(1, 2)) if D else np.zeros(0)            # (D,) farthest sample, mm

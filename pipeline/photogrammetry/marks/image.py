@@ -20,8 +20,8 @@ from .models import ArmMarkModel, BoardDetection, BoardModel, DetectorParams, Im
 # --------------------------------------------------------------------------- one image
 
 
-def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Sequence[ArmMarkModel]
-                 ) -> list[MarkerHit]:
+def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Sequence[ArmMarkModel],
+                 u8: np.ndarray | None = None) -> list[MarkerHit]:
     """The ArUco markers of one image (every dictionary the boards and the arm use), with the
     second looks for a blurred image and for shadowed arm marks.
 
@@ -31,8 +31,11 @@ def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Seque
     Parameters
     ----------
     img : (H, W) float32 image in [0, 1]
+    u8 : (H, W) uint8 array, optional
+        The same image as ``img · 255`` rounded (an 8-bit file's own pixels), when the caller has it.
     """
-    u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if u8 is None:
+        u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
     hits = detect_aruco(u8, dicts)
     if not hits:    # a blurred image: with any marker found, boards ArUco misses are placed by PnP instead

@@ -11,13 +11,15 @@ from .models import ImageDetection
 # --------------------------------------------------------------------------- overlay
 
 
-def overlay(img: np.ndarray, det: ImageDetection, max_side: int = 1024) -> np.ndarray:
+def overlay(img: np.ndarray, det: ImageDetection, max_side: int = 1024, u8: np.ndarray | None = None) -> np.ndarray:
     """Downscaled BGR uint8 overlay: accepted dots (green), the boards' markers (blue),
-    rejected boards' dots (orange), arm marks (magenta)."""
+    rejected boards' dots (orange), arm marks (magenta). ``u8``: the image as ``img · 255``
+    rounded, when the caller has it (an 8-bit file's own pixels)."""
     h, w = img.shape
     s = min(1.0, max_side / max(h, w))
-    small = cv2.resize(np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8), (max(1, round(w * s)), max(1, round(h * s))),
-                       interpolation=cv2.INTER_AREA)
+    if u8 is None:
+        u8 = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
+    small = cv2.resize(u8, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
     out = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
     sh = 4
     def P(xy: np.ndarray) -> tuple[int, int]:

@@ -57,9 +57,10 @@ def image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, ove
 
 
 def write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, marks_dir: Path, ov_dir: Path,
-                 overlay_max_side: int) -> dict[str, Any]:
+                overlay_max_side: int, raw: np.ndarray | None = None) -> dict[str, Any]:
     """Write one image's marks CSV (dots for calibration images, arm marks for registration
-    images, as the spec says) and overlay; return its detections.json entry."""
+    images, as the spec says) and overlay; return its detections.json entry. ``raw``: the
+    decoded file, whose pixels the overlay takes when it is 8-bit."""
     rel = info["rel"]
     marks_rel = f"{rel}.csv"
     if info["kind"] == "calibration":
@@ -73,7 +74,7 @@ def write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mark
         write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
                                                 for k, v in sorted(det.marks.items())])
     ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
-    write_png(ov_dir / ov_rel, overlay(img, det, overlay_max_side))
+    write_png(ov_dir / ov_rel, overlay(img, det, overlay_max_side, _u8(raw)))
     return image_summary(info, det, marks_rel, ov_rel)
 
 
@@ -139,6 +140,11 @@ def gray(raw: np.ndarray) -> np.ndarray:
     return raw.astype(np.float32) / np.float32(full_scale(raw))
 
 
+def _u8(raw: np.ndarray | None) -> np.ndarray | None:
+    """The decoded file when it is 8-bit: exactly the image that ``gray(raw) · 255`` rounds to."""
+    return raw if raw is not None and raw.dtype == np.uint8 else None
+
+
 TaskResult = tuple[str, TaskOutput | None, tuple[type, str, str] | None, float]
 
 
@@ -159,14 +165,15 @@ def detect_task(task: ImageTask) -> TaskResult:
                                       f"{sh.size[0]}x{sh.size[1]}")
         img = gray(raw)
         digest = pixel_digest(img) if first else None
-        hits = find_markers(img, sh.models, sh.arms) if task.hits is None else task.hits
+        hits = find_markers(img, sh.models, sh.arms, _u8(raw)) if task.hits is None else task.hits
         det = summary = None
         if not task.markers_only:
             seed_opencv(task.seed)
             det = detect_image(img, rel, task.cam, sh.models, sh.arms, sh.dp, quick=task.quick, hits=hits,
                                seed=task.start)
             if task.write:
-                summary = write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir), sh.overlay_max_side)
+                summary = write_image(task.info, det, img, Path(sh.marks_dir), Path(sh.ov_dir), sh.overlay_max_side,
+                                      raw)
         keep = first and not task.write          # a later pass needs the pixels
         out = TaskOutput(det, summary, digest, raw if keep else None, hits if keep else None)
     except SessionError as exc:

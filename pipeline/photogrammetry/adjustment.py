@@ -313,30 +313,113 @@ def residuals(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
     return (r / obs.sigma[:, None]).ravel()
 
 
+def _piece(name: str, lay: Layout) -> str:
+    """Which part of the solution the parameter ``name`` moves: ``left_to_bsk``,
+    ``right_to_bsk``, ``bsk_to_osk``, ``pos:<position>`` or ``cam:<side>``."""
+    head, leaf = name.rsplit(".", 1) if "." in name else (name, "")
+    if name == "baseline_mm" or (head == "right" and leaf in ("rx", "ry", "rz")):
+        return "right_to_bsk"
+    if head == "left" and leaf in ("phi", "kappa"):
+        return "left_to_bsk"
+    if head == "bsk_to_osk":
+        return "bsk_to_osk"
+    if head.endswith("_to_osk"):
+        return f"pos:{head[:-len('_to_osk')]}"
+    return f"cam:{head}"
+
+
+def _moved(sol: RigSolution, x: np.ndarray, lay: Layout, piece: str) -> RigSolution:
+    """``sol`` with one part (:func:`_piece`) rebuilt from ``x``: :func:`unpack` of ``x`` where
+    ``x`` differs from ``sol``'s vector only in that part's parameters (the same arithmetic)."""
+    if piece.startswith("cam:"):
+        side = piece[4:]
+        k = SIDES.index(side)
+        vals = _camera_vector(lay.fixed_cameras[k])
+        for c_i, c in enumerate(CAMERA_PARAMS):
+            if c in lay.flags.intrinsics:
+                vals[c_i] = x[lay.index[f"{side}.{c}"]]
+        cam = lay.fixed_cameras[k].with_params(fx=vals[0], fy=vals[1], cx=vals[2], cy=vals[3], dist=vals[4:9])
+        return replace(sol, left=cam) if k == 0 else replace(sol, right=cam)
+    if piece == "bsk_to_osk":
+        return replace(sol, bsk_to_osk=Transform(_rodrigues(x[lay.block("bsk_to_osk.r")]) @ lay.R0_bsk,
+                                                 x[lay.block("bsk_to_osk.t")], "bsk", "osk"))
+    if piece == "left_to_bsk":
+        ix = lay.index
+        return replace(sol, left_to_bsk=Transform(left_rotation(x[ix["left.phi"]], x[ix["left.kappa"]]),
+                                                  np.zeros(3), "left", "bsk"))
+    if piece == "right_to_bsk":
+        ix = lay.index
+        Rr = _rodrigues(x[[ix["right.rx"], ix["right.ry"], ix["right.rz"]]]) @ lay.R0_right
+        b = x[ix["baseline_mm"]] if lay.flags.baseline else lay.fixed_baseline
+        return replace(sol, right_to_bsk=Transform(Rr, np.array([b, 0.0, 0.0]), "right", "bsk"))
+    if piece.startswith("pos:"):
+        p = piece[4:]
+        pos = dict(sol.positions_to_osk)
+        pos[p] = Transform(_rodrigues(x[lay.block(f"{p}_to_osk.r")]) @ lay.R0_pos[p], x[lay.block(f"{p}_to_osk.t")],
+                           p, "osk")
+        return replace(sol, positions_to_osk=pos)
+    raise ValueError(f"unknown part of the solution: {piece}")
+
+
+def _pose_of(sol: RigSolution, position: str, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3, 3), t (3,)) position → camera, composed as :func:`project_group` composes it."""
+    T = sol.positions_to_osk[position]
+    cam_to_bsk = sol.left_to_bsk if side == 0 else sol.right_to_bsk
+    R = cam_to_bsk.R.T @ sol.bsk_to_osk.R.T @ T.R
+    t = cam_to_bsk.R.T @ (sol.bsk_to_osk.R.T @ (T.t - sol.bsk_to_osk.t) - cam_to_bsk.t)
+    return R, t
+
+
+def _project_many(X: np.ndarray, R: np.ndarray, t: np.ndarray, cams: np.ndarray) -> np.ndarray:
+    """Pixels (K, N, 2) of object points X (N, 3) through K poses (R (K, 3, 3), t (K, 3)) and
+    cameras (K, 9: fx, fy, cx, cy, k1, k2, p1, p2, k3): :meth:`Camera.project_cam`'s formula
+    for K variants at once."""
+    Xc = np.matmul(X[None], R.transpose(0, 2, 1)) + t[:, None, :]
+    xn = Xc[..., :2] / Xc[..., 2:3]
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = (cams[:, c:c + 1] for c in range(9))
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([fx * xd + cx, fy * yd + cy], axis=-1)
+
+
 def jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> scipy.sparse.csr_matrix:
     """Jacobian (2N, P) of :func:`residuals` by central differences, as a sparse matrix:
-    each parameter is perturbed once and only the images that depend on it (the
-    problem's block sparsity) are re-projected."""
+    each parameter is perturbed once (only the part of the solution it moves is rebuilt), and
+    each image is re-projected once for all the parameters it depends on (the problem's block
+    sparsity), its ± variants projected together."""
     groups = _groups(obs)
-    deps = [set(_group_params(lay, lay.positions[p], s)) for p, s, _ in groups]
     steps = _steps(x, lay)
+    base = unpack(x, lay)
+    pieces = [_piece(n, lay) for n in lay.names]
+    moved: dict[int, tuple[RigSolution, RigSolution]] = {}
     rows_all, cols_all, vals_all = [], [], []
-    for k in range(len(x)):
-        use = [g for g, d in enumerate(deps) if k in d]
-        if not use:
+    for p, s, idx in groups:
+        position = lay.positions[p]
+        ks = _group_params(lay, position, s)
+        if not ks:
             continue
-        xp, xm = x.copy(), x.copy()
-        xp[k] += steps[k]
-        xm[k] -= steps[k]
-        sp, sm = unpack(xp, lay), unpack(xm, lay)
-        for g in use:
-            p, s, idx = groups[g]
-            fp = project_group(sp, obs.X[idx], lay.positions[p], s)
-            fm = project_group(sm, obs.X[idx], lay.positions[p], s)
-            d = (fp - fm) / (2 * steps[k]) / obs.sigma[idx, None]
-            rows_all.append(np.stack([2 * idx, 2 * idx + 1], 1).ravel())
+        Rs, ts, cams = [], [], []
+        for k in ks:
+            if k not in moved:
+                xp, xm = x.copy(), x.copy()
+                xp[k] += steps[k]
+                xm[k] -= steps[k]
+                moved[k] = (_moved(base, xp, lay, pieces[k]), _moved(base, xm, lay, pieces[k]))
+            for sol in moved[k]:
+                R, t = _pose_of(sol, position, s)
+                Rs.append(R)
+                ts.append(t)
+                cams.append(_camera_vector(sol.camera(SIDES[s])))
+        f = _project_many(obs.X[idx], np.array(Rs), np.array(ts), np.array(cams)).reshape(len(ks), 2, len(idx), 2)
+        d = (f[:, 0] - f[:, 1]) / (2 * steps[ks])[:, None, None] / obs.sigma[idx][None, :, None]   # (K, N, 2)
+        rows = np.stack([2 * idx, 2 * idx + 1], 1).ravel()
+        for n, k in enumerate(ks):
+            rows_all.append(rows)
             cols_all.append(np.full(2 * len(idx), k))
-            vals_all.append(d.ravel())
+            vals_all.append(d[n].ravel())
     return scipy.sparse.csr_matrix((np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))),
                                    shape=(2 * len(obs), len(x)))
 

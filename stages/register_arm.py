@@ -40,9 +40,10 @@ from pipeline.photogrammetry.registration import (
     pose_inconsistency,
     pose_problem,
     realized_gzu,
+    rig_secants,
     state_difference,
 )
-from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, perturb_rig, rig_state_covariance
+from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, rig_state_covariance
 from pipeline.photogrammetry.slot_checks import chi2_bound, gzu_residual, pose_checks
 
 MIN_POSES = 3
@@ -100,7 +101,7 @@ def _behind(pg: PoseGzu, rig) -> bool:
     return bool(np.isfinite(z).any() and np.nanmedian(z) < 0)
 
 
-def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str, str]]
+def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str, str]], secants=None
                  ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest], list[CheckRec]]:
     """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
     marks' χ² test of the measured ones (its bound scaled by the session's median, see
@@ -116,7 +117,7 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
         if why is None:
             pg = gauged[pm.name] = measure_pose(pm, design, rig)
             if np.all(np.isfinite(pg.gzu_osk)):
-                tests[pm.name] = marks_test(pm, design, rig, pg)
+                tests[pm.name] = marks_test(pm, design, rig, pg, secants)
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if why is not None and _behind(pg, rig):
                 why += " (the marks triangulate behind the cameras: left and right images swapped?)"
@@ -146,21 +147,19 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
     return measured, dropped, tests, checks
 
 
-def _rig_jacobian(poses, design, rig, base: RegistrationFit, covs: np.ndarray, params: Params,
-                  rig_cov: np.ndarray) -> np.ndarray:
+def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params: Params,
+                  rig_cov: np.ndarray, secants) -> np.ndarray:
     """G = d reg_state / d rig_state (8, 30): the poses remeasured and the fit redone (same
-    weights) with the rig moved by ±σ of each rig-state component."""
+    weights) with the rig moved by ±σ of each rig-state component (``secants``:
+    :func:`~pipeline.photogrammetry.registration.rig_secants` of those steps)."""
     steps = sigma_steps(rig_cov)
     G = np.zeros((len(REG_STATE_NAMES), len(RIG_STATE_NAMES)))
     cmds = [pm.command for pm in poses]
-    for k, h in enumerate(steps):
-        if h <= 0:
+    for k, (h, ends) in enumerate(zip(steps, secants)):
+        if ends is None:
             continue
         fits = []
-        for sign in (1.0, -1.0):
-            d = np.zeros(len(RIG_STATE_NAMES))
-            d[k] = sign * h
-            r2 = perturb_rig(rig, d)
+        for r2 in ends:
             g2 = np.array([measure_pose(pm, design, r2, with_cov=False).gzu_osk for pm in poses])
             fits.append(fit_osk_to_oskm(g2, covs, cmds, base.choice, params.arm_sigma_mm))
         G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
@@ -184,7 +183,10 @@ def _run(ctx: StageContext) -> StageResult:
     design = design_from_manifest(m.manipulator)
     images = ctx.session.registration_images()
     poses = load_pose_marks(ctx.inputs["marks"], m.registration.poses, images, csv_of)
-    used, dropped, tests, checks = _measure_all(poses, design, rig, params, images)
+    rig_cov = rig_state_covariance(rig)
+    # the rig moved by ±1σ of each state component, once for every pose's χ² test and for G
+    secants = None if rig_cov is None else rig_secants(rig, sigma_steps(rig_cov))
+    used, dropped, tests, checks = _measure_all(poses, design, rig, params, images, secants)
     warnings = [f"registration pose {n} dropped ({images[n]['left']}, {images[n]['right']} set aside): {why}"
                 for n, why in dropped.items()]
     if len(used) < MIN_POSES:
@@ -209,9 +211,9 @@ def _run(ctx: StageContext) -> StageResult:
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")
 
-    rig_cov = rig_state_covariance(rig)
     if rig_cov is not None:
-        G = _rig_jacobian(use, design, rig, fit, C, params, rig_cov)
+        assert secants is not None
+        G = _rig_jacobian(use, design, fit, C, params, rig_cov, secants)
         state_cov = fit.state_cov + fit.fixed_cov + G @ rig_cov @ G.T
     else:
         G = None

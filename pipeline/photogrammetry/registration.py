@@ -289,28 +289,46 @@ def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: 
     return float(r @ r), L @ r
 
 
-def _rig_pixel_covariance(X: np.ndarray, rig: Rig, rig_cov: np.ndarray) -> np.ndarray:
-    """(4M, 4M) covariance of the projected marks (OSK points X (M, 3)) from the rig state's
-    covariance (30, 30): ``J C Jᵀ``, J by ±1σ secants of each rig-state component."""
-    steps = np.sqrt(np.clip(np.diag(rig_cov), 0.0, None))
-    J = np.zeros((4 * len(X), len(steps)))
-    for k, h in enumerate(steps):
+def rig_secants(rig: Rig, steps: np.ndarray) -> list[tuple[Rig, Rig] | None]:
+    """The rig moved by ``±steps[k]`` along each rig-state component k (None where the step is
+    not positive): the end points of the ±σ secants, the same for every pose (built once)."""
+    out: list[tuple[Rig, Rig] | None] = []
+    for k, h in enumerate(np.asarray(steps, float)):
         if h <= 0:
+            out.append(None)
             continue
         d = np.zeros(len(steps))
         d[k] = h
-        J[:, k] = (_project_marks(X, perturb_rig(rig, d)) - _project_marks(X, perturb_rig(rig, -d))) / (2 * h)
+        out.append((perturb_rig(rig, d), perturb_rig(rig, -d)))
+    return out
+
+
+def _rig_pixel_covariance(X: np.ndarray, rig: Rig, rig_cov: np.ndarray,
+                          secants: list[tuple[Rig, Rig] | None] | None = None) -> np.ndarray:
+    """(4M, 4M) covariance of the projected marks (OSK points X (M, 3)) from the rig state's
+    covariance (30, 30): ``J C Jᵀ``, J by ±1σ secants of each rig-state component
+    (``secants``: :func:`rig_secants` of ``sigma_steps(rig_cov)``, when the caller has them)."""
+    steps = np.sqrt(np.clip(np.diag(rig_cov), 0.0, None))
+    if secants is None:
+        secants = rig_secants(rig, steps)
+    J = np.zeros((4 * len(X), len(steps)))
+    for k, (h, ends) in enumerate(zip(steps, secants)):
+        if ends is None:
+            continue
+        J[:, k] = (_project_marks(X, ends[0]) - _project_marks(X, ends[1])) / (2 * h)
     return J @ rig_cov @ J.T
 
 
-def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu) -> MarksTest:
-    """:class:`MarksTest` of a measured pose (``pg`` from :func:`measure_pose` gives the start)."""
+def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu,
+               secants: list[tuple[Rig, Rig] | None] | None = None) -> MarksTest:
+    """:class:`MarksTest` of a measured pose (``pg`` from :func:`measure_pose` gives the start;
+    ``secants``: the rig's ±1σ variants, :func:`rig_secants`, shared by the poses)."""
     px, sg = pose_pixels(pm, design)
     R0, t0 = fit_rigid(design.marks_pskm, pg.marks_osk)
     cov = np.diag(sg ** 2)
     rig_cov = rig_state_covariance(rig)
     if rig_cov is not None:
-        cov = cov + _rig_pixel_covariance(design.marks_pskm @ R0.T + t0, rig, rig_cov)
+        cov = cov + _rig_pixel_covariance(design.marks_pskm @ R0.T + t0, rig, rig_cov, secants)
     c2, r = _adjust_marks(design.marks_pskm, px, cov, rig, R0, t0)
     M = len(design.mark_names)
     dof = 4 * M - 6

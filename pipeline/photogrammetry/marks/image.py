@@ -20,8 +20,8 @@ from .models import ArmMarkModel, BoardDetection, BoardModel, DetectorParams, Im
 # --------------------------------------------------------------------------- one image
 
 
-def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Sequence[ArmMarkModel]
-                 ) -> list[MarkerHit]:
+def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Sequence[ArmMarkModel],
+                 u8: np.ndarray | None = None) -> list[MarkerHit]:
     """The ArUco markers of one image (every dictionary the boards and the arm use), with the
     second looks for a blurred image and for shadowed arm marks.
 
@@ -31,8 +31,11 @@ def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Seque
     Parameters
     ----------
     img : (H, W) float32 image in [0, 1]
+    u8 : (H, W) uint8 array, optional
+        The same image as ``img · 255`` rounded (an 8-bit file's own pixels), when the caller has it.
     """
-    u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if u8 is None:
+        u8 = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
     dicts = {b.dictionary for b in boards} | {m.dictionary for m in arm_marks}
     hits = detect_aruco(u8, dicts)
     if not hits:    # a blurred image: with any marker found, boards ArUco misses are placed by PnP instead
@@ -46,7 +49,7 @@ def find_markers(img: np.ndarray, boards: Sequence[BoardModel], arm_marks: Seque
 @_quiet
 def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[BoardModel],
                  arm_marks: Sequence[ArmMarkModel], p: DetectorParams, quick: bool = False,
-                 hits: Sequence[MarkerHit] | None = None) -> ImageDetection:
+                 hits: Sequence[MarkerHit] | None = None, seed: ImageDetection | None = None) -> ImageDetection:
     """Detect the boards' dots and the arm marks in one image.
 
     Parameters
@@ -60,6 +63,10 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
         A first pass (see :func:`detect_board`).
     hits : list of MarkerHit, optional
         This image's markers from :func:`find_markers` (an earlier pass); found here when None.
+    seed : ImageDetection, optional
+        An earlier pass of this image (another camera model): each board it accepted starts
+        from its dots (:func:`~.boards.grow_board`'s ``start``) instead of growing again from
+        the markers.
     """
     det = ImageDetection(image)
     hits = find_markers(img, boards, arm_marks) if hits is None else list(hits)
@@ -94,7 +101,8 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
     for b in boards:
         if b.name not in by_board:
             continue
-        bd = detect_board(img, cam, b, by_board[b.name], p, image, det, quick)
+        bd = detect_board(img, cam, b, by_board[b.name], p, image, det, quick,
+                          None if seed is None else seed.boards.get(b.name))
         det.boards[b.name] = bd
         if not bd.accepted:
             det.reject("board", bd.reason, board=b.name)
@@ -107,7 +115,8 @@ def detect_image(img: np.ndarray, image: str, cam: Camera, boards: Sequence[Boar
             continue
         H, seeds = pred
         bd = grow_board(img, cam, b, H, [], b.uv[seeds], seeds.tolist(), p, det,
-                        BoardDetection(b.name, [], {}, H, None, False), quick)
+                        BoardDetection(b.name, [], {}, H, None, False), quick,
+                        None if seed is None else seed.boards.get(b.name))
         strays = [h.id for h in hits if (h.dictionary, h.id) not in owner
                   and _on_board(cam, b, bd, h.corners.mean(0))] if bd.accepted else []
         if strays:

@@ -4,7 +4,9 @@
 input exists), then reruns each stage with ``--only STAGE --force`` under :mod:`cProfile`,
 and prints one JSON object: per stage its wall time and the functions with the most own
 time (native OpenCV / open3d / numpy calls included), as shares of the stage.
-Stages run in one process here, so their time is all in this thread.
+Stages run in one process here, so their time is all in this thread. ``--cpu``: no profiler,
+each stage's wall and CPU seconds (all threads of this process; what a shared machine inflates
+least); ``--stages a,b``: only these. A session that already has ``out/run.json`` is not rerun first.
 """
 from __future__ import annotations
 
@@ -36,14 +38,23 @@ def _label(func: tuple[str, int, str]) -> str:
     return f"{rel}:{line}({name})"
 
 
+def stage_cpu(session: Path, stage: str) -> dict:
+    """Rerun ``stage`` alone (no profiler): its wall and CPU seconds (this process, all threads;
+    CPU is what a loaded machine does not inflate)."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    code = cli(["run", str(session), "--only", stage, "--force"])
+    return {"exit": code, "wall_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)}
+
+
 def profile_stage(session: Path, stage: str, top: int) -> dict:
     """Rerun ``stage`` alone under cProfile; its wall time and top functions by own time."""
     prof = cProfile.Profile()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     prof.enable()
     code = cli(["run", str(session), "--only", stage, "--force"])
     prof.disable()
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     st = pstats.Stats(prof)
     rows = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]  # (cc, nc, tt, ct, callers)
     # the project's own functions by time spent inside them and what they call, below the
@@ -51,7 +62,7 @@ def profile_stage(session: Path, stage: str, top: int) -> dict:
     ours = [(f, v) for f, v in st.stats.items()
             if f[0].startswith(str(ROOT / "pipeline")) and not f[0].endswith(("engine.py", "cli.py", "stage.py"))]
     inner = sorted(ours, key=lambda kv: kv[1][3], reverse=True)[:top]
-    return {"exit": code, "wall_s": round(wall, 3),
+    return {"exit": code, "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
             "top": [{"function": _label(f), "calls": v[1], "own_s": round(v[2], 3),
                      "share": round(v[2] / wall, 3)} for f, v in rows],
             "inclusive": [{"function": _label(f), "calls": v[1], "cum_s": round(v[3], 3),
@@ -62,12 +73,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("session")
     ap.add_argument("--top", type=int, default=6)
+    ap.add_argument("--cpu", action="store_true", help="no profiler: each stage's wall and CPU seconds only")
+    ap.add_argument("--stages", default="", help="comma-separated stages (default: all)")
     a = ap.parse_args()
     session = Path(a.session)
-    if cli(["run", str(session)]) not in (0, 3):
+    if not (session / "out" / "run.json").is_file() and cli(["run", str(session)]) not in (0, 3):
         raise SystemExit(f"error: {session}: the pipeline run failed")
-    stages = list(load_pipeline(ROOT / "configs" / "pipeline.yaml").stages)
-    out = {"session": session.name, "stages": {s: profile_stage(session, s, a.top) for s in stages}}
+    stages = [s for s in a.stages.split(",") if s] or list(load_pipeline(ROOT / "configs" / "pipeline.yaml").stages)
+    one = (lambda s: stage_cpu(session, s)) if a.cpu else (lambda s: profile_stage(session, s, a.top))
+    out = {"session": session.name, "stages": {s: one(s) for s in stages}}
     print(json.dumps(out, indent=1))
 
 

@@ -67,8 +67,9 @@ def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = 
 def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, dpi: int = DPI) -> str:
     """Encode a figure: PNG for plots, JPEG (``photo=True``) when it shows an image.
 
-    The figures use constrained layout, so they are saved at their own size (no
-    ``bbox_inches="tight"``, which would draw each figure twice).
+    The figures have fixed margins (:func:`_fig`), so they are saved at their own size and drawn
+    once (no ``bbox_inches="tight"`` nor constrained layout, which draw each figure again to
+    measure its text: a third of the report's time, BENCHMARKS.md issue 22).
     """
     buf = io.BytesIO()
     if photo:
@@ -80,8 +81,17 @@ def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, dpi: int = D
     return data_uri(buf.getvalue(), mime)
 
 
-def _fig(w: float = FIG_WIDTH_IN, h: float = 4.5, **kw) -> Figure:
-    return Figure(figsize=(w, h), layout="constrained", **kw)
+def _fig(w: float = FIG_WIDTH_IN, h: float = 4.5, left: float = 0.75, right: float = 0.15, bottom: float = 0.55,
+         top: float = 0.35, ncol: int = 1, nrow: int = 1, wgap: float = 0.0, hgap: float = 0.0) -> Figure:
+    """A ``w`` × ``h`` inch figure whose ``nrow`` × ``ncol`` subplots leave fixed margins: ``left``,
+    ``right``, ``bottom``, ``top`` around them and ``wgap``, ``hgap`` between them, inches (room
+    for the tick labels, axis labels and titles at the report's font sizes)."""
+    fig = Figure(figsize=(w, h))
+    aw = max(0.1, (w - left - right - (ncol - 1) * wgap) / ncol)
+    ah = max(0.1, (h - bottom - top - (nrow - 1) * hgap) / nrow)
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wgap / aw, hspace=hgap / ah)
+    return fig
 
 
 # --------------------------------------------------------------------------- helpers
@@ -170,7 +180,8 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         Image size (the axis limits).
     """
     n = max(1, len(panels))
-    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 0.9)
+    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 0.9, left=0.7, right=0.1, bottom=0.5,
+               top=0.6 if title else 0.3, ncol=n, wgap=0.75)
     shown: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
     for name, (xy, dxy) in panels.items():
         if len(xy) > max_vectors:
@@ -222,7 +233,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     residuals : pose → (3,) mm
         Per-pose GZU residuals (drawn ×20 from the commanded point).
     """
-    fig = _fig(fig_w, fig_w * 0.8)
+    fig = _fig(fig_w, fig_w * 0.8, left=0.8, right=0.2, bottom=0.55, top=0.15)
     ax = fig.add_subplot()
     az0, az1 = limits.get("az_deg", [-180, 180])
     r0, r1 = limits.get("r_mm", [0, 1000])
@@ -310,7 +321,8 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
     """
     from matplotlib.patches import ConnectionPatch
 
-    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.6)
+    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.6,
+               left=0.65, right=0.1, bottom=0.5, top=0.3, ncol=2, wgap=0.7)
     axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]
     for ax, img, org, box, name in ((axes[0], ref, origin_ref, ref_box, "reference"),
                                     (axes[1], ctl, origin_ctl, ctl_box, "control")):
@@ -352,7 +364,7 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
 
 def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float) -> str:
     """The GZU offset at the control point in OSKM (dx, dy mm), its correction, the requirement circle."""
-    fig = _fig(4.0, 4.4)
+    fig = _fig(4.0, 4.4, left=0.7, right=0.15, bottom=1.05, top=0.15)
     ax = fig.add_subplot()
     dx, dy = float(offset_mm[0]), float(offset_mm[1])
     r = max(np.hypot(dx, dy), bound_mm, 3 * (sigma_mm or 0.0)) * 1.3
@@ -373,7 +385,7 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
     ax.set_xlabel("ΔX_OSKM, mm")
     ax.set_ylabel("ΔY_OSKM, mm")
     ax.grid(alpha=0.3)
-    fig.legend(loc="outside lower center", ncol=2, fontsize=7)
+    fig.legend(loc="lower center", ncol=2, fontsize=7)   # in the figure's bottom margin
     return figure_uri(fig)
 
 
@@ -383,7 +395,7 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
 def normalized_histogram(groups: dict[str, np.ndarray], fig_w: float = 4.2, bins: int = 50) -> str:
     """Histogram (density) of normalized residuals (residual / σ, dimensionless) per camera,
     with the N(0, 1) density drawn over it; |values| beyond 6 are counted in the legend."""
-    fig = _fig(fig_w, fig_w * 0.8)
+    fig = _fig(fig_w, fig_w * 0.8, left=0.7, right=0.1, bottom=0.5, top=0.1)
     ax = fig.add_subplot()
     edges = np.linspace(-6, 6, bins + 1)
     for name, v in groups.items():
@@ -405,7 +417,7 @@ def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_
     """Grouped bars of the per-pose GZU residual (dX, dY, dZ, |d|, mm); unused poses hatched."""
     names = list(residuals)
     R = np.array([residuals[n] for n in names], float)
-    fig = _fig(fig_w, fig_w * 0.8)
+    fig = _fig(fig_w, fig_w * 0.8, left=0.75, right=0.1, bottom=0.85, top=0.1)
     ax = fig.add_subplot()
     x = np.arange(len(names))
     w = 0.2
@@ -525,7 +537,8 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
     nrow = (n + 1) // 2
     w = extent[1] - extent[0]
     h = extent[3] - extent[2]
-    fig = _fig(fig_w, nrow * (fig_w / ncol) * 0.8 * h / max(w, 1e-9) + 0.5 * nrow)
+    fig = _fig(fig_w, nrow * (fig_w / ncol) * 0.8 * h / max(w, 1e-9) + 0.5 * nrow, left=0.6, right=0.15,
+               bottom=0.45, top=0.3, ncol=ncol, nrow=nrow, wgap=1.45, hgap=0.6)
     for k, (title, arr, kw) in enumerate(panels):
         kw = dict(kw)
         label = kw.pop("cbar", None)

@@ -57,7 +57,10 @@ def params_hash(params: Any) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
+@lru_cache(maxsize=8192)
 def _module_file(name: str) -> Path | None:
+    """The project source file of a module name (None: not a project module). Remembered: the
+    stages import the same names (a rerun asks ~6,000 times for ~400 names)."""
     parts = name.split(".")
     if parts[0] not in ("pipeline", "stages", "simulator"):
         return None
@@ -188,16 +191,14 @@ def code_files(module: str) -> list[Path]:
     """The project source files a stage module's code consists of: its own, every project
     module it imports (absolute or relative), transitively, and the data files they declare
     (``CODE_DATA``); imports in a ``__main__`` block are left out."""
-    seen: dict[str, Path] = {}
+    files: set[str] = set()
     todo = [module]
     while todo:
-        name = todo.pop()
-        f = _module_file(name)
-        if f is None or str(f) in {str(v) for v in seen.values()}:
+        f = _module_file(todo.pop())
+        if f is None or str(f) in files:
             continue
-        seen[name] = f
+        files.add(str(f))
         todo.extend(_local_imports(f))
-    files = {str(v) for v in seen.values()}
     for src in list(files):
         st = Path(src).stat()
         for rel in _indexed(src, st.st_mtime_ns, st.st_size)[1]:
@@ -208,10 +209,17 @@ def code_files(module: str) -> list[Path]:
 
 
 def code_version(module: str) -> str:
-    """Hash of the files of :func:`code_files` (paths and contents)."""
-    files = [str(f) for f in code_files(module)]
+    """Hash of the files of :func:`code_files` (paths and contents); the same files, unchanged
+    (path, size, mtime), are not read again in one process."""
+    files = sorted(str(f) for f in code_files(module))
+    return _files_digest(tuple((f, st.st_mtime_ns, st.st_size) for f in files for st in [os.stat(f)]))
+
+
+@lru_cache(maxsize=256)
+def _files_digest(versions: tuple[tuple[str, int, int], ...]) -> str:
+    """sha256 of the files' project-relative paths and contents, in the order given."""
     h = hashlib.sha256()
-    for f in sorted(files):
+    for f, _, _ in versions:
         h.update(Path(f).relative_to(PROJECT_ROOT).as_posix().encode() + b"\0" + Path(f).read_bytes())
     return h.hexdigest()
 

@@ -76,8 +76,9 @@ def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: i
     a = cv2.GaussianBlur(r, (0, 0), 1.5)
     b = cv2.GaussianBlur(np.asarray(ctl[sub], np.float32), (0, 0), 1.5)
     d = np.abs(a - b)
-    noise_d = 1.4826 * float(np.median(np.abs(d - np.median(d))))
-    thr = max(6.0 * noise_d + float(np.median(d)), 0.02)
+    med = float(np.median(d))
+    noise_d = 1.4826 * float(np.median(np.abs(d - med)))
+    thr = max(6.0 * noise_d + med, 0.02)
     m = ((d > thr) & reg).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     k = 2 * int(grow_px) + 1

@@ -112,18 +112,22 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
     sub = (slice(y0, y1 + 1), slice(x0, x1 + 1))
     r, c, m = np.asarray(ref[sub], np.float32), np.asarray(ctl[sub], np.float32), static[sub]
 
-    def d2(a: np.ndarray, b: np.ndarray) -> float:
+    def band(img: np.ndarray) -> tuple[np.ndarray, np.floating]:
+        """The band-passed image on the static pixels and its robust scale (MAD σ)."""
+        v = _dog(img, 0.01, 6.0)[m]
+        return v, 1.4826 * np.median(np.abs(v)) + 1e-9
+
+    def d2(a: tuple[np.ndarray, np.floating], b: tuple[np.ndarray, np.floating]) -> float:
         """Mean squared difference of the band-passed, normalized images on the static pixels
         (insensitive to a change of gain, offset or gamma)."""
-        a, b = _dog(a, 0.01, 6.0)[m], _dog(b, 0.01, 6.0)[m]
-        sa, sb = 1.4826 * np.median(np.abs(a)) + 1e-9, 1.4826 * np.median(np.abs(b)) + 1e-9
-        return float(np.median((a / sa - b / sb) ** 2))     # median: moving parts of the arm do not count
+        return float(np.median((a[0] / a[1] - b[0] / b[1]) ** 2))   # median: moving parts of the arm do not count
 
-    d0 = d2(r, c)
+    br, bc = band(r), band(c)     # the unblurred images' bands, compared with every blurred one
+    d0 = d2(br, bc)
     best, best_s = d0, 0.0
     for sg in sigmas:
-        er = d2(cv2.GaussianBlur(r, (0, 0), sg), c)
-        ec = d2(cv2.GaussianBlur(c, (0, 0), sg), r)
+        er = d2(band(cv2.GaussianBlur(r, (0, 0), sg)), bc)
+        ec = d2(band(cv2.GaussianBlur(c, (0, 0), sg)), br)
         if er < best:
             best, best_s = er, sg
         if ec < best:

@@ -8,8 +8,12 @@ session. The page is built by :mod:`pipeline.qa.report`; this module only maps p
 
 from __future__ import annotations
 
+import importlib
+from concurrent.futures import Executor
+
 from pydantic import Field
 
+from pipeline.common.workers import process_workers
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 
 
@@ -27,13 +31,32 @@ class Params(StageParams):
     """Larger side of a detection thumbnail, px."""
 
 
-def run(ctx: StageContext) -> StageResult:
-    from pipeline.qa.report import ReportOptions, write_report  # matplotlib: only when the page is drawn
+def _pool() -> Executor | None:
+    """One worker process (forkserver) that draws part of the figures beside this one, started
+    before this process imports the report's modules so that both import at once; None when
+    fewer than two cores are free (``pipeline.common.workers``)."""
+    if process_workers(2) < 2:
+        return None
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
-    p: Params = ctx.params
-    out = ctx.outputs["report"]
-    opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)
-    problems = write_report(ctx.session, ctx.inputs, out, opts)
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
+    pool.submit(importlib.import_module, "pipeline.qa.report")   # its imports, while ours run
+    return pool
+
+
+def run(ctx: StageContext) -> StageResult:
+    pool = _pool()
+    try:
+        from pipeline.qa.report import ReportOptions, write_report  # matplotlib: only when the page is drawn
+
+        p: Params = ctx.params
+        out = ctx.outputs["report"]
+        opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)
+        problems = write_report(ctx.session, ctx.inputs, out, opts, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
     size = out.stat().st_size
     ctx.log.info("render_report: %s (%.2f MB, %d problems)", out.name, size / 1e6, len(problems))
     return StageResult(metrics={"report_mb": size / 1e6, "problems": float(len(problems))},

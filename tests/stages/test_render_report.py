@@ -113,6 +113,34 @@ def test_report_has_every_section_without_problems(full):
     assert "no figure" not in html
 
 
+def _page(html: str) -> str:
+    """The page without the time it was generated."""
+    return re.sub(r"\d{4}-\d\d-\d\d \d\d:\d\d UTC", "", html)
+
+
+def test_sections_drawn_in_another_process_are_the_same(full):
+    """The sections drawn in a worker process (as on two free cores) give the page drawn in one
+    thread, figure for figure; a pool that cannot take them (shut down) draws them here."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pipeline.qa.report import CHILD_SECTIONS, render_report as render
+
+    root = full[0].parents[2]
+    session, inputs = load_session(root, check_images=False), report_inputs(root)
+    alone, problems = render(session, inputs)
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
+    try:
+        beside, problems_beside = render(session, inputs, pool=pool)
+    finally:
+        pool.shutdown()
+    closed, _ = render(session, inputs, pool=pool)
+    assert CHILD_SECTIONS and all(f'<section id="{n.removeprefix("section_")}"' in alone for n in CHILD_SECTIONS)
+    assert _page(beside) == _page(alone)
+    assert _page(closed) == _page(alone)
+    assert problems_beside == problems == []
+
+
 def test_section_stages_come_from_the_pipeline(full):
     """Each section names the stages that write what it shows, as configs/pipeline.yaml declares them."""
     html = full[0].read_text()

@@ -17,7 +17,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -46,23 +46,40 @@ BUILDERS: list[Callable[[Ctx], Section]] = [section_detection, section_orientati
 
 __all__ = ["ReportOptions", "render_report", "write_report", "jinja_env", "REPORTS_DIR"]
 
+CHILD_SECTIONS = ("section_dem", "section_lazma", "section_targets")
+"""The sections drawn in the other process when one is given (:func:`build_sections`): about half
+of the figures' time (matplotlib holds the GIL, so threads alone do not share its work)."""
 
-def build_sections(ctx: Ctx, threads: int | None = None) -> list[Section]:
+
+def _build(fn: Callable[[Ctx], Section], ctx: Ctx) -> Section:
+    """One section; a builder that raises yields a section that says so (the page is still written)."""
+    try:
+        return fn(ctx)
+    except Exception as exc:   # the report is written whatever happens; the error is shown on it
+        name = fn.__name__.replace("section_", "")
+        sec = Section(name, name.capitalize(), [])
+        sec.problems.append(f"this section could not be drawn: {exc.__class__.__name__}: {exc}")
+        return sec
+
+
+def build_in_child(ctx: Ctx, names: tuple[str, ...]) -> tuple[list[Section], list[str]]:
+    """The sections ``names`` (builder names) drawn from ``ctx`` (run in another process: the
+    sections and the problems met reading inputs come back pickled)."""
+    by_name = {fn.__name__: fn for fn in BUILDERS}
+    before = len(ctx.src.problems)
+    with ThreadPoolExecutor(max(1, min(2, len(names)))) as ex:
+        secs = list(ex.map(lambda n: _build(by_name[n], ctx), names))
+    return secs, ctx.src.problems[before:]
+
+
+def build_sections(ctx: Ctx, threads: int | None = None, pool: Executor | None = None) -> list[Section]:
     """First screen, then the stage sections in pipeline order; a builder that raises yields a
     section that says so (the page is still written). The builders run in ``threads`` threads
-    (None: :func:`pipeline.common.workers.worker_count`)."""
-    def build(fn: Callable[[Ctx], Section]) -> Section:
-        try:
-            return fn(ctx)
-        except Exception as exc:   # the report is written whatever happens; the error is shown on it
-            name = fn.__name__.replace("section_", "")
-            sec = Section(name, name.capitalize(), [])
-            sec.problems.append(f"this section could not be drawn: {exc.__class__.__name__}: {exc}")
-            return sec
-
+    (None: :func:`pipeline.common.workers.worker_count`); given a process ``pool``, the
+    sections of :data:`CHILD_SECTIONS` are drawn there, beside the others."""
     builders = [section_first] + BUILDERS
     n = worker_count(len(builders)) if threads is None else max(1, int(threads))
-    if n > 1:
+    if n > 1 or pool is not None:
         # the sections are independent; their figures' image decoding, resizing and encoding
         # release the GIL. The artifacts are read first, here, so that the problems met
         # reading them are listed in the same order whatever the threads do.
@@ -71,10 +88,27 @@ def build_sections(ctx: Ctx, threads: int | None = None) -> list[Section]:
                 ctx.src.artifact(name)
         ctx.src.evaluation()
         _ = ctx.src.metrics, ctx.metrics
+    away: Future | None = None
+    names = tuple(fn.__name__ for fn in BUILDERS if fn.__name__ in CHILD_SECTIONS) if pool is not None else ()
+    if names:
+        try:
+            away = pool.submit(build_in_child, ctx, names)   # type: ignore[union-attr]
+        except Exception:        # a pool shut down or broken: they are drawn here
+            names = ()
+    here = [fn for fn in builders if fn.__name__ not in names]
+    if n > 1:
         with ThreadPoolExecutor(n) as ex:
-            built = list(ex.map(build, builders))
+            done = dict(zip([fn.__name__ for fn in here], ex.map(lambda fn: _build(fn, ctx), here)))
     else:
-        built = [build(fn) for fn in builders]
+        done = {fn.__name__: _build(fn, ctx) for fn in here}
+    if away is not None:
+        try:
+            secs, problems = away.result()
+            done.update(zip(names, secs))
+            ctx.src.problems.extend(p for p in problems if p not in ctx.src.problems)
+        except Exception:        # the other process failed (killed, out of memory): draw them here
+            done.update((fn.__name__, _build(fn, ctx)) for fn in BUILDERS if fn.__name__ in names)
+    built = [done[fn.__name__] for fn in builders]
     out = []
     for sec in built:
         sec.stages = [s for s in sec.stages if s]
@@ -104,8 +138,8 @@ def jinja_env():
     return env
 
 
-def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions = ReportOptions()
-                  ) -> tuple[str, list[str]]:
+def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions = ReportOptions(),
+                  pool: Executor | None = None) -> tuple[str, list[str]]:
     """The report HTML and the problems met (one line each).
 
     Parameters
@@ -114,12 +148,14 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
     inputs : mapping artifact name → Path
         The available inputs (artifact names of ``configs/pipeline.yaml``, ``metrics`` folder,
         ``run`` state, ``evaluation``, ``session:survey/left.png``, ``session:lazma``).
+    pool : Executor, optional
+        A process pool in which part of the sections is drawn (:func:`build_sections`).
     """
     src = Sources(inputs)
     run = src.run_state() or RunState()
     root = getattr(session, "root", None)
     ctx = Ctx(src, run, session.manifest, Path(root) if root else None, opts, load_pipe(), list(session.warnings))
-    sections = build_sections(ctx)
+    sections = build_sections(ctx, pool=pool)
     if src.path("run") is None:
         sections[0].missing.append("run state: stage statuses unknown")
     problems = list(dict.fromkeys(src.problems + [f"{s.title}: {p}" for s in sections for p in s.problems]))
@@ -135,8 +171,8 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
 
 
 def write_report(session: Any, inputs: Mapping[str, Path], out: Path,
-                 opts: ReportOptions = ReportOptions()) -> list[str]:
+                 opts: ReportOptions = ReportOptions(), pool: Executor | None = None) -> list[str]:
     """Render the report and write it atomically to ``out``; return the problems met."""
-    html, problems = render_report(session, inputs, opts)
+    html, problems = render_report(session, inputs, opts, pool)
     atomic_write_text(Path(out), html)
     return problems

@@ -6,7 +6,7 @@ and prints one JSON object: per stage its wall time and the functions with the m
 time (native OpenCV / open3d / numpy calls included), as shares of the stage.
 Stages run in one process here, so their time is all in this thread. ``--cpu``: no profiler,
 each stage's wall and CPU seconds (all threads of this process; what a shared machine inflates
-least); ``--stages a,b``: only these. A session that already has ``out/run.json`` is not rerun first.
+least); ``--repeat N``: N runs each, the least given; ``--stages a,b``: only these. A session that already has ``out/run.json`` is not rerun first.
 """
 from __future__ import annotations
 
@@ -38,12 +38,17 @@ def _label(func: tuple[str, int, str]) -> str:
     return f"{rel}:{line}({name})"
 
 
-def stage_cpu(session: Path, stage: str) -> dict:
-    """Rerun ``stage`` alone (no profiler): its wall and CPU seconds (this process, all threads;
-    CPU is what a loaded machine does not inflate)."""
-    c0, t0 = time.process_time(), time.perf_counter()
-    code = cli(["run", str(session), "--only", stage, "--force"])
-    return {"exit": code, "wall_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)}
+def stage_cpu(session: Path, stage: str, repeat: int = 1) -> dict:
+    """Rerun ``stage`` alone ``repeat`` times (no profiler): its wall and CPU seconds (this
+    process, all threads; CPU is what a loaded machine inflates least), each run's and the
+    least (the first run in a process also imports the stage's modules)."""
+    runs = []
+    for _ in range(max(1, repeat)):
+        c0, t0 = time.process_time(), time.perf_counter()
+        code = cli(["run", str(session), "--only", stage, "--force"])
+        runs.append((code, round(time.perf_counter() - t0, 3), round(time.process_time() - c0, 3)))
+    return {"exit": max(r[0] for r in runs), "wall_s": min(r[1] for r in runs), "cpu_s": min(r[2] for r in runs),
+            "cpu_s_each": [r[2] for r in runs]}
 
 
 def profile_stage(session: Path, stage: str, top: int) -> dict:
@@ -75,12 +80,13 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=6)
     ap.add_argument("--cpu", action="store_true", help="no profiler: each stage's wall and CPU seconds only")
     ap.add_argument("--stages", default="", help="comma-separated stages (default: all)")
+    ap.add_argument("--repeat", type=int, default=1, help="with --cpu: runs per stage (the least is given)")
     a = ap.parse_args()
     session = Path(a.session)
     if not (session / "out" / "run.json").is_file() and cli(["run", str(session)]) not in (0, 3):
         raise SystemExit(f"error: {session}: the pipeline run failed")
     stages = [s for s in a.stages.split(",") if s] or list(load_pipeline(ROOT / "configs" / "pipeline.yaml").stages)
-    one = (lambda s: stage_cpu(session, s)) if a.cpu else (lambda s: profile_stage(session, s, a.top))
+    one = (lambda s: stage_cpu(session, s, a.repeat)) if a.cpu else (lambda s: profile_stage(session, s, a.top))
     out = {"session": session.name, "stages": {s: one(s) for s in stages}}
     print(json.dumps(out, indent=1))
 

@@ -7,6 +7,7 @@ a transform ``a_to_b`` maps ``X_b = R @ X_a + t``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,10 +21,25 @@ from pipeline.common.errors import SessionError
 
 
 def rotvec_to_matrix(rotvec: ArrayLike) -> np.ndarray:
-    """Rotation vector (rad, axis × angle) → (3, 3) rotation matrix."""
-    from scipy.spatial.transform import Rotation  # here: importing scipy costs a rerun ~0.3 s
+    """Rotation vector (3,) (rad, axis × angle) → (3, 3) rotation matrix.
 
-    return Rotation.from_rotvec(np.asarray(rotvec, dtype=float)).as_matrix()
+    Rodrigues' formula ``I + sin θ/θ K + (1 − cos θ)/θ² K²`` (``1 − cos θ`` as ``2 sin²(θ/2)``) (K the cross-product matrix of the
+    vector, θ its norm), with the series of both factors below θ = 1e-4: the same matrix as
+    scipy's ``Rotation.from_rotvec`` to ~1e-16, several times faster for one vector (the covariance
+    propagation's numerical Jacobians call it ~1,000 times per session).
+    """
+    x, y, z = np.asarray(rotvec, dtype=float).reshape(3).tolist()
+    xx, yy, zz = x * x, y * y, z * z
+    th2 = xx + yy + zz
+    if th2 < 1e-8:
+        a, b = 1.0 - th2 / 6.0 + th2 * th2 / 120.0, 0.5 - th2 / 24.0 + th2 * th2 / 720.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, 2.0 * math.sin(th / 2.0) ** 2 / th2   # no cancellation at small θ
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return np.array([[1.0 - b * (yy + zz), bxy - a * z, bxz + a * y],
+                     [bxy + a * z, 1.0 - b * (xx + zz), byz - a * x],
+                     [bxz - a * y, byz + a * x, 1.0 - b * (xx + yy)]])
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:

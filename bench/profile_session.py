@@ -4,9 +4,10 @@
 input exists), then reruns each stage with ``--only STAGE --force`` under :mod:`cProfile`,
 and prints one JSON object: per stage its wall time and the functions with the most own
 time (native OpenCV / open3d / numpy calls included), as shares of the stage.
-Stages run in one process here, so their time is all in this thread. ``--cpu``: no profiler,
+Stages run in one process here; each is profiled in the engine's thread that runs it. ``--cpu``: no profiler,
 each stage's wall and CPU seconds (all threads of this process; what a shared machine inflates
-least); ``--repeat N``: N runs each, the least given; ``--stages a,b``: only these. A session that already has ``out/run.json`` is not rerun first.
+least); ``--repeat N``: N runs each, the least given (the first run in a process also imports);
+``--stages a,b``: only these. A session that already has ``out/run.json`` is not rerun first.
 """
 from __future__ import annotations
 
@@ -52,14 +53,34 @@ def stage_cpu(session: Path, stage: str, repeat: int = 1) -> dict:
 
 
 def profile_stage(session: Path, stage: str, top: int) -> dict:
-    """Rerun ``stage`` alone under cProfile; its wall time and top functions by own time."""
-    prof = cProfile.Profile()
-    t0, c0 = time.perf_counter(), time.process_time()
-    prof.enable()
-    code = cli(["run", str(session), "--only", stage, "--force"])
-    prof.disable()
+    """Rerun ``stage`` alone under cProfile; its wall time and top functions by own time.
+
+    The engine runs a stage in a thread of its own, so the profiler is switched on in that
+    thread, around the stage module's ``run`` (a profiler of the calling thread sees only the
+    wait). ``cpu_s`` is that thread's CPU time (not OpenCV's worker threads')."""
+    import importlib
+
+    from pipeline.engine.config import load_pipeline as _load
+
+    mod = importlib.import_module(_load(ROOT / "configs" / "pipeline.yaml").stages[stage].module)
+    prof, orig, cpu = cProfile.Profile(), mod.run, [0.0]
+
+    def run(ctx):
+        c0 = time.thread_time()
+        prof.enable()
+        try:
+            return orig(ctx)
+        finally:
+            prof.disable()
+            cpu[0] = time.thread_time() - c0
+
+    mod.run = run
+    t0 = time.perf_counter()
+    try:
+        code = cli(["run", str(session), "--only", stage, "--force"])
+    finally:
+        mod.run = orig
     wall = time.perf_counter() - t0
-    cpu = time.process_time() - c0
     st = pstats.Stats(prof)
     rows = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]  # (cc, nc, tt, ct, callers)
     # the project's own functions by time spent inside them and what they call, below the
@@ -67,7 +88,7 @@ def profile_stage(session: Path, stage: str, top: int) -> dict:
     ours = [(f, v) for f, v in st.stats.items()
             if f[0].startswith(str(ROOT / "pipeline")) and not f[0].endswith(("engine.py", "cli.py", "stage.py"))]
     inner = sorted(ours, key=lambda kv: kv[1][3], reverse=True)[:top]
-    return {"exit": code, "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
+    return {"exit": code, "wall_s": round(wall, 3), "cpu_s": round(cpu[0], 3),
             "top": [{"function": _label(f), "calls": v[1], "own_s": round(v[2], 3),
                      "share": round(v[2] / wall, 3)} for f, v in rows],
             "inclusive": [{"function": _label(f), "calls": v[1], "cum_s": round(v[3], 3),

@@ -23,10 +23,10 @@ from pipeline.common.errors import SessionError
 def rotvec_to_matrix(rotvec: ArrayLike) -> np.ndarray:
     """Rotation vector (3,) (rad, axis × angle) → (3, 3) rotation matrix.
 
-    Rodrigues' formula ``I + sin θ/θ K + (1 − cos θ)/θ² K²`` (``1 − cos θ`` as ``2 sin²(θ/2)``) (K the cross-product matrix of the
-    vector, θ its norm), with the series of both factors below θ = 1e-4: the same matrix as
-    scipy's ``Rotation.from_rotvec`` to ~1e-16, several times faster for one vector (the covariance
-    propagation's numerical Jacobians call it ~1,000 times per session).
+    Rodrigues' formula ``I + sin θ/θ K + (1 − cos θ)/θ² K²`` (K the cross-product matrix of the
+    vector, θ its norm; ``1 − cos θ`` as ``2 sin²(θ/2)``), with the series of both factors below
+    θ = 1e-4: the same matrix as scipy's ``Rotation.from_rotvec`` to ~1e-16, about 7× faster for
+    one vector (the covariance propagation's numerical Jacobians call it ~1,100 times a session).
     """
     x, y, z = np.asarray(rotvec, dtype=float).reshape(3).tolist()
     xx, yy, zz = x * x, y * y, z * z
@@ -270,6 +270,11 @@ class Camera:
         if not np.any(self.dist):
             return np.stack([xd, yd], -1)
         k1, k2, p1, p2, k3 = self.dist
+        if xd.size <= _FEW_POINTS:
+            few = _undistort_few(xd.ravel().tolist(), yd.ravel().tolist(),
+                                 tuple(float(v) for v in self.dist), max_steps)
+            if few is not None:
+                return np.stack([np.reshape(few[0], xd.shape), np.reshape(few[1], yd.shape)], -1)
         x, y = xd.copy(), yd.copy()
         for _ in range(max_steps):
             r2 = x * x + y * y
@@ -294,6 +299,45 @@ class Camera:
         xn = self.undistort_normalized(np.asarray(uv, float).reshape(-1, 2))
         d = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+_FEW_POINTS = 8
+"""Up to this many points the undistortion iterates on Python floats (:func:`_undistort_few`):
+numpy's per-call cost dominates for the one or two points of a pick or a numerical Jacobian."""
+
+
+def _undistort_few(xd: list[float], yd: list[float], dist: tuple[float, ...],
+                   max_steps: int) -> tuple[list[float], list[float]] | None:
+    """:meth:`Camera.undistort_normalized`'s Newton iteration for a few points on Python floats:
+    the same operations in the same order, so the same numbers (IEEE doubles both ways), and
+    the same stopping rule (every point's step below 1e-14, NaN ignored). None when a Jacobian
+    is singular (the array version then gives numpy's inf/NaN)."""
+    k1, k2, p1, p2, k3 = dist
+    x, y = list(xd), list(yd)
+    for _ in range(max_steps):
+        worst = 0.0
+        for i in range(len(x)):
+            xi, yi = x[i], y[i]
+            r2 = xi * xi + yi * yi
+            rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+            fx_ = xi * rad + 2 * p1 * xi * yi + p2 * (r2 + 2 * xi * xi) - xd[i]
+            fy_ = yi * rad + p1 * (r2 + 2 * yi * yi) + 2 * p2 * xi * yi - yd[i]
+            a = rad + 2 * xi * xi * drad + 2 * p1 * yi + 6 * p2 * xi
+            b = 2 * xi * yi * drad + 2 * p1 * xi + 2 * p2 * yi
+            e = rad + 2 * yi * yi * drad + 6 * p1 * yi + 2 * p2 * xi
+            det = a * e - b * b
+            if det == 0.0:
+                return None
+            dx = (e * fx_ - b * fy_) / det
+            dy = (-b * fx_ + a * fy_) / det
+            x[i], y[i] = xi - dx, yi - dy
+            step = abs(dx) + abs(dy)
+            if step > worst:          # NaN compares false: ignored, as by nanmax
+                worst = step
+        if worst < 1e-14:
+            break
+    return x, y
 
 
 # --------------------------------------------------------------------------- triangulation

@@ -124,7 +124,8 @@ def test_sections_drawn_in_another_process_are_the_same(full):
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from pipeline.qa.report import CHILD_SECTIONS, render_report as render
+    from pipeline.qa.report import CHILD_SECTIONS
+    from pipeline.qa.report import render_report as render
 
     root = full[0].parents[2]
     session, inputs = load_session(root, check_images=False), report_inputs(root)

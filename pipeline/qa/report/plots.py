@@ -180,8 +180,8 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         Image size (the axis limits).
     """
     n = max(1, len(panels))
-    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 0.9, left=0.7, right=0.1, bottom=0.5,
-               top=0.6 if title else 0.3, ncol=n, wgap=0.75)
+    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 1.1, left=0.7, right=0.1, bottom=0.5,
+               top=0.8 if title else 0.5, ncol=n, wgap=0.75)
     shown: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
     for name, (xy, dxy) in panels.items():
         if len(xy) > max_vectors:
@@ -202,7 +202,7 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         ax.set_aspect("equal")
         ax.set_xlabel("x, px")
         ax.set_ylabel("y, px")
-        ax.set_title(f"{name}: vectors ×{scale:.0f}{how}", fontsize=10)
+        ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10)  # fits a panel
         ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
         ax.annotate("", xy=(0.05 * size[0] + ref * scale, 0.95 * size[1]), xytext=(0.05 * size[0], 0.95 * size[1]),
                     arrowprops={"arrowstyle": "->", "color": "crimson"})

@@ -60,7 +60,7 @@ def params_hash(params: Any) -> str:
 @lru_cache(maxsize=8192)
 def _module_file(name: str) -> Path | None:
     """The project source file of a module name (None: not a project module). Remembered: the
-    stages import the same names (a rerun asks ~6,000 times for ~400 names)."""
+    stages import the same names (a rerun asks ~6,400 times)."""
     parts = name.split(".")
     if parts[0] not in ("pipeline", "stages", "simulator"):
         return None

@@ -18,8 +18,8 @@ pose, so the marks in the reference image, and the GZU there within ``lazma.gzu_
 the manifest gives it.
 
 Without marks (and without the GZU's size): which image shows the GZU where the control command
-puts it, from the GZU's own top-face points reflected about the predicted axis against the arm's
-silhouette on ``survey/left.png`` (:func:`gzu_order`, :mod:`.silhouette`).
+puts it, from the half-turn symmetry of the GZU's edges on its top-face plane about the predicted
+axis against about the axis a swapped pair implies (:func:`gzu_order`, :mod:`.silhouette`).
 
 σ of the prediction: the registration's residual at its own poses (``registration.json``
 ``rms_mm``: the GZU centre realized by the commands against where the images put it, so it holds
@@ -46,7 +46,7 @@ from pipeline.photogrammetry.rig import Registration, Rig
 from .direct import change_mask
 from .geometry import LazmaGeometry, backproject_to_plane
 from .search import GzuSearch
-from .silhouette import MIN_POINTS, arm_evidence, gzu_order_check, order_figures
+from .silhouette import MIN_POINTS, gzu_order_check, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
@@ -341,19 +341,17 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
 def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, seen: MarksSeen,
               rig: Rig, reg: Registration, files: Sequence[str], why_not: str = "") -> CheckRec:
     """``align_lazma.gzu_order`` (:mod:`.silhouette`): which image shows the GZU where the control
-    command puts it, from the GZU's own top-face points and silhouette (no marks, no GZU size).
+    command puts it, from the half-turn symmetry of the GZU's edges on its top-face plane (no
+    marks, no GZU size).
 
     Parameters
     ----------
     ref, ctl : (H, W) float images in [0, 1] (reference, control)
-    background : (H, W) float image in [0, 1], the survey's left image (None: ``why_not`` says why)
+    background : the survey's left image, or None; not needed by the figure (it is kept in the
+        signature for the stage; ``why_not`` is not used either)
     """
     marks = bool(seen.control)
     used = sol.fit.used
-    if background is None or background.shape != ref.shape:
-        why = why_not or f"the survey's left image is {None if background is None else background.shape}, " \
-                         f"not {ref.shape}"
-        return gzu_order_check(None, seen.sigma_mm, marks, files, why)
     if int(used.sum()) < MIN_POINTS:
         return gzu_order_check(None, seen.sigma_mm, marks, files,
                                f"{int(used.sum())} GZU points on its top face (< {MIN_POINTS})")
@@ -363,12 +361,10 @@ def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: 
     def uv_of(xy: np.ndarray) -> np.ndarray:
         return rig.left.project(to_cam.apply(np.column_stack([xy, np.full(len(xy), z)])), rig.osk_to_left)
 
-    uv_r, uv_c = sol.uv_ref[used], sol.uv_ctl[used]
-    fig = order_figures(arm_evidence(ref, background, sol.search.region, uv_r),
-                        arm_evidence(ctl, background, sol.search.region, uv_c), uv_of,
-                        backproject_to_plane(uv_r, rig, reg, z)[:, :2], backproject_to_plane(uv_c, rig, reg, z)[:, :2],
-                        sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2],
-                        sol.search.px_per_mm)
+    camera = (reg.osk_to_oskm @ rig.osk_to_left.inverse()).t[:2]
+    fig = order_figures(ref, ctl, uv_of, backproject_to_plane(sol.uv_ctl[used], rig, reg, z)[:, :2],
+                        sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2], camera,
+                        seen.sigma_mm)
     return gzu_order_check(fig, seen.sigma_mm, marks, files)
 
 

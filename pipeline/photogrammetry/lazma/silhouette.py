@@ -11,21 +11,24 @@ from both predictions: in the control slot at the prediction plus the offset.
 
 Without marks the GZU itself must show where its axis is. Two things are known of it without
 its size: its top face is at ``gzu_top_pskm_mm``'s height, and it is centrally symmetric about
-its axis (a box or a cylinder; any GZU the design documents describe by a centre). So a point
-of its top face reflected about the true axis is a point of its top face again, which the
-image shows as part of the arm; reflected about a wrong axis (off by the offset), part of the
-reflections land beside the GZU, on the background.
+its axis (a box or a cylinder, its top face's pattern too: any GZU the design documents describe
+by a centre). So the image seen on the top-face plane (each image resampled onto the horizontal
+plane of the top face through the rig and the registration: the top face appears undistorted,
+as from above) is symmetric under a half turn about the true axis, and not about an axis off by
+the offset.
 
-* the arm in an image: where the image differs from the survey's left image (the same fixed
-  camera, the arm stowed out of view: the background without the arm), inside the volume the
-  GZU can occupy, together with the convex hull of the alignment's own top-face points (a plain
-  top face in front of a plain LAZMA box of the same grey differs from neither);
-* the points: the top-face points the alignment kept, on the top-face plane, in each image;
-* the figure: for each image, the mean distance (mm, capped at 30) from the reflected points to
-  the nearest arm pixel, about the predicted axis and about the axis a swapped pair implies
-  (the prediction plus the measured offset in the control image, the carried-back prediction
-  plus it in the reference image); the check compares the first with the second, averaged over
-  the two images (``Δ``): negative for a correct pair, positive for a swapped one.
+* the view: each image resampled at ``STEP_MM`` on the top-face plane, around the axis;
+* the edges: the gradient magnitude of the view (the top face's rim and pattern);
+* the score of an axis: the normalized correlation of the edges in a disc around it (radius: the
+  alignment's top-face points' reach) with the same edges turned by 180° about it, leaving out
+  the band the stem and the arm above the top face project onto (from the axis away from the
+  camera, ``STEM_HALF_MM`` either side): they are not on the plane and not symmetric on it;
+* the figure ``Δ``: mean over the two images of [score about the axis a swapped pair implies −
+  score about the predicted axis]: negative for a correct pair, positive for a swapped one;
+* each score is the best of the axes within ``ORDER_K`` σ of its hypothesis (the prediction's σ:
+  the registration's GZU residual at its poses), so an axis error that large is allowed for;
+* its threshold: ``NOISE_K`` σ of the figure from the image noise (the figure made again with the
+  images' own noise added); a figure within it cannot tell the orders apart (warning).
 """
 
 from __future__ import annotations
@@ -35,152 +38,205 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import map_coordinates
 
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_most, skipped
 
-__all__ = ["ARM_NOISE_K", "ORDER_K", "OrderFigures", "arm_evidence", "arm_silhouette", "gzu_order_check",
-           "mean_reflected_off_arm_mm", "order_figures"]
+__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneView", "gzu_order_check", "image_noise", "order_figures",
+           "plane_view", "symmetry_score"]
 
-ARM_NOISE_K = 6.0
-"""A pixel belongs to the arm where the image differs from the background by more than this many
-σ of their difference's noise (MAD outside the GZU's volume)."""
 ORDER_K = 2.0
-"""The refusal level of ``gzu_order``: ``Δ`` above ``2 · ORDER_K`` σ of the predicted axis (a
-reflection about an axis off by e moves by 2e, so a correct pair's Δ moves by at most 2|e|)."""
-CAP_MM = 30.0
-"""Distances are capped (a reflection far outside the image counts as this far off the arm)."""
+"""The predicted axis may be off by this many σ: the threshold is the score's change over it."""
+STEP_MM = 0.5
+"""Sampling step (mm) of the top-face-plane view."""
+STEM_HALF_MM = 20.0
+"""Half width (mm) of the band left out of the score: from the axis away from the camera, where
+the stem and the arm above the top face project on its plane."""
+RADIUS_MM = (15.0, 70.0)
+"""The score's disc radius (mm): the 90th percentile of the top-face points' distance from the
+predicted axis, within these bounds."""
+RING = 8
+"""Directions of each ring of axes around a hypothesis (at ``ORDER_K`` σ and half of it)."""
+NOISE_REPEATS = 2
+"""The figure made again this many times with the images' own noise added: its σ from the noise."""
+NOISE_K = 4.0
+"""The refusal level of ``gzu_order``, in σ of the figure from the image noise."""
+MIN_THRESHOLD = 0.005
+"""The smallest threshold (normalized correlation), when the noise's σ comes out smaller."""
 MIN_POINTS = 6
 """Fewest top-face points for the figure."""
 
 
-def arm_silhouette(img: np.ndarray, background: np.ndarray, region: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the pixels of ``region`` where ``img`` differs from ``background`` (the same
-    camera without the arm) beyond ``ARM_NOISE_K`` σ of their difference's noise.
+@dataclass(frozen=True)
+class PlaneView:
+    """Edges (gradient magnitude) of an image resampled on the top-face plane: ``edges`` (n, n),
+    sample (i, j) at OSKM ``origin_xy + STEP_MM · (j, i)`` (mm); ``away`` (2,), the unit
+    horizontal direction from the camera to the axis (the stem's band on the plane)."""
 
-    A global gain and offset between the two (another exposure) is fitted outside ``region``
-    and removed first; the difference is smoothed over 3 × 3 pixels and the mask opened and
-    closed by 3 × 3 (single noisy pixels and pinholes).
-
-    Parameters
-    ----------
-    img, background : (H, W) float images in [0, 1]
-    region : (H, W) bool, where the arm may be (the GZU's volume around the prediction)
-    """
-    a = np.asarray(img, np.float64)
-    b = np.asarray(background, np.float64)
-    out = ~region
-    rs, cs = b[out][::5], a[out][::5]
-    gain, bias = np.polyfit(rs, cs, 1) if rs.size > 10 and float(np.std(rs)) > 0 else (1.0, 0.0)
-    d = cv2.blur((a - (gain * b + bias)).astype(np.float32), (3, 3))
-    dout = d[out]
-    noise = 1.4826 * float(np.median(np.abs(dout - np.median(dout)))) if dout.size else 0.0
-    mask = (np.abs(d) > ARM_NOISE_K * max(noise, 1e-4)) & region
-    k = np.ones((3, 3), np.uint8)
-    m8 = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, k)
-    m8 = cv2.morphologyEx(m8, cv2.MORPH_CLOSE, k)
-    return m8.astype(bool) & region
+    edges: np.ndarray
+    origin_xy: np.ndarray
+    away: np.ndarray
 
 
-def arm_evidence(img: np.ndarray, background: np.ndarray, region: np.ndarray, uv_top: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the arm's silhouette (:func:`arm_silhouette`) with the convex hull of the
-    top-face points ``uv_top`` ((N, 2) px, on the GZU's convex top face) filled in."""
-    m = arm_silhouette(img, background, region).astype(np.uint8)
-    if len(uv_top) >= 3:
-        cv2.fillConvexPoly(m, cv2.convexHull(np.rint(uv_top).astype(np.int32).reshape(-1, 1, 2)), 1)
-    return m.astype(bool)
+def plane_view(img: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], centre_xy: np.ndarray, half_mm: float,
+               away: np.ndarray) -> PlaneView:
+    """The edges of ``img`` ((H, W) float in [0, 1]) seen on the top-face plane in a square of
+    half side ``half_mm`` around ``centre_xy`` ((2,) mm, OSKM); ``uv_of`` maps (N, 2) top-face
+    points (mm) to pixels. Outside the image the view is the image's median (no edge)."""
+    n = int(round(2.0 * half_mm / STEP_MM)) + 1
+    origin = np.asarray(centre_xy, float) - half_mm
+    g = origin[None, :] + STEP_MM * np.stack(np.meshgrid(np.arange(n), np.arange(n)), -1).reshape(-1, 2)
+    uv = uv_of(g).reshape(n, n, 2).astype(np.float32)
+    a = np.asarray(img, np.float32)
+    v = cv2.remap(a, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=float(np.median(a)))
+    v = cv2.GaussianBlur(v, (0, 0), 1.0)
+    gx = cv2.Sobel(v, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(v, cv2.CV_32F, 0, 1, ksize=3)
+    return PlaneView(np.hypot(gx, gy), origin, np.asarray(away, float) / max(float(np.linalg.norm(away)), 1e-12))
 
 
-def mean_reflected_off_arm_mm(arm: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], points_xy: np.ndarray,
-                              axis_xy: np.ndarray, px_per_mm: float) -> float:
-    """Mean distance (mm at the GZU's image scale, each capped at ``CAP_MM``) from the top-face
-    points ``points_xy`` ((N, 2) mm, OSKM, on the top-face plane) reflected about the vertical axis
-    at ``axis_xy`` to the nearest pixel of ``arm``; ``uv_of`` maps (N, 2) top-face points to pixels."""
-    uv = uv_of(2.0 * np.asarray(axis_xy, float) - np.asarray(points_xy, float))
-    dist = cv2.distanceTransform((~arm).astype(np.uint8), cv2.DIST_L2, 5)
-    H, W = arm.shape
-    x, y = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
-    d = np.full(len(uv), CAP_MM)
-    d[inside] = np.minimum(dist[y[inside], x[inside]] / px_per_mm, CAP_MM)
-    return float(np.mean(d))
+def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> float:
+    """Normalized correlation (−1 … 1) of the view's edges in the disc of ``radius_mm`` around
+    ``axis_xy`` ((2,) mm, OSKM) with the same edges turned by 180° about it, the stem's band
+    (``STEM_HALF_MM`` either side of the axis, from it away from the camera) left out."""
+    e = view.edges
+    n = e.shape[0]
+    c = np.asarray(axis_xy, float)
+    r = int(np.ceil(radius_mm / STEP_MM))
+    ci, cj = (c[1] - view.origin_xy[1]) / STEP_MM, (c[0] - view.origin_xy[0]) / STEP_MM
+    ii, jj = np.mgrid[int(np.floor(ci)) - r:int(np.ceil(ci)) + r + 1, int(np.floor(cj)) - r:int(np.ceil(cj)) + r + 1]
+    dx, dy = (jj - cj) * STEP_MM, (ii - ci) * STEP_MM
+    du = dx * view.away[0] + dy * view.away[1]
+    dw = -dx * view.away[1] + dy * view.away[0]
+    keep = (np.hypot(dx, dy) <= radius_mm) & ~((np.abs(dw) < STEM_HALF_MM) & (du > -STEM_HALF_MM))
+    keep &= (ii >= 0) & (ii < n) & (jj >= 0) & (jj < n)
+    a = e[ii[keep], jj[keep]].astype(np.float64)
+    b = map_coordinates(e, [2.0 * ci - ii[keep], 2.0 * cj - jj[keep]], order=1, cval=0.0).astype(np.float64)
+    a, b = a - a.mean(), b - b.mean()
+    den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
+    return float(np.sum(a * b) / den) if den > 0 else 0.0
 
 
 @dataclass(frozen=True)
 class OrderFigures:
-    """The reflection figures of the two images (mm): about the predicted axis (``*_pred``) and
-    about the axis a swapped pair implies (``*_swap``), in the reference and the control image."""
+    """The symmetry scores of the two images: about the predicted axis (``*_pred``) and about the
+    axis a swapped pair implies (``*_swap``), in the reference and the control image, each the best
+    within ``ORDER_K`` σ of the predicted axis; ``sigma``, the σ of :attr:`delta` from the image
+    noise; ``radius_mm``, the disc's radius."""
 
     ref_pred: float
     ref_swap: float
     ctl_pred: float
     ctl_swap: float
+    sigma: float
+    radius_mm: float
     n_points: int
 
     @property
-    def delta_mm(self) -> float:
-        """Mean over the two images of (about the prediction − about the swapped order)."""
-        return 0.5 * ((self.ctl_pred - self.ctl_swap) + (self.ref_pred - self.ref_swap))
+    def delta(self) -> float:
+        """Mean over the two images of (about the swapped order − about the prediction)."""
+        return 0.5 * ((self.ctl_swap - self.ctl_pred) + (self.ref_swap - self.ref_pred))
 
 
-def order_figures(arm_ref: np.ndarray, arm_ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray],
-                  top_ref_xy: np.ndarray, top_ctl_xy: np.ndarray, axis_ctl_xy: np.ndarray, offset_xy: np.ndarray,
-                  px_per_mm: float) -> OrderFigures:
+def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float) -> float:
+    """The best score of the axes within ``r_mm`` of ``axis`` (the axis itself and rings at r/2
+    and r, ``RING`` directions each): the axis may be off by that much."""
+    s0 = symmetry_score(view, axis, radius_mm)
+    ang = 2.0 * np.pi * np.arange(RING) / RING
+    ring = [symmetry_score(view, axis + f * r_mm * np.array([np.cos(a), np.sin(a)]), radius_mm)
+            for f in (0.5, 1.0) for a in ang]
+    return max([s0, *ring])
+
+
+def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], top_ctl_xy: np.ndarray,
+                  axis_ctl_xy: np.ndarray, offset_xy: np.ndarray, camera_xy: np.ndarray,
+                  sigma_axis_mm: float) -> OrderFigures:
     """The figures of :class:`OrderFigures`.
 
     Parameters
     ----------
-    arm_ref, arm_ctl : (H, W) bool, the arm in each image (:func:`arm_evidence`)
-    top_ref_xy, top_ctl_xy : (N, 2) mm, OSKM, the same top-face points on the top-face plane in
-        each image
+    ref, ctl : (H, W) float images in [0, 1] (reference, control)
+    uv_of : (N, 2) mm on the top-face plane (OSKM) → (N, 2) px in the left image
+    top_ctl_xy : (N, 2) mm, OSKM, the alignment's top-face points in the control image, on the
+        top-face plane (their reach sets the disc's radius)
     axis_ctl_xy : (2,) mm, the GZU axis where the control command puts it
     offset_xy : (2,) mm, the measured offset (control minus reference)
+    camera_xy : (2,) mm, the left camera's centre (OSKM, horizontal)
+    sigma_axis_mm : σ (mm) of the predicted axis
     """
     a_ctl = np.asarray(axis_ctl_xy, float)
     off = np.asarray(offset_xy, float)
-    a_ref = a_ctl - off
+    reach = float(np.percentile(np.linalg.norm(np.asarray(top_ctl_xy, float) - a_ctl, axis=1), 90))
+    radius = float(np.clip(reach, *RADIUS_MM))
+    away = a_ctl - np.asarray(camera_xy, float)
+    r_err = ORDER_K * sigma_axis_mm
+    half = radius + 2.0 * float(np.linalg.norm(off)) + 2.0 * r_err + 4.0
+    def scores(r: np.ndarray, c: np.ndarray) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for slot, img, pred in (("ref", r, a_ctl - off), ("ctl", c, a_ctl)):
+            view = plane_view(img, uv_of, pred + 0.5 * off, half, away)
+            for hyp, axis in (("pred", pred), ("swap", pred + off)):
+                out[f"{slot}_{hyp}"] = _best_near(view, axis, radius, r_err)
+        return out
 
-    def f(arm: np.ndarray, pts: np.ndarray, axis: np.ndarray) -> float:
-        return mean_reflected_off_arm_mm(arm, uv_of, pts, axis, px_per_mm)
+    def delta(x: dict[str, float]) -> float:
+        return 0.5 * (x["ctl_swap"] - x["ctl_pred"] + x["ref_swap"] - x["ref_pred"])
 
-    return OrderFigures(f(arm_ref, top_ref_xy, a_ref), f(arm_ref, top_ref_xy, a_ref + off),
-                        f(arm_ctl, top_ctl_xy, a_ctl), f(arm_ctl, top_ctl_xy, a_ctl + off), len(top_ctl_xy))
+    s = scores(ref, ctl)
+    # the figure's σ from the image noise: the same figure with as much noise again, twice
+    rng = np.random.default_rng(0)
+    ns = [image_noise(ref), image_noise(ctl)]
+    again = [delta(scores(ref + rng.normal(0.0, ns[0], ref.shape), ctl + rng.normal(0.0, ns[1], ctl.shape))) - delta(s)
+             for _ in range(NOISE_REPEATS)]
+    sigma = float(np.sqrt(np.mean(np.square(again))))
+    return OrderFigures(s["ref_pred"], s["ref_swap"], s["ctl_pred"], s["ctl_swap"], sigma, radius, len(top_ctl_xy))
+
+
+def image_noise(img: np.ndarray) -> float:
+    """σ of the image noise (same units as ``img``): the MAD of horizontal neighbour differences / √2."""
+    d = np.diff(np.asarray(img, np.float64), axis=1).ravel()[::3]
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
 
 
 def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measured: bool, files: Sequence[str],
                     why_not: str = "") -> CheckRec:
-    """``align_lazma.gzu_order``: ``Δ`` (:attr:`OrderFigures.delta_mm`) at most ``2 · ORDER_K``
-    σ of the predicted axis (``sigma_axis_mm``, the registration's GZU residual at its poses: the
-    σ of ``control_marks``'s prediction).
+    """``align_lazma.gzu_order``: ``Δ`` (:attr:`OrderFigures.delta`) at most ``NOISE_K`` σ of its
+    own noise (:attr:`OrderFigures.sigma`); each score is the best within ``ORDER_K`` σ of the
+    predicted axis (``sigma_axis_mm``), so an axis error within it is allowed for.
 
-    Pass when Δ is at most minus the threshold (the predicted order fits better, by more than
-    its σ can explain); warn between (the two orders cannot be told apart: the offset is small
-    against the GZU's top-face points, or their reflections land on the arm either way); refuse
+    Pass when Δ is at most minus the threshold (the predicted order is more symmetric, beyond the
+    noise); warn between (the two orders cannot be told apart:
+    a small offset against the GZU, or a top face whose pattern repeats by the offset); refuse
     above. When the arm marks were measured (``control_marks`` checked the order, and refuses a
     swapped pair itself), the figure is recorded without a warning level and a figure above the
     threshold is a warning, not a refusal; without marks a figure that cannot be made is a warning.
     """
     name = "align_lazma.gzu_order"
-    what = ("the GZU's top-face points reflected about where control_command puts its axis, against about where a "
-            "swapped pair would put it: mean distance from the arm (against the survey's left image), the first "
-            "minus the second")
+    what = ("the half-turn symmetry of the GZU's edges on its top-face plane about where a swapped pair would put "
+            "its axis, minus about where control_command puts it (normalized correlation, mean of the two images)")
     if fig is None:
         why = why_not or "no figure"
         if marks_measured:
-            return skipped(name, what, "mm", why, files)
-        return at_most(name, what, float("nan"), 0.0, "mm", refuse=False, files=files,
+            return skipped(name, what, "ncc", why, files)
+        return at_most(name, what, float("nan"), 0.0, "ncc", refuse=False, files=files,
                        evidence=f"{why}, and no arm mark is seen in the LAZMA images: nothing shows that "
                                 f"{files[0]} and {files[1]} are in their right slots")
-    thr = 2.0 * ORDER_K * max(sigma_axis_mm, 0.25)
-    d = fig.delta_mm
-    ev = (f"the GZU's top-face points in {files[1]} and {files[0]}, reflected about where control_command and the "
-          f"measured motion put its axis, land {fig.ctl_pred:.1f} and {fig.ref_pred:.1f} mm off the arm, and "
-          f"{fig.ctl_swap:.1f} and {fig.ref_swap:.1f} mm about where a swapped pair puts it (Δ {d:+.1f} mm, "
-          f"σ of the axis {sigma_axis_mm:.2f} mm): ")
+    thr = max(NOISE_K * fig.sigma, MIN_THRESHOLD)
+    d = fig.delta
+    ev = (f"the GZU's edges on its top-face plane are symmetric about where control_command puts its axis by "
+          f"{fig.ctl_pred:.3f} in {files[1]} and {fig.ref_pred:.3f} in {files[0]} (the measured motion carried "
+          f"back), about where a swapped pair puts it by {fig.ctl_swap:.3f} and {fig.ref_swap:.3f} (Δ {d:+.3f}, σ "
+          f"{fig.sigma:.4f} from the image noise; each the best within {ORDER_K:g}σ = "
+          f"{ORDER_K * sigma_axis_mm:.1f} mm of the axis): ")
     ev += ("are reference and control swapped?" if d > thr else
-           "the two orders cannot be told apart (a small offset against the GZU, or a GZU of another shape)")
-    return at_most(name, what, d, thr, "mm", warn_at=None if marks_measured else -thr, refuse=not marks_measured,
-                   threshold_basis=f"2·{ORDER_K:g}σ of the predicted GZU axis (σ {sigma_axis_mm:.2f} mm: the "
-                                   "registration's GZU residual at its poses; a reflection about an axis off by e "
-                                   "moves by 2e); without arm marks, a warning above minus the threshold",
+           "the two orders cannot be told apart (a small offset against the GZU, or a top face whose pattern "
+           "repeats by the offset)")
+    return at_most(name, what, d, thr, "ncc", warn_at=None if marks_measured else -thr, refuse=not marks_measured,
+                   threshold_basis=f"{NOISE_K:g}σ of the figure from the image noise (the figure made again with "
+                                   f"the images' own noise added, {NOISE_REPEATS} times; each score the best within "
+                                   f"{ORDER_K:g}σ of the predicted GZU axis, σ {sigma_axis_mm:.2f} mm: the "
+                                   "registration's GZU residual at its poses); without arm marks, a warning above "
+                                   "minus it",
                    evidence=ev, files=files)

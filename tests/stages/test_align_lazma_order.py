@@ -1,5 +1,6 @@
 """align_lazma without arm marks in the LAZMA images (issue 20): the GZU itself tells which image is
-which (``align_lazma.gzu_order``, ``pipeline.photogrammetry.lazma.silhouette``).
+which (``align_lazma.gzu_order``, ``pipeline.photogrammetry.lazma.silhouette``: the half-turn
+symmetry of the GZU's edges on its top-face plane about the predicted axis against the swapped one).
 
 bench/scenes/gzu_nomarks_small.yaml (1024²) puts the three arm marks outside the left image at the LAZMA-LR
 window (they are seen at the registration poses): ``control_marks`` has nothing to measure. Before
@@ -10,20 +11,26 @@ the 15.4 mm control offset) and ``sigma_mm`` 0.12.
 from __future__ import annotations
 
 import shutil
+import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_json
-from pipeline.photogrammetry.lazma.silhouette import OrderFigures, gzu_order_check, mean_reflected_off_arm_mm
+from pipeline.photogrammetry.lazma.silhouette import OrderFigures, gzu_order_check, plane_view, symmetry_score
 from tests.conftest import rendered
 from tests.stages.test_align_lazma import INPUTS, miss_mm, session_copy
 from tests.stages.test_register_arm import feed, run_stage
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+from bad_input_mislabeled import hide_arm_marks  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[2]
 SCENE = ROOT / "bench" / "scenes" / "gzu_nomarks_small.yaml"
+CHECKER = ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"
 REF, CTL = "lazma/reference_left.png", "lazma/control_left.png"
 FILES = [REF, CTL]
 
@@ -90,34 +97,82 @@ def test_no_marks_swapped_refused(nomarks, tmp_path: Path):
     assert not (tmp_path / "out" / "lazma.json").exists()
 
 
-def test_no_marks_no_background_warns(nomarks, tmp_path: Path):
-    """Without the survey's left image (no background) and no mark seen, nothing tells the two
-    images apart: exit 0 with a warning naming both files, never a silent pass."""
+def test_no_marks_no_background_still_decides(nomarks, tmp_path: Path):
+    """The figure needs no background: without the survey's left image the correct pair still
+    passes ``gzu_order`` by more than its threshold, with no warning from it."""
     sess0, fed, _, _ = nomarks
     sess = _copy(sess0, tmp_path / "s", background=False)
     out, res = _run(sess, fed, tmp_path)
     c = {c["name"]: c for c in read_json(out / "lazma.json")["checks"]}["align_lazma.gzu_order"]
-    assert c["result"] == "warn" and c["measured"] is None, c
-    w = [x for x in res.warnings if "align_lazma.gzu_order" in x]
-    assert len(w) == 1 and REF in w[0] and CTL in w[0] and "survey/left.png not found" in w[0], res.warnings
+    assert c["result"] == "pass" and c["measured"] <= -c["threshold"], c
+    assert not any("gzu_order" in w for w in res.warnings), res.warnings
 
 
-def test_reflection_distance():
-    """The figure itself on a drawn top face (a 40 × 20 px rectangle, 1 px per mm): points reflected
-    about its centre land on it (0 mm); about a centre 6 mm to the right, the left points' reflections
-    land up to 12 mm beside it; the check refuses that order and passes the other."""
-    arm = np.zeros((100, 100), bool)
-    arm[40:60, 30:70] = True
-    pts = np.array([[32.0, 45.0], [35.0, 55.0], [50.0, 50.0], [66.0, 42.0], [40.0, 58.0]])
+def _hide_marks(s: Path) -> None:
+    for rel in FILES:
+        a = cv2.imread(str(s / rel), cv2.IMREAD_UNCHANGED)
+        assert cv2.imwrite(str(s / rel), hide_arm_marks(a))
+
+
+@pytest.fixture(scope="module")
+def checker(tmp_path_factory):
+    """gzu_checker_small (a plain-sided GZU with a checker top, 11.3 mm control offset) with the arm
+    marks painted over in both LAZMA images, fed."""
+    sess = rendered(str(CHECKER))
+    tmp = tmp_path_factory.mktemp("checker")
+    return sess, feed(sess, tmp / "fed")
+
+
+def test_plain_top_marks_hidden_correct_passes(checker, tmp_path: Path):
+    """Marks hidden, correct pair: ``gzu_order`` passes by more than its threshold (no warning
+    from it), and the final command within 3σ of the window."""
+    sess0, fed = checker
+    sess = _copy(sess0, tmp_path / "s")
+    _hide_marks(sess)
+    out, res = _run(sess, fed, tmp_path)
+    lz = read_json(out / "lazma.json")
+    c = {c["name"]: c for c in lz["checks"]}
+    assert c["align_lazma.control_marks"]["result"] == "skipped", c["align_lazma.control_marks"]
+    g = c["align_lazma.gzu_order"]
+    assert g["result"] == "pass" and g["measured"] <= -g["threshold"], g
+    assert not any("gzu_order" in w for w in res.warnings), res.warnings
+    assert miss_mm(lz, sess0) <= 3 * lz["sigma_mm"], (miss_mm(lz, sess0), lz["sigma_mm"])
+
+
+def test_plain_top_marks_hidden_swapped_refused(checker, tmp_path: Path):
+    """Marks hidden, the pair swapped: exit 2 naming both files and the GZU order's evidence; no
+    lazma.json written."""
+    sess0, fed = checker
+    sess = _copy(sess0, tmp_path / "s")
+    _swap(sess)
+    _hide_marks(sess)
+    with pytest.raises(InputFileError) as ei:
+        _run(sess, fed, tmp_path)
+    e = ei.value
+    assert REF in e.where and CTL in e.where, e.line()
+    assert "align_lazma.gzu_order" in e.what and "are reference and control swapped?" in e.what, e.line()
+    assert not (tmp_path / "out" / "lazma.json").exists()
+
+
+def test_symmetry_score_on_a_drawn_top_face():
+    """The score on a drawn top face seen from above (1 px per mm, a 40 × 30 mm rectangle's rim
+    centred at (60, 50) with an off-centre blob inside): about the centre it is higher than about an
+    axis 6 mm off; the check passes the order whose axis is the centre and refuses the other."""
+    img = np.full((120, 120), 0.3)
+    cv2.rectangle(img, (40, 35), (80, 65), 0.8, 2)
+    cv2.circle(img, (50, 42), 3, 0.6, -1)
 
     def uv_of(xy: np.ndarray) -> np.ndarray:
         return np.asarray(xy, float)
 
-    assert mean_reflected_off_arm_mm(arm, uv_of, pts, np.array([50.0, 50.0]), 1.0) == 0.0
-    off = mean_reflected_off_arm_mm(arm, uv_of, pts, np.array([56.0, 50.0]), 1.0)
-    assert 3.0 < off < 12.0, off
-    fig_ok = OrderFigures(0.0, off, 0.0, off, len(pts))
-    fig_bad = OrderFigures(off, 0.0, off, 0.0, len(pts))
-    assert gzu_order_check(fig_ok, 0.5, False, FILES).result == "pass"
-    bad = gzu_order_check(fig_bad, 0.5, False, FILES)
-    assert bad.result == "fail" and "swapped" in bad.evidence, bad
+    view = plane_view(img, uv_of, np.array([60.0, 50.0]), 45.0, np.array([0.0, 1.0]))
+    s0 = symmetry_score(view, np.array([60.0, 50.0]), 30.0)
+    s6 = symmetry_score(view, np.array([66.0, 50.0]), 30.0)
+    assert s0 > s6 + 0.2, (s0, s6)
+    ok = OrderFigures(s0, s6, s0, s6, 0.005, 30.0, 10)
+    bad = OrderFigures(s6, s0, s6, s0, 0.005, 30.0, 10)
+    assert ok.delta < 0 < bad.delta
+    assert gzu_order_check(ok, 0.5, False, FILES).result == "pass"
+    c = gzu_order_check(bad, 0.5, False, FILES)
+    assert c.result == "fail" and "swapped" in c.evidence and c.threshold_basis, c
+    assert gzu_order_check(bad, 0.5, True, FILES).result == "warn"  # with marks, only a warning

@@ -21,9 +21,10 @@ Consistency checks (``pipeline.photogrammetry.lazma.consistency``, written into 
 image must be where ``control_command``, the registration and the rig put them (else swapped,
 another command or another session); the marks in the reference image where the measured GZU
 motion carries the control image's back; the reference image's GZU inside ``gzu_roi_px``; without
-marks, the GZU's top-face points reflected about where the control command puts its axis must land
-on the arm (against ``survey/left.png``, the background) better than about where a swapped pair
-puts it (``gzu_order``). A failed check is exit 2 naming both images and the evidence.
+marks, the GZU's edges on its top-face plane must be more symmetric under a half turn about where
+the control command puts its axis than about where a swapped pair puts it (``gzu_order``); and only
+the arm may change between the two images (``same_view``, against ``survey/left.png``). A failed
+check is exit 2 naming both images and the evidence.
 Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
 
@@ -48,6 +49,7 @@ from pipeline.photogrammetry.lazma import (
     checks_before,
     gzu_order,
     lazma_search,
+    same_view_check,
 )
 from pipeline.photogrammetry.propagation import chain_state
 from pipeline.photogrammetry.rig import load_registration, load_rig
@@ -136,13 +138,14 @@ def run(ctx: StageContext) -> StageResult:
     res = [p["residual_mm"]["norm"] for p in raw.get("poses", []) if p.get("used") and p.get("residual_mm")]
     before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
                                  man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
+    bg_rel = ctx.session.survey_images()["left"]
+    background = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
+    before.append(same_view_check(ref, ctl, background, files, bg_rel))
     enforce(before)
     sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
                     m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), search, MarkSet.of(arm),
                     (files[0], files[1]))
     # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
-    bg_rel = ctx.session.survey_images()["left"]
-    background = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
     checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
                      + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found")]
                      + list(sol.body.get("checks", [])))

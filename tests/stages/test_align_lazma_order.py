@@ -135,6 +135,8 @@ def test_plain_top_marks_hidden_correct_passes(checker, tmp_path: Path):
     assert c["align_lazma.control_marks"]["result"] == "skipped", c["align_lazma.control_marks"]
     g = c["align_lazma.gzu_order"]
     assert g["result"] == "pass" and g["measured"] <= -g["threshold"], g
+    v = c["align_lazma.same_view"]
+    assert v["result"] == "pass" and v["measured"] <= v["threshold"] / 2, v
     assert not any("gzu_order" in w for w in res.warnings), res.warnings
     assert miss_mm(lz, sess0) <= 3 * lz["sigma_mm"], (miss_mm(lz, sess0), lz["sigma_mm"])
 
@@ -151,6 +153,25 @@ def test_plain_top_marks_hidden_swapped_refused(checker, tmp_path: Path):
     e = ei.value
     assert REF in e.where and CTL in e.where, e.line()
     assert "align_lazma.gzu_order" in e.what and "are reference and control swapped?" in e.what, e.line()
+    assert not (tmp_path / "out" / "lazma.json").exists()
+
+
+@pytest.mark.parametrize("slot", [CTL, REF])
+def test_marks_hidden_image_of_another_session_refused(checker, bench_small_session: Path, tmp_path: Path, slot: str):
+    """Marks hidden, one LAZMA image of another session (bench_small's, another terrain and rig):
+    before ``same_view``, the control image gave exit 0 with ``gzu_order`` passing and a final
+    command 8.5 mm off (3σ 0.8 mm). Now exit 2 naming both files, the image that differs from the
+    survey's left image and the question; no lazma.json written."""
+    sess0, fed = checker
+    sess = _copy(sess0, tmp_path / "s")
+    (sess / slot).unlink()
+    shutil.copy(bench_small_session / slot, sess / slot)
+    _hide_marks(sess)
+    with pytest.raises(InputFileError) as ei:
+        _run(sess, fed, tmp_path)
+    e = ei.value
+    assert REF in e.where and CTL in e.where, e.line()
+    assert "align_lazma.same_view" in e.what and f"is {slot} of another session" in e.what, e.line()
     assert not (tmp_path / "out" / "lazma.json").exists()
 
 

@@ -32,7 +32,7 @@ References
 
 from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
 from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
-from .consistency import ArmMarks, MarksSeen, checks_after, checks_before, gzu_order
+from .consistency import ArmMarks, MarksSeen, checks_after, checks_before, gzu_order, same_view_check
 from .direct import PatchFlow, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 from .geometry import (
     LazmaGeometry,
@@ -92,6 +92,7 @@ __all__ = [
     "MarksSeen",
     "checks_after",
     "gzu_order",
+    "same_view_check",
     "checks_before",
     "AlignOptions",
     "LazmaSolution",

@@ -33,6 +33,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -46,12 +47,13 @@ from pipeline.photogrammetry.rig import Registration, Rig
 from .direct import change_mask
 from .geometry import LazmaGeometry, backproject_to_plane
 from .search import GzuSearch
-from .silhouette import MIN_POINTS, gzu_order_check, order_figures
+from .silhouette import MIN_POINTS, gzu_order_check, image_noise, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
            "checks_before", "control_marks_check", "gzu_order", "mark_errors", "marks_at_command", "marks_moved_back",
-           "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm"]
+           "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm",
+           "same_view_check"]
 
 K_SIGMA = 4.0
 """Refusal level of the position checks, in σ of the prediction (σ: the RMS radius of a horizontal
@@ -199,6 +201,47 @@ def changed_area_check(ref: np.ndarray, ctl: np.ndarray, grow_px: int, min_area_
                     0.0 if identical else n, min_area_px, "px",
                     threshold_basis="change beyond 6σ of the image noise; at least 4 patches (the direct "
                                     "method's own minimum inside the GZU region)", evidence=ev, files=files)
+
+
+def differs_mask(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(H, W) bool: where ``b`` differs from ``a`` beyond 6σ of the noise of their 3 × 3 mean
+    difference, after a global gain and offset (another exposure); σ from each image's own noise
+    (:func:`.silhouette.image_noise`), not from the difference (which a wholly different image
+    would inflate)."""
+    a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    r, c = a64.ravel()[::7], b64.ravel()[::7]
+    gain, bias = np.polyfit(r, c, 1) if float(np.std(r)) > 0 else (1.0, 0.0)
+    d = cv2.blur((b64 - (gain * a64 + bias)).astype(np.float32), (3, 3))
+    sigma = math.hypot(gain * image_noise(a64), image_noise(b64)) / 3.0
+    return np.asarray(np.abs(d) > 6.0 * max(sigma, 1e-4))
+
+
+def same_view_check(ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, files: Sequence[str],
+                    background_file: str) -> CheckRec:
+    """``align_lazma.same_view``: the fraction of the image that differs between the reference and
+    the control image, at most twice the arm's silhouette (the smaller of the two images' areas
+    that differ from ``background``, the survey's left image: the same fixed camera, arm stowed).
+
+    Between two images of one session only the arm (and its shadow) changes, so what changes
+    is the arm's in one of them; an image of another session (another terrain, another rig, another
+    pointing) differs from the other nearly everywhere. The evidence names the image that differs
+    more from the background."""
+    name = "align_lazma.same_view"
+    what = (f"the image area that differs between the reference and the control image against the arm's silhouette "
+            f"in them (where they differ from {background_file})")
+    if background is None or background.shape != ref.shape:
+        return skipped(name, what, "fraction", f"{background_file} not found or of another size", files)
+    changed = float(differs_mask(ref, ctl).mean())
+    arm_ref, arm_ctl = float(differs_mask(background, ref).mean()), float(differs_mask(background, ctl).mean())
+    thr = 2.0 * min(arm_ref, arm_ctl)
+    odd = files[1] if arm_ctl > arm_ref else files[0]
+    ev = (f"{changed:.0%} of the image differs between {files[0]} and {files[1]}, where the arm covers "
+          f"{arm_ref:.0%} and {arm_ctl:.0%} of them (against {background_file}): is {odd} of another session or "
+          f"another camera pointing?")
+    return at_most(name, what, changed, thr, "fraction",
+                   threshold_basis=f"what changes between the images is the arm's in one of them: twice the smaller "
+                                   f"arm silhouette (the images' difference from {background_file} beyond 6σ of "
+                                   "their noise)", evidence=ev, files=files)
 
 
 def control_marks_check(ctl: MarkPositions, ref_at_control: MarkPositions, sigma_mm: float,

@@ -173,22 +173,26 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     away = a_ctl - np.asarray(camera_xy, float)
     r_err = ORDER_K * sigma_axis_mm
     half = radius + 2.0 * float(np.linalg.norm(off)) + 2.0 * r_err + 4.0
-    def scores(r: np.ndarray, c: np.ndarray) -> dict[str, float]:
+    def scores(r: np.ndarray, c: np.ndarray, near: float) -> dict[str, float]:
         out: dict[str, float] = {}
         for slot, img, pred in (("ref", r, a_ctl - off), ("ctl", c, a_ctl)):
             view = plane_view(img, uv_of, pred + 0.5 * off, half, away)
             for hyp, axis in (("pred", pred), ("swap", pred + off)):
-                out[f"{slot}_{hyp}"] = _best_near(view, axis, radius, r_err)
+                out[f"{slot}_{hyp}"] = (_best_near(view, axis, radius, near) if near > 0
+                                        else symmetry_score(view, axis, radius))
         return out
 
     def delta(x: dict[str, float]) -> float:
         return 0.5 * (x["ctl_swap"] - x["ctl_pred"] + x["ref_swap"] - x["ref_pred"])
 
-    s = scores(ref, ctl)
-    # the figure's σ from the image noise: the same figure with as much noise again, twice
+    s = scores(ref, ctl, r_err)
+    # the figure's σ from the image noise: the scores about the four axes themselves, again with as
+    # much noise added, twice (the search within ORDER_K σ is left out there: the noise's effect, not
+    # the axis error's, is measured)
     rng = np.random.default_rng(0)
     ns = [image_noise(ref), image_noise(ctl)]
-    again = [delta(scores(ref + rng.normal(0.0, ns[0], ref.shape), ctl + rng.normal(0.0, ns[1], ctl.shape))) - delta(s)
+    d0 = delta(scores(ref, ctl, 0.0))
+    again = [delta(scores(ref + rng.normal(0.0, ns[0], ref.shape), ctl + rng.normal(0.0, ns[1], ctl.shape), 0.0)) - d0
              for _ in range(NOISE_REPEATS)]
     sigma = float(np.sqrt(np.mean(np.square(again))))
     return OrderFigures(s["ref_pred"], s["ref_swap"], s["ctl_pred"], s["ctl_swap"], sigma, radius, len(top_ctl_xy))
@@ -234,7 +238,7 @@ def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measur
            "the two orders cannot be told apart (a small offset against the GZU, or a top face whose pattern "
            "repeats by the offset)")
     return at_most(name, what, d, thr, "ncc", warn_at=None if marks_measured else -thr, refuse=not marks_measured,
-                   threshold_basis=f"{NOISE_K:g}σ of the figure from the image noise (the figure made again with "
+                   threshold_basis=f"{NOISE_K:g}σ of the figure from the image noise (the scores made again with "
                                    f"the images' own noise added, {NOISE_REPEATS} times; each score the best within "
                                    f"{ORDER_K:g}σ of the predicted GZU axis, σ {sigma_axis_mm:.2f} mm: the "
                                    "registration's GZU residual at its poses); without arm marks, a warning above "

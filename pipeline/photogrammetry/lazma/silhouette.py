@@ -21,14 +21,20 @@ the offset.
 * the edges: the gradient magnitude of the view (the top face's rim and pattern);
 * the score of an axis: the normalized correlation of the edges in a disc around it (radius: the
   alignment's top-face points' reach) with the same edges turned by 180° about it, leaving out
-  the band the stem and the arm above the top face project onto (from the axis away from the
-  camera, ``STEM_HALF_MM`` either side): they are not on the plane and not symmetric on it;
+  the samples in the band the stem and the arm above the top face project onto (from the axis
+  away from the camera, ``STEM_HALF_MM`` either side: not on the plane, not symmetric on it; the
+  band still enters as the turned image of the samples toward the camera);
 * the figure ``Δ``: mean over the two images of [score about the axis a swapped pair implies −
   score about the predicted axis]: negative for a correct pair, positive for a swapped one;
 * each score is the best of the axes within ``ORDER_K`` σ of its hypothesis (the prediction's σ:
   the registration's GZU residual at its poses), so an axis error that large is allowed for;
-* its threshold: ``NOISE_K`` σ of the figure from the image noise (the figure made again with the
-  images' own noise added); a figure within it cannot tell the orders apart (warning).
+* its threshold: ``NOISE_K`` σ of the figure from the image noise (the four axes' scores made
+  again with the images' own noise added); a figure within it cannot tell the orders apart
+  (warning).
+
+What it does not do: locate the GZU. The score's maximum is not at the axis (on the bench
+sessions it lies 0.5–23 mm from it: the left-out band moves with the axis), so a control image
+taken at another command, with the two hypotheses both wrong, is not refused by it.
 """
 
 from __future__ import annotations
@@ -99,8 +105,10 @@ def plane_view(img: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], centr
 
 def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> float:
     """Normalized correlation (−1 … 1) of the view's edges in the disc of ``radius_mm`` around
-    ``axis_xy`` ((2,) mm, OSKM) with the same edges turned by 180° about it, the stem's band
-    (``STEM_HALF_MM`` either side of the axis, from it away from the camera) left out."""
+    ``axis_xy`` ((2,) mm, OSKM) with the same edges turned by 180° about it. The samples in the
+    stem's band (``STEM_HALF_MM`` either side of the axis, from it away from the camera) are left
+    out as the first factor (their half-turn images, toward the camera, are not: the band enters
+    only as the turned image of those)."""
     e = view.edges
     n = e.shape[0]
     c = np.asarray(axis_xy, float)
@@ -123,7 +131,7 @@ def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> fl
 class OrderFigures:
     """The symmetry scores of the two images: about the predicted axis (``*_pred``) and about the
     axis a swapped pair implies (``*_swap``), in the reference and the control image, each the best
-    within ``ORDER_K`` σ of the predicted axis; ``sigma``, the σ of :attr:`delta` from the image
+    within ``ORDER_K`` σ of its axis; ``sigma``, the σ of :attr:`delta` from the image
     noise; ``radius_mm``, the disc's radius."""
 
     ref_pred: float
@@ -173,6 +181,7 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     away = a_ctl - np.asarray(camera_xy, float)
     r_err = ORDER_K * sigma_axis_mm
     half = radius + 2.0 * float(np.linalg.norm(off)) + 2.0 * r_err + 4.0
+
     def scores(r: np.ndarray, c: np.ndarray, near: float) -> dict[str, float]:
         out: dict[str, float] = {}
         for slot, img, pred in (("ref", r, a_ctl - off), ("ctl", c, a_ctl)):

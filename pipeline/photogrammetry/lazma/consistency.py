@@ -18,8 +18,8 @@ pose, so the marks in the reference image, and the GZU there within ``lazma.gzu_
 the manifest gives it.
 
 Without marks (and without the GZU's size): which image shows the GZU where the control command
-puts it, from the GZU's own top-face points reflected about the predicted axis against the arm's
-silhouette on ``survey/left.png`` (:func:`gzu_order`, :mod:`.silhouette`).
+puts it, from the half-turn symmetry of the GZU's edges on its top-face plane about the predicted
+axis against about the axis a swapped pair implies (:func:`gzu_order`, :mod:`.silhouette`).
 
 σ of the prediction: the registration's residual at its own poses (``registration.json``
 ``rms_mm``: the GZU centre realized by the commands against where the images put it, so it holds
@@ -33,6 +33,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -46,12 +47,13 @@ from pipeline.photogrammetry.rig import Registration, Rig
 from .direct import change_mask
 from .geometry import LazmaGeometry, backproject_to_plane
 from .search import GzuSearch
-from .silhouette import MIN_POINTS, arm_evidence, gzu_order_check, order_figures
+from .silhouette import MIN_POINTS, gzu_order_check, image_noise, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
            "checks_before", "control_marks_check", "gzu_order", "mark_errors", "marks_at_command", "marks_moved_back",
-           "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm"]
+           "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm",
+           "same_view_check"]
 
 K_SIGMA = 4.0
 """Refusal level of the position checks, in σ of the prediction (σ: the RMS radius of a horizontal
@@ -201,6 +203,47 @@ def changed_area_check(ref: np.ndarray, ctl: np.ndarray, grow_px: int, min_area_
                                     "method's own minimum inside the GZU region)", evidence=ev, files=files)
 
 
+def differs_mask(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(H, W) bool: where ``b`` differs from ``a`` beyond 6σ of the noise of their 3 × 3 mean
+    difference, after a global gain and offset (another exposure); σ from each image's own noise
+    (:func:`.silhouette.image_noise`), not from the difference (which a wholly different image
+    would inflate)."""
+    a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    r, c = a64.ravel()[::7], b64.ravel()[::7]
+    gain, bias = np.polyfit(r, c, 1) if float(np.std(r)) > 0 else (1.0, 0.0)
+    d = cv2.blur((b64 - (gain * a64 + bias)).astype(np.float32), (3, 3))
+    sigma = math.hypot(gain * image_noise(a64), image_noise(b64)) / 3.0
+    return np.asarray(np.abs(d) > 6.0 * max(sigma, 1e-4))
+
+
+def same_view_check(ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, files: Sequence[str],
+                    background_file: str) -> CheckRec:
+    """``align_lazma.same_view``: the fraction of the image that differs between the reference and
+    the control image, at most twice the arm's silhouette (the smaller of the two images' areas
+    that differ from ``background``, the survey's left image: the same fixed camera, arm stowed).
+
+    Between two images of one session only the arm (and its shadow) changes, so what changes
+    is the arm's in one of them; an image of another session (another terrain, another rig, another
+    pointing) differs from the other nearly everywhere. The evidence names the image that differs
+    more from the background."""
+    name = "align_lazma.same_view"
+    what = (f"the image area that differs between the reference and the control image against the arm's silhouette "
+            f"in them (where they differ from {background_file})")
+    if background is None or background.shape != ref.shape:
+        return skipped(name, what, "fraction", f"{background_file} not found or of another size", files)
+    changed = float(differs_mask(ref, ctl).mean())
+    arm_ref, arm_ctl = float(differs_mask(background, ref).mean()), float(differs_mask(background, ctl).mean())
+    thr = 2.0 * min(arm_ref, arm_ctl)
+    odd = files[1] if arm_ctl > arm_ref else files[0]
+    ev = (f"{changed:.0%} of the image differs between {files[0]} and {files[1]}, where the arm covers "
+          f"{arm_ref:.0%} and {arm_ctl:.0%} of them (against {background_file}): is {odd} of another session or "
+          f"another camera pointing?")
+    return at_most(name, what, changed, thr, "fraction",
+                   threshold_basis=f"what changes between the images is the arm's in one of them: twice the smaller "
+                                   f"arm silhouette (the images' difference from {background_file} beyond 6σ of "
+                                   "their noise)", evidence=ev, files=files)
+
+
 def control_marks_check(ctl: MarkPositions, ref_at_control: MarkPositions, sigma_mm: float,
                         files: Sequence[str]) -> CheckRec:
     """``align_lazma.control_marks``: the arm marks in the control image against where
@@ -341,19 +384,17 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
 def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, seen: MarksSeen,
               rig: Rig, reg: Registration, files: Sequence[str], why_not: str = "") -> CheckRec:
     """``align_lazma.gzu_order`` (:mod:`.silhouette`): which image shows the GZU where the control
-    command puts it, from the GZU's own top-face points and silhouette (no marks, no GZU size).
+    command puts it, from the half-turn symmetry of the GZU's edges on its top-face plane (no
+    marks, no GZU size).
 
     Parameters
     ----------
     ref, ctl : (H, W) float images in [0, 1] (reference, control)
-    background : (H, W) float image in [0, 1], the survey's left image (None: ``why_not`` says why)
+    background : the survey's left image, or None; not needed by the figure (it is kept in the
+        signature for the stage; ``why_not`` is not used either)
     """
     marks = bool(seen.control)
     used = sol.fit.used
-    if background is None or background.shape != ref.shape:
-        why = why_not or f"the survey's left image is {None if background is None else background.shape}, " \
-                         f"not {ref.shape}"
-        return gzu_order_check(None, seen.sigma_mm, marks, files, why)
     if int(used.sum()) < MIN_POINTS:
         return gzu_order_check(None, seen.sigma_mm, marks, files,
                                f"{int(used.sum())} GZU points on its top face (< {MIN_POINTS})")
@@ -363,12 +404,10 @@ def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: 
     def uv_of(xy: np.ndarray) -> np.ndarray:
         return rig.left.project(to_cam.apply(np.column_stack([xy, np.full(len(xy), z)])), rig.osk_to_left)
 
-    uv_r, uv_c = sol.uv_ref[used], sol.uv_ctl[used]
-    fig = order_figures(arm_evidence(ref, background, sol.search.region, uv_r),
-                        arm_evidence(ctl, background, sol.search.region, uv_c), uv_of,
-                        backproject_to_plane(uv_r, rig, reg, z)[:, :2], backproject_to_plane(uv_c, rig, reg, z)[:, :2],
-                        sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2],
-                        sol.search.px_per_mm)
+    camera = (reg.osk_to_oskm @ rig.osk_to_left.inverse()).t[:2]
+    fig = order_figures(ref, ctl, uv_of, backproject_to_plane(sol.uv_ctl[used], rig, reg, z)[:, :2],
+                        sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2], camera,
+                        seen.sigma_mm)
     return gzu_order_check(fig, seen.sigma_mm, marks, files)
 
 

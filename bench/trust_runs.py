@@ -105,13 +105,46 @@ def run_one(name: str) -> dict[str, Any]:
     e = subprocess.run([sys.executable, "-m", "pipeline", "evaluate", str(session)], cwd=ROOT, env=env,
                        capture_output=True, text=True)
     if e.returncode == 0 and r.returncode == 0:
-        res["targets"] = target_ratios(out)
-        ratios = [t["ratio"] for t in res["targets"] if t["ratio"] is not None]
-        res["max_ratio"] = max(ratios) if ratios else None
-        res["n_over_1"] = sum(1 for x in ratios if x > 1.0)
+        _score(out, res)
+        res["picks"] = pick_rows(session)
     else:
         res["evaluate_error"] = (e.stderr.strip().splitlines() or [""])[-1]
     return res
+
+
+def retarget_one(name: str, res: dict[str, Any]) -> dict[str, Any]:
+    """Rerun ``compute_targets`` alone (``--only compute_targets --force``) on the session's copy
+    left by :func:`run_one` (``.cache/bench_runs/trust-NAME``, its other outputs kept) and score it
+    again: the commands' miss / stated 3σ and the refined picks against truth after a change of
+    the targets' code only."""
+    from sessions import WORK
+    session = WORK / f"trust-{name}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(session), "--only", "compute_targets", "--force"],
+                       cwd=ROOT, env=env, capture_output=True, text=True)
+    res = dict(res, retarget_exit=r.returncode)
+    e = subprocess.run([sys.executable, "-m", "pipeline", "evaluate", str(session)], cwd=ROOT, env=env,
+                       capture_output=True, text=True)
+    if r.returncode == 0 and e.returncode == 0:
+        _score(session / "out", res)
+        res["picks"] = pick_rows(session)
+    return res
+
+
+def _score(out: Path, res: dict[str, Any]) -> None:
+    res["targets"] = target_ratios(out)
+    ratios = [t["ratio"] for t in res["targets"] if t["ratio"] is not None]
+    res["max_ratio"] = max(ratios) if ratios else None
+    res["n_over_1"] = sum(1 for x in ratios if x > 1.0)
+
+
+def pick_rows(session: Path) -> list[dict[str, Any]]:
+    """The refined picks against truth (``bench/trust_picks.py``); [] when it cannot run."""
+    from trust_picks import analyse
+    try:
+        return analyse(session)
+    except (OSError, KeyError, ValueError) as exc:
+        return [{"error": str(exc)}]
 
 
 def summary(res: dict[str, Any]) -> dict[str, Any]:
@@ -180,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("names", nargs="*")
     ap.add_argument("--json", type=Path, default=ROOT / ".cache" / "trust_runs.json")
+    ap.add_argument("--retarget", action="store_true",
+                    help="rerun compute_targets alone on the copies of an earlier run (--json) and score again")
     ap.add_argument("--tables", nargs="+", type=Path, metavar="JSON",
                     help="print the markdown tables of these result files (merged) and exit")
     a = ap.parse_args(argv)
@@ -189,10 +224,10 @@ def main(argv: list[str] | None = None) -> int:
             merged.update(json.loads(p.read_text()))
         print(tables(merged))
         return 0
-    names = a.names or list(SESSIONS)
     done: dict[str, Any] = json.loads(a.json.read_text()) if a.json.exists() else {}
+    names = a.names or (list(done) if a.retarget else list(SESSIONS))
     for n in names:
-        done[n] = run_one(n)
+        done[n] = retarget_one(n, done[n]) if a.retarget else run_one(n)
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(done, indent=1))
         print(json.dumps({n: summary(done[n])}), flush=True)

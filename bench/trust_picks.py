@@ -1,6 +1,7 @@
 """Refined operator picks against the simulator's truth (issue 20: the refined pick's σ).
 
 ``python bench/trust_picks.py SESSION [SESSION ...] [--json FILE]``
+``python bench/trust_picks.py --true-rig RENDER [RENDER ...] [--json FILE]``
 
 For each pick target of a session that has run (``out/targets.json``) and has ``truth/``:
 
@@ -12,6 +13,12 @@ For each pick target of a session that has run (``out/targets.json``) and has ``
 * the ZNCC curve along the epipolar curve around the refined pick (the pipeline's patch and
   warp): its peak curvature and the σ a curvature-based estimate would give;
 * the aperture of the left patch: the share of its squared gradient along the epipolar tangent.
+
+With ``--true-rig`` (no pipeline run needed: a rendered session is enough) every pick of
+``picks.csv`` with a true point (targets and the manual picks) is refined with the pipeline's
+``refine_right_pick`` on the true rig, and its error along the curve is divided by the stated σ,
+by the σ without its warp-disagreement part (``Refinement.model_sigma_px``: the σ before it was
+added) and by the affine-only fit's σ; printed: RMS and max of each per session and in all.
 
 Reads ``truth/`` (an evaluation tool; stages never do).
 """
@@ -35,7 +42,6 @@ from pipeline.photogrammetry.geometry import Camera, Transform  # noqa: E402
 from pipeline.photogrammetry.rig import Rig, load_registration, load_rig  # noqa: E402
 from pipeline.photogrammetry.targets import epipolar_curve, refine_right_pick  # noqa: E402
 from pipeline.qa.evaluate import _bilinear, read_truth_dem  # noqa: E402
-
 
 VARIANTS: dict[str, dict[str, Any]] = {"affine": {"second_order": False}, "r10": {"r": 10},
                                        "r10_affine": {"r": 10, "second_order": False}}
@@ -171,14 +177,67 @@ def analyse(session: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def true_rig_errors(session: Path, radius_1024: float = 7.0) -> list[dict[str, Any]]:
+    """Every pick with a true point, refined on the true rig (the pipeline's defaults: patch radius
+    7 px at 1024² scaled with the width, search ±5 px, NCC ≥ 0.6, floor 0.03 px, OSKM +Z plane):
+    error along the curve (px) and the σ's it is compared with."""
+    truth = json.loads((session / "truth" / "truth.json").read_text())
+    trig, o2m = true_rig(truth)
+    dem, meta = read_truth_dem(session / "truth")
+    L_img, R_img = read_gray(session / "survey" / "left.png"), read_gray(session / "survey" / "right.png")
+    up = o2m.R.T @ np.array([0.0, 0.0, 1.0])
+    r = max(3, int(round(radius_1024 * trig.left.width / 1024)))
+    rows = []
+    with open(session / "survey" / "picks.csv") as fh:
+        picks = list(csv.DictReader(fh))
+    for p in picks:
+        src = truth["targets"].get(p["id"]) or truth.get("manual", {}).get(p["id"])
+        if src is None:
+            continue
+        uvl = np.array([float(p["x_left"]), float(p["y_left"])])
+        uvr = np.array([float(p["x_right"]), float(p["y_right"])])
+        Xt = o2m.inverse().apply(np.asarray(src["xyz_oskm"], float)[None])[0]
+        rt = trig.right.project(surface_point(uvl, trig, o2m, dem, meta, Xt)[None], trig.osk_to_right)[0]
+        row: dict[str, Any] = {"session": session.name, "id": p["id"]}
+        for name, so in (("pipeline", True), ("affine", False)):
+            rf = refine_right_pick(L_img, R_img, uvl, uvr, trig, r, 5.0, 0.6, 0.03, up, second_order=so)
+            if rf.ok:
+                row[name] = {"along_px": float((rf.uv_right - rt) @ rf.tangent), "sigma_px": rf.sigma_px,
+                             "fit_sigma_px": math.sqrt(max(rf.sigma_px ** 2 - rf.model_sigma_px ** 2, 0.0)),
+                             "ncc": rf.ncc}
+        rows.append(row)
+    return rows
+
+
+def _z_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"picks": len(rows)}
+    for label, name, key in (("stated σ", "pipeline", "sigma_px"), ("fit σ only (before)", "pipeline", "fit_sigma_px"),
+                             ("affine fit", "affine", "sigma_px")):
+        z = np.array([abs(r[name]["along_px"]) / r[name][key] for r in rows if name in r])
+        sig = np.array([r[name][key] for r in rows if name in r])
+        out[label] = {"n": int(z.size), "rms": float(np.sqrt(np.mean(z ** 2))) if z.size else None,
+                      "max": float(z.max()) if z.size else None, "over_3": int((z > 3).sum()),
+                      "median_sigma_px": float(np.median(sig)) if sig.size else None}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--true-rig", action="store_true", help="every pick of rendered sessions, on the true rig")
     a = ap.parse_args(argv)
+    if a.true_rig:
+        per = {s.name: true_rig_errors(s) for s in a.sessions}
+        stats = {**{k: _z_stats(v) for k, v in per.items()}, "all": _z_stats([r for v in per.values() for r in v])}
+        print(json.dumps(stats, indent=1))
+        if a.json:
+            a.json.write_text(json.dumps({"rows": per, "stats": stats}, indent=1))
+        return 0
     rows = [row for s in a.sessions for row in analyse(s)]
     keys = ["session", "id", "ncc", "sigma_px", "shift_px", "left_click_err_px", "raw_along_px", "refined_along_px",
-            "refined_across_px", "refined_z", "slide", "pred_slide_px", "zncc_curv_per_px2", "along_share", "eig_ratio", "err_mm", "normalized"]
+            "refined_across_px", "refined_z", "slide", "pred_slide_px", "zncc_curv_per_px2", "along_share",
+            "eig_ratio", "err_mm", "normalized"]
     print("\t".join(keys))
     for row in rows:
         print("\t".join(f"{row.get(k):.3f}" if isinstance(row.get(k), float) else str(row.get(k)) for k in keys))

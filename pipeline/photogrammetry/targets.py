@@ -160,6 +160,8 @@ class Refinement:
     affine: np.ndarray = field(default_factory=lambda: np.eye(2))
     mismatch: bool = False
     """True when the failure says the two picks do not show the same thing (no correlation)."""
+    model_sigma_px: float = 0.0
+    """The part of ``sigma_px`` from the warp models' disagreement (:func:`model_disagreement_px`)."""
 
 
 class _Spline:
@@ -220,6 +222,87 @@ def residual_correlation_factor(res: np.ndarray, max_rho: float = 0.9) -> float:
     return (1 + rx) / (1 - rx) * (1 + ry) / (1 - ry)
 
 
+@dataclass(frozen=True)
+class _Fit:
+    """One Gauss–Newton fit of the match along the curve (see :func:`refine_right_pick`)."""
+
+    s: float
+    sigma: float
+    """σ of s from the fit's residuals (correlation-inflated), without the floor, px."""
+    uv: np.ndarray
+    tangent: np.ndarray
+    affine: np.ndarray
+    ncc: float
+
+
+def _fit_along_curve(L: np.ndarray, off: np.ndarray, sample_r: _Spline, curve: EpipolarCurve, A: np.ndarray,
+                     s: float, r: int, search_px: float, second_order: bool) -> _Fit | None:
+    """Gauss–Newton on ``L ≈ a·R(c(s) + M·o [+ ½ oᵀ H o · t]) + b`` from arc length ``s`` and warp
+    ``A`` (``off``: the (P, 2) patch offsets of radius ``r``); None when it diverges."""
+    M = A.copy()
+    Hq = np.zeros(3)
+    # quadratic shape terms ½(h0·ox² + 2·h1·ox·oy + h2·oy²) along the tangent
+    Q = np.stack([0.5 * off[:, 0] ** 2, off[:, 0] * off[:, 1], 0.5 * off[:, 1] ** 2], axis=1)
+
+    def model(s: float, M: np.ndarray, Hq: np.ndarray):
+        c = curve.at(s)
+        t = curve.tangent(s)
+        pts = c + off @ M.T + np.outer(Q @ Hq, t)
+        Rv = sample_r(pts)
+        gx = sample_r(pts + [0.5, 0]) - sample_r(pts - [0.5, 0])
+        gy = sample_r(pts + [0, 0.5]) - sample_r(pts - [0, 0.5])
+        return c, t, Rv, gx, gy
+
+    def jacobian(t, Rv, gx, gy, a):
+        gt = a * (gx * t[0] + gy * t[1])
+        cols = [gt, a * gx * off[:, 0], a * gx * off[:, 1], a * gy * off[:, 0], a * gy * off[:, 1]]
+        if second_order:
+            cols += [gt * Q[:, 0], gt * Q[:, 1], gt * Q[:, 2]]
+        return np.stack(cols + [Rv, np.ones_like(Rv)], axis=1)
+
+    nq = 3 if second_order else 0
+    c, t, Rv, gx, gy = model(s, M, Hq)
+    a, b = np.linalg.lstsq(np.stack([Rv, np.ones_like(Rv)], axis=1), L, rcond=None)[0]
+    for _ in range(20):
+        res = L - (a * Rv + b)
+        J = jacobian(t, Rv, gx, gy, a)
+        dx = np.linalg.lstsq(J, res, rcond=None)[0]
+        s += dx[0]
+        M = M + dx[1:5].reshape(2, 2)
+        if second_order:
+            Hq = Hq + dx[5:8]
+        a += dx[5 + nq]
+        b += dx[6 + nq]
+        if abs(s) > search_px + 1 or not (0.5 < abs(np.linalg.det(M)) < 2.0) or \
+                float(np.max(np.abs(Q @ Hq))) > 0.5 * r:
+            return None
+        c, t, Rv, gx, gy = model(s, M, Hq)
+        if abs(dx[0]) < 1e-4:
+            break
+    res = L - (a * Rv + b)
+    J = jacobian(t, Rv, gx, gy, a)
+    cov = np.linalg.pinv(J.T @ J) * float(res @ res) / max(1, len(res) - J.shape[1])
+    cov *= residual_correlation_factor(res.reshape(2 * r + 1, 2 * r + 1))
+    return _Fit(float(s), math.sqrt(max(cov[0, 0], 0.0)), c, t, M, float(_zncc(L, Rv[None, :])[0]))
+
+
+def model_disagreement_px(fit: _Fit, other: _Fit | None) -> float:
+    """The part of two fits' disagreement about s that their noise does not explain (px):
+    ``sqrt(max(0, Δs² − |σ₁² − σ₂²|))``, 0 without the second fit.
+
+    Two estimates of s from the same patch, one of them with fewer shape parameters (the
+    affine warp inside the second-order one), differ under the noise alone by about
+    ``sqrt(σ_big² − σ_small²)`` (the difference of nested least-squares estimates; Hausman's
+    test); a larger difference is a model error the residuals do not show: the quadratic
+    terms fitting texture or noise instead of the surface's curvature on a small patch, or
+    the curvature biasing the affine fit. One patch cannot tell which, so the difference
+    beyond the noise is counted in the σ of the pick."""
+    if other is None:
+        return 0.0
+    d2 = (fit.s - other.s) ** 2 - abs(fit.sigma ** 2 - other.sigma ** 2)
+    return math.sqrt(max(0.0, d2))
+
+
 def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray,
                       rig: Rig, patch_radius_px: int, search_px: float, min_ncc: float,
                       sigma_floor_px: float, normal_osk: np.ndarray | None = None,
@@ -242,6 +325,12 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     moments), a bias that grows with the square of the patch size and that the residual σ
     does not show. The quadratic term removes that bias to second order, at the cost of a
     larger (and then honest) σ of s.
+
+    The pick is the second-order fit's; the affine fit is made beside it, and their
+    disagreement beyond what the noise explains (:func:`model_disagreement_px`) is added to
+    the σ in quadrature: on a 15 px patch the three quadratic terms can fit the texture as
+    well as the curvature, and the fit's own σ then misses errors of 3–7 σ (485 picks of 11
+    rendered sessions, ``bench/trust_picks.py``; gzu_sectors_small T01: 0.42 px off, σ 0.10).
     """
     uv_left = np.asarray(uv_left, float)
     uv_right = np.asarray(uv_right, float)
@@ -280,55 +369,15 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     y0, y1, y2 = score[k - 1], score[k], score[k + 1]
     den = y0 - 2 * y1 + y2
     s = ss[k] + (0.5 * 0.5 * (y0 - y2) / den if den < 0 else 0.0)
-    M = A.copy()
-    Hq = np.zeros(3)
-    # quadratic shape terms ½(h0·ox² + 2·h1·ox·oy + h2·oy²) along the tangent
-    Q = np.stack([0.5 * off[:, 0] ** 2, off[:, 0] * off[:, 1], 0.5 * off[:, 1] ** 2], axis=1)
-
-    def model(s: float, M: np.ndarray, Hq: np.ndarray):
-        c = curve.at(s)
-        t = curve.tangent(s)
-        pts = c + off @ M.T + np.outer(Q @ Hq, t)
-        Rv = sample_r(pts)
-        gx = sample_r(pts + [0.5, 0]) - sample_r(pts - [0.5, 0])
-        gy = sample_r(pts + [0, 0.5]) - sample_r(pts - [0, 0.5])
-        return c, t, Rv, gx, gy
-
-    def jacobian(t, Rv, gx, gy, a):
-        gt = a * (gx * t[0] + gy * t[1])
-        cols = [gt, a * gx * off[:, 0], a * gx * off[:, 1], a * gy * off[:, 0], a * gy * off[:, 1]]
-        if second_order:
-            cols += [gt * Q[:, 0], gt * Q[:, 1], gt * Q[:, 2]]
-        return np.stack(cols + [Rv, np.ones_like(Rv)], axis=1)
-
-    nq = 3 if second_order else 0
-    c, t, Rv, gx, gy = model(s, M, Hq)
-    a, b = np.linalg.lstsq(np.stack([Rv, np.ones_like(Rv)], axis=1), L, rcond=None)[0]
-    for _ in range(20):
-        res = L - (a * Rv + b)
-        J = jacobian(t, Rv, gx, gy, a)
-        dx = np.linalg.lstsq(J, res, rcond=None)[0]
-        s += dx[0]
-        M = M + dx[1:5].reshape(2, 2)
-        if second_order:
-            Hq = Hq + dx[5:8]
-        a += dx[5 + nq]
-        b += dx[6 + nq]
-        if abs(s) > search_px + 1 or not (0.5 < abs(np.linalg.det(M)) < 2.0) or \
-                float(np.max(np.abs(Q @ Hq))) > 0.5 * r:
-            return fail("sub-pixel fit diverged")
-        c, t, Rv, gx, gy = model(s, M, Hq)
-        if abs(dx[0]) < 1e-4:
-            break
-    res = L - (a * Rv + b)
-    J = jacobian(t, Rv, gx, gy, a)
-    cov = np.linalg.pinv(J.T @ J) * float(res @ res) / max(1, len(res) - J.shape[1])
-    cov *= residual_correlation_factor(res.reshape(2 * r + 1, 2 * r + 1))
-    sig = math.hypot(math.sqrt(max(cov[0, 0], 0.0)), sigma_floor_px)
-    ncc = float(_zncc(L, Rv[None, :])[0])
-    if ncc < min_ncc:
-        return fail(f"correlation {ncc:.2f} below {min_ncc:g} after the sub-pixel fit", True)
-    return Refinement(True, None, c, float(s), sig, ncc, t, M)
+    fit = _fit_along_curve(L, off, sample_r, curve, A, s, r, search_px, second_order)
+    if fit is None:
+        return fail("sub-pixel fit diverged")
+    other = _fit_along_curve(L, off, sample_r, curve, A, s, r, search_px, False) if second_order else None
+    model = model_disagreement_px(fit, other)
+    sig = math.sqrt(fit.sigma ** 2 + model ** 2 + sigma_floor_px ** 2)
+    if fit.ncc < min_ncc:
+        return fail(f"correlation {fit.ncc:.2f} below {min_ncc:g} after the sub-pixel fit", True)
+    return Refinement(True, None, fit.uv, fit.s, sig, fit.ncc, fit.tangent, fit.affine, model_sigma_px=model)
 
 
 def refined_pick_covariance(sigma_left_px: float, match: Refinement) -> tuple[np.ndarray, np.ndarray]:

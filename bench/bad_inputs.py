@@ -15,7 +15,11 @@ runs ``validate`` and ``run`` on it in subprocesses. Per case it records:
   ``run.json``, ``metrics.json``, ``report.html``, which every run rewrites);
 * whether a partial file was left: staging or temporary files, an unapplied commit journal,
   empty files, JSON that does not parse, PNGs that do not end whole;
-* whether anything outside ``out/`` was written.
+* whether anything outside ``out/`` was written;
+* for a case whose input the design sets aside (exit 0 with a warning naming it): the run scored
+  against the session's truth (``evaluate``, truth copied in last), every target within the
+  manifest's ``target_error_mm``, the LAZMA offset within ``lazma_error_mm``, and no command
+  beyond its own stated 3σ.
 
 The contract (SESSION_FORMAT.md, "Command line and exit codes"): exit 2 with one line
 ``error: <file or field>: <what is wrong>`` and no traceback for an invalid session or a
@@ -237,11 +241,48 @@ def run_case(case: Case, base: Path, good: Path, outputs: dict[str, list[str]]) 
         res["warnings"] = mj.get("warnings.count")
     except (OSError, ValueError, AttributeError):
         pass
+    if case.warns and r["code"] == 0 and root.is_dir():
+        res["accuracy"] = accuracy(root, base, case.out)
+        problems += res["accuracy"].pop("problems")
     if root.is_dir() and not root.is_symlink():
         shutil.rmtree(root)
     elif root.exists():
         root.unlink()
     return res
+
+
+def accuracy(root: Path, base: Path, out: str = "out") -> dict[str, Any]:
+    """For an input set aside (exit 0 with a warning): the run scored against the base session's
+    truth (copied in after every other check), and its figures against their goals: every target
+    within ``requirements.target_error_mm``, the LAZMA offset within ``lazma_error_mm``
+    (session.yaml), and no command beyond its own stated 3σ (issue 20)."""
+    import yaml
+    shutil.copytree(base / "truth", root / "truth", dirs_exist_ok=True)
+    e = _run(["evaluate", str(root)])
+    acc: dict[str, Any] = {"evaluate": e["code"], "problems": []}
+    if e["code"] != 0:
+        acc["problems"].append(f"evaluate exit {e['code']}: {e['last'][:80]}")
+        return acc
+    req = (yaml.safe_load((root / "session.yaml").read_text()) or {}).get("requirements", {})
+    ev = json.loads((root / out / "evaluation.json").read_text())
+    tg = ev.get("targets") or {}
+    acc["target_err_max_mm"] = tg.get("err_mm.max")
+    acc["lazma_miss_mm"] = (ev.get("lazma") or {}).get("miss_mm")
+    try:
+        est = json.loads((root / out / "targets.json").read_text()).get("targets", {})
+        ratios = [r["command_miss_mm"] / est[t]["placement_radius_3sigma_mm"]
+                  for t, r in (tg.get("per_target") or {}).items()
+                  if r.get("command_miss_mm") is not None and (est.get(t) or {}).get("placement_radius_3sigma_mm")]
+        acc["command_miss_over_3sigma_max"] = max(ratios) if ratios else None
+    except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+        acc["command_miss_over_3sigma_max"] = None
+    for key, goal, what in (("target_err_max_mm", req.get("target_error_mm"), "target error"),
+                            ("lazma_miss_mm", req.get("lazma_error_mm"), "LAZMA miss"),
+                            ("command_miss_over_3sigma_max", 1.0, "command miss / stated 3σ")):
+        v = acc.get(key)
+        if v is not None and goal is not None and v > goal:
+            acc["problems"].append(f"{what} {v:.2f} beyond its goal {goal:g}")
+    return acc
 
 
 def table(results: list[dict[str, Any]]) -> str:

@@ -286,19 +286,29 @@ def accuracy(root: Path, base: Path, out: str = "out") -> dict[str, Any]:
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    """Markdown: case, expected, validate exit, run exit, run's last line, problems."""
+    """Markdown: case, group, expected, validate and run exits, run's last line, problems (or ok;
+    for an input set aside, its scored figures), run seconds."""
     def cell(s: str) -> str:
         s = s.replace("|", "\\|")
         return s if len(s) <= 150 else s[:147] + "..."
-    rows = ["| case | expect | validate | run | run's last stderr line | problems |",
-            "| --- | --- | --- | --- | --- | --- |"]
+
+    def acc(r: dict[str, Any]) -> str:
+        a = r.get("accuracy")
+        if not a:
+            return ""
+        f = lambda k, fmt: "–" if a.get(k) is None else format(a[k], fmt)  # noqa: E731
+        return (f" (target max {f('target_err_max_mm', '.2f')} mm, LAZMA {f('lazma_miss_mm', '.2f')} mm, "
+                f"command miss / 3σ max {f('command_miss_over_3sigma_max', '.2f')})")
+    rows = ["| case | group | expect | validate | run | run's last stderr line (cut) | result | run s |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         tb = " (traceback)" if r["run"]["traceback"] or r["validate"]["traceback"] else ""
-        rows.append(f"| {cell(r['name'])} | {r['expect']} | {r['validate']['code']} | {r['run']['code']}{tb} | "
-                    f"`{cell(r['run']['last'])}` | {cell('; '.join(r['problems'])) or 'ok'} |")
+        rows.append(f"| {cell(r['name'])} | {r['group']} | {r['expect']} | {r['validate']['code']} | "
+                    f"{r['run']['code']}{tb} | `{cell(r['run']['last'])}` | "
+                    f"{cell('; '.join(r['problems'])) or 'ok'}{acc(r)} | {r['run']['seconds']} |")
     n_bad = sum(1 for r in results if r["problems"])
     rows.append("")
-    rows.append(f"{len(results)} cases, {len(results) - n_bad} without problems, {n_bad} with problems.")
+    rows.append(f"{len(results)} cases, {len(results) - n_bad} as expected, {n_bad} not.")
     return "\n".join(rows)
 
 

@@ -28,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -132,6 +134,9 @@ def retarget_one(name: str, res: dict[str, Any]) -> dict[str, Any]:
 
 
 def _score(out: Path, res: dict[str, Any]) -> None:
+    per = json.loads((out / "evaluation.json").read_text()).get("targets", {}).get("per_target", {})
+    res["normalized_picks"] = {t: r["normalized"] for t, r in per.items()
+                               if r.get("source") == "picks" and r.get("normalized") is not None}
     res["targets"] = target_ratios(out)
     ratios = [t["ratio"] for t in res["targets"] if t["ratio"] is not None]
     res["max_ratio"] = max(ratios) if ratios else None
@@ -179,6 +184,13 @@ def tables(done: dict[str, Any]) -> str:
             k = _closeness(ch)
             if k is not None and (g not in margins or k > margins[g][0]):
                 margins[g] = (k, ch["measured"], ch["threshold"], name)
+    z = [v for res in done.values() for v in (res.get("normalized_picks") or {}).values()]
+    ratios = [t["ratio"] for res in done.values() for t in res.get("targets", []) if t.get("ratio") is not None]
+    if z:
+        rows += ["", f"Pick targets' normalized error (evaluation.json, per degree of freedom): {len(z)} picks, "
+                 f"RMS {float(np.sqrt(np.mean(np.square(z)))):.2f}, max {max(z):.2f}. Commands: {len(ratios)}, "
+                 f"{sum(1 for x in ratios if x > 1)} beyond their stated 3σ, ratio max {max(ratios):.2f}, "
+                 f"mean {float(np.mean(ratios)):.2f}."]
     rows += ["", "| check (per position / pose: all of them) | records | sessions | pass | warn | "
              "fail (false refusal) | skipped | closest to its threshold: measured / threshold (session) |",
              "|---|---|---|---|---|---|---|---|"]
@@ -215,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=ROOT / ".cache" / "trust_runs.json")
     ap.add_argument("--retarget", action="store_true",
                     help="rerun compute_targets alone on the copies of an earlier run (--json) and score again")
+    ap.add_argument("--rescore", action="store_true",
+                    help="score the copies of an earlier run (--json) again from their out/, running nothing")
     ap.add_argument("--tables", nargs="+", type=Path, metavar="JSON",
                     help="print the markdown tables of these result files (merged) and exit")
     a = ap.parse_args(argv)
@@ -225,9 +239,14 @@ def main(argv: list[str] | None = None) -> int:
         print(tables(merged))
         return 0
     done: dict[str, Any] = json.loads(a.json.read_text()) if a.json.exists() else {}
-    names = a.names or (list(done) if a.retarget else list(SESSIONS))
+    names = a.names or (list(done) if a.retarget or a.rescore else list(SESSIONS))
     for n in names:
-        done[n] = retarget_one(n, done[n]) if a.retarget else run_one(n)
+        if a.rescore:
+            from sessions import WORK
+            _score(WORK / f"trust-{n}" / "out", done[n])
+            done[n]["picks"] = pick_rows(WORK / f"trust-{n}")
+        else:
+            done[n] = retarget_one(n, done[n]) if a.retarget else run_one(n)
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(done, indent=1))
         print(json.dumps({n: summary(done[n])}), flush=True)

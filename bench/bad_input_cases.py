@@ -326,7 +326,7 @@ def cases() -> list[Case]:
         "either", upfront=False)
     add("registration images all black", "stage", all_images(black, "registration"), "refuse", upfront=False)
     add("registration image of one pose noise", "stage", img("registration/pose_03/left.png", noise), "either",
-        upfront=False)
+        upfront=False, warns="pose_03")
     add("registration poses swapped", "stage", both(swap("registration/pose_01/left.png",
                                                          "registration/pose_02/left.png"),
                                                     swap("registration/pose_01/right.png",

@@ -28,6 +28,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -105,13 +107,49 @@ def run_one(name: str) -> dict[str, Any]:
     e = subprocess.run([sys.executable, "-m", "pipeline", "evaluate", str(session)], cwd=ROOT, env=env,
                        capture_output=True, text=True)
     if e.returncode == 0 and r.returncode == 0:
-        res["targets"] = target_ratios(out)
-        ratios = [t["ratio"] for t in res["targets"] if t["ratio"] is not None]
-        res["max_ratio"] = max(ratios) if ratios else None
-        res["n_over_1"] = sum(1 for x in ratios if x > 1.0)
+        _score(out, res)
+        res["picks"] = pick_rows(session)
     else:
         res["evaluate_error"] = (e.stderr.strip().splitlines() or [""])[-1]
     return res
+
+
+def retarget_one(name: str, res: dict[str, Any]) -> dict[str, Any]:
+    """Rerun ``compute_targets`` alone (``--only compute_targets --force``) on the session's copy
+    left by :func:`run_one` (``.cache/bench_runs/trust-NAME``, its other outputs kept) and score it
+    again: the commands' miss / stated 3σ and the refined picks against truth after a change of
+    the targets' code only."""
+    from sessions import WORK
+    session = WORK / f"trust-{name}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", str(session), "--only", "compute_targets", "--force"],
+                       cwd=ROOT, env=env, capture_output=True, text=True)
+    res = dict(res, retarget_exit=r.returncode)
+    e = subprocess.run([sys.executable, "-m", "pipeline", "evaluate", str(session)], cwd=ROOT, env=env,
+                       capture_output=True, text=True)
+    if r.returncode == 0 and e.returncode == 0:
+        _score(session / "out", res)
+        res["picks"] = pick_rows(session)
+    return res
+
+
+def _score(out: Path, res: dict[str, Any]) -> None:
+    per = json.loads((out / "evaluation.json").read_text()).get("targets", {}).get("per_target", {})
+    res["normalized_picks"] = {t: r["normalized"] for t, r in per.items()
+                               if r.get("source") == "picks" and r.get("normalized") is not None}
+    res["targets"] = target_ratios(out)
+    ratios = [t["ratio"] for t in res["targets"] if t["ratio"] is not None]
+    res["max_ratio"] = max(ratios) if ratios else None
+    res["n_over_1"] = sum(1 for x in ratios if x > 1.0)
+
+
+def pick_rows(session: Path) -> list[dict[str, Any]]:
+    """The refined picks against truth (``bench/trust_picks.py``); [] when it cannot run."""
+    from trust_picks import analyse
+    try:
+        return analyse(session)
+    except (OSError, KeyError, ValueError) as exc:
+        return [{"error": str(exc)}]
 
 
 def summary(res: dict[str, Any]) -> dict[str, Any]:
@@ -146,6 +184,13 @@ def tables(done: dict[str, Any]) -> str:
             k = _closeness(ch)
             if k is not None and (g not in margins or k > margins[g][0]):
                 margins[g] = (k, ch["measured"], ch["threshold"], name)
+    z = [v for res in done.values() for v in (res.get("normalized_picks") or {}).values()]
+    ratios = [t["ratio"] for res in done.values() for t in res.get("targets", []) if t.get("ratio") is not None]
+    if z:
+        rows += ["", f"Pick targets' normalized error (evaluation.json, per degree of freedom): {len(z)} picks, "
+                 f"RMS {float(np.sqrt(np.mean(np.square(z)))):.2f}, max {max(z):.2f}. Commands: {len(ratios)}, "
+                 f"{sum(1 for x in ratios if x > 1)} beyond their stated 3σ, ratio max {max(ratios):.2f}, "
+                 f"mean {float(np.mean(ratios)):.2f}."]
     rows += ["", "| check (per position / pose: all of them) | records | sessions | pass | warn | "
              "fail (false refusal) | skipped | closest to its threshold: measured / threshold (session) |",
              "|---|---|---|---|---|---|---|---|"]
@@ -180,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("names", nargs="*")
     ap.add_argument("--json", type=Path, default=ROOT / ".cache" / "trust_runs.json")
+    ap.add_argument("--retarget", action="store_true",
+                    help="rerun compute_targets alone on the copies of an earlier run (--json) and score again")
+    ap.add_argument("--rescore", action="store_true",
+                    help="score the copies of an earlier run (--json) again from their out/, running nothing")
     ap.add_argument("--tables", nargs="+", type=Path, metavar="JSON",
                     help="print the markdown tables of these result files (merged) and exit")
     a = ap.parse_args(argv)
@@ -189,10 +238,15 @@ def main(argv: list[str] | None = None) -> int:
             merged.update(json.loads(p.read_text()))
         print(tables(merged))
         return 0
-    names = a.names or list(SESSIONS)
     done: dict[str, Any] = json.loads(a.json.read_text()) if a.json.exists() else {}
+    names = a.names or (list(done) if a.retarget or a.rescore else list(SESSIONS))
     for n in names:
-        done[n] = run_one(n)
+        if a.rescore:
+            from sessions import WORK
+            _score(WORK / f"trust-{n}" / "out", done[n])
+            done[n]["picks"] = pick_rows(WORK / f"trust-{n}")
+        else:
+            done[n] = retarget_one(n, done[n]) if a.retarget else run_one(n)
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(done, indent=1))
         print(json.dumps({n: summary(done[n])}), flush=True)

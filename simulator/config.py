@@ -334,6 +334,10 @@ class Scene(_M):
     render_survey: bool = True
     render_lazma: bool = True
     registration_limit: int | None = None
+    calibration_images: bool = Field(True, description="false: the calibration truth (frames, marks) without "
+                                     "the images (a test that feeds the stages from truth; no valid session)")
+    registration_images: bool = Field(True, description="false: the registration truth (poses, marks) without "
+                                      "the images (as calibration_images)")
     history: HistoryCfg | None = Field(None, description="a session of a series (absent: a lone session)")
 
 

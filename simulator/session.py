@@ -5,6 +5,7 @@ Layout and keys follow ``shared/spec/SESSION_FORMAT.md`` (stereo-session/1).
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import logging
 import time
@@ -341,6 +342,31 @@ def _draw_truth(scene: Scene, seed: int, truth_seed: int | None = None) -> Sessi
     return SessionTruth(kin, control, (az_w, r_w), h)
 
 
+_SERIES_GROUND: dict[str, tuple[Terrain, dict[str, GroundBase]]] = {}
+"""The last series session's terrain and ground renders (by :func:`_camera_key`), in this process:
+the sessions of a series (``history`` scenes, bench/history_series.py) are rendered in turn, and one
+whose true terrain and camera equal the previous one's takes them from here (the same arrays the
+render would make: a ground render depends only on the key's inputs). A lone session keeps nothing."""
+_SERIES_BASES = 4
+"""At most this many ground renders kept (two sessions' two cameras; 33 MB each at 1024²)."""
+
+
+def _ground_key(sc: Scene, truth_seed: int) -> str:
+    """Hash of everything the terrain and the ground's objects and light depend on."""
+    parts = [sc.terrain.model_dump(mode="json"), [b.model_dump(mode="json") for b in sc.test_object.blobs],
+             sc.lazma.model_dump(mode="json"), sc.sun.model_dump(mode="json"),
+             sc.image.model_dump(mode="json"), int(truth_seed)]
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+def _camera_key(cam: Camera, c2w: Rigid) -> str:
+    """Hash of a true camera (intrinsics, distortion, pose in OSKM) as rendered."""
+    h = hashlib.sha256(repr((cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)).encode())
+    for a in (cam.dist, c2w.R, c2w.t):
+        h.update(np.ascontiguousarray(a, float).tobytes())
+    return h.hexdigest()
+
+
 def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
                    session_id: str | None = None) -> Path:
     """Render one complete session folder.
@@ -372,23 +398,41 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         st = SessionTruth(change_kinematics(st.kin, hist.change), st.control, st.window_command, st.control_height)
     light = Lighting(sun_direction(sc.sun.azimuth_deg, sc.sun.elevation_deg), sc.sun.irradiance, sc.sun.ambient)
     t0 = time.perf_counter()
-    terrain: Terrain = build_terrain(sc.terrain, rngmod.stream(truth_seed, "terrain"), sc.test_object.blobs)
+    gkey = _ground_key(sc, truth_seed)
+    terrain: Terrain
+    known: dict[str, GroundBase]
+    if hist is not None and gkey in _SERIES_GROUND:
+        terrain, known = _SERIES_GROUND[gkey]
+        log.info("terrain of the previous series session (the same true terrain)")
+    else:
+        terrain, known = build_terrain(sc.terrain, rngmod.stream(truth_seed, "terrain"), sc.test_object.blobs), {}
+        log.info("terrain built in %.1f s", time.perf_counter() - t0)
+        _SERIES_GROUND.clear()
+        if hist is not None:
+            _SERIES_GROUND[gkey] = (terrain, known)
     ground = [SceneObject("terrain", terrain.mesh(), terrain.albedo, smooth=True)]
     ground += lazma_objects(sc.lazma, sc.terrain.base_z_mm)
-    log.info("terrain built in %.1f s", time.perf_counter() - t0)
     s = sc.image.supersample
     cams = {"left": (rig.left, rig.left_to_oskm), "right": (rig.right, rig.right_to_oskm)}
 
     bases: dict[str, GroundBase] = {}
 
     def ground_base(side: str) -> GroundBase:
-        """The ground alone through one camera, rendered on first use (it stands still all session)."""
+        """The ground alone through one camera, rendered on first use (it stands still all session;
+        a series session takes it from the previous one when its true camera is the same)."""
         if side not in bases:
             cam, c2w = cams[side]
-            t1 = time.perf_counter()
-            bases[side] = render_ground(World(ground), light, cam, c2w, s, sc.image.row_chunk,
-                                        adaptive=sc.image.adaptive, contrast=sc.image.edge_contrast)
-            log.info("rendered the ground through the %s camera in %.1f s", side, time.perf_counter() - t1)
+            ck = _camera_key(cam, c2w)
+            if ck in known:
+                log.info("the ground through the %s camera from the previous series session", side)
+            else:
+                t1 = time.perf_counter()
+                known[ck] = render_ground(World(ground), light, cam, c2w, s, sc.image.row_chunk,
+                                          adaptive=sc.image.adaptive, contrast=sc.image.edge_contrast)
+                log.info("rendered the ground through the %s camera in %.1f s", side, time.perf_counter() - t1)
+                while len(known) > _SERIES_BASES:
+                    known.pop(next(iter(known)))
+            bases[side] = known[ck]
         return bases[side]
 
     def shoot(world: World, parts: list[SceneObject], names: dict[str, str]) -> None:
@@ -417,7 +461,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         frames[f"{pos}_to_osk"] = (osk_to_oskm.inv() @ p2w).named(pos, "osk")
         parts = board_objects(sc.test_object, p2w)
         world = World(ground + parts)
-        shoot(world, parts, pair(f"calibration/{pos}"))
+        if sc.calibration_images:
+            shoot(world, parts, pair(f"calibration/{pos}"))
         for side, (cam, c2w) in cams.items():
             rows = dot_marks(world, sc, p2w, cam, c2w)
             _write_csv(out / "truth" / "marks" / f"calibration/{pos}/{side}.png.csv",
@@ -428,7 +473,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         G = actual_gzu_point(pose, st.kin)
         parts, p2o = arm_objects(sc.manipulator, pose.az_deg, G, seed)
         world = World(ground + parts)
-        shoot(world, parts, pair(f"registration/{pose.name}"))
+        if sc.registration_images:
+            shoot(world, parts, pair(f"registration/{pose.name}"))
         for side, (cam, c2w) in cams.items():
             rows = arm_marks(world, sc, p2o, cam, c2w)
             _write_csv(out / "truth" / "marks" / f"registration/{pose.name}/{side}.png.csv",

@@ -31,10 +31,16 @@ evaluate: setup
 # the suite on TEST_WORKERS processes (pytest-xdist), one test file per worker at a time, so a
 # module's rendered sessions are made once; renders and working copies are locked (tests/conftest.py).
 # --no-loadscope-reorder keeps tests/conftest.py's order (the longest files first) instead of
-# xdist's (the files with the most tests first).
+# xdist's (the files with the most tests first). The lint runs beside the tests (niced: it takes
+# the core a worker leaves idle, mypy is one process), its output printed after theirs; either
+# failing fails `make test`.
 TEST_WORKERS ?= 2
-test: setup lint
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=10 tests
+test: setup
+	@mkdir -p .cache; nice -n 5 $(MAKE) --no-print-directory lint > .cache/lint.log 2>&1 & lint=$$!; \
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=10 tests; rc=$$?; \
+	wait $$lint; lrc=$$?; echo "--- make lint (beside the tests)"; cat .cache/lint.log; \
+	if [ $$lrc -ne 0 ]; then echo "make test: lint failed (exit $$lrc)"; fi; \
+	[ $$rc -eq 0 ] && [ $$lrc -eq 0 ]
 
 # the style, the types and the layer rules (pyproject.toml); part of `make test`
 lint: setup

@@ -108,11 +108,33 @@ LOCKS = ROOT / ".cache" / "locks"
 """Lock files: the test workers (``pytest -n``) render a scene and make a working copy in turn."""
 
 
-def rendered(scene: str) -> Path:
+TRUTH_ONLY_SCENES = ROOT / ".cache" / "truth_only_scenes"
+"""Scene files written by :func:`rendered` with ``truth_only``."""
+
+
+def rendered(scene: str, truth_only: bool = False) -> Path:
     """A rendered scene (``simulator.ensure_session``), rendered by one test worker at a time:
-    the others wait and take it from the render cache."""
+    the others wait and take it from the render cache.
+
+    ``truth_only``: the scene (a path) rendered without its calibration and registration images
+    (``calibration_images`` / ``registration_images`` false: their truth, marks and poses, is
+    written), for the tests that feed the stages from truth (``test_register_arm.feed``,
+    ``test_build_dem.write_true_geometry``) and read only the survey and LAZMA images; such a
+    session loads with ``load_session(root, check_images=False)``. Every other file is the same,
+    byte for byte, as the full render's (tests/simulator/test_series_ground.py)."""
     from simulator import ensure_session
-    with file_lock(LOCKS / f"render-{Path(scene).stem}.lock"):
+    stem = Path(scene).stem
+    if truth_only:
+        data = yaml.safe_load(Path(scene).read_text())
+        data.update(calibration_images=False, registration_images=False)
+        text = yaml.safe_dump(data, sort_keys=False)
+        with file_lock(LOCKS / f"scene-{stem}-truth_only.lock"):
+            p = TRUTH_ONLY_SCENES / f"{stem}.yaml"
+            if not p.is_file() or p.read_text() != text:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.write_text(text)
+        scene, stem = str(p), f"{stem}-truth_only"
+    with file_lock(LOCKS / f"render-{stem}.lock"):
         return Path(ensure_session(scene))
 
 

@@ -106,7 +106,7 @@ def test_control_at_another_command_refused(fed_small: Path, bench_small_session
 def test_control_of_another_session_refused(fed_small: Path, bench_small_session: Path, tmp_path: Path):
     """The control image of another session (gzu_checker_small, the arm at its own control
     command) in bench_small: exit 2 naming both files."""
-    other = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"))
+    other = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"), truth_only=True)
     sess = session_copy(bench_small_session, tmp_path / "s")
     shutil.copy(other / CTL, sess / CTL)
     e = _refused(fed_small, sess, tmp_path)
@@ -117,7 +117,7 @@ def test_reference_of_another_session_refused(fed_small: Path, bench_small_sessi
     """The reference image of another session (gzu_checker_small) in bench_small: the alignment
     runs (before: exit 0, verdict pass, a final command 5.6 mm off), the arm marks of the reference
     image are not where the measured GZU motion carries the control image's: exit 2 naming both files."""
-    other = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"))
+    other = rendered(str(ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"), truth_only=True)
     sess = session_copy(bench_small_session, tmp_path / "s")
     shutil.copy(other / REF, sess / REF)
     e = _refused(fed_small, sess, tmp_path)
@@ -143,7 +143,7 @@ def test_swapped_exit_2_cli(sample_run: Path, tmp_path: Path):
 
 @pytest.fixture(scope="module", params=VARIANTS)
 def variant_fed(request, tmp_path_factory):
-    sess = rendered(str(ROOT / "tests" / "scenes" / f"{request.param}.yaml"))
+    sess = rendered(str(ROOT / "tests" / "scenes" / f"{request.param}.yaml"), truth_only=True)
     out = feed(sess, tmp_path_factory.mktemp(f"fed_c_{request.param}") / "out")
     run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
     return request.param, sess, out

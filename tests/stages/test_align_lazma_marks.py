@@ -28,7 +28,7 @@ CHECKS = ("align_lazma.marks_vs_points", "align_lazma.methods_agree", "align_laz
 
 @pytest.fixture(scope="module", params=SCENES)
 def sectors(request, tmp_path_factory):
-    sess = rendered(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml"))
+    sess = rendered(str(ROOT / "bench" / "scenes" / f"{request.param}.yaml"), truth_only=True)
     out = feed(sess, tmp_path_factory.mktemp(f"fed_{request.param}") / "out")
     res = run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
     return request.param, sess, out, res

@@ -45,7 +45,7 @@ def _swap(s: Path) -> None:
 
 @pytest.fixture(scope="module")
 def nomarks(tmp_path_factory):
-    sess = rendered(str(SCENE))
+    sess = rendered(str(SCENE), truth_only=True)
     tmp = tmp_path_factory.mktemp("nomarks")
     out = feed(sess, tmp / "fed")
     good = tmp / "good"

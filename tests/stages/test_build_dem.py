@@ -272,9 +272,9 @@ def test_no_wall_top_blunder_at_occlusion_edges(tmp_path: Path):
     disparity into the edge of the hole that the left–right check leaves behind the wall; before
     the edges of the disparity map's large holes were dropped, cell (8, 10) had the top of a wall
     where the truth has its foot (164 mm off, σ 2 mm), and gzu_stem_small had 13 such cells."""
-    root = rendered(str(ROOT / "tests" / "scenes" / "gzu_checker_768.yaml"))
+    root = rendered(str(ROOT / "tests" / "scenes" / "gzu_checker_768.yaml"), truth_only=True)
     geom = write_true_geometry(root, tmp_path / "geometry")
-    build_dem.run(make_ctx(load_session(root), geom, tmp_path / "out"))
+    build_dem.run(make_ctx(load_session(root, check_images=False), geom, tmp_path / "out"))
     score = score_dem(tmp_path / "out", root / "truth", read_json(root / "truth" / "truth.json"))
     assert score["abs_err_mm.max"] <= 30.0, score
     assert score["completeness"] >= 0.97, score

@@ -46,10 +46,18 @@ def _turned(img: np.ndarray, K: np.ndarray, axis, deg: float) -> np.ndarray:
     return cv2.warpPerspective(img, H, img.shape[::-1], flags=cv2.INTER_LINEAR)
 
 
+OTHER = ROOT / "bench" / "scenes" / "gzu_nomarks_small.yaml"
+"""Another session of bench_small's geometry, lens and bit depth (seed 11: another terrain and rig
+errors; the LAZMA tests' render, tests/stages/test_align_lazma_order.py, so no render of its own)."""
+
+
+def _other_session() -> Path:
+    return rendered(str(OTHER), truth_only=True)
+
+
 def _other_session_right() -> np.ndarray:
-    """survey/right.png of bench_small rendered at another seed (another terrain and rig errors)."""
-    from simulator import ensure_session
-    return cv2.imread(str(Path(ensure_session("bench_small", seed=2)) / "survey" / "right.png"), cv2.IMREAD_UNCHANGED)
+    """survey/right.png of another session (:data:`OTHER`)."""
+    return cv2.imread(str(_other_session() / "survey" / "right.png"), cv2.IMREAD_UNCHANGED)
 
 
 CASES = {
@@ -140,12 +148,12 @@ def test_picks_that_disagree_warn_and_most_refuse(dem_run, tmp_path: Path):  # n
 
 
 def test_picks_of_another_session_are_refused(dem_run, tmp_path: Path):  # noqa: F811
-    """bench_small's survey pair with the picks.csv of bench_small at seed 2 (another terrain and rig):
-    their rays miss each other (measured: all 45, median 9.1 mm) → InputFileError naming survey/picks.csv."""
-    from simulator import ensure_session
+    """bench_small's survey pair with the picks.csv of another session (:data:`OTHER`: another terrain
+    and rig): their rays miss each other (measured: all 45, median 12.2 mm; with bench_small at seed 2,
+    all 45, median 9.1 mm) → InputFileError naming survey/picks.csv."""
     _, _, session = dem_run
     s2 = _copy_survey(session, tmp_path / "s")
-    shutil.copyfile(Path(ensure_session("bench_small", seed=2)) / "survey/picks.csv", s2.root / "survey/picks.csv")
+    shutil.copyfile(_other_session() / "survey/picks.csv", s2.root / "survey/picks.csv")
     with pytest.raises(InputFileError) as ei:
         build_dem.run(make_ctx(s2, _geometry(dem_run), tmp_path / "out"))
     assert ei.value.where == "survey/picks.csv" and "build_dem.picks_rays" in ei.value.what
@@ -156,9 +164,9 @@ def test_picks_of_another_session_are_refused(dem_run, tmp_path: Path):  # noqa:
 def test_no_false_refusal_on_low_texture(scene, tmp_path: Path):
     """A hard good session for the pair check, low texture at 512 px (measured on lowtex10_512: 0.973
     consistent, rows 0.26 px against 1.04, 0.13 reversed against 0.5): every check passes."""
-    root = rendered(str(ROOT / "bench" / "scenes" / f"{scene}.yaml"))
+    root = rendered(str(ROOT / "bench" / "scenes" / f"{scene}.yaml"), truth_only=True)
     geom = write_true_geometry(root, tmp_path / "geometry")
-    build_dem.run(make_ctx(load_session(root), geom, tmp_path / "out"))
+    build_dem.run(make_ctx(load_session(root, check_images=False), geom, tmp_path / "out"))
     checks = json.loads((tmp_path / "out/dem/dem.json").read_text())["checks"]
     assert [c["result"] for c in checks] == ["pass"] * len(CHECKS), checks
 

@@ -32,14 +32,14 @@ BOX_TOP_Z = -600.0
 @pytest.fixture(scope="module")
 def lowtex(tmp_path_factory) -> Path:
     """The rendered low-texture session (rendered once, then taken from the render cache)."""
-    return rendered(str(SCENE))
+    return rendered(str(SCENE), truth_only=True)
 
 
 def _run(session_root: Path, work: Path, **params) -> tuple[dict, np.ndarray, np.ndarray]:
     """build_dem with the true geometry and ``params``: the DEM score, heights and true heights."""
     geom = write_true_geometry(session_root, work / "geometry")
     out = work / "out"
-    build_dem.run(make_ctx(load_session(session_root), geom, out, build_dem.Params(**params)))
+    build_dem.run(make_ctx(load_session(session_root, check_images=False), geom, out, build_dem.Params(**params)))
     truth = json.loads((session_root / "truth" / "truth.json").read_text())
     zt, _ = truth_on_grid(out, session_root)
     z = read_dem_raster(out / "dem" / "dem.tif", read_json(out / "dem" / "dem.json"))

@@ -36,7 +36,7 @@ VARIANTS = {
 
 @pytest.fixture(scope="module", params=sorted(VARIANTS))
 def lens_variant(request, tmp_path_factory):
-    sess = rendered(str(ROOT / "tests" / "scenes" / f"{request.param}.yaml"))
+    sess = rendered(str(ROOT / "tests" / "scenes" / f"{request.param}.yaml"), truth_only=True)
     out = feed(sess, tmp_path_factory.mktemp(f"fed_{request.param}") / "out")
     res = run_stage("align_lazma", sess, out, INPUTS, ["lazma"])
     return request.param, sess, out, res

@@ -45,6 +45,17 @@ def _pool() -> Executor | None:
     return pool
 
 
+def _stop(pool: Executor) -> None:
+    """Shut the worker down; one still busy after 2 s (its sections were drawn here after a
+    timeout) is terminated, so that the run's exit does not wait for it."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.join(timeout=2.0)
+        if proc.is_alive():
+            proc.terminate()
+
+
 def run(ctx: StageContext) -> StageResult:
     pool = _pool()
     try:
@@ -56,7 +67,7 @@ def run(ctx: StageContext) -> StageResult:
         problems = write_report(ctx.session, ctx.inputs, out, opts, pool)
     finally:
         if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+            _stop(pool)
     size = out.stat().st_size
     ctx.log.info("render_report: %s (%.2f MB, %d problems)", out.name, size / 1e6, len(problems))
     return StageResult(metrics={"report_mb": size / 1e6, "problems": float(len(problems))},

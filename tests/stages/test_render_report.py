@@ -142,6 +142,33 @@ def test_sections_drawn_in_another_process_are_the_same(full):
     assert problems_beside == problems == []
 
 
+def test_sections_not_back_in_time_are_drawn_here(full, monkeypatch):
+    """A worker that does not answer in CHILD_TIMEOUT_S: its sections are drawn in this process
+    (the same page), and the stage's shutdown does not wait for the worker."""
+    import multiprocessing
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    import pipeline.qa.report as report
+    from stages.render_report import _stop
+
+    root = full[0].parents[2]
+    session, inputs = load_session(root, check_images=False), report_inputs(root)
+    alone, _ = report.render_report(session, inputs)
+    monkeypatch.setattr(report, "CHILD_TIMEOUT_S", 1e-3)
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
+    pool.submit(time.sleep, 30)          # the worker is busy: the sections cannot come back in time
+    try:
+        late, problems = report.render_report(session, inputs, pool=pool)
+    finally:
+        t0 = time.perf_counter()
+        _stop(pool)
+        stopped = time.perf_counter() - t0
+    assert _page(late) == _page(alone)
+    assert problems == []
+    assert stopped < 10.0, stopped
+
+
 def test_section_stages_come_from_the_pipeline(full):
     """Each section names the stages that write what it shows, as configs/pipeline.yaml declares them."""
     html = full[0].read_text()

@@ -51,6 +51,11 @@ CHILD_SECTIONS = ("section_dem", "section_lazma", "section_targets")
 of the figures' time (matplotlib holds the GIL, so threads alone do not share its work)."""
 
 
+CHILD_TIMEOUT_S = 300.0
+"""Longest wait for the other process's sections (a few seconds at 2048² on an idle machine)
+before they are drawn here instead."""
+
+
 def _build(fn: Callable[[Ctx], Section], ctx: Ctx) -> Section:
     """One section; a builder that raises yields a section that says so (the page is still written)."""
     try:
@@ -103,10 +108,11 @@ def build_sections(ctx: Ctx, threads: int | None = None, pool: Executor | None =
         done = {fn.__name__: _build(fn, ctx) for fn in here}
     if away is not None:
         try:
-            secs, problems = away.result()
+            secs, problems = away.result(timeout=CHILD_TIMEOUT_S)
             done.update(zip(names, secs))
             ctx.src.problems.extend(p for p in problems if p not in ctx.src.problems)
-        except Exception:        # the other process failed (killed, out of memory): draw them here
+        except Exception:        # the other process failed (killed, out of memory, hung): draw them here
+            away.cancel()
             done.update((fn.__name__, _build(fn, ctx)) for fn in BUILDERS if fn.__name__ in names)
     built = [done[fn.__name__] for fn in builders]
     out = []

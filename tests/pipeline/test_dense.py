@@ -480,17 +480,19 @@ def test_mesh_ply_reads_back_with_open3d(tmp_path):
 
 
 def test_matching_only_the_rows_that_see_the_grid_keeps_the_dem(pair):
-    """The rows matched are those that see the grid (``DemParams.grid_rows_margin_px``): on the
-    synthetic scene at 512 px fewer rows than the image's, and against every row the same errors
-    against the true surface (RMSE within 0.1 mm), completeness within 1 %; the disparity map is
-    returned at the full rectified size, unknown outside those rows."""
+    """The rows matched are the bands that hold the rows seeing the grid
+    (``DemParams.grid_rows_margin_px``; bands of 64 rows here): on the synthetic scene at 512 px
+    fewer rows than the image's, each band matched as with every row, so the same heights (all
+    within 0.01 mm; the rest of the chain sees the rows near the cut differently) and the same
+    completeness; the disparity map is returned at the full rectified size, unknown outside
+    those rows."""
     from pipeline.photogrammetry.dem.survey import grid_rows
     grid = DemGrid.from_extent((-400, 400), (500, 1300), 5.0)
     X, Y = grid.centers()
     res = {}
     for margin in (-1, 64):
         d = build_survey_dem(pair.left, pair.right, _rig(pair), pair.osk_to_oskm, grid,
-                             DemParams(grid_rows_margin_px=margin))
+                             DemParams(grid_rows_margin_px=margin, band_rows=64))
         e = d.z - surface_height(X, Y)
         res[margin] = (float(np.sqrt(np.nanmean(e ** 2))), float(np.isfinite(d.z).mean()), d)
     W, H = res[64][2].rect.size
@@ -498,7 +500,9 @@ def test_matching_only_the_rows_that_see_the_grid_keeps_the_dem(pair):
     assert res[-1][2].stats["matched_rows"] == [0, H] and 0 < r1 - r0 < H
     assert res[64][2].disparity.shape == (H, W)
     assert not np.any(np.isfinite(res[64][2].disparity[:r0])) and not np.any(np.isfinite(res[64][2].disparity[r1:]))
-    assert abs(res[64][0] - res[-1][0]) <= 0.1 and abs(res[64][1] - res[-1][1]) <= 0.01
+    za, zb = res[-1][2].z, res[64][2].z
+    assert np.array_equal(np.isfinite(za), np.isfinite(zb))
+    assert np.nanmax(np.abs(za - zb)) <= 0.01
     wanted = np.zeros((100, 40), bool)
     wanted[30:41, 5] = True
     assert grid_rows(wanted, 4, 400, 10) == (108, 174) and grid_rows(wanted, 4, 400, -1) == (0, 400)

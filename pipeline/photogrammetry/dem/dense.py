@@ -266,7 +266,7 @@ class DisparityBands:
     ----------
     starts : (n + 1,) tuple of int
         Band ``i`` holds rows ``starts[i] ≤ y < starts[i + 1]`` (``starts[0] = 0``, the last the
-        image height).
+        image height; of :meth:`within`, the rows of the bands kept).
     d_min, n_disp : (n,) tuple of int
         Each band's search range, px (``n_disp`` a multiple of 16).
     """
@@ -288,6 +288,13 @@ class DisparityBands:
         reps = np.diff(self.starts)
         lo = np.repeat(np.asarray(self.d_min, np.int64), reps)
         return lo, lo + np.repeat(np.asarray(self.n_disp, np.int64), reps)
+
+    def within(self, r0: int, r1: int) -> DisparityBands:
+        """The bands that hold a row ``r0 ≤ y < r1`` (their own rows and ranges; ``starts[0]`` then
+        the first one's first row)."""
+        i = [k for k in range(len(self)) if self.starts[k + 1] > r0 and self.starts[k] < r1] or [0]
+        a, b = i[0], i[-1] + 1
+        return DisparityBands(self.starts[a:b + 1], self.d_min[a:b], self.n_disp[a:b])
 
     def disparities_searched(self) -> int:
         """Σ over the bands of rows × disparities: the SGBM work, against ``H × n_disp`` for one band."""
@@ -582,8 +589,11 @@ def right_disparity(left: np.ndarray, right: np.ndarray, d_min: int | DisparityB
         return _to_float(_sgbm(lm[r0:r1], rm[r0:r1], lo, nd, params), lo)
 
     dr = _banded(band, bands, lm.shape[0], -(-BAND_ROWS_ABOVE // k), -(-BAND_ROWS_BELOW // k), k)[:, ::-1]
-    if k > 1:
-        dr = cv2.resize(dr * np.float32(k), (W, H), interpolation=cv2.INTER_NEAREST)
+    r0, r1 = bands.starts[0], bands.starts[-1]
+    if k > 1:     # nearest upsampling of the whole pair's rows, for the bands' rows only
+        up = cv2.resize(np.arange(lm.shape[0], dtype=np.float32)[:, None], (1, H), interpolation=cv2.INTER_NEAREST)
+        src = up[r0:r1, 0].astype(np.int64) - r0 // k
+        dr = cv2.resize(dr * np.float32(k), (W, dr.shape[0]), interpolation=cv2.INTER_NEAREST)[src]
     return dr
 
 
@@ -626,6 +636,12 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     bands = bands or DisparityBands.whole(left.shape[0], d_min, n_disp)
     dl = left_disparity(left, right, bands, params)
     dr = right_disparity(left, right, bands, n_disp, params)
+    rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
+    if bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]:
+        left_f, right_f = (None if a is None else a[rows] for a in (left_f, right_f))
+        left_valid, right_valid, supported = (None if a is None else a[rows] for a in (left_valid, right_valid,
+                                                                                        supported))
+        left, right = left[rows], right[rows]
     kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
     rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
     keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv)

@@ -184,10 +184,12 @@ class DemParams:
         ``sigma_d_px_median`` in the stats, is 0.18 px on bench_small).
     grid_rows_margin_px : int
         With a DEM grid, only the rectified rows that can see it are matched and processed: the
-        rows of the coarse pass's disparities inside the grid (with its 10 % margin), widened by
-        this many rows each side (more than the widest window after the matching: the SGBM band's
-        32 rows above, the plane test's 18, the σ map's Gaussian); the other rows stay unknown
-        (:data:`ROWS_MARGIN_CELLS`). Negative: every row.
+        bands (``band_rows``) holding the rows of the coarse pass's disparities within
+        :data:`ROWS_MARGIN_CELLS` of the grid, widened by this many rows each side (more than the
+        widest window after the matching: the plane test's 18 rows, the σ map's Gaussian); each
+        band is matched as before, with the rows around it, so the disparities of those rows are
+        the same; the other rows stay unknown. On the 2048² bench session 1280 of 2155 rows.
+        Negative, or one band (``band_rows`` 0): every row.
     band_rows : int
         The full-resolution matching runs in bands of this many rows, each over the disparity
         range the coarse pass found in and near it (inside the DEM grid), not the whole pair's
@@ -289,8 +291,8 @@ def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectificati
                           grid: DemGrid | None, params: DemParams, mp: MatchParams
                           ) -> tuple[int, int, DisparityBands, tuple[int, int]]:
     """:func:`scene_disparity_range` and, from the same coarse pass, the rectified rows to match
-    ``(r0, r1)`` (:func:`grid_rows`: those that see the DEM grid when one is given, else all) and
-    their row bands of ``params.band_rows`` rows (row 0 of the bands = row ``r0``), each searched
+    ``(r0, r1)`` and their row bands of ``params.band_rows`` rows: the bands of the whole pair that
+    hold a row seeing the DEM grid when one is given (:func:`grid_rows`), else all, each searched
     over the range of the coarse disparities in and near it
     (:func:`pipeline.photogrammetry.dem.dense.band_ranges`; inside the DEM grid, with its 10 %
     margin, when one is given)."""
@@ -320,11 +322,11 @@ def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectificati
     d_min, n_disp, coarse = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid)
     wanted = masks[0] & np.isfinite(coarse.disparity)
     H = left.shape[0]
-    r0, r1 = grid_rows(tight[0] & wanted, f, H, params.grid_rows_margin_px) if grid is not None else (0, H)
-    sub = slice(r0 // f, min(wanted.shape[0], -(-r1 // f)))
-    bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan)[sub], f, r1 - r0, d_min, n_disp,
-                        params.band_rows, fallback_disp=(coarse.disparity * f)[sub])
-    return d_min, n_disp, bands, (r0, r1)
+    bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan), f, H, d_min, n_disp,
+                        params.band_rows, fallback_disp=coarse.disparity * f)
+    if grid is not None:     # the whole bands that hold the rows seeing the grid: each as it is matched alone
+        bands = bands.within(*grid_rows(tight[0] & wanted, f, H, params.grid_rows_margin_px))
+    return d_min, n_disp, bands, (bands.starts[0], bands.starts[-1])
 
 
 ROWS_MARGIN_CELLS = 4
@@ -702,12 +704,17 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     # the shadows against the median of the whole imaged surface; then only the rows that see the grid
     shadow = shadow_mask(L, cov_l, params.shadow_ratio)[r0:r1]
     full_rect, full_shape, n_coverage = rect, L.shape, int(cov_l.sum())
-    rect = rect.rows(r0, r1)
-    L, R, Lm, Rm, cov_l, cov_r = (a[r0:r1] for a in (L, R, Lm, Rm, cov_l, cov_r))
     lap("range")
-    early = survey_texture(left_img, right_img, L, rect) if params.min_signal_z is not None else None
-    supported = np.ones(L.shape, bool) if early is None else texture_support(early[0], mp, params.min_signal_z)
+    early = survey_texture(left_img, right_img, L[r0:r1], rect.rows(r0, r1)) \
+        if params.min_signal_z is not None else None
+    supported = np.ones(L.shape, bool)
+    if early is not None:
+        supported[r0:r1] = texture_support(early[0], mp, params.min_signal_z)
+    # SGBM on the bands of those rows with the rows around them (as when matched alone); the rest
+    # on those rows only (match_stereo crops its inputs to the bands' rows)
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands)
+    rect = rect.rows(r0, r1)
+    L, R, cov_l, cov_r = (a[r0:r1] for a in (L, R, cov_l, cov_r))
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
     # the texture's bound on the disparity on a thread beside the outlier test, the heights and the
@@ -767,7 +774,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d, "rectified_size": list(full_rect.size),
         "matched_rows": [r0, r1],
         "matched_fraction": float(np.isfinite(m.disparity)[cov_l].sum() / max(n_coverage, 1)),
-        "texture_refused_fraction": float((~supported)[cov_l].mean()), **noise_stats,
+        "texture_refused_fraction": float((~supported[r0:r1])[cov_l].mean()), **noise_stats,
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
         "step_edge_points": int(edge.sum()),
         "outlier_voxel_mm": voxel_mm,

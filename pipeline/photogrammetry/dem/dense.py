@@ -626,7 +626,10 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     params : MatchParams
     bands : DisparityBands or None
         Row bands searched each over its own range inside ``d_min … d_min + n_disp``
-        (:func:`band_ranges`); None: the whole pair over that range.
+        (:func:`band_ranges`); None: the whole pair over that range. Bands of some rows only
+        (:meth:`DisparityBands.within`): SGBM matches each with the rows around it from the
+        whole images, everything after it runs on the bands' rows (the other inputs cropped to
+        them), and the result holds those rows only (``starts[0] … starts[-1] − 1``).
 
     Returns
     -------

@@ -23,9 +23,15 @@ and their noise alone (no constant tuned to a renderer):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+
+from pipeline.common.errors import StageFailure
+
+if TYPE_CHECKING:
+    from pipeline.photogrammetry.dem.dense import Rectification
 
 IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32) / 6.0
 """Immerkær's noise operator (the second difference along both axes, normalised so that white noise
@@ -264,5 +270,48 @@ def disparity_bound(tex: EpipolarTexture, valid: np.ndarray, window_px: float) -
     return np.where(w1 > 1e-3, out, np.nan).astype(np.float32)
 
 
+def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification
+                   ) -> tuple[EpipolarTexture, dict[str, float]]:
+    """The rectified left image's epipolar texture against the noise of the raw survey images
+    (:func:`pipeline.photogrammetry.dem.texture.estimate_noise`,
+    :func:`~pipeline.photogrammetry.dem.texture.epipolar_texture`).
+
+    Returns
+    -------
+    EpipolarTexture
+    stats : dict
+        The noise models (``noise_a_left``, ``noise_b_left``, … : ``σ² = a + b I``, [0, 1] units) and the
+        noise σ at half scale (``noise_sigma_dn8_at_half``, in 8-bit DN, left camera).
+
+    Raises
+    ------
+    StageFailure
+        An image with too few unclipped pixels to estimate its noise from.
+    """
+    models = []
+    for rel, img in (("survey/left.png", left_img), ("survey/right.png", right_img)):
+        try:
+            models.append(estimate_noise(img))
+        except ValueError as exc:
+            raise StageFailure(rel, str(exc)) from None
+    nl, nr = models
+    tex = epipolar_texture(L, rect.maps_left, nl, nr)
+    half = float(np.sqrt(nl.variance(np.array(0.5))) * 255)
+    return tex, {"noise_a_left": nl.a, "noise_b_left": nl.b, "noise_a_right": nr.a, "noise_b_right": nr.b,
+                 "noise_sigma_dn8_at_half": half}
+
+
+def texture_bound(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification,
+                  valid: np.ndarray, window_px: float,
+                  texture: tuple[EpipolarTexture, dict[str, float]] | None = None
+                  ) -> tuple[np.ndarray, dict[str, float]]:
+    """(H, W) the disparity's σ bound from the texture (:func:`disparity_bound` over the
+    ``valid`` pixels of the rectified left image ``L``, window ``window_px``) and the noise
+    models' figures (:func:`survey_texture`, computed unless ``texture`` gives them)."""
+    tex, stats = texture if texture is not None else survey_texture(left_img, right_img, L, rect)
+    return disparity_bound(tex, valid, window_px), stats
+
+
 __all__ = ["CHI2_1_MEDIAN", "IMMERKAER", "SAMPLES", "EpipolarTexture", "NoiseModel", "disparity_bound",
-           "epipolar_texture", "estimate_noise", "interpolated_noise_factors", "signal_significance"]
+           "epipolar_texture", "estimate_noise", "interpolated_noise_factors", "signal_significance", "survey_texture",
+           "texture_bound"]

@@ -31,7 +31,7 @@ from scipy.stats import chi2
 
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_table_csv
-from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, rotvec_to_matrix, triangulate_pixels
+from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig, perturb_rig, rig_state_covariance
 
@@ -266,6 +266,27 @@ class MarksTest:
     residual_px: dict[str, tuple[float, float, float, float]]
 
 
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,), rad → (3, 3): :func:`pipeline.photogrammetry.geometry.rotvec_to_matrix`'s
+    values (scipy's route: the unit quaternion, with its series below 1e-3 rad, then its matrix;
+    equal bit for bit on 1000 random vectors of 1e-9 to 1 rad) without building a scipy
+    ``Rotation`` (a hundred times per marks test, in the solver's inner loop)."""
+    v = np.asarray(v, float)
+    th = float(np.sqrt(v @ v))
+    if th <= 1e-3:
+        th2 = th * th
+        scale = 0.5 - th2 / 48 + th2 * th2 / 3840
+    else:
+        scale = np.sin(th / 2) / th
+    x, y, z = scale * v
+    w = np.cos(th / 2)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array([[x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+                     [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+                     [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]])
+
+
 def _project_marks(X: np.ndarray, rig: Rig) -> np.ndarray:
     """Flattened pixels ``[xl, yl, xr, yr] × marks`` (4M,) of OSK points (M, 3)."""
     return np.concatenate([rig.left.project(X, rig.osk_to_left), rig.right.project(X, rig.osk_to_right)], 1).reshape(-1)
@@ -278,7 +299,7 @@ def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: 
     L = np.linalg.cholesky(cov)
 
     def resid(x: np.ndarray) -> np.ndarray:
-        X = marks_pskm @ (rotvec_to_matrix(x[:3]) @ R0).T + t0 + x[3:]
+        X = marks_pskm @ (_rotvec_matrix(x[:3]) @ R0).T + t0 + x[3:]
         return solve_triangular(L, _project_marks(X, rig) - px, lower=True)
 
     r0 = resid(np.zeros(6))
@@ -578,7 +599,7 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
         b = np.einsum("nip,nij,nj->p", J, W, res)
         dx = np.zeros(8)
         dx[free] = -_solve_scaled(N, b)
-        R = rotvec_to_matrix(dx[:3]) @ R
+        R = _rotvec_matrix(dx[:3]) @ R
         t = t + dx[3:6]
         s += dx[6]
         dr += dx[7]

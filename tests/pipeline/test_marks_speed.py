@@ -100,7 +100,7 @@ def test_detect_marks_decodes_each_image_once(bench_small_session: Path, monkeyp
     image exactly once, though the calibration images are detected twice."""
     import shutil
 
-    import pipeline.photogrammetry.marks.tasks as dm   # where the stage's images are decoded
+    import pipeline.photogrammetry.marks.tasks as dm  # where the stage's images are decoded
     from pipeline.cli import main
 
     work = tmp_path / "session"

@@ -286,8 +286,9 @@ def accuracy(root: Path, base: Path, out: str = "out") -> dict[str, Any]:
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    """Markdown: case, group, expected, validate and run exits, run's last line, problems (or ok;
-    for an input set aside, its scored figures), run seconds."""
+    """Markdown: case, group, expected, validate and run exits, run's last line (for an input set
+    aside: the run's last warning), problems (or ok; for an input set aside, its scored figures),
+    run seconds."""
     def cell(s: str) -> str:
         s = s.replace("|", "\\|")
         return s if len(s) <= 150 else s[:147] + "..."
@@ -303,8 +304,11 @@ def table(results: list[dict[str, Any]]) -> str:
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         tb = " (traceback)" if r["run"]["traceback"] or r["validate"]["traceback"] else ""
+        last = r["run"]["last"]
+        if r.get("accuracy") and r["run"].get("warnings"):     # an input set aside: the warning naming it
+            last = r["run"]["warnings"][-1]
         rows.append(f"| {cell(r['name'])} | {r['group']} | {r['expect']} | {r['validate']['code']} | "
-                    f"{r['run']['code']}{tb} | `{cell(r['run']['last'])}` | "
+                    f"{r['run']['code']}{tb} | `{cell(last)}` | "
                     f"{cell('; '.join(r['problems'])) or 'ok'}{acc(r)} | {r['run']['seconds']} |")
     n_bad = sum(1 for r in results if r["problems"])
     rows.append("")

@@ -507,3 +507,8 @@ def test_matching_only_the_rows_that_see_the_grid_keeps_the_dem(pair):
     wanted[30:41, 5] = True
     assert grid_rows(wanted, 4, 400, 10) == (108, 174) and grid_rows(wanted, 4, 400, -1) == (0, 400)
     assert grid_rows(np.zeros((100, 40), bool), 4, 400, 10) == (0, 400)
+    from pipeline.photogrammetry.dem.dense import DisparityBands
+    b = DisparityBands((0, 64, 128, 192, 250), (10, 20, 30, 40), (16, 32, 48, 64))
+    w = b.within(100, 140)
+    assert w.starts == (64, 128, 192) and w.d_min == (20, 30) and w.n_disp == (32, 48)
+    assert w.row_ranges()[0].shape == (128,) and b.within(0, 250) == b

@@ -49,9 +49,24 @@ def sigma_parts(lz: dict) -> str:
     st = sysm.get("total", 0.0)
     fit = math.sqrt(max(0.0, rad("match") ** 2 - 2 * st ** 2))
     each = ", ".join(f"{math.sqrt(2) * float(sysm.get(k, 0.0)):.3f}" for k in ("floor", "halves", "marks_vs_points",
-                                                                            "sift"))
+                                                                            "sift", "higher_face"))
     return (f"{rad('rig'):.3f} / {rad('registration', 'fixed_radial_terms'):.3f} / {fit:.3f} / "
             f"{math.sqrt(2) * st:.3f} ({each})")
+
+
+def hidden_marks_copy(src: Path, dst: Path) -> Path:
+    """A copy of session ``src`` at ``dst`` with the arm marks painted over in its LAZMA images."""
+    import shutil
+
+    import cv2
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bad_input_mislabeled import hide_arm_marks
+
+    shutil.copytree(src, dst)
+    for f in sorted((dst / "lazma").glob("*.png")):
+        cv2.imwrite(str(f), hide_arm_marks(cv2.imread(str(f), cv2.IMREAD_UNCHANGED)))
+    return dst
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,10 +78,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("sessions", nargs="+")
     ap.add_argument("--param", action="append", default=[], help="align_lazma parameter key=value")
     ap.add_argument("--root", default=str(ROOT), help="checkout whose code runs (default: this one)")
+    ap.add_argument("--hide-marks", action="store_true", help="paint the ArUco arm marks over in both LAZMA "
+                    "images (bench/bad_input_mislabeled.hide_arm_marks), on a copy of the session")
     a = ap.parse_args(argv)
     params = {k: _value(v) for k, v in (p.split("=", 1) for p in a.param)}
     print("| session | miss, mm | sigma_mm | miss/σ | method | points (surfaces) | offset error by method, mm "
-          "| σ parts (radius, mm): rig / registration / fit / systematic (floor, halves, marks_vs_points, sift) "
+          "| σ parts (radius, mm): rig / registration / fit / systematic (floor, halves, marks_vs_points, sift, higher_face) "
           "| CPU, s |")
     print("|---|---|---|---|---|---|---|---|---|")
     ratios = []
@@ -76,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
             from simulator import ensure_session
             p = Path(ensure_session(str(p)))
         t = json.loads((p / "truth" / "truth.json").read_text())
+        src = p
         with tempfile.TemporaryDirectory() as tmp:
+            if a.hide_marks:
+                p = hidden_marks_copy(p, Path(tmp) / p.name)
             out = feed(p, Path(tmp) / "out")
             c0 = time.process_time()
             try:
@@ -86,13 +106,13 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             cpu = time.process_time() - c0
             lz = read_json(out / "lazma.json")
-        miss = miss_mm(lz, p)
+        miss = miss_mm(lz, src)
         r = miss / lz["sigma_mm"]
         ratios.append(r)
         errs = ", ".join(f"{k} {np.linalg.norm(np.subtract(v['offset_oskm_mm'], t['lazma']['offset_oskm_mm'])):.3f}"
                          for k, v in lz["methods"].items() if isinstance(v, dict) and "offset_oskm_mm" in v)
         surf = ", ".join(f"{k} {n}" for k, n in (lz.get("surfaces") or {}).items())
-        print(f"| {p.name} | {miss:.3f} | {lz['sigma_mm']:.3f} | {r:.2f} | {lz['method']} | {lz['n_inliers']}"
+        print(f"| {src.name} | {miss:.3f} | {lz['sigma_mm']:.3f} | {r:.2f} | {lz['method']} | {lz['n_inliers']}"
               f"{' (' + surf + ')' if surf else ''} | {errs} | {sigma_parts(lz)} | {cpu:.1f} |")
     if ratios:
         print(f"\nmiss/σ: RMS {math.sqrt(float(np.mean(np.square(ratios)))):.2f}, max {max(ratios):.2f} "

@@ -30,7 +30,17 @@ from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import Registration, Rig
 
 from .geometry import LazmaGeometry, _rot2, control_centre
-from .heights import _geometry, _move, _offset_jacobian, _Rays, _solve, _whiten, point_heights, rays_sub
+from .heights import (
+    _geometry,
+    _move,
+    _offset_jacobian,
+    _Rays,
+    _solve,
+    _whiten,
+    point_heights,
+    rays_sub,
+    top_cluster,
+)
 
 SURFACE_MARK, SURFACE_TOP, SURFACE_OWN = "mark", "top face", "own height"
 
@@ -234,6 +244,53 @@ def halves_systematic(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, 
         out.append({"split": "major axis" if k == 0 else "minor axis", "difference_mm": d,
                     "sigma_difference_mm": math.sqrt(float(np.trace(C))), "systematic_mm": sys})
     return worst, out
+
+
+def higher_face_systematic(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z_top: float, m: np.ndarray,
+                           scale: float, offset_mm: np.ndarray, cov_offset_mm: np.ndarray, rig: Rig,
+                           reg: Registration, control: Command, min_points: int = 6, top_tol_mm: float = 3.0,
+                           top_k: float = 2.5, max_height_sigma_mm: float = 40.0,
+                           above_mm: float = 60.0) -> tuple[float, dict | None]:
+    """The systematic σ (mm, per axis) of a fit that held every point on the top face (no point
+    of known height: no arm marks), from the one hypothesis the data leaves open: that the
+    points it followed are not on the top face but below it (a side face, a bevel), and the
+    top face is a dense cluster of points **above** the held height.
+
+    One camera fixes the motion only up to a scale about the camera centre: the points' height
+    ratios do not depend on it. Under the fit's motion ``m`` (θ rad, tx, ty mm) each of the
+    points (N, 2) px ``uv_ref`` → ``uv_ctl`` (information (N, 2, 2); ``scale`` the fit's
+    residual scale) gets a height along its ray (``point_heights``); the highest dense cluster
+    (``top_cluster``) between ``z_top`` + max(``top_k`` σ, ``top_tol_mm``) and ``z_top`` +
+    ``above_mm`` with at least ``min_points`` points is the alternative top face. Those points
+    alone held at ``z_top`` give the alternative offset; its difference from ``offset_mm`` (2,)
+    (covariance (2, 2) ``cov_offset_mm``) beyond their σ is the systematic part, as for two
+    methods (``method_systematic``: either hypothesis as likely).
+
+    Returns the σ (0 without such a cluster) and a record (None without one): the cluster's
+    height above the held top face, its point count, the alternative offset, the difference."""
+    N = len(uv_ref)
+    if N < min_points:
+        return 0.0, None
+    rays = _Rays(uv_ref, rig, reg)
+    pivot = control_centre(control, reg)[:2]
+    zh, sz = point_heights(rays, uv_ctl, info, np.asarray(m, float), pivot, np.full(N, float(z_top)))
+    sz = sz * max(float(scale), 1.0)
+    ok = np.isfinite(zh) & (sz <= max_height_sigma_mm)
+    up = ok & (zh - z_top > np.maximum(top_k * sz, top_tol_mm)) & (zh <= z_top + above_mm)
+    if up.sum() < min_points:
+        return 0.0, None
+    zc = top_cluster(zh[up], sz[up], float(z_top), float(z_top) + above_mm)
+    if zc is None:
+        return 0.0, None
+    k = up & (np.abs(zh - zc) <= np.maximum(top_k * sz, top_tol_mm))
+    if k.sum() < min_points:
+        return 0.0, None
+    _, _, off, cov, rms, _, _ = fit_fixed(uv_ref[k], uv_ctl[k], info[k], np.full(int(k.sum()), float(z_top)),
+                                          np.zeros(int(k.sum()), bool), rig, reg, control, m)
+    dist, sysm = method_systematic(np.asarray(offset_mm, float), np.asarray(cov_offset_mm, float), off, cov)
+    d = np.asarray(offset_mm, float) - off
+    return sysm, {"height_above_top_mm": float(zc - z_top), "n_points": int(k.sum()), "offset_oskm_mm": off,
+                  "difference_mm": d, "distance_sigma": dist, "systematic_mm": sysm, "residual_scale": rms}
 
 
 def method_systematic(a: np.ndarray, ca: np.ndarray, b: np.ndarray, cb: np.ndarray) -> tuple[float, float]:

@@ -32,6 +32,7 @@ from .anchored import (
     fit_anchored,
     fit_fixed,
     halves_systematic,
+    higher_face_systematic,
     method_systematic,
 )
 from .direct import PatchFlow
@@ -129,14 +130,24 @@ def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command,
     Sources: ``floor``; ``halves`` (the model on two halves of the points); ``marks_vs_points``
     (the marks alone against the GZU points alone: the share of their disagreement that the
     result, their joint fit, carries, ``combination_systematic``); ``sift`` (SIFT against the result);
-    ``total`` their quadrature sum."""
+    ``higher_face`` (without marks: the points held on the top face taken to be below it and a
+    dense cluster above them to be the top face, ``higher_face_systematic``); ``total`` their
+    quadrature sum."""
     f = c.fit
     used = f.used
     anchor = c.surface == SURFACE_MARK
     m = motion_of(f, control, reg)
     h, recs = halves_systematic(c.points.uv_ref[used], c.points.uv_ctl[used], c.points.info[used],
                                 f.heights_mm[used], c.free[used], anchor[used], rig, reg, control, m)
-    parts = {"floor": float(floor_mm), "halves": h, "marks_vs_points": 0.0, "sift": 0.0}
+    parts = {"floor": float(floor_mm), "halves": h, "marks_vs_points": 0.0, "sift": 0.0, "higher_face": 0.0}
+    if c.marks_only is None:
+        # no point of known height: the points held on the top face may be below it
+        p = c.points
+        parts["higher_face"], rec = higher_face_systematic(p.uv_ref, p.uv_ctl, p.info, float(np.max(f.heights_mm[f.top]))
+                                                           if f.top.any() else float(f.heights_mm.max()), m, f.scale,
+                                                           f.geometry.offset_mm, f.cov_offset_mm, rig, reg, control)
+        if rec is not None:
+            recs = [*recs, {"split": "higher face", **rec}]
     if c.marks_only is not None and c.points_only is not None:
         # the result is the fit of both: it carries the share of their disagreement its weights give
         parts["marks_vs_points"] = combination_systematic(c.marks_only["offset_oskm_mm"],

@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     params = {k: _value(v) for k, v in (p.split("=", 1) for p in a.param)}
     print("| session | miss, mm | sigma_mm | miss/σ | method | points (surfaces) | offset error by method, mm "
-          "| σ parts (radius, mm): rig / registration / fit / systematic (floor, halves, marks_vs_points, sift, higher_face) "
+          "| σ parts (radius, mm): rig / registration / fit / systematic "
+          "(floor, halves, marks_vs_points, sift, higher_face) "
           "| CPU, s |")
     print("|---|---|---|---|---|---|---|---|---|")
     ratios = []

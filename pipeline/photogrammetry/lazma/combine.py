@@ -143,8 +143,8 @@ def systematic_parts(c: Combined, rig: Rig, reg: Registration, control: Command,
     if c.marks_only is None:
         # no point of known height: the points held on the top face may be below it
         p = c.points
-        parts["higher_face"], rec = higher_face_systematic(p.uv_ref, p.uv_ctl, p.info, float(np.max(f.heights_mm[f.top]))
-                                                           if f.top.any() else float(f.heights_mm.max()), m, f.scale,
+        z_held = float(np.max(f.heights_mm[f.top])) if f.top.any() else float(np.max(f.heights_mm))
+        parts["higher_face"], rec = higher_face_systematic(p.uv_ref, p.uv_ctl, p.info, z_held, m, f.scale,
                                                            f.geometry.offset_mm, f.cov_offset_mm, rig, reg, control)
         if rec is not None:
             recs = [*recs, {"split": "higher face", **rec}]

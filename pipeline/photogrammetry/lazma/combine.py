@@ -9,7 +9,9 @@ internal consistency.
 * The systematic part of the offset's σ (per axis, in quadrature): a floor (the stage's
   ``systematic_mm``), and every error the data can show: the same model on two halves of the
   points (``halves_systematic``), the marks alone against the points alone at their heights,
-  SIFT against the result. Each comparison is also one check record (``method_check``).
+  SIFT against the result; without marks, the points held on the top face taken to be below it
+  and a dense cluster of points above them to be the top face (``higher_face_systematic``: one
+  camera fixes the motion only up to a scale). Each comparison is also one check record (``method_check``).
 """
 
 from __future__ import annotations

@@ -65,6 +65,9 @@ class Lazma(ArtifactModel):
     """Points used, by surface (``mark``, ``top face``, ``own height``)."""
     systematic_mm: Optional[dict[str, float]] = None
     """Systematic σ (mm, per axis) of the offset by source: ``floor``, ``halves`` (the model on
-    two halves of the points), ``marks_vs_points``, ``sift``, and ``total`` (quadrature)."""
+    two halves of the points), ``marks_vs_points``, ``sift``, ``higher_face`` (without marks: a
+    dense cluster of points above the held top face taken as the top face), and ``total``
+    (quadrature)."""
     consistency: Optional[list[dict[str, Any]]] = None
-    """The halves of the points: split, difference_mm, sigma_difference_mm, systematic_mm."""
+    """The splits of the points (the halves; without marks also ``split: "higher face"``): split,
+    difference_mm, sigma_difference_mm, systematic_mm and the split's own figures."""

@@ -329,8 +329,10 @@ def refine_right_pick(img_left: np.ndarray, img_right: np.ndarray, uv_left: np.n
     The pick is the second-order fit's; the affine fit is made beside it, and their
     disagreement beyond what the noise explains (:func:`model_disagreement_px`) is added to
     the σ in quadrature: on a 15 px patch the three quadratic terms can fit the texture as
-    well as the curvature, and the fit's own σ then misses errors of 3–7 σ (485 picks of 11
-    rendered sessions, ``bench/trust_picks.py``; gzu_sectors_small T01: 0.42 px off, σ 0.10).
+    well as the curvature, and the fit's own σ then misses errors of 3–7 σ (574 refined picks
+    of 13 rendered sessions against truth, ``bench/trust_picks.py --true-rig``: error / σ RMS
+    1.29 and 15 beyond 3 σ with the fit's σ, 0.85 and 2 with this one; gzu_sectors_small T01:
+    0.42 px off, σ 0.10 px before, 0.30 px now).
     """
     uv_left = np.asarray(uv_left, float)
     uv_right = np.asarray(uv_right, float)

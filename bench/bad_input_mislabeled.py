@@ -112,8 +112,8 @@ def mislabeled_cases() -> list[Case]:
     add("lazma reference given twice (control = reference)", copy_over(ref, ctl), "lazma/")
     add("lazma control of another session", from_other(ctl), "lazma/")
     add("lazma reference of another session", from_other(ref), "lazma/")
-    # no arm mark visible: only the GZU tells the order (align_lazma.gzu_order); on bench_small's
-    # 7.5 mm offset the two orders may be too close to tell: then a warning naming both files
+    # no arm mark visible: only the GZU tells the order (align_lazma.gzu_order, the GZU's half-turn
+    # symmetry about the predicted axis against the swapped one): refused naming both files
     add("lazma swapped, arm marks hidden in both images",
-        both(img(ref, hide_arm_marks), img(ctl, hide_arm_marks), swap(ref, ctl)), "lazma/", warns=ref)
+        both(img(ref, hide_arm_marks), img(ctl, hide_arm_marks), swap(ref, ctl)), "lazma/")
     return C

@@ -83,18 +83,24 @@ def test_no_marks_correct_pair_passes(nomarks):
     assert miss <= 0.5 and miss <= 3 * lz["sigma_mm"], (miss, lz["sigma_mm"])
 
 
-def test_no_marks_swapped_refused(nomarks, tmp_path: Path):
-    """Reference and control swapped, no mark seen: exit 2 naming both files, the GZU order and
-    the question; no lazma.json written."""
-    sess0, fed, _, _ = nomarks
-    sess = _copy(sess0, tmp_path / "s")
-    _swap(sess)
+def _assert_refused_as_swapped(sess: Path, fed: Path, tmp_path: Path) -> None:
+    """The stage on ``sess`` is exit 2 naming both files, the GZU order and the question, and
+    writes no lazma.json."""
     with pytest.raises(InputFileError) as ei:
         _run(sess, fed, tmp_path)
     e = ei.value
     assert REF in e.where and CTL in e.where, e.line()
     assert "align_lazma.gzu_order" in e.what and "are reference and control swapped?" in e.what, e.line()
     assert not (tmp_path / "out" / "lazma.json").exists()
+
+
+def test_no_marks_swapped_refused(nomarks, tmp_path: Path):
+    """Reference and control swapped, no mark seen: exit 2 naming both files, the GZU order and
+    the question; no lazma.json written."""
+    sess0, fed, _, _ = nomarks
+    sess = _copy(sess0, tmp_path / "s")
+    _swap(sess)
+    _assert_refused_as_swapped(sess, fed, tmp_path)
 
 
 def test_no_marks_no_background_still_decides(nomarks, tmp_path: Path):
@@ -148,12 +154,7 @@ def test_plain_top_marks_hidden_swapped_refused(checker, tmp_path: Path):
     sess = _copy(sess0, tmp_path / "s")
     _swap(sess)
     _hide_marks(sess)
-    with pytest.raises(InputFileError) as ei:
-        _run(sess, fed, tmp_path)
-    e = ei.value
-    assert REF in e.where and CTL in e.where, e.line()
-    assert "align_lazma.gzu_order" in e.what and "are reference and control swapped?" in e.what, e.line()
-    assert not (tmp_path / "out" / "lazma.json").exists()
+    _assert_refused_as_swapped(sess, fed, tmp_path)
 
 
 @pytest.mark.parametrize("slot", [CTL, REF])

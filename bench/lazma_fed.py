@@ -69,6 +69,15 @@ def hidden_marks_copy(src: Path, dst: Path) -> Path:
     return dst
 
 
+def session_folder(s: str) -> Path:
+    """A session folder, or a scene file or name rendered (cached) when needed."""
+    p = Path(s)
+    if p.suffix in (".yaml", ".yml") or not p.exists():
+        from simulator import ensure_session
+        p = Path(ensure_session(str(p)))
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.common.io import read_json
     from tests.stages.test_align_lazma import INPUTS, miss_mm
@@ -89,10 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     ratios = []
     for s in a.sessions:
-        p = Path(s)
-        if p.suffix in (".yaml", ".yml") or not p.exists():
-            from simulator import ensure_session
-            p = Path(ensure_session(str(p)))
+        p = session_folder(s)
         t = json.loads((p / "truth" / "truth.json").read_text())
         src = p
         with tempfile.TemporaryDirectory() as tmp:

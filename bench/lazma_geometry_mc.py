@@ -63,6 +63,8 @@ def true_geometry(session: Path, fed: Path, out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lazma_fed import session_folder
+
     from pipeline.common.io import read_json
     from tests.stages.test_align_lazma import INPUTS
     from tests.stages.test_register_arm import feed, run_stage
@@ -78,10 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for s in a.sessions:
-        p = Path(s)
-        if p.suffix in (".yaml", ".yml") or not p.exists():     # a scene file or name: rendered when needed
-            from simulator import ensure_session
-            p = Path(ensure_session(str(p)))
+        p = session_folder(s)
         with tempfile.TemporaryDirectory() as tmp:
             fed0 = feed(p, Path(tmp) / "fed0", seed=7)
             tru = true_geometry(p, fed0, Path(tmp) / "true")

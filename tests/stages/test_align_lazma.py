@@ -50,6 +50,14 @@ def session_copy(src: Path, dst: Path) -> Path:
     return dst
 
 
+def swap_lazma_images(s: Path) -> None:
+    """Exchange ``lazma/reference_left.png`` and ``lazma/control_left.png`` of session ``s`` in place."""
+    a, b, tmp = s / "lazma" / "reference_left.png", s / "lazma" / "control_left.png", s / "lazma" / "t.png"
+    a.rename(tmp)
+    b.rename(a)
+    tmp.rename(b)
+
+
 def rerun(src_out: Path, sess: Path, tmp: Path, **params):
     """align_lazma on ``sess`` with the fed orientation and registration of ``src_out``."""
     out = tmp / "out"

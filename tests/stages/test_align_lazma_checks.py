@@ -16,7 +16,7 @@ import yaml
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_json
 from tests.conftest import rendered, run_cli
-from tests.stages.test_align_lazma import INPUTS, VARIANTS, miss_mm, rerun, session_copy
+from tests.stages.test_align_lazma import INPUTS, VARIANTS, miss_mm, rerun, session_copy, swap_lazma_images
 from tests.stages.test_register_arm import feed, run_stage
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -28,13 +28,6 @@ def fed_small(bench_small_session: Path, tmp_path_factory) -> Path:
     out = feed(bench_small_session, tmp_path_factory.mktemp("fed_lzc") / "out")
     run_stage("align_lazma", bench_small_session, out, INPUTS, ["lazma"])
     return out
-
-
-def _swap(s: Path) -> None:
-    a, b, t = s / REF, s / CTL, s / "lazma" / "t.png"
-    a.rename(t)
-    b.rename(a)
-    t.rename(b)
 
 
 def _refused(out0: Path, sess: Path, tmp: Path) -> InputFileError:
@@ -64,7 +57,7 @@ def test_swapped_refused(fed_small: Path, bench_small_session: Path, tmp_path: P
     command 15 mm off on bench_small): exit 2 naming both files, the marks' distance from where
     control_command puts them, and the question."""
     sess = session_copy(bench_small_session, tmp_path / "s")
-    _swap(sess)
+    swap_lazma_images(sess)
     e = _refused(fed_small, sess, tmp_path)
     assert "align_lazma.control_marks" in e.what and "are reference and control swapped?" in e.what, e.line()
 
@@ -130,7 +123,7 @@ def test_swapped_exit_2_cli(sample_run: Path, tmp_path: Path):
     work = tmp_path / "w"
     shutil.copytree(sample_run.parent, work, ignore=shutil.ignore_patterns(".lock"))
     before = (work / "out" / "lazma.json").read_bytes()
-    _swap(work)
+    swap_lazma_images(work)
     r = run_cli("run", str(work))
     assert r.returncode == 2, r.stderr[-2000:]
     last = r.stderr.strip().splitlines()[-1]
@@ -163,7 +156,7 @@ def test_variant_swapped_refused(variant_fed, tmp_path: Path):
     """Each variant with its LAZMA images swapped: exit 2 naming both files."""
     name, sess0, out0 = variant_fed
     sess = session_copy(sess0, tmp_path / "s")
-    _swap(sess)
+    swap_lazma_images(sess)
     e = _refused(out0, sess, tmp_path)
     assert "swapped" in e.what, (name, e.line())
 

@@ -22,7 +22,7 @@ from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_json
 from pipeline.photogrammetry.lazma.silhouette import OrderFigures, gzu_order_check, plane_view, symmetry_score
 from tests.conftest import rendered
-from tests.stages.test_align_lazma import INPUTS, miss_mm, session_copy
+from tests.stages.test_align_lazma import INPUTS, miss_mm, session_copy, swap_lazma_images
 from tests.stages.test_register_arm import feed, run_stage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
@@ -41,13 +41,6 @@ def _copy(src: Path, dst: Path, background: bool = True) -> Path:
     if background:
         shutil.copy(src / "survey" / "left.png", s / "survey" / "left.png")
     return s
-
-
-def _swap(s: Path) -> None:
-    a, b, t = s / REF, s / CTL, s / "lazma" / "t.png"
-    a.rename(t)
-    b.rename(a)
-    t.rename(b)
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +92,7 @@ def test_no_marks_swapped_refused(nomarks, tmp_path: Path):
     the question; no lazma.json written."""
     sess0, fed, _, _ = nomarks
     sess = _copy(sess0, tmp_path / "s")
-    _swap(sess)
+    swap_lazma_images(sess)
     _assert_refused_as_swapped(sess, fed, tmp_path)
 
 
@@ -152,7 +145,7 @@ def test_plain_top_marks_hidden_swapped_refused(checker, tmp_path: Path):
     lazma.json written."""
     sess0, fed = checker
     sess = _copy(sess0, tmp_path / "s")
-    _swap(sess)
+    swap_lazma_images(sess)
     _hide_marks(sess)
     _assert_refused_as_swapped(sess, fed, tmp_path)
 

@@ -44,16 +44,61 @@ SESSIONS: dict[str, tuple[str, int | None, float | None]] = {
                  "gzu_sectors_small", "lowtex_small", "lowtex10_small", "lowtex10_512")},
 }
 """Name → (scene, seed, extra blur σ px)."""
+TESTS_SCENES = ROOT / "tests" / "scenes"
+UNSEEN: dict[str, tuple[str, int | None, float | None]] = {
+    "noise": ("bench_small", None, None),
+    "occluded": ("bench_small", None, None),
+    "tele768": (str(TESTS_SCENES / "lazma_tele_768.yaml"), None, None),
+    "fisheye768": (str(TESTS_SCENES / "lazma_fisheye_768.yaml"), None, None),
+}
+"""Variants unlike the developed-on sessions, not in the default set (name them): ``noise``
+(bench_small with Gaussian noise of σ = 6 DN added to every image, :func:`add_noise`),
+``occluded`` (bench_small with a dark blob on the right survey camera's lens,
+:func:`occlude`), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
 BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
+
+
+def add_noise(root: Path, sigma_dn: float, seed: int = 7) -> None:
+    """Add Gaussian noise of ``sigma_dn`` (8-bit DN; scaled to the bit depth) to every image
+    of a session folder in place (``truth/`` left alone)."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    for f in sorted(root.rglob("*.png")):
+        if "truth" in f.relative_to(root).parts:
+            continue
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        top = np.iinfo(im.dtype).max
+        out = im.astype(np.float64) + rng.normal(0.0, sigma_dn * (top / 255.0), im.shape)
+        cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
+
+
+def occlude(root: Path, rel: str = "survey/right.png", centre_frac: tuple[float, float] = (0.62, 0.58),
+            radius_frac: float = 0.07) -> None:
+    """Paint a soft dark blob (dust or a shadowing part on the lens: 10 % of the local level at its
+    centre, a Gaussian edge) onto one image of a session in place."""
+    import cv2
+    f = root / rel
+    im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    h, w = im.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w]
+    d = np.hypot(xx - centre_frac[0] * w, yy - centre_frac[1] * h) / (radius_frac * w)
+    gain = 1.0 - 0.9 * np.exp(-0.5 * np.maximum(d, 0.0) ** 4)
+    if im.ndim == 3:
+        gain = gain[..., None]
+    cv2.imwrite(str(f), np.clip(np.rint(im * gain), 0, np.iinfo(im.dtype).max).astype(im.dtype))
 
 
 def prepare(name: str) -> Path:
     from robustness import blur_images
     from sessions import prepare as copy_session
-    scene, seed, blur = {**SESSIONS, **BIG}[name]
+    scene, seed, blur = {**SESSIONS, **UNSEEN, **BIG}[name]
     dst = copy_session(scene, seed, f"trust-{name}")
     if blur:
         blur_images(dst, blur)
+    if name == "noise":
+        add_noise(dst, 6.0)
+    if name == "occluded":
+        occlude(dst)
     return dst
 
 

@@ -156,7 +156,8 @@ def read_observations(s: Session, detections: Path, marks: Path, min_dots: int
 
 def _why_no_dots(info: dict[str, Any], n: int) -> str:
     if not info.get("aruco_ids"):
-        return f"no ArUco marker found ({n} dots): no test object in view"
+        return (f"no ArUco marker found ({n} dots): no test object in view, or its markers too small "
+                "or blurred to read at this image size")
     owned = [mk for mk in info.get("markers", []) if mk.get("owner", "") and str(mk["owner"]).startswith("board")]
     if not owned:
         return (f"no marker of the test object found (ArUco ids {info['aruco_ids']} are not on its boards): "

@@ -160,3 +160,18 @@ def test_batched_homographies_are_the_least_squares_opencv_converges_to():
     line[1, :, 1] = 7.0                                                     # all on one row
     out = fit_homographies(line, noisy, few)
     assert np.all(np.isnan(out[:2])) and np.all(np.isfinite(out[2:]))
+
+
+def test_batched_homographies_survive_an_exactly_singular_item():
+    """An item whose points make the normal equations exactly singular (two points, each three
+    times; six points on a diagonal line: neither caught by the point count or the spread) comes
+    back NaN and leaves the other items' fits alone (found on the tele 768² session, where
+    ``np.linalg.solve`` raised for the whole batch and detect_marks ended in a traceback)."""
+    from pipeline.photogrammetry.marks.homography import fit_homographies
+
+    g = np.array([[0, 0], [4, 0], [0, 4], [4, 4], [8, 0], [0, 8]], float)
+    src = np.stack([g, np.array([[0, 0], [4, 4]] * 3, float), np.arange(6)[:, None] * np.array([2.0, 2.0])])
+    dst = src * 0.01 + 1.0
+    out = fit_homographies(src, dst, np.ones((3, 6), bool))
+    assert np.all(np.isnan(out[1:]))
+    np.testing.assert_allclose(out[0], [[0.01, 0, 1], [0, 0.01, 1], [0, 0, 1]], atol=1e-12)

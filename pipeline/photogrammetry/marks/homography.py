@@ -90,6 +90,14 @@ def _weighted_sums(b: np.ndarray, cu: np.ndarray, cv: np.ndarray, cr: np.ndarray
     return np.concatenate([S[:, 0], S[:, 1], S[:, 2, :2]], 1)
 
 
+def _solve_or_nan(N: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``N⁻¹ rhs`` for one (8, 8) system; NaN when ``N`` is singular."""
+    try:
+        return np.linalg.solve(N, rhs)
+    except np.linalg.LinAlgError:
+        return np.full(rhs.shape, np.nan)
+
+
 def fit_homographies(src: np.ndarray, dst: np.ndarray, w: np.ndarray, refine_steps: int = 1) -> np.ndarray:
     """Least-squares homographies, many at once: item e maps its points ``src[e]`` → ``dst[e]``
     where ``w[e]`` is set (padding elsewhere), in a few batched numpy calls instead of one
@@ -141,7 +149,10 @@ def fit_homographies(src: np.ndarray, dst: np.ndarray, w: np.ndarray, refine_ste
         use = use & np.all(np.isfinite(N), axis=(1, 2)) & np.all(np.isfinite(rhs), axis=1)
         N = np.where(use[:, None, None], N, eye8)
         rhs = np.where(use[:, None], rhs, 0.0)
-        return np.linalg.solve(N, rhs[..., None])[..., 0]
+        try:
+            return np.linalg.solve(N, rhs[..., None])[..., 0]
+        except np.linalg.LinAlgError:       # an exactly singular item (collinear points): NaN for it alone
+            return np.stack([_solve_or_nan(Ni, ri) for Ni, ri in zip(N, rhs)])
 
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # linear start: x (h₆X + h₇Y + 1) = h₀X + h₁Y + h₂ (and y), least squares in h

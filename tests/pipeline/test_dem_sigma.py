@@ -127,3 +127,15 @@ def test_plane_residual_std_ignores_the_slope():
     assert float(np.max(plane_residual_std(plane, mask, 5)[2:-2, 2:-2])) < 1e-4
     noisy = plane + rng.normal(0, 1.0, plane.shape)
     assert abs(float(np.median(plane_residual_std(noisy, mask, 5)[2:-2, 2:-2])) - 1.0) <= 0.1
+
+
+def test_plane_residual_std_on_cells_along_one_line():
+    """Known cells along one column only (a one-cell-wide strip of the DEM): no plane through
+    them, so the plain standard deviation of the window, not a singular solve (it raised
+    ``LinAlgError`` and ended build_dem in a traceback)."""
+    z = np.full((40, 40), np.nan)
+    z[:, 20] = np.arange(40.0) * 0.1
+    mask = np.isfinite(z)
+    out = plane_residual_std(z, mask, 7)
+    assert np.all(np.isfinite(out))
+    np.testing.assert_allclose(out[15:18, 20], np.std(z[12:19, 20], ddof=1), rtol=0.3)

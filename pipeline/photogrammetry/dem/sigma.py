@@ -250,7 +250,8 @@ def plane_residual_std(z: np.ndarray, mask: np.ndarray, window: int) -> np.ndarr
     """(rows, cols) RMS residual of the ``mask`` cells' heights about the least-squares plane
     through them in each ``window``×``window`` neighbourhood (``√(RSS / (n − 3))``, mm): the relief
     a smooth interpolation misses (a plane it reproduces exactly, so the slope does not count).
-    Where the window has fewer than 6 such cells, their plain standard deviation; 0 where none.
+    Where the window has fewer than 6 such cells, or they lie on one line, their plain standard
+    deviation; 0 where none.
 
     Parameters
     ----------
@@ -276,7 +277,11 @@ def plane_residual_std(z: np.ndarray, mask: np.ndarray, window: int) -> np.ndarr
     sz, sxz, syz, szz = box(zc), box(zc * x), box(zc * y), box(zc * zc)
     A = np.stack([np.stack([n, sx, sy], -1), np.stack([sx, sxx, sxy], -1), np.stack([sy, sxy, syy], -1)], -2)
     b = np.stack([sz, sxz, syz], -1)
-    fit = n >= 6
+    with np.errstate(divide="ignore", invalid="ignore"):     # the cells' spread about their centroid
+        cxx, cyy, cxy = (sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n)
+    spread = cxx * cyy - cxy * cxy
+    # a plane needs cells off one line: collinear cells (a one-cell-wide strip) make A singular
+    fit = (n >= 6) & (spread > 1e-6 * np.square(cxx + cyy))
     rss = np.zeros(z.shape)
     if np.any(fit):
         beta = np.linalg.solve(A[fit], b[fit][..., None])[..., 0]

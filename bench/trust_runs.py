@@ -48,13 +48,17 @@ TESTS_SCENES = ROOT / "tests" / "scenes"
 UNSEEN: dict[str, tuple[str, int | None, float | None]] = {
     "noise": ("bench_small", None, None),
     "occluded": ("bench_small", None, None),
+    "jpeg": ("bench_small", None, None),
+    "right_dim": ("bench_small", None, None),
     "tele768": (str(TESTS_SCENES / "lazma_tele_768.yaml"), None, None),
     "fisheye768": (str(TESTS_SCENES / "lazma_fisheye_768.yaml"), None, None),
 }
 """Variants unlike the developed-on sessions, not in the default set (name them): ``noise``
 (bench_small with Gaussian noise of σ = 6 DN added to every image, :func:`add_noise`),
 ``occluded`` (bench_small with a dark blob on the right survey camera's lens,
-:func:`occlude`), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
+:func:`occlude`), ``jpeg`` (every image through JPEG at quality 60 and back: block artefacts),
+``right_dim`` (every right-camera image at 0.55 gain and gamma 1.3: cameras unlike each other,
+:func:`regrade`), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
 BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
 
 
@@ -88,6 +92,32 @@ def occlude(root: Path, rel: str = "survey/right.png", centre_frac: tuple[float,
     cv2.imwrite(str(f), np.clip(np.rint(im * gain), 0, np.iinfo(im.dtype).max).astype(im.dtype))
 
 
+def jpeg_round_trip(root: Path, quality: int = 60) -> None:
+    """Every 8-bit image of a session folder through JPEG at ``quality`` and back, in place."""
+    import cv2
+    for f in sorted(root.rglob("*.png")):
+        if "truth" in f.relative_to(root).parts:
+            continue
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if im.dtype != np.uint8:
+            continue
+        ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        assert ok
+        cv2.imwrite(str(f), cv2.imdecode(buf, cv2.IMREAD_UNCHANGED))
+
+
+def regrade(root: Path, name: str = "right.png", gain: float = 0.55, gamma: float = 1.3) -> None:
+    """Every image called ``name`` of a session folder regraded in place: ``top·gain·(v/top)^gamma``."""
+    import cv2
+    for f in sorted(root.rglob(name)):
+        if "truth" in f.relative_to(root).parts:
+            continue
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        top = float(np.iinfo(im.dtype).max)
+        out = top * gain * np.power(im / top, gamma)
+        cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
+
+
 def prepare(name: str) -> Path:
     from robustness import blur_images
     from sessions import prepare as copy_session
@@ -99,6 +129,10 @@ def prepare(name: str) -> Path:
         add_noise(dst, 6.0)
     if name == "occluded":
         occlude(dst)
+    if name == "jpeg":
+        jpeg_round_trip(dst)
+    if name == "right_dim":
+        regrade(dst)
     return dst
 
 

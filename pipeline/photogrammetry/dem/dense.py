@@ -236,6 +236,54 @@ def to_uint8_image(img: np.ndarray) -> np.ndarray:
     return np.clip(np.asarray(img, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+TONE_MISMATCH_MAX = 0.05
+"""Largest :func:`tone_mismatch` left as it is (measured: 0.001–0.015 on pairs rendered alike,
+with noise, JPEG artefacts, a blot on one lens, a tele lens; 0.47 with the right camera at
+0.55 gain and gamma 1.3, where the matched fraction of the DEM fell from 0.98 to 0.32)."""
+
+
+def tone_curve(img: np.ndarray, ref: np.ndarray, img_valid: np.ndarray, ref_valid: np.ndarray,
+               levels: int = 1024) -> tuple[np.ndarray, np.ndarray] | None:
+    """The monotone tone curve that gives ``img``'s valid pixels the brightness distribution of
+    ``ref``'s (histogram specification), as knots ``(x, y)``; None when either has fewer than
+    ``levels`` valid pixels.
+
+    Parameters
+    ----------
+    img, ref : (H, W) float32 arrays
+        Rectified images, [0, 1] (the right and the left one of the pair).
+    img_valid, ref_valid : (H, W) bool arrays
+        Where each has data (inside its original image).
+    levels : int
+        Quantiles the curve is made of.
+    """
+    a, b = img[img_valid], ref[ref_valid]
+    if a.size < levels or b.size < levels:
+        return None
+    q = np.linspace(0.0, 1.0, levels)
+    src, dst = np.quantile(a, q), np.quantile(b, q)
+    src, first = np.unique(src, return_index=True)     # flat stretches (clipped ends): one knot each
+    return src, dst[first]
+
+
+def tone_mismatch(curve: tuple[np.ndarray, np.ndarray] | None) -> float:
+    """How far a :func:`tone_curve` is from the identity: the median |y − x| over its knots
+    between the 5th and 95th percentile of ``ref``, over that range (0: the cameras' brightness
+    scales agree; NaN without a curve)."""
+    if curve is None:
+        return float("nan")
+    x, y = curve
+    lo, hi = np.quantile(y, [0.05, 0.95])
+    mid = (y >= lo) & (y <= hi)
+    return float(np.median(np.abs(y[mid] - x[mid])) / max(hi - lo, 1e-6))
+
+
+def match_brightness(img: np.ndarray, curve: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``img`` mapped through a :func:`tone_curve`: two cameras of one pair that differ in gain,
+    offset or gamma then look alike to a matcher whose cost compares intensities. (H, W) float32."""
+    return np.interp(img, *curve).astype(np.float32)
+
+
 def _sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, p: MatchParams) -> np.ndarray:
     """One SGBM pass, left image as reference, (H, W) int16 disparity ×16 (< d_min·16: invalid).
 

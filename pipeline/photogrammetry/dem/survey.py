@@ -50,18 +50,22 @@ from pipeline.photogrammetry.dem.cells import (
     wall_cells,
 )
 from pipeline.photogrammetry.dem.dense import (
+    TONE_MISMATCH_MAX,
     DisparityBands,
     MatchParams,
     Rectification,
     band_ranges,
     disparity_search_range,
     disparity_to_rect_points,
+    match_brightness,
     match_stereo,
     rectified_coverage,
     rectify_image,
     remove_speckles,
     stereo_rectify,
     to_uint8_image,
+    tone_curve,
+    tone_mismatch,
 )
 from pipeline.photogrammetry.dem.grid import (
     FLAG_FILLED,
@@ -652,6 +656,12 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     R = rectify_image(np.asarray(right_img, np.float32), rect.maps_right)
     cov_l = rectified_coverage(rect.maps_left, rig.left)
     cov_r = rectified_coverage(rect.maps_right, rig.right)
+    # the matcher and the refinement compare intensities: a right camera whose brightness scale
+    # is not the left one's is put on it (the noise models keep the images as taken)
+    curve = tone_curve(R, L, cov_r, cov_l)
+    tone = tone_mismatch(curve)
+    if curve is not None and tone > TONE_MISMATCH_MAX:
+        R = match_brightness(R, curve)
     Lm, Rm = to_uint8_image(L), to_uint8_image(R)
     oskm_to_osk = osk_to_oskm.inverse()
     oskm_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect") @ rig.osk_to_left @ oskm_to_osk
@@ -729,6 +739,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "d_min_px": d_min, "n_disp_px": n_disp, "disparity_bands": len(bands),
         "sgbm_work_fraction": round(bands.disparities_searched() / (full_rect.size[1] * n_disp), 4),
         "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d, "rectified_size": list(full_rect.size),
+        "right_tone_mismatch": round(tone, 4), "right_tone_matched": bool(tone > TONE_MISMATCH_MAX),
         "matched_rows": [r0, r1],
         "matched_fraction": float(np.isfinite(m.disparity)[cov_l].sum() / max(n_coverage, 1)),
         "texture_refused_fraction": float((~supported[r0:r1])[cov_l].mean()), **noise_stats,

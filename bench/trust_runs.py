@@ -50,6 +50,7 @@ UNSEEN: dict[str, tuple[str, int | None, float | None]] = {
     "occluded": ("bench_small", None, None),
     "jpeg": ("bench_small", None, None),
     "right_dim": ("bench_small", None, None),
+    "reference_dim": ("bench_small", None, None),
     "tele768": (str(TESTS_SCENES / "lazma_tele_768.yaml"), None, None),
     "fisheye768": (str(TESTS_SCENES / "lazma_fisheye_768.yaml"), None, None),
 }
@@ -58,7 +59,8 @@ UNSEEN: dict[str, tuple[str, int | None, float | None]] = {
 ``occluded`` (bench_small with a dark blob on the right survey camera's lens,
 :func:`occlude`), ``jpeg`` (every image through JPEG at quality 60 and back: block artefacts),
 ``right_dim`` (every right-camera image at 0.55 gain and gamma 1.3: cameras unlike each other,
-:func:`regrade`), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
+:func:`regrade`), ``reference_dim`` (the LAZMA reference image, taken on the ground bench, at
+0.7 gain and gamma 1.2), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
 BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
 
 
@@ -133,6 +135,8 @@ def prepare(name: str) -> Path:
         jpeg_round_trip(dst)
     if name == "right_dim":
         regrade(dst)
+    if name == "reference_dim":
+        regrade(dst, "reference_left.png", 0.7, 1.2)
     return dst
 
 

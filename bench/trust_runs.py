@@ -51,6 +51,7 @@ UNSEEN: dict[str, tuple[str, int | None, float | None]] = {
     "jpeg": ("bench_small", None, None),
     "right_dim": ("bench_small", None, None),
     "reference_dim": ("bench_small", None, None),
+    "bits12": ("bench_small", None, None),
     "tele768": (str(TESTS_SCENES / "lazma_tele_768.yaml"), None, None),
     "fisheye768": (str(TESTS_SCENES / "lazma_fisheye_768.yaml"), None, None),
 }
@@ -60,7 +61,8 @@ UNSEEN: dict[str, tuple[str, int | None, float | None]] = {
 :func:`occlude`), ``jpeg`` (every image through JPEG at quality 60 and back: block artefacts),
 ``right_dim`` (every right-camera image at 0.55 gain and gamma 1.3: cameras unlike each other,
 :func:`regrade`), ``reference_dim`` (the LAZMA reference image, taken on the ground bench, at
-0.7 gain and gamma 1.2), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
+0.7 gain and gamma 1.2), ``bits12`` (every image a 16-bit PNG holding 12 bits, as a 12-bit
+camera writes them: :func:`to_12_bit`), and the 768² tele and fisheye sessions of the LAZMA σ tests run whole."""
 BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
 
 
@@ -120,6 +122,21 @@ def regrade(root: Path, name: str = "right.png", gain: float = 0.55, gamma: floa
         cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
 
 
+def to_12_bit(root: Path) -> None:
+    """Every 8-bit image of a session folder as a 16-bit PNG holding 12 bits (0 … 4095, as a
+    12-bit camera writes them), in place, with the rounding noise of 12 bits."""
+    import cv2
+    rng = np.random.default_rng(12)
+    for f in sorted(root.rglob("*.png")):
+        if "truth" in f.relative_to(root).parts:
+            continue
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if im.dtype != np.uint8:
+            continue
+        v = im.astype(np.float64) * (4095.0 / 255.0) + rng.uniform(-0.5, 0.5, im.shape)
+        cv2.imwrite(str(f), np.clip(np.rint(v), 0, 4095).astype(np.uint16))
+
+
 def prepare(name: str) -> Path:
     from robustness import blur_images
     from sessions import prepare as copy_session
@@ -135,6 +152,8 @@ def prepare(name: str) -> Path:
         jpeg_round_trip(dst)
     if name == "right_dim":
         regrade(dst)
+    if name == "bits12":
+        to_12_bit(dst)
     if name == "reference_dim":
         regrade(dst, "reference_left.png", 0.7, 1.2)
     return dst

@@ -186,8 +186,24 @@ def decode_image(path: Path, rel: str | None = None, size: tuple[int, int] | Non
     return img
 
 
+WHITE_LEVELS_16 = (1023.0, 4095.0, 16383.0, 65535.0)
+"""The white levels a 16-bit file may hold: 10, 12, 14 or 16 significant bits (a 12-bit camera
+writes 0 … 4095 into its 16-bit PNGs)."""
+
+
 def full_scale(img: np.ndarray) -> float:
-    return 255.0 if img.dtype == np.uint8 else (65535.0 if img.dtype == np.uint16 else 1.0)
+    """The value of white in ``img``: 255 for 8 bits, 1 for float; for 16 bits the smallest of
+    :data:`WHITE_LEVELS_16` that holds the image's largest value (12 bits of data in a 16-bit
+    file read as 1/16 of full scale: blank to the checks, no marker found; measured on bench_small
+    so written: no usable registration pose). A 16-bit image darker than 1/4 of its range reads
+    brighter by that factor, which nothing downstream depends on: every comparison of two images
+    takes out their gain (the survey pair's tone curve, ZNCC, the LAZMA checks' gain fit)."""
+    if img.dtype == np.uint8:
+        return 255.0
+    if img.dtype == np.uint16:
+        top = float(img.max()) if img.size else 0.0
+        return next(w for w in WHITE_LEVELS_16 if top <= w)
+    return 1.0
 
 
 @lru_cache(maxsize=8)

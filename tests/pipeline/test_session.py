@@ -141,6 +141,29 @@ def test_tiff_16bit_and_rgb_accepted(tmp_path):
     load_session(root)
 
 
+def test_twelve_bits_in_a_16_bit_png_read_on_their_white_level(tmp_path):
+    """A 12-bit camera's 16-bit PNG (0 … 4095) reads as [0, 1] on 4095, not as 1/16 of full scale:
+    neither blank nor dark to the checks, its clipped pixels saturated (the whole bench_small
+    session so written: no usable registration pose before, bench_small's figures after,
+    BENCHMARKS "Sessions unlike any tried before"). 10 and 14 bits likewise; a 16-bit image
+    brighter than 1/4 of its range as before."""
+    from pipeline.common.images import full_scale, quality_warnings, read_gray
+    rng = np.random.default_rng(1)
+    g8 = cv2.GaussianBlur(rng.uniform(0, 1, (64, 64)), (0, 0), 1.5)
+    g8 = (g8 - g8.min()) / (g8.max() - g8.min())
+    for bits in (10, 12, 14):
+        top = 2 ** bits - 1
+        img = np.rint(g8 * top).astype(np.uint16)
+        cv2.imwrite(str(tmp_path / f"b{bits}.png"), img)
+        assert full_scale(img) == top
+        np.testing.assert_allclose(read_gray(tmp_path / f"b{bits}.png"), g8, atol=1.0 / top)
+        assert quality_warnings(img, "x.png") == []
+        sat = img.copy()
+        sat[:40] = top
+        assert "saturated" in " ".join(quality_warnings(sat, "x.png"))
+    assert full_scale(np.full((4, 4), 20000, np.uint16)) == 65535.0
+
+
 def test_quality_warnings_not_refusals(tmp_path, capsys):
     """Blank and saturated images are warned about with the figure, not refused."""
     root = write_minimal_session(tmp_path / "s")

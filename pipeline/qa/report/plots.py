@@ -19,6 +19,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Rectangle, Wedge
 
+from pipeline.common.images import full_scale
+
 FIG_WIDTH_IN = 9.0   # 9 in at 96 dpi ≈ 860 px: fits the page column
 DPI = 96
 
@@ -44,8 +46,8 @@ def as_uint8(img: np.ndarray) -> np.ndarray:
     """Any image (uint8, uint16, float in [0, 1]) → uint8, gray or BGR as given."""
     if img.dtype == np.uint8:
         return img
-    if img.dtype == np.uint16:
-        return (img / 257.0 + 0.5).astype(np.uint8)
+    if img.dtype == np.uint16:      # on its own white level (12 bits in a 16-bit file read whole)
+        return np.clip(img * (255.0 / full_scale(img)) + 0.5, 0, 255).astype(np.uint8)
     f = np.nan_to_num(np.asarray(img, dtype=np.float32), nan=0.0)
     return np.clip(f * 255.0 + 0.5, 0, 255).astype(np.uint8)
 

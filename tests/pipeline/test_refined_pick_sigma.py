@@ -39,7 +39,7 @@ def sectors_rows() -> list[dict]:
     spec = importlib.util.spec_from_file_location("trust_picks", ROOT / "bench" / "trust_picks.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.true_rig_errors(rendered(str(ROOT / "bench" / "scenes" / "gzu_sectors_small.yaml")))
+    return mod.true_rig_errors(rendered(str(ROOT / "bench" / "scenes" / "gzu_sectors_small.yaml"), truth_only=True))
 
 
 def test_refined_picks_within_their_sigma_on_gzu_sectors_small(sectors_rows):

@@ -117,7 +117,7 @@ def _hide_marks(s: Path) -> None:
 def checker(tmp_path_factory):
     """gzu_checker_small (a plain-sided GZU with a checker top, 11.3 mm control offset) with the arm
     marks painted over in both LAZMA images, fed."""
-    sess = rendered(str(CHECKER))
+    sess = rendered(str(CHECKER), truth_only=True)
     tmp = tmp_path_factory.mktemp("checker")
     return sess, feed(sess, tmp / "fed")
 

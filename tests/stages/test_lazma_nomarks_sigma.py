@@ -29,7 +29,7 @@ FILES = ["lazma/reference_left.png", "lazma/control_left.png"]
 
 @pytest.fixture(scope="module")
 def sectors(tmp_path_factory):
-    sess = rendered(str(SECTORS))
+    sess = rendered(str(SECTORS), truth_only=True)
     tmp = tmp_path_factory.mktemp("sectors")
     return sess, feed(sess, tmp / "fed")
 

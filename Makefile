@@ -33,10 +33,12 @@ evaluate: setup
 # --no-loadscope-reorder keeps tests/conftest.py's order (the longest files first) instead of
 # xdist's (the files with the most tests first). The lint runs beside the tests (niced: it takes
 # the core a worker leaves idle, mypy is one process), its output printed after theirs; either
-# failing fails `make test`.
+# failing fails `make test`. The project's modules are byte-compiled first (__pycache__/, ignored by
+# git; the installed packages are by scripts/setup.sh), so no process compiles them again.
 TEST_WORKERS ?= 2
 test: setup
 	@mkdir -p .cache; nice -n 5 $(MAKE) --no-print-directory lint > .cache/lint.log 2>&1 & lint=$$!; \
+	$(PY) -m compileall -q -j 0 pipeline stages simulator bench > /dev/null; \
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=10 tests; rc=$$?; \
 	wait $$lint; lrc=$$?; echo "--- make lint (beside the tests)"; cat .cache/lint.log; \
 	if [ $$lrc -ne 0 ]; then echo "make test: lint failed (exit $$lrc)"; fi; \

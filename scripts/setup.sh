@@ -44,6 +44,19 @@ if [ ! -f "$stamp" ]; then
   rm -f .venv/.installed-*
   touch "$stamp"
 fi
+# Byte-compiled packages (uv does not compile; pip does): where PYTHONDONTWRITEBYTECODE is set (the CI
+# machine's environment), no process writes a .pyc, so without this every `python -m pipeline`, test
+# worker and pool worker compiles scipy, dash (open3d imports it), matplotlib, ... from source again:
+# about 4 CPU s of each process's start (BENCHMARKS.md "Test suite, session 9"). Once per lock file,
+# about 38 CPU s (both cores); a file that does not compile is left to Python (compiled on import).
+cstamp=".venv/.compiled-$(sha256sum requirements.lock | cut -c1-16)"
+if [ ! -f "$cstamp" ]; then
+  echo "setup: byte-compiling the installed packages"
+  .venv/bin/python -m compileall -q -j 0 .venv/lib/python*/site-packages > .venv/compileall.log 2>&1 || \
+    echo "setup: some installed files did not byte-compile (.venv/compileall.log); they compile on import"
+  rm -f .venv/.compiled-*
+  touch "$cstamp"
+fi
 # The project itself, editable (the venv imports this checkout; `lunapipe` on .venv/bin), so that
 # `python -m pipeline`, `lunapipe` and Dask workers started from any folder find it.
 estamp=".venv/.editable-$(cat pyproject.toml | sha256sum | cut -c1-16)"

@@ -48,6 +48,7 @@ from pipeline.photogrammetry.lazma import (
     checks_after,
     checks_before,
     gzu_order,
+    image_noise,
     lazma_search,
     same_view_check,
 )
@@ -140,14 +141,17 @@ def run(ctx: StageContext) -> StageResult:
                                  man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
     bg_rel = ctx.session.survey_images()["left"]
     background = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
-    before.append(same_view_check(ref, ctl, background, files, bg_rel))
+    # each image's noise once: same_view and gzu_order both use it
+    noise = [image_noise(ref), image_noise(ctl)] + ([image_noise(background)] if background is not None else [])
+    before.append(same_view_check(ref, ctl, background, files, bg_rel,
+                                  noise if background is not None and background.shape == ref.shape else None))
     enforce(before)
     sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
                     m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), search, MarkSet.of(arm),
                     (files[0], files[1]))
     # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
     checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
-                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found")]
+                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found", noise[:2])]
                      + list(sol.body.get("checks", [])))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
     write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))

@@ -56,6 +56,7 @@ from .marks import MarkPoints, MarkSet, lazma_marks, mark_heights, marks_box, ma
 from .region import expected_gzu_px, roi_from_difference
 from .search import GzuSearch, direct_flow, equalize_blur, gzu_search
 from .sift import GzuMatch, match_gzu
+from .silhouette import image_noise
 from .solve import (
     AlignOptions,
     LazmaSolution,
@@ -119,6 +120,7 @@ __all__ = [
     "direct_flow",
     "ecc_affine",
     "equalize_blur",
+    "image_noise",
     "expected_gzu_px",
     "final_command",
     "fit_motion",

@@ -203,21 +203,22 @@ def changed_area_check(ref: np.ndarray, ctl: np.ndarray, grow_px: int, min_area_
                                     "method's own minimum inside the GZU region)", evidence=ev, files=files)
 
 
-def differs_mask(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def differs_mask(a: np.ndarray, b: np.ndarray, noise: tuple[float, float] | None = None) -> np.ndarray:
     """(H, W) bool: where ``b`` differs from ``a`` beyond 6σ of the noise of their 3 × 3 mean
     difference, after a global gain and offset (another exposure); σ from each image's own noise
-    (:func:`.silhouette.image_noise`), not from the difference (which a wholly different image
-    would inflate)."""
+    (:func:`.silhouette.image_noise`; ``noise``: the two, when already measured), not from the
+    difference (which a wholly different image would inflate)."""
     a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
     r, c = a64.ravel()[::7], b64.ravel()[::7]
     gain, bias = np.polyfit(r, c, 1) if float(np.std(r)) > 0 else (1.0, 0.0)
     d = cv2.blur((b64 - (gain * a64 + bias)).astype(np.float32), (3, 3))
-    sigma = math.hypot(gain * image_noise(a64), image_noise(b64)) / 3.0
+    na, nb = (image_noise(a64), image_noise(b64)) if noise is None else noise
+    sigma = math.hypot(gain * na, nb) / 3.0
     return np.asarray(np.abs(d) > 6.0 * max(sigma, 1e-4))
 
 
 def same_view_check(ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, files: Sequence[str],
-                    background_file: str) -> CheckRec:
+                    background_file: str, noise: Sequence[float] | None = None) -> CheckRec:
     """``align_lazma.same_view``: the fraction of the image that differs between the reference and
     the control image, at most twice the arm's silhouette (the smaller of the two images' areas
     that differ from ``background``, the survey's left image: the same fixed camera, arm stowed).
@@ -225,14 +226,18 @@ def same_view_check(ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | N
     Between two images of one session only the arm (and its shadow) changes, so what changes
     is the arm's in one of them; an image of another session (another terrain, another rig, another
     pointing) differs from the other nearly everywhere. The evidence names the image that differs
-    more from the background."""
+    more from the background. ``noise``: the three images' :func:`.silhouette.image_noise`
+    (reference, control, background), when already measured."""
     name = "align_lazma.same_view"
     what = (f"the image area that differs between the reference and the control image against the arm's silhouette "
             f"in them (where they differ from {background_file})")
     if background is None or background.shape != ref.shape:
         return skipped(name, what, "fraction", f"{background_file} not found or of another size", files)
-    changed = float(differs_mask(ref, ctl).mean())
-    arm_ref, arm_ctl = float(differs_mask(background, ref).mean()), float(differs_mask(background, ctl).mean())
+    n_ref, n_ctl, n_bg = ((image_noise(ref), image_noise(ctl), image_noise(background)) if noise is None
+                          else (float(noise[0]), float(noise[1]), float(noise[2])))
+    changed = float(differs_mask(ref, ctl, (n_ref, n_ctl)).mean())
+    arm_ref = float(differs_mask(background, ref, (n_bg, n_ref)).mean())
+    arm_ctl = float(differs_mask(background, ctl, (n_bg, n_ctl)).mean())
     thr = 2.0 * min(arm_ref, arm_ctl)
     odd = files[1] if arm_ctl > arm_ref else files[0]
     ev = (f"{changed:.0%} of the image differs between {files[0]} and {files[1]}, where the arm covers "
@@ -382,7 +387,8 @@ def checks_before(ref: np.ndarray, ctl: np.ndarray, identical: bool, search: Gzu
 
 
 def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: np.ndarray | None, seen: MarksSeen,
-              rig: Rig, reg: Registration, files: Sequence[str], why_not: str = "") -> CheckRec:
+              rig: Rig, reg: Registration, files: Sequence[str], why_not: str = "",
+              noise: Sequence[float] | None = None) -> CheckRec:
     """``align_lazma.gzu_order`` (:mod:`.silhouette`): which image shows the GZU where the control
     command puts it, from the half-turn symmetry of the GZU's edges on its top-face plane (no
     marks, no GZU size).
@@ -392,6 +398,7 @@ def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: 
     ref, ctl : (H, W) float images in [0, 1] (reference, control)
     background : the survey's left image, or None; not needed by the figure (it is kept in the
         signature for the stage; ``why_not`` is not used either)
+    noise : the two images' :func:`.silhouette.image_noise` (reference, control), when already measured
     """
     marks = bool(seen.control)
     used = sol.fit.used
@@ -407,7 +414,7 @@ def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: 
     camera = (reg.osk_to_oskm @ rig.osk_to_left.inverse()).t[:2]
     fig = order_figures(ref, ctl, uv_of, backproject_to_plane(sol.uv_ctl[used], rig, reg, z)[:, :2],
                         sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2], camera,
-                        seen.sigma_mm)
+                        seen.sigma_mm, None if noise is None else (float(noise[0]), float(noise[1])))
     return gzu_order_check(fig, seen.sigma_mm, marks, files)
 
 

@@ -4,7 +4,9 @@ patch flow of the GZU between the reference and the control image.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -141,11 +143,23 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
     return ref, ctl, 0.0
 
 
+def blur_equalizer(ref: np.ndarray, ctl: np.ndarray,
+                   blur_region: np.ndarray) -> Callable[[], tuple[np.ndarray, np.ndarray, float]]:
+    """:func:`equalize_blur` of the two images on the background ring around ``blur_region``
+    (as :func:`direct_flow` makes it), made at the first call and kept: the direct method in the
+    core region and in the larger one compare the blur on the same ring."""
+    return functools.cache(lambda: equalize_blur(ref, ctl, _ring(blur_region, 0.4)))
+
+
 def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: float = 10.0,
                 min_patches: int = 12, saturated_share: float = 0.5,
-                blur_region: np.ndarray | None = None) -> PatchFlow:
+                blur_region: np.ndarray | None = None,
+                equalized: Callable[[], tuple[np.ndarray, np.ndarray, float]] | None = None) -> PatchFlow:
     """The direct method's patch motion: change mask inside the search region, masked NCC
     shift, ECC affine start, patch IC Lucas–Kanade (``patch_flow``).
+
+    ``equalized``: :func:`equalize_blur` of the two images on the ring around ``blur_region``, made
+    once for several calls (:func:`blur_equalizer`), in place of making it here.
 
     Raises
     ------
@@ -166,7 +180,8 @@ def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: f
                                         f"{name} image is saturated")
     # the blur is compared on the background around ``blur_region`` (default: the search
     # region; a smaller core region keeps this fast when the search region is large)
-    ref, ctl, blur = equalize_blur(ref, ctl, _ring(search.region if blur_region is None else blur_region, 0.4))
+    ref, ctl, blur = (equalize_blur(ref, ctl, _ring(search.region if blur_region is None else blur_region, 0.4))
+                      if equalized is None else equalized())
     shift, _ = coarse_shift(ref, ctl, mask, search.max_shift_px)
     A = ecc_affine(ref, ctl, mask, shift, search.max_shift_px)
     method = "direct: masked NCC, ECC affine, patch IC Lucas-Kanade"

@@ -49,8 +49,8 @@ from scipy.ndimage import map_coordinates
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_most, skipped
 
-__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneView", "gzu_order_check", "image_noise", "order_figures",
-           "plane_view", "symmetry_score"]
+__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneGrid", "PlaneView", "gzu_order_check", "image_crop",
+           "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
 
 ORDER_K = 2.0
 """The predicted axis may be off by this many σ: the threshold is the score's change over it."""
@@ -90,17 +90,72 @@ def plane_view(img: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], centr
     """The edges of ``img`` ((H, W) float in [0, 1]) seen on the top-face plane in a square of
     half side ``half_mm`` around ``centre_xy`` ((2,) mm, OSKM); ``uv_of`` maps (N, 2) top-face
     points (mm) to pixels. Outside the image the view is the image's median (no edge)."""
+    grid = plane_grid(uv_of, centre_xy, half_mm)
+    return plane_view_on(image_crop(img, grid), grid, away)
+
+
+@dataclass(frozen=True)
+class PlaneGrid:
+    """Where the samples of a top-face-plane view are in the image: ``uv`` (n, n, 2) float32 px
+    (sample (i, j) at OSKM ``origin_xy + STEP_MM · (j, i)`` mm), and the image box that holds
+    every sample's bilinear neighbours, ``box`` = (x0, y0, x1, y1) inclusive px, or None when a
+    sample falls outside the image (then the whole image is needed: its median is the border)."""
+
+    uv: np.ndarray
+    origin_xy: np.ndarray
+    box: tuple[int, int, int, int] | None
+
+
+def plane_grid(uv_of: Callable[[np.ndarray], np.ndarray], centre_xy: np.ndarray, half_mm: float,
+               shape: tuple[int, int] | None = None) -> PlaneGrid:
+    """The sample grid of a view around ``centre_xy`` ((2,) mm) of half side ``half_mm``
+    (:func:`plane_view`), projected once (``uv_of``) so that several views of it (the image, the
+    image with noise added) share it; ``shape`` (H, W) of the image, when known, sets the box."""
     n = int(round(2.0 * half_mm / STEP_MM)) + 1
     origin = np.asarray(centre_xy, float) - half_mm
     g = origin[None, :] + STEP_MM * np.stack(np.meshgrid(np.arange(n), np.arange(n)), -1).reshape(-1, 2)
     uv = uv_of(g).reshape(n, n, 2).astype(np.float32)
-    a = np.asarray(img, np.float32)
-    v = cv2.remap(a, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                  borderValue=float(np.median(a)))
+    return PlaneGrid(uv, origin, None if shape is None else _grid_box(uv, shape))
+
+
+def _grid_box(uv: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """The inclusive pixel box that holds the bilinear neighbours of every sample ``uv`` (n, n, 2),
+    None when a sample is not strictly inside the image (its interpolation would reach the border)."""
+    H, W = shape
+    lo, hi = np.nanmin(uv.reshape(-1, 2), axis=0), np.nanmax(uv.reshape(-1, 2), axis=0)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or lo[0] < 0 or lo[1] < 0 or hi[0] > W - 2 \
+            or hi[1] > H - 2:
+        return None
+    x0, y0 = max(0, int(np.floor(lo[0])) - 2), max(0, int(np.floor(lo[1])) - 2)
+    x1, y1 = min(W - 1, int(np.ceil(hi[0])) + 2), min(H - 1, int(np.ceil(hi[1])) + 2)
+    return x0, y0, x1, y1
+
+
+def image_crop(img: np.ndarray, grid: PlaneGrid) -> np.ndarray:
+    """The part of ``img`` (H, W) that a view on ``grid`` samples (all of it without a box), float32."""
+    if grid.box is None:
+        return np.asarray(img, np.float32)
+    x0, y0, x1, y1 = grid.box
+    return np.asarray(img[y0:y1 + 1, x0:x1 + 1], np.float32)
+
+
+def plane_view_on(crop: np.ndarray, grid: PlaneGrid, away: np.ndarray) -> PlaneView:
+    """The view of :func:`plane_view` from ``crop`` (:func:`image_crop` of the image on ``grid``):
+    the same samples as from the whole image (the crop holds every sample's neighbours, and a float32
+    coordinate minus a whole number of pixels is exact, so the interpolation is the same)."""
+    uv = grid.uv
+    if grid.box is None:
+        border = float(np.median(crop))
+    else:
+        uv = uv - np.array([grid.box[0], grid.box[1]], np.float32)
+        border = 0.0     # never reached: every sample is inside the crop with its neighbours
+    v = cv2.remap(crop, np.ascontiguousarray(uv[..., 0]), np.ascontiguousarray(uv[..., 1]), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=border)
     v = cv2.GaussianBlur(v, (0, 0), 1.0)
     gx = cv2.Sobel(v, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(v, cv2.CV_32F, 0, 1, ksize=3)
-    return PlaneView(np.hypot(gx, gy), origin, np.asarray(away, float) / max(float(np.linalg.norm(away)), 1e-12))
+    return PlaneView(np.hypot(gx, gy), grid.origin_xy,
+                     np.asarray(away, float) / max(float(np.linalg.norm(away)), 1e-12))
 
 
 def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> float:
@@ -160,7 +215,7 @@ def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float)
 
 def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], top_ctl_xy: np.ndarray,
                   axis_ctl_xy: np.ndarray, offset_xy: np.ndarray, camera_xy: np.ndarray,
-                  sigma_axis_mm: float) -> OrderFigures:
+                  sigma_axis_mm: float, noise: tuple[float, float] | None = None) -> OrderFigures:
     """The figures of :class:`OrderFigures`.
 
     Parameters
@@ -173,6 +228,7 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     offset_xy : (2,) mm, the measured offset (control minus reference)
     camera_xy : (2,) mm, the left camera's centre (OSKM, horizontal)
     sigma_axis_mm : σ (mm) of the predicted axis
+    noise : the two images' :func:`image_noise`, when already measured
     """
     a_ctl = np.asarray(axis_ctl_xy, float)
     off = np.asarray(offset_xy, float)
@@ -182,10 +238,18 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     r_err = ORDER_K * sigma_axis_mm
     half = radius + 2.0 * float(np.linalg.norm(off)) + 2.0 * r_err + 4.0
 
-    def scores(r: np.ndarray, c: np.ndarray, near: float) -> dict[str, float]:
+    # each slot's view grid, projected once: the same samples for the image and for it with noise added
+    slots = (("ref", ref, a_ctl - off), ("ctl", ctl, a_ctl))
+    grids = {slot: plane_grid(uv_of, pred + 0.5 * off, half, np.shape(img)) for slot, img, pred in slots}
+    crops = {slot: image_crop(img, grids[slot]) for slot, img, _ in slots}
+
+    def views(imgs: dict[str, np.ndarray]) -> dict[str, PlaneView]:
+        return {slot: plane_view_on(imgs[slot], grids[slot], away) for slot, _, _ in slots}
+
+    def scores(vs: dict[str, PlaneView], near: float) -> dict[str, float]:
         out: dict[str, float] = {}
-        for slot, img, pred in (("ref", r, a_ctl - off), ("ctl", c, a_ctl)):
-            view = plane_view(img, uv_of, pred + 0.5 * off, half, away)
+        for slot, _, pred in slots:
+            view = vs[slot]
             for hyp, axis in (("pred", pred), ("swap", pred + off)):
                 out[f"{slot}_{hyp}"] = (_best_near(view, axis, radius, near) if near > 0
                                         else symmetry_score(view, axis, radius))
@@ -194,15 +258,17 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     def delta(x: dict[str, float]) -> float:
         return 0.5 * (x["ctl_swap"] - x["ctl_pred"] + x["ref_swap"] - x["ref_pred"])
 
-    s = scores(ref, ctl, r_err)
+    plain = views(crops)
+    s = scores(plain, r_err)
     # the figure's σ from the image noise: the scores about the four axes themselves, again with as
-    # much noise added, twice (the search within ORDER_K σ is left out there: the noise's effect, not
-    # the axis error's, is measured)
+    # much noise added (to the part of each image its view samples), twice (the search within
+    # ORDER_K σ is left out there: the noise's effect, not the axis error's, is measured)
     rng = np.random.default_rng(0)
-    ns = [image_noise(ref), image_noise(ctl)]
-    d0 = delta(scores(ref, ctl, 0.0))
-    again = [delta(scores(ref + rng.normal(0.0, ns[0], ref.shape), ctl + rng.normal(0.0, ns[1], ctl.shape), 0.0)) - d0
-             for _ in range(NOISE_REPEATS)]
+    nr, nc = (image_noise(ref), image_noise(ctl)) if noise is None else noise
+    ns = {"ref": nr, "ctl": nc}
+    d0 = delta(scores(plain, 0.0))
+    again = [delta(scores(views({k: (v + rng.normal(0.0, ns[k], v.shape)).astype(np.float32)
+                                 for k, v in crops.items()}), 0.0)) - d0 for _ in range(NOISE_REPEATS)]
     sigma = float(np.sqrt(np.mean(np.square(again))))
     return OrderFigures(s["ref_pred"], s["ref_swap"], s["ctl_pred"], s["ctl_swap"], sigma, radius, len(top_ctl_xy))
 

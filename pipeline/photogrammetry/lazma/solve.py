@@ -27,7 +27,7 @@ from .geometry import LazmaGeometry, final_command
 from .heights import MotionFit, fit_motion, geometry_at_heights
 from .marks import MarkPoints, MarkSet, lazma_marks, marks_search_box
 from .region import roi_from_difference
-from .search import GzuSearch, direct_flow, gzu_search
+from .search import GzuSearch, blur_equalizer, direct_flow, gzu_search
 from .sift import match_gzu
 
 __all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "lazma_search",
@@ -296,8 +296,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     # and the motion the consistency checks compare the marks with
     direct: MotionFit | None = None
     flow_core: PatchFlow | None = None
+    equalized = blur_equalizer(ref, ctl, core.region)   # both direct flows compare the blur on one ring
     try:
-        flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches)
+        flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches, equalized=equalized)
         init = flow_core.uv_ref @ flow_core.init[:, :2].T + flow_core.init[:, 2]
         direct = fit_motion(flow_core.uv_ref, flow_core.uv_ctl, flow_core.info, rig, reg, control, z_top, z_bottom,
                             heights=heights, init_ctl=init, block_px=opts.block_mm * core.px_per_mm)
@@ -309,7 +310,8 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         # the marks give the points their heights: the search region may hold all of a large top face
         search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_marks_mm,
                             opts.max_offset_mm)
-        flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core.region)
+        flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core.region,
+                           equalized=equalized)
         init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
         fit0 = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
                           init_ctl=init, block_px=opts.block_mm * search.px_per_mm)

@@ -104,9 +104,14 @@ def _whiten(info: np.ndarray) -> np.ndarray:
 
 def _solve(rays: _Rays, uv_ctl: np.ndarray, L: np.ndarray, pivot: np.ndarray, m0: np.ndarray, z0: np.ndarray,
            free: np.ndarray, z_prior: float, sz_prior: float, loss: str, f_scale: float):
-    """Least squares for the motion and the free heights; the others stay at ``z0``."""
+    """Least squares for the motion and the free heights; the others stay at ``z0``.
+
+    With free heights the Jacobian is scipy's sparse forward differences ('2-point', the
+    columns grouped by their sparsity: one group per motion parameter, one for all the heights,
+    each of which touches its own point's rows and prior only), made here directly
+    (:func:`_forward_jacobian`: the same steps, the same evaluations, the same matrix) without
+    scipy's generic grouping and sparse indexing, which took most of the fit's time."""
     from scipy.optimize import least_squares
-    from scipy.sparse import lil_matrix
     N = len(z0)
     idx = np.nonzero(free)[0]
     k = idx.size
@@ -122,18 +127,48 @@ def _solve(rays: _Rays, uv_ctl: np.ndarray, L: np.ndarray, pivot: np.ndarray, m0
         r = np.einsum("nji,nj->ni", L, e).ravel()
         return np.concatenate([r, (x[3:] - z_prior) / sz_prior])
 
-    S = lil_matrix((2 * N + k, 3 + k), dtype=int)
-    S[:2 * N, :3] = 1
-    for j, i in enumerate(idx):
-        S[2 * i, 3 + j] = 1
-        S[2 * i + 1, 3 + j] = 1
-        S[2 * N + j, 3 + j] = 1
     x0 = np.concatenate([m0, z0[idx]])
-    res = least_squares(fun, x0, jac_sparsity=S if k else None, method="trf", loss=loss, f_scale=f_scale,
-                        x_scale="jac", max_nfev=200)
+    jac = _forward_jacobian(fun, N, idx) if k else "2-point"
+    res = least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=200)
     m, z = unpack(res.x)
     r = res.fun[:2 * N].reshape(N, 2)
     return m, z, r, res
+
+
+def _forward_jacobian(fun, n_points: int, idx: np.ndarray):
+    """The sparse forward-difference Jacobian of ``fun`` (residuals: two per point, then one prior per
+    free height; parameters: the motion (3), then the free heights of the points ``idx``), as
+    ``scipy.optimize.least_squares`` makes it with ``jac_sparsity`` and ``jac='2-point'``: step
+    ``√eps · sign(x) · max(1, |x|)``; the motion's columns one at a time over the points' rows,
+    the heights' all at once (each on its point's two rows and its prior's row); a CSR array."""
+    from scipy.sparse import csr_array
+    k = idx.size
+    m_rows = np.arange(2 * n_points)
+    # the heights' nonzeros, column by column (rows 2i, 2i + 1 and the prior's 2N + j)
+    z_rows = np.stack([2 * idx, 2 * idx + 1, 2 * n_points + np.arange(k)], 1).ravel()
+    z_cols = np.repeat(np.arange(3, 3 + k), 3)
+    rows = np.concatenate([m_rows, m_rows, m_rows, z_rows])
+    cols = np.concatenate([np.zeros(2 * n_points, int), np.ones(2 * n_points, int), np.full(2 * n_points, 2), z_cols])
+    shape = (2 * n_points + k, 3 + k)
+    eps = np.finfo(np.float64).eps ** 0.5
+
+    def jac(x: np.ndarray):
+        x = np.asarray(x, float)
+        f0 = fun(x)
+        h = eps * ((x >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(x))
+        vals = []
+        for c in range(3):
+            e = np.zeros(x.size, bool)
+            e[c] = True
+            xe = x + h * e
+            vals.append((fun(xe) - f0)[m_rows] / (xe - x)[c])
+        e = np.zeros(x.size, bool)
+        e[3:] = True
+        xe = x + h * e
+        vals.append((fun(xe) - f0)[z_rows] / (xe - x)[z_cols])
+        return csr_array((np.concatenate(vals), (rows, cols)), shape=shape)
+
+    return jac
 
 
 def point_heights(rays: _Rays, uv_ctl: np.ndarray, info: np.ndarray, m: np.ndarray, pivot: np.ndarray,

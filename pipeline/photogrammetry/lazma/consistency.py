@@ -47,7 +47,7 @@ from pipeline.photogrammetry.rig import Registration, Rig
 from .direct import change_mask
 from .geometry import LazmaGeometry, backproject_to_plane
 from .search import GzuSearch
-from .silhouette import MIN_POINTS, gzu_order_check, image_noise, order_figures
+from .silhouette import MIN_POINTS, gain_offset, gzu_order_check, image_noise, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
@@ -187,9 +187,10 @@ def changed_area_check(ref: np.ndarray, ctl: np.ndarray, grow_px: int, min_area_
     ``identical``: the two files hold the same bytes."""
     full = np.ones(ref.shape, bool)
     # a global gain and offset between the two (another day's exposure) is not a change
-    r, c = np.asarray(ref, np.float64).ravel()[::7], np.asarray(ctl, np.float64).ravel()[::7]
-    gain, bias = np.polyfit(r, c, 1) if float(np.std(r)) > 0 else (1.0, 0.0)
-    mask, _ = change_mask(np.asarray(gain * np.asarray(ref, np.float64) + bias, np.float32), ctl, full, grow_px)
+    gain, bias = gain_offset(ref, ctl)
+    t = np.multiply(ref, gain, dtype=np.float64)
+    t += bias
+    mask, _ = change_mask(t.astype(np.float32), ctl, full, grow_px, with_noise=False)
     n = float(mask.sum())
     if identical:
         ev = f"{files[0]} and {files[1]} are the same file content: is the reference image given twice?"
@@ -208,11 +209,13 @@ def differs_mask(a: np.ndarray, b: np.ndarray, noise: tuple[float, float] | None
     difference, after a global gain and offset (another exposure); σ from each image's own noise
     (:func:`.silhouette.image_noise`; ``noise``: the two, when already measured), not from the
     difference (which a wholly different image would inflate)."""
-    a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    r, c = a64.ravel()[::7], b64.ravel()[::7]
-    gain, bias = np.polyfit(r, c, 1) if float(np.std(r)) > 0 else (1.0, 0.0)
-    d = cv2.blur((b64 - (gain * a64 + bias)).astype(np.float32), (3, 3))
-    na, nb = (image_noise(a64), image_noise(b64)) if noise is None else noise
+    gain, bias = gain_offset(a, b)
+    # b − (gain · a + bias) in float64, in one buffer
+    t = np.multiply(a, gain, dtype=np.float64)
+    t += bias
+    np.subtract(b, t, out=t, dtype=np.float64)
+    d = cv2.blur(t.astype(np.float32), (3, 3))
+    na, nb = (image_noise(a), image_noise(b)) if noise is None else noise
     sigma = math.hypot(gain * na, nb) / 3.0
     return np.asarray(np.abs(d) > 6.0 * max(sigma, 1e-4))
 

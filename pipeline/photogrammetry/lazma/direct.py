@@ -59,10 +59,12 @@ def gzu_volume_mask(shape: tuple[int, int], rig: Rig, reg: Registration, axis_xy
     return out
 
 
-def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: int) -> tuple[np.ndarray, float]:
+def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: int,
+                with_noise: bool = True) -> tuple[np.ndarray, float]:
     """(H, W) bool: what changed between the images inside ``region`` (the arm moved, the
     window and the spacecraft did not), grown by ``grow_px`` so that the GZU's edges and
-    the texture next to them are inside; and the image noise σ (robust, of the difference)."""
+    the texture next to them are inside; and the image noise σ (robust, of the difference;
+    nan when not ``with_noise``)."""
     out = np.zeros(region.shape, bool)
     if not region.any():
         return out, 0.0
@@ -83,15 +85,21 @@ def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: i
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     k = 2 * int(grow_px) + 1
     m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    hp = r - cv2.GaussianBlur(r, (0, 0), 1.0)
-    noise = 1.4826 * float(np.median(np.abs(hp[reg])))
+    noise = float("nan")
+    if with_noise:
+        hp = r - cv2.GaussianBlur(r, (0, 0), 1.0)
+        noise = 1.4826 * float(np.median(np.abs(hp[reg])))
     out[sub] = (m > 0) & reg
     return out, noise
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-    ys, xs = np.nonzero(mask)
-    return int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())
+    """Inclusive box (x0, y0, x1, y1) of the mask's pixels (from its rows' and columns' any: no
+    index of every pixel); ValueError when the mask is empty, as ``min`` of no pixels."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        raise ValueError("empty mask: no bounding box")
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
 def _dog(img: np.ndarray, s1: float, s2: float) -> np.ndarray:

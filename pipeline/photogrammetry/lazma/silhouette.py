@@ -49,8 +49,8 @@ from scipy.ndimage import map_coordinates
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_most, skipped
 
-__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneGrid", "PlaneView", "gzu_order_check", "image_crop",
-           "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
+__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneGrid", "PlaneView", "gain_offset", "gzu_order_check",
+           "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
 
 ORDER_K = 2.0
 """The predicted axis may be off by this many σ: the threshold is the score's change over it."""
@@ -275,8 +275,26 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
 
 def image_noise(img: np.ndarray) -> float:
     """σ of the image noise (same units as ``img``): the MAD of horizontal neighbour differences / √2."""
-    d = np.diff(np.asarray(img, np.float64), axis=1).ravel()[::3]
+    a = np.asarray(img)
+    # the neighbour differences in float64 (exact for the images' float32 samples: np.diff of the
+    # float64 image), without a float64 copy of the whole image
+    d = np.subtract(a[:, 1:], a[:, :-1], dtype=np.float64).ravel()[::3]
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
+
+
+def gain_offset(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """The global gain and offset of ``b`` against ``a`` (another exposure): the least-squares line
+    ``b ≈ gain · a + offset`` through every 7th pixel (float64; ``np.polyfit(a, b, 1)`` in closed
+    form), (1, 0) when ``a`` is constant there."""
+    r = np.asarray(a).ravel()[::7].astype(np.float64)
+    c = np.asarray(b).ravel()[::7].astype(np.float64)
+    if not float(np.std(r)) > 0:
+        return 1.0, 0.0
+    rm, cm = float(r.mean()), float(c.mean())
+    r -= rm
+    c -= cm
+    gain = float(np.dot(r, c) / np.dot(r, r))
+    return gain, cm - gain * rm
 
 
 def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measured: bool, files: Sequence[str],

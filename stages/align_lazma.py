@@ -31,6 +31,7 @@ Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -44,6 +45,7 @@ from pipeline.photogrammetry.lazma import (
     AlignOptions,
     ArmMarks,
     MarkSet,
+    MarksSeen,
     align_gzu,
     checks_after,
     checks_before,
@@ -137,21 +139,35 @@ def run(ctx: StageContext) -> StageResult:
     search = lazma_search(ref.shape, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm, opts)
     raw = reg.raw or {}
     res = [p["residual_mm"]["norm"] for p in raw.get("poses", []) if p.get("used") and p.get("residual_mm")]
-    before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
-                                 man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
     bg_rel = ctx.session.survey_images()["left"]
-    background = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
-    # each image's noise once: same_view and gzu_order both use it
-    noise = [image_noise(ref), image_noise(ctl)] + ([image_noise(background)] if background is not None else [])
-    before.append(same_view_check(ref, ctl, background, files, bg_rel,
-                                  noise if background is not None and background.shape == ref.shape else None))
+
+    def before_checks() -> tuple[list, MarksSeen, list[float]]:
+        """The checks that need no alignment (their records, the marks seen, each image's noise)."""
+        before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
+                                     man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
+        bg = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
+        # each image's noise once: same_view and gzu_order both use it
+        noise = [image_noise(ref), image_noise(ctl)] + ([image_noise(bg)] if bg is not None else [])
+        before.append(same_view_check(ref, ctl, bg, files, bg_rel,
+                                      noise if bg is not None and bg.shape == ref.shape else None))
+        return before, seen, noise
+
+    # the checks run beside the alignment (their image work releases the GIL: the second core); a
+    # failed check is still the stage's error whatever the alignment does, as when they ran first
+    with ThreadPoolExecutor(1, thread_name_prefix="align_lazma-checks") as pool:
+        pending = pool.submit(before_checks)
+        try:
+            sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm,
+                            man.gzu_top_pskm_mm, m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)),
+                            search, MarkSet.of(arm), (files[0], files[1]))
+        except BaseException:
+            enforce(pending.result()[0])
+            raise
+        before, seen, noise = pending.result()
     enforce(before)
-    sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
-                    m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)), search, MarkSet.of(arm),
-                    (files[0], files[1]))
     # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
     checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
-                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found", noise[:2])]
+                     + [gzu_order(sol, ref, ctl, None, seen, rig, reg, files, f"{bg_rel} not found", noise[:2])]
                      + list(sol.body.get("checks", [])))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
     write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))

@@ -143,30 +143,38 @@ def _forward_jacobian(fun, n_points: int, idx: np.ndarray):
     the heights' all at once (each on its point's two rows and its prior's row); a CSR array."""
     from scipy.sparse import csr_array
     k = idx.size
-    m_rows = np.arange(2 * n_points)
-    # the heights' nonzeros, column by column (rows 2i, 2i + 1 and the prior's 2N + j)
-    z_rows = np.stack([2 * idx, 2 * idx + 1, 2 * n_points + np.arange(k)], 1).ravel()
-    z_cols = np.repeat(np.arange(3, 3 + k), 3)
-    rows = np.concatenate([m_rows, m_rows, m_rows, z_rows])
-    cols = np.concatenate([np.zeros(2 * n_points, int), np.ones(2 * n_points, int), np.full(2 * n_points, 2), z_cols])
-    shape = (2 * n_points + k, 3 + k)
+    N2 = 2 * n_points
+    # the matrix's layout, canonical CSR (columns ascending in each row): a point's two rows hold
+    # the motion's three columns, then its height's when it is free; a prior's row its height's
+    col_of = np.full(n_points, -1)
+    col_of[idx] = 3 + np.arange(k)
+    zcol = np.repeat(col_of, 2)                                    # (2N,) the height column of each row
+    has_z = zcol >= 0
+    cols_pt = np.column_stack([np.zeros(N2, int), np.ones(N2, int), np.full(N2, 2), zcol])
+    keep = np.column_stack([np.ones((N2, 3), bool), has_z])
+    indices = np.concatenate([cols_pt[keep], 3 + np.arange(k)])
+    indptr = np.concatenate([[0], np.cumsum(np.concatenate([3 + has_z.astype(int), np.ones(k, int)]))])
+    z_rows = np.concatenate([np.nonzero(has_z)[0], N2 + np.arange(k)])     # the heights' rows, in that order
+    shape = (N2 + k, 3 + k)
     eps = np.finfo(np.float64).eps ** 0.5
 
     def jac(x: np.ndarray):
         x = np.asarray(x, float)
         f0 = fun(x)
         h = eps * ((x >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(x))
-        vals = []
+        vals = np.zeros((N2, 4))
         for c in range(3):
             e = np.zeros(x.size, bool)
             e[c] = True
             xe = x + h * e
-            vals.append((fun(xe) - f0)[m_rows] / (xe - x)[c])
+            vals[:, c] = (fun(xe) - f0)[:N2] / (xe - x)[c]
         e = np.zeros(x.size, bool)
         e[3:] = True
         xe = x + h * e
-        vals.append((fun(xe) - f0)[z_rows] / (xe - x)[z_cols])
-        return csr_array((np.concatenate(vals), (rows, cols)), shape=shape)
+        dz = (fun(xe) - f0)[z_rows] / (xe - x)[np.concatenate([zcol[has_z], 3 + np.arange(k)])]
+        n_pt = int(has_z.sum())
+        vals[has_z, 3] = dz[:n_pt]
+        return csr_array((np.concatenate([vals[keep], dz[n_pt:]]), indices, indptr), shape=shape)
 
     return jac
 

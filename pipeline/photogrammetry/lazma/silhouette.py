@@ -203,14 +203,14 @@ class OrderFigures:
         return 0.5 * ((self.ctl_swap - self.ctl_pred) + (self.ref_swap - self.ref_pred))
 
 
-def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float) -> float:
+def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float) -> tuple[float, float]:
     """The best score of the axes within ``r_mm`` of ``axis`` (the axis itself and rings at r/2
-    and r, ``RING`` directions each): the axis may be off by that much."""
+    and r, ``RING`` directions each): the axis may be off by that much; and the axis's own score."""
     s0 = symmetry_score(view, axis, radius_mm)
     ang = 2.0 * np.pi * np.arange(RING) / RING
     ring = [symmetry_score(view, axis + f * r_mm * np.array([np.cos(a), np.sin(a)]), radius_mm)
             for f in (0.5, 1.0) for a in ang]
-    return max([s0, *ring])
+    return max([s0, *ring]), s0
 
 
 def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], top_ctl_xy: np.ndarray,
@@ -246,29 +246,34 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     def views(imgs: dict[str, np.ndarray]) -> dict[str, PlaneView]:
         return {slot: plane_view_on(imgs[slot], grids[slot], away) for slot, _, _ in slots}
 
-    def scores(vs: dict[str, PlaneView], near: float) -> dict[str, float]:
-        out: dict[str, float] = {}
-        for slot, _, pred in slots:
-            view = vs[slot]
-            for hyp, axis in (("pred", pred), ("swap", pred + off)):
-                out[f"{slot}_{hyp}"] = (_best_near(view, axis, radius, near) if near > 0
-                                        else symmetry_score(view, axis, radius))
-        return out
+    def scores(vs: dict[str, PlaneView]) -> dict[str, float]:
+        """The score about each of the four axes themselves."""
+        return {f"{slot}_{hyp}": symmetry_score(vs[slot], axis, radius)
+                for slot, _, pred in slots for hyp, axis in (("pred", pred), ("swap", pred + off))}
+
+    def best_scores(vs: dict[str, PlaneView], near: float) -> tuple[dict[str, float], dict[str, float]]:
+        """The best score within ``near`` of each axis, and the axis's own (:func:`_best_near`)."""
+        if near <= 0:
+            own = scores(vs)
+            return own, own
+        both = {f"{slot}_{hyp}": _best_near(vs[slot], axis, radius, near)
+                for slot, _, pred in slots for hyp, axis in (("pred", pred), ("swap", pred + off))}
+        return {k: v[0] for k, v in both.items()}, {k: v[1] for k, v in both.items()}
 
     def delta(x: dict[str, float]) -> float:
         return 0.5 * (x["ctl_swap"] - x["ctl_pred"] + x["ref_swap"] - x["ref_pred"])
 
     plain = views(crops)
-    s = scores(plain, r_err)
+    s, own = best_scores(plain, r_err)
     # the figure's σ from the image noise: the scores about the four axes themselves, again with as
     # much noise added (to the part of each image its view samples), twice (the search within
     # ORDER_K σ is left out there: the noise's effect, not the axis error's, is measured)
     rng = np.random.default_rng(0)
     nr, nc = (image_noise(ref), image_noise(ctl)) if noise is None else noise
     ns = {"ref": nr, "ctl": nc}
-    d0 = delta(scores(plain, 0.0))
+    d0 = delta(own)
     again = [delta(scores(views({k: (v + rng.normal(0.0, ns[k], v.shape)).astype(np.float32)
-                                 for k, v in crops.items()}), 0.0)) - d0 for _ in range(NOISE_REPEATS)]
+                                 for k, v in crops.items()}))) - d0 for _ in range(NOISE_REPEATS)]
     sigma = float(np.sqrt(np.mean(np.square(again))))
     return OrderFigures(s["ref_pred"], s["ref_swap"], s["ctl_pred"], s["ctl_swap"], sigma, radius, len(top_ctl_xy))
 

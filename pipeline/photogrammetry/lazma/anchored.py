@@ -341,10 +341,22 @@ def refit_geometry(uv_ref: np.ndarray, uv_ctl: np.ndarray, info: np.ndarray, z: 
     r0 = resid(x0, rays0, piv0)
     steps = np.concatenate([[1e-6, 1e-3, 1e-3], np.full(idx.size, 1e-2)])
     J = np.zeros((r0.size, x0.size))
-    for j, h in enumerate(steps):
+    for j, h in enumerate(steps[:3]):
         e = np.zeros_like(x0)
         e[j] = h
         J[:, j] = (resid(x0 + e, rays0, piv0) - resid(x0 - e, rays0, piv0)) / (2 * h)
+    if idx.size:
+        # the free heights' columns all at once: each height moves its own point's two residuals and
+        # its prior only, so one central difference of all of them together gives every column
+        # (the same values as one at a time: the other rows' differences are exactly 0 there)
+        e = np.zeros_like(x0)
+        e[3:] = steps[3:]
+        dz = (resid(x0 + e, rays0, piv0) - resid(x0 - e, rays0, piv0)) / (2 * steps[3:][0])
+        n2 = 2 * len(zz)
+        cols = 3 + np.arange(idx.size)
+        J[2 * idx, cols] = dz[2 * idx]
+        J[2 * idx + 1, cols] = dz[2 * idx + 1]
+        J[n2 + np.arange(idx.size), cols] = dz[n2:]
     P = np.linalg.pinv(J)
 
     def geometry(r: Rig, g: Registration) -> LazmaGeometry:

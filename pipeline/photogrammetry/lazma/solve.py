@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -287,24 +288,30 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     if arm_marks is not None and opts.marks and arm_marks.marks:
         mbox = marks_search_box(ref.shape, control, reg, rig, gc, arm_marks.centres, arm_marks.size_mm,
                                 opts.max_offset_mm)
-    marks = lazma_marks(ref, ctl, rig.left, arm_marks.marks if (arm_marks is not None and mbox) else {},
-                        arm_marks.dictionary if arm_marks is not None else "DICT_4X4_50", control, gc, box=mbox)
-    with_marks = len(marks.names) >= 2
     z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
     heights = opts.geometry == "heights"
     # the direct method as it is (core search region, every point on the top face): its own record,
-    # and the motion the consistency checks compare the marks with
+    # and the motion the consistency checks compare the marks with; the arm marks are detected
+    # beside it (in a thread: their image work releases the GIL)
     direct: MotionFit | None = None
     flow_core: PatchFlow | None = None
+    failed: StageFailure | None = None
     equalized = blur_equalizer(ref, ctl, core.region)   # both direct flows compare the blur on one ring
-    try:
-        flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches, equalized=equalized)
-        init = flow_core.uv_ref @ flow_core.init[:, :2].T + flow_core.init[:, 2]
-        direct = fit_motion(flow_core.uv_ref, flow_core.uv_ctl, flow_core.info, rig, reg, control, z_top, z_bottom,
-                            heights=heights, init_ctl=init, block_px=opts.block_mm * core.px_per_mm)
-    except StageFailure:
-        if not with_marks:
-            raise
+    with ThreadPoolExecutor(1, thread_name_prefix="lazma-marks") as pool:
+        marks_job = pool.submit(lazma_marks, ref, ctl, rig.left,
+                                arm_marks.marks if (arm_marks is not None and mbox) else {},
+                                arm_marks.dictionary if arm_marks is not None else "DICT_4X4_50", control, gc, box=mbox)
+        try:
+            flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches, equalized=equalized)
+            init = flow_core.uv_ref @ flow_core.init[:, :2].T + flow_core.init[:, 2]
+            direct = fit_motion(flow_core.uv_ref, flow_core.uv_ctl, flow_core.info, rig, reg, control, z_top,
+                                z_bottom, heights=heights, init_ctl=init, block_px=opts.block_mm * core.px_per_mm)
+        except StageFailure as exc:
+            failed = exc
+        marks = marks_job.result()
+    with_marks = len(marks.names) >= 2
+    if failed is not None and not with_marks:
+        raise failed
     flow, fit0 = flow_core, direct
     if with_marks and opts.gzu_radius_marks_mm != opts.gzu_radius_mm:
         # the marks give the points their heights: the search region may hold all of a large top face

@@ -121,26 +121,36 @@ def _solve(rays: _Rays, uv_ctl: np.ndarray, L: np.ndarray, pivot: np.ndarray, m0
         z[idx] = x[3:]
         return x[:3], z
 
+    last: list[np.ndarray] = []     # the last point evaluated and its residuals (the Jacobian's base)
+
     def fun(x):
         m, z = unpack(x)
         e = uv_ctl - rays.project(_move(rays.lift(z), m, pivot))
         r = np.einsum("nji,nj->ni", L, e).ravel()
-        return np.concatenate([r, (x[3:] - z_prior) / sz_prior])
+        f = np.concatenate([r, (x[3:] - z_prior) / sz_prior])
+        last[:] = [np.array(x, float), f]
+        return f
+
+    def base(x):
+        """The residuals at ``x``: the last evaluation's when it was there (the solver asks for the
+        Jacobian where it has just evaluated the residuals), else evaluated."""
+        return last[1].copy() if last and np.array_equal(last[0], x) else fun(x)
 
     x0 = np.concatenate([m0, z0[idx]])
-    jac = _forward_jacobian(fun, N, idx) if k else "2-point"
+    jac = _forward_jacobian(fun, N, idx, base) if k else "2-point"
     res = least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=200)
     m, z = unpack(res.x)
     r = res.fun[:2 * N].reshape(N, 2)
     return m, z, r, res
 
 
-def _forward_jacobian(fun, n_points: int, idx: np.ndarray):
+def _forward_jacobian(fun, n_points: int, idx: np.ndarray, base=None):
     """The sparse forward-difference Jacobian of ``fun`` (residuals: two per point, then one prior per
     free height; parameters: the motion (3), then the free heights of the points ``idx``), as
     ``scipy.optimize.least_squares`` makes it with ``jac_sparsity`` and ``jac='2-point'``: step
     ``√eps · sign(x) · max(1, |x|)``; the motion's columns one at a time over the points' rows,
-    the heights' all at once (each on its point's two rows and its prior's row); a CSR array."""
+    the heights' all at once (each on its point's two rows and its prior's row); a CSR array.
+    ``base(x)``: ``fun(x)`` when already known (default: evaluated)."""
     from scipy.sparse import csr_array
     k = idx.size
     N2 = 2 * n_points
@@ -160,7 +170,7 @@ def _forward_jacobian(fun, n_points: int, idx: np.ndarray):
 
     def jac(x: np.ndarray):
         x = np.asarray(x, float)
-        f0 = fun(x)
+        f0 = fun(x) if base is None else base(x)
         h = eps * ((x >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(x))
         vals = np.zeros((N2, 4))
         for c in range(3):

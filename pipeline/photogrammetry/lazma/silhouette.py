@@ -169,14 +169,19 @@ def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> fl
     c = np.asarray(axis_xy, float)
     r = int(np.ceil(radius_mm / STEP_MM))
     ci, cj = (c[1] - view.origin_xy[1]) / STEP_MM, (c[0] - view.origin_xy[0]) / STEP_MM
-    ii, jj = np.mgrid[int(np.floor(ci)) - r:int(np.ceil(ci)) + r + 1, int(np.floor(cj)) - r:int(np.ceil(cj)) + r + 1]
+    # the disc's rows and columns as a column and a row (broadcast: the same values per sample as
+    # on a full index grid, without making one)
+    ii = np.arange(int(np.floor(ci)) - r, int(np.ceil(ci)) + r + 1)[:, None]
+    jj = np.arange(int(np.floor(cj)) - r, int(np.ceil(cj)) + r + 1)[None, :]
     dx, dy = (jj - cj) * STEP_MM, (ii - ci) * STEP_MM
     du = dx * view.away[0] + dy * view.away[1]
     dw = -dx * view.away[1] + dy * view.away[0]
     keep = (np.hypot(dx, dy) <= radius_mm) & ~((np.abs(dw) < STEM_HALF_MM) & (du > -STEM_HALF_MM))
-    keep &= (ii >= 0) & (ii < n) & (jj >= 0) & (jj < n)
-    a = e[ii[keep], jj[keep]].astype(np.float64)
-    b = map_coordinates(e, [2.0 * ci - ii[keep], 2.0 * cj - jj[keep]], order=1, cval=0.0).astype(np.float64)
+    keep &= ((ii >= 0) & (ii < n)) & ((jj >= 0) & (jj < n))
+    ki, kj = np.nonzero(keep)
+    ki, kj = ii[ki, 0], jj[0, kj]
+    a = e[ki, kj].astype(np.float64)
+    b = map_coordinates(e, [2.0 * ci - ki, 2.0 * cj - kj], order=1, cval=0.0).astype(np.float64)
     a, b = a - a.mean(), b - b.mean()
     den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
     return float(np.sum(a * b) / den) if den > 0 else 0.0

@@ -31,6 +31,7 @@ Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -141,15 +142,27 @@ def run(ctx: StageContext) -> StageResult:
     res = [p["residual_mm"]["norm"] for p in raw.get("poses", []) if p.get("used") and p.get("residual_mm")]
     bg_rel = ctx.session.survey_images()["left"]
 
+    stop = threading.Event()
+
     def before_checks() -> tuple[list, MarksSeen, list[float]]:
-        """The checks that need no alignment (their records, the marks seen, each image's noise)."""
-        before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
-                                     man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
-        bg = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
-        # each image's noise once: same_view and gzu_order both use it
-        noise = [image_noise(ref), image_noise(ctl)] + ([image_noise(bg)] if bg is not None else [])
-        before.append(same_view_check(ref, ctl, bg, files, bg_rel,
-                                      noise if bg is not None and bg.shape == ref.shape else None))
+        """The checks that need no alignment (their records, the marks seen, each image's noise);
+        a failed one stops the alignment (``stop``: its result is not needed then)."""
+        try:
+            before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
+                                         man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
+            if any(c.result == "fail" for c in before):
+                stop.set()
+                return before, seen, []     # the first failure is the stage's error: same_view is not needed
+            bg = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
+            # each image's noise once: same_view and gzu_order both use it
+            noise = [image_noise(ref), image_noise(ctl)] + ([image_noise(bg)] if bg is not None else [])
+            before.append(same_view_check(ref, ctl, bg, files, bg_rel,
+                                          noise if bg is not None and bg.shape == ref.shape else None))
+        except BaseException:
+            stop.set()
+            raise
+        if any(c.result == "fail" for c in before):
+            stop.set()
         return before, seen, noise
 
     # the checks run beside the alignment (their image work releases the GIL: the second core); a
@@ -159,7 +172,7 @@ def run(ctx: StageContext) -> StageResult:
         try:
             sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm,
                             man.gzu_top_pskm_mm, m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)),
-                            search, MarkSet.of(arm), (files[0], files[1]))
+                            search, MarkSet.of(arm), (files[0], files[1]), stop)
         except BaseException:
             enforce(pending.result()[0])
             raise

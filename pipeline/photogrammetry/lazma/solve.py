@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -31,9 +32,9 @@ from .region import roi_from_difference
 from .search import GzuSearch, blur_equalizer, direct_flow, gzu_search
 from .sift import match_gzu
 
-__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "lazma_search",
-           "method_checks", "method_summary", "measured_rms_px", "placement_covariance", "plausibility", "points_box",
-           "sift_crosscheck"]
+__all__ = ["AlignOptions", "AlignmentStopped", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights",
+           "lazma_search", "method_checks", "method_summary", "measured_rms_px", "placement_covariance", "plausibility",
+           "points_box", "sift_crosscheck"]
 
 
 @dataclass(frozen=True)
@@ -261,10 +262,20 @@ def lazma_search(shape: tuple[int, int], control: Command, rig: Rig, reg: Regist
     return gzu_search(shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm, opts.max_offset_mm)
 
 
+class AlignmentStopped(Exception):
+    """The alignment was stopped by its caller (:func:`align_gzu`'s ``stop``)."""
+
+
+def _check_stop(stop: threading.Event | None) -> None:
+    if stop is not None and stop.is_set():
+        raise AlignmentStopped("the LAZMA alignment was stopped: its result is not needed")
+
+
 def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg: Registration, state: ChainState,
               gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike, roi_px: ArrayLike | None, opts: AlignOptions,
               seed: int, search: GzuSearch | None = None, arm_marks: MarkSet | None = None,
-              files: tuple[str, str] = ("lazma/reference_left.png", "lazma/control_left.png")) -> LazmaSolution:
+              files: tuple[str, str] = ("lazma/reference_left.png", "lazma/control_left.png"),
+              stop: threading.Event | None = None) -> LazmaSolution:
     """Align the GZU between the reference and the control image (both (H, W) floats in [0, 1])
     and compute the final command and its σ (``search``: :func:`lazma_search`'s, when already made).
 
@@ -279,6 +290,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     StageFailure
         The GZU is out of frame, not visible enough, its motion implausible, or the SIFT
         cross-check disagrees with the result beyond ``max_disagreement_sigma``.
+    AlignmentStopped
+        ``stop`` was set (the caller no longer needs the result: a check that runs beside the
+        alignment refused the inputs); looked at between the alignment's steps.
     """
     if search is None:
         search = lazma_search(ref.shape, control, rig, reg, gzu_center_pskm, gzu_top_pskm, opts)
@@ -312,6 +326,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     with_marks = len(marks.names) >= 2
     if failed is not None and not with_marks:
         raise failed
+    _check_stop(stop)
     flow, fit0 = flow_core, direct
     if with_marks and opts.gzu_radius_marks_mm != opts.gzu_radius_mm:
         # the marks give the points their heights: the search region may hold all of a large top face
@@ -323,6 +338,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         fit0 = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
                           init_ctl=init, block_px=opts.block_mm * search.px_per_mm)
     assert flow is not None and fit0 is not None
+    _check_stop(stop)
     block = opts.block_mm * search.px_per_mm
     comb = combine_with_marks(flow, marks, fit0, rig, reg, control, z_top)
     fit, pts = comb.fit, comb.points
@@ -345,6 +361,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         methods["marks"] = {"error": f"{len(marks.names)} arm marks seen in both images (< 2)"
                                      + "".join(f"; {k} {v}" for k, v in marks.missing.items())}
     agreement: dict[str, Any] | None = None
+    _check_stop(stop)
     if opts.sift_check:
         methods["sift"], agreement = sift_crosscheck(
             ref, ctl, roi_px, search, rig, reg, control, z_top, z_bottom, fit, opts, seed, block,
@@ -355,6 +372,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                                         f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, "
                                         f"{agreement['distance_sigma']:.1f} σ apart "
                                         f"(> {opts.max_disagreement_sigma:g})")
+    _check_stop(stop)
     sys_parts, halves = systematic_parts(comb, rig, reg, control, opts.systematic_mm, methods.get("sift"))
     checks = method_checks(comb, direct, opts, list(files))
     geom = fit.geometry
@@ -368,6 +386,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     if "combined" in methods:
         methods["combined"]["final_command"] = cmd.to_json()
     c_match = fit.cov_offset_mm + sys_parts["total"] ** 2 * np.eye(2)
+    _check_stop(stop)
     refit = refit_geometry(uv_r, pts.uv_ctl[used], pts.info[used], z_u, comb.free[used], rig, reg, control,
                            motion_of(fit, control, reg))
     pc = placement_covariance(uv_r, uv_p, z_u, off, c_match, control, rig, reg, state, refit)

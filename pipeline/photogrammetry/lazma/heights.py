@@ -104,9 +104,14 @@ def _whiten(info: np.ndarray) -> np.ndarray:
 
 def _solve(rays: _Rays, uv_ctl: np.ndarray, L: np.ndarray, pivot: np.ndarray, m0: np.ndarray, z0: np.ndarray,
            free: np.ndarray, z_prior: float, sz_prior: float, loss: str, f_scale: float):
-    """Least squares for the motion and the free heights; the others stay at ``z0``."""
+    """Least squares for the motion and the free heights; the others stay at ``z0``.
+
+    With free heights the Jacobian is scipy's sparse forward differences ('2-point', the
+    columns grouped by their sparsity: one group per motion parameter, one for all the heights,
+    each of which touches its own point's rows and prior only), made here directly
+    (:func:`_forward_jacobian`: the same steps, the same evaluations, the same matrix) without
+    scipy's generic grouping and sparse indexing, which took most of the fit's time."""
     from scipy.optimize import least_squares
-    from scipy.sparse import lil_matrix
     N = len(z0)
     idx = np.nonzero(free)[0]
     k = idx.size
@@ -116,24 +121,72 @@ def _solve(rays: _Rays, uv_ctl: np.ndarray, L: np.ndarray, pivot: np.ndarray, m0
         z[idx] = x[3:]
         return x[:3], z
 
+    last: list[np.ndarray] = []     # the last point evaluated and its residuals (the Jacobian's base)
+
     def fun(x):
         m, z = unpack(x)
         e = uv_ctl - rays.project(_move(rays.lift(z), m, pivot))
         r = np.einsum("nji,nj->ni", L, e).ravel()
-        return np.concatenate([r, (x[3:] - z_prior) / sz_prior])
+        f = np.concatenate([r, (x[3:] - z_prior) / sz_prior])
+        last[:] = [np.array(x, float), f]
+        return f
 
-    S = lil_matrix((2 * N + k, 3 + k), dtype=int)
-    S[:2 * N, :3] = 1
-    for j, i in enumerate(idx):
-        S[2 * i, 3 + j] = 1
-        S[2 * i + 1, 3 + j] = 1
-        S[2 * N + j, 3 + j] = 1
+    def base(x):
+        """The residuals at ``x``: the last evaluation's when it was there (the solver asks for the
+        Jacobian where it has just evaluated the residuals), else evaluated."""
+        return last[1].copy() if last and np.array_equal(last[0], x) else fun(x)
+
     x0 = np.concatenate([m0, z0[idx]])
-    res = least_squares(fun, x0, jac_sparsity=S if k else None, method="trf", loss=loss, f_scale=f_scale,
-                        x_scale="jac", max_nfev=200)
+    jac = _forward_jacobian(fun, N, idx, base) if k else "2-point"
+    res = least_squares(fun, x0, jac=jac, method="trf", loss=loss, f_scale=f_scale, x_scale="jac", max_nfev=200)
     m, z = unpack(res.x)
     r = res.fun[:2 * N].reshape(N, 2)
     return m, z, r, res
+
+
+def _forward_jacobian(fun, n_points: int, idx: np.ndarray, base=None):
+    """The sparse forward-difference Jacobian of ``fun`` (residuals: two per point, then one prior per
+    free height; parameters: the motion (3), then the free heights of the points ``idx``), as
+    ``scipy.optimize.least_squares`` makes it with ``jac_sparsity`` and ``jac='2-point'``: step
+    ``√eps · sign(x) · max(1, |x|)``; the motion's columns one at a time over the points' rows,
+    the heights' all at once (each on its point's two rows and its prior's row); a CSR array.
+    ``base(x)``: ``fun(x)`` when already known (default: evaluated)."""
+    from scipy.sparse import csr_array
+    k = idx.size
+    N2 = 2 * n_points
+    # the matrix's layout, canonical CSR (columns ascending in each row): a point's two rows hold
+    # the motion's three columns, then its height's when it is free; a prior's row its height's
+    col_of = np.full(n_points, -1)
+    col_of[idx] = 3 + np.arange(k)
+    zcol = np.repeat(col_of, 2)                                    # (2N,) the height column of each row
+    has_z = zcol >= 0
+    cols_pt = np.column_stack([np.zeros(N2, int), np.ones(N2, int), np.full(N2, 2), zcol])
+    keep = np.column_stack([np.ones((N2, 3), bool), has_z])
+    indices = np.concatenate([cols_pt[keep], 3 + np.arange(k)])
+    indptr = np.concatenate([[0], np.cumsum(np.concatenate([3 + has_z.astype(int), np.ones(k, int)]))])
+    z_rows = np.concatenate([np.nonzero(has_z)[0], N2 + np.arange(k)])     # the heights' rows, in that order
+    shape = (N2 + k, 3 + k)
+    eps = np.finfo(np.float64).eps ** 0.5
+
+    def jac(x: np.ndarray):
+        x = np.asarray(x, float)
+        f0 = fun(x) if base is None else base(x)
+        h = eps * ((x >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(x))
+        vals = np.zeros((N2, 4))
+        for c in range(3):
+            e = np.zeros(x.size, bool)
+            e[c] = True
+            xe = x + h * e
+            vals[:, c] = (fun(xe) - f0)[:N2] / (xe - x)[c]
+        e = np.zeros(x.size, bool)
+        e[3:] = True
+        xe = x + h * e
+        dz = (fun(xe) - f0)[z_rows] / (xe - x)[np.concatenate([zcol[has_z], 3 + np.arange(k)])]
+        n_pt = int(has_z.sum())
+        vals[has_z, 3] = dz[:n_pt]
+        return csr_array((np.concatenate([vals[keep], dz[n_pt:]]), indices, indptr), shape=shape)
+
+    return jac
 
 
 def point_heights(rays: _Rays, uv_ctl: np.ndarray, info: np.ndarray, m: np.ndarray, pivot: np.ndarray,

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,12 +29,12 @@ from .geometry import LazmaGeometry, final_command
 from .heights import MotionFit, fit_motion, geometry_at_heights
 from .marks import MarkPoints, MarkSet, lazma_marks, marks_search_box
 from .region import roi_from_difference
-from .search import GzuSearch, direct_flow, gzu_search
+from .search import GzuSearch, blur_equalizer, direct_flow, gzu_search
 from .sift import match_gzu
 
-__all__ = ["AlignOptions", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights", "lazma_search",
-           "method_checks", "method_summary", "measured_rms_px", "placement_covariance", "plausibility", "points_box",
-           "sift_crosscheck"]
+__all__ = ["AlignOptions", "AlignmentStopped", "LazmaSolution", "PlacementCov", "align_gzu", "gzu_heights",
+           "lazma_search", "method_checks", "method_summary", "measured_rms_px", "placement_covariance", "plausibility",
+           "points_box", "sift_crosscheck"]
 
 
 @dataclass(frozen=True)
@@ -260,10 +262,20 @@ def lazma_search(shape: tuple[int, int], control: Command, rig: Rig, reg: Regist
     return gzu_search(shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_mm, opts.max_offset_mm)
 
 
+class AlignmentStopped(Exception):
+    """The alignment was stopped by its caller (:func:`align_gzu`'s ``stop``)."""
+
+
+def _check_stop(stop: threading.Event | None) -> None:
+    if stop is not None and stop.is_set():
+        raise AlignmentStopped("the LAZMA alignment was stopped: its result is not needed")
+
+
 def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg: Registration, state: ChainState,
               gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike, roi_px: ArrayLike | None, opts: AlignOptions,
               seed: int, search: GzuSearch | None = None, arm_marks: MarkSet | None = None,
-              files: tuple[str, str] = ("lazma/reference_left.png", "lazma/control_left.png")) -> LazmaSolution:
+              files: tuple[str, str] = ("lazma/reference_left.png", "lazma/control_left.png"),
+              stop: threading.Event | None = None) -> LazmaSolution:
     """Align the GZU between the reference and the control image (both (H, W) floats in [0, 1])
     and compute the final command and its σ (``search``: :func:`lazma_search`'s, when already made).
 
@@ -278,6 +290,9 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     StageFailure
         The GZU is out of frame, not visible enough, its motion implausible, or the SIFT
         cross-check disagrees with the result beyond ``max_disagreement_sigma``.
+    AlignmentStopped
+        ``stop`` was set (the caller no longer needs the result: a check that runs beside the
+        alignment refused the inputs); looked at between the alignment's steps.
     """
     if search is None:
         search = lazma_search(ref.shape, control, rig, reg, gzu_center_pskm, gzu_top_pskm, opts)
@@ -287,33 +302,43 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     if arm_marks is not None and opts.marks and arm_marks.marks:
         mbox = marks_search_box(ref.shape, control, reg, rig, gc, arm_marks.centres, arm_marks.size_mm,
                                 opts.max_offset_mm)
-    marks = lazma_marks(ref, ctl, rig.left, arm_marks.marks if (arm_marks is not None and mbox) else {},
-                        arm_marks.dictionary if arm_marks is not None else "DICT_4X4_50", control, gc, box=mbox)
-    with_marks = len(marks.names) >= 2
     z_top, z_bottom = gzu_heights(control, gzu_center_pskm, gzu_top_pskm)
     heights = opts.geometry == "heights"
     # the direct method as it is (core search region, every point on the top face): its own record,
-    # and the motion the consistency checks compare the marks with
+    # and the motion the consistency checks compare the marks with; the arm marks are detected
+    # beside it (in a thread: their image work releases the GIL)
     direct: MotionFit | None = None
     flow_core: PatchFlow | None = None
-    try:
-        flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches)
-        init = flow_core.uv_ref @ flow_core.init[:, :2].T + flow_core.init[:, 2]
-        direct = fit_motion(flow_core.uv_ref, flow_core.uv_ctl, flow_core.info, rig, reg, control, z_top, z_bottom,
-                            heights=heights, init_ctl=init, block_px=opts.block_mm * core.px_per_mm)
-    except StageFailure:
-        if not with_marks:
-            raise
+    failed: StageFailure | None = None
+    equalized = blur_equalizer(ref, ctl, core.region)   # both direct flows compare the blur on one ring
+    with ThreadPoolExecutor(1, thread_name_prefix="lazma-marks") as pool:
+        marks_job = pool.submit(lazma_marks, ref, ctl, rig.left,
+                                arm_marks.marks if (arm_marks is not None and mbox) else {},
+                                arm_marks.dictionary if arm_marks is not None else "DICT_4X4_50", control, gc, box=mbox)
+        try:
+            flow_core = direct_flow(ref, ctl, core, opts.patch_mm, opts.min_patches, equalized=equalized)
+            init = flow_core.uv_ref @ flow_core.init[:, :2].T + flow_core.init[:, 2]
+            direct = fit_motion(flow_core.uv_ref, flow_core.uv_ctl, flow_core.info, rig, reg, control, z_top,
+                                z_bottom, heights=heights, init_ctl=init, block_px=opts.block_mm * core.px_per_mm)
+        except StageFailure as exc:
+            failed = exc
+        marks = marks_job.result()
+    with_marks = len(marks.names) >= 2
+    if failed is not None and not with_marks:
+        raise failed
+    _check_stop(stop)
     flow, fit0 = flow_core, direct
     if with_marks and opts.gzu_radius_marks_mm != opts.gzu_radius_mm:
         # the marks give the points their heights: the search region may hold all of a large top face
         search = gzu_search(ref.shape, control, reg, rig, gzu_center_pskm, gzu_top_pskm, opts.gzu_radius_marks_mm,
                             opts.max_offset_mm)
-        flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core.region)
+        flow = direct_flow(ref, ctl, search, opts.patch_mm, opts.min_patches, blur_region=core.region,
+                           equalized=equalized)
         init = flow.uv_ref @ flow.init[:, :2].T + flow.init[:, 2]
         fit0 = fit_motion(flow.uv_ref, flow.uv_ctl, flow.info, rig, reg, control, z_top, z_bottom, heights=heights,
                           init_ctl=init, block_px=opts.block_mm * search.px_per_mm)
     assert flow is not None and fit0 is not None
+    _check_stop(stop)
     block = opts.block_mm * search.px_per_mm
     comb = combine_with_marks(flow, marks, fit0, rig, reg, control, z_top)
     fit, pts = comb.fit, comb.points
@@ -336,6 +361,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
         methods["marks"] = {"error": f"{len(marks.names)} arm marks seen in both images (< 2)"
                                      + "".join(f"; {k} {v}" for k, v in marks.missing.items())}
     agreement: dict[str, Any] | None = None
+    _check_stop(stop)
     if opts.sift_check:
         methods["sift"], agreement = sift_crosscheck(
             ref, ctl, roi_px, search, rig, reg, control, z_top, z_bottom, fit, opts, seed, block,
@@ -346,6 +372,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
                                         f"{a[1]:.2f}) mm, SIFT ({b[0]:.2f}, {b[1]:.2f}) mm, "
                                         f"{agreement['distance_sigma']:.1f} σ apart "
                                         f"(> {opts.max_disagreement_sigma:g})")
+    _check_stop(stop)
     sys_parts, halves = systematic_parts(comb, rig, reg, control, opts.systematic_mm, methods.get("sift"))
     checks = method_checks(comb, direct, opts, list(files))
     geom = fit.geometry
@@ -359,6 +386,7 @@ def align_gzu(ref: np.ndarray, ctl: np.ndarray, control: Command, rig: Rig, reg:
     if "combined" in methods:
         methods["combined"]["final_command"] = cmd.to_json()
     c_match = fit.cov_offset_mm + sys_parts["total"] ** 2 * np.eye(2)
+    _check_stop(stop)
     refit = refit_geometry(uv_r, pts.uv_ctl[used], pts.info[used], z_u, comb.free[used], rig, reg, control,
                            motion_of(fit, control, reg))
     pc = placement_covariance(uv_r, uv_p, z_u, off, c_match, control, rig, reg, state, refit)

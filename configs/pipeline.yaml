@@ -81,7 +81,7 @@ stages:
 
   align_lazma:
     module: stages.align_lazma
-    inputs: [session:lazma, "session:survey/left.png", orientation, registration]
+    inputs: [session:lazma, "session:survey/left.png", "session:registration?", orientation, registration]
     outputs: [lazma]
     verdicts: [lazma]
     params: {}

@@ -23,7 +23,9 @@ another command or another session); the marks in the reference image where the 
 motion carries the control image's back; the reference image's GZU inside ``gzu_roi_px``; without
 marks, the GZU's edges on its top-face plane must be more symmetric under a half turn about where
 the control command puts its axis than about where a swapped pair puts it (``gzu_order``); and only
-the arm may change between the two images (``same_view``, against ``survey/left.png``). A failed
+the arm may change between the two images (``same_view``, against ``survey/left.png``); without marks,
+the control image's GZU where the registration images' (their marks seen) put it at ``control_command``
+(``control_position``, ``registration/<pose>/left.png``). A failed
 check is exit 2 naming both images and the evidence.
 Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 """
@@ -47,6 +49,7 @@ from pipeline.photogrammetry.lazma import (
     align_gzu,
     checks_after,
     checks_before,
+    control_position,
     gzu_order,
     lazma_search,
     same_view_check,
@@ -147,7 +150,11 @@ def run(ctx: StageContext) -> StageResult:
                     (files[0], files[1]))
     # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
     checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
-                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found")]
+                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found"),
+                        control_position(sol, ctl, control, seen, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
+                                         {p: r["left"] for p, r in ctx.session.registration_images().items()
+                                          if ctx.session.path(r["left"]).is_file()},
+                                         lambda rel: read_gray(ctx.session.path(rel), rel), files)]
                      + list(sol.body.get("checks", [])))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
     write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))

@@ -32,7 +32,15 @@ References
 
 from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
 from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
-from .consistency import ArmMarks, MarksSeen, checks_after, checks_before, gzu_order, same_view_check
+from .consistency import (
+    ArmMarks,
+    MarksSeen,
+    checks_after,
+    checks_before,
+    control_position,
+    gzu_order,
+    same_view_check,
+)
 from .direct import PatchFlow, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 from .geometry import (
     LazmaGeometry,
@@ -72,6 +80,7 @@ from .solve import (
 )
 
 __all__ = [
+    "control_position",
     "AnchoredFit",
     "Combined",
     "MarkSet",

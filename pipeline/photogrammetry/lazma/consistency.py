@@ -30,7 +30,7 @@ refusal level is ``K_SIGMA`` (4) of it.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -46,13 +46,17 @@ from pipeline.photogrammetry.rig import Registration, Rig
 
 from .direct import change_mask
 from .geometry import LazmaGeometry, backproject_to_plane
+from .locate import MIN_POINTS as LOCATE_MIN_POINTS
+from .locate import control_position as locate_control
+from .locate import control_position_check, pose_views
 from .search import GzuSearch
 from .silhouette import MIN_POINTS, gzu_order_check, image_noise, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
-           "checks_before", "control_marks_check", "gzu_order", "mark_errors", "marks_at_command", "marks_moved_back",
-           "prediction_sigma_mm", "reference_marks_check", "reference_roi_check", "registration_sigma_mm",
+           "checks_before", "control_marks_check", "control_position", "gzu_order", "mark_errors", "marks_at_command",
+           "marks_moved_back", "prediction_sigma_mm", "reference_marks_check", "reference_roi_check",
+           "registration_sigma_mm",
            "same_view_check"]
 
 K_SIGMA = 4.0
@@ -439,3 +443,29 @@ def checks_after(sol: LazmaSolution, seen: MarksSeen, rig: Rig, reg: Registratio
                            "sigma", threshold_basis="max_disagreement_sigma σ of the two offsets' difference "
                            "(their matching covariances)", evidence="the two alignment methods disagree", files=files))
     return out
+
+
+def control_position(sol: LazmaSolution, ctl: np.ndarray, control: Command, seen: MarksSeen, rig: Rig,
+                     reg: Registration, gzu_center_pskm: ArrayLike, gzu_top_pskm: ArrayLike,
+                     registration_left: Mapping[str, str], read: Callable[[str], np.ndarray],
+                     files: Sequence[str]) -> CheckRec:
+    """``align_lazma.control_position`` (:mod:`.locate`): the control image's GZU against where
+    ``control_command`` puts it, located by the registration images' top faces (where their arm marks
+    put the GZU). With arm marks seen in the control image (``control_marks`` compares them and
+    refuses) it is recorded and warns at most; without registration images it cannot be made.
+
+    Parameters
+    ----------
+    registration_left : pose name → the pose's left image (session-relative path; those that exist)
+    read : session-relative path → (H, W) float image in [0, 1]
+    """
+    marks = bool(seen.control)
+    poses = pose_views(reg, rig, gzu_center_pskm, gzu_top_pskm, registration_left, ctl.shape)
+    if not poses:
+        return control_position_check(None, seen.sigma_mm, marks, files,
+                                      "no registration left image shows the GZU's top face")
+    used = sol.fit.used
+    fig = locate_control(ctl, sol.uv_ctl[used], control, rig, reg, gzu_center_pskm, gzu_top_pskm, poses, read)
+    why = f"{int(used.sum())} GZU points on its top face (< {LOCATE_MIN_POINTS})" if fig is None else ""
+    return control_position_check(fig, seen.sigma_mm, marks, files, why,
+                                  np.asarray(sol.body["offset_oskm_mm"], float)[:2])

@@ -66,6 +66,18 @@ def hide_arm_marks(a: np.ndarray) -> np.ndarray:
     return out
 
 
+def control_moved(daz_deg: float, dr_mm: float) -> Callable[[Path], None]:
+    """``lazma.control_command`` moved by (Δaz, Δr): the control image taken at another command than
+    the manifest says."""
+    def f(root: Path) -> None:
+        m = yaml.safe_load((root / "session.yaml").read_text())
+        c = m["lazma"]["control_command"]
+        c["az_deg"] = float(c["az_deg"]) + daz_deg
+        c["r_mm"] = float(c["r_mm"]) + dr_mm
+        (root / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
+    return f
+
+
 def _pair(top: str) -> tuple[str, str]:
     return f"{top}/left.png", f"{top}/right.png"
 
@@ -116,4 +128,9 @@ def mislabeled_cases() -> list[Case]:
     # symmetry about the predicted axis against the swapped one): refused naming both files
     add("lazma swapped, arm marks hidden in both images",
         both(img(ref, hide_arm_marks), img(ctl, hide_arm_marks), swap(ref, ctl)), "lazma/")
+    # no arm mark visible, the control image taken at another command: the registration images' GZU
+    # locates it (align_lazma.control_position): refused naming the control image and the command
+    for daz, dr in ((-1.0, 0.0), (0.0, -6.0)):
+        add(f"lazma control at another command (az {daz:+g} deg, r {dr:+g} mm), arm marks hidden",
+            both(img(ref, hide_arm_marks), img(ctl, hide_arm_marks), control_moved(daz, dr)), ctl)
     return C

@@ -150,11 +150,11 @@ def run(ctx: StageContext) -> StageResult:
                     (files[0], files[1]))
     # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
     checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
-                     + [gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found"),
-                        control_position(sol, ctl, control, seen, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
+                     + [control_position(sol, ctl, control, seen, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
                                          {p: r["left"] for p, r in ctx.session.registration_images().items()
                                           if ctx.session.path(r["left"]).is_file()},
-                                         lambda rel: read_gray(ctx.session.path(rel), rel), files)]
+                                         lambda rel: read_gray(ctx.session.path(rel), rel), files),
+                        gzu_order(sol, ref, ctl, background, seen, rig, reg, files, f"{bg_rel} not found")]
                      + list(sol.body.get("checks", [])))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
     write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))

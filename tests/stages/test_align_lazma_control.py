@@ -107,16 +107,12 @@ def test_moved_command_marks_hidden_refused(bench_small_session: Path, fed: Path
 
 
 def test_without_registration_images(bench_small_session: Path, fed: Path, tmp_path: Path):
-    """No registration image: marks hidden, a warning that nothing locates the control GZU (not a
-    refusal); with marks seen, skipped."""
+    """No registration image, marks hidden: skipped with the reason (not a refusal, no warning)."""
     sess = _copy(bench_small_session, tmp_path / "s", hide=True, registration=False)
-    out, res = _run(sess, fed, tmp_path / "a")
+    out, res = _run(sess, fed, tmp_path)
     cp = _checks(out)[NAME]
-    assert cp["result"] == "warn" and "no registration left image" in cp["evidence"], cp
-    assert any(NAME in w for w in res.warnings), res.warnings
-    sess = _copy(bench_small_session, tmp_path / "s2", hide=False, registration=False)
-    out, _ = _run(sess, fed, tmp_path / "b")
-    assert _checks(out)[NAME]["result"] == "skipped"
+    assert cp["result"] == "skipped" and "no registration left image" in cp["evidence"], cp
+    assert not any(NAME in w for w in res.warnings), res.warnings
 
 
 def _m(name: str, e: tuple[float, float], peak: float = 0.6, ppm: float = 0.6) -> PoseMatch:
@@ -126,8 +122,8 @@ def _m(name: str, e: tuple[float, float], peak: float = 0.6, ppm: float = 0.6) -
 def test_check_decides_only_when_the_poses_agree():
     """The record from the poses' matches: three poses agreeing near the prediction pass; agreeing
     10 mm off fail (exit 2 without marks, a warning with them); one pose 8 mm from the other two: no
-    figure (a warning without marks), never a refusal; a swapped pair's figure (the GZU the measured
-    offset away) says so."""
+    figure (skipped, with the poses' figures), never a refusal; a swapped pair's figure (the GZU the
+    measured offset away) says so."""
     files = [REF, CTL]
     ok = ControlPosition([_m("p1", (0.3, -0.2)), _m("p2", (-0.4, 0.1)), _m("p3", (0.1, 0.5))])
     c = control_position_check(ok, 0.8, False, files)
@@ -139,7 +135,6 @@ def test_check_decides_only_when_the_poses_agree():
     split = ControlPosition([_m("p1", (0.3, -0.2)), _m("p2", (-0.4, 0.1)), _m("p3", (8.0, 0.5))])
     assert not split.decided
     c = control_position_check(split, 0.8, False, files)
-    assert c.result == "warn" and "do not agree" in c.evidence, c
-    assert control_position_check(split, 0.8, True, files).result == "skipped"
+    assert c.result == "skipped" and "do not agree" in c.evidence and "p3 (+8.0, +0.5) mm" in c.evidence, c
     c = control_position_check(off, 0.8, False, files, offset_mm=np.array([10.0, 0.2]))
     assert c.result == "fail" and "swapped" in c.evidence, c

@@ -324,8 +324,8 @@ def control_position_check(fig: ControlPosition | None, sigma_pred_mm: float, ma
     """``align_lazma.control_position``: the distance (mm) of the control image's GZU from where
     ``control_command`` puts it (:func:`control_position`), at most ``K_SIGMA`` σ (the prediction's
     and the match's). With arm marks seen in the control image (``control_marks`` compares them and
-    refuses) it is recorded and only warns; without, when the registration poses do not agree on
-    where the GZU is, it warns that nothing locates the control GZU.
+    refuses) it is recorded and only warns. Skipped when it cannot be made: no registration image, too
+    few top-face points, no pose's view matched, or the poses do not agree on where the GZU is.
 
     ``offset_mm``: (2,) mm, the alignment's offset (control minus reference); a control GZU that far
     from the prediction is where a swapped pair puts it, and the evidence says so."""
@@ -334,25 +334,19 @@ def control_position_check(fig: ControlPosition | None, sigma_pred_mm: float, ma
             "the registration images (where their arm marks put it)")
     out_files = [*files, CONTROL_FIELD]
     if fig is None or not fig.usable:
-        why = why_not or "no registration image's view of the GZU matched the control image's"
-        if marks_seen:
-            return skipped(name, what, "mm", why, out_files)
-        return at_most(name, what, float("nan"), 0.0, "mm", refuse=False, files=out_files,
-                       evidence=f"{why}, and no arm mark is seen in {files[1]}: nothing shows that it was taken at "
-                                "lazma.control_command")
+        return skipped(name, what, "mm", why_not or "no registration image's view of the GZU matched the control "
+                       "image's", out_files)
     poses = "; ".join(f"{m.name} ({m.error_mm[0]:+.1f}, {m.error_mm[1]:+.1f}) mm, peak {m.peak:.2f}"
                       for m in fig.usable)
     if not fig.decided:
-        ev = (f"the registration images do not agree on where the GZU in {files[1]} is ({poses}): nothing locates "
-              "it against lazma.control_command")
-        if marks_seen:
-            return skipped(name, what, "mm", ev, out_files)
-        return at_most(name, what, float("nan"), 0.0, "mm", refuse=False, evidence=ev, files=out_files)
+        return skipped(name, what, "mm", f"the registration images do not agree on where the GZU in {files[1]} is "
+                       f"({poses}): nothing locates it against lazma.control_command", out_files)
     sigma = math.hypot(sigma_pred_mm, fig.sigma_match_mm)
     d = fig.distance_mm
     swapped = offset_mm is not None and float(np.linalg.norm(fig.error_mm - np.asarray(offset_mm, float)[:2])) <= \
         K_SIGMA * sigma
-    hint = (f"it is where {files[0]} should show it: are reference and control swapped?" if swapped else
+    hint = (f"was the control image taken at another command, or are reference and control swapped (it is where "
+            f"{files[0]} should show it)?" if swapped else
             "was the control image taken at another command, or in another session?")
     ev = (f"the GZU in {files[1]} is {d:.1f} mm from where lazma.control_command puts it, σ {sigma:.2f} mm (against "
           f"the registration images' GZU: {poses}): {hint}")

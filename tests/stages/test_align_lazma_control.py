@@ -121,8 +121,8 @@ def _m(name: str, e: tuple[float, float], peak: float = 0.6, ppm: float = 0.6) -
 
 def test_check_decides_only_when_the_poses_agree():
     """The record from the poses' matches: three poses agreeing near the prediction pass; agreeing
-    10 mm off fail (exit 2 without marks, a warning with them); one pose 8 mm from the other two: no
-    figure (skipped, with the poses' figures), never a refusal; a swapped pair's figure (the GZU the
+    10 mm off fail (exit 2 without marks, a warning with them), also when a third pose's match is a
+    false peak far away; one pose 8 mm from the other two: no figure (skipped, with the poses' figures), never a refusal; a swapped pair's figure (the GZU the
     measured offset away) says so."""
     files = [REF, CTL]
     ok = ControlPosition([_m("p1", (0.3, -0.2)), _m("p2", (-0.4, 0.1)), _m("p3", (0.1, 0.5))])
@@ -136,5 +136,9 @@ def test_check_decides_only_when_the_poses_agree():
     assert not split.decided
     c = control_position_check(split, 0.8, False, files)
     assert c.result == "skipped" and "do not agree" in c.evidence and "p3 (+8.0, +0.5) mm" in c.evidence, c
+    # two agreeing, the third a false peak far away: decided by the two
+    gross = ControlPosition([_m("p1", (10.3, -0.2)), _m("p2", (9.6, 0.1)), _m("p3", (-40.0, 20.0), 0.4)])
+    c = control_position_check(gross, 0.8, False, files)
+    assert gross.decided and c.result == "fail" and abs(c.measured - 10.0) < 0.5, c
     c = control_position_check(off, 0.8, False, files, offset_mm=np.array([10.0, 0.2]))
     assert c.result == "fail" and "swapped" in c.evidence, c

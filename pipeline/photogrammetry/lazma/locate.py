@@ -71,6 +71,9 @@ MIN_PEAK = 0.3
 """A match whose correlation peak is lower than this is no match (the top face hidden there)."""
 MIN_AGREE = 2
 """Fewest registration poses that must agree on where the control GZU is."""
+FAR_K = 3.0
+"""A pose that does not agree must lie this many agreement tolerances from those that do (else
+the poses' views disagree by degrees, and the figure is not made)."""
 RIM_MM = 6.0
 """The template reaches this far (mm) beyond the alignment's top-face points (the top face's rim)."""
 
@@ -245,16 +248,26 @@ class ControlPosition:
         if not us:
             return []
         med = np.median(np.array([m.error_mm for m in us]), axis=0)
-        tol = K_SIGMA * math.sqrt(2.0) * self.pose_sigma_mm
-        return [m for m in us if float(np.linalg.norm(m.error_mm - med)) <= tol]
+        return [m for m in us if float(np.linalg.norm(m.error_mm - med)) <= self.tolerance_mm]
+
+    @property
+    def tolerance_mm(self) -> float:
+        """How far (mm) a pose's figure may lie from another's and agree: ``K_SIGMA`` σ radially."""
+        return K_SIGMA * math.sqrt(2.0) * self.pose_sigma_mm
 
     @property
     def decided(self) -> bool:
-        """At least ``MIN_AGREE`` poses matched, and every one agrees with their median (a pose that
-        does not is a view the match cannot be trusted on: the top face under another shadow,
-        texture below it seen from another side; then none is)."""
-        a, u = len(self.agreeing), len(self.usable)
-        return a >= MIN_AGREE and a == u
+        """At least ``MIN_AGREE`` poses, most of those matched, agree with their median, and every
+        other pose is far from them (``FAR_K`` times the agreement tolerance: its match found
+        another place, a false peak). A pose between the two, near but not agreeing, shows the views
+        disagreeing on the place by degrees (texture off the top face seen from another side, the
+        top face under another shadow): then none is trusted."""
+        a, u = self.agreeing, self.usable
+        if len(a) < MIN_AGREE or 2 * len(a) <= len(u):
+            return False
+        mean = np.mean(np.array([m.error_mm for m in a]), axis=0)
+        far = FAR_K * self.tolerance_mm
+        return all(float(np.linalg.norm(m.error_mm - mean)) > far for m in u if m not in a)
 
     @property
     def error_mm(self) -> np.ndarray:

@@ -36,7 +36,7 @@ from pipeline.common.workers import worker_count
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
-from pipeline.photogrammetry.dem.dense import MatchParams
+from pipeline.photogrammetry.dem.dense import MatchParams, stereo_rectify
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check_survey_pair
 
@@ -114,14 +114,15 @@ def run(ctx: StageContext) -> StageResult:
     checks: list[CheckRec] = []
     # the pair check runs on a thread beside the matching (OpenCV and numpy release the GIL); its
     # verdict is enforced first, so a refused pair is refused as before whatever the matching made of it
+    rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)      # once, for both
     pool = ThreadPoolExecutor(max_workers=1) if params.pair_check and worker_count(2) > 1 else None
     if params.pair_check and pool is None:
-        checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams()))
-    pair = pool.submit(check_survey_pair, left, right, rig, dp.min_depth_mm, PairParams()) if pool else None
+        checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams(), rect))
+    pair = pool.submit(check_survey_pair, left, right, rig, dp.min_depth_mm, PairParams(), rect) if pool else None
     dp = dataclasses.replace(dp, cell_mm=dp.cell_mm * params.coarsen)
     ctx.log.info("build_dem: checking the survey pair against the rig and matching it")
     try:
-        dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp)
+        dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp, rect=rect)
     finally:
         if pool is not None and pair is not None:
             checks += enforce(pair.result())

@@ -58,9 +58,11 @@ class PairParams:
     Attributes
     ----------
     max_side : int
-        The pair is downscaled (area average, integer factor) to at most this many px a side.
+        The pair is downscaled (area average, integer factor) to at most this many px a side (SIFT
+        doubles its input first: at 512 px it works on a 1024² pyramid base; 1024 px cost 3 times
+        as much CPU on the 2048² bench pair, with the same verdicts: BENCHMARKS.md, session 9).
     n_features : int
-        SIFT features per image.
+        SIFT features per image (the mutual test's distance matrix is ``n_features``²).
     ratio : float
         Lowe's ratio test on the two nearest descriptors; matches are also mutual.
     feature_sigma_px : float
@@ -93,8 +95,8 @@ class PairParams:
         ``rig_covariance``, deg.
     """
 
-    max_side: int = 1024
-    n_features: int = 4000
+    max_side: int = 512
+    n_features: int = 2000
     ratio: float = 0.8
     feature_sigma_px: float = 0.3
     rig_sigma_px: float = 0.3
@@ -567,11 +569,13 @@ def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: floa
 
 
 def check_survey_pair(left: np.ndarray, right: np.ndarray, rig: Rig, min_depth_mm: float,
-                      p: PairParams = PairParams()) -> list[CheckRec]:
+                      p: PairParams = PairParams(), rect: Rectification | None = None) -> list[CheckRec]:
     """The survey pair's checks (:func:`survey_pair_checks`) from the two images (H, W) and the
-    rig; ``min_depth_mm`` the DEM's nearest depth (``DemParams.min_depth_mm``)."""
+    rig; ``min_depth_mm`` the DEM's nearest depth (``DemParams.min_depth_mm``); ``rect`` the rig's
+    rectification (:func:`pipeline.photogrammetry.dem.dense.stereo_rectify`, computed when None;
+    only its rotations and intrinsics are used)."""
     from pipeline.photogrammetry.dem.dense import stereo_rectify
-    rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
+    rect = rect if rect is not None else stereo_rectify(rig.left, rig.right, rig.left_to_right)
     m = sparse_matches(left, right, p)
     depth = (min_depth_mm, p.max_depth_mm)
     fwd = pair_geometry(m.uv_left, m.uv_right, rig, rect, m.scale, depth, p)

@@ -89,6 +89,21 @@ class Rectification:
         return Rectification((w, r1 - r0), self.f_px, self.cx, self.cy - r0, self.baseline_mm, self.R_left,
                              self.R_right, crop(self.maps_left), crop(self.maps_right))
 
+    def window(self, r0: int, r1: int, c0: int, c1: int) -> Rectification:
+        """The same geometry for the rows ``r0 … r1 − 1`` and the columns ``c0 … c1 − 1`` of the
+        rectified images (a crop: the principal point moves by ``(−c0, −r0)``; the maps are views of
+        that window). Only left-image quantities are meaningful on the cropped right map: a
+        column of the left crop matches a right column outside it."""
+        w, h = self.size
+        r0, r1 = max(0, int(r0)), min(h, int(r1))
+        c0, c1 = max(0, int(c0)), min(w, int(c1))
+
+        def crop(m: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+            return (m[0][r0:r1, c0:c1], m[1][r0:r1, c0:c1]) if m[0].size else m
+
+        return Rectification((c1 - c0, r1 - r0), self.f_px, self.cx - c0, self.cy - r0, self.baseline_mm,
+                             self.R_left, self.R_right, crop(self.maps_left), crop(self.maps_right))
+
     def scaled(self, factor: int) -> Rectification:
         """The same geometry for images downsampled by an integer ``factor`` (maps dropped)."""
         w, h = self.size
@@ -452,7 +467,7 @@ class StereoMatch:
 
 
 def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: float,
-                     right_valid: np.ndarray | None = None
+                     right_valid: np.ndarray | None = None, x0: int = 0
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Keep left disparities that the right view confirms.
 
@@ -460,12 +475,15 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
     ----------
     disp_left : (H, W) float32
         Left-reference disparity (px, NaN invalid): left pixel x matches right x − d.
-    disp_right : (H, W) float32
+    disp_right : (H, W_r) float32
         Right-reference disparity (px, NaN invalid): right pixel x matches left x + d.
     tol_px : float
         Agreement bound, px.
-    right_valid : (H, W) bool or None
+    right_valid : (H, W_r) bool or None
         Where the right image has data; matches landing elsewhere are outside.
+    x0 : int
+        Column of the whole rectified image that ``disp_left``'s first column is (a crop of the
+        left columns ``x0 … x0 + W − 1``; the right maps span the whole width ``W_r``).
 
     Returns
     -------
@@ -479,9 +497,9 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
         ``disp_left − disp_right(x − disp_left)`` (NaN where undefined).
     """
     H, W = disp_left.shape
-    xr = np.arange(W, dtype=np.float32)[None, :] - np.nan_to_num(disp_left, nan=-1e6)
+    xr = np.arange(x0, x0 + W, dtype=np.float32)[None, :] - np.nan_to_num(disp_left, nan=-1e6)
     xi = np.rint(xr).astype(np.int64)
-    inside = (xi >= 0) & (xi < W)
+    inside = (xi >= 0) & (xi < disp_right.shape[1])
     rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
     if right_valid is not None:
         inside[inside] = right_valid[rows[inside], xi[inside]]
@@ -496,7 +514,7 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
 
 
 def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iterations: int = 2,
-                    sigma_px: float = 2.0, max_step_px: float = 0.5) -> np.ndarray:
+                    sigma_px: float = 2.0, max_step_px: float = 0.5, x0: int = 0) -> np.ndarray:
     """Sub-pixel refinement of a disparity map by windowed Gauss–Newton (1-D Lucas–Kanade).
 
     SGBM's parabola interpolation of the aggregated cost locks disparities towards whole
@@ -508,14 +526,19 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
 
     Parameters
     ----------
-    left, right : (H, W) float32
-        Rectified images, [0, 1].
+    left : (H, W) float32
+        Rectified left image, [0, 1].
+    right : (H, W_r) float32
+        Rectified right image, [0, 1], the same rows.
     disp : (H, W) float32
         Disparity, px (NaN: unknown, left unknown).
     iterations : int
     sigma_px : float
     max_step_px : float
         Bound on each update, px.
+    x0 : int
+        Column of ``right`` that ``left``'s first column is (``left`` and ``disp`` a crop of the
+        columns ``x0 … x0 + W − 1``).
 
     Returns
     -------
@@ -527,7 +550,7 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     L = np.asarray(left, np.float32)
     R = np.asarray(right, np.float32)
     gx = cv2.Sobel(R, cv2.CV_32F, 1, 0, ksize=3) * np.float32(1 / 8)
-    xs = np.broadcast_to(np.arange(W, dtype=np.float32)[None, :], (H, W))
+    xs = np.broadcast_to(np.arange(x0, x0 + W, dtype=np.float32)[None, :], (H, W))
     ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
     valid = np.isfinite(disp)
     v = valid.astype(np.float32)
@@ -601,7 +624,7 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
                  params: MatchParams = MatchParams(), left_f: np.ndarray | None = None,
                  right_f: np.ndarray | None = None, left_valid: np.ndarray | None = None,
                  right_valid: np.ndarray | None = None, supported: np.ndarray | None = None,
-                 bands: DisparityBands | None = None) -> StereoMatch:
+                 bands: DisparityBands | None = None, cols: tuple[int, int] | None = None) -> StereoMatch:
     """Dense matching with a left–right check and sub-pixel refinement.
 
     Parameters
@@ -630,6 +653,11 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
         (:meth:`DisparityBands.within`): SGBM matches each with the rows around it from the
         whole images, everything after it runs on the bands' rows (the other inputs cropped to
         them), and the result holds those rows only (``starts[0] … starts[-1] − 1``).
+    cols : (c0, c1) or None
+        After SGBM (over the whole width), the left columns ``c0 … c1 − 1`` only: the left–right
+        check, the texture test, the speckle filter and the refinement run on them (the right
+        image and disparities whole, where those columns match), and the result holds those
+        columns only. None: every column.
 
     Returns
     -------
@@ -645,11 +673,15 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
         left_valid, right_valid, supported = (None if a is None else a[rows] for a in (left_valid, right_valid,
                                                                                         supported))
         left, right = left[rows], right[rows]
+    c0, c1 = (0, left.shape[1]) if cols is None else (max(0, int(cols[0])), min(left.shape[1], int(cols[1])))
+    rf = right.astype(np.float32) / 255 if right_f is None else right_f      # the right image whole
+    if (c0, c1) != (0, left.shape[1]):                    # and the left columns c0 … c1 − 1 only
+        left_f, left_valid, supported = (None if a is None else a[:, c0:c1] for a in (left_f, left_valid, supported))
+        left, dl = left[:, c0:c1], dl[:, c0:c1]
     kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
     rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
-    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv)
+    keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv, c0)
     lf = left.astype(np.float32) / 255 if left_f is None else left_f
-    rf = right.astype(np.float32) / 255 if right_f is None else right_f
     textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture
     if left_valid is not None:
         textured &= cv2.erode(left_valid.astype(np.uint8), kernel) > 0
@@ -661,7 +693,7 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     disp = np.where(keep & textured & in_range, dl, INVALID).astype(np.float32)
     disp = remove_speckles(disp, params.speckle_window, params.speckle_range_px)
     if params.refine_iterations > 0:
-        disp = refine_subpixel(lf, rf, disp, params.refine_iterations, params.refine_sigma_px)
+        disp = refine_subpixel(lf, rf, disp, params.refine_iterations, params.refine_sigma_px, x0=c0)
     d = diff[keep]
     sigma = float(1.4826 * np.median(np.abs(d - np.median(d)))) if d.size else float("nan")
     return StereoMatch(disp, occluded & ~np.isfinite(disp), outside, sigma, int(d_min), n_disp)

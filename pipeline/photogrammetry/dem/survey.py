@@ -189,6 +189,12 @@ class DemParams:
         band is matched as before, with the rows around it, so the disparities of those rows are
         the same; the other rows stay unknown. On the 2048² bench session 1280 of 2155 rows.
         Negative, or one band (``band_rows`` 0): every row.
+    grid_cols_margin_px : int
+        With a DEM grid, everything after SGBM (the left–right check, refinement, speckles, plane
+        test, texture, σ maps, triangulation) runs on the left columns of the coarse pass's
+        disparities within :data:`ROWS_MARGIN_CELLS` of the grid (:func:`grid_cols`), widened by
+        this many columns each side; SGBM itself matches every column. On the 2048² bench session
+        about 1650 of 2296 columns. Negative: every column.
     band_rows : int
         The full-resolution matching runs in bands of this many rows, each over the disparity
         range the coarse pass found in and near it (inside the DEM grid), not the whole pair's
@@ -225,6 +231,7 @@ class DemParams:
     sigma_d_px: float = 0.15
     band_rows: int = 256
     grid_rows_margin_px: int = 64
+    grid_cols_margin_px: int = 64
 
 
 @dataclass
@@ -282,15 +289,16 @@ def scene_disparity_range(left: np.ndarray, right: np.ndarray, rect: Rectificati
         ``min_depth_mm`` bounds the search, ``coarse_factor`` the downsampling.
     mp : MatchParams
     """
-    d_min, n_disp, _, _ = scene_disparity_bands(left, right, rect, oskm_to_rect, grid, params, mp)
+    d_min, n_disp, _, _, _ = scene_disparity_bands(left, right, rect, oskm_to_rect, grid, params, mp)
     return d_min, n_disp
 
 
 def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectification, oskm_to_rect: Transform,
                           grid: DemGrid | None, params: DemParams, mp: MatchParams
-                          ) -> tuple[int, int, DisparityBands, tuple[int, int]]:
+                          ) -> tuple[int, int, DisparityBands, tuple[int, int], tuple[int, int]]:
     """:func:`scene_disparity_range` and, from the same coarse pass, the rectified rows to match
-    ``(r0, r1)`` and their row bands of ``params.band_rows`` rows: the bands of the whole pair that
+    ``(r0, r1)``, the left columns processed after SGBM ``(c0, c1)`` (:func:`grid_cols`; every column
+    without a grid) and their row bands of ``params.band_rows`` rows: the bands of the whole pair that
     hold a row seeing the DEM grid when one is given (:func:`grid_rows`), else all, each searched
     over the range of the coarse disparities in and near it
     (:func:`pipeline.photogrammetry.dem.dense.band_ranges`; inside the DEM grid, with its 10 %
@@ -323,9 +331,11 @@ def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectificati
     H = left.shape[0]
     bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan), f, H, d_min, n_disp,
                         params.band_rows, fallback_disp=coarse.disparity * f)
+    cols = (0, left.shape[1])
     if grid is not None:     # the whole bands that hold the rows seeing the grid: each as it is matched alone
         bands = bands.within(*grid_rows(tight[0] & wanted, f, H, params.grid_rows_margin_px))
-    return d_min, n_disp, bands, (bands.starts[0], bands.starts[-1])
+        cols = grid_cols(tight[0] & wanted, f, left.shape[1], params.grid_cols_margin_px)
+    return d_min, n_disp, bands, (bands.starts[0], bands.starts[-1]), cols
 
 
 ROWS_MARGIN_CELLS = 4
@@ -344,6 +354,14 @@ def grid_rows(wanted: np.ndarray, factor: int, height: int, margin_px: int) -> t
     r0 = max(0, int(rows[0]) * factor - int(margin_px)) // factor * factor
     r1 = min(height, (int(rows[-1]) + 1) * factor + int(margin_px))
     return r0, r1
+
+
+def grid_cols(wanted: np.ndarray, factor: int, width: int, margin_px: int) -> tuple[int, int]:
+    """The full-resolution columns ``c0 … c1 − 1`` that span the coarse columns holding a
+    ``wanted`` pixel ((h, w) bool, coarse pass at 1/``factor``), widened by ``margin_px`` each
+    side (:func:`grid_rows` across). Every column (``0, width``) when nothing is wanted or
+    ``margin_px`` is negative."""
+    return grid_rows(np.asarray(wanted).T, factor, width, margin_px)
 
 
 def _oskm_points(rect: Rectification, disp: np.ndarray, rect_to_oskm: Transform
@@ -613,7 +631,8 @@ def _start(pool: ThreadPoolExecutor | None, fn: Callable[..., T], *args: Any) ->
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
                      grid: DemGrid | None, params: DemParams = DemParams(),
-                     match_params: MatchParams | None = None, parallel_texture: bool = True) -> SurveyDem:
+                     match_params: MatchParams | None = None, parallel_texture: bool = True,
+                     rect: Rectification | None = None) -> SurveyDem:
     """Rectify, match, triangulate to OSKM, filter, and grid the survey pair.
 
     Parameters
@@ -632,6 +651,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         Estimate the image texture and its bound on the disparity on a second thread beside the
         outlier test, the heights and the occlusion test (the same result; with one worker,
         :func:`pipeline.common.workers.worker_count`, in this thread).
+    rect : Rectification or None
+        The rig's rectification (:func:`pipeline.photogrammetry.dem.dense.stereo_rectify` of
+        ``rig``, maps included), computed when None.
 
     Returns
     -------
@@ -647,7 +669,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         timings[name] = round(t1 - t0, 3)
         t0 = t1
 
-    rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)
+    rect = rect if rect is not None else stereo_rectify(rig.left, rig.right, rig.left_to_right)
     L = rectify_image(np.asarray(left_img, np.float32), rect.maps_left)
     R = rectify_image(np.asarray(right_img, np.float32), rect.maps_right)
     cov_l = rectified_coverage(rect.maps_left, rig.left)
@@ -657,21 +679,23 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     oskm_to_rect = Transform(rect.R_left, np.zeros(3), "left", "rect") @ rig.osk_to_left @ oskm_to_osk
     lap("rectify")
 
-    d_min, n_disp, bands, (r0, r1) = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
-    # the shadows against the median of the whole imaged surface; then only the rows that see the grid
-    shadow = shadow_mask(L, cov_l, params.shadow_ratio)[r0:r1]
+    d_min, n_disp, bands, (r0, r1), (c0, c1) = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
+    # the shadows against the median of the whole imaged surface; then only the rows and columns
+    # that see the grid
+    win = (slice(r0, r1), slice(c0, c1))
+    shadow = shadow_mask(L, cov_l, params.shadow_ratio)[win]
     full_rect, full_shape, n_coverage = rect, L.shape, int(cov_l.sum())
     lap("range")
-    early = survey_texture(left_img, right_img, L[r0:r1], rect.rows(r0, r1)) \
+    early = survey_texture(left_img, right_img, L[win], rect.window(r0, r1, c0, c1)) \
         if params.min_signal_z is not None else None
     supported = np.ones(L.shape, bool)
     if early is not None:
-        supported[r0:r1] = texture_support(early[0], mp, params.min_signal_z)
+        supported[win] = texture_support(early[0], mp, params.min_signal_z)
     # SGBM on the bands of those rows with the rows around them (as when matched alone); the rest
-    # on those rows only (match_stereo crops its inputs to the bands' rows)
-    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands)
-    rect = rect.rows(r0, r1)
-    L, R, cov_l, cov_r = (a[r0:r1] for a in (L, R, cov_l, cov_r))
+    # on those rows and left columns only (match_stereo crops its inputs to them)
+    m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands, (c0, c1))
+    rect = rect.window(r0, r1, c0, c1)
+    L, cov_l = L[win], cov_l[win]
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
     # the texture's bound on the disparity on a thread beside the outlier test, the heights and the
@@ -729,9 +753,9 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "d_min_px": d_min, "n_disp_px": n_disp, "disparity_bands": len(bands),
         "sgbm_work_fraction": round(bands.disparities_searched() / (full_rect.size[1] * n_disp), 4),
         "lr_sigma_px": m.lr_sigma_px, "sigma_d_px": sigma_d, "rectified_size": list(full_rect.size),
-        "matched_rows": [r0, r1],
+        "matched_rows": [r0, r1], "processed_cols": [c0, c1],
         "matched_fraction": float(np.isfinite(m.disparity)[cov_l].sum() / max(n_coverage, 1)),
-        "texture_refused_fraction": float((~supported[r0:r1])[cov_l].mean()), **noise_stats,
+        "texture_refused_fraction": float((~supported[win])[cov_l].mean()), **noise_stats,
         "points_in_grid": int(keep.sum()), "outlier_points": int(bad.sum()),
         "step_edge_points": int(edge.sum()),
         "outlier_voxel_mm": voxel_mm,
@@ -741,7 +765,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         "known_fraction": float(np.isfinite(z).mean()), **sigma_stats, "timings_s": timings,
     }
     disp_full = np.full(full_shape, np.nan, np.float32)
-    disp_full[r0:r1] = disp
+    disp_full[win] = disp
     return SurveyDem(grid, z.astype(np.float32), sigma.astype(np.float32), flags, stats, full_rect, disp_full)
 
 

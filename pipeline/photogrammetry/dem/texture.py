@@ -88,22 +88,45 @@ def estimate_noise(img: np.ndarray, n_bins: int = 16) -> NoiseModel:
     NoiseModel
     """
     I = np.asarray(img, np.float32)
-    h = cv2.filter2D(I, cv2.CV_32F, IMMERKAER, borderType=cv2.BORDER_REFLECT)
-    mu = cv2.blur(I, (3, 3), borderType=cv2.BORDER_REFLECT)
-    k = np.ones((3, 3), np.uint8)
-    ok = (cv2.erode(I, k) > 0) & (cv2.dilate(I, k) < 1)
-    ok[[0, -1], :] = False
-    ok[:, [0, -1]] = False
     step = max(1, int(np.sqrt(I.size / SAMPLES)))
-    sub = (slice(None, None, step), slice(None, None, step))
-    m, v = mu[sub][ok[sub]], h[sub][ok[sub]] ** 2
+    mu, h, ok = _sampled_3x3(I, step)
+    m, v = mu[ok], h[ok] ** 2
     if m.size < 100 * n_bins:
-        raise ValueError(f"too few unclipped pixels ({int(ok.sum())}) to estimate the image noise")
+        raise ValueError(f"too few unclipped pixels ({int(ok.sum())} of {ok.size} sampled) to estimate the "
+                         "image noise")
     order = np.argsort(m, kind="stable")
     parts = np.array_split(order, n_bins)
     xm = np.array([float(np.median(m[p])) for p in parts])
     yv = np.array([float(np.median(v[p])) / CHI2_1_MEDIAN for p in parts])
     return _fit_nonnegative_line(xm, yv)
+
+
+def _sampled_3x3(I: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At the pixels of every ``step``-th row and column (from 0) inside the one-pixel border:
+    the 3×3 mean, the :data:`IMMERKAER` response and whether the 3×3 neighbourhood is unclipped
+    (every value above 0 and below 1); each (h, w) float32 / bool, the samples in row-major
+    order. The filters at the samples only (at 2048² a sixteenth of the pixels), from nine
+    strided views of the image."""
+    H, W = I.shape
+    r0 = 1 if step == 1 else step    # the multiples of step but the border rows 0 and H − 1
+    r1, c1 = H - 1, W - 1
+    c0 = r0
+
+    def view(dy: int, dx: int) -> np.ndarray:
+        return I[r0 + dy:r1 + dy:step, c0 + dx:c1 + dx:step]
+
+    total = np.zeros(view(0, 0).shape, np.float32)
+    h = np.zeros_like(total)
+    lo = np.full(total.shape, np.inf, np.float32)
+    hi = np.full(total.shape, -np.inf, np.float32)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            v = view(dy, dx)
+            total += v
+            h += IMMERKAER[dy + 1, dx + 1] * v
+            np.minimum(lo, v, out=lo)
+            np.maximum(hi, v, out=hi)
+    return total * np.float32(1 / 9), h, (lo > 0) & (hi < 1)
 
 
 def _fit_nonnegative_line(x: np.ndarray, y: np.ndarray) -> NoiseModel:
@@ -124,20 +147,16 @@ _ACF_DERIVATIVE = np.array([-0.25, 0.0, 0.5, 0.0, -0.25])   # [-1, 0, 1] / 2
 _ACF_SMOOTHING = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16   # [1, 2, 1] / 4
 
 
-def _acf_after_bilinear(acf: np.ndarray, frac: np.ndarray) -> list[np.ndarray]:
-    """The autocorrelation (lags −3…3, a list of arrays shaped as ``frac``) of a 1-D kernel with
-    autocorrelation ``acf`` (lags −2…2) applied after a linear interpolation at fractional offset
-    ``frac`` (whose own autocorrelation is ``[f(1−f), (1−f)² + f², f(1−f)]``)."""
-    f = np.asarray(frac, np.float32)
-    side = f * (1 - f)
-    ab = (side, (1 - f) ** 2 + f * f, side)
-    out = [np.zeros_like(f) for _ in range(7)]
-    for i, c in enumerate(acf):
-        if c == 0:
-            continue
-        for j, w in enumerate(ab):
-            out[i + j] += np.float32(c) * w
-    return out
+def _acf_after_bilinear(acf: np.ndarray) -> tuple[tuple[float, float], tuple[float, float, float]]:
+    """The autocorrelation (lags −3…3) of a 1-D kernel with autocorrelation ``acf`` (lags −2…2)
+    applied after a linear interpolation at fractional offset ``f``: the interpolation's own
+    autocorrelation is ``s [1, 0, 1] + c [0, 1, 0]`` with ``s = f(1−f)``, ``c = (1−f)² + f²``, so the
+    result is ``s P + c Q`` (``P``, ``Q`` the convolutions of ``acf`` with those). Returns its value
+    at lag 0 as ``(P₀, Q₀)`` and its sum of squares over the lags as the coefficients of
+    ``s², 2 s c, c²``."""
+    P = np.convolve(acf, [1.0, 0.0, 1.0])
+    Q = np.convolve(acf, [0.0, 1.0, 0.0])
+    return (float(P[3]), float(Q[3])), (float(P @ P), float(P @ Q), float(Q @ Q))
 
 
 def interpolated_noise_factors(map_x: np.ndarray, map_y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,7 +167,9 @@ def interpolated_noise_factors(map_x: np.ndarray, map_y: np.ndarray) -> tuple[np
     (the map): at whole pixels the gradient's noise variance is ``0.1875 σ²``, halfway between
     four pixels ``0.078 σ²``. Returns ``k0`` (the gradient's variance per σ²) and ``k2`` (the sum
     of its squared autocorrelation over all lags per σ⁴: the variance of a windowed mean of the
-    squared gradient is ``2 σ⁴ k2 Σw²`` for a smooth window ``w``).
+    squared gradient is ``2 σ⁴ k2 Σw²`` for a smooth window ``w``). Separable: along x the
+    derivative's autocorrelation after the interpolation, along y the smoothing's
+    (:func:`_acf_after_bilinear`, closed forms in the interpolation's ``s = f(1 − f)``).
 
     Parameters
     ----------
@@ -159,13 +180,18 @@ def interpolated_noise_factors(map_x: np.ndarray, map_y: np.ndarray) -> tuple[np
     -------
     k0, k2 : (H, W) float32
     """
-    fx = map_x - np.floor(map_x)
-    fy = map_y - np.floor(map_y)
-    ax = _acf_after_bilinear(_ACF_DERIVATIVE, fx)
-    ay = _acf_after_bilinear(_ACF_SMOOTHING, fy)
-    k0 = ax[3] * ay[3]
-    k2 = sum(a * a for a in ax) * sum(a * a for a in ay)
-    return k0.astype(np.float32), k2.astype(np.float32)
+    parts = []
+    for m, acf in ((map_x, _ACF_DERIVATIVE), (map_y, _ACF_SMOOTHING)):
+        f = np.asarray(m, np.float32)
+        f = f - np.floor(f)
+        side = f * (1 - f)                        # s; c = (1 − f)² + f² = 1 − 2 s
+        centre = 1 - 2 * side
+        (p0, q0), (pp, pq, qq) = _acf_after_bilinear(acf)
+        lag0 = np.float32(p0) * side + np.float32(q0) * centre
+        sq = (np.float32(pp) * side + np.float32(2 * pq) * centre) * side + np.float32(qq) * centre * centre
+        parts.append((lag0, sq))
+    (ax0, ax2), (ay0, ay2) = parts
+    return (ax0 * ay0).astype(np.float32), (ax2 * ay2).astype(np.float32)
 
 
 @dataclass(frozen=True)

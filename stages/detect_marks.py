@@ -18,6 +18,8 @@ detections with reasons; the refitted cameras).
 from __future__ import annotations
 
 import hashlib
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +41,10 @@ from pipeline.photogrammetry.marks import (
 )
 from pipeline.photogrammetry.marks import tasks as mt
 from pipeline.photogrammetry.marks.tasks import ImageTask, TaskOutput, TaskSetup, gray, run_tasks, write_image
-from pipeline.photogrammetry.slot_checks import distinct_images
+
+WORKER_MODULES = ["pipeline.photogrammetry.marks.tasks"]
+"""What the worker processes import (numpy, OpenCV and the detector; ahead, in the fork server:
+:mod:`pipeline.engine.warm`)."""
 
 
 class Params(dataclass_params("DetectorSettings", DetectorParams)):  # type: ignore[misc]
@@ -105,6 +110,17 @@ def prefit_camera(nominal: Camera, dets: list[tuple[str, ImageDetection]], model
     return cam, {"used": True, "rms_px": float(rms), "views": len(obj), "camera": cam.to_json()}
 
 
+def _idle(ctx: StageContext) -> Callable[[], bool]:
+    """While the first pass's workers detect: import the slot checks (scipy's optimizers, half a
+    second) that the pass's results go to, then lend the time to the engine (``ctx.idle``)."""
+    def idle() -> bool:
+        if "pipeline.photogrammetry.slot_checks" not in sys.modules:
+            import pipeline.photogrammetry.slot_checks  # noqa: F401
+            return True
+        return ctx.idle()
+    return idle
+
+
 def _image_seed(seed: int, rel: str, quick: bool) -> int:
     """A seed per image and pass (OpenCV's RANSAC), so a detection does not depend on which
     images ran before it in the same process, nor on the number of workers."""
@@ -154,7 +170,7 @@ def run(ctx: StageContext) -> StageResult:
         # stay locked in the child for ever; the fork server imports this module once and forks
         # the workers from it
         mp = multiprocessing.get_context("forkserver")
-        mp.set_forkserver_preload([mt.__name__])
+        mp.set_forkserver_preload(WORKER_MODULES)     # (a server the engine started has them already)
         pools[0] = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=mt.init_worker, initargs=(shared,))
     summary: dict[str, Any] = {}
     cpu: list[float] = []
@@ -164,10 +180,12 @@ def run(ctx: StageContext) -> StageResult:
         ctx.log.info("detect_marks: %d calibration images, %d worker(s)", len(calib), n_workers)
         first = run_tasks([task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras) for i in calib]
                           + [task(i, nominal[i["side"]], False, False, markers_only=True) for i in regis],
-                          shared, pools, cpu, ctx.log)
+                          shared, pools, cpu, ctx.log, _idle(ctx))
         looks = {info["rel"]: out for info, out in zip(calib + regis, first)}
         # every image in its own slot (no copy in two slots), before anything is written from
         # the refitted cameras
+        from pipeline.photogrammetry.slot_checks import distinct_images  # (imported in _idle, beside the workers)
+
         checks = enforce([distinct_images({rel: str(o.digest) for rel, o in looks.items()}, "detect_marks")])
         for info in calib:
             out = looks[info["rel"]]
@@ -195,7 +213,7 @@ def run(ctx: StageContext) -> StageResult:
                      len(again), len(regis))
         todo = again + regis
         for info, out in zip(todo, run_tasks([task(i, cams[i["side"]], False, True, looks[i["rel"]]) for i in todo],
-                                             shared, pools, cpu, ctx.log)):
+                                             shared, pools, cpu, ctx.log, ctx.idle)):
             assert out.det is not None and out.summary is not None
             dets[info["rel"]] = out.det
             summary[info["rel"]] = out.summary

@@ -8,7 +8,6 @@ session. The page is built by :mod:`pipeline.qa.report`; this module only maps p
 
 from __future__ import annotations
 
-import importlib
 from concurrent.futures import Executor
 
 from pydantic import Field
@@ -31,18 +30,24 @@ class Params(StageParams):
     """Larger side of a detection thumbnail, px."""
 
 
+WORKER_MODULES = ["pipeline.qa.report.sections"]
+"""What the report's worker processes import (ahead, in the fork server: :mod:`pipeline.engine.warm`)."""
+
+
 def _pool() -> Executor | None:
-    """One worker process (forkserver) that draws part of the figures beside this one, started
-    before this process imports the report's modules so that both import at once; None when
-    fewer than two cores are free (``pipeline.common.workers``)."""
+    """Two worker processes (forkserver) that draw the stage sections while this process
+    assembles the page, so that this one imports no matplotlib; None when fewer than two cores
+    are free (``pipeline.common.workers``). Their modules come imported from the fork server
+    when the engine started it ahead (:mod:`pipeline.engine.warm`); else the server imports
+    them when it starts here."""
     if process_workers(2) < 2:
         return None
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
-    pool.submit(importlib.import_module, "pipeline.qa.report")   # its imports, while ours run
-    return pool
+    mp = multiprocessing.get_context("forkserver")
+    mp.set_forkserver_preload(WORKER_MODULES)      # (a server already running keeps its own)
+    return ProcessPoolExecutor(2, mp_context=mp)
 
 
 def _stop(pool: Executor) -> None:
@@ -64,7 +69,7 @@ def run(ctx: StageContext) -> StageResult:
         p: Params = ctx.params
         out = ctx.outputs["report"]
         opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)
-        problems = write_report(ctx.session, ctx.inputs, out, opts, pool)
+        problems = write_report(ctx.session, ctx.inputs, out, opts, pool, here=pool is None)
     finally:
         if pool is not None:
             _stop(pool)

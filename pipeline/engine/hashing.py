@@ -224,5 +224,11 @@ def _files_digest(versions: tuple[tuple[str, int, int], ...]) -> str:
     return h.hexdigest()
 
 
+module_source = _module_file
+"""The project source file of a module name (None: not a project module)."""
+parsed = _parsed
+"""A source file's syntax tree by (path, mtime_ns, size), parsed once per file version."""
+
+
 def combine(*parts: str) -> str:
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()

@@ -19,6 +19,7 @@ atomic outputs.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -30,7 +31,6 @@ import threading
 import time
 import tomllib
 import traceback
-import uuid
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
@@ -54,7 +54,9 @@ from pipeline.engine.config import (
     stage_params,
 )
 from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
+from pipeline.engine.journal import apply_journal, commit, earlier_state, json_object, remove_orphan_temporaries
 from pipeline.engine.stage import StageContext, StageResult
+from pipeline.engine.warm import start_worker_server, worker_modules
 from pipeline.session.manifest import MANIFEST, Session, load_session
 
 log = logging.getLogger("pipeline")
@@ -95,6 +97,10 @@ class _Pending:
     key: str
     parts: dict[str, str]
     why: str
+
+
+_Job = Future[tuple[StageResult, float, list[tuple[Path, Path]]]]
+"""A running stage: (its result, seconds, the moves of its outputs into place)."""
 
 
 @dataclass
@@ -146,109 +152,6 @@ def resolved_params(s: StageDef) -> dict[str, Any]:
 
 def stage_seed(session_id: str, stage: str) -> int:
     return int(hashlib.sha256(f"{session_id}/{stage}".encode()).hexdigest()[:8], 16)
-
-
-# --------------------------------------------------------------------------- atomic moves
-
-
-def _apply_journal(out: Path) -> bool:
-    """Roll forward an interrupted commit; True when there was one."""
-    jpath = out / ".journal.json"
-    if not jpath.exists():
-        return False
-    try:
-        moves = json.loads(jpath.read_text())["moves"]
-    except (OSError, ValueError, KeyError):
-        moves = []   # a journal is written atomically; unreadable means never complete
-    trash = out / ".trash"
-    for src, dst in moves:
-        s, d = out / src, out / dst
-        if not s.exists() and not s.is_symlink():
-            continue          # already moved
-        d.parent.mkdir(parents=True, exist_ok=True)
-        if d.exists():
-            trash.mkdir(exist_ok=True)
-            os.replace(d, trash / uuid.uuid4().hex)
-        os.replace(s, d)
-    jpath.unlink(missing_ok=True)
-    shutil.rmtree(trash, ignore_errors=True)
-    return True
-
-
-_TEMPORARY = re.compile(r"^\..+\.tmp(\d+)$")
-"""The name :func:`pipeline.common.io.atomic_write_text` writes first: ``.<name>.tmp<pid>``."""
-
-
-def _remove_orphan_temporaries(out: Path) -> None:
-    """Delete the temporary files of writers that died before their rename (a killed run);
-    a live process's file is left alone (``evaluate`` may be writing beside a run)."""
-    for p in out.rglob(".*.tmp*"):
-        m = _TEMPORARY.match(p.name)
-        if m and p.is_file() and not Path(f"/proc/{m.group(1)}").exists():
-            p.unlink(missing_ok=True)
-
-
-def _commit(out: Path, moves: list[tuple[Path, Path]]) -> None:
-    """Move staged outputs into place together (journal, then renames)."""
-    rel = [[str(s.relative_to(out)), str(d.relative_to(out))] for s, d in moves]
-    atomic_write_text(out / ".journal.json", json.dumps({"moves": rel}))
-    _apply_journal(out)
-
-
-# --------------------------------------------------------------------------- the earlier run's state
-
-
-_RECORD_TYPES: dict[str, type | tuple[type, ...]] = {
-    "status": str, "reason": str, "cache_key": str, "declared_params": str, "finished": str, "stale": bool,
-    "seconds": (int, float), "peak_rss_mb_so_far": (int, float), "key_parts": dict, "params": dict,
-    "inputs": dict, "outputs": dict}
-"""The types of the fields of a stage's record in ``run.json`` that the runner reads."""
-
-
-def _json_object(path: Path) -> dict[str, Any] | None:
-    """The JSON object in a file; None when the file is absent, unreadable or holds something else."""
-    try:
-        data = read_json(path) if path.is_file() else None
-    except SessionError:
-        return None
-    return data if isinstance(data, dict) else None
-
-
-def _hash_entry(v: Any) -> bool:
-    return (isinstance(v, list) and len(v) == 3 and isinstance(v[0], int) and isinstance(v[1], int)
-            and isinstance(v[2], str))
-
-
-def _image_entry(v: Any) -> bool:
-    return (isinstance(v, dict) and isinstance(v.get("sha256"), str) and isinstance(v.get("warnings"), list)
-            and all(isinstance(w, str) for w in v["warnings"]))
-
-
-def earlier_state(path: Path) -> dict[str, Any]:
-    """``run.json`` of the earlier run, as far as the runner can trust it.
-
-    An absent or unreadable file, or one that is not a JSON object, counts as no earlier run
-    (every stage runs); a stage record whose fields have the wrong types is dropped (that
-    stage runs); hash-table and image entries of the wrong shape are dropped (those files are
-    hashed or checked again). A hand-edited or foreign ``run.json`` therefore costs reruns,
-    never a crash or a wrongly skipped stage.
-    """
-    try:
-        prev = read_json(path) if path.is_file() else {}
-    except SessionError:
-        return {}
-    if not isinstance(prev, dict):
-        return {}
-    stages = prev.get("stages")
-    prev["stages"] = {n: r for n, r in stages.items() if isinstance(r, dict) and all(
-        isinstance(r[k], t) for k, t in _RECORD_TYPES.items() if r.get(k) is not None)} \
-        if isinstance(stages, dict) else {}
-    table = prev.get("hash_cache")
-    prev["hash_cache"] = {k: v for k, v in table.items() if _hash_entry(v)} if isinstance(table, dict) else {}
-    checked = prev.get("images_checked")
-    prev["images_checked"] = {k: v for k, v in checked.items() if _image_entry(v)} \
-        if isinstance(checked, dict) else {}
-    return prev
 
 
 # --------------------------------------------------------------------------- the output folder
@@ -341,6 +244,11 @@ class Runner:
         self.records: dict[str, StageRecord] = {}
         self.warnings: list[str] = []
         self.progress = sys.stderr.isatty() if self.opt.progress is None else self.opt.progress
+        # held by the engine's thread except while it waits on the running stages (_run_stages):
+        # what a stage's idle() may do (import) never meets the engine's own imports
+        self._gate = threading.Lock()
+        self._running_n = 0
+        self._later: list[str] = []
 
     # -- paths and hashes ------------------------------------------------------------
 
@@ -410,7 +318,7 @@ class Runner:
             if not p.exists() or (want and self.hashes.path(p) != want):
                 return f"output {self.pipe.artifacts[art]} missing or changed"
         metrics = self.out / "metrics" / f"{s.name}.json"
-        if not _json_object(metrics):
+        if not json_object(metrics):
             return f"metrics/{s.name}.json missing or unreadable"
         if rec["cache_key"] == key:
             return None
@@ -433,6 +341,37 @@ class Runner:
 
     # -- one stage -------------------------------------------------------------------
 
+    def _ahead(self, name: str) -> Callable[[], bool]:
+        """The ``idle`` of stage ``name``'s context: import the module of the next stage that is
+        still to run (in pipeline order) and not imported yet, and say whether it did.
+
+        Stage modules import scipy, open3d and the like (about a second each for some); the
+        engine imports a stage's module just before the stage starts, on the critical path.
+        A stage that waits on worker processes (detect_marks) lends that time. It is done only
+        when nothing else can import at the same moment: the engine's thread waits on the
+        running stages (it holds :attr:`_gate` otherwise) and no other stage runs beside this
+        one (two threads importing modules that import each other can deadlock). An import
+        that fails is left for the engine to report when it prepares that stage."""
+        def idle() -> bool:
+            if not self._gate.acquire(blocking=False):
+                return False
+            try:
+                if self._running_n != 1:
+                    return False
+                for n in self._later:
+                    mod = self.pipe.stages[n].module
+                    if n == name or mod in sys.modules:
+                        continue
+                    try:
+                        importlib.import_module(mod)
+                    except Exception:  # noqa: BLE001 - raised again where the stage is prepared
+                        pass
+                    return True
+                return False
+            finally:
+                self._gate.release()
+        return idle
+
     def _execute(self, s: StageDef, session: Session,
                  paths: dict[str, Path]) -> tuple[StageResult, float, list[tuple[Path, Path]]]:
         mod = stage_module(s)
@@ -449,7 +388,7 @@ class Runner:
                 p.parent.mkdir(parents=True, exist_ok=True)
             outputs[art] = p
         ctx = StageContext(s.name, session, paths, outputs, params, stage_seed(session.id, s.name), log,
-                           self.progress)
+                           self.progress, self._ahead(s.name))
         t0 = time.perf_counter()
         result = mod.run(ctx)
         seconds = time.perf_counter() - t0
@@ -486,7 +425,19 @@ class Runner:
             return None
         return known
 
+    def _warm_workers(self) -> bool:
+        """Start the fork server now with the worker modules of the selected stages that have
+        no result of an earlier run (every stage, on a first run or with ``--force``), in
+        pipeline order: it imports them beside this process's start-up (:mod:`pipeline.engine.warm`).
+        A rerun, whose stages are likely skipped, starts none."""
+        prev = {} if self.opt.force else earlier_state(self.out / "run.json").get("stages", {})
+        selected = set(self._selected())
+        mods = [m for n, s in self.pipe.stages.items()
+                if n in selected and not (prev.get(n) or {}).get("cache_key") for m in worker_modules(s.module)]
+        return start_worker_server(mods)
+
     def run(self) -> RunOutcome:
+        self._warm_workers()
         session = load_session(self.root, known_images=checked_ahead(self.root, self._known_images()))
         # (refusals: nothing written yet)
         self.warnings = list(session.warnings)
@@ -494,10 +445,10 @@ class Runner:
             log.warning("warning: %s", w)
         prepare_out(self.out, self.root, session.input_folders)
         with file_lock(self.out / ".lock"):
-            if _apply_journal(self.out):
+            if apply_journal(self.out):
                 log.info("completed an interrupted commit from an earlier run")
             shutil.rmtree(self.out / ".staging", ignore_errors=True)
-            _remove_orphan_temporaries(self.out)
+            remove_orphan_temporaries(self.out)
             try:
                 return self._run_locked(session)
             finally:     # the scratch space goes with the run (unless a commit is pending: its files are there)
@@ -551,12 +502,25 @@ class Runner:
             if n not in selected:
                 self.records[n] = StageRecord("not_run", "not selected")
         ups = {n: [u for u in self.pipe.upstream(n) if u in todo] for n in todo}
+        budget = worker_count()
+        running: dict[_Job, tuple[str, _Pending]] = {}
+        self._later = list(todo) if budget > 1 else []      # (one at a time: no stage waits beside)
+        self._gate.acquire()
+        try:
+            return self._loop(session, stages_state, order, todo, ups, budget, running)
+        finally:
+            self._gate.release()
+            self._later = []
+
+    def _loop(self, session: Session, stages_state: dict[str, Any], order: list[str], todo: list[str],
+              ups: dict[str, list[str]], budget: int, running: dict[_Job, tuple[str, _Pending]]
+              ) -> tuple[SessionError | None, BaseException | None]:
+        """The scheduling loop of :meth:`_run_stages` (run with :attr:`_gate` held, released
+        while it waits on the running stages)."""
         done: set[str] = set()
         failed: set[str] = set()
         failures: dict[str, SessionError] = {}
         bug: BaseException | None = None
-        budget = worker_count()
-        running: dict[Future[tuple[StageResult, float, list[tuple[Path, Path]]]], tuple[str, _Pending]] = {}
 
         def settle(name: str, exc: BaseException) -> None:
             nonlocal bug
@@ -610,7 +574,13 @@ class Runner:
                 if bug is not None or not todo or not any(all(u in done for u in ups[n]) for n in todo):
                     break          # (the last: cannot happen, the stages are in execution order)
                 continue           # a stage settled in this thread: its dependents may be ready
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            self._running_n = len(running)
+            self._gate.release()
+            try:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            finally:
+                self._gate.acquire()
+            self._running_n = 0
             for fut in sorted(finished, key=lambda f: order.index(running[f][0])):
                 name, job = running.pop(fut)
                 try:
@@ -647,7 +617,7 @@ class Runner:
                 session: Session, stages_state: dict[str, Any]) -> StageRecord:
         """Commit a stage's staged outputs and record it (``run.json`` is written at once)."""
         s = job.stage
-        _commit(self.out, moves)
+        commit(self.out, moves)
         for w in result.warnings:
             log.warning("warning: %s: %s", s.name, w)
         stages_state[s.name] = {
@@ -705,7 +675,7 @@ class Runner:
                 return None
             # after a failure: render what exists, not cached (the next run renders again)
             result, seconds, moves = self._execute(s, session, paths)
-            _commit(self.out, moves)
+            commit(self.out, moves)
             stages_state[name] = {"status": "ran", "reason": "after a failure", "seconds": round(seconds, 3)}
             self.records[name] = StageRecord("ran", "after a failure", seconds)
             log.info("[%s] written after a failure", name)
@@ -762,7 +732,7 @@ class Runner:
         n_warnings = len(self.warnings)      # the session's and its images' warnings
         mdir = self.out / "metrics"
         for name in self.pipe.stages:
-            m = _json_object(mdir / f"{name}.json")
+            m = json_object(mdir / f"{name}.json")
             if m is None:       # absent, or broken since (its stage reruns next time: Runner._why)
                 continue
             said_w = m.get("warnings")

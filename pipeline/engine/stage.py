@@ -104,6 +104,13 @@ class StageContext:
         Seed for every random step (derived from the session id and stage name).
     log : logging.Logger
         The run log.
+    progress_enabled : bool
+        Show a progress bar (a terminal).
+    idle : callable () → bool
+        For a stage whose thread waits on its worker processes: call it while they work, again
+        while it returns True (each call does one bounded piece of the engine's work, e.g. it
+        imports the module of a stage that runs later, when no other stage runs beside this
+        one: :meth:`pipeline.engine.runner.Runner._ahead`); False: nothing (more) to do now.
     """
 
     name: str
@@ -114,6 +121,7 @@ class StageContext:
     seed: int
     log: logging.Logger
     progress_enabled: bool = False
+    idle: Callable[[], bool] = field(default=lambda: False, repr=False, compare=False)
 
     def rng(self, salt: int = 0) -> np.random.Generator:
         """A seeded generator (same session → same numbers)."""

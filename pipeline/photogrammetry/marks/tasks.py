@@ -10,6 +10,8 @@ is ready in a fraction of the stage's time.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,17 +183,32 @@ def detect_task(task: ImageTask) -> TaskResult:
     return rel, out, None, time.process_time() - t0
 
 
+def _lend(futures: list[Future], idle: Callable[[], bool]) -> None:
+    """Until every future is done, call ``idle`` (the caller's other work, one piece a call);
+    once it has nothing to do, just wait."""
+    while True:
+        pending = [f for f in futures if not f.done()]
+        if not pending:
+            return
+        if not idle():
+            wait(pending, timeout=0.1)
+
+
 def run_tasks(tasks: list[ImageTask], shared: TaskSetup, pools: list[Any], cpu: list[float],
-              log: Any) -> list[TaskOutput]:
+              log: Any, idle: Callable[[], bool] | None = None) -> list[TaskOutput]:
     """The tasks' outputs in order: in the pool's processes (``pools[0]``), or here when there
-    is none (``cpu`` collects each task's CPU time, s).
+    is none (``cpu`` collects each task's CPU time, s). While the pool's processes work, this
+    thread calls ``idle`` (see :func:`_lend`), if given.
 
     A pool whose workers cannot start (they import the parent's ``__main__``: a script read
     from stdin has none) is dropped and the images are detected here."""
     results = None
     if pools[0] is not None:
         try:
-            results = list(pools[0].map(detect_task, tasks))
+            futures = [pools[0].submit(detect_task, t) for t in tasks]
+            if idle is not None:
+                _lend(futures, idle)
+            results = [f.result() for f in futures]
         except BrokenProcessPool as exc:
             log.warning("detect_marks: the worker processes failed (%s); detecting in this process", exc)
             pools[0].shutdown(cancel_futures=True)

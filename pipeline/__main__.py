@@ -10,5 +10,23 @@ for _var in ("OPENBLAS_NUM_THREADS",):
 
 from pipeline.cli import main  # noqa: E402
 
+
+def _exit(code: int) -> None:
+    """Exit with ``code`` once the exit handlers have run (multiprocessing's: its children
+    joined, its semaphores released; logging's flush), without the interpreter's teardown of
+    every imported module: after a run (scipy, open3d, matplotlib imported) that takes longer
+    than some stages (0.6 s on an idle machine, 2 s on a loaded one; BENCHMARKS.md, issue 22)
+    and does nothing a later run needs (every output is written and renamed into place)."""
+    import atexit
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit(main())       # (argparse's SystemExit, an internal error's traceback: the usual exit)

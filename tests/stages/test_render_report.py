@@ -142,6 +142,43 @@ def test_sections_drawn_in_another_process_are_the_same(full):
     assert problems_beside == problems == []
 
 
+def test_every_section_drawn_in_two_processes_is_the_same(full):
+    """With two worker processes (``here=False``, as the stage does on two free cores) every stage
+    section is drawn there and the page is the one drawn in one thread; a pool that cannot take
+    them (shut down) leaves them to be drawn here, the same page."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pipeline.qa.report import render_report as render
+
+    root = full[0].parents[2]
+    session, inputs = load_session(root, check_images=False), report_inputs(root)
+    alone, problems = render(session, inputs)
+    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("forkserver"))
+    try:
+        both, problems_both = render(session, inputs, pool=pool, here=False)
+    finally:
+        pool.shutdown()
+    closed, problems_closed = render(session, inputs, pool=pool, here=False)
+    assert _page(both) == _page(alone)
+    assert _page(closed) == _page(alone)
+    assert problems_both == problems_closed == problems == []
+
+
+def test_the_page_is_assembled_without_matplotlib():
+    """The process that assembles the page imports no matplotlib (the sections' module does:
+    the report's workers import it ahead); the builders' names are those of the sections."""
+    import subprocess
+    import sys
+
+    code = ("import sys, pipeline.qa.report, stages.render_report; "
+            "assert 'matplotlib' not in sys.modules, 'matplotlib imported'; "
+            "from pipeline.qa.report import SECTION_NAMES, builders; "
+            "assert tuple(builders()) == SECTION_NAMES; assert 'matplotlib' in sys.modules")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
 def test_sections_not_back_in_time_are_drawn_here(full, monkeypatch):
     """A worker that does not answer in CHILD_TIMEOUT_S: its sections are drawn in this process
     (the same page), and the stage's shutdown does not wait for the worker."""

@@ -1,0 +1,69 @@
+"""Start-up work done ahead (issue 22): a stage that waits on its workers lends the time to
+import the modules of the stages that run later (``StageContext.idle``), only when no other
+stage runs beside it; the fork server is started with the stages' declared worker modules."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.engine.runner import RunOptions, run_session
+from pipeline.engine.warm import worker_modules
+from tests.conftest import write_minimal_session
+
+LATE = "tests.toy_stages.late"
+
+
+def _config(tmp_path: Path, beside: bool) -> Path:
+    stages = {
+        "lend": {"module": "tests.toy_stages.lender", "inputs": ["session:calibration"], "outputs": ["a"],
+                 "params": {"wait_s": 0.6}},
+        "later": {"module": LATE, "inputs": ["a"], "outputs": ["b"], "params": {}},
+    }
+    if beside:     # ready at the same time as "lend": it runs beside it
+        stages["beside"] = {"module": "tests.toy_stages.timed", "inputs": ["session:survey"], "outputs": ["c"],
+                            "params": {"sleep_s": 1.0}}
+    d = {"version": 1, "artifacts": {"a": "a.txt", "b": "b.txt", "c": "c.txt"}, "stages": stages}
+    p = tmp_path / "toy.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def _lend_details(session: Path) -> dict:
+    return json.loads((session / "out" / "metrics" / "lend.json").read_text())["details"]
+
+
+@pytest.mark.parametrize("workers, beside, imported", [(2, False, True), (2, True, False), (1, False, False)])
+def test_a_waiting_stage_imports_the_later_stages_only_alone(tmp_path, monkeypatch, workers, beside, imported):
+    """Two workers and the lending stage alone: the later stage's module is imported during its
+    wait; with a stage running beside it, or one stage at a time, it is not (it is imported when
+    its stage is prepared, as before). The run is the same either way."""
+    sys.modules.pop(LATE, None)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", str(workers))
+    session = write_minimal_session(tmp_path / "s")
+    out = run_session(session, RunOptions(config=_config(tmp_path, beside), progress=False))
+    assert out.exit_code == 0
+    assert {n: r.status for n, r in out.records.items()} == {n: "ran" for n in out.records}
+    d = _lend_details(session)
+    assert d["late_imported"] is imported
+    assert (d["lent"] >= 1) is imported
+    assert (session / "out" / "b.txt").read_text() == "later"
+
+
+def test_worker_modules_are_declared_and_importable():
+    """The stages that work in worker processes declare what those import; every declared
+    module exists; a stage without workers declares none."""
+    assert worker_modules("stages.detect_marks") == ("pipeline.photogrammetry.marks.tasks",)
+    assert worker_modules("stages.render_report") == ("pipeline.qa.report.sections",)
+    assert worker_modules("stages.orient") == ()
+    assert worker_modules("numpy") == ()
+    for stage in ("stages.detect_marks", "stages.render_report"):
+        mod = importlib.import_module(stage)
+        assert tuple(mod.WORKER_MODULES) == worker_modules(stage)
+        for m in mod.WORKER_MODULES:
+            importlib.import_module(m)

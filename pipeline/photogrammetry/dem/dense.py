@@ -257,6 +257,23 @@ with noise, JPEG artefacts, a blot on one lens, a tele lens; 0.47 with the right
 0.55 gain and gamma 1.3, where the matched fraction of the DEM fell from 0.98 to 0.32)."""
 
 
+TONE_SAMPLES = 1 << 19
+"""Pixels (every k-th valid one) a :func:`tone_curve`'s quantiles are taken from: their error is
+below 1e-3 of the range (against 0.05, :data:`TONE_MISMATCH_MAX`), where all 4.5 million pixels
+of a 2048² pair took 0.5 s (``np.quantile`` at 1024 levels)."""
+
+
+def _quantiles(values: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The ``q`` quantiles (linear between order statistics, as ``np.quantile``) of every k-th of
+    ``values`` (at most about :data:`TONE_SAMPLES` of them). (len(q),) float64."""
+    step = max(1, values.size // TONE_SAMPLES)
+    v = np.sort(values[::step], kind="stable").astype(np.float64)
+    pos = q * (v.size - 1)
+    i = np.minimum(np.floor(pos).astype(np.intp), v.size - 2)
+    f = pos - i
+    return v[i] * (1.0 - f) + v[i + 1] * f
+
+
 def tone_curve(img: np.ndarray, ref: np.ndarray, img_valid: np.ndarray, ref_valid: np.ndarray,
                levels: int = 1024) -> tuple[np.ndarray, np.ndarray] | None:
     """The monotone tone curve that gives ``img``'s valid pixels the brightness distribution of
@@ -276,7 +293,7 @@ def tone_curve(img: np.ndarray, ref: np.ndarray, img_valid: np.ndarray, ref_vali
     if a.size < levels or b.size < levels:
         return None
     q = np.linspace(0.0, 1.0, levels)
-    src, dst = np.quantile(a, q), np.quantile(b, q)
+    src, dst = _quantiles(a, q), _quantiles(b, q)
     src, first = np.unique(src, return_index=True)     # flat stretches (clipped ends): one knot each
     return src, dst[first]
 

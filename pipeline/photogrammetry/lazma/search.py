@@ -100,6 +100,11 @@ def _ring(region: np.ndarray, grow: float) -> np.ndarray:
     return out & ~region
 
 
+BLUR_SAMPLES = 250_000
+"""Static pixels (every k-th) :func:`equalize_blur`'s medians are taken over: a 2048² session's
+background ring holds about 1.5 million, and the 23 medians over all of them took 0.45 s."""
+
+
 def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
                   sigmas: tuple[float, ...] = (0.4, 0.7, 1.0, 1.4, 2.0),
                   min_gain: float = 0.6) -> tuple[np.ndarray, np.ndarray, float]:
@@ -113,10 +118,11 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
     x0, y0, x1, y1 = _bbox(static)
     sub = (slice(y0, y1 + 1), slice(x0, x1 + 1))
     r, c, m = np.asarray(ref[sub], np.float32), np.asarray(ctl[sub], np.float32), static[sub]
+    step = max(1, int(m.sum()) // BLUR_SAMPLES)
 
     def band(img: np.ndarray) -> tuple[np.ndarray, np.floating]:
-        """The band-passed image on the static pixels and its robust scale (MAD σ)."""
-        v = _dog(img, 0.01, 6.0)[m]
+        """The band-passed image on (every ``step``-th of) the static pixels and its robust scale (MAD σ)."""
+        v = _dog(img, 0.01, 6.0)[m][::step]
         return v, 1.4826 * np.median(np.abs(v)) + 1e-9
 
     def d2(a: tuple[np.ndarray, np.floating], b: tuple[np.ndarray, np.floating]) -> float:

@@ -103,8 +103,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--strict", action="store_true", help="exit 3 when a QA verdict fails")
     r.add_argument("--preset", help="parameter preset configs/presets/NAME.yaml")
     r.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
-    v = _sub(sub, "validate", "check the session folder and manifest only")
+    v = _sub(sub, "validate", "check the session folder and manifest only (and each stage's preflight)")
     v.add_argument("session")
+    v.add_argument("--preset", help="parameter preset configs/presets/NAME.yaml (the stages' checks use its values)")
+    v.add_argument("--config", help="pipeline declaration (default configs/pipeline.yaml)")
     e = _sub(sub, "evaluate", "score out/ against the simulator's reference values (simulated sessions)")
     e.add_argument("session")
     e.add_argument("--out", help="output folder (default SESSION/out)")
@@ -157,8 +159,10 @@ def _cmd_run(a: argparse.Namespace) -> int:
 
 
 def _cmd_validate(a: argparse.Namespace) -> int:
+    from pipeline.engine.config import load_pipeline, load_preset, preflight
     from pipeline.session.manifest import load_session
     s = load_session(Path(a.session))
+    preflight(load_pipeline(Path(a.config) if a.config else None, load_preset(a.preset)), s)
     for w in s.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print(f"ok: {s.id}: {len(s.manifest.calibration.positions)} positions, "

@@ -39,6 +39,7 @@ from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build
 from pipeline.photogrammetry.dem.dense import MatchParams, stereo_rectify
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check_survey_pair
+from pipeline.session.manifest import Session
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
 
@@ -75,8 +76,14 @@ class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"
     """The DEM is refused when more than this fraction of the picks disagree with it."""
 
 
-def _grid(ctx: StageContext, params: Params) -> DemGrid | None:
-    spec = ctx.session.manifest.survey.dem
+def preflight(session: Session, params: Params) -> None:
+    """What can be refused before any stage runs (``python -m pipeline validate``): the DEM grid
+    of ``survey.dem`` against ``max_cells`` and the spike filter (:func:`_grid`)."""
+    _grid(session, params)
+
+
+def _grid(session: Session, params: Params) -> DemGrid | None:
+    spec = session.manifest.survey.dem
     if spec is None:
         return None
     g = DemGrid.from_extent((spec.x_mm[0], spec.x_mm[1]), (spec.y_mm[0], spec.y_mm[1]),
@@ -108,7 +115,7 @@ def run(ctx: StageContext) -> StageResult:
         if img.shape != (cam.height, cam.width):
             raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the orientation's camera is "
                                       f"{cam.width}x{cam.height}")
-    grid = _grid(ctx, params)
+    grid = _grid(ctx.session, params)
     mp = match_params(params)
     dp = settings(DemParams, params)
     checks: list[CheckRec] = []

@@ -264,6 +264,20 @@ def stage_params(s: StageDef, mod: Any) -> BaseModel:
         raise ConfigError(f"pipeline.yaml: stages.{s.name}.params.{key}", err["msg"]) from None
 
 
+def preflight(pipe: PipelineDef, session: Any, stages: list[str] | None = None) -> None:
+    """Each stage's own check of the session before anything runs: a stage module may define
+    ``preflight(session, params)``, raising the error its ``run`` would raise later (a DEM grid
+    too large for ``build_dem``); ``python -m pipeline validate`` calls every one (``stages``:
+    only these), so that a session it passes is not refused later for what could be seen up front."""
+    for name, s in pipe.stages.items():
+        if stages is not None and name not in stages:
+            continue
+        mod = stage_module(s)
+        check = getattr(mod, "preflight", None)
+        if callable(check):
+            check(session, stage_params(s, mod))
+
+
 @dataclass(frozen=True)
 class ParamValue:
     """One resolved stage parameter and where its value comes from."""

@@ -33,8 +33,6 @@ Verdict ``lazma``: pass when 3σ ≤ ``requirements.lazma_error_mm``.
 from __future__ import annotations
 
 import dataclasses
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -43,22 +41,8 @@ from pipeline.common.errors import ConfigError, StageFailure
 from pipeline.common.images import read_gray
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.checks import enforce, warnings_of
-from pipeline.photogrammetry.lazma import (
-    AlignOptions,
-    ArmMarks,
-    MarkSet,
-    MarksSeen,
-    align_gzu,
-    checks_after,
-    checks_before,
-    control_position,
-    gzu_order,
-    image_noise,
-    lazma_search,
-    same_view_check,
-)
-from pipeline.photogrammetry.propagation import chain_state
+from pipeline.photogrammetry.checks import warnings_of
+from pipeline.photogrammetry.lazma import AlignOptions, ArmMarks, LazmaInputs, align_checked
 from pipeline.photogrammetry.rig import load_registration, load_rig
 
 
@@ -136,59 +120,18 @@ def run(ctx: StageContext) -> StageResult:
         raise StageFailure(rels["control"], f"image size {ctl.shape} differs from the reference's {ref.shape}")
     man = m.manipulator
     files = [rels["reference"], rels["control"]]
-    identical = ctx.session.path(files[0]).read_bytes() == ctx.session.path(files[1]).read_bytes()
     arm = ArmMarks(man.dictionary, {n: mk.id for n, mk in man.marks_pskm_mm.items()},
                    {n: np.asarray(mk.center, float) for n, mk in man.marks_pskm_mm.items()},
                    {n: mk.size_mm for n, mk in man.marks_pskm_mm.items()})
-    search = lazma_search(ref.shape, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm, opts)
-    raw = reg.raw or {}
-    res = [p["residual_mm"]["norm"] for p in raw.get("poses", []) if p.get("used") and p.get("residual_mm")]
     bg_rel = ctx.session.survey_images()["left"]
-
-    stop = threading.Event()
-
-    def before_checks() -> tuple[list, MarksSeen, list[float]]:
-        """The checks that need no alignment (their records, the marks seen, each image's noise);
-        a failed one stops the alignment (``stop``: its result is not needed then)."""
-        try:
-            before, seen = checks_before(ref, ctl, identical, search, control, rig, reg, res, raw.get("rms_mm"),
-                                         man.gzu_center_pskm_mm, arm, opts.patch_mm, files)
-            if any(c.result == "fail" for c in before):
-                stop.set()
-                return before, seen, []     # the first failure is the stage's error: same_view is not needed
-            bg = read_gray(ctx.session.path(bg_rel), bg_rel) if ctx.session.path(bg_rel).is_file() else None
-            # each image's noise once: same_view and gzu_order both use it
-            noise = [image_noise(ref), image_noise(ctl)] + ([image_noise(bg)] if bg is not None else [])
-            before.append(same_view_check(ref, ctl, bg, files, bg_rel,
-                                          noise if bg is not None and bg.shape == ref.shape else None))
-        except BaseException:
-            stop.set()
-            raise
-        if any(c.result == "fail" for c in before):
-            stop.set()
-        return before, seen, noise
-
-    # the checks run beside the alignment (their image work releases the GIL: the second core); a
-    # failed check is still the stage's error whatever the alignment does, as when they ran first
-    with ThreadPoolExecutor(1, thread_name_prefix="align_lazma-checks") as pool:
-        pending = pool.submit(before_checks)
-        try:
-            sol = align_gzu(ref, ctl, control, rig, reg, chain_state(rig, reg), man.gzu_center_pskm_mm,
-                            man.gzu_top_pskm_mm, m.lazma.gzu_roi_px, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)),
-                            search, MarkSet.of(arm), (files[0], files[1]), stop)
-        except BaseException:
-            enforce(pending.result()[0])
-            raise
-        before, seen, noise = pending.result()
-    enforce(before)
-    # the methods' comparisons (marks, points, direct) warn only: their differences are in the σ
-    checks = enforce(before + checks_after(sol, seen, rig, reg, m.lazma.gzu_roi_px, opts.patch_mm, files)
-                     + [control_position(sol, ctl, control, seen, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
-                                         {p: r["left"] for p, r in ctx.session.registration_images().items()
-                                          if ctx.session.path(r["left"]).is_file()},
-                                         lambda rel: read_gray(ctx.session.path(rel), rel), files),
-                        gzu_order(sol, ref, ctl, None, seen, rig, reg, files, f"{bg_rel} not found", noise[:2])]
-                     + list(sol.body.get("checks", [])))
+    bg_path = ctx.session.path(bg_rel)
+    inputs = LazmaInputs(
+        ref, ctl, files, ctx.session.path(files[0]).read_bytes() == ctx.session.path(files[1]).read_bytes(),
+        lambda: read_gray(bg_path, bg_rel) if bg_path.is_file() else None, bg_rel,
+        {p: r["left"] for p, r in ctx.session.registration_images().items() if ctx.session.path(r["left"]).is_file()},
+        lambda rel: read_gray(ctx.session.path(rel), rel))
+    sol, checks = align_checked(inputs, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
+                                m.lazma.gzu_roi_px, arm, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
     write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))
     off = sol.body["offset_oskm_mm"]

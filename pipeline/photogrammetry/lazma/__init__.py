@@ -31,6 +31,7 @@ References
 """
 
 from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
+from .checked import LazmaInputs, align_checked
 from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
 from .consistency import (
     ArmMarks,
@@ -82,6 +83,8 @@ from .solve import (
 
 __all__ = [
     "control_position",
+    "LazmaInputs",
+    "align_checked",
     "AnchoredFit",
     "Combined",
     "MarkSet",

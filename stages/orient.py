@@ -29,32 +29,23 @@ from pipeline.common.errors import InputFileError, StageFailure
 from pipeline.common.io import atomic_write_text, read_json, read_table_csv
 from pipeline.common.seeding import seed_opencv
 from pipeline.common.workers import blas_threads
-from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.engine.stage import StageContext, StageParams, StageResult, settings
 from pipeline.photogrammetry.adjustment import (
     CAMERA_PARAMS,
     SIDES,
     Adjustment,
-    Flags,
     Observations,
-    adjust,
     parameter_table,
     reporting_covariance,
     rig_covariance,
 )
-from pipeline.photogrammetry.adjustment_start import PnpPose, initial_solution
-from pipeline.photogrammetry.checks import enforce, warnings_of
+from pipeline.photogrammetry.adjustment_start import PnpPose
+from pipeline.photogrammetry.checks import warnings_of
 from pipeline.photogrammetry.colmap_export import residuals_csv, write_adjustment_colmap, write_stereo_yaml
 from pipeline.photogrammetry.geometry import Camera
 from pipeline.photogrammetry.opencv_crosscheck import opencv_stereo_calibrate
+from pipeline.photogrammetry.orientation import OrientOptions, orient_rig, stereo_rows
 from pipeline.photogrammetry.rig import RIG_STATE_NAMES
-from pipeline.photogrammetry.slot_checks import (
-    calibration_pnp,
-    dot_fit,
-    image_fit,
-    image_rms,
-    stereo_row,
-    stereo_vs_nominal,
-)
 from pipeline.session.manifest import Session
 
 
@@ -238,46 +229,17 @@ def opencv_crosscheck(obs: Observations, positions: list[str], reference: str, n
     return d, m
 
 
+def orient_options(p: Params) -> OrientOptions:
+    """The library's settings from the stage's parameters (same names)."""
+    return settings(OrientOptions, p)
+
+
 def solve(s: Session, obs: Observations, positions: list[str], p: Params,
           log: Callable[[str], None] | None = None
           ) -> tuple[Adjustment, dict[tuple[str, str], PnpPose], list[CheckRec]]:
-    """PnP per image from the nominal cameras, the slot checks, then the joint adjustment.
-
-    Returns (adjustment, PnP poses, the checks: PnP fit per image, stereo pose per position
-    against the nominal rig, residual RMS per image after the adjustment); InputFileError
-    naming the images when a check fails (images not what the manifest says: left and right
-    swapped, an image of another position or session), StageFailure when the adjustment diverges."""
-    reference = s.manifest.calibration.reference_position
-    nominal = {side: s.camera(side) for side in SIDES}
-    poses, checks = calibration_pnp(obs, positions, nominal, p.max_pnp_rms_px)
-    enforce(checks)
-    l2r = s.nominal_left_to_right()
-    for pos in positions:
-        checks += enforce(stereo_vs_nominal(pos, poses[(pos, "left")].image, poses[(pos, "right")].image,
-                                            poses[(pos, "left")].position_to_cam,
-                                            poses[(pos, "right")].position_to_cam, l2r, p.swap_angle_deg,
-                                            p.rel_rotation_deg))
-    try:
-        init = initial_solution(poses, nominal["left"], nominal["right"], positions, reference)
-    except ValueError as exc:
-        raise StageFailure("calibration/", str(exc)) from None
-    flags = Flags(tuple(c for c in CAMERA_PARAMS if c in p.intrinsics), p.fit_baseline)
-    adj = adjust(init, obs, positions, reference, flags, loss=p.loss, loss_scale=p.loss_scale,
-                 reject_k=p.reject_k, sigma_model=p.sigma_model, log=log)
-    if not np.isfinite(adj.sigma0):
-        raise StageFailure("calibration/", "the adjustment diverged")
-    rms = image_rms(adj.residuals_px, obs.image_index, len(obs.images))
-    fits = image_fit(obs.images, rms, p.image_fit_warn_k)
-    checks += enforce([dot_fit(obs.images, rms, float(np.median(obs.sigma)), p.dot_fit_k, p.dot_fit_warn_k)])
-    checks += fits
-    return adj, poses, checks
-
-
-def stereo_rows(s: Session, adj: Adjustment, poses: dict[tuple[str, str], PnpPose],
-                positions: list[str]) -> list[dict[str, Any]]:
-    """Per position: its own PnP stereo pose against the nominal rig and the adjusted one (the report's table)."""
-    return [stereo_row(p, poses[(p, "left")].position_to_cam, poses[(p, "right")].position_to_cam,
-                       s.nominal_left_to_right(), adj.solution.left_to_right) for p in positions]
+    """:func:`pipeline.photogrammetry.orientation.orient_rig` on this session's nominal rig."""
+    return orient_rig(obs, positions, s.manifest.calibration.reference_position,
+                      {side: s.camera(side) for side in SIDES}, s.nominal_left_to_right(), orient_options(p), log)
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -299,7 +261,7 @@ def _run(ctx: StageContext) -> StageResult:
     reference = m.calibration.reference_position
     nominal = {side: s.camera(side) for side in SIDES}
     adj, poses, checks = solve(s, obs, positions, p, ctx.log.info)
-    rows = stereo_rows(s, adj, poses, positions)
+    rows = stereo_rows(adj, poses, positions, s.nominal_left_to_right())
     cross: dict[str, Any] | None = None
     cross_m: dict[str, float] = {}
     if p.opencv_crosscheck:

@@ -53,6 +53,12 @@ from bad_input_breakers import (
 from bad_input_mislabeled import mislabeled_cases
 
 
+def _swap_mark_ids(m: dict) -> None:
+    """Exchange the ArUco ids of arm marks M1 and M2 in a manifest."""
+    mk = m["manipulator"]["marks_pskm_mm"]
+    mk["M1"]["id"], mk["M2"]["id"] = mk["M2"]["id"], mk["M1"]["id"]
+
+
 def cases() -> list[Case]:
     """Every case of the sweep."""
     C: list[Case] = []
@@ -334,6 +340,10 @@ def cases() -> list[Case]:
         "registration.poses", upfront=False)
     add("registration command mistyped", "stage", man("registration.poses.2.r_mm", 620.0), "refuse",
         "registration.poses", upfront=False)
+    # two arm marks' ids swapped in the manifest: on a symmetric layout each pose still fits one rigid
+    # pose, the radial terms take up the rest (dr 105 mm, every command 106 mm off, exit 0 before)
+    add("arm marks M1 and M2 ids swapped", "stage", man_fn(_swap_mark_ids), "refuse",
+        "session.yaml: manipulator.marks_pskm_mm, registration.poses", upfront=False)
     add("survey images all black", "stage", both(img("survey/left.png", black), img("survey/right.png", black)),
         "refuse", "survey/left.png", upfront=False)
     # issue 20: build_dem checks the survey pair against the rig before matching it (survey_checks.py)

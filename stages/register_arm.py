@@ -44,7 +44,7 @@ from pipeline.photogrammetry.registration import (
     state_difference,
 )
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, rig_state_covariance
-from pipeline.photogrammetry.slot_checks import chi2_bound, gzu_residual, pose_checks
+from pipeline.photogrammetry.slot_checks import chi2_bound, gzu_residual, pose_checks, radial_miss
 
 MIN_POSES = 3
 
@@ -79,6 +79,11 @@ class Params(StageParams):
     images of pose_01 and pose_02 swapped they are 111–630 mm (RMS 384 mm, sigma0 921), with
     pose_03's r mistyped 620 for 520 mm up to 97 mm, which the fit otherwise only reported as a
     warning or not at all (``bench/bad_inputs.py``)."""
+    max_radial_miss_mm: float = 30.0
+    """A registration whose radial terms make the arm miss its commands by more than this (mm, at
+    the poses' radii) is refused (exit 2; :func:`pipeline.photogrammetry.slot_checks.radial_miss`):
+    the arm misses by a few mm; two arm marks' ids swapped in the manifest gave 105 mm with every
+    other check passed and every command 106 mm off."""
     marks_chi2_level: float = 0.9999
     """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
     test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
@@ -206,7 +211,9 @@ def _run(ctx: StageContext) -> StageResult:
                                  params.max_radial_sigma_mm, params.arm_sigma_mm)
     fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
                           prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
-    checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm)])
+    checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm),
+                       radial_miss([c.r_mm for c in cmds], fit.r_scale, fit.dr_mm, [pm.name for pm in use],
+                                   params.max_radial_miss_mm)])
     if fit.variance_factor > 1:
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")

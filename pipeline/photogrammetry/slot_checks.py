@@ -343,3 +343,38 @@ def gzu_residual(residuals_mm: np.ndarray, poses: Sequence[str], max_mm: float) 
                             "poses' images and commands do not agree (pose folders swapped or renamed, a "
                             "pose's images from another pose, a command mistyped?)" if len(g) else "",
                    files=["registration.poses", "registration/"])
+
+
+def radial_miss(radii_mm: Sequence[float], r_scale: float, dr_mm: float, poses: Sequence[str],
+                max_mm: float) -> CheckRec:
+    """The arm's radial miss the registration finds (``r·(r_scale − 1) + dr``, the realized GZU
+    radius minus the commanded one) at the used poses, against what an arm can miss by.
+
+    Parameters
+    ----------
+    radii_mm : (P,) commanded radii of the used poses, mm
+    r_scale, dr_mm : the fitted radial terms (1, 0 where fixed)
+    poses : their names
+    max_mm : the refusal level (``register_arm.max_radial_miss_mm``)
+
+    The arm misses a command by a few mm (SESSION_FORMAT.md). Radial terms of tens of mm mean
+    the marks' design coordinates do not describe the arm in the images: two marks' ids swapped
+    in ``manipulator.marks_pskm_mm`` (on a symmetric layout the marks still fit one rigid pose, a
+    half turn away, and the GZU centre lands elsewhere by a fixed radial amount the fit takes up:
+    measured 105 mm, every command 106 mm off, the registration's residuals 1.7 mm), a mark's or
+    the GZU's coordinates mistyped, or every command's r off by the same amount.
+    """
+    r = np.asarray(radii_mm, float)
+    miss = r * (r_scale - 1.0) + dr_mm
+    k = int(np.argmax(np.abs(miss))) if len(miss) else 0
+    worst = float(abs(miss[k])) if len(miss) else float("nan")
+    return at_most("register_arm.radial_miss", "the arm's radial miss the registration finds (its radial "
+                   "terms at the poses' radii) against what an arm misses by: the largest", worst, max_mm, "mm",
+                   threshold_basis="the arm misses a command by a few mm (SESSION_FORMAT.md); the bench series "
+                                   "simulate up to 16 mm (a 1 % scale error)",
+                   evidence=f"the registration needs the arm to miss its commands radially by {worst:.0f} mm "
+                            f"({poses[k] if len(miss) else '-'}: r_scale {r_scale:.4f}, dr {dr_mm:.1f} mm), more "
+                            f"than {max_mm:g} mm: do the marks' ids and coordinates and gzu_center_pskm_mm in "
+                            "session.yaml (manipulator) describe this arm (two marks' ids swapped?), and are the "
+                            "poses' r right?",
+                   files=["session.yaml: manipulator.marks_pskm_mm", "registration.poses"])

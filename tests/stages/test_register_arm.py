@@ -263,3 +263,32 @@ def test_swapped_pose_images_refused(fed: Path, bench_small_session: Path, tmp_p
     assert ei.value.where == "registration.poses, registration/"
     assert "do not agree" in ei.value.what and "more than 20 mm" in ei.value.what
     assert "register_arm.gzu_residual" in ei.value.what
+
+
+def test_two_marks_ids_swapped_refused(fed: Path, bench_small_session: Path, tmp_path: Path):
+    """Marks M1 and M2 exchanged in every registration image (as two ids swapped in
+    ``manipulator.marks_pskm_mm`` make them): on bench_small's symmetric layout every pose still
+    fits one rigid pose (a half turn away), the GZU residuals stay small and the radial terms take
+    up the rest (dr 105 mm, every command 106 mm off, exit 0 before). The radial miss refuses it,
+    naming the marks' coordinates; the fed registration's own radial miss is a few mm."""
+    from pipeline.photogrammetry.slot_checks import radial_miss
+
+    reg0 = read_json(fed / "registration.json")
+    k = reg0["kinematic_error"]
+    own = radial_miss([p["command"]["r_mm"] for p in reg0["poses"] if p["used"]], k["r_scale"], k["dr_mm"],
+                      [p["name"] for p in reg0["poses"] if p["used"]], 30.0)
+    assert own.result == "pass" and own.measured < 10.0
+    assert any(c["name"] == "register_arm.radial_miss" and c["result"] == "pass" for c in reg0["checks"])
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    for f in (out / "marks" / "registration").rglob("*.csv"):
+        swap = {"M1": "M2", "M2": "M1"}
+        rows = [(swap.get(ln.split(",", 1)[0], ln.split(",", 1)[0]) + "," + ln.split(",", 1)[1]) if "," in ln else ln
+                for ln in f.read_text().splitlines()]
+        f.write_text("\n".join(rows) + "\n")
+    with pytest.raises(InputFileError) as ei:
+        run_stage("register_arm", bench_small_session, out, ["marks", "detections", "orientation"], ["registration"])
+    assert ei.value.where == "session.yaml: manipulator.marks_pskm_mm, registration.poses"
+    assert "register_arm.radial_miss" in ei.value.what and "two marks' ids swapped" in ei.value.what
+    miss = float(ei.value.what.split("radially by ")[1].split(" mm")[0])
+    assert miss > 60.0

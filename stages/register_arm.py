@@ -21,7 +21,7 @@ from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
 from pipeline.common.workers import blas_threads
 from pipeline.engine.stage import StageContext, StageParams, StageResult
-from pipeline.photogrammetry.checks import enforce
+from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
@@ -44,7 +44,7 @@ from pipeline.photogrammetry.registration import (
     state_difference,
 )
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, rig_state_covariance
-from pipeline.photogrammetry.slot_checks import chi2_bound, gzu_residual, pose_checks, radial_miss
+from pipeline.photogrammetry.slot_checks import chi2_bound, fit_sigma0, gzu_residual, pose_checks, radial_miss
 
 MIN_POSES = 3
 
@@ -213,8 +213,11 @@ def _run(ctx: StageContext) -> StageResult:
                           prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
     checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm),
                        radial_miss([c.r_mm for c in cmds], fit.r_scale, fit.dr_mm, [pm.name for pm in use],
-                                   params.max_radial_miss_mm)])
-    if fit.variance_factor > 1:
+                                   params.max_radial_miss_mm),
+                       fit_sigma0(fit.sigma0, fit.dof)])
+    said = warnings_of(checks)       # (the sigma0 check's warning says the residuals exceed their σ)
+    warnings += said
+    if fit.variance_factor > 1 and not any("register_arm.fit_sigma0" in w for w in said):
         warnings.append(f"registration residuals exceed the detection σ (sigma0 {fit.sigma0:.2f}); "
                         "covariance scaled by sigma0²")
 

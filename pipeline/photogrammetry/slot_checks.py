@@ -24,6 +24,7 @@ What each slot mistake does to them:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -378,3 +379,34 @@ def radial_miss(radii_mm: Sequence[float], r_scale: float, dr_mm: float, poses: 
                             "session.yaml (manipulator) describe this arm (two marks' ids swapped?), and are the "
                             "poses' r right?",
                    files=["session.yaml: manipulator.marks_pskm_mm", "registration.poses"])
+
+
+FIT_SIGMA0_MAX = 3.0
+"""The least refusal level of :func:`fit_sigma0` (the registrations of 23 good sessions, 57 runs
+on disk, reach sigma0 1.24)."""
+
+
+def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = FIT_SIGMA0_MAX) -> CheckRec:
+    """The registration's residuals against their σ (the GZU centres' from the marks, with the
+    orientation's): sigma0 at most the χ² bound of its degrees of freedom at ``level`` and at
+    least ``least`` (a σ misjudged by that much is not the arm's: the covariance is scaled by
+    sigma0² up to there).
+
+    The spec's arm misses only radially, which the radial terms take up; residuals several times
+    their σ in a pattern no radial error makes mean the design coordinates are not this arm's:
+    ``gzu_center_pskm_mm`` mistyped across the arm (20 mm: sigma0 3.5, commands 26 mm off with a
+    stated 3σ of 10 mm), a mark's coordinates, or commands off by varying amounts.
+    """
+    from scipy.stats import chi2
+
+    bound = max(least, math.sqrt(chi2.ppf(level, dof) / dof)) if dof > 0 else float("inf")
+    warn = max(1.0, math.sqrt(chi2.ppf(0.999, dof) / dof)) if dof > 0 else float("inf")
+    return at_most("register_arm.fit_sigma0", "the registration's GZU residuals against their σ (marks, "
+                   "orientation): sigma0", sigma0 if dof > 0 else 0.0, bound, "1", warn_at=warn,
+                   threshold_basis=f"χ² of {dof} degrees of freedom at {level:g} (at least {least:g}); "
+                                   f"warning above its 0.999 bound",
+                   evidence=f"the GZU centres the marks give do not follow the commands as an arm does: their "
+                            f"residuals are {sigma0:.1f} times their σ, in a pattern the arm's radial error does "
+                            "not make: are gzu_center_pskm_mm and the marks' coordinates in session.yaml "
+                            "(manipulator) this arm's, and the poses' commands right?",
+                   files=["session.yaml: manipulator.gzu_center_pskm_mm", "registration.poses"])

@@ -212,7 +212,7 @@ def test_misdetected_mark_drops_its_pose(oriented: Path, tmp_path: Path):
     error the ArUco fallback made (pose_04 left M2, σ 0.1 px): the pose's marks fail the χ²
     test against the design geometry, the pose is dropped with a warning naming it and M2,
     and the registration matches the truth within its σ (Mahalanobis², 8 dof, below the 99.9 %
-    point); without the test the same marks corrupt it (σ0 inflated)."""
+    point); without the test the same marks corrupt it (σ0 inflated: refused by fit_sigma0)."""
     from scipy.stats import chi2
     out = tmp_path / "out"
     out.mkdir()
@@ -241,10 +241,12 @@ def test_misdetected_mark_drops_its_pose(oriented: Path, tmp_path: Path):
     d, C = registration_state_error(out, oriented)
     m2 = float(d @ np.linalg.pinv(C) @ d)
     assert m2 < chi2.ppf(0.999, 8)
-    run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"],
-              marks_chi2_level=1.0)
-    bad = read_json(out / "registration.json")
-    assert bad["n_poses_used"] == 6 and bad["sigma0"] > 2 * reg["sigma0"]
+    # without the test the same marks corrupt the fit (σ0 inflated): refused by register_arm.fit_sigma0
+    with pytest.raises(InputFileError) as ei:
+        run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"],
+                  marks_chi2_level=1.0)
+    assert "register_arm.fit_sigma0" in ei.value.what
+    assert float(ei.value.what.split("register_arm.fit_sigma0: ")[1].split()[0]) > 2 * reg["sigma0"]
 
 
 def test_swapped_pose_images_refused(fed: Path, bench_small_session: Path, tmp_path: Path):
@@ -292,3 +294,35 @@ def test_two_marks_ids_swapped_refused(fed: Path, bench_small_session: Path, tmp
     assert "register_arm.radial_miss" in ei.value.what and "two marks' ids swapped" in ei.value.what
     miss = float(ei.value.what.split("radially by ")[1].split(" mm")[0])
     assert miss > 60.0
+
+
+@pytest.mark.parametrize("shift_mm, result", [(20.0, "fail"), (10.0, "warn")])
+def test_gzu_centre_mistyped_across_the_arm(fed: Path, bench_small_session: Path, tmp_path: Path, shift_mm, result):
+    """``gzu_center_pskm_mm`` (and the top face) mistyped by 20 mm across the arm (PSKM X): the GZU
+    centres no longer follow the commands as an arm does (sigma0 3.5, residuals 18 mm: under the
+    20 mm residual bound) and every command is 26 mm off with a stated 3σ of 10 mm (exit 0 before):
+    refused naming gzu_center_pskm_mm; at 10 mm (sigma0 2.0) a warning. The fed registration's
+    own sigma0 passes (the pure check: a 3-pose fit's one degree of freedom allows more)."""
+    from pipeline.photogrammetry.slot_checks import fit_sigma0
+
+    reg0 = read_json(fed / "registration.json")
+    own = next(c for c in reg0["checks"] if c["name"] == "register_arm.fit_sigma0")
+    assert own["result"] == "pass" and own["measured"] < 1.5
+    assert fit_sigma0(3.5, 1).result == "warn" and fit_sigma0(3.5, 10).result == "fail"
+    sess = tmp_path / "s"
+    shutil.copytree(bench_small_session, sess, ignore=shutil.ignore_patterns("out", "truth"))
+    m = yaml.safe_load((sess / "session.yaml").read_text())
+    for key in ("gzu_center_pskm_mm", "gzu_top_pskm_mm"):
+        m["manipulator"][key][0] += shift_mm
+    (sess / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    if result == "fail":
+        with pytest.raises(InputFileError) as ei:
+            run_stage("register_arm", sess, out, ["marks", "detections", "orientation"], ["registration"])
+        assert ei.value.where == "session.yaml: manipulator.gzu_center_pskm_mm, registration.poses"
+        assert "register_arm.fit_sigma0" in ei.value.what
+        return
+    res = run_stage("register_arm", sess, out, ["marks", "detections", "orientation"], ["registration"])
+    assert any("register_arm.fit_sigma0" in w and "gzu_center_pskm_mm" in w for w in res.warnings)
+    assert not any("covariance scaled by sigma0" in w for w in res.warnings)     # said once

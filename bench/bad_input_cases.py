@@ -53,6 +53,14 @@ from bad_input_breakers import (
 from bad_input_mislabeled import mislabeled_cases
 
 
+def _shift_gzu_x(mm: float) -> Callable[[dict], None]:
+    """Move the GZU's centre and top face by ``mm`` along PSKM X (across the arm) in a manifest."""
+    def f(m: dict) -> None:
+        for key in ("gzu_center_pskm_mm", "gzu_top_pskm_mm"):
+            m["manipulator"][key][0] += mm
+    return f
+
+
 def _swap_mark_ids(m: dict) -> None:
     """Exchange the ArUco ids of arm marks M1 and M2 in a manifest."""
     mk = m["manipulator"]["marks_pskm_mm"]
@@ -344,6 +352,9 @@ def cases() -> list[Case]:
     # pose, the radial terms take up the rest (dr 105 mm, every command 106 mm off, exit 0 before)
     add("arm marks M1 and M2 ids swapped", "stage", man_fn(_swap_mark_ids), "refuse",
         "session.yaml: manipulator.marks_pskm_mm, registration.poses", upfront=False)
+    # the GZU centre mistyped across the arm: the residuals several times their σ (register_arm.fit_sigma0)
+    add("gzu_center_pskm_mm mistyped 20 mm across the arm", "stage", man_fn(_shift_gzu_x(20.0)), "refuse",
+        "session.yaml: manipulator.gzu_center_pskm_mm, registration.poses", upfront=False)
     add("survey images all black", "stage", both(img("survey/left.png", black), img("survey/right.png", black)),
         "refuse", "survey/left.png", upfront=False)
     # issue 20: build_dem checks the survey pair against the rig before matching it (survey_checks.py)

@@ -214,7 +214,8 @@ def _run(ctx: StageContext) -> StageResult:
     checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm),
                        radial_miss([c.r_mm for c in cmds], fit.r_scale, fit.dr_mm, [pm.name for pm in use],
                                    params.max_radial_miss_mm),
-                       fit_sigma0(fit.sigma0, fit.dof)])
+                       fit_sigma0(fit.sigma0, fit.dof, residuals_mm=np.linalg.norm(fit.residuals, axis=1),
+                                  poses=[pm.name for pm in use])])
     said = warnings_of(checks)       # (the sigma0 check's warning says the residuals exceed their σ)
     warnings += said
     if fit.variance_factor > 1 and not any("register_arm.fit_sigma0" in w for w in said):

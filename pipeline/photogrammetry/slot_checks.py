@@ -386,7 +386,8 @@ FIT_SIGMA0_MAX = 3.0
 on disk, reach sigma0 1.24)."""
 
 
-def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = FIT_SIGMA0_MAX) -> CheckRec:
+def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = FIT_SIGMA0_MAX,
+               residuals_mm: Sequence[float] = (), poses: Sequence[str] = ()) -> CheckRec:
     """The registration's residuals against their σ (the GZU centres' from the marks, with the
     orientation's): sigma0 at most the χ² bound of its degrees of freedom at ``level`` and at
     least ``least`` (a σ misjudged by that much is not the arm's: the covariance is scaled by
@@ -395,9 +396,16 @@ def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = F
     The spec's arm misses only radially, which the radial terms take up; residuals several times
     their σ in a pattern no radial error makes mean the design coordinates are not this arm's:
     ``gzu_center_pskm_mm`` mistyped across the arm (20 mm: sigma0 3.5, commands 26 mm off with a
-    stated 3σ of 10 mm), a mark's coordinates, or commands off by varying amounts.
+    stated 3σ of 10 mm), a mark's coordinates, or commands off by varying amounts (one pose's h
+    by 10 mm: sigma0 11.7; its az by 1°: 3.7). ``residuals_mm`` and ``poses``: each used pose's
+    residual norm (mm) and name, the largest named in the evidence.
     """
     from scipy.stats import chi2
+
+    worst = ""
+    if len(residuals_mm) and len(residuals_mm) == len(poses):
+        k = int(np.argmax(residuals_mm))
+        worst = f" (the largest, {residuals_mm[k]:.1f} mm, at {poses[k]})"
 
     bound = max(least, math.sqrt(chi2.ppf(level, dof) / dof)) if dof > 0 else float("inf")
     warn = max(1.0, math.sqrt(chi2.ppf(0.999, dof) / dof)) if dof > 0 else float("inf")
@@ -406,7 +414,7 @@ def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = F
                    threshold_basis=f"χ² of {dof} degrees of freedom at {level:g} (at least {least:g}); "
                                    f"warning above its 0.999 bound",
                    evidence=f"the GZU centres the marks give do not follow the commands as an arm does: their "
-                            f"residuals are {sigma0:.1f} times their σ, in a pattern the arm's radial error does "
-                            "not make: are gzu_center_pskm_mm and the marks' coordinates in session.yaml "
+                            f"residuals are {sigma0:.1f} times their σ{worst}, in a pattern the arm's radial error "
+                            "does not make: are gzu_center_pskm_mm and the marks' coordinates in session.yaml "
                             "(manipulator) this arm's, and the poses' commands right?",
                    files=["session.yaml: manipulator.gzu_center_pskm_mm", "registration.poses"])

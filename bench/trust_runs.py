@@ -12,7 +12,9 @@ fresh copy (``.cache/bench_runs/trust-NAME``, as ``bench/robustness.py``) goes t
   name, result, measured, threshold;
 * per target with a command: the command's miss against the simulator's truth
   (``evaluation.json`` ``targets.per_target.*.command_miss_mm``) over the target's stated
-  ``placement_radius_3sigma_mm`` (``targets.json``): the goal is no exit-0 run with a ratio above 1.
+  ``placement_radius_3sigma_mm`` (``targets.json``), and the LAZMA final command's (``LAZMA``:
+  ``evaluation.json`` ``lazma.miss_mm`` over ``lazma.json`` ``radius_3sigma_mm``): the goal is no
+  exit-0 run with a ratio above 1.
 
 Prints the per-session summary (JSON) and writes everything to ``--json``; ``--tables JSON ...``
 prints the markdown tables of BENCHMARKS.md from result files.
@@ -191,6 +193,12 @@ def target_ratios(out: Path) -> list[dict[str, Any]]:
             continue
         rows.append({"id": tid, "source": r.get("source"), "miss_mm": miss, "radius_3sigma_mm": rad,
                      "ratio": miss / rad if rad else None, "err_mm": r.get("err_mm")})
+    lz_miss = (ev.get("lazma") or {}).get("miss_mm")
+    if lz_miss is not None and (out / "lazma.json").is_file():
+        rad = json.loads((out / "lazma.json").read_text()).get("radius_3sigma_mm")
+        if rad:
+            rows.append({"id": "LAZMA", "source": "lazma", "miss_mm": lz_miss, "radius_3sigma_mm": rad,
+                         "ratio": lz_miss / rad, "err_mm": None})
     return rows
 
 
@@ -269,7 +277,8 @@ def tables(done: dict[str, Any]) -> str:
     """Markdown: per session the exit code, check counts and the worst command miss / stated 3σ;
     per check the sessions where it did not pass (a fail on a good session is a false refusal)."""
     rows = ["| session | exit | checks pass / warn / fail / skipped | not passing | targets with a command | "
-            "max miss / 3σ (target: miss, 3σ radius mm) |", "|---|---|---|---|---|---|"]
+            "max miss / 3σ (target: miss, 3σ radius mm) | LAZMA final command: miss / 3σ (mm) |",
+            "|---|---|---|---|---|---|---|"]
     per_check: dict[str, dict[str, list[str]]] = {}
     margins: dict[str, tuple[float, float, float, str]] = {}
     for name, res in done.items():
@@ -278,8 +287,11 @@ def tables(done: dict[str, Any]) -> str:
         w = sm["worst"]
         worst = (f"{sm['max_ratio']:.2f} ({w['id']}: {w['miss_mm']:.2f}, {w['radius_3sigma_mm']:.2f})"
                  if w and sm["max_ratio"] is not None else "–")
+        lz = next((t for t in res.get("targets", []) if t["id"] == "LAZMA"), None)
+        lz_s = f"{lz['ratio']:.2f} ({lz['miss_mm']:.3f}, {lz['radius_3sigma_mm']:.3f})" if lz else "–"
         rows.append(f"| {name} | {sm['exit']} | {c.get('pass', 0)} / {c.get('warn', 0)} / {c.get('fail', 0)} / "
-                    f"{c.get('skipped', 0)} | {', '.join(sm['not_pass']) or '–'} | {sm['targets']} | {worst} |")
+                    f"{c.get('skipped', 0)} | {', '.join(sm['not_pass']) or '–'} | {sm['targets']} | {worst} | "
+                    f"{lz_s} |")
         for ch in res["checks"]:
             g = _group(ch["name"])
             per_check.setdefault(g, {}).setdefault(ch["result"], []).append(name)
@@ -305,7 +317,21 @@ def tables(done: dict[str, Any]) -> str:
         warn, fail = (", ".join(sorted(set(r.get(k, [])))) or "0" for k in ("warn", "fail"))
         rows.append(f"| {cname} | {n} | {len(sess)} | {len(r.get('pass', []))} | {warn} | {fail} | "
                     f"{len(r.get('skipped', []))} | {close} |")
+    rows += ["", "| session | " + " | ".join(f"{n}: result, measured / threshold (ratio)" for n in PER_SESSION) + " |",
+             "|---|" + "---|" * len(PER_SESSION)]
+    for name, res in done.items():
+        cells = []
+        for n in PER_SESSION:
+            ch = next((c for c in res["checks"] if c["name"] == n), None)
+            k = _closeness(ch) if ch else None
+            cells.append("–" if ch is None else f"{ch['result']}" + (
+                f", {ch['measured']:.3g} / {ch['threshold']:.3g} ({k:.2f})" if k is not None else ""))
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
+
+
+PER_SESSION = ("align_lazma.control_position", "align_lazma.control_marks")
+"""Checks whose record :func:`tables` prints for every session (their margin)."""
 
 
 def _group(name: str) -> str:

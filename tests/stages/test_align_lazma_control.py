@@ -20,13 +20,22 @@ import yaml
 
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_json
-from pipeline.photogrammetry.lazma.locate import ControlPosition, PoseMatch, control_position_check
+from pipeline.photogrammetry.lazma.locate import (
+    SEARCH_MM,
+    ControlPosition,
+    PoseMatch,
+    _subsample_peak,
+    control_position_check,
+)
+from tests.conftest import rendered
 from tests.stages.test_align_lazma import INPUTS, miss_mm
 from tests.stages.test_register_arm import feed, run_stage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from bad_input_mislabeled import hide_arm_marks  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[2]
+CHECKER = ROOT / "bench" / "scenes" / "gzu_checker_small.yaml"
 REF, CTL = "lazma/reference_left.png", "lazma/control_left.png"
 FIELD = "lazma.control_command"
 NAME = "align_lazma.control_position"
@@ -142,3 +151,50 @@ def test_check_decides_only_when_the_poses_agree():
     assert gross.decided and c.result == "fail" and abs(c.measured - 10.0) < 0.5, c
     c = control_position_check(off, 0.8, False, files, offset_mm=np.array([10.0, 0.2]))
     assert c.result == "fail" and "swapped" in c.evidence, c
+
+
+@pytest.fixture(scope="module")
+def checker(tmp_path_factory) -> tuple[Path, Path]:
+    """gzu_checker_small rendered whole (its registration images are the templates), fed."""
+    sess = rendered(str(CHECKER))
+    return sess, feed(sess, tmp_path_factory.mktemp("fed_ctl_checker") / "out")
+
+
+def test_checker_marks_hidden_decided(checker, tmp_path: Path):
+    """gzu_checker_small, marks painted over, the right command: control_position is made (before the
+    search was held to SEARCH_MM two of the three poses' peaks were false ones 63 and 72 mm away, above
+    the right place's 0.24 and 0.28, and the check was skipped: a moved command went through) and passes
+    at most half its threshold; the final command within 3σ."""
+    sess0, fed = checker
+    sess = _copy(sess0, tmp_path / "s", hide=True)
+    out, res = _run(sess, fed, tmp_path)
+    c = _checks(out)
+    assert c["align_lazma.control_marks"]["result"] == "skipped", c["align_lazma.control_marks"]
+    cp = c[NAME]
+    assert cp["result"] == "pass" and cp["measured"] <= 0.5 * cp["threshold"], cp
+    assert not any(NAME in w for w in res.warnings), res.warnings
+    lz = read_json(out / "lazma.json")
+    assert miss_mm(lz, sess0) <= 3 * lz["sigma_mm"]
+
+
+def test_checker_moved_command_marks_hidden_refused(checker, tmp_path: Path):
+    """gzu_checker_small, marks painted over, ``control_command`` az −1° (10.6 mm at the GZU): exit 2
+    naming the control image and the command."""
+    sess0, fed = checker
+    sess = _copy(sess0, tmp_path / "s", hide=True, move=(-1.0, 0.0))
+    with pytest.raises(InputFileError) as ei:
+        _run(sess, fed, tmp_path)
+    e = ei.value
+    assert CTL in e.where and FIELD in e.where and NAME in e.what, e.line()
+
+
+def test_peak_held_to_the_search():
+    """The correlation peak is taken only where ``allowed``: a higher peak outside is passed over, the
+    one inside found to a sub-sample by its neighbours."""
+    yy, xx = np.mgrid[0:41, 0:41].astype(float)
+    r = 0.9 * np.exp(-((xx - 35) ** 2 + (yy - 5) ** 2) / 4.0) + 0.4 * np.exp(-((xx - 12.3) ** 2 + (yy - 20.6) ** 2) / 4.0)
+    i, j, v = _subsample_peak(r)
+    assert abs(i - 5) < 0.1 and abs(j - 35) < 0.1 and v > 0.85
+    allowed = np.hypot(xx - 20, yy - 20) <= SEARCH_MM / 3
+    i, j, v = _subsample_peak(r, allowed)
+    assert abs(i - 20.6) < 0.15 and abs(j - 12.3) < 0.15 and 0.35 < v < 0.45, (i, j, v)

@@ -67,8 +67,10 @@ K_SIGMA = 4.0
 """Refusal level (σ of the figure; as the other position checks)."""
 MIN_POINTS = 6
 """Fewest top-face points of the alignment to set the template."""
-MIN_PEAK = 0.3
-"""A match whose correlation peak is lower than this is no match (the top face hidden there)."""
+MIN_PEAK = 0.2
+"""A match whose correlation peak is lower than this is no match (the top face hidden there). The
+right place's peak on the bench sessions with the arm marks hidden: 0.23–0.62 (BENCHMARKS.md, issue
+20, branch s10-trust-sweep); a false peak among the poses is set aside by their agreement."""
 MIN_AGREE = 2
 """Fewest registration poses that must agree on where the control GZU is."""
 FAR_K = 3.0
@@ -175,9 +177,10 @@ def _blur_to(view: np.ndarray, ppm_self: float, ppm_target: float) -> np.ndarray
     return cv2.GaussianBlur(view, (0, 0), math.sqrt(s2) / STEP_MM)
 
 
-def _subsample_peak(r: np.ndarray) -> tuple[float, float, float]:
-    """The peak of a correlation map (row, column, value), to a sub-sample by a parabola per axis."""
-    i, j = np.unravel_index(int(np.nanargmax(r)), r.shape)
+def _subsample_peak(r: np.ndarray, allowed: np.ndarray | None = None) -> tuple[float, float, float]:
+    """The peak of a correlation map (row, column, value), to a sub-sample by a parabola per axis;
+    ``allowed`` (bool, r's shape): where the peak may be (the parabola still uses the neighbours)."""
+    i, j = np.unravel_index(int(np.nanargmax(r if allowed is None else np.where(allowed, r, np.nan))), r.shape)
     v = float(r[i, j])
 
     def par(a: float, b: float, c: float) -> float:
@@ -218,7 +221,11 @@ def locate_in_pose(ctl_view: np.ndarray, ctl_half_mm: float, box: tuple[float, f
     if float(np.std(tpl)) <= 0:
         return None
     r = cv2.matchTemplate(rv, tpl, cv2.TM_CCOEFF_NORMED)
-    pi, pj, peak = _subsample_peak(r)
+    # the view is square and larger than the search (it holds the template beside the centre): the peak
+    # is sought only where the control GZU lies within SEARCH_MM of where control_command puts it
+    ii, jj = np.mgrid[0:r.shape[0], 0:r.shape[1]]
+    allowed = np.hypot(cu - ((jj + na) * STEP_MM - half), cv_ - ((ii + na) * STEP_MM - half)) <= SEARCH_MM
+    pi, pj, peak = _subsample_peak(r, allowed)
     # the template's centre in the registration view, mm from its measured top centre
     p = np.array([pj + na, pi + na]) * STEP_MM - half
     e_local = np.array([cu, cv_]) - p

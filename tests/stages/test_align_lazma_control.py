@@ -198,3 +198,19 @@ def test_peak_held_to_the_search():
     allowed = np.hypot(xx - 20, yy - 20) <= SEARCH_MM / 3
     i, j, v = _subsample_peak(r, allowed)
     assert abs(i - 20.6) < 0.15 and abs(j - 12.3) < 0.15 and 0.35 < v < 0.45, (i, j, v)
+
+
+def test_dim_reference_marks_hidden_aligns(bench_small_session: Path, fed: Path, tmp_path: Path):
+    """Marks painted over and the reference (taken on the ground bench) at gain 0.7, gamma 1.2
+    (``bench/trust_runs.py`` reference_dim): the stage aligns, the final command within 3σ of the
+    window. Before, the change mask measured the window's difference over pixels that all differ (the
+    tone everywhere, the GZU filling the smaller search region of a session without marks): exit 2,
+    "GZU not visible enough to align"; now, where that finds too little, over the background around
+    the region with the reference on the control's tone there."""
+    from trust_runs import regrade
+    sess = _copy(bench_small_session, tmp_path / "s", hide=True)
+    regrade(sess, "reference_left.png", 0.7, 1.2)
+    out, res = _run(sess, fed, tmp_path)
+    lz = read_json(out / "lazma.json")
+    assert miss_mm(lz, bench_small_session) <= 3 * lz["sigma_mm"], (miss_mm(lz, bench_small_session), lz["sigma_mm"])
+    assert _checks(out)[NAME]["result"] == "pass", _checks(out)[NAME]

@@ -59,12 +59,22 @@ def gzu_volume_mask(shape: tuple[int, int], rig: Rig, reg: Registration, axis_xy
     return out
 
 
+BACKGROUND_MIN_PX = 500
+"""Fewest pixels outside the region for :func:`change_mask`'s ``background`` statistics."""
+
+
 def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: int,
-                with_noise: bool = True) -> tuple[np.ndarray, float]:
+                with_noise: bool = True, background: bool = False) -> tuple[np.ndarray, float]:
     """(H, W) bool: what changed between the images inside ``region`` (the arm moved, the
     window and the spacecraft did not), grown by ``grow_px`` so that the GZU's edges and
     the texture next to them are inside; and the image noise σ (robust, of the difference;
-    nan when not ``with_noise``)."""
+    nan when not ``with_noise``).
+
+    A pixel changed where the two (blurred) images differ by more than their difference's median
+    and 6 robust σ of it. Those are measured over the window around ``region`` (most of it is
+    static), or, with ``background``, over its pixels outside ``region`` alone, the reference first
+    put on the control's tone there (quantile mapping): for a region the moving GZU fills, or a
+    reference taken at another exposure, where every pixel of the window differs."""
     out = np.zeros(region.shape, bool)
     if not region.any():
         return out, 0.0
@@ -77,9 +87,14 @@ def change_mask(ref: np.ndarray, ctl: np.ndarray, region: np.ndarray, grow_px: i
     r = np.asarray(ref[sub], np.float32)
     a = cv2.GaussianBlur(r, (0, 0), 1.5)
     b = cv2.GaussianBlur(np.asarray(ctl[sub], np.float32), (0, 0), 1.5)
+    outside = background and int((~reg).sum()) >= BACKGROUND_MIN_PX
+    static = ~reg if outside else np.ones_like(reg)
+    if outside:
+        q = np.linspace(1.0, 99.0, 50)
+        a = np.interp(a, np.percentile(a[static], q), np.percentile(b[static], q)).astype(np.float32)
     d = np.abs(a - b)
-    med = float(np.median(d))
-    noise_d = 1.4826 * float(np.median(np.abs(d - med)))
+    med = float(np.median(d[static]))
+    noise_d = 1.4826 * float(np.median(np.abs(d[static] - med)))
     thr = max(6.0 * noise_d + med, 0.02)
     m = ((d > thr) & reg).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))

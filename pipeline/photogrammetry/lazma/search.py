@@ -170,6 +170,10 @@ def direct_flow(ref: np.ndarray, ctl: np.ndarray, search: GzuSearch, patch_mm: f
     patch = max(9, int(round(patch_mm * search.px_per_mm)) | 1)
     mask, noise = change_mask(ref, ctl, search.region, patch // 2)
     if mask.sum() < 4 * patch * patch:
+        # the window's difference is no measure of its static part when the GZU fills the region or the
+        # reference was taken at another exposure: measure it on the background around the region
+        mask, noise = change_mask(ref, ctl, search.region, patch // 2, background=True)
+    if mask.sum() < 4 * patch * patch:
         raise StageFailure("lazma", "GZU not visible enough to align: the control image does not differ from the "
                                     f"reference near where the GZU should be ({search.centre_px[0]:.0f}, "
                                     f"{search.centre_px[1]:.0f}) px (hidden, out of frame, or it did not move)")

@@ -62,6 +62,15 @@ def move_distance_mm(base: dict[str, float], move: tuple[float, float, float], k
     return float(np.linalg.norm(realized_xy(moved, kin) - realized_xy(base, kin)))
 
 
+def refusal(error: str) -> dict[str, Any]:
+    """The refusing check of an error line (``(NAME: MEASURED UNIT, must be <= THRESHOLD UNIT``):
+    ``refused_by``, ``measured``, ``threshold``, ``unit`` (only ``refused_by`` when no figure)."""
+    g = re.search(r"\((align_lazma\.[a-z_]+): ([-0-9.e+]+) ([^,]*), must be [<>]= ([-0-9.e+]+)", error)
+    if g:
+        return {"refused_by": g[1], "measured": float(g[2]), "unit": g[3], "threshold": float(g[4])}
+    return {"refused_by": (re.search(r"(align_lazma\.[a-z_]+)", error) or [None, None])[1]}
+
+
 def run_move(src: Path, dst: Path, move: tuple[float, float, float], hide: bool) -> dict[str, Any]:
     if dst.exists():
         shutil.rmtree(dst)
@@ -85,10 +94,7 @@ def run_move(src: Path, dst: Path, move: tuple[float, float, float], hide: bool)
                            "move_mm": move_distance_mm(base, move, kin)}
     if r.returncode != 0:
         res["error"] = (r.stderr.strip().splitlines() or [""])[-1]
-        g = re.search(r"\(align_lazma\.control_position: ([0-9.]+) mm, must be <= ([0-9.]+) mm", res["error"])
-        if g:
-            res["measured"], res["threshold"] = float(g[1]), float(g[2])
-        res["refused_by"] = (re.search(r"(align_lazma\.[a-z_]+)", res["error"]) or [None, None])[1]
+        res.update(refusal(res["error"]))
         return res
     lz = json.loads((dst / "out" / "lazma.json").read_text())
     cp = next((c for c in lz["checks"] if c["name"] == NAME), None)
@@ -116,9 +122,10 @@ def table(done: dict[str, list[dict[str, Any]]]) -> str:
                 miss = f"{r['miss_mm']:.2f} / {3 * r['sigma_mm']:.2f} ({r['miss_over_3sigma']:.1f}×)"
                 note = "; ".join(w.split(":")[1].strip() for w in r.get("warnings", []) if NAME in w) or "–"
             else:
-                res = f"fail, {meas}" if r.get("refused_by") == NAME else "–"
+                f = refusal(r.get("error", ""))
+                res = (f"fail, {f['measured']:.3g} / {f['threshold']:.3g} {f['unit']}" if "measured" in f else "–")
                 miss = "–"
-                note = r.get("refused_by") or r.get("error", "")[:80]
+                note = f["refused_by"] or r.get("error", "")[:80]
             rows.append(f"| {name} | {'hidden' if r['hide'] else 'seen'} | {mv} | {r['move_mm']:.2f} | {r['exit']} | "
                         f"{res} | {miss} | {note} |")
     return "\n".join(rows)

@@ -69,7 +69,7 @@ MIN_POINTS = 6
 """Fewest top-face points of the alignment to set the template."""
 MIN_PEAK = 0.2
 """A match whose correlation peak is lower than this is no match (the top face hidden there). The
-right place's peak on the bench sessions with the arm marks hidden: 0.23–0.62 (BENCHMARKS.md, issue
+right place's peak on the bench sessions with the arm marks hidden: 0.23–0.84 (BENCHMARKS.md, issue
 20, branch s10-trust-sweep); a false peak among the poses is set aside by their agreement."""
 MIN_AGREE = 2
 """Fewest registration poses that must agree on where the control GZU is."""

@@ -190,4 +190,6 @@ def test_symmetry_score_on_a_drawn_top_face():
     assert gzu_order_check(ok, 0.5, False, FILES).result == "pass"
     c = gzu_order_check(bad, 0.5, False, FILES)
     assert c.result == "fail" and "swapped" in c.evidence and c.threshold_basis, c
+    # a control command moved by 4 mm puts the axis off too (gzu_checker_small, BENCHMARKS.md, s10-trust-sweep)
+    assert "another command than lazma.control_command" in c.evidence, c.evidence
     assert gzu_order_check(bad, 0.5, True, FILES).result == "warn"  # with marks, only a warning

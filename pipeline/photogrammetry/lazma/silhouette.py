@@ -337,7 +337,8 @@ def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measur
           f"back), about where a swapped pair puts it by {fig.ctl_swap:.3f} and {fig.ref_swap:.3f} (Δ {d:+.3f}, σ "
           f"{fig.sigma:.4f} from the image noise; each the best within {ORDER_K:g}σ = "
           f"{ORDER_K * sigma_axis_mm:.1f} mm of the axis): ")
-    ev += ("are reference and control swapped?" if d > thr else
+    ev += ("are reference and control swapped? Or was the control image taken at another command than "
+           "lazma.control_command (it places the axis)?" if d > thr else
            "the two orders cannot be told apart (a small offset against the GZU, or a top face whose pattern "
            "repeats by the offset)")
     return at_most(name, what, d, thr, "ncc", warn_at=None if marks_measured else -thr, refuse=not marks_measured,

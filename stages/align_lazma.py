@@ -42,7 +42,7 @@ from pipeline.common.images import read_gray
 from pipeline.common.seeding import seed_opencv
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.photogrammetry.checks import warnings_of
-from pipeline.photogrammetry.lazma import AlignOptions, ArmMarks, LazmaInputs, align_checked
+from pipeline.photogrammetry.lazma import AlignOptions, ArmMarks, LazmaInputs, align_checked, command_confirmed
 from pipeline.photogrammetry.rig import load_registration, load_rig
 
 
@@ -133,11 +133,15 @@ def run(ctx: StageContext) -> StageResult:
     sol, checks = align_checked(inputs, control, rig, reg, man.gzu_center_pskm_mm, man.gzu_top_pskm_mm,
                                 m.lazma.gzu_roi_px, arm, opts, int(ctx.rng(5).integers(0, 2 ** 31 - 1)))
     verdict = "pass" if 3 * sol.sigma_mm <= m.requirements.lazma_error_mm else "fail"
-    write_artifact(ctx.outputs["lazma"], Lazma.build({**sol.body, "checks": checks}, ctx.session.id))
+    confirmed = command_confirmed(checks)
+    write_artifact(ctx.outputs["lazma"], Lazma.build({
+        **sol.body, "checks": checks, "control_command_check": confirmed[0] if confirmed else None,
+        "control_command_confirmed_mm": confirmed[1] if confirmed else None}, ctx.session.id))
     off = sol.body["offset_oskm_mm"]
     metrics = {"offset_mm": float(np.linalg.norm(off)), "n_inliers": float(sol.n_used), "fit_rms_mm": sol.fit_rms_mm,
                "rotation_deg": sol.rotation_deg, "shift_px": float(np.linalg.norm(sol.shift_px)),
-               "sigma_mm": sol.sigma_mm, "radius_3sigma_mm": 3 * sol.sigma_mm}
+               "sigma_mm": sol.sigma_mm, "radius_3sigma_mm": 3 * sol.sigma_mm,
+               **({"control_command_confirmed_mm": confirmed[1]} if confirmed else {})}
     ctx.log.info("align_lazma: offset (%.2f, %.2f) mm, %d of %d patches, σ %.2f mm", off[0], off[1], sol.n_used,
                  len(sol.uv_ref), sol.sigma_mm)
     return StageResult(metrics=metrics, details={"method": sol.body["methods"][sol.body["method"]]["method"],

@@ -35,6 +35,14 @@ class Lazma(ArtifactModel):
     cov_parts_mm: Optional[dict[str, Mat]] = None
     cov_offset_parts_mm: Optional[dict[str, Mat]] = None
     control_command: Optional[CommandRec] = None
+    control_command_confirmed_mm: Num = None
+    """How far (mm at the GZU) ``control_command`` could be from the command the control image was
+    taken at and still pass: the refusal level of the absolute position check that decided
+    (``control_command_check``: ``align_lazma.control_marks`` with the arm marks seen, else
+    ``align_lazma.control_position``); null when neither could be made. The final command's σ
+    holds only when the control image was taken at ``control_command``: an error of the command
+    below this level is not seen, and the final command carries it whole."""
+    control_command_check: Optional[str] = None
     control_point_oskm_mm: Optional[Vec3] = None
     window_centre_oskm_mm: Optional[Vec3] = None
     gzu_top_z_oskm_mm: Num = None

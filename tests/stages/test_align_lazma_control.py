@@ -86,6 +86,9 @@ def test_correct_pair_marks_hidden_passes(bench_small_session: Path, fed: Path, 
     assert not any(NAME in w for w in res.warnings), res.warnings
     lz = read_json(out / "lazma.json")
     assert miss_mm(lz, bench_small_session) <= 3 * lz["sigma_mm"]
+    # what the final command assumes, said: the command confirmed to control_position's level
+    assert lz["control_command_check"] == NAME and lz["control_command_confirmed_mm"] == cp["threshold"]
+    assert res.metrics["control_command_confirmed_mm"] == cp["threshold"]
 
 
 def test_correct_pair_with_marks_recorded(bench_small_session: Path, fed: Path, tmp_path: Path):
@@ -98,6 +101,9 @@ def test_correct_pair_with_marks_recorded(bench_small_session: Path, fed: Path, 
     cp = c[NAME]
     assert cp["result"] == "pass" and cp["measured"] <= 0.5 * cp["threshold"], cp
     assert not any(NAME in w for w in res.warnings), res.warnings
+    lz = read_json(out / "lazma.json")      # the marks decide how far the command is confirmed
+    assert lz["control_command_check"] == "align_lazma.control_marks"
+    assert lz["control_command_confirmed_mm"] == c["align_lazma.control_marks"]["threshold"]
 
 
 @pytest.mark.parametrize("move", [(-1.0, 0.0), (0.0, -6.0)], ids=["az-1", "r-6"])

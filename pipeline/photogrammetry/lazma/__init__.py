@@ -31,7 +31,7 @@ References
 """
 
 from .anchored import AnchoredFit, fit_anchored, fit_fixed, halves_systematic, method_systematic
-from .checked import LazmaInputs, align_checked
+from .checked import LazmaInputs, align_checked, command_confirmed
 from .combine import Combined, combine_with_marks, method_check, motion_of, systematic_parts
 from .consistency import (
     ArmMarks,
@@ -85,6 +85,7 @@ __all__ = [
     "control_position",
     "LazmaInputs",
     "align_checked",
+    "command_confirmed",
     "AnchoredFit",
     "Combined",
     "MarkSet",

@@ -31,7 +31,26 @@ from .marks import MarkSet
 from .silhouette import image_noise
 from .solve import AlignOptions, LazmaSolution, align_gzu, lazma_search
 
-__all__ = ["LazmaInputs", "align_checked"]
+__all__ = ["ABSOLUTE_CHECKS", "LazmaInputs", "align_checked", "command_confirmed"]
+
+
+ABSOLUTE_CHECKS = ("align_lazma.control_marks", "align_lazma.control_position")
+"""The checks that place the GZU absolutely in the control image (against ``control_command``),
+in the order of preference: the arm marks (σ: the registration's), else the registration images'
+top faces."""
+
+
+def command_confirmed(checks: Sequence[CheckRec]) -> tuple[str, float] | None:
+    """The absolute position check that decided and its refusal level (mm): how far
+    ``control_command`` may be from the command the control image was taken at and pass (the
+    alignment measures the GZU's motion, not where it is; the final command carries such an
+    error whole). None when no such check was made (skipped)."""
+    made = {c.name: c for c in checks if c.name in ABSOLUTE_CHECKS and c.measured is not None
+            and c.threshold is not None and c.result in ("pass", "warn") and c.sense == "at_most"}
+    for name in ABSOLUTE_CHECKS:
+        if name in made:
+            return name, float(made[name].threshold or 0.0)
+    return None
 
 
 @dataclass(frozen=True)

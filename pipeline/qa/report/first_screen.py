@@ -61,7 +61,10 @@ def section_first(ctx: Ctx) -> Section:
                  ev_cell(("target_err_max_mm", "command_miss_max_mm"), req.target_error_mm)])
     v, by = stage_verdict(ctx, "lazma")
     rows.append(["LAZMA alignment: GZU centre to window centre", f"{req.lazma_error_mm:g} mm", verdict_cell(v),
-                 cell(f"{fmt(lz.radius_3sigma_mm)} mm" if lz is not None and lz.radius_3sigma_mm is not None
+                 cell(f"{fmt(lz.radius_3sigma_mm)} mm" + (
+                     f" (if control_command is the image's: confirmed to {fmt(lz.control_command_confirmed_mm)} mm)"
+                     if lz.control_command_confirmed_mm is not None else " (control_command unchecked)")
+                      if lz is not None and lz.radius_3sigma_mm is not None
                       else ctx.stage_line(ctx.producer("lazma")), "num" if lz is not None else "muted"),
                  ev_cell(("lazma_miss_mm",), req.lazma_error_mm)])
     for k in ctx.pipe.verdict_names:

@@ -28,6 +28,14 @@ def section_lazma(ctx: Ctx) -> Section:
         sec.reading = (f"GZU {fmt(float(np.hypot(*off)))} mm from the window centre at the control point "
                        f"(predicted 3σ {fmt(lz.radius_3sigma_mm)} mm, {lz.n_inliers} inlier matches, method "
                        f"{lz.method}); the final command moves it by −offset.")
+        if lz.control_command_confirmed_mm is not None:
+            sec.reading += (f" The final command holds only if the control image was taken at control_command: "
+                            f"the images confirm that command to within {fmt(lz.control_command_confirmed_mm)} mm "
+                            f"({lz.control_command_check}); an error of it below that is not seen and passes into "
+                            "the final command whole.")
+        elif lz.control_command is not None:
+            sec.reading += (" No check could place the GZU absolutely in the control image: control_command is "
+                            "taken as the command the control image was taken at, unchecked.")
         if lz.surfaces:
             sec.reading += (" Points used: " + ", ".join(f"{n} on {k}" if k != "own height" else f"{n} at their own "
                                                          "heights" for k, n in lz.surfaces.items()) + ".")

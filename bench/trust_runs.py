@@ -68,15 +68,24 @@ camera writes them: :func:`to_12_bit`), and the 768² tele and fisheye sessions 
 BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
 
 
+def session_images(root: Path, pattern: str = "*.png", dtype: type | None = None):
+    """``(path, image)`` of every image of a session folder matching ``pattern`` outside ``truth/``
+    (read unchanged; only those of ``dtype`` when given), in path order."""
+    import cv2
+    for f in sorted(root.rglob(pattern)):
+        if "truth" in f.relative_to(root).parts:
+            continue
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if dtype is None or im.dtype == dtype:
+            yield f, im
+
+
 def add_noise(root: Path, sigma_dn: float, seed: int = 7) -> None:
     """Add Gaussian noise of ``sigma_dn`` (8-bit DN; scaled to the bit depth) to every image
     of a session folder in place (``truth/`` left alone)."""
     import cv2
     rng = np.random.default_rng(seed)
-    for f in sorted(root.rglob("*.png")):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    for f, im in session_images(root):
         top = np.iinfo(im.dtype).max
         out = im.astype(np.float64) + rng.normal(0.0, sigma_dn * (top / 255.0), im.shape)
         cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
@@ -101,12 +110,7 @@ def occlude(root: Path, rel: str = "survey/right.png", centre_frac: tuple[float,
 def jpeg_round_trip(root: Path, quality: int = 60) -> None:
     """Every 8-bit image of a session folder through JPEG at ``quality`` and back, in place."""
     import cv2
-    for f in sorted(root.rglob("*.png")):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if im.dtype != np.uint8:
-            continue
+    for f, im in session_images(root, dtype=np.uint8):
         ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, quality])
         assert ok
         cv2.imwrite(str(f), cv2.imdecode(buf, cv2.IMREAD_UNCHANGED))
@@ -115,10 +119,7 @@ def jpeg_round_trip(root: Path, quality: int = 60) -> None:
 def regrade(root: Path, name: str = "right.png", gain: float = 0.55, gamma: float = 1.3) -> None:
     """Every image called ``name`` of a session folder regraded in place: ``top·gain·(v/top)^gamma``."""
     import cv2
-    for f in sorted(root.rglob(name)):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    for f, im in session_images(root, name):
         top = float(np.iinfo(im.dtype).max)
         out = top * gain * np.power(im / top, gamma)
         cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
@@ -129,12 +130,7 @@ def to_12_bit(root: Path) -> None:
     12-bit camera writes them), in place, with the rounding noise of 12 bits."""
     import cv2
     rng = np.random.default_rng(12)
-    for f in sorted(root.rglob("*.png")):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if im.dtype != np.uint8:
-            continue
+    for f, im in session_images(root, dtype=np.uint8):
         v = im.astype(np.float64) * (4095.0 / 255.0) + rng.uniform(-0.5, 0.5, im.shape)
         cv2.imwrite(str(f), np.clip(np.rint(v), 0, 4095).astype(np.uint16))
 

@@ -346,15 +346,16 @@ def cases() -> list[Case]:
                                                     swap("registration/pose_01/right.png",
                                                          "registration/pose_02/right.png")), "refuse",
         "registration.poses", upfront=False)
-    add("registration command mistyped", "stage", man("registration.poses.2.r_mm", 620.0), "refuse",
+    # one pose's command mistyped: that pose set aside (register_arm: odd_pose_out), the rest registers
+    add("registration command mistyped", "stage", man("registration.poses.2.r_mm", 620.0), "either",
         "registration.poses", upfront=False)
     # two arm marks' ids swapped in the manifest: on a symmetric layout each pose still fits one rigid
     # pose, the radial terms take up the rest (dr 105 mm, every command 106 mm off, exit 0 before)
     add("arm marks M1 and M2 ids swapped", "stage", man_fn(_swap_mark_ids), "refuse",
         "session.yaml: manipulator.marks_pskm_mm, registration.poses", upfront=False)
     # the GZU centre mistyped across the arm: the residuals several times their σ (register_arm.fit_sigma0)
-    add("registration command h off by 10 mm", "stage", man("registration.poses.2.h_mm", -590.0), "refuse",
-        "session.yaml: manipulator.gzu_center_pskm_mm, registration.poses", upfront=False)
+    add("registration command h off by 10 mm", "stage", man("registration.poses.2.h_mm", -590.0), "either",
+        "registration.poses", upfront=False)
     add("gzu_center_pskm_mm mistyped 20 mm across the arm", "stage", man_fn(_shift_gzu_x(20.0)), "refuse",
         "session.yaml: manipulator.gzu_center_pskm_mm, registration.poses", upfront=False)
     add("survey images all black", "stage", both(img("survey/left.png", black), img("survey/right.png", black)),

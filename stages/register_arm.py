@@ -37,6 +37,7 @@ from pipeline.photogrammetry.registration import (
     marks_scale,
     marks_test,
     measure_pose,
+    odd_pose_out,
     pose_inconsistency,
     pose_problem,
     realized_gzu,
@@ -44,7 +45,14 @@ from pipeline.photogrammetry.registration import (
     state_difference,
 )
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, rig_state_covariance
-from pipeline.photogrammetry.slot_checks import chi2_bound, fit_sigma0, gzu_residual, pose_checks, radial_miss
+from pipeline.photogrammetry.slot_checks import (
+    chi2_bound,
+    fit_sigma0,
+    gzu_residual,
+    pose_checks,
+    radial_miss,
+    sigma0_warn_level,
+)
 
 MIN_POSES = 3
 
@@ -78,7 +86,8 @@ class Params(StageParams):
     mark 1.2 px off and the marks' χ² test off (``test_misdetected_mark_drops_its_pose``); with the
     images of pose_01 and pose_02 swapped they are 111–630 mm (RMS 384 mm, sigma0 921), with
     pose_03's r mistyped 620 for 520 mm up to 97 mm, which the fit otherwise only reported as a
-    warning or not at all (``bench/bad_inputs.py``)."""
+    warning or not at all (``bench/bad_inputs.py``; one pose's command mistyped is now set aside
+    first: :func:`pipeline.photogrammetry.registration.odd_pose_out`)."""
     max_radial_miss_mm: float = 30.0
     """A registration whose radial terms make the arm miss its commands by more than this (mm, at
     the poses' radii) is refused (exit 2; :func:`pipeline.photogrammetry.slot_checks.radial_miss`):
@@ -171,6 +180,25 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
     return G
 
 
+def _fit(poses, used, params: Params):
+    """The OSK → OSKM fit of the used poses: (poses, commands, GZU centres (P, 3) OSK mm, their
+    covariances (P, 3, 3), the radial terms chosen, the fit)."""
+    use = [pm for pm in poses if pm.name in used]
+    cmds = [pm.command for pm in use]
+    g = np.array([used[pm.name].gzu_osk for pm in use])
+    C = np.array([used[pm.name].cov for pm in use])
+    # the radial terms are chosen on the σ the residuals support: a first adjustment with the
+    # terms configs ask for gives the variance factor (1 unless the χ² test rejects the
+    # detection σ)
+    first = fit_osk_to_oskm(g, C, cmds, RadialChoice(params.estimate_r_scale, params.estimate_dr),
+                            params.arm_sigma_mm)
+    choice = choose_radial_terms(g, C * first.variance_factor, cmds, params.estimate_r_scale, params.estimate_dr,
+                                 params.max_radial_sigma_mm, params.arm_sigma_mm)
+    fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
+                          prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
+    return use, cmds, g, C, choice, fit
+
+
 def run(ctx: StageContext) -> StageResult:
     """Register the arm: per-pose GZU centres in OSK, then OSK → OSKM (+ radial error)."""
     with blas_threads(1):       # small dense solves: a BLAS thread pool only spins (workers.blas_threads)
@@ -198,19 +226,21 @@ def _run(ctx: StageContext) -> StageResult:
         detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
         raise StageFailure("registration.poses",
                            f"only {len(used)} usable registration poses (at least {MIN_POSES} needed): {detail}")
-    use = [pm for pm in poses if pm.name in used]
-    cmds = [pm.command for pm in use]
-    g = np.array([used[pm.name].gzu_osk for pm in use])
-    C = np.array([used[pm.name].cov for pm in use])
-    # the radial terms are chosen on the σ the residuals support: a first adjustment with the
-    # terms configs ask for gives the variance factor (1 unless the χ² test rejects the
-    # detection σ)
-    first = fit_osk_to_oskm(g, C, cmds, RadialChoice(params.estimate_r_scale, params.estimate_dr),
-                            params.arm_sigma_mm)
-    choice = choose_radial_terms(g, C * first.variance_factor, cmds, params.estimate_r_scale, params.estimate_dr,
-                                 params.max_radial_sigma_mm, params.arm_sigma_mm)
-    fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
-                          prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
+    use, cmds, g, C, choice, fit = _fit(poses, used, params)
+    # one pose whose GZU alone does not follow its command (its command mistyped): set aside, as a pose
+    # whose marks do not fit (its sigma0 alone would refuse the registration)
+    if fit_sigma0(fit.sigma0, fit.dof).result == "fail":
+        odd = odd_pose_out(len(use), lambda keep: _fit(poses, {use[j].name: used[use[j].name] for j in keep},
+                                                      params)[-1], sigma0_warn_level, MIN_POSES)
+        if odd is not None:
+            name = use[odd[0]].name
+            why = (f"its GZU centre does not follow its command as the other poses' do (sigma0 {fit.sigma0:.1f} "
+                   f"with it, {odd[1]:.1f} without): is its command in session.yaml (registration.poses) right?")
+            dropped[name] = why
+            del used[name]
+            warnings.append(f"registration pose {name} dropped ({images[name]['left']}, {images[name]['right']} "
+                            f"set aside): {why}")
+            use, cmds, g, C, choice, fit = _fit(poses, used, params)
     checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm),
                        radial_miss([c.r_mm for c in cmds], fit.r_scale, fit.dr_mm, [pm.name for pm in use],
                                    params.max_radial_miss_mm),

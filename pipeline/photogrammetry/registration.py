@@ -20,7 +20,7 @@ References
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -684,3 +684,31 @@ def load_pose_marks(marks_dir: Path, poses: Sequence, images: Mapping[str, Mappi
             sides[side] = read_marks_csv(path, f"marks/{rel}") if path.is_file() else None
         out.append(PoseMarks(p.name, Command(p.az_deg, p.r_mm, p.h_mm), sides["left"], sides["right"]))
     return out
+
+
+def odd_pose_out(n: int, fit_without: Callable[[list[int]], RegistrationFit], bound: Callable[[int], float],
+                 min_poses: int = 3) -> tuple[int, float] | None:
+    """The one pose whose GZU centre alone does not follow its command (a command mistyped for that
+    pose): the pose without which the fit's sigma0 is within ``bound(dof)`` while without any other
+    pose it is not; None when no pose, or more than one, does that (or too few poses would remain).
+
+    Parameters
+    ----------
+    n : the number of poses fitted
+    fit_without : the fit (:func:`fit_osk_to_oskm`, its radial terms chosen again) of the poses
+        whose indices it is given
+    bound : sigma0's acceptable level for a fit of ``dof`` degrees of freedom
+    min_poses : fewest poses to keep
+
+    Returns
+    -------
+    (index, sigma0 without it) or None
+    """
+    if n - 1 < min_poses:
+        return None
+    ok = []
+    for i in range(n):
+        f = fit_without([j for j in range(n) if j != i])
+        if f.dof > 0 and np.isfinite(f.sigma0) and f.sigma0 <= bound(f.dof):
+            ok.append((i, float(f.sigma0)))
+    return ok[0] if len(ok) == 1 else None

@@ -386,6 +386,14 @@ FIT_SIGMA0_MAX = 3.0
 on disk, reach sigma0 1.24)."""
 
 
+def sigma0_warn_level(dof: int) -> float:
+    """The registration's sigma0 above which :func:`fit_sigma0` warns: the χ² bound of ``dof``
+    degrees of freedom at 0.999 (at least 1; infinite without degrees of freedom)."""
+    from scipy.stats import chi2
+
+    return max(1.0, math.sqrt(chi2.ppf(0.999, dof) / dof)) if dof > 0 else float("inf")
+
+
 def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = FIT_SIGMA0_MAX,
                residuals_mm: Sequence[float] = (), poses: Sequence[str] = ()) -> CheckRec:
     """The registration's residuals against their σ (the GZU centres' from the marks, with the
@@ -408,7 +416,7 @@ def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = F
         worst = f" (the largest, {residuals_mm[k]:.1f} mm, at {poses[k]})"
 
     bound = max(least, math.sqrt(chi2.ppf(level, dof) / dof)) if dof > 0 else float("inf")
-    warn = max(1.0, math.sqrt(chi2.ppf(0.999, dof) / dof)) if dof > 0 else float("inf")
+    warn = sigma0_warn_level(dof)
     return at_most("register_arm.fit_sigma0", "the registration's GZU residuals against their σ (marks, "
                    "orientation): sigma0", sigma0 if dof > 0 else 0.0, bound, "1", warn_at=warn,
                    threshold_basis=f"χ² of {dof} degrees of freedom at {level:g} (at least {least:g}); "

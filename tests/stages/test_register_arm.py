@@ -212,7 +212,7 @@ def test_misdetected_mark_drops_its_pose(oriented: Path, tmp_path: Path):
     error the ArUco fallback made (pose_04 left M2, σ 0.1 px): the pose's marks fail the χ²
     test against the design geometry, the pose is dropped with a warning naming it and M2,
     and the registration matches the truth within its σ (Mahalanobis², 8 dof, below the 99.9 %
-    point); without the test the same marks corrupt it (σ0 inflated: refused by fit_sigma0)."""
+    point); without the test the same marks inflate σ0 and the fit sets the same pose aside."""
     from scipy.stats import chi2
     out = tmp_path / "out"
     out.mkdir()
@@ -241,12 +241,14 @@ def test_misdetected_mark_drops_its_pose(oriented: Path, tmp_path: Path):
     d, C = registration_state_error(out, oriented)
     m2 = float(d @ np.linalg.pinv(C) @ d)
     assert m2 < chi2.ppf(0.999, 8)
-    # without the test the same marks corrupt the fit (σ0 inflated): refused by register_arm.fit_sigma0
-    with pytest.raises(InputFileError) as ei:
-        run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"],
-                  marks_chi2_level=1.0)
-    assert "register_arm.fit_sigma0" in ei.value.what
-    assert float(ei.value.what.split("register_arm.fit_sigma0: ")[1].split()[0]) > 2 * reg["sigma0"]
+    # without the test the same marks corrupt the fit (σ0 inflated beyond fit_sigma0's level): the
+    # fit itself then sets the same pose aside (the one without which it is normal)
+    res2 = run_stage("register_arm", oriented, out, ["marks", "detections", "orientation"], ["registration"],
+                     marks_chi2_level=1.0)
+    reg2 = read_json(out / "registration.json")
+    p4 = next(p for p in reg2["poses"] if p["name"] == "pose_04")
+    assert not p4["used"] and "does not follow its command" in p4["reason"]
+    assert reg2["n_poses_used"] == 5 and any("pose_04 dropped" in w for w in res2.warnings)
 
 
 def test_swapped_pose_images_refused(fed: Path, bench_small_session: Path, tmp_path: Path):
@@ -326,3 +328,27 @@ def test_gzu_centre_mistyped_across_the_arm(fed: Path, bench_small_session: Path
     res = run_stage("register_arm", sess, out, ["marks", "detections", "orientation"], ["registration"])
     assert any("register_arm.fit_sigma0" in w and "gzu_center_pskm_mm" in w for w in res.warnings)
     assert not any("covariance scaled by sigma0" in w for w in res.warnings)     # said once
+
+
+@pytest.mark.parametrize("field, value", [("h_mm", 10.0), ("r_mm", 100.0)])
+def test_one_pose_command_mistyped_is_set_aside(fed: Path, bench_small_session: Path, tmp_path: Path, field, value):
+    """pose_03's command off by 10 mm in h or 100 mm in r (sigma0 11.7 / 10.7 with it, refused as a
+    whole or fitted with a scaled σ before): the one pose without which the fit is normal is set
+    aside with a warning naming it and its command; the registration of the other five matches
+    the truth as the fed one does."""
+    sess = tmp_path / "s"
+    shutil.copytree(bench_small_session, sess, ignore=shutil.ignore_patterns("out"))
+    m = yaml.safe_load((sess / "session.yaml").read_text())
+    pose = next(p for p in m["registration"]["poses"] if p["name"] == "pose_03")
+    pose[field] += value
+    (sess / "session.yaml").write_text(yaml.safe_dump(m, sort_keys=False))
+    out = tmp_path / "out"
+    shutil.copytree(fed, out)
+    res = run_stage("register_arm", sess, out, ["marks", "detections", "orientation"], ["registration"])
+    reg = read_json(out / "registration.json")
+    p3 = next(p for p in reg["poses"] if p["name"] == "pose_03")
+    assert not p3["used"] and "does not follow its command" in p3["reason"], p3
+    assert reg["n_poses_used"] == 5 and reg["sigma0"] < 1.6
+    assert any("pose_03 dropped" in w and "registration.poses" in w for w in res.warnings), res.warnings
+    err = working_area_error(out, sess)
+    assert float(np.sqrt(np.mean(err ** 2))) < 2.0

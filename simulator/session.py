@@ -115,16 +115,37 @@ def _rim_points(center: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float,
     return center + radius * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b)
 
 
-def _visible_fraction(world: World, cam: Camera, w2c: Rigid, eye: np.ndarray, pts: np.ndarray) -> float:
-    """Fraction of points (k, 3) on a surface both inside the image and unoccluded from ``eye``."""
+@dataclass(frozen=True)
+class Sight:
+    """What a camera sees of a scene split into raycasting scenes: the ground's (one for the
+    whole session, its search structure built once) and the objects in front of it (small,
+    built per test-object position or arm pose). A point is seen when the first hit along its
+    ray is the point itself in each: as :meth:`World.visible` of one scene holding them all,
+    whose first hit is the nearer of theirs, without building that scene's structure (most of
+    it the ground's, ~1 M triangles) again for every position and pose."""
+
+    worlds: tuple[World, ...]
+
+    def visible(self, eye: np.ndarray, P: np.ndarray, tol_mm: float = 0.3) -> np.ndarray:
+        """(N,) bool: surface points P (N, 3) are seen from ``eye`` (3,) (:meth:`World.visible`)."""
+        ok = self.worlds[0].visible(eye, P, tol_mm)
+        for w in self.worlds[1:]:
+            ok &= w.visible(eye, P, tol_mm)
+        return ok
+
+
+def _visible_fractions(sight: Sight, cam: Camera, w2c: Rigid, eye: np.ndarray, pts: np.ndarray,
+                       k: int) -> np.ndarray:
+    """Per group of ``k`` consecutive points (n·k, 3) on a surface: the fraction both inside the
+    image and unoccluded from ``eye`` (n,) (one ray cast for all groups)."""
     _, ok = project_valid(cam, w2c, pts)
-    vis = world.visible(eye, pts)
-    return float(np.mean(ok & vis))
+    vis = sight.visible(eye, pts)
+    return np.mean((ok & vis).reshape(-1, k), axis=1)
 
 
 # ----------------------------------------------------------------------------- truth marks
 
-def dot_marks(world: World, scene: Scene, obj_to_world: Rigid, cam: Camera, cam_to_world: Rigid) -> list[list]:
+def dot_marks(sight: Sight, scene: Scene, obj_to_world: Rigid, cam: Camera, cam_to_world: Rigid) -> list[list]:
     """Rows ``board,i,j,x,y,x_visible_frac`` of every dot whose centre is in the image and unoccluded."""
     w2c = cam_to_world.inv()
     eye = _eye(cam_to_world)
@@ -134,15 +155,19 @@ def dot_marks(world: World, scene: Scene, obj_to_world: Rigid, cam: Camera, cam_
         ij, P = bw.dot_centers()
         uv, ok = project_valid(cam, w2c, P)
         ok &= (eye - P) @ bw.n > 0
-        ok &= world.visible(eye, P)
-        for k in np.nonzero(ok)[0]:
-            rim = _rim_points(P[k], bw.u, bw.v, b.dots.diameter_mm / 2 + 1.0)
-            frac = _visible_fraction(world, cam, w2c, eye, rim)
-            rows.append([b.name, int(ij[k, 0]), int(ij[k, 1]), float(uv[k, 0]), float(uv[k, 1]), round(frac, 3)])
+        ok &= sight.visible(eye, P)
+        ks = np.nonzero(ok)[0]
+        if len(ks) == 0:
+            continue
+        rims = np.concatenate([_rim_points(P[k], bw.u, bw.v, b.dots.diameter_mm / 2 + 1.0) for k in ks])
+        fracs = _visible_fractions(sight, cam, w2c, eye, rims, len(rims) // len(ks))
+        for k, frac in zip(ks, fracs):
+            rows.append([b.name, int(ij[k, 0]), int(ij[k, 1]), float(uv[k, 0]), float(uv[k, 1]),
+                         round(float(frac), 3)])
     return rows
 
 
-def arm_marks(world: World, scene: Scene, pskm_to_oskm: Rigid, cam: Camera, cam_to_world: Rigid) -> list[list]:
+def arm_marks(sight: Sight, scene: Scene, pskm_to_oskm: Rigid, cam: Camera, cam_to_world: Rigid) -> list[list]:
     """Rows ``mark,x,y,x_visible_frac`` of every arm mark whose centre is in the image and unoccluded."""
     w2c = cam_to_world.inv()
     eye = _eye(cam_to_world)
@@ -153,11 +178,11 @@ def arm_marks(world: World, scene: Scene, pskm_to_oskm: Rigid, cam: Camera, cam_
         right = np.cross(up, n)
         P = pskm_to_oskm.apply(np.asarray(mk.center, float))[None]
         uv, ok = project_valid(cam, w2c, P)
-        if not (ok[0] and (eye - P[0]) @ n > 0 and world.visible(eye, P)[0]):
+        if not (ok[0] and (eye - P[0]) @ n > 0 and sight.visible(eye, P)[0]):
             continue
         s = mk.size_mm / 2
         ring = np.array([P[0] + s * (a * right + c * up) for a in (-1, 0, 1) for c in (-1, 0, 1) if a or c])
-        frac = _visible_fraction(world, cam, w2c, eye, ring)
+        frac = float(_visible_fractions(sight, cam, w2c, eye, ring, len(ring))[0])
         rows.append([name, float(uv[0, 0]), float(uv[0, 1]), round(frac, 3)])
     return rows
 
@@ -342,8 +367,9 @@ def _draw_truth(scene: Scene, seed: int, truth_seed: int | None = None) -> Sessi
     return SessionTruth(kin, control, (az_w, r_w), h)
 
 
-_SERIES_GROUND: dict[str, tuple[Terrain, dict[str, GroundBase]]] = {}
-"""The last series session's terrain and ground renders (by :func:`_camera_key`), in this process:
+_SERIES_GROUND: dict[str, tuple[Terrain, dict[str, GroundBase], World]] = {}
+"""The last series session's terrain, ground renders (by :func:`_camera_key`) and the ground's
+raycasting scene (its search structure built once for the series), in this process:
 the sessions of a series (``history`` scenes, bench/history_series.py) are rendered in turn, and one
 whose true terrain and camera equal the previous one's takes them from here (the same arrays the
 render would make: a ground render depends only on the key's inputs). A lone session keeps nothing."""
@@ -402,16 +428,18 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     terrain: Terrain
     known: dict[str, GroundBase]
     if hist is not None and gkey in _SERIES_GROUND:
-        terrain, known = _SERIES_GROUND[gkey]
+        terrain, known, ground_world = _SERIES_GROUND[gkey]
+        ground = ground_world.objects
         log.info("terrain of the previous series session (the same true terrain)")
     else:
         terrain, known = build_terrain(sc.terrain, rngmod.stream(truth_seed, "terrain"), sc.test_object.blobs), {}
         log.info("terrain built in %.1f s", time.perf_counter() - t0)
+        ground = [SceneObject("terrain", terrain.mesh(), terrain.albedo, smooth=True)]
+        ground += lazma_objects(sc.lazma, sc.terrain.base_z_mm)
+        ground_world = World(ground)   # one search structure: the ground renders, the survey, the truth marks
         _SERIES_GROUND.clear()
         if hist is not None:
-            _SERIES_GROUND[gkey] = (terrain, known)
-    ground = [SceneObject("terrain", terrain.mesh(), terrain.albedo, smooth=True)]
-    ground += lazma_objects(sc.lazma, sc.terrain.base_z_mm)
+            _SERIES_GROUND[gkey] = (terrain, known, ground_world)
     s = sc.image.supersample
     cams = {"left": (rig.left, rig.left_to_oskm), "right": (rig.right, rig.right_to_oskm)}
 
@@ -427,7 +455,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
                 log.info("the ground through the %s camera from the previous series session", side)
             else:
                 t1 = time.perf_counter()
-                known[ck] = render_ground(World(ground), light, cam, c2w, s, sc.image.row_chunk,
+                known[ck] = render_ground(ground_world, light, cam, c2w, s, sc.image.row_chunk,
                                           adaptive=sc.image.adaptive, contrast=sc.image.edge_contrast)
                 log.info("rendered the ground through the %s camera in %.1f s", side, time.perf_counter() - t1)
                 while len(known) > _SERIES_BASES:
@@ -435,10 +463,9 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
             bases[side] = known[ck]
         return bases[side]
 
-    def shoot(world: World, parts: list[SceneObject], names: dict[str, str]) -> None:
-        """Render and write one image per camera side of ``world``: the ground with ``parts`` in
-        front; ``names`` maps side -> relative path."""
-        alone = World(parts) if parts else None
+    def shoot(world: World, alone: World | None, names: dict[str, str]) -> None:
+        """Render and write one image per camera side of ``world``: the ground with the objects of
+        ``alone`` (their world, None: the ground alone) in front; ``names`` maps side -> relative path."""
         for side, rel in names.items():
             cam, c2w = cams[side]
             t1 = time.perf_counter()
@@ -460,11 +487,11 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         p2w = placed_pose(pp, pos)
         frames[f"{pos}_to_osk"] = (osk_to_oskm.inv() @ p2w).named(pos, "osk")
         parts = board_objects(sc.test_object, p2w)
-        world = World(ground + parts)
+        world, alone = World(ground + parts), World(parts)
         if sc.calibration_images:
-            shoot(world, parts, pair(f"calibration/{pos}"))
+            shoot(world, alone, pair(f"calibration/{pos}"))
         for side, (cam, c2w) in cams.items():
-            rows = dot_marks(world, sc, p2w, cam, c2w)
+            rows = dot_marks(Sight((ground_world, alone)), sc, p2w, cam, c2w)
             _write_csv(out / "truth" / "marks" / f"calibration/{pos}/{side}.png.csv",
                        ["board", "i", "j", "x", "y", "x_visible_frac"], rows)
     # --- registration
@@ -472,19 +499,19 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     for pose in sc.registration_poses[: sc.registration_limit]:
         G = actual_gzu_point(pose, st.kin)
         parts, p2o = arm_objects(sc.manipulator, pose.az_deg, G, seed)
-        world = World(ground + parts)
+        world, alone = World(ground + parts), World(parts)
         if sc.registration_images:
-            shoot(world, parts, pair(f"registration/{pose.name}"))
+            shoot(world, alone, pair(f"registration/{pose.name}"))
         for side, (cam, c2w) in cams.items():
-            rows = arm_marks(world, sc, p2o, cam, c2w)
+            rows = arm_marks(Sight((ground_world, alone)), sc, p2o, cam, c2w)
             _write_csv(out / "truth" / "marks" / f"registration/{pose.name}/{side}.png.csv",
                        ["mark", "x", "y", "x_visible_frac"], rows)
         reg_truth[pose.name] = {"gzu_center_oskm_mm": G.tolist(), "pskm_to_oskm": p2o.to_json()}
     # --- survey
-    world = World(ground)
+    world = ground_world
     truth_pts: dict = {}
     if sc.render_survey:
-        shoot(world, [], pair("survey"))
+        shoot(world, None, pair("survey"))
         rows, truth_pts, dem_rows = make_picks(world, sc, rig, light, seed)
         _write_csv(out / "survey" / "picks.csv", ["id", "kind", "x_left", "y_left", "x_right", "y_right"], rows)
         _write_csv(out / "survey" / "dem_picks.csv", ["id", "kind", "x_oskm", "y_oskm"], dem_rows)
@@ -502,7 +529,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         ctl_point = actual_gzu_point(st.control, st.kin)
         for tag, az, G in (("reference", st.window_command[0], ref_point), ("control", st.control.az_deg, ctl_point)):
             parts, p2o = arm_objects(sc.manipulator, az, G, seed)
-            shoot(World(ground + parts), parts, {"left": f"lazma/{tag}_left.png"})
+            shoot(World(ground + parts), World(parts), {"left": f"lazma/{tag}_left.png"})
             top = p2o.apply(np.asarray(sc.manipulator.gzu_top_pskm_mm, float))
             lz_truth[tag] = {"gzu_center_oskm_mm": G.tolist(), "gzu_top_oskm_mm": top.tolist(),
                              "pskm_to_oskm": p2o.to_json(), "az_deg": float(az)}

@@ -25,7 +25,7 @@ from .geometry import Camera, Rigid
 from .meshes import Mesh
 from .prints import Albedo
 
-__all__ = ["SceneObject", "World", "Lighting", "GroundBase", "render_radiance", "render_ground",
+__all__ = ["SceneObject", "World", "Layers", "Lighting", "GroundBase", "render_radiance", "render_ground",
            "affected_pixels", "camera_rays", "subpixel_grid", "needs_supersampling"]
 
 
@@ -112,6 +112,39 @@ class World:
         return r["t_hit"] >= dist - tol_mm
 
 
+class Layers:
+    """The ground's :class:`World` and a world of the objects in front of it, cast as one scene
+    (what :func:`shade` and :func:`render_radiance` use of a :class:`World`): each ray's hit is
+    the nearer of the two scenes' (the ground's on a tie), geometry ids are the ground's followed
+    by the objects'. The ground's search structure (~1 M triangles) is built once for a whole
+    session instead of once per test-object position and arm pose with the objects in it."""
+
+    def __init__(self, ground: World, parts: World) -> None:
+        self.ground, self.parts = ground, parts
+        self.objects = ground.objects + parts.objects
+        n = len(ground.objects)
+        self.smooth_normals = {**ground.smooth_normals, **{n + k: v for k, v in parts.smooth_normals.items()}}
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`World.cast` of the two scenes, merged ray by ray."""
+        a, b = self.ground.cast(origins, dirs), self.parts.cast(origins, dirs)
+        near = b["t_hit"] < a["t_hit"]
+        if not np.any(near):
+            return a
+        out = {}
+        for k, va in a.items():
+            vb = b[k]
+            if k == "geometry_ids":
+                vb = vb + np.asarray(len(self.ground.objects), vb.dtype)
+            sel = near.reshape(near.shape + (1,) * (va.ndim - 1))
+            out[k] = np.where(sel, vb, va)
+        return out
+
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray, tfar: float = np.inf) -> np.ndarray:
+        """:meth:`World.occluded`: something of either scene is hit along the rays within (0, tfar)."""
+        return self.ground.occluded(origins, dirs, tfar) | self.parts.occluded(origins, dirs, tfar)
+
+
 def subpixel_grid(s: int) -> np.ndarray:
     """(s,) offsets of the sub-pixel centres inside a pixel, px, symmetric about 0."""
     return (np.arange(s) + 0.5) / s - 0.5
@@ -177,7 +210,7 @@ def cached_camera_rays(cam: Camera, r0: int, r1: int, s: int) -> tuple[np.ndarra
     return hit
 
 
-def shade(world: World, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
+def shade(world: World | Layers, light: Lighting, eye: np.ndarray, dirs: np.ndarray,
           info: bool = False, points: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
     """Radiance of rays from one eye point.
 
@@ -314,7 +347,7 @@ class GroundBase:
     P: np.ndarray
 
 
-def render_radiance(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int,
+def render_radiance(world: World | Layers, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int,
                     row_chunk: int = 64, threads: int = 2, adaptive: bool = False,
                     contrast: float = 0.2, base: GroundBase | None = None,
                     parts: World | None = None) -> np.ndarray:
@@ -454,7 +487,7 @@ def _in_hulls(d: np.ndarray, hulls: list[np.ndarray | None]) -> np.ndarray:
     return out
 
 
-def _render(world: World, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int, row_chunk: int,
+def _render(world: World | Layers, light: Lighting, cam: Camera, cam_to_world: Rigid, s: int, row_chunk: int,
             threads: int, adaptive: bool, contrast: float, region: np.ndarray | None, base: GroundBase | None,
             keep: bool = False) -> tuple[np.ndarray, GroundBase | None]:
     """:func:`render_radiance` (``region``: cast only there, the rest from ``base``); with ``keep``

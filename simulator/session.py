@@ -35,7 +35,7 @@ from .bench import (
 )
 from .config import Command, Scene, draw, load_scene
 from .geometry import Camera, Rigid
-from .render import GroundBase, Lighting, SceneObject, World, render_ground, render_radiance
+from .render import GroundBase, Layers, Lighting, SceneObject, World, render_ground, render_radiance
 from .sensor import expose
 from .terrain import Terrain, build_terrain
 
@@ -429,7 +429,6 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     known: dict[str, GroundBase]
     if hist is not None and gkey in _SERIES_GROUND:
         terrain, known, ground_world = _SERIES_GROUND[gkey]
-        ground = ground_world.objects
         log.info("terrain of the previous series session (the same true terrain)")
     else:
         terrain, known = build_terrain(sc.terrain, rngmod.stream(truth_seed, "terrain"), sc.test_object.blobs), {}
@@ -463,7 +462,7 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
             bases[side] = known[ck]
         return bases[side]
 
-    def shoot(world: World, alone: World | None, names: dict[str, str]) -> None:
+    def shoot(world: World | Layers, alone: World | None, names: dict[str, str]) -> None:
         """Render and write one image per camera side of ``world``: the ground with the objects of
         ``alone`` (their world, None: the ground alone) in front; ``names`` maps side -> relative path."""
         for side, rel in names.items():
@@ -487,7 +486,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         p2w = placed_pose(pp, pos)
         frames[f"{pos}_to_osk"] = (osk_to_oskm.inv() @ p2w).named(pos, "osk")
         parts = board_objects(sc.test_object, p2w)
-        world, alone = World(ground + parts), World(parts)
+        alone = World(parts)
+        world = Layers(ground_world, alone)
         if sc.calibration_images:
             shoot(world, alone, pair(f"calibration/{pos}"))
         for side, (cam, c2w) in cams.items():
@@ -499,7 +499,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
     for pose in sc.registration_poses[: sc.registration_limit]:
         G = actual_gzu_point(pose, st.kin)
         parts, p2o = arm_objects(sc.manipulator, pose.az_deg, G, seed)
-        world, alone = World(ground + parts), World(parts)
+        alone = World(parts)
+        world = Layers(ground_world, alone)
         if sc.registration_images:
             shoot(world, alone, pair(f"registration/{pose.name}"))
         for side, (cam, c2w) in cams.items():
@@ -529,7 +530,8 @@ def render_session(scene: str | Path, out_dir: Path, seed: int | None = None,
         ctl_point = actual_gzu_point(st.control, st.kin)
         for tag, az, G in (("reference", st.window_command[0], ref_point), ("control", st.control.az_deg, ctl_point)):
             parts, p2o = arm_objects(sc.manipulator, az, G, seed)
-            shoot(World(ground + parts), World(parts), {"left": f"lazma/{tag}_left.png"})
+            alone = World(parts)
+            shoot(Layers(ground_world, alone), alone, {"left": f"lazma/{tag}_left.png"})
             top = p2o.apply(np.asarray(sc.manipulator.gzu_top_pskm_mm, float))
             lz_truth[tag] = {"gzu_center_oskm_mm": G.tolist(), "gzu_top_oskm_mm": top.tolist(),
                              "pskm_to_oskm": p2o.to_json(), "az_deg": float(az)}

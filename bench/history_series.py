@@ -5,10 +5,11 @@ Each session of a series is ``bench_small`` with a ``history`` block (simulator/
 ``truth_seed``, the noise (sensor, picks, LAZMA control, GZU texture) from the session's own
 seed, the test object stands a little elsewhere each time, and ``change`` moves the true rig
 or arm. Scene files are written under ``.cache/history_scenes/``, renders go to the shared
-render cache (``$STEREO_CACHE``), pipeline runs to ``.cache/history_runs/<name>/``.
+render cache (``$STEREO_CACHE``), pipeline runs to ``.cache/history_runs/<name>/`` (at another
+image size, ``.cache/history_runs/<size>px/<name>/``).
 
-``python bench/history_series.py [--names A B ...]`` renders and runs the test series and
-prints the session folders (one a line).
+``python bench/history_series.py [--names A B ...] [--size PX]`` renders and runs the test series
+and prints the session folders (one a line).
 """
 from __future__ import annotations
 
@@ -103,13 +104,38 @@ EXPECTED_GROUPS: dict[tuple[str, str], set[str]] = {
 """Which groups each consecutive pair of :data:`TEST_SERIES` changes (others are unchanged)."""
 
 
-def scene_text(s: SeriesSession, base: str = "bench_small", truth_seed: int = 1) -> str:
-    """The scene.yaml text of one series session (``base`` with a ``history`` block)."""
+TEST_SIZE = 896
+"""Image size (px) of the series tests/pipeline/test_history.py renders: bench_small's geometry
+at 896² (0.77× the pixels). At 768² the floor board's dots in calibration/to_left/right.png are
+2.9 px in radius, below the detector's 3 px, and detect_marks refuses the board (exit 2).
+BENCHMARKS.md "Test suite, session 10" has every pair's test statistics at 1024² and at 896².
+``make bench`` (bench/history_bench.py) keeps 1024²."""
+
+
+def scaled_image(data: dict, size: int) -> None:
+    """Scene ``data`` (square images) rendered at ``size``² instead: the same field of view and
+    lens (nominal focal length and principal point scaled, the true cameras' errors in px as
+    they are), as tests/scenes/*_768.yaml are to bench/scenes/*_small.yaml."""
+    img, nom = data["image"], data["cameras"]["nominal"]
+    k = size / float(img["width"])
+    if img["width"] != img["height"] or k <= 0:
+        raise ValueError(f"scaled_image: square images only, not {img['width']} x {img['height']} to {size}")
+    img["width"] = img["height"] = int(size)
+    nom["fx"], nom["fy"] = nom["fx"] * k, nom["fy"] * k
+    nom["cx"] = nom["cy"] = (size - 1) / 2.0
+
+
+def scene_text(s: SeriesSession, base: str = "bench_small", truth_seed: int = 1, size: int | None = None) -> str:
+    """The scene.yaml text of one series session (``base`` with a ``history`` block; at ``size``²
+    when given, see :func:`scaled_image`)."""
     from simulator.config import scene_path
     data = yaml.safe_load(scene_path(base).read_text())
+    if size is not None:
+        scaled_image(data, size)
     data["id"] = s.name
     data["seed"] = int(s.seed)
-    data["description"] = f"history series session {s.name} (bench_small geometry)"
+    data["description"] = f"history series session {s.name} (bench_small geometry" + \
+        (f" at {size} px)" if size is not None else ")")
     for pos in data["test_object"]["positions"].values():
         o = pos["origin_oskm_mm"]
         pos["origin_oskm_mm"] = [o[0] + s.to_offset_mm[0], o[1] + s.to_offset_mm[1], o[2]]
@@ -118,22 +144,27 @@ def scene_text(s: SeriesSession, base: str = "bench_small", truth_seed: int = 1)
     return yaml.safe_dump(data, sort_keys=False)
 
 
-def write_scene(s: SeriesSession, base: str = "bench_small") -> Path:
+def _scenes(size: int | None) -> Path:
+    """The folder of the scene files (one per image size: the render is named by the file's stem)."""
+    return SCENES if size is None else SCENES / f"{size}px"
+
+
+def write_scene(s: SeriesSession, base: str = "bench_small", size: int | None = None) -> Path:
     """Write the scene file (unchanged bytes when it exists already, so the render cache applies)."""
-    SCENES.mkdir(parents=True, exist_ok=True)
-    p = SCENES / f"{s.name}.yaml"
-    text = scene_text(s, base)
+    p = _scenes(size) / f"{s.name}.yaml"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    text = scene_text(s, base, size=size)
     if not p.is_file() or p.read_text() != text:
         p.write_text(text)
     return p
 
 
-def render(s: SeriesSession) -> Path:
+def render(s: SeriesSession, size: int | None = None) -> Path:
     """The rendered session folder (from the render cache, rendered on first use; one process
-    at a time writes the scene and renders it)."""
+    at a time writes the scene and renders it); at ``size``² when given."""
     from simulator import ensure_session
-    with file_lock(SCENES / f".{s.name}.lock"):
-        return Path(ensure_session(str(write_scene(s))))
+    with file_lock(_scenes(size) / f".{s.name}.lock"):
+        return Path(ensure_session(str(write_scene(s, size=size))))
 
 
 def working_copy(src: Path, root: Path = RUNS) -> Path:
@@ -155,11 +186,13 @@ def run_pipeline(session: Path, until: str = UNTIL) -> None:
         raise RuntimeError(f"pipeline run {session} failed ({r.returncode}): {r.stderr[-2000:]}")
 
 
-def prepare(series: tuple[SeriesSession, ...] = TEST_SERIES) -> list[Path]:
-    """Render (cached) and run (engine-cached) every session of a series; their folders, in order."""
+def prepare(series: tuple[SeriesSession, ...] = TEST_SERIES, size: int | None = None) -> list[Path]:
+    """Render (cached) and run (engine-cached) every session of a series, at ``size``² when
+    given (bench_small's 1024² otherwise); their folders, in order."""
     out = []
+    root = RUNS if size is None else RUNS / f"{size}px"
     for s in series:
-        work = working_copy(render(s))
+        work = working_copy(render(s, size), root)
         run_pipeline(work)
         out.append(work)
     return out
@@ -168,9 +201,11 @@ def prepare(series: tuple[SeriesSession, ...] = TEST_SERIES) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--names", nargs="*", default=None, help="sessions of the test series (default: all)")
+    ap.add_argument("--size", type=int, default=None,
+                    help=f"image size in px (default bench_small's 1024; the test series: {TEST_SIZE})")
     args = ap.parse_args(argv)
     series = tuple(s for s in TEST_SERIES if args.names is None or s.name in args.names)
-    for p in prepare(series):
+    for p in prepare(series, args.size):
         print(p)
     return 0
 

@@ -1,5 +1,6 @@
-"""Session history on a rendered series (bench/history_series.py: bench_small geometry, one
-true rig and arm, other noise seeds and test-object placements; some sessions changed).
+"""Session history on a rendered series (bench/history_series.py: bench_small geometry at
+``TEST_SIZE``², one true rig and arm, other noise seeds and test-object placements; some
+sessions changed).
 
 Every unchanged consecutive pair must not be flagged in any group, every changed one flagged
 in exactly the groups its true change touches; the CLI writes the page and the JSON, and
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.history_series import EXPECTED_GROUPS, TEST_SERIES, prepare
+from bench.history_series import EXPECTED_GROUPS, TEST_SERIES, TEST_SIZE, prepare
 from pipeline.qa.history import DEFAULT_LEVEL, history_summary, load_record, order_records
 from tests.conftest import run_cli
 
@@ -22,7 +23,7 @@ from tests.conftest import run_cli
 @pytest.fixture(scope="module")
 def series() -> list[Path]:
     """The test series rendered (render cache) and run through build_manual_dem (engine cache)."""
-    return prepare(TEST_SERIES)
+    return prepare(TEST_SERIES, TEST_SIZE)
 
 
 @pytest.fixture(scope="module")

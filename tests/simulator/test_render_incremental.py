@@ -23,8 +23,8 @@ from simulator.bench import (
 )
 from simulator.config import load_scene
 from simulator.geometry import Camera
-from simulator.render import Lighting, SceneObject, World, affected_pixels, render_ground, render_radiance
-from simulator.session import _draw_truth
+from simulator.render import Layers, Lighting, SceneObject, World, affected_pixels, camera_rays, render_ground, render_radiance
+from simulator.session import Sight, _draw_truth
 from simulator.terrain import build_terrain
 
 SIZE = 384
@@ -86,6 +86,35 @@ def test_incremental_render_equals_the_full_render(scene, case):
         obj = (_centre_gid(world, light, cam, c2w) >= len(ground)).astype(np.uint8)
         near = cv2.dilate(obj, np.ones((7, 7), np.uint8)) > 0
         assert (changed & ~near).sum() > 50, (changed & ~near).sum()
+
+
+@pytest.mark.parametrize("case", ["calibration", "registration", "lazma"])
+def test_the_ground_and_the_objects_cast_as_one_scene(scene, case):
+    """The ground's raycasting scene and the objects' own (render.Layers, session.Sight: the
+    ground's search structure built once per session) give the very render, ray hits and
+    truth-mark visibility of one scene holding both."""
+    sc, light, ground, cam, c2w, kw, base, cases = scene
+    parts = cases[case]
+    world, gw, alone = World(ground + parts), World(ground), World(parts)
+    layers = Layers(gw, alone)
+    s = sc.image.supersample
+    one = render_radiance(world, light, cam, c2w, s, **kw, base=base, parts=alone)
+    two = render_radiance(layers, light, cam, c2w, s, **kw, base=base, parts=alone)
+    assert np.array_equal(one, two), f"{int((one != two).sum())} pixels differ"
+    d, ok = camera_rays(cam, np.arange(cam.height), 1)
+    dirs = (d.reshape(-1, 3)[ok.ravel()] @ c2w.R.T).astype(np.float32)
+    eye = np.broadcast_to(c2w.t.astype(np.float32), dirs.shape)
+    a, b = world.cast(eye, dirs), layers.cast(eye, dirs)
+    hit = np.isfinite(a["t_hit"])
+    assert np.array_equal(a["t_hit"], b["t_hit"])
+    for k in ("geometry_ids", "primitive_ids", "primitive_uvs", "primitive_normals"):
+        assert np.array_equal(a[k][hit], b[k][hit]), k
+    assert (b["geometry_ids"][hit] >= len(ground)).sum() > 100 and (b["geometry_ids"][hit] < len(ground)).any()
+    front = c2w.t + a["t_hit"][hit, None].astype(np.float64) * dirs[hit]      # seen: the first hits
+    P = np.concatenate([front, front + 5.0 * dirs[hit]])                     # and 5 mm behind them
+    seen = world.visible(c2w.t, P)
+    assert np.array_equal(seen, Sight((gw, alone)).visible(c2w.t, P))
+    assert seen[:len(front)].mean() > 0.95 and not seen[len(front):].any()
 
 
 def _centre_gid(world: World, light: Lighting, cam: Camera, c2w) -> np.ndarray:

@@ -23,7 +23,16 @@ from simulator.bench import (
 )
 from simulator.config import load_scene
 from simulator.geometry import Camera
-from simulator.render import Layers, Lighting, SceneObject, World, affected_pixels, camera_rays, render_ground, render_radiance
+from simulator.render import (
+    Layers,
+    Lighting,
+    SceneObject,
+    World,
+    affected_pixels,
+    camera_rays,
+    render_ground,
+    render_radiance,
+)
 from simulator.session import Sight, _draw_truth
 from simulator.terrain import build_terrain
 

@@ -186,15 +186,37 @@ def run_pipeline(session: Path, until: str = UNTIL) -> None:
         raise RuntimeError(f"pipeline run {session} failed ({r.returncode}): {r.stderr[-2000:]}")
 
 
+_RUN_ALL = """\
+import sys
+from pipeline.__main__ import _exit, main   # (pipeline/__main__.py's environment for BLAS first)
+for session in sys.argv[2:]:
+    rc = main(["run", session, "--until", sys.argv[1]])
+    if rc != 0:
+        print(f"pipeline run {session} failed ({rc})", file=sys.stderr)
+        _exit(rc)
+_exit(0)
+"""
+
+
+def run_pipelines(sessions: list[Path], until: str = UNTIL) -> None:
+    """``python -m pipeline run S --until UNTIL`` for every session in turn, in one process (the
+    CLI's ``main`` once per session, so the stages' modules are imported, and detect_marks's
+    forkserver started, once for the series); raises on a non-zero exit."""
+    if not sessions:
+        return
+    r = subprocess.run([sys.executable, "-c", _RUN_ALL, until, *map(str, sessions)], cwd=ROOT,
+                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if r.returncode != 0:
+        raise RuntimeError(f"pipeline runs of {[s.name for s in sessions]} failed ({r.returncode}): "
+                           f"{r.stderr[-2000:]}")
+
+
 def prepare(series: tuple[SeriesSession, ...] = TEST_SERIES, size: int | None = None) -> list[Path]:
     """Render (cached) and run (engine-cached) every session of a series, at ``size``² when
     given (bench_small's 1024² otherwise); their folders, in order."""
-    out = []
     root = RUNS if size is None else RUNS / f"{size}px"
-    for s in series:
-        work = working_copy(render(s, size), root)
-        run_pipeline(work)
-        out.append(work)
+    out = [working_copy(render(s, size), root) for s in series]
+    run_pipelines(out)
     return out
 
 

@@ -12,7 +12,9 @@ fresh copy (``.cache/bench_runs/trust-NAME``, as ``bench/robustness.py``) goes t
   name, result, measured, threshold;
 * per target with a command: the command's miss against the simulator's truth
   (``evaluation.json`` ``targets.per_target.*.command_miss_mm``) over the target's stated
-  ``placement_radius_3sigma_mm`` (``targets.json``): the goal is no exit-0 run with a ratio above 1.
+  ``placement_radius_3sigma_mm`` (``targets.json``), and the LAZMA final command's (``LAZMA``:
+  ``evaluation.json`` ``lazma.miss_mm`` over ``lazma.json`` ``radius_3sigma_mm``): the goal is no
+  exit-0 run with a ratio above 1.
 
 Prints the per-session summary (JSON) and writes everything to ``--json``; ``--tables JSON ...``
 prints the markdown tables of BENCHMARKS.md from result files.
@@ -66,15 +68,24 @@ camera writes them: :func:`to_12_bit`), and the 768² tele and fisheye sessions 
 BIG = {"bench": ("bench", None, None), "hard": ("hard", None, None)}
 
 
+def session_images(root: Path, pattern: str = "*.png", dtype: type | None = None):
+    """``(path, image)`` of every image of a session folder matching ``pattern`` outside ``truth/``
+    (read unchanged; only those of ``dtype`` when given), in path order."""
+    import cv2
+    for f in sorted(root.rglob(pattern)):
+        if "truth" in f.relative_to(root).parts:
+            continue
+        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if dtype is None or im.dtype == dtype:
+            yield f, im
+
+
 def add_noise(root: Path, sigma_dn: float, seed: int = 7) -> None:
     """Add Gaussian noise of ``sigma_dn`` (8-bit DN; scaled to the bit depth) to every image
     of a session folder in place (``truth/`` left alone)."""
     import cv2
     rng = np.random.default_rng(seed)
-    for f in sorted(root.rglob("*.png")):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    for f, im in session_images(root):
         top = np.iinfo(im.dtype).max
         out = im.astype(np.float64) + rng.normal(0.0, sigma_dn * (top / 255.0), im.shape)
         cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
@@ -99,12 +110,7 @@ def occlude(root: Path, rel: str = "survey/right.png", centre_frac: tuple[float,
 def jpeg_round_trip(root: Path, quality: int = 60) -> None:
     """Every 8-bit image of a session folder through JPEG at ``quality`` and back, in place."""
     import cv2
-    for f in sorted(root.rglob("*.png")):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if im.dtype != np.uint8:
-            continue
+    for f, im in session_images(root, dtype=np.uint8):
         ok, buf = cv2.imencode(".jpg", im, [cv2.IMWRITE_JPEG_QUALITY, quality])
         assert ok
         cv2.imwrite(str(f), cv2.imdecode(buf, cv2.IMREAD_UNCHANGED))
@@ -113,10 +119,7 @@ def jpeg_round_trip(root: Path, quality: int = 60) -> None:
 def regrade(root: Path, name: str = "right.png", gain: float = 0.55, gamma: float = 1.3) -> None:
     """Every image called ``name`` of a session folder regraded in place: ``top·gain·(v/top)^gamma``."""
     import cv2
-    for f in sorted(root.rglob(name)):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    for f, im in session_images(root, name):
         top = float(np.iinfo(im.dtype).max)
         out = top * gain * np.power(im / top, gamma)
         cv2.imwrite(str(f), np.clip(np.rint(out), 0, top).astype(im.dtype))
@@ -127,12 +130,7 @@ def to_12_bit(root: Path) -> None:
     12-bit camera writes them), in place, with the rounding noise of 12 bits."""
     import cv2
     rng = np.random.default_rng(12)
-    for f in sorted(root.rglob("*.png")):
-        if "truth" in f.relative_to(root).parts:
-            continue
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if im.dtype != np.uint8:
-            continue
+    for f, im in session_images(root, dtype=np.uint8):
         v = im.astype(np.float64) * (4095.0 / 255.0) + rng.uniform(-0.5, 0.5, im.shape)
         cv2.imwrite(str(f), np.clip(np.rint(v), 0, 4095).astype(np.uint16))
 
@@ -191,6 +189,12 @@ def target_ratios(out: Path) -> list[dict[str, Any]]:
             continue
         rows.append({"id": tid, "source": r.get("source"), "miss_mm": miss, "radius_3sigma_mm": rad,
                      "ratio": miss / rad if rad else None, "err_mm": r.get("err_mm")})
+    lz_miss = (ev.get("lazma") or {}).get("miss_mm")
+    if lz_miss is not None and (out / "lazma.json").is_file():
+        rad = json.loads((out / "lazma.json").read_text()).get("radius_3sigma_mm")
+        if rad:
+            rows.append({"id": "LAZMA", "source": "lazma", "miss_mm": lz_miss, "radius_3sigma_mm": rad,
+                         "ratio": lz_miss / rad, "err_mm": None})
     return rows
 
 
@@ -269,7 +273,8 @@ def tables(done: dict[str, Any]) -> str:
     """Markdown: per session the exit code, check counts and the worst command miss / stated 3σ;
     per check the sessions where it did not pass (a fail on a good session is a false refusal)."""
     rows = ["| session | exit | checks pass / warn / fail / skipped | not passing | targets with a command | "
-            "max miss / 3σ (target: miss, 3σ radius mm) |", "|---|---|---|---|---|---|"]
+            "max miss / 3σ (target: miss, 3σ radius mm) | LAZMA final command: miss / 3σ (mm) |",
+            "|---|---|---|---|---|---|---|"]
     per_check: dict[str, dict[str, list[str]]] = {}
     margins: dict[str, tuple[float, float, float, str]] = {}
     for name, res in done.items():
@@ -278,8 +283,11 @@ def tables(done: dict[str, Any]) -> str:
         w = sm["worst"]
         worst = (f"{sm['max_ratio']:.2f} ({w['id']}: {w['miss_mm']:.2f}, {w['radius_3sigma_mm']:.2f})"
                  if w and sm["max_ratio"] is not None else "–")
+        lz = next((t for t in res.get("targets", []) if t["id"] == "LAZMA"), None)
+        lz_s = f"{lz['ratio']:.2f} ({lz['miss_mm']:.3f}, {lz['radius_3sigma_mm']:.3f})" if lz else "–"
         rows.append(f"| {name} | {sm['exit']} | {c.get('pass', 0)} / {c.get('warn', 0)} / {c.get('fail', 0)} / "
-                    f"{c.get('skipped', 0)} | {', '.join(sm['not_pass']) or '–'} | {sm['targets']} | {worst} |")
+                    f"{c.get('skipped', 0)} | {', '.join(sm['not_pass']) or '–'} | {sm['targets']} | {worst} | "
+                    f"{lz_s} |")
         for ch in res["checks"]:
             g = _group(ch["name"])
             per_check.setdefault(g, {}).setdefault(ch["result"], []).append(name)
@@ -305,7 +313,21 @@ def tables(done: dict[str, Any]) -> str:
         warn, fail = (", ".join(sorted(set(r.get(k, [])))) or "0" for k in ("warn", "fail"))
         rows.append(f"| {cname} | {n} | {len(sess)} | {len(r.get('pass', []))} | {warn} | {fail} | "
                     f"{len(r.get('skipped', []))} | {close} |")
+    rows += ["", "| session | " + " | ".join(f"{n}: result, measured / threshold (ratio)" for n in PER_SESSION) + " |",
+             "|---|" + "---|" * len(PER_SESSION)]
+    for name, res in done.items():
+        cells = []
+        for n in PER_SESSION:
+            ch = next((c for c in res["checks"] if c["name"] == n), None)
+            k = _closeness(ch) if ch else None
+            cells.append("–" if ch is None else f"{ch['result']}" + (
+                f", {ch['measured']:.3g} / {ch['threshold']:.3g} ({k:.2f})" if k is not None else ""))
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
+
+
+PER_SESSION = ("align_lazma.control_position", "align_lazma.control_marks")
+"""Checks whose record :func:`tables` prints for every session (their margin)."""
 
 
 def _group(name: str) -> str:

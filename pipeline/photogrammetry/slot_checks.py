@@ -24,6 +24,7 @@ What each slot mistake does to them:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -343,3 +344,77 @@ def gzu_residual(residuals_mm: np.ndarray, poses: Sequence[str], max_mm: float) 
                             "poses' images and commands do not agree (pose folders swapped or renamed, a "
                             "pose's images from another pose, a command mistyped?)" if len(g) else "",
                    files=["registration.poses", "registration/"])
+
+
+def radial_miss(radii_mm: Sequence[float], r_scale: float, dr_mm: float, poses: Sequence[str],
+                max_mm: float) -> CheckRec:
+    """The arm's radial miss the registration finds (``r·(r_scale − 1) + dr``, the realized GZU
+    radius minus the commanded one) at the used poses, against what an arm can miss by.
+
+    Parameters
+    ----------
+    radii_mm : (P,) commanded radii of the used poses, mm
+    r_scale, dr_mm : the fitted radial terms (1, 0 where fixed)
+    poses : their names
+    max_mm : the refusal level (``register_arm.max_radial_miss_mm``)
+
+    The arm misses a command by a few mm (SESSION_FORMAT.md). Radial terms of tens of mm mean
+    the marks' design coordinates do not describe the arm in the images: two marks' ids swapped
+    in ``manipulator.marks_pskm_mm`` (on a symmetric layout the marks still fit one rigid pose, a
+    half turn away, and the GZU centre lands elsewhere by a fixed radial amount the fit takes up:
+    measured 105 mm, every command 106 mm off, the registration's residuals 1.7 mm), a mark's or
+    the GZU's coordinates mistyped, or every command's r off by the same amount.
+    """
+    r = np.asarray(radii_mm, float)
+    miss = r * (r_scale - 1.0) + dr_mm
+    k = int(np.argmax(np.abs(miss))) if len(miss) else 0
+    worst = float(abs(miss[k])) if len(miss) else float("nan")
+    return at_most("register_arm.radial_miss", "the arm's radial miss the registration finds (its radial "
+                   "terms at the poses' radii) against what an arm misses by: the largest", worst, max_mm, "mm",
+                   threshold_basis="the arm misses a command by a few mm (SESSION_FORMAT.md); the bench series "
+                                   "simulate up to 16 mm (a 1 % scale error)",
+                   evidence=f"the registration needs the arm to miss its commands radially by {worst:.0f} mm "
+                            f"({poses[k] if len(miss) else '-'}: r_scale {r_scale:.4f}, dr {dr_mm:.1f} mm), more "
+                            f"than {max_mm:g} mm: do the marks' ids and coordinates and gzu_center_pskm_mm in "
+                            "session.yaml (manipulator) describe this arm (two marks' ids swapped?), and are the "
+                            "poses' r right?",
+                   files=["session.yaml: manipulator.marks_pskm_mm", "registration.poses"])
+
+
+FIT_SIGMA0_MAX = 3.0
+"""The least refusal level of :func:`fit_sigma0` (the registrations of 23 good sessions, 57 runs
+on disk, reach sigma0 1.24)."""
+
+
+def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = FIT_SIGMA0_MAX,
+               residuals_mm: Sequence[float] = (), poses: Sequence[str] = ()) -> CheckRec:
+    """The registration's residuals against their σ (the GZU centres' from the marks, with the
+    orientation's): sigma0 at most the χ² bound of its degrees of freedom at ``level`` and at
+    least ``least`` (a σ misjudged by that much is not the arm's: the covariance is scaled by
+    sigma0² up to there).
+
+    The spec's arm misses only radially, which the radial terms take up; residuals several times
+    their σ in a pattern no radial error makes mean the design coordinates are not this arm's:
+    ``gzu_center_pskm_mm`` mistyped across the arm (20 mm: sigma0 3.5, commands 26 mm off with a
+    stated 3σ of 10 mm), a mark's coordinates, or commands off by varying amounts (one pose's h
+    by 10 mm: sigma0 11.7; its az by 1°: 3.7). ``residuals_mm`` and ``poses``: each used pose's
+    residual norm (mm) and name, the largest named in the evidence.
+    """
+    from scipy.stats import chi2
+
+    worst = ""
+    if len(residuals_mm) and len(residuals_mm) == len(poses):
+        k = int(np.argmax(residuals_mm))
+        worst = f" (the largest, {residuals_mm[k]:.1f} mm, at {poses[k]})"
+
+    bound = max(least, math.sqrt(chi2.ppf(level, dof) / dof)) if dof > 0 else float("inf")
+    warn = max(1.0, math.sqrt(chi2.ppf(0.999, dof) / dof)) if dof > 0 else float("inf")
+    return at_most("register_arm.fit_sigma0", "the registration's GZU residuals against their σ (marks, "
+                   "orientation): sigma0", sigma0 if dof > 0 else 0.0, bound, "1", warn_at=warn,
+                   threshold_basis=f"χ² of {dof} degrees of freedom at {level:g} (at least {least:g}); "
+                                   f"warning above its 0.999 bound",
+                   evidence=f"the GZU centres the marks give do not follow the commands as an arm does: their "
+                            f"residuals are {sigma0:.1f} times their σ{worst}, in a pattern the arm's radial error "
+                            "does not make: are gzu_center_pskm_mm and the marks' coordinates in session.yaml "
+                            "(manipulator) this arm's, and the poses' commands right?",
+                   files=["session.yaml: manipulator.gzu_center_pskm_mm", "registration.poses"])

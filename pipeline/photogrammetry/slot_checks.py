@@ -418,7 +418,7 @@ def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = F
     bound = max(least, math.sqrt(chi2.ppf(level, dof) / dof)) if dof > 0 else float("inf")
     warn = sigma0_warn_level(dof)
     return at_most("register_arm.fit_sigma0", "the registration's GZU residuals against their σ (marks, "
-                   "orientation): sigma0", sigma0 if dof > 0 else 0.0, bound, "1", warn_at=warn,
+                   "orientation): sigma0", sigma0 if dof > 0 else 0.0, bound, "×σ", warn_at=warn,
                    threshold_basis=f"χ² of {dof} degrees of freedom at {level:g} (at least {least:g}); "
                                    f"warning above its 0.999 bound",
                    evidence=f"the GZU centres the marks give do not follow the commands as an arm does: their "

@@ -57,7 +57,7 @@ stages:
     module: stages.build_dem
     inputs: [session:survey/left.png, session:survey/right.png, session:survey/picks.csv, orientation, registration]
     outputs: [dem, dem_meta, dem_sigma, dem_flags, mesh, ortho, ortho_world]
-    alone: true       # 1.4 GB peak at 2048²: align_lazma beside it took the run to 1.6 GB (issue 22)
+    alone: false      # beside align_lazma: 1.06 GB peak at 2048², 14.3 s for 17.1 s alone (BENCHMARKS.md, session 10)
     params: {}
 
   build_manual_dem:

@@ -157,7 +157,8 @@ def test_images_checked_ahead_refuse_as_one_thread(tmp_path, monkeypatch):
 
 
 def test_a_stage_declared_alone_runs_with_none_beside_it(tmp_path, monkeypatch):
-    """``alone: true`` (build_dem's memory): make_b overlaps no other stage, the others still
+    """``alone: true`` (for a stage's memory; build_dem was, until its 2048² peak fell to fit beside
+    align_lazma): make_b overlaps no other stage, the others still
     overlap each other, and the outputs are those of the run without it."""
     d = json.loads(json.dumps(DECL))
     d["stages"]["make_b"]["alone"] = True
@@ -174,4 +175,3 @@ def test_a_stage_declared_alone_runs_with_none_beside_it(tmp_path, monkeypatch):
     assert _run(other, _config(tmp_path), 2, monkeypatch).exit_code == 0
     for art in ("a", "b", "c", "d", "e"):
         assert (session / "out" / f"{art}.txt").read_text() == (other / "out" / f"{art}.txt").read_text()
-    assert load_pipeline().stages["build_dem"].alone

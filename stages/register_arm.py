@@ -20,24 +20,23 @@ from pipeline.common.errors import StageFailure
 from pipeline.common.io import read_json
 from pipeline.common.seeding import seed_opencv
 from pipeline.common.workers import blas_threads
-from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.engine.stage import StageContext, StageParams, StageResult, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.kinematics import command_to_oskm
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
+    FitOptions,
     MarksTest,
     PoseGzu,
-    RadialChoice,
     RegistrationFit,
-    choose_radial_terms,
     design_from_manifest,
     fit_osk_to_oskm,
+    fit_setting_aside,
     load_pose_marks,
     marks_rejection,
     marks_scale,
     marks_test,
     measure_pose,
-    odd_pose_out,
     pose_inconsistency,
     pose_problem,
     realized_gzu,
@@ -180,25 +179,6 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
     return G
 
 
-def _fit(poses, used, params: Params):
-    """The OSK → OSKM fit of the used poses: (poses, commands, GZU centres (P, 3) OSK mm, their
-    covariances (P, 3, 3), the radial terms chosen, the fit)."""
-    use = [pm for pm in poses if pm.name in used]
-    cmds = [pm.command for pm in use]
-    g = np.array([used[pm.name].gzu_osk for pm in use])
-    C = np.array([used[pm.name].cov for pm in use])
-    # the radial terms are chosen on the σ the residuals support: a first adjustment with the
-    # terms configs ask for gives the variance factor (1 unless the χ² test rejects the
-    # detection σ)
-    first = fit_osk_to_oskm(g, C, cmds, RadialChoice(params.estimate_r_scale, params.estimate_dr),
-                            params.arm_sigma_mm)
-    choice = choose_radial_terms(g, C * first.variance_factor, cmds, params.estimate_r_scale, params.estimate_dr,
-                                 params.max_radial_sigma_mm, params.arm_sigma_mm)
-    fit = fit_osk_to_oskm(g, C, cmds, choice, params.arm_sigma_mm,
-                          prior_sigma={"r_scale": params.r_scale_prior_sigma, "dr_mm": params.dr_prior_sigma_mm})
-    return use, cmds, g, C, choice, fit
-
-
 def run(ctx: StageContext) -> StageResult:
     """Register the arm: per-pose GZU centres in OSK, then OSK → OSKM (+ radial error)."""
     with blas_threads(1):       # small dense solves: a BLAS thread pool only spins (workers.blas_threads)
@@ -226,21 +206,24 @@ def _run(ctx: StageContext) -> StageResult:
         detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
         raise StageFailure("registration.poses",
                            f"only {len(used)} usable registration poses (at least {MIN_POSES} needed): {detail}")
-    use, cmds, g, C, choice, fit = _fit(poses, used, params)
-    # one pose whose GZU alone does not follow its command (its command mistyped): set aside, as a pose
-    # whose marks do not fit (its sigma0 alone would refuse the registration)
-    if fit_sigma0(fit.sigma0, fit.dof).result == "fail":
-        odd = odd_pose_out(len(use), lambda keep: _fit(poses, {use[j].name: used[use[j].name] for j in keep},
-                                                      params)[-1], sigma0_warn_level, MIN_POSES)
-        if odd is not None:
-            name = use[odd[0]].name
-            why = (f"its GZU centre does not follow its command as the other poses' do (sigma0 {fit.sigma0:.1f} "
-                   f"with it, {odd[1]:.1f} without): is its command in session.yaml (registration.poses) right?")
-            dropped[name] = why
-            del used[name]
-            warnings.append(f"registration pose {name} dropped ({images[name]['left']}, {images[name]['right']} "
-                            f"set aside): {why}")
-            use, cmds, g, C, choice, fit = _fit(poses, used, params)
+    use = [pm for pm in poses if pm.name in used]
+    # one pose whose GZU alone does not follow its command (its command mistyped) is set aside, as a
+    # pose whose marks do not fit (its sigma0 alone would refuse the registration)
+    pf = fit_setting_aside(np.array([used[pm.name].gzu_osk for pm in use]), np.array([used[pm.name].cov for pm in use]),
+                           [pm.command for pm in use], settings(FitOptions, params),
+                           lambda f: fit_sigma0(f.sigma0, f.dof).result == "fail", sigma0_warn_level, MIN_POSES)
+    if pf.set_aside is not None:
+        name = use[pf.set_aside[0]].name
+        dropped[name] = (f"its GZU centre does not follow its command as the other poses' do (sigma0 "
+                         f"{pf.set_aside[1]:.1f} with it, {pf.set_aside[2]:.1f} without): is its command in "
+                         "session.yaml (registration.poses) right?")
+        del used[name]
+        warnings.append(f"registration pose {name} dropped ({images[name]['left']}, {images[name]['right']} "
+                        f"set aside): {dropped[name]}")
+    use = [use[i] for i in pf.kept]
+    cmds = [pm.command for pm in use]
+    C = np.array([used[pm.name].cov for pm in use])
+    choice, fit = pf.choice, pf.fit
     checks += enforce([gzu_residual(fit.residuals, [pm.name for pm in use], params.max_residual_mm),
                        radial_miss([c.r_mm for c in cmds], fit.r_scale, fit.dr_mm, [pm.name for pm in use],
                                    params.max_radial_miss_mm),

@@ -686,6 +686,83 @@ def load_pose_marks(marks_dir: Path, poses: Sequence, images: Mapping[str, Mappi
     return out
 
 
+@dataclass(frozen=True)
+class FitOptions:
+    """How the OSK → OSKM fit treats the radial terms (stage ``register_arm``'s parameters of the
+    same names, where each is described)."""
+
+    estimate_r_scale: bool = True
+    estimate_dr: bool = True
+    max_radial_sigma_mm: float = 5.0
+    arm_sigma_mm: float = 0.0
+    r_scale_prior_sigma: float = 0.003
+    dr_prior_sigma_mm: float = 3.0
+
+
+def fit_poses(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
+              opts: FitOptions) -> tuple[RadialChoice, RegistrationFit]:
+    """The OSK → OSKM fit with the radial terms the poses determine: a first adjustment with the
+    terms asked for gives the variance factor (1 unless the χ² test rejects the detection σ), the
+    terms are chosen on the σ the residuals support (:func:`choose_radial_terms`), then the fit
+    with the fixed terms' priors as consider parameters.
+
+    Parameters
+    ----------
+    gzu_osk : (P, 3) GZU centres from the marks, OSK, mm
+    cov_osk : (P, 3, 3) their covariances, mm²
+    commands : the P poses' commands (deg, mm)
+    opts : FitOptions
+    """
+    first = fit_osk_to_oskm(gzu_osk, cov_osk, commands, RadialChoice(opts.estimate_r_scale, opts.estimate_dr),
+                            opts.arm_sigma_mm)
+    choice = choose_radial_terms(gzu_osk, cov_osk * first.variance_factor, commands, opts.estimate_r_scale,
+                                 opts.estimate_dr, opts.max_radial_sigma_mm, opts.arm_sigma_mm)
+    return choice, fit_osk_to_oskm(gzu_osk, cov_osk, commands, choice, opts.arm_sigma_mm,
+                                   prior_sigma={"r_scale": opts.r_scale_prior_sigma, "dr_mm": opts.dr_prior_sigma_mm})
+
+
+@dataclass(frozen=True)
+class PosesFit:
+    """:func:`fit_setting_aside`'s result: the poses kept (indices into the given ones), the radial
+    terms chosen and the fit of the kept poses, and the pose set aside as ``(index, sigma0 with
+    it, sigma0 without it)`` or None."""
+
+    kept: list[int]
+    choice: RadialChoice
+    fit: RegistrationFit
+    set_aside: tuple[int, float, float] | None
+
+
+def fit_setting_aside(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command], opts: FitOptions,
+                      refused: Callable[[RegistrationFit], bool], bound: Callable[[int], float],
+                      min_poses: int = 3) -> PosesFit:
+    """:func:`fit_poses`, and when its fit would be ``refused`` (its sigma0), the same without the one
+    pose whose GZU alone does not follow its command (:func:`odd_pose_out`; a command mistyped for
+    that pose), if there is exactly one such pose.
+
+    Parameters
+    ----------
+    gzu_osk, cov_osk, commands, opts : as :func:`fit_poses`
+    refused : whether a fit is refused (``register_arm.fit_sigma0`` fails)
+    bound : sigma0's acceptable level for a fit of ``dof`` degrees of freedom
+    min_poses : fewest poses to keep
+    """
+    n = len(commands)
+    choice, fit = fit_poses(gzu_osk, cov_osk, commands, opts)
+    if not refused(fit):
+        return PosesFit(list(range(n)), choice, fit, None)
+
+    def without(keep: list[int]) -> RegistrationFit:
+        return fit_poses(gzu_osk[keep], cov_osk[keep], [commands[j] for j in keep], opts)[1]
+
+    odd = odd_pose_out(n, without, bound, min_poses)
+    if odd is None:
+        return PosesFit(list(range(n)), choice, fit, None)
+    keep = [j for j in range(n) if j != odd[0]]
+    choice2, fit2 = fit_poses(gzu_osk[keep], cov_osk[keep], [commands[j] for j in keep], opts)
+    return PosesFit(keep, choice2, fit2, (odd[0], float(fit.sigma0), odd[1]))
+
+
 def odd_pose_out(n: int, fit_without: Callable[[list[int]], RegistrationFit], bound: Callable[[int], float],
                  min_poses: int = 3) -> tuple[int, float] | None:
     """The one pose whose GZU centre alone does not follow its command (a command mistyped for that

@@ -200,8 +200,10 @@ def _run(ctx: StageContext) -> StageResult:
     # the rig moved by ±1σ of each state component, once for every pose's χ² test and for G
     secants = None if rig_cov is None else rig_secants(rig, sigma_steps(rig_cov))
     used, dropped, tests, checks = _measure_all(poses, design, rig, params, images, secants)
-    warnings = [f"registration pose {n} dropped ({images[n]['left']}, {images[n]['right']} set aside): {why}"
-                for n, why in dropped.items()]
+    def dropped_line(n: str) -> str:
+        return f"registration pose {n} dropped ({images[n]['left']}, {images[n]['right']} set aside): {dropped[n]}"
+
+    warnings = [dropped_line(n) for n in dropped]
     if len(used) < MIN_POSES:
         detail = "; ".join(f"{n}: {why}" for n, why in dropped.items())
         raise StageFailure("registration.poses",
@@ -218,8 +220,7 @@ def _run(ctx: StageContext) -> StageResult:
                          f"{pf.set_aside[1]:.1f} with it, {pf.set_aside[2]:.1f} without): is its command in "
                          "session.yaml (registration.poses) right?")
         del used[name]
-        warnings.append(f"registration pose {name} dropped ({images[name]['left']}, {images[name]['right']} "
-                        f"set aside): {dropped[name]}")
+        warnings.append(dropped_line(name))
     use = [use[i] for i in pf.kept]
     cmds = [pm.command for pm in use]
     C = np.array([used[pm.name].cov for pm in use])

@@ -752,15 +752,17 @@ def fit_setting_aside(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequen
     if not refused(fit):
         return PosesFit(list(range(n)), choice, fit, None)
 
+    fits: dict[tuple[int, ...], tuple[RadialChoice, RegistrationFit]] = {}
+
     def without(keep: list[int]) -> RegistrationFit:
-        return fit_poses(gzu_osk[keep], cov_osk[keep], [commands[j] for j in keep], opts)[1]
+        fits[tuple(keep)] = fit_poses(gzu_osk[keep], cov_osk[keep], [commands[j] for j in keep], opts)
+        return fits[tuple(keep)][1]
 
     odd = odd_pose_out(n, without, bound, min_poses)
     if odd is None:
         return PosesFit(list(range(n)), choice, fit, None)
     keep = [j for j in range(n) if j != odd[0]]
-    choice2, fit2 = fit_poses(gzu_osk[keep], cov_osk[keep], [commands[j] for j in keep], opts)
-    return PosesFit(keep, choice2, fit2, (odd[0], float(fit.sigma0), odd[1]))
+    return PosesFit(keep, *fits[tuple(keep)], (odd[0], float(fit.sigma0), odd[1]))
 
 
 def odd_pose_out(n: int, fit_without: Callable[[list[int]], RegistrationFit], bound: Callable[[int], float],

@@ -386,12 +386,16 @@ FIT_SIGMA0_MAX = 3.0
 on disk, reach sigma0 1.24)."""
 
 
+def _sigma0_level(dof: int, level: float, least: float) -> float:
+    """sigma0 at the χ² bound of ``dof`` degrees of freedom at ``level`` (:func:`chi2_bound`), at
+    least ``least``; infinite without degrees of freedom."""
+    return max(least, math.sqrt(chi2_bound(dof, level) / dof)) if dof > 0 else float("inf")
+
+
 def sigma0_warn_level(dof: int) -> float:
     """The registration's sigma0 above which :func:`fit_sigma0` warns: the χ² bound of ``dof``
-    degrees of freedom at 0.999 (at least 1; infinite without degrees of freedom)."""
-    from scipy.stats import chi2
-
-    return max(1.0, math.sqrt(chi2.ppf(0.999, dof) / dof)) if dof > 0 else float("inf")
+    degrees of freedom at 0.999 (at least 1)."""
+    return _sigma0_level(dof, 0.999, 1.0)
 
 
 def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = FIT_SIGMA0_MAX,
@@ -408,15 +412,12 @@ def fit_sigma0(sigma0: float, dof: int, level: float = 0.99999, least: float = F
     by 10 mm: sigma0 11.7; its az by 1°: 3.7). ``residuals_mm`` and ``poses``: each used pose's
     residual norm (mm) and name, the largest named in the evidence.
     """
-    from scipy.stats import chi2
-
     worst = ""
     if len(residuals_mm) and len(residuals_mm) == len(poses):
         k = int(np.argmax(residuals_mm))
         worst = f" (the largest, {residuals_mm[k]:.1f} mm, at {poses[k]})"
 
-    bound = max(least, math.sqrt(chi2.ppf(level, dof) / dof)) if dof > 0 else float("inf")
-    warn = sigma0_warn_level(dof)
+    bound, warn = _sigma0_level(dof, level, least), sigma0_warn_level(dof)
     return at_most("register_arm.fit_sigma0", "the registration's GZU residuals against their σ (marks, "
                    "orientation): sigma0", sigma0 if dof > 0 else 0.0, bound, "×σ", warn_at=warn,
                    threshold_basis=f"χ² of {dof} degrees of freedom at {level:g} (at least {least:g}); "

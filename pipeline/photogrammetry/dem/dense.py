@@ -260,18 +260,13 @@ with noise, JPEG artefacts, a blot on one lens, a tele lens; 0.47 with the right
 TONE_SAMPLES = 1 << 19
 """Pixels (every k-th valid one) a :func:`tone_curve`'s quantiles are taken from: their error is
 below 1e-3 of the range (against 0.05, :data:`TONE_MISMATCH_MAX`), where all 4.5 million pixels
-of a 2048² pair took 0.5 s (``np.quantile`` at 1024 levels)."""
+of a 2048² pair took 0.29 s (``np.quantile`` at 1024 levels; 0.06 s on the sample)."""
 
 
 def _quantiles(values: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """The ``q`` quantiles (linear between order statistics, as ``np.quantile``) of every k-th of
-    ``values`` (at most about :data:`TONE_SAMPLES` of them). (len(q),) float64."""
-    step = max(1, values.size // TONE_SAMPLES)
-    v = np.sort(values[::step], kind="stable").astype(np.float64)
-    pos = q * (v.size - 1)
-    i = np.minimum(np.floor(pos).astype(np.intp), v.size - 2)
-    f = pos - i
-    return v[i] * (1.0 - f) + v[i + 1] * f
+    """``np.quantile`` of every k-th of ``values`` (at most about :data:`TONE_SAMPLES` of them) at
+    ``q``. (len(q),) float64."""
+    return np.quantile(values[::max(1, values.size // TONE_SAMPLES)], q)
 
 
 def tone_curve(img: np.ndarray, ref: np.ndarray, img_valid: np.ndarray, ref_valid: np.ndarray,

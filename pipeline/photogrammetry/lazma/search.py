@@ -101,8 +101,8 @@ def _ring(region: np.ndarray, grow: float) -> np.ndarray:
 
 
 BLUR_SAMPLES = 250_000
-"""Static pixels (every k-th) :func:`equalize_blur`'s medians are taken over: a 2048² session's
-background ring holds about 1.5 million, and the 23 medians over all of them took 0.45 s."""
+"""Static pixels (every k-th) :func:`equalize_blur`'s medians are taken over (bench's 2048² ring
+holds 503,410: the equalizer 0.32–0.40 s over all of them, 0.26–0.30 s over every second)."""
 
 
 def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,

@@ -1,43 +1,39 @@
 """The session's images checked side by side before a run (``load_session`` checks them one
-after another: at 2048² the 26 images of a session take 2.6 s CPU to decode and check)."""
+after another: at 2048² the 26 images of a session take 2.6 s CPU to decode and check), their
+pixels kept for the run's stages (:func:`pipeline.common.images.keep_decoded`)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 from pipeline.common.errors import SessionError
 from pipeline.common.workers import worker_count
-from pipeline.session.manifest import load_session
+from pipeline.session.manifest import Session, session_image_paths
 
 Known = Callable[[str], "list[str] | None"]
 
 
-def checked_ahead(root: Path, known: Known) -> Known:
+def checked_ahead(s: Session, known: Known, keep: bool = False) -> Known:
     """``known`` (the findings of images an earlier run checked, by session-relative path)
     plus those of the images no earlier run checked, checked now in
     :func:`~pipeline.common.workers.worker_count` threads (decoding releases the GIL).
 
     An image whose check raises is left out: ``load_session`` checks it again, in its order
-    of the images, so the refusal named is the one a single thread names; so is a problem of
-    the manifest (then nothing is checked ahead).
+    of the images, so the refusal named is the one a single thread names.
 
     Parameters
     ----------
-    root : Path
-        The session folder.
+    s : Session
+        The session, opened (:func:`pipeline.session.manifest.open_session`).
     known : callable
         ``known(rel)`` → the findings (warnings) of an earlier check, or None.
+    keep : bool
+        Keep each checked image's pixels in this process, for the stages that read it
+        (:func:`pipeline.common.images.keep_decoded`; the caller forgets them after the run).
     """
-    try:
-        s = load_session(root, check_images=False)
-    except SessionError:
-        return known
-    rels = [r for sides in (*s.calibration_images().values(), *s.registration_images().values())
-            for r in sides.values()]
-    rels += list(s.survey_images().values()) + list(s.lazma_images().values())
-    todo = [r for r in dict.fromkeys(rels) if known(r) is None]
+    root = s.root
+    todo = [r for r in dict.fromkeys(session_image_paths(s)) if known(r) is None]
     n = worker_count(len(todo))
     if n < 2:
         return known
@@ -47,7 +43,7 @@ def checked_ahead(root: Path, known: Known) -> Known:
 
     def check(rel: str) -> list[str] | None:
         try:
-            return check_image(root, rel, size)
+            return check_image(root, rel, size, keep=keep)
         except SessionError:
             return None
 

@@ -41,6 +41,7 @@ from typing import Any, TypeVar
 from pipeline import __version__
 from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.errors import OutputError, SessionError, StageFailure
+from pipeline.common.images import forget_decoded
 from pipeline.common.io import WRITE_ERRNOS, atomic_write_text, file_lock, output_error, read_json, write_json
 from pipeline.common.workers import worker_count
 from pipeline.engine.ahead import checked_ahead
@@ -57,7 +58,7 @@ from pipeline.engine.hashing import HashCache, code_version, combine, params_has
 from pipeline.engine.journal import apply_journal, commit, earlier_state, json_object, remove_orphan_temporaries
 from pipeline.engine.stage import StageContext, StageResult
 from pipeline.engine.warm import start_worker_server, worker_modules
-from pipeline.session.manifest import MANIFEST, Session, load_session
+from pipeline.session.manifest import MANIFEST, Session, checked_session, open_session
 
 log = logging.getLogger("pipeline")
 _T = TypeVar("_T")
@@ -438,7 +439,15 @@ class Runner:
 
     def run(self) -> RunOutcome:
         self._warm_workers()
-        session = load_session(self.root, known_images=checked_ahead(self.root, self._known_images()))
+        try:
+            return self._run_checked()
+        finally:
+            forget_decoded()
+
+    def _run_checked(self) -> RunOutcome:
+        opened = open_session(self.root)
+        session = checked_session(opened, known_images=checked_ahead(opened, self._known_images(), keep=True),
+                                  keep=True)      # each image decoded once in this run (kept for the stages)
         # (refusals: nothing written yet)
         self.warnings = list(session.warnings)
         for w in self.warnings:

@@ -223,12 +223,9 @@ def load_manifest(root: Path) -> Manifest:
     return parse_manifest(data)
 
 
-def load_session(root: Path | str, check_images: bool = True,
-                 known_images: Callable[[str], list[str] | None] | None = None) -> Session:
-    """Load and validate a session folder (manifest, paths, images, picks).
-
-    ``known_images(rel)`` may return the findings of an earlier check of the same image
-    version (the engine's record), which then is not decoded again.
+def open_session(root: Path | str) -> Session:
+    """A session folder's manifest and paths validated, its images not yet read
+    (:func:`checked_session` checks them; :func:`load_session` does both).
 
     Raises
     ------
@@ -238,28 +235,65 @@ def load_session(root: Path | str, check_images: bool = True,
     root = Path(root)
     m = load_manifest(root)
     s = Session(root, m)
+    for rel in session_image_paths(s):
+        safe_path(root, rel)
+    safe_path(root, m.survey.picks, "survey.picks")
+    if m.survey.dem_picks is not None:
+        safe_path(root, m.survey.dem_picks, "survey.dem_picks")
+    return s
+
+
+def session_image_paths(s: Session) -> list[str]:
+    """Every image the manifest names, session-relative, in the manifest's order (calibration,
+    registration, survey, lazma); an image named twice is listed twice."""
     rels: list[str] = []
     for sides in s.calibration_images().values():
         rels += list(sides.values())
     for sides in s.registration_images().values():
         rels += list(sides.values())
-    rels += list(s.survey_images().values()) + list(s.lazma_images().values())
-    for rel in rels:
-        safe_path(root, rel)
-    safe_path(root, m.survey.picks, "survey.picks")
-    if m.survey.dem_picks is not None:
-        safe_path(root, m.survey.dem_picks, "survey.dem_picks")
+    return rels + list(s.survey_images().values()) + list(s.lazma_images().values())
+
+
+def checked_session(s: Session, check_images: bool = True,
+                    known_images: Callable[[str], list[str] | None] | None = None, keep: bool = False) -> Session:
+    """:func:`open_session`'s session with its images decoded and checked (in the manifest's
+    order: the first refusal is the first broken image) and its picks checked.
+
+    ``known_images(rel)`` may return the findings of an earlier check of the same image
+    version (the engine's record), which then is not decoded again. ``keep``: keep the pixels
+    of the images decoded here for this process's later reads
+    (:func:`pipeline.common.images.keep_decoded`).
+
+    Raises
+    ------
+    InputFileError
+        The first problem found, naming the file.
+    """
+    root, m = s.root, s.manifest
     warnings: list[str] = []
     if check_images:
         from pipeline.common.images import check_image  # local import keeps the schema light
         size = (m.cameras.left.width, m.cameras.left.height)
-        for rel in rels:
+        for rel in session_image_paths(s):
             known = known_images(rel) if known_images is not None else None
             # an image already checked in this exact version keeps its findings
-            warnings += known if known is not None else check_image(root, rel, size)
+            warnings += known if known is not None else check_image(root, rel, size, keep=keep)
     targets = {p.id for p in s.picks() if p.kind == "target"}
     for dp in s.dem_picks():          # one target id, one target (targets.json is keyed by id)
         if dp.id in targets:
             raise InputFileError(m.survey.dem_picks or "survey/dem_picks.csv",
                                  f"id {dp.id!r} is also a target in {m.survey.picks}")
     return Session(root, m, tuple(warnings))
+
+
+def load_session(root: Path | str, check_images: bool = True,
+                 known_images: Callable[[str], list[str] | None] | None = None) -> Session:
+    """Load and validate a session folder (manifest, paths, images, picks):
+    :func:`open_session` then :func:`checked_session`.
+
+    Raises
+    ------
+    ManifestError, InputFileError
+        The first problem found, naming the file or field.
+    """
+    return checked_session(open_session(root), check_images, known_images)

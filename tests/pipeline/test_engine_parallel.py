@@ -134,7 +134,7 @@ def test_images_checked_ahead_refuse_as_one_thread(tmp_path, monkeypatch):
     import numpy as np
 
     from pipeline.engine.ahead import checked_ahead
-    from pipeline.session.manifest import load_session
+    from pipeline.session.manifest import load_session, open_session
 
     cfg = _config(tmp_path)
     lines = {}
@@ -144,7 +144,7 @@ def test_images_checked_ahead_refuse_as_one_thread(tmp_path, monkeypatch):
         cv2.imwrite(str(s / "survey" / "left.png"), np.zeros_like(flat))     # black: a quality warning
         plain = load_session(s).warnings
         monkeypatch.setenv("LUNAPIPE_WORKERS", str(workers))
-        assert load_session(s, known_images=checked_ahead(s, lambda rel: None)).warnings == plain and plain
+        assert load_session(s, known_images=checked_ahead(open_session(s), lambda rel: None)).warnings == plain and plain
         rels = sorted(p.relative_to(s).as_posix() for p in (s / "registration").rglob("*.png"))
         rels += sorted(p.relative_to(s).as_posix() for p in (s / "calibration").rglob("*.png"))
         for rel in (rels[-1], rels[0]):

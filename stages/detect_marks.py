@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from pipeline.artifacts import Detections, write_artifact
+from pipeline.common.images import kept_decoded
 from pipeline.common.seeding import seed_opencv
 from pipeline.common.workers import process_workers
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
@@ -156,9 +157,10 @@ def run(ctx: StageContext) -> StageResult:
 
     def task(info: dict[str, str], cam: Camera, quick: bool, write: bool, first: TaskOutput | None = None,
              markers_only: bool = False) -> ImageTask:
-        return ImageTask(info, str(s.path(info["rel"])), cam, quick, _image_seed(ctx.seed, info["rel"], quick),
-                         write, None if first is None else first.pixels, None if first is None else first.hits,
-                         markers_only, None if first is None else first.det)
+        path = s.path(info["rel"])       # (a first pass sends the pixels the engine's check kept, if any)
+        return ImageTask(info, str(path), cam, quick, _image_seed(ctx.seed, info["rel"], quick),
+                         write, kept_decoded(path) if first is None else first.pixels,
+                         None if first is None else first.hits, markers_only, None if first is None else first.det)
 
     n_workers = process_workers(len(calib) + len(regis))
     pools: list[Any] = [None]

@@ -96,29 +96,39 @@ def test_second_pass_from_first_pass_markers_equals_a_fresh_detection(bench_smal
 
 def test_detect_marks_decodes_each_image_once(bench_small_session: Path, monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path):
-    """One process (LUNAPIPE_WORKERS=1): the stage decodes every calibration and registration
-    image exactly once, though the calibration images are detected twice."""
+    """A run to detect_marks decodes every calibration and registration image exactly once,
+    though the calibration images are detected twice: the engine's check decodes them and
+    keeps the pixels (:func:`pipeline.common.images.keep_decoded`), the stage sends those to
+    its detection (here in one process, LUNAPIPE_WORKERS=1); a rerun whose images an earlier run
+    checked decodes each once in the stage."""
+    import json
     import shutil
 
+    import pipeline.common.images as im
     import pipeline.photogrammetry.marks.tasks as dm  # where the stage's images are decoded
     from pipeline.cli import main
 
     work = tmp_path / "session"
     shutil.copytree(bench_small_session, work, ignore=shutil.ignore_patterns("out"))
     decoded: list[str] = []
-    real = dm.decode_image
+    real = im.decode_image
 
     def counting(path: Path, rel: str | None = None, *a: object, **k: object) -> np.ndarray:
-        decoded.append(str(rel))
+        if im.kept_decoded(Path(path)) is None:     # a real decode, not a copy of kept pixels
+            decoded.append(Path(path).relative_to(work).as_posix())
         return real(path, rel, *a, **k)  # type: ignore[arg-type]
 
+    monkeypatch.setattr(im, "decode_image", counting)
     monkeypatch.setattr(dm, "decode_image", counting)
     monkeypatch.setenv("LUNAPIPE_WORKERS", "1")
     assert main(["run", str(work), "--until", "detect_marks"]) in (0, None)
-    import json
     summary = json.loads((work / "out" / "detections.json").read_text())["images"]
     assert len(summary) == 18
-    assert sorted(decoded) == sorted(summary)          # each image once, no other file
+    assert set(summary) <= set(decoded) and not any(r.startswith("out/") for r in decoded)
+    assert len(decoded) == len(set(decoded))          # each image once (the check's decode), no other file
+    decoded.clear()
+    assert main(["run", str(work), "--only", "detect_marks", "--force"]) in (0, None)
+    assert sorted(decoded) == sorted(summary)          # checked before: the stage decodes each once
 
 
 def test_batched_homographies_are_the_least_squares_opencv_converges_to():

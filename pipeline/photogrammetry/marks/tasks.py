@@ -159,8 +159,8 @@ def detect_task(task: ImageTask) -> TaskResult:
     assert sh is not None
     rel = task.info["rel"]
     try:
-        first = task.pixels is None
-        raw = decode_image(Path(task.path), rel) if first else task.pixels
+        first = task.hits is None        # a first look (its pixels may come with it: the engine's check decoded them)
+        raw = decode_image(Path(task.path), rel) if task.pixels is None else task.pixels
         assert raw is not None
         if raw.shape != (sh.size[1], sh.size[0]):
             raise InputFileError(rel, f"image is {raw.shape[1]}x{raw.shape[0]}, the manifest says "

@@ -10,7 +10,7 @@ their images in a pool of processes (:mod:`pipeline.common.workers`), each image
 of its own, so the outputs do not depend on the number of workers.
 
 Outputs: ``marks/<image path>.csv`` (spec columns; dots for calibration images, arm
-marks for registration images), ``overlays/marks/<image path>`` (downscaled PNG) and
+marks for registration images), ``overlays/marks/<image path, .jpg>`` (downscaled JPEG) and
 ``detections.json`` (per image: boards, dots per board, ArUco ids, arm marks, rejected
 detections with reasons; the refitted cameras).
 """

@@ -22,14 +22,14 @@ import numpy as np
 
 from pipeline.common.errors import InputFileError, SessionError
 from pipeline.common.images import decode_image, full_scale, pixel_digest
-from pipeline.common.io import write_dots_csv, write_marks_csv, write_png
+from pipeline.common.io import write_dots_csv, write_marks_csv
 from pipeline.common.seeding import seed_opencv
 from pipeline.photogrammetry.geometry import Camera
 
 from .aruco import MarkerHit
 from .image import detect_image, find_markers
 from .models import ArmMarkModel, BoardModel, DetectorParams, ImageDetection
-from .overlay import overlay
+from .overlay import overlay, overlay_name, write_overlay
 
 __all__ = ["ImageTask", "TaskOutput", "TaskSetup", "detect_task", "gray", "image_summary", "init_worker",
            "run_tasks", "write_image"]
@@ -75,8 +75,8 @@ def write_image(info: dict[str, str], det: ImageDetection, img: np.ndarray, mark
     else:
         write_marks_csv(marks_dir / marks_rel, [(k, float(v.xy[0]), float(v.xy[1]), float(v.sigma))
                                                 for k, v in sorted(det.marks.items())])
-    ov_rel = rel if rel.lower().endswith(".png") else f"{rel}.png"
-    write_png(ov_dir / ov_rel, overlay(img, det, overlay_max_side, _u8(raw)))
+    ov_rel = overlay_name(rel)
+    write_overlay(ov_dir / ov_rel, overlay(img, det, overlay_max_side, _u8(raw)))
     return image_summary(info, det, marks_rel, ov_rel)
 
 

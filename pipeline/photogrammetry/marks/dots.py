@@ -370,12 +370,12 @@ def _largest_gap_deg(used: np.ndarray) -> np.ndarray:
     D, K = used.shape
     if K == 0:
         return np.zeros(D)
+    # the longest run of False in the ray fan taken twice (a run through ray 0 is whole there):
+    # at each unused ray, its distance to the last used ray before it
     u = np.concatenate([used, used], axis=1)
-    run = np.zeros(D)
-    best = np.zeros(D)
-    for k in range(2 * K):
-        run = np.where(u[:, k], 0, run + 1)
-        best = np.maximum(best, run)
+    pos = np.arange(2 * K)
+    last = np.maximum.accumulate(np.where(u, pos, -1), axis=1)
+    best = np.where(u, 0, pos - last).max(axis=1)
     return np.minimum(best, K) * 360.0 / K
 
 
@@ -410,26 +410,32 @@ def _fit_from_edges(cam: Camera, model: BoardModel, idx: np.ndarray, Hs: np.ndar
     r_px = model.radius_mm * px_per_mm
     gap = _largest_gap_deg(fit.used | ~expected)
     n_expected = expected.sum(1)
-    reasons = []
-    ok = np.ones(D, bool)
-    for d in range(D):
-        why = ""
-        if r_px[d] < p.min_radius_px:
+    # the checks in order, all dots at once; a reason is written for the dots that fail only
+    small = r_px < p.min_radius_px
+    cut = n_expected < 0.5 * K
+    few = n_used < p.min_ray_fraction * n_expected
+    gapped = gap > p.max_gap_deg
+    no_fit = ~(np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(ratio), axis=1))
+    with np.errstate(invalid="ignore"):
+        off = np.any(np.abs(ratio - 1) > p.radius_tol, axis=1)
+    ok = ~(small | cut | few | gapped | no_fit | off)
+    reasons = [""] * D
+    for d in np.flatnonzero(~ok):
+        if small[d]:
             why = f"dot too small in the image ({r_px[d]:.1f} px radius)"
-        elif n_expected[d] < 0.5 * K:
+        elif cut[d]:
             why = f"edge too close to a marker, the board's edge or the image border ({n_expected[d]}/{K} rays)"
-        elif n_used[d] < p.min_ray_fraction * n_expected[d]:
+        elif few[d]:
             why = (f"edge incomplete (partly occluded or low contrast): {n_used[d]} of {n_expected[d]} "
                    f"edge points")
-        elif gap[d] > p.max_gap_deg:
+        elif gapped[d]:
             why = f"edge incomplete (partly occluded): a {gap[d]:.0f} deg stretch of its edge is missing"
-        elif not np.all(np.isfinite(xy[d])) or not np.all(np.isfinite(ratio[d])):
+        elif no_fit[d]:
             why = "no ellipse fits the edge points"
-        elif np.any(np.abs(ratio[d] - 1) > p.radius_tol):
+        else:
             why = (f"ellipse disagrees with the board model: radii {ratio[d][0]:.3f}, {ratio[d][1]:.3f} "
                    f"of the design radius")
-        reasons.append(why)
-        ok[d] = not why
+        reasons[d] = why
     ds = DotSet(model.ij[idx].copy(), xy, sigma, xy_e, ratio, n_used, nanmedian_rows(contrast)
                 if D else np.zeros(0))
     return ds, ok, reasons

@@ -3,10 +3,11 @@ thread, as in a worker), no profiler (issue 22).
 
 ``python bench/marks_phases.py SESSION [N] [--tree DIR]`` (``DIR``: the checkout to measure,
 default this one; the session needs a full run first) reruns ``detect_marks`` alone N times
-(default 2) with ``LUNAPIPE_WORKERS=1`` and prints one JSON object: per task kind (``cali_quick``: a calibration image's first look;
-``regi_markers``: a registration image's first look; ``cali_full`` / ``regi_full``: the pass with
-the refitted cameras, which writes) its CPU seconds in total and in decode, digest, gray, ArUco
-(``find_markers``), detection and writing (CSV + overlay), the least of the N runs.
+(default 2) with ``LUNAPIPE_WORKERS=1`` and prints one JSON object: per task kind
+(``cali_quick``: a calibration image's first look; ``regi_markers``: a registration image's first
+look; ``cali_full`` / ``regi_full``: the pass with the refitted cameras, which writes) its CPU
+seconds in total and in decode, digest, gray, ArUco (``find_markers``), detection and writing
+(CSV + overlay), the least of the N runs.
 """
 from __future__ import annotations
 

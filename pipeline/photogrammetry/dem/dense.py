@@ -574,7 +574,8 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
 
 
 def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iterations: int = 2,
-                    sigma_px: float = 2.0, max_step_px: float = 0.5, x0: int = 0) -> np.ndarray:
+                    sigma_px: float = 2.0, max_step_px: float = 0.5, x0: int = 0,
+                    threads: int | None = None) -> np.ndarray:
     """Sub-pixel refinement of a disparity map by windowed Gauss–Newton (1-D Lucas–Kanade).
 
     SGBM's parabola interpolation of the aggregated cost locks disparities towards whole
@@ -599,6 +600,10 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     x0 : int
         Column of ``right`` that ``left``'s first column is (``left`` and ``disp`` a crop of the
         columns ``x0 … x0 + W − 1``).
+    threads : int or None
+        Strips of rows refined on this many threads, each with the rows its windows reach around it
+        (the Gaussian's radius times ``iterations``), so every row is refined as in one piece (the
+        same values); None: :func:`pipeline.common.workers.worker_count`.
 
     Returns
     -------
@@ -606,6 +611,32 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     """
     if iterations <= 0:
         return disp
+    from pipeline.common.workers import worker_count
+
+    H = disp.shape[0]
+    n = worker_count(2) if threads is None else max(1, int(threads))
+    reach = (int(round(8 * sigma_px + 1)) | 1) // 2 * int(iterations) + 2     # OpenCV's float kernel radius
+    if n > 1 and H >= 4 * reach * n:
+        from concurrent.futures import ThreadPoolExecutor
+
+        out = np.empty(disp.shape, np.float32)
+        edges = np.linspace(0, H, n + 1).astype(int)
+
+        def strip(i: int) -> None:
+            r0, r1 = int(edges[i]), int(edges[i + 1])
+            a0, a1 = max(0, r0 - reach), min(H, r1 + reach)
+            out[r0:r1] = _refine(left[a0:a1], right[a0:a1], disp[a0:a1], iterations, sigma_px, max_step_px,
+                                 x0)[r0 - a0:r1 - a0]
+
+        with ThreadPoolExecutor(n) as ex:
+            list(ex.map(strip, range(n)))
+        return out
+    return _refine(left, right, disp, iterations, sigma_px, max_step_px, x0)
+
+
+def _refine(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iterations: int, sigma_px: float,
+            max_step_px: float, x0: int) -> np.ndarray:
+    """:func:`refine_subpixel` of one piece of rows."""
     H, W = disp.shape
     L = np.asarray(left, np.float32)
     R = np.asarray(right, np.float32)
@@ -725,8 +756,20 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     """
     n_disp = int(16 * np.ceil(n_disp / 16))
     bands = bands or DisparityBands.whole(left.shape[0], d_min, n_disp)
-    dl = left_disparity(left, right, bands, params)
-    dr = right_disparity(left, right, bands, n_disp, params)
+    # the right-reference pass on a thread beside the left one's bands (OpenCV releases the GIL): the
+    # cores stay busy while the last left bands finish
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.common.workers import worker_count
+
+    if worker_count(2) > 1:
+        with ThreadPoolExecutor(1) as ex:
+            right_pass = ex.submit(right_disparity, left, right, bands, n_disp, params)
+            dl = left_disparity(left, right, bands, params)
+            dr = right_pass.result()
+    else:
+        dl = left_disparity(left, right, bands, params)
+        dr = right_disparity(left, right, bands, n_disp, params)
     rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
     if bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]:
         left_f, right_f = (None if a is None else a[rows] for a in (left_f, right_f))

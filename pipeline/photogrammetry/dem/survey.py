@@ -90,7 +90,9 @@ from pipeline.photogrammetry.dem.sigma import (
 )
 from pipeline.photogrammetry.dem.texture import (
     EpipolarTexture,
+    NoiseModel,
     signal_significance,
+    survey_noise,
     survey_texture,
     texture_bound,
 )
@@ -397,13 +399,36 @@ def pixel_footprint_mm(rect: Rectification, disp: np.ndarray) -> np.ndarray:
     return rect.baseline_mm / np.asarray(disp, float)
 
 
+def pixel_outliers(disp: np.ndarray, params: DemParams) -> tuple[np.ndarray | None, np.ndarray]:
+    """The disparity map's own outlier masks ((H, W) bool each): the local-plane test's
+    (:func:`pipeline.photogrammetry.dem.outliers.disparity_plane_outliers`; None unless
+    ``params.outlier_test`` is ``"plane"``) and the near sides of depth steps
+    (:func:`pipeline.photogrammetry.dem.outliers.step_edge_pixels`), the latter on a thread beside
+    the former when there are two workers (both judge the same map: the same masks)."""
+    def plane() -> np.ndarray | None:
+        if params.outlier_test != "plane":
+            return None
+        return disparity_plane_outliers(disp, params.outlier_window_px, params.outlier_k, params.outlier_floor_px)
+
+    def edges() -> np.ndarray:
+        return step_edge_pixels(disp, params.step_margin_px, params.step_px, params.step_reach_px)
+
+    if worker_count(2) > 1:
+        with ThreadPoolExecutor(1) as ex:
+            edge = ex.submit(edges)
+            return plane(), edge.result()
+    return plane(), edges()
+
+
 def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.ndarray, disp: np.ndarray,
-                     rect: Rectification, params: DemParams, mp: MatchParams
+                     rect: Rectification, params: DemParams, mp: MatchParams,
+                     masks: tuple[np.ndarray | None, np.ndarray] | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
     """The outlier test of :class:`DemParams` (``outlier_test``: the local-plane test on the
     disparity map, or open3d's statistical outlier removal on the points near the grid with its
     voxel edge in pixel footprints), the near sides of depth steps, then a second speckle
-    pass on the disparity map (islands cut loose from wrong-match blobs).
+    pass on the disparity map (islands cut loose from wrong-match blobs). ``masks``: the
+    :func:`pixel_outliers` of ``disp`` when already computed (beside the points' triangulation).
 
     Returns
     -------
@@ -417,16 +442,16 @@ def _reject_outliers(grid: DemGrid, P: np.ndarray, rows: np.ndarray, cols: np.nd
     inside = (P[:, 0] >= x0) & (P[:, 0] < x1) & (P[:, 1] >= y0) & (P[:, 1] < y1)
     bad = np.zeros(len(P), bool)
     voxel = float("nan")
-    if params.outlier_test == "plane":
-        bad = disparity_plane_outliers(disp, params.outlier_window_px, params.outlier_k,
-                                       params.outlier_floor_px)[rows, cols]
+    plane_bad, edge_px = masks if masks is not None else pixel_outliers(disp, params)
+    if plane_bad is not None:
+        bad = plane_bad[rows, cols]
     else:
         mg = 10 * grid.cell_mm     # the filter sees a margin, so the grid's edge is no cloud edge
         near = (P[:, 0] >= x0 - mg) & (P[:, 0] < x1 + mg) & (P[:, 1] >= y0 - mg) & (P[:, 1] < y1 + mg)
         if np.any(near):
             voxel = params.outlier_voxel_px * float(np.median(pixel_footprint_mm(rect, disp[rows[near], cols[near]])))
             bad[near] = voxel_outliers(P[near], voxel, params.outlier_neighbors, params.outlier_std)
-    edge = step_edge_pixels(disp, params.step_margin_px, params.step_px, params.step_reach_px)[rows, cols]
+    edge = edge_px[rows, cols]
     bad |= edge
     disp = disp.copy()
     disp[rows[bad], cols[bad]] = np.nan
@@ -531,7 +556,8 @@ def _shadow_cells(grid: DemGrid, z: np.ndarray, shadow: np.ndarray, rect: Rectif
 
 def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
                disp: np.ndarray, rect: Rectification, oskm_to_rect: Transform, scale_px: float,
-               texture_sigma_px: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
+               texture_sigma_px: np.ndarray | None = None, sd_measured: np.ndarray | None = None
+               ) -> tuple[np.ndarray, dict[str, float]]:
     """Per-cell height σ (mm) by the model of :mod:`pipeline.photogrammetry.dem.sigma`: the
     disparity's local precision (measured on the disparity map at the scale ``scale_px``, and at
     least the precision that the image's texture and noise allow, ``texture_sigma_px``:
@@ -539,7 +565,8 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     the height's geometric sensitivity to disparity (range, depth, baseline, the ray against
     the DEM's own surface normal), the standard error of the point mean where that is the
     height (their spread, and the slope times their centroid's distance from the centre), and for
-    filled cells the σ and relief of the measured cells around them.
+    filled cells the σ and relief of the measured cells around them. ``sd_measured``: the
+    :func:`disparity_sigma_map` of ``disp`` at ``scale_px`` when already computed (on another thread).
 
     Returns
     -------
@@ -552,7 +579,8 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     zm = np.where(measured, z, np.nan)
     gx, gy = surface_gradient(zm, grid.cell_mm)
     s_h = height_per_disparity(grid, zm, gx, gy, rect, oskm_to_rect, slope_standard_error(zm, grid.cell_mm))
-    sd_measured = disparity_sigma_map(disp, scale_px)
+    if sd_measured is None:
+        sd_measured = disparity_sigma_map(disp, scale_px)
     sd = sample_at_cells(grid, zm, disparity_precision(sd_measured, texture_sigma_px), rect, oskm_to_rect)
     sigma = measured_sigma(s_h, sd, cells, point_mean, np.hypot(gx, gy), grid.cell_mm)
     own = measured & np.isfinite(sigma)
@@ -625,12 +653,23 @@ def texture_support(tex: EpipolarTexture, mp: MatchParams, min_z: float | None) 
 
 
 def _start(pool: ThreadPoolExecutor | None, fn: Callable[..., T], *args: Any) -> Future[T]:
-    """``fn(*args)`` on ``pool``'s thread, or at once in this one when there is no pool."""
+    """``fn(*args)`` on ``pool``'s thread, or at once in this one when there is no pool (an exception
+    then kept in the future too: either way it is raised where the result is asked for)."""
     if pool is not None:
         return pool.submit(fn, *args)
     done: Future[T] = Future()
-    done.set_result(fn(*args))
+    try:
+        done.set_result(fn(*args))
+    except Exception as exc:     # noqa: BLE001 — re-raised by done.result(), as a pool's future does
+        done.set_exception(exc)
     return done
+
+
+def _texture_bound(noise: Future[tuple[NoiseModel, NoiseModel]], left_img: np.ndarray, right_img: np.ndarray,
+                   L: np.ndarray, rect: Rectification, valid: np.ndarray, window_px: float,
+                   early: tuple[EpipolarTexture, dict[str, float]] | None) -> tuple[np.ndarray, dict[str, float]]:
+    """:func:`texture_bound` with the noise models of ``noise`` (a future: its failure raised here)."""
+    return texture_bound(left_img, right_img, L, rect, valid, window_px, early, noise.result())
 
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
@@ -652,9 +691,11 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     params : DemParams
     match_params : MatchParams or None
     parallel_texture : bool
-        Estimate the image texture and its bound on the disparity on a second thread beside the
-        outlier test, the heights and the occlusion test (the same result; with one worker,
-        :func:`pipeline.common.workers.worker_count`, in this thread).
+        Run the work that the matching and the heights do not wait for on a second thread: the
+        raw images' noise models and the shadow mask beside the range pass, the image texture and
+        its bound on the disparity beside the outlier test, the disparity's scatter map (the σ map's
+        :func:`disparity_sigma_map`) beside the heights and the occlusion test (the same result;
+        with one worker, :func:`pipeline.common.workers.worker_count`, in this thread).
     rect : Rectification or None
         The rig's rectification (:func:`pipeline.photogrammetry.dem.dense.stereo_rectify` of
         ``rig``, maps included), computed when None.
@@ -673,11 +714,31 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         timings[name] = round(t1 - t0, 3)
         t0 = t1
 
+    # the work nothing waits for at once on a second thread (OpenCV and numpy release the GIL); a
+    # failure there (an image without unclipped pixels for its noise) is raised where the result is
+    # used, so the refusals come in the order they did
+    pool = ThreadPoolExecutor(max_workers=1) if parallel_texture and worker_count(2) > 1 else None
+    try:
+        return _build_survey_dem(left_img, right_img, rig, osk_to_oskm, grid, params, mp, rect, pool, timings, lap)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+
+def _build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
+                      grid: DemGrid | None, params: DemParams, mp: MatchParams, rect: Rectification | None,
+                      pool: ThreadPoolExecutor | None, timings: dict[str, float],
+                      lap: Callable[[str], None]) -> SurveyDem:
+    """:func:`build_survey_dem`'s body, ``pool`` its second thread (None: all in this one)."""
+    noise = _start(pool, survey_noise, left_img, right_img)
     rect = rect if rect is not None else stereo_rectify(rig.left, rig.right, rig.left_to_right)
     L = rectify_image(np.asarray(left_img, np.float32), rect.maps_left)
     R = rectify_image(np.asarray(right_img, np.float32), rect.maps_right)
     cov_l = rectified_coverage(rect.maps_left, rig.left)
     cov_r = rectified_coverage(rect.maps_right, rig.right)
+    # the shadows against the median of the whole imaged surface (cut to the rows and columns that
+    # see the grid below)
+    shadow_full = _start(pool, shadow_mask, L, cov_l, params.shadow_ratio)
     # the matcher and the refinement compare intensities: a right camera whose brightness scale
     # is not the left one's is put on it (the noise models keep the images as taken)
     curve = tone_curve(R, L, cov_r, cov_l)
@@ -690,13 +751,10 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     lap("rectify")
 
     d_min, n_disp, bands, (r0, r1), (c0, c1) = scene_disparity_bands(Lm, Rm, rect, oskm_to_rect, grid, params, mp)
-    # the shadows against the median of the whole imaged surface; then only the rows and columns
-    # that see the grid
     win = (slice(r0, r1), slice(c0, c1))
-    shadow = shadow_mask(L, cov_l, params.shadow_ratio)[win]
     full_rect, full_shape, n_coverage = rect, L.shape, int(cov_l.sum())
     lap("range")
-    early = survey_texture(left_img, right_img, L[win], rect.window(r0, r1, c0, c1)) \
+    early = survey_texture(left_img, right_img, L[win], rect.window(r0, r1, c0, c1), noise.result()) \
         if params.min_signal_z is not None else None
     supported = np.ones(L.shape, bool)
     if early is not None:
@@ -708,21 +766,30 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     L, cov_l = L[win], cov_l[win]
     disp = np.where(cov_l, m.disparity, np.nan).astype(np.float32)
     lap("match")
-    # the texture's bound on the disparity on a thread beside the outlier test, the heights and the
-    # occlusion test (OpenCV and numpy release the GIL; it needs only the matched pixels)
-    pool = ThreadPoolExecutor(max_workers=1) if parallel_texture and worker_count(2) > 1 else None
-    texture = _start(pool, texture_bound, left_img, right_img, L, rect, np.isfinite(m.disparity),
+    # the texture's bound on the disparity on the second thread beside the outlier test, the heights
+    # and the occlusion test (it needs only the matched pixels)
+    texture = _start(pool, _texture_bound, noise, left_img, right_img, L, rect, np.isfinite(m.disparity),
                      refinement_window_px(mp), early)
     lap("texture")
 
-    rows, cols, P = _oskm_points(rect, disp, oskm_to_rect.inverse())
-    given = grid is not None
-    if grid is None:
-        if len(P) < 100:
-            raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
-        grid = grid_from_points(P, params.cell_mm)
-    lap("triangulate")
-    disp, keep, bad, voxel_mm, edge = _reject_outliers(grid, P, rows, cols, disp, rect, params, mp)
+    # the disparity map's outlier tests on threads beside the points' triangulation (both read disp)
+    side = ThreadPoolExecutor(max_workers=1) if worker_count(2) > 1 else None
+    try:
+        masks = _start(side, pixel_outliers, disp, params)
+        rows, cols, P = _oskm_points(rect, disp, oskm_to_rect.inverse())
+        given = grid is not None
+        if grid is None:
+            if len(P) < 100:
+                raise StageFailure("survey/left.png", "too few matched pixels to find the area both cameras see")
+            grid = grid_from_points(P, params.cell_mm)
+        lap("triangulate")
+        pixel_masks = masks.result()
+    finally:
+        if side is not None:
+            side.shutdown(wait=False)     # idle once the masks are in (or a refusal: not waited for)
+    disp, keep, bad, voxel_mm, edge = _reject_outliers(grid, P, rows, cols, disp, rect, params, mp, pixel_masks)
+    # the disparity map is final: its scatter map for the σ on the second thread beside the heights
+    scatter = _start(pool, disparity_sigma_map, disp, sigma_scale_px(mp))
     lap("outliers")
 
     cells = bin_points(grid, P[keep])
@@ -751,12 +818,10 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
     flags[filled] |= FLAG_FILLED
     lap("occlusion_fill")
 
-    flags[_shadow_cells(grid, z, shadow, rect, oskm_to_rect)] |= FLAG_SHADOW
+    flags[_shadow_cells(grid, z, shadow_full.result()[win], rect, oskm_to_rect)] |= FLAG_SHADOW
     bound, noise_stats = texture.result()
-    if pool is not None:
-        pool.shutdown()
     sigma, sigma_stats = _sigma_map(grid, z, cells, ch.point_mean, filled, disp, rect, oskm_to_rect,
-                                    sigma_scale_px(mp), bound)
+                                    sigma_scale_px(mp), bound, scatter.result())
     lap("flags_sigma")
 
     stats = {

@@ -296,11 +296,30 @@ def disparity_bound(tex: EpipolarTexture, valid: np.ndarray, window_px: float) -
     return np.where(w1 > 1e-3, out, np.nan).astype(np.float32)
 
 
-def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification
+def survey_noise(left_img: np.ndarray, right_img: np.ndarray) -> tuple[NoiseModel, NoiseModel]:
+    """The raw survey images' noise models (:func:`estimate_noise`), left and right.
+
+    Raises
+    ------
+    StageFailure
+        An image with too few unclipped pixels to estimate its noise from.
+    """
+    models = []
+    for rel, img in (("survey/left.png", left_img), ("survey/right.png", right_img)):
+        try:
+            models.append(estimate_noise(img))
+        except ValueError as exc:
+            raise StageFailure(rel, str(exc)) from None
+    return models[0], models[1]
+
+
+def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification,
+                   noise: tuple[NoiseModel, NoiseModel] | None = None
                    ) -> tuple[EpipolarTexture, dict[str, float]]:
     """The rectified left image's epipolar texture against the noise of the raw survey images
     (:func:`pipeline.photogrammetry.dem.texture.estimate_noise`,
-    :func:`~pipeline.photogrammetry.dem.texture.epipolar_texture`).
+    :func:`~pipeline.photogrammetry.dem.texture.epipolar_texture`); ``noise``: the images' noise models
+    when already estimated (:func:`survey_noise`).
 
     Returns
     -------
@@ -314,13 +333,7 @@ def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, r
     StageFailure
         An image with too few unclipped pixels to estimate its noise from.
     """
-    models = []
-    for rel, img in (("survey/left.png", left_img), ("survey/right.png", right_img)):
-        try:
-            models.append(estimate_noise(img))
-        except ValueError as exc:
-            raise StageFailure(rel, str(exc)) from None
-    nl, nr = models
+    nl, nr = noise if noise is not None else survey_noise(left_img, right_img)
     tex = epipolar_texture(L, rect.maps_left, nl, nr)
     half = float(np.sqrt(nl.variance(np.array(0.5))) * 255)
     return tex, {"noise_a_left": nl.a, "noise_b_left": nl.b, "noise_a_right": nr.a, "noise_b_right": nr.b,
@@ -329,15 +342,18 @@ def survey_texture(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, r
 
 def texture_bound(left_img: np.ndarray, right_img: np.ndarray, L: np.ndarray, rect: Rectification,
                   valid: np.ndarray, window_px: float,
-                  texture: tuple[EpipolarTexture, dict[str, float]] | None = None
+                  texture: tuple[EpipolarTexture, dict[str, float]] | None = None,
+                  noise: tuple[NoiseModel, NoiseModel] | None = None
                   ) -> tuple[np.ndarray, dict[str, float]]:
     """(H, W) the disparity's σ bound from the texture (:func:`disparity_bound` over the
     ``valid`` pixels of the rectified left image ``L``, window ``window_px``) and the noise
-    models' figures (:func:`survey_texture`, computed unless ``texture`` gives them)."""
-    tex, stats = texture if texture is not None else survey_texture(left_img, right_img, L, rect)
+    models' figures (:func:`survey_texture`, computed unless ``texture`` gives them; the noise models
+    from ``noise`` when given)."""
+    tex, stats = texture if texture is not None else survey_texture(left_img, right_img, L, rect, noise)
     return disparity_bound(tex, valid, window_px), stats
 
 
 __all__ = ["CHI2_1_MEDIAN", "IMMERKAER", "SAMPLES", "EpipolarTexture", "NoiseModel", "disparity_bound",
-           "epipolar_texture", "estimate_noise", "interpolated_noise_factors", "signal_significance", "survey_texture",
+           "epipolar_texture", "estimate_noise", "interpolated_noise_factors", "signal_significance", "survey_noise",
+           "survey_texture",
            "texture_bound"]

@@ -9,7 +9,8 @@ checkouts, run it once with each). Each repeat times, in this order and in this 
 ``cv2.StereoSGBM`` (256 disparities, 3-way, as ``bench/speed_session.py``'s ``sgbm``) on the pair
 rectified with the run's orientation, the stage ``build_dem``, then ``map_placement``; CPU seconds
 (every thread of the process) and wall seconds. The machine may be shared: the ratios to SGBM are
-taken per repeat, and the medians printed, with the process's peak RSS. Prints one JSON object.
+taken per repeat, and their medians and least values ("best", each figure's own least) printed,
+with the process's peak RSS. Prints one JSON object.
 """
 from __future__ import annotations
 
@@ -84,7 +85,9 @@ def main() -> None:
                          "map_placement_cpu_s": pc, "map_placement_wall_s": pw,
                          "build_dem_vs_sgbm_cpu": dc / sc, "build_dem_vs_sgbm_wall": dw / sw})
     med = {k: round(statistics.median(r[k] for r in rows), 3) for k in rows[0]}
+    best = {k: round(min(r[k] for r in rows), 3) for k in rows[0]}
     print(json.dumps({"session": S.name, "pair": f"{L.shape[1]}x{L.shape[0]}", "repeats": a.repeats, "median": med,
+                      "best": best,
                       "runs": [{k: round(v, 3) for k, v in r.items()} for r in rows],
                       "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}, indent=1))
 

@@ -265,8 +265,10 @@ of a 2048² pair took 0.29 s (``np.quantile`` at 1024 levels; 0.06 s on the samp
 
 def _quantiles(values: np.ndarray, q: np.ndarray) -> np.ndarray:
     """``np.quantile`` of every k-th of ``values`` (at most about :data:`TONE_SAMPLES` of them) at
-    ``q``. (len(q),) float64."""
-    return np.quantile(values[::max(1, values.size // TONE_SAMPLES)], q)
+    ``q``. (len(q),) float64. The sample is sorted first: the same order statistics, so the same
+    values, but ``np.quantile``'s partition at a thousand levels of an unsorted sample took 36 ms
+    of a 2048² pair's 2^19, sort and quantiles of the sorted one 11 ms."""
+    return np.quantile(np.sort(values[::max(1, values.size // TONE_SAMPLES)]), q)
 
 
 def tone_curve(img: np.ndarray, ref: np.ndarray, img_valid: np.ndarray, ref_valid: np.ndarray,

@@ -562,11 +562,11 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
     xr = np.arange(x0, x0 + W, dtype=np.float32)[None, :] - np.nan_to_num(disp_left, nan=-1e6)
     xi = np.rint(xr).astype(np.int64)
     inside = (xi >= 0) & (xi < disp_right.shape[1])
-    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    # each row's matched column gathered along the row (clipped into the image; the rest masked)
+    xc = np.clip(xi, 0, disp_right.shape[1] - 1)
     if right_valid is not None:
-        inside[inside] = right_valid[rows[inside], xi[inside]]
-    matched = np.full((H, W), np.nan, np.float32)
-    matched[inside] = disp_right[rows[inside], xi[inside]]
+        inside &= np.take_along_axis(right_valid, xc, axis=1)
+    matched = np.where(inside, np.take_along_axis(disp_right, xc, axis=1), np.float32(np.nan)).astype(np.float32)
     diff = disp_left - matched
     have = np.isfinite(disp_left)
     keep = have & (np.abs(diff) <= tol_px)

@@ -251,6 +251,27 @@ def test_refinement_removes_pixel_locking(frac):
     assert abs(np.nanmean(ref[win]) - (20 + frac)) <= 0.05
 
 
+def test_refinement_in_strips_is_the_refinement_in_one_piece():
+    """The refinement's row strips on threads (each with its windows' reach around it) give every
+    pixel the value one piece gives, bit for bit, on a slanted, holed disparity map; and it still
+    refines (mean error at true disparities ≤ 0.05 px from a start 0.3 px off)."""
+    rng = np.random.default_rng(5)
+    H, W = 480, 420
+    right = cv2.GaussianBlur(rng.random((H, W)).astype(np.float32), (0, 0), 1.5)
+    right = (right - right.min()) / (right.max() - right.min())
+    true = (12.0 + 6.0 * np.arange(H, dtype=np.float32)[:, None] / H) * np.ones((1, W - 40), np.float32)
+    xs = np.arange(W - 40, dtype=np.float32)[None, :] + 30.0
+    ys = np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], true.shape)
+    left = cv2.remap(right, np.ascontiguousarray(xs - true), np.ascontiguousarray(ys), cv2.INTER_CUBIC)
+    start = (true + 0.3).astype(np.float32)
+    start[rng.random(start.shape) < 0.05] = np.nan
+    one = refine_subpixel(left, right, start, 2, 2.0, x0=30, threads=1)
+    for n in (2, 3):
+        assert np.array_equal(refine_subpixel(left, right, start, 2, 2.0, x0=30, threads=n), one, equal_nan=True)
+    inner = (slice(20, -20), slice(20, -20))
+    assert abs(float(np.nanmean((one - true)[inner]))) <= 0.05 < abs(float(np.nanmean((start - true)[inner])))
+
+
 def test_left_right_check_classifies_occlusion():
     """A foreground strip hides background from the right camera: those pixels fail the check
     as occluded; agreeing pixels are kept; matches beyond the image are outside."""

@@ -461,9 +461,13 @@ def _banded(fn: Callable[[int, int, int, int], np.ndarray], bands: DisparityBand
 
     if len(bands) == 1:
         return one(0)[1]
+    # the costliest bands first (rows × disparities), so that no thread is left with a long one at
+    # the end; each band is matched alone, so the order changes nothing in the result
+    cost = np.diff(bands.starts) * np.asarray(bands.n_disp)
+    order = sorted(range(len(bands)), key=lambda i: -int(cost[i]))
     with ThreadPoolExecutor(max_workers=worker_count(len(bands))) as pool:
-        parts = list(pool.map(one, range(len(bands))))
-    return np.concatenate([p for _, p in parts], axis=0)
+        parts = dict(zip(order, pool.map(one, order)))
+    return np.concatenate([parts[i][1] for i in range(len(bands))], axis=0)
 
 
 def plain_sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, block_size: int = 3) -> np.ndarray:

@@ -91,10 +91,10 @@ from pipeline.photogrammetry.dem.sigma import (
 from pipeline.photogrammetry.dem.texture import (
     EpipolarTexture,
     NoiseModel,
+    disparity_bound,
     signal_significance,
     survey_noise,
     survey_texture,
-    texture_bound,
 )
 from pipeline.photogrammetry.geometry import Transform
 from pipeline.photogrammetry.rig import Rig
@@ -665,11 +665,18 @@ def _start(pool: ThreadPoolExecutor | None, fn: Callable[..., T], *args: Any) ->
     return done
 
 
-def _texture_bound(noise: Future[tuple[NoiseModel, NoiseModel]], left_img: np.ndarray, right_img: np.ndarray,
-                   L: np.ndarray, rect: Rectification, valid: np.ndarray, window_px: float,
-                   early: tuple[EpipolarTexture, dict[str, float]] | None) -> tuple[np.ndarray, dict[str, float]]:
-    """:func:`texture_bound` with the noise models of ``noise`` (a future: its failure raised here)."""
-    return texture_bound(left_img, right_img, L, rect, valid, window_px, early, noise.result())
+def _survey_texture(noise: Future[tuple[NoiseModel, NoiseModel]], left_img: np.ndarray, right_img: np.ndarray,
+                    L: np.ndarray, rect: Rectification) -> tuple[EpipolarTexture, dict[str, float]]:
+    """:func:`survey_texture` with the noise models of ``noise`` (a future: its failure raised here)."""
+    return survey_texture(left_img, right_img, L, rect, noise.result())
+
+
+def _texture_bound(texture: Future[tuple[EpipolarTexture, dict[str, float]]], valid: np.ndarray, window_px: float
+                   ) -> tuple[np.ndarray, dict[str, float]]:
+    """:func:`texture_bound` of the epipolar texture ``texture`` (a future: its failure raised here):
+    :func:`disparity_bound` over the ``valid`` pixels, and the noise models' figures."""
+    tex, stats = texture.result()
+    return disparity_bound(tex, valid, window_px), stats
 
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
@@ -754,11 +761,14 @@ def _build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk
     win = (slice(r0, r1), slice(c0, c1))
     full_rect, full_shape, n_coverage = rect, L.shape, int(cov_l.sum())
     lap("range")
-    early = survey_texture(left_img, right_img, L[win], rect.window(r0, r1, c0, c1), noise.result()) \
-        if params.min_signal_z is not None else None
+    # the rectified left image's epipolar texture (for the σ map's bound) on the second thread
+    # beside the matching; with the texture test it is needed before (in this thread, as before)
+    early: Future[tuple[EpipolarTexture, dict[str, float]]] = \
+        _start(pool if params.min_signal_z is None else None, _survey_texture, noise, left_img, right_img, L[win],
+               rect.window(r0, r1, c0, c1))
     supported = np.ones(L.shape, bool)
-    if early is not None:
-        supported[win] = texture_support(early[0], mp, params.min_signal_z)
+    if params.min_signal_z is not None:
+        supported[win] = texture_support(early.result()[0], mp, params.min_signal_z)
     # SGBM on the bands of those rows with the rows around them (as when matched alone); the rest
     # on those rows and left columns only (match_stereo crops its inputs to them)
     m = match_stereo(Lm, Rm, d_min, n_disp, mp, L, R, cov_l, cov_r, supported, bands, (c0, c1))
@@ -768,8 +778,7 @@ def _build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk
     lap("match")
     # the texture's bound on the disparity on the second thread beside the outlier test, the heights
     # and the occlusion test (it needs only the matched pixels)
-    texture = _start(pool, _texture_bound, noise, left_img, right_img, L, rect, np.isfinite(m.disparity),
-                     refinement_window_px(mp), early)
+    texture = _start(pool, _texture_bound, early, np.isfinite(m.disparity), refinement_window_px(mp))
     lap("texture")
 
     # the disparity map's outlier tests on threads beside the points' triangulation (both read disp)

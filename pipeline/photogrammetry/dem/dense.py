@@ -265,8 +265,10 @@ of a 2048² pair took 0.29 s (``np.quantile`` at 1024 levels; 0.06 s on the samp
 
 def _quantiles(values: np.ndarray, q: np.ndarray) -> np.ndarray:
     """``np.quantile`` of every k-th of ``values`` (at most about :data:`TONE_SAMPLES` of them) at
-    ``q``. (len(q),) float64."""
-    return np.quantile(values[::max(1, values.size // TONE_SAMPLES)], q)
+    ``q``. (len(q),) float64. The sample is sorted first: the same order statistics, so the same
+    values, but ``np.quantile``'s partition at a thousand levels of an unsorted sample took 36 ms
+    of a 2048² pair's 2^19, sort and quantiles of the sorted one 11 ms."""
+    return np.quantile(np.sort(values[::max(1, values.size // TONE_SAMPLES)]), q)
 
 
 def tone_curve(img: np.ndarray, ref: np.ndarray, img_valid: np.ndarray, ref_valid: np.ndarray,
@@ -459,9 +461,13 @@ def _banded(fn: Callable[[int, int, int, int], np.ndarray], bands: DisparityBand
 
     if len(bands) == 1:
         return one(0)[1]
+    # the costliest bands first (rows × disparities), so that no thread is left with a long one at
+    # the end; each band is matched alone, so the order changes nothing in the result
+    cost = np.diff(bands.starts) * np.asarray(bands.n_disp)
+    order = sorted(range(len(bands)), key=lambda i: -int(cost[i]))
     with ThreadPoolExecutor(max_workers=worker_count(len(bands))) as pool:
-        parts = list(pool.map(one, range(len(bands))))
-    return np.concatenate([p for _, p in parts], axis=0)
+        parts = dict(zip(order, pool.map(one, order)))
+    return np.concatenate([parts[i][1] for i in range(len(bands))], axis=0)
 
 
 def plain_sgbm(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int, block_size: int = 3) -> np.ndarray:
@@ -560,11 +566,11 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
     xr = np.arange(x0, x0 + W, dtype=np.float32)[None, :] - np.nan_to_num(disp_left, nan=-1e6)
     xi = np.rint(xr).astype(np.int64)
     inside = (xi >= 0) & (xi < disp_right.shape[1])
-    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    # each row's matched column gathered along the row (clipped into the image; the rest masked)
+    xc = np.clip(xi, 0, disp_right.shape[1] - 1)
     if right_valid is not None:
-        inside[inside] = right_valid[rows[inside], xi[inside]]
-    matched = np.full((H, W), np.nan, np.float32)
-    matched[inside] = disp_right[rows[inside], xi[inside]]
+        inside &= np.take_along_axis(right_valid, xc, axis=1)
+    matched = np.where(inside, np.take_along_axis(disp_right, xc, axis=1), np.float32(np.nan)).astype(np.float32)
     diff = disp_left - matched
     have = np.isfinite(disp_left)
     keep = have & (np.abs(diff) <= tol_px)
@@ -574,7 +580,8 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray, tol_px: floa
 
 
 def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iterations: int = 2,
-                    sigma_px: float = 2.0, max_step_px: float = 0.5, x0: int = 0) -> np.ndarray:
+                    sigma_px: float = 2.0, max_step_px: float = 0.5, x0: int = 0,
+                    threads: int | None = None) -> np.ndarray:
     """Sub-pixel refinement of a disparity map by windowed Gauss–Newton (1-D Lucas–Kanade).
 
     SGBM's parabola interpolation of the aggregated cost locks disparities towards whole
@@ -599,6 +606,10 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     x0 : int
         Column of ``right`` that ``left``'s first column is (``left`` and ``disp`` a crop of the
         columns ``x0 … x0 + W − 1``).
+    threads : int or None
+        Strips of rows refined on this many threads, each with the rows its windows reach around it
+        (the Gaussian's radius times ``iterations``), so every row is refined as in one piece (the
+        same values); None: :func:`pipeline.common.workers.worker_count`.
 
     Returns
     -------
@@ -606,6 +617,32 @@ def refine_subpixel(left: np.ndarray, right: np.ndarray, disp: np.ndarray, itera
     """
     if iterations <= 0:
         return disp
+    from pipeline.common.workers import worker_count
+
+    H = disp.shape[0]
+    n = worker_count(2) if threads is None else max(1, int(threads))
+    reach = (int(round(8 * sigma_px + 1)) | 1) // 2 * int(iterations) + 2     # OpenCV's float kernel radius
+    if n > 1 and H >= 4 * reach * n:
+        from concurrent.futures import ThreadPoolExecutor
+
+        out = np.empty(disp.shape, np.float32)
+        edges = np.linspace(0, H, n + 1).astype(int)
+
+        def strip(i: int) -> None:
+            r0, r1 = int(edges[i]), int(edges[i + 1])
+            a0, a1 = max(0, r0 - reach), min(H, r1 + reach)
+            out[r0:r1] = _refine(left[a0:a1], right[a0:a1], disp[a0:a1], iterations, sigma_px, max_step_px,
+                                 x0)[r0 - a0:r1 - a0]
+
+        with ThreadPoolExecutor(n) as ex:
+            list(ex.map(strip, range(n)))
+        return out
+    return _refine(left, right, disp, iterations, sigma_px, max_step_px, x0)
+
+
+def _refine(left: np.ndarray, right: np.ndarray, disp: np.ndarray, iterations: int, sigma_px: float,
+            max_step_px: float, x0: int) -> np.ndarray:
+    """:func:`refine_subpixel` of one piece of rows."""
     H, W = disp.shape
     L = np.asarray(left, np.float32)
     R = np.asarray(right, np.float32)
@@ -725,8 +762,20 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     """
     n_disp = int(16 * np.ceil(n_disp / 16))
     bands = bands or DisparityBands.whole(left.shape[0], d_min, n_disp)
-    dl = left_disparity(left, right, bands, params)
-    dr = right_disparity(left, right, bands, n_disp, params)
+    # the right-reference pass on a thread beside the left one's bands (OpenCV releases the GIL): the
+    # cores stay busy while the last left bands finish
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.common.workers import worker_count
+
+    if worker_count(2) > 1:
+        with ThreadPoolExecutor(1) as ex:
+            right_pass = ex.submit(right_disparity, left, right, bands, n_disp, params)
+            dl = left_disparity(left, right, bands, params)
+            dr = right_pass.result()
+    else:
+        dl = left_disparity(left, right, bands, params)
+        dr = right_disparity(left, right, bands, n_disp, params)
     rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
     if bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]:
         left_f, right_f = (None if a is None else a[rows] for a in (left_f, right_f))

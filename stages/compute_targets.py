@@ -33,7 +33,7 @@ from pipeline.photogrammetry.targets import (
     DemGridInfo,
     command_for_point,
     dem_height,
-    dem_pick_chain,
+    dem_picks_chain,
     dem_slope,
     epipolar_residual_px,
     frames_of,
@@ -212,6 +212,7 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
     if "dem" in ctx.inputs and "dem_meta" in ctx.inputs:
         dem, info, sig_img = _read_dem(ctx)
     inv = reg.osk_to_oskm.inverse()
+    solved: list[tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray, float]] = []
     for dp in dpicks:
         base = {"source": "dem", "x_oskm_picked": dp.x_oskm, "y_oskm_picked": dp.y_oskm}
         if dem is None:
@@ -242,21 +243,28 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
         entry = {**base, **fr, "cov_oskm": np.diag(np.array([0.0, 0.0, sz ** 2])), "sigma_mm": sz, "dem_sigma_mm": sz,
                  "command": cmd.to_json(), "reachable": ok, "placement_cov_oskm": None, "placement_sigma_mm": None,
                  "placement_radius_3sigma_mm": None}
-        f = dem_pick_chain(x, X_osk, rig, reg, dem_slope(dem, info, xc, yc), s0, dr0)
-        _, pc = chain_covariance(f, rig, reg, np.zeros(1), np.array([[sz ** 2]]), state)
-        a = slice(1, 4)
-        cz = float(pc.total[0, 0])
-        assert pc.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
+        if why:
+            entry["reason"] = why
+        out[dp.id] = entry
+        solved.append((entry, x, X_osk, dem_slope(dem, info, xc, yc), sz))
+    if not solved:
+        return out
+    # the picks propagated together (dem_picks_chain): each pick's block is its own propagation
+    f = dem_picks_chain(np.array([q[1] for q in solved]), np.array([q[2] for q in solved]), rig, reg,
+                        np.array([q[3] for q in solved]), s0, dr0)
+    szs = np.array([q[4] for q in solved])
+    _, pc = chain_covariance(f, rig, reg, np.zeros(len(solved)), np.diag(szs ** 2), state)
+    assert pc.reg_fixed is not None     # chain_covariance always splits the fixed radial terms off
+    for i, (entry, *_rest) in enumerate(solved):
+        a, zi = slice(4 * i + 1, 4 * i + 4), 4 * i
+        cz = float(pc.total[zi, zi])
         entry.update(cov_oskm=np.diag(np.array([0.0, 0.0, cz])), sigma_mm=math.sqrt(cz),
-                     cov_parts_oskm={k: np.diag(np.array([0.0, 0.0, float(v[0, 0])])) for k, v in
+                     cov_parts_oskm={k: np.diag(np.array([0.0, 0.0, float(v[zi, zi])])) for k, v in
                                      (("rig", pc.rig), ("registration", pc.reg - pc.reg_fixed),
                                       ("fixed_radial_terms", pc.reg_fixed), ("dem", pc.meas))},
                      placement_cov_oskm=pc.total[a, a], placement_sigma_mm=radius_sigma(pc.total[a, a]),
                      placement_radius_3sigma_mm=3.0 * radius_sigma(pc.total[a, a]))
-        if why:
-            entry["reason"] = why
         entry["raw"] = {k: entry[k] for k in ("xyz_bsk", "xyz_osk", "xyz_oskm", "cov_oskm", "command")}
-        out[dp.id] = entry
     return out
 
 

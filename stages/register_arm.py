@@ -32,6 +32,7 @@ from pipeline.photogrammetry.registration import (
     design_from_manifest,
     fit_osk_to_oskm,
     fit_setting_aside,
+    gzu_of_poses,
     load_pose_marks,
     marks_rejection,
     marks_scale,
@@ -171,10 +172,8 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
     for k, (h, ends) in enumerate(zip(steps, secants)):
         if ends is None:
             continue
-        fits = []
-        for r2 in ends:
-            g2 = np.array([measure_pose(pm, design, r2, with_cov=False).gzu_osk for pm in poses])
-            fits.append(fit_osk_to_oskm(g2, covs, cmds, base.choice, params.arm_sigma_mm))
+        fits = [fit_osk_to_oskm(gzu_of_poses(poses, design, r2), covs, cmds, base.choice, params.arm_sigma_mm,
+                                start=base) for r2 in ends]
         G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
     return G
 

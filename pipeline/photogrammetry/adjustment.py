@@ -317,7 +317,7 @@ def _skew3(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
-def _exp_jacobian(w: np.ndarray) -> np.ndarray:
+def exp_jacobian(w: np.ndarray) -> np.ndarray:
     """The left Jacobian of :func:`_rodrigues` (3, 3): ``d exp([w]×) = [J dw]× exp([w]×)``
     (series near zero, where :func:`_rodrigues` takes its series too)."""
     w = np.asarray(w, float)
@@ -329,7 +329,7 @@ def _exp_jacobian(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + (1 - np.cos(th)) / th2 * K + (th - np.sin(th)) / (th2 * th) * K @ K
 
 
-def _pixel_derivatives(Xc: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+def pixel_derivatives(Xc: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Derivatives of :meth:`Camera.project_cam` at points Xc (N, 3): d pixel / d Xc (N, 2, 3) and
     d pixel / d (fx, fy, cx, cy, k1, k2, p1, p2, k3) (N, 2, 9)."""
     k1, k2, p1, p2, k3 = cam.dist
@@ -368,8 +368,8 @@ def jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> scipy.sparse.csr_
 def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray:
     """Jacobian (2N, P) of :func:`residuals`, analytic: per image, the chain position → OSK → BSK →
     camera → pixel differentiated in closed form (rotation increments through the left Jacobian of
-    the exponential map, :func:`_exp_jacobian`; the Brown model's derivatives,
-    :func:`_pixel_derivatives`). The central differences it replaced (each parameter moved by
+    the exponential map, :func:`exp_jacobian`; the Brown model's derivatives,
+    :func:`pixel_derivatives`). The central differences it replaced (each parameter moved by
     :func:`_steps`) agree to 1e-8 of each column's scale, and took 11 ms a call on bench_small
     against 1 ms (issue 22); the problem is small (≈ 2·10³ × 40), where the exact trust-region
     solver converges in a few iterations and the iterative one does not."""
@@ -377,7 +377,7 @@ def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray
     ix = lay.index
     J = np.zeros((2 * len(obs), len(x)))
     Rb, tb = sol.bsk_to_osk.R, sol.bsk_to_osk.t
-    Jb = _exp_jacobian(x[lay.block("bsk_to_osk.r")])
+    Jb = exp_jacobian(x[lay.block("bsk_to_osk.r")])
     cols_b_r, cols_b_t = lay.block("bsk_to_osk.r"), lay.block("bsk_to_osk.t")
     phi, kappa = x[ix["left.phi"]], x[ix["left.kappa"]]
     cp, sp, ck, sk = np.cos(phi), np.sin(phi), np.cos(kappa), np.sin(kappa)
@@ -386,7 +386,7 @@ def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray
     dRy = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
     dRz = np.array([[-sk, -ck, 0.0], [ck, -sk, 0.0], [0.0, 0.0, 0.0]])
     right_r = [ix["right.rx"], ix["right.ry"], ix["right.rz"]]
-    Jr = _exp_jacobian(x[right_r])
+    Jr = exp_jacobian(x[right_r])
     J3 = J.reshape(len(obs), 2, len(x))
     for p, s, idx in _groups(obs):
         position = lay.positions[p]
@@ -397,7 +397,7 @@ def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray
         V = RX + T.t - tb                    # OSK, relative to the BSK origin
         W = V @ Rb - tc                      # BSK, relative to the camera centre
         Xc = W @ Rc                          # camera
-        A, B = _pixel_derivatives(Xc, sol.camera(SIDES[s]))
+        A, B = pixel_derivatives(Xc, sol.camera(SIDES[s]))
         RbRc = Rb @ Rc
         # d Xc / d parameter (rows of points) = source @ M, or a constant row, per pose parameter
         cols: list[int] = []
@@ -419,7 +419,7 @@ def _dense_jacobian(x: np.ndarray, lay: Layout, obs: Observations) -> np.ndarray
         const += [-RbRc[j] for j in range(3)]
         const_cols += cols_b_t
         if position != lay.reference:
-            Jp = _exp_jacobian(x[lay.block(f"{position}_to_osk.r")])
+            Jp = exp_jacobian(x[lay.block(f"{position}_to_osk.r")])
             lin["RX"] += [-_skew3(Jp[:, i]) @ RbRc for i in range(3)]        # (a × RX) Rb Rc
             lin_cols["RX"] += lay.block(f"{position}_to_osk.r")
             const += [RbRc[j] for j in range(3)]

@@ -249,19 +249,19 @@ def _dot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 def _chain_parts_parallel(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
                           dr0: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_chain_parts` on the points split into blocks, one per worker thread (numpy releases the
+    """:func:`chain_parts` on the points split into blocks, one per worker thread (numpy releases the
     GIL; every point's terms are its own, so the blocks give the same values)."""
     n = worker_count(max(1, len(P) // 4000))
     if n == 1:
-        return _chain_parts(P, slope, rig, reg, state, s0, dr0)
+        return chain_parts(P, slope, rig, reg, state, s0, dr0)
     cuts = np.linspace(0, len(P), n + 1).astype(int)
     with ThreadPoolExecutor(n) as pool:
-        parts = list(pool.map(lambda ab: _chain_parts(P[ab[0]:ab[1]], slope[ab[0]:ab[1]], rig, reg, state, s0, dr0),
+        parts = list(pool.map(lambda ab: chain_parts(P[ab[0]:ab[1]], slope[ab[0]:ab[1]], rig, reg, state, s0, dr0),
                               zip(cuts[:-1], cuts[1:])))
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
-def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
+def chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
                  dr0: float) -> tuple[np.ndarray, np.ndarray]:
     """The rig + registration variance of the height and the trace of the placement covariance
     (mm²) of DEM picks at OSKM ``P`` (N, 3) with DEM slopes ``slope`` (N, 2)."""

@@ -31,6 +31,7 @@ from scipy.stats import chi2
 
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_table_csv
+from pipeline.photogrammetry.adjustment import exp_jacobian, pixel_derivatives
 from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig, perturb_rig, rig_state_covariance
@@ -219,6 +220,21 @@ def measure_pose(pm: PoseMarks, design: ArmDesign, rig: Rig, with_cov: bool = Tr
     return PoseGzu(g, cov, X, float(np.sqrt(np.mean(np.sum(fit_res ** 2, axis=1)))), gap_px)
 
 
+def gzu_of_poses(poses: Sequence[PoseMarks], design: ArmDesign, rig: Rig) -> np.ndarray:
+    """GZU centres (n, 3), mm, OSK, of several poses under one rig: :func:`measure_pose`'s
+    ``gzu_osk`` (the same arithmetic: the marks triangulated, fitted with weights 1/σ², the GZU
+    centre carried), every pose's marks triangulated in one call (the rig-Jacobian's 56 rig
+    variants × the poses, issue 22)."""
+    pix = [pose_pixels(pm, design) for pm in poses]
+    X, _ = triangulate_marks(np.concatenate([p for p, _ in pix]), rig)
+    X = X.reshape(len(poses), -1, 3)
+    out = np.empty((len(poses), 3))
+    for i, (_, sg) in enumerate(pix):
+        R, t = fit_rigid(design.marks_pskm, X[i], 1.0 / sg.reshape(-1, 4).mean(axis=1) ** 2)
+        out[i] = R @ design.gzu_center_pskm + t
+    return out
+
+
 def pose_inconsistency(pg: PoseGzu, max_fit_rms_mm: float, max_gap_px: float) -> str | None:
     """Why a measured pose is degenerate or inconsistent with the design mark geometry, or None."""
     if not np.all(np.isfinite(pg.gzu_osk)):
@@ -295,19 +311,43 @@ def _project_marks(X: np.ndarray, rig: Rig) -> np.ndarray:
 def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: Rig, R0: np.ndarray,
                   t0: np.ndarray) -> tuple[float, np.ndarray]:
     """Generalized least-squares PSKM → OSK pose to the marks' pixels (4M,) with covariance
-    (4M, 4M), from (R0, t0): (χ², residuals (4M,) px)."""
+    (4M, 4M), from (R0, t0): (χ², residuals (4M,) px).
+
+    The solver's Jacobian is analytic (:func:`_marks_jacobian`): with scipy's forward differences it
+    took 65 residual calls per adjustment and half of register_arm's time (issue 22)."""
     L = np.linalg.cholesky(cov)
 
+    def marks(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        M = marks_pskm @ (_rotvec_matrix(x[:3]) @ R0).T
+        return M + t0 + x[3:], M
+
     def resid(x: np.ndarray) -> np.ndarray:
-        X = marks_pskm @ (_rotvec_matrix(x[:3]) @ R0).T + t0 + x[3:]
-        return solve_triangular(L, _project_marks(X, rig) - px, lower=True)
+        return solve_triangular(L, _project_marks(marks(x)[0], rig) - px, lower=True)
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        X, M = marks(x)
+        return solve_triangular(L, _marks_jacobian(X, M, x[:3], rig), lower=True)
 
     r0 = resid(np.zeros(6))
     if not np.all(np.isfinite(r0)):            # a mark behind a camera: no test, the pose is degenerate
         return math.inf, np.full(px.shape, np.nan)
-    sol = least_squares(resid, np.zeros(6), method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
+    sol = least_squares(resid, np.zeros(6), jac=jac, method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
     r = resid(sol.x)
     return float(r @ r), L @ r
+
+
+def _marks_jacobian(X: np.ndarray, M: np.ndarray, w: np.ndarray, rig: Rig) -> np.ndarray:
+    """d :func:`_project_marks` / d (rotation vector w (3), translation (3)) (4M, 6) of the marks
+    ``X = exp([w]×) R0 m + t0 + t`` (OSK, (M, 3); ``M`` the rotated design marks ``exp([w]×) R0 m``)."""
+    a = exp_jacobian(w)
+    dX = np.empty((len(X), 3, 6))
+    dX[:, :, :3] = np.cross(a.T[None, :, :], M[:, None, :]).transpose(0, 2, 1)     # a_i × M
+    dX[:, :, 3:] = np.eye(3)
+    out = np.empty((len(X), 4, 6))
+    for k, (cam, T) in enumerate(((rig.left, rig.osk_to_left), (rig.right, rig.osk_to_right))):
+        A, _ = pixel_derivatives(T.apply(X), cam)
+        out[:, 2 * k:2 * k + 2] = A @ (T.R @ dX)
+    return out.reshape(-1, 6)
 
 
 def rig_secants(rig: Rig, steps: np.ndarray) -> list[tuple[Rig, Rig] | None]:
@@ -565,7 +605,8 @@ def choose_radial_terms(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequ
 
 def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
                     choice: RadialChoice, arm_sigma_mm: float = 0.0, max_iter: int = 30,
-                    chi2_level: float = 0.99, prior_sigma: Mapping[str, float] | None = None) -> RegistrationFit:
+                    chi2_level: float = 0.99, prior_sigma: Mapping[str, float] | None = None,
+                    start: RegistrationFit | None = None) -> RegistrationFit:
     """Weighted Gauss–Newton adjustment of OSK → OSKM (and the chosen radial terms).
 
     Parameters
@@ -580,6 +621,10 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     prior_sigma : mapping ``r_scale`` / ``dr_mm`` → σ, optional
         Prior σ of a radial term when it is fixed, for the consider covariance
         (``RegistrationFit.fixed_cov``).
+    start : RegistrationFit, optional
+        A fit of nearby data to start from (the same ``choice``: the fixed terms keep its values,
+        1 and 0), instead of the rigid fit to the commands: the same solution (the iteration
+        stops on steps below 1e-12 rad and 1e-9 mm) in fewer steps.
 
     Returns
     -------
@@ -587,8 +632,11 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     """
     gzu_osk = np.asarray(gzu_osk, float)
     free = _free(choice)
-    R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
-    s, dr = 1.0, 0.0
+    if start is None:
+        R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
+        s, dr = 1.0, 0.0
+    else:
+        R, t, s, dr = start.osk_to_oskm.R, start.osk_to_oskm.t, start.r_scale, start.dr_mm
     it = 0
     for _ in range(1, max_iter + 1):
         Rg = gzu_osk @ R.T

@@ -534,6 +534,33 @@ def dem_pick_chain(x: np.ndarray, X_osk: np.ndarray, rig: Rig, reg: Registration
     return f
 
 
+def dem_picks_chain(x: np.ndarray, X_osk: np.ndarray, rig: Rig, reg: Registration, slope: np.ndarray,
+                    s0: float, dr0: float):
+    """:func:`dem_pick_chain` of n DEM picks at once: ``f(rig, reg, δz (n,))`` → (4n,), per pick
+    ``[z, placement (3)]`` (OSKM ``x`` (n, 3), OSK ``X_osk`` (n, 3), slopes (n, 2)). The picks'
+    pixel pairs are triangulated in one call; each pick's outputs are its own function's, so
+    one propagation gives every pick's own covariance (its block) with the rig and the
+    registration perturbed once for all (issue 22)."""
+    x, X_osk, slope = np.atleast_2d(x), np.atleast_2d(X_osk), np.atleast_2d(slope)
+    m = np.hstack([rig.left.project(X_osk, rig.osk_to_left), rig.right.project(X_osk, rig.osk_to_right)])
+
+    def many(r: Rig, g: Registration) -> np.ndarray:
+        X, _ = triangulate_pixels(m[:, :2], m[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
+        return g.osk_to_oskm.apply(X)
+
+    P0 = many(rig, reg)
+
+    def f(r: Rig, g: Registration, dz: np.ndarray) -> np.ndarray:
+        dP = many(r, g) - P0
+        out = []
+        for i in range(len(x)):
+            ze = x[i, 2] + dz[i] + dP[i, 2] - float(slope[i] @ dP[i, :2])
+            out += [[ze], placement_point(np.array([x[i, 0], x[i, 1], ze]), g, s0, dr0)]
+        return np.concatenate(out)
+
+    return f
+
+
 # --------------------------------------------------------------------------- placement grid
 
 
@@ -599,57 +626,53 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
     ``d placement / d δz = (0, 0, 1)``), so its part is added in closed form. NaN where the
     DEM has no height.
     """
-    from pipeline.photogrammetry.propagation import chain_covariance
+    from pipeline.photogrammetry.placement_map import bilinear_many, chain_parts, slope_many, spread_many
 
     xy = np.asarray(xy, float).reshape(-1, 2)
     out_r = np.full(len(xy), np.nan)
     out_z = np.full(len(xy), np.nan)
     out_vz = np.full(len(xy), np.nan)
     out_tr = np.full(len(xy), np.nan)
-    pts, where, sz = [], [], []
-    for i, (x, y) in enumerate(xy):
-        hz = dem_height(dem, info, x, y)
-        if isinstance(hz, str):
-            continue
-        s = max(sigma_floor_mm, hz[1])
-        if sig_img is not None:
-            sv = _bilinear(sig_img, info, *nearest_cell_centre(info, x, y))   # the pick's cell's, as compute_targets
-            if sv is not None and math.isfinite(sv):
-                s = max(s, sv)
-        pts.append((x, y, hz[0]))
-        where.append(i)
-        sz.append(s)
-    if not pts:
+    # dem_height, nearest_cell_centre, _bilinear and dem_slope at every point at once (the map's
+    # array versions of them, the same values)
+    z = bilinear_many(dem, info, xy[:, 0], xy[:, 1])
+    where = np.flatnonzero(np.isfinite(z))
+    if not where.size:
         return out_r, out_z, out_vz, out_tr
+    x, y = xy[where, 0], xy[where, 1]
+    rows, cols = info.shape
+    xc = info.origin_mm[0] + np.clip(np.floor((x - info.origin_mm[0]) / info.cell_mm + 0.5), 0, cols - 1) * info.cell_mm
+    yc = info.origin_mm[1] + np.clip(np.floor((y - info.origin_mm[1]) / info.cell_mm + 0.5), 0, rows - 1) * info.cell_mm
+    sz = np.maximum(sigma_floor_mm, spread_many(dem, info, x, y))
+    if sig_img is not None:
+        sv = bilinear_many(sig_img, info, xc, yc)          # the pick's cell's, as compute_targets
+        sz = np.where(np.isfinite(sv), np.maximum(sz, sv), sz)
+    P = np.stack([x, y, z[where]], 1)
+    slope = slope_many(dem, info, xc, yc)
+    # the rig + registration variance of the height and the placement trace at every point: the
+    # diagonal of the chain covariance of the stacked outputs (z, placement xyz) — the map's
+    # propagation (each camera's rays undistorted once per interior orientation), what
+    # chain_covariance's (4n, 4n) matrix over triangulate_pixels gave to 2e-6 (issue 22)
+    vz, tr = chain_parts(P, slope, rig, reg, state, s0, dr0)
+    s2 = np.square(sz)
+    out_r[where] = 3.0 * np.sqrt(np.maximum(0.0, tr + s2))
+    out_z[where] = np.sqrt(np.maximum(0.0, vz + s2))
+    out_vz[where] = vz
+    out_tr[where] = tr
+    return out_r, out_z, out_vz, out_tr
+    from pipeline.photogrammetry.placement_map import chain_parts
+
     P = np.asarray(pts, float)
-    n = len(P)
     slope = np.array([dem_slope(dem, info, *nearest_cell_centre(info, x, y)) for x, y, _ in P])
-    X_osk = reg.osk_to_oskm.inverse().apply(P)
-    m = np.hstack([rig.left.project(X_osk, rig.osk_to_left), rig.right.project(X_osk, rig.osk_to_right)])
-    az = np.arctan2(P[:, 0], P[:, 1])
-    rho = np.hypot(P[:, 0], P[:, 1])
-
-    def many(r: Rig, g: Registration) -> np.ndarray:
-        X, _ = triangulate_pixels(m[:, :2], m[:, 2:], r.left, r.right, r.osk_to_left, r.osk_to_right)
-        return g.osk_to_oskm.apply(X)
-
-    P0 = many(rig, reg)
-
-    def f(r: Rig, g: Registration, _dz: np.ndarray) -> np.ndarray:
-        dP = many(r, g) - P0
-        ze = P[:, 2] + dP[:, 2] - np.einsum("ij,ij->i", slope, dP[:, :2])
-        rr_ = ((rho - g.dr_mm) / g.r_scale) * s0 + dr0
-        return np.concatenate([ze, rr_ * np.sin(az), rr_ * np.cos(az), ze])
-
-    _, cov = chain_covariance(f, rig, reg, np.zeros(1), np.zeros((1, 1)), state, meas_steps=np.zeros(1))
-    C = cov.rig + cov.reg
+    # the rig + registration variance of the height and the placement trace at every point: the
+    # diagonal of the chain covariance of the stacked outputs (z, placement xyz) — the map's
+    # propagation (each camera's rays undistorted once per interior orientation), what
+    # chain_covariance's (4n, 4n) matrix over triangulate_pixels gave to 1e-9 (issue 22)
+    vz, tr = chain_parts(P, slope, rig, reg, state, s0, dr0)
     s2 = np.square(sz)
     for i, j in enumerate(where):
-        idx = [n + i, 2 * n + i, 3 * n + i]
-        pc = C[np.ix_(idx, idx)].copy()
-        pc[2, 2] += s2[i]
-        out_r[j] = 3.0 * math.sqrt(max(0.0, float(np.trace(pc))))
-        out_z[j] = math.sqrt(max(0.0, float(C[i, i]) + s2[i]))
-        out_vz[j] = float(C[i, i])
-        out_tr[j] = float(np.trace(pc)) - s2[i]
+        out_r[j] = 3.0 * math.sqrt(max(0.0, float(tr[i] + s2[i])))
+        out_z[j] = math.sqrt(max(0.0, float(vz[i]) + s2[i]))
+        out_vz[j] = float(vz[i])
+        out_tr[j] = float(tr[i])
     return out_r, out_z, out_vz, out_tr

@@ -552,10 +552,10 @@ def dem_picks_chain(x: np.ndarray, X_osk: np.ndarray, rig: Rig, reg: Registratio
 
     def f(r: Rig, g: Registration, dz: np.ndarray) -> np.ndarray:
         dP = many(r, g) - P0
-        out = []
+        out: list[np.ndarray] = []
         for i in range(len(x)):
             ze = x[i, 2] + dz[i] + dP[i, 2] - float(slope[i] @ dP[i, :2])
-            out += [[ze], placement_point(np.array([x[i, 0], x[i, 1], ze]), g, s0, dr0)]
+            out += [np.array([ze]), placement_point(np.array([x[i, 0], x[i, 1], ze]), g, s0, dr0)]
         return np.concatenate(out)
 
     return f
@@ -621,8 +621,9 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
 
     The model of a DEM pick in ``compute_targets`` (:func:`dem_pick_chain`: the DEM point's
     height moves with the rig and registration, its own σ adds, the placement is the command
-    realized under the radial error), propagated for all points at once: one chain Jacobian
-    over the stacked outputs. The DEM's own error enters only the height (``d z / d δz = 1``,
+    realized under the radial error), propagated for all points at once: the diagonal of the
+    chain covariance of the stacked outputs (:func:`~pipeline.photogrammetry.placement_map.chain_parts`,
+    the map's propagation; the heights, spreads, σ and slopes by the map's array functions). The DEM's own error enters only the height (``d z / d δz = 1``,
     ``d placement / d δz = (0, 0, 1)``), so its part is added in closed form. NaN where the
     DEM has no height.
     """
@@ -659,20 +660,4 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
     out_z[where] = np.sqrt(np.maximum(0.0, vz + s2))
     out_vz[where] = vz
     out_tr[where] = tr
-    return out_r, out_z, out_vz, out_tr
-    from pipeline.photogrammetry.placement_map import chain_parts
-
-    P = np.asarray(pts, float)
-    slope = np.array([dem_slope(dem, info, *nearest_cell_centre(info, x, y)) for x, y, _ in P])
-    # the rig + registration variance of the height and the placement trace at every point: the
-    # diagonal of the chain covariance of the stacked outputs (z, placement xyz) — the map's
-    # propagation (each camera's rays undistorted once per interior orientation), what
-    # chain_covariance's (4n, 4n) matrix over triangulate_pixels gave to 1e-9 (issue 22)
-    vz, tr = chain_parts(P, slope, rig, reg, state, s0, dr0)
-    s2 = np.square(sz)
-    for i, j in enumerate(where):
-        out_r[j] = 3.0 * math.sqrt(max(0.0, float(tr[i] + s2[i])))
-        out_z[j] = math.sqrt(max(0.0, float(vz[i]) + s2[i]))
-        out_vz[j] = float(vz[i])
-        out_tr[j] = float(tr[i])
     return out_r, out_z, out_vz, out_tr

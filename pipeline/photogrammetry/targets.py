@@ -622,10 +622,11 @@ def dem_pick_placement(xy: np.ndarray, dem: np.ndarray, info: DemGridInfo, sig_i
     The model of a DEM pick in ``compute_targets`` (:func:`dem_pick_chain`: the DEM point's
     height moves with the rig and registration, its own σ adds, the placement is the command
     realized under the radial error), propagated for all points at once: the diagonal of the
-    chain covariance of the stacked outputs (:func:`~pipeline.photogrammetry.placement_map.chain_parts`,
-    the map's propagation; the heights, spreads, σ and slopes by the map's array functions). The DEM's own error enters only the height (``d z / d δz = 1``,
-    ``d placement / d δz = (0, 0, 1)``), so its part is added in closed form. NaN where the
-    DEM has no height.
+    chain covariance of the stacked outputs
+    (:func:`~pipeline.photogrammetry.placement_map.chain_parts`, the map's propagation; the
+    heights, spreads, σ and slopes by the map's array functions). The DEM's own error enters
+    only the height (``d z / d δz = 1``, ``d placement / d δz = (0, 0, 1)``), so its part is
+    added in closed form. NaN where the DEM has no height.
     """
     from pipeline.photogrammetry.placement_map import bilinear_many, chain_parts, slope_many, spread_many
 

@@ -245,7 +245,7 @@ class Camera:
         xd = self.distort_normalized(np.asarray(xn, float))
         return np.stack([self.fx * xd[..., 0] + self.cx, self.fy * xd[..., 1] + self.cy], axis=-1)
 
-    def undistort_normalized(self, uv: np.ndarray, max_steps: int = 12) -> np.ndarray:
+    def undistort_normalized(self, uv: np.ndarray, max_steps: int = 12, start: np.ndarray | None = None) -> np.ndarray:
         """Distorted pixels (..., 2) → undistorted normalized coordinates (..., 2); NaN passes.
 
         The one inverse of the Brown model in the project: Newton iteration with its analytic
@@ -258,6 +258,9 @@ class Camera:
             Pixel coordinates (OpenCV convention).
         max_steps : int
             Newton steps at most.
+        start : (..., 2) array, optional
+            Where the iteration starts instead (the same pixels undistorted by a nearly equal
+            camera: the same fixed point in fewer steps; the placement map's perturbed cameras).
 
         Returns
         -------
@@ -270,12 +273,15 @@ class Camera:
         if not np.any(self.dist):
             return np.stack([xd, yd], -1)
         k1, k2, p1, p2, k3 = self.dist
-        if xd.size <= _FEW_POINTS:
+        if xd.size <= _FEW_POINTS and start is None:
             few = _undistort_few(xd.ravel().tolist(), yd.ravel().tolist(),
                                  tuple(float(v) for v in self.dist), max_steps)
             if few is not None:
                 return np.stack([np.reshape(few[0], xd.shape), np.reshape(few[1], yd.shape)], -1)
-        x, y = xd.copy(), yd.copy()
+        if start is None:
+            x, y = xd.copy(), yd.copy()
+        else:
+            x, y = np.array(start[..., 0], float), np.array(start[..., 1], float)
         for _ in range(max_steps):
             r2 = x * x + y * y
             rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))

@@ -200,13 +200,20 @@ class _RayCache:
     def __init__(self, uv_left: np.ndarray, uv_right: np.ndarray) -> None:
         self.uv = (uv_left, uv_right)
         self.seen: dict[tuple[int, tuple[float, ...]], np.ndarray] = {}
+        self.base_xn: dict[int, np.ndarray] = {}
 
     def _rays(self, side: int, cam: Camera) -> np.ndarray:
         key = (side, (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist.tolist()))
         if key not in self.seen:
             if len(self.seen) >= 8:         # a perturbed camera is seen twice at most (±step)
                 self.seen.pop(next(k for k in self.seen if k != self._base[side]))
-            self.seen[key] = np.ascontiguousarray(cam.rays(self.uv[side]).T)
+            # Camera.rays; a perturbed camera's Newton iteration starts from the base camera's
+            # undistortion (the same fixed point, to 1e-14, in about half the steps)
+            xn = cam.undistort_normalized(self.uv[side], start=self.base_xn.get(side))
+            if key == self._base[side]:
+                self.base_xn[side] = xn
+            d = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
+            self.seen[key] = np.ascontiguousarray((d / np.linalg.norm(d, axis=1, keepdims=True)).T)
         return self.seen[key]
 
     def triangulate(self, r: Rig) -> np.ndarray:

@@ -267,10 +267,25 @@ def chain_variances(f: Callable[[Rig, Registration], np.ndarray], rig: Rig, reg:
         def f_rig(d: np.ndarray) -> np.ndarray:
             return f(perturb_rig(rig, d), perturb_registration(reg, G @ d) if G is not None else reg)
 
-        _, Jr = numerical_jacobian(f_rig, np.zeros(len(RIG_STATE_NAMES)), sigma_steps(state.rig_cov, fraction))
-        var += np.einsum("ij,ij->i", Jr @ state.rig_cov, Jr)     # a matrix product, not einsum's triple loop
+        Jr = _jacobian_rows(f_rig, np.zeros(len(RIG_STATE_NAMES)), sigma_steps(state.rig_cov, fraction), y0.size)
+        var += np.sum((state.rig_cov @ Jr) * Jr, axis=0)
     if state.reg_cov is not None:
-        _, Jg = numerical_jacobian(lambda d: f(rig, perturb_registration(reg, d)),
-                                   np.zeros(len(REG_STATE_NAMES)), sigma_steps(state.reg_cov, fraction))
-        var += np.einsum("ij,ij->i", Jg @ state.reg_cov, Jg)     # a matrix product, not einsum's triple loop
+        Jg = _jacobian_rows(lambda d: f(rig, perturb_registration(reg, d)), np.zeros(len(REG_STATE_NAMES)),
+                            sigma_steps(state.reg_cov, fraction), y0.size)
+        var += np.sum((state.reg_cov @ Jg) * Jg, axis=0)
     return var
+
+
+def _jacobian_rows(f: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, steps: np.ndarray, m: int) -> np.ndarray:
+    """:func:`numerical_jacobian`'s J transposed (P, M), built by rows (a parameter's column of a
+    Jacobian over 10⁵ map outputs is a strided write; the map's variances ``Σ_jk J_ij C_jk J_ik``
+    then come from one (P, P) × (P, M) product, issue 22)."""
+    JT = np.zeros((x0.size, m))
+    for k, h in enumerate(np.asarray(steps, float)):
+        if h <= 0:
+            continue
+        e = np.zeros_like(x0)
+        e[k] = h
+        np.subtract(np.asarray(f(x0 + e), float).ravel(), np.asarray(f(x0 - e), float).ravel(), out=JT[k])
+        JT[k] /= 2 * h
+    return JT

@@ -717,11 +717,24 @@ def rig_state_function(lay: Layout, x: np.ndarray) -> Callable[[np.ndarray], np.
         for s in SIDES:
             T = sol.osk_to(s)
             out += list(_camera_vector(sol.camera(s)))
-            out += list(matrix_to_rotvec(T.R @ refs[s].R.T))
+            out += list(_small_rotvec(T.R @ refs[s].R.T))
             out += list(T.t - refs[s].t)
         return np.asarray(out)
 
     return g
+
+
+def _small_rotvec(R: np.ndarray) -> np.ndarray:
+    """:func:`~pipeline.photogrammetry.geometry.matrix_to_rotvec` of a rotation within 0.1 rad of
+    the identity (the rig state's increments about the reference; scipy's for others) in closed
+    form: ``(R − Rᵀ)/2 = sin θ/θ [w]×`` (scipy's ``Rotation`` took most of ``rig_covariance``)."""
+    v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = float(np.sqrt(v @ v))
+    if s > 0.1 or np.trace(R) < 1.0:
+        return matrix_to_rotvec(R)
+    if s < 1e-8:
+        return v                        # θ/sin θ − 1 < 2e-17
+    return v * (np.arcsin(s) / s)
 
 
 def propagate(g: Callable[[np.ndarray], np.ndarray], x: np.ndarray, cov: np.ndarray,

@@ -132,8 +132,9 @@ def residuals_csv(adj: Adjustment, obs: Observations) -> str:
     w = csv.writer(buf)
     w.writerow(["image", "point", "x", "y", "x_fit", "y_fit", "dx", "dy", "residual_px", "sigma_px", "status",
                 "reason"])
+    image_index = obs.image_index          # (a property: computed once, not per row)
     for k in range(len(obs)):
-        img = obs.images[obs.image_index[k]]
+        img = obs.images[image_index[k]]
         dx, dy = adj.residuals_px[k]
         ok = bool(adj.inliers[k])
         w.writerow([img, obs.label[k], f"{obs.xy[k, 0]:.4f}", f"{obs.xy[k, 1]:.4f}", f"{pred[k, 0]:.4f}",
@@ -150,18 +151,21 @@ def write_adjustment_colmap(folder: Path, adj: Adjustment, obs: Observations, po
     errors: dict[int, list[float]] = {}
     key_to_id: dict[tuple[int, str], int] = {}
     images = []
+    image_index = obs.image_index
+    err = np.hypot(adj.residuals_px[:, 0], adj.residuals_px[:, 1])
     for k, img in enumerate(obs.images):
         pi, si = k // 2, k % 2
-        sel = np.flatnonzero((obs.image_index == k) & adj.inliers)
+        sel = np.flatnonzero((image_index == k) & adj.inliers)
+        X_osk = sol.positions_to_osk[positions[pi]].apply(obs.X[sel])
         ids = []
-        for q in sel:
+        for n, q in enumerate(sel):
             key = (pi, obs.label[q])
             if key not in key_to_id:
                 key_to_id[key] = len(key_to_id) + 1
-                points[key_to_id[key]] = sol.positions_to_osk[positions[pi]].apply(obs.X[q])
+                points[key_to_id[key]] = X_osk[n]
             pid = key_to_id[key]
             ids.append(pid)
-            errors.setdefault(pid, []).append(float(np.hypot(*adj.residuals_px[q])))
+            errors.setdefault(pid, []).append(float(err[q]))
         images.append(ColmapImage(img, si + 1, sol.osk_to(SIDES[si]), obs.xy[sel], np.asarray(ids, int)))
     write_colmap(folder, {1: sol.left, 2: sol.right}, images, points,
                  {k: float(np.mean(v)) for k, v in errors.items()})

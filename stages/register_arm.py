@@ -30,8 +30,8 @@ from pipeline.photogrammetry.registration import (
     PoseGzu,
     RegistrationFit,
     design_from_manifest,
-    fit_osk_to_oskm,
     fit_setting_aside,
+    fit_state,
     gzu_of_poses,
     load_pose_marks,
     marks_rejection,
@@ -172,8 +172,7 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
     for k, (h, ends) in enumerate(zip(steps, secants)):
         if ends is None:
             continue
-        fits = [fit_osk_to_oskm(gzu_of_poses(poses, design, r2), covs, cmds, base.choice, params.arm_sigma_mm,
-                                start=base) for r2 in ends]
+        fits = [fit_state(gzu_of_poses(poses, design, r2), covs, cmds, base, params.arm_sigma_mm) for r2 in ends]
         G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
     return G
 

@@ -331,9 +331,32 @@ def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: 
     r0 = resid(np.zeros(6))
     if not np.all(np.isfinite(r0)):            # a mark behind a camera: no test, the pose is degenerate
         return math.inf, np.full(px.shape, np.nan)
-    sol = least_squares(resid, np.zeros(6), jac=jac, method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
-    r = resid(sol.x)
+    x = _gauss_newton(resid, jac, np.zeros(6), r0)
+    if x is None:                # not converging as Gauss–Newton: Levenberg–Marquardt's damped steps
+        x = least_squares(resid, np.zeros(6), jac=jac, method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)]).x
+    r = resid(x)
     return float(r @ r), L @ r
+
+
+def _gauss_newton(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray], np.ndarray],
+                  x: np.ndarray, r: np.ndarray, max_iter: int = 12) -> np.ndarray | None:
+    """Undamped Gauss–Newton on a pose (rotation vector rad, translation mm) from ``x`` (residuals
+    ``r`` there) until the step is below 1e-13 rad and 1e-10 mm; None when a step does not lower
+    the cost or it does not converge in ``max_iter`` steps. From the marks' rigid fit it
+    converges in 3–4 steps to the minimum scipy's Levenberg–Marquardt (with its ftol 1e-8)
+    reached in 10 residual and 5 Jacobian calls (issue 22)."""
+    cost = float(r @ r)
+    for _ in range(max_iter):
+        dx = np.linalg.lstsq(jac(x), -r, rcond=None)[0]
+        x = x + dx
+        r = resid(x)
+        new = float(r @ r)
+        if not math.isfinite(new) or new > cost * (1 + 1e-9) + 1e-300:
+            return None
+        cost = new
+        if np.max(np.abs(dx[:3])) < 1e-13 and np.max(np.abs(dx[3:])) < 1e-10:
+            return x
+    return None
 
 
 def _marks_jacobian(X: np.ndarray, M: np.ndarray, w: np.ndarray, rig: Rig) -> np.ndarray:
@@ -603,41 +626,10 @@ def choose_radial_terms(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequ
     return RadialChoice(False, False, reasons)
 
 
-def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
-                    choice: RadialChoice, arm_sigma_mm: float = 0.0, max_iter: int = 30,
-                    chi2_level: float = 0.99, prior_sigma: Mapping[str, float] | None = None,
-                    start: RegistrationFit | None = None) -> RegistrationFit:
-    """Weighted Gauss–Newton adjustment of OSK → OSKM (and the chosen radial terms).
-
-    Parameters
-    ----------
-    gzu_osk : (n, 3) array, mm, OSK
-        GZU centres measured in the poses (n ≥ 3).
-    cov_osk : (n, 3, 3) array, mm²
-    commands : n commands of the poses
-    choice : which radial terms are free
-    arm_sigma_mm : float
-        Random error of the arm's realization per axis (added to the weights).
-    prior_sigma : mapping ``r_scale`` / ``dr_mm`` → σ, optional
-        Prior σ of a radial term when it is fixed, for the consider covariance
-        (``RegistrationFit.fixed_cov``).
-    start : RegistrationFit, optional
-        A fit of nearby data to start from (the same ``choice``: the fixed terms keep its values,
-        1 and 0), instead of the rigid fit to the commands: the same solution (the iteration
-        stops on steps below 1e-12 rad and 1e-9 mm) in fewer steps.
-
-    Returns
-    -------
-    RegistrationFit
-    """
-    gzu_osk = np.asarray(gzu_osk, float)
-    free = _free(choice)
-    if start is None:
-        R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
-        s, dr = 1.0, 0.0
-    else:
-        R, t, s, dr = start.osk_to_oskm.R, start.osk_to_oskm.t, start.r_scale, start.dr_mm
-    it = 0
+def _iterate(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command], free: np.ndarray,
+             arm_sigma_mm: float, max_iter: int, R: np.ndarray, t: np.ndarray, s: float, dr: float
+             ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """:func:`fit_osk_to_oskm`'s Gauss–Newton iteration from (R, t, s, dr): the state it stops at."""
     for _ in range(1, max_iter + 1):
         Rg = gzu_osk @ R.T
         res = Rg + t - realized_gzu(commands, s, dr)
@@ -654,6 +646,57 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
         if np.max(np.abs(dx[:3])) < 1e-12 and np.max(np.abs(dx[3:6])) < 1e-9 and abs(dx[6]) < 1e-12 \
                 and abs(dx[7]) < 1e-9:
             break
+    return R, t, s, dr
+
+
+@dataclass(frozen=True)
+class FitState:
+    """The state of an OSK → OSKM fit alone (:func:`fit_state`)."""
+
+    osk_to_oskm: Transform
+    r_scale: float
+    dr_mm: float
+
+
+def fit_state(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command], start: RegistrationFit,
+              arm_sigma_mm: float = 0.0) -> FitState:
+    """The state :func:`fit_osk_to_oskm` reaches (``start``'s choice of radial terms), started at
+    ``start`` (a fit of nearby data: the same solution, the iteration stops on steps below 1e-12 rad
+    and 1e-9 mm, in fewer steps) and without the covariance, χ² and consider terms a fit also computes: what the rig
+    Jacobian's 56 refits need (issue 22)."""
+    R, t, s, dr = _iterate(np.asarray(gzu_osk, float), cov_osk, commands, _free(start.choice), arm_sigma_mm, 30,
+                           start.osk_to_oskm.R, start.osk_to_oskm.t, start.r_scale, start.dr_mm)
+    return FitState(Transform(R, t, "osk", "oskm"), float(s), float(dr))
+
+
+def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
+                    choice: RadialChoice, arm_sigma_mm: float = 0.0, max_iter: int = 30,
+                    chi2_level: float = 0.99, prior_sigma: Mapping[str, float] | None = None) -> RegistrationFit:
+    """Weighted Gauss–Newton adjustment of OSK → OSKM (and the chosen radial terms).
+
+    Parameters
+    ----------
+    gzu_osk : (n, 3) array, mm, OSK
+        GZU centres measured in the poses (n ≥ 3).
+    cov_osk : (n, 3, 3) array, mm²
+    commands : n commands of the poses
+    choice : which radial terms are free
+    arm_sigma_mm : float
+        Random error of the arm's realization per axis (added to the weights).
+    prior_sigma : mapping ``r_scale`` / ``dr_mm`` → σ, optional
+        Prior σ of a radial term when it is fixed, for the consider covariance
+        (``RegistrationFit.fixed_cov``).
+
+    Returns
+    -------
+    RegistrationFit
+    """
+    gzu_osk = np.asarray(gzu_osk, float)
+    free = _free(choice)
+    R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
+    s, dr = 1.0, 0.0
+    it = 0
+    R, t, s, dr = _iterate(gzu_osk, cov_osk, commands, free, arm_sigma_mm, max_iter, R, t, s, dr)
     Rg = gzu_osk @ R.T
     res = Rg + t - realized_gzu(commands, s, dr)
     J = _jacobian(Rg, commands)[:, :, free]
@@ -692,7 +735,7 @@ def _consider(Ninv: np.ndarray, J: np.ndarray, W: np.ndarray, free: np.ndarray,
     return F
 
 
-def state_difference(a: RegistrationFit, b: RegistrationFit) -> np.ndarray:
+def state_difference(a: RegistrationFit | FitState, b: RegistrationFit | FitState) -> np.ndarray:
     """(8,) registration-state increment taking ``b`` to ``a`` (see :data:`REG_STATE_NAMES`)."""
     d = np.zeros(8)
     d[:3] = matrix_to_rotvec(a.osk_to_oskm.R @ b.osk_to_oskm.R.T)

@@ -169,10 +169,12 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
     steps = sigma_steps(rig_cov)
     G = np.zeros((len(REG_STATE_NAMES), len(RIG_STATE_NAMES)))
     cmds = [pm.command for pm in poses]
+    rays: dict = {}             # each camera's rays of the poses' marks, per interior orientation
     for k, (h, ends) in enumerate(zip(steps, secants)):
         if ends is None:
             continue
-        fits = [fit_state(gzu_of_poses(poses, design, r2), covs, cmds, base, params.arm_sigma_mm) for r2 in ends]
+        fits = [fit_state(gzu_of_poses(poses, design, r2, rays), covs, cmds, base, params.arm_sigma_mm)
+                for r2 in ends]
         G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
     return G
 

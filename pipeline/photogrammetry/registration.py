@@ -32,7 +32,7 @@ from scipy.stats import chi2
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_table_csv
 from pipeline.photogrammetry.adjustment import exp_jacobian, pixel_derivatives
-from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels
+from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels, triangulate_rays
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig, perturb_rig, rig_state_covariance
 
@@ -220,13 +220,26 @@ def measure_pose(pm: PoseMarks, design: ArmDesign, rig: Rig, with_cov: bool = Tr
     return PoseGzu(g, cov, X, float(np.sqrt(np.mean(np.sum(fit_res ** 2, axis=1)))), gap_px)
 
 
-def gzu_of_poses(poses: Sequence[PoseMarks], design: ArmDesign, rig: Rig) -> np.ndarray:
+def gzu_of_poses(poses: Sequence[PoseMarks], design: ArmDesign, rig: Rig,
+                 rays: dict[tuple[int, tuple[float, ...]], np.ndarray] | None = None) -> np.ndarray:
     """GZU centres (n, 3), mm, OSK, of several poses under one rig: :func:`measure_pose`'s
-    ``gzu_osk`` (the same arithmetic: the marks triangulated, fitted with weights 1/σ², the GZU
-    centre carried), every pose's marks triangulated in one call (the rig-Jacobian's 56 rig
-    variants × the poses, issue 22)."""
+    ``gzu_osk`` (the same arithmetic: the marks triangulated as ``triangulate_pixels`` does, fitted
+    with weights 1/σ², the GZU centre carried), every pose's marks triangulated in one call (the
+    rig-Jacobian's 56 rig variants × the poses, issue 22). ``rays``: a cache of each camera's rays
+    of these poses' pixels by interior orientation, shared by the calls of one set of poses (a
+    perturbation of a camera's pose or of the other camera leaves a camera's rays as they are)."""
     pix = [pose_pixels(pm, design) for pm in poses]
-    X, _ = triangulate_marks(np.concatenate([p for p, _ in pix]), rig)
+    p = np.concatenate([q for q, _ in pix]).reshape(-1, 4)
+    cache = {} if rays is None else rays
+    d = []
+    for side, cam, T, uv in ((0, rig.left, rig.osk_to_left, p[:, :2]), (1, rig.right, rig.osk_to_right, p[:, 2:])):
+        key = (side, (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist.tolist()))
+        if key not in cache:
+            cache[key] = cam.rays(uv)
+        d.append(cache[key] @ T.R)                  # camera → OSK: R^T d, as triangulate_pixels
+    if rig.osk_to_left.src != rig.osk_to_right.src:
+        raise ValueError("left and right transforms must start from the same frame")
+    X, _ = triangulate_rays(rig.osk_to_left.src_origin_from_dst(), d[0], rig.osk_to_right.src_origin_from_dst(), d[1])
     X = X.reshape(len(poses), -1, 3)
     out = np.empty((len(poses), 3))
     for i, (_, sg) in enumerate(pix):

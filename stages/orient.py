@@ -18,6 +18,7 @@ cv2.stereoCalibrate solution on the same detections is written beside it
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -109,7 +110,7 @@ def read_observations(s: Session, detections: Path, marks: Path, min_dots: int
     positions = list(m.calibration.positions)
     images = tuple(f"calibration/{p}/{side}.png" for p in positions for side in SIDES)
     cal = s.calibration_images()
-    xy, sig, X, P, S, L = [], [], [], [], [], []
+    xy, sig, UV, B, P, S, L = [], [], [], [], [], [], []
     seen_boards: set[str] = set()
     for pi, p in enumerate(positions):
         for si, side in enumerate(SIDES):
@@ -128,8 +129,8 @@ def read_observations(s: Session, detections: Path, marks: Path, min_dots: int
                 if b is None:
                     raise InputFileError(f"marks/{info['marks_csv']}", f"unknown board {r['board']!r}")
                 i, j = int(r["i"]), int(r["j"])
-                uv = np.asarray(b.dots.first_mm) + b.dots.pitch_mm * np.array([i, j])
-                X.append(b.board_to_object(uv)[0])
+                UV.append((i, j))
+                B.append(r["board"])
                 xy.append((float(r["x"]), float(r["y"])))
                 sig.append(float(r["sigma_px"]))
                 P.append(pi)
@@ -140,7 +141,15 @@ def read_observations(s: Session, detections: Path, marks: Path, min_dots: int
     if never:
         raise StageFailure("calibration/", f"board {never[0]!r} is not found in any calibration image "
                                            f"({', '.join(images)}): wrong test object or manifest")
-    obs = Observations(np.asarray(xy, float), np.asarray(sig, float), np.asarray(X, float), np.asarray(P, int),
+    # the dots' object points, a board at a time (the same arithmetic as one dot at a time)
+    X = np.zeros((len(B), 3))
+    names = np.asarray(B, dtype=object)
+    ij = np.asarray(UV, float).reshape(-1, 2)
+    for n, b in boards.items():
+        sel = np.flatnonzero(names == n)
+        if sel.size:
+            X[sel] = b.board_to_object(np.asarray(b.dots.first_mm) + b.dots.pitch_mm * ij[sel])
+    obs = Observations(np.asarray(xy, float), np.asarray(sig, float), X, np.asarray(P, int),
                        np.asarray(S, int), tuple(L), images)
     return obs, det, positions
 
@@ -260,12 +269,17 @@ def _run(ctx: StageContext) -> StageResult:
     obs, det, positions = read_observations(s, ctx.inputs["detections"], ctx.inputs["marks"], p.min_dots_per_image)
     reference = m.calibration.reference_position
     nominal = {side: s.camera(side) for side in SIDES}
-    adj, poses, checks = solve(s, obs, positions, p, ctx.log.info)
-    rows = stereo_rows(adj, poses, positions, s.nominal_left_to_right())
-    cross: dict[str, Any] | None = None
-    cross_m: dict[str, float] = {}
-    if p.opencv_crosscheck:
-        cross, cross_m = opencv_crosscheck(obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
+    # the OpenCV cross-check (its own solution on the same dots) runs beside the adjustment: OpenCV
+    # releases the GIL, and it is a fifth of the stage's time at 1024² (issue 22)
+    with ThreadPoolExecutor(1) as pool:
+        cv_job = (pool.submit(opencv_crosscheck, obs, positions, reference, nominal, "k3" in p.intrinsics, ctx.log)
+                  if p.opencv_crosscheck else None)
+        adj, poses, checks = solve(s, obs, positions, p, ctx.log.info)
+        rows = stereo_rows(adj, poses, positions, s.nominal_left_to_right())
+        cross: dict[str, Any] | None = None
+        cross_m: dict[str, float] = {}
+        if cv_job is not None:
+            cross, cross_m = cv_job.result()
     size = nominal["left"].size
     d = _orientation_json(adj, obs, positions, reference, size, poses, rows, cross)
     d["checks"] = checks

@@ -677,13 +677,17 @@ def variance_components(r_px: np.ndarray, sigma: np.ndarray, n_params: int) -> t
     s2 = sigma ** 2
     m = float(np.mean(q)) / 2
 
-    def nll(th: np.ndarray) -> float:
-        v = np.exp(th[0]) * s2 + np.exp(th[1])
-        return float(np.sum(np.log(v) + q / (2 * v)))
+    def nll(th: np.ndarray) -> tuple[float, np.ndarray]:
+        """The negative log-likelihood and its gradient (analytic: L-BFGS-B's differences cost
+        three evaluations a step)."""
+        ea, et = np.exp(th[0]), np.exp(th[1])
+        v = ea * s2 + et
+        w = 1.0 / v - q / (2 * v * v)
+        return float(np.sum(np.log(v) + q / (2 * v))), np.array([ea * float(w @ s2), et * float(np.sum(w))])
 
     lo, hi = np.log(m) - 25, np.log(m) + 5
     th0 = np.array([np.log(0.5 * m / float(np.mean(s2))), np.log(0.5 * m)])
-    res = scipy.optimize.minimize(nll, th0, method="L-BFGS-B",
+    res = scipy.optimize.minimize(nll, th0, method="L-BFGS-B", jac=True,
                                   bounds=[(th0[0] - 25, th0[0] + 5), (lo, hi)])
     a, t2 = float(np.exp(res.x[0])), float(np.exp(res.x[1]))
     return a, float(np.sqrt(t2))
@@ -737,23 +741,30 @@ def _small_rotvec(R: np.ndarray) -> np.ndarray:
     return v * (np.arcsin(s) / s)
 
 
-def propagate(g: Callable[[np.ndarray], np.ndarray], x: np.ndarray, cov: np.ndarray,
-              steps: np.ndarray) -> np.ndarray:
-    """Covariance of g(x) by a central-difference Jacobian: ``G cov Gᵀ``."""
-    g0 = g(x)
-    G = np.zeros((g0.size, x.size))
-    for k in range(x.size):
-        xp, xm = x.copy(), x.copy()
-        xp[k] += steps[k]
-        xm[k] -= steps[k]
-        G[:, k] = (g(xp) - g(xm)) / (2 * steps[k])
-    return G @ cov @ G.T
-
-
 def rig_covariance(adj: Adjustment) -> np.ndarray:
-    """(30, 30) covariance of the rig state (see :func:`rig_state_function`)."""
-    g = rig_state_function(adj.layout, adj.x)
-    return propagate(g, adj.x, adj.covariance, _steps(adj.x, adj.layout))
+    """(30, 30) covariance of the rig state (see :func:`rig_state_function`).
+
+    Its Jacobian by central differences where a parameter moves a camera's pose in OSK (the
+    rig's rotations, the baseline, BSK → OSK); the columns of the other parameters are known
+    exactly: an interior parameter is its own rig-state component (1), a position's pose moves
+    no camera (0). The differences gave those to 1e-9 in 3× the time (issue 22)."""
+    lay, x = adj.layout, adj.x
+    g = rig_state_function(lay, x)
+    g0 = g(x)
+    steps = _steps(x, lay)
+    state_of = {f"{side}.{c}": 15 * k + j for k, side in enumerate(SIDES) for j, c in enumerate(CAMERA_PARAMS)}
+    G = np.zeros((g0.size, x.size))
+    for k, n in enumerate(lay.names):
+        if n in state_of:
+            G[state_of[n], k] = 1.0
+        elif n.split(".")[0].endswith("_to_osk") and not n.startswith("bsk_to_osk."):
+            continue
+        else:
+            xp, xm = x.copy(), x.copy()
+            xp[k] += steps[k]
+            xm[k] -= steps[k]
+            G[:, k] = (g(xp) - g(xm)) / (2 * steps[k])
+    return G @ adj.covariance @ G.T
 
 
 # --------------------------------------------------------------------------- reporting

@@ -36,7 +36,7 @@ from pipeline.photogrammetry.registration import (
     load_pose_marks,
     marks_rejection,
     marks_scale,
-    marks_test,
+    marks_tests,
     measure_pose,
     pose_inconsistency,
     pose_problem,
@@ -126,12 +126,17 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
     tests: dict[str, MarksTest] = {}
     problems: dict[str, str] = {}
     gauged: dict[str, PoseGzu] = {}
+    first = {pm.name: pose_problem(pm, design, rig) for pm in poses}
     for pm in poses:
-        why = pose_problem(pm, design, rig)
+        if first[pm.name] is None:
+            gauged[pm.name] = measure_pose(pm, design, rig)
+    # the marks' χ² tests of the poses that triangulate, their rig part projected together
+    finite = [(pm, g) for pm in poses if (g := gauged.get(pm.name)) is not None and np.all(np.isfinite(g.gzu_osk))]
+    tests.update({pm.name: mt for (pm, _), mt in zip(finite, marks_tests(finite, design, rig, secants))})
+    for pm in poses:
+        why = first[pm.name]
         if why is None:
-            pg = gauged[pm.name] = measure_pose(pm, design, rig)
-            if np.all(np.isfinite(pg.gzu_osk)):
-                tests[pm.name] = marks_test(pm, design, rig, pg, secants)
+            pg = gauged[pm.name]
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if why is not None and _behind(pg, rig):
                 why += " (the marks triangulate behind the cameras: left and right images swapped?)"

@@ -360,7 +360,7 @@ def _gauss_newton(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.n
     reached in 10 residual and 5 Jacobian calls (issue 22)."""
     cost = float(r @ r)
     for _ in range(max_iter):
-        dx = np.linalg.lstsq(jac(x), -r, rcond=None)[0]
+        dx = np.linalg.lstsq(jac(x), -r, rcond=None)[0]      # (two marks leave a rotation free)
         x = x + dx
         r = resid(x)
         new = float(r @ r)
@@ -420,12 +420,32 @@ def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu,
                secants: list[tuple[Rig, Rig] | None] | None = None) -> MarksTest:
     """:class:`MarksTest` of a measured pose (``pg`` from :func:`measure_pose` gives the start;
     ``secants``: the rig's ±1σ variants, :func:`rig_secants`, shared by the poses)."""
-    px, sg = pose_pixels(pm, design)
-    R0, t0 = fit_rigid(design.marks_pskm, pg.marks_osk)
-    cov = np.diag(sg ** 2)
+    return marks_tests([(pm, pg)], design, rig, secants)[0]
+
+
+def marks_tests(measured: Sequence[tuple[PoseMarks, PoseGzu]], design: ArmDesign, rig: Rig,
+                secants: list[tuple[Rig, Rig] | None] | None = None) -> list[MarksTest]:
+    """:func:`marks_test` of several poses, the rig's part of their pixel covariance projected
+    for all of them at once (one projection per rig variant, not one per pose and variant)."""
     rig_cov = rig_state_covariance(rig)
-    if rig_cov is not None:
-        cov = cov + _rig_pixel_covariance(design.marks_pskm @ R0.T + t0, rig, rig_cov, secants)
+    starts = [fit_rigid(design.marks_pskm, pg.marks_osk) for _, pg in measured]
+    rig_part: list[np.ndarray | None] = [None] * len(measured)
+    if rig_cov is not None and measured:
+        X = np.concatenate([design.marks_pskm @ R0.T + t0 for R0, t0 in starts])
+        C = _rig_pixel_covariance(X, rig, rig_cov, secants)
+        n = 4 * len(design.mark_names)
+        rig_part = [C[n * i:n * (i + 1), n * i:n * (i + 1)] for i in range(len(measured))]
+    return [_marks_test(pm, design, rig, R0, t0, part) for (pm, _), (R0, t0), part in zip(measured, starts, rig_part)]
+
+
+def _marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, R0: np.ndarray, t0: np.ndarray,
+                rig_part: np.ndarray | None) -> MarksTest:
+    """:func:`marks_test` from the pose's start (R0, t0) and the rig's part of its marks' pixel
+    covariance (None without a rig covariance)."""
+    px, sg = pose_pixels(pm, design)
+    cov = np.diag(sg ** 2)
+    if rig_part is not None:
+        cov = cov + rig_part
     c2, r = _adjust_marks(design.marks_pskm, px, cov, rig, R0, t0)
     M = len(design.mark_names)
     dof = 4 * M - 6

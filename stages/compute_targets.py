@@ -177,8 +177,10 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
         out[pk.id] = entry
         todo.append((pk.id, entry, refined))
     limits = m.manipulator.limits
-    raws = iter(_solve_many(rig, reg, raw_in, state, limits, s0, dr0))
-    finals = iter(_solve_many(rig, reg, refined_in, state, limits, s0, dr0))
+    # the raw and the refined pairs in one propagation (each pair's block is its own: the rig and
+    # the registration perturbed once for both, issue 22)
+    solved = _solve_many(rig, reg, raw_in + refined_in, state, limits, s0, dr0)
+    raws, finals = iter(solved[:len(raw_in)]), iter(solved[len(raw_in):])
     for _, entry, refined in todo:
         raw = next(raws)
         entry["refined"] = refined

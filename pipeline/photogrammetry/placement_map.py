@@ -152,10 +152,6 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     y = info.origin_mm[1] + rr.ravel() * info.cell_mm
     z = bilinear_many(dem, info, x, y)
     known = np.isfinite(z)
-    s = np.maximum(sigma_floor_mm, spread_many(dem, info, x, y))
-    if sig_img is not None:
-        sv = bilinear_many(sig_img, info, x, y)
-        s = np.where(np.isfinite(sv), np.maximum(s, sv), s)
     r3 = np.full(x.size, np.nan)
     szo = np.full(x.size, np.nan)
     reach = np.zeros(x.size, bool)
@@ -165,8 +161,12 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     idx = np.flatnonzero(reach)            # the chain only where a command is possible
     if idx.size:
         P = np.stack([x[idx], y[idx], z[idx]], 1)
-        vz, tr = _chain_parts_parallel(P, slope_many(dem, info, P[:, 0], P[:, 1]), rig, reg, state, s0, dr0)
-        s2 = np.square(s[idx])
+        vz, tr, spread = _chain_parts_parallel(P, dem, info, rig, reg, state, s0, dr0)
+        s = np.maximum(sigma_floor_mm, spread)
+        if sig_img is not None:
+            sv = bilinear_many(sig_img, info, P[:, 0], P[:, 1])
+            s = np.where(np.isfinite(sv), np.maximum(s, sv), s)
+        s2 = np.square(s)
         r3[idx] = 3.0 * np.sqrt(np.maximum(0.0, tr + s2))
         szo[idx] = np.sqrt(np.maximum(0.0, vz + s2))
     shape = (rows, cols)
@@ -254,18 +254,24 @@ def _dot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return A[0] * B[0] + A[1] * B[1] + A[2] * B[2]
 
 
-def _chain_parts_parallel(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
-                          dr0: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`chain_parts` on the points split into blocks, one per worker thread (numpy releases the
-    GIL; every point's terms are its own, so the blocks give the same values)."""
+def _chain_parts_parallel(P: np.ndarray, dem: np.ndarray, info: DemGridInfo, rig: Rig, reg: Registration, state,
+                          s0: float, dr0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point (N, 3) the DEM slope, :func:`chain_parts` and the terrain spread
+    (:func:`spread_many`), the points split into blocks, one per worker thread (numpy releases the
+    GIL; every point's terms are its own, so the blocks give the same values; the spread, a tenth
+    of the map's time, computed in the blocks too, and only where the map has a value)."""
+    def block(ab: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        Q = P[ab[0]:ab[1]]
+        vz, tr = chain_parts(Q, slope_many(dem, info, Q[:, 0], Q[:, 1]), rig, reg, state, s0, dr0)
+        return vz, tr, spread_many(dem, info, Q[:, 0], Q[:, 1])
+
     n = worker_count(max(1, len(P) // 4000))
     if n == 1:
-        return chain_parts(P, slope, rig, reg, state, s0, dr0)
+        return block((0, len(P)))
     cuts = np.linspace(0, len(P), n + 1).astype(int)
     with ThreadPoolExecutor(n) as pool:
-        parts = list(pool.map(lambda ab: chain_parts(P[ab[0]:ab[1]], slope[ab[0]:ab[1]], rig, reg, state, s0, dr0),
-                              zip(cuts[:-1], cuts[1:])))
-    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        parts = list(pool.map(block, zip(cuts[:-1], cuts[1:])))
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))    # type: ignore[return-value]
 
 
 def chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,

@@ -89,8 +89,10 @@ def spread_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray
     w = np.isfinite(win)
     zz = np.where(w, win, 0.0)
     A = np.stack([np.repeat(k, 4), np.tile(k, 4), np.ones(16)], 1).astype(float)       # (16, 3)
-    N = np.einsum("ka,nk,kb->nab", A, w.astype(float), A)
-    b = np.einsum("ka,nk->na", A, zz)
+    # N = Σ_k w_k A_k A_kᵀ and b = Σ_k z_k A_k as matrix products (einsum's three-operand loop
+    # was a quarter of the spread's time)
+    N = (w.astype(float) @ (A[:, :, None] * A[:, None, :]).reshape(16, 9)).reshape(-1, 3, 3)
+    b = zz @ A
     beta = np.einsum("nab,nb->na", _pinv3(N), b)        # = lstsq on the known cells
     res = np.where(w, zz - beta @ A.T, 0.0)
     n = w.sum(1)
@@ -103,11 +105,18 @@ def _pinv3(N: np.ndarray) -> np.ndarray:
     conditioned (the same matrix to rounding, without an SVD each), the SVD's pseudo-inverse on the
     others (too few known cells, or all on a line)."""
     out = np.zeros_like(N)
-    det = np.linalg.det(N)
+    # the inverse by the adjugate (closed form for 3×3: numpy's batched LU took most of this)
+    adj = np.empty_like(N)
+    for i in range(3):
+        for j in range(3):
+            r0, r1 = (j + 1) % 3, (j + 2) % 3
+            c0, c1 = (i + 1) % 3, (i + 2) % 3
+            adj[:, i, j] = N[:, r0, c0] * N[:, r1, c1] - N[:, r0, c1] * N[:, r1, c0]
+    det = N[:, 0, 0] * adj[:, 0, 0] + N[:, 0, 1] * adj[:, 1, 0] + N[:, 0, 2] * adj[:, 2, 0]
     scale = np.einsum("nii->n", N) ** 3
     ok = np.abs(det) > 1e-9 * np.maximum(scale, 1e-300)
     if np.any(ok):
-        out[ok] = np.linalg.inv(N[ok])
+        out[ok] = adj[ok] / det[ok, None, None]
     if np.any(~ok):
         out[~ok] = np.linalg.pinv(N[~ok])
     return out

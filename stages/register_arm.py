@@ -30,12 +30,13 @@ from pipeline.photogrammetry.registration import (
     PoseGzu,
     RegistrationFit,
     design_from_manifest,
-    fit_osk_to_oskm,
     fit_setting_aside,
+    fit_state,
+    gzu_of_poses,
     load_pose_marks,
     marks_rejection,
     marks_scale,
-    marks_test,
+    marks_tests,
     measure_pose,
     pose_inconsistency,
     pose_problem,
@@ -125,12 +126,17 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
     tests: dict[str, MarksTest] = {}
     problems: dict[str, str] = {}
     gauged: dict[str, PoseGzu] = {}
+    first = {pm.name: pose_problem(pm, design, rig) for pm in poses}
     for pm in poses:
-        why = pose_problem(pm, design, rig)
+        if first[pm.name] is None:
+            gauged[pm.name] = measure_pose(pm, design, rig)
+    # the marks' χ² tests of the poses that triangulate, their rig part projected together
+    finite = [(pm, g) for pm in poses if (g := gauged.get(pm.name)) is not None and np.all(np.isfinite(g.gzu_osk))]
+    tests.update({pm.name: mt for (pm, _), mt in zip(finite, marks_tests(finite, design, rig, secants))})
+    for pm in poses:
+        why = first[pm.name]
         if why is None:
-            pg = gauged[pm.name] = measure_pose(pm, design, rig)
-            if np.all(np.isfinite(pg.gzu_osk)):
-                tests[pm.name] = marks_test(pm, design, rig, pg, secants)
+            pg = gauged[pm.name]
             why = pose_inconsistency(pg, params.max_fit_rms_mm, params.max_gap_px)
             if why is not None and _behind(pg, rig):
                 why += " (the marks triangulate behind the cameras: left and right images swapped?)"
@@ -168,13 +174,12 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
     steps = sigma_steps(rig_cov)
     G = np.zeros((len(REG_STATE_NAMES), len(RIG_STATE_NAMES)))
     cmds = [pm.command for pm in poses]
+    rays: dict = {}             # each camera's rays of the poses' marks, per interior orientation
     for k, (h, ends) in enumerate(zip(steps, secants)):
         if ends is None:
             continue
-        fits = []
-        for r2 in ends:
-            g2 = np.array([measure_pose(pm, design, r2, with_cov=False).gzu_osk for pm in poses])
-            fits.append(fit_osk_to_oskm(g2, covs, cmds, base.choice, params.arm_sigma_mm))
+        fits = [fit_state(gzu_of_poses(poses, design, r2, rays), covs, cmds, base, params.arm_sigma_mm)
+                for r2 in ends]
         G[:, k] = state_difference(fits[0], fits[1]) / (2 * h)
     return G
 

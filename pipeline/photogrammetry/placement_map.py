@@ -89,8 +89,10 @@ def spread_many(dem: np.ndarray, info: DemGridInfo, x: np.ndarray, y: np.ndarray
     w = np.isfinite(win)
     zz = np.where(w, win, 0.0)
     A = np.stack([np.repeat(k, 4), np.tile(k, 4), np.ones(16)], 1).astype(float)       # (16, 3)
-    N = np.einsum("ka,nk,kb->nab", A, w.astype(float), A)
-    b = np.einsum("ka,nk->na", A, zz)
+    # N = Σ_k w_k A_k A_kᵀ and b = Σ_k z_k A_k as matrix products (einsum's three-operand loop
+    # was a quarter of the spread's time)
+    N = (w.astype(float) @ (A[:, :, None] * A[:, None, :]).reshape(16, 9)).reshape(-1, 3, 3)
+    b = zz @ A
     beta = np.einsum("nab,nb->na", _pinv3(N), b)        # = lstsq on the known cells
     res = np.where(w, zz - beta @ A.T, 0.0)
     n = w.sum(1)
@@ -103,11 +105,18 @@ def _pinv3(N: np.ndarray) -> np.ndarray:
     conditioned (the same matrix to rounding, without an SVD each), the SVD's pseudo-inverse on the
     others (too few known cells, or all on a line)."""
     out = np.zeros_like(N)
-    det = np.linalg.det(N)
+    # the inverse by the adjugate (closed form for 3×3: numpy's batched LU took most of this)
+    adj = np.empty_like(N)
+    for i in range(3):
+        for j in range(3):
+            r0, r1 = (j + 1) % 3, (j + 2) % 3
+            c0, c1 = (i + 1) % 3, (i + 2) % 3
+            adj[:, i, j] = N[:, r0, c0] * N[:, r1, c1] - N[:, r0, c1] * N[:, r1, c0]
+    det = N[:, 0, 0] * adj[:, 0, 0] + N[:, 0, 1] * adj[:, 1, 0] + N[:, 0, 2] * adj[:, 2, 0]
     scale = np.einsum("nii->n", N) ** 3
     ok = np.abs(det) > 1e-9 * np.maximum(scale, 1e-300)
     if np.any(ok):
-        out[ok] = np.linalg.inv(N[ok])
+        out[ok] = adj[ok] / det[ok, None, None]
     if np.any(~ok):
         out[~ok] = np.linalg.pinv(N[~ok])
     return out
@@ -152,10 +161,6 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     y = info.origin_mm[1] + rr.ravel() * info.cell_mm
     z = bilinear_many(dem, info, x, y)
     known = np.isfinite(z)
-    s = np.maximum(sigma_floor_mm, spread_many(dem, info, x, y))
-    if sig_img is not None:
-        sv = bilinear_many(sig_img, info, x, y)
-        s = np.where(np.isfinite(sv), np.maximum(s, sv), s)
     r3 = np.full(x.size, np.nan)
     szo = np.full(x.size, np.nan)
     reach = np.zeros(x.size, bool)
@@ -165,8 +170,12 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
     idx = np.flatnonzero(reach)            # the chain only where a command is possible
     if idx.size:
         P = np.stack([x[idx], y[idx], z[idx]], 1)
-        vz, tr = _chain_parts_parallel(P, slope_many(dem, info, P[:, 0], P[:, 1]), rig, reg, state, s0, dr0)
-        s2 = np.square(s[idx])
+        vz, tr, spread = _chain_parts_parallel(P, dem, info, rig, reg, state, s0, dr0)
+        s = np.maximum(sigma_floor_mm, spread)
+        if sig_img is not None:
+            sv = bilinear_many(sig_img, info, P[:, 0], P[:, 1])
+            s = np.where(np.isfinite(sv), np.maximum(s, sv), s)
+        s2 = np.square(s)
         r3[idx] = 3.0 * np.sqrt(np.maximum(0.0, tr + s2))
         szo[idx] = np.sqrt(np.maximum(0.0, vz + s2))
     shape = (rows, cols)
@@ -200,13 +209,20 @@ class _RayCache:
     def __init__(self, uv_left: np.ndarray, uv_right: np.ndarray) -> None:
         self.uv = (uv_left, uv_right)
         self.seen: dict[tuple[int, tuple[float, ...]], np.ndarray] = {}
+        self.base_xn: dict[int, np.ndarray] = {}
 
     def _rays(self, side: int, cam: Camera) -> np.ndarray:
         key = (side, (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist.tolist()))
         if key not in self.seen:
             if len(self.seen) >= 8:         # a perturbed camera is seen twice at most (±step)
                 self.seen.pop(next(k for k in self.seen if k != self._base[side]))
-            self.seen[key] = np.ascontiguousarray(cam.rays(self.uv[side]).T)
+            # Camera.rays; a perturbed camera's Newton iteration starts from the base camera's
+            # undistortion (the same fixed point, to 1e-14, in about half the steps)
+            xn = cam.undistort_normalized(self.uv[side], start=self.base_xn.get(side))
+            if key == self._base[side]:
+                self.base_xn[side] = xn
+            d = np.concatenate([xn, np.ones((xn.shape[0], 1))], axis=1)
+            self.seen[key] = np.ascontiguousarray((d / np.linalg.norm(d, axis=1, keepdims=True)).T)
         return self.seen[key]
 
     def triangulate(self, r: Rig) -> np.ndarray:
@@ -247,21 +263,27 @@ def _dot(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return A[0] * B[0] + A[1] * B[1] + A[2] * B[2]
 
 
-def _chain_parts_parallel(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
-                          dr0: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_chain_parts` on the points split into blocks, one per worker thread (numpy releases the
-    GIL; every point's terms are its own, so the blocks give the same values)."""
+def _chain_parts_parallel(P: np.ndarray, dem: np.ndarray, info: DemGridInfo, rig: Rig, reg: Registration, state,
+                          s0: float, dr0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point (N, 3) the DEM slope, :func:`chain_parts` and the terrain spread
+    (:func:`spread_many`), the points split into blocks, one per worker thread (numpy releases the
+    GIL; every point's terms are its own, so the blocks give the same values; the spread, a tenth
+    of the map's time, computed in the blocks too, and only where the map has a value)."""
+    def block(ab: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        Q = P[ab[0]:ab[1]]
+        vz, tr = chain_parts(Q, slope_many(dem, info, Q[:, 0], Q[:, 1]), rig, reg, state, s0, dr0)
+        return vz, tr, spread_many(dem, info, Q[:, 0], Q[:, 1])
+
     n = worker_count(max(1, len(P) // 4000))
     if n == 1:
-        return _chain_parts(P, slope, rig, reg, state, s0, dr0)
+        return block((0, len(P)))
     cuts = np.linspace(0, len(P), n + 1).astype(int)
     with ThreadPoolExecutor(n) as pool:
-        parts = list(pool.map(lambda ab: _chain_parts(P[ab[0]:ab[1]], slope[ab[0]:ab[1]], rig, reg, state, s0, dr0),
-                              zip(cuts[:-1], cuts[1:])))
-    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        parts = list(pool.map(block, zip(cuts[:-1], cuts[1:])))
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))    # type: ignore[return-value]
 
 
-def _chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
+def chain_parts(P: np.ndarray, slope: np.ndarray, rig: Rig, reg: Registration, state, s0: float,
                  dr0: float) -> tuple[np.ndarray, np.ndarray]:
     """The rig + registration variance of the height and the trace of the placement covariance
     (mm²) of DEM picks at OSKM ``P`` (N, 3) with DEM slopes ``slope`` (N, 2)."""

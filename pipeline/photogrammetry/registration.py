@@ -31,7 +31,8 @@ from scipy.stats import chi2
 
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_table_csv
-from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels
+from pipeline.photogrammetry.adjustment import exp_jacobian, pixel_derivatives
+from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels, triangulate_rays
 from pipeline.photogrammetry.kinematics import Command
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, Rig, perturb_rig, rig_state_covariance
 
@@ -219,6 +220,34 @@ def measure_pose(pm: PoseMarks, design: ArmDesign, rig: Rig, with_cov: bool = Tr
     return PoseGzu(g, cov, X, float(np.sqrt(np.mean(np.sum(fit_res ** 2, axis=1)))), gap_px)
 
 
+def gzu_of_poses(poses: Sequence[PoseMarks], design: ArmDesign, rig: Rig,
+                 rays: dict[tuple[int, tuple[float, ...]], np.ndarray] | None = None) -> np.ndarray:
+    """GZU centres (n, 3), mm, OSK, of several poses under one rig: :func:`measure_pose`'s
+    ``gzu_osk`` (the same arithmetic: the marks triangulated as ``triangulate_pixels`` does, fitted
+    with weights 1/σ², the GZU centre carried), every pose's marks triangulated in one call (the
+    rig-Jacobian's 56 rig variants × the poses, issue 22). ``rays``: a cache of each camera's rays
+    of these poses' pixels by interior orientation, shared by the calls of one set of poses (a
+    perturbation of a camera's pose or of the other camera leaves a camera's rays as they are)."""
+    pix = [pose_pixels(pm, design) for pm in poses]
+    p = np.concatenate([q for q, _ in pix]).reshape(-1, 4)
+    cache = {} if rays is None else rays
+    d = []
+    for side, cam, T, uv in ((0, rig.left, rig.osk_to_left, p[:, :2]), (1, rig.right, rig.osk_to_right, p[:, 2:])):
+        key = (side, (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, *cam.dist.tolist()))
+        if key not in cache:
+            cache[key] = cam.rays(uv)
+        d.append(cache[key] @ T.R)                  # camera → OSK: R^T d, as triangulate_pixels
+    if rig.osk_to_left.src != rig.osk_to_right.src:
+        raise ValueError("left and right transforms must start from the same frame")
+    X, _ = triangulate_rays(rig.osk_to_left.src_origin_from_dst(), d[0], rig.osk_to_right.src_origin_from_dst(), d[1])
+    X = X.reshape(len(poses), -1, 3)
+    out = np.empty((len(poses), 3))
+    for i, (_, sg) in enumerate(pix):
+        R, t = fit_rigid(design.marks_pskm, X[i], 1.0 / sg.reshape(-1, 4).mean(axis=1) ** 2)
+        out[i] = R @ design.gzu_center_pskm + t
+    return out
+
+
 def pose_inconsistency(pg: PoseGzu, max_fit_rms_mm: float, max_gap_px: float) -> str | None:
     """Why a measured pose is degenerate or inconsistent with the design mark geometry, or None."""
     if not np.all(np.isfinite(pg.gzu_osk)):
@@ -295,19 +324,66 @@ def _project_marks(X: np.ndarray, rig: Rig) -> np.ndarray:
 def _adjust_marks(marks_pskm: np.ndarray, px: np.ndarray, cov: np.ndarray, rig: Rig, R0: np.ndarray,
                   t0: np.ndarray) -> tuple[float, np.ndarray]:
     """Generalized least-squares PSKM → OSK pose to the marks' pixels (4M,) with covariance
-    (4M, 4M), from (R0, t0): (χ², residuals (4M,) px)."""
+    (4M, 4M), from (R0, t0): (χ², residuals (4M,) px).
+
+    The solver's Jacobian is analytic (:func:`_marks_jacobian`): with scipy's forward differences it
+    took 65 residual calls per adjustment and half of register_arm's time (issue 22)."""
     L = np.linalg.cholesky(cov)
 
+    def marks(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        M = marks_pskm @ (_rotvec_matrix(x[:3]) @ R0).T
+        return M + t0 + x[3:], M
+
     def resid(x: np.ndarray) -> np.ndarray:
-        X = marks_pskm @ (_rotvec_matrix(x[:3]) @ R0).T + t0 + x[3:]
-        return solve_triangular(L, _project_marks(X, rig) - px, lower=True)
+        return solve_triangular(L, _project_marks(marks(x)[0], rig) - px, lower=True)
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        X, M = marks(x)
+        return solve_triangular(L, _marks_jacobian(X, M, x[:3], rig), lower=True)
 
     r0 = resid(np.zeros(6))
     if not np.all(np.isfinite(r0)):            # a mark behind a camera: no test, the pose is degenerate
         return math.inf, np.full(px.shape, np.nan)
-    sol = least_squares(resid, np.zeros(6), method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)])
-    r = resid(sol.x)
+    x = _gauss_newton(resid, jac, np.zeros(6), r0)
+    if x is None:                # not converging as Gauss–Newton: Levenberg–Marquardt's damped steps
+        x = least_squares(resid, np.zeros(6), jac=jac, method="lm", x_scale=np.r_[np.full(3, 1e-3), np.ones(3)]).x
+    r = resid(x)
     return float(r @ r), L @ r
+
+
+def _gauss_newton(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray], np.ndarray],
+                  x: np.ndarray, r: np.ndarray, max_iter: int = 12) -> np.ndarray | None:
+    """Undamped Gauss–Newton on a pose (rotation vector rad, translation mm) from ``x`` (residuals
+    ``r`` there) until the step is below 1e-13 rad and 1e-10 mm; None when a step does not lower
+    the cost or it does not converge in ``max_iter`` steps. From the marks' rigid fit it
+    converges in 3–4 steps to the minimum scipy's Levenberg–Marquardt (with its ftol 1e-8)
+    reached in 10 residual and 5 Jacobian calls (issue 22)."""
+    cost = float(r @ r)
+    for _ in range(max_iter):
+        dx = np.linalg.lstsq(jac(x), -r, rcond=None)[0]      # (two marks leave a rotation free)
+        x = x + dx
+        r = resid(x)
+        new = float(r @ r)
+        if not math.isfinite(new) or new > cost * (1 + 1e-9) + 1e-300:
+            return None
+        cost = new
+        if np.max(np.abs(dx[:3])) < 1e-13 and np.max(np.abs(dx[3:])) < 1e-10:
+            return x
+    return None
+
+
+def _marks_jacobian(X: np.ndarray, M: np.ndarray, w: np.ndarray, rig: Rig) -> np.ndarray:
+    """d :func:`_project_marks` / d (rotation vector w (3), translation (3)) (4M, 6) of the marks
+    ``X = exp([w]×) R0 m + t0 + t`` (OSK, (M, 3); ``M`` the rotated design marks ``exp([w]×) R0 m``)."""
+    a = exp_jacobian(w)
+    dX = np.empty((len(X), 3, 6))
+    dX[:, :, :3] = np.cross(a.T[None, :, :], M[:, None, :]).transpose(0, 2, 1)     # a_i × M
+    dX[:, :, 3:] = np.eye(3)
+    out = np.empty((len(X), 4, 6))
+    for k, (cam, T) in enumerate(((rig.left, rig.osk_to_left), (rig.right, rig.osk_to_right))):
+        A, _ = pixel_derivatives(T.apply(X), cam)
+        out[:, 2 * k:2 * k + 2] = A @ (T.R @ dX)
+    return out.reshape(-1, 6)
 
 
 def rig_secants(rig: Rig, steps: np.ndarray) -> list[tuple[Rig, Rig] | None]:
@@ -344,12 +420,32 @@ def marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, pg: PoseGzu,
                secants: list[tuple[Rig, Rig] | None] | None = None) -> MarksTest:
     """:class:`MarksTest` of a measured pose (``pg`` from :func:`measure_pose` gives the start;
     ``secants``: the rig's ±1σ variants, :func:`rig_secants`, shared by the poses)."""
-    px, sg = pose_pixels(pm, design)
-    R0, t0 = fit_rigid(design.marks_pskm, pg.marks_osk)
-    cov = np.diag(sg ** 2)
+    return marks_tests([(pm, pg)], design, rig, secants)[0]
+
+
+def marks_tests(measured: Sequence[tuple[PoseMarks, PoseGzu]], design: ArmDesign, rig: Rig,
+                secants: list[tuple[Rig, Rig] | None] | None = None) -> list[MarksTest]:
+    """:func:`marks_test` of several poses, the rig's part of their pixel covariance projected
+    for all of them at once (one projection per rig variant, not one per pose and variant)."""
     rig_cov = rig_state_covariance(rig)
-    if rig_cov is not None:
-        cov = cov + _rig_pixel_covariance(design.marks_pskm @ R0.T + t0, rig, rig_cov, secants)
+    starts = [fit_rigid(design.marks_pskm, pg.marks_osk) for _, pg in measured]
+    rig_part: list[np.ndarray | None] = [None] * len(measured)
+    if rig_cov is not None and measured:
+        X = np.concatenate([design.marks_pskm @ R0.T + t0 for R0, t0 in starts])
+        C = _rig_pixel_covariance(X, rig, rig_cov, secants)
+        n = 4 * len(design.mark_names)
+        rig_part = [C[n * i:n * (i + 1), n * i:n * (i + 1)] for i in range(len(measured))]
+    return [_marks_test(pm, design, rig, R0, t0, part) for (pm, _), (R0, t0), part in zip(measured, starts, rig_part)]
+
+
+def _marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, R0: np.ndarray, t0: np.ndarray,
+                rig_part: np.ndarray | None) -> MarksTest:
+    """:func:`marks_test` from the pose's start (R0, t0) and the rig's part of its marks' pixel
+    covariance (None without a rig covariance)."""
+    px, sg = pose_pixels(pm, design)
+    cov = np.diag(sg ** 2)
+    if rig_part is not None:
+        cov = cov + rig_part
     c2, r = _adjust_marks(design.marks_pskm, px, cov, rig, R0, t0)
     M = len(design.mark_names)
     dof = 4 * M - 6
@@ -563,6 +659,49 @@ def choose_radial_terms(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequ
     return RadialChoice(False, False, reasons)
 
 
+def _iterate(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command], free: np.ndarray,
+             arm_sigma_mm: float, max_iter: int, R: np.ndarray, t: np.ndarray, s: float, dr: float
+             ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """:func:`fit_osk_to_oskm`'s Gauss–Newton iteration from (R, t, s, dr): the state it stops at."""
+    for _ in range(1, max_iter + 1):
+        Rg = gzu_osk @ R.T
+        res = Rg + t - realized_gzu(commands, s, dr)
+        J = _jacobian(Rg, commands)[:, :, free]
+        W = _weights(R, cov_osk, arm_sigma_mm)
+        N = np.einsum("nip,nij,njq->pq", J, W, J)
+        b = np.einsum("nip,nij,nj->p", J, W, res)
+        dx = np.zeros(8)
+        dx[free] = -_solve_scaled(N, b)
+        R = _rotvec_matrix(dx[:3]) @ R
+        t = t + dx[3:6]
+        s += dx[6]
+        dr += dx[7]
+        if np.max(np.abs(dx[:3])) < 1e-12 and np.max(np.abs(dx[3:6])) < 1e-9 and abs(dx[6]) < 1e-12 \
+                and abs(dx[7]) < 1e-9:
+            break
+    return R, t, s, dr
+
+
+@dataclass(frozen=True)
+class FitState:
+    """The state of an OSK → OSKM fit alone (:func:`fit_state`)."""
+
+    osk_to_oskm: Transform
+    r_scale: float
+    dr_mm: float
+
+
+def fit_state(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command], start: RegistrationFit,
+              arm_sigma_mm: float = 0.0) -> FitState:
+    """The state :func:`fit_osk_to_oskm` reaches (``start``'s choice of radial terms), started at
+    ``start`` (a fit of nearby data: the same solution, the iteration stops on steps below 1e-12 rad
+    and 1e-9 mm, in fewer steps) and without the covariance, χ² and consider terms a fit also computes: what the rig
+    Jacobian's 56 refits need (issue 22)."""
+    R, t, s, dr = _iterate(np.asarray(gzu_osk, float), cov_osk, commands, _free(start.choice), arm_sigma_mm, 30,
+                           start.osk_to_oskm.R, start.osk_to_oskm.t, start.r_scale, start.dr_mm)
+    return FitState(Transform(R, t, "osk", "oskm"), float(s), float(dr))
+
+
 def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence[Command],
                     choice: RadialChoice, arm_sigma_mm: float = 0.0, max_iter: int = 30,
                     chi2_level: float = 0.99, prior_sigma: Mapping[str, float] | None = None) -> RegistrationFit:
@@ -590,22 +729,7 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     R, t = fit_rigid(gzu_osk, realized_gzu(commands, 1.0, 0.0))
     s, dr = 1.0, 0.0
     it = 0
-    for _ in range(1, max_iter + 1):
-        Rg = gzu_osk @ R.T
-        res = Rg + t - realized_gzu(commands, s, dr)
-        J = _jacobian(Rg, commands)[:, :, free]
-        W = _weights(R, cov_osk, arm_sigma_mm)
-        N = np.einsum("nip,nij,njq->pq", J, W, J)
-        b = np.einsum("nip,nij,nj->p", J, W, res)
-        dx = np.zeros(8)
-        dx[free] = -_solve_scaled(N, b)
-        R = _rotvec_matrix(dx[:3]) @ R
-        t = t + dx[3:6]
-        s += dx[6]
-        dr += dx[7]
-        if np.max(np.abs(dx[:3])) < 1e-12 and np.max(np.abs(dx[3:6])) < 1e-9 and abs(dx[6]) < 1e-12 \
-                and abs(dx[7]) < 1e-9:
-            break
+    R, t, s, dr = _iterate(gzu_osk, cov_osk, commands, free, arm_sigma_mm, max_iter, R, t, s, dr)
     Rg = gzu_osk @ R.T
     res = Rg + t - realized_gzu(commands, s, dr)
     J = _jacobian(Rg, commands)[:, :, free]
@@ -644,7 +768,7 @@ def _consider(Ninv: np.ndarray, J: np.ndarray, W: np.ndarray, free: np.ndarray,
     return F
 
 
-def state_difference(a: RegistrationFit, b: RegistrationFit) -> np.ndarray:
+def state_difference(a: RegistrationFit | FitState, b: RegistrationFit | FitState) -> np.ndarray:
     """(8,) registration-state increment taking ``b`` to ``a`` (see :data:`REG_STATE_NAMES`)."""
     d = np.zeros(8)
     d[:3] = matrix_to_rotvec(a.osk_to_oskm.R @ b.osk_to_oskm.R.T)

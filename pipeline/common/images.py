@@ -318,5 +318,5 @@ def pixel_digest(img: np.ndarray) -> str:
     :func:`pipeline.photogrammetry.slot_checks.distinct_images` compares them)."""
     a = np.ascontiguousarray(img)
     h = hashlib.sha256(f"{a.shape}{a.dtype.str}".encode())
-    h.update(memoryview(a).cast("B"))      # the buffer itself (tobytes() copied it first)
+    h.update(a.data)      # the buffer itself (tobytes() copied it first)
     return h.hexdigest()

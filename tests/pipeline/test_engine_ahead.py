@@ -59,10 +59,10 @@ def test_worker_modules_are_declared_and_importable():
     """The stages that work in worker processes declare what those import; every declared
     module exists; a stage without workers declares none."""
     assert worker_modules("stages.detect_marks") == ("pipeline.photogrammetry.marks.tasks",)
-    assert worker_modules("stages.render_report") == ("pipeline.qa.report.sections",)
+    assert worker_modules("stages.render_report") == ()     # its figures are SVG, drawn in threads
     assert worker_modules("stages.orient") == ()
     assert worker_modules("numpy") == ()
-    for stage in ("stages.detect_marks", "stages.render_report"):
+    for stage in ("stages.detect_marks",):
         mod = importlib.import_module(stage)
         assert tuple(mod.WORKER_MODULES) == worker_modules(stage)
         for m in mod.WORKER_MODULES:

@@ -118,92 +118,31 @@ def _page(html: str) -> str:
     return re.sub(r"\d{4}-\d\d-\d\d \d\d:\d\d UTC", "", html)
 
 
-def test_sections_drawn_in_another_process_are_the_same(full):
-    """The sections drawn in a worker process (as on two free cores) give the page drawn in one
-    thread, figure for figure; a pool that cannot take them (shut down) draws them here."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    from pipeline.qa.report import CHILD_SECTIONS
+def test_sections_drawn_in_threads_are_the_same(full):
+    """The sections drawn in several threads (as on two free cores) give the page drawn in one
+    thread, figure for figure, with the same problems."""
     from pipeline.qa.report import render_report as render
 
     root = full[0].parents[2]
     session, inputs = load_session(root, check_images=False), report_inputs(root)
-    alone, problems = render(session, inputs)
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
-    try:
-        beside, problems_beside = render(session, inputs, pool=pool)
-    finally:
-        pool.shutdown()
-    closed, _ = render(session, inputs, pool=pool)
-    assert CHILD_SECTIONS and all(f'<section id="{n.removeprefix("section_")}"' in alone for n in CHILD_SECTIONS)
-    assert _page(beside) == _page(alone)
-    assert _page(closed) == _page(alone)
-    assert problems_beside == problems == []
-
-
-def test_every_section_drawn_in_two_processes_is_the_same(full):
-    """With two worker processes (``here=False``, as the stage does on two free cores) every stage
-    section is drawn there and the page is the one drawn in one thread; a pool that cannot take
-    them (shut down) leaves them to be drawn here, the same page."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    from pipeline.qa.report import render_report as render
-
-    root = full[0].parents[2]
-    session, inputs = load_session(root, check_images=False), report_inputs(root)
-    alone, problems = render(session, inputs)
-    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("forkserver"))
-    try:
-        both, problems_both = render(session, inputs, pool=pool, here=False)
-    finally:
-        pool.shutdown()
-    closed, problems_closed = render(session, inputs, pool=pool, here=False)
+    alone, problems = render(session, inputs, threads=1)
+    both, problems_both = render(session, inputs, threads=3)
     assert _page(both) == _page(alone)
-    assert _page(closed) == _page(alone)
-    assert problems_both == problems_closed == problems == []
+    assert problems_both == problems == []
 
 
-def test_the_page_is_assembled_without_matplotlib():
-    """The process that assembles the page imports no matplotlib (the sections' module does:
-    the report's workers import it ahead); the builders' names are those of the sections."""
+def test_the_report_imports_no_matplotlib():
+    """No module of the report imports matplotlib (its figures are SVG: pipeline.qa.report.svg),
+    so the stage needs no worker process; the builders' names are those of the sections."""
     import subprocess
     import sys
 
     code = ("import sys, pipeline.qa.report, stages.render_report; "
-            "assert 'matplotlib' not in sys.modules, 'matplotlib imported'; "
             "from pipeline.qa.report import SECTION_NAMES, builders; "
-            "assert tuple(builders()) == SECTION_NAMES; assert 'matplotlib' in sys.modules")
+            "assert tuple(builders()) == SECTION_NAMES; "
+            "assert 'matplotlib' not in sys.modules, 'matplotlib imported'")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
-
-
-def test_sections_not_back_in_time_are_drawn_here(full, monkeypatch):
-    """A worker that does not answer in CHILD_TIMEOUT_S: its sections are drawn in this process
-    (the same page), and the stage's shutdown does not wait for the worker."""
-    import multiprocessing
-    import time
-    from concurrent.futures import ProcessPoolExecutor
-
-    import pipeline.qa.report as report
-    from stages.render_report import _stop
-
-    root = full[0].parents[2]
-    session, inputs = load_session(root, check_images=False), report_inputs(root)
-    alone, _ = report.render_report(session, inputs)
-    monkeypatch.setattr(report, "CHILD_TIMEOUT_S", 1e-3)
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"))
-    pool.submit(time.sleep, 30)          # the worker is busy: the sections cannot come back in time
-    try:
-        late, problems = report.render_report(session, inputs, pool=pool)
-    finally:
-        t0 = time.perf_counter()
-        _stop(pool)
-        stopped = time.perf_counter() - t0
-    assert _page(late) == _page(alone)
-    assert problems == []
-    assert stopped < 10.0, stopped
 
 
 def test_section_stages_come_from_the_pipeline(full):
@@ -254,19 +193,38 @@ def test_report_is_self_contained(full):
 
 
 def test_report_images_decode_in_python(full):
-    """Every embedded image is a valid PNG/JPEG that PIL decodes to a non-empty picture."""
+    """Every embedded image is a valid PNG/JPEG that PIL decodes to a non-empty picture, or an
+    SVG figure (XML that parses, a size, its own rasters PNG/JPEG that decode); the figures with
+    axes are SVG."""
+    import xml.etree.ElementTree as ET
+
     from PIL import Image
+
+    def raster(head: str, b64: str) -> tuple[int, int]:
+        assert head in ("data:image/png;base64", "data:image/jpeg;base64"), head
+        im = Image.open(io.BytesIO(base64.b64decode(b64)))
+        im.load()
+        return im.size
 
     p = _Refs()
     p.feed(full[0].read_text())
     uris = [v for t, k, v in p.refs if t == "img"]
     assert len(uris) >= 12
+    n_svg = 0
     for u in uris:
         head, b64 = u.split(",", 1)
-        assert head in ("data:image/png;base64", "data:image/jpeg;base64"), head
-        im = Image.open(io.BytesIO(base64.b64decode(b64)))
-        im.load()
-        assert im.size[0] > 10 and im.size[1] > 10
+        if head == "data:image/svg+xml;base64":
+            n_svg += 1
+            root = ET.fromstring(base64.b64decode(b64))
+            assert root.tag == "{http://www.w3.org/2000/svg}svg"
+            assert float(root.get("width")) > 10 and float(root.get("height")) > 10
+            for el in root.iter("{http://www.w3.org/2000/svg}image"):
+                w, h = raster(*el.get("href").split(",", 1))
+                assert w >= 1 and h >= 1
+            continue
+        w, h = raster(head, b64)
+        assert w > 10 and h > 10
+    assert n_svg == 7      # residual vectors, normalized residuals, pose bars, working area, DEM maps, LAZMA, offset
 
 
 def test_report_in_chromium_no_console_errors(full_page):

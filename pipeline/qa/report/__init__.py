@@ -17,7 +17,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 from collections.abc import Callable, Mapping
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -35,28 +35,17 @@ CODE_DATA = ["reports"]
 
 SECTION_NAMES = ("section_detection", "section_orientation", "section_registration", "section_dem",
                  "section_targets", "section_lazma")
-"""The names of the stage sections' builders (:data:`pipeline.qa.report.sections.BUILDERS`, which
-import matplotlib: imported only where a section is drawn)."""
+"""The names of the stage sections' builders (:data:`pipeline.qa.report.sections.BUILDERS`)."""
 
 __all__ = ["ReportOptions", "render_report", "write_report", "jinja_env", "REPORTS_DIR"]
 
-CHILD_SECTIONS = ("section_dem", "section_lazma", "section_targets")
-"""The sections drawn in the other process when one is given (:func:`build_sections`): about half
-of the figures' time (matplotlib holds the GIL, so threads alone do not share its work). With
-``here=False`` the others go to a second process, and this one draws only the first screen."""
-
 
 def builders() -> dict[str, Callable[[Ctx], Section]]:
-    """The stage sections' builders by name, in :data:`SECTION_NAMES`' order (imports matplotlib)."""
+    """The stage sections' builders by name, in :data:`SECTION_NAMES`' order."""
     from pipeline.qa.report.sections import BUILDERS
 
     by_name = {fn.__name__: fn for fn in BUILDERS}
     return {n: by_name[n] for n in SECTION_NAMES}
-
-
-CHILD_TIMEOUT_S = 300.0
-"""Longest wait for the other process's sections (a few seconds at 2048² on an idle machine)
-before they are drawn here instead."""
 
 
 def _build(fn: Callable[[Ctx], Section], ctx: Ctx) -> Section:
@@ -70,69 +59,28 @@ def _build(fn: Callable[[Ctx], Section], ctx: Ctx) -> Section:
         return sec
 
 
-def build_in_child(ctx: Ctx, names: tuple[str, ...]) -> tuple[list[Section], list[str]]:
-    """The sections ``names`` (builder names) drawn from ``ctx`` (run in another process: the
-    sections and the problems met reading inputs come back pickled)."""
-    by_name = builders()
-    before = len(ctx.src.problems)
-    with ThreadPoolExecutor(max(1, min(2, len(names)))) as ex:
-        secs = list(ex.map(lambda n: _build(by_name[n], ctx), names))
-    return secs, ctx.src.problems[before:]
-
-
-def _away_groups(pool: Executor | None, here: bool) -> list[tuple[str, ...]]:
-    """The groups of sections sent to ``pool``, one task each: :data:`CHILD_SECTIONS`, and with
-    ``here=False`` the other stage sections too."""
-    if pool is None:
-        return []
-    rest = tuple(n for n in SECTION_NAMES if n not in CHILD_SECTIONS)
-    return [CHILD_SECTIONS] if here else [rest, CHILD_SECTIONS]   # the problems in the order drawn here
-
-
-def build_sections(ctx: Ctx, threads: int | None = None, pool: Executor | None = None,
-                   here: bool = True) -> list[Section]:
+def build_sections(ctx: Ctx, threads: int | None = None) -> list[Section]:
     """First screen, then the stage sections in pipeline order; a builder that raises yields a
     section that says so (the page is still written). The builders run in ``threads`` threads
-    (None: :func:`pipeline.common.workers.worker_count`); given a process ``pool``, the
-    sections of :data:`CHILD_SECTIONS` are drawn there, beside the others; with ``here=False``
-    (a pool of two processes) the other stage sections are drawn there too, and this process
-    draws only the first screen (and imports no matplotlib). Sections the pool does not give
-    back (it failed, or took longer than :data:`CHILD_TIMEOUT_S`) are drawn here."""
+    (None: :func:`pipeline.common.workers.worker_count`): their figures are SVG text written in
+    a few milliseconds, and their images' decoding, resizing and encoding (OpenCV) release the
+    GIL, so one process shares the work of both cores (the sections were drawn in two worker
+    processes while matplotlib drew the figures, holding the GIL: BENCHMARKS.md, issue 22)."""
     n = worker_count(len(SECTION_NAMES) + 1) if threads is None else max(1, int(threads))
-    if n > 1 or pool is not None:
-        # the sections are independent; their figures' image decoding, resizing and encoding
-        # release the GIL. The artifacts are read first, here, so that the problems met
-        # reading them are listed in the same order whatever the threads do.
+    if n > 1:
+        # the artifacts are read first, here, so that the problems met reading them are
+        # listed in the same order whatever the threads do
         for name in SCHEMAS:
             if ctx.src.path(name) is not None:
                 ctx.src.artifact(name)
         ctx.src.evaluation()
         _ = ctx.src.metrics, ctx.metrics
-    away: list[tuple[tuple[str, ...], Future]] = []
-    for group in _away_groups(pool, here):
-        try:
-            away.append((group, pool.submit(build_in_child, ctx, group)))   # type: ignore[union-attr]
-        except Exception:        # a pool shut down or broken: they are drawn here
-            break
-    sent = {name for group, _ in away for name in group}
-    here_names = [name for name in SECTION_NAMES if name not in sent]
-    by_name = builders() if here_names else {}
-    here_fns: list[Callable[[Ctx], Section]] = [section_first] + [by_name[name] for name in here_names]
-    if n > 1 and len(here_fns) > 1:
+    fns: list[Callable[[Ctx], Section]] = [section_first, *builders().values()]
+    if n > 1:
         with ThreadPoolExecutor(n) as ex:
-            done = dict(zip(["section_first"] + here_names, ex.map(lambda fn: _build(fn, ctx), here_fns)))
+            built = list(ex.map(lambda fn: _build(fn, ctx), fns))
     else:
-        done = dict(zip(["section_first"] + here_names, (_build(fn, ctx) for fn in here_fns)))
-    for group, fut in away:
-        try:
-            secs, problems = fut.result(timeout=CHILD_TIMEOUT_S)
-            done.update(zip(group, secs))
-            ctx.src.problems.extend(p for p in problems if p not in ctx.src.problems)
-        except Exception:        # the other process failed (killed, out of memory, hung): draw them here
-            fut.cancel()
-            by_name = by_name or builders()
-            done.update((name, _build(by_name[name], ctx)) for name in group)
-    built = [done[name] for name in ("section_first", *SECTION_NAMES)]
+        built = [_build(fn, ctx) for fn in fns]
     out = []
     for sec in built:
         sec.stages = [s for s in sec.stages if s]
@@ -163,7 +111,7 @@ def jinja_env():
 
 
 def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions = ReportOptions(),
-                  pool: Executor | None = None, here: bool = True) -> tuple[str, list[str]]:
+                  threads: int | None = None) -> tuple[str, list[str]]:
     """The report HTML and the problems met (one line each).
 
     Parameters
@@ -172,16 +120,14 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
     inputs : mapping artifact name → Path
         The available inputs (artifact names of ``configs/pipeline.yaml``, ``metrics`` folder,
         ``run`` state, ``evaluation``, ``session:survey/left.png``, ``session:lazma``).
-    pool : Executor, optional
-        A process pool in which part of the sections is drawn (:func:`build_sections`).
-    here : bool
-        False: every stage section is drawn in ``pool`` (of two processes), none here.
+    threads : int, optional
+        Threads drawing the sections (:func:`build_sections`; None: one per free core).
     """
     src = Sources(inputs)
     run = src.run_state() or RunState()
     root = getattr(session, "root", None)
     ctx = Ctx(src, run, session.manifest, Path(root) if root else None, opts, load_pipe(), list(session.warnings))
-    sections = build_sections(ctx, pool=pool, here=here)
+    sections = build_sections(ctx, threads)
     if src.path("run") is None:
         sections[0].missing.append("run state: stage statuses unknown")
     problems = list(dict.fromkeys(src.problems + [f"{s.title}: {p}" for s in sections for p in s.problems]))
@@ -197,8 +143,8 @@ def render_report(session: Any, inputs: Mapping[str, Path], opts: ReportOptions 
 
 
 def write_report(session: Any, inputs: Mapping[str, Path], out: Path,
-                 opts: ReportOptions = ReportOptions(), pool: Executor | None = None, here: bool = True) -> list[str]:
+                 opts: ReportOptions = ReportOptions(), threads: int | None = None) -> list[str]:
     """Render the report and write it atomically to ``out``; return the problems met."""
-    html, problems = render_report(session, inputs, opts, pool, here)
+    html, problems = render_report(session, inputs, opts, threads)
     atomic_write_text(Path(out), html)
     return problems

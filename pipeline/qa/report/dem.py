@@ -56,10 +56,8 @@ def section_dem(ctx: Ctx) -> Section:
         for k, (b_, txt) in enumerate(sorted(bits.items()), start=1):
             cat[(f & b_) > 0] = k
             names.append(f"{txt.split(':')[0]} {100 * ((f & b_) > 0).mean():.1f} %")
-        from matplotlib.colors import ListedColormap
-        cm = ListedColormap(["#f2f2f2", "#404040", "#d95f02", "#1b9e77", "#7570b3"][: len(names)])
-        panels.append(("flags", cat, {"cmap": cm, "vmin": -0.5, "vmax": len(names) - 0.5, "cbar": "",
-                                      "ticks": names}))
+        panels.append(("flags", cat, {"colors": ["#f2f2f2", "#404040", "#d95f02", "#1b9e77", "#7570b3"][: len(names)],
+                                      "vmin": -0.5, "vmax": len(names) - 0.5, "cbar": "", "ticks": names}))
     else:
         why.append("flags: dem/dem_flags.tif is missing")
     diff = ctx.src.tif("dem_diff")

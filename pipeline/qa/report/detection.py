@@ -3,9 +3,13 @@ detections refused (with reasons) folded."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from pipeline.common.workers import worker_count
 from pipeline.qa.report import plots as rp
 from pipeline.qa.report.blocks import Section, cell, details, fmt, gallery, no_figure, raw_json, table
-from pipeline.qa.report.inputs import Ctx
+from pipeline.qa.report.inputs import Ctx, decode_image
 
 
 def section_detection(ctx: Ctx) -> Section:
@@ -28,15 +32,26 @@ def section_detection(ctx: Ctx) -> Section:
                        f"{len(refused)} detections and {len(boards_refused)} boards refused.")
         items = []
         if folder is not None:
-            for rel, d in list(det.images.items())[: ctx.opts.max_overlays]:
-                img = ctx.src.image(folder / d.overlay) if d.overlay else None
-                if img is None:
+            shown = list(det.images.items())[: ctx.opts.max_overlays]
+
+            def thumb(d: Any) -> tuple[str | None, str | None]:
+                """The overlay's thumbnail (decoded, resized, encoded: OpenCV, without the GIL)."""
+                img, problem = decode_image(folder / d.overlay) if d.overlay else (None, None)
+                return (rp.image_uri(img, ctx.opts.thumb_px, ctx.opts.jpeg_quality) if img is not None else None,
+                        problem)
+
+            with ThreadPoolExecutor(worker_count(len(shown))) as ex:
+                thumbs = list(ex.map(thumb, [d for _, d in shown]))
+            for (rel, d), (uri, problem) in zip(shown, thumbs):     # problems listed in the images' order
+                if problem:
+                    ctx.src.problems.append(problem)
+                if uri is None:
                     continue
                 lost = [k for k in expected if k not in d.arm_marks] if d.kind == "registration" else []
                 what = (f"{d.n_dots} dots" if d.kind == "calibration" else
                         f"marks {', '.join(sorted(d.arm_marks)) or 'none'}" + (f" — MISSING {', '.join(lost)}"
                                                                              if lost else ""))
-                items.append((rp.image_uri(img, ctx.opts.thumb_px, ctx.opts.jpeg_quality), f"{rel}: {what}"))
+                items.append((uri, f"{rel}: {what}"))
         if items:
             sec.blocks.append(gallery("Detections on each image (dots: green, refused: orange, marks: magenta)",
                                       items))

@@ -107,14 +107,9 @@ class Sources:
             return None
 
     def image(self, p: Path | None) -> np.ndarray | None:
-        if p is None or not p.is_file():
-            return None
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            self.problems.append(f"{p.name}: cannot decode image")
-            return None
-        if img.ndim == 3 and img.shape[2] == 4:
-            img = img[:, :, :3]
+        img, problem = decode_image(p)
+        if problem:
+            self.problems.append(problem)
         return img
 
     @cached_property
@@ -129,6 +124,19 @@ class Sources:
             if m is not None:
                 out[m.stage] = m
         return out
+
+
+def decode_image(p: Path | None) -> tuple[np.ndarray | None, str | None]:
+    """An image file as read (alpha dropped), or None and, when the file exists but does not
+    decode, the problem to list (safe in any thread: it records nothing itself)."""
+    if p is None or not p.is_file():
+        return None, None
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return None, f"{p.name}: cannot decode image"
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, :3]
+    return img, None
 
 
 @dataclass

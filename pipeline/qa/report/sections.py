@@ -1,8 +1,6 @@
-"""The stage sections of the report, whose figures are drawn with matplotlib.
+"""The stage sections of the report (their figures: :mod:`pipeline.qa.report.plots`, SVG).
 
-Kept apart from :mod:`pipeline.qa.report` so that the process that assembles the page need not
-import matplotlib when the sections are drawn in worker processes: those import this module
-ahead (``stages/render_report.py``'s ``WORKER_MODULES``, :mod:`pipeline.engine.warm`).
+Imported by :func:`pipeline.qa.report.builders` when the page is drawn.
 """
 
 from __future__ import annotations

@@ -11,6 +11,9 @@ from __future__ import annotations
 from pydantic import Field
 
 from pipeline.engine.stage import StageContext, StageParams, StageResult
+from pipeline.qa.report import ReportOptions, builders, write_report
+
+builders()   # the sections' modules imported with this one (which the engine imports ahead, in idle time)
 
 
 class Params(StageParams):
@@ -30,8 +33,6 @@ class Params(StageParams):
 def run(ctx: StageContext) -> StageResult:
     # the sections are drawn in this process's threads (pipeline.qa.report.build_sections): the
     # figures are SVG, no matplotlib, so no worker process is needed
-    from pipeline.qa.report import ReportOptions, write_report
-
     p: Params = ctx.params
     out = ctx.outputs["report"]
     opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)

@@ -193,25 +193,25 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     if dem_extent is not None:
         x0, x1, y0, y1 = dem_extent
         ax.rect(x0, y0, x1, y1, stroke="tab:brown", width=1.5, dash="6,3", label="DEM grid")
-    ax.markers([0], [0], "+", 12, "k")
+    ax.markers([0], [0], "+", 16, "k")
     ax.text(0, 0, "  azimuth axis", svg.LEGEND_PX, baseline="hanging")
     res_scale = 20.0
     for k, (name, c) in enumerate(commanded.items()):
-        ax.markers([c[0]], [c[1]], "o", 7, "tab:blue", label="registration pose (commanded)" if k == 0 else None)
+        ax.markers([c[0]], [c[1]], "o", 8, "tab:blue", label="registration pose (commanded)" if k == 0 else None)
         ax.text(c[0], c[1], f" {name}", svg.LEGEND_PX)
         if name in measured:
             m = measured[name]
-            ax.markers([m[0]], [m[1]], "x", 8, "tab:red", label="measured GZU" if k == 0 else None)
+            ax.markers([m[0]], [m[1]], "x", 9, "tab:red", label="measured GZU" if k == 0 else None)
         if name in residuals:
             d = residuals[name]
             ax.arrow(c[0], c[1], c[0] + res_scale * d[0], c[1] + res_scale * d[1], "tab:red", 1.2, 7)
     if residuals:
         ax.legend_items.append((f"GZU residual ×{res_scale:g}", {"kind": "line", "stroke": "tab:red", "width": 1.5}))
     for k, (tid, xyz) in enumerate((targets or {}).items()):
-        ax.markers([xyz[0]], [xyz[1]], "*", 14, "tab:orange", edge="k", label="target" if k == 0 else None)
+        ax.markers([xyz[0]], [xyz[1]], "*", 17, "tab:orange", edge="k", label="target" if k == 0 else None)
         ax.text(xyz[0], xyz[1], f" {tid}", svg.LEGEND_PX)
     if lazma_point is not None:
-        ax.markers([lazma_point[0]], [lazma_point[1]], "s", 8, "tab:purple", label="LAZMA control point")
+        ax.markers([lazma_point[0]], [lazma_point[1]], "s", 9, "tab:purple", label="LAZMA control point")
     ax.finish("X_OSKM, mm", "Y_OSKM, mm", grid=0.3)
     ax.legend("lower right")
     return fig.uri()
@@ -295,7 +295,7 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
     nrow = (n + 1) // 2
     W = fig_w * DPI
     cw = W / ncol
-    left, cbar_w, top, bottom = 62.0, 112.0, 24.0, 44.0
+    left, cbar_w, top, bottom = 58.0, 100.0, 24.0, 44.0
     aw = cw - left - cbar_w
     w = extent[1] - extent[0]
     h = extent[3] - extent[2]
@@ -380,7 +380,7 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
         links = []
     if shift_px is not None:
         cx, cy = (ref_box[0] + ref_box[2]) / 2, (ref_box[1] + ref_box[3]) / 2
-        axes[1].markers([cx], [cy], "O", 9, "yellow")
+        axes[1].markers([cx], [cy], "O", 11, "yellow")
         axes[1].arrow(cx, cy, cx + shift_px[0], cy + shift_px[1], "red", 2.0, 9)
         axes[1].text(cx, cy, f"  shift ({shift_px[0]:.1f}, {shift_px[1]:.1f}) px", svg.LEGEND_PX, color_="red",
                      box=True)
@@ -408,11 +408,11 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
         ax.ellipse(0, 0, 3 * sigma_mm, 3 * sigma_mm, "tab:blue", 1.2, "5,3",
                    label=f"predicted 3σ = {3 * sigma_mm:.2f} mm")
     ax.arrow(0, 0, dx, dy, "tab:red", 2.0, 9)
-    ax.markers([dx], [dy], "o", 7, "tab:red", label=f"GZU at control point ({dx:.2f}, {dy:.2f}) mm")
+    ax.markers([dx], [dy], "o", 8, "tab:red", label=f"GZU at control point ({dx:.2f}, {dy:.2f}) mm")
     ax.arrow(dx, dy, 0, 0, "tab:purple", 1.2, 8, dash="1.5,2.5")
     ax.legend_items.append(("correction (−offset)", {"kind": "line", "stroke": "tab:purple", "width": 1.2,
                                                       "dash": "1.5,2.5"}))
-    ax.markers([0], [0], "+", 12, "k", label="window centre")
+    ax.markers([0], [0], "+", 16, "k", label="window centre")
     ax.finish("ΔX_OSKM, mm", "ΔY_OSKM, mm", grid=0.3)
     ax.legend(size=9.0, at=(W / 2, H - leg_h - 4))     # in the figure's bottom margin
     return fig.uri()

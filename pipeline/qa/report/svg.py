@@ -49,7 +49,7 @@ def num(v: float) -> str:
 
 def text_width(s: str, size: float) -> float:
     """Approximate width (px) of ``s`` in the sans-serif font at ``size`` px (DejaVu Sans' mean advance)."""
-    return 0.6 * size * len(s)
+    return 0.56 * size * len(s)
 
 
 def minus(s: str) -> str:
@@ -58,8 +58,8 @@ def minus(s: str) -> str:
 
 
 def nice_ticks(lo: float, hi: float, n: int = 6) -> tuple[np.ndarray, int]:
-    """At most about ``n`` round ticks (1, 2, 2.5, 5 × 10^k apart) within [lo, hi], and the
-    decimals their labels need."""
+    """Round ticks (1, 2, 2.5, 5 × 10^k apart) within [lo, hi], at most ``n`` intervals between
+    them (as matplotlib's ``MaxNLocator``), and the decimals their labels need."""
     lo, hi = min(lo, hi), max(lo, hi)
     span = hi - lo
     if not math.isfinite(span) or span <= 0:
@@ -69,7 +69,7 @@ def nice_ticks(lo: float, hi: float, n: int = 6) -> tuple[np.ndarray, int]:
     step = mag
     for m in (1.0, 2.0, 2.5, 5.0, 10.0):
         step = m * mag
-        if span / step <= n:
+        if math.floor(hi / step + 1e-9) - math.ceil(lo / step - 1e-9) <= n:    # intervals between ticks inside
             break
     t0 = math.ceil(lo / step - 1e-9) * step
     ticks = np.arange(t0, hi + step * 1e-6, step)

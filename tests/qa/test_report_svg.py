@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import io
 import xml.etree.ElementTree as ET
+from urllib.parse import unquote
 
 import numpy as np
 import pytest
@@ -20,9 +21,10 @@ NS = "{http://www.w3.org/2000/svg}"
 
 
 def _svg(uri: str) -> ET.Element:
-    head, b64 = uri.split(",", 1)
-    assert head == "data:image/svg+xml;base64"
-    return ET.fromstring(base64.b64decode(b64))
+    head, body = uri.split(",", 1)
+    assert head == "data:image/svg+xml;charset=utf-8"
+    assert not set(body) & set(" \"'<>#&")       # nothing an HTML attribute or a URL cannot hold
+    return ET.fromstring(unquote(body).encode("utf-8"))
 
 
 def _rasters(root: ET.Element) -> list[tuple[Image.Image, float]]:

@@ -188,7 +188,9 @@ def test_report_is_self_contained(full):
     code = p.scripts[1]
     for bad in ("fetch(", "XMLHttpRequest", "WebSocket", "import(", "localStorage", "eval("):
         assert bad not in code, bad
-    assert not re.search(r"https?://", html)
+    # the SVG figures' namespace name is an identifier, never fetched (test_report_in_chromium_no_request_leaves_the_file)
+    assert not re.search(r"https?://(?!www\.w3\.org/2000/svg%22)", html)
+    assert html.count("http://www.w3.org/2000/svg%22") == 7
     assert "script-src 'unsafe-inline'" in html and "default-src 'none'" in html
 
 
@@ -197,6 +199,7 @@ def test_report_images_decode_in_python(full):
     SVG figure (XML that parses, a size, its own rasters PNG/JPEG that decode); the figures with
     axes are SVG."""
     import xml.etree.ElementTree as ET
+    from urllib.parse import unquote
 
     from PIL import Image
 
@@ -213,9 +216,9 @@ def test_report_images_decode_in_python(full):
     n_svg = 0
     for u in uris:
         head, b64 = u.split(",", 1)
-        if head == "data:image/svg+xml;base64":
+        if head == "data:image/svg+xml;charset=utf-8":
             n_svg += 1
-            root = ET.fromstring(base64.b64decode(b64))
+            root = ET.fromstring(unquote(b64).encode("utf-8"))
             assert root.tag == "{http://www.w3.org/2000/svg}svg"
             assert float(root.get("width")) > 10 and float(root.get("height")) > 10
             for el in root.iter("{http://www.w3.org/2000/svg}image"):

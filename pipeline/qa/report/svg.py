@@ -18,11 +18,15 @@ import math
 from collections.abc import Iterable, Sequence
 from html import escape
 from typing import Any
+from urllib.parse import quote
 
 import cv2
 import numpy as np
 
 from pipeline.qa.report.colormaps import lut
+
+URI_SAFE = "/+=:;,.-_~!*()@$?"
+"""Characters left as they are in an SVG's data URI (:meth:`SVG.uri`); the others are %-escaped."""
 
 FONT = "DejaVu Sans, Verdana, Arial, sans-serif"
 TICK_PX = 11.0
@@ -174,10 +178,12 @@ class SVG:
     def uri(self) -> str:
         body = "".join(self.parts)
         defs = f"<defs>{''.join(self.defs)}</defs>" if self.defs else ""
-        doc = (f'<svg xmlns="http://www.w3.org/2000/svg" xmlns:xlink="http://www.w3.org/1999/xlink" '
+        doc = (f'<svg xmlns="http://www.w3.org/2000/svg" '
                f'width="{num(self.w)}" height="{num(self.h)}" viewBox="0 0 {num(self.w)} {num(self.h)}" '
                f'font-family="{FONT}"><rect width="100%" height="100%" fill="#fff"/>{defs}{body}</svg>')
-        return "data:image/svg+xml;base64," + base64.b64encode(doc.encode("utf-8")).decode("ascii")
+        # percent-encoded, not base64: the rasters inside are base64 already (a second base64
+        # would make them 4/3 larger again); only what a URL or an HTML attribute cannot hold is escaped
+        return "data:image/svg+xml;charset=utf-8," + quote(doc, safe=URI_SAFE)
 
 
 def marker_svg(x: float, y: float, kind: str, size: float, fill: str, edge: str | None = None) -> str:
@@ -329,7 +335,7 @@ class Axes:
             tr = f' transform="translate({num(a + c if sx < 0 else 0)},{num(b + d if sy < 0 else 0)}) scale({sx},{sy})"'
         self.body.append(f'<image x="{num(min(a, c) if not tr else a)}" y="{num(min(b, d) if not tr else b)}" '
                          f'width="{num(abs(c - a))}" height="{num(abs(d - b))}" preserveAspectRatio="none" '
-                         f'xlink:href="{uri}" href="{uri}"{style}{tr}/>')
+                         f'href="{uri}"{style}{tr}/>')
 
     def raw(self, s: str) -> None:
         self.body.append(s)

@@ -20,6 +20,8 @@ figure is printed:
 worker process (a wrapper of ``pipeline.qa.report.build_in_child`` installed in the fork
 server), stats files written to ``DIR/<tree>-<pid>.prof`` and the top functions printed.
 ``--keep``: the report of each tree's last run is copied to ``SESSION.<tree>.html``.
+``--sections``: every section drawn in the stage's own thread (``LUNAPIPE_WORKERS=1``: no worker
+process, no thread pool), each one's CPU (``time.thread_time``) given, the least of the runs.
 """
 
 from __future__ import annotations
@@ -33,7 +35,9 @@ from pathlib import Path
 
 CHILD = textwrap.dedent(r"""
     import cProfile, json, os, sys, time
-    tree, session, prof_dir, hook_dir = sys.argv[1:5]
+    tree, session, prof_dir, hook_dir, per_section = sys.argv[1:6]
+    if per_section:
+        os.environ["LUNAPIPE_WORKERS"] = "1"     # every section in the stage's own thread, one after another
     sys.path.insert(0, tree)
     os.chdir(tree)
     import multiprocessing
@@ -49,6 +53,18 @@ CHILD = textwrap.dedent(r"""
     forkserver.ensure_running()          # the engine's warm server (a running one keeps its modules)
     from pipeline.cli import main as cli
     import stages.render_report, pipeline.qa.report    # imported ahead in a full run (ctx.idle)
+    secs = {}
+    if per_section:
+        _orig_build = pipeline.qa.report._build
+
+        def _timed(fn, ctx):
+            c0 = time.thread_time()
+            try:
+                return _orig_build(fn, ctx)
+            finally:
+                secs[fn.__name__] = round(time.thread_time() - c0, 3)
+
+        pipeline.qa.report._build = _timed
     tick = os.sysconf("SC_CLK_TCK")
 
     def reaped() -> float:
@@ -70,7 +86,8 @@ CHILD = textwrap.dedent(r"""
         k1 = reaped()
         rec = json.load(open(os.path.join(session, "out", "run.json")))["stages"]["render_report"]
         print(json.dumps({"exit": code, "stage_s": rec["seconds"], "call_s": t1 - t0,
-                          "cpu_s": (c1 - c0) + (k1 - k0), "worker_cpu_s": k1 - k0}), flush=True)
+                          "cpu_s": (c1 - c0) + (k1 - k0), "worker_cpu_s": k1 - k0, "sections": dict(secs)}),
+              flush=True)
 """)
 
 HOOK = textwrap.dedent(r"""
@@ -99,9 +116,10 @@ HOOK = textwrap.dedent(r"""
 
 
 
-def _driver(tree: Path, session: Path, prof_dir: str, hook_dir: str) -> subprocess.Popen:
+def _driver(tree: Path, session: Path, prof_dir: str, hook_dir: str, per_section: bool) -> subprocess.Popen:
     py = tree / ".venv" / "bin" / "python"
-    return subprocess.Popen([str(py), "-c", CHILD, str(tree), str(session), prof_dir, hook_dir],
+    return subprocess.Popen([str(py), "-c", CHILD, str(tree), str(session), prof_dir, hook_dir,
+                             "1" if per_section else ""],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=str(tree),
                             stderr=subprocess.DEVNULL)
 
@@ -141,6 +159,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--profile", default="", help="DIR: cProfile stats of one run per tree there")
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--sections", action="store_true",
+                    help="one thread, no worker process (LUNAPIPE_WORKERS=1): each section's CPU (its thread's)")
     a = ap.parse_args()
     trees = dict(t.split("=", 1) for t in a.tree)
     hook_dir = ""
@@ -158,7 +178,7 @@ def main() -> None:
             if a.profile:
                 pd = str(Path(a.profile).resolve() / f"{session.name}-{name}")
                 Path(pd).mkdir(exist_ok=True)
-            drivers[name] = _driver(Path(tree).resolve(), _copy(session, name), pd, hook_dir)
+            drivers[name] = _driver(Path(tree).resolve(), _copy(session, name), pd, hook_dir, a.sections)
         runs: dict[str, list[dict]] = {n: [] for n in trees}
         for p in drivers.values():
             _ask(p)                                  # warm-up: imports, the fork server's
@@ -181,6 +201,8 @@ def main() -> None:
             res[name]["stage_s_each"] = [round(r["stage_s"], 3) for r in rr]
             res[name]["cpu_s_each"] = [round(r["cpu_s"], 3) for r in rr]
             res[name]["exit"] = max(r["exit"] for r in rr)
+            if a.sections:
+                res[name]["section_cpu_s"] = {k: min(r["sections"][k] for r in rr) for k in rr[0]["sections"]}
             if a.keep:
                 shutil.copy(session.with_name(f"{session.name}.{name}") / "out" / "report.html",
                             session.with_name(f"{session.name}.{name}.html"))

@@ -40,8 +40,12 @@ def section_detection(ctx: Ctx) -> Section:
                 return (rp.image_uri(img, ctx.opts.thumb_px, ctx.opts.jpeg_quality) if img is not None else None,
                         problem)
 
-            with ThreadPoolExecutor(worker_count(len(shown))) as ex:
-                thumbs = list(ex.map(thumb, [d for _, d in shown]))
+            n = worker_count(len(shown))
+            if n > 1:
+                with ThreadPoolExecutor(n) as ex:
+                    thumbs = list(ex.map(thumb, [d for _, d in shown]))
+            else:
+                thumbs = [thumb(d) for _, d in shown]
             for (rel, d), (uri, problem) in zip(shown, thumbs):     # problems listed in the images' order
                 if problem:
                     ctx.src.problems.append(problem)

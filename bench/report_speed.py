@@ -16,9 +16,11 @@ figure is printed:
   worker processes (the fork server's reaped children, ``/proc/PID/stat`` cutime + cstime);
 * ``worker_cpu_s``: the workers' part of it.
 
-``--profile DIR``: instead, one run per tree under cProfile in the stage's process and in each
-worker process (a wrapper of ``pipeline.qa.report.build_in_child`` installed in the fork
-server), stats files written to ``DIR/<tree>-<pid>.prof`` and the top functions printed.
+``--profile DIR``: instead, one run per tree under cProfile: the stage's thread, and each section
+in the thread that draws it (a wrapper of ``pipeline.qa.report._build`` installed in the fork
+server, for trees whose report draws in worker processes, and in the driver); stats files
+``DIR/<session>-<tree>/{parent,worker}-<pid>*.prof``, each section's wall and thread CPU in
+``sections.jsonl``, the top functions printed.
 ``--keep``: the report of each tree's last run is copied to ``SESSION.<tree>.html``.
 ``--sections``: every section drawn in the stage's own thread (``LUNAPIPE_WORKERS=1``: no worker
 process, no thread pool), each one's CPU (``time.thread_time``) given, the least of the runs.
@@ -53,6 +55,8 @@ CHILD = textwrap.dedent(r"""
     forkserver.ensure_running()          # the engine's warm server (a running one keeps its modules)
     from pipeline.cli import main as cli
     import stages.render_report, pipeline.qa.report    # imported ahead in a full run (ctx.idle)
+    if prof_dir:
+        import _report_prof_hook     # the sections drawn in this process's threads are profiled too
     secs = {}
     if per_section:
         _orig_build = pipeline.qa.report._build

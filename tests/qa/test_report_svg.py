@@ -123,3 +123,12 @@ def test_dem_map_requirement_line_and_nan():
     assert red[:-5].any(axis=1).all() and not red[-5:].any()
     assert set(cols) <= {24, 25, 26}                          # 5.0 is crossed between columns 24 and 25
     assert info["label_at"] is not None
+
+
+def test_uri_escape_is_quote():
+    """uri_escape gives urllib's quote with the same safe characters, non-ASCII text included."""
+    from urllib.parse import quote
+
+    text = ('<svg a="b"><text>σ_Z, mm − 3σ ×10 Δ 100 % #1 & \'q\'</text>'
+            '<image href="data:image/png;base64,iVBORw0KGgo+/=="/></svg>\n')
+    assert svg.uri_escape(text) == quote(text, safe=svg.URI_SAFE)

@@ -1,27 +1,37 @@
-"""Figures of the QA report, as inline data URIs (no matplotlib: :mod:`pipeline.qa.report.svg`).
+"""Figures of the QA report, as inline data URIs (matplotlib's object API on its Agg canvas, no pyplot).
 
 Every function takes plain arrays (units and frames in the docstring) and returns a
 ``data:image/...;base64,...`` string that an ``<img src>`` can hold, so the report is one
-self-contained file. Plots are SVG (sharp lines, text as text, a few milliseconds each);
-photographs are JPEG and rasters PNG, encoded once at display size with OpenCV (inside the
-SVG when the figure has axes). Axes carry labels with units; maps carry a colour bar.
+self-contained file. Plots are PNG (sharp lines), figures holding a photograph (an image with
+overlays) JPEG, both at display size (96 px per inch) and encoded by OpenCV from the canvas's
+pixels (PNG at compression level 1; the encoding releases the GIL). Rasters (DEM maps, LAZMA
+crops) are reduced to their display size before ``imshow``. Axes carry labels with units; maps
+carry a colour bar. The figures have fixed layouts (no ``bbox_inches="tight"``, no layout
+engine: each would draw a figure twice).
 """
 
 from __future__ import annotations
 
 import base64
-import math
 from collections.abc import Sequence
+from typing import Any
 
 import cv2
+import matplotlib
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import ListedColormap, Normalize
+from matplotlib.figure import Figure
+from matplotlib.patches import ConnectionPatch, Ellipse, Rectangle, Wedge
 
 from pipeline.common.images import full_scale
-from pipeline.qa.report import svg
 
-FIG_WIDTH_IN = 9.0   # 9 in at 96 px per inch ≈ 860 px: fits the page column
+FIG_WIDTH_IN = 9.0   # 9 in at 96 dpi ≈ 860 px: fits the page column
 DPI = 96
-"""CSS px per inch of the figure sizes below (their sizes were matplotlib's, in inches)."""
+PNG_LEVEL = 1
+"""zlib level of the figures' PNG: level 1 encodes a figure in a few ms (matplotlib's default, 6, took
+as long as drawing some of them) for a page under 15 MB (BENCHMARKS.md, issue 22)."""
 
 
 # --------------------------------------------------------------------------- encoding
@@ -65,6 +75,54 @@ def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = 
     return data_uri(buf.tobytes(), mime)
 
 
+def figure_uri(fig: Figure, photo: bool = False, quality: int = 80) -> str:
+    """Draw a figure once on its Agg canvas, at its own size and dpi (:func:`_fig`: 96), and encode
+    its pixels: PNG for plots (level :data:`PNG_LEVEL`), JPEG (``photo=True``) when it shows an image.
+
+    The figures have fixed margins (:func:`_fig`), so no ``bbox_inches="tight"`` nor layout
+    engine, which draw each figure again to measure its text (BENCHMARKS.md, issue 22).
+    """
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)    # opaque: white figure
+    if photo:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        mime = "image/jpeg"
+    else:
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+        mime = "image/png"
+    if not ok:
+        raise ValueError("figure encoding failed")
+    return data_uri(buf.tobytes(), mime)
+
+
+def display_size(img: np.ndarray, ax: Any, nearest: bool = False) -> np.ndarray:
+    """An image reduced (area interpolation, or ``nearest`` for categories) to the pixel size of
+    the axes ``ax`` that shows it whole (aspect kept), so that ``imshow`` resamples no more than
+    it displays; never enlarged."""
+    pos = ax.get_position()
+    fw, fh = ax.figure.get_size_inches() * ax.figure.dpi
+    h, w = img.shape[:2]
+    s = min(pos.width * fw / w, pos.height * fh / h)
+    if s >= 1.0:
+        return img
+    size = (max(1, int(np.ceil(w * s))), max(1, int(np.ceil(h * s))))
+    return cv2.resize(img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+
+
+def _fig(w: float = FIG_WIDTH_IN, h: float = 4.5, left: float = 0.75, right: float = 0.15, bottom: float = 0.55,
+         top: float = 0.35, ncol: int = 1, nrow: int = 1, wgap: float = 0.0, hgap: float = 0.0) -> Figure:
+    """A ``w`` × ``h`` inch figure whose ``nrow`` × ``ncol`` subplots leave fixed margins: ``left``,
+    ``right``, ``bottom``, ``top`` around them and ``wgap``, ``hgap`` between them, inches (room
+    for the tick labels, axis labels and titles at the report's font sizes)."""
+    fig = Figure(figsize=(w, h), dpi=DPI)
+    aw = max(0.1, (w - left - right - (ncol - 1) * wgap) / ncol)
+    ah = max(0.1, (h - bottom - top - (nrow - 1) * hgap) / nrow)
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wgap / aw, hspace=hgap / ah)
+    return fig
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -98,7 +156,7 @@ def binned_vectors(xy: np.ndarray, dxy: np.ndarray, size: tuple[int, int], bins:
 
 def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[int, int],
                  title: str = "", max_vectors: int = 400, bins: int = 24, fig_w: float = FIG_WIDTH_IN) -> str:
-    """Residual vectors on the image, one panel per camera (SVG).
+    """Residual vectors on the image, one panel per camera.
 
     Parameters
     ----------
@@ -109,52 +167,36 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         Image size (the axis limits).
     """
     n = max(1, len(panels))
-    W = fig_w * DPI
-    left, right, wgap, bottom = 70.0, 10.0, 72.0, 46.0
-    top = 72.0 if title else 44.0
-    pw = (W - left - right - (n - 1) * wgap) / n
-    ph = pw * size[1] / size[0]
-    fig = svg.SVG(W, top + ph + bottom)
+    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 1.1, left=0.7, right=0.1, bottom=0.5,
+               top=0.8 if title else 0.5, ncol=n, wgap=0.75)
     shown: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
     for name, (xy, dxy) in panels.items():
         if len(xy) > max_vectors:
             c, m = binned_vectors(xy, dxy, size, bins)
             shown[name] = (c, m, f" (mean per {size[0] / bins:.0f} px cell)")
         else:
-            shown[name] = (np.asarray(xy, float), np.asarray(dxy, float), "")
+            shown[name] = (xy, dxy, "")
     allnorm = np.concatenate([np.linalg.norm(d, axis=1) for _, d, _ in shown.values()]) if shown else np.ones(1)
     ref = float(np.percentile(allnorm, 95)) if allnorm.size else 1.0
     ref = ref if ref > 0 else 1.0
     scale = 0.08 * size[0] / ref        # the 95th percentile vector is drawn 8 % of the image wide
     for k, (name, (xy, dxy, how)) in enumerate(shown.items()):
-        ax = svg.Axes(fig, (left + k * (pw + wgap), top, pw, ph), (0, size[0]), (size[1], 0), equal=True)
-        nrm = np.linalg.norm(dxy, axis=1)
-        lo, hi = (float(nrm.min()), float(nrm.max())) if nrm.size else (0.0, 1.0)
-        cols = svg.colorize(nrm[None, :], "viridis", lo, hi)[0] if nrm.size else np.zeros((0, 3), np.uint8)
-        X0, Y0 = ax.X(xy[:, 0]), ax.Y(xy[:, 1])
-        X1, Y1 = ax.X(xy[:, 0] + dxy[:, 0] * scale), ax.Y(xy[:, 1] + dxy[:, 1] * scale)
-        parts = []
-        for a, b, c, d, rgb in zip(X0, Y0, X1, Y1, cols):
-            L = math.hypot(c - a, d - b)
-            hexc = f"#{rgb[0]:02x}{rgb[1]:02x}{rgb[2]:02x}"
-            if L < 1e-6:
-                continue
-            ux, uy = (c - a) / L, (d - b) / L
-            hl, hw = min(5.0, 0.6 * L), 1.8
-            bx, by = c - hl * ux, d - hl * uy
-            head = (f"{svg.num(c)},{svg.num(d)} {svg.num(bx + hw * uy)},{svg.num(by - hw * ux)} "
-                    f"{svg.num(bx - hw * uy)},{svg.num(by + hw * ux)}")
-            parts.append(f'<line x1="{svg.num(a)}" y1="{svg.num(b)}" x2="{svg.num(bx)}" y2="{svg.num(by)}" '
-                         f'stroke="{hexc}" stroke-width="1.1"/><polygon points="{head}" fill="{hexc}"/>')
-        ax.raw("".join(parts))
-        ax.rect(0, 0, size[0], size[1], stroke="#808080", width=0.8)
-        ax.arrow(0.05 * size[0], 0.95 * size[1], 0.05 * size[0] + ref * scale, 0.95 * size[1], "crimson", 1.2, 7)
-        ax.text(0.05 * size[0], 0.92 * size[1], f"{ref:.2f} px", svg.LEGEND_PX, color_="crimson")
-        ax.finish("x, px", "y, px", f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""),
-                  title_px=12.0)
+        ax = fig.add_subplot(1, n, k + 1)
+        ax.quiver(xy[:, 0], xy[:, 1], dxy[:, 0] * scale, dxy[:, 1] * scale, np.linalg.norm(dxy, axis=1),
+                  angles="xy", scale_units="xy", scale=1, cmap="viridis", width=0.004)
+        ax.set_xlim(0, size[0])
+        ax.set_ylim(size[1], 0)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x, px")
+        ax.set_ylabel("y, px")
+        ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10, y=1.0)  # fits a panel
+        ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
+        ax.annotate("", xy=(0.05 * size[0] + ref * scale, 0.95 * size[1]), xytext=(0.05 * size[0], 0.95 * size[1]),
+                    arrowprops={"arrowstyle": "->", "color": "crimson"})
+        ax.text(0.05 * size[0], 0.92 * size[1], f"{ref:.2f} px", color="crimson", fontsize=8)
     if title:
-        fig.text(W / 2, 18, title, svg.TITLE_PX + 1)
-    return fig.uri()
+        fig.suptitle(title)
+    return figure_uri(fig)
 
 
 # --------------------------------------------------------------------------- working area
@@ -165,7 +207,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
                  dem_extent: tuple[float, float, float, float] | None = None,
                  targets: dict[str, np.ndarray] | None = None,
                  lazma_point: np.ndarray | None = None, fig_w: float = 7.5) -> str:
-    """Top view of the working area in OSKM (X, Y mm): the reach (az/r limits), registration poses (SVG).
+    """Top view of the working area in OSKM (X, Y mm): the reach (az/r limits), registration poses.
 
     Parameters
     ----------
@@ -178,43 +220,55 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     residuals : pose → (3,) mm
         Per-pose GZU residuals (drawn ×20 from the commanded point).
     """
-    W, H = fig_w * DPI, fig_w * 0.8 * DPI
+    fig = _fig(fig_w, fig_w * 0.8, left=0.8, right=0.2, bottom=0.55, top=0.15)
+    ax = fig.add_subplot()
     az0, az1 = limits.get("az_deg", [-180, 180])
     r0, r1 = limits.get("r_mm", [0, 1000])
-    lim = r1 * 1.08
-    ylo = min(-0.2 * lim, r1 * np.cos(np.radians(max(abs(az0), abs(az1)))) - 0.1 * lim)
-    fig = svg.SVG(W, H)
-    ax = svg.Axes(fig, (80.0, 14.0, W - 80.0 - 19.0, H - 14.0 - 53.0), (-lim, lim), (ylo, lim), equal=True)
-    # the reach: azimuth from +Y towards +X (x = r sin az, y = r cos az)
-    a = np.radians(np.linspace(az0, az1, 121))
-    xs = np.concatenate([r1 * np.sin(a), r0 * np.sin(a[::-1])])
-    ys = np.concatenate([r1 * np.cos(a), r0 * np.cos(a[::-1])])
-    ax.polygon(xs, ys, "tab:green", 0.12, label="reach (limits)")
+    # matplotlib angles are from +X counter-clockwise; azimuth is from +Y towards +X (clockwise)
+    ax.add_patch(Wedge((0, 0), r1, 90 - az1, 90 - az0, width=r1 - r0, alpha=0.12, color="tab:green",
+                       label="reach (limits)"))
     if dem_extent is not None:
         x0, x1, y0, y1 = dem_extent
-        ax.rect(x0, y0, x1, y1, stroke="tab:brown", width=1.5, dash="6,3", label="DEM grid")
-    ax.markers([0], [0], "+", 16, "k")
-    ax.text(0, 0, "  azimuth axis", svg.LEGEND_PX, baseline="hanging")
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, color="tab:brown", lw=1.5, ls="--",
+                               label="DEM grid"))
+    ax.plot([0], [0], "k+", ms=12)
+    ax.text(0, 0, "  azimuth axis", fontsize=8, va="top")
     res_scale = 20.0
-    for k, (name, c) in enumerate(commanded.items()):
-        ax.markers([c[0]], [c[1]], "o", 8, "tab:blue", label="registration pose (commanded)" if k == 0 else None)
-        ax.text(c[0], c[1], f" {name}", svg.LEGEND_PX)
-        if name in measured:
-            m = measured[name]
-            ax.markers([m[0]], [m[1]], "x", 9, "tab:red", label="measured GZU" if k == 0 else None)
+
+    def xy(points: list) -> tuple[np.ndarray, np.ndarray]:
+        a = np.array([[p[0], p[1]] for p in points], float).reshape(-1, 2)
+        return a[:, 0], a[:, 1]
+
+    # one line artist per kind of marker (not one per pose): the same markers, fewer artists to draw
+    if commanded:
+        ax.plot(*xy(list(commanded.values())), "o", color="tab:blue", ms=6, label="registration pose (commanded)")
+    seen = [measured[n] for n in commanded if n in measured]
+    if seen:
+        ax.plot(*xy(seen), "x", color="tab:red", ms=7, label="measured GZU")
+    for name, c in commanded.items():
+        ax.text(c[0], c[1], f" {name}", fontsize=8, clip_on=True)
         if name in residuals:
             d = residuals[name]
-            ax.arrow(c[0], c[1], c[0] + res_scale * d[0], c[1] + res_scale * d[1], "tab:red", 1.2, 7)
+            ax.annotate("", xy=(c[0] + res_scale * d[0], c[1] + res_scale * d[1]), xytext=(c[0], c[1]),
+                        arrowprops={"arrowstyle": "->", "color": "tab:red"})
     if residuals:
-        ax.legend_items.append((f"GZU residual ×{res_scale:g}", {"kind": "line", "stroke": "tab:red", "width": 1.5}))
-    for k, (tid, xyz) in enumerate((targets or {}).items()):
-        ax.markers([xyz[0]], [xyz[1]], "*", 17, "tab:orange", edge="k", label="target" if k == 0 else None)
-        ax.text(xyz[0], xyz[1], f" {tid}", svg.LEGEND_PX)
+        ax.plot([], [], color="tab:red", label=f"GZU residual ×{res_scale:g}")
+    if targets:
+        ax.plot(*xy(list(targets.values())), "*", color="tab:orange", ms=11, mec="k", label="target")
+    for tid, xyz in (targets or {}).items():
+        ax.text(xyz[0], xyz[1], f" {tid}", fontsize=8, clip_on=True)
     if lazma_point is not None:
-        ax.markers([lazma_point[0]], [lazma_point[1]], "s", 9, "tab:purple", label="LAZMA control point")
-    ax.finish("X_OSKM, mm", "Y_OSKM, mm", grid=0.3)
-    ax.legend("lower right")
-    return fig.uri()
+        ax.plot(lazma_point[0], lazma_point[1], "s", color="tab:purple", ms=7, label="LAZMA control point")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    lim = r1 * 1.08
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(min(-0.2 * lim, r1 * np.cos(np.radians(max(abs(az0), abs(az1)))) - 0.1 * lim), lim)
+    ax.set_xlabel("X_OSKM, mm")
+    ax.set_ylabel("Y_OSKM, mm")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return figure_uri(fig)
 
 
 # --------------------------------------------------------------------------- DEM
@@ -238,102 +292,17 @@ def hillshade(dem: np.ndarray, cell_mm: float, azimuth_deg: float = 315.0, altit
     return shade
 
 
-def _crossing(a: np.ndarray, level: float) -> np.ndarray:
-    """Cells of ``a`` on the ``level`` line: at or below it with a 4-neighbour above it (NaN: neither)."""
-    fin = np.isfinite(a)
-    below = fin & (np.nan_to_num(a, nan=np.inf) <= level)
-    above = fin & ~below
-    near = np.zeros_like(above)
-    near[1:, :] |= above[:-1, :]
-    near[:-1, :] |= above[1:, :]
-    near[:, 1:] |= above[:, :-1]
-    near[:, :-1] |= above[:, 1:]
-    return below & near
-
-
-def map_raster(arr: np.ndarray, kw: dict, width_px: int) -> tuple[np.ndarray, dict]:
-    """One DEM-grid map as the RGB raster shown (+Y up: row 0, the smallest Y, at the bottom),
-    ``width_px`` wide at most (area-averaged colours when the grid is larger, else the grid's
-    own cells), and what its colour bar needs. ``kw``: matplotlib-style ``cmap``, ``vmin``,
-    ``vmax``, or ``colors`` (a listed map), and ``contour`` = (level, label): that level's line
-    drawn in red."""
-    a = np.asarray(arr, float)
-    fin = np.isfinite(a)
-    vmin = kw.get("vmin", float(np.nanmin(a)) if fin.any() else 0.0)
-    vmax = kw.get("vmax", float(np.nanmax(a)) if fin.any() else 1.0)
-    colors = kw.get("colors")
-    rgb = svg.colorize(a, kw.get("cmap", "viridis"), vmin, vmax, colors=colors)
-    rows, cols = a.shape
-    s = min(1.0, width_px / cols)
-    size = (max(1, round(cols * s)), max(1, round(rows * s)))
-    if s < 1.0:
-        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_NEAREST if colors is not None else cv2.INTER_AREA)
-    contour = kw.get("contour")
-    label_at = None
-    if contour is not None and fin.any() and np.nanmin(a) < contour[0] < np.nanmax(a):
-        small = cv2.resize(a.astype(np.float32), size, interpolation=cv2.INTER_NEAREST) if s < 1.0 else a
-        line = _crossing(small, float(contour[0]))
-        if line.any():
-            line = cv2.dilate(line.astype(np.uint8), np.ones((2, 2), np.uint8)) > 0
-            rgb[line] = (255, 0, 0)
-            rr, cc = np.nonzero(line)
-            k = int(np.argmin((rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2))
-            label_at = ((cc[k] + 0.5) / rgb.shape[1], (rr[k] + 0.5) / rgb.shape[0])   # fractions, row 0 = min Y
-    return np.ascontiguousarray(rgb[::-1]), {"vmin": vmin, "vmax": vmax, "label_at": label_at}
-
-
-def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
-             fig_w: float = FIG_WIDTH_IN) -> str:
-    """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, kwargs)``:
-    ``cmap`` (viridis, magma, gray, RdBu_r) or ``colors`` (a listed map: one colour per level
-    0, 1, …, ``ticks`` their names), ``vmin``, ``vmax``, ``cbar`` (the colour bar's label; absent:
-    no colour bar) and optionally ``contour`` = (level, label): a red line at that value. Axes in
-    OSKM mm, +Y up (row 0 = smallest Y at the bottom); SVG, each map a PNG raster of at most
-    twice its display width."""
-    n = len(panels)
-    ncol = 2 if n > 1 else 1
-    nrow = (n + 1) // 2
-    W = fig_w * DPI
-    cw = W / ncol
-    left, cbar_w, top, bottom = 58.0, 100.0, 24.0, 44.0
-    aw = cw - left - cbar_w
-    w = extent[1] - extent[0]
-    h = extent[3] - extent[2]
-    ah = aw * h / max(w, 1e-9)
-    rh = top + ah + bottom
-    fig = svg.SVG(W, nrow * rh + 6)
-    for k, (title, arr, kw) in enumerate(panels):
-        r, c = divmod(k, ncol)
-        ax = svg.Axes(fig, (c * cw + left, r * rh + top, aw, ah), (extent[0], extent[1]), (extent[2], extent[3]),
-                      equal=True)
-        rgb, info = map_raster(arr, kw, int(round(2 * ax.w)))
-        ax.image(svg.png_uri(rgb), extent, pixelated=rgb.shape[1] < 2 * ax.w)
-        if info["label_at"] is not None:
-            fx, fy = info["label_at"]
-            ax.text(extent[0] + fx * w, extent[2] + fy * h, kw["contour"][1], 9.0, "middle", "red", "middle",
-                    box=True)
-        ax.finish("X_OSKM, mm", "Y_OSKM, mm", title, tick_px=9.5, label_px=10.5, title_px=12.0)
-        if kw.get("cbar") is not None:
-            ticks = kw.get("ticks")
-            svg.colorbar(fig, ax, kw.get("cmap"), info["vmin"], info["vmax"], kw["cbar"] or None,
-                         ticks=ticks, colors=kw.get("colors"))
-    return fig.uri()
+# --------------------------------------------------------------------------- targets
 
 
 # --------------------------------------------------------------------------- LAZMA
-
-
-def _photo_rgb(img: np.ndarray) -> np.ndarray:
-    u = as_uint8(img)
-    return cv2.cvtColor(u, cv2.COLOR_GRAY2RGB) if u.ndim == 2 else cv2.cvtColor(u, cv2.COLOR_BGR2RGB)
 
 
 def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, float, float],
                  ctl_box: tuple[float, float, float, float], origin_ref: tuple[float, float],
                  origin_ctl: tuple[float, float], matches: np.ndarray | None, shift_px: np.ndarray | None,
                  quality: int = 80, surfaces: list[str] | None = None) -> str:
-    """Reference and control crops side by side, matched features joined, the image shift drawn (SVG,
-    the crops JPEG at twice their display size at most).
+    """Reference and control crops side by side, matched features joined, the image shift drawn.
 
     Parameters
     ----------
@@ -345,21 +314,21 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
     surfaces : per match, the surface it was taken on (``top face``, ``own height``, ``mark``;
         lazma.json ``matched_points.surface``), drawn in its own colour; None: all cyan
     """
-    W = FIG_WIDTH_IN * DPI
-    left, right, wgap, bottom, top = 64.0, 10.0, 70.0, 46.0, 28.0
-    pw = (W - left - right - wgap) / 2
-    ph = pw * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1])
-    fig = svg.SVG(W, top + ph + bottom)
-    axes = []
-    for k, (img, org, box) in enumerate(((ref, origin_ref, ref_box), (ctl, origin_ctl, ctl_box))):
+    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.6,
+               left=0.65, right=0.1, bottom=0.5, top=0.3, ncol=2, wgap=0.7)
+    axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]
+    for ax, img, org, box, name in ((axes[0], ref, origin_ref, ref_box, "reference"),
+                                    (axes[1], ctl, origin_ctl, ctl_box, "control")):
         h, w = img.shape[:2]
         ext = (org[0] - 0.5, org[0] + w - 0.5, org[1] + h - 0.5, org[1] - 0.5)
-        ax = svg.Axes(fig, (left + k * (pw + wgap), top, pw, ph), (ext[0], ext[1]), (ext[2], ext[3]), equal=True)
-        rgb = _photo_rgb(img)
-        small = fit_width(rgb, max(16, int(round(2 * ax.w))))
-        ax.image(svg.jpeg_uri(small, quality), (ext[0], ext[1], ext[2], ext[3]), pixelated=small.shape[1] < ax.w)
-        ax.rect(box[0], box[1], box[2], box[3], stroke="yellow", width=1.5)
-        axes.append(ax)
+        ax.imshow(display_size(as_uint8(img) if img.ndim == 2 else cv2.cvtColor(as_uint8(img), cv2.COLOR_BGR2RGB),
+                               ax), cmap="gray", extent=ext, vmin=0, vmax=255)
+        ax.add_patch(Rectangle((box[0], box[1]), box[2] - box[0], box[3] - box[1], fill=False, color="yellow", lw=1.5))
+        ax.set_title(f"{name} image (GZU box)", fontsize=10, y=1.0)
+        ax.set_xlabel("x, px")
+        ax.set_ylabel("y, px")
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
     if matches is not None and len(matches):
         m = np.asarray(matches, float)
         lab = np.asarray(surfaces if surfaces is not None and len(surfaces) == len(m) else ["point"] * len(m))
@@ -367,55 +336,50 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
         for name in dict.fromkeys(lab.tolist()):
             k = lab == name
             c = colours.get(name, "cyan")
-            axes[0].markers(m[k, 0], m[k, 1], ".", 3, c, label=name if name != "point" else None)
-            axes[1].markers(m[k, 2], m[k, 3], ".", 3, c)
+            axes[0].plot(m[k, 0], m[k, 1], ".", color=c, ms=3, label=name if name != "point" else None)
+            axes[1].plot(m[k, 2], m[k, 3], ".", color=c, ms=3)
+        if surfaces is not None:
+            axes[0].legend(loc="lower left", fontsize=7, framealpha=0.6)
         step = max(1, len(m) // 40)
-        links = []
         for row in m[::step]:
-            a, b = axes[0].px(row[0], row[1])
-            e, f = axes[1].px(row[2], row[3])
-            links.append(f'<line x1="{svg.num(a)}" y1="{svg.num(b)}" x2="{svg.num(e)}" y2="{svg.num(f)}" '
-                         f'stroke="#00ffff" stroke-width="0.6" stroke-opacity="0.6"/>')
-    else:
-        links = []
+            fig.add_artist(ConnectionPatch(xyA=(row[0], row[1]), coordsA=axes[0].transData,
+                                           xyB=(row[2], row[3]), coordsB=axes[1].transData,
+                                           color="cyan", lw=0.5, alpha=0.6))
     if shift_px is not None:
         cx, cy = (ref_box[0] + ref_box[2]) / 2, (ref_box[1] + ref_box[3]) / 2
-        axes[1].markers([cx], [cy], "O", 11, "yellow")
-        axes[1].arrow(cx, cy, cx + shift_px[0], cy + shift_px[1], "red", 2.0, 9)
-        axes[1].text(cx, cy, f"  shift ({shift_px[0]:.1f}, {shift_px[1]:.1f}) px", svg.LEGEND_PX, color_="red",
-                     box=True)
-    for ax, name in zip(axes, ("reference", "control")):
-        ax.finish("x, px", "y, px", f"{name} image (GZU box)", title_px=12.0)
-    if surfaces is not None:
-        axes[0].legend("lower left", size=9.0, alpha=0.6)
-    fig.add("".join(links))
-    return fig.uri()
+        axes[1].plot(cx, cy, "o", mfc="none", color="yellow", ms=8)
+        axes[1].annotate("", xy=(cx + shift_px[0], cy + shift_px[1]), xytext=(cx, cy),
+                         arrowprops={"arrowstyle": "->", "color": "red", "lw": 2})
+        axes[1].text(cx, cy, f"  shift ({shift_px[0]:.1f}, {shift_px[1]:.1f}) px", color="red", fontsize=8,
+                     bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
+    return figure_uri(fig, photo=True, quality=quality)
 
 
 def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float) -> str:
-    """The GZU offset at the control point in OSKM (dx, dy mm), its correction, the requirement circle (SVG)."""
-    W = 4.0 * DPI
-    aw = W - 68.0 - 14.0
+    """The GZU offset at the control point in OSKM (dx, dy mm), its correction, the requirement circle."""
+    fig = _fig(4.0, 4.4, left=0.7, right=0.15, bottom=1.05, top=0.15)
+    ax = fig.add_subplot()
     dx, dy = float(offset_mm[0]), float(offset_mm[1])
     r = max(np.hypot(dx, dy), bound_mm, 3 * (sigma_mm or 0.0)) * 1.3
-    items_n = 4 + (1 if sigma_mm else 0)
-    leg_h = items_n * 1.45 * 9.0 + 6
-    H = 14.0 + aw + 40.0 + leg_h + 8
-    fig = svg.SVG(W, H)
-    ax = svg.Axes(fig, (68.0, 14.0, aw, aw), (-r, r), (-r, r), equal=True)
-    ax.ellipse(0, 0, bound_mm, bound_mm, "tab:green", 1.5, label=f"requirement {bound_mm:g} mm")
+    ax.add_patch(Ellipse((0, 0), 2 * bound_mm, 2 * bound_mm, fill=False, color="tab:green", lw=1.5,
+                         label=f"requirement {bound_mm:g} mm"))
     if sigma_mm:
-        ax.ellipse(0, 0, 3 * sigma_mm, 3 * sigma_mm, "tab:blue", 1.2, "5,3",
-                   label=f"predicted 3σ = {3 * sigma_mm:.2f} mm")
-    ax.arrow(0, 0, dx, dy, "tab:red", 2.0, 9)
-    ax.markers([dx], [dy], "o", 8, "tab:red", label=f"GZU at control point ({dx:.2f}, {dy:.2f}) mm")
-    ax.arrow(dx, dy, 0, 0, "tab:purple", 1.2, 8, dash="1.5,2.5")
-    ax.legend_items.append(("correction (−offset)", {"kind": "line", "stroke": "tab:purple", "width": 1.2,
-                                                      "dash": "1.5,2.5"}))
-    ax.markers([0], [0], "+", 16, "k", label="window centre")
-    ax.finish("ΔX_OSKM, mm", "ΔY_OSKM, mm", grid=0.3)
-    ax.legend(size=9.0, at=(W / 2, H - leg_h - 4))     # in the figure's bottom margin
-    return fig.uri()
+        ax.add_patch(Ellipse((0, 0), 6 * sigma_mm, 6 * sigma_mm, fill=False, color="tab:blue", ls="--",
+                             label=f"predicted 3σ = {3 * sigma_mm:.2f} mm"))
+    ax.annotate("", xy=(dx, dy), xytext=(0, 0), arrowprops={"arrowstyle": "->", "color": "tab:red", "lw": 2})
+    ax.plot([dx], [dy], "o", color="tab:red", label=f"GZU at control point ({dx:.2f}, {dy:.2f}) mm")
+    ax.annotate("", xy=(0, 0), xytext=(dx, dy),
+                arrowprops={"arrowstyle": "->", "color": "tab:purple", "lw": 1.2, "ls": ":"})
+    ax.plot([], [], ":", color="tab:purple", label="correction (−offset)")
+    ax.plot([0], [0], "k+", ms=12, label="window centre")
+    ax.set_xlim(-r, r)
+    ax.set_ylim(-r, r)
+    ax.set_aspect("equal")
+    ax.set_xlabel("ΔX_OSKM, mm")
+    ax.set_ylabel("ΔY_OSKM, mm")
+    ax.grid(alpha=0.3)
+    fig.legend(loc="lower center", ncol=2, fontsize=7)   # in the figure's bottom margin
+    return figure_uri(fig)
 
 
 # --------------------------------------------------------------------------- report figures (issue 14)
@@ -423,63 +387,45 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
 
 def normalized_histogram(groups: dict[str, np.ndarray], fig_w: float = 4.2, bins: int = 50) -> str:
     """Histogram (density) of normalized residuals (residual / σ, dimensionless) per camera,
-    with the N(0, 1) density drawn over it; |values| beyond 6 are counted in the legend (SVG)."""
-    W, H = fig_w * DPI, fig_w * 0.8 * DPI
+    with the N(0, 1) density drawn over it; |values| beyond 6 are counted in the legend."""
+    fig = _fig(fig_w, fig_w * 0.8, left=0.7, right=0.1, bottom=0.5, top=0.1)
+    ax = fig.add_subplot()
     edges = np.linspace(-6, 6, bins + 1)
-    curves = []
-    top = 0.0
     for name, v in groups.items():
         v = np.asarray(v, float)
         v = v[np.isfinite(v)]
         out = int(np.sum(np.abs(v) > 6))
-        cnt, _ = np.histogram(np.clip(v, -6, 6), bins=edges)
-        dens = cnt / max(1, cnt.sum()) / np.diff(edges)
-        top = max(top, float(dens.max()) if dens.size else 0.0)
-        curves.append((dens, f"{name}: n={v.size}, std {v.std():.2f}" + (f", {out} beyond ±6" if out else "")))
+        ax.hist(np.clip(v, -6, 6), bins=edges.tolist(), density=True, histtype="step", lw=1.6,
+                label=f"{name}: n={v.size}, std {v.std():.2f}" + (f", {out} beyond ±6" if out else ""))
     x = np.linspace(-6, 6, 300)
-    g = np.exp(-x ** 2 / 2) / np.sqrt(2 * np.pi)
-    top = max(top, float(g.max())) * 1.05
-    fig = svg.SVG(W, H)
-    ax = svg.Axes(fig, (67.0, 10.0, W - 67.0 - 10.0, H - 10.0 - 48.0), (-6.6, 6.6), (0.0, top))
-    for k, (dens, label) in enumerate(curves):
-        xs = np.repeat(edges, 2)
-        ys = np.concatenate([[0.0], np.repeat(dens, 2), [0.0]])
-        ax.plot(xs, ys, svg.CYCLE[k % len(svg.CYCLE)], 1.6, label=label)
-    ax.plot(x, g, "k", 1.2, dash="5,3", label="N(0, 1)")
-    ax.finish("residual / σ (dimensionless)", "density", grid=0.3)
-    ax.legend("upper right", size=9.0)
-    return fig.uri()
+    ax.plot(x, np.exp(-x ** 2 / 2) / np.sqrt(2 * np.pi), "k--", lw=1.2, label="N(0, 1)")
+    ax.set_xlabel("residual / σ (dimensionless)")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return figure_uri(fig)
 
 
 def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_w: float = 4.6) -> str:
-    """Grouped bars of the per-pose GZU residual (dX, dY, dZ, |d|, mm); unused poses hatched (SVG)."""
+    """Grouped bars of the per-pose GZU residual (dX, dY, dZ, |d|, mm); unused poses hatched."""
     names = list(residuals)
-    R = np.array([residuals[n] for n in names], float).reshape(-1, 3)
-    W, H = fig_w * DPI, fig_w * 0.8 * DPI
-    series = (("dX", R[:, 0]), ("dY", R[:, 1]), ("dZ", R[:, 2]), ("|d|", np.linalg.norm(R, axis=1)))
+    R = np.array([residuals[n] for n in names], float)
+    fig = _fig(fig_w, fig_w * 0.8, left=0.75, right=0.1, bottom=0.85, top=0.1)
+    ax = fig.add_subplot()
+    x = np.arange(len(names))
     w = 0.2
-    vals = np.concatenate([v for _, v in series] + [np.zeros(1)])
-    lo, hi = float(np.nanmin(vals)), float(np.nanmax(vals))
-    pad = 0.05 * ((hi - lo) or 1.0)
-    x0, x1 = -0.5, len(names) - 0.5
-    fig = svg.SVG(W, H)
-    ax = svg.Axes(fig, (72.0, 10.0, W - 72.0 - 10.0, H - 10.0 - 82.0), (x0 - 0.05 * (x1 - x0), x1 + 0.05 * (x1 - x0)),
-                  (lo - pad if lo < 0 else 0.0, hi + pad))
-    hatch = svg.hatch_pattern(fig)
-    avoid = []
-    for k, (lab, v) in enumerate(series):
-        col = svg.CYCLE[k]
-        for i, n in enumerate(names):
-            xc = i + (k - 1.5) * w
-            ax.rect(xc - w / 2, 0, xc + w / 2, float(v[i]), stroke=None, fill=col,
-                    pattern=None if used.get(n, True) else hatch)
-            avoid += [ax.px(xc, float(v[i])), ax.px(xc, float(v[i]) / 2)]
-        ax.legend_items.append((lab, {"kind": "patch", "fill": col, "stroke": None}))
-    ax.plot([ax.xlim[0], ax.xlim[1]], [0, 0], "k", 0.6)
-    ax.finish("", "GZU residual, mm", grid=0.3, grid_axis="y", xticks=[(i, n) for i, n in enumerate(names)],
-              xtick_rotate=45.0, tick_px=10.5)
-    ax.legend("best", size=9.0, ncol=4, avoid=avoid)
-    return fig.uri()
+    for k, (lab, vals) in enumerate((("dX", R[:, 0]), ("dY", R[:, 1]), ("dZ", R[:, 2]),
+                                     ("|d|", np.linalg.norm(R, axis=1)))):
+        bars = ax.bar(x + (k - 1.5) * w, vals, w, label=lab)
+        for b, n in zip(bars, names):
+            if not used.get(n, True):
+                b.set_hatch("//")
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_xticks(x, names, rotation=45, fontsize=8)
+    ax.set_ylabel("GZU residual, mm")
+    ax.legend(fontsize=7, ncol=4)
+    ax.grid(axis="y", alpha=0.3)
+    return figure_uri(fig)
 
 
 def correlation_cells(names: Sequence[str], cov: np.ndarray) -> tuple[list[str], list[list[tuple[str, str]]]]:
@@ -572,3 +518,51 @@ def ortho_circles_cv(ortho: np.ndarray | None, shape: tuple[int, int], extent: t
     cv2.line(out, (10, y0), (10 + int(L * mm), y0), (255, 255, 255), 2)
     _label(out, f"{L:g} mm", (12, y0 - 6), (0, 0, 0))
     return image_uri(out, 10_000, quality)
+
+
+def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
+             fig_w: float = FIG_WIDTH_IN) -> str:
+    """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, kwargs)``:
+    ``cmap`` (a matplotlib colour map's name) or ``colors`` (a listed map: one colour per level
+    0, 1, …, ``ticks`` their names), ``vmin``, ``vmax``, ``cbar`` (the colour bar's label; absent:
+    no colour bar) and optionally ``contour`` = (level, label): a red line at that value. Axes in
+    OSKM mm, row 0 = smallest Y at the bottom; unknown cells grey. Each map is colour-mapped
+    (matplotlib's map and norm) and reduced to its display size before ``imshow``."""
+    n = len(panels)
+    ncol = 2 if n > 1 else 1
+    nrow = (n + 1) // 2
+    w = extent[1] - extent[0]
+    h = extent[3] - extent[2]
+    fig = _fig(fig_w, nrow * (fig_w / ncol) * 0.8 * h / max(w, 1e-9) + 0.5 * nrow, left=0.6, right=0.15,
+               bottom=0.45, top=0.3, ncol=ncol, nrow=nrow, wgap=1.45, hgap=0.6)
+    for k, (title, arr, kw) in enumerate(panels):
+        label = kw.get("cbar")
+        ticks = kw.get("ticks")
+        contour = kw.get("contour")
+        colors = kw.get("colors")
+        cmap = ListedColormap(colors) if colors is not None else matplotlib.colormaps[kw.get("cmap", "viridis")]
+        masked = np.ma.masked_invalid(arr)
+        norm = Normalize(kw.get("vmin"), kw.get("vmax"))
+        norm.autoscale_None(masked)
+        ax = fig.add_subplot(nrow, ncol, k + 1)
+        if label is not None:     # first: the colour bar takes its room from the map's axes
+            cb = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, shrink=0.9)
+            cb.set_label(label, fontsize=8)
+            cb.ax.tick_params(labelsize=7)
+            if ticks is not None:
+                cb.set_ticks(range(len(ticks)))
+                cb.ax.set_yticklabels(ticks, fontsize=7)
+        rgba = cmap.with_extremes(bad="#e8e8e8")(norm(masked), bytes=True)
+        ax.imshow(display_size(rgba, ax, nearest=colors is not None), origin="lower", extent=extent,
+                  interpolation="nearest")
+        if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
+            rows, cols = arr.shape
+            xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
+            ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
+            cs = ax.contour(xs, ys, masked, levels=[contour[0]], colors="red", linewidths=1.2)
+            ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
+        ax.set_title(title, fontsize=10, y=1.0)
+        ax.set_xlabel("X_OSKM, mm", fontsize=8)
+        ax.set_ylabel("Y_OSKM, mm", fontsize=8)
+        ax.tick_params(labelsize=7)
+    return figure_uri(fig)

@@ -13,7 +13,7 @@ from pydantic import Field
 from pipeline.engine.stage import StageContext, StageParams, StageResult
 from pipeline.qa.report import ReportOptions, builders, write_report
 
-builders()   # the sections' modules imported with this one (which the engine imports ahead, in idle time)
+builders()   # the sections' modules and matplotlib imported with this one (the engine imports it ahead, in idle time)
 
 
 class Params(StageParams):
@@ -31,8 +31,8 @@ class Params(StageParams):
 
 
 def run(ctx: StageContext) -> StageResult:
-    # the sections are drawn in this process's threads (pipeline.qa.report.build_sections): the
-    # figures are SVG, no matplotlib, so no worker process is needed
+    # the sections are drawn in this process's threads (pipeline.qa.report.build_sections); no
+    # worker process (measured: more CPU and a longer wall than threads, BENCHMARKS.md issue 22)
     p: Params = ctx.params
     out = ctx.outputs["report"]
     opts = ReportOptions(p.max_image_px, p.jpeg_quality, p.max_overlays, p.thumb_px)

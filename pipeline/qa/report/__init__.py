@@ -62,10 +62,11 @@ def _build(fn: Callable[[Ctx], Section], ctx: Ctx) -> Section:
 def build_sections(ctx: Ctx, threads: int | None = None) -> list[Section]:
     """First screen, then the stage sections in pipeline order; a builder that raises yields a
     section that says so (the page is still written). The builders run in ``threads`` threads
-    (None: :func:`pipeline.common.workers.worker_count`): their figures are SVG text written in
-    a few milliseconds, and their images' decoding, resizing and encoding (OpenCV) release the
-    GIL, so one process shares the work of both cores (the sections were drawn in two worker
-    processes while matplotlib drew the figures, holding the GIL: BENCHMARKS.md, issue 22)."""
+    (None: :func:`pipeline.common.workers.worker_count`). matplotlib holds the GIL while it draws
+    a figure, so the figures are drawn one at a time, but the images' decoding, resizing and
+    encoding (OpenCV, the figures' PNG included) release it and run beside them; worker processes
+    drawing figures on the other core cost more CPU (pickled context, start) than they gave back
+    on the loaded 2-core machine where it was measured (BENCHMARKS.md, issue 22, s11-report-mpl)."""
     n = worker_count(len(SECTION_NAMES) + 1) if threads is None else max(1, int(threads))
     if n > 1:
         # the artifacts are read first, here, so that the problems met reading them are

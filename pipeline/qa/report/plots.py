@@ -13,6 +13,8 @@ engine: each would draw a figure twice).
 from __future__ import annotations
 
 import base64
+import io
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,6 +22,7 @@ import cv2
 import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.backends.backend_svg import FigureCanvasSVG
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
@@ -75,13 +78,26 @@ def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = 
     return data_uri(buf.tobytes(), mime)
 
 
-def figure_uri(fig: Figure, photo: bool = False, quality: int = 80) -> str:
-    """Draw a figure once on its Agg canvas, at its own size and dpi (:func:`_fig`: 96), and encode
-    its pixels: PNG for plots (level :data:`PNG_LEVEL`), JPEG (``photo=True``) when it shows an image.
+_SVG_RC = {"svg.fonttype": "none", "svg.hashsalt": "report"}
+"""matplotlib's SVG backend settings for the line figures: text as text (the browser's font, not
+glyph outlines), element ids derived from a fixed salt (the same figure, the same bytes)."""
+_SVG_LOCK = threading.Lock()      # rcParams are global: one SVG at a time changes them
+
+
+def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, svg: bool = False) -> str:
+    """Draw a figure once at its own size and dpi (:func:`_fig`: 96) and encode it: PNG for plots
+    (its Agg canvas's pixels, level :data:`PNG_LEVEL`), JPEG (``photo=True``) when it shows an
+    image, or matplotlib's SVG (``svg=True``: the line plots, for which it is cheaper than Agg's
+    pixels and about as small).
 
     The figures have fixed margins (:func:`_fig`), so no ``bbox_inches="tight"`` nor layout
     engine, which draw each figure again to measure its text (BENCHMARKS.md, issue 22).
     """
+    if svg:
+        text = io.StringIO()
+        with _SVG_LOCK, matplotlib.rc_context(_SVG_RC):
+            FigureCanvasSVG(fig).print_svg(text, metadata={"Date": None, "Creator": None})
+        return data_uri(text.getvalue().encode("utf-8"), "image/svg+xml")
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)    # opaque: white figure
@@ -189,7 +205,8 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         ax.set_aspect("equal")
         ax.set_xlabel("x, px")
         ax.set_ylabel("y, px")
-        ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10, y=1.0)  # fits a panel
+        ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10,
+                     y=1.0)  # fits a panel; y given: no tick boxes measured to place it
         ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
         ax.annotate("", xy=(0.05 * size[0] + ref * scale, 0.95 * size[1]), xytext=(0.05 * size[0], 0.95 * size[1]),
                     arrowprops={"arrowstyle": "->", "color": "crimson"})
@@ -268,7 +285,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     ax.set_ylabel("Y_OSKM, mm")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 # --------------------------------------------------------------------------- DEM
@@ -379,7 +396,7 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
     ax.set_ylabel("ΔY_OSKM, mm")
     ax.grid(alpha=0.3)
     fig.legend(loc="lower center", ncol=2, fontsize=7)   # in the figure's bottom margin
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 # --------------------------------------------------------------------------- report figures (issue 14)
@@ -403,7 +420,7 @@ def normalized_histogram(groups: dict[str, np.ndarray], fig_w: float = 4.2, bins
     ax.set_ylabel("density")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_w: float = 4.6) -> str:
@@ -425,7 +442,7 @@ def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_
     ax.set_ylabel("GZU residual, mm")
     ax.legend(fontsize=7, ncol=4)
     ax.grid(axis="y", alpha=0.3)
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 def correlation_cells(names: Sequence[str], cov: np.ndarray) -> tuple[list[str], list[list[tuple[str, str]]]]:

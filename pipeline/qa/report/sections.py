@@ -1,4 +1,4 @@
-"""The stage sections of the report (their figures: :mod:`pipeline.qa.report.plots`, SVG).
+"""The stage sections of the report (their figures: :mod:`pipeline.qa.report.plots`, matplotlib).
 
 Imported by :func:`pipeline.qa.report.builders` when the page is drawn.
 """

@@ -59,7 +59,7 @@ def test_worker_modules_are_declared_and_importable():
     """The stages that work in worker processes declare what those import; every declared
     module exists; a stage without workers declares none."""
     assert worker_modules("stages.detect_marks") == ("pipeline.photogrammetry.marks.tasks",)
-    assert worker_modules("stages.render_report") == ()     # its figures are SVG, drawn in threads
+    assert worker_modules("stages.render_report") == ()     # its figures are drawn in its threads
     assert worker_modules("stages.orient") == ()
     assert worker_modules("numpy") == ()
     for stage in ("stages.detect_marks",):

@@ -131,16 +131,22 @@ def test_sections_drawn_in_threads_are_the_same(full):
     assert problems_both == problems == []
 
 
-def test_the_report_imports_no_matplotlib():
-    """No module of the report imports matplotlib (its figures are SVG: pipeline.qa.report.svg),
-    so the stage needs no worker process; the builders' names are those of the sections."""
+def test_the_stage_module_imports_matplotlib_ahead():
+    """Importing the stage's module (which the engine does ahead, in its idle time) imports the
+    sections' modules and matplotlib's figure and both canvases the figures are drawn on, so that
+    none is imported while the page is drawn; the page's module alone imports no matplotlib; the
+    builders' names are those of the sections."""
     import subprocess
     import sys
 
-    code = ("import sys, pipeline.qa.report, stages.render_report; "
+    code = ("import sys, pipeline.qa.report; "
+            "assert 'matplotlib' not in sys.modules, 'matplotlib imported by the page'; "
+            "import stages.render_report; "
+            "mods = ('pipeline.qa.report.sections', 'matplotlib.figure', 'matplotlib.backends.backend_agg', "
+            "'matplotlib.backends.backend_svg'); "
+            "assert all(m in sys.modules for m in mods), [m for m in mods if m not in sys.modules]; "
             "from pipeline.qa.report import SECTION_NAMES, builders; "
-            "assert tuple(builders()) == SECTION_NAMES; "
-            "assert 'matplotlib' not in sys.modules, 'matplotlib imported'")
+            "assert tuple(builders()) == SECTION_NAMES")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
 
@@ -188,46 +194,41 @@ def test_report_is_self_contained(full):
     code = p.scripts[1]
     for bad in ("fetch(", "XMLHttpRequest", "WebSocket", "import(", "localStorage", "eval("):
         assert bad not in code, bad
-    # the SVG figures' namespace name is an identifier, never fetched (test_report_in_chromium_no_request_leaves_the_file)
-    assert not re.search(r"https?://(?!www\.w3\.org/2000/svg%22)", html)
-    assert html.count("http://www.w3.org/2000/svg%22") == 7
+    assert not re.search(r"https?://", html)
     assert "script-src 'unsafe-inline'" in html and "default-src 'none'" in html
 
 
 def test_report_images_decode_in_python(full):
-    """Every embedded image is a valid PNG/JPEG that PIL decodes to a non-empty picture, or an
-    SVG figure (XML that parses, a size, its own rasters PNG/JPEG that decode); the figures with
-    axes are SVG."""
+    """Every embedded image is a valid PNG/JPEG that PIL decodes to a non-empty picture, or one
+    of matplotlib's SVG figures (the line plots: XML that parses, a size, text as text, every
+    reference inside the figure itself or a data URI)."""
     import xml.etree.ElementTree as ET
-    from urllib.parse import unquote
 
     from PIL import Image
-
-    def raster(head: str, b64: str) -> tuple[int, int]:
-        assert head in ("data:image/png;base64", "data:image/jpeg;base64"), head
-        im = Image.open(io.BytesIO(base64.b64decode(b64)))
-        im.load()
-        return im.size
 
     p = _Refs()
     p.feed(full[0].read_text())
     uris = [v for t, k, v in p.refs if t == "img"]
     assert len(uris) >= 12
-    n_svg = 0
+    svgs = []
     for u in uris:
         head, b64 = u.split(",", 1)
-        if head == "data:image/svg+xml;charset=utf-8":
-            n_svg += 1
-            root = ET.fromstring(unquote(b64).encode("utf-8"))
+        if head == "data:image/svg+xml;base64":
+            root = ET.fromstring(base64.b64decode(b64))
             assert root.tag == "{http://www.w3.org/2000/svg}svg"
-            assert float(root.get("width")) > 10 and float(root.get("height")) > 10
-            for el in root.iter("{http://www.w3.org/2000/svg}image"):
-                w, h = raster(*el.get("href").split(",", 1))
-                assert w >= 1 and h >= 1
+            assert all(float(root.get(k).removesuffix("pt")) > 10 for k in ("width", "height"))
+            texts = ["".join(t.itertext()) for t in root.iter("{http://www.w3.org/2000/svg}text")]
+            refs = [v for el in root.iter() for k, v in el.attrib.items() if k.endswith("href")]
+            assert all(r.startswith(("#", "data:image/")) for r in refs), refs[:5]
+            svgs.append(texts)
             continue
-        w, h = raster(head, b64)
-        assert w > 10 and h > 10
-    assert n_svg == 7      # residual vectors, normalized residuals, pose bars, working area, DEM maps, LAZMA, offset
+        assert head in ("data:image/png;base64", "data:image/jpeg;base64"), head
+        im = Image.open(io.BytesIO(base64.b64decode(b64)))
+        im.load()
+        assert im.size[0] > 10 and im.size[1] > 10
+    assert len(svgs) == 4      # normalized residuals, pose bars, working area, offset
+    assert ["density", "GZU residual, mm", "Y_OSKM, mm", "ΔY_OSKM, mm"] == [
+        next(t for t in ts if t in ("density", "GZU residual, mm", "Y_OSKM, mm", "ΔY_OSKM, mm")) for ts in svgs]
 
 
 def test_report_in_chromium_no_console_errors(full_page):

@@ -78,7 +78,7 @@ def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = 
     return data_uri(buf.tobytes(), mime)
 
 
-_SVG_RC = {"svg.fonttype": "none", "svg.hashsalt": "report"}
+_SVG_RC: dict[Any, Any] = {"svg.fonttype": "none", "svg.hashsalt": "report"}
 """matplotlib's SVG backend settings for the line figures: text as text (the browser's font, not
 glyph outlines), element ids derived from a fixed salt (the same figure, the same bytes)."""
 _SVG_LOCK = threading.Lock()      # rcParams are global: one SVG at a time changes them

@@ -1,28 +1,40 @@
-"""Figures of the QA report, as inline data URIs (matplotlib's object API, no pyplot state).
+"""Figures of the QA report, as inline data URIs (matplotlib's object API on its Agg canvas, no pyplot).
 
 Every function takes plain arrays (units and frames in the docstring) and returns a
 ``data:image/...;base64,...`` string that an ``<img src>`` can hold, so the report is one
-self-contained file. Plots are PNG (sharp lines, small); figures holding a photograph
-(an image with overlays) are JPEG. Axes carry labels with units; maps carry a colour bar
-and a scale bar.
+self-contained file. Plots are PNG (sharp lines), figures holding a photograph (an image with
+overlays) JPEG, both at display size (96 px per inch) and encoded by OpenCV from the canvas's
+pixels (PNG at compression level 1; the encoding releases the GIL). Rasters (DEM maps, LAZMA
+crops) are reduced to their display size before ``imshow``. Axes carry labels with units; maps
+carry a colour bar. The figures have fixed layouts (no ``bbox_inches="tight"``, no layout
+engine: each would draw a figure twice).
 """
 
 from __future__ import annotations
 
 import base64
 import io
+import threading
 from collections.abc import Sequence
 from typing import Any
 
 import cv2
+import matplotlib
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.backends.backend_svg import FigureCanvasSVG
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
-from matplotlib.patches import Ellipse, Rectangle, Wedge
+from matplotlib.patches import ConnectionPatch, Ellipse, Rectangle, Wedge
 
 from pipeline.common.images import full_scale
 
 FIG_WIDTH_IN = 9.0   # 9 in at 96 dpi ≈ 860 px: fits the page column
 DPI = 96
+PNG_LEVEL = 1
+"""zlib level of the figures' PNG: level 1 encodes a figure in a few ms (matplotlib's default, 6, took
+as long as drawing some of them) for a page under 15 MB (BENCHMARKS.md, issue 22)."""
 
 
 # --------------------------------------------------------------------------- encoding
@@ -66,21 +78,52 @@ def image_uri(img: np.ndarray, max_px: int = 900, quality: int = 80, fmt: str = 
     return data_uri(buf.tobytes(), mime)
 
 
-def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, dpi: int = DPI) -> str:
-    """Encode a figure: PNG for plots, JPEG (``photo=True``) when it shows an image.
+_SVG_RC: dict[Any, Any] = {"svg.fonttype": "none", "svg.hashsalt": "report"}
+"""matplotlib's SVG backend settings for the line figures: text as text (the browser's font, not
+glyph outlines), element ids derived from a fixed salt (the same figure, the same bytes)."""
+_SVG_LOCK = threading.Lock()      # rcParams are global: one SVG at a time changes them
 
-    The figures have fixed margins (:func:`_fig`), so they are saved at their own size and drawn
-    once (no ``bbox_inches="tight"`` nor constrained layout, which draw each figure again to
-    measure its text: a third of the report's time, BENCHMARKS.md issue 22).
+
+def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, svg: bool = False) -> str:
+    """Draw a figure once at its own size and dpi (:func:`_fig`: 96) and encode it: PNG for plots
+    (its Agg canvas's pixels, level :data:`PNG_LEVEL`), JPEG (``photo=True``) when it shows an
+    image, or matplotlib's SVG (``svg=True``: the line plots, for which it is cheaper than Agg's
+    pixels and about as small).
+
+    The figures have fixed margins (:func:`_fig`), so no ``bbox_inches="tight"`` nor layout
+    engine, which draw each figure again to measure its text (BENCHMARKS.md, issue 22).
     """
-    buf = io.BytesIO()
+    if svg:
+        text = io.StringIO()
+        with _SVG_LOCK, matplotlib.rc_context(_SVG_RC):
+            FigureCanvasSVG(fig).print_svg(text, metadata={"Date": None, "Creator": None})
+        return data_uri(text.getvalue().encode("utf-8"), "image/svg+xml")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)    # opaque: white figure
     if photo:
-        fig.savefig(buf, format="jpeg", dpi=dpi, pil_kwargs={"quality": int(quality)})
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
         mime = "image/jpeg"
     else:
-        fig.savefig(buf, format="png", dpi=dpi)
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
         mime = "image/png"
-    return data_uri(buf.getvalue(), mime)
+    if not ok:
+        raise ValueError("figure encoding failed")
+    return data_uri(buf.tobytes(), mime)
+
+
+def display_size(img: np.ndarray, ax: Any, nearest: bool = False) -> np.ndarray:
+    """An image reduced (area interpolation, or ``nearest`` for categories) to the pixel size of
+    the axes ``ax`` that shows it whole (aspect kept), so that ``imshow`` resamples no more than
+    it displays; never enlarged."""
+    pos = ax.get_position()
+    fw, fh = ax.figure.get_size_inches() * ax.figure.dpi
+    h, w = img.shape[:2]
+    s = min(pos.width * fw / w, pos.height * fh / h)
+    if s >= 1.0:
+        return img
+    size = (max(1, int(np.ceil(w * s))), max(1, int(np.ceil(h * s))))
+    return cv2.resize(img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
 
 def _fig(w: float = FIG_WIDTH_IN, h: float = 4.5, left: float = 0.75, right: float = 0.15, bottom: float = 0.55,
@@ -88,7 +131,7 @@ def _fig(w: float = FIG_WIDTH_IN, h: float = 4.5, left: float = 0.75, right: flo
     """A ``w`` × ``h`` inch figure whose ``nrow`` × ``ncol`` subplots leave fixed margins: ``left``,
     ``right``, ``bottom``, ``top`` around them and ``wgap``, ``hgap`` between them, inches (room
     for the tick labels, axis labels and titles at the report's font sizes)."""
-    fig = Figure(figsize=(w, h))
+    fig = Figure(figsize=(w, h), dpi=DPI)
     aw = max(0.1, (w - left - right - (ncol - 1) * wgap) / ncol)
     ah = max(0.1, (h - bottom - top - (nrow - 1) * hgap) / nrow)
     fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
@@ -113,48 +156,6 @@ def ellipse_axes(cov2: np.ndarray, k: float = 3.0) -> tuple[float, float, float]
     w, v = np.linalg.eigh(c)
     w = np.clip(w, 0.0, None)
     return 2 * k * float(np.sqrt(w[1])), 2 * k * float(np.sqrt(w[0])), float(np.degrees(np.arctan2(v[1, 1], v[0, 1])))
-
-
-def _scale_bar(ax, length_mm: float | None = None, extent: Sequence[float] | None = None) -> None:
-    """Draw a scale bar (mm) at the lower left of a map axis whose data units are mm."""
-    x0, x1 = ax.get_xlim()
-    y0, y1 = ax.get_ylim()
-    span = abs(x1 - x0)
-    if length_mm is None:
-        raw = span / 5.0
-        mag = 10 ** np.floor(np.log10(raw))
-        length_mm = float(min((m * mag for m in (1, 2, 5, 10)), key=lambda v: abs(v - raw)))
-    xl = min(x0, x1) + 0.05 * span
-    yl = min(y0, y1) + 0.06 * abs(y1 - y0)
-    ax.plot([xl, xl + length_mm], [yl, yl], color="k", lw=4, solid_capstyle="butt")
-    ax.plot([xl, xl + length_mm], [yl, yl], color="w", lw=2, solid_capstyle="butt")
-    ax.text(xl + length_mm / 2, yl + 0.02 * abs(y1 - y0), f"{length_mm:g} mm", ha="center", va="bottom",
-            fontsize=9, bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
-
-
-# --------------------------------------------------------------------------- generic plots
-
-
-def histogram(groups: dict[str, np.ndarray], xlabel: str, title: str = "", bins: int = 40) -> str:
-    """Overlaid histograms of one quantity per group (e.g. residual norm per camera, px)."""
-    fig = _fig(h=3.6)
-    ax = fig.add_subplot()
-    allv = np.concatenate([np.asarray(v, float).ravel() for v in groups.values()]) if groups else np.zeros(0)
-    allv = allv[np.isfinite(allv)]
-    edges: Any = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
-    for name, v in groups.items():
-        v = np.asarray(v, float)
-        v = v[np.isfinite(v)]
-        ax.hist(v, bins=edges, alpha=0.55,
-                label=f"{name} (n={v.size}, RMS {np.sqrt(np.mean(v ** 2)) if v.size else float('nan'):.3f})")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("count")
-    if title:
-        ax.set_title(title)
-    if groups:
-        ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    return figure_uri(fig)
 
 
 def binned_vectors(xy: np.ndarray, dxy: np.ndarray, size: tuple[int, int], bins: int) -> tuple[np.ndarray, np.ndarray]:
@@ -204,7 +205,8 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         ax.set_aspect("equal")
         ax.set_xlabel("x, px")
         ax.set_ylabel("y, px")
-        ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10)  # fits a panel
+        ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10,
+                     y=1.0)  # fits a panel; y given: no tick boxes measured to place it
         ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
         ax.annotate("", xy=(0.05 * size[0] + ref * scale, 0.95 * size[1]), xytext=(0.05 * size[0], 0.95 * size[1]),
                     arrowprops={"arrowstyle": "->", "color": "crimson"})
@@ -249,20 +251,28 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     ax.plot([0], [0], "k+", ms=12)
     ax.text(0, 0, "  azimuth axis", fontsize=8, va="top")
     res_scale = 20.0
-    for k, (name, c) in enumerate(commanded.items()):
-        ax.plot(c[0], c[1], "o", color="tab:blue", ms=6, label="registration pose (commanded)" if k == 0 else None)
+
+    def xy(points: list) -> tuple[np.ndarray, np.ndarray]:
+        a = np.array([[p[0], p[1]] for p in points], float).reshape(-1, 2)
+        return a[:, 0], a[:, 1]
+
+    # one line artist per kind of marker (not one per pose): the same markers, fewer artists to draw
+    if commanded:
+        ax.plot(*xy(list(commanded.values())), "o", color="tab:blue", ms=6, label="registration pose (commanded)")
+    seen = [measured[n] for n in commanded if n in measured]
+    if seen:
+        ax.plot(*xy(seen), "x", color="tab:red", ms=7, label="measured GZU")
+    for name, c in commanded.items():
         ax.text(c[0], c[1], f" {name}", fontsize=8, clip_on=True)
-        if name in measured:
-            m = measured[name]
-            ax.plot(m[0], m[1], "x", color="tab:red", ms=7, label="measured GZU" if k == 0 else None)
         if name in residuals:
             d = residuals[name]
             ax.annotate("", xy=(c[0] + res_scale * d[0], c[1] + res_scale * d[1]), xytext=(c[0], c[1]),
                         arrowprops={"arrowstyle": "->", "color": "tab:red"})
     if residuals:
         ax.plot([], [], color="tab:red", label=f"GZU residual ×{res_scale:g}")
-    for k, (tid, xyz) in enumerate((targets or {}).items()):
-        ax.plot(xyz[0], xyz[1], "*", color="tab:orange", ms=11, mec="k", label="target" if k == 0 else None)
+    if targets:
+        ax.plot(*xy(list(targets.values())), "*", color="tab:orange", ms=11, mec="k", label="target")
+    for tid, xyz in (targets or {}).items():
         ax.text(xyz[0], xyz[1], f" {tid}", fontsize=8, clip_on=True)
     if lazma_point is not None:
         ax.plot(lazma_point[0], lazma_point[1], "s", color="tab:purple", ms=7, label="LAZMA control point")
@@ -275,7 +285,7 @@ def working_area(limits: dict[str, Sequence[float]], commanded: dict[str, np.nda
     ax.set_ylabel("Y_OSKM, mm")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 # --------------------------------------------------------------------------- DEM
@@ -321,8 +331,6 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
     surfaces : per match, the surface it was taken on (``top face``, ``own height``, ``mark``;
         lazma.json ``matched_points.surface``), drawn in its own colour; None: all cyan
     """
-    from matplotlib.patches import ConnectionPatch
-
     fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.6,
                left=0.65, right=0.1, bottom=0.5, top=0.3, ncol=2, wgap=0.7)
     axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]
@@ -330,10 +338,10 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
                                     (axes[1], ctl, origin_ctl, ctl_box, "control")):
         h, w = img.shape[:2]
         ext = (org[0] - 0.5, org[0] + w - 0.5, org[1] + h - 0.5, org[1] - 0.5)
-        ax.imshow(as_uint8(img) if img.ndim == 2 else cv2.cvtColor(as_uint8(img), cv2.COLOR_BGR2RGB),
-                  cmap="gray", extent=ext, vmin=0, vmax=255)
+        ax.imshow(display_size(as_uint8(img) if img.ndim == 2 else cv2.cvtColor(as_uint8(img), cv2.COLOR_BGR2RGB),
+                               ax), cmap="gray", extent=ext, vmin=0, vmax=255)
         ax.add_patch(Rectangle((box[0], box[1]), box[2] - box[0], box[3] - box[1], fill=False, color="yellow", lw=1.5))
-        ax.set_title(f"{name} image (GZU box)", fontsize=10)
+        ax.set_title(f"{name} image (GZU box)", fontsize=10, y=1.0)
         ax.set_xlabel("x, px")
         ax.set_ylabel("y, px")
         ax.set_xlim(ext[0], ext[1])
@@ -388,7 +396,7 @@ def offset_figure(offset_mm: np.ndarray, sigma_mm: float | None, bound_mm: float
     ax.set_ylabel("ΔY_OSKM, mm")
     ax.grid(alpha=0.3)
     fig.legend(loc="lower center", ncol=2, fontsize=7)   # in the figure's bottom margin
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 # --------------------------------------------------------------------------- report figures (issue 14)
@@ -412,7 +420,7 @@ def normalized_histogram(groups: dict[str, np.ndarray], fig_w: float = 4.2, bins
     ax.set_ylabel("density")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_w: float = 4.6) -> str:
@@ -434,7 +442,7 @@ def pose_residuals(residuals: dict[str, np.ndarray], used: dict[str, bool], fig_
     ax.set_ylabel("GZU residual, mm")
     ax.legend(fontsize=7, ncol=4)
     ax.grid(axis="y", alpha=0.3)
-    return figure_uri(fig)
+    return figure_uri(fig, svg=True)
 
 
 def correlation_cells(names: Sequence[str], cov: np.ndarray) -> tuple[list[str], list[list[tuple[str, str]]]]:
@@ -531,9 +539,12 @@ def ortho_circles_cv(ortho: np.ndarray | None, shape: tuple[int, int], extent: t
 
 def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
              fig_w: float = FIG_WIDTH_IN) -> str:
-    """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, imshow
-    kwargs + 'cbar' label, and optionally ``'contour': (level, label)``: a line at that value);
-    axes in OSKM mm, row 0 = smallest Y at the bottom."""
+    """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, kwargs)``:
+    ``cmap`` (a matplotlib colour map's name) or ``colors`` (a listed map: one colour per level
+    0, 1, …, ``ticks`` their names), ``vmin``, ``vmax``, ``cbar`` (the colour bar's label; absent:
+    no colour bar) and optionally ``contour`` = (level, label): a red line at that value. Axes in
+    OSKM mm, row 0 = smallest Y at the bottom; unknown cells grey. Each map is colour-mapped
+    (matplotlib's map and norm) and reduced to its display size before ``imshow``."""
     n = len(panels)
     ncol = 2 if n > 1 else 1
     nrow = (n + 1) // 2
@@ -542,30 +553,33 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
     fig = _fig(fig_w, nrow * (fig_w / ncol) * 0.8 * h / max(w, 1e-9) + 0.5 * nrow, left=0.6, right=0.15,
                bottom=0.45, top=0.3, ncol=ncol, nrow=nrow, wgap=1.45, hgap=0.6)
     for k, (title, arr, kw) in enumerate(panels):
-        kw = dict(kw)
-        label = kw.pop("cbar", None)
-        ticks = kw.pop("ticks", None)
-        contour = kw.pop("contour", None)
+        label = kw.get("cbar")
+        ticks = kw.get("ticks")
+        contour = kw.get("contour")
+        colors = kw.get("colors")
+        cmap = ListedColormap(colors) if colors is not None else matplotlib.colormaps[kw.get("cmap", "viridis")]
+        masked = np.ma.masked_invalid(arr)
+        norm = Normalize(kw.get("vmin"), kw.get("vmax"))
+        norm.autoscale_None(masked)
         ax = fig.add_subplot(nrow, ncol, k + 1)
-        if kw.pop("under", None) is not None:
-            pass
-        im = ax.imshow(np.ma.masked_invalid(arr), origin="lower", extent=extent, interpolation="nearest", **kw)
-        ax.set_facecolor("#e8e8e8")
-        if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
-            rows, cols = arr.shape
-            xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
-            ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
-            cs = ax.contour(xs, ys, np.ma.masked_invalid(arr), levels=[contour[0]], colors="red", linewidths=1.2)
-            ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("X_OSKM, mm", fontsize=8)
-        ax.set_ylabel("Y_OSKM, mm", fontsize=8)
-        ax.tick_params(labelsize=7)
-        if label is not None:
-            cb = fig.colorbar(im, ax=ax, shrink=0.9)
+        if label is not None:     # first: the colour bar takes its room from the map's axes
+            cb = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, shrink=0.9)
             cb.set_label(label, fontsize=8)
             cb.ax.tick_params(labelsize=7)
             if ticks is not None:
                 cb.set_ticks(range(len(ticks)))
                 cb.ax.set_yticklabels(ticks, fontsize=7)
+        rgba = cmap.with_extremes(bad="#e8e8e8")(norm(masked), bytes=True)
+        ax.imshow(display_size(rgba, ax, nearest=colors is not None), origin="lower", extent=extent,
+                  interpolation="nearest")
+        if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
+            rows, cols = arr.shape
+            xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
+            ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
+            cs = ax.contour(xs, ys, masked, levels=[contour[0]], colors="red", linewidths=1.2)
+            ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
+        ax.set_title(title, fontsize=10, y=1.0)
+        ax.set_xlabel("X_OSKM, mm", fontsize=8)
+        ax.set_ylabel("Y_OSKM, mm", fontsize=8)
+        ax.tick_params(labelsize=7)
     return figure_uri(fig)

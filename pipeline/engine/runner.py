@@ -513,7 +513,9 @@ class Runner:
         ups = {n: [u for u in self.pipe.upstream(n) if u in todo] for n in todo}
         budget = worker_count()
         running: dict[_Job, tuple[str, _Pending]] = {}
-        self._later = list(todo) if budget > 1 else []      # (one at a time: no stage waits beside)
+        # the stages still to run, whose modules a waiting stage may import (:meth:`_ahead`), the
+        # final one (the report) last; one at a time: no stage waits beside another
+        self._later = list(todo) + ([final] if final is not None and final in selected else []) if budget > 1 else []
         self._gate.acquire()
         try:
             return self._loop(session, stages_state, order, todo, ups, budget, running)

@@ -55,6 +55,26 @@ def test_a_waiting_stage_imports_the_later_stages_only_alone(tmp_path, monkeypat
     assert (session / "out" / "b.txt").read_text() == "later"
 
 
+def test_the_final_stage_is_imported_ahead_after_the_others(tmp_path, monkeypatch):
+    """The final stage (the report: matplotlib and its sections, about 0.5 s at the end of every
+    run otherwise) is imported ahead too, after the stages that run before it."""
+    final = "tests.toy_stages.late_final"
+    for m in (LATE, final):
+        sys.modules.pop(m, None)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
+    d = yaml.safe_load(_config(tmp_path, False).read_text())
+    d["artifacts"]["r"] = "r.txt"
+    d["stages"]["report"] = {"module": final, "inputs": ["a?", "b?", "run:state.json"], "outputs": ["r"],
+                             "final": True, "params": {}}
+    cfg = tmp_path / "with_final.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    session = write_minimal_session(tmp_path / "s")
+    assert run_session(session, RunOptions(config=cfg, progress=False)).exit_code == 0
+    details = _lend_details(session)
+    assert details["late_imported"] and details["final_imported"] and details["lent"] >= 2
+    assert (session / "out" / "r.txt").read_text() == "report"
+
+
 def test_worker_modules_are_declared_and_importable():
     """The stages that work in worker processes declare what those import; every declared
     module exists; a stage without workers declares none."""

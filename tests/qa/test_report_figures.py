@@ -65,3 +65,29 @@ def test_svg_figures_are_the_same_bytes_for_the_same_data():
     assert one == two
     svg = base64.b64decode(one.split(",", 1)[1]).decode("utf-8")
     assert "<text" in svg and "N(0, 1)" in svg and "<dc:date>" not in svg
+
+
+def test_a_thumbnail_s_jpeg_is_decoded_at_the_least_size_that_holds_it(tmp_path):
+    """decode_image(p, min_side): a JPEG decoded at 1/8, 1/4 or 1/2 when its larger side still
+    holds min_side (libjpeg's scaled decoding), whole otherwise; a PNG always whole; and the
+    thumbnail looks like the one from the whole image."""
+    import cv2
+    import numpy as np
+
+    from pipeline.qa.report.inputs import decode_image
+    from pipeline.qa.report.plots import fit_width
+
+    rng = np.random.default_rng(5)
+    big = cv2.GaussianBlur(rng.integers(0, 255, (1024, 768, 3), dtype=np.uint8), (0, 0), 3)
+    for name, img in (("big.jpg", big), ("big.png", big), ("small.jpg", big[:300, :250])):
+        cv2.imwrite(str(tmp_path / name), img)
+    assert decode_image(tmp_path / "big.jpg", 240)[0].shape == (256, 192, 3)       # 1024 // 4 ≥ 240
+    assert decode_image(tmp_path / "big.jpg", 100)[0].shape == (128, 96, 3)        # 1/8
+    assert decode_image(tmp_path / "big.jpg")[0].shape == (1024, 768, 3)
+    assert decode_image(tmp_path / "big.png", 240)[0].shape == (1024, 768, 3)
+    assert decode_image(tmp_path / "small.jpg", 240)[0].shape == (300, 250, 3)     # 300 // 2 < 240
+    a = fit_width(decode_image(tmp_path / "big.jpg", 240)[0], 240).astype(float)
+    b = fit_width(decode_image(tmp_path / "big.jpg")[0], 240).astype(float)
+    assert a.shape == b.shape and np.abs(a - b).mean() < 3.0
+    (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8 not a jpeg")
+    assert decode_image(tmp_path / "bad.jpg", 240) == (None, "bad.jpg: cannot decode image")

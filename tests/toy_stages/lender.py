@@ -23,4 +23,5 @@ def run(ctx: StageContext) -> StageResult:
             time.sleep(0.01)
     for path in ctx.outputs.values():
         path.write_text(ctx.name)
-    return StageResult(details={"lent": lent, "late_imported": "tests.toy_stages.late" in sys.modules})
+    return StageResult(details={"lent": lent, "late_imported": "tests.toy_stages.late" in sys.modules,
+                                "final_imported": "tests.toy_stages.late_final" in sys.modules})

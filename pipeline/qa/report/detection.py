@@ -36,7 +36,7 @@ def section_detection(ctx: Ctx) -> Section:
 
             def thumb(d: Any) -> tuple[str | None, str | None]:
                 """The overlay's thumbnail (decoded, resized, encoded: OpenCV, without the GIL)."""
-                img, problem = decode_image(folder / d.overlay) if d.overlay else (None, None)
+                img, problem = decode_image(folder / d.overlay, ctx.opts.thumb_px) if d.overlay else (None, None)
                 return (rp.image_uri(img, ctx.opts.thumb_px, ctx.opts.jpeg_quality) if img is not None else None,
                         problem)
 

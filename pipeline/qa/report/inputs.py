@@ -126,12 +126,33 @@ class Sources:
         return out
 
 
-def decode_image(p: Path | None) -> tuple[np.ndarray | None, str | None]:
+_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+
+def _jpeg_side(p: Path) -> int | None:
+    """The larger side of a JPEG file from its header (PIL reads no pixels), or None."""
+    from PIL import Image, UnidentifiedImageError
+    try:
+        with Image.open(p) as im:
+            return max(im.size) if im.format == "JPEG" else None
+    except (OSError, UnidentifiedImageError):
+        return None
+
+
+def decode_image(p: Path | None, min_side: int | None = None) -> tuple[np.ndarray | None, str | None]:
     """An image file as read (alpha dropped), or None and, when the file exists but does not
-    decode, the problem to list (safe in any thread: it records nothing itself)."""
+    decode, the problem to list (safe in any thread: it records nothing itself).
+
+    ``min_side``: the image is wanted only at that size (a thumbnail): a JPEG is decoded at the
+    largest of 1/8, 1/4, 1/2 of its size whose larger side still holds ``min_side`` (libjpeg's
+    scaled decoding: a 1024² overlay for a 240 px thumbnail in about a tenth of the full decode's
+    time), as colour."""
     if p is None or not p.is_file():
         return None, None
-    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    side = _jpeg_side(p) if min_side is not None and p.suffix.lower() in (".jpg", ".jpeg") else None
+    flag = next((f for r, f in _REDUCED if side is not None and min_side is not None and side // r >= min_side),
+                cv2.IMREAD_UNCHANGED)
+    img = cv2.imread(str(p), flag)
     if img is None:
         return None, f"{p.name}: cannot decode image"
     if img.ndim == 3 and img.shape[2] == 4:

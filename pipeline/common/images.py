@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import threading
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -170,10 +171,12 @@ def kept_decoded(path: Path) -> np.ndarray | None:
     return None if img is None else img.copy()
 
 
-def forget_decoded() -> None:
-    """Drop every kept image (:func:`keep_decoded`)."""
+def forget_decoded(still_needed: Callable[[Path], bool] | None = None) -> None:
+    """Drop the kept images (:func:`keep_decoded`): every one, or those whose (resolved) path
+    ``still_needed`` does not keep."""
     with _KEPT_LOCK:
-        _KEPT.clear()
+        for key in [k for k in _KEPT if still_needed is None or not still_needed(Path(k[0]))]:
+            del _KEPT[key]
 
 
 def decode_image(path: Path, rel: str | None = None, size: tuple[int, int] | None = None) -> np.ndarray:

@@ -373,6 +373,17 @@ class Runner:
                 self._gate.release()
         return idle
 
+    def _release_images(self, pending: list[str]) -> None:
+        """Forget the pixels kept from the check of the run (:func:`~pipeline.common.images.keep_decoded`)
+        of the session images that no stage still to run or running declares among its inputs
+        (a ``session:`` input names the image or a folder holding it; the final stage counts):
+        at 2048², the 18 calibration and registration images (72 MB at 8 bits) go once
+        detect_marks has ended, before build_dem's peak."""
+        final = self.pipe.final_stage
+        roots = [(self.root / ref.name).resolve() for n in [*pending, *([final] if final else [])]
+                 for ref in self.pipe.stages[n].inputs if ref.kind == "session"]
+        forget_decoded(lambda p: any(p == r or r in p.parents for r in roots))
+
     def _execute(self, s: StageDef, session: Session,
                  paths: dict[str, Path]) -> tuple[StageResult, float, list[tuple[Path, Path]]]:
         mod = stage_module(s)
@@ -556,6 +567,7 @@ class Runner:
                       "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
 
         while todo or running:
+            self._release_images([*todo, *(n for n, _ in running.values())])
             for name in list(todo):
                 if bug is not None or len(running) >= budget or any(j.stage.alone for _, j in running.values()):
                     break

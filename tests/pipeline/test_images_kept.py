@@ -85,3 +85,27 @@ def test_a_run_s_stages_read_the_checked_pixels_and_nothing_is_kept_after(tmp_pa
         assert images.kept_decoded(s / "survey" / "left.png") is None
         assert run_session(s, RunOptions(config=cfg, progress=False, force=True)).exit_code == 0
         assert (s / "out" / "k.txt").read_text() == "False False"      # checked before: not decoded
+
+
+def test_images_no_stage_still_needs_are_forgotten_during_the_run(tmp_path, monkeypatch):
+    """Once every stage that declares the calibration folder has run, its kept images are
+    forgotten (their memory freed before the later stages' peaks); the survey pair, declared by
+    a later stage, is still kept for it."""
+    import yaml
+
+    from pipeline.engine.runner import RunOptions, run_session
+    from tests.conftest import write_minimal_session
+
+    s = write_minimal_session(tmp_path / "s")
+    calib = sorted(p.relative_to(s).as_posix() for p in (s / "calibration").rglob("*.png"))
+    rels = [calib[0], "survey/left.png"]
+    cfg = tmp_path / "toy.yaml"
+    cfg.write_text(yaml.safe_dump({"version": 1, "artifacts": {"a": "a.txt", "b": "b.txt"}, "stages": {
+        "first": {"module": "tests.toy_stages.kept", "inputs": ["session:calibration", "session:survey"],
+                  "outputs": ["a"], "params": {"rels": rels}},
+        "second": {"module": "tests.toy_stages.kept", "inputs": ["a", "session:survey/left.png"],
+                   "outputs": ["b"], "params": {"rels": rels}}}}))
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
+    assert run_session(s, RunOptions(config=cfg, progress=False)).exit_code == 0
+    assert (s / "out" / "a.txt").read_text() == "True True"
+    assert (s / "out" / "b.txt").read_text() == "False True"

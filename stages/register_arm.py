@@ -23,10 +23,10 @@ from pipeline.common.workers import blas_threads
 from pipeline.engine.stage import StageContext, StageParams, StageResult, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.kinematics import command_to_oskm
+from pipeline.photogrammetry.marks_chi2 import MarksTest, marks_rejection, marks_scale, marks_tests, rig_secants
 from pipeline.photogrammetry.propagation import sigma_steps
 from pipeline.photogrammetry.registration import (
     FitOptions,
-    MarksTest,
     PoseGzu,
     RegistrationFit,
     design_from_manifest,
@@ -34,14 +34,10 @@ from pipeline.photogrammetry.registration import (
     fit_state,
     gzu_of_poses,
     load_pose_marks,
-    marks_rejection,
-    marks_scale,
-    marks_tests,
     measure_pose,
     pose_inconsistency,
     pose_problem,
     realized_gzu,
-    rig_secants,
     state_difference,
 )
 from pipeline.photogrammetry.rig import REG_STATE_NAMES, RIG_STATE_NAMES, load_rig, rig_state_covariance
@@ -95,7 +91,7 @@ class Params(StageParams):
     other check passed and every command 106 mm off."""
     marks_chi2_level: float = 0.9999
     """A pose whose marks disagree with the design geometry beyond what their σ allows (the χ²
-    test :func:`pipeline.photogrammetry.registration.marks_test`: detection σ plus the
+    test :func:`pipeline.photogrammetry.marks_chi2.marks_test`: detection σ plus the
     orientation's covariance, 6 dof with three marks) at this level (bound 27.9, scaled up by
     the session's median χ² over 5.35 when that is above 1) is dropped, naming the suspect mark
     (1: no test). Measured on rendered sessions with the arm-mark σ that includes the errors
@@ -119,7 +115,7 @@ def _measure_all(poses, design, rig, params: Params, images: dict[str, dict[str,
                  ) -> tuple[dict[str, PoseGzu], dict[str, str], dict[str, MarksTest], list[CheckRec]]:
     """Per pose: the GZU measurement of the usable poses, the reason of the dropped ones, the
     marks' χ² test of the measured ones (its bound scaled by the session's median, see
-    :func:`~pipeline.photogrammetry.registration.marks_scale`), and each pose's checks
+    :func:`~pipeline.photogrammetry.marks_chi2.marks_scale`), and each pose's checks
     (:func:`~pipeline.photogrammetry.slot_checks.pose_checks`: a pose that misses one is set aside)."""
     measured: dict[str, PoseGzu] = {}
     dropped: dict[str, str] = {}
@@ -170,7 +166,7 @@ def _rig_jacobian(poses, design, base: RegistrationFit, covs: np.ndarray, params
                   rig_cov: np.ndarray, secants) -> np.ndarray:
     """G = d reg_state / d rig_state (8, 30): the poses remeasured and the fit redone (same
     weights) with the rig moved by ±σ of each rig-state component (``secants``:
-    :func:`~pipeline.photogrammetry.registration.rig_secants` of those steps)."""
+    :func:`~pipeline.photogrammetry.marks_chi2.rig_secants` of those steps)."""
     steps = sigma_steps(rig_cov)
     G = np.zeros((len(REG_STATE_NAMES), len(RIG_STATE_NAMES)))
     cmds = [pm.command for pm in poses]

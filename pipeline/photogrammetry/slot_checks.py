@@ -280,7 +280,7 @@ def pose_checks(pose: str, files: Sequence[str], problem: str | None, fit_rms_mm
     fit_rms_mm : RMS of the triangulated marks against their design geometry, mm
     gap_px : the largest miss between a mark's left and right rays, px
     max_fit_rms_mm, max_gap_px : the levels that set the pose aside
-    chi2, chi2_bound, chi2_why : the marks' χ² test (:class:`~pipeline.photogrammetry.registration.MarksTest`)
+    chi2, chi2_bound, chi2_why : the marks' χ² test (:class:`~pipeline.photogrammetry.marks_chi2.MarksTest`)
         and its bound, with its reason when it fails
     behind : the triangulated marks lie behind the left camera (what left and right swapped give)
 
@@ -312,7 +312,7 @@ def pose_checks(pose: str, files: Sequence[str], problem: str | None, fit_rms_mm
 
 
 def chi2_bound(dof: int, level: float, scale: float = 1.0) -> float:
-    """The bound of the marks' χ² test (:func:`~pipeline.photogrammetry.registration.marks_rejection`)."""
+    """The bound of the marks' χ² test (:func:`~pipeline.photogrammetry.marks_chi2.marks_rejection`)."""
     from scipy.stats import chi2
     return float(scale * chi2.ppf(level, dof)) if dof > 0 and level < 1 else float("inf")
 

@@ -22,12 +22,10 @@ from pipeline.photogrammetry.adjustment import (
     rig_state_function,
 )
 from pipeline.photogrammetry.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pipeline.photogrammetry.marks_chi2 import _adjust_marks, _marks_jacobian, _project_marks
 from pipeline.photogrammetry.propagation import ChainState, chain_covariance
 from pipeline.photogrammetry.registration import (
     RadialChoice,
-    _adjust_marks,
-    _marks_jacobian,
-    _project_marks,
     _rotvec_matrix,
     fit_osk_to_oskm,
     fit_rigid,

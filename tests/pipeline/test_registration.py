@@ -188,7 +188,7 @@ def test_fixed_term_prior_enters_as_consider_covariance():
 def _marks_tests(rig, design, rng, moved=None, sigma=0.05):
     """MarksTest of the six POSES (marks projected from the true design, noise σ); ``moved``:
     (pose index, mark, side, (dx, dy) px) added to one observation."""
-    from pipeline.photogrammetry.registration import marks_test
+    from pipeline.photogrammetry.marks_chi2 import marks_test
     out = []
     for k, c in enumerate(POSES):
         pm = pose_marks(rig, c, f"p{k}", rng, sigma=sigma)
@@ -206,7 +206,7 @@ def test_marks_chi2_flags_the_moved_mark():
     """One mark moved by 1.2 px (σ 0.05 px) in one of six poses: that pose fails the marks' χ²
     test naming the mark; the others pass, and over many draws a good pose's χ² follows
     χ²(6) (mean 6 ± 0.5)."""
-    from pipeline.photogrammetry.registration import marks_rejection, marks_scale
+    from pipeline.photogrammetry.marks_chi2 import marks_rejection, marks_scale
     rig = synthetic_rig()
     rng = np.random.default_rng(11)
     tests = _marks_tests(rig, DESIGN, rng, moved=(3, "M2", "left", (-1.18, -0.25)))
@@ -223,7 +223,7 @@ def test_marks_chi2_scale_absorbs_a_design_off_for_every_pose():
     """The arm's marks 0.6 mm off their design positions (another arm, the same design): every
     pose's χ² rises alike (most beyond the bound of level 0.9999), the session's median scales
     the bound and no pose is dropped, while a moved mark still stands out."""
-    from pipeline.photogrammetry.registration import marks_rejection, marks_scale
+    from pipeline.photogrammetry.marks_chi2 import marks_rejection, marks_scale
     rig = synthetic_rig()
     off = ArmDesign(DESIGN.mark_names, MARKS + np.array([[0.6, 0.0, 0.0], [0.0, -0.6, 0.0], [0.0, 0.0, 0.6]]), GZU)
     rng = np.random.default_rng(12)

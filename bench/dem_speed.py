@@ -141,7 +141,8 @@ def main() -> None:
     from pipeline.photogrammetry.rig import load_rig
     from pipeline.session.manifest import load_session
     try:
-        from pipeline.photogrammetry.dem.dense import rectify_image, stereo_rectify, to_uint8_image
+        from pipeline.photogrammetry.dem.dense import to_uint8_image
+        from pipeline.photogrammetry.dem.rectify import rectify_image, stereo_rectify
     except ImportError:      # a checkout from before the DEM package
         from pipeline.photogrammetry.dense import rectify_image, stereo_rectify, to_uint8_image  # type: ignore
     S = a.run_copy.resolve()

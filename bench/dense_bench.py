@@ -40,11 +40,9 @@ from pipeline.photogrammetry.dem.dense import (  # noqa: E402
     fill_disparity,
     match_stereo,
     plain_sgbm,
-    rectified_coverage,
-    rectify_image,
-    stereo_rectify,
     to_uint8_image,
 )
+from pipeline.photogrammetry.dem.rectify import rectified_coverage, rectify_image, stereo_rectify  # noqa: E402
 
 
 def motorcycle() -> dict:

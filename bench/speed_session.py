@@ -92,7 +92,8 @@ def _rectified_pair(run_copy: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
     """The survey pair rectified with the run's orientation (uint8), and build_dem's disparity range."""
     sys.path.insert(0, str(ROOT))
     from pipeline.common.images import read_gray
-    from pipeline.photogrammetry.dem.dense import rectify_image, stereo_rectify, to_uint8_image
+    from pipeline.photogrammetry.dem.dense import to_uint8_image
+    from pipeline.photogrammetry.dem.rectify import rectify_image, stereo_rectify
     from pipeline.photogrammetry.rig import load_rig
     rig = load_rig(run_copy / "out" / "orientation.json")
     rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)

@@ -36,7 +36,8 @@ from pipeline.common.workers import worker_count
 from pipeline.engine.stage import StageContext, StageResult, dataclass_params, settings
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
-from pipeline.photogrammetry.dem.dense import MatchParams, stereo_rectify
+from pipeline.photogrammetry.dem.dense import MatchParams
+from pipeline.photogrammetry.dem.rectify import stereo_rectify
 from pipeline.photogrammetry.rig import load_registration, load_rig
 from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check_survey_pair
 from pipeline.session.manifest import Session

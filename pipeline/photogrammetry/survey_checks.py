@@ -30,9 +30,9 @@ import numpy as np
 
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_least, at_most, skipped
-from pipeline.photogrammetry.dem.dense import Rectification, rectify_points
 from pipeline.photogrammetry.dem.grid import DemGrid
 from pipeline.photogrammetry.dem.products import sample_dem
+from pipeline.photogrammetry.dem.rectify import Rectification, rectify_points
 from pipeline.photogrammetry.geometry import Transform, triangulate_pixels
 from pipeline.photogrammetry.rig import Rig
 
@@ -572,9 +572,9 @@ def check_survey_pair(left: np.ndarray, right: np.ndarray, rig: Rig, min_depth_m
                       p: PairParams = PairParams(), rect: Rectification | None = None) -> list[CheckRec]:
     """The survey pair's checks (:func:`survey_pair_checks`) from the two images (H, W) and the
     rig; ``min_depth_mm`` the DEM's nearest depth (``DemParams.min_depth_mm``); ``rect`` the rig's
-    rectification (:func:`pipeline.photogrammetry.dem.dense.stereo_rectify`, computed when None;
+    rectification (:func:`pipeline.photogrammetry.dem.rectify.stereo_rectify`, computed when None;
     only its rotations and intrinsics are used)."""
-    from pipeline.photogrammetry.dem.dense import stereo_rectify
+    from pipeline.photogrammetry.dem.rectify import stereo_rectify
     rect = rect if rect is not None else stereo_rectify(rig.left, rig.right, rig.left_to_right)
     m = sparse_matches(left, right, p)
     depth = (min_depth_mm, p.max_depth_mm)

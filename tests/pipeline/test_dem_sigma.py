@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from pipeline.photogrammetry.dem import disparity_precision
-from pipeline.photogrammetry.dem.dense import Rectification
 from pipeline.photogrammetry.dem.grid import DemGrid
+from pipeline.photogrammetry.dem.rectify import Rectification
 from pipeline.photogrammetry.dem.sigma import (
     disparity_sigma_map,
     height_per_disparity,

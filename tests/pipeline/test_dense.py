@@ -156,12 +156,10 @@ from pipeline.photogrammetry.dem.dense import (  # noqa: E402
     left_right_check,
     match_stereo,
     plain_sgbm,
-    rectify_image,
-    rectify_points,
     refine_subpixel,
-    stereo_rectify,
     to_uint8_image,
 )
+from pipeline.photogrammetry.dem.rectify import rectify_image, rectify_points, stereo_rectify  # noqa: E402
 from pipeline.photogrammetry.geometry import bsk_from_cameras  # noqa: E402
 from pipeline.photogrammetry.rig import Rig  # noqa: E402
 
@@ -348,7 +346,7 @@ def test_survey_dem_sigma_is_honest_on_the_synthetic_scene(pair):
 
 def test_heights_at_centres_on_a_plane():
     """On an exact fronto-parallel disparity plane the centre intersection returns its height."""
-    from pipeline.photogrammetry.dem.dense import Rectification
+    from pipeline.photogrammetry.dem.rectify import Rectification
     from pipeline.photogrammetry.geometry import Transform
     empty = (np.zeros((0, 0), np.float32),) * 2
     rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)
@@ -365,7 +363,7 @@ def test_heights_at_centres_on_a_plane():
 def test_centre_intersection_refused_beside_an_unknown_pixel_or_a_step():
     """A sample with an unknown pixel or a depth step among its four neighbours is refused; the
     same sample beside known, smooth pixels is taken."""
-    from pipeline.photogrammetry.dem.dense import Rectification
+    from pipeline.photogrammetry.dem.rectify import Rectification
     from pipeline.photogrammetry.geometry import Transform
     empty = (np.zeros((0, 0), np.float32),) * 2
     rect = Rectification((200, 200), 100.0, 99.5, 99.5, 100.0, np.eye(3), np.eye(3), empty, empty)

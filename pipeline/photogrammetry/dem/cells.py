@@ -11,10 +11,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from pipeline.photogrammetry.dem.dense import (
-    Rectification,
-)
 from pipeline.photogrammetry.dem.grid import DemGrid
+from pipeline.photogrammetry.dem.rectify import Rectification
 from pipeline.photogrammetry.geometry import Transform
 
 # --------------------------------------------------------------------------- heights at cell centres

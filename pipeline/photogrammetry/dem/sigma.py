@@ -46,8 +46,8 @@ import cv2
 import numpy as np
 
 from pipeline.photogrammetry.dem.cells import _gap_free, bilinear_nan, camera_centre_oskm, local_std_masked
-from pipeline.photogrammetry.dem.dense import Rectification
 from pipeline.photogrammetry.dem.grid import CellStats, DemGrid
+from pipeline.photogrammetry.dem.rectify import Rectification
 from pipeline.photogrammetry.geometry import Transform
 
 

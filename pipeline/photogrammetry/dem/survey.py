@@ -53,16 +53,12 @@ from pipeline.photogrammetry.dem.dense import (
     TONE_MISMATCH_MAX,
     DisparityBands,
     MatchParams,
-    Rectification,
     band_ranges,
     disparity_search_range,
     disparity_to_rect_points,
     match_brightness,
     match_stereo,
-    rectified_coverage,
-    rectify_image,
     remove_speckles,
-    stereo_rectify,
     to_uint8_image,
     tone_curve,
     tone_mismatch,
@@ -79,6 +75,7 @@ from pipeline.photogrammetry.dem.grid import (
 )
 from pipeline.photogrammetry.dem.outliers import disparity_plane_outliers, step_edge_pixels, voxel_outliers
 from pipeline.photogrammetry.dem.products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
+from pipeline.photogrammetry.dem.rectify import Rectification, rectified_coverage, rectify_image, stereo_rectify
 from pipeline.photogrammetry.dem.sigma import (
     disparity_sigma_map,
     filled_sigma,
@@ -704,7 +701,7 @@ def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_
         :func:`disparity_sigma_map`) beside the heights and the occlusion test (the same result;
         with one worker, :func:`pipeline.common.workers.worker_count`, in this thread).
     rect : Rectification or None
-        The rig's rectification (:func:`pipeline.photogrammetry.dem.dense.stereo_rectify` of
+        The rig's rectification (:func:`pipeline.photogrammetry.dem.rectify.stereo_rectify` of
         ``rig``, maps included), computed when None.
 
     Returns

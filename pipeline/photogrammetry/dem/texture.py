@@ -31,7 +31,7 @@ import numpy as np
 from pipeline.common.errors import StageFailure
 
 if TYPE_CHECKING:
-    from pipeline.photogrammetry.dem.dense import Rectification
+    from pipeline.photogrammetry.dem.rectify import Rectification
 
 IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32) / 6.0
 """Immerkær's noise operator (the second difference along both axes, normalised so that white noise

@@ -30,9 +30,9 @@ from pipeline.photogrammetry.dem.cells import (
     remove_dem_speckles,
 )
 from pipeline.photogrammetry.dem.grid import FLAG_FILLED, FLAG_MEANINGS, FLAG_OCCLUDED, FLAG_SHADOW, CellStats, DemGrid
+from pipeline.photogrammetry.dem.params import DemParams
 from pipeline.photogrammetry.dem.products import finite_stats, grid_mesh, orthoimage, project_cells, sample_dem
 from pipeline.photogrammetry.dem.survey import (
-    DemParams,
     build_survey_dem,
     disparity_precision,
     scene_disparity_range,

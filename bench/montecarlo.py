@@ -148,13 +148,13 @@ def dot_variance(nominal: Path) -> tuple[float, float]:
     """Orient's variance components ``(a, τ px)``: its dot weights are ``1 / (a·sigma_px² + τ²)``
     and its covariance assumes those σ (times σ0). From ``orientation.json: x_variance_model``
     when written, else the additive model (a = 1) with τ recomputed the way orient computes it
-    (:func:`pipeline.photogrammetry.adjustment.additive_variance` on the inlier residuals of
+    (:func:`pipeline.photogrammetry.variance_model.additive_variance` on the inlier residuals of
     ``orientation_residuals.csv``, whose ``sigma_px`` is the a-priori σ)."""
     o = read_json(nominal / "orientation.json")
     vm = o.get("x_variance_model")
     if isinstance(vm, dict) and isinstance(vm.get("tau_px"), (int, float)):
         return float(vm.get("a", 1.0)), float(vm["tau_px"])
-    from pipeline.photogrammetry.adjustment import additive_variance
+    from pipeline.photogrammetry.variance_model import additive_variance
     with open(nominal / "orientation_residuals.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh) if r["status"] == "inlier"]
     r = np.array([[float(x["dx"]), float(x["dy"])] for x in rows])

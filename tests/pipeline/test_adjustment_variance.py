@@ -1,4 +1,4 @@
-"""Variance components of the dot observations (pipeline.photogrammetry.adjustment.variance_components):
+"""Variance components of the dot observations (pipeline.photogrammetry.variance_model.variance_components):
 the model a·σ_i² + τ² recovers a and τ from residuals, and a → 0 when the a-priori σ carry
 no information."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.photogrammetry.adjustment import variance_components
+from pipeline.photogrammetry.variance_model import variance_components
 
 
 def _residuals(rng: np.random.Generator, sigma: np.ndarray, a: float, tau: float) -> np.ndarray:

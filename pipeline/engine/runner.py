@@ -377,8 +377,8 @@ class Runner:
         """Forget the pixels kept from the check of the run (:func:`~pipeline.common.images.keep_decoded`)
         of the session images that no stage still to run or running declares among its inputs
         (a ``session:`` input names the image or a folder holding it; the final stage counts):
-        at 2048², the 18 calibration and registration images (72 MB at 8 bits) go once
-        detect_marks has ended, before build_dem's peak."""
+        in the shipped pipeline the six calibration images (24 MB at 2048², 8 bits) go once
+        detect_marks has ended; the registration images stay for align_lazma, which declares them."""
         final = self.pipe.final_stage
         roots = [(self.root / ref.name).resolve() for n in [*pending, *([final] if final else [])]
                  for ref in self.pipe.stages[n].inputs if ref.kind == "session"]

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
-from scipy.stats import chi2
 
+from pipeline.common.distributions import chi2_median, chi2_ppf, chi2_sf
 from pipeline.photogrammetry.adjustment import exp_jacobian, pixel_derivatives
 from pipeline.photogrammetry.registration import (
     ArmDesign,
@@ -205,7 +205,7 @@ def _marks_test(pm: PoseMarks, design: ArmDesign, rig: Rig, R0: np.ndarray, t0: 
     worst = max(drops, key=lambda n: drops[n])
     res = {n: (float(r[4 * k]), float(r[4 * k + 1]), float(r[4 * k + 2]), float(r[4 * k + 3]))
            for k, n in enumerate(design.mark_names)}
-    return MarksTest(c2, dof, float(chi2.sf(c2, dof)), worst, float(drops[worst]), res)
+    return MarksTest(c2, dof, chi2_sf(c2, dof), worst, float(drops[worst]), res)
 
 
 def marks_scale(tests: Sequence[MarksTest]) -> float:
@@ -219,13 +219,13 @@ def marks_scale(tests: Sequence[MarksTest]) -> float:
     ok = [t for t in tests if t.dof > 0 and math.isfinite(t.chi2)]
     if not ok:
         return 1.0
-    return max(1.0, float(np.median([t.chi2 / chi2.median(t.dof) for t in ok])))
+    return max(1.0, float(np.median([t.chi2 / chi2_median(t.dof) for t in ok])))
 
 
 def marks_rejection(mt: MarksTest, level: float, scale: float = 1.0) -> str | None:
     """Why a pose's marks fail :class:`MarksTest` at ``level`` (e.g. 0.9999) with the bound
     scaled by ``scale`` (:func:`marks_scale`), naming the suspect mark, or None."""
-    bound = scale * chi2.ppf(level, mt.dof) if mt.dof > 0 else math.inf
+    bound = scale * chi2_ppf(level, mt.dof) if mt.dof > 0 else math.inf
     if mt.chi2 <= bound:
         return None
     scaled = f", × {scale:.2f} the session's median" if scale > 1 else ""

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2
 
+from pipeline.common.distributions import chi2_ppf
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_table_csv
 from pipeline.photogrammetry.geometry import Transform, matrix_to_rotvec, triangulate_pixels, triangulate_rays
@@ -530,7 +530,7 @@ def fit_osk_to_oskm(gzu_osk: np.ndarray, cov_osk: np.ndarray, commands: Sequence
     wss = float(np.einsum("ni,nij,nj->", res, W, res))
     sigma0 = math.sqrt(wss / dof) if dof > 0 else math.nan
     vf = 1.0
-    if dof > 0 and wss > chi2.ppf(chi2_level, dof):
+    if dof > 0 and wss > chi2_ppf(chi2_level, dof):
         vf = sigma0 ** 2
     C = np.zeros((8, 8))
     Ninv = _inv_scaled(N)

@@ -30,6 +30,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from pipeline.artifacts.base import CheckRec
+from pipeline.common.distributions import chi2_ppf
 from pipeline.common.images import pixel_digest  # the digest lives beside the decoder (detect_marks' workers)
 from pipeline.photogrammetry.adjustment import SIDES, Observations
 from pipeline.photogrammetry.adjustment_start import PnpPose, pnp_pose
@@ -313,8 +314,7 @@ def pose_checks(pose: str, files: Sequence[str], problem: str | None, fit_rms_mm
 
 def chi2_bound(dof: int, level: float, scale: float = 1.0) -> float:
     """The bound of the marks' χ² test (:func:`~pipeline.photogrammetry.marks_chi2.marks_rejection`)."""
-    from scipy.stats import chi2
-    return float(scale * chi2.ppf(level, dof)) if dof > 0 and level < 1 else float("inf")
+    return float(scale * chi2_ppf(level, dof)) if dof > 0 and level < 1 else float("inf")
 
 
 def gzu_residual(residuals_mm: np.ndarray, poses: Sequence[str], max_mm: float) -> CheckRec:

@@ -50,9 +50,8 @@ from typing import Any
 
 import numpy as np
 import yaml
-from scipy.stats import chi2
-from scipy.stats import t as student_t
 
+from pipeline.common.distributions import chi2_sf, student_t_sf
 from pipeline.common.errors import InputFileError, ManifestError
 from pipeline.common.io import read_json
 from pipeline.photogrammetry.geometry import Camera, Transform, bsk_from_cameras, matrix_to_rotvec, triangulate_pixels
@@ -532,10 +531,10 @@ def change_test(a: GroupEstimate, b: GroupEstimate, level: float = DEFAULT_LEVEL
         z = V[:, keep].T @ (d[tested] / sl)
         x2 = float(np.sum(z * z / w[keep]))
         dof = int(keep.sum())
-    p = float(chi2.sf(x2, dof)) if dof else 1.0
+    p = chi2_sf(x2, dof) if dof else 1.0
     nu = welch_dof(a, b) if dof == 1 else math.inf
     if math.isfinite(nu):
-        p = float(2.0 * student_t.sf(math.sqrt(x2), nu))
+        p = 2.0 * student_t_sf(math.sqrt(x2), nu)
     score = np.where(live, np.abs(d) / np.where(live, s, 1.0), 0.0)
     top = int(np.argmax(score))
     flagged = dof > 0 and p < level

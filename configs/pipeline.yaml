@@ -75,7 +75,7 @@ stages:
 
   map_placement:
     module: stages.map_placement
-    inputs: [orientation, registration, dem, dem_meta, "dem_sigma?", targets]
+    inputs: [orientation, registration, dem, dem_meta, "dem_sigma?"]     # not targets: beside compute_targets
     outputs: [placement_map]
     params: {}
 

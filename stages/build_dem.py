@@ -71,6 +71,12 @@ class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"
     pick_sigma_px: float = 0.3
     """σ of an operator pick, px per coordinate (as ``compute_targets.pick_sigma_px``): the picks
     check's σ of a pick's height."""
+    pick_sigma_floor_mm: float = 0.3
+    """Smallest height σ given to a pick on this DEM, mm, written in ``dem.json``: ``compute_targets``
+    (a ``survey/dem_picks.csv`` row) and ``map_placement`` (every cell) read it from there, so the two
+    agree and neither waits for the other. The DEM's own σ (``dem_sigma.tif``) and the terrain's
+    spread about a plane over the 4×4 cells around the pick are used when larger; the orientation
+    and registration add their part on top."""
     picks_k_sigma: float = 3.0
     """A pick disagrees with the DEM beyond this many combined σ (pick ⊕ DEM)."""
     picks_refuse_fraction: float = 0.5
@@ -177,6 +183,7 @@ def run(ctx: StageContext) -> StageResult:
                   "relief of the measured cells around them",
                   "sigma_d_px_median": st.get("sigma_d_px_median"),
                   "height_per_disparity_mm_median": st.get("height_per_disparity_mm_median")},
+        "pick_sigma_floor_mm": params.pick_sigma_floor_mm,
         "ortho": {"file": "ortho.png", "rows": "north-up: row 0 = largest Y, as dem.tif", "unknown": 0,
                   "world_file": "ortho.pgw (pixel sizes, the y one negative, and the centre of the first "
                                 "pixel, OSKM mm)",

@@ -20,7 +20,15 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from pipeline.artifacts import Targets, as_grid, overall_verdict, read_dem_raster, target_verdict, write_artifact
+from pipeline.artifacts import (
+    Targets,
+    as_grid,
+    overall_verdict,
+    pick_sigma_floor_mm,
+    read_dem_raster,
+    target_verdict,
+    write_artifact,
+)
 from pipeline.common.errors import InputFileError
 from pipeline.common.images import read_gray
 from pipeline.common.io import read_json
@@ -69,10 +77,6 @@ class Params(StageParams):
     offsets) instead of an affine one: where the terrain is curved an affine patch is biased
     by up to 0.3 px at 2048² (1.4 mm in depth), 5–10× its residual σ (bench/target_sigma.py);
     see :func:`pipeline.photogrammetry.targets.refine_right_pick`."""
-    dem_sigma_floor_mm: float = 0.3
-    """Smallest height σ assigned to a DEM pick from the DEM itself, mm (the DEM's own σ,
-    ``dem_sigma.tif``, and the terrain's spread about a plane over the 4×4 cells around the
-    pick are used when larger); the orientation and registration add their part on top."""
     grid_nodes: int = 24
     """Nodes along the DEM's longer side of the placement grid written for the report's target
     explorer (``targets.json: placement_grid``; 0 writes none)."""
@@ -189,9 +193,14 @@ def _picks_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params
     return out
 
 
-def _read_dem(ctx: StageContext) -> tuple[np.ndarray, DemGridInfo, np.ndarray | None]:
-    """The DEM, its grid and its σ raster (None without ``dem_sigma``), in memory order (row 0 the
-    smallest Y) whatever the files' order (``dem.json`` ``row_axis``)."""
+DemInput = tuple[np.ndarray, DemGridInfo, "np.ndarray | None", float]
+"""The DEM (mm), its grid, its σ raster or None, the least height σ of a pick on it (mm)."""
+
+
+def _read_dem(ctx: StageContext) -> DemInput:
+    """The DEM, its grid, its σ raster (None without ``dem_sigma``), in memory order (row 0 the
+    smallest Y) whatever the files' order (``dem.json`` ``row_axis``), and the least height σ of a
+    pick on it (``dem.json``'s ``pick_sigma_floor_mm``, mm)."""
     meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
     try:
         g = as_grid(meta).memory()
@@ -200,19 +209,17 @@ def _read_dem(ctx: StageContext) -> tuple[np.ndarray, DemGridInfo, np.ndarray | 
         raise InputFileError("dem/dem.json", f"malformed DEM grid ({exc})") from None
     dem = read_dem_raster(ctx.inputs["dem"], meta, "dem/dem.tif")
     sig = read_dem_raster(ctx.inputs["dem_sigma"], meta, "dem/dem_sigma.tif") if "dem_sigma" in ctx.inputs else None
-    return dem, info, sig
+    return dem, info, sig, pick_sigma_floor_mm(meta)
 
 
-def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: Params,
+def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, dem_in: DemInput | None,
                  s0: float, dr0: float, warnings: list[str]) -> dict[str, dict[str, Any]]:
     m = ctx.session.manifest
     dpicks = ctx.session.dem_picks()
     out: dict[str, dict[str, Any]] = {}
     if not dpicks:
         return out
-    dem = info = sig_img = None
-    if "dem" in ctx.inputs and "dem_meta" in ctx.inputs:
-        dem, info, sig_img = _read_dem(ctx)
+    dem, info, sig_img, floor = dem_in if dem_in is not None else (None, None, None, 0.0)
     inv = reg.osk_to_oskm.inverse()
     solved: list[tuple[dict[str, Any], np.ndarray, np.ndarray, np.ndarray, float]] = []
     for dp in dpicks:
@@ -232,7 +239,7 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
             continue
         z, spread = hz
         xc, yc = nearest_cell_centre(info, dp.x_oskm, dp.y_oskm)   # σ and slope: the pick's cell's
-        sz = max(params.dem_sigma_floor_mm, spread)
+        sz = max(floor, spread)
         if sig_img is not None:
             sv = dem_height(sig_img, info, xc, yc)
             if not isinstance(sv, str) and math.isfinite(sv[0]):
@@ -270,22 +277,22 @@ def _dem_targets(ctx: StageContext, rig: Rig, reg: Registration, state, params: 
     return out
 
 
-def _placement_grid(ctx: StageContext, rig: Rig, reg: Registration, state, params: Params, s0: float,
+def _placement_grid(dem_in: DemInput | None, rig: Rig, reg: Registration, state, params: Params, s0: float,
                     dr0: float):
     """The predicted placement of a DEM pick on a coarse grid over the DEM (for the report's
     target explorer), or None without a DEM."""
-    if "dem" not in ctx.inputs or "dem_meta" not in ctx.inputs:
+    if dem_in is None:
         return None
     from pipeline.artifacts import to_plain
     from pipeline.artifacts.targets import PlacementGrid
 
-    dem, info, sig = _read_dem(ctx)
-    g = placement_grid(dem, info, sig, rig, reg, state, s0, dr0, params.dem_sigma_floor_mm, params.grid_nodes)
+    dem, info, sig, floor = dem_in
+    g = placement_grid(dem, info, sig, rig, reg, state, s0, dr0, floor, params.grid_nodes)
     return PlacementGrid.model_validate(to_plain({
         "origin_mm": g.origin_mm, "step_mm": g.step_mm, "shape": list(g.radius_3sigma_mm.shape),
         "radius_3sigma_mm": np.round(g.radius_3sigma_mm, 4), "sigma_z_mm": np.round(g.sigma_z_mm, 4),
         "chain_var_z_mm2": np.round(g.chain_var_z_mm2, 6), "chain_trace_mm2": np.round(g.chain_trace_mm2, 6),
-        "sigma_floor_mm": params.dem_sigma_floor_mm}))
+        "sigma_floor_mm": floor}))
 
 
 def run(ctx: StageContext) -> StageResult:
@@ -302,18 +309,19 @@ def run(ctx: StageContext) -> StageResult:
         warnings.append("registration.json has no state_covariance: target covariances omit the registration's")
     s0, dr0 = reg.r_scale, reg.dr_mm
     targets = _picks_targets(ctx, rig, reg, state, ctx.params, s0, dr0, warnings)
-    for tid, e in _dem_targets(ctx, rig, reg, state, params, s0, dr0, warnings).items():
+    dem_in = _read_dem(ctx) if "dem" in ctx.inputs and "dem_meta" in ctx.inputs else None
+    for tid, e in _dem_targets(ctx, rig, reg, state, dem_in, s0, dr0, warnings).items():
         if tid in targets:
             raise InputFileError("survey/dem_picks.csv", f"id {tid!r} is also a target in survey/picks.csv")
         targets[tid] = e
     req = ctx.session.manifest.requirements.target_error_mm
     doc = Targets.build({"targets": targets, "pick_sigma_px": params.pick_sigma_px,
                          "kinematic_compensation": {"r_scale": s0, "dr_mm": dr0}, "requirement_mm": req,
-                         "dem_sigma_floor_mm": params.dem_sigma_floor_mm},
+                         "dem_sigma_floor_mm": None if dem_in is None else dem_in[3]},
                         ctx.session.id)
     for t in doc.targets.values():
         t.verdict = target_verdict(t, req)
-    grid = _placement_grid(ctx, rig, reg, state, params, s0, dr0) if params.grid_nodes > 0 else None
+    grid = _placement_grid(dem_in, rig, reg, state, params, s0, dr0) if params.grid_nodes > 0 else None
     if grid is not None:
         doc.placement_grid = grid
     write_artifact(ctx.outputs["targets"], doc)

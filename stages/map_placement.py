@@ -1,8 +1,9 @@
 """Stage ``map_placement``: the placement-accuracy map ``dem/placement_3sigma.tif``.
 
-Reads ``orientation.json``, ``registration.json``, the DEM (``dem/dem.tif``, ``dem/dem.json``,
-``dem/dem_sigma.tif``) and ``targets.json`` (the least height σ of a DEM pick,
-``dem_sigma_floor_mm``, and the radial terms the commands compensate). At every DEM cell centre
+Reads ``orientation.json``, ``registration.json`` (with the radial terms the commands compensate)
+and the DEM (``dem/dem.tif``, ``dem/dem.json`` with the least height σ of a pick on it,
+``pick_sigma_floor_mm``, ``dem/dem_sigma.tif``): not ``targets.json``, so it runs beside
+``compute_targets``, from the same inputs with the same model. At every DEM cell centre
 it predicts the 3σ placement radius (mm) of a command to that point, with the model
 ``compute_targets`` uses for a ``survey/dem_picks.csv`` row there
 (:mod:`pipeline.photogrammetry.placement_map`): rig, registration and kinematic terms, the
@@ -18,8 +19,7 @@ import time
 import numpy as np
 from pydantic import ValidationError
 
-from pipeline.artifacts import as_grid, read_artifact, read_dem_raster
-from pipeline.artifacts.targets import Targets
+from pipeline.artifacts import as_grid, pick_sigma_floor_mm, read_dem_raster
 from pipeline.common.errors import InputFileError
 from pipeline.common.io import read_json, write_geotiff
 from pipeline.engine.stage import StageContext, StageParams, StageResult
@@ -37,15 +37,8 @@ def run(ctx: StageContext) -> StageResult:
     """Predict the 3σ placement radius at every DEM cell and write it on the DEM grid."""
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
-    tg = read_artifact(Targets, ctx.inputs["targets"], "targets.json")
-    if tg.dem_sigma_floor_mm is None:
-        raise InputFileError("targets.json", "no dem_sigma_floor_mm (written by an older compute_targets): "
-                                             "run compute_targets again")
-    kin = tg.kinematic_compensation
-    if kin is None or abs(kin.r_scale - reg.r_scale) > 1e-12 or abs(kin.dr_mm - reg.dr_mm) > 1e-9:
-        raise InputFileError("targets.json", "its kinematic_compensation is not registration.json's radial "
-                                             "terms: the two files are of different runs")
     meta = read_json(ctx.inputs["dem_meta"], "dem/dem.json")
+    floor = pick_sigma_floor_mm(meta)
     try:
         g = as_grid(meta).memory()
     except (KeyError, TypeError, ValueError, IndexError, ValidationError) as exc:
@@ -55,7 +48,7 @@ def run(ctx: StageContext) -> StageResult:
     info = DemGridInfo((g.origin_mm[0], g.origin_mm[1]), g.cell_mm, (g.shape[0], g.shape[1]))
     t0, c0 = time.perf_counter(), time.process_time()
     pm = placement_map(dem, info, sig, rig, reg, chain_state(rig, reg), reg.r_scale, reg.dr_mm,
-                       float(tg.dem_sigma_floor_mm), ctx.session.manifest.manipulator.limits)
+                       floor, ctx.session.manifest.manipulator.limits)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     req = ctx.session.manifest.requirements.target_error_mm
     write_geotiff(ctx.outputs["placement_map"], pm.radius_3sigma_mm, (info.origin_mm[0], info.origin_mm[1]),

@@ -23,7 +23,7 @@ from pipeline.artifacts.base import (
     to_plain,
     write_artifact,
 )
-from pipeline.artifacts.dem import DemCompare, DemMeta, Grid, as_grid, read_dem_raster
+from pipeline.artifacts.dem import DemCompare, DemMeta, Grid, as_grid, pick_sigma_floor_mm, read_dem_raster
 from pipeline.artifacts.detections import Detections
 from pipeline.artifacts.evaluation import Evaluation
 from pipeline.artifacts.lazma import Lazma
@@ -60,7 +60,8 @@ SCHEMAS: dict[str, type[ArtifactModel]] = {
 }
 
 __all__ = ["ArtifactModel", "CheckRec", "Record", "RigidTransform", "CommandRec", "NamedMatrix", "Parameter",
-           "read_artifact", "write_artifact", "to_plain", "DemCompare", "DemMeta", "Grid", "as_grid", "read_dem_raster",
+           "read_artifact", "write_artifact", "to_plain", "DemCompare", "DemMeta", "Grid", "as_grid",
+           "pick_sigma_floor_mm", "read_dem_raster",
            "Detections", "Evaluation",
            "Lazma",
            "MetricsSummary", "RunState", "StageMetrics", "Orientation", "Registration", "Target", "Targets",

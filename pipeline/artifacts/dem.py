@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -101,6 +102,10 @@ class DemMeta(Grid, ArtifactModel):
     """``{file, meaning}`` and, optionally, ``sigma_d_px_median`` (the median disparity σ at the
     measured cells, px) and ``height_per_disparity_mm_median`` (the median height change per px of
     disparity, mm/px) of the σ model (:mod:`pipeline.photogrammetry.dem.sigma`)."""
+    pick_sigma_floor_mm: Optional[float] = None
+    """The least height σ of a pick on this DEM, mm (build_dem's ``pick_sigma_floor_mm``): a DEM
+    pick's height σ is ``max(floor, terrain spread, dem_sigma)`` in ``compute_targets`` and
+    ``map_placement`` alike."""
     ortho: Optional[dict[str, Any]] = None
     mesh: Optional[dict[str, Any]] = None
     grid_source: Optional[str] = None
@@ -115,6 +120,22 @@ class DemMeta(Grid, ArtifactModel):
     def flag_bits(self) -> dict[int, str]:
         bits = (self.flags or {}).get("bits") or {}
         return {int(k): str(v) for k, v in bits.items()}
+
+
+def pick_sigma_floor_mm(meta: Mapping[str, Any], rel: str = "dem/dem.json") -> float:
+    """``dem.json``'s :attr:`DemMeta.pick_sigma_floor_mm` (mm), checked: a σ ≥ 0.
+
+    Raises
+    ------
+    InputFileError
+        The field is missing (a ``dem.json`` of an older build_dem) or not a finite σ ≥ 0.
+    """
+    v = meta.get("pick_sigma_floor_mm")
+    if v is None:
+        raise InputFileError(rel, "no pick_sigma_floor_mm (written by an older build_dem): run build_dem again")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        raise InputFileError(rel, f"pick_sigma_floor_mm {v!r} is not a height σ ≥ 0 (mm)")
+    return float(v)
 
 
 class PointDiff(Record):

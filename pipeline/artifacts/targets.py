@@ -78,7 +78,7 @@ class PlacementGrid(Record):
     """Rig + registration part of the placement covariance's trace at the node, mm²; a
     point's radius is ``3·sqrt(chain_trace + s²)`` with its own height σ ``s``."""
     sigma_floor_mm: Num = None
-    """compute_targets' ``dem_sigma_floor_mm``: ``s = max(floor, terrain spread, DEM σ)``."""
+    """The DEM's ``pick_sigma_floor_mm`` (``dem.json``): ``s = max(floor, terrain spread, DEM σ)``."""
 
 
 class Targets(ArtifactModel):
@@ -91,8 +91,8 @@ class Targets(ArtifactModel):
     placement_grid: Optional[PlacementGrid] = None
     requirement_mm: Num = None
     dem_sigma_floor_mm: Num = None
-    """The least height σ (mm) a DEM pick gets (``compute_targets``' parameter; the placement map
-    ``dem/placement_3sigma.tif`` uses the same)."""
+    """The least height σ (mm) a DEM pick got: the DEM's ``pick_sigma_floor_mm`` (``dem.json``, build_dem's
+    parameter; the placement map ``dem/placement_3sigma.tif`` reads the same); None without a DEM."""
 
 
 def target_verdict(t: Target, bound_mm: float) -> str:

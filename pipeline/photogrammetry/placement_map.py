@@ -151,7 +151,7 @@ def placement_map(dem: np.ndarray, info: DemGridInfo, sig_img: np.ndarray | None
         The radial error the arm is assumed to have (the registration's estimate), as in
         ``compute_targets``.
     sigma_floor_mm : float
-        The least height σ of a DEM pick (``compute_targets``' ``dem_sigma_floor_mm``).
+        The least height σ of a DEM pick (``dem.json``'s ``pick_sigma_floor_mm``, as in ``compute_targets``).
     limits
         The arm's limits (manifest ``manipulator.limits``).
     """

@@ -12,6 +12,7 @@ import pytest
 
 from pipeline.common.io import read_json
 from pipeline.photogrammetry.kinematics import Command, command_to_oskm
+from stages.build_dem import Params as build_dem_params
 from tests.stages.test_register_arm import feed, run_stage
 
 INPUTS = ["session:survey", "orientation", "registration", "dem", "dem_meta"]
@@ -32,7 +33,10 @@ def fed_targets(bench_small_session: Path, tmp_path_factory) -> tuple[Path, obje
     out = feed(bench_small_session, tmp_path_factory.mktemp("fed_tg") / "out")
     (out / "dem").mkdir(exist_ok=True)
     shutil.copy(bench_small_session / "truth" / "dem_truth.tif", out / "dem" / "dem.tif")
-    shutil.copy(bench_small_session / "truth" / "dem_truth.json", out / "dem" / "dem.json")
+    # the truth grid with build_dem's least height σ of a pick (what build_dem writes in dem.json)
+    meta = {**read_json(bench_small_session / "truth" / "dem_truth.json"),
+            "pick_sigma_floor_mm": build_dem_params().pick_sigma_floor_mm}
+    (out / "dem" / "dem.json").write_text(json.dumps(meta))
     res = run_stage("compute_targets", bench_small_session, out, INPUTS, ["targets"])
     return out, res
 

@@ -227,6 +227,7 @@ def _write_dem(out: Path, order: str) -> np.ndarray:
                 ds.write(a, 1)
         cv2.imwrite(str(d / "ortho.png"), ortho)
         meta = {"origin_mm": [X0, Y0], "cell_mm": CELL, "shape": [ROWS, COLS], "frame": "oskm"}
+    meta["pick_sigma_floor_mm"] = 0.3        # (build_dem's, read by compute_targets and map_placement)
     write_json(d / "dem.json", meta, "geotiff-test")
     return z
 
@@ -257,7 +258,8 @@ def test_every_consumer_reads_either_order(tmp_path: Path, order: str):
     # compute_targets: the height of a DEM pick at an OSKM point
     ctx = SimpleNamespace(inputs={"dem": out / "dem/dem.tif", "dem_meta": out / "dem/dem.json",
                                   "dem_sigma": out / "dem/dem_sigma.tif"})
-    dem, info, sig = compute_targets._read_dem(ctx)
+    dem, info, sig, floor = compute_targets._read_dem(ctx)
+    assert floor == 0.3
     for x, y in ((-60.0, 610.0), (50.0, 700.0), (80.0, 735.0)):
         h = dem_height(dem, info, x, y)
         assert not isinstance(h, str) and h[0] == pytest.approx(float(_surface(np.array(x), np.array(y))), abs=1e-3)

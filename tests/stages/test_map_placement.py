@@ -20,7 +20,7 @@ from tests.stages.test_build_dem import dem_run  # noqa: F401  (session fixture)
 from tests.stages.test_register_arm import feed, run_stage
 
 TG_INPUTS = ["session:survey", "orientation", "registration", "dem", "dem_meta", "dem_sigma"]
-PM_INPUTS = ["orientation", "registration", "dem", "dem_meta", "dem_sigma", "targets"]
+PM_INPUTS = ["orientation", "registration", "dem", "dem_meta", "dem_sigma"]     # not targets.json
 
 
 def _session_with_cell_picks(src: Path, root: Path, meta: dict, n: int = 20) -> Path:
@@ -137,3 +137,27 @@ def test_map_cost(mapped):
     1.2 s; the bench session 2.55 s), whatever the machine's load does to the wall time."""
     out, res, seconds = mapped
     assert res.metrics["map_cpu_seconds"] < 10.0, (res.metrics, seconds)
+
+
+def test_the_floor_is_the_dems(mapped, bench_small_session: Path, tmp_path: Path):
+    """map_placement and compute_targets take the least height σ of a pick from dem.json
+    (build_dem's ``pick_sigma_floor_mm``), not from each other: a larger floor there lifts the
+    map's smallest radius to 3× it; a dem.json without it is refused by both, naming the file."""
+    import json
+
+    from pipeline.common.errors import InputFileError
+
+    out, _, _ = mapped
+    work = tmp_path / "out"
+    shutil.copytree(out, work)
+    meta = read_json(work / "dem/dem.json")
+    assert meta["pick_sigma_floor_mm"] == 0.3
+    (work / "dem/dem.json").write_text(json.dumps({**meta, "pick_sigma_floor_mm": 4.0}))
+    run_stage("map_placement", bench_small_session, work, PM_INPUTS, ["placement_map"])
+    r = read_dem_raster(work / "dem/placement_3sigma.tif", meta)
+    assert float(np.nanmin(r)) >= 3 * 4.0 - 1e-6
+    del meta["pick_sigma_floor_mm"]
+    (work / "dem/dem.json").write_text(json.dumps(meta))
+    for stage, ins, outs in (("map_placement", PM_INPUTS, ["placement_map"]), ("compute_targets", TG_INPUTS, ["targets"])):
+        with pytest.raises(InputFileError, match=r"dem/dem\.json.*pick_sigma_floor_mm"):
+            run_stage(stage, bench_small_session, work, ins, outs)

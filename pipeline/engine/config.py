@@ -18,6 +18,7 @@ from pipeline.common.errors import ConfigError
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = PROJECT_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "pipeline.yaml"
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml where PyYAML has it: yaml.safe_load, 7x less CPU
 
 SESSION_PREFIX = "session:"
 RUN_PREFIX = "run:"
@@ -156,7 +157,7 @@ def load_pipeline(path: Path | None = None, overrides: dict[str, Any] | None = N
     path = path or DEFAULT_CONFIG
     rel = path.name if path.parent == CONFIG_DIR else str(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_SAFE_LOADER)
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(rel, f"cannot read pipeline declaration ({exc.__class__.__name__})") from None
     try:
@@ -232,7 +233,7 @@ def load_preset(name: str | None) -> dict[str, Any]:
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name) or not p.is_file():
         raise ConfigError(f"--preset {name}", f"no preset file {rel} (presets: {', '.join(preset_names()) or 'none'})")
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+        data = yaml.load(p.read_text(encoding="utf-8"), Loader=_SAFE_LOADER) or {}
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
         raise ConfigError(rel, f"cannot read the preset ({exc.__class__.__name__})") from None
     if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):

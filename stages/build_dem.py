@@ -25,6 +25,8 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
 import numpy as np
+import rasterio.crs  # noqa: F401 — write_geotiff's (it imports it lazily): here, the engine imports it with this
+import rasterio.io  # noqa: F401   module ahead, in detect_marks' wait, not beside align_lazma (0.11 s CPU)
 from pydantic import Field
 
 from pipeline.artifacts import CheckRec, DemMeta, write_artifact

@@ -317,3 +317,16 @@ def test_small_grid_is_built(dem_run, tmp_path: Path):
     res = build_dem.run(make_ctx(_with_grid(session, (-200.0, -180.0), (800.0, 820.0)), geom, tmp_path / "out"))
     assert read_json(tmp_path / "out/dem/dem.json")["shape"] == [4, 4]
     assert res.metrics["known_fraction"] > 0.9
+
+
+def test_stage_module_imports_the_geotiff_writer():
+    """Importing the stage imports rasterio (write_geotiff's, imported lazily there): the engine
+    imports a stage's module ahead, while detect_marks waits, so the import (0.11 s CPU) is not
+    paid beside align_lazma. Checked in a fresh interpreter (this one has imported it already)."""
+    import subprocess
+    import sys
+    code = ("import sys; import stages.build_dem; "
+            "missing = [m for m in ('rasterio', 'rasterio.io', 'rasterio.crs') if m not in sys.modules]; "
+            "sys.exit(1 if missing else 0)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

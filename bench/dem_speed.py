@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import resource
 import statistics
 import sys
@@ -31,7 +32,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # as python -m pipeline does, before numpy is imported
+
+import cv2  # noqa: E402
 
 sys.path.append(str(Path(__file__).resolve().parent.parent))   # after PYTHONPATH: the checkout given there wins
 

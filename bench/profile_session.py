@@ -14,12 +14,14 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
+import os
 import pstats
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # as python -m pipeline does, before numpy is imported
 sys.path.insert(0, str(ROOT))
 
 from pipeline.cli import main as cli  # noqa: E402

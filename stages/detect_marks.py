@@ -7,7 +7,10 @@ calibrateCamera on the known 3D test object, one view per position) — only to 
 the lens for the detector (predictions, undistortion before the perspective-bias
 correction); (3) detect every image again with the refitted cameras. Steps (1) and (3) run
 their images in a pool of processes (:mod:`pipeline.common.workers`), each image with a seed
-of its own, so the outputs do not depend on the number of workers.
+of its own, so the outputs do not depend on the number of workers nor on the order the tasks
+end in. There is no barrier between the steps: a camera is refitted as soon as its own
+calibration images are looked at, and its images' last pass is submitted then, while the
+other side's first looks still run (:class:`pipeline.photogrammetry.marks.tasks.TaskQueue`).
 
 Outputs: ``marks/<image path>.csv`` (spec columns; dots for calibration images, arm
 marks for registration images), ``overlays/marks/<image path, .jpg>`` (downscaled JPEG) and
@@ -41,7 +44,7 @@ from pipeline.photogrammetry.marks import (
     board_model,
 )
 from pipeline.photogrammetry.marks import tasks as mt
-from pipeline.photogrammetry.marks.tasks import ImageTask, TaskOutput, TaskSetup, gray, run_tasks, write_image
+from pipeline.photogrammetry.marks.tasks import ImageTask, TaskOutput, TaskSetup, gray, run_tasks, write_image  # noqa: F401
 
 WORKER_MODULES = ["pipeline.photogrammetry.marks.tasks"]
 """What the worker processes import (numpy, OpenCV and the detector; ahead, in the fork server:
@@ -176,50 +179,103 @@ def run(ctx: StageContext) -> StageResult:
         pools[0] = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=mt.init_worker, initargs=(shared,))
     summary: dict[str, Any] = {}
     cpu: list[float] = []
+    queue = mt.TaskQueue(shared, pools, cpu, ctx.log, n_workers)
+    idle = _idle(ctx)
+    cams = dict(nominal)
+    prefit: dict[str, Any] = {}
     try:
-        # (1) every image decoded once: the calibration images detected with the nominal
-        # cameras, the registration images' markers found; each image's pixel digest
+        # (1) every image decoded once: the calibration images (the heaviest tasks, each side's
+        # first) detected with the nominal cameras, the registration images' markers found;
+        # each image's pixel digest
         ctx.log.info("detect_marks: %d calibration images, %d worker(s)", len(calib), n_workers)
-        first = run_tasks([task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras) for i in calib]
-                          + [task(i, nominal[i["side"]], False, False, markers_only=True) for i in regis],
-                          shared, pools, cpu, ctx.log, _idle(ctx))
-        looks = {info["rel"]: out for info, out in zip(calib + regis, first)}
-        # every image in its own slot (no copy in two slots), before anything is written from
-        # the refitted cameras
+        for i in sorted(calib, key=lambda i: i["side"] != "left"):
+            queue.submit(("cali_quick" if p.prefit_cameras else "cali_full", i["rel"]),
+                         task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras))
+        for i in regis:
+            queue.submit(("regi_markers", i["rel"]), task(i, nominal[i["side"]], False, False, markers_only=True))
+        looks: dict[str, TaskOutput] = {}
+        errors: dict[str, Any] = {}
+        again_rels: list[str] = []
+        side_of = {i["rel"]: i["side"] for i in calib + regis}
+        ready: set[str] = set()            # the sides whose camera for the last pass is known
+        sent: set[str] = set()             # the images whose last pass is submitted
+
+        def side_ready(side: str) -> None:
+            """(2) the camera prefit of one side (the lens model for the detector only), as soon
+            as its calibration images are all looked at; then its images' last pass."""
+            sd = [(i["rel"], looks[i["rel"]].det) for i in calib if i["side"] == side]
+            if p.prefit_cameras:
+                cams[side], prefit[side] = prefit_camera(nominal[side], sd, models, boards,  # type: ignore[arg-type]
+                                                         p.prefit_k3)
+            else:
+                prefit[side] = {"used": False, "reason": "disabled"}
+            ready.add(side)
+            send()
+
+        def send() -> None:
+            """(3) the last pass of every image looked at whose side's camera is known (a
+            calibration image whose camera is unchanged keeps its first detection), from the
+            pixels and markers of (1); outputs image by image."""
+            for i in calib + regis:
+                rel = i["rel"]
+                if rel in sent or rel not in looks or i["side"] not in ready:
+                    continue
+                sent.add(rel)
+                if i["kind"] == "calibration":
+                    if looks[rel].summary is not None or cams[i["side"]] is nominal[i["side"]]:
+                        continue
+                    again_rels.append(rel)
+                queue.submit(("cali_full" if i["kind"] == "calibration" else "regi_full", rel),
+                             task(i, cams[i["side"]], False, True, looks[rel]))
+
+        n_first = len(calib) + len(regis)
+        while len(looks) + len(errors) < n_first:
+            for (_kind, rel), out, err in queue.take(idle):
+                if err is not None:
+                    errors[rel] = err
+                    continue
+                assert out is not None
+                looks[rel] = out
+                if errors:
+                    continue             # the stage fails once every first look has ended
+                side = side_of[rel]
+                if side not in ready and all(i["rel"] in looks for i in calib if i["side"] == side):
+                    side_ready(side)
+                elif side in ready:
+                    send()
+        for i in calib + regis:          # the first error in the images' order
+            mt.raise_error(errors.get(i["rel"]))
+        # every image in its own slot (no copy in two slots)
         from pipeline.photogrammetry.slot_checks import distinct_images  # (imported in _idle, beside the workers)
 
-        checks = enforce([distinct_images({rel: str(o.digest) for rel, o in looks.items()}, "detect_marks")])
+        checks = enforce([distinct_images({i["rel"]: str(looks[i["rel"]].digest) for i in calib + regis},
+                                          "detect_marks")])
         for info in calib:
             out = looks[info["rel"]]
             assert out.det is not None
             dets[info["rel"]] = out.det
             if out.summary is not None:
                 summary[info["rel"]] = out.summary
-        # (2) camera prefit (the lens model for the detector only)
-        cams = dict(nominal)
-        prefit: dict[str, Any] = {}
         for side in ("left", "right"):
-            sd = [(i["rel"], dets[i["rel"]]) for i in calib if i["side"] == side]
-            if p.prefit_cameras:
-                cams[side], prefit[side] = prefit_camera(nominal[side], sd, models, boards, p.prefit_k3)
-                if not prefit[side]["used"]:
-                    warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
-            else:
-                prefit[side] = {"used": False, "reason": "disabled"}
-        # (3) every image again with the refitted cameras (a calibration image whose camera is
-        # unchanged keeps its first detection), from the pixels and markers of (1); outputs
-        # image by image
-        again = [i for i in calib if i["rel"] not in summary and cams[i["side"]] is not nominal[i["side"]]]
-        keep = [i for i in calib if i["rel"] not in summary and i not in again]
+            if side not in ready:         # a side without calibration images
+                side_ready(side)
+            if not prefit[side].get("used") and prefit[side]["reason"] != "disabled":
+                warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
         ctx.log.info("detect_marks: %d calibration images again, %d registration images",
-                     len(again), len(regis))
-        todo = again + regis
-        for info, out in zip(todo, run_tasks([task(i, cams[i["side"]], False, True, looks[i["rel"]]) for i in todo],
-                                             shared, pools, cpu, ctx.log, ctx.idle)):
-            assert out.det is not None and out.summary is not None
-            dets[info["rel"]] = out.det
-            summary[info["rel"]] = out.summary
-        for info in keep:        # the first pass stands: its image is written here
+                     len(again_rels), len(regis))
+        last: dict[str, Any] = {}
+        while len(queue):
+            for (_kind, rel), out, err in queue.take(idle):
+                last[rel] = (out, err)
+        for rel in again_rels + [i["rel"] for i in regis]:
+            out, err = last[rel]
+            mt.raise_error(err)
+            assert out is not None and out.det is not None and out.summary is not None
+            dets[rel] = out.det
+            summary[rel] = out.summary
+        for info in calib:               # the first pass stands: its image is written here
+            if info["rel"] in summary:
+                continue
             raw = looks[info["rel"]].pixels
             assert raw is not None
             summary[info["rel"]] = write_image(info, dets[info["rel"]], gray(raw), marks_dir, ov_dir,
@@ -267,7 +323,7 @@ def run(ctx: StageContext) -> StageResult:
                                    "n_rejected": len(v["rejected"])} for rel, v in summary.items()},
                "camera_prefit": prefit,
                "workers": n_workers if pools[0] is not None else 1, "tasks_cpu_s": round(sum(cpu), 3),
-               "tasks": len(cpu)}
+               "tasks": len(cpu), "tasks_cpu_s_by_kind": {k: round(v, 3) for k, v in sorted(queue.kinds.items())}}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,8 +31,8 @@ from .image import detect_image, find_markers
 from .models import ArmMarkModel, BoardModel, DetectorParams, ImageDetection
 from .overlay import overlay, overlay_name, write_overlay
 
-__all__ = ["ImageTask", "TaskOutput", "TaskSetup", "detect_task", "gray", "image_summary", "init_worker",
-           "run_tasks", "write_image"]
+__all__ = ["ImageTask", "TaskOutput", "TaskQueue", "TaskSetup", "detect_task", "gray", "image_summary",
+           "init_worker", "raise_error", "run_tasks", "write_image"]
 
 
 def image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, overlay_rel: str) -> dict[str, Any]:
@@ -183,46 +183,107 @@ def detect_task(task: ImageTask) -> TaskResult:
     return rel, out, None, time.process_time() - t0
 
 
-def _lend(futures: list[Future], idle: Callable[[], bool]) -> None:
-    """Until every future is done, call ``idle`` (the caller's other work, one piece a call);
-    once it has nothing to do, just wait."""
-    while True:
-        pending = [f for f in futures if not f.done()]
-        if not pending:
-            return
-        if not idle():
-            wait(pending, timeout=0.1)
+class TaskQueue:
+    """Tasks submitted as they become ready and taken back as they end (``detect_marks`` has no
+    barrier between its passes: an image's second pass is submitted as soon as its camera is
+    refitted, while other images are still in their first look).
+
+    The tasks run in the pool's processes (``pools[0]``), or here when there is none: then each
+    runs when it is taken, in the order submitted. A pool whose workers cannot start (they
+    import the parent's ``__main__``: a script read from stdin has none) is dropped, and the
+    tasks not taken yet run here. ``cpu`` collects each task's CPU time, s; ``kinds`` (the
+    key's first item → CPU s) the same per kind of task."""
+
+    def __init__(self, shared: TaskSetup, pools: list[Any], cpu: list[float], log: Any, workers: int = 1) -> None:
+        self.shared, self.pools, self.cpu, self.log, self.workers = shared, pools, cpu, log, max(1, workers)
+        self.kinds: dict[str, float] = {}
+        self._tasks: dict[Any, ImageTask] = {}
+        self._futures: dict[Any, Future] = {}
+        self._pending: list[Any] = []            # submitted, not taken yet, in the order submitted
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    def submit(self, key: Any, task: ImageTask) -> None:
+        self._tasks[key] = task
+        self._pending.append(key)
+        if self.pools[0] is not None:
+            try:
+                self._futures[key] = self.pools[0].submit(detect_task, task)
+            except BrokenProcessPool as exc:
+                self._drop(exc)
+
+    def _drop(self, exc: BaseException) -> None:
+        self.log.warning("detect_marks: the worker processes failed (%s); detecting in this process", exc)
+        self.pools[0].shutdown(cancel_futures=True)
+        self.pools[0] = None
+        self._futures.clear()
+
+    def _busy(self) -> int:
+        return sum(1 for k in self._pending if k in self._futures and not self._futures[k].done())
+
+    def take(self, idle: Callable[[], bool] | None = None) -> list[tuple[Any, TaskOutput | None, Any]]:
+        """The tasks that ended since the last call, at least one (none when nothing is
+        pending): (key, output or None, error or None; see :func:`raise_error`).
+
+        While the pool's processes work, this thread calls ``idle`` (the caller's other work, one
+        piece a call) when a worker waits for a task (fewer tasks unfinished than workers: the
+        stage's tail, or while this thread prepares the next ones); otherwise, and once it has
+        nothing to do, it just waits."""
+        if not self._pending:
+            return []
+        while self.pools[0] is not None:
+            done = [k for k in self._pending if self._futures[k].done()]
+            if done:
+                try:
+                    got = [(k, self._futures[k].result()) for k in done]
+                except BrokenProcessPool as exc:
+                    self._drop(exc)
+                    break
+                return [self._taken(k, res) for k, res in got]
+            running = [self._futures[k] for k in self._pending]
+            if idle is None or self._busy() >= self.workers or not idle():
+                wait(running, timeout=None if idle is None or self._busy() >= self.workers else 0.1,
+                     return_when=FIRST_COMPLETED)
+        global _SETUP
+        _SETUP = self.shared         # OpenCV keeps its threads here: this process runs the other stages
+        k = self._pending[0]
+        return [self._taken(k, detect_task(self._tasks[k]))]
+
+    def _taken(self, key: Any, res: TaskResult) -> tuple[Any, TaskOutput | None, Any]:
+        self._pending.remove(key)
+        self._tasks.pop(key, None)
+        self._futures.pop(key, None)
+        _rel, out, err, seconds = res
+        self.cpu.append(seconds)
+        kind = str(key[0]) if isinstance(key, tuple) else ""
+        self.kinds[kind] = self.kinds.get(kind, 0.0) + seconds
+        return key, out, err
+
+
+def raise_error(err: tuple[type, str, str] | None) -> None:
+    """Raise a task's error (as :func:`detect_task` gives it back), if any."""
+    if err is not None:
+        cls, where, what = err
+        raise cls(where, what)
 
 
 def run_tasks(tasks: list[ImageTask], shared: TaskSetup, pools: list[Any], cpu: list[float],
               log: Any, idle: Callable[[], bool] | None = None) -> list[TaskOutput]:
-    """The tasks' outputs in order: in the pool's processes (``pools[0]``), or here when there
-    is none (``cpu`` collects each task's CPU time, s). While the pool's processes work, this
-    thread calls ``idle`` (see :func:`_lend`), if given.
-
-    A pool whose workers cannot start (they import the parent's ``__main__``: a script read
-    from stdin has none) is dropped and the images are detected here."""
-    results = None
-    if pools[0] is not None:
-        try:
-            futures = [pools[0].submit(detect_task, t) for t in tasks]
-            if idle is not None:
-                _lend(futures, idle)
-            results = [f.result() for f in futures]
-        except BrokenProcessPool as exc:
-            log.warning("detect_marks: the worker processes failed (%s); detecting in this process", exc)
-            pools[0].shutdown(cancel_futures=True)
-            pools[0] = None
-    if results is None:
-        global _SETUP
-        _SETUP = shared              # OpenCV keeps its threads here: this process runs the other stages
-        results = [detect_task(t) for t in tasks]
-    out = []
-    for _rel, res, err, seconds in results:
-        cpu.append(seconds)
-        if err is not None:
-            cls, where, what = err
-            raise cls(where, what)
-        assert res is not None
-        out.append(res)
-    return out
+    """The tasks' outputs in order (:class:`TaskQueue`: in the pool's processes, or here when
+    there is none or it cannot start); the first error in that order is raised once all have
+    ended."""
+    q = TaskQueue(shared, pools, cpu, log, len(tasks))
+    for n, t in enumerate(tasks):
+        q.submit(n, t)
+    got: dict[int, tuple[TaskOutput | None, Any]] = {}
+    while len(q):
+        for k, out, err in q.take(idle):
+            got[k] = (out, err)
+    res = []
+    for n in range(len(tasks)):
+        out, err = got[n]
+        raise_error(err)
+        assert out is not None
+        res.append(out)
+    return res

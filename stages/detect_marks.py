@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -114,14 +115,19 @@ def prefit_camera(nominal: Camera, dets: list[tuple[str, ImageDetection]], model
     return cam, {"used": True, "rms_px": float(rms), "views": len(obj), "camera": cam.to_json()}
 
 
-def _idle(ctx: StageContext) -> Callable[[], bool]:
-    """While the first pass's workers detect: import the slot checks (scipy's optimizers, half a
-    second) that the pass's results go to, then lend the time to the engine (``ctx.idle``)."""
+def _idle(ctx: StageContext, lent: list[float]) -> Callable[[], bool]:
+    """While the workers detect: import the slot checks (scipy's optimizers, half a
+    second) that the first looks' digests go to, then lend the time to the engine
+    (``ctx.idle``); ``lent`` collects the CPU seconds of each piece."""
     def idle() -> bool:
-        if "pipeline.photogrammetry.slot_checks" not in sys.modules:
-            import pipeline.photogrammetry.slot_checks  # noqa: F401
-            return True
-        return ctx.idle()
+        t0 = time.process_time()
+        try:
+            if "pipeline.photogrammetry.slot_checks" not in sys.modules:
+                import pipeline.photogrammetry.slot_checks  # noqa: F401
+                return True
+            return ctx.idle()
+        finally:
+            lent.append(time.process_time() - t0)
     return idle
 
 
@@ -137,6 +143,7 @@ def run(ctx: StageContext) -> StageResult:
     The images are independent: they are detected in a pool of processes
     (:func:`pipeline.common.workers.process_workers`; ``LUNAPIPE_WORKERS=1`` runs them here), each
     with its own seed, so the outputs are the same whatever the number of workers."""
+    cpu0 = time.process_time()
     seed_opencv(ctx.seed)
     s = ctx.session
     m = s.manifest
@@ -179,8 +186,9 @@ def run(ctx: StageContext) -> StageResult:
         pools[0] = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=mt.init_worker, initargs=(shared,))
     summary: dict[str, Any] = {}
     cpu: list[float] = []
-    queue = mt.TaskQueue(shared, pools, cpu, ctx.log, n_workers)
-    idle = _idle(ctx)
+    queue = mt.TaskQueue(shared, pools, cpu, ctx.log)
+    lent: list[float] = []
+    idle = _idle(ctx, lent)
     cams = dict(nominal)
     prefit: dict[str, Any] = {}
     try:
@@ -323,7 +331,9 @@ def run(ctx: StageContext) -> StageResult:
                                    "n_rejected": len(v["rejected"])} for rel, v in summary.items()},
                "camera_prefit": prefit,
                "workers": n_workers if pools[0] is not None else 1, "tasks_cpu_s": round(sum(cpu), 3),
-               "tasks": len(cpu), "tasks_cpu_s_by_kind": {k: round(v, 3) for k, v in sorted(queue.kinds.items())}}
+               "tasks": len(cpu), "tasks_cpu_s_by_kind": {k: round(v, 3) for k, v in sorted(queue.kinds.items())},
+               # this process: its CPU during the stage (threads included) and the part lent
+               "process_cpu_s": round(time.process_time() - cpu0, 3), "lent_cpu_s": round(sum(lent), 3)}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

@@ -320,8 +320,11 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
     for q in np.flatnonzero(inside):
         if int(q) not in g.tried:
             g.reasons[int(q)] = "not reached from the board's markers (its neighbours were not found)"
-    if len(g.xy) >= 4:       # dots from an earlier pass were polished there: once more is the second polish
-        _polish(img, cam, model, g, K, p, med_contrast, passes=1 if quick or started else 2)
+    # re-sampling passes: two from scratch; one from an earlier pass's dots; none in a quick
+    # first look (its dots only refit the camera: unpolished they move the prefit camera by
+    # 0.02 px and the final dots by 0.0016 px RMS on bench_small, for a third of its CPU)
+    if len(g.xy) >= 4:
+        _polish(img, cam, model, g, K, p, med_contrast, passes=0 if quick else 1 if started else 2)
     n_ok = len(g.xy)
     n_pred = max(int(inside.sum()), 1)
     for k, why in sorted(g.reasons.items()):

@@ -194,8 +194,8 @@ class TaskQueue:
     tasks not taken yet run here. ``cpu`` collects each task's CPU time, s; ``kinds`` (the
     key's first item → CPU s) the same per kind of task."""
 
-    def __init__(self, shared: TaskSetup, pools: list[Any], cpu: list[float], log: Any, workers: int = 1) -> None:
-        self.shared, self.pools, self.cpu, self.log, self.workers = shared, pools, cpu, log, max(1, workers)
+    def __init__(self, shared: TaskSetup, pools: list[Any], cpu: list[float], log: Any) -> None:
+        self.shared, self.pools, self.cpu, self.log = shared, pools, cpu, log
         self.kinds: dict[str, float] = {}
         self._tasks: dict[Any, ImageTask] = {}
         self._futures: dict[Any, Future] = {}
@@ -219,17 +219,12 @@ class TaskQueue:
         self.pools[0] = None
         self._futures.clear()
 
-    def _busy(self) -> int:
-        return sum(1 for k in self._pending if k in self._futures and not self._futures[k].done())
-
     def take(self, idle: Callable[[], bool] | None = None) -> list[tuple[Any, TaskOutput | None, Any]]:
         """The tasks that ended since the last call, at least one (none when nothing is
         pending): (key, output or None, error or None; see :func:`raise_error`).
 
         While the pool's processes work, this thread calls ``idle`` (the caller's other work, one
-        piece a call) when a worker waits for a task (fewer tasks unfinished than workers: the
-        stage's tail, or while this thread prepares the next ones); otherwise, and once it has
-        nothing to do, it just waits."""
+        piece a call); once it has nothing to do, it just waits."""
         if not self._pending:
             return []
         while self.pools[0] is not None:
@@ -242,9 +237,8 @@ class TaskQueue:
                     break
                 return [self._taken(k, res) for k, res in got]
             running = [self._futures[k] for k in self._pending]
-            if idle is None or self._busy() >= self.workers or not idle():
-                wait(running, timeout=None if idle is None or self._busy() >= self.workers else 0.1,
-                     return_when=FIRST_COMPLETED)
+            if idle is None or not idle():
+                wait(running, timeout=None if idle is None else 0.1, return_when=FIRST_COMPLETED)
         global _SETUP
         _SETUP = self.shared         # OpenCV keeps its threads here: this process runs the other stages
         k = self._pending[0]
@@ -273,7 +267,7 @@ def run_tasks(tasks: list[ImageTask], shared: TaskSetup, pools: list[Any], cpu: 
     """The tasks' outputs in order (:class:`TaskQueue`: in the pool's processes, or here when
     there is none or it cannot start); the first error in that order is raised once all have
     ended."""
-    q = TaskQueue(shared, pools, cpu, log, len(tasks))
+    q = TaskQueue(shared, pools, cpu, log)
     for n, t in enumerate(tasks):
         q.submit(n, t)
     got: dict[int, tuple[TaskOutput | None, Any]] = {}

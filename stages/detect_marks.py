@@ -186,7 +186,7 @@ def run(ctx: StageContext) -> StageResult:
         pools[0] = ProcessPoolExecutor(n_workers, mp_context=mp, initializer=mt.init_worker, initargs=(shared,))
     summary: dict[str, Any] = {}
     cpu: list[float] = []
-    queue = mt.TaskQueue(shared, pools, cpu, ctx.log)
+    queue = mt.TaskQueue(shared, pools, cpu, ctx.log, lend_depth=2 * n_workers)
     lent: list[float] = []
     idle = _idle(ctx, lent)
     cams = dict(nominal)
@@ -333,7 +333,8 @@ def run(ctx: StageContext) -> StageResult:
                "workers": n_workers if pools[0] is not None else 1, "tasks_cpu_s": round(sum(cpu), 3),
                "tasks": len(cpu), "tasks_cpu_s_by_kind": {k: round(v, 3) for k, v in sorted(queue.kinds.items())},
                # this process: its CPU during the stage (threads included) and the part lent
-               "process_cpu_s": round(time.process_time() - cpu0, 3), "lent_cpu_s": round(sum(lent), 3)}
+               "process_cpu_s": round(time.process_time() - cpu0, 3), "lent_cpu_s": round(sum(lent), 3),
+               "lent_max_s": round(max(lent, default=0.0), 3), "task_late_max_s": round(queue.late_s, 3), "task_late_last_s": round(queue.last_late_s, 3)}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

@@ -192,11 +192,14 @@ class TaskQueue:
     runs when it is taken, in the order submitted. A pool whose workers cannot start (they
     import the parent's ``__main__``: a script read from stdin has none) is dropped, and the
     tasks not taken yet run here. ``cpu`` collects each task's CPU time, s; ``kinds`` (the
-    key's first item → CPU s) the same per kind of task."""
+    key's first item → CPU s) the same per kind of task; ``late_s`` is the longest a task that
+    ended in the pool waited to be taken (this thread busy with ``idle``'s work, say)."""
 
-    def __init__(self, shared: TaskSetup, pools: list[Any], cpu: list[float], log: Any) -> None:
-        self.shared, self.pools, self.cpu, self.log = shared, pools, cpu, log
+    def __init__(self, shared: TaskSetup, pools: list[Any], cpu: list[float], log: Any, lend_depth: int = 0) -> None:
+        self.shared, self.pools, self.cpu, self.log, self.lend_depth = shared, pools, cpu, log, lend_depth
         self.kinds: dict[str, float] = {}
+        self.late_s = self.last_late_s = 0.0     # longest (last) a task's end waited to be taken, s
+        self._ended: dict[Any, float] = {}
         self._tasks: dict[Any, ImageTask] = {}
         self._futures: dict[Any, Future] = {}
         self._pending: list[Any] = []            # submitted, not taken yet, in the order submitted
@@ -209,7 +212,9 @@ class TaskQueue:
         self._pending.append(key)
         if self.pools[0] is not None:
             try:
-                self._futures[key] = self.pools[0].submit(detect_task, task)
+                fut = self.pools[0].submit(detect_task, task)
+                fut.add_done_callback(lambda _f, k=key: self._ended.__setitem__(k, time.perf_counter()))
+                self._futures[key] = fut
             except BrokenProcessPool as exc:
                 self._drop(exc)
 
@@ -223,8 +228,11 @@ class TaskQueue:
         """The tasks that ended since the last call, at least one (none when nothing is
         pending): (key, output or None, error or None; see :func:`raise_error`).
 
-        While the pool's processes work, this thread calls ``idle`` (the caller's other work, one
-        piece a call); once it has nothing to do, it just waits."""
+        While the pool's processes work and more than ``lend_depth`` tasks are unfinished, this
+        thread calls ``idle`` (the caller's other work, one piece a call; a piece can take half
+        a second, during which no task is taken nor submitted: with the queue that deep the
+        workers do not run dry meanwhile, and the stage's tail is not delayed); otherwise, and
+        once it has nothing to do, it just waits."""
         if not self._pending:
             return []
         while self.pools[0] is not None:
@@ -237,8 +245,9 @@ class TaskQueue:
                     break
                 return [self._taken(k, res) for k, res in got]
             running = [self._futures[k] for k in self._pending]
-            if idle is None or not idle():
-                wait(running, timeout=None if idle is None else 0.1, return_when=FIRST_COMPLETED)
+            lend = idle is not None and len(running) > self.lend_depth
+            if not lend or not idle():       # type: ignore[misc]
+                wait(running, timeout=0.1 if lend else None, return_when=FIRST_COMPLETED)
         global _SETUP
         _SETUP = self.shared         # OpenCV keeps its threads here: this process runs the other stages
         k = self._pending[0]
@@ -248,6 +257,9 @@ class TaskQueue:
         self._pending.remove(key)
         self._tasks.pop(key, None)
         self._futures.pop(key, None)
+        if key in self._ended:
+            self.last_late_s = time.perf_counter() - self._ended.pop(key)
+            self.late_s = max(self.late_s, self.last_late_s)
         _rel, out, err, seconds = res
         self.cpu.append(seconds)
         kind = str(key[0]) if isinstance(key, tuple) else ""

@@ -81,3 +81,48 @@ def test_a_pool_that_cannot_start_falls_back_to_this_process():
         dm.run_tasks([task], shared, pools, [], logging.getLogger("test"))
     assert err.value.line() == "error: calibration/a/left.png: image is missing"
     assert pools[0] is None
+
+
+def test_task_queue_takes_tasks_as_they_end_and_takes_more_submitted_meanwhile(tmp_path: Path):
+    """TaskQueue (detect_marks' passes without a barrier): tasks submitted while others run are
+    taken too, each once, with its own error and CPU time; in a pool and in this process alike."""
+    import logging
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import numpy as np
+
+    import pipeline.photogrammetry.marks.tasks as mt
+    from pipeline.common.errors import InputFileError
+    from pipeline.photogrammetry.geometry import Camera
+    from pipeline.photogrammetry.marks import DetectorParams
+
+    shared = mt.TaskSetup([], [], DetectorParams(), (64, 64), str(tmp_path / "marks"), str(tmp_path / "ov"), 64)
+    cam = Camera(64, 64, 50.0, 50.0, 32.0, 32.0, np.zeros(5))
+
+    def task(name: str) -> mt.ImageTask:
+        return mt.ImageTask({"rel": f"calibration/{name}/left.png", "kind": "calibration", "side": "left"},
+                            str(tmp_path / f"{name}.png"), cam, True, 1, False)
+
+    mp = multiprocessing.get_context("forkserver")
+    for pools in ([ProcessPoolExecutor(2, mp_context=mp, initializer=mt.init_worker, initargs=(shared,))], [None]):
+        cpu: list[float] = []
+        q = mt.TaskQueue(shared, pools, cpu, logging.getLogger("test"), lend_depth=1)
+        for n in ("a", "b", "c"):
+            q.submit(("first", n), task(n))
+        lent: list[int] = []
+        got: dict[tuple[str, str], object] = {}
+        while len(q):
+            for key, out, err in q.take(lambda: bool(lent.append(1))):
+                assert key not in got and out is None and err is not None
+                got[key] = err
+                if key[0] == "first":          # a second task per image, submitted as its first ends
+                    q.submit(("second", key[1]), task(key[1]))
+        assert sorted(got) == sorted((k, n) for k in ("first", "second") for n in "abc")
+        for (_, n), err in got.items():
+            with pytest.raises(InputFileError) as exc:
+                mt.raise_error(err)       # type: ignore[arg-type]
+            assert exc.value.line() == f"error: calibration/{n}/left.png: image is missing"
+        assert len(cpu) == 6 and set(q.kinds) == {"first", "second"}
+        if pools[0] is not None:
+            pools[0].shutdown()

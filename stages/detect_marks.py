@@ -197,10 +197,10 @@ def run(ctx: StageContext) -> StageResult:
         # each image's pixel digest
         ctx.log.info("detect_marks: %d calibration images, %d worker(s)", len(calib), n_workers)
         for i in sorted(calib, key=lambda i: i["side"] != "left"):
-            queue.submit(("cali_quick" if p.prefit_cameras else "cali_full", i["rel"]),
+            queue.submit(("cali_quick" if p.prefit_cameras else "cali_full", i["rel"], 1),
                          task(i, nominal[i["side"]], p.prefit_cameras, not p.prefit_cameras))
         for i in regis:
-            queue.submit(("regi_markers", i["rel"]), task(i, nominal[i["side"]], False, False, markers_only=True))
+            queue.submit(("regi_markers", i["rel"], 1), task(i, nominal[i["side"]], False, False, markers_only=True))
         looks: dict[str, TaskOutput] = {}
         errors: dict[str, Any] = {}
         again_rels: list[str] = []
@@ -233,12 +233,16 @@ def run(ctx: StageContext) -> StageResult:
                     if looks[rel].summary is not None or cams[i["side"]] is nominal[i["side"]]:
                         continue
                     again_rels.append(rel)
-                queue.submit(("cali_full" if i["kind"] == "calibration" else "regi_full", rel),
+                queue.submit(("cali_full" if i["kind"] == "calibration" else "regi_full", rel, 2),
                              task(i, cams[i["side"]], False, True, looks[rel]))
 
+        last: dict[str, Any] = {}          # the last passes' (output, error) by image
         n_first = len(calib) + len(regis)
         while len(looks) + len(errors) < n_first:
-            for (_kind, rel), out, err in queue.take(idle):
+            for (_kind, rel, pass_no), out, err in queue.take(idle):
+                if pass_no == 2:             # a last pass that ended before every first look did
+                    last[rel] = (out, err)
+                    continue
                 if err is not None:
                     errors[rel] = err
                     continue
@@ -271,9 +275,8 @@ def run(ctx: StageContext) -> StageResult:
                 warnings.append(f"detect_marks: {side} camera prefit not used: {prefit[side]['reason']}")
         ctx.log.info("detect_marks: %d calibration images again, %d registration images",
                      len(again_rels), len(regis))
-        last: dict[str, Any] = {}
         while len(queue):
-            for (_kind, rel), out, err in queue.take(idle):
+            for (_kind, rel, _pass), out, err in queue.take(idle):
                 last[rel] = (out, err)
         for rel in again_rels + [i["rel"] for i in regis]:
             out, err = last[rel]
@@ -334,7 +337,8 @@ def run(ctx: StageContext) -> StageResult:
                "tasks": len(cpu), "tasks_cpu_s_by_kind": {k: round(v, 3) for k, v in sorted(queue.kinds.items())},
                # this process: its CPU during the stage (threads included) and the part lent
                "process_cpu_s": round(time.process_time() - cpu0, 3), "lent_cpu_s": round(sum(lent), 3),
-               "lent_max_s": round(max(lent, default=0.0), 3), "task_late_max_s": round(queue.late_s, 3), "task_late_last_s": round(queue.last_late_s, 3)}
+               "lent_max_s": round(max(lent, default=0.0), 3), "task_late_max_s": round(queue.late_s, 3),
+               "task_late_last_s": round(queue.last_late_s, 3)}
     return StageResult(metrics=metrics, details=details, warnings=warnings)
 
 

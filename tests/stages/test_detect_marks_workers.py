@@ -110,10 +110,9 @@ def test_task_queue_takes_tasks_as_they_end_and_takes_more_submitted_meanwhile(t
         q = mt.TaskQueue(shared, pools, cpu, logging.getLogger("test"), lend_depth=1)
         for n in ("a", "b", "c"):
             q.submit(("first", n), task(n))
-        lent: list[int] = []
         got: dict[tuple[str, str], object] = {}
         while len(q):
-            for key, out, err in q.take(lambda: bool(lent.append(1))):
+            for key, out, err in q.take(lambda: False):
                 assert key not in got and out is None and err is not None
                 got[key] = err
                 if key[0] == "first":          # a second task per image, submitted as its first ends
@@ -126,3 +125,91 @@ def test_task_queue_takes_tasks_as_they_end_and_takes_more_submitted_meanwhile(t
         assert len(cpu) == 6 and set(q.kinds) == {"first", "second"}
         if pools[0] is not None:
             pools[0].shutdown()
+
+
+class _LifoPool:
+    """A stand-in for detect_marks' process pool: one thread that runs the task submitted last
+    first, so that some images' last passes end before other images' first looks (an order a
+    busy machine can give the real pool). Records which pass each task was, in the order run."""
+
+    order: list[int] = []
+
+    def __init__(self, n: int, mp_context: object = None, initializer: object = None, initargs: tuple = ()):
+        import threading
+
+        self._todo: list[tuple[object, object, tuple]] = []
+        self._cv = threading.Condition()
+        self._stop = False
+        self._init = (initializer, initargs)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn, *args):  # type: ignore[no-untyped-def]
+        from concurrent.futures import Future
+
+        fut: Future = Future()
+        with self._cv:
+            self._todo.append((fut, fn, args))
+            self._cv.notify()
+        return fut
+
+    def _run(self) -> None:
+        init, initargs = self._init
+        if callable(init):
+            init(*initargs)
+        while True:
+            with self._cv:
+                while not self._todo and not self._stop:
+                    self._cv.wait()
+                if not self._todo:
+                    return
+                fut, fn, args = self._todo.pop()
+            if fut.set_running_or_notify_cancel():  # type: ignore[attr-defined]
+                _LifoPool.order.append(1 if args[0].hits is None else 2)
+                try:
+                    fut.set_result(fn(*args))  # type: ignore[attr-defined, operator]
+                except BaseException as exc:  # noqa: BLE001 - handed to the future
+                    fut.set_exception(exc)  # type: ignore[attr-defined]
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        with self._cv:
+            if cancel_futures:
+                for fut, _, _ in self._todo:
+                    fut.cancel()  # type: ignore[attr-defined]
+                self._todo.clear()
+            self._stop = True
+            self._cv.notify()
+        if wait:
+            self._thread.join()
+
+
+def test_last_passes_ending_before_first_looks_give_the_same_marks(bench_small_session: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch):
+    """No barrier between the passes: with tasks ending in an order where some images' last
+    passes end before other images' first looks, every marks CSV and detections.json's
+    per-image entries equal a run in one process."""
+    import concurrent.futures
+    import json
+
+    from pipeline.cli import main
+
+    one = working_copy(bench_small_session, "detect_one_worker")
+    r = run_cli("run", str(one), "--only", "detect_marks", "--force", env={"LUNAPIPE_WORKERS": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    lifo = working_copy(bench_small_session, "detect_lifo")
+    _LifoPool.order = []
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _LifoPool)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
+    assert main(["run", str(lifo), "--until", "detect_marks", "--force"]) in (0, None)
+    order = _LifoPool.order
+    assert len(order) == 36 and order.count(1) == 18
+    assert order.index(2) < len(order) - 1 - order[::-1].index(1)      # a last pass ran before a first look
+    a, b = sorted((one / "out" / "marks").rglob("*.csv")), sorted((lifo / "out" / "marks").rglob("*.csv"))
+    assert len(a) == 18 and [p.relative_to(one / "out") for p in a] == [p.relative_to(lifo / "out") for p in b]
+    for pa, pb in zip(a, b):
+        assert pa.read_bytes() == pb.read_bytes(), pa
+    da = json.loads((one / "out" / "detections.json").read_text())["images"]
+    db = json.loads((lifo / "out" / "detections.json").read_text())["images"]
+    assert da == db
+    for w in (one, lifo):
+        shutil.rmtree(w / "out", ignore_errors=True)

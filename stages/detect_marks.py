@@ -278,7 +278,7 @@ def run(ctx: StageContext) -> StageResult:
         while len(queue):
             for (_kind, rel, _pass), out, err in queue.take(idle):
                 last[rel] = (out, err)
-        for rel in again_rels + [i["rel"] for i in regis]:
+        for rel in [i["rel"] for i in calib if i["rel"] in again_rels] + [i["rel"] for i in regis]:   # (in order)
             out, err = last[rel]
             mt.raise_error(err)
             assert out is not None and out.det is not None and out.summary is not None

@@ -197,10 +197,16 @@ def test_last_passes_ending_before_first_looks_give_the_same_marks(bench_small_s
     r = run_cli("run", str(one), "--only", "detect_marks", "--force", env={"LUNAPIPE_WORKERS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
     lifo = working_copy(bench_small_session, "detect_lifo")
+    import cv2
+
     _LifoPool.order = []
     monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _LifoPool)
     monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
-    assert main(["run", str(lifo), "--until", "detect_marks", "--force"]) in (0, None)
+    threads = cv2.getNumThreads()        # (the stand-in's thread runs the workers' initializer here)
+    try:
+        assert main(["run", str(lifo), "--until", "detect_marks", "--force"]) in (0, None)
+    finally:
+        cv2.setNumThreads(threads)
     order = _LifoPool.order
     assert len(order) == 36 and order.count(1) == 18
     assert order.index(2) < len(order) - 1 - order[::-1].index(1)      # a last pass ran before a first look

@@ -156,9 +156,8 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
     if not np.all((px[..., 0] >= 1) & (px[..., 0] <= wd - 2) & (px[..., 1] >= 1) & (px[..., 1] <= h - 2)):
         return None
     n_side = len(s)
-    vals = cv2.remap(np.ascontiguousarray(img, np.float32), px[..., 0].reshape(4 * n_side, M).astype(np.float32),
-                     px[..., 1].reshape(4 * n_side, M).astype(np.float32), cv2.INTER_CUBIC,
-                     borderMode=cv2.BORDER_REPLICATE).astype(float).reshape(4, n_side, M)
+    vals = _remap_cubic(img, px[..., 0].reshape(4 * n_side, M), px[..., 1].reshape(4 * n_side, M)
+                        ).astype(float).reshape(4, n_side, M)
     rho = np.broadcast_to(t * side_px, vals.shape)
     rs = RaySamples(px, vals, rho, np.ones((4, n_side), bool))
     xy_all, _, contrast_all, _ = edge_points(rs, smooth=False)
@@ -192,6 +191,23 @@ def _border_lines(img: np.ndarray, cam: Camera, corners_px: np.ndarray, cell_px:
     lines = np.array([f.line for f in fits])
     C = np.array([_intersect_lines(lines[k - 1], lines[k]) for k in range(4)])   # corner k between side k−1 and k
     return cam.normalized_to_pixels(C), (fits, samples)
+
+
+def _remap_cubic(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``cv2.remap(img as float32, x, y, INTER_CUBIC, BORDER_REPLICATE)`` at the points ``x, y`` (px, any
+    shape, as float32 maps), from the image's crop around them: the same values bit for bit (the
+    crop keeps every pixel the cubic kernel reads, and remap quantizes a float32 coordinate the same
+    whether an integer is subtracted from it or not) without converting the whole image to
+    float32 at each call (1.9 ms at 2048²; a registration image's three marks take up to twelve)."""
+    xf, yf = x.astype(np.float32), y.astype(np.float32)
+    h, w = img.shape[:2]
+    x0 = max(int(np.floor(xf.min())) - 2, 0)
+    y0 = max(int(np.floor(yf.min())) - 2, 0)
+    x1 = min(int(np.floor(xf.max())) + 4, w)
+    y1 = min(int(np.floor(yf.max())) + 4, h)
+    crop = np.ascontiguousarray(img[y0:y1, x0:x1], np.float32)
+    return cv2.remap(crop, xf - np.float32(x0), yf - np.float32(y0), cv2.INTER_CUBIC,
+                     borderMode=cv2.BORDER_REPLICATE)
 
 
 @dataclass(frozen=True)

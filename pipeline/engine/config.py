@@ -18,7 +18,7 @@ from pipeline.common.errors import ConfigError
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 CONFIG_DIR = PROJECT_ROOT / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "pipeline.yaml"
-_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml where PyYAML has it: yaml.safe_load, 7x less CPU
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # yaml.safe_load on libyaml: 7x less CPU
 
 SESSION_PREFIX = "session:"
 RUN_PREFIX = "run:"

@@ -181,10 +181,35 @@ def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> fl
     ki, kj = np.nonzero(keep)
     ki, kj = ii[ki, 0], jj[0, kj]
     a = e[ki, kj].astype(np.float64)
-    b = map_coordinates(e, [2.0 * ci - ki, 2.0 * cj - kj], order=1, cval=0.0).astype(np.float64)
+    b = _half_turn(e, 2.0 * ci, 2.0 * cj, ki, kj).astype(np.float64)
     a, b = a - a.mean(), b - b.mean()
     den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
     return float(np.sum(a * b) / den) if den > 0 else 0.0
+
+
+def _half_turn(e: np.ndarray, ci2: float, cj2: float, ki: np.ndarray, kj: np.ndarray) -> np.ndarray:
+    """``map_coordinates(e, [ci2 - ki, cj2 - kj], order=1, cval=0.0)`` ((N,) float32, ``e`` (n, n)
+    float32, ``ki``, ``kj`` (N,) whole indices): the same values, made faster where every sample's
+    bilinear neighbours are inside ``e``. A half turn moves every sample by a whole number of
+    pixels from one point, so all share one pair of bilinear weights: four gathers of ``e`` (in
+    float64, each corner's value × its row weight × its column weight, summed in scipy's order,
+    the weights as scipy makes them: ``1 − t`` and ``1 − (1 − t)``), then float32 as scipy returns
+    them. Near the border (cval reached) scipy's own call is made."""
+    n0, n1 = e.shape
+    fi, fj = np.floor(ci2), np.floor(cj2)
+    i0, j0 = int(fi) - ki, int(fj) - kj
+    if e.dtype != np.float32 or ki.size == 0 or i0.min() < 0 or j0.min() < 0 or i0.max() + 1 > n0 - 1 or j0.max() + 1 > n1 - 1:
+        return map_coordinates(e, [ci2 - ki, cj2 - kj], order=1, cval=0.0)
+    wi0 = 1.0 - (ci2 - fi)
+    wj0 = 1.0 - (cj2 - fj)
+    wi1, wj1 = 1.0 - wi0, 1.0 - wj0
+    flat = np.ravel(e)
+    k = i0 * n1 + j0
+    t = flat[k].astype(np.float64) * wi0 * wj0
+    t += flat[k + 1].astype(np.float64) * wi0 * wj1
+    t += flat[k + n1].astype(np.float64) * wi1 * wj0
+    t += flat[k + n1 + 1].astype(np.float64) * wi1 * wj1
+    return t.astype(np.float32)
 
 
 @dataclass(frozen=True)

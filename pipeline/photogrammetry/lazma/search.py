@@ -21,7 +21,7 @@ from pipeline.photogrammetry.kinematics import (
 )
 from pipeline.photogrammetry.rig import Registration, Rig
 
-from .direct import PatchFlow, _bbox, _dog, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
+from .direct import PatchFlow, _bbox, change_mask, coarse_shift, ecc_affine, gzu_volume_mask, patch_flow
 
 # --------------------------------------------------------------------------- GZU region
 from .region import expected_gzu_px
@@ -100,9 +100,11 @@ def _ring(region: np.ndarray, grow: float) -> np.ndarray:
     return out & ~region
 
 
-BLUR_SAMPLES = 250_000
-"""Static pixels (every k-th) :func:`equalize_blur`'s medians are taken over (bench's 2048² ring
-holds 503,410: the equalizer 0.32–0.40 s over all of them, 0.26–0.30 s over every second)."""
+BLUR_SAMPLES = 20_000
+"""Static pixels (every k-th) :func:`equalize_blur`'s medians are taken over (bench_small's ring
+holds 123,117, bench's 2048² one 503,410; session 12: 20,000 of them choose the same σ as 250,000
+on the 16 sessions of BENCHMARKS.md, as they are and with either image blurred by 0.5–2 px, and
+take 0.035–0.038 s of the equalizer's 0.060–0.067 s at 1024², 0.15 of 0.26 s at 2048²)."""
 
 
 def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
@@ -117,12 +119,14 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
         return ref, ctl, 0.0
     x0, y0, x1, y1 = _bbox(static)
     sub = (slice(y0, y1 + 1), slice(x0, x1 + 1))
-    r, c, m = np.asarray(ref[sub], np.float32), np.asarray(ctl[sub], np.float32), static[sub]
+    r, c, m = np.ascontiguousarray(ref[sub], np.float32), np.ascontiguousarray(ctl[sub], np.float32), static[sub]
     step = max(1, int(m.sum()) // BLUR_SAMPLES)
+    at = np.flatnonzero(m)[::step]     # the samples: every step-th static pixel, in row order
 
     def band(img: np.ndarray) -> tuple[np.ndarray, np.floating]:
         """The band-passed image on (every ``step``-th of) the static pixels and its robust scale (MAD σ)."""
-        v = _dog(img, 0.01, 6.0)[m][::step]
+        # _dog(img, 0.01, 6.0) at the samples (σ 0.01 is OpenCV's 1-tap kernel of 1: the image itself)
+        v = img.ravel()[at] - cv2.GaussianBlur(img, (0, 0), 6.0).ravel()[at]
         return v, 1.4826 * np.median(np.abs(v)) + 1e-9
 
     def d2(a: tuple[np.ndarray, np.floating], b: tuple[np.ndarray, np.floating]) -> float:

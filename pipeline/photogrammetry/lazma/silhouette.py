@@ -198,7 +198,8 @@ def _half_turn(e: np.ndarray, ci2: float, cj2: float, ki: np.ndarray, kj: np.nda
     n0, n1 = e.shape
     fi, fj = np.floor(ci2), np.floor(cj2)
     i0, j0 = int(fi) - ki, int(fj) - kj
-    if e.dtype != np.float32 or ki.size == 0 or i0.min() < 0 or j0.min() < 0 or i0.max() + 1 > n0 - 1 or j0.max() + 1 > n1 - 1:
+    if e.dtype != np.float32 or ki.size == 0 or i0.min() < 0 or j0.min() < 0 or i0.max() + 1 > n0 - 1 \
+            or j0.max() + 1 > n1 - 1:
         return map_coordinates(e, [ci2 - ki, cj2 - kj], order=1, cval=0.0)
     wi0 = 1.0 - (ci2 - fi)
     wj0 = 1.0 - (cj2 - fj)

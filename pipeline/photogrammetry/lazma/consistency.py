@@ -50,7 +50,7 @@ from .locate import MIN_POINTS as LOCATE_MIN_POINTS
 from .locate import control_position as locate_control
 from .locate import control_position_check, pose_views
 from .search import GzuSearch
-from .silhouette import MIN_POINTS, gain_offset, gzu_order_check, image_noise, order_figures
+from .silhouette import MIN_POINTS, RING, RING_MARKS, gain_offset, gzu_order_check, image_noise, order_figures
 from .solve import LazmaSolution
 
 __all__ = ["ArmMarks", "MarkPositions", "MarksSeen", "arm_marks_px", "changed_area_check", "checks_after",
@@ -421,7 +421,8 @@ def gzu_order(sol: LazmaSolution, ref: np.ndarray, ctl: np.ndarray, background: 
     camera = (reg.osk_to_oskm @ rig.osk_to_left.inverse()).t[:2]
     fig = order_figures(ref, ctl, uv_of, backproject_to_plane(sol.uv_ctl[used], rig, reg, z)[:, :2],
                         sol.fit.geometry.centre_ctl, np.asarray(sol.body["offset_oskm_mm"], float)[:2], camera,
-                        seen.sigma_mm, None if noise is None else (float(noise[0]), float(noise[1])))
+                        seen.sigma_mm, None if noise is None else (float(noise[0]), float(noise[1])),
+                        RING_MARKS if marks else RING)
     return gzu_order_check(fig, seen.sigma_mm, marks, files)
 
 

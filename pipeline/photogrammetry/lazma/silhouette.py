@@ -49,8 +49,8 @@ from scipy.ndimage import map_coordinates
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_most, skipped
 
-__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneGrid", "PlaneView", "gain_offset", "gzu_order_check",
-           "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
+__all__ = ["MIN_POINTS", "ORDER_K", "RING", "RING_MARKS", "OrderFigures", "PlaneGrid", "PlaneView", "gain_offset",
+           "gzu_order_check", "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
 
 ORDER_K = 2.0
 """The predicted axis may be off by this many σ: the threshold is the score's change over it."""
@@ -64,6 +64,9 @@ RADIUS_MM = (15.0, 70.0)
 predicted axis, within these bounds."""
 RING = 8
 """Directions of each ring of axes around a hypothesis (at ``ORDER_K`` σ and half of it)."""
+RING_MARKS = 4
+"""``RING`` where the arm marks were measured (``control_marks`` decides the order then; the figure
+is recorded, a warning at most): every second direction, 44 half-turn scores in place of 76."""
 NOISE_REPEATS = 2
 """The figure made again this many times with the images' own noise added: its σ from the noise."""
 NOISE_K = 4.0
@@ -234,11 +237,12 @@ class OrderFigures:
         return 0.5 * ((self.ctl_swap - self.ctl_pred) + (self.ref_swap - self.ref_pred))
 
 
-def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float) -> tuple[float, float]:
+def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float,
+               ring: int = RING) -> tuple[float, float]:
     """The best score of the axes within ``r_mm`` of ``axis`` (the axis itself and rings at r/2
-    and r, ``RING`` directions each): the axis may be off by that much; and the axis's own score."""
+    and r, ``ring`` directions each): the axis may be off by that much; and the axis's own score."""
     s0 = symmetry_score(view, axis, radius_mm)
-    ang = 2.0 * np.pi * np.arange(RING) / RING
+    ang = 2.0 * np.pi * np.arange(ring) / ring
     ring = [symmetry_score(view, axis + f * r_mm * np.array([np.cos(a), np.sin(a)]), radius_mm)
             for f in (0.5, 1.0) for a in ang]
     return max([s0, *ring]), s0
@@ -246,7 +250,7 @@ def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float)
 
 def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], top_ctl_xy: np.ndarray,
                   axis_ctl_xy: np.ndarray, offset_xy: np.ndarray, camera_xy: np.ndarray,
-                  sigma_axis_mm: float, noise: tuple[float, float] | None = None) -> OrderFigures:
+                  sigma_axis_mm: float, noise: tuple[float, float] | None = None, ring: int = RING) -> OrderFigures:
     """The figures of :class:`OrderFigures`.
 
     Parameters
@@ -260,6 +264,8 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     camera_xy : (2,) mm, the left camera's centre (OSKM, horizontal)
     sigma_axis_mm : σ (mm) of the predicted axis
     noise : the two images' :func:`image_noise`, when already measured
+    ring : directions of each ring of axes searched around an axis (``RING``; ``RING_MARKS`` where
+        the arm marks were measured)
     """
     a_ctl = np.asarray(axis_ctl_xy, float)
     off = np.asarray(offset_xy, float)
@@ -287,7 +293,7 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
         if near <= 0:
             own = scores(vs)
             return own, own
-        both = {f"{slot}_{hyp}": _best_near(vs[slot], axis, radius, near)
+        both = {f"{slot}_{hyp}": _best_near(vs[slot], axis, radius, near, ring)
                 for slot, _, pred in slots for hyp, axis in (("pred", pred), ("swap", pred + off))}
         return {k: v[0] for k, v in both.items()}, {k: v[1] for k, v in both.items()}
 

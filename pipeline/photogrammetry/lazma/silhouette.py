@@ -50,7 +50,8 @@ from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_most, skipped
 
 __all__ = ["MIN_POINTS", "ORDER_K", "RING", "RING_MARKS", "OrderFigures", "PlaneGrid", "PlaneView", "gain_offset",
-           "gzu_order_check", "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
+           "gzu_order_check", "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on",
+           "symmetry_score"]
 
 ORDER_K = 2.0
 """The predicted axis may be off by this many σ: the threshold is the score's change over it."""

@@ -1,19 +1,23 @@
 """The LAZMA stage's faster paths give the same numbers as the ones they replaced (issue 22):
 the fits' sparse forward-difference Jacobian (``heights._forward_jacobian``) against scipy's own
 with ``jac_sparsity``, the top-face-plane view from an image crop against the whole image, the
-gain and offset in closed form against ``np.polyfit``, the masks' boxes against ``np.nonzero``.
-No render needed."""
+gain and offset in closed form against ``np.polyfit``, the masks' boxes against ``np.nonzero``, the
+half-turn samples against ``map_coordinates``; the blur equalizer on sparse samples finds a known
+blur. No render needed."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.ndimage import map_coordinates
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from pipeline.photogrammetry.lazma.direct import _bbox
 from pipeline.photogrammetry.lazma.heights import _forward_jacobian
-from pipeline.photogrammetry.lazma.silhouette import STEP_MM, gain_offset, image_crop, plane_grid, plane_view_on
+from pipeline.photogrammetry.lazma.search import BLUR_SAMPLES, equalize_blur
+from pipeline.photogrammetry.lazma.silhouette import (STEP_MM, PlaneView, _half_turn, gain_offset, image_crop, plane_grid,
+                                                      plane_view_on, symmetry_score)
 
 
 def _problem(n: int, free: np.ndarray, seed: int = 3):
@@ -110,3 +114,58 @@ def test_bbox_is_nonzeros():
         pass
     else:
         raise AssertionError("an empty mask has no box")
+
+
+def test_half_turn_is_map_coordinates():
+    """``silhouette._half_turn`` (four gathers, one pair of bilinear weights) gives the same float32
+    values as ``scipy.ndimage.map_coordinates(order=1, cval=0)`` for every sample, inside and at the
+    border (where it makes scipy's call), and so the same half-turn scores."""
+    rng = np.random.default_rng(5)
+    n_samples = 0
+    for k in range(60):
+        n = int(rng.integers(120, 260))
+        e = (rng.random((n, n)) ** 3 * rng.uniform(0.01, 3.0)).astype(np.float32)
+        ci2, cj2 = rng.uniform(0.3 * n, 1.7 * n, 2)
+        if k % 10 == 0:
+            ci2 = float(np.floor(ci2))     # a whole-pixel centre: weights 1 and 0
+        ki = rng.integers(0, n, 4000)
+        kj = rng.integers(0, n, 4000)
+        if k % 2:      # every sample's neighbours inside: the gathers' path
+            ok = (np.floor(ci2) - ki >= 0) & (np.floor(ci2) - ki + 1 <= n - 1) & (np.floor(cj2) - kj >= 0) \
+                & (np.floor(cj2) - kj + 1 <= n - 1)
+            ki, kj = ki[ok], kj[ok]
+        got = _half_turn(e, ci2, cj2, ki, kj)
+        want = map_coordinates(e, [ci2 - ki, cj2 - kj], order=1, cval=0.0)
+        assert got.dtype == want.dtype == np.float32 and np.array_equal(got, want)
+        n_samples += ki.size
+    assert n_samples > 100_000
+    view = PlaneView(e, np.array([-20.0, 35.0]), np.array([0.6, 0.8]))
+    axis = view.origin_xy + STEP_MM * 0.5 * np.array(e.shape[::-1], float) + 0.37
+    fast = symmetry_score(view, axis, 25.0)
+    import pipeline.photogrammetry.lazma.silhouette as sil
+    keep, sil._half_turn = sil._half_turn, lambda e, a, b, c, d: map_coordinates(e, [a - c, b - d], order=1, cval=0.0)
+    try:
+        assert symmetry_score(view, axis, 25.0) == fast
+    finally:
+        sil._half_turn = keep
+
+
+def test_equalize_blur_finds_the_blur_on_sparse_samples():
+    """``search.equalize_blur`` on ``BLUR_SAMPLES`` of the static pixels: a textured image and the
+    same one blurred by a known σ, either way round: the level of the 11 nearest it and the other image
+    left alone; two images equally sharp: neither blurred."""
+    rng = np.random.default_rng(9)
+    base = cv2.GaussianBlur(rng.random((700, 700)).astype(np.float32), (0, 0), 0.7)
+    base = base + 0.01 * rng.standard_normal(base.shape).astype(np.float32)
+    static = np.zeros(base.shape, bool)
+    static[40:660, 40:660] = True
+    static[250:450, 250:450] = False      # the GZU's region: not static
+    assert int(static.sum()) // BLUR_SAMPLES >= 5     # sampled sparsely
+    for s in (0.7, 1.4):
+        blurred = cv2.GaussianBlur(base, (0, 0), s)
+        r, c, sg = equalize_blur(blurred, base, static)
+        assert sg == -s and r is blurred and np.array_equal(c, cv2.GaussianBlur(base, (0, 0), s))
+        r, c, sg = equalize_blur(base, blurred, static)
+        assert sg == s and c is blurred
+    noisy = base + 0.01 * rng.standard_normal(base.shape).astype(np.float32)
+    assert equalize_blur(base, noisy, static)[2] == 0.0

@@ -16,8 +16,16 @@ from scipy.sparse import lil_matrix
 from pipeline.photogrammetry.lazma.direct import _bbox
 from pipeline.photogrammetry.lazma.heights import _forward_jacobian
 from pipeline.photogrammetry.lazma.search import BLUR_SAMPLES, equalize_blur
-from pipeline.photogrammetry.lazma.silhouette import (STEP_MM, PlaneView, _half_turn, gain_offset, image_crop, plane_grid,
-                                                      plane_view_on, symmetry_score)
+from pipeline.photogrammetry.lazma.silhouette import (
+    STEP_MM,
+    PlaneView,
+    _half_turn,
+    gain_offset,
+    image_crop,
+    plane_grid,
+    plane_view_on,
+    symmetry_score,
+)
 
 
 def _problem(n: int, free: np.ndarray, seed: int = 3):

@@ -123,10 +123,10 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
     step = max(1, int(m.sum()) // BLUR_SAMPLES)
     at = np.flatnonzero(m)[::step]     # the samples: every step-th static pixel, in row order
 
-    def band(img: np.ndarray) -> tuple[np.ndarray, np.floating]:
-        """The band-passed image on (every ``step``-th of) the static pixels and its robust scale (MAD σ)."""
-        # _dog(img, 0.01, 6.0) at the samples (σ 0.01 is OpenCV's 1-tap kernel of 1: the image itself)
-        v = img.ravel()[at] - cv2.GaussianBlur(img, (0, 0), 6.0).ravel()[at]
+    def band(img: np.ndarray, low: np.ndarray) -> tuple[np.ndarray, np.floating]:
+        """The band-passed image at the samples (the image minus ``low``, its σ-6 low pass there)
+        and its robust scale (MAD σ)."""
+        v = img.ravel()[at] - low
         return v, 1.4826 * np.median(np.abs(v)) + 1e-9
 
     def d2(a: tuple[np.ndarray, np.floating], b: tuple[np.ndarray, np.floating]) -> float:
@@ -134,12 +134,17 @@ def equalize_blur(ref: np.ndarray, ctl: np.ndarray, static: np.ndarray,
         (insensitive to a change of gain, offset or gamma)."""
         return float(np.median((a[0] / a[1] - b[0] / b[1]) ** 2))   # median: moving parts of the arm do not count
 
-    br, bc = band(r), band(c)     # the unblurred images' bands, compared with every blurred one
+    # the band: σ 0.01 (OpenCV's 1-tap kernel of 1: the image itself) minus σ 6. A blur of σ ≤ 2 px
+    # changes the σ-6 low pass by ~5 % of its width (√(36 + σ²)): the unblurred image's low pass
+    # stands for the blurred one's (2 σ-6 blurs, not 12; the same σ chosen on the sessions of
+    # BENCHMARKS.md, session 12)
+    lr, lc = (cv2.GaussianBlur(img, (0, 0), 6.0).ravel()[at] for img in (r, c))
+    br, bc = band(r, lr), band(c, lc)     # the unblurred images' bands, compared with every blurred one
     d0 = d2(br, bc)
     best, best_s = d0, 0.0
     for sg in sigmas:
-        er = d2(band(cv2.GaussianBlur(r, (0, 0), sg)), bc)
-        ec = d2(band(cv2.GaussianBlur(c, (0, 0), sg)), br)
+        er = d2(band(cv2.GaussianBlur(r, (0, 0), sg), lr), bc)
+        ec = d2(band(cv2.GaussianBlur(c, (0, 0), sg), lc), br)
         if er < best:
             best, best_s = er, sg
         if ec < best:

@@ -49,8 +49,9 @@ from scipy.ndimage import map_coordinates
 from pipeline.artifacts.base import CheckRec
 from pipeline.photogrammetry.checks import at_most, skipped
 
-__all__ = ["MIN_POINTS", "ORDER_K", "OrderFigures", "PlaneGrid", "PlaneView", "gain_offset", "gzu_order_check",
-           "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on", "symmetry_score"]
+__all__ = ["MIN_POINTS", "ORDER_K", "RING", "RING_MARKS", "OrderFigures", "PlaneGrid", "PlaneView", "gain_offset",
+           "gzu_order_check", "image_crop", "image_noise", "order_figures", "plane_grid", "plane_view", "plane_view_on",
+           "symmetry_score"]
 
 ORDER_K = 2.0
 """The predicted axis may be off by this many σ: the threshold is the score's change over it."""
@@ -64,6 +65,9 @@ RADIUS_MM = (15.0, 70.0)
 predicted axis, within these bounds."""
 RING = 8
 """Directions of each ring of axes around a hypothesis (at ``ORDER_K`` σ and half of it)."""
+RING_MARKS = 4
+"""``RING`` where the arm marks were measured (``control_marks`` decides the order then; the figure
+is recorded, a warning at most): every second direction, 44 half-turn scores in place of 76."""
 NOISE_REPEATS = 2
 """The figure made again this many times with the images' own noise added: its σ from the noise."""
 NOISE_K = 4.0
@@ -181,10 +185,36 @@ def symmetry_score(view: PlaneView, axis_xy: np.ndarray, radius_mm: float) -> fl
     ki, kj = np.nonzero(keep)
     ki, kj = ii[ki, 0], jj[0, kj]
     a = e[ki, kj].astype(np.float64)
-    b = map_coordinates(e, [2.0 * ci - ki, 2.0 * cj - kj], order=1, cval=0.0).astype(np.float64)
+    b = _half_turn(e, 2.0 * ci, 2.0 * cj, ki, kj).astype(np.float64)
     a, b = a - a.mean(), b - b.mean()
     den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
     return float(np.sum(a * b) / den) if den > 0 else 0.0
+
+
+def _half_turn(e: np.ndarray, ci2: float, cj2: float, ki: np.ndarray, kj: np.ndarray) -> np.ndarray:
+    """``map_coordinates(e, [ci2 - ki, cj2 - kj], order=1, cval=0.0)`` ((N,) float32, ``e`` (n, n)
+    float32, ``ki``, ``kj`` (N,) whole indices): the same values, made faster where every sample's
+    bilinear neighbours are inside ``e``. A half turn moves every sample by a whole number of
+    pixels from one point, so all share one pair of bilinear weights: four gathers of ``e`` (in
+    float64, each corner's value × its row weight × its column weight, summed in scipy's order,
+    the weights as scipy makes them: ``1 − t`` and ``1 − (1 − t)``), then float32 as scipy returns
+    them. Near the border (cval reached) scipy's own call is made."""
+    n0, n1 = e.shape
+    fi, fj = np.floor(ci2), np.floor(cj2)
+    i0, j0 = int(fi) - ki, int(fj) - kj
+    if e.dtype != np.float32 or ki.size == 0 or i0.min() < 0 or j0.min() < 0 or i0.max() + 1 > n0 - 1 \
+            or j0.max() + 1 > n1 - 1:
+        return map_coordinates(e, [ci2 - ki, cj2 - kj], order=1, cval=0.0)
+    wi0 = 1.0 - (ci2 - fi)
+    wj0 = 1.0 - (cj2 - fj)
+    wi1, wj1 = 1.0 - wi0, 1.0 - wj0
+    flat = np.ravel(e)
+    k = i0 * n1 + j0
+    t = flat[k].astype(np.float64) * wi0 * wj0
+    t += flat[k + 1].astype(np.float64) * wi0 * wj1
+    t += flat[k + n1].astype(np.float64) * wi1 * wj0
+    t += flat[k + n1 + 1].astype(np.float64) * wi1 * wj1
+    return t.astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -208,11 +238,12 @@ class OrderFigures:
         return 0.5 * ((self.ctl_swap - self.ctl_pred) + (self.ref_swap - self.ref_pred))
 
 
-def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float) -> tuple[float, float]:
+def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float,
+               ring: int = RING) -> tuple[float, float]:
     """The best score of the axes within ``r_mm`` of ``axis`` (the axis itself and rings at r/2
-    and r, ``RING`` directions each): the axis may be off by that much; and the axis's own score."""
+    and r, ``ring`` directions each): the axis may be off by that much; and the axis's own score."""
     s0 = symmetry_score(view, axis, radius_mm)
-    ang = 2.0 * np.pi * np.arange(RING) / RING
+    ang = 2.0 * np.pi * np.arange(ring) / ring
     ring = [symmetry_score(view, axis + f * r_mm * np.array([np.cos(a), np.sin(a)]), radius_mm)
             for f in (0.5, 1.0) for a in ang]
     return max([s0, *ring]), s0
@@ -220,7 +251,7 @@ def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float)
 
 def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], top_ctl_xy: np.ndarray,
                   axis_ctl_xy: np.ndarray, offset_xy: np.ndarray, camera_xy: np.ndarray,
-                  sigma_axis_mm: float, noise: tuple[float, float] | None = None) -> OrderFigures:
+                  sigma_axis_mm: float, noise: tuple[float, float] | None = None, ring: int = RING) -> OrderFigures:
     """The figures of :class:`OrderFigures`.
 
     Parameters
@@ -234,6 +265,8 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
     camera_xy : (2,) mm, the left camera's centre (OSKM, horizontal)
     sigma_axis_mm : σ (mm) of the predicted axis
     noise : the two images' :func:`image_noise`, when already measured
+    ring : directions of each ring of axes searched around an axis (``RING``; ``RING_MARKS`` where
+        the arm marks were measured)
     """
     a_ctl = np.asarray(axis_ctl_xy, float)
     off = np.asarray(offset_xy, float)
@@ -261,7 +294,7 @@ def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray]
         if near <= 0:
             own = scores(vs)
             return own, own
-        both = {f"{slot}_{hyp}": _best_near(vs[slot], axis, radius, near)
+        both = {f"{slot}_{hyp}": _best_near(vs[slot], axis, radius, near, ring)
                 for slot, _, pred in slots for hyp, axis in (("pred", pred), ("swap", pred + off))}
         return {k: v[0] for k, v in both.items()}, {k: v[1] for k, v in both.items()}
 

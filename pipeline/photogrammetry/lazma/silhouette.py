@@ -244,9 +244,9 @@ def _best_near(view: PlaneView, axis: np.ndarray, radius_mm: float, r_mm: float,
     and r, ``ring`` directions each): the axis may be off by that much; and the axis's own score."""
     s0 = symmetry_score(view, axis, radius_mm)
     ang = 2.0 * np.pi * np.arange(ring) / ring
-    ring = [symmetry_score(view, axis + f * r_mm * np.array([np.cos(a), np.sin(a)]), radius_mm)
-            for f in (0.5, 1.0) for a in ang]
-    return max([s0, *ring]), s0
+    scores = [symmetry_score(view, axis + f * r_mm * np.array([np.cos(a), np.sin(a)]), radius_mm)
+              for f in (0.5, 1.0) for a in ang]
+    return max([s0, *scores]), s0
 
 
 def order_figures(ref: np.ndarray, ctl: np.ndarray, uv_of: Callable[[np.ndarray], np.ndarray], top_ctl_xy: np.ndarray,

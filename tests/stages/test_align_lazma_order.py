@@ -187,7 +187,12 @@ def test_symmetry_score_on_a_drawn_top_face():
     ok = OrderFigures(s0, s6, s0, s6, 0.005, 30.0, 10)
     bad = OrderFigures(s6, s0, s6, s0, 0.005, 30.0, 10)
     assert ok.delta < 0 < bad.delta
-    assert gzu_order_check(ok, 0.5, False, FILES).result == "pass"
+    c = gzu_order_check(ok, 0.5, False, FILES)
+    # a pass says so (it said "cannot be told apart" whatever the margin)
+    assert c.result == "pass" and "more symmetric, beyond the noise" in c.evidence and "told apart" not in c.evidence
+    tie = OrderFigures(s0, s0, s0, s0, 0.005, 30.0, 10)
+    assert "told apart" in gzu_order_check(tie, 0.5, False, FILES).evidence
+    assert "the arm marks decided" in gzu_order_check(tie, 0.5, True, FILES).evidence
     c = gzu_order_check(bad, 0.5, False, FILES)
     assert c.result == "fail" and "swapped" in c.evidence and c.threshold_basis, c
     # a control command moved by 4 mm puts the axis off too (gzu_checker_small, BENCHMARKS.md, s10-trust-sweep)

@@ -370,10 +370,14 @@ def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measur
           f"back), about where a swapped pair puts it by {fig.ctl_swap:.3f} and {fig.ref_swap:.3f} (Δ {d:+.3f}, σ "
           f"{fig.sigma:.4f} from the image noise; each the best within {ORDER_K:g}σ = "
           f"{ORDER_K * sigma_axis_mm:.1f} mm of the axis): ")
-    ev += ("are reference and control swapped? Or was the control image taken at another command than "
-           "lazma.control_command (it places the axis)?" if d > thr else
-           "the two orders cannot be told apart (a small offset against the GZU, or a top face whose pattern "
-           "repeats by the offset)")
+    if d > thr:
+        ev += ("are reference and control swapped? Or was the control image taken at another command than "
+               "lazma.control_command (it places the axis)?")
+    elif d <= -thr:
+        ev += "the order control_command predicts is the more symmetric, beyond the noise"
+    else:
+        ev += ("the two orders cannot be told apart (a small offset against the GZU, or a top face whose pattern "
+               "repeats by the offset)" + ("; the arm marks decided the order" if marks_measured else ""))
     return at_most(name, what, d, thr, "ncc", warn_at=None if marks_measured else -thr, refuse=not marks_measured,
                    threshold_basis=f"{NOISE_K:g}σ of the figure from the image noise (the scores made again with "
                                    f"the images' own noise added, {NOISE_REPEATS} times; each score the best within "

@@ -38,9 +38,14 @@ def _judge(ok: bool, ok_warn: bool, refuse: bool) -> Literal["pass", "warn", "fa
     return "fail" if refuse else "warn"
 
 
+def _evidence(result: str, evidence: str, pass_evidence: str) -> str:
+    """The evidence a record carries: ``evidence`` (what a miss suggests) unless it passed."""
+    return pass_evidence if result == "pass" else evidence
+
+
 def at_most(name: str, compares: str, measured: float, threshold: float, unit: str, *,
             warn_at: float | None = None, refuse: bool = True, threshold_basis: str = "",
-            evidence: str = "", files: Sequence[str] = ()) -> CheckRec:
+            evidence: str = "", files: Sequence[str] = (), pass_evidence: str = "") -> CheckRec:
     """A check that passes when ``measured <= threshold``.
 
     Parameters
@@ -52,20 +57,24 @@ def at_most(name: str, compares: str, measured: float, threshold: float, unit: s
     warn_at : a lower level above which the check warns (None: no warning level)
     refuse : False makes a miss a warning instead of a failure
     threshold_basis : where the threshold comes from (which σ, how many)
-    evidence : one sentence for the operator, used when the result is not pass
+    evidence : one sentence for the operator, recorded when the result is not pass (what the miss
+        suggests: a pass never carries it, so the record never reads as a failure on a pass)
     files : the session-relative input files the check is about
+    pass_evidence : the sentence recorded instead on a pass (default none: the measured figure,
+        threshold and basis say it)
     """
     m = _finite(measured)
     ok = m is not None and m <= threshold
     okw = ok and (warn_at is None or m <= warn_at)  # type: ignore[operator]
     res = _judge(ok, okw, refuse)
     return CheckRec(name=name, compares=compares, measured=m, threshold=float(threshold), unit=unit, result=res,
-                    sense="at_most", threshold_basis=threshold_basis, evidence=evidence, files=list(files))
+                    sense="at_most", threshold_basis=threshold_basis, evidence=_evidence(res, evidence, pass_evidence),
+                    files=list(files))
 
 
 def at_least(name: str, compares: str, measured: float, threshold: float, unit: str, *,
              warn_at: float | None = None, refuse: bool = True, threshold_basis: str = "",
-             evidence: str = "", files: Sequence[str] = ()) -> CheckRec:
+             evidence: str = "", files: Sequence[str] = (), pass_evidence: str = "") -> CheckRec:
     """A check that passes when ``measured >= threshold`` (see :func:`at_most`; ``warn_at`` is
     then a higher level below which it warns)."""
     m = _finite(measured)
@@ -73,7 +82,8 @@ def at_least(name: str, compares: str, measured: float, threshold: float, unit: 
     okw = ok and (warn_at is None or m >= warn_at)  # type: ignore[operator]
     res = _judge(ok, okw, refuse)
     return CheckRec(name=name, compares=compares, measured=m, threshold=float(threshold), unit=unit, result=res,
-                    sense="at_least", threshold_basis=threshold_basis, evidence=evidence, files=list(files))
+                    sense="at_least", threshold_basis=threshold_basis, evidence=_evidence(res, evidence, pass_evidence),
+                    files=list(files))
 
 
 def skipped(name: str, compares: str, unit: str, why: str, files: Sequence[str] = ()) -> CheckRec:

@@ -173,7 +173,8 @@ def method_check(name: str, compares: str, a: dict | None, b: dict | None, max_s
     dist, _ = method_systematic(np.asarray(a["offset_oskm_mm"]), np.asarray(a["cov_offset_mm"]) + f2,
                                 np.asarray(b["offset_oskm_mm"]), np.asarray(b["cov_offset_mm"]) + f2)
     d = np.subtract(a["offset_oskm_mm"], b["offset_oskm_mm"])
-    ev = evidence or (f"the offsets differ by ({d[0]:.2f}, {d[1]:.2f}) mm, {dist:.1f} σ of their difference")
-    return at_most(name, compares, dist, max_sigma, "σ", refuse=refuse, files=files, evidence=ev,
+    fig = f"the offsets differ by ({d[0]:.2f}, {d[1]:.2f}) mm, {dist:.1f} σ of their difference"
+    return at_most(name, compares, dist, max_sigma, "σ", refuse=refuse, files=files, evidence=evidence or fig,
+                   pass_evidence=fig,
                    threshold_basis=f"{max_sigma:g} σ of the difference (each method's matching σ and the "
                                    f"systematic floor {floor_mm:g} mm)")

@@ -384,4 +384,4 @@ def gzu_order_check(fig: OrderFigures | None, sigma_axis_mm: float, marks_measur
                                    f"{ORDER_K:g}σ of the predicted GZU axis, σ {sigma_axis_mm:.2f} mm: the "
                                    "registration's GZU residual at its poses); without arm marks, a warning above "
                                    "minus it",
-                   evidence=ev, files=files)
+                   evidence=ev, pass_evidence=ev, files=files)

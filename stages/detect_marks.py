@@ -45,7 +45,7 @@ from pipeline.photogrammetry.marks import (
     board_model,
 )
 from pipeline.photogrammetry.marks import tasks as mt
-from pipeline.photogrammetry.marks.tasks import ImageTask, TaskOutput, TaskSetup, gray, run_tasks, write_image  # noqa: F401
+from pipeline.photogrammetry.marks.tasks import ImageTask, TaskOutput, TaskSetup, gray, write_image
 
 WORKER_MODULES = ["pipeline.photogrammetry.marks.tasks"]
 """What the worker processes import (numpy, OpenCV and the detector; ahead, in the fork server:

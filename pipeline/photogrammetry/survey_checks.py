@@ -43,11 +43,6 @@ __all__ = ["PairParams", "SparseMatches", "PairGeometry", "sparse_matches", "pai
 PAIR_FILES = ("survey/left.png", "survey/right.png")
 
 
-def _quiet(c: CheckRec) -> CheckRec:
-    """The record without its evidence when it passed (the evidence explains a refusal or warning)."""
-    return c if c.result != "pass" else c.model_copy(update={"evidence": ""})
-
-
 # --------------------------------------------------------------------------- the survey pair
 
 
@@ -318,7 +313,7 @@ def survey_pair_checks(m: SparseMatches, fwd: PairGeometry, rev: PairGeometry,
                                  "scenes: off their rows, or out of the depth range); a copy has as many, a "
                                  "swapped pair more",
                  evidence=why, files=files)
-    return [_quiet(c) for c in (c1, c2, c3)]
+    return [c1, c2, c3]
 
 
 # --------------------------------------------------------------------------- a turned right camera
@@ -423,10 +418,10 @@ def turn_check(t: TurnFit, rig_sigma_deg: float | None, p: PairParams = PairPara
     why = (f"the survey pair's rows show the right camera turned {t.yaw_deg:+.2f}° about the vertical from where "
            f"the calibration puts it ({t.n_used} matches, σ {sig:.3f}°): was the right camera moved since the "
            "calibration, or is survey/right.png of another pointing?")
-    return _quiet(at_most(name, what, abs(t.yaw_deg), p.yaw_k_sigma * sig, "deg",
-                          threshold_basis=f"{p.yaw_k_sigma:g} σ; σ {sig:.3f}° = fit {t.sigma_fit_deg:.4f}° ⊕ rig "
-                                          f"{rs:.4f}° ({src}) ⊕ model floor {p.yaw_floor_deg:g}°",
-                          evidence=why, files=files))
+    return at_most(name, what, abs(t.yaw_deg), p.yaw_k_sigma * sig, "deg",
+                   threshold_basis=f"{p.yaw_k_sigma:g} σ; σ {sig:.3f}° = fit {t.sigma_fit_deg:.4f}° ⊕ rig "
+                                   f"{rs:.4f}° ({src}) ⊕ model floor {p.yaw_floor_deg:g}°",
+                   evidence=why, files=files)
 
 
 # --------------------------------------------------------------------------- the DEM against the picks
@@ -514,11 +509,11 @@ def _rays_check(cmp: PickComparison, max_ray_gap_mm: float, min_points: int, ref
     why = f"{nf} of {n} picks have rays {max_ray_gap_mm:g} mm or more apart (median {gap:.1f} mm; worst {worst})"
     if nf / n > refuse_fraction:
         why += ": are the picks of this session and this survey pair?"
-    return _quiet(at_most(name, what, nf / n, refuse_fraction, "fraction", warn_at=warn_fraction,
-                          refuse=n >= min_points,
-                          threshold_basis=f"{max_ray_gap_mm:g} mm, about 8 σ of the gap of a 0.3 px pick at 1 m; a "
-                                          f"warning above {warn_fraction:g} of the picks, a refusal when most are",
-                          evidence=why, files=files))
+    return at_most(name, what, nf / n, refuse_fraction, "fraction", warn_at=warn_fraction,
+                   refuse=n >= min_points,
+                   threshold_basis=f"{max_ray_gap_mm:g} mm, about 8 σ of the gap of a 0.3 px pick at 1 m; a "
+                                   f"warning above {warn_fraction:g} of the picks, a refusal when most are",
+                   evidence=why, files=files)
 
 
 def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: float = 5.0, min_points: int = 5,
@@ -554,15 +549,15 @@ def picks_checks(cmp: PickComparison, k_sigma: float = 3.0, max_ray_gap_mm: floa
         why += ": is the survey pair of this session, and are the picks?"
     refuse = n >= min_points
     worst_z = float(r.max())
-    return [rays, _quiet(at_most(name, what, nb / n, refuse_fraction, "fraction", warn_at=warn_fraction, refuse=refuse,
-                           threshold_basis=f"{k_sigma:g} σ per pick (σ from pick_sigma_px through the triangulation "
-                                           f"and dem_sigma.tif); a warning above {warn_fraction:g} of the picks "
-                                           "beyond it, a refusal when most are",
-                           evidence=why, files=files)),
-            _quiet(at_most("build_dem.picks_worst", "the largest |DEM − pick| of the picks in units of their combined "
-                           "σ (pick ⊕ DEM)", worst_z, worst_k_sigma, "σ", refuse=False,
-                           threshold_basis=f"{worst_k_sigma:g} σ: a gross disagreement at one pick (a warning only)",
-                           evidence=why, files=files))]
+    return [rays, at_most(name, what, nb / n, refuse_fraction, "fraction", warn_at=warn_fraction, refuse=refuse,
+                          threshold_basis=f"{k_sigma:g} σ per pick (σ from pick_sigma_px through the triangulation "
+                                          f"and dem_sigma.tif); a warning above {warn_fraction:g} of the picks "
+                                          "beyond it, a refusal when most are",
+                          evidence=why, files=files),
+            at_most("build_dem.picks_worst", "the largest |DEM − pick| of the picks in units of their combined "
+                    "σ (pick ⊕ DEM)", worst_z, worst_k_sigma, "σ", refuse=False,
+                    threshold_basis=f"{worst_k_sigma:g} σ: a gross disagreement at one pick (a warning only)",
+                    evidence=why, files=files)]
 
 
 # --------------------------------------------------------------------------- the stage's entry points

@@ -66,6 +66,7 @@ def test_a_pool_that_cannot_start_falls_back_to_this_process():
 
     import numpy as np
 
+    import pipeline.photogrammetry.marks.tasks as mt
     import stages.detect_marks as dm
     from pipeline.common.errors import InputFileError
     from pipeline.photogrammetry.geometry import Camera
@@ -77,8 +78,11 @@ def test_a_pool_that_cannot_start_falls_back_to_this_process():
                     "/nonexistent/left.png", cam, True, 1, False)
     mp = multiprocessing.get_context("forkserver")
     pools = [ProcessPoolExecutor(2, mp_context=mp, initializer=_failing_initializer)]
+    q = mt.TaskQueue(shared, pools, [], logging.getLogger("test"))
+    q.submit(0, task)
     with pytest.raises(InputFileError) as err:
-        dm.run_tasks([task], shared, pools, [], logging.getLogger("test"))
+        for _key, _out, e in q.take():
+            mt.raise_error(e)
     assert err.value.line() == "error: calibration/a/left.png: image is missing"
     assert pools[0] is None
 
@@ -193,7 +197,8 @@ def test_last_passes_ending_before_first_looks_give_the_same_marks(bench_small_s
 
     from pipeline.cli import main
 
-    one = working_copy(bench_small_session, "detect_one_worker")
+    # (its own copy: the two-workers test removes its out/ when it ends, on another test worker maybe)
+    one = working_copy(bench_small_session, "detect_one_worker_lifo")
     r = run_cli("run", str(one), "--only", "detect_marks", "--force", env={"LUNAPIPE_WORKERS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]
     lifo = working_copy(bench_small_session, "detect_lifo")

@@ -32,7 +32,7 @@ from .models import ArmMarkModel, BoardModel, DetectorParams, ImageDetection
 from .overlay import overlay, overlay_name, write_overlay
 
 __all__ = ["ImageTask", "TaskOutput", "TaskQueue", "TaskSetup", "detect_task", "gray", "image_summary",
-           "init_worker", "raise_error", "run_tasks", "write_image"]
+           "init_worker", "raise_error", "write_image"]
 
 
 def image_summary(info: dict[str, str], det: ImageDetection, marks_rel: str, overlay_rel: str) -> dict[str, Any]:
@@ -272,24 +272,3 @@ def raise_error(err: tuple[type, str, str] | None) -> None:
     if err is not None:
         cls, where, what = err
         raise cls(where, what)
-
-
-def run_tasks(tasks: list[ImageTask], shared: TaskSetup, pools: list[Any], cpu: list[float],
-              log: Any, idle: Callable[[], bool] | None = None) -> list[TaskOutput]:
-    """The tasks' outputs in order (:class:`TaskQueue`: in the pool's processes, or here when
-    there is none or it cannot start); the first error in that order is raised once all have
-    ended."""
-    q = TaskQueue(shared, pools, cpu, log)
-    for n, t in enumerate(tasks):
-        q.submit(n, t)
-    got: dict[int, tuple[TaskOutput | None, Any]] = {}
-    while len(q):
-        for k, out, err in q.take(idle):
-            got[k] = (out, err)
-    res = []
-    for n in range(len(tasks)):
-        out, err = got[n]
-        raise_error(err)
-        assert out is not None
-        res.append(out)
-    return res

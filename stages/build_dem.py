@@ -39,8 +39,8 @@ from pipeline.engine.stage import StageContext, StageResult, dataclass_params, s
 from pipeline.photogrammetry.checks import enforce, warnings_of
 from pipeline.photogrammetry.dem import FLAG_MEANINGS, DemGrid, DemParams, build_survey_dem, grid_mesh, orthoimage
 from pipeline.photogrammetry.dem.dense import MatchParams
-from pipeline.photogrammetry.dem.rectify import stereo_rectify
-from pipeline.photogrammetry.rig import load_registration, load_rig
+from pipeline.photogrammetry.dem.rectify import stereo_rectify, with_maps
+from pipeline.photogrammetry.rig import Registration, Rig, load_registration, load_rig
 from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check_survey_pair
 from pipeline.session.manifest import Session
 
@@ -118,8 +118,24 @@ def run(ctx: StageContext) -> StageResult:
     params: Params = ctx.params
     rig = load_rig(ctx.inputs["orientation"])
     reg = load_registration(ctx.inputs["registration"])
+    # the pair check runs on a thread beside the matching (OpenCV and numpy release the GIL); its
+    # verdict is enforced first, so a refused pair is refused as before whatever the matching made of it.
+    # The same thread decodes the right image while this one decodes the left (a left image that
+    # cannot be read is named first, as before)
+    pool = ThreadPoolExecutor(max_workers=1) if worker_count(2) > 1 else None
+    try:
+        return _run(ctx, params, rig, reg, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+
+def _run(ctx: StageContext, params: Params, rig: Rig, reg: Registration, pool: ThreadPoolExecutor | None
+         ) -> StageResult:
+    """:func:`run`'s body, ``pool`` its second thread (None: all in this one)."""
+    right_read = pool.submit(read_gray, ctx.inputs[f"session:{RIGHT}"], RIGHT) if pool is not None else None
     left = read_gray(ctx.inputs[f"session:{LEFT}"], LEFT)
-    right = read_gray(ctx.inputs[f"session:{RIGHT}"], RIGHT)
+    right = right_read.result() if right_read is not None else read_gray(ctx.inputs[f"session:{RIGHT}"], RIGHT)
     for rel, img, cam in ((LEFT, left, rig.left), (RIGHT, right, rig.right)):
         if img.shape != (cam.height, cam.width):
             raise InputFileError(rel, f"image is {img.shape[1]}x{img.shape[0]}, the orientation's camera is "
@@ -128,21 +144,22 @@ def run(ctx: StageContext) -> StageResult:
     mp = match_params(params)
     dp = settings(DemParams, params)
     checks: list[CheckRec] = []
-    # the pair check runs on a thread beside the matching (OpenCV and numpy release the GIL); its
-    # verdict is enforced first, so a refused pair is refused as before whatever the matching made of it
-    rect = stereo_rectify(rig.left, rig.right, rig.left_to_right)      # once, for both
-    pool = ThreadPoolExecutor(max_workers=1) if params.pair_check and worker_count(2) > 1 else None
-    if params.pair_check and pool is None:
-        checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams(), rect))
-    pair = pool.submit(check_survey_pair, left, right, rig, dp.min_depth_mm, PairParams(), rect) if pool else None
+    # the pair check needs the rectified geometry only: it starts before the remap maps are made
+    geometry = stereo_rectify(rig.left, rig.right, rig.left_to_right, maps=False)
+    pair = None
+    if params.pair_check:
+        if pool is None:
+            checks += enforce(check_survey_pair(left, right, rig, dp.min_depth_mm, PairParams(), geometry))
+        else:
+            pair = pool.submit(check_survey_pair, left, right, rig, dp.min_depth_mm, PairParams(), geometry)
+    rect = with_maps(geometry, rig.left, rig.right)      # once, for the matching
     dp = dataclasses.replace(dp, cell_mm=dp.cell_mm * params.coarsen)
     ctx.log.info("build_dem: checking the survey pair against the rig and matching it")
     try:
         dem = build_survey_dem(left, right, rig, reg.osk_to_oskm, grid, dp, mp, rect=rect)
     finally:
-        if pool is not None and pair is not None:
+        if pair is not None:
             checks += enforce(pair.result())
-            pool.shutdown()
     if dem.stats["cells_known"] == 0:
         raise StageFailure(LEFT, "no DEM cell could be measured (no texture matched inside the grid)")
     g = dem.grid

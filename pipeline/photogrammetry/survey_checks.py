@@ -54,8 +54,10 @@ class PairParams:
     ----------
     max_side : int
         The pair is downscaled (area average, integer factor) to at most this many px a side (SIFT
-        doubles its input first: at 512 px it works on a 1024² pyramid base; 1024 px cost 3 times
-        as much CPU on the 2048² bench pair, with the same verdicts: BENCHMARKS.md, session 9).
+        doubles its input first: at 384 px it works on a pyramid base of at most 768²; 1024 px cost 3
+        times as much CPU as 512 px on the 2048² bench pair, with the same verdicts: BENCHMARKS.md,
+        session 9; 384 px (341 px on the 1024² and 2048² bench pairs) half of 512 px's, every bad
+        pair of the mislabeled sweep refused as at 512 px: session 13).
     n_features : int
         SIFT features per image (the mutual test's distance matrix is ``n_features``²).
     ratio : float
@@ -90,7 +92,7 @@ class PairParams:
         ``rig_covariance``, deg.
     """
 
-    max_side: int = 512
+    max_side: int = 384
     n_features: int = 2000
     ratio: float = 0.8
     feature_sigma_px: float = 0.3
@@ -138,7 +140,13 @@ def _to_u8(img: np.ndarray) -> np.ndarray:
 
 def _features(img: np.ndarray, scale: int, n_features: int) -> tuple[np.ndarray, np.ndarray | None]:
     h, w = img.shape
-    small = img if scale == 1 else cv2.resize(img, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    # cut to whole blocks: INTER_AREA is then the mean of each scale × scale block (when scale does
+    # not divide the side it weighs fractional pixels, and the features' positions below are off by
+    # up to scale px at the far side; a blank image comes out uneven by rounding, and _to_u8
+    # stretches that unevenness into texture)
+    hc, wc = h // scale, w // scale
+    small = img if scale == 1 else cv2.resize(np.ascontiguousarray(img[:hc * scale, :wc * scale]), (wc, hc),
+                                              interpolation=cv2.INTER_AREA)
     sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=0.01)  # type: ignore[attr-defined]
     kp, desc = sift.detectAndCompute(_to_u8(small), None)
     uv = np.array([k.pt for k in kp], float).reshape(-1, 2)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.photogrammetry.survey_checks import _mutual_ratio_matches
+from pipeline.photogrammetry.survey_checks import PairParams, _features, _mutual_ratio_matches
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -27,3 +27,31 @@ def test_mutual_ratio_matches_are_bfmatchers(seed):
     i, j = _mutual_ratio_matches(left, right, 0.8)
     assert len(want) >= 250
     assert list(zip(i.tolist(), j.tolist())) == want
+
+
+def _blobs(n: int = 1024, step: int = 96, sigma: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """An (n, n) float image of Gaussian dots on a grey ground, and the dots' centres (N, 2) px."""
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
+    img = np.full((n, n), 0.2, np.float32)
+    centres = [(cx, cy) for cy in range(60, n - 40, step) for cx in range(60, n - 40, step)]
+    for cx, cy in centres:
+        img += 0.6 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * sigma ** 2))
+    return img, np.array(centres, float)
+
+
+def test_features_at_a_scale_that_does_not_divide_the_side():
+    """The pair check's default scale on a 1024² image is 3 (384 px at most: 341 px). Its features'
+    positions mapped back to full resolution keep the image's scale: a dot's feature is displaced by
+    the same amount (SIFT's own offset, common to both images of a pair) at the near and far sides
+    (within 0.3 px; a resize to 341 px of the whole 1024 px side puts them 0.8 px apart). A blank image
+    has no feature (that resize left rounding unevenness that the 8-bit stretch made into thousands)."""
+    assert int(np.ceil(1024 / PairParams().max_side)) == 3
+    img, centres = _blobs()
+    uv, _ = _features(img, 3, 2000)
+    d = np.linalg.norm(uv[None] - centres[:, None], axis=2)
+    dx = uv[d.argmin(1), 0] - centres[:, 0]
+    assert d.min(1).max() < 3.0                        # every dot found
+    near, far = np.median(dx[centres[:, 0] < 300]), np.median(dx[centres[:, 0] > 700])
+    assert abs(far - near) < 0.3, (near, far)
+    uv0, desc = _features(np.full((1024, 1024), 0.35, np.float32), 3, 2000)
+    assert len(uv0) == 0

@@ -9,6 +9,7 @@ rectified left frame ``rect`` has the left camera centre as origin, X along the 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -118,7 +119,7 @@ def rectify_points(rect: Rectification, cam: Camera, side: str, uv: np.ndarray) 
 
 
 def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform,
-                   max_growth: float = 1.3) -> Rectification:
+                   max_growth: float = 1.3, maps: bool = True) -> Rectification:
     """Rectify a stereo pair (Bouguet's rotations, our own common intrinsics).
 
     The rotations come from ``cv2.stereoRectify``; the focal length is the mean of the
@@ -134,6 +135,9 @@ def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform
         Relative orientation (``X_right = R X_left + t``, mm).
     max_growth : float
         Bound on the rectified size relative to the original.
+    maps : bool
+        Compute the ``cv2.remap`` maps (False: empty maps, the geometry alone, what
+        :func:`rectify_points` needs; :func:`with_maps` adds them later, the same arrays).
 
     Returns
     -------
@@ -157,11 +161,19 @@ def stereo_rectify(cam_left: Camera, cam_right: Camera, left_to_right: Transform
     h = int(min(np.ceil(f * (y1 - y0)) + 1, max_growth * height))
     cx = -f * x0 - max(0.0, (np.ceil(f * (x1 - x0)) + 1 - w) / 2)
     cy = -f * y0 - max(0.0, (np.ceil(f * (y1 - y0)) + 1 - h) / 2)
-    P = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
-    ml = cv2.initUndistortRectifyMap(cam_left.K, cam_left.dist, R1, P, (w, h), cv2.CV_32FC1)
-    mr = cv2.initUndistortRectifyMap(cam_right.K, cam_right.dist, R2, P, (w, h), cv2.CV_32FC1)
-    return Rectification((w, h), f, float(cx), float(cy), float(np.linalg.norm(left_to_right.t)),
-                         np.asarray(R1), np.asarray(R2), ml, mr)
+    empty = (np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32))
+    rect = Rectification((w, h), f, float(cx), float(cy), float(np.linalg.norm(left_to_right.t)),
+                         np.asarray(R1), np.asarray(R2), empty, empty)
+    return with_maps(rect, cam_left, cam_right) if maps else rect
+
+
+def with_maps(rect: Rectification, cam_left: Camera, cam_right: Camera) -> Rectification:
+    """``rect`` (of :func:`stereo_rectify`, full size) with its ``cv2.remap`` maps for the two cameras."""
+    w, h = rect.size
+    P = np.array([[rect.f_px, 0, rect.cx], [0, rect.f_px, rect.cy], [0, 0, 1.0]])
+    ml = cv2.initUndistortRectifyMap(cam_left.K, cam_left.dist, rect.R_left, P, (w, h), cv2.CV_32FC1)
+    mr = cv2.initUndistortRectifyMap(cam_right.K, cam_right.dist, rect.R_right, P, (w, h), cv2.CV_32FC1)
+    return dataclasses.replace(rect, maps_left=ml, maps_right=mr)
 
 
 def rectify_image(img: np.ndarray, maps: tuple[np.ndarray, np.ndarray]) -> np.ndarray:

@@ -46,8 +46,8 @@ def _timed(fn) -> tuple[float, float]:
 
 
 PARTS: dict[str, tuple[str, ...]] = {
-    "rectify, tone curve, 8-bit": ("stereo_rectify", "rectify_image", "rectified_coverage", "tone_curve",
-                                   "to_uint8_image"),
+    "rectify, tone curve, 8-bit": ("stereo_rectify", "with_maps", "rectify_image", "rectified_coverage",
+                                   "tone_curve", "to_uint8_image"),
     "range pass (1/4)": ("scene_disparity_bands",),
     "pair check": ("check_survey_pair",),
     "SGBM left pass (bands)": ("left_disparity",),

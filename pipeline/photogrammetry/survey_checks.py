@@ -54,10 +54,11 @@ class PairParams:
     ----------
     max_side : int
         The pair is downscaled (area average, integer factor) to at most this many px a side (SIFT
-        doubles its input first: at 384 px it works on a pyramid base of at most 768²; 1024 px cost 3
-        times as much CPU as 512 px on the 2048² bench pair, with the same verdicts: BENCHMARKS.md,
-        session 9; 384 px (341 px on the 1024² and 2048² bench pairs) half of 512 px's, every bad
-        pair of the mislabeled sweep refused as at 512 px: session 13).
+        doubles its input first: at 512 px it works on a 1024² pyramid base; 1024 px cost 3 times
+        as much CPU on the 2048² bench pair, with the same verdicts: BENCHMARKS.md, session 9). 384 px
+        halves its CPU (0.1–0.17 s) and refuses every bad pair of the mislabeled sweep too, but another
+        session's pair then by the rows and yaw checks alone (its match fraction and the reversed
+        test pass at 384 px), noise without the match fraction (session 13): kept at 512 for the margin.
     n_features : int
         SIFT features per image (the mutual test's distance matrix is ``n_features``²).
     ratio : float
@@ -92,7 +93,7 @@ class PairParams:
         ``rig_covariance``, deg.
     """
 
-    max_side: int = 384
+    max_side: int = 512
     n_features: int = 2000
     ratio: float = 0.8
     feature_sigma_px: float = 0.3

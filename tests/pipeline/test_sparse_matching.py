@@ -40,12 +40,12 @@ def _blobs(n: int = 1024, step: int = 96, sigma: float = 4.0) -> tuple[np.ndarra
 
 
 def test_features_at_a_scale_that_does_not_divide_the_side():
-    """The pair check's default scale on a 1024² image is 3 (384 px at most: 341 px). Its features'
+    """A scale of 3 (the pair check's on a 1536² image, 512 px at most; on 1024² at 384 px). Its features'
     positions mapped back to full resolution keep the image's scale: a dot's feature is displaced by
     the same amount (SIFT's own offset, common to both images of a pair) at the near and far sides
     (within 0.3 px; a resize to 341 px of the whole 1024 px side puts them 0.8 px apart). A blank image
     has no feature (that resize left rounding unevenness that the 8-bit stretch made into thousands)."""
-    assert int(np.ceil(1024 / PairParams().max_side)) == 3
+    assert int(np.ceil(1536 / PairParams().max_side)) == 3
     img, centres = _blobs()
     uv, _ = _features(img, 3, 2000)
     d = np.linalg.norm(uv[None] - centres[:, None], axis=2)

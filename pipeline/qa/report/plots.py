@@ -24,9 +24,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.backends.backend_svg import FigureCanvasSVG
 from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection
 from matplotlib.colors import ListedColormap, Normalize
 from matplotlib.figure import Figure
-from matplotlib.patches import ConnectionPatch, Ellipse, Rectangle, Wedge
+from matplotlib.patches import Ellipse, Rectangle, Wedge
 
 from pipeline.common.images import full_scale
 
@@ -181,10 +182,18 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         ``max_vectors`` are averaged per cell of a ``bins``-wide grid, so systematic patterns show.
     size : (width, height) px
         Image size (the axis limits).
+
+    The panels share their size, limits and labels: their frame is drawn once and stamped on
+    each (:func:`axes_frame`, as the DEM maps'); the layout is in whole pixels.
     """
     n = max(1, len(panels))
-    fig = _fig(fig_w, h=fig_w / n * size[1] / size[0] + 1.1, left=0.7, right=0.1, bottom=0.5,
-               top=0.8 if title else 0.5, ncol=n, wgap=0.75)
+    px = lambda inch: int(round(inch * DPI))       # noqa: E731
+    left, right, bottom, top, gap = px(0.7), px(0.1), px(0.5), px(0.8 if title else 0.5), px(0.75)
+    W = px(fig_w)
+    pw = (W - left - right - (n - 1) * gap) // n
+    ph = int(round(pw * size[1] / size[0]))
+    H = top + ph + bottom
+    fig = Figure(figsize=(W / DPI, H / DPI), dpi=DPI)
     shown: dict[str, tuple[np.ndarray, np.ndarray, str]] = {}
     for name, (xy, dxy) in panels.items():
         if len(xy) > max_vectors:
@@ -196,15 +205,17 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
     ref = float(np.percentile(allnorm, 95)) if allnorm.size else 1.0
     ref = ref if ref > 0 else 1.0
     scale = 0.08 * size[0] / ref        # the 95th percentile vector is drawn 8 % of the image wide
+    corners = []
     for k, (name, (xy, dxy, how)) in enumerate(shown.items()):
-        ax = fig.add_subplot(1, n, k + 1)
+        x0 = left + k * (pw + gap)
+        corners.append(x0)
+        ax = fig.add_axes((x0 / W, bottom / H, pw / W, ph / H))
         ax.quiver(xy[:, 0], xy[:, 1], dxy[:, 0] * scale, dxy[:, 1] * scale, np.linalg.norm(dxy, axis=1),
                   angles="xy", scale_units="xy", scale=1, cmap="viridis", width=0.004)
         ax.set_xlim(0, size[0])
         ax.set_ylim(size[1], 0)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x, px")
-        ax.set_ylabel("y, px")
+        ax.set_xticks([])
+        ax.set_yticks([])
         ax.set_title(f"{name}: vectors ×{scale:.0f}" + (f"\n{how.strip()}" if how else ""), fontsize=10,
                      y=1.0)  # fits a panel; y given: no tick boxes measured to place it
         ax.add_patch(Rectangle((0, 0), size[0], size[1], fill=False, lw=0.8, color="0.5"))
@@ -213,7 +224,15 @@ def vector_field(panels: dict[str, tuple[np.ndarray, np.ndarray]], size: tuple[i
         ax.text(0.05 * size[0], 0.92 * size[1], f"{ref:.2f} px", color="crimson", fontsize=8)
     if title:
         fig.suptitle(title)
-    return figure_uri(fig)
+    pad = px(0.12)
+    frame = axes_frame((left + pw + pad, pad + ph + bottom), (left, pad, pw, ph), (0, size[0]), (size[1], 0),
+                       "x, px", "y, px", fontsize=10, labelsize=10)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
+    for x0 in corners:
+        stamp(bgr, frame, (x0 - left, top - pad))
+    return _encode(bgr)
 
 
 # --------------------------------------------------------------------------- working area
@@ -318,7 +337,7 @@ def hillshade(dem: np.ndarray, cell_mm: float, azimuth_deg: float = 315.0, altit
 def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, float, float],
                  ctl_box: tuple[float, float, float, float], origin_ref: tuple[float, float],
                  origin_ctl: tuple[float, float], matches: np.ndarray | None, shift_px: np.ndarray | None,
-                 quality: int = 80, surfaces: list[str] | None = None) -> str:
+                 quality: int = 80, surfaces: list[str] | None = None, fig_w: float = 5.9) -> str:
     """Reference and control crops side by side, matched features joined, the image shift drawn.
 
     Parameters
@@ -331,7 +350,8 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
     surfaces : per match, the surface it was taken on (``top face``, ``own height``, ``mark``;
         lazma.json ``matched_points.surface``), drawn in its own colour; None: all cyan
     """
-    fig = _fig(FIG_WIDTH_IN, FIG_WIDTH_IN / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.6,
+    # 5.9 in (566 px): the page shows it beside the offset figure, in half its width
+    fig = _fig(fig_w, (fig_w - 1.45) / 2 * max(ref.shape[0] / ref.shape[1], ctl.shape[0] / ctl.shape[1]) + 0.8,
                left=0.65, right=0.1, bottom=0.5, top=0.3, ncol=2, wgap=0.7)
     axes = [fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)]
     for ax, img, org, box, name in ((axes[0], ref, origin_ref, ref_box, "reference"),
@@ -358,10 +378,15 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
         if surfaces is not None:
             axes[0].legend(loc="lower left", fontsize=7, framealpha=0.6)
         step = max(1, len(m) // 40)
-        for row in m[::step]:
-            fig.add_artist(ConnectionPatch(xyA=(row[0], row[1]), coordsA=axes[0].transData,
-                                           xyB=(row[2], row[3]), coordsB=axes[1].transData,
-                                           color="cyan", lw=0.5, alpha=0.6))
+        # one line collection in figure coordinates (the axes' boxes fixed first: imshow's equal
+        # aspect) instead of one ConnectionPatch per line
+        for ax in axes:
+            ax.apply_aspect()
+        to_fig = fig.transFigure.inverted()
+        a_ = to_fig.transform(axes[0].transData.transform(m[::step, 0:2]))
+        b_ = to_fig.transform(axes[1].transData.transform(m[::step, 2:4]))
+        fig.add_artist(LineCollection(list(np.stack([a_, b_], axis=1)), transform=fig.transFigure, colors="cyan",
+                                      linewidths=0.5, alpha=0.6))
     if shift_px is not None:
         cx, cy = (ref_box[0] + ref_box[2]) / 2, (ref_box[1] + ref_box[3]) / 2
         axes[1].plot(cx, cy, "o", mfc="none", color="yellow", ms=8)
@@ -537,6 +562,55 @@ def ortho_circles_cv(ortho: np.ndarray | None, shape: tuple[int, int], extent: t
     return image_uri(out, 10_000, quality)
 
 
+def axes_frame(size_px: tuple[int, int], box_px: tuple[int, int, int, int], xlim: tuple[float, float],
+               ylim: tuple[float, float], xlabel: str, ylabel: str, fontsize: float = 8,
+               labelsize: float = 7) -> np.ndarray:
+    """The frame of one axes drawn by matplotlib alone, as BGR pixels on white: spines, ticks, tick
+    labels and axis labels of an axes at ``box_px`` = (x0, y0 from the top, width, height) px in a
+    ``size_px`` = (width, height) px canvas, nothing inside it. Panels that share their limits,
+    size and labels (the DEM maps) get their frame from one drawing (:func:`stamp`) instead of
+    matplotlib creating and laying out the same ticks once per panel (BENCHMARKS.md, issue 22)."""
+    w, h = size_px
+    x0, y0, bw, bh = box_px
+    fig = Figure(figsize=(w / DPI, h / DPI), dpi=DPI)
+    ax = fig.add_axes((x0 / w, 1 - (y0 + bh) / h, bw / w, bh / h))
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_xlabel(xlabel, fontsize=fontsize)
+    ax.set_ylabel(ylabel, fontsize=fontsize)
+    ax.tick_params(labelsize=labelsize)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
+
+
+def stamp(bgr: np.ndarray, frame: np.ndarray, at: tuple[int, int]) -> None:
+    """Draw ``frame`` (dark on white, :func:`axes_frame`) into ``bgr`` in place with its top-left
+    corner at ``at`` = (x, y) px: the darker of the two pixels wins, so what is already there
+    (a colour bar, a title) stays; clipped at the edges."""
+    x, y = at
+    H, W = bgr.shape[:2]
+    fh, fw = frame.shape[:2]
+    a0, b0 = max(0, -x), max(0, -y)
+    a1, b1 = min(fw, W - x), min(fh, H - y)
+    if a1 <= a0 or b1 <= b0:
+        return
+    dst = bgr[y + b0:y + b1, x + a0:x + a1]
+    np.minimum(dst, frame[b0:b1, a0:a1], out=dst)
+
+
+def _encode(bgr: np.ndarray, photo: bool = False, quality: int = 80) -> str:
+    if photo:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        mime = "image/jpeg"
+    else:
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+        mime = "image/png"
+    if not ok:
+        raise ValueError("figure encoding failed")
+    return data_uri(buf.tobytes(), mime)
+
+
 def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
              fig_w: float = FIG_WIDTH_IN) -> str:
     """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, kwargs)``:
@@ -544,15 +618,33 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
     0, 1, …, ``ticks`` their names), ``vmin``, ``vmax``, ``cbar`` (the colour bar's label; absent:
     no colour bar) and optionally ``contour`` = (level, label): a red line at that value. Axes in
     OSKM mm, row 0 = smallest Y at the bottom; unknown cells grey. Each map is colour-mapped
-    (matplotlib's map and norm) and reduced to its display size before ``imshow``."""
+    (matplotlib's map and norm) and reduced to its display size before ``imshow``.
+
+    Every panel has the same size, limits and axis labels, so matplotlib draws their frame (ticks,
+    tick labels, axis labels) once (:func:`axes_frame`) and it is stamped on each panel; the maps'
+    axes are drawn without ticks. The layout is in whole pixels (the stamp lands exactly)."""
     n = len(panels)
     ncol = 2 if n > 1 else 1
     nrow = (n + 1) // 2
-    w = extent[1] - extent[0]
-    h = extent[3] - extent[2]
-    fig = _fig(fig_w, nrow * (fig_w / ncol) * 0.8 * h / max(w, 1e-9) + 0.5 * nrow, left=0.6, right=0.15,
-               bottom=0.45, top=0.3, ncol=ncol, nrow=nrow, wgap=1.45, hgap=0.6)
+    w = max(extent[1] - extent[0], 1e-9)
+    h = max(extent[3] - extent[2], 1e-9)
+    px = lambda inch: int(round(inch * DPI))       # noqa: E731
+    left, gap, cbw, cbr, bottom, top, right = px(0.62), px(0.1), px(0.13), px(0.8), px(0.45), px(0.3), px(0.1)
+    col_w = (px(fig_w) - right) // ncol
+    mw = col_w - left - gap - cbw - cbr
+    mh = int(round(mw * h / w))
+    if mh > px(4.0):                      # a tall grid: the panel's height bounds it
+        mh = px(4.0)
+        mw = int(round(mh * w / h))
+    row_h = top + mh + bottom
+    W, H = px(fig_w), nrow * row_h + px(0.05)
+    fig = Figure(figsize=(W / DPI, H / DPI), dpi=DPI)
+    boxes = []
     for k, (title, arr, kw) in enumerate(panels):
+        r, c = divmod(k, ncol)
+        x0, y0 = c * col_w + left, r * row_h + top          # the map's top-left corner, px from the top
+        boxes.append((x0, y0))
+        ax = fig.add_axes((x0 / W, 1 - (y0 + mh) / H, mw / W, mh / H))
         label = kw.get("cbar")
         ticks = kw.get("ticks")
         contour = kw.get("contour")
@@ -561,9 +653,9 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
         masked = np.ma.masked_invalid(arr)
         norm = Normalize(kw.get("vmin"), kw.get("vmax"))
         norm.autoscale_None(masked)
-        ax = fig.add_subplot(nrow, ncol, k + 1)
-        if label is not None:     # first: the colour bar takes its room from the map's axes
-            cb = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, shrink=0.9)
+        if label is not None:
+            cax = fig.add_axes(((x0 + mw + gap) / W, 1 - (y0 + mh) / H, cbw / W, mh / H))
+            cb = fig.colorbar(ScalarMappable(norm, cmap), cax=cax)
             cb.set_label(label, fontsize=8)
             cb.ax.tick_params(labelsize=7)
             if ticks is not None:
@@ -571,15 +663,24 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
                 cb.ax.set_yticklabels(ticks, fontsize=7)
         rgba = cmap.with_extremes(bad="#e8e8e8")(norm(masked), bytes=True)
         ax.imshow(display_size(rgba, ax, nearest=colors is not None), origin="lower", extent=extent,
-                  interpolation="nearest")
+                  interpolation="nearest", aspect="auto")
         if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
             rows, cols = arr.shape
             xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
             ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
             cs = ax.contour(xs, ys, masked, levels=[contour[0]], colors="red", linewidths=1.2)
             ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+        ax.set_xticks([])
+        ax.set_yticks([])
         ax.set_title(title, fontsize=10, y=1.0)
-        ax.set_xlabel("X_OSKM, mm", fontsize=8)
-        ax.set_ylabel("Y_OSKM, mm", fontsize=8)
-        ax.tick_params(labelsize=7)
-    return figure_uri(fig)
+    fw, fh = left + mw + px(0.15), px(0.1) + mh + bottom          # the frame: room for its overhanging labels
+    frame = axes_frame((fw, fh), (left, px(0.1), mw, mh), (extent[0], extent[1]), (extent[2], extent[3]),
+                       "X_OSKM, mm", "Y_OSKM, mm")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
+    for x0, y0 in boxes:
+        stamp(bgr, frame, (x0 - left, y0 - px(0.1)))
+    return _encode(bgr)

@@ -15,6 +15,7 @@ stage wrote. :func:`write_report` is the entry point (``stages/render_report.py`
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -41,8 +42,12 @@ __all__ = ["ReportOptions", "render_report", "write_report", "jinja_env", "REPOR
 
 
 def builders() -> dict[str, Callable[[Ctx], Section]]:
-    """The stage sections' builders by name, in :data:`SECTION_NAMES`' order."""
+    """The stage sections' builders by name, in :data:`SECTION_NAMES`' order. The page's template
+    is compiled here too (once per process: :func:`jinja_env` keeps it), so that the engine, which
+    imports the stage module ahead in its idle time, compiles it then."""
     from pipeline.qa.report.sections import BUILDERS
+
+    jinja_env().get_template("report.html.j2")
 
     by_name = {fn.__name__: fn for fn in BUILDERS}
     return {n: by_name[n] for n in SECTION_NAMES}
@@ -100,8 +105,10 @@ def build_sections(ctx: Ctx, threads: int | None = None) -> list[Section]:
     return [first] + rest
 
 
+@functools.cache
 def jinja_env():
-    """The report templates (``reports/``), autoescape on."""
+    """The report templates (``reports/``), autoescape on; one environment per process, which keeps
+    the compiled templates (it recompiles one whose file changed)."""
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(REPORTS_DIR)), autoescape=True,

@@ -10,6 +10,7 @@ import json
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -114,9 +115,19 @@ def details(title: str, blocks: Sequence[Block]) -> Block:
     return {"kind": "details", "title": title, "blocks": [b for b in blocks if b]}
 
 
-def raw_json(title: str, obj: Any, limit: int = 200_000) -> Block:
-    """The raw JSON of an artifact, folded; long matrices are cut."""
-    text = json.dumps(obj, indent=1, default=str)
+def raw_json(title: str, obj: Any, limit: int = 200_000, path: Any = None) -> Block:
+    """The raw JSON of an artifact, folded; long matrices are cut. With ``path`` (the file the
+    artifact was read from) the file's own text is shown, as written (the pipeline writes
+    ``json.dumps(…, indent=1)``: the same text as ``obj``'s dump, without dumping it again);
+    ``obj`` when the file cannot be read."""
+    text = None
+    if path is not None:
+        try:
+            text = Path(path).read_text(encoding="utf-8").rstrip("\n")
+        except (OSError, UnicodeDecodeError):
+            text = None
+    if text is None:
+        text = json.dumps(obj() if callable(obj) else obj, indent=1, default=str)
     if len(text) > limit:
         text = text[:limit] + f"\n… ({len(text) - limit} more characters in the file)"
     return details(title, [pre("", text)])

@@ -107,7 +107,9 @@ def section_dem(ctx: Ctx) -> Section:
                 rows.append([name, st.n, st.mean, st.rms, st.p50_abs, st.p95_abs, st.max_abs])
         folded.append(table("Dense DEM vs the manual picks (mm)", ["comparison", "n", "mean", "RMS", "median |d|",
                                                                    "95 % |d|", "max |d|"], rows))
-        folded.append(raw_json("dem/compare.json", comp.model_dump(exclude_unset=True)))
-    folded.append(raw_json("dem/dem.json", meta.model_dump(exclude_unset=True)))
+        folded.append(raw_json("dem/compare.json", lambda: comp.model_dump(exclude_unset=True),
+                               path=ctx.src.path("dem_compare")))
+    folded.append(raw_json("dem/dem.json", lambda: meta.model_dump(exclude_unset=True),
+                               path=ctx.src.path("dem_meta")))
     sec.blocks.append(details("Grid, flag counts, comparison with the manual DEM, raw JSON", folded))
     return sec

@@ -82,6 +82,7 @@ def section_detection(ctx: Ctx) -> Section:
                                 [[rel, r.kind or "", fmt({k: v for k, v in r.model_dump(exclude_none=True).items()
                                                           if k not in ("kind", "reason")}), r.reason]
                                  for rel, r in refused[:500]]))
-        folded.append(raw_json("detections.json", det.model_dump(exclude_unset=True)))
+        folded.append(raw_json("detections.json", lambda: det.model_dump(exclude_unset=True),
+                               path=ctx.src.path("detections")))
         sec.blocks.append(details("Counts per image, refused detections, raw detections.json", folded))
     return sec

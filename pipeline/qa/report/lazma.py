@@ -83,7 +83,8 @@ def section_lazma(ctx: Ctx) -> Section:
         fc = lz.final_command
         folded = [table("Commands", ["", "az, deg", "r, mm", "h, mm"],
                         [["control", cc.az_deg, cc.r_mm, cc.h_mm], ["final", fc.az_deg, fc.r_mm, fc.h_mm]]),
-                  raw_json("lazma.json", lz.model_dump(exclude_unset=True))]
+                  raw_json("lazma.json", lambda: lz.model_dump(exclude_unset=True),
+                               path=ctx.src.path("lazma"))]
         sec.blocks.append(_sigma_table(lz))
         sec.blocks.append(details("Commands, raw lazma.json", folded))
     return sec

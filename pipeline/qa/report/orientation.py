@@ -126,7 +126,8 @@ def section_orientation(ctx: Ctx) -> Section:
                                 [[f"{s}.{k}", getattr(getattr(o.cameras, s), k),
                                   (cross.get("cameras") or {}).get(s, {}).get(k)]
                                  for s in ("left", "right") for k in ("fx", "fy", "cx", "cy")]))
-        folded.append(raw_json("orientation.json", o.model_dump(exclude_unset=True)))
+        folded.append(raw_json("orientation.json", lambda: o.model_dump(exclude_unset=True),
+                               path=ctx.src.path("orientation")))
         sec.blocks.append(details("Parameters with σ, correlations, per-image RMS, OpenCV cross-check, raw JSON",
                                   folded))
     return sec

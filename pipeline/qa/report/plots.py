@@ -611,18 +611,47 @@ def _encode(bgr: np.ndarray, photo: bool = False, quality: int = 80) -> str:
     return data_uri(buf.tobytes(), mime)
 
 
+def map_pixels(rgba: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
+    """A colour-mapped grid (RGBA bytes, row 0 = smallest Y) as the BGR pixels of a ``size`` =
+    (width, height) px panel, +Y up: flipped, then reduced by area (``nearest``: categories) or
+    enlarged by nearest neighbour, as ``imshow(..., interpolation="nearest")`` shows it."""
+    img = cv2.cvtColor(np.ascontiguousarray(rgba[::-1]), cv2.COLOR_RGBA2BGR)
+    w, h = size
+    shrink = w < img.shape[1] or h < img.shape[0]
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink and not nearest else cv2.INTER_NEAREST)
+
+
+def contour_px(arr: np.ndarray, level: float, size: tuple[int, int]) -> list[np.ndarray]:
+    """The lines where ``arr`` (row 0 = smallest Y, cell centres) crosses ``level``, by contourpy
+    (matplotlib's contouring; unknown cells cut the lines), in the pixels of a ``size`` panel
+    (+Y up): one (N, 2) float array per line."""
+    import contourpy
+
+    rows, cols = arr.shape
+    z = np.ma.masked_invalid(arr)
+    gen = contourpy.contour_generator(np.arange(cols, dtype=float), np.arange(rows, dtype=float), z)
+    w, h = size
+    out = []
+    for line in gen.lines(level):
+        xy = np.asarray(line, float)
+        if len(xy) >= 2:
+            out.append(np.stack([(xy[:, 0] + 0.5) * w / cols, h - (xy[:, 1] + 0.5) * h / rows], axis=1))
+    return out
+
+
 def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, float, float, float],
              fig_w: float = FIG_WIDTH_IN) -> str:
     """Several maps on the DEM grid in one figure (2 per row), each ``(title, array, kwargs)``:
     ``cmap`` (a matplotlib colour map's name) or ``colors`` (a listed map: one colour per level
     0, 1, …, ``ticks`` their names), ``vmin``, ``vmax``, ``cbar`` (the colour bar's label; absent:
-    no colour bar) and optionally ``contour`` = (level, label): a red line at that value. Axes in
-    OSKM mm, row 0 = smallest Y at the bottom; unknown cells grey. Each map is colour-mapped
-    (matplotlib's map and norm) and reduced to its display size before ``imshow``.
+    no colour bar) and optionally ``contour`` = (level, label): a red line at that value, labelled.
+    Axes in OSKM mm, row 0 = smallest Y at the bottom; unknown cells grey.
 
-    Every panel has the same size, limits and axis labels, so matplotlib draws their frame (ticks,
-    tick labels, axis labels) once (:func:`axes_frame`) and it is stamped on each panel; the maps'
-    axes are drawn without ticks. The layout is in whole pixels (the stamp lands exactly)."""
+    Every panel has the same size, limits and axis labels: matplotlib draws the colour bars, the
+    titles and one panel's frame (ticks, tick labels, axis labels: :func:`axes_frame`); each map
+    is colour-mapped by matplotlib's map and norm and put in its panel as pixels (:func:`map_pixels`,
+    ``figimage``: no resampling; its contour by contourpy, drawn by OpenCV), the frame stamped on it.
+    The layout is in whole pixels, so the pixels land where the frame says."""
     n = len(panels)
     ncol = 2 if n > 1 else 1
     nrow = (n + 1) // 2
@@ -639,12 +668,10 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
     row_h = top + mh + bottom
     W, H = px(fig_w), nrow * row_h + px(0.05)
     fig = Figure(figsize=(W / DPI, H / DPI), dpi=DPI)
-    boxes = []
+    corners = []
     for k, (title, arr, kw) in enumerate(panels):
         r, c = divmod(k, ncol)
         x0, y0 = c * col_w + left, r * row_h + top          # the map's top-left corner, px from the top
-        boxes.append((x0, y0))
-        ax = fig.add_axes((x0 / W, 1 - (y0 + mh) / H, mw / W, mh / H))
         label = kw.get("cbar")
         ticks = kw.get("ticks")
         contour = kw.get("contour")
@@ -661,26 +688,27 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
             if ticks is not None:
                 cb.set_ticks(range(len(ticks)))
                 cb.ax.set_yticklabels(ticks, fontsize=7)
-        rgba = cmap.with_extremes(bad="#e8e8e8")(norm(masked), bytes=True)
-        ax.imshow(display_size(rgba, ax, nearest=colors is not None), origin="lower", extent=extent,
-                  interpolation="nearest", aspect="auto")
+        pix = map_pixels(cmap.with_extremes(bad="#e8e8e8")(norm(masked), bytes=True), (mw, mh),
+                         nearest=colors is not None)
         if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
-            rows, cols = arr.shape
-            xs = extent[0] + (np.arange(cols) + 0.5) * (extent[1] - extent[0]) / cols
-            ys = extent[2] + (np.arange(rows) + 0.5) * (extent[3] - extent[2]) / rows
-            cs = ax.contour(xs, ys, masked, levels=[contour[0]], colors="red", linewidths=1.2)
-            ax.clabel(cs, fmt={contour[0]: contour[1]}, fontsize=7)
-        ax.set_xlim(extent[0], extent[1])
-        ax.set_ylim(extent[2], extent[3])
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_title(title, fontsize=10, y=1.0)
+            lines = contour_px(arr, contour[0], (mw, mh))
+            cv2.polylines(pix, [np.round(ln * 16).astype(np.int32) for ln in lines], False, (0, 0, 255), 2,
+                          cv2.LINE_AA, shift=4)
+            if lines:                     # the level's label at the middle of its longest line
+                longest = max(lines, key=lambda ln: float(np.sum(np.hypot(*np.diff(ln, axis=0).T))))
+                lx, ly = longest[len(longest) // 2]
+                fig.text((x0 + lx) / W, 1 - (y0 + ly) / H, contour[1], fontsize=7, color="red", ha="center",
+                         va="center", bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
+        fig.figimage(cv2.cvtColor(pix, cv2.COLOR_BGR2RGB), xo=x0, yo=H - y0 - mh, origin="upper")   # 1:1 px
+        corners.append((x0, y0))
+        fig.text((x0 + mw / 2) / W, 1 - (y0 - 6 * DPI / 72) / H, title, fontsize=10, ha="center",
+                 va="baseline")       # where matplotlib puts an axes title (6 pt above the axes)
     fw, fh = left + mw + px(0.15), px(0.1) + mh + bottom          # the frame: room for its overhanging labels
     frame = axes_frame((fw, fh), (left, px(0.1), mw, mh), (extent[0], extent[1]), (extent[2], extent[3]),
                        "X_OSKM, mm", "Y_OSKM, mm")
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
-    for x0, y0 in boxes:
+    for x0, y0 in corners:
         stamp(bgr, frame, (x0 - left, y0 - px(0.1)))
     return _encode(bgr)

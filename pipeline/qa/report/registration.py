@@ -68,6 +68,7 @@ def section_registration(ctx: Ctx) -> Section:
                 folded.append(heatmap("Correlation of the estimated registration parameters", *rp.correlation_cells(
                     [cov.names[i] for i in est], C[np.ix_(est, est)]),
                     note="Only estimated (non-fixed) parameters; |r| near 1: two parameters are not separable."))
-        folded.append(raw_json("registration.json", reg.model_dump(exclude_unset=True)))
+        folded.append(raw_json("registration.json", lambda: reg.model_dump(exclude_unset=True),
+                               path=ctx.src.path("registration")))
         sec.blocks.append(details("Per-pose table, parameters with σ, correlations, raw JSON", folded))
     return sec

@@ -92,5 +92,6 @@ def section_targets(ctx: Ctx) -> Section:
         sec.blocks.append(ex)
     else:
         sec.blocks.append(no_figure("Target explorer", "it needs dem/dem.tif, dem/dem.json and targets.json"))
-    sec.blocks.append(details("Raw targets.json", [raw_json("targets.json", tg.model_dump(exclude_unset=True))]))
+    sec.blocks.append(details("Raw targets.json", [raw_json("targets.json", lambda: tg.model_dump(exclude_unset=True),
+                               path=ctx.src.path("targets"))]))
     return sec

@@ -91,3 +91,126 @@ def test_a_thumbnail_s_jpeg_is_decoded_at_the_least_size_that_holds_it(tmp_path)
     assert a.shape == b.shape and np.abs(a - b).mean() < 3.0
     (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8 not a jpeg")
     assert decode_image(tmp_path / "bad.jpg", 240) == (None, "bad.jpg: cannot decode image")
+
+
+def _ticked_and_stamped(box: tuple[int, int, int, int], size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The same axes drawn twice: with matplotlib's ticks, and tickless with :func:`rp.axes_frame`
+    stamped on it (BGR pixels)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    w, h = size
+    x0, y0, bw, bh = box
+    out = []
+    for ticks in (True, False):
+        fig = Figure(figsize=(w / rp.DPI, h / rp.DPI), dpi=rp.DPI)
+        ax = fig.add_axes((x0 / w, 1 - (y0 + bh) / h, bw / w, bh / h))
+        ax.set_xlim(-700, 400)
+        ax.set_ylim(300, 1200)
+        if ticks:
+            ax.set_xlabel("X_OSKM, mm", fontsize=8)
+            ax.set_ylabel("Y_OSKM, mm", fontsize=8)
+            ax.tick_params(labelsize=7)
+        else:
+            ax.set_xticks([])
+            ax.set_yticks([])
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
+        if not ticks:
+            rp.stamp(bgr, rp.axes_frame((x0 + bw + 20, 12 + bh + 50), (x0, 12, bw, bh), (-700, 400), (300, 1200),
+                                        "X_OSKM, mm", "Y_OSKM, mm"), (0, y0 - 12))
+        out.append(bgr)
+    return out[0], out[1]
+
+
+def test_a_stamped_frame_is_the_frame_matplotlib_draws():
+    """A tickless axes with its frame stamped (axes_frame: drawn once, shared by panels) looks like
+    the axes drawn with its own ticks, tick labels and axis labels: the same pixels but a few
+    (antialiased edges), and the ticks' dark pixels all there."""
+    ticked, stamped = _ticked_and_stamped((60, 30, 280, 230), (400, 330))
+    diff = np.abs(ticked.astype(int) - stamped.astype(int)).max(axis=2)
+    assert (diff > 40).mean() < 0.002, (diff > 40).mean()
+    dark_t, dark_s = ticked.min(axis=2) < 128, stamped.min(axis=2) < 128
+    assert dark_t.sum() > 800                      # tick labels and axis labels are drawn at all
+    assert (dark_t & dark_s).sum() > 0.97 * dark_t.sum()
+
+
+def _largest_component(mask: np.ndarray) -> tuple[int, int, int, int, int]:
+    """(x, y, w, h, area) of the largest connected region of a mask."""
+    n, _, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8))
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return tuple(int(v) for v in stats[k])     # type: ignore[return-value]
+
+
+def test_dem_maps_each_panel_keeps_its_frame_title_and_colour_bar():
+    """Three maps (two with a colour bar): each map fills its panel (the map's colour over its
+    whole box), has tick labels left of it and below it, and a colour bar right of it when it
+    asks for one (the colour map's other end there), none when not; the unknown cells grey."""
+    a = np.zeros((90, 110))
+    b = np.ones((90, 110))
+    c = np.ones((90, 110))
+    c[:, 100:] = np.nan
+    panels = [("zero", a, {"cmap": "viridis", "vmin": 0.0, "vmax": 1.0, "cbar": "a, mm"}),
+              ("one", b, {"cmap": "magma", "vmin": 0.0, "vmax": 1.0}),
+              ("grey edge", c, {"cmap": "cividis", "vmin": 0.0, "vmax": 1.0, "cbar": "c, mm"})]
+    img = _decode(rp.dem_maps(panels, (-700.0, 400.0, 300.0, 1200.0))).astype(int)
+    boxes = []
+    for cmap, v in (("viridis", 0.0), ("magma", 1.0), ("cividis", 1.0)):
+        rgb = np.round(np.array(matplotlib.colormaps[cmap](v)[:3]) * 255).astype(int)
+        boxes.append(_largest_component(np.abs(img - rgb).max(axis=2) <= 2))
+    for (x, y, w, h, area), (_, _, kw) in zip(boxes, panels):
+        assert w > 220 and h > 200 and area > 0.85 * w * h, (x, y, w, h, area)
+        dark = img.min(axis=2) < 100
+        assert dark[y:y + h, max(0, x - 45):x - 4].sum() > 150        # y tick labels and axis label
+        assert dark[y + h + 4:y + h + 40, x:x + w].sum() > 150        # x tick labels and axis label
+        full = boxes[0][2]                  # every panel is as wide as the first, wholly known, one
+        strip = img[y + 10:y + h - 10, x + full + 12:x + full + 20]      # a colour bar: its colours top to bottom
+        has_bar = bool(strip.std(axis=0).mean() > 20 and (strip.min(axis=2) < 230).mean() > 0.9)
+        assert has_bar == ("cbar" in kw), (kw, has_bar)
+    x, y, w, h, _ = boxes[2]
+    grey = np.abs(img[y:y + h, x + w:x + w + 30] - np.array([0xE8, 0xE8, 0xE8])).max(axis=2) <= 1
+    assert grey.sum() > 20 * h            # the unknown columns, right of the known part
+
+
+def test_contour_lines_are_where_the_field_crosses_the_level():
+    """contour_px: a cone's level line is a circle of the expected radius in the panel's pixels
+    (+Y up), within a pixel; unknown cells cut it."""
+    yy, xx = np.mgrid[0:100, 0:100]
+    cone = np.hypot(xx - 49.5, yy - 49.5)
+    lines = rp.contour_px(cone, 30.0, (200, 200))          # 2 px per cell
+    pts = np.concatenate(lines)
+    r = np.hypot(pts[:, 0] - 100, pts[:, 1] - 100)
+    assert len(lines) == 1 and np.abs(r - 60).max() < 1.0
+    cut = cone.copy()
+    cut[:, :50] = np.nan
+    half = np.concatenate(rp.contour_px(cut, 30.0, (200, 200)))
+    assert half[:, 0].min() > 95                         # nothing drawn over the unknown half
+
+
+def test_raw_json_shows_the_file_as_written(tmp_path):
+    """raw_json with the artifact's file shows its text; without one (or unreadable) the data dumped."""
+    from pipeline.qa.report.blocks import raw_json
+
+    f = tmp_path / "a.json"
+    f.write_text('{\n "format": "x",\n "v": 1.5\n}\n')
+    assert raw_json("a.json", {"v": 2}, path=f)["blocks"][0]["text"] == '{\n "format": "x",\n "v": 1.5\n}'
+    assert raw_json("a.json", lambda: {"v": 2}, path=tmp_path / "none.json")["blocks"][0]["text"] == \
+        '{\n "v": 2\n}'
+
+
+def test_lazma_crops_are_drawn_at_the_width_the_page_shows_them():
+    """The LAZMA crops' figure is 566 px wide (half the page column, beside the offset figure), its
+    match lines joining the two crops (cyan between the panels)."""
+    rng = np.random.default_rng(2)
+    ref = cv2.GaussianBlur(rng.integers(0, 255, (300, 400), dtype=np.uint8), (0, 0), 2)
+    m = np.array([[150.0 + 5 * k, 100.0 + 4 * k, 160.0 + 5 * k, 102.0 + 4 * k] for k in range(30)])
+    uri = rp.lazma_figure(ref, ref, (100, 80, 300, 220), (110, 82, 310, 222), (0, 0), (0, 0), m,
+                          np.array([10.0, 2.0]))
+    head, b64 = uri.split(",", 1)
+    assert head == "data:image/jpeg;base64"
+    img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR).astype(int)
+    assert img.shape[1] == 566
+    cyan = (img[:, :, 0] > 150) & (img[:, :, 1] > 150) & (img[:, :, 2] < 120)
+    mid = cyan[:, 262:300]                       # the gap between the two panels
+    assert mid.sum() > 30

@@ -14,7 +14,9 @@ figure is printed:
 * ``call_s``: the whole ``pipeline run --only`` call;
 * ``cpu_s``: this driver's CPU (every thread) during the call, plus the CPU of the report's
   worker processes (the fork server's reaped children, ``/proc/PID/stat`` cutime + cstime);
-* ``worker_cpu_s``: the workers' part of it.
+* ``worker_cpu_s``: the workers' part of it;
+* ``stage_cpu_s``: the CPU (every thread) of the stage's ``run`` alone, without the engine's work
+  around it in the call (its run record, input hashes, package versions).
 
 ``--profile DIR``: instead, one run per tree under cProfile: the stage's thread, and each section
 in the thread that draws it (a wrapper of ``pipeline.qa.report._build`` installed in the fork
@@ -69,6 +71,17 @@ CHILD = textwrap.dedent(r"""
                 secs[fn.__name__] = round(time.thread_time() - c0, 3)
 
         pipeline.qa.report._build = _timed
+    stage_cpu = [0.0]
+    _orig_run = stages.render_report.run
+
+    def _run_timed(ctx):
+        c0 = time.process_time()
+        try:
+            return _orig_run(ctx)
+        finally:
+            stage_cpu[0] = time.process_time() - c0
+
+    stages.render_report.run = _run_timed         # the stage's own CPU, without the engine's around it
     tick = os.sysconf("SC_CLK_TCK")
 
     def reaped() -> float:
@@ -89,7 +102,7 @@ CHILD = textwrap.dedent(r"""
         time.sleep(0.5)                  # the workers end (_stop joins them) and are reaped
         k1 = reaped()
         rec = json.load(open(os.path.join(session, "out", "run.json")))["stages"]["render_report"]
-        print(json.dumps({"exit": code, "stage_s": rec["seconds"], "call_s": t1 - t0,
+        print(json.dumps({"exit": code, "stage_s": rec["seconds"], "call_s": t1 - t0, "stage_cpu_s": stage_cpu[0],
                           "cpu_s": (c1 - c0) + (k1 - k0), "worker_cpu_s": k1 - k0, "sections": dict(secs)}),
               flush=True)
 """)
@@ -201,7 +214,9 @@ def main() -> None:
             p.wait()
         res = {}
         for name, rr in runs.items():
-            res[name] = {k: round(min(r[k] for r in rr), 3) for k in ("stage_s", "call_s", "cpu_s", "worker_cpu_s")}
+            res[name] = {k: round(min(r[k] for r in rr), 3) for k in ("stage_s", "call_s", "cpu_s", "worker_cpu_s",
+                                                                       "stage_cpu_s")}
+            res[name]["stage_cpu_s_each"] = [round(r["stage_cpu_s"], 3) for r in rr]
             res[name]["stage_s_each"] = [round(r["stage_s"], 3) for r in rr]
             res[name]["cpu_s_each"] = [round(r["cpu_s"], 3) for r in rr]
             res[name]["exit"] = max(r["exit"] for r in rr)

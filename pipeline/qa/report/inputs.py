@@ -80,9 +80,23 @@ class Sources:
         """The DEM grid (``dem.json``) the rasters of ``dem/`` are on, None when it is unreadable."""
         return self.artifact("dem_meta")
 
+    def _kept(self, key: str, read: Any) -> Any:
+        """``read()``, once per key (the DEM and target sections and the explorer read the same
+        rasters and images); arrays kept read-only, so that no section changes another's."""
+        if key not in self._cache:
+            out = read()
+            if isinstance(out, np.ndarray):
+                out.flags.writeable = False
+            self._cache[key] = out
+        return self._cache[key]
+
     def tif(self, name: str) -> np.ndarray | None:
         """A raster on the DEM grid in memory order (row 0 the smallest Y; :func:`read_dem_raster`),
-        or None when it, or the ``dem.json`` that says its row order, is absent or unreadable."""
+        or None when it, or the ``dem.json`` that says its row order, is absent or unreadable
+        (read once)."""
+        return self._kept(f"tif:{name}", lambda: self._tif(name))
+
+    def _tif(self, name: str) -> np.ndarray | None:
         p, grid = self.path(name), self._grid()
         if p is None or grid is None:
             return None
@@ -96,7 +110,10 @@ class Sources:
             return None
 
     def grid_image(self, name: str) -> np.ndarray | None:
-        """An image on the DEM grid (``ortho``) in memory order, like :meth:`tif`."""
+        """An image on the DEM grid (``ortho``) in memory order, like :meth:`tif` (read once)."""
+        return self._kept(f"grid_image:{name}", lambda: self._grid_image(name))
+
+    def _grid_image(self, name: str) -> np.ndarray | None:
         img, grid = self.image(self.path(name)), self._grid()
         if img is None or grid is None:
             return None

@@ -361,3 +361,20 @@ def test_bench_sized_report_under_15_mb(tmp_path):
 
 
 # The real bench_small report in Chromium: tests/qa/test_report_browser.py.
+
+
+def test_rasters_on_the_dem_grid_are_read_once_and_kept_read_only(full):
+    """The DEM section, the targets section and the explorer read the same rasters and the
+    orthoimage: Sources reads each once and hands out one read-only array."""
+    import numpy as np
+
+    from pipeline.qa.report.inputs import Sources
+
+    root = full[0].parents[2]
+    src = Sources(report_inputs(root))
+    dem = src.tif("dem")
+    assert dem is not None and src.tif("dem") is dem and not dem.flags.writeable
+    ortho = src.grid_image("ortho")
+    assert ortho is not None and src.grid_image("ortho") is ortho and not ortho.flags.writeable
+    with pytest.raises(ValueError):
+        dem[0, 0] = np.float32(1.0)

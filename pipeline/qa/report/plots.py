@@ -692,7 +692,7 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
                          nearest=colors is not None)
         if contour is not None and np.isfinite(arr).any() and np.nanmin(arr) < contour[0] < np.nanmax(arr):
             lines = contour_px(arr, contour[0], (mw, mh))
-            cv2.polylines(pix, [np.round(ln * 16).astype(np.int32) for ln in lines], False, (0, 0, 255), 2,
+            cv2.polylines(pix, [np.round(ln * 16).astype(np.int32) for ln in lines], False, (0, 0, 255), 1,
                           cv2.LINE_AA, shift=4)
             if lines:                     # the level's label at the middle of its longest line
                 longest = max(lines, key=lambda ln: float(np.sum(np.hypot(*np.diff(ln, axis=0).T))))

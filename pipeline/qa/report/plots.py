@@ -392,7 +392,8 @@ def lazma_figure(ref: np.ndarray, ctl: np.ndarray, ref_box: tuple[float, float, 
         axes[1].plot(cx, cy, "o", mfc="none", color="yellow", ms=8)
         axes[1].annotate("", xy=(cx + shift_px[0], cy + shift_px[1]), xytext=(cx, cy),
                          arrowprops={"arrowstyle": "->", "color": "red", "lw": 2})
-        axes[1].text(cx, cy, f"  shift ({shift_px[0]:.1f}, {shift_px[1]:.1f}) px", color="red", fontsize=8,
+        axes[1].text(0.03, 0.03, f"shift ({shift_px[0]:.1f}, {shift_px[1]:.1f}) px", color="red", fontsize=8,
+                     transform=axes[1].transAxes, ha="left", va="bottom",       # inside the panel, whatever the shift
                      bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
     return figure_uri(fig, photo=True, quality=quality)
 

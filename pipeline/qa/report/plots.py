@@ -698,6 +698,7 @@ def dem_maps(panels: list[tuple[str, np.ndarray, dict]], extent: tuple[float, fl
             if lines:                     # the level's label at the middle of its longest line
                 longest = max(lines, key=lambda ln: float(np.sum(np.hypot(*np.diff(ln, axis=0).T))))
                 lx, ly = longest[len(longest) // 2]
+                lx, ly = min(max(lx, 24.0), mw - 24.0), min(max(ly, 8.0), mh - 8.0)    # the label inside the panel
                 fig.text((x0 + lx) / W, 1 - (y0 + ly) / H, contour[1], fontsize=7, color="red", ha="center",
                          va="center", bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
         fig.figimage(cv2.cvtColor(pix, cv2.COLOR_BGR2RGB), xo=x0, yo=H - y0 - mh, origin="upper")   # 1:1 px

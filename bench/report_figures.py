@@ -40,7 +40,7 @@ CAPTURE = textwrap.dedent(r"""
     import pipeline.qa.report as R
     import pipeline.qa.report.plots as P
     R.builders()
-    for name in %r:
+    for name in NAMES_JSON:
         f = getattr(P, name)
         def g(*a, __f=f, __n=name, **k):
             with open(os.path.join(out, __n + ".pkl"), "wb") as fh:
@@ -49,7 +49,7 @@ CAPTURE = textwrap.dedent(r"""
         setattr(P, name, g)
     from pipeline.cli import main
     main(["run", session, "--only", "render_report", "--force"])
-""" % NAMES)
+""").replace("NAMES_JSON", json.dumps(NAMES))
 
 DRAW = textwrap.dedent(r"""
     import cProfile, json, os, pickle, pstats, sys, time
@@ -74,7 +74,7 @@ DRAW = textwrap.dedent(r"""
     FigureCanvasSVG.print_svg = timed(FigureCanvasSVG.print_svg, "draw")
     cv2.imencode = timed(cv2.imencode, "encode")
     P.data_uri = timed(P.data_uri, "encode")
-    names = [n for n in %r if os.path.exists(os.path.join(cap, n + ".pkl"))]
+    names = [n for n in NAMES_JSON if os.path.exists(os.path.join(cap, n + ".pkl"))]
     args = {}
     for n in names:
         with open(os.path.join(cap, n + ".pkl"), "rb") as fh:
@@ -118,7 +118,7 @@ DRAW = textwrap.dedent(r"""
                  + cum("matplotlib/contour.py", "clabel")}
         shares = {k: round(100 * v / whole, 1) for k, v in parts.items()}
     print(json.dumps({"figures": out, "profile_share_pct": shares}))
-""" % NAMES)
+""").replace("NAMES_JSON", json.dumps(NAMES))
 
 
 def main() -> None:
@@ -140,7 +140,7 @@ def main() -> None:
                                 "1" if a.profile else "0"], check=True, cwd=str(t), capture_output=True, text=True,
                                env={**os.environ, "LUNAPIPE_WORKERS": "1"})
             res[name] = json.loads(r.stdout.strip().splitlines()[-1])
-    for name, r in res.items():
+    for r in res.values():
         tot = {k: round(sum(f[k] for f in r["figures"].values()), 3) for k in ("build", "draw", "encode")}
         r["total"] = {**tot, "all": round(sum(tot.values()), 3)}
     print(json.dumps(res, indent=1))

@@ -36,15 +36,12 @@ from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeAlias, TypeVar
 
 from pipeline import __version__
-from pipeline.artifacts import MetricsSummary, StageMetrics, write_artifact
 from pipeline.common.errors import OutputError, SessionError, StageFailure
-from pipeline.common.images import forget_decoded
 from pipeline.common.io import WRITE_ERRNOS, atomic_write_text, file_lock, output_error, read_json, write_json
 from pipeline.common.workers import worker_count
-from pipeline.engine.ahead import checked_ahead
 from pipeline.engine.config import (
     PROJECT_ROOT,
     PipelineDef,
@@ -56,9 +53,16 @@ from pipeline.engine.config import (
 )
 from pipeline.engine.hashing import HashCache, code_version, combine, params_hash
 from pipeline.engine.journal import apply_journal, commit, earlier_state, json_object, remove_orphan_temporaries
-from pipeline.engine.stage import StageContext, StageResult
 from pipeline.engine.warm import start_worker_server, worker_modules
-from pipeline.session.manifest import MANIFEST, Session, checked_session, open_session
+
+if TYPE_CHECKING:
+    from pipeline.engine.stage import StageResult
+    from pipeline.session.manifest import Session
+
+# (the session's reading and checks, the stage context and the artifact models, which import
+# numpy, OpenCV and pydantic's models, are imported where they are first used: the fork
+# server (pipeline.engine.warm) starts before them, and the artifact models and the first
+# stage's module are imported while the images are checked; issue 22, start-up)
 
 log = logging.getLogger("pipeline")
 _T = TypeVar("_T")
@@ -100,7 +104,7 @@ class _Pending:
     why: str
 
 
-_Job = Future[tuple[StageResult, float, list[tuple[Path, Path]]]]
+_Job: TypeAlias = "Future[tuple[StageResult, float, list[tuple[Path, Path]]]]"
 """A running stage: (its result, seconds, the moves of its outputs into place)."""
 
 
@@ -250,6 +254,15 @@ class Runner:
         self._gate = threading.Lock()
         self._running_n = 0
         self._later: list[str] = []
+        self._packages: dict[str, str] | None = None
+
+    def packages(self) -> dict[str, str]:
+        """:func:`package_versions`, looked up once per run: ``run.json`` is written after every
+        stage, and the 23 ``importlib.metadata`` look-ups took 19 ms of CPU each time, in the
+        engine's thread between one stage's end and the next one's start (issue 22)."""
+        if self._packages is None:
+            self._packages = package_versions()
+        return self._packages
 
     # -- paths and hashes ------------------------------------------------------------
 
@@ -278,6 +291,8 @@ class Runner:
         return paths, missing
 
     def _input_hashes(self, s: StageDef, paths: dict[str, Path]) -> dict[str, str]:
+        from pipeline.session.manifest import MANIFEST
+
         h: dict[str, str] = {"session.yaml": self.hashes.file(self.root / MANIFEST)}
         for ref in s.inputs:
             if ref.kind == "run" and ref.name == STATE_FILE:
@@ -382,10 +397,15 @@ class Runner:
         final = self.pipe.final_stage
         roots = [(self.root / ref.name).resolve() for n in [*pending, *([final] if final else [])]
                  for ref in self.pipe.stages[n].inputs if ref.kind == "session"]
+        from pipeline.common.images import forget_decoded
+
         forget_decoded(lambda p: any(p == r or r in p.parents for r in roots))
 
     def _execute(self, s: StageDef, session: Session,
                  paths: dict[str, Path]) -> tuple[StageResult, float, list[tuple[Path, Path]]]:
+        from pipeline.artifacts import StageMetrics, write_artifact
+        from pipeline.engine.stage import StageContext, StageResult
+
         mod = stage_module(s)
         params = stage_params(s, mod)
         staging = self.out / ".staging" / s.name
@@ -437,27 +457,57 @@ class Runner:
             return None
         return known
 
-    def _warm_workers(self) -> bool:
-        """Start the fork server now with the worker modules of the selected stages that have
-        no result of an earlier run (every stage, on a first run or with ``--force``), in
-        pipeline order: it imports them beside this process's start-up (:mod:`pipeline.engine.warm`).
-        A rerun, whose stages are likely skipped, starts none."""
+    def _likely_run(self) -> list[str]:
+        """The selected stages that have no result of an earlier run (every stage, on a first
+        run or with ``--force``), in pipeline order: those that will run (a rerun's stages are
+        likely skipped)."""
         prev = {} if self.opt.force else earlier_state(self.out / "run.json").get("stages", {})
         selected = set(self._selected())
-        mods = [m for n, s in self.pipe.stages.items()
-                if n in selected and not (prev.get(n) or {}).get("cache_key") for m in worker_modules(s.module)]
-        return start_worker_server(mods)
+        return [n for n in self.pipe.stages if n in selected and not (prev.get(n) or {}).get("cache_key")]
+
+    def _warm_workers(self) -> bool:
+        """Start the fork server now with the worker modules of the stages that will likely
+        run (:meth:`_likely_run`), in pipeline order: it imports them beside this process's
+        start-up (:mod:`pipeline.engine.warm`). A rerun, whose stages are likely skipped, starts none."""
+        return start_worker_server([m for n in self._likely_run() for m in worker_modules(self.pipe.stages[n].module)])
+
+    def _import_first(self) -> None:
+        """Import what the run's first stage needs (its module, the stage context, the artifact
+        models), while the images are checked in their threads (:func:`pipeline.engine.ahead.start_checks`):
+        the imports hold the GIL, the decoding does not, so on two cores the two overlap rather
+        than follow each other (a 1024² session: 0.2 s of CPU here, 0.3 s of checks). Nothing
+        for a rerun whose stages are likely skipped (an unchanged stage is not even imported).
+        An import that fails is left for the engine to report when it prepares that stage."""
+        first = next(iter(self._likely_run()), None)
+        if first is None:
+            return
+        try:
+            importlib.import_module("pipeline.artifacts")
+            importlib.import_module("pipeline.engine.stage")
+            stage_module(self.pipe.stages[first])
+        except Exception:  # noqa: BLE001 - raised again where the stage is prepared
+            pass
 
     def run(self) -> RunOutcome:
         self._warm_workers()
         try:
             return self._run_checked()
         finally:
+            from pipeline.common.images import forget_decoded
+
             forget_decoded()
 
     def _run_checked(self) -> RunOutcome:
+        from pipeline.engine.ahead import start_checks
+        from pipeline.session.manifest import checked_session, open_session
+
         opened = open_session(self.root)
-        session = checked_session(opened, known_images=checked_ahead(opened, self._known_images(), keep=True),
+        checks = start_checks(opened, self._known_images(), keep=True)
+        try:
+            self._import_first()
+        finally:
+            known = checks()
+        session = checked_session(opened, known_images=known,
                                   keep=True)      # each image decoded once in this run (kept for the stages)
         # (refusals: nothing written yet)
         self.warnings = list(session.warnings)
@@ -684,7 +734,7 @@ class Runner:
             else:
                 stages[n] = {"status": r.status, "reason": r.reason, "seconds": round(r.seconds, 3),
                              "cache_key": r.cache_key}
-        state = {"session_id": session.id, "packages": package_versions(), "stages": stages,
+        state = {"session_id": session.id, "packages": self.packages(), "stages": stages,
                  "failure": None if failure is None else {"stage": next(
                      (n for n, r in self.records.items() if r.status == "failed"), None),
                      "where": failure.where, "what": failure.what},
@@ -728,13 +778,15 @@ class Runner:
                             or any(rec["inputs"].get(k) != v for k, v in now.items()))
 
     def _write_run_json(self, session: Session, stages_state: dict[str, Any]) -> None:
+        from pipeline.session.manifest import MANIFEST
+
         sess_inputs = {MANIFEST: self.hashes.file(self.root / MANIFEST)}
         for top in session.input_folders:        # the session's declared input layout
             for p in sorted((self.root / top).rglob("*")):
                 if p.is_file() and not p.is_relative_to(self.out):
                     sess_inputs[p.relative_to(self.root).as_posix()] = self.hashes.file(p)
         write_json(self.out / "run.json", {
-            "pipeline": str(self.pipe.source), "preset": self.opt.preset, "packages": package_versions(),
+            "pipeline": str(self.pipe.source), "preset": self.opt.preset, "packages": self.packages(),
             "inputs": sess_inputs, "stages": _in_order(stages_state, self.pipe.stages),
             "last_run": {n: vars(r) for n, r in self.records.items()},
             "warnings": self.warnings, "images_checked": self._images_checked(session, sess_inputs),
@@ -771,6 +823,8 @@ class Runner:
         for k, v in verdicts.items():
             flat.setdefault(f"verdict.{k}", v)
         flat["warnings.count"] = n_warnings
+        from pipeline.artifacts import MetricsSummary, write_artifact
+
         write_artifact(self.out / "metrics.json", MetricsSummary.build(flat, session.id))
 
 

@@ -87,3 +87,70 @@ def test_worker_modules_are_declared_and_importable():
         assert tuple(mod.WORKER_MODULES) == worker_modules(stage)
         for m in mod.WORKER_MODULES:
             importlib.import_module(m)
+
+
+def _first_stage_config(tmp_path: Path) -> Path:
+    d = {"version": 1, "artifacts": {"b": "b.txt"},
+         "stages": {"first": {"module": LATE, "inputs": ["session:calibration"], "outputs": ["b"], "params": {}}}}
+    p = tmp_path / "first.yaml"
+    p.write_text(yaml.safe_dump(d))
+    return p
+
+
+def test_the_first_stage_is_imported_while_the_images_are_checked(tmp_path, monkeypatch):
+    """A first run: the first stage's module is imported while the images are checked in their
+    threads, before the engine waits for the checks; the checks' findings are those of the
+    checks run on their own. A rerun whose stage is skipped imports it not at all."""
+    import pipeline.engine.ahead as ahead
+    from pipeline.session.manifest import open_session
+
+    seen: list[dict] = []
+    start = ahead.start_checks
+
+    def spy(s, known, keep=False):
+        finish = start(s, known, keep)
+
+        def finished():
+            state = {"first": LATE in sys.modules}
+            lookup = finish()
+            state["findings"] = {rel: lookup(rel) for rel in ("calibration/to_left/left.png", "survey/right.png")}
+            seen.append(state)
+            return lookup
+        return finished
+
+    monkeypatch.setattr(ahead, "start_checks", spy)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
+    session = write_minimal_session(tmp_path / "s")
+    cfg = _first_stage_config(tmp_path)
+    sys.modules.pop(LATE, None)
+    assert run_session(session, RunOptions(config=cfg, progress=False)).exit_code == 0
+    assert seen[0]["first"]
+    alone = start(open_session(session), lambda rel: None)()
+    assert all(v is not None for v in seen[0]["findings"].values())      # (both were checked ahead)
+    assert seen[0]["findings"] == {rel: alone(rel) for rel in seen[0]["findings"]}
+    sys.modules.pop(LATE, None)
+    out = run_session(session, RunOptions(config=cfg, progress=False))
+    assert out.exit_code == 0 and out.records["first"].status == "skipped"
+    assert not seen[1]["first"] and LATE not in sys.modules
+
+
+def test_package_versions_are_looked_up_once_per_run(tmp_path, monkeypatch):
+    """run.json is written after every stage and at the end; the installed versions it records
+    are looked up once per run (23 look-ups, 19 ms of CPU each time), and are the real ones."""
+    import pipeline.engine.runner as runner
+
+    calls: list[int] = []
+    real = runner.package_versions
+
+    def counted() -> dict[str, str]:
+        calls.append(1)
+        return real()
+
+    monkeypatch.setattr(runner, "package_versions", counted)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
+    session = write_minimal_session(tmp_path / "s")
+    out = run_session(session, RunOptions(config=_config(tmp_path, beside=True), progress=False))
+    assert out.exit_code == 0 and len(out.records) == 3
+    assert len(calls) == 1
+    recorded = json.loads((session / "out" / "run.json").read_text())["packages"]
+    assert recorded == real() and recorded["pydantic"] != "missing"

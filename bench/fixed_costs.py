@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     trees = dict(t.split("=", 1) for t in a.tree) or {"this": str(ROOT)}
-    res: dict = {"session": str(a.session), "rounds": a.rounds, "trees": {k: {"tree": v, "runs": []} for k, v in trees.items()}}
+    res: dict = {"session": str(a.session), "rounds": a.rounds,
+                 "trees": {k: {"tree": v, "runs": []} for k, v in trees.items()}}
     with tempfile.TemporaryDirectory(prefix="fixed_costs_") as tmp:
         for _ in range(a.rounds):
             for label, tree in trees.items():

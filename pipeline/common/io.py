@@ -19,15 +19,20 @@ import io
 import json
 import math
 import os
+import sys
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from pipeline import FORMAT
 from pipeline.common.errors import InputFileError, OutputError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# (numpy is imported by the functions that use it: the engine imports this module before it
+# starts the fork server, which imports numpy beside it; issue 22, start-up)
 
 WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.EIO, errno.EACCES,
                           errno.EPERM})
@@ -90,6 +95,9 @@ def _clean(obj: Any) -> Any:
         return {str(k): _clean(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_clean(v) for v in obj]
+    np = sys.modules.get("numpy")       # (not imported: no numpy object can be here)
+    if np is None:
+        return None if isinstance(obj, float) and not math.isfinite(obj) else obj
     if isinstance(obj, np.ndarray):
         return _clean(obj.tolist())
     if isinstance(obj, (np.floating, float)):
@@ -125,6 +133,7 @@ def write_png(path: Path, img: np.ndarray) -> None:
         OpenCV cannot encode the array, or the write failed (the OS's words).
     """
     import cv2
+    import numpy as np
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
     if not ok:
         raise OutputError(str(path), f"OpenCV cannot encode a PNG of a {img.dtype} array of shape {img.shape}")
@@ -144,6 +153,8 @@ def ply_bytes(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray |
     normals : (N, 3) float or None
     colors : (N, 3) float in [0, 1] or None
     """
+    import numpy as np
+
     V = np.asarray(vertices, np.float64).reshape(-1, 3)
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     nrm = None if normals is None or len(normals) != len(V) else np.asarray(normals, np.float64)
@@ -182,6 +193,8 @@ def write_mesh_ply(path: Path, mesh: Any) -> None:
     OutputError
         The write failed (the OS's words).
     """
+    import numpy as np
+
     def arr(name: str) -> np.ndarray | None:
         a = getattr(mesh, name, None)
         return None if a is None else np.asarray(a)
@@ -247,6 +260,7 @@ def read_table_csv(path: Path) -> list[dict[str, str]]:
 def write_float_tif(path: Path, arr: np.ndarray) -> None:
     """float32 (rows, cols) TIFF (NaN where unknown), stored as given, no georeferencing; encoded in memory
     and written checked."""
+    import numpy as np
     import tifffile
     buf = io.BytesIO()
     tifffile.imwrite(buf, np.asarray(arr, dtype=np.float32))
@@ -258,6 +272,7 @@ def read_float_tif(path: Path) -> np.ndarray:
 
     For a raster on a DEM grid use :func:`read_grid_tif` (or
     :func:`pipeline.artifacts.dem.read_dem_raster`), which knows the row order."""
+    import numpy as np
     import tifffile
     return tifffile.imread(path).astype(np.float32)
 
@@ -362,6 +377,7 @@ def read_grid_tif(path: Path, row_axis: str, rel: str | None = None, keep_dtype:
         When the GeoTIFF's own georeferencing (the sign of its y pixel size) contradicts
         ``row_axis``: the raster and its ``dem.json`` are of different writers.
     """
+    import numpy as np
     import tifffile
     name = rel or Path(path).name
     try:
@@ -439,6 +455,7 @@ def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], c
     standard GeoKeys so that GDAL names its unit (millimetre); the tags are ``FRAME=oskm``,
     ``CELL_CENTER_00_MM`` (the centre of the file's first cell) and ``ROWS``.
     """
+    import numpy as np
     import rasterio
     from rasterio.crs import CRS
     from rasterio.io import MemoryFile
@@ -470,6 +487,8 @@ def write_geotiff(path: Path, arr: np.ndarray, origin_mm: tuple[float, float], c
 def write_grid_png(path: Path, img: np.ndarray) -> None:
     """An 8-bit image on a DEM grid (memory order, row 0 the smallest Y) as a north-up PNG, written
     checked (:func:`write_png`). Its world file is :func:`write_world_file`."""
+    import numpy as np
+
     write_png(path, np.ascontiguousarray(file_rows(np.asarray(img), ROW_AXIS_NORTH_UP)))
 
 

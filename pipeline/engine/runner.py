@@ -34,7 +34,6 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeAlias, TypeVar
 
@@ -125,6 +124,8 @@ def project_dependencies() -> list[str]:
 
 def package_versions() -> dict[str, str]:
     """Python's, the pipeline's and every direct dependency's installed version."""
+    from importlib import metadata  # (not before the fork server starts: 25 ms of imports)
+
     out = {"python": sys.version.split()[0], "pipeline": __version__}
     for p in project_dependencies():
         try:

@@ -15,6 +15,10 @@ Per round and per tree, interleaved (a shared machine's load falls on every tree
   ``RUSAGE_CHILDREN``); and detect_marks' own figures (``metrics/detect_marks.json``: its
   tasks' CPU, this process's CPU during the stage, the part of it lent to imports).
 
+``--startups N``: N more start-ups per tree, interleaved, each run stopped (its process group
+killed) as soon as its log says ``[detect_marks] running`` (a second each: enough samples
+for the least to mean something on a shared machine).
+
 Prints one JSON object: per tree every round's figures and, per figure, the least and the median
 (the least is the figure of the least loaded moment).
 """
@@ -25,6 +29,7 @@ import json
 import os
 import resource
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -88,11 +93,36 @@ def first_run(tree: Path, session: Path, work: Path) -> dict:
     return out
 
 
+def startup_only(tree: Path, session: Path, work: Path) -> float | None:
+    """Seconds from the start of ``python -m pipeline run`` on a fresh copy until its log says
+    ``[detect_marks] running``; the run is stopped then (its process group killed)."""
+    copy = work / f"{tree.name}-{session.name}-startup"
+    if copy.exists():
+        shutil.rmtree(copy)
+    shutil.copytree(session, copy, ignore=shutil.ignore_patterns("out"))
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    t0 = time.perf_counter()
+    p = subprocess.Popen([str(tree / ".venv" / "bin" / "python"), "-m", "pipeline", "run", str(copy)], cwd=tree,
+                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    seen = None
+    assert p.stderr is not None
+    for line in p.stderr:
+        if line.startswith("[detect_marks] running"):
+            seen = time.perf_counter() - t0
+            break
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    p.stderr.close()
+    shutil.rmtree(copy, ignore_errors=True)
+    return None if seen is None else round(seen, 3)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("session", type=Path)
     ap.add_argument("--tree", action="append", default=[], help="LABEL=DIR (repeatable; default: this checkout)")
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3, help="whole first runs per tree (0: none)")
+    ap.add_argument("--startups", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     trees = dict(t.split("=", 1) for t in a.tree) or {"this": str(ROOT)}
@@ -104,10 +134,16 @@ def main(argv: list[str] | None = None) -> int:
                 r = {"import_cpu_s": round(import_cpu(Path(tree)), 3), **first_run(Path(tree), a.session, Path(tmp))}
                 res["trees"][label]["runs"].append(r)
                 print(label, json.dumps(r), file=sys.stderr)
+        for _ in range(a.startups):
+            for label, tree in trees.items():
+                res["trees"][label].setdefault("startups_s", []).append(startup_only(Path(tree), a.session, Path(tmp)))
     for t in res["trees"].values():
-        keys = [k for k in t["runs"][0] if isinstance(t["runs"][0][k], (int, float)) and k != "exit"]
+        keys = [k for k in (t["runs"] or [{}])[0] if isinstance(t["runs"][0][k], (int, float)) and k != "exit"]
         t["least"] = {k: min(r[k] for r in t["runs"] if r[k] is not None) for k in keys}
         t["median"] = {k: round(statistics.median(r[k] for r in t["runs"] if r[k] is not None), 3) for k in keys}
+        ups = [x for x in t.get("startups_s", []) if x is not None]
+        if ups:
+            t["startups_least_s"], t["startups_median_s"] = min(ups), round(statistics.median(ups), 3)
     text = json.dumps(res, indent=1)
     if a.json:
         a.json.write_text(text)

@@ -32,20 +32,11 @@ def checked_ahead(s: Session, known: Known, keep: bool = False) -> Known:
         Keep each checked image's pixels in this process, for the stages that read it
         (:func:`pipeline.common.images.keep_decoded`; the caller forgets them after the run).
     """
-    return start_checks(s, known, keep)()
-
-
-def start_checks(s: Session, known: Known, keep: bool = False) -> Callable[[], Known]:
-    """:func:`checked_ahead` started: the checks run in their threads from now on, and the
-    function returned waits for them and gives the lookup. Meanwhile the caller's thread may do
-    its own work (the engine imports the modules of the run's first stage: issue 22, start-up):
-    decoding and OpenCV's checks release the GIL, imports hold it, so the two overlap on two
-    cores. The function returned must be called (it ends the threads), once."""
     root = s.root
     todo = [r for r in dict.fromkeys(session_image_paths(s)) if known(r) is None]
     n = worker_count(len(todo))
     if n < 2:
-        return lambda: known
+        return known
     from pipeline.common.images import check_image
 
     size = (s.manifest.cameras.left.width, s.manifest.cameras.left.height)
@@ -56,19 +47,11 @@ def start_checks(s: Session, known: Known, keep: bool = False) -> Callable[[], K
         except SessionError:
             return None
 
-    ex = ThreadPoolExecutor(n)
-    futures = [ex.submit(check, rel) for rel in todo]
+    with ThreadPoolExecutor(n) as ex:
+        ahead = dict(zip(todo, ex.map(check, todo)))
 
-    def finish() -> Known:
-        try:
-            ahead = dict(zip(todo, (f.result() for f in futures)))
-        finally:
-            ex.shutdown(cancel_futures=True)
+    def lookup(rel: str) -> list[str] | None:
+        found = known(rel)
+        return found if found is not None else ahead.get(rel)
 
-        def lookup(rel: str) -> list[str] | None:
-            found = known(rel)
-            return found if found is not None else ahead.get(rel)
-
-        return lookup
-
-    return finish
+    return lookup

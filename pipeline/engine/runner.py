@@ -34,6 +34,7 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeAlias, TypeVar
 
@@ -60,8 +61,7 @@ if TYPE_CHECKING:
 
 # (the session's reading and checks, the stage context and the artifact models, which import
 # numpy, OpenCV and pydantic's models, are imported where they are first used: the fork
-# server (pipeline.engine.warm) starts before them, and the artifact models and the first
-# stage's module are imported while the images are checked; issue 22, start-up)
+# server (pipeline.engine.warm) starts before them and imports its own beside them; issue 22)
 
 log = logging.getLogger("pipeline")
 _T = TypeVar("_T")
@@ -124,8 +124,6 @@ def project_dependencies() -> list[str]:
 
 def package_versions() -> dict[str, str]:
     """Python's, the pipeline's and every direct dependency's installed version."""
-    from importlib import metadata  # (not before the fork server starts: 25 ms of imports)
-
     out = {"python": sys.version.split()[0], "pipeline": __version__}
     for p in project_dependencies():
         try:
@@ -458,36 +456,16 @@ class Runner:
             return None
         return known
 
-    def _likely_run(self) -> list[str]:
-        """The selected stages that have no result of an earlier run (every stage, on a first
-        run or with ``--force``), in pipeline order: those that will run (a rerun's stages are
-        likely skipped)."""
+    def _warm_workers(self) -> bool:
+        """Start the fork server now with the worker modules of the selected stages that have
+        no result of an earlier run (every stage, on a first run or with ``--force``), in
+        pipeline order: it imports them beside this process's start-up (:mod:`pipeline.engine.warm`).
+        A rerun, whose stages are likely skipped, starts none."""
         prev = {} if self.opt.force else earlier_state(self.out / "run.json").get("stages", {})
         selected = set(self._selected())
-        return [n for n in self.pipe.stages if n in selected and not (prev.get(n) or {}).get("cache_key")]
-
-    def _warm_workers(self) -> bool:
-        """Start the fork server now with the worker modules of the stages that will likely
-        run (:meth:`_likely_run`), in pipeline order: it imports them beside this process's
-        start-up (:mod:`pipeline.engine.warm`). A rerun, whose stages are likely skipped, starts none."""
-        return start_worker_server([m for n in self._likely_run() for m in worker_modules(self.pipe.stages[n].module)])
-
-    def _import_first(self) -> None:
-        """Import what the run's first stage needs (its module, the stage context, the artifact
-        models), while the images are checked in their threads (:func:`pipeline.engine.ahead.start_checks`):
-        the imports hold the GIL, the decoding does not, so on two cores the two overlap rather
-        than follow each other (a 1024² session: 0.2 s of CPU here, 0.3 s of checks). Nothing
-        for a rerun whose stages are likely skipped (an unchanged stage is not even imported).
-        An import that fails is left for the engine to report when it prepares that stage."""
-        first = next(iter(self._likely_run()), None)
-        if first is None:
-            return
-        try:
-            importlib.import_module("pipeline.artifacts")
-            importlib.import_module("pipeline.engine.stage")
-            stage_module(self.pipe.stages[first])
-        except Exception:  # noqa: BLE001 - raised again where the stage is prepared
-            pass
+        mods = [m for n, s in self.pipe.stages.items()
+                if n in selected and not (prev.get(n) or {}).get("cache_key") for m in worker_modules(s.module)]
+        return start_worker_server(mods)
 
     def run(self) -> RunOutcome:
         self._warm_workers()
@@ -499,16 +477,11 @@ class Runner:
             forget_decoded()
 
     def _run_checked(self) -> RunOutcome:
-        from pipeline.engine.ahead import start_checks
+        from pipeline.engine.ahead import checked_ahead
         from pipeline.session.manifest import checked_session, open_session
 
         opened = open_session(self.root)
-        checks = start_checks(opened, self._known_images(), keep=True)
-        try:
-            self._import_first()
-        finally:
-            known = checks()
-        session = checked_session(opened, known_images=known,
+        session = checked_session(opened, known_images=checked_ahead(opened, self._known_images(), keep=True),
                                   keep=True)      # each image decoded once in this run (kept for the stages)
         # (refusals: nothing written yet)
         self.warnings = list(session.warnings)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import yaml
 
 from pipeline.engine.runner import RunOptions, run_session
 from pipeline.engine.warm import worker_modules
-from tests.conftest import write_minimal_session
+from tests.conftest import ROOT, write_minimal_session
 
 LATE = "tests.toy_stages.late"
 
@@ -89,49 +90,24 @@ def test_worker_modules_are_declared_and_importable():
             importlib.import_module(m)
 
 
-def _first_stage_config(tmp_path: Path) -> Path:
-    d = {"version": 1, "artifacts": {"b": "b.txt"},
-         "stages": {"first": {"module": LATE, "inputs": ["session:calibration"], "outputs": ["b"], "params": {}}}}
-    p = tmp_path / "first.yaml"
-    p.write_text(yaml.safe_dump(d))
-    return p
-
-
-def test_the_first_stage_is_imported_while_the_images_are_checked(tmp_path, monkeypatch):
-    """A first run: the first stage's module is imported while the images are checked in their
-    threads, before the engine waits for the checks; the checks' findings are those of the
-    checks run on their own. A rerun whose stage is skipped imports it not at all."""
-    import pipeline.engine.ahead as ahead
-    from pipeline.session.manifest import open_session
-
-    seen: list[dict] = []
-    start = ahead.start_checks
-
-    def spy(s, known, keep=False):
-        finish = start(s, known, keep)
-
-        def finished():
-            state = {"first": LATE in sys.modules}
-            lookup = finish()
-            state["findings"] = {rel: lookup(rel) for rel in ("calibration/to_left/left.png", "survey/right.png")}
-            seen.append(state)
-            return lookup
-        return finished
-
-    monkeypatch.setattr(ahead, "start_checks", spy)
-    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
-    session = write_minimal_session(tmp_path / "s")
-    cfg = _first_stage_config(tmp_path)
-    sys.modules.pop(LATE, None)
-    assert run_session(session, RunOptions(config=cfg, progress=False)).exit_code == 0
-    assert seen[0]["first"]
-    alone = start(open_session(session), lambda rel: None)()
-    assert all(v is not None for v in seen[0]["findings"].values())      # (both were checked ahead)
-    assert seen[0]["findings"] == {rel: alone(rel) for rel in seen[0]["findings"]}
-    sys.modules.pop(LATE, None)
-    out = run_session(session, RunOptions(config=cfg, progress=False))
-    assert out.exit_code == 0 and out.records["first"].status == "skipped"
-    assert not seen[1]["first"] and LATE not in sys.modules
+def test_the_fork_server_starts_before_numpy_opencv_and_the_models_are_imported(tmp_path):
+    """What the engine imports before it starts the fork server (its runner, the pipeline's
+    config, ``Runner`` built) holds no numpy, OpenCV, artifact or session models, nor the
+    stage context: the server imports numpy and OpenCV on the other core meanwhile (issue 22,
+    start-up). A fresh interpreter, so that nothing imported by other tests counts."""
+    heavy = ["numpy", "cv2", "pipeline.artifacts", "pipeline.session.manifest", "pipeline.engine.stage"]
+    code = (f"import sys\nHEAVY = {heavy!r}\n"
+            "import pipeline.engine.runner as runner\n"
+            "loaded = {}\n"
+            "runner.start_worker_server = lambda mods: bool(loaded.update({m: m in sys.modules for m in HEAVY}))\n"
+            "try:\n"
+            "    runner.Runner(sys.argv[1]).run()     # (no such session: refused after the server's start)\n"
+            "except Exception as exc:\n"
+            "    print(type(exc).__name__)\n"
+            "print(sorted(m for m, v in loaded.items() if v), len(loaded))\n")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "no-such-session")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[:2] == ["ManifestError", f"[] {len(heavy)}"], r.stdout + r.stderr
 
 
 def test_package_versions_are_looked_up_once_per_run(tmp_path, monkeypatch):

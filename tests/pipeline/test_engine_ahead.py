@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import yaml
 
 from pipeline.engine.runner import RunOptions, run_session
 from pipeline.engine.warm import worker_modules
-from tests.conftest import write_minimal_session
+from tests.conftest import ROOT, write_minimal_session
 
 LATE = "tests.toy_stages.late"
 
@@ -87,3 +88,45 @@ def test_worker_modules_are_declared_and_importable():
         assert tuple(mod.WORKER_MODULES) == worker_modules(stage)
         for m in mod.WORKER_MODULES:
             importlib.import_module(m)
+
+
+def test_the_fork_server_starts_before_numpy_opencv_and_the_models_are_imported(tmp_path):
+    """What the engine imports before it starts the fork server (its runner, the pipeline's
+    config, ``Runner`` built) holds no numpy, OpenCV, artifact or session models, nor the
+    stage context: the server imports numpy and OpenCV on the other core meanwhile (issue 22,
+    start-up). A fresh interpreter, so that nothing imported by other tests counts."""
+    heavy = ["numpy", "cv2", "pipeline.artifacts", "pipeline.session.manifest", "pipeline.engine.stage"]
+    code = (f"import sys\nHEAVY = {heavy!r}\n"
+            "import pipeline.engine.runner as runner\n"
+            "loaded = {}\n"
+            "runner.start_worker_server = lambda mods: bool(loaded.update({m: m in sys.modules for m in HEAVY}))\n"
+            "try:\n"
+            "    runner.Runner(sys.argv[1]).run()     # (no such session: refused after the server's start)\n"
+            "except Exception as exc:\n"
+            "    print(type(exc).__name__)\n"
+            "print(sorted(m for m, v in loaded.items() if v), len(loaded))\n")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "no-such-session")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.stdout.split("\n")[:2] == ["ManifestError", f"[] {len(heavy)}"], r.stdout + r.stderr
+
+
+def test_package_versions_are_looked_up_once_per_run(tmp_path, monkeypatch):
+    """run.json is written after every stage and at the end; the installed versions it records
+    are looked up once per run (23 look-ups, 19 ms of CPU each time), and are the real ones."""
+    import pipeline.engine.runner as runner
+
+    calls: list[int] = []
+    real = runner.package_versions
+
+    def counted() -> dict[str, str]:
+        calls.append(1)
+        return real()
+
+    monkeypatch.setattr(runner, "package_versions", counted)
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "2")
+    session = write_minimal_session(tmp_path / "s")
+    out = run_session(session, RunOptions(config=_config(tmp_path, beside=True), progress=False))
+    assert out.exit_code == 0 and len(out.records) == 3
+    assert len(calls) == 1
+    recorded = json.loads((session / "out" / "run.json").read_text())["packages"]
+    assert recorded == real() and recorded["pydantic"] != "missing"

@@ -197,11 +197,15 @@ def test_stage_warnings_count_in_metrics(minimal_session: Path, tmp_path: Path):
         assert m["warnings.count"] == 5 + len(session_w)
 
 
-def test_a_stage_writing_on_a_full_disk_is_exit_2(minimal_session: Path, tiny_fs: Path, tmp_path: Path, capsys):
+def test_a_stage_writing_on_a_full_disk_is_exit_2(minimal_session: Path, tiny_fs: Path, tmp_path: Path, capsys,
+                                                  monkeypatch):
     """A stage's own unchecked write (the toy's ``write_text``) on a full ``--out``: the runner
     turns ENOSPC into ``error: <path>: No space left on device`` (exit 2, not a traceback), the
-    stages before it stay committed whole and nothing partial is left."""
+    stages before it stay committed whole and nothing partial is left. One stage at a time: beside
+    make_b, make_d (earlier in the pipeline's order) could meet the full disk first, writing
+    run.json, and be the failure named (a race seen when the file ran after test_session.py)."""
     from pipeline.cli import main
+    monkeypatch.setenv("LUNAPIPE_WORKERS", "1")
     from tests.pipeline.test_engine import _config
     cfg = _config(tmp_path, make_b={"files": 40})      # 40 files of 16 kB: more than the tmpfs holds
     out = tiny_fs / "out"

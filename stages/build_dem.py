@@ -21,8 +21,9 @@ world file ``dem/ortho.pgw``.
 from __future__ import annotations
 
 import dataclasses
-from concurrent.futures import ThreadPoolExecutor
-from typing import Literal
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import rasterio.crs  # noqa: F401 — write_geotiff's (it imports it lazily): here, the engine imports it with this
@@ -45,6 +46,7 @@ from pipeline.photogrammetry.survey_checks import PairParams, check_picks, check
 from pipeline.session.manifest import Session
 
 LEFT, RIGHT = "survey/left.png", "survey/right.png"
+T = TypeVar("T")
 
 
 class Params(dataclass_params("DemSettings", MatchParams, DemParams, defaults={"lr_scale": 2})):  # type: ignore[misc]
@@ -130,6 +132,17 @@ def run(ctx: StageContext) -> StageResult:
             pool.shutdown(cancel_futures=True)
 
 
+def _now(fn: Callable[..., T], *args: Any) -> Future[T]:
+    """``fn(*args)`` at once in this thread, as a done future (an exception kept in it and raised by
+    ``result()``, as a pool's future does)."""
+    done: Future[T] = Future()
+    try:
+        done.set_result(fn(*args))
+    except Exception as exc:     # noqa: BLE001 — re-raised by done.result()
+        done.set_exception(exc)
+    return done
+
+
 def _run(ctx: StageContext, params: Params, rig: Rig, reg: Registration, pool: ThreadPoolExecutor | None
          ) -> StageResult:
     """:func:`run`'s body, ``pool`` its second thread (None: all in this one)."""
@@ -165,25 +178,38 @@ def _run(ctx: StageContext, params: Params, rig: Rig, reg: Registration, pool: T
     g = dem.grid
     picks = [p for p in ctx.session.picks() if p.kind in ("manual", "target")]
     uv_l, uv_r = (np.array([getattr(p, s) for p in picks], float).reshape(-1, 2) for s in ("left", "right"))
-    checks += enforce(check_picks([p.id for p in picks], uv_l, uv_r, rig, reg.osk_to_oskm, g, dem.z, dem.sigma,
-                                  params.pick_sigma_px, params.picks_k_sigma, params.picks_refuse_fraction))
-
-    tex_img, tex_cam, tex_pose = (left, rig.left, rig.osk_to_left) if params.texture == "left" else \
-        (right, rig.right, rig.osk_to_right)
-    oskm_to_cam = tex_pose @ reg.osk_to_oskm.inverse()
-    ortho = orthoimage(g, dem.z, tex_img, tex_cam, oskm_to_cam)
-    mesh = grid_mesh(g, dem.z, ortho, params.mesh_max_jump_mm)
+    # the picks check on the second thread beside the orthoimage and the mesh (all three only read the
+    # DEM); its verdict is enforced before anything is written, as before
+    picks_check = (pool.submit if pool is not None else _now)(
+        check_picks, [p.id for p in picks], uv_l, uv_r, rig, reg.osk_to_oskm, g, dem.z, dem.sigma,
+        params.pick_sigma_px, params.picks_k_sigma, params.picks_refuse_fraction)
+    try:
+        tex_img, tex_cam, tex_pose = (left, rig.left, rig.osk_to_left) if params.texture == "left" else \
+            (right, rig.right, rig.osk_to_right)
+        oskm_to_cam = tex_pose @ reg.osk_to_oskm.inverse()
+        ortho = orthoimage(g, dem.z, tex_img, tex_cam, oskm_to_cam)
+        mesh = grid_mesh(g, dem.z, ortho, params.mesh_max_jump_mm)
+    finally:
+        checks += enforce(picks_check.result())
 
     out = ctx.outputs
     at = ((g.x0, g.y0), g.cell_mm)       # GeoTIFFs on the grid, OSKM mm (dem.json says the same)
-    write_geotiff(out["dem"], dem.z, *at, description="height, OSKM Z (mm); NaN unknown")
-    write_geotiff(out["dem_sigma"], dem.sigma, *at, description="1-sigma height uncertainty (mm)")
-    write_geotiff(out["dem_flags"], dem.flags.astype(np.uint8), *at, nodata=None, units="",
-                  description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
-    if "ortho_world" in out:
-        write_world_file(out["ortho_world"], *at, g.rows)
-    write_mesh_ply(out["mesh"], mesh)
-    write_grid_png(out["ortho"], np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
+
+    def geotiffs() -> None:
+        write_geotiff(out["dem"], dem.z, *at, description="height, OSKM Z (mm); NaN unknown")
+        write_geotiff(out["dem_sigma"], dem.sigma, *at, description="1-sigma height uncertainty (mm)")
+        write_geotiff(out["dem_flags"], dem.flags.astype(np.uint8), *at, nodata=None, units="",
+                      description="flag bits: 1 shadow-estimated, 2 occluded from one camera, 4 interpolated")
+
+    # the GeoTIFFs on the second thread beside the mesh, the orthoimage and its world file (other files)
+    tiffs = (pool.submit if pool is not None else _now)(geotiffs)
+    try:
+        if "ortho_world" in out:
+            write_world_file(out["ortho_world"], *at, g.rows)
+        write_mesh_ply(out["mesh"], mesh)
+        write_grid_png(out["ortho"], np.where(np.isfinite(ortho), to_uint8(np.nan_to_num(ortho)), 0))
+    finally:
+        tiffs.result()
 
     z = dem.z[np.isfinite(dem.z)]
     s = dem.sigma[np.isfinite(dem.sigma)]

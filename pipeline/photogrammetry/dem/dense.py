@@ -601,8 +601,27 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     """
     n_disp = int(16 * np.ceil(n_disp / 16))
     bands = bands or DisparityBands.whole(left.shape[0], d_min, n_disp)
-    # the right-reference pass on a thread beside the left one's bands (OpenCV releases the GIL): the
-    # cores stay busy while the last left bands finish
+    rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
+    crop = bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]
+    c0, c1 = (0, left.shape[1]) if cols is None else (max(0, int(cols[0])), min(left.shape[1], int(cols[1])))
+    kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
+
+    def texture_mask() -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The left image's float rows and columns kept, where they carry texture (local std, inside the
+        image, ``supported``), and the eroded ``right_valid``: SGBM's result is not needed for them."""
+        lw = (left[rows] if crop else left)[:, c0:c1]
+        lf_w = lw.astype(np.float32) / 255 if left_f is None else (left_f[rows] if crop else left_f)[:, c0:c1]
+        tex = local_std(lf_w, max(1.0, params.block_size / 2)) >= params.min_texture
+        if left_valid is not None:
+            tex &= cv2.erode((left_valid[rows] if crop else left_valid)[:, c0:c1].astype(np.uint8), kernel) > 0
+        if supported is not None:
+            tex &= (supported[rows] if crop else supported)[:, c0:c1]
+        rv_w = None if right_valid is None else \
+            cv2.erode((right_valid[rows] if crop else right_valid).astype(np.uint8), kernel) > 0
+        return lf_w, tex, rv_w
+
+    # the right-reference pass on a thread beside the left one's bands (OpenCV releases the GIL), then
+    # the texture mask on it: the cores stay busy while the last left bands finish
     from concurrent.futures import ThreadPoolExecutor
 
     from pipeline.common.workers import worker_count
@@ -610,31 +629,20 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     if worker_count(2) > 1:
         with ThreadPoolExecutor(1) as ex:
             right_pass = ex.submit(right_disparity, left, right, bands, n_disp, params)
+            masks = ex.submit(texture_mask)
             dl = left_disparity(left, right, bands, params)
             dr = right_pass.result()
+            lf, textured, rv = masks.result()
     else:
         dl = left_disparity(left, right, bands, params)
         dr = right_disparity(left, right, bands, n_disp, params)
-    rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
-    if bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]:
-        left_f, right_f = (None if a is None else a[rows] for a in (left_f, right_f))
-        left_valid, right_valid, supported = (None if a is None else a[rows] for a in (left_valid, right_valid,
-                                                                                        supported))
-        left, right = left[rows], right[rows]
-    c0, c1 = (0, left.shape[1]) if cols is None else (max(0, int(cols[0])), min(left.shape[1], int(cols[1])))
+        lf, textured, rv = texture_mask()
+    if crop:
+        right_f, right = (None if right_f is None else right_f[rows]), right[rows]
     rf = right.astype(np.float32) / 255 if right_f is None else right_f      # the right image whole
-    if (c0, c1) != (0, left.shape[1]):                    # and the left columns c0 … c1 − 1 only
-        left_f, left_valid, supported = (None if a is None else a[:, c0:c1] for a in (left_f, left_valid, supported))
-        left, dl = left[:, c0:c1], dl[:, c0:c1]
-    kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
-    rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
+    if (c0, c1) != (0, dl.shape[1]):                    # and the left columns c0 … c1 − 1 only
+        dl = dl[:, c0:c1]
     keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv, c0)
-    lf = left.astype(np.float32) / 255 if left_f is None else left_f
-    textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture
-    if left_valid is not None:
-        textured &= cv2.erode(left_valid.astype(np.uint8), kernel) > 0
-    if supported is not None:
-        textured &= supported
     # a best match on the edge of the searched range is no match: the real one may lie beyond it
     lo, hi = (r[:, None] for r in bands.row_ranges())
     in_range = (dl > lo + 1) & (dl < hi - 2)

@@ -416,10 +416,57 @@ def _shadow_cells(grid: DemGrid, z: np.ndarray, shadow: np.ndarray, rect: Rectif
     return out
 
 
+@dataclass(frozen=True)
+class MeasuredSigmaParts:
+    """What the σ map (:func:`_sigma_map`) takes from the measured cells only (those that have a
+    height before the holes are filled): it does not wait for the occlusion test and the fill.
+
+    Attributes
+    ----------
+    zm : (rows, cols) float
+        The measured heights, mm (NaN elsewhere).
+    gx, gy : (rows, cols) float
+        Their surface gradient (:func:`surface_gradient`).
+    s_h : (rows, cols) float
+        Height per pixel of disparity, mm/px (:func:`height_per_disparity`).
+    sd : (rows, cols) float
+        The disparity's σ at the cells, px (:func:`disparity_precision` sampled there).
+    scatter, bound : (rows, cols) float or None
+        The measured scatter and the texture's bound at the cells (None without a bound).
+    """
+
+    zm: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    s_h: np.ndarray
+    sd: np.ndarray
+    scatter: np.ndarray | None
+    bound: np.ndarray | None
+
+
+def _measured_sigma_parts(grid: DemGrid, z_measured: np.ndarray, disp: np.ndarray, rect: Rectification,
+                          oskm_to_rect: Transform, scale_px: float, texture_sigma_px: np.ndarray | None = None,
+                          sd_measured: np.ndarray | None = None) -> MeasuredSigmaParts:
+    """:class:`MeasuredSigmaParts` of the heights ``z_measured`` (the cells measured, NaN the others:
+    the heights before the fill); the arguments as :func:`_sigma_map`'s."""
+    zm = np.where(np.isfinite(z_measured), z_measured, np.nan)
+    gx, gy = surface_gradient(zm, grid.cell_mm)
+    s_h = height_per_disparity(grid, zm, gx, gy, rect, oskm_to_rect, slope_standard_error(zm, grid.cell_mm))
+    if sd_measured is None:
+        sd_measured = disparity_sigma_map(disp, scale_px)
+    sd = sample_at_cells(grid, zm, disparity_precision(sd_measured, texture_sigma_px), rect, oskm_to_rect)
+    scatter = bound = None
+    if texture_sigma_px is not None:
+        scatter = sample_at_cells(grid, zm, sd_measured, rect, oskm_to_rect)
+        bound = sample_at_cells(grid, zm, np.where(np.isfinite(texture_sigma_px), texture_sigma_px, np.nan),
+                                rect, oskm_to_rect)
+    return MeasuredSigmaParts(zm, gx, gy, s_h, sd, scatter, bound)
+
+
 def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.ndarray, filled: np.ndarray,
                disp: np.ndarray, rect: Rectification, oskm_to_rect: Transform, scale_px: float,
-               texture_sigma_px: np.ndarray | None = None, sd_measured: np.ndarray | None = None
-               ) -> tuple[np.ndarray, dict[str, float]]:
+               texture_sigma_px: np.ndarray | None = None, sd_measured: np.ndarray | None = None,
+               parts: MeasuredSigmaParts | None = None) -> tuple[np.ndarray, dict[str, float]]:
     """Per-cell height σ (mm) by the model of :mod:`pipeline.photogrammetry.dem.sigma`: the
     disparity's local precision (measured on the disparity map at the scale ``scale_px``, and at
     least the precision that the image's texture and noise allow, ``texture_sigma_px``:
@@ -429,6 +476,8 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     height (their spread, and the slope times their centroid's distance from the centre), and for
     filled cells the σ and relief of the measured cells around them. ``sd_measured``: the
     :func:`disparity_sigma_map` of ``disp`` at ``scale_px`` when already computed (on another thread).
+    ``parts``: :func:`_measured_sigma_parts` of the measured cells when already computed (beside the
+    occlusion test and the fill; ``texture_sigma_px`` and ``sd_measured`` then unused): the same σ.
 
     Returns
     -------
@@ -438,12 +487,10 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     """
     known = np.isfinite(z)
     measured = known & ~filled
-    zm = np.where(measured, z, np.nan)
-    gx, gy = surface_gradient(zm, grid.cell_mm)
-    s_h = height_per_disparity(grid, zm, gx, gy, rect, oskm_to_rect, slope_standard_error(zm, grid.cell_mm))
-    if sd_measured is None:
-        sd_measured = disparity_sigma_map(disp, scale_px)
-    sd = sample_at_cells(grid, zm, disparity_precision(sd_measured, texture_sigma_px), rect, oskm_to_rect)
+    if parts is None:
+        parts = _measured_sigma_parts(grid, np.where(measured, z, np.nan), disp, rect, oskm_to_rect, scale_px,
+                                      texture_sigma_px, sd_measured)
+    gx, gy, s_h, sd = parts.gx, parts.gy, parts.s_h, parts.sd
     sigma = measured_sigma(s_h, sd, cells, point_mean, np.hypot(gx, gy), grid.cell_mm)
     own = measured & np.isfinite(sigma)
     if np.any(known & ~own):
@@ -452,10 +499,8 @@ def _sigma_map(grid: DemGrid, z: np.ndarray, cells: CellStats, point_mean: np.nd
     stats = {"sigma_d_px_median": float(np.median(sd[own])) if np.any(own) else float("nan"),
              "height_per_disparity_mm_median": float(np.median(s_h[own])) if np.any(own) else float("nan"),
              "sigma_scale_px": float(scale_px)}
-    if texture_sigma_px is not None and np.any(own):
-        scatter = sample_at_cells(grid, zm, sd_measured, rect, oskm_to_rect)[own]
-        bound = sample_at_cells(grid, zm, np.where(np.isfinite(texture_sigma_px), texture_sigma_px, np.nan),
-                                rect, oskm_to_rect)[own]
+    if parts.bound is not None and parts.scatter is not None and np.any(own):
+        scatter, bound = parts.scatter[own], parts.bound[own]
         stats["sigma_d_texture_bound_px_median"] = float(np.nanmedian(bound)) if np.any(np.isfinite(bound)) \
             else float("nan")
         with np.errstate(invalid="ignore"):
@@ -539,6 +584,16 @@ def _texture_bound(texture: Future[tuple[EpipolarTexture, dict[str, float]]], va
     :func:`disparity_bound` over the ``valid`` pixels, and the noise models' figures."""
     tex, stats = texture.result()
     return disparity_bound(tex, valid, window_px), stats
+
+
+def _measured_parts(grid: DemGrid, z_measured: np.ndarray, disp: np.ndarray, rect: Rectification,
+                    oskm_to_rect: Transform, scale_px: float,
+                    texture: Future[tuple[np.ndarray, dict[str, float]]], scatter: Future[np.ndarray]
+                    ) -> MeasuredSigmaParts:
+    """:func:`_measured_sigma_parts` with the texture's bound of ``texture`` and the scatter map of
+    ``scatter`` (futures: their failures raised here)."""
+    return _measured_sigma_parts(grid, z_measured, disp, rect, oskm_to_rect, scale_px, texture.result()[0],
+                                 scatter.result())
 
 
 def build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk_to_oskm: Transform,
@@ -680,6 +735,11 @@ def _build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk
     z, dz_dd = ch.z, ch.dz_dd
     lap("heights")
 
+    # what the σ map takes from the measured cells (the heights before the fill: ``z`` is filled in
+    # place, so a copy) on the second thread beside the occlusion test and the fill, after the
+    # texture's bound and the scatter map there (the same thread, in that order)
+    sigma_parts = _start(pool, _measured_parts, grid, z.copy(), disp, rect, oskm_to_rect, sigma_scale_px(mp),
+                         texture, scatter)
     sigma_d = params.sigma_d_px
     flags = np.zeros(grid.shape, np.uint8)
     occluded = _occluded_cells(grid, z, _smooth_gap_free(z, 7), dz_dd, sigma_d, rig, oskm_to_osk,
@@ -690,9 +750,9 @@ def _build_survey_dem(left_img: np.ndarray, right_img: np.ndarray, rig: Rig, osk
     lap("occlusion_fill")
 
     flags[_shadow_cells(grid, z, shadow_full.result()[win], rect, oskm_to_rect)] |= FLAG_SHADOW
-    bound, noise_stats = texture.result()
+    _, noise_stats = texture.result()
     sigma, sigma_stats = _sigma_map(grid, z, cells, ch.point_mean, filled, disp, rect, oskm_to_rect,
-                                    sigma_scale_px(mp), bound, scatter.result())
+                                    sigma_scale_px(mp), parts=sigma_parts.result())
     lap("flags_sigma")
 
     stats = {

@@ -62,7 +62,7 @@ PARTS: dict[str, tuple[str, ...]] = {
     "points to OSKM": ("_oskm_points",),
     "gridding (bins, heights, occlusion, fill, shadow cells)": ("bin_points", "_cell_heights", "_occluded_cells",
                                                                  "fill_holes", "_shadow_cells"),
-    "sigma maps": ("_sigma_map", "disparity_sigma_map"),
+    "sigma maps": ("_sigma_map", "_measured_sigma_parts", "disparity_sigma_map"),
     "picks check": ("check_picks",),
     "ortho": ("orthoimage",),
     "mesh (numpy)": ("grid_mesh",),

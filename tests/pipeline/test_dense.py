@@ -531,3 +531,78 @@ def test_matching_only_the_rows_that_see_the_grid_keeps_the_dem(pair):
     w = b.within(100, 140)
     assert w.starts == (64, 128, 192) and w.d_min == (20, 30) and w.n_disp == (32, 48)
     assert w.row_ranges()[0].shape == (128,) and b.within(0, 250) == b
+
+
+def test_survey_dem_on_two_threads_is_the_one_thread_dem(pair, monkeypatch):
+    """The work put beside other work (the texture mask beside SGBM, the σ map's measured cells
+    beside the occlusion test and the fill, and the rest of the second thread's) changes nothing:
+    with two workers the DEM, σ and flags are bit for bit those of one worker, and that DEM is
+    still within the synthetic scene's bounds (RMSE ≤ 4 mm, ≥ 90 % of the cells, the σ's RMS of
+    err/σ in [0.5, 2])."""
+    grid = DemGrid.from_extent((-400, 400), (500, 1300), 5.0)
+    out = {}
+    for n in ("1", "2"):
+        monkeypatch.setenv("LUNAPIPE_WORKERS", n)
+        out[n] = build_survey_dem(pair.left, pair.right, _rig(pair), pair.osk_to_oskm, grid, DemParams())
+    one, two = out["1"], out["2"]
+    for a, b in ((one.z, two.z), (one.sigma, two.sigma), (one.flags, two.flags)):
+        assert a.tobytes() == b.tobytes()
+    assert one.stats["sigma_d_px_median"] == two.stats["sigma_d_px_median"]
+    X, Y = grid.centers()
+    e = two.z - surface_height(X, Y)
+    ok = np.isfinite(e)
+    assert np.sqrt(np.mean(e[ok] ** 2)) <= 4.0 and ok.mean() >= 0.9
+    assert 0.5 <= float(np.sqrt(np.mean((e[ok] / two.sigma[ok]) ** 2))) <= 2.0
+
+
+def test_sigma_map_from_the_heights_before_the_fill_is_the_sigma_map():
+    """The σ map's measured-cell part (:func:`_measured_sigma_parts`) taken from the heights before
+    the holes are filled gives the σ map computed after the fill, bit for bit, with and without
+    a texture bound; and a filled cell gets a σ (finite, positive) from the cells around it."""
+    from pipeline.photogrammetry.dem.grid import CellStats
+    from pipeline.photogrammetry.dem.rectify import Rectification
+    from pipeline.photogrammetry.dem.survey import _measured_sigma_parts, _sigma_map
+    g = DemGrid.from_extent((-100, 100), (-100, 100), 5.0)
+    X, Y = g.centers()
+    z = (-750 + 0.05 * X + 3 * np.sin(Y / 30)).astype(float)
+    z[10:13, 20:22] = np.nan                              # a hole the fill closes
+    z[:2, :5] = np.nan                                    # a border gap it leaves
+    f, B = 1200.0, 80.0
+    no_maps = (np.zeros((0, 0), np.float32),) * 2
+    rect = Rectification((512, 512), f, 256.0, 256.0, B, np.eye(3), np.eye(3), no_maps, no_maps)
+    oskm_to_rect = Transform(np.diag([1.0, -1.0, -1.0]), np.zeros(3), "oskm", "rect")
+    rng = np.random.default_rng(3)
+    disp = (f * B / 750 + rng.normal(0, 0.1, (512, 512))).astype(np.float32)
+    count = np.where(np.isfinite(z), 9, 0)
+    cells = CellStats(np.where(np.isfinite(z), z, np.nan), np.where(np.isfinite(z), 0.3, np.nan), count,
+                      np.where(np.isfinite(z), 0.1, np.nan))
+    before = z.copy()
+    filled = fill_holes(z, np.ones(z.shape, bool), 20)
+    assert filled.sum() == 6
+    for bound in (None, np.full((512, 512), 0.05, np.float32)):
+        sd = None if bound is None else np.full((512, 512), 0.08, np.float32)
+        whole = _sigma_map(g, z, cells, np.zeros(z.shape, bool), filled, disp, rect, oskm_to_rect, 8.0, bound, sd)
+        parts = _measured_sigma_parts(g, before, disp, rect, oskm_to_rect, 8.0, bound, sd)
+        split = _sigma_map(g, z, cells, np.zeros(z.shape, bool), filled, disp, rect, oskm_to_rect, 8.0, parts=parts)
+        assert whole[0].tobytes() == split[0].tobytes() and whole[1] == split[1]
+        assert np.all(np.isfinite(whole[0][filled])) and np.all(whole[0][filled] > 0)
+
+
+def test_search_range_after_the_prepass_brackets_the_scene(pair, monkeypatch):
+    """With the pre-pass at half the coarse resolution (forced here: at 512 px the coarse pass
+    searches few disparities), the coarse pass searches a narrower range than the whole
+    ``0 … fb / min_depth``, and the full-resolution range it finds still contains every true
+    disparity, within 2 px and 16 disparities of the range found without it."""
+    import pipeline.photogrammetry.dem.dense as dense
+    monkeypatch.setattr(dense, "PREPASS_MIN_DISP", 0)
+    rect = stereo_rectify(pair.cam, pair.cam, pair.osk_to_right @ pair.osk_to_left.inverse())
+    L, R = rectify_image(pair.left, rect.maps_left), rectify_image(pair.right, rect.maps_right)
+    Lm, Rm = to_uint8_image(L), to_uint8_image(R)
+    d0, n0, whole = disparity_search_range(Lm, Rm, rect.fb / 250.0)
+    d_min, n_disp, coarse = disparity_search_range(Lm, Rm, rect.fb / 250.0, prepass=True)
+    rl, rr = _true_rect(pair, rect, _surface_points(pair))
+    d = rl[:, 0] - rr[:, 0]
+    assert d_min <= d.min() and d.max() <= d_min + n_disp and n_disp % 16 == 0
+    assert coarse.d_min > whole.d_min or coarse.n_disp < whole.n_disp
+    assert coarse.d_min <= d.min() / 4 and d.max() / 4 <= coarse.d_min + coarse.n_disp
+    assert abs(d_min - d0) <= 2 and abs(n_disp - n0) <= 16

@@ -655,11 +655,40 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     return StereoMatch(disp, occluded & ~np.isfinite(disp), outside, sigma, int(d_min), n_disp)
 
 
+PREPASS_MIN_DISP = 64
+"""A coarse range pass (:func:`disparity_search_range`) over more disparities than this is
+preceded by its pre-pass at half its resolution."""
+PREPASS_PERCENTILES = (0.05, 99.95)
+"""The pre-pass's bounds of the disparities it found (all of them, not only the DEM grid's)."""
+PREPASS_MARGIN = 0.25
+"""The pre-pass's range widened by this fraction of its span and four of its pixels each side."""
+
+
+def _prepass_range(ls: np.ndarray, rs: np.ndarray, n_disp: int, params: MatchParams) -> tuple[int, int]:
+    """The disparities ``(d_min, n_disp)`` (pixels of ``ls``; ``n_disp`` a multiple of 16) that a
+    pass at half the resolution of ``ls``/``rs`` over ``0 … n_disp`` finds: their
+    :data:`PREPASS_PERCENTILES`, widened by :data:`PREPASS_MARGIN` of the span and four of its
+    pixels (eight of ``ls``'s) each side, inside ``0 … n_disp``; the whole ``0 … n_disp`` when it
+    finds fewer than 50."""
+    h, w = ls.shape[0] // 2, ls.shape[1] // 2
+    nd = int(16 * np.ceil(min(n_disp / 2, w - 16) / 16))
+    pre = match_stereo(cv2.resize(ls, (w, h), interpolation=cv2.INTER_AREA),
+                       cv2.resize(rs, (w, h), interpolation=cv2.INTER_AREA), 0, max(16, nd), params)
+    vals = pre.disparity[np.isfinite(pre.disparity)]
+    if vals.size < 50:
+        return 0, n_disp
+    lo, hi = np.percentile(vals, PREPASS_PERCENTILES) * 2
+    span = hi - lo
+    lo = max(0, int(np.floor(lo - PREPASS_MARGIN * span - 8)))
+    hi = min(float(n_disp), hi + PREPASS_MARGIN * span + 8)
+    return lo, max(16, int(16 * np.ceil((hi - lo) / 16)))
+
+
 def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float, factor: int = 4,
                            params: MatchParams = MatchParams(),
                            mask_fn: Callable[[StereoMatch], np.ndarray] | None = None,
-                           percentiles: tuple[float, float] = (0.5, 99.5), margin: float = 0.08
-                           ) -> tuple[int, int, StereoMatch]:
+                           percentiles: tuple[float, float] = (0.5, 99.5), margin: float = 0.08,
+                           prepass: bool = False) -> tuple[int, int, StereoMatch]:
     """Measure the scene's disparity range on a coarse (1/``factor``) pass.
 
     Parameters
@@ -677,6 +706,10 @@ def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float,
         Robust bounds of the kept disparities.
     margin : float
         Relative widening of the range.
+    prepass : bool
+        When the coarse pass would search more than :data:`PREPASS_MIN_DISP` disparities, it
+        searches only the range of every disparity a pass at half its resolution finds
+        (:func:`_prepass_range`), which costs an eighth of it per disparity.
 
     Returns
     -------
@@ -689,7 +722,10 @@ def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float,
     ls = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
     rs = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
     nd = int(16 * np.ceil(min(d_max_px / factor, w - 16) / 16))
-    coarse = match_stereo(ls, rs, 0, max(16, nd), params)
+    lo_c, nd_c = 0, max(16, nd)
+    if prepass and nd_c > PREPASS_MIN_DISP:
+        lo_c, nd_c = _prepass_range(ls, rs, nd_c, params)
+    coarse = match_stereo(ls, rs, lo_c, nd_c, params)
     sel = np.isfinite(coarse.disparity)
     if mask_fn is not None:
         sel &= mask_fn(coarse)

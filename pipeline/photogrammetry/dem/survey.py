@@ -194,7 +194,8 @@ def scene_disparity_bands(left: np.ndarray, right: np.ndarray, rect: Rectificati
         masks.append(ok)
         return ok
 
-    d_min, n_disp, coarse = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid)
+    d_min, n_disp, coarse = disparity_search_range(left, right, rect.fb / params.min_depth_mm, f, mp, in_grid,
+                                                   prepass=True)
     wanted = masks[0] & np.isfinite(coarse.disparity)
     H = left.shape[0]
     bands = band_ranges(np.where(wanted, coarse.disparity * f, np.nan), f, H, d_min, n_disp,

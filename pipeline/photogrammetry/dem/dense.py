@@ -601,8 +601,27 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     """
     n_disp = int(16 * np.ceil(n_disp / 16))
     bands = bands or DisparityBands.whole(left.shape[0], d_min, n_disp)
-    # the right-reference pass on a thread beside the left one's bands (OpenCV releases the GIL): the
-    # cores stay busy while the last left bands finish
+    rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
+    crop = bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]
+    c0, c1 = (0, left.shape[1]) if cols is None else (max(0, int(cols[0])), min(left.shape[1], int(cols[1])))
+    kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
+
+    def texture_mask() -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The left image's float rows and columns kept, where they carry texture (local std, inside the
+        image, ``supported``), and the eroded ``right_valid``: SGBM's result is not needed for them."""
+        lw = (left[rows] if crop else left)[:, c0:c1]
+        lf_w = lw.astype(np.float32) / 255 if left_f is None else (left_f[rows] if crop else left_f)[:, c0:c1]
+        tex = local_std(lf_w, max(1.0, params.block_size / 2)) >= params.min_texture
+        if left_valid is not None:
+            tex &= cv2.erode((left_valid[rows] if crop else left_valid)[:, c0:c1].astype(np.uint8), kernel) > 0
+        if supported is not None:
+            tex &= (supported[rows] if crop else supported)[:, c0:c1]
+        rv_w = None if right_valid is None else \
+            cv2.erode((right_valid[rows] if crop else right_valid).astype(np.uint8), kernel) > 0
+        return lf_w, tex, rv_w
+
+    # the right-reference pass on a thread beside the left one's bands (OpenCV releases the GIL), then
+    # the texture mask on it: the cores stay busy while the last left bands finish
     from concurrent.futures import ThreadPoolExecutor
 
     from pipeline.common.workers import worker_count
@@ -610,31 +629,20 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     if worker_count(2) > 1:
         with ThreadPoolExecutor(1) as ex:
             right_pass = ex.submit(right_disparity, left, right, bands, n_disp, params)
+            masks = ex.submit(texture_mask)
             dl = left_disparity(left, right, bands, params)
             dr = right_pass.result()
+            lf, textured, rv = masks.result()
     else:
         dl = left_disparity(left, right, bands, params)
         dr = right_disparity(left, right, bands, n_disp, params)
-    rows = slice(bands.starts[0], bands.starts[-1])      # after SGBM, the bands' rows only
-    if bands.starts[0] > 0 or bands.starts[-1] < left.shape[0]:
-        left_f, right_f = (None if a is None else a[rows] for a in (left_f, right_f))
-        left_valid, right_valid, supported = (None if a is None else a[rows] for a in (left_valid, right_valid,
-                                                                                        supported))
-        left, right = left[rows], right[rows]
-    c0, c1 = (0, left.shape[1]) if cols is None else (max(0, int(cols[0])), min(left.shape[1], int(cols[1])))
+        lf, textured, rv = texture_mask()
+    if crop:
+        right_f, right = (None if right_f is None else right_f[rows]), right[rows]
     rf = right.astype(np.float32) / 255 if right_f is None else right_f      # the right image whole
-    if (c0, c1) != (0, left.shape[1]):                    # and the left columns c0 … c1 − 1 only
-        left_f, left_valid, supported = (None if a is None else a[:, c0:c1] for a in (left_f, left_valid, supported))
-        left, dl = left[:, c0:c1], dl[:, c0:c1]
-    kernel = np.ones((params.block_size + 2,) * 2, np.uint8)
-    rv = None if right_valid is None else cv2.erode(right_valid.astype(np.uint8), kernel) > 0
+    if (c0, c1) != (0, dl.shape[1]):                    # and the left columns c0 … c1 − 1 only
+        dl = dl[:, c0:c1]
     keep, occluded, outside, diff = left_right_check(dl, dr, params.lr_tol_px + (params.lr_scale - 1), rv, c0)
-    lf = left.astype(np.float32) / 255 if left_f is None else left_f
-    textured = local_std(lf, max(1.0, params.block_size / 2)) >= params.min_texture
-    if left_valid is not None:
-        textured &= cv2.erode(left_valid.astype(np.uint8), kernel) > 0
-    if supported is not None:
-        textured &= supported
     # a best match on the edge of the searched range is no match: the real one may lie beyond it
     lo, hi = (r[:, None] for r in bands.row_ranges())
     in_range = (dl > lo + 1) & (dl < hi - 2)
@@ -647,11 +655,40 @@ def match_stereo(left: np.ndarray, right: np.ndarray, d_min: int, n_disp: int,
     return StereoMatch(disp, occluded & ~np.isfinite(disp), outside, sigma, int(d_min), n_disp)
 
 
+PREPASS_MIN_DISP = 64
+"""A coarse range pass (:func:`disparity_search_range`) over more disparities than this is
+preceded by its pre-pass at half its resolution."""
+PREPASS_PERCENTILES = (0.05, 99.95)
+"""The pre-pass's bounds of the disparities it found (all of them, not only the DEM grid's)."""
+PREPASS_MARGIN = 0.25
+"""The pre-pass's range widened by this fraction of its span and four of its pixels each side."""
+
+
+def _prepass_range(ls: np.ndarray, rs: np.ndarray, n_disp: int, params: MatchParams) -> tuple[int, int]:
+    """The disparities ``(d_min, n_disp)`` (pixels of ``ls``; ``n_disp`` a multiple of 16) that a
+    pass at half the resolution of ``ls``/``rs`` over ``0 … n_disp`` finds: their
+    :data:`PREPASS_PERCENTILES`, widened by :data:`PREPASS_MARGIN` of the span and four of its
+    pixels (eight of ``ls``'s) each side, inside ``0 … n_disp``; the whole ``0 … n_disp`` when it
+    finds fewer than 50."""
+    h, w = ls.shape[0] // 2, ls.shape[1] // 2
+    nd = int(16 * np.ceil(min(n_disp / 2, w - 16) / 16))
+    pre = match_stereo(cv2.resize(ls, (w, h), interpolation=cv2.INTER_AREA),
+                       cv2.resize(rs, (w, h), interpolation=cv2.INTER_AREA), 0, max(16, nd), params)
+    vals = pre.disparity[np.isfinite(pre.disparity)]
+    if vals.size < 50:
+        return 0, n_disp
+    lo, hi = np.percentile(vals, PREPASS_PERCENTILES) * 2
+    span = hi - lo
+    lo = max(0, int(np.floor(lo - PREPASS_MARGIN * span - 8)))
+    hi = min(float(n_disp), hi + PREPASS_MARGIN * span + 8)
+    return lo, max(16, int(16 * np.ceil((hi - lo) / 16)))
+
+
 def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float, factor: int = 4,
                            params: MatchParams = MatchParams(),
                            mask_fn: Callable[[StereoMatch], np.ndarray] | None = None,
-                           percentiles: tuple[float, float] = (0.5, 99.5), margin: float = 0.08
-                           ) -> tuple[int, int, StereoMatch]:
+                           percentiles: tuple[float, float] = (0.5, 99.5), margin: float = 0.08,
+                           prepass: bool = False) -> tuple[int, int, StereoMatch]:
     """Measure the scene's disparity range on a coarse (1/``factor``) pass.
 
     Parameters
@@ -669,6 +706,10 @@ def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float,
         Robust bounds of the kept disparities.
     margin : float
         Relative widening of the range.
+    prepass : bool
+        When the coarse pass would search more than :data:`PREPASS_MIN_DISP` disparities, it
+        searches only the range of every disparity a pass at half its resolution finds
+        (:func:`_prepass_range`), which costs an eighth of it per disparity.
 
     Returns
     -------
@@ -681,7 +722,10 @@ def disparity_search_range(left: np.ndarray, right: np.ndarray, d_max_px: float,
     ls = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
     rs = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
     nd = int(16 * np.ceil(min(d_max_px / factor, w - 16) / 16))
-    coarse = match_stereo(ls, rs, 0, max(16, nd), params)
+    lo_c, nd_c = 0, max(16, nd)
+    if prepass and nd_c > PREPASS_MIN_DISP:
+        lo_c, nd_c = _prepass_range(ls, rs, nd_c, params)
+    coarse = match_stereo(ls, rs, lo_c, nd_c, params)
     sel = np.isfinite(coarse.disparity)
     if mask_fn is not None:
         sel &= mask_fn(coarse)

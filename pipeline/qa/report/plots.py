@@ -102,15 +102,7 @@ def figure_uri(fig: Figure, photo: bool = False, quality: int = 80, svg: bool = 
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     bgr = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)    # opaque: white figure
-    if photo:
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-        mime = "image/jpeg"
-    else:
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
-        mime = "image/png"
-    if not ok:
-        raise ValueError("figure encoding failed")
-    return data_uri(buf.tobytes(), mime)
+    return _encode(bgr, photo, quality)
 
 
 def display_size(img: np.ndarray, ax: Any, nearest: bool = False) -> np.ndarray:
@@ -601,6 +593,7 @@ def stamp(bgr: np.ndarray, frame: np.ndarray, at: tuple[int, int]) -> None:
 
 
 def _encode(bgr: np.ndarray, photo: bool = False, quality: int = 80) -> str:
+    """A figure's BGR pixels as a data URI: JPEG (``photo``) or PNG (level :data:`PNG_LEVEL`)."""
     if photo:
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
         mime = "image/jpeg"

@@ -221,13 +221,37 @@ class Camera:
 
     def distort_normalized(self, xn: np.ndarray) -> np.ndarray:
         """Apply Brown distortion to normalized coordinates (N, 2) → (N, 2)."""
-        k1, k2, p1, p2, k3 = self.dist
-        x, y = xn[..., 0], xn[..., 1]
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        xd, yd = self._distort(xn[..., 0], xn[..., 1])
         return np.stack([xd, yd], axis=-1)
+
+    def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The Brown model on coordinate arrays: ``x·radial + 2·p1·x·y + p2·(r² + 2x²)`` and its
+        ``y`` twin, each product rounded as that expression's left-to-right order rounds it (so
+        the same doubles), with the shared terms computed once (``2·x·x`` is ``2·(x·x)``
+        exactly: a product by 2 is exact)."""
+        k1, k2, p1, p2, k3 = self.dist
+        xx = x * x
+        yy = y * y
+        r2 = xx + yy
+        radial = r2 * k3
+        radial += k2
+        radial *= r2
+        radial += k1
+        radial *= r2
+        radial += 1
+        xd = x * radial
+        xd += (2 * p1 * x) * y
+        t = xx * 2
+        t += r2
+        t *= p2
+        xd += t
+        yd = y * radial
+        t = yy * 2
+        t += r2
+        t *= p1
+        yd += t
+        yd += (2 * p2 * x) * y
+        return xd, yd
 
     def project_cam(self, Xc: np.ndarray) -> np.ndarray:
         """Project points in this camera's frame (N, 3), mm → pixels (N, 2)."""
@@ -242,8 +266,14 @@ class Camera:
 
     def normalized_to_pixels(self, xn: np.ndarray) -> np.ndarray:
         """Undistorted normalized coordinates (..., 2) → distorted pixels (..., 2)."""
-        xd = self.distort_normalized(np.asarray(xn, float))
-        return np.stack([self.fx * xd[..., 0] + self.cx, self.fy * xd[..., 1] + self.cy], axis=-1)
+        xn = np.asarray(xn, float)
+        xd, yd = self._distort(xn[..., 0], xn[..., 1])
+        out = np.empty(xd.shape + (2,))
+        np.multiply(xd, self.fx, out=out[..., 0])
+        out[..., 0] += self.cx
+        np.multiply(yd, self.fy, out=out[..., 1])
+        out[..., 1] += self.cy
+        return out
 
     def undistort_normalized(self, uv: np.ndarray, max_steps: int = 12, start: np.ndarray | None = None) -> np.ndarray:
         """Distorted pixels (..., 2) → undistorted normalized coordinates (..., 2); NaN passes.
@@ -282,21 +312,69 @@ class Camera:
             x, y = xd.copy(), yd.copy()
         else:
             x, y = np.array(start[..., 0], float), np.array(start[..., 1], float)
+        # the expressions of _undistort_few, each product rounded as there (left to right), the
+        # shared terms once and in place: the same doubles (2·x·x is 2·(x·x) exactly)
+        tp1, tp2, sp1, sp2, tk2, hk3 = 2 * p1, 2 * p2, 6 * p1, 6 * p2, 2 * k2, 3 * k3
         for _ in range(max_steps):
-            r2 = x * x + y * y
-            rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-            fx_ = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
-            fy_ = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
-            a = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
-            b = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
-            e = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
-            det = a * e - b * b
-            dx = (e * fx_ - b * fy_) / det
-            dy = (-b * fx_ + a * fy_) / det
+            xx2 = x * x
+            yy2 = y * y
+            r2 = xx2 + yy2
+            xx2 *= 2
+            yy2 *= 2
+            rad = r2 * k3
+            rad += k2
+            rad *= r2
+            rad += k1
+            rad *= r2
+            rad += 1
+            drad = hk3 * r2
+            drad += tk2
+            drad *= r2
+            drad += k1
+            tp1x = tp1 * x
+            tp2x = tp2 * x
+            fx_ = x * rad
+            fx_ += tp1x * y
+            t = r2 + xx2
+            t *= p2
+            fx_ += t
+            fx_ -= xd
+            fy_ = y * rad
+            t = r2 + yy2
+            t *= p1
+            fy_ += t
+            fy_ += tp2x * y
+            fy_ -= yd
+            a = xx2 * drad
+            a += rad
+            a += tp1 * y
+            a += sp2 * x
+            b = x * y
+            b *= 2
+            b *= drad
+            b += tp1x
+            b += tp2 * y
+            e = yy2 * drad
+            e += rad
+            e += sp1 * y
+            e += tp2x
+            det = a * e
+            det -= b * b
+            dx = e * fx_
+            dx -= b * fy_
+            dx /= det
+            b *= -1
+            b *= fx_
+            a *= fy_
+            b += a
+            dy = b
+            dy /= det
             x = x - dx
             y = y - dy
-            if np.nanmax(np.abs(dx) + np.abs(dy), initial=0.0) < 1e-14:
+            np.abs(dx, out=dx)
+            np.abs(dy, out=dy)
+            dx += dy
+            if np.nanmax(dx, initial=0.0) < 1e-14:
                 break
         return np.stack([x, y], -1)
 

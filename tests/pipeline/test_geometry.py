@@ -62,3 +62,56 @@ def test_kinematics_round_trip(cmd):
     assert np.allclose(T.apply(np.array([5.0, 20.0, -30.0])), p)
     a = np.radians(cmd.az_deg)
     assert np.allclose(T.R @ [0, 1, 0], [np.sin(a), np.cos(a), 0])
+
+
+def _brown_reference(dist, x, y):
+    """The Brown model written out plainly (each expression left to right)."""
+    k1, k2, p1, p2, k3 = dist
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+
+
+def _undistort_reference(cam, px, max_steps=12):
+    """Newton's iteration written out plainly, the stopping rule of Camera.undistort_normalized."""
+    k1, k2, p1, p2, k3 = cam.dist
+    xd, yd = (px[..., 0] - cam.cx) / cam.fx, (px[..., 1] - cam.cy) / cam.fy
+    x, y = xd.copy(), yd.copy()
+    for _ in range(max_steps):
+        r2 = x * x + y * y
+        rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+        fx_ = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+        fy_ = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+        a = rad + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+        b = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+        e = rad + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+        det = a * e - b * b
+        dx = (e * fx_ - b * fy_) / det
+        dy = (-b * fx_ + a * fy_) / det
+        x, y = x - dx, y - dy
+        if np.nanmax(np.abs(dx) + np.abs(dy), initial=0.0) < 1e-14:
+            break
+    return np.stack([x, y], -1)
+
+
+def test_brown_model_in_place_is_bit_identical():
+    """The in-place, shared-term forms of distort / undistort give the doubles the plain
+    expressions give (other stages compare their outputs byte for byte), NaN passing through,
+    for random lenses, shapes and points (the few-points path included)."""
+    rng = np.random.default_rng(7)
+    for trial in range(120):
+        dist = rng.normal(0, [0.2, 0.1, 0.003, 0.003, 0.05])
+        cam = Camera(1024, 768, 900 + 300 * rng.random(), 900 + 300 * rng.random(),
+                     512 + 10 * rng.normal(), 384 + 10 * rng.normal(), dist)
+        shape = [(3,), (9,), (40,), (4, 7), (20, 32)][trial % 5]
+        px = rng.uniform(-50, 1100, shape + (2,))
+        px[rng.random(shape) < 0.1] = np.nan
+        got = cam.undistort_normalized(px)
+        assert np.array_equal(got, _undistort_reference(cam, px), equal_nan=True)
+        xn = rng.uniform(-0.7, 0.7, shape + (2,))
+        xd, yd = _brown_reference(dist, xn[..., 0], xn[..., 1])
+        assert np.array_equal(cam.distort_normalized(xn), np.stack([xd, yd], -1))
+        assert np.array_equal(cam.normalized_to_pixels(xn),
+                              np.stack([cam.fx * xd + cam.cx, cam.fy * yd + cam.cy], -1))

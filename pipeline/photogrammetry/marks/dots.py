@@ -138,9 +138,11 @@ def edge_points(rs: RaySamples, smooth: bool = True, level_tol: float = 0.15
     m = np.clip(np.nan_to_num(m, nan=0.0), 0, M - 1.000001)
     m0 = np.floor(m).astype(int)
     f = (m - m0)[..., None]
-    take = lambda a, idx: np.take_along_axis(a, idx[..., None, None].repeat(2, -1), axis=2)[:, :, 0]
-    p0 = take(rs.px, m0)
-    p1 = take(rs.px, m0 + 1)
+    # the samples m0 and m0 + 1 of each ray (what take_along_axis gives, by one flat index)
+    at = (np.arange(D * K).reshape(D, K) * M + m0).ravel()
+    px_rows = rs.px.reshape(D * K * M, 2)
+    p0 = px_rows[at].reshape(D, K, 2)
+    p1 = px_rows[at + 1].reshape(D, K, 2)
     xy = p0 * (1 - f) + p1 * f
     xy[~ok] = np.nan
     # Weber contrast (relative to the local background level): invariant to shading, so a
@@ -183,12 +185,16 @@ def _asymmetry(q: np.ndarray, m: np.ndarray, M: int) -> np.ndarray:
     dn = m[..., None] - J
     use = (up <= M - 1) & (dn >= 0)
 
+    # take_along_axis(q, i, -1) as one flat index into q (the same values, a third of the calls)
+    flat = q.reshape(-1)
+    base = (np.arange(q.shape[0] * q.shape[1]) * M).reshape(q.shape[0], q.shape[1], 1)
+
     def interp(idx: np.ndarray) -> np.ndarray:
         i = np.clip(idx, 0, M - 1.000001)
         i0 = np.floor(i).astype(int)
         f = i - i0
-        a = np.take_along_axis(q, i0, axis=-1)
-        b = np.take_along_axis(q, np.minimum(i0 + 1, M - 1), axis=-1)
+        a = flat[base + i0]
+        b = flat[base + np.minimum(i0 + 1, M - 1)]
         return a * (1 - f) + b * f
 
     d = np.where(use, interp(up) + interp(dn) - 1.0, 0.0)

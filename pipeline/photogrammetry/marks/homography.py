@@ -34,9 +34,10 @@ def apply_h_batch(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     u, v = pp[..., 0], pp[..., 1]
     h = H[:, :, :, None]
     w = h[:, 2, 0] * u + h[:, 2, 1] * v + h[:, 2, 2]
-    x = (h[:, 0, 0] * u + h[:, 0, 1] * v + h[:, 0, 2]) / w
-    y = (h[:, 1, 0] * u + h[:, 1, 1] * v + h[:, 1, 2]) / w
-    return np.stack([x, y], -1).reshape(sh)
+    out = np.empty(pp.shape)
+    np.divide(h[:, 0, 0] * u + h[:, 0, 1] * v + h[:, 0, 2], w, out=out[..., 0])
+    np.divide(h[:, 1, 0] * u + h[:, 1, 1] * v + h[:, 1, 2], w, out=out[..., 1])
+    return out.reshape(sh)
 
 
 def h_jacobian(H: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -309,3 +309,50 @@ def test_arm_mark_fallback_sigma_is_honest(turn_deg):
     assert det.method == "aruco"
     cell_seen = float(np.mean(np.linalg.norm(np.roll(c, -1, 0) - c, axis=1))) / 6   # from the corners it got
     assert det.sigma == pytest.approx(0.15 * cell_seen)
+
+
+def test_edge_points_gather_as_take_along_axis():
+    """edge_points' edge positions and asymmetry gather their samples by flat indices: the
+    values take_along_axis gives, for random profiles (NaN rays included) and ray layouts."""
+    from pipeline.photogrammetry.marks.dots import RaySamples, _asymmetry, edge_points
+
+    rng = np.random.default_rng(3)
+    for D, K, M in ((1, 8, 9), (7, 24, 17), (30, 40, 21)):
+        t = np.linspace(-1, 1, M)
+        edge = rng.uniform(-0.4, 0.4, (D, K, 1))
+        vals = 0.2 + 0.6 / (1 + np.exp(-(t - edge) / 0.15)) + rng.normal(0, 0.02, (D, K, M))
+        vals[rng.random((D, K)) < 0.1] = np.nan
+        rho = np.broadcast_to(5.0 + 2.0 * t, (D, K, M)).copy()
+        px = rng.uniform(10, 500, (D, K, M, 2))
+        rs = RaySamples(px, vals, rho, rng.random((D, K)) > 0.05)
+        xy, _, _, asym = edge_points(rs, smooth=False)
+        # the reference: edge_points' own expressions with take_along_axis
+        n_end = max(2, M // 8)
+        I_in, I_out = vals[..., :n_end].mean(-1), vals[..., -n_end:].mean(-1)
+        c = I_out - I_in
+        q = (I_out[..., None] - vals) / np.where(np.abs(c) > 1e-9, c, np.nan)[..., None]
+        area = np.sum(0.5 * (q[..., 1:] + q[..., :-1]) * np.diff(rho, axis=-1), axis=-1)
+        m = (rho[..., 0] + area - rho[..., 0]) / (rho[..., -1] - rho[..., 0]) * (M - 1)
+        ok = rs.valid & np.isfinite(m) & (m >= n_end) & (m <= M - 1 - n_end)
+        m = np.clip(np.nan_to_num(m, nan=0.0), 0, M - 1.000001)
+        m0 = np.floor(m).astype(int)
+        f = (m - m0)[..., None]
+        take = lambda a, i: np.take_along_axis(a, i[..., None, None].repeat(2, -1), axis=2)[:, :, 0]  # noqa: E731
+        ref = take(px, m0) * (1 - f) + take(px, m0 + 1) * f
+        assert ok.sum() > 0.5 * D * K
+        assert np.array_equal(xy[ok], ref[ok]) and np.all(np.isnan(xy[~ok]))
+        J = np.arange(1, M // 2)
+        qq = np.nan_to_num(q)
+
+        def interp(idx):
+            i = np.clip(idx, 0, M - 1.000001)
+            i0 = np.floor(i).astype(int)
+            g = i - i0
+            return (np.take_along_axis(qq, i0, -1) * (1 - g)
+                    + np.take_along_axis(qq, np.minimum(i0 + 1, M - 1), -1) * g)
+        up, dn = m[..., None] + J, m[..., None] - J
+        use = (up <= M - 1) & (dn >= 0)
+        d = np.where(use, interp(up) + interp(dn) - 1.0, 0.0)
+        ref_asym = np.sqrt(np.sum(d * d, -1) / np.maximum(use.sum(-1), 1))
+        assert np.array_equal(_asymmetry(qq, m, M), ref_asym)
+        assert np.array_equal(asym[ok], ref_asym[ok])

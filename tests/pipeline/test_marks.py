@@ -344,7 +344,7 @@ def test_edge_points_gather_as_take_along_axis():
         J = np.arange(1, M // 2)
         qq = np.nan_to_num(q)
 
-        def interp(idx):
+        def interp(idx, qq=qq, M=M):
             i = np.clip(idx, 0, M - 1.000001)
             i0 = np.floor(i).astype(int)
             g = i - i0

@@ -356,3 +356,18 @@ def test_edge_points_gather_as_take_along_axis():
         ref_asym = np.sqrt(np.sum(d * d, -1) / np.maximum(use.sum(-1), 1))
         assert np.array_equal(_asymmetry(qq, m, M), ref_asym)
         assert np.array_equal(asym[ok], ref_asym[ok])
+
+
+def test_grid_neighbours_as_per_dot():
+    """The growing's next ring, all dots at once: the union of each dot's grid neighbours."""
+    from pipeline.photogrammetry.marks.boards import _grid_neighbours
+
+    model = board_model(_board_spec())
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 3, len(model.ij)):
+        ks = rng.choice(len(model.ij), n, replace=False)
+        ref = np.zeros(len(model.ij), bool)
+        for k in ks:
+            ref |= np.max(np.abs(model.ij - model.ij[k]), axis=1) == 1
+        assert np.array_equal(_grid_neighbours(model, ks), ref)
+    assert _grid_neighbours(model, [0]).sum() == 3          # a corner dot of the 4 × 4 grid

@@ -232,11 +232,18 @@ def _start_state(model: BoardModel, start: BoardDetection) -> tuple[_Grow, list[
     ks = np.array([index[(int(i), int(j))] for i, j in ds.ij], int)
     g.keep(ds, ks, np.ones(len(ks), bool), [""] * len(ks))
     g.tried |= set(ks.tolist())
-    near = np.zeros(len(model.ij), bool)
-    for k in ks:
-        near |= np.max(np.abs(model.ij - model.ij[k]), axis=1) == 1
+    near = _grid_neighbours(model, ks)
     near[ks] = False
     return g, [int(q) for q in np.flatnonzero(near)]
+
+
+def _grid_neighbours(model: BoardModel, ks: np.ndarray | list[int]) -> np.ndarray:
+    """(N,) bool: the dots one grid step (Chebyshev) from any of the dots ``ks``, all at once."""
+    ks = np.asarray(ks, int)
+    if len(ks) == 0:
+        return np.zeros(len(model.ij), bool)
+    d = np.max(np.abs(model.ij[None, :, :] - model.ij[ks][:, None, :]), axis=2)      # (len(ks), N)
+    return np.any(d == 1, axis=0)
 
 
 def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, kept: list[MarkerHit],
@@ -310,10 +317,7 @@ def grow_board(img: np.ndarray, cam: Camera, model: BoardModel, H: np.ndarray, k
             med_contrast = float(np.median([g.contrast[k] for k in new]))
             bd.median_contrast = med_contrast
         # next ring: grid neighbours of the newly accepted dots
-        frontier = []
-        for k in new:
-            d = np.max(np.abs(model.ij - model.ij[k]), axis=1)
-            frontier += [int(q) for q in np.flatnonzero(d == 1) if int(q) not in g.tried]
+        frontier = [int(q) for q in np.flatnonzero(_grid_neighbours(model, new)) if int(q) not in g.tried]
     # visible-but-untried dots (not reached by the growing) count as not found
     h_img, w_img = int(img.shape[0]), int(img.shape[1])
     inside = ((pred_all[:, 0] >= 0) & (pred_all[:, 0] < w_img) & (pred_all[:, 1] >= 0) & (pred_all[:, 1] < h_img))

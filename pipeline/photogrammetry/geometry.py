@@ -233,12 +233,7 @@ class Camera:
         xx = x * x
         yy = y * y
         r2 = xx + yy
-        radial = r2 * k3
-        radial += k2
-        radial *= r2
-        radial += k1
-        radial *= r2
-        radial += 1
+        radial = _radial(r2, k1, k2, k3)
         xd = x * radial
         xd += (2 * p1 * x) * y
         t = xx * 2
@@ -321,12 +316,7 @@ class Camera:
             r2 = xx2 + yy2
             xx2 *= 2
             yy2 *= 2
-            rad = r2 * k3
-            rad += k2
-            rad *= r2
-            rad += k1
-            rad *= r2
-            rad += 1
+            rad = _radial(r2, k1, k2, k3)
             drad = hk3 * r2
             drad += tk2
             drad *= r2
@@ -388,6 +378,19 @@ class Camera:
 _FEW_POINTS = 8
 """Up to this many points the undistortion iterates on Python floats (:func:`_undistort_few`):
 numpy's per-call cost dominates for the one or two points of a pick or a numerical Jacobian."""
+
+
+def _radial(r2: np.ndarray, k1: float, k2: float, k3: float) -> np.ndarray:
+    """The Brown model's radial factor ``1 + k1·r² + k2·r⁴ + k3·r⁶`` as ``((k3·r² + k2)·r² + k1)·r² + 1``,
+    each step rounded in that order, in place on one new array (the doubles of the plain expression
+    in :func:`_undistort_few`)."""
+    rad = r2 * k3
+    rad += k2
+    rad *= r2
+    rad += k1
+    rad *= r2
+    rad += 1
+    return rad
 
 
 def _undistort_few(xd: list[float], yd: list[float], dist: tuple[float, ...],
